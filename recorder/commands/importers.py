@@ -1,0 +1,206 @@
+"""``recorder import joints|stb|openpose``: recordings from real 3D joint data and 2D detections."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from recorder.errors import EXIT_USER_ERROR, InputError
+from recorder.importers import common
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "import",
+        help="import real data: 3D joint archives (DexYCB layout), STB, OpenPose JSON",
+        description="Import real hand data as MCAP recordings.",
+    )
+    sub = p.add_subparsers(dest="kind", metavar="KIND")
+    p.set_defaults(func=lambda args: _no_kind(p))
+    _add_joints(sub)
+    _add_stb(sub)
+    _add_openpose(sub)
+
+
+def _no_kind(parser: argparse.ArgumentParser) -> int:
+    parser.print_help(sys.stderr)
+    return EXIT_USER_ERROR
+
+
+def _add_simulation(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--noise-px", type=float, default=0.0,
+                   help="std. dev. of Gaussian pixel noise added to the projected keypoints (default 0); "
+                        "confidence = exp(-|noise|^2 / (8 sigma^2)), 0 outside the image")
+    p.add_argument("--seed", type=int, default=0, help="seed of the noise (default 0)")
+    p.add_argument("--fps", type=float, default=30.0, help="frame rate of the data (default 30)")
+    p.add_argument("--force", action="store_true", help="overwrite existing outputs")
+
+
+def _add_joints(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "joints",
+        help="3D joint-sequence archive (npz + index.csv, DexYCB-grasps layout): one MCAP per sequence",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=(
+            "Import an archive in the layout of shared/data/dexycb-grasps: an .npz with joints (N,21,3), "
+            "valid (N,), seq_first_frame (S,), seq_frames (S,) and index.csv (seq, subject, side, label column, "
+            "...). Invalid frames are dropped, left hands mirrored x -> -x, the hand shape calibrated and every "
+            "frame fitted (ground-truth poses = fits, fit_residual stored), 2D keypoints simulated with the "
+            "camera, and the key postures found automatically. Output: {subject}_{object}_{seq:04d}.mcap."
+        ),
+        epilog=_KEYPOSTURE_HELP,
+    )
+    p.add_argument("path", type=Path, help="archive folder (one .npz + index.csv) or the .npz file")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--index", type=Path, help="index CSV (default: index.csv beside the .npz)")
+    p.add_argument("--subject", action="append", metavar="S",
+                   help="keep these subjects (repeatable or comma list; '3' matches subject-03)")
+    p.add_argument("--object", action="append", metavar="O",
+                   help="keep these objects (repeatable or comma list; 'mug' matches 025_mug)")
+    p.add_argument("--side", action="append", metavar="SIDE", help="keep right and/or left hands")
+    p.add_argument("--limit", type=int, help="import at most N sequences (the first N that pass the filters)")
+    p.add_argument("--label-column", default="object", help="index column holding the action name (default object)")
+    p.add_argument("--source", default="dexycb", help="source name stored in the recordings (default dexycb)")
+    p.add_argument("--skip-empty", action="store_true", help="skip sequences without valid frames instead of failing")
+    p.add_argument("--jobs", type=int, default=1, help="processes (default 1; output identical for any value)")
+    p.add_argument("--summary-json", type=Path, help="also write the per-subject summary as JSON here")
+    _add_simulation(p)
+    common.add_camera_arguments(p)
+    p.set_defaults(func=_run_joints)
+
+
+_KEYPOSTURE_HELP = """key postures (recorder/importers/keyposture.py):
+  speed v = smoothed speed of the centroid of joints 0, 5, 9, 13, 17; aperture a = smoothed mean
+  thumb-tip to fingertip distance.
+  start  = first kept frame
+  end    = grasp closure: after the most prominent minimum of v (the hand stops at the object),
+           the first frame where v has risen 15 % of the way to the next speed peak (lift begins)
+  middle = frame of largest a in start..end
+  phase: 0 at start, 0.5 at middle, 1 at end (piecewise linear); frames after end (the lift)
+  keep the action label with phase 1."""
+
+
+def _run_joints(args: argparse.Namespace) -> int:
+    from recorder.importers import joints
+
+    if args.jobs < 1:
+        raise InputError(f"--jobs must be at least 1, got {args.jobs}")
+    _check_simulation(args)
+    options = joints.JointsImportOptions(
+        camera=common.camera_from_args(args),
+        noise_px=args.noise_px,
+        seed=args.seed,
+        label_column=args.label_column,
+        fps=args.fps,
+        source=args.source,
+        skip_empty=args.skip_empty,
+    )
+    archive = joints.load_archive(args.path, args.index)
+    seqs = joints.select(
+        archive,
+        subjects=common.parse_list(args.subject),
+        objects=common.parse_list(args.object),
+        sides=[s.lower() for s in common.parse_list(args.side)],
+        limit=args.limit,
+    )
+    started = time.perf_counter()
+    summary = joints.import_archive(archive, seqs, args.out, options, force=args.force, jobs=args.jobs)
+    elapsed = time.perf_counter() - started
+    print(summary.format())
+    n_seq = sum(summary.sequences.values())
+    n_frames = sum(summary.frames.values())
+    print(f"wrote {n_seq} recordings ({n_frames} frames) to {args.out} in {elapsed:.1f} s "
+          f"({n_seq / elapsed:.2f} sequences/s, {n_frames / elapsed:.0f} frames/s)")
+    if args.summary_json is not None:
+        payload = {"subjects": summary.rows(), "seconds": elapsed, "jobs": args.jobs}
+        args.summary_json.parent.mkdir(parents=True, exist_ok=True)
+        args.summary_json.write_text(json.dumps(payload, indent=2) + "\n")
+    return 0
+
+
+def _check_simulation(args: argparse.Namespace) -> None:
+    if not args.noise_px >= 0:
+        raise InputError(f"--noise-px must be >= 0, got {args.noise_px}")
+    if not args.fps > 0:
+        raise InputError(f"--fps must be positive, got {args.fps}")
+
+
+def _add_stb(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "stb",
+        help="STB sequence (npz with joints whose joint 0 is the palm centre, K_left): one free-motion MCAP",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=(
+            "Import an STB sequence as a free-motion recording (labels 'free', phase NaN) with the left camera's "
+            "intrinsics K_left. Joint 0 of STB is the palm centre: the wrist is estimated as 2 * palm centre - "
+            "mean(MCPs), the model's palm-centre definition, and stored as joint 0 (not measured; recorded in "
+            "the metadata). With --side auto the joints' chirality decides whether to mirror x -> -x into the "
+            "right-hand model."
+        ),
+    )
+    p.add_argument("path", type=Path, help="the STB .npz (or a folder holding exactly one)")
+    p.add_argument("--out", type=Path, required=True, help="output .mcap file")
+    p.add_argument("--side", choices=("auto", "right", "left"), default="auto",
+                   help="hand in the data; left is mirrored into a right hand (default auto: by chirality)")
+    p.add_argument("--subject", default="stb", help="subject name stored (default stb)")
+    _add_simulation(p)
+    p.set_defaults(func=_run_stb)
+
+
+def _run_stb(args: argparse.Namespace) -> int:
+    from recorder.importers import stb
+
+    _check_simulation(args)
+    seq = stb.load_stb(args.path)
+    common.prepare_output(args.out, args.force)
+    options = stb.StbImportOptions(noise_px=args.noise_px, seed=args.seed, fps=args.fps, side=args.side,
+                                   subject=args.subject)
+    recording = stb.stb_recording(seq, options)
+    common.write(args.out, recording, args.force)
+    res = recording.fit_residual
+    print(f"wrote {args.out}: {recording.n_frames} frames, side {recording.info.extra['side']}"
+          f"{' (mirrored)' if recording.info.extra['mirrored'] == 'true' else ''}, "
+          f"fit residual mean {res.mean() * 1000:.2f} mm, p95 {float(np.percentile(res, 95)) * 1000:.2f} mm")
+    return 0
+
+
+def _add_openpose(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "openpose",
+        help="folder of OpenPose per-frame JSON (hand_right/left_keypoints_2d): one MCAP without ground truth",
+        description=(
+            "Import OpenPose --write_json output: one JSON file a frame (natural name order). Per frame the "
+            "person with the largest total confidence of the chosen hand is taken; frames without one get "
+            "confidence 0 everywhere. No ground truth is stored."
+        ),
+    )
+    p.add_argument("folder", type=Path, help="folder of OpenPose .json files")
+    p.add_argument("--out", type=Path, required=True, help="output .mcap file")
+    p.add_argument("--hand", choices=("right", "left"), default="right", help="which hand array (default right)")
+    p.add_argument("--mirror", action="store_true", help="mirror keypoints u -> 2 cx - u (a left hand for the right-hand model)")
+    p.add_argument("--fps", type=float, default=30.0, help="frame rate (default 30)")
+    p.add_argument("--subject", default="unknown", help="subject name stored")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output")
+    common.add_camera_arguments(p, calibration=True)
+    p.set_defaults(func=_run_openpose)
+
+
+def _run_openpose(args: argparse.Namespace) -> int:
+    from recorder.importers import openpose
+
+    if not args.fps > 0:
+        raise InputError(f"--fps must be positive, got {args.fps}")
+    camera = common.camera_from_args(args)
+    common.prepare_output(args.out, args.force)
+    options = openpose.OpenPoseImportOptions(hand=args.hand, camera=camera, fps=args.fps, mirror=args.mirror,
+                                             subject=args.subject)
+    recording = openpose.openpose_recording(args.folder, options)
+    common.write(args.out, recording, args.force)
+    print(f"wrote {args.out}: {recording.n_frames} frames, {recording.info.extra['frames_with_hand']} with a "
+          f"{args.hand} hand")
+    return 0

@@ -1,0 +1,162 @@
+"""Import an STB sequence (Stereo Hand Pose Tracking Benchmark) as a free-motion recording.
+
+Input: an ``.npz`` (or the folder holding exactly one) with ``joints`` (T, 21, 3) metres in
+the left camera's frame, ``K_left`` (3, 3) and optionally ``image_size`` (width, height;
+default 640 x 480). The keypoint order is ours **except joint 0, STB's palm centre**.
+
+Joint 0. The wrist is not measured. Our hand model defines its palm centre as the midpoint
+of the wrist and the centroid ``m`` of the four finger MCPs (5, 9, 13, 17); taking STB's
+palm centre ``p`` to be that point gives the wrist ``w = 2 p - m``. The recording's
+ground-truth joint 0 is this estimate (finite, as recordings require), and the model is
+calibrated and fitted to the 21 joints with it. On STB B1Counting ``|p - m|`` is a constant
+33.5 mm (STB's palm is rigid), so the estimated wrist-to-MCP distance is 67 mm; on the real
+frame-0 image (``BB_left_0.png``) the estimate projects about 11 px (about 9 mm) from the wrist
+that MediaPipe finds there. ``info.extra["joint0"]`` says this; ``p`` itself is the
+midpoint of joint 0 and ``m``, i.e. the fitted pose's translation target.
+
+Handedness. The model is a right hand. ``--side auto`` (default) tests the joints'
+chirality (``common.handedness``, majority over frames) and mirrors ``x -> -x`` when they
+are a left hand; STB B1Counting's joints are left-handed by that test in every frame (and
+MediaPipe, whose labels assume a mirrored selfie image, calls the hand in BB_left_0.png
+"Right", i.e. a left hand in an unmirrored image). ``info.extra`` records ``side`` and
+``mirrored``; a mirrored recording's keypoints no longer match the dataset's images.
+
+Every frame is labelled ``free`` with NaN phase, without executions. 2D keypoints are
+simulated from the joints with ``K_left`` by the model of ``recorder.importers.common``.
+"""
+
+from __future__ import annotations
+
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from recorder.errors import InputError
+from recorder.importers import common
+from recorder.recording import FREE_LABEL, Recording, SequenceInfo
+from tracking.camera import Camera
+
+JOINT0_NOTE = "wrist estimated as 2 * STB palm centre - mean(MCP 5, 9, 13, 17); not measured"
+
+
+@dataclass
+class StbSequence:
+    path: Path
+    joints: np.ndarray
+    camera: Camera
+
+
+@dataclass(frozen=True)
+class StbImportOptions:
+    noise_px: float = 0.0
+    seed: int = 0
+    fps: float = 30.0
+    side: str = "auto"
+    subject: str = "stb"
+    source: str = "stb"
+    camera: Camera | None = field(default=None)
+    """Override of the file's K_left / image_size (None: use the file's)."""
+
+
+def find_npz(path: str | Path) -> Path:
+    path = Path(path)
+    if not path.exists():
+        raise InputError("no such file or folder", path)
+    if path.is_dir():
+        npzs = sorted(path.glob("*.npz"))
+        if len(npzs) != 1:
+            raise InputError(f"expected exactly one .npz in the folder, found {len(npzs)}", path)
+        return npzs[0]
+    return path
+
+
+def load_stb(path: str | Path) -> StbSequence:
+    """Load and check an STB npz (module docstring)."""
+    npz = find_npz(path)
+    try:
+        with np.load(npz, allow_pickle=False) as data:
+            missing = [k for k in ("joints", "K_left") if k not in data.files]
+            if missing:
+                raise InputError(f"npz lacks array(s) {', '.join(missing)} (an STB sequence needs joints and K_left)", npz)
+            joints, K = data["joints"], data["K_left"]
+            size = data["image_size"] if "image_size" in data.files else np.array([640, 480])
+    except InputError:
+        raise
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
+        raise InputError(f"not a readable .npz file ({error})", npz) from None
+    if joints.ndim != 3 or joints.shape[1:] != (21, 3) or not np.issubdtype(joints.dtype, np.floating):
+        raise InputError(f"joints must be a float array of shape (T, 21, 3), got {joints.dtype} {joints.shape}", npz)
+    if joints.shape[0] == 0:
+        raise InputError("joints has no frames", npz)
+    bad = np.nonzero(~np.all(np.isfinite(joints), axis=(1, 2)))[0]
+    if bad.size:
+        raise InputError(f"joints has NaN or infinite values (first in frame {int(bad[0])})", npz)
+    K = np.asarray(K, dtype=float)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[2, 2] != 1 or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InputError(f"K_left must be a finite 3 x 3 intrinsic matrix with K[2,2] = 1, got {K.tolist()}", npz)
+    size = np.asarray(size)
+    if size.shape != (2,) or not np.issubdtype(size.dtype, np.integer) or np.any(size <= 0):
+        raise InputError(f"image_size must be two positive integers (width, height), got {size.tolist()}", npz)
+    return StbSequence(npz, joints.astype(np.float64), Camera.from_K(K, int(size[0]), int(size[1])))
+
+
+def estimate_wrist(joints: np.ndarray) -> np.ndarray:
+    """Joints with joint 0 (STB palm centre p) replaced by the wrist ``2 p - m`` (module docstring)."""
+    out = np.array(joints, dtype=float, copy=True)
+    out[:, 0] = 2.0 * joints[:, 0] - joints[:, [5, 9, 13, 17]].mean(axis=1)
+    return out
+
+
+def stb_recording(seq: StbSequence, options: StbImportOptions) -> Recording:
+    """The free-motion recording of an STB sequence (module docstring)."""
+    if options.side not in ("auto", "right", "left"):
+        raise InputError(f"--side must be auto, right or left, got {options.side!r}")
+    joints = estimate_wrist(seq.joints)
+    votes = common.handedness(joints)
+    right_fraction = float(np.mean(votes > 0))
+    side = options.side if options.side != "auto" else ("right" if right_fraction >= 0.5 else "left")
+    mirrored = side == "left"
+    if mirrored:
+        joints = common.mirror_x(joints)
+    camera = options.camera or seq.camera
+    fit = common.fit_sequence(joints)
+    T = joints.shape[0]
+    frames = np.arange(T)
+    info = SequenceInfo(
+        subject=options.subject,
+        source=options.source,
+        fps=float(options.fps),
+        generator={
+            "importer": "recorder import stb",
+            "file": seq.path.name,
+            "camera": common.camera_dict(camera),
+            "noise_px": options.noise_px,
+            "seed": options.seed,
+            "confidence_model": "exp(-|noise|^2/(8 noise_px^2)); 0 behind the camera or outside the image",
+            "joint0": JOINT0_NOTE,
+            "side": side,
+            "side_option": options.side,
+            "right_handed_frames": right_fraction,
+            "mirrored": mirrored,
+        },
+        extra={
+            "joint0": JOINT0_NOTE,
+            "side": side,
+            "mirrored": "true" if mirrored else "false",
+            "file": seq.path.name,
+        },
+    )
+    return Recording(
+        keypoints=common.simulate_keypoints(joints, camera, options.noise_px, common.sequence_rng(options.seed, 0)),
+        timestamps_ns=np.round(frames * (1e9 / options.fps)).astype(np.int64),
+        camera=camera,
+        shape=fit.shape,  # type: ignore[arg-type]
+        poses=fit.poses,
+        joints=joints,
+        labels=[FREE_LABEL] * T,
+        phase=np.full(T, np.nan),
+        fit_residual=fit.residual,
+        info=info,
+    )

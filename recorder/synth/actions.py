@@ -1,0 +1,260 @@
+"""Grasp-like actions defined by three key postures (start, middle, end), thesis 4.1.3.
+
+Each action is a reach-to-grasp: the hand starts relaxed (``start``), opens to its
+widest preshape on the way to the object (``middle``, the aperture peak of a reach) and
+closes on the object (``end``). Key postures hold the 20 finger angles of the pose
+layout (DESIGN.md): 4 per finger in the order thumb, index, middle, ring, little; per
+finger ``[abduction, base flexion, middle flexion, distal flexion]`` (thumb: CMC
+abduction, CMC flexion, MCP, IP). They are written below in degrees, per finger, and
+stored in radians; positive flexion curls toward the palm.
+
+Finger abduction is written as *spread*: degrees away from the middle finger (for the
+middle finger itself, toward the index); ``_SPREAD_SIGN`` maps spread onto the hand
+model's abduction sign. The thumb's first two angles are used as written.
+
+Every key posture lies inside the hand model's joint limits (tested).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from tracking.hand_model import N_FINGER_ANGLES, POSE_LOWER, POSE_UPPER
+
+KEY_POSTURE_NAMES = ("start", "middle", "end")
+"""Names of the three key postures of every action, in time order."""
+
+KEY_PHASES = (0.0, 0.5, 1.0)
+"""Phase of each key posture: the phase is piecewise linear in frames between them."""
+
+# Sign that turns "spread away from the middle finger" into the model's abduction, per
+# finger (thumb entry unused): the model's abduction is positive toward the thumb (+x).
+_SPREAD_SIGN = np.array([1.0, 1.0, 1.0, -1.0, -1.0])
+
+Finger = tuple[float, float, float, float]
+
+
+@dataclass(frozen=True)
+class Action:
+    """A grasp-like action: name, what it grasps, and its key postures.
+
+    Attributes:
+        name: identifier used in labels and on the command line.
+        description: the grasp and a typical object.
+        key_postures: (3, 20) finger angles in radians at start, middle and end.
+        grasp_rotvec: (3,) mean wrist orientation at the grasp (rotation vector, radians,
+            hand-local -> camera, applied to the palm-facing-camera base orientation).
+    """
+
+    name: str
+    description: str
+    key_postures: np.ndarray
+    grasp_rotvec: np.ndarray
+
+    @property
+    def start(self) -> np.ndarray:
+        return self.key_postures[0]
+
+    @property
+    def middle(self) -> np.ndarray:
+        return self.key_postures[1]
+
+    @property
+    def end(self) -> np.ndarray:
+        return self.key_postures[2]
+
+
+def _posture(
+    thumb: Finger, index: Finger, middle: Finger, ring: Finger, little: Finger
+) -> np.ndarray:
+    """20 finger angles in radians from per-finger degrees (finger abduction as spread)."""
+    fingers = np.array([thumb, index, middle, ring, little], dtype=float)
+    fingers[1:, 0] *= _SPREAD_SIGN[1:]
+    return np.deg2rad(fingers).reshape(N_FINGER_ANGLES)
+
+
+# A relaxed, slightly curled hand: the start of every reach (each action varies it a little).
+_RELAXED: dict[str, Finger] = {
+    "thumb": (25.0, 10.0, 10.0, 10.0),
+    "index": (4.0, 15.0, 20.0, 10.0),
+    "middle": (0.0, 18.0, 25.0, 12.0),
+    "ring": (4.0, 22.0, 30.0, 15.0),
+    "little": (8.0, 25.0, 32.0, 15.0),
+}
+
+
+def _relaxed(**changes: Finger) -> np.ndarray:
+    return _posture(**{**_RELAXED, **changes})
+
+
+def _action(name: str, description: str, postures: Sequence[np.ndarray], grasp_deg: Sequence[float]) -> Action:
+    keys = np.stack(postures)
+    keys.setflags(write=False)
+    rotvec = np.deg2rad(np.asarray(grasp_deg, dtype=float))
+    rotvec.setflags(write=False)
+    return Action(name, description, keys, rotvec)
+
+
+_ACTION_LIST = (
+    _action(
+        "power_cylinder",
+        "Power grasp of a cylinder (bottle, ~6 cm): all fingers wrap around, the thumb closes over them.",
+        [
+            _relaxed(),
+            _posture(
+                thumb=(50.0, 10.0, 0.0, 0.0),
+                index=(5.0, 8.0, 12.0, 5.0),
+                middle=(0.0, 8.0, 12.0, 5.0),
+                ring=(5.0, 10.0, 15.0, 5.0),
+                little=(8.0, 12.0, 15.0, 5.0),
+            ),
+            _posture(
+                thumb=(40.0, 35.0, 25.0, 30.0),
+                index=(0.0, 55.0, 75.0, 40.0),
+                middle=(0.0, 58.0, 78.0, 42.0),
+                ring=(0.0, 60.0, 80.0, 42.0),
+                little=(3.0, 62.0, 80.0, 40.0),
+            ),
+        ],
+        (0.0, -35.0, 10.0),
+    ),
+    _action(
+        "precision_pinch",
+        "Two-finger pinch, thumb tip to index tip (a coin or a key); the other fingers tuck in.",
+        [
+            _relaxed(),
+            _posture(
+                thumb=(40.0, 20.0, 5.0, 5.0),
+                index=(0.0, 20.0, 20.0, 10.0),
+                middle=(0.0, 25.0, 35.0, 20.0),
+                ring=(3.0, 30.0, 45.0, 25.0),
+                little=(6.0, 35.0, 50.0, 25.0),
+            ),
+            _posture(
+                thumb=(30.0, 36.0, 21.0, 15.0),
+                index=(0.0, 46.0, 52.0, 26.0),
+                middle=(0.0, 45.0, 65.0, 35.0),
+                ring=(0.0, 55.0, 80.0, 45.0),
+                little=(3.0, 60.0, 85.0, 45.0),
+            ),
+        ],
+        (20.0, 0.0, -15.0),
+    ),
+    _action(
+        "tripod",
+        "Tripod (three-jaw chuck): thumb against index and middle tips (a pen cap, a nut).",
+        [
+            _relaxed(),
+            _posture(
+                thumb=(45.0, 15.0, 5.0, 5.0),
+                index=(3.0, 20.0, 20.0, 10.0),
+                middle=(0.0, 20.0, 20.0, 10.0),
+                ring=(3.0, 25.0, 40.0, 20.0),
+                little=(6.0, 30.0, 45.0, 25.0),
+            ),
+            _posture(
+                thumb=(31.0, 44.0, 22.0, 16.0),
+                index=(-3.0, 53.0, 43.0, 17.0),
+                middle=(3.0, 44.0, 58.0, 28.0),
+                ring=(0.0, 55.0, 80.0, 40.0),
+                little=(3.0, 60.0, 85.0, 45.0),
+            ),
+        ],
+        (25.0, 10.0, 0.0),
+    ),
+    _action(
+        "lateral_key",
+        "Lateral (key) grasp: the thumb pad presses onto the side of the curled index (a key, a card).",
+        [
+            _relaxed(),
+            _posture(
+                thumb=(48.0, 0.0, 0.0, 0.0),
+                index=(0.0, 45.0, 60.0, 30.0),
+                middle=(0.0, 50.0, 70.0, 35.0),
+                ring=(0.0, 55.0, 75.0, 40.0),
+                little=(3.0, 60.0, 80.0, 40.0),
+            ),
+            _posture(
+                thumb=(2.0, 23.0, 22.0, 24.0),
+                index=(0.0, 55.0, 75.0, 40.0),
+                middle=(0.0, 60.0, 85.0, 45.0),
+                ring=(0.0, 65.0, 90.0, 45.0),
+                little=(0.0, 70.0, 90.0, 45.0),
+            ),
+        ],
+        (0.0, -45.0, -10.0),
+    ),
+    _action(
+        "spherical",
+        "Spherical grasp of a ball (~8 cm): fingers spread and curl evenly, the thumb opposes.",
+        [
+            _relaxed(),
+            _posture(
+                thumb=(48.0, 15.0, 0.0, 0.0),
+                index=(14.0, 5.0, 10.0, 5.0),
+                middle=(3.0, 5.0, 10.0, 5.0),
+                ring=(10.0, 5.0, 10.0, 5.0),
+                little=(18.0, 8.0, 10.0, 5.0),
+            ),
+            _posture(
+                thumb=(50.0, 30.0, 15.0, 15.0),
+                index=(10.0, 35.0, 45.0, 25.0),
+                middle=(2.0, 35.0, 45.0, 25.0),
+                ring=(8.0, 38.0, 48.0, 25.0),
+                little=(14.0, 40.0, 50.0, 25.0),
+            ),
+        ],
+        (30.0, 0.0, 0.0),
+    ),
+    _action(
+        "hook",
+        "Hook grasp (a bag handle): fingers bend at the middle and distal joints, thumb stays out.",
+        [
+            _relaxed(),
+            _posture(
+                thumb=(30.0, 5.0, 5.0, 5.0),
+                index=(3.0, 5.0, 10.0, 5.0),
+                middle=(0.0, 5.0, 10.0, 5.0),
+                ring=(3.0, 5.0, 10.0, 5.0),
+                little=(5.0, 5.0, 10.0, 5.0),
+            ),
+            _posture(
+                thumb=(30.0, 10.0, 10.0, 10.0),
+                index=(0.0, 15.0, 85.0, 50.0),
+                middle=(0.0, 15.0, 88.0, 52.0),
+                ring=(0.0, 18.0, 88.0, 52.0),
+                little=(0.0, 20.0, 85.0, 50.0),
+            ),
+        ],
+        (-20.0, 0.0, 0.0),
+    ),
+)
+
+ACTIONS: dict[str, Action] = {action.name: action for action in _ACTION_LIST}
+"""All actions by name, in the order of the table above."""
+
+DEFAULT_ACTIONS = ("power_cylinder", "precision_pinch", "tripod", "lateral_key", "spherical")
+"""The five grasps of the bundled samples."""
+
+
+def get_action(name: str) -> Action:
+    """The action called ``name``; ``KeyError`` listing the known names otherwise."""
+    try:
+        return ACTIONS[name]
+    except KeyError:
+        raise KeyError(f"unknown action {name!r}; known: {', '.join(ACTIONS)}") from None
+
+
+def finger_limits() -> tuple[np.ndarray, np.ndarray]:
+    """(20,) lower and upper limits of the finger angles, from the hand model."""
+    return np.asarray(POSE_LOWER[7:], dtype=float), np.asarray(POSE_UPPER[7:], dtype=float)
+
+
+def describe_actions() -> str:
+    """One line per action: name and description (for ``--help``)."""
+    width = max(len(name) for name in ACTIONS)
+    return "\n".join(f"{a.name:<{width}}  {a.description}" for a in ACTIONS.values())
+

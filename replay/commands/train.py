@@ -1,0 +1,141 @@
+"""``replay train``: learn one PPCA motion model per action from recordings (thesis ch. 4)."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.metadata
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from recorder.errors import InputError
+from replay.priors import TrainingSource, load_priors, save_priors, sha256_file, summary_lines, train_priors
+
+DEFAULT_COMPONENTS = 4
+_ROOT = Path(__file__).resolve().parents[2]
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "train",
+        help="train action priors (one PPCA motion model per action) from recordings",
+        description=(
+            "Align every execution of each action at its key postures (start, middle, end), "
+            "resample it to --frames frames of the 20 finger angles and fit PPCA by EM. "
+            "Executions come from each recording's execution list (or, without one, from runs "
+            "of action labels, key postures then found by DTW). Output: a .npz priors file; "
+            "identical inputs give identical bytes. `replay train --info PRIORS` summarises one."
+        ),
+    )
+    p.add_argument("recordings", nargs="*", type=Path, metavar="RECORDING",
+                   help="training .mcap files or directories of them (with ground-truth poses)")
+    p.add_argument("--out", type=Path, metavar="PRIORS", help="priors file to write (.npz)")
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("--components", type=int, metavar="Q",
+                       help=f"latent dimensions per action (default {DEFAULT_COMPONENTS})")
+    group.add_argument("--variance", type=float, metavar="F",
+                       help="instead: smallest latent dimension explaining fraction F of each action's variance")
+    p.add_argument("--frames", type=int, default=12, help="aligned frames per execution (default 12)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the EM initialisation (default 0)")
+    p.add_argument("--em", choices=("px-em", "em"), default="px-em",
+                   help="px-em (default): parameter-expanded EM, reaches the ML solution in tens of "
+                        "iterations; em: the thesis's plain EM (may need tens of thousands)")
+    p.add_argument("--max-iter", type=int, default=1000, help="most EM iterations per action (default 1000)")
+    p.add_argument("--code-version", metavar="TEXT",
+                   help="record TEXT as the code version instead of the package version and git commit "
+                        "(to rebuild a bundled file byte-identically at another commit)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    p.add_argument("--info", type=Path, metavar="PRIORS", help="print a summary of a priors file and exit")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.info is not None:
+        if args.recordings or args.out is not None:
+            raise InputError("--info takes no recordings and no --out")
+        for line in summary_lines(load_priors(args.info)):
+            print(line)
+        return 0
+    if args.out is None:
+        raise InputError("--out PRIORS is required (or --info PRIORS)")
+    if not args.recordings:
+        raise InputError("no training recordings given")
+    if args.out.exists() and not args.force:
+        raise InputError("output exists already (use --force to overwrite)", args.out)
+    if args.max_iter < 1:
+        raise InputError(f"--max-iter must be at least 1, got {args.max_iter}")
+    paths = _expand(args.recordings)
+    # imported here so that `replay --help` does not load the MCAP stack
+    from recorder.mcap_io import read_recording
+
+    sources = []
+    for path in tqdm(paths, desc="reading", unit="file", file=sys.stderr, leave=False, disable=None):
+        sources.append(TrainingSource(path.name, sha256_file(path), read_recording(path)))
+    components = args.components if args.components is not None or args.variance is not None else DEFAULT_COMPONENTS
+    priors = train_priors(
+        sources,
+        n_components=components,
+        variance=args.variance,
+        n_frames=args.frames,
+        seed=args.seed,
+        code_version=_code_version(args.code_version),
+        max_iter=args.max_iter,
+        algorithm=args.em,
+    )
+    save_priors(args.out, priors, overwrite=args.force)
+    for line in summary_lines(priors):
+        print(line)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _expand(items: list[Path]) -> list[Path]:
+    paths: list[Path] = []
+    for item in items:
+        if item.is_dir():
+            found = sorted(item.glob("*.mcap"))
+            if not found:
+                raise InputError("directory holds no .mcap files", item)
+            paths += found
+        elif item.is_file():
+            paths.append(item)
+        else:
+            raise InputError("no such file or directory", item)
+    return paths
+
+
+def _code_version(override: str | None) -> dict[str, Any]:
+    if override is not None:
+        return {"handreplay": override}
+    version: dict[str, Any] = {"handreplay": _package_version()}
+    commit = _git_commit()
+    if commit:
+        version["git_commit"] = commit
+    return version
+
+
+def _package_version() -> str:
+    try:
+        return importlib.metadata.version("handreplay")
+    except importlib.metadata.PackageNotFoundError:
+        pass
+    try:
+        with open(_ROOT / "pyproject.toml", "rb") as f:
+            return str(tomllib.load(f)["project"]["version"])
+    except (OSError, KeyError, tomllib.TOMLDecodeError):
+        return "unknown"
+
+
+def _git_commit() -> str | None:
+    """HEAD's commit of the source tree (read-only), or None outside a git checkout."""
+    try:
+        out = subprocess.run(["git", "-C", str(_ROOT), "rev-parse", "--verify", "-q", "HEAD"],
+                             capture_output=True, text=True, timeout=5, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    commit = out.stdout.strip()
+    return commit if out.returncode == 0 and commit else None

@@ -1,0 +1,412 @@
+"""Action priors: training from recordings, and the priors file (``.npz``, no pickles).
+
+A priors file holds one phase-indexed PPCA motion model per action label
+(``tracking.motion_model.MotionModel``) and how it was made: alignment settings, latent
+dimensions, explained variance, EM diagnostics, the sha256 of every training recording,
+and the code version.
+
+File layout: a zip archive in numpy's ``.npz`` layout, readable with
+``numpy.load(path, allow_pickle=False)``. ``metadata`` is a 0-d unicode array holding
+JSON (format name and version, settings, training set, per-action scalars); per action
+``i`` (in metadata order) the float64 arrays ``action{i}_mean`` (n_frames, 20),
+``action{i}_eigenposes`` (q, n_frames, 20) and ``action{i}_explained_variance`` (q,).
+The archive is written member by member with a fixed timestamp and permissions, in a
+fixed order, so identical priors give identical bytes; writing goes through a temporary
+file in the same directory and ``os.replace``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import secrets
+import zipfile
+import zlib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from recorder.errors import InputError
+from recorder.recording import FREE_LABEL, Recording
+from tracking.alignment import DEFAULT_KEY_PHASES, DEFAULT_N_FRAMES, align_executions
+from tracking.motion_model import MotionModel
+from tracking.ppca import PPCA, components_for_variance, max_components, mean_loglik, ppca_ml
+
+FORMAT_NAME = "handreplay.priors"
+FORMAT_VERSION = 1
+FINGER_SLICE = slice(7, 27)
+"""The 20 finger angles of a 27-parameter pose: the only part the priors model."""
+N_ANGLES = 20
+KEY_RULE_GIVEN = "given key frames; missing ones by DTW to the mean of the annotated executions"
+_ZIP_DATE = (1980, 1, 1, 0, 0, 0)
+
+
+@dataclass(frozen=True)
+class ActionPrior:
+    """One action's model and its training diagnostics."""
+
+    name: str
+    model: MotionModel
+    explained_variance: np.ndarray
+    """(q,) data variance (rad^2, summed over the 240 aligned values) along each latent axis."""
+    total_variance: float
+    """Total data variance tr(S) of the aligned executions."""
+    n_executions: int
+    n_estimated_key_frames: int
+    """Executions whose key frames came from DTW (``tracking.alignment.align_executions``)."""
+    em: dict[str, Any] = field(default_factory=dict)
+    """EM diagnostics: iterations, converged, final mean log-likelihood, closed-form ML one."""
+
+    @property
+    def explained_variance_ratio(self) -> np.ndarray:
+        return self.explained_variance / self.total_variance
+
+
+@dataclass(frozen=True)
+class Priors:
+    """All action priors of one file."""
+
+    actions: dict[str, ActionPrior]
+    n_frames: int = DEFAULT_N_FRAMES
+    key_phases: tuple[float, ...] = DEFAULT_KEY_PHASES
+    key_rule: str = KEY_RULE_GIVEN
+    settings: dict[str, Any] = field(default_factory=dict)
+    """Training settings (components or variance, seed, EM settings)."""
+    training: list[dict[str, Any]] = field(default_factory=list)
+    """One entry per training recording: name, sha256, subject, executions used."""
+    code_version: dict[str, Any] = field(default_factory=dict)
+
+    def models(self) -> dict[str, MotionModel]:
+        return {name: a.model for name, a in self.actions.items()}
+
+
+@dataclass(frozen=True)
+class TrainingSource:
+    """One training recording and its identity."""
+
+    name: str
+    sha256: str
+    recording: Recording
+
+
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    """Hex sha256 of a file's bytes."""
+    digest = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                digest.update(block)
+    except OSError as error:
+        raise InputError(f"cannot read: {error.strerror}", path) from None
+    return digest.hexdigest()
+
+
+def executions_of(recording: Recording, name: str = "recording") -> list[tuple[str, np.ndarray, tuple[int, int, int] | None]]:
+    """(action, finger angles (T_i, 20), key frames relative to the start or None) per execution.
+
+    From ``info.executions``; a recording without them but with per-frame labels gives one
+    execution per run of equal non-free labels, without key frames (they are estimated).
+    """
+    if recording.poses is None:
+        raise InputError("has no ground-truth poses (/gt/pose): cannot train priors from it", name)
+    angles = np.asarray(recording.poses, dtype=float)[:, FINGER_SLICE]
+    out: list[tuple[str, np.ndarray, tuple[int, int, int] | None]] = []
+    if recording.info.executions:
+        for ex in recording.info.executions:
+            if ex.end - ex.start < 1:
+                raise InputError(f"execution of {ex.action!r} at frames {ex.start}..{ex.end} has fewer than 2 frames", name)
+            out.append((ex.action, angles[ex.start : ex.end + 1], (0, ex.middle - ex.start, ex.end - ex.start)))
+        return out
+    labels = recording.labels or []
+    start = 0
+    for i in range(1, len(labels) + 1):
+        if i == len(labels) or labels[i] != labels[start]:
+            if labels[start] != FREE_LABEL and i - start >= 2:
+                out.append((labels[start], angles[start:i], None))
+            start = i
+    return out
+
+
+def train_priors(
+    sources: Sequence[TrainingSource],
+    *,
+    n_components: int | None = None,
+    variance: float | None = None,
+    n_frames: int = DEFAULT_N_FRAMES,
+    seed: int = 0,
+    code_version: Mapping[str, Any] | None = None,
+    max_iter: int = 1000,
+    tol: float = 1e-9,
+    algorithm: str = "px-em",
+) -> Priors:
+    """One motion model per action label found in ``sources``.
+
+    Sources are used in sha256 order (then by name), so the result does not depend on the
+    order or the paths the recordings were given in. ``n_components`` or ``variance``
+    (fraction of the aligned executions' variance to explain) sets q per action; q is
+    capped at n_executions - 2, below which PPCA has no noise left. Each action's EM is
+    seeded with ``seed`` and the action's index.
+    """
+    if (n_components is None) == (variance is None):
+        raise InputError("give exactly one of --components and --variance")
+    if n_components is not None and n_components < 1:
+        raise InputError(f"--components must be at least 1, got {n_components}")
+    if variance is not None and not 0.0 < variance <= 1.0:
+        raise InputError(f"--variance must be in (0, 1], got {variance}")
+    if n_frames < 2:
+        raise InputError(f"--frames must be at least 2, got {n_frames}")
+    if not sources:
+        raise InputError("no training recordings given")
+    ordered = sorted(sources, key=lambda s: (s.sha256, s.name))
+    per_action: dict[str, list[tuple[np.ndarray, tuple[int, int, int] | None]]] = {}
+    training: list[dict[str, Any]] = []
+    for src in ordered:
+        found = executions_of(src.recording, src.name)
+        for action, angles, keys in found:
+            per_action.setdefault(action, []).append((angles, keys))
+        training.append({
+            "name": src.name,
+            "sha256": src.sha256,
+            "subject": src.recording.info.subject,
+            "executions": len(found),
+        })
+    if not per_action:
+        raise InputError("the training recordings contain no executions of any action")
+    actions: dict[str, ActionPrior] = {}
+    for index, name in enumerate(sorted(per_action)):
+        items = per_action[name]
+        N = len(items)
+        if N < 3:
+            raise InputError(f"action {name!r} has {N} execution(s); PPCA needs at least 3")
+        alignment = align_executions([a for a, _ in items], [k for _, k in items], n_frames=n_frames)
+        X = alignment.aligned.reshape(N, -1)
+        q_cap = max_components(N, X.shape[1])
+        if n_components is not None:
+            if n_components > q_cap:
+                raise InputError(
+                    f"action {name!r} has {N} executions: --components {n_components} needs at least {n_components + 2}"
+                )
+            q = n_components
+        else:
+            assert variance is not None
+            q = components_for_variance(X, variance)
+        fit = PPCA(q, max_iter=max_iter, tol=tol, algorithm=algorithm, init="random",  # type: ignore[arg-type]
+                   random_state=np.random.default_rng([seed, index])).fit(X)
+        ml = ppca_ml(X, q)
+        model = MotionModel.from_ppca(fit.mean_, fit.W_, fit.sigma2_, n_frames, name)
+        actions[name] = ActionPrior(
+            name=name,
+            model=model,
+            explained_variance=fit.explained_variance_,
+            total_variance=fit.total_variance_,
+            n_executions=N,
+            n_estimated_key_frames=int(alignment.estimated.sum()),
+            em={
+                "algorithm": algorithm,
+                "n_iter": fit.n_iter_,
+                "converged": bool(fit.converged_),
+                "loglik": float(fit.loglik_[-1]),
+                "loglik_closed_form": mean_loglik(X, ml.W, ml.sigma2),
+                "sigma2_closed_form": ml.sigma2,
+            },
+        )
+    settings = {
+        "n_components": n_components,
+        "variance": variance,
+        "seed": seed,
+        "max_iter": max_iter,
+        "tol": tol,
+        "tol_kind": "W",
+        "init": "random",
+        "algorithm": algorithm,
+        "angles": "pose[7:27] (20 finger angles, radians)",
+    }
+    return Priors(actions=actions, n_frames=n_frames, key_phases=DEFAULT_KEY_PHASES, key_rule=KEY_RULE_GIVEN,
+                  settings=settings, training=training, code_version=dict(code_version or {}))
+
+
+# --- file format ---------------------------------------------------------------------------
+
+
+def priors_bytes(priors: Priors) -> bytes:
+    """The file's bytes (deterministic)."""
+    meta = {
+        "format": FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "n_frames": priors.n_frames,
+        "n_angles": N_ANGLES,
+        "key_phases": list(priors.key_phases),
+        "key_rule": priors.key_rule,
+        "settings": priors.settings,
+        "training": priors.training,
+        "code_version": priors.code_version,
+        "actions": [
+            {
+                "name": a.name,
+                "n_components": a.model.n_components,
+                "sigma2": a.model.sigma2,
+                "total_variance": a.total_variance,
+                "n_executions": a.n_executions,
+                "n_estimated_key_frames": a.n_estimated_key_frames,
+                "em": a.em,
+            }
+            for a in priors.actions.values()
+        ],
+    }
+    arrays: list[tuple[str, np.ndarray]] = [("metadata", np.array(json.dumps(meta, sort_keys=True, allow_nan=False)))]
+    for i, a in enumerate(priors.actions.values()):
+        arrays += [
+            (f"action{i}_mean", np.ascontiguousarray(a.model.mean, dtype="<f8")),
+            (f"action{i}_eigenposes", np.ascontiguousarray(a.model.eigenposes, dtype="<f8")),
+            (f"action{i}_explained_variance", np.ascontiguousarray(a.explained_variance, dtype="<f8")),
+        ]
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w") as archive:
+        for key, array in arrays:
+            member = io.BytesIO()
+            np.lib.format.write_array(member, array, allow_pickle=False)
+            info = zipfile.ZipInfo(f"{key}.npy", date_time=_ZIP_DATE)
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.create_system = 3
+            info.external_attr = 0o644 << 16
+            archive.writestr(info, member.getvalue(), compresslevel=6)
+    return buffer.getvalue()
+
+
+def save_priors(path: str | os.PathLike[str], priors: Priors, *, overwrite: bool = False) -> None:
+    """Write ``priors`` atomically; ``InputError`` if ``path`` exists and not ``overwrite``."""
+    path = Path(path)
+    if path.is_dir():
+        raise InputError("is a directory, expected a priors file path", path)
+    if path.exists() and not overwrite:
+        raise InputError("output exists already (use --force to overwrite)", path)
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise InputError(f"directory {parent} does not exist", path)
+    data = priors_bytes(priors)
+    tmp = parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+    try:
+        with open(tmp, "xb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as error:
+        tmp.unlink(missing_ok=True)
+        raise InputError(f"cannot write: {error.strerror}", path) from None
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def load_priors(path: str | os.PathLike[str]) -> Priors:
+    """Read and validate a priors file; every problem is an ``InputError`` naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("no such priors file" if not path.exists() else "not a file", path)
+    try:
+        loaded = np.load(path, allow_pickle=False)
+        if not isinstance(loaded, np.lib.npyio.NpzFile):
+            raise InputError("not a priors file (a bare .npy array, expected an .npz archive)", path)
+        with loaded as npz:
+            arrays = {key: npz[key] for key in npz.files}
+    except InputError:
+        raise
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, KeyError) as error:
+        raise InputError(f"not a readable priors file ({type(error).__name__}: {error})", path) from None
+    return _parse(arrays, path)
+
+
+def _parse(arrays: Mapping[str, np.ndarray], path: Path) -> Priors:
+    if "metadata" not in arrays:
+        raise InputError("not a priors file (no metadata entry)", path)
+    raw = arrays["metadata"]
+    if raw.dtype.kind != "U" or raw.shape != ():
+        raise InputError("metadata entry is not a JSON string", path)
+    try:
+        meta = json.loads(str(raw))
+    except json.JSONDecodeError as error:
+        raise InputError(f"metadata is not valid JSON ({error})", path) from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
+        raise InputError(f"not a priors file (format is not {FORMAT_NAME!r})", path)
+    version = meta.get("version")
+    if version != FORMAT_VERSION:
+        raise InputError(f"priors format version {version!r} is not supported (this code reads {FORMAT_VERSION})", path)
+    try:
+        n_frames = int(meta["n_frames"])
+        n_angles = int(meta["n_angles"])
+        key_phases = tuple(float(p) for p in meta["key_phases"])
+        entries = list(meta["actions"])
+        actions: dict[str, ActionPrior] = {}
+        for i, entry in enumerate(entries):
+            name = str(entry["name"])
+            q = int(entry["n_components"])
+            mean = _array(arrays, f"action{i}_mean", (n_frames, n_angles), path)
+            eig = _array(arrays, f"action{i}_eigenposes", (q, n_frames, n_angles), path)
+            ev = _array(arrays, f"action{i}_explained_variance", (q,), path)
+            if name in actions:
+                raise InputError(f"action {name!r} appears twice", path)
+            try:
+                model = MotionModel(mean, eig, float(entry["sigma2"]), name)
+            except ValueError as error:
+                raise InputError(f"action {name!r}: {error}", path) from None
+            actions[name] = ActionPrior(
+                name=name,
+                model=model,
+                explained_variance=ev,
+                total_variance=float(entry["total_variance"]),
+                n_executions=int(entry["n_executions"]),
+                n_estimated_key_frames=int(entry["n_estimated_key_frames"]),
+                em=dict(entry.get("em", {})),
+            )
+        priors = Priors(
+            actions=actions,
+            n_frames=n_frames,
+            key_phases=key_phases,
+            key_rule=str(meta.get("key_rule", "")),
+            settings=dict(meta.get("settings", {})),
+            training=list(meta.get("training", [])),
+            code_version=dict(meta.get("code_version", {})),
+        )
+    except (KeyError, TypeError, ValueError) as error:
+        raise InputError(f"metadata is incomplete or malformed ({type(error).__name__}: {error})", path) from None
+    if not actions:
+        raise InputError("priors file holds no actions", path)
+    return priors
+
+
+def _array(arrays: Mapping[str, np.ndarray], key: str, shape: tuple[int, ...], path: Path) -> np.ndarray:
+    if key not in arrays:
+        raise InputError(f"missing array {key!r}", path)
+    a = arrays[key]
+    if a.dtype.kind != "f" or a.shape != shape:
+        raise InputError(f"array {key!r} has dtype {a.dtype} and shape {a.shape}, expected float {shape}", path)
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"array {key!r} contains NaN or infinite values", path)
+    return a.astype(np.float64)
+
+
+def summary_lines(priors: Priors) -> list[str]:
+    """Human-readable summary (``replay train --info``)."""
+    lines = [
+        f"priors: {len(priors.actions)} action(s), {priors.n_frames} aligned frames x {N_ANGLES} finger angles,"
+        f" key phases {list(priors.key_phases)}",
+        f"code version: " + (", ".join(f"{k} {v}" for k, v in sorted(priors.code_version.items())) or "unknown"),
+        "settings: " + ", ".join(f"{k}={v}" for k, v in sorted(priors.settings.items()) if k != "angles"),
+        f"{'action':<20} {'q':>3} {'execs':>5} {'est.keys':>8} {'expl.var':>8} {'sigma (deg)':>11} {'EM iters':>8}",
+    ]
+    for a in priors.actions.values():
+        ratio = float(np.sum(a.explained_variance_ratio))
+        lines.append(
+            f"{a.name:<20} {a.model.n_components:>3} {a.n_executions:>5} {a.n_estimated_key_frames:>8}"
+            f" {ratio:>8.3f} {np.degrees(np.sqrt(a.model.sigma2)):>11.2f} {a.em.get('n_iter', '?'):>8}"
+        )
+    lines.append(f"training set: {len(priors.training)} recording(s)")
+    for t in priors.training:
+        lines.append(f"  {t.get('sha256', '?')}  {t.get('name', '?')}  ({t.get('subject', '?')}, {t.get('executions', '?')} executions)")
+    return lines

@@ -1,0 +1,220 @@
+"""Log recordings to Rerun (.rrd) on the recording's own timeline.
+
+Entity layout (shared with the tracker logs that later issues add under ``world/tracker``):
+
+- ``world/camera``: the pinhole (OpenCV axes, RDF), static; ``world/camera/keypoints``: the observed 2D
+  keypoints, drawn as a skeleton, coloured by confidence (missing keypoints are left out);
+  ``world/camera/image``: the frame image where the recording has one.
+- ``world/ground_truth/joints``: ground-truth 3D joints as a skeleton, in the camera frame.
+- ``status/phase``, ``status/mean_confidence``: scalar series; ``status/label``: a text entry whenever
+  the frame label changes.
+
+Timelines: ``frame`` (sequence index) and ``time`` (duration since the first frame). Frames are sent in
+blocks with ``send_columns``, so memory stays bounded for long recordings.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from recorder.errors import InputError
+from tracking.camera import Camera
+
+APPLICATION_ID = "handreplay"
+BLOCK_FRAMES = 256
+"""Frames per ``send_columns`` batch: large enough to amortise the call, small enough to stream."""
+
+KEYPOINT_NAMES = (
+    "wrist",
+    "thumb_cmc", "thumb_mcp", "thumb_ip", "thumb_tip",
+    "index_mcp", "index_pip", "index_dip", "index_tip",
+    "middle_mcp", "middle_pip", "middle_dip", "middle_tip",
+    "ring_mcp", "ring_pip", "ring_dip", "ring_tip",
+    "little_mcp", "little_pip", "little_dip", "little_tip",
+)
+# Bones of the 21-keypoint layout, plus the knuckle line that closes the palm.
+SKELETON = tuple(
+    [(0, 1), (1, 2), (2, 3), (3, 4)]
+    + [(0 if k == 0 else base + k - 1, base + k) for base in (5, 9, 13, 17) for k in range(4)]
+    + [(5, 9), (9, 13), (13, 17)]
+)
+_HAND_CLASS = 0
+
+
+class _Frame(Protocol):
+    index: int
+    timestamp_ns: int
+    keypoints: np.ndarray
+    joints: np.ndarray | None
+    label: str | None
+    phase: float | None
+    image: bytes | None
+
+
+def blueprint() -> rrb.Blueprint:
+    """Camera view and 3D view side by side, the status series and the label log below."""
+    return rrb.Blueprint(
+        rrb.Vertical(
+            rrb.Horizontal(
+                rrb.Spatial2DView(name="camera", origin="world/camera"),
+                rrb.Spatial3DView(name="3D", origin="world"),
+            ),
+            rrb.Horizontal(
+                rrb.TimeSeriesView(name="status", origin="status"),
+                rrb.TextLogView(name="labels", origin="status/label"),
+            ),
+            row_shares=[3, 1],
+        ),
+        collapse_panels=True,
+    )
+
+
+def open_stream(recording_id: str) -> rr.RecordingStream:
+    """A stream with no wall-clock or process properties, so content depends only on the input."""
+    stream = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id, send_properties=False)
+    stream.set_log_time_enabled(False)
+    stream.set_log_tick_enabled(False)
+    return stream
+
+
+def log_static_scene(stream: rr.RecordingStream, camera: Camera) -> None:
+    """The skeleton annotation, the world axes and the camera pinhole, logged once."""
+    stream.log(
+        "world",
+        rr.AnnotationContext(
+            [rr.ClassDescription(
+                info=rr.AnnotationInfo(id=_HAND_CLASS, label="hand"),
+                keypoint_annotations=[rr.AnnotationInfo(id=i, label=n) for i, n in enumerate(KEYPOINT_NAMES)],
+                keypoint_connections=list(SKELETON),
+            )]
+        ),
+        static=True,
+    )
+    stream.log("world", rr.ViewCoordinates.RDF, static=True)
+    stream.log(
+        "world/camera",
+        rr.Pinhole(image_from_camera=camera.K, resolution=[camera.width, camera.height],
+                   camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.3),
+        static=True,
+    )
+
+
+def log_frames(stream: rr.RecordingStream, frames: Iterable[_Frame]) -> int:
+    """Log every frame of a recording in blocks; returns the number of frames logged."""
+    count = 0
+    t0: int | None = None
+    last_label: str | None = None
+    for block in _blocks(frames, BLOCK_FRAMES):
+        if t0 is None:
+            t0 = block[0].timestamp_ns
+        last_label = _log_block(stream, block, t0, last_label)
+        count += len(block)
+    return count
+
+
+def write_rrd(path: str | Path, recording_id: str, camera: Camera, frames: Iterable[_Frame],
+              *, overwrite: bool = False) -> int:
+    """Write an .rrd file atomically (temporary file, then rename); returns the frames logged."""
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise InputError("output exists already (use --force to replace it)", path)
+    if not path.parent.is_dir():
+        raise InputError("output folder does not exist", path.parent)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    stream = open_stream(recording_id)
+    try:
+        stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=blueprint())
+        log_static_scene(stream, camera)
+        count = log_frames(stream, frames)
+        stream.flush()
+        stream.disconnect()
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return count
+
+
+def _blocks(frames: Iterable[_Frame], size: int) -> Iterator[list[_Frame]]:
+    block: list[_Frame] = []
+    for frame in frames:
+        block.append(frame)
+        if len(block) == size:
+            yield block
+            block = []
+    if block:
+        yield block
+
+
+def _confidence_colors(conf: np.ndarray) -> np.ndarray:
+    # Red (unsure) to green (sure): the reviewer sees at a glance which detections to distrust.
+    c = np.clip(conf, 0.0, 1.0)
+    return np.stack([255 * (1 - c), 255 * c, np.full_like(c, 60), np.full_like(c, 255)], axis=-1).astype(np.uint8)
+
+
+def _log_block(stream: rr.RecordingStream, block: list[_Frame], t0: int, last_label: str | None) -> str | None:
+    index = np.array([f.index for f in block], dtype=np.int64)
+    seconds = np.array([(f.timestamp_ns - t0) * 1e-9 for f in block])
+    times = [rr.TimeColumn("frame", sequence=index), rr.TimeColumn("time", duration=seconds)]
+
+    kp = np.stack([f.keypoints for f in block]).astype(np.float64)
+    visible = kp[..., 2] > 0
+    lengths = visible.sum(axis=1)
+    ids = np.broadcast_to(np.arange(21), visible.shape)[visible]
+    stream.send_columns(
+        "world/camera/keypoints",
+        indexes=times,
+        columns=rr.Points2D.columns(
+            positions=kp[..., :2][visible],
+            colors=_confidence_colors(kp[..., 2][visible]),
+            keypoint_ids=ids,
+            class_ids=np.zeros(len(ids), dtype=np.uint16),
+            radii=np.full(len(ids), 3.0, dtype=np.float32),
+        ).partition(lengths),
+    )
+    mean_conf = np.where(lengths > 0, kp[..., 2].sum(axis=1) / 21.0, 0.0)
+    stream.send_columns("status/mean_confidence", indexes=times, columns=rr.Scalars.columns(scalars=mean_conf))
+
+    with_joints = [i for i, f in enumerate(block) if f.joints is not None]
+    if with_joints:
+        sub = [rr.TimeColumn("frame", sequence=index[with_joints]),
+               rr.TimeColumn("time", duration=seconds[with_joints])]
+        joints = np.stack([block[i].joints for i in with_joints]).reshape(-1, 3)
+        stream.send_columns(
+            "world/ground_truth/joints",
+            indexes=sub,
+            columns=rr.Points3D.columns(
+                positions=joints,
+                keypoint_ids=np.tile(np.arange(21), len(with_joints)),
+                class_ids=np.zeros(len(joints), dtype=np.uint16),
+                radii=np.full(len(joints), 0.004, dtype=np.float32),
+            ).partition(np.full(len(with_joints), 21)),
+        )
+
+    phases = [(i, f.phase) for i, f in enumerate(block) if f.phase is not None and not math.isnan(f.phase)]
+    if phases:
+        rows = [i for i, _ in phases]
+        stream.send_columns(
+            "status/phase",
+            indexes=[rr.TimeColumn("frame", sequence=index[rows]), rr.TimeColumn("time", duration=seconds[rows])],
+            columns=rr.Scalars.columns(scalars=np.array([p for _, p in phases])),
+        )
+
+    for i, frame in enumerate(block):
+        if frame.label is not None and frame.label != last_label:
+            stream.set_time("frame", sequence=int(index[i]))
+            stream.set_time("time", duration=float(seconds[i]))
+            stream.log("status/label", rr.TextLog(f"frame {index[i]}: {frame.label}"))
+            last_label = frame.label
+        if frame.image is not None:
+            stream.set_time("frame", sequence=int(index[i]))
+            stream.set_time("time", duration=float(seconds[i]))
+            stream.log("world/camera/image", rr.EncodedImage(contents=frame.image))
+    return last_label

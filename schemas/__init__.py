@@ -1,0 +1,96 @@
+"""Message schemas and the topic contract of handreplay recordings (see ``schemas/TOPICS.md``).
+
+``schemas.v1.handreplay_pb2`` holds the generated ``handreplay.v1`` messages; Foxglove's
+well-known messages come from ``foxglove_schemas_protobuf``. This package imports nothing
+else of ours, so every other package may use it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+SCHEMA_VERSION = 1
+"""Version of the recording layout; stored in the ``handreplay.recording`` metadata record."""
+
+PROFILE = ""
+"""MCAP header profile (none of the registered ones applies)."""
+
+CAMERA_FRAME_ID = "camera"
+"""``frame_id`` of every Foxglove message: the OpenCV camera frame (x right, y down, z forward)."""
+
+# Topics of a recording.
+TOPIC_CALIBRATION = "/camera/calibration"
+TOPIC_IMAGE = "/camera/image"
+TOPIC_KEYPOINTS = "/hand/keypoints"
+TOPIC_ANNOTATIONS = "/hand/keypoints/annotations"
+TOPIC_SHAPE = "/hand/shape"
+TOPIC_POSE = "/gt/pose"
+TOPIC_JOINTS = "/gt/joints"
+TOPIC_LABEL = "/gt/label"
+
+# Schema names (protobuf full names) as registered in MCAP Schema records.
+SCHEMA_CAMERA_CALIBRATION = "foxglove.CameraCalibration"
+SCHEMA_COMPRESSED_IMAGE = "foxglove.CompressedImage"
+SCHEMA_IMAGE_ANNOTATIONS = "foxglove.ImageAnnotations"
+SCHEMA_POINT_CLOUD = "foxglove.PointCloud"
+SCHEMA_KEYPOINTS = "handreplay.v1.Keypoints2D"
+SCHEMA_HAND_POSE = "handreplay.v1.HandPose"
+SCHEMA_FRAME_LABEL = "handreplay.v1.FrameLabel"
+SCHEMA_HAND_SHAPE = "handreplay.v1.HandShape"
+SCHEMA_ARRAY = "handreplay.v1.Array"
+
+MESSAGE_ENCODING = "protobuf"
+SCHEMA_ENCODING = "protobuf"
+
+# Metadata records (name -> string keys), written in this order.
+METADATA_RECORDING = "handreplay.recording"
+"""Keys: ``schema_version``, ``n_frames``, ``image_format``."""
+METADATA_SEQUENCE = "handreplay.sequence"
+"""Keys: ``subject``, ``source``, ``fps``, ``actions`` (JSON list), ``executions`` (JSON list)."""
+METADATA_GENERATOR = "handreplay.generator"
+"""Key ``json``: the producer's settings as canonical JSON (sorted keys)."""
+METADATA_EXTRA = "handreplay.extra"
+"""Free-form string keys and values of the producer."""
+
+
+@dataclass(frozen=True)
+class TopicSpec:
+    """One topic of the contract: its schema, whether it repeats per frame, whether it must exist."""
+
+    topic: str
+    schema: str
+    per_frame: bool
+    required: bool
+
+
+RECORDING_TOPICS: dict[str, TopicSpec] = {
+    spec.topic: spec
+    for spec in (
+        TopicSpec(TOPIC_CALIBRATION, SCHEMA_CAMERA_CALIBRATION, per_frame=False, required=True),
+        TopicSpec(TOPIC_SHAPE, SCHEMA_HAND_SHAPE, per_frame=False, required=True),
+        TopicSpec(TOPIC_KEYPOINTS, SCHEMA_KEYPOINTS, per_frame=True, required=True),
+        TopicSpec(TOPIC_ANNOTATIONS, SCHEMA_IMAGE_ANNOTATIONS, per_frame=True, required=False),
+        TopicSpec(TOPIC_IMAGE, SCHEMA_COMPRESSED_IMAGE, per_frame=True, required=False),
+        TopicSpec(TOPIC_POSE, SCHEMA_HAND_POSE, per_frame=True, required=False),
+        TopicSpec(TOPIC_JOINTS, SCHEMA_POINT_CLOUD, per_frame=True, required=False),
+        TopicSpec(TOPIC_LABEL, SCHEMA_FRAME_LABEL, per_frame=True, required=False),
+    )
+}
+"""The topics of a recording, in the order the writer registers them."""
+
+KEYPOINT_NAMES: tuple[str, ...] = (
+    "wrist",
+    "thumb_cmc", "thumb_mcp", "thumb_ip", "thumb_tip",
+    "index_mcp", "index_pip", "index_dip", "index_tip",
+    "middle_mcp", "middle_pip", "middle_dip", "middle_tip",
+    "ring_mcp", "ring_pip", "ring_dip", "ring_tip",
+    "little_mcp", "little_pip", "little_dip", "little_tip",
+)  # fmt: skip
+"""The 21 keypoints in OpenPose / MediaPipe order."""
+
+SKELETON_EDGES: tuple[tuple[int, int], ...] = tuple(
+    edge
+    for base in (1, 5, 9, 13, 17)
+    for edge in ((0, base), (base, base + 1), (base + 1, base + 2), (base + 2, base + 3))
+)
+"""The 20 bones as (parent, child) keypoint indices: wrist to each finger base, then along the finger."""

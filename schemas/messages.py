@@ -1,0 +1,34 @@
+"""The protobuf message class of every schema name in the topic contract."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+
+import schemas as S
+from schemas.v1 import handreplay_pb2 as pb
+
+MESSAGE_TYPES: dict[str, Any] = {
+    S.SCHEMA_CAMERA_CALIBRATION: CameraCalibration,
+    S.SCHEMA_COMPRESSED_IMAGE: CompressedImage,
+    S.SCHEMA_IMAGE_ANNOTATIONS: ImageAnnotations,
+    S.SCHEMA_POINT_CLOUD: PointCloud,
+    S.SCHEMA_KEYPOINTS: pb.Keypoints2D,
+    S.SCHEMA_HAND_POSE: pb.HandPose,
+    S.SCHEMA_FRAME_LABEL: pb.FrameLabel,
+    S.SCHEMA_HAND_SHAPE: pb.HandShape,
+    S.SCHEMA_ARRAY: pb.Array,
+}
+"""Schema name (protobuf full name) -> generated message class."""
+
+POINT_FIELD_TYPES: dict[np.dtype, int] = {
+    np.dtype("<f4"): PackedElementField.FLOAT32,
+    np.dtype("<f8"): PackedElementField.FLOAT64,
+}
+"""dtype of ``/gt/joints`` points -> ``foxglove.PackedElementField`` type of their x, y, z fields."""

@@ -1,0 +1,305 @@
+"""`recorder import joints` (DexYCB-layout archives) and the key-posture rule."""
+
+from __future__ import annotations
+
+import csv
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from recorder.cli import main
+from recorder.importers import common, keyposture
+from recorder.importers.joints import load_archive, select
+from recorder.mcap_io import read_recording
+from tracking.camera import Camera
+from tracking.hand_model import default_shape, forward_kinematics, neutral_pose
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = Path(os.environ.get("HANDREPLAY_DATA", ROOT.parent / "shared" / "data"))
+DEXYCB = DATA / "dexycb-grasps"
+
+
+def _smoothstep(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3 - 2 * x)
+
+
+def grasp_poses(T: int = 30, stop: int = 15, hold: int = 3, widest: int = 8) -> np.ndarray:
+    """A right-hand grasp: approach that stops at ``stop``, still for ``hold`` frames, then a lift;
+    the fingers open until ``widest`` and close until the stop."""
+    t = np.arange(T, dtype=float)
+    poses = np.tile(neutral_pose((0.0, 0.0, 0.6)), (T, 1))
+    poses[:, 0] = -0.15 + 0.15 * _smoothstep(t / stop)
+    poses[:, 2] = 0.75 - 0.15 * _smoothstep(t / stop)
+    poses[:, 1] = -0.12 * _smoothstep((t - stop - hold) / (T - 1 - stop - hold))
+    flex = np.where(t <= widest, 0.3 * (1 - t / widest), 0.9 * _smoothstep((t - widest) / (stop - widest)))
+    for f in range(5):
+        poses[:, 7 + 4 * f + 1 : 7 + 4 * f + 4] = flex[:, None] * (0.5 if f == 0 else 1.0)
+    return poses
+
+
+def make_archive(folder: Path, sequences: list[dict], *, drop_columns: tuple[str, ...] = ()) -> Path:
+    """Write an archive in the DexYCB-grasps layout: sequences have joints, valid, subject, side, object."""
+    folder.mkdir(parents=True, exist_ok=True)
+    joints = np.concatenate([s["joints"] for s in sequences]).astype(np.float32)
+    valid = np.concatenate([s.get("valid", np.ones(len(s["joints"]), bool)) for s in sequences])
+    frames = np.array([len(s["joints"]) for s in sequences])
+    first = np.concatenate([[0], np.cumsum(frames)[:-1]])
+    np.savez_compressed(folder / "grasps.npz", joints=joints, valid=valid, seq_first_frame=first, seq_frames=frames)
+    columns = [c for c in ("seq", "subject", "side", "object", "source_id", "first_frame", "frames", "valid_frames")
+               if c not in drop_columns]
+    with open(folder / "index.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(columns)
+        for i, s in enumerate(sequences):
+            values = {"seq": i, "subject": s["subject"], "side": s["side"], "object": s["object"],
+                      "source_id": f"take_{i}", "first_frame": first[i], "frames": frames[i],
+                      "valid_frames": int(valid[first[i] : first[i] + frames[i]].sum())}
+            writer.writerow([values[c] for c in columns])
+    return folder
+
+
+def _right_and_left(T: int = 24) -> tuple[np.ndarray, np.ndarray]:
+    right = forward_kinematics(grasp_poses(T, stop=T // 2, hold=2, widest=T // 4), default_shape())
+    return right, common.mirror_x(right)
+
+
+def _run(*argv: object) -> int:
+    return main([str(a) for a in argv])
+
+
+# ----------------------------------------------------------------------------- key postures
+
+
+def test_key_postures_of_a_synthetic_grasp() -> None:
+    T, stop, hold, widest = 40, 20, 4, 10
+    joints = forward_kinematics(grasp_poses(T, stop, hold, widest), default_shape())
+    key = keyposture.find_key_postures(joints, np.arange(T) / 30.0)
+    assert key.rule == "valley" and key.start == 0
+    assert stop <= key.end <= stop + hold + 3  # closure: the hand stopped, the lift begins
+    assert abs(key.middle - widest) <= 1
+    phase = keyposture.grasp_phase(T, key)
+    assert phase[key.start] == 0 and phase[key.middle] == 0.5 and phase[key.end] == 1
+    assert np.all(np.diff(phase) >= 0) and np.all(phase[key.end :] == 1)
+
+
+def test_key_postures_fall_back_without_a_stop_and_handle_gaps() -> None:
+    T = 30
+    poses = np.tile(neutral_pose((0.0, 0.0, 0.6)), (T, 1))
+    poses[:, 0] = np.linspace(-0.1, 0.1, T)  # constant speed: no valley
+    joints = forward_kinematics(poses, default_shape())
+    key = keyposture.find_key_postures(joints, np.arange(T) / 30.0)
+    assert key.rule == "fallback" and 0 <= key.middle <= key.end < T
+    # Dropped frames: times with a gap give the same speed, so no valley appears at the gap.
+    keep = np.r_[0:10, 14:T]
+    key_gap = keyposture.find_key_postures(joints[keep], keep / 30.0)
+    assert key_gap.rule == "fallback"
+    np.testing.assert_allclose(keyposture.hand_speed(joints[keep], keep / 30.0), 0.2 / (T - 1) * 30, rtol=1e-6)
+
+
+def test_moving_average_and_degenerate_phase() -> None:
+    np.testing.assert_allclose(keyposture.moving_average(np.array([0.0, 3.0, 6.0, 0.0]), 3), [1.5, 3.0, 3.0, 3.0])
+    phase = keyposture.grasp_phase(5, keyposture.KeyPostures(0, 0, 4, "valley"))
+    np.testing.assert_allclose(phase, [0, 0.25, 0.5, 0.75, 1.0])
+
+
+# ----------------------------------------------------------------------------- simulation
+
+
+def test_simulated_keypoints_noise_confidence_and_image_bounds() -> None:
+    joints = forward_kinematics(grasp_poses(40), default_shape())
+    camera = Camera()
+    exact = common.simulate_keypoints(joints, camera, 0.0, np.random.default_rng(0))
+    np.testing.assert_allclose(exact[..., :2], camera.project(joints), atol=1e-3)
+    inside = (exact[..., 0] < 640) & (exact[..., 0] >= 0) & (exact[..., 1] >= 0) & (exact[..., 1] < 480)
+    np.testing.assert_array_equal(exact[..., 2], inside.astype(np.float32))
+    noisy = common.simulate_keypoints(joints, Camera(width=4000, height=4000, cx=2000, cy=2000), 2.0,
+                                      common.sequence_rng(7, 3))
+    err = noisy[..., :2] - Camera(width=4000, height=4000, cx=2000, cy=2000).project(joints)
+    assert np.std(err) == pytest.approx(2.0, rel=0.1)
+    np.testing.assert_allclose(noisy[..., 2], np.exp(-np.sum(err**2, -1) / 32.0), atol=2e-4)
+    again = common.simulate_keypoints(joints, Camera(width=4000, height=4000, cx=2000, cy=2000), 2.0,
+                                      common.sequence_rng(7, 3))
+    np.testing.assert_array_equal(noisy, again)
+    behind = joints.copy()
+    behind[..., 2] *= -1
+    assert np.all(common.simulate_keypoints(behind, camera, 0.0, np.random.default_rng(0))[..., 2] == 0)
+
+
+def test_handedness_tells_mirrored_hands_apart() -> None:
+    right, left = _right_and_left()
+    assert np.all(common.handedness(right[4:]) == 1) and np.all(common.handedness(left[4:]) == -1)
+
+
+# ----------------------------------------------------------------------------- the importer
+
+
+def test_import_fits_mirrors_drops_and_labels(tmp_path: Path, capsys) -> None:
+    right, left = _right_and_left(24)
+    valid = np.ones(24, bool)
+    valid[[0, 1, 10]] = False
+    left_bad = left.copy()
+    left_bad[10] = np.nan  # invalid frames may hold anything
+    archive = make_archive(tmp_path / "a", [
+        {"joints": right, "subject": "subject-01", "side": "right", "object": "002_can"},
+        {"joints": left_bad, "valid": valid, "subject": "subject-02", "side": "left", "object": "025_mug"},
+    ])
+    out = tmp_path / "out"
+    assert _run("import", "joints", archive, "--out", out, "--summary-json", tmp_path / "s.json") == 0
+    printed = capsys.readouterr().out
+    assert "subject-01" in printed and "subject-02" in printed and "wrote 2 recordings (45 frames)" in printed
+    a = read_recording(out / "subject-01_002_can_0000.mcap")
+    b = read_recording(out / "subject-02_025_mug_0001.mcap")
+    # Ground-truth joints are the data's; the left hand mirrored back into the right hand.
+    np.testing.assert_allclose(a.joints, right.astype(np.float32), atol=1e-7)
+    np.testing.assert_allclose(b.joints, right[valid].astype(np.float32), atol=1e-7)
+    assert b.info.extra["mirrored"] == "true" and b.info.extra["side"] == "left"
+    np.testing.assert_array_equal(b.timestamps_ns, np.round((np.nonzero(valid)[0] - 2) * 1e9 / 30))
+    # Poses are fits: the model at the poses reproduces the joints; the residual says by how much.
+    for rec in (a, b):
+        model = forward_kinematics(rec.poses, rec.shape)
+        res = np.linalg.norm(model - rec.joints, axis=-1).mean(axis=1)
+        np.testing.assert_allclose(rec.fit_residual, res, atol=1e-6)
+        assert rec.fit_residual.mean() < 0.002  # the data came from the model
+        np.testing.assert_allclose(rec.keypoints[..., :2], rec.camera.project(rec.joints), atol=1e-3)
+        (ex,) = rec.info.executions
+        assert rec.labels == [ex.action] * rec.n_frames and rec.info.actions == [ex.action]
+        assert rec.phase[ex.start] == 0 and rec.phase[ex.end] == 1 and np.all(np.diff(rec.phase) >= 0)
+        assert rec.info.source == "dexycb" and rec.info.fps == 30
+    assert a.info.executions[0].action == "002_can" and a.info.subject == "subject-01"
+    assert 11 <= a.info.executions[0].end <= 17
+
+
+def test_output_is_deterministic_for_any_jobs(tmp_path: Path) -> None:
+    right, left = _right_and_left(16)
+    archive = make_archive(tmp_path / "a", [
+        {"joints": right, "subject": "s1", "side": "right", "object": "o1"},
+        {"joints": left, "subject": "s2", "side": "left", "object": "o2"},
+    ])
+    assert _run("import", "joints", archive, "--out", tmp_path / "one", "--noise-px", 1.5, "--seed", 3) == 0
+    assert _run("import", "joints", archive, "--out", tmp_path / "two", "--noise-px", 1.5, "--seed", 3,
+                "--jobs", 2) == 0
+    names = sorted(p.name for p in (tmp_path / "one").iterdir())
+    assert names == ["s1_o1_0000.mcap", "s2_o2_0001.mcap"]
+    for name in names:
+        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes()
+    # A sequence's noise depends on (seed, seq) only, not on the other sequences imported.
+    assert _run("import", "joints", archive, "--out", tmp_path / "three", "--noise-px", 1.5, "--seed", 3,
+                "--subject", "s2") == 0
+    assert (tmp_path / "three" / names[1]).read_bytes() == (tmp_path / "one" / names[1]).read_bytes()
+
+
+def test_filters_and_label_column(tmp_path: Path) -> None:
+    right, left = _right_and_left(8)
+    archive = make_archive(tmp_path / "a", [
+        {"joints": right, "subject": "subject-01", "side": "right", "object": "002_can"},
+        {"joints": left, "subject": "subject-03", "side": "left", "object": "025_mug"},
+        {"joints": right, "subject": "subject-03", "side": "right", "object": "002_can"},
+    ])
+    loaded = load_archive(archive)
+    assert select(loaded, subjects=["3"]) == [1, 2]
+    assert select(loaded, subjects=["subject-01", "3"], objects=["can"]) == [0, 2]
+    assert select(loaded, sides=["left"]) == [1]
+    assert select(loaded, limit=2) == [0, 1]
+    out = tmp_path / "out"
+    assert _run("import", "joints", archive / "grasps.npz", "--out", out, "--object", "mug",
+                "--label-column", "source_id") == 0
+    (only,) = out.iterdir()
+    assert read_recording(only).info.executions[0].action == "take_1"
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda d: d.pop("valid"), "lacks array(s) valid"),
+        (lambda d: d.update(joints=d["joints"][:, :20]), "shape (N, 21, 3)"),
+        (lambda d: d.update(valid=d["valid"][:-1]), "valid must have shape"),
+        (lambda d: d.update(seq_frames=d["seq_frames"] + 5), "outside the"),
+        (lambda d: d.update(seq_first_frame=d["seq_first_frame"].astype(float)), "integer array"),
+    ],
+)
+def test_malformed_npz_exits_2(tmp_path: Path, capsys, change, message: str) -> None:
+    right, _ = _right_and_left(8)
+    archive = make_archive(tmp_path / "a", [{"joints": right, "subject": "s", "side": "right", "object": "o"}])
+    with np.load(archive / "grasps.npz") as data:
+        arrays = {k: data[k] for k in data.files}
+    change(arrays)
+    np.savez(archive / "grasps.npz", **arrays)
+    assert _run("import", "joints", archive, "--out", tmp_path / "out") == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "grasps.npz" in err and message in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_bad_content_exits_2_before_writing(tmp_path: Path, capsys) -> None:
+    right, _ = _right_and_left(8)
+    nan = right.copy()
+    nan[3, 5, 1] = np.nan
+    valid = np.zeros(8, bool)
+    archive = make_archive(tmp_path / "a", [
+        {"joints": right, "subject": "s", "side": "right", "object": "o"},
+        {"joints": nan, "subject": "s", "side": "right", "object": "o"},
+        {"joints": right, "valid": valid, "subject": "t", "side": "right", "object": "o"},
+    ])
+    out = tmp_path / "out"
+    assert _run("import", "joints", archive, "--out", out) == 2
+    assert "sequence 1 has NaN" in capsys.readouterr().err and not out.exists()
+    assert _run("import", "joints", archive, "--out", out, "--subject", "t") == 2
+    assert "sequence 2 has no valid frames" in capsys.readouterr().err and not out.exists()
+    assert _run("import", "joints", archive, "--out", out, "--subject", "t", "--skip-empty") == 2
+    assert "no sequences to import" in capsys.readouterr().err
+    assert _run("import", "joints", archive, "--out", out, "--subject", "nobody") == 2
+    assert "no sequence has subject 'nobody' (available: s, t)" in capsys.readouterr().err
+    assert _run("import", "joints", archive, "--out", out, "--label-column", "colour") == 2
+    assert "label column 'colour'" in capsys.readouterr().err
+    assert _run("import", "joints", tmp_path / "missing", "--out", out) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert _run("import", "joints", archive, "--out", out, "--fx", -3) == 2
+    assert "focal lengths must be positive" in capsys.readouterr().err
+    (archive / "index.csv").unlink()
+    assert _run("import", "joints", archive, "--out", out) == 2
+    assert "index.csv not found" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("drop, message", [(("side",), "lacks column(s) side"), (("seq",), "lacks column(s) seq")])
+def test_missing_index_columns_exit_2(tmp_path: Path, capsys, drop: tuple[str, ...], message: str) -> None:
+    right, _ = _right_and_left(8)
+    archive = make_archive(tmp_path / "a", [{"joints": right, "subject": "s", "side": "right", "object": "o"}],
+                           drop_columns=drop)
+    assert _run("import", "joints", archive, "--out", tmp_path / "out") == 2
+    err = capsys.readouterr().err
+    assert "index.csv" in err and message in err
+
+
+def test_existing_outputs_are_refused_then_forced(tmp_path: Path, capsys) -> None:
+    right, _ = _right_and_left(8)
+    archive = make_archive(tmp_path / "a", [{"joints": right, "subject": "s", "side": "right", "object": "o"}])
+    out = tmp_path / "out"
+    (out).mkdir()
+    (out / "s_o_0000.mcap").write_bytes(b"old")
+    assert _run("import", "joints", archive, "--out", out) == 2
+    assert "1 output(s) exist already" in capsys.readouterr().err
+    assert (out / "s_o_0000.mcap").read_bytes() == b"old"
+    assert _run("import", "joints", archive, "--out", out, "--force") == 0
+    assert read_recording(out / "s_o_0000.mcap").n_frames == 8
+
+
+# ----------------------------------------------------------------------------- real data
+
+
+@pytest.mark.realdata
+@pytest.mark.skipif(not (DEXYCB / "index.csv").is_file(), reason="real data absent")
+def test_real_dexycb_sequences_import(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    assert _run("import", "joints", DEXYCB, "--out", out, "--subject", "1", "--object", "mug", "--limit", "2",
+                "--noise-px", "1") == 0
+    recs = [read_recording(p) for p in sorted(out.glob("*.mcap"))]
+    assert len(recs) == 2
+    for rec in recs:
+        assert rec.info.subject == "subject-01" and rec.info.actions == ["025_mug"]
+        assert rec.fit_residual.mean() < 0.008
+        (ex,) = rec.info.executions
+        assert 0 == ex.start < ex.middle < ex.end < rec.n_frames - 10  # the lift follows the closure
+        assert np.mean(rec.keypoints[..., 2] > 0) > 0.5

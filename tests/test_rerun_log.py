@@ -1,0 +1,114 @@
+"""`replay view`: what lands in the .rrd is what the recording holds, frame by frame."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun.chunk as rc
+
+from recorder.mcap_io import RecordingReader, write_recording
+from recorder.recording import Execution, Recording, SequenceInfo
+from replay.cli import main as replay_main
+from replay.rerun_log import SKELETON, write_rrd
+from tracking.camera import Camera
+from tracking.hand_model import default_shape, forward_kinematics, neutral_pose, project_keypoints
+
+T = 40
+
+
+@pytest.fixture()
+def recording_path(tmp_path: Path) -> tuple[Path, Recording]:
+    poses = np.repeat(neutral_pose()[None], T, axis=0)
+    poses[:, 0] = np.linspace(-0.05, 0.05, T)
+    camera = Camera()
+    uv = project_keypoints(poses, camera)
+    keypoints = np.concatenate([uv, np.full((T, 21, 1), 0.9)], axis=-1).astype(np.float32)
+    keypoints[5, 3, 2] = 0.0  # one missing keypoint
+    phase = np.full(T, np.nan)
+    phase[15:] = np.linspace(0, 1, T - 15)
+    rec = Recording(
+        keypoints=keypoints,
+        timestamps_ns=np.arange(T, dtype=np.int64) * 33_333_333,
+        camera=camera,
+        shape=default_shape(),
+        poses=poses,
+        joints=forward_kinematics(poses),
+        labels=["free"] * 15 + ["pinch"] * (T - 15),
+        phase=phase,
+        info=SequenceInfo(actions=["pinch"], executions=[Execution("pinch", 15, 27, T - 1)]),
+    )
+    path = tmp_path / "seq.mcap"
+    write_recording(path, rec)
+    return path, rec
+
+
+def _columns(path: Path) -> dict[str, dict[str, list]]:
+    """Entity -> column name -> values, rows sorted by frame, row ids dropped."""
+    out: dict[str, dict[str, list]] = {}
+    for chunk in rc.RrdReader(path).store().stream().to_chunks():
+        record_batch = chunk.to_record_batch()
+        batch = {
+            name: (record_batch.column(i).cast("int64") if name == "time" else record_batch.column(i)).to_pylist()
+            for i, name in enumerate(record_batch.schema.names)
+            if name != "rerun.controls.RowId"
+        }
+        entity = out.setdefault(chunk.entity_path, {})
+        for name, values in batch.items():
+            entity.setdefault(name, []).extend(values)
+    for entity in out.values():
+        if "frame" in entity:
+            order = np.argsort(entity["frame"], kind="stable")
+            for name in entity:
+                entity[name] = [entity[name][i] for i in order]
+    return out
+
+
+def test_rrd_holds_the_recording(tmp_path: Path, recording_path: tuple[Path, Recording]) -> None:
+    path, rec = recording_path
+    out = tmp_path / "seq.rrd"
+    with RecordingReader(path) as reader:
+        assert write_rrd(out, "test", reader.camera, reader.frames()) == T
+    cols = _columns(out)
+
+    kp = cols["/world/camera/keypoints"]
+    assert kp["frame"] == list(range(T))
+    assert len(kp["Points2D:positions"][5]) == 20  # the missing keypoint is left out
+    assert kp["Points2D:keypoint_ids"][5] == [i for i in range(21) if i != 3]
+    np.testing.assert_allclose(np.array(kp["Points2D:positions"][0]), rec.keypoints[0, :, :2], rtol=0, atol=1e-4)
+
+    joints = cols["/world/ground_truth/joints"]
+    np.testing.assert_allclose(np.array(joints["Points3D:positions"][T - 1]), rec.joints[T - 1], atol=1e-6)
+
+    phase = cols["/status/phase"]
+    assert phase["frame"] == list(range(15, T))
+    np.testing.assert_allclose(np.concatenate(phase["Scalars:scalars"]), rec.phase[15:])
+
+    labels = cols["/status/label"]
+    assert labels["frame"] == [0, 15]
+    assert [t[0] for t in labels["TextLog:text"]] == ["frame 0: free", "frame 15: pinch"]
+
+    context = cols["/world"]["AnnotationContext:context"][0][0][0]
+    connections = {(c["keypoint0"], c["keypoint1"]) for c in context["class_description"]["keypoint_connections"]}
+    assert connections == set(SKELETON)
+
+
+def test_same_input_same_content(tmp_path: Path, recording_path: tuple[Path, Recording]) -> None:
+    path, _ = recording_path
+    results = []
+    for name in ("a.rrd", "b.rrd"):
+        assert replay_main(["view", str(path), "--out", str(tmp_path / name)]) == 0
+        results.append(_columns(tmp_path / name))
+    assert results[0] == results[1]
+
+
+def test_view_refuses_to_overwrite(tmp_path: Path, recording_path: tuple[Path, Recording],
+                                   capsys: pytest.CaptureFixture[str]) -> None:
+    path, _ = recording_path
+    out = tmp_path / "seq.rrd"
+    out.write_bytes(b"keep me")
+    assert replay_main(["view", str(path), "--out", str(out)]) == 2
+    assert out.read_bytes() == b"keep me"
+    assert "exists" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["seq.mcap", "seq.rrd"]

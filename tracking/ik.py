@@ -1,0 +1,363 @@
+"""Inverse kinematics: hand shapes and poses from 3D joint sequences (pure numerics).
+
+``calibrate_shape`` measures a subject's hand (bone lengths, palm, finger rest frames)
+from the joints of one sequence; ``fit_poses`` fits the 27 pose parameters to every
+frame by bounded least squares.
+
+Solver: every frame is its own least-squares problem ``min_x sum_k w_k |FK(x)_k - J_k|^2``
+within the joint limits. All frames are solved at once by a vectorised
+Levenberg-Marquardt (numpy, batched 26 x 26 normal equations) on the local 26-DoF
+increment of ``hand_model.apply_increment``; bounds are kept by projecting each step
+onto the limits, with angles at a bound whose gradient points outwards frozen
+(an active set), so the result is a bounded local minimum as with
+``scipy.optimize.least_squares(method="trf")`` (checked in the tests) at a small
+fraction of its per-frame cost. Each frame starts from a closed-form initialisation
+(Kabsch alignment of the rigid palm points, then angles read off the bone directions),
+which is already within a few millimetres, so it does not need the previous frame's
+solution; ``init`` overrides it (warm start from the caller's poses).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tracking.hand_model import (
+    FINGER_BONES,
+    FINGER_KEYPOINTS,
+    N_INCREMENT,
+    N_POSE,
+    POSE_LOWER,
+    POSE_UPPER,
+    HandShape,
+    apply_increment,
+    canonical_shape,
+    default_shape,
+    forward_kinematics,
+    forward_kinematics_jacobian_local,
+    palm_frame,
+)
+from tracking.rotations import matrix_to_quat, matrix_to_rotvec, quat_to_matrix, rotvec_to_matrix
+
+#: Keypoints of the rigid palm: wrist, thumb CMC and the four finger MCPs.
+PALM_KEYPOINTS: np.ndarray = np.array([0, 1, 5, 9, 13, 17])
+
+_ANGLE_LO = POSE_LOWER[7:]
+_ANGLE_HI = POSE_UPPER[7:]
+
+
+def _check_joints(joints: np.ndarray) -> np.ndarray:
+    joints = np.asarray(joints, dtype=float)
+    if joints.ndim != 3 or joints.shape[1:] != (21, 3):
+        raise ValueError(f"joints must have shape (T, 21, 3), got {joints.shape}")
+    return joints
+
+
+def valid_frames(joints: np.ndarray) -> np.ndarray:
+    """(T,) True where all 21 joints of a frame are finite."""
+    return np.all(np.isfinite(_check_joints(joints)), axis=(1, 2))
+
+
+def wrist_from_palm_centre(joints: np.ndarray) -> np.ndarray:
+    """Joints with joint 0, given as a palm centre (as in STB), replaced by the implied wrist.
+
+    With this model's palm centre ``c = (wrist + mean MCP) / 2`` the wrist is
+    ``2 c - mean MCP``: the palm centre of the data becomes the model's palm centre.
+    The implied wrist is a construction, not a measurement: exclude joint 0 from fit
+    residuals (``weights``) when reporting errors.
+    """
+    joints = np.array(_check_joints(joints))
+    mcp = joints[:, [5, 9, 13, 17]].mean(axis=1)
+    joints[:, 0] = 2.0 * joints[:, 0] - mcp
+    return joints
+
+
+def kabsch(model: np.ndarray, observed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotations R (N, 3, 3) and translations t (N, 3) minimising sum |R m + t - o|^2.
+
+    ``model`` (M, 3), ``observed`` (N, M, 3); proper rotations only (det +1).
+    """
+    model = np.asarray(model, dtype=float)
+    observed = np.asarray(observed, dtype=float)
+    mc = model.mean(axis=0)
+    oc = observed.mean(axis=1)
+    H = np.einsum("mi,nmj->nij", model - mc, observed - oc[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(np.swapaxes(Vt, -1, -2) @ np.swapaxes(U, -1, -2)))
+    D = np.zeros_like(H)
+    D[:, 0, 0] = 1.0
+    D[:, 1, 1] = 1.0
+    D[:, 2, 2] = d
+    R = np.swapaxes(Vt, -1, -2) @ D @ np.swapaxes(U, -1, -2)
+    t = oc - np.einsum("nij,j->ni", R, mc)
+    return R, t
+
+
+def _finger_frames(shape: HandShape) -> np.ndarray:
+    return rotvec_to_matrix(shape.rest_rotvecs)  # (5, 3, 3), columns = axes
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return np.arctan2(np.sin(a), np.cos(a))
+
+
+def _angles_from_bones(bones: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """Finger angles (N, 5, 4) read off bone vectors (N, 5, 3, 3) in the palm frame.
+
+    In a finger's rest frame the model's k-th bone points along
+    ``-(cos s_k (cos a e_y - sin a e_x) + sin s_k e_z)`` (s_k: summed flexion,
+    a: abduction); the first bone gives a and s_1, later bones their flexion in the
+    plane of ``u = cos a e_y - sin a e_x`` and ``e_z``. Exact without joint tilts.
+    """
+    w = -np.einsum("fij,nfki->nfkj", frames, bones)  # -bones in finger frames
+    m1 = w[:, :, 0]
+    a = np.arctan2(-m1[..., 0], m1[..., 1])
+    # A base flexion past 90 degrees reads as (a + pi, pi - s1): take the branch whose
+    # abduction is smaller in magnitude, which is the one inside the limits.
+    a_alt = _wrap(a + np.pi)
+    a = np.where(np.abs(a_alt) < np.abs(a), a_alt, a)
+    s = np.empty(w.shape[:3])
+    ca, sa = np.cos(a), np.sin(a)
+    for k in range(3):
+        along = w[:, :, k, 1] * ca - w[:, :, k, 0] * sa
+        s[:, :, k] = np.arctan2(w[:, :, k, 2], along)
+    out = np.empty(w.shape[:2] + (4,))
+    out[..., 0] = a
+    out[..., 1] = s[..., 0]
+    out[..., 2] = _wrap(s[..., 1] - s[..., 0])
+    out[..., 3] = _wrap(s[..., 2] - s[..., 1])
+    return out
+
+
+def _bones(points: np.ndarray) -> np.ndarray:
+    """Bone vectors (N, 5, 3, 3) of each finger from points (N, 21, 3)."""
+    chain = points[:, FINGER_KEYPOINTS]  # (N, 5, 4, 3)
+    return np.diff(chain, axis=2)
+
+
+def initial_poses(joints: np.ndarray, shape: HandShape) -> np.ndarray:
+    """Closed-form poses (T, 27): Kabsch on the palm points, then analytic finger angles.
+
+    Frames with non-finite joints give NaN rows.
+    """
+    joints = _check_joints(joints)
+    ok = valid_frames(joints)
+    out = np.full((joints.shape[0], N_POSE), np.nan)
+    if not ok.any():
+        return out
+    obs = joints[ok]
+    model = np.vstack([shape.wrist, shape.bases])
+    R, t = kabsch(model, obs[:, PALM_KEYPOINTS])
+    local = np.einsum("nji,nkj->nki", R, obs - t[:, None])  # R^T (o - t)
+    angles = _angles_from_bones(_bones(local), _finger_frames(shape)).reshape(-1, 20)
+    poses = np.empty((obs.shape[0], N_POSE))
+    poses[:, 0:3] = t
+    poses[:, 3:7] = matrix_to_quat(R)
+    poses[:, 7:] = np.clip(angles, _ANGLE_LO, _ANGLE_HI)
+    out[ok] = poses
+    return out
+
+
+def _cost(poses: np.ndarray, target: np.ndarray, w: np.ndarray, shape: HandShape) -> tuple[np.ndarray, np.ndarray]:
+    r = forward_kinematics(poses, shape) - target
+    return 0.5 * np.einsum("nki,nki,nk->n", r, r, w), r
+
+
+def _lm(
+    poses: np.ndarray,
+    target: np.ndarray,
+    w: np.ndarray,
+    shape: HandShape,
+    max_iterations: int,
+    ftol: float,
+) -> np.ndarray:
+    """Bounded Levenberg-Marquardt for a batch of independent frames (see module docstring)."""
+    n = poses.shape[0]
+    x = poses.copy()
+    cost, r = _cost(x, target, w, shape)
+    mu = np.full(n, 1e-4)
+    active = np.ones(n, dtype=bool)
+    lo, hi = _ANGLE_LO, _ANGLE_HI
+    eye = np.eye(N_INCREMENT)
+    sw = np.sqrt(w)
+    for _ in range(max_iterations):
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            break
+        xa = x[idx]
+        _, J = forward_kinematics_jacobian_local(xa, shape)
+        Jw = (J * sw[idx, :, None, None]).reshape(idx.size, 63, N_INCREMENT)
+        rw = (r[idx] * sw[idx, :, None]).reshape(idx.size, 63)
+        H = np.matmul(np.swapaxes(Jw, 1, 2), Jw)
+        g = np.einsum("npc,np->nc", Jw, rw)
+        # Active set: angles at a bound whose descent direction leaves the box stay fixed.
+        ang = xa[:, 7:]
+        fixed = np.zeros((idx.size, N_INCREMENT), dtype=bool)
+        fixed[:, 6:] = ((ang <= lo + 1e-12) & (g[:, 6:] > 0.0)) | ((ang >= hi - 1e-12) & (g[:, 6:] < 0.0))
+        free = ~fixed
+        Hm = H * (free[:, :, None] & free[:, None, :])
+        diag = np.einsum("nii->ni", H)
+        damp = mu[idx, None] * (diag + 1e-9)
+        A = Hm + eye * np.where(free, damp, 1.0)[:, :, None]
+        step = -np.linalg.solve(A, np.where(free, g, 0.0)[..., None])[..., 0]
+        xn = apply_increment(xa, step)
+        xn[:, 7:] = np.clip(xn[:, 7:], lo, hi)
+        cn, rn = _cost(xn, target[idx], w[idx], shape)
+        better = cn < cost[idx]
+        bi = idx[better]
+        x[bi] = xn[better]
+        r[bi] = rn[better]
+        gain = cost[idx] - cn
+        cost_old = cost[idx]
+        cost[bi] = cn[better]
+        mu[bi] = np.maximum(mu[bi] / 3.0, 1e-9)
+        mu[idx[~better]] *= 8.0
+        # Converged: a step that changed the cost by less than ftol (relative) or tiny cost.
+        done = (np.abs(gain) <= ftol * np.maximum(cost_old, 1e-30)) | (cost_old < 1e-20) | (mu[idx] > 1e8)
+        active[idx[done]] = False
+    return x
+
+
+def fit_poses(
+    joints: np.ndarray,
+    shape: HandShape | None = None,
+    init: np.ndarray | None = None,
+    *,
+    weights: np.ndarray | None = None,
+    max_iterations: int = 50,
+    ftol: float = 1e-10,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Fit poses (T, 27) to 3D joints (T, 21, 3) (metres, right hand); returns (poses, residual).
+
+    ``residual`` (T,) is the mean Euclidean distance (m) between fitted and given joints
+    of a frame, over joints with non-zero weight. ``weights`` (21,) or (T, 21) weight
+    each joint's squared error (default 1; 0 excludes a joint, e.g. STB's palm centre).
+    ``init`` (27,) or (T, 27) replaces the closed-form start. Frames with non-finite
+    joints get NaN poses and residuals. Finger angles stay within the joint limits.
+    """
+    joints = _check_joints(joints)
+    shape = default_shape() if shape is None else shape
+    T = joints.shape[0]
+    w = np.ones((T, 21)) if weights is None else np.broadcast_to(np.asarray(weights, dtype=float), (T, 21)).copy()
+    if np.any(w < 0.0) or not np.all(np.isfinite(w)):
+        raise ValueError("weights must be finite and non-negative")
+    ok = valid_frames(joints)
+    poses = np.full((T, N_POSE), np.nan)
+    residual = np.full(T, np.nan)
+    if not ok.any():
+        return poses, residual
+    if init is None:
+        start = initial_poses(joints[ok], shape)
+    else:
+        start = np.broadcast_to(np.asarray(init, dtype=float), (T, N_POSE))[ok].copy()
+        if not np.all(np.isfinite(start)):
+            raise ValueError("init must be finite on frames with valid joints")
+        start[:, 7:] = np.clip(start[:, 7:], _ANGLE_LO, _ANGLE_HI)
+    fitted = _lm(start, joints[ok], w[ok], shape, max_iterations, ftol)
+    poses[ok] = fitted
+    residual[ok] = joint_residual(fitted, joints[ok], shape, w[ok])
+    return poses, residual
+
+
+def joint_residual(poses: np.ndarray, joints: np.ndarray, shape: HandShape | None = None, weights: np.ndarray | None = None) -> np.ndarray:
+    """Mean Euclidean joint distance (m) per frame, over joints with non-zero weight."""
+    d = np.linalg.norm(forward_kinematics(poses, shape) - np.asarray(joints, dtype=float), axis=-1)
+    if weights is None:
+        return d.mean(axis=-1)
+    m = np.broadcast_to(np.asarray(weights) > 0.0, d.shape)
+    return np.where(m, d, 0.0).sum(axis=-1) / np.maximum(m.sum(axis=-1), 1)
+
+
+def _polar(M: np.ndarray) -> np.ndarray:
+    """Nearest rotations to matrices M (..., 3, 3) (orthogonal Procrustes, det +1)."""
+    U, _, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(U @ Vt))
+    U = U.copy()
+    U[..., :, 2] *= d[..., None]
+    return U @ Vt
+
+
+def _finger_model_bones(angles: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """Bones (N, 5, 3, 3) in each finger's rest frame for angles (N, 5, 4), no tilts."""
+    a = angles[..., 0]
+    s = np.cumsum(angles[..., 1:], axis=-1)
+    ca, sa = np.cos(a)[..., None], np.sin(a)[..., None]
+    cs, ss = np.cos(s), np.sin(s)
+    out = np.empty(angles.shape[:2] + (3, 3))
+    out[..., 0] = sa * cs
+    out[..., 1] = -ca * cs
+    out[..., 2] = -ss
+    return out * lengths[None, :, :, None]
+
+
+def _prior_frames(wrist: np.ndarray, bases: np.ndarray) -> np.ndarray:
+    """Anatomical rest frames in the palm frame, used as a weak prior.
+
+    Fingers: the phalanx continues the metacarpal (wrist to MCP) in the palm plane.
+    Thumb: the default shape's thumb frame, turned by the subject's thumb metacarpal
+    direction about the palm normal.
+    """
+    frames = np.empty((5, 3, 3))
+    z = np.array([0.0, 0.0, 1.0])
+    for f in range(1, 5):
+        d = bases[f] - wrist
+        d[2] = 0.0
+        y = -d / np.linalg.norm(d)
+        frames[f] = np.stack([np.cross(y, z), y, z], axis=1)
+    frames[0] = rotvec_to_matrix(default_shape().rest_rotvecs[0])
+    return frames
+
+
+def calibrate_shape(
+    joints: np.ndarray,
+    *,
+    iterations: int = 20,
+    refine_iterations: int = 3,
+    prior_weight: float = 1e-3,
+) -> HandShape:
+    """A subject's HandShape from the joints (T, 21, 3) of one sequence (right hand, metres).
+
+    Frames with non-finite joints are ignored. Bone lengths are per-bone medians; the
+    palm (wrist, CMC, MCPs) is the mean of its points in each frame's palm frame. Each
+    finger's rest frame minimises the squared bone-vector error over all frames plus
+    ``prior_weight`` times a pull towards an anatomical rest frame (which decides what
+    the data cannot: the zero of abduction, and the flexion axis when a finger barely
+    abducts in the sequence). It is found by alternating closed-form angle estimates
+    with an orthogonal Procrustes fit of the frames (``iterations``), then alternating
+    full pose fits with the Procrustes step (``refine_iterations``).
+    """
+    joints = _check_joints(joints)
+    obs = joints[valid_frames(joints)]
+    if obs.shape[0] == 0:
+        raise ValueError("calibrate_shape needs at least one frame with finite joints")
+    bones = obs[:, FINGER_BONES[:, 1]] - obs[:, FINGER_BONES[:, 0]]
+    lengths = np.median(np.linalg.norm(bones, axis=-1), axis=0).reshape(5, 3)
+    centre, R = palm_frame(obs)
+    local = np.einsum("nji,nkj->nki", R, obs - centre[:, None])
+    palm = local[:, PALM_KEYPOINTS].mean(axis=0)
+    shape = canonical_shape(palm[0], palm[1:], _prior_frames(palm[0], palm[1:]), lengths)
+    wrist, bases = shape.wrist, shape.bases
+    prior = _prior_frames(wrist, bases)
+    scale = prior_weight * obs.shape[0] * np.sum(lengths**2, axis=1)
+    # Every frame in the frame of the mean palm (Kabsch), as initial_poses does.
+    Rk, tk = kabsch(np.vstack([wrist, bases]), obs[:, PALM_KEYPOINTS])
+    observed = _bones(np.einsum("nji,nkj->nki", Rk, obs - tk[:, None]))
+    frames = prior
+    for _ in range(iterations):
+        # Clipped: the frames must also put the sequence's poses inside the joint limits.
+        angles = np.clip(_angles_from_bones(observed, frames), _ANGLE_LO.reshape(5, 4), _ANGLE_HI.reshape(5, 4))
+        frames = _procrustes_frames(observed, _finger_model_bones(angles, lengths), prior, scale)
+    shape = HandShape(wrist=wrist, bases=bases, rest_rotvecs=matrix_to_rotvec(frames), bone_lengths=lengths)
+    for _ in range(refine_iterations):
+        poses, _ = fit_poses(obs, shape)
+        Rp = quat_to_matrix(poses[:, 3:7])
+        observed = _bones(np.einsum("nji,nkj->nki", Rp, obs - poses[:, None, 0:3]))
+        model = _finger_model_bones(poses[:, 7:].reshape(-1, 5, 4), lengths)
+        frames = _procrustes_frames(observed, model, prior, scale)
+        shape = HandShape(wrist=wrist, bases=bases, rest_rotvecs=matrix_to_rotvec(frames), bone_lengths=lengths)
+    return shape
+
+
+def _procrustes_frames(observed: np.ndarray, model: np.ndarray, prior: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """argmin_A sum |A m - o|^2 + scale |A - prior|_F^2 per finger: polar(sum o m^T + scale prior)."""
+    C = np.einsum("nfki,nfkj->fij", observed, model) + scale[:, None, None] * prior
+    return _polar(C)
