@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import secrets
 from pathlib import Path
 from typing import IO, Any
 
@@ -26,6 +25,7 @@ from mcap.writer import Writer as McapWriter
 from mcap_protobuf.schema import build_file_descriptor_set
 
 import schemas as S
+from recorder.atomic import atomic_path
 from recorder.errors import InputError
 from recorder.recording import Recording
 from schemas.arrays import encode_array
@@ -64,27 +64,8 @@ def write_recording(
         _check_storable(recording)
     except ValueError as error:
         raise InputError(f"invalid recording: {error}", path) from None
-    if path.is_dir():
-        raise InputError("is a directory, expected an .mcap file path", path)
-    if path.exists() and not overwrite:
-        raise InputError("output exists already (use --force to overwrite)", path)
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise InputError(f"directory {parent} does not exist", path)
-    tmp = parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
-    try:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    except OSError as error:
-        raise InputError(f"cannot write: {error.strerror}", path) from None
-    try:
-        with os.fdopen(fd, "wb") as stream:
-            _write(stream, recording, annotations=annotations, chunk_size=chunk_size)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_path(path, overwrite=overwrite, what=".mcap file") as tmp, open(tmp, "xb") as stream:
+        _write(stream, recording, annotations=annotations, chunk_size=chunk_size)
 
 
 def _check_storable(recording: Recording) -> None:

@@ -406,6 +406,10 @@ def summary_lines(priors: Priors) -> list[str]:
             f"{a.name:<20} {a.model.n_components:>3} {a.n_executions:>5} {a.n_estimated_key_frames:>8}"
             f" {ratio:>8.3f} {np.degrees(np.sqrt(a.model.sigma2)):>11.2f} {a.em.get('n_iter', '?'):>8}"
         )
+    gaps = [a.em["loglik_closed_form"] - a.em["loglik"] for a in priors.actions.values()
+            if "loglik" in a.em and "loglik_closed_form" in a.em]
+    if gaps:
+        lines.append(f"EM vs closed-form ML: largest mean log-likelihood shortfall {max(gaps):.3g} nats per execution")
     lines.append(f"training set: {len(priors.training)} recording(s)")
     for t in priors.training:
         lines.append(f"  {t.get('sha256', '?')}  {t.get('name', '?')}  ({t.get('subject', '?')}, {t.get('executions', '?')} executions)")

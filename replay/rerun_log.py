@@ -16,7 +16,6 @@ blocks with ``send_columns``, so memory stays bounded for long recordings.
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Protocol
@@ -25,27 +24,16 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from recorder.errors import InputError
+from recorder.atomic import atomic_path
+from schemas import KEYPOINT_NAMES, SKELETON_EDGES
 from tracking.camera import Camera
 
 APPLICATION_ID = "handreplay"
 BLOCK_FRAMES = 256
 """Frames per ``send_columns`` batch: large enough to amortise the call, small enough to stream."""
 
-KEYPOINT_NAMES = (
-    "wrist",
-    "thumb_cmc", "thumb_mcp", "thumb_ip", "thumb_tip",
-    "index_mcp", "index_pip", "index_dip", "index_tip",
-    "middle_mcp", "middle_pip", "middle_dip", "middle_tip",
-    "ring_mcp", "ring_pip", "ring_dip", "ring_tip",
-    "little_mcp", "little_pip", "little_dip", "little_tip",
-)
-# Bones of the 21-keypoint layout, plus the knuckle line that closes the palm.
-SKELETON = tuple(
-    [(0, 1), (1, 2), (2, 3), (3, 4)]
-    + [(0 if k == 0 else base + k - 1, base + k) for base in (5, 9, 13, 17) for k in range(4)]
-    + [(5, 9), (9, 13), (13, 17)]
-)
+# The knuckle line closes the palm in the drawing; the bones themselves are the contract's.
+SKELETON = SKELETON_EDGES + ((5, 9), (9, 13), (13, 17))
 _HAND_CLASS = 0
 
 
@@ -123,22 +111,13 @@ def log_frames(stream: rr.RecordingStream, frames: Iterable[_Frame]) -> int:
 def write_rrd(path: str | Path, recording_id: str, camera: Camera, frames: Iterable[_Frame],
               *, overwrite: bool = False) -> int:
     """Write an .rrd file atomically (temporary file, then rename); returns the frames logged."""
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise InputError("output exists already (use --force to replace it)", path)
-    if not path.parent.is_dir():
-        raise InputError("output folder does not exist", path.parent)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     stream = open_stream(recording_id)
-    try:
+    with atomic_path(path, overwrite=overwrite, what=".rrd file") as tmp:
         stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=blueprint())
         log_static_scene(stream, camera)
         count = log_frames(stream, frames)
         stream.flush()
         stream.disconnect()
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
     return count
 
 

@@ -289,3 +289,31 @@ def test_names_and_constants() -> None:
     assert hm.N_KEYPOINTS == 21 and hm.N_FINGER_ANGLES == 20
     assert list(hm.PARENTS[hm.FINGER_BONES[:, 1]]) == list(hm.FINGER_BONES[:, 0])
     np.testing.assert_array_equal(hm.neutral_pose((1.0, 2.0, 3.0))[:7], [1, 2, 3, 1, 0, 0, 0])
+
+
+def test_results_do_not_alias_work_arrays() -> None:
+    cam = default_camera()
+    a, b = _random_poses(50, seed=23), _random_poses(50, seed=24)
+    Xa, uva = hm.forward_kinematics(a), hm.project_keypoints(a, cam)
+    Ja = hm.forward_kinematics_jacobian(a)[1]
+    keep = Xa.copy(), uva.copy(), Ja.copy()
+    hm.forward_kinematics(b), hm.project_keypoints(b, cam), hm.projected_jacobian(b, cam)
+    for before, after in zip(keep, (Xa, uva, Ja)):
+        np.testing.assert_array_equal(before, after)
+
+
+def test_threads_get_identical_results() -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    batches = [_random_poses(200, seed=s) for s in range(8)]
+    serial = [hm.project_keypoints(p, default_camera()) for p in batches]
+    with ThreadPoolExecutor(4) as pool:
+        threaded = list(pool.map(lambda p: hm.project_keypoints(p, default_camera()), batches))
+    for x, y in zip(serial, threaded):
+        assert x.tobytes() == y.tobytes()
+
+
+def test_large_batches_bypass_work_arrays() -> None:
+    poses = _random_poses(5000, seed=25)
+    X = hm.forward_kinematics(poses)
+    np.testing.assert_allclose(X[::997], hm.forward_kinematics(poses[::997]), atol=1e-15)

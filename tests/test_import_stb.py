@@ -103,8 +103,8 @@ def test_nan_missing_file_and_existing_output_exit_2(tmp_path: Path, capsys) -> 
 @pytest.mark.skipif(not STB.is_file(), reason="real data absent")
 def test_real_stb_is_a_left_hand_by_chirality_and_fit(tmp_path: Path) -> None:
     with np.load(STB) as data:
-        joints, K_left = data["joints"][:20], data["K_left"]
-    small = tmp_path / "stb20.npz"
+        joints, K_left = data["joints"][::10], data["K_left"]  # 150 frames of varied counting postures
+    small = tmp_path / "stb150.npz"
     np.savez(small, joints=joints, K_left=K_left, image_size=np.array([640, 480]))
     auto, right = tmp_path / "auto.mcap", tmp_path / "right.mcap"
     assert main(["import", "stb", str(small), "--out", str(auto)]) == 0
@@ -116,6 +116,6 @@ def test_real_stb_is_a_left_hand_by_chirality_and_fit(tmp_path: Path) -> None:
     uv = (uv[:2] / uv[2]).T
     np.testing.assert_allclose(r.keypoints[0, 1:, :2], uv, atol=1e-3)
     assert np.all((uv[:, 0] > 380) & (uv[:, 0] < 510) & (uv[:, 1] > 170) & (uv[:, 1] < 360))
-    # The right-hand model fits the mirrored joints better than the joints as given.
-    assert a.fit_residual.mean() < r.fit_residual.mean()
-    assert a.fit_residual.mean() < 0.010
+    # The right-hand model fits the mirrored joints far better than the joints as given.
+    assert a.fit_residual.mean() < 0.3 * r.fit_residual.mean()
+    assert a.fit_residual.mean() < 0.003 and a.info.generator["fit_residual_joints_1_20_mean_m"] < 0.003

@@ -30,8 +30,10 @@ from tracking.hand_model import (
     default_shape,
     forward_kinematics,
     forward_kinematics_local,
+    palm_frame,
     project_keypoints,
 )
+from tracking.rotations import quat_to_matrix
 
 SEED = 7
 EXECUTIONS = 2
@@ -224,6 +226,13 @@ def test_the_hand_approaches_the_grasp_point_during_each_execution(recording):
 def test_joints_are_the_forward_kinematics_of_the_poses(recording, subject):
     assert recording.shape == subject.shape
     assert np.array_equal(recording.joints, forward_kinematics(recording.poses, subject.shape))
+
+
+def test_pose_translation_and_rotation_are_the_palm_frame_of_the_joints(recording):
+    # Subjects' shapes keep the model's palm-frame definition (scaling is per palm axis).
+    centre, R = palm_frame(recording.joints)
+    assert np.allclose(centre, recording.poses[:, :3], atol=1e-9)
+    assert np.allclose(R, quat_to_matrix(recording.poses[:, 3:7]), atol=1e-9)
 
 
 def test_keypoints_are_noisy_projections_with_confidences(recording, subject):

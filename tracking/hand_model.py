@@ -31,6 +31,7 @@ turns the finger towards +x of its frame (towards the thumb for the four fingers
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 from typing import Mapping
 
@@ -65,17 +66,20 @@ def _limits() -> tuple[np.ndarray, np.ndarray]:
 
     Active ranges of motion after the AAOS norms and Hume et al. (1990, J Hand Surg 15A):
     MCP flexion 0..90 with 20-45 of hyperextension, PIP 0..100-110, DIP 0..80-90 with about
-    10 of hyperextension, finger MCP abduction about +-20, thumb MCP 0..55, thumb IP
+    10 of hyperextension, finger MCP abduction about +-20 (little finger abduction away
+    from the ring finger up to about 40), thumb MCP 0..55, thumb IP
     -20..80, thumb CMC about 45 of abduction and flexion. Each range is widened by 10-20
     degrees because the rest orientation of a calibrated shape moves the zero of every
     joint by a few degrees and fitted real data (MANO) reach slightly past the norms.
     """
     thumb = [(-50.0, 50.0), (-40.0, 70.0), (-30.0, 80.0), (-30.0, 95.0)]
     finger = [(-30.0, 30.0), (-45.0, 100.0), (-15.0, 120.0), (-30.0, 100.0)]
+    # The little finger abducts further away from the ring finger (abductor digiti minimi).
+    little = [(-45.0, 30.0)] + finger[1:]
     lo = [-np.inf] * 7
     hi = [np.inf] * 7
-    for f in range(5):
-        for a, b in thumb if f == 0 else finger:
+    for ranges in (thumb, finger, finger, finger, little):
+        for a, b in ranges:
             lo.append(np.deg2rad(a))
             hi.append(np.deg2rad(b))
     return np.array(lo), np.array(hi)
@@ -104,6 +108,7 @@ class _Kinematics:
     """
 
     E: np.ndarray
+    reach: np.ndarray  # (5, 3, 3) lower-triangular bone lengths: reach_k = sum_{j<=k} L_j
     tilts: np.ndarray  # (2, 3, 3, 5, 1, 1) T1, T2, shaped to broadcast over (5, 3, N)
     lengths: np.ndarray  # (5, 3 segments, 1)
     has_tilt: bool
@@ -144,6 +149,7 @@ class HandShape:
         E = np.concatenate([A[:, :, 0], A[:, :, 1], A[:, :, 2], self.bases, self.wrist[None]], axis=0)
         kin = _Kinematics(
             E=np.ascontiguousarray(E),
+            reach=np.tril(np.broadcast_to(self.bone_lengths[:, None, :], (5, 3, 3))).copy(),
             tilts=np.ascontiguousarray(T.transpose(0, 2, 3, 1)[..., None, None]),
             lengths=np.ascontiguousarray(self.bone_lengths[:, :, None]),
             has_tilt=bool(np.any(self.joint_tilts != 0.0)),
@@ -189,11 +195,11 @@ class HandShape:
 
 
 def _default_rest_rotvecs() -> np.ndarray:
-    # Fingers fan out slightly from the middle finger (degrees about the palm normal);
-    # the thumb points 45 deg towards +x and is pronated 50 deg about its own axis so
-    # that its flexion curls across the palm towards the little finger.
-    fan = np.deg2rad([0.0, 6.0, 0.0, -6.0, -12.0])
-    R = rot_z(fan)
+    # Fingers straight and parallel to the palm's long axis (the zero of abduction that
+    # tracking.ik.calibrate_shape also uses); the thumb points 45 deg towards +x and is
+    # pronated 50 deg about its own axis so that its flexion curls across the palm
+    # towards the little finger.
+    R = np.broadcast_to(np.eye(3), (5, 3, 3)).copy()
     R[0] = rot_z(np.deg2rad(45.0)) @ rot_y(np.deg2rad(50.0))
     return matrix_to_rotvec(R)
 
@@ -334,24 +340,57 @@ def _homogeneous(q: np.ndarray) -> np.ndarray:
 
 
 _QUAD = _quadratic_form()
+#: Maps per-finger angles [a, t1, t2, t3] to [a, t1, t1 + t2, t1 + t2 + t3].
+_SUM4 = np.array([[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 1, 1, 0], [0, 1, 1, 1]])
 
 
-def _cos_sin(angle: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _cos_sin(angle: np.ndarray, ws: "_Scratch | None" = None) -> tuple[np.ndarray, np.ndarray]:
     """cos and sin through the half-angle tangent (Weierstrass substitution).
 
     numpy's float64 ``tan`` is SIMD-vectorised and several times faster than ``cos``
     plus ``sin`` on this machine; ``c = (1 - h^2) / (1 + h^2)``, ``s = 2 h / (1 + h^2)``
     with ``h = tan(angle / 2)`` agree with them to a few ulp for any angle.
     """
-    h = np.tan(0.5 * angle)
-    h2 = h * h
-    d = 1.0 + h2
+    get = ws if ws is not None else (lambda key, shape: np.empty(shape))
+    h = get("h", angle.shape)
+    h2 = get("h2", angle.shape)
+    d = get("d", angle.shape)
+    c = get("c", angle.shape)
+    np.multiply(angle, 0.5, out=h)
+    np.tan(h, out=h)
+    np.multiply(h, h, out=h2)
+    np.add(h2, 1.0, out=d)
     np.divide(1.0, d, out=d)
-    c = 1.0 - h2
+    np.subtract(1.0, h2, out=c)
     c *= d
     h *= 2.0
     h *= d
     return c, h
+
+
+class _Scratch(threading.local):
+    """Per-thread reusable work arrays for batches of up to ``_SCRATCH_MAX`` poses.
+
+    Fresh temporaries of a few hundred kB each cost page faults on every call (glibc
+    returns freed heap tops to the OS), which doubled the FK time; reusing them avoids
+    that. Nothing that leaves this module aliases these arrays.
+    """
+
+    def __init__(self) -> None:
+        self.bufs: dict[str, np.ndarray] = {}
+
+    def __call__(self, key: str, shape: tuple[int, ...]) -> np.ndarray:
+        if shape[-1] > _SCRATCH_MAX:
+            return np.empty(shape)
+        buf = self.bufs.get(key)
+        if buf is None or buf.shape != shape:
+            buf = np.empty(shape)
+            self.bufs[key] = buf
+        return buf
+
+
+_SCRATCH_MAX = 4096
+_ws = _Scratch()
 
 
 def _solve(flat: np.ndarray, shape: HandShape, want_axes: bool = False) -> _Solved:
@@ -362,51 +401,64 @@ def _solve(flat: np.ndarray, shape: HandShape, want_axes: bool = False) -> _Solv
     arrays, contiguous over frames, which is several times faster than stacks of 3 x 3
     products. Without joint tilts all flexion axes of a finger coincide, so bone k
     points along ``-(cos(s_k) u + sin(s_k) z)``, with ``s_k`` the summed flexion, ``u``
-    the abducted rest direction (-y) and ``z`` the abduction axis.
+    the abducted rest direction (-y) and ``z`` the abduction axis. Work arrays (and the
+    returned layout arrays) are per-thread scratch: use them before the next call.
     """
     kin = shape._kin
     n = flat.shape[0]
-    P = np.ascontiguousarray(flat.T)  # (27, N)
-    q = P[3:7]
-    qnorm = np.sqrt(np.einsum("in,in->n", q, q))
-    q = q / qnorm
+    ws = _ws
+    P = ws("P", (27, n))
+    np.copyto(P, flat.T)
+    qnorm = ws("qnorm", (n,))
+    np.einsum("in,in->n", P[3:7], P[3:7], out=qnorm)
+    np.sqrt(qnorm, out=qnorm)
+    q = ws("q", (4, n))
+    np.divide(P[3:7], qnorm, out=q)
     # R_ij of a unit quaternion is a quadratic form in q: one small product gives all 9.
-    qq = (q[:, None] * q[None]).reshape(16, n)
-    M = _QUAD @ qq  # M[3 j + i] = R_ij
-    rotated = (kin.E @ M.reshape(3, 3 * n)).reshape(21, 3, n)  # rotated[k, i, n] = (R_n e_k)_i
+    qq = ws("qq", (4, 4, n))
+    np.multiply(q[:, None], q[None], out=qq)
+    M = ws("M", (9, n))
+    np.matmul(_QUAD, qq.reshape(16, n), out=M)  # M[3 j + i] = R_ij
+    rotated = ws("rotated", (21, 3 * n))
+    np.matmul(kin.E, M.reshape(3, 3 * n), out=rotated)
+    rotated = rotated.reshape(21, 3, n)  # rotated[k, i, n] = (R_n e_k)_i
     t = P[0:3]
     ex0, ey0, ez = rotated[0:5], rotated[5:10], rotated[10:15]
-    X = np.empty((21, 3, n))
+    X = ws("X", (21, 3, n))
     np.add(rotated[20], t, out=X[0])
     pts = X[1:].reshape(5, 4, 3, n)
     base = pts[:, 0]
     np.add(rotated[15:20], t, out=base)
     L = kin.lengths  # (5, 3, 1)
     ang = P[7:].reshape(5, 4, n)
-    axes = np.empty((5, 4, 3, n)) if want_axes else None
+    axes = ws("axes", (5, 4, 3, n)) if want_axes else None
     if not kin.has_tilt:
-        summed = ang.copy()
-        summed[:, 2] += summed[:, 1]
-        summed[:, 3] += summed[:, 2]
-        c, s = _cos_sin(summed)
+        # [abduction, s1, s2, s3] with s_k the summed flexion, as one small product.
+        summed = ws("summed", (5, 4, n))
+        np.matmul(_SUM4, ang, out=summed)
+        c, s = _cos_sin(summed, ws)
         ca, sa = c[:, 0:1], s[:, 0:1]
-        u = ca * ey0
-        u -= sa * ex0
-        ru = L[:, 0] * c[:, 1]
-        rz = L[:, 0] * s[:, 1]
+        u = ws("u", (5, 3, n))
+        tmp = ws("tmp", (5, 3, n))
+        np.multiply(ca, ey0, out=u)
+        np.multiply(sa, ex0, out=tmp)
+        u -= tmp
+        # Reach of point k along u and z: sum_{j <= k} L_j (cos s_j, sin s_j).
+        ru = ws("ru", (5, 3, n))
+        rz = ws("rz", (5, 3, n))
+        np.matmul(kin.reach, c[:, 1:], out=ru)
+        np.matmul(kin.reach, s[:, 1:], out=rz)
         for k in range(3):
-            if k:
-                ru += L[:, k] * c[:, k + 1]
-                rz += L[:, k] * s[:, k + 1]
             p = pts[:, k + 1]
-            np.multiply(ru[:, None], u, out=p)
+            np.multiply(ru[:, k : k + 1], u, out=p)
             np.subtract(base, p, out=p)
-            p -= rz[:, None] * ez
+            np.multiply(rz[:, k : k + 1], ez, out=tmp)
+            p -= tmp
         if axes is not None:
             axes[:, 0] = ez
-            ex = ca * ex0
-            ex += sa * ey0
-            axes[:, 1:] = ex[:, None]
+            np.multiply(ca, ex0, out=tmp)
+            tmp += sa * ey0
+            axes[:, 1:] = tmp[:, None]
         return _Solved(X=X, t=t, q=q, qnorm=qnorm, axes=axes)
     c, s = _cos_sin(ang)
     c = c[:, :, None]
@@ -474,7 +526,10 @@ def _rotation_columns(sol: _Solved, raw_quaternion: bool) -> np.ndarray:
 
 
 def _joints_out(X: np.ndarray, batch: tuple[int, ...]) -> np.ndarray:
-    return np.ascontiguousarray(X.reshape(63, -1).T).reshape(batch + (21, 3))
+    n = X.shape[-1]
+    out = np.empty((n, 21, 3))
+    np.copyto(out.reshape(n, 63), X.reshape(63, n).T)
+    return out.reshape(batch + (21, 3))
 
 
 def _check_poses(poses: np.ndarray) -> tuple[np.ndarray, tuple[int, ...]]:
@@ -570,20 +625,25 @@ def apply_increment(poses: np.ndarray, delta: np.ndarray) -> np.ndarray:
 
 
 def _project_soa(X: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """u - cx, v - cy and 1/z, each (21, N), of joints (21, 3, N)."""
-    inv_z = 1.0 / X[:, 2]
-    u = X[:, 0] * inv_z
-    u *= camera.fx
-    v = X[:, 1] * inv_z
-    v *= camera.fy
-    return u, v, inv_z
+    """u - cx, v - cy and fx / z, each (21, N) scratch arrays, of joints (21, 3, N)."""
+    n = X.shape[-1]
+    fx_z = _ws("fx_z", (21, n))
+    np.divide(camera.fx, X[:, 2], out=fx_z)
+    uv = _ws("uv", (2, 21, n))
+    u, v = uv[0], uv[1]
+    np.multiply(X[:, 0], fx_z, out=u)
+    np.multiply(X[:, 1], fx_z, out=v)
+    if camera.fy != camera.fx:
+        v *= camera.fy / camera.fx
+    return u, v, fx_z
 
 
 def _uv_out(u: np.ndarray, v: np.ndarray, camera: Camera, batch: tuple[int, ...]) -> np.ndarray:
-    uv = np.empty((2, u.shape[0], u.shape[1]))
-    np.add(u, camera.cx, out=uv[0])
-    np.add(v, camera.cy, out=uv[1])
-    return np.ascontiguousarray(uv.reshape(42, -1).T).reshape(-1, 2, 21).transpose(0, 2, 1).reshape(batch + (21, 2))
+    n = u.shape[-1]
+    out = np.empty((n, 21, 2))
+    np.add(u.T, camera.cx, out=out[..., 0])
+    np.add(v.T, camera.cy, out=out[..., 1])
+    return out.reshape(batch + (21, 2))
 
 
 def project_keypoints(poses: np.ndarray, camera: Camera, shape: HandShape | None = None) -> np.ndarray:
@@ -611,7 +671,8 @@ def _projected(poses: np.ndarray, camera: Camera, shape: HandShape | None, raw_q
     n = flat.shape[0]
     sol = _solve(flat, shape, want_axes=True)
     rot, D = _columns(sol, raw_quaternion)
-    u, v, iz = _project_soa(sol.X, camera)
+    u, v, fx_z = _project_soa(sol.X, camera)
+    iz = fx_z / camera.fx
     trans = np.broadcast_to(np.eye(3)[None, :, :, None], (21, 3, 3, n))
     T = _project_cols(trans, u[:, None], v[:, None], iz[:, None], camera)  # (21, 3 cols, 2, N)
     Ruv = _project_cols(rot, u[:, None], v[:, None], iz[:, None], camera)
@@ -655,12 +716,14 @@ def palm_frame(joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def keep_heap_memory(top_pad_bytes: int = 64 << 20) -> bool:
     """Ask glibc to keep freed heap memory (``mallopt(M_TOP_PAD)``); True if applied.
 
-    Every call here allocates a few hundred kB of temporaries. By default glibc returns
-    freed memory at the top of the heap to the OS at once, so each call pays page
-    faults for fresh pages, which on this machine more than doubled the time of FK +
-    projection of 1000 poses (1.3-2 ms against 0.5-0.8 ms). This is a process-wide
-    setting, so the library never applies it by itself: command-line entry points and
-    benchmarks call it. Returns False where glibc's ``mallopt`` is not available.
+    Forward kinematics and projection reuse per-thread work arrays, but the Jacobians
+    and every caller's own numpy code allocate temporaries of hundreds of kB. By
+    default glibc returns freed memory at the top of the heap to the OS at once, so
+    each such call pays page faults for fresh pages: before the work arrays, this more
+    than doubled FK + projection of 1000 poses here (1.3-2 ms against 0.5-0.8 ms).
+    This is a process-wide setting, so the library never applies it by itself:
+    command-line entry points and benchmarks call it. Returns False where glibc's
+    ``mallopt`` is not available.
     """
     import ctypes
     import ctypes.util

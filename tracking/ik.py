@@ -13,8 +13,9 @@ onto the limits, with angles at a bound whose gradient points outwards frozen
 ``scipy.optimize.least_squares(method="trf")`` (checked in the tests) at a small
 fraction of its per-frame cost. Each frame starts from a closed-form initialisation
 (Kabsch alignment of the rigid palm points, then angles read off the bone directions),
-which is already within a few millimetres, so it does not need the previous frame's
-solution; ``init`` overrides it (warm start from the caller's poses).
+which is already within a few millimetres; each frame is then solved once more from
+the previous frame's (first-pass) solution (warm start), keeping the better minimum. ``init``
+overrides the closed-form start (e.g. the caller's poses).
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from tracking.rotations import matrix_to_quat, matrix_to_rotvec, quat_to_matrix,
 PALM_KEYPOINTS: np.ndarray = np.array([0, 1, 5, 9, 13, 17])
 
 _ANGLE_LO = POSE_LOWER[7:]
+_DEFAULT_THUMB_ROTVEC = default_shape().rest_rotvecs[0]
 _ANGLE_HI = POSE_UPPER[7:]
 
 
@@ -211,8 +213,9 @@ def _lm(
         cost[bi] = cn[better]
         mu[bi] = np.maximum(mu[bi] / 3.0, 1e-9)
         mu[idx[~better]] *= 8.0
-        # Converged: a step that changed the cost by less than ftol (relative) or tiny cost.
-        done = (np.abs(gain) <= ftol * np.maximum(cost_old, 1e-30)) | (cost_old < 1e-20) | (mu[idx] > 1e8)
+        # Converged: an accepted step that lowered the cost by less than ftol (relative),
+        # a negligible cost, or damping so large that no step helps any more.
+        done = (better & (gain <= ftol * cost_old)) | (cost_old < 1e-20) | (mu[idx] > 1e10)
         active[idx[done]] = False
     return x
 
@@ -225,14 +228,20 @@ def fit_poses(
     weights: np.ndarray | None = None,
     max_iterations: int = 50,
     ftol: float = 1e-10,
+    warm_start: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Fit poses (T, 27) to 3D joints (T, 21, 3) (metres, right hand); returns (poses, residual).
 
     ``residual`` (T,) is the mean Euclidean distance (m) between fitted and given joints
     of a frame, over joints with non-zero weight. ``weights`` (21,) or (T, 21) weight
     each joint's squared error (default 1; 0 excludes a joint, e.g. STB's palm centre).
-    ``init`` (27,) or (T, 27) replaces the closed-form start. Frames with non-finite
-    joints get NaN poses and residuals. Finger angles stay within the joint limits.
+    ``init`` (27,) or (T, 27) replaces the closed-form start. With ``warm_start`` every
+    frame is solved a second time from the previous valid frame's first-pass solution
+    (so that all frames still run as one batch) and keeps the better of the two minima:
+    this rescues the rare frame whose closed-form start lies in another basin (e.g.
+    abduction of a finger flexed near 90 degrees) and doubles the fitting time. Quaternion signs are continuous along the sequence
+    (``q_t . q_{t-1} >= 0`` between valid frames). Frames with non-finite joints get
+    NaN poses and residuals. Finger angles stay within the joint limits.
     """
     joints = _check_joints(joints)
     shape = default_shape() if shape is None else shape
@@ -252,10 +261,32 @@ def fit_poses(
         if not np.all(np.isfinite(start)):
             raise ValueError("init must be finite on frames with valid joints")
         start[:, 7:] = np.clip(start[:, 7:], _ANGLE_LO, _ANGLE_HI)
-    fitted = _lm(start, joints[ok], w[ok], shape, max_iterations, ftol)
+    target, wk = joints[ok], w[ok]
+    fitted = _lm(start, target, wk, shape, max_iterations, ftol)
+    if warm_start and fitted.shape[0] > 1:
+        second = _lm(fitted[:-1], target[1:], wk[1:], shape, max_iterations, ftol)
+        c1, _ = _cost(fitted[1:], target[1:], wk[1:], shape)
+        c2, _ = _cost(second, target[1:], wk[1:], shape)
+        take = np.flatnonzero(c2 < c1) + 1
+        fitted[take] = second[take - 1]
+    _continuous_quaternions(fitted)
     poses[ok] = fitted
     residual[ok] = joint_residual(fitted, joints[ok], shape, w[ok])
     return poses, residual
+
+
+def _continuous_quaternions(poses: np.ndarray) -> None:
+    """Flip quaternion signs in place so that consecutive frames lie in one hemisphere.
+
+    ``q`` and ``-q`` are the same rotation; filters and smoothers over a sequence need
+    the sign that keeps ``q_t . q_{t-1} >= 0``. The first frame keeps ``qw >= 0``.
+    """
+    q = poses[:, 3:7]
+    if q.shape[0] < 2:
+        return
+    dots = np.einsum("ni,ni->n", q[1:], q[:-1])
+    sign = np.cumprod(np.where(dots < 0.0, -1.0, 1.0))
+    q[1:] *= sign[:, None]
 
 
 def joint_residual(poses: np.ndarray, joints: np.ndarray, shape: HandShape | None = None, weights: np.ndarray | None = None) -> np.ndarray:
@@ -289,21 +320,17 @@ def _finger_model_bones(angles: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     return out * lengths[None, :, :, None]
 
 
-def _prior_frames(wrist: np.ndarray, bases: np.ndarray) -> np.ndarray:
-    """Anatomical rest frames in the palm frame, used as a weak prior.
+def _prior_frames() -> np.ndarray:
+    """Anatomical rest frames in the palm frame, the calibration's prior.
 
-    Fingers: the phalanx continues the metacarpal (wrist to MCP) in the palm plane.
-    Thumb: the default shape's thumb frame, turned by the subject's thumb metacarpal
-    direction about the palm normal.
+    Fingers: straight and parallel to the palm's long axis (-y), flexion axis along x,
+    i.e. the flat hand with the fingers together; the thumb: the default shape's thumb
+    frame. On 25 DexYCB sequences of subjects 01-07 this zero put at most 3 % of any
+    finger's fitted abductions at a limit, against up to 14 % with the wrist-to-MCP
+    direction as zero.
     """
-    frames = np.empty((5, 3, 3))
-    z = np.array([0.0, 0.0, 1.0])
-    for f in range(1, 5):
-        d = bases[f] - wrist
-        d[2] = 0.0
-        y = -d / np.linalg.norm(d)
-        frames[f] = np.stack([np.cross(y, z), y, z], axis=1)
-    frames[0] = rotvec_to_matrix(default_shape().rest_rotvecs[0])
+    frames = np.broadcast_to(np.eye(3), (5, 3, 3)).copy()
+    frames[0] = rotvec_to_matrix(_DEFAULT_THUMB_ROTVEC)
     return frames
 
 
@@ -311,19 +338,22 @@ def calibrate_shape(
     joints: np.ndarray,
     *,
     iterations: int = 20,
-    refine_iterations: int = 3,
-    prior_weight: float = 1e-3,
+    refine_iterations: int = 2,
+    prior_weight: float = 0.1,
 ) -> HandShape:
     """A subject's HandShape from the joints (T, 21, 3) of one sequence (right hand, metres).
 
     Frames with non-finite joints are ignored. Bone lengths are per-bone medians; the
     palm (wrist, CMC, MCPs) is the mean of its points in each frame's palm frame. Each
     finger's rest frame minimises the squared bone-vector error over all frames plus
-    ``prior_weight`` times a pull towards an anatomical rest frame (which decides what
-    the data cannot: the zero of abduction, and the flexion axis when a finger barely
-    abducts in the sequence). It is found by alternating closed-form angle estimates
-    with an orthogonal Procrustes fit of the frames (``iterations``), then alternating
-    full pose fits with the Procrustes step (``refine_iterations``).
+    ``prior_weight`` (relative to the sum of squared bone lengths over all frames) times
+    a pull towards the anatomical rest frame of ``_prior_frames``. The prior decides
+    what the data cannot: the zero of abduction, and the flexion axis when a finger
+    barely abducts in the sequence. With 1e-3 the thumb's frame drifted until a third
+    of its CMC abductions sat at the limit (25 sequences of DexYCB subjects 01-07); 0.1
+    left none there at the same residual. The frames are found by alternating
+    closed-form angle estimates with an orthogonal Procrustes fit (``iterations``), then
+    alternating full pose fits with the Procrustes step (``refine_iterations``).
     """
     joints = _check_joints(joints)
     obs = joints[valid_frames(joints)]
@@ -334,9 +364,9 @@ def calibrate_shape(
     centre, R = palm_frame(obs)
     local = np.einsum("nji,nkj->nki", R, obs - centre[:, None])
     palm = local[:, PALM_KEYPOINTS].mean(axis=0)
-    shape = canonical_shape(palm[0], palm[1:], _prior_frames(palm[0], palm[1:]), lengths)
+    shape = canonical_shape(palm[0], palm[1:], _prior_frames(), lengths)
     wrist, bases = shape.wrist, shape.bases
-    prior = _prior_frames(wrist, bases)
+    prior = _prior_frames()
     scale = prior_weight * obs.shape[0] * np.sum(lengths**2, axis=1)
     # Every frame in the frame of the mean palm (Kabsch), as initial_poses does.
     Rk, tk = kabsch(np.vstack([wrist, bases]), obs[:, PALM_KEYPOINTS])
@@ -348,7 +378,8 @@ def calibrate_shape(
         frames = _procrustes_frames(observed, _finger_model_bones(angles, lengths), prior, scale)
     shape = HandShape(wrist=wrist, bases=bases, rest_rotvecs=matrix_to_rotvec(frames), bone_lengths=lengths)
     for _ in range(refine_iterations):
-        poses, _ = fit_poses(obs, shape)
+        # Approximate poses suffice here: the frames move little between rounds.
+        poses, _ = fit_poses(obs, shape, max_iterations=10, ftol=1e-6, warm_start=False)
         Rp = quat_to_matrix(poses[:, 3:7])
         observed = _bones(np.einsum("nji,nkj->nki", Rp, obs - poses[:, None, 0:3]))
         model = _finger_model_bones(poses[:, 7:].reshape(-1, 5, 4), lengths)

@@ -38,7 +38,7 @@ class PPCAParams:
 
 
 def sample_eigenvalues(X: np.ndarray) -> np.ndarray:
-    """Non-zero-able eigenvalues of the 1/N sample covariance of rows of ``X``, decreasing.
+    """The min(N, d) largest eigenvalues of the 1/N sample covariance of ``X``'s rows, decreasing.
 
     From the singular values of the centred data, so the d x d covariance is never formed.
     """

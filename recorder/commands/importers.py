@@ -162,10 +162,12 @@ def _run_stb(args: argparse.Namespace) -> int:
                                    subject=args.subject)
     recording = stb.stb_recording(seq, options)
     common.write(args.out, recording, args.force)
-    res = recording.fit_residual
+    res, gen = recording.fit_residual, recording.info.generator
     print(f"wrote {args.out}: {recording.n_frames} frames, side {recording.info.extra['side']}"
           f"{' (mirrored)' if recording.info.extra['mirrored'] == 'true' else ''}, "
-          f"fit residual mean {res.mean() * 1000:.2f} mm, p95 {float(np.percentile(res, 95)) * 1000:.2f} mm")
+          f"fit residual mean {res.mean() * 1000:.2f} mm, p95 {float(np.percentile(res, 95)) * 1000:.2f} mm "
+          f"(joints 1-20: mean {gen['fit_residual_joints_1_20_mean_m'] * 1000:.2f} mm, "
+          f"p95 {gen['fit_residual_joints_1_20_p95_m'] * 1000:.2f} mm)")
     return 0
 
 

@@ -24,14 +24,16 @@ Rule:
 5. ``rule`` records the branch: ``"valley"`` when the valley's prominence is at least
    ``MIN_PROMINENCE`` (0.10 m/s), ``"weak-valley"`` below that (a slow lift), and
    ``"fallback"`` when the speed has no local minimum of prominence ``WEAK_PROMINENCE``
-   (0.01 m/s) at all; ``end`` is then the frame of
-   least speed inside the middle 80 % of the sequence.
+   (0.01 m/s) at all; ``end`` is then the frame of least speed inside the middle 80 % of
+   the sequence.
 
-The constants were chosen on DexYCB subjects 01-07 only (the evaluation subjects 08-10 were
-not looked at) by comparing ``end`` with the frame at which the grasped object has moved
-10 mm (the object's pose is not used by the rule): ``end`` fell within 3 frames of it in
-88.7 % of those 700 sequences (median -1 frame); on subjects 08-10, 83.7 % (median 0).
-Of the 1000 sequences, 992 take the ``"valley"`` branch, 7 ``"weak-valley"``, 1 ``"fallback"``.
+The constants were chosen on DexYCB subjects 01-07 (a first exploratory sweep also ran on
+all subjects; the final choice was made on 01-07 alone) by comparing ``end`` with the frame
+at which the grasped object has moved 10 mm (the object's pose is not used by the rule):
+``end`` fell within 3 frames of it in 88.7 % of those 700 sequences (median -1 frame); on
+subjects 08-10, 83.7 % (median 0). Of the 1000 sequences, 992 take the ``"valley"`` branch,
+7 ``"weak-valley"``, 1 ``"fallback"``. Known failure: a hand that pauses mid-approach
+before the real grasp can give the pause the more prominent valley (e.g. DexYCB sequence 261).
 
 Always ``start <= middle <= end``.
 """

@@ -8,17 +8,21 @@ Joint 0. The wrist is not measured. Our hand model defines its palm centre as th
 of the wrist and the centroid ``m`` of the four finger MCPs (5, 9, 13, 17); taking STB's
 palm centre ``p`` to be that point gives the wrist ``w = 2 p - m``. The recording's
 ground-truth joint 0 is this estimate (finite, as recordings require), and the model is
-calibrated and fitted to the 21 joints with it. On STB B1Counting ``|p - m|`` is a constant
-33.5 mm (STB's palm is rigid), so the estimated wrist-to-MCP distance is 67 mm; on the real
-frame-0 image (``BB_left_0.png``) the estimate projects about 11 px (about 9 mm) from the wrist
-that MediaPipe finds there. ``info.extra["joint0"]`` says this; ``p`` itself is the
-midpoint of joint 0 and ``m``, i.e. the fitted pose's translation target.
+calibrated and fitted to the 21 joints with it (so the palm centre constrains the fit). The
+stored ``fit_residual`` is over the 21 stored joints, as for every recording;
+``info.generator`` adds the residual over the measured joints 1-20. On STB B1Counting
+``|p - m|`` is a constant 33.5 mm (STB's palm is rigid), so the estimated wrist-to-MCP
+distance is 67 mm; on the real frame-0 image (``BB_left_0.png``) the estimate projects
+about 11 px (about 9 mm) from the wrist that MediaPipe finds there. ``info.extra["joint0"]``
+says this; ``p`` is recovered as the midpoint of joint 0 and ``m``.
 
 Handedness. The model is a right hand. ``--side auto`` (default) tests the joints'
 chirality (``common.handedness``, majority over frames) and mirrors ``x -> -x`` when they
-are a left hand; STB B1Counting's joints are left-handed by that test in every frame (and
-MediaPipe, whose labels assume a mirrored selfie image, calls the hand in BB_left_0.png
-"Right", i.e. a left hand in an unmirrored image). ``info.extra`` records ``side`` and
+are a left hand. STB B1Counting's joints are left-handed by that test in every frame,
+although the data README speaks of a right hand: the right-hand model fits them mirrored
+with 0.58 mm mean residual on joints 1-20, unmirrored with 5.9 mm; and MediaPipe, whose
+labels assume a mirrored selfie image, calls the hand in BB_left_0.png "Right", i.e. a
+left hand in an unmirrored image. ``info.extra`` records ``side`` and
 ``mirrored``; a mirrored recording's keypoints no longer match the dataset's images.
 
 Every frame is labelled ``free`` with NaN phase, without executions. 2D keypoints are
@@ -37,6 +41,7 @@ from recorder.errors import InputError
 from recorder.importers import common
 from recorder.recording import FREE_LABEL, Recording, SequenceInfo
 from tracking.camera import Camera
+from tracking.hand_model import forward_kinematics
 
 JOINT0_NOTE = "wrist estimated as 2 * STB palm centre - mean(MCP 5, 9, 13, 17); not measured"
 
@@ -104,9 +109,9 @@ def load_stb(path: str | Path) -> StbSequence:
 
 def estimate_wrist(joints: np.ndarray) -> np.ndarray:
     """Joints with joint 0 (STB palm centre p) replaced by the wrist ``2 p - m`` (module docstring)."""
-    out = np.array(joints, dtype=float, copy=True)
-    out[:, 0] = 2.0 * joints[:, 0] - joints[:, [5, 9, 13, 17]].mean(axis=1)
-    return out
+    from tracking.ik import wrist_from_palm_centre
+
+    return wrist_from_palm_centre(joints)
 
 
 def stb_recording(seq: StbSequence, options: StbImportOptions) -> Recording:
@@ -122,6 +127,7 @@ def stb_recording(seq: StbSequence, options: StbImportOptions) -> Recording:
         joints = common.mirror_x(joints)
     camera = options.camera or seq.camera
     fit = common.fit_sequence(joints)
+    measured = np.linalg.norm(forward_kinematics(fit.poses, fit.shape)[:, 1:] - joints[:, 1:], axis=-1).mean(axis=1)
     T = joints.shape[0]
     frames = np.arange(T)
     info = SequenceInfo(
@@ -140,6 +146,9 @@ def stb_recording(seq: StbSequence, options: StbImportOptions) -> Recording:
             "side_option": options.side,
             "right_handed_frames": right_fraction,
             "mirrored": mirrored,
+            "fit_residual": "mean over the 21 stored joints (joint 0 = the estimated wrist)",
+            "fit_residual_joints_1_20_mean_m": float(measured.mean()),
+            "fit_residual_joints_1_20_p95_m": float(np.percentile(measured, 95)),
         },
         extra={
             "joint0": JOINT0_NOTE,
