@@ -21,7 +21,6 @@ import hashlib
 import io
 import json
 import os
-import secrets
 import zipfile
 import zlib
 from collections.abc import Mapping, Sequence
@@ -31,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from recorder.atomic import atomic_path
 from recorder.errors import InputError
 from recorder.recording import FREE_LABEL, Recording
 from tracking.alignment import DEFAULT_KEY_PHASES, DEFAULT_N_FRAMES, align_executions
@@ -280,28 +280,9 @@ def priors_bytes(priors: Priors) -> bytes:
 
 def save_priors(path: str | os.PathLike[str], priors: Priors, *, overwrite: bool = False) -> None:
     """Write ``priors`` atomically; ``InputError`` if ``path`` exists and not ``overwrite``."""
-    path = Path(path)
-    if path.is_dir():
-        raise InputError("is a directory, expected a priors file path", path)
-    if path.exists() and not overwrite:
-        raise InputError("output exists already (use --force to overwrite)", path)
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise InputError(f"directory {parent} does not exist", path)
     data = priors_bytes(priors)
-    tmp = parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
-    try:
-        with open(tmp, "xb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except OSError as error:
-        tmp.unlink(missing_ok=True)
-        raise InputError(f"cannot write: {error.strerror}", path) from None
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_path(path, overwrite=overwrite, what="priors file") as tmp:
+        tmp.write_bytes(data)
 
 
 def load_priors(path: str | os.PathLike[str]) -> Priors:
@@ -396,7 +377,7 @@ def summary_lines(priors: Priors) -> list[str]:
     lines = [
         f"priors: {len(priors.actions)} action(s), {priors.n_frames} aligned frames x {N_ANGLES} finger angles,"
         f" key phases {list(priors.key_phases)}",
-        f"code version: " + (", ".join(f"{k} {v}" for k, v in sorted(priors.code_version.items())) or "unknown"),
+        "code version: " + (", ".join(f"{k} {v}" for k, v in sorted(priors.code_version.items())) or "unknown"),
         "settings: " + ", ".join(f"{k}={v}" for k, v in sorted(priors.settings.items()) if k != "angles"),
         f"{'action':<20} {'q':>3} {'execs':>5} {'est.keys':>8} {'expl.var':>8} {'sigma (deg)':>11} {'EM iters':>8}",
     ]

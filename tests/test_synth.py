@@ -9,10 +9,18 @@ import numpy as np
 import pytest
 
 from recorder.recording import FREE_LABEL
-from recorder.synth.actions import ACTIONS, DEFAULT_ACTIONS, KEY_PHASES, finger_limits, get_action
+from recorder.synth.actions import (
+    ACTIONS,
+    DEFAULT_ACTIONS,
+    KEY_PHASES,
+    finger_limits,
+    get_action,
+    style_synergies,
+)
 from recorder.synth.generator import (
     SynthSettings,
     aligned_phase,
+    execution_key_postures,
     generate_sequence,
     make_subject,
     make_subjects,
@@ -346,3 +354,70 @@ def test_bad_settings_and_arguments_raise_value_error(subject):
         generate_sequence(subject, [])
     with pytest.raises(KeyError):
         generate_sequence(subject, ["juggle"])
+
+
+# --- posture style: low-rank synergies, contact ------------------------------------------
+
+
+def _execution_keys(action_name: str, n_subjects: int = 80, seed: int = SEED) -> tuple[np.ndarray, list]:
+    """(n_subjects, 3, 20) the key postures of one execution per subject."""
+    action = get_action(action_name)
+    subjects = make_subjects(seed, n_subjects)
+    keys = [execution_key_postures(np.random.default_rng([seed, s.index]), s, action) for s in subjects]
+    return np.array(keys), subjects
+
+
+def _top_share(X: np.ndarray, k: int) -> float:
+    ev = np.linalg.eigvalsh(np.cov(X.reshape(len(X), -1), rowvar=False))[::-1]
+    return float(ev[:k].sum() / ev.sum())
+
+
+@pytest.mark.parametrize("name", list(ACTIONS))
+def test_style_varies_executions_across_subjects_in_a_few_synergies(name):
+    keys, _ = _execution_keys(name)
+    X = keys.reshape(len(keys), -1)
+    # Four directions hold most of the variance of 60 key-posture angles over 80 subjects
+    # (independent offsets per angle would spread it: ~25 % in the top four).
+    assert _top_share(X, 4) > 0.85
+    assert _top_share(X, 1) < 0.85  # more than one synergy
+    # ... and they are the action's synergies: their span holds that variance too.
+    D = style_synergies(get_action(name)).reshape(4, -1).T
+    Q, _ = np.linalg.qr(D)
+    centred = X - X.mean(axis=0)
+    assert np.sum((centred @ Q) ** 2) / np.sum(centred**2) > 0.8
+
+
+def test_a_subjects_executions_share_its_style():
+    action = get_action("spherical")
+    subjects = make_subjects(SEED, 12)
+    keys = np.array([[execution_key_postures(np.random.default_rng([i, s.index]), s, action)[2] for i in range(6)]
+                     for s in subjects])
+    within = keys.var(axis=1).sum(axis=-1).mean()
+    between = keys.mean(axis=1).var(axis=0).sum()
+    assert within < 0.3 * between
+
+
+def test_style_synergies_are_independent_unit_directions():
+    for action in ACTIONS.values():
+        D = style_synergies(action)
+        assert D.shape == (4, 3, 20)
+        assert np.allclose(np.abs(D).reshape(4, -1).max(axis=1), 1.0)
+        assert np.linalg.matrix_rank(D.reshape(4, -1), tol=1e-6) == 4
+        flex = [4 * f + j for f in range(1, 5) for j in (1, 2, 3)]
+        assert np.all(D[0][:, flex] > 0)  # curl closes every finger joint
+        assert np.all(D[1][:, 4:] == 0)  # opposition moves the thumb only
+
+
+@pytest.mark.parametrize("name", ["precision_pinch", "tripod", "lateral_key"])
+def test_precision_contacts_hold_for_every_subject(name):
+    action = get_action(name)
+    keys, subjects = _execution_keys(name, n_subjects=40)
+    ref = forward_kinematics_local(action.end, default_shape())
+    target = list(action.contact)
+    d0 = np.linalg.norm(ref[4] - ref[target].mean(axis=0))
+    for k, s in zip(keys, subjects):
+        joints = forward_kinematics_local(k[2], s.shape)
+        d = np.linalg.norm(joints[4] - joints[target].mean(axis=0))
+        assert abs(d - s.scale * d0) < 0.002, (s.index, d)
+    lower, upper = finger_limits()
+    assert np.all(keys >= lower) and np.all(keys <= upper)

@@ -99,3 +99,25 @@ def test_user_errors_exit_2_with_one_line(tmp_path: Path, recordings: list[Path]
         assert len(lines) == 1 and message in lines[0], (argv, err)
         assert "Traceback" not in err
     assert not (tmp_path / "o.npz").exists()
+
+
+def test_bundled_priors_are_what_the_documented_command_writes(tmp_path: Path,
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """recordings/priors.npz is the README's rebuild command applied to recordings/train.
+
+    Same training files (by sha256), same settings, and the same models to within rounding
+    (BLAS may differ in the last bit between CPUs; bytes are compared on one machine above).
+    """
+    root = Path(__file__).resolve().parents[1]
+    rebuilt = tmp_path / "priors.npz"
+    rc, _, err = _run(capsys, "train", root / "recordings" / "train", "--out", rebuilt, "--code-version", "0.1.0")
+    assert rc == 0, err
+    bundled, fresh = load_priors(root / "recordings" / "priors.npz"), load_priors(rebuilt)
+    assert (bundled.training, bundled.settings, bundled.code_version) == (fresh.training, fresh.settings,
+                                                                          fresh.code_version)
+    assert bundled.actions.keys() == fresh.actions.keys()
+    for name, prior in bundled.actions.items():
+        other = fresh.actions[name].model
+        np.testing.assert_allclose(prior.model.mean, other.mean, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(prior.model.W @ prior.model.W.T, other.W @ other.W.T, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(prior.model.sigma2, other.sigma2, rtol=1e-9)

@@ -18,6 +18,7 @@ from recorder.synth.presets import DEFAULT_SEED, PRESET_NAMES, PRESETS, SAMPLES,
 
 _DESCRIPTION = """\
 Generate synthetic grasp sequences: subjects with their own hand shape, posture style
+(a few synergies per action: curl, thumb opposition, spread, ulnar-radial progression)
 and speed execute grasps (18-36 frames each, non-uniform timing) between segments of
 free hand motion, in front of the default 640x480 camera. Each file holds ground-truth
 poses and 3D joints, noisy 2D keypoints with confidences, per-frame labels ("free" or

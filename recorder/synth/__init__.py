@@ -9,7 +9,13 @@ Typical use::
 ``recorder synth`` (``recorder/commands/synth.py``) writes such sequences to MCAP.
 """
 
-from recorder.synth.actions import ACTIONS, DEFAULT_ACTIONS, Action, get_action
+from recorder.synth.actions import (
+    ACTIONS,
+    DEFAULT_ACTIONS,
+    Action,
+    get_action,
+    style_synergies,
+)
 from recorder.synth.generator import (
     Subject,
     SynthSettings,
@@ -33,4 +39,5 @@ __all__ = [
     "get_action",
     "make_subject",
     "make_subjects",
+    "style_synergies",
 ]

@@ -13,6 +13,11 @@ middle finger itself, toward the index); ``_SPREAD_SIGN`` maps spread onto the h
 model's abduction sign. The thumb's first two angles are used as written.
 
 Every key posture lies inside the hand model's joint limits (tested).
+
+Subjects vary an action along four style synergies derived from its key postures
+(``style_synergies``: curl, thumb opposition, spread, ulnar-radial progression); the
+precision grasps name the keypoints their thumb tip touches (``Action.contact``) so the
+generator can keep that contact for every subject's hand.
 """
 
 from __future__ import annotations
@@ -47,12 +52,16 @@ class Action:
         key_postures: (3, 20) finger angles in radians at start, middle and end.
         grasp_rotvec: (3,) mean wrist orientation at the grasp (rotation vector, radians,
             hand-local -> camera, applied to the palm-facing-camera base orientation).
+        contact: keypoints (21-point order) whose mean the thumb tip (keypoint 4) touches
+            at the end posture; empty for grasps without a thumb contact. The generator
+            keeps the thumb tip's offset from that point as defined here (``generator``).
     """
 
     name: str
     description: str
     key_postures: np.ndarray
     grasp_rotvec: np.ndarray
+    contact: tuple[int, ...] = ()
 
     @property
     def start(self) -> np.ndarray:
@@ -90,12 +99,18 @@ def _relaxed(**changes: Finger) -> np.ndarray:
     return _posture(**{**_RELAXED, **changes})
 
 
-def _action(name: str, description: str, postures: Sequence[np.ndarray], grasp_deg: Sequence[float]) -> Action:
+def _action(
+    name: str,
+    description: str,
+    postures: Sequence[np.ndarray],
+    grasp_deg: Sequence[float],
+    contact: tuple[int, ...] = (),
+) -> Action:
     keys = np.stack(postures)
     keys.setflags(write=False)
     rotvec = np.deg2rad(np.asarray(grasp_deg, dtype=float))
     rotvec.setflags(write=False)
-    return Action(name, description, keys, rotvec)
+    return Action(name, description, keys, rotvec, contact)
 
 
 _ACTION_LIST = (
@@ -142,6 +157,7 @@ _ACTION_LIST = (
             ),
         ],
         (20.0, 0.0, -15.0),
+        contact=(8,),
     ),
     _action(
         "tripod",
@@ -164,6 +180,7 @@ _ACTION_LIST = (
             ),
         ],
         (25.0, 10.0, 0.0),
+        contact=(8, 12),
     ),
     _action(
         "lateral_key",
@@ -186,6 +203,7 @@ _ACTION_LIST = (
             ),
         ],
         (0.0, -45.0, -10.0),
+        contact=(6, 7),
     ),
     _action(
         "spherical",
@@ -251,6 +269,55 @@ def get_action(name: str) -> Action:
 def finger_limits() -> tuple[np.ndarray, np.ndarray]:
     """(20,) lower and upper limits of the finger angles, from the hand model."""
     return np.asarray(POSE_LOWER[7:], dtype=float), np.asarray(POSE_UPPER[7:], dtype=float)
+
+
+SYNERGY_NAMES = ("curl", "opposition", "spread", "progression")
+"""The posture-style synergies of ``style_synergies``, in order."""
+
+_KEY_WEIGHT = np.array([0.5, 1.0, 1.0])
+"""Style moves the relaxed start posture half as much as the preshape and the grasp."""
+_FLEX_WEIGHT = np.array([1.0, 1.0, 0.6])
+"""Base, middle and distal flexion move together, the distal joint less (coupled tendons)."""
+_SPREAD_WEIGHT = np.array([0.4, 1.0, 0.3, 0.8, 1.0])
+"""Spread synergy per finger (thumb: CMC abduction)."""
+_PROGRESSION = np.array([-1.0, -1.0 / 3.0, 1.0 / 3.0, 1.0])
+"""Ulnar-radial progression: index to little finger."""
+
+
+def style_synergies(action: Action) -> np.ndarray:
+    """(4, 3, 20) the action's posture-style directions (``SYNERGY_NAMES``), max |entry| 1.
+
+    Derived from the key postures, per key posture ``k`` (weight 0.5, 1, 1 for start,
+    middle, end), for finger ``f`` and flexion joint ``j`` (weights 1, 1, 0.6):
+
+    * ``curl``: every flexion moves by ``w_k w_j (0.5 + 0.5 min(flex / 90 deg, 1))``, so
+      joints that the action flexes more vary more (tighter or looser grasps, a narrower or
+      wider preshape); thumb MCP and IP with half, CMC flexion with 0.3 of that;
+    * ``opposition``: the thumb turns across the palm: CMC abduction 1, CMC flexion 0.8,
+      MCP and IP -0.3 (times ``w_k``);
+    * ``spread``: the fingers spread away from the middle finger, by
+      ``0.6 + 0.4 min(spread / 20 deg, 1)`` times 1, 0.3, 0.8, 1 (index to little) and
+      the thumb's CMC abduction by 0.4;
+    * ``progression``: flexion grows from the index (-1) to the little finger (+1)
+      (``w_k w_j``).
+
+    Each is scaled to max |entry| 1; the generator multiplies it by an amplitude in degrees.
+    """
+    keys = np.rad2deg(action.key_postures).reshape(3, 5, 4)
+    D = np.zeros((4, 3, 5, 4))
+    flex = np.abs(keys[:, 1:, 1:])
+    curl = (0.5 + 0.5 * np.minimum(flex / 90.0, 1.0)) * _FLEX_WEIGHT
+    D[0, :, 1:, 1:] = curl
+    D[0, :, 0, 2:] = 0.5 * (0.5 + 0.5 * np.minimum(np.abs(keys[:, 0, 2:]) / 90.0, 1.0))
+    D[0, :, 0, 1] = 0.3
+    D[1, :, 0] = [1.0, 0.8, -0.3, -0.3]
+    spread = np.abs(keys[:, 1:, 0])
+    D[2, :, 1:, 0] = (0.6 + 0.4 * np.minimum(spread / 20.0, 1.0)) * _SPREAD_WEIGHT[1:] * _SPREAD_SIGN[1:]
+    D[2, :, 0, 0] = _SPREAD_WEIGHT[0]
+    D[3, :, 1:, 1:] = _PROGRESSION[:, None] * _FLEX_WEIGHT
+    D *= _KEY_WEIGHT[None, :, None, None]
+    D /= np.abs(D).reshape(4, -1).max(axis=1)[:, None, None, None]
+    return D.reshape(4, 3, N_FINGER_ANGLES)
 
 
 def describe_actions() -> str:

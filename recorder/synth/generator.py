@@ -5,8 +5,28 @@ A sequence alternates free-motion segments and executions of actions::
     free | execution | free | execution | ... | free
 
 * **Subjects** (``make_subject``) differ in hand shape (overall scale and per-bone
-  lengths), posture style (offsets of every action's key postures) and speed (their
-  typical execution length).
+  lengths), posture style and speed (their typical execution length).
+* **Posture style** is low-rank and anatomically coupled, as real hands move in
+  synergies: each action has four fixed style directions ``D_j`` over its 3 key
+  postures x 20 angles (``recorder.synth.actions.style_synergies``, derived from the
+  action's key postures: grasp curl (tightness / aperture), thumb opposition, finger
+  spread, ulnar-radial progression of flexion). An execution's key postures are::
+
+      keys = clip(definition + sum_j a_j D_j + r_subject + r_execution, limits)
+
+  with amplitudes ``a_j = s_j (sqrt(1 - p) z_j + sqrt(p) z_aj + f z_ej)`` degrees:
+  ``s = style_synergy_deg`` (8, 8, 5, 4), ``z_j`` the subject's (shared by all
+  actions), ``z_aj`` the subject's per action (share ``p = style_action_share`` = 0.5
+  of the variance), ``z_ej`` the execution's (``f = execution_synergy_fraction`` = 0.3),
+  all standard normal truncated at ``STYLE_CLIP``. The residuals are independent per
+  angle and key posture: 1 degree per subject and action (``style_residual_std``),
+  0.7 per execution (``execution_residual_std``). Four directions hold ~92-95 % of the
+  variance of an action's key postures over subjects (tested).
+* **Contact**: for the precision grasps (``Action.contact``: pinch, tripod, lateral
+  key) the end posture is then corrected (``close_contact``) with the subject's own
+  hand shape: the thumb's four angles and the touched fingers' flexions move (at most
+  ``contact_correction_deg`` each) until the thumb tip is at the definition's distance
+  from the contact point, scaled by the subject's hand scale.
 * **Executions** last 18 to 36 frames. The key postures (start, middle, end) sit at the
   first, a random middle and the last frame. Between two key postures each finger angle
   follows ``k0 + (k1 - k0) * s(w(t))``: ``t`` is linear time in the segment, ``w`` a random
@@ -47,13 +67,19 @@ import numpy as np
 from scipy.interpolate import CubicHermiteSpline, PchipInterpolator
 
 from recorder.recording import FREE_LABEL, Execution, Recording, SequenceInfo
-from recorder.synth.actions import Action, finger_limits, get_action
+from recorder.synth.actions import Action, finger_limits, get_action, style_synergies
 from tracking.camera import Camera, default_camera
-from tracking.hand_model import HandShape, default_shape, forward_kinematics, project_keypoints
+from tracking.hand_model import (
+    HandShape,
+    default_shape,
+    forward_kinematics,
+    forward_kinematics_local,
+    project_keypoints,
+)
 from tracking.rotations import matrix_to_rotvec, rot_z, rotvec_to_matrix, rotvec_to_quat
 
 GENERATOR_NAME = "recorder.synth"
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -84,12 +110,19 @@ class SynthSettings:
     """Range of a subject's overall hand scale (``HandShape.scaled``)."""
     bone_std: float = 0.03
     """Relative spread of each shape parameter on top of the scale (truncated at 2.5 std)."""
-    style_subject_std: float = 5.0
-    """Degrees: a subject's offset shared by all key postures of all actions."""
-    style_action_std: float = 5.0
-    """Degrees: a subject's extra offset per action and key posture."""
-    execution_std: float = 2.5
-    """Degrees: offset of one execution's key postures from the subject's style."""
+    style_synergy_deg: tuple[float, float, float, float] = (8.0, 8.0, 5.0, 4.0)
+    """Degrees: a subject's spread (std) of the amplitude of each style synergy: grasp
+    curl, thumb opposition, finger spread, ulnar-radial flexion progression (``style_synergies``)."""
+    style_action_share: float = 0.5
+    """Share of a subject's synergy variance drawn per action (the rest is shared by all actions)."""
+    execution_synergy_fraction: float = 0.3
+    """Std of one execution's synergy amplitudes around its subject's, relative to ``style_synergy_deg``."""
+    style_residual_std: float = 1.0
+    """Degrees: independent offset per subject, action, key posture and angle."""
+    execution_residual_std: float = 0.7
+    """Degrees: independent offset per execution, key posture and angle."""
+    contact_correction_deg: float = 20.0
+    """Degrees: bound on the per-angle thumb correction that restores a precision grasp's contact."""
     grasp_rotation_std: float = 10.0
     """Degrees: spread of the wrist orientation at the grasp around the action's."""
     free_rotation: tuple[float, float, float] = (25.0, 35.0, 30.0)
@@ -144,8 +177,12 @@ class SynthSettings:
             raise ValueError(f"free_knot_spacing must satisfy 1 <= min <= max, got {self.free_knot_spacing}")
         if not 0 < self.palm_depth[0] <= self.palm_depth[1]:
             raise ValueError(f"palm_depth must be positive, got {self.palm_depth}")
-        for name in ("bone_std", "style_subject_std", "style_action_std", "execution_std",
-                     "grasp_rotation_std", "noise_px", "execution_frames_std"):
+        if not 0 <= self.style_action_share <= 1:
+            raise ValueError(f"style_action_share must be in [0, 1], got {self.style_action_share}")
+        if len(self.style_synergy_deg) != N_SYNERGIES or not all(v >= 0 for v in self.style_synergy_deg):
+            raise ValueError(f"style_synergy_deg must be {N_SYNERGIES} values >= 0, got {self.style_synergy_deg}")
+        for name in ("bone_std", "execution_synergy_fraction", "style_residual_std", "execution_residual_std",
+                     "contact_correction_deg", "grasp_rotation_std", "noise_px", "execution_frames_std"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
@@ -153,13 +190,20 @@ class SynthSettings:
 STYLE_CLIP = 2.5
 """Style and execution offsets are normal draws truncated at this many standard deviations."""
 
+N_SYNERGIES = 4
+"""Style synergies per action (``recorder.synth.actions.style_synergies``)."""
+
 
 def max_key_deviation(settings: SynthSettings) -> float:
     """Radians: the largest possible difference between an execution's key posture and the
-    action's definition (subject style plus execution offset, before clipping to limits,
-    which only moves a value toward the definition)."""
-    total = settings.style_subject_std + settings.style_action_std + settings.execution_std
-    return float(np.deg2rad(STYLE_CLIP * total))
+    action's definition (synergies, residuals and the thumb's contact correction; clipping
+    to the limits only moves a value toward the definition)."""
+    share = settings.style_action_share
+    per_unit = np.sqrt(1.0 - share) + np.sqrt(share) + settings.execution_synergy_fraction
+    total = STYLE_CLIP * (
+        per_unit * sum(settings.style_synergy_deg) + settings.style_residual_std + settings.execution_residual_std
+    )
+    return float(np.deg2rad(total + settings.contact_correction_deg))
 
 
 @dataclass(frozen=True)
@@ -173,7 +217,8 @@ class Subject:
         shape: hand shape (bone lengths, palm geometry).
         scale: the overall scale of ``shape`` relative to the default shape.
         mean_frames: typical execution length in frames.
-        style_offset: (20,) radians added to every key posture of every action.
+        style_coefficients: (4,) standard-normal (truncated) amplitudes of the style
+            synergies shared by all actions (scaled by ``style_synergy_deg``).
         grasp_rotation_offset: (3,) radians added to every grasp orientation.
     """
 
@@ -183,18 +228,77 @@ class Subject:
     shape: HandShape
     scale: float
     mean_frames: float
-    style_offset: np.ndarray
+    style_coefficients: np.ndarray
     grasp_rotation_offset: np.ndarray
     settings: SynthSettings = field(default_factory=SynthSettings)
 
-    def key_postures(self, action: Action) -> np.ndarray:
-        """(3, 20) this subject's key postures of ``action`` (style applied, within limits)."""
+    def style(self, action: Action) -> tuple[np.ndarray, np.ndarray]:
+        """This subject's style of ``action``: synergy amplitudes (4,) in degrees and the
+        independent residual (3, 20) in radians."""
+        settings = self.settings
         rng = np.random.default_rng(
             np.random.SeedSequence(self.seed, spawn_key=(self.index, 1, _stable_hash(action.name)))
         )
-        action_offset = _truncated_normal(rng, (3, 20), np.deg2rad(self.settings.style_action_std))
-        lower, upper = finger_limits()
-        return np.clip(action.key_postures + self.style_offset + action_offset, lower, upper)
+        share = settings.style_action_share
+        z = np.sqrt(1.0 - share) * self.style_coefficients + np.sqrt(share) * _truncated_normal(rng, (N_SYNERGIES,), 1.0)
+        residual = _truncated_normal(rng, (3, 20), np.deg2rad(settings.style_residual_std))
+        return z * np.asarray(settings.style_synergy_deg, dtype=float), residual
+
+    def key_postures(self, action: Action) -> np.ndarray:
+        """(3, 20) this subject's key postures of ``action`` (style applied, contact kept,
+        within limits); each execution varies them a little more."""
+        amplitudes, residual = self.style(action)
+        return _styled_keys(action, amplitudes, residual, self)
+
+
+def _styled_keys(action: Action, amplitudes: np.ndarray, residual: np.ndarray, subject: Subject) -> np.ndarray:
+    """Key postures ``clip(definition + sum_j amplitudes_j D_j + residual)``, then the
+    thumb's contact correction at the end posture."""
+    lower, upper = finger_limits()
+    offset = np.deg2rad(np.tensordot(amplitudes, style_synergies(action), axes=1))
+    keys = np.clip(action.key_postures + offset + residual, lower, upper)
+    if action.contact:
+        keys[2] = close_contact(keys[2], action, subject.shape, subject.scale, subject.settings)
+    return keys
+
+
+def close_contact(
+    angles: np.ndarray, action: Action, shape: HandShape, scale: float, settings: SynthSettings
+) -> np.ndarray:
+    """(20,) ``angles`` with the thumb (its four angles) and the touched fingers (their three
+    flexions) moved so that the distance from the thumb tip to the contact point (mean of
+    the ``action.contact`` keypoints) is the definition's distance with the default shape
+    times ``scale``: both sides of a pinch close on each other, as real hands do.
+
+    Minimum-norm Gauss-Newton steps on ``e = |tip - contact| - scale * d0`` (finite-difference
+    Jacobian, steps of at most 6 degrees per angle, at most 12); each angle moves at most
+    ``contact_correction_deg`` in all and stays inside the limits; other angles are kept.
+    """
+    lower, upper = finger_limits()
+    targets = list(action.contact)
+    fingers = sorted({(k - 1) // 4 for k in targets if k > 0} - {0})
+    free = np.array([0, 1, 2, 3] + [4 * f + j for f in fingers for j in (1, 2, 3)])
+    ref = forward_kinematics_local(action.end, default_shape())
+    rho = scale * float(np.linalg.norm(ref[4] - ref[targets].mean(axis=0)))
+    bound = np.deg2rad(settings.contact_correction_deg)
+    theta = np.asarray(angles, dtype=float).copy()
+    lo = np.maximum(lower[free], theta[free] - bound)
+    hi = np.minimum(upper[free], theta[free] + bound)
+    h = 1e-6
+    n = len(free)
+    batch = np.empty((n + 1, len(theta)))
+    for _ in range(12):
+        batch[:] = theta
+        batch[1 + np.arange(n), free] += h
+        joints = forward_kinematics_local(batch, shape)
+        e = np.linalg.norm(joints[:, 4] - joints[:, targets].mean(axis=1), axis=1) - rho
+        if abs(e[0]) < 1e-4:
+            break
+        J = (e[1:] - e[0]) / h
+        step = -J * e[0] / (J @ J + 1e-8)
+        step *= min(1.0, np.deg2rad(6.0) / np.abs(step).max())
+        theta[free] = np.clip(theta[free] + step, lo, hi)
+    return theta
 
 
 def subject_name(index: int) -> str:
@@ -208,9 +312,9 @@ def make_subject(seed: int, index: int, settings: SynthSettings | None = None) -
     scale = rng.uniform(*settings.shape_scale)
     shape = _vary_shape(default_shape().scaled(float(scale)), rng, settings.bone_std)
     mean_frames = float(rng.uniform(*settings.subject_mean_frames))
-    style_offset = _truncated_normal(rng, (20,), np.deg2rad(settings.style_subject_std))
+    coefficients = _truncated_normal(rng, (N_SYNERGIES,), 1.0)
     grasp_offset = _truncated_normal(rng, (3,), np.deg2rad(0.5 * settings.grasp_rotation_std))
-    return Subject(subject_name(index), index, int(seed), shape, float(scale), mean_frames, style_offset, grasp_offset, settings)
+    return Subject(subject_name(index), index, int(seed), shape, float(scale), mean_frames, coefficients, grasp_offset, settings)
 
 
 def make_subjects(seed: int, count: int, settings: SynthSettings | None = None, first: int = 0) -> list[Subject]:
@@ -262,7 +366,7 @@ def generate_sequence(
     frame = 0
     state = _random_state(rng, settings, camera, lower, upper)
     for action in plan:
-        exec_vectors, exec_phase, middle = _execution(rng, subject, action, settings, camera, lower, upper)
+        exec_vectors, exec_phase, middle = _execution(rng, subject, action, settings, camera)
         free = _free_motion(rng, state, exec_vectors[0], settings, camera, lower, upper)
         segments.append(free)
         labels += [FREE_LABEL] * len(free)
@@ -371,15 +475,12 @@ def _execution(
     action: Action,
     settings: SynthSettings,
     camera: Camera,
-    lower: np.ndarray,
-    upper: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """(n, 26) states of one execution, its (n,) phase and the middle key frame's index."""
     lo, hi = settings.execution_frames
     n = int(np.clip(np.rint(subject.mean_frames + settings.execution_frames_std * rng.standard_normal()), lo, hi))
     middle = int(np.clip(np.rint((n - 1) * rng.uniform(*settings.middle_fraction)), 1, n - 2))
-    keys = subject.key_postures(action)
-    keys = np.clip(keys + _truncated_normal(rng, (3, 20), np.deg2rad(settings.execution_std)), lower, upper)
+    keys = execution_key_postures(rng, subject, action)
 
     fingers = np.empty((n, 20))
     for k, (first, last) in enumerate(((0, middle), (middle, n - 1))):
@@ -399,6 +500,18 @@ def _execution(
 
     vectors = np.concatenate([position, rotvec, fingers], axis=1)
     return vectors, aligned_phase(n, middle), middle
+
+
+def execution_key_postures(rng: np.random.Generator, subject: Subject, action: Action) -> np.ndarray:
+    """(3, 20) key postures of one execution: the subject's synergy amplitudes plus
+    ``execution_synergy_fraction`` of their spread, the subject's residual plus an
+    execution residual, then the contact correction (within limits)."""
+    settings = subject.settings
+    amplitudes, residual = subject.style(action)
+    spread = settings.execution_synergy_fraction * np.asarray(settings.style_synergy_deg, dtype=float)
+    amplitudes = amplitudes + spread * _truncated_normal(rng, (N_SYNERGIES,), 1.0)
+    residual = residual + _truncated_normal(rng, (3, 20), np.deg2rad(settings.execution_residual_std))
+    return _styled_keys(action, amplitudes, residual, subject)
 
 
 def _warp_coefficients(rng: np.random.Generator, strength: float) -> tuple[float, float]:
