@@ -115,7 +115,19 @@ def _code_version(override: str | None) -> dict[str, Any]:
     commit = _git_commit()
     if commit:
         version["git_commit"] = commit
+        # A commit alone would misname code that was edited after it.
+        version["git_dirty"] = _git_dirty()
     return version
+
+
+def _git_dirty() -> bool:
+    """Whether tracked files differ from HEAD (read-only ``git status``)."""
+    try:
+        out = subprocess.run(["git", "-C", str(_ROOT), "status", "--porcelain", "--untracked-files=no"],
+                             capture_output=True, text=True, timeout=10, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return True
+    return out.returncode != 0 or bool(out.stdout.strip())
 
 
 def _package_version() -> str:
