@@ -148,7 +148,9 @@ class RecordingReader:
             self.library = self._reader.get_header().library
             summary = self._reader.get_summary()
         if summary is None or summary.statistics is None:
-            raise InputError("MCAP file has no summary section (not written by handreplay)", path)
+            raise InputError(
+            "no summary section (not written by a complete writer; try `recorder info --recover`)", path
+        )
         self._summary = summary
         self.topics = _topics(summary, path)
         self.start_ns = int(summary.statistics.message_start_time)
@@ -228,6 +230,13 @@ class RecordingReader:
             messages.sort(key=lambda m: m[1])  # stable; MCAP does not order messages inside a chunk
             yield from messages
 
+    def keypoints(self) -> Iterator[np.ndarray]:
+        """Each frame's (21, 3) keypoints in order, checked as ``frames()`` checks them."""
+        for index, (_log_time, message) in enumerate(self.messages(S.TOPIC_KEYPOINTS)):
+            keypoints = _array(message.keypoints, (21, 3), S.TOPIC_KEYPOINTS, index, self.path)
+            _check_keypoints(keypoints, index, self.path)
+            yield keypoints
+
     def messages(self, topic: str) -> Iterator[tuple[int, Any]]:
         """``(log_time, decoded message)`` of one known topic, in log-time order."""
         spec = S.RECORDING_TOPICS.get(topic)
@@ -261,7 +270,11 @@ class Recovered:
     stopped: str | None
     """Why reading stopped early (the damage), or None if the whole data section was read."""
     dropped_executions: int
-    """Executions that reached past the last complete frame and were left out."""
+    """Executions left out: ``cut_executions`` plus ``missing_executions``."""
+    cut_executions: int = 0
+    """Executions that the damage cut (they start before the first lost frame and end at or after it)."""
+    missing_executions: int = 0
+    """Executions that lie wholly in the lost frames (start at or after the first lost frame)."""
 
 
 def recover_recording(path: str | os.PathLike[str]) -> Recovered:
@@ -327,9 +340,10 @@ def recover_recording(path: str | os.PathLike[str]) -> Recovered:
         raise InputError(f"no complete frame could be recovered ({stopped or 'no frames'})", path)
     T = len(frames)
     kept = [ex for ex in info.executions if ex.end < T]
-    dropped = len(info.executions) - len(kept)
+    cut = sum(1 for ex in info.executions if ex.start < T <= ex.end)
+    missing = sum(1 for ex in info.executions if ex.start >= T)
     recording = _collect(iter(frames), T, camera, shape, image_format, dataclasses.replace(info, executions=kept), path)
-    return Recovered(recording, expected, stopped, dropped)
+    return Recovered(recording, expected, stopped, len(info.executions) - len(kept), cut, missing)
 
 
 def _collect(
@@ -468,6 +482,7 @@ def _decode_frame(group: Mapping[str, bytes], index: int, log_time: int, frame_t
     kp = _decode(pb.Keypoints2D, group[S.TOPIC_KEYPOINTS], S.TOPIC_KEYPOINTS, path)
     _check_frame(kp, index, log_time, S.TOPIC_KEYPOINTS, path)
     keypoints = _array(kp.keypoints, (21, 3), S.TOPIC_KEYPOINTS, index, path)
+    _check_keypoints(keypoints, index, path)
     pose = joints = label = phase = fit_residual = image = None
     if S.TOPIC_POSE in group:
         msg = _decode(pb.HandPose, group[S.TOPIC_POSE], S.TOPIC_POSE, path)
@@ -529,7 +544,11 @@ def _check_envelope(f: IO[bytes], path: Path, *, validate_crcs: bool) -> None:
         )
     _, summary_start, _summary_offset_start, summary_crc = struct.unpack_from("<QQQI", footer, 1)
     footer_start = size - len(MAGIC) - _FOOTER_SIZE
-    if not 0 < summary_start <= footer_start - 0:
+    if summary_start == 0:  # the MCAP spec's "no summary section"
+        raise InputError(
+            "no summary section (not written by a complete writer; try `recorder info --recover`)", path
+        )
+    if not 0 < summary_start <= footer_start:
         raise InputError("corrupt MCAP file (footer points outside the file)", path)
     if validate_crcs:
         _check_crcs(f, path, summary_start, footer_start, summary_crc)
@@ -629,6 +648,26 @@ def _array(message: pb.Array, shape: tuple[int, ...], topic: str, index: int, pa
     if array.shape != shape:
         raise InputError(f"topic {topic}, frame {index}: array has shape {array.shape}, expected {shape}", path)
     return array
+
+
+def _check_keypoints(keypoints: np.ndarray, index: int, path: Path) -> None:
+    """Confidences finite and in [0, 1]; (u, v) finite where the confidence is above 0."""
+    conf = keypoints[:, 2]
+    bad = ~(np.isfinite(conf) & (conf >= 0) & (conf <= 1))
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise InputError(
+            f"topic {S.TOPIC_KEYPOINTS}, frame {index}: keypoint {k} has confidence {float(conf[k])!r}, expected [0, 1]",
+            path,
+        )
+    bad = (conf > 0) & ~np.isfinite(keypoints[:, :2]).all(axis=1)
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise InputError(
+            f"topic {S.TOPIC_KEYPOINTS}, frame {index}: visible keypoint {k} has non-finite position"
+            f" ({float(keypoints[k, 0])!r}, {float(keypoints[k, 1])!r})",
+            path,
+        )
 
 
 def _joints(cloud: PointCloud, index: int, path: Path) -> np.ndarray:

@@ -64,8 +64,12 @@ def write_recording(
         _check_storable(recording)
     except ValueError as error:
         raise InputError(f"invalid recording: {error}", path) from None
-    with atomic_path(path, overwrite=overwrite, what=".mcap file") as tmp, open(tmp, "xb") as stream:
-        _write(stream, recording, annotations=annotations, chunk_size=chunk_size)
+    with atomic_path(path, overwrite=overwrite, what=".mcap file") as tmp:
+        try:
+            with open(tmp, "xb") as stream:
+                _write(stream, recording, annotations=annotations, chunk_size=chunk_size)
+        except OSError as error:  # the recording is in memory: any OSError here is the output's
+            raise InputError(f"cannot write: {error.strerror or error}", path) from None
 
 
 def _check_storable(recording: Recording) -> None:

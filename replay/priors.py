@@ -34,14 +34,17 @@ from recorder.atomic import atomic_path
 from recorder.errors import InputError
 from recorder.recording import FREE_LABEL, Recording
 from tracking.alignment import DEFAULT_KEY_PHASES, DEFAULT_N_FRAMES, align_executions
+from tracking.hand_model import N_FINGER_ANGLES, N_POSE
 from tracking.motion_model import MotionModel
 from tracking.ppca import PPCA, components_for_variance, max_components, mean_loglik, ppca_ml
 
 FORMAT_NAME = "handreplay.priors"
 FORMAT_VERSION = 1
-FINGER_SLICE = slice(7, 27)
-"""The 20 finger angles of a 27-parameter pose: the only part the priors model."""
-N_ANGLES = 20
+FINGER_SLICE = slice(N_POSE - N_FINGER_ANGLES, N_POSE)
+"""The 20 finger angles of a 27-parameter pose (after translation and quaternion): the only part the priors model."""
+N_ANGLES = N_FINGER_ANGLES
+MAX_FRAMES = 200
+"""Most aligned frames per execution (``--frames``): the EM's cost grows with its square."""
 KEY_RULE_GIVEN = "given key frames; missing ones by DTW to the mean of the annotated executions"
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 
@@ -158,8 +161,10 @@ def train_priors(
         raise InputError(f"--components must be at least 1, got {n_components}")
     if variance is not None and not 0.0 < variance <= 1.0:
         raise InputError(f"--variance must be in (0, 1], got {variance}")
-    if n_frames < 2:
-        raise InputError(f"--frames must be at least 2, got {n_frames}")
+    if not 2 <= n_frames <= MAX_FRAMES:
+        raise InputError(f"--frames must be in 2..{MAX_FRAMES}, got {n_frames}")
+    if seed < 0:
+        raise InputError(f"--seed must be at least 0, got {seed}")
     if not sources:
         raise InputError("no training recordings given")
     ordered = sorted(sources, key=lambda s: (s.sha256, s.name))
@@ -282,7 +287,10 @@ def save_priors(path: str | os.PathLike[str], priors: Priors, *, overwrite: bool
     """Write ``priors`` atomically; ``InputError`` if ``path`` exists and not ``overwrite``."""
     data = priors_bytes(priors)
     with atomic_path(path, overwrite=overwrite, what="priors file") as tmp:
-        tmp.write_bytes(data)
+        try:
+            tmp.write_bytes(data)
+        except OSError as error:
+            raise InputError(f"cannot write: {error.strerror or error}", path) from None
 
 
 def load_priors(path: str | os.PathLike[str]) -> Priors:
@@ -290,6 +298,15 @@ def load_priors(path: str | os.PathLike[str]) -> Priors:
     path = Path(path)
     if not path.is_file():
         raise InputError("no such priors file" if not path.exists() else "not a file", path)
+    try:
+        with open(path, "rb") as f:
+            magic = f.read(4)
+    except OSError as error:
+        raise InputError(f"cannot read: {error.strerror}", path) from None
+    if magic == b"\x93NUM":
+        raise InputError("not a priors file (a bare .npy array, expected an .npz archive)", path)
+    if magic != b"PK\x03\x04":  # np.load would take anything else for a pickle
+        raise InputError("not a priors .npz file (not a zip archive)", path)
     try:
         loaded = np.load(path, allow_pickle=False)
         if not isinstance(loaded, np.lib.npyio.NpzFile):
@@ -372,26 +389,40 @@ def _array(arrays: Mapping[str, np.ndarray], key: str, shape: tuple[int, ...], p
     return a.astype(np.float64)
 
 
-def summary_lines(priors: Priors) -> list[str]:
-    """Human-readable summary (``replay train --info``)."""
+def unconverged_actions(priors: Priors) -> list[str]:
+    """Names of the actions whose EM stopped at ``max_iter`` before converging."""
+    return [name for name, a in priors.actions.items() if a.em.get("converged") is False]
+
+
+def _yes_no(value: object) -> str:
+    return "?" if value is None else "yes" if value else "NO"
+
+
+def summary_lines(priors: Priors, *, max_training: int | None = None) -> list[str]:
+    """Human-readable summary (``replay train --info``); ``max_training`` caps the recordings listed."""
     lines = [
         f"priors: {len(priors.actions)} action(s), {priors.n_frames} aligned frames x {N_ANGLES} finger angles,"
         f" key phases {list(priors.key_phases)}",
         "code version: " + (", ".join(f"{k} {v}" for k, v in sorted(priors.code_version.items())) or "unknown"),
         "settings: " + ", ".join(f"{k}={v}" for k, v in sorted(priors.settings.items()) if k != "angles"),
-        f"{'action':<20} {'q':>3} {'execs':>5} {'est.keys':>8} {'expl.var':>8} {'sigma (deg)':>11} {'EM iters':>8}",
+        f"{'action':<20} {'q':>3} {'execs':>5} {'est.keys':>8} {'expl.var':>8} {'sigma (deg)':>11} {'EM iters':>8}"
+        f" {'converged':>9}",
     ]
     for a in priors.actions.values():
         ratio = float(np.sum(a.explained_variance_ratio))
         lines.append(
             f"{a.name:<20} {a.model.n_components:>3} {a.n_executions:>5} {a.n_estimated_key_frames:>8}"
             f" {ratio:>8.3f} {np.degrees(np.sqrt(a.model.sigma2)):>11.2f} {a.em.get('n_iter', '?'):>8}"
+            f" {_yes_no(a.em.get('converged')):>9}"
         )
     gaps = [a.em["loglik_closed_form"] - a.em["loglik"] for a in priors.actions.values()
             if "loglik" in a.em and "loglik_closed_form" in a.em]
     if gaps:
         lines.append(f"EM vs closed-form ML: largest mean log-likelihood shortfall {max(gaps):.3g} nats per execution")
     lines.append(f"training set: {len(priors.training)} recording(s)")
-    for t in priors.training:
+    shown = priors.training if max_training is None else priors.training[:max_training]
+    for t in shown:
         lines.append(f"  {t.get('sha256', '?')}  {t.get('name', '?')}  ({t.get('subject', '?')}, {t.get('executions', '?')} executions)")
+    if len(shown) < len(priors.training):
+        lines.append(f"  ... {len(priors.training) - len(shown)} more")
     return lines

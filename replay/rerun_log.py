@@ -18,13 +18,13 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Protocol
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
 from recorder.atomic import atomic_path
+from recorder.mcap_reader import Frame
 from schemas import KEYPOINT_NAMES, SKELETON_EDGES
 from tracking.camera import Camera
 
@@ -35,16 +35,6 @@ BLOCK_FRAMES = 256
 # The knuckle line closes the palm in the drawing; the bones themselves are the contract's.
 SKELETON = SKELETON_EDGES + ((5, 9), (9, 13), (13, 17))
 _HAND_CLASS = 0
-
-
-class _Frame(Protocol):
-    index: int
-    timestamp_ns: int
-    keypoints: np.ndarray
-    joints: np.ndarray | None
-    label: str | None
-    phase: float | None
-    image: bytes | None
 
 
 def blueprint() -> rrb.Blueprint:
@@ -95,7 +85,7 @@ def log_static_scene(stream: rr.RecordingStream, camera: Camera) -> None:
     )
 
 
-def log_frames(stream: rr.RecordingStream, frames: Iterable[_Frame]) -> int:
+def log_frames(stream: rr.RecordingStream, frames: Iterable[Frame]) -> int:
     """Log every frame of a recording in blocks; returns the number of frames logged."""
     count = 0
     t0: int | None = None
@@ -108,11 +98,13 @@ def log_frames(stream: rr.RecordingStream, frames: Iterable[_Frame]) -> int:
     return count
 
 
-def write_rrd(path: str | Path, recording_id: str, camera: Camera, frames: Iterable[_Frame],
-              *, overwrite: bool = False) -> int:
-    """Write an .rrd file atomically (temporary file, then rename); returns the frames logged."""
+def write_rrd(path: str | Path, recording_id: str, camera: Camera, frames: Iterable[Frame],
+              *, overwrite: bool = False, inputs: Iterable[str | Path] = ()) -> int:
+    """Write an .rrd file atomically (temporary file, then rename); returns the frames logged.
+
+    ``InputError`` (before anything is logged) if ``path`` is one of ``inputs``."""
     stream = open_stream(recording_id)
-    with atomic_path(path, overwrite=overwrite, what=".rrd file") as tmp:
+    with atomic_path(path, overwrite=overwrite, what=".rrd file", inputs=inputs) as tmp:
         stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=blueprint())
         log_static_scene(stream, camera)
         count = log_frames(stream, frames)
@@ -121,8 +113,8 @@ def write_rrd(path: str | Path, recording_id: str, camera: Camera, frames: Itera
     return count
 
 
-def _blocks(frames: Iterable[_Frame], size: int) -> Iterator[list[_Frame]]:
-    block: list[_Frame] = []
+def _blocks(frames: Iterable[Frame], size: int) -> Iterator[list[Frame]]:
+    block: list[Frame] = []
     for frame in frames:
         block.append(frame)
         if len(block) == size:
@@ -138,7 +130,7 @@ def _confidence_colors(conf: np.ndarray) -> np.ndarray:
     return np.stack([255 * (1 - c), 255 * c, np.full_like(c, 60), np.full_like(c, 255)], axis=-1).astype(np.uint8)
 
 
-def _log_block(stream: rr.RecordingStream, block: list[_Frame], t0: int, last_label: str | None) -> str | None:
+def _log_block(stream: rr.RecordingStream, block: list[Frame], t0: int, last_label: str | None) -> str | None:
     index = np.array([f.index for f in block], dtype=np.int64)
     seconds = np.array([(f.timestamp_ns - t0) * 1e-9 for f in block])
     times = [rr.TimeColumn("frame", sequence=index), rr.TimeColumn("time", duration=seconds)]

@@ -62,6 +62,51 @@ def test_frame_phases_inverts_phase_to_time() -> None:
     assert ph[0] == 0.0 and ph[-1] == 1.0 and np.all(np.diff(ph) >= 0)
 
 
+def _random_keys(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """2-5 key phases in [0, 1] and non-decreasing key frames (quarter frames), often coinciding."""
+    K = int(rng.integers(2, 6))
+    kp = np.sort(rng.choice(np.linspace(0.0, 1.0, 21), K, replace=False))
+    if rng.random() < 0.5:
+        kp[0], kp[-1] = 0.0, 1.0
+    steps = rng.choice([0.0, 0.0, 0.25, 1.0, 3.0, 5.5], K - 1)
+    kf = rng.choice([0.0, 1.0, 2.5]) + np.concatenate([[0.0], np.cumsum(steps)])
+    return kf, kp
+
+
+def test_frame_phases_round_trips_phase_to_time_with_coincident_key_frames() -> None:
+    rng = np.random.default_rng(11)
+    n_coincident = 0
+    for _ in range(400):
+        kf, kp = _random_keys(rng)
+        n = int(np.ceil(kf[-1])) + int(rng.integers(1, 4))
+        t = np.arange(n, dtype=float)
+        ph = frame_phases(n, kf, kp)
+        inside = (t >= kf[0]) & (t <= kf[-1])
+        assert np.allclose(phase_to_time(ph[inside], kf, kp), t[inside], rtol=0, atol=1e-9)
+        assert np.all(ph[t < kf[0]] == kp[0]) and np.all(ph[t > kf[-1]] == kp[-1])
+        assert np.all(np.diff(ph) >= 0)
+        # Rule: a frame gets the latest phase phase_to_time maps to it, so on coincident key
+        # frames the last of their key phases, and any later phase lies after the frame.
+        for f in np.unique(kf[kf == np.round(kf)]):
+            assert ph[int(f)] == kp[kf == f].max()
+            n_coincident += int(np.sum(kf == f) > 1)
+        later = inside & (ph < kp[-1])
+        assert np.all(phase_to_time(ph[later] + 1e-6, kf, kp) > t[later])
+    assert n_coincident > 100
+
+
+def test_frame_phases_known_answers_with_coincident_key_frames() -> None:
+    # middle == end: segment 0..4 runs 0 -> 0.5, frame 4 takes the later phase 1 (warp puts
+    # phases 0.5..1 on frame 4, and phase 0.25 on frame 2)
+    assert np.array_equal(frame_phases(7, [0, 4, 4]), [0, 0.125, 0.25, 0.375, 1, 1, 1])
+    assert phase_to_time([0.25], [0, 4, 4])[0] == 2.0
+    # middle == start: warp puts phases 0..0.5 on frame 0, so the phase runs 0.5 -> 1
+    assert np.array_equal(frame_phases(5, [0, 0, 4]), [0.5, 0.625, 0.75, 0.875, 1])
+    X = np.arange(5.0)[:, None]
+    assert np.allclose(warp(X, [0, 0, 4], n_frames=5)[:, 0], phase_to_time(resample_phases(5), [0, 0, 4]))
+    assert np.array_equal(frame_phases(4, [1, 1, 1]), [0, 1, 1, 1])
+
+
 def test_general_key_postures_and_fractional_frames() -> None:
     A, B = np.random.default_rng(3).normal(size=(2, D))
     kf, kp = (0.0, 4.25, 13.5, 19.0), (0.0, 0.25, 0.75, 1.0)

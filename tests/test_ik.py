@@ -277,3 +277,22 @@ def test_stb_fits_as_a_mirrored_hand() -> None:
         results.append(residual.mean())
     # The sequence holds a left hand in this model's convention (see the report).
     assert results[1] < 2e-3 < results[0]
+
+
+def test_degenerate_frames_are_invalid_and_ignored() -> None:
+    shape = hm.default_shape()
+    joints = hm.forward_kinematics(_poses(6, seed=5, margin=0.15), shape)
+    bad = joints.copy()
+    bad[1] = 0.0  # all zeros: no bone, no palm
+    bad[3, 8] = bad[3, 7]  # one zero-length bone (index DIP -> tip)
+    bad[4, [0, 5, 9, 13, 17]] = bad[4, 9]  # the palm collapsed to a point
+    bad[5, 2] = np.nan
+    np.testing.assert_array_equal(ik.valid_frames(bad), [True, False, True, False, False, False])
+    assert np.all(ik.valid_frames(joints))
+    # Calibration uses the valid frames only, and fitting leaves the others NaN.
+    assert ik.calibrate_shape(bad) == ik.calibrate_shape(joints[[0, 2]])
+    poses, residual = ik.fit_poses(bad, shape)
+    assert np.all(np.isfinite(poses[[0, 2]])) and np.all(np.isnan(poses[[1, 3, 4, 5]]))
+    assert np.all(np.isnan(residual[[1, 3, 4, 5]]))
+    with pytest.raises(ValueError, match="valid frame"):
+        ik.calibrate_shape(np.zeros((3, 21, 3)))

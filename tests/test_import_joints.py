@@ -3,16 +3,20 @@
 from __future__ import annotations
 
 import csv
+import json
 import os
 from pathlib import Path
 
 import numpy as np
 import pytest
+from support import one_line_error
 
 from recorder.cli import main
+from recorder.errors import InputError
 from recorder.importers import common, keyposture
 from recorder.importers.joints import load_archive, select
 from recorder.mcap_io import read_recording
+from tracking.alignment import frame_phases, phase_to_time
 from tracking.camera import Camera
 from tracking.hand_model import default_shape, forward_kinematics, neutral_pose
 
@@ -101,8 +105,21 @@ def test_key_postures_fall_back_without_a_stop_and_handle_gaps() -> None:
 
 def test_moving_average_and_degenerate_phase() -> None:
     np.testing.assert_allclose(keyposture.moving_average(np.array([0.0, 3.0, 6.0, 0.0]), 3), [1.5, 3.0, 3.0, 3.0])
+    # Middle on the start: training's warp puts phases 0..0.5 on frame 0, so the label runs 0.5 -> 1.
     phase = keyposture.grasp_phase(5, keyposture.KeyPostures(0, 0, 4, "valley"))
-    np.testing.assert_allclose(phase, [0, 0.25, 0.5, 0.75, 1.0])
+    np.testing.assert_array_equal(phase, [0.5, 0.625, 0.75, 0.875, 1.0])
+    # Middle on the end: 0 -> 0.5 over the segment, then the later key phase 1 on the end frame.
+    phase = keyposture.grasp_phase(7, keyposture.KeyPostures(0, 4, 4, "valley"))
+    np.testing.assert_array_equal(phase, [0, 0.125, 0.25, 0.375, 1.0, 1.0, 1.0])
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        s, m, e = np.sort(rng.integers(0, 12, 3))
+        m = rng.choice([s, e, m])  # coincident key postures often
+        T = int(e) + int(rng.integers(1, 4))
+        phase = keyposture.grasp_phase(T, keyposture.KeyPostures(int(s), int(m), int(e), "valley"))
+        assert np.all(np.isnan(phase[:s]))
+        np.testing.assert_array_equal(phase[s:], frame_phases(T, (s, m, e))[s:])
+        np.testing.assert_allclose(phase_to_time(phase[s : e + 1], (s, m, e)), np.arange(s, e + 1), atol=1e-9)
 
 
 # ----------------------------------------------------------------------------- simulation
@@ -166,7 +183,8 @@ def test_import_fits_mirrors_drops_and_labels(tmp_path: Path, capsys) -> None:
         np.testing.assert_allclose(rec.keypoints[..., :2], rec.camera.project(rec.joints), atol=1e-3)
         (ex,) = rec.info.executions
         assert rec.labels == [ex.action] * rec.n_frames and rec.info.actions == [ex.action]
-        assert rec.phase[ex.start] == 0 and rec.phase[ex.end] == 1 and np.all(np.diff(rec.phase) >= 0)
+        assert rec.phase[ex.end] == 1 and np.all(np.diff(rec.phase) >= 0)
+        np.testing.assert_array_equal(rec.phase, frame_phases(rec.n_frames, (ex.start, ex.middle, ex.end)))
         assert rec.info.source == "dexycb" and rec.info.fps == 30
     assert a.info.executions[0].action == "002_can" and a.info.subject == "subject-01"
     assert 11 <= a.info.executions[0].end <= 17
@@ -280,7 +298,8 @@ def test_existing_outputs_are_refused_then_forced(tmp_path: Path, capsys) -> Non
     (out).mkdir()
     (out / "s_o_0000.mcap").write_bytes(b"old")
     assert _run("import", "joints", archive, "--out", out) == 2
-    assert "1 output(s) exist already" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "s_o_0000.mcap: output exists already (use --force to overwrite); 1 of the 1 output(s) exist" in err
     assert (out / "s_o_0000.mcap").read_bytes() == b"old"
     assert _run("import", "joints", archive, "--out", out, "--force") == 0
     assert read_recording(out / "s_o_0000.mcap").n_frames == 8
@@ -303,3 +322,131 @@ def test_real_dexycb_sequences_import(tmp_path: Path) -> None:
         (ex,) = rec.info.executions
         assert 0 == ex.start < ex.middle < ex.end < rec.n_frames - 10  # the lift follows the closure
         assert np.mean(rec.keypoints[..., 2] > 0) > 0.5
+
+
+# ----------------------------------------------------------------------------- bad options and degenerate data
+
+
+def _one_sequence(tmp_path: Path, T: int = 8, **extra: object) -> Path:
+    right, _ = _right_and_left(T)
+    return make_archive(tmp_path / "a", [{"joints": right, "subject": "s", "side": "right", "object": "o", **extra}])
+
+
+@pytest.mark.parametrize(
+    "option, message",
+    [
+        (("--seed", "-1"), "--seed must be a non-negative integer, got -1"),
+        (("--noise-px", "1e300"), "--noise-px must be a finite number of pixels in 0..100"),
+        (("--noise-px", "nan"), "--noise-px"),
+        (("--noise-px", "-0.5"), "--noise-px"),
+        (("--fps", "inf"), "--fps must be a finite frame rate"),
+        (("--fps", "1e-300"), "--fps must be a finite frame rate"),
+        (("--fps", "0"), "--fps must be a finite frame rate"),
+    ],
+)
+def test_bad_simulation_options_exit_2_before_any_output(tmp_path: Path, capsys, option, message: str) -> None:
+    archive = _one_sequence(tmp_path)
+    out = tmp_path / "out"
+    assert _run("import", "joints", archive, "--out", out, *option) == 2
+    assert message in one_line_error(capsys)
+    assert not out.exists()
+
+
+def test_frame_timestamps_validate_fps_and_keep_gaps() -> None:
+    np.testing.assert_array_equal(common.frame_timestamps(3, 25.0), [0, 40_000_000, 80_000_000])
+    np.testing.assert_array_equal(common.frame_timestamps(np.array([0, 2, 5]), 10.0), [0, 200_000_000, 500_000_000])
+    assert common.frame_timestamps(4, 30.0).dtype == np.int64
+    for fps in (float("inf"), float("nan"), 0.0, -30.0, 1e-300, 1e5):
+        with pytest.raises(InputError, match="--fps"):
+            common.frame_timestamps(3, fps)
+    # At the lowest fps, timestamps still fit int64 for millions of frames; beyond that they do not.
+    with pytest.raises(InputError, match="int64"):
+        common.frame_timestamps(np.array([0, 10**7]), common.MIN_FPS)
+
+
+def test_all_zero_valid_frame_is_refused_naming_the_sequence(tmp_path: Path, capsys) -> None:
+    right, _ = _right_and_left(8)
+    zeroed = right.copy()
+    zeroed[4] = 0.0
+    archive = make_archive(tmp_path / "a", [
+        {"joints": right, "subject": "s", "side": "right", "object": "o"},
+        {"joints": zeroed, "subject": "t", "side": "right", "object": "o"},
+    ])
+    out = tmp_path / "out"
+    assert _run("import", "joints", archive, "--out", out) == 2
+    err = one_line_error(capsys)
+    assert "grasps.npz" in err and "sequence 1 frame 4" in err and "degenerate" in err
+    assert not out.exists()
+    # Marked invalid, the same frame is simply dropped.
+    valid = np.ones(8, bool)
+    valid[4] = False
+    archive = make_archive(tmp_path / "b", [{"joints": zeroed, "valid": valid, "subject": "t", "side": "right",
+                                             "object": "o"}])
+    assert _run("import", "joints", archive, "--out", out) == 0
+    assert read_recording(out / "t_o_0000.mcap").n_frames == 7
+
+
+def test_sequences_with_fewer_than_three_valid_frames_fail_or_are_skipped(tmp_path: Path, capsys) -> None:
+    right, _ = _right_and_left(8)
+    two = np.zeros(8, bool)
+    two[[3, 5]] = True
+    archive = make_archive(tmp_path / "a", [
+        {"joints": right, "subject": "s", "side": "right", "object": "o"},
+        {"joints": right, "valid": two, "subject": "t", "side": "right", "object": "o"},
+    ])
+    out = tmp_path / "out"
+    assert _run("import", "joints", archive, "--out", out) == 2
+    err = one_line_error(capsys)
+    assert "sequence 1 has only 2 valid frame(s), fewer than 3" in err and "--skip-empty" in err
+    assert not out.exists()
+    assert _run("import", "joints", archive, "--out", out, "--skip-empty") == 0
+    assert sorted(p.name for p in out.iterdir()) == ["s_o_0000.mcap"]
+
+
+def test_non_npz_input_says_so(tmp_path: Path, capsys) -> None:
+    archive = _one_sequence(tmp_path)
+    fake = tmp_path / "fake.npz"
+    fake.write_text("seq,subject\n0,s\n")
+    assert _run("import", "joints", fake, "--index", archive / "index.csv", "--out", tmp_path / "out") == 2
+    err = one_line_error(capsys)
+    assert "fake.npz: not an .npz file" in err and "pickled" not in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_summary_json_path_is_checked_before_importing(tmp_path: Path, capsys) -> None:
+    archive = _one_sequence(tmp_path)
+    out = tmp_path / "out"
+    assert _run("import", "joints", archive, "--out", out, "--summary-json", tmp_path) == 2
+    assert "is a directory" in one_line_error(capsys) and not out.exists()
+    assert _run("import", "joints", archive, "--out", out, "--summary-json", tmp_path / "no" / "s.json") == 2
+    assert "does not exist" in one_line_error(capsys) and not out.exists()
+    old = tmp_path / "s.json"
+    old.write_text("old")
+    assert _run("import", "joints", archive, "--out", out, "--summary-json", old) == 2
+    assert "output exists already (use --force to overwrite)" in one_line_error(capsys) and not out.exists()
+    assert _run("import", "joints", archive, "--out", out, "--summary-json", old, "--force") == 0
+    rows = json.loads(old.read_text())["subjects"]
+    assert [r["subject"] for r in rows] == ["s", "all"] and rows[1]["frames"] == 8
+    # A summary inside the output folder that the import creates is fine.
+    assert _run("import", "joints", archive, "--out", tmp_path / "new", "--summary-json",
+                tmp_path / "new" / "s.json") == 0
+    assert (tmp_path / "new" / "s.json").is_file() and (tmp_path / "new" / "s_o_0000.mcap").is_file()
+
+
+def test_sequence_whose_key_postures_span_one_frame_fails_or_is_skipped(tmp_path: Path, capsys) -> None:
+    right, _ = _right_and_left(24)
+    short = np.zeros(24, bool)
+    short[:4] = True  # the approach only: the fallback rule puts the closure on the first frame
+    archive = make_archive(tmp_path / "a", [
+        {"joints": right, "subject": "s", "side": "right", "object": "o"},
+        {"joints": right, "valid": short, "subject": "t", "side": "right", "object": "o"},
+    ])
+    assert keyposture.find_key_postures(right[:4], np.arange(4) / 30.0).end == 0
+    out = tmp_path / "out"
+    assert _run("import", "joints", archive, "--out", out) == 2
+    assert "sequence 1: its key postures give a one-frame execution" in one_line_error(capsys)
+    assert not out.exists()
+    assert _run("import", "joints", archive, "--out", out, "--skip-empty") == 0
+    (only,) = out.iterdir()
+    ex = read_recording(only).info.executions[0]
+    assert ex.end > ex.start

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support import one_line_error
 
 from recorder.cli import main
 from recorder.importers.openpose import list_frames
@@ -115,3 +116,56 @@ def test_missing_or_empty_folder_bad_calibration_and_existing_output(tmp_path: P
     assert "--force" in capsys.readouterr().err and out.read_bytes() == before
     assert _run("import", "openpose", frames, "--out", out, "--force") == 0
     assert out.read_bytes() == before  # same input, same bytes
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        ('{"people": [{"hand_right_keypoints_2d": [' + "1" * 400 + ", 0" * 62 + "]}]}", "too large"),
+        ('{"people": [{"hand_right_keypoints_2d": [1e300' + ", 0" * 62 + "]}]}", "beyond +-1e+07 px"),
+        ('{"people": [{"hand_right_keypoints_2d": [1e400' + ", 0" * 62 + "]}]}", "infinite"),
+        ('{"version": ' + "9" * 5000 + ', "people": []}', None),  # beyond int's 4300-digit limit; unused
+    ],
+)
+def test_huge_numbers_exit_2_or_are_ignored(tmp_path: Path, capsys, content: str, message: str | None) -> None:
+    frames = tmp_path / "json"
+    _frame(frames, "a.json", [{"hand_right_keypoints_2d": _hand(5)}])
+    (frames / "b.json").write_text(content)
+    out = tmp_path / "x.mcap"
+    if message is None:
+        assert _run("import", "openpose", frames, "--out", out) == 0
+        assert read_recording(out).n_frames == 2
+        return
+    assert _run("import", "openpose", frames, "--out", out) == 2
+    err = one_line_error(capsys)
+    assert "b.json" in err and message in err
+    assert not out.exists()
+
+
+def test_huge_calibration_numbers_exit_2(tmp_path: Path, capsys) -> None:
+    frames = tmp_path / "json"
+    _frame(frames, "a.json", [{"hand_right_keypoints_2d": _hand(6)}])
+    calibration = tmp_path / "cam.json"
+    calibration.write_text('{"fx": ' + "1" * 400 + ', "fy": 500, "cx": 300, "cy": 200, "width": 600, "height": 400}')
+    assert _run("import", "openpose", frames, "--out", tmp_path / "o.mcap", "--calibration", calibration) == 2
+    assert "cam.json: fx must be a finite number" in one_line_error(capsys)
+    calibration.write_text('{"fx": 500, "fy": 500, "cx": 300, "cy": 200, "width": ' + "1" * 400 + ', "height": 400}')
+    assert _run("import", "openpose", frames, "--out", tmp_path / "o.mcap", "--calibration", calibration) == 2
+    assert "width must be a positive integer" in one_line_error(capsys)
+    assert not (tmp_path / "o.mcap").exists()
+
+
+@pytest.mark.parametrize("fps", ["inf", "1e-300", "nan", "-1"])
+def test_bad_fps_exits_2_before_reading(tmp_path: Path, capsys, fps: str) -> None:
+    frames = tmp_path / "json"
+    _frame(frames, "a.json", [{"hand_right_keypoints_2d": _hand(6)}])
+    assert _run("import", "openpose", frames, "--out", tmp_path / "o.mcap", "--fps", fps) == 2
+    assert "--fps must be a finite frame rate in 0.001..10000" in one_line_error(capsys)
+    assert not (tmp_path / "o.mcap").exists()
+
+
+def test_output_in_a_missing_folder_is_refused_before_reading(tmp_path: Path, capsys) -> None:
+    frames = tmp_path / "json"
+    _frame(frames, "a.json", [{"hand_right_keypoints_2d": _hand(6)}])
+    assert _run("import", "openpose", frames, "--out", tmp_path / "no" / "o.mcap") == 2
+    assert "does not exist" in one_line_error(capsys) and not (tmp_path / "no").exists()

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support import one_line_error
 
 from recorder.cli import main
 from recorder.importers import common
@@ -119,3 +120,62 @@ def test_real_stb_is_a_left_hand_by_chirality_and_fit(tmp_path: Path) -> None:
     # The right-hand model fits the mirrored joints far better than the joints as given.
     assert a.fit_residual.mean() < 0.3 * r.fit_residual.mean()
     assert a.fit_residual.mean() < 0.003 and a.info.generator["fit_residual_joints_1_20_mean_m"] < 0.003
+
+
+@pytest.mark.parametrize(
+    "arrays, message",
+    [
+        ({"K_left": np.array([["822", "0", "318"], ["0", "822", "250"], ["0", "0", "1"]])}, "numeric"),
+        ({"K_left": np.array("not a matrix")}, "3 x 3 numeric"),
+        ({"joints": np.zeros((4, 21, 3))}, "degenerate"),
+    ],
+)
+def test_string_intrinsics_and_zero_joints_exit_2(tmp_path: Path, capsys, arrays: dict, message: str) -> None:
+    path = _save(tmp_path / "s.npz", as_stb(counting_joints(4)), **arrays)
+    assert main(["import", "stb", str(path), "--out", str(tmp_path / "o.mcap")]) == 2
+    err = one_line_error(capsys)
+    assert "s.npz" in err and message in err
+    assert not (tmp_path / "o.mcap").exists()
+
+
+def test_one_zero_frame_is_named(tmp_path: Path, capsys) -> None:
+    joints = as_stb(counting_joints(6))
+    joints[3] = 0.0
+    assert main(["import", "stb", str(_save(tmp_path / "s.npz", joints)), "--out", str(tmp_path / "o.mcap")]) == 2
+    assert "degenerate" in (err := one_line_error(capsys)) and "first in frame 3" in err
+
+
+@pytest.mark.parametrize(
+    "option, message",
+    [
+        (("--seed", "-1"), "--seed must be a non-negative integer"),
+        (("--noise-px", "1e300"), "--noise-px must be a finite number of pixels in 0..100"),
+        (("--fps", "inf"), "--fps must be a finite frame rate"),
+        (("--fps", "1e-300"), "--fps must be a finite frame rate"),
+    ],
+)
+def test_bad_options_exit_2(tmp_path: Path, capsys, option: tuple[str, str], message: str) -> None:
+    path = _save(tmp_path / "s.npz", as_stb(counting_joints(4)))
+    assert main(["import", "stb", str(path), "--out", str(tmp_path / "o.mcap"), *option]) == 2
+    assert message in one_line_error(capsys)
+    assert not (tmp_path / "o.mcap").exists()
+
+
+@pytest.mark.parametrize("content", [b"\x89MCAP0\r\n" + b"\x00" * 64, b"seq,subject\n0,s\n", b""])
+def test_a_file_that_is_no_npz_says_so(tmp_path: Path, capsys, content: bytes) -> None:
+    path = tmp_path / "clip.mcap"
+    path.write_bytes(content)
+    assert main(["import", "stb", str(path), "--out", str(tmp_path / "o.mcap")]) == 2
+    err = one_line_error(capsys)
+    assert "clip.mcap: not an .npz file" in err and "pickled" not in err
+
+
+def test_output_folder_must_exist_and_output_not_be_a_folder(tmp_path: Path, capsys) -> None:
+    path = _save(tmp_path / "s.npz", as_stb(counting_joints(4)))
+    assert main(["import", "stb", str(path), "--out", str(tmp_path / "no" / "o.mcap")]) == 2
+    assert "does not exist" in one_line_error(capsys) and not (tmp_path / "no").exists()
+    assert main(["import", "stb", str(path), "--out", str(tmp_path)]) == 2
+    assert "is a directory" in one_line_error(capsys)
+    (tmp_path / "o.mcap").write_bytes(b"x")
+    assert main(["import", "stb", str(path), "--out", str(tmp_path / "o.mcap")]) == 2
+    assert "output exists already (use --force to overwrite)" in one_line_error(capsys)

@@ -111,3 +111,60 @@ def test_cli_subprocess_prints_no_traceback(tmp_path: Path, recording_file: Path
     assert result.stderr.strip() == f"recorder: error: {cut}: truncated MCAP file (no footer at the end;" \
         " `recorder info --recover` reads the complete chunks)"
     assert "Traceback" not in result.stderr
+
+
+def test_info_refuses_bad_keypoints(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                    capsys: pytest.CaptureFixture) -> None:
+    from test_mcap_io import _write_unvalidated
+
+    rec = make_recording(10)
+    rec.keypoints[4, 8] = [float("nan"), float("nan"), 1.0]
+    path = tmp_path / "nan.mcap"
+    _write_unvalidated(path, rec, monkeypatch)
+    line = _error_line(capsys, ["info", str(path)])
+    assert line.startswith(f"recorder: error: {path}: ") and "frame 4: visible keypoint 8" in line
+    rec.keypoints[4, 8] = [1.0, 2.0, 1.7]
+    path = tmp_path / "conf.mcap"
+    _write_unvalidated(path, rec, monkeypatch)
+    assert "frame 4: keypoint 8 has confidence 1.7" in _error_line(capsys, ["info", str(path)])
+
+
+def test_info_recover_counts_cut_and_missing_executions(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    import dataclasses
+
+    from recorder.recording import Execution
+
+    rec = make_recording(60)
+    executions = [Execution("pinch", s, s + 2, s + 4) for s in range(30, 60, 5)]
+    rec = dataclasses.replace(rec, info=dataclasses.replace(rec.info, executions=executions))
+    full = tmp_path / "full.mcap"
+    write_recording(full, rec, chunk_size=4096)
+    data = full.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    assert main(["info", str(cut), "--recover", "--json"]) == 0
+    recovered = json.loads(capsys.readouterr().out)["recovered"]
+    n = recovered["frames"]
+    n_cut = sum(ex.start < n <= ex.end for ex in executions)
+    n_missing = sum(ex.start >= n for ex in executions)
+    assert n_cut == 1 and n_missing >= 1  # the case the message used to lump together
+    assert (recovered["cut_executions"], recovered["missing_executions"]) == (n_cut, n_missing)
+    assert main(["info", str(cut), "--recover"]) == 0
+    out = capsys.readouterr().out
+    assert f"executions left out: 1 cut by the damage, {n_missing} wholly in the lost frames" in out
+
+
+def test_info_without_summary_section_points_to_recover(tmp_path: Path, recording_file: Path,
+                                                         capsys: pytest.CaptureFixture) -> None:
+    from mcap.writer import IndexType
+
+    from test_mcap_io import _rewrite
+
+    path = tmp_path / "nosummary.mcap"
+    _rewrite(recording_file, path, use_chunking=False, index_types=IndexType.NONE, repeat_channels=False,
+             repeat_schemas=False, use_statistics=False, use_summary_offsets=False)
+    line = _error_line(capsys, ["info", str(path)])
+    assert line == f"recorder: error: {path}: no summary section (not written by a complete writer;" \
+        " try `recorder info --recover`)"
+    assert main(["info", str(path), "--recover"]) == 0
+    assert "recovered: 40 of 40 frames" in capsys.readouterr().out

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 import tracemalloc
 from pathlib import Path
 
 import numpy as np
 import pytest
 from mcap.reader import NonSeekingReader, SeekingReader
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType, IndexType, Writer
 
 import schemas as S
 from recorder import mcap_io, mcap_writer
@@ -366,7 +367,7 @@ def test_recover_complete_frames_of_truncated_file(tmp_path: Path, full: Recordi
 
 def _rewrite(src: Path, dst: Path, *, drop: tuple[str, ...] = (), schema_of: dict[str, str] | None = None,
              metadata: dict[str, dict[str, str]] | None = None, drop_messages: int = 0,
-             by_topic: bool = False, chunk_size: int = 1 << 20) -> None:
+             by_topic: bool = False, chunk_size: int = 1 << 20, **writer_options: object) -> None:
     """Copy an MCAP file record by record, dropping topics or renaming the schema of a topic."""
     schema_of = schema_of or {}
     with open(src, "rb") as f:
@@ -378,7 +379,7 @@ def _rewrite(src: Path, dst: Path, *, drop: tuple[str, ...] = (), schema_of: dic
         f.seek(0)
         meta = [(m.name, dict(m.metadata)) for m in NonSeekingReader(f).iter_metadata()]
     with open(dst, "wb") as out:
-        writer = Writer(out, compression=CompressionType.ZSTD, chunk_size=chunk_size)
+        writer = Writer(out, compression=CompressionType.ZSTD, chunk_size=chunk_size, **writer_options)
         writer.start(library="test")
         channel_ids: dict[str, int] = {}
         for name, data in meta:
@@ -455,3 +456,96 @@ def test_messages_out_of_time_order_still_read(tmp_path: Path, full: Recording, 
     with RecordingReader(path) as reader:
         times = [t for t, _ in reader.messages(S.TOPIC_LABEL)]
     assert times == sorted(times) and len(times) == full.n_frames
+
+
+# --------------------------------------------------------------------------- review fixes
+
+
+def _write_unvalidated(path: Path, recording: Recording, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Write what ``Recording.validate`` would refuse, as a damaged or foreign producer might."""
+    with monkeypatch.context() as m:
+        m.setattr(Recording, "validate", lambda self: None)
+        m.setattr(mcap_writer, "_check_storable", lambda recording: None)
+        write_recording(path, recording, annotations=False)
+
+
+@pytest.mark.parametrize(
+    "frame, keypoint, value, message",
+    [
+        (6, 2, [np.nan, np.nan, 1.0], "frame 6: visible keypoint 2 has non-finite position"),
+        (7, 4, [10.0, np.inf, 0.5], "frame 7: visible keypoint 4 has non-finite position"),
+        (8, 0, [10.0, 20.0, 1.7], "frame 8: keypoint 0 has confidence 1.7"),
+        (9, 20, [10.0, 20.0, -0.25], "frame 9: keypoint 20 has confidence -0.25"),
+        (2, 1, [np.nan, np.nan, np.nan], "frame 2: keypoint 1 has confidence nan"),
+    ],
+)
+def test_readers_refuse_bad_keypoints(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, frame: int, keypoint: int,
+                                      value: list[float], message: str) -> None:
+    rec = make_recording(12)
+    keypoints = rec.keypoints.copy()
+    keypoints[frame, keypoint] = value
+    path = tmp_path / "bad.mcap"
+    _write_unvalidated(path, dataclasses.replace(rec, keypoints=keypoints), monkeypatch)
+    def stream(p: Path) -> None:
+        with RecordingReader(p) as reader:
+            list(reader.frames())
+
+    for read in (read_recording, stream):
+        with pytest.raises(InputError, match=message) as info:
+            read(path)
+        assert str(path) in str(info.value) and "\n" not in str(info.value)
+    # a missing keypoint (confidence 0) may hold anything: the contract says x, y are ignored
+    keypoints[frame, keypoint] = [np.nan, np.inf, 0.0]
+    ok = tmp_path / "ok.mcap"
+    _write_unvalidated(ok, dataclasses.replace(rec, keypoints=keypoints), monkeypatch)
+    assert np.isinf(read_recording(ok).keypoints[frame, keypoint, 1])
+
+
+def test_file_without_summary_section(tmp_path: Path, full_file: Path) -> None:
+    path = tmp_path / "nosummary.mcap"
+    _rewrite(full_file, path, use_chunking=False, index_types=IndexType.NONE, repeat_channels=False,
+             repeat_schemas=False, use_statistics=False, use_summary_offsets=False)
+    with open(path, "rb") as f:  # the footer's summary_start is 0: no summary, per the MCAP spec
+        f.seek(-8 - 28, os.SEEK_END)
+        assert int.from_bytes(f.read(28)[9:17], "little") == 0
+    error = _expect_error(path, re.escape("no summary section (not written by a complete writer; try `recorder info --recover`)"))
+    assert "footer points outside" not in str(error)
+    assert recover_recording(path).recording.n_frames == 40
+
+
+def test_recover_counts_cut_and_missing_executions(tmp_path: Path) -> None:
+    T = 60
+    rec = make_recording(T)
+    executions = [Execution("pinch", s, s + 2, s + 4) for s in range(30, 60, 5)]  # 30..34, 35..39, ..., 55..59
+    rec = dataclasses.replace(rec, info=dataclasses.replace(rec.info, executions=executions))
+    src = tmp_path / "many.mcap"
+    write_recording(src, rec, chunk_size=4096)
+    data = src.read_bytes()
+    for fraction in (0.45, 0.6, 0.75):
+        path = tmp_path / "cut.mcap"
+        path.write_bytes(data[: int(len(data) * fraction)])
+        recovered = recover_recording(path)
+        n = recovered.recording.n_frames
+        cut = sum(ex.start < n <= ex.end for ex in executions)
+        missing = sum(ex.start >= n for ex in executions)
+        assert (recovered.cut_executions, recovered.missing_executions) == (cut, missing), (fraction, n)
+        assert recovered.dropped_executions == cut + missing
+        assert len(recovered.recording.info.executions) == len(executions) - cut - missing
+        assert cut <= 1  # executions do not overlap: at most one straddles the damage
+
+
+def test_errors_inside_atomic_path_are_not_write_errors(tmp_path: Path) -> None:
+    from recorder.atomic import atomic_path
+
+    out = tmp_path / "out.bin"
+    with pytest.raises(FileNotFoundError):
+        with atomic_path(out, overwrite=False) as tmp:
+            tmp.write_bytes(b"partial")
+            open(tmp_path / "missing-input.bin", "rb")  # noqa: SIM115 - an input that is not there
+    assert sorted(tmp_path.iterdir()) == []  # temporary file removed, no output
+    src = tmp_path / "in.bin"
+    src.write_bytes(b"data")
+    with pytest.raises(InputError, match="output is the input"):
+        with atomic_path(src, overwrite=True, inputs=[tmp_path / "." / "in.bin"]):
+            pass
+    assert src.read_bytes() == b"data"

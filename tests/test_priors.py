@@ -174,7 +174,7 @@ def _rewrite(path: Path, change) -> None:
     "damage, message",
     [
         (lambda p: p.unlink(), "no such priors file"),
-        (lambda p: p.write_text("hello"), "not a readable priors file"),
+        (lambda p: p.write_text("hello"), "not a priors .npz file"),
         (lambda p: p.write_bytes(p.read_bytes()[:200]), "not a readable priors file"),
         (lambda p: np.save(p.open("wb"), np.zeros(3)), "bare .npy"),
         (lambda p: np.savez(p.open("wb"), metadata=np.array([{"a": 1}], dtype=object)), "not a readable"),
@@ -241,3 +241,25 @@ def test_sha256_file(tmp_path: Path) -> None:
     assert sha256_file(path) == hashlib.sha256(b"abc").hexdigest()
     with pytest.raises(InputError):
         sha256_file(tmp_path / "missing")
+
+
+def test_summary_lists_the_first_training_recordings(priors) -> None:
+    import dataclasses
+
+    from replay.priors import summary_lines
+
+    many = dataclasses.replace(priors, training=[
+        {"name": f"r{i}.mcap", "sha256": f"{i:064x}", "subject": "s", "executions": 1} for i in range(700)
+    ])
+    short = summary_lines(many, max_training=5)
+    assert "training set: 700 recording(s)" in short
+    assert sum(".mcap" in line for line in short) == 5 and short[-1] == "  ... 695 more"
+    assert sum(".mcap" in line for line in summary_lines(many)) == 700
+
+
+def test_finger_slice_follows_the_pose_layout() -> None:
+    from replay.priors import FINGER_SLICE
+    from tracking.hand_model import N_FINGER_ANGLES, POSE_NAMES
+
+    names = POSE_NAMES[FINGER_SLICE]
+    assert len(names) == N_FINGER_ANGLES and names[0].startswith("thumb") and names[-1].startswith("little")

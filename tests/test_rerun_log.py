@@ -112,3 +112,32 @@ def test_view_refuses_to_overwrite(tmp_path: Path, recording_path: tuple[Path, R
     assert out.read_bytes() == b"keep me"
     assert "exists" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["seq.mcap", "seq.rrd"]
+
+
+def test_view_refuses_to_replace_its_input(tmp_path: Path, recording_path: tuple[Path, Recording],
+                                           capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
+    path, _ = recording_path
+    before = path.read_bytes()
+    monkeypatch.chdir(tmp_path)
+    link = tmp_path / "link.mcap"
+    link.symlink_to(path)
+    for out in (str(path), "seq.mcap", "./sub/../seq.mcap", str(link)):
+        (tmp_path / "sub").mkdir(exist_ok=True)
+        assert replay_main(["view", str(path), "--out", out, "--force"]) == 2, out
+        err = capsys.readouterr().err
+        assert "output is the input" in err and len(err.strip().splitlines()) == 1
+    assert path.read_bytes() == before
+
+
+def test_view_refuses_bad_keypoints(tmp_path: Path, recording_path: tuple[Path, Recording],
+                                    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
+    from test_mcap_io import _write_unvalidated
+
+    _, rec = recording_path
+    rec.keypoints[7, 2] = [np.nan, np.nan, 1.7]
+    bad = tmp_path / "bad.mcap"
+    _write_unvalidated(bad, rec, monkeypatch)
+    assert replay_main(["view", str(bad), "--out", str(tmp_path / "bad.rrd")]) == 2
+    err = capsys.readouterr().err
+    assert f"{bad}: topic /hand/keypoints, frame 7: keypoint 2 has confidence 1.7" in err
+    assert not (tmp_path / "bad.rrd").exists()

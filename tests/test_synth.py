@@ -30,7 +30,7 @@ from recorder.synth.generator import (
     random_posture,
     time_warp,
 )
-from tracking.alignment import frame_phases
+from tracking.alignment import frame_phases, phase_to_time
 from tracking.camera import Camera
 from tracking.hand_model import (
     POSE_LOWER,
@@ -127,8 +127,13 @@ def test_aligned_phase_is_piecewise_linear_through_the_key_frames():
     phase = aligned_phase(21, 8)
     assert phase[0] == 0.0 and phase[8] == 0.5 and phase[-1] == 1.0
     assert np.allclose(np.diff(phase[:9]), 0.5 / 8) and np.allclose(np.diff(phase[8:]), 0.5 / 12)
-    # The same warp the priors' training aligns executions with.
-    assert np.allclose(phase, frame_phases(21, [0, 8, 20], KEY_PHASES))
+    # The same warp the priors' training aligns executions with, exactly.
+    assert np.array_equal(phase, frame_phases(21, [0, 8, 20], KEY_PHASES))
+    for n in (18, 27, 36):
+        for middle in range(1, n - 1):
+            phase = aligned_phase(n, middle)
+            assert np.array_equal(phase, frame_phases(n, [0, middle, n - 1], KEY_PHASES))
+            assert np.allclose(phase_to_time(phase, [0, middle, n - 1], KEY_PHASES), np.arange(n), atol=1e-9)
 
 
 # --- sequences -------------------------------------------------------------------------
@@ -147,6 +152,8 @@ def test_labels_phase_and_executions_agree(recording):
         assert np.all(labels[span] == ex.action)
         p = phase[span]
         assert p[0] == 0.0 and phase[ex.middle] == 0.5 and p[-1] == 1.0
+        # The labelled phase is the inverse of the warp training aligns the execution with.
+        assert np.array_equal(p, frame_phases(len(p), (0, ex.middle - ex.start, ex.end - ex.start), KEY_PHASES))
         assert np.all(np.diff(p) > 0.0)
         in_execution[span] = True
     assert np.all(labels[~in_execution] == FREE_LABEL)

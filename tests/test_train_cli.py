@@ -121,3 +121,123 @@ def test_bundled_priors_are_what_the_documented_command_writes(tmp_path: Path,
         np.testing.assert_allclose(prior.model.mean, other.mean, rtol=0, atol=1e-9)
         np.testing.assert_allclose(prior.model.W @ prior.model.W.T, other.W @ other.W.T, rtol=0, atol=1e-9)
         np.testing.assert_allclose(prior.model.sigma2, other.sigma2, rtol=1e-9)
+
+
+def test_same_recording_twice_counts_once(tmp_path: Path, recordings: list[Path],
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    folder = recordings[0].parent
+    copy = tmp_path / "copy.mcap"
+    copy.write_bytes(recordings[1].read_bytes())
+    out_path = tmp_path / "p.npz"
+    rc, _, err = _run(capsys, "train", folder, folder, copy, "--out", out_path, "--components", 2, "--code-version", "x")
+    assert rc == 0, err
+    priors = load_priors(out_path)
+    assert all(a.n_executions == 6 for a in priors.actions.values())  # not 12 or 14
+    assert len(priors.training) == 3
+    skipped = [line for line in err.splitlines() if "skipping duplicate" in line]
+    assert len(skipped) == 4
+    assert f"skipping duplicate {copy} (same content as {recordings[1]})" in err
+
+
+def test_out_is_checked_before_training(tmp_path: Path, recordings: list[Path], capsys: pytest.CaptureFixture[str],
+                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    import replay.commands.train as train_cmd
+
+    def fail(*args: object, **kwargs: object) -> None:
+        raise AssertionError("trained before checking --out")
+
+    monkeypatch.setattr(train_cmd, "train_priors", fail)
+    monkeypatch.setattr(train_cmd, "sha256_file", fail)
+    cases = [
+        (tmp_path / "nodir" / "p.npz", "does not exist"),
+        (tmp_path, "is a directory"),
+        (recordings[0], "output is the input"),
+    ]
+    existing = tmp_path / "old.npz"
+    existing.write_bytes(b"old")
+    cases.append((existing, "exists"))
+    for out, message in cases:
+        rc, _, err = _run(capsys, "train", *recordings, "--out", out)
+        assert rc == 2 and message in err and len(err.strip().splitlines()) == 1, (out, err)
+    rc, _, err = _run(capsys, "train", *recordings, "--out", recordings[0], "--force")
+    assert rc == 2 and "output is the input" in err
+    assert existing.read_bytes() == b"old"
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--frames", 100000], "--frames must be in 2..200"),
+    (["--frames", 201], "--frames must be in 2..200"),
+    (["--seed", -1], "--seed must be at least 0"),
+])
+def test_bad_settings_exit_2_before_reading(tmp_path: Path, recordings: list[Path], capsys: pytest.CaptureFixture[str],
+                                            argv: list[object], message: str) -> None:
+    rc, out, err = _run(capsys, "train", *recordings, "--out", tmp_path / "p.npz", *argv)
+    assert rc == 2 and message in err and "Traceback" not in err and out == ""
+    assert not (tmp_path / "p.npz").exists()
+
+
+def test_info_on_a_recording_says_not_a_priors_file(recordings: list[Path], capsys: pytest.CaptureFixture[str]) -> None:
+    rc, _, err = _run(capsys, "train", "--info", recordings[0])
+    assert rc == 2 and f"{recordings[0]}: not a priors .npz file" in err and "pickle" not in err
+
+
+def test_unconverged_em_is_reported(tmp_path: Path, recordings: list[Path], capsys: pytest.CaptureFixture[str]) -> None:
+    out_path = tmp_path / "p.npz"
+    rc, out, err = _run(capsys, "train", *recordings, "--out", out_path, "--components", 2, "--max-iter", 2,
+                        "--em", "em", "--code-version", "x")
+    assert rc == 0
+    priors = load_priors(out_path)
+    assert all(a.em["converged"] is False for a in priors.actions.values())
+    warning = [line for line in err.splitlines() if "did not converge" in line]
+    assert len(warning) == 1 and all(name in warning[0] for name in ACTIONS)
+    rc, info, _ = _run(capsys, "train", "--info", out_path)
+    header = next(line for line in info.splitlines() if line.startswith("action"))
+    assert header.split()[-1] == "converged"
+    rows = [line.split() for line in info.splitlines() if line.split()[:1] and line.split()[0] in ACTIONS]
+    assert [row[-1] for row in rows] == ["NO", "NO"]
+    rc, _, err = _run(capsys, "train", *recordings, "--out", out_path, "--force", "--components", 2,
+                      "--code-version", "x")
+    assert rc == 0 and "did not converge" not in err
+    rc, info, _ = _run(capsys, "train", "--info", out_path)
+    rows = [line.split() for line in info.splitlines() if line.split()[:1] and line.split()[0] in ACTIONS]
+    assert [row[-1] for row in rows] == ["yes", "yes"]
+
+
+def test_git_provenance_only_from_the_projects_own_checkout(monkeypatch: pytest.MonkeyPatch) -> None:
+    import subprocess
+
+    import replay.commands.train as train_cmd
+
+    calls: list[list[str]] = []
+    toplevel = {"path": str(train_cmd._ROOT)}
+
+    def fake_run(cmd: list[str], **kwargs: object) -> subprocess.CompletedProcess[str]:
+        calls.append(cmd)
+        if "--show-toplevel" in cmd:
+            return subprocess.CompletedProcess(cmd, 0, toplevel["path"] + "\n", "")
+        if "--verify" in cmd:
+            return subprocess.CompletedProcess(cmd, 0, "a" * 40 + "\n", "")
+        if cmd[3:] == ["diff", "--quiet", "HEAD", "--"]:
+            return subprocess.CompletedProcess(cmd, 1, "", "")
+        raise AssertionError(f"unexpected git command {cmd}")
+
+    monkeypatch.setattr(train_cmd.subprocess, "run", fake_run)
+    monkeypatch.setattr(train_cmd, "_package_version", lambda: "1.0")
+    assert train_cmd._code_version(None) == {"handreplay": "1.0", "git_commit": "a" * 40, "git_dirty": True}
+    assert not any("status" in cmd for cmd in calls)  # `git status` may rewrite .git/index
+    toplevel["path"] = str(train_cmd._ROOT.parent)  # an unrelated repository around an unpacked copy
+    assert train_cmd._code_version(None) == {"handreplay": "1.0"}
+
+
+def test_train_refuses_bad_keypoints(tmp_path: Path, recordings: list[Path], capsys: pytest.CaptureFixture[str],
+                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    from recorder.mcap_io import read_recording
+    from test_mcap_io import _write_unvalidated
+
+    rec = read_recording(recordings[0])
+    rec.keypoints[3, 0] = [np.nan, np.nan, 1.0]
+    bad = tmp_path / "bad.mcap"
+    _write_unvalidated(bad, rec, monkeypatch)
+    rc, _, err = _run(capsys, "train", bad, *recordings[1:], "--out", tmp_path / "p.npz")
+    assert rc == 2 and f"{bad}: topic /hand/keypoints, frame 3: visible keypoint 0" in err and "Traceback" not in err
+    assert not (tmp_path / "p.npz").exists()

@@ -152,3 +152,34 @@ def test_mediapipe_on_the_real_stb_image(tmp_path: Path) -> None:
     assert error < 15.0
     assert rec.images is not None and cv2.imdecode(np.frombuffer(rec.images[0], np.uint8), 1).shape == (480, 640, 3)
 
+
+
+@pytest.mark.parametrize("fps", [float("inf"), 1e-300, 0.0, 2e4])
+def test_bad_fps_raises_before_any_detection(tmp_path: Path, fps: float) -> None:
+    clip = tmp_path / "clip.mp4"
+    _write_video(clip, [40, 80])
+    detector = _BrightnessDetector()
+    with pytest.raises(InputError, match="--fps must be a finite frame rate in 0.001..10000"):
+        video_recording(clip, detector, VideoImportOptions(fps=fps), progress=False)
+    assert detector.calls == 0
+
+
+@pytest.mark.parametrize("fps", ["inf", "1e-300", "nan"])
+def test_cli_bad_fps_exits_2(tmp_path: Path, capsys, fps: str) -> None:
+    clip = tmp_path / "clip.mp4"
+    _write_video(clip, [40])
+    assert main(["video", str(clip), "--out", str(tmp_path / "o.mcap"), "--fps", fps]) == 2
+    captured = capsys.readouterr()
+    assert len(captured.err.strip().splitlines()) == 1 and "--fps must be a finite frame rate" in captured.err
+    assert not (tmp_path / "o.mcap").exists()
+
+
+def test_cli_refuses_an_output_in_a_missing_folder_or_an_existing_one(tmp_path: Path, capsys) -> None:
+    clip = tmp_path / "clip.mp4"
+    _write_video(clip, [40])
+    assert main(["video", str(clip), "--out", str(tmp_path / "no" / "o.mcap")]) == 2
+    assert "does not exist" in capsys.readouterr().err and not (tmp_path / "no").exists()
+    (tmp_path / "o.mcap").write_bytes(b"x")
+    assert main(["video", str(clip), "--out", str(tmp_path / "o.mcap")]) == 2
+    assert "output exists already (use --force to overwrite)" in capsys.readouterr().err
+    assert (tmp_path / "o.mcap").read_bytes() == b"x"

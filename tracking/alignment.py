@@ -41,16 +41,29 @@ def phase_to_time(
 def frame_phases(
     n_frames: int, key_frames: Sequence[float], key_phases: Sequence[float] = DEFAULT_KEY_PHASES
 ) -> np.ndarray:
-    """Phase of each integer frame 0..n_frames-1 under the warp (inverse of ``phase_to_time``).
+    """Phase of each integer frame 0..n_frames-1 under the warp, the inverse of ``phase_to_time``.
 
-    Frames before the first key frame get phase key_phases[0], after the last key_phases[-1].
-    Key frames that coincide make a jump in phase; the frame gets the later phase.
+    Each key segment is interpolated on its own: with i the last key frame at or before a
+    frame t, and t < kf[i + 1], the frame gets
+    ``kp[i] + (kp[i + 1] - kp[i]) * (t - kf[i]) / (kf[i + 1] - kf[i])`` (kf = key_frames,
+    kp = key_phases).
+    Rule for coincident key frames: ``phase_to_time`` maps every phase between the first and
+    the last of their key phases to that one frame (``warp`` samples that phase range there),
+    so the frame gets the *last* (latest) of them and the phase jumps there; e.g. with the
+    middle on the start frame the phase runs key_phases[1] -> key_phases[2], as in training.
+    Frames before the first key frame get key_phases[0], after the last key_phases[-1].
+    Hence ``phase_to_time(frame_phases(n, kf, kp), kf, kp)[t] == t`` (to rounding) for every
+    frame kf[0] <= t <= kf[-1].
     """
     kf, kp = _check_keys(key_frames, key_phases)
     t = np.arange(n_frames, dtype=float)
-    # np.interp needs strictly increasing x; repeated key frames map to their last phase.
-    keep = np.append(np.diff(kf) > 0, True)
-    return np.interp(t, kf[keep], kp[keep])
+    i = np.searchsorted(kf, t, side="right") - 1  # last key frame <= t; -1 before the first
+    phases = np.where(i < 0, kp[0], kp[-1])
+    inner = (i >= 0) & (i < len(kf) - 1)  # hence kf[i] <= t < kf[i + 1]: a segment of positive length
+    lo = i[inner]
+    # in this order of operations the (0, 0.5, 1) labels are exact multiples like 0.5 * t / middle
+    phases[inner] = kp[lo] + (kp[lo + 1] - kp[lo]) * (t[inner] - kf[lo]) / (kf[lo + 1] - kf[lo])
+    return phases
 
 
 def warp(

@@ -54,9 +54,25 @@ def _check_joints(joints: np.ndarray) -> np.ndarray:
     return joints
 
 
+#: Shortest bone (m) and smallest palm area (m^2, |index-little MCP x wrist-MCP centroid|) of a
+#: valid frame: below them the palm frame and the bone directions are undefined (e.g. a frame
+#: of zeros). Real hands have bones of centimetres and palms of about 50 cm^2.
+MIN_BONE_LENGTH = 1e-6
+MIN_PALM_AREA = 1e-10
+
+
 def valid_frames(joints: np.ndarray) -> np.ndarray:
-    """(T,) True where all 21 joints of a frame are finite."""
-    return np.all(np.isfinite(_check_joints(joints)), axis=(1, 2))
+    """(T,) True where all 21 joints of a frame are finite and the frame is not degenerate:
+    every finger bone at least ``MIN_BONE_LENGTH`` long and the palm spanning at least
+    ``MIN_PALM_AREA`` (its frame, ``hand_model.palm_frame``, is defined)."""
+    joints = _check_joints(joints)
+    finite = np.all(np.isfinite(joints), axis=(1, 2))
+    safe = np.where(finite[:, None, None], joints, 0.0)
+    bones = np.linalg.norm(safe[:, FINGER_BONES[:, 1]] - safe[:, FINGER_BONES[:, 0]], axis=-1)
+    y = safe[:, 0] - safe[:, [5, 9, 13, 17]].mean(axis=1)
+    x = safe[:, 5] - safe[:, 17]
+    area = np.linalg.norm(np.cross(x, y), axis=-1)
+    return finite & np.all(bones >= MIN_BONE_LENGTH, axis=1) & (area >= MIN_PALM_AREA)
 
 
 def wrist_from_palm_centre(joints: np.ndarray) -> np.ndarray:
@@ -139,7 +155,7 @@ def _bones(points: np.ndarray) -> np.ndarray:
 def initial_poses(joints: np.ndarray, shape: HandShape) -> np.ndarray:
     """Closed-form poses (T, 27): Kabsch on the palm points, then analytic finger angles.
 
-    Frames with non-finite joints give NaN rows.
+    Frames that are not ``valid_frames`` (non-finite or degenerate joints) give NaN rows.
     """
     joints = _check_joints(joints)
     ok = valid_frames(joints)
@@ -240,7 +256,7 @@ def fit_poses(
     (so that all frames still run as one batch) and keeps the better of the two minima:
     this rescues the rare frame whose closed-form start lies in another basin (e.g.
     abduction of a finger flexed near 90 degrees) and doubles the fitting time. Quaternion signs are continuous along the sequence
-    (``q_t . q_{t-1} >= 0`` between valid frames). Frames with non-finite joints get
+    (``q_t . q_{t-1} >= 0`` between valid frames). Frames that are not ``valid_frames`` get
     NaN poses and residuals. Finger angles stay within the joint limits.
     """
     joints = _check_joints(joints)
@@ -343,7 +359,7 @@ def calibrate_shape(
 ) -> HandShape:
     """A subject's HandShape from the joints (T, 21, 3) of one sequence (right hand, metres).
 
-    Frames with non-finite joints are ignored. Bone lengths are per-bone medians; the
+    Frames that are not ``valid_frames`` are ignored. Bone lengths are per-bone medians; the
     palm (wrist, CMC, MCPs) is the mean of its points in each frame's palm frame. Each
     finger's rest frame minimises the squared bone-vector error over all frames plus
     ``prior_weight`` (relative to the sum of squared bone lengths over all frames) times
@@ -358,7 +374,7 @@ def calibrate_shape(
     joints = _check_joints(joints)
     obs = joints[valid_frames(joints)]
     if obs.shape[0] == 0:
-        raise ValueError("calibrate_shape needs at least one frame with finite joints")
+        raise ValueError("calibrate_shape needs at least one valid frame (finite, non-degenerate joints)")
     bones = obs[:, FINGER_BONES[:, 1]] - obs[:, FINGER_BONES[:, 0]]
     lengths = np.median(np.linalg.norm(bones, axis=-1), axis=0).reshape(5, 3)
     centre, R = palm_frame(obs)

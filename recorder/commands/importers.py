@@ -10,8 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
+from recorder.atomic import atomic_path, check_output
 from recorder.errors import EXIT_USER_ERROR, InputError
 from recorder.importers import common
+from recorder.mcap_io import write_recording
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -34,10 +36,10 @@ def _no_kind(parser: argparse.ArgumentParser) -> int:
 
 def _add_simulation(p: argparse.ArgumentParser) -> None:
     p.add_argument("--noise-px", type=float, default=0.0,
-                   help="std. dev. of Gaussian pixel noise added to the projected keypoints (default 0); "
+                   help="std. dev. of Gaussian pixel noise added to the projected keypoints, 0..100 (default 0); "
                         "confidence = exp(-|noise|^2 / (8 sigma^2)), 0 outside the image")
-    p.add_argument("--seed", type=int, default=0, help="seed of the noise (default 0)")
-    p.add_argument("--fps", type=float, default=30.0, help="frame rate of the data (default 30)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the noise, >= 0 (default 0)")
+    p.add_argument("--fps", type=float, default=30.0, help="frame rate of the data, 0.001..10000 (default 30)")
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
 
 
@@ -66,7 +68,7 @@ def _add_joints(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--limit", type=int, help="import at most N sequences (the first N that pass the filters)")
     p.add_argument("--label-column", default="object", help="index column holding the action name (default object)")
     p.add_argument("--source", default="dexycb", help="source name stored in the recordings (default dexycb)")
-    p.add_argument("--skip-empty", action="store_true", help="skip sequences without valid frames instead of failing")
+    p.add_argument("--skip-empty", action="store_true", help="skip sequences with fewer than 3 valid frames instead of failing")
     p.add_argument("--jobs", type=int, default=1, help="processes (default 1; output identical for any value)")
     p.add_argument("--summary-json", type=Path, help="also write the per-subject summary as JSON here")
     _add_simulation(p)
@@ -91,6 +93,8 @@ def _run_joints(args: argparse.Namespace) -> int:
     if args.jobs < 1:
         raise InputError(f"--jobs must be at least 1, got {args.jobs}")
     _check_simulation(args)
+    if args.summary_json is not None:
+        _check_summary(args.summary_json, args.out, args.force)
     options = joints.JointsImportOptions(
         camera=common.camera_from_args(args),
         noise_px=args.noise_px,
@@ -118,16 +122,22 @@ def _run_joints(args: argparse.Namespace) -> int:
           f"({n_seq / elapsed:.2f} sequences/s, {n_frames / elapsed:.0f} frames/s)")
     if args.summary_json is not None:
         payload = {"subjects": summary.rows(), "seconds": elapsed, "jobs": args.jobs}
-        args.summary_json.parent.mkdir(parents=True, exist_ok=True)
-        args.summary_json.write_text(json.dumps(payload, indent=2) + "\n")
+        with atomic_path(args.summary_json, overwrite=args.force, what="JSON file") as tmp:
+            tmp.write_text(json.dumps(payload, indent=2) + "\n")
     return 0
 
 
+def _check_summary(path: Path, out_dir: Path, force: bool) -> None:
+    """Refuse a bad ``--summary-json`` before the import runs (a folder, an existing file, no folder)."""
+    if path.parent.resolve() == out_dir.resolve() and not out_dir.exists():
+        return  # its folder is the output folder, made by the import
+    check_output(path, overwrite=force, what="JSON file")
+
+
 def _check_simulation(args: argparse.Namespace) -> None:
-    if not args.noise_px >= 0:
-        raise InputError(f"--noise-px must be >= 0, got {args.noise_px}")
-    if not args.fps > 0:
-        raise InputError(f"--fps must be positive, got {args.fps}")
+    common.check_noise(args.noise_px)
+    common.check_seed(args.seed)
+    common.check_fps(args.fps)
 
 
 def _add_stb(sub: argparse._SubParsersAction) -> None:
@@ -157,11 +167,11 @@ def _run_stb(args: argparse.Namespace) -> int:
 
     _check_simulation(args)
     seq = stb.load_stb(args.path)
-    common.prepare_output(args.out, args.force)
+    check_output(args.out, overwrite=args.force, what=".mcap file")
     options = stb.StbImportOptions(noise_px=args.noise_px, seed=args.seed, fps=args.fps, side=args.side,
                                    subject=args.subject)
     recording = stb.stb_recording(seq, options)
-    common.write(args.out, recording, args.force)
+    write_recording(args.out, recording, overwrite=args.force)
     res, gen = recording.fit_residual, recording.info.generator
     print(f"wrote {args.out}: {recording.n_frames} frames, side {recording.info.extra['side']}"
           f"{' (mirrored)' if recording.info.extra['mirrored'] == 'true' else ''}, "
@@ -195,14 +205,13 @@ def _add_openpose(sub: argparse._SubParsersAction) -> None:
 def _run_openpose(args: argparse.Namespace) -> int:
     from recorder.importers import openpose
 
-    if not args.fps > 0:
-        raise InputError(f"--fps must be positive, got {args.fps}")
+    common.check_fps(args.fps)
     camera = common.camera_from_args(args)
-    common.prepare_output(args.out, args.force)
+    check_output(args.out, overwrite=args.force, what=".mcap file")
     options = openpose.OpenPoseImportOptions(hand=args.hand, camera=camera, fps=args.fps, mirror=args.mirror,
                                              subject=args.subject)
     recording = openpose.openpose_recording(args.folder, options)
-    common.write(args.out, recording, args.force)
+    write_recording(args.out, recording, overwrite=args.force)
     print(f"wrote {args.out}: {recording.n_frames} frames, {recording.info.extra['frames_with_hand']} with a "
           f"{args.hand} hand")
     return 0

@@ -49,8 +49,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def summarise(path: str) -> dict[str, Any]:
-    """The facts ``recorder info`` prints, as a JSON-able dict (reads only the label topic)."""
+    """The facts ``recorder info`` prints, as a JSON-able dict (reads the keypoint and label topics)."""
     with RecordingReader(path) as reader:
+        for _ in reader.keypoints():  # a file that the readers refuse must not pass here
+            pass
         labels: Counter[str] = Counter()
         has_label = has_phase = has_pose = has_residual = False
         if reader.has_labels:
@@ -129,6 +131,8 @@ def summarise_recovered(path: str, error: InputError) -> dict[str, Any]:
             "expected_frames": recovered.expected_frames,
             "stopped": recovered.stopped,
             "dropped_executions": recovered.dropped_executions,
+            "cut_executions": recovered.cut_executions,
+            "missing_executions": recovered.missing_executions,
         },
     }
 
@@ -158,7 +162,8 @@ def format_summary(summary: dict[str, Any], *, full: bool = False) -> str:
         add(
             f"recovered: {recovered['frames']} of {recovered['expected_frames']} frames"
             f" (stopped: {recovered['stopped'] or 'end of data'};"
-            f" {recovered['dropped_executions']} incomplete executions left out)"
+            f" executions left out: {recovered['cut_executions']} cut by the damage,"
+            f" {recovered['missing_executions']} wholly in the lost frames)"
         )
     else:
         size = summary["size_bytes"] / 1e6

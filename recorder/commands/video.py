@@ -5,8 +5,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from recorder.atomic import check_output
 from recorder.errors import InputError
 from recorder.importers import common
+from recorder.mcap_io import write_recording
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -42,11 +44,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from recorder.importers import video
 
-    if args.fps is not None and not args.fps > 0:
-        raise InputError(f"--fps must be positive, got {args.fps}")
+    if args.fps is not None:
+        common.check_fps(args.fps)
     if not args.input.exists():
         raise InputError("no such file or folder", args.input)
-    common.prepare_output(args.out, args.force)
+    check_output(args.out, overwrite=args.force, what=".mcap file")
     camera = None
     if any(getattr(args, k) is not None for k in ("calibration", "fx", "fy", "cx", "cy", "width", "height")):
         camera = common.camera_from_args(args)
@@ -62,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
         recording = video.video_recording(args.input, detect, options)
     finally:
         close()
-    common.write(args.out, recording, args.force)
+    write_recording(args.out, recording, overwrite=args.force)
     found = recording.info.extra["frames_with_hand"]
     print(f"wrote {args.out}: {recording.n_frames} frames, hand found in {found}")
     return 0

@@ -1,4 +1,4 @@
-"""Pieces the importers share: camera options, simulated 2D detections, fitting, safe output.
+"""Pieces the importers share: camera options, option checks and timestamps, simulated 2D detections, fitting.
 
 Simulated detections (``simulate_keypoints``), used where an importer has 3D joints but no
 detector output: each joint is projected with the camera, then
@@ -26,6 +26,67 @@ import numpy as np
 
 from recorder.errors import InputError
 from tracking.camera import Camera
+
+#: Bounds of ``--fps``: below MIN_FPS a long sequence's nanosecond timestamps leave int64,
+#: above MAX_FPS no camera we import from runs.
+MIN_FPS = 1e-3
+MAX_FPS = 1e4
+#: Bound of ``--noise-px``: beyond it the simulated keypoints say nothing about the hand.
+MAX_NOISE_PX = 100.0
+#: Largest image width or height (pixels) of a camera.
+MAX_IMAGE_SIZE = 100_000
+#: ``info.generator["confidence_model"]`` of the importers that simulate keypoints.
+CONFIDENCE_MODEL = "exp(-|noise|^2/(8 noise_px^2)); 0 behind the camera or outside the image"
+_INT64_MAX = np.iinfo(np.int64).max
+_ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")
+
+
+def check_fps(fps: float, what: str = "--fps") -> float:
+    """``fps`` as a float, or InputError unless it is finite and within MIN_FPS..MAX_FPS."""
+    fps = float(fps)
+    if not (math.isfinite(fps) and MIN_FPS <= fps <= MAX_FPS):
+        raise InputError(f"{what} must be a finite frame rate in {MIN_FPS:g}..{MAX_FPS:g}, got {fps:g}")
+    return fps
+
+
+def frame_timestamps(frames: int | np.ndarray, fps: float) -> np.ndarray:
+    """Timestamps (ns, int64) of frame indices ``frames`` (or of ``0..frames-1``) at ``fps``.
+
+    ``t_i = round(frames_i * 1e9 / fps)``; InputError for a bad ``fps`` or timestamps beyond int64.
+    """
+    fps = check_fps(fps)
+    index = np.arange(frames) if np.ndim(frames) == 0 else np.asarray(frames)
+    ns = np.round(index.astype(np.float64) * (1e9 / fps))
+    if ns.size and not np.max(np.abs(ns)) < _INT64_MAX:
+        raise InputError(f"--fps {fps:g}: the timestamps of {index.size} frames exceed the int64 nanosecond range")
+    return ns.astype(np.int64)
+
+
+def check_noise(noise_px: float) -> float:
+    """``--noise-px`` as a float, or InputError unless finite and within 0..MAX_NOISE_PX."""
+    noise_px = float(noise_px)
+    if not (math.isfinite(noise_px) and 0.0 <= noise_px <= MAX_NOISE_PX):
+        raise InputError(f"--noise-px must be a finite number of pixels in 0..{MAX_NOISE_PX:g}, got {noise_px:g}")
+    return noise_px
+
+
+def check_seed(seed: int) -> int:
+    """``--seed``, or InputError unless it is a non-negative integer (numpy's SeedSequence needs that)."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise InputError(f"--seed must be a non-negative integer, got {seed}")
+    return int(seed)
+
+
+def check_npz(path: Path) -> None:
+    """InputError unless ``path`` starts like a zip archive (an .npz); before ``np.load``, whose
+    message for other files ("pickled (object) data") misleads."""
+    try:
+        with open(path, "rb") as f:
+            magic = f.read(4)
+    except OSError as error:
+        raise InputError(f"cannot read: {error.strerror or error}", path) from None
+    if magic not in _ZIP_MAGIC:
+        raise InputError("not an .npz file (no zip archive)", path)
 
 
 def add_camera_arguments(parser: argparse.ArgumentParser, *, calibration: bool = False) -> None:
@@ -62,17 +123,30 @@ def checked_camera(values: Mapping[str, object], where: str | Path) -> Camera:
     out: dict[str, float | int] = {}
     for name in ("fx", "fy", "cx", "cy"):
         value = values.get(name)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise InputError(f"{name} must be a finite number, got {value!r}", where)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(_as_float(value)):
+            raise InputError(f"{name} must be a finite number, got {_short(value)}", where)
         out[name] = float(value)
     for name in ("width", "height"):
         value = values.get(name)
-        if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-            raise InputError(f"{name} must be a positive integer, got {value!r}", where)
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 < value <= MAX_IMAGE_SIZE:
+            raise InputError(f"{name} must be a positive integer up to {MAX_IMAGE_SIZE}, got {_short(value)}", where)
         out[name] = value
     if out["fx"] <= 0 or out["fy"] <= 0:
         raise InputError(f"focal lengths must be positive, got fx={out['fx']}, fy={out['fy']}", where)
     return Camera(out["fx"], out["fy"], out["cx"], out["cy"], int(out["width"]), int(out["height"]))
+
+
+def _as_float(value: float) -> float:
+    """``float(value)``, or inf for an integer beyond the float range (JSON allows any length)."""
+    try:
+        return float(value)
+    except OverflowError:
+        return math.inf
+
+
+def _short(value: object) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else f"{text[:20]}...({len(text)} characters)"
 
 
 def load_calibration(path: Path) -> Camera:
@@ -93,6 +167,7 @@ def load_calibration(path: Path) -> Camera:
 
 
 def camera_dict(camera: Camera) -> dict[str, float | int]:
+    """The camera's intrinsics as stored in ``info.generator``."""
     return {"fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy,
             "width": camera.width, "height": camera.height}
 
@@ -158,22 +233,6 @@ def fit_sequence(joints: np.ndarray) -> FitResult:
     shape = calibrate_shape(joints)
     poses, residual = fit_poses(joints, shape)
     return FitResult(shape, np.asarray(poses, dtype=np.float64), np.asarray(residual, dtype=np.float64))
-
-
-def prepare_output(path: Path, force: bool) -> None:
-    """Refuse an existing output unless ``force``; make its folder."""
-    if path.exists() and not force:
-        raise InputError("output exists (use --force to overwrite)", path)
-    if path.exists() and path.is_dir():
-        raise InputError("output is a directory", path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-
-
-def write(path: Path, recording: object, force: bool) -> None:
-    """Write one recording atomically (``recorder.mcap_io.write_recording`` validates it)."""
-    from recorder.mcap_io import write_recording
-
-    write_recording(path, recording, overwrite=force)  # type: ignore[arg-type]
 
 
 @dataclass

@@ -14,6 +14,11 @@ than letters, digits, ``.``, ``_`` and ``-`` become ``_``) in this way:
 
 1. Frames whose ``valid`` is false are dropped; timestamps keep the original frame times
    (``(frame - first kept frame) / fps``), so dropped frames inside a sequence leave gaps.
+   A valid frame must hold finite, non-degenerate joints (``tracking.ik.valid_frames``: no
+   zero-length bones, a palm of non-zero area; an all-zero frame fails) or the import stops
+   with an error naming the sequence and frame. A sequence with fewer than ``MIN_FRAMES`` (3)
+   valid frames, or whose key postures (step 5) give a one-frame execution, cannot be trained
+   on: it stops the import, or is skipped with ``--skip-empty``.
 2. Left hands are mirrored, ``x -> -x`` in the camera frame, so that every recording holds
    a right hand for the right-hand model; its 2D keypoints are the projection of the
    mirrored joints (the image flipped about the column ``u = cx``). ``info.extra`` records
@@ -29,7 +34,9 @@ than letters, digits, ``.``, ``_`` and ``-`` become ``_``) in this way:
 5. Key postures (start, widest aperture, grasp closure) by the rule of
    ``recorder.importers.keyposture``; one ``Execution`` of the action (the label column's
    value). Labels: every frame carries the action; phase rises piecewise linearly from 0 at
-   the start through 0.5 at the widest aperture to 1 at the closure, and stays 1 on the
+   the start through 0.5 at the widest aperture to 1 at the closure (the same rule as
+   training's alignment, ``tracking.alignment.frame_phases``, also where key postures
+   coincide; see ``keyposture.grasp_phase``), and stays 1 on the
    frames after it: the hand holds the closed grasp while it lifts the object, which is the
    action's final posture, not free motion.
 """
@@ -46,14 +53,19 @@ from pathlib import Path
 
 import numpy as np
 
+from recorder.atomic import check_output
 from recorder.errors import InputError
 from recorder.importers import common, keyposture
+from recorder.mcap_io import write_recording
 from recorder.recording import Execution, Recording, SequenceInfo
 from tracking.camera import Camera
+from tracking.ik import valid_frames
 
 REQUIRED_ARRAYS = ("joints", "valid", "seq_first_frame", "seq_frames")
 REQUIRED_COLUMNS = ("seq", "subject", "side")
 SIDES = ("right", "left")
+#: Fewest valid frames of an imported sequence: its key postures start < middle < end need three.
+MIN_FRAMES = 3
 
 
 @dataclass
@@ -111,6 +123,7 @@ def load_archive(path: str | Path, index: str | Path | None = None) -> JointsArc
 
 
 def _load_npz(path: Path) -> dict[str, np.ndarray]:
+    common.check_npz(path)
     try:
         with np.load(path, allow_pickle=False) as data:
             missing = [k for k in REQUIRED_ARRAYS if k not in data.files]
@@ -229,8 +242,16 @@ def output_name(row: dict[str, str], seq: int) -> str:
     return re.sub(r"[^A-Za-z0-9._-]", "_", stem) + ".mcap"
 
 
+def check_options(options: JointsImportOptions) -> None:
+    """InputError for an option no import can use (fps, noise, seed), before any work."""
+    common.check_fps(options.fps)
+    common.check_noise(options.noise_px)
+    common.check_seed(options.seed)
+
+
 def check_sequences(archive: JointsArchive, seqs: Sequence[int], options: JointsImportOptions) -> list[int]:
-    """Raise InputError for a selected sequence that cannot be imported; drop empty ones if asked."""
+    """Raise InputError for a selected sequence that cannot be imported; with ``skip_empty`` drop
+    instead those with fewer than ``MIN_FRAMES`` valid frames or a one-frame execution."""
     if options.label_column not in archive.columns:
         raise InputError(
             f"label column {options.label_column!r} not in index (has: {', '.join(archive.columns)})", archive.index_path
@@ -243,13 +264,30 @@ def check_sequences(archive: JointsArchive, seqs: Sequence[int], options: Joints
                              archive.index_path)
         lo, n = int(archive.first[seq]), int(archive.frames[seq])
         valid = archive.valid[lo : lo + n]
-        if not valid.any():
+        n_valid = int(valid.sum())
+        if n_valid < MIN_FRAMES:
             if options.skip_empty:
                 continue
-            raise InputError(f"sequence {seq} has no valid frames (use --skip-empty to skip such sequences)",
-                             archive.npz_path)
-        if not np.all(np.isfinite(archive.joints[lo : lo + n][valid])):
+            found = "no valid frames" if n_valid == 0 else f"only {n_valid} valid frame(s), fewer than {MIN_FRAMES}"
+            raise InputError(f"sequence {seq} has {found} (use --skip-empty to skip such sequences)", archive.npz_path)
+        joints = archive.joints[lo : lo + n][valid].astype(np.float64)  # as sequence() gives them
+        if not np.all(np.isfinite(joints)):
             raise InputError(f"sequence {seq} has NaN or infinite joints in valid frames", archive.npz_path)
+        degenerate = np.flatnonzero(~valid_frames(joints))
+        if degenerate.size:
+            frame = int(np.flatnonzero(valid)[degenerate[0]])
+            raise InputError(f"sequence {seq} frame {frame} is marked valid but degenerate (coincident joints, "
+                             f"e.g. all zeros; {degenerate.size} such frame(s))", archive.npz_path)
+        # Training needs an execution of two frames at least; the rule can give start = end on
+        # a short sequence. Speed and aperture do not change under mirroring: the raw joints do.
+        kept = np.flatnonzero(valid)
+        key = keyposture.find_key_postures(joints, (kept - kept[0]) / options.fps)
+        if key.end <= key.start:
+            if options.skip_empty:
+                continue
+            raise InputError(f"sequence {seq}: its key postures give a one-frame execution (start = end = frame "
+                             f"{int(kept[key.start])}), too short to train on (use --skip-empty to skip such "
+                             f"sequences)", archive.npz_path)
         keep.append(seq)
     return keep
 
@@ -264,6 +302,7 @@ def sequence_recording(archive: JointsArchive, seq: int, options: JointsImportOp
     if mirrored:
         joints = common.mirror_x(joints)
     fit = common.fit_sequence(joints)
+    timestamps_ns = common.frame_timestamps(kept - kept[0], options.fps)
     times = (kept - kept[0]) / options.fps
     key = keyposture.find_key_postures(joints, times)
     action = row[options.label_column].strip()
@@ -283,7 +322,7 @@ def sequence_recording(archive: JointsArchive, seq: int, options: JointsImportOp
             "camera": common.camera_dict(options.camera),
             "noise_px": options.noise_px,
             "seed": options.seed,
-            "confidence_model": "exp(-|noise|^2/(8 noise_px^2)); 0 behind the camera or outside the image",
+            "confidence_model": common.CONFIDENCE_MODEL,
             "label_column": options.label_column,
             "mirrored": mirrored,
             "keyposture": {
@@ -305,7 +344,7 @@ def sequence_recording(archive: JointsArchive, seq: int, options: JointsImportOp
     )
     return Recording(
         keypoints=keypoints,
-        timestamps_ns=np.round((kept - kept[0]) * (1e9 / options.fps)).astype(np.int64),
+        timestamps_ns=timestamps_ns,
         camera=options.camera,
         shape=fit.shape,  # type: ignore[arg-type]
         poses=fit.poses,
@@ -325,7 +364,7 @@ def _work(task: tuple[int, str, bool]) -> tuple[int, str, int, int, np.ndarray]:
     archive: JointsArchive = _WORKER["archive"]  # type: ignore[assignment]
     options: JointsImportOptions = _WORKER["options"]  # type: ignore[assignment]
     recording = sequence_recording(archive, seq, options)
-    common.write(Path(out), recording, force)
+    write_recording(Path(out), recording, overwrite=force)
     dropped = int(archive.frames[seq]) - recording.n_frames
     return seq, out, recording.n_frames, dropped, recording.fit_residual  # type: ignore[return-value]
 
@@ -350,6 +389,7 @@ def import_archive(
     from tqdm import tqdm
 
     out_dir = Path(out_dir)
+    check_options(options)
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError("output must be a folder", out_dir)
     seqs = check_sequences(archive, seqs, options)
@@ -358,9 +398,15 @@ def import_archive(
     outputs = [out_dir / output_name(archive.rows[s], s) for s in seqs]
     existing = [p for p in outputs if p.exists()]
     if existing and not force:
-        raise InputError(f"{len(existing)} output(s) exist already, e.g. {existing[0].name} (use --force to overwrite)",
-                         out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+        raise InputError(f"output exists already (use --force to overwrite); {len(existing)} of the "
+                         f"{len(outputs)} output(s) exist", existing[0])
+    # Created only now, when every input has been checked: a refused import leaves no empty folder.
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise InputError(f"cannot create the output folder: {error.strerror or error}", out_dir) from None
+    for path in outputs:
+        check_output(path, overwrite=force, what=".mcap file")
     summary = common.Summary()
     tasks = [(s, str(p), force) for s, p in zip(seqs, outputs)]
     _WORKER.update(archive=archive, options=options)

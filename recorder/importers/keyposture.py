@@ -45,6 +45,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.signal import find_peaks
 
+from tracking.alignment import DEFAULT_KEY_PHASES, frame_phases
+
 SPEED_WINDOW = 5
 APERTURE_WINDOW = 3
 MIN_PROMINENCE = 0.1
@@ -123,20 +125,13 @@ def find_key_postures(joints: np.ndarray, times_s: np.ndarray) -> KeyPostures:
 
 
 def grasp_phase(n_frames: int, key: KeyPostures) -> np.ndarray:
-    """Phase of every frame: piecewise linear, 0 at start, 0.5 at middle, 1 at end, 1 after end.
+    """Phase of every frame: 0 at start, 0.5 at middle, 1 at end, 1 after end, NaN before start.
 
-    Piecewise linear through the middle key posture, as the thesis's time warping aligns the
-    key postures. When the middle coincides with the start or the end, the phase runs linearly
-    from 0 at the start to 1 at the end. Frames before the start get NaN.
+    ``tracking.alignment.frame_phases`` with the key postures as key frames, the inverse of
+    the warp the priors' training aligns executions with. Where the middle coincides with the
+    start, the phase there is 0.5 and runs 0.5 -> 1 to the end (training puts phases 0..0.5
+    on that frame); where it coincides with the end, it runs 0 -> 0.5 and jumps to 1 at the end.
     """
-    s, m, e = key.start, key.middle, key.end
-    if s < m < e:
-        knots, values = [s, m, e], [0.0, 0.5, 1.0]
-    elif s < e:
-        knots, values = [s, e], [0.0, 1.0]
-    else:
-        knots, values = [s], [1.0]
-    t = np.arange(n_frames, dtype=float)
-    phase = np.interp(t, knots, values)
-    phase[t < s] = np.nan
+    phase = frame_phases(n_frames, (key.start, key.middle, key.end), DEFAULT_KEY_PHASES)
+    phase[np.arange(n_frames) < key.start] = np.nan
     return phase

@@ -18,7 +18,7 @@ people, each with ``hand_right_keypoints_2d`` / ``hand_left_keypoints_2d``: 63 n
 - No ground truth: poses, joints, labels and phase are None; the shape is the default hand.
 
 Malformed input (not JSON, no ``people`` list, an array of another length, non-numbers,
-NaN, confidences outside [0, 1], an empty folder) raises ``InputError`` naming the file.
+NaN, values beyond 1e7 px, confidences outside [0, 1], an empty folder) raises ``InputError`` naming the file.
 """
 
 from __future__ import annotations
@@ -32,10 +32,13 @@ from pathlib import Path
 import numpy as np
 
 from recorder.errors import InputError
+from recorder.importers import common
 from recorder.recording import Recording, SequenceInfo
 from tracking.camera import Camera
 from tracking.hand_model import default_shape
 
+#: Largest |x| or |y| accepted (pixels): far beyond any image, well within float32.
+MAX_PIXEL = 1e7
 HAND_KEYS = {"right": "hand_right_keypoints_2d", "left": "hand_left_keypoints_2d"}
 
 
@@ -73,7 +76,9 @@ def parse_frame(path: Path, hand: str) -> tuple[np.ndarray, int, int]:
     """Keypoints (21, 3) of one JSON file, the index of the chosen person (-1: none), the number of people."""
     key = HAND_KEYS[hand]
     try:
-        data = json.loads(path.read_bytes(), parse_constant=_reject_constant)
+        # Integers as floats: a 400-digit one becomes inf (rejected below) instead of an int
+        # that overflows math.isfinite and float32.
+        data = json.loads(path.read_bytes(), parse_constant=_reject_constant, parse_int=float)
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise InputError(f"not valid JSON ({error})", path) from None
     except ValueError as error:
@@ -93,7 +98,9 @@ def parse_frame(path: Path, hand: str) -> tuple[np.ndarray, int, int]:
         if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
             raise InputError(f"people[{i}].{key} holds non-numbers", path)
         if not all(math.isfinite(v) for v in values):
-            raise InputError(f"people[{i}].{key} holds NaN or infinite values", path)
+            raise InputError(f"people[{i}].{key} holds NaN, infinite or too large values", path)
+        if not all(abs(v) <= MAX_PIXEL for v in values):
+            raise InputError(f"people[{i}].{key} holds values beyond +-{MAX_PIXEL:g} px", path)
         triples = np.asarray(values, dtype=np.float64).reshape(21, 3)
         conf = triples[:, 2]
         if np.any((conf < 0) | (conf > 1)):
@@ -112,8 +119,7 @@ def openpose_recording(folder: str | Path, options: OpenPoseImportOptions) -> Re
     """The recording of an OpenPose JSON folder (module docstring)."""
     if options.hand not in HAND_KEYS:
         raise InputError(f"--hand must be right or left, got {options.hand!r}")
-    if not (options.fps > 0 and math.isfinite(options.fps)):
-        raise InputError(f"--fps must be positive, got {options.fps}")
+    common.check_fps(options.fps)
     files = list_frames(folder)
     parsed = [parse_frame(path, options.hand) for path in files]
     keypoints = np.stack([k for k, _, _ in parsed])
@@ -131,8 +137,7 @@ def openpose_recording(folder: str | Path, options: OpenPoseImportOptions) -> Re
             "hand": options.hand,
             "mirror": options.mirror,
             "person_choice": "largest total confidence of the hand",
-            "camera": {"fx": options.camera.fx, "fy": options.camera.fy, "cx": options.camera.cx,
-                       "cy": options.camera.cy, "width": options.camera.width, "height": options.camera.height},
+            "camera": common.camera_dict(options.camera),
         },
         extra={
             "side": options.hand,
@@ -144,7 +149,7 @@ def openpose_recording(folder: str | Path, options: OpenPoseImportOptions) -> Re
     )
     return Recording(
         keypoints=keypoints,
-        timestamps_ns=np.round(np.arange(len(files)) * (1e9 / options.fps)).astype(np.int64),
+        timestamps_ns=common.frame_timestamps(len(files), options.fps),
         camera=options.camera,
         shape=default_shape(),
         info=info,

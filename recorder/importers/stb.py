@@ -42,6 +42,7 @@ from recorder.importers import common
 from recorder.recording import FREE_LABEL, Recording, SequenceInfo
 from tracking.camera import Camera
 from tracking.hand_model import forward_kinematics
+from tracking.ik import valid_frames
 
 JOINT0_NOTE = "wrist estimated as 2 * STB palm centre - mean(MCP 5, 9, 13, 17); not measured"
 
@@ -65,6 +66,13 @@ class StbImportOptions:
     """Override of the file's K_left / image_size (None: use the file's)."""
 
 
+def check_options(options: StbImportOptions) -> None:
+    """InputError for a bad fps, noise or seed, before any work."""
+    common.check_fps(options.fps)
+    common.check_noise(options.noise_px)
+    common.check_seed(options.seed)
+
+
 def find_npz(path: str | Path) -> Path:
     path = Path(path)
     if not path.exists():
@@ -80,6 +88,7 @@ def find_npz(path: str | Path) -> Path:
 def load_stb(path: str | Path) -> StbSequence:
     """Load and check an STB npz (module docstring)."""
     npz = find_npz(path)
+    common.check_npz(npz)
     try:
         with np.load(npz, allow_pickle=False) as data:
             missing = [k for k in ("joints", "K_left") if k not in data.files]
@@ -98,12 +107,19 @@ def load_stb(path: str | Path) -> StbSequence:
     bad = np.nonzero(~np.all(np.isfinite(joints), axis=(1, 2)))[0]
     if bad.size:
         raise InputError(f"joints has NaN or infinite values (first in frame {int(bad[0])})", npz)
+    if K.shape != (3, 3) or not (np.issubdtype(K.dtype, np.integer) or np.issubdtype(K.dtype, np.floating)):
+        raise InputError(f"K_left must be a 3 x 3 numeric intrinsic matrix, got {K.dtype} {K.shape}", npz)
     K = np.asarray(K, dtype=float)
     if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[2, 2] != 1 or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise InputError(f"K_left must be a finite 3 x 3 intrinsic matrix with K[2,2] = 1, got {K.tolist()}", npz)
     size = np.asarray(size)
     if size.shape != (2,) or not np.issubdtype(size.dtype, np.integer) or np.any(size <= 0):
-        raise InputError(f"image_size must be two positive integers (width, height), got {size.tolist()}", npz)
+        raise InputError(f"image_size must be two positive integers (width, height), got {size.dtype} {size.shape}"
+                         f"{' ' + str(size.tolist()) if size.size <= 4 else ''}", npz)
+    degenerate = np.flatnonzero(~valid_frames(estimate_wrist(joints)))
+    if degenerate.size:
+        raise InputError(f"joints are degenerate (coincident points, e.g. all zeros) in {degenerate.size} frame(s), "
+                         f"first in frame {int(degenerate[0])}", npz)
     return StbSequence(npz, joints.astype(np.float64), Camera.from_K(K, int(size[0]), int(size[1])))
 
 
@@ -118,6 +134,7 @@ def stb_recording(seq: StbSequence, options: StbImportOptions) -> Recording:
     """The free-motion recording of an STB sequence (module docstring)."""
     if options.side not in ("auto", "right", "left"):
         raise InputError(f"--side must be auto, right or left, got {options.side!r}")
+    check_options(options)
     joints = estimate_wrist(seq.joints)
     votes = common.handedness(joints)
     right_fraction = float(np.mean(votes > 0))
@@ -129,7 +146,7 @@ def stb_recording(seq: StbSequence, options: StbImportOptions) -> Recording:
     fit = common.fit_sequence(joints)
     measured = np.linalg.norm(forward_kinematics(fit.poses, fit.shape)[:, 1:] - joints[:, 1:], axis=-1).mean(axis=1)
     T = joints.shape[0]
-    frames = np.arange(T)
+    timestamps_ns = common.frame_timestamps(T, options.fps)
     info = SequenceInfo(
         subject=options.subject,
         source=options.source,
@@ -140,7 +157,7 @@ def stb_recording(seq: StbSequence, options: StbImportOptions) -> Recording:
             "camera": common.camera_dict(camera),
             "noise_px": options.noise_px,
             "seed": options.seed,
-            "confidence_model": "exp(-|noise|^2/(8 noise_px^2)); 0 behind the camera or outside the image",
+            "confidence_model": common.CONFIDENCE_MODEL,
             "joint0": JOINT0_NOTE,
             "side": side,
             "side_option": options.side,
@@ -159,7 +176,7 @@ def stb_recording(seq: StbSequence, options: StbImportOptions) -> Recording:
     )
     return Recording(
         keypoints=common.simulate_keypoints(joints, camera, options.noise_px, common.sequence_rng(options.seed, 0)),
-        timestamps_ns=np.round(frames * (1e9 / options.fps)).astype(np.int64),
+        timestamps_ns=timestamps_ns,
         camera=camera,
         shape=fit.shape,  # type: ignore[arg-type]
         poses=fit.poses,

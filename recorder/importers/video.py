@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from recorder.errors import InputError
+from recorder.importers import common
 from recorder.recording import Recording, SequenceInfo
 from tracking.camera import Camera
 from tracking.hand_model import default_shape
@@ -190,10 +191,11 @@ def video_recording(
         raise InputError(f"--hand must be any, right or left, got {options.hand!r}")
     if not 0 <= options.jpeg_quality <= 100:
         raise InputError(f"--jpeg-quality must be in 0..100, got {options.jpeg_quality}")
+    if options.fps is not None:
+        common.check_fps(options.fps)
     frames, count, video_fps = read_frames(path)
     fps = options.fps or video_fps or 30.0
-    if not (fps > 0 and math.isfinite(fps)):
-        raise InputError(f"--fps must be positive, got {fps}")
+    common.check_fps(fps, "--fps" if options.fps else f"the frame rate of {Path(path).name} (give --fps)")
     keypoints, images, found = [], [], 0
     size: tuple[int, int] | None = None
     for name, bgr in tqdm(frames, total=count or None, unit="frame", desc="detect", disable=None if progress is None else not progress):
@@ -234,7 +236,7 @@ def video_recording(
     )
     return Recording(
         keypoints=np.stack(keypoints),
-        timestamps_ns=np.round(np.arange(T) * (1e9 / fps)).astype(np.int64),
+        timestamps_ns=common.frame_timestamps(T, fps),
         camera=camera,
         shape=default_shape(),
         images=images if options.images else None,

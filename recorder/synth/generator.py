@@ -35,7 +35,8 @@ A sequence alternates free-motion segments and executions of actions::
   ``10 t^3 - 15 t^4 + 6 t^5``: timing is non-uniform inside an execution and every angle
   stays between its key values, hence inside the joint limits.
 * The labelled **phase** is the thesis's alignment (4.1.3): piecewise linear in frames,
-  0 at the start key frame, 0.5 at the middle one, 1 at the end one; NaN on free frames.
+  0 at the start key frame, 0.5 at the middle one, 1 at the end one
+  (``tracking.alignment.frame_phases``); NaN on free frames.
 * **Global motion**: during an execution the palm moves on a minimum-jerk path from an
   approach point to the grasp point and the wrist turns toward the action's grasp
   orientation; during free motion position and orientation wander through random
@@ -67,7 +68,14 @@ import numpy as np
 from scipy.interpolate import CubicHermiteSpline, PchipInterpolator
 
 from recorder.recording import FREE_LABEL, Execution, Recording, SequenceInfo
-from recorder.synth.actions import Action, finger_limits, get_action, style_synergies
+from recorder.synth.actions import (
+    KEY_PHASES,
+    Action,
+    finger_limits,
+    get_action,
+    style_synergies,
+)
+from tracking.alignment import frame_phases
 from tracking.camera import Camera, default_camera
 from tracking.hand_model import (
     HandShape,
@@ -463,10 +471,12 @@ def time_warp(t: np.ndarray, a1: float, a2: float) -> np.ndarray:
 
 
 def aligned_phase(n_frames: int, middle: int) -> np.ndarray:
-    """Phase of each frame of an execution: 0 at frame 0, 0.5 at ``middle``, 1 at the last."""
-    i = np.arange(n_frames, dtype=float)
-    last = n_frames - 1
-    return np.where(i <= middle, 0.5 * i / middle, 0.5 + 0.5 * (i - middle) / (last - middle))
+    """Phase of each frame of an execution: 0 at frame 0, 0.5 at ``middle``, 1 at the last.
+
+    ``tracking.alignment.frame_phases`` with key frames (0, middle, n_frames - 1), the warp
+    the priors' training aligns executions with.
+    """
+    return frame_phases(n_frames, (0, middle, n_frames - 1), KEY_PHASES)
 
 
 def _execution(

@@ -12,10 +12,22 @@ from typing import Any
 
 from tqdm import tqdm
 
+from recorder.atomic import check_output
 from recorder.errors import InputError
-from replay.priors import TrainingSource, load_priors, save_priors, sha256_file, summary_lines, train_priors
+from replay.priors import (
+    MAX_FRAMES,
+    TrainingSource,
+    load_priors,
+    save_priors,
+    sha256_file,
+    summary_lines,
+    train_priors,
+    unconverged_actions,
+)
 
 DEFAULT_COMPONENTS = 4
+SHOWN_RECORDINGS = 5
+"""Training recordings listed after training (``--info --full`` lists all)."""
 _ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -39,8 +51,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                        help=f"latent dimensions per action (default {DEFAULT_COMPONENTS})")
     group.add_argument("--variance", type=float, metavar="F",
                        help="instead: smallest latent dimension explaining fraction F of each action's variance")
-    p.add_argument("--frames", type=int, default=12, help="aligned frames per execution (default 12)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the EM initialisation (default 0)")
+    p.add_argument("--frames", type=int, default=12,
+                   help=f"aligned frames per execution, 2..{MAX_FRAMES} (default 12)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the EM initialisation, >= 0 (default 0)")
     p.add_argument("--em", choices=("px-em", "em"), default="px-em",
                    help="px-em (default): parameter-expanded EM, reaches the ML solution in tens of "
                         "iterations; em: the thesis's plain EM (may need tens of thousands)")
@@ -50,6 +63,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                         "(to rebuild a bundled file byte-identically at another commit)")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
     p.add_argument("--info", type=Path, metavar="PRIORS", help="print a summary of a priors file and exit")
+    p.add_argument("--full", action="store_true",
+                   help=f"list every training recording (by default the first {SHOWN_RECORDINGS})")
     p.set_defaults(func=run)
 
 
@@ -57,24 +72,35 @@ def run(args: argparse.Namespace) -> int:
     if args.info is not None:
         if args.recordings or args.out is not None:
             raise InputError("--info takes no recordings and no --out")
-        for line in summary_lines(load_priors(args.info)):
+        for line in summary_lines(load_priors(args.info), max_training=None if args.full else SHOWN_RECORDINGS):
             print(line)
         return 0
     if args.out is None:
         raise InputError("--out PRIORS is required (or --info PRIORS)")
     if not args.recordings:
         raise InputError("no training recordings given")
-    if args.out.exists() and not args.force:
-        raise InputError("output exists already (use --force to overwrite)", args.out)
     if args.max_iter < 1:
         raise InputError(f"--max-iter must be at least 1, got {args.max_iter}")
+    if not 2 <= args.frames <= MAX_FRAMES:
+        raise InputError(f"--frames must be in 2..{MAX_FRAMES}, got {args.frames}")
+    if args.seed < 0:
+        raise InputError(f"--seed must be at least 0, got {args.seed}")
     paths = _expand(args.recordings)
+    # before hours of training, not after
+    check_output(args.out, overwrite=args.force, what="priors file", inputs=paths)
     # imported here so that `replay --help` does not load the MCAP stack
     from recorder.mcap_io import read_recording
 
     sources = []
+    seen: dict[str, Path] = {}
     for path in tqdm(paths, desc="reading", unit="file", file=sys.stderr, leave=False, disable=None):
-        sources.append(TrainingSource(path.name, sha256_file(path), read_recording(path)))
+        digest = sha256_file(path)
+        if digest in seen:
+            # the same recording twice would count its executions twice
+            tqdm.write(f"replay train: skipping duplicate {path} (same content as {seen[digest]})", file=sys.stderr)
+            continue
+        seen[digest] = path
+        sources.append(TrainingSource(path.name, digest, read_recording(path)))
     components = args.components if args.components is not None or args.variance is not None else DEFAULT_COMPONENTS
     priors = train_priors(
         sources,
@@ -87,8 +113,12 @@ def run(args: argparse.Namespace) -> int:
         algorithm=args.em,
     )
     save_priors(args.out, priors, overwrite=args.force)
-    for line in summary_lines(priors):
+    for line in summary_lines(priors, max_training=SHOWN_RECORDINGS):
         print(line)
+    unconverged = unconverged_actions(priors)
+    if unconverged:
+        print(f"replay train: warning: EM did not converge within --max-iter {args.max_iter} for "
+              f"{', '.join(unconverged)} (raise --max-iter)", file=sys.stderr)
     print(f"wrote {args.out}")
     return 0
 
@@ -121,13 +151,14 @@ def _code_version(override: str | None) -> dict[str, Any]:
 
 
 def _git_dirty() -> bool:
-    """Whether tracked files differ from HEAD (read-only ``git status``)."""
+    """Whether tracked files differ from HEAD. ``git diff --quiet`` only reads (``git status``
+    may refresh and rewrite ``.git/index``); exit 1 means differences, anything else counts as dirty."""
     try:
-        out = subprocess.run(["git", "-C", str(_ROOT), "status", "--porcelain", "--untracked-files=no"],
+        out = subprocess.run(["git", "-C", str(_ROOT), "diff", "--quiet", "HEAD", "--"],
                              capture_output=True, text=True, timeout=10, check=False)
     except (OSError, subprocess.SubprocessError):
         return True
-    return out.returncode != 0 or bool(out.stdout.strip())
+    return out.returncode != 0
 
 
 def _package_version() -> str:
@@ -143,8 +174,16 @@ def _package_version() -> str:
 
 
 def _git_commit() -> str | None:
-    """HEAD's commit of the source tree (read-only), or None outside a git checkout."""
+    """HEAD's commit of the source tree (read-only), or None outside its own git checkout.
+
+    An installed or unpacked copy may sit inside some unrelated repository, whose commit would
+    misname the code: only a checkout whose top level is the package's parent counts.
+    """
     try:
+        top = subprocess.run(["git", "-C", str(_ROOT), "rev-parse", "--show-toplevel"],
+                             capture_output=True, text=True, timeout=5, check=False)
+        if top.returncode != 0 or not top.stdout.strip() or Path(top.stdout.strip()).resolve() != _ROOT:
+            return None
         out = subprocess.run(["git", "-C", str(_ROOT), "rev-parse", "--verify", "-q", "HEAD"],
                              capture_output=True, text=True, timeout=5, check=False)
     except (OSError, subprocess.SubprocessError):

@@ -6,6 +6,7 @@ import argparse
 import hashlib
 from pathlib import Path
 
+from recorder.atomic import check_output
 from recorder.mcap_io import RecordingReader
 from replay.rerun_log import write_rrd
 
@@ -25,10 +26,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     out = args.out or args.recording.with_suffix(".rrd")
+    # --force replaces an old output, never the recording being read
+    check_output(out, overwrite=args.force, what=".rrd file", inputs=[args.recording])
     with RecordingReader(args.recording) as reader:
         # The recording id is a digest of the input, so the same file always maps to the same recording.
         with args.recording.open("rb") as f:
             recording_id = hashlib.file_digest(f, "sha256").hexdigest()[:32]
-        count = write_rrd(out, recording_id, reader.camera, reader.frames(), overwrite=args.force)
+        count = write_rrd(out, recording_id, reader.camera, reader.frames(), overwrite=args.force,
+                          inputs=[args.recording])
     print(f"wrote {out} ({count} frames); open it with: rerun {out}")
     return 0
