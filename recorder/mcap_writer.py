@@ -16,7 +16,6 @@ import numpy as np
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.Color_pb2 import Color
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
-from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
 from google.protobuf.timestamp_pb2 import Timestamp
@@ -182,27 +181,6 @@ def _shape_message(shape: HandShape) -> pb.HandShape:
     return message
 
 
-def _annotations(keypoints: np.ndarray, ts: int) -> ImageAnnotations:
-    stamp = _timestamp(ts)
-    visible = keypoints[:, 2] > 0
-    # Foxglove puts the origin at the top-left corner of the top-left pixel, OpenCV at its centre.
-    uv = keypoints[:, :2].astype(np.float64) + 0.5
-    message = ImageAnnotations()
-    points = message.points.add(
-        timestamp=stamp, type=PointsAnnotation.POINTS, outline_color=_KEYPOINT_COLOR, thickness=6.0
-    )
-    for u, v in uv[visible]:
-        points.points.add(x=u, y=v)
-    bones = message.points.add(
-        timestamp=stamp, type=PointsAnnotation.LINE_LIST, outline_color=_BONE_COLOR, thickness=2.0
-    )
-    for a, b in S.SKELETON_EDGES:
-        if visible[a] and visible[b]:
-            bones.points.add(x=uv[a, 0], y=uv[a, 1])
-            bones.points.add(x=uv[b, 0], y=uv[b, 1])
-    return message
-
-
 # Wire format of one foxglove.Point2 inside PointsAnnotation.points (field 3):
 # tag 0x1a, length 18, then x (field 1, double, tag 0x09) and y (field 2, double, tag 0x11).
 _POINT_RECORD = np.dtype([("tag", "u1"), ("len", "u1"), ("tx", "u1"), ("x", "<f8"), ("ty", "u1"), ("y", "<f8")])
@@ -212,10 +190,14 @@ _BONES_TAIL = PointsAnnotation(outline_color=_BONE_COLOR, thickness=2.0).Seriali
 
 
 def _annotations_bytes(keypoints: np.ndarray, ts: int) -> bytes:
-    """``_annotations(keypoints, ts).SerializeToString()``, about 4x faster: points encoded by numpy.
+    """The serialised ``foxglove.ImageAnnotations`` of one frame's keypoints, about 4x faster
+    than building the message: the points are encoded by numpy.
 
-    Decodes to the same message; differs in bytes only where a coordinate is exactly 0.0,
-    which protobuf would omit.
+    One ``POINTS`` annotation with the visible keypoints and one ``LINE_LIST`` with the bones
+    whose ends are both visible, at ``u + 0.5, v + 0.5``: Foxglove puts the origin at the
+    top-left corner of the top-left pixel, OpenCV at its centre. Decodes to the message that
+    protobuf would build (tests/test_mcap_io.py holds that reference); differs in bytes only
+    where a coordinate is exactly 0.0, which protobuf would omit.
     """
     visible = keypoints[:, 2] > 0
     uv = keypoints[:, :2].astype(np.float64) + 0.5

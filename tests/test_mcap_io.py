@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mcap.reader import NonSeekingReader, SeekingReader
+from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
 from mcap.writer import CompressionType, IndexType, Writer
 
 import schemas as S
@@ -180,13 +182,35 @@ def test_annotations_hold_visible_keypoints_and_bones(full: Recording, full_file
     assert len(bones.points) == 2 * n_bones == 2 * 18  # keypoint 5 of frame 3 is missing: 2 of 20 bones gone
 
 
+def _reference_annotations(keypoints: np.ndarray, ts: int) -> ImageAnnotations:
+    """The annotations built with protobuf, field by field: the oracle for the fast encoder."""
+    stamp = mcap_writer._timestamp(ts)
+    visible = keypoints[:, 2] > 0
+    # Foxglove puts the origin at the top-left corner of the top-left pixel, OpenCV at its centre.
+    uv = keypoints[:, :2].astype(np.float64) + 0.5
+    message = ImageAnnotations()
+    points = message.points.add(
+        timestamp=stamp, type=PointsAnnotation.POINTS, outline_color=mcap_writer._KEYPOINT_COLOR, thickness=6.0
+    )
+    for u, v in uv[visible]:
+        points.points.add(x=u, y=v)
+    bones = message.points.add(
+        timestamp=stamp, type=PointsAnnotation.LINE_LIST, outline_color=mcap_writer._BONE_COLOR, thickness=2.0
+    )
+    for a, b in S.SKELETON_EDGES:
+        if visible[a] and visible[b]:
+            bones.points.add(x=uv[a, 0], y=uv[a, 1])
+            bones.points.add(x=uv[b, 0], y=uv[b, 1])
+    return message
+
+
 def test_fast_annotation_encoding_equals_protobuf() -> None:
     rng = np.random.default_rng(3)
     for t in range(50):
         keypoints = rng.uniform(-10, 650, (21, 3)).astype(np.float32)
         keypoints[:, 2] = (rng.uniform(size=21) > t / 50) * rng.uniform(0.1, 1, 21)
         ts = 1_700_000_000_123_456_789 + t
-        assert mcap_writer._annotations_bytes(keypoints, ts) == mcap_writer._annotations(keypoints, ts).SerializeToString()
+        assert mcap_writer._annotations_bytes(keypoints, ts) == _reference_annotations(keypoints, ts).SerializeToString()
 
 
 def _messages(path: Path, topic: str, frame: int):
