@@ -77,6 +77,19 @@ def check_seed(seed: int) -> int:
     return int(seed)
 
 
+def find_npz(path: str | Path) -> Path:
+    """The archive: ``path`` itself, or the one .npz inside the folder ``path``."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError("no such file or folder", path)
+    if path.is_dir():
+        npzs = sorted(path.glob("*.npz"))
+        if len(npzs) != 1:
+            raise InputError(f"expected exactly one .npz in the folder, found {len(npzs)}", path)
+        return npzs[0]
+    return path
+
+
 def check_npz(path: Path) -> None:
     """InputError unless ``path`` starts like a zip archive (an .npz); before ``np.load``, whose
     message for other files ("pickled (object) data") misleads."""

@@ -105,16 +105,7 @@ class JointsImportOptions:
 
 def load_archive(path: str | Path, index: str | Path | None = None) -> JointsArchive:
     """Load ``path`` (folder with one .npz and index.csv, or the .npz) and check its layout."""
-    path = Path(path)
-    if not path.exists():
-        raise InputError("no such file or folder", path)
-    if path.is_dir():
-        npzs = sorted(path.glob("*.npz"))
-        if len(npzs) != 1:
-            raise InputError(f"expected exactly one .npz in the folder, found {len(npzs)}", path)
-        npz_path = npzs[0]
-    else:
-        npz_path = path
+    npz_path = common.find_npz(path)
     index_path = Path(index) if index is not None else npz_path.parent / "index.csv"
     arrays = _load_npz(npz_path)
     rows, columns = _load_index(index_path, int(arrays["seq_first_frame"].shape[0]))

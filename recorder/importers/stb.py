@@ -73,21 +73,9 @@ def check_options(options: StbImportOptions) -> None:
     common.check_seed(options.seed)
 
 
-def find_npz(path: str | Path) -> Path:
-    path = Path(path)
-    if not path.exists():
-        raise InputError("no such file or folder", path)
-    if path.is_dir():
-        npzs = sorted(path.glob("*.npz"))
-        if len(npzs) != 1:
-            raise InputError(f"expected exactly one .npz in the folder, found {len(npzs)}", path)
-        return npzs[0]
-    return path
-
-
 def load_stb(path: str | Path) -> StbSequence:
     """Load and check an STB npz (module docstring)."""
-    npz = find_npz(path)
+    npz = common.find_npz(path)
     common.check_npz(npz)
     try:
         with np.load(npz, allow_pickle=False) as data:
