@@ -135,6 +135,23 @@ def executions_of(recording: Recording, name: str = "recording") -> list[tuple[s
     return out
 
 
+def check_training_settings(*, n_components: int | None, variance: float | None, n_frames: int, seed: int,
+                            max_iter: int) -> None:
+    """InputError for settings ``train_priors`` cannot use; callers run it before reading any data."""
+    if (n_components is None) == (variance is None):
+        raise InputError("give exactly one of --components and --variance")
+    if n_components is not None and n_components < 1:
+        raise InputError(f"--components must be at least 1, got {n_components}")
+    if variance is not None and not 0.0 < variance <= 1.0:
+        raise InputError(f"--variance must be in (0, 1], got {variance}")
+    if not 2 <= n_frames <= MAX_FRAMES:
+        raise InputError(f"--frames must be in 2..{MAX_FRAMES}, got {n_frames}")
+    if seed < 0:
+        raise InputError(f"--seed must be at least 0, got {seed}")
+    if max_iter < 1:
+        raise InputError(f"--max-iter must be at least 1, got {max_iter}")
+
+
 def train_priors(
     sources: Sequence[TrainingSource],
     *,
@@ -155,16 +172,8 @@ def train_priors(
     capped at n_executions - 2, below which PPCA has no noise left. Each action's EM is
     seeded with ``seed`` and the action's index.
     """
-    if (n_components is None) == (variance is None):
-        raise InputError("give exactly one of --components and --variance")
-    if n_components is not None and n_components < 1:
-        raise InputError(f"--components must be at least 1, got {n_components}")
-    if variance is not None and not 0.0 < variance <= 1.0:
-        raise InputError(f"--variance must be in (0, 1], got {variance}")
-    if not 2 <= n_frames <= MAX_FRAMES:
-        raise InputError(f"--frames must be in 2..{MAX_FRAMES}, got {n_frames}")
-    if seed < 0:
-        raise InputError(f"--seed must be at least 0, got {seed}")
+    check_training_settings(n_components=n_components, variance=variance, n_frames=n_frames, seed=seed,
+                            max_iter=max_iter)
     if not sources:
         raise InputError("no training recordings given")
     ordered = sorted(sources, key=lambda s: (s.sha256, s.name))

@@ -17,6 +17,7 @@ from recorder.errors import InputError
 from replay.priors import (
     MAX_FRAMES,
     TrainingSource,
+    check_training_settings,
     load_priors,
     save_priors,
     sha256_file,
@@ -79,12 +80,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--out PRIORS is required (or --info PRIORS)")
     if not args.recordings:
         raise InputError("no training recordings given")
-    if args.max_iter < 1:
-        raise InputError(f"--max-iter must be at least 1, got {args.max_iter}")
-    if not 2 <= args.frames <= MAX_FRAMES:
-        raise InputError(f"--frames must be in 2..{MAX_FRAMES}, got {args.frames}")
-    if args.seed < 0:
-        raise InputError(f"--seed must be at least 0, got {args.seed}")
+    components = args.components if args.components is not None or args.variance is not None else DEFAULT_COMPONENTS
+    check_training_settings(n_components=components, variance=args.variance, n_frames=args.frames, seed=args.seed,
+                            max_iter=args.max_iter)
     paths = _expand(args.recordings)
     # before hours of training, not after
     check_output(args.out, overwrite=args.force, what="priors file", inputs=paths)
@@ -101,7 +99,6 @@ def run(args: argparse.Namespace) -> int:
             continue
         seen[digest] = path
         sources.append(TrainingSource(path.name, digest, read_recording(path)))
-    components = args.components if args.components is not None or args.variance is not None else DEFAULT_COMPONENTS
     priors = train_priors(
         sources,
         n_components=components,
