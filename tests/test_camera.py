@@ -52,3 +52,9 @@ def test_from_k_round_trip_and_errors() -> None:
 def test_default_camera_values() -> None:
     cam = default_camera()
     assert (cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height) == (615.0, 615.0, 320.0, 240.0, 640, 480)
+
+
+def test_to_dict_round_trips() -> None:
+    camera = Camera(600.5, 601.0, 319.5, 241.25, 800, 600)
+    assert camera.to_dict() == {"fx": 600.5, "fy": 601.0, "cx": 319.5, "cy": 241.25, "width": 800, "height": 600}
+    assert Camera(**camera.to_dict()) == camera

@@ -5,6 +5,7 @@ Projection agrees with ``cv2.projectPoints`` with zero distortion (tested).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +29,10 @@ class Camera:
     def K(self) -> np.ndarray:
         """3 x 3 intrinsic matrix."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def to_dict(self) -> dict[str, float | int]:
+        """The intrinsics by name (for JSON metadata and summaries)."""
+        return dataclasses.asdict(self)
 
     @classmethod
     def from_K(cls, K: np.ndarray, width: int = DEFAULT_WIDTH, height: int = DEFAULT_HEIGHT) -> "Camera":

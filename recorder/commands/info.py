@@ -74,7 +74,7 @@ def summarise(path: str) -> dict[str, Any]:
             "duration_s": (reader.end_ns - reader.start_ns) / 1e9,
             "start_ns": reader.start_ns,
             "end_ns": reader.end_ns,
-            "camera": _camera(reader.camera),
+            "camera": reader.camera.to_dict(),
             "sequence": {"subject": info.subject, "source": info.source, "fps": info.fps, "actions": info.actions},
             "ground_truth": {
                 "poses": has_pose,
@@ -111,7 +111,7 @@ def summarise_recovered(path: str, error: InputError) -> dict[str, Any]:
         "duration_s": (int(rec.timestamps_ns[-1]) - int(rec.timestamps_ns[0])) / 1e9,
         "start_ns": int(rec.timestamps_ns[0]),
         "end_ns": int(rec.timestamps_ns[-1]),
-        "camera": _camera(rec.camera),
+        "camera": rec.camera.to_dict(),
         "sequence": {"subject": info.subject, "source": info.source, "fps": info.fps, "actions": info.actions},
         "ground_truth": {
             "poses": rec.poses is not None,
@@ -134,17 +134,6 @@ def summarise_recovered(path: str, error: InputError) -> dict[str, Any]:
             "cut_executions": recovered.cut_executions,
             "missing_executions": recovered.missing_executions,
         },
-    }
-
-
-def _camera(camera: Any) -> dict[str, float | int]:
-    return {
-        "fx": camera.fx,
-        "fy": camera.fy,
-        "cx": camera.cx,
-        "cy": camera.cy,
-        "width": camera.width,
-        "height": camera.height,
     }
 
 

@@ -179,12 +179,6 @@ def load_calibration(path: Path) -> Camera:
     return checked_camera(data, path)
 
 
-def camera_dict(camera: Camera) -> dict[str, float | int]:
-    """The camera's intrinsics as stored in ``info.generator``."""
-    return {"fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy,
-            "width": camera.width, "height": camera.height}
-
-
 def simulate_keypoints(joints: np.ndarray, camera: Camera, noise_px: float, rng: np.random.Generator) -> np.ndarray:
     """Keypoints (T, 21, 3) float32 from joints (T, 21, 3) by the model of the module docstring."""
     joints = np.asarray(joints, dtype=float)

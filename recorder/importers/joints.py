@@ -310,7 +310,7 @@ def sequence_recording(archive: JointsArchive, seq: int, options: JointsImportOp
             "importer": "recorder import joints",
             "archive": archive.npz_path.name,
             "seq": seq,
-            "camera": common.camera_dict(options.camera),
+            "camera": options.camera.to_dict(),
             "noise_px": options.noise_px,
             "seed": options.seed,
             "confidence_model": common.CONFIDENCE_MODEL,

@@ -137,7 +137,7 @@ def openpose_recording(folder: str | Path, options: OpenPoseImportOptions) -> Re
             "hand": options.hand,
             "mirror": options.mirror,
             "person_choice": "largest total confidence of the hand",
-            "camera": common.camera_dict(options.camera),
+            "camera": options.camera.to_dict(),
         },
         extra={
             "side": options.hand,

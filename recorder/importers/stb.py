@@ -142,7 +142,7 @@ def stb_recording(seq: StbSequence, options: StbImportOptions) -> Recording:
         generator={
             "importer": "recorder import stb",
             "file": seq.path.name,
-            "camera": common.camera_dict(camera),
+            "camera": camera.to_dict(),
             "noise_px": options.noise_px,
             "seed": options.seed,
             "confidence_model": common.CONFIDENCE_MODEL,
