@@ -133,7 +133,12 @@ def _confidence_colors(conf: np.ndarray) -> np.ndarray:
 def _log_block(stream: rr.RecordingStream, block: list[Frame], t0: int, last_label: str | None) -> str | None:
     index = np.array([f.index for f in block], dtype=np.int64)
     seconds = np.array([(f.timestamp_ns - t0) * 1e-9 for f in block])
-    times = [rr.TimeColumn("frame", sequence=index), rr.TimeColumn("time", duration=seconds)]
+
+    def timeline(rows: slice | list[int] = slice(None)) -> list[rr.TimeColumn]:
+        # Both timelines for the chosen frames of the block, in block order.
+        return [rr.TimeColumn("frame", sequence=index[rows]), rr.TimeColumn("time", duration=seconds[rows])]
+
+    times = timeline()
 
     kp = np.stack([f.keypoints for f in block]).astype(np.float64)
     visible = kp[..., 2] > 0
@@ -155,12 +160,10 @@ def _log_block(stream: rr.RecordingStream, block: list[Frame], t0: int, last_lab
 
     with_joints = [i for i, f in enumerate(block) if f.joints is not None]
     if with_joints:
-        sub = [rr.TimeColumn("frame", sequence=index[with_joints]),
-               rr.TimeColumn("time", duration=seconds[with_joints])]
         joints = np.stack([block[i].joints for i in with_joints]).reshape(-1, 3)
         stream.send_columns(
             "world/ground_truth/joints",
-            indexes=sub,
+            indexes=timeline(with_joints),
             columns=rr.Points3D.columns(
                 positions=joints,
                 keypoint_ids=np.tile(np.arange(21), len(with_joints)),
@@ -174,18 +177,19 @@ def _log_block(stream: rr.RecordingStream, block: list[Frame], t0: int, last_lab
         rows = [i for i, _ in phases]
         stream.send_columns(
             "status/phase",
-            indexes=[rr.TimeColumn("frame", sequence=index[rows]), rr.TimeColumn("time", duration=seconds[rows])],
+            indexes=timeline(rows),
             columns=rr.Scalars.columns(scalars=np.array([p for _, p in phases])),
         )
 
     for i, frame in enumerate(block):
-        if frame.label is not None and frame.label != last_label:
-            stream.set_time("frame", sequence=int(index[i]))
-            stream.set_time("time", duration=float(seconds[i]))
+        new_label = frame.label is not None and frame.label != last_label
+        if not new_label and frame.image is None:
+            continue
+        stream.set_time("frame", sequence=int(index[i]))
+        stream.set_time("time", duration=float(seconds[i]))
+        if new_label:
             stream.log("status/label", rr.TextLog(f"frame {index[i]}: {frame.label}"))
             last_label = frame.label
         if frame.image is not None:
-            stream.set_time("frame", sequence=int(index[i]))
-            stream.set_time("time", duration=float(seconds[i]))
             stream.log("world/camera/image", rr.EncodedImage(contents=frame.image))
     return last_label
