@@ -85,7 +85,7 @@ def log_static_scene(stream: rr.RecordingStream, camera: Camera) -> None:
     )
 
 
-def log_frames(stream: rr.RecordingStream, frames: Iterable[Frame]) -> int:
+def log_frames(stream: rr.RecordingStream, frames: Iterable[Frame], image_format: str = "jpeg") -> int:
     """Log every frame of a recording in blocks; returns the number of frames logged."""
     count = 0
     t0: int | None = None
@@ -93,21 +93,23 @@ def log_frames(stream: rr.RecordingStream, frames: Iterable[Frame]) -> int:
     for block in _blocks(frames, BLOCK_FRAMES):
         if t0 is None:
             t0 = block[0].timestamp_ns
-        last_label = _log_block(stream, block, t0, last_label)
+        last_label = _log_block(stream, block, t0, last_label, f"image/{image_format}")
         count += len(block)
     return count
 
 
 def write_rrd(path: str | Path, recording_id: str, camera: Camera, frames: Iterable[Frame],
-              *, overwrite: bool = False, inputs: Iterable[str | Path] = ()) -> int:
+              *, image_format: str = "jpeg", overwrite: bool = False, inputs: Iterable[str | Path] = ()) -> int:
     """Write an .rrd file atomically (temporary file, then rename); returns the frames logged.
+
+    ``image_format`` is the recording's image encoding ("jpeg" or "png"), which Rerun needs to decode them.
 
     ``InputError`` (before anything is logged) if ``path`` is one of ``inputs``."""
     stream = open_stream(recording_id)
     with atomic_path(path, overwrite=overwrite, what=".rrd file", inputs=inputs) as tmp:
         stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=blueprint())
         log_static_scene(stream, camera)
-        count = log_frames(stream, frames)
+        count = log_frames(stream, frames, image_format)
         stream.flush()
         stream.disconnect()
     return count
@@ -130,7 +132,8 @@ def _confidence_colors(conf: np.ndarray) -> np.ndarray:
     return np.stack([255 * (1 - c), 255 * c, np.full_like(c, 60), np.full_like(c, 255)], axis=-1).astype(np.uint8)
 
 
-def _log_block(stream: rr.RecordingStream, block: list[Frame], t0: int, last_label: str | None) -> str | None:
+def _log_block(stream: rr.RecordingStream, block: list[Frame], t0: int, last_label: str | None,
+               media_type: str) -> str | None:
     index = np.array([f.index for f in block], dtype=np.int64)
     seconds = np.array([(f.timestamp_ns - t0) * 1e-9 for f in block])
 
@@ -191,5 +194,5 @@ def _log_block(stream: rr.RecordingStream, block: list[Frame], t0: int, last_lab
             stream.log("status/label", rr.TextLog(f"frame {index[i]}: {frame.label}"))
             last_label = frame.label
         if frame.image is not None:
-            stream.log("world/camera/image", rr.EncodedImage(contents=frame.image))
+            stream.log("world/camera/image", rr.EncodedImage(contents=frame.image, media_type=media_type))
     return last_label

@@ -141,3 +141,26 @@ def test_view_refuses_bad_keypoints(tmp_path: Path, recording_path: tuple[Path, 
     err = capsys.readouterr().err
     assert f"{bad}: topic /hand/keypoints, frame 7: keypoint 2 has confidence 1.7" in err
     assert not (tmp_path / "bad.rrd").exists()
+
+
+def test_images_land_on_their_frames(tmp_path: Path, recording_path: tuple[Path, Recording]) -> None:
+    import dataclasses
+
+    import cv2
+
+    _, rec = recording_path
+    images = []
+    for i in range(T):
+        ok, jpeg = cv2.imencode(".jpg", np.full((8, 8, 3), i * 5, dtype=np.uint8))
+        assert ok
+        images.append(jpeg.tobytes())
+    path = tmp_path / "with_images.mcap"
+    write_recording(path, dataclasses.replace(rec, images=images))
+    out = tmp_path / "with_images.rrd"
+    assert replay_main(["view", str(path), "--out", str(out)]) == 0  # the CLI passes the image format on
+    cols = _columns(out)
+    image = cols["/world/camera/image"]
+    assert image["frame"] == list(range(T))
+    blobs = image["EncodedImage:blob"]
+    assert [bytes(b[0]) for b in blobs] == images
+    assert cols["/status/label"]["frame"] == [0, 15]  # labels still logged only where they change

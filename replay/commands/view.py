@@ -32,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
         # The recording id is a digest of the input, so the same file always maps to the same recording.
         with args.recording.open("rb") as f:
             recording_id = hashlib.file_digest(f, "sha256").hexdigest()[:32]
-        count = write_rrd(out, recording_id, reader.camera, reader.frames(), overwrite=args.force,
-                          inputs=[args.recording])
+        count = write_rrd(out, recording_id, reader.camera, reader.frames(), image_format=reader.image_format,
+                          overwrite=args.force, inputs=[args.recording])
     print(f"wrote {out} ({count} frames); open it with: rerun {out}")
     return 0
