@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import hashlib
 from pathlib import Path
 
 from recorder.atomic import check_output
 from recorder.mcap_io import RecordingReader
+from replay.priors import sha256_file
 from replay.rerun_log import write_rrd
 
 
@@ -30,8 +30,7 @@ def run(args: argparse.Namespace) -> int:
     check_output(out, overwrite=args.force, what=".rrd file", inputs=[args.recording])
     with RecordingReader(args.recording) as reader:
         # The recording id is a digest of the input, so the same file always maps to the same recording.
-        with args.recording.open("rb") as f:
-            recording_id = hashlib.file_digest(f, "sha256").hexdigest()[:32]
+        recording_id = sha256_file(args.recording)[:32]
         count = write_rrd(out, recording_id, reader.camera, reader.frames(), image_format=reader.image_format,
                           overwrite=args.force, inputs=[args.recording])
     print(f"wrote {out} ({count} frames); open it with: rerun {out}")
