@@ -141,7 +141,7 @@ def test_same_recording_twice_counts_once(tmp_path: Path, recordings: list[Path]
 
 def test_out_is_checked_before_training(tmp_path: Path, recordings: list[Path], capsys: pytest.CaptureFixture[str],
                                         monkeypatch: pytest.MonkeyPatch) -> None:
-    import replay.commands.train as train_cmd
+    import replay.provenance as train_cmd
 
     def fail(*args: object, **kwargs: object) -> None:
         raise AssertionError("trained before checking --out")
@@ -206,7 +206,7 @@ def test_unconverged_em_is_reported(tmp_path: Path, recordings: list[Path], caps
 def test_git_provenance_only_from_the_projects_own_checkout(monkeypatch: pytest.MonkeyPatch) -> None:
     import subprocess
 
-    import replay.commands.train as train_cmd
+    import replay.provenance as train_cmd
 
     calls: list[list[str]] = []
     toplevel = {"path": str(train_cmd._ROOT)}
@@ -223,10 +223,10 @@ def test_git_provenance_only_from_the_projects_own_checkout(monkeypatch: pytest.
 
     monkeypatch.setattr(train_cmd.subprocess, "run", fake_run)
     monkeypatch.setattr(train_cmd, "_package_version", lambda: "1.0")
-    assert train_cmd._code_version(None) == {"handreplay": "1.0", "git_commit": "a" * 40, "git_dirty": True}
+    assert train_cmd.code_version(None) == {"handreplay": "1.0", "git_commit": "a" * 40, "git_dirty": True}
     assert not any("status" in cmd for cmd in calls)  # `git status` may rewrite .git/index
     toplevel["path"] = str(train_cmd._ROOT.parent)  # an unrelated repository around an unpacked copy
-    assert train_cmd._code_version(None) == {"handreplay": "1.0"}
+    assert train_cmd.code_version(None) == {"handreplay": "1.0"}
 
 
 def test_train_refuses_bad_keypoints(tmp_path: Path, recordings: list[Path], capsys: pytest.CaptureFixture[str],
