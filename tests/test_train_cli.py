@@ -141,7 +141,7 @@ def test_same_recording_twice_counts_once(tmp_path: Path, recordings: list[Path]
 
 def test_out_is_checked_before_training(tmp_path: Path, recordings: list[Path], capsys: pytest.CaptureFixture[str],
                                         monkeypatch: pytest.MonkeyPatch) -> None:
-    import replay.provenance as train_cmd
+    import replay.commands.train as train_cmd
 
     def fail(*args: object, **kwargs: object) -> None:
         raise AssertionError("trained before checking --out")
