@@ -66,6 +66,8 @@ _CORRUPT_ERRORS: tuple[type[BaseException], ...] = (
     ZstdError,
     MemoryError,
 )
+CORRUPT_ERRORS = _CORRUPT_ERRORS
+"""What other readers of MCAP bytes (run files) catch to report a corrupt file in one line."""
 
 
 @dataclass(frozen=True)

@@ -157,7 +157,8 @@ def _metadata_records(recording: Recording) -> list[tuple[str, dict[str, str]]]:
     ]
 
 
-def _calibration(camera: Camera, ts: int) -> CameraCalibration:
+def calibration_message(camera: Camera, ts: int) -> CameraCalibration:
+    """The ``foxglove.CameraCalibration`` message of ``camera`` (no distortion), stamped ``ts``."""
     fx, fy, cx, cy = float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy)
     return CameraCalibration(
         timestamp=_timestamp(ts),
@@ -282,7 +283,7 @@ def _write(stream: IO[bytes], recording: Recording, *, annotations: bool, chunk_
         writer.add_message(channel_id=channels[topic], log_time=ts, publish_time=ts, data=data, sequence=sequence)
 
     t0 = timestamps[0]
-    add(S.TOPIC_CALIBRATION, _calibration(recording.camera, t0), t0, 0)
+    add(S.TOPIC_CALIBRATION, calibration_message(recording.camera, t0), t0, 0)
     add(S.TOPIC_SHAPE, _shape_message(recording.shape), t0, 0)
     kp_all = recording.keypoints
     for i, ts in enumerate(timestamps):

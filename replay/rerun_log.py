@@ -90,10 +90,10 @@ def log_frames(stream: rr.RecordingStream, frames: Iterable[Frame], image_format
     count = 0
     t0: int | None = None
     last_label: str | None = None
-    for block in _blocks(frames, BLOCK_FRAMES):
+    for block in blocks(frames, BLOCK_FRAMES):
         if t0 is None:
             t0 = block[0].timestamp_ns
-        last_label = _log_block(stream, block, t0, last_label, f"image/{image_format}")
+        last_label = log_block(stream, block, t0, last_label, f"image/{image_format}")
         count += len(block)
     return count
 
@@ -115,7 +115,8 @@ def write_rrd(path: str | Path, recording_id: str, camera: Camera, frames: Itera
     return count
 
 
-def _blocks(frames: Iterable[Frame], size: int) -> Iterator[list[Frame]]:
+def blocks(frames: Iterable[Frame], size: int) -> Iterator[list[Frame]]:
+    """Consecutive lists of ``size`` frames (the last one shorter)."""
     block: list[Frame] = []
     for frame in frames:
         block.append(frame)
@@ -132,8 +133,9 @@ def _confidence_colors(conf: np.ndarray) -> np.ndarray:
     return np.stack([255 * (1 - c), 255 * c, np.full_like(c, 60), np.full_like(c, 255)], axis=-1).astype(np.uint8)
 
 
-def _log_block(stream: rr.RecordingStream, block: list[Frame], t0: int, last_label: str | None,
-               media_type: str) -> str | None:
+def log_block(stream: rr.RecordingStream, block: list[Frame], t0: int, last_label: str | None,
+              media_type: str) -> str | None:
+    """Log a block of recording frames (``t0``: the timestamp of time 0); returns the last label logged."""
     index = np.array([f.index for f in block], dtype=np.int64)
     seconds = np.array([(f.timestamp_ns - t0) * 1e-9 for f in block])
 

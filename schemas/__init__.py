@@ -78,6 +78,34 @@ RECORDING_TOPICS: dict[str, TopicSpec] = {
 }
 """The topics of a recording, in the order the writer registers them."""
 
+# Topics of a tracker run (contract: schemas/RUNS.md).
+TOPIC_RUN_ESTIMATE = "/run/estimate"
+TOPIC_RUN_PARTICLES = "/run/particles"
+TOPIC_RUN_FITS = "/run/fits"
+TOPIC_RUN_DECISION = "/run/decision"
+SCHEMA_TRACKER_ESTIMATE = "handreplay.v1.TrackerEstimate"
+SCHEMA_PARTICLE_CLOUD = "handreplay.v1.ParticleCloud"
+SCHEMA_MODEL_FITS = "handreplay.v1.ModelFits"
+SCHEMA_SWITCH_DECISION = "handreplay.v1.SwitchDecision"
+RUN_FORMAT = "handreplay.run"
+RUN_FORMAT_VERSION = 1
+METADATA_RUN = "handreplay.run"
+"""Key ``lineage``: canonical JSON of what produced the run (schemas/RUNS.md)."""
+METADATA_RUN_SUMMARY = "handreplay.run.summary"
+"""Key ``json``: the run's summary (frames, speed, time in each model, errors), written last."""
+
+RUN_TOPICS: dict[str, TopicSpec] = {
+    spec.topic: spec
+    for spec in (
+        TopicSpec(TOPIC_CALIBRATION, SCHEMA_CAMERA_CALIBRATION, per_frame=False, required=True),
+        TopicSpec(TOPIC_RUN_ESTIMATE, SCHEMA_TRACKER_ESTIMATE, per_frame=True, required=True),
+        TopicSpec(TOPIC_RUN_DECISION, SCHEMA_SWITCH_DECISION, per_frame=True, required=True),
+        TopicSpec(TOPIC_RUN_PARTICLES, SCHEMA_PARTICLE_CLOUD, per_frame=True, required=False),
+        TopicSpec(TOPIC_RUN_FITS, SCHEMA_MODEL_FITS, per_frame=True, required=False),
+    )
+}
+"""The topics of a run, in the order the run writer registers them."""
+
 KEYPOINT_NAMES: tuple[str, ...] = (
     "wrist",
     "thumb_cmc", "thumb_mcp", "thumb_ip", "thumb_tip",

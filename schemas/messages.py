@@ -24,6 +24,10 @@ MESSAGE_TYPES: dict[str, Any] = {
     S.SCHEMA_FRAME_LABEL: pb.FrameLabel,
     S.SCHEMA_HAND_SHAPE: pb.HandShape,
     S.SCHEMA_ARRAY: pb.Array,
+    S.SCHEMA_TRACKER_ESTIMATE: pb.TrackerEstimate,
+    S.SCHEMA_PARTICLE_CLOUD: pb.ParticleCloud,
+    S.SCHEMA_MODEL_FITS: pb.ModelFits,
+    S.SCHEMA_SWITCH_DECISION: pb.SwitchDecision,
 }
 """Schema name (protobuf full name) -> generated message class."""
 

@@ -200,3 +200,16 @@ def quat_point_jacobian(q: np.ndarray, p: np.ndarray) -> np.ndarray:
     J[..., :, 1:] = Jv
     J -= 2.0 * Rp[..., :, None] * q[..., None, :]
     return J / n2[..., None, None]
+
+
+def quat_from_z(v: np.ndarray) -> np.ndarray:
+    """Unit quaternions (..., 4) [w, x, y, z] of the shortest rotation taking +z to the directions v (..., 3).
+
+    q = normalise([1 + z.v, z x v]) for unit v; for v = -z (where that vanishes) a half turn about x.
+    """
+    v = np.asarray(v, dtype=float)
+    v = v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-300)
+    q = np.stack([1.0 + v[..., 2], -v[..., 1], v[..., 0], np.zeros(v.shape[:-1])], axis=-1)
+    opposite = q[..., 0] < 1e-12
+    q[opposite] = [0.0, 1.0, 0.0, 0.0]
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)

@@ -1,0 +1,241 @@
+"""Run files: what a tracker did on every frame of a recording, as MCAP (``schemas/RUNS.md``).
+
+``RunWriter`` streams a run frame by frame (memory stays flat however long the run) into a
+temporary file that replaces the output only when the run finished; zstd chunks with CRCs,
+explicit log times and a fixed header, so identical runs give identical bytes (with
+``timings=False``: compute times are the one thing two identical runs do not share).
+``read_run`` loads a finished run's per-frame estimates and decisions for evaluation.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, TYPE_CHECKING, Any
+
+import numpy as np
+from mcap.reader import make_reader
+from mcap.writer import CompressionType
+from mcap.writer import Writer as McapWriter
+from mcap_protobuf.schema import build_file_descriptor_set
+
+import schemas as S
+from recorder.atomic import atomic_path
+from recorder.errors import InputError
+from recorder.mcap_reader import CORRUPT_ERRORS
+from recorder.mcap_writer import calibration_message
+from schemas.arrays import decode_array, encode_array
+from schemas.messages import MESSAGE_TYPES
+from schemas.v1 import handreplay_pb2 as pb
+from tracking.camera import Camera
+
+if TYPE_CHECKING:
+    from replay.runner import FrameResult
+
+LIBRARY = "handreplay replay (schema handreplay.v1)"
+DEFAULT_CHUNK_SIZE = 4 << 20
+"""Particle clouds are ~100 kB a frame: larger chunks than a recording's keep the index small."""
+
+
+def canonical_json(value: Any) -> str:
+    """Sorted keys, no spaces, NaN refused: the same value always gives the same text."""
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+class RunWriter:
+    """Write one run; use ``open_run`` (a context manager) to get one."""
+
+    def __init__(self, stream: IO[bytes], *, lineage: Mapping[str, Any], camera: Camera, model_names: tuple[str, ...],
+                 particles: bool, fits: bool, timings: bool, chunk_size: int) -> None:
+        self.model_names = model_names
+        self._timings = timings
+        self._writer = McapWriter(stream, chunk_size=chunk_size, compression=CompressionType.ZSTD,
+                                  enable_crcs=True, enable_data_crcs=True)
+        self._writer.start(profile=S.PROFILE, library=LIBRARY)
+        present = {S.TOPIC_RUN_PARTICLES: particles, S.TOPIC_RUN_FITS: fits}
+        self._channels: dict[str, int] = {}
+        for topic, spec in S.RUN_TOPICS.items():
+            if not present.get(topic, True):
+                continue
+            schema_id = self._writer.register_schema(
+                name=spec.schema, encoding=S.SCHEMA_ENCODING,
+                data=build_file_descriptor_set(MESSAGE_TYPES[spec.schema]).SerializeToString())
+            self._channels[topic] = self._writer.register_channel(
+                topic=topic, message_encoding=S.MESSAGE_ENCODING, schema_id=schema_id)
+        self._writer.add_metadata(S.METADATA_RUN, {"lineage": canonical_json(dict(lineage))})
+        self._camera = camera
+        self._n = 0
+
+    def _add(self, topic: str, message: Any, ts: int, sequence: int) -> None:
+        self._writer.add_message(channel_id=self._channels[topic], log_time=ts, publish_time=ts,
+                                 data=message.SerializeToString(), sequence=sequence)
+
+    def add(self, result: FrameResult) -> None:
+        """One frame's estimate, decision and tracker state."""
+        frame, ts = result.frame.index, int(result.frame.timestamp_ns)
+        estimate, hidden, compute_seconds = result.estimate, result.hidden, result.compute_seconds
+        if self._n == 0:
+            self._add(S.TOPIC_CALIBRATION, calibration_message(self._camera, ts), ts, 0)
+        msg = pb.TrackerEstimate(frame=frame, timestamp_ns=ts, model=estimate.model, phase=float(estimate.phase),
+                                 compute_seconds=float(compute_seconds) if self._timings else 0.0)
+        encode_array(np.asarray(estimate.pose, dtype="<f8"), out=msg.pose)
+        encode_array(np.asarray(estimate.joints, dtype="<f8"), out=msg.joints)
+        encode_array(np.asarray(estimate.keypoints, dtype="<f8"), out=msg.keypoints)
+        encode_array(np.asarray(estimate.latent, dtype="<f8"), out=msg.latent)
+        encode_array(np.asarray(hidden, dtype=bool), out=msg.hidden)
+        self._add(S.TOPIC_RUN_ESTIMATE, msg, ts, frame)
+        d = estimate.decision
+        decision = pb.SwitchDecision(frame=frame, timestamp_ns=ts, model=d.model, previous=d.previous,
+                                     reason=d.reason, models=list(self.model_names))
+        encode_array(np.array([d.log_evidence[m] for m in self.model_names], dtype="<f8"), out=decision.log_evidence)
+        encode_array(np.array([d.posterior[m] for m in self.model_names], dtype="<f8"), out=decision.posterior)
+        self._add(S.TOPIC_RUN_DECISION, decision, ts, frame)
+        cloud = estimate.particles
+        if cloud is not None and S.TOPIC_RUN_PARTICLES in self._channels:
+            pc = pb.ParticleCloud(frame=frame, timestamp_ns=ts, ess=float(cloud.ess), resampled=bool(cloud.resampled))
+            encode_array(np.asarray(cloud.poses, dtype="<f4"), out=pc.poses)
+            encode_array(np.asarray(cloud.weights, dtype="<f4"), out=pc.weights)
+            encode_array(np.asarray(cloud.model_ids, dtype="|u1"), out=pc.model_ids)
+            encode_array(np.asarray(cloud.phases, dtype="<f4"), out=pc.phases)
+            encode_array(np.asarray(cloud.latents, dtype="<f4"), out=pc.latents)
+            self._add(S.TOPIC_RUN_PARTICLES, pc, ts, frame)
+        if estimate.fits is not None and S.TOPIC_RUN_FITS in self._channels:
+            fits = pb.ModelFits(frame=frame, timestamp_ns=ts)
+            for name, fit in estimate.fits.items():
+                entry = fits.fits.add(model=name, cost=float(fit.cost), data_cost=float(fit.data_cost),
+                                      phase=float(fit.phase), iterations=int(fit.iterations))
+                encode_array(np.asarray(fit.pose, dtype="<f8"), out=entry.pose)
+                encode_array(np.asarray(fit.latent, dtype="<f8"), out=entry.latent)
+            self._add(S.TOPIC_RUN_FITS, fits, ts, frame)
+        self._n += 1
+
+    def finish(self, summary: Mapping[str, Any]) -> None:
+        """The summary metadata record, then the MCAP summary section."""
+        self._writer.add_metadata(S.METADATA_RUN_SUMMARY, {"json": canonical_json(dict(summary))})
+        self._writer.finish()
+
+
+@contextmanager
+def open_run(path: str | os.PathLike[str], *, lineage: Mapping[str, Any], camera: Camera, model_names: tuple[str, ...],
+             particles: bool, fits: bool, timings: bool = True, overwrite: bool = False,
+             inputs: tuple[str | os.PathLike[str], ...] = (), chunk_size: int = DEFAULT_CHUNK_SIZE) -> Iterator[RunWriter]:
+    """A ``RunWriter`` on a temporary file that becomes ``path`` when the block ends without error.
+
+    The caller must call ``finish`` inside the block; an error (or Ctrl-C) leaves ``path`` as it was.
+    """
+    with atomic_path(path, overwrite=overwrite, what="run file", inputs=inputs) as tmp:
+        try:
+            with open(tmp, "xb") as stream:
+                yield RunWriter(stream, lineage=lineage, camera=camera, model_names=model_names,
+                                particles=particles, fits=fits, timings=timings, chunk_size=chunk_size)
+        except OSError as error:
+            raise InputError(f"cannot write: {error.strerror or error}", path) from None
+
+
+@dataclass(frozen=True)
+class Run:
+    """A finished run, per frame (T rows), without the particle clouds and fits."""
+
+    path: Path
+    lineage: dict[str, Any]
+    summary: dict[str, Any]
+    model_names: tuple[str, ...]
+    frames: np.ndarray
+    """(T,) frame indices into the recording."""
+    timestamps_ns: np.ndarray
+    poses: np.ndarray
+    joints: np.ndarray
+    keypoints: np.ndarray
+    hidden: np.ndarray
+    """(T, 21) bool: keypoints the tracker did not see."""
+    models: list[str]
+    phases: np.ndarray
+    decisions: list[str]
+    reasons: list[str]
+    log_evidence: np.ndarray
+    """(T, M) per model, in ``model_names`` order."""
+    posterior: np.ndarray
+    compute_seconds: np.ndarray
+
+
+def read_lineage(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The lineage record of a run file; ``InputError`` when the file is not a run."""
+    return _metadata(Path(path)).get(S.METADATA_RUN, {}).get("lineage") or _not_a_run(Path(path))
+
+
+def _not_a_run(path: Path) -> dict[str, Any]:
+    raise InputError(f"not a handreplay run (no {S.METADATA_RUN} metadata record)", path)
+
+
+def _metadata(path: Path) -> dict[str, dict[str, Any]]:
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f, validate_crcs=True)
+            out: dict[str, dict[str, Any]] = {}
+            for record in reader.iter_metadata():
+                out[record.name] = {k: json.loads(v) if k in ("lineage", "json") else v for k, v in record.metadata.items()}
+            return out
+    except FileNotFoundError:
+        raise InputError("no such file", path) from None
+    except OSError as error:
+        raise InputError(f"cannot read: {error.strerror or error}", path) from None
+    except CORRUPT_ERRORS as error:
+        raise InputError(f"corrupt run file ({type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''})",
+                         path) from None
+
+
+def read_run(path: str | os.PathLike[str]) -> Run:
+    """Load a run's estimates and decisions; ``InputError`` naming the file when it is not a valid run."""
+    path = Path(path)
+    meta = _metadata(path)
+    if S.METADATA_RUN not in meta:
+        _not_a_run(path)
+    lineage = meta[S.METADATA_RUN]["lineage"]
+    summary = meta.get(S.METADATA_RUN_SUMMARY, {}).get("json", {})
+    estimates: list[pb.TrackerEstimate] = []
+    decisions: list[pb.SwitchDecision] = []
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f, validate_crcs=True)
+            for _, channel, message in reader.iter_messages(topics=[S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION],
+                                                             log_time_order=False):
+                if channel.topic == S.TOPIC_RUN_ESTIMATE:
+                    estimates.append(pb.TrackerEstimate.FromString(message.data))
+                else:
+                    decisions.append(pb.SwitchDecision.FromString(message.data))
+        if not estimates or len(estimates) != len(decisions):
+            raise ValueError(f"{len(estimates)} estimates and {len(decisions)} decisions")
+        estimates.sort(key=lambda m: m.frame)
+        decisions.sort(key=lambda m: m.frame)
+        model_names = tuple(decisions[0].models)
+        return Run(
+            path=path, lineage=lineage, summary=summary, model_names=model_names,
+            frames=np.array([m.frame for m in estimates], dtype=np.int64),
+            timestamps_ns=np.array([m.timestamp_ns for m in estimates], dtype=np.int64),
+            poses=np.stack([decode_array(m.pose) for m in estimates]).reshape(-1, 27),
+            joints=np.stack([decode_array(m.joints) for m in estimates]).reshape(-1, 21, 3),
+            keypoints=np.stack([decode_array(m.keypoints) for m in estimates]).reshape(-1, 21, 2),
+            hidden=np.stack([decode_array(m.hidden) for m in estimates]).reshape(-1, 21).astype(bool),
+            models=[m.model for m in estimates],
+            phases=np.array([m.phase for m in estimates]),
+            decisions=[d.model for d in decisions],
+            reasons=[d.reason for d in decisions],
+            log_evidence=np.stack([decode_array(d.log_evidence) for d in decisions]).reshape(len(decisions), -1),
+            posterior=np.stack([decode_array(d.posterior) for d in decisions]).reshape(len(decisions), -1),
+            compute_seconds=np.array([m.compute_seconds for m in estimates]),
+        )
+    except InputError:
+        raise
+    except CORRUPT_ERRORS as error:
+        detail = str(error).splitlines()[0] if str(error) else ""
+        raise InputError(f"corrupt run file ({type(error).__name__}: {detail})", path) from None
+
+
+def finite_or_none(value: float) -> float | None:
+    """JSON has no NaN: summaries store None where a figure does not exist."""
+    return None if value is None or not math.isfinite(value) else float(value)

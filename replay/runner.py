@@ -1,0 +1,166 @@
+"""Drive a tracker over a recording, frame by frame, and hand every step to the outputs.
+
+One run = one recording, one tracker with its settings, one seed and one occlusion spec.
+The seed gives two independent streams (``numpy.random.SeedSequence(seed).spawn(2)``): the
+tracker's and the occlusion's, so changing the occlusion never changes the tracker's draws
+and the reverse. The occlusion mask covers the whole recording (a frame range sees the
+same occlusion on its frames as a full replay); the run's first frame is never occluded,
+because a tracker starts from a visible hand, as a detector-initialised one would.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from recorder.mcap_reader import Frame
+from replay.run_io import canonical_json, finite_or_none
+from tracking.metrics import joint_errors, pixel_errors, wrist_aligned_errors
+from tracking.occlusion import OcclusionSpec, occlusion_mask
+from tracking.tracker import Estimate, Observation, Tracker
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """One step of a run, as the outputs receive it."""
+
+    frame: Frame
+    estimate: Estimate
+    hidden: np.ndarray
+    """(21,) bool: keypoints the tracker did not see (occluded by the spec or missing)."""
+    occluded: np.ndarray
+    """(21,) bool: keypoints hidden by the occlusion spec only."""
+    compute_seconds: float
+    error_mm: float | None = None
+    """Mean 3D joint error (mm) against ground truth, when the recording has it."""
+    aligned_error_mm: float | None = None
+    pixel_error: float | None = None
+    """Mean 2D error (px) against the ground-truth projection, else against the visible observations."""
+
+
+class Sink(Protocol):
+    def add(self, result: FrameResult) -> None: ...
+
+
+def rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
+    """(tracker, occlusion) generators of a run's seed."""
+    tracker_seq, occlusion_seq = np.random.SeedSequence(seed).spawn(2)
+    return np.random.default_rng(tracker_seq), np.random.default_rng(occlusion_seq)
+
+
+def run_mask(spec: OcclusionSpec, n_frames: int, first: int, rng: np.random.Generator) -> np.ndarray:
+    """(n_frames, 21) occlusion of a run starting at frame ``first`` (which stays visible)."""
+    mask = occlusion_mask(spec, n_frames, rng)
+    if 0 <= first < n_frames:
+        mask[first] = False
+    return mask
+
+
+def run_id(lineage: dict[str, Any]) -> str:
+    """Content hash of what determines a run's result: input, priors, tracker, settings, seed, occlusion, frames.
+
+    Paths and the code version are left out: the same inputs under another name are the same run.
+    """
+    keys = ("tracker", "settings", "seed", "occlusion", "frames")
+    core = {k: lineage.get(k) for k in keys}
+    core["input"] = lineage["input"]["sha256"]
+    core["priors"] = (lineage.get("priors") or {}).get("sha256")
+    return hashlib.sha256(canonical_json(core).encode()).hexdigest()[:16]
+
+
+@dataclass
+class Summary:
+    """Running totals of a run, reported at the end and stored in the run file."""
+
+    model_names: Sequence[str]
+    frames: int = 0
+    compute_seconds: float = 0.0
+    switches: int = 0
+    model_frames: dict[str, int] = field(default_factory=dict)
+    errors_mm: list[float] = field(default_factory=list)
+    aligned_mm: list[float] = field(default_factory=list)
+    pixels: list[float] = field(default_factory=list)
+    wall_seconds: float = 0.0
+
+    def add(self, result: FrameResult) -> None:
+        self.frames += 1
+        self.compute_seconds += result.compute_seconds
+        self.switches += int(result.estimate.decision.switched)
+        model = result.estimate.decision.model
+        self.model_frames[model] = self.model_frames.get(model, 0) + 1
+        for values, value in ((self.errors_mm, result.error_mm), (self.aligned_mm, result.aligned_error_mm),
+                              (self.pixels, result.pixel_error)):
+            if value is not None:
+                values.append(value)
+
+    def to_dict(self, *, timings: bool = True) -> dict[str, Any]:
+        """The summary as JSON values; ``timings=False`` leaves the speeds out (they differ between identical runs)."""
+        mean = (lambda v: finite_or_none(float(np.mean(v))) if v else None)
+        return {
+            "frames": self.frames,
+            "tracking_fps": finite_or_none(self.frames / self.compute_seconds) if timings and self.compute_seconds else None,
+            "wall_fps": finite_or_none(self.frames / self.wall_seconds) if timings and self.wall_seconds else None,
+            "switches": self.switches,
+            "model_fraction": {m: self.model_frames.get(m, 0) / max(self.frames, 1) for m in self.model_names},
+            "mean_error_mm": mean(self.errors_mm),
+            "mean_wrist_aligned_error_mm": mean(self.aligned_mm),
+            "mean_pixel_error": mean(self.pixels),
+        }
+
+
+def replay_frames(
+    frames: Iterable[Frame],
+    tracker: Tracker,
+    mask: np.ndarray,
+    sinks: Sequence[Sink],
+    *,
+    frame_range: tuple[int, int],
+    camera_project: Callable[[np.ndarray], np.ndarray],
+    progress: Callable[[int], None] | None = None,
+) -> Summary:
+    """Run ``tracker`` over the frames in ``frame_range`` [start, stop) and feed every step to ``sinks``.
+
+    ``camera_project`` maps ground-truth joints (21, 3) to pixels for the 2D error.
+    """
+    start, stop = frame_range
+    summary = Summary(tracker.model_names)
+    wall0 = time.perf_counter()
+    first = True
+    for frame in frames:
+        if frame.index < start:
+            continue
+        if frame.index >= stop:
+            break
+        occluded = mask[frame.index]
+        observation = Observation.from_array(frame.keypoints, hidden=occluded)
+        t0 = time.perf_counter()
+        estimate = tracker.start(observation) if first else tracker.step(observation)
+        seconds = time.perf_counter() - t0
+        first = False
+        result = _with_errors(frame, estimate, ~observation.visible, occluded, seconds, camera_project)
+        summary.add(result)
+        for sink in sinks:
+            sink.add(result)
+        if progress is not None:
+            progress(1)
+    summary.wall_seconds = time.perf_counter() - wall0
+    return summary
+
+
+def _with_errors(frame: Frame, estimate: Estimate, hidden: np.ndarray, occluded: np.ndarray, seconds: float,
+                 camera_project: Callable[[np.ndarray], np.ndarray]) -> FrameResult:
+    error = aligned = px = None
+    if frame.joints is not None:
+        error = 1000.0 * float(joint_errors(estimate.joints, frame.joints).mean())
+        aligned = 1000.0 * float(wrist_aligned_errors(estimate.joints, frame.joints)[1:].mean())
+        px = float(pixel_errors(estimate.keypoints, camera_project(frame.joints)).mean())
+    else:
+        visible = frame.keypoints[:, 2] > 0
+        if visible.any():
+            px = float(pixel_errors(estimate.keypoints[visible], frame.keypoints[visible, :2]).mean())
+    return FrameResult(frame, estimate, hidden, occluded, seconds, error, aligned, px)

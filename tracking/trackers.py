@@ -1,0 +1,53 @@
+"""The four trackers by name: ``pf``, ``lm`` (with action priors) and ``pf-free``, ``lm-free`` (without)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+from tracking.camera import Camera
+from tracking.hand_model import HandShape
+from tracking.motion_model import MotionModel
+from tracking.switching import SwitchingSettings
+from tracking.tracker import Tracker
+
+TRACKERS = ("pf", "lm", "pf-free", "lm-free")
+"""Tracker names, as ``replay run --tracker`` takes them."""
+DEFAULT_PARTICLES = 1000
+
+
+def uses_priors(name: str) -> bool:
+    """Whether tracker ``name`` needs action priors."""
+    _check_name(name)
+    return not name.endswith("-free")
+
+
+def _check_name(name: str) -> None:
+    if name not in TRACKERS:
+        raise ValueError(f"unknown tracker {name!r} (one of {', '.join(TRACKERS)})")
+
+
+def make_tracker(
+    name: str,
+    camera: Camera,
+    shape: HandShape,
+    models: Mapping[str, MotionModel] | None,
+    rng: np.random.Generator,
+    *,
+    n_particles: int = DEFAULT_PARTICLES,
+    switching: SwitchingSettings | None = None,
+) -> Tracker:
+    """A tracker ready to ``start``; ``models`` must be given exactly when ``uses_priors(name)``."""
+    _check_name(name)
+    if uses_priors(name) and not models:
+        raise ValueError(f"tracker {name!r} needs action priors")
+    if not uses_priors(name):
+        models = None
+    if name.startswith("pf"):
+        from tracking.particle_filter import ParticleFilter
+
+        return ParticleFilter(camera, shape, models, rng, name=name, n_particles=n_particles, switching=switching)
+    from tracking.lm_tracker import LMTracker
+
+    return LMTracker(camera, shape, models, name=name, switching=switching)
