@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import numpy as np
 import pytest
+import rerun.chunk as rc
 
 
 def one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
@@ -11,3 +15,24 @@ def one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
     err = captured.err.strip()
     assert len(err.splitlines()) == 1 and "Traceback" not in captured.err
     return err
+
+
+def rrd_columns(path: Path) -> dict[str, dict[str, list]]:
+    """Entity -> column name -> values, rows sorted by frame, row ids dropped."""
+    out: dict[str, dict[str, list]] = {}
+    for chunk in rc.RrdReader(path).store().stream().to_chunks():
+        record_batch = chunk.to_record_batch()
+        batch = {
+            name: (record_batch.column(i).cast("int64") if name == "time" else record_batch.column(i)).to_pylist()
+            for i, name in enumerate(record_batch.schema.names)
+            if name != "rerun.controls.RowId"
+        }
+        entity = out.setdefault(chunk.entity_path, {})
+        for name, values in batch.items():
+            entity.setdefault(name, []).extend(values)
+    for entity in out.values():
+        if "frame" in entity:
+            order = np.argsort(entity["frame"], kind="stable")
+            for name in entity:
+                entity[name] = [entity[name][i] for i in order]
+    return out

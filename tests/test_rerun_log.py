@@ -6,14 +6,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import rerun.chunk as rc
+from support import rrd_columns
 
 from recorder.mcap_io import RecordingReader, write_recording
 from recorder.recording import Execution, Recording, SequenceInfo
 from replay.cli import main as replay_main
 from replay.rerun_log import SKELETON, write_rrd
 from tracking.camera import Camera
-from tracking.hand_model import default_shape, forward_kinematics, neutral_pose, project_keypoints
+from tracking.hand_model import (
+    default_shape,
+    forward_kinematics,
+    neutral_pose,
+    project_keypoints,
+)
 
 T = 40
 
@@ -44,33 +49,12 @@ def recording_path(tmp_path: Path) -> tuple[Path, Recording]:
     return path, rec
 
 
-def _columns(path: Path) -> dict[str, dict[str, list]]:
-    """Entity -> column name -> values, rows sorted by frame, row ids dropped."""
-    out: dict[str, dict[str, list]] = {}
-    for chunk in rc.RrdReader(path).store().stream().to_chunks():
-        record_batch = chunk.to_record_batch()
-        batch = {
-            name: (record_batch.column(i).cast("int64") if name == "time" else record_batch.column(i)).to_pylist()
-            for i, name in enumerate(record_batch.schema.names)
-            if name != "rerun.controls.RowId"
-        }
-        entity = out.setdefault(chunk.entity_path, {})
-        for name, values in batch.items():
-            entity.setdefault(name, []).extend(values)
-    for entity in out.values():
-        if "frame" in entity:
-            order = np.argsort(entity["frame"], kind="stable")
-            for name in entity:
-                entity[name] = [entity[name][i] for i in order]
-    return out
-
-
 def test_rrd_holds_the_recording(tmp_path: Path, recording_path: tuple[Path, Recording]) -> None:
     path, rec = recording_path
     out = tmp_path / "seq.rrd"
     with RecordingReader(path) as reader:
         assert write_rrd(out, "test", reader.camera, reader.frames()) == T
-    cols = _columns(out)
+    cols = rrd_columns(out)
 
     kp = cols["/world/camera/keypoints"]
     assert kp["frame"] == list(range(T))
@@ -99,7 +83,7 @@ def test_same_input_same_content(tmp_path: Path, recording_path: tuple[Path, Rec
     results = []
     for name in ("a.rrd", "b.rrd"):
         assert replay_main(["view", str(path), "--out", str(tmp_path / name)]) == 0
-        results.append(_columns(tmp_path / name))
+        results.append(rrd_columns(tmp_path / name))
     assert results[0] == results[1]
 
 
@@ -158,7 +142,7 @@ def test_images_land_on_their_frames(tmp_path: Path, recording_path: tuple[Path,
     write_recording(path, dataclasses.replace(rec, images=images))
     out = tmp_path / "with_images.rrd"
     assert replay_main(["view", str(path), "--out", str(out)]) == 0  # the CLI passes the image format on
-    cols = _columns(out)
+    cols = rrd_columns(out)
     image = cols["/world/camera/image"]
     assert image["frame"] == list(range(T))
     blobs = image["EncodedImage:blob"]

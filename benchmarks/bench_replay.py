@@ -1,0 +1,127 @@
+"""Speed of a full ``replay run`` (tracking + run file + Rerun log) against tracking alone, and its memory.
+
+Run from the repository root: ``python benchmarks/bench_replay.py [--tracker pf] [--repeats 3]``.
+
+- tracking alone: the tracker stepping over recordings/demo.mcap, nothing written (median of
+  ``--repeats`` runs, frames per second);
+- full run: ``replay run`` with the run file and the .rrd written (same recording), and the ratio
+  to tracking alone (target >= 0.5);
+- memory: peak RSS of a full run over a long recording (the demo tiled to ``--long`` frames)
+  against one over ``--long / 5`` frames, each in a fresh process: flat means the run streams.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from recorder.mcap_io import RecordingReader, read_recording, write_recording
+from recorder.recording import SequenceInfo
+from replay.commands.run import BUNDLED_PRIORS
+from replay.priors import load_priors
+from replay.runner import rngs
+from tracking.hand_model import keep_heap_memory
+from tracking.tracker import Observation
+from tracking.trackers import make_tracker, uses_priors
+
+DEMO = ROOT / "recordings" / "demo.mcap"
+
+
+def tracking_alone(tracker_name: str, particles: int) -> float:
+    """Frames per second of the tracker's steps alone over the demo (observations prepared beforehand)."""
+    with RecordingReader(DEMO) as reader:
+        observations = [Observation.from_array(f.keypoints) for f in reader.frames()]
+        camera, shape = reader.camera, reader.shape
+    models = load_priors(BUNDLED_PRIORS).models() if uses_priors(tracker_name) else None
+    tracker = make_tracker(tracker_name, camera, shape, models, rngs(0)[0], n_particles=particles)
+    tracker.start(observations[0])
+    t0 = time.perf_counter()
+    for obs in observations[1:]:
+        tracker.step(obs)
+    return (len(observations) - 1) / (time.perf_counter() - t0)
+
+
+def full_run(tracker_name: str, particles: int, recording: Path, out_dir: Path, *, rrd: bool = True) -> float:
+    """Wall frames per second of ``replay run`` in this process, outputs included."""
+    from replay.cli import main
+
+    out = out_dir / "bench.run.mcap"
+    argv = ["run", str(recording), "--tracker", tracker_name, "--particles", str(particles), "--out", str(out),
+            "--force"] + (["--rrd", str(out_dir / "bench.rrd")] if rrd else ["--no-rrd"])
+    n = RecordingReader(recording).n_frames
+    t0 = time.perf_counter()
+    with open("/dev/null", "w") as devnull:
+        stdout, sys.stdout = sys.stdout, devnull
+        try:
+            assert main(argv) == 0
+        finally:
+            sys.stdout = stdout
+    return n / (time.perf_counter() - t0)
+
+
+def long_recording(path: Path, frames: int) -> None:
+    """The demo tiled to ``frames`` frames (continuous timestamps; labels kept)."""
+    rec = read_recording(DEMO)
+    reps = -(-frames // rec.n_frames)
+    idx = np.tile(np.arange(rec.n_frames), reps)[:frames]
+    dt = int(np.median(np.diff(rec.timestamps_ns)))
+    long = dataclasses.replace(
+        rec, keypoints=rec.keypoints[idx], timestamps_ns=np.arange(frames, dtype=np.int64) * dt,
+        poses=rec.poses[idx], joints=rec.joints[idx], labels=[rec.labels[i] for i in idx], phase=rec.phase[idx],
+        fit_residual=None, images=None, info=SequenceInfo(subject=rec.info.subject, source="bench (tiled demo)"))
+    write_recording(path, long, overwrite=True, annotations=False)
+
+
+def peak_rss_mb(tracker_name: str, particles: int, recording: Path, out_dir: Path) -> float:
+    """Peak resident memory (MB) of a fresh process running ``replay run`` over ``recording``."""
+    code = (
+        "import resource, sys; sys.path.insert(0, {!r}); from replay.cli import main; "
+        "rc = main({!r}); print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)"
+    ).format(str(ROOT), ["run", str(recording), "--tracker", tracker_name, "--particles", str(particles),
+                     "--out", str(out_dir / "mem.run.mcap"), "--rrd", str(out_dir / "mem.rrd"), "--force"])
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tracker", default="pf")
+    parser.add_argument("--particles", type=int, default=1000)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--long", type=int, default=10_000, help="frames of the memory test (0: skip it)")
+    args = parser.parse_args()
+    keep_heap_memory()
+    alone = [tracking_alone(args.tracker, args.particles) for _ in range(args.repeats)]
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp_dir = Path(tmp)
+        runs = [full_run(args.tracker, args.particles, DEMO, tmp_dir) for _ in range(args.repeats)]
+        a, r = statistics.median(alone), statistics.median(runs)
+        print(f"{args.tracker}, {args.particles} particles, {DEMO.name}:")
+        print(f"  tracking alone     {a:7.1f} frames/s (runs: {', '.join(f'{x:.0f}' for x in alone)})")
+        print(f"  full replay run    {r:7.1f} frames/s with run file + .rrd (runs: {', '.join(f'{x:.0f}' for x in runs)})")
+        print(f"  ratio              {r / a:7.2f} (target >= 0.5)")
+        if args.long:
+            sizes = (args.long // 5, args.long)
+            rss = []
+            for n in sizes:
+                path = tmp_dir / f"long{n}.mcap"
+                long_recording(path, n)
+                rss.append(peak_rss_mb(args.tracker, args.particles, path, tmp_dir))
+                print(f"  peak RSS, {n:6d} frames: {rss[-1]:7.1f} MB "
+                      f"(run file {(tmp_dir / 'mem.run.mcap').stat().st_size / 1e6:.0f} MB)")
+            print(f"  memory ratio {sizes[1]}/{sizes[0]} frames: {rss[1] / rss[0]:.2f} (flat = 1)")
+
+
+if __name__ == "__main__":
+    main()
