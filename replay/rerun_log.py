@@ -34,7 +34,10 @@ BLOCK_FRAMES = 256
 
 # The knuckle line closes the palm in the drawing; the bones themselves are the contract's.
 SKELETON = SKELETON_EDGES + ((5, 9), (9, 13), (13, 17))
-_HAND_CLASS = 0
+CLASS_OBSERVED, CLASS_ESTIMATE, CLASS_TRUTH = 0, 1, 2
+"""Annotation classes: the same skeleton, a bone colour each (observed green, estimate blue, ground truth yellow)."""
+_CLASS_STYLE = {CLASS_OBSERVED: ("observed", (60, 200, 90)), CLASS_ESTIMATE: ("estimate", (60, 140, 255)),
+                CLASS_TRUTH: ("ground truth", (255, 215, 0))}
 
 
 def blueprint() -> rrb.Blueprint:
@@ -42,8 +45,8 @@ def blueprint() -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Vertical(
             rrb.Horizontal(
-                rrb.Spatial2DView(name="camera", origin="world/camera"),
-                rrb.Spatial3DView(name="3D", origin="world"),
+                rrb.Spatial2DView(name="camera", origin="world/camera", defaults=[rr.Points2D.from_fields(show_labels=False)]),
+                rrb.Spatial3DView(name="3D", origin="world", defaults=[rr.Points3D.from_fields(show_labels=False)]),
             ),
             rrb.Horizontal(
                 rrb.TimeSeriesView(name="status", origin="status"),
@@ -69,10 +72,10 @@ def log_static_scene(stream: rr.RecordingStream, camera: Camera) -> None:
         "world",
         rr.AnnotationContext(
             [rr.ClassDescription(
-                info=rr.AnnotationInfo(id=_HAND_CLASS, label="hand"),
+                info=rr.AnnotationInfo(id=cid, label=label, color=color),
                 keypoint_annotations=[rr.AnnotationInfo(id=i, label=n) for i, n in enumerate(KEYPOINT_NAMES)],
                 keypoint_connections=list(SKELETON),
-            )]
+            ) for cid, (label, color) in _CLASS_STYLE.items()]
         ),
         static=True,
     )
@@ -172,7 +175,7 @@ def log_block(stream: rr.RecordingStream, block: list[Frame], t0: int, last_labe
             columns=rr.Points3D.columns(
                 positions=joints,
                 keypoint_ids=np.tile(np.arange(21), len(with_joints)),
-                class_ids=np.zeros(len(joints), dtype=np.uint16),
+                class_ids=np.full(len(joints), CLASS_TRUTH, dtype=np.uint16),
                 radii=np.full(len(joints), 0.004, dtype=np.float32),
             ).partition(np.full(len(with_joints), 21)),
         )

@@ -24,7 +24,13 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from replay.rerun_log import BLOCK_FRAMES, log_block, log_static_scene
+from replay.rerun_log import (
+    BLOCK_FRAMES,
+    CLASS_ESTIMATE,
+    CLASS_TRUTH,
+    log_block,
+    log_static_scene,
+)
 from replay.runner import FrameResult
 from schemas import SKELETON_EDGES
 from tracking.camera import Camera
@@ -39,6 +45,10 @@ _ESTIMATE_COLOR = np.array([60, 140, 255, 255], dtype=np.uint8)
 _TRUTH_COLOR = np.array([255, 215, 0, 255], dtype=np.uint8)
 _OCCLUDED_COLOR = np.array([150, 150, 150, 255], dtype=np.uint8)
 _BONES = np.array(SKELETON_EDGES)
+_SERIES_COLORS = {
+    "error/mpjpe_mm": [214, 39, 40], "error/wrist_aligned_mm": [255, 127, 14], "error/pixels": [31, 119, 180],
+    "tracker/phase": [44, 160, 44], "tracker/model_id": [148, 103, 189], "tracker/ess": [140, 86, 75],
+}
 _BONE_RADIUS = 0.006
 
 
@@ -60,8 +70,11 @@ def run_blueprint(model_names: Sequence[str], has_truth: bool) -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Vertical(
             rrb.Horizontal(
-                rrb.Spatial2DView(name="camera", origin="world/camera"),
-                rrb.Spatial3DView(name="3D", origin="world"),
+                rrb.Spatial2DView(name="camera", origin="world/camera", defaults=[rr.Points2D.from_fields(show_labels=False)]),
+                rrb.Spatial3DView(name="3D", origin="world", defaults=[rr.Points3D.from_fields(show_labels=False)],
+                                  eye_controls=rrb.EyeControls3D(position=(0.25, -0.25, 0.1), look_target=(0.0, 0.0, 0.45),
+                                                                 eye_up=(0.0, -1.0, 0.0),
+                                                                 tracking_entity="world/tracker/joints")),
             ),
             rrb.Horizontal(*middle),
             rrb.Horizontal(
@@ -94,6 +107,8 @@ class RerunRunLogger:
             color = model_colors(np.array(i)).tolist()
             for prefix in ("posterior", "evidence"):
                 stream.log(f"{prefix}/{name}", rr.SeriesLines(colors=[color], names=[name]), static=True)
+        for entity, color in _SERIES_COLORS.items():
+            stream.log(entity, rr.SeriesLines(colors=[color], names=[entity.rsplit("/", 1)[1]]), static=True)
 
     def add(self, result: FrameResult) -> None:
         self._block.append(result)
@@ -135,23 +150,25 @@ class _BlockLogger:
         if rows:
             self.send(entity, rr.Scalars.columns(scalars=np.array([values[i] for i in rows], dtype=float)), rows)
 
-    def skeleton2d(self, entity: str, points: np.ndarray, color: np.ndarray, rows: Sequence[int] | slice = slice(None)) -> None:
+    def skeleton2d(self, entity: str, points: np.ndarray, color: np.ndarray, class_id: int,
+                   rows: Sequence[int] | slice = slice(None)) -> None:
         n = len(points)
         self.send(entity, rr.Points2D.columns(
             positions=points.reshape(-1, 2), keypoint_ids=np.tile(np.arange(21), n),
-            class_ids=np.zeros(21 * n, dtype=np.uint16), colors=np.tile(color, (21 * n, 1)),
+            class_ids=np.full(21 * n, class_id, dtype=np.uint16), colors=np.tile(color, (21 * n, 1)),
             radii=np.full(21 * n, 2.5, dtype=np.float32)).partition(np.full(n, 21)), rows)
 
     def log(self) -> None:
         b = self.block
         est = [r.estimate for r in b]
-        self.skeleton2d("world/camera/estimate", np.stack([e.keypoints for e in est]), _ESTIMATE_COLOR)
+        self.skeleton2d("world/camera/estimate", np.stack([e.keypoints for e in est]), _ESTIMATE_COLOR, CLASS_ESTIMATE)
         self._truth()
         self._occluded()
         joints = np.stack([e.joints for e in est])
         self.send("world/tracker/joints", rr.Points3D.columns(
             positions=joints.reshape(-1, 3), keypoint_ids=np.tile(np.arange(21), len(b)),
-            class_ids=np.zeros(21 * len(b), dtype=np.uint16), colors=np.tile(_ESTIMATE_COLOR, (21 * len(b), 1)),
+            class_ids=np.full(21 * len(b), CLASS_ESTIMATE, dtype=np.uint16),
+            colors=np.tile(_ESTIMATE_COLOR, (21 * len(b), 1)),
             radii=np.full(21 * len(b), 0.004, dtype=np.float32)).partition(np.full(len(b), 21)))
         self._capsules(joints)
         self._particles()
@@ -162,7 +179,7 @@ class _BlockLogger:
         rows = [i for i, r in enumerate(self.block) if r.frame.joints is not None]
         if rows:
             uv = np.stack([self.o.camera.project(self.block[i].frame.joints) for i in rows])
-            self.skeleton2d("world/camera/ground_truth", uv, _TRUTH_COLOR, rows)
+            self.skeleton2d("world/camera/ground_truth", uv, _TRUTH_COLOR, CLASS_TRUTH, rows)
             self.scalars("error/mpjpe_mm", [r.error_mm for r in self.block])
             self.scalars("error/wrist_aligned_mm", [r.aligned_error_mm for r in self.block])
         self.scalars("error/pixels", [r.pixel_error for r in self.block])

@@ -27,7 +27,8 @@ def rrd_columns(path: Path) -> dict[str, dict[str, list]]:
             for i, name in enumerate(record_batch.schema.names)
             if name != "rerun.controls.RowId"
         }
-        entity = out.setdefault(chunk.entity_path, {})
+        # Static rows (no timeline) are kept apart, so each entity's columns stay aligned row by row.
+        entity = out.setdefault(chunk.entity_path if "frame" in batch else f"{chunk.entity_path} (static)", {})
         for name, values in batch.items():
             entity.setdefault(name, []).extend(values)
     for entity in out.values():

@@ -73,7 +73,7 @@ def test_rrd_holds_the_recording(tmp_path: Path, recording_path: tuple[Path, Rec
     assert labels["frame"] == [0, 15]
     assert [t[0] for t in labels["TextLog:text"]] == ["frame 0: free", "frame 15: pinch"]
 
-    context = cols["/world"]["AnnotationContext:context"][0][0][0]
+    context = cols["/world (static)"]["AnnotationContext:context"][0][0][0]
     connections = {(c["keypoint0"], c["keypoint1"]) for c in context["class_description"]["keypoint_connections"]}
     assert connections == set(SKELETON)
 
