@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from recorder.cli_util import build_parser, run_cli
 
 # Each module has add_parser(subparsers); the order is the order of `recorder --help`.
-_COMMANDS = ("info", "synth", "importers", "video")
+_COMMANDS = ("info", "synth", "importers", "video", "dataset")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -322,6 +322,8 @@ def recover_recording(path: str | os.PathLike[str]) -> Recovered:
     for topic, spec in S.RECORDING_TOPICS.items():
         if topic in topics and topics[topic] != spec.schema:
             raise InputError(f"topic {topic} has schema {topics[topic]!r}, expected {spec.schema!r}", path)
+    if S.TOPIC_KEYPOINTS not in topics:
+        raise InputError(f"required topic {S.TOPIC_KEYPOINTS} is missing ({stopped or 'not in the file'})", path)
     frame_topics = [t for t in _FRAME_TOPICS if t in topics]
     once: dict[str, bytes] = {}
     per_frame: list[tuple[str, int, bytes]] = []
@@ -523,7 +525,7 @@ def _open(path: Path) -> IO[bytes]:
     if path.is_dir():
         raise InputError("is a directory, expected an .mcap file", path)
     try:
-        return open(path, "rb")  # noqa: SIM115 - closed by RecordingReader.close
+        return open(path, "rb")
     except OSError as error:
         raise InputError(f"cannot open: {error.strerror}", path) from None
 

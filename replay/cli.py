@@ -7,7 +7,7 @@ from collections.abc import Sequence
 
 from recorder.cli_util import build_parser, run_cli
 
-_COMMANDS = ("train", "view")
+_COMMANDS = ("run", "train", "view", "lineage", "recover", "eval", "sweep", "experiments")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

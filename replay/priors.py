@@ -2,8 +2,9 @@
 
 A priors file holds one phase-indexed PPCA motion model per action label
 (``tracking.motion_model.MotionModel``) and how it was made: alignment settings, latent
-dimensions, explained variance, EM diagnostics, the sha256 of every training recording,
-and the code version.
+dimensions, explained variance, EM diagnostics, the sha256 of every training recording
+and the dataset version it belongs to (``recorder.dataset``; null outside a committed
+dataset), and the code version.
 
 File layout: a zip archive in numpy's ``.npz`` layout, readable with
 ``numpy.load(path, allow_pickle=False)``. ``metadata`` is a 0-d unicode array holding
@@ -17,7 +18,6 @@ file in the same directory and ``os.replace``.
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import os
@@ -31,12 +31,19 @@ from typing import Any
 import numpy as np
 
 from recorder.atomic import atomic_path
+from recorder.dataset import sha256_file as _sha256_file
 from recorder.errors import InputError
 from recorder.recording import FREE_LABEL, Recording
 from tracking.alignment import DEFAULT_KEY_PHASES, DEFAULT_N_FRAMES, align_executions
 from tracking.hand_model import N_FINGER_ANGLES, N_POSE
 from tracking.motion_model import MotionModel
-from tracking.ppca import PPCA, components_for_variance, max_components, mean_loglik, ppca_ml
+from tracking.ppca import (
+    PPCA,
+    components_for_variance,
+    max_components,
+    mean_loglik,
+    ppca_ml,
+)
 
 FORMAT_NAME = "handreplay.priors"
 FORMAT_VERSION = 1
@@ -81,7 +88,9 @@ class Priors:
     settings: dict[str, Any] = field(default_factory=dict)
     """Training settings (components or variance, seed, EM settings)."""
     training: list[dict[str, Any]] = field(default_factory=list)
-    """One entry per training recording: name, sha256, subject, executions used."""
+    """One entry per training recording: name, sha256, subject, executions used, and ``dataset``:
+    ``{"version", "path"}`` of the committed dataset version holding exactly these bytes, or None
+    (files written before lineage lack the key)."""
     code_version: dict[str, Any] = field(default_factory=dict)
 
     def models(self) -> dict[str, MotionModel]:
@@ -95,18 +104,13 @@ class TrainingSource:
     name: str
     sha256: str
     recording: Recording
+    dataset: dict[str, Any] | None = None
+    """``{"version", "path"}`` when a committed dataset version holds this file as it is."""
 
 
 def sha256_file(path: str | os.PathLike[str]) -> str:
-    """Hex sha256 of a file's bytes."""
-    digest = hashlib.sha256()
-    try:
-        with open(path, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                digest.update(block)
-    except OSError as error:
-        raise InputError(f"cannot read: {error.strerror}", path) from None
-    return digest.hexdigest()
+    """Hex sha256 of a file's bytes (``recorder.dataset.sha256_file``)."""
+    return _sha256_file(path)
 
 
 def executions_of(recording: Recording, name: str = "recording") -> list[tuple[str, np.ndarray, tuple[int, int, int] | None]]:
@@ -121,6 +125,9 @@ def executions_of(recording: Recording, name: str = "recording") -> list[tuple[s
     out: list[tuple[str, np.ndarray, tuple[int, int, int] | None]] = []
     if recording.info.executions:
         for ex in recording.info.executions:
+            if not 0 <= ex.start <= ex.middle <= ex.end < len(angles):
+                raise InputError(f"execution of {ex.action!r} at frames {ex.start}, {ex.middle}, {ex.end} is not "
+                                 f"ordered within the recording's frames 0..{len(angles) - 1}", name)
             if ex.end - ex.start < 1:
                 raise InputError(f"execution of {ex.action!r} at frames {ex.start}..{ex.end} has fewer than 2 frames", name)
             out.append((ex.action, angles[ex.start : ex.end + 1], (0, ex.middle - ex.start, ex.end - ex.start)))
@@ -188,6 +195,7 @@ def train_priors(
             "sha256": src.sha256,
             "subject": src.recording.info.subject,
             "executions": len(found),
+            "dataset": src.dataset,
         })
     if not per_action:
         raise InputError("the training recordings contain no executions of any action")
@@ -430,8 +438,14 @@ def summary_lines(priors: Priors, *, max_training: int | None = None) -> list[st
         lines.append(f"EM vs closed-form ML: largest mean log-likelihood shortfall {max(gaps):.3g} nats per execution")
     lines.append(f"training set: {len(priors.training)} recording(s)")
     shown = priors.training if max_training is None else priors.training[:max_training]
+    versions = sorted({d["version"] for t in priors.training if isinstance(d := t.get("dataset"), dict)
+                       and isinstance(d.get("version"), str)})
+    if versions:
+        lines.append("dataset version(s): " + ", ".join(versions))
     for t in shown:
-        lines.append(f"  {t.get('sha256', '?')}  {t.get('name', '?')}  ({t.get('subject', '?')}, {t.get('executions', '?')} executions)")
+        dataset = t.get("dataset")
+        where = f"  [dataset {str(dataset.get('version'))[:12]}: {dataset.get('path')}]" if isinstance(dataset, dict) else ""
+        lines.append(f"  {t.get('sha256', '?')}  {t.get('name', '?')}  ({t.get('subject', '?')}, {t.get('executions', '?')} executions){where}")
     if len(shown) < len(priors.training):
         lines.append(f"  ... {len(priors.training) - len(shown)} more")
     return lines

@@ -1,12 +1,19 @@
-"""Per-keypoint errors of estimates against ground truth (pure numerics; definitions in docs/METRICS.md).
+"""Errors and recognition scores of estimates against ground truth (pure numerics; docs/METRICS.md).
 
-All functions take arrays with the keypoints on the second-to-last axis and return one
-error per keypoint, so callers choose which keypoints (visible, occluded, all) to average.
+The per-keypoint functions take arrays with the keypoints on the second-to-last axis and
+return one error per keypoint, so callers choose which keypoints (visible, occluded, all)
+to average. The sequence functions take one label and one decision per frame.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from dataclasses import dataclass
+
 import numpy as np
+
+FREE = "free"
+"""Label and decision of frames that belong to no action (``tracking.tracker.MODEL_FREE``)."""
 
 
 def joint_errors(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -28,3 +35,80 @@ def wrist_aligned_errors(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
 def pixel_errors(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """Distance in pixels (..., 21) between estimated and reference keypoints (..., 21, 2)."""
     return np.linalg.norm(np.asarray(estimate, dtype=float) - np.asarray(truth, dtype=float), axis=-1)
+
+
+def angle_errors(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Absolute angle differences in radians, wrapped to [0, pi]: |atan2(sin d, cos d)|, d = est - truth."""
+    d = np.asarray(estimate, dtype=float) - np.asarray(truth, dtype=float)
+    return np.abs(np.arctan2(np.sin(d), np.cos(d)))
+
+
+def masked_mean(values: np.ndarray, mask: np.ndarray | None = None) -> tuple[float, int]:
+    """(mean of ``values`` where ``mask``, count); (NaN, 0) when the mask selects nothing.
+
+    The count lets callers pool means over runs exactly: sum(mean * count) / sum(count).
+    """
+    values = np.asarray(values, dtype=float)
+    selected = values if mask is None else values[np.broadcast_to(np.asarray(mask, dtype=bool), values.shape)]
+    n = int(selected.size)
+    return (float(selected.mean()) if n else float("nan")), n
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A maximal run of frames [start, stop) with one label."""
+
+    label: str
+    start: int
+    stop: int
+
+
+def segments(labels: Sequence[str]) -> list[Segment]:
+    """The maximal runs of equal consecutive labels, in order."""
+    out: list[Segment] = []
+    start = 0
+    for t in range(1, len(labels) + 1):
+        if t == len(labels) or labels[t] != labels[start]:
+            out.append(Segment(str(labels[start]), start, t))
+            start = t
+    return out
+
+
+def decision_correct(decisions: Sequence[str], labels: Sequence[str]) -> np.ndarray:
+    """(T,) bool: the frame's decision names its label (``free`` or the action)."""
+    if len(decisions) != len(labels):
+        raise ValueError(f"{len(decisions)} decisions for {len(labels)} labels")
+    return np.array([d == lab for d, lab in zip(decisions, labels, strict=True)], dtype=bool)
+
+
+def switching_latencies(decisions: Sequence[str], labels: Sequence[str]) -> list[int | None]:
+    """Per labelled action segment: frames from its first frame to the first decision naming it.
+
+    ``None`` where the decision never names the action inside the segment (a missed
+    execution). A segment entered while the decision already names its action has latency 0.
+    """
+    decided = decision_correct(decisions, labels)
+    out: list[int | None] = []
+    for seg in segments(labels):
+        if seg.label == FREE:
+            continue
+        hits = np.flatnonzero(decided[seg.start:seg.stop])
+        out.append(int(hits[0]) if hits.size else None)
+    return out
+
+
+def action_fraction(decisions: Sequence[str]) -> float:
+    """Share of frames decided for an action (not ``free``); NaN for no frames."""
+    if not len(decisions):
+        return float("nan")
+    return float(np.mean([d != FREE for d in decisions]))
+
+
+def confusion_counts(labels: Sequence[str], decisions: Sequence[str], classes: Sequence[str]) -> np.ndarray:
+    """(C, C) int: row = true label, column = decision, over frames whose label and decision are in ``classes``."""
+    index = {c: i for i, c in enumerate(classes)}
+    counts = np.zeros((len(classes), len(classes)), dtype=np.int64)
+    for lab, d in zip(labels, decisions, strict=True):
+        if lab in index and d in index:
+            counts[index[lab], index[d]] += 1
+    return counts

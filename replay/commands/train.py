@@ -9,6 +9,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from recorder.atomic import check_output
+from recorder.dataset import check_membership
 from recorder.errors import InputError
 from replay.priors import (
     MAX_FRAMES,
@@ -94,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
             tqdm.write(f"replay train: skipping duplicate {path} (same content as {seen[digest]})", file=sys.stderr)
             continue
         seen[digest] = path
-        sources.append(TrainingSource(path.name, digest, read_recording(path)))
+        sources.append(TrainingSource(path.name, digest, read_recording(path), _dataset_of(path, digest)))
     priors = train_priors(
         sources,
         n_components=components,
@@ -114,6 +115,19 @@ def run(args: argparse.Namespace) -> int:
               f"{', '.join(unconverged)} (raise --max-iter)", file=sys.stderr)
     print(f"wrote {args.out}")
     return 0
+
+
+def _dataset_of(path: Path, digest: str) -> dict[str, str] | None:
+    """The committed dataset version holding this recording as it is, for the priors' lineage."""
+    ref, matches = check_membership(path, digest)
+    if ref is None or ref["version"] is None:
+        return None
+    if not matches:
+        tqdm.write(f"replay train: warning: {path} has changed since dataset version {ref['version'][:12]} "
+                   f"({ref['root']}); the priors will not name that version (`recorder dataset status`)",
+                   file=sys.stderr)
+        return None
+    return {"version": ref["version"], "path": ref["path"]}
 
 
 def _expand(items: list[Path]) -> list[Path]:

@@ -1,0 +1,140 @@
+"""Benchmark: particle filter speed (frames/s), accuracy and recognition on recordings, ``pf`` and ``pf-free``.
+
+Speed (default): tracking alone on recordings/demo.mcap; observations are built before the
+clock starts and ``start`` (the initial fit) is outside the timed loop. Prints the median
+of several runs, its ratio to the 300 frames/s target (ten times a 30 fps camera) and the
+load average (others share the machine).
+
+Accuracy (``--accuracy``): per recording and occlusion spec, mean 3D joint error (mm,
+absolute and wrist-aligned), 2D error (px, against the ground-truth projection), the
+wrist-aligned error of the occluded keypoints alone, the fraction of labelled action
+frames decided as the right action and of free frames decided free. Occlusion masks are
+``replay run --occlude SPEC --seed S``'s (``replay.runner.rngs`` / ``run_mask``), so the
+figures match a replay with the same seed. ``--set KEY=VALUE`` overrides a
+``ParticleFilter`` setting (tuning on recordings/train only; the demo subject is held out).
+
+    PYTHONPATH=. python benchmarks/bench_pf.py [--particles 1000] [--runs 3] [--frames 806]
+    PYTHONPATH=. python benchmarks/bench_pf.py --accuracy --recording recordings/train/synth-s00.mcap \\
+        --occlude none --occlude drop=0.4 --seeds 0 1 2 [--set sigma_px=6]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import numpy as np
+
+from recorder.mcap_io import read_recording
+from replay.priors import load_priors
+from replay.runner import rngs, run_mask
+from tracking.hand_model import keep_heap_memory
+from tracking.metrics import FREE, joint_errors, pixel_errors, wrist_aligned_errors
+from tracking.occlusion import parse_occlusion
+from tracking.particle_filter import ParticleFilter
+from tracking.tracker import Observation
+
+TARGET_FPS = 300.0
+
+
+def _load() -> str:
+    return "load %.2f %.2f %.2f" % os.getloadavg()
+
+
+def _fps(make, observations: list[Observation]) -> float:
+    tracker = make()
+    tracker.start(observations[0])
+    t0 = time.perf_counter()
+    for obs in observations[1:]:
+        tracker.step(obs)
+    return (len(observations) - 1) / (time.perf_counter() - t0)
+
+
+def _speed(args, rec, models, n: int, overrides: dict) -> None:
+    observations = [Observation.from_array(rec.keypoints[i]) for i in range(n)]
+    for name, mods in (("pf", models), ("pf-free", None)):
+        if args.only and name != args.only:
+            continue
+        runs = []
+        loads = []
+        for _ in range(args.runs):
+            runs.append(_fps(lambda mods=mods: ParticleFilter(rec.camera, rec.shape, mods, np.random.default_rng(0),
+                                                              n_particles=args.particles, **overrides), observations))
+            loads.append(os.getloadavg()[0])
+        med = float(np.median(runs))
+        print(f"{name:8s} median {med:6.1f} frames/s ({1e3 / med:.2f} ms/frame)  runs {', '.join(f'{r:.1f}' for r in runs)}"
+              f"  ratio to {TARGET_FPS:g} fps: {med / TARGET_FPS:.2f}  load(1 min) {np.median(loads):.2f}")
+
+
+def _accuracy_run(rec, models, n: int, spec_text: str, seed: int, n_particles: int, overrides: dict) -> dict:
+    tracker_rng, occlusion_rng = rngs(seed)
+    mask = run_mask(parse_occlusion(spec_text), rec.keypoints.shape[0], 0, occlusion_rng)[:n]
+    pf = ParticleFilter(rec.camera, rec.shape, models, tracker_rng, n_particles=n_particles, **overrides)
+    obs = [Observation.from_array(rec.keypoints[i], hidden=mask[i]) for i in range(n)]
+    ests = [pf.start(obs[0])] + [pf.step(o) for o in obs[1:]]
+    J = np.array([e.joints for e in ests])
+    truth = rec.joints[:n]
+    aligned = wrist_aligned_errors(J, truth) * 1e3
+    px = pixel_errors(np.array([e.keypoints for e in ests]), rec.camera.project(truth))
+    labels = np.array(rec.labels[:n])
+    decided = np.array([e.decision.model for e in ests])
+    act = labels != FREE
+    return {
+        "abs_mm": float(joint_errors(J, truth).mean() * 1e3),
+        "aligned_mm": float(aligned.mean()),
+        "px": float(px.mean()),
+        "occluded_aligned_mm": float(aligned[mask].mean()) if mask.any() else float("nan"),
+        "recognised": float(np.mean(decided[act] == labels[act])) if act.any() else float("nan"),
+        "free_stays_free": float(np.mean(decided[~act] == FREE)) if (~act).any() else float("nan"),
+        "median_ess": float(np.median([e.particles.ess for e in ests])),
+    }
+
+
+def _accuracy(args, models, overrides: dict) -> None:
+    for path in args.recording:
+        rec = read_recording(path)
+        n = rec.keypoints.shape[0] if args.frames is None else min(args.frames, rec.keypoints.shape[0])
+        for name, mods in (("pf", models), ("pf-free", None)):
+            if args.only and name != args.only:
+                continue
+            for spec in args.occlude:
+                rows = [_accuracy_run(rec, mods, n, spec, s, args.particles, overrides) for s in args.seeds]
+                mean = {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
+                print(json.dumps({"recording": path, "tracker": name, "occlude": spec, "seeds": args.seeds,
+                                  **{k: round(v, 3) for k, v in mean.items()}, "load": round(os.getloadavg()[0], 2)}))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--recording", action="append", default=None)
+    parser.add_argument("--priors", default="recordings/priors.npz")
+    parser.add_argument("--particles", type=int, default=1000)
+    parser.add_argument("--runs", type=int, default=3)
+    parser.add_argument("--frames", type=int, default=None, help="first N frames only (default: all)")
+    parser.add_argument("--only", choices=("pf", "pf-free"), default=None)
+    parser.add_argument("--accuracy", action="store_true", help="accuracy and recognition instead of speed")
+    parser.add_argument("--occlude", action="append", default=None, help="occlusion spec (repeatable; default none)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="ParticleFilter setting")
+    args = parser.parse_args(argv)
+    args.recording = args.recording or ["recordings/demo.mcap"]
+    args.occlude = args.occlude or ["none"]
+    overrides = {k: json.loads(v) for k, _, v in (s.partition("=") for s in args.set)}
+    tuned = keep_heap_memory()
+    models = load_priors(args.priors).models()
+    print(f"{args.particles} particles, heap tuning {'on' if tuned else 'off'}, {_load()}, settings {overrides}")
+    if args.accuracy:
+        _accuracy(args, models, overrides)
+        return 0
+    rec = read_recording(args.recording[0])
+    n = rec.keypoints.shape[0] if args.frames is None else min(args.frames, rec.keypoints.shape[0])
+    print(f"{args.recording[0]}: {n} frames, {args.runs} runs")
+    _speed(args, rec, models, n, overrides)
+    print(_load())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

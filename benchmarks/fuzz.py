@@ -1,0 +1,501 @@
+"""Hostile input: damaged and crafted recordings, runs and priors fed to every reader and command.
+
+Run from the repository root: ``python benchmarks/fuzz.py --cases 2000 --seed 1``. Prints
+the cases tried, how many ended in a clean error (exit 1 or 2, or ``InputError``), how
+many ``replay recover`` calls salvaged something (exit 0 or 3), and every failure with the
+seed and case number that reproduce it. ``tests/test_fuzz.py`` runs a short, fixed slice.
+
+A case is one input file: a sample (a small synthetic recording, a run of it, a priors
+file) truncated, bit-flipped, spliced with another sample, overwritten, shortened or
+repeated; or a crafted file with NaN, inf, huge values, wrong shapes, missing topics,
+wrong schemas or broken metadata. Every target (reader or in-process CLI ``main``) must
+return or exit 0-3, print at most one error line and no traceback, raise nothing but
+``InputError`` (readers) or ``SystemExit`` (CLIs), finish within the time limit, leave no
+temporary file behind and never change an existing output without ``--force``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import io
+import json
+import signal
+import sys
+import time
+import traceback
+import zipfile
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import schemas as S
+from recorder import mcap_writer
+from recorder.cli import main as recorder_main
+from recorder.errors import InputError
+from recorder.mcap_io import (
+    RecordingReader,
+    read_recording,
+    recover_recording,
+    write_recording,
+)
+from recorder.recording import Recording
+from recorder.synth.generator import generate_sequence, make_subjects
+from replay.cli import main as replay_main
+from replay.priors import load_priors
+
+CASE_SECONDS = 20.0
+"""A target that takes longer than this on a small file counts as a hang."""
+MUTATIONS = ("truncate", "flip", "splice", "overwrite", "delete", "repeat")
+
+
+class Hang(BaseException):
+    """Raised by the alarm: a BaseException, so that no ``except Exception`` swallows it."""
+
+
+@dataclass
+class Tally:
+    cases: int = 0
+    calls: int = 0
+    ok: int = 0
+    clean_errors: int = 0
+    recoveries: int = 0
+    failures: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class Sample:
+    """A file to damage, and what kind of file it is."""
+
+    name: str
+    kind: str  # "recording", "run" or "priors"
+    data: bytes
+
+
+# --- samples ---------------------------------------------------------------------------------
+
+
+def small_recording(frames_per_action: int = 3) -> Recording:
+    """A short synthetic recording with enough executions of one action to train on."""
+    subject = make_subjects(5, 1)[0]
+    return generate_sequence(subject, ("precision_pinch",), executions_per_action=frames_per_action)
+
+
+def make_samples(folder: Path) -> list[Sample]:
+    """A recording (several small chunks), a run of it, and a priors file trained on copies of it."""
+    recording = folder / "sample.mcap"
+    write_recording(recording, small_recording(), chunk_size=8192)
+    samples = [Sample("recording", "recording", recording.read_bytes())]
+    priors = Path(__file__).resolve().parent.parent / "recordings" / "priors.npz"
+    samples.append(Sample("priors", "priors", priors.read_bytes()))
+    run = folder / "sample-run.mcap"
+    with _quiet():
+        made = replay_main(["run", str(recording), "--frames", "0:12", "--particles", "16", "--out", str(run),
+                            "--no-rrd", "--no-timings"]) == 0
+    if made:
+        samples.append(Sample("run", "run", run.read_bytes()))
+    return samples
+
+
+def _unvalidated(path: Path, recording: Recording) -> None:
+    """Write what ``Recording.validate`` would refuse, as a buggy or foreign producer might."""
+    saved = Recording.validate, mcap_writer._check_storable
+    Recording.validate = lambda self: None  # type: ignore[method-assign]
+    mcap_writer._check_storable = lambda recording: None  # type: ignore[assignment]
+    try:
+        write_recording(path, recording, annotations=False, overwrite=True)
+    finally:
+        Recording.validate, mcap_writer._check_storable = saved  # type: ignore[method-assign]
+
+
+def _rewrite(source: bytes, path: Path, *, drop: str | None = None, schema: tuple[str, str] | None = None,
+             metadata: tuple[str, str, str] | None = None) -> None:
+    """Copy an MCAP file, dropping a topic, renaming a topic's schema or setting a metadata value."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    reader = make_reader(io.BytesIO(source), validate_crcs=True)
+    with open(path, "wb") as f:
+        writer = Writer(f, chunk_size=8192)
+        writer.start(profile="", library="fuzz")
+        for record in reader.iter_metadata():
+            values = dict(record.metadata)
+            if metadata is not None and record.name == metadata[0]:
+                values[metadata[1]] = metadata[2]
+            writer.add_metadata(record.name, values)
+        channels: dict[int, int] = {}
+        for _schema, channel, message in reader.iter_messages(log_time_order=False):
+            if channel.topic == drop:
+                continue
+            if channel.id not in channels:
+                name = schema[1] if schema is not None and channel.topic == schema[0] else _schema.name
+                sid = writer.register_schema(name, _schema.encoding, _schema.data)
+                channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, sid)
+            writer.add_message(channels[channel.id], message.log_time, message.data, message.publish_time,
+                               message.sequence)
+        writer.finish()
+
+
+def _npz(path: Path, arrays: dict[str, np.ndarray], *, allow_pickle: bool = False) -> None:
+    with zipfile.ZipFile(path, "w") as archive:
+        for key, array in arrays.items():
+            member = io.BytesIO()
+            np.lib.format.write_array(member, array, allow_pickle=allow_pickle)
+            archive.writestr(f"{key}.npy", member.getvalue())
+
+
+def crafted_cases(folder: Path, samples: list[Sample]) -> Iterator[tuple[str, str, Path]]:
+    """(description, kind, path) of hand-made hostile files: values, shapes, topics, schemas, metadata."""
+    base = small_recording()
+    T = base.n_frames
+
+    def rec(name: str, **changes: Any) -> tuple[str, str, Path]:
+        path = folder / f"crafted-{name}.mcap"
+        _unvalidated(path, dataclasses.replace(base, **changes))
+        return name, "recording", path
+
+    kp = base.keypoints
+    poses = base.poses
+    assert poses is not None
+    for label, value in (("nan", np.nan), ("inf", np.inf), ("huge", 1e300)):
+        bad = kp.astype(np.float64) if label == "huge" else kp.copy()
+        bad[T // 2, 3, 0] = value
+        yield rec(f"keypoint-{label}", keypoints=bad)
+        bad_poses = poses.copy()
+        bad_poses[T // 3 : T // 3 + 5, 10] = value
+        yield rec(f"pose-{label}", poses=bad_poses)
+        bad_joints = base.joints.copy()  # type: ignore[union-attr]
+        bad_joints[1, 2] = value
+        yield rec(f"joints-{label}", joints=bad_joints)
+    bad = kp.copy()
+    bad[5, :, 2] = 7.0
+    yield rec("confidence-7", keypoints=bad)
+    yield rec("keypoints-20", keypoints=np.ascontiguousarray(kp[:, :20]))
+    yield rec("poses-26", poses=np.ascontiguousarray(poses[:, :26]))
+    yield rec("joints-22", joints=np.concatenate([base.joints, base.joints[:, :1]], axis=1))  # type: ignore[index]
+    yield rec("timestamps-backwards", timestamps_ns=base.timestamps_ns[::-1].copy())
+    yield rec("timestamps-equal", timestamps_ns=np.zeros(T, dtype=np.int64))
+    yield rec("phase-inf", phase=np.full(T, np.inf))
+    yield rec("executions-out-of-range", info=dataclasses.replace(
+        base.info, executions=[dataclasses.replace(e, end=T + 50) for e in base.info.executions]))
+    source = next(s.data for s in samples if s.kind == "recording")
+    for topic in (S.TOPIC_CALIBRATION, S.TOPIC_SHAPE, S.TOPIC_KEYPOINTS, S.TOPIC_POSE):
+        path = folder / f"crafted-no{topic.replace('/', '-')}.mcap"
+        _rewrite(source, path, drop=topic)
+        yield f"missing-topic{topic}", "recording", path
+    for topic, schema in ((S.TOPIC_KEYPOINTS, "foxglove.PointCloud"), (S.TOPIC_CALIBRATION, "handreplay.v1.Keypoints2D")):
+        path = folder / f"crafted-schema{topic.replace('/', '-')}.mcap"
+        _rewrite(source, path, schema=(topic, schema))
+        yield f"wrong-schema{topic}", "recording", path
+    for key, value in (("n_frames", "99999999999999999999"), ("n_frames", "-3"), ("schema_version", "999"),
+                       ("schema_version", "x")):
+        path = folder / f"crafted-meta-{key}-{len(value)}.mcap"
+        _rewrite(source, path, metadata=(S.METADATA_RECORDING, key, value))
+        yield f"metadata {key}={value}", "recording", path
+    for key, value in (("executions", "[{\"action\": 3}]"), ("fps", "nan"), ("actions", "{}"), ("executions", "[[[")):
+        path = folder / f"crafted-seq-{key}-{len(value)}.mcap"
+        _rewrite(source, path, metadata=(S.METADATA_SEQUENCE, key, value))
+        yield f"metadata {key}={value}", "recording", path
+    run = next((s for s in samples if s.kind == "run"), None)
+    if run is not None:
+        for value in ("{", "[]", '{"input": "x", "priors": 3}', '{"input": {"path": 5, "sha256": null}}',
+                      json.dumps({"input": {"path": "/nonexistent/x.mcap", "sha256": "0" * 64, "dataset": {"version": 7}},
+                                  "priors": {"path": "/nonexistent/p.npz", "sha256": "f" * 64}, "frames": [1e308]})):
+            path = folder / f"crafted-run-{len(value)}.mcap"
+            _rewrite(run.data, path, metadata=(S.METADATA_RUN, "lineage", value))
+            yield f"run lineage {value[:30]}", "run", path
+    good = load_priors(Path(__file__).resolve().parent.parent / "recordings" / "priors.npz")
+    del good  # loading it once checks that the bundled file is sane before crafting variants
+    with np.load(Path(__file__).resolve().parent.parent / "recordings" / "priors.npz") as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    meta = json.loads(str(arrays["metadata"]))
+    variants: dict[str, dict[str, np.ndarray]] = {
+        "nan-mean": {**arrays, "action0_mean": arrays["action0_mean"] * np.nan},
+        "inf-eigenposes": {**arrays, "action0_eigenposes": arrays["action0_eigenposes"] * np.inf},
+        "wrong-shape": {**arrays, "action0_mean": arrays["action0_mean"][:, :5]},
+        "int-array": {**arrays, "action0_mean": arrays["action0_mean"].astype(np.int64)},
+        "no-metadata": {k: v for k, v in arrays.items() if k != "metadata"},
+        "metadata-garbage": {**arrays, "metadata": np.array("{nope")},
+        "metadata-huge": {**arrays, "metadata": np.array(json.dumps({**meta, "n_frames": 10**12}))},
+        "metadata-sigma-nan": {**arrays, "metadata": np.array(json.dumps(
+            {**meta, "actions": [{**meta["actions"][0], "sigma2": float("nan")}] + meta["actions"][1:]}))},
+        "metadata-types": {**arrays, "metadata": np.array(json.dumps({**meta, "actions": "x", "training": 5}))},
+        "metadata-bytes": {**arrays, "metadata": np.array(b"{}")},
+    }
+    for name, value in variants.items():
+        path = folder / f"crafted-priors-{name}.npz"
+        _npz(path, value)
+        yield f"priors {name}", "priors", path
+    path = folder / "crafted-priors-pickle.npz"
+    _npz(path, {**arrays, "metadata": np.array([{"exec": "code"}], dtype=object)}, allow_pickle=True)
+    yield "priors with a pickled object array", "priors", path
+
+
+def mutate(data: bytes, rng: np.random.Generator, others: list[bytes]) -> tuple[str, bytes]:
+    """One random damage to ``data``: (description, damaged bytes)."""
+    kind = MUTATIONS[int(rng.integers(len(MUTATIONS)))]
+    n = len(data)
+    at = int(rng.integers(0, n))
+    if kind == "truncate":
+        return f"truncate at {at}", data[:at]
+    if kind == "flip":
+        out = bytearray(data)
+        flips = [(int(rng.integers(0, n)), int(rng.integers(8))) for _ in range(int(rng.integers(1, 9)))]
+        for pos, bit in flips:
+            out[pos] ^= 1 << bit
+        return f"flip {flips}", bytes(out)
+    if kind == "splice":
+        other = others[int(rng.integers(len(others)))]
+        a = int(rng.integers(0, len(other)))
+        b = min(len(other), a + int(rng.integers(1, 65536)))
+        return f"splice other[{a}:{b}] at {at}", data[:at] + other[a:b] + data[at:]
+    length = int(rng.integers(1, 4096))
+    if kind == "overwrite":
+        return f"overwrite {length} at {at}", data[:at] + rng.bytes(length) + data[at + length:]
+    if kind == "delete":
+        return f"delete {length} at {at}", data[:at] + data[at + length:]
+    return f"repeat {length} at {at}", data[:at + length] + data[at:]
+
+
+# --- targets ---------------------------------------------------------------------------------
+
+
+def _stream(path: Path) -> None:
+    with RecordingReader(path) as reader:
+        for _ in reader.frames():
+            pass
+
+
+def _read_run(path: Path) -> None:
+    from replay.run_io import read_lineage, read_run
+
+    read_lineage(path)
+    read_run(path)
+
+
+def _read_metadata(path: Path) -> None:
+    from replay.commands.recover import read_metadata
+
+    read_metadata(path)
+
+
+READERS: dict[str, tuple[Callable[[Path], object], ...]] = {
+    "recording": (read_recording, _stream, recover_recording, _read_metadata),
+    "run": (_read_run, _read_metadata, recover_recording),
+    "priors": (load_priors,),
+}
+
+
+def commands(kind: str, path: Path, out: Path, heavy: bool) -> list[tuple[Callable[[list[str]], int], list[str]]]:
+    """In-process CLI calls for one input; ``out`` is a folder for outputs (holding ``existing.*``)."""
+    calls: list[tuple[Callable[[list[str]], int], list[str]]] = [
+        (replay_main, ["lineage", str(path)]),
+        (replay_main, ["recover", str(path), str(out / "recovered.mcap"), "--force"]),
+        (replay_main, ["recover", str(path), str(out / "existing.mcap")]),  # must refuse: exists
+        (replay_main, ["train", "--info", str(path)]),
+    ]
+    if kind != "priors":
+        calls += [(recorder_main, ["info", str(path)]), (recorder_main, ["info", "--recover", str(path)])]
+    if heavy and kind == "recording":
+        calls += [
+            (replay_main, ["view", str(path), "--out", str(out / "view.rrd"), "--force"]),
+            (replay_main, ["view", str(path), "--out", str(out / "existing.rrd")]),
+            (replay_main, ["train", str(path), "--out", str(out / "existing.npz"), "--components", "1"]),
+            (replay_main, ["train", str(path), "--out", str(out / "priors.npz"), "--components", "1", "--force"]),
+            (recorder_main, ["dataset", "verify", "--root", str(path.parent)]),
+            (recorder_main, ["dataset", "status", "--root", str(path.parent)]),
+        ]
+    if heavy and kind == "priors":
+        calls.append((replay_main, ["run", str(out / "base.mcap"), "--priors", str(path), "--frames", "0:4",
+                                    "--particles", "8", "--no-rrd", "--out", str(out / "existing.mcap")]))
+    return calls
+
+
+@contextlib.contextmanager
+def _quiet() -> Iterator[tuple[io.StringIO, io.StringIO]]:
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        yield out, err
+
+
+@contextlib.contextmanager
+def _deadline(seconds: float) -> Iterator[None]:
+    def alarm(signum: int, frame: Any) -> None:
+        raise Hang(f"still running after {seconds:g} s")
+
+    previous = signal.signal(signal.SIGALRM, alarm)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+def _snapshot(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in folder.iterdir() if p.name.startswith("existing.")}
+
+
+def _check_outputs(folder: Path, before: dict[str, bytes]) -> str | None:
+    temps = [p.name for p in folder.iterdir() if p.name.startswith(".") and p.name.endswith(".tmp")]
+    if temps:
+        return f"temporary files left behind: {temps}"
+    if _snapshot(folder) != before:
+        return "an existing output was changed without --force"
+    return None
+
+
+def run_case(tally: Tally, label: str, kind: str, path: Path, out: Path, *, heavy: bool) -> None:
+    """Feed one file to every reader and command of its kind; failures go to ``tally``."""
+    tally.cases += 1
+    before = _snapshot(out)
+    for reader in READERS[kind]:
+        tally.calls += 1
+        problem = _call_reader(reader, path)
+        if problem is None:
+            continue
+        if problem == "clean":
+            tally.clean_errors += 1
+        elif problem == "ok":
+            tally.ok += 1
+        else:
+            tally.failures.append(f"{label}: {reader.__name__}: {problem}")
+    for main, argv in commands(kind, path, out, heavy):
+        tally.calls += 1
+        rc, problem = _call_cli(main, argv)
+        name = " ".join(a if "/" not in a else Path(a).name for a in argv)
+        if problem is not None:
+            tally.failures.append(f"{label}: {name}: {problem}")
+            continue
+        if argv[0] == "recover" and "--force" in argv and rc in (0, 3):
+            tally.recoveries += 1
+            problem = _check_recovered(out / "recovered.mcap")
+            if problem:
+                tally.failures.append(f"{label}: {name}: {problem}")
+        if rc == 0:
+            tally.ok += 1
+        else:
+            tally.clean_errors += 1
+    problem = _check_outputs(out, before)
+    if problem:
+        tally.failures.append(f"{label}: {problem}")
+
+
+def _call_reader(reader: Callable[[Path], object], path: Path) -> str | None:
+    try:
+        with _quiet(), _deadline(CASE_SECONDS):
+            reader(path)
+    except InputError as error:
+        return "clean" if "\n" not in str(error) else f"multi-line error: {error!r}"
+    except Hang as error:
+        return f"hang: {error}"
+    except BaseException as error:  # noqa: BLE001 - any other escape is what we hunt for
+        return f"{type(error).__name__}: {error}\n{traceback.format_exc(limit=-4)}"
+    return "ok"
+
+
+def _call_cli(main: Callable[[list[str]], int], argv: list[str]) -> tuple[int, str | None]:
+    try:
+        with _quiet() as (_out, err), _deadline(CASE_SECONDS):
+            try:
+                rc = main(argv)
+            except SystemExit as exit_:
+                rc = exit_.code if isinstance(exit_.code, int) else 2
+    except Hang as error:
+        return -1, f"hang: {error}"
+    except BaseException as error:  # noqa: BLE001
+        return -1, f"{type(error).__name__}: {error}\n{traceback.format_exc(limit=-4)}"
+    text = err.getvalue()
+    errors = [line for line in text.splitlines() if ": error:" in line]
+    if "Traceback" in text:
+        return rc, f"traceback on stderr:\n{text[-2000:]}"
+    if rc not in (0, 1, 2, 3):
+        return rc, f"exit code {rc}"
+    if len(errors) > 1:
+        return rc, f"{len(errors)} error lines: {errors[:3]}"
+    if rc != 0 and not errors and argv[0] != "recover":
+        return rc, f"exit {rc} without an error line: {text[-300:]!r}"
+    return rc, None
+
+
+def _check_recovered(path: Path) -> str | None:
+    """A salvaged output must be a complete MCAP file that the library reads with CRCs on."""
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f, validate_crcs=True)
+            reader.get_summary()
+            for _ in reader.iter_messages(log_time_order=False):
+                pass
+    except Exception as error:  # noqa: BLE001
+        return f"recovered file is not valid MCAP: {type(error).__name__}: {error}"
+    return None
+
+
+def fuzz(folder: Path, *, cases: int, seed: int, heavy_every: int = 5, crafted: bool = True,
+         progress: bool = False) -> Tally:
+    """``cases`` random damages (seeded) plus, with ``crafted``, every hand-made hostile file."""
+    folder.mkdir(parents=True, exist_ok=True)
+    out = folder / "out"
+    out.mkdir(exist_ok=True)
+    inputs = folder / "in"
+    inputs.mkdir(exist_ok=True)
+    samples = make_samples(folder)
+    write_recording(out / "base.mcap", small_recording(), chunk_size=8192, overwrite=True)
+    for name, data in (("existing.mcap", b"old output"), ("existing.rrd", b"old rrd"), ("existing.npz", b"old npz")):
+        (out / name).write_bytes(data)
+    tally = Tally()
+    if crafted:
+        for label, kind, path in crafted_cases(inputs, samples):
+            run_case(tally, f"crafted {label}", kind, path, out, heavy=True)
+    rng = np.random.default_rng(seed)
+    others = [s.data for s in samples]
+    start = time.perf_counter()
+    for index in range(cases):
+        sample = samples[index % len(samples)]
+        what, data = mutate(sample.data, rng, others)
+        suffix = ".npz" if sample.kind == "priors" else ".mcap"
+        path = inputs / f"case{suffix}"
+        path.write_bytes(data)
+        run_case(tally, f"seed {seed} case {index} ({sample.name}: {what})", sample.kind, path, out,
+                 heavy=index % heavy_every == 0)
+        if progress and (index + 1) % 100 == 0:
+            print(f"  {index + 1} cases, {len(tally.failures)} failures, {time.perf_counter() - start:.0f} s",
+                  file=sys.stderr)
+    return tally
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cases", type=int, default=1000, help="random damages to try (default 1000)")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--heavy-every", type=int, default=5,
+                        help="also run view, train, run and dataset commands on every Nth case (default 5)")
+    parser.add_argument("--dir", type=Path, help="work folder (default: a temporary one)")
+    args = parser.parse_args()
+    import tempfile
+
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        tally = fuzz(args.dir or Path(tmp), cases=args.cases, seed=args.seed, heavy_every=args.heavy_every,
+                     progress=True)
+    seconds = time.perf_counter() - start
+    print(f"cases tried: {tally.cases} ({args.cases} random damages, seed {args.seed}, plus crafted files)")
+    print(f"reader and command calls: {tally.calls}: {tally.ok} succeeded, {tally.clean_errors} clean errors, "
+          f"{len(tally.failures)} failures")
+    print(f"replay recover salvaged something (exit 0 or 3) in {tally.recoveries} cases")
+    print(f"time: {seconds:.0f} s")
+    for failure in tally.failures:
+        print(f"FAILURE {failure}")
+    return 1 if tally.failures else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

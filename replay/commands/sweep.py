@@ -1,0 +1,77 @@
+"""``replay sweep``: trackers x occlusion specs x seeds over recordings, resumable and parallel, then evaluated."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from recorder.errors import InputError
+from replay.commands.eval import COLUMN_LABELS, TABLE_COLUMNS, write_outputs
+from replay.commands.run import BUNDLED_PRIORS
+from replay.commands.train import _expand as expand_mcaps
+from replay.evaluate import aggregate, markdown_table
+from replay.sweep import grid, sweep_with_bar
+from tracking.trackers import DEFAULT_PARTICLES, TRACKERS
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "sweep",
+        help="run trackers x occlusion specs x seeds over recordings (parallel, resumable) and evaluate",
+        description="Run every combination of --trackers, --occlude and --seeds over the recordings, each exactly as "
+        "`replay run --no-rrd --no-particles` would, into OUT/runs/<run_id>.mcap (a run whose file exists with "
+        "the same run id and code version is reused, so an interrupted sweep resumes), then evaluate them all "
+        "like `replay eval` and write OUT/summary.md, summary.csv, runs.csv and PNG plots.",
+        epilog="For the experiments of docs/RESULTS.md use `replay experiments experiments/results.toml`.",
+    )
+    p.add_argument("recordings", nargs="+", type=Path, metavar="RECORDING", help="recordings (.mcap) or folders of them")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (runs/ and the tables)")
+    p.add_argument("--trackers", default=",".join(TRACKERS), metavar="T,T", help=f"default: {','.join(TRACKERS)}")
+    p.add_argument("--occlude", action="append", metavar="SPEC",
+                   help="occlusion spec (repeatable; default: none, drop=0.2, drop=0.4, drop=0.6)")
+    p.add_argument("--seeds", default="0", metavar="S,S", help="seeds (default: 0)")
+    p.add_argument("--priors", type=Path, help=f"action priors for pf and lm (default: {BUNDLED_PRIORS.name})")
+    p.add_argument("--particles", type=int, default=DEFAULT_PARTICLES, metavar="N",
+                   help=f"particles of pf and pf-free (default: {DEFAULT_PARTICLES})")
+    p.add_argument("--frames", metavar="A:B", help="replay frames A..B-1 of every recording")
+    p.add_argument("--jobs", type=int, default=1, metavar="N", help="worker processes (default: 1)")
+    p.add_argument("--sequence", metavar="NAME", help="recording for the error-over-time plot (default: the first)")
+    p.add_argument("--no-timings", action="store_true", help="record compute times as 0 (identical bytes on reruns)")
+    p.add_argument("--force", action="store_true", help="rerun even the runs that exist already")
+    p.set_defaults(func=run)
+
+
+def _ints(text: str, what: str) -> list[int]:
+    try:
+        return [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise InputError(f"{what} {text!r} is not a comma-separated list of integers") from None
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.jobs < 1:
+        raise InputError(f"--jobs must be at least 1, got {args.jobs}")
+    recordings = expand_mcaps(args.recordings)
+    trackers = [t.strip() for t in args.trackers.split(",") if t.strip()]
+    occlusions = args.occlude or ["none", "drop=0.2", "drop=0.4", "drop=0.6"]
+    priors = args.priors or (BUNDLED_PRIORS if BUNDLED_PRIORS.is_file() else None)
+    if args.priors is not None and not args.priors.is_file():
+        raise InputError("no such priors file", args.priors)
+    jobs = grid(recordings, trackers, occlusions, _ints(args.seeds, "--seeds"), priors=priors,
+                particles=args.particles, frames=args.frames)
+    args.out.mkdir(parents=True, exist_ok=True)
+    results = sweep_with_bar(jobs, args.out / "runs", workers=args.jobs, timings=not args.no_timings, force=args.force)
+    rows = [r.metrics for r in results if r.metrics is not None]
+    for r in results:
+        if r.metrics is None:
+            print(f"replay sweep: run failed: {r.job.tracker} on {r.job.recording.name} ({r.job.occlusion}, seed "
+                  f"{r.job.seed}): {r.error}", file=sys.stderr)
+    if not rows:
+        raise InputError("every run failed")
+    print(markdown_table(aggregate(rows), TABLE_COLUMNS, COLUMN_LABELS))
+    write_outputs(rows, args.out, sequence=args.sequence)
+    ran = sum(r.ran for r in results)
+    print(f"{len(results)} runs ({ran} run now, {len(results) - ran} reused); wrote {args.out}/summary.md, "
+          "summary.csv, runs.csv and plots", file=sys.stderr)
+    return 0

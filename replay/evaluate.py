@@ -1,0 +1,316 @@
+"""Metrics of finished runs against their recordings' ground truth, pooled into tables (docs/METRICS.md).
+
+``evaluate_file`` reads a run, finds the recording it was made from (the lineage's path, or
+a file of that name under ``recordings_dir``), checks the recording's sha256 against the
+lineage and computes every metric of ``METRICS`` as a (mean, count) pair, so that runs pool
+exactly: a pooled mean is ``sum(mean * count) / sum(count)``. ``aggregate`` pools runs over
+recordings per seed and then averages over seeds.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from recorder.errors import InputError
+from recorder.mcap_io import read_recording
+from recorder.recording import Recording
+from replay.priors import sha256_file
+from replay.run_io import Run, read_run
+from tracking.metrics import (
+    FREE,
+    action_fraction,
+    angle_errors,
+    decision_correct,
+    joint_errors,
+    masked_mean,
+    pixel_errors,
+    switching_latencies,
+    wrist_aligned_errors,
+)
+
+METRICS: dict[str, str] = {
+    "mpjpe_mm": "3D error, all 21 keypoints (mm)",
+    "wa_mpjpe_mm": "wrist-aligned 3D error, keypoints 1-20 (mm)",
+    "occ_mpjpe_mm": "3D error, occluded keypoints (mm)",
+    "occ_wa_mpjpe_mm": "wrist-aligned 3D error, occluded keypoints 1-20 (mm)",
+    "vis_wa_mpjpe_mm": "wrist-aligned 3D error, visible keypoints 1-20 (mm)",
+    "px": "2D error, all keypoints, against the true projection (px)",
+    "occ_px": "2D error, occluded keypoints, against the true projection (px)",
+    "obs_px": "2D error against the visible observations (px)",
+    "angle_deg": "finger-angle error (deg)",
+    "decision_acc": "decision accuracy, all labelled frames",
+    "action_acc": "decision accuracy, action frames",
+    "free_acc": "decision accuracy, free frames",
+    "action_decided": "share of frames decided for an action",
+    "latency_frames": "switching latency (frames), detected executions",
+    "detected": "share of executions whose action was decided",
+    "occluded_share": "share of keypoints occluded by the spec",
+    "ms_per_frame": "tracking time per frame (ms)",
+}
+"""Metric key -> what it is (docs/METRICS.md defines each precisely)."""
+
+
+@dataclass(frozen=True)
+class FrameSeries:
+    """Per-frame values of one run, for plots (T rows)."""
+
+    frames: np.ndarray
+    labels: list[str] | None
+    decisions: list[str]
+    wa_mm: np.ndarray
+    """(T,) wrist-aligned error over keypoints 1-20 (NaN without ground truth)."""
+    occ_wa_mm: np.ndarray
+    """(T,) wrist-aligned error of the frame's occluded keypoints (NaN where none)."""
+    model_names: tuple[str, ...] = ()
+    """The run's models (free, then the actions in the priors' order)."""
+
+
+@dataclass(frozen=True)
+class RunMetrics:
+    """One run's identity (``info``), its metrics as (mean, count) and its per-frame series."""
+
+    info: dict[str, Any]
+    values: dict[str, float]
+    counts: dict[str, int]
+    series: FrameSeries = field(repr=False)
+
+
+class RecordingCache:
+    """Recordings and their sha256 by resolved path, so a sweep reads each one once per process."""
+
+    def __init__(self) -> None:
+        self._sha: dict[tuple[str, int, int], str] = {}
+        self._recordings: dict[str, Recording] = {}
+
+    def sha256(self, path: Path) -> str:
+        st = path.stat()
+        key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+        if key not in self._sha:
+            self._sha[key] = sha256_file(path)
+        return self._sha[key]
+
+    def recording(self, path: Path) -> Recording:
+        key = str(path.resolve())
+        if key not in self._recordings:
+            self._recordings[key] = read_recording(path)
+        return self._recordings[key]
+
+
+def locate_recording(run: Run, recordings_dir: Path | None = None, cache: RecordingCache | None = None) -> Path:
+    """The recording ``run`` was made from, its sha256 checked; ``InputError`` (one line) otherwise.
+
+    Looks under ``recordings_dir`` by file name first (when given), then at the lineage's path.
+    """
+    cache = cache or RecordingCache()
+    source = run.lineage.get("input") or {}
+    recorded = Path(str(source.get("path", "")))
+    expected = str(source.get("sha256", ""))
+    candidates = ([recordings_dir / recorded.name] if recordings_dir is not None else []) + [recorded]
+    mismatched: Path | None = None
+    for candidate in candidates:
+        if candidate.is_file():
+            if cache.sha256(candidate) == expected:
+                return candidate
+            mismatched = mismatched or candidate
+    if mismatched is not None:
+        raise InputError(f"recording {mismatched} is not the one this run was made from (sha256 differs from the "
+                         f"lineage's {expected[:12]}); give --recordings DIR holding the original", run.path)
+    where = f" or {recordings_dir}" if recordings_dir is not None else ""
+    raise InputError(f"recording {recorded}{where} not found (give --recordings DIR holding {recorded.name})",
+                     run.path)
+
+
+def evaluate_file(path: str | os.PathLike[str], recordings_dir: Path | None = None,
+                  cache: RecordingCache | None = None) -> RunMetrics:
+    """Read the run at ``path`` and evaluate it against its recording."""
+    cache = cache or RecordingCache()
+    run = read_run(path)
+    recording_path = locate_recording(run, recordings_dir, cache)
+    return evaluate_run(run, cache.recording(recording_path), recording_path.name)
+
+
+def evaluate_run(run: Run, recording: Recording, name: str = "recording") -> RunMetrics:
+    """Every metric of ``METRICS`` for ``run`` against ``recording`` (docs/METRICS.md)."""
+    t = run.frames
+    if t.size and (t.min() < 0 or t.max() >= recording.n_frames):
+        raise InputError(f"run frames {t.min()}..{t.max()} lie outside the recording's {recording.n_frames} frames",
+                         run.path)
+    observed = recording.keypoints[t, :, 2] > 0
+    occluded = run.hidden & observed  # hidden by the occlusion spec, not missing from the recording
+    m: dict[str, tuple[float, int]] = {}
+    T = len(t)
+    wa_frame = np.full(T, np.nan)
+    occ_frame = np.full(T, np.nan)
+    if recording.joints is not None:
+        truth = recording.joints[t]
+        err = 1000.0 * joint_errors(run.joints, truth)
+        wa = 1000.0 * wrist_aligned_errors(run.joints, truth)
+        fingers = np.zeros(21, dtype=bool)
+        fingers[1:] = True
+        m["mpjpe_mm"] = masked_mean(err)
+        m["wa_mpjpe_mm"] = masked_mean(wa, np.broadcast_to(fingers, wa.shape))
+        m["occ_mpjpe_mm"] = masked_mean(err, occluded)
+        m["occ_wa_mpjpe_mm"] = masked_mean(wa, occluded & fingers)
+        m["vis_wa_mpjpe_mm"] = masked_mean(wa, ~occluded & fingers)
+        px = pixel_errors(run.keypoints, _project(recording, truth))
+        m["px"] = masked_mean(px)
+        m["occ_px"] = masked_mean(px, occluded)
+        wa_frame = wa[:, 1:].mean(axis=1)
+        occ_mask = occluded & fingers
+        with np.errstate(invalid="ignore"):
+            occ_frame = np.where(occ_mask.any(axis=1), (wa * occ_mask).sum(axis=1) / occ_mask.sum(axis=1), np.nan)
+    m["obs_px"] = masked_mean(pixel_errors(run.keypoints, recording.keypoints[t, :, :2]), observed)
+    if recording.poses is not None:
+        m["angle_deg"] = masked_mean(np.degrees(angle_errors(run.poses[:, 7:], recording.poses[t, 7:])))
+    labels = [recording.labels[i] for i in t] if recording.labels is not None else None
+    m["action_decided"] = (action_fraction(run.decisions), T)
+    if labels is not None:
+        correct = decision_correct(run.decisions, labels)
+        is_action = np.array([lab != FREE for lab in labels], dtype=bool)
+        m["decision_acc"] = masked_mean(correct)
+        m["action_acc"] = masked_mean(correct, is_action)
+        m["free_acc"] = masked_mean(correct, ~is_action)
+        latencies = switching_latencies(run.decisions, labels)
+        found = [lat for lat in latencies if lat is not None]
+        m["latency_frames"] = (float(np.mean(found)) if found else float("nan"), len(found))
+        m["detected"] = (len(found) / len(latencies) if latencies else float("nan"), len(latencies))
+    m["occluded_share"] = masked_mean(occluded, observed)
+    seconds = float(np.sum(run.compute_seconds))
+    if seconds > 0:
+        m["ms_per_frame"] = (1000.0 * seconds / T, T)
+    values = {k: m[k][0] if k in m else float("nan") for k in METRICS}
+    counts = {k: m[k][1] if k in m else 0 for k in METRICS}
+    lineage = run.lineage
+    occlusion = lineage.get("occlusion") or {}
+    info = {
+        "group": "",
+        "run_id": lineage.get("run_id"),
+        "tracker": lineage.get("tracker"),
+        "recording": name,
+        "subject": (lineage.get("input") or {}).get("subject"),
+        "occlusion": occlusion.get("spec", "none"),
+        "drop": float(occlusion.get("drop") or 0.0),
+        "seed": lineage.get("seed"),
+        "frames": T,
+        "priors": ((lineage.get("priors") or {}).get("sha256") or "")[:12] or None,
+    }
+    return RunMetrics(info, values, counts, FrameSeries(t, labels, list(run.decisions), wa_frame, occ_frame,
+                                                          tuple(run.model_names)))
+
+
+def _project(recording: Recording, joints: np.ndarray) -> np.ndarray:
+    return recording.camera.project(joints)
+
+
+# -- pooling and tables
+
+GROUP_KEYS = ("tracker", "occlusion")
+"""Default grouping of ``aggregate``: one row per tracker and occlusion spec."""
+
+
+def pooled(rows: Sequence[RunMetrics], key: str) -> tuple[float, int]:
+    """Count-weighted mean of metric ``key`` over ``rows`` (NaN, 0 when no row has it)."""
+    n = sum(r.counts[key] for r in rows)
+    if n == 0:
+        return float("nan"), 0
+    return sum(r.values[key] * r.counts[key] for r in rows if r.counts[key]) / n, n
+
+
+def aggregate(rows: Iterable[RunMetrics], by: Sequence[str] = GROUP_KEYS) -> list[dict[str, Any]]:
+    """One record per group: ``by`` fields, ``runs``, ``seeds`` and per metric its mean and std over seeds.
+
+    Within a seed, runs (recordings) pool by count; the seeds' figures are then averaged
+    (``METRIC``) with their standard deviation (``METRIC_std``, population, 0 for one seed).
+    Groups come in order of first appearance.
+    """
+    groups: dict[tuple[Any, ...], list[RunMetrics]] = {}
+    for row in rows:
+        groups.setdefault(tuple(row.info[k] for k in by), []).append(row)
+    out = []
+    for key, members in groups.items():
+        seeds = sorted({r.info["seed"] for r in members})
+        record: dict[str, Any] = dict(zip(by, key, strict=True))
+        record["runs"] = len(members)
+        record["seeds"] = len(seeds)
+        for metric in METRICS:
+            per_seed = [pooled([r for r in members if r.info["seed"] == s], metric)[0] for s in seeds]
+            per_seed = [v for v in per_seed if math.isfinite(v)]
+            record[metric] = float(np.mean(per_seed)) if per_seed else float("nan")
+            record[f"{metric}_std"] = float(np.std(per_seed)) if per_seed else float("nan")
+        out.append(record)
+    return out
+
+
+def runs_csv(rows: Iterable[RunMetrics]) -> str:
+    """One line per run: identity, then each metric's mean and count."""
+    rows = list(rows)
+    info_keys = list(rows[0].info) if rows else []
+    header = info_keys + [c for k in METRICS for c in (k, f"{k}_n")]
+    lines = [[r.info[k] for k in info_keys] + [c for k in METRICS for c in (_num(r.values[k]), r.counts[k])]
+             for r in rows]
+    return _csv(header, lines)
+
+
+def table_csv(records: Sequence[Mapping[str, Any]]) -> str:
+    """The records of ``aggregate`` as CSV (empty cells for NaN)."""
+    header = list(records[0]) if records else []
+    return _csv(header, [[_num(r[k]) if isinstance(r[k], float) else r[k] for k in header] for r in records])
+
+
+def _csv(header: list[str], lines: list[list[Any]]) -> str:
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(header)
+    writer.writerows(lines)
+    return buffer.getvalue()
+
+
+def _num(value: float) -> str:
+    return "" if value is None or not math.isfinite(value) else f"{value:.6g}"
+
+
+def markdown_table(records: Sequence[Mapping[str, Any]], columns: Sequence[str],
+                   labels: Mapping[str, str] | None = None, digits: int = 1) -> str:
+    """A Markdown table of ``records``; metric columns as ``mean ± std`` (std only over several seeds).
+
+    Share metrics (accuracies, fractions) print as percentages.
+    """
+    labels = labels or {}
+    head = "| " + " | ".join(labels.get(c, c) for c in columns) + " |"
+    rule = "|" + "|".join("---" if c not in METRICS else "---:" for c in columns) + "|"
+    body = []
+    for r in records:
+        cells = []
+        for c in columns:
+            value = r.get(c)
+            if c in METRICS:
+                cells.append(format_value(c, value, r.get(f"{c}_std"), r.get("seeds", 1), digits))
+            else:
+                cells.append(str(value))
+        body.append("| " + " | ".join(cells) + " |")
+    return "\n".join([head, rule, *body])
+
+
+SHARE_METRICS = ("decision_acc", "action_acc", "free_acc", "action_decided", "detected", "occluded_share")
+
+
+def format_value(metric: str, value: float | None, std: float | None = None, seeds: int = 1, digits: int = 1) -> str:
+    """``value`` as the tables print it: '-' when missing, percentages for shares, '± std' over several seeds."""
+    if value is None or not math.isfinite(value):
+        return "-"
+    scale, unit = (100.0, " %") if metric in SHARE_METRICS else (1.0, "")
+    if metric == "ms_per_frame":
+        return f"{1000.0 / value:.0f}" if value > 0 else "-"
+    text = f"{scale * value:.{digits}f}"
+    if seeds > 1 and std is not None and math.isfinite(std):
+        text += f" ± {scale * std:.{digits}f}"
+    return text + unit

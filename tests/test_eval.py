@@ -1,0 +1,224 @@
+"""replay.evaluate and `replay eval`: metrics against hand-computed answers, pooling, the recording lookup, errors."""
+
+from __future__ import annotations
+
+import math
+import shutil
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+import pytest
+from support import one_line_error
+
+from recorder.mcap_io import read_recording
+from recorder.recording import Recording
+from replay.cli import main as replay_main
+from replay.commands import run as run_command
+from replay.evaluate import (
+    METRICS,
+    FrameSeries,
+    RunMetrics,
+    aggregate,
+    evaluate_file,
+    evaluate_run,
+    pooled,
+)
+from replay.run_io import Run, read_run
+from tracking.camera import Camera
+from tracking.hand_model import (
+    HandShape,
+    default_shape,
+    forward_kinematics,
+    neutral_pose,
+    project_keypoints,
+)
+from tracking.tracker import MODEL_FREE, Decision, Estimate, Observation
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO = ROOT / "recordings" / "demo.mcap"
+
+
+class FakeTracker:
+    """A deterministic stand-in for the real trackers: a jittered neutral pose, an action on frames 10-19."""
+
+    def __init__(self, camera: Camera, shape: HandShape, models: Mapping[str, object] | None,
+                 rng: np.random.Generator, name: str = "fake", n_particles: int = 1) -> None:
+        self.camera, self.shape, self.rng, self.name = camera, shape, rng, name
+        self.model_names = (MODEL_FREE, *(models or {}))
+        self.t = 0
+
+    def settings(self) -> dict[str, object]:
+        return {"fake": True}
+
+    def _estimate(self, observation: Observation) -> Estimate:
+        pose = neutral_pose((0.0, 0.0, 0.5))
+        pose[7:] += self.rng.normal(0.0, 0.01, 20) + 0.001 * observation.n_visible
+        model = self.model_names[1] if len(self.model_names) > 1 and 10 <= self.t < 20 else MODEL_FREE
+        previous = self.model_names[1] if len(self.model_names) > 1 and 11 <= self.t < 21 else MODEL_FREE
+        evidence = {m: -float(i) for i, m in enumerate(self.model_names)}
+        posterior = {m: 1.0 / len(self.model_names) for m in self.model_names}
+        self.t += 1
+        return Estimate(pose, forward_kinematics(pose, self.shape), project_keypoints(pose, self.camera, self.shape),
+                        model, float("nan"), np.zeros(0), Decision(model, previous, "evidence", evidence, posterior))
+
+    def start(self, observation: Observation) -> Estimate:
+        return self._estimate(observation)
+
+    def step(self, observation: Observation) -> Estimate:
+        return self._estimate(observation)
+
+
+def fake_make_tracker(name: str, camera: Camera, shape: HandShape, models: Mapping[str, object] | None,
+                      rng: np.random.Generator, *, n_particles: int = 1, switching: object = None) -> FakeTracker:
+    return FakeTracker(camera, shape, models, rng, name=name, n_particles=n_particles)
+
+
+@pytest.fixture
+def fake(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(run_command, "make_tracker", fake_make_tracker)
+
+
+def fake_run(tmp: Path, recording: Path = DEMO, tracker: str = "pf", *extra: str, name: str = "a") -> Path:
+    out = tmp / f"{name}.run.mcap"
+    assert replay_main(["run", str(recording), "--tracker", tracker, "--frames", "0:30", "--no-rrd", "--out", str(out),
+                        "--no-timings", *extra]) == 0
+    return out
+
+
+# -- metrics of one run, by hand
+
+def _tiny(labels: list[str]) -> tuple[Recording, Run]:
+    """A 4-frame recording and a run whose joints are the truth moved by 3-4-0 mm (5 mm)."""
+    T = len(labels)
+    rng = np.random.default_rng(0)
+    joints = rng.normal(0.0, 0.03, (T, 21, 3)) + [0.0, 0.0, 0.5]
+    camera = Camera()
+    keypoints = np.concatenate([camera.project(joints), np.ones((T, 21, 1))], axis=2).astype("<f4")
+    keypoints[0, 20, 2] = 0.0  # missing in the recording: not an occluded keypoint
+    poses = np.zeros((T, 27))
+    recording = Recording(keypoints, np.arange(T, dtype=np.int64) * 33_000_000, camera, default_shape(),
+                          poses=poses, joints=joints, labels=labels)
+    estimate = joints + [0.003, 0.004, 0.0]
+    hidden = np.zeros((T, 21), dtype=bool)
+    hidden[1, 5:9] = True  # the spec hid the index finger in frame 1
+    hidden[0, 20] = True
+    est_poses = poses.copy()
+    est_poses[:, 7] = np.radians(2.0)  # 2 degrees off on 1 of 20 angles
+    decisions = ["free", "a", "a", "free"][:T]
+    run = Run(path=Path("tiny.run.mcap"), lineage={"run_id": "0" * 16, "tracker": "lm", "seed": 0,
+                                                    "occlusion": {"spec": "x", "drop": 0.0}, "input": {}},
+              summary={}, model_names=("free", "a"), frames=np.arange(T), timestamps_ns=np.arange(T),
+              poses=est_poses, joints=estimate, keypoints=camera.project(estimate), hidden=hidden,
+              models=decisions, phases=np.full(T, np.nan), decisions=decisions, reasons=["evidence"] * T,
+              log_evidence=np.zeros((T, 2)), posterior=np.full((T, 2), 0.5), compute_seconds=np.full(T, 0.01))
+    return recording, run
+
+
+def test_metrics_of_a_known_offset_run() -> None:
+    recording, run = _tiny(["free", "free", "a", "a"])
+    m = evaluate_run(run, recording)
+    v, n = m.values, m.counts
+    assert v["mpjpe_mm"] == pytest.approx(5.0) and n["mpjpe_mm"] == 4 * 21
+    assert v["wa_mpjpe_mm"] == pytest.approx(0.0, abs=1e-9) and n["wa_mpjpe_mm"] == 4 * 20
+    # occluded: the four index keypoints of frame 1 (keypoint 20 of frame 0 was missing, not occluded)
+    assert n["occ_mpjpe_mm"] == 4 and v["occ_mpjpe_mm"] == pytest.approx(5.0)
+    assert v["occluded_share"] == pytest.approx(4 / (4 * 21 - 1))
+    camera, truth = recording.camera, recording.joints
+    px = np.linalg.norm(camera.project(truth + [0.003, 0.004, 0.0]) - camera.project(truth), axis=-1)
+    assert v["px"] == pytest.approx(px.mean()) and v["occ_px"] == pytest.approx(px[1, 5:9].mean())
+    assert v["angle_deg"] == pytest.approx(2.0 / 20)
+    # labels free free a a, decisions free a a free: 2 of 4 right, 1 of 2 action frames, latency 0
+    assert v["decision_acc"] == 0.5 and v["action_acc"] == 0.5 and v["free_acc"] == 0.5
+    assert v["latency_frames"] == 0.0 and v["detected"] == 1.0
+    assert v["action_decided"] == 0.5
+    assert v["ms_per_frame"] == pytest.approx(10.0)
+    assert np.isnan(m.series.occ_wa_mm[0]) and m.series.occ_wa_mm[1] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_a_recording_without_ground_truth_gets_2d_metrics_against_the_visible_observations() -> None:
+    recording, run = _tiny(["free"] * 4)
+    bare = Recording(recording.keypoints, recording.timestamps_ns, recording.camera, recording.shape)
+    m = evaluate_run(run, bare)
+    assert math.isnan(m.values["mpjpe_mm"]) and m.counts["mpjpe_mm"] == 0
+    assert m.counts["obs_px"] == 4 * 21 - 1  # the missing keypoint is not compared
+    assert m.values["obs_px"] > 0 and math.isnan(m.values["decision_acc"])
+
+
+def _row(seed: int, value: float, count: int, tracker: str = "lm") -> RunMetrics:
+    info = {"tracker": tracker, "occlusion": "none", "seed": seed}
+    values = {k: float("nan") for k in METRICS}
+    counts = {k: 0 for k in METRICS}
+    values["mpjpe_mm"], counts["mpjpe_mm"] = value, count
+    return RunMetrics(info, values, counts, FrameSeries(np.zeros(0), None, [], np.zeros(0), np.zeros(0)))
+
+
+def test_runs_pool_by_count_within_a_seed_and_average_over_seeds() -> None:
+    rows = [_row(0, 10.0, 1), _row(0, 4.0, 2), _row(1, 8.0, 5)]
+    assert pooled(rows[:2], "mpjpe_mm") == (6.0, 3)
+    (record,) = aggregate(rows)
+    assert record["runs"] == 3 and record["seeds"] == 2
+    assert record["mpjpe_mm"] == pytest.approx(7.0) and record["mpjpe_mm_std"] == pytest.approx(1.0)
+    assert math.isnan(record["px"])
+
+
+# -- real run files
+
+def test_eval_agrees_with_the_runs_own_summary(tmp_path: Path, fake: None) -> None:
+    out = fake_run(tmp_path, DEMO, "pf", "--occlude", "drop=0.3", "--seed", "2")
+    m = evaluate_file(out)
+    summary = read_run(out).summary
+    assert m.values["mpjpe_mm"] == pytest.approx(summary["mean_error_mm"])
+    assert m.values["wa_mpjpe_mm"] == pytest.approx(summary["mean_wrist_aligned_error_mm"])
+    assert m.values["px"] == pytest.approx(summary["mean_pixel_error"])
+    assert 0.15 < m.values["occluded_share"] < 0.45
+    assert m.info["frames"] == 30 and m.series.labels == read_recording(DEMO).labels[:30]
+    # the fake decides for the first action on frames 10-19, free elsewhere
+    assert m.values["action_decided"] == pytest.approx(10 / 30)
+
+
+def test_replay_eval_writes_tables_and_plots(tmp_path: Path, fake: None, capsys: pytest.CaptureFixture[str]) -> None:
+    runs = [fake_run(tmp_path, DEMO, t, "--occlude", o, name=f"{t}-{i}")
+            for t in ("pf", "lm-free") for i, o in enumerate(["none", "drop=0.4"])]
+    capsys.readouterr()
+    assert replay_main(["eval", *map(str, runs), "--out", str(tmp_path / "eval")]) == 0
+    table = capsys.readouterr().out
+    assert table.startswith("| tracker | occlusion |") and len(table.strip().splitlines()) == 2 + 4
+    for name in ("summary.md", "summary.csv", "runs.csv", "error_vs_occlusion.png", "error_over_time.png",
+                 "confusion.png"):
+        assert (tmp_path / "eval" / name).is_file(), name
+    first = (tmp_path / "eval" / "error_over_time.png").read_bytes()
+    assert replay_main(["eval", *map(str, runs), "--out", str(tmp_path / "eval")]) == 0
+    assert (tmp_path / "eval" / "error_over_time.png").read_bytes() == first  # deterministic PNG
+
+
+def test_a_moved_recording_is_found_with_recordings_dir_and_a_changed_one_is_refused(
+        tmp_path: Path, fake: None, capsys: pytest.CaptureFixture[str]) -> None:
+    data = tmp_path / "data"
+    data.mkdir()
+    copy = data / "rec.mcap"
+    shutil.copyfile(DEMO, copy)
+    out = fake_run(tmp_path, copy, "lm-free")
+    moved = tmp_path / "moved"
+    moved.mkdir()
+    shutil.move(copy, moved / "rec.mcap")
+    capsys.readouterr()
+    assert replay_main(["eval", str(out)]) == 2
+    error = one_line_error(capsys)
+    assert "not found" in error and "--recordings" in error
+    assert replay_main(["eval", str(out), "--recordings", str(moved)]) == 0
+    capsys.readouterr()
+    shutil.copyfile(ROOT / "recordings" / "train" / "synth-s00.mcap", moved / "rec.mcap")
+    assert replay_main(["eval", str(out), "--recordings", str(moved)]) == 2
+    assert "sha256 differs" in one_line_error(capsys)
+
+
+def test_a_file_that_is_not_a_run_is_refused_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert replay_main(["eval", str(DEMO)]) == 2
+    assert "not a handreplay run" in one_line_error(capsys)
+    junk = tmp_path / "junk.run.mcap"
+    junk.write_bytes(b"not mcap at all")
+    assert replay_main(["eval", str(junk)]) == 2
+    assert str(junk) in one_line_error(capsys)
+    assert replay_main(["eval", str(tmp_path / "missing.run.mcap")]) == 2
+    assert "no such file" in one_line_error(capsys)

@@ -1,0 +1,44 @@
+"""Hostile input: a fixed, seeded slice of ``benchmarks/fuzz.py`` (damaged and crafted recordings,
+runs and priors fed to every reader and command: clean errors only, no hangs, no half-written outputs)."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+_SPEC = importlib.util.spec_from_file_location("handreplay_fuzz",
+                                               Path(__file__).resolve().parents[1] / "benchmarks" / "fuzz.py")
+assert _SPEC is not None and _SPEC.loader is not None
+fuzz = importlib.util.module_from_spec(_SPEC)
+sys.modules[_SPEC.name] = fuzz  # its dataclasses look their module up there
+_SPEC.loader.exec_module(fuzz)
+
+
+def test_crafted_and_damaged_inputs_give_clean_errors(tmp_path: Path) -> None:
+    tally = fuzz.fuzz(tmp_path, cases=50, seed=7, heavy_every=25)
+    assert not tally.failures, "\n".join(tally.failures[:5])
+    assert tally.cases >= 90 and tally.clean_errors > 0 and tally.recoveries > 0
+
+
+def test_mutations_are_deterministic() -> None:
+    import numpy as np
+
+    data, other = bytes(range(256)) * 40, b"x" * 3000
+    a = [fuzz.mutate(data, rng, [other]) for rng in [np.random.default_rng(3)] for _ in range(20)]
+    b = [fuzz.mutate(data, rng, [other]) for rng in [np.random.default_rng(3)] for _ in range(20)]
+    assert a == b and len({what.split()[0] for what, _ in a}) > 3
+
+
+def test_loading_priors_never_unpickles(tmp_path: Path) -> None:
+    import numpy as np
+
+    from recorder.errors import InputError
+    from replay.priors import load_priors
+
+    path = tmp_path / "evil.npz"
+    fuzz._npz(path, {"metadata": np.array([{"exec": "code"}], dtype=object)}, allow_pickle=True)
+    with pytest.raises(InputError):
+        load_priors(path)

@@ -1,0 +1,188 @@
+"""The Levenberg-Marquardt trackers ``lm`` and ``lm-free`` (tracking/lm_tracker.py)."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from recorder.mcap_io import read_recording
+from replay.priors import load_priors
+from tracking.hand_model import forward_kinematics, project_keypoints
+from tracking.lm_tracker import LMTracker
+from tracking.tracker import MODEL_FREE, Observation
+
+ROOT = Path(__file__).resolve().parents[1]
+INDEX = np.arange(5, 9)
+
+
+@pytest.fixture(scope="module")
+def demo():
+    return read_recording(ROOT / "recordings" / "demo.mcap")
+
+
+@pytest.fixture(scope="module")
+def models():
+    return load_priors(ROOT / "recordings" / "priors.npz").models()
+
+
+def _track(tracker: LMTracker, keypoints: np.ndarray, hidden: np.ndarray | None = None) -> list:
+    obs = [Observation.from_array(keypoints[i], None if hidden is None else hidden[i]) for i in range(len(keypoints))]
+    return [tracker.start(obs[0])] + [tracker.step(o) for o in obs[1:]]
+
+
+def _exact_keypoints(rec, frames: slice) -> np.ndarray:
+    kp = np.ones((rec.poses[frames].shape[0], 21, 3))
+    kp[..., :2] = project_keypoints(rec.poses[frames], rec.camera, rec.shape)
+    return kp
+
+
+def _fd_check(residuals, jacobian, x: np.ndarray) -> None:
+    J = jacobian(x)
+    eps = 1e-6
+    fd = np.stack([(residuals(x + eps * e) - residuals(x - eps * e)) / (2 * eps) for e in np.eye(len(x))], axis=1)
+    assert J.shape == fd.shape
+    np.testing.assert_allclose(J, fd, atol=1e-4 * max(1.0, np.abs(fd).max()))
+
+
+@pytest.mark.parametrize("action_data", ["linearised", "keypoints"])
+def test_jacobians_match_finite_differences(demo, models, action_data):
+    tracker = LMTracker(demo.camera, demo.shape, models, action_data=action_data)
+    problems = []
+    solve = tracker._solve
+
+    def spy(residuals, jacobian, x0, max_nfev, x_scale):
+        problems.append((residuals, jacobian, x0))
+        return solve(residuals, jacobian, x0, max_nfev, x_scale)
+
+    tracker._solve = spy  # type: ignore[method-assign]
+    tracker.start(Observation.from_array(demo.keypoints[70]))
+    hidden = np.zeros(21, dtype=bool)
+    hidden[INDEX] = True
+    tracker.step(Observation.from_array(demo.keypoints[71], hidden))
+    rng = np.random.default_rng(0)
+    assert len(problems) == 2 * (1 + len(models))
+    for residuals, jacobian, x0 in problems:
+        x = x0 + 0.02 * rng.standard_normal(len(x0))
+        if len(x0) != 26:  # an action: keep the phase inside one interpolation segment
+            x[6] = 0.3 + 0.01 * rng.random()
+        _fd_check(residuals, jacobian, x)
+
+
+def test_free_fit_recovers_ground_truth_from_exact_keypoints(demo):
+    frames = slice(60, 120)
+    est = _track(LMTracker(demo.camera, demo.shape), _exact_keypoints(demo, frames))
+    J = np.array([e.joints for e in est])
+    G = demo.joints[frames]
+    aligned = np.linalg.norm((J - J[:, :1]) - (G - G[:, :1]), axis=-1).mean(axis=1) * 1000
+    assert np.median(aligned[10:]) < 3.0
+    px = np.linalg.norm(np.array([e.keypoints for e in est]) - project_keypoints(demo.poses[frames], demo.camera,
+                                                                                 demo.shape), axis=-1)
+    assert px[10:].mean() < 0.5
+
+
+def test_hidden_finger_follows_the_prior_or_the_previous_solution(demo, models):
+    """lm-free keeps hidden angles at the previous solution; lm keeps them near its model's prediction."""
+    kp = demo.keypoints[60:100]
+    hidden = np.zeros((len(kp), 21), dtype=bool)
+    hidden[25:, INDEX] = True
+    free = _track(LMTracker(demo.camera, demo.shape), kp, hidden)
+    idx = slice(7 + 4, 7 + 8)  # the index finger's four angles
+    # Without data the temporal term is the only pull: the angles stay where they were.
+    for k in range(26, len(kp)):
+        np.testing.assert_allclose(free[k].pose[idx], free[k - 1].pose[idx], atol=1e-3)
+    lm = _track(LMTracker(demo.camera, demo.shape, models), kp, hidden)
+    for e in lm[27:]:
+        if e.model == MODEL_FREE:
+            continue
+        fit = e.fits[e.model]
+        model = models[e.model]
+        predicted = model.pose(fit.phase, fit.latent)[4:8]
+        # The hidden angles are the model's plus a decaying deviation, so they move with the phase.
+        assert np.abs(fit.pose[idx] - predicted).max() < 0.35
+    moved = [np.abs(lm[k].pose[idx] - lm[26].pose[idx]).max() for k in range(27, len(kp)) if lm[k].model != MODEL_FREE]
+    assert moved and max(moved) > 0.02
+
+
+def test_deterministic(demo, models):
+    kp = demo.keypoints[60:90]
+    a = _track(LMTracker(demo.camera, demo.shape, models), kp)
+    b = _track(LMTracker(demo.camera, demo.shape, models), kp)
+    for x, y in zip(a, b):
+        assert x.pose.tobytes() == y.pose.tobytes() and x.decision == y.decision
+        assert all(x.fits[k].pose.tobytes() == y.fits[k].pose.tobytes() for k in x.fits)
+
+
+@pytest.fixture(scope="module")
+def demo_run(demo, models):
+    frames = slice(200, 400)  # four executions: precision_pinch, lateral_key, tripod, spherical
+    tracker = LMTracker(demo.camera, demo.shape, models)
+    return tracker, _track(tracker, demo.keypoints[frames]), np.array(demo.labels[frames])
+
+
+def test_estimate_carries_every_fit_and_its_evidence(demo_run, models):
+    tracker, est, _ = demo_run
+    assert tracker.model_names == (MODEL_FREE, *models) and tracker.name == "lm"
+    for e in est:
+        assert set(e.fits) == set(tracker.model_names) == set(e.decision.log_evidence)
+        assert np.allclose(e.joints, forward_kinematics(e.pose, tracker.shape))
+        assert e.pose.tobytes() == e.fits[e.model].pose.tobytes()
+        if e.model != MODEL_FREE:
+            assert e.phase == e.fits[e.model].phase and e.latent.shape == (models[e.model].n_components,)
+        else:
+            assert np.isnan(e.phase) and e.latent.size == 0
+
+
+def test_phase_never_decreases_within_an_execution(demo_run):
+    _, est, _ = demo_run
+    for prev, cur in itertools.pairwise(est):
+        if cur.model != MODEL_FREE and cur.model == prev.model:
+            assert cur.phase >= prev.phase
+
+
+def test_recognises_demo_actions(demo_run):
+    """Far above chance (1 in 5): the decision names the labelled action on many action frames."""
+    _, est, labels = demo_run
+    decided = np.array([e.model for e in est])
+    action = labels != MODEL_FREE
+    assert np.mean(decided[action] == labels[action]) > 0.4
+    assert np.mean(decided[~action] == MODEL_FREE) > 0.6
+
+
+def test_lm_free_is_the_prior_free_baseline(demo):
+    tracker = LMTracker(demo.camera, demo.shape)
+    assert tracker.name == "lm-free" and tracker.model_names == (MODEL_FREE,)
+    settings = tracker.settings()
+    assert settings["confidence_power"] == 3.0 and settings["models"] == []
+    est = _track(tracker, demo.keypoints[:5])
+    assert all(e.model == MODEL_FREE and set(e.fits) == {MODEL_FREE} for e in est)
+
+
+@pytest.mark.parametrize("bad", [{"sigma_px": 0.0}, {"sigma_angle": -1.0}, {"latent_forgetting": 1.5},
+                                 {"deviation_decay": -0.1}, {"max_nfev_free": 0}, {"action_data": "exact"},
+                                 {"phase_rate": 1.0}, {"candidate_reset_margin": -1.0},
+                                 {"confidence_power": float("nan")}])
+def test_bad_settings_raise(demo, bad):
+    with pytest.raises(ValueError):
+        LMTracker(demo.camera, demo.shape, **bad)
+
+
+def test_step_before_start_raises(demo):
+    with pytest.raises(RuntimeError):
+        LMTracker(demo.camera, demo.shape).step(Observation.from_array(demo.keypoints[0]))
+
+
+def test_model_tables_agree_with_the_motion_model(models):
+    from tracking.lm_tracker import _ModelTables
+
+    rng = np.random.default_rng(1)
+    for model in models.values():
+        tables = _ModelTables(model)
+        for mu in (0.0, 0.13, 0.5, 0.99, 1.0, 1.2):
+            a = rng.standard_normal(model.n_components)
+            pose, J = tables(mu, a)
+            ref_pose, ref_J = model.pose_jacobian(mu, a)
+            np.testing.assert_allclose(pose, ref_pose, atol=1e-12)
+            np.testing.assert_allclose(J, ref_J, atol=1e-12)

@@ -1,0 +1,107 @@
+"""tracking.metrics: hand-computed answers for the errors, angle wrapping, decisions and latency."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from tracking.metrics import (
+    Segment,
+    action_fraction,
+    angle_errors,
+    confusion_counts,
+    decision_correct,
+    joint_errors,
+    masked_mean,
+    pixel_errors,
+    segments,
+    switching_latencies,
+    wrist_aligned_errors,
+)
+
+
+def _hand(seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).normal(0.0, 0.05, (21, 3)) + [0.0, 0.0, 0.5]
+
+
+def test_a_known_translation_gives_its_length_as_mpjpe_and_wrist_alignment_removes_it() -> None:
+    truth = _hand()
+    shifted = truth + [0.003, 0.004, 0.0]  # 5 mm
+    assert np.allclose(joint_errors(shifted, truth), 0.005)
+    assert np.allclose(wrist_aligned_errors(shifted, truth), 0.0)
+
+
+def test_wrist_aligned_error_is_the_error_of_the_rest_relative_to_the_wrist() -> None:
+    truth = np.zeros((21, 3))
+    estimate = np.zeros((21, 3))
+    estimate[0] = [0.01, 0.0, 0.0]  # wrist 1 cm off, the rest right: relative to the wrist, all others 1 cm off
+    estimate[5] = [0.0, 0.02, 0.0]
+    wa = wrist_aligned_errors(estimate, truth)
+    assert wa[0] == 0.0
+    assert math.isclose(wa[5], math.hypot(0.01, 0.02))
+    assert np.allclose(np.delete(wa, [0, 5]), 0.01)
+
+
+def test_pixel_errors_are_euclidean_and_batch_over_frames() -> None:
+    truth = np.zeros((2, 21, 2))
+    estimate = truth.copy()
+    estimate[1, 3] = [3.0, 4.0]
+    px = pixel_errors(estimate, truth)
+    assert px.shape == (2, 21) and px[1, 3] == 5.0 and px.sum() == 5.0
+
+
+@pytest.mark.parametrize(("a", "b", "expected"), [
+    (0.1, 0.3, 0.2),
+    (math.pi - 0.1, -math.pi + 0.1, 0.2),  # across the +-pi seam: 0.2, not 2 pi - 0.2
+    (0.0, 2 * math.pi, 0.0),
+    (0.5, 0.5 - 4 * math.pi, 0.0),
+    (math.pi / 2, -math.pi / 2, math.pi),
+])
+def test_angle_error_wraps_to_the_short_way_round(a: float, b: float, expected: float) -> None:
+    assert angle_errors(np.array([a]), np.array([b]))[0] == pytest.approx(expected, abs=1e-12)
+
+
+def test_masked_mean_gives_mean_and_count_and_nan_for_nothing() -> None:
+    values = np.array([[1.0, 2.0], [3.0, 10.0]])
+    assert masked_mean(values) == (4.0, 4)
+    assert masked_mean(values, np.array([[True, False], [True, False]])) == (2.0, 2)
+    mean, n = masked_mean(values, np.zeros((2, 2), dtype=bool))
+    assert math.isnan(mean) and n == 0
+
+
+def test_segments_are_maximal_runs() -> None:
+    labels = ["free", "free", "a", "a", "a", "free", "b"]
+    assert segments(labels) == [Segment("free", 0, 2), Segment("a", 2, 5), Segment("free", 5, 6), Segment("b", 6, 7)]
+    assert segments([]) == []
+
+
+def test_decision_accuracy_and_latency_on_a_hand_made_sequence() -> None:
+    labels = ["free"] * 3 + ["a"] * 5 + ["free"] * 2 + ["b"] * 4 + ["a"] * 3
+    decisions = ["free"] * 3 + ["free", "free", "a", "a", "a"] + ["a", "free"] + ["free"] * 4 + ["a"] * 3
+    correct = decision_correct(decisions, labels)
+    # a: 3 of 5 right (latency 2); free after a: 1 of 2; b: never (missed); last a: right from its first frame.
+    assert correct.sum() == 3 + 3 + 1 + 0 + 3
+    assert switching_latencies(decisions, labels) == [2, None, 0]
+    assert action_fraction(decisions) == pytest.approx(7 / 17)
+
+
+def test_a_wrong_action_counts_as_a_wrong_decision_and_no_detection() -> None:
+    labels = ["free", "a", "a", "a"]
+    decisions = ["free", "b", "b", "a"]
+    assert decision_correct(decisions, labels).tolist() == [True, False, False, True]
+    assert switching_latencies(decisions, labels) == [2]
+
+
+def test_decisions_and_labels_must_have_one_entry_a_frame() -> None:
+    with pytest.raises(ValueError, match="3 decisions for 2 labels"):
+        decision_correct(["free"] * 3, ["free"] * 2)
+
+
+def test_confusion_counts_rows_are_labels_columns_decisions() -> None:
+    labels = ["free", "a", "a", "b", "b", "b"]
+    decisions = ["free", "a", "b", "b", "b", "free"]
+    counts = confusion_counts(labels, decisions, ["free", "a", "b"])
+    assert counts.tolist() == [[1, 0, 0], [0, 1, 1], [1, 0, 2]]
+    assert counts.sum() == len(labels)

@@ -1,0 +1,109 @@
+"""replay.sweep, `replay sweep` and `replay experiments`: resumable, deterministic, the same for any worker count."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from support import one_line_error
+from test_eval import DEMO, fake  # noqa: F401 - the fixture that swaps in the fake tracker
+
+from recorder.errors import InputError
+from replay.cli import main as replay_main
+from replay.run_io import read_lineage
+from replay.sweep import grid, planned_lineage, sweep
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _sweep_argv(out: Path, *extra: str) -> list[str]:
+    return ["sweep", str(DEMO), "--out", str(out), "--trackers", "pf,lm-free", "--occlude", "none",
+            "--occlude", "drop=0.4", "--seeds", "0,1", "--frames", "0:24", "--no-timings", *extra]
+
+
+def test_a_second_sweep_runs_nothing_and_gives_the_same_tables(tmp_path: Path, fake: None,  # noqa: F811
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "s"
+    assert replay_main(_sweep_argv(out)) == 0
+    first = {name: (out / name).read_bytes() for name in ("summary.md", "summary.csv", "runs.csv")}
+    runs = sorted((out / "runs").glob("*.mcap"))
+    assert len(runs) == 2 * 2 * 2
+    assert {p.stem for p in runs} == {read_lineage(p)["run_id"] for p in runs}
+    stamps = {p: p.stat().st_mtime_ns for p in runs}
+    capsys.readouterr()
+    assert replay_main(_sweep_argv(out)) == 0
+    assert "(0 run now, 8 reused)" in capsys.readouterr().err
+    assert {p: p.stat().st_mtime_ns for p in runs} == stamps
+    assert {name: (out / name).read_bytes() for name in first} == first
+
+
+def test_workers_change_nothing_and_reruns_are_bit_identical(tmp_path: Path, fake: None) -> None:  # noqa: F811
+    jobs = grid([DEMO], ["pf", "lm-free"], ["drop=0.3,burst=4"], [0, 3], priors=ROOT / "recordings" / "priors.npz",
+                frames="5:25")
+    one = sweep(jobs, tmp_path / "one", workers=1, timings=False)
+    two = sweep(jobs, tmp_path / "two", workers=2, timings=False)
+    assert [r.job for r in one] == jobs and [r.job for r in two] == jobs
+    for a, b in zip(one, two, strict=True):
+        assert a.path.name == b.path.name and a.path.read_bytes() == b.path.read_bytes()
+        assert a.metrics is not None and b.metrics is not None and a.metrics.values.keys() == b.metrics.values.keys()
+        assert all(a.metrics.values[k] == b.metrics.values[k] or a.metrics.counts[k] == 0 for k in a.metrics.values)
+
+
+def test_the_planned_run_id_is_the_one_replay_run_writes(tmp_path: Path, fake: None) -> None:  # noqa: F811
+    (job,) = grid([DEMO], ["pf"], ["fingers=0.5:10"], [4], priors=ROOT / "recordings" / "priors.npz", frames="0:12",
+                  particles=77)
+    out = tmp_path / "r.run.mcap"
+    assert replay_main(["run", str(DEMO), "--tracker", "pf", "--particles", "77", "--seed", "4", "--occlude",
+                        "fingers=0.5:10", "--frames", "0:12", "--no-rrd", "--out", str(out)]) == 0
+    assert planned_lineage(job)["run_id"] == read_lineage(out)["run_id"]
+
+
+def test_bad_grids_are_refused() -> None:
+    with pytest.raises(InputError, match="unknown tracker"):
+        grid([DEMO], ["kalman"], ["none"], [0])
+    with pytest.raises(InputError, match="occlusion 'drop=2'"):
+        grid([DEMO], ["pf"], ["drop=2"], [0])
+
+
+def test_sweep_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert replay_main(["sweep", str(tmp_path / "none.mcap"), "--out", str(tmp_path / "o")]) == 2
+    assert "no such file" in one_line_error(capsys)
+    assert replay_main(["sweep", str(DEMO), "--out", str(tmp_path / "o"), "--seeds", "a"]) == 2
+    assert "--seeds" in one_line_error(capsys)
+
+
+def test_experiments_write_the_report_tables_and_figures(tmp_path: Path, fake: None) -> None:  # noqa: F811
+    toml = tmp_path / "e.toml"
+    toml.write_text(f"""
+title = "test"
+trackers = ["pf", "lm-free"]
+seeds = [0]
+occlusions = ["none", "drop=0.4", "fingers=0.6:10"]
+persistent = ["fingers=0.6:10"]
+
+[[experiment]]
+name = "synthetic"
+recordings = ["{DEMO.relative_to(ROOT)}"]
+priors = "recordings/priors.npz"
+frames = "0:20"
+recognition_target = 0.9
+plot_occlusion = "fingers=0.6:10"
+
+[[experiment]]
+name = "real"
+data = "nowhere"
+""")
+    docs = tmp_path / "docs"
+    argv = ["experiments", str(toml), "--cache", str(tmp_path / "cache"), "--docs", str(docs), "--jobs", "1",
+            "--data", str(tmp_path)]
+    assert replay_main(argv) == 0
+    text = (docs / "RESULTS.md").read_text()
+    assert "## Figures against the target" in text and "| synthetic | persistent occlusion" in text
+    assert "Not run: data not found" in text and "replay experiments" in text
+    for name in ("results/synthetic_summary.csv", "results/synthetic_runs.csv",
+                 "figures/results_synthetic_error_vs_occlusion.png", "figures/results_synthetic_error_over_time.png",
+                 "figures/results_synthetic_confusion.png"):
+        assert (docs / name).is_file(), name
+    csv = (docs / "results" / "synthetic_runs.csv").read_bytes()
+    assert replay_main(argv) == 0
+    assert (docs / "results" / "synthetic_runs.csv").read_bytes() == csv
