@@ -208,10 +208,14 @@ def read_run(path: str | os.PathLike[str]) -> Run:
                     estimates.append(pb.TrackerEstimate.FromString(message.data))
                 else:
                     decisions.append(pb.SwitchDecision.FromString(message.data))
-        if not estimates or len(estimates) != len(decisions):
-            raise ValueError(f"{len(estimates)} estimates and {len(decisions)} decisions")
-        estimates.sort(key=lambda m: m.frame)
-        decisions.sort(key=lambda m: m.frame)
+        # A run salvaged after a crash may end between a frame's estimate and its decision:
+        # keep the frames that have both.
+        both = {m.frame for m in estimates} & {m.frame for m in decisions}
+        if not both:
+            raise ValueError(f"no frame with both an estimate and a decision ({len(estimates)} estimates, "
+                             f"{len(decisions)} decisions)")
+        estimates = sorted((m for m in estimates if m.frame in both), key=lambda m: m.frame)
+        decisions = sorted((m for m in decisions if m.frame in both), key=lambda m: m.frame)
         model_names = tuple(decisions[0].models)
         return Run(
             path=path, lineage=lineage, summary=summary, model_names=model_names,

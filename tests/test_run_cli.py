@@ -145,3 +145,60 @@ def test_not_a_run_file_is_refused(tmp_path: Path) -> None:
 
     with pytest.raises(InputError, match="not a handreplay run"):
         read_run(DEMO)
+
+
+def test_run_records_the_dataset_version_and_warns_when_the_recording_changed(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import shutil
+
+    from recorder.cli import main as recorder_main
+
+    data = tmp_path / "data"
+    data.mkdir()
+    shutil.copy(DEMO, data / "seq.mcap")
+    assert recorder_main(["dataset", "commit", "--root", str(data), "-m", "first"]) == 0
+    capsys.readouterr()
+    out = tmp_path / "a.run.mcap"
+    assert replay_main(["run", str(data / "seq.mcap"), "--tracker", "lm-free", "--frames", "0:3", "--out", str(out),
+                        "--no-rrd"]) == 0
+    claim = read_run(out).lineage["input"]["dataset"]
+    assert claim["version"] and claim["path"] == "seq.mcap" and claim["sha256_expected"] == sha256_file(DEMO)
+    assert "warning" not in capsys.readouterr().err
+    shutil.copy(next((ROOT / "recordings" / "train").glob("*.mcap")), data / "seq.mcap")
+    assert replay_main(["run", str(data / "seq.mcap"), "--tracker", "lm-free", "--frames", "0:3", "--out", str(out),
+                        "--no-rrd", "--force"]) == 0
+    err = capsys.readouterr().err
+    assert "has changed since dataset version" in err and claim["version"][:12] in err
+
+
+def test_a_killed_run_leaves_a_file_that_recover_salvages_up_to_the_last_chunk(tmp_path: Path) -> None:
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    argv = ["-m", "replay.cli", "run", str(DEMO), "--tracker", "pf-free", "--particles", "1000", "--frames", "0:300",
+            "--no-rrd", "--no-timings"]
+    complete = tmp_path / "complete.run.mcap"
+    killed = tmp_path / "killed.run.mcap"
+    proc = subprocess.Popen([sys.executable, *argv, "--out", str(killed)], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    partial: list[Path] = []
+    # Particle clouds are ~100 kB a frame: two 4 MB chunks are flushed after ~80 frames.
+    while time.monotonic() < deadline and proc.poll() is None:
+        partial = list(tmp_path.glob(".killed.run.mcap.*.tmp"))
+        if partial and partial[0].stat().st_size > 9_000_000:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert partial and not killed.exists(), "the writer finished or never wrote before the kill"
+    salvaged = tmp_path / "salvaged.run.mcap"
+    assert replay_main(["recover", str(partial[0]), str(salvaged)]) == 3
+    assert subprocess.run([sys.executable, *argv, "--out", str(complete)], cwd=ROOT, capture_output=True, check=False).returncode == 0
+    got, ref = read_run(salvaged), read_run(complete)
+    n = len(got.frames)
+    assert n >= 40 and list(got.frames) == list(range(n)) and n < 300
+    assert got.lineage == ref.lineage
+    assert np.array_equal(got.poses, ref.poses[:n]) and got.decisions == ref.decisions[:n]

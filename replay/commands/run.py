@@ -13,6 +13,7 @@ from tqdm import tqdm
 
 import schemas as S
 from recorder.atomic import atomic_path, check_output
+from recorder.dataset import check_membership
 from recorder.errors import InputError
 from recorder.mcap_io import RecordingReader
 from replay.priors import load_priors, sha256_file
@@ -153,10 +154,17 @@ def run(args: argparse.Namespace) -> int:
 
 def _lineage(args: argparse.Namespace, reader: RecordingReader, priors_path: Path | None, settings: dict[str, Any],
              spec: str, occlusion: dict[str, Any], frame_range: tuple[int, int]) -> dict[str, Any]:
+    digest = sha256_file(args.recording)
+    claim, matches = check_membership(args.recording, digest)
+    if not matches:
+        print(f"replay run: warning: {args.recording} has changed since dataset version "
+              f"{claim['version'][:12]} of {claim['root']} (sha256 {digest[:12]}, the version holds "
+              f"{claim['sha256_expected'][:12]}); run `recorder dataset status --root {claim['root']}`",
+              file=sys.stderr)
     lineage: dict[str, Any] = {
         "format": S.RUN_FORMAT,
         "format_version": S.RUN_FORMAT_VERSION,
-        "input": {"path": str(args.recording), "sha256": sha256_file(args.recording), "dataset": None,
+        "input": {"path": str(args.recording), "sha256": digest, "dataset": claim,
                   "schema_version": reader.schema_version, "subject": reader.info.subject,
                   "source": reader.info.source},
         "priors": {"path": str(priors_path), "sha256": sha256_file(priors_path)} if priors_path else None,
