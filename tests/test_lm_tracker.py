@@ -63,12 +63,30 @@ def test_jacobians_match_finite_differences(demo, models, action_data):
     hidden[INDEX] = True
     tracker.step(Observation.from_array(demo.keypoints[71], hidden))
     rng = np.random.default_rng(0)
-    assert len(problems) == 2 * (1 + len(models))
+    assert len(problems) >= 2 * (1 + len(models))
     for residuals, jacobian, x0 in problems:
         x = x0 + 0.02 * rng.standard_normal(len(x0))
         if len(x0) != 26:  # an action: keep the phase inside one interpolation segment
             x[6] = 0.3 + 0.01 * rng.random()
         _fd_check(residuals, jacobian, x)
+
+
+def test_free_fit_restarts_a_finger_pinned_beyond_its_limits(demo):
+    """Demo frame 376: from the thumb pinned at its lower limits (where the unclipped optimum
+    lies beyond the limits, a mirror of the true thumb) the fit restarts the thumb and recovers it."""
+    from tracking.hand_model import POSE_LOWER
+
+    t = 376
+    kp = _exact_keypoints(demo, slice(t, t + 1))[0]
+    for restart_px, recovers in ((8.0, True), (1e6, False)):
+        tracker = LMTracker(demo.camera, demo.shape, restart_px=restart_px)
+        tracker.start(Observation.from_array(kp))
+        pose = demo.poses[t].copy()
+        pose[7:11] = POSE_LOWER[7:11]
+        tracker._pose = pose
+        est = tracker.step(Observation.from_array(kp))
+        err = np.abs(est.pose[7:11] - demo.poses[t, 7:11]).max()
+        assert (err < 0.1) == recovers, err
 
 
 def test_free_fit_recovers_ground_truth_from_exact_keypoints(demo):
@@ -162,7 +180,7 @@ def test_lm_free_is_the_prior_free_baseline(demo):
 
 @pytest.mark.parametrize("bad", [{"sigma_px": 0.0}, {"sigma_angle": -1.0}, {"latent_forgetting": 1.5},
                                  {"deviation_decay": -0.1}, {"max_nfev_free": 0}, {"action_data": "exact"},
-                                 {"phase_rate": 1.0}, {"candidate_reset_margin": -1.0},
+                                 {"phase_rate": 1.0}, {"candidate_reset_margin": -1.0}, {"restart_px": 0.0},
                                  {"confidence_power": float("nan")}])
 def test_bad_settings_raise(demo, bad):
     with pytest.raises(ValueError):
