@@ -87,3 +87,17 @@ def test_observation_checks_and_hides() -> None:
         Observation(np.zeros((20, 2)), np.ones(20))
     with pytest.raises(ValueError):
         Observation(np.full((21, 2), np.nan), np.ones(21))
+
+
+def test_initial_pose_never_lands_on_the_mirror_image_behind_the_camera() -> None:
+    from pathlib import Path
+
+    from recorder.mcap_io import read_recording
+    from tracking.hand_model import forward_kinematics
+
+    # On this frame the unconstrained fit stepped through the camera centre to (-x, -y, -z),
+    # which projects to the same pixels: 1.1 m of 3D error at 1.8 px.
+    rec = read_recording(Path(__file__).resolve().parents[1] / "recordings" / "train" / "synth-s02.mcap")
+    pose, _ = initial_pose(Observation.from_array(rec.keypoints[0]), rec.camera, rec.shape)
+    assert pose[2] > 0.3
+    assert np.linalg.norm(forward_kinematics(pose, rec.shape) - rec.joints[0], axis=1).mean() < 0.05

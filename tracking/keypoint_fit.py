@@ -39,6 +39,9 @@ from tracking.tracker import Observation
 
 DEFAULT_SIGMA_PX = 4.0
 """Pixel scale s of the robust likelihood: about twice a good detector's keypoint noise."""
+MIN_DEPTH = 0.05
+"""Nearest palm depth (m) a fit may reach: the mirror image through the camera centre,
+(x, y, z) -> (-x, -y, -z), projects to the same pixels, and a long step can land on it."""
 _PALM = np.array([0, 5, 9, 13, 17])
 
 
@@ -109,7 +112,7 @@ def fit_keypoints(
         delta[:, :n_dof] = step
         trial = np.clip(apply_increment(x, delta), POSE_LOWER, POSE_UPPER)
         trial_data, trial_cost = total(trial)
-        better = trial_cost < cost
+        better = (trial_cost < cost) & (trial[:, 2] > MIN_DEPTH)
         x[better] = trial[better]
         cost = np.where(better, trial_cost, cost)
         data_cost = np.where(better, trial_data, data_cost)

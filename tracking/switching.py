@@ -106,7 +106,8 @@ class SwitchingCriterion:
         # particles) simply gets no support from this frame.
         finite = np.isfinite(ev)
         shift = ev[finite].max() if finite.any() else 0.0
-        like = np.where(finite, np.exp(s.temperature * (np.where(finite, ev, 0.0) - shift)), 0.0)
+        like = np.zeros_like(ev)
+        like[finite] = np.exp(s.temperature * (ev[finite] - shift))
         post = prior * like
         if post.sum() <= 0:
             post = prior
