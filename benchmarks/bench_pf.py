@@ -13,6 +13,13 @@ frames decided as the right action and of free frames decided free. Occlusion ma
 figures match a replay with the same seed. ``--set KEY=VALUE`` overrides a
 ``ParticleFilter`` setting (tuning on recordings/train only; the demo subject is held out).
 
+Recognition bound (``--bound``): how many action frames could an online recogniser name at
+all? Per labelled action frame, each action model's PPCA density (eq. 3.5) of the
+ground-truth angles, with Gaussian noise of ``--angle-noise`` rad (a tracker's angle
+error), at the phase that suits each model best (``MotionModel.project_pose``); the frame
+counts when its own action is likeliest. Printed per phase decile: from where on do the
+models separate? (With the true phase and no noise every model separates from phase 0.)
+
     PYTHONPATH=. python benchmarks/bench_pf.py [--particles 1000] [--runs 3] [--frames 806]
     PYTHONPATH=. python benchmarks/bench_pf.py --accuracy --recording recordings/train/synth-s00.mcap \\
         --occlude none --occlude drop=0.4 --seeds 0 1 2 [--set sigma_px=6]
@@ -40,16 +47,18 @@ TARGET_FPS = 300.0
 
 
 def _load() -> str:
-    return "load %.2f %.2f %.2f" % os.getloadavg()
+    return "load {:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
 
 
-def _fps(make, observations: list[Observation]) -> float:
+def _fps(make, observations: list[Observation]) -> tuple[float, float]:
+    """(frames/s by the wall clock, frames/s by this process's CPU time) of one run."""
     tracker = make()
     tracker.start(observations[0])
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for obs in observations[1:]:
         tracker.step(obs)
-    return (len(observations) - 1) / (time.perf_counter() - t0)
+    n = len(observations) - 1
+    return n / (time.perf_counter() - t0), n / (time.process_time() - c0)
 
 
 def _speed(args, rec, models, n: int, overrides: dict) -> None:
@@ -57,15 +66,19 @@ def _speed(args, rec, models, n: int, overrides: dict) -> None:
     for name, mods in (("pf", models), ("pf-free", None)):
         if args.only and name != args.only:
             continue
-        runs = []
-        loads = []
+        runs, cpu, loads = [], [], []
         for _ in range(args.runs):
-            runs.append(_fps(lambda mods=mods: ParticleFilter(rec.camera, rec.shape, mods, np.random.default_rng(0),
-                                                              n_particles=args.particles, **overrides), observations))
+            wall, c = _fps(lambda mods=mods: ParticleFilter(rec.camera, rec.shape, mods, np.random.default_rng(0),
+                                                            n_particles=args.particles, **overrides), observations)
+            runs.append(wall)
+            cpu.append(c)
             loads.append(os.getloadavg()[0])
         med = float(np.median(runs))
+        # CPU time counts only this process's own cycles: on a shared machine it is the
+        # steadier figure (a single-threaded run on an idle core would be close to it).
         print(f"{name:8s} median {med:6.1f} frames/s ({1e3 / med:.2f} ms/frame)  runs {', '.join(f'{r:.1f}' for r in runs)}"
-              f"  ratio to {TARGET_FPS:g} fps: {med / TARGET_FPS:.2f}  load(1 min) {np.median(loads):.2f}")
+              f"  ratio to {TARGET_FPS:g} fps: {med / TARGET_FPS:.2f}  by CPU time {np.median(cpu):.1f} frames/s"
+              f"  load(1 min) {np.median(loads):.2f}")
 
 
 def _accuracy_run(rec, models, n: int, spec_text: str, seed: int, n_particles: int, overrides: dict) -> dict:
@@ -106,6 +119,24 @@ def _accuracy(args, models, overrides: dict) -> None:
                                   **{k: round(v, 3) for k, v in mean.items()}, "load": round(os.getloadavg()[0], 2)}))
 
 
+def _bound(args, models) -> None:
+    names = list(models)
+    rng = np.random.default_rng(0)
+    for noise in args.angle_noise:
+        hits, phases = [], []
+        for path in args.recording:
+            rec = read_recording(path)
+            labels = np.array(rec.labels)
+            y = rec.poses[:, 7:] + noise * rng.standard_normal(rec.poses[:, 7:].shape)
+            for t in np.flatnonzero(labels != FREE):
+                cost = [models[m].project_pose(y[t]).cost for m in names]
+                hits.append(names[int(np.argmin(cost))] == labels[t])
+                phases.append(rec.phase[t])
+        hits_a, decile = np.array(hits), np.minimum((np.array(phases) * 10).astype(int), 9)
+        by_decile = " ".join(f"{hits_a[decile == i].mean():.2f}" for i in range(10))
+        print(f"angle noise {noise:.3f} rad: {hits_a.mean():.3f} of {hits_a.size} action frames; by phase decile {by_decile}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--recording", action="append", default=None)
@@ -118,6 +149,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--occlude", action="append", default=None, help="occlusion spec (repeatable; default none)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="ParticleFilter setting")
+    parser.add_argument("--bound", action="store_true", help="the recognition bound from ground-truth angles")
+    parser.add_argument("--angle-noise", type=float, nargs="+", default=[0.0, 0.03, 0.05, 0.1])
     args = parser.parse_args(argv)
     args.recording = args.recording or ["recordings/demo.mcap"]
     args.occlude = args.occlude or ["none"]
@@ -127,6 +160,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{args.particles} particles, heap tuning {'on' if tuned else 'off'}, {_load()}, settings {overrides}")
     if args.accuracy:
         _accuracy(args, models, overrides)
+        return 0
+    if args.bound:
+        _bound(args, models)
         return 0
     rec = read_recording(args.recording[0])
     n = rec.keypoints.shape[0] if args.frames is None else min(args.frames, rec.keypoints.shape[0])

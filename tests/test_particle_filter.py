@@ -115,7 +115,7 @@ def test_evidence_is_minus_inf_for_models_without_particles(rec, models) -> None
 
 @pytest.mark.parametrize("with_models", [True, False])
 def test_tracks_the_start_of_the_demo(rec, models, with_models: bool) -> None:
-    # Measured (300 particles, frames 0-59, the recording's noisy keypoints): 4.6-6.0 mm for seeds 0 and 1.
+    # Measured (300 particles, frames 0-59, the recording's noisy keypoints): 3.9-5.4 mm for seeds 0 and 1.
     pf = ParticleFilter(rec.camera, rec.shape, models if with_models else None, np.random.default_rng(0), n_particles=300)
     ests = _run(pf, _observations(rec, 0, 60))
     J = np.array([e.joints for e in ests])
@@ -127,14 +127,43 @@ def test_tracks_the_start_of_the_demo(rec, models, with_models: bool) -> None:
 
 def test_recognises_the_action_of_a_demo_slice(rec, models) -> None:
     # Frames 270-319 hold one lateral_key execution (277-311). Measured with 300 particles:
-    # 0.54 and 0.77 of its frames decided right for seeds 0 and 1.
+    # 0.86 and 1.0 of its frames decided right for seeds 0 and 1 (before the Laplace
+    # evidence and the matched entry: 0.54 and 0.77).
     start, stop = 270, 320
     pf = ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(1), n_particles=300)
     decided = np.array([e.decision.model for e in _run(pf, _observations(rec, start, stop))])
     labels = np.array(rec.labels[start:stop])
     action = labels != MODEL_FREE
-    assert np.mean(decided[action] == labels[action]) > 0.5
+    assert np.mean(decided[action] == labels[action]) > 0.7
     assert Counter(decided[action]).most_common(1)[0][0] == "lateral_key"
+
+
+def test_entrants_start_where_the_posture_matches_the_action(rec, models) -> None:
+    # Entry proposal: the grid phase in [0, entry_phase] whose PPCA density of the free
+    # optimum's angles is highest, per action; for a posture of the action's own mean
+    # motion it is that posture's phase (to the grid step).
+    pf = ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(0), n_particles=20)
+    pf.start(_observations(rec, 0, 1)[0])
+    step = pf._entry_grid[1] - pf._entry_grid[0]
+    for k, model in enumerate(models.values()):
+        for mu in (0.1, 0.25, 0.4):
+            found = pf._entry_phases(model.pose(mu, np.zeros(model.n_components)))[k]
+            assert abs(found - mu) <= step
+
+
+def test_evidence_and_estimate_settings_leave_the_cloud_alone(rec, models) -> None:
+    obs = _observations(rec, 55, 62)
+    default = _run(ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(3), n_particles=100), obs)
+    for kwargs in ({"evidence": "particles"}, {"refine_estimate": 0}, {"estimate": "mean"}):
+        other = _run(ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(3), n_particles=100, **kwargs),
+                     obs)
+        for a, b in zip(default, other):
+            # The evidence only feeds the criterion and the estimate is read off the cloud.
+            assert np.array_equal(a.particles.poses, b.particles.poses)
+            assert np.array_equal(a.particles.weights, b.particles.weights)
+            for name in models:
+                assert np.isfinite(a.decision.log_evidence[name]) == np.isfinite(b.decision.log_evidence[name])
+        assert not all(np.array_equal(a.pose, b.pose) for a, b in zip(default, other))
 
 
 def test_pf_free_has_only_free_particles(rec) -> None:
@@ -176,6 +205,11 @@ def test_step_before_start_raises(rec, models) -> None:
         {"entry_phase": 1.0},
         {"shift_iterations": -1},
         {"shift_regularisation": -1.0},
+        {"rate_jitter": -0.1},
+        {"entry_spread": 1.5},
+        {"evidence": "mean"},
+        {"estimate": "mode"},
+        {"refine_estimate": -1},
         {"model_floor": 0.2},  # times 6 models > 1
         {"init_spread": 0.0},
     ],

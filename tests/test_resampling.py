@@ -6,7 +6,11 @@ import numpy as np
 import pytest
 from filterpy.monte_carlo import resampling as fp_resampling
 
-from tracking.resampling import effective_sample_size, systematic_resample
+from tracking.resampling import (
+    effective_sample_size,
+    stratified_systematic_resample,
+    systematic_resample,
+)
 
 
 def _weights(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -41,6 +45,30 @@ def test_counts_are_floor_or_ceil_of_n_w_and_zero_weights_never_drawn() -> None:
         counts = np.bincount(idx, minlength=n)
         assert np.all(counts >= np.floor(m * w - 1e-9)) and np.all(counts <= np.ceil(m * w + 1e-9))
         assert not np.any(counts[w == 0])
+
+
+def test_stratified_equals_systematic_within_each_stratum() -> None:
+    rng = np.random.default_rng(11)
+    for _ in range(300):
+        n = int(rng.integers(1, 300))
+        n_strata = int(rng.integers(1, 7))
+        strata = rng.integers(0, n_strata, n)
+        w = np.zeros(n)
+        counts = np.zeros(n_strata, dtype=np.int64)
+        for s in range(n_strata):
+            members = strata == s
+            if members.any():
+                w[members] = _weights(rng, int(members.sum()))
+                counts[s] = rng.integers(1, 2 * n + 1)
+        u = float(rng.random())
+        expected = [np.flatnonzero(strata == s)[systematic_resample(w[strata == s], u, c)]
+                    for s, c in enumerate(counts) if c]
+        np.testing.assert_array_equal(stratified_systematic_resample(w, strata, counts, u), np.concatenate(expected))
+
+
+def test_stratified_rejects_draws_from_an_empty_stratum() -> None:
+    with pytest.raises(ValueError):
+        stratified_systematic_resample(np.array([1.0]), np.array([0]), np.array([1, 2]), 0.5)
 
 
 def test_extreme_offsets_and_rounding() -> None:

@@ -1,41 +1,58 @@
 """Particle filter over (model, global pose, free angles or phase + latent): ``pf`` and ``pf-free``.
 
 A particle is free (model 0: global pose and 20 free finger angles) or performs action k
-(global pose, phase mu in [0, 1] and latent a; its angles are ``pose_k(mu, a)``, eq. 3.12).
-One step (thesis 5.3, with an optimisation-informed proposal):
+(global pose, phase mu in [0, 1], its own phase rate r and latent a; its angles are
+``pose_k(mu, a)``, eq. 3.12). One step (thesis 5.3, with an optimisation-informed proposal):
 
 1. Transitions. An action particle that reached mu = 1 last frame becomes free with its
    angles ``pose_k(1, a)``; a free particle enters action k with probability ``p_enter``
-   a frame, at a phase uniform in [0, ``entry_phase``) and with the latent that best
-   explains its current angles at that phase (the PPCA posterior mean, eq. 3.6).
+   a frame. Its phase is drawn uniformly within ``entry_spread`` about the phase in
+   [0, ``entry_phase``] where last frame's free optimum posture is likeliest under the
+   action's PPCA (eq. 3.5): the start postures of the actions look alike, so the hand is
+   often some way into an action before the data can tell; an entrant at phase 0 would lag.
+   Its latent is the one that best explains its own angles at that phase (PPCA posterior
+   mean, eq. 3.6). Both are data-driven proposals without an importance correction.
 2. Dynamics. Global pose: random walk (translation ``sigma_translation``, rotation vector
    ``sigma_rotation``). Free angles: random walk ``sigma_angle`` within the joint limits.
-   Action: mu_t = mu_{t-1} + r exp(s eps) (always positive: an action once begun only
-   advances, r = ``phase_rate``, s = ``phase_rate_spread``); a_t = sqrt(1 - s_a^2) a_{t-1}
-   + s_a eps, an AR(1) walk whose stationary law is the PPCA prior N(0, I).
+   Action: mu_t = mu_{t-1} + r_t, with r drawn log-normal when the particle enters (median
+   ``phase_rate``, log-spread ``phase_rate_spread``) and walking slowly after
+   (r_t = r_{t-1} exp(``rate_jitter`` eps)); an execution keeps its pace, so the cloud holds
+   fast and slow executions and the weights choose. The phase only advances. The latent
+   takes a_t = sqrt(1 - s_a^2) a_{t-1} + s_a eps, an AR(1) walk whose stationary law is
+   the PPCA prior N(0, I). All normal numbers of a step come from one generator call.
 3. Mean shift (Shan et al. 2007, "Real-time hand tracking using a mean shift embedded
-   particle filter"). Each model's weighted-mean particle takes ``shift_iterations``
-   damped Gauss-Newton steps on the robust keypoint cost plus the dynamics prior
-   (free: 26-DoF local increment; action: global pose, mu and a through
-   ``MotionModel.pose_jacobian``), and the model's particles move by the result.
-   The Gauss-Newton objective holds the step to the prediction with ``shift_regularisation``
-   times the dynamics precision P. Moving a cloud by delta changes the proposal; with
-   ``shift_cost`` each of the model's weights takes the expected importance correction
-   log p/q = -delta^T P delta / 2. Off by default: on the demo it cut the recognised action
-   frames from 0.54 to 0.25, because a diffuse action cloud (entrants of many phases) needs
-   large shifts and the penalty starves it.
+   particle filter"). Each model's predicted weighted-mean particle takes
+   ``shift_iterations`` damped Gauss-Newton steps on the robust keypoint cost plus the
+   dynamics prior (free: 26-DoF local increment; action: global pose, mu and a through
+   ``MotionModel.pose_jacobian``), all models in one batched solve, and the model's
+   particles move by the result. The objective holds the step to the prediction with
+   ``shift_regularisation`` times the dynamics precision P. With ``shift_cost`` each of the
+   model's weights takes the expected importance correction log p/q = -delta^T P delta / 2
+   (off: it starves the action clouds, 0.03 of the action frames recognised on
+   recordings/train).
 4. Weights: w_i ~ w_{i,t-1} p(z_t | x_i) with the shared robust, confidence-weighted
-   ``keypoint_fit.log_likelihood``. A model's evidence (fed to the switching criterion)
-   is the particle estimate of p(z_t | model, z_1:t-1): the log of the predicted-weight
-   mean likelihood of its particles (-inf when it has none).
-5. Estimate from the particles of the model the switching criterion decides (weighted
-   mean; quaternions sign-aligned, averaged and normalised).
-6. Resampling when ESS < ``ess_threshold`` N: systematic, per model, every model that has
+   ``keypoint_fit.log_likelihood``.
+5. Evidence for the switching criterion (``evidence``). ``"laplace"`` (default): the
+   Laplace approximation of log p(z_t | model, z_1:t-1) at the model's mean-shift optimum,
+   -E(x*) - delta^T P delta / 2 - log det(I + P^-1 H) / 2 (see ``_laplace_evidence``).
+   ``"particles"``: the log of the predicted-weight mean likelihood of the model's
+   particles. The particle average favours whichever model has the tighter cloud once the
+   mean shift has moved every cloud onto the data, and so called free motion an action
+   (13 % of free frames on recordings/train); the Laplace form charges free motion its
+   20 free angles (the Occam factor). -inf for a model without particles.
+6. Estimate (``estimate``). ``"optimum"`` (default): the mean-shift optimum of the model
+   the switching criterion decides, i.e. one Gauss-Newton refinement of that model's
+   predicted weighted mean on this frame's keypoints; not an average of the cloud, which
+   is degenerate (median ESS ~10) and averages poses of different quality. ``"mean"``:
+   the weighted mean of that model's particles (quaternions sign-aligned, averaged and
+   normalised); used as well where this frame had no mean shift (no keypoint visible).
+7. Resampling when ESS < ``ess_threshold`` N: systematic, per model, every model that has
    particles keeping at least ``model_floor`` N of them (weight W_m / n_m each, so the
    weighted cloud is unchanged in expectation); this keeps free motion and every
    entered action represented, so the criterion can always switch back.
 
-``pf-free`` is the same filter with no models: free particles only.
+``pf-free`` is the same filter with no models: free particles only. Unless given other
+switching settings, the filter uses ``PF_SWITCHING``.
 """
 
 from __future__ import annotations
@@ -60,7 +77,7 @@ from tracking.hand_model import (
 )
 from tracking.keypoint_fit import DEFAULT_SIGMA_PX, initial_pose, log_likelihood
 from tracking.motion_model import MotionModel
-from tracking.resampling import effective_sample_size, systematic_resample
+from tracking.resampling import stratified_systematic_resample
 from tracking.rotations import quat_multiply, quat_to_rotvec
 from tracking.switching import SwitchingCriterion, SwitchingSettings
 from tracking.tracker import MODEL_FREE, Estimate, Observation, ParticleCloud
@@ -72,6 +89,10 @@ _GN_DAMPING = 1e-3
 _DIAG = np.arange(N_INCREMENT)
 _CONJ = np.array([1.0, -1.0, -1.0, -1.0])
 _RESTART_PHASE = 0.1
+
+PF_SWITCHING = SwitchingSettings(temperature=1.0, enter_threshold=0.6, min_frames=1)
+"""The filter's switching settings unless given: its Laplace evidence is steadier than a particle
+average, so it needs less tempering and hysteresis (tuned on recordings/train; see bench_pf.py)."""
 
 
 def _logsumexp(x: np.ndarray) -> float:
@@ -101,16 +122,21 @@ class ParticleFilter:
         sigma_translation: float = 0.003,
         sigma_rotation: float = 0.03,
         sigma_angle: float = 0.04,
-        phase_rate: float = 1.0 / 30.0,
-        phase_rate_spread: float = 0.3,
+        phase_rate: float = 1.0 / 27.0,
+        phase_rate_spread: float = 0.35,
+        rate_jitter: float = 0.05,
         sigma_latent: float = 0.1,
         p_enter: float = 0.02,
-        entry_phase: float = 0.1,
+        entry_phase: float = 0.5,
+        entry_spread: float = 0.1,
         shift_iterations: int = 1,
         shift_cost: bool = False,
         shift_regularisation: float = 0.01,
         model_floor: float = 0.05,
         init_spread: float = 1.0,
+        evidence: str = "laplace",
+        estimate: str = "optimum",
+        refine_estimate: int = 1,
     ) -> None:
         models = dict(models or {})
         for key, model in models.items():
@@ -131,6 +157,8 @@ class ParticleFilter:
             raise ValueError(f"shift_regularisation must be >= 0, got {shift_regularisation!r}")
         if not (np.isfinite(phase_rate_spread) and phase_rate_spread >= 0):
             raise ValueError(f"phase_rate_spread must be >= 0, got {phase_rate_spread!r}")
+        if not (np.isfinite(rate_jitter) and rate_jitter >= 0):
+            raise ValueError(f"rate_jitter must be >= 0, got {rate_jitter!r}")
         if not 0.0 < sigma_latent < 1.0:
             raise ValueError(f"sigma_latent must be in (0, 1), got {sigma_latent!r}")
         if not 0.0 <= ess_threshold <= 1.0:
@@ -139,6 +167,14 @@ class ParticleFilter:
             raise ValueError(f"p_enter times the number of actions must be in [0, 1], got {p_enter!r}")
         if not 0.0 <= entry_phase < 1.0:
             raise ValueError(f"entry_phase must be in [0, 1), got {entry_phase!r}")
+        if not 0.0 <= entry_spread <= 1.0:
+            raise ValueError(f"entry_spread must be in [0, 1], got {entry_spread!r}")
+        if evidence not in ("laplace", "particles"):
+            raise ValueError(f"evidence must be 'laplace' or 'particles', got {evidence!r}")
+        if estimate not in ("optimum", "mean"):
+            raise ValueError(f"estimate must be 'optimum' or 'mean', got {estimate!r}")
+        if not isinstance(refine_estimate, (int, np.integer)) or refine_estimate < 0:
+            raise ValueError(f"refine_estimate must be an integer >= 0, got {refine_estimate!r}")
         if not isinstance(shift_iterations, (int, np.integer)) or shift_iterations < 0:
             raise ValueError(f"shift_iterations must be an integer >= 0, got {shift_iterations!r}")
         if not 0.0 <= model_floor * (len(models) + 1) <= 1.0:
@@ -150,7 +186,7 @@ class ParticleFilter:
         self.name = name if name is not None else ("pf" if models else "pf-free")
         self.model_names: tuple[str, ...] = (MODEL_FREE, *models)
         self.n_particles = int(n_particles)
-        self.switching = switching or SwitchingSettings()
+        self.switching = switching or PF_SWITCHING
         self.sigma_px = float(sigma_px)
         self.ess_threshold = float(ess_threshold)
         self.sigma_translation = float(sigma_translation)
@@ -158,14 +194,19 @@ class ParticleFilter:
         self.sigma_angle = float(sigma_angle)
         self.phase_rate = float(phase_rate)
         self.phase_rate_spread = float(phase_rate_spread)
+        self.rate_jitter = float(rate_jitter)
         self.sigma_latent = float(sigma_latent)
         self.p_enter = float(p_enter)
         self.entry_phase = float(entry_phase)
+        self.entry_spread = float(entry_spread)
         self.shift_iterations = int(shift_iterations)
         self.shift_cost = bool(shift_cost)
         self.shift_regularisation = float(shift_regularisation)
         self.model_floor = float(model_floor)
         self.init_spread = float(init_spread)
+        self.evidence = str(evidence)
+        self.estimate = str(estimate)
+        self.refine_estimate = int(refine_estimate)
         self.ancestors: np.ndarray | None = None
         """Per particle of the latest cloud, the index of its parent in the previous cloud."""
 
@@ -182,14 +223,19 @@ class ParticleFilter:
             "sigma_angle": self.sigma_angle,
             "phase_rate": self.phase_rate,
             "phase_rate_spread": self.phase_rate_spread,
+            "rate_jitter": self.rate_jitter,
             "sigma_latent": self.sigma_latent,
             "p_enter": self.p_enter,
             "entry_phase": self.entry_phase,
+            "entry_spread": self.entry_spread,
             "shift_iterations": self.shift_iterations,
             "shift_cost": self.shift_cost,
             "shift_regularisation": self.shift_regularisation,
             "model_floor": self.model_floor,
             "init_spread": self.init_spread,
+            "evidence": self.evidence,
+            "estimate": self.estimate,
+            "refine_estimate": self.refine_estimate,
         }
 
     # ------------------------------------------------------------------ set-up
@@ -207,6 +253,8 @@ class ParticleFilter:
             self._table[k, : m.n_frames, :, 1 : 1 + m.n_components] = np.moveaxis(m.eigenposes, 0, -1)
             self._n_frames[k] = m.n_frames
             self._q_of[k] = m.n_components
+        self._F = F
+        self._rows = self._table.reshape(len(models) + 1, F, -1).reshape((len(models) + 1) * F, -1)
         self._sigma2 = np.array([1.0] + [m.sigma2 for m in models])
         # Dynamics precision in each model's shift coordinates (26, padded; see _shift).
         P = np.empty((len(models) + 1, N_INCREMENT))
@@ -224,20 +272,65 @@ class ParticleFilter:
         for k in range(1, len(models) + 1):
             self._lat[k, 7 : 7 + self._q_of[k]] = 1.0
             self._keep[k, 7 + self._q_of[k] :] = 0.0
+        self._build_entry_grid(models)
+
+    def _build_entry_grid(self, models: list[MotionModel]) -> None:
+        """Per action, its PPCA density of the angles at phases on a grid over [0, ``entry_phase``] (eq. 3.5).
+
+        Stores the means (K, G, 20), the inverse covariances (B B^T + sigma2 I)^-1 (K, G, 20, 20)
+        and log determinants (K, G), so matching one posture to every action is one product.
+        """
+        F = max((m.n_frames for m in models), default=2)
+        G = max(2, int(np.ceil(self.entry_phase * (F - 1) * 2)) + 1)
+        self._entry_grid = np.linspace(0.0, self.entry_phase, G)
+        K = len(models)
+        self._entry_mean = np.zeros((K, G, N_FINGER_ANGLES))
+        self._entry_icov = np.zeros((K, G, N_FINGER_ANGLES, N_FINGER_ANGLES))
+        self._entry_logdet = np.zeros((K, G))
+        for k, m in enumerate(models):
+            mean, B = m.basis(self._entry_grid)
+            C = B @ np.swapaxes(B, 1, 2) + m.sigma2 * np.eye(N_FINGER_ANGLES)
+            self._entry_mean[k] = mean
+            self._entry_icov[k] = np.linalg.inv(C)
+            self._entry_logdet[k] = np.linalg.slogdet(C)[1]
+
+    def _entry_phases(self, angles: np.ndarray) -> np.ndarray:
+        """Per action, the grid phase in [0, ``entry_phase``] whose PPCA density of ``angles`` (20,) is highest (K,)."""
+        r = angles - self._entry_mean
+        maha = np.sum((r[:, :, None, :] @ self._entry_icov)[:, :, 0, :] * r, axis=2)
+        return self._entry_grid[np.argmin(maha + self._entry_logdet, axis=1)]
 
     def _interpolated(self, mid: np.ndarray, mu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """[mean | eigenposes] at phases mu (n, 20, 1 + q_max) and its derivative in mu (eq. 3.12, piecewise linear)."""
-        nf = self._n_frames[mid]
-        s = np.clip(mu, 0.0, 1.0) * (nf - 1)
-        k = np.minimum(s.astype(np.int64), nf - 2)
-        t = (s - k)[:, None, None]
-        T0, T1 = self._table[mid, k], self._table[mid, k + 1]
-        return T0 + t * (T1 - T0), (nf - 1)[:, None, None] * (T1 - T0)
+        T0, T1, t, nf1 = self._segments(mid, mu)
+        D = T1 - T0
+        G = T0 + t[:, None] * D
+        shape = (mid.size, N_FINGER_ANGLES, 1 + self._q)
+        return G.reshape(shape), (nf1[:, None] * D).reshape(shape)
+
+    def _segments(self, mid: np.ndarray, mu: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Table rows (n, 20 (1 + q_max)) at the sample phases either side of mu, the fraction between, n_frames - 1."""
+        nf1 = self._n_frames[mid] - 1
+        s = np.clip(mu, 0.0, 1.0) * nf1
+        k = np.minimum(s.astype(np.int64), nf1 - 1)
+        row = mid * self._F + k
+        return self._rows.take(row, axis=0), self._rows.take(row + 1, axis=0), s - k, nf1
 
     def _action_angles(self, mid: np.ndarray, mu: np.ndarray, a: np.ndarray) -> np.ndarray:
         """pose_k(mu, a) (n, 20) for action ids ``mid`` (n,), phases (n,), latents (n, q_max) (eq. 3.12)."""
-        G, _ = self._interpolated(mid, mu)
-        return G[:, :, 0] + np.einsum("ndq,nq->nd", G[:, :, 1:], a)
+        T0, T1, t, _ = self._segments(mid, mu)
+        n = mid.size
+        ext = np.empty((n, 1 + self._q))
+        ext[:, 0] = 1.0
+        ext[:, 1:] = a
+        # Contract each end with [1, a] first: 20 numbers to interpolate instead of 20 (1 + q).
+        ext = ext[:, :, None]
+        y0 = (T0.reshape(n, N_FINGER_ANGLES, -1) @ ext)[..., 0]
+        y1 = (T1.reshape(n, N_FINGER_ANGLES, -1) @ ext)[..., 0]
+        y1 -= y0
+        y1 *= t[:, None]
+        y1 += y0
+        return y1
 
     def _project_latent(self, mid: np.ndarray, mu: np.ndarray, angles: np.ndarray) -> np.ndarray:
         """PPCA posterior mean of a given angles at phase mu: (sigma2 I + B^T B)^-1 B^T (y - m) (eq. 3.6)."""
@@ -265,29 +358,30 @@ class ParticleFilter:
         self._mid = np.zeros(n, dtype=np.int64)
         self._mu = np.zeros(n)  # free particles carry phase 0 internally (NaN in the cloud)
         self._mu_prev = self._mu.copy()
+        self._rate = np.full(n, self.phase_rate)
         self._a = np.zeros((n, self._q))
         self._logw = np.full(n, -np.log(n))
         self._optimum: dict[int, tuple[np.ndarray, float, np.ndarray]] = {0: (x0.copy(), 0.0, np.zeros(self._q))}
+        self._free_angles = x0[7:].copy()
         self.ancestors = None
-        return self._weigh_and_report(observation, self._groups(), np.zeros(len(self.model_names)))
+        self._entered = np.zeros(n, dtype=bool)
+        self._laplace = None
+        self._fresh = True
+        return self._weigh_and_report(observation, np.zeros(len(self.model_names)))
 
     def step(self, observation: Observation) -> Estimate:
         if not hasattr(self, "_x"):
             raise RuntimeError("call start() before step()")
         self.ancestors = self._parents
-        entered = self._transitions()
-        groups = self._groups()
-        shift, pen = self._mean_shift(observation, groups)
-        self._propagate(shift, entered)
-        return self._weigh_and_report(observation, groups, pen)
+        self._transitions()
+        shift, pen = self._mean_shift(observation)
+        self._propagate(shift)
+        return self._weigh_and_report(observation, pen)
 
     # ------------------------------------------------------------------ one step
 
-    def _groups(self) -> list[np.ndarray]:
-        return [np.flatnonzero(self._mid == m) for m in range(len(self.model_names))]
-
-    def _transitions(self) -> np.ndarray:
-        """Completed actions become free; free particles enter action k with probability ``p_enter``; returns the entrants."""
+    def _transitions(self) -> None:
+        """Completed actions become free; free particles enter action k with probability ``p_enter`` (``_entered``)."""
         was_free = self._mid == 0
         done = ~was_free & (self._mu >= 1.0)
         self._mid[done] = 0
@@ -297,64 +391,88 @@ class ParticleFilter:
         r = self.rng.random(self.n_particles)
         # A particle that just completed an action rests a frame before it may begin another.
         enter = np.flatnonzero(was_free & (r < K * self.p_enter)) if K else np.zeros(0, dtype=np.int64)
+        self._entered = np.zeros(self.n_particles, dtype=bool)
+        self._entered[enter] = True
         if enter.size:
-            k = np.minimum(1 + (r[enter] / self.p_enter).astype(np.int64), K)
-            mu = self.entry_phase * self.rng.random(enter.size)
+            u = r[enter] / self.p_enter
+            k = np.minimum(1 + u.astype(np.int64), K)
+            # Given its action, the fractional part of u is uniform in [0, 1) and independent
+            # of k: it places the entrant's phase about the phase where last frame's free
+            # optimum best matches the action (the hand may be some way into the action
+            # before the postures tell the actions apart).
+            centre = self._entry_phases(self._free_angles)[k - 1]
+            mu = np.clip(centre + self.entry_spread * (u - np.floor(u) - 0.5), 0.0, 1.0 - 1e-9)
             self._mid[enter] = k
             self._mu[enter] = mu
             self._a[enter] = self._project_latent(k, mu, self._x[enter, 7:])
             self._x[enter, 7:] = self._action_angles(k, mu, self._a[enter])
         self._mu_prev = self._mu.copy()
-        return enter
 
-    def _propagate(self, shift: np.ndarray, entered: np.ndarray) -> None:
+    def _propagate(self, shift: np.ndarray) -> None:
         """Dynamics plus each model's mean shift ``shift`` (K + 1, 26) in one move of every particle.
 
         Global pose and free angles: random walk; action: the phase advances by a positive
         log-normal step (not in the frame a particle enters), the latent takes an AR(1) step.
         """
-        n = self.n_particles
-        rng = self.rng
         mid = self._mid
+        n = self.n_particles
         free = np.flatnonzero(mid == 0)
         act = np.flatnonzero(mid > 0)
-        delta = np.empty((n, N_INCREMENT))
-        delta[:, :_N_GLOBAL] = rng.standard_normal((n, _N_GLOBAL)) * self._sd_global
-        delta[:, _N_GLOBAL:] = 0.0
-        delta[free, _N_GLOBAL:] = self.sigma_angle * rng.standard_normal((free.size, N_FINGER_ANGLES))
-        d = shift[mid]
-        delta[:, :_N_GLOBAL] += d[:, :_N_GLOBAL]
-        delta[free, _N_GLOBAL:] += d[free, _N_GLOBAL:]
-        self._x = apply_increment(self._x, delta)
-        self._x[free, 7:] = np.minimum(np.maximum(self._x[free, 7:], _ANGLE_LO), _ANGLE_HI)
+        q = self._q
+        n_act = 1 + q
+        # One call draws every normal number of the step (drawing is the dearest part of the
+        # dynamics): global pose for all, then free angles, then phase and latent noise.
+        e = self.rng.standard_normal(n * _N_GLOBAL + free.size * N_FINGER_ANGLES + act.size * n_act)
+        cut = n * _N_GLOBAL + free.size * N_FINGER_ANGLES
+        delta = np.zeros((n, N_INCREMENT))
+        delta[:, :_N_GLOBAL] = e[: n * _N_GLOBAL].reshape(n, _N_GLOBAL) * self._sd_global
+        delta[:, :_N_GLOBAL] += shift[mid, :_N_GLOBAL]
+        # Free particles share one shift; an action particle's angles follow from its phase and latent.
+        delta[free, _N_GLOBAL:] = (e[n * _N_GLOBAL : cut].reshape(free.size, N_FINGER_ANGLES) * self.sigma_angle
+                                   + shift[0, _N_GLOBAL:])
+        x = apply_increment(self._x, delta)
+        np.clip(x[:, 7:], _ANGLE_LO, _ANGLE_HI, out=x[:, 7:])
         if act.size:
-            e = rng.standard_normal((act.size, 1 + self._q))
+            ea = e[cut:].reshape(act.size, n_act)
+            da = shift[mid[act], _N_GLOBAL : _N_GLOBAL + n_act]
+            # Each action particle has its own phase rate: drawn log-normal when it enters
+            # (from the phase draw, which the entry frame does not use), then a slow
+            # log-normal walk, so the cloud holds fast and slow executions and the weights pick.
             s = self.phase_rate_spread
-            advance = self.phase_rate * np.exp(s * e[:, 0] - 0.5 * s * s)
-            advance[np.isin(act, entered, assume_unique=True)] = 0.0
-            da = d[act]
+            r = self.rate_jitter
+            ent = self._entered[act]
+            rate = np.where(ent, self.phase_rate * np.exp(s * ea[:, 0] - 0.5 * s * s),
+                            self._rate[act] * np.exp(r * ea[:, 0] - 0.5 * r * r))
+            self._rate[act] = rate
+            advance = np.where(ent, 0.0, rate)
             # The phase never runs backwards: a negative shift stops at last frame's phase.
-            self._mu[act] = np.clip(self._mu[act] + advance + da[:, 6], self._mu_prev[act], 1.0)
+            mu = np.clip(self._mu[act] + advance + da[:, 0], self._mu_prev[act], 1.0)
+            self._mu[act] = mu
             rho = np.sqrt(1.0 - self.sigma_latent**2)
-            self._a[act] = rho * self._a[act] + self.sigma_latent * e[:, 1:] + da[:, 7 : 7 + self._q]
-            self._x[act, 7:] = self._action_angles(mid[act], self._mu[act], self._a[act])
+            a = rho * self._a[act] + self.sigma_latent * ea[:, 1:] + da[:, 1:]
+            self._a[act] = a
+            x[act, 7:] = self._action_angles(mid[act], mu, a)
+        self._x = x
 
-    def _predicted(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Each present model's predicted mean particle: ids (M,), poses (M, 27), mu (M,), a (M, q)."""
+    def _predicted(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Each present model's predicted mean particle: ids (M,), poses (M, 27), mu (M,), a (M, q), phase rate (M,)."""
         wn, mass = self._per_model(self._logw)
         ids = np.flatnonzero(np.isfinite(mass))
         x, mu, a = self._model_means(wn, ids)
+        rate = ((self._mid[None, :] == ids[:, None]) * wn) @ self._rate
         act = ids > 0
         if act.any():
-            mu[act] = np.minimum(mu[act] + self.phase_rate, 1.0)
+            mu[act] = np.minimum(mu[act] + rate[act], 1.0)
             x[act, 7:] = self._action_angles(ids[act], mu[act], a[act])
-        return ids, x, mu, a
+        return ids, x, mu, a, rate
 
-    def _mean_shift(self, observation: Observation, groups: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    def _mean_shift(self, observation: Observation) -> tuple[np.ndarray, np.ndarray]:
         """Per model: the shift (K + 1, 26) of its particles and the log importance correction (K + 1,)."""
         shift = np.zeros((len(self.model_names), N_INCREMENT))
         pen = np.zeros(len(self.model_names))
-        ids, x0, mu0, a0 = self._predicted()
+        self._laplace = None
+        self._fresh = False
+        ids, x0, mu0, a0, rate = self._predicted()
         if self.shift_iterations == 0 or observation.n_visible == 0 or ids.size == 0:
             return shift, pen
         # Start from last frame's optimum where the model had one (already converged), else the mean.
@@ -362,18 +480,51 @@ class ParticleFilter:
         for j, m in enumerate(ids):
             if m in self._optimum:
                 xo, muo, ao = self._optimum[m]
-                if m and abs(muo + self.phase_rate - mu0[j]) > _RESTART_PHASE:
+                if m and abs(muo + rate[j] - mu0[j]) > _RESTART_PHASE:
                     continue  # the cloud moved on (new entrants): its mean is the better start
-                x[j], mu[j], a[j] = xo, (min(muo + self.phase_rate, 1.0) if m else muo), ao
+                x[j], mu[j], a[j] = xo, (min(muo + rate[j], 1.0) if m else muo), ao
         act = ids > 0
         if act.any():
             x[act, 7:] = self._action_angles(ids[act], mu[act], a[act])
-        delta, x, mu, a = self._gauss_newton(observation, ids, x0, mu0, a0, x, mu, a)
+        delta, x, mu, a, data, H = self._gauss_newton(observation, ids, x0, mu0, a0, x, mu, a, self.shift_iterations)
+        self._prediction = (ids, x0, mu0, a0, delta)
         self._optimum = {int(m): (x[j], mu[j], a[j]) for j, m in enumerate(ids)}
+        self._fresh = True
+        if 0 in self._optimum:
+            self._free_angles = self._optimum[0][0][7:]
         shift[ids] = delta
+        self._laplace = np.full(len(self.model_names), -np.inf)
+        self._laplace[ids] = self._laplace_evidence(ids, delta, data, H)
         if self.shift_cost:
             pen[ids] = -0.5 * np.sum(self._P[ids] * delta * delta, axis=1)
         return shift, pen
+
+    def _refined(self, observation: Observation, m: int, x: np.ndarray, mu: float, a: np.ndarray
+                 ) -> tuple[np.ndarray, float, np.ndarray]:
+        """Model m's optimum after ``refine_estimate`` more Gauss-Newton steps of the mean-shift objective."""
+        ids, x0, mu0, a0, delta = self._prediction
+        j = int(np.flatnonzero(ids == m)[0])
+        sl = slice(j, j + 1)
+        _, x, mu, a, _, _ = self._gauss_newton(observation, ids[sl], x0[sl], mu0[sl], a0[sl], x[None], np.array([mu]),
+                                               a[None], self.refine_estimate, delta=delta[sl], offset=False)
+        return x[0], float(mu[0]), a[0]
+
+    def _laplace_evidence(self, ids: np.ndarray, delta: np.ndarray, data: np.ndarray, H: np.ndarray) -> np.ndarray:
+        """Laplace approximation of log p(z_t | model, past) at each model's mean-shift optimum (M,).
+
+        log Z ~ -E(x*) - delta^T P delta / 2 - log det(I + P^-1 H) / 2, with E the robust
+        keypoint cost at the optimum, delta its offset from the prediction, P the dynamics
+        precision and H the Gauss-Newton Hessian of E (MacKay 2003, ch. 27). The log
+        determinant is the Occam factor: free motion, with 20 angles to fit, pays for its
+        freedom, where a particle average of clouds moved to the data by the mean shift
+        would not (see the module docstring).
+        """
+        keep = self._keep[ids]
+        P = np.where(keep > 0, self._P[ids], 1.0)
+        A = H * (keep[:, :, None] * keep[:, None, :])
+        A[:, _DIAG, _DIAG] += P
+        logdet = np.linalg.slogdet(A)[1] - np.sum(np.log(P), axis=1)
+        return -data - 0.5 * np.sum(keep * self._P[ids] * delta * delta, axis=1) - 0.5 * logdet
 
     def _offset(self, ids: np.ndarray, x0: np.ndarray, mu0: np.ndarray, a0: np.ndarray, x: np.ndarray, mu: np.ndarray,
                 a: np.ndarray) -> np.ndarray:
@@ -389,15 +540,20 @@ class ParticleFilter:
         return d
 
     def _gauss_newton(self, observation: Observation, ids: np.ndarray, x0: np.ndarray, mu0: np.ndarray,
-                      a0: np.ndarray, x: np.ndarray, mu: np.ndarray, a: np.ndarray
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                      a0: np.ndarray, x: np.ndarray, mu: np.ndarray, a: np.ndarray, iterations: int, *,
+                      delta: np.ndarray | None = None, offset: bool = True
+                      ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Damped Gauss-Newton on  sum_j c_j log(1 + e_j) + lambda delta^T P delta / 2 + |a|^2 / 2  per model.
 
         delta is the increment from the predicted mean (x0, mu0, a0), lambda
         ``shift_regularisation``. Coordinates (26, padded): [dt, rotation vector, 20 angle
         steps] for free motion, [dt, rotation vector, d mu, d a, 0...] for an action.
-        Starts at (x, mu, a); returns the best iterate (the start counts, so the cost never
-        rises): its increment from the prediction (M, 26), pose (M, 27), mu (M,) and a (M, q).
+        Starts at (x, mu, a) and takes ``iterations`` (>= 1) steps; returns the best iterate
+        (the start counts, so the cost never rises): its increment from the prediction
+        (M, 26), pose (M, 27), mu (M,), a (M, q), its robust keypoint cost (M,), and the
+        Gauss-Newton Hessian of that cost (M, 26, 26) at the last linearisation. ``delta``:
+        the start's increment from the prediction where the caller has it; ``offset=False``
+        returns None for the increment (only the pose is wanted).
         """
         z, conf = observation.keypoints, observation.confidence
         s2 = self.sigma_px * self.sigma_px
@@ -410,10 +566,11 @@ class ParticleFilter:
         angle_keep[ids == 0] = 1.0
         angle_keep[:, :_N_GLOBAL] = 1.0
         q = self._q
-        delta = self._offset(ids, x0, mu0, a0, x, mu, a)
+        if delta is None:
+            delta = self._offset(ids, x0, mu0, a0, x, mu, a)
         iterates = []
-        for it in range(self.shift_iterations + 1):
-            last = it == self.shift_iterations
+        for it in range(iterations + 1):
+            last = it == iterations
             if last:
                 uv = project_keypoints(x, self.camera, self.shape)
             else:
@@ -423,8 +580,9 @@ class ParticleFilter:
             a_full = np.zeros((M, N_INCREMENT))
             a_full[:, 7 : 7 + q] = a
             a_full *= lat
-            cost = np.log1p(e) @ conf + 0.5 * np.sum(P * delta * delta + a_full * a_full, axis=1)
-            iterates.append((cost, x, mu, a))
+            data = np.log1p(e) @ conf
+            cost = data + 0.5 * np.sum(P * delta * delta + a_full * a_full, axis=1)
+            iterates.append((cost, x, mu, a, data))
             if last:
                 break
             J = J.reshape(M, 2 * N_KEYPOINTS, N_INCREMENT)
@@ -440,6 +598,7 @@ class ParticleFilter:
             w = np.repeat(2.0 * conf / (s2 * (1.0 + e)), 2, axis=1)
             JwT = (J * w[:, :, None]).transpose(0, 2, 1)
             H = JwT @ J
+            H_data = H.copy()
             g = (JwT @ d.reshape(M, 2 * N_KEYPOINTS, 1))[..., 0] + P * delta + a_full
             H[:, _DIAG, _DIAG] *= 1.0 + _GN_DAMPING
             H[:, _DIAG, _DIAG] += diag_extra
@@ -453,24 +612,27 @@ class ParticleFilter:
                 mu[act] = np.clip(mu[act] + step[act, 6], 0.0, 1.0)
                 a[act] += step[act, 7 : 7 + q]
                 x[act, 7:] = self._action_angles(ids[act], mu[act], a[act])
-        costs = np.array([c for c, *_ in iterates])
-        pick = np.argmin(costs, axis=0)
-        x = np.array([iterates[i][1][j] for j, i in enumerate(pick)])
-        mu = np.array([iterates[i][2][j] for j, i in enumerate(pick)])
-        a = np.array([iterates[i][3][j] for j, i in enumerate(pick)]).reshape(M, q)
+        pick = (np.argmin([c for c, *_ in iterates], axis=0), np.arange(M))
+        x, mu, a, data = (np.stack([it[i] for it in iterates])[pick] for i in range(1, 5))
         # Clipping (limits, mu in [0, 1]) makes the summed steps drift from the pose reached.
-        return self._offset(ids, x0, mu0, a0, x, mu, a), x, mu, a
+        return (self._offset(ids, x0, mu0, a0, x, mu, a) if offset else None), x, mu, a, data, H_data
 
-    def _per_model(self, logw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Weights normalised within each particle's model (N,) and each model's log mass (K + 1,), -inf if empty."""
+    def _per_model(self, logw: np.ndarray, *more: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Weights normalised within each particle's model (N,) and each model's log mass (K + 1,), -inf if empty.
+
+        Each further log-weight vector in ``more`` adds its models' log masses to the result.
+        """
         K1 = len(self.model_names)
-        mx = np.full(K1, -np.inf)
-        np.maximum.at(mx, self._mid, logw)
-        e = np.exp(logw - mx[self._mid])
-        s = np.bincount(self._mid, weights=e, minlength=K1)
+        L = np.stack((logw, *more))
+        mx = np.full((L.shape[0], K1), -np.inf)
+        rows = np.repeat(np.arange(L.shape[0]) * K1, L.shape[1]) + np.tile(self._mid, L.shape[0])
+        np.maximum.at(mx.reshape(-1), rows, L.reshape(-1))
+        e = np.exp(L - mx[:, self._mid])
+        s = np.bincount(rows, weights=e.reshape(-1), minlength=L.shape[0] * K1).reshape(L.shape[0], K1)
         with np.errstate(divide="ignore"):
             logmass = mx + np.log(s)
-        return e / s[self._mid], logmass
+        wn = e[0] / s[0, self._mid]
+        return (wn, *logmass)
 
     def _model_means(self, wn: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Weighted mean pose (M, 27), phase (M,) and latent (M, q) of the particles of models ``ids``.
@@ -487,28 +649,34 @@ class ParticleFilter:
         x[:, 3:7] = np.where(qm[:, :1] < 0, -qm, qm)
         return x, A @ self._mu, A @ self._a
 
-    def _weigh_and_report(self, observation: Observation, groups: list[np.ndarray], pen: np.ndarray) -> Estimate:
+    def _weigh_and_report(self, observation: Observation, pen: np.ndarray) -> Estimate:
         ll = log_likelihood(project_keypoints(self._x, self.camera, self.shape), observation, self.sigma_px)
         pred = self._logw
         lw = pred + ll + pen[self._mid]
-        _, pred_mass = self._per_model(pred)
-        wn, mass = self._per_model(lw)
+        wn, mass, pred_mass = self._per_model(lw, pred)
         present = np.isfinite(mass)
         ev = np.where(present, mass - np.where(present, pred_mass, 0.0), -np.inf)
+        if self.evidence == "laplace" and self._laplace is not None:
+            ev = np.where(present, self._laplace, -np.inf)
         evidence = dict(zip(self.model_names, ev.tolist()))
         total = _logsumexp(mass[present])
         self._logw = lw - total
         w = np.exp(self._logw)
         w /= w.sum()
-        ess = effective_sample_size(w)
+        ess = float(1.0 / np.dot(w, w))  # resampling.effective_sample_size, without its input checks
         current = self.model_names.index(self._criterion.model)
-        phase = float(wn[groups[current]] @ self._mu[groups[current]]) if current and groups[current].size else None
+        phase = float(np.dot(wn * (self._mid == current), self._mu)) if current and present[current] else None
         decision = self._criterion.update(evidence, phase=phase)
         chosen = self.model_names.index(decision.model)
         if not present[chosen]:
             # The decided model has lost its particles: report the heaviest model instead.
             chosen = int(np.argmax(mass))
-        pose, mu, a = (v[0] for v in self._model_means(wn, np.array([chosen])))
+        if self.estimate == "optimum" and self._fresh and chosen in self._optimum:
+            pose, mu, a = self._optimum[chosen]
+            if self.refine_estimate and observation.n_visible and hasattr(self, "_prediction"):
+                pose, mu, a = self._refined(observation, chosen, pose, mu, a)
+        else:
+            pose, mu, a = (v[0] for v in self._model_means(wn, np.array([chosen])))
         joints = forward_kinematics(pose, self.shape)
         act = self._mid > 0
         latents = np.where(act[:, None] & (np.arange(self._q)[None, :] < self._q_of[self._mid][:, None]), self._a, np.nan)
@@ -533,12 +701,12 @@ class ParticleFilter:
             particles=cloud,
         )
         if resample:
-            self._resample(wn, mass, groups)
+            self._resample(wn, mass)
         else:
             self._parents = np.arange(self.n_particles)
         return estimate
 
-    def _resample(self, wn: np.ndarray, logmass: np.ndarray, groups: list[np.ndarray]) -> None:
+    def _resample(self, wn: np.ndarray, logmass: np.ndarray) -> None:
         """Systematic resampling within each model; every model with particles keeps ``model_floor`` N.
 
         Model m gets n_m copies of weight W_m / n_m each (W_m its mass), n_m = floor + its
@@ -550,19 +718,15 @@ class ParticleFilter:
         present = np.flatnonzero(np.isfinite(logmass))
         mass = np.exp(logmass[present] - logmass[present].max())
         floor = min(int(np.ceil(self.model_floor * n)), n // present.size)
-        counts = _allocate(mass / mass.sum(), n - floor * present.size) + floor
-        parents = np.empty(n, dtype=np.int64)
-        logw = np.empty(n)
-        start = 0
-        for m, c in zip(present, counts):
-            idx = groups[m]
-            parents[start : start + c] = idx[systematic_resample(wn[idx], u, c)]
-            logw[start : start + c] = logmass[m] - np.log(c)
-            start += c
+        counts = np.zeros(logmass.size, dtype=np.int64)
+        counts[present] = _allocate(mass / mass.sum(), n - floor * present.size) + floor
+        parents = stratified_systematic_resample(wn, self._mid, counts, u)
+        logw = (logmass[present] - np.log(counts[present]))[np.searchsorted(present, self._mid[parents])]
         self._logw = logw - _logsumexp(logw)
         self._x = self._x[parents]
         self._mid = self._mid[parents]
         self._mu = self._mu[parents]
+        self._rate = self._rate[parents]
         self._a = self._a[parents]
         self._parents = parents
 

@@ -52,4 +52,40 @@ def systematic_resample(weights: np.ndarray, u: float, n: int | None = None) -> 
     return np.minimum(idx, np.flatnonzero(w)[-1])
 
 
-__all__ = ["effective_sample_size", "systematic_resample"]
+def stratified_systematic_resample(weights: np.ndarray, strata: np.ndarray, counts: np.ndarray, u: float) -> np.ndarray:
+    """Systematic resampling within strata, in one pass: indices (counts.sum(),) int64.
+
+    ``weights`` (N,) are normalised within each stratum (each stratum's weights sum to one),
+    ``strata`` (N,) its stratum id in [0, S), ``counts`` (S,) how many draws each stratum gets
+    (zero for a stratum without particles). Stratum s draws ``counts[s]`` indices of its own
+    particles with positions (u + i) / counts[s], as ``systematic_resample`` of its weights
+    would; the draws come out ordered by stratum, then by particle index.
+    """
+    strata = np.asarray(strata, dtype=np.int64)
+    counts = np.asarray(counts, dtype=np.int64)
+    w = np.asarray(weights, dtype=float)
+    if w.shape != strata.shape or w.ndim != 1:
+        raise ValueError(f"weights {w.shape} and strata {strata.shape} must be equal 1-D shapes")
+    if not 0.0 <= u < 1.0:
+        raise ValueError(f"u must be in [0, 1), got {u}")
+    size = np.bincount(strata, minlength=counts.size)
+    if size.size != counts.size or np.any((counts > 0) & (size == 0)) or np.any(counts < 0):
+        raise ValueError("every stratum with draws needs particles, and strata ids must be < len(counts)")
+    order = np.argsort(strata, kind="stable")
+    # Stratum rank r covers [r, r + 1) of the cumulative weight of the sorted particles.
+    rank = np.cumsum(size > 0) - 1
+    cw = np.cumsum(w[order])
+    s = np.repeat(np.arange(counts.size), counts)
+    first = np.cumsum(counts) - counts
+    positions = rank[s] + (u + (np.arange(s.size) - first[s])) / counts[s]
+    idx = np.searchsorted(cw, positions, side="right")
+    # Rounding can leave a stratum's cumulative sum a hair below its last position: stay
+    # inside the stratum, on its last particle with weight.
+    end = np.cumsum(size)
+    last = np.empty(counts.size, dtype=np.int64)
+    positive = np.flatnonzero(w[order] > 0)
+    last[size > 0] = positive[np.searchsorted(positive, end[size > 0], side="left") - 1]
+    return order[np.minimum(idx, last[s])]
+
+
+__all__ = ["effective_sample_size", "stratified_systematic_resample", "systematic_resample"]
