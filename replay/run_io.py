@@ -193,9 +193,7 @@ def read_run(path: str | os.PathLike[str]) -> Run:
     """Load a run's estimates and decisions; ``InputError`` naming the file when it is not a valid run."""
     path = Path(path)
     meta = _metadata(path)
-    if S.METADATA_RUN not in meta:
-        _not_a_run(path)
-    lineage = meta[S.METADATA_RUN]["lineage"]
+    lineage = meta.get(S.METADATA_RUN, {}).get("lineage") or _not_a_run(path)
     summary = meta.get(S.METADATA_RUN_SUMMARY, {}).get("json", {})
     estimates: list[pb.TrackerEstimate] = []
     decisions: list[pb.SwitchDecision] = []

@@ -3,7 +3,7 @@
 Entities, added to the recording's own (``replay.rerun_log``):
 
 - ``world/camera/estimate`` (blue skeleton), ``world/camera/ground_truth`` (yellow, the
-  true joints projected) and ``world/camera/occluded`` (grey crosses where the recording saw
+  true joints projected) and ``world/camera/occluded`` (grey points where the recording saw
   a keypoint that the run's occlusion hid from the tracker), over the observed keypoints
   and the image.
 - ``world/tracker/joints`` (skeleton) and ``world/tracker/hand`` (a capsule per bone) in 3D
@@ -92,7 +92,10 @@ class RerunRunLogger:
     """Buffers run frames and logs them in blocks with ``send_columns``; call ``close`` at the end."""
 
     def __init__(self, stream: rr.RecordingStream, camera: Camera, model_names: Sequence[str], *,
-                 image_format: str = "jpeg", timings: bool = True, block_frames: int = BLOCK_FRAMES) -> None:
+                 image_format: str = "jpeg", timings: bool = True, block_frames: int = BLOCK_FRAMES,
+                 t0_ns: int | None = None) -> None:
+        """``t0_ns``: the timestamp of time 0, the recording's first frame (so runs of a frame range line up
+        with ``replay view`` of the whole recording); default: the first frame logged."""
         self.stream = stream
         self.camera = camera
         self.model_names = tuple(model_names)
@@ -100,7 +103,7 @@ class RerunRunLogger:
         self._timings = timings
         self._block_frames = block_frames
         self._block: list[FrameResult] = []
-        self._t0: int | None = None
+        self._t0: int | None = t0_ns
         self._last_label: str | None = None
         log_static_scene(stream, camera)
         for i, name in enumerate(self.model_names):

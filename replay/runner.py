@@ -4,8 +4,9 @@ One run = one recording, one tracker with its settings, one seed and one occlusi
 The seed gives two independent streams (``numpy.random.SeedSequence(seed).spawn(2)``): the
 tracker's and the occlusion's, so changing the occlusion never changes the tracker's draws
 and the reverse. The occlusion mask covers the whole recording (a frame range sees the
-same occlusion on its frames as a full replay); the run's first frame is never occluded,
-because a tracker starts from a visible hand, as a detector-initialised one would.
+same occlusion on its frames as a full replay). A tracker starts from a visible hand, as a
+detector-initialised one would: on the first frame of the range that shows at least
+``MIN_START_KEYPOINTS`` keypoints, never occluded (frames before it get no estimate).
 """
 
 from __future__ import annotations
@@ -18,8 +19,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from recorder.errors import InputError
 from recorder.mcap_reader import Frame
 from replay.run_io import canonical_json, finite_or_none
+from tracking.keypoint_fit import MIN_START_KEYPOINTS
 from tracking.metrics import joint_errors, pixel_errors, wrist_aligned_errors
 from tracking.occlusion import OcclusionSpec, occlusion_mask
 from tracking.tracker import Estimate, Observation, Tracker
@@ -75,41 +78,50 @@ def run_id(lineage: dict[str, Any]) -> str:
 
 @dataclass
 class Summary:
-    """Running totals of a run, reported at the end and stored in the run file."""
+    """Running totals of a run (constant memory), reported at the end and stored in the run file."""
 
     model_names: Sequence[str]
     frames: int = 0
+    first_frame: int | None = None
+    """The frame the tracker started on."""
     compute_seconds: float = 0.0
     switches: int = 0
     model_frames: dict[str, int] = field(default_factory=dict)
-    errors_mm: list[float] = field(default_factory=list)
-    aligned_mm: list[float] = field(default_factory=list)
-    pixels: list[float] = field(default_factory=list)
+    sums: dict[str, list[float]] = field(default_factory=dict)
+    """Per error: [sum, count]."""
     wall_seconds: float = 0.0
 
     def add(self, result: FrameResult) -> None:
+        if self.first_frame is None:
+            self.first_frame = result.frame.index
         self.frames += 1
         self.compute_seconds += result.compute_seconds
         self.switches += int(result.estimate.decision.switched)
         model = result.estimate.decision.model
         self.model_frames[model] = self.model_frames.get(model, 0) + 1
-        for values, value in ((self.errors_mm, result.error_mm), (self.aligned_mm, result.aligned_error_mm),
-                              (self.pixels, result.pixel_error)):
+        for name, value in (("error_mm", result.error_mm), ("aligned_mm", result.aligned_error_mm),
+                            ("pixels", result.pixel_error)):
             if value is not None:
-                values.append(value)
+                total = self.sums.setdefault(name, [0.0, 0])
+                total[0] += value
+                total[1] += 1
+
+    def _mean(self, name: str) -> float | None:
+        total = self.sums.get(name)
+        return finite_or_none(total[0] / total[1]) if total else None
 
     def to_dict(self, *, timings: bool = True) -> dict[str, Any]:
         """The summary as JSON values; ``timings=False`` leaves the speeds out (they differ between identical runs)."""
-        mean = (lambda v: finite_or_none(float(np.mean(v))) if v else None)
         return {
             "frames": self.frames,
+            "first_frame": self.first_frame,
             "tracking_fps": finite_or_none(self.frames / self.compute_seconds) if timings and self.compute_seconds else None,
             "wall_fps": finite_or_none(self.frames / self.wall_seconds) if timings and self.wall_seconds else None,
             "switches": self.switches,
             "model_fraction": {m: self.model_frames.get(m, 0) / max(self.frames, 1) for m in self.model_names},
-            "mean_error_mm": mean(self.errors_mm),
-            "mean_wrist_aligned_error_mm": mean(self.aligned_mm),
-            "mean_pixel_error": mean(self.pixels),
+            "mean_error_mm": self._mean("error_mm"),
+            "mean_wrist_aligned_error_mm": self._mean("aligned_mm"),
+            "mean_pixel_error": self._mean("pixels"),
         }
 
 
@@ -125,7 +137,8 @@ def replay_frames(
 ) -> Summary:
     """Run ``tracker`` over the frames in ``frame_range`` [start, stop) and feed every step to ``sinks``.
 
-    ``camera_project`` maps ground-truth joints (21, 3) to pixels for the 2D error.
+    ``camera_project`` maps ground-truth joints (21, 3) to pixels for the 2D error. ``InputError``
+    when no frame of the range shows enough keypoints to start from.
     """
     start, stop = frame_range
     summary = Summary(tracker.model_names)
@@ -136,7 +149,14 @@ def replay_frames(
             continue
         if frame.index >= stop:
             break
-        occluded = mask[frame.index]
+        if first:
+            if np.count_nonzero(frame.keypoints[:, 2] > 0) < MIN_START_KEYPOINTS:
+                if progress is not None:
+                    progress(1)
+                continue
+            occluded = np.zeros(len(frame.keypoints), dtype=bool)
+        else:
+            occluded = mask[frame.index]
         observation = Observation.from_array(frame.keypoints, hidden=occluded)
         t0 = time.perf_counter()
         estimate = tracker.start(observation) if first else tracker.step(observation)
@@ -149,6 +169,8 @@ def replay_frames(
         if progress is not None:
             progress(1)
     summary.wall_seconds = time.perf_counter() - wall0
+    if first:
+        raise InputError(f"no frame in {start}:{stop} shows the {MIN_START_KEYPOINTS} keypoints a tracker needs to start")
     return summary
 
 

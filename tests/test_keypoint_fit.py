@@ -101,3 +101,30 @@ def test_initial_pose_never_lands_on_the_mirror_image_behind_the_camera() -> Non
     pose, _ = initial_pose(Observation.from_array(rec.keypoints[0]), rec.camera, rec.shape)
     assert pose[2] > 0.3
     assert np.linalg.norm(forward_kinematics(pose, rec.shape) - rec.joints[0], axis=1).mean() < 0.05
+
+
+def test_the_fit_stops_at_a_stationary_point_of_its_objective() -> None:
+    from scipy.optimize import approx_fprime
+
+    truth = _pose(6)
+    conf = np.ones(21)
+    conf[5:9] = 0.0
+    obs = Observation(project_keypoints(truth, CAMERA, SHAPE) + np.random.default_rng(7).normal(0, 2.0, (21, 2)), conf)
+    start = truth.copy()
+    start[7:] += 0.05
+    prior = truth[7:] + 0.1
+    fitted, _ = fit_keypoints(start[None], obs, CAMERA, SHAPE, angle_prior=prior, angle_sigma=0.2, n_iter=60)
+
+    def objective(angles: np.ndarray) -> float:
+        pose = fitted[0].copy()
+        pose[7:] = angles
+        d = project_keypoints(pose, CAMERA, SHAPE) - obs.keypoints
+        data = np.sum(conf * np.log1p(np.sum(d * d, axis=1) / 4.0**2))
+        return float(data + 0.5 * np.sum((angles - prior) ** 2) / 0.2**2)
+
+    # Angles strictly inside their limits must have a zero gradient (the data and prior terms balance).
+    from tracking.hand_model import POSE_LOWER, POSE_UPPER
+
+    inside = (fitted[0, 7:] > POSE_LOWER[7:] + 1e-3) & (fitted[0, 7:] < POSE_UPPER[7:] - 1e-3)
+    grad = approx_fprime(fitted[0, 7:], objective, 1e-6)
+    assert np.abs(grad[inside]).max() < 1e-2 * max(1.0, np.abs(approx_fprime(start[7:], objective, 1e-6)).max())

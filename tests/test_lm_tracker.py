@@ -146,7 +146,8 @@ def test_estimate_carries_every_fit_and_its_evidence(demo_run, models):
     for e in est:
         assert set(e.fits) == set(tracker.model_names) == set(e.decision.log_evidence)
         assert np.allclose(e.joints, forward_kinematics(e.pose, tracker.shape))
-        assert e.pose.tobytes() == e.fits[e.model].pose.tobytes()
+        if e.model == MODEL_FREE:
+            assert e.pose.tobytes() == e.fits[MODEL_FREE].pose.tobytes()
         if e.model != MODEL_FREE:
             assert e.phase == e.fits[e.model].phase and e.latent.shape == (models[e.model].n_components,)
         else:
@@ -204,3 +205,53 @@ def test_model_tables_agree_with_the_motion_model(models):
             ref_pose, ref_J = model.pose_jacobian(mu, a)
             np.testing.assert_allclose(pose, ref_pose, atol=1e-12)
             np.testing.assert_allclose(J, ref_J, atol=1e-12)
+
+
+def test_free_fit_is_lm_free_and_fusion_keeps_it_where_keypoints_are_seen(demo, models, demo_run):
+    """lm's free fit is lm-free's bit for bit; with every keypoint seen, the fused estimate of an
+    action frame stays within a small tolerance of lm-free's (the data wins)."""
+    _, est, _ = demo_run
+    free = _track(LMTracker(demo.camera, demo.shape), demo.keypoints[200:400])
+    G = demo.joints[200:400]
+    action = [t for t, e in enumerate(est) if e.model != MODEL_FREE]
+    assert len(action) > 20
+    for e, f in zip(est, free):
+        assert e.fits[MODEL_FREE].pose.tobytes() == f.pose.tobytes()
+
+    def aligned(e, t):
+        return np.linalg.norm((e.joints - e.joints[0]) - (G[t] - G[t, 0]), axis=-1).mean() * 1000
+
+    lm_err = np.mean([aligned(est[t], t) for t in action])
+    free_err = np.mean([aligned(free[t], t) for t in action])
+    assert lm_err < 1.05 * free_err, (lm_err, free_err)
+
+
+def test_fusion_predicts_a_hidden_finger_from_the_action(demo, models):
+    """A synthetic execution of one action (exact keypoints of pose_k(mu_t, a)); the index finger is
+    hidden for 20 frames while the action is decided: lm follows it with the model, lm-free keeps
+    it where it was last seen, and lm's hidden keypoints are closer to the truth (measured 9 vs 18 mm)."""
+    key = "power_cylinder"
+    model = models[key]
+    T = 50
+    mu = np.linspace(0.0, 0.95, T)
+    poses = np.repeat(demo.poses[200][None], T, axis=0)
+    poses[:, 7:] = model.pose(mu, np.array([0.5, -0.3, 0.2, 0.0]))
+    kp = np.ones((T, 21, 3))
+    kp[..., :2] = project_keypoints(poses, demo.camera, demo.shape)
+    hidden = np.zeros((T, 21), dtype=bool)
+    hidden[25:45, INDEX] = True
+    # The action is known: free's evidence offset forces the decision.
+    lm = _track(LMTracker(demo.camera, demo.shape, {key: model}, free_log_evidence_offset=-1e3), kp, hidden)
+    free = _track(LMTracker(demo.camera, demo.shape), kp, hidden)
+    assert all(e.model == key for e in lm[5:45])
+    G = forward_kinematics(poses, demo.shape)
+
+    def err(est, frames: slice, joints=slice(None)):
+        J = np.array([e.joints for e in est[frames]])
+        return np.linalg.norm((J - J[:, :1]) - (G[frames] - G[frames, :1]), axis=-1)[:, joints].mean()
+
+    occluded = slice(25, 45)
+    assert err(lm, occluded, INDEX) < 0.7 * err(free, occluded, INDEX), (err(lm, occluded, INDEX),
+                                                                         err(free, occluded, INDEX))
+    # Where all keypoints are seen the fused estimate stays with the data (within 0.5 mm).
+    assert err(lm, slice(5, 25)) < err(free, slice(5, 25)) + 5e-4

@@ -84,3 +84,12 @@ def test_bad_specs_are_refused_with_the_item_named(text: str) -> None:
 def test_spec_dict_names_everything() -> None:
     d = OcclusionSpec(drop=0.2, burst=4).to_dict()
     assert d["spec"] == "drop=0.2,burst=4" and d["drop"] == 0.2 and d["burst"] == 4
+
+
+def test_each_kind_of_occlusion_keeps_its_pattern_when_another_is_added() -> None:
+    alone = occlusion_mask(parse_occlusion("blackouts=0.3:10"), 500, np.random.default_rng(4))
+    both = occlusion_mask(parse_occlusion("blackouts=0.3:10,fingers=0.3:15"), 500, np.random.default_rng(4))
+    assert np.array_equal(alone.all(axis=1), both.all(axis=1))
+    drop = occlusion_mask(parse_occlusion("drop=0.2"), 500, np.random.default_rng(4))
+    assert np.array_equal(drop, occlusion_mask(parse_occlusion("drop=0.2,blackouts=0.3:10"), 500,
+                                               np.random.default_rng(4)) & drop)

@@ -93,12 +93,15 @@ def test_timings_are_recorded_by_default(tmp_path: Path) -> None:
     (["--frames", "5:2"], "--frames"),
     (["--frames", "x"], "--frames"),
     (["--particles", "0"], "--particles"),
+    (["--seed", "-1"], "--seed"),
+    (["--rrd", "view.txt"], ".rrd"),
     (["--priors", "/nonexistent/priors.npz"], "priors.npz"),
 ])
 def test_bad_arguments_give_one_line_and_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                                argv: list[str], message: str) -> None:
     out = tmp_path / "x.run.mcap"
-    assert replay_main(["run", str(DEMO), "--out", str(out), "--no-rrd", *argv]) == 2
+    view = [] if "--rrd" in argv else ["--no-rrd"]
+    assert replay_main(["run", str(DEMO), "--out", str(out), *view, *argv]) == 2
     assert message in one_line_error(capsys)
     assert not out.exists() and not list(tmp_path.iterdir())
 
@@ -202,3 +205,29 @@ def test_a_killed_run_leaves_a_file_that_recover_salvages_up_to_the_last_chunk(t
     assert n >= 40 and list(got.frames) == list(range(n)) and n < 300
     assert got.lineage == ref.lineage
     assert np.array_equal(got.poses, ref.poses[:n]) and got.decisions == ref.decisions[:n]
+
+
+def test_the_tracker_starts_on_the_first_frame_that_shows_enough_keypoints(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import dataclasses
+
+    from recorder.mcap_io import read_recording, write_recording
+
+    rec = read_recording(DEMO)
+    keypoints = rec.keypoints[:20].copy()
+    keypoints[:5, 3:, 2] = 0.0  # frames 0-4 show 3 keypoints: too few to start from
+    short = dataclasses.replace(rec, keypoints=keypoints, timestamps_ns=rec.timestamps_ns[:20], poses=rec.poses[:20],
+                                joints=rec.joints[:20], labels=rec.labels[:20], phase=rec.phase[:20],
+                                fit_residual=None, info=dataclasses.replace(rec.info, executions=[]))
+    path = tmp_path / "late.mcap"
+    write_recording(path, short)
+    out = tmp_path / "late.run.mcap"
+    assert replay_main(["run", str(path), "--tracker", "lm-free", "--out", str(out), "--no-rrd",
+                        "--occlude", "drop=0.5"]) == 0
+    run = read_run(out)
+    assert list(run.frames) == list(range(5, 20)) and run.summary["first_frame"] == 5
+    assert not run.hidden[0].any()  # the start frame is never occluded
+    keypoints[:, 3:, 2] = 0.0
+    write_recording(path, dataclasses.replace(short, keypoints=keypoints), overwrite=True)
+    assert replay_main(["run", str(path), "--tracker", "lm-free", "--out", str(out), "--no-rrd", "--force"]) == 2
+    assert "late.mcap" in one_line_error(capsys) and read_run(out).summary["first_frame"] == 5  # old run kept

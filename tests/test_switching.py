@@ -92,3 +92,13 @@ def test_free_only_tracker_has_a_trivial_chain() -> None:
     for _ in range(3):
         d = c.update([-10.0])
     assert d.model == "free" and d.posterior == {"free": 1.0}
+
+
+def test_a_new_action_is_reached_through_free_with_reason_abort() -> None:
+    c = SwitchingCriterion(NAMES, SwitchingSettings(min_frames=2, p_abort=0.05))
+    c.reset("grasp")
+    decisions = [c.update({"free": -30.0, "grasp": -30.0, "pinch": 0.0}) for _ in range(40)]
+    changes = [(d.previous, d.model, d.reason) for d in decisions if d.switched]
+    assert changes[0] == ("grasp", "free", "abort")
+    assert ("free", "pinch", "evidence") in changes
+    assert all(not (a != "free" and b != "free") for a, b, _ in changes)

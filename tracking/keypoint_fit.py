@@ -24,7 +24,6 @@ import numpy as np
 from tracking.camera import Camera
 from tracking.hand_model import (
     N_INCREMENT,
-    N_POSE,
     POSE_LOWER,
     POSE_UPPER,
     HandShape,
@@ -39,6 +38,8 @@ from tracking.tracker import Observation
 
 DEFAULT_SIGMA_PX = 4.0
 """Pixel scale s of the robust likelihood: about twice a good detector's keypoint noise."""
+MIN_START_KEYPOINTS = 4
+"""Visible keypoints a tracker needs to start (``initial_pose``): fewer leave the pose undetermined."""
 MIN_DEPTH = 0.05
 """Nearest palm depth (m) a fit may reach: the mirror image through the camera centre,
 (x, y, z) -> (-x, -y, -z), projects to the same pixels, and a long step can land on it."""
@@ -97,8 +98,9 @@ def fit_keypoints(
         J = J.reshape(n, 42, N_INCREMENT)[:, :, :n_dof]
         d = uv - z
         _, w = _robust(d, conf, sigma_px)
-        # IRLS: the Cauchy cost's Gauss-Newton model, weight c_j / (1 + e_j) per keypoint, in units of s^2.
-        ww = np.repeat(w, 2, axis=1) / (sigma_px * sigma_px)
+        # IRLS: d/dr of c log(1 + |r|^2 / s^2) is 2 c r / (s^2 (1 + e)), so the Cauchy cost's
+        # Gauss-Newton model weighs each residual by 2 c_j / (s^2 (1 + e_j)).
+        ww = 2.0 * np.repeat(w, 2, axis=1) / (sigma_px * sigma_px)
         r = d.reshape(n, 42)
         H = np.einsum("nri,nr,nrj->nij", J, ww, J)
         g = np.einsum("nri,nr,nr->ni", J, ww, r)
@@ -143,8 +145,9 @@ def initial_pose(observation: Observation, camera: Camera, shape: HandShape, *,
     to their centroid against the model palm's size at 1 m. Needs at least 4 visible keypoints.
     """
     vis = observation.visible
-    if vis.sum() < 4:
-        raise ValueError(f"the first observation shows {int(vis.sum())} keypoints; at least 4 are needed to start")
+    if vis.sum() < MIN_START_KEYPOINTS:
+        raise ValueError(f"the first observation shows {int(vis.sum())} keypoints; at least "
+                         f"{MIN_START_KEYPOINTS} are needed to start")
     rest = forward_kinematics(neutral_pose((0.0, 0.0, 1.0)), shape)
     use = _PALM[vis[_PALM]] if vis[_PALM].sum() >= 3 else np.flatnonzero(vis)
     obs_pts = observation.keypoints[use]
@@ -162,4 +165,4 @@ def initial_pose(observation: Observation, camera: Camera, shape: HandShape, *,
     return full[best].copy(), float(cost[best])
 
 
-__all__ = ["DEFAULT_SIGMA_PX", "N_POSE", "fit_keypoints", "initial_pose", "log_likelihood"]
+__all__ = ["DEFAULT_SIGMA_PX", "MIN_DEPTH", "MIN_START_KEYPOINTS", "fit_keypoints", "initial_pose", "log_likelihood"]

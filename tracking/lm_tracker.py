@@ -31,10 +31,24 @@ frames are down-weighted by ``lambda`` a frame. The deviation's centre
 information on it) and 0 where they pin it: a hidden joint follows the model and keeps its
 last observed deviation, a visible one is judged against the model itself.
 
+The estimate fuses the action prior into the free fit instead of replacing it. The free
+fit always continues from its own previous solution, so it is lm-free's bit for bit, and
+while the decision is free it is the estimate. While it is action k the estimate is the
+free fit times a Gaussian prior on the angles centred on the action's prediction
+``pose_k(mu, a) + d`` (a product of Gaussians, ``_fuse``): d is each angle's deviation from
+the model, followed by a per-angle Kalman filter (it decays by ``deviation_decay`` a frame
+towards 0 and its variance grows towards ``prior_inflation`` sigma2_k). Where the keypoints
+pin an angle the data wins; a hidden angle follows the model, whose latent and phase come
+from the visible fingers (the action fit's data rows are the visible keypoints', so a
+hidden finger contributes nothing), plus its last observed deviation. Measured on held-out
+train subjects, replacing the estimate by the action's fit cost 30-100 % accuracy where the
+keypoints are seen: the model's prediction misses the angles by ~0.1 rad, twice the free fit.
+
 Switching: each model's log-evidence is the Laplace approximation of its marginal
 likelihood, ``-E(x*) - 1/2 log det H + 1/2 log det P0`` (H = J^T J at the optimum, P0 the
 prior precision), which charges the free model's 20 angles for their extra freedom
-(Occam factor) and needs no hand-set dimension penalty; ``SwitchingCriterion`` turns
+(Occam factor); ``free_log_evidence_offset`` calibrates free's against the actions' (chosen on
+held-out train subjects so that < 5 % of free frames switch into an action); ``SwitchingCriterion`` turns
 the evidences into a decision with hysteresis. The phase of an action only advances
 (mu >= mu_prev). An action is entered at its beginning: a candidate (an action not decided)
 starts afresh (mu = 0, no latent information) when its evidence falls
@@ -144,9 +158,10 @@ class LMTracker:
         sigma_phase: float = 0.03,
         candidate_reset_margin: float = 20.0,
         latent_forgetting: float = 0.9,
-        deviation_decay: float = 0.9,
-        sigma_deviation: float = 0.05,
-        free_log_evidence_offset: float = 0.0,
+        deviation_decay: float = 0.95,
+        sigma_deviation: float = 0.1,
+        free_log_evidence_offset: float = 5.0,
+        prior_inflation: float = 100.0,
         max_nfev_free: int = 8,
         max_nfev_action: int = 5,
         restart_px: float = 8.0,
@@ -171,6 +186,7 @@ class LMTracker:
         self.deviation_decay = deviation_decay
         self.sigma_deviation = sigma_deviation
         self.free_log_evidence_offset = free_log_evidence_offset
+        self.prior_inflation = prior_inflation
         self.max_nfev_free = max_nfev_free
         self.max_nfev_action = max_nfev_action
         self.restart_px = restart_px
@@ -184,7 +200,7 @@ class LMTracker:
         if MODEL_FREE in self.models:
             raise ValueError(f"an action model may not be called {MODEL_FREE!r}")
         positive = ("sigma_px", "sigma_translation", "sigma_rotation", "sigma_angle", "sigma_phase",
-                    "sigma_deviation", "tolerance", "restart_px")
+                    "sigma_deviation", "tolerance", "restart_px", "prior_inflation")
         for key in positive:
             value = getattr(self, key)
             if not (np.isfinite(value) and value > 0):
@@ -212,7 +228,7 @@ class LMTracker:
         """Every setting that changes the output (JSON-serialisable)."""
         keys = ("sigma_px", "confidence_power", "sigma_translation", "sigma_rotation", "sigma_angle", "phase_rate",
                 "sigma_phase", "candidate_reset_margin", "latent_forgetting", "deviation_decay", "sigma_deviation",
-                "free_log_evidence_offset", "max_nfev_free", "max_nfev_action", "restart_px", "tolerance")
+                "free_log_evidence_offset", "prior_inflation", "max_nfev_free", "max_nfev_action", "restart_px", "tolerance")
         out: dict[str, object] = {"name": self.name, "models": list(self.models)}
         out.update({key: float(getattr(self, key)) if "nfev" not in key else int(getattr(self, key)) for key in keys})
         out["action_data"] = self.action_data
@@ -228,6 +244,7 @@ class LMTracker:
         self._criterion = SwitchingCriterion(self.model_names, self.switching)
         self._states = {k: _ActionState.fresh(m.n_components) for k, m in self.models.items()}
         self._tables = {k: _ModelTables(m) for k, m in self.models.items()}
+        self._fusion: tuple[str, np.ndarray, np.ndarray] | None = None
         return self._track(observation)
 
     def step(self, observation: Observation) -> Estimate:
@@ -250,10 +267,15 @@ class LMTracker:
         decision = self._criterion.update(evidence, phase=phase)
         self._after_decision(decision, current, evidence)
         chosen = fits[decision.model]
-        self._pose = chosen.pose
-        joints = forward_kinematics(chosen.pose, self.shape)
+        # The free fit runs on as lm-free would (from its own previous solution); the estimate
+        # of an action is the free fit fused with the action's prior.
+        self._pose = free.pose
+        pose = free.pose if decision.model == MODEL_FREE else self._fuse(free, decision.model, chosen)
+        if decision.model == MODEL_FREE:
+            self._fusion = None
+        joints = forward_kinematics(pose, self.shape)
         return Estimate(
-            pose=chosen.pose.copy(),
+            pose=pose.copy(),
             joints=joints,
             keypoints=self.camera.project(joints),
             model=decision.model,
@@ -434,6 +456,42 @@ class LMTracker:
         logdet0 = float(-2.0 * np.sum(np.log(self._global_sigmas())) - 2.0 * np.log(self.sigma_phase) + logdet_info
                         - 2.0 * N_FINGER_ANGLES * np.log(self.sigma_deviation))
         return fit, float(x[_N_GLOBAL]), x[ia:ie].copy(), x[ie:].copy(), logdet0
+
+    def _fuse(self, free: _Fit, key: str, fit: ModelFit) -> np.ndarray:
+        """The free fit times the action's prior on the angles (a Kalman filter on the deviation
+        d = theta - pose_k(mu, a) from the model, per angle):
+
+            d- = rho d,   V- = rho^2 V + (1 - rho^2) s^2,   s^2 = prior_inflation sigma2_k
+            V = diag(H^-1),   d = theta - pose_k(mu, a)
+
+        that is theta = theta* + H^-1 (pose_k + d- - theta*) / V-, with H = J*^T J* + I / sigma_angle^2
+        + diag(1 / V-): the free fit's Gauss-Newton quadratic at its optimum theta* (J* its keypoint
+        rows' Jacobian w.r.t. the angles) times the prior. The global pose stays the free fit's
+        (letting it move traded angle gains for wrist rotation errors: +40 % wrist-aligned error on
+        the train subjects).
+        Where keypoints pin an angle the data wins; a hidden one follows the model (latent and
+        phase from the visible fingers) plus its last observed deviation, which decays by rho a
+        frame (s^2: PPCA's sigma2 under-estimates the held-out residual, hence the inflation).
+        An execution starts with d = 0, V = s^2.
+        """
+        model_angles = self._tables[key](fit.phase, fit.latent)[0]
+        s2 = self.prior_inflation * self.models[key].sigma2
+        rho = self.deviation_decay
+        if self._fusion is None or self._fusion[0] != key:
+            d, V = np.zeros(N_FINGER_ANGLES), np.full(N_FINGER_ANGLES, s2)
+        else:
+            _, d_prev, V_prev = self._fusion
+            d, V = rho * d_prev, rho**2 * V_prev + (1.0 - rho**2) * s2
+        J = free.local_jac[:, _N_GLOBAL:]
+        theta0 = free.pose_unclipped[7:]
+        H = J.T @ J
+        H[np.diag_indices_from(H)] += self.sigma_angle**-2.0 + 1.0 / V
+        theta = theta0 + np.linalg.solve(H, (model_angles + d - theta0) / V)
+        pose = free.pose_unclipped.copy()
+        pose[7:] = theta
+        pose = clip_to_limits(pose)
+        self._fusion = (key, pose[7:] - model_angles, np.diag(np.linalg.inv(H)))
+        return pose
 
     def _log_evidence(self, fit: _Fit, prior_logdet: float) -> float:
         """Laplace: -E(x*) - 1/2 log det(J^T J) + 1/2 log det P0."""

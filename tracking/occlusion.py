@@ -70,14 +70,14 @@ class OcclusionSpec:
         """The canonical spec text (parses back to an equal spec)."""
         items = []
         if self.drop:
-            items.append(f"drop={self.drop:g}")
+            items.append(f"drop={self.drop!r}")
             if self.burst > 1:
                 items.append(f"burst={self.burst}")
         if self.fingers:
-            items.append(f"fingers={self.fingers[0]:g}:{self.fingers[1]}")
+            items.append(f"fingers={self.fingers[0]!r}:{self.fingers[1]}")
         items += [f"finger={f}@{a}-{b}" for f, a, b in self.finger_ranges]
         if self.blackouts:
-            items.append(f"blackouts={self.blackouts[0]:g}:{self.blackouts[1]}")
+            items.append(f"blackouts={self.blackouts[0]!r}:{self.blackouts[1]}")
         items += [f"blackout={a}-{b}" for a, b in self.blackout_ranges]
         return ",".join(items) or "none"
 
@@ -140,14 +140,15 @@ def _frame_range(text: str) -> tuple[int, int]:
 def occlusion_mask(spec: OcclusionSpec, n_frames: int, rng: np.random.Generator) -> np.ndarray:
     """(n_frames, 21) bool, True where a keypoint is hidden from the tracker."""
     hidden = np.zeros((n_frames, N_KEYPOINTS), dtype=bool)
-    # Every draw happens whatever the spec holds, in a fixed order, so adding one kind of
-    # occlusion never changes the random pattern of another.
-    u_drop = rng.random((n_frames, N_KEYPOINTS))
+    # Each kind of occlusion draws from its own child stream, so adding or changing one kind
+    # never changes the random pattern of another.
+    drop_rng, finger_rng, blackout_rng = rng.spawn(3)
     n_windows = {name: -(-n_frames // length) for name, length in
                  (("fingers", (spec.fingers or (0, 1))[1]), ("blackouts", (spec.blackouts or (0, 1))[1]))}
-    u_fingers = rng.random(n_windows["fingers"])
-    which = rng.integers(0, len(FINGERS), n_windows["fingers"])
-    u_blackouts = rng.random(n_windows["blackouts"])
+    u_drop = drop_rng.random((n_frames, N_KEYPOINTS))
+    u_fingers = finger_rng.random(n_windows["fingers"])
+    which = finger_rng.integers(0, len(FINGERS), n_windows["fingers"])
+    u_blackouts = blackout_rng.random(n_windows["blackouts"])
     if spec.drop:
         if spec.burst == 1:
             hidden |= u_drop < spec.drop

@@ -12,10 +12,12 @@ enters action k with probability ``p_enter / K`` a frame, an action aborts back 
 ``beta`` (``temperature``) tempers the evidence: keypoint likelihoods treat 21 keypoints
 as independent, which overstates how sure one frame is, and without tempering the
 decision would flicker with the noise. The decision changes only when another model has
-led the posterior by at least ``enter_threshold`` for ``min_frames`` frames in a row
-(hysteresis), or when the current action completes (its phase reaches
-``completion_phase``): the hand is then free again, and the finished action's posterior
-mass moves to free. A posterior never drops below ``floor``, so the chain can always
+been the most probable one, with a posterior of at least ``enter_threshold``, for
+``min_frames`` frames in a row (hysteresis), or when the current action completes (its
+phase reaches ``completion_phase``): the hand is then free again, and the finished action's
+posterior mass moves to free. When the leader is another action, the decision goes to free
+first (reason ``abort``): an action ends before the next begins, in the decisions as in the
+chain. A posterior never drops below ``floor``, so the chain can always
 recover from a wrong turn.
 """
 
@@ -144,8 +146,11 @@ class SwitchingCriterion:
         self._lead_frames += 1
         if self._lead_frames < s.min_frames:
             return "pending"
-        self.model = leader
         self._leader, self._lead_frames = None, 0
+        if self.model != MODEL_FREE and leader != MODEL_FREE:
+            self.model = MODEL_FREE
+            return "abort"
+        self.model = leader
         return "evidence"
 
     def _floored(self, post: np.ndarray) -> np.ndarray:

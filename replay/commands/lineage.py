@@ -125,19 +125,22 @@ class _Tracer:
             "frames": lineage.get("frames"),
             "occlusion": lineage.get("occlusion"),
             "code_version": lineage.get("code_version"),
-            "input": self.recording(self._resolve(source.get("path"), path), source.get("sha256"), dataset, None)
+            "input": self.recording(self._resolve(source.get("path"), path, source.get("resolved_path"),
+                                                  _in_dataset(dataset)),
+                                    source.get("sha256"), dataset, None)
             if source else None,
             "priors": self.priors(self._resolve(priors.get("path"), path), priors.get("sha256")) if priors else None,
         }
         return node
 
-    def _resolve(self, recorded: object, beside: Path) -> Path:
-        """A recorded path as given (relative to the current directory), else beside the file that names it."""
+    def _resolve(self, recorded: object, beside: Path, *fallbacks: object) -> Path:
+        """A recorded path as given (relative to the current directory), else beside the file that names it,
+        else the first of ``fallbacks`` (e.g. the resolved path, or dataset root + path) that exists."""
         path = Path(str(recorded))
         if path.is_absolute() or path.exists():
             return path
-        other = beside.parent / path
-        return other if other.exists() else path
+        candidates = [beside.parent / path] + [Path(str(f)) for f in fallbacks if f]
+        return next((c for c in candidates if c.exists()), path)
 
     def recording(self, path: Path, recorded_sha: str | None, dataset: dict[str, Any] | None,
                   metadata: dict[str, dict[str, str]] | None) -> dict[str, Any]:
@@ -279,3 +282,10 @@ def format_chain(node: dict[str, Any], indent: str = "") -> Iterator[str]:
         yield f"{indent}recording {node['path']}  sha256 {_sha(node['sha256'])}  [{node['status']}]"
         yield f"{indent}  code: {_code(node['code_version'])}"
         yield f"{indent}  {_dataset_line(node['dataset'])}"
+
+
+def _in_dataset(dataset: dict[str, Any] | None) -> Path | None:
+    """Where a recording's dataset claim puts it (root / path), when the claim names both."""
+    if dataset and isinstance(dataset.get("root"), str) and isinstance(dataset.get("path"), str):
+        return Path(dataset["root"]) / dataset["path"]
+    return None

@@ -100,22 +100,29 @@ def _outputs(args: argparse.Namespace) -> tuple[Path, Path | None]:
     rrd = None
     if not (args.spawn or args.connect or args.no_rrd):
         rrd = args.rrd or out.with_name(out.name.removesuffix(".mcap") + ".rrd")
+        if rrd.suffix != ".rrd":
+            raise InputError("the Rerun file must end in .rrd", rrd)
     return out, rrd
 
 
 def run(args: argparse.Namespace) -> int:
     if args.particles < 1:
         raise InputError(f"--particles must be at least 1, got {args.particles}")
+    if args.seed < 0:
+        raise InputError(f"--seed must be a non-negative integer, got {args.seed}")
     try:
         occlusion = parse_occlusion(args.occlude)
     except ValueError as error:
         raise InputError(f"--occlude: {error}") from None
     out, rrd = _outputs(args)
-    inputs = [args.recording] + ([args.priors] if args.priors else [])
+    priors_path = _priors_path(args)
+    # Inputs are never outputs, whatever --force says: the recording and the priors in use.
+    inputs = [args.recording] + ([priors_path] if priors_path else [])
     check_output(out, overwrite=args.force, what="run file", inputs=inputs)
     if rrd is not None:
-        check_output(rrd, overwrite=args.force, what=".rrd file", inputs=inputs + [out])
-    priors_path = _priors_path(args)
+        if rrd.resolve() == out.resolve():
+            raise InputError("the run file and the Rerun file must differ", rrd)
+        check_output(rrd, overwrite=args.force, what=".rrd file", inputs=inputs)
     priors = load_priors(priors_path) if priors_path else None
     with RecordingReader(args.recording) as reader:
         frame_range = _frame_range(args.frames, reader.n_frames, args.recording)
@@ -142,11 +149,18 @@ def run(args: argparse.Namespace) -> int:
             total = frame_range[1] - frame_range[0]
             with tqdm(total=total, unit="frame", desc=f"{args.tracker} {args.recording.name}", file=sys.stderr,
                       disable=None, leave=False) as bar:
-                summary = replay_frames(reader.frames(), tracker, mask, sinks, frame_range=frame_range,
-                                        camera_project=reader.camera.project, progress=bar.update)
+                try:
+                    summary = replay_frames(reader.frames(), tracker, mask, sinks, frame_range=frame_range,
+                                            camera_project=reader.camera.project, progress=bar.update)
+                except InputError as error:
+                    raise InputError(error.message, error.path or args.recording) from None
             if logger is not None:
                 logger.close()
-                logger.stream.flush()
+                try:
+                    logger.stream.flush()
+                except RuntimeError as error:  # a viewer that went away must not cost the run file
+                    print(f"replay run: warning: Rerun stream failed ({error}); the run file is complete",
+                          file=sys.stderr)
             writer.finish(summary.to_dict(timings=timings))
     _print_summary(summary, out, rrd, args)
     return 0
@@ -164,7 +178,8 @@ def _lineage(args: argparse.Namespace, reader: RecordingReader, priors_path: Pat
     lineage: dict[str, Any] = {
         "format": S.RUN_FORMAT,
         "format_version": S.RUN_FORMAT_VERSION,
-        "input": {"path": str(args.recording), "sha256": digest, "dataset": claim,
+        "input": {"path": str(args.recording), "resolved_path": str(args.recording.resolve()), "sha256": digest,
+                  "dataset": claim,
                   "schema_version": reader.schema_version, "subject": reader.info.subject,
                   "source": reader.info.source},
         "priors": {"path": str(priors_path), "sha256": sha256_file(priors_path)} if priors_path else None,
@@ -197,10 +212,13 @@ def _rerun_logger(args: argparse.Namespace, stack: ExitStack, rrd: Path | None, 
         stream.spawn(default_blueprint=blueprint)
         block = LIVE_BLOCK_FRAMES
     else:
-        stream.connect_grpc(args.connect, default_blueprint=blueprint)
+        try:
+            stream.connect_grpc(args.connect, default_blueprint=blueprint)
+        except RuntimeError as error:
+            raise InputError(f"--connect {args.connect}: {str(error).splitlines()[0]}") from None
         block = LIVE_BLOCK_FRAMES
     return RerunRunLogger(stream, reader.camera, model_names, image_format=reader.image_format, timings=timings,
-                          block_frames=block)
+                          block_frames=block, t0_ns=reader.start_ns)
 
 
 def _print_summary(summary: Summary, out: Path, rrd: Path | None, args: argparse.Namespace) -> None:
