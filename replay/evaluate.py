@@ -108,13 +108,16 @@ class RecordingCache:
 def locate_recording(run: Run, recordings_dir: Path | None = None, cache: RecordingCache | None = None) -> Path:
     """The recording ``run`` was made from, its sha256 checked; ``InputError`` (one line) otherwise.
 
-    Looks under ``recordings_dir`` by file name first (when given), then at the lineage's path.
+    Looks under ``recordings_dir`` by file name first (when given), then at the lineage's path and its
+    resolved (absolute) form.
     """
     cache = cache or RecordingCache()
     source = run.lineage.get("input") or {}
     recorded = Path(str(source.get("path", "")))
     expected = str(source.get("sha256", ""))
     candidates = ([recordings_dir / recorded.name] if recordings_dir is not None else []) + [recorded]
+    if source.get("resolved_path"):  # where it was, seen from anywhere (the path may be relative)
+        candidates.append(Path(str(source["resolved_path"])))
     mismatched: Path | None = None
     for candidate in candidates:
         if candidate.is_file():

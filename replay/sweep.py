@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import ctypes
 import io
 import multiprocessing
 import sys
@@ -93,14 +94,14 @@ def planned_lineage(job: Job) -> dict[str, Any]:
     """The lineage ``replay run`` will record for ``job`` (its run id included), without running it."""
     args = run_args(job, Path("unused.run.mcap"))
     occlusion = parse_occlusion(job.occlusion)
-    priors_path = run_command._priors_path(args)
+    priors_path = run_command.priors_path_of(args)
     priors = run_command.load_priors(priors_path) if priors_path else None
     with RecordingReader(job.recording) as reader:
-        frame_range = run_command._frame_range(job.frames, reader.n_frames, job.recording)
+        frame_range = run_command.parse_frame_range(job.frames, reader.n_frames, job.recording)
         tracker = run_command.make_tracker(job.tracker, reader.camera, reader.shape,
                                            priors.models() if priors else None, rngs(job.seed)[0],
                                            n_particles=job.particles)
-        return run_command._lineage(args, reader, priors_path, tracker.settings(), str(occlusion),
+        return run_command.run_lineage(args, reader, priors_path, tracker.settings(), str(occlusion),
                                     occlusion.to_dict(), frame_range)
 
 
@@ -138,6 +139,36 @@ def run_job(job: Job, runs_dir: Path, *, timings: bool = True, force: bool = Fal
     return JobResult(job, path, ran, metrics)
 
 
+_BLAS_SETTERS = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads", "openblas_set_num_threads64_",
+                 "openblas_set_num_threads")
+
+
+def single_threaded_blas() -> bool:
+    """Make the loaded OpenBLAS use one thread; whether it could (Linux, OpenBLAS) or not.
+
+    Worker processes each running a tracker already use every core; BLAS threads on top of
+    them oversubscribe the CPUs (measured: 2 workers on 2 cores went from 1.1x to 1.5x the
+    speed of one). Applied to every sweep, one worker or many, so runs compute alike.
+    """
+    try:
+        with open("/proc/self/maps") as maps:
+            libraries = sorted({line.split()[-1] for line in maps if "openblas" in line.lower() and "/" in line})
+    except OSError:
+        return False
+    done = False
+    for path in libraries:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in _BLAS_SETTERS:
+            if hasattr(lib, name):
+                getattr(lib, name)(1)
+                done = True
+                break
+    return done
+
+
 def sweep(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, timings: bool = True, force: bool = False,
           progress: Callable[[JobResult], None] | None = None) -> list[JobResult]:
     """Run (or reuse) and evaluate every job; results in the order of ``jobs``.
@@ -146,6 +177,7 @@ def sweep(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, timings: boo
     fake tracker, reaches them); 1 runs in this process.
     """
     runs_dir.mkdir(parents=True, exist_ok=True)
+    single_threaded_blas()
     jobs = [replace(j, recording=Path(j.recording)) for j in jobs]
     results: list[JobResult | None] = [None] * len(jobs)
     order = sorted(range(len(jobs)), key=lambda i: -COST.get(jobs[i].tracker, 1.0))
@@ -156,7 +188,7 @@ def sweep(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, timings: boo
                 progress(results[i])  # type: ignore[arg-type]
     else:
         context = multiprocessing.get_context("fork")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=single_threaded_blas) as pool:
             futures = {pool.submit(run_job, jobs[i], runs_dir, timings=timings, force=force): i for i in order}
             for future in as_completed(futures):
                 results[futures[future]] = future.result()

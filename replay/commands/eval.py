@@ -11,7 +11,7 @@ from tqdm import tqdm
 
 from recorder.errors import InputError
 from replay import plots
-from replay.commands.train import _expand as expand_mcaps
+from replay.commands.train import expand_recordings as expand_mcaps
 from replay.evaluate import (
     RecordingCache,
     RunMetrics,

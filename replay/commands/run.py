@@ -67,7 +67,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _frame_range(text: str | None, n_frames: int, path: Path) -> tuple[int, int]:
+def parse_frame_range(text: str | None, n_frames: int, path: Path) -> tuple[int, int]:
+    """``--frames A:B`` as [start, stop) within the recording (``replay sweep`` shares it)."""
     if text is None:
         return 0, n_frames
     a, sep, b = text.partition(":")
@@ -81,7 +82,8 @@ def _frame_range(text: str | None, n_frames: int, path: Path) -> tuple[int, int]
     return start, stop
 
 
-def _priors_path(args: argparse.Namespace) -> Path | None:
+def priors_path_of(args: argparse.Namespace) -> Path | None:
+    """The priors file a run uses: ``--priors``, else the bundled one; None for the ``-free`` trackers."""
     if not uses_priors(args.tracker):
         if args.priors is not None:
             print(f"replay run: note: {args.tracker} uses no priors; --priors is ignored", file=sys.stderr)
@@ -115,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as error:
         raise InputError(f"--occlude: {error}") from None
     out, rrd = _outputs(args)
-    priors_path = _priors_path(args)
+    priors_path = priors_path_of(args)
     # Inputs are never outputs, whatever --force says: the recording and the priors in use.
     inputs = [args.recording] + ([priors_path] if priors_path else [])
     check_output(out, overwrite=args.force, what="run file", inputs=inputs)
@@ -125,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
         check_output(rrd, overwrite=args.force, what=".rrd file", inputs=inputs)
     priors = load_priors(priors_path) if priors_path else None
     with RecordingReader(args.recording) as reader:
-        frame_range = _frame_range(args.frames, reader.n_frames, args.recording)
+        frame_range = parse_frame_range(args.frames, reader.n_frames, args.recording)
         tracker_rng, occlusion_rng = rngs(args.seed)
         models = priors.models() if priors else None
         try:
@@ -133,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
                                    n_particles=args.particles)
         except ValueError as error:
             raise InputError(str(error)) from None
-        lineage = _lineage(args, reader, priors_path, tracker.settings(), str(occlusion), occlusion.to_dict(),
+        lineage = run_lineage(args, reader, priors_path, tracker.settings(), str(occlusion), occlusion.to_dict(),
                            frame_range)
         mask = run_mask(occlusion, reader.n_frames, frame_range[0], occlusion_rng)
         timings = not args.no_timings
@@ -166,8 +168,9 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _lineage(args: argparse.Namespace, reader: RecordingReader, priors_path: Path | None, settings: dict[str, Any],
-             spec: str, occlusion: dict[str, Any], frame_range: tuple[int, int]) -> dict[str, Any]:
+def run_lineage(args: argparse.Namespace, reader: RecordingReader, priors_path: Path | None, settings: dict[str, Any],
+                spec: str, occlusion: dict[str, Any], frame_range: tuple[int, int]) -> dict[str, Any]:
+    """The run's lineage record (schemas/RUNS.md); warns when the recording left its dataset version."""
     digest = sha256_file(args.recording)
     claim, matches = check_membership(args.recording, digest)
     if not matches:

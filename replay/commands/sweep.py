@@ -9,7 +9,7 @@ from pathlib import Path
 from recorder.errors import InputError
 from replay.commands.eval import COLUMN_LABELS, TABLE_COLUMNS, write_outputs
 from replay.commands.run import BUNDLED_PRIORS
-from replay.commands.train import _expand as expand_mcaps
+from replay.commands.train import expand_recordings as expand_mcaps
 from replay.evaluate import aggregate, markdown_table
 from replay.sweep import grid, sweep_with_bar
 from tracking.trackers import DEFAULT_PARTICLES, TRACKERS

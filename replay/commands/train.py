@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     components = args.components if args.components is not None or args.variance is not None else DEFAULT_COMPONENTS
     check_training_settings(n_components=components, variance=args.variance, n_frames=args.frames, seed=args.seed,
                             max_iter=args.max_iter)
-    paths = _expand(args.recordings)
+    paths = expand_recordings(args.recordings)
     # before hours of training, not after
     check_output(args.out, overwrite=args.force, what="priors file", inputs=paths)
     # imported here so that `replay --help` does not load the MCAP stack
@@ -130,7 +130,8 @@ def _dataset_of(path: Path, digest: str) -> dict[str, str] | None:
     return {"version": ref["version"], "path": ref["path"]}
 
 
-def _expand(items: list[Path]) -> list[Path]:
+def expand_recordings(items: list[Path]) -> list[Path]:
+    """Files as given and the ``*.mcap`` files of folders (sorted); ``InputError`` for a missing path or an empty folder."""
     paths: list[Path] = []
     for item in items:
         if item.is_dir():
