@@ -102,6 +102,9 @@ class Prepared:
 
 def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
+    # Before anything is written: the CSVs this command rewrites are tracked files, and would
+    # otherwise mark the checkout dirty in its own report.
+    code = code_version()
     config = load_config(args.file, quick=args.quick)
     data = args.data or Path(os.environ.get("HANDREPLAY_DATA") or DEFAULT_DATA)
     cache = args.cache or DEFAULT_CACHE
@@ -129,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
     for r in failed:
         _log(f"run failed: {r.job.tracker} on {r.job.recording.name} ({r.job.occlusion}, seed {r.job.seed}): {r.error}")
     ran = sum(r.ran for r in results)
-    report = Report(config, prepared, rows, docs, quick=args.quick, command=_command(args),
+    report = Report(config, prepared, rows, docs, code=code, quick=args.quick, command=_command(args),
                     sweep_seconds=sweep_seconds, runs_ran=ran, failed=[_failure(r) for r in failed])
     report.write(total_seconds=time.perf_counter() - t0)
     _log(f"{len(results)} runs ({ran} run now, {len(results) - ran} reused) in {sweep_seconds:.0f} s; "
@@ -337,9 +340,10 @@ class Report:
     """docs/RESULTS.md with its CSV tables and figures."""
 
     def __init__(self, config: Mapping[str, Any], prepared: Sequence[Prepared], rows: Sequence[RunMetrics],
-                 docs: Path, *, quick: bool, command: str, sweep_seconds: float, runs_ran: int,
-                 failed: Sequence[str] = ()) -> None:
+                 docs: Path, *, code: Mapping[str, Any], quick: bool, command: str, sweep_seconds: float,
+                 runs_ran: int, failed: Sequence[str] = ()) -> None:
         self.config = config
+        self.code = dict(code)
         self.prepared = prepared
         self.rows = rows
         self.docs = docs
@@ -475,7 +479,7 @@ class Report:
         return lines
 
     def _versions(self) -> list[str]:
-        lines = ["## Versions", "", f"- Code: `{json.dumps(code_version(), sort_keys=True)}`",
+        lines = ["## Versions", "", f"- Code: `{json.dumps(self.code, sort_keys=True)}`",
                  "- Data (sha256 of every input read):", ""]
         for exp in self.prepared:
             for name, digest in exp.inputs.items():
