@@ -89,7 +89,14 @@ from tracking.hand_model import (
 from tracking.keypoint_fit import initial_pose
 from tracking.motion_model import MotionModel
 from tracking.switching import SwitchingCriterion, SwitchingSettings
-from tracking.tracker import MODEL_FREE, Decision, Estimate, ModelFit, Observation
+from tracking.tracker import (
+    MODEL_FREE,
+    Decision,
+    Estimate,
+    ModelFit,
+    Observation,
+    check_action_models,
+)
 
 _N_GLOBAL = 6
 _MID_ANGLES = 0.5 * (POSE_LOWER[7:] + POSE_UPPER[7:])
@@ -197,8 +204,7 @@ class LMTracker:
     def _validate(self) -> None:
         if self.action_data not in ("linearised", "keypoints"):
             raise ValueError(f"action_data must be 'linearised' or 'keypoints', got {self.action_data!r}")
-        if MODEL_FREE in self.models:
-            raise ValueError(f"an action model may not be called {MODEL_FREE!r}")
+        check_action_models(self.models)
         positive = ("sigma_px", "sigma_translation", "sigma_rotation", "sigma_angle", "sigma_phase",
                     "sigma_deviation", "tolerance", "restart_px", "prior_inflation")
         for key in positive:
@@ -220,9 +226,6 @@ class LMTracker:
         for key in ("max_nfev_free", "max_nfev_action"):
             if int(getattr(self, key)) < 1:
                 raise ValueError(f"{key} must be at least 1, got {getattr(self, key)}")
-        for key, model in self.models.items():
-            if model.dim != N_FINGER_ANGLES:
-                raise ValueError(f"model {key!r} models {model.dim} angles, expected {N_FINGER_ANGLES}")
 
     def settings(self) -> dict[str, object]:
         """Every setting that changes the output (JSON-serialisable)."""

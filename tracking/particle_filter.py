@@ -80,7 +80,13 @@ from tracking.motion_model import MotionModel
 from tracking.resampling import stratified_systematic_resample
 from tracking.rotations import quat_multiply, quat_to_rotvec
 from tracking.switching import SwitchingCriterion, SwitchingSettings
-from tracking.tracker import MODEL_FREE, Estimate, Observation, ParticleCloud
+from tracking.tracker import (
+    MODEL_FREE,
+    Estimate,
+    Observation,
+    ParticleCloud,
+    check_action_models,
+)
 
 _ANGLE_LO = POSE_LOWER[7:]
 _ANGLE_HI = POSE_UPPER[7:]
@@ -138,12 +144,8 @@ class ParticleFilter:
         estimate: str = "optimum",
         refine_estimate: int = 1,
     ) -> None:
-        models = dict(models or {})
+        models = check_action_models(models)
         for key, model in models.items():
-            if key == MODEL_FREE:
-                raise ValueError(f"an action may not be called {MODEL_FREE!r}")
-            if model.dim != N_FINGER_ANGLES:
-                raise ValueError(f"model {key!r} has dimension {model.dim}, expected {N_FINGER_ANGLES} finger angles")
             if model.n_components + 1 > N_FINGER_ANGLES:
                 raise ValueError(f"model {key!r} has {model.n_components} latent dimensions; at most 19 fit")
         if not isinstance(n_particles, (int, np.integer)) or n_particles < 2:

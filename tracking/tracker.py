@@ -19,7 +19,8 @@ from typing import Protocol
 
 import numpy as np
 
-from tracking.hand_model import N_KEYPOINTS, N_POSE
+from tracking.hand_model import N_FINGER_ANGLES, N_KEYPOINTS, N_POSE
+from tracking.motion_model import MotionModel
 
 MODEL_FREE = "free"
 
@@ -143,6 +144,17 @@ class Estimate:
         if np.shape(self.pose) != (N_POSE,) or np.shape(self.joints) != (N_KEYPOINTS, 3):
             raise ValueError(f"estimate must be a (27,) pose and (21, 3) joints, got {np.shape(self.pose)}, "
                              f"{np.shape(self.joints)}")
+
+
+def check_action_models(models: Mapping[str, MotionModel] | None) -> dict[str, MotionModel]:
+    """The action models as a dict; ``ValueError`` when one is called "free" or does not model the 20 finger angles."""
+    checked = dict(models or {})
+    for name, model in checked.items():
+        if name == MODEL_FREE:
+            raise ValueError(f"an action may not be called {MODEL_FREE!r}")
+        if model.dim != N_FINGER_ANGLES:
+            raise ValueError(f"model {name!r} has dimension {model.dim}, expected {N_FINGER_ANGLES} finger angles")
+    return checked
 
 
 class Tracker(Protocol):
