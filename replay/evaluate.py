@@ -20,10 +20,10 @@ from typing import Any
 
 import numpy as np
 
+from recorder.dataset import sha256_file
 from recorder.errors import InputError
 from recorder.mcap_io import read_recording
 from recorder.recording import Recording
-from replay.priors import sha256_file
 from replay.run_io import Run, read_run
 from tracking.metrics import (
     FREE,

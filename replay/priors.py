@@ -31,7 +31,6 @@ from typing import Any
 import numpy as np
 
 from recorder.atomic import atomic_path
-from recorder.dataset import sha256_file as _sha256_file
 from recorder.errors import InputError
 from recorder.recording import FREE_LABEL, Recording
 from tracking.alignment import DEFAULT_KEY_PHASES, DEFAULT_N_FRAMES, align_executions
@@ -106,11 +105,6 @@ class TrainingSource:
     recording: Recording
     dataset: dict[str, Any] | None = None
     """``{"version", "path"}`` when a committed dataset version holds this file as it is."""
-
-
-def sha256_file(path: str | os.PathLike[str]) -> str:
-    """Hex sha256 of a file's bytes (``recorder.dataset.sha256_file``)."""
-    return _sha256_file(path)
 
 
 def executions_of(recording: Recording, name: str = "recording") -> list[tuple[str, np.ndarray, tuple[int, int, int] | None]]:

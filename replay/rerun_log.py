@@ -16,7 +16,7 @@ blocks with ``send_columns``, so memory stays bounded for long recordings.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -118,6 +118,12 @@ def write_rrd(path: str | Path, recording_id: str, camera: Camera, frames: Itera
     return count
 
 
+def timeline_columns(index: np.ndarray, seconds: np.ndarray,
+                     rows: slice | Sequence[int] = slice(None)) -> list[rr.TimeColumn]:
+    """Both timelines (``frame``, ``time``) for the chosen rows of a block, in block order."""
+    return [rr.TimeColumn("frame", sequence=index[rows]), rr.TimeColumn("time", duration=seconds[rows])]
+
+
 def blocks(frames: Iterable[Frame], size: int) -> Iterator[list[Frame]]:
     """Consecutive lists of ``size`` frames (the last one shorter)."""
     block: list[Frame] = []
@@ -143,8 +149,7 @@ def log_block(stream: rr.RecordingStream, block: list[Frame], t0: int, last_labe
     seconds = np.array([(f.timestamp_ns - t0) * 1e-9 for f in block])
 
     def timeline(rows: slice | list[int] = slice(None)) -> list[rr.TimeColumn]:
-        # Both timelines for the chosen frames of the block, in block order.
-        return [rr.TimeColumn("frame", sequence=index[rows]), rr.TimeColumn("time", duration=seconds[rows])]
+        return timeline_columns(index, seconds, rows)
 
     times = timeline()
 

@@ -30,6 +30,7 @@ from replay.rerun_log import (
     CLASS_TRUTH,
     log_block,
     log_static_scene,
+    timeline_columns,
 )
 from replay.runner import FrameResult
 from schemas import SKELETON_EDGES
@@ -143,7 +144,7 @@ class _BlockLogger:
         self.seconds = np.array([(r.frame.timestamp_ns - owner._t0) * 1e-9 for r in block])
 
     def times(self, rows: Sequence[int] | slice = slice(None)) -> list[rr.TimeColumn]:
-        return [rr.TimeColumn("frame", sequence=self.index[rows]), rr.TimeColumn("time", duration=self.seconds[rows])]
+        return timeline_columns(self.index, self.seconds, rows)
 
     def send(self, entity: str, columns: object, rows: Sequence[int] | slice = slice(None)) -> None:
         self.o.stream.send_columns(entity, indexes=self.times(rows), columns=columns)

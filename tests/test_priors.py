@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from recorder.dataset import sha256_file
 from recorder.errors import InputError
 from recorder.recording import FREE_LABEL, Execution, Recording, SequenceInfo
 from replay.priors import (
@@ -19,7 +20,6 @@ from replay.priors import (
     load_priors,
     priors_bytes,
     save_priors,
-    sha256_file,
     train_priors,
 )
 from tracking.alignment import frame_phases, resample_phases
@@ -219,7 +219,7 @@ def test_variance_chooses_components() -> None:
         (lambda: _sources((1,), executions_per_action=2), {"n_components": 1}, "needs at least 3"),
         (lambda: _sources(), {"n_components": 8}, "needs at least 10"),
         (lambda: _sources(), {"n_components": 2, "variance": 0.9}, "exactly one"),
-        (lambda: [], {"n_components": 2}, "no training recordings"),
+        (list, {"n_components": 2}, "no training recordings"),
         (lambda: _sources(), {"n_components": 2, "n_frames": 1}, "--frames"),
     ],
 )

@@ -10,8 +10,8 @@ from mcap.reader import make_reader
 from support import one_line_error, rrd_columns
 
 import schemas as S
+from recorder.dataset import sha256_file
 from replay.cli import main as replay_main
-from replay.priors import sha256_file
 from replay.run_io import read_run
 from replay.runner import rngs, run_mask
 from tracking.occlusion import parse_occlusion

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from recorder.dataset import sha256_file
 from recorder.errors import InputError
 from replay.commands.eval import COLUMN_LABELS, TABLE_COLUMNS, write_plots
 from replay.evaluate import (
@@ -36,7 +37,6 @@ from replay.evaluate import (
     runs_csv,
     table_csv,
 )
-from replay.priors import sha256_file
 from replay.provenance import code_version
 from replay.sweep import Job, JobResult, grid, sweep_with_bar
 from tracking.trackers import DEFAULT_PARTICLES, TRACKERS

@@ -13,10 +13,10 @@ from tqdm import tqdm
 
 import schemas as S
 from recorder.atomic import atomic_path, check_output
-from recorder.dataset import check_membership
+from recorder.dataset import check_membership, sha256_file
 from recorder.errors import InputError
 from recorder.mcap_io import RecordingReader
-from replay.priors import load_priors, sha256_file
+from replay.priors import load_priors
 from replay.provenance import code_version
 from replay.rerun_log import open_stream
 from replay.run_io import open_run

@@ -9,7 +9,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from recorder.atomic import check_output
-from recorder.dataset import check_membership
+from recorder.dataset import check_membership, sha256_file
 from recorder.errors import InputError
 from replay.priors import (
     MAX_FRAMES,
@@ -17,7 +17,6 @@ from replay.priors import (
     check_training_settings,
     load_priors,
     save_priors,
-    sha256_file,
     summary_lines,
     train_priors,
     unconverged_actions,

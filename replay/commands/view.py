@@ -6,8 +6,8 @@ import argparse
 from pathlib import Path
 
 from recorder.atomic import check_output
+from recorder.dataset import sha256_file
 from recorder.mcap_io import RecordingReader
-from replay.priors import sha256_file
 from replay.rerun_log import write_rrd
 
 
