@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tracking.hand_model import FINGER_NAMES, POSE_LOWER, POSE_UPPER, forward_kinematics, keep_heap_memory
-from tracking.ik import calibrate_shape, fit_poses, wrist_from_palm_centre
+from handreplay.tracking.hand_model import FINGER_NAMES, POSE_LOWER, POSE_UPPER, forward_kinematics, keep_heap_memory
+from handreplay.tracking.ik import calibrate_shape, fit_poses, wrist_from_palm_centre
 
 
 def _default_data() -> Path:

@@ -14,8 +14,8 @@ from typing import Callable
 
 import numpy as np
 
-from tracking.camera import default_camera
-from tracking.hand_model import (
+from handreplay.tracking.camera import default_camera
+from handreplay.tracking.hand_model import (
     POSE_LOWER,
     POSE_UPPER,
     default_shape,

@@ -20,7 +20,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from recorder.dataset import Dataset, default_jobs, sha256_file
+from handreplay.recorder.dataset import Dataset, default_jobs, sha256_file
 
 
 def _best(seconds: list[float]) -> float:

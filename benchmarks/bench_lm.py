@@ -22,13 +22,13 @@ import time
 
 import numpy as np
 
-from recorder.mcap_io import read_recording
-from replay.priors import load_priors
-from replay.runner import rngs, run_mask
-from tracking.hand_model import keep_heap_memory
-from tracking.lm_tracker import LMTracker
-from tracking.occlusion import parse_occlusion
-from tracking.tracker import MODEL_FREE, Observation
+from handreplay.recorder.mcap_io import read_recording
+from handreplay.replay.priors import load_priors
+from handreplay.replay.runner import rngs, run_mask
+from handreplay.tracking.hand_model import keep_heap_memory
+from handreplay.tracking.lm_tracker import LMTracker
+from handreplay.tracking.occlusion import parse_occlusion
+from handreplay.tracking.tracker import MODEL_FREE, Observation
 
 TARGET_FPS = 100.0
 SPECS = ("none", "drop=0.4", "fingers=0.3:15", "drop=0.4,burst=8")

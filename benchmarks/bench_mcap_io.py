@@ -20,10 +20,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from recorder.mcap_io import RecordingReader, read_recording, recording_equal, write_recording  # noqa: E402
-from recorder.recording import Execution, Recording, SequenceInfo  # noqa: E402
-from tracking.camera import Camera  # noqa: E402
-from tracking.hand_model import default_shape  # noqa: E402
+from handreplay.recorder.mcap_io import RecordingReader, read_recording, recording_equal, write_recording  # noqa: E402
+from handreplay.recorder.recording import Execution, Recording, SequenceInfo  # noqa: E402
+from handreplay.tracking.camera import Camera  # noqa: E402
+from handreplay.tracking.hand_model import default_shape  # noqa: E402
 
 
 def make(T: int, seed: int = 0) -> Recording:

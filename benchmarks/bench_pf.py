@@ -34,14 +34,14 @@ import time
 
 import numpy as np
 
-from recorder.mcap_io import read_recording
-from replay.priors import load_priors
-from replay.runner import rngs, run_mask
-from tracking.hand_model import keep_heap_memory
-from tracking.metrics import FREE, joint_errors, pixel_errors, wrist_aligned_errors
-from tracking.occlusion import parse_occlusion
-from tracking.particle_filter import ParticleFilter
-from tracking.tracker import Observation
+from handreplay.recorder.mcap_io import read_recording
+from handreplay.replay.priors import load_priors
+from handreplay.replay.runner import rngs, run_mask
+from handreplay.tracking.hand_model import keep_heap_memory
+from handreplay.tracking.metrics import FREE, joint_errors, pixel_errors, wrist_aligned_errors
+from handreplay.tracking.occlusion import parse_occlusion
+from handreplay.tracking.particle_filter import ParticleFilter
+from handreplay.tracking.tracker import Observation
 
 TARGET_FPS = 300.0
 

@@ -42,11 +42,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from recorder.recording import Recording  # noqa: E402
-from replay.priors import executions_of  # noqa: E402
-from tracking.alignment import align_executions, warp  # noqa: E402
-from tracking.motion_model import MotionModel  # noqa: E402
-from tracking.ppca import PPCA, max_components, sample_eigenvalues  # noqa: E402
+from handreplay.recorder.recording import Recording  # noqa: E402
+from handreplay.replay.priors import executions_of  # noqa: E402
+from handreplay.tracking.alignment import align_executions, warp  # noqa: E402
+from handreplay.tracking.motion_model import MotionModel  # noqa: E402
+from handreplay.tracking.ppca import PPCA, max_components, sample_eigenvalues  # noqa: E402
 
 N_FRAMES = 12
 FIVE_OBJECTS = ("003_cracker_box", "011_banana", "024_bowl", "037_scissors", "040_large_marker")
@@ -153,8 +153,8 @@ def print_table(title: str, rows: list[dict], n_actions: int) -> None:
 
 
 def synthetic(n_train_subjects: int | None = None, n_test_subjects: int = 10) -> tuple[list[Ex], list[Ex]]:
-    from recorder.synth.generator import generate_sequence, make_subjects
-    from recorder.synth.presets import PRESETS
+    from handreplay.recorder.synth.generator import generate_sequence, make_subjects
+    from handreplay.recorder.synth.presets import PRESETS
 
     preset = PRESETS["train"]
     train = [generate_sequence(s, preset.actions, executions_per_action=preset.executions_per_action)
@@ -166,11 +166,11 @@ def synthetic(n_train_subjects: int | None = None, n_test_subjects: int = 10) ->
 
 def dexycb(archive_path: Path | None, recordings_dir: Path | None) -> list[Ex]:
     if recordings_dir is not None:
-        from recorder.mcap_io import read_recording
+        from handreplay.recorder.mcap_io import read_recording
 
         paths = sorted(recordings_dir.glob("*.mcap"))
         return executions(read_recording(p) for p in paths)
-    from recorder.importers.joints import JointsImportOptions, load_archive, select, sequence_recording
+    from handreplay.recorder.importers.joints import JointsImportOptions, load_archive, select, sequence_recording
 
     archive = load_archive(archive_path)
     options = JointsImportOptions()
@@ -194,7 +194,7 @@ def _init_worker(archive, options) -> None:
 
 
 def _import_one(seq: int) -> Recording:
-    from recorder.importers.joints import sequence_recording
+    from handreplay.recorder.importers.joints import sequence_recording
 
     return sequence_recording(_STATE["archive"], seq, _STATE["options"])
 

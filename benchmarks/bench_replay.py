@@ -26,14 +26,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from recorder.mcap_io import RecordingReader, read_recording, write_recording
-from recorder.recording import SequenceInfo
-from replay.commands.run import BUNDLED_PRIORS
-from replay.priors import load_priors
-from replay.runner import rngs
-from tracking.hand_model import keep_heap_memory
-from tracking.tracker import Observation
-from tracking.trackers import make_tracker, uses_priors
+from handreplay.recorder.mcap_io import RecordingReader, read_recording, write_recording
+from handreplay.recorder.recording import SequenceInfo
+from handreplay.replay.commands.run import BUNDLED_PRIORS
+from handreplay.replay.priors import load_priors
+from handreplay.replay.runner import rngs
+from handreplay.tracking.hand_model import keep_heap_memory
+from handreplay.tracking.tracker import Observation
+from handreplay.tracking.trackers import make_tracker, uses_priors
 
 DEMO = ROOT / "recordings" / "demo.mcap"
 
@@ -54,7 +54,7 @@ def tracking_alone(tracker_name: str, particles: int) -> float:
 
 def full_run(tracker_name: str, particles: int, recording: Path, out_dir: Path, *, rrd: bool = True) -> float:
     """Wall frames per second of ``replay run`` in this process, outputs included."""
-    from replay.cli import main
+    from handreplay.replay.cli import main
 
     out = out_dir / "bench.run.mcap"
     argv = ["run", str(recording), "--tracker", tracker_name, "--particles", str(particles), "--out", str(out),

@@ -15,8 +15,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from replay.evaluate import evaluate_file
-from replay.sweep import Job, grid, sweep
+from handreplay.replay.evaluate import evaluate_file
+from handreplay.replay.sweep import Job, grid, sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -35,20 +35,20 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import schemas as S
-from recorder import mcap_writer
-from recorder.cli import main as recorder_main
-from recorder.errors import InputError
-from recorder.mcap_io import (
+import handreplay.schemas as S
+from handreplay.recorder import mcap_writer
+from handreplay.recorder.cli import main as recorder_main
+from handreplay.recorder.errors import InputError
+from handreplay.recorder.mcap_io import (
     RecordingReader,
     read_recording,
     recover_recording,
     write_recording,
 )
-from recorder.recording import Recording
-from recorder.synth.generator import generate_sequence, make_subjects
-from replay.cli import main as replay_main
-from replay.priors import load_priors
+from handreplay.recorder.recording import Recording
+from handreplay.recorder.synth.generator import generate_sequence, make_subjects
+from handreplay.replay.cli import main as replay_main
+from handreplay.replay.priors import load_priors
 
 CASE_SECONDS = 20.0
 """A target that takes longer than this on a small file counts as a hang."""
@@ -273,14 +273,14 @@ def _stream(path: Path) -> None:
 
 
 def _read_run(path: Path) -> None:
-    from replay.run_io import read_lineage, read_run
+    from handreplay.replay.run_io import read_lineage, read_run
 
     read_lineage(path)
     read_run(path)
 
 
 def _read_metadata(path: Path) -> None:
-    from replay.commands.recover import read_metadata
+    from handreplay.replay.commands.recover import read_metadata
 
     read_metadata(path)
 

@@ -8,7 +8,7 @@ from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from recorder.errors import InputError
+from handreplay.recorder.errors import InputError
 
 
 def check_output(

@@ -5,14 +5,14 @@ from __future__ import annotations
 import importlib
 from collections.abc import Sequence
 
-from recorder.cli_util import build_parser, run_cli
+from handreplay.recorder.cli_util import build_parser, run_cli
 
 # Each module has add_parser(subparsers); the order is the order of `recorder --help`.
 _COMMANDS = ("info", "synth", "importers", "video", "dataset")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    modules = [importlib.import_module(f"recorder.commands.{name}") for name in _COMMANDS]
+    modules = [importlib.import_module(f"handreplay.recorder.commands.{name}") for name in _COMMANDS]
     parser = build_parser(
         "recorder",
         "Make, import and inspect hand recordings in MCAP (topics: schemas/TOPICS.md).",

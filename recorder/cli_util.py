@@ -8,7 +8,7 @@ import sys
 from collections.abc import Callable, Sequence
 from types import ModuleType
 
-from recorder.errors import EXIT_USER_ERROR, InputError
+from handreplay.recorder.errors import EXIT_USER_ERROR, InputError
 
 
 def build_parser(prog: str, description: str, commands: Sequence[ModuleType]) -> argparse.ArgumentParser:

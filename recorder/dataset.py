@@ -63,8 +63,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Self
 
-from recorder.atomic import atomic_path
-from recorder.errors import InputError
+from handreplay.recorder.atomic import atomic_path
+from handreplay.recorder.errors import InputError
 
 STORE = ".handreplay"
 VERSION_FORMAT = "handreplay.dataset.version"
@@ -578,7 +578,7 @@ def _commit_time() -> str:
 def _describe(root: Path, rel: str, progress: Callable[[int], object]) -> Entry | str:
     """The manifest entry of one file, or why it is not a readable recording."""
     # imported here: the dataset API is used by `replay` before it needs the MCAP stack
-    from recorder.mcap_io import RecordingReader
+    from handreplay.recorder.mcap_io import RecordingReader
 
     path = root / rel
     digest = sha256_file(path, progress)

@@ -13,9 +13,9 @@ from typing import Any
 
 import numpy as np
 
-from recorder.mcap_reader import Frame, RecordingReader, Recovered, TopicInfo, read_recording, recover_recording
-from recorder.mcap_writer import DEFAULT_CHUNK_SIZE, LIBRARY, write_recording
-from recorder.recording import Recording
+from handreplay.recorder.mcap_reader import Frame, RecordingReader, Recovered, TopicInfo, read_recording, recover_recording
+from handreplay.recorder.mcap_writer import DEFAULT_CHUNK_SIZE, LIBRARY, write_recording
+from handreplay.recorder.recording import Recording
 
 __all__ = [
     "DEFAULT_CHUNK_SIZE",

@@ -31,14 +31,14 @@ from mcap.records import Channel, Chunk, DataEnd, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.summary import Summary
 
-import schemas as S
-from recorder.errors import InputError
-from recorder.recording import Execution, Recording, SequenceInfo
-from schemas.arrays import decode_array
-from schemas.messages import MESSAGE_TYPES, POINT_FIELD_TYPES
-from schemas.v1 import handreplay_pb2 as pb
-from tracking.camera import Camera
-from tracking.hand_model import HandShape
+import handreplay.schemas as S
+from handreplay.recorder.errors import InputError
+from handreplay.recorder.recording import Execution, Recording, SequenceInfo
+from handreplay.schemas.arrays import decode_array
+from handreplay.schemas.messages import MESSAGE_TYPES, POINT_FIELD_TYPES
+from handreplay.schemas.v1 import handreplay_pb2 as pb
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import HandShape
 
 try:  # optional codec errors, so that corrupt chunks never escape as tracebacks
     from zstandard import ZstdError

@@ -23,15 +23,15 @@ from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 from mcap_protobuf.schema import build_file_descriptor_set
 
-import schemas as S
-from recorder.atomic import atomic_path
-from recorder.errors import InputError
-from recorder.recording import Recording
-from schemas.arrays import encode_array
-from schemas.messages import MESSAGE_TYPES, POINT_FIELD_TYPES
-from schemas.v1 import handreplay_pb2 as pb
-from tracking.camera import Camera
-from tracking.hand_model import HandShape
+import handreplay.schemas as S
+from handreplay.recorder.atomic import atomic_path
+from handreplay.recorder.errors import InputError
+from handreplay.recorder.recording import Recording
+from handreplay.schemas.arrays import encode_array
+from handreplay.schemas.messages import MESSAGE_TYPES, POINT_FIELD_TYPES
+from handreplay.schemas.v1 import handreplay_pb2 as pb
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import HandShape
 
 LIBRARY = "handreplay recorder (schema handreplay.v1)"
 """MCAP header ``library``: fixed, so that identical recordings give identical bytes."""

@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from tracking.camera import Camera
-from tracking.hand_model import HandShape
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import HandShape
 
 FREE_LABEL = "free"
 """Per-frame label of frames that belong to no action."""

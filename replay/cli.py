@@ -5,13 +5,13 @@ from __future__ import annotations
 import importlib
 from collections.abc import Sequence
 
-from recorder.cli_util import build_parser, run_cli
+from handreplay.recorder.cli_util import build_parser, run_cli
 
 _COMMANDS = ("run", "train", "view", "lineage", "recover", "eval", "sweep", "experiments")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    modules = [importlib.import_module(f"replay.commands.{name}") for name in _COMMANDS]
+    modules = [importlib.import_module(f"handreplay.replay.commands.{name}") for name in _COMMANDS]
     parser = build_parser(
         "replay",
         "Train action priors and replay hand trackers over MCAP recordings.",

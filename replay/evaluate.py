@@ -20,12 +20,12 @@ from typing import Any
 
 import numpy as np
 
-from recorder.dataset import sha256_file
-from recorder.errors import InputError
-from recorder.mcap_io import read_recording
-from recorder.recording import Recording
-from replay.run_io import Run, read_run
-from tracking.metrics import (
+from handreplay.recorder.dataset import sha256_file
+from handreplay.recorder.errors import InputError
+from handreplay.recorder.mcap_io import read_recording
+from handreplay.recorder.recording import Recording
+from handreplay.replay.run_io import Run, read_run
+from handreplay.tracking.metrics import (
     FREE,
     action_fraction,
     angle_errors,

@@ -19,8 +19,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.colors import ListedColormap
 
-from replay.evaluate import FrameSeries
-from tracking.metrics import FREE
+from handreplay.replay.evaluate import FrameSeries
+from handreplay.tracking.metrics import FREE
 
 TRACKER_COLORS = {"pf": "tab:blue", "lm": "tab:orange", "pf-free": "tab:cyan", "lm-free": "tab:red"}
 _STYLE = {"pf": "-", "lm": "-", "pf-free": "--", "lm-free": "--"}

@@ -30,13 +30,13 @@ from typing import Any
 
 import numpy as np
 
-from recorder.atomic import atomic_path
-from recorder.errors import InputError
-from recorder.recording import FREE_LABEL, Recording
-from tracking.alignment import DEFAULT_KEY_PHASES, DEFAULT_N_FRAMES, align_executions
-from tracking.hand_model import N_FINGER_ANGLES, N_POSE
-from tracking.motion_model import MotionModel
-from tracking.ppca import (
+from handreplay.recorder.atomic import atomic_path
+from handreplay.recorder.errors import InputError
+from handreplay.recorder.recording import FREE_LABEL, Recording
+from handreplay.tracking.alignment import DEFAULT_KEY_PHASES, DEFAULT_N_FRAMES, align_executions
+from handreplay.tracking.hand_model import N_FINGER_ANGLES, N_POSE
+from handreplay.tracking.motion_model import MotionModel
+from handreplay.tracking.ppca import (
     PPCA,
     components_for_variance,
     max_components,

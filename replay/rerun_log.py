@@ -23,10 +23,10 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from recorder.atomic import atomic_path
-from recorder.mcap_reader import Frame
-from schemas import KEYPOINT_NAMES, SKELETON_EDGES
-from tracking.camera import Camera
+from handreplay.recorder.atomic import atomic_path
+from handreplay.recorder.mcap_reader import Frame
+from handreplay.schemas import KEYPOINT_NAMES, SKELETON_EDGES
+from handreplay.tracking.camera import Camera
 
 APPLICATION_ID = "handreplay"
 BLOCK_FRAMES = 256

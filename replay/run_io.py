@@ -24,18 +24,18 @@ from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 from mcap_protobuf.schema import build_file_descriptor_set
 
-import schemas as S
-from recorder.atomic import atomic_path
-from recorder.errors import InputError
-from recorder.mcap_reader import CORRUPT_ERRORS
-from recorder.mcap_writer import calibration_message
-from schemas.arrays import decode_array, encode_array
-from schemas.messages import MESSAGE_TYPES
-from schemas.v1 import handreplay_pb2 as pb
-from tracking.camera import Camera
+import handreplay.schemas as S
+from handreplay.recorder.atomic import atomic_path
+from handreplay.recorder.errors import InputError
+from handreplay.recorder.mcap_reader import CORRUPT_ERRORS
+from handreplay.recorder.mcap_writer import calibration_message
+from handreplay.schemas.arrays import decode_array, encode_array
+from handreplay.schemas.messages import MESSAGE_TYPES
+from handreplay.schemas.v1 import handreplay_pb2 as pb
+from handreplay.tracking.camera import Camera
 
 if TYPE_CHECKING:
-    from replay.runner import FrameResult
+    from handreplay.replay.runner import FrameResult
 
 LIBRARY = "handreplay replay (schema handreplay.v1)"
 DEFAULT_CHUNK_SIZE = 4 << 20

@@ -24,7 +24,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from replay.rerun_log import (
+from handreplay.replay.rerun_log import (
     BLOCK_FRAMES,
     CLASS_ESTIMATE,
     CLASS_TRUTH,
@@ -32,10 +32,10 @@ from replay.rerun_log import (
     log_static_scene,
     timeline_columns,
 )
-from replay.runner import FrameResult
-from schemas import SKELETON_EDGES
-from tracking.camera import Camera
-from tracking.rotations import quat_from_z
+from handreplay.replay.runner import FrameResult
+from handreplay.schemas import SKELETON_EDGES
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.rotations import quat_from_z
 
 _PALETTE = np.array([
     [160, 160, 160], [31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],

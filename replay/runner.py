@@ -19,13 +19,13 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from recorder.errors import InputError
-from recorder.mcap_reader import Frame
-from replay.run_io import canonical_json, finite_or_none
-from tracking.keypoint_fit import MIN_START_KEYPOINTS
-from tracking.metrics import joint_errors, pixel_errors, wrist_aligned_errors
-from tracking.occlusion import OcclusionSpec, occlusion_mask
-from tracking.tracker import Estimate, Observation, Tracker
+from handreplay.recorder.errors import InputError
+from handreplay.recorder.mcap_reader import Frame
+from handreplay.replay.run_io import canonical_json, finite_or_none
+from handreplay.tracking.keypoint_fit import MIN_START_KEYPOINTS
+from handreplay.tracking.metrics import joint_errors, pixel_errors, wrist_aligned_errors
+from handreplay.tracking.occlusion import OcclusionSpec, occlusion_mask
+from handreplay.tracking.tracker import Estimate, Observation, Tracker
 
 
 @dataclass(frozen=True)

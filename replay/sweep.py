@@ -26,14 +26,14 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from recorder.errors import InputError
-from recorder.mcap_io import RecordingReader
-from replay.commands import run as run_command
-from replay.evaluate import RecordingCache, RunMetrics, evaluate_file
-from replay.run_io import read_lineage
-from replay.runner import rngs
-from tracking.occlusion import parse_occlusion
-from tracking.trackers import DEFAULT_PARTICLES, TRACKERS, uses_priors
+from handreplay.recorder.errors import InputError
+from handreplay.recorder.mcap_io import RecordingReader
+from handreplay.replay.commands import run as run_command
+from handreplay.replay.evaluate import RecordingCache, RunMetrics, evaluate_file
+from handreplay.replay.run_io import read_lineage
+from handreplay.replay.runner import rngs
+from handreplay.tracking.occlusion import parse_occlusion
+from handreplay.tracking.trackers import DEFAULT_PARTICLES, TRACKERS, uses_priors
 
 COST = {"lm": 6.0, "pf": 1.5, "pf-free": 1.2, "lm-free": 1.0}
 """Rough relative cost of a frame per tracker: the slowest jobs are handed out first."""

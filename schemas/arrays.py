@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from schemas.v1 import handreplay_pb2 as pb
+from handreplay.schemas.v1 import handreplay_pb2 as pb
 
 ALLOWED_DTYPES = frozenset({"<f4", "<f8", "<i4", "<i8", "<u4", "<u8", "|u1", "|i1", "|b1", "<f2", "<i2", "<u2"})
 """dtype strings an ``Array`` may carry: fixed-size numbers, always little-endian."""

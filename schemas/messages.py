@@ -11,8 +11,8 @@ from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 
-import schemas as S
-from schemas.v1 import handreplay_pb2 as pb
+import handreplay.schemas as S
+from handreplay.schemas.v1 import handreplay_pb2 as pb
 
 MESSAGE_TYPES: dict[str, Any] = {
     S.SCHEMA_CAMERA_CALIBRATION: CameraCalibration,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tracking.alignment import (
+from handreplay.tracking.alignment import (
     align_executions,
     dtw_key_frames,
     dtw_phases,

@@ -1,5 +1,5 @@
 """The layering of DESIGN.md: schemas and tracking import nothing of ours, nothing imports replay,
-and tracking/ does no I/O."""
+tracking/ does no I/O, and every import of ours goes through the one import name `handreplay`."""
 
 from __future__ import annotations
 
@@ -21,16 +21,37 @@ IO_MODULES = {"io", "os", "pathlib", "shutil", "socket", "subprocess", "mcap", "
               "cv2", "json", "pickle", "tempfile", "urllib", "requests", "tqdm", "zipfile", "csv"}
 
 
+def _top_name(module: str) -> str:
+    """The package a module belongs to: ``handreplay.tracking.x`` -> ``tracking``, ``os.path`` -> ``os``."""
+    parts = module.split(".")
+    if parts[0] == "handreplay" and len(parts) > 1:
+        return parts[1]
+    return parts[0]
+
+
 def _imports(path: Path) -> set[str]:
     tree = ast.parse(path.read_text(), filename=str(path))
     names: set[str] = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            names.update(alias.name.split(".")[0] for alias in node.names)
+            names.update(_top_name(alias.name) for alias in node.names)
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            names.add(node.module.split(".")[0])
+            names.add(_top_name(node.module))
         elif isinstance(node, ast.Call) and getattr(node.func, "id", None) == "open":
             names.add("open()")
+    return names
+
+
+def _bare_imports(path: Path) -> set[str]:
+    """Imports of our packages by their folder name (``import tracking``), which bypass ``handreplay``."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    names: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names if alias.name.split(".")[0] in PACKAGES)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            if node.module.split(".")[0] in PACKAGES:
+                names.add(node.module)
     return names
 
 
@@ -55,8 +76,17 @@ def test_tracking_does_no_io() -> None:
     assert {k: v for k, v in offenders.items() if v} == {}
 
 
+def test_every_import_of_ours_goes_through_handreplay() -> None:
+    # A bare `import schemas` would load PyPI's `schemas` where it is installed, or this checkout's
+    # folder a second time under another name.
+    sources = [p for p in ROOT.rglob("*.py") if not ({".venv", ".ci-venv", ".git", "build"} & set(p.parts))]
+    offenders = {str(p.relative_to(ROOT)): sorted(_bare_imports(p)) for p in sources}
+    assert {k: v for k, v in offenders.items() if v} == {}
+
+
 def test_the_checker_sees_imports(tmp_path: Path) -> None:
     # Guards the test itself: an ast walk that found nothing would pass vacuously.
     probe = tmp_path / "probe.py"
-    probe.write_text("import os\nfrom replay.cli import main\nopen('x')\n")
-    assert _imports(probe) == {"os", "replay", "open()"}
+    probe.write_text("import os\nfrom handreplay.replay.cli import main\nimport tracking.x\nopen('x')\n")
+    assert _imports(probe) == {"os", "replay", "tracking", "open()"}
+    assert _bare_imports(probe) == {"tracking.x"}

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tracking.camera import Camera, default_camera
+from handreplay.tracking.camera import Camera, default_camera
 
 
 def _points(n: int, seed: int = 0) -> np.ndarray:

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from recorder.cli import main as recorder_main
-from replay.cli import main as replay_main
+from handreplay.recorder.cli import main as recorder_main
+from handreplay.replay.cli import main as replay_main
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -34,7 +34,7 @@ def test_help_lists_every_command(main, commands: list[str], capsys: pytest.Capt
 
 _CHATTY = """
 import argparse, sys
-from recorder.cli_util import run_cli
+from handreplay.recorder.cli_util import run_cli
 parser = argparse.ArgumentParser(prog="chatty")
 parser.set_defaults(func=lambda args: [print("line", i) for i in range(200_000)] and 0)
 sys.exit(run_cli(parser, []))

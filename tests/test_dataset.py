@@ -13,8 +13,8 @@ import pytest
 from support import one_line_error
 from test_mcap_io import make_recording
 
-from recorder.cli import main
-from recorder.dataset import (
+from handreplay.recorder.cli import main
+from handreplay.recorder.dataset import (
     Dataset,
     Entry,
     check_membership,
@@ -24,8 +24,8 @@ from recorder.dataset import (
     parse_manifest,
     sha256_file,
 )
-from recorder.errors import InputError
-from recorder.mcap_io import write_recording
+from handreplay.recorder.errors import InputError
+from handreplay.recorder.mcap_io import write_recording
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -227,7 +227,7 @@ def test_lineage_api(folder: Path, sources: list[Path], tmp_path: Path) -> None:
 
 def test_bundled_recordings_are_a_committed_dataset(capsys: pytest.CaptureFixture[str]) -> None:
     """recordings/ is versioned: its manifest matches the files, and the bundled priors name that version."""
-    from replay.priors import load_priors
+    from handreplay.replay.priors import load_priors
 
     rc, out, _ = _run(capsys, "dataset", "verify", "--root", ROOT / "recordings", "--json")
     result = json.loads(out)
@@ -240,8 +240,8 @@ def test_bundled_recordings_are_a_committed_dataset(capsys: pytest.CaptureFixtur
 
 def test_training_records_the_dataset_version_and_warns_on_changed_files(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from replay.cli import main as replay_main
-    from replay.priors import load_priors
+    from handreplay.replay.cli import main as replay_main
+    from handreplay.replay.priors import load_priors
 
     root = tmp_path / "set"
     shutil.copytree(ROOT / "recordings" / "train", root / "train")

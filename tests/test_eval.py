@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 from support import one_line_error
 
-from recorder.mcap_io import read_recording
-from recorder.recording import Recording
-from replay.cli import main as replay_main
-from replay.commands import run as run_command
-from replay.evaluate import (
+from handreplay.recorder.mcap_io import read_recording
+from handreplay.recorder.recording import Recording
+from handreplay.replay.cli import main as replay_main
+from handreplay.replay.commands import run as run_command
+from handreplay.replay.evaluate import (
     METRICS,
     FrameSeries,
     RunMetrics,
@@ -24,16 +24,16 @@ from replay.evaluate import (
     evaluate_run,
     pooled,
 )
-from replay.run_io import Run, read_run
-from tracking.camera import Camera
-from tracking.hand_model import (
+from handreplay.replay.run_io import Run, read_run
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import (
     HandShape,
     default_shape,
     forward_kinematics,
     neutral_pose,
     project_keypoints,
 )
-from tracking.tracker import MODEL_FREE, Decision, Estimate, Observation
+from handreplay.tracking.tracker import MODEL_FREE, Decision, Estimate, Observation
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "recordings" / "demo.mcap"

@@ -6,9 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from tracking import hand_model as hm
-from tracking.camera import Camera, default_camera
-from tracking.rotations import quat_multiply, quat_to_matrix, rot_x, rot_z, rotvec_to_matrix, rotvec_to_quat
+from handreplay.tracking import hand_model as hm
+from handreplay.tracking.camera import Camera, default_camera
+from handreplay.tracking.rotations import quat_multiply, quat_to_matrix, rot_x, rot_z, rotvec_to_matrix, rotvec_to_quat
 
 
 def _random_poses(n: int, seed: int = 0, unit: bool = False) -> np.ndarray:

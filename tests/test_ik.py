@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from tracking import hand_model as hm
-from tracking import ik
-from tracking.rotations import quat_to_matrix, rotvec_to_matrix
+from handreplay.tracking import hand_model as hm
+from handreplay.tracking import ik
+from handreplay.tracking.rotations import quat_to_matrix, rotvec_to_matrix
 
 
 def _poses(n: int, seed: int, margin: float = 0.0) -> np.ndarray:

@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 from support import one_line_error
 
-from recorder.cli import main
-from recorder.errors import InputError
-from recorder.importers import common, keyposture
-from recorder.importers.joints import load_archive, select
-from recorder.mcap_io import read_recording
-from tracking.alignment import frame_phases, phase_to_time
-from tracking.camera import Camera
-from tracking.hand_model import default_shape, forward_kinematics, neutral_pose
+from handreplay.recorder.cli import main
+from handreplay.recorder.errors import InputError
+from handreplay.recorder.importers import common, keyposture
+from handreplay.recorder.importers.joints import load_archive, select
+from handreplay.recorder.mcap_io import read_recording
+from handreplay.tracking.alignment import frame_phases, phase_to_time
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import default_shape, forward_kinematics, neutral_pose
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("HANDREPLAY_DATA", ROOT.parent / "shared" / "data"))

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from support import one_line_error
 
-from recorder.cli import main
-from recorder.importers import common
-from recorder.importers.stb import estimate_wrist
-from recorder.mcap_io import read_recording
-from tracking.hand_model import default_shape, forward_kinematics, neutral_pose
+from handreplay.recorder.cli import main
+from handreplay.recorder.importers import common
+from handreplay.recorder.importers.stb import estimate_wrist
+from handreplay.recorder.mcap_io import read_recording
+from handreplay.tracking.hand_model import default_shape, forward_kinematics, neutral_pose
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("HANDREPLAY_DATA", ROOT.parent / "shared" / "data"))

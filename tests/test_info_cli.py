@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-import schemas as S
-from recorder.cli import main
-from recorder.mcap_io import write_recording
+import handreplay.schemas as S
+from handreplay.recorder.cli import main
+from handreplay.recorder.mcap_io import write_recording
 from test_mcap_io import make_recording
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -101,7 +101,7 @@ def test_cli_subprocess_prints_no_traceback(tmp_path: Path, recording_file: Path
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(recording_file.read_bytes()[:500])
     result = subprocess.run(
-        [sys.executable, "-m", "recorder.cli", "info", str(cut)],
+        [sys.executable, "-m", "handreplay.recorder.cli", "info", str(cut)],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -132,7 +132,7 @@ def test_info_refuses_bad_keypoints(tmp_path: Path, monkeypatch: pytest.MonkeyPa
 def test_info_recover_counts_cut_and_missing_executions(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     import dataclasses
 
-    from recorder.recording import Execution
+    from handreplay.recorder.recording import Execution
 
     rec = make_recording(60)
     executions = [Execution("pinch", s, s + 2, s + 4) for s in range(30, 60, 5)]

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tracking.camera import Camera
-from tracking.hand_model import default_shape, neutral_pose, project_keypoints
-from tracking.keypoint_fit import fit_keypoints, initial_pose, log_likelihood
-from tracking.rotations import rotvec_to_quat
-from tracking.tracker import Observation
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import default_shape, neutral_pose, project_keypoints
+from handreplay.tracking.keypoint_fit import fit_keypoints, initial_pose, log_likelihood
+from handreplay.tracking.rotations import rotvec_to_quat
+from handreplay.tracking.tracker import Observation
 
 CAMERA = Camera()
 SHAPE = default_shape()
@@ -92,8 +92,8 @@ def test_observation_checks_and_hides() -> None:
 def test_initial_pose_never_lands_on_the_mirror_image_behind_the_camera() -> None:
     from pathlib import Path
 
-    from recorder.mcap_io import read_recording
-    from tracking.hand_model import forward_kinematics
+    from handreplay.recorder.mcap_io import read_recording
+    from handreplay.tracking.hand_model import forward_kinematics
 
     # On this frame the unconstrained fit stepped through the camera centre to (-x, -y, -z),
     # which projects to the same pixels: 1.1 m of 3D error at 1.8 px.
@@ -123,7 +123,7 @@ def test_the_fit_stops_at_a_stationary_point_of_its_objective() -> None:
         return float(data + 0.5 * np.sum((angles - prior) ** 2) / 0.2**2)
 
     # Angles strictly inside their limits must have a zero gradient (the data and prior terms balance).
-    from tracking.hand_model import POSE_LOWER, POSE_UPPER
+    from handreplay.tracking.hand_model import POSE_LOWER, POSE_UPPER
 
     inside = (fitted[0, 7:] > POSE_LOWER[7:] + 1e-3) & (fitted[0, 7:] < POSE_UPPER[7:] - 1e-3)
     grad = approx_fprime(fitted[0, 7:], objective, 1e-6)

@@ -10,8 +10,8 @@ import pytest
 from mcap.writer import Writer
 from support import one_line_error
 
-from recorder.dataset import Dataset, sha256_file
-from replay.cli import main
+from handreplay.recorder.dataset import Dataset, sha256_file
+from handreplay.replay.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from recorder.mcap_io import read_recording
-from replay.priors import load_priors
-from tracking.hand_model import forward_kinematics, project_keypoints
-from tracking.lm_tracker import LMTracker
-from tracking.tracker import MODEL_FREE, Observation
+from handreplay.recorder.mcap_io import read_recording
+from handreplay.replay.priors import load_priors
+from handreplay.tracking.hand_model import forward_kinematics, project_keypoints
+from handreplay.tracking.lm_tracker import LMTracker
+from handreplay.tracking.tracker import MODEL_FREE, Observation
 
 ROOT = Path(__file__).resolve().parents[1]
 INDEX = np.arange(5, 9)
@@ -74,7 +74,7 @@ def test_jacobians_match_finite_differences(demo, models, action_data):
 def test_free_fit_restarts_a_finger_pinned_beyond_its_limits(demo):
     """Demo frame 376: from the thumb pinned at its lower limits (where the unclipped optimum
     lies beyond the limits, a mirror of the true thumb) the fit restarts the thumb and recovers it."""
-    from tracking.hand_model import POSE_LOWER
+    from handreplay.tracking.hand_model import POSE_LOWER
 
     t = 376
     kp = _exact_keypoints(demo, slice(t, t + 1))[0]
@@ -194,7 +194,7 @@ def test_step_before_start_raises(demo):
 
 
 def test_model_tables_agree_with_the_motion_model(models):
-    from tracking.lm_tracker import _ModelTables
+    from handreplay.tracking.lm_tracker import _ModelTables
 
     rng = np.random.default_rng(1)
     for model in models.values():

@@ -15,19 +15,19 @@ from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
 from mcap.writer import CompressionType, IndexType, Writer
 
-import schemas as S
-from recorder import mcap_io, mcap_writer
-from recorder.errors import InputError
-from recorder.mcap_io import (
+import handreplay.schemas as S
+from handreplay.recorder import mcap_io, mcap_writer
+from handreplay.recorder.errors import InputError
+from handreplay.recorder.mcap_io import (
     RecordingReader,
     read_recording,
     recording_equal,
     recover_recording,
     write_recording,
 )
-from recorder.recording import Execution, Recording, SequenceInfo
-from tracking.camera import Camera
-from tracking.hand_model import default_shape
+from handreplay.recorder.recording import Execution, Recording, SequenceInfo
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import default_shape
 
 
 def make_recording(T: int = 40, seed: int = 0, *, full: bool = True) -> Recording:
@@ -559,7 +559,7 @@ def test_recover_counts_cut_and_missing_executions(tmp_path: Path) -> None:
 
 
 def test_errors_inside_atomic_path_are_not_write_errors(tmp_path: Path) -> None:
-    from recorder.atomic import atomic_path
+    from handreplay.recorder.atomic import atomic_path
 
     out = tmp_path / "out.bin"
     with pytest.raises(FileNotFoundError):

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from tracking.metrics import (
+from handreplay.tracking.metrics import (
     Segment,
     action_fraction,
     angle_errors,

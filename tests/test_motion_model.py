@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
 
-from tracking.alignment import frame_phases, warp
-from tracking.motion_model import MotionModel, classify
-from tracking.ppca import PPCA
+from handreplay.tracking.alignment import frame_phases, warp
+from handreplay.tracking.motion_model import MotionModel, classify
+from handreplay.tracking.ppca import PPCA
 
 N_FRAMES, D, Q = 12, 20, 3
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tracking.occlusion import (
+from handreplay.tracking.occlusion import (
     FINGER_KEYPOINTS,
     OcclusionSpec,
     occlusion_mask,

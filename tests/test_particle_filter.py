@@ -8,10 +8,10 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from recorder.mcap_io import read_recording
-from replay.priors import load_priors
-from tracking.particle_filter import ParticleFilter
-from tracking.tracker import MODEL_FREE, Estimate, Observation
+from handreplay.recorder.mcap_io import read_recording
+from handreplay.replay.priors import load_priors
+from handreplay.tracking.particle_filter import ParticleFilter
+from handreplay.tracking.tracker import MODEL_FREE, Estimate, Observation
 
 DEMO = "recordings/demo.mcap"
 PRIORS = "recordings/priors.npz"

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
 
-from tracking.ppca import (
+from handreplay.tracking.ppca import (
     PPCA,
     components_for_variance,
     gaussian_loglik,

@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from recorder.dataset import sha256_file
-from recorder.errors import InputError
-from recorder.recording import FREE_LABEL, Execution, Recording, SequenceInfo
-from replay.priors import (
+from handreplay.recorder.dataset import sha256_file
+from handreplay.recorder.errors import InputError
+from handreplay.recorder.recording import FREE_LABEL, Execution, Recording, SequenceInfo
+from handreplay.replay.priors import (
     FORMAT_NAME,
     TrainingSource,
     load_priors,
@@ -22,10 +22,10 @@ from replay.priors import (
     save_priors,
     train_priors,
 )
-from tracking.alignment import frame_phases, resample_phases
-from tracking.camera import Camera
-from tracking.hand_model import default_shape
-from tracking.motion_model import classify
+from handreplay.tracking.alignment import frame_phases, resample_phases
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import default_shape
+from handreplay.tracking.motion_model import classify
 
 ACTIONS = ("grip", "pinch")
 
@@ -246,7 +246,7 @@ def test_sha256_file(tmp_path: Path) -> None:
 def test_summary_lists_the_first_training_recordings(priors) -> None:
     import dataclasses
 
-    from replay.priors import summary_lines
+    from handreplay.replay.priors import summary_lines
 
     many = dataclasses.replace(priors, training=[
         {"name": f"r{i}.mcap", "sha256": f"{i:064x}", "subject": "s", "executions": 1} for i in range(700)
@@ -258,8 +258,8 @@ def test_summary_lists_the_first_training_recordings(priors) -> None:
 
 
 def test_finger_slice_follows_the_pose_layout() -> None:
-    from replay.priors import FINGER_SLICE
-    from tracking.hand_model import N_FINGER_ANGLES, POSE_NAMES
+    from handreplay.replay.priors import FINGER_SLICE
+    from handreplay.tracking.hand_model import N_FINGER_ANGLES, POSE_NAMES
 
     names = POSE_NAMES[FINGER_SLICE]
     assert len(names) == N_FINGER_ANGLES and names[0].startswith("thumb") and names[-1].startswith("little")

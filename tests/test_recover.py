@@ -19,8 +19,8 @@ from mcap.writer import Writer
 from support import one_line_error
 from test_mcap_io import make_recording
 
-from recorder.mcap_io import read_recording, recording_equal, write_recording
-from replay.cli import main
+from handreplay.recorder.mcap_io import read_recording, recording_equal, write_recording
+from handreplay.replay.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 CHUNK = 4096
@@ -29,8 +29,8 @@ CHUNK = 4096
 # with its output stream slowed down and flushed after every write so the bytes reach the disk.
 _SLOW_WRITER = """
 import builtins, sys, time
-from recorder import mcap_writer
-from recorder.mcap_io import write_recording
+from handreplay.recorder import mcap_writer
+from handreplay.recorder.mcap_io import write_recording
 from test_mcap_io import make_recording
 
 class Slow:

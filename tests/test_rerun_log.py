@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 from support import rrd_columns
 
-from recorder.mcap_io import RecordingReader, write_recording
-from recorder.recording import Execution, Recording, SequenceInfo
-from replay.cli import main as replay_main
-from replay.rerun_log import SKELETON, write_rrd
-from tracking.camera import Camera
-from tracking.hand_model import (
+from handreplay.recorder.mcap_io import RecordingReader, write_recording
+from handreplay.recorder.recording import Execution, Recording, SequenceInfo
+from handreplay.replay.cli import main as replay_main
+from handreplay.replay.rerun_log import SKELETON, write_rrd
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import (
     default_shape,
     forward_kinematics,
     neutral_pose,

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from filterpy.monte_carlo import resampling as fp_resampling
 
-from tracking.resampling import (
+from handreplay.tracking.resampling import (
     effective_sample_size,
     stratified_systematic_resample,
     systematic_resample,

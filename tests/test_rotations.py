@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tracking import rotations as rot
+from handreplay.tracking import rotations as rot
 
 
 def _random_quats(n: int, seed: int = 0) -> np.ndarray:

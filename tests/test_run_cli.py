@@ -9,12 +9,12 @@ import pytest
 from mcap.reader import make_reader
 from support import one_line_error, rrd_columns
 
-import schemas as S
-from recorder.dataset import sha256_file
-from replay.cli import main as replay_main
-from replay.run_io import read_run
-from replay.runner import rngs, run_mask
-from tracking.occlusion import parse_occlusion
+import handreplay.schemas as S
+from handreplay.recorder.dataset import sha256_file
+from handreplay.replay.cli import main as replay_main
+from handreplay.replay.run_io import read_run
+from handreplay.replay.runner import rngs, run_mask
+from handreplay.tracking.occlusion import parse_occlusion
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "recordings" / "demo.mcap"
@@ -115,7 +115,7 @@ def test_outputs_are_never_overwritten_or_half_written(tmp_path: Path, capsys: p
     assert replay_main(["run", str(DEMO), "--out", str(DEMO), "--force", "--no-rrd"]) == 2
     assert "input" in one_line_error(capsys)
 
-    from replay import runner
+    from handreplay.replay import runner
 
     calls = {"n": 0}
     original = runner.Observation.from_array
@@ -144,7 +144,7 @@ def test_missing_or_broken_recordings_give_one_line(tmp_path: Path, capsys: pyte
 
 
 def test_not_a_run_file_is_refused(tmp_path: Path) -> None:
-    from recorder.errors import InputError
+    from handreplay.recorder.errors import InputError
 
     with pytest.raises(InputError, match="not a handreplay run"):
         read_run(DEMO)
@@ -154,7 +154,7 @@ def test_run_records_the_dataset_version_and_warns_when_the_recording_changed(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     import shutil
 
-    from recorder.cli import main as recorder_main
+    from handreplay.recorder.cli import main as recorder_main
 
     data = tmp_path / "data"
     data.mkdir()
@@ -180,7 +180,7 @@ def test_a_killed_run_leaves_a_file_that_recover_salvages_up_to_the_last_chunk(t
     import sys
     import time
 
-    argv = ["-m", "replay.cli", "run", str(DEMO), "--tracker", "pf-free", "--particles", "1000", "--frames", "0:300",
+    argv = ["-m", "handreplay.replay.cli", "run", str(DEMO), "--tracker", "pf-free", "--particles", "1000", "--frames", "0:300",
             "--no-rrd", "--no-timings"]
     complete = tmp_path / "complete.run.mcap"
     killed = tmp_path / "killed.run.mcap"
@@ -211,7 +211,7 @@ def test_the_tracker_starts_on_the_first_frame_that_shows_enough_keypoints(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     import dataclasses
 
-    from recorder.mcap_io import read_recording, write_recording
+    from handreplay.recorder.mcap_io import read_recording, write_recording
 
     rec = read_recording(DEMO)
     keypoints = rec.keypoints[:20].copy()

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 from google.protobuf.descriptor_pb2 import DescriptorProto, FileDescriptorProto, FileDescriptorSet
 
-import schemas as S
-from schemas import generate
-from schemas.arrays import decode_array, encode_array
-from schemas.messages import MESSAGE_TYPES
-from schemas.v1 import handreplay_pb2 as pb
+import handreplay.schemas as S
+from handreplay.schemas import generate
+from handreplay.schemas.arrays import decode_array, encode_array
+from handreplay.schemas.messages import MESSAGE_TYPES
+from handreplay.schemas.v1 import handreplay_pb2 as pb
 
 TOPICS_MD = Path(S.__file__).with_name("TOPICS.md")
 

@@ -8,10 +8,10 @@ import pytest
 from support import one_line_error
 from test_eval import DEMO, fake  # noqa: F401 - the fixture that swaps in the fake tracker
 
-from recorder.errors import InputError
-from replay.cli import main as replay_main
-from replay.run_io import read_lineage
-from replay.sweep import grid, planned_lineage, sweep
+from handreplay.recorder.errors import InputError
+from handreplay.replay.cli import main as replay_main
+from handreplay.replay.run_io import read_lineage
+from handreplay.replay.sweep import grid, planned_lineage, sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 

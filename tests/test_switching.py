@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tracking.switching import SwitchingCriterion, SwitchingSettings
+from handreplay.tracking.switching import SwitchingCriterion, SwitchingSettings
 
 NAMES = ("free", "grasp", "pinch")
 

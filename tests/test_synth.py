@@ -8,8 +8,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from recorder.recording import FREE_LABEL
-from recorder.synth.actions import (
+from handreplay.recorder.recording import FREE_LABEL
+from handreplay.recorder.synth.actions import (
     ACTIONS,
     DEFAULT_ACTIONS,
     KEY_PHASES,
@@ -17,7 +17,7 @@ from recorder.synth.actions import (
     get_action,
     style_synergies,
 )
-from recorder.synth.generator import (
+from handreplay.recorder.synth.generator import (
     SynthSettings,
     aligned_phase,
     execution_key_postures,
@@ -30,9 +30,9 @@ from recorder.synth.generator import (
     random_posture,
     time_warp,
 )
-from tracking.alignment import frame_phases, phase_to_time
-from tracking.camera import Camera
-from tracking.hand_model import (
+from handreplay.tracking.alignment import frame_phases, phase_to_time
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import (
     POSE_LOWER,
     POSE_UPPER,
     default_shape,
@@ -41,7 +41,7 @@ from tracking.hand_model import (
     palm_frame,
     project_keypoints,
 )
-from tracking.rotations import quat_to_matrix
+from handreplay.tracking.rotations import quat_to_matrix
 
 SEED = 7
 EXECUTIONS = 2

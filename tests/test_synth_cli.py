@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from recorder.cli import main
-from recorder.mcap_io import read_recording, recording_equal
-from recorder.synth.generator import SynthSettings, generate_sequence, make_subject
-from recorder.synth.presets import PRESETS, SAMPLES
+from handreplay.recorder.cli import main
+from handreplay.recorder.mcap_io import read_recording, recording_equal
+from handreplay.recorder.synth.generator import SynthSettings, generate_sequence, make_subject
+from handreplay.recorder.synth.presets import PRESETS, SAMPLES
 
 REPO = Path(__file__).resolve().parent.parent
 SMALL = ["--subjects", "1", "--executions-per-action", "1", "--free-frames", "5,8"]

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from recorder.mcap_io import write_recording
-from recorder.recording import FREE_LABEL
-from recorder.synth.generator import generate_sequence, make_subjects
-from replay.cli import main
-from replay.priors import load_priors
+from handreplay.recorder.mcap_io import write_recording
+from handreplay.recorder.recording import FREE_LABEL
+from handreplay.recorder.synth.generator import generate_sequence, make_subjects
+from handreplay.replay.cli import main
+from handreplay.replay.priors import load_priors
 
 ACTIONS = ("power_cylinder", "precision_pinch")
 
@@ -73,7 +73,7 @@ def test_user_errors_exit_2_with_one_line(tmp_path: Path, recordings: list[Path]
     junk = tmp_path / "junk.mcap"
     junk.write_text("not mcap")
     free_only = tmp_path / "free.mcap"
-    from recorder.mcap_io import read_recording
+    from handreplay.recorder.mcap_io import read_recording
 
     rec = read_recording(recordings[0])
     rec.info.executions = []
@@ -141,7 +141,7 @@ def test_same_recording_twice_counts_once(tmp_path: Path, recordings: list[Path]
 
 def test_out_is_checked_before_training(tmp_path: Path, recordings: list[Path], capsys: pytest.CaptureFixture[str],
                                         monkeypatch: pytest.MonkeyPatch) -> None:
-    import replay.commands.train as train_cmd
+    import handreplay.replay.commands.train as train_cmd
 
     def fail(*args: object, **kwargs: object) -> None:
         raise AssertionError("trained before checking --out")
@@ -206,7 +206,7 @@ def test_unconverged_em_is_reported(tmp_path: Path, recordings: list[Path], caps
 def test_git_provenance_only_from_the_projects_own_checkout(monkeypatch: pytest.MonkeyPatch) -> None:
     import subprocess
 
-    import replay.provenance as train_cmd
+    import handreplay.replay.provenance as train_cmd
 
     calls: list[list[str]] = []
     toplevel = {"path": str(train_cmd._ROOT)}
@@ -231,7 +231,7 @@ def test_git_provenance_only_from_the_projects_own_checkout(monkeypatch: pytest.
 
 def test_train_refuses_bad_keypoints(tmp_path: Path, recordings: list[Path], capsys: pytest.CaptureFixture[str],
                                      monkeypatch: pytest.MonkeyPatch) -> None:
-    from recorder.mcap_io import read_recording
+    from handreplay.recorder.mcap_io import read_recording
     from test_mcap_io import _write_unvalidated
 
     rec = read_recording(recordings[0])

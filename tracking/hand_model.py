@@ -37,8 +37,8 @@ from typing import Mapping
 
 import numpy as np
 
-from tracking.camera import Camera
-from tracking.rotations import matrix_to_rotvec, quat_multiply, quat_normalize, rot_y, rot_z, rotvec_to_matrix, rotvec_to_quat
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.rotations import matrix_to_rotvec, quat_multiply, quat_normalize, rot_y, rot_z, rotvec_to_matrix, rotvec_to_quat
 
 N_POSE = 27
 N_FINGER_ANGLES = 20

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tracking.hand_model import (
+from handreplay.tracking.hand_model import (
     FINGER_BONES,
     FINGER_KEYPOINTS,
     N_INCREMENT,
@@ -37,7 +37,7 @@ from tracking.hand_model import (
     forward_kinematics_jacobian_local,
     palm_frame,
 )
-from tracking.rotations import matrix_to_quat, matrix_to_rotvec, quat_to_matrix, rotvec_to_matrix
+from handreplay.tracking.rotations import matrix_to_quat, matrix_to_rotvec, quat_to_matrix, rotvec_to_matrix
 
 #: Keypoints of the rigid palm: wrist, thumb CMC and the four finger MCPs.
 PALM_KEYPOINTS: np.ndarray = np.array([0, 1, 5, 9, 13, 17])

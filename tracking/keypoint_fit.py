@@ -21,8 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from tracking.camera import Camera
-from tracking.hand_model import (
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import (
     N_INCREMENT,
     POSE_LOWER,
     POSE_UPPER,
@@ -33,8 +33,8 @@ from tracking.hand_model import (
     project_keypoints,
     projected_jacobian_local,
 )
-from tracking.rotations import quat_multiply, rotvec_to_quat
-from tracking.tracker import Observation
+from handreplay.tracking.rotations import quat_multiply, rotvec_to_quat
+from handreplay.tracking.tracker import Observation
 
 DEFAULT_SIGMA_PX = 4.0
 """Pixel scale s of the robust likelihood: about twice a good detector's keypoint noise."""

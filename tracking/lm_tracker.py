@@ -73,8 +73,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import least_squares
 
-from tracking.camera import Camera
-from tracking.hand_model import (
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import (
     N_FINGER_ANGLES,
     N_INCREMENT,
     POSE_LOWER,
@@ -86,10 +86,10 @@ from tracking.hand_model import (
     project_keypoints,
     projected_jacobian_local,
 )
-from tracking.keypoint_fit import initial_pose
-from tracking.motion_model import MotionModel
-from tracking.switching import SwitchingCriterion, SwitchingSettings
-from tracking.tracker import (
+from handreplay.tracking.keypoint_fit import initial_pose
+from handreplay.tracking.motion_model import MotionModel
+from handreplay.tracking.switching import SwitchingCriterion, SwitchingSettings
+from handreplay.tracking.tracker import (
     MODEL_FREE,
     Decision,
     Estimate,

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tracking.alignment import DEFAULT_KEY_PHASES, dtw_phases, warp
-from tracking.ppca import gaussian_loglik
+from handreplay.tracking.alignment import DEFAULT_KEY_PHASES, dtw_phases, warp
+from handreplay.tracking.ppca import gaussian_loglik
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 PHASE_GRID_STEPS = 8

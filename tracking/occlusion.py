@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tracking.hand_model import N_KEYPOINTS
+from handreplay.tracking.hand_model import N_KEYPOINTS
 
 FINGERS = ("thumb", "index", "middle", "ring", "little")
 FINGER_KEYPOINTS = {name: tuple(range(1 + 4 * i, 5 + 4 * i)) for i, name in enumerate(FINGERS)}

@@ -61,8 +61,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from tracking.camera import Camera
-from tracking.hand_model import (
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import (
     N_FINGER_ANGLES,
     N_INCREMENT,
     N_KEYPOINTS,
@@ -75,12 +75,12 @@ from tracking.hand_model import (
     project_keypoints,
     projected_jacobian_local,
 )
-from tracking.keypoint_fit import DEFAULT_SIGMA_PX, initial_pose, log_likelihood
-from tracking.motion_model import MotionModel
-from tracking.resampling import stratified_systematic_resample
-from tracking.rotations import quat_multiply, quat_to_rotvec
-from tracking.switching import SwitchingCriterion, SwitchingSettings
-from tracking.tracker import (
+from handreplay.tracking.keypoint_fit import DEFAULT_SIGMA_PX, initial_pose, log_likelihood
+from handreplay.tracking.motion_model import MotionModel
+from handreplay.tracking.resampling import stratified_systematic_resample
+from handreplay.tracking.rotations import quat_multiply, quat_to_rotvec
+from handreplay.tracking.switching import SwitchingCriterion, SwitchingSettings
+from handreplay.tracking.tracker import (
     MODEL_FREE,
     Estimate,
     Observation,

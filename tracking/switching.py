@@ -28,7 +28,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from tracking.tracker import MODEL_FREE, Decision
+from handreplay.tracking.tracker import MODEL_FREE, Decision
 
 
 @dataclass(frozen=True)

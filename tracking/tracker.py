@@ -19,8 +19,8 @@ from typing import Protocol
 
 import numpy as np
 
-from tracking.hand_model import N_FINGER_ANGLES, N_KEYPOINTS, N_POSE
-from tracking.motion_model import MotionModel
+from handreplay.tracking.hand_model import N_FINGER_ANGLES, N_KEYPOINTS, N_POSE
+from handreplay.tracking.motion_model import MotionModel
 
 MODEL_FREE = "free"
 

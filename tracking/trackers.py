@@ -6,11 +6,11 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from tracking.camera import Camera
-from tracking.hand_model import HandShape
-from tracking.motion_model import MotionModel
-from tracking.switching import SwitchingSettings
-from tracking.tracker import Tracker
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import HandShape
+from handreplay.tracking.motion_model import MotionModel
+from handreplay.tracking.switching import SwitchingSettings
+from handreplay.tracking.tracker import Tracker
 
 TRACKERS = ("pf", "lm", "pf-free", "lm-free")
 """Tracker names, as ``replay run --tracker`` takes them."""
@@ -45,9 +45,9 @@ def make_tracker(
     if not uses_priors(name):
         models = None
     if name.startswith("pf"):
-        from tracking.particle_filter import ParticleFilter
+        from handreplay.tracking.particle_filter import ParticleFilter
 
         return ParticleFilter(camera, shape, models, rng, name=name, n_particles=n_particles, switching=switching)
-    from tracking.lm_tracker import LMTracker
+    from handreplay.tracking.lm_tracker import LMTracker
 
     return LMTracker(camera, shape, models, name=name, switching=switching)

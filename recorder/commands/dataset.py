@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from recorder.dataset import (
+from handreplay.recorder.dataset import (
     Changes,
     Dataset,
     Entry,

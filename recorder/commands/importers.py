@@ -10,10 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
-from recorder.atomic import atomic_path, check_output
-from recorder.errors import EXIT_USER_ERROR, InputError
-from recorder.importers import common
-from recorder.mcap_io import write_recording
+from handreplay.recorder.atomic import atomic_path, check_output
+from handreplay.recorder.errors import EXIT_USER_ERROR, InputError
+from handreplay.recorder.importers import common
+from handreplay.recorder.mcap_io import write_recording
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -88,7 +88,7 @@ _KEYPOSTURE_HELP = """key postures (recorder/importers/keyposture.py):
 
 
 def _run_joints(args: argparse.Namespace) -> int:
-    from recorder.importers import joints
+    from handreplay.recorder.importers import joints
 
     if args.jobs < 1:
         raise InputError(f"--jobs must be at least 1, got {args.jobs}")
@@ -163,7 +163,7 @@ def _add_stb(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_stb(args: argparse.Namespace) -> int:
-    from recorder.importers import stb
+    from handreplay.recorder.importers import stb
 
     _check_simulation(args)
     seq = stb.load_stb(args.path)
@@ -203,7 +203,7 @@ def _add_openpose(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_openpose(args: argparse.Namespace) -> int:
-    from recorder.importers import openpose
+    from handreplay.recorder.importers import openpose
 
     common.check_fps(args.fps)
     camera = common.camera_from_args(args)

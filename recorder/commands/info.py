@@ -9,10 +9,10 @@ import sys
 from collections import Counter
 from typing import Any
 
-import schemas as S
-from recorder.errors import InputError
-from recorder.mcap_io import RecordingReader, recover_recording
-from recorder.recording import Recording
+import handreplay.schemas as S
+from handreplay.recorder.errors import InputError
+from handreplay.recorder.mcap_io import RecordingReader, recover_recording
+from handreplay.recorder.recording import Recording
 
 _MAX_VALUE = 100
 

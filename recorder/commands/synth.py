@@ -10,11 +10,11 @@ from typing import Any
 
 from tqdm import tqdm
 
-from recorder.errors import InputError
-from recorder.mcap_io import write_recording
-from recorder.synth.actions import ACTIONS, describe_actions
-from recorder.synth.generator import generate_sequence, make_subject, subject_name
-from recorder.synth.presets import DEFAULT_SEED, PRESET_NAMES, PRESETS, SAMPLES, Preset
+from handreplay.recorder.errors import InputError
+from handreplay.recorder.mcap_io import write_recording
+from handreplay.recorder.synth.actions import ACTIONS, describe_actions
+from handreplay.recorder.synth.generator import generate_sequence, make_subject, subject_name
+from handreplay.recorder.synth.presets import DEFAULT_SEED, PRESET_NAMES, PRESETS, SAMPLES, Preset
 
 _DESCRIPTION = """\
 Generate synthetic grasp sequences: subjects with their own hand shape, posture style

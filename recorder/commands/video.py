@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from recorder.atomic import check_output
-from recorder.errors import InputError
-from recorder.importers import common
-from recorder.mcap_io import write_recording
+from handreplay.recorder.atomic import check_output
+from handreplay.recorder.errors import InputError
+from handreplay.recorder.importers import common
+from handreplay.recorder.mcap_io import write_recording
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -42,7 +42,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from recorder.importers import video
+    from handreplay.recorder.importers import video
 
     if args.fps is not None:
         common.check_fps(args.fps)

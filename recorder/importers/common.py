@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from recorder.errors import InputError
-from tracking.camera import Camera
+from handreplay.recorder.errors import InputError
+from handreplay.tracking.camera import Camera
 
 #: Bounds of ``--fps``: below MIN_FPS a long sequence's nanosecond timestamps leave int64,
 #: above MAX_FPS no camera we import from runs.
@@ -235,7 +235,7 @@ class FitResult:
 
 def fit_sequence(joints: np.ndarray) -> FitResult:
     """Calibrate the hand shape on one sequence's joints (right hand) and fit every frame."""
-    from tracking.ik import calibrate_shape, fit_poses
+    from handreplay.tracking.ik import calibrate_shape, fit_poses
 
     shape = calibrate_shape(joints)
     poses, residual = fit_poses(joints, shape)

@@ -53,13 +53,13 @@ from pathlib import Path
 
 import numpy as np
 
-from recorder.atomic import check_output
-from recorder.errors import InputError
-from recorder.importers import common, keyposture
-from recorder.mcap_io import write_recording
-from recorder.recording import Execution, Recording, SequenceInfo
-from tracking.camera import Camera
-from tracking.ik import valid_frames
+from handreplay.recorder.atomic import check_output
+from handreplay.recorder.errors import InputError
+from handreplay.recorder.importers import common, keyposture
+from handreplay.recorder.mcap_io import write_recording
+from handreplay.recorder.recording import Execution, Recording, SequenceInfo
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.ik import valid_frames
 
 REQUIRED_ARRAYS = ("joints", "valid", "seq_first_frame", "seq_frames")
 REQUIRED_COLUMNS = ("seq", "subject", "side")

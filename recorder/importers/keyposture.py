@@ -45,7 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.signal import find_peaks
 
-from tracking.alignment import DEFAULT_KEY_PHASES, frame_phases
+from handreplay.tracking.alignment import DEFAULT_KEY_PHASES, frame_phases
 
 SPEED_WINDOW = 5
 APERTURE_WINDOW = 3

@@ -31,11 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
-from recorder.errors import InputError
-from recorder.importers import common
-from recorder.recording import Recording, SequenceInfo
-from tracking.camera import Camera
-from tracking.hand_model import default_shape
+from handreplay.recorder.errors import InputError
+from handreplay.recorder.importers import common
+from handreplay.recorder.recording import Recording, SequenceInfo
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import default_shape
 
 #: Largest |x| or |y| accepted (pixels): far beyond any image, well within float32.
 MAX_PIXEL = 1e7

@@ -37,12 +37,12 @@ from pathlib import Path
 
 import numpy as np
 
-from recorder.errors import InputError
-from recorder.importers import common
-from recorder.recording import FREE_LABEL, Recording, SequenceInfo
-from tracking.camera import Camera
-from tracking.hand_model import forward_kinematics
-from tracking.ik import valid_frames
+from handreplay.recorder.errors import InputError
+from handreplay.recorder.importers import common
+from handreplay.recorder.recording import FREE_LABEL, Recording, SequenceInfo
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import forward_kinematics
+from handreplay.tracking.ik import valid_frames
 
 JOINT0_NOTE = "wrist estimated as 2 * STB palm centre - mean(MCP 5, 9, 13, 17); not measured"
 
@@ -113,7 +113,7 @@ def load_stb(path: str | Path) -> StbSequence:
 
 def estimate_wrist(joints: np.ndarray) -> np.ndarray:
     """Joints with joint 0 (STB palm centre p) replaced by the wrist ``2 p - m`` (module docstring)."""
-    from tracking.ik import wrist_from_palm_centre
+    from handreplay.tracking.ik import wrist_from_palm_centre
 
     return wrist_from_palm_centre(joints)
 

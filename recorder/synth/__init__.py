@@ -2,21 +2,21 @@
 
 Typical use::
 
-    from recorder.synth import generate_sequence, make_subject
+    from handreplay.recorder.synth import generate_sequence, make_subject
     recording = generate_sequence(make_subject(seed=0, index=3), ["tripod", "spherical"],
                                   executions_per_action=2)
 
 ``recorder synth`` (``recorder/commands/synth.py``) writes such sequences to MCAP.
 """
 
-from recorder.synth.actions import (
+from handreplay.recorder.synth.actions import (
     ACTIONS,
     DEFAULT_ACTIONS,
     Action,
     get_action,
     style_synergies,
 )
-from recorder.synth.generator import (
+from handreplay.recorder.synth.generator import (
     Subject,
     SynthSettings,
     generate_dataset,
@@ -24,7 +24,7 @@ from recorder.synth.generator import (
     make_subject,
     make_subjects,
 )
-from recorder.synth.presets import PRESETS, Preset
+from handreplay.recorder.synth.presets import PRESETS, Preset
 
 __all__ = [
     "ACTIONS",

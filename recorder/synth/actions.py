@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tracking.hand_model import N_FINGER_ANGLES, POSE_LOWER, POSE_UPPER
+from handreplay.tracking.hand_model import N_FINGER_ANGLES, POSE_LOWER, POSE_UPPER
 
 KEY_POSTURE_NAMES = ("start", "middle", "end")
 """Names of the three key postures of every action, in time order."""

@@ -67,24 +67,24 @@ from dataclasses import asdict, dataclass, field, fields
 import numpy as np
 from scipy.interpolate import CubicHermiteSpline, PchipInterpolator
 
-from recorder.recording import FREE_LABEL, Execution, Recording, SequenceInfo
-from recorder.synth.actions import (
+from handreplay.recorder.recording import FREE_LABEL, Execution, Recording, SequenceInfo
+from handreplay.recorder.synth.actions import (
     KEY_PHASES,
     Action,
     finger_limits,
     get_action,
     style_synergies,
 )
-from tracking.alignment import frame_phases
-from tracking.camera import Camera, default_camera
-from tracking.hand_model import (
+from handreplay.tracking.alignment import frame_phases
+from handreplay.tracking.camera import Camera, default_camera
+from handreplay.tracking.hand_model import (
     HandShape,
     default_shape,
     forward_kinematics,
     forward_kinematics_local,
     project_keypoints,
 )
-from tracking.rotations import matrix_to_rotvec, rot_z, rotvec_to_matrix, rotvec_to_quat
+from handreplay.tracking.rotations import matrix_to_rotvec, rot_z, rotvec_to_matrix, rotvec_to_quat
 
 GENERATOR_NAME = "recorder.synth"
 GENERATOR_VERSION = 2

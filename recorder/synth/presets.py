@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
-from recorder.synth.actions import DEFAULT_ACTIONS
-from recorder.synth.generator import SynthSettings
+from handreplay.recorder.synth.actions import DEFAULT_ACTIONS
+from handreplay.recorder.synth.generator import SynthSettings
 
 DEFAULT_SEED = 0
 

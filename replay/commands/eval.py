@@ -9,10 +9,10 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from recorder.errors import InputError
-from replay import plots
-from replay.commands.train import expand_recordings as expand_mcaps
-from replay.evaluate import (
+from handreplay.recorder.errors import InputError
+from handreplay.replay import plots
+from handreplay.replay.commands.train import expand_recordings as expand_mcaps
+from handreplay.replay.evaluate import (
     RecordingCache,
     RunMetrics,
     aggregate,
@@ -21,7 +21,7 @@ from replay.evaluate import (
     runs_csv,
     table_csv,
 )
-from tracking.metrics import confusion_counts
+from handreplay.tracking.metrics import confusion_counts
 
 TABLE_COLUMNS = ("tracker", "occlusion", "seeds", "runs", "wa_mpjpe_mm", "occ_wa_mpjpe_mm", "mpjpe_mm", "px",
                  "occ_px", "angle_deg", "action_acc", "free_acc", "action_decided", "latency_frames", "ms_per_frame")

@@ -26,10 +26,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from recorder.dataset import sha256_file
-from recorder.errors import InputError
-from replay.commands.eval import COLUMN_LABELS, TABLE_COLUMNS, write_plots
-from replay.evaluate import (
+from handreplay.recorder.dataset import sha256_file
+from handreplay.recorder.errors import InputError
+from handreplay.replay.commands.eval import COLUMN_LABELS, TABLE_COLUMNS, write_plots
+from handreplay.replay.evaluate import (
     RunMetrics,
     aggregate,
     format_value,
@@ -37,9 +37,9 @@ from replay.evaluate import (
     runs_csv,
     table_csv,
 )
-from replay.provenance import code_version
-from replay.sweep import Job, JobResult, grid, sweep_with_bar
-from tracking.trackers import DEFAULT_PARTICLES, TRACKERS
+from handreplay.replay.provenance import code_version
+from handreplay.replay.sweep import Job, JobResult, grid, sweep_with_bar
+from handreplay.tracking.trackers import DEFAULT_PARTICLES, TRACKERS
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_DATA = ROOT.parent / "shared" / "data"
@@ -259,7 +259,7 @@ def _import(argv: list[str], out: Path, marker: Path, log: Callable[[str], None]
     """
     if out.exists() and marker.is_file() and json.loads(marker.read_text()) == argv:
         return
-    from recorder.cli import main as recorder_main
+    from handreplay.recorder.cli import main as recorder_main
 
     log(f"recorder {shlex.join(argv)}")
     with contextlib.redirect_stdout(sys.stderr):
@@ -295,7 +295,7 @@ def _prepare_dexycb(exp: Prepared, spec: Mapping[str, Any], source: Path, cache:
                 log, jobs)
     priors = _trained_priors_path(cache, spec)
     if not priors.is_file():
-        from replay.cli import main as replay_main
+        from handreplay.replay.cli import main as replay_main
 
         training = _pairs(sorted(train_dir.glob("*.mcap")), spec.get("train_per_pair"))
         log(f"replay train ({len(training)} recordings of subjects {_subjects(spec['train_subjects'])}) -> {priors}")
@@ -309,7 +309,7 @@ def _prepare_dexycb(exp: Prepared, spec: Mapping[str, Any], source: Path, cache:
 
 def _span(path: Path) -> tuple[int, int]:
     """(first frame with all 21 keypoints observed, frame count)."""
-    from recorder.mcap_io import read_recording
+    from handreplay.recorder.mcap_io import read_recording
 
     keypoints = read_recording(path).keypoints
     visible = (keypoints[:, :, 2] > 0).all(axis=1)

@@ -15,11 +15,11 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import schemas as S
-from recorder.dataset import Dataset, check_membership, find_dataset, sha256_file
-from recorder.errors import InputError
-from replay.commands.recover import read_metadata
-from replay.priors import load_priors
+import handreplay.schemas as S
+from handreplay.recorder.dataset import Dataset, check_membership, find_dataset, sha256_file
+from handreplay.recorder.errors import InputError
+from handreplay.replay.commands.recover import read_metadata
+from handreplay.replay.priors import load_priors
 
 _ZIP_MAGIC = b"PK\x03\x04"
 _MCAP_MAGIC = b"\x89MCAP0\r\n"

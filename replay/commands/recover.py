@@ -43,9 +43,9 @@ from mcap.records import Attachment, Channel, Chunk, Header, Message, Metadata, 
 from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from recorder.atomic import atomic_path
-from recorder.errors import InputError
-from recorder.mcap_reader import (
+from handreplay.recorder.atomic import atomic_path
+from handreplay.recorder.errors import InputError
+from handreplay.recorder.mcap_reader import (
     _open,  # the one place that opens an .mcap input with user errors
 )
 
@@ -428,7 +428,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _rebuild_recording(tmp: Path, result: Salvage) -> dict[str, Any]:
     """Rewrite the raw salvage at ``tmp`` as a valid recording of its complete frames."""
-    from recorder.mcap_io import recover_recording, write_recording
+    from handreplay.recorder.mcap_io import recover_recording, write_recording
 
     try:
         recovered = recover_recording(tmp)

@@ -11,19 +11,19 @@ from typing import Any
 import rerun as rr
 from tqdm import tqdm
 
-import schemas as S
-from recorder.atomic import atomic_path, check_output
-from recorder.dataset import check_membership, sha256_file
-from recorder.errors import InputError
-from recorder.mcap_io import RecordingReader
-from replay.priors import load_priors
-from replay.provenance import code_version
-from replay.rerun_log import open_stream
-from replay.run_io import open_run
-from replay.run_rerun import RerunRunLogger, run_blueprint
-from replay.runner import Summary, replay_frames, rngs, run_id, run_mask
-from tracking.occlusion import parse_occlusion
-from tracking.trackers import DEFAULT_PARTICLES, TRACKERS, make_tracker, uses_priors
+import handreplay.schemas as S
+from handreplay.recorder.atomic import atomic_path, check_output
+from handreplay.recorder.dataset import check_membership, sha256_file
+from handreplay.recorder.errors import InputError
+from handreplay.recorder.mcap_io import RecordingReader
+from handreplay.replay.priors import load_priors
+from handreplay.replay.provenance import code_version
+from handreplay.replay.rerun_log import open_stream
+from handreplay.replay.run_io import open_run
+from handreplay.replay.run_rerun import RerunRunLogger, run_blueprint
+from handreplay.replay.runner import Summary, replay_frames, rngs, run_id, run_mask
+from handreplay.tracking.occlusion import parse_occlusion
+from handreplay.tracking.trackers import DEFAULT_PARTICLES, TRACKERS, make_tracker, uses_priors
 
 BUNDLED_PRIORS = Path(__file__).resolve().parents[2] / "recordings" / "priors.npz"
 """Priors trained on the bundled synthetic recordings: the default where the checkout has them."""

@@ -6,13 +6,13 @@ import argparse
 import sys
 from pathlib import Path
 
-from recorder.errors import InputError
-from replay.commands.eval import COLUMN_LABELS, TABLE_COLUMNS, write_outputs
-from replay.commands.run import BUNDLED_PRIORS
-from replay.commands.train import expand_recordings as expand_mcaps
-from replay.evaluate import aggregate, markdown_table
-from replay.sweep import grid, sweep_with_bar
-from tracking.trackers import DEFAULT_PARTICLES, TRACKERS
+from handreplay.recorder.errors import InputError
+from handreplay.replay.commands.eval import COLUMN_LABELS, TABLE_COLUMNS, write_outputs
+from handreplay.replay.commands.run import BUNDLED_PRIORS
+from handreplay.replay.commands.train import expand_recordings as expand_mcaps
+from handreplay.replay.evaluate import aggregate, markdown_table
+from handreplay.replay.sweep import grid, sweep_with_bar
+from handreplay.tracking.trackers import DEFAULT_PARTICLES, TRACKERS
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:

@@ -8,10 +8,10 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from recorder.atomic import check_output
-from recorder.dataset import check_membership, sha256_file
-from recorder.errors import InputError
-from replay.priors import (
+from handreplay.recorder.atomic import check_output
+from handreplay.recorder.dataset import check_membership, sha256_file
+from handreplay.recorder.errors import InputError
+from handreplay.replay.priors import (
     MAX_FRAMES,
     TrainingSource,
     check_training_settings,
@@ -21,7 +21,7 @@ from replay.priors import (
     train_priors,
     unconverged_actions,
 )
-from replay.provenance import code_version
+from handreplay.replay.provenance import code_version
 
 DEFAULT_COMPONENTS = 4
 SHOWN_RECORDINGS = 5
@@ -83,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
     # before hours of training, not after
     check_output(args.out, overwrite=args.force, what="priors file", inputs=paths)
     # imported here so that `replay --help` does not load the MCAP stack
-    from recorder.mcap_io import read_recording
+    from handreplay.recorder.mcap_io import read_recording
 
     sources = []
     seen: dict[str, Path] = {}

@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from recorder.atomic import check_output
-from recorder.dataset import sha256_file
-from recorder.mcap_io import RecordingReader
-from replay.rerun_log import write_rrd
+from handreplay.recorder.atomic import check_output
+from handreplay.recorder.dataset import sha256_file
+from handreplay.recorder.mcap_io import RecordingReader
+from handreplay.replay.rerun_log import write_rrd
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
