@@ -280,9 +280,9 @@ def _read_run(path: Path) -> None:
 
 
 def _read_metadata(path: Path) -> None:
-    from handreplay.replay.commands.recover import read_metadata
+    from handreplay.recorder.mcap_format import read_metadata
 
-    read_metadata(path)
+    read_metadata(path, salvage=True)
 
 
 READERS: dict[str, tuple[Callable[[Path], object], ...]] = {

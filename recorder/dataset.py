@@ -65,6 +65,7 @@ from typing import Any, Self
 
 from handreplay.recorder.atomic import atomic_path
 from handreplay.recorder.errors import InputError
+from handreplay.recorder.inputs import open_input
 
 STORE = ".handreplay"
 VERSION_FORMAT = "handreplay.dataset.version"
@@ -178,7 +179,7 @@ def sha256_file(path: str | os.PathLike[str], progress: Callable[[int], object] 
     buffer = bytearray(HASH_BLOCK)
     view = memoryview(buffer)
     try:
-        with open(path, "rb", buffering=0) as f:
+        with open_input(path) as f:
             while n := f.readinto(buffer):  # type: ignore[attr-defined]
                 digest.update(view[:n])
                 if progress is not None:
@@ -581,11 +582,11 @@ def _describe(root: Path, rel: str, progress: Callable[[int], object]) -> Entry 
     from handreplay.recorder.mcap_io import RecordingReader
 
     path = root / rel
-    digest = sha256_file(path, progress)
-    try:
-        with RecordingReader(path) as reader:
+    try:  # one pass: the hash and the CRC check read each byte once
+        with RecordingReader(path, sha256=True, progress=progress) as reader:
             info = reader.info
-            return Entry(rel, digest, path.stat().st_size, reader.n_frames, info.subject, info.source,
+            assert reader.sha256 is not None
+            return Entry(rel, reader.sha256, reader.size, reader.n_frames, info.subject, info.source,
                          reader.schema_version, tuple(info.actions))
     except InputError as error:
         return error.message

@@ -1,73 +1,67 @@
 """Read recordings from MCAP: streaming (:class:`RecordingReader`), all at once, or recovered.
 
-Every problem with a file surfaces as :class:`~recorder.errors.InputError`: one line that
-names the file (missing, not MCAP, truncated, CRC mismatch, missing topic, wrong schema,
-undecodable message). Topic contract: ``schemas/TOPICS.md``.
+The container is read through the MCAP layer (``recorder/mcap_format.py``); this module knows
+what the topics mean (``schemas/TOPICS.md``). Every problem with a file surfaces as an
+:class:`~recorder.errors.InputError`: one line that names the file (missing, not a regular
+file, not MCAP, truncated, CRC mismatch, missing topic, wrong schema name or content,
+undecodable message, sizes beyond the file or ``MAX_FRAMES``); damage is a
+``DamagedFileError``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import os
-import struct
-import zlib
-from collections.abc import Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from google.protobuf.message import DecodeError
-from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError
-from mcap.reader import SeekingReader
-from mcap.records import Channel, Chunk, DataEnd, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
-from mcap.summary import Summary
+from mcap.opcode import Opcode
+from mcap.records import Channel, Message, Metadata, Schema
 
 import handreplay.schemas as S
-from handreplay.recorder.errors import InputError
+from handreplay.recorder.errors import (
+    ChecksumError,
+    DamagedFileError,
+    DeclaredSizeError,
+    InputError,
+    NotMcapError,
+    SchemaMismatchError,
+    TruncatedError,
+)
+from handreplay.recorder.mcap_format import (
+    MAGIC,
+    Damage,
+    McapFile,
+    chunk_records,
+    data_crc,
+    mapped,
+    parse_record,
+    read_chunk_record,
+    topics_of,
+    walk,
+)
 from handreplay.recorder.recording import Execution, Recording, SequenceInfo
+from handreplay.recorder.schema_check import schema_mismatch
 from handreplay.schemas.arrays import decode_array
 from handreplay.schemas.messages import MESSAGE_TYPES, POINT_FIELD_TYPES
 from handreplay.schemas.v1 import handreplay_pb2 as pb
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import HandShape
 
-try:  # optional codec errors, so that corrupt chunks never escape as tracebacks
-    from zstandard import ZstdError
-except ImportError:  # pragma: no cover
-    ZstdError = McapError  # type: ignore[misc, assignment]
-
-MAGIC = b"\x89MCAP0\r\n"
-_FOOTER_SIZE = 1 + 8 + 8 + 8 + 4  # opcode, record length, summary_start, summary_offset_start, crc
-_DATA_END_SIZE = 1 + 8 + 4
-_CRC_BLOCK = 1 << 16
-
 _FRAME_TOPICS = (S.TOPIC_KEYPOINTS, S.TOPIC_IMAGE, S.TOPIC_POSE, S.TOPIC_JOINTS, S.TOPIC_LABEL)
 """Per-frame topics that readers decode (the annotations only serve Foxglove)."""
-
-# Errors that the mcap, protobuf and codec libraries raise on damaged bytes.
-_CORRUPT_ERRORS: tuple[type[BaseException], ...] = (
-    McapError,
-    ValueError,  # includes CRCValidationError and UnicodeDecodeError
-    OverflowError,
-    DecodeError,
-    struct.error,
-    EOFError,
-    KeyError,
-    IndexError,
-    ZstdError,
-    MemoryError,
-)
-CORRUPT_ERRORS = _CORRUPT_ERRORS
-"""What other readers of MCAP bytes (run files) catch to report a corrupt file in one line."""
+MAX_FRAMES = 10_000_000
+"""Most frames a recording may declare: 3.8 days at 30 fps (``read_recording`` of that many holds
+2.5 GB of keypoints alone). A file declaring more, or more than its chunks can hold
+(``McapFile.message_bound``), is refused before any array is allocated."""
 
 
 @dataclass(frozen=True)
@@ -95,25 +89,15 @@ class TopicInfo:
     message_count: int
 
 
-@contextmanager
-def _as_input_error(path: Path, what: str) -> Iterator[None]:
-    """Turn the libraries' errors on damaged bytes into one-line ``InputError``s."""
-    try:
-        yield
-    except InputError:
-        raise
-    except _CORRUPT_ERRORS as error:
-        detail = str(error).splitlines()[0] if str(error) else type(error).__name__
-        raise InputError(f"corrupt MCAP file ({what}: {type(error).__name__}: {detail})", path) from None
-
-
 class RecordingReader:
     """Streams a recording frame by frame; the summary, metadata and calibration load at once.
 
     Use as a context manager. ``validate_crcs`` checks the chunk, data-section and summary
-    CRCs (the data-section check reads the file once, in blocks, at open).
+    CRCs (the data-section check reads the file once, in blocks, at open); ``sha256`` hashes
+    the file in that same pass (``reader.sha256``), so a caller that needs both the hash and
+    the frames reads the file twice, not three times; ``progress(n)`` follows that pass.
 
-    Attributes: ``path``, ``info`` (SequenceInfo), ``camera``, ``shape``, ``n_frames``,
+    Attributes: ``path``, ``size``, ``sha256``, ``info`` (SequenceInfo), ``camera``, ``shape``, ``n_frames``,
     ``topics`` (topic -> TopicInfo), ``metadata`` (record name -> dict), ``image_format``,
     ``schema_version``, ``library`` (header), ``start_ns``/``end_ns`` (first/last log time),
     and the flags ``has_poses``, ``has_joints``, ``has_labels``, ``has_images`` (topic present;
@@ -121,14 +105,18 @@ class RecordingReader:
     whole frames, ``messages(topic)`` the decoded messages of one topic.
     """
 
-    def __init__(self, path: str | os.PathLike[str], *, validate_crcs: bool = True) -> None:
+    def __init__(self, path: str | os.PathLike[str], *, validate_crcs: bool = True, sha256: bool = False,
+                 progress: Callable[[int], object] | None = None) -> None:
         self.path = Path(path)
-        self._validate_crcs = validate_crcs
-        self._file = _open(self.path)
+        self._mcap = McapFile(self.path, validate_crcs=validate_crcs, sha256=sha256, progress=progress)
+        self.sha256: str | None = self._mcap.sha256
+        """Hex sha256 of the file's bytes when opened with ``sha256=True`` (same pass as the CRC check)."""
+        self.size = self._mcap.size
+        """The file's size in bytes (as opened)."""
         try:
             self._load()
         except BaseException:
-            self._file.close()
+            self._mcap.close()
             raise
 
     # -- context management
@@ -139,36 +127,37 @@ class RecordingReader:
         self.close()
 
     def close(self) -> None:
-        self._file.close()
+        self._mcap.close()
 
     # -- loading
     def _load(self) -> None:
-        path, f = self.path, self._file
-        _check_envelope(f, path, validate_crcs=self._validate_crcs)
-        with _as_input_error(path, "header and summary"):
-            self._reader = SeekingReader(f, validate_crcs=self._validate_crcs)
-            self.library = self._reader.get_header().library
-            summary = self._reader.get_summary()
-        if summary is None or summary.statistics is None:
-            raise InputError(
-            "no summary section (not written by a complete writer; try `recorder info --recover`)", path
-        )
-        self._summary = summary
-        self.topics = _topics(summary, path)
+        path, mcap = self.path, self._mcap
+        summary = mcap.summary
+        self.library = mcap.header.library
+        if summary.statistics is None:
+            raise TruncatedError(
+                "no summary statistics (not written by a complete writer; try `recorder info --recover`)", path)
+        channels = topics_of(summary, path)
+        counts = summary.statistics.channel_message_counts
+        self.topics = {
+            topic: TopicInfo(
+                topic=topic,
+                schema=schema.name if schema is not None else "",
+                message_encoding=channel.message_encoding
+                if schema is None or schema.encoding == S.SCHEMA_ENCODING
+                else f"{channel.message_encoding}/{schema.encoding}",
+                message_count=int(counts.get(channel.id, 0)),
+            )
+            for topic, (channel, schema) in channels.items()
+        }
         self.start_ns = int(summary.statistics.message_start_time)
         self.end_ns = int(summary.statistics.message_end_time)
-        for topic, spec in S.RECORDING_TOPICS.items():
-            info = self.topics.get(topic)
-            if info is None:
-                if spec.required:
-                    raise InputError(f"required topic {topic} ({spec.schema}) is missing", path)
-                continue
-            if info.schema != spec.schema or info.message_encoding != S.MESSAGE_ENCODING:
-                raise InputError(
-                    f"topic {topic} has schema {info.schema!r} ({info.message_encoding}), expected {spec.schema!r}",
-                    path,
-                )
+        check_topics(channels, S.RECORDING_TOPICS, path)
+        self._channel_ids = {topic: channel.id for topic, (channel, _schema) in channels.items()}
         self.n_frames = self.topics[S.TOPIC_KEYPOINTS].message_count
+        if self.n_frames > MAX_FRAMES:
+            raise DeclaredSizeError(f"the summary declares {self.n_frames} frames, above the cap of {MAX_FRAMES} "
+                                    "(recorder.mcap_reader.MAX_FRAMES)", path)
         for topic, spec in S.RECORDING_TOPICS.items():
             if topic not in self.topics or topic == S.TOPIC_ANNOTATIONS:
                 continue
@@ -181,56 +170,29 @@ class RecordingReader:
         self.has_labels = S.TOPIC_LABEL in self.topics
         self.has_images = S.TOPIC_IMAGE in self.topics
         self._frame_topics = [t for t in _FRAME_TOPICS if t in self.topics]
-        with _as_input_error(self.path, "metadata"):
-            records = [(m.name, dict(m.metadata)) for m in self._reader.iter_metadata()]
-        self.metadata, self.schema_version, n_frames, self.image_format, self.info = _parse_metadata(records, self.path)
+        self.metadata, self.schema_version, n_frames, self.image_format, self.info = _parse_metadata(
+            mcap.metadata(), path)
         if n_frames != self.n_frames:
-            raise InputError(f"metadata says {n_frames} frames, topic {S.TOPIC_KEYPOINTS} has {self.n_frames}", self.path)
+            raise InputError(f"metadata says {n_frames} frames, topic {S.TOPIC_KEYPOINTS} has {self.n_frames}", path)
         found: dict[str, bytes] = {}
-        with _as_input_error(self.path, "messages"):
-            for _schema, channel, message in self._reader.iter_messages(
-                topics=[S.TOPIC_CALIBRATION, S.TOPIC_SHAPE], log_time_order=False
-            ):
-                found[channel.topic] = message.data
-        self.camera, self.shape = _camera_and_shape(found, self.path)
+        for topic, _log_time, data in self._iter_messages([S.TOPIC_CALIBRATION, S.TOPIC_SHAPE]):
+            found.setdefault(topic, data)
+        self.camera, self.shape = _camera_and_shape(found, path)
 
     def frames(self) -> Iterator[Frame]:
         """Yield the frames in order, one chunk of the file in memory at a time."""
-        with _as_input_error(self.path, "messages"):
-            count = 0
-            for frame in _group_frames(self._iter_messages(self._frame_topics), self._frame_topics, self.path):
-                count += 1
-                yield frame
+        count = 0
+        for frame in _group_frames(self._iter_messages(self._frame_topics), self._frame_topics, self.path):
+            count += 1
+            yield frame
         if count != self.n_frames:
             raise InputError(f"found {count} frames, the summary says {self.n_frames}", self.path)
 
     def _iter_messages(self, topics: list[str]) -> Iterator[tuple[str, int, bytes]]:
-        """``(topic, log_time, data)`` of ``topics`` in log-time order, one chunk in memory."""
-        # Files we write are in time order, and the library's log-time merge is slow (a heap over
-        # every message): read in file order when the chunks do not overlap in time.
-        chunks = sorted(self._summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
-        if all(a.message_end_time <= b.message_start_time for a, b in zip(chunks, chunks[1:])):
-            return self._file_order_messages(topics)
-        return (
-            (channel.topic, message.log_time, message.data)
-            for _schema, channel, message in self._reader.iter_messages(topics=topics, log_time_order=True)
-        )
-
-    def _file_order_messages(self, topics: list[str]) -> Iterator[tuple[str, int, bytes]]:
-        """``(topic, log_time, data)`` chunk after chunk in file order, one chunk in memory."""
-        wanted = {cid: c.topic for cid, c in self._summary.channels.items() if c.topic in topics}
-        for index in sorted(self._summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
-            if not wanted.keys() & index.message_index_offsets.keys():
-                continue
-            self._file.seek(index.chunk_start_offset + 1 + 8)  # past opcode and record length
-            chunk = Chunk.read(ReadDataStream(self._file))
-            messages = [
-                (wanted[record.channel_id], record.log_time, record.data)
-                for record in breakup_chunk(chunk, validate_crc=self._validate_crcs)
-                if isinstance(record, Message) and record.channel_id in wanted
-            ]
-            messages.sort(key=lambda m: m[1])  # stable; MCAP does not order messages inside a chunk
-            yield from messages
+        """``(topic, log_time, data)`` of ``topics`` in log-time order; only their chunks are decompressed."""
+        by_id = {self._channel_ids[t]: t for t in topics if t in self._channel_ids}
+        for message in self._mcap.messages(by_id):
+            yield by_id[message.channel_id], message.log_time, message.data
 
     def keypoints(self) -> Iterator[np.ndarray]:
         """Each frame's (21, 3) keypoints in order, checked as ``frames()`` checks them."""
@@ -245,13 +207,12 @@ class RecordingReader:
         if spec is None or topic not in self.topics:
             raise InputError(f"topic {topic} is not in this recording", self.path)
         message_type = MESSAGE_TYPES[spec.schema]
-        with _as_input_error(self.path, "messages"):
-            last = -1
-            for _topic, log_time, data in self._iter_messages([topic]):
-                if log_time < last:
-                    raise InputError(f"topic {topic}: messages are not in log-time order", self.path)
-                last = log_time
-                yield log_time, _decode(message_type, data, topic, self.path)
+        last = -1
+        for _topic, log_time, data in self._iter_messages([topic]):
+            if log_time < last:
+                raise InputError(f"topic {topic}: messages are not in log-time order", self.path)
+            last = log_time
+            yield log_time, _decode(message_type, data, topic, self.path)
 
 
 def read_recording(path: str | os.PathLike[str], *, validate_crcs: bool = True) -> Recording:
@@ -282,48 +243,56 @@ class Recovered:
 def recover_recording(path: str | os.PathLike[str]) -> Recovered:
     """Read every complete frame of a damaged (e.g. truncated) recording, linearly.
 
-    Chunks are read one after the other with their CRCs checked, until the end of the
-    file or the first damaged record; frames are kept up to the first incomplete one.
-    Unlike ``read_recording`` this holds all messages in memory. Raises ``InputError``
-    when not even the calibration, shape and metadata survive.
+    Records are walked from the start (``recorder.mcap_format.walk``), chunks decompressed with
+    their CRCs checked, until the end of the data section or the first damaged record; frames
+    are kept up to the first incomplete one. Unlike ``read_recording`` this holds all messages
+    in memory. Raises ``InputError`` when not even the calibration, shape and metadata survive.
     """
     path = Path(path)
-    with _open(path) as f:
-        if f.read(len(MAGIC)) != MAGIC:
-            raise InputError("not an MCAP file (bad magic bytes)", path)
-        f.seek(0)
-        schemas: dict[int, Schema] = {}
-        channels: dict[int, Channel] = {}
-        metadata: list[tuple[str, dict[str, str]]] = []
-        messages: list[tuple[str, int, bytes]] = []
-        stopped: str | None = None
-        try:
-            for record in StreamReader(f, skip_magic=False, validate_crcs=True).records:
-                if isinstance(record, Schema):
-                    schemas[record.id] = record
-                elif isinstance(record, Channel):
-                    channels[record.id] = record
-                elif isinstance(record, Metadata):
-                    metadata.append((record.name, dict(record.metadata)))
-                elif isinstance(record, Message):
-                    channel = channels.get(record.channel_id)
-                    if channel is not None:
-                        messages.append((channel.topic, record.log_time, record.data))
-                elif isinstance(record, DataEnd):
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    metadata: list[tuple[str, dict[str, str]]] = []
+    messages: list[tuple[str, int, bytes]] = []
+    stopped: str | None = None
+
+    def take(record: Any) -> None:
+        if isinstance(record, Schema):
+            schemas.setdefault(record.id, record)
+        elif isinstance(record, Channel):
+            channels.setdefault(record.id, record)
+        elif isinstance(record, Metadata):
+            metadata.append((record.name, dict(record.metadata)))
+        elif isinstance(record, Message):
+            channel = channels.get(record.channel_id)
+            if channel is not None:
+                messages.append((channel.topic, record.log_time, record.data))
+
+    with mapped(path) as buf:
+        if buf[: len(MAGIC)] != MAGIC:
+            raise NotMcapError("not an MCAP file (bad magic bytes)", path)
+        for item in walk(buf, path, resync=False):
+            if isinstance(item, Damage):
+                stopped = f"{item.kind.__name__}: {item.what}"
+                break
+            offset, opcode, body = item
+            try:
+                if opcode == Opcode.CHUNK:
+                    for record in chunk_records(read_chunk_record(body, path, offset), path, offset):
+                        take(record)
+                elif opcode == Opcode.DATA_END:
+                    expected_crc = int.from_bytes(body[:4], "little") if len(body) >= 4 else 0
+                    if expected_crc and data_crc(buf, offset) != expected_crc:
+                        raise ChecksumError("the data section's CRC does not match", path, offset=offset)
                     break
-        except _CORRUPT_ERRORS as error:
-            detail = str(error).splitlines()[0] if str(error).strip() else "the file ends inside a record"
-            stopped = f"{type(error).__name__}: {detail}"
+                elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA, Opcode.MESSAGE):
+                    take(parse_record(opcode, body, path, offset))
+            except DamagedFileError as error:
+                stopped = f"{type(error).__name__}: {error.message}"
+                break
     _, _, expected, image_format, info = _parse_metadata(metadata, path)
-    topics = {}
-    for channel in channels.values():
-        schema = schemas.get(channel.schema_id)
-        topics[channel.topic] = schema.name if schema is not None else ""
-    for topic, spec in S.RECORDING_TOPICS.items():
-        if topic in topics and topics[topic] != spec.schema:
-            raise InputError(f"topic {topic} has schema {topics[topic]!r}, expected {spec.schema!r}", path)
-    if S.TOPIC_KEYPOINTS not in topics:
-        raise InputError(f"required topic {S.TOPIC_KEYPOINTS} is missing ({stopped or 'not in the file'})", path)
+    found = {channel.topic: (channel, schemas.get(channel.schema_id)) for channel in channels.values()}
+    check_topics(found, S.RECORDING_TOPICS, path, required=(S.TOPIC_KEYPOINTS,))
+    topics = set(found)
     frame_topics = [t for t in _FRAME_TOPICS if t in topics]
     once: dict[str, bytes] = {}
     per_frame: list[tuple[str, int, bytes]] = []
@@ -412,6 +381,29 @@ def _put_array(arrays: dict[str, np.ndarray | None], name: str, value: np.ndarra
         if value.dtype != column.dtype:  # type: ignore[union-attr]
             raise InputError(f"frame {i}: {name} has dtype {value.dtype}, frame 0 has {column.dtype}", path)  # type: ignore[union-attr]
         column[i] = value
+
+
+def check_topics(channels: Mapping[str, tuple[Channel, Schema | None]], contract: Mapping[str, S.TopicSpec],
+                 path: Path, *, required: tuple[str, ...] | None = None) -> None:
+    """Every required topic of ``contract`` present, and every present one with our schema: name,
+    encodings and content (``recorder.schema_check``). ``required`` overrides the contract's list."""
+    for topic, spec in contract.items():
+        entry = channels.get(topic)
+        if entry is None:
+            if (spec.required if required is None else topic in required):
+                raise InputError(f"required topic {topic} ({spec.schema}) is missing", path)
+            continue
+        channel, schema = entry
+        name = schema.name if schema is not None else ""
+        encoding = channel.message_encoding if schema is None or schema.encoding == S.SCHEMA_ENCODING \
+            else f"{channel.message_encoding}/{schema.encoding}"
+        if name != spec.schema or encoding != S.MESSAGE_ENCODING:
+            raise InputError(f"topic {topic} has schema {name!r} ({encoding}), expected {spec.schema!r}", path)
+        assert schema is not None
+        problem = schema_mismatch(spec.schema, schema.data)
+        if problem is not None:
+            raise SchemaMismatchError(f"topic {topic}: schema {spec.schema} is not ours: {problem} (refused: "
+                                      "decoding it as ours would misread its fields)", path)
 
 
 def _parse_metadata(
@@ -517,89 +509,6 @@ def _decode_frame(group: Mapping[str, bytes], index: int, log_time: int, frame_t
         fit_residual=fit_residual,
         image=image,
     )
-
-
-def _open(path: Path) -> IO[bytes]:
-    if not path.exists():
-        raise InputError("no such file", path)
-    if path.is_dir():
-        raise InputError("is a directory, expected an .mcap file", path)
-    try:
-        return open(path, "rb")
-    except OSError as error:
-        raise InputError(f"cannot open: {error.strerror}", path) from None
-
-
-def _check_envelope(f: IO[bytes], path: Path, *, validate_crcs: bool) -> None:
-    """Magic at both ends, footer, and (optionally) the summary and data-section CRCs."""
-    size = f.seek(0, io.SEEK_END)
-    f.seek(0)
-    head = f.read(len(MAGIC))
-    if head != MAGIC:
-        raise InputError("not an MCAP file (bad magic bytes)", path)
-    if size < 2 * len(MAGIC) + _FOOTER_SIZE:
-        raise InputError(f"truncated MCAP file ({size} bytes, no footer)", path)
-    f.seek(size - len(MAGIC) - _FOOTER_SIZE)
-    footer = f.read(_FOOTER_SIZE + len(MAGIC))
-    if footer[-len(MAGIC) :] != MAGIC or footer[0] != 0x02:
-        raise InputError(
-            "truncated MCAP file (no footer at the end; `recorder info --recover` reads the complete chunks)",
-            path,
-        )
-    _, summary_start, _summary_offset_start, summary_crc = struct.unpack_from("<QQQI", footer, 1)
-    footer_start = size - len(MAGIC) - _FOOTER_SIZE
-    if summary_start == 0:  # the MCAP spec's "no summary section"
-        raise InputError(
-            "no summary section (not written by a complete writer; try `recorder info --recover`)", path
-        )
-    if not 0 < summary_start <= footer_start:
-        raise InputError("corrupt MCAP file (footer points outside the file)", path)
-    if validate_crcs:
-        _check_crcs(f, path, summary_start, footer_start, summary_crc)
-    f.seek(0)
-
-
-def _check_crcs(f: IO[bytes], path: Path, summary_start: int, footer_start: int, summary_crc: int) -> None:
-    if summary_crc:
-        f.seek(summary_start)
-        summary_bytes = f.read(footer_start - summary_start + 1 + 8 + 8 + 8)
-        if zlib.crc32(summary_bytes) != summary_crc:
-            raise InputError("corrupt MCAP file (summary CRC mismatch)", path)
-    data_end = summary_start - _DATA_END_SIZE
-    f.seek(data_end)
-    record = f.read(_DATA_END_SIZE)
-    if len(record) != _DATA_END_SIZE or record[0] != 0x0F:
-        raise InputError("corrupt MCAP file (no DataEnd record before the summary)", path)
-    (data_crc,) = struct.unpack_from("<I", record, 9)
-    if data_crc:
-        f.seek(0)
-        crc, remaining = 0, data_end
-        while remaining:
-            block = f.read(min(remaining, _CRC_BLOCK))
-            if not block:
-                break
-            crc = zlib.crc32(block, crc)
-            remaining -= len(block)
-        if crc != data_crc:
-            raise InputError("corrupt MCAP file (data section CRC mismatch)", path)
-
-
-def _topics(summary: Summary, path: Path) -> dict[str, TopicInfo]:
-    counts = summary.statistics.channel_message_counts if summary.statistics else {}
-    topics: dict[str, TopicInfo] = {}
-    for channel_id, channel in sorted(summary.channels.items()):
-        schema = summary.schemas.get(channel.schema_id)
-        if channel.topic in topics:
-            raise InputError(f"topic {channel.topic} appears on two channels", path)
-        topics[channel.topic] = TopicInfo(
-            topic=channel.topic,
-            schema=schema.name if schema is not None else "",
-            message_encoding=channel.message_encoding
-            if schema is None or schema.encoding == S.SCHEMA_ENCODING
-            else f"{channel.message_encoding}/{schema.encoding}",
-            message_count=int(counts.get(channel_id, 0)),
-        )
-    return topics
 
 
 def _sequence_info(metadata: Mapping[str, Mapping[str, str]], path: Path) -> SequenceInfo:

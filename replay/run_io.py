@@ -19,15 +19,16 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
-from mcap.reader import make_reader
+from google.protobuf.message import DecodeError
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 from mcap_protobuf.schema import build_file_descriptor_set
 
 import handreplay.schemas as S
 from handreplay.recorder.atomic import atomic_path
-from handreplay.recorder.errors import InputError
-from handreplay.recorder.mcap_reader import CORRUPT_ERRORS
+from handreplay.recorder.errors import DamagedFileError, InputError
+from handreplay.recorder.mcap_format import McapFile, topics_of
+from handreplay.recorder.mcap_reader import check_topics
 from handreplay.recorder.mcap_writer import calibration_message
 from handreplay.schemas.arrays import decode_array, encode_array
 from handreplay.schemas.messages import MESSAGE_TYPES
@@ -173,69 +174,83 @@ def _not_a_run(path: Path) -> dict[str, Any]:
 
 
 def _metadata(path: Path) -> dict[str, dict[str, Any]]:
-    try:
-        with open(path, "rb") as f:
-            reader = make_reader(f, validate_crcs=True)
-            out: dict[str, dict[str, Any]] = {}
-            for record in reader.iter_metadata():
-                out[record.name] = {k: json.loads(v) if k in ("lineage", "json") else v for k, v in record.metadata.items()}
-            return out
-    except FileNotFoundError:
-        raise InputError("no such file", path) from None
-    except OSError as error:
-        raise InputError(f"cannot read: {error.strerror or error}", path) from None
-    except CORRUPT_ERRORS as error:
-        raise InputError(f"corrupt run file ({type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''})",
-                         path) from None
+    with McapFile(path, what="run file") as mcap:
+        return _parse_run_metadata(mcap, path)
+
+
+def _parse_run_metadata(mcap: McapFile, path: Path) -> dict[str, dict[str, Any]]:
+    out: dict[str, dict[str, Any]] = {}
+    for name, values in mcap.metadata():
+        record: dict[str, Any] = {}
+        for key, value in values.items():
+            if key in ("lineage", "json"):
+                try:
+                    record[key] = json.loads(value)
+                except ValueError as error:
+                    raise InputError(f"metadata record {name[:80]}: {key} is not JSON ({error})", path) from None
+            else:
+                record[key] = value
+        out[name] = record
+    return out
 
 
 def read_run(path: str | os.PathLike[str]) -> Run:
     """Load a run's estimates and decisions; ``InputError`` naming the file when it is not a valid run."""
     path = Path(path)
-    meta = _metadata(path)
-    lineage = meta.get(S.METADATA_RUN, {}).get("lineage") or _not_a_run(path)
-    summary = meta.get(S.METADATA_RUN_SUMMARY, {}).get("json", {})
-    estimates: list[pb.TrackerEstimate] = []
-    decisions: list[pb.SwitchDecision] = []
-    try:
-        with open(path, "rb") as f:
-            reader = make_reader(f, validate_crcs=True)
-            for _, channel, message in reader.iter_messages(topics=[S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION],
-                                                             log_time_order=False):
-                if channel.topic == S.TOPIC_RUN_ESTIMATE:
+    with McapFile(path, what="run file") as mcap:
+        meta = _parse_run_metadata(mcap, path)
+        lineage = meta.get(S.METADATA_RUN, {}).get("lineage") or _not_a_run(path)
+        summary = meta.get(S.METADATA_RUN_SUMMARY, {}).get("json", {})
+        channels = topics_of(mcap.summary, path)
+        check_topics(channels, S.RUN_TOPICS, path, required=(S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION))
+        ids = {channels[t][0].id: t for t in (S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION)}
+        estimates: list[pb.TrackerEstimate] = []
+        decisions: list[pb.SwitchDecision] = []
+        try:
+            for message in mcap.messages(ids):
+                if ids[message.channel_id] == S.TOPIC_RUN_ESTIMATE:
                     estimates.append(pb.TrackerEstimate.FromString(message.data))
                 else:
                     decisions.append(pb.SwitchDecision.FromString(message.data))
-        # A run salvaged after a crash may end between a frame's estimate and its decision:
-        # keep the frames that have both.
-        both = {m.frame for m in estimates} & {m.frame for m in decisions}
-        if not both:
-            raise ValueError(f"no frame with both an estimate and a decision ({len(estimates)} estimates, "
-                             f"{len(decisions)} decisions)")
-        estimates = sorted((m for m in estimates if m.frame in both), key=lambda m: m.frame)
-        decisions = sorted((m for m in decisions if m.frame in both), key=lambda m: m.frame)
-        model_names = tuple(decisions[0].models)
+        except DecodeError as error:
+            raise DamagedFileError(f"a run message does not decode ({error})", path) from None
+    # A run salvaged after a crash may end between a frame's estimate and its decision:
+    # keep the frames that have both.
+    both = {m.frame for m in estimates} & {m.frame for m in decisions}
+    if not both:
+        raise InputError(f"no frame with both an estimate and a decision ({len(estimates)} estimates, "
+                         f"{len(decisions)} decisions)", path)
+    estimates = sorted((m for m in estimates if m.frame in both), key=lambda m: m.frame)
+    decisions = sorted((m for m in decisions if m.frame in both), key=lambda m: m.frame)
+    model_names = tuple(decisions[0].models)
+    M = len(model_names)
+    try:
         return Run(
             path=path, lineage=lineage, summary=summary, model_names=model_names,
             frames=np.array([m.frame for m in estimates], dtype=np.int64),
             timestamps_ns=np.array([m.timestamp_ns for m in estimates], dtype=np.int64),
-            poses=np.stack([decode_array(m.pose) for m in estimates]).reshape(-1, 27),
-            joints=np.stack([decode_array(m.joints) for m in estimates]).reshape(-1, 21, 3),
-            keypoints=np.stack([decode_array(m.keypoints) for m in estimates]).reshape(-1, 21, 2),
-            hidden=np.stack([decode_array(m.hidden) for m in estimates]).reshape(-1, 21).astype(bool),
+            poses=_stack([decode_array(m.pose) for m in estimates], (27,)),
+            joints=_stack([decode_array(m.joints) for m in estimates], (21, 3)),
+            keypoints=_stack([decode_array(m.keypoints) for m in estimates], (21, 2)),
+            hidden=_stack([decode_array(m.hidden) for m in estimates], (21,)).astype(bool),
             models=[m.model for m in estimates],
             phases=np.array([m.phase for m in estimates]),
             decisions=[d.model for d in decisions],
             reasons=[d.reason for d in decisions],
-            log_evidence=np.stack([decode_array(d.log_evidence) for d in decisions]).reshape(len(decisions), -1),
-            posterior=np.stack([decode_array(d.posterior) for d in decisions]).reshape(len(decisions), -1),
+            log_evidence=_stack([decode_array(d.log_evidence) for d in decisions], (M,)),
+            posterior=_stack([decode_array(d.posterior) for d in decisions], (M,)),
             compute_seconds=np.array([m.compute_seconds for m in estimates]),
         )
-    except InputError:
-        raise
-    except CORRUPT_ERRORS as error:
-        detail = str(error).splitlines()[0] if str(error) else ""
-        raise InputError(f"corrupt run file ({type(error).__name__}: {detail})", path) from None
+    except ValueError as error:  # decode_array's and _stack's: an array of the wrong size or dtype
+        raise InputError(f"not a valid run ({error})", path) from None
+
+
+def _stack(arrays: list[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:
+    """(T, *shape) from T arrays that must each have ``shape``; ``ValueError`` naming the first that does not."""
+    for i, array in enumerate(arrays):
+        if array.shape != shape:
+            raise ValueError(f"frame {i} has an array of shape {array.shape}, expected {shape}")
+    return np.stack(arrays).reshape(len(arrays), *shape)
 
 
 def finite_or_none(value: float) -> float | None:

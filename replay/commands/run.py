@@ -126,7 +126,8 @@ def run(args: argparse.Namespace) -> int:
             raise InputError("the run file and the Rerun file must differ", rrd)
         check_output(rrd, overwrite=args.force, what=".rrd file", inputs=inputs)
     priors = load_priors(priors_path) if priors_path else None
-    with RecordingReader(args.recording) as reader:
+    # One pass checks the CRCs and hashes the file for the lineage; reading the frames is the second.
+    with RecordingReader(args.recording, sha256=True) as reader:
         frame_range = parse_frame_range(args.frames, reader.n_frames, args.recording)
         tracker_rng, occlusion_rng = rngs(args.seed)
         models = priors.models() if priors else None
@@ -171,7 +172,7 @@ def run(args: argparse.Namespace) -> int:
 def run_lineage(args: argparse.Namespace, reader: RecordingReader, priors_path: Path | None, settings: dict[str, Any],
                 spec: str, occlusion: dict[str, Any], frame_range: tuple[int, int]) -> dict[str, Any]:
     """The run's lineage record (schemas/RUNS.md); warns when the recording left its dataset version."""
-    digest = sha256_file(args.recording)
+    digest = reader.sha256 or sha256_file(args.recording)
     claim, matches = check_membership(args.recording, digest)
     if not matches:
         print(f"replay run: warning: {args.recording} has changed since dataset version "

@@ -6,7 +6,6 @@ import argparse
 from pathlib import Path
 
 from handreplay.recorder.atomic import check_output
-from handreplay.recorder.dataset import sha256_file
 from handreplay.recorder.mcap_io import RecordingReader
 from handreplay.replay.rerun_log import write_rrd
 
@@ -28,9 +27,9 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or args.recording.with_suffix(".rrd")
     # --force replaces an old output, never the recording being read
     check_output(out, overwrite=args.force, what=".rrd file", inputs=[args.recording])
-    with RecordingReader(args.recording) as reader:
+    with RecordingReader(args.recording, sha256=True) as reader:
         # The recording id is a digest of the input, so the same file always maps to the same recording.
-        recording_id = sha256_file(args.recording)[:32]
+        recording_id = str(reader.sha256)[:32]
         count = write_rrd(out, recording_id, reader.camera, reader.frames(), image_format=reader.image_format,
                           overwrite=args.force, inputs=[args.recording])
     print(f"wrote {out} ({count} frames); open it with: rerun {out}")
