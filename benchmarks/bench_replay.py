@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT))
 
 from handreplay.recorder.mcap_io import RecordingReader, read_recording, write_recording
 from handreplay.recorder.recording import SequenceInfo
-from handreplay.replay.commands.run import BUNDLED_PRIORS
+from handreplay.replay.pipeline import BUNDLED_PRIORS, RunSpec, run
 from handreplay.replay.priors import load_priors
 from handreplay.replay.runner import rngs
 from handreplay.tracking.hand_model import keep_heap_memory
@@ -53,21 +53,12 @@ def tracking_alone(tracker_name: str, particles: int) -> float:
 
 
 def full_run(tracker_name: str, particles: int, recording: Path, out_dir: Path, *, rrd: bool = True) -> float:
-    """Wall frames per second of ``replay run`` in this process, outputs included."""
-    from handreplay.replay.cli import main
-
-    out = out_dir / "bench.run.mcap"
-    argv = ["run", str(recording), "--tracker", tracker_name, "--particles", str(particles), "--out", str(out),
-            "--force"] + (["--rrd", str(out_dir / "bench.rrd")] if rrd else ["--no-rrd"])
-    n = RecordingReader(recording).n_frames
+    """Wall frames per second of what ``replay run`` runs (``replay.pipeline``), outputs included."""
+    spec = RunSpec(recording, tracker_name, particles=particles, out=out_dir / "bench.run.mcap",
+                   rerun="file" if rrd else "none", rrd=out_dir / "bench.rrd", force=True)
     t0 = time.perf_counter()
-    with open("/dev/null", "w") as devnull:
-        stdout, sys.stdout = sys.stdout, devnull
-        try:
-            assert main(argv) == 0
-        finally:
-            sys.stdout = stdout
-    return n / (time.perf_counter() - t0)
+    summary = run(spec)
+    return summary.frames / (time.perf_counter() - t0)
 
 
 def long_recording(path: Path, frames: int) -> None:
@@ -86,10 +77,10 @@ def long_recording(path: Path, frames: int) -> None:
 def peak_rss_mb(tracker_name: str, particles: int, recording: Path, out_dir: Path) -> float:
     """Peak resident memory (MB) of a fresh process running ``replay run`` over ``recording``."""
     code = (
-        "import resource, sys; sys.path.insert(0, {!r}); from replay.cli import main; "
-        "rc = main({!r}); print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)"
-    ).format(str(ROOT), ["run", str(recording), "--tracker", tracker_name, "--particles", str(particles),
-                     "--out", str(out_dir / "mem.run.mcap"), "--rrd", str(out_dir / "mem.rrd"), "--force"])
+        "import resource; from handreplay.replay.pipeline import RunSpec, run; "
+        "run(RunSpec({!r}, {!r}, particles={!r}, out={!r}, rrd={!r}, force=True)); "
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)"
+    ).format(str(recording), tracker_name, particles, str(out_dir / "mem.run.mcap"), str(out_dir / "mem.rrd"))
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return float(out.stdout.strip().splitlines()[-1])
 

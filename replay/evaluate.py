@@ -13,7 +13,7 @@ import csv
 import io
 import math
 import os
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,6 +27,7 @@ from handreplay.recorder.recording import Recording
 from handreplay.replay.run_io import Run, read_run
 from handreplay.tracking.metrics import (
     FREE,
+    confusion_counts,
     action_fraction,
     angle_errors,
     decision_correct,
@@ -91,12 +92,20 @@ class RecordingCache:
         self._sha: dict[tuple[str, int, int], str] = {}
         self._recordings: dict[str, Recording] = {}
 
-    def sha256(self, path: Path) -> str:
+    @staticmethod
+    def _key(path: Path) -> tuple[str, int, int]:
         st = path.stat()
-        key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+        return str(path.resolve()), st.st_size, st.st_mtime_ns
+
+    def sha256(self, path: Path) -> str:
+        key = self._key(path)
         if key not in self._sha:
             self._sha[key] = sha256_file(path)
         return self._sha[key]
+
+    def remember(self, path: Path, sha256: str) -> None:
+        """Record a hash just computed elsewhere (a sweep's run hashed the recording already)."""
+        self._sha[self._key(path)] = sha256
 
     def recording(self, path: Path) -> Recording:
         key = str(path.resolve())
@@ -317,3 +326,125 @@ def format_value(metric: str, value: float | None, std: float | None = None, see
     if seeds > 1 and std is not None and math.isfinite(std):
         text += f" ± {scale * std:.{digits}f}"
     return text + unit
+
+
+# -- evaluating files, and the tables and plots of ``replay eval`` and ``replay sweep``
+
+TABLE_COLUMNS = ("tracker", "occlusion", "seeds", "runs", "wa_mpjpe_mm", "occ_wa_mpjpe_mm", "mpjpe_mm", "px",
+                 "occ_px", "angle_deg", "action_acc", "free_acc", "action_decided", "latency_frames", "ms_per_frame")
+COLUMN_LABELS = {
+    "wa_mpjpe_mm": "WA-MPJPE mm", "occ_wa_mpjpe_mm": "occluded WA-MPJPE mm", "mpjpe_mm": "MPJPE mm",
+    "px": "2D px", "occ_px": "occluded 2D px", "obs_px": "2D px (observed)", "angle_deg": "angle deg",
+    "action_acc": "action frames right", "free_acc": "free frames right", "action_decided": "frames in an action",
+    "latency_frames": "latency frames", "ms_per_frame": "frames/s", "decision_acc": "frames right",
+    "detected": "executions detected",
+}
+
+
+
+def evaluate(paths: Iterable[str | os.PathLike[str]], recordings_dir: Path | None = None, *,
+             cache: RecordingCache | None = None, progress: Callable[[int], None] | None = None) -> list[RunMetrics]:
+    """Evaluate run files against their recordings (each recording read once).
+
+    Parameters
+    ----------
+    paths : iterable of path
+        Run files (``.mcap`` written by ``replay run``).
+    recordings_dir : path, optional
+        Look for each run's recording here by file name first (then at its lineage's path).
+    cache : RecordingCache, optional
+        Recordings already read (shared between calls).
+    progress : callable, optional
+        Called with 1 after each run.
+
+    Returns
+    -------
+    list of RunMetrics
+        In the order of ``paths``; pool them with ``aggregate``.
+    """
+    cache = cache or RecordingCache()
+    rows = []
+    for path in paths:
+        rows.append(evaluate_file(path, recordings_dir, cache))
+        if progress is not None:
+            progress(1)
+    return rows
+
+
+def write_outputs(rows: Sequence[RunMetrics], out: Path, *, sequence: str | None = None,
+                  prefix: str = "") -> list[Path]:
+    """summary.md/.csv, runs.csv and the three plots of ``rows`` into ``out``; the paths written."""
+    records = aggregate(rows)
+    written = [out / f"{prefix}summary.md", out / f"{prefix}summary.csv", out / f"{prefix}runs.csv"]
+    written[0].write_text(markdown_table(records, TABLE_COLUMNS, COLUMN_LABELS) + "\n")
+    written[1].write_text(table_csv(records))
+    written[2].write_text(runs_csv(rows))
+    written += write_plots(rows, out, sequence=sequence, prefix=prefix)
+    return written
+
+
+def write_plots(rows: Sequence[RunMetrics], out: Path, *, sequence: str | None = None, occlusion: str | None = None,
+                seed: int | None = None, prefix: str = "", title: str = "") -> list[Path]:
+    """The error-vs-occlusion, error-over-time and confusion plots that ``rows`` allow; the paths written."""
+    from handreplay.replay import plots  # matplotlib only when plotting
+
+    written: list[Path] = []
+    drops = [r for r in rows if _pure_drop(r.info["occlusion"])]
+    if len({r.info["drop"] for r in drops}) > 1:
+        path = out / f"{prefix}error_vs_occlusion.png"
+        plots.error_vs_occlusion(aggregate(drops, ("tracker", "occlusion", "drop")), path, title=title)
+        written.append(path)
+    chosen = sequence_runs(rows, sequence, occlusion, seed)
+    classes = _classes(rows)
+    if chosen:
+        first = next(iter(chosen.values())).info
+        path = out / f"{prefix}error_over_time.png"
+        plots.error_over_time({t: r.series for t, r in chosen.items()}, path, classes=classes,
+                              title=title or f"{first['recording']}, occlusion {first['occlusion']}, seed {first['seed']}")
+        written.append(path)
+    counts = confusion_by_tracker(rows, classes)
+    if counts:
+        path = out / f"{prefix}confusion.png"
+        plots.confusion(counts, classes, path, title=title)
+        written.append(path)
+    return written
+
+
+def _pure_drop(spec: str) -> bool:
+    return spec == "none" or (spec.startswith("drop=") and "," not in spec)
+
+
+def _classes(rows: Sequence[RunMetrics]) -> list[str]:
+    """free, the runs' models in their priors' order, then any other label."""
+    from handreplay.replay.plots import free_first
+
+    names = [n for r in rows for n in r.series.model_names]
+    names += [lab for r in rows for lab in dict.fromkeys(r.series.labels or [])]
+    return free_first(dict.fromkeys(names))
+
+
+def sequence_runs(rows: Sequence[RunMetrics], sequence: str | None = None, occlusion: str | None = None,
+                  seed: int | None = None) -> dict[str, RunMetrics]:
+    """One run per tracker of one recording, occlusion spec and seed (each defaults to the first row's)."""
+    candidates = [r for r in rows if (sequence is None or r.info["recording"] == sequence)
+                  and (occlusion is None or r.info["occlusion"] == occlusion) and (seed is None or r.info["seed"] == seed)]
+    if not candidates:
+        raise InputError(f"no evaluated run is of recording {sequence or 'any'}, occlusion {occlusion or 'any'}, "
+                         f"seed {'any' if seed is None else seed}")
+    first = candidates[0].info
+    return {r.info["tracker"]: r for r in candidates
+            if all(r.info[k] == first[k] for k in ("recording", "occlusion", "seed", "group"))}
+
+
+def confusion_by_tracker(rows: Sequence[RunMetrics], classes: Sequence[str]) -> dict[str, object]:
+    """Per tracker with action priors: confusion counts over every labelled frame of ``rows``."""
+    out: dict[str, object] = {}
+    for row in rows:
+        labels = row.series.labels
+        if labels is None or row.info["priors"] is None:
+            continue
+        counts = confusion_counts(labels, row.series.decisions, classes)
+        tracker = row.info["tracker"]
+        out[tracker] = counts if tracker not in out else out[tracker] + counts  # type: ignore[operator]
+    return out
+

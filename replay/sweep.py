@@ -1,58 +1,55 @@
-"""Run a grid of trackers x occlusion specs x seeds over recordings, resumably, in worker processes.
+"""Run a grid of trackers x occlusion specs x seeds over recordings, resumably, on worker processes or Dask.
 
-Each job runs in-process exactly what ``replay run REC --tracker T --occlude SPEC --seed S
---no-rrd --no-particles`` runs (``replay.commands.run.run``) into ``RUNS/<run_id>.mcap``.
-The run id is the lineage's content hash (``replay.runner.run_id``), known before the run,
-so a job whose file exists with that run id and the current code version is skipped: an
-interrupted sweep resumes where it stopped, and a finished one reruns nothing. Every job is
-then evaluated (``replay.evaluate``); results come back in grid order whatever the number
-of workers, so the tables are the same for any ``jobs``.
+Each job is a :class:`~handreplay.replay.pipeline.RunSpec` run through
+``replay.pipeline`` into ``RUNS/<run_id>.mcap`` (no Rerun output, no particle clouds).
+The run id is the lineage's content hash (``replay.runner.run_id``), known once the run is
+prepared, so a job whose file exists with that run id and the current code version is
+skipped: an interrupted sweep resumes where it stopped, and a finished one reruns nothing,
+whichever executor ran it before. Every job is then evaluated (``replay.evaluate``);
+results come back in grid order whatever the number of workers, so the tables are the
+same for any ``jobs``. Executors: this process, a local process pool, or a Dask
+``distributed`` scheduler (``scheduler="tcp://HOST:8786"``; docs/API.md says what each
+worker needs).
 """
 
 from __future__ import annotations
 
-import argparse
-import contextlib
 import ctypes
-import io
 import multiprocessing
 import sys
+import tempfile
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
+from handreplay.recorder.dataset import sha256_file
 from handreplay.recorder.errors import InputError
-from handreplay.recorder.mcap_io import RecordingReader
-from handreplay.replay.commands import run as run_command
 from handreplay.replay.evaluate import RecordingCache, RunMetrics, evaluate_file
+from handreplay.replay.pipeline import RunSpec, execute, prepare
 from handreplay.replay.run_io import read_lineage
-from handreplay.replay.runner import rngs
 from handreplay.tracking.occlusion import parse_occlusion
-from handreplay.tracking.trackers import DEFAULT_PARTICLES, TRACKERS, uses_priors
+from handreplay.tracking.trackers import TRACKERS, uses_priors
 
 COST = {"lm": 6.0, "pf": 1.5, "pf-free": 1.2, "lm-free": 1.0}
 """Rough relative cost of a frame per tracker: the slowest jobs are handed out first."""
+SCHEDULER_TIMEOUT_S = 10
+"""How long to wait for a Dask scheduler before giving up with one line."""
 
 
 @dataclass(frozen=True)
 class Job:
-    """One cell of the grid: what ``replay run`` gets."""
+    """One cell of the grid: the run, and which experiment it belongs to."""
 
-    recording: Path
-    tracker: str
-    occlusion: str = "none"
-    seed: int = 0
-    priors: Path | None = None
-    particles: int = DEFAULT_PARTICLES
-    frames: str | None = None
-    """``A:B`` as ``replay run --frames`` takes it, or None for every frame."""
+    spec: RunSpec
     group: str = ""
     """Which experiment the job belongs to (carried into the metrics' ``info``)."""
+    priors_sha256: str | None = None
+    """The priors' content hash where the grid was made: a worker whose file differs refuses the job."""
 
 
 @dataclass(frozen=True)
@@ -64,12 +61,16 @@ class JobResult:
     metrics: RunMetrics | None
     """None when the run failed (``error`` says why)."""
     error: str | None = None
+    notes: list[str] = field(default_factory=list)
+    """The run's notes for the user (e.g. a recording that left its dataset version)."""
 
 
 def grid(recordings: Sequence[Path], trackers: Sequence[str], occlusions: Sequence[str], seeds: Sequence[int], *,
-         priors: Path | None = None, particles: int = DEFAULT_PARTICLES, frames: str | None = None,
-         group: str = "") -> list[Job]:
-    """Every (recording, occlusion, seed, tracker) combination, in that nesting order."""
+         priors: Path | None = None, group: str = "", **options: Any) -> list[Job]:
+    """Every (recording, occlusion, seed, tracker) combination, in that nesting order.
+
+    ``options`` are further ``RunSpec`` fields shared by every job (``particles``, ``frames``, ...).
+    """
     for tracker in trackers:
         if tracker not in TRACKERS:
             raise InputError(f"unknown tracker {tracker!r} (one of {', '.join(TRACKERS)})")
@@ -78,31 +79,32 @@ def grid(recordings: Sequence[Path], trackers: Sequence[str], occlusions: Sequen
             parse_occlusion(spec)
         except ValueError as error:
             raise InputError(f"occlusion {spec!r}: {error}") from None
-    return [Job(Path(r), t, o, int(s), priors if uses_priors(t) else None, particles, frames, group)
-            for r in recordings for o in occlusions for s in seeds for t in trackers]
+    unknown = set(options) - set(RunSpec.__dataclass_fields__)
+    if unknown:
+        raise TypeError(f"grid() got options that RunSpec lacks: {', '.join(sorted(unknown))}")
+    digest = sha256_file(priors) if priors is not None and any(uses_priors(t) for t in trackers) else None
+    jobs = []
+    for r in recordings:
+        for o in occlusions:
+            for s in seeds:
+                for t in trackers:
+                    spec = RunSpec(Path(r), t, priors=priors if uses_priors(t) else None, seed=int(s), occlusion=o,
+                                   **options)
+                    jobs.append(Job(spec, group, digest if uses_priors(t) else None))
+    return jobs
 
 
-def run_args(job: Job, out: Path, *, timings: bool = True) -> argparse.Namespace:
-    """The arguments ``replay run`` parses for ``job`` (no Rerun output, no particle clouds)."""
-    return argparse.Namespace(
-        recording=job.recording, tracker=job.tracker, priors=job.priors, particles=job.particles, seed=job.seed,
-        occlude=job.occlusion, frames=job.frames, out=out, rrd=None, spawn=False, connect=None, no_rrd=True,
-        no_particles=True, no_timings=not timings, force=True)
+def job_spec(job: Job, runs_dir: Path, *, timings: bool = True) -> RunSpec:
+    """What a sweep runs for ``job``: into ``runs_dir/<run_id>.mcap``, no Rerun output, no particle clouds."""
+    return replace(job.spec, out=None, runs_dir=runs_dir, rerun="none", save_particles=False, timings=timings,
+                   force=True)
 
 
 def planned_lineage(job: Job) -> dict[str, Any]:
-    """The lineage ``replay run`` will record for ``job`` (its run id included), without running it."""
-    args = run_args(job, Path("unused.run.mcap"))
-    occlusion = parse_occlusion(job.occlusion)
-    priors_path = run_command.priors_path_of(args)
-    priors = run_command.load_priors(priors_path) if priors_path else None
-    with RecordingReader(job.recording) as reader:
-        frame_range = run_command.parse_frame_range(job.frames, reader.n_frames, job.recording)
-        tracker = run_command.make_tracker(job.tracker, reader.camera, reader.shape,
-                                           priors.models() if priors else None, rngs(job.seed)[0],
-                                           n_particles=job.particles)
-        return run_command.run_lineage(args, reader, priors_path, tracker.settings(), str(occlusion),
-                                    occlusion.to_dict(), frame_range)
+    """The lineage the run of ``job`` records (its run id included), without running it."""
+    # Nothing is written: the runs folder only has to exist for the output check.
+    with prepare(job_spec(job, Path(tempfile.gettempdir()))) as prepared:
+        return prepared.lineage
 
 
 def _is_done(path: Path, lineage: dict[str, Any]) -> bool:
@@ -121,22 +123,26 @@ _CACHE = RecordingCache()
 
 def run_job(job: Job, runs_dir: Path, *, timings: bool = True, force: bool = False) -> JobResult:
     """Run ``job`` into ``runs_dir/<run_id>.mcap`` unless that run exists already; evaluate it."""
-    lineage = planned_lineage(job)
-    path = runs_dir / f"{lineage['run_id']}.mcap"
-    ran = force or not _is_done(path, lineage)
+    prepared = prepare(job_spec(job, runs_dir, timings=timings))
+    path, notes = prepared.out, prepared.notes
+    recorded_priors = (prepared.lineage.get("priors") or {}).get("sha256")
+    if job.priors_sha256 is not None and recorded_priors != job.priors_sha256:
+        prepared.close()
+        return JobResult(job, path, False, None, f"the priors file {job.spec.priors} here has sha256 "
+                         f"{str(recorded_priors)[:12]}, the sweep was planned with {job.priors_sha256[:12]}", notes)
+    ran = force or not _is_done(path, prepared.lineage)
     if ran:
         try:
-            with contextlib.redirect_stdout(io.StringIO()):
-                run_command.run(run_args(job, path, timings=timings))
+            execute(prepared)
         except (InputError, ValueError, FloatingPointError, np.linalg.LinAlgError) as error:
             # A tracker that cannot handle one recording must not cost the rest of the sweep.
-            return JobResult(job, path, ran, None, f"{type(error).__name__}: {error}")
-        written = read_lineage(path)["run_id"]
-        if written != lineage["run_id"]:
-            raise RuntimeError(f"run id {written} differs from the planned {lineage['run_id']} ({job})")
+            return JobResult(job, path, ran, None, f"{type(error).__name__}: {error}", notes)
+    else:
+        prepared.close()
+    _CACHE.remember(job.spec.recording, prepared.lineage["input"]["sha256"])  # hashed by prepare already
     metrics = evaluate_file(path, cache=_CACHE)
     metrics.info["group"] = job.group
-    return JobResult(job, path, ran, metrics)
+    return JobResult(job, path, ran, metrics, None, notes)
 
 
 _BLAS_SETTERS = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads", "openblas_set_num_threads64_",
@@ -169,36 +175,75 @@ def single_threaded_blas() -> bool:
     return done
 
 
-def sweep(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, timings: bool = True, force: bool = False,
+def sweep(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, scheduler: str | None = None,
+          timings: bool = True, force: bool = False,
           progress: Callable[[JobResult], None] | None = None) -> list[JobResult]:
     """Run (or reuse) and evaluate every job; results in the order of ``jobs``.
 
-    ``workers`` > 1 uses that many processes (forked, so the parent's state, e.g. a test's
-    fake tracker, reaches them); 1 runs in this process.
+    Parameters
+    ----------
+    jobs : sequence of Job
+        What ``grid`` made.
+    runs_dir : path
+        Where the run files go (``<run_id>.mcap``); on a cluster, a folder every worker reaches.
+    workers : int
+        Local worker processes when no ``scheduler`` is given (forked, so the parent's state,
+        e.g. a test's fake tracker, reaches them); 1 runs in this process.
+    scheduler : str, optional
+        A Dask ``distributed`` scheduler address (``tcp://HOST:8786``) to run the jobs on instead.
+    timings, force : bool
+        Record compute times; rerun runs whose files exist.
+    progress : callable, optional
+        Called with each ``JobResult`` as it arrives.
     """
     runs_dir.mkdir(parents=True, exist_ok=True)
     single_threaded_blas()
-    jobs = [replace(j, recording=Path(j.recording)) for j in jobs]
     results: list[JobResult | None] = [None] * len(jobs)
-    order = sorted(range(len(jobs)), key=lambda i: -COST.get(jobs[i].tracker, 1.0))
-    if workers <= 1:
+    order = sorted(range(len(jobs)), key=lambda i: -COST.get(jobs[i].spec.tracker, 1.0))
+
+    def done(i: int, result: JobResult) -> None:
+        results[i] = result
+        if progress:
+            progress(result)
+
+    if scheduler is not None:
+        _on_dask(scheduler, jobs, order, runs_dir, timings, force, done)
+    elif workers <= 1:
         for i in order:
-            results[i] = run_job(jobs[i], runs_dir, timings=timings, force=force)
-            if progress:
-                progress(results[i])  # type: ignore[arg-type]
+            done(i, run_job(jobs[i], runs_dir, timings=timings, force=force))
     else:
         context = multiprocessing.get_context("fork")
         with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=single_threaded_blas) as pool:
             futures = {pool.submit(run_job, jobs[i], runs_dir, timings=timings, force=force): i for i in order}
             for future in as_completed(futures):
-                results[futures[future]] = future.result()
-                if progress:
-                    progress(results[futures[future]])  # type: ignore[arg-type]
+                done(futures[future], future.result())
     return [r for r in results if r is not None]
 
 
-def sweep_with_bar(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, timings: bool = True,
-                   force: bool = False, desc: str = "sweep") -> list[JobResult]:
+def _on_dask(address: str, jobs: Sequence[Job], order: Sequence[int], runs_dir: Path, timings: bool, force: bool,
+             done: Callable[[int, JobResult], None]) -> None:
+    """The jobs on the Dask scheduler at ``address``, the slowest first; ``done(i, result)`` as each finishes."""
+    try:
+        from distributed import Client
+        from distributed import as_completed as dask_completed
+    except ImportError:
+        raise InputError("--scheduler needs Dask distributed: pip install 'handreplay[cluster]'") from None
+    try:
+        client = Client(address, timeout=SCHEDULER_TIMEOUT_S, set_as_default=False)
+    except (OSError, TimeoutError, ValueError) as error:
+        raise InputError(f"--scheduler {address}: cannot reach the Dask scheduler "
+                         f"({str(error).splitlines()[0] if str(error) else type(error).__name__})") from None
+    with client:
+        client.run(single_threaded_blas)  # as the local pool's workers do, so runs compute alike
+        futures = {client.submit(run_job, jobs[i], runs_dir, timings=timings, force=force, pure=False,
+                                 priority=len(order) - rank): i
+                   for rank, i in enumerate(order)}
+        for future in dask_completed(list(futures)):
+            done(futures[future], future.result())
+
+
+def sweep_with_bar(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, scheduler: str | None = None,
+                   timings: bool = True, force: bool = False, desc: str = "sweep") -> list[JobResult]:
     """``sweep`` with a progress bar on stderr (runs done / reused)."""
     with tqdm(total=len(jobs), unit="run", desc=desc, file=sys.stderr, disable=None, leave=False) as bar:
         counts = {"ran": 0, "reused": 0}
@@ -208,4 +253,5 @@ def sweep_with_bar(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, tim
             bar.set_postfix(counts, refresh=False)
             bar.update(1)
 
-        return sweep(jobs, runs_dir, workers=workers, timings=timings, force=force, progress=tick)
+        return sweep(jobs, runs_dir, workers=workers, scheduler=scheduler, timings=timings, force=force,
+                     progress=tick)

@@ -14,7 +14,7 @@ from support import one_line_error
 from handreplay.recorder.mcap_io import read_recording
 from handreplay.recorder.recording import Recording
 from handreplay.replay.cli import main as replay_main
-from handreplay.replay.commands import run as run_command
+from handreplay.replay import pipeline
 from handreplay.replay.evaluate import (
     METRICS,
     FrameSeries,
@@ -76,7 +76,7 @@ def fake_make_tracker(name: str, camera: Camera, shape: HandShape, models: Mappi
 
 @pytest.fixture
 def fake(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(run_command, "make_tracker", fake_make_tracker)
+    monkeypatch.setattr(pipeline, "make_tracker", fake_make_tracker)
 
 
 def fake_run(tmp: Path, recording: Path = DEMO, tracker: str = "pf", *extra: str, name: str = "a") -> Path:

@@ -141,13 +141,13 @@ def test_same_recording_twice_counts_once(tmp_path: Path, recordings: list[Path]
 
 def test_out_is_checked_before_training(tmp_path: Path, recordings: list[Path], capsys: pytest.CaptureFixture[str],
                                         monkeypatch: pytest.MonkeyPatch) -> None:
-    import handreplay.replay.commands.train as train_cmd
+    from handreplay.replay import pipeline
 
     def fail(*args: object, **kwargs: object) -> None:
         raise AssertionError("trained before checking --out")
 
-    monkeypatch.setattr(train_cmd, "train_priors", fail)
-    monkeypatch.setattr(train_cmd, "sha256_file", fail)
+    monkeypatch.setattr(pipeline, "train_priors", fail)
+    monkeypatch.setattr(pipeline, "sha256_file", fail)
     cases = [
         (tmp_path / "nodir" / "p.npz", "does not exist"),
         (tmp_path, "is a directory"),

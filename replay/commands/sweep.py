@@ -7,10 +7,8 @@ import sys
 from pathlib import Path
 
 from handreplay.recorder.errors import InputError
-from handreplay.replay.commands.eval import COLUMN_LABELS, TABLE_COLUMNS, write_outputs
-from handreplay.replay.commands.run import BUNDLED_PRIORS
-from handreplay.replay.commands.train import expand_recordings as expand_mcaps
-from handreplay.replay.evaluate import aggregate, markdown_table
+from handreplay.replay.evaluate import COLUMN_LABELS, TABLE_COLUMNS, aggregate, markdown_table, write_outputs
+from handreplay.replay.pipeline import BUNDLED_PRIORS, expand_mcaps
 from handreplay.replay.sweep import grid, sweep_with_bar
 from handreplay.tracking.trackers import DEFAULT_PARTICLES, TRACKERS
 
@@ -36,6 +34,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help=f"particles of pf and pf-free (default: {DEFAULT_PARTICLES})")
     p.add_argument("--frames", metavar="A:B", help="replay frames A..B-1 of every recording")
     p.add_argument("--jobs", type=int, default=1, metavar="N", help="worker processes (default: 1)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:8786",
+                   help="run on this Dask distributed scheduler instead of local processes (extra 'cluster'; "
+                        "see docs/API.md)")
     p.add_argument("--sequence", metavar="NAME", help="recording for the error-over-time plot (default: the first)")
     p.add_argument("--no-timings", action="store_true", help="record compute times as 0 (identical bytes on reruns)")
     p.add_argument("--force", action="store_true", help="rerun even the runs that exist already")
@@ -61,12 +62,16 @@ def run(args: argparse.Namespace) -> int:
     jobs = grid(recordings, trackers, occlusions, _ints(args.seeds, "--seeds"), priors=priors,
                 particles=args.particles, frames=args.frames)
     args.out.mkdir(parents=True, exist_ok=True)
-    results = sweep_with_bar(jobs, args.out / "runs", workers=args.jobs, timings=not args.no_timings, force=args.force)
+    results = sweep_with_bar(jobs, args.out / "runs", workers=args.jobs, scheduler=args.scheduler,
+                             timings=not args.no_timings, force=args.force)
     rows = [r.metrics for r in results if r.metrics is not None]
+    for note in dict.fromkeys(n for r in results for n in r.notes):
+        print(f"replay sweep: {note}", file=sys.stderr)
     for r in results:
         if r.metrics is None:
-            print(f"replay sweep: run failed: {r.job.tracker} on {r.job.recording.name} ({r.job.occlusion}, seed "
-                  f"{r.job.seed}): {r.error}", file=sys.stderr)
+            spec = r.job.spec
+            print(f"replay sweep: run failed: {spec.tracker} on {spec.recording.name} ({spec.occlusion}, seed "
+                  f"{spec.seed}): {r.error}", file=sys.stderr)
     if not rows:
         raise InputError("every run failed")
     print(markdown_table(aggregate(rows), TABLE_COLUMNS, COLUMN_LABELS))

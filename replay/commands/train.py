@@ -8,22 +8,10 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from handreplay.recorder.atomic import check_output
-from handreplay.recorder.dataset import check_membership, sha256_file
 from handreplay.recorder.errors import InputError
-from handreplay.replay.priors import (
-    MAX_FRAMES,
-    TrainingSource,
-    check_training_settings,
-    load_priors,
-    save_priors,
-    summary_lines,
-    train_priors,
-    unconverged_actions,
-)
-from handreplay.replay.provenance import code_version
+from handreplay.replay.pipeline import DEFAULT_COMPONENTS, TrainSpec, train
+from handreplay.replay.priors import MAX_FRAMES, load_priors, summary_lines, unconverged_actions
 
-DEFAULT_COMPONENTS = 4
 SHOWN_RECORDINGS = 5
 """Training recordings listed after training (``--info --full`` lists all)."""
 
@@ -74,72 +62,18 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.out is None:
         raise InputError("--out PRIORS is required (or --info PRIORS)")
-    if not args.recordings:
-        raise InputError("no training recordings given")
-    components = args.components if args.components is not None or args.variance is not None else DEFAULT_COMPONENTS
-    check_training_settings(n_components=components, variance=args.variance, n_frames=args.frames, seed=args.seed,
-                            max_iter=args.max_iter)
-    paths = expand_recordings(args.recordings)
-    # before hours of training, not after
-    check_output(args.out, overwrite=args.force, what="priors file", inputs=paths)
-    # imported here so that `replay --help` does not load the MCAP stack
-    from handreplay.recorder.mcap_io import read_recording
-
-    sources = []
-    seen: dict[str, Path] = {}
-    for path in tqdm(paths, desc="reading", unit="file", file=sys.stderr, leave=False, disable=None):
-        digest = sha256_file(path)
-        if digest in seen:
-            # the same recording twice would count its executions twice
-            tqdm.write(f"replay train: skipping duplicate {path} (same content as {seen[digest]})", file=sys.stderr)
-            continue
-        seen[digest] = path
-        sources.append(TrainingSource(path.name, digest, read_recording(path), _dataset_of(path, digest)))
-    priors = train_priors(
-        sources,
-        n_components=components,
-        variance=args.variance,
-        n_frames=args.frames,
-        seed=args.seed,
-        code_version=code_version(args.code_version),
-        max_iter=args.max_iter,
-        algorithm=args.em,
-    )
-    save_priors(args.out, priors, overwrite=args.force)
-    for line in summary_lines(priors, max_training=SHOWN_RECORDINGS):
+    spec = TrainSpec(tuple(args.recordings), args.out, n_components=args.components, variance=args.variance,
+                     n_frames=args.frames, seed=args.seed, max_iter=args.max_iter, algorithm=args.em,
+                     code_version=args.code_version, force=args.force)
+    with tqdm(desc="reading", unit="file", file=sys.stderr, leave=False, disable=None) as bar:
+        trained = train(spec, progress=bar.update)
+    for note in trained.notes:
+        print(f"replay train: {note}", file=sys.stderr)
+    for line in summary_lines(trained.priors, max_training=SHOWN_RECORDINGS):
         print(line)
-    unconverged = unconverged_actions(priors)
+    unconverged = unconverged_actions(trained.priors)
     if unconverged:
         print(f"replay train: warning: EM did not converge within --max-iter {args.max_iter} for "
               f"{', '.join(unconverged)} (raise --max-iter)", file=sys.stderr)
     print(f"wrote {args.out}")
     return 0
-
-
-def _dataset_of(path: Path, digest: str) -> dict[str, str] | None:
-    """The committed dataset version holding this recording as it is, for the priors' lineage."""
-    ref, matches = check_membership(path, digest)
-    if ref is None or ref["version"] is None:
-        return None
-    if not matches:
-        tqdm.write(f"replay train: warning: {path} has changed since dataset version {ref['version'][:12]} "
-                   f"({ref['root']}); the priors will not name that version (`recorder dataset status`)",
-                   file=sys.stderr)
-        return None
-    return {"version": ref["version"], "path": ref["path"]}
-
-
-def expand_recordings(items: list[Path]) -> list[Path]:
-    """Files as given and the ``*.mcap`` files of folders (sorted); ``InputError`` for a missing path or an empty folder."""
-    paths: list[Path] = []
-    for item in items:
-        if item.is_dir():
-            found = sorted(item.glob("*.mcap"))
-            if not found:
-                raise InputError("directory holds no .mcap files", item)
-            paths += found
-        elif item.is_file():
-            paths.append(item)
-        else:
-            raise InputError("no such file or directory", item)
-    return paths

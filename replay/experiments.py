@@ -1,0 +1,522 @@
+"""The occlusion experiments of docs/RESULTS.md, from the data to the report (``replay experiments``).
+
+One command prepares what the experiments need (imports DexYCB and STB into a cache folder
+outside the checkout and trains the DexYCB subjects 01-07 priors, each step skipped when
+its output exists from the same inputs), runs one resumable sweep over all experiments
+(``replay.sweep``), and writes ``docs/RESULTS.md`` with the tables, the figures against the
+targets, the data and code versions, the command and the wall time, plus
+``docs/results/*.csv`` and ``docs/figures/results_*.png``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import platform
+import shlex
+import time
+import tomllib
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from handreplay.recorder.dataset import sha256_file
+from handreplay.recorder.errors import InputError
+from handreplay.replay.evaluate import (
+    COLUMN_LABELS,
+    TABLE_COLUMNS,
+    RunMetrics,
+    aggregate,
+    format_value,
+    markdown_table,
+    runs_csv,
+    table_csv,
+    write_plots,
+)
+from handreplay.replay.pipeline import TrainSpec, train
+from handreplay.replay.provenance import code_version
+from handreplay.replay.sweep import Job, JobResult, grid, sweep_with_bar
+from handreplay.tracking.trackers import DEFAULT_PARTICLES, TRACKERS
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_DATA = ROOT.parent / "shared" / "data"
+"""Where CI keeps the real data beside the checkout (``$HANDREPLAY_DATA`` overrides)."""
+DEFAULT_CACHE = Path.home() / ".cache" / "handreplay" / "experiments"
+
+
+@dataclass
+class Experiment:
+    """One experiment ready to sweep."""
+
+    name: str
+    title: str
+    about: str
+    recordings: list[Path]
+    priors: Path | None
+    frames: str | None
+    plot_occlusion: str | None
+    spec: Mapping[str, Any] = field(default_factory=dict)
+    inputs: dict[str, str] = field(default_factory=dict)
+    """What the experiment read: name -> sha256 (the data version)."""
+    skipped: str | None = None
+    spans: dict[str, tuple[int, int]] = field(default_factory=dict)
+    """Recording name -> (first frame showing the whole hand, frame count)."""
+
+    def frames_of(self, recording: Path) -> str | None:
+        """``--frames`` of one recording: the experiment's length of frames from the first whole-hand frame.
+
+        Trackers start from a visible hand; the experiment's ``frames`` ``A:B`` keeps B - A frames.
+        """
+        start, n = self.spans.get(recording.name, (0, 0))
+        if self.frames is None:
+            return f"{start}:" if start else None
+        a, _, b = self.frames.partition(":")
+        first = max(int(a or 0), start)
+        stop = min(first + int(b) - int(a or 0), n) if b else n
+        return f"{first}:{stop}"
+
+
+@dataclass(frozen=True)
+class ExperimentsSpec:
+    """``replay experiments``: the experiment file and where things go.
+
+    Parameters
+    ----------
+    file : path
+        Experiment definition (.toml, e.g. ``experiments/results.toml``).
+    quick : bool
+        Smoke test: the file's ``[quick]`` sizes; the report goes to ``CACHE/quick-docs`` unless ``docs`` is given.
+    data : path, optional
+        Real data folder (default: ``$HANDREPLAY_DATA`` or ``DEFAULT_DATA``).
+    cache : path, optional
+        Imports, priors and runs (default: ``DEFAULT_CACHE``).
+    docs : path, optional
+        Report folder (default: ``docs/`` of the checkout).
+    jobs : int
+        Local worker processes.
+    scheduler : str, optional
+        A Dask scheduler address to run the sweep on instead (``replay.sweep``).
+    force : bool
+        Rerun every run (imports and priors are still reused).
+    """
+
+    file: Path
+    quick: bool = False
+    data: Path | None = None
+    cache: Path | None = None
+    docs: Path | None = None
+    jobs: int = 1
+    scheduler: str | None = None
+    force: bool = False
+
+    def command(self) -> str:
+        """The command line the report names."""
+        return shlex.join(["replay", "experiments", str(self.file)] + (["--quick"] if self.quick else []))
+
+
+@dataclass(frozen=True)
+class ExperimentsResult:
+    report: Path
+    runs: int
+    ran: int
+    sweep_seconds: float
+
+
+def run_experiments(spec: ExperimentsSpec, log: Callable[[str], None] = lambda text: None) -> ExperimentsResult:
+    """Prepare the data, train the priors, sweep every experiment and write the report.
+
+    ``log`` receives progress lines (what is imported, trained, run, and failed runs).
+    """
+    t0 = time.perf_counter()
+    # Before anything is written: the CSVs this command rewrites are tracked files, and would
+    # otherwise mark the checkout dirty in its own report.
+    code = code_version()
+    config = load_config(spec.file, quick=spec.quick)
+    data = spec.data or Path(os.environ.get("HANDREPLAY_DATA") or DEFAULT_DATA)
+    cache = spec.cache or DEFAULT_CACHE
+    docs = spec.docs or (cache / "quick-docs" if spec.quick else ROOT / "docs")
+    if spec.jobs < 1:
+        raise InputError(f"--jobs must be at least 1, got {spec.jobs}")
+    cache.mkdir(parents=True, exist_ok=True)
+    prepared = [prepare_experiment(exp, config, data, cache, jobs=spec.jobs, log=log) for exp in config["experiment"]]
+    jobs: list[Job] = []
+    for exp in prepared:
+        if exp.skipped is not None:
+            continue
+        for recording in exp.recordings:
+            jobs += grid([recording], config["trackers"], config["occlusions"], config["seeds"], priors=exp.priors,
+                         particles=config["particles"], frames=exp.frames_of(recording), group=exp.name)
+    where = f"on {spec.scheduler}" if spec.scheduler else f"{spec.jobs} workers"
+    log(f"{len(jobs)} runs over {sum(len(e.recordings) for e in prepared if e.skipped is None)} recordings, {where}")
+    t_sweep = time.perf_counter()
+    results = sweep_with_bar(jobs, cache / "runs", workers=spec.jobs, scheduler=spec.scheduler, force=spec.force,
+                             desc="experiments")
+    sweep_seconds = time.perf_counter() - t_sweep
+    rows = [r.metrics for r in results if r.metrics is not None]
+    failed = [r for r in results if r.metrics is None]
+    for r in failed:
+        log(f"run failed: {_failure(r)}")
+    ran = sum(r.ran for r in results)
+    report = Report(config, prepared, rows, docs, code=code, quick=spec.quick, command=spec.command(),
+                    sweep_seconds=sweep_seconds, runs_ran=ran, failed=[_failure(r) for r in failed])
+    report.write(total_seconds=time.perf_counter() - t0)
+    return ExperimentsResult(docs / "RESULTS.md", len(results), ran, sweep_seconds)
+
+
+def _failure(result: JobResult) -> str:
+    j = result.job.spec
+    return (f"{result.job.group}: {j.tracker} on {j.recording.name}, occlusion {j.occlusion}, seed {j.seed}: "
+            f"{result.error}")
+
+
+def load_config(path: Path, *, quick: bool = False) -> dict[str, Any]:
+    """The experiment file with defaults filled in (and its [quick] sizes applied when ``quick``)."""
+    try:
+        with open(path, "rb") as f:
+            config = tomllib.load(f)
+    except FileNotFoundError:
+        raise InputError("no such experiment file", path) from None
+    except tomllib.TOMLDecodeError as error:
+        raise InputError(f"not valid TOML ({error})", path) from None
+    config.setdefault("trackers", list(TRACKERS))
+    config.setdefault("seeds", [0])
+    config.setdefault("particles", DEFAULT_PARTICLES)
+    config.setdefault("occlusions", ["none"])
+    config.setdefault("persistent", [])
+    config.setdefault("title", "Experiments")
+    if not config.get("experiment"):
+        raise InputError("no [[experiment]] tables", path)
+    names = [e.get("name") for e in config["experiment"]]
+    if None in names or len(set(names)) != len(names):
+        raise InputError("every [[experiment]] needs a distinct name", path)
+    if quick:
+        q = config.get("quick", {})
+        for key in ("seeds", "occlusions", "persistent"):
+            if key in q:
+                config[key] = q[key]
+        for exp in config["experiment"]:
+            if "frames" in q:
+                exp["frames"] = f"0:{int(q['frames'])}"
+            if "sequences" in q:
+                exp["max_sequences"] = int(q["sequences"])
+            if "train_per_pair" in q:
+                exp["train_per_pair"] = int(q["train_per_pair"])
+    return config
+
+
+# -- preparing the data
+
+def prepare_experiment(spec: Mapping[str, Any], config: Mapping[str, Any], data: Path, cache: Path, *, jobs: int,
+            log: Callable[[str], None]) -> Experiment:
+    """The recordings and priors of one experiment (importing and training into ``cache`` if needed)."""
+    name = str(spec["name"])
+    exp = Experiment(name, str(spec.get("title", name)), str(spec.get("about", "")), [], None, spec.get("frames"),
+                   spec.get("plot_occlusion"), spec)
+    if "data" not in spec:
+        exp.recordings = [ROOT / p for p in spec["recordings"]]
+    else:
+        source = data / str(spec["data"])
+        if not source.is_dir():
+            exp.skipped = f"data not found at {source} (give --data or $HANDREPLAY_DATA)"
+            log(f"skipping {name}: {exp.skipped}")
+            return exp
+        exp.inputs.update({f"{spec['data']}/{p.name}": sha256_file(p) for p in sorted(source.iterdir())
+                           if p.suffix in (".npz", ".csv")})
+        if spec["data"].startswith("dexycb"):
+            _prepare_dexycb(exp, spec, source, cache, jobs, log)
+        else:
+            _prepare_stb(exp, spec, source, cache, log)
+    priors = spec.get("priors")
+    if isinstance(priors, str) and priors.startswith("@"):
+        exp.priors = _trained_priors_path(cache, spec_named(config, priors[1:]))
+        if not exp.priors.is_file():
+            exp.skipped = f"needs the priors of experiment {priors[1:]}, which were not trained"
+    elif priors:
+        exp.priors = ROOT / priors
+    if exp.priors is not None:
+        exp.inputs[f"priors {exp.priors.name}"] = sha256_file(exp.priors)
+    if exp.skipped is None:
+        limit = spec.get("max_sequences")
+        exp.recordings = exp.recordings[:limit] if limit else exp.recordings
+        for p in exp.recordings:
+            exp.inputs[p.name] = sha256_file(p)
+            exp.spans[p.name] = _span(p)
+    return exp
+
+
+def spec_named(config: Mapping[str, Any], name: str) -> Mapping[str, Any]:
+    for spec in config["experiment"]:
+        if spec["name"] == name:
+            return spec
+    raise InputError(f"no experiment named {name!r} (priors = '@{name}')")
+
+
+def _trained_priors_path(cache: Path, spec: Mapping[str, Any]) -> Path:
+    return cache / f"{spec['name']}-priors-{_digest(_train_argv_core(spec))}.npz"
+
+
+def _digest(value: Any) -> str:
+    return hashlib.sha256(json.dumps(value, sort_keys=True).encode()).hexdigest()[:10]
+
+
+def _train_argv_core(spec: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: spec.get(k) for k in ("data", "objects", "train_subjects", "noise_px", "train_per_pair")}
+
+
+def _subjects(values: Sequence[str]) -> str:
+    return ",".join(str(int(v)) for v in values)
+
+
+def _import(argv: list[str], out: Path, marker: Path, log: Callable[[str], None],
+            action: Callable[[], None]) -> None:
+    """``action()`` (the import that ``recorder ARGV`` runs) unless ``marker`` says a finished import of the same
+    command is in ``out``; the marker then records ``argv``."""
+    if out.exists() and marker.is_file() and json.loads(marker.read_text()) == argv:
+        return
+    log(f"recorder {shlex.join(argv)}")
+    action()
+    marker.write_text(json.dumps(argv))
+
+
+def _import_joints(source: Path, out: Path, *, subjects: str, objects: str, noise_px: float, jobs: int,
+                   log: Callable[[str], None]) -> None:
+    """``recorder import joints SOURCE --subject S --object O --noise-px N --out OUT --force``, as a library call."""
+    from handreplay.recorder.importers import common, joints
+
+    archive = joints.load_archive(source)
+    seqs = joints.select(archive, subjects=common.parse_list([subjects]), objects=common.parse_list([objects]),
+                         sides=[], limit=None)
+    summary = joints.import_archive(archive, seqs, out, joints.JointsImportOptions(noise_px=noise_px), force=True,
+                                    jobs=jobs)
+    log(f"imported {sum(summary.sequences.values())} recordings ({sum(summary.frames.values())} frames) into {out}")
+
+
+def _import_stb(source: Path, out: Path, *, noise_px: float) -> None:
+    """``recorder import stb SOURCE --noise-px N --out OUT --force``, as a library call."""
+    from handreplay.recorder.importers import stb
+    from handreplay.recorder.mcap_io import write_recording
+
+    recording = stb.stb_recording(stb.load_stb(source), stb.StbImportOptions(noise_px=noise_px))
+    write_recording(out, recording, overwrite=True)
+
+
+def _pairs(paths: Sequence[Path], per_pair: int | None) -> list[Path]:
+    """The first ``per_pair`` recordings of each (subject, object), by name ``{subject}_{object}_{seq}.mcap``."""
+    if not per_pair:
+        return list(paths)
+    kept: list[Path] = []
+    count: dict[str, int] = {}
+    for p in sorted(paths):
+        pair = p.stem.rsplit("_", 1)[0]
+        count[pair] = count.get(pair, 0) + 1
+        if count[pair] <= per_pair:
+            kept.append(p)
+    return kept
+
+
+def _prepare_dexycb(exp: Experiment, spec: Mapping[str, Any], source: Path, cache: Path, jobs: int,
+                    log: Callable[[str], None]) -> None:
+    objects = ",".join(spec["objects"])
+    noise = str(spec.get("noise_px", 0))
+    common = ["import", "joints", str(source), "--object", objects, "--noise-px", noise]
+    train_dir, test_dir = cache / f"{exp.name}-train", cache / f"{exp.name}-test"
+    for folder, subjects in ((train_dir, spec["train_subjects"]), (test_dir, spec["test_subjects"])):
+        folder.mkdir(parents=True, exist_ok=True)
+        _import([*common, "--subject", _subjects(subjects), "--out", str(folder)], folder, folder / ".imported.json",
+                log, lambda folder=folder, subjects=subjects: _import_joints(
+                    source, folder, subjects=_subjects(subjects), objects=objects, noise_px=float(noise), jobs=jobs,
+                    log=log))
+    priors = _trained_priors_path(cache, spec)
+    if not priors.is_file():
+        training = _pairs(sorted(train_dir.glob("*.mcap")), spec.get("train_per_pair"))
+        log(f"replay train ({len(training)} recordings of subjects {_subjects(spec['train_subjects'])}) -> {priors}")
+        trained = train(TrainSpec(tuple(training), priors, force=True))
+        for note in trained.notes:
+            log(note)
+    exp.priors = priors
+    exp.recordings = _pairs(sorted(test_dir.glob("*.mcap")), spec.get("test_per_pair"))
+
+
+def _span(path: Path) -> tuple[int, int]:
+    """(first frame with all 21 keypoints observed, frame count)."""
+    from handreplay.recorder.mcap_io import read_recording
+
+    keypoints = read_recording(path).keypoints
+    visible = (keypoints[:, :, 2] > 0).all(axis=1)
+    if not visible.any():
+        raise InputError("no frame shows all 21 keypoints", path)
+    return int(visible.argmax()), len(keypoints)
+
+
+def _prepare_stb(exp: Experiment, spec: Mapping[str, Any], source: Path, cache: Path,
+                 log: Callable[[str], None]) -> None:
+    out = cache / f"{exp.name}.mcap"
+    noise = str(spec.get("noise_px", 0))
+    argv = ["import", "stb", str(source), "--noise-px", noise, "--out", str(out)]
+    _import(argv, out, cache / f"{exp.name}.imported.json", log,
+            lambda: _import_stb(source, out, noise_px=float(noise)))
+    exp.recordings = [out]
+
+
+# -- the report
+
+TARGETS = (
+    # (experiment, occlusion set, metric, requirement, threshold, text)
+    ("persistent", "occ_wa_mpjpe_mm", "reduction", 0.35, "persistent occlusion: occluded keypoints' WA error vs lm-free"),
+    ("drop=0.4", "occ_wa_mpjpe_mm", "reduction", 0.15, "random dropout 40 %: occluded keypoints' WA error vs lm-free"),
+    ("none", "wa_mpjpe_mm", "no_worse", 0.05, "no occlusion: WA error vs lm-free"),
+)
+
+
+class Report:
+    """docs/RESULTS.md with its CSV tables and figures."""
+
+    def __init__(self, config: Mapping[str, Any], prepared: Sequence[Experiment], rows: Sequence[RunMetrics],
+                 docs: Path, *, code: Mapping[str, Any], quick: bool, command: str, sweep_seconds: float,
+                 runs_ran: int, failed: Sequence[str] = ()) -> None:
+        self.config = config
+        self.code = dict(code)
+        self.prepared = prepared
+        self.rows = rows
+        self.docs = docs
+        self.quick = quick
+        self.command = command
+        self.sweep_seconds = sweep_seconds
+        self.runs_ran = runs_ran
+        self.failed = list(failed)
+
+    def _group(self, name: str) -> list[RunMetrics]:
+        return [r for r in self.rows if r.info["group"] == name]
+
+    def write(self, *, total_seconds: float) -> None:
+        results, figures = self.docs / "results", self.docs / "figures"
+        results.mkdir(parents=True, exist_ok=True)
+        figures.mkdir(parents=True, exist_ok=True)
+        lines = self._header(total_seconds)
+        lines += self._targets()
+        for exp in self.prepared:
+            lines += self._experiment(exp, results, figures)
+        if self.config.get("notes"):
+            lines += ["## Notes", "", str(self.config["notes"]).strip(), ""]
+        lines += self._versions()
+        (self.docs / "RESULTS.md").write_text("\n".join(lines).rstrip() + "\n")
+
+    def _header(self, total_seconds: float) -> list[str]:
+        c = self.config
+        n_runs = len(self.rows)
+        return [
+            f"# Results: {c['title']}" + (" (QUICK SMOKE TEST: the figures mean nothing)" if self.quick else ""),
+            "",
+            "Generated by the command below; do not edit by hand (metrics: docs/METRICS.md).",
+            "",
+            f"    {self.command}",
+            "",
+            (f"- Trackers: {', '.join(c['trackers'])} ({c['particles']} particles for pf and pf-free); seeds "
+            f"{', '.join(map(str, c['seeds']))}; every tracker sees the same occlusion for a seed."),
+            (f"- Occlusion specs (tracking/occlusion.py): {', '.join(f'`{o}`' for o in c['occlusions'])}; persistent: "
+            f"{', '.join(f'`{o}`' for o in c['persistent'])}."),
+            (f"- {n_runs} runs ({self.runs_ran} run by this invocation, the others reused); sweep wall time "
+            f"{self.sweep_seconds:.0f} s, whole command {total_seconds:.0f} s on {os.cpu_count()} CPU cores "
+            f"({platform.machine()}, {platform.python_implementation()} {platform.python_version()})."),
+            ("- Table values: per seed, runs pooled over recordings (count-weighted); then mean ± std over seeds. "
+            "WA = wrist-aligned; 'occluded' = keypoints hidden by the occlusion spec."),
+            "",
+        ]
+
+    def _value(self, group: str, tracker: str, occlusions: Sequence[str], metric: str) -> float:
+        """Mean over ``occlusions`` of the seed-averaged figure of ``tracker`` in experiment ``group``."""
+        rows = [r for r in self._group(group) if r.info["tracker"] == tracker and r.info["occlusion"] in occlusions]
+        values = [rec[metric] for rec in aggregate(rows, ("occlusion",))]
+        values = [v for v in values if math.isfinite(v)]
+        return sum(values) / len(values) if values else float("nan")
+
+    def _targets(self) -> list[str]:
+        lines = ["## Figures against the target", "",
+                 "| experiment | target | required | pf | lm | reached |", "|---|---|---|---:|---:|---|"]
+        persistent = list(self.config["persistent"])
+        with_truth = [e for e in self.prepared if e.skipped is None and not e.spec.get("free_motion")]
+        for exp in with_truth:
+            for occlusion, metric, kind, threshold, text in TARGETS:
+                occl = persistent if occlusion == "persistent" else [occlusion]
+                base = self._value(exp.name, "lm-free", occl, metric)
+                cells, reached = [], []
+                for tracker in ("pf", "lm"):
+                    value = self._value(exp.name, tracker, occl, metric)
+                    change = value / base - 1.0 if math.isfinite(base) and base > 0 else float("nan")
+                    cells.append(f"{value:.1f} mm ({100 * change:+.0f} %)" if math.isfinite(change) else "-")
+                    ok = change <= -threshold if kind == "reduction" else change <= threshold
+                    reached.append(f"{tracker} {'yes' if ok else 'no'}" if math.isfinite(change) else f"{tracker} -")
+                required = f"≤ {-100 * threshold:.0f} %" if kind == "reduction" else f"≤ +{100 * threshold:.0f} %"
+                lines.append(f"| {exp.name} | {text} (lm-free {base:.1f} mm) | {required} | {cells[0]} | "
+                             f"{cells[1]} | {', '.join(reached)} |")
+            lines.append(self._recognition_row(exp))
+        for exp in self.prepared:
+            if exp.skipped is None and exp.spec.get("free_motion"):
+                lines += self._free_motion_rows(exp)
+        return lines + ["", ("Changes are relative to lm-free under the same occlusion specs and seeds "
+                        "(persistent: mean over the persistent specs)."), ""]
+
+    def _recognition_row(self, exp: Experiment) -> str:
+        required = float(exp.spec.get("recognition_target", 0.9))
+        cells, reached = [], []
+        for tracker in ("pf", "lm"):
+            value = self._value(exp.name, tracker, ["none"], "action_acc")
+            cells.append(format_value("action_acc", value))
+            reached.append(f"{tracker} {'yes' if value >= required else 'no'}" if math.isfinite(value) else f"{tracker} -")
+        return (f"| {exp.name} | action frames decided right (no occlusion) | ≥ {100 * required:.0f} % | "
+                f"{cells[0]} | {cells[1]} | {', '.join(reached)} |")
+
+    def _free_motion_rows(self, exp: Experiment) -> list[str]:
+        occl = list(self.config["occlusions"])
+        out = []
+        cells, reached = [], []
+        for tracker, free in (("pf", "pf-free"), ("lm", "lm-free")):
+            value = self._value(exp.name, tracker, occl, "wa_mpjpe_mm")
+            base = self._value(exp.name, free, occl, "wa_mpjpe_mm")
+            change = value / base - 1.0 if math.isfinite(base) and base > 0 else float("nan")
+            cells.append(f"{value:.1f} mm vs {free} {base:.1f} ({100 * change:+.0f} %)")
+            reached.append(f"{tracker} {'yes' if change <= 0.05 else 'no'}")
+        out.append(f"| {exp.name} | WA error vs its free tracker, all specs | ≤ +5 % | {cells[0]} | {cells[1]} | "
+                   f"{', '.join(reached)} |")
+        cells, reached = [], []
+        for tracker in ("pf", "lm"):
+            value = self._value(exp.name, tracker, occl, "action_decided")
+            cells.append(format_value("action_decided", value))
+            reached.append(f"{tracker} {'yes' if value < 0.05 else 'no'}")
+        out.append(f"| {exp.name} | frames switched into an action, all specs | < 5 % | {cells[0]} | {cells[1]} | "
+                   f"{', '.join(reached)} |")
+        return out
+
+    def _experiment(self, exp: Experiment, results: Path, figures: Path) -> list[str]:
+        lines = [f"## {exp.title}", ""]
+        if exp.about:
+            lines += [exp.about + ".", ""]
+        if exp.skipped is not None:
+            return lines + [f"Not run: {exp.skipped}.", ""]
+        rows = self._group(exp.name)
+        n_frames = sum(r.info["frames"] for r in rows if r.info["tracker"] == rows[0].info["tracker"]
+                       and r.info["occlusion"] == rows[0].info["occlusion"] and r.info["seed"] == rows[0].info["seed"])
+        lines += [f"{len(exp.recordings)} recording(s), {n_frames} frames per configuration"
+                  + (f" (frames {exp.frames})" if exp.frames else "") + f"; {len(rows)} runs.", ""]
+        records = aggregate(rows)
+        lines += [markdown_table(records, TABLE_COLUMNS, COLUMN_LABELS), ""]
+        (results / f"{exp.name}_summary.csv").write_text(table_csv(records))
+        (results / f"{exp.name}_runs.csv").write_text(runs_csv(rows))
+        lines += [(f"CSV: `docs/results/{exp.name}_summary.csv` (this table, with std), "
+                  f"`docs/results/{exp.name}_runs.csv` (every run)."), ""]
+        plot_occlusion = exp.plot_occlusion if exp.plot_occlusion in self.config["occlusions"] else None
+        for path in write_plots(rows, figures, sequence=exp.recordings[0].name, occlusion=plot_occlusion,
+                                seed=self.config["seeds"][0], prefix=f"results_{exp.name}_", title=exp.title):
+            lines += [f"![{path.stem}](figures/{path.name})", ""]
+        return lines
+
+    def _versions(self) -> list[str]:
+        lines = ["## Versions", "", f"- Code: `{json.dumps(self.code, sort_keys=True)}`",
+                 "- Data (sha256 of every input read):", ""]
+        for exp in self.prepared:
+            for name, digest in exp.inputs.items():
+                lines.append(f"  - {exp.name}: `{name}` {digest[:16]}")
+        return lines + [""]

@@ -1,0 +1,545 @@
+"""The run API: what ``replay run``, ``replay sweep``, ``replay experiments`` and the benchmarks call.
+
+A run is described by a frozen :class:`RunSpec` (the recording, the tracker and its
+settings, the priors, the occlusion, the seed, the frames and the outputs). ``prepare(spec)``
+opens the recording (one pass that checks its CRCs and hashes it), loads the priors, builds
+the tracker, the occlusion mask and the lineage with its run id, and checks the outputs;
+``execute(prepared)`` tracks and writes the run file (and the Rerun log), returning the
+run's :class:`~handreplay.replay.runner.Summary`. ``run(spec)`` does both::
+
+    from handreplay.replay.pipeline import RunSpec, run
+    summary = run(RunSpec("recordings/demo.mcap", tracker="lm", rerun="none"))
+
+Everything is deterministic from ``spec.seed`` (``replay.runner``), so one spec gives one
+run file, byte for byte, when ``timings=False``. Adding an option: docs/API.md.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterable, Sequence
+from contextlib import ExitStack
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import handreplay.schemas as S
+from handreplay.recorder.atomic import atomic_path, check_output
+from handreplay.recorder.dataset import check_membership, sha256_file
+from handreplay.recorder.errors import InputError
+from handreplay.recorder.mcap_io import RecordingReader
+from handreplay.replay.priors import (
+    Priors,
+    TrainingSource,
+    check_training_settings,
+    load_priors,
+    save_priors,
+    train_priors,
+)
+from handreplay.replay.provenance import code_version
+from handreplay.replay.runner import Summary, replay_frames, rngs, run_id, run_mask
+from handreplay.tracking.occlusion import parse_occlusion
+from handreplay.tracking.tracker import Tracker
+from handreplay.tracking.trackers import DEFAULT_PARTICLES, TRACKERS, make_tracker, uses_priors
+
+BUNDLED_PRIORS = Path(__file__).resolve().parents[1] / "recordings" / "priors.npz"
+"""Priors trained on the bundled synthetic recordings: the default where the checkout has them."""
+LIVE_BLOCK_FRAMES = 8
+"""Frames per Rerun batch when streaming to a viewer: small, so the viewer keeps up with the run."""
+FILE_BLOCK_FRAMES = 256
+"""Frames per Rerun batch when writing an .rrd file."""
+RERUN_MODES = ("file", "spawn", "connect", "none")
+"""``RunSpec.rerun``: write an .rrd file, stream to a new or a running viewer, or no Rerun output."""
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """Everything that defines one run of a tracker over a recording, and where its outputs go.
+
+    Parameters
+    ----------
+    recording : path
+        The input recording (.mcap).
+    tracker : str
+        One of ``TRACKERS`` (``pf``, ``lm``, ``pf-free``, ``lm-free``).
+    priors : path, optional
+        Action priors (.npz) for ``pf`` and ``lm``; default: the bundled ``recordings/priors.npz``.
+        Ignored (with a note) by the ``-free`` trackers.
+    particles : int
+        Particles of ``pf`` and ``pf-free``.
+    seed : int
+        Seed of every random draw (tracker and occlusion draw from independent streams).
+    occlusion : str
+        Occlusion spec of ``tracking/occlusion.py`` (e.g. ``"drop=0.4,burst=8"``).
+    frames : str, optional
+        ``"A:B"``: replay frames A..B-1 only (either side may be left out).
+    out : path, optional
+        Run file to write; default ``RECORDING-TRACKER.run.mcap`` in the current directory.
+    runs_dir : path, optional
+        Instead of ``out``: write the run to ``runs_dir/<run_id>.mcap`` (what sweeps do).
+    rerun : str
+        ``"file"`` (an .rrd file, ``rrd`` or beside the run file), ``"spawn"`` (a new viewer),
+        ``"connect"`` (the viewer at ``connect``) or ``"none"``.
+    rrd : path, optional
+        The .rrd file for ``rerun="file"``.
+    connect : str, optional
+        The viewer's URL for ``rerun="connect"`` (e.g. ``rerun+http://127.0.0.1:9876/proxy``).
+    save_particles : bool
+        Store the particle clouds in the run file (pf trackers).
+    timings : bool
+        Record compute times; ``False`` records 0 so identical runs give identical bytes.
+    force : bool
+        Replace existing outputs (inputs are never replaced).
+    """
+
+    recording: Path
+    tracker: str = "pf"
+    priors: Path | None = None
+    particles: int = DEFAULT_PARTICLES
+    seed: int = 0
+    occlusion: str = "none"
+    frames: str | None = None
+    out: Path | None = None
+    runs_dir: Path | None = None
+    rerun: str = "file"
+    rrd: Path | None = None
+    connect: str | None = None
+    save_particles: bool = True
+    timings: bool = True
+    force: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("recording", "priors", "out", "runs_dir", "rrd"):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, Path):
+                object.__setattr__(self, name, Path(value))
+
+
+@dataclass
+class Prepared:
+    """A run ready to execute: the open recording, the tracker, the mask and the lineage.
+
+    Use as a context manager (or call ``close``) when not handing it to ``execute``, which
+    closes it.
+    """
+
+    spec: RunSpec
+    reader: RecordingReader
+    priors_path: Path | None
+    tracker: Tracker
+    mask: np.ndarray
+    """(n_frames, 21) bool: keypoints the occlusion spec hides."""
+    frame_range: tuple[int, int]
+    lineage: dict[str, Any]
+    """The run's lineage record (schemas/RUNS.md), ``run_id`` included."""
+    out: Path
+    rrd: Path | None
+    inputs: list[Path]
+    """Files the run reads: never outputs, whatever ``force`` says."""
+    notes: list[str] = field(default_factory=list)
+    """Warnings for the user (a changed dataset member, an ignored option, a viewer that went away)."""
+
+    @property
+    def run_id(self) -> str:
+        return str(self.lineage["run_id"])
+
+    def close(self) -> None:
+        self.reader.close()
+
+    def __enter__(self) -> Prepared:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def open_checked(path: Path) -> tuple[RecordingReader, str]:
+    """The recording opened with its CRCs checked, and the sha256 of its bytes.
+
+    Placeholder until the reader's one-pass check and hash lands (issue 13 item 3,
+    ``RecordingReader(path, sha256=True)``): today this reads the file twice before tracking.
+    """
+    reader = RecordingReader(path)
+    try:
+        return reader, sha256_file(path)
+    except BaseException:
+        reader.close()
+        raise
+
+
+def parse_frame_range(text: str | None, n_frames: int, path: Path) -> tuple[int, int]:
+    """``"A:B"`` as [start, stop) within a recording of ``n_frames`` frames; ``InputError`` otherwise."""
+    if text is None:
+        return 0, n_frames
+    a, sep, b = text.partition(":")
+    try:
+        start = int(a) if a.strip() else 0
+        stop = int(b) if b.strip() else n_frames
+    except ValueError:
+        raise InputError(f"--frames {text!r} is not A:B") from None
+    if not sep or not 0 <= start < stop <= n_frames:
+        raise InputError(f"--frames {text!r} must be A:B with 0 <= A < B <= {n_frames} (frames in the recording)", path)
+    return start, stop
+
+
+def priors_path_of(spec: RunSpec, notes: list[str] | None = None) -> Path | None:
+    """The priors file a run uses: ``spec.priors``, else the bundled one; None for the ``-free`` trackers."""
+    if not uses_priors(spec.tracker):
+        if spec.priors is not None and notes is not None:
+            notes.append(f"note: {spec.tracker} uses no priors; --priors is ignored")
+        return None
+    if spec.priors is not None:
+        return spec.priors
+    if BUNDLED_PRIORS.is_file():
+        return BUNDLED_PRIORS
+    raise InputError(f"tracker {spec.tracker} needs action priors: give --priors FILE.npz (make one with replay train)")
+
+
+def _check_spec(spec: RunSpec) -> None:
+    if spec.tracker not in TRACKERS:
+        raise InputError(f"unknown tracker {spec.tracker!r} (one of {', '.join(TRACKERS)})")
+    if spec.particles < 1:
+        raise InputError(f"--particles must be at least 1, got {spec.particles}")
+    if spec.seed < 0:
+        raise InputError(f"--seed must be a non-negative integer, got {spec.seed}")
+    if spec.rerun not in RERUN_MODES:
+        raise InputError(f"rerun must be one of {', '.join(RERUN_MODES)}, got {spec.rerun!r}")
+    if spec.rerun == "connect" and not spec.connect:
+        raise InputError("rerun='connect' needs the viewer's URL (--connect URL)")
+    if spec.out is not None and spec.runs_dir is not None:
+        raise InputError("give the run file or the runs folder, not both")
+
+
+def _run_file(spec: RunSpec, run_id_: str | None) -> Path:
+    if spec.runs_dir is not None:
+        return spec.runs_dir / f"{run_id_}.mcap"
+    out = spec.out or Path(f"{spec.recording.stem}-{spec.tracker}.run.mcap")
+    if out.suffix != ".mcap":
+        raise InputError("the run file must end in .mcap", out)
+    return out
+
+
+def _rrd_file(spec: RunSpec, out: Path) -> Path | None:
+    if spec.rerun != "file":
+        return None
+    rrd = spec.rrd or out.with_name(out.name.removesuffix(".mcap") + ".rrd")
+    if rrd.suffix != ".rrd":
+        raise InputError("the Rerun file must end in .rrd", rrd)
+    return rrd
+
+
+def _check_outputs(spec: RunSpec, out: Path, rrd: Path | None, inputs: list[Path]) -> None:
+    check_output(out, overwrite=spec.force, what="run file", inputs=inputs)
+    if rrd is not None:
+        if rrd.resolve() == out.resolve():
+            raise InputError("the run file and the Rerun file must differ", rrd)
+        check_output(rrd, overwrite=spec.force, what=".rrd file", inputs=inputs)
+
+
+def prepare(spec: RunSpec, *, priors: Priors | None = None) -> Prepared:
+    """Check ``spec``, open its recording (CRCs checked, hashed) and set up the run.
+
+    Parameters
+    ----------
+    spec : RunSpec
+        The run.
+    priors : Priors, optional
+        The priors already loaded from the spec's priors file (a sweep loads each file once).
+
+    Returns
+    -------
+    Prepared
+        The open recording, tracker, occlusion mask, frame range, lineage (with the run id)
+        and output paths; hand it to ``execute``.
+
+    Raises
+    ------
+    InputError
+        For anything wrong with the spec, the recording, the priors or the outputs (one line).
+    """
+    _check_spec(spec)
+    try:
+        occlusion = parse_occlusion(spec.occlusion)
+    except ValueError as error:
+        raise InputError(f"--occlude: {error}") from None
+    notes: list[str] = []
+    priors_path = priors_path_of(spec, notes)
+    # Inputs are never outputs, whatever force says: the recording and the priors in use.
+    inputs = [spec.recording] + ([priors_path] if priors_path else [])
+    if spec.runs_dir is None:  # known before reading anything: refuse a bad output first
+        out = _run_file(spec, None)
+        rrd = _rrd_file(spec, out)
+        _check_outputs(spec, out, rrd, inputs)
+    if priors_path is not None and priors is None:
+        priors = load_priors(priors_path)
+    reader, digest = open_checked(spec.recording)
+    try:
+        frame_range = parse_frame_range(spec.frames, reader.n_frames, spec.recording)
+        tracker_rng, occlusion_rng = rngs(spec.seed)
+        models = priors.models() if priors_path is not None and priors is not None else None
+        try:
+            tracker = make_tracker(spec.tracker, reader.camera, reader.shape, models, tracker_rng,
+                                   n_particles=spec.particles)
+        except ValueError as error:
+            raise InputError(str(error)) from None
+        lineage = run_lineage(spec, reader, digest, priors_path, tracker.settings(), str(occlusion),
+                              occlusion.to_dict(), frame_range, notes)
+        mask = run_mask(occlusion, reader.n_frames, frame_range[0], occlusion_rng)
+        if spec.runs_dir is not None:
+            out = _run_file(spec, lineage["run_id"])
+            rrd = _rrd_file(spec, out)
+            _check_outputs(spec, out, rrd, inputs)
+    except BaseException:
+        reader.close()
+        raise
+    return Prepared(spec, reader, priors_path, tracker, mask, frame_range, lineage, out, rrd, inputs, notes)
+
+
+def run_lineage(spec: RunSpec, reader: RecordingReader, digest: str, priors_path: Path | None,
+                settings: dict[str, Any], occlusion_spec: str, occlusion: dict[str, Any],
+                frame_range: tuple[int, int], notes: list[str]) -> dict[str, Any]:
+    """The run's lineage record (schemas/RUNS.md); notes when the recording left its dataset version."""
+    claim, matches = check_membership(spec.recording, digest)
+    if not matches:
+        notes.append(f"warning: {spec.recording} has changed since dataset version "
+                     f"{claim['version'][:12]} of {claim['root']} (sha256 {digest[:12]}, the version holds "
+                     f"{claim['sha256_expected'][:12]}); run `recorder dataset status --root {claim['root']}`")
+    lineage: dict[str, Any] = {
+        "format": S.RUN_FORMAT,
+        "format_version": S.RUN_FORMAT_VERSION,
+        "input": {"path": str(spec.recording), "resolved_path": str(spec.recording.resolve()), "sha256": digest,
+                  "dataset": claim,
+                  "schema_version": reader.schema_version, "subject": reader.info.subject,
+                  "source": reader.info.source},
+        "priors": {"path": str(priors_path), "sha256": sha256_file(priors_path)} if priors_path else None,
+        "tracker": spec.tracker,
+        "settings": settings,
+        "seed": spec.seed,
+        "occlusion": {"spec": occlusion_spec, **occlusion},
+        "frames": list(frame_range),
+        "code_version": code_version(),
+        "timings": spec.timings,
+    }
+    lineage["run_id"] = run_id(lineage)
+    return lineage
+
+
+def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None) -> Summary:
+    """Track every frame of the prepared run and write its outputs; closes ``prepared``.
+
+    Parameters
+    ----------
+    prepared : Prepared
+        What ``prepare`` returned.
+    progress : callable, optional
+        Called with 1 after each frame (e.g. a tqdm bar's ``update``).
+
+    Returns
+    -------
+    Summary
+        The run's totals (frames, speed, switches, time per model, mean errors), also stored in
+        the run file. Outputs are written atomically: an error leaves none half-written.
+    """
+    # imported here so that `import handreplay` does not load Rerun
+    from handreplay.replay.run_io import open_run
+
+    p, spec = prepared, prepared.spec
+    with prepared, ExitStack() as stack:
+        writer = stack.enter_context(open_run(
+            p.out, lineage=p.lineage, camera=p.reader.camera, model_names=p.tracker.model_names,
+            particles=spec.tracker.startswith("pf") and spec.save_particles,
+            fits=spec.tracker.startswith("lm"), timings=spec.timings, overwrite=spec.force, inputs=p.inputs))
+        sinks: list[Any] = [writer]
+        logger = _rerun_logger(p, stack)
+        if logger is not None:
+            sinks.append(logger)
+        try:
+            summary = replay_frames(p.reader.frames(), p.tracker, p.mask, sinks, frame_range=p.frame_range,
+                                    camera_project=p.reader.camera.project, progress=progress)
+        except InputError as error:
+            raise InputError(error.message, error.path or spec.recording) from None
+        if logger is not None:
+            logger.close()
+            try:
+                logger.stream.flush()
+            except RuntimeError as error:  # a viewer that went away must not cost the run file
+                p.notes.append(f"warning: Rerun stream failed ({error}); the run file is complete")
+        writer.finish(summary.to_dict(timings=spec.timings))
+    return summary
+
+
+def run(spec: RunSpec, *, progress: Callable[[int], None] | None = None) -> Summary:
+    """``execute(prepare(spec))``: one run, start to end."""
+    return execute(prepare(spec), progress=progress)
+
+
+def _rerun_logger(p: Prepared, stack: ExitStack) -> Any:
+    spec = p.spec
+    if spec.rerun == "none":
+        return None
+    import rerun as rr
+
+    from handreplay.replay.rerun_log import open_stream
+    from handreplay.replay.run_rerun import RerunRunLogger, run_blueprint
+
+    stream = open_stream(p.run_id)
+    blueprint = run_blueprint(p.tracker.model_names, p.reader.has_joints)
+    block = FILE_BLOCK_FRAMES
+    if spec.rerun == "file":
+        assert p.rrd is not None
+        tmp = stack.enter_context(atomic_path(p.rrd, overwrite=spec.force, what=".rrd file",
+                                              inputs=p.inputs + [p.out]))
+        stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=blueprint)
+        # Disconnect before the rename: the sink writes from its own thread until then.
+        stack.callback(stream.disconnect)
+    elif spec.rerun == "spawn":
+        stream.spawn(default_blueprint=blueprint)
+        block = LIVE_BLOCK_FRAMES
+    else:
+        try:
+            stream.connect_grpc(spec.connect, default_blueprint=blueprint)
+        except RuntimeError as error:
+            raise InputError(f"--connect {spec.connect}: {str(error).splitlines()[0]}") from None
+        block = LIVE_BLOCK_FRAMES
+    return RerunRunLogger(stream, p.reader.camera, p.tracker.model_names, image_format=p.reader.image_format,
+                          timings=spec.timings, block_frames=block, t0_ns=p.reader.start_ns)
+
+
+def expand_mcaps(items: Iterable[str | os.PathLike[str]]) -> list[Path]:
+    """Files as given and the ``*.mcap`` files of folders (sorted); ``InputError`` for a missing path or an empty folder."""
+    paths: list[Path] = []
+    for item in map(Path, items):
+        if item.is_dir():
+            found = sorted(item.glob("*.mcap"))
+            if not found:
+                raise InputError("directory holds no .mcap files", item)
+            paths += found
+        elif item.is_file():
+            paths.append(item)
+        else:
+            raise InputError("no such file or directory", item)
+    return paths
+
+
+# -- training
+
+DEFAULT_COMPONENTS = 4
+"""Latent dimensions per action when neither ``n_components`` nor ``variance`` is given."""
+
+
+@dataclass(frozen=True)
+class TrainSpec:
+    """Training action priors from recording files (``replay train``).
+
+    Parameters
+    ----------
+    recordings : sequence of path
+        Training recordings (.mcap with ground-truth poses) or folders of them.
+    out : path, optional
+        Priors file to write (.npz); None trains without saving.
+    n_components : int, optional
+        Latent dimensions per action (default ``DEFAULT_COMPONENTS`` unless ``variance`` is given).
+    variance : float, optional
+        Instead: the smallest latent dimension explaining this fraction of each action's variance.
+    n_frames : int
+        Aligned frames per execution.
+    seed : int
+        Seed of the EM initialisation.
+    max_iter : int
+        Most EM iterations per action.
+    algorithm : str
+        ``"px-em"`` (parameter-expanded EM) or ``"em"`` (the thesis's plain EM).
+    code_version : str, optional
+        Record this text as the code version (to rebuild a bundled file byte-identically).
+    force : bool
+        Overwrite an existing output file.
+    """
+
+    recordings: tuple[Path, ...]
+    out: Path | None = None
+    n_components: int | None = None
+    variance: float | None = None
+    n_frames: int = 12
+    seed: int = 0
+    max_iter: int = 1000
+    algorithm: str = "px-em"
+    code_version: str | None = None
+    force: bool = False
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "recordings", tuple(Path(r) for r in self.recordings))
+        if self.out is not None and not isinstance(self.out, Path):
+            object.__setattr__(self, "out", Path(self.out))
+
+
+@dataclass(frozen=True)
+class Trained:
+    """What ``train`` did: the priors, the recordings used and notes for the user."""
+
+    priors: Priors
+    paths: list[Path]
+    notes: list[str]
+
+
+def train(spec: TrainSpec, *, progress: Callable[[int], None] | None = None) -> Trained:
+    """Read ``spec.recordings`` (each distinct content once), train priors and save them to ``spec.out``.
+
+    Settings and the output are checked before any recording is read. ``progress`` is called
+    with 1 after each recording read. Raises ``InputError`` (one line) for bad settings, files
+    or outputs.
+    """
+    components = spec.n_components if spec.n_components is not None or spec.variance is not None \
+        else DEFAULT_COMPONENTS
+    if not spec.recordings:
+        raise InputError("no training recordings given")
+    check_training_settings(n_components=components, variance=spec.variance, n_frames=spec.n_frames,
+                            seed=spec.seed, max_iter=spec.max_iter)
+    paths = expand_mcaps(spec.recordings)
+    if spec.out is not None:  # before hours of training, not after
+        check_output(spec.out, overwrite=spec.force, what="priors file", inputs=paths)
+    # imported here so that `import handreplay` does not load the whole MCAP reader
+    from handreplay.recorder.mcap_io import read_recording
+
+    notes: list[str] = []
+    sources = []
+    seen: dict[str, Path] = {}
+    for path in paths:
+        digest = sha256_file(path)
+        if digest in seen:  # the same recording twice would count its executions twice
+            notes.append(f"skipping duplicate {path} (same content as {seen[digest]})")
+        else:
+            seen[digest] = path
+            sources.append(TrainingSource(path.name, digest, read_recording(path), _dataset_of(path, digest, notes)))
+        if progress is not None:
+            progress(1)
+    priors = train_priors(sources, n_components=components, variance=spec.variance, n_frames=spec.n_frames,
+                          seed=spec.seed, code_version=code_version(spec.code_version), max_iter=spec.max_iter,
+                          algorithm=spec.algorithm)
+    if spec.out is not None:
+        save_priors(spec.out, priors, overwrite=spec.force)
+    return Trained(priors, paths, notes)
+
+
+def _dataset_of(path: Path, digest: str, notes: list[str]) -> dict[str, str] | None:
+    """The committed dataset version holding this recording as it is, for the priors' lineage."""
+    ref, matches = check_membership(path, digest)
+    if ref is None or ref["version"] is None:
+        return None
+    if not matches:
+        notes.append(f"warning: {path} has changed since dataset version {ref['version'][:12]} ({ref['root']}); "
+                     "the priors will not name that version (`recorder dataset status`)")
+        return None
+    return {"version": ref["version"], "path": ref["path"]}
+
+
+def spec_fields() -> tuple[str, ...]:
+    """The names of ``RunSpec``'s fields (what a sweep's ``options`` may set)."""
+    return tuple(f.name for f in fields(RunSpec))
+
+
+__all__: Sequence[str] = (
+    "BUNDLED_PRIORS", "Prepared", "RunSpec", "Summary", "TrainSpec", "Trained", "execute", "expand_mcaps",
+    "open_checked", "parse_frame_range", "prepare", "priors_path_of", "run", "run_lineage", "train",
+)
