@@ -3,12 +3,31 @@
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import os
 import sys
+import tomllib
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from types import ModuleType
 
 from handreplay.recorder.errors import EXIT_USER_ERROR, InputError
+
+
+_CHECKOUT = Path(__file__).resolve().parents[1]
+
+
+def package_version() -> str:
+    """The installed distribution's version; in a source tree that is not installed, pyproject.toml's."""
+    try:
+        return importlib.metadata.version("handreplay")
+    except importlib.metadata.PackageNotFoundError:
+        pass
+    try:
+        with open(_CHECKOUT / "pyproject.toml", "rb") as f:
+            return str(tomllib.load(f)["project"]["version"])
+    except (OSError, KeyError, tomllib.TOMLDecodeError):
+        return "unknown"
 
 
 def build_parser(prog: str, description: str, commands: Sequence[ModuleType]) -> argparse.ArgumentParser:
@@ -17,6 +36,7 @@ def build_parser(prog: str, description: str, commands: Sequence[ModuleType]) ->
     ``add_parser`` must call ``set_defaults(func=run)`` where ``run(args) -> int``.
     """
     parser = argparse.ArgumentParser(prog=prog, description=description)
+    parser.add_argument("--version", action="version", version=f"{prog} (handreplay) {package_version()}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for module in commands:
         module.add_parser(subparsers)

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import importlib.metadata
 import subprocess
-import tomllib
 from pathlib import Path
 from typing import Any
+
+from handreplay.recorder.cli_util import package_version
 
 _ROOT = Path(__file__).resolve().parents[1]
 
@@ -17,7 +17,7 @@ def code_version(override: str | None = None) -> dict[str, Any]:
     ``override`` replaces all of it (bundled files name a release, not a working tree)."""
     if override is not None:
         return {"handreplay": override}
-    version: dict[str, Any] = {"handreplay": _package_version()}
+    version: dict[str, Any] = {"handreplay": package_version()}
     commit = _git_commit()
     if commit:
         version["git_commit"] = commit
@@ -35,18 +35,6 @@ def _git_dirty() -> bool:
     except (OSError, subprocess.SubprocessError):
         return True
     return out.returncode != 0
-
-
-def _package_version() -> str:
-    try:
-        return importlib.metadata.version("handreplay")
-    except importlib.metadata.PackageNotFoundError:
-        pass
-    try:
-        with open(_ROOT / "pyproject.toml", "rb") as f:
-            return str(tomllib.load(f)["project"]["version"])
-    except (OSError, KeyError, tomllib.TOMLDecodeError):
-        return "unknown"
 
 
 def _git_commit() -> str | None:

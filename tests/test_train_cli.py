@@ -222,7 +222,7 @@ def test_git_provenance_only_from_the_projects_own_checkout(monkeypatch: pytest.
         raise AssertionError(f"unexpected git command {cmd}")
 
     monkeypatch.setattr(train_cmd.subprocess, "run", fake_run)
-    monkeypatch.setattr(train_cmd, "_package_version", lambda: "1.0")
+    monkeypatch.setattr(train_cmd, "package_version", lambda: "1.0")
     assert train_cmd.code_version(None) == {"handreplay": "1.0", "git_commit": "a" * 40, "git_dirty": True}
     assert not any("status" in cmd for cmd in calls)  # `git status` may rewrite .git/index
     toplevel["path"] = str(train_cmd._ROOT.parent)  # an unrelated repository around an unpacked copy

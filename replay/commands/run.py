@@ -13,6 +13,7 @@ from tqdm import tqdm
 
 import handreplay.schemas as S
 from handreplay.recorder.atomic import atomic_path, check_output
+from handreplay.recorder.bundled import DEFAULT_PRIORS, DEMO_RECORDING, bundled_file
 from handreplay.recorder.dataset import check_membership, sha256_file
 from handreplay.recorder.errors import InputError
 from handreplay.recorder.mcap_io import RecordingReader
@@ -25,8 +26,10 @@ from handreplay.replay.runner import Summary, replay_frames, rngs, run_id, run_m
 from handreplay.tracking.occlusion import parse_occlusion
 from handreplay.tracking.trackers import DEFAULT_PARTICLES, TRACKERS, make_tracker, uses_priors
 
-BUNDLED_PRIORS = Path(__file__).resolve().parents[2] / "recordings" / "priors.npz"
-"""Priors trained on the bundled synthetic recordings: the default where the checkout has them."""
+BUNDLED_PRIORS = bundled_file(DEFAULT_PRIORS)
+"""Priors trained on the bundled synthetic recordings (package data; None where this install lacks them)."""
+BUNDLED_DEMO = bundled_file(DEMO_RECORDING)
+"""The demo recording (package data): what ``replay run`` replays when given no recording."""
 LIVE_BLOCK_FRAMES = 8
 """Frames per Rerun batch when streaming to a viewer: small, so the viewer keeps up with the run."""
 
@@ -43,10 +46,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "blackout=A-B (see tracking/occlusion.py), e.g. --occlude drop=0.4,burst=8 or --occlude "
         "finger=index@100-130. Open the Rerun log with: rerun RUN.rrd",
     )
-    p.add_argument("recording", type=Path, help="input recording (.mcap)")
+    p.add_argument("recording", type=Path, nargs="?", help=f"input recording (.mcap; default: the bundled "
+                   f"{DEMO_RECORDING}, installed with the package)")
     p.add_argument("--tracker", choices=TRACKERS, default="pf", help="tracker (default: pf)")
-    p.add_argument("--priors", type=Path, help=f"action priors (.npz) for pf and lm (default: {BUNDLED_PRIORS.name} "
-                   "bundled in recordings/ of the checkout)")
+    p.add_argument("--priors", type=Path, help=f"action priors (.npz) for pf and lm (default: the bundled "
+                   f"{DEFAULT_PRIORS}, trained on the bundled synthetic recordings)")
     p.add_argument("--particles", type=int, default=DEFAULT_PARTICLES, metavar="N",
                    help=f"particles of pf and pf-free (default: {DEFAULT_PARTICLES})")
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw (default: 0)")
@@ -90,9 +94,18 @@ def priors_path_of(args: argparse.Namespace) -> Path | None:
         return None
     if args.priors is not None:
         return args.priors
-    if BUNDLED_PRIORS.is_file():
+    if BUNDLED_PRIORS is not None:
         return BUNDLED_PRIORS
     raise InputError(f"tracker {args.tracker} needs action priors: give --priors FILE.npz (make one with replay train)")
+
+
+def recording_of(args: argparse.Namespace) -> Path:
+    """The recording to replay: the one given, else the bundled demo."""
+    if args.recording is not None:
+        return args.recording
+    if BUNDLED_DEMO is None:
+        raise InputError("give a recording (.mcap): this install has no bundled demo recording")
+    return BUNDLED_DEMO
 
 
 def _outputs(args: argparse.Namespace) -> tuple[Path, Path | None]:
@@ -108,6 +121,7 @@ def _outputs(args: argparse.Namespace) -> tuple[Path, Path | None]:
 
 
 def run(args: argparse.Namespace) -> int:
+    args.recording = recording_of(args)
     if args.particles < 1:
         raise InputError(f"--particles must be at least 1, got {args.particles}")
     if args.seed < 0:

@@ -31,7 +31,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--occlude", action="append", metavar="SPEC",
                    help="occlusion spec (repeatable; default: none, drop=0.2, drop=0.4, drop=0.6)")
     p.add_argument("--seeds", default="0", metavar="S,S", help="seeds (default: 0)")
-    p.add_argument("--priors", type=Path, help=f"action priors for pf and lm (default: {BUNDLED_PRIORS.name})")
+    p.add_argument("--priors", type=Path, help="action priors for pf and lm (default: the bundled priors.npz)")
     p.add_argument("--particles", type=int, default=DEFAULT_PARTICLES, metavar="N",
                    help=f"particles of pf and pf-free (default: {DEFAULT_PARTICLES})")
     p.add_argument("--frames", metavar="A:B", help="replay frames A..B-1 of every recording")
@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     recordings = expand_mcaps(args.recordings)
     trackers = [t.strip() for t in args.trackers.split(",") if t.strip()]
     occlusions = args.occlude or ["none", "drop=0.2", "drop=0.4", "drop=0.6"]
-    priors = args.priors or (BUNDLED_PRIORS if BUNDLED_PRIORS.is_file() else None)
+    priors = args.priors or BUNDLED_PRIORS
     if args.priors is not None and not args.priors.is_file():
         raise InputError("no such priors file", args.priors)
     jobs = grid(recordings, trackers, occlusions, _ints(args.seeds, "--seeds"), priors=priors,

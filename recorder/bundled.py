@@ -1,0 +1,27 @@
+"""The files the package ships for its defaults: the demo recording and the default action priors.
+
+They live in the repository's ``recordings/`` folder, installed as package data of
+``handreplay.recordings`` (pyproject.toml), and are found through ``importlib.resources``, so the
+defaults work from a wheel installed anywhere as well as from an editable checkout.
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+DEMO_RECORDING = "demo.mcap"
+DEFAULT_PRIORS = "priors.npz"
+
+
+def bundled_file(name: str) -> Path | None:
+    """The path of bundled file ``name`` (e.g. ``demo.mcap``), or None when this install lacks it.
+
+    Installed wheels unpack to the file system, so the resource is a real file whose path can be
+    recorded in a run's lineage and opened by the MCAP reader."""
+    try:
+        resource = resources.files("handreplay.recordings") / name
+    except ModuleNotFoundError:
+        return None
+    path = Path(str(resource))
+    return path if path.is_file() else None

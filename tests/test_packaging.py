@@ -1,0 +1,120 @@
+"""Packaging: the wheel carries what the defaults need, the dependencies are what the code imports,
+both CLIs report their version."""
+
+from __future__ import annotations
+
+import ast
+import importlib.metadata
+import re
+import shutil
+import subprocess
+import sys
+import tomllib
+import zipfile
+from pathlib import Path
+
+import pytest
+
+from handreplay.recorder.bundled import DEFAULT_PRIORS, DEMO_RECORDING, bundled_file
+from handreplay.recorder.cli import main as recorder_main
+from handreplay.replay.cli import main as replay_main
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("schemas", "tracking", "recorder", "replay", "handreplay", "recordings")
+OPTIONAL = {"mediapipe": "detect"}
+"""Imports that only an extra provides (imported lazily, with an install hint where missing)."""
+
+
+def _pyproject() -> dict:
+    with open(ROOT / "pyproject.toml", "rb") as f:
+        return tomllib.load(f)
+
+
+def _requirement_name(spec: str) -> str:
+    return re.split(r"[<>=!~\[; ]", spec, maxsplit=1)[0].lower().replace("_", "-")
+
+
+def _third_party_imports() -> set[str]:
+    """Top-level names of every module the package's code imports that is not ours or the standard library."""
+    names: set[str] = set()
+    for package in PACKAGES:
+        for path in (ROOT / package).rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+                if isinstance(node, ast.Import):
+                    names.update(alias.name.split(".")[0] for alias in node.names)
+                elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                    names.add(node.module.split(".")[0])
+    return {n for n in names if n not in sys.stdlib_module_names and n not in {"handreplay", "__future__"}}
+
+
+def test_dependencies_are_exactly_what_the_code_imports() -> None:
+    project = _pyproject()["project"]
+    declared = {_requirement_name(d) for d in project["dependencies"]}
+    distributions = importlib.metadata.packages_distributions()
+    needed: set[str] = set()
+    for name in _third_party_imports() - set(OPTIONAL):
+        assert name in distributions, f"{name} is imported but no installed distribution provides it"
+        needed.update(d.lower().replace("_", "-") for d in distributions[name])
+    # google.protobuf and the foxglove messages come from one distribution each; mcap_protobuf from
+    # mcap-protobuf-support: the mapping above names them.
+    assert declared == needed
+    for name, extra in OPTIONAL.items():
+        assert any(_requirement_name(d).startswith(name) for d in project["optional-dependencies"][extra])
+
+
+def test_test_extra_holds_what_only_the_tests_import() -> None:
+    test_extra = {_requirement_name(d) for d in _pyproject()["project"]["optional-dependencies"]["test"]}
+    assert "filterpy" in test_extra and "filterpy" not in {_requirement_name(d) for d in
+                                                           _pyproject()["project"]["dependencies"]}
+    # The generator of schemas/v1 (protoc 25.1): newer grpcio-tools need protobuf >= 5, which MediaPipe refuses.
+    assert "grpcio-tools==1.62.3" in _pyproject()["project"]["optional-dependencies"]["test"]
+
+
+def test_bundled_files_are_found_through_the_package() -> None:
+    demo, priors = bundled_file(DEMO_RECORDING), bundled_file(DEFAULT_PRIORS)
+    assert demo is not None and demo.read_bytes()[:8] == b"\x89MCAP0\r\n"
+    assert priors is not None and zipfile.is_zipfile(priors)
+    assert bundled_file("no-such-file.mcap") is None
+
+
+@pytest.mark.parametrize(("main", "prog"), [(recorder_main, "recorder"), (replay_main, "replay")])
+def test_both_clis_print_their_version(main, prog: str, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--version"])
+    assert exit_info.value.code == 0
+    assert capsys.readouterr().out.strip() == f"{prog} (handreplay) {importlib.metadata.version('handreplay')}"
+
+
+def test_license_is_the_apache_text() -> None:
+    text = (ROOT / "LICENSE").read_text()
+    assert "Apache License" in text and "Version 2.0, January 2004" in text and "END OF TERMS AND CONDITIONS" in text
+    assert _pyproject()["project"]["license"] == {"text": "Apache-2.0"}
+
+
+@pytest.mark.slow
+def test_wheel_carries_the_package_data_and_license(tmp_path: Path) -> None:
+    """Build the wheel from a copy of the tracked tree and look inside (pip, no dependencies)."""
+    try:
+        tracked = subprocess.run(["git", "-C", str(ROOT), "ls-files", "-co", "--exclude-standard"],
+                                 capture_output=True, text=True, check=True, timeout=30).stdout.split()
+    except (OSError, subprocess.SubprocessError):
+        pytest.skip("needs git to list the tracked files")
+    src = tmp_path / "src"
+    for name in tracked:
+        if (ROOT / name).is_file():
+            (src / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ROOT / name, src / name)
+    out = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path / "dist"), str(src)],
+                         capture_output=True, text=True, timeout=300)
+    if out.returncode != 0 and "No matching distribution" in out.stderr:
+        pytest.skip("the build backend (setuptools) cannot be installed here")
+    assert out.returncode == 0, out.stderr
+    (wheel,) = (tmp_path / "dist").glob("handreplay-*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for needed in ("handreplay/recordings/demo.mcap", "handreplay/recordings/priors.npz",
+                   "handreplay/replay/cli.py", "handreplay/recorder/bundled.py", "handreplay/schemas/v1/handreplay_pb2.py",
+                   "handreplay/schemas/proto/handreplay/v1/handreplay.proto"):
+        assert needed in names
+    assert any(n.endswith(".dist-info/licenses/LICENSE") or n.endswith(".dist-info/LICENSE") for n in names)
+    # Nothing of the checkout beyond the package: no tests, benchmarks or training recordings.
+    assert not any(n.startswith(("tests/", "benchmarks/", "handreplay/recordings/train/")) for n in names)
