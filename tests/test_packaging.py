@@ -50,14 +50,17 @@ def _third_party_imports() -> set[str]:
 def test_dependencies_are_exactly_what_the_code_imports() -> None:
     project = _pyproject()["project"]
     declared = {_requirement_name(d) for d in project["dependencies"]}
-    distributions = importlib.metadata.packages_distributions()
-    needed: set[str] = set()
+    distributions = {name: {d.lower().replace("_", "-") for d in dists}
+                     for name, dists in importlib.metadata.packages_distributions().items()}
+    used: set[str] = set()
     for name in _third_party_imports() - set(OPTIONAL):
         assert name in distributions, f"{name} is imported but no installed distribution provides it"
-        needed.update(d.lower().replace("_", "-") for d in distributions[name])
-    # google.protobuf and the foxglove messages come from one distribution each; mcap_protobuf from
-    # mcap-protobuf-support: the mapping above names them.
-    assert declared == needed
+        # cv2 comes from opencv-python-headless, and also from MediaPipe's opencv-contrib-python where
+        # the detect extra is installed: one of the providers must be declared.
+        providers = distributions[name] & declared
+        assert providers, f"{name} is imported but none of {sorted(distributions[name])} is a dependency"
+        used |= providers
+    assert declared == used, f"declared but never imported: {sorted(declared - used)}"
     for name, extra in OPTIONAL.items():
         assert any(_requirement_name(d).startswith(name) for d in project["optional-dependencies"][extra])
 
