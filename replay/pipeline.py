@@ -19,7 +19,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Iterable, Sequence
 from contextlib import ExitStack
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +27,7 @@ import numpy as np
 
 import handreplay.schemas as S
 from handreplay.recorder.atomic import atomic_path, check_output
+from handreplay.recorder.bundled import DEFAULT_PRIORS, DEMO_RECORDING, bundled_file
 from handreplay.recorder.dataset import check_membership, sha256_file
 from handreplay.recorder.errors import InputError
 from handreplay.recorder.mcap_io import RecordingReader
@@ -44,8 +45,10 @@ from handreplay.tracking.occlusion import parse_occlusion
 from handreplay.tracking.tracker import Tracker
 from handreplay.tracking.trackers import DEFAULT_PARTICLES, TRACKERS, make_tracker, uses_priors
 
-BUNDLED_PRIORS = Path(__file__).resolve().parents[1] / "recordings" / "priors.npz"
-"""Priors trained on the bundled synthetic recordings: the default where the checkout has them."""
+BUNDLED_PRIORS = bundled_file(DEFAULT_PRIORS)
+"""Priors trained on the bundled synthetic recordings (package data; None where this install lacks them)."""
+BUNDLED_DEMO = bundled_file(DEMO_RECORDING)
+"""The demo recording (package data): what a spec without a recording replays."""
 LIVE_BLOCK_FRAMES = 8
 """Frames per Rerun batch when streaming to a viewer: small, so the viewer keeps up with the run."""
 FILE_BLOCK_FRAMES = 256
@@ -60,8 +63,8 @@ class RunSpec:
 
     Parameters
     ----------
-    recording : path
-        The input recording (.mcap).
+    recording : path, optional
+        The input recording (.mcap); default: the bundled demo recording.
     tracker : str
         One of ``TRACKERS`` (``pf``, ``lm``, ``pf-free``, ``lm-free``).
     priors : path, optional
@@ -94,7 +97,7 @@ class RunSpec:
         Replace existing outputs (inputs are never replaced).
     """
 
-    recording: Path
+    recording: Path | None = None
     tracker: str = "pf"
     priors: Path | None = None
     particles: int = DEFAULT_PARTICLES
@@ -192,9 +195,18 @@ def priors_path_of(spec: RunSpec, notes: list[str] | None = None) -> Path | None
         return None
     if spec.priors is not None:
         return spec.priors
-    if BUNDLED_PRIORS.is_file():
+    if BUNDLED_PRIORS is not None:
         return BUNDLED_PRIORS
     raise InputError(f"tracker {spec.tracker} needs action priors: give --priors FILE.npz (make one with replay train)")
+
+
+def recording_of(spec: RunSpec) -> Path:
+    """The recording to replay: the one given, else the bundled demo."""
+    if spec.recording is not None:
+        return spec.recording
+    if BUNDLED_DEMO is None:
+        raise InputError("give a recording (.mcap): this install has no bundled demo recording")
+    return BUNDLED_DEMO
 
 
 def _check_spec(spec: RunSpec) -> None:
@@ -259,6 +271,7 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None) -> Prepared:
     InputError
         For anything wrong with the spec, the recording, the priors or the outputs (one line).
     """
+    spec = replace(spec, recording=recording_of(spec))
     _check_spec(spec)
     try:
         occlusion = parse_occlusion(spec.occlusion)
@@ -540,6 +553,6 @@ def spec_fields() -> tuple[str, ...]:
 
 
 __all__: Sequence[str] = (
-    "BUNDLED_PRIORS", "Prepared", "RunSpec", "Summary", "TrainSpec", "Trained", "execute", "expand_mcaps",
+    "BUNDLED_DEMO", "BUNDLED_PRIORS", "Prepared", "RunSpec", "Summary", "TrainSpec", "Trained", "execute", "expand_mcaps",
     "open_checked", "parse_frame_range", "prepare", "priors_path_of", "run", "run_lineage", "train",
 )

@@ -8,7 +8,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from handreplay.replay.pipeline import BUNDLED_PRIORS, Prepared, RunSpec, execute, prepare
+from handreplay.recorder.bundled import DEFAULT_PRIORS, DEMO_RECORDING
+from handreplay.replay.pipeline import Prepared, RunSpec, execute, prepare
 from handreplay.replay.runner import Summary
 from handreplay.tracking.trackers import DEFAULT_PARTICLES, TRACKERS
 
@@ -25,10 +26,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "blackout=A-B (see tracking/occlusion.py), e.g. --occlude drop=0.4,burst=8 or --occlude "
         "finger=index@100-130. Open the Rerun log with: rerun RUN.rrd",
     )
-    p.add_argument("recording", type=Path, help="input recording (.mcap)")
+    p.add_argument("recording", type=Path, nargs="?", help=f"input recording (.mcap; default: the bundled "
+                   f"{DEMO_RECORDING}, installed with the package)")
     p.add_argument("--tracker", choices=TRACKERS, default="pf", help="tracker (default: pf)")
-    p.add_argument("--priors", type=Path, help=f"action priors (.npz) for pf and lm (default: {BUNDLED_PRIORS.name} "
-                   "bundled in recordings/ of the checkout)")
+    p.add_argument("--priors", type=Path, help=f"action priors (.npz) for pf and lm (default: the bundled "
+                   f"{DEFAULT_PRIORS}, trained on the bundled synthetic recordings)")
     p.add_argument("--particles", type=int, default=DEFAULT_PARTICLES, metavar="N",
                    help=f"particles of pf and pf-free (default: {DEFAULT_PARTICLES})")
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw (default: 0)")
