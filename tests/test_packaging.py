@@ -21,7 +21,7 @@ from handreplay.replay.cli import main as replay_main
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("schemas", "tracking", "recorder", "replay", "handreplay", "recordings")
-OPTIONAL = {"mediapipe": "detect"}
+OPTIONAL = {"mediapipe": "detect", "distributed": "cluster"}
 """Imports that only an extra provides (imported lazily, with an install hint where missing)."""
 
 
