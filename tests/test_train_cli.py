@@ -141,13 +141,13 @@ def test_same_recording_twice_counts_once(tmp_path: Path, recordings: list[Path]
 
 def test_out_is_checked_before_training(tmp_path: Path, recordings: list[Path], capsys: pytest.CaptureFixture[str],
                                         monkeypatch: pytest.MonkeyPatch) -> None:
-    import handreplay.replay.commands.train as train_cmd
+    from handreplay.replay import pipeline
 
     def fail(*args: object, **kwargs: object) -> None:
         raise AssertionError("trained before checking --out")
 
-    monkeypatch.setattr(train_cmd, "train_priors", fail)
-    monkeypatch.setattr(train_cmd, "sha256_file", fail)
+    monkeypatch.setattr(pipeline, "train_priors", fail)
+    monkeypatch.setattr(pipeline, "sha256_file", fail)
     cases = [
         (tmp_path / "nodir" / "p.npz", "does not exist"),
         (tmp_path, "is a directory"),
@@ -222,7 +222,7 @@ def test_git_provenance_only_from_the_projects_own_checkout(monkeypatch: pytest.
         raise AssertionError(f"unexpected git command {cmd}")
 
     monkeypatch.setattr(train_cmd.subprocess, "run", fake_run)
-    monkeypatch.setattr(train_cmd, "_package_version", lambda: "1.0")
+    monkeypatch.setattr(train_cmd, "package_version", lambda: "1.0")
     assert train_cmd.code_version(None) == {"handreplay": "1.0", "git_commit": "a" * 40, "git_dirty": True}
     assert not any("status" in cmd for cmd in calls)  # `git status` may rewrite .git/index
     toplevel["path"] = str(train_cmd._ROOT.parent)  # an unrelated repository around an unpacked copy
