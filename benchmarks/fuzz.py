@@ -114,9 +114,12 @@ def _unvalidated(path: Path, recording: Recording) -> None:
         Recording.validate, mcap_writer._check_storable = saved  # type: ignore[method-assign]
 
 
-def _rewrite(source: bytes, path: Path, *, drop: str | None = None, schema: tuple[str, str] | None = None,
-             metadata: tuple[str, str, str] | None = None) -> None:
-    """Copy an MCAP file, dropping a topic, renaming a topic's schema or setting a metadata value."""
+def rewrite(source: bytes, path: Path, *, drop: str | None = None, schema: tuple[str, str] | None = None,
+             metadata: tuple[str, str, str] | None = None, schema_data: tuple[str, bytes] | None = None,
+             message_data: tuple[str, bytes] | None = None) -> None:
+    """Copy an MCAP file, dropping a topic, renaming a topic's schema, replacing a topic's schema data
+    (``schema_data``: topic, FileDescriptorSet bytes) or its messages' data (``message_data``), or
+    setting a metadata value."""
     from mcap.reader import make_reader
     from mcap.writer import Writer
 
@@ -135,10 +138,11 @@ def _rewrite(source: bytes, path: Path, *, drop: str | None = None, schema: tupl
                 continue
             if channel.id not in channels:
                 name = schema[1] if schema is not None and channel.topic == schema[0] else _schema.name
-                sid = writer.register_schema(name, _schema.encoding, _schema.data)
+                data = schema_data[1] if schema_data is not None and channel.topic == schema_data[0] else _schema.data
+                sid = writer.register_schema(name, _schema.encoding, data)
                 channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, sid)
-            writer.add_message(channels[channel.id], message.log_time, message.data, message.publish_time,
-                               message.sequence)
+            data = message_data[1] if message_data is not None and channel.topic == message_data[0] else message.data
+            writer.add_message(channels[channel.id], message.log_time, data, message.publish_time, message.sequence)
         writer.finish()
 
 
@@ -148,6 +152,215 @@ def _npz(path: Path, arrays: dict[str, np.ndarray], *, allow_pickle: bool = Fals
             member = io.BytesIO()
             np.lib.format.write_array(member, array, allow_pickle=allow_pickle)
             archive.writestr(f"{key}.npy", member.getvalue())
+
+
+# --- crafting: declared sizes, schema content, hostile archives (tests/test_hostile.py uses these) --------
+
+
+def rewrite_summary(data: bytes, edit: Callable[[list[Any]], None]) -> bytes:
+    """An MCAP file's bytes with its summary records edited in place by ``edit(records)``.
+
+    The summary is re-serialised and the footer rewritten (summary CRC 0: "not computed", which
+    the readers accept), so the records can claim anything the data section does not hold.
+    """
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import Footer
+
+    from handreplay.recorder import mcap_format as F
+
+    size = len(data)
+    foot = F.parse_footer(data[:8], data[size - 37:], size, "crafted")
+    records = [F.parse_record(op, body, "crafted")
+               for _at, op, body in F.iter_framed(data[foot.summary_start:foot.footer_start], "crafted")]
+    records = [r for r in records if r is not None]
+    edit(records)
+    builder = RecordBuilder()
+    for record in records:
+        record.write(builder)
+    footer = RecordBuilder()
+    Footer(foot.summary_start, 0, 0).write(footer)
+    return data[:foot.summary_start] + builder.end() + footer.end() + F.MAGIC
+
+
+def declare_messages(data: bytes, topic: str, count: int) -> bytes:
+    """The file with its statistics declaring ``count`` messages on ``topic`` (and in all)."""
+    from mcap.records import Channel, Statistics
+
+    def edit(records: list[Any]) -> None:
+        channel = next(r for r in records if isinstance(r, Channel) and r.topic == topic)
+        stats = next(r for r in records if isinstance(r, Statistics))
+        stats.message_count += count - stats.channel_message_counts.get(channel.id, 0)
+        stats.channel_message_counts[channel.id] = count
+
+    return rewrite_summary(data, edit)
+
+
+def zero_bomb(size: int, *, content_size: bool) -> bytes:
+    """zstd of ``size`` zero bytes, made in 1 MiB steps (never holding them)."""
+    import zstandard
+
+    params = zstandard.ZstdCompressionParameters.from_level(3, write_content_size=content_size)
+    compressor = zstandard.ZstdCompressor(compression_params=params).compressobj(size=size if content_size else -1)
+    step = bytes(1 << 20)
+    out = [compressor.compress(step) for _ in range(size >> 20)]
+    out.append(compressor.compress(bytes(size % (1 << 20))))
+    return b"".join(out) + compressor.flush()
+
+
+def bomb_recording(path: Path, recording: Recording, *, expands_to: int, declared: int, content_size: bool,
+                   topic: str = "/foreign/blob") -> None:
+    """``recording`` plus one chunk on ``topic`` whose zstd data expands to ``expands_to`` bytes and which
+    declares ``declared`` uncompressed bytes (the mcap writer's compressor swapped for the bomb)."""
+    import mcap.writer as mcap_writer_module
+    import zstandard
+    from mcap.reader import make_reader
+    from mcap.records import Chunk
+    from mcap.writer import CompressionType, Writer
+
+    source = io.BytesIO()
+    write_recording(path, recording, chunk_size=4096, overwrite=True)
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        meta = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
+        messages = list(reader.iter_messages(log_time_order=False))
+    marker = b"BOMB" * 8
+    bomb = zero_bomb(expands_to, content_size=content_size)
+
+    class Bombing:
+        @staticmethod
+        def compress(data: bytes) -> bytes:
+            return bomb if marker in data else zstandard.compress(data)
+
+    def chunk(**fields: Any) -> Chunk:
+        if fields["data"] is bomb:
+            fields["uncompressed_size"] = declared
+        return Chunk(**fields)
+
+    saved = mcap_writer_module.zstandard, mcap_writer_module.Chunk
+    mcap_writer_module.zstandard, mcap_writer_module.Chunk = Bombing, chunk  # type: ignore[assignment]
+    try:
+        writer = Writer(source, chunk_size=4096, compression=CompressionType.ZSTD)
+        writer.start(library="fuzz")
+        for name, values in meta:
+            writer.add_metadata(name, values)
+        ids: dict[str, int] = {}
+        for schema, channel, message in messages:
+            if channel.topic not in ids:
+                sid = writer.register_schema(schema.name, schema.encoding, schema.data)
+                ids[channel.topic] = writer.register_channel(channel.topic, channel.message_encoding, sid)
+            writer.add_message(ids[channel.topic], message.log_time, message.data, message.publish_time)
+        writer.flush()
+        blob = writer.register_channel(topic, "raw", 0)
+        last = messages[-1][2].log_time
+        writer.add_message(blob, last, marker, last)
+        writer.finish()
+    finally:
+        mcap_writer_module.zstandard, mcap_writer_module.Chunk = saved  # type: ignore[assignment]
+    path.write_bytes(source.getvalue())
+
+
+def swapped_schema(name: str, a: str, b: str) -> bytes:
+    """Our FileDescriptorSet of message ``name`` with the field numbers of fields ``a`` and ``b`` swapped."""
+    from google.protobuf.descriptor_pb2 import FileDescriptorSet
+    from mcap_protobuf.schema import build_file_descriptor_set
+
+    from handreplay.schemas.messages import MESSAGE_TYPES
+
+    fds = FileDescriptorSet.FromString(build_file_descriptor_set(MESSAGE_TYPES[name]).SerializeToString())
+    short = name.rsplit(".", 1)[1]
+    message = next(m for f in fds.file for m in f.message_type if m.name == short)
+    fa = next(f for f in message.field if f.name == a)
+    fb = next(f for f in message.field if f.name == b)
+    fa.number, fb.number = fb.number, fa.number
+    return fds.SerializeToString()
+
+
+def npz_bytes(members: list[tuple[str, bytes]], *, deflate: bool = True) -> bytes:
+    """A zip archive of raw members (name, bytes), as numpy writes .npz files."""
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED if deflate else zipfile.ZIP_STORED) as archive:
+        for name, data in members:
+            archive.writestr(name, data)
+    return buffer.getvalue()
+
+
+def npy_bytes(array: np.ndarray) -> bytes:
+    member = io.BytesIO()
+    np.lib.format.write_array(member, array, allow_pickle=False)
+    return member.getvalue()
+
+
+def npy_header(shape: tuple[int, ...], dtype: str = "<f8") -> bytes:
+    """A .npy header (magic included) declaring ``shape``, with no data after it."""
+    member = io.BytesIO()
+    np.lib.format.write_array_header_1_0(member, {"descr": dtype, "fortran_order": False, "shape": shape})
+    return member.getvalue()
+
+
+def _patch_zip_members(data: bytes, name: str, *, flags: int | None = None, method: int | None = None) -> bytes:
+    """Set the general-purpose flags or the compression method of member ``name`` in both zip headers."""
+    out = bytearray(data)
+    encoded = name.encode()
+    for signature, flag_at, method_at, name_len_at, fixed in ((b"PK\x03\x04", 6, 8, 26, 30),
+                                                                (b"PK\x01\x02", 8, 10, 28, 46)):
+        pos = 0
+        while (pos := out.find(signature, pos)) >= 0:
+            length = int.from_bytes(out[pos + name_len_at: pos + name_len_at + 2], "little")
+            if bytes(out[pos + fixed: pos + fixed + length]) == encoded:
+                if flags is not None:
+                    out[pos + flag_at: pos + flag_at + 2] = flags.to_bytes(2, "little")
+                if method is not None:
+                    out[pos + method_at: pos + method_at + 2] = method.to_bytes(2, "little")
+            pos += 4
+    return bytes(out)
+
+
+def hostile_priors(good: Path) -> Iterator[tuple[str, bytes]]:
+    """(label, bytes) of priors archives that numpy.load mishandles: each member kind of issue 14, class 2."""
+    with zipfile.ZipFile(good) as archive:
+        members = [(info.filename, archive.read(info)) for info in archive.infolist()]
+    names = [n for n, _ in members]
+    target = "action0_eigenposes.npy"
+    assert target in names
+    yield "encrypted member", _patch_zip_members(npz_bytes(members), target, flags=0x1)
+    yield "unknown compression method", _patch_zip_members(npz_bytes(members), target, method=99)
+    yield "member declaring 10^13 float64s", npz_bytes(
+        [(n, npy_header((10**13,)) if n == target else d) for n, d in members])
+    yield "metadata without the .npy suffix", npz_bytes(
+        [(n.removesuffix(".npy") if n == "metadata.npy" else n, d) for n, d in members])
+    # 1 GiB of deflated zeros in 1 MB: a real array, refused before it is read
+    zeros = npy_header(((1 << 30) // 8,))
+    with zipfile.ZipFile(buffer := io.BytesIO(), "w", zipfile.ZIP_DEFLATED) as archive:
+        for n, d in members:
+            if n != target:
+                archive.writestr(n, d)
+        with archive.open(target, "w", force_zip64=True) as member:
+            member.write(zeros)
+            step = bytes(1 << 20)
+            for _ in range(1 << 10):
+                member.write(step)
+    yield "zip bomb (1 GiB of zeros in one member)", buffer.getvalue()
+    yield "member of Python objects", npz_bytes([(n, _pickled_npy() if n == target else d) for n, d in members])
+    yield "zip directory pointing outside the file", _central_offset(npz_bytes(members), target, 1 << 40)
+
+
+def _pickled_npy() -> bytes:
+    member = io.BytesIO()
+    np.lib.format.write_array(member, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    return member.getvalue()
+
+
+def _central_offset(data: bytes, name: str, offset: int) -> bytes:
+    """Member ``name``'s local-header offset in the central directory set to ``offset`` (32-bit field)."""
+    out = bytearray(data)
+    encoded = name.encode()
+    pos = 0
+    while (pos := out.find(b"PK\x01\x02", pos)) >= 0:
+        length = int.from_bytes(out[pos + 28: pos + 30], "little")
+        if bytes(out[pos + 46: pos + 46 + length]) == encoded:
+            out[pos + 42: pos + 46] = min(offset, 0xFFFFFFFE).to_bytes(4, "little")
+        pos += 4
+    return bytes(out)
 
 
 def crafted_cases(folder: Path, samples: list[Sample]) -> Iterator[tuple[str, str, Path]]:
@@ -187,20 +400,20 @@ def crafted_cases(folder: Path, samples: list[Sample]) -> Iterator[tuple[str, st
     source = next(s.data for s in samples if s.kind == "recording")
     for topic in (S.TOPIC_CALIBRATION, S.TOPIC_SHAPE, S.TOPIC_KEYPOINTS, S.TOPIC_POSE):
         path = folder / f"crafted-no{topic.replace('/', '-')}.mcap"
-        _rewrite(source, path, drop=topic)
+        rewrite(source, path, drop=topic)
         yield f"missing-topic{topic}", "recording", path
     for topic, schema in ((S.TOPIC_KEYPOINTS, "foxglove.PointCloud"), (S.TOPIC_CALIBRATION, "handreplay.v1.Keypoints2D")):
         path = folder / f"crafted-schema{topic.replace('/', '-')}.mcap"
-        _rewrite(source, path, schema=(topic, schema))
+        rewrite(source, path, schema=(topic, schema))
         yield f"wrong-schema{topic}", "recording", path
     for key, value in (("n_frames", "99999999999999999999"), ("n_frames", "-3"), ("schema_version", "999"),
                        ("schema_version", "x")):
         path = folder / f"crafted-meta-{key}-{len(value)}.mcap"
-        _rewrite(source, path, metadata=(S.METADATA_RECORDING, key, value))
+        rewrite(source, path, metadata=(S.METADATA_RECORDING, key, value))
         yield f"metadata {key}={value}", "recording", path
     for key, value in (("executions", "[{\"action\": 3}]"), ("fps", "nan"), ("actions", "{}"), ("executions", "[[[")):
         path = folder / f"crafted-seq-{key}-{len(value)}.mcap"
-        _rewrite(source, path, metadata=(S.METADATA_SEQUENCE, key, value))
+        rewrite(source, path, metadata=(S.METADATA_SEQUENCE, key, value))
         yield f"metadata {key}={value}", "recording", path
     run = next((s for s in samples if s.kind == "run"), None)
     if run is not None:
@@ -208,7 +421,7 @@ def crafted_cases(folder: Path, samples: list[Sample]) -> Iterator[tuple[str, st
                       json.dumps({"input": {"path": "/nonexistent/x.mcap", "sha256": "0" * 64, "dataset": {"version": 7}},
                                   "priors": {"path": "/nonexistent/p.npz", "sha256": "f" * 64}, "frames": [1e308]})):
             path = folder / f"crafted-run-{len(value)}.mcap"
-            _rewrite(run.data, path, metadata=(S.METADATA_RUN, "lineage", value))
+            rewrite(run.data, path, metadata=(S.METADATA_RUN, "lineage", value))
             yield f"run lineage {value[:30]}", "run", path
     good = load_priors(Path(__file__).resolve().parent.parent / "recordings" / "priors.npz")
     del good  # loading it once checks that the bundled file is sane before crafting variants

@@ -109,6 +109,50 @@ def _same_file(a: Path, b: Path) -> bool:
     return a.resolve() == b.resolve()
 
 
+class OutputGroup:
+    """Outputs that appear together or not at all (a run file and its Rerun file).
+
+    Give the same group to several ``atomic_path``s: each checks and syncs its temporary file
+    when its block ends, and when the last one ends the group puts them all in place. If any
+    block fails, or any placement does (a file appeared at one of the names), none is left: the
+    names placed so far are taken back (they were new names, made by this group).
+    """
+
+    def __init__(self) -> None:
+        self._open = 0
+        self._failed = False
+        self._ready: list[tuple[Path, Path, bool]] = []
+
+    def _enter(self) -> None:
+        self._open += 1
+
+    def _exit(self, item: tuple[Path, Path, bool] | None) -> None:
+        """A member's block ended: ``item`` = (tmp, path, overwrite) when it succeeded, None when it failed."""
+        self._open -= 1
+        if item is None:
+            self._failed = True
+        else:
+            self._ready.append(item)
+        if self._open:
+            return
+        ready, self._ready = self._ready, []
+        try:
+            if not self._failed:
+                placed: list[Path] = []
+                try:
+                    for tmp, path, overwrite in ready:
+                        _place(tmp, path, overwrite)
+                        if not overwrite:
+                            placed.append(path)
+                except BaseException:
+                    for path in placed:  # names this group made: never another command's file
+                        _remove(path)
+                    raise
+        finally:
+            for tmp, _path, _overwrite in ready:
+                _remove(tmp)
+
+
 @contextmanager
 def atomic_path(
     path: str | os.PathLike[str],
@@ -117,16 +161,21 @@ def atomic_path(
     what: str = "file",
     inputs: Iterable[str | os.PathLike[str]] = (),
     check: Callable[[Path], str | None] | None = None,
+    group: OutputGroup | None = None,
 ) -> Iterator[Path]:
     """Yield a fresh temporary path beside ``path``; on success it becomes ``path`` (see the module docstring).
 
     ``check(tmp)`` returns None when the finished temporary file is complete, else what is
-    wrong with it. Only the checks, the sync and the final placement become "cannot write"
-    ``InputError``s here: errors raised inside the ``with`` block (e.g. reading an input) pass
-    through unchanged (wrap the block's writes in ``write_errors``).
+    wrong with it. With ``group``, the placement waits for the group's other outputs (``OutputGroup``).
+    Only the checks, the sync and the final placement become "cannot write" ``InputError``s here:
+    errors raised inside the ``with`` block (e.g. reading an input) pass through unchanged (wrap
+    the block's writes in ``write_errors``).
     """
     path = check_output(path, overwrite=overwrite, what=what, inputs=inputs)
     tmp = temp_path(path)
+    if group is not None:
+        group._enter()
+    done: tuple[Path, Path, bool] | None = None
     try:
         yield tmp
         if not tmp.exists():
@@ -139,19 +188,39 @@ def atomic_path(
         try:
             with open(tmp, "rb") as f:
                 os.fsync(f.fileno())
-            if overwrite:
-                os.replace(tmp, path)
-            else:
-                _place_new(tmp, path)
-            _sync_folder(path.parent)
-        except FileExistsError:
-            raise InputError("a file appeared at the output path while this command ran (another command "
-                             "writing the same output?); it was not replaced (use --force to replace it)",
-                             path) from None
         except OSError as error:
             raise InputError(write_problem(error), path) from None
+        done = (tmp, path, overwrite)
+        if group is None:
+            _place(tmp, path, overwrite)
     finally:
-        _remove(tmp)
+        if group is None or done is None:
+            _remove(tmp)  # a ready member of a group waits for the group to place or remove it
+        if group is not None:
+            group._exit(done)  # places the group's outputs when this is the last to end
+
+
+def _place(tmp: Path, path: Path, overwrite: bool) -> None:
+    """``tmp`` becomes ``path``: replacing it (``overwrite``), else only if no file has that name."""
+    try:
+        if overwrite:
+            os.replace(tmp, path)
+        else:
+            _place_new(tmp, path)
+        _sync_folder(path.parent)
+    except FileExistsError:
+        raise InputError("a file appeared at the output path while this command ran (another command "
+                         "writing the same output?); it was not replaced (use --force to replace it)",
+                         path) from None
+    except OSError as error:
+        raise InputError(write_problem(error), path) from None
+
+
+def write_file(path: str | os.PathLike[str], data: bytes, *, overwrite: bool, what: str = "file",
+               inputs: Iterable[str | os.PathLike[str]] = ()) -> None:
+    """Write ``data`` to ``path`` through ``atomic_path``; a full or read-only disk is one ``InputError``."""
+    with atomic_path(path, overwrite=overwrite, what=what, inputs=inputs) as tmp, write_errors(path):
+        tmp.write_bytes(data)
 
 
 def _place_new(tmp: Path, path: Path) -> None:

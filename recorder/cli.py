@@ -2,23 +2,22 @@
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Sequence
 
-from handreplay.recorder.cli_util import build_parser, run_cli
+from handreplay.recorder.cli_util import cli_main
 
 # Each module has add_parser(subparsers); the order is the order of `recorder --help`.
 _COMMANDS = ("info", "synth", "importers", "video", "dataset")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    modules = [importlib.import_module(f"handreplay.recorder.commands.{name}") for name in _COMMANDS]
-    parser = build_parser(
+    return cli_main(
         "recorder",
         "Make, import and inspect hand recordings in MCAP (topics: schemas/TOPICS.md).",
-        modules,
+        "handreplay.recorder.commands",
+        _COMMANDS,
+        argv,
     )
-    return run_cli(parser, argv)
 
 
 if __name__ == "__main__":

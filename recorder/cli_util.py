@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import importlib.metadata
 import os
 import sys
@@ -11,6 +12,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from types import ModuleType
 
+from handreplay.recorder import signals
 from handreplay.recorder.errors import EXIT_USER_ERROR, InputError
 
 
@@ -43,6 +45,36 @@ def build_parser(prog: str, description: str, commands: Sequence[ModuleType]) ->
     return parser
 
 
+def cli_main(prog: str, description: str, package: str, commands: Sequence[str], argv: Sequence[str] | None) -> int:
+    """A CLI's ``main``: signals first (``recorder.signals``), then the command modules
+    ``package.NAME`` imported, parsed and run. An interrupt at any point, the imports' seconds
+    included, is one line and exit 130 (SIGINT) or 143 (SIGTERM)."""
+    signals.install()
+    try:
+        modules = [importlib.import_module(f"{package}.{name}") for name in commands]
+        parser = build_parser(prog, description, modules)
+        code = run_cli(parser, argv)
+    except (signals.Interrupted, KeyboardInterrupt) as error:
+        code = _interrupted(prog, error)
+    finally:
+        if argv is None:  # the console script: nothing to clean up any more, a late signal just ends it
+            signals.exit_quietly_on_signals()
+        else:  # in-process callers (tests, notebooks) get Python's defaults back
+            signals.restore()
+    if argv is None and signals.hard_exit_requested():  # with a thread that never ends
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
+
+
+def _interrupted(prog: str, error: BaseException) -> int:
+    name, code = (error.name, error.exit_code) if isinstance(error, signals.Interrupted) else ("SIGINT", 130)
+    print(f"{prog}: interrupted ({name}); unfinished outputs were not written, their temporary files removed",
+          file=sys.stderr)
+    return code
+
+
 def run_cli(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> int:
     """Parse ``argv``, run the chosen command, and turn user errors into one line and exit 2."""
     args = parser.parse_args(argv)
@@ -55,9 +87,8 @@ def run_cli(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> int:
     except InputError as error:
         print(f"{parser.prog}: error: {error}", file=sys.stderr)
         return EXIT_USER_ERROR
-    except KeyboardInterrupt:
-        print(f"{parser.prog}: interrupted", file=sys.stderr)
-        return 130
+    except (signals.Interrupted, KeyboardInterrupt) as error:
+        return _interrupted(parser.prog, error)
     except BrokenPipeError:
         # `recorder info FILE | head` closed our stdout: not an error of ours or the user's.
         # Point stdout at devnull so the interpreter's final flush does not raise again.

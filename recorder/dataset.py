@@ -63,7 +63,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Self
 
-from handreplay.recorder.atomic import atomic_path
+from handreplay.recorder.atomic import TEMP_PATTERN, write_errors, write_file
 from handreplay.recorder.errors import InputError
 from handreplay.recorder.inputs import open_input
 
@@ -228,8 +228,23 @@ def manifest_text(entries: Iterable[Entry]) -> str:
     return MANIFEST_HEADER + "".join(lines)
 
 
+def outside_reason(rel: str) -> str | None:
+    """Why ``rel`` cannot name a file inside a dataset root (None when it can): a manifest path is
+    relative, POSIX, normalised, without ``..``; anything else would read files outside the dataset."""
+    if not rel:
+        return "an empty path"
+    if "\0" in rel:
+        return "a NUL byte"
+    if rel.startswith("/") or re.match(r"^[A-Za-z]:", rel):
+        return "an absolute path"
+    if any(part in ("", ".", "..") for part in rel.split("/")):
+        return "a '..', '.' or empty component"
+    return None
+
+
 def parse_manifest(text: str, path: str | os.PathLike[str] = "manifest") -> dict[str, Entry]:
-    """Entries by path; ``InputError`` naming the line when the text is not a manifest."""
+    """Entries by path; ``InputError`` naming the line when the text is not a manifest or names a
+    path outside the dataset (``outside_reason``: the dataset is then refused as corrupt)."""
     entries: dict[str, Entry] = {}
     for number, line in enumerate(text.splitlines(), 1):
         if not line or line.startswith("#"):
@@ -241,6 +256,10 @@ def parse_manifest(text: str, path: str | os.PathLike[str] = "manifest") -> dict
             entry = _parse_entry(fields)
         except ValueError as error:
             raise InputError(f"line {number} is not a manifest line ({error})", path) from None
+        reason = outside_reason(entry.path)
+        if reason is not None:
+            raise InputError(f"corrupt dataset store: line {number} names {entry.path[:100]!r}, {reason} that "
+                             "leads outside the dataset", path)
         if entry.path in entries:
             raise InputError(f"line {number}: {entry.path} is listed twice", path)
         entries[entry.path] = entry
@@ -444,7 +463,8 @@ class Dataset:
         data = (json.dumps(record, indent=2, sort_keys=True, ensure_ascii=False) + "\n").encode()
         version_id = hashlib.sha256(data).hexdigest()
         for folder in ("versions", "manifests", "tags"):
-            (self.store / folder).mkdir(parents=True, exist_ok=True)
+            with write_errors(self.store / folder):
+                (self.store / folder).mkdir(parents=True, exist_ok=True)
         self._write_new(self.store / ".gitignore", b"cache.tsv\n")
         self._write_new(self.store / "manifests" / f"{manifest_sha}.tsv", text.encode())
         self._write_new(self.store / "versions" / f"{version_id}.json", data)
@@ -463,7 +483,8 @@ class Dataset:
         old = self._read_ref(path)
         if old is not None and old != version_id and not force:
             raise InputError(f"tag {name} exists already, on version {old[:12]} (use --force to move it)", path)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        with write_errors(path.parent):
+            path.parent.mkdir(parents=True, exist_ok=True)
         _write(path, f"{version_id}\n".encode())
 
     def verify(self, ref: str = "HEAD", *, jobs: int | None = None, progress: bool = False) -> Verification:
@@ -471,6 +492,8 @@ class Dataset:
         start = time.perf_counter()
         version = self.log(self.resolve(ref))[0]  # checks the ids of the whole chain
         expected = self.manifest(version)
+        for rel in expected:
+            self.inside(rel)
         present = [rel for rel in expected if (self.root / rel).is_file()]
         total = sum((self.root / rel).stat().st_size for rel in present)
         with _progress_bar(total, "verifying", progress) as bar:
@@ -481,6 +504,78 @@ class Dataset:
         missing = [rel for rel in expected if rel not in actual]
         extra = [rel for rel in self.recording_paths() if rel not in expected]
         return Verification(version, ok, missing, changed, extra, total, time.perf_counter() - start)
+
+    def inside(self, rel: str) -> Path:
+        """``root / rel``, refused (``InputError``) unless it lies inside the root: a manifest path that
+        climbs out, or a folder on the way that is a symbolic link out of the dataset (the file itself
+        may be a link, as DVC makes them)."""
+        reason = outside_reason(rel)
+        full = self.root / rel
+        root, folder = os.path.realpath(self.root), os.path.realpath(full.parent)
+        if reason is None and folder != root and not folder.startswith(root + os.sep):
+            reason = "a folder that is a link out of it"
+        if reason is not None:
+            raise InputError(f"corrupt dataset store: the manifest names {rel[:100]!r}, {reason} (outside the "
+                             "dataset)", self.root)
+        return full
+
+    # -- interrupted commands
+    def leftovers(self) -> list[tuple[str, int | None, bool]]:
+        """Temporary files that commands left below the root (store included): ``(path, pid, running)``.
+
+        ``atomic_path`` names them ``.NAME.PID.HEX.tmp``; a process killed with SIGKILL (or a
+        crash of the machine) cannot remove its own. ``running`` tells whether that PID is alive.
+        """
+        found = []
+        for dirpath, dirnames, filenames in os.walk(self.root, followlinks=False):
+            dirnames.sort()
+            for name in sorted(filenames):
+                match = TEMP_PATTERN.match(name)
+                if match:
+                    pid = int(match.group("pid"))
+                    rel = (Path(dirpath) / name).relative_to(self.root).as_posix()
+                    found.append((rel, pid, _alive(pid)))
+        return found
+
+    def interrupted_commit(self) -> bool:
+        """Whether ``manifest.tsv`` differs from HEAD's manifest: a commit stopped before it moved HEAD."""
+        head = self.head()
+        path = self.store / "manifest.tsv"
+        if head is None or not path.is_file():
+            return head is None and path.is_file()
+        try:
+            current = path.read_bytes()
+        except OSError:
+            return True
+        return current != manifest_text(self.manifest(head).values()).encode()
+
+    def clean(self, *, dry_run: bool = False) -> tuple[list[str], bool]:
+        """Remove the temporary files of commands that no longer run, and restore ``manifest.tsv`` from
+        HEAD after an interrupted commit. Returns (paths removed, whether manifest.tsv was restored)."""
+        removed = []
+        for rel, _pid, running in self.leftovers():
+            if running:
+                continue
+            if not dry_run:
+                try:
+                    os.unlink(self.root / rel)
+                except FileNotFoundError:
+                    continue
+                except OSError as error:
+                    raise InputError(f"cannot remove: {error.strerror}", self.root / rel) from None
+            removed.append(rel)
+        restored = self.interrupted_commit()
+        if restored and not dry_run:
+            head = self.head()
+            text = manifest_text(self.manifest(head).values()) if head is not None else ""
+            if head is None:
+                try:
+                    os.unlink(self.store / "manifest.tsv")
+                except OSError as error:
+                    raise InputError(f"cannot remove: {error.strerror}", self.store / "manifest.tsv") from None
+            else:
+                _write(self.store / "manifest.tsv", text.encode())
+        return removed, restored
 
     # -- helpers
     def _read_ref(self, path: Path) -> str | None:
@@ -559,11 +654,7 @@ def _read_checked(path: Path, digest: str) -> bytes:
 
 
 def _write(path: Path, data: bytes) -> None:
-    with atomic_path(path, overwrite=True, what="dataset store file") as tmp:
-        try:
-            tmp.write_bytes(data)
-        except OSError as error:
-            raise InputError(f"cannot write: {error.strerror or error}", path) from None
+    write_file(path, data, overwrite=True, what="dataset store file")
 
 
 def _commit_time() -> str:
@@ -592,14 +683,35 @@ def _describe(root: Path, rel: str, progress: Callable[[int], object]) -> Entry 
         return error.message
 
 
+def _alive(pid: int) -> bool:
+    """Whether a process with this id runs (on this machine)."""
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    except OverflowError:
+        return False
+    return True
+
+
 def _map_threads(func: Callable[[str], Any], items: list[str], jobs: int | None) -> list[Any]:
     jobs = default_jobs() if jobs is None else jobs
     if jobs < 1:
         raise InputError(f"--jobs must be at least 1, got {jobs}")
     if jobs == 1 or len(items) <= 1:
         return [func(item) for item in items]
-    with ThreadPoolExecutor(max_workers=jobs) as pool:
+    pool = ThreadPoolExecutor(max_workers=jobs)
+    try:
         return list(pool.map(func, items))
+    except BaseException:  # Ctrl-C, SIGTERM: do not hash the files still queued first
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    finally:
+        pool.shutdown(wait=True)
 
 
 class _NoBar:

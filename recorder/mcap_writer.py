@@ -24,7 +24,7 @@ from mcap.writer import Writer as McapWriter
 from mcap_protobuf.schema import build_file_descriptor_set
 
 import handreplay.schemas as S
-from handreplay.recorder.atomic import atomic_path
+from handreplay.recorder.atomic import atomic_path, write_problem
 from handreplay.recorder.errors import InputError
 from handreplay.recorder.recording import Recording
 from handreplay.schemas.arrays import encode_array
@@ -68,7 +68,7 @@ def write_recording(
             with open(tmp, "xb") as stream:
                 _write(stream, recording, annotations=annotations, chunk_size=chunk_size)
         except OSError as error:  # the recording is in memory: any OSError here is the output's
-            raise InputError(f"cannot write: {error.strerror or error}", path) from None
+            raise InputError(write_problem(error), path) from None
 
 
 def _check_storable(recording: Recording) -> None:

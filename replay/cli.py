@@ -2,22 +2,21 @@
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Sequence
 
-from handreplay.recorder.cli_util import build_parser, run_cli
+from handreplay.recorder.cli_util import cli_main
 
 _COMMANDS = ("run", "train", "view", "lineage", "recover", "eval", "sweep", "experiments")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    modules = [importlib.import_module(f"handreplay.replay.commands.{name}") for name in _COMMANDS]
-    parser = build_parser(
+    return cli_main(
         "replay",
         "Train action priors and replay hand trackers over MCAP recordings.",
-        modules,
+        "handreplay.replay.commands",
+        _COMMANDS,
+        argv,
     )
-    return run_cli(parser, argv)
 
 
 if __name__ == "__main__":

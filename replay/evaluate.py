@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from handreplay.recorder.atomic import write_file
 from handreplay.recorder.dataset import sha256_file
 from handreplay.recorder.errors import InputError
 from handreplay.recorder.mcap_io import read_recording
@@ -376,9 +377,9 @@ def write_outputs(rows: Sequence[RunMetrics], out: Path, *, sequence: str | None
     """summary.md/.csv, runs.csv and the three plots of ``rows`` into ``out``; the paths written."""
     records = aggregate(rows)
     written = [out / f"{prefix}summary.md", out / f"{prefix}summary.csv", out / f"{prefix}runs.csv"]
-    written[0].write_text(markdown_table(records, TABLE_COLUMNS, COLUMN_LABELS) + "\n")
-    written[1].write_text(table_csv(records))
-    written[2].write_text(runs_csv(rows))
+    texts = [markdown_table(records, TABLE_COLUMNS, COLUMN_LABELS) + "\n", table_csv(records), runs_csv(rows)]
+    for path, text in zip(written, texts):  # complete or absent, as every output (recorder.atomic)
+        write_file(path, text.encode(), overwrite=True, what="report file")
     written += write_plots(rows, out, sequence=sequence, prefix=prefix)
     return written
 

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import handreplay.schemas as S
-from handreplay.recorder.dataset import Dataset, check_membership, find_dataset, sha256_file
+from handreplay.recorder.dataset import Dataset, check_membership, find_dataset, outside_reason, sha256_file
 from handreplay.recorder.errors import InputError
 from handreplay.recorder.inputs import open_input
 from handreplay.recorder.mcap_format import MAGIC, read_metadata
@@ -153,7 +153,10 @@ class _Tracer:
                     versions[version_id] = self._version({"version": version_id})
                 root = versions[version_id].get("root")
                 if root is not None and isinstance(dataset.get("path"), str):
-                    item["status"], _ = self._status(Path(root) / dataset["path"], entry.get("sha256"))
+                    if outside_reason(dataset["path"]) is not None:  # never hash a file outside the dataset
+                        item["status"] = "refused: path outside the dataset"
+                    else:
+                        item["status"], _ = self._status(Path(root) / dataset["path"], entry.get("sha256"))
             training.append(item)
         node.update(code_version=priors.code_version, settings=priors.settings, actions=sorted(priors.actions),
                     training=training, datasets=list(versions.values()))
@@ -258,6 +261,7 @@ def format_chain(node: dict[str, Any], indent: str = "") -> Iterator[str]:
 
 def _in_dataset(dataset: dict[str, Any] | None) -> Path | None:
     """Where a recording's dataset claim puts it (root / path), when the claim names both."""
-    if dataset and isinstance(dataset.get("root"), str) and isinstance(dataset.get("path"), str):
+    if dataset and isinstance(dataset.get("root"), str) and isinstance(dataset.get("path"), str) \
+            and outside_reason(dataset["path"]) is None:
         return Path(dataset["root"]) / dataset["path"]
     return None

@@ -26,10 +26,11 @@ from typing import Any
 import numpy as np
 
 import handreplay.schemas as S
-from handreplay.recorder.atomic import atomic_path, check_output
+from handreplay.recorder.atomic import OutputGroup, atomic_path, check_output
 from handreplay.recorder.bundled import DEFAULT_PRIORS, DEMO_RECORDING, bundled_file
 from handreplay.recorder.dataset import check_membership, sha256_file
 from handreplay.recorder.errors import InputError
+from handreplay.recorder.inputs import check_regular
 from handreplay.recorder.mcap_io import RecordingReader
 from handreplay.replay.priors import (
     Priors,
@@ -51,6 +52,9 @@ BUNDLED_DEMO = bundled_file(DEMO_RECORDING)
 """The demo recording (package data): what a spec without a recording replays."""
 LIVE_BLOCK_FRAMES = 8
 """Frames per Rerun batch when streaming to a viewer: small, so the viewer keeps up with the run."""
+VIEWER_TIMEOUT_S = 10.0
+"""Most seconds to wait for a viewer (``--spawn``, ``--connect``) to take the last data: a viewer that
+never answers (nothing listening, no display) must not keep the run file from being written."""
 FILE_BLOCK_FRAMES = 256
 """Frames per Rerun batch when writing an .rrd file."""
 RERUN_MODES = ("file", "spawn", "connect", "none")
@@ -353,13 +357,15 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
     from handreplay.replay.run_io import open_run
 
     p, spec = prepared, prepared.spec
+    group = OutputGroup()  # the run file and its .rrd appear together or not at all
     with prepared, ExitStack() as stack:
         writer = stack.enter_context(open_run(
             p.out, lineage=p.lineage, camera=p.reader.camera, model_names=p.tracker.model_names,
             particles=spec.tracker.startswith("pf") and spec.save_particles,
-            fits=spec.tracker.startswith("lm"), timings=spec.timings, overwrite=spec.force, inputs=p.inputs))
+            fits=spec.tracker.startswith("lm"), timings=spec.timings, overwrite=spec.force, inputs=p.inputs,
+            group=group))
         sinks: list[Any] = [writer]
-        logger = _rerun_logger(p, stack)
+        logger = _rerun_logger(p, stack, group)
         if logger is not None:
             sinks.append(logger)
         try:
@@ -370,9 +376,17 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
         if logger is not None:
             logger.close()
             try:
-                logger.stream.flush()
+                if spec.rerun == "file":
+                    logger.stream.flush()
+                else:
+                    logger.stream.flush(timeout_sec=VIEWER_TIMEOUT_S)
             except RuntimeError as error:  # a viewer that went away must not cost the run file
-                p.notes.append(f"warning: Rerun stream failed ({error}); the run file is complete")
+                p.notes.append(f"warning: Rerun stream failed ({str(error).splitlines()[0][:200]}); "
+                               "the run file is complete")
+                if spec.rerun != "file":
+                    from handreplay.replay.rerun_log import abandon
+
+                    abandon(logger.stream)
         writer.finish(summary.to_dict(timings=spec.timings))
     return summary
 
@@ -382,7 +396,7 @@ def run(spec: RunSpec, *, progress: Callable[[int], None] | None = None) -> Summ
     return execute(prepare(spec), progress=progress)
 
 
-def _rerun_logger(p: Prepared, stack: ExitStack) -> Any:
+def _rerun_logger(p: Prepared, stack: ExitStack, group: OutputGroup) -> Any:
     spec = p.spec
     if spec.rerun == "none":
         return None
@@ -396,19 +410,30 @@ def _rerun_logger(p: Prepared, stack: ExitStack) -> Any:
     block = FILE_BLOCK_FRAMES
     if spec.rerun == "file":
         assert p.rrd is not None
+        from handreplay.replay.rerun_log import rrd_problem
+
         tmp = stack.enter_context(atomic_path(p.rrd, overwrite=spec.force, what=".rrd file",
-                                              inputs=p.inputs + [p.out]))
+                                              inputs=p.inputs + [p.out], check=rrd_problem, group=group))
         stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=blueprint)
         # Disconnect before the rename: the sink writes from its own thread until then.
         stack.callback(stream.disconnect)
-    elif spec.rerun == "spawn":
-        stream.spawn(default_blueprint=blueprint)
-        block = LIVE_BLOCK_FRAMES
     else:
-        try:
-            stream.connect_grpc(spec.connect, default_blueprint=blueprint)
-        except RuntimeError as error:
-            raise InputError(f"--connect {spec.connect}: {str(error).splitlines()[0]}") from None
+        # A viewer that cannot show or does not answer must not hold the run up: no viewer then.
+        from handreplay.replay.rerun_log import display_problem, viewer_problem
+
+        problem = display_problem() if spec.rerun == "spawn" else viewer_problem(str(spec.connect))
+        if problem is not None:
+            where = "--spawn" if spec.rerun == "spawn" else f"--connect {spec.connect}"
+            p.notes.append(f"warning: {where}: {problem}; running without a viewer (the run file is written; "
+                           "--rrd FILE keeps a Rerun file to open later)")
+            return None
+        if spec.rerun == "spawn":
+            stream.spawn(default_blueprint=blueprint)
+        else:
+            try:
+                stream.connect_grpc(spec.connect, default_blueprint=blueprint)
+            except RuntimeError as error:
+                raise InputError(f"--connect {spec.connect}: {str(error).splitlines()[0]}") from None
         block = LIVE_BLOCK_FRAMES
     return RerunRunLogger(stream, p.reader.camera, p.tracker.model_names, image_format=p.reader.image_format,
                           timings=spec.timings, block_frames=block, t0_ns=p.reader.start_ns)
@@ -423,8 +448,8 @@ def expand_mcaps(items: Iterable[str | os.PathLike[str]]) -> list[Path]:
             if not found:
                 raise InputError("directory holds no .mcap files", item)
             paths += found
-        elif item.is_file():
-            paths.append(item)
+        elif item.exists():
+            paths.append(check_regular(item, ".mcap file"))  # a FIFO or device: refused now, not read later
         else:
             raise InputError("no such file or directory", item)
     return paths

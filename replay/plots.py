@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import matplotlib
@@ -19,6 +20,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.colors import ListedColormap
 
+from handreplay.recorder.atomic import atomic_path, write_errors
 from handreplay.replay.evaluate import FrameSeries
 from handreplay.tracking.metrics import FREE
 
@@ -27,9 +29,13 @@ _STYLE = {"pf": "-", "lm": "-", "pf-free": "--", "lm-free": "--"}
 
 
 def _save(fig: Any, path: str | os.PathLike[str]) -> None:
-    # No Software/date metadata: the bytes depend on the data only.
-    fig.savefig(path, dpi=100, metadata={"Software": None})
-    plt.close(fig)
+    """Save through a temporary file (``recorder.atomic``): a full disk leaves no half-written PNG."""
+    try:
+        with atomic_path(path, overwrite=True, what="plot") as tmp, write_errors(path):
+            # No Software/date metadata: the bytes depend on the data only.
+            fig.savefig(tmp, format=Path(path).suffix.lstrip(".") or "png", dpi=100, metadata={"Software": None})
+    finally:
+        plt.close(fig)
 
 
 def error_vs_occlusion(records: Sequence[Mapping[str, Any]], path: str | os.PathLike[str], *,

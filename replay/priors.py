@@ -22,7 +22,6 @@ import io
 import json
 import os
 import zipfile
-import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,9 +29,10 @@ from typing import Any
 
 import numpy as np
 
-from handreplay.recorder.atomic import atomic_path
+from handreplay.recorder.atomic import write_file
 from handreplay.recorder.errors import InputError
 from handreplay.recorder.recording import FREE_LABEL, Recording
+from handreplay.replay.npz_reader import NpzArchive
 from handreplay.tracking.alignment import DEFAULT_KEY_PHASES, DEFAULT_N_FRAMES, align_executions
 from handreplay.tracking.hand_model import N_FINGER_ANGLES, N_POSE
 from handreplay.tracking.motion_model import MotionModel
@@ -296,39 +296,16 @@ def priors_bytes(priors: Priors) -> bytes:
 
 def save_priors(path: str | os.PathLike[str], priors: Priors, *, overwrite: bool = False) -> None:
     """Write ``priors`` atomically; ``InputError`` if ``path`` exists and not ``overwrite``."""
-    data = priors_bytes(priors)
-    with atomic_path(path, overwrite=overwrite, what="priors file") as tmp:
-        try:
-            tmp.write_bytes(data)
-        except OSError as error:
-            raise InputError(f"cannot write: {error.strerror or error}", path) from None
+    write_file(path, priors_bytes(priors), overwrite=overwrite, what="priors file")
 
 
 def load_priors(path: str | os.PathLike[str]) -> Priors:
-    """Read and validate a priors file; every problem is an ``InputError`` naming the file."""
+    """Read and validate a priors file; every problem is an ``InputError`` naming the file.
+
+    Only the members the format names are read, each checked before it is (``replay.npz_reader``)."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError("no such priors file" if not path.exists() else "not a file", path)
-    try:
-        with open(path, "rb") as f:
-            magic = f.read(4)
-    except OSError as error:
-        raise InputError(f"cannot read: {error.strerror}", path) from None
-    if magic == b"\x93NUM":
-        raise InputError("not a priors file (a bare .npy array, expected an .npz archive)", path)
-    if magic != b"PK\x03\x04":  # np.load would take anything else for a pickle
-        raise InputError("not a priors .npz file (not a zip archive)", path)
-    try:
-        loaded = np.load(path, allow_pickle=False)
-        if not isinstance(loaded, np.lib.npyio.NpzFile):
-            raise InputError("not a priors file (a bare .npy array, expected an .npz archive)", path)
-        with loaded as npz:
-            arrays = {key: npz[key] for key in npz.files}
-    except InputError:
-        raise
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, KeyError) as error:
-        raise InputError(f"not a readable priors file ({type(error).__name__}: {error})", path) from None
-    return _parse(arrays, path)
+    with NpzArchive(path, what="priors file") as arrays:
+        return _parse(arrays, path)
 
 
 def _parse(arrays: Mapping[str, np.ndarray], path: Path) -> Priors:

@@ -16,6 +16,10 @@ blocks with ``send_columns``, so memory stays bounded for long recordings.
 from __future__ import annotations
 
 import math
+import os
+import re
+import socket
+import sys
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
@@ -24,6 +28,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from handreplay.recorder.atomic import atomic_path
+from handreplay.recorder.signals import exit_hard_after_main
 from handreplay.recorder.mcap_reader import Frame
 from handreplay.schemas import KEYPOINT_NAMES, SKELETON_EDGES
 from handreplay.tracking.camera import Camera
@@ -101,6 +106,77 @@ def log_frames(stream: rr.RecordingStream, frames: Iterable[Frame], image_format
     return count
 
 
+PROBE_TIMEOUT_S = 3.0
+"""Seconds a viewer has to answer the probe before a run streams to it."""
+
+
+def display_problem() -> str | None:
+    """Why a spawned Rerun viewer cannot show a window here (None when it can, as far as we can tell)."""
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+                                                 or os.environ.get("WAYLAND_SOCKET")):
+        return "no display for a Rerun viewer (DISPLAY and WAYLAND_DISPLAY are not set)"
+    return None
+
+
+def viewer_problem(url: str, timeout: float = PROBE_TIMEOUT_S) -> str | None:
+    """Why no Rerun viewer (gRPC server) answers at ``url`` (None when one does).
+
+    Opens a TCP connection and speaks the first words of HTTP/2 (the connection preface and an empty
+    SETTINGS frame): a gRPC server answers with its own SETTINGS frame at once. Nothing listening,
+    a listener that never answers, or one that answers something else are each a reason. ``https``
+    URLs are not probed (TLS first).
+    """
+    match = re.match(r"^(?:rerun\+)?(https?)://([^/:]+|\[[^\]]+\])(?::(\d+))?", url)
+    if match is None:
+        return f"not a viewer URL ({url!r}; e.g. rerun+http://127.0.0.1:9876/proxy)"
+    scheme, host, port = match.group(1), match.group(2).strip("[]"), int(match.group(3) or 9876)
+    if scheme == "https":
+        return None
+    try:
+        with socket.create_connection((host, port), timeout=timeout) as conn:
+            conn.settimeout(timeout)
+            conn.sendall(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x00\x00\x00")
+            reply = conn.recv(9)
+    except TimeoutError:
+        return f"nothing answered at {host}:{port} within {timeout:g} s"
+    except OSError as error:
+        return f"cannot connect to {host}:{port} ({error.strerror or error})"
+    if len(reply) < 4 or reply[3] != 0x04:
+        return f"{host}:{port} does not answer as a Rerun viewer (no HTTP/2 reply)"
+    return None
+
+
+def abandon(stream: rr.RecordingStream) -> None:
+    """Give up on a live stream whose viewer stopped taking data: it is never flushed or closed again
+    (either would block for ever), and the console script ends without waiting for it."""
+    _ABANDONED.append(stream)  # never dropped: its destructor would block
+    rr.unregister_shutdown()
+    exit_hard_after_main("a Rerun viewer stream that stopped answering")
+
+
+_ABANDONED: list[rr.RecordingStream] = []
+
+
+RRD_FOOTER = b"RRF2FOOT"
+"""How a finished .rrd ends (rerun 0.41: the footer, then its version as 4 bytes), written when the
+file sink is disconnected."""
+
+
+def rrd_problem(path: Path) -> str | None:
+    """None when ``path`` is a finished .rrd file, else what is wrong with it. Rerun's file sink reports a
+    failed write (a full disk) to nobody: the file just ends short, without the footer."""
+    try:
+        with open(path, "rb") as f:
+            size = f.seek(0, 2)
+            f.seek(max(0, size - len(RRD_FOOTER) - 4))
+            tail = f.read()
+    except OSError as error:
+        return f"cannot read it back ({error.strerror})"
+    if size < 16 or not tail.startswith(RRD_FOOTER):
+        return f"the Rerun file sink did not finish the .rrd file ({size} bytes, no footer)"
+    return None
+
+
 def write_rrd(path: str | Path, recording_id: str, camera: Camera, frames: Iterable[Frame],
               *, image_format: str = "jpeg", overwrite: bool = False, inputs: Iterable[str | Path] = ()) -> int:
     """Write an .rrd file atomically (temporary file, then rename); returns the frames logged.
@@ -109,11 +185,14 @@ def write_rrd(path: str | Path, recording_id: str, camera: Camera, frames: Itera
 
     ``InputError`` (before anything is logged) if ``path`` is one of ``inputs``."""
     stream = open_stream(recording_id)
-    with atomic_path(path, overwrite=overwrite, what=".rrd file", inputs=inputs) as tmp:
+    with atomic_path(path, overwrite=overwrite, what=".rrd file", inputs=inputs, check=rrd_problem) as tmp:
         stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=blueprint())
         log_static_scene(stream, camera)
         count = log_frames(stream, frames, image_format)
-        stream.flush()
+        try:
+            stream.flush()
+        except RuntimeError:
+            pass  # the sink failed (a full disk): the file shows it, and rrd_problem reports it
         stream.disconnect()
     return count
 

@@ -25,7 +25,7 @@ from mcap.writer import Writer as McapWriter
 from mcap_protobuf.schema import build_file_descriptor_set
 
 import handreplay.schemas as S
-from handreplay.recorder.atomic import atomic_path
+from handreplay.recorder.atomic import OutputGroup, atomic_path, write_problem
 from handreplay.recorder.errors import DamagedFileError, InputError
 from handreplay.recorder.mcap_format import McapFile, topics_of
 from handreplay.recorder.mcap_reader import check_topics
@@ -124,18 +124,20 @@ class RunWriter:
 @contextmanager
 def open_run(path: str | os.PathLike[str], *, lineage: Mapping[str, Any], camera: Camera, model_names: tuple[str, ...],
              particles: bool, fits: bool, timings: bool = True, overwrite: bool = False,
-             inputs: tuple[str | os.PathLike[str], ...] = (), chunk_size: int = DEFAULT_CHUNK_SIZE) -> Iterator[RunWriter]:
+             inputs: tuple[str | os.PathLike[str], ...] = (), chunk_size: int = DEFAULT_CHUNK_SIZE,
+             group: OutputGroup | None = None) -> Iterator[RunWriter]:
     """A ``RunWriter`` on a temporary file that becomes ``path`` when the block ends without error.
 
     The caller must call ``finish`` inside the block; an error (or Ctrl-C) leaves ``path`` as it was.
+    ``group``: outputs written beside it (the Rerun file) that appear with it or not at all.
     """
-    with atomic_path(path, overwrite=overwrite, what="run file", inputs=inputs) as tmp:
+    with atomic_path(path, overwrite=overwrite, what="run file", inputs=inputs, group=group) as tmp:
         try:
             with open(tmp, "xb") as stream:
                 yield RunWriter(stream, lineage=lineage, camera=camera, model_names=model_names,
                                 particles=particles, fits=fits, timings=timings, chunk_size=chunk_size)
         except OSError as error:
-            raise InputError(f"cannot write: {error.strerror or error}", path) from None
+            raise InputError(write_problem(error), path) from None
 
 
 @dataclass(frozen=True)

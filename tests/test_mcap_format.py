@@ -9,7 +9,6 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from mcap.writer import CompressionType, Writer
 from test_mcap_io import make_recording
 
 import handreplay.schemas as S
@@ -154,69 +153,25 @@ def test_forged_lengths_never_allocate() -> None:
         mcap_format.parse_record(0x01, struct.pack("<I", 2) + b"\xff\xfe" + struct.pack("<I", 0), "x")
 
 
-def _zero_bomb(size: int, *, content_size: bool) -> bytes:
-    """zstd of ``size`` zero bytes, made in 1 MiB steps (never holding them)."""
-    import zstandard
+def _unknown_topic_bomb(path: Path, *, declared: int, content_size: bool) -> None:
+    """A valid recording plus a chunk on a topic we do not read whose zstd data expands to 300 MB."""
+    import importlib.util
+    import sys
 
-    params = zstandard.ZstdCompressionParameters.from_level(3, write_content_size=content_size)
-    compressor = zstandard.ZstdCompressor(compression_params=params).compressobj(size=size if content_size else -1)
-    step = bytes(1 << 20)
-    out = [compressor.compress(step) for _ in range(size >> 20)]
-    out.append(compressor.compress(bytes(size % (1 << 20))))
-    return b"".join(out) + compressor.flush()
-
-
-def _unknown_topic_bomb(path: Path, *, declared: int, content_size: bool, monkeypatch: pytest.MonkeyPatch) -> None:
-    """A valid recording plus a chunk on a topic we do not read: its zstd data expands to 300 MB,
-    and it declares ``declared`` uncompressed bytes (the mcap writer's compressor swapped for the bomb)."""
-    import mcap.writer as mcap_writer_module
-    import zstandard
-    from mcap.reader import make_reader
-    from mcap.records import Chunk
-
-    source = tmp = path.with_suffix(".src.mcap")
-    write_recording(source, make_recording(20), chunk_size=4096)
-    with open(tmp, "rb") as f:
-        reader = make_reader(f, validate_crcs=True)
-        meta = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
-        messages = list(reader.iter_messages(log_time_order=False))
-    marker = b"BOMB" * 8
-    bomb = _zero_bomb(300 << 20, content_size=content_size)
-
-    class Bombing:
-        @staticmethod
-        def compress(data: bytes) -> bytes:
-            return bomb if marker in data else zstandard.compress(data)
-
-    def chunk(**fields: Any) -> Chunk:
-        if fields["data"] is bomb:
-            fields["uncompressed_size"] = declared
-        return Chunk(**fields)
-
-    with monkeypatch.context() as m, open(path, "wb") as out:
-        m.setattr(mcap_writer_module, "zstandard", Bombing)
-        m.setattr(mcap_writer_module, "Chunk", chunk)
-        writer = Writer(out, chunk_size=4096, compression=CompressionType.ZSTD)
-        writer.start(library="test")
-        for name, values in meta:
-            writer.add_metadata(name, values)
-        ids: dict[str, int] = {}
-        for schema, channel, message in messages:
-            if channel.topic not in ids:
-                sid = writer.register_schema(schema.name, schema.encoding, schema.data)
-                ids[channel.topic] = writer.register_channel(channel.topic, channel.message_encoding, sid)
-            writer.add_message(ids[channel.topic], message.log_time, message.data, message.publish_time)
-        writer.flush()
-        foreign = writer.register_channel("/foreign/blob", "raw", 0)
-        writer.add_message(foreign, messages[-1][2].log_time, marker, messages[-1][2].log_time)
-        writer.finish()
+    spec = importlib.util.spec_from_file_location("handreplay_fuzz", Path(__file__).resolve().parents[1] /
+                                                  "benchmarks" / "fuzz.py")
+    assert spec is not None and spec.loader is not None
+    fuzz = sys.modules.get("handreplay_fuzz") or importlib.util.module_from_spec(spec)
+    if "handreplay_fuzz" not in sys.modules:
+        sys.modules["handreplay_fuzz"] = fuzz
+        spec.loader.exec_module(fuzz)
+    fuzz.bomb_recording(path, make_recording(20), expands_to=300 << 20, declared=declared, content_size=content_size)
 
 
 @pytest.mark.parametrize("content_size", [True, False])
-def test_chunks_of_topics_we_do_not_read_are_never_decompressed(tmp_path: Path, content_size: bool,
-                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+def test_chunks_of_topics_we_do_not_read_are_never_decompressed(tmp_path: Path, content_size: bool) -> None:
     path = tmp_path / "bomb.mcap"
-    _unknown_topic_bomb(path, declared=(300 << 20) + 31, content_size=content_size, monkeypatch=monkeypatch)
+    _unknown_topic_bomb(path, declared=(300 << 20) + 31, content_size=content_size)
     assert path.stat().st_size < 1 << 20
     rec = read_recording(path)  # the foreign chunk (300 MB declared, above the cap) is skipped
     assert rec.n_frames == 20
@@ -226,9 +181,9 @@ def test_chunks_of_topics_we_do_not_read_are_never_decompressed(tmp_path: Path, 
             list(mcap.messages([foreign.id]))
 
 
-def test_a_bomb_that_declares_a_small_size_stops_at_it(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_bomb_that_declares_a_small_size_stops_at_it(tmp_path: Path) -> None:
     path = tmp_path / "bomb.mcap"
-    _unknown_topic_bomb(path, declared=1000, content_size=False, monkeypatch=monkeypatch)
+    _unknown_topic_bomb(path, declared=1000, content_size=False)
     with McapFile(path) as mcap:
         foreign = next(c for c in mcap.summary.channels.values() if c.topic == "/foreign/blob")
         with pytest.raises(CorruptRecordError, match="decompresses to more than 1000 bytes"):

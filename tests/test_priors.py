@@ -177,7 +177,7 @@ def _rewrite(path: Path, change) -> None:
         (lambda p: p.write_text("hello"), "not a priors .npz file"),
         (lambda p: p.write_bytes(p.read_bytes()[:200]), "not a readable priors file"),
         (lambda p: np.save(p.open("wb"), np.zeros(3)), "bare .npy"),
-        (lambda p: np.savez(p.open("wb"), metadata=np.array([{"a": 1}], dtype=object)), "not a readable"),
+        (lambda p: np.savez(p.open("wb"), metadata=np.array([{"a": 1}], dtype=object)), "never unpickled"),
         (lambda p: np.savez(p.open("wb"), x=np.zeros(2)), "no metadata"),
         (lambda p: _rewrite(p, lambda a, m: m.update(format="other")), "format"),
         (lambda p: _rewrite(p, lambda a, m: m.update(version=99)), "version 99"),

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from handreplay.recorder.dataset import (
+    STORE,
     Changes,
     Dataset,
     Entry,
@@ -29,7 +30,7 @@ EXIT_VERIFY_FAILED = 1
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "dataset",
-        help="version a folder of recordings: status, commit, log, diff, tag, verify",
+        help="version a folder of recordings: status, commit, log, diff, tag, verify, clean",
         description=(
             "Version the .mcap recordings below a folder (the dataset root, default: the dataset that "
             "holds the current directory, else the current directory). Versions live in ROOT/.handreplay/ "
@@ -81,9 +82,18 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
     v = commands.add_parser("verify", parents=[common, hashing], help="re-hash every file of a version",
                             description="Re-hash every recording of VERSION (default HEAD), ignoring the cache, "
-                            "and check the store's records. Exit 1 naming every missing or changed file.")
+                            "and check the store's records. Exit 1 naming every missing or changed file, or "
+                            "when a commit was interrupted (manifest.tsv does not match HEAD).")
     v.add_argument("version", nargs="?", default="HEAD", metavar="VERSION")
     v.set_defaults(func=_verify)
+
+    k = commands.add_parser("clean", parents=[common], help="remove what killed commands left behind",
+                            description="Remove the temporary files (.NAME.PID.HEX.tmp) that commands killed "
+                            "before they could clean up left below the root, the store included (only those whose "
+                            "process no longer runs), and restore .handreplay/manifest.tsv from HEAD when a commit "
+                            "was interrupted before it moved HEAD. `recorder dataset status` lists both.")
+    k.add_argument("--dry-run", action="store_true", help="only list what would be removed or restored")
+    k.set_defaults(func=_clean)
 
 
 def _dataset(args: argparse.Namespace) -> Dataset:
@@ -141,7 +151,10 @@ def _status(args: argparse.Namespace) -> int:
     if args.json:
         _print_json({"root": str(dataset.root), "version": head, "tags": dataset.tags_of(head) if head else [],
                      "recordings": len(scan.entries), "bytes": sum(e.size for e in scan.entries.values()),
-                     "changes": changes.to_dict(), "unreadable": scan.unreadable})
+                     "changes": changes.to_dict(), "unreadable": scan.unreadable,
+                     "temporary_files": [{"path": rel, "pid": pid, "running": running}
+                                         for rel, pid, running in dataset.leftovers()],
+                     "interrupted_commit": dataset.interrupted_commit()})
         return 0
     tags = dataset.tags_of(head) if head else []
     where = f"version {_short(head)}" + (f" (tag {', '.join(tags)})" if tags else "") if head else "no version yet"
@@ -151,6 +164,8 @@ def _status(args: argparse.Namespace) -> int:
         print(line)
     for rel, reason in scan.unreadable.items():
         print(f"unreadable: {rel}: {reason}")
+    for line in _leftover_lines(dataset):
+        print(line)
     if changes.count:
         since = f"since version {_short(head)}" if head else "(no version yet)"
         print(f"{changes.count} change(s) {since}; `recorder dataset commit -m MESSAGE` records them")
@@ -242,15 +257,49 @@ def _tag(args: argparse.Namespace) -> int:
     return 0
 
 
+def _leftover_lines(dataset: Dataset) -> list[str]:
+    """What killed commands left: their temporary files, an interrupted commit."""
+    lines = []
+    for rel, pid, running in dataset.leftovers():
+        state = "still running" if running else "no longer running"
+        lines.append(f"temporary file of an interrupted command (pid {pid}, {state}): {rel}")
+    if dataset.interrupted_commit():
+        lines.append(f"store: {STORE}/manifest.tsv does not match HEAD (a commit was interrupted before it "
+                     "moved HEAD)")
+    if lines:
+        lines.append("`recorder dataset clean` removes the temporary files of commands that no longer run and "
+                     "restores manifest.tsv")
+    return lines
+
+
+def _clean(args: argparse.Namespace) -> int:
+    dataset = _dataset(args)
+    removed, restored = dataset.clean(dry_run=args.dry_run)
+    if args.json:
+        _print_json({"root": str(dataset.root), "dry_run": args.dry_run, "removed": removed,
+                     "manifest_restored": restored})
+        return 0
+    verb = "would remove" if args.dry_run else "removed"
+    for rel in removed:
+        print(f"{verb}: {rel}")
+    if restored:
+        print(f"{'would restore' if args.dry_run else 'restored'}: {STORE}/manifest.tsv from HEAD")
+    if not removed and not restored:
+        print(f"dataset {dataset.root}: nothing to clean")
+    return 0
+
+
 def _verify(args: argparse.Namespace) -> int:
     dataset = _dataset(args)
     result = dataset.verify(args.version, jobs=args.jobs, progress=_progress(args))
+    interrupted = dataset.interrupted_commit()
+    passed = result.passed and not interrupted
     if args.json:
-        _print_json({"root": str(dataset.root), "version": result.version.id, "passed": result.passed,
+        _print_json({"root": str(dataset.root), "version": result.version.id, "passed": passed,
                      "ok": len(result.ok), "missing": result.missing,
                      "changed": [{"path": p, "sha256": s} for p, s in result.changed], "extra": result.extra,
-                     "bytes": result.hashed_bytes, "seconds": result.seconds})
-        return 0 if result.passed else EXIT_VERIFY_FAILED
+                     "bytes": result.hashed_bytes, "seconds": result.seconds, "interrupted_commit": interrupted})
+        return 0 if passed else EXIT_VERIFY_FAILED
     expected = dataset.manifest(result.version)
     for rel in result.missing:
         print(f"MISSING  {rel}")
@@ -263,7 +312,10 @@ def _verify(args: argparse.Namespace) -> int:
           f"{rate:.0f} MB/s)")
     if result.extra:
         print(f"note: {len(result.extra)} recording(s) on disk are not in this version (`recorder dataset status`)")
-    return 0 if result.passed else EXIT_VERIFY_FAILED
+    if interrupted:
+        print(f"FAILED: store: {STORE}/manifest.tsv does not match HEAD (a commit was interrupted before it moved "
+              "HEAD); `recorder dataset clean` restores it")
+    return 0 if passed else EXIT_VERIFY_FAILED
 
 
 if __name__ == "__main__":  # pragma: no cover

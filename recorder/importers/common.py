@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from handreplay.recorder.errors import InputError
+from handreplay.recorder.inputs import open_input
 from handreplay.tracking.camera import Camera
 
 #: Bounds of ``--fps``: below MIN_FPS a long sequence's nanosecond timestamps leave int64,
@@ -94,7 +95,7 @@ def check_npz(path: Path) -> None:
     """InputError unless ``path`` starts like a zip archive (an .npz); before ``np.load``, whose
     message for other files ("pickled (object) data") misleads."""
     try:
-        with open(path, "rb") as f:
+        with open_input(path, ".npz file") as f:
             magic = f.read(4)
     except OSError as error:
         raise InputError(f"cannot read: {error.strerror or error}", path) from None

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from handreplay.recorder.errors import InputError
+from handreplay.recorder.inputs import check_regular
 from handreplay.recorder.importers import common
 from handreplay.recorder.recording import Recording, SequenceInfo
 from handreplay.tracking.camera import Camera
@@ -155,6 +156,7 @@ def read_frames(path: str | Path) -> tuple[Iterator[tuple[str, np.ndarray]], int
                 yield f.name, image
 
         return images(), len(files), None
+    check_regular(path, "video file")  # OpenCV would block on a FIFO, or read a device for ever
     capture = cv2.VideoCapture(str(path))
     if not capture.isOpened():
         raise InputError("cannot open as a video", path)

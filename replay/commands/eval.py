@@ -8,6 +8,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from handreplay.recorder.atomic import write_errors
 from handreplay.recorder.errors import InputError
 from handreplay.replay.evaluate import COLUMN_LABELS, TABLE_COLUMNS, aggregate, evaluate, markdown_table, write_outputs
 from handreplay.replay.pipeline import expand_mcaps
@@ -40,7 +41,8 @@ def run(args: argparse.Namespace) -> int:
         rows = evaluate(paths, args.recordings, progress=bar.update)
     print(markdown_table(aggregate(rows), TABLE_COLUMNS, COLUMN_LABELS))
     if args.out is not None:
-        args.out.mkdir(parents=True, exist_ok=True)
+        with write_errors(args.out):
+            args.out.mkdir(parents=True, exist_ok=True)
         for name in write_outputs(rows, args.out, sequence=args.sequence):
             print(f"wrote {name}", file=sys.stderr)
     return 0
