@@ -31,8 +31,11 @@ from handreplay.recorder.mcap_reader import CORRUPT_ERRORS
 from handreplay.recorder.mcap_writer import calibration_message
 from handreplay.schemas.arrays import decode_array, encode_array
 from handreplay.schemas.messages import MESSAGE_TYPES
+from handreplay.replay import run_foxglove as fox
 from handreplay.schemas.v1 import handreplay_pb2 as pb
 from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import HandShape
+from handreplay.tracking.tracker import Decision, Estimate, ModelFit, ParticleCloud
 
 if TYPE_CHECKING:
     from handreplay.replay.runner import FrameResult
@@ -51,13 +54,20 @@ class RunWriter:
     """Write one run; use ``open_run`` (a context manager) to get one."""
 
     def __init__(self, stream: IO[bytes], *, lineage: Mapping[str, Any], camera: Camera, model_names: tuple[str, ...],
-                 particles: bool, fits: bool, timings: bool, chunk_size: int) -> None:
+                 particles: bool, fits: bool, timings: bool, chunk_size: int, foxglove: bool = True,
+                 scene_particles: int = 0, shape: HandShape | None = None) -> None:
         self.model_names = model_names
         self._timings = timings
+        self._foxglove = foxglove
+        self._scene_particles = scene_particles
+        self._shape = shape
+        self._offset = 0
         self._writer = McapWriter(stream, chunk_size=chunk_size, compression=CompressionType.ZSTD,
                                   enable_crcs=True, enable_data_crcs=True)
         self._writer.start(profile=S.PROFILE, library=LIBRARY)
         present = {S.TOPIC_RUN_PARTICLES: particles, S.TOPIC_RUN_FITS: fits}
+        present.update({t: foxglove for t in (S.TOPIC_RUN_SCALARS, S.TOPIC_TF, S.TOPIC_RUN_SCENE,
+                                               S.TOPIC_RUN_ANNOTATIONS)})
         self._channels: dict[str, int] = {}
         for topic, spec in S.RUN_TOPICS.items():
             if not present.get(topic, True):
@@ -72,15 +82,20 @@ class RunWriter:
         self._n = 0
 
     def _add(self, topic: str, message: Any, ts: int, sequence: int) -> None:
-        self._writer.add_message(channel_id=self._channels[topic], log_time=ts, publish_time=ts,
+        # Log times: the recording's frame time, moved to the documented epoch when it counts from the start.
+        t = ts + self._offset
+        self._writer.add_message(channel_id=self._channels[topic], log_time=t, publish_time=t,
                                  data=message.SerializeToString(), sequence=sequence)
 
     def add(self, result: FrameResult) -> None:
-        """One frame's estimate, decision and tracker state."""
+        """One frame's estimate, decision and tracker state (and its Foxglove views)."""
         frame, ts = result.frame.index, int(result.frame.timestamp_ns)
         estimate, hidden, compute_seconds = result.estimate, result.hidden, result.compute_seconds
         if self._n == 0:
-            self._add(S.TOPIC_CALIBRATION, calibration_message(self._camera, ts), ts, 0)
+            self._offset = fox.time_offset(ts)
+            self._add(S.TOPIC_CALIBRATION, calibration_message(self._camera, ts + self._offset), ts, 0)
+            if self._foxglove:
+                self._add(S.TOPIC_TF, fox.frame_transform(ts + self._offset), ts, 0)
         msg = pb.TrackerEstimate(frame=frame, timestamp_ns=ts, model=estimate.model, phase=float(estimate.phase),
                                  compute_seconds=float(compute_seconds) if self._timings else 0.0)
         encode_array(np.asarray(estimate.pose, dtype="<f8"), out=msg.pose)
@@ -112,6 +127,11 @@ class RunWriter:
                 encode_array(np.asarray(fit.pose, dtype="<f8"), out=entry.pose)
                 encode_array(np.asarray(fit.latent, dtype="<f8"), out=entry.latent)
             self._add(S.TOPIC_RUN_FITS, fits, ts, frame)
+        if self._foxglove:
+            ns = ts + self._offset
+            self._add(S.TOPIC_RUN_SCALARS, fox.run_scalars(result, self.model_names, self._timings), ts, frame)
+            self._add(S.TOPIC_RUN_SCENE, fox.scene_update(result, ns, self._shape, self._scene_particles), ts, frame)
+            self._add(S.TOPIC_RUN_ANNOTATIONS, fox.image_annotations(result, ns, self.model_names), ts, frame)
         self._n += 1
 
     def finish(self, summary: Mapping[str, Any]) -> None:
@@ -123,16 +143,20 @@ class RunWriter:
 @contextmanager
 def open_run(path: str | os.PathLike[str], *, lineage: Mapping[str, Any], camera: Camera, model_names: tuple[str, ...],
              particles: bool, fits: bool, timings: bool = True, overwrite: bool = False,
-             inputs: tuple[str | os.PathLike[str], ...] = (), chunk_size: int = DEFAULT_CHUNK_SIZE) -> Iterator[RunWriter]:
+             inputs: tuple[str | os.PathLike[str], ...] = (), chunk_size: int = DEFAULT_CHUNK_SIZE,
+             foxglove: bool = True, scene_particles: int = 0, shape: HandShape | None = None) -> Iterator[RunWriter]:
     """A ``RunWriter`` on a temporary file that becomes ``path`` when the block ends without error.
 
+    ``foxglove``: also write the Foxglove views (``replay.run_foxglove``); ``scene_particles``: draw the
+    K heaviest particles as skeletons there (needs the subject's ``shape``).
     The caller must call ``finish`` inside the block; an error (or Ctrl-C) leaves ``path`` as it was.
     """
     with atomic_path(path, overwrite=overwrite, what="run file", inputs=inputs) as tmp:
         try:
             with open(tmp, "xb") as stream:
                 yield RunWriter(stream, lineage=lineage, camera=camera, model_names=model_names,
-                                particles=particles, fits=fits, timings=timings, chunk_size=chunk_size)
+                                particles=particles, fits=fits, timings=timings, chunk_size=chunk_size,
+                                foxglove=foxglove, scene_particles=scene_particles, shape=shape)
         except OSError as error:
             raise InputError(f"cannot write: {error.strerror or error}", path) from None
 
@@ -189,6 +213,30 @@ def _metadata(path: Path) -> dict[str, dict[str, Any]]:
                          path) from None
 
 
+def _messages(path: Path, topics: list[str], *, in_order: bool = True) -> Iterator[tuple[str, Any]]:
+    """Decoded messages of ``topics``, in log-time order (a frame's messages share one log time) or,
+    faster, in file order.
+
+    ``InputError`` naming the file for a damaged one."""
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f, validate_crcs=True)
+            for _, channel, message in reader.iter_messages(topics=topics, log_time_order=in_order):
+                yield channel.topic, _RUN_MESSAGES[channel.topic].FromString(message.data)
+    except InputError:
+        raise
+    except FileNotFoundError:
+        raise InputError("no such file", path) from None
+    except OSError as error:
+        raise InputError(f"cannot read: {error.strerror or error}", path) from None
+    except CORRUPT_ERRORS as error:
+        detail = str(error).splitlines()[0] if str(error) else ""
+        raise InputError(f"corrupt run file ({type(error).__name__}: {detail})", path) from None
+
+
+_RUN_MESSAGES = {topic: MESSAGE_TYPES[spec.schema] for topic, spec in S.RUN_TOPICS.items()}
+
+
 def read_run(path: str | os.PathLike[str]) -> Run:
     """Load a run's estimates and decisions; ``InputError`` naming the file when it is not a valid run."""
     path = Path(path)
@@ -198,14 +246,8 @@ def read_run(path: str | os.PathLike[str]) -> Run:
     estimates: list[pb.TrackerEstimate] = []
     decisions: list[pb.SwitchDecision] = []
     try:
-        with open(path, "rb") as f:
-            reader = make_reader(f, validate_crcs=True)
-            for _, channel, message in reader.iter_messages(topics=[S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION],
-                                                             log_time_order=False):
-                if channel.topic == S.TOPIC_RUN_ESTIMATE:
-                    estimates.append(pb.TrackerEstimate.FromString(message.data))
-                else:
-                    decisions.append(pb.SwitchDecision.FromString(message.data))
+        for topic, message in _messages(path, [S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION], in_order=False):
+            (estimates if topic == S.TOPIC_RUN_ESTIMATE else decisions).append(message)
         # A run salvaged after a crash may end between a frame's estimate and its decision:
         # keep the frames that have both.
         both = {m.frame for m in estimates} & {m.frame for m in decisions}
@@ -236,6 +278,64 @@ def read_run(path: str | os.PathLike[str]) -> Run:
     except CORRUPT_ERRORS as error:
         detail = str(error).splitlines()[0] if str(error) else ""
         raise InputError(f"corrupt run file ({type(error).__name__}: {detail})", path) from None
+
+
+@dataclass(frozen=True)
+class RunFrame:
+    """One frame of a run file as the tracker reported it: what ``RunWriter.add`` stored."""
+
+    frame: int
+    timestamp_ns: int
+    estimate: Estimate
+    """With its decision, and its particle cloud (pf) or per-model fits (lm) where the file keeps them."""
+    hidden: np.ndarray
+    compute_seconds: float
+
+
+def iter_run_frames(path: str | os.PathLike[str]) -> Iterator[RunFrame]:
+    """Every frame of a run with its full tracker state, in frame order, one frame in memory.
+
+    Frames that lack an estimate or a decision (the end of a salvaged run) are left out."""
+    path = Path(path)
+    read_lineage(path)  # not a run: one clear line before anything else
+    topics = [S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION, S.TOPIC_RUN_PARTICLES, S.TOPIC_RUN_FITS]
+    pending: dict[str, Any] = {}
+    for topic, message in _messages(path, topics):
+        if pending and message.frame != next(iter(pending.values())).frame:
+            if (frame := _run_frame(pending, path)) is not None:
+                yield frame
+            pending = {}
+        pending[topic] = message
+    if pending and (frame := _run_frame(pending, path)) is not None:
+        yield frame
+
+
+def _run_frame(messages: dict[str, Any], path: Path) -> RunFrame | None:
+    e, d = messages.get(S.TOPIC_RUN_ESTIMATE), messages.get(S.TOPIC_RUN_DECISION)
+    if e is None or d is None:
+        return None
+    try:
+        names = list(d.models)
+        decision = Decision(model=d.model, previous=d.previous, reason=d.reason,
+                            log_evidence=dict(zip(names, decode_array(d.log_evidence).tolist(), strict=True)),
+                            posterior=dict(zip(names, decode_array(d.posterior).tolist(), strict=True)))
+        particles = fits = None
+        if (pc := messages.get(S.TOPIC_RUN_PARTICLES)) is not None:
+            n = int(decode_array(pc.weights).size)
+            particles = ParticleCloud(
+                poses=decode_array(pc.poses).reshape(n, -1), weights=decode_array(pc.weights),
+                model_ids=decode_array(pc.model_ids).astype(np.int64), phases=decode_array(pc.phases),
+                latents=decode_array(pc.latents).reshape(n, -1), ess=pc.ess, resampled=pc.resampled)
+        if (mf := messages.get(S.TOPIC_RUN_FITS)) is not None:
+            fits = {f.model: ModelFit(pose=decode_array(f.pose), cost=f.cost, data_cost=f.data_cost, phase=f.phase,
+                                      latent=decode_array(f.latent), iterations=f.iterations) for f in mf.fits}
+        estimate = Estimate(pose=decode_array(e.pose).reshape(27), joints=decode_array(e.joints).reshape(21, 3),
+                            keypoints=decode_array(e.keypoints).reshape(21, 2), model=e.model, phase=e.phase,
+                            latent=decode_array(e.latent), decision=decision, particles=particles, fits=fits)
+        return RunFrame(frame=e.frame, timestamp_ns=e.timestamp_ns, estimate=estimate,
+                        hidden=decode_array(e.hidden).reshape(21).astype(bool), compute_seconds=e.compute_seconds)
+    except (ValueError, TypeError) as error:
+        raise InputError(f"corrupt run file (frame {e.frame}: {error})", path) from None
 
 
 def finite_or_none(value: float) -> float | None:

@@ -162,7 +162,7 @@ def replay_frames(
         estimate = tracker.start(observation) if first else tracker.step(observation)
         seconds = time.perf_counter() - t0
         first = False
-        result = _with_errors(frame, estimate, ~observation.visible, occluded, seconds, camera_project)
+        result = frame_result(frame, estimate, ~observation.visible, occluded, seconds, camera_project)
         summary.add(result)
         for sink in sinks:
             sink.add(result)
@@ -174,8 +174,10 @@ def replay_frames(
     return summary
 
 
-def _with_errors(frame: Frame, estimate: Estimate, hidden: np.ndarray, occluded: np.ndarray, seconds: float,
+def frame_result(frame: Frame, estimate: Estimate, hidden: np.ndarray, occluded: np.ndarray, seconds: float,
                  camera_project: Callable[[np.ndarray], np.ndarray]) -> FrameResult:
+    """One step's result with its errors against the frame's ground truth (``replay view`` of a run rebuilds
+    the steps of a run file with it)."""
     error = aligned = px = None
     if frame.joints is not None:
         error = 1000.0 * float(joint_errors(estimate.joints, frame.joints).mean())

@@ -83,10 +83,23 @@ TOPIC_RUN_ESTIMATE = "/run/estimate"
 TOPIC_RUN_PARTICLES = "/run/particles"
 TOPIC_RUN_FITS = "/run/fits"
 TOPIC_RUN_DECISION = "/run/decision"
+TOPIC_RUN_SCALARS = "/run/scalars"
+TOPIC_RUN_SCENE = "/run/scene"
+TOPIC_RUN_ANNOTATIONS = "/run/keypoints/annotations"
+TOPIC_TF = "/tf"
 SCHEMA_TRACKER_ESTIMATE = "handreplay.v1.TrackerEstimate"
 SCHEMA_PARTICLE_CLOUD = "handreplay.v1.ParticleCloud"
 SCHEMA_MODEL_FITS = "handreplay.v1.ModelFits"
 SCHEMA_SWITCH_DECISION = "handreplay.v1.SwitchDecision"
+SCHEMA_RUN_SCALARS = "handreplay.v1.RunScalars"
+SCHEMA_SCENE_UPDATE = "foxglove.SceneUpdate"
+SCHEMA_FRAME_TRANSFORM = "foxglove.FrameTransform"
+WORLD_FRAME_ID = "world"
+"""Parent frame of the run files' ``/tf``: x forward, y left, z up (Foxglove's 3D panel), camera at the origin."""
+RELATIVE_TIME_EPOCH_NS = 946_684_800 * 10**9
+"""2000-01-01T00:00:00Z. Recordings whose frame times count from the sequence start (the first below
+this epoch) get their run file's MCAP log times, and the Foxglove messages' stamps, at this epoch plus
+the frame time, so that viewers show the run in 2000, not 1970 (schemas/RUNS.md)."""
 RUN_FORMAT = "handreplay.run"
 RUN_FORMAT_VERSION = 1
 METADATA_RUN = "handreplay.run"
@@ -102,9 +115,14 @@ RUN_TOPICS: dict[str, TopicSpec] = {
         TopicSpec(TOPIC_RUN_DECISION, SCHEMA_SWITCH_DECISION, per_frame=True, required=True),
         TopicSpec(TOPIC_RUN_PARTICLES, SCHEMA_PARTICLE_CLOUD, per_frame=True, required=False),
         TopicSpec(TOPIC_RUN_FITS, SCHEMA_MODEL_FITS, per_frame=True, required=False),
+        TopicSpec(TOPIC_RUN_SCALARS, SCHEMA_RUN_SCALARS, per_frame=True, required=False),
+        TopicSpec(TOPIC_TF, SCHEMA_FRAME_TRANSFORM, per_frame=False, required=False),
+        TopicSpec(TOPIC_RUN_SCENE, SCHEMA_SCENE_UPDATE, per_frame=True, required=False),
+        TopicSpec(TOPIC_RUN_ANNOTATIONS, SCHEMA_IMAGE_ANNOTATIONS, per_frame=True, required=False),
     )
 }
-"""The topics of a run, in the order the run writer registers them."""
+"""The topics of a run, in the order the run writer registers them (the last four: views for
+plotting tools and Foxglove, which the readers of runs do not need)."""
 
 KEYPOINT_NAMES: tuple[str, ...] = (
     "wrist",

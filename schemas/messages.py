@@ -7,9 +7,11 @@ from typing import Any
 import numpy as np
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
 import handreplay.schemas as S
 from handreplay.schemas.v1 import handreplay_pb2 as pb
@@ -28,6 +30,9 @@ MESSAGE_TYPES: dict[str, Any] = {
     S.SCHEMA_PARTICLE_CLOUD: pb.ParticleCloud,
     S.SCHEMA_MODEL_FITS: pb.ModelFits,
     S.SCHEMA_SWITCH_DECISION: pb.SwitchDecision,
+    S.SCHEMA_RUN_SCALARS: pb.RunScalars,
+    S.SCHEMA_SCENE_UPDATE: SceneUpdate,
+    S.SCHEMA_FRAME_TRANSFORM: FrameTransform,
 }
 """Schema name (protobuf full name) -> generated message class."""
 

@@ -65,6 +65,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                       "rerun+http://127.0.0.1:9876/proxy)")
     view.add_argument("--no-rrd", action="store_true", help="no Rerun output")
     p.add_argument("--no-particles", action="store_true", help="leave the particle clouds out of the run file")
+    p.add_argument("--no-foxglove", action="store_true",
+                   help="leave out the Foxglove views (/tf, /run/scene, /run/keypoints/annotations, /run/scalars)")
+    p.add_argument("--scene-particles", type=int, default=0, metavar="K",
+                   help="also draw the K heaviest particles as skeletons in the run file's Foxglove scene "
+                   "(/run/scene; default: 0, the estimate and the ground truth only)")
     p.add_argument("--no-timings", action="store_true",
                    help="record compute times as 0, so identical runs give identical bytes")
     p.add_argument("--force", action="store_true", help="replace existing outputs")
@@ -126,6 +131,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--particles must be at least 1, got {args.particles}")
     if args.seed < 0:
         raise InputError(f"--seed must be a non-negative integer, got {args.seed}")
+    if getattr(args, "scene_particles", 0) < 0:
+        raise InputError(f"--scene-particles must be 0 or more, got {args.scene_particles}")
     try:
         occlusion = parse_occlusion(args.occlude)
     except ValueError as error:
@@ -157,7 +164,9 @@ def run(args: argparse.Namespace) -> int:
             writer = stack.enter_context(open_run(
                 out, lineage=lineage, camera=reader.camera, model_names=tracker.model_names,
                 particles=args.tracker.startswith("pf") and not args.no_particles,
-                fits=args.tracker.startswith("lm"), timings=timings, overwrite=args.force, inputs=inputs))
+                fits=args.tracker.startswith("lm"), timings=timings, overwrite=args.force, inputs=inputs,
+                foxglove=not getattr(args, "no_foxglove", False), scene_particles=getattr(args, "scene_particles", 0),
+                shape=reader.shape))
             sinks: list[Any] = [writer]
             logger = _rerun_logger(args, stack, rrd, lineage, reader, tracker.model_names, timings, inputs + [out])
             if logger is not None:

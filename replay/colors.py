@@ -1,0 +1,41 @@
+"""The colours every view of a run shares (Rerun, Foxglove, PNG plots), so a model or a skeleton
+looks the same wherever a reader meets it.
+
+Models: ``free`` grey, then the actions in the priors' order in 20 distinct colours (matplotlib's
+tab10, then the light halves of tab20), repeating only beyond 20 actions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+MODEL_PALETTE = np.array([
+    [150, 150, 150],
+    [31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
+    [140, 86, 75], [227, 119, 194], [188, 189, 34], [23, 190, 207], [127, 127, 127],
+    [174, 199, 232], [255, 187, 120], [152, 223, 138], [255, 152, 150], [197, 176, 213],
+    [196, 156, 148], [247, 182, 210], [219, 219, 141], [158, 218, 229], [57, 59, 121],
+], dtype=np.uint8)
+"""RGB of model id 0 (free) and of the actions 1..20."""
+
+ESTIMATE = (60, 140, 255)
+"""The tracker's estimate: blue."""
+TRUTH = (255, 215, 0)
+"""Ground truth: gold."""
+OCCLUDED = (150, 150, 150)
+"""Keypoints that the recording saw and the run's occlusion hid from the tracker: grey."""
+OBSERVED = (40, 200, 70)
+"""Keypoints the tracker saw (where a view does not colour them by confidence): green."""
+
+
+def model_colors(ids: np.ndarray | int) -> np.ndarray:
+    """RGB colours (..., 3) uint8 of model ids (0 free, k the k-th action)."""
+    ids = np.asarray(ids)
+    actions = (ids - 1) % (len(MODEL_PALETTE) - 1) + 1
+    return MODEL_PALETTE[np.where(ids == 0, 0, actions)]
+
+
+def model_color_float(index: int) -> tuple[float, float, float]:
+    """One model's colour as matplotlib's (r, g, b) in [0, 1]."""
+    r, g, b = (int(c) for c in model_colors(index))
+    return r / 255.0, g / 255.0, b / 255.0

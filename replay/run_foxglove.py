@@ -1,0 +1,160 @@
+"""Foxglove's well-known messages of a run file, so that Foxglove draws what a tracker did.
+
+The run writer (``replay.run_io``) adds, beside the ``handreplay.v1`` messages (schemas/RUNS.md):
+
+- ``/tf`` (``foxglove.FrameTransform``, once): ``world`` -> ``camera``. ``world`` is Foxglove's
+  x forward, y left, z up with the camera at its origin; the camera frame is OpenCV's (x right,
+  y down, z forward), so the rotation maps camera z to world x, camera x to world -y and camera y
+  to world -z.
+- ``/run/scene`` (``foxglove.SceneUpdate``, per frame): entity ``estimate`` (blue skeleton),
+  ``ground_truth`` (gold, when the recording has it) and, when asked for, ``particles``: the K
+  heaviest particles' skeletons in their model's colour, more opaque the heavier.
+- ``/run/keypoints/annotations`` (``foxglove.ImageAnnotations``, per frame): the estimate's
+  projected skeleton (blue), the keypoints the tracker saw (green) and those the run's occlusion
+  hid (grey), and one line of text: frame, decided model with its posterior, error.
+- ``/run/scalars`` (``handreplay.v1.RunScalars``, per frame): the key figures as plain fields.
+
+Every stamp is the frame's log time (``log_ns``): the recording's time, or
+``schemas.RELATIVE_TIME_EPOCH_NS`` plus it when the recording counts from its start.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+import numpy as np
+from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
+from foxglove_schemas_protobuf.Point2_pb2 import Point2
+from foxglove_schemas_protobuf.Point3_pb2 import Point3
+from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from foxglove_schemas_protobuf.TextAnnotation_pb2 import TextAnnotation
+from google.protobuf.timestamp_pb2 import Timestamp
+
+import handreplay.schemas as S
+from handreplay.replay import colors
+from handreplay.schemas.v1 import handreplay_pb2 as pb
+from handreplay.tracking.hand_model import HandShape, forward_kinematics
+from handreplay.tracking.rotations import matrix_to_quat
+
+if TYPE_CHECKING:
+    from handreplay.replay.runner import FrameResult
+
+CAMERA_IN_WORLD = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+"""Columns: the camera's x, y, z axes in the world frame (x forward, y left, z up)."""
+_BONES = np.array(S.SKELETON_EDGES, dtype=np.uint32).reshape(-1)
+_LINE_WIDTH_M = 0.003
+
+
+def log_time(timestamp_ns: int, offset_ns: int) -> int:
+    return int(timestamp_ns) + offset_ns
+
+
+def time_offset(first_timestamp_ns: int) -> int:
+    """The offset of a run's log times: the epoch when the recording counts from its start, else 0."""
+    return S.RELATIVE_TIME_EPOCH_NS if first_timestamp_ns < S.RELATIVE_TIME_EPOCH_NS else 0
+
+
+def stamp(ns: int) -> Timestamp:
+    return Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
+
+
+def _color(rgb: Sequence[int] | np.ndarray, alpha: float = 1.0) -> Color:
+    r, g, b = (int(c) / 255.0 for c in rgb)
+    return Color(r=r, g=g, b=b, a=float(alpha))
+
+
+def frame_transform(ns: int) -> FrameTransform:
+    """``world`` -> ``camera`` (the camera at the world origin, looking along world x)."""
+    w, x, y, z = matrix_to_quat(CAMERA_IN_WORLD)
+    message = FrameTransform(timestamp=stamp(ns), parent_frame_id=S.WORLD_FRAME_ID, child_frame_id=S.CAMERA_FRAME_ID)
+    message.rotation.x, message.rotation.y, message.rotation.z, message.rotation.w = float(x), float(y), float(z), float(w)
+    return message
+
+
+def _skeleton(joints: np.ndarray, rgb: Sequence[int] | np.ndarray, alpha: float = 1.0) -> LinePrimitive:
+    """A LINE_LIST of the 20 bones over the 21 joints (indices, so each joint is stored once)."""
+    line = LinePrimitive(type=LinePrimitive.LINE_LIST, thickness=_LINE_WIDTH_M, color=_color(rgb, alpha),
+                         points=[Point3(x=float(p[0]), y=float(p[1]), z=float(p[2])) for p in joints],
+                         indices=_BONES.tolist())
+    line.pose.orientation.w = 1.0
+    return line
+
+
+def scene_update(result: FrameResult, ns: int, shape: HandShape | None, particles: int) -> SceneUpdate:
+    """The frame's skeletons: estimate, ground truth where known, the ``particles`` heaviest particles."""
+    update = SceneUpdate()
+    frame = result.frame
+
+    def entity(name: str) -> object:
+        e = update.entities.add(timestamp=stamp(ns), frame_id=S.CAMERA_FRAME_ID, id=name)
+        # Replaced every frame; a lifetime would make Foxglove drop it between frames when paused.
+        return e
+
+    entity("estimate").lines.append(_skeleton(result.estimate.joints, colors.ESTIMATE))
+    if frame.joints is not None:
+        entity("ground_truth").lines.append(_skeleton(frame.joints, colors.TRUTH))
+    cloud = result.estimate.particles
+    if particles > 0 and cloud is not None and len(cloud.weights):
+        order = np.argsort(-np.asarray(cloud.weights), kind="stable")[:particles]
+        joints = forward_kinematics(np.asarray(cloud.poses[order], dtype=float), shape)
+        top = float(cloud.weights[order[0]]) or 1.0
+        e = entity("particles")
+        for k, i in enumerate(order):
+            e.lines.append(_skeleton(joints[k], colors.model_colors(int(cloud.model_ids[i])),
+                                     alpha=0.2 + 0.8 * float(cloud.weights[i]) / top))
+    return update
+
+
+def _points(uv: np.ndarray, kind: int, rgb: Sequence[int], thickness: float, ns: int) -> PointsAnnotation:
+    # Foxglove puts the origin at the top-left corner of the top-left pixel, OpenCV at its centre.
+    return PointsAnnotation(timestamp=stamp(ns), type=kind, outline_color=_color(rgb), thickness=thickness,
+                            points=[Point2(x=float(u) + 0.5, y=float(v) + 0.5) for u, v in uv])
+
+
+def image_annotations(result: FrameResult, ns: int, model_names: Sequence[str]) -> ImageAnnotations:
+    """The estimate's projected skeleton, the keypoints the tracker saw and those it was denied, a caption."""
+    kp = np.asarray(result.estimate.keypoints, dtype=float)
+    observed = result.frame.keypoints
+    present = observed[:, 2] > 0
+    seen = present & ~result.hidden
+    denied = present & result.occluded
+    out = ImageAnnotations()
+    out.points.append(_points(kp[_BONES], PointsAnnotation.LINE_LIST, colors.ESTIMATE, 2.0, ns))
+    if seen.any():
+        out.points.append(_points(observed[seen, :2], PointsAnnotation.POINTS, colors.OBSERVED, 6.0, ns))
+    if denied.any():
+        out.points.append(_points(observed[denied, :2], PointsAnnotation.POINTS, colors.OCCLUDED, 8.0, ns))
+    d = result.estimate.decision
+    text = f"frame {result.frame.index}: {d.model} (posterior {d.posterior.get(d.model, float('nan')):.2f})"
+    if result.aligned_error_mm is not None:
+        text += f", error {result.aligned_error_mm:.1f} mm wrist-aligned"
+    caption = out.texts.add(timestamp=stamp(ns), text=text, font_size=14.0, text_color=_color((255, 255, 255)),
+                            background_color=_color((0, 0, 0), 0.6))
+    caption.position.x, caption.position.y = 8.0, 20.0
+    return out
+
+
+def run_scalars(result: FrameResult, model_names: Sequence[str], timings: bool) -> pb.RunScalars:
+    """The key per-frame figures as plain fields."""
+    e, d = result.estimate, result.estimate.decision
+    evidence = np.array([d.log_evidence[m] for m in model_names], dtype=float)
+    finite = np.isfinite(evidence)
+    relative = evidence - (evidence[finite].max() if finite.any() else 0.0)
+    message = pb.RunScalars(frame=result.frame.index, timestamp_ns=int(result.frame.timestamp_ns), model=d.model,
+                            model_index=list(model_names).index(d.model), phase=float(e.phase),
+                            hidden_keypoints=int(np.count_nonzero(result.hidden)),
+                            posterior=[float(d.posterior[m]) for m in model_names],
+                            relative_log_evidence=[float(v) if np.isfinite(v) else float("nan") for v in relative],
+                            compute_ms=1000.0 * float(result.compute_seconds) if timings else 0.0)
+    for field, value in (("error_mm", result.error_mm), ("wrist_aligned_error_mm", result.aligned_error_mm),
+                         ("pixel_error", result.pixel_error)):
+        if value is not None and np.isfinite(value):
+            setattr(message, field, float(value))
+    if e.particles is not None:
+        message.ess = float(e.particles.ess)
+    return message
