@@ -687,3 +687,35 @@ def _joints(cloud: PointCloud, index: int, path: Path) -> np.ndarray:
     if len(cloud.data) != 21 * 3 * size:
         raise InputError(f"topic {S.TOPIC_JOINTS}, frame {index}: {len(cloud.data)} bytes, expected 21 points", path)
     return np.frombuffer(cloud.data, dtype=dtype).reshape(21, 3).copy()
+
+
+@dataclass(frozen=True)
+class McapEnvelope:
+    """What any of our MCAP files says about itself without its messages: header library, topics
+    with counts, metadata records, first and last log time (recordings and run files alike)."""
+
+    path: Path
+    size_bytes: int
+    library: str
+    topics: dict[str, TopicInfo]
+    metadata: dict[str, dict[str, str]]
+    start_ns: int
+    end_ns: int
+
+
+def read_envelope(path: str | os.PathLike[str], *, validate_crcs: bool = True) -> McapEnvelope:
+    """The envelope of an MCAP file: magic, footer and (optionally) CRCs checked; ``InputError`` otherwise."""
+    path = Path(path)
+    with _open(path) as f:
+        _check_envelope(f, path, validate_crcs=validate_crcs)
+        with _as_input_error(path, "header and summary"):
+            reader = SeekingReader(f, validate_crcs=validate_crcs)
+            library = reader.get_header().library
+            summary = reader.get_summary()
+        if summary is None or summary.statistics is None:
+            raise InputError("no summary section (not written by a complete writer)", path)
+        with _as_input_error(path, "metadata"):
+            metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        return McapEnvelope(path=path, size_bytes=path.stat().st_size, library=library, topics=_topics(summary, path),
+                            metadata=metadata, start_ns=int(summary.statistics.message_start_time),
+                            end_ns=int(summary.statistics.message_end_time))

@@ -18,11 +18,19 @@ Entities, added to the recording's own (``replay.rerun_log``):
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+
+from handreplay.recorder.atomic import atomic_path
+from handreplay.recorder.errors import InputError
+from handreplay.recorder.mcap_io import RecordingReader
+from handreplay.replay.evaluate import locate_recording
+from handreplay.replay.run_io import iter_run_frames, read_run
 
 from handreplay.replay.rerun_log import (
     BLOCK_FRAMES,
@@ -30,9 +38,10 @@ from handreplay.replay.rerun_log import (
     CLASS_TRUTH,
     log_block,
     log_static_scene,
+    open_stream,
     timeline_columns,
 )
-from handreplay.replay.runner import FrameResult
+from handreplay.replay.runner import FrameResult, frame_result
 from handreplay.schemas import SKELETON_EDGES
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.rotations import quat_from_z
@@ -213,9 +222,10 @@ class _BlockLogger:
         rows = [i for i, r in enumerate(self.block) if r.estimate.particles is not None]
         if not rows:
             return
+        # At the precision the run file stores (float32), so `replay view RUN.mcap` logs the same values.
         clouds = [self.block[i].estimate.particles for i in rows]
-        pos = np.concatenate([c.poses[:, :3] for c in clouds]).astype(float)
-        w = np.concatenate([c.weights * len(c.weights) for c in clouds])
+        pos = np.concatenate([c.poses[:, :3].astype(np.float32) for c in clouds]).astype(float)
+        w = np.concatenate([c.weights.astype(np.float32) * len(c.weights) for c in clouds])
         ids = np.concatenate([c.model_ids for c in clouds])
         # Radius grows with the square root of the weight relative to uniform, so a few heavy
         # particles stand out without drowning the rest of the cloud.
@@ -272,3 +282,36 @@ class _BlockLogger:
             self.o.stream.log("decisions", rr.TextLog(
                 f"frame {self.index[i]}: {d.previous} -> {d.model} ({d.reason}; posterior {d.posterior[d.model]:.2f})",
                 level=level))
+
+
+def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str], *, recordings_dir: Path | None = None,
+                  overwrite: bool = False) -> int:
+    """Render a finished run file to an .rrd, without rerunning the tracker; returns the frames logged.
+
+    The recording comes from the run's lineage (its sha256 checked; ``recordings_dir`` is searched first
+    by file name). The log is what ``replay run`` wrote beside the run file: the same entities, values,
+    recording id and blueprint (with the particle clouds only where the run file kept them)."""
+    run_path = Path(run_path)
+    run = read_run(run_path)
+    recording_path = locate_recording(run, recordings_dir)
+    count = 0
+    with RecordingReader(recording_path) as reader:
+        stream = open_stream(str(run.lineage["run_id"]))
+        with atomic_path(out, overwrite=overwrite, what=".rrd file", inputs=[run_path, recording_path]) as tmp:
+            stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=run_blueprint(run.model_names, reader.has_joints))
+            logger = RerunRunLogger(stream, reader.camera, run.model_names, image_format=reader.image_format,
+                                    timings=bool(run.lineage.get("timings", True)), t0_ns=reader.start_ns)
+            frames = reader.frames()
+            for step in iter_run_frames(run_path):
+                frame = next(f for f in frames if f.index >= step.frame)
+                if frame.index != step.frame:
+                    raise InputError(f"run frame {step.frame} is not in recording {recording_path}", run_path)
+                # What the occlusion hid is what the tracker missed although the recording saw it.
+                occluded = step.hidden & (frame.keypoints[:, 2] > 0)
+                logger.add(frame_result(frame, step.estimate, step.hidden, occluded, step.compute_seconds,
+                                        reader.camera.project))
+                count += 1
+            logger.close()
+            stream.flush()
+            stream.disconnect()
+    return count

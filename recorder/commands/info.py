@@ -1,4 +1,5 @@
-"""``recorder info FILE.mcap``: topics, counts, duration, metadata, labels, camera, ground truth."""
+"""``recorder info FILE.mcap``: topics, counts, duration, metadata, labels, camera, ground truth; for a
+run file (``replay run``'s output, schemas/RUNS.md): tracker, settings, lineage, frames and summary."""
 
 from __future__ import annotations
 
@@ -6,12 +7,14 @@ import argparse
 import json
 import math
 import sys
+import textwrap
 from collections import Counter
 from typing import Any
 
 import handreplay.schemas as S
 from handreplay.recorder.errors import InputError
 from handreplay.recorder.mcap_io import RecordingReader, recover_recording
+from handreplay.recorder.mcap_reader import read_envelope
 from handreplay.recorder.recording import Recording
 
 _MAX_VALUE = 100
@@ -20,10 +23,12 @@ _MAX_VALUE = 100
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "info",
-        help="summarise a recording: topics, frames, metadata, labels",
-        description="Summarise a handreplay MCAP recording (topics: schemas/TOPICS.md).",
+        help="summarise a recording or a run file: topics, frames, metadata, labels; tracker, lineage, summary",
+        description="Summarise a handreplay MCAP recording (topics: schemas/TOPICS.md) or run file (written by "
+        "`replay run`, schemas/RUNS.md: tracker, settings, seed, occlusion, input and priors with their sha256, "
+        "code version, frames, time in each model, errors).",
     )
-    p.add_argument("file", metavar="FILE.mcap", help="recording to inspect")
+    p.add_argument("file", metavar="FILE.mcap", help="recording or run file to inspect")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument(
         "--recover",
@@ -35,6 +40,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if _is_run(args.file):
+        summary = summarise_run(args.file)
+        print(json.dumps(summary, indent=2, sort_keys=False) if args.json else format_run_summary(summary, full=args.full))
+        return 0
     try:
         summary = summarise(args.file)
     except InputError as error:
@@ -46,6 +55,92 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(format_summary(summary, full=args.full))
     return 0
+
+
+def _is_run(path: str) -> bool:
+    """Whether ``path`` holds a run's lineage record (a quick look: no CRC check, errors mean "no")."""
+    try:
+        return S.METADATA_RUN in read_envelope(path, validate_crcs=False).metadata
+    except InputError:
+        return False
+
+
+def summarise_run(path: str) -> dict[str, Any]:
+    """The facts ``recorder info`` prints about a run file, as a JSON-able dict (CRCs checked)."""
+    envelope = read_envelope(path)
+    try:
+        lineage = json.loads(envelope.metadata[S.METADATA_RUN]["lineage"])
+        summary = json.loads(envelope.metadata.get(S.METADATA_RUN_SUMMARY, {}).get("json", "null"))
+    except (KeyError, ValueError) as error:
+        raise InputError(f"run file with an unreadable lineage or summary record ({error})", path) from None
+    if not isinstance(lineage, dict):
+        raise InputError("run file whose lineage record is not a JSON object", path)
+    estimates = envelope.topics.get(S.TOPIC_RUN_ESTIMATE)
+    return {
+        "file": str(envelope.path),
+        "kind": "run",
+        "size_bytes": envelope.size_bytes,
+        "library": envelope.library,
+        "format_version": lineage.get("format_version"),
+        "run_id": lineage.get("run_id"),
+        "tracker": lineage.get("tracker"),
+        "settings": lineage.get("settings"),
+        "seed": lineage.get("seed"),
+        "occlusion": (lineage.get("occlusion") or {}).get("spec"),
+        "frames": lineage.get("frames"),
+        "frames_written": estimates.message_count if estimates else 0,
+        "input": lineage.get("input"),
+        "priors": lineage.get("priors"),
+        "code_version": lineage.get("code_version"),
+        "timings": lineage.get("timings"),
+        "topics": [{"topic": t.topic, "schema": t.schema, "messages": t.message_count} for t in envelope.topics.values()],
+        # None: the run stopped before its last frame (a killed run salvaged by `replay recover`).
+        "summary": summary,
+    }
+
+
+def _fmt(value: Any, digits: int = 1, unit: str = "") -> str:
+    return "-" if value is None else f"{value:.{digits}f}{unit}"
+
+
+def format_run_summary(s: dict[str, Any], *, full: bool = False) -> str:
+    """The human-readable form of ``summarise_run``'s dict."""
+    lines: list[str] = []
+    add = lines.append
+    add(f"{s['file']}: handreplay run (format {s['format_version']}), {s['size_bytes'] / 1e6:.2f} MB, run id {s['run_id']}")
+    add(f"tracker:      {s['tracker']}    seed: {s['seed']}    occlusion: {s['occlusion']}")
+    settings = ", ".join(f"{k}={json.dumps(v, separators=(',', ':'))}" for k, v in sorted((s["settings"] or {}).items()))
+    add(textwrap.fill(settings if full else _short(settings, True), width=110, initial_indent="settings:     ",
+                      subsequent_indent=" " * 14, break_on_hyphens=False))
+    start, stop = (s["frames"] or [None, None])[:2]
+    add(f"frames:       {start}:{stop} of the recording, {s['frames_written']} written")
+    source = s["input"] or {}
+    dataset = source.get("dataset") or {}
+    add(f"input:        {source.get('path')} (sha256 {str(source.get('sha256'))[:12]}, subject {source.get('subject')}, "
+        f"{source.get('source')}" + (f", dataset version {str(dataset.get('version'))[:12]} of {dataset.get('root')}"
+                                     if dataset else "") + ")")
+    priors = s["priors"]
+    add(f"priors:       {priors['path']} (sha256 {priors['sha256'][:12]})" if priors else "priors:       none")
+    code = s["code_version"] or {}
+    commit = f", commit {code['git_commit'][:12]}{' (dirty)' if code.get('git_dirty') else ''}" if code.get("git_commit") else ""
+    add(f"code:         handreplay {code.get('handreplay')}{commit}; timings {'recorded' if s['timings'] else 'off'}")
+    summary = s["summary"]
+    if summary is None:
+        add("summary:      none (the run stopped before its last frame)")
+    else:
+        add(f"summary:      {summary['frames']} frames tracked from frame {summary['first_frame']}, "
+            f"{summary['switches']} switches, {_fmt(summary.get('tracking_fps'), 0)} frames/s tracking")
+        shares = ", ".join(f"{m} {100 * f:.0f}%" for m, f in summary["model_fraction"].items() if f > 0)
+        add(f"time in each: {shares}")
+        add(f"mean error:   {_fmt(summary.get('mean_error_mm'), unit=' mm')} 3D, "
+            f"{_fmt(summary.get('mean_wrist_aligned_error_mm'), unit=' mm')} wrist-aligned, "
+            f"{_fmt(summary.get('mean_pixel_error'), unit=' px')} 2D")
+    add("topics:")
+    width = max(len(t["topic"]) for t in s["topics"])
+    schema_width = max(len(t["schema"]) for t in s["topics"])
+    for t in s["topics"]:
+        add(f"  {t['topic']:<{width}}  {t['schema']:<{schema_width}}  {t['messages']:>7} messages")
+    return "\n".join(lines)
 
 
 def summarise(path: str) -> dict[str, Any]:

@@ -1,4 +1,4 @@
-"""``replay view``: write a recording to a Rerun .rrd file for timeline review."""
+"""``replay view``: write a recording, or a finished run, to a Rerun .rrd file for timeline review."""
 
 from __future__ import annotations
 
@@ -7,25 +7,40 @@ from pathlib import Path
 
 from handreplay.recorder.atomic import check_output
 from handreplay.recorder.dataset import sha256_file
+from handreplay.recorder.errors import InputError
 from handreplay.recorder.mcap_io import RecordingReader
+from handreplay.recorder.mcap_reader import read_envelope
 from handreplay.replay.rerun_log import write_rrd
+from handreplay.replay.run_rerun import write_run_rrd
+import handreplay.schemas as S
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "view",
-        help="log a recording to a Rerun .rrd file (open it with `rerun FILE.rrd`)",
+        help="log a recording or a run file to a Rerun .rrd file (open it with `rerun FILE.rrd`)",
         description="Log a recording's keypoints (coloured by confidence), ground-truth 3D joints, labels "
-        "and phase to a Rerun .rrd file on the recording's frame and time timelines.",
+        "and phase to a Rerun .rrd file on the recording's frame and time timelines. Given a run file "
+        "(RUN.mcap from `replay run` or `replay sweep`), render the run as `replay run` would have, without "
+        "rerunning the tracker: the recording is found from the run's lineage (sha256 checked).",
     )
-    p.add_argument("recording", type=Path, help="input recording (.mcap)")
-    p.add_argument("--out", type=Path, help="output .rrd (default: the recording's name with .rrd)")
+    p.add_argument("recording", type=Path, metavar="FILE.mcap", help="input recording or run file (.mcap)")
+    p.add_argument("--out", type=Path, help="output .rrd (default: the input's name with .rrd)")
+    p.add_argument("--recordings", type=Path, metavar="DIR",
+                   help="run files: look for the recording here by file name (before the lineage's path)")
     p.add_argument("--force", action="store_true", help="replace an existing output")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     out = args.out or args.recording.with_suffix(".rrd")
+    if out.suffix != ".rrd":
+        raise InputError("the Rerun file must end in .rrd", out)
+    if S.METADATA_RUN in read_envelope(args.recording, validate_crcs=False).metadata:
+        check_output(out, overwrite=args.force, what=".rrd file", inputs=[args.recording])
+        count = write_run_rrd(args.recording, out, recordings_dir=args.recordings, overwrite=args.force)
+        print(f"wrote {out} ({count} frames of the run); open it with: rerun {out}")
+        return 0
     # --force replaces an old output, never the recording being read
     check_output(out, overwrite=args.force, what=".rrd file", inputs=[args.recording])
     with RecordingReader(args.recording) as reader:
