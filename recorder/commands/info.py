@@ -73,8 +73,9 @@ def summarise_run(path: str) -> dict[str, Any]:
         summary = json.loads(envelope.metadata.get(S.METADATA_RUN_SUMMARY, {}).get("json", "null"))
     except (KeyError, ValueError) as error:
         raise InputError(f"run file with an unreadable lineage or summary record ({error})", path) from None
-    if not isinstance(lineage, dict):
-        raise InputError("run file whose lineage record is not a JSON object", path)
+    _check_fields(lineage, _LINEAGE_FIELDS, "lineage", path)
+    if summary is not None:
+        _check_fields(summary, _SUMMARY_FIELDS, "summary", path)
     estimates = envelope.topics.get(S.TOPIC_RUN_ESTIMATE)
     return {
         "file": str(envelope.path),
@@ -86,7 +87,7 @@ def summarise_run(path: str) -> dict[str, Any]:
         "tracker": lineage.get("tracker"),
         "settings": lineage.get("settings"),
         "seed": lineage.get("seed"),
-        "occlusion": (lineage.get("occlusion") or {}).get("spec"),
+        "occlusion": lineage["occlusion"]["spec"],
         "frames": lineage.get("frames"),
         "frames_written": estimates.message_count if estimates else 0,
         "input": lineage.get("input"),
@@ -97,6 +98,45 @@ def summarise_run(path: str) -> dict[str, Any]:
         # None: the run stopped before its last frame (a killed run salvaged by `replay recover`).
         "summary": summary,
     }
+
+
+_NUMBER = (int, float)
+_LINEAGE_FIELDS: dict[str, tuple[type, ...]] = {
+    "format_version": (int,), "run_id": (str,), "tracker": (str,), "settings": (dict,), "seed": (int,),
+    "occlusion": (dict,), "frames": (list,), "input": (dict,), "priors": (dict, type(None)), "code_version": (dict,),
+    "timings": (bool,),
+}
+_SUMMARY_FIELDS: dict[str, tuple[type, ...]] = {
+    "frames": (int,), "first_frame": (int, type(None)), "switches": (int,), "model_fraction": (dict,),
+    "tracking_fps": (*_NUMBER, type(None)), "mean_error_mm": (*_NUMBER, type(None)),
+    "mean_wrist_aligned_error_mm": (*_NUMBER, type(None)), "mean_pixel_error": (*_NUMBER, type(None)),
+}
+_NESTED: dict[str, dict[str, tuple[type, ...]]] = {
+    "input": {"path": (str,), "sha256": (str,)}, "priors": {"path": (str,), "sha256": (str,)},
+    "occlusion": {"spec": (str,)},
+}
+
+
+def _check_fields(record: Any, fields: dict[str, tuple[type, ...]], what: str, path: str) -> None:
+    """One clear line for a run whose lineage or summary record lacks a field or has one of the wrong type."""
+    def bad(name: str, value: Any) -> InputError:
+        return InputError(f"run file whose {what} record has {name} = {json.dumps(value)[:60]} "
+                          f"(schemas/RUNS.md)", path)
+
+    if not isinstance(record, dict):
+        raise InputError(f"run file whose {what} record is not a JSON object", path)
+    for name, types in fields.items():
+        value = record.get(name)
+        if not isinstance(value, types) or (isinstance(value, bool) and bool not in types):
+            raise bad(name, value)
+        for key, key_types in _NESTED.get(name, {}).items() if isinstance(value, dict) else ():
+            if not isinstance(value.get(key), key_types):
+                raise bad(f"{name}.{key}", value.get(key))
+    if what == "lineage" and not (len(record["frames"]) == 2 and all(isinstance(f, int) for f in record["frames"])):
+        raise bad("frames", record["frames"])
+    if what == "summary" and not all(isinstance(k, str) and isinstance(v, _NUMBER)
+                                     for k, v in record["model_fraction"].items()):
+        raise bad("model_fraction", record["model_fraction"])
 
 
 def _fmt(value: Any, digits: int = 1, unit: str = "") -> str:
@@ -115,14 +155,14 @@ def format_run_summary(s: dict[str, Any], *, full: bool = False) -> str:
     start, stop = (s["frames"] or [None, None])[:2]
     add(f"frames:       {start}:{stop} of the recording, {s['frames_written']} written")
     source = s["input"] or {}
-    dataset = source.get("dataset") or {}
+    dataset = source.get("dataset") if isinstance(source.get("dataset"), dict) else {}
     add(f"input:        {source.get('path')} (sha256 {str(source.get('sha256'))[:12]}, subject {source.get('subject')}, "
         f"{source.get('source')}" + (f", dataset version {str(dataset.get('version'))[:12]} of {dataset.get('root')}"
                                      if dataset else "") + ")")
     priors = s["priors"]
     add(f"priors:       {priors['path']} (sha256 {priors['sha256'][:12]})" if priors else "priors:       none")
     code = s["code_version"] or {}
-    commit = f", commit {code['git_commit'][:12]}{' (dirty)' if code.get('git_dirty') else ''}" if code.get("git_commit") else ""
+    commit = f", commit {str(code['git_commit'])[:12]}{' (dirty)' if code.get('git_dirty') else ''}" if code.get("git_commit") else ""
     add(f"code:         handreplay {code.get('handreplay')}{commit}; timings {'recorded' if s['timings'] else 'off'}")
     summary = s["summary"]
     if summary is None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import handreplay.schemas as S
 from handreplay.recorder.atomic import check_output
 from handreplay.recorder.dataset import sha256_file
 from handreplay.recorder.errors import InputError
@@ -12,7 +13,6 @@ from handreplay.recorder.mcap_io import RecordingReader
 from handreplay.recorder.mcap_reader import read_envelope
 from handreplay.replay.rerun_log import write_rrd
 from handreplay.replay.run_rerun import write_run_rrd
-import handreplay.schemas as S
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -34,15 +34,14 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     out = args.out or args.recording.with_suffix(".rrd")
+    # --force replaces an old output, never the file being read
+    check_output(out, overwrite=args.force, what=".rrd file", inputs=[args.recording])
     if out.suffix != ".rrd":
         raise InputError("the Rerun file must end in .rrd", out)
     if S.METADATA_RUN in read_envelope(args.recording, validate_crcs=False).metadata:
-        check_output(out, overwrite=args.force, what=".rrd file", inputs=[args.recording])
         count = write_run_rrd(args.recording, out, recordings_dir=args.recordings, overwrite=args.force)
         print(f"wrote {out} ({count} frames of the run); open it with: rerun {out}")
         return 0
-    # --force replaces an old output, never the recording being read
-    check_output(out, overwrite=args.force, what=".rrd file", inputs=[args.recording])
     with RecordingReader(args.recording) as reader:
         # The recording id is a digest of the input, so the same file always maps to the same recording.
         recording_id = sha256_file(args.recording)[:32]
