@@ -166,17 +166,11 @@ class Prepared:
 
 
 def open_checked(path: Path) -> tuple[RecordingReader, str]:
-    """The recording opened with its CRCs checked, and the sha256 of its bytes.
-
-    Placeholder until the reader's one-pass check and hash lands (issue 13 item 3,
-    ``RecordingReader(path, sha256=True)``): today this reads the file twice before tracking.
-    """
-    reader = RecordingReader(path)
-    try:
-        return reader, sha256_file(path)
-    except BaseException:
-        reader.close()
-        raise
+    """The recording opened with its CRCs checked, and the sha256 of its bytes: one pass over the file
+    (``RecordingReader(path, sha256=True)``), so a run reads it twice in all (this pass and the frames)."""
+    reader = RecordingReader(path, sha256=True)
+    assert reader.sha256 is not None
+    return reader, reader.sha256
 
 
 def parse_frame_range(text: str | None, n_frames: int, path: Path) -> tuple[int, int]:

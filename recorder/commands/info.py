@@ -14,7 +14,7 @@ from typing import Any
 import handreplay.schemas as S
 from handreplay.recorder.errors import InputError
 from handreplay.recorder.mcap_io import RecordingReader, recover_recording
-from handreplay.recorder.mcap_reader import read_envelope
+from handreplay.recorder.mcap_format import McapFile, topics_of
 from handreplay.recorder.recording import Recording
 
 _MAX_VALUE = 100
@@ -58,30 +58,39 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _is_run(path: str) -> bool:
-    """Whether ``path`` holds a run's lineage record (a quick look: no CRC check, errors mean "no")."""
+    """Whether ``path`` holds a run's lineage record (a quick look: no CRC pass; errors mean "no", and the
+    recording reader then says what is wrong)."""
     try:
-        return S.METADATA_RUN in read_envelope(path, validate_crcs=False).metadata
+        with McapFile(path, validate_crcs=False) as mcap:
+            return any(name == S.METADATA_RUN for name, _ in mcap.metadata())
     except InputError:
         return False
 
 
 def summarise_run(path: str) -> dict[str, Any]:
     """The facts ``recorder info`` prints about a run file, as a JSON-able dict (CRCs checked)."""
-    envelope = read_envelope(path)
+    with McapFile(path, what="run file") as mcap:
+        metadata: dict[str, dict[str, str]] = {}
+        for name, values in mcap.metadata():
+            metadata.setdefault(name, values)
+        counts = mcap.summary.statistics.channel_message_counts if mcap.summary.statistics else {}
+        topics = [{"topic": topic, "schema": schema.name if schema is not None else "",
+                   "messages": int(counts.get(channel.id, 0))} for topic, (channel, schema) in topics_of(mcap.summary, path).items()]
+        library, size = mcap.header.library, mcap.size
     try:
-        lineage = json.loads(envelope.metadata[S.METADATA_RUN]["lineage"])
-        summary = json.loads(envelope.metadata.get(S.METADATA_RUN_SUMMARY, {}).get("json", "null"))
+        lineage = json.loads(metadata[S.METADATA_RUN]["lineage"])
+        summary = json.loads(metadata.get(S.METADATA_RUN_SUMMARY, {}).get("json", "null"))
     except (KeyError, ValueError) as error:
         raise InputError(f"run file with an unreadable lineage or summary record ({error})", path) from None
     _check_fields(lineage, _LINEAGE_FIELDS, "lineage", path)
     if summary is not None:
         _check_fields(summary, _SUMMARY_FIELDS, "summary", path)
-    estimates = envelope.topics.get(S.TOPIC_RUN_ESTIMATE)
+    estimates = next((t for t in topics if t["topic"] == S.TOPIC_RUN_ESTIMATE), None)
     return {
-        "file": str(envelope.path),
+        "file": str(path),
         "kind": "run",
-        "size_bytes": envelope.size_bytes,
-        "library": envelope.library,
+        "size_bytes": size,
+        "library": library,
         "format_version": lineage.get("format_version"),
         "run_id": lineage.get("run_id"),
         "tracker": lineage.get("tracker"),
@@ -89,12 +98,12 @@ def summarise_run(path: str) -> dict[str, Any]:
         "seed": lineage.get("seed"),
         "occlusion": lineage["occlusion"]["spec"],
         "frames": lineage.get("frames"),
-        "frames_written": estimates.message_count if estimates else 0,
+        "frames_written": estimates["messages"] if estimates else 0,
         "input": lineage.get("input"),
         "priors": lineage.get("priors"),
         "code_version": lineage.get("code_version"),
         "timings": lineage.get("timings"),
-        "topics": [{"topic": t.topic, "schema": t.schema, "messages": t.message_count} for t in envelope.topics.values()],
+        "topics": topics,
         # None: the run stopped before its last frame (a killed run salvaged by `replay recover`).
         "summary": summary,
     }

@@ -5,13 +5,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import handreplay.schemas as S
 from handreplay.recorder.atomic import check_output
-from handreplay.recorder.dataset import sha256_file
 from handreplay.recorder.errors import InputError
 from handreplay.recorder.mcap_io import RecordingReader
-from handreplay.recorder.mcap_reader import read_envelope
 from handreplay.replay.rerun_log import write_rrd
+from handreplay.replay.run_io import is_run_file
 from handreplay.replay.run_rerun import write_run_rrd
 
 
@@ -38,13 +36,13 @@ def run(args: argparse.Namespace) -> int:
     check_output(out, overwrite=args.force, what=".rrd file", inputs=[args.recording])
     if out.suffix != ".rrd":
         raise InputError("the Rerun file must end in .rrd", out)
-    if S.METADATA_RUN in read_envelope(args.recording, validate_crcs=False).metadata:
+    if is_run_file(args.recording):
         count = write_run_rrd(args.recording, out, recordings_dir=args.recordings, overwrite=args.force)
         print(f"wrote {out} ({count} frames of the run); open it with: rerun {out}")
         return 0
-    with RecordingReader(args.recording) as reader:
+    with RecordingReader(args.recording, sha256=True) as reader:
         # The recording id is a digest of the input, so the same file always maps to the same recording.
-        recording_id = sha256_file(args.recording)[:32]
+        recording_id = str(reader.sha256)[:32]
         count = write_rrd(out, recording_id, reader.camera, reader.frames(), image_format=reader.image_format,
                           overwrite=args.force, inputs=[args.recording])
     print(f"wrote {out} ({count} frames); open it with: rerun {out}")
