@@ -30,8 +30,8 @@ from handreplay.recorder.errors import DamagedFileError, InputError
 from handreplay.recorder.mcap_format import McapFile, topics_of
 from handreplay.recorder.mcap_reader import check_topics
 from handreplay.recorder.mcap_writer import calibration_message
-from handreplay.schemas.arrays import decode_array, encode_array
 from handreplay.replay import run_foxglove as fox
+from handreplay.schemas.arrays import decode_array, encode_array
 from handreplay.schemas.messages import MESSAGE_TYPES
 from handreplay.schemas.v1 import handreplay_pb2 as pb
 from handreplay.tracking.camera import Camera
