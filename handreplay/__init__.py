@@ -1,8 +1,93 @@
 """handreplay: record, replay and debug 3D hand trackers with learnt action priors.
 
+The public API (docs/API.md)::
+
+    import handreplay as hr
+
+    recording = hr.read_recording("recordings/demo.mcap")
+    summary = hr.run(hr.RunSpec("recordings/demo.mcap", tracker="lm", out="demo-lm.run.mcap", rerun="none"))
+    metrics = hr.evaluate_file("demo-lm.run.mcap")
+
+Recordings: ``read_recording``, ``write_recording``, ``RecordingReader``, ``Recording``.
+Trackers: ``make_tracker``, ``TRACKERS``, ``Observation``. Priors: ``load_priors``,
+``save_priors``, ``train_priors``, ``TrainingSource``, ``TrainSpec``/``train``. Runs:
+``RunSpec``, ``prepare``, ``execute``, ``run``, ``read_run``. Evaluation: ``evaluate``,
+``evaluate_file``, ``aggregate``. Sweeps: ``grid``, ``sweep``. Errors: ``InputError``.
+
 The distribution installs one import name. Its subpackages live in the repository's top-level
 folders (``schemas/``, ``tracking/``, ``recorder/``, ``replay/``) and are installed as
 ``handreplay.schemas``, ``handreplay.tracking``, ``handreplay.recorder`` and ``handreplay.replay``.
+Names load on first use, so ``import handreplay`` (and the CLIs' ``--help``) stays fast.
 """
 
 from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+_PUBLIC = {
+    # name: module that defines it
+    "InputError": "handreplay.recorder.errors",
+    "Recording": "handreplay.recorder.recording",
+    "RecordingReader": "handreplay.recorder.mcap_io",
+    "read_recording": "handreplay.recorder.mcap_io",
+    "write_recording": "handreplay.recorder.mcap_io",
+    "Camera": "handreplay.tracking.camera",
+    "Observation": "handreplay.tracking.tracker",
+    "TRACKERS": "handreplay.tracking.trackers",
+    "make_tracker": "handreplay.tracking.trackers",
+    "Priors": "handreplay.replay.priors",
+    "TrainingSource": "handreplay.replay.priors",
+    "load_priors": "handreplay.replay.priors",
+    "save_priors": "handreplay.replay.priors",
+    "train_priors": "handreplay.replay.priors",
+    "RunSpec": "handreplay.replay.pipeline",
+    "Prepared": "handreplay.replay.pipeline",
+    "TrainSpec": "handreplay.replay.pipeline",
+    "execute": "handreplay.replay.pipeline",
+    "prepare": "handreplay.replay.pipeline",
+    "run": "handreplay.replay.pipeline",
+    "train": "handreplay.replay.pipeline",
+    "Summary": "handreplay.replay.runner",
+    "Run": "handreplay.replay.run_io",
+    "read_run": "handreplay.replay.run_io",
+    "RunMetrics": "handreplay.replay.evaluate",
+    "aggregate": "handreplay.replay.evaluate",
+    "evaluate": "handreplay.replay.evaluate",
+    "evaluate_file": "handreplay.replay.evaluate",
+    "grid": "handreplay.replay.sweep",
+    "sweep": "handreplay.replay.sweep",
+}
+__all__ = sorted(_PUBLIC) + ["__version__"]
+
+
+def __getattr__(name: str) -> Any:
+    if name == "__version__":
+        from handreplay.recorder.cli_util import package_version
+
+        return package_version()
+    module = _PUBLIC.get(name)
+    if module is None:
+        raise AttributeError(f"module 'handreplay' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value  # once loaded, a plain attribute
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
+
+
+if TYPE_CHECKING:  # what type checkers and IDEs see
+    from handreplay.recorder.errors import InputError
+    from handreplay.recorder.mcap_io import RecordingReader, read_recording, write_recording
+    from handreplay.recorder.recording import Recording
+    from handreplay.replay.evaluate import RunMetrics, aggregate, evaluate, evaluate_file
+    from handreplay.replay.pipeline import Prepared, RunSpec, TrainSpec, execute, prepare, run, train
+    from handreplay.replay.priors import Priors, TrainingSource, load_priors, save_priors, train_priors
+    from handreplay.replay.run_io import Run, read_run
+    from handreplay.replay.runner import Summary
+    from handreplay.replay.sweep import grid, sweep
+    from handreplay.tracking.camera import Camera
+    from handreplay.tracking.tracker import Observation
+    from handreplay.tracking.trackers import TRACKERS, make_tracker

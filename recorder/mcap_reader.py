@@ -255,7 +255,30 @@ class RecordingReader:
 
 
 def read_recording(path: str | os.PathLike[str], *, validate_crcs: bool = True) -> Recording:
-    """Read a whole recording into memory (every array at once)."""
+    """Read a whole recording into memory (every array at once).
+
+    Parameters
+    ----------
+    path : path
+        An MCAP recording (topics of ``schemas/TOPICS.md``).
+    validate_crcs : bool
+        Check the chunk, data-section and summary CRCs.
+
+    Returns
+    -------
+    Recording
+        Keypoints ``(T, 21, 3)`` (u, v, confidence), timestamps, camera, hand shape and, where
+        the file has them, ground-truth poses, joints, labels, phases and images.
+
+    Raises
+    ------
+    InputError
+        One line naming the file: missing, not MCAP, truncated, CRC mismatch, wrong schema, ...
+
+    See Also
+    --------
+    RecordingReader : streams the frames with one chunk in memory.
+    """
     with RecordingReader(path, validate_crcs=validate_crcs) as reader:
         return _collect(
             reader.frames(), reader.n_frames, reader.camera, reader.shape, reader.image_format, reader.info, reader.path

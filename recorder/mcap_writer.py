@@ -53,9 +53,27 @@ def write_recording(
 ) -> None:
     """Write ``recording`` to ``path`` as MCAP, atomically (temporary file + rename).
 
-    ``annotations`` adds ``foxglove.ImageAnnotations`` of the keypoints for Foxglove's image
-    panel; readers ignore them. Raises ``InputError`` when the recording is invalid or
-    ``path`` exists and ``overwrite`` is false; an existing file is never left half-written.
+    Identical recordings give identical bytes.
+
+    Parameters
+    ----------
+    path : path
+        The .mcap file to write.
+    recording : Recording
+        What to store (validated first).
+    overwrite : bool
+        Replace an existing file.
+    annotations : bool
+        Add ``foxglove.ImageAnnotations`` of the keypoints for Foxglove's image panel (readers
+        ignore them).
+    chunk_size : int
+        MCAP chunk size in bytes.
+
+    Raises
+    ------
+    InputError
+        When the recording is invalid or ``path`` exists and ``overwrite`` is false; an existing
+        file is never left half-written.
     """
     path = Path(path)
     try:

@@ -143,7 +143,27 @@ def locate_recording(run: Run, recordings_dir: Path | None = None, cache: Record
 
 def evaluate_file(path: str | os.PathLike[str], recordings_dir: Path | None = None,
                   cache: RecordingCache | None = None) -> RunMetrics:
-    """Read the run at ``path`` and evaluate it against its recording."""
+    """Read the run at ``path`` and evaluate it against its recording (docs/METRICS.md).
+
+    Parameters
+    ----------
+    path : path
+        A run file.
+    recordings_dir : path, optional
+        Look for the recording here by file name first (then at the lineage's paths).
+    cache : RecordingCache, optional
+        Recordings and hashes already read.
+
+    Returns
+    -------
+    RunMetrics
+        The run's identity (``info``), each metric as (mean, count) and per-frame series.
+
+    Raises
+    ------
+    InputError
+        When the run is invalid or its recording is missing or differs from the one it was made from.
+    """
     cache = cache or RecordingCache()
     run = read_run(path)
     recording_path = locate_recording(run, recordings_dir, cache)

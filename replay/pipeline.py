@@ -384,7 +384,20 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
 
 
 def run(spec: RunSpec, *, progress: Callable[[int], None] | None = None) -> Summary:
-    """``execute(prepare(spec))``: one run, start to end."""
+    """One run, start to end: ``execute(prepare(spec))``.
+
+    Parameters
+    ----------
+    spec : RunSpec
+        The run.
+    progress : callable, optional
+        Called with 1 after each frame.
+
+    Returns
+    -------
+    Summary
+        The run's totals (``to_dict()`` for JSON values).
+    """
     return execute(prepare(spec), progress=progress)
 
 
@@ -499,9 +512,25 @@ class Trained:
 def train(spec: TrainSpec, *, progress: Callable[[int], None] | None = None) -> Trained:
     """Read ``spec.recordings`` (each distinct content once), train priors and save them to ``spec.out``.
 
-    Settings and the output are checked before any recording is read. ``progress`` is called
-    with 1 after each recording read. Raises ``InputError`` (one line) for bad settings, files
-    or outputs.
+    Settings and the output are checked before any recording is read.
+
+    Parameters
+    ----------
+    spec : TrainSpec
+        The recordings, settings and output.
+    progress : callable, optional
+        Called with 1 after each recording read.
+
+    Returns
+    -------
+    Trained
+        The priors, the recordings used and notes for the user (skipped duplicates, changed
+        dataset members).
+
+    Raises
+    ------
+    InputError
+        One line, for bad settings, files or outputs.
     """
     components = spec.n_components if spec.n_components is not None or spec.variance is not None \
         else DEFAULT_COMPONENTS

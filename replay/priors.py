@@ -165,13 +165,41 @@ def train_priors(
     tol: float = 1e-9,
     algorithm: str = "px-em",
 ) -> Priors:
-    """One motion model per action label found in ``sources``.
+    """One motion model per action label found in ``sources`` (thesis ch. 4).
 
     Sources are used in sha256 order (then by name), so the result does not depend on the
-    order or the paths the recordings were given in. ``n_components`` or ``variance``
-    (fraction of the aligned executions' variance to explain) sets q per action; q is
-    capped at n_executions - 2, below which PPCA has no noise left. Each action's EM is
-    seeded with ``seed`` and the action's index.
+    order or the paths the recordings were given in. q is capped at n_executions - 2, below
+    which PPCA has no noise left. Each action's EM is seeded with ``seed`` and the action's index.
+
+    Parameters
+    ----------
+    sources : sequence of TrainingSource
+        Training recordings with ground-truth poses and their identity (name, sha256).
+    n_components : int, optional
+        Latent dimensions q per action.
+    variance : float, optional
+        Instead: the smallest q explaining this fraction of each action's aligned variance.
+    n_frames : int
+        Aligned frames per execution.
+    seed : int
+        Seed of the EM initialisation.
+    code_version : mapping, optional
+        Recorded in the priors' lineage.
+    max_iter : int
+        Most EM iterations per action.
+    tol : float
+        EM stops when the log-likelihood gains less than this.
+    algorithm : str
+        ``"px-em"`` (parameter-expanded EM) or ``"em"`` (the thesis's plain EM).
+
+    Returns
+    -------
+    Priors
+        Save with ``save_priors``; ``models()`` for ``make_tracker``.
+
+    See Also
+    --------
+    handreplay.replay.pipeline.train : the same from recording files (``replay train``).
     """
     check_training_settings(n_components=n_components, variance=variance, n_frames=n_frames, seed=seed,
                             max_iter=max_iter)
@@ -295,7 +323,22 @@ def priors_bytes(priors: Priors) -> bytes:
 
 
 def save_priors(path: str | os.PathLike[str], priors: Priors, *, overwrite: bool = False) -> None:
-    """Write ``priors`` atomically; ``InputError`` if ``path`` exists and not ``overwrite``."""
+    """Write ``priors`` atomically (identical priors give identical bytes).
+
+    Parameters
+    ----------
+    path : path
+        The .npz file to write.
+    priors : Priors
+        What ``train_priors`` returned.
+    overwrite : bool
+        Replace an existing file.
+
+    Raises
+    ------
+    InputError
+        If ``path`` exists and not ``overwrite``, or cannot be written.
+    """
     data = priors_bytes(priors)
     with atomic_path(path, overwrite=overwrite, what="priors file") as tmp:
         try:
@@ -305,7 +348,23 @@ def save_priors(path: str | os.PathLike[str], priors: Priors, *, overwrite: bool
 
 
 def load_priors(path: str | os.PathLike[str]) -> Priors:
-    """Read and validate a priors file; every problem is an ``InputError`` naming the file."""
+    """Read and validate a priors file.
+
+    Parameters
+    ----------
+    path : path
+        A priors .npz written by ``save_priors`` (``replay train``).
+
+    Returns
+    -------
+    Priors
+        One PPCA motion model per action; ``models()`` gives what ``make_tracker`` takes.
+
+    Raises
+    ------
+    InputError
+        For every problem (missing, not an .npz, pickled data, wrong arrays), naming the file.
+    """
     path = Path(path)
     if not path.is_file():
         raise InputError("no such priors file" if not path.exists() else "not a file", path)

@@ -190,7 +190,24 @@ def _metadata(path: Path) -> dict[str, dict[str, Any]]:
 
 
 def read_run(path: str | os.PathLike[str]) -> Run:
-    """Load a run's estimates and decisions; ``InputError`` naming the file when it is not a valid run."""
+    """Load a run's estimates and decisions.
+
+    Parameters
+    ----------
+    path : path
+        A run file written by ``replay run`` (schemas/RUNS.md).
+
+    Returns
+    -------
+    Run
+        Per frame: estimated pose, joints and keypoints, hidden keypoints, model decisions
+        with their evidence and compute times; plus the lineage and summary.
+
+    Raises
+    ------
+    InputError
+        Naming the file when it is not a valid run.
+    """
     path = Path(path)
     meta = _metadata(path)
     lineage = meta.get(S.METADATA_RUN, {}).get("lineage") or _not_a_run(path)

@@ -69,7 +69,23 @@ def grid(recordings: Sequence[Path], trackers: Sequence[str], occlusions: Sequen
          priors: Path | None = None, group: str = "", **options: Any) -> list[Job]:
     """Every (recording, occlusion, seed, tracker) combination, in that nesting order.
 
-    ``options`` are further ``RunSpec`` fields shared by every job (``particles``, ``frames``, ...).
+    Parameters
+    ----------
+    recordings : sequence of path
+        Recordings (.mcap).
+    trackers, occlusions, seeds : sequence
+        Tracker names, occlusion specs and seeds to combine.
+    priors : path, optional
+        Priors for the trackers that use them (hashed here: workers with another file refuse).
+    group : str
+        Experiment name carried into the metrics.
+    **options
+        Further ``RunSpec`` fields shared by every job (``particles``, ``frames``, ...).
+
+    Returns
+    -------
+    list of Job
+        For ``sweep``.
     """
     for tracker in trackers:
         if tracker not in TRACKERS:
@@ -195,6 +211,12 @@ def sweep(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, scheduler: s
         Record compute times; rerun runs whose files exist.
     progress : callable, optional
         Called with each ``JobResult`` as it arrives.
+
+    Returns
+    -------
+    list of JobResult
+        One per job, in the order of ``jobs``: its run file, whether it ran now or was reused,
+        and its metrics (None with ``error`` when the run failed).
     """
     runs_dir.mkdir(parents=True, exist_ok=True)
     single_threaded_blas()
@@ -233,7 +255,7 @@ def _on_dask(address: str, jobs: Sequence[Job], order: Sequence[int], runs_dir: 
     except (OSError, TimeoutError, ValueError) as error:
         raise InputError(f"--scheduler {address}: cannot reach the Dask scheduler "
                          f"({str(error).splitlines()[0] if str(error) else type(error).__name__})") from None
-    with client:
+    with client, client.as_current():
         client.run(single_threaded_blas)  # as the local pool's workers do, so runs compute alike
         futures = {client.submit(run_job, jobs[i], runs_dir, timings=timings, force=force, pure=False,
                                  priority=len(order) - rank): i

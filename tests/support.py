@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -37,3 +40,27 @@ def rrd_columns(path: Path) -> dict[str, dict[str, list]]:
             for name in entity:
                 entity[name] = [entity[name][i] for i in order]
     return out
+
+
+def build_wheel(root: Path, tmp_path: Path) -> Path:
+    """The wheel of the checkout at ``root``, built (pip, no dependencies) from a copy of its tracked tree.
+
+    Skips the calling test where git or the build backend is missing.
+    """
+    try:
+        tracked = subprocess.run(["git", "-C", str(root), "ls-files", "-co", "--exclude-standard"],
+                                 capture_output=True, text=True, check=True, timeout=30).stdout.split()
+    except (OSError, subprocess.SubprocessError):
+        pytest.skip("needs git to list the tracked files")
+    src = tmp_path / "src"
+    for name in tracked:
+        if (root / name).is_file():
+            (src / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(root / name, src / name)
+    out = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path / "dist"), str(src)],
+                         capture_output=True, text=True, timeout=300)
+    if out.returncode != 0 and "No matching distribution" in out.stderr:
+        pytest.skip("the build backend (setuptools) cannot be installed here")
+    assert out.returncode == 0, out.stderr
+    (wheel,) = (tmp_path / "dist").glob("handreplay-*.whl")
+    return wheel

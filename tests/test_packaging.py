@@ -6,14 +6,13 @@ from __future__ import annotations
 import ast
 import importlib.metadata
 import re
-import shutil
-import subprocess
 import sys
 import tomllib
 import zipfile
 from pathlib import Path
 
 import pytest
+from support import build_wheel
 
 from handreplay.recorder.bundled import DEFAULT_PRIORS, DEMO_RECORDING, bundled_file
 from handreplay.recorder.cli import main as recorder_main
@@ -97,22 +96,7 @@ def test_license_is_the_apache_text() -> None:
 @pytest.mark.slow
 def test_wheel_carries_the_package_data_and_license(tmp_path: Path) -> None:
     """Build the wheel from a copy of the tracked tree and look inside (pip, no dependencies)."""
-    try:
-        tracked = subprocess.run(["git", "-C", str(ROOT), "ls-files", "-co", "--exclude-standard"],
-                                 capture_output=True, text=True, check=True, timeout=30).stdout.split()
-    except (OSError, subprocess.SubprocessError):
-        pytest.skip("needs git to list the tracked files")
-    src = tmp_path / "src"
-    for name in tracked:
-        if (ROOT / name).is_file():
-            (src / name).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(ROOT / name, src / name)
-    out = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path / "dist"), str(src)],
-                         capture_output=True, text=True, timeout=300)
-    if out.returncode != 0 and "No matching distribution" in out.stderr:
-        pytest.skip("the build backend (setuptools) cannot be installed here")
-    assert out.returncode == 0, out.stderr
-    (wheel,) = (tmp_path / "dist").glob("handreplay-*.whl")
+    wheel = build_wheel(ROOT, tmp_path)
     names = set(zipfile.ZipFile(wheel).namelist())
     for needed in ("handreplay/recordings/demo.mcap", "handreplay/recordings/priors.npz",
                    "handreplay/replay/cli.py", "handreplay/recorder/bundled.py", "handreplay/schemas/v1/handreplay_pb2.py",

@@ -38,7 +38,38 @@ def make_tracker(
     n_particles: int = DEFAULT_PARTICLES,
     switching: SwitchingSettings | None = None,
 ) -> Tracker:
-    """A tracker ready to ``start``; ``models`` must be given exactly when ``uses_priors(name)``."""
+    """A tracker ready to ``start``.
+
+    Parameters
+    ----------
+    name : str
+        One of ``TRACKERS``: ``pf`` / ``lm`` (particle filter / Levenberg-Marquardt with action
+        priors) or ``pf-free`` / ``lm-free`` (free motion only); docs/TRACKERS.md.
+    camera : Camera
+        The recording's pinhole camera.
+    shape : HandShape
+        The hand's bone lengths.
+    models : mapping of str to MotionModel, optional
+        The action priors' motion models (``Priors.models()``); required exactly when
+        ``uses_priors(name)``.
+    rng : numpy.random.Generator
+        The tracker's random stream (``replay.runner.rngs(seed)[0]`` in a run).
+    n_particles : int
+        Particles of the pf trackers.
+    switching : SwitchingSettings, optional
+        The model-switching criterion's settings (default: its defaults).
+
+    Returns
+    -------
+    Tracker
+        Call ``start(observation)`` on the first frame, then ``step(observation)``; each returns
+        an ``Estimate``.
+
+    Raises
+    ------
+    ValueError
+        For an unknown name, or priors missing for a tracker that needs them.
+    """
     _check_name(name)
     if uses_priors(name) and not models:
         raise ValueError(f"tracker {name!r} needs action priors")
