@@ -23,11 +23,7 @@ ENTRY_POINTS = {"replay/cli.py", "recorder/cli.py"}
 COMMAND_PACKAGES = ("handreplay.replay.commands", "handreplay.recorder.commands")
 CLI_MODULES = {"handreplay.replay.cli", "handreplay.recorder.cli"}
 
-KNOWN_COMMAND_IMPORTS = {
-    # Owner hostile (issue 13 item 3 moves read_metadata into recorder/'s one MCAP layer); remove once landed.
-    ("replay/commands/lineage.py", "handreplay.replay.commands.recover"),
-    ("benchmarks/fuzz.py", "handreplay.replay.commands.recover"),
-}
+KNOWN_COMMAND_IMPORTS: set[tuple[str, str]] = set()
 """(file, imported command module) pairs still tolerated, each with its owner."""
 
 
