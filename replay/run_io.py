@@ -222,7 +222,24 @@ _RUN_MESSAGES = {topic: MESSAGE_TYPES[spec.schema] for topic, spec in S.RUN_TOPI
 
 
 def read_run(path: str | os.PathLike[str]) -> Run:
-    """Load a run's estimates and decisions; ``InputError`` naming the file when it is not a valid run."""
+    """Load a run's estimates and decisions.
+
+    Parameters
+    ----------
+    path : path
+        A run file written by ``replay run`` (schemas/RUNS.md).
+
+    Returns
+    -------
+    Run
+        Per frame: estimated pose, joints and keypoints, hidden keypoints, model decisions
+        with their evidence and compute times; plus the lineage and summary.
+
+    Raises
+    ------
+    InputError
+        Naming the file when it is not a valid run.
+    """
     path = Path(path)
     with McapFile(path, what="run file") as mcap:
         meta = _parse_run_metadata(mcap, path)
