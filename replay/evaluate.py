@@ -392,20 +392,24 @@ def evaluate(paths: Iterable[str | os.PathLike[str]], recordings_dir: Path | Non
 
 
 def write_outputs(rows: Sequence[RunMetrics], out: Path, *, sequence: str | None = None,
-                  prefix: str = "") -> list[Path]:
-    """summary.md/.csv, runs.csv and the three plots of ``rows`` into ``out``; the paths written."""
+                  prefix: str = "", notes: list[str] | None = None) -> list[Path]:
+    """summary.md/.csv, runs.csv and the three plots of ``rows`` into ``out``; the paths written.
+
+    ``notes`` receives a line for every run a plot leaves out, saying why."""
     records = aggregate(rows)
     written = [out / f"{prefix}summary.md", out / f"{prefix}summary.csv", out / f"{prefix}runs.csv"]
     written[0].write_text(markdown_table(records, TABLE_COLUMNS, COLUMN_LABELS) + "\n")
     written[1].write_text(table_csv(records))
     written[2].write_text(runs_csv(rows))
-    written += write_plots(rows, out, sequence=sequence, prefix=prefix)
+    written += write_plots(rows, out, sequence=sequence, prefix=prefix, notes=notes)
     return written
 
 
 def write_plots(rows: Sequence[RunMetrics], out: Path, *, sequence: str | None = None, occlusion: str | None = None,
-                seed: int | None = None, prefix: str = "", title: str = "") -> list[Path]:
-    """The error-vs-occlusion, error-over-time and confusion plots that ``rows`` allow; the paths written."""
+                seed: int | None = None, prefix: str = "", title: str = "", notes: list[str] | None = None) -> list[Path]:
+    """The error-vs-occlusion, error-over-time and confusion plots that ``rows`` allow; the paths written.
+
+    ``notes`` receives a line for every run the error-over-time plot leaves out, saying why."""
     from handreplay.replay import plots  # matplotlib only when plotting
 
     written: list[Path] = []
@@ -414,14 +418,20 @@ def write_plots(rows: Sequence[RunMetrics], out: Path, *, sequence: str | None =
         path = out / f"{prefix}error_vs_occlusion.png"
         plots.error_vs_occlusion(aggregate(drops, ("tracker", "occlusion", "drop")), path, title=title)
         written.append(path)
-    chosen = sequence_runs(rows, sequence, occlusion, seed)
+    chosen, left_out = sequence_runs(rows, sequence, occlusion, seed)
     classes = _classes(rows)
     if chosen:
         first = next(iter(chosen.values())).info
         path = out / f"{prefix}error_over_time.png"
+        conditions = {(r.info["occlusion"], r.info["seed"]) for r in chosen.values()}
+        where = f", occlusion {first['occlusion']}, seed {first['seed']}" if len(conditions) == 1 else ""
         plots.error_over_time({t: r.series for t, r in chosen.items()}, path, classes=classes,
-                              title=title or f"{first['recording']}, occlusion {first['occlusion']}, seed {first['seed']}")
+                              title=title or f"{first['recording']}{where}")
         written.append(path)
+        if notes is not None and left_out:
+            more = f"; and {len(left_out) - 4} more" if len(left_out) > 4 else ""
+            notes.append(f"{path.name} shows {len(chosen)} of {len(chosen) + len(left_out)} runs; left out: "
+                         + "; ".join(left_out[:4]) + more)
     counts = confusion_by_tracker(rows, classes)
     if counts:
         path = out / f"{prefix}confusion.png"
@@ -443,17 +453,44 @@ def _classes(rows: Sequence[RunMetrics]) -> list[str]:
     return free_first(dict.fromkeys(names))
 
 
+MAX_TIME_SERIES = 8
+"""Runs one error-over-time plot draws at most; beyond, one run per tracker of one occlusion and seed."""
+
+
 def sequence_runs(rows: Sequence[RunMetrics], sequence: str | None = None, occlusion: str | None = None,
-                  seed: int | None = None) -> dict[str, RunMetrics]:
-    """One run per tracker of one recording, occlusion spec and seed (each defaults to the first row's)."""
+                  seed: int | None = None) -> tuple[dict[str, RunMetrics], list[str]]:
+    """The runs of one recording for the error-over-time plot, by line label, and why the others are not.
+
+    Every run of the recording (the first row's unless ``sequence`` names one) when there are at most
+    ``MAX_TIME_SERIES`` and no occlusion or seed is asked for; else one run per tracker of one occlusion
+    spec and seed (each defaults to the first row's). Lines are labelled by tracker, with the occlusion
+    and seed where two runs share a tracker."""
     candidates = [r for r in rows if (sequence is None or r.info["recording"] == sequence)
                   and (occlusion is None or r.info["occlusion"] == occlusion) and (seed is None or r.info["seed"] == seed)]
     if not candidates:
         raise InputError(f"no evaluated run is of recording {sequence or 'any'}, occlusion {occlusion or 'any'}, "
                          f"seed {'any' if seed is None else seed}")
     first = candidates[0].info
-    return {r.info["tracker"]: r for r in candidates
-            if all(r.info[k] == first[k] for k in ("recording", "occlusion", "seed", "group"))}
+    same = [r for r in candidates if r.info["recording"] == first["recording"] and r.info["group"] == first["group"]]
+    if occlusion is not None or seed is not None or len(same) > MAX_TIME_SERIES:
+        by_tracker: dict[str, RunMetrics] = {}
+        for r in same:
+            if r.info["occlusion"] == first["occlusion"] and r.info["seed"] == first["seed"]:
+                by_tracker.setdefault(r.info["tracker"], r)
+        same = list(by_tracker.values())
+    trackers = [r.info["tracker"] for r in same]
+    chosen = {(r.info["tracker"] if trackers.count(r.info["tracker"]) == 1 else
+               f"{r.info['tracker']} ({r.info['occlusion']}, seed {r.info['seed']})"): r for r in same}
+    kept = {id(r) for r in same}
+    left_out = []
+    for r in rows:
+        if id(r) in kept:
+            continue
+        why = ("another recording" if r.info["recording"] != first["recording"] else
+               "another experiment" if r.info["group"] != first["group"] else
+               f"not occlusion {first['occlusion']}, seed {first['seed']}")
+        left_out.append(f"{r.info['tracker']} on {r.info['recording']} ({r.info['occlusion']}, seed {r.info['seed']}): {why}")
+    return chosen, left_out
 
 
 def confusion_by_tracker(rows: Sequence[RunMetrics], classes: Sequence[str]) -> dict[str, object]:

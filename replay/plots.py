@@ -1,16 +1,18 @@
 """PNG plots of evaluated runs (matplotlib, Agg backend; same data -> same bytes on one machine).
 
 ``error_vs_occlusion``: error against the random-dropout rate, one line per tracker;
-``error_over_time``: one sequence's per-frame error per tracker, with the labels and each
-tracker's decisions as strips below; ``confusion``: row-normalised confusion matrix of the
-decisions against the labels.
+``error_over_time``: one sequence's per-frame error per run, with the labels and each run's
+decisions as strips below; ``confusion``: row-normalised confusion matrix of the decisions
+against the labels; ``run_diff``: two runs frame by frame (``replay diff``). Classes (free, then
+the actions) take the models' colours of every view (``replay/colors.py``).
 """
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import matplotlib
 
@@ -19,8 +21,12 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.colors import ListedColormap
 
+from handreplay.replay import colors
 from handreplay.replay.evaluate import FrameSeries
 from handreplay.tracking.metrics import FREE
+
+if TYPE_CHECKING:
+    from handreplay.replay.diff import RunDiff
 
 TRACKER_COLORS = {"pf": "tab:blue", "lm": "tab:orange", "pf-free": "tab:cyan", "lm-free": "tab:red"}
 _STYLE = {"pf": "-", "lm": "-", "pf-free": "--", "lm-free": "--"}
@@ -60,53 +66,79 @@ def error_vs_occlusion(records: Sequence[Mapping[str, Any]], path: str | os.Path
     _save(fig, path)
 
 
-def _class_ids(values: Sequence[str], classes: Sequence[str]) -> np.ndarray:
+def _class_colors(classes: Sequence[str]) -> ListedColormap:
+    """One colour per class in the order given (free first): the models' colours of every view."""
+    return ListedColormap([colors.model_color_float(i) for i in range(len(classes))])
+
+
+def decision_strip(strip: Any, rows: Sequence[tuple[str, Sequence[int], Sequence[str]]], classes: Sequence[str],
+                   *, legend_below: float = -0.6) -> None:
+    """Rows of per-frame classes (name, frames, values) as coloured bands on one frame axis, with a legend
+    of the classes that occur, in rows of at most 7 below the axis (so it never covers the bands).
+
+    Frames a row does not have stay white: runs of different frame ranges share the strip."""
+    first = min(int(np.min(f)) for _, f, _ in rows if len(f))
+    last = max(int(np.max(f)) for _, f, _ in rows if len(f))
     index = {c: i for i, c in enumerate(classes)}
-    return np.array([index.get(v, -1) for v in values], dtype=float)
+    image = np.full((len(rows), last - first + 1), -1.0)
+    for r, (_, frames, values) in enumerate(rows):
+        image[r, np.asarray(frames, dtype=int) - first] = [index.get(v, -1) for v in values]
+    cmap = _class_colors(classes)
+    strip.imshow(np.ma.masked_less(image, 0), aspect="auto", interpolation="nearest", cmap=cmap,
+                 vmin=-0.5, vmax=len(classes) - 0.5, extent=(first - 0.5, last + 0.5, len(rows) - 0.5, -0.5))
+    strip.set_yticks(range(len(rows)), [r[0] for r in rows], fontsize=7)
+    strip.set_xlabel("frame")
+    present = sorted({int(v) for v in image[image >= 0].ravel()})
+    handles = [plt.Rectangle((0, 0), 1, 1, color=cmap(i)) for i in present]
+    strip.legend(handles, [classes[i] for i in present], fontsize=7, ncol=min(len(present), 7), loc="upper center",
+                 bbox_to_anchor=(0.5, legend_below), frameon=False)
+
+
+def _strip_height(n_rows: int, n_classes: int) -> float:
+    """Inches below the error axis: the bands and the legend's rows."""
+    return 0.3 * n_rows + 0.25 * math.ceil(n_classes / 7) + 0.6
 
 
 def error_over_time(series: Mapping[str, FrameSeries], path: str | os.PathLike[str], *, classes: Sequence[str],
                     title: str = "") -> None:
-    """Per-frame wrist-aligned error per tracker (occluded keypoints dotted), labels and decisions below.
+    """Per-frame wrist-aligned error per run (occluded keypoints dotted), labels and decisions below.
 
-    Switching decisions appear as the colour changes of each tracker's strip and as ticks
-    on the error axis at the frames where the decision changed.
+    ``series`` maps a line label (a tracker, or "tracker (occlusion, seed N)") to its run. Switching
+    decisions appear as the colour changes of each run's strip and as ticks on the error axis at the
+    frames where the decision changed.
     """
     names = list(series)
-    fig = plt.figure(figsize=(11, 3.2 + 0.35 * (len(names) + 1)))
-    grid = fig.add_gridspec(2, 1, height_ratios=[3.0, 0.35 * (len(names) + 1)], hspace=0.08)
+    labelled = next((s for s in series.values() if s.labels is not None), None)
+    rows = ([("labels", labelled.frames, labelled.labels)] if labelled is not None else []) + \
+        [(n, series[n].frames, series[n].decisions) for n in names]
+    below = _strip_height(len(rows), len(classes))
+    fig = plt.figure(figsize=(11, 3.4 + below))
+    grid = fig.add_gridspec(2, 1, height_ratios=[3.0, 0.3 * len(rows)], hspace=0.08)
     ax = fig.add_subplot(grid[0])
     strip = fig.add_subplot(grid[1], sharex=ax)
-    labels: list[str] | None = None
+    seen: dict[str, int] = {}
     for name in names:
         s = series[name]
-        color = TRACKER_COLORS.get(name)
-        ax.plot(s.frames, s.wa_mm, color=color, linewidth=1.0, label=f"{name} (all)")
+        tracker = name.split(" ")[0]
+        color = TRACKER_COLORS.get(tracker)
+        style = ("-", "-.", (0, (5, 1)), (0, (3, 1, 1, 1)))[seen.get(tracker, 0) % 4]
+        seen[tracker] = seen.get(tracker, 0) + 1
+        ax.plot(s.frames, s.wa_mm, color=color, linewidth=1.0, linestyle=style, label=f"{name}: all keypoints")
         if np.isfinite(s.occ_wa_mm).any():
-            ax.plot(s.frames, s.occ_wa_mm, color=color, linewidth=0.8, linestyle=":", label=f"{name} (occluded)")
+            ax.plot(s.frames, s.occ_wa_mm, color=color, linewidth=0.8, linestyle=":", label=f"{name}: occluded")
         switches = [f for i, f in enumerate(s.frames[1:], 1) if s.decisions[i] != s.decisions[i - 1]]
         ax.plot(switches, np.zeros(len(switches)), linestyle="none", marker="|", markersize=10, color=color)
-        labels = labels or s.labels
     ax.set_ylabel("wrist-aligned error (mm)")
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=4, loc="upper right")
-    rows = ([("labels", labels)] if labels is not None else []) + [(n, series[n].decisions) for n in names]
-    image = np.stack([_class_ids(values, classes) for _, values in rows])
-    frames = series[names[0]].frames
-    cmap = ListedColormap(["0.9"] + [plt.get_cmap("tab10")(i) for i in range(len(classes) - 1)])
-    strip.imshow(np.ma.masked_less(image, 0), aspect="auto", interpolation="nearest", cmap=cmap,
-                 vmin=-0.5, vmax=len(classes) - 0.5,
-                 extent=(frames[0] - 0.5, frames[-1] + 0.5, len(rows) - 0.5, -0.5))
-    strip.set_yticks(range(len(rows)), [r[0] for r in rows], fontsize=7)
-    strip.set_xlabel("frame")
-    handles = [plt.Rectangle((0, 0), 1, 1, color=cmap(i)) for i in range(len(classes))]
-    strip.legend(handles, classes, fontsize=6, ncol=len(classes), loc="upper center", bbox_to_anchor=(0.5, -0.55),
-                 frameon=False)
+    # Outside the axes, above: the lines stay visible however many runs there are.
+    ax.legend(fontsize=7, ncol=min(4, 2 * len(names)), loc="lower left", bbox_to_anchor=(0.0, 1.01), frameon=False)
+    decision_strip(strip, rows, classes, legend_below=-0.9 / max(len(rows), 1) - 0.3)
     plt.setp(ax.get_xticklabels(), visible=False)
     if title:
-        ax.set_title(title)
-    fig.subplots_adjust(left=0.12, right=0.98, top=0.92, bottom=0.28)
+        fig.suptitle(title, fontsize=10)
+    height = 3.4 + below
+    fig.subplots_adjust(left=0.14, right=0.98, top=1 - 0.75 / height, bottom=(below - 0.3 * len(rows) + 0.35) / height)
     _save(fig, path)
 
 
@@ -114,8 +146,13 @@ def confusion(counts: Mapping[str, np.ndarray], classes: Sequence[str], path: st
               title: str = "") -> None:
     """Row-normalised confusion matrices (true label x decision), one panel per tracker."""
     names = list(counts)
-    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 4.0), squeeze=False)
-    short = [c if len(c) <= 12 else c[:11] + "." for c in classes]
+    # Room for the longest class name below and beside each matrix, so no label is cut.
+    room = 0.075 * max(len(c) for c in classes)
+    cell = 0.22 if len(classes) > 8 else 0.4
+    side = max(3.0, cell * len(classes))
+    fig, axes = plt.subplots(1, len(names), figsize=((side + room + 0.6) * len(names), side + room + 0.8),
+                             squeeze=False)
+    short = list(classes)
     for ax, name in zip(axes[0], names, strict=True):
         c = np.asarray(counts[name], dtype=float)
         rows = c.sum(axis=1, keepdims=True)
@@ -133,6 +170,53 @@ def confusion(counts: Mapping[str, np.ndarray], classes: Sequence[str], path: st
     if title:
         fig.suptitle(title)
     fig.tight_layout()
+    _save(fig, path)
+
+
+def run_diff(diff: RunDiff, path: str | os.PathLike[str]) -> None:
+    """Two runs frame by frame: their errors (when the recording has ground truth), the distance
+    between their estimates with the tolerance and the first divergence, and their decisions."""
+    name_a, name_b = f"A: {diff.a.path.name}", f"B: {diff.b.path.name}"
+    classes = free_first(dict.fromkeys(list(diff.a.model_names) + list(diff.b.model_names) + list(diff.labels or [])))
+    rows = ([("labels", diff.frames, diff.labels)] if diff.labels is not None else []) + \
+        [("A", diff.frames, diff.decisions_a), ("B", diff.frames, diff.decisions_b)]
+    below = _strip_height(len(rows), len(classes))
+    panels = 2 if diff.has_truth else 1
+    height = 2.4 * panels + 0.9 + below
+    fig = plt.figure(figsize=(11, height))
+    grid = fig.add_gridspec(panels + 1, 1, height_ratios=[2.4] * panels + [0.3 * len(rows)], hspace=0.12)
+    axes = [fig.add_subplot(grid[i]) for i in range(panels)]
+    strip = fig.add_subplot(grid[panels], sharex=axes[0])
+    for ax in axes[1:]:
+        ax.sharex(axes[0])
+    first = diff.summary()["first_divergence"]
+    if diff.has_truth:
+        ax = axes[0]
+        ax.plot(diff.frames, diff.error_a_mm, color="tab:blue", linewidth=1.0, label=name_a)
+        ax.plot(diff.frames, diff.error_b_mm, color="tab:orange", linewidth=1.0, label=name_b)
+        ax.set_ylabel("wrist-aligned\n3D error (mm)")
+        ax.set_ylim(bottom=0)
+        ax.legend(fontsize=7, ncol=2, loc="lower left", bbox_to_anchor=(0.0, 1.01), frameon=False)
+    ax = axes[-1]
+    ax.plot(diff.frames, diff.difference_mm, color="0.2", linewidth=1.0, label="distance between the estimates")
+    ax.axhline(diff.tolerance_mm, color="tab:red", linewidth=0.8, linestyle="--",
+               label=f"tolerance {diff.tolerance_mm:g} mm")
+    if first is not None:
+        for a in axes:
+            a.axvline(first["frame"], color="tab:red", linewidth=0.8, alpha=0.7)
+        why = " and ".join(w for w in ("estimate", "decision") if first[w])
+        ax.annotate(f"first divergence: frame {first['frame']} ({why})", (first["frame"], diff.tolerance_mm),
+                    xytext=(4, 4), textcoords="offset points", fontsize=7, color="tab:red")
+    ax.set_ylabel("A-B estimate\ndistance (mm)")
+    ax.set_ylim(bottom=0)
+    ax.legend(fontsize=7, loc="upper right", framealpha=0.8)
+    for a in axes:
+        a.grid(alpha=0.3)
+        plt.setp(a.get_xticklabels(), visible=False)
+    decision_strip(strip, rows, classes, legend_below=-0.9 / len(rows) - 0.3)
+    fig.suptitle(f"{name_a} ({diff.a.lineage.get('tracker')}) vs {name_b} ({diff.b.lineage.get('tracker')})",
+                 fontsize=10)
+    fig.subplots_adjust(left=0.12, right=0.98, top=1 - 0.75 / height, bottom=(below - 0.3 * len(rows) + 0.35) / height)
     _save(fig, path)
 
 

@@ -34,10 +34,12 @@ BLOCK_FRAMES = 256
 
 # The knuckle line closes the palm in the drawing; the bones themselves are the contract's.
 SKELETON = SKELETON_EDGES + ((5, 9), (9, 13), (13, 17))
-CLASS_OBSERVED, CLASS_ESTIMATE, CLASS_TRUTH = 0, 1, 2
-"""Annotation classes: the same skeleton, a bone colour each (observed green, estimate blue, ground truth yellow)."""
+CLASS_OBSERVED, CLASS_ESTIMATE, CLASS_TRUTH, CLASS_RUN_A, CLASS_RUN_B = 0, 1, 2, 3, 4
+"""Annotation classes: the same skeleton, a bone colour each (observed green, estimate blue, ground truth
+yellow; ``replay diff``'s two runs blue and orange)."""
 _CLASS_STYLE = {CLASS_OBSERVED: ("observed", (60, 200, 90)), CLASS_ESTIMATE: ("estimate", (60, 140, 255)),
-                CLASS_TRUTH: ("ground truth", (255, 215, 0))}
+                CLASS_TRUTH: ("ground truth", (255, 215, 0)), CLASS_RUN_A: ("run A", (31, 119, 180)),
+                CLASS_RUN_B: ("run B", (255, 127, 14))}
 
 
 def blueprint() -> rrb.Blueprint:

@@ -21,6 +21,7 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import rerun as rr
@@ -35,6 +36,8 @@ from handreplay.replay.run_io import iter_run_frames, read_run
 from handreplay.replay.rerun_log import (
     BLOCK_FRAMES,
     CLASS_ESTIMATE,
+    CLASS_RUN_A,
+    CLASS_RUN_B,
     CLASS_TRUTH,
     log_block,
     log_static_scene,
@@ -42,6 +45,9 @@ from handreplay.replay.rerun_log import (
     timeline_columns,
 )
 from handreplay.replay.runner import FrameResult, frame_result
+
+if TYPE_CHECKING:
+    from handreplay.replay.diff import RunDiff
 from handreplay.schemas import SKELETON_EDGES
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.rotations import quat_from_z
@@ -315,3 +321,88 @@ def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str],
             stream.flush()
             stream.disconnect()
     return count
+
+
+def diff_blueprint(has_truth: bool) -> rrb.Blueprint:
+    """Both runs in the camera and in 3D on top; their errors and the distance between them; the decisions."""
+    series = [rrb.TimeSeriesView(name="distance between the estimates (mm)", origin="diff/distance",
+                                 plot_legend=rrb.PlotLegend(corner="LeftTop"))]
+    if has_truth:
+        series.insert(0, rrb.TimeSeriesView(name="wrist-aligned 3D error (mm)", origin="diff/error",
+                                            plot_legend=rrb.PlotLegend(corner="LeftTop")))
+    return rrb.Blueprint(
+        rrb.Vertical(
+            rrb.Horizontal(
+                rrb.Spatial2DView(name="camera: A blue, B orange, ground truth gold", origin="world/camera",
+                                  defaults=[rr.Points2D.from_fields(show_labels=False)]),
+                rrb.Spatial3DView(name="3D: A blue, B orange, ground truth gold", origin="world",
+                                  defaults=[rr.Points3D.from_fields(show_labels=False)]),
+            ),
+            rrb.Horizontal(*series, rrb.TextLogView(name="decisions of A and B", origin="diff/decisions")),
+            row_shares=[3, 2],
+        ),
+        rrb.TimePanel(timeline="frame"),
+        collapse_panels=True,
+    )
+
+
+def write_diff_rrd(diff: RunDiff, out: str | os.PathLike[str], *, overwrite: bool = False,
+                   inputs: Sequence[Path] = ()) -> None:
+    """Both runs of ``diff`` on one Rerun timeline: skeletons of A, B and the ground truth (camera and 3D),
+    the errors and the distance between the estimates, and a log line wherever the decisions part or meet."""
+    rec = diff.recording
+    stream = open_stream(f"diff-{diff.a.lineage.get('run_id')}-{diff.b.lineage.get('run_id')}")
+    ia = np.searchsorted(diff.a.frames, diff.frames)
+    ib = np.searchsorted(diff.b.frames, diff.frames)
+    t0 = int(rec.timestamps_ns[0]) if rec is not None else int(diff.a.timestamps_ns[0])
+    seconds = (diff.a.timestamps_ns[ia] - t0) * 1e-9
+    times = timeline_columns(diff.frames, seconds)
+    n = len(diff.frames)
+    with atomic_path(out, overwrite=overwrite, what=".rrd file", inputs=inputs) as tmp:
+        stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=diff_blueprint(diff.has_truth))
+        if rec is not None:
+            log_static_scene(stream, rec.camera)
+
+        def skeleton(entity: str, joints: np.ndarray, class_id: int) -> None:
+            stream.send_columns(entity, indexes=times, columns=rr.Points3D.columns(
+                positions=joints.reshape(-1, 3), keypoint_ids=np.tile(np.arange(21), n),
+                class_ids=np.full(21 * n, class_id, dtype=np.uint16),
+                radii=np.full(21 * n, 0.003, dtype=np.float32)).partition(np.full(n, 21)))
+            if rec is not None:
+                uv = rec.camera.project(joints)
+                stream.send_columns(f"world/camera/{entity.rsplit('/', 1)[1]}", indexes=times, columns=rr.Points2D.columns(
+                    positions=uv.reshape(-1, 2), keypoint_ids=np.tile(np.arange(21), n),
+                    class_ids=np.full(21 * n, class_id, dtype=np.uint16),
+                    radii=np.full(21 * n, 2.0, dtype=np.float32)).partition(np.full(n, 21)))
+
+        skeleton("world/diff/a", diff.a.joints[ia], CLASS_RUN_A)
+        skeleton("world/diff/b", diff.b.joints[ib], CLASS_RUN_B)
+        if rec is not None and rec.joints is not None:
+            skeleton("world/diff/ground_truth", rec.joints[diff.frames], CLASS_TRUTH)
+        series = [("diff/distance/estimates", diff.difference_mm, (40, 40, 40), "A-B distance")]
+        if diff.has_truth:
+            series += [("diff/error/a", diff.error_a_mm, (31, 119, 180), f"A: {diff.a.path.name}"),
+                       ("diff/error/b", diff.error_b_mm, (255, 127, 14), f"B: {diff.b.path.name}")]
+        for entity, values, color, name in series:
+            stream.log(entity, rr.SeriesLines(colors=[color], names=[name]), static=True)
+            keep = np.isfinite(values)
+            stream.send_columns(entity, indexes=timeline_columns(diff.frames, seconds, np.flatnonzero(keep)),
+                                columns=rr.Scalars.columns(scalars=values[keep]))
+        stream.log("diff/distance/tolerance", rr.SeriesLines(colors=[(214, 39, 40)], names=[
+            f"tolerance {diff.tolerance_mm:g} mm"]), static=True)
+        stream.send_columns("diff/distance/tolerance", indexes=times,
+                            columns=rr.Scalars.columns(scalars=np.full(n, diff.tolerance_mm)))
+        differ = diff.decisions_differ
+        for i in range(n):
+            changed = i == 0 or differ[i] != differ[i - 1] or diff.decisions_a[i] != diff.decisions_a[i - 1] \
+                or diff.decisions_b[i] != diff.decisions_b[i - 1]
+            if not changed:
+                continue
+            stream.set_time("frame", sequence=int(diff.frames[i]))
+            stream.set_time("time", duration=float(seconds[i]))
+            verdict = "differ" if differ[i] else "agree"
+            stream.log("diff/decisions", rr.TextLog(f"frame {diff.frames[i]}: A {diff.decisions_a[i]}, "
+                                                    f"B {diff.decisions_b[i]} ({verdict})",
+                                                    level="WARN" if differ[i] else "INFO"))
+        stream.flush()
+        stream.disconnect()

@@ -110,10 +110,11 @@ def grid(recordings: Sequence[Path], trackers: Sequence[str], occlusions: Sequen
     return jobs
 
 
-def job_spec(job: Job, runs_dir: Path, *, timings: bool = True) -> RunSpec:
-    """What a sweep runs for ``job``: into ``runs_dir/<run_id>.mcap``, no Rerun output, no particle clouds."""
-    return replace(job.spec, out=None, runs_dir=runs_dir, rerun="none", save_particles=False, timings=timings,
-                   force=True)
+def job_spec(job: Job, runs_dir: Path, *, timings: bool = True, rrd: bool = False) -> RunSpec:
+    """What a sweep runs for ``job``: into ``runs_dir/<run_id>.mcap``, no particle clouds, and no Rerun output
+    unless ``rrd`` (then ``runs_dir/<run_id>.rrd`` beside it)."""
+    return replace(job.spec, out=None, runs_dir=runs_dir, rerun="file" if rrd else "none", rrd=None,
+                   save_particles=False, timings=timings, force=True)
 
 
 def planned_lineage(job: Job) -> dict[str, Any]:
@@ -137,9 +138,12 @@ _CACHE = RecordingCache()
 """Per worker process: recordings are read once however many runs evaluate against them."""
 
 
-def run_job(job: Job, runs_dir: Path, *, timings: bool = True, force: bool = False) -> JobResult:
-    """Run ``job`` into ``runs_dir/<run_id>.mcap`` unless that run exists already; evaluate it."""
-    prepared = prepare(job_spec(job, runs_dir, timings=timings))
+def run_job(job: Job, runs_dir: Path, *, timings: bool = True, force: bool = False, rrd: bool = False) -> JobResult:
+    """Run ``job`` into ``runs_dir/<run_id>.mcap`` unless that run exists already; evaluate it.
+
+    ``rrd``: also its Rerun log ``runs_dir/<run_id>.rrd``, logged as it runs, or rendered from the run file
+    (``replay view``) for a reused run that has none."""
+    prepared = prepare(job_spec(job, runs_dir, timings=timings, rrd=rrd))
     path, notes = prepared.out, prepared.notes
     recorded_priors = (prepared.lineage.get("priors") or {}).get("sha256")
     if job.priors_sha256 is not None and recorded_priors != job.priors_sha256:
@@ -155,6 +159,10 @@ def run_job(job: Job, runs_dir: Path, *, timings: bool = True, force: bool = Fal
             return JobResult(job, path, ran, None, f"{type(error).__name__}: {error}", notes)
     else:
         prepared.close()
+        if rrd and prepared.rrd is not None and not prepared.rrd.exists():
+            from handreplay.replay.run_rerun import write_run_rrd  # Rerun only when asked for
+
+            write_run_rrd(path, prepared.rrd)
     _CACHE.remember(job.spec.recording, prepared.lineage["input"]["sha256"])  # hashed by prepare already
     metrics = evaluate_file(path, cache=_CACHE)
     metrics.info["group"] = job.group
@@ -192,7 +200,7 @@ def single_threaded_blas() -> bool:
 
 
 def sweep(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, scheduler: str | None = None,
-          timings: bool = True, force: bool = False,
+          timings: bool = True, force: bool = False, rrd: bool = False,
           progress: Callable[[JobResult], None] | None = None) -> list[JobResult]:
     """Run (or reuse) and evaluate every job; results in the order of ``jobs``.
 
@@ -209,6 +217,8 @@ def sweep(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, scheduler: s
         A Dask ``distributed`` scheduler address (``tcp://HOST:8786``) to run the jobs on instead.
     timings, force : bool
         Record compute times; rerun runs whose files exist.
+    rrd : bool
+        Also write each run's Rerun log, ``runs_dir/<run_id>.rrd``.
     progress : callable, optional
         Called with each ``JobResult`` as it arrives.
 
@@ -229,21 +239,21 @@ def sweep(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, scheduler: s
             progress(result)
 
     if scheduler is not None:
-        _on_dask(scheduler, jobs, order, runs_dir, timings, force, done)
+        _on_dask(scheduler, jobs, order, runs_dir, timings, force, done, rrd)
     elif workers <= 1:
         for i in order:
-            done(i, run_job(jobs[i], runs_dir, timings=timings, force=force))
+            done(i, run_job(jobs[i], runs_dir, timings=timings, force=force, rrd=rrd))
     else:
         context = multiprocessing.get_context("fork")
         with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=single_threaded_blas) as pool:
-            futures = {pool.submit(run_job, jobs[i], runs_dir, timings=timings, force=force): i for i in order}
+            futures = {pool.submit(run_job, jobs[i], runs_dir, timings=timings, force=force, rrd=rrd): i for i in order}
             for future in as_completed(futures):
                 done(futures[future], future.result())
     return [r for r in results if r is not None]
 
 
 def _on_dask(address: str, jobs: Sequence[Job], order: Sequence[int], runs_dir: Path, timings: bool, force: bool,
-             done: Callable[[int, JobResult], None]) -> None:
+             done: Callable[[int, JobResult], None], rrd: bool = False) -> None:
     """The jobs on the Dask scheduler at ``address``, the slowest first; ``done(i, result)`` as each finishes."""
     try:
         from distributed import Client
@@ -257,7 +267,7 @@ def _on_dask(address: str, jobs: Sequence[Job], order: Sequence[int], runs_dir: 
                          f"({str(error).splitlines()[0] if str(error) else type(error).__name__})") from None
     with client, client.as_current():
         client.run(single_threaded_blas)  # as the local pool's workers do, so runs compute alike
-        futures = {client.submit(run_job, jobs[i], runs_dir, timings=timings, force=force, pure=False,
+        futures = {client.submit(run_job, jobs[i], runs_dir, timings=timings, force=force, rrd=rrd, pure=False,
                                  priority=len(order) - rank): i
                    for rank, i in enumerate(order)}
         for future in dask_completed(list(futures)):
@@ -265,7 +275,7 @@ def _on_dask(address: str, jobs: Sequence[Job], order: Sequence[int], runs_dir: 
 
 
 def sweep_with_bar(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, scheduler: str | None = None,
-                   timings: bool = True, force: bool = False, desc: str = "sweep") -> list[JobResult]:
+                   timings: bool = True, force: bool = False, rrd: bool = False, desc: str = "sweep") -> list[JobResult]:
     """``sweep`` with a progress bar on stderr (runs done / reused)."""
     with tqdm(total=len(jobs), unit="run", desc=desc, file=sys.stderr, disable=None, leave=False) as bar:
         counts = {"ran": 0, "reused": 0}
@@ -275,5 +285,5 @@ def sweep_with_bar(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, sch
             bar.set_postfix(counts, refresh=False)
             bar.update(1)
 
-        return sweep(jobs, runs_dir, workers=workers, scheduler=scheduler, timings=timings, force=force,
+        return sweep(jobs, runs_dir, workers=workers, scheduler=scheduler, timings=timings, force=force, rrd=rrd,
                      progress=tick)

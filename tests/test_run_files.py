@@ -91,3 +91,19 @@ def test_a_damaged_run_file_gets_one_line(runs, tmp_path: Path, capsys) -> None:
     assert "broken.run.mcap" in one_line_error(capsys)
     assert replay_main(["view", str(broken), "--out", str(tmp_path / "b.rrd")]) == 2
     assert "broken.run.mcap" in one_line_error(capsys) and not (tmp_path / "b.rrd").exists()
+
+
+def test_sweep_rrd_keeps_a_rerun_log_of_every_run_and_renders_reused_ones(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "sweep"
+    argv = ["sweep", str(DEMO), "--trackers", "lm-free", "--occlude", "none", "--occlude", "drop=0.4",
+            "--frames", "0:20", "--no-timings", "--rrd", "--out", str(out)]
+    assert replay_main(argv) == 0
+    runs = sorted((out / "runs").glob("*.mcap"))
+    logs = {p.with_suffix(".rrd") for p in runs}
+    assert len(runs) == 2 and all(p.is_file() for p in logs)
+    live = {p: rrd_columns(p) for p in logs}
+    for p in logs:
+        p.unlink()
+    assert replay_main(argv) == 0  # resumed: nothing reruns, the logs are rendered from the run files
+    assert "2 runs (0 run now, 2 reused)" in capsys.readouterr().err
+    assert {p: rrd_columns(p) for p in logs} == live

@@ -41,6 +41,9 @@ def run(args: argparse.Namespace) -> int:
     print(markdown_table(aggregate(rows), TABLE_COLUMNS, COLUMN_LABELS))
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
-        for name in write_outputs(rows, args.out, sequence=args.sequence):
+        notes: list[str] = []
+        for name in write_outputs(rows, args.out, sequence=args.sequence, notes=notes):
             print(f"wrote {name}", file=sys.stderr)
+        for note in notes:
+            print(f"replay eval: note: {note}", file=sys.stderr)
     return 0

@@ -38,6 +38,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="run on this Dask distributed scheduler instead of local processes (extra 'cluster'; "
                         "see docs/API.md)")
     p.add_argument("--sequence", metavar="NAME", help="recording for the error-over-time plot (default: the first)")
+    p.add_argument("--rrd", action="store_true", help="also keep each run's Rerun log, OUT/runs/<run_id>.rrd (open "
+                   "one with `rerun FILE.rrd`): logged as each run runs, or rendered from the run file for a reused one "
+                   "(then without particle clouds, which sweeps' run files do not keep)")
     p.add_argument("--no-timings", action="store_true", help="record compute times as 0 (identical bytes on reruns)")
     p.add_argument("--force", action="store_true", help="rerun even the runs that exist already")
     p.set_defaults(func=run)
@@ -63,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
                 particles=args.particles, frames=args.frames)
     args.out.mkdir(parents=True, exist_ok=True)
     results = sweep_with_bar(jobs, args.out / "runs", workers=args.jobs, scheduler=args.scheduler,
-                             timings=not args.no_timings, force=args.force)
+                             timings=not args.no_timings, force=args.force, rrd=args.rrd)
     rows = [r.metrics for r in results if r.metrics is not None]
     for note in dict.fromkeys(n for r in results for n in r.notes):
         print(f"replay sweep: {note}", file=sys.stderr)
@@ -75,7 +78,10 @@ def run(args: argparse.Namespace) -> int:
     if not rows:
         raise InputError("every run failed")
     print(markdown_table(aggregate(rows), TABLE_COLUMNS, COLUMN_LABELS))
-    write_outputs(rows, args.out, sequence=args.sequence)
+    notes: list[str] = []
+    write_outputs(rows, args.out, sequence=args.sequence, notes=notes)
+    for note in notes:
+        print(f"replay sweep: note: {note}", file=sys.stderr)
     ran = sum(r.ran for r in results)
     print(f"{len(results)} runs ({ran} run now, {len(results) - ran} reused); wrote {args.out}/summary.md, "
           "summary.csv, runs.csv and plots", file=sys.stderr)
