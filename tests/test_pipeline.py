@@ -5,6 +5,7 @@ from __future__ import annotations
 import builtins
 import dataclasses
 import io
+import os
 import pickle
 from pathlib import Path
 from typing import Any
@@ -48,17 +49,25 @@ class _Counting:
 
 
 def _count_reads(monkeypatch: pytest.MonkeyPatch, target: Path) -> list[int]:
-    """[bytes read from ``target``] through any ``open()`` from here on."""
+    """[bytes read from ``target``] through every file object opened from here on.
+
+    ``open`` and ``io.open`` (which ``os.fdopen`` uses) are wrapped; a file is ``target`` when it is the
+    same inode, however it was opened (by path or from a descriptor).
+    """
     counter = [0]
     real_open = builtins.open
+    wanted = target.stat()
 
     def counting_open(file: Any, mode: str = "r", *args: Any, **kwargs: Any) -> Any:
         f = real_open(file, mode, *args, **kwargs)
-        if "r" in mode and isinstance(file, str | Path) and Path(file).resolve() == target.resolve():
-            return _Counting(f, counter)
+        if "r" in mode:
+            st = os.fstat(f.fileno())
+            if (st.st_dev, st.st_ino) == (wanted.st_dev, wanted.st_ino):
+                return _Counting(f, counter)
         return f
 
     monkeypatch.setattr(builtins, "open", counting_open)
+    monkeypatch.setattr(io, "open", counting_open)
     return counter
 
 
@@ -70,11 +79,16 @@ def test_the_counter_counts(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> 
         f.read(10)
     with open(path, "rb", buffering=0) as f:
         f.readinto(bytearray(1000))
-    assert counter == [1010]
+    with os.fdopen(os.open(path, os.O_RDONLY), "rb") as f:
+        f.read(5)
+    with open(tmp_path / "y.bin", "wb") as f:  # another file: not counted
+        f.write(b"x")
+    assert counter == [1015]
 
 
-@pytest.mark.xfail(strict=True, reason="needs the reader's one-pass CRC check and hash (issue 13 item 3, hostile) "
-                   "and no second read of the calibration chunk; strict: remove this mark when it passes")
+@pytest.mark.xfail(strict=True, reason="the reader reads the chunk holding calibration and shape at open and again "
+                   "for the frames (3.40x before the one-pass CRC+hash landed, 2.40x after); strict: remove this "
+                   "mark when it passes")
 def test_a_full_run_reads_the_recording_at_most_twice(tmp_path: Path, fake: None,  # noqa: F811
                                                       monkeypatch: pytest.MonkeyPatch) -> None:
     counter = _count_reads(monkeypatch, DEMO)
