@@ -619,3 +619,4 @@ def _joints(cloud: PointCloud, index: int, path: Path) -> np.ndarray:
     if len(cloud.data) != 21 * 3 * size:
         raise InputError(f"topic {S.TOPIC_JOINTS}, frame {index}: {len(cloud.data)} bytes, expected 21 points", path)
     return np.frombuffer(cloud.data, dtype=dtype).reshape(21, 3).copy()
+
