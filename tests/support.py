@@ -37,3 +37,18 @@ def rrd_columns(path: Path) -> dict[str, dict[str, list]]:
             for name in entity:
                 entity[name] = [entity[name][i] for i in order]
     return out
+
+
+def random_poses(n: int, seed: int = 0, unit: bool = False, beyond: float = 0.0) -> np.ndarray:
+    """(n, 27) poses in view (0.4-0.8 m deep), random quaternions (unit or not), angles uniform within
+    the joint limits widened by ``beyond`` radians."""
+    from handreplay.tracking.hand_model import POSE_LOWER, POSE_UPPER
+
+    rng = np.random.default_rng(seed)
+    poses = np.empty((n, 27))
+    poses[:, 0:2] = rng.uniform(-0.1, 0.1, (n, 2))
+    poses[:, 2] = rng.uniform(0.4, 0.8, n)
+    q = rng.normal(size=(n, 4))
+    poses[:, 3:7] = q / np.linalg.norm(q, axis=1, keepdims=True) if unit else q
+    poses[:, 7:] = rng.uniform(POSE_LOWER[7:] - beyond, POSE_UPPER[7:] + beyond, (n, 20))
+    return poses

@@ -5,21 +5,11 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from support import random_poses as _random_poses
 
 from handreplay.tracking import hand_model as hm
 from handreplay.tracking.camera import Camera, default_camera
 from handreplay.tracking.rotations import quat_multiply, quat_to_matrix, rot_x, rot_z, rotvec_to_matrix, rotvec_to_quat
-
-
-def _random_poses(n: int, seed: int = 0, unit: bool = False) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    poses = np.empty((n, 27))
-    poses[:, 0:2] = rng.uniform(-0.1, 0.1, (n, 2))
-    poses[:, 2] = rng.uniform(0.4, 0.8, n)
-    q = rng.normal(size=(n, 4))
-    poses[:, 3:7] = q / np.linalg.norm(q, axis=1, keepdims=True) if unit else q
-    poses[:, 7:] = rng.uniform(hm.POSE_LOWER[7:], hm.POSE_UPPER[7:], (n, 20))
-    return poses
 
 
 def _tilted_shape(seed: int = 1) -> hm.HandShape:

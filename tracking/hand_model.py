@@ -112,6 +112,8 @@ class _Kinematics:
     tilts: np.ndarray  # (2, 3, 3, 5, 1, 1) T1, T2, shaped to broadcast over (5, 3, N)
     lengths: np.ndarray  # (5, 3 segments, 1)
     has_tilt: bool
+    L: np.ndarray  # (5, 3) bone lengths, for the compiled kernels
+    T: np.ndarray  # (2, 5, 3, 3) tilt rotations T1, T2 per finger, for the compiled kernels
 
 
 @dataclass(frozen=True, eq=False)
@@ -153,6 +155,8 @@ class HandShape:
             tilts=np.ascontiguousarray(T.transpose(0, 2, 3, 1)[..., None, None]),
             lengths=np.ascontiguousarray(self.bone_lengths[:, :, None]),
             has_tilt=bool(np.any(self.joint_tilts != 0.0)),
+            L=np.array(self.bone_lengths, order="C"),
+            T=np.ascontiguousarray(T),
         )
         object.__setattr__(self, "_kin", kin)
 
@@ -539,8 +543,8 @@ def _check_poses(poses: np.ndarray) -> tuple[np.ndarray, tuple[int, ...]]:
     return poses.reshape(-1, N_POSE), poses.shape[:-1]
 
 
-def forward_kinematics(poses: np.ndarray, shape: HandShape | None = None) -> np.ndarray:
-    """Camera-frame joints (..., 21, 3), metres, of poses (..., 27); the quaternion is normalised."""
+def forward_kinematics_numpy(poses: np.ndarray, shape: HandShape | None = None) -> np.ndarray:
+    """numpy reference of ``forward_kinematics``."""
     shape = _shape_or_default(shape)
     flat, batch = _check_poses(poses)
     return _joints_out(_solve(flat, shape).X, batch)
@@ -592,29 +596,18 @@ def _jacobian(poses: np.ndarray, shape: HandShape | None, raw_quaternion: bool) 
     return _joints_out(sol.X, batch), J.reshape(batch + J.shape[1:])
 
 
-def forward_kinematics_jacobian(poses: np.ndarray, shape: HandShape | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Joints (N, 21, 3) and d joints / d pose (N, 21, 3, 27) of poses (N, 27).
-
-    Quaternion columns differentiate the FK of the *normalised* quaternion with respect
-    to the raw components (so ``J[..., 3:7] @ q == 0``).
-    """
+def forward_kinematics_jacobian_numpy(poses: np.ndarray, shape: HandShape | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """numpy reference of ``forward_kinematics_jacobian``."""
     return _jacobian(poses, shape, True)
 
 
-def forward_kinematics_jacobian_local(poses: np.ndarray, shape: HandShape | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Joints (N, 21, 3) and their Jacobian (N, 21, 3, 26) w.r.t. the local increment.
-
-    Increment ``delta`` (26,) = [dt (3), rotation vector dr (3) in the camera frame,
-    20 angle steps]: see ``apply_increment``. ``dX/ddr = -[X - t]x``.
-    """
+def forward_kinematics_jacobian_local_numpy(poses: np.ndarray, shape: HandShape | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """numpy reference of ``forward_kinematics_jacobian_local``."""
     return _jacobian(poses, shape, False)
 
 
-def apply_increment(poses: np.ndarray, delta: np.ndarray) -> np.ndarray:
-    """Poses (..., 27) moved by increments (..., 26): ``t += dt``, ``q = exp(dr) * q``, angles += d.
-
-    The result's quaternion is unit with ``qw >= 0``; angles are not clipped.
-    """
+def apply_increment_numpy(poses: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """numpy reference of ``apply_increment``."""
     poses = np.asarray(poses, dtype=float)
     delta = np.asarray(delta, dtype=float)
     out = np.array(poses, dtype=float)
@@ -646,8 +639,8 @@ def _uv_out(u: np.ndarray, v: np.ndarray, camera: Camera, batch: tuple[int, ...]
     return out.reshape(batch + (21, 2))
 
 
-def project_keypoints(poses: np.ndarray, camera: Camera, shape: HandShape | None = None) -> np.ndarray:
-    """Pixel coordinates (..., 21, 2) of the joints of poses (..., 27) through ``camera``."""
+def project_keypoints_numpy(poses: np.ndarray, camera: Camera, shape: HandShape | None = None) -> np.ndarray:
+    """numpy reference of ``project_keypoints``."""
     shape = _shape_or_default(shape)
     flat, batch = _check_poses(poses)
     u, v, _ = _project_soa(_solve(flat, shape).X, camera)
@@ -682,14 +675,136 @@ def _projected(poses: np.ndarray, camera: Camera, shape: HandShape | None, raw_q
     return _uv_out(u, v, camera, batch), J.reshape(batch + J.shape[1:])
 
 
-def projected_jacobian(poses: np.ndarray, camera: Camera, shape: HandShape | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Pixels (N, 21, 2) and d pixels / d pose (N, 21, 2, 27) of poses (N, 27)."""
+def projected_jacobian_numpy(poses: np.ndarray, camera: Camera, shape: HandShape | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """numpy reference of ``projected_jacobian``."""
     return _projected(poses, camera, shape, True)
 
 
-def projected_jacobian_local(poses: np.ndarray, camera: Camera, shape: HandShape | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Pixels (N, 21, 2) and their Jacobian (N, 21, 2, 26) w.r.t. the local increment."""
+def projected_jacobian_local_numpy(poses: np.ndarray, camera: Camera, shape: HandShape | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """numpy reference of ``projected_jacobian_local``."""
     return _projected(poses, camera, shape, False)
+
+
+# --------------------------------------------------------------------------- compiled API
+#
+# The functions every caller uses run the compiled kernels of ``tracking.kernels``; the
+# ``*_numpy`` functions above are their references (tests compare the two). numba is
+# imported on the first call, so that importing this module (every recording does) stays
+# light.
+
+_KERNELS = None
+
+
+def compiled():
+    """The module ``tracking.kernels``, imported (with numba) on the first call."""
+    global _KERNELS
+    if _KERNELS is None:
+        from handreplay.tracking import kernels
+
+        _KERNELS = kernels
+    return _KERNELS
+
+
+def kernel_array(a: np.ndarray) -> np.ndarray:
+    """``a`` as a writable C-contiguous float64 array (a copy only where it is not one): every
+    kernel then sees one array type and numba compiles (and caches) one version of it."""
+    if a.dtype == np.float64 and a.flags.c_contiguous and a.flags.writeable:
+        return a
+    return np.array(a, dtype=np.float64, order="C")
+
+
+def _flat(poses: np.ndarray) -> tuple[np.ndarray, tuple[int, ...]]:
+    flat, batch = _check_poses(poses)
+    return kernel_array(flat), batch
+
+
+def camera_array(camera: Camera) -> np.ndarray:
+    """(fx, fy, cx, cy) as the kernels take a camera."""
+    return np.array([camera.fx, camera.fy, camera.cx, camera.cy], dtype=np.float64)
+
+
+def forward_kinematics(poses: np.ndarray, shape: HandShape | None = None) -> np.ndarray:
+    """Camera-frame joints (..., 21, 3), metres, of poses (..., 27); the quaternion is normalised."""
+    kin = _shape_or_default(shape)._kin
+    flat, batch = _flat(poses)
+    out = np.empty((flat.shape[0], N_KEYPOINTS, 3))
+    compiled().forward_kinematics(flat, kin.E, kin.L, kin.T, kin.has_tilt, out)
+    return out.reshape(batch + (N_KEYPOINTS, 3))
+
+
+def project_keypoints(poses: np.ndarray, camera: Camera, shape: HandShape | None = None) -> np.ndarray:
+    """Pixel coordinates (..., 21, 2) of the joints of poses (..., 27) through ``camera``."""
+    kin = _shape_or_default(shape)._kin
+    flat, batch = _flat(poses)
+    out = np.empty((flat.shape[0], N_KEYPOINTS, 2))
+    compiled().project(flat, kin.E, kin.L, kin.T, kin.has_tilt, camera_array(camera), out)
+    return out.reshape(batch + (N_KEYPOINTS, 2))
+
+
+_NO_CAMERA = np.array([1.0, 1.0, 0.0, 0.0])
+
+
+def _jacobian_kernel(poses: np.ndarray, shape: HandShape | None, camera: Camera | None,
+                     raw_quaternion: bool) -> tuple[np.ndarray, np.ndarray]:
+    kin = _shape_or_default(shape)._kin
+    flat, batch = _flat(poses)
+    d = 3 if camera is None else 2
+    n_par = N_POSE if raw_quaternion else N_INCREMENT
+    X = np.empty((flat.shape[0], N_KEYPOINTS, d))
+    J = np.zeros((flat.shape[0], N_KEYPOINTS, d, n_par))
+    cam = _NO_CAMERA if camera is None else camera_array(camera)
+    compiled().jacobian(flat, kin.E, kin.L, kin.T, kin.has_tilt, cam, raw_quaternion, camera is not None, X, J)
+    return X.reshape(batch + X.shape[1:]), J.reshape(batch + J.shape[1:])
+
+
+def forward_kinematics_jacobian(poses: np.ndarray, shape: HandShape | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Joints (N, 21, 3) and d joints / d pose (N, 21, 3, 27) of poses (N, 27).
+
+    Quaternion columns differentiate the FK of the *normalised* quaternion with respect
+    to the raw components (so ``J[..., 3:7] @ q == 0``).
+    """
+    return _jacobian_kernel(poses, shape, None, True)
+
+
+def forward_kinematics_jacobian_local(poses: np.ndarray, shape: HandShape | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Joints (N, 21, 3) and their Jacobian (N, 21, 3, 26) w.r.t. the local increment.
+
+    Increment ``delta`` (26,) = [dt (3), rotation vector dr (3) in the camera frame,
+    20 angle steps]: see ``apply_increment``. ``dX/ddr = -[X - t]x``.
+    """
+    return _jacobian_kernel(poses, shape, None, False)
+
+
+def projected_jacobian(poses: np.ndarray, camera: Camera, shape: HandShape | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (N, 21, 2) and d pixels / d pose (N, 21, 2, 27) of poses (N, 27)."""
+    return _jacobian_kernel(poses, shape, camera, True)
+
+
+def projected_jacobian_local(poses: np.ndarray, camera: Camera, shape: HandShape | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (N, 21, 2) and their Jacobian (N, 21, 2, 26) w.r.t. the local increment.
+
+    A single pose (27,) gives (21, 2) pixels and a (21, 2, 26) Jacobian.
+    """
+    return _jacobian_kernel(poses, shape, camera, False)
+
+
+def apply_increment(poses: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """Poses (..., 27) moved by increments (..., 26): ``t += dt``, ``q = exp(dr) * q``, angles += d.
+
+    The result's quaternion is unit with ``qw >= 0``; angles are not clipped. Poses and
+    increments broadcast against each other.
+    """
+    poses = np.asarray(poses, dtype=float)
+    delta = np.asarray(delta, dtype=float)
+    if poses.shape[-1:] != (N_POSE,) or delta.shape[-1:] != (N_INCREMENT,):
+        raise ValueError(f"apply_increment needs poses (..., {N_POSE}) and increments (..., {N_INCREMENT}), "
+                         f"got {poses.shape} and {delta.shape}")
+    batch = np.broadcast_shapes(poses.shape[:-1], delta.shape[:-1])
+    p = kernel_array(np.broadcast_to(poses, batch + (N_POSE,)).reshape(-1, N_POSE))
+    d = kernel_array(np.broadcast_to(delta, batch + (N_INCREMENT,)).reshape(-1, N_INCREMENT))
+    out = np.empty((p.shape[0], N_POSE))
+    compiled().apply_increment(p, d, out)
+    return out.reshape(batch + (N_POSE,))
 
 
 def palm_frame(joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -5,8 +5,8 @@ from the joints of one sequence; ``fit_poses`` fits the 27 pose parameters to ev
 frame by bounded least squares.
 
 Solver: every frame is its own least-squares problem ``min_x sum_k w_k |FK(x)_k - J_k|^2``
-within the joint limits. All frames are solved at once by a vectorised
-Levenberg-Marquardt (numpy, batched 26 x 26 normal equations) on the local 26-DoF
+within the joint limits. All frames are solved at once by the batched Levenberg-Marquardt
+of ``tracking.levenberg_marquardt`` (batched 26 x 26 normal equations) on the local 26-DoF
 increment of ``hand_model.apply_increment``; bounds are kept by projecting each step
 onto the limits, with angles at a bound whose gradient points outwards frozen
 (an active set), so the result is a bounded local minimum as with
@@ -37,6 +37,7 @@ from handreplay.tracking.hand_model import (
     forward_kinematics_jacobian_local,
     palm_frame,
 )
+from handreplay.tracking.levenberg_marquardt import Bounds, Damping, levenberg_marquardt, normal_equations
 from handreplay.tracking.rotations import matrix_to_quat, matrix_to_rotvec, quat_to_matrix, rotvec_to_matrix
 
 #: Keypoints of the rigid palm: wrist, thumb CMC and the four finger MCPs.
@@ -180,6 +181,11 @@ def _cost(poses: np.ndarray, target: np.ndarray, w: np.ndarray, shape: HandShape
     return 0.5 * np.einsum("nki,nki,nk->n", r, r, w), r
 
 
+#: Damping of the joint fit: mu / 3 after a success, 8 mu after a failure; above 1e10 no step helps.
+_DAMPING = Damping(initial=1e-4, decrease=1.0 / 3.0, increase=8.0, minimum=1e-9, maximum=1e10)
+_ANGLE_BOUNDS = Bounds(index=np.arange(6, N_INCREMENT), value=lambda x: x[:, 7:], lower=_ANGLE_LO, upper=_ANGLE_HI)
+
+
 def _lm(
     poses: np.ndarray,
     target: np.ndarray,
@@ -189,51 +195,21 @@ def _lm(
     ftol: float,
 ) -> np.ndarray:
     """Bounded Levenberg-Marquardt for a batch of independent frames (see module docstring)."""
-    n = poses.shape[0]
-    x = poses.copy()
-    cost, r = _cost(x, target, w, shape)
-    mu = np.full(n, 1e-4)
-    active = np.ones(n, dtype=bool)
-    lo, hi = _ANGLE_LO, _ANGLE_HI
-    eye = np.eye(N_INCREMENT)
-    sw = np.sqrt(w)
-    for _ in range(max_iterations):
-        idx = np.flatnonzero(active)
-        if idx.size == 0:
-            break
-        xa = x[idx]
-        _, J = forward_kinematics_jacobian_local(xa, shape)
-        Jw = (J * sw[idx, :, None, None]).reshape(idx.size, 63, N_INCREMENT)
-        rw = (r[idx] * sw[idx, :, None]).reshape(idx.size, 63)
-        H = np.matmul(np.swapaxes(Jw, 1, 2), Jw)
-        g = np.einsum("npc,np->nc", Jw, rw)
-        # Active set: angles at a bound whose descent direction leaves the box stay fixed.
-        ang = xa[:, 7:]
-        fixed = np.zeros((idx.size, N_INCREMENT), dtype=bool)
-        fixed[:, 6:] = ((ang <= lo + 1e-12) & (g[:, 6:] > 0.0)) | ((ang >= hi - 1e-12) & (g[:, 6:] < 0.0))
-        free = ~fixed
-        Hm = H * (free[:, :, None] & free[:, None, :])
-        diag = np.einsum("nii->ni", H)
-        damp = mu[idx, None] * (diag + 1e-9)
-        A = Hm + eye * np.where(free, damp, 1.0)[:, :, None]
-        step = -np.linalg.solve(A, np.where(free, g, 0.0)[..., None])[..., 0]
-        xn = apply_increment(xa, step)
-        xn[:, 7:] = np.clip(xn[:, 7:], lo, hi)
-        cn, rn = _cost(xn, target[idx], w[idx], shape)
-        better = cn < cost[idx]
-        bi = idx[better]
-        x[bi] = xn[better]
-        r[bi] = rn[better]
-        gain = cost[idx] - cn
-        cost_old = cost[idx]
-        cost[bi] = cn[better]
-        mu[bi] = np.maximum(mu[bi] / 3.0, 1e-9)
-        mu[idx[~better]] *= 8.0
-        # Converged: an accepted step that lowered the cost by less than ftol (relative),
-        # a negligible cost, or damping so large that no step helps any more.
-        done = (better & (gain <= ftol * cost_old)) | (cost_old < 1e-20) | (mu[idx] > 1e10)
-        active[idx[done]] = False
-    return x
+
+    def cost(x: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        return _cost(x, target[rows], w[rows], shape)[0]
+
+    def model(x: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        X, J = forward_kinematics_jacobian_local(x, shape)
+        return normal_equations(J, X - target[rows], w[rows])
+
+    def step(x: np.ndarray, delta: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        xn = apply_increment(x, delta)
+        xn[:, 7:] = np.clip(xn[:, 7:], _ANGLE_LO, _ANGLE_HI)
+        return xn
+
+    return levenberg_marquardt(poses, cost, model, step, damping=_DAMPING, max_iterations=max_iterations, ftol=ftol,
+                               min_cost=1e-20, bounds=_ANGLE_BOUNDS).x
 
 
 def fit_poses(

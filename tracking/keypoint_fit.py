@@ -28,11 +28,15 @@ from handreplay.tracking.hand_model import (
     POSE_UPPER,
     HandShape,
     apply_increment,
+    camera_array,
     forward_kinematics,
+    kernel_array,
+    compiled,
     neutral_pose,
     project_keypoints,
     projected_jacobian_local,
 )
+from handreplay.tracking.levenberg_marquardt import Damping, cauchy_weights, levenberg_marquardt, normal_equations
 from handreplay.tracking.rotations import quat_multiply, rotvec_to_quat
 from handreplay.tracking.tracker import Observation
 
@@ -48,15 +52,40 @@ _PALM = np.array([0, 5, 9, 13, 17])
 
 def log_likelihood(keypoints: np.ndarray, observation: Observation, sigma_px: float = DEFAULT_SIGMA_PX) -> np.ndarray:
     """Robust log-likelihood (..., ) of predicted keypoints (..., 21, 2) given ``observation``."""
+    uv = np.asarray(keypoints, dtype=float)
+    flat = kernel_array(uv.reshape(-1, 21, 2))
+    e = np.empty(flat.shape[:2])
+    cost = compiled().keypoint_errors(flat, observation.keypoints, observation.confidence, 1.0 / (sigma_px * sigma_px), e)
+    return -cost.reshape(uv.shape[:-2])
+
+
+def log_likelihood_numpy(keypoints: np.ndarray, observation: Observation, sigma_px: float = DEFAULT_SIGMA_PX) -> np.ndarray:
+    """numpy reference of ``log_likelihood``."""
     d = keypoints - observation.keypoints
     e = np.einsum("...jk,...jk->...j", d, d) / (sigma_px * sigma_px)
     return -np.log1p(e) @ observation.confidence
 
 
-def _robust(d: np.ndarray, conf: np.ndarray, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
-    """Cost sum_j c_j log(1 + e_j) (N,) and IRLS weights c_j / (1 + e_j) (N, 21) of residuals (N, 21, 2)."""
-    e = np.einsum("njk,njk->nj", d, d) / (sigma_px * sigma_px)
-    return np.log1p(e) @ conf, conf / (1.0 + e)
+def pose_log_likelihood(poses: np.ndarray, observation: Observation, camera: Camera, shape: HandShape,
+                        sigma_px: float = DEFAULT_SIGMA_PX) -> np.ndarray:
+    """``log_likelihood(project_keypoints(poses, camera, shape), observation)`` (N,) of poses (N, 27) in one
+    compiled pass (no (N, 21, 2) array of pixels)."""
+    kin = shape._kin
+    flat = kernel_array(np.asarray(poses, dtype=float).reshape(-1, 27))
+    return compiled().project_log_likelihood(flat, kin.E, kin.L, kin.T, kin.has_tilt, camera_array(camera),
+                                             observation.keypoints, observation.confidence, 1.0 / (sigma_px * sigma_px))
+
+
+def _robust(uv: np.ndarray, observation: Observation, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Cost sum_j c_j log(1 + e_j) (N,) and scaled squared errors e_j = |uv_j - z_j|^2 / s^2 (N, 21) of pixels (N, 21, 2)."""
+    e = np.empty(uv.shape[:2])
+    cost = compiled().keypoint_errors(uv, observation.keypoints, observation.confidence, 1.0 / (sigma_px * sigma_px), e)
+    return cost, e
+
+
+#: Damping of the keypoint fit (x 0.3 after a success, x 10 after a failure): all starts run until
+#: every one's damping exceeds 1e6, i.e. no step of any helps.
+_DAMPING = Damping(initial=1e-2, decrease=0.3, increase=10.0, maximum=1e6)
 
 
 def fit_keypoints(
@@ -75,7 +104,9 @@ def fit_keypoints(
 
     Objective per start: ``sum_j c_j log(1 + |u_j - z_j|^2 / s^2) + |theta - prior|^2 / (2 angle_sigma^2)``
     with ``prior`` the starting angles unless ``angle_prior`` (20,) is given; the returned cost is
-    the keypoint part. ``fixed_angles`` fits the global pose only (6 DoF).
+    the keypoint part. ``fixed_angles`` fits the global pose only (6 DoF). Solved by
+    ``levenberg_marquardt`` with the Cauchy loss's IRLS weights; a step may not bring the palm
+    nearer than ``MIN_DEPTH``.
     """
     x = np.array(np.atleast_2d(poses), dtype=float)
     n = x.shape[0]
@@ -83,45 +114,35 @@ def fit_keypoints(
     conf = observation.confidence
     z = observation.keypoints
     n_dof = 6 if fixed_angles else N_INCREMENT
-    w_prior = 1.0 / (angle_sigma * angle_sigma)
+    w_prior = 0.0 if fixed_angles else 1.0 / (angle_sigma * angle_sigma)
 
-    def total(xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        data, _ = _robust(project_keypoints(xs, camera, shape) - z, conf, sigma_px)
-        da = xs[:, 7:] - prior
-        return data, data + (0.0 if fixed_angles else 0.5 * w_prior * np.sum(da * da, axis=1))
+    def cost(xs: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        data, _ = _robust(project_keypoints(xs, camera, shape), observation, sigma_px)
+        da = xs[:, 7:] - prior[rows]
+        return data + 0.5 * w_prior * np.sum(da * da, axis=1)
 
-    data_cost, cost = total(x)
-    lam = np.full(n, 1e-2)
-    eye = np.eye(n_dof)
-    for _ in range(n_iter):
-        uv, J = projected_jacobian_local(x, camera, shape)
-        J = J.reshape(n, 42, N_INCREMENT)[:, :, :n_dof]
-        d = uv - z
-        _, w = _robust(d, conf, sigma_px)
-        # IRLS: d/dr of c log(1 + |r|^2 / s^2) is 2 c r / (s^2 (1 + e)), so the Cauchy cost's
-        # Gauss-Newton model weighs each residual by 2 c_j / (s^2 (1 + e_j)).
-        ww = 2.0 * np.repeat(w, 2, axis=1) / (sigma_px * sigma_px)
-        r = d.reshape(n, 42)
-        H = np.einsum("nri,nr,nrj->nij", J, ww, J)
-        g = np.einsum("nri,nr,nr->ni", J, ww, r)
+    def model(xs: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        uv, J = projected_jacobian_local(xs, camera, shape)
+        _, e = _robust(uv, observation, sigma_px)
+        # IRLS: d/dr of c log(1 + |r|^2 / s^2) is 2 c r / (s^2 (1 + e)).
+        g, H = normal_equations(J[..., :n_dof], uv - z, cauchy_weights(e, conf, sigma_px))
         if not fixed_angles:
             H[:, 6:, 6:] += w_prior * np.eye(20)
-            g[:, 6:] += w_prior * (x[:, 7:] - prior)
-        diag = np.einsum("nii->ni", H)
-        A = H + lam[:, None, None] * (eye * (diag[:, :, None] + 1e-9))
-        step = -np.linalg.solve(A, g[..., None])[..., 0]
-        delta = np.zeros((n, N_INCREMENT))
-        delta[:, :n_dof] = step
-        trial = np.clip(apply_increment(x, delta), POSE_LOWER, POSE_UPPER)
-        trial_data, trial_cost = total(trial)
-        better = (trial_cost < cost) & (trial[:, 2] > MIN_DEPTH)
-        x[better] = trial[better]
-        cost = np.where(better, trial_cost, cost)
-        data_cost = np.where(better, trial_data, data_cost)
-        lam = np.where(better, lam * 0.3, lam * 10.0)
-        if np.all(lam > 1e6):
-            break
-    return x, data_cost
+            g[:, 6:] += w_prior * (xs[:, 7:] - prior[rows])
+        return g, H
+
+    def step(xs: np.ndarray, delta: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        full = np.zeros((xs.shape[0], N_INCREMENT))
+        full[:, :n_dof] = delta
+        return np.clip(apply_increment(xs, full), POSE_LOWER, POSE_UPPER)
+
+    def in_front(xs: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        return xs[:, 2] > MIN_DEPTH
+
+    fitted = levenberg_marquardt(x, cost, model, step, damping=_DAMPING, max_iterations=n_iter, accept=in_front,
+                                 freeze=False).x
+    data, _ = _robust(project_keypoints(fitted, camera, shape), observation, sigma_px)
+    return fitted, data
 
 
 def _orientation_starts() -> np.ndarray:
@@ -165,4 +186,5 @@ def initial_pose(observation: Observation, camera: Camera, shape: HandShape, *,
     return full[best].copy(), float(cost[best])
 
 
-__all__ = ["DEFAULT_SIGMA_PX", "MIN_DEPTH", "MIN_START_KEYPOINTS", "fit_keypoints", "initial_pose", "log_likelihood"]
+__all__ = ["DEFAULT_SIGMA_PX", "MIN_DEPTH", "MIN_START_KEYPOINTS", "fit_keypoints", "initial_pose", "log_likelihood",
+           "pose_log_likelihood"]

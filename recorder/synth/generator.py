@@ -82,8 +82,10 @@ from handreplay.tracking.hand_model import (
     default_shape,
     forward_kinematics,
     forward_kinematics_local,
+    neutral_pose,
     project_keypoints,
 )
+from handreplay.tracking.levenberg_marquardt import Damping, levenberg_marquardt
 from handreplay.tracking.rotations import matrix_to_rotvec, rot_z, rotvec_to_matrix, rotvec_to_quat
 
 GENERATOR_NAME = "recorder.synth"
@@ -270,6 +272,11 @@ def _styled_keys(action: Action, amplitudes: np.ndarray, residual: np.ndarray, s
     return keys
 
 
+#: The contact correction's Gauss-Newton: a fixed, tiny Levenberg damping (H + 1e-8 I), i.e. the
+#: minimum-norm step of the one residual, every step taken.
+_CONTACT_DAMPING = Damping(initial=1e-8, decrease=1.0, increase=1.0, marquardt=False)
+
+
 def close_contact(
     angles: np.ndarray, action: Action, shape: HandShape, scale: float, settings: SynthSettings
 ) -> np.ndarray:
@@ -278,8 +285,9 @@ def close_contact(
     the ``action.contact`` keypoints) is the definition's distance with the default shape
     times ``scale``: both sides of a pinch close on each other, as real hands do.
 
-    Minimum-norm Gauss-Newton steps on ``e = |tip - contact| - scale * d0`` (finite-difference
-    Jacobian, steps of at most 6 degrees per angle, at most 12); each angle moves at most
+    Minimum-norm Gauss-Newton steps (``tracking.levenberg_marquardt``) on the one residual
+    ``e = |tip - contact| - scale * d0`` (forward-difference Jacobian), steps of at most 6 degrees
+    per angle, at most 12, until |e| < 0.1 mm; each angle moves at most
     ``contact_correction_deg`` in all and stays inside the limits; other angles are kept.
     """
     lower, upper = finger_limits()
@@ -292,20 +300,40 @@ def close_contact(
     theta = np.asarray(angles, dtype=float).copy()
     lo = np.maximum(lower[free], theta[free] - bound)
     hi = np.minimum(upper[free], theta[free] + bound)
+    pose = neutral_pose((0.0, 0.0, 0.0))
+
+    def poses_of(x: np.ndarray) -> np.ndarray:
+        p = np.tile(pose, (x.shape[0], 1))
+        p[:, 7:] = theta
+        p[:, 7 + free] = x
+        return p
+
+    def residual(x: np.ndarray) -> np.ndarray:
+        joints = forward_kinematics(poses_of(x), shape)
+        return np.linalg.norm(joints[:, 4] - joints[:, targets].mean(axis=1), axis=1) - rho
+
+    def cost(x: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        return 0.5 * residual(x) ** 2
+
     h = 1e-6
     n = len(free)
-    batch = np.empty((n + 1, len(theta)))
-    for _ in range(12):
-        batch[:] = theta
-        batch[1 + np.arange(n), free] += h
-        joints = forward_kinematics_local(batch, shape)
-        e = np.linalg.norm(joints[:, 4] - joints[:, targets].mean(axis=1), axis=1) - rho
-        if abs(e[0]) < 1e-4:
-            break
-        J = (e[1:] - e[0]) / h
-        step = -J * e[0] / (J @ J + 1e-8)
-        step *= min(1.0, np.deg2rad(6.0) / np.abs(step).max())
-        theta[free] = np.clip(theta[free] + step, lo, hi)
+
+    def model(x: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # Forward differences, as the bundled sample recordings were made: the analytic Jacobian
+        # moves their key postures by up to 4e-7 rad, which would change every sample file and
+        # the priors trained on them for no measurable gain.
+        batch = np.repeat(x, n + 1, axis=0)
+        batch[1 + np.arange(n), np.arange(n)] += h
+        e = residual(batch)
+        Je = ((e[1:] - e[0]) / h)[None]
+        return Je * e[0], Je[:, :, None] * Je[:, None, :]
+
+    def step(x: np.ndarray, delta: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        return np.clip(x + delta, lo, hi)
+
+    solved = levenberg_marquardt(theta[free][None], cost, model, step, damping=_CONTACT_DAMPING, max_iterations=12,
+                                 min_cost=0.5e-8, max_step=np.deg2rad(6.0), monotone=False, keep_best=False)
+    theta[free] = solved.x[0]
     return theta
 
 
