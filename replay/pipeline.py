@@ -93,6 +93,11 @@ class RunSpec:
         Store the particle clouds in the run file (pf trackers).
     timings : bool
         Record compute times; ``False`` records 0 so identical runs give identical bytes.
+    foxglove : bool
+        Also write the Foxglove views into the run file (``/tf``, ``/run/scene``, ``/run/keypoints/annotations``,
+        ``/run/scalars``; ``replay/run_foxglove.py``).
+    scene_particles : int
+        Draw the K heaviest particles as skeletons in ``/run/scene`` (0: estimate and ground truth only).
     force : bool
         Replace existing outputs (inputs are never replaced).
     """
@@ -111,6 +116,8 @@ class RunSpec:
     connect: str | None = None
     save_particles: bool = True
     timings: bool = True
+    foxglove: bool = True
+    scene_particles: int = 0
     force: bool = False
 
     def __post_init__(self) -> None:
@@ -210,6 +217,8 @@ def _check_spec(spec: RunSpec) -> None:
         raise InputError(f"--particles must be at least 1, got {spec.particles}")
     if spec.seed < 0:
         raise InputError(f"--seed must be a non-negative integer, got {spec.seed}")
+    if spec.scene_particles < 0:
+        raise InputError(f"--scene-particles must be 0 or more, got {spec.scene_particles}")
     if spec.rerun not in RERUN_MODES:
         raise InputError(f"rerun must be one of {', '.join(RERUN_MODES)}, got {spec.rerun!r}")
     if spec.rerun == "connect" and not spec.connect:
@@ -357,7 +366,8 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
         writer = stack.enter_context(open_run(
             p.out, lineage=p.lineage, camera=p.reader.camera, model_names=p.tracker.model_names,
             particles=spec.tracker.startswith("pf") and spec.save_particles,
-            fits=spec.tracker.startswith("lm"), timings=spec.timings, overwrite=spec.force, inputs=p.inputs))
+            fits=spec.tracker.startswith("lm"), timings=spec.timings, overwrite=spec.force, inputs=p.inputs,
+            foxglove=spec.foxglove, scene_particles=spec.scene_particles, shape=p.reader.shape))
         sinks: list[Any] = [writer]
         logger = _rerun_logger(p, stack)
         if logger is not None:
@@ -378,7 +388,20 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
 
 
 def run(spec: RunSpec, *, progress: Callable[[int], None] | None = None) -> Summary:
-    """``execute(prepare(spec))``: one run, start to end."""
+    """One run, start to end: ``execute(prepare(spec))``.
+
+    Parameters
+    ----------
+    spec : RunSpec
+        The run.
+    progress : callable, optional
+        Called with 1 after each frame.
+
+    Returns
+    -------
+    Summary
+        The run's totals (``to_dict()`` for JSON values).
+    """
     return execute(prepare(spec), progress=progress)
 
 
@@ -493,9 +516,25 @@ class Trained:
 def train(spec: TrainSpec, *, progress: Callable[[int], None] | None = None) -> Trained:
     """Read ``spec.recordings`` (each distinct content once), train priors and save them to ``spec.out``.
 
-    Settings and the output are checked before any recording is read. ``progress`` is called
-    with 1 after each recording read. Raises ``InputError`` (one line) for bad settings, files
-    or outputs.
+    Settings and the output are checked before any recording is read.
+
+    Parameters
+    ----------
+    spec : TrainSpec
+        The recordings, settings and output.
+    progress : callable, optional
+        Called with 1 after each recording read.
+
+    Returns
+    -------
+    Trained
+        The priors, the recordings used and notes for the user (skipped duplicates, changed
+        dataset members).
+
+    Raises
+    ------
+    InputError
+        One line, for bad settings, files or outputs.
     """
     components = spec.n_components if spec.n_components is not None or spec.variance is not None \
         else DEFAULT_COMPONENTS
