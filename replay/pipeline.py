@@ -415,7 +415,8 @@ def _rerun_logger(p: Prepared, stack: ExitStack) -> Any:
     from handreplay.replay.run_rerun import RerunRunLogger, run_blueprint
 
     stream = open_stream(p.run_id)
-    blueprint = run_blueprint(p.tracker.model_names, p.reader.has_joints)
+    particles = spec.tracker.startswith("pf")
+    blueprint = run_blueprint(p.tracker.model_names, p.reader.has_joints, particles=particles, timings=spec.timings)
     block = FILE_BLOCK_FRAMES
     if spec.rerun == "file":
         assert p.rrd is not None
@@ -434,7 +435,8 @@ def _rerun_logger(p: Prepared, stack: ExitStack) -> Any:
             raise InputError(f"--connect {spec.connect}: {str(error).splitlines()[0]}") from None
         block = LIVE_BLOCK_FRAMES
     return RerunRunLogger(stream, p.reader.camera, p.tracker.model_names, image_format=p.reader.image_format,
-                          timings=spec.timings, block_frames=block, t0_ns=p.reader.start_ns)
+                          timings=spec.timings, block_frames=block, t0_ns=p.reader.start_ns, shape=p.reader.shape,
+                          has_truth=p.reader.has_joints, particles=particles, frame_range=p.frame_range)
 
 
 def expand_mcaps(items: Iterable[str | os.PathLike[str]]) -> list[Path]:

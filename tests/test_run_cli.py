@@ -62,9 +62,10 @@ def test_run_file_holds_every_frame_and_its_lineage(tmp_path: Path) -> None:
                       S.TOPIC_RUN_SCALARS, S.TOPIC_TF, S.TOPIC_RUN_SCENE, S.TOPIC_RUN_ANNOTATIONS}
     entities = set(rrd_columns(rrd))
     for entity in ("world/camera/estimate", "world/camera/occluded", "world/camera/ground_truth",
-                   "world/tracker/joints", "world/tracker/hand", "world/tracker/particles", "posterior/free",
-                   "evidence/free", "error/mpjpe_mm", "tracker/model_id"):
-        assert f"/{entity}" in entities or entity in entities, entity
+                   "world/tracker/joints", "world/tracker/hand", "world/tracker/particles", "world/tracker/fingertips",
+                   "posterior/free", "evidence/free", "error/mpjpe_mm", "tracker/ess", "posterior_bands/image",
+                   "posterior_bands/cursor", "legend", "decisions"):
+        assert f"/{entity}" in entities or f"/{entity} (static)" in entities, entity
 
 
 def test_lm_runs_record_the_per_model_fits(tmp_path: Path) -> None:
