@@ -2,7 +2,8 @@
 looks the same wherever a reader meets it.
 
 Models: ``free`` grey, then the actions in the priors' order in 20 distinct colours (matplotlib's
-tab10, then the light halves of tab20), repeating only beyond 20 actions.
+tab10, then the light halves of tab20), repeating only beyond 20 actions. Blue, the estimate's
+colour, comes last, and gold, the ground truth's, is not among them.
 """
 
 from __future__ import annotations
@@ -11,10 +12,10 @@ import numpy as np
 
 MODEL_PALETTE = np.array([
     [150, 150, 150],
-    [31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
-    [140, 86, 75], [227, 119, 194], [188, 189, 34], [23, 190, 207], [127, 127, 127],
-    [174, 199, 232], [255, 187, 120], [152, 223, 138], [255, 152, 150], [197, 176, 213],
-    [196, 156, 148], [247, 182, 210], [219, 219, 141], [158, 218, 229], [57, 59, 121],
+    [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189], [23, 190, 207],
+    [227, 119, 194], [140, 86, 75], [188, 189, 34], [127, 127, 127], [255, 187, 120],
+    [152, 223, 138], [255, 152, 150], [197, 176, 213], [158, 218, 229], [247, 182, 210],
+    [196, 156, 148], [219, 219, 141], [57, 59, 121], [174, 199, 232], [31, 119, 180],
 ], dtype=np.uint8)
 """RGB of model id 0 (free) and of the actions 1..20."""
 

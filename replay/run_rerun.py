@@ -86,9 +86,9 @@ _SERIES_COLORS = {
 }
 _LATENT_COLORS = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189], [140, 86, 75],
                   [227, 119, 194], [188, 189, 34]]
-_COLOR_NAMES = ("grey", "blue", "orange", "green", "red", "purple", "brown", "pink", "olive", "cyan", "dark grey",
-                "light blue", "light orange", "light green", "light red", "lilac", "tan", "light pink", "khaki",
-                "light cyan", "navy")
+_COLOR_NAMES = ("grey", "orange", "green", "red", "purple", "cyan", "pink", "brown", "olive", "dark grey",
+                "light orange", "light green", "light red", "lilac", "light cyan", "light pink", "tan", "khaki",
+                "navy", "light blue", "blue")
 _REASONS = {"evidence": "another model led long enough", "completed": "the action reached its end",
             "abort": "left an action before its end, through free", "pending": "a lead not yet held long enough",
             "hold": "no change"}

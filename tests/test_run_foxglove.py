@@ -130,3 +130,23 @@ def test_no_foxglove_leaves_the_views_out(tmp_path: Path) -> None:
     with open(out, "rb") as f:
         topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
     assert topics == {S.TOPIC_CALIBRATION, S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION, S.TOPIC_RUN_FITS}
+
+
+def test_the_foxglove_layout_names_only_topics_and_fields_runs_and_recordings_have() -> None:
+    import json
+    import re
+
+    from handreplay.schemas.messages import MESSAGE_TYPES
+
+    layout = json.loads((ROOT / "docs" / "foxglove_layout.json").read_text())
+    topics = {**S.RECORDING_TOPICS, **S.RUN_TOPICS}
+    text = json.dumps(layout["configById"])
+    used = set(re.findall(r'"(/[a-z_/]+)(?:\.[a-z_\[\]0-9.]+)?"', text))
+    assert used and used <= set(topics), used - set(topics)
+    for path in re.findall(r'"(/[a-z_/]+\.[a-z_\[\]0-9.]+)"', text):
+        topic, field = path.split(".", 1)
+        fields = MESSAGE_TYPES[topics[topic].schema].DESCRIPTOR.fields_by_name
+        assert re.sub(r"\[\d+\]$", "", field) in fields, path
+    # Every panel placed in the layout is configured, and every configured one placed.
+    placed = set(re.findall(r'"([A-Za-z0-9]+![a-z]+)"', json.dumps(layout["layout"])))
+    assert placed == set(layout["configById"])

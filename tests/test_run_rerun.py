@@ -32,7 +32,7 @@ def test_posterior_picture_stacks_the_shares_bottom_up_over_the_label_band() -> 
 
 def test_legend_names_every_model_with_its_colour() -> None:
     text = legend_markdown(("free", "power_cylinder", "tripod"), has_truth=True, particles=True)
-    assert "grey `free`" in text and "blue `power_cylinder`" in text and "orange `tripod`" in text
+    assert "grey `free`" in text and "orange `power_cylinder`" in text and "green `tripod`" in text
     assert "gold" in text and "heaviest particles" in text
 
 
