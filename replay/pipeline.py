@@ -55,6 +55,10 @@ FILE_BLOCK_FRAMES = 256
 """Frames per Rerun batch when writing an .rrd file."""
 RERUN_MODES = ("file", "spawn", "connect", "none")
 """``RunSpec.rerun``: write an .rrd file, stream to a new or a running viewer, or no Rerun output."""
+KEPT_PARTICLES = 64
+"""Particles of each frame's cloud a run keeps by default: the heaviest, ~9 kB a frame (schemas/RUNS.md)."""
+KEPT_PER_MODEL = 8
+"""Of them, at least this many of each model that has particles, so every hypothesis stays visible."""
 
 
 @dataclass(frozen=True)
@@ -91,6 +95,10 @@ class RunSpec:
         The viewer's URL for ``rerun="connect"`` (e.g. ``rerun+http://127.0.0.1:9876/proxy``).
     save_particles : bool
         Store the particle clouds in the run file (pf trackers).
+    kept_particles : int, optional
+        Keep the ``kept_particles`` heaviest particles of each frame's cloud (at least
+        ``KEPT_PER_MODEL`` of each model that has particles) in the run file and the Rerun log;
+        ``None``: the whole cloud (``--full-particles``). See ``schemas/RUNS.md``.
     timings : bool
         Record compute times; ``False`` records 0 so identical runs give identical bytes.
     foxglove : bool
@@ -115,6 +123,7 @@ class RunSpec:
     rrd: Path | None = None
     connect: str | None = None
     save_particles: bool = True
+    kept_particles: int | None = KEPT_PARTICLES
     timings: bool = True
     foxglove: bool = True
     scene_particles: int = 0
@@ -215,6 +224,8 @@ def _check_spec(spec: RunSpec) -> None:
         raise InputError(f"unknown tracker {spec.tracker!r} (one of {', '.join(TRACKERS)})")
     if spec.particles < 1:
         raise InputError(f"--particles must be at least 1, got {spec.particles}")
+    if spec.kept_particles is not None and spec.kept_particles < 1:
+        raise InputError(f"kept_particles must be at least 1 (None keeps the whole cloud), got {spec.kept_particles}")
     if spec.seed < 0:
         raise InputError(f"--seed must be a non-negative integer, got {spec.seed}")
     if spec.scene_particles < 0:
@@ -374,7 +385,8 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
             sinks.append(logger)
         try:
             summary = replay_frames(p.reader.frames(), p.tracker, p.mask, sinks, frame_range=p.frame_range,
-                                    camera_project=p.reader.camera.project, progress=progress)
+                                    camera_project=p.reader.camera.project, progress=progress,
+                                    kept_particles=(spec.kept_particles, KEPT_PER_MODEL))
         except InputError as error:
             raise InputError(error.message, error.path or spec.recording) from None
         if logger is not None:

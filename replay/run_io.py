@@ -43,7 +43,7 @@ if TYPE_CHECKING:
 
 LIBRARY = "handreplay replay (schema handreplay.v1)"
 DEFAULT_CHUNK_SIZE = 4 << 20
-"""Particle clouds are ~100 kB a frame: larger chunks than a recording's keep the index small."""
+"""Whole particle clouds (``--full-particles``) are ~100 kB a frame: larger chunks than a recording's keep the index small."""
 
 
 def canonical_json(value: Any) -> str:
@@ -119,6 +119,12 @@ class RunWriter:
             encode_array(np.asarray(cloud.model_ids, dtype="|u1"), out=pc.model_ids)
             encode_array(np.asarray(cloud.phases, dtype="<f4"), out=pc.phases)
             encode_array(np.asarray(cloud.latents, dtype="<f4"), out=pc.latents)
+            if cloud.indices is not None:
+                pc.n_particles = int(cloud.size)
+                encode_array(np.asarray(cloud.indices, dtype="<u2"), out=pc.indices)
+            if cloud.model_mass is not None:
+                encode_array(np.asarray(cloud.model_mass, dtype="<f4"), out=pc.model_mass)
+                encode_array(np.asarray(cloud.model_count, dtype="<u4"), out=pc.model_count)
             self._add(S.TOPIC_RUN_PARTICLES, pc, ts, frame)
         if estimate.fits is not None and S.TOPIC_RUN_FITS in self._channels:
             fits = pb.ModelFits(frame=frame, timestamp_ns=ts)
@@ -359,10 +365,15 @@ def _run_frame(messages: dict[str, Any], path: Path) -> RunFrame | None:
         particles = fits = None
         if (pc := messages.get(S.TOPIC_RUN_PARTICLES)) is not None:
             n = int(decode_array(pc.weights).size)
+            selected = pc.HasField("indices")
             particles = ParticleCloud(
                 poses=decode_array(pc.poses).reshape(n, -1), weights=decode_array(pc.weights),
                 model_ids=decode_array(pc.model_ids).astype(np.int64), phases=decode_array(pc.phases),
-                latents=decode_array(pc.latents).reshape(n, -1), ess=pc.ess, resampled=pc.resampled)
+                latents=decode_array(pc.latents).reshape(n, -1), ess=pc.ess, resampled=pc.resampled,
+                n_particles=int(pc.n_particles) if selected else None,
+                indices=decode_array(pc.indices).astype(np.int64) if selected else None,
+                model_mass=decode_array(pc.model_mass) if pc.HasField("model_mass") else None,
+                model_count=decode_array(pc.model_count).astype(np.int64) if pc.HasField("model_count") else None)
         if (mf := messages.get(S.TOPIC_RUN_FITS)) is not None:
             fits = {f.model: ModelFit(pose=decode_array(f.pose), cost=f.cost, data_cost=f.data_cost, phase=f.phase,
                                       latent=decode_array(f.latent), iterations=f.iterations) for f in mf.fits}

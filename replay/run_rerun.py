@@ -225,7 +225,8 @@ class _BlockLogger:
         # At the precision the run file stores (float32), so `replay view RUN.mcap` logs the same values.
         clouds = [self.block[i].estimate.particles for i in rows]
         pos = np.concatenate([c.poses[:, :3].astype(np.float32) for c in clouds]).astype(float)
-        w = np.concatenate([c.weights.astype(np.float32) * len(c.weights) for c in clouds])
+        # Weight relative to uniform over the whole cloud (a run file may keep only its heaviest particles).
+        w = np.concatenate([c.weights.astype(np.float32) * c.size for c in clouds])
         ids = np.concatenate([c.model_ids for c in clouds])
         # Radius grows with the square root of the weight relative to uniform, so a few heavy
         # particles stand out without drowning the rest of the cloud.

@@ -14,7 +14,7 @@ from __future__ import annotations
 import hashlib
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -134,11 +134,14 @@ def replay_frames(
     frame_range: tuple[int, int],
     camera_project: Callable[[np.ndarray], np.ndarray],
     progress: Callable[[int], None] | None = None,
+    kept_particles: tuple[int | None, int] = (None, 0),
 ) -> Summary:
     """Run ``tracker`` over the frames in ``frame_range`` [start, stop) and feed every step to ``sinks``.
 
     ``camera_project`` maps ground-truth joints (21, 3) to pixels for the 2D error. ``InputError``
-    when no frame of the range shows enough keypoints to start from.
+    when no frame of the range shows enough keypoints to start from. ``kept_particles`` (k, per
+    model): the sinks see each particle cloud's ``ParticleCloud.heaviest(k, per_model)`` (k None:
+    the whole cloud, with its per-model mass and counts).
     """
     start, stop = frame_range
     summary = Summary(tracker.model_names)
@@ -162,6 +165,11 @@ def replay_frames(
         estimate = tracker.start(observation) if first else tracker.step(observation)
         seconds = time.perf_counter() - t0
         first = False
+        if estimate.particles is not None:
+            k, per_model = kept_particles
+            cloud = estimate.particles
+            estimate = replace(estimate, particles=cloud.heaviest(cloud.size if k is None else k, per_model,
+                                                                  len(tracker.model_names)))
         result = frame_result(frame, estimate, ~observation.visible, occluded, seconds, camera_project)
         summary.add(result)
         for sink in sinks:

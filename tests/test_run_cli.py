@@ -182,14 +182,14 @@ def test_a_killed_run_leaves_a_file_that_recover_salvages_up_to_the_last_chunk(t
     import time
 
     argv = ["-m", "handreplay.replay.cli", "run", str(DEMO), "--tracker", "pf-free", "--particles", "1000", "--frames", "0:300",
-            "--no-rrd", "--no-timings"]
+            "--no-rrd", "--no-timings", "--full-particles"]
     complete = tmp_path / "complete.run.mcap"
     killed = tmp_path / "killed.run.mcap"
     proc = subprocess.Popen([sys.executable, *argv, "--out", str(killed)], cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 120
     partial: list[Path] = []
-    # Particle clouds are ~100 kB a frame: two 4 MB chunks are flushed after ~80 frames.
+    # Whole particle clouds are ~100 kB a frame: two 4 MB chunks are flushed after ~80 frames.
     while time.monotonic() < deadline and proc.poll() is None:
         partial = list(tmp_path.glob(".killed.run.mcap.*.tmp"))
         if partial and partial[0].stat().st_size > 9_000_000:

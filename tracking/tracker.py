@@ -14,7 +14,7 @@ mapping; ``model_id`` 0 is free and ``k >= 1`` is the k-th action.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -87,13 +87,18 @@ class Decision:
 
 @dataclass(frozen=True)
 class ParticleCloud:
-    """A particle filter's state after one step (all arrays have N rows).
+    """A particle filter's state after one step, or the heaviest particles of it (``heaviest``).
 
-    ``poses`` (N, 27) are full poses (action particles' angles are their model's pose at
-    their phase and latent), ``weights`` (N,) sum to one, ``model_ids`` (N,) int (0 free,
-    k the k-th action), ``phases`` (N,) (NaN on free particles), ``latents`` (N, q_max)
-    (NaN-padded; NaN on free particles); ``ess`` the effective sample size before
-    resampling and ``resampled`` whether this step resampled.
+    All arrays have one row per particle held here: ``poses`` (n, 27) are full poses (action
+    particles' angles are their model's pose at their phase and latent), ``weights`` (n,)
+    the normalised weights in the whole cloud (they sum to one when all are here),
+    ``model_ids`` (n,) int (0 free, k the k-th action), ``phases`` (n,) (NaN on free
+    particles), ``latents`` (n, q_max) (NaN-padded; NaN on free particles); ``ess`` the
+    effective sample size before resampling and ``resampled`` whether this step resampled.
+    A selection says what it is part of: ``n_particles`` the size of the whole cloud and
+    ``indices`` (n,) the rows it keeps (ascending), both ``None`` when every particle is here;
+    ``model_mass`` and ``model_count`` (one per model, ``heaviest`` fills them) each model's total
+    weight and number of particles in the whole cloud.
     """
 
     poses: np.ndarray
@@ -103,6 +108,48 @@ class ParticleCloud:
     latents: np.ndarray
     ess: float
     resampled: bool
+    n_particles: int | None = None
+    indices: np.ndarray | None = None
+    model_mass: np.ndarray | None = None
+    model_count: np.ndarray | None = None
+
+    @property
+    def size(self) -> int:
+        """Particles in the whole cloud (``n_particles`` for a selection)."""
+        return len(self.weights) if self.n_particles is None else int(self.n_particles)
+
+    def heaviest(self, k: int, per_model: int, n_models: int) -> ParticleCloud:
+        """The ``k`` heaviest particles, at least ``per_model`` of each model that has particles
+        (all of a model that has fewer; fewer per model where ``per_model`` times the models present
+        exceeds ``k``), in their order in the cloud; ties go to the lower row. The whole cloud's
+        per-model mass and counts (``n_models`` models) come with it. ``k >= `` the cloud's size keeps
+        every particle."""
+        if self.indices is not None:
+            raise ValueError("heaviest() takes a whole cloud, not a selection")
+        n = len(self.weights)
+        ids = np.asarray(self.model_ids, dtype=np.int64)
+        w = np.asarray(self.weights, dtype=float)
+        mass = np.bincount(ids, weights=w, minlength=n_models)
+        count = np.bincount(ids, minlength=n_models)
+        if k >= n:
+            return replace(self, model_mass=mass, model_count=count)
+        else:
+            order = np.lexsort((np.arange(n), -w))  # heaviest first, ties by row
+            present = np.flatnonzero(count)
+            floor = min(per_model, k // max(present.size, 1))
+            rank = np.empty(n, dtype=np.int64)
+            # rank of each particle within its model, in weight order
+            ranked_ids = ids[order]
+            for m in present:
+                rank[order[ranked_ids == m]] = np.arange(count[m])
+            chosen = np.zeros(n, dtype=bool)
+            chosen[rank < floor] = True
+            rest = order[~chosen[order]][: k - int(chosen.sum())]
+            chosen[rest] = True
+            keep = np.flatnonzero(chosen)
+        return ParticleCloud(poses=self.poses[keep], weights=w[keep], model_ids=ids[keep], phases=self.phases[keep],
+                             latents=self.latents[keep], ess=self.ess, resampled=self.resampled, n_particles=n,
+                             indices=keep, model_mass=mass, model_count=count)
 
 
 @dataclass(frozen=True)

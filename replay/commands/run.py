@@ -9,7 +9,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from handreplay.recorder.bundled import DEFAULT_PRIORS, DEMO_RECORDING
-from handreplay.replay.pipeline import Prepared, RunSpec, execute, prepare
+from handreplay.replay.pipeline import KEPT_PARTICLES, KEPT_PER_MODEL, Prepared, RunSpec, execute, prepare
 from handreplay.replay.runner import Summary
 from handreplay.tracking.trackers import DEFAULT_PARTICLES, TRACKERS
 
@@ -45,6 +45,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                       "rerun+http://127.0.0.1:9876/proxy)")
     view.add_argument("--no-rrd", action="store_true", help="no Rerun output")
     p.add_argument("--no-particles", action="store_true", help="leave the particle clouds out of the run file")
+    p.add_argument("--full-particles", action="store_true",
+                   help=f"keep every particle of each cloud (default: the {KEPT_PARTICLES} heaviest, at least "
+                   f"{KEPT_PER_MODEL} of each model; ~{KEPT_PARTICLES * 140 // 1000} kB a frame instead of ~110 kB for 1000)")
     p.add_argument("--no-foxglove", action="store_true",
                    help="leave out the Foxglove views (/tf, /run/scene, /run/keypoints/annotations, /run/scalars)")
     p.add_argument("--scene-particles", type=int, default=0, metavar="K",
@@ -62,6 +65,7 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
     return RunSpec(recording=args.recording, tracker=args.tracker, priors=args.priors, particles=args.particles,
                    seed=args.seed, occlusion=args.occlude, frames=args.frames, out=args.out, rerun=rerun,
                    rrd=args.rrd, connect=args.connect, save_particles=not args.no_particles,
+                   kept_particles=None if args.full_particles else KEPT_PARTICLES,
                    timings=not args.no_timings, foxglove=not args.no_foxglove, scene_particles=args.scene_particles,
                    force=args.force)
 
