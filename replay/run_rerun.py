@@ -64,8 +64,8 @@ if TYPE_CHECKING:
 
 TOP_PARTICLES = 10
 """Particles drawn as skeletons (the heaviest)."""
-TIP_PARTICLES = 200
-"""Particles whose fingertips are drawn (the heaviest)."""
+TIP_PARTICLES = 64
+"""Particles whose fingertips are drawn (the heaviest; a run keeps its 64 heaviest by default)."""
 EVIDENCE_RANGE = (-30.0, 1.0)
 """y range of the relative log-evidence view: a model 30 nats behind the best is out of the race."""
 POSTERIOR_HEIGHT, LABEL_GAP, LABEL_HEIGHT = 100, 6, 14
