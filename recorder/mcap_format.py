@@ -407,6 +407,9 @@ class McapFile:
         self.path = Path(path)
         self.validate_crcs = validate_crcs
         self._file = open_input(self.path, what)
+        self._last_chunk: tuple[int, Chunk] | None = None
+        """The chunk read last: a reader that takes the calibration from the first chunk and then
+        streams the frames from it reads that chunk once, not twice (one chunk in memory)."""
         try:
             self.size = os.fstat(self._file.fileno()).st_size
             self.footer = self._footer()
@@ -550,8 +553,12 @@ class McapFile:
 
     def chunk(self, index: ChunkIndex) -> Chunk:
         """The chunk record an index points at."""
+        if self._last_chunk is not None and self._last_chunk[0] == index.chunk_start_offset:
+            return self._last_chunk[1]
         _, body = self.record_at(index.chunk_start_offset, Opcode.CHUNK, index.chunk_length)
-        return read_chunk_record(body, self.path, index.chunk_start_offset)
+        chunk = read_chunk_record(body, self.path, index.chunk_start_offset)
+        self._last_chunk = (index.chunk_start_offset, chunk)
+        return chunk
 
     def messages(self, channel_ids: Iterable[int]) -> Iterator[Message]:
         """Messages of ``channel_ids`` in log-time order (ties: file order); only their chunks are decompressed.

@@ -86,11 +86,10 @@ def test_the_counter_counts(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> 
     assert counter == [1015]
 
 
-@pytest.mark.xfail(strict=True, reason="the reader reads the chunk holding calibration and shape at open and again "
-                   "for the frames (3.40x before the one-pass CRC+hash landed, 2.40x after); strict: remove this "
-                   "mark when it passes")
 def test_a_full_run_reads_the_recording_at_most_twice(tmp_path: Path, fake: None,  # noqa: F811
                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    # One pass that checks the CRCs and hashes (prepare), one that streams the frames (execute); the chunk
+    # holding the calibration is read once for both (measured: 3.40x before either, 1.93x after).
     counter = _count_reads(monkeypatch, DEMO)
     summary = run(RunSpec(DEMO, "pf", out=tmp_path / "r.run.mcap", rerun="none", timings=False))
     size = DEMO.stat().st_size

@@ -107,3 +107,21 @@ data = "nowhere"
     csv = (docs / "results" / "synthetic_runs.csv").read_bytes()
     assert replay_main(argv) == 0
     assert (docs / "results" / "synthetic_runs.csv").read_bytes() == csv
+
+
+def test_a_worker_with_other_priors_at_the_planned_path_refuses_the_job(tmp_path: Path, fake: None) -> None:  # noqa: F811
+    # Jobs name the priors by path and carry their sha256 from where the grid was made (docs/API.md):
+    # a worker that finds another file at that path must not track with it.
+    import dataclasses
+
+    from handreplay.replay.priors import load_priors, save_priors
+
+    priors = tmp_path / "p.npz"
+    original = load_priors(ROOT / "recordings" / "priors.npz")
+    save_priors(priors, original)
+    jobs = grid([DEMO], ["pf", "lm-free"], ["none"], [0], priors=priors, frames="0:6")
+    save_priors(priors, dataclasses.replace(original, code_version={"other": "build"}), overwrite=True)
+    pf, free = sweep(jobs, tmp_path / "runs", timings=False)
+    assert pf.metrics is None and not pf.ran and not pf.path.exists()
+    assert "the sweep was planned with" in (pf.error or "")
+    assert free.metrics is not None and free.ran  # a tracker without priors does not care
