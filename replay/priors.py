@@ -490,15 +490,23 @@ def summary_lines(priors: Priors, *, max_training: int | None = None) -> list[st
     if gaps:
         lines.append(f"EM vs closed-form ML: largest mean log-likelihood shortfall {max(gaps):.3g} nats per execution")
     lines.append(f"training set: {len(priors.training)} recording(s)")
-    shown = priors.training if max_training is None else priors.training[:max_training]
+
+    def where(t: dict[str, Any]) -> str:
+        dataset = t.get("dataset")
+        return str(dataset.get("path")) if isinstance(dataset, dict) and dataset.get("path") else str(t.get("name", "?"))
+
+    # Listed by path (the dataset's, else the file name), as a reader looks for them; stored in sha256 order.
+    ordered = sorted(priors.training, key=where)
+    shown = ordered if max_training is None else ordered[:max_training]
     versions = sorted({d["version"] for t in priors.training if isinstance(d := t.get("dataset"), dict)
                        and isinstance(d.get("version"), str)})
     if versions:
         lines.append("dataset version(s): " + ", ".join(versions))
     for t in shown:
         dataset = t.get("dataset")
-        where = f"  [dataset {str(dataset.get('version'))[:12]}: {dataset.get('path')}]" if isinstance(dataset, dict) else ""
-        lines.append(f"  {t.get('sha256', '?')}  {t.get('name', '?')}  ({t.get('subject', '?')}, {t.get('executions', '?')} executions){where}")
+        version = f", dataset {str(dataset.get('version'))[:12]}" if isinstance(dataset, dict) else ""
+        lines.append(f"  {where(t)}  ({t.get('subject', '?')}, {t.get('executions', '?')} executions{version})  "
+                     f"sha256 {t.get('sha256', '?')}")
     if len(shown) < len(priors.training):
         lines.append(f"  ... {len(priors.training) - len(shown)} more")
     return lines

@@ -93,3 +93,10 @@ def test_each_kind_of_occlusion_keeps_its_pattern_when_another_is_added() -> Non
     drop = occlusion_mask(parse_occlusion("drop=0.2"), 500, np.random.default_rng(4))
     assert np.array_equal(drop, occlusion_mask(parse_occlusion("drop=0.2,blackouts=0.3:10"), 500,
                                                np.random.default_rng(4)) & drop)
+
+
+@pytest.mark.parametrize("text", ["fingers=2", "blackouts=0.3", "fingers=0.3:"])
+def test_a_window_spec_without_its_length_says_what_it_expected(text: str) -> None:
+    key = text.split("=")[0]
+    with pytest.raises(ValueError, match=rf"expected {key}=RATE:LENGTH, e.g. {key}=0.3:15"):
+        parse_occlusion(text)

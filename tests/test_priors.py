@@ -263,3 +263,19 @@ def test_finger_slice_follows_the_pose_layout() -> None:
 
     names = POSE_NAMES[FINGER_SLICE]
     assert len(names) == N_FINGER_ANGLES and names[0].startswith("thumb") and names[-1].startswith("little")
+
+
+def test_summary_lists_the_training_recordings_by_path(priors) -> None:
+    import dataclasses
+
+    from handreplay.replay.priors import summary_lines
+
+    shuffled = dataclasses.replace(priors, training=[
+        {"name": "b.mcap", "sha256": "0" * 64, "subject": "s", "executions": 1,
+         "dataset": {"version": "v" * 64, "path": "train/b.mcap"}},
+        {"name": "a.mcap", "sha256": "f" * 64, "subject": "s", "executions": 1, "dataset": None},
+        {"name": "c.mcap", "sha256": "1" * 64, "subject": "s", "executions": 1,
+         "dataset": {"version": "v" * 64, "path": "train/c.mcap"}},
+    ])
+    listed = [line.split()[0] for line in summary_lines(shuffled) if ".mcap" in line]
+    assert listed == ["a.mcap", "train/b.mcap", "train/c.mcap"]

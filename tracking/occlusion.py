@@ -109,7 +109,11 @@ def parse_occlusion(text: str) -> OcclusionSpec:
             elif key == "burst":
                 values["burst"] = int(value)
             elif key in ("fingers", "blackouts"):
-                rate, _, length = value.partition(":")
+                rate, colon, length = value.partition(":")
+                if not colon or not length.strip():
+                    raise ValueError(f"occlusion item {item!r}: expected {key}=RATE:LENGTH, e.g. {key}=0.3:15 (windows of "
+                                     f"LENGTH frames, each hiding {'one whole finger' if key == 'fingers' else 'everything'} "
+                                     f"with probability RATE)")
                 values[key] = (float(rate), int(length))
             elif key == "finger":
                 name, _, frames = value.partition("@")
