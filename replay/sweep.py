@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import ctypes
 import multiprocessing
-import sys
 import tempfile
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -25,10 +24,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from handreplay.recorder.dataset import sha256_file
 from handreplay.recorder.errors import InputError
+from handreplay.recorder.progress import progress
 from handreplay.replay.evaluate import RecordingCache, RunMetrics, evaluate_file
 from handreplay.replay.pipeline import RunSpec, execute, prepare
 from handreplay.replay.run_io import read_lineage
@@ -277,7 +276,7 @@ def _on_dask(address: str, jobs: Sequence[Job], order: Sequence[int], runs_dir: 
 def sweep_with_bar(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, scheduler: str | None = None,
                    timings: bool = True, force: bool = False, rrd: bool = False, desc: str = "sweep") -> list[JobResult]:
     """``sweep`` with a progress bar on stderr (runs done / reused)."""
-    with tqdm(total=len(jobs), unit="run", desc=desc, file=sys.stderr, disable=None, leave=False) as bar:
+    with progress(len(jobs), desc, "run") as bar:
         counts = {"ran": 0, "reused": 0}
 
         def tick(result: JobResult) -> None:

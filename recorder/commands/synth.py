@@ -3,15 +3,14 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from tqdm import tqdm
 
 from handreplay.recorder.errors import InputError
 from handreplay.recorder.mcap_io import write_recording
+from handreplay.recorder.progress import progress
 from handreplay.recorder.synth.actions import ACTIONS, describe_actions
 from handreplay.recorder.synth.generator import generate_sequence, make_subject, subject_name
 from handreplay.recorder.synth.presets import DEFAULT_SEED, PRESET_NAMES, PRESETS, SAMPLES, Preset
@@ -85,18 +84,25 @@ def run(args: argparse.Namespace) -> int:
         except OSError as error:
             raise InputError(f"cannot create output directory: {error.strerror}", parent) from None
     frames = 0
-    for job in tqdm(jobs, desc="synth", unit="file", file=sys.stderr, disable=None):
-        p = job.preset
-        recording = generate_sequence(
-            make_subject(job.seed, job.subject, p.settings),
-            p.actions,
-            executions_per_action=p.executions_per_action,
-            extra_info={"preset": p.name},
-        )
-        write_recording(job.path, recording, overwrite=args.force, annotations=p.annotations)
-        frames += recording.n_frames
+    with progress(len(jobs), "synth", "file") as bar:
+        for job in jobs:
+            frames += _write_job(job, args.force)
+            bar.update(1)
     print(f"wrote {len(jobs)} file(s), {frames} frames, to {args.out}")
     return 0
+
+
+def _write_job(job: _Job, force: bool) -> int:
+    """Generate and write one file; its frame count."""
+    p = job.preset
+    recording = generate_sequence(
+        make_subject(job.seed, job.subject, p.settings),
+        p.actions,
+        executions_per_action=p.executions_per_action,
+        extra_info={"preset": p.name},
+    )
+    write_recording(job.path, recording, overwrite=force, annotations=p.annotations)
+    return recording.n_frames
 
 
 def plan_jobs(args: argparse.Namespace) -> list[_Job]:

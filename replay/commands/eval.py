@@ -6,9 +6,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from tqdm import tqdm
 
 from handreplay.recorder.errors import InputError
+from handreplay.recorder.progress import progress
 from handreplay.replay.evaluate import COLUMN_LABELS, TABLE_COLUMNS, aggregate, evaluate, markdown_table, write_outputs
 from handreplay.replay.pipeline import expand_mcaps
 
@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     if args.recordings is not None and not args.recordings.is_dir():
         raise InputError("--recordings: no such directory", args.recordings)
     paths = expand_mcaps(args.runs)
-    with tqdm(total=len(paths), desc="evaluating", unit="run", file=sys.stderr, disable=None, leave=False) as bar:
+    with progress(len(paths), "evaluating", "run") as bar:
         rows = evaluate(paths, args.recordings, progress=bar.update)
     print(markdown_table(aggregate(rows), TABLE_COLUMNS, COLUMN_LABELS))
     if args.out is not None:

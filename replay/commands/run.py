@@ -6,9 +6,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from tqdm import tqdm
 
 from handreplay.recorder.bundled import DEFAULT_PRIORS, DEMO_RECORDING
+from handreplay.recorder.progress import progress
 from handreplay.replay.pipeline import KEPT_PARTICLES, KEPT_PER_MODEL, Prepared, RunSpec, execute, prepare
 from handreplay.replay.runner import Summary
 from handreplay.tracking.trackers import DEFAULT_PARTICLES, TRACKERS
@@ -75,8 +75,8 @@ def run(args: argparse.Namespace) -> int:
     spec = prepared.spec
     _print_notes(prepared.notes)
     before = len(prepared.notes)
-    with tqdm(total=prepared.frame_range[1] - prepared.frame_range[0], unit="frame",
-              desc=f"{spec.tracker} {spec.recording.name}", file=sys.stderr, disable=None, leave=False) as bar:
+    with progress(prepared.frame_range[1] - prepared.frame_range[0], f"{spec.tracker} {spec.recording.name}",
+                  "frame") as bar:
         summary = execute(prepared, progress=bar.update)
     _print_notes(prepared.notes[before:])
     _print_summary(summary, prepared)

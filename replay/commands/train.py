@@ -6,9 +6,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from tqdm import tqdm
 
 from handreplay.recorder.errors import InputError
+from handreplay.recorder.progress import progress
 from handreplay.replay.pipeline import DEFAULT_COMPONENTS, TrainSpec, train
 from handreplay.replay.priors import MAX_FRAMES, load_priors, summary_lines, unconverged_actions
 
@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
     spec = TrainSpec(tuple(args.recordings), args.out, n_components=args.components, variance=args.variance,
                      n_frames=args.frames, seed=args.seed, max_iter=args.max_iter, algorithm=args.em,
                      code_version=args.code_version, force=args.force)
-    with tqdm(desc="reading", unit="file", file=sys.stderr, leave=False, disable=None) as bar:
+    with progress(None, "reading", "file") as bar:
         trained = train(spec, progress=bar.update)
     for note in trained.notes:
         print(f"replay train: {note}", file=sys.stderr)
