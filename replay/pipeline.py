@@ -59,6 +59,10 @@ FILE_BLOCK_FRAMES = 256
 """Frames per Rerun batch when writing an .rrd file."""
 RERUN_MODES = ("file", "spawn", "connect", "none")
 """``RunSpec.rerun``: write an .rrd file, stream to a new or a running viewer, or no Rerun output."""
+KEPT_PARTICLES = 64
+"""Particles of each frame's cloud a run keeps by default: the heaviest, ~9 kB a frame (schemas/RUNS.md)."""
+KEPT_PER_MODEL = 8
+"""Of them, at least this many of each model that has particles, so every hypothesis stays visible."""
 
 
 @dataclass(frozen=True)
@@ -95,8 +99,17 @@ class RunSpec:
         The viewer's URL for ``rerun="connect"`` (e.g. ``rerun+http://127.0.0.1:9876/proxy``).
     save_particles : bool
         Store the particle clouds in the run file (pf trackers).
+    kept_particles : int, optional
+        Keep the ``kept_particles`` heaviest particles of each frame's cloud (at least
+        ``KEPT_PER_MODEL`` of each model that has particles) in the run file and the Rerun log;
+        ``None``: the whole cloud (``--full-particles``). See ``schemas/RUNS.md``.
     timings : bool
         Record compute times; ``False`` records 0 so identical runs give identical bytes.
+    foxglove : bool
+        Also write the Foxglove views into the run file (``/tf``, ``/run/scene``, ``/run/keypoints/annotations``,
+        ``/run/scalars``; ``replay/run_foxglove.py``).
+    scene_particles : int
+        Draw the K heaviest particles as skeletons in ``/run/scene`` (0: estimate and ground truth only).
     force : bool
         Replace existing outputs (inputs are never replaced).
     """
@@ -114,7 +127,10 @@ class RunSpec:
     rrd: Path | None = None
     connect: str | None = None
     save_particles: bool = True
+    kept_particles: int | None = KEPT_PARTICLES
     timings: bool = True
+    foxglove: bool = True
+    scene_particles: int = 0
     force: bool = False
 
     def __post_init__(self) -> None:
@@ -212,8 +228,12 @@ def _check_spec(spec: RunSpec) -> None:
         raise InputError(f"unknown tracker {spec.tracker!r} (one of {', '.join(TRACKERS)})")
     if spec.particles < 1:
         raise InputError(f"--particles must be at least 1, got {spec.particles}")
+    if spec.kept_particles is not None and spec.kept_particles < 1:
+        raise InputError(f"kept_particles must be at least 1 (None keeps the whole cloud), got {spec.kept_particles}")
     if spec.seed < 0:
         raise InputError(f"--seed must be a non-negative integer, got {spec.seed}")
+    if spec.scene_particles < 0:
+        raise InputError(f"--scene-particles must be 0 or more, got {spec.scene_particles}")
     if spec.rerun not in RERUN_MODES:
         raise InputError(f"rerun must be one of {', '.join(RERUN_MODES)}, got {spec.rerun!r}")
     if spec.rerun == "connect" and not spec.connect:
@@ -363,14 +383,15 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
             p.out, lineage=p.lineage, camera=p.reader.camera, model_names=p.tracker.model_names,
             particles=spec.tracker.startswith("pf") and spec.save_particles,
             fits=spec.tracker.startswith("lm"), timings=spec.timings, overwrite=spec.force, inputs=p.inputs,
-            group=group))
+            foxglove=spec.foxglove, scene_particles=spec.scene_particles, shape=p.reader.shape, group=group))
         sinks: list[Any] = [writer]
         logger = _rerun_logger(p, stack, group)
         if logger is not None:
             sinks.append(logger)
         try:
             summary = replay_frames(p.reader.frames(), p.tracker, p.mask, sinks, frame_range=p.frame_range,
-                                    camera_project=p.reader.camera.project, progress=progress)
+                                    camera_project=p.reader.camera.project, progress=progress,
+                                    kept_particles=(spec.kept_particles, KEPT_PER_MODEL))
         except InputError as error:
             raise InputError(error.message, error.path or spec.recording) from None
         if logger is not None:
@@ -392,7 +413,20 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
 
 
 def run(spec: RunSpec, *, progress: Callable[[int], None] | None = None) -> Summary:
-    """``execute(prepare(spec))``: one run, start to end."""
+    """One run, start to end: ``execute(prepare(spec))``.
+
+    Parameters
+    ----------
+    spec : RunSpec
+        The run.
+    progress : callable, optional
+        Called with 1 after each frame.
+
+    Returns
+    -------
+    Summary
+        The run's totals (``to_dict()`` for JSON values).
+    """
     return execute(prepare(spec), progress=progress)
 
 
@@ -406,7 +440,8 @@ def _rerun_logger(p: Prepared, stack: ExitStack, group: OutputGroup) -> Any:
     from handreplay.replay.run_rerun import RerunRunLogger, run_blueprint
 
     stream = open_stream(p.run_id)
-    blueprint = run_blueprint(p.tracker.model_names, p.reader.has_joints)
+    particles = spec.tracker.startswith("pf")
+    blueprint = run_blueprint(p.tracker.model_names, p.reader.has_joints, particles=particles, timings=spec.timings)
     block = FILE_BLOCK_FRAMES
     if spec.rerun == "file":
         assert p.rrd is not None
@@ -436,7 +471,8 @@ def _rerun_logger(p: Prepared, stack: ExitStack, group: OutputGroup) -> Any:
                 raise InputError(f"--connect {spec.connect}: {str(error).splitlines()[0]}") from None
         block = LIVE_BLOCK_FRAMES
     return RerunRunLogger(stream, p.reader.camera, p.tracker.model_names, image_format=p.reader.image_format,
-                          timings=spec.timings, block_frames=block, t0_ns=p.reader.start_ns)
+                          timings=spec.timings, block_frames=block, t0_ns=p.reader.start_ns, shape=p.reader.shape,
+                          has_truth=p.reader.has_joints, particles=particles, frame_range=p.frame_range)
 
 
 def expand_mcaps(items: Iterable[str | os.PathLike[str]]) -> list[Path]:
@@ -518,9 +554,25 @@ class Trained:
 def train(spec: TrainSpec, *, progress: Callable[[int], None] | None = None) -> Trained:
     """Read ``spec.recordings`` (each distinct content once), train priors and save them to ``spec.out``.
 
-    Settings and the output are checked before any recording is read. ``progress`` is called
-    with 1 after each recording read. Raises ``InputError`` (one line) for bad settings, files
-    or outputs.
+    Settings and the output are checked before any recording is read.
+
+    Parameters
+    ----------
+    spec : TrainSpec
+        The recordings, settings and output.
+    progress : callable, optional
+        Called with 1 after each recording read.
+
+    Returns
+    -------
+    Trained
+        The priors, the recordings used and notes for the user (skipped duplicates, changed
+        dataset members).
+
+    Raises
+    ------
+    InputError
+        One line, for bad settings, files or outputs.
     """
     components = spec.n_components if spec.n_components is not None or spec.variance is not None \
         else DEFAULT_COMPONENTS

@@ -437,17 +437,15 @@ def test_a_signal_mid_run_removes_every_temporary_file(tmp_path: Path, sample: P
 
 
 def test_recorder_synth_interrupted_says_so(tmp_path: Path) -> None:
-    import time
-
-    proc = _cli("recorder", "synth", "--out", str(tmp_path / "s.mcap"), "--executions-per-action", "40")
-    time.sleep(3)  # past the imports, inside the synthesis (several seconds)
+    out = tmp_path / "synth"
+    proc = _cli("recorder", "synth", "--out", str(out), "--subjects", "8", "--executions-per-action", "3")
+    _wait_for(lambda: out.is_dir() and any(out.iterdir()))  # the first of eight files is being written
     proc.send_signal(2)
     rc = proc.wait(timeout=60)
     err = proc.stderr.read()  # type: ignore[union-attr]
-    if rc == 0:
-        pytest.skip("synth finished before the signal")
     assert rc == 130 and "interrupted (SIGINT)" in err and "Traceback" not in err, err
     assert _temps(tmp_path) == []
+    assert len(list(out.iterdir())) < 8
 
 
 def test_temporary_files_of_killed_commands_are_named_and_cleaned(tmp_path: Path, dataset_root: Path,

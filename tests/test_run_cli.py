@@ -58,12 +58,14 @@ def test_run_file_holds_every_frame_and_its_lineage(tmp_path: Path) -> None:
     assert run.summary["frames"] == 30 and run.summary["mean_error_mm"] is not None
     with open(out, "rb") as f:
         topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
-    assert topics == {S.TOPIC_CALIBRATION, S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION, S.TOPIC_RUN_PARTICLES}
+    assert topics == {S.TOPIC_CALIBRATION, S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION, S.TOPIC_RUN_PARTICLES,
+                      S.TOPIC_RUN_SCALARS, S.TOPIC_TF, S.TOPIC_RUN_SCENE, S.TOPIC_RUN_ANNOTATIONS}
     entities = set(rrd_columns(rrd))
     for entity in ("world/camera/estimate", "world/camera/occluded", "world/camera/ground_truth",
-                   "world/tracker/joints", "world/tracker/hand", "world/tracker/particles", "posterior/free",
-                   "evidence/free", "error/mpjpe_mm", "tracker/model_id"):
-        assert f"/{entity}" in entities or entity in entities, entity
+                   "world/tracker/joints", "world/tracker/hand", "world/tracker/particles", "world/tracker/fingertips",
+                   "posterior/free", "evidence/free", "error/mpjpe_mm", "tracker/ess", "posterior_bands/image",
+                   "posterior_bands/cursor", "legend", "decisions"):
+        assert f"/{entity}" in entities or f"/{entity} (static)" in entities, entity
 
 
 def test_lm_runs_record_the_per_model_fits(tmp_path: Path) -> None:
@@ -181,14 +183,14 @@ def test_a_killed_run_leaves_a_file_that_recover_salvages_up_to_the_last_chunk(t
     import time
 
     argv = ["-m", "handreplay.replay.cli", "run", str(DEMO), "--tracker", "pf-free", "--particles", "1000", "--frames", "0:300",
-            "--no-rrd", "--no-timings"]
+            "--no-rrd", "--no-timings", "--full-particles"]
     complete = tmp_path / "complete.run.mcap"
     killed = tmp_path / "killed.run.mcap"
     proc = subprocess.Popen([sys.executable, *argv, "--out", str(killed)], cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 120
     partial: list[Path] = []
-    # Particle clouds are ~100 kB a frame: two 4 MB chunks are flushed after ~80 frames.
+    # Whole particle clouds are ~100 kB a frame: two 4 MB chunks are flushed after ~80 frames.
     while time.monotonic() < deadline and proc.poll() is None:
         partial = list(tmp_path.glob(".killed.run.mcap.*.tmp"))
         if partial and partial[0].stat().st_size > 9_000_000:
