@@ -8,14 +8,19 @@ import numpy as np
 import pytest
 
 from handreplay.tracking.metrics import (
+    LOST_ERROR_MM,
+    LOST_MIN_FRAMES,
     Segment,
     action_fraction,
     angle_errors,
     confusion_counts,
     decision_correct,
     joint_errors,
+    lost_frames,
     masked_mean,
     pixel_errors,
+    procrustes_align,
+    procrustes_errors,
     segments,
     switching_latencies,
     wrist_aligned_errors,
@@ -105,3 +110,66 @@ def test_confusion_counts_rows_are_labels_columns_decisions() -> None:
     counts = confusion_counts(labels, decisions, ["free", "a", "b"])
     assert counts.tolist() == [[1, 0, 0], [0, 1, 1], [1, 0, 2]]
     assert counts.sum() == len(labels)
+
+
+def _rotation(rotvec: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(rotvec).as_matrix()
+
+
+def test_procrustes_removes_a_known_similarity_exactly() -> None:
+    truth = _hand(1)
+    R = _rotation(np.array([0.3, -1.2, 0.7]))
+    estimate = 0.6 * truth @ R.T + [0.1, -0.2, 0.4]  # the same hand, smaller, turned and moved
+    assert np.allclose(procrustes_align(estimate, truth), truth, atol=1e-12)
+    assert np.allclose(procrustes_errors(estimate, truth), 0.0, atol=1e-12)
+    assert joint_errors(estimate, truth).mean() > 0.05
+
+
+def test_procrustes_residual_matches_scipy_procrustes_disparity() -> None:
+    # scipy.spatial.procrustes scales both sets to unit norm and reports the residual sum of squares
+    # of the second after the optimal similarity onto the first: ours, in the truth's norm, divided.
+    from scipy.spatial import procrustes
+
+    rng = np.random.default_rng(3)
+    for seed in range(5):
+        truth = _hand(seed)
+        R = _rotation(rng.normal(size=3))
+        estimate = 1.3 * truth @ R.T + 0.004 * rng.normal(size=(21, 3)) + rng.normal(size=3)
+        _, _, disparity = procrustes(truth, estimate)
+        residual = np.sum((procrustes_align(estimate, truth) - truth) ** 2)
+        centred = truth - truth.mean(axis=0)
+        assert residual / np.sum(centred**2) == pytest.approx(disparity, rel=1e-9)
+
+
+def test_procrustes_of_a_hand_computed_case() -> None:
+    # A cross in the xy plane; the estimate stretches its x arm to twice the length. By symmetry the
+    # best rotation is the identity (X^T Y = diag(4, 2, 0)) and the best scale tr(X^T Y) / |X|^2 =
+    # (2 + 2 + 1 + 1) / (4 + 4 + 1 + 1) = 0.6: the x arm lands at +-1.2 (error 0.2), the y arm at
+    # +-0.6 (error 0.4), so the PA error is 0.3 on average.
+    truth = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0]])
+    estimate = np.array([[2.0, 0, 0], [-2.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0]]) + [0.5, 0.5, 3.0]
+    assert np.allclose(procrustes_align(estimate, truth), 0.6 * (estimate - estimate.mean(axis=0)))
+    assert np.allclose(procrustes_errors(estimate, truth), [0.2, 0.2, 0.4, 0.4])
+
+
+def test_procrustes_never_reflects_and_batches_over_frames() -> None:
+    truth = _hand(4)
+    mirrored = truth * [-1.0, 1.0, 1.0]  # a left hand: no rotation makes it the right one
+    errors = procrustes_errors(np.stack([truth, mirrored]), np.stack([truth, truth]))
+    assert errors.shape == (2, 21)
+    assert np.allclose(errors[0], 0.0, atol=1e-12) and errors[1].mean() > 0.005
+
+
+def test_lost_frames_need_a_long_enough_run_above_the_threshold() -> None:
+    err = np.full(40, 5.0)
+    err[3:12] = 50.0  # 9 frames: a glitch, not a lost track
+    err[20:30] = 31.0  # 10 frames: lost
+    err[35] = np.nan
+    lost = lost_frames(err)
+    assert not lost[3:12].any()
+    assert lost[20:30].all() and lost.sum() == 10
+    assert lost_frames(np.full(12, 30.0)).sum() == 0  # "above" is strict
+    assert lost_frames(np.full(12, 40.0), min_frames=13).sum() == 0
+    assert LOST_ERROR_MM == 30.0 and LOST_MIN_FRAMES == 10

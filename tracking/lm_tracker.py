@@ -256,6 +256,18 @@ class LMTracker:
             raise RuntimeError("call start() before step()")
         return self._track(observation)
 
+    def relocate(self, pose: np.ndarray, shape: HandShape | None = None) -> None:
+        """Continue the track from ``pose`` (27,), under ``shape`` when given, on the next step.
+
+        The free fit's anchor moves to ``pose``; the actions' phases, latents and deviations stay.
+        Used by ``tracking.supervisor`` to recover a lost track and to apply a new shape estimate.
+        """
+        if not hasattr(self, "_pose"):
+            raise RuntimeError("call start() before relocate()")
+        if shape is not None:
+            self.shape = shape
+        self._pose = clip_to_limits(np.asarray(pose, dtype=float))
+
     def _track(self, obs: Observation) -> Estimate:
         free = self._fit_free(obs)
         h = np.einsum("ri,ri->i", free.jac[: free.n_data, _N_GLOBAL:], free.jac[: free.n_data, _N_GLOBAL:])

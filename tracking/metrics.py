@@ -32,6 +32,64 @@ def wrist_aligned_errors(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return joint_errors(estimate - estimate[..., :1, :], truth - truth[..., :1, :])
 
 
+def procrustes_align(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """``estimate`` (..., 21, 3) moved by the similarity (scale s > 0, rotation R, translation t) that
+    minimises sum_k |s R x_k + t - y_k|^2 onto ``truth`` (Umeyama 1991, "Least-squares estimation of
+    transformation parameters between two point patterns"), per frame; proper rotations only.
+
+    With centred points X, Y (rows) and the SVD X^T Y = U D V^T: R = V S U^T with S = diag(1, 1,
+    sign det(V U^T)), s = tr(D S) / |X|_F^2, t = mean(y) - s R mean(x).
+    """
+    X = np.asarray(estimate, dtype=float)
+    Y = np.asarray(truth, dtype=float)
+    mx = X.mean(axis=-2, keepdims=True)
+    my = Y.mean(axis=-2, keepdims=True)
+    Xc, Yc = X - mx, Y - my
+    U, D, Vt = np.linalg.svd(np.swapaxes(Xc, -1, -2) @ Yc)
+    V = np.swapaxes(Vt, -1, -2)
+    sign = np.sign(np.linalg.det(V @ np.swapaxes(U, -1, -2)))
+    sign = np.where(sign == 0.0, 1.0, sign)
+    S = np.ones(D.shape)
+    S[..., 2] = sign
+    R = (V * S[..., None, :]) @ np.swapaxes(U, -1, -2)
+    norm = np.einsum("...ki,...ki->...", Xc, Xc)
+    scale = np.einsum("...i,...i->...", D, S) / np.where(norm > 0, norm, 1.0)
+    return scale[..., None, None] * (Xc @ np.swapaxes(R, -1, -2)) + my
+
+
+def procrustes_errors(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """``joint_errors`` (..., 21) after ``procrustes_align``: the PA-MPJPE of the hand-pose literature.
+
+    Scale, rotation and translation of the whole hand are removed, so what remains is the error of
+    its articulation and proportions, free of the size-depth ambiguity of a single camera.
+    """
+    return joint_errors(procrustes_align(estimate, truth), truth)
+
+
+LOST_ERROR_MM = 30.0
+"""A frame is off track when its wrist-aligned error (mean over keypoints 1-20) exceeds this (mm)."""
+LOST_MIN_FRAMES = 10
+"""A track is lost where at least this many consecutive frames are off track (a third of a second at 30 fps)."""
+
+
+def lost_frames(frame_errors_mm: np.ndarray, threshold_mm: float = LOST_ERROR_MM,
+                min_frames: int = LOST_MIN_FRAMES) -> np.ndarray:
+    """(T,) bool: frames inside a run of at least ``min_frames`` consecutive frames whose error (mm)
+    exceeds ``threshold_mm`` (NaN counts as not exceeding). A sequence has lost its track when any
+    frame is True."""
+    above = np.asarray(frame_errors_mm, dtype=float) > threshold_mm
+    out = np.zeros(above.shape, dtype=bool)
+    start = None
+    for t, a in enumerate([*above.tolist(), False]):
+        if a and start is None:
+            start = t
+        elif not a and start is not None:
+            if t - start >= min_frames:
+                out[start:t] = True
+            start = None
+    return out
+
+
 def pixel_errors(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """Distance in pixels (..., 21) between estimated and reference keypoints (..., 21, 2)."""
     return np.linalg.norm(np.asarray(estimate, dtype=float) - np.asarray(truth, dtype=float), axis=-1)

@@ -78,7 +78,7 @@ from handreplay.tracking.hand_model import (
 from handreplay.tracking.keypoint_fit import DEFAULT_SIGMA_PX, initial_pose, log_likelihood
 from handreplay.tracking.motion_model import MotionModel
 from handreplay.tracking.resampling import stratified_systematic_resample
-from handreplay.tracking.rotations import quat_multiply, quat_to_rotvec
+from handreplay.tracking.rotations import quat_multiply, quat_to_matrix, quat_to_rotvec
 from handreplay.tracking.switching import SwitchingCriterion, SwitchingSettings
 from handreplay.tracking.tracker import (
     MODEL_FREE,
@@ -370,6 +370,38 @@ class ParticleFilter:
         self._laplace = None
         self._fresh = True
         return self._weigh_and_report(observation, np.zeros(len(self.model_names)))
+
+    def relocate(self, pose: np.ndarray, shape: HandShape | None = None) -> None:
+        """Continue the track from ``pose`` (27,), under ``shape`` when given, on the next step.
+
+        The cloud moves so that the last estimate becomes ``pose``: every particle's global pose by
+        the same rigid motion (and the models' last optima with it), free particles' angles by the
+        same offset within the limits; models, phases, latents and weights stay. Used by
+        ``tracking.supervisor`` to recover a lost track and to apply a new shape estimate.
+        """
+        if not hasattr(self, "_x"):
+            raise RuntimeError("call start() before relocate()")
+        if shape is not None:
+            self.shape = shape
+        pose = np.asarray(pose, dtype=float)
+        old = self._estimate_pose
+        dq = quat_multiply(pose[3:7], old[3:7] * _CONJ)  # rotation taking the old estimate to the new
+        dq /= np.linalg.norm(dq)
+        dangles = pose[7:] - old[7:]
+
+        def moved(x: np.ndarray, free: np.ndarray) -> np.ndarray:
+            x = np.array(x, dtype=float)
+            R = quat_to_matrix(dq)
+            x[..., 0:3] = pose[0:3] + (x[..., 0:3] - old[0:3]) @ R.T
+            q = quat_multiply(np.broadcast_to(dq, x[..., 3:7].shape), x[..., 3:7])
+            x[..., 3:7] = q / np.linalg.norm(q, axis=-1, keepdims=True)
+            x[..., 7:] = np.where(free[..., None], np.clip(x[..., 7:] + dangles, _ANGLE_LO, _ANGLE_HI), x[..., 7:])
+            return x
+
+        self._x = moved(self._x, self._mid == 0)
+        self._optimum = {m: (moved(p, np.array(m == 0)), mu, a) for m, (p, mu, a) in self._optimum.items()}
+        self._free_angles = np.clip(self._free_angles + dangles, _ANGLE_LO, _ANGLE_HI)
+        self._estimate_pose = pose.copy()
 
     def step(self, observation: Observation) -> Estimate:
         if not hasattr(self, "_x"):
@@ -679,6 +711,7 @@ class ParticleFilter:
                 pose, mu, a = self._refined(observation, chosen, pose, mu, a)
         else:
             pose, mu, a = (v[0] for v in self._model_means(wn, np.array([chosen])))
+        self._estimate_pose = np.array(pose, dtype=float)
         joints = forward_kinematics(pose, self.shape)
         act = self._mid > 0
         latents = np.where(act[:, None] & (np.arange(self._q)[None, :] < self._q_of[self._mid][:, None]), self._a, np.nan)

@@ -19,7 +19,8 @@ from typing import Protocol
 
 import numpy as np
 
-from handreplay.tracking.hand_model import N_FINGER_ANGLES, N_KEYPOINTS, N_POSE
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import N_FINGER_ANGLES, N_KEYPOINTS, N_POSE, HandShape
 from handreplay.tracking.motion_model import MotionModel
 
 MODEL_FREE = "free"
@@ -121,13 +122,58 @@ class ModelFit:
 
 
 @dataclass(frozen=True)
+class ShapeChange:
+    """The hand shape a tracker uses from this frame on (``tracking.supervisor``).
+
+    ``source``: ``recording`` (the recording's ``/hand/shape``), ``default`` (the default adult
+    hand) or ``estimate`` (from the keypoints, ``tracking.shape_fit``); ``coordinates`` the shape
+    model's [log hand length, proportions] where it comes from the model. The remaining fields
+    describe the bundle adjustment behind an estimated update (NaN / empty on the first frame).
+    """
+
+    shape: HandShape
+    source: str
+    coordinates: np.ndarray | None = None
+    frames: int = 0
+    """Frames all bundle adjustments so far used."""
+    pixel_error: float = float("nan")
+    """Mean pixel error of the last window's visible keypoints after the adjustment."""
+    start_pixel_error: float = float("nan")
+    """The same with the previous shape and the tracker's poses."""
+    posterior_std_ratio: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """Per proportion: posterior std / prior std (1: the keypoints have not told it apart)."""
+
+
+@dataclass(frozen=True)
+class Recovery:
+    """A lost track detected on this frame and what replaced it (``tracking.recovery``).
+
+    ``reason`` names the check that fired (``residual``, ``coverage``, ``implausible``, ``periodic``);
+    ``pose`` is the pose the track continues from (the frame's estimate); the costs are this frame's
+    robust keypoint cost (``keypoint_fit.log_likelihood``, negated) of the tracker's estimate and of
+    the hypothesis kept; ``hypotheses`` how many poses were compared.
+    """
+
+    reason: str
+    pose: np.ndarray
+    previous_pose: np.ndarray
+    cost_before: float
+    cost_after: float
+    pixel_error_before: float
+    pixel_error_after: float
+    hypotheses: int
+    detail: str = ""
+
+
+@dataclass(frozen=True)
 class Estimate:
     """What a tracker reports for one frame.
 
     ``pose`` (27,), ``joints`` (21, 3) metres in the camera frame and ``keypoints`` (21, 2)
     pixels are the estimate; ``model`` the model it comes from, with its ``phase`` (NaN when
     free) and ``latent`` (q,) (empty when free). ``particles`` is set by particle filters,
-    ``fits`` (model name -> ModelFit) by least-squares trackers.
+    ``fits`` (model name -> ModelFit) by least-squares trackers; ``shape_change`` and
+    ``recovery`` by ``tracking.supervisor``.
     """
 
     pose: np.ndarray
@@ -139,6 +185,10 @@ class Estimate:
     decision: Decision
     particles: ParticleCloud | None = None
     fits: Mapping[str, ModelFit] | None = None
+    shape_change: ShapeChange | None = None
+    """Set on the frames where the tracker's hand shape changes (the first and each update)."""
+    recovery: Recovery | None = None
+    """Set on the frames where a lost track was detected and recovered."""
 
     def __post_init__(self) -> None:
         if np.shape(self.pose) != (N_POSE,) or np.shape(self.joints) != (N_KEYPOINTS, 3):
@@ -174,4 +224,16 @@ class Tracker(Protocol):
 
     def settings(self) -> dict[str, object]:
         """Every setting that changes the output, JSON-serialisable (recorded in the run)."""
+        ...
+
+
+class RelocatableTracker(Tracker, Protocol):
+    """A tracker that ``tracking.supervisor`` can drive: its camera and shape, and a way to move its track."""
+
+    camera: Camera
+    shape: HandShape
+    """The hand shape it uses; read afresh on every step."""
+
+    def relocate(self, pose: np.ndarray, shape: HandShape | None = None) -> None:
+        """Continue the track from ``pose`` (27,) (under ``shape`` when given) on the next step."""
         ...

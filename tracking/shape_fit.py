@@ -1,0 +1,347 @@
+"""Hand shape from 2D keypoints: bundle adjustment of a shape and the poses of a window of frames.
+
+``bundle_adjust`` minimises, over the shape coordinates c of a ``ShapeModel`` and the poses
+x_1..x_W of W frames,
+
+    E(c, x) = sum_f sum_j c_fj log(1 + |u_j(x_f; shape(c)) - z_fj|^2 / s^2)           (keypoints)
+            + 1/2 sum_f |theta_f - theta0_f|^2 / sigma_theta^2                         (pose prior)
+            + 1/2 (c - m)^T Lambda (c - m)                                              (shape prior)
+
+with the robust, confidence-weighted keypoint cost every tracker shares
+(``keypoint_fit.log_likelihood``), a weak pull of each frame's finger angles to where they started
+(it keeps hidden fingers where the tracker had them) and a Gaussian prior on the coordinates (the
+model's prior, or the posterior of earlier windows). Damped Gauss-Newton on the IRLS model of the
+Cauchy cost, as ``keypoint_fit.fit_keypoints``: pose steps on the 26-DoF local increment of
+``hand_model.apply_increment`` (angles clipped to the joint limits), the shape step on c. The
+normal equations have the block-arrow structure of bundle adjustment (Triggs et al. 2000,
+"Bundle adjustment: a modern synthesis", section 6.1): each frame's 26 x 26 block couples only to
+the shape, so the poses are eliminated frame by frame (Schur complement)
+
+    S = H_cc - sum_f H_fc^T H_ff^-1 H_fc,     S dc = -(g_c - sum_f H_fc^T H_ff^-1 g_f),
+    dx_f = -H_ff^-1 (g_f + H_fc dc),
+
+and only the small k x k system S is solved jointly. The derivatives of the keypoints with respect
+to c are central differences (the shape enters the kinematics through rest rotations and
+renormalisation; k is small). ``S`` at the optimum, less the prior, is the information the window's
+keypoints carry about the shape (returned, so that windows accumulate).
+
+What one camera cannot see: the data term is exactly invariant to scaling the hand and its
+translation together, (log size + log k, t k) (``shape_model`` module docstring). The log size is
+therefore never estimated from keypoints: it stays where it is given (the model's prior mean, or a
+size the user measured), which is the maximum a posteriori value, since its posterior equals its
+prior. Depth then carries the relative size error. The proportions are observable from frames of
+different poses, the more so the more the poses vary; ``ShapeEstimator`` reports their posterior
+spread against the prior's.
+
+``ShapeEstimator`` runs this online: the first bundle adjustment over the first ``first_frames``
+usable frames, then one every ``window`` further usable frames (every ``stride``-th frame kept as a
+keyframe), each starting from and regularised by the posterior so far (information accumulates with
+``forgetting`` per window), so the shape is refined ever more slowly as evidence accumulates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import (
+    N_INCREMENT,
+    POSE_LOWER,
+    POSE_UPPER,
+    HandShape,
+    apply_increment,
+    project_keypoints,
+    projected_jacobian_local,
+)
+from handreplay.tracking.keypoint_fit import DEFAULT_SIGMA_PX, MIN_DEPTH
+from handreplay.tracking.shape_model import ShapeModel
+from handreplay.tracking.tracker import Observation
+
+
+@dataclass(frozen=True)
+class BundleResult:
+    """The optimum of one bundle adjustment."""
+
+    coordinates: np.ndarray
+    """(1 + k,) shape coordinates [log size, a_1..a_k]; the log size as given."""
+    poses: np.ndarray
+    """(W, 27) poses of the window's frames under ``shape``."""
+    shape: HandShape
+    information: np.ndarray
+    """(k, k) information of the window's keypoints about the proportions a (Schur complement at the
+    optimum, prior excluded; poses marginalised)."""
+    cost: float
+    """Keypoint part of E at the optimum."""
+    start_cost: float
+    """Keypoint part of E at the start (given shape and poses)."""
+    pixel_error: float
+    """Mean pixel distance of the visible keypoints at the optimum."""
+    iterations: int
+
+
+def _robust(d: np.ndarray, conf: np.ndarray, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Cauchy cost per frame (W,) and IRLS weights c / (1 + e) (W, 21) of residuals (W, 21, 2)."""
+    e = np.einsum("wjk,wjk->wj", d, d) / (sigma_px * sigma_px)
+    return np.sum(conf * np.log1p(e), axis=1), conf / (1.0 + e)
+
+
+def _shape_columns(poses: np.ndarray, camera: Camera, model: ShapeModel, c: np.ndarray, free: np.ndarray,
+                   step: float) -> np.ndarray:
+    """d pixels / d c[free] by central differences, (W, 42, n_free)."""
+    out = np.empty((poses.shape[0], 42, free.size))
+    for col, i in enumerate(free):
+        e = np.zeros_like(c)
+        e[i] = step
+        hi = project_keypoints(poses, camera, model.shape(c + e))
+        lo = project_keypoints(poses, camera, model.shape(c - e))
+        out[:, :, col] = ((hi - lo) / (2.0 * step)).reshape(-1, 42)
+    return out
+
+
+def bundle_adjust(
+    poses: np.ndarray,
+    keypoints: np.ndarray,
+    confidence: np.ndarray,
+    camera: Camera,
+    model: ShapeModel,
+    coordinates: np.ndarray,
+    prior_mean: np.ndarray | None = None,
+    prior_information: np.ndarray | None = None,
+    *,
+    estimate_size: bool = False,
+    sigma_px: float = DEFAULT_SIGMA_PX,
+    angle_sigma: float = 0.5,
+    iterations: int = 15,
+    tolerance: float = 1e-4,
+    step: float = 1e-4,
+) -> BundleResult:
+    """Fit the shape coordinates and the W poses (W, 27) to W frames of keypoints (module docstring).
+
+    ``keypoints`` (W, 21, 2) px and ``confidence`` (W, 21) (0: hidden). The shape prior is
+    N(``prior_mean``, ``prior_information``^-1) over the proportions a (default: the model's prior);
+    ``coordinates`` (1 + k,) is the start. The log size stays at ``coordinates[0]`` unless
+    ``estimate_size`` (then it has the model's size prior; the keypoints cannot move it, which the
+    tests check). Stops after ``iterations`` or when an accepted step lowers E by less than
+    ``tolerance`` (relative).
+    """
+    x = np.array(np.atleast_2d(poses), dtype=float)
+    z = np.asarray(keypoints, dtype=float)
+    conf = np.asarray(confidence, dtype=float)
+    W = x.shape[0]
+    if z.shape != (W, 21, 2) or conf.shape != (W, 21):
+        raise ValueError(f"keypoints (W, 21, 2) and confidence (W, 21) must match {W} poses, got {z.shape}, {conf.shape}")
+    z = np.where(conf[..., None] > 0, z, 0.0)
+    c = np.array(coordinates, dtype=float)
+    k = model.n_coordinates - 1
+    mean = np.zeros(k) if prior_mean is None else np.asarray(prior_mean, dtype=float)
+    info0 = np.diag(model.prior_precision()[1:]) if prior_information is None else np.asarray(prior_information, float)
+    free = np.arange(0 if estimate_size else 1, k + 1)
+    # The prior over the free coordinates (the size's own prior only when it is estimated).
+    P = np.zeros((free.size, free.size))
+    P[-k:, -k:] = info0
+    centre = np.concatenate([[model.log_size_mean_], mean])[free]
+    if estimate_size:
+        P[0, 0] = model.prior_precision()[0]
+    theta0 = x[:, 7:].copy()
+    w_theta = 1.0 / angle_sigma**2
+
+    def total(xs: np.ndarray, cs: np.ndarray) -> tuple[float, float]:
+        data, _ = _robust(project_keypoints(xs, camera, model.shape(cs)) - z, conf, sigma_px)
+        dc = cs[free] - centre
+        dt = xs[:, 7:] - theta0
+        return float(data.sum()), float(data.sum() + 0.5 * dc @ P @ dc + 0.5 * w_theta * np.sum(dt * dt))
+
+    data_cost, cost = total(x, c)
+    start_cost = data_cost
+    lam = 1e-3
+    n_iter = 0
+    # The shape columns once, at the start: they change little while the poses move from the
+    # tracker's optimum to the window's (every step is still accepted on the exact cost).
+    Js = _shape_columns(x, camera, model, c, free, step)
+    for n_iter in range(1, iterations + 1):
+        shape = model.shape(c)
+        uv, Jp = projected_jacobian_local(x, camera, shape)
+        d = (uv - z).reshape(W, 42)
+        _, wk = _robust(uv - z, conf, sigma_px)
+        ww = 2.0 * np.repeat(wk, 2, axis=1) / (sigma_px * sigma_px)  # (W, 42)
+        Jp = Jp.reshape(W, 42, N_INCREMENT)
+        Hpp = np.einsum("wri,wr,wrj->wij", Jp, ww, Jp)
+        Hpp[:, 6:, 6:] += w_theta * np.eye(20)
+        Hps = np.einsum("wri,wr,wrj->wij", Jp, ww, Js)
+        Hss = np.einsum("wri,wr,wrj->ij", Js, ww, Js) + P
+        gp = np.einsum("wri,wr,wr->wi", Jp, ww, d)
+        gp[:, 6:] += w_theta * (x[:, 7:] - theta0)
+        gs = np.einsum("wri,wr,wr->i", Js, ww, d) + P @ (c[free] - centre)
+        converged = True
+        while lam < 1e8:
+            App = Hpp + lam * (np.einsum("wii->wi", Hpp)[:, :, None] * np.eye(N_INCREMENT) + 1e-9 * np.eye(N_INCREMENT))
+            Ass = Hss + lam * np.diag(np.diag(Hss) + 1e-9)
+            X = np.linalg.solve(App, np.concatenate([Hps, gp[..., None]], axis=2))
+            S = Ass - np.einsum("wic,wid->cd", Hps, X[:, :, :-1])
+            b = gs - np.einsum("wic,wi->c", Hps, X[:, :, -1])
+            dc = -np.linalg.solve(S, b)
+            dp = -(X[:, :, -1] + np.einsum("wic,c->wi", X[:, :, :-1], dc))
+            c_trial = c.copy()
+            c_trial[free] += dc
+            x_trial = apply_increment(x, dp)
+            x_trial[:, 7:] = np.clip(x_trial[:, 7:], POSE_LOWER[7:], POSE_UPPER[7:])
+            trial_data, trial_cost = total(x_trial, c_trial) if np.all(x_trial[:, 2] > MIN_DEPTH) else (0.0, np.inf)
+            if trial_cost < cost:
+                converged = cost - trial_cost <= tolerance * cost
+                x, c, cost, data_cost = x_trial, c_trial, trial_cost, trial_data
+                lam = max(lam * 0.3, 1e-9)
+                break
+            lam *= 10.0
+        if converged:
+            break
+    shape = model.shape(c)
+    information = _information(x, z, conf, camera, shape, Js[:, :, free.size - k:], sigma_px, w_theta)
+    uv = project_keypoints(x, camera, shape)
+    vis = conf > 0
+    px = float(np.linalg.norm(uv - z, axis=-1)[vis].mean()) if vis.any() else float("nan")
+    return BundleResult(coordinates=c, poses=x, shape=shape, information=information, cost=data_cost,
+                        start_cost=start_cost, pixel_error=px, iterations=n_iter)
+
+
+def _information(x: np.ndarray, z: np.ndarray, conf: np.ndarray, camera: Camera, shape: HandShape, Js: np.ndarray,
+                 sigma_px: float, w_theta: float) -> np.ndarray:
+    """The keypoints' information about the proportions (columns ``Js`` (W, 42, k)) with the poses
+    marginalised (Schur complement)."""
+    W = x.shape[0]
+    uv, Jp = projected_jacobian_local(x, camera, shape)
+    _, wk = _robust(uv - z, conf, sigma_px)
+    ww = 2.0 * np.repeat(wk, 2, axis=1) / (sigma_px * sigma_px)
+    Jp = Jp.reshape(W, 42, N_INCREMENT)
+    Hpp = np.einsum("wri,wr,wrj->wij", Jp, ww, Jp)
+    Hpp[:, 6:, 6:] += w_theta * np.eye(20)
+    Hpp += 1e-9 * np.eye(N_INCREMENT)
+    Hps = np.einsum("wri,wr,wrj->wij", Jp, ww, Js)
+    Hss = np.einsum("wri,wr,wrj->ij", Js, ww, Js)
+    S = Hss - np.einsum("wic,wid->cd", Hps, np.linalg.solve(Hpp, Hps))
+    return 0.5 * (S + S.T)
+
+
+@dataclass(frozen=True)
+class ShapeUpdate:
+    """A new shape from one bundle adjustment (``ShapeEstimator.observe``)."""
+
+    shape: HandShape
+    coordinates: np.ndarray
+    """(1 + k,) [log size, a_1..a_k]."""
+    pose: np.ndarray
+    """(27,) the last window frame's pose under the new shape (the frame ``observe`` was given)."""
+    frames: int
+    """Frames used by all bundle adjustments so far."""
+    window: int
+    """Frames in this bundle adjustment."""
+    pixel_error: float
+    """Mean pixel error of the window's visible keypoints after the adjustment."""
+    start_pixel_error: float
+    """The same before it (the tracker's poses with the previous shape)."""
+    posterior_std_ratio: np.ndarray
+    """(k,) posterior std of each proportion over its prior std: 1 = the keypoints said nothing."""
+    size_observed: bool = False
+    """False: the size is the prior's (one camera cannot see it), or the one the user gave."""
+
+
+class ShapeEstimator:
+    """Online shape estimation by repeated bundle adjustment (module docstring).
+
+    ``observe(pose, observation)`` takes each frame the tracker estimated (its pose under the current
+    ``shape``); a frame showing fewer than ``min_visible`` keypoints is not used. It returns a
+    ``ShapeUpdate`` on frames that complete a window (the caller then moves the tracker to the update's
+    pose and shape), else None. ``size``: a known hand length (m) instead of the prior mean.
+    """
+
+    def __init__(self, model: ShapeModel, camera: Camera, *, first_frames: int = 10, window: int = 10,
+                 stride: int = 3, min_visible: int = 15, forgetting: float = 1.0, size: float | None = None,
+                 max_pixel_error: float = 4.0, sigma_px: float = DEFAULT_SIGMA_PX, angle_sigma: float = 0.5,
+                 iterations: int = 10, max_windows: int | None = None) -> None:
+        if first_frames < 1 or window < 1 or stride < 1 or not 0.0 < forgetting <= 1.0:
+            raise ValueError("first_frames, window and stride must be >= 1 and forgetting in (0, 1]")
+        if size is not None and not size > 0:
+            raise ValueError(f"size must be a positive hand length (m), got {size}")
+        self.model = model
+        self.camera = camera
+        self.first_frames = first_frames
+        self.window = window
+        self.stride = stride
+        self.min_visible = min_visible
+        self.forgetting = forgetting
+        self.size = size
+        self.max_pixel_error = max_pixel_error
+        self.sigma_px = sigma_px
+        self.angle_sigma = angle_sigma
+        self.iterations = iterations
+        self.max_windows = max_windows
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the prior: no frames seen."""
+        c = self.model.prior_mean()
+        if self.size is not None:
+            c[0] = np.log(self.size)
+        self.coordinates_ = c
+        self.shape_ = self.model.shape(c)
+        k = self.model.n_coordinates - 1
+        self.information_ = np.zeros((k, k))
+        self.frames_ = 0
+        self.windows_ = 0
+        self._buffer: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._seen = 0
+
+    @property
+    def shape(self) -> HandShape:
+        return self.shape_
+
+    def settings(self) -> dict[str, object]:
+        return {"first_frames": self.first_frames, "window": self.window, "stride": self.stride,
+                "min_visible": self.min_visible, "forgetting": self.forgetting, "size": self.size,
+                "max_pixel_error": self.max_pixel_error, "sigma_px": self.sigma_px, "angle_sigma": self.angle_sigma,
+                "iterations": self.iterations, "max_windows": self.max_windows}
+
+    def discard(self) -> None:
+        """Forget the frames buffered since the last adjustment (their poses belong to a lost track)."""
+        self._buffer.clear()
+
+    def observe(self, pose: np.ndarray, observation: Observation) -> ShapeUpdate | None:
+        if self.max_windows is not None and self.windows_ >= self.max_windows:
+            return None
+        if observation.n_visible < self.min_visible:
+            return None
+        first = self.windows_ == 0
+        self._seen += 1
+        if not first and (self._seen - 1) % self.stride:
+            return None
+        self._buffer.append((np.asarray(pose, dtype=float).copy(), observation.keypoints, observation.confidence))
+        if len(self._buffer) < (self.first_frames if first else self.window):
+            return None
+        poses = np.array([b[0] for b in self._buffer])
+        kp = np.array([b[1] for b in self._buffer])
+        conf = np.array([b[2] for b in self._buffer])
+        self._buffer.clear()
+        k = self.model.n_coordinates - 1
+        prior_info = np.diag(self.model.prior_precision()[1:]) + self.information_
+        result = bundle_adjust(poses, kp, conf, self.camera, self.model, self.coordinates_, self.coordinates_[1:],
+                               prior_info, sigma_px=self.sigma_px, angle_sigma=self.angle_sigma,
+                               iterations=self.iterations)
+        vis = conf > 0
+        start_px = float(np.linalg.norm(project_keypoints(poses, self.camera, self.shape_) - kp, axis=-1)[vis].mean())
+        if not result.pixel_error <= self.max_pixel_error:
+            # Poses that fit this badly belong to a lost track: learn nothing from them.
+            return None
+        self.windows_ += 1
+        self.frames_ += poses.shape[0]
+        self.information_ = self.forgetting * self.information_ + result.information
+        self.coordinates_ = result.coordinates
+        self.shape_ = result.shape
+        post = np.linalg.inv(np.diag(self.model.prior_precision()[1:]) + self.information_)
+        ratio = np.sqrt(np.diag(post) * self.model.prior_precision()[1:])
+        return ShapeUpdate(shape=result.shape, coordinates=result.coordinates.copy(), pose=result.poses[-1].copy(),
+                           frames=self.frames_, window=poses.shape[0], pixel_error=result.pixel_error,
+                           start_pixel_error=start_px, posterior_std_ratio=ratio[:k])
+
+
+__all__ = ["BundleResult", "ShapeEstimator", "ShapeUpdate", "bundle_adjust"]

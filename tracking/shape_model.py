@@ -1,0 +1,206 @@
+"""A low-dimensional model of hand shapes: the log hand size plus PCA of the size-normalised shape.
+
+A ``HandShape`` (``tracking.hand_model``) holds the wrist and the five finger bases in the palm
+frame, the fingers' rest rotations and their 15 bone lengths (joint tilts are not modelled: every
+calibrated and synthetic training shape has none). Its *size* is its ``hand_length()`` L (wrist to
+middle fingertip in the flat hand, the length a person measures with a ruler). The shape vector of
+a shape is
+
+    v(shape) = [wrist / L, bases / L, bone_lengths / L, lever * rest_rotvecs]       (48,)
+
+(positions and lengths in hand lengths, rest rotations in radians times ``lever``, so that a
+rotation counts about as much as the displacement it gives a finger of ``lever`` hand lengths).
+The model is a PCA of v over the training shapes, with the log size as a separate coordinate:
+
+    coordinates c = [log L, a_1 .. a_k],   v = mean + sum_i a_i component_i,
+    shape(c) = unvec(v) scaled so that its hand length is exactly exp(c_0),
+
+and a Gaussian prior: log L ~ N(log_size_mean, log_size_std^2), a_i ~ N(0, variance_i)
+independently. Training weighs every *subject* equally (a subject with 25 calibrated sequences
+counts as much as one with a single shape), so the prior describes the spread of hands between
+people, not between recordings.
+
+Why size is a coordinate of its own: a single pinhole camera sees a hand of size s L at depth s z
+exactly as one of size L at depth z (``HandShape.scaled`` scales about the palm centre, the pose's
+translation, and projection divides by depth). Keypoints alone therefore never determine
+``c_0``; only its prior does (``tracking.shape_fit``). The proportions ``a`` change the image and
+are observable from several frames of different poses.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from handreplay.tracking.hand_model import HandShape
+from handreplay.tracking.rotations import rotvec_to_matrix
+
+DEFAULT_LEVER = 0.5
+"""Hand lengths per radian of rest rotation in the shape vector (a finger is about half the hand)."""
+SHAPE_DIM = 48
+_SLICES = {"wrist": slice(0, 3), "bases": slice(3, 18), "bone_lengths": slice(18, 33), "rest_rotvecs": slice(33, 48)}
+
+
+def shape_vector(shape: HandShape, lever: float = DEFAULT_LEVER) -> tuple[np.ndarray, float]:
+    """(v (48,), hand length L) of ``shape`` (module docstring)."""
+    L = shape.hand_length()
+    v = np.empty(SHAPE_DIM)
+    v[_SLICES["wrist"]] = shape.wrist / L
+    v[_SLICES["bases"]] = shape.bases.ravel() / L
+    v[_SLICES["bone_lengths"]] = shape.bone_lengths.ravel() / L
+    v[_SLICES["rest_rotvecs"]] = lever * shape.rest_rotvecs.ravel()
+    return v, L
+
+
+def shape_from_vector(v: np.ndarray, size: float, lever: float = DEFAULT_LEVER) -> HandShape:
+    """The shape of vector ``v`` (48,) with hand length exactly ``size`` (metres).
+
+    Without joint tilts the flat hand's middle fingertip is its base plus the summed bone lengths
+    along the rest frame's -y axis, so the hand length of ``v`` is computed directly (no kinematics).
+    """
+    v = np.asarray(v, dtype=float)
+    if v.shape != (SHAPE_DIM,):
+        raise ValueError(f"shape vector must have shape ({SHAPE_DIM},), got {v.shape}")
+    wrist = v[_SLICES["wrist"]]
+    bases = v[_SLICES["bases"]].reshape(5, 3)
+    lengths = np.maximum(v[_SLICES["bone_lengths"]].reshape(5, 3), 1e-4)
+    rest = v[_SLICES["rest_rotvecs"]].reshape(5, 3) / lever
+    tip = bases[2] - lengths[2].sum() * rotvec_to_matrix(rest[2])[:, 1]
+    k = float(size) / float(np.linalg.norm(tip - wrist))
+    return HandShape(wrist=wrist * k, bases=bases * k, rest_rotvecs=rest, bone_lengths=lengths * k)
+
+
+class ShapeModel:
+    """PCA shape model with a log-size coordinate and a Gaussian prior (module docstring).
+
+    Constructor arguments are stored as given; ``fit`` sets the learnt attributes (ending in ``_``):
+    ``mean_`` (48,), ``components_`` (k, 48) orthonormal rows, ``variances_`` (k,) the subject-weighted
+    variance along each, ``log_size_mean_``, ``log_size_std_``, ``explained_variance_ratio_`` (k,),
+    ``n_subjects_``, ``n_shapes_``.
+    """
+
+    def __init__(self, n_components: int = 6, lever: float = DEFAULT_LEVER, min_log_size_std: float = 0.03) -> None:
+        self.n_components = n_components
+        self.lever = lever
+        self.min_log_size_std = min_log_size_std
+
+    @property
+    def n_coordinates(self) -> int:
+        """1 (log size) + the number of components."""
+        return 1 + int(self.components_.shape[0])
+
+    def fit(self, shapes: Sequence[HandShape], subjects: Sequence[str] | None = None) -> "ShapeModel":
+        """Learn the model from ``shapes`` of ``subjects`` (one name per shape; default: each its own subject).
+
+        Every subject weighs 1 in the mean, the covariance and the size prior, shared equally by its shapes.
+        The size prior's std is at least ``min_log_size_std`` (a few training subjects of one data set can
+        have nearly equal sizes; people's hands do not).
+        """
+        if len(shapes) < 2:
+            raise ValueError(f"a shape model needs at least 2 shapes, got {len(shapes)}")
+        subjects = [str(i) for i in range(len(shapes))] if subjects is None else [str(s) for s in subjects]
+        if len(subjects) != len(shapes):
+            raise ValueError(f"{len(subjects)} subject names for {len(shapes)} shapes")
+        if not 1 <= int(self.n_components) <= min(len(shapes) - 1, SHAPE_DIM):
+            raise ValueError(f"n_components must be in 1..{min(len(shapes) - 1, SHAPE_DIM)}, got {self.n_components}")
+        if not self.lever > 0:
+            raise ValueError(f"lever must be positive, got {self.lever}")
+        V, L = zip(*(shape_vector(s, self.lever) for s in shapes))
+        V, logL = np.array(V), np.log(np.array(L))
+        names, inverse, counts = np.unique(subjects, return_inverse=True, return_counts=True)
+        w = 1.0 / counts[inverse]
+        w /= w.sum()
+        self.mean_ = w @ V
+        X = (V - self.mean_) * np.sqrt(w)[:, None]
+        _, s, Vt = np.linalg.svd(X, full_matrices=False)
+        k = int(self.n_components)
+        self.components_ = Vt[:k].copy()
+        self.variances_ = s[:k] ** 2
+        self.explained_variance_ratio_ = self.variances_ / float(np.sum(s**2))
+        self.log_size_mean_ = float(w @ logL)
+        self.log_size_std_ = max(float(np.sqrt(w @ (logL - self.log_size_mean_) ** 2)), float(self.min_log_size_std))
+        self.n_subjects_ = int(len(names))
+        self.n_shapes_ = int(len(shapes))
+        return self
+
+    # -- coordinates and shapes
+
+    def shape(self, coordinates: np.ndarray) -> HandShape:
+        """The shape at ``coordinates`` [log size, a_1..a_k]."""
+        c = self._check(coordinates)
+        return shape_from_vector(self.mean_ + c[1:] @ self.components_, float(np.exp(c[0])), self.lever)
+
+    def coordinates(self, shape: HandShape) -> np.ndarray:
+        """Least-squares coordinates of ``shape``: its log size and the projection of its vector."""
+        v, L = shape_vector(shape, self.lever)
+        return np.concatenate([[np.log(L)], self.components_ @ (v - self.mean_)])
+
+    def reconstruction_error(self, shape: HandShape) -> float:
+        """RMS distance (m) between the flat-hand joints of ``shape`` and of its model reconstruction."""
+        from handreplay.tracking.hand_model import forward_kinematics_local
+
+        a = forward_kinematics_local(np.zeros(20), shape)
+        b = forward_kinematics_local(np.zeros(20), self.shape(self.coordinates(shape)))
+        return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=-1))))
+
+    def prior_mean(self) -> np.ndarray:
+        """(1 + k,) prior mean of the coordinates: the mean log size, zero proportions."""
+        return np.concatenate([[self.log_size_mean_], np.zeros(self.components_.shape[0])])
+
+    def prior_precision(self) -> np.ndarray:
+        """(1 + k,) diagonal of the prior's precision (inverse variances)."""
+        return 1.0 / np.concatenate([[self.log_size_std_**2], self.variances_])
+
+    def mean_shape(self) -> HandShape:
+        """The shape at the prior mean: what a tracker uses before it has seen any frame."""
+        return self.shape(self.prior_mean())
+
+    def _check(self, coordinates: np.ndarray) -> np.ndarray:
+        c = np.asarray(coordinates, dtype=float)
+        if c.shape != (self.n_coordinates,) or not np.all(np.isfinite(c)):
+            raise ValueError(f"coordinates must be {self.n_coordinates} finite values, got {c.shape}")
+        return c
+
+    # -- persistence (the arrays a file stores; replay.shape_file reads and writes them)
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Every learnt array and setting as float64 arrays, keyed by name."""
+        return {
+            "mean": self.mean_.copy(),
+            "components": self.components_.copy(),
+            "variances": self.variances_.copy(),
+            "explained_variance_ratio": self.explained_variance_ratio_.copy(),
+            "log_size": np.array([self.log_size_mean_, self.log_size_std_]),
+            "lever": np.array(float(self.lever)),
+            "counts": np.array([self.n_subjects_, self.n_shapes_], dtype=np.float64),
+        }
+
+    @classmethod
+    def from_arrays(cls, d: Mapping[str, np.ndarray]) -> "ShapeModel":
+        """Inverse of ``to_arrays``; ``ValueError`` on missing keys, wrong shapes or non-finite values."""
+        required = ("mean", "components", "variances", "explained_variance_ratio", "log_size", "lever", "counts")
+        missing = [k for k in required if k not in d]
+        if missing:
+            raise ValueError(f"shape model lacks {', '.join(missing)}")
+        a = {k: np.asarray(d[k], dtype=np.float64) for k in required}
+        if not all(np.all(np.isfinite(v)) for v in a.values()):
+            raise ValueError("shape model arrays must be finite")
+        k = a["components"].shape[0] if a["components"].ndim == 2 else -1
+        if (a["mean"].shape != (SHAPE_DIM,) or a["components"].shape != (k, SHAPE_DIM) or k < 1
+                or a["variances"].shape != (k,) or a["explained_variance_ratio"].shape != (k,)
+                or a["log_size"].shape != (2,) or a["lever"].shape != () or a["counts"].shape != (2,)):
+            raise ValueError("shape model arrays have inconsistent shapes")
+        if np.any(a["variances"] <= 0) or a["log_size"][1] <= 0 or a["lever"] <= 0:
+            raise ValueError("shape model variances, size std and lever must be positive")
+        model = cls(n_components=k, lever=float(a["lever"]))
+        model.mean_ = a["mean"]
+        model.components_ = a["components"]
+        model.variances_ = a["variances"]
+        model.explained_variance_ratio_ = a["explained_variance_ratio"]
+        model.log_size_mean_, model.log_size_std_ = float(a["log_size"][0]), float(a["log_size"][1])
+        model.n_subjects_, model.n_shapes_ = int(a["counts"][0]), int(a["counts"][1])
+        return model
+
+
+__all__ = ["DEFAULT_LEVER", "SHAPE_DIM", "ShapeModel", "shape_from_vector", "shape_vector"]

@@ -1,0 +1,110 @@
+"""A tracker driven with an estimated hand shape and lost-track recovery (any tracker of ``trackers``).
+
+``Supervisor`` wraps a tracker (``tracker.Tracker``, with the ``relocate(pose, shape)`` hook of
+``LMTracker`` and ``ParticleFilter``) and, per frame:
+
+1. applies a pending shape update: the tracker continues from the bundle adjustment's pose of the
+   last frame under the new shape (``tracker.relocate``), so that the frame it now tracks is seen
+   with the new shape;
+2. steps the tracker;
+3. asks the ``TrackRecovery`` monitor whether the estimate is a lost track (and with which pose to
+   continue instead: ``tracking.recovery``); a recovery relocates the tracker at once, replaces
+   this frame's estimate by the recovered pose and discards the shape estimator's frames of the
+   lost track;
+4. gives the (possibly recovered) estimate to the ``ShapeEstimator`` (``tracking.shape_fit``),
+   whose update, if any, waits for the next frame.
+
+Every frame on which the shape changes (the first, and each update) carries a ``ShapeChange`` in its
+estimate; every frame with a recovery a ``Recovery`` (``tracker.Estimate``). The shape in use
+before any update is the estimator's starting shape (the shape model's mean), or the given one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from handreplay.tracking.hand_model import HandShape, forward_kinematics
+from handreplay.tracking.recovery import TrackRecovery
+from handreplay.tracking.shape_fit import ShapeEstimator, ShapeUpdate
+from handreplay.tracking.tracker import Estimate, Observation, RelocatableTracker, ShapeChange
+
+SHAPE_SOURCES = ("recording", "default", "estimate")
+"""What ``--shape`` takes: the recording's own shape, the default adult hand, or estimated from the keypoints."""
+
+
+class Supervisor:
+    """Drive ``tracker`` with shape estimation (``estimator``) and recovery (``recovery``); either may be None."""
+
+    def __init__(self, tracker: RelocatableTracker, *, source: str, estimator: ShapeEstimator | None = None,
+                 recovery: TrackRecovery | None = None) -> None:
+        if source not in SHAPE_SOURCES:
+            raise ValueError(f"shape source must be one of {', '.join(SHAPE_SOURCES)}, got {source!r}")
+        if (source == "estimate") != (estimator is not None):
+            raise ValueError("a shape estimator is needed exactly when the shape source is 'estimate'")
+        self.tracker = tracker
+        self.source = source
+        self.estimator = estimator
+        self.recovery = recovery
+        self.name = tracker.name
+        self.model_names = tracker.model_names
+        self._pending: ShapeUpdate | None = None
+
+    @property
+    def shape(self) -> HandShape:
+        return self.tracker.shape
+
+    def settings(self) -> dict[str, object]:
+        out = dict(self.tracker.settings())
+        out["shape"] = {"source": self.source, **({"estimator": self.estimator.settings()} if self.estimator else {})}
+        out["recovery"] = self.recovery.settings() if self.recovery is not None else None
+        return out
+
+    def start(self, observation: Observation) -> Estimate:
+        self._pending = None
+        if self.estimator is not None:
+            self.estimator.reset()
+            self.tracker.shape = self.estimator.shape
+        estimate = self.tracker.start(observation)
+        if self.recovery is not None:
+            self.recovery.reset(observation, estimate)
+        change = ShapeChange(shape=self.shape, source=self.source,
+                             coordinates=None if self.estimator is None else self.estimator.coordinates_.copy())
+        estimate = dataclasses.replace(estimate, shape_change=change)
+        self._observe_shape(estimate, observation)
+        return estimate
+
+    def step(self, observation: Observation) -> Estimate:
+        change = None
+        if self._pending is not None:
+            update, self._pending = self._pending, None
+            self.tracker.relocate(update.pose, update.shape)
+            change = ShapeChange(shape=update.shape, source=self.source, coordinates=update.coordinates.copy(),
+                                 frames=update.frames, pixel_error=update.pixel_error,
+                                 start_pixel_error=update.start_pixel_error,
+                                 posterior_std_ratio=update.posterior_std_ratio.copy())
+        estimate = self.tracker.step(observation)
+        recovery = None
+        if self.recovery is not None:
+            recovery = self.recovery.check(observation, estimate, self.tracker, self.shape)
+            if recovery is not None:
+                self.tracker.relocate(recovery.pose)
+                joints = forward_kinematics(recovery.pose, self.shape)
+                estimate = dataclasses.replace(estimate, pose=recovery.pose.copy(), joints=joints,
+                                               keypoints=self._project(joints))
+                if self.estimator is not None:
+                    self.estimator.discard()
+        estimate = dataclasses.replace(estimate, shape_change=change, recovery=recovery)
+        self._observe_shape(estimate, observation)
+        return estimate
+
+    def _project(self, joints: np.ndarray) -> np.ndarray:
+        return self.tracker.camera.project(joints)
+
+    def _observe_shape(self, estimate: Estimate, observation: Observation) -> None:
+        if self.estimator is not None:
+            self._pending = self.estimator.observe(estimate.pose, observation)
+
+
+__all__ = ["SHAPE_SOURCES", "Supervisor"]
