@@ -33,7 +33,7 @@ from mcap.summary import Summary
 
 import handreplay.schemas as S
 from handreplay.recorder.errors import InputError
-from handreplay.recorder.recording import Execution, Recording, SequenceInfo
+from handreplay.recorder.recording import HAND_SHAPES, Execution, Recording, SequenceInfo
 from handreplay.schemas.arrays import decode_array
 from handreplay.schemas.messages import MESSAGE_TYPES, POINT_FIELD_TYPES
 from handreplay.schemas.v1 import handreplay_pb2 as pb
@@ -616,6 +616,10 @@ def _sequence_info(metadata: Mapping[str, Mapping[str, str]], path: Path) -> Seq
         raise InputError(f"metadata record {S.METADATA_SEQUENCE} or {S.METADATA_GENERATOR} is malformed: {error}", path) from None
     if not isinstance(generator, dict):
         raise InputError(f"metadata record {S.METADATA_GENERATOR} does not hold a JSON object", path)
+    hand_shape = sequence.get("hand_shape")
+    if hand_shape is not None and hand_shape not in HAND_SHAPES:
+        raise InputError(f"metadata record {S.METADATA_SEQUENCE}: hand_shape {hand_shape!r} is not one of "
+                         f"{', '.join(HAND_SHAPES)}", path)
     defaults = SequenceInfo()
     return SequenceInfo(
         subject=sequence.get("subject", defaults.subject),
@@ -625,6 +629,7 @@ def _sequence_info(metadata: Mapping[str, Mapping[str, str]], path: Path) -> Seq
         executions=executions,
         generator=generator,
         extra=dict(metadata.get(S.METADATA_EXTRA, {})),
+        hand_shape=hand_shape,
     )
 
 

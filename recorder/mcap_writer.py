@@ -150,6 +150,7 @@ def _metadata_records(recording: Recording) -> list[tuple[str, dict[str, str]]]:
                 "fps": repr(float(info.fps)),
                 "actions": json.dumps([str(a) for a in info.actions]),
                 "executions": json.dumps(executions, separators=(",", ":")),
+                **({"hand_shape": str(info.hand_shape)} if info.hand_shape is not None else {}),
             },
         ),
         (S.METADATA_GENERATOR, {"json": _json(info.generator)}),

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from handreplay.tracking.camera import Camera
-from handreplay.tracking.hand_model import HandShape
+from handreplay.tracking.hand_model import HandShape, default_shape
 
 FREE_LABEL = "free"
 """Per-frame label of frames that belong to no action."""
@@ -53,6 +53,27 @@ class SequenceInfo:
     """Settings of whatever produced the sequence (generator, importer), JSON-serialisable."""
     extra: dict[str, str] = field(default_factory=dict)
     """Free-form string metadata a producer wants to keep."""
+    hand_shape: str | None = None
+    """What the recording's hand shape is: ``HAND_SHAPE_TRUTH`` (measured: calibrated from the ground-truth
+    joints, or a synthetic subject's own), ``HAND_SHAPE_DEFAULT`` (a placeholder: nothing was known), or
+    None (not said: recordings written before the key; see ``shape_is_ground_truth``)."""
+
+
+HAND_SHAPE_TRUTH = "ground-truth"
+HAND_SHAPE_DEFAULT = "default"
+HAND_SHAPES = (HAND_SHAPE_TRUTH, HAND_SHAPE_DEFAULT)
+
+
+def shape_is_ground_truth(info: SequenceInfo, shape: HandShape) -> bool:
+    """Whether a recording's ``/hand/shape`` is the subject's true shape (schemas/TOPICS.md).
+
+    ``info.hand_shape`` says so where the producer wrote it; a recording without the key counts as
+    ground truth unless its shape is exactly the default hand, which is what every importer wrote
+    before the key existed when it knew no shape (OpenPose, video).
+    """
+    if info.hand_shape is not None:
+        return info.hand_shape == HAND_SHAPE_TRUTH
+    return shape != default_shape()
 
 
 @dataclass

@@ -14,7 +14,7 @@ import math
 import os
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
@@ -33,6 +33,8 @@ from handreplay.schemas.arrays import decode_array, encode_array
 from handreplay.schemas.messages import MESSAGE_TYPES
 from handreplay.schemas.v1 import handreplay_pb2 as pb
 from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import HandShape
+from handreplay.tracking.tracker import Recovery, ShapeChange
 
 if TYPE_CHECKING:
     from handreplay.replay.runner import FrameResult
@@ -112,12 +114,40 @@ class RunWriter:
                 encode_array(np.asarray(fit.pose, dtype="<f8"), out=entry.pose)
                 encode_array(np.asarray(fit.latent, dtype="<f8"), out=entry.latent)
             self._add(S.TOPIC_RUN_FITS, fits, ts, frame)
+        if estimate.shape_change is not None and S.TOPIC_RUN_SHAPE in self._channels:
+            self._add(S.TOPIC_RUN_SHAPE, shape_message(estimate.shape_change, frame, ts), ts, frame)
+        if estimate.recovery is not None and S.TOPIC_RUN_RECOVERY in self._channels:
+            self._add(S.TOPIC_RUN_RECOVERY, recovery_message(estimate.recovery, frame, ts), ts, frame)
         self._n += 1
 
     def finish(self, summary: Mapping[str, Any]) -> None:
         """The summary metadata record, then the MCAP summary section."""
         self._writer.add_metadata(S.METADATA_RUN_SUMMARY, {"json": canonical_json(dict(summary))})
         self._writer.finish()
+
+
+def shape_message(change: ShapeChange, frame: int, ts: int) -> pb.RunShape:
+    """The ``/run/shape`` message of a shape change."""
+    msg = pb.RunShape(frame=frame, timestamp_ns=ts, source=change.source, hand_length=change.shape.hand_length(),
+                      size_observed=False, frames=int(change.frames), start_pixel_error=float(change.start_pixel_error),
+                      pixel_error=float(change.pixel_error))
+    for name, array in sorted(change.shape.to_arrays().items()):
+        encode_array(np.asarray(array, dtype="<f8"), out=msg.shape.arrays.add(name=name).array)
+    coordinates = np.zeros(0) if change.coordinates is None else change.coordinates
+    encode_array(np.asarray(coordinates, dtype="<f8"), out=msg.coordinates)
+    encode_array(np.asarray(change.posterior_std_ratio, dtype="<f8"), out=msg.posterior_std_ratio)
+    return msg
+
+
+def recovery_message(recovery: Recovery, frame: int, ts: int) -> pb.TrackRecovery:
+    """The ``/run/recovery`` message of a recovery."""
+    msg = pb.TrackRecovery(frame=frame, timestamp_ns=ts, reason=recovery.reason,
+                           cost_before=recovery.cost_before, cost_after=recovery.cost_after,
+                           pixel_error_before=recovery.pixel_error_before,
+                           pixel_error_after=recovery.pixel_error_after, hypotheses=recovery.hypotheses)
+    encode_array(np.asarray(recovery.pose, dtype="<f8"), out=msg.pose)
+    encode_array(np.asarray(recovery.previous_pose, dtype="<f8"), out=msg.previous_pose)
+    return msg
 
 
 @contextmanager
@@ -161,6 +191,34 @@ class Run:
     """(T, M) per model, in ``model_names`` order."""
     posterior: np.ndarray
     compute_seconds: np.ndarray
+    shapes: list[RunShapeRecord] = field(default_factory=list)
+    """The shape in use from each frame where it changed (``/run/shape``), in frame order."""
+    recoveries: list[RunRecoveryRecord] = field(default_factory=list)
+    """Every lost-track recovery (``/run/recovery``), in frame order."""
+
+
+@dataclass(frozen=True)
+class RunShapeRecord:
+    """One ``/run/shape`` message."""
+
+    frame: int
+    source: str
+    shape: HandShape
+    hand_length: float
+    coordinates: np.ndarray
+    frames: int
+
+
+@dataclass(frozen=True)
+class RunRecoveryRecord:
+    """One ``/run/recovery`` message."""
+
+    frame: int
+    reason: str
+    pose: np.ndarray
+    previous_pose: np.ndarray
+    pixel_error_before: float
+    pixel_error_after: float
 
 
 def read_lineage(path: str | os.PathLike[str]) -> dict[str, Any]:
@@ -197,15 +255,21 @@ def read_run(path: str | os.PathLike[str]) -> Run:
     summary = meta.get(S.METADATA_RUN_SUMMARY, {}).get("json", {})
     estimates: list[pb.TrackerEstimate] = []
     decisions: list[pb.SwitchDecision] = []
+    shapes: list[RunShapeRecord] = []
+    recoveries: list[RunRecoveryRecord] = []
     try:
         with open(path, "rb") as f:
             reader = make_reader(f, validate_crcs=True)
-            for _, channel, message in reader.iter_messages(topics=[S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION],
-                                                             log_time_order=False):
+            topics = [S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION, S.TOPIC_RUN_SHAPE, S.TOPIC_RUN_RECOVERY]
+            for _, channel, message in reader.iter_messages(topics=topics, log_time_order=False):
                 if channel.topic == S.TOPIC_RUN_ESTIMATE:
                     estimates.append(pb.TrackerEstimate.FromString(message.data))
-                else:
+                elif channel.topic == S.TOPIC_RUN_DECISION:
                     decisions.append(pb.SwitchDecision.FromString(message.data))
+                elif channel.topic == S.TOPIC_RUN_SHAPE:
+                    shapes.append(_shape_record(pb.RunShape.FromString(message.data)))
+                else:
+                    recoveries.append(_recovery_record(pb.TrackRecovery.FromString(message.data)))
         # A run salvaged after a crash may end between a frame's estimate and its decision:
         # keep the frames that have both.
         both = {m.frame for m in estimates} & {m.frame for m in decisions}
@@ -230,12 +294,27 @@ def read_run(path: str | os.PathLike[str]) -> Run:
             log_evidence=np.stack([decode_array(d.log_evidence) for d in decisions]).reshape(len(decisions), -1),
             posterior=np.stack([decode_array(d.posterior) for d in decisions]).reshape(len(decisions), -1),
             compute_seconds=np.array([m.compute_seconds for m in estimates]),
+            shapes=sorted(shapes, key=lambda r: r.frame),
+            recoveries=sorted(recoveries, key=lambda r: r.frame),
         )
     except InputError:
         raise
     except CORRUPT_ERRORS as error:
         detail = str(error).splitlines()[0] if str(error) else ""
         raise InputError(f"corrupt run file ({type(error).__name__}: {detail})", path) from None
+
+
+def _shape_record(msg: pb.RunShape) -> RunShapeRecord:
+    shape = HandShape.from_arrays({entry.name: decode_array(entry.array) for entry in msg.shape.arrays})
+    return RunShapeRecord(frame=int(msg.frame), source=msg.source, shape=shape, hand_length=float(msg.hand_length),
+                          coordinates=decode_array(msg.coordinates), frames=int(msg.frames))
+
+
+def _recovery_record(msg: pb.TrackRecovery) -> RunRecoveryRecord:
+    return RunRecoveryRecord(frame=int(msg.frame), reason=msg.reason, pose=decode_array(msg.pose),
+                             previous_pose=decode_array(msg.previous_pose),
+                             pixel_error_before=float(msg.pixel_error_before),
+                             pixel_error_after=float(msg.pixel_error_after))
 
 
 def finite_or_none(value: float) -> float | None:

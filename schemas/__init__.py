@@ -83,10 +83,14 @@ TOPIC_RUN_ESTIMATE = "/run/estimate"
 TOPIC_RUN_PARTICLES = "/run/particles"
 TOPIC_RUN_FITS = "/run/fits"
 TOPIC_RUN_DECISION = "/run/decision"
+TOPIC_RUN_SHAPE = "/run/shape"
+TOPIC_RUN_RECOVERY = "/run/recovery"
 SCHEMA_TRACKER_ESTIMATE = "handreplay.v1.TrackerEstimate"
 SCHEMA_PARTICLE_CLOUD = "handreplay.v1.ParticleCloud"
 SCHEMA_MODEL_FITS = "handreplay.v1.ModelFits"
 SCHEMA_SWITCH_DECISION = "handreplay.v1.SwitchDecision"
+SCHEMA_RUN_SHAPE = "handreplay.v1.RunShape"
+SCHEMA_TRACK_RECOVERY = "handreplay.v1.TrackRecovery"
 RUN_FORMAT = "handreplay.run"
 RUN_FORMAT_VERSION = 1
 METADATA_RUN = "handreplay.run"
@@ -102,6 +106,8 @@ RUN_TOPICS: dict[str, TopicSpec] = {
         TopicSpec(TOPIC_RUN_DECISION, SCHEMA_SWITCH_DECISION, per_frame=True, required=True),
         TopicSpec(TOPIC_RUN_PARTICLES, SCHEMA_PARTICLE_CLOUD, per_frame=True, required=False),
         TopicSpec(TOPIC_RUN_FITS, SCHEMA_MODEL_FITS, per_frame=True, required=False),
+        TopicSpec(TOPIC_RUN_SHAPE, SCHEMA_RUN_SHAPE, per_frame=False, required=False),
+        TopicSpec(TOPIC_RUN_RECOVERY, SCHEMA_TRACK_RECOVERY, per_frame=False, required=False),
     )
 }
 """The topics of a run, in the order the run writer registers them."""

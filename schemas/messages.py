@@ -28,6 +28,8 @@ MESSAGE_TYPES: dict[str, Any] = {
     S.SCHEMA_PARTICLE_CLOUD: pb.ParticleCloud,
     S.SCHEMA_MODEL_FITS: pb.ModelFits,
     S.SCHEMA_SWITCH_DECISION: pb.SwitchDecision,
+    S.SCHEMA_RUN_SHAPE: pb.RunShape,
+    S.SCHEMA_TRACK_RECOVERY: pb.TrackRecovery,
 }
 """Schema name (protobuf full name) -> generated message class."""
 

@@ -172,4 +172,7 @@ def test_lost_frames_need_a_long_enough_run_above_the_threshold() -> None:
     assert lost[20:30].all() and lost.sum() == 10
     assert lost_frames(np.full(12, 30.0)).sum() == 0  # "above" is strict
     assert lost_frames(np.full(12, 40.0), min_frames=13).sum() == 0
+    gone = np.ones(40, dtype=bool)
+    gone[25] = False  # the hand out of view on one frame splits the run into 5 + 4 frames
+    assert lost_frames(err, gone).sum() == 0
     assert LOST_ERROR_MM == 30.0 and LOST_MIN_FRAMES == 10

@@ -72,12 +72,15 @@ LOST_MIN_FRAMES = 10
 """A track is lost where at least this many consecutive frames are off track (a third of a second at 30 fps)."""
 
 
-def lost_frames(frame_errors_mm: np.ndarray, threshold_mm: float = LOST_ERROR_MM,
+def lost_frames(frame_errors_mm: np.ndarray, observed: np.ndarray | None = None, threshold_mm: float = LOST_ERROR_MM,
                 min_frames: int = LOST_MIN_FRAMES) -> np.ndarray:
     """(T,) bool: frames inside a run of at least ``min_frames`` consecutive frames whose error (mm)
-    exceeds ``threshold_mm`` (NaN counts as not exceeding). A sequence has lost its track when any
-    frame is True."""
+    exceeds ``threshold_mm``. A frame not ``observed`` (T,) bool (the recording shows too little of the
+    hand there: it is out of the image, nobody can track it) or with a NaN error breaks a run. A
+    sequence has lost its track when any frame is True."""
     above = np.asarray(frame_errors_mm, dtype=float) > threshold_mm
+    if observed is not None:
+        above &= np.asarray(observed, dtype=bool)
     out = np.zeros(above.shape, dtype=bool)
     start = None
     for t, a in enumerate([*above.tolist(), False]):

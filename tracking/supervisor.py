@@ -22,6 +22,7 @@ before any update is the estimator's starting shape (the shape model's mean), or
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import numpy as np
 
@@ -50,6 +51,9 @@ class Supervisor:
         self.name = tracker.name
         self.model_names = tracker.model_names
         self._pending: ShapeUpdate | None = None
+        self.seconds = {"tracker": 0.0, "shape": 0.0, "recovery": 0.0}
+        """Time spent in the tracker, the shape estimation and the recovery checks (cost accounting;
+        never part of any output)."""
 
     @property
     def shape(self) -> HandShape:
@@ -63,10 +67,13 @@ class Supervisor:
 
     def start(self, observation: Observation) -> Estimate:
         self._pending = None
+        self.seconds = dict.fromkeys(self.seconds, 0.0)
         if self.estimator is not None:
             self.estimator.reset()
             self.tracker.shape = self.estimator.shape
+        t0 = time.perf_counter()
         estimate = self.tracker.start(observation)
+        self.seconds["tracker"] += time.perf_counter() - t0
         if self.recovery is not None:
             self.recovery.reset(observation, estimate)
         change = ShapeChange(shape=self.shape, source=self.source,
@@ -84,10 +91,14 @@ class Supervisor:
                                  frames=update.frames, pixel_error=update.pixel_error,
                                  start_pixel_error=update.start_pixel_error,
                                  posterior_std_ratio=update.posterior_std_ratio.copy())
+        t0 = time.perf_counter()
         estimate = self.tracker.step(observation)
+        t1 = time.perf_counter()
+        self.seconds["tracker"] += t1 - t0
         recovery = None
         if self.recovery is not None:
             recovery = self.recovery.check(observation, estimate, self.tracker, self.shape)
+            self.seconds["recovery"] += time.perf_counter() - t1
             if recovery is not None:
                 self.tracker.relocate(recovery.pose)
                 joints = forward_kinematics(recovery.pose, self.shape)
@@ -104,7 +115,9 @@ class Supervisor:
 
     def _observe_shape(self, estimate: Estimate, observation: Observation) -> None:
         if self.estimator is not None:
+            t0 = time.perf_counter()
             self._pending = self.estimator.observe(estimate.pose, observation)
+            self.seconds["shape"] += time.perf_counter() - t0
 
 
 __all__ = ["SHAPE_SOURCES", "Supervisor"]

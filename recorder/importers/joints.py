@@ -57,7 +57,7 @@ from handreplay.recorder.atomic import check_output
 from handreplay.recorder.errors import InputError
 from handreplay.recorder.importers import common, keyposture
 from handreplay.recorder.mcap_io import write_recording
-from handreplay.recorder.recording import Execution, Recording, SequenceInfo
+from handreplay.recorder.recording import HAND_SHAPE_TRUTH, Execution, Recording, SequenceInfo
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.ik import valid_frames
 
@@ -304,6 +304,7 @@ def sequence_recording(archive: JointsArchive, seq: int, options: JointsImportOp
         subject=row["subject"],
         source=options.source,
         fps=float(options.fps),
+        hand_shape=HAND_SHAPE_TRUTH,
         actions=[action],
         executions=[Execution(action, key.start, key.middle, key.end)],
         generator={

@@ -33,7 +33,7 @@ import numpy as np
 
 from handreplay.recorder.errors import InputError
 from handreplay.recorder.importers import common
-from handreplay.recorder.recording import Recording, SequenceInfo
+from handreplay.recorder.recording import HAND_SHAPE_DEFAULT, Recording, SequenceInfo
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import default_shape
 
@@ -131,6 +131,7 @@ def openpose_recording(folder: str | Path, options: OpenPoseImportOptions) -> Re
         subject=options.subject,
         source=options.source,
         fps=float(options.fps),
+        hand_shape=HAND_SHAPE_DEFAULT,
         generator={
             "importer": "recorder import openpose",
             "folder": Path(folder).name,

@@ -39,7 +39,7 @@ import numpy as np
 
 from handreplay.recorder.errors import InputError
 from handreplay.recorder.importers import common
-from handreplay.recorder.recording import FREE_LABEL, Recording, SequenceInfo
+from handreplay.recorder.recording import FREE_LABEL, HAND_SHAPE_TRUTH, Recording, SequenceInfo
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import forward_kinematics
 from handreplay.tracking.ik import valid_frames
@@ -139,6 +139,7 @@ def stb_recording(seq: StbSequence, options: StbImportOptions) -> Recording:
         subject=options.subject,
         source=options.source,
         fps=float(options.fps),
+        hand_shape=HAND_SHAPE_TRUTH,
         generator={
             "importer": "recorder import stb",
             "file": seq.path.name,

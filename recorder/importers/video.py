@@ -36,7 +36,7 @@ import numpy as np
 
 from handreplay.recorder.errors import InputError
 from handreplay.recorder.importers import common
-from handreplay.recorder.recording import Recording, SequenceInfo
+from handreplay.recorder.recording import HAND_SHAPE_DEFAULT, Recording, SequenceInfo
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import default_shape
 
@@ -223,6 +223,7 @@ def video_recording(
         subject=options.subject,
         source=options.source,
         fps=float(fps),
+        hand_shape=HAND_SHAPE_DEFAULT,
         generator={
             "importer": "recorder video",
             "input": Path(path).name,

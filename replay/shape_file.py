@@ -1,0 +1,127 @@
+"""The shape-model file: a ``tracking.shape_model.ShapeModel`` and how it was made (``.npz``, no pickles).
+
+Layout (``replay.npz_file``): ``metadata`` JSON with the format name and version, the model's
+settings, the training shapes (recording name, sha256, subject, source, hand length) and the code
+version; the float64 arrays of ``ShapeModel.to_arrays`` under their names. Identical inputs give
+identical bytes. ``train_shape_model`` learns the model from the ``/hand/shape`` of recordings: the
+calibrated shapes of imported DexYCB sequences (``recorder import joints`` calibrates one per
+sequence) and the synthetic subjects' own shapes.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from handreplay.recorder.errors import InputError
+from handreplay.replay.npz_file import npz_bytes, read_npz, write_npz
+from handreplay.tracking.hand_model import HandShape
+from handreplay.tracking.shape_model import ShapeModel
+
+FORMAT_NAME = "handreplay.shape_model"
+FORMAT_VERSION = 1
+WHAT = "shape-model file"
+
+
+@dataclass(frozen=True)
+class ShapeSource:
+    """One training shape and where it came from."""
+
+    name: str
+    sha256: str
+    subject: str
+    source: str
+    shape: HandShape
+
+
+@dataclass(frozen=True)
+class ShapeModelFile:
+    """A shape model and its provenance."""
+
+    model: ShapeModel
+    training: list[dict[str, Any]] = field(default_factory=list)
+    """One entry per training recording: name, sha256, subject, source, hand_length_mm."""
+    code_version: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def settings(self) -> dict[str, Any]:
+        return {"n_components": int(self.model.components_.shape[0]), "lever": float(self.model.lever),
+                "min_log_size_std": float(self.model.min_log_size_std)}
+
+
+def train_shape_model(sources: Sequence[ShapeSource], *, n_components: int, code_version: dict[str, Any],
+                      min_log_size_std: float = 0.03) -> ShapeModelFile:
+    """Fit a ``ShapeModel`` to the sources' shapes, every subject weighing the same; ``InputError`` on bad settings."""
+    if len(sources) < 2:
+        raise InputError(f"a shape model needs at least 2 training shapes, got {len(sources)}")
+    subjects = len({s.subject for s in sources})
+    try:
+        model = ShapeModel(n_components, min_log_size_std=min_log_size_std).fit(
+            [s.shape for s in sources], [s.subject for s in sources])
+    except ValueError as error:
+        raise InputError(f"cannot train the shape model: {error} ({len(sources)} shapes of {subjects} subjects)") from None
+    training = [{"name": s.name, "sha256": s.sha256, "subject": s.subject, "source": s.source,
+                 "hand_length_mm": round(1000.0 * s.shape.hand_length(), 3)} for s in sources]
+    return ShapeModelFile(model, training, dict(code_version))
+
+
+def shape_model_bytes(file: ShapeModelFile) -> bytes:
+    meta = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "settings": file.settings, "training": file.training,
+            "code_version": file.code_version}
+    arrays = [(key, np.ascontiguousarray(value, dtype="<f8")) for key, value in sorted(file.model.to_arrays().items())]
+    return npz_bytes(meta, arrays)
+
+
+def save_shape_model(path: str | os.PathLike[str], file: ShapeModelFile, *, overwrite: bool = False) -> None:
+    write_npz(path, shape_model_bytes(file), what=WHAT, overwrite=overwrite)
+
+
+def load_shape_model(path: str | os.PathLike[str]) -> ShapeModelFile:
+    """Read and check a shape-model file; every problem is an ``InputError`` naming the file."""
+    path = Path(path)
+    meta, arrays = read_npz(path, what=WHAT)
+    if meta.get("format") != FORMAT_NAME:
+        raise InputError(f"not a {WHAT} (format {meta.get('format')!r})", path)
+    if meta.get("version") != FORMAT_VERSION:
+        raise InputError(f"{WHAT} version {meta.get('version')!r} is not supported (this code reads {FORMAT_VERSION})",
+                         path)
+    try:
+        model = ShapeModel.from_arrays(arrays)
+        settings = meta.get("settings") or {}
+        model.min_log_size_std = float(settings.get("min_log_size_std", model.min_log_size_std))
+    except (ValueError, TypeError) as error:
+        raise InputError(f"malformed {WHAT}: {error}", path) from None
+    training = meta.get("training") or []
+    if not isinstance(training, list):
+        raise InputError(f"malformed {WHAT}: training is not a list", path)
+    return ShapeModelFile(model, training, dict(meta.get("code_version") or {}))
+
+
+def summary_lines(file: ShapeModelFile, *, max_training: int | None = 5) -> list[str]:
+    """What ``replay train-shape --info`` prints."""
+    m = file.model
+    k = m.components_.shape[0]
+    sources: dict[str, int] = {}
+    for t in file.training:
+        sources[str(t.get("source"))] = sources.get(str(t.get("source")), 0) + 1
+    lines = [
+        f"shape model: log hand length + {k} proportions, trained on {m.n_shapes_} shapes of {m.n_subjects_} subjects "
+        f"({', '.join(f'{n} {s}' for s, n in sorted(sources.items()))}), every subject weighing the same",
+        f"hand-length prior: median {1000 * np.exp(m.log_size_mean_):.1f} mm, log-std {m.log_size_std_:.3f} "
+        f"(x/÷ {np.exp(m.log_size_std_):.3f}); one camera cannot observe it",
+        "proportions: explained variance " + ", ".join(f"{100 * r:.1f} %" for r in m.explained_variance_ratio_)
+        + f" (total {100 * m.explained_variance_ratio_.sum():.1f} %)",
+        f"code: {file.code_version}",
+    ]
+    shown = file.training if max_training is None else file.training[:max_training]
+    for t in shown:
+        lines.append(f"  {str(t.get('sha256', ''))[:16]}  {t.get('name')}  ({t.get('subject')}, "
+                     f"{t.get('hand_length_mm')} mm)")
+    if len(shown) < len(file.training):
+        lines.append(f"  ... {len(file.training) - len(shown)} more")
+    return lines

@@ -1,0 +1,148 @@
+"""Lost-track detection and recovery: a track that fits the keypoints with a wrong 3D pose.
+
+Why tracks get lost (measured on DexYCB subjects 01-07, lm-free with the true shape, started as
+``replay run`` starts, on the first frame showing 4 keypoints): the hand enters the image, the
+tracker starts from the 4-7 keypoints it sees, and ``keypoint_fit.initial_pose`` picks one of the
+many poses that explain them, often with the palm the wrong way round. When the whole hand comes
+into view that pose is a local minimum the frame-to-frame fit never leaves: the fingers bend to
+fit the flipped palm's projection at a 2D error of 3-7 px (1-1.5 px on good frames at 1 px of
+keypoint noise) and a 3D error of 100-200 mm. 9 of the 175 training sequences were lost that way
+for 10 frames or more (every lost frame had started from fewer than 15 keypoints) and many more
+for a few frames.
+
+``TrackRecovery.check`` runs after every tracker step and tests a *re-initialisation* of the track
+from the current frame alone (``keypoint_fit.initial_pose``: 16 palm orientations, palm towards
+and away from the camera, each fitted) when one of two cheap signals says the track may be wrong:
+
+- ``coverage``: the track started (or was last re-initialised) from fewer than ``full_keypoints``
+  keypoints and the frame now shows at least that many: the start was under-determined, and now it
+  need not be (once per track: the test is not repeated when still more keypoints appear);
+- ``residual``: the mean pixel error of the visible keypoints exceeds ``residual_factor`` times its
+  median over the track's last ``baseline_frames`` healthy frames (and ``residual_floor_px``) on
+  ``patience`` consecutive frames: a sudden rise of the 2D residual.
+
+The re-initialised pose replaces the track when its robust keypoint cost on the frame
+(``keypoint_fit.log_likelihood``, negated) is below ``1 - margin`` times the track's; otherwise the
+track stands. Either way the attempt resets the signal that fired, so that a frame that cannot be
+explained better is not re-tried every frame (``cooldown`` frames between attempts). Thresholds
+are relative to the track's own residual, so they carry over between keypoint noise levels
+(synthetic, DexYCB, a detector); the defaults were chosen on the training subjects only
+(``benchmarks/bench_recovery.py``).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import HandShape, project_keypoints
+from handreplay.tracking.keypoint_fit import DEFAULT_SIGMA_PX, MIN_START_KEYPOINTS, initial_pose, log_likelihood
+from handreplay.tracking.tracker import Estimate, Observation, Recovery
+
+
+def pixel_residual(keypoints: np.ndarray, observation: Observation) -> float:
+    """Mean distance (px) between predicted keypoints (21, 2) and the visible observed ones (NaN if none)."""
+    v = observation.visible
+    if not v.any():
+        return float("nan")
+    return float(np.linalg.norm(keypoints[v] - observation.keypoints[v], axis=1).mean())
+
+
+class TrackRecovery:
+    """Detect a lost track and re-initialise it from the current frame (module docstring)."""
+
+    def __init__(self, camera: Camera, *, sigma_px: float = DEFAULT_SIGMA_PX, full_keypoints: int = 15,
+                 residual_factor: float = 2.5, residual_floor_px: float = 2.0,
+                 patience: int = 2, baseline_frames: int = 30, margin: float = 0.2, cooldown: int = 5,
+                 n_iter: int = 30) -> None:
+        if not (full_keypoints >= MIN_START_KEYPOINTS and residual_factor > 1.0
+                and residual_floor_px >= 0.0 and patience >= 1 and baseline_frames >= 1 and 0.0 <= margin < 1.0
+                and cooldown >= 0 and n_iter >= 1):
+            raise ValueError("invalid recovery settings")
+        self.camera = camera
+        self.sigma_px = sigma_px
+        self.full_keypoints = full_keypoints
+        self.residual_factor = residual_factor
+        self.residual_floor_px = residual_floor_px
+        self.patience = patience
+        self.baseline_frames = baseline_frames
+        self.margin = margin
+        self.cooldown = cooldown
+        self.n_iter = n_iter
+        self._history: deque[float] = deque(maxlen=baseline_frames)
+        self._n_ref = 0
+        self._high = 0
+        self._wait = 0
+        self.attempts = 0
+        """Re-initialisations tried (the expensive part), for cost accounting."""
+
+    def settings(self) -> dict[str, object]:
+        keys = ("sigma_px", "full_keypoints", "residual_factor", "residual_floor_px", "patience",
+                "baseline_frames", "margin", "cooldown", "n_iter")
+        return {k: getattr(self, k) for k in keys}
+
+    def reset(self, observation: Observation, estimate: Estimate) -> None:
+        """A track starts (or restarts) from ``observation``."""
+        self._history.clear()
+        self._n_ref = observation.n_visible
+        self._high = 0
+        self._wait = 0
+        self.attempts = 0
+        self._record(pixel_residual(estimate.keypoints, observation))
+
+    def _record(self, px: float) -> None:
+        if np.isfinite(px):
+            self._history.append(px)
+
+    def _signal(self, observation: Observation, px: float) -> str | None:
+        n = observation.n_visible
+        if n < MIN_START_KEYPOINTS:
+            # The hand has left the view: it comes back as under-determined as it first came in.
+            self._n_ref = min(self._n_ref, n)
+            return None
+        if self._n_ref < self.full_keypoints <= n:
+            return "coverage"
+        if self._history and np.isfinite(px):
+            baseline = float(np.median(self._history))
+            if px > max(self.residual_floor_px, self.residual_factor * baseline):
+                self._high += 1
+                return "residual" if self._high >= self.patience else None
+        self._high = 0
+        return None
+
+    def check(self, observation: Observation, estimate: Estimate, tracker: object, shape: HandShape) -> Recovery | None:
+        """After a tracker step: None if the track stands, else the ``Recovery`` to continue from."""
+        px = pixel_residual(estimate.keypoints, observation)
+        if self._wait > 0:
+            self._wait -= 1
+            self._record(px)
+            return None
+        reason = self._signal(observation, px)
+        if reason is None:
+            if self._high == 0:
+                self._record(px)
+            return None
+        self.attempts += 1
+        self._wait = self.cooldown
+        self._high = 0
+        if reason == "coverage":
+            self._n_ref = observation.n_visible
+        pose, _ = initial_pose(observation, self.camera, shape, sigma_px=self.sigma_px, n_iter=self.n_iter)
+        candidate = project_keypoints(pose, self.camera, shape)
+        cost_now = -float(log_likelihood(estimate.keypoints, observation, self.sigma_px))
+        cost_new = -float(log_likelihood(candidate, observation, self.sigma_px))
+        if not cost_new < (1.0 - self.margin) * cost_now:
+            self._record(px)
+            return None
+        self._n_ref = max(self._n_ref, observation.n_visible)
+        px_new = pixel_residual(candidate, observation)
+        self._history.clear()
+        self._record(px_new)
+        return Recovery(reason=reason, pose=pose, previous_pose=np.asarray(estimate.pose, dtype=float).copy(),
+                        cost_before=cost_now, cost_after=cost_new, pixel_error_before=px, pixel_error_after=px_new,
+                        hypotheses=2)
+
+
+__all__ = ["TrackRecovery", "pixel_residual"]
