@@ -19,22 +19,24 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
-from mcap.reader import make_reader
+from google.protobuf.message import DecodeError
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 from mcap_protobuf.schema import build_file_descriptor_set
 
 import handreplay.schemas as S
 from handreplay.recorder.atomic import atomic_path
-from handreplay.recorder.errors import InputError
-from handreplay.recorder.mcap_reader import CORRUPT_ERRORS
+from handreplay.recorder.errors import DamagedFileError, InputError
+from handreplay.recorder.mcap_format import McapFile, topics_of
+from handreplay.recorder.mcap_reader import check_topics
 from handreplay.recorder.mcap_writer import calibration_message
+from handreplay.replay import run_foxglove as fox
 from handreplay.schemas.arrays import decode_array, encode_array
 from handreplay.schemas.messages import MESSAGE_TYPES
 from handreplay.schemas.v1 import handreplay_pb2 as pb
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import HandShape
-from handreplay.tracking.tracker import Recovery, ShapeChange
+from handreplay.tracking.tracker import Decision, Estimate, ModelFit, ParticleCloud, Recovery, ShapeChange
 
 if TYPE_CHECKING:
     from handreplay.replay.runner import FrameResult
@@ -53,13 +55,20 @@ class RunWriter:
     """Write one run; use ``open_run`` (a context manager) to get one."""
 
     def __init__(self, stream: IO[bytes], *, lineage: Mapping[str, Any], camera: Camera, model_names: tuple[str, ...],
-                 particles: bool, fits: bool, timings: bool, chunk_size: int) -> None:
+                 particles: bool, fits: bool, timings: bool, chunk_size: int, foxglove: bool = True,
+                 scene_particles: int = 0, shape: HandShape | None = None) -> None:
         self.model_names = model_names
         self._timings = timings
+        self._foxglove = foxglove
+        self._scene_particles = scene_particles
+        self._shape = shape
+        self._offset = 0
         self._writer = McapWriter(stream, chunk_size=chunk_size, compression=CompressionType.ZSTD,
                                   enable_crcs=True, enable_data_crcs=True)
         self._writer.start(profile=S.PROFILE, library=LIBRARY)
         present = {S.TOPIC_RUN_PARTICLES: particles, S.TOPIC_RUN_FITS: fits}
+        present.update({t: foxglove for t in (S.TOPIC_RUN_SCALARS, S.TOPIC_TF, S.TOPIC_RUN_SCENE,
+                                               S.TOPIC_RUN_ANNOTATIONS)})
         self._channels: dict[str, int] = {}
         for topic, spec in S.RUN_TOPICS.items():
             if not present.get(topic, True):
@@ -74,15 +83,20 @@ class RunWriter:
         self._n = 0
 
     def _add(self, topic: str, message: Any, ts: int, sequence: int) -> None:
-        self._writer.add_message(channel_id=self._channels[topic], log_time=ts, publish_time=ts,
+        # Log times: the recording's frame time, moved to the documented epoch when it counts from the start.
+        t = ts + self._offset
+        self._writer.add_message(channel_id=self._channels[topic], log_time=t, publish_time=t,
                                  data=message.SerializeToString(), sequence=sequence)
 
     def add(self, result: FrameResult) -> None:
-        """One frame's estimate, decision and tracker state."""
+        """One frame's estimate, decision and tracker state (and its Foxglove views)."""
         frame, ts = result.frame.index, int(result.frame.timestamp_ns)
         estimate, hidden, compute_seconds = result.estimate, result.hidden, result.compute_seconds
         if self._n == 0:
-            self._add(S.TOPIC_CALIBRATION, calibration_message(self._camera, ts), ts, 0)
+            self._offset = fox.time_offset(ts)
+            self._add(S.TOPIC_CALIBRATION, calibration_message(self._camera, ts + self._offset), ts, 0)
+            if self._foxglove:
+                self._add(S.TOPIC_TF, fox.frame_transform(ts + self._offset), ts, 0)
         msg = pb.TrackerEstimate(frame=frame, timestamp_ns=ts, model=estimate.model, phase=float(estimate.phase),
                                  compute_seconds=float(compute_seconds) if self._timings else 0.0)
         encode_array(np.asarray(estimate.pose, dtype="<f8"), out=msg.pose)
@@ -114,6 +128,11 @@ class RunWriter:
                 encode_array(np.asarray(fit.pose, dtype="<f8"), out=entry.pose)
                 encode_array(np.asarray(fit.latent, dtype="<f8"), out=entry.latent)
             self._add(S.TOPIC_RUN_FITS, fits, ts, frame)
+        if self._foxglove:
+            ns = ts + self._offset
+            self._add(S.TOPIC_RUN_SCALARS, fox.run_scalars(result, self.model_names, self._timings), ts, frame)
+            self._add(S.TOPIC_RUN_SCENE, fox.scene_update(result, ns, self._shape, self._scene_particles), ts, frame)
+            self._add(S.TOPIC_RUN_ANNOTATIONS, fox.image_annotations(result, ns, self.model_names), ts, frame)
         if estimate.shape_change is not None and S.TOPIC_RUN_SHAPE in self._channels:
             self._add(S.TOPIC_RUN_SHAPE, shape_message(estimate.shape_change, frame, ts), ts, frame)
         if estimate.recovery is not None and S.TOPIC_RUN_RECOVERY in self._channels:
@@ -153,16 +172,20 @@ def recovery_message(recovery: Recovery, frame: int, ts: int) -> pb.TrackRecover
 @contextmanager
 def open_run(path: str | os.PathLike[str], *, lineage: Mapping[str, Any], camera: Camera, model_names: tuple[str, ...],
              particles: bool, fits: bool, timings: bool = True, overwrite: bool = False,
-             inputs: tuple[str | os.PathLike[str], ...] = (), chunk_size: int = DEFAULT_CHUNK_SIZE) -> Iterator[RunWriter]:
+             inputs: tuple[str | os.PathLike[str], ...] = (), chunk_size: int = DEFAULT_CHUNK_SIZE,
+             foxglove: bool = True, scene_particles: int = 0, shape: HandShape | None = None) -> Iterator[RunWriter]:
     """A ``RunWriter`` on a temporary file that becomes ``path`` when the block ends without error.
 
+    ``foxglove``: also write the Foxglove views (``replay.run_foxglove``); ``scene_particles``: draw the
+    K heaviest particles as skeletons there (needs the subject's ``shape``).
     The caller must call ``finish`` inside the block; an error (or Ctrl-C) leaves ``path`` as it was.
     """
     with atomic_path(path, overwrite=overwrite, what="run file", inputs=inputs) as tmp:
         try:
             with open(tmp, "xb") as stream:
                 yield RunWriter(stream, lineage=lineage, camera=camera, model_names=model_names,
-                                particles=particles, fits=fits, timings=timings, chunk_size=chunk_size)
+                                particles=particles, fits=fits, timings=timings, chunk_size=chunk_size,
+                                foxglove=foxglove, scene_particles=scene_particles, shape=shape)
         except OSError as error:
             raise InputError(f"cannot write: {error.strerror or error}", path) from None
 
@@ -231,77 +254,191 @@ def _not_a_run(path: Path) -> dict[str, Any]:
 
 
 def _metadata(path: Path) -> dict[str, dict[str, Any]]:
-    try:
-        with open(path, "rb") as f:
-            reader = make_reader(f, validate_crcs=True)
-            out: dict[str, dict[str, Any]] = {}
-            for record in reader.iter_metadata():
-                out[record.name] = {k: json.loads(v) if k in ("lineage", "json") else v for k, v in record.metadata.items()}
-            return out
-    except FileNotFoundError:
-        raise InputError("no such file", path) from None
-    except OSError as error:
-        raise InputError(f"cannot read: {error.strerror or error}", path) from None
-    except CORRUPT_ERRORS as error:
-        raise InputError(f"corrupt run file ({type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''})",
-                         path) from None
+    with McapFile(path, what="run file") as mcap:
+        return _parse_run_metadata(mcap, path)
+
+
+def _parse_run_metadata(mcap: McapFile, path: Path) -> dict[str, dict[str, Any]]:
+    out: dict[str, dict[str, Any]] = {}
+    for name, values in mcap.metadata():
+        record: dict[str, Any] = {}
+        for key, value in values.items():
+            if key in ("lineage", "json"):
+                try:
+                    record[key] = json.loads(value)
+                except ValueError as error:
+                    raise InputError(f"metadata record {name[:80]}: {key} is not JSON ({error})", path) from None
+            else:
+                record[key] = value
+        out[name] = record
+    return out
+
+
+_RUN_MESSAGES = {topic: MESSAGE_TYPES[spec.schema] for topic, spec in S.RUN_TOPICS.items()}
 
 
 def read_run(path: str | os.PathLike[str]) -> Run:
-    """Load a run's estimates and decisions; ``InputError`` naming the file when it is not a valid run."""
+    """Load a run's estimates and decisions.
+
+    Parameters
+    ----------
+    path : path
+        A run file written by ``replay run`` (schemas/RUNS.md).
+
+    Returns
+    -------
+    Run
+        Per frame: estimated pose, joints and keypoints, hidden keypoints, model decisions
+        with their evidence and compute times; plus the lineage and summary.
+
+    Raises
+    ------
+    InputError
+        Naming the file when it is not a valid run.
+    """
     path = Path(path)
-    meta = _metadata(path)
-    lineage = meta.get(S.METADATA_RUN, {}).get("lineage") or _not_a_run(path)
-    summary = meta.get(S.METADATA_RUN_SUMMARY, {}).get("json", {})
-    estimates: list[pb.TrackerEstimate] = []
-    decisions: list[pb.SwitchDecision] = []
-    shapes: list[RunShapeRecord] = []
-    recoveries: list[RunRecoveryRecord] = []
-    try:
-        with open(path, "rb") as f:
-            reader = make_reader(f, validate_crcs=True)
-            topics = [S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION, S.TOPIC_RUN_SHAPE, S.TOPIC_RUN_RECOVERY]
-            for _, channel, message in reader.iter_messages(topics=topics, log_time_order=False):
-                if channel.topic == S.TOPIC_RUN_ESTIMATE:
+    with McapFile(path, what="run file") as mcap:
+        meta = _parse_run_metadata(mcap, path)
+        lineage = meta.get(S.METADATA_RUN, {}).get("lineage") or _not_a_run(path)
+        summary = meta.get(S.METADATA_RUN_SUMMARY, {}).get("json", {})
+        channels = topics_of(mcap.summary, path)
+        check_topics(channels, S.RUN_TOPICS, path, required=(S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION))
+        wanted = (S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION, S.TOPIC_RUN_SHAPE, S.TOPIC_RUN_RECOVERY)
+        ids = {channels[t][0].id: t for t in wanted if t in channels}
+        estimates: list[pb.TrackerEstimate] = []
+        decisions: list[pb.SwitchDecision] = []
+        shapes: list[RunShapeRecord] = []
+        recoveries: list[RunRecoveryRecord] = []
+        try:
+            for message in mcap.messages(ids):
+                topic = ids[message.channel_id]
+                if topic == S.TOPIC_RUN_ESTIMATE:
                     estimates.append(pb.TrackerEstimate.FromString(message.data))
-                elif channel.topic == S.TOPIC_RUN_DECISION:
+                elif topic == S.TOPIC_RUN_DECISION:
                     decisions.append(pb.SwitchDecision.FromString(message.data))
-                elif channel.topic == S.TOPIC_RUN_SHAPE:
+                elif topic == S.TOPIC_RUN_SHAPE:
                     shapes.append(_shape_record(pb.RunShape.FromString(message.data)))
                 else:
                     recoveries.append(_recovery_record(pb.TrackRecovery.FromString(message.data)))
-        # A run salvaged after a crash may end between a frame's estimate and its decision:
-        # keep the frames that have both.
-        both = {m.frame for m in estimates} & {m.frame for m in decisions}
-        if not both:
-            raise ValueError(f"no frame with both an estimate and a decision ({len(estimates)} estimates, "
-                             f"{len(decisions)} decisions)")
-        estimates = sorted((m for m in estimates if m.frame in both), key=lambda m: m.frame)
-        decisions = sorted((m for m in decisions if m.frame in both), key=lambda m: m.frame)
-        model_names = tuple(decisions[0].models)
+        except (DecodeError, ValueError) as error:  # ValueError: a shape that is no HandShape
+            raise DamagedFileError(f"a run message does not decode ({error})", path) from None
+    # A run salvaged after a crash may end between a frame's estimate and its decision:
+    # keep the frames that have both.
+    both = {m.frame for m in estimates} & {m.frame for m in decisions}
+    if not both:
+        raise InputError(f"no frame with both an estimate and a decision ({len(estimates)} estimates, "
+                         f"{len(decisions)} decisions)", path)
+    estimates = sorted((m for m in estimates if m.frame in both), key=lambda m: m.frame)
+    decisions = sorted((m for m in decisions if m.frame in both), key=lambda m: m.frame)
+    model_names = tuple(decisions[0].models)
+    M = len(model_names)
+    try:
         return Run(
             path=path, lineage=lineage, summary=summary, model_names=model_names,
             frames=np.array([m.frame for m in estimates], dtype=np.int64),
             timestamps_ns=np.array([m.timestamp_ns for m in estimates], dtype=np.int64),
-            poses=np.stack([decode_array(m.pose) for m in estimates]).reshape(-1, 27),
-            joints=np.stack([decode_array(m.joints) for m in estimates]).reshape(-1, 21, 3),
-            keypoints=np.stack([decode_array(m.keypoints) for m in estimates]).reshape(-1, 21, 2),
-            hidden=np.stack([decode_array(m.hidden) for m in estimates]).reshape(-1, 21).astype(bool),
+            poses=_stack([decode_array(m.pose) for m in estimates], (27,)),
+            joints=_stack([decode_array(m.joints) for m in estimates], (21, 3)),
+            keypoints=_stack([decode_array(m.keypoints) for m in estimates], (21, 2)),
+            hidden=_stack([decode_array(m.hidden) for m in estimates], (21,)).astype(bool),
             models=[m.model for m in estimates],
             phases=np.array([m.phase for m in estimates]),
             decisions=[d.model for d in decisions],
             reasons=[d.reason for d in decisions],
-            log_evidence=np.stack([decode_array(d.log_evidence) for d in decisions]).reshape(len(decisions), -1),
-            posterior=np.stack([decode_array(d.posterior) for d in decisions]).reshape(len(decisions), -1),
+            log_evidence=_stack([decode_array(d.log_evidence) for d in decisions], (M,)),
+            posterior=_stack([decode_array(d.posterior) for d in decisions], (M,)),
             compute_seconds=np.array([m.compute_seconds for m in estimates]),
             shapes=sorted(shapes, key=lambda r: r.frame),
             recoveries=sorted(recoveries, key=lambda r: r.frame),
         )
+    except ValueError as error:  # decode_array's and _stack's: an array of the wrong size or dtype
+        raise InputError(f"not a valid run ({error})", path) from None
+
+
+def _stack(arrays: list[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:
+    """(T, *shape) from T arrays that must each have ``shape``; ``ValueError`` naming the first that does not."""
+    for i, array in enumerate(arrays):
+        if array.shape != shape:
+            raise ValueError(f"frame {i} has an array of shape {array.shape}, expected {shape}")
+    return np.stack(arrays).reshape(len(arrays), *shape)
+
+
+@dataclass(frozen=True)
+class RunFrame:
+    """One frame of a run file as the tracker reported it: what ``RunWriter.add`` stored."""
+
+    frame: int
+    timestamp_ns: int
+    estimate: Estimate
+    """With its decision, and its particle cloud (pf) or per-model fits (lm) where the file keeps them."""
+    hidden: np.ndarray
+    compute_seconds: float
+
+
+def is_run_file(path: str | os.PathLike[str]) -> bool:
+    """Whether ``path`` holds a run's lineage record (a quick look without the CRC pass; a file that
+    cannot be read counts as "no", and the recording reader then says what is wrong with it)."""
+    try:
+        with McapFile(path, validate_crcs=False, what="run file") as mcap:
+            return any(name == S.METADATA_RUN for name, _ in mcap.metadata())
     except InputError:
-        raise
-    except CORRUPT_ERRORS as error:
-        detail = str(error).splitlines()[0] if str(error) else ""
-        raise InputError(f"corrupt run file ({type(error).__name__}: {detail})", path) from None
+        return False
+
+
+def iter_run_frames(path: str | os.PathLike[str]) -> Iterator[RunFrame]:
+    """Every frame of a run with its full tracker state, in frame order, one chunk in memory.
+
+    Frames that lack an estimate or a decision (the end of a salvaged run) are left out."""
+    path = Path(path)
+    topics = (S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION, S.TOPIC_RUN_PARTICLES, S.TOPIC_RUN_FITS)
+    with McapFile(path, what="run file") as mcap:
+        _parse_run_metadata(mcap, path).get(S.METADATA_RUN, {}).get("lineage") or _not_a_run(path)
+        channels = topics_of(mcap.summary, path)
+        check_topics(channels, S.RUN_TOPICS, path, required=(S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION))
+        ids = {channels[t][0].id: t for t in topics if t in channels}
+        pending: dict[str, Any] = {}
+        # A frame's messages share one log time, and the layer yields them in log-time order.
+        for message in mcap.messages(ids):
+            topic = ids[message.channel_id]
+            try:
+                decoded = _RUN_MESSAGES[topic].FromString(message.data)
+            except DecodeError as error:
+                raise DamagedFileError(f"a run message does not decode ({error})", path) from None
+            if pending and decoded.frame != next(iter(pending.values())).frame:
+                if (frame := _run_frame(pending, path)) is not None:
+                    yield frame
+                pending = {}
+            pending[topic] = decoded
+        if pending and (frame := _run_frame(pending, path)) is not None:
+            yield frame
+
+
+def _run_frame(messages: dict[str, Any], path: Path) -> RunFrame | None:
+    e, d = messages.get(S.TOPIC_RUN_ESTIMATE), messages.get(S.TOPIC_RUN_DECISION)
+    if e is None or d is None:
+        return None
+    try:
+        names = list(d.models)
+        decision = Decision(model=d.model, previous=d.previous, reason=d.reason,
+                            log_evidence=dict(zip(names, decode_array(d.log_evidence).tolist(), strict=True)),
+                            posterior=dict(zip(names, decode_array(d.posterior).tolist(), strict=True)))
+        particles = fits = None
+        if (pc := messages.get(S.TOPIC_RUN_PARTICLES)) is not None:
+            n = int(decode_array(pc.weights).size)
+            particles = ParticleCloud(
+                poses=decode_array(pc.poses).reshape(n, -1), weights=decode_array(pc.weights),
+                model_ids=decode_array(pc.model_ids).astype(np.int64), phases=decode_array(pc.phases),
+                latents=decode_array(pc.latents).reshape(n, -1), ess=pc.ess, resampled=pc.resampled)
+        if (mf := messages.get(S.TOPIC_RUN_FITS)) is not None:
+            fits = {f.model: ModelFit(pose=decode_array(f.pose), cost=f.cost, data_cost=f.data_cost, phase=f.phase,
+                                      latent=decode_array(f.latent), iterations=f.iterations) for f in mf.fits}
+        estimate = Estimate(pose=decode_array(e.pose).reshape(27), joints=decode_array(e.joints).reshape(21, 3),
+                            keypoints=decode_array(e.keypoints).reshape(21, 2), model=e.model, phase=e.phase,
+                            latent=decode_array(e.latent), decision=decision, particles=particles, fits=fits)
+        return RunFrame(frame=e.frame, timestamp_ns=e.timestamp_ns, estimate=estimate,
+                        hidden=decode_array(e.hidden).reshape(21).astype(bool), compute_seconds=e.compute_seconds)
+    except (ValueError, TypeError) as error:
+        raise InputError(f"corrupt run file (frame {e.frame}: {error})", path) from None
 
 
 def _shape_record(msg: pb.RunShape) -> RunShapeRecord:

@@ -45,6 +45,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                       "rerun+http://127.0.0.1:9876/proxy)")
     view.add_argument("--no-rrd", action="store_true", help="no Rerun output")
     p.add_argument("--no-particles", action="store_true", help="leave the particle clouds out of the run file")
+    p.add_argument("--no-foxglove", action="store_true",
+                   help="leave out the Foxglove views (/tf, /run/scene, /run/keypoints/annotations, /run/scalars)")
+    p.add_argument("--scene-particles", type=int, default=0, metavar="K",
+                   help="also draw the K heaviest particles as skeletons in the run file's Foxglove scene "
+                   "(/run/scene; default: 0, the estimate and the ground truth only)")
     p.add_argument("--no-timings", action="store_true",
                    help="record compute times as 0, so identical runs give identical bytes")
     p.add_argument("--force", action="store_true", help="replace existing outputs")
@@ -57,7 +62,8 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
     return RunSpec(recording=args.recording, tracker=args.tracker, priors=args.priors, particles=args.particles,
                    seed=args.seed, occlusion=args.occlude, frames=args.frames, out=args.out, rerun=rerun,
                    rrd=args.rrd, connect=args.connect, save_particles=not args.no_particles,
-                   timings=not args.no_timings, force=args.force)
+                   timings=not args.no_timings, foxglove=not args.no_foxglove, scene_particles=args.scene_particles,
+                   force=args.force)
 
 
 def run(args: argparse.Namespace) -> int:
