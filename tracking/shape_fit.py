@@ -21,8 +21,7 @@ the shape, so the poses are eliminated frame by frame (Schur complement)
     dx_f = -H_ff^-1 (g_f + H_fc dc),
 
 and only the small k x k system S is solved jointly. The derivatives of the keypoints with respect
-to c are central differences (the shape enters the kinematics through rest rotations and
-renormalisation; k is small). ``S`` at the optimum, less the prior, is the information the window's
+to c are analytic (``ShapeModel.local_jacobian``). ``S`` at the optimum, less the prior, is the information the window's
 keypoints carry about the shape (returned, so that windows accumulate).
 
 What one camera cannot see: the data term is exactly invariant to scaling the hand and its
@@ -55,7 +54,8 @@ from handreplay.tracking.hand_model import (
     project_keypoints,
     projected_jacobian_local,
 )
-from handreplay.tracking.keypoint_fit import DEFAULT_SIGMA_PX, MIN_DEPTH
+from handreplay.tracking.keypoint_fit import MIN_DEPTH
+from handreplay.tracking.rotations import quat_to_matrix
 from handreplay.tracking.shape_model import ShapeModel
 from handreplay.tracking.tracker import Observation
 
@@ -79,6 +79,8 @@ class BundleResult:
     pixel_error: float
     """Mean pixel distance of the visible keypoints at the optimum."""
     iterations: int
+    sigma_px: float
+    """The Cauchy scale used (given or estimated)."""
 
 
 def _robust(d: np.ndarray, conf: np.ndarray, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
@@ -87,17 +89,17 @@ def _robust(d: np.ndarray, conf: np.ndarray, sigma_px: float) -> tuple[np.ndarra
     return np.sum(conf * np.log1p(e), axis=1), conf / (1.0 + e)
 
 
-def _shape_columns(poses: np.ndarray, camera: Camera, model: ShapeModel, c: np.ndarray, free: np.ndarray,
-                   step: float) -> np.ndarray:
-    """d pixels / d c[free] by central differences, (W, 42, n_free)."""
-    out = np.empty((poses.shape[0], 42, free.size))
-    for col, i in enumerate(free):
-        e = np.zeros_like(c)
-        e[i] = step
-        hi = project_keypoints(poses, camera, model.shape(c + e))
-        lo = project_keypoints(poses, camera, model.shape(c - e))
-        out[:, :, col] = ((hi - lo) / (2.0 * step)).reshape(-1, 42)
-    return out
+def _shape_columns(poses: np.ndarray, camera: Camera, model: ShapeModel, c: np.ndarray,
+                   with_size: bool, shape: HandShape | None = None) -> np.ndarray:
+    """d pixels / d c, (W, 42, n): the proportions' columns (``ShapeModel.local_jacobian``, analytic),
+    after a first column for the log size when ``with_size`` (the joints scale with exp(c_0): dp/dc_0 = p)."""
+    p, Jl = model.local_jacobian(c, poses[:, 7:], shape)
+    R = quat_to_matrix(poses[:, 3:7])  # (W, 3, 3): hand-local -> camera
+    X = p @ np.swapaxes(R, -1, -2) + poses[:, None, 0:3]
+    cols = R[:, None] @ Jl  # (W, 21, 3, k)
+    if with_size:
+        cols = np.concatenate([(p @ np.swapaxes(R, -1, -2))[..., None], cols], axis=-1)
+    return (camera.project_jacobian(X) @ cols).reshape(poses.shape[0], 42, -1)
 
 
 def bundle_adjust(
@@ -111,11 +113,11 @@ def bundle_adjust(
     prior_information: np.ndarray | None = None,
     *,
     estimate_size: bool = False,
-    sigma_px: float = DEFAULT_SIGMA_PX,
-    angle_sigma: float = 0.5,
+    sigma_px: float | None = None,
+    min_sigma_px: float = 0.5,
+    angle_sigma: float = 2.0,
     iterations: int = 15,
     tolerance: float = 1e-4,
-    step: float = 1e-4,
 ) -> BundleResult:
     """Fit the shape coordinates and the W poses (W, 27) to W frames of keypoints (module docstring).
 
@@ -123,7 +125,13 @@ def bundle_adjust(
     N(``prior_mean``, ``prior_information``^-1) over the proportions a (default: the model's prior);
     ``coordinates`` (1 + k,) is the start. The log size stays at ``coordinates[0]`` unless
     ``estimate_size`` (then it has the model's size prior; the keypoints cannot move it, which the
-    tests check). Stops after ``iterations`` or when an accepted step lowers E by less than
+    tests check). ``sigma_px`` is the Cauchy scale s; None estimates it from the window's own
+    residuals at the start, s = sqrt(2) median|r| / sqrt(2 ln 2) (for Gaussian noise of std sigma per
+    coordinate the median distance is sigma sqrt(2 ln 2), and s = sqrt(2) sigma gives the Cauchy cost
+    the Gaussian's curvature at zero), at least ``min_sigma_px``: the keypoints then weigh what their
+    noise allows, whether they come from a simulation with 1 px of noise or a detector with 5 (a fixed
+    4 px let the prior outweigh DexYCB's 1 px keypoints). ``angle_sigma`` is loose (2 rad): a tighter
+    pull to the tracker's angles kept the shape near where it started. Stops after ``iterations`` or when an accepted step lowers E by less than
     ``tolerance`` (relative).
     """
     x = np.array(np.atleast_2d(poses), dtype=float)
@@ -146,9 +154,24 @@ def bundle_adjust(
         P[0, 0] = model.prior_precision()[0]
     theta0 = x[:, 7:].copy()
     w_theta = 1.0 / angle_sigma**2
+    shapes: dict[bytes, HandShape] = {}
+
+    def shape_at(cs: np.ndarray) -> HandShape:
+        key = cs.tobytes()
+        if key not in shapes:
+            if len(shapes) > 2:
+                shapes.clear()
+            shapes[key] = model.shape(cs)
+        return shapes[key]
+
+    vis = conf > 0
+    if sigma_px is None:
+        r0 = np.linalg.norm(project_keypoints(x, camera, shape_at(c)) - z, axis=-1)[vis]
+        sigma_px = max(float(min_sigma_px), float(np.sqrt(2.0) * np.median(r0) / np.sqrt(2.0 * np.log(2.0)))
+                       if r0.size else float(min_sigma_px))
 
     def total(xs: np.ndarray, cs: np.ndarray) -> tuple[float, float]:
-        data, _ = _robust(project_keypoints(xs, camera, model.shape(cs)) - z, conf, sigma_px)
+        data, _ = _robust(project_keypoints(xs, camera, shape_at(cs)) - z, conf, sigma_px)
         dc = cs[free] - centre
         dt = xs[:, 7:] - theta0
         return float(data.sum()), float(data.sum() + 0.5 * dc @ P @ dc + 0.5 * w_theta * np.sum(dt * dt))
@@ -157,31 +180,32 @@ def bundle_adjust(
     start_cost = data_cost
     lam = 1e-3
     n_iter = 0
-    # The shape columns once, at the start: they change little while the poses move from the
-    # tracker's optimum to the window's (every step is still accepted on the exact cost).
-    Js = _shape_columns(x, camera, model, c, free, step)
+    eye = np.eye(N_INCREMENT)
     for n_iter in range(1, iterations + 1):
-        shape = model.shape(c)
+        shape = shape_at(c)
         uv, Jp = projected_jacobian_local(x, camera, shape)
+        Js = _shape_columns(x, camera, model, c, estimate_size, shape)
         d = (uv - z).reshape(W, 42)
         _, wk = _robust(uv - z, conf, sigma_px)
         ww = 2.0 * np.repeat(wk, 2, axis=1) / (sigma_px * sigma_px)  # (W, 42)
         Jp = Jp.reshape(W, 42, N_INCREMENT)
-        Hpp = np.einsum("wri,wr,wrj->wij", Jp, ww, Jp)
+        JpW = np.swapaxes(Jp * ww[..., None], 1, 2)  # (W, 26, 42)
+        Hpp = JpW @ Jp
         Hpp[:, 6:, 6:] += w_theta * np.eye(20)
-        Hps = np.einsum("wri,wr,wrj->wij", Jp, ww, Js)
-        Hss = np.einsum("wri,wr,wrj->ij", Js, ww, Js) + P
-        gp = np.einsum("wri,wr,wr->wi", Jp, ww, d)
+        Hps = JpW @ Js
+        Hss_data = np.einsum("wri,wrj->ij", Js * ww[..., None], Js)
+        gp = (JpW @ d[..., None])[..., 0]
         gp[:, 6:] += w_theta * (x[:, 7:] - theta0)
-        gs = np.einsum("wri,wr,wr->i", Js, ww, d) + P @ (c[free] - centre)
+        gs = np.einsum("wri,wr->i", Js * ww[..., None], d) + P @ (c[free] - centre)
+        Hss = Hss_data + P
         converged = True
         while lam < 1e8:
-            App = Hpp + lam * (np.einsum("wii->wi", Hpp)[:, :, None] * np.eye(N_INCREMENT) + 1e-9 * np.eye(N_INCREMENT))
+            App = Hpp + lam * (np.einsum("wii->wi", Hpp)[:, :, None] * eye + 1e-9 * eye)
             Ass = Hss + lam * np.diag(np.diag(Hss) + 1e-9)
             X = np.linalg.solve(App, np.concatenate([Hps, gp[..., None]], axis=2))
             S = Ass - np.einsum("wic,wid->cd", Hps, X[:, :, :-1])
-            b = gs - np.einsum("wic,wi->c", Hps, X[:, :, -1])
-            dc = -np.linalg.solve(S, b)
+            bs = gs - np.einsum("wic,wi->c", Hps, X[:, :, -1])
+            dc = -np.linalg.solve(S, bs)
             dp = -(X[:, :, -1] + np.einsum("wic,c->wi", X[:, :, :-1], dc))
             c_trial = c.copy()
             c_trial[free] += dc
@@ -196,13 +220,19 @@ def bundle_adjust(
             lam *= 10.0
         if converged:
             break
-    shape = model.shape(c)
-    information = _information(x, z, conf, camera, shape, Js[:, :, free.size - k:], sigma_px, w_theta)
+    # The information at the last linearisation (one small step from the optimum when converged):
+    # the proportions' block of the undamped Schur complement, prior excluded.
+    Hpp_reg = Hpp + 1e-9 * eye
+    Hps_a = Hps[:, :, free.size - k:]
+    information = Hss_data[free.size - k:, free.size - k:] - np.einsum(
+        "wic,wid->cd", Hps_a, np.linalg.solve(Hpp_reg, Hps_a))
+    information = 0.5 * (information + information.T)
+    shape = shape_at(c)
     uv = project_keypoints(x, camera, shape)
-    vis = conf > 0
     px = float(np.linalg.norm(uv - z, axis=-1)[vis].mean()) if vis.any() else float("nan")
     return BundleResult(coordinates=c, poses=x, shape=shape, information=information, cost=data_cost,
-                        start_cost=start_cost, pixel_error=px, iterations=n_iter)
+                        start_cost=start_cost, pixel_error=px, iterations=n_iter,
+                        sigma_px=float(sigma_px))
 
 
 def _information(x: np.ndarray, z: np.ndarray, conf: np.ndarray, camera: Camera, shape: HandShape, Js: np.ndarray,
@@ -255,10 +285,10 @@ class ShapeEstimator:
     pose and shape), else None. ``size``: a known hand length (m) instead of the prior mean.
     """
 
-    def __init__(self, model: ShapeModel, camera: Camera, *, first_frames: int = 10, window: int = 10,
+    def __init__(self, model: ShapeModel, camera: Camera, *, first_frames: int = 8, window: int = 8,
                  stride: int = 3, min_visible: int = 15, forgetting: float = 1.0, size: float | None = None,
-                 max_pixel_error: float = 4.0, sigma_px: float = DEFAULT_SIGMA_PX, angle_sigma: float = 0.5,
-                 iterations: int = 10, max_windows: int | None = None) -> None:
+                 max_pixel_error: float | None = None, sigma_px: float | None = None, angle_sigma: float = 2.0,
+                 iterations: int = 5, max_windows: int | None = 8) -> None:
         if first_frames < 1 or window < 1 or stride < 1 or not 0.0 < forgetting <= 1.0:
             raise ValueError("first_frames, window and stride must be >= 1 and forgetting in (0, 1]")
         if size is not None and not size > 0:
@@ -312,9 +342,11 @@ class ShapeEstimator:
         if observation.n_visible < self.min_visible:
             return None
         first = self.windows_ == 0
-        self._seen += 1
-        if not first and (self._seen - 1) % self.stride:
-            return None
+        if not first:
+            # Keyframes: the last of every ``stride`` usable frames since the last adjustment.
+            self._seen += 1
+            if self._seen % self.stride:
+                return None
         self._buffer.append((np.asarray(pose, dtype=float).copy(), observation.keypoints, observation.confidence))
         if len(self._buffer) < (self.first_frames if first else self.window):
             return None
@@ -329,10 +361,12 @@ class ShapeEstimator:
                                iterations=self.iterations)
         vis = conf > 0
         start_px = float(np.linalg.norm(project_keypoints(poses, self.camera, self.shape_) - kp, axis=-1)[vis].mean())
-        if not result.pixel_error <= self.max_pixel_error:
-            # Poses that fit this badly belong to a lost track: learn nothing from them.
+        if not result.cost < result.start_cost or (self.max_pixel_error is not None
+                                                     and not result.pixel_error <= self.max_pixel_error):
+            # Nothing to learn (no better explanation), or poses that fit this badly belong to a lost track.
             return None
         self.windows_ += 1
+        self._seen = 0
         self.frames_ += poses.shape[0]
         self.information_ = self.forgetting * self.information_ + result.information
         self.coordinates_ = result.coordinates

@@ -33,8 +33,8 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from handreplay.tracking.hand_model import HandShape
-from handreplay.tracking.rotations import rotvec_to_matrix
+from handreplay.tracking.hand_model import FINGER_KEYPOINTS, HandShape, forward_kinematics_local
+from handreplay.tracking.rotations import left_jacobian, rotvec_to_matrix, skew
 
 DEFAULT_LEVER = 0.5
 """Hand lengths per radian of rest rotation in the shape vector (a finger is about half the hand)."""
@@ -130,6 +130,59 @@ class ShapeModel:
         """The shape at ``coordinates`` [log size, a_1..a_k]."""
         c = self._check(coordinates)
         return shape_from_vector(self.mean_ + c[1:] @ self.components_, float(np.exp(c[0])), self.lever)
+
+    def local_jacobian(self, coordinates: np.ndarray, angles: np.ndarray,
+                       shape: HandShape | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Palm-frame joints (N, 21, 3) of finger angles (N, 20) under ``shape(coordinates)``, and their
+        derivatives (N, 21, 3, k) with respect to the proportions a (the size held fixed). ``shape``:
+        ``shape(coordinates)`` when the caller has it already.
+
+        Analytic (no joint tilts): with the unit shape U of ``v = mean + a W`` (hand length h) and the
+        scale s = size / h, the joints are p = s P(v), P the flat-hand-free kinematics of U, so
+        dp/dv = s dP/dv - (s / h) P dh/dv. In dP/dv the wrist and a finger's base move their joints
+        one for one, a bone length moves the joints beyond it along the bone, and a finger's rest
+        rotation r turns its chain about its base: dP = [b - P]x J_l(r) dr (J_l the left Jacobian
+        of SO(3); r = v / lever). dh/dv follows from h = |b_middle - (sum of its lengths) A e_y - wrist|.
+        """
+        c = self._check(coordinates)
+        angles = np.atleast_2d(np.asarray(angles, dtype=float))
+        v = self.mean_ + c[1:] @ self.components_
+        wrist, bases = v[_SLICES["wrist"]], v[_SLICES["bases"]].reshape(5, 3)
+        lengths = np.maximum(v[_SLICES["bone_lengths"]].reshape(5, 3), 1e-4)
+        rest = v[_SLICES["rest_rotvecs"]].reshape(5, 3) / self.lever
+        A = rotvec_to_matrix(rest)
+        Jl = left_jacobian(rest)  # (5, 3, 3)
+        m = bases[2] - lengths[2].sum() * A[2][:, 1] - wrist
+        h = float(np.linalg.norm(m))
+        scale = float(np.exp(c[0])) / h
+        shape = self.shape(c) if shape is None else shape
+        p = forward_kinematics_local(angles, shape)  # (N, 21, 3) = scale * P
+        P = p / scale
+        n = P.shape[0]
+        J = np.zeros((n, 21, 3, SHAPE_DIM))
+        J[:, 0, :, 0:3] = np.eye(3)
+        for f in range(5):
+            chain = FINGER_KEYPOINTS[f]
+            for i in range(3):  # the base moves its finger's joints one for one
+                J[..., 3 + 3 * f + i][:, chain, i] = 1.0
+            prev = P[:, chain[0]]
+            for j in range(3):
+                direction = (P[:, chain[j + 1]] - prev) / lengths[f, j]  # (N, 3)
+                J[..., 18 + 3 * f + j][:, chain[j + 1:]] = direction[:, None, :]
+                prev = P[:, chain[j + 1]]
+            lever_arm = bases[f] - P[:, chain[1:]]  # (N, 3, 3): the joints beyond the base
+            turn = skew(lever_arm) @ Jl[f] / self.lever  # (N, 3, 3, 3)
+            for i in range(3):
+                J[..., 33 + 3 * f + i][:, chain[1:]] = turn[..., i]
+        # The hand length's gradient with respect to v.
+        dh = np.zeros(SHAPE_DIM)
+        u = m / h
+        dh[_SLICES["wrist"]] = -u
+        dh[3 + 6:3 + 9] = u
+        dh[18 + 6:18 + 9] = -(u @ A[2][:, 1])
+        dh[33 + 6:33 + 9] = lengths[2].sum() * (u @ skew(A[2][:, 1]) @ Jl[2]) / self.lever
+        Jv = scale * J - (scale / h) * P[..., None] * dh
+        return p, Jv @ self.components_.T
 
     def coordinates(self, shape: HandShape) -> np.ndarray:
         """Least-squares coordinates of ``shape``: its log size and the projection of its vector."""
