@@ -1,4 +1,4 @@
-"""The files the package ships for its defaults: the demo recording and the default action priors.
+"""The files the package ships for its defaults: the demo recording, the default action priors and shape model.
 
 They live in the repository's ``recordings/`` folder, installed as package data of
 ``handreplay.recordings`` (pyproject.toml), and are found through ``importlib.resources``, so the
@@ -12,6 +12,7 @@ from pathlib import Path
 
 DEMO_RECORDING = "demo.mcap"
 DEFAULT_PRIORS = "priors.npz"
+DEFAULT_SHAPE_MODEL = "shape_model.npz"
 
 
 def bundled_file(name: str) -> Path | None:

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 
 from handreplay.recorder.cli_util import build_parser, run_cli
 
-_COMMANDS = ("run", "train", "view", "diff", "lineage", "recover", "eval", "sweep", "experiments")
+_COMMANDS = ("run", "train", "train_shape", "view", "diff", "lineage", "recover", "eval", "sweep", "experiments")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -31,6 +31,7 @@ from handreplay.recorder.bundled import DEFAULT_PRIORS, DEMO_RECORDING, bundled_
 from handreplay.recorder.dataset import check_membership, sha256_file
 from handreplay.recorder.errors import InputError
 from handreplay.recorder.mcap_io import RecordingReader
+from handreplay.recorder.recording import HAND_SHAPE_DEFAULT, HAND_SHAPE_TRUTH, shape_is_ground_truth
 from handreplay.replay.priors import (
     Priors,
     TrainingSource,
@@ -41,7 +42,11 @@ from handreplay.replay.priors import (
 )
 from handreplay.replay.provenance import code_version
 from handreplay.replay.runner import Summary, replay_frames, rngs, run_id, run_mask
+from handreplay.replay.shape_file import BUNDLED_SHAPE_MODEL, ShapeModelFile, load_shape_model
+from handreplay.tracking.hand_model import HandShape, default_shape
 from handreplay.tracking.occlusion import parse_occlusion
+from handreplay.tracking.shape_model import ShapeModel
+from handreplay.tracking.supervisor import SHAPE_SOURCES, supervise
 from handreplay.tracking.tracker import Tracker
 from handreplay.tracking.trackers import DEFAULT_PARTICLES, TRACKERS, make_tracker, uses_priors
 
@@ -106,6 +111,18 @@ class RunSpec:
         ``/run/scalars``; ``replay/run_foxglove.py``).
     scene_particles : int
         Draw the K heaviest particles as skeletons in ``/run/scene`` (0: estimate and ground truth only).
+    shape : str, optional
+        The hand shape the tracker uses: ``"recording"`` (the recording's ``/hand/shape``), ``"default"``
+        (the default adult hand) or ``"estimate"`` (from the keypoints, ``tracking/shape_fit.py``);
+        None: ``"recording"`` where the recording's shape is ground truth, else ``"estimate"``
+        (schemas/TOPICS.md says how a recording tells).
+    shape_model : path, optional
+        The shape model (.npz, ``replay train-shape``) for ``shape="estimate"``; default: the bundled one.
+    hand_length : float, optional
+        The hand's length in metres (wrist to middle fingertip), when known: one camera cannot see it,
+        so an estimated shape otherwise takes the shape model's prior median.
+    recovery : bool
+        Detect lost tracks and re-initialise them from the current frame (``tracking/recovery.py``).
     force : bool
         Replace existing outputs (inputs are never replaced).
     """
@@ -127,10 +144,14 @@ class RunSpec:
     timings: bool = True
     foxglove: bool = True
     scene_particles: int = 0
+    shape: str | None = None
+    shape_model: Path | None = None
+    hand_length: float | None = None
+    recovery: bool = True
     force: bool = False
 
     def __post_init__(self) -> None:
-        for name in ("recording", "priors", "out", "runs_dir", "rrd"):
+        for name in ("recording", "priors", "out", "runs_dir", "rrd", "shape_model"):
             value = getattr(self, name)
             if value is not None and not isinstance(value, Path):
                 object.__setattr__(self, name, Path(value))
@@ -228,6 +249,12 @@ def _check_spec(spec: RunSpec) -> None:
         raise InputError(f"kept_particles must be at least 1 (None keeps the whole cloud), got {spec.kept_particles}")
     if spec.seed < 0:
         raise InputError(f"--seed must be a non-negative integer, got {spec.seed}")
+    if spec.shape is not None and spec.shape not in SHAPE_SOURCES:
+        raise InputError(f"--shape must be one of {', '.join(SHAPE_SOURCES)}, got {spec.shape!r}")
+    if spec.hand_length is not None and not 0.05 <= spec.hand_length <= 0.4:
+        raise InputError(f"--hand-length must be a hand's length, 50 to 400 mm, got {1000 * spec.hand_length:g} mm")
+    if spec.hand_length is not None and spec.shape not in (None, "estimate"):
+        raise InputError("--hand-length sets the size of an estimated shape: it needs --shape estimate")
     if spec.scene_particles < 0:
         raise InputError(f"--scene-particles must be 0 or more, got {spec.scene_particles}")
     if spec.rerun not in RERUN_MODES:
@@ -264,7 +291,46 @@ def _check_outputs(spec: RunSpec, out: Path, rrd: Path | None, inputs: list[Path
         check_output(rrd, overwrite=spec.force, what=".rrd file", inputs=inputs)
 
 
-def prepare(spec: RunSpec, *, priors: Priors | None = None) -> Prepared:
+@dataclass(frozen=True)
+class ShapeChoice:
+    """The hand shape a run uses: where it comes from, the tracker's first shape, the shape model."""
+
+    source: str
+    initial: HandShape
+    recording_shape: str
+    """What the recording's own shape is: ``ground-truth`` or ``default`` (schemas/TOPICS.md)."""
+    model: ShapeModel | None = None
+    model_path: Path | None = None
+    model_sha256: str | None = None
+    hand_length: float | None = None
+
+    def lineage(self) -> dict[str, Any]:
+        model = {"path": str(self.model_path), "sha256": self.model_sha256} if self.model_path else None
+        return {"source": self.source, "recording_shape": self.recording_shape, "model": model,
+                "hand_length_m": self.hand_length}
+
+
+def shape_of(spec: RunSpec, reader: RecordingReader, model_file: ShapeModelFile | None = None) -> ShapeChoice:
+    """The shape ``spec`` asks for on the recording of ``reader`` (``RunSpec.shape``); ``model_file``: the
+    shape model already loaded from ``spec.shape_model`` (a sweep loads it once)."""
+    truth = shape_is_ground_truth(reader.info, reader.shape)
+    kind = HAND_SHAPE_TRUTH if truth else HAND_SHAPE_DEFAULT
+    source = spec.shape or ("recording" if truth else "estimate")
+    if source == "recording":
+        return ShapeChoice(source, reader.shape, kind)
+    if source == "default":
+        return ShapeChoice(source, default_shape(), kind)
+    path = spec.shape_model or BUNDLED_SHAPE_MODEL
+    if path is None:
+        raise InputError("estimating the hand shape needs a shape model: give --shape-model FILE.npz (make one "
+                         "with replay train-shape) or --shape recording|default")
+    if model_file is None:
+        model_file = load_shape_model(path)
+    model = model_file.model
+    return ShapeChoice(source, model.mean_shape(), kind, model, path, sha256_file(path), spec.hand_length)
+
+
+def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeModelFile | None = None) -> Prepared:
     """Check ``spec``, open its recording (CRCs checked, hashed) and set up the run.
 
     Parameters
@@ -273,6 +339,8 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None) -> Prepared:
         The run.
     priors : Priors, optional
         The priors already loaded from the spec's priors file (a sweep loads each file once).
+    shape_model : ShapeModelFile, optional
+        The shape model already loaded from the spec's shape-model file (likewise).
 
     Returns
     -------
@@ -293,8 +361,8 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None) -> Prepared:
         raise InputError(f"--occlude: {error}") from None
     notes: list[str] = []
     priors_path = priors_path_of(spec, notes)
-    # Inputs are never outputs, whatever force says: the recording and the priors in use.
-    inputs = [spec.recording] + ([priors_path] if priors_path else [])
+    # Inputs are never outputs, whatever force says: the recording, the priors and the shape model in use.
+    inputs = [spec.recording] + ([priors_path] if priors_path else []) + ([spec.shape_model] if spec.shape_model else [])
     if spec.runs_dir is None:  # known before reading anything: refuse a bad output first
         out = _run_file(spec, None)
         rrd = _rrd_file(spec, out)
@@ -306,13 +374,16 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None) -> Prepared:
         frame_range = parse_frame_range(spec.frames, reader.n_frames, spec.recording)
         tracker_rng, occlusion_rng = rngs(spec.seed)
         models = priors.models() if priors_path is not None and priors is not None else None
+        shape = shape_of(spec, reader, shape_model)
         try:
-            tracker = make_tracker(spec.tracker, reader.camera, reader.shape, models, tracker_rng,
+            tracker = make_tracker(spec.tracker, reader.camera, shape.initial, models, tracker_rng,
                                    n_particles=spec.particles)
+            tracker = supervise(tracker, source=shape.source, model=shape.model, hand_length=spec.hand_length,
+                                recovery=spec.recovery)
         except ValueError as error:
             raise InputError(str(error)) from None
         lineage = run_lineage(spec, reader, digest, priors_path, tracker.settings(), str(occlusion),
-                              occlusion.to_dict(), frame_range, notes)
+                              occlusion.to_dict(), frame_range, notes, shape=shape.lineage())
         mask = run_mask(occlusion, reader.n_frames, frame_range[0], occlusion_rng)
         if spec.runs_dir is not None:
             out = _run_file(spec, lineage["run_id"])
@@ -326,7 +397,7 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None) -> Prepared:
 
 def run_lineage(spec: RunSpec, reader: RecordingReader, digest: str, priors_path: Path | None,
                 settings: dict[str, Any], occlusion_spec: str, occlusion: dict[str, Any],
-                frame_range: tuple[int, int], notes: list[str]) -> dict[str, Any]:
+                frame_range: tuple[int, int], notes: list[str], shape: dict[str, Any] | None = None) -> dict[str, Any]:
     """The run's lineage record (schemas/RUNS.md); notes when the recording left its dataset version."""
     claim, matches = check_membership(spec.recording, digest)
     if not matches:
@@ -343,6 +414,7 @@ def run_lineage(spec: RunSpec, reader: RecordingReader, digest: str, priors_path
         "priors": {"path": str(priors_path), "sha256": sha256_file(priors_path)} if priors_path else None,
         "tracker": spec.tracker,
         "settings": settings,
+        "shape": shape,
         "seed": spec.seed,
         "occlusion": {"spec": occlusion_spec, **occlusion},
         "frames": list(frame_range),

@@ -134,6 +134,8 @@ class RunWriter:
                 encode_array(np.asarray(fit.pose, dtype="<f8"), out=entry.pose)
                 encode_array(np.asarray(fit.latent, dtype="<f8"), out=entry.latent)
             self._add(S.TOPIC_RUN_FITS, fits, ts, frame)
+        if estimate.shape_change is not None:
+            self._shape = estimate.shape_change.shape  # the hand the particles' skeletons of /run/scene have
         if self._foxglove:
             ns = ts + self._offset
             self._add(S.TOPIC_RUN_SCALARS, fox.run_scalars(result, self.model_names, self._timings), ts, frame)
@@ -396,7 +398,8 @@ def iter_run_frames(path: str | os.PathLike[str]) -> Iterator[RunFrame]:
 
     Frames that lack an estimate or a decision (the end of a salvaged run) are left out."""
     path = Path(path)
-    topics = (S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION, S.TOPIC_RUN_PARTICLES, S.TOPIC_RUN_FITS)
+    topics = (S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION, S.TOPIC_RUN_PARTICLES, S.TOPIC_RUN_FITS, S.TOPIC_RUN_SHAPE,
+              S.TOPIC_RUN_RECOVERY)
     with McapFile(path, what="run file") as mcap:
         _parse_run_metadata(mcap, path).get(S.METADATA_RUN, {}).get("lineage") or _not_a_run(path)
         channels = topics_of(mcap.summary, path)
@@ -443,9 +446,23 @@ def _run_frame(messages: dict[str, Any], path: Path) -> RunFrame | None:
         if (mf := messages.get(S.TOPIC_RUN_FITS)) is not None:
             fits = {f.model: ModelFit(pose=decode_array(f.pose), cost=f.cost, data_cost=f.data_cost, phase=f.phase,
                                       latent=decode_array(f.latent), iterations=f.iterations) for f in mf.fits}
+        change = recovery = None
+        if (rs := messages.get(S.TOPIC_RUN_SHAPE)) is not None:
+            record = _shape_record(rs)
+            change = ShapeChange(shape=record.shape, source=record.source,
+                                 coordinates=record.coordinates if record.coordinates.size else None,
+                                 frames=record.frames, pixel_error=rs.pixel_error,
+                                 start_pixel_error=rs.start_pixel_error,
+                                 posterior_std_ratio=decode_array(rs.posterior_std_ratio))
+        if (rc := messages.get(S.TOPIC_RUN_RECOVERY)) is not None:
+            recovery = Recovery(reason=rc.reason, pose=decode_array(rc.pose), previous_pose=decode_array(rc.previous_pose),
+                                cost_before=rc.cost_before, cost_after=rc.cost_after,
+                                pixel_error_before=rc.pixel_error_before, pixel_error_after=rc.pixel_error_after,
+                                hypotheses=rc.hypotheses)
         estimate = Estimate(pose=decode_array(e.pose).reshape(27), joints=decode_array(e.joints).reshape(21, 3),
                             keypoints=decode_array(e.keypoints).reshape(21, 2), model=e.model, phase=e.phase,
-                            latent=decode_array(e.latent), decision=decision, particles=particles, fits=fits)
+                            latent=decode_array(e.latent), decision=decision, particles=particles, fits=fits,
+                            shape_change=change, recovery=recovery)
         return RunFrame(frame=e.frame, timestamp_ns=e.timestamp_ns, estimate=estimate,
                         hidden=decode_array(e.hidden).reshape(21).astype(bool), compute_seconds=e.compute_seconds)
     except (ValueError, TypeError) as error:

@@ -193,6 +193,7 @@ class _BlockLogger:
         self._particles()
         self._latent()
         self._decisions()
+        self._events()
 
     def _truth(self) -> None:
         rows = [i for i, r in enumerate(self.block) if r.frame.joints is not None]
@@ -289,6 +290,29 @@ class _BlockLogger:
             self.o.stream.log("decisions", rr.TextLog(
                 f"frame {self.index[i]}: {d.previous} -> {d.model} ({d.reason}; posterior {d.posterior[d.model]:.2f})",
                 level=level))
+
+
+    def _events(self) -> None:
+        """Shape changes and lost-track recoveries: entries of the ``decisions`` log, and the hand length."""
+        self.scalars("tracker/hand_length_mm", [1000.0 * r.estimate.shape_change.shape.hand_length()
+                                                if r.estimate.shape_change is not None else None for r in self.block])
+        for i, r in enumerate(self.block):
+            change, recovery = r.estimate.shape_change, r.estimate.recovery
+            if change is None and recovery is None:
+                continue
+            self.o.stream.set_time("frame", sequence=int(self.index[i]))
+            self.o.stream.set_time("time", duration=float(self.seconds[i]))
+            if change is not None:
+                detail = (f", {change.frames} frames, {change.start_pixel_error:.2f} -> {change.pixel_error:.2f} px"
+                          if change.frames else "")
+                self.o.stream.log("decisions", rr.TextLog(
+                    f"frame {self.index[i]}: hand shape {change.source} (hand length "
+                    f"{1000.0 * change.shape.hand_length():.1f} mm{detail})", level="INFO"))
+            if recovery is not None:
+                self.o.stream.log("decisions", rr.TextLog(
+                    f"frame {self.index[i]}: lost track recovered ({recovery.reason}: {recovery.pixel_error_before:.1f} "
+                    f"-> {recovery.pixel_error_after:.1f} px, cost {recovery.cost_before:.1f} -> "
+                    f"{recovery.cost_after:.1f})", level="WARN"))
 
 
 def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str], *, recordings_dir: Path | None = None,

@@ -73,6 +73,9 @@ def run_id(lineage: dict[str, Any]) -> str:
     core = {k: lineage.get(k) for k in keys}
     core["input"] = lineage["input"]["sha256"]
     core["priors"] = (lineage.get("priors") or {}).get("sha256")
+    model = (lineage.get("shape") or {}).get("model")
+    if model:  # only where a shape model is used, so that other runs keep their ids
+        core["shape_model"] = model.get("sha256")
     return hashlib.sha256(canonical_json(core).encode()).hexdigest()[:16]
 
 
@@ -90,8 +93,22 @@ class Summary:
     sums: dict[str, list[float]] = field(default_factory=dict)
     """Per error: [sum, count]."""
     wall_seconds: float = 0.0
+    shape_source: str | None = None
+    """Where the hand shape came from (``ShapeChange.source``), when the tracker reported it."""
+    hand_length_mm: float | None = None
+    """The hand length of the last shape in use."""
+    shape_updates: int = 0
+    """Shape changes after the first frame (an estimated shape's updates)."""
+    recoveries: int = 0
+    """Lost tracks detected and re-initialised."""
 
     def add(self, result: FrameResult) -> None:
+        change = result.estimate.shape_change
+        if change is not None:
+            self.shape_updates += int(self.frames > 0)
+            self.shape_source = change.source
+            self.hand_length_mm = 1000.0 * change.shape.hand_length()
+        self.recoveries += int(result.estimate.recovery is not None)
         if self.first_frame is None:
             self.first_frame = result.frame.index
         self.frames += 1
@@ -122,6 +139,9 @@ class Summary:
             "mean_error_mm": self._mean("error_mm"),
             "mean_wrist_aligned_error_mm": self._mean("aligned_mm"),
             "mean_pixel_error": self._mean("pixels"),
+            "shape": {"source": self.shape_source, "hand_length_mm": finite_or_none(self.hand_length_mm),
+                      "updates": self.shape_updates} if self.shape_source is not None else None,
+            "recoveries": self.recoveries,
         }
 
 

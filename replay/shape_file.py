@@ -11,18 +11,24 @@ sequence) and the synthetic subjects' own shapes.
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from handreplay.recorder.bundled import DEFAULT_SHAPE_MODEL, bundled_file
+from handreplay.recorder.dataset import sha256_file
 from handreplay.recorder.errors import InputError
+from handreplay.recorder.recording import shape_is_ground_truth
 from handreplay.replay.npz_file import npz_bytes, read_npz, write_npz
 from handreplay.tracking.hand_model import HandShape
 from handreplay.tracking.shape_model import ShapeModel
 
+BUNDLED_SHAPE_MODEL = bundled_file(DEFAULT_SHAPE_MODEL)
+"""The shape model trained on DexYCB subjects 01-07 and the bundled synthetic subjects (package data; None where
+this install lacks it): what an estimated shape uses by default."""
 FORMAT_NAME = "handreplay.shape_model"
 FORMAT_VERSION = 1
 WHAT = "shape-model file"
@@ -70,10 +76,34 @@ def train_shape_model(sources: Sequence[ShapeSource], *, n_components: int, code
     return ShapeModelFile(model, training, dict(code_version))
 
 
+def read_shape_sources(paths: Sequence[Path], notes: list[str],
+                       progress: Callable[[int], None] | None = None) -> list[ShapeSource]:
+    """The ground-truth shape of each recording (each distinct content once); recordings whose shape is the
+    default placeholder are skipped with a note (they say nothing about hands)."""
+    from handreplay.recorder.mcap_io import RecordingReader
+
+    seen: dict[str, Path] = {}
+    out = []
+    for path in paths:
+        digest = sha256_file(path)
+        if digest in seen:
+            notes.append(f"skipping duplicate {path} (same content as {seen[digest]})")
+        else:
+            seen[digest] = path
+            with RecordingReader(path) as reader:
+                if shape_is_ground_truth(reader.info, reader.shape):
+                    out.append(ShapeSource(path.name, digest, reader.info.subject, reader.info.source, reader.shape))
+                else:
+                    notes.append(f"skipping {path}: its hand shape is the default placeholder, not a measured one")
+        if progress is not None:
+            progress(1)
+    return out
+
+
 def shape_model_bytes(file: ShapeModelFile) -> bytes:
     meta = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "settings": file.settings, "training": file.training,
             "code_version": file.code_version}
-    arrays = [(key, np.ascontiguousarray(value, dtype="<f8")) for key, value in sorted(file.model.to_arrays().items())]
+    arrays = [(key, np.asarray(value, dtype="<f8")) for key, value in sorted(file.model.to_arrays().items())]
     return npz_bytes(meta, arrays)
 
 

@@ -59,7 +59,10 @@ def test_run_file_holds_every_frame_and_its_lineage(tmp_path: Path) -> None:
     with open(out, "rb") as f:
         topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
     assert topics == {S.TOPIC_CALIBRATION, S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION, S.TOPIC_RUN_PARTICLES,
-                      S.TOPIC_RUN_SCALARS, S.TOPIC_TF, S.TOPIC_RUN_SCENE, S.TOPIC_RUN_ANNOTATIONS}
+                      S.TOPIC_RUN_SCALARS, S.TOPIC_TF, S.TOPIC_RUN_SCENE, S.TOPIC_RUN_ANNOTATIONS, S.TOPIC_RUN_SHAPE,
+                      S.TOPIC_RUN_RECOVERY}
+    assert [(r.frame, r.source) for r in run.shapes] == [(10, "recording")]  # ground truth: the recording's own
+    assert lineage["shape"]["source"] == "recording" and lineage["shape"]["recording_shape"] == "ground-truth"
     entities = set(rrd_columns(rrd))
     for entity in ("world/camera/estimate", "world/camera/occluded", "world/camera/ground_truth",
                    "world/tracker/joints", "world/tracker/hand", "world/tracker/particles", "posterior/free",

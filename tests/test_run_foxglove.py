@@ -129,4 +129,5 @@ def test_no_foxglove_leaves_the_views_out(tmp_path: Path) -> None:
                         "--out", str(out)]) == 0
     with open(out, "rb") as f:
         topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
-    assert topics == {S.TOPIC_CALIBRATION, S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION, S.TOPIC_RUN_FITS}
+    assert topics == {S.TOPIC_CALIBRATION, S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION, S.TOPIC_RUN_FITS, S.TOPIC_RUN_SHAPE,
+                      S.TOPIC_RUN_RECOVERY}

@@ -56,7 +56,7 @@ class TrackRecovery:
     def __init__(self, camera: Camera, *, sigma_px: float = DEFAULT_SIGMA_PX, full_keypoints: int = 15,
                  residual_factor: float = 2.5, residual_floor_px: float = 2.0,
                  patience: int = 2, baseline_frames: int = 30, margin: float = 0.2, cooldown: int = 5,
-                 n_iter: int = 30) -> None:
+                 n_iter: int = 15) -> None:
         if not (full_keypoints >= MIN_START_KEYPOINTS and residual_factor > 1.0
                 and residual_floor_px >= 0.0 and patience >= 1 and baseline_frames >= 1 and 0.0 <= margin < 1.0
                 and cooldown >= 0 and n_iter >= 1):

@@ -29,6 +29,7 @@ import numpy as np
 from handreplay.tracking.hand_model import HandShape, forward_kinematics
 from handreplay.tracking.recovery import TrackRecovery
 from handreplay.tracking.shape_fit import ShapeEstimator, ShapeUpdate
+from handreplay.tracking.shape_model import ShapeModel
 from handreplay.tracking.tracker import Estimate, Observation, RelocatableTracker, ShapeChange
 
 SHAPE_SOURCES = ("recording", "default", "estimate")
@@ -120,4 +121,26 @@ class Supervisor:
             self.seconds["shape"] += time.perf_counter() - t0
 
 
-__all__ = ["SHAPE_SOURCES", "Supervisor"]
+
+
+def supervise(tracker: RelocatableTracker, *, source: str, model: ShapeModel | None = None,
+              hand_length: float | None = None, recovery: bool = True) -> Supervisor:
+    """``tracker`` driven as ``replay run`` drives it: the shape from ``source`` and lost-track recovery.
+
+    ``source="estimate"`` needs the shape ``model``; the tracker starts with the model's mean
+    proportions at ``hand_length`` (m) when the user knows it, else at the prior's median size.
+    The other sources keep the tracker's own shape (set by whoever made it).
+    """
+    estimator = None
+    if source == "estimate":
+        if model is None:
+            raise ValueError("estimating the shape needs a shape model")
+        estimator = ShapeEstimator(model, tracker.camera, size=hand_length)
+        tracker.shape = estimator.shape
+    elif hand_length is not None:
+        raise ValueError("a hand length is only used when the shape is estimated")
+    return Supervisor(tracker, source=source, estimator=estimator,
+                      recovery=TrackRecovery(tracker.camera) if recovery else None)
+
+
+__all__ = ["SHAPE_SOURCES", "Supervisor", "supervise"]

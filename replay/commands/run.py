@@ -8,9 +8,10 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from handreplay.recorder.bundled import DEFAULT_PRIORS, DEMO_RECORDING
+from handreplay.recorder.bundled import DEFAULT_PRIORS, DEFAULT_SHAPE_MODEL, DEMO_RECORDING
 from handreplay.replay.pipeline import KEPT_PARTICLES, KEPT_PER_MODEL, Prepared, RunSpec, execute, prepare
 from handreplay.replay.runner import Summary
+from handreplay.tracking.supervisor import SHAPE_SOURCES
 from handreplay.tracking.trackers import DEFAULT_PARTICLES, TRACKERS
 
 
@@ -31,6 +32,20 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--tracker", choices=TRACKERS, default="pf", help="tracker (default: pf)")
     p.add_argument("--priors", type=Path, help=f"action priors (.npz) for pf and lm (default: the bundled "
                    f"{DEFAULT_PRIORS}, trained on the bundled synthetic recordings)")
+    p.add_argument("--shape", choices=SHAPE_SOURCES,
+                   help="hand shape: the recording's own, the default adult hand, or estimated from the keypoints "
+                        "(default: the recording's where it is ground truth, as in synthetic and DexYCB recordings; "
+                        "estimate where it is not, as after recorder video or import openpose)")
+    p.add_argument("--shape-model", type=Path, metavar="FILE",
+                   help=f"shape model (.npz) for --shape estimate (default: the bundled {DEFAULT_SHAPE_MODEL}; "
+                        "make one with replay train-shape)")
+    p.add_argument("--hand-length", type=float, metavar="MM",
+                   help="the hand's length in mm, wrist to the tip of the middle finger, if you know it: one camera "
+                        "cannot see a hand's size, so an estimated shape otherwise takes a typical size and its "
+                        "depth is off by as much as the size is")
+    p.add_argument("--no-recovery", action="store_true",
+                   help="do not detect and re-initialise lost tracks (a start from a few keypoints may then stay "
+                        "on a pose with the palm the wrong way round)")
     p.add_argument("--particles", type=int, default=DEFAULT_PARTICLES, metavar="N",
                    help=f"particles of pf and pf-free (default: {DEFAULT_PARTICLES})")
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw (default: 0)")
@@ -67,7 +82,9 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
                    rrd=args.rrd, connect=args.connect, save_particles=not args.no_particles,
                    kept_particles=None if args.full_particles else KEPT_PARTICLES,
                    timings=not args.no_timings, foxglove=not args.no_foxglove, scene_particles=args.scene_particles,
-                   force=args.force)
+                   shape=args.shape, shape_model=args.shape_model,
+                   hand_length=None if args.hand_length is None else args.hand_length / 1000.0,
+                   recovery=not args.no_recovery, force=args.force)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -102,4 +119,12 @@ def _print_summary(summary: Summary, prepared: Prepared) -> None:
               f"2D {s['mean_pixel_error']:.1f} px")
     elif s["mean_pixel_error"] is not None:
         print(f"mean 2D error against the visible observations {s['mean_pixel_error']:.1f} px")
+    if s["shape"] is not None:
+        shape = s["shape"]
+        updates = f", {shape['updates']} updates from the keypoints" if shape["source"] == "estimate" else ""
+        size = " (size: the shape model's typical hand, one camera cannot see it)" if (
+            shape["source"] == "estimate" and spec.hand_length is None) else ""
+        print(f"hand shape: {shape['source']}, hand length {shape['hand_length_mm']:.1f} mm{size}{updates}")
+    if s["recoveries"]:
+        print(f"lost track recovered {s['recoveries']} time(s) (see the run's /run/recovery and the Rerun decision log)")
     print(f"wrote {out}" + (f" and {rrd}; open it with: rerun {rrd}" if rrd else ""))

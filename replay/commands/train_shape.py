@@ -1,0 +1,75 @@
+"""``replay train-shape``: learn the hand-shape model (log hand length + PCA of proportions) from recordings."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+from handreplay.recorder.atomic import check_output
+from handreplay.recorder.errors import InputError
+from handreplay.replay.pipeline import expand_mcaps
+from handreplay.replay.provenance import code_version
+from handreplay.replay.shape_file import (
+    load_shape_model,
+    read_shape_sources,
+    save_shape_model,
+    summary_lines,
+    train_shape_model,
+)
+
+DEFAULT_COMPONENTS = 12
+SHOWN = 5
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "train-shape",
+        help="train the hand-shape model that --shape estimate fits to the keypoints",
+        description="Learn a low-dimensional model of hand shapes from the measured /hand/shape of recordings "
+        "(DexYCB imports calibrate one per sequence; synthetic subjects carry their own): the log hand length "
+        "with its prior, and a PCA of the size-normalised bone lengths, palm geometry and finger rest "
+        "rotations, every subject weighing the same (tracking/shape_model.py). Recordings whose shape is the "
+        "default placeholder (OpenPose, video) are skipped. `replay train-shape --info FILE` summarises one.",
+    )
+    p.add_argument("recordings", nargs="*", type=Path, metavar="RECORDING",
+                   help="training .mcap files or directories of them")
+    p.add_argument("--out", type=Path, metavar="FILE", help="shape-model file to write (.npz)")
+    p.add_argument("--components", type=int, default=DEFAULT_COMPONENTS, metavar="K",
+                   help=f"proportions (PCA components) besides the hand length (default {DEFAULT_COMPONENTS})")
+    p.add_argument("--code-version", metavar="TEXT",
+                   help="record TEXT as the code version instead of the package version and git commit")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    p.add_argument("--info", type=Path, metavar="FILE", help="print a summary of a shape-model file and exit")
+    p.add_argument("--full", action="store_true", help=f"list every training recording (default: the first {SHOWN})")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.info is not None:
+        if args.recordings or args.out is not None:
+            raise InputError("--info takes no recordings and no --out")
+        for line in summary_lines(load_shape_model(args.info), max_training=None if args.full else SHOWN):
+            print(line)
+        return 0
+    if args.out is None:
+        raise InputError("--out FILE is required (or --info FILE)")
+    if not args.recordings:
+        raise InputError("no training recordings given")
+    if args.components < 1:
+        raise InputError(f"--components must be at least 1, got {args.components}")
+    paths = expand_mcaps(args.recordings)
+    check_output(args.out, overwrite=args.force, what="shape-model file", inputs=paths)
+    notes: list[str] = []
+    with tqdm(total=len(paths), desc="reading", unit="file", file=sys.stderr, leave=False, disable=None) as bar:
+        sources = read_shape_sources(paths, notes, progress=bar.update)
+    for note in notes:
+        print(f"replay train-shape: {note}", file=sys.stderr)
+    file = train_shape_model(sources, n_components=args.components, code_version=code_version(args.code_version))
+    save_shape_model(args.out, file, overwrite=args.force)
+    for line in summary_lines(file, max_training=SHOWN):
+        print(line)
+    print(f"wrote {args.out}")
+    return 0
