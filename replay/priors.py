@@ -18,7 +18,6 @@ file in the same directory and ``os.replace``.
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import zipfile
@@ -30,8 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from handreplay.recorder.atomic import atomic_path
 from handreplay.recorder.errors import InputError
+from handreplay.replay.npz_file import npz_bytes, write_npz
 from handreplay.recorder.recording import FREE_LABEL, Recording
 from handreplay.tracking.alignment import DEFAULT_KEY_PHASES, DEFAULT_N_FRAMES, align_executions
 from handreplay.tracking.hand_model import N_FINGER_ANGLES, N_POSE
@@ -52,7 +51,6 @@ N_ANGLES = N_FINGER_ANGLES
 MAX_FRAMES = 200
 """Most aligned frames per execution (``--frames``): the EM's cost grows with its square."""
 KEY_RULE_GIVEN = "given key frames; missing ones by DTW to the mean of the annotated executions"
-_ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 
 
 @dataclass(frozen=True)
@@ -302,24 +300,14 @@ def priors_bytes(priors: Priors) -> bytes:
             for a in priors.actions.values()
         ],
     }
-    arrays: list[tuple[str, np.ndarray]] = [("metadata", np.array(json.dumps(meta, sort_keys=True, allow_nan=False)))]
+    arrays: list[tuple[str, np.ndarray]] = []
     for i, a in enumerate(priors.actions.values()):
         arrays += [
             (f"action{i}_mean", np.ascontiguousarray(a.model.mean, dtype="<f8")),
             (f"action{i}_eigenposes", np.ascontiguousarray(a.model.eigenposes, dtype="<f8")),
             (f"action{i}_explained_variance", np.ascontiguousarray(a.explained_variance, dtype="<f8")),
         ]
-    buffer = io.BytesIO()
-    with zipfile.ZipFile(buffer, "w") as archive:
-        for key, array in arrays:
-            member = io.BytesIO()
-            np.lib.format.write_array(member, array, allow_pickle=False)
-            info = zipfile.ZipInfo(f"{key}.npy", date_time=_ZIP_DATE)
-            info.compress_type = zipfile.ZIP_DEFLATED
-            info.create_system = 3
-            info.external_attr = 0o644 << 16
-            archive.writestr(info, member.getvalue(), compresslevel=6)
-    return buffer.getvalue()
+    return npz_bytes(meta, arrays)
 
 
 def save_priors(path: str | os.PathLike[str], priors: Priors, *, overwrite: bool = False) -> None:
@@ -339,12 +327,7 @@ def save_priors(path: str | os.PathLike[str], priors: Priors, *, overwrite: bool
     InputError
         If ``path`` exists and not ``overwrite``, or cannot be written.
     """
-    data = priors_bytes(priors)
-    with atomic_path(path, overwrite=overwrite, what="priors file") as tmp:
-        try:
-            tmp.write_bytes(data)
-        except OSError as error:
-            raise InputError(f"cannot write: {error.strerror or error}", path) from None
+    write_npz(path, priors_bytes(priors), what="priors file", overwrite=overwrite)
 
 
 def load_priors(path: str | os.PathLike[str]) -> Priors:
