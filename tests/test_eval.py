@@ -68,6 +68,11 @@ class FakeTracker:
     def step(self, observation: Observation) -> Estimate:
         return self._estimate(observation)
 
+    def relocate(self, pose: np.ndarray, shape: HandShape | None = None) -> None:
+        """The hook ``tracking.supervisor`` needs: the fake keeps its own pose, and takes the shape."""
+        if shape is not None:
+            self.shape = shape
+
 
 def fake_make_tracker(name: str, camera: Camera, shape: HandShape, models: Mapping[str, object] | None,
                       rng: np.random.Generator, *, n_particles: int = 1, switching: object = None) -> FakeTracker:
