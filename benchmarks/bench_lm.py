@@ -1,8 +1,9 @@
 """Speed and accuracy of the Levenberg-Marquardt trackers ``lm`` and ``lm-free``.
 
 Speed: frames per second of tracking alone (observations built beforehand), median of
-``--runs`` runs, the ratio to the 100 fps target of ``lm`` with free + 5 actions, and the
-machine's load average (other work on the machine slows every figure).
+``--runs`` runs, its ratio to the target (issue 12: lm with free + 5 actions 300 frames/s,
+lm-free 600) and to the arithmetic floor measured in the same run (``benchmarks/floors.py``),
+and the machine's load average (other work on the machine slows every figure).
 Accuracy (``--accuracy``): mean 3D joint error (absolute and wrist-aligned: joint 0
 subtracted from both), the wrist-aligned error of the hidden keypoints alone, 2D error, the
 fraction of action frames whose decision names the labelled action and the fraction of
@@ -22,6 +23,8 @@ import time
 
 import numpy as np
 
+from floors import lm_step_floor_us
+
 from handreplay.recorder.mcap_io import read_recording
 from handreplay.replay.priors import load_priors
 from handreplay.replay.runner import rngs, run_mask
@@ -30,7 +33,7 @@ from handreplay.tracking.lm_tracker import LMTracker
 from handreplay.tracking.occlusion import parse_occlusion
 from handreplay.tracking.tracker import MODEL_FREE, Observation
 
-TARGET_FPS = 100.0
+TARGET_FPS = {"lm": 300.0, "lm-free": 600.0}
 SPECS = ("none", "drop=0.4", "fingers=0.3:15", "drop=0.4,burst=8")
 
 
@@ -75,11 +78,15 @@ def main() -> None:
     trackers = (("lm", models), ("lm-free", None))
     obs = [Observation.from_array(rec.keypoints[i]) for i in range(T)]
     for name, mods in trackers:
+        floor = lm_step_floor_us(rec.camera, rec.shape, rec.poses[0], len(mods or {}))
+        floor_fps = 1e6 / floor["total"]
         times = [run(LMTracker(rec.camera, rec.shape, mods), obs)[1] for _ in range(args.runs)]
         fps = T / float(np.median(times))
         print(f"{name:8s} {T} frames: {fps:6.1f} frames/s (median of {args.runs}, range {T / max(times):.0f}-"
-              f"{T / min(times):.0f}), {fps / TARGET_FPS:.2f} x target; load average {os.getloadavg()[0]:.1f} "
+              f"{T / min(times):.0f}), target {TARGET_FPS[name]:g}: {fps / TARGET_FPS[name]:.2f}x, floor "
+              f"{floor_fps:.0f} frames/s: {fps / floor_fps:.2f}x; load average {os.getloadavg()[0]:.1f} "
               f"on {os.cpu_count()} cores")
+        print(f"{'':8s} floor of a step (us): " + ", ".join(f"{k} {v:.0f}" for k, v in floor.items()))
     if not args.accuracy:
         return
     for spec in args.occlude or SPECS:

@@ -4,6 +4,12 @@ Run from the repository root: ``python benchmarks/bench_mcap_io.py [--frames 100
 Prints frames per second and MB for writing (with and without Foxglove annotations),
 ``read_recording``, streaming with ``RecordingReader.frames()``, and the tracemalloc peak
 of streaming through the file versus ``read_recording``.
+
+``read_recording`` is set beside the floor of reading a recording in Python: iterating the
+file's messages (CRCs checked) and parsing each with its protobuf class, by the mcap library
+(``make_reader(...).iter_messages()``) and by our MCAP layer (``McapFile.messages``), measured
+in the same run, for this synthetic recording and for recordings/demo.mcap; target: within
+1.25x of the layer's floor (issue 12).
 """
 
 from __future__ import annotations
@@ -20,7 +26,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from mcap.reader import make_reader  # noqa: E402
+
+import handreplay.schemas as S  # noqa: E402
+from handreplay.recorder.mcap_format import McapFile  # noqa: E402
 from handreplay.recorder.mcap_io import RecordingReader, read_recording, recording_equal, write_recording  # noqa: E402
+from handreplay.schemas.messages import MESSAGE_TYPES  # noqa: E402
 from handreplay.recorder.recording import Execution, Recording, SequenceInfo  # noqa: E402
 from handreplay.tracking.camera import Camera  # noqa: E402
 from handreplay.tracking.hand_model import default_shape  # noqa: E402
@@ -66,6 +77,54 @@ def _peak(fn) -> int:
         tracemalloc.stop()
 
 
+TARGET_READ_RATIO = 1.25
+DEMO = Path(__file__).resolve().parent.parent / "recordings" / "demo.mcap"
+
+
+# The topics read_recording reads (the Foxglove annotations only serve viewers).
+READ_TOPICS = (S.TOPIC_KEYPOINTS, S.TOPIC_IMAGE, S.TOPIC_POSE, S.TOPIC_JOINTS, S.TOPIC_LABEL, S.TOPIC_CALIBRATION,
+               S.TOPIC_SHAPE)
+
+
+def _types(summary) -> dict[int, object]:
+    return {cid: MESSAGE_TYPES[summary.schemas[ch.schema_id].name] for cid, ch in summary.channels.items()
+            if ch.topic in READ_TOPICS}
+
+
+def _iterate_and_parse_mcap(path: Path) -> None:
+    """The messages read_recording reads, through the mcap library (CRCs checked), each parsed by its protobuf class."""
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        types = _types(reader.get_summary())
+        for _schema, channel, message in reader.iter_messages(topics=list(READ_TOPICS)):
+            types[channel.id].FromString(message.data)
+
+
+def _iterate_and_parse_layer(path: Path) -> None:
+    """The same through recorder.mcap_format, the layer read_recording reads with."""
+    with McapFile(path) as mcap:
+        types = _types(mcap.summary)
+        for message in mcap.messages(types):
+            types[message.channel_id].FromString(message.data)
+
+
+def read_floor(path: Path, T: int, repeats: int) -> None:
+    import os
+
+    # Interleaved, best of ``repeats`` each: on a shared machine the minimum is the steadiest figure.
+    best = {"read": np.inf, "mcap": np.inf, "layer": np.inf}
+    for _ in range(repeats):
+        for key, fn in (("read", read_recording), ("mcap", _iterate_and_parse_mcap), ("layer", _iterate_and_parse_layer)):
+            t0 = time.perf_counter()
+            fn(path)
+            best[key] = min(best[key], time.perf_counter() - t0)
+    t_read, t_mcap, t_layer = best["read"], best["mcap"], best["layer"]
+    print(f"{path.name} ({T} frames): read_recording {t_read * 1e3:.0f} ms; iterate + parse: mcap library "
+          f"{t_mcap * 1e3:.0f} ms, our MCAP layer {t_layer * 1e3:.0f} ms; read_recording = {t_read / t_mcap:.2f}x the "
+          f"library's, {t_read / t_layer:.2f}x the layer's (target <= {TARGET_READ_RATIO}x); load average "
+          f"{os.getloadavg()[0]:.2f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=10_000)
@@ -99,6 +158,9 @@ def main() -> None:
         peak_all = _peak(lambda: read_recording(path))
         print(f"peak memory (tracemalloc): streaming {peak_stream / 1e6:.2f} MB, read_recording {peak_all / 1e6:.2f} MB"
               f" ({peak_all / peak_stream:.0f}x)")
+        read_floor(path, T, max(repeats, 7))
+    if DEMO.exists():
+        read_floor(DEMO, read_recording(DEMO).n_frames, 21)
 
 
 if __name__ == "__main__":

@@ -2,8 +2,9 @@
 
 Speed (default): tracking alone on recordings/demo.mcap; observations are built before the
 clock starts and ``start`` (the initial fit) is outside the timed loop. Prints the median
-of several runs, its ratio to the 300 frames/s target (ten times a 30 fps camera) and the
-load average (others share the machine).
+of several runs, its ratio to the target (issue 12: pf 400 frames/s, pf-free 500) and to the
+arithmetic floor measured in the same run (``benchmarks/floors.py``: the compiled work a
+step cannot avoid), and the load average (others share the machine).
 
 Accuracy (``--accuracy``): per recording and occlusion spec, mean 3D joint error (mm,
 absolute and wrist-aligned), 2D error (px, against the ground-truth projection), the
@@ -34,6 +35,8 @@ import time
 
 import numpy as np
 
+from floors import pf_step_floor_us
+
 from handreplay.recorder.mcap_io import read_recording
 from handreplay.replay.priors import load_priors
 from handreplay.replay.runner import rngs, run_mask
@@ -43,7 +46,7 @@ from handreplay.tracking.occlusion import parse_occlusion
 from handreplay.tracking.particle_filter import ParticleFilter
 from handreplay.tracking.tracker import Observation
 
-TARGET_FPS = 300.0
+TARGET_FPS = {"pf": 400.0, "pf-free": 500.0}
 
 
 def _load() -> str:
@@ -64,6 +67,8 @@ def _fps(make, observations: list[Observation]) -> tuple[float, float]:
 def _speed(args, rec, models, n: int, overrides: dict) -> None:
     observations = [Observation.from_array(rec.keypoints[i]) for i in range(n)]
     for name, mods in (("pf", models), ("pf-free", None)):
+        floor = pf_step_floor_us(rec.camera, rec.shape, rec.poses[0], observations[0], args.particles,
+                                 1 + len(mods or {}))
         if args.only and name != args.only:
             continue
         runs, cpu, loads = [], [], []
@@ -76,9 +81,11 @@ def _speed(args, rec, models, n: int, overrides: dict) -> None:
         med = float(np.median(runs))
         # CPU time counts only this process's own cycles: on a shared machine it is the
         # steadier figure (a single-threaded run on an idle core would be close to it).
+        floor_fps = 1e6 / floor["total"]
         print(f"{name:8s} median {med:6.1f} frames/s ({1e3 / med:.2f} ms/frame)  runs {', '.join(f'{r:.1f}' for r in runs)}"
-              f"  ratio to {TARGET_FPS:g} fps: {med / TARGET_FPS:.2f}  by CPU time {np.median(cpu):.1f} frames/s"
-              f"  load(1 min) {np.median(loads):.2f}")
+              f"  target {TARGET_FPS[name]:g}: {med / TARGET_FPS[name]:.2f}x  floor {floor_fps:.0f} frames/s: "
+              f"{med / floor_fps:.2f}x  by CPU time {np.median(cpu):.1f} frames/s  load(1 min) {np.median(loads):.2f}")
+        print(f"{'':8s} floor of a step (us): " + ", ".join(f"{k} {v:.0f}" for k, v in floor.items()))
 
 
 def _accuracy_run(rec, models, n: int, spec_text: str, seed: int, n_particles: int, overrides: dict) -> dict:

@@ -5,7 +5,7 @@ Run from the repository root: ``python benchmarks/bench_replay.py [--tracker pf]
 - tracking alone: the tracker stepping over recordings/demo.mcap, nothing written (median of
   ``--repeats`` runs, frames per second);
 - full run: ``replay run`` with the run file and the .rrd written (same recording), and the ratio
-  to tracking alone (target >= 0.5);
+  to tracking alone (target >= 0.7, issue 12), and the run file's size a frame (target <= 15 kB for pf);
 - memory: peak RSS of a full run over a long recording (the demo tiled to ``--long`` frames)
   against one over ``--long / 5`` frames, each in a fresh process: flat means the run streams.
 """
@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import statistics
 import subprocess
 import sys
@@ -36,6 +37,8 @@ from handreplay.tracking.tracker import Observation
 from handreplay.tracking.trackers import make_tracker, uses_priors
 
 DEMO = ROOT / "recordings" / "demo.mcap"
+TARGET_RATIO = 0.7
+TARGET_KB_PER_FRAME = 15.0
 
 
 def tracking_alone(tracker_name: str, particles: int) -> float:
@@ -98,10 +101,14 @@ def main() -> None:
         tmp_dir = Path(tmp)
         runs = [full_run(args.tracker, args.particles, DEMO, tmp_dir) for _ in range(args.repeats)]
         a, r = statistics.median(alone), statistics.median(runs)
-        print(f"{args.tracker}, {args.particles} particles, {DEMO.name}:")
+        frames = read_recording(DEMO).n_frames
+        print(f"{args.tracker}, {args.particles} particles, {DEMO.name}; load average {os.getloadavg()[0]:.2f}:")
         print(f"  tracking alone     {a:7.1f} frames/s (runs: {', '.join(f'{x:.0f}' for x in alone)})")
         print(f"  full replay run    {r:7.1f} frames/s with run file + .rrd (runs: {', '.join(f'{x:.0f}' for x in runs)})")
-        print(f"  ratio              {r / a:7.2f} (target >= 0.5)")
+        print(f"  ratio              {r / a:7.2f} (target >= {TARGET_RATIO})")
+        kb = (tmp_dir / "bench.run.mcap").stat().st_size / frames / 1e3
+        rrd_kb = (tmp_dir / "bench.rrd").stat().st_size / frames / 1e3
+        print(f"  run file           {kb:7.1f} kB a frame (target <= {TARGET_KB_PER_FRAME:g} for pf); .rrd {rrd_kb:.1f} kB a frame")
         if args.long:
             sizes = (args.long // 5, args.long)
             rss = []

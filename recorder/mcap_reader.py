@@ -11,7 +11,9 @@ undecodable message, sizes beyond the file or ``MAX_FRAMES``); damage is a
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
+import math
 import os
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
@@ -50,7 +52,7 @@ from handreplay.recorder.mcap_format import (
 )
 from handreplay.recorder.recording import Execution, Recording, SequenceInfo
 from handreplay.recorder.schema_check import schema_mismatch
-from handreplay.schemas.arrays import decode_array
+from handreplay.schemas.arrays import ALLOWED_DTYPES, decode_array
 from handreplay.schemas.messages import MESSAGE_TYPES, POINT_FIELD_TYPES
 from handreplay.schemas.v1 import handreplay_pb2 as pb
 from handreplay.tracking.camera import Camera
@@ -58,6 +60,9 @@ from handreplay.tracking.hand_model import HandShape
 
 _FRAME_TOPICS = (S.TOPIC_KEYPOINTS, S.TOPIC_IMAGE, S.TOPIC_POSE, S.TOPIC_JOINTS, S.TOPIC_LABEL)
 """Per-frame topics that readers decode (the annotations only serve Foxglove)."""
+_MAX_BUFFERED = 100_000
+"""Frame messages the reader keeps while it looks for calibration and shape at open (they come first in
+files we write; past this it reads them on their own)."""
 MAX_FRAMES = 10_000_000
 """Most frames a recording may declare: 3.8 days at 30 fps (``read_recording`` of that many holds
 2.5 GB of keypoints alone). A file declaring more, or more than its chunks can hold
@@ -174,17 +179,46 @@ class RecordingReader:
             mcap.metadata(), path)
         if n_frames != self.n_frames:
             raise InputError(f"metadata says {n_frames} frames, topic {S.TOPIC_KEYPOINTS} has {self.n_frames}", path)
+        # Calibration and shape come first in the files we write: read them from the start of the frames'
+        # stream and keep the frame messages read meanwhile for frames(), so that their chunk is read once.
+        once = (S.TOPIC_CALIBRATION, S.TOPIC_SHAPE)
         found: dict[str, bytes] = {}
-        for topic, _log_time, data in self._iter_messages([S.TOPIC_CALIBRATION, S.TOPIC_SHAPE]):
-            found.setdefault(topic, data)
+        buffered: list[tuple[str, int, bytes]] = []
+        stream: Iterator[tuple[str, int, bytes]] | None = self._iter_messages([*once, *self._frame_topics])
+        for message in stream:
+            if message[0] in once:
+                found.setdefault(message[0], message[2])
+                if len(found) == len(once):
+                    break
+            else:
+                buffered.append(message)
+                if len(buffered) > _MAX_BUFFERED:
+                    break
+        if len(found) < len(once):  # not at the start of the file: read them on their own
+            stream, buffered = None, []
+            for topic, _log_time, data in self._iter_messages(list(once)):
+                found.setdefault(topic, data)
+        self._pending = None if stream is None else (buffered, stream)
         self.camera, self.shape = _camera_and_shape(found, path)
 
+    def _frame_messages(self) -> Iterator[tuple[str, int, bytes]]:
+        """The frame topics' messages: the first call continues the stream that found calibration and shape."""
+        pending, self._pending = self._pending, None
+        if pending is None:
+            return self._iter_messages(self._frame_topics)
+        buffered, stream = pending
+        return itertools.chain(buffered, stream)  # its calibration and shape messages are left to the decoder to skip
+
     def frames(self) -> Iterator[Frame]:
-        """Yield the frames in order, one chunk of the file in memory at a time."""
+        """Yield the frames in order, one chunk of the file in memory at a time (decoded in batches of
+        ``_BATCH_FRAMES``; the frames before a damaged one are yielded before its error is raised)."""
         count = 0
-        for frame in _group_frames(self._iter_messages(self._frame_topics), self._frame_topics, self.path):
-            count += 1
-            yield frame
+        for batch in _decoded_batches(self._frame_messages(), self._frame_topics, self.path):
+            for frame in batch.frames():
+                count += 1
+                yield frame
+            if batch.error is not None:
+                raise batch.error
         if count != self.n_frames:
             raise InputError(f"found {count} frames, the summary says {self.n_frames}", self.path)
 
@@ -241,9 +275,9 @@ def read_recording(path: str | os.PathLike[str], *, validate_crcs: bool = True) 
     RecordingReader : streams the frames with one chunk in memory.
     """
     with RecordingReader(path, validate_crcs=validate_crcs) as reader:
-        return _collect(
-            reader.frames(), reader.n_frames, reader.camera, reader.shape, reader.image_format, reader.info, reader.path
-        )
+        batches = _decoded_batches(reader._frame_messages(), reader._frame_topics, reader.path)
+        return _collect(batches, reader.n_frames, reader.camera, reader.shape, reader.image_format, reader.info,
+                        reader.path)
 
 
 @dataclass(frozen=True)
@@ -326,55 +360,73 @@ def recover_recording(path: str | os.PathLike[str]) -> Recovered:
             per_frame.append((topic, log_time, data))
     camera, shape = _camera_and_shape(once, path)
     per_frame.sort(key=lambda m: m[1])  # stable: keeps the write order within a frame
-    frames: list[Frame] = []
+    batches: list[_Batch] = []
     try:
-        for frame in _group_frames(iter(per_frame), frame_topics, path):
-            frames.append(frame)
+        for batch in _decoded_batches(iter(per_frame), frame_topics, path):
+            batches.append(batch)
+            if batch.error is not None:
+                break  # the first incomplete frame ends what can be recovered
     except InputError:
-        pass  # the first incomplete frame ends what can be recovered
-    if not frames:
+        pass
+    T = sum(len(b) for b in batches)
+    if T == 0:
         raise InputError(f"no complete frame could be recovered ({stopped or 'no frames'})", path)
-    T = len(frames)
     kept = [ex for ex in info.executions if ex.end < T]
     cut = sum(1 for ex in info.executions if ex.start < T <= ex.end)
     missing = sum(1 for ex in info.executions if ex.start >= T)
-    recording = _collect(iter(frames), T, camera, shape, image_format, dataclasses.replace(info, executions=kept), path)
+    recording = _collect(iter(batches), T, camera, shape, image_format, dataclasses.replace(info, executions=kept), path,
+                         strict=False)
     return Recovered(recording, expected, stopped, len(info.executions) - len(kept), cut, missing)
 
 
 def _collect(
-    frames: Iterator[Frame],
+    batches: Iterator[_Batch],
     T: int,
     camera: Camera,
     shape: HandShape,
     image_format: str,
     info: SequenceInfo,
     path: Path,
+    *,
+    strict: bool = True,
 ) -> Recording:
-    """Fill whole-sequence arrays from ``T`` frames; a field is kept only if every frame has it."""
+    """Fill whole-sequence arrays from ``T`` frames in batches; a field is kept only if every frame has it.
+
+    ``strict``: a batch's decoding error is raised (else the frames before it are the recording)."""
     arrays: dict[str, np.ndarray | None] = {}
     lists: dict[str, list[Any] | None] = {}
     timestamps = np.empty(T, dtype=np.int64)
     count = 0
-    for i, frame in enumerate(frames):
-        if i >= T:
+    for batch in batches:
+        n = len(batch)
+        if count + n > T:
             raise InputError(f"more than the {T} frames the summary announces", path)
-        timestamps[i] = frame.timestamp_ns
-        for name in ("keypoints", "pose", "joints"):
-            _put_array(arrays, name, getattr(frame, name), i, T, path)
-        for name in ("phase", "fit_residual"):
-            value = getattr(frame, name)
-            _put_array(arrays, name, None if value is None else np.float64(value), i, T, path)
+        rows = slice(count, count + n)
+        timestamps[rows] = batch.timestamps
+        for name in ("keypoints", "pose", "joints", "phase", "fit_residual"):
+            values, has = batch.column(name)
+            if count == 0 and n:
+                arrays[name] = None if not has[0] else np.empty((T, *values.shape[1:]), dtype=values.dtype)
+            column = arrays.get(name)
+            _same_presence(has, column is not None, count, name, path)
+            if column is not None and n:
+                if values.dtype != column.dtype:
+                    raise InputError(f"frame {count}: {name} has dtype {values.dtype}, frame 0 has {column.dtype}", path)
+                column[rows] = values
         for name in ("label", "image"):
-            value = getattr(frame, name)
-            if i == 0:
-                lists[name] = [] if value is not None else None
-            column = lists[name]
-            if (column is None) != (value is None):
-                raise InputError(f"frame {i} {'lacks' if value is None else 'has'} a {name}, unlike frame 0", path)
+            values = getattr(batch, name)
+            if count == 0 and n:
+                lists[name] = [] if values is not None and values[0] is not None else None
+            column = lists.get(name)
+            has = np.array([v is not None for v in values]) if values is not None else np.zeros(n, dtype=bool)
+            _same_presence(has, column is not None, count, name, path)
             if column is not None:
-                column.append(value)
-        count = i + 1
+                column.extend(values)
+        count += n
+        if batch.error is not None:
+            if strict:
+                raise batch.error
+            break
     if count != T:
         raise InputError(f"found {count} frames, expected {T}", path)
     return Recording(
@@ -393,17 +445,12 @@ def _collect(
     )
 
 
-def _put_array(arrays: dict[str, np.ndarray | None], name: str, value: np.ndarray | None, i: int, T: int, path: Path) -> None:
-    """Store frame ``i``'s value of ``name``, allocating (T, ...) of frame 0's dtype and shape."""
-    if i == 0:
-        arrays[name] = None if value is None else np.empty((T, *value.shape), dtype=value.dtype)
-    column = arrays[name]
-    if (column is None) != (value is None):
-        raise InputError(f"frame {i} {'lacks' if value is None else 'has'} a {name}, unlike frame 0", path)
-    if column is not None:
-        if value.dtype != column.dtype:  # type: ignore[union-attr]
-            raise InputError(f"frame {i}: {name} has dtype {value.dtype}, frame 0 has {column.dtype}", path)  # type: ignore[union-attr]
-        column[i] = value
+def _same_presence(has: np.ndarray, kept: bool, start: int, name: str, path: Path) -> None:
+    """Every frame of a batch has ``name`` exactly when frame 0 had it."""
+    bad = np.flatnonzero(has != kept)
+    if bad.size:
+        i = start + int(bad[0])
+        raise InputError(f"frame {i} {'lacks' if kept else 'has'} a {name}, unlike frame 0", path)
 
 
 def check_topics(channels: Mapping[str, tuple[Channel, Schema | None]], contract: Mapping[str, S.TopicSpec],
@@ -471,67 +518,273 @@ def _camera_and_shape(found: Mapping[str, bytes], path: Path) -> tuple[Camera, H
     return camera, shape
 
 
-def _group_frames(
-    messages: Iterator[tuple[str, int, bytes]], frame_topics: list[str], path: Path
-) -> Iterator[Frame]:
-    """Frames from ``(topic, log_time, data)`` in log-time order: one group per log time."""
-    index = 0
-    group: dict[str, bytes] = {}
+_BATCH_FRAMES = 64
+"""Frames decoded together: one numpy operation per topic and check instead of one per frame, which
+took read_recording from 3.4x to ~1.2x of iterating the file's messages and parsing them."""
+
+
+@dataclass
+class _Batch:
+    """Frames ``start`` .. ``start + len - 1`` decoded together; a field is None where the file lacks its
+    topic. ``has_*`` masks say which frames' messages hold the optional fields; ``error`` is the damage
+    found in the frame after the last one here (the batch stops there), or None."""
+
+    start: int
+    timestamps: np.ndarray
+    keypoints: np.ndarray
+    pose: np.ndarray | None = None
+    has_pose: np.ndarray | None = None
+    fit_residual: np.ndarray | None = None
+    has_fit_residual: np.ndarray | None = None
+    joints: np.ndarray | None = None
+    label: list[str | None] | None = None
+    phase: np.ndarray | None = None
+    has_phase: np.ndarray | None = None
+    image: list[bytes] | None = None
+    error: InputError | None = None
+
+    def __len__(self) -> int:
+        return len(self.timestamps)
+
+    def column(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """(values, mask of the frames that have them) of an array field."""
+        values = getattr(self, name)
+        n = len(self)
+        if values is None:
+            return np.empty((n, 0)), np.zeros(n, dtype=bool)
+        has = getattr(self, f"has_{name}", None)
+        return values, (np.ones(n, dtype=bool) if has is None else has)
+
+    def frames(self) -> Iterator[Frame]:
+        for j in range(len(self)):
+            yield Frame(
+                index=self.start + j,
+                timestamp_ns=int(self.timestamps[j]),
+                keypoints=self.keypoints[j],
+                pose=self.pose[j] if self.pose is not None and self.has_pose[j] else None,  # type: ignore[index]
+                joints=self.joints[j] if self.joints is not None else None,
+                label=self.label[j] if self.label is not None else None,
+                phase=float(self.phase[j]) if self.phase is not None and self.has_phase[j] else None,  # type: ignore[index]
+                fit_residual=(float(self.fit_residual[j]) if self.fit_residual is not None
+                              and self.has_fit_residual[j] else None),  # type: ignore[index]
+                image=self.image[j] if self.image is not None else None,
+            )
+
+
+def _decoded_batches(messages: Iterator[tuple[str, int, bytes]], frame_topics: list[str], path: Path) -> Iterator[_Batch]:
+    """Decoded frames from ``(topic, log_time, data)`` of ``frame_topics`` in log-time order (one frame per log
+    time), in batches of ``_BATCH_FRAMES``.
+
+    A batch that meets damage ends with it (``_Batch.error``) and is the last one; the frames before
+    the damage are in it, as a reader that decodes frame by frame would have given them before raising."""
+    start = 0
+    times: list[int] = []
+    per_topic: dict[str, list[tuple[int, bytes]]] = {t: [] for t in frame_topics}
     current = -1
-    for topic, log_time, data in messages:
-        if log_time < current:
-            raise InputError(f"messages are not in log-time order (topic {topic} at {log_time} after {current})", path)
-        if log_time != current:
-            if group:
-                yield _decode_frame(group, index, current, frame_topics, path)
-                index += 1
-            group = {}
-            current = log_time
-        if topic in group:
-            raise InputError(f"topic {topic} has two messages at log time {current}", path)
-        group[topic] = data
-    if group:
-        yield _decode_frame(group, index, current, frame_topics, path)
+    try:
+        for topic, log_time, data in messages:
+            items = per_topic.get(topic)
+            if items is None:  # not a frame topic (the stream that found calibration and shape at open)
+                continue
+            if log_time != current:
+                if log_time < current:
+                    raise InputError(f"messages are not in log-time order (topic {topic} at {log_time} after {current})",
+                                     path)
+                if len(times) == _BATCH_FRAMES:
+                    batch = _decode_batch(times, per_topic, start, frame_topics, path)
+                    yield batch
+                    if batch.error is not None:
+                        return
+                    start += len(times)
+                    times = []
+                    per_topic = {t: [] for t in frame_topics}
+                    items = per_topic[topic]
+                times.append(log_time)
+                current = log_time
+            items.append((log_time, data))
+    except InputError as error:
+        # Damage in the ordering comes after the frames already read: decode those first.
+        batch = _decode_batch(times, per_topic, start, frame_topics, path)
+        if batch.error is None:
+            batch.error = error
+        yield batch
+        return
+    if times:
+        yield _decode_batch(times, per_topic, start, frame_topics, path)
 
 
-def _decode_frame(group: Mapping[str, bytes], index: int, log_time: int, frame_topics: list[str], path: Path) -> Frame:
+def _capture(check: Callable[..., object], *args: Any) -> InputError | None:
+    """The InputError a per-message check raises, or None."""
+    try:
+        check(*args)
+    except InputError as error:
+        return error
+    return None
+
+
+# Order of a frame's checks: of two damaged frames the earlier is named, and within a frame the first
+# check in this order (what a reader decoding frame by frame would meet first).
+_DUPLICATE, _MISSING = -2, -1
+_ORDER = {S.TOPIC_KEYPOINTS: 0, S.TOPIC_POSE: 4, S.TOPIC_JOINTS: 7, S.TOPIC_LABEL: 9, S.TOPIC_IMAGE: 11}
+_TYPES = {S.TOPIC_KEYPOINTS: pb.Keypoints2D, S.TOPIC_POSE: pb.HandPose, S.TOPIC_JOINTS: PointCloud,
+          S.TOPIC_LABEL: pb.FrameLabel, S.TOPIC_IMAGE: CompressedImage}
+
+
+def _decode_batch(times: list[int], per_topic: dict[str, list[tuple[int, bytes]]], start: int, frame_topics: list[str],
+                  path: Path) -> _Batch:
+    """Decode frames ``start`` .. (log times ``times``, each topic's ``(log_time, data)``) with every check of the
+    per-frame contract, topic by topic and check by check over the whole batch; the first damaged frame (by
+    ``_ORDER`` within it) ends the batch with its error."""
+    n = len(times)
+    log_times = np.array(times, dtype=np.int64)
+    errors: list[tuple[int, int, InputError]] = []
+    decoded: dict[str, list[Any]] = {}
     for topic in frame_topics:
-        if topic not in group:
-            raise InputError(f"frame {index} (log time {log_time}) has no message on {topic}", path)
-    kp = _decode(pb.Keypoints2D, group[S.TOPIC_KEYPOINTS], S.TOPIC_KEYPOINTS, path)
-    _check_frame(kp, index, log_time, S.TOPIC_KEYPOINTS, path)
-    keypoints = _array(kp.keypoints, (21, 3), S.TOPIC_KEYPOINTS, index, path)
-    _check_keypoints(keypoints, index, path)
-    pose = joints = label = phase = fit_residual = image = None
-    if S.TOPIC_POSE in group:
-        msg = _decode(pb.HandPose, group[S.TOPIC_POSE], S.TOPIC_POSE, path)
-        _check_frame(msg, index, log_time, S.TOPIC_POSE, path)
-        if msg.HasField("pose"):
-            pose = _array(msg.pose, (27,), S.TOPIC_POSE, index, path)
-        if msg.HasField("fit_residual"):
-            fit_residual = msg.fit_residual
-    if S.TOPIC_JOINTS in group:
-        joints = _joints(_decode(PointCloud, group[S.TOPIC_JOINTS], S.TOPIC_JOINTS, path), index, path)
-    if S.TOPIC_LABEL in group:
-        msg = _decode(pb.FrameLabel, group[S.TOPIC_LABEL], S.TOPIC_LABEL, path)
-        _check_frame(msg, index, log_time, S.TOPIC_LABEL, path)
-        if msg.HasField("label"):
-            label = msg.label
-        if msg.HasField("phase"):
-            phase = msg.phase
-    if S.TOPIC_IMAGE in group:
-        image = _decode(CompressedImage, group[S.TOPIC_IMAGE], S.TOPIC_IMAGE, path).data
-    return Frame(
-        index=index,
-        timestamp_ns=int(kp.timestamp_ns),
-        keypoints=keypoints,
-        pose=pose,
-        joints=joints,
-        label=label,
-        phase=phase,
-        fit_residual=fit_residual,
-        image=image,
-    )
+        items = per_topic[topic]
+        if len(items) != n or any(t != u for (t, _), u in zip(items, times)):
+            j, order, error = _misgrouped(items, times, start, topic, path)
+            errors.append((j, order, error))
+            items = items[:j]
+        message_type = _TYPES[topic]
+        try:
+            decoded[topic] = [message_type.FromString(data) for _, data in items]
+        except (DecodeError, ValueError, RuntimeError):
+            ok: list[Any] = []
+            for j, (_, data) in enumerate(items):
+                error = _capture(_decode, message_type, data, topic, path)
+                if error is not None:
+                    errors.append((j, _ORDER[topic], error))
+                    break
+                ok.append(message_type.FromString(data))
+            decoded[topic] = ok
+    kps = decoded[S.TOPIC_KEYPOINTS]
+    stamps = _frame_check(kps, log_times, start, 1, S.TOPIC_KEYPOINTS, path, errors)
+    keypoints, _ = _stack_arrays([m.keypoints for m in kps], (21, 3), S.TOPIC_KEYPOINTS, start, 2, path, errors)
+    conf = keypoints[:, :, 2]
+    wrong = ~(np.isfinite(conf) & (conf >= 0) & (conf <= 1)) | ((conf > 0) & ~np.isfinite(keypoints[:, :, :2]).all(axis=2))
+    rows = np.flatnonzero(wrong.any(axis=1))
+    if rows.size:
+        j = int(rows[0])
+        errors.append((j, 3, _capture(_check_keypoints, keypoints[j], start + j, path)))  # type: ignore[arg-type]
+    batch = _Batch(start=start, timestamps=stamps[: len(keypoints)], keypoints=keypoints)
+    if S.TOPIC_POSE in decoded:
+        poses = decoded[S.TOPIC_POSE]
+        _frame_check(poses, log_times, start, 5, S.TOPIC_POSE, path, errors)
+        batch.has_pose = np.array([m.HasField("pose") for m in poses], dtype=bool)
+        with_pose = np.flatnonzero(batch.has_pose)
+        stacked, _ = _stack_arrays([poses[j].pose for j in with_pose], (27,), S.TOPIC_POSE, start, 6, path, errors,
+                                   rows=with_pose)
+        batch.pose = np.zeros((len(poses), 27), dtype=stacked.dtype)
+        batch.pose[with_pose[: len(stacked)]] = stacked
+        batch.has_fit_residual = np.array([m.HasField("fit_residual") for m in poses], dtype=bool)
+        batch.fit_residual = np.array([m.fit_residual for m in poses], dtype=np.float64)
+    if S.TOPIC_JOINTS in decoded:
+        batch.joints = _stack_joints(decoded[S.TOPIC_JOINTS], start, path, errors)
+    if S.TOPIC_LABEL in decoded:
+        labels = decoded[S.TOPIC_LABEL]
+        _frame_check(labels, log_times, start, 10, S.TOPIC_LABEL, path, errors)
+        batch.label = [m.label if m.HasField("label") else None for m in labels]
+        batch.has_phase = np.array([m.HasField("phase") for m in labels], dtype=bool)
+        batch.phase = np.array([m.phase for m in labels], dtype=np.float64)
+    if S.TOPIC_IMAGE in decoded:
+        batch.image = [m.data for m in decoded[S.TOPIC_IMAGE]]
+    if errors:
+        j, _, error = min(errors, key=lambda e: (e[0], e[1]))
+        batch.error = error
+        n = j
+    return _truncated(batch, n)
+
+
+def _misgrouped(items: list[tuple[int, bytes]], times: list[int], start: int, topic: str, path: Path
+                ) -> tuple[int, int, InputError]:
+    """Where a topic's log times first part from the frames' (one message per frame): a second message at
+    a frame's time, or a frame without one."""
+    for j, u in enumerate(times):
+        if j >= len(items) or items[j][0] > u:
+            return j, _MISSING, InputError(f"frame {start + j} (log time {u}) has no message on {topic}", path)
+        if items[j][0] < u:  # items[j] shares frame j - 1's time
+            return j - 1, _DUPLICATE, InputError(f"topic {topic} has two messages at log time {items[j][0]}", path)
+    j = len(times) - 1  # more messages than frames: the extra one repeats the last frame's time
+    return j, _DUPLICATE, InputError(f"topic {topic} has two messages at log time {times[j]}", path)
+
+
+def _truncated(batch: _Batch, n: int) -> _Batch:
+    """The batch's first ``n`` frames."""
+    def cut(value: Any) -> Any:
+        return None if value is None else value[:n]
+
+    return _Batch(start=batch.start, timestamps=batch.timestamps[:n], keypoints=batch.keypoints[:n],
+                  pose=cut(batch.pose), has_pose=cut(batch.has_pose), fit_residual=cut(batch.fit_residual),
+                  has_fit_residual=cut(batch.has_fit_residual), joints=cut(batch.joints), label=cut(batch.label),
+                  phase=cut(batch.phase), has_phase=cut(batch.has_phase), image=cut(batch.image), error=batch.error)
+
+
+def _frame_check(messages: list[Any], log_times: np.ndarray, start: int, order: int, topic: str, path: Path,
+                 errors: list[tuple[int, int, InputError]]) -> np.ndarray:
+    """Each message names its frame and the frame's log time (``_check_frame``, all at once); their timestamps."""
+    n = len(messages)
+    ids = np.fromiter((m.frame for m in messages), dtype=np.int64, count=n)
+    stamps = np.fromiter((m.timestamp_ns for m in messages), dtype=np.int64, count=n)
+    bad = np.flatnonzero((ids != start + np.arange(n)) | (stamps != log_times[:n]))
+    if bad.size:
+        j = int(bad[0])
+        errors.append((j, order, _capture(_check_frame, messages[j], start + j, int(log_times[j]), topic, path)))  # type: ignore[arg-type]
+    return stamps
+
+
+def _stack_arrays(arrays: list[pb.Array], shape: tuple[int, ...], topic: str, start: int, order: int, path: Path,
+                  errors: list[tuple[int, int, InputError]], rows: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+    """(k, *shape) from k ``Array`` messages of one dtype (``_array``'s checks); stops at the first bad one."""
+    k = len(arrays)
+    if k == 0:
+        return np.empty((0, *shape), dtype=np.float64), 0
+    first = arrays[0].dtype
+    dims = list(shape)
+    good = k
+    if first in ALLOWED_DTYPES:
+        nbytes = math.prod(shape) * np.dtype(first).itemsize
+        for j, a in enumerate(arrays):
+            if a.dtype != first or len(a.data) != nbytes or a.shape != dims:
+                good = j
+                break
+    else:
+        good = 0
+    if good < k:
+        frame = int(rows[good]) if rows is not None else good
+        error = _capture(_array, arrays[good], shape, topic, start + frame, path)
+        if error is None:
+            error = InputError(f"topic {topic}, frame {start + frame}: array has dtype {arrays[good].dtype}, "
+                               f"frame {start} has {first}", path)
+        errors.append((frame, order, error))
+        if good == 0:
+            return np.empty((0, *shape), dtype=np.float64), 0
+    data = b"".join(a.data for a in arrays[:good])
+    return np.frombuffer(data, dtype=np.dtype(first)).reshape(good, *shape).copy(), good
+
+
+def _stack_joints(clouds: list[Any], start: int, path: Path, errors: list[tuple[int, int, InputError]]) -> np.ndarray:
+    """(k, 21, 3) joints from k ``PointCloud`` messages of one layout (``_joints``'s checks)."""
+    k = len(clouds)
+    if k == 0:
+        return np.empty((0, 21, 3))
+    error = _capture(_joints, clouds[0], start, path)
+    if error is not None:
+        errors.append((0, 8, error))
+        return np.empty((0, 21, 3))
+    ref = clouds[0]
+    dtype = np.dtype("<f8") if ref.point_stride == 24 else np.dtype("<f4")
+    nbytes = 63 * dtype.itemsize
+    good = k
+    for j, c in enumerate(clouds):
+        if c.point_stride != ref.point_stride or len(c.data) != nbytes or c.fields != ref.fields:
+            good = j
+            break
+    if good < k:
+        error = _capture(_joints, clouds[good], start + good, path) or InputError(
+            f"topic {S.TOPIC_JOINTS}, frame {start + good}: points of another layout than frame {start}'s", path)
+        errors.append((good, 8, error))
+    data = b"".join(c.data for c in clouds[:good])
+    return np.frombuffer(data, dtype=dtype).reshape(good, 21, 3).copy()
 
 
 def _sequence_info(metadata: Mapping[str, Mapping[str, str]], path: Path) -> SequenceInfo:

@@ -525,6 +525,29 @@ def test_readers_refuse_bad_keypoints(tmp_path: Path, monkeypatch: pytest.Monkey
     assert np.isinf(read_recording(ok).keypoints[frame, keypoint, 1])
 
 
+def test_frames_before_damage_are_read_and_the_first_damage_is_named(tmp_path: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    # Frames are decoded in batches (mcap_reader._BATCH_FRAMES): across and within a batch, the
+    # frames before a damaged one still stream out, and of two damaged frames the earlier is named.
+    rec = make_recording(150)
+    keypoints = rec.keypoints.copy()
+    keypoints[130, 3, 2] = 1.7
+    keypoints[100, 5, 2] = -0.5
+    path = tmp_path / "bad.mcap"
+    _write_unvalidated(path, dataclasses.replace(rec, keypoints=keypoints), monkeypatch)
+    seen = []
+    with pytest.raises(InputError, match="frame 100: keypoint 5 has confidence -0.5"):
+        with RecordingReader(path) as reader:
+            for frame in reader.frames():
+                seen.append(frame.index)
+    assert seen == list(range(100))
+    with pytest.raises(InputError, match="frame 100: keypoint 5 has confidence -0.5"):
+        read_recording(path)
+    recovered = recover_recording(path).recording
+    assert recovered.n_frames == 100
+    np.testing.assert_array_equal(recovered.keypoints, keypoints[:100])
+
+
 def test_file_without_summary_section(tmp_path: Path, full_file: Path) -> None:
     path = tmp_path / "nosummary.mcap"
     _rewrite(full_file, path, use_chunking=False, index_types=IndexType.NONE, repeat_channels=False,

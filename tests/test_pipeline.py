@@ -86,9 +86,6 @@ def test_the_counter_counts(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> 
     assert counter == [1015]
 
 
-@pytest.mark.xfail(strict=True, reason="the reader reads the chunk holding calibration and shape at open and again "
-                   "for the frames (3.40x before the one-pass CRC+hash landed, 2.40x after); strict: remove this "
-                   "mark when it passes")
 def test_a_full_run_reads_the_recording_at_most_twice(tmp_path: Path, fake: None,  # noqa: F811
                                                       monkeypatch: pytest.MonkeyPatch) -> None:
     counter = _count_reads(monkeypatch, DEMO)
