@@ -88,6 +88,8 @@ def test_the_counter_counts(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> 
 
 def test_a_full_run_reads_the_recording_at_most_twice(tmp_path: Path, fake: None,  # noqa: F811
                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    # One pass that checks the CRCs and hashes (prepare), one that streams the frames (execute); the chunk
+    # holding the calibration is read once for both (measured: 3.40x before either, 1.93x after).
     counter = _count_reads(monkeypatch, DEMO)
     summary = run(RunSpec(DEMO, "pf", out=tmp_path / "r.run.mcap", rerun="none", timings=False))
     size = DEMO.stat().st_size
