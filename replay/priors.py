@@ -18,10 +18,8 @@ file in the same directory and ``os.replace``.
 
 from __future__ import annotations
 
-import io
 import json
 import os
-import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,10 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from handreplay.recorder.atomic import write_file
 from handreplay.recorder.errors import InputError
+from handreplay.replay.npz_file import npz_bytes, write_npz
 from handreplay.recorder.recording import FREE_LABEL, Recording
-from handreplay.replay.npz_reader import NpzArchive
+from handreplay.recorder.npz_reader import NpzArchive
 from handreplay.tracking.alignment import DEFAULT_KEY_PHASES, DEFAULT_N_FRAMES, align_executions
 from handreplay.tracking.hand_model import N_FINGER_ANGLES, N_POSE
 from handreplay.tracking.motion_model import MotionModel
@@ -52,7 +50,6 @@ N_ANGLES = N_FINGER_ANGLES
 MAX_FRAMES = 200
 """Most aligned frames per execution (``--frames``): the EM's cost grows with its square."""
 KEY_RULE_GIVEN = "given key frames; missing ones by DTW to the mean of the annotated executions"
-_ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 
 
 @dataclass(frozen=True)
@@ -302,24 +299,14 @@ def priors_bytes(priors: Priors) -> bytes:
             for a in priors.actions.values()
         ],
     }
-    arrays: list[tuple[str, np.ndarray]] = [("metadata", np.array(json.dumps(meta, sort_keys=True, allow_nan=False)))]
+    arrays: list[tuple[str, np.ndarray]] = []
     for i, a in enumerate(priors.actions.values()):
         arrays += [
             (f"action{i}_mean", np.ascontiguousarray(a.model.mean, dtype="<f8")),
             (f"action{i}_eigenposes", np.ascontiguousarray(a.model.eigenposes, dtype="<f8")),
             (f"action{i}_explained_variance", np.ascontiguousarray(a.explained_variance, dtype="<f8")),
         ]
-    buffer = io.BytesIO()
-    with zipfile.ZipFile(buffer, "w") as archive:
-        for key, array in arrays:
-            member = io.BytesIO()
-            np.lib.format.write_array(member, array, allow_pickle=False)
-            info = zipfile.ZipInfo(f"{key}.npy", date_time=_ZIP_DATE)
-            info.compress_type = zipfile.ZIP_DEFLATED
-            info.create_system = 3
-            info.external_attr = 0o644 << 16
-            archive.writestr(info, member.getvalue(), compresslevel=6)
-    return buffer.getvalue()
+    return npz_bytes(meta, arrays)
 
 
 def save_priors(path: str | os.PathLike[str], priors: Priors, *, overwrite: bool = False) -> None:
@@ -339,7 +326,7 @@ def save_priors(path: str | os.PathLike[str], priors: Priors, *, overwrite: bool
     InputError
         If ``path`` exists and not ``overwrite``, or cannot be written.
     """
-    write_file(path, priors_bytes(priors), overwrite=overwrite, what="priors file")
+    write_npz(path, priors_bytes(priors), what="priors file", overwrite=overwrite)
 
 
 def load_priors(path: str | os.PathLike[str]) -> Priors:
@@ -359,7 +346,7 @@ def load_priors(path: str | os.PathLike[str]) -> Priors:
     ------
     InputError
         For every problem (missing, not an .npz, pickled data, wrong arrays), naming the file. Only
-        the members the format names are read, each checked before it is (``replay.npz_reader``).
+        the members the format names are read, each checked before it is (``recorder.npz_reader``).
     """
     path = Path(path)
     with NpzArchive(path, what="priors file") as arrays:

@@ -14,7 +14,7 @@ import math
 import os
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
@@ -36,7 +36,7 @@ from handreplay.schemas.messages import MESSAGE_TYPES
 from handreplay.schemas.v1 import handreplay_pb2 as pb
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import HandShape
-from handreplay.tracking.tracker import Decision, Estimate, ModelFit, ParticleCloud
+from handreplay.tracking.tracker import Decision, Estimate, ModelFit, ParticleCloud, Recovery, ShapeChange
 
 if TYPE_CHECKING:
     from handreplay.replay.runner import FrameResult
@@ -134,17 +134,47 @@ class RunWriter:
                 encode_array(np.asarray(fit.pose, dtype="<f8"), out=entry.pose)
                 encode_array(np.asarray(fit.latent, dtype="<f8"), out=entry.latent)
             self._add(S.TOPIC_RUN_FITS, fits, ts, frame)
+        if estimate.shape_change is not None:
+            self._shape = estimate.shape_change.shape  # the hand the particles' skeletons of /run/scene have
         if self._foxglove:
             ns = ts + self._offset
             self._add(S.TOPIC_RUN_SCALARS, fox.run_scalars(result, self.model_names, self._timings), ts, frame)
             self._add(S.TOPIC_RUN_SCENE, fox.scene_update(result, ns, self._shape, self._scene_particles), ts, frame)
             self._add(S.TOPIC_RUN_ANNOTATIONS, fox.image_annotations(result, ns, self.model_names), ts, frame)
+        if estimate.shape_change is not None and S.TOPIC_RUN_SHAPE in self._channels:
+            self._add(S.TOPIC_RUN_SHAPE, shape_message(estimate.shape_change, frame, ts), ts, frame)
+        if estimate.recovery is not None and S.TOPIC_RUN_RECOVERY in self._channels:
+            self._add(S.TOPIC_RUN_RECOVERY, recovery_message(estimate.recovery, frame, ts), ts, frame)
         self._n += 1
 
     def finish(self, summary: Mapping[str, Any]) -> None:
         """The summary metadata record, then the MCAP summary section."""
         self._writer.add_metadata(S.METADATA_RUN_SUMMARY, {"json": canonical_json(dict(summary))})
         self._writer.finish()
+
+
+def shape_message(change: ShapeChange, frame: int, ts: int) -> pb.RunShape:
+    """The ``/run/shape`` message of a shape change."""
+    msg = pb.RunShape(frame=frame, timestamp_ns=ts, source=change.source, hand_length=change.shape.hand_length(),
+                      size_observed=False, frames=int(change.frames), start_pixel_error=float(change.start_pixel_error),
+                      pixel_error=float(change.pixel_error))
+    for name, array in sorted(change.shape.to_arrays().items()):
+        encode_array(np.asarray(array, dtype="<f8"), out=msg.shape.arrays.add(name=name).array)
+    coordinates = np.zeros(0) if change.coordinates is None else change.coordinates
+    encode_array(np.asarray(coordinates, dtype="<f8"), out=msg.coordinates)
+    encode_array(np.asarray(change.posterior_std_ratio, dtype="<f8"), out=msg.posterior_std_ratio)
+    return msg
+
+
+def recovery_message(recovery: Recovery, frame: int, ts: int) -> pb.TrackRecovery:
+    """The ``/run/recovery`` message of a recovery."""
+    msg = pb.TrackRecovery(frame=frame, timestamp_ns=ts, reason=recovery.reason,
+                           cost_before=recovery.cost_before, cost_after=recovery.cost_after,
+                           pixel_error_before=recovery.pixel_error_before,
+                           pixel_error_after=recovery.pixel_error_after, hypotheses=recovery.hypotheses)
+    encode_array(np.asarray(recovery.pose, dtype="<f8"), out=msg.pose)
+    encode_array(np.asarray(recovery.previous_pose, dtype="<f8"), out=msg.previous_pose)
+    return msg
 
 
 @contextmanager
@@ -194,6 +224,34 @@ class Run:
     """(T, M) per model, in ``model_names`` order."""
     posterior: np.ndarray
     compute_seconds: np.ndarray
+    shapes: list[RunShapeRecord] = field(default_factory=list)
+    """The shape in use from each frame where it changed (``/run/shape``), in frame order."""
+    recoveries: list[RunRecoveryRecord] = field(default_factory=list)
+    """Every lost-track recovery (``/run/recovery``), in frame order."""
+
+
+@dataclass(frozen=True)
+class RunShapeRecord:
+    """One ``/run/shape`` message."""
+
+    frame: int
+    source: str
+    shape: HandShape
+    hand_length: float
+    coordinates: np.ndarray
+    frames: int
+
+
+@dataclass(frozen=True)
+class RunRecoveryRecord:
+    """One ``/run/recovery`` message."""
+
+    frame: int
+    reason: str
+    pose: np.ndarray
+    previous_pose: np.ndarray
+    pixel_error_before: float
+    pixel_error_after: float
 
 
 def read_lineage(path: str | os.PathLike[str]) -> dict[str, Any]:
@@ -255,16 +313,24 @@ def read_run(path: str | os.PathLike[str]) -> Run:
         summary = meta.get(S.METADATA_RUN_SUMMARY, {}).get("json", {})
         channels = topics_of(mcap.summary, path)
         check_topics(channels, S.RUN_TOPICS, path, required=(S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION))
-        ids = {channels[t][0].id: t for t in (S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION)}
+        wanted = (S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION, S.TOPIC_RUN_SHAPE, S.TOPIC_RUN_RECOVERY)
+        ids = {channels[t][0].id: t for t in wanted if t in channels}
         estimates: list[pb.TrackerEstimate] = []
         decisions: list[pb.SwitchDecision] = []
+        shapes: list[RunShapeRecord] = []
+        recoveries: list[RunRecoveryRecord] = []
         try:
             for message in mcap.messages(ids):
-                if ids[message.channel_id] == S.TOPIC_RUN_ESTIMATE:
+                topic = ids[message.channel_id]
+                if topic == S.TOPIC_RUN_ESTIMATE:
                     estimates.append(pb.TrackerEstimate.FromString(message.data))
-                else:
+                elif topic == S.TOPIC_RUN_DECISION:
                     decisions.append(pb.SwitchDecision.FromString(message.data))
-        except DecodeError as error:
+                elif topic == S.TOPIC_RUN_SHAPE:
+                    shapes.append(_shape_record(pb.RunShape.FromString(message.data)))
+                else:
+                    recoveries.append(_recovery_record(pb.TrackRecovery.FromString(message.data)))
+        except (DecodeError, ValueError) as error:  # ValueError: a shape that is no HandShape
             raise DamagedFileError(f"a run message does not decode ({error})", path) from None
     # A run salvaged after a crash may end between a frame's estimate and its decision:
     # keep the frames that have both.
@@ -292,6 +358,8 @@ def read_run(path: str | os.PathLike[str]) -> Run:
             log_evidence=_stack([decode_array(d.log_evidence) for d in decisions], (M,)),
             posterior=_stack([decode_array(d.posterior) for d in decisions], (M,)),
             compute_seconds=np.array([m.compute_seconds for m in estimates]),
+            shapes=sorted(shapes, key=lambda r: r.frame),
+            recoveries=sorted(recoveries, key=lambda r: r.frame),
         )
     except ValueError as error:  # decode_array's and _stack's: an array of the wrong size or dtype
         raise InputError(f"not a valid run ({error})", path) from None
@@ -332,7 +400,8 @@ def iter_run_frames(path: str | os.PathLike[str]) -> Iterator[RunFrame]:
 
     Frames that lack an estimate or a decision (the end of a salvaged run) are left out."""
     path = Path(path)
-    topics = (S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION, S.TOPIC_RUN_PARTICLES, S.TOPIC_RUN_FITS)
+    topics = (S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION, S.TOPIC_RUN_PARTICLES, S.TOPIC_RUN_FITS, S.TOPIC_RUN_SHAPE,
+              S.TOPIC_RUN_RECOVERY)
     with McapFile(path, what="run file") as mcap:
         _parse_run_metadata(mcap, path).get(S.METADATA_RUN, {}).get("lineage") or _not_a_run(path)
         channels = topics_of(mcap.summary, path)
@@ -379,13 +448,40 @@ def _run_frame(messages: dict[str, Any], path: Path) -> RunFrame | None:
         if (mf := messages.get(S.TOPIC_RUN_FITS)) is not None:
             fits = {f.model: ModelFit(pose=decode_array(f.pose), cost=f.cost, data_cost=f.data_cost, phase=f.phase,
                                       latent=decode_array(f.latent), iterations=f.iterations) for f in mf.fits}
+        change = recovery = None
+        if (rs := messages.get(S.TOPIC_RUN_SHAPE)) is not None:
+            record = _shape_record(rs)
+            change = ShapeChange(shape=record.shape, source=record.source,
+                                 coordinates=record.coordinates if record.coordinates.size else None,
+                                 frames=record.frames, pixel_error=rs.pixel_error,
+                                 start_pixel_error=rs.start_pixel_error,
+                                 posterior_std_ratio=decode_array(rs.posterior_std_ratio))
+        if (rc := messages.get(S.TOPIC_RUN_RECOVERY)) is not None:
+            recovery = Recovery(reason=rc.reason, pose=decode_array(rc.pose), previous_pose=decode_array(rc.previous_pose),
+                                cost_before=rc.cost_before, cost_after=rc.cost_after,
+                                pixel_error_before=rc.pixel_error_before, pixel_error_after=rc.pixel_error_after,
+                                hypotheses=rc.hypotheses)
         estimate = Estimate(pose=decode_array(e.pose).reshape(27), joints=decode_array(e.joints).reshape(21, 3),
                             keypoints=decode_array(e.keypoints).reshape(21, 2), model=e.model, phase=e.phase,
-                            latent=decode_array(e.latent), decision=decision, particles=particles, fits=fits)
+                            latent=decode_array(e.latent), decision=decision, particles=particles, fits=fits,
+                            shape_change=change, recovery=recovery)
         return RunFrame(frame=e.frame, timestamp_ns=e.timestamp_ns, estimate=estimate,
                         hidden=decode_array(e.hidden).reshape(21).astype(bool), compute_seconds=e.compute_seconds)
     except (ValueError, TypeError) as error:
         raise InputError(f"corrupt run file (frame {e.frame}: {error})", path) from None
+
+
+def _shape_record(msg: pb.RunShape) -> RunShapeRecord:
+    shape = HandShape.from_arrays({entry.name: decode_array(entry.array) for entry in msg.shape.arrays})
+    return RunShapeRecord(frame=int(msg.frame), source=msg.source, shape=shape, hand_length=float(msg.hand_length),
+                          coordinates=decode_array(msg.coordinates), frames=int(msg.frames))
+
+
+def _recovery_record(msg: pb.TrackRecovery) -> RunRecoveryRecord:
+    return RunRecoveryRecord(frame=int(msg.frame), reason=msg.reason, pose=decode_array(msg.pose),
+                             previous_pose=decode_array(msg.previous_pose),
+                             pixel_error_before=float(msg.pixel_error_before),
+                             pixel_error_after=float(msg.pixel_error_after))
 
 
 def finite_or_none(value: float) -> float | None:

@@ -33,6 +33,8 @@ MESSAGE_TYPES: dict[str, Any] = {
     S.SCHEMA_RUN_SCALARS: pb.RunScalars,
     S.SCHEMA_SCENE_UPDATE: SceneUpdate,
     S.SCHEMA_FRAME_TRANSFORM: FrameTransform,
+    S.SCHEMA_RUN_SHAPE: pb.RunShape,
+    S.SCHEMA_TRACK_RECOVERY: pb.TrackRecovery,
 }
 """Schema name (protobuf full name) -> generated message class."""
 

@@ -1,4 +1,4 @@
-"""Read the members of an ``.npz`` archive without trusting it (priors files).
+"""Read the members of an ``.npz`` archive without trusting it (priors, shape models, imported archives).
 
 ``numpy.load`` on a hostile archive raises whatever zipfile and the ``.npy`` parser raise
 (``RuntimeError`` for an encrypted member, ``NotImplementedError`` for an unknown compression,
@@ -35,6 +35,8 @@ MAX_MEMBER_BYTES = 64 << 20
 """Most bytes one member's array may declare (64 MiB; the largest priors array is a few MB)."""
 MAX_TOTAL_BYTES = 256 << 20
 """Most bytes of arrays read from one archive in all."""
+IMPORT_MEMBER_BYTES = 2 << 30
+"""The importers' cap on one array of a dataset archive (2 GiB; DexYCB's joints are 18 MB)."""
 MAX_HEADER_BYTES = 10_000
 """Most bytes of a ``.npy`` header (numpy's own default limit)."""
 _ZIP_MAGIC = b"PK\x03\x04"
@@ -103,6 +105,11 @@ class NpzArchive(Mapping[str, np.ndarray]):
 
     def __contains__(self, key: object) -> bool:
         return key in self._members
+
+    @property
+    def files(self) -> list[str]:
+        """The member keys, as ``numpy.load``'s ``NpzFile.files``."""
+        return list(self._members)
 
     def __getitem__(self, key: str) -> np.ndarray:
         if key not in self._cache:
