@@ -71,7 +71,7 @@ class NpzArchive(Mapping[str, np.ndarray]):
             if magic.startswith(_NPY_MAGIC):
                 raise InputError(f"not a {what} (a bare .npy array, expected an .npz archive)", self.path)
             if not magic.startswith(_ZIP_MAGIC):  # np.load would take anything else for a pickle
-                raise InputError(f"not a {what.removesuffix(' file')} .npz file (not a zip archive)", self.path)
+                raise InputError(f"not a {what} (not a zip archive, as an .npz is)", self.path)
             self._size = os.fstat(self._file.fileno()).st_size
             self._file.seek(0)
             try:

@@ -174,7 +174,7 @@ def _rewrite(path: Path, change) -> None:
     "damage, message",
     [
         (lambda p: p.unlink(), "no such priors file"),
-        (lambda p: p.write_text("hello"), "not a priors .npz file"),
+        (lambda p: p.write_text("hello"), "not a priors file"),
         (lambda p: p.write_bytes(p.read_bytes()[:200]), "not a readable priors file"),
         (lambda p: np.save(p.open("wb"), np.zeros(3)), "bare .npy"),
         (lambda p: np.savez(p.open("wb"), metadata=np.array([{"a": 1}], dtype=object)), "never unpickled"),

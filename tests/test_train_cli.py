@@ -178,7 +178,7 @@ def test_bad_settings_exit_2_before_reading(tmp_path: Path, recordings: list[Pat
 
 def test_info_on_a_recording_says_not_a_priors_file(recordings: list[Path], capsys: pytest.CaptureFixture[str]) -> None:
     rc, _, err = _run(capsys, "train", "--info", recordings[0])
-    assert rc == 2 and f"{recordings[0]}: not a priors .npz file" in err and "pickle" not in err
+    assert rc == 2 and f"{recordings[0]}: not a priors file" in err and "pickle" not in err
 
 
 def test_unconverged_em_is_reported(tmp_path: Path, recordings: list[Path], capsys: pytest.CaptureFixture[str]) -> None:
