@@ -25,6 +25,7 @@ from handreplay.recorder.errors import InputError
 from handreplay.recorder.mcap_io import read_recording
 from handreplay.recorder.recording import Recording
 from handreplay.replay.run_io import Run, read_run
+from handreplay.tracking.keypoint_fit import MIN_START_KEYPOINTS
 from handreplay.tracking.metrics import (
     FREE,
     confusion_counts,
@@ -32,8 +33,10 @@ from handreplay.tracking.metrics import (
     angle_errors,
     decision_correct,
     joint_errors,
+    lost_frames,
     masked_mean,
     pixel_errors,
+    procrustes_errors,
     switching_latencies,
     wrist_aligned_errors,
 )
@@ -41,6 +44,10 @@ from handreplay.tracking.metrics import (
 METRICS: dict[str, str] = {
     "mpjpe_mm": "3D error, all 21 keypoints (mm)",
     "wa_mpjpe_mm": "wrist-aligned 3D error, keypoints 1-20 (mm)",
+    "pa_mpjpe_mm": "Procrustes-aligned 3D error (scale, rotation, translation removed), all 21 keypoints (mm)",
+    "lost_frames": "share of frames inside a lost track (WA error above 30 mm for 10 or more frames)",
+    "lost_tracks": "share of runs (sequences) that lose the track at least once",
+    "recoveries": "lost tracks detected and re-initialised, per run",
     "occ_mpjpe_mm": "3D error, occluded keypoints (mm)",
     "occ_wa_mpjpe_mm": "wrist-aligned 3D error, occluded keypoints 1-20 (mm)",
     "vis_wa_mpjpe_mm": "wrist-aligned 3D error, visible keypoints 1-20 (mm)",
@@ -197,6 +204,11 @@ def evaluate_run(run: Run, recording: Recording, name: str = "recording") -> Run
         m["px"] = masked_mean(px)
         m["occ_px"] = masked_mean(px, occluded)
         wa_frame = wa[:, 1:].mean(axis=1)
+        m["pa_mpjpe_mm"] = masked_mean(1000.0 * procrustes_errors(run.joints, truth))
+        # Frames where the recording shows less than a hand to start from (out of the image) break a run.
+        lost = lost_frames(wa_frame, observed.sum(axis=1) >= MIN_START_KEYPOINTS)
+        m["lost_frames"] = masked_mean(lost)
+        m["lost_tracks"] = (float(lost.any()), 1)
         occ_mask = occluded & fingers
         with np.errstate(invalid="ignore"):
             occ_frame = np.where(occ_mask.any(axis=1), (wa * occ_mask).sum(axis=1) / occ_mask.sum(axis=1), np.nan)
@@ -216,6 +228,7 @@ def evaluate_run(run: Run, recording: Recording, name: str = "recording") -> Run
         m["latency_frames"] = (float(np.mean(found)) if found else float("nan"), len(found))
         m["detected"] = (len(found) / len(latencies) if latencies else float("nan"), len(latencies))
     m["occluded_share"] = masked_mean(occluded, observed)
+    m["recoveries"] = (float(len(run.recoveries)), 1)
     seconds = float(np.sum(run.compute_seconds))
     if seconds > 0:
         m["ms_per_frame"] = (1000.0 * seconds / T, T)
@@ -229,6 +242,7 @@ def evaluate_run(run: Run, recording: Recording, name: str = "recording") -> Run
         "tracker": lineage.get("tracker"),
         "recording": name,
         "subject": (lineage.get("input") or {}).get("subject"),
+        "shape": (lineage.get("shape") or {}).get("source", "recording"),
         "occlusion": occlusion.get("spec", "none"),
         "drop": float(occlusion.get("drop") or 0.0),
         "seed": lineage.get("seed"),
@@ -245,7 +259,7 @@ def _project(recording: Recording, joints: np.ndarray) -> np.ndarray:
 
 # -- pooling and tables
 
-GROUP_KEYS = ("tracker", "occlusion")
+GROUP_KEYS = ("tracker", "shape", "occlusion")
 """Default grouping of ``aggregate``: one row per tracker and occlusion spec."""
 
 
@@ -324,7 +338,13 @@ def markdown_table(records: Sequence[Mapping[str, Any]], columns: Sequence[str],
         cells = []
         for c in columns:
             value = r.get(c)
-            if c in METRICS:
+            if c == "lost_tracks" and value is not None and math.isfinite(value):
+                # As a count of the group's runs of one seed: "2/75" (averaged over seeds).
+                per_seed = r.get("runs", 0) / max(r.get("seeds", 1), 1)
+                count = value * per_seed
+                cells.append(f"{count:.0f}/{per_seed:.0f}" if abs(count - round(count)) < 1e-9 else
+                             f"{count:.1f}/{per_seed:.0f}")
+            elif c in METRICS:
                 cells.append(format_value(c, value, r.get(f"{c}_std"), r.get("seeds", 1), digits))
             else:
                 cells.append(str(value))
@@ -332,7 +352,8 @@ def markdown_table(records: Sequence[Mapping[str, Any]], columns: Sequence[str],
     return "\n".join([head, rule, *body])
 
 
-SHARE_METRICS = ("decision_acc", "action_acc", "free_acc", "action_decided", "detected", "occluded_share")
+SHARE_METRICS = ("decision_acc", "action_acc", "free_acc", "action_decided", "detected", "occluded_share",
+                 "lost_frames")
 
 
 def format_value(metric: str, value: float | None, std: float | None = None, seeds: int = 1, digits: int = 1) -> str:
@@ -350,14 +371,16 @@ def format_value(metric: str, value: float | None, std: float | None = None, see
 
 # -- evaluating files, and the tables and plots of ``replay eval`` and ``replay sweep``
 
-TABLE_COLUMNS = ("tracker", "occlusion", "seeds", "runs", "wa_mpjpe_mm", "occ_wa_mpjpe_mm", "mpjpe_mm", "px",
-                 "occ_px", "angle_deg", "action_acc", "free_acc", "action_decided", "latency_frames", "ms_per_frame")
+TABLE_COLUMNS = ("tracker", "shape", "occlusion", "seeds", "runs", "wa_mpjpe_mm", "occ_wa_mpjpe_mm", "pa_mpjpe_mm",
+                 "mpjpe_mm", "px", "occ_px", "angle_deg", "lost_tracks", "action_acc", "free_acc", "action_decided",
+                 "latency_frames", "ms_per_frame")
 COLUMN_LABELS = {
     "wa_mpjpe_mm": "WA-MPJPE mm", "occ_wa_mpjpe_mm": "occluded WA-MPJPE mm", "mpjpe_mm": "MPJPE mm",
     "px": "2D px", "occ_px": "occluded 2D px", "obs_px": "2D px (observed)", "angle_deg": "angle deg",
     "action_acc": "action frames right", "free_acc": "free frames right", "action_decided": "frames in an action",
     "latency_frames": "latency frames", "ms_per_frame": "frames/s", "decision_acc": "frames right",
-    "detected": "executions detected",
+    "detected": "executions detected", "pa_mpjpe_mm": "PA-MPJPE mm", "lost_tracks": "lost tracks",
+    "lost_frames": "frames lost", "recoveries": "recoveries",
 }
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 import shutil
 from collections.abc import Mapping
@@ -22,6 +24,7 @@ from handreplay.replay.evaluate import (
     aggregate,
     evaluate_file,
     evaluate_run,
+    markdown_table,
     pooled,
 )
 from handreplay.replay.run_io import Run, read_run
@@ -141,6 +144,42 @@ def test_metrics_of_a_known_offset_run() -> None:
     assert np.isnan(m.series.occ_wa_mm[0]) and m.series.occ_wa_mm[1] == pytest.approx(0.0, abs=1e-9)
 
 
+def test_pa_mpjpe_and_lost_tracks_of_a_run_that_turns_the_hand_over() -> None:
+    recording, run = _tiny(["free"] * 4)
+    assert run.joints.shape[0] == 4  # the tiny run: 4 frames; stretch it to 30 by repetition
+    T = 30
+    idx = np.arange(T) % 4
+    joints = recording.joints[idx]
+    keypoints = recording.keypoints[idx].copy()
+    keypoints[:, 20, 2] = 1.0
+    keypoints[25:, :, 2] = 0.0  # the hand leaves the image on the last 5 frames
+    rec = Recording(keypoints, np.arange(T, dtype=np.int64) * 33_000_000, recording.camera, recording.shape,
+                    joints=joints)
+    estimate = joints + [0.003, 0.004, 0.0]
+    # Frames 5-16 (12 frames) and 22-29: the hand half as big and turned 180 degrees about its centroid. Such a
+    # similarity is what Procrustes with scale removes: PA error 0, wrist-aligned error far above 30 mm.
+    turned = estimate.copy()
+    c = estimate.mean(axis=1, keepdims=True)
+    turned = c + 0.5 * (estimate - c) * [-1.0, -1.0, 1.0]
+    for frames in (slice(5, 17), slice(22, 30)):
+        estimate[frames] = turned[frames]
+    run = dataclasses.replace(run, frames=np.arange(T), timestamps_ns=np.arange(T), poses=np.zeros((T, 27)),
+                              joints=estimate, keypoints=rec.camera.project(estimate), hidden=np.zeros((T, 21), bool),
+                              models=["free"] * T, phases=np.full(T, np.nan), decisions=["free"] * T,
+                              reasons=["hold"] * T, log_evidence=np.zeros((T, 2)), posterior=np.full((T, 2), 0.5),
+                              compute_seconds=np.full(T, 0.01))
+    m = evaluate_run(run, rec)
+    v, n = m.values, m.counts
+    assert m.series.wa_mm[5:17].min() > 30.0
+    assert v["pa_mpjpe_mm"] == pytest.approx(0.0, abs=1e-9) and n["pa_mpjpe_mm"] == T * 21
+    # 5-16 is a lost track (12 frames); 22-29 is 3 observed frames, then the hand is out of the image.
+    assert v["lost_frames"] == pytest.approx(12 / T) and n["lost_frames"] == T
+    assert v["lost_tracks"] == 1.0 and n["lost_tracks"] == 1
+    assert v["recoveries"] == 0.0
+    records = aggregate([m, dataclasses.replace(m, values={**m.values, "lost_tracks": 0.0})])
+    assert "1/2" in markdown_table(records, ["tracker", "lost_tracks"])
+
+
 def test_a_recording_without_ground_truth_gets_2d_metrics_against_the_visible_observations() -> None:
     recording, run = _tiny(["free"] * 4)
     bare = Recording(recording.keypoints, recording.timestamps_ns, recording.camera, recording.shape)
@@ -151,7 +190,7 @@ def test_a_recording_without_ground_truth_gets_2d_metrics_against_the_visible_ob
 
 
 def _row(seed: int, value: float, count: int, tracker: str = "lm") -> RunMetrics:
-    info = {"tracker": tracker, "occlusion": "none", "seed": seed}
+    info = {"tracker": tracker, "shape": "recording", "occlusion": "none", "seed": seed}
     values = {k: float("nan") for k in METRICS}
     counts = {k: 0 for k in METRICS}
     values["mpjpe_mm"], counts["mpjpe_mm"] = value, count
@@ -188,7 +227,7 @@ def test_replay_eval_writes_tables_and_plots(tmp_path: Path, fake: None, capsys:
     capsys.readouterr()
     assert replay_main(["eval", *map(str, runs), "--out", str(tmp_path / "eval")]) == 0
     table = capsys.readouterr().out
-    assert table.startswith("| tracker | occlusion |") and len(table.strip().splitlines()) == 2 + 4
+    assert table.startswith("| tracker | shape | occlusion |") and len(table.strip().splitlines()) == 2 + 4
     for name in ("summary.md", "summary.csv", "runs.csv", "error_vs_occlusion.png", "error_over_time.png",
                  "confusion.png"):
         assert (tmp_path / "eval" / name).is_file(), name

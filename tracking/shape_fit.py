@@ -32,10 +32,10 @@ prior. Depth then carries the relative size error. The proportions are observabl
 different poses, the more so the more the poses vary; ``ShapeEstimator`` reports their posterior
 spread against the prior's.
 
-``ShapeEstimator`` runs this online: the first bundle adjustment over the first ``first_frames``
-usable frames, then one every ``window`` further usable frames (every ``stride``-th frame kept as a
-keyframe), each starting from and regularised by the posterior so far (information accumulates with
-``forgetting`` per window), so the shape is refined ever more slowly as evidence accumulates.
+``ShapeEstimator`` runs this online over a reservoir of keyframes: the first bundle adjustment over
+the first ``first_frames`` usable frames, then one every ``window`` new keyframes over all kept
+keyframes (every ``stride``-th usable frame, thinned to cover the whole track evenly), a bounded
+number of times: the shape is refined ever more slowly, then stays.
 """
 
 from __future__ import annotations
@@ -263,9 +263,9 @@ class ShapeUpdate:
     pose: np.ndarray
     """(27,) the last window frame's pose under the new shape (the frame ``observe`` was given)."""
     frames: int
-    """Frames used by all bundle adjustments so far."""
+    """Keyframes in this bundle adjustment (the reservoir)."""
     window: int
-    """Frames in this bundle adjustment."""
+    """Frames in this bundle adjustment (the same: every keyframe kept)."""
     pixel_error: float
     """Mean pixel error of the window's visible keypoints after the adjustment."""
     start_pixel_error: float
@@ -277,20 +277,30 @@ class ShapeUpdate:
 
 
 class ShapeEstimator:
-    """Online shape estimation by repeated bundle adjustment (module docstring).
+    """Online shape estimation by repeated bundle adjustment over a reservoir of keyframes (module docstring).
 
     ``observe(pose, observation)`` takes each frame the tracker estimated (its pose under the current
-    ``shape``); a frame showing fewer than ``min_visible`` keypoints is not used. It returns a
-    ``ShapeUpdate`` on frames that complete a window (the caller then moves the tracker to the update's
-    pose and shape), else None. ``size``: a known hand length (m) instead of the prior mean.
+    ``shape``); a frame showing fewer than ``min_visible`` keypoints is not used. The first
+    ``first_frames`` usable frames are all keyframes; after the first adjustment every ``stride``-th
+    usable frame is. The reservoir holds at most ``max_keyframes``: when full, every other one is
+    dropped and the stride doubles, so it keeps covering the whole track evenly (the poses of a hand
+    that varies are what make its proportions observable). Every ``window`` new keyframes, one bundle
+    adjustment over the whole reservoir refits the shape and the keyframes' poses, starting from the
+    current shape and regularised by the model's prior only: each adjustment is a fresh estimate from all
+    the evidence kept, so errors of earlier tracker poses do not accumulate (an estimate that chained
+    each window's posterior into the next window's prior drifted away from the truth on the demo, the
+    windows' poses being correlated through the tracker). ``observe`` returns a ``ShapeUpdate`` on
+    the frames that end with an adjustment (the caller then moves the tracker to the update's pose and
+    shape), else None; after ``max_windows`` adjustments the shape stays. ``size``: a known hand length
+    (m) instead of the prior's median.
     """
 
     def __init__(self, model: ShapeModel, camera: Camera, *, first_frames: int = 8, window: int = 8,
-                 stride: int = 3, min_visible: int = 15, forgetting: float = 1.0, size: float | None = None,
-                 max_pixel_error: float | None = None, sigma_px: float | None = None, angle_sigma: float = 2.0,
-                 iterations: int = 5, max_windows: int | None = 8) -> None:
-        if first_frames < 1 or window < 1 or stride < 1 or not 0.0 < forgetting <= 1.0:
-            raise ValueError("first_frames, window and stride must be >= 1 and forgetting in (0, 1]")
+                 stride: int = 3, max_keyframes: int = 24, min_visible: int = 15, size: float | None = None,
+                 sigma_px: float | None = None, angle_sigma: float = 2.0, iterations: int = 5,
+                 max_windows: int | None = 8) -> None:
+        if first_frames < 1 or window < 1 or stride < 1 or max_keyframes < max(first_frames, 2):
+            raise ValueError("first_frames, window and stride must be >= 1 and max_keyframes >= first_frames")
         if size is not None and not size > 0:
             raise ValueError(f"size must be a positive hand length (m), got {size}")
         self.model = model
@@ -298,10 +308,9 @@ class ShapeEstimator:
         self.first_frames = first_frames
         self.window = window
         self.stride = stride
+        self.max_keyframes = max_keyframes
         self.min_visible = min_visible
-        self.forgetting = forgetting
         self.size = size
-        self.max_pixel_error = max_pixel_error
         self.sigma_px = sigma_px
         self.angle_sigma = angle_sigma
         self.iterations = iterations
@@ -319,8 +328,10 @@ class ShapeEstimator:
         self.information_ = np.zeros((k, k))
         self.frames_ = 0
         self.windows_ = 0
-        self._buffer: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._keys: list[list[np.ndarray]] = []
+        self._new = 0
         self._seen = 0
+        self._stride = 1
 
     @property
     def shape(self) -> HandShape:
@@ -328,54 +339,59 @@ class ShapeEstimator:
 
     def settings(self) -> dict[str, object]:
         return {"first_frames": self.first_frames, "window": self.window, "stride": self.stride,
-                "min_visible": self.min_visible, "forgetting": self.forgetting, "size": self.size,
-                "max_pixel_error": self.max_pixel_error, "sigma_px": self.sigma_px, "angle_sigma": self.angle_sigma,
-                "iterations": self.iterations, "max_windows": self.max_windows}
+                "max_keyframes": self.max_keyframes, "min_visible": self.min_visible, "size": self.size,
+                "sigma_px": self.sigma_px, "angle_sigma": self.angle_sigma, "iterations": self.iterations,
+                "max_windows": self.max_windows}
 
     def discard(self) -> None:
-        """Forget the frames buffered since the last adjustment (their poses belong to a lost track)."""
-        self._buffer.clear()
+        """Forget the keyframes added since the last adjustment (their poses belong to a lost track)."""
+        if self._new:
+            del self._keys[-self._new:]
+        self._new = 0
 
     def observe(self, pose: np.ndarray, observation: Observation) -> ShapeUpdate | None:
         if self.max_windows is not None and self.windows_ >= self.max_windows:
             return None
         if observation.n_visible < self.min_visible:
             return None
-        first = self.windows_ == 0
-        if not first:
-            # Keyframes: the last of every ``stride`` usable frames since the last adjustment.
-            self._seen += 1
-            if self._seen % self.stride:
-                return None
-        self._buffer.append((np.asarray(pose, dtype=float).copy(), observation.keypoints, observation.confidence))
-        if len(self._buffer) < (self.first_frames if first else self.window):
+        self._seen += 1
+        if self._seen % self._stride:
             return None
-        poses = np.array([b[0] for b in self._buffer])
-        kp = np.array([b[1] for b in self._buffer])
-        conf = np.array([b[2] for b in self._buffer])
-        self._buffer.clear()
+        self._keys.append([np.asarray(pose, dtype=float).copy(), observation.keypoints, observation.confidence])
+        self._new += 1
+        if len(self._keys) > self.max_keyframes:
+            self._keys = self._keys[len(self._keys) % 2::2]  # thin, keeping the newest
+            self._stride *= 2
+            self._seen = 0
+        if self._new < (self.first_frames if self.windows_ == 0 else self.window):
+            return None
+        poses = np.array([key[0] for key in self._keys])
+        kp = np.array([key[1] for key in self._keys])
+        conf = np.array([key[2] for key in self._keys])
         k = self.model.n_coordinates - 1
-        prior_info = np.diag(self.model.prior_precision()[1:]) + self.information_
-        result = bundle_adjust(poses, kp, conf, self.camera, self.model, self.coordinates_, self.coordinates_[1:],
-                               prior_info, sigma_px=self.sigma_px, angle_sigma=self.angle_sigma,
-                               iterations=self.iterations)
+        prior_info = np.diag(self.model.prior_precision()[1:])
+        result = bundle_adjust(poses, kp, conf, self.camera, self.model, self.coordinates_, np.zeros(k), prior_info,
+                               sigma_px=self.sigma_px, angle_sigma=self.angle_sigma, iterations=self.iterations)
         vis = conf > 0
         start_px = float(np.linalg.norm(project_keypoints(poses, self.camera, self.shape_) - kp, axis=-1)[vis].mean())
-        if not result.cost < result.start_cost or (self.max_pixel_error is not None
-                                                     and not result.pixel_error <= self.max_pixel_error):
-            # Nothing to learn (no better explanation), or poses that fit this badly belong to a lost track.
-            return None
+        if self.windows_ == 0:
+            self._stride = self.stride
+            self._seen = 0
+        self._new = 0
+        if not result.cost < result.start_cost:
+            return None  # nothing better: keep the shape
+        for key, refined in zip(self._keys, result.poses, strict=True):
+            key[0] = refined
         self.windows_ += 1
-        self._seen = 0
-        self.frames_ += poses.shape[0]
-        self.information_ = self.forgetting * self.information_ + result.information
+        self.frames_ = len(self._keys)
+        self.information_ = result.information
         self.coordinates_ = result.coordinates
         self.shape_ = result.shape
-        post = np.linalg.inv(np.diag(self.model.prior_precision()[1:]) + self.information_)
+        post = np.linalg.inv(prior_info + self.information_)
         ratio = np.sqrt(np.diag(post) * self.model.prior_precision()[1:])
         return ShapeUpdate(shape=result.shape, coordinates=result.coordinates.copy(), pose=result.poses[-1].copy(),
                            frames=self.frames_, window=poses.shape[0], pixel_error=result.pixel_error,
-                           start_pixel_error=start_px, posterior_std_ratio=ratio[:k])
+                           start_pixel_error=start_px, posterior_std_ratio=ratio)
 
 
 __all__ = ["BundleResult", "ShapeEstimator", "ShapeUpdate", "bundle_adjust"]
