@@ -45,6 +45,7 @@ from handreplay.replay.runner import Summary, replay_frames, rngs, run_id, run_m
 from handreplay.replay.shape_file import BUNDLED_SHAPE_MODEL, ShapeModelFile, load_shape_model
 from handreplay.tracking.hand_model import HandShape, default_shape
 from handreplay.tracking.occlusion import parse_occlusion
+from handreplay.tracking.pose_prior import FingerPrior
 from handreplay.tracking.shape_model import ShapeModel
 from handreplay.tracking.supervisor import SHAPE_SOURCES, supervise
 from handreplay.tracking.tracker import Tracker
@@ -293,41 +294,54 @@ def _check_outputs(spec: RunSpec, out: Path, rrd: Path | None, inputs: list[Path
 
 @dataclass(frozen=True)
 class ShapeChoice:
-    """The hand shape a run uses: where it comes from, the tracker's first shape, the shape model."""
+    """The hand shape a run uses: where it comes from, the tracker's first shape, the shape-model file."""
 
     source: str
     initial: HandShape
     recording_shape: str
     """What the recording's own shape is: ``ground-truth`` or ``default`` (schemas/TOPICS.md)."""
-    model: ShapeModel | None = None
-    model_path: Path | None = None
-    model_sha256: str | None = None
+    file: ShapeModelFile | None = None
+    """The shape model (for an estimated shape) and finger prior (for the recovery), when used."""
+    path: Path | None = None
+    sha256: str | None = None
     hand_length: float | None = None
 
+    @property
+    def model(self) -> ShapeModel | None:
+        return self.file.model if self.file is not None and self.source == "estimate" else None
+
+    @property
+    def finger_prior(self) -> FingerPrior | None:
+        return self.file.finger_prior if self.file is not None else None
+
     def lineage(self) -> dict[str, Any]:
-        model = {"path": str(self.model_path), "sha256": self.model_sha256} if self.model_path else None
+        model = {"path": str(self.path), "sha256": self.sha256} if self.path else None
         return {"source": self.source, "recording_shape": self.recording_shape, "model": model,
                 "hand_length_m": self.hand_length}
 
 
 def shape_of(spec: RunSpec, reader: RecordingReader, model_file: ShapeModelFile | None = None) -> ShapeChoice:
     """The shape ``spec`` asks for on the recording of ``reader`` (``RunSpec.shape``); ``model_file``: the
-    shape model already loaded from ``spec.shape_model`` (a sweep loads it once)."""
+    shape-model file already loaded from ``spec.shape_model`` (a sweep loads it once). The file is used for
+    an estimated shape and, by the recovery, for its finger prior; a run that needs neither reads none."""
     truth = shape_is_ground_truth(reader.info, reader.shape)
     kind = HAND_SHAPE_TRUTH if truth else HAND_SHAPE_DEFAULT
     source = spec.shape or ("recording" if truth else "estimate")
-    if source == "recording":
-        return ShapeChoice(source, reader.shape, kind)
-    if source == "default":
-        return ShapeChoice(source, default_shape(), kind)
+    initial = reader.shape if source == "recording" else default_shape()
     path = spec.shape_model or BUNDLED_SHAPE_MODEL
+    if source != "estimate" and not spec.recovery:
+        return ShapeChoice(source, initial, kind)
     if path is None:
-        raise InputError("estimating the hand shape needs a shape model: give --shape-model FILE.npz (make one "
-                         "with replay train-shape) or --shape recording|default")
+        if source == "estimate":
+            raise InputError("estimating the hand shape needs a shape model: give --shape-model FILE.npz (make one "
+                             "with replay train-shape) or --shape recording|default")
+        return ShapeChoice(source, initial, kind)  # recovery without the finger prior
     if model_file is None:
         model_file = load_shape_model(path)
-    model = model_file.model
-    return ShapeChoice(source, model.mean_shape(), kind, model, path, sha256_file(path), spec.hand_length)
+    if source == "estimate":
+        initial = model_file.model.mean_shape()
+    return ShapeChoice(source, initial, kind, model_file, path, sha256_file(path),
+                       spec.hand_length if source == "estimate" else None)
 
 
 def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeModelFile | None = None) -> Prepared:
@@ -379,7 +393,7 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeMo
             tracker = make_tracker(spec.tracker, reader.camera, shape.initial, models, tracker_rng,
                                    n_particles=spec.particles)
             tracker = supervise(tracker, source=shape.source, model=shape.model, hand_length=spec.hand_length,
-                                recovery=spec.recovery)
+                                recovery=spec.recovery, finger_prior=shape.finger_prior)
         except ValueError as error:
             raise InputError(str(error)) from None
         lineage = run_lineage(spec, reader, digest, priors_path, tracker.settings(), str(occlusion),

@@ -1,8 +1,9 @@
-"""The shape-model file: a ``tracking.shape_model.ShapeModel`` and how it was made (``.npz``, no pickles).
+"""The shape-model file: a ``tracking.shape_model.ShapeModel``, a ``tracking.pose_prior.FingerPrior`` and how
+they were made (``.npz``, no pickles).
 
 Layout (``replay.npz_file``): ``metadata`` JSON with the format name and version, the model's
 settings, the training shapes (recording name, sha256, subject, source, hand length) and the code
-version; the float64 arrays of ``ShapeModel.to_arrays`` under their names. Identical inputs give
+version; the float64 arrays of ``ShapeModel.to_arrays`` and ``FingerPrior.to_arrays`` under their names. Identical inputs give
 identical bytes. ``train_shape_model`` learns the model from the ``/hand/shape`` of recordings: the
 calibrated shapes of imported DexYCB sequences (``recorder import joints`` calibrates one per
 sequence) and the synthetic subjects' own shapes.
@@ -24,6 +25,7 @@ from handreplay.recorder.errors import InputError
 from handreplay.recorder.recording import shape_is_ground_truth
 from handreplay.replay.npz_file import npz_bytes, read_npz, write_npz
 from handreplay.tracking.hand_model import HandShape
+from handreplay.tracking.pose_prior import FingerPrior
 from handreplay.tracking.shape_model import ShapeModel
 
 BUNDLED_SHAPE_MODEL = bundled_file(DEFAULT_SHAPE_MODEL)
@@ -36,13 +38,14 @@ WHAT = "shape-model file"
 
 @dataclass(frozen=True)
 class ShapeSource:
-    """One training shape and where it came from."""
+    """One training shape and where it came from; ``angles`` (T, 20) its ground-truth finger angles, if any."""
 
     name: str
     sha256: str
     subject: str
     source: str
     shape: HandShape
+    angles: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -50,6 +53,8 @@ class ShapeModelFile:
     """A shape model and its provenance."""
 
     model: ShapeModel
+    finger_prior: FingerPrior | None = None
+    """Which finger postures are plausible (``tracking.pose_prior``), from the training recordings' poses."""
     training: list[dict[str, Any]] = field(default_factory=list)
     """One entry per training recording: name, sha256, subject, source, hand_length_mm."""
     code_version: dict[str, Any] = field(default_factory=dict)
@@ -71,16 +76,23 @@ def train_shape_model(sources: Sequence[ShapeSource], *, n_components: int, code
             [s.shape for s in sources], [s.subject for s in sources])
     except ValueError as error:
         raise InputError(f"cannot train the shape model: {error} ({len(sources)} shapes of {subjects} subjects)") from None
+    angles = [s.angles for s in sources if s.angles is not None]
+    try:
+        prior = FingerPrior().fit(np.concatenate(angles)) if angles else None
+    except ValueError as error:
+        raise InputError(f"cannot train the finger prior: {error}") from None
     training = [{"name": s.name, "sha256": s.sha256, "subject": s.subject, "source": s.source,
-                 "hand_length_mm": round(1000.0 * s.shape.hand_length(), 3)} for s in sources]
-    return ShapeModelFile(model, training, dict(code_version))
+                 "hand_length_mm": round(1000.0 * s.shape.hand_length(), 3),
+                 "pose_frames": 0 if s.angles is None else int(len(s.angles))} for s in sources]
+    return ShapeModelFile(model, prior, training, dict(code_version))
 
 
 def read_shape_sources(paths: Sequence[Path], notes: list[str],
                        progress: Callable[[int], None] | None = None) -> list[ShapeSource]:
-    """The ground-truth shape of each recording (each distinct content once); recordings whose shape is the
-    default placeholder are skipped with a note (they say nothing about hands)."""
-    from handreplay.recorder.mcap_io import RecordingReader
+    """The ground-truth shape (and finger angles, where the recording has poses) of each recording, each
+    distinct content once; recordings whose shape is the default placeholder are skipped with a note
+    (they say nothing about hands)."""
+    from handreplay.recorder.mcap_io import read_recording
 
     seen: dict[str, Path] = {}
     out = []
@@ -90,11 +102,12 @@ def read_shape_sources(paths: Sequence[Path], notes: list[str],
             notes.append(f"skipping duplicate {path} (same content as {seen[digest]})")
         else:
             seen[digest] = path
-            with RecordingReader(path) as reader:
-                if shape_is_ground_truth(reader.info, reader.shape):
-                    out.append(ShapeSource(path.name, digest, reader.info.subject, reader.info.source, reader.shape))
-                else:
-                    notes.append(f"skipping {path}: its hand shape is the default placeholder, not a measured one")
+            rec = read_recording(path)
+            if shape_is_ground_truth(rec.info, rec.shape):
+                angles = None if rec.poses is None else np.asarray(rec.poses[:, 7:], dtype=float)
+                out.append(ShapeSource(path.name, digest, rec.info.subject, rec.info.source, rec.shape, angles))
+            else:
+                notes.append(f"skipping {path}: its hand shape is the default placeholder, not a measured one")
         if progress is not None:
             progress(1)
     return out
@@ -103,7 +116,8 @@ def read_shape_sources(paths: Sequence[Path], notes: list[str],
 def shape_model_bytes(file: ShapeModelFile) -> bytes:
     meta = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "settings": file.settings, "training": file.training,
             "code_version": file.code_version}
-    arrays = [(key, np.asarray(value, dtype="<f8")) for key, value in sorted(file.model.to_arrays().items())]
+    arrays = {**file.model.to_arrays(), **(file.finger_prior.to_arrays() if file.finger_prior is not None else {})}
+    arrays = [(key, np.asarray(value, dtype="<f8")) for key, value in sorted(arrays.items())]
     return npz_bytes(meta, arrays)
 
 
@@ -122,6 +136,7 @@ def load_shape_model(path: str | os.PathLike[str]) -> ShapeModelFile:
                          path)
     try:
         model = ShapeModel.from_arrays(arrays)
+        prior = FingerPrior.from_arrays(arrays) if "finger_mean" in arrays else None
         settings = meta.get("settings") or {}
         model.min_log_size_std = float(settings.get("min_log_size_std", model.min_log_size_std))
     except (ValueError, TypeError) as error:
@@ -129,7 +144,7 @@ def load_shape_model(path: str | os.PathLike[str]) -> ShapeModelFile:
     training = meta.get("training") or []
     if not isinstance(training, list):
         raise InputError(f"malformed {WHAT}: training is not a list", path)
-    return ShapeModelFile(model, training, dict(meta.get("code_version") or {}))
+    return ShapeModelFile(model, prior, training, dict(meta.get("code_version") or {}))
 
 
 def summary_lines(file: ShapeModelFile, *, max_training: int | None = 5) -> list[str]:
@@ -146,6 +161,9 @@ def summary_lines(file: ShapeModelFile, *, max_training: int | None = 5) -> list
         f"(x/÷ {np.exp(m.log_size_std_):.3f}); one camera cannot observe it",
         "proportions: explained variance " + ", ".join(f"{100 * r:.1f} %" for r in m.explained_variance_ratio_)
         + f" (total {100 * m.explained_variance_ratio_.sum():.1f} %)",
+        ("finger prior: none" if file.finger_prior is None else
+         f"finger prior: per-finger Gaussians of {file.finger_prior.n_frames_} training frames' angles, implausible "
+         f"beyond their {100 * file.finger_prior.quantile:.1f} % quantile"),
         f"code: {file.code_version}",
     ]
     shown = file.training if max_training is None else file.training[:max_training]

@@ -97,6 +97,25 @@ def test_a_sudden_rise_of_the_residual_is_tested_after_patience_frames(demo) -> 
     assert 1000 * wrist_aligned_errors(joints, demo.joints[312]).mean() < 10.0
 
 
+def test_an_implausible_finger_is_restarted_from_its_mean_posture(demo) -> None:
+    from handreplay.replay.shape_file import load_shape_model
+
+    prior = load_shape_model("recordings/shape_model.npz").finger_prior
+    recovery = TrackRecovery(demo.camera, finger_prior=prior, patience=2, cooldown=0)
+    t = 40
+    recovery.reset(_observation(demo, t), _estimate(demo.poses[t], demo))
+    odd = demo.poses[t + 1].copy()
+    odd[7 + 12:7 + 16] = np.radians([8.0, -23.0, 110.0, 33.0])  # the ring finger seen on the demo
+    assert prior.implausible(odd[7:])[3] and not prior.implausible(demo.poses[t + 1, 7:]).any()
+    assert recovery.check(_observation(demo, t + 1), _estimate(odd, demo), None, demo.shape) is None  # 1 frame
+    result = recovery.check(_observation(demo, t + 1), _estimate(odd, demo), None, demo.shape)
+    assert result is not None and result.reason == "implausible"
+    ring = slice(13, 17)
+    before = np.linalg.norm(_estimate(odd, demo).joints[ring] - demo.joints[t + 1, ring], axis=1).mean()
+    after = np.linalg.norm(forward_kinematics(result.pose, demo.shape)[ring] - demo.joints[t + 1, ring], axis=1).mean()
+    assert after < 0.3 * before and not prior.implausible(result.pose[7:]).any()
+
+
 def test_settings_are_checked() -> None:
     from handreplay.tracking.camera import Camera
 

@@ -135,3 +135,4 @@ def test_the_bundled_shape_model_is_the_documented_one() -> None:
     subjects = {t["subject"] for t in file.training}
     assert subjects == {f"subject-0{i}" for i in range(1, 8)} | {f"synth-s0{i}" for i in range(6)}
     assert file.code_version == {"handreplay": "0.1.0"}
+    assert file.finger_prior is not None and file.finger_prior.quantile == 0.999

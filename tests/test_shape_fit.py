@@ -121,12 +121,13 @@ def _observations(model: ShapeModel, poses: np.ndarray, c: np.ndarray) -> list[O
     return [Observation(u, np.ones(21)) for u in uv]
 
 
-def test_the_estimator_adjusts_on_its_schedule_and_accumulates_information(model) -> None:
+def test_the_estimator_adjusts_on_its_schedule_over_a_reservoir_that_covers_the_track(model) -> None:
     rec = read_recording(DEMO)
-    poses = rec.poses[:70]
+    poses = rec.poses[:200]
     truth = _truth(model)
     observations = _observations(model, poses, truth)
-    estimator = ShapeEstimator(model, Camera(), first_frames=5, window=4, stride=3, size=float(np.exp(truth[0])))
+    estimator = ShapeEstimator(model, Camera(), first_frames=5, window=4, stride=3, max_keyframes=12,
+                               size=float(np.exp(truth[0])), max_windows=None)
     assert estimator.shape.hand_length() == pytest.approx(np.exp(truth[0]))
     hidden = Observation(observations[0].keypoints, np.r_[np.ones(10), np.zeros(11)])
     assert estimator.observe(poses[0], hidden) is None  # 10 keypoints: not used
@@ -136,21 +137,29 @@ def test_the_estimator_adjusts_on_its_schedule_and_accumulates_information(model
         update = estimator.observe(pose, obs)
         if update is not None:
             updates[t] = update
-    # First after 5 frames, then every 4 keyframes of every 3rd frame (12 frames).
-    assert sorted(updates) == [4, 16, 28, 40, 52, 64]
-    ratios = np.array([u.posterior_std_ratio for u in updates.values()])
-    assert np.all(ratios <= 1.0) and np.all(np.diff(ratios, axis=0) <= 1e-9)
-    last = updates[64]
-    assert last.frames == 5 + 5 * 4 and last.window == 4
-    # These first 70 demo frames barely articulate the hand: the shape is only weakly observable (the
-    # poses absorb most of a shape change), so the estimate moves from the prior towards the truth.
+    # The first 5 frames; then every 4 keyframes of every 3rd frame; past 12 keyframes the reservoir
+    # keeps every other one and the stride doubles (6, then 12 frames between keyframes).
+    assert sorted(updates) == [4, 16, 28, 52, 82, 130]
+    assert [u.frames for u in updates.values()] == [5, 9, 6, 10, 7, 11]
+    assert all(np.all(u.posterior_std_ratio < 1.0) for u in updates.values())
     sd = np.sqrt(model.variances_)
+    prior_error = np.linalg.norm((model.prior_mean()[1:] - truth[1:]) / sd)
     errors = [np.linalg.norm((u.coordinates[1:] - truth[1:]) / sd) for u in updates.values()]
-    assert errors[-1] < 0.6 * np.linalg.norm((model.prior_mean()[1:] - truth[1:]) / sd)
-    assert np.all(np.diff(errors) < 0)
-    assert not last.size_observed
+    assert errors[0] < prior_error and max(errors[1:]) < 0.15 * prior_error
+    assert not updates[130].size_observed
     estimator.reset()
     assert estimator.windows_ == 0 and np.array_equal(estimator.coordinates_[1:], np.zeros(5))
+
+
+def test_discard_drops_the_keyframes_of_a_lost_track(model) -> None:
+    rec = read_recording(DEMO)
+    observations = _observations(model, rec.poses[:12], _truth(model))
+    estimator = ShapeEstimator(model, Camera(), first_frames=20)
+    for pose, obs in zip(rec.poses[:12], observations, strict=True):
+        assert estimator.observe(pose, obs) is None
+    assert len(estimator._keys) == 12
+    estimator.discard()
+    assert estimator._keys == [] and estimator._new == 0
 
 
 def test_keypoints_no_hand_explains_carry_no_information(model) -> None:

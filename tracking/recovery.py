@@ -21,6 +21,12 @@ and away from the camera, each fitted) when one of two cheap signals says the tr
   median over the track's last ``baseline_frames`` healthy frames (and ``residual_floor_px``) on
   ``patience`` consecutive frames: a sudden rise of the 2D residual.
 
+- ``implausible`` (with a ``FingerPrior``): a finger's posture has been beyond the prior's threshold for
+  ``patience`` frames (a hyperextended MCP with a PIP flexed past 100 degrees, say: it fits the
+  keypoints as well as the true posture). The test then restarts only those fingers, from their mean
+  posture, and refits the frame (``keypoint_fit.fit_keypoints``); the result replaces the track when
+  its cost plus half the fingers' squared Mahalanobis distances is lower: the likelier posture wins.
+
 The re-initialised pose replaces the track when its robust keypoint cost on the frame
 (``keypoint_fit.log_likelihood``, negated) is below ``1 - margin`` times the track's; otherwise the
 track stands. Either way the attempt resets the signal that fired, so that a frame that cannot be
@@ -38,7 +44,14 @@ import numpy as np
 
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import HandShape, project_keypoints
-from handreplay.tracking.keypoint_fit import DEFAULT_SIGMA_PX, MIN_START_KEYPOINTS, initial_pose, log_likelihood
+from handreplay.tracking.keypoint_fit import (
+    DEFAULT_SIGMA_PX,
+    MIN_START_KEYPOINTS,
+    fit_keypoints,
+    initial_pose,
+    log_likelihood,
+)
+from handreplay.tracking.pose_prior import FingerPrior
 from handreplay.tracking.tracker import Estimate, Observation, Recovery
 
 
@@ -56,7 +69,7 @@ class TrackRecovery:
     def __init__(self, camera: Camera, *, sigma_px: float = DEFAULT_SIGMA_PX, full_keypoints: int = 15,
                  residual_factor: float = 2.5, residual_floor_px: float = 2.0,
                  patience: int = 2, baseline_frames: int = 30, margin: float = 0.2, cooldown: int = 5,
-                 n_iter: int = 15) -> None:
+                 n_iter: int = 15, finger_prior: FingerPrior | None = None) -> None:
         if not (full_keypoints >= MIN_START_KEYPOINTS and residual_factor > 1.0
                 and residual_floor_px >= 0.0 and patience >= 1 and baseline_frames >= 1 and 0.0 <= margin < 1.0
                 and cooldown >= 0 and n_iter >= 1):
@@ -71,6 +84,8 @@ class TrackRecovery:
         self.margin = margin
         self.cooldown = cooldown
         self.n_iter = n_iter
+        self.finger_prior = finger_prior
+        self._odd = 0
         self._history: deque[float] = deque(maxlen=baseline_frames)
         self._n_ref = 0
         self._high = 0
@@ -81,7 +96,10 @@ class TrackRecovery:
     def settings(self) -> dict[str, object]:
         keys = ("sigma_px", "full_keypoints", "residual_factor", "residual_floor_px", "patience",
                 "baseline_frames", "margin", "cooldown", "n_iter")
-        return {k: getattr(self, k) for k in keys}
+        out: dict[str, object] = {k: getattr(self, k) for k in keys}
+        out["finger_prior"] = None if self.finger_prior is None else {
+            "quantile": self.finger_prior.quantile, "frames": self.finger_prior.n_frames_}
+        return out
 
     def reset(self, observation: Observation, estimate: Estimate) -> None:
         """A track starts (or restarts) from ``observation``."""
@@ -89,6 +107,7 @@ class TrackRecovery:
         self._n_ref = observation.n_visible
         self._high = 0
         self._wait = 0
+        self._odd = 0
         self.attempts = 0
         self._record(pixel_residual(estimate.keypoints, observation))
 
@@ -112,14 +131,27 @@ class TrackRecovery:
         self._high = 0
         return None
 
+    def _score(self, pose: np.ndarray, keypoints: np.ndarray, observation: Observation) -> tuple[float, float]:
+        """(robust keypoint cost, cost plus 1/2 the fingers' squared Mahalanobis distances under the prior)."""
+        cost = -float(log_likelihood(keypoints, observation, self.sigma_px))
+        if self.finger_prior is None:
+            return cost, cost
+        return cost, cost + 0.5 * float(self.finger_prior.distances(pose[7:]).sum())
+
     def check(self, observation: Observation, estimate: Estimate, tracker: object, shape: HandShape) -> Recovery | None:
         """After a tracker step: None if the track stands, else the ``Recovery`` to continue from."""
         px = pixel_residual(estimate.keypoints, observation)
+        flagged = np.zeros(5, dtype=bool)
+        if self.finger_prior is not None and observation.n_visible >= MIN_START_KEYPOINTS:
+            flagged = self.finger_prior.implausible(estimate.pose[7:])
+        self._odd = self._odd + 1 if flagged.any() else 0
         if self._wait > 0:
             self._wait -= 1
             self._record(px)
             return None
         reason = self._signal(observation, px)
+        if reason is None and self._odd >= self.patience:
+            reason = "implausible"
         if reason is None:
             if self._high == 0:
                 self._record(px)
@@ -127,13 +159,27 @@ class TrackRecovery:
         self.attempts += 1
         self._wait = self.cooldown
         self._high = 0
+        self._odd = 0
         if reason == "coverage":
             self._n_ref = observation.n_visible
-        pose, _ = initial_pose(observation, self.camera, shape, sigma_px=self.sigma_px, n_iter=self.n_iter)
+        if reason == "implausible":
+            # The fingers the prior doubts restart from their mean posture; the fit settles them.
+            start = np.array(estimate.pose, dtype=float)
+            idx = 7 + (4 * np.flatnonzero(flagged)[:, None] + np.arange(4)).ravel()
+            start[idx] = self.finger_prior.mean_[idx - 7]
+            fitted, _ = fit_keypoints(start, observation, self.camera, shape, sigma_px=self.sigma_px, n_iter=self.n_iter)
+            pose = fitted[0]
+        else:
+            pose, _ = initial_pose(observation, self.camera, shape, sigma_px=self.sigma_px, n_iter=self.n_iter)
         candidate = project_keypoints(pose, self.camera, shape)
-        cost_now = -float(log_likelihood(estimate.keypoints, observation, self.sigma_px))
-        cost_new = -float(log_likelihood(candidate, observation, self.sigma_px))
-        if not cost_new < (1.0 - self.margin) * cost_now:
+        cost_now, score_now = self._score(np.asarray(estimate.pose, dtype=float), estimate.keypoints, observation)
+        cost_new, score_new = self._score(pose, candidate, observation)
+        if reason == "implausible":
+            # Both explain the keypoints: the likelier posture wins (no margin: the prior decides).
+            better = score_new < score_now
+        else:
+            better = cost_new < (1.0 - self.margin) * cost_now and score_new < score_now + self.margin * cost_now
+        if not better:
             self._record(px)
             return None
         self._n_ref = max(self._n_ref, observation.n_visible)

@@ -27,6 +27,7 @@ import time
 import numpy as np
 
 from handreplay.tracking.hand_model import HandShape, forward_kinematics
+from handreplay.tracking.pose_prior import FingerPrior
 from handreplay.tracking.recovery import TrackRecovery
 from handreplay.tracking.shape_fit import ShapeEstimator, ShapeUpdate
 from handreplay.tracking.shape_model import ShapeModel
@@ -124,12 +125,14 @@ class Supervisor:
 
 
 def supervise(tracker: RelocatableTracker, *, source: str, model: ShapeModel | None = None,
-              hand_length: float | None = None, recovery: bool = True) -> Supervisor:
+              hand_length: float | None = None, recovery: bool = True,
+              finger_prior: FingerPrior | None = None) -> Supervisor:
     """``tracker`` driven as ``replay run`` drives it: the shape from ``source`` and lost-track recovery.
 
     ``source="estimate"`` needs the shape ``model``; the tracker starts with the model's mean
     proportions at ``hand_length`` (m) when the user knows it, else at the prior's median size.
-    The other sources keep the tracker's own shape (set by whoever made it).
+    The other sources keep the tracker's own shape (set by whoever made it). ``finger_prior`` lets the
+    recovery test implausible finger postures.
     """
     estimator = None
     if source == "estimate":
@@ -140,7 +143,7 @@ def supervise(tracker: RelocatableTracker, *, source: str, model: ShapeModel | N
     elif hand_length is not None:
         raise ValueError("a hand length is only used when the shape is estimated")
     return Supervisor(tracker, source=source, estimator=estimator,
-                      recovery=TrackRecovery(tracker.camera) if recovery else None)
+                      recovery=TrackRecovery(tracker.camera, finger_prior=finger_prior) if recovery else None)
 
 
 __all__ = ["SHAPE_SOURCES", "Supervisor", "supervise"]
