@@ -133,6 +133,8 @@ calls = {
     "apply_increment": lambda: hm.apply_increment(p, np.zeros(26)),
     "keypoint_errors": lambda: kf.log_likelihood(hm.project_keypoints(p, cam, shape), obs),
     "project_log_likelihood": lambda: kf.pose_log_likelihood(p, obs, cam, shape),
+    "damped_step": lambda: hm.compiled().damped_step(np.eye(3)[None], np.ones((1, 3)), np.ones(1),
+                                                     np.ones((1, 3), dtype=bool), np.ones((1, 3)), np.empty((1, 3))),
 }
 out = {"import_s": t_import, "rss_import_mb": rss0}
 t = time.perf_counter()

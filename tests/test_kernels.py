@@ -157,3 +157,25 @@ def test_kernels_cache_where_site_packages_is_read_only(tmp_path: Path) -> None:
     env.update(XDG_CACHE_HOME=str(blocker / "cache"))
     third = _run(code, env, tmp_path).split()
     assert third[0] == "0" and third[2] == "None" and third[3] == first[3]
+
+
+def test_damped_step_solves_the_damped_normal_equations() -> None:
+    rng = np.random.default_rng(9)
+    n, p = 6, 9
+    Jac = rng.normal(size=(n, 14, p))
+    H = np.einsum("nri,nrj->nij", Jac, Jac)
+    g = rng.normal(size=(n, p))
+    mu = rng.uniform(1e-4, 1.0, n)
+    scale = np.einsum("nii->ni", H) + 1e-9
+    free = rng.uniform(size=(n, p)) > 0.3
+    out = np.empty((n, p))
+    kernels.damped_step(H, g, mu, free, scale, out)
+    for k in range(n):
+        f = free[k]
+        A = H[k][np.ix_(f, f)] + np.diag(mu[k] * scale[k, f])
+        np.testing.assert_allclose(out[k, f], np.linalg.solve(A, -g[k, f]), rtol=1e-10, atol=1e-12)
+        assert np.all(out[k, ~f] == 0.0)
+    # Undamped and singular: NaN steps (no trial is accepted), not an exception.
+    H[0] = np.outer(Jac[0, 0], Jac[0, 0])
+    kernels.damped_step(H, g, np.zeros(n), np.ones((n, p), dtype=bool), np.ones((n, p)), out)
+    assert np.all(np.isnan(out[0]))

@@ -397,3 +397,55 @@ def project_log_likelihood(poses, E, L, T, tilted, cam, z, conf, inv_s2):
                 total += conf[k] * math.log(1.0 + (du * du + dv * dv) * inv_s2)
         out[n] = -total
     return out
+
+
+# --------------------------------------------------------------------------- least squares
+
+
+@_jit
+def damped_step(H, g, mu, free, scale, out):
+    """Levenberg-Marquardt steps out (n, p): (H + mu D) delta = -g on the free variables, per problem.
+
+    H (n, p, p) symmetric positive semi-definite, g (n, p), mu (n,), free (n, p) bool, scale (n, p)
+    the damping's diagonal D (``levenberg_marquardt.Damping``); fixed variables get delta = 0.
+    Solved by Cholesky (the damped matrix is positive definite); a problem whose matrix is not
+    (damping 0 on a singular H) gets NaN steps, which no cost accepts.
+    """
+    n, p = g.shape
+    A = np.empty((p, p))
+    y = np.empty(p)
+    for k in range(n):
+        for i in range(p):
+            for j in range(p):
+                A[i, j] = H[k, i, j] if (free[k, i] and free[k, j]) else 0.0
+            A[i, i] = H[k, i, i] + mu[k] * scale[k, i] if free[k, i] else 1.0
+        ok = True
+        # Cholesky A = L L^T in the lower triangle.
+        for j in range(p):
+            d = A[j, j]
+            for m in range(j):
+                d -= A[j, m] * A[j, m]
+            if not d > 0.0:
+                ok = False
+                break
+            d = math.sqrt(d)
+            A[j, j] = d
+            for i in range(j + 1, p):
+                v = A[i, j]
+                for m in range(j):
+                    v -= A[i, m] * A[j, m]
+                A[i, j] = v / d
+        if not ok:
+            for i in range(p):
+                out[k, i] = math.nan
+            continue
+        for i in range(p):
+            v = -g[k, i] if free[k, i] else 0.0
+            for m in range(i):
+                v -= A[i, m] * y[m]
+            y[i] = v / A[i, i]
+        for i in range(p - 1, -1, -1):
+            v = y[i]
+            for m in range(i + 1, p):
+                v -= A[m, i] * out[k, m]
+            out[k, i] = v / A[i, i]

@@ -41,6 +41,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from handreplay.tracking.hand_model import compiled
+
 
 @dataclass(frozen=True)
 class Damping:
@@ -139,11 +141,10 @@ def levenberg_marquardt(
             gb = g[:, bounds.index]
             free[:, bounds.index] = ~(((v <= bounds.lower + bounds.tol) & (gb > 0.0))
                                       | ((v >= bounds.upper - bounds.tol) & (gb < 0.0)))
-        diag = np.einsum("nii->ni", H)
-        scale = diag + damping.shift if damping.marquardt else 1.0
-        A = H * (free[:, :, None] & free[:, None, :])
-        A[:, np.arange(p), np.arange(p)] = np.where(free, diag + mu[rows, None] * scale, 1.0)
-        delta = -np.linalg.solve(A, np.where(free, g, 0.0)[..., None])[..., 0]
+        scale = np.einsum("nii->ni", H) + damping.shift if damping.marquardt else np.ones((rows.size, p))
+        delta = np.empty((rows.size, p))
+        compiled().damped_step(np.ascontiguousarray(H, dtype=float), np.ascontiguousarray(g, dtype=float),
+                               np.ascontiguousarray(mu[rows]), free, np.ascontiguousarray(scale), delta)
         if max_step is not None:
             delta *= np.minimum(1.0, max_step / np.maximum(np.abs(delta).max(axis=1), 1e-300))[:, None]
         trial = step(xr, delta, rows)
