@@ -420,7 +420,7 @@ class _BlockLogger:
             tip_colors.append(np.repeat(model_colors(ids), 5, axis=0))
             tip_counts.append(5 * len(order))
         self.send("world/tracker/particles", rr.LineStrips3D.columns(
-            strips=[s for block in strips for s in block], colors=np.concatenate(strip_colors),
+            strips=np.concatenate(strips), colors=np.concatenate(strip_colors),  # one array: rerun's numpy fast path
             radii=np.concatenate(strip_radii).astype(np.float32)).partition(strip_counts), rows)
         self.send("world/tracker/fingertips", rr.Points3D.columns(
             positions=np.concatenate(tips), colors=np.concatenate(tip_colors),

@@ -179,3 +179,16 @@ def test_damped_step_solves_the_damped_normal_equations() -> None:
     H[0] = np.outer(Jac[0, 0], Jac[0, 0])
     kernels.damped_step(H, g, np.zeros(n), np.ones((n, p), dtype=bool), np.ones((n, p)), out)
     assert np.all(np.isnan(out[0]))
+
+
+def test_normal_equations_match_numpy() -> None:
+    from handreplay.tracking.levenberg_marquardt import normal_equations
+
+    rng = np.random.default_rng(10)
+    J, r = rng.normal(size=(4, 21, 2, 26)), rng.normal(size=(4, 21, 2))
+    omega = rng.uniform(size=(4, 21)) * (rng.uniform(size=(4, 21)) > 0.3)
+    g, H = normal_equations(J, r, omega)
+    Jf = J.reshape(4, 42, 26)
+    w = np.repeat(omega, 2, axis=1)
+    np.testing.assert_allclose(H, np.einsum("nri,nr,nrj->nij", Jf, w, Jf), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(g, np.einsum("nri,nr,nr->ni", Jf, w, r.reshape(4, 42)), rtol=1e-12, atol=1e-12)

@@ -449,3 +449,153 @@ def damped_step(H, g, mu, free, scale, out):
             for m in range(i + 1, p):
                 v -= A[m, i] * out[k, m]
             out[k, i] = v / A[i, i]
+
+
+# --------------------------------------------------------------------------- particle filter
+
+
+@_jit
+def model_log_mass(logw, mid, n_models, wn_out):
+    """Per model m: log sum of exp(logw) over its particles (-inf without any), (n_models,); and each
+    particle's weight normalised within its model, wn_out (N,) (``ParticleFilter._per_model``)."""
+    n = logw.shape[0]
+    mx = np.full(n_models, -np.inf)
+    for i in range(n):
+        if logw[i] > mx[mid[i]]:
+            mx[mid[i]] = logw[i]
+    s = np.zeros(n_models)
+    for i in range(n):
+        m = mid[i]
+        v = math.exp(logw[i] - mx[m]) if mx[m] > -np.inf else math.nan
+        wn_out[i] = v
+        s[m] += v
+    out = np.empty(n_models)
+    for m in range(n_models):
+        out[m] = mx[m] + math.log(s[m]) if s[m] > 0.0 else -np.inf
+    for i in range(n):
+        wn_out[i] /= s[mid[i]]
+    return out
+
+
+@_jit
+def action_pose(table, n_frames, F, mid, mu, a, out):
+    """pose_k(mu, a) (eq. 3.12) of each row (mid, mu, a) into out (n, D), from stacked [mean | eigenposes]
+    tables (K1 F, D (1 + q)) (``motion_model.MotionTables``): the segment's two ends contracted with
+    [1, a] and interpolated linearly in the clipped phase."""
+    D = out.shape[1]
+    q1 = a.shape[1] + 1
+    for i in range(mid.shape[0]):
+        nf1 = n_frames[mid[i]] - 1
+        s = min(max(mu[i], 0.0), 1.0) * nf1
+        j = min(int(s), nf1 - 1)
+        t = s - j
+        r0 = table[mid[i] * F + j]
+        r1 = table[mid[i] * F + j + 1]
+        for d in range(D):
+            y0 = r0[d * q1]
+            y1 = r1[d * q1]
+            for c in range(1, q1):
+                y0 += r0[d * q1 + c] * a[i, c - 1]
+                y1 += r1[d * q1 + c] * a[i, c - 1]
+            out[i, d] = y0 + t * (y1 - y0)
+
+
+@_jit
+def pf_dynamics(x, mid, mu, mu_prev, rate, a, entered, e, shift, sd_global, sigma_angle, phase_rate, spread, jitter,
+                sigma_latent, lo, hi, table, n_frames, F, x_out):
+    """One dynamics step of ``ParticleFilter._propagate`` with its normal draws ``e`` (in the order
+    drawn: 6 global per particle, then 20 per free particle, then 1 + q per action particle).
+
+    Global pose and free angles: random walk plus the model's mean shift, angles clipped to
+    [lo, hi]; an action particle's rate is drawn log-normal when it entered this frame (median
+    phase_rate, spread) and walks log-normally (jitter) after, its phase advances by it (not on
+    entry) plus the shift, never below mu_prev nor above 1, its latent takes an AR(1) step, and
+    its angles are its model's pose. Updates mu, rate, a in place; the poses go to x_out.
+    """
+    n = x.shape[0]
+    q = a.shape[1]
+    delta = np.empty((1, 26))
+    pose = np.empty((1, 27))
+    newx = np.empty((1, 27))
+    n_free = 0
+    for i in range(n):
+        if mid[i] == 0:
+            n_free += 1
+    cut = n * 6 + n_free * 20
+    jf = 0
+    ja = 0
+    rho = math.sqrt(1.0 - sigma_latent * sigma_latent)
+    one_id = np.empty(1, dtype=np.int64)
+    one_mu = np.empty(1)
+    one_a = np.empty((1, q))
+    angles = np.empty((1, 20))
+    for i in range(n):
+        m = mid[i]
+        for c in range(6):
+            delta[0, c] = e[6 * i + c] * sd_global[c] + shift[m, c]
+        if m == 0:
+            base = n * 6 + 20 * jf
+            for c in range(20):
+                delta[0, 6 + c] = e[base + c] * sigma_angle + shift[0, 6 + c]
+            jf += 1
+        else:
+            for c in range(20):
+                delta[0, 6 + c] = 0.0
+        for c in range(27):
+            pose[0, c] = x[i, c]
+        apply_increment(pose, delta, newx)
+        for c in range(20):
+            v = newx[0, 7 + c]
+            newx[0, 7 + c] = min(max(v, lo[c]), hi[c])
+        if m > 0:
+            base = cut + (1 + q) * ja
+            ja += 1
+            if entered[i]:
+                r = phase_rate * math.exp(spread * e[base] - 0.5 * spread * spread)
+                adv = 0.0
+            else:
+                r = rate[i] * math.exp(jitter * e[base] - 0.5 * jitter * jitter)
+                adv = r
+            rate[i] = r
+            v = mu[i] + adv + shift[m, 6]
+            mu[i] = min(max(v, mu_prev[i]), 1.0)
+            for c in range(q):
+                a[i, c] = rho * a[i, c] + sigma_latent * e[base + 1 + c] + shift[m, 7 + c]
+                one_a[0, c] = a[i, c]
+            one_id[0] = m
+            one_mu[0] = mu[i]
+            action_pose(table, n_frames, F, one_id, one_mu, one_a, angles)
+            for c in range(20):
+                newx[0, 7 + c] = angles[0, c]
+        for c in range(27):
+            x_out[i, c] = newx[0, c]
+
+
+@_jit
+def normal_equations(J, r, omega, g_out, H_out):
+    """g = J^T Omega r (n, p) and H = J^T Omega J (n, p, p) of residual blocks r (n, K, d), their
+    Jacobians J (n, K, d, p) and block weights omega (n, K) (``levenberg_marquardt.normal_equations``).
+    Blocks of weight 0 are skipped."""
+    n, K, d, p = J.shape
+    for k in range(n):
+        for i in range(p):
+            g_out[k, i] = 0.0
+            for j in range(p):
+                H_out[k, i, j] = 0.0
+        for b in range(K):
+            w = omega[k, b]
+            if w == 0.0:
+                continue
+            for c in range(d):
+                row = J[k, b, c]
+                rv = w * r[k, b, c]
+                for i in range(p):
+                    wi = w * row[i]
+                    if wi == 0.0:
+                        continue
+                    g_out[k, i] += row[i] * rv
+                    for j in range(i, p):
+                        H_out[k, i, j] += wi * row[j]
+        for i in range(p):
+            for j in range(i):
+                H_out[k, i, j] = H_out[k, j, i]

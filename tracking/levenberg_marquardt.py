@@ -103,16 +103,19 @@ def levenberg_marquardt(
     monotone: bool = True,
     keep_best: bool = True,
     freeze: bool = True,
+    fixed: np.ndarray | None = None,
 ) -> Solution:
     """Minimise a batch of independent problems from x (n, ...) (module docstring).
 
     ``cost(x, rows)`` (m,) is the objective of problems ``rows`` (m,) at their points x (m, ...);
-    ``model(x, rows)`` gives its gradient (m, p) and Gauss-Newton Hessian (m, p, p);
+    ``model(x, rows)`` gives its gradient (m, p) and Gauss-Newton Hessian (m, p, p), and may add
+    the diagonal D (m, p) that the damping scales (default diag(H) + ``Damping.shift``, or 1);
     ``step(x, delta, rows)`` the points moved by increments delta (m, p) (within any bounds).
     ``max_step`` scales each step so that its largest component is at most that. ``accept``
     (x, rows) -> (m,) bool adds a condition for keeping a trial (monotone only). Without
     ``monotone``, ``keep_best`` returns each problem's best iterate (the start counts), else its
-    last. ``freeze``:
+    last. ``fixed`` (n, p) bool holds variables of a problem where they are (e.g. the unused
+    coordinates of a smaller problem padded to the batch's size). ``freeze``:
     a problem that has converged stops iterating (else all run until every one has converged
     or ``max_iterations``, and a converged one keeps trying ever more damped steps).
     Returns the solutions, their costs and how many linearisations each took.
@@ -132,16 +135,20 @@ def levenberg_marquardt(
         if rows.size == 0:
             break
         xr = x[rows]
-        g, H = model(xr, rows)
+        linearised = model(xr, rows)
+        g, H = linearised[0], linearised[1]
         iterations[rows] += 1
         p = g.shape[1]
-        free = np.ones((rows.size, p), dtype=bool)
+        free = np.ones((rows.size, p), dtype=bool) if fixed is None else ~fixed[rows]
         if bounds is not None:
             v = bounds.value(xr)
             gb = g[:, bounds.index]
-            free[:, bounds.index] = ~(((v <= bounds.lower + bounds.tol) & (gb > 0.0))
+            free[:, bounds.index] &= ~(((v <= bounds.lower + bounds.tol) & (gb > 0.0))
                                       | ((v >= bounds.upper - bounds.tol) & (gb < 0.0)))
-        scale = np.einsum("nii->ni", H) + damping.shift if damping.marquardt else np.ones((rows.size, p))
+        if len(linearised) > 2:
+            scale = linearised[2]
+        else:
+            scale = np.einsum("nii->ni", H) + damping.shift if damping.marquardt else np.ones((rows.size, p))
         delta = np.empty((rows.size, p))
         compiled().damped_step(np.ascontiguousarray(H, dtype=float), np.ascontiguousarray(g, dtype=float),
                                np.ascontiguousarray(mu[rows]), free, np.ascontiguousarray(scale), delta)
@@ -165,7 +172,8 @@ def levenberg_marquardt(
             improved = ft < best_f[rows]
             best_x[rows[improved]] = trial[improved]
             best_f[rows[improved]] = ft[improved]
-        done = (better & (f_old - ft <= ftol * f_old)) | (mu[rows] > damping.maximum)
+        gain = f_old - ft
+        done = (better & (gain >= 0.0) & (gain <= ftol * f_old)) | (mu[rows] > damping.maximum)
         if not freeze:
             done = mu[rows] > damping.maximum
             if np.all(done):
@@ -185,12 +193,14 @@ def cauchy_weights(e: np.ndarray, c: np.ndarray, scale: float) -> np.ndarray:
 
 def normal_equations(J: np.ndarray, r: np.ndarray, omega: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """g = J^T Omega r (n, p) and H = J^T Omega J (n, p, p) for residual blocks r (n, K, d),
-    their Jacobians J (n, K, d, p) and block weights omega (n, K)."""
+    their Jacobians J (n, K, d, p) and block weights omega (n, K) (one compiled pass; blocks of
+    weight 0, such as hidden keypoints, cost nothing)."""
     n, K, d, p = J.shape
-    Jw = (J * omega[:, :, None, None]).reshape(n, K * d, p)
-    Jf = J.reshape(n, K * d, p)
-    H = np.matmul(Jw.transpose(0, 2, 1), Jf)
-    g = np.einsum("nmp,nm->np", Jw, r.reshape(n, K * d))
+    g = np.empty((n, p))
+    H = np.empty((n, p, p))
+    as_kernel = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
+    compiled().normal_equations(as_kernel(J), as_kernel(np.broadcast_to(r, (n, K, d))),
+                                as_kernel(np.broadcast_to(omega, (n, K))), g, H)
     return g, H
 
 
