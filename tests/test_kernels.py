@@ -192,3 +192,102 @@ def test_normal_equations_match_numpy() -> None:
     w = np.repeat(omega, 2, axis=1)
     np.testing.assert_allclose(H, np.einsum("nri,nr,nrj->nij", Jf, w, Jf), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(g, np.einsum("nri,nr,nr->ni", Jf, w, r.reshape(4, 42)), rtol=1e-12, atol=1e-12)
+
+
+def _stacked_models(seed: int = 11):
+    """Three random motion models (q = 2, 3, 1; 12, 9, 12 frames) stacked as the particle filter stacks them."""
+    from handreplay.tracking.motion_model import MotionModel
+
+    rng = np.random.default_rng(seed)
+    models = [MotionModel(rng.normal(size=(f, 20)), rng.normal(scale=0.3, size=(q, f, 20)), 0.01)
+              for q, f in ((2, 12), (3, 9), (1, 12))]
+    q, F = 3, 12
+    table = np.zeros((4, F, 20, 1 + q))
+    n_frames = np.full(4, 2)
+    for k, m in enumerate(models, start=1):
+        table[k, : m.n_frames, :, 0] = m.mean
+        table[k, : m.n_frames, :, 1 : 1 + m.n_components] = np.moveaxis(m.eigenposes, 0, -1)
+        n_frames[k] = m.n_frames
+    return models, np.ascontiguousarray(table.reshape(4 * F, -1)), n_frames, F, q
+
+
+def test_action_pose_is_the_motion_models_pose() -> None:
+    models, rows, n_frames, F, q = _stacked_models()
+    rng = np.random.default_rng(12)
+    mid = rng.integers(1, 4, 50)
+    mu = np.concatenate([rng.uniform(-0.1, 1.1, 47), [0.0, 1.0, 0.5]])
+    a = rng.normal(size=(50, q))
+    out = np.empty((50, 20))
+    kernels.action_pose(rows, n_frames, F, mid, mu, a, out)
+    for i in range(50):
+        m = models[mid[i] - 1]
+        np.testing.assert_allclose(out[i], m.pose(mu[i], a[i, : m.n_components]), atol=1e-13)
+
+
+def test_model_log_mass_is_a_logsumexp_per_model() -> None:
+    from scipy.special import logsumexp
+
+    rng = np.random.default_rng(13)
+    logw = rng.normal(scale=30.0, size=300)
+    mid = rng.choice([0, 1, 3], size=300)  # model 2 has no particle
+    wn = np.empty(300)
+    mass = kernels.model_log_mass(logw, mid, 4, wn)
+    for m in range(4):
+        sel = mid == m
+        if sel.any():
+            np.testing.assert_allclose(mass[m], logsumexp(logw[sel]), rtol=1e-14)
+            np.testing.assert_allclose(wn[sel], np.exp(logw[sel] - logsumexp(logw[sel])), rtol=1e-12, atol=1e-300)
+        else:
+            assert mass[m] == -np.inf
+
+
+def _dynamics_numpy(x, mid, mu, mu_prev, rate, a, entered, e, shift, sd, sigma_angle, phase_rate, spread, jitter,
+                    sigma_latent, models, q):
+    """The particle filter's dynamics as numpy code (the reference of kernels.pf_dynamics)."""
+    n = len(mid)
+    free, act = np.flatnonzero(mid == 0), np.flatnonzero(mid > 0)
+    cut = n * 6 + free.size * 20
+    delta = np.zeros((n, 26))
+    delta[:, :6] = e[: n * 6].reshape(n, 6) * sd + shift[mid, :6]
+    delta[free, 6:] = e[n * 6 : cut].reshape(free.size, 20) * sigma_angle + shift[0, 6:]
+    out = hm.apply_increment_numpy(x, delta)
+    out[:, 7:] = np.clip(out[:, 7:], hm.POSE_LOWER[7:], hm.POSE_UPPER[7:])
+    mu, rate, a = mu.copy(), rate.copy(), a.copy()
+    ea = e[cut:].reshape(act.size, 1 + q)
+    ent = entered[act]
+    r = np.where(ent, phase_rate * np.exp(spread * ea[:, 0] - 0.5 * spread**2), rate[act] * np.exp(jitter * ea[:, 0] - 0.5 * jitter**2))
+    rate[act] = r
+    mu[act] = np.clip(mu[act] + np.where(ent, 0.0, r) + shift[mid[act], 6], mu_prev[act], 1.0)
+    a[act] = np.sqrt(1 - sigma_latent**2) * a[act] + sigma_latent * ea[:, 1:] + shift[mid[act], 7 : 7 + q]
+    for i in act:
+        m = models[mid[i] - 1]
+        out[i, 7:] = m.pose(mu[i], a[i, : m.n_components])
+    return out, mu, rate, a
+
+
+def test_pf_dynamics_matches_numpy() -> None:
+    models, rows, n_frames, F, q = _stacked_models()
+    rng = np.random.default_rng(14)
+    n = 200
+    x = hm.apply_increment_numpy(random_poses(n, 15, unit=True), np.zeros(26))
+    mid = rng.choice(4, size=n, p=[0.5, 0.2, 0.2, 0.1])
+    mu = np.where(mid > 0, rng.uniform(0.0, 0.95, n), 0.0)
+    mu_prev, rate = mu.copy(), rng.uniform(0.02, 0.05, n)
+    a = np.where(mid[:, None] > 0, rng.normal(size=(n, q)), 0.0)
+    for k, m in enumerate(models, start=1):
+        a[mid == k, m.n_components :] = 0.0
+    entered = (mid > 0) & (rng.uniform(size=n) < 0.2)
+    n_free = int(np.sum(mid == 0))
+    e = rng.standard_normal(n * 6 + n_free * 20 + (n - n_free) * (1 + q))
+    shift = rng.normal(scale=0.01, size=(4, 26))
+    sd = np.array([0.003] * 3 + [0.03] * 3)
+    args = (0.04, 1 / 27, 0.35, 0.05, 0.1)
+    ref = _dynamics_numpy(x, mid, mu, mu_prev, rate, a, entered, e, shift, sd, *args, models, q)
+    out = np.empty_like(x)
+    mu_k, rate_k, a_k = mu.copy(), rate.copy(), a.copy()
+    kernels.pf_dynamics(x, mid, mu_k, mu_prev, rate_k, a_k, entered, e, shift, sd, *args, hm.POSE_LOWER[7:].copy(),
+                        hm.POSE_UPPER[7:].copy(), rows, n_frames, F, out)
+    np.testing.assert_allclose(out, ref[0], atol=1e-13)
+    np.testing.assert_allclose(mu_k, ref[1], atol=1e-15)
+    np.testing.assert_allclose(rate_k, ref[2], rtol=1e-14)
+    np.testing.assert_allclose(a_k, ref[3], atol=1e-15)

@@ -1,4 +1,4 @@
-"""Compiled (numba) kernels of the hand model and the keypoint likelihood.
+"""Compiled (numba) kernels: the hand model, the keypoint likelihood, the LM core's algebra, the particle filter's step.
 
 Each kernel is the compiled twin of a numpy reference, which stays the definition and the
 test oracle (``tests/test_kernels.py`` compares every kernel with it over shapes with and
@@ -14,6 +14,9 @@ local increment or raw quaternion)    ``hand_model.projected_jacobian[_local]_nu
 ``apply_increment``                   ``hand_model.apply_increment_numpy``
 ``keypoint_errors``                   ``keypoint_fit.log_likelihood_numpy`` (its squared errors)
 ``project_log_likelihood``            ``keypoint_fit.log_likelihood_numpy(project_keypoints(...))``
+``damped_step``, ``normal_equations``  numpy's ``linalg.solve`` and ``einsum`` (the LM core's algebra)
+``model_log_mass``, ``action_pose``,   the particle filter's per-model log-sum-exp, ``MotionModel.pose``
+``pf_dynamics``                       and its dynamics as numpy code (``tests/test_kernels.py``)
 ====================================  ===================================================
 
 The numpy versions batch over poses with elementwise array operations; these loop over

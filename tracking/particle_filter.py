@@ -71,11 +71,12 @@ from handreplay.tracking.hand_model import (
     POSE_UPPER,
     HandShape,
     apply_increment,
+    compiled,
     forward_kinematics,
     project_keypoints,
     projected_jacobian_local,
 )
-from handreplay.tracking.keypoint_fit import DEFAULT_SIGMA_PX, initial_pose, log_likelihood
+from handreplay.tracking.keypoint_fit import DEFAULT_SIGMA_PX, initial_pose, pose_log_likelihood
 from handreplay.tracking.motion_model import MotionModel
 from handreplay.tracking.resampling import stratified_systematic_resample
 from handreplay.tracking.rotations import quat_multiply, quat_to_matrix, quat_to_rotvec
@@ -320,19 +321,10 @@ class ParticleFilter:
 
     def _action_angles(self, mid: np.ndarray, mu: np.ndarray, a: np.ndarray) -> np.ndarray:
         """pose_k(mu, a) (n, 20) for action ids ``mid`` (n,), phases (n,), latents (n, q_max) (eq. 3.12)."""
-        T0, T1, t, _ = self._segments(mid, mu)
-        n = mid.size
-        ext = np.empty((n, 1 + self._q))
-        ext[:, 0] = 1.0
-        ext[:, 1:] = a
-        # Contract each end with [1, a] first: 20 numbers to interpolate instead of 20 (1 + q).
-        ext = ext[:, :, None]
-        y0 = (T0.reshape(n, N_FINGER_ANGLES, -1) @ ext)[..., 0]
-        y1 = (T1.reshape(n, N_FINGER_ANGLES, -1) @ ext)[..., 0]
-        y1 -= y0
-        y1 *= t[:, None]
-        y1 += y0
-        return y1
+        out = np.empty((mid.shape[0], N_FINGER_ANGLES))
+        compiled().action_pose(self._rows, self._n_frames, self._F, np.ascontiguousarray(mid, dtype=np.int64),
+                               np.ascontiguousarray(mu, dtype=float), np.ascontiguousarray(a, dtype=float), out)
+        return out
 
     def _project_latent(self, mid: np.ndarray, mu: np.ndarray, angles: np.ndarray) -> np.ndarray:
         """PPCA posterior mean of a given angles at phase mu: (sigma2 I + B^T B)^-1 B^T (y - m) (eq. 3.6)."""
@@ -450,42 +442,19 @@ class ParticleFilter:
         """
         mid = self._mid
         n = self.n_particles
-        free = np.flatnonzero(mid == 0)
-        act = np.flatnonzero(mid > 0)
-        q = self._q
-        n_act = 1 + q
+        n_free = int(np.count_nonzero(mid == 0))
         # One call draws every normal number of the step (drawing is the dearest part of the
         # dynamics): global pose for all, then free angles, then phase and latent noise.
-        e = self.rng.standard_normal(n * _N_GLOBAL + free.size * N_FINGER_ANGLES + act.size * n_act)
-        cut = n * _N_GLOBAL + free.size * N_FINGER_ANGLES
-        delta = np.zeros((n, N_INCREMENT))
-        delta[:, :_N_GLOBAL] = e[: n * _N_GLOBAL].reshape(n, _N_GLOBAL) * self._sd_global
-        delta[:, :_N_GLOBAL] += shift[mid, :_N_GLOBAL]
-        # Free particles share one shift; an action particle's angles follow from its phase and latent.
-        delta[free, _N_GLOBAL:] = (e[n * _N_GLOBAL : cut].reshape(free.size, N_FINGER_ANGLES) * self.sigma_angle
-                                   + shift[0, _N_GLOBAL:])
-        x = apply_increment(self._x, delta)
-        np.clip(x[:, 7:], _ANGLE_LO, _ANGLE_HI, out=x[:, 7:])
-        if act.size:
-            ea = e[cut:].reshape(act.size, n_act)
-            da = shift[mid[act], _N_GLOBAL : _N_GLOBAL + n_act]
-            # Each action particle has its own phase rate: drawn log-normal when it enters
-            # (from the phase draw, which the entry frame does not use), then a slow
-            # log-normal walk, so the cloud holds fast and slow executions and the weights pick.
-            s = self.phase_rate_spread
-            r = self.rate_jitter
-            ent = self._entered[act]
-            rate = np.where(ent, self.phase_rate * np.exp(s * ea[:, 0] - 0.5 * s * s),
-                            self._rate[act] * np.exp(r * ea[:, 0] - 0.5 * r * r))
-            self._rate[act] = rate
-            advance = np.where(ent, 0.0, rate)
-            # The phase never runs backwards: a negative shift stops at last frame's phase.
-            mu = np.clip(self._mu[act] + advance + da[:, 0], self._mu_prev[act], 1.0)
-            self._mu[act] = mu
-            rho = np.sqrt(1.0 - self.sigma_latent**2)
-            a = rho * self._a[act] + self.sigma_latent * ea[:, 1:] + da[:, 1:]
-            self._a[act] = a
-            x[act, 7:] = self._action_angles(mid[act], mu, a)
+        e = self.rng.standard_normal(n * _N_GLOBAL + n_free * N_FINGER_ANGLES + (n - n_free) * (1 + self._q))
+        # Each action particle has its own phase rate: drawn log-normal when it enters (from the
+        # phase draw, which the entry frame does not use), then a slow log-normal walk, so the
+        # cloud holds fast and slow executions and the weights pick; the phase never runs
+        # backwards (a negative shift stops at last frame's phase). See kernels.pf_dynamics.
+        x = np.empty_like(self._x)
+        compiled().pf_dynamics(self._x, mid, self._mu, self._mu_prev, self._rate, self._a, self._entered, e,
+                               np.ascontiguousarray(shift, dtype=float), self._sd_global, self.sigma_angle,
+                               self.phase_rate, self.phase_rate_spread, self.rate_jitter, self.sigma_latent,
+                               _ANGLE_LO, _ANGLE_HI, self._rows, self._n_frames, self._F, x)
         self._x = x
 
     def _predicted(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -657,16 +626,11 @@ class ParticleFilter:
         Each further log-weight vector in ``more`` adds its models' log masses to the result.
         """
         K1 = len(self.model_names)
-        L = np.stack((logw, *more))
-        mx = np.full((L.shape[0], K1), -np.inf)
-        rows = np.repeat(np.arange(L.shape[0]) * K1, L.shape[1]) + np.tile(self._mid, L.shape[0])
-        np.maximum.at(mx.reshape(-1), rows, L.reshape(-1))
-        e = np.exp(L - mx[:, self._mid])
-        s = np.bincount(rows, weights=e.reshape(-1), minlength=L.shape[0] * K1).reshape(L.shape[0], K1)
-        with np.errstate(divide="ignore"):
-            logmass = mx + np.log(s)
-        wn = e[0] / s[0, self._mid]
-        return (wn, *logmass)
+        wn = np.empty(logw.shape[0])
+        masses = [compiled().model_log_mass(logw, self._mid, K1, wn)]
+        scratch = np.empty(logw.shape[0])
+        masses += [compiled().model_log_mass(np.ascontiguousarray(L, dtype=float), self._mid, K1, scratch) for L in more]
+        return (wn, *masses)
 
     def _model_means(self, wn: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Weighted mean pose (M, 27), phase (M,) and latent (M, q) of the particles of models ``ids``.
@@ -684,7 +648,7 @@ class ParticleFilter:
         return x, A @ self._mu, A @ self._a
 
     def _weigh_and_report(self, observation: Observation, pen: np.ndarray) -> Estimate:
-        ll = log_likelihood(project_keypoints(self._x, self.camera, self.shape), observation, self.sigma_px)
+        ll = pose_log_likelihood(self._x, observation, self.camera, self.shape, self.sigma_px)
         pred = self._logw
         lw = pred + ll + pen[self._mid]
         wn, mass, pred_mass = self._per_model(lw, pred)
