@@ -1,17 +1,33 @@
-"""Hostile input: damaged and crafted recordings, runs and priors fed to every reader and command.
+"""Hostile input and faults: damaged and crafted files, hostile disks, races and signals against every command.
 
-Run from the repository root: ``python benchmarks/fuzz.py --cases 2000 --seed 1``. Prints
-the cases tried, how many ended in a clean error (exit 1 or 2, or ``InputError``), how
-many ``replay recover`` calls salvaged something (exit 0 or 3), and every failure with the
-seed and case number that reproduce it. ``tests/test_fuzz.py`` runs a short, fixed slice.
+Run from the repository root: ``python benchmarks/fuzz.py --cases 2000 --class-cases 8 --seed 1``.
+Prints, per class of issue 14, the cases tried, the reader and command calls, how many succeeded,
+how many ended in a clean error (exit 1 or 2, or ``InputError``), the failures (each with the seed
+and case that reproduce it), and how many ``replay recover`` calls salvaged something.
+``tests/test_fuzz.py`` runs a short, fixed slice.
 
-A case is one input file: a sample (a small synthetic recording, a run of it, a priors
-file) truncated, bit-flipped, spliced with another sample, overwritten, shortened or
-repeated; or a crafted file with NaN, inf, huge values, wrong shapes, missing topics,
-wrong schemas or broken metadata. Every target (reader or in-process CLI ``main``) must
-return or exit 0-3, print at most one error line and no traceback, raise nothing but
-``InputError`` (readers) or ``SystemExit`` (CLIs), finish within the time limit, leave no
-temporary file behind and never change an existing output without ``--force``.
+Classes (``CLASSES``):
+
+- random damage: a sample (a small synthetic recording, a run of it, a priors file) truncated,
+  bit-flipped, spliced with another, overwritten, shortened or repeated;
+- crafted values: NaN, inf, huge values, wrong shapes, missing topics, wrong schema names, broken
+  metadata and run lineage, pickled priors;
+- declared sizes: statistics announcing up to 2^64 messages, zstd chunks of 64 MB of zeros that
+  declare more than the cap or far less than they hold, priors members declaring huge arrays,
+  encrypted or unknown-method members, a zip bomb (peak memory may not grow by ``MEMORY_MB``);
+- schema content: a topic's embedded schema with our name and two fields' numbers swapped (every
+  command that decodes the recording must refuse: success is a silent misread), or damaged bytes;
+- forged manifests: dataset stores naming paths outside the root (every dataset command refuses);
+- non-regular files: a FIFO, a socket, devices, a folder as input (refused at once);
+- full and read-only outputs: every writing command onto a read-only bind mount and small
+  tmpfs mounts (root only): one line naming the output, or a complete output, never a temp file;
+- concurrent outputs: two commands writing one output at once: one writes it, the other says so;
+- signals: SIGINT or SIGTERM at a random moment: exit 130/143 with one line, nothing left behind.
+
+Every target (reader or in-process CLI ``main``) must return or exit 0-3, print at most one error
+line and no traceback, raise nothing but ``InputError`` (readers) or ``SystemExit`` (CLIs), finish
+within the time limit, leave no temporary file behind and never change an existing output
+without ``--force``.
 """
 
 from __future__ import annotations
@@ -21,6 +37,7 @@ import contextlib
 import dataclasses
 import io
 import json
+import os
 import signal
 import sys
 import time
@@ -52,11 +69,27 @@ from handreplay.replay.priors import load_priors
 
 CASE_SECONDS = 20.0
 """A target that takes longer than this on a small file counts as a hang."""
+MEMORY_MB = 400
+"""A case whose calls raise the process's peak memory by more than this took a declared size on trust."""
+CLASSES = ("random damage", "crafted values", "declared sizes", "schema content", "forged manifests",
+           "non-regular files", "full and read-only outputs", "concurrent outputs", "signals")
+"""The classes of hostile input, as issue 14 names them; ``fuzz(classes=...)`` picks some."""
 MUTATIONS = ("truncate", "flip", "splice", "overwrite", "delete", "repeat")
 
 
 class Hang(BaseException):
     """Raised by the alarm: a BaseException, so that no ``except Exception`` swallows it."""
+
+
+@dataclass
+class Counts:
+    """One class of hostile input: cases tried, calls made and how they ended."""
+
+    cases: int = 0
+    calls: int = 0
+    ok: int = 0
+    clean_errors: int = 0
+    failures: int = 0
 
 
 @dataclass
@@ -67,6 +100,35 @@ class Tally:
     clean_errors: int = 0
     recoveries: int = 0
     failures: list[str] = field(default_factory=list)
+    per_class: dict[str, Counts] = field(default_factory=dict)
+    current: str = "random damage"
+
+    def of(self, name: str) -> Counts:
+        return self.per_class.setdefault(name, Counts())
+
+    def case(self) -> None:
+        self.cases += 1
+        self.of(self.current).cases += 1
+
+    def outcome(self, kind: str, failure: str | None = None) -> None:
+        """One call ended: ``kind`` is "ok", "clean" or "failure" (with its description)."""
+        counts = self.of(self.current)
+        self.calls += 1
+        counts.calls += 1
+        if kind == "ok":
+            self.ok += 1
+            counts.ok += 1
+        elif kind == "clean":
+            self.clean_errors += 1
+            counts.clean_errors += 1
+        else:
+            counts.failures += 1
+            self.failures.append(f"[{self.current}] {failure}")
+
+    def failure(self, description: str) -> None:
+        """A failure that is no call's (temporary files left, an output changed)."""
+        self.of(self.current).failures += 1
+        self.failures.append(f"[{self.current}] {description}")
 
 
 @dataclass(frozen=True)
@@ -564,40 +626,48 @@ def _check_outputs(folder: Path, before: dict[str, bytes]) -> str | None:
     return None
 
 
-def run_case(tally: Tally, label: str, kind: str, path: Path, out: Path, *, heavy: bool) -> None:
-    """Feed one file to every reader and command of its kind; failures go to ``tally``."""
-    tally.cases += 1
+def run_case(tally: Tally, label: str, kind: str, path: Path, out: Path, *, heavy: bool,
+             must_refuse: frozenset[str] = frozenset()) -> None:
+    """Feed one file to every reader and command of its kind; failures go to ``tally``.
+
+    ``must_refuse``: reader names and command words for which success means a silent misread
+    (a schema whose fields mean something else): only a clean error counts as passing there.
+    """
+    tally.case()
     before = _snapshot(out)
+    peak = _peak_mb()
     for reader in READERS[kind]:
-        tally.calls += 1
         problem = _call_reader(reader, path)
-        if problem is None:
-            continue
-        if problem == "clean":
-            tally.clean_errors += 1
-        elif problem == "ok":
-            tally.ok += 1
-        else:
-            tally.failures.append(f"{label}: {reader.__name__}: {problem}")
+        if problem == "ok" and reader.__name__ in must_refuse:
+            problem = "read without an error: a silent misread"
+        if problem in ("ok", "clean"):
+            tally.outcome(problem)
+        elif problem is not None:
+            tally.outcome("failure", f"{label}: {reader.__name__}: {problem}")
     for main, argv in commands(kind, path, out, heavy):
-        tally.calls += 1
         rc, problem = _call_cli(main, argv)
         name = " ".join(a if "/" not in a else Path(a).name for a in argv)
-        if problem is not None:
-            tally.failures.append(f"{label}: {name}: {problem}")
-            continue
-        if argv[0] == "recover" and "--force" in argv and rc in (0, 3):
+        if problem is None and rc == 0 and argv[0] in must_refuse and "--recover" not in argv:
+            problem = "exit 0: a silent misread"
+        if problem is None and argv[0] == "recover" and "--force" in argv and rc in (0, 3):
             tally.recoveries += 1
             problem = _check_recovered(out / "recovered.mcap")
-            if problem:
-                tally.failures.append(f"{label}: {name}: {problem}")
-        if rc == 0:
-            tally.ok += 1
+        if problem is not None:
+            tally.outcome("failure", f"{label}: {name}: {problem}")
         else:
-            tally.clean_errors += 1
+            tally.outcome("ok" if rc == 0 else "clean")
     problem = _check_outputs(out, before)
     if problem:
-        tally.failures.append(f"{label}: {problem}")
+        tally.failure(f"{label}: {problem}")
+    grown = _peak_mb() - peak
+    if grown > MEMORY_MB:
+        tally.failure(f"{label}: peak memory grew by {grown:.0f} MB (more than {MEMORY_MB} MB)")
+
+
+def _peak_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def _call_reader(reader: Callable[[Path], object], path: Path) -> str | None:
@@ -652,9 +722,394 @@ def _check_recovered(path: Path) -> str | None:
     return None
 
 
+# --- the classes of issue 14 -------------------------------------------------------------------
+
+
+def _schema_variant(name: str, rng: np.random.Generator) -> tuple[str, bytes] | None:
+    """Our schema of message ``name`` with two fields of one message it reaches given each other's numbers."""
+    from google.protobuf.descriptor_pb2 import FileDescriptorSet
+    from mcap_protobuf.schema import build_file_descriptor_set
+
+    from handreplay.schemas.messages import MESSAGE_TYPES
+
+    fds = FileDescriptorSet.FromString(build_file_descriptor_set(MESSAGE_TYPES[name]).SerializeToString())
+    messages = [(f".{f.package}.{m.name}", m) for f in fds.file for m in f.message_type if len(m.field) >= 2]
+    reachable = {f".{name}"}
+    for _ in range(4):  # the messages our root reaches through its fields (a few levels suffice here)
+        for full, message in messages:
+            if full in reachable:
+                reachable |= {field.type_name for field in message.field if field.type_name}
+    candidates = [(full, m) for full, m in messages if full in reachable]
+    if not candidates:
+        return None
+    full, message = candidates[int(rng.integers(len(candidates)))]
+    i, j = rng.choice(len(message.field), size=2, replace=False)
+    fa, fb = message.field[int(i)], message.field[int(j)]
+    fa.number, fb.number = fb.number, fa.number
+    return f"{full.lstrip('.')}: {fa.name} <-> {fb.name}", fds.SerializeToString()
+
+
+_RECORDING_DECODERS = frozenset({"read_recording", "_stream", "info", "view", "train", "run"})
+"""Readers and commands that decode a recording's messages: with a foreign schema they must refuse."""
+
+
+def declared_size_cases(folder: Path, source: bytes, rng: np.random.Generator, n: int
+                        ) -> Iterator[tuple[str, str, Path]]:
+    """Frame counts, chunk sizes, array shapes and npz members that promise far more than the file holds."""
+    from handreplay.recorder.mcap_format import MAX_CHUNK_BYTES
+
+    priors = Path(__file__).resolve().parent.parent / "recordings" / "priors.npz"
+    for label, data in hostile_priors(priors):
+        path = folder / "declared-priors.npz"
+        path.write_bytes(data)
+        yield f"priors: {label}", "priors", path
+    with zipfile.ZipFile(priors) as archive:
+        members = [(info.filename, archive.read(info)) for info in archive.infolist()]
+    per_frame = [t for t, spec in S.RECORDING_TOPICS.items() if spec.per_frame and t != S.TOPIC_IMAGE]
+    for index in range(n):
+        path = folder / "declared.mcap"
+        variant = index % 4
+        if variant == 0:
+            topic = per_frame[int(rng.integers(len(per_frame)))]
+            count = min(2**64 - 1, int(10 ** rng.uniform(5, 19.3)))
+            try:
+                path.write_bytes(declare_messages(source, topic, count))
+            except StopIteration:  # that topic is not in the sample
+                continue
+            yield f"statistics declare {count} messages on {topic}", "recording", path
+        elif variant in (1, 2):
+            declared = int(rng.integers(MAX_CHUNK_BYTES + 1, 2**62)) if variant == 1 else int(rng.integers(1, 1 << 16))
+            content_size = bool(rng.integers(2)) if variant == 1 else False
+            bomb_recording(path, small_recording(), expands_to=64 << 20, declared=declared, content_size=content_size)
+            yield f"a chunk of 64 MB of zeros declaring {declared} bytes", "recording", path
+        else:
+            name, _ = members[int(rng.integers(len(members)))]
+            shape = tuple(int(10 ** rng.uniform(1, 7)) for _ in range(int(rng.integers(1, 4))))
+            path = folder / "declared.npz"
+            path.write_bytes(npz_bytes([(m, npy_header(shape) if m == name else d) for m, d in members]))
+            yield f"priors member {name} declaring shape {shape}", "priors", path
+
+
+def schema_cases(folder: Path, source: bytes, rng: np.random.Generator, n: int
+                 ) -> Iterator[tuple[str, str, Path, frozenset[str]]]:
+    """Schemas with our names and other field numbers (must be refused), or damaged descriptor bytes."""
+    topics = [t for t in S.RECORDING_TOPICS if t != S.TOPIC_IMAGE]
+    for index in range(n):
+        topic = topics[int(rng.integers(len(topics)))]
+        name = S.RECORDING_TOPICS[topic].schema
+        path = folder / "schema.mcap"
+        if index % 5 == 4:  # the descriptor's bytes damaged: refused or (by chance) still our schema
+            from mcap_protobuf.schema import build_file_descriptor_set
+
+            from handreplay.schemas.messages import MESSAGE_TYPES
+
+            data = bytearray(build_file_descriptor_set(MESSAGE_TYPES[name]).SerializeToString())
+            for _ in range(int(rng.integers(1, 6))):
+                data[int(rng.integers(len(data)))] ^= 1 << int(rng.integers(8))
+            try:
+                rewrite(source, path, schema_data=(topic, bytes(data)))
+            except StopIteration:
+                continue
+            yield f"{topic}: damaged descriptor bytes", "recording", path, frozenset()
+            continue
+        variant = _schema_variant(name, rng)
+        if variant is None:
+            continue
+        label, data = variant
+        rewrite(source, path, schema_data=(topic, data))
+        with open(path, "rb") as f:
+            present = f.read()
+        if topic.encode() not in present:  # the sample has no such topic: nothing to misread
+            continue
+        yield f"{topic}: {label}", "recording", path, _RECORDING_DECODERS
+
+
+def _bad_path(rng: np.random.Generator) -> str:
+    """A manifest path that climbs out of the dataset root, one way or another."""
+    k = int(rng.integers(1, 7))
+    name = ["x.mcap", "etc/hostname", "passwd", "a.mcap"][int(rng.integers(4))]
+    forms = ["../" * k + name, "/" + name, "/etc/passwd", "a/" + "../" * (k + 1) + name, "./" + name, name + "/.",
+             "a//" + name, "..", "sub/./" + name, "C:/" + name, ("../" * k)[:-1]]
+    return forms[int(rng.integers(len(forms)))]
+
+
+def run_manifest_cases(tally: Tally, folder: Path, source: bytes, rng: np.random.Generator, n: int) -> None:
+    """Forged dataset stores naming paths outside the root: every command must refuse the dataset."""
+    import dataclasses
+    import hashlib
+
+    from handreplay.recorder.dataset import Dataset, manifest_text
+
+    root = folder / "dataset"
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "a.mcap").write_bytes(source)
+    with _quiet():
+        recorder_main(["dataset", "commit", "--root", str(root), "-m", "fuzz"])
+    store = root / ".handreplay"
+    good_head = (store / "HEAD").read_text()
+    entry = next(iter(Dataset(root).manifest(good_head.strip()).values()))
+    for index in range(n):
+        tally.case()
+        paths = [_bad_path(rng) for _ in range(int(rng.integers(1, 3)))]
+        entries = [entry] + [dataclasses.replace(entry, path=p) for p in paths if p != entry.path]
+        text = manifest_text(entries)
+        sha = hashlib.sha256(text.encode()).hexdigest()
+        (store / "manifests" / f"{sha}.tsv").write_text(text)
+        record = {"format": "handreplay.dataset.version", "format_version": 1, "parent": good_head.strip(),
+                  "message": f"forged {index}", "time": "2026-01-01T00:00:00Z", "manifest": sha,
+                  "files": len(entries), "bytes": 1}
+        data = (json.dumps(record, indent=2, sort_keys=True, ensure_ascii=False) + "\n").encode()
+        version = hashlib.sha256(data).hexdigest()
+        (store / "versions" / f"{version}.json").write_bytes(data)
+        (store / "HEAD").write_text(version + "\n")
+        for argv in (["verify", "--jobs", "1"], ["status", "--jobs", "1"], ["log"], ["diff", "HEAD~1", "HEAD"]):
+            full = ["dataset", argv[0], "--root", str(root), *argv[1:]]
+            with _quiet() as (_out, err):
+                rc = recorder_main(full)
+            if rc == 2 and "corrupt dataset store" in err.getvalue() and "outside" in err.getvalue():
+                tally.outcome("clean")
+            else:
+                tally.outcome("failure", f"manifest naming {paths}: dataset {argv[0]}: exit {rc}, "
+                                         f"{err.getvalue().strip()[-200:]!r} (expected: refused as corrupt)")
+        (store / "HEAD").write_text(good_head)
+
+
+def run_nonregular_cases(tally: Tally, folder: Path, out: Path) -> None:
+    """A FIFO, a socket, a device and a folder where a file is expected: refused at once, never read."""
+    import socket
+
+    folder.mkdir(parents=True, exist_ok=True)
+    fifo = folder / "fifo.mcap"
+    if not fifo.exists():
+        os.mkfifo(fifo)
+    sock_path = folder / "sock.mcap"
+    sock = socket.socket(socket.AF_UNIX)
+    if sock_path.exists():
+        sock_path.unlink()
+    sock.bind(str(sock_path))
+    directory = folder / "dir.mcap"
+    directory.mkdir(exist_ok=True)
+    demo = Path(__file__).resolve().parent.parent / "recordings" / "demo.mcap"
+    try:
+        for target in (fifo, sock_path, Path("/dev/null"), Path("/dev/zero"), directory):
+            tally.case()
+            before = _snapshot(out)
+            calls = [
+                (recorder_main, ["info", str(target)]), (recorder_main, ["info", "--recover", str(target)]),
+                (replay_main, ["view", str(target), "--out", str(out / "nr.rrd"), "--force"]),
+                (replay_main, ["run", str(target), "--no-rrd", "--out", str(out / "nr.mcap"), "--force"]),
+                (replay_main, ["recover", str(target), str(out / "nr-rec.mcap"), "--force"]),
+                (replay_main, ["train", str(target), "--out", str(out / "nr.npz"), "--force"]),
+                (replay_main, ["train", "--info", str(target)]), (replay_main, ["lineage", str(target)]),
+                (replay_main, ["run", str(demo), "--priors", str(target), "--no-rrd", "--out", str(out / "nr.mcap"),
+                               "--force"]),
+            ]
+            for main, argv in calls:
+                rc, problem = _call_cli(main, argv)
+                if problem is None and rc != 2 and not (rc == 1 and argv[0] == "recover"):
+                    problem = f"exit {rc}, expected a refusal (2)"
+                if problem is None:
+                    tally.outcome("clean")
+                else:
+                    tally.outcome("failure", f"{target.name}: {' '.join(argv[:2])}: {problem}")
+            for name in ("nr.rrd", "nr.mcap", "nr-rec.mcap", "nr.npz"):
+                if (out / name).exists():
+                    tally.failure(f"{target.name}: an output {name} was written from a non-regular input")
+            problem = _check_outputs(out, before)
+            if problem:
+                tally.failure(f"{target.name}: {problem}")
+    finally:
+        sock.close()
+
+
+def _mount(*args: str) -> bool:
+    import subprocess
+
+    return subprocess.run(["mount", *args], capture_output=True, check=False).returncode == 0
+
+
+def _umount(target: Path) -> None:
+    import subprocess
+
+    subprocess.run(["umount", str(target)], capture_output=True, check=False)
+
+
+def run_disk_cases(tally: Tally, folder: Path, source: bytes, rng: np.random.Generator, n: int) -> None:
+    """Outputs on a read-only bind mount and on a nearly full tmpfs: one line naming the output, nothing left."""
+    if os.geteuid() != 0:
+        print("  full and read-only outputs: skipped (mounts need root)", file=sys.stderr)
+        return
+    folder.mkdir(parents=True, exist_ok=True)
+    recording = folder / "in.mcap"
+    recording.write_bytes(source)
+    with _quiet():
+        replay_main(["run", str(recording), "--tracker", "lm-free", "--frames", "0:30", "--no-rrd",
+                     "--out", str(folder / "in.run.mcap"), "--force", "--no-timings"])
+
+    def writers(target: Path) -> list[tuple[Callable[[list[str]], int], list[str]]]:
+        return [
+            (replay_main, ["run", str(recording), "--particles", "50", "--out", str(target / "r.mcap")]),
+            (replay_main, ["run", str(recording), "--particles", "50", "--out", str(folder / "r.mcap"), "--force",
+                           "--rrd", str(target / "r.rrd")]),
+            (replay_main, ["view", str(recording), "--out", str(target / "v.rrd")]),
+            (recorder_main, ["synth", "--out", str(target / "s.mcap")]),
+            (replay_main, ["recover", str(recording), str(target / "rec.mcap")]),
+            (replay_main, ["train", str(recording), "--out", str(target / "p.npz"), "--components", "1"]),
+            (replay_main, ["eval", str(folder / "in.run.mcap"), "--out", str(target / "eval")]),
+        ]
+
+    source_dir = folder / "ro-source"
+    source_dir.mkdir(exist_ok=True)
+    targets: list[tuple[str, Path, str]] = [("read-only", folder / "ro", "ro")]
+    for index in range(n):
+        targets.append((f"full (tmpfs of {int(rng.integers(16, 1024))} KiB)", folder / f"full{index}", "tmpfs"))
+    for label, target, kind in targets:
+        target.mkdir(exist_ok=True)
+        if kind == "ro":
+            mounted = _mount("--bind", str(source_dir), str(target)) and _mount("-o", "remount,bind,ro", str(target))
+        else:
+            size = label.split("of ")[1].split(" ")[0]
+            mounted = _mount("-t", "tmpfs", "-o", f"size={size}k", "tmpfs", str(target))
+        if not mounted:
+            _umount(target)
+            print(f"  full and read-only outputs: cannot mount {label}; skipped", file=sys.stderr)
+            continue
+        try:
+            for main, argv in writers(target):
+                tally.case()
+                rc, problem = _call_cli(main, argv)
+                if problem is None and rc == 2:
+                    tally.outcome("clean")
+                elif problem is None and rc == 0:
+                    problem = _complete(target)  # it fitted: then every output there must read back
+                    tally.outcome("ok") if problem is None else tally.outcome("failure", f"{label}: {argv[0]}: {problem}")
+                else:
+                    tally.outcome("failure", f"{label}: {' '.join(argv[:1])}: {problem or f'exit {rc}'}")
+                temps = [p.name for p in target.rglob(".*.tmp")]
+                if temps:
+                    tally.failure(f"{label}: {argv[0]}: temporary files left: {temps}")
+                for p in target.iterdir():  # room for the next command
+                    if p.is_file():
+                        p.unlink()
+                    elif p.is_dir():
+                        import shutil
+
+                        shutil.rmtree(p)
+        finally:
+            _umount(target)
+
+
+def _complete(folder: Path) -> str | None:
+    """Every output in ``folder`` reads back complete (MCAP by our readers, .rrd by its footer)."""
+    from handreplay.replay.rerun_log import rrd_problem
+
+    for path in folder.rglob("*"):
+        if path.suffix == ".rrd" and (problem := rrd_problem(path)):
+            return f"{path.name}: {problem}"
+        if path.suffix == ".mcap" and (problem := _check_recovered(path)):
+            return f"{path.name}: {problem}"
+    return None
+
+
+def _subprocess(argv: list[str]) -> Any:
+    import subprocess
+
+    module = "handreplay.recorder.cli" if argv[0] in ("info", "synth", "dataset") else "handreplay.replay.cli"
+    return subprocess.Popen([sys.executable, "-m", module, *argv], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def run_concurrent_cases(tally: Tally, folder: Path, source: bytes, rng: np.random.Generator, n: int) -> None:
+    """Two commands writing one output at once: one writes it, the other says so; nothing is lost or mixed."""
+    folder.mkdir(parents=True, exist_ok=True)
+    recording = folder / "in.mcap"
+    recording.write_bytes(source)
+    for index in range(n):
+        tally.case()
+        out = folder / f"out{index}"
+        out.mkdir()
+        which = index % 3
+        target = out / ("r.mcap" if which == 0 else "v.rrd" if which == 1 else "p.npz")
+        argv = [["run", str(recording), "--tracker", "lm-free", "--frames", "0:60", "--no-rrd", "--out", str(target)],
+                ["view", str(recording), "--out", str(target)],
+                ["train", str(recording), "--out", str(target), "--components", "1"]][which]
+        first = _subprocess(argv)
+        time.sleep(float(rng.uniform(0, 1.5)))
+        second = _subprocess(argv)
+        results = [(proc.wait(timeout=300), proc.stderr.read()) for proc in (first, second)]
+        codes = sorted(rc for rc, _ in results)
+        errors = [err for rc, err in results if rc != 0]
+        if codes != [0, 2] or any("Traceback" in e for e in errors):
+            tally.outcome("failure", f"two `{argv[0]}` to one output: exits {codes}: {errors[-1][-300:] if errors else ''}")
+        elif not any(w in errors[0] for w in ("output exists already", "appeared at the output path")):
+            tally.outcome("failure", f"two `{argv[0]}` to one output: the loser said {errors[0][-200:]!r}")
+        else:
+            tally.outcome("ok")
+            tally.outcome("clean")
+        problem = _complete(out)
+        if problem:
+            tally.failure(f"two `{argv[0]}`: {problem}")
+        if which == 2:
+            try:
+                load_priors(target)
+            except InputError as error:
+                tally.failure(f"two `train`: the priors written do not load ({error})")
+        temps = [p.name for p in out.rglob(".*.tmp")]
+        if temps:
+            tally.failure(f"two `{argv[0]}`: temporary files left: {temps}")
+
+
+def run_signal_cases(tally: Tally, folder: Path, source: bytes, rng: np.random.Generator, n: int) -> None:
+    """SIGINT or SIGTERM at a random moment (imports included): one line, exit 130/143, nothing left behind."""
+    import signal as signals
+
+    folder.mkdir(parents=True, exist_ok=True)
+    recording = folder / "in.mcap"
+    recording.write_bytes(source)
+    for index in range(n):
+        tally.case()
+        out = folder / f"sig{index}"
+        out.mkdir()
+        choices = [
+            ["run", str(recording), "--particles", "300", "--out", str(out / "r.mcap")],
+            ["view", str(recording), "--out", str(out / "v.rrd")],
+            ["synth", "--out", str(out / "synth"), "--subjects", "3"],
+            ["train", str(recording), "--out", str(out / "p.npz"), "--components", "1"],
+            ["recover", str(recording), str(out / "rec.mcap")],
+        ]
+        argv = choices[int(rng.integers(len(choices)))]
+        signum = (signals.SIGINT, signals.SIGTERM)[int(rng.integers(2))]
+        delay = float(rng.uniform(0.2, 4.0))
+        proc = _subprocess(argv)
+        time.sleep(delay)
+        proc.send_signal(signum)
+        rc = proc.wait(timeout=120)
+        err = proc.stderr.read()
+        what = f"{signals.Signals(signum).name} after {delay:.1f} s of `{argv[0]}`"
+        # rc == -signal with nothing on stderr: the command had finished and the signal came during the
+        # interpreter's own exit (Python restores the default handlers there); the shell shows 128 + signal.
+        if rc == 0 or (rc == -signum and not err.strip()):
+            problem = _complete(out)  # it had finished: its outputs must be whole
+            tally.outcome("ok") if problem is None else tally.outcome("failure", f"{what}: {problem}")
+        elif rc == 128 + signum and "Traceback" not in err and len(err.strip().splitlines()) <= 2 \
+                and "interrupted" in err:
+            tally.outcome("clean")
+            outputs = [p.name for p in out.rglob("*") if p.is_file() and not p.name.startswith(".")]
+            if outputs and argv[0] != "synth":  # synth writes file after file; each written one is complete
+                tally.failure(f"{what}: outputs left by an interrupted command: {outputs}")
+            elif (problem := _complete(out)) is not None:
+                tally.failure(f"{what}: {problem}")
+        else:
+            tally.outcome("failure", f"{what}: exit {rc}, stderr {err[-400:]!r}")
+        temps = [p.name for p in out.rglob(".*.tmp")]
+        if temps:
+            tally.failure(f"{what}: temporary files left: {temps}")
+
+
 def fuzz(folder: Path, *, cases: int, seed: int, heavy_every: int = 5, crafted: bool = True,
-         progress: bool = False) -> Tally:
-    """``cases`` random damages (seeded) plus, with ``crafted``, every hand-made hostile file."""
+         classes: tuple[str, ...] = CLASSES, class_cases: int = 8, progress: bool = False) -> Tally:
+    """``cases`` random damages (seeded), every hand-made hostile file (``crafted``), and ``class_cases``
+    cases of each other class of ``classes`` (``CLASSES``); counts per class in ``Tally.per_class``."""
     folder.mkdir(parents=True, exist_ok=True)
     out = folder / "out"
     out.mkdir(exist_ok=True)
@@ -665,29 +1120,67 @@ def fuzz(folder: Path, *, cases: int, seed: int, heavy_every: int = 5, crafted: 
     for name, data in (("existing.mcap", b"old output"), ("existing.rrd", b"old rrd"), ("existing.npz", b"old npz")):
         (out / name).write_bytes(data)
     tally = Tally()
-    if crafted:
+    rng = np.random.default_rng(seed)
+    source = next(s.data for s in samples if s.kind == "recording")
+    start = time.perf_counter()
+
+    def report(name: str) -> None:
+        if progress:
+            c = tally.of(name)
+            print(f"  {name}: {c.cases} cases, {c.failures} failures, {time.perf_counter() - start:.0f} s",
+                  file=sys.stderr)
+
+    if crafted and "crafted values" in classes:
+        tally.current = "crafted values"
         for label, kind, path in crafted_cases(inputs, samples):
             run_case(tally, f"crafted {label}", kind, path, out, heavy=True)
-    rng = np.random.default_rng(seed)
-    others = [s.data for s in samples]
-    start = time.perf_counter()
-    for index in range(cases):
-        sample = samples[index % len(samples)]
-        what, data = mutate(sample.data, rng, others)
-        suffix = ".npz" if sample.kind == "priors" else ".mcap"
-        path = inputs / f"case{suffix}"
-        path.write_bytes(data)
-        run_case(tally, f"seed {seed} case {index} ({sample.name}: {what})", sample.kind, path, out,
-                 heavy=index % heavy_every == 0)
-        if progress and (index + 1) % 100 == 0:
-            print(f"  {index + 1} cases, {len(tally.failures)} failures, {time.perf_counter() - start:.0f} s",
-                  file=sys.stderr)
+        report(tally.current)
+    if "random damage" in classes:
+        tally.current = "random damage"
+        others = [s.data for s in samples]
+        for index in range(cases):
+            sample = samples[index % len(samples)]
+            what, data = mutate(sample.data, rng, others)
+            suffix = ".npz" if sample.kind == "priors" else ".mcap"
+            path = inputs / f"case{suffix}"
+            path.write_bytes(data)
+            run_case(tally, f"seed {seed} case {index} ({sample.name}: {what})", sample.kind, path, out,
+                     heavy=index % heavy_every == 0)
+            if progress and (index + 1) % 100 == 0:
+                report(tally.current)
+    if "declared sizes" in classes:
+        tally.current = "declared sizes"
+        for label, kind, path in declared_size_cases(inputs, source, rng, class_cases):
+            run_case(tally, label, kind, path, out, heavy=True)
+        report(tally.current)
+    if "schema content" in classes:
+        tally.current = "schema content"
+        for label, kind, path, refuse in schema_cases(inputs, source, rng, class_cases):
+            run_case(tally, label, kind, path, out, heavy=True, must_refuse=refuse)
+        report(tally.current)
+    runners = {
+        "forged manifests": lambda: run_manifest_cases(tally, folder / "manifests", source, rng, class_cases),
+        "non-regular files": lambda: run_nonregular_cases(tally, folder / "nonregular", out),
+        "full and read-only outputs": lambda: run_disk_cases(tally, folder / "disks", source, rng, class_cases),
+        "concurrent outputs": lambda: run_concurrent_cases(tally, folder / "concurrent", source, rng, class_cases),
+        "signals": lambda: run_signal_cases(tally, folder / "signals", source, rng, class_cases),
+    }
+    for name, runner in runners.items():
+        if name in classes:
+            tally.current = name
+            runner()
+            report(name)
     return tally
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cases", type=int, default=1000, help="random damages to try (default 1000)")
+    parser.add_argument("--class-cases", type=int, default=8,
+                        help="cases of each other class (declared sizes, schemas, manifests, disks, concurrency, "
+                             "signals; default 8)")
+    parser.add_argument("--classes", default="all",
+                        help=f"comma-separated classes to run (default all: {', '.join(CLASSES)})")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--heavy-every", type=int, default=5,
                         help="also run view, train, run and dataset commands on every Nth case (default 5)")
@@ -695,16 +1188,24 @@ def main() -> int:
     args = parser.parse_args()
     import tempfile
 
+    classes = CLASSES if args.classes == "all" else tuple(c.strip() for c in args.classes.split(","))
+    unknown = set(classes) - set(CLASSES)
+    if unknown:
+        parser.error(f"unknown classes {sorted(unknown)}; known: {', '.join(CLASSES)}")
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         tally = fuzz(args.dir or Path(tmp), cases=args.cases, seed=args.seed, heavy_every=args.heavy_every,
-                     progress=True)
+                     classes=classes, class_cases=args.class_cases, progress=True)
     seconds = time.perf_counter() - start
-    print(f"cases tried: {tally.cases} ({args.cases} random damages, seed {args.seed}, plus crafted files)")
-    print(f"reader and command calls: {tally.calls}: {tally.ok} succeeded, {tally.clean_errors} clean errors, "
-          f"{len(tally.failures)} failures")
+    print(f"seed {args.seed}, {args.cases} random damages, {args.class_cases} cases a class; {seconds:.0f} s")
+    print(f"{'class':<28} {'cases':>6} {'calls':>7} {'ok':>6} {'clean errors':>13} {'failures':>9}")
+    for name in CLASSES:
+        if name in tally.per_class:
+            c = tally.per_class[name]
+            print(f"{name:<28} {c.cases:>6} {c.calls:>7} {c.ok:>6} {c.clean_errors:>13} {c.failures:>9}")
+    print(f"{'all':<28} {tally.cases:>6} {tally.calls:>7} {tally.ok:>6} {tally.clean_errors:>13} "
+          f"{len(tally.failures):>9}")
     print(f"replay recover salvaged something (exit 0 or 3) in {tally.recoveries} cases")
-    print(f"time: {seconds:.0f} s")
     for failure in tally.failures:
         print(f"FAILURE {failure}")
     return 1 if tally.failures else 0

@@ -50,6 +50,9 @@ def cli_main(prog: str, description: str, package: str, commands: Sequence[str],
     ``package.NAME`` imported, parsed and run. An interrupt at any point, the imports' seconds
     included, is one line and exit 130 (SIGINT) or 143 (SIGTERM)."""
     signals.install()
+    # Rerun's native logger would print its own lines for what our one line already says (a full disk,
+    # a viewer that does not answer); RUST_LOG=warn (or any level) brings them back.
+    os.environ.setdefault("RUST_LOG", "off")
     try:
         modules = [importlib.import_module(f"{package}.{name}") for name in commands]
         parser = build_parser(prog, description, modules)

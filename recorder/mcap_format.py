@@ -689,6 +689,14 @@ def _looks_like_chunk(buf: bytes | mmap.mmap, pos: int, size: int) -> bool:
     return CHUNK_FIXED + clen + 8 + dlen == length
 
 
+def attachment_crc_ok(body: bytes | memoryview) -> bool:
+    """Whether an attachment record's body matches its CRC (the last 4 bytes; 0 means none was written)."""
+    if len(body) < 4:
+        return False
+    stored = int.from_bytes(body[-4:], "little")
+    return stored == 0 or zlib.crc32(body[:-4]) == stored
+
+
 def data_crc(buf: bytes | memoryview | mmap.mmap, end: int) -> int:
     """CRC-32 of ``buf[:end]``, the data section's (magic to DataEnd), in 1 MiB steps."""
     crc = 0

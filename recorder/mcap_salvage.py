@@ -21,7 +21,6 @@ or cut off, ``EXIT_FAILED`` nothing could be salvaged (no output is written).
 
 from __future__ import annotations
 
-import zlib
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,6 +38,7 @@ from handreplay.recorder.mcap_format import (
     FOOTER_BYTES,
     MAGIC,
     Damage,
+    attachment_crc_ok,
     chunk_records,
     data_crc,
     mapped,
@@ -254,9 +254,8 @@ def _record(opcode: int, body: memoryview, pos: int, path: Path, result: Salvage
                 raise
             copier.chunk(records)
             return
-        if opcode == Opcode.ATTACHMENT and len(body) >= 4:
-            if zlib.crc32(body[:-4]) != int.from_bytes(body[-4:], "little"):
-                raise DamagedFileError("attachment CRC mismatch")
+        if opcode == Opcode.ATTACHMENT and not attachment_crc_ok(body):
+            raise DamagedFileError("attachment CRC mismatch")
         if opcode not in _COPIED:
             return
         record = parse_record(opcode, body, path, None)

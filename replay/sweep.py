@@ -244,10 +244,19 @@ def sweep(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, scheduler: s
             done(i, run_job(jobs[i], runs_dir, timings=timings, force=force, rrd=rrd))
     else:
         context = multiprocessing.get_context("fork")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=single_threaded_blas) as pool:
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=single_threaded_blas)
+        try:
             futures = {pool.submit(run_job, jobs[i], runs_dir, timings=timings, force=force, rrd=rrd): i for i in order}
             for future in as_completed(futures):
                 done(futures[future], future.result())
+        except BaseException:
+            # Ctrl-C or SIGTERM (recorder.signals): no queued run may start, and the runs in flight stop now;
+            # SIGTERM makes a worker unwind as the parent does, so its temporary files go too.
+            for process in list(getattr(pool, "_processes", {}).values()):
+                process.terminate()
+            raise
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
     return [r for r in results if r is not None]
 
 

@@ -17,10 +17,20 @@ sys.modules[_SPEC.name] = fuzz  # its dataclasses look their module up there
 _SPEC.loader.exec_module(fuzz)
 
 
+IN_PROCESS = ("random damage", "crafted values", "declared sizes", "schema content", "forged manifests",
+              "non-regular files")
+"""The classes that run in this process; disks, races and signals run as subprocesses in test_hostile.py."""
+
+
 def test_crafted_and_damaged_inputs_give_clean_errors(tmp_path: Path) -> None:
-    tally = fuzz.fuzz(tmp_path, cases=50, seed=7, heavy_every=25)
+    tally = fuzz.fuzz(tmp_path, cases=50, seed=7, heavy_every=25, classes=IN_PROCESS, class_cases=4)
     assert not tally.failures, "\n".join(tally.failures[:5])
-    assert tally.cases >= 90 and tally.clean_errors > 0 and tally.recoveries > 0
+    assert tally.cases >= 100 and tally.clean_errors > 0 and tally.recoveries > 0
+    for name in IN_PROCESS:  # every class ran, and its counts add up
+        counts = tally.per_class[name]
+        assert counts.cases > 0 and counts.calls == counts.ok + counts.clean_errors + counts.failures, name
+    assert tally.per_class["schema content"].ok < tally.per_class["schema content"].calls  # refusals happened
+    assert sum(c.cases for c in tally.per_class.values()) == tally.cases
 
 
 def test_mutations_are_deterministic() -> None:

@@ -630,3 +630,19 @@ def test_an_error_about_a_huge_value_is_still_one_short_line(tmp_path: Path, sam
     assert recorder_main(["info", str(path)]) == 2
     err = one_line_error(capsys)
     assert len(err) <= MAX_MESSAGE_CHARS + len(f"recorder: error: {path}: ") and "more characters" in err, err
+
+
+def test_sigterm_to_a_sweep_stops_its_workers_and_their_temporary_files(tmp_path: Path, sample: Path) -> None:
+    import time
+
+    out = tmp_path / "sweep"
+    proc = _cli("sweep", str(sample), "--out", str(out), "--trackers", "pf-free", "--seeds", "0,1,2,3,4,5",
+                "--particles", "300", "--jobs", "2")
+    _wait_for(lambda: (out / "runs").is_dir() and len(_temps(out)) >= 1, 120)  # runs in flight in the workers
+    start = time.monotonic()
+    proc.send_signal(15)  # the parent only, as `kill PID` does (Ctrl-C would reach the whole group)
+    rc = proc.wait(timeout=60)
+    err = proc.stderr.read()  # type: ignore[union-attr]
+    assert rc == 143 and "interrupted (SIGTERM)" in err and "Traceback" not in err, err
+    assert time.monotonic() - start < 30  # not after the queued runs
+    _wait_for(lambda: _temps(out) == [], 10)  # the workers unwound too

@@ -200,3 +200,44 @@ def test_metadata_strict_and_salvaging(tmp_path: Path, recording_file: Path) -> 
     assert read_metadata(cut, salvage=True) == whole
     with pytest.raises(NotMcapError):
         read_metadata(_damaged(tmp_path, b"nope" * 10, "x.mcap"), salvage=True)
+
+
+def test_schema_content_check_accepts_evolution_and_refuses_renumbering() -> None:
+    from google.protobuf.descriptor_pb2 import FieldDescriptorProto, FileDescriptorSet
+    from mcap_protobuf.schema import build_file_descriptor_set
+
+    from handreplay.recorder.schema_check import schema_mismatch
+    from handreplay.schemas.messages import MESSAGE_TYPES
+
+    name = S.SCHEMA_CAMERA_CALIBRATION
+    ours = build_file_descriptor_set(MESSAGE_TYPES[name])
+    assert schema_mismatch(name, ours.SerializeToString()) is None
+
+    def edited(edit: object) -> bytes:
+        fds = FileDescriptorSet.FromString(ours.SerializeToString())
+        message = next(m for f in fds.file for m in f.message_type if m.name == "CameraCalibration")
+        edit(message)  # type: ignore[operator]
+        return fds.SerializeToString()
+
+    def add(m: object) -> None:  # a field we do not know: a newer producer
+        m.field.add(name="exposure", number=99, type=FieldDescriptorProto.TYPE_DOUBLE,  # type: ignore[attr-defined]
+                    label=FieldDescriptorProto.LABEL_OPTIONAL)
+
+    def drop(m: object) -> None:  # a field it lacks: decoded as unset, which the readers check
+        del m.field[-1]  # type: ignore[attr-defined]
+
+    def retype(m: object) -> None:
+        next(f for f in m.field if f.name == "width").type = FieldDescriptorProto.TYPE_DOUBLE  # type: ignore[attr-defined]
+
+    def renumber(m: object) -> None:
+        next(f for f in m.field if f.name == "frame_id").number = 77  # type: ignore[attr-defined]
+
+    assert schema_mismatch(name, edited(add)) is None
+    assert schema_mismatch(name, edited(drop)) is None
+    assert "width as field" in str(schema_mismatch(name, edited(retype)))
+    assert "frame_id as field 77" in str(schema_mismatch(name, edited(renumber)))
+    fds = FileDescriptorSet.FromString(ours.SerializeToString())
+    stamp = next(m for f in fds.file for m in f.message_type if m.name == "Timestamp")
+    stamp.field[0].number, stamp.field[1].number = stamp.field[1].number, stamp.field[0].number
+    assert "google.protobuf.Timestamp" in str(schema_mismatch(name, fds.SerializeToString()))
+    assert "not a protobuf FileDescriptorSet" in str(schema_mismatch(name, b"\xff\xff\xff"))
