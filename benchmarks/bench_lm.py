@@ -70,24 +70,32 @@ def main() -> None:
     args = parser.parse_args()
     keep_heap_memory()
     rec = read_recording(args.recording)
-    models = load_priors(args.priors).models()
+    priors = load_priors(args.priors)
+    models = priors.models()
     T = args.frames or rec.n_frames
-    trackers = (("lm", models), ("lm-free", None))
+    # lm: the learnt prior's filter on every frame; lm-thesis: the same tracker without it (the thesis's fusion).
+    pose = priors.pose_prior()
+    trackers = (("lm", models, {"pose_prior": pose}), ("lm-thesis", models, {"prior": "thesis"}), ("lm-free", None, {}))
     obs = [Observation.from_array(rec.keypoints[i]) for i in range(T)]
-    for name, mods in trackers:
-        times = [run(LMTracker(rec.camera, rec.shape, mods), obs)[1] for _ in range(args.runs)]
-        fps = T / float(np.median(times))
-        print(f"{name:8s} {T} frames: {fps:6.1f} frames/s (median of {args.runs}, range {T / max(times):.0f}-"
-              f"{T / min(times):.0f}), {fps / TARGET_FPS:.2f} x target; load average {os.getloadavg()[0]:.1f} "
+    times: dict[str, list[float]] = {name: [] for name, _, _ in trackers}
+    for _ in range(args.runs):  # round robin: load changes on a shared machine hit every tracker alike
+        for name, mods, kw in trackers:
+            times[name].append(run(LMTracker(rec.camera, rec.shape, mods, **kw), obs)[1])
+    fps = {name: T / float(np.median(t)) for name, t in times.items()}
+    for name, t in times.items():
+        print(f"{name:9s} {T} frames: {fps[name]:6.1f} frames/s (median of {args.runs}, range {T / max(t):.0f}-"
+              f"{T / min(t):.0f}), {fps[name] / TARGET_FPS:.2f} x target; load average {os.getloadavg()[0]:.1f} "
               f"on {os.cpu_count()} cores")
+    print(f"prior's cost: lm / lm-thesis frames/s = {fps['lm'] / fps['lm-thesis']:.3f} "
+          f"(per-run ratios {', '.join(f'{b / a:.3f}' for a, b in zip(times['lm'], times['lm-thesis']))})")
     if not args.accuracy:
         return
     for spec in args.occlude or SPECS:
         hidden = run_mask(parse_occlusion(spec), T, 0, rngs(args.seed)[1])
         obs = [Observation.from_array(rec.keypoints[i], hidden=hidden[i]) for i in range(T)]
         result = {}
-        for name, mods in trackers:
-            est, _ = run(LMTracker(rec.camera, rec.shape, mods), obs)
+        for name, mods, kw in trackers:
+            est, _ = run(LMTracker(rec.camera, rec.shape, mods, **kw), obs)
             m = result[name] = accuracy(rec, est, hidden, T)
             occl = f"{m['hidden']:5.1f}" if hidden.any() else "  -  "
             print(f"{spec:18s} {name:8s} 3D {m['err']:5.1f} mm, aligned {m['aligned']:5.2f} mm, hidden aligned "

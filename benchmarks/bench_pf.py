@@ -63,22 +63,33 @@ def _fps(make, observations: list[Observation]) -> tuple[float, float]:
 
 def _speed(args, rec, models, n: int, overrides: dict) -> None:
     observations = [Observation.from_array(rec.keypoints[i]) for i in range(n)]
-    for name, mods in (("pf", models), ("pf-free", None)):
-        if args.only and name != args.only:
-            continue
-        runs, cpu, loads = [], [], []
-        for _ in range(args.runs):
-            wall, c = _fps(lambda mods=mods: ParticleFilter(rec.camera, rec.shape, mods, np.random.default_rng(0),
-                                                            n_particles=args.particles, **overrides), observations)
-            runs.append(wall)
-            cpu.append(c)
+    # pf: the learnt prior's filter on its estimate; pf-thesis: the same filter without it.
+    trackers = [(name, mods, kw) for name, mods, kw in (("pf", models, {"pose_prior": args.pose_prior}),
+                                                       ("pf-thesis", models, {"prior": "thesis"}),
+                                                       ("pf-free", None, {}))
+                if not args.only or name == args.only]
+    runs: dict[str, list[float]] = {name: [] for name, _, _ in trackers}
+    cpu: dict[str, list[float]] = {name: [] for name, _, _ in trackers}
+    loads = []
+    for _ in range(args.runs):  # round robin: load changes on a shared machine hit every tracker alike
+        for name, mods, kw in trackers:
+            kw = {**overrides, **kw} if mods else {k: v for k, v in overrides.items() if k != "pose_prior"}
+            wall, c = _fps(lambda mods=mods, kw=kw: ParticleFilter(rec.camera, rec.shape, mods, np.random.default_rng(0),
+                                                                   n_particles=args.particles, **kw),
+                           observations)
+            runs[name].append(wall)
+            cpu[name].append(c)
             loads.append(os.getloadavg()[0])
-        med = float(np.median(runs))
+    for name in runs:
+        med = float(np.median(runs[name]))
         # CPU time counts only this process's own cycles: on a shared machine it is the
         # steadier figure (a single-threaded run on an idle core would be close to it).
-        print(f"{name:8s} median {med:6.1f} frames/s ({1e3 / med:.2f} ms/frame)  runs {', '.join(f'{r:.1f}' for r in runs)}"
-              f"  ratio to {TARGET_FPS:g} fps: {med / TARGET_FPS:.2f}  by CPU time {np.median(cpu):.1f} frames/s"
+        print(f"{name:9s} median {med:6.1f} frames/s ({1e3 / med:.2f} ms/frame)  runs {', '.join(f'{r:.1f}' for r in runs[name])}"
+              f"  ratio to {TARGET_FPS:g} fps: {med / TARGET_FPS:.2f}  by CPU time {np.median(cpu[name]):.1f} frames/s"
               f"  load(1 min) {np.median(loads):.2f}")
+    if "pf" in runs and "pf-thesis" in runs:
+        print(f"prior's cost: pf / pf-thesis frames/s = {np.median(runs['pf']) / np.median(runs['pf-thesis']):.3f} "
+              f"(by CPU time {np.median(cpu['pf']) / np.median(cpu['pf-thesis']):.3f})")
 
 
 def _accuracy_run(rec, models, n: int, spec_text: str, seed: int, n_particles: int, overrides: dict) -> dict:
@@ -109,11 +120,12 @@ def _accuracy(args, models, overrides: dict) -> None:
     for path in args.recording:
         rec = read_recording(path)
         n = rec.keypoints.shape[0] if args.frames is None else min(args.frames, rec.keypoints.shape[0])
-        for name, mods in (("pf", models), ("pf-free", None)):
+        for name, mods, kw in (("pf", models, {}), ("pf-thesis", models, {"prior": "thesis"}), ("pf-free", None, {})):
             if args.only and name != args.only:
                 continue
+            opts = {**overrides, **kw} if mods else {k: v for k, v in overrides.items() if k != "pose_prior"}
             for spec in args.occlude:
-                rows = [_accuracy_run(rec, mods, n, spec, s, args.particles, overrides) for s in args.seeds]
+                rows = [_accuracy_run(rec, mods, n, spec, s, args.particles, opts) for s in args.seeds]
                 mean = {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
                 print(json.dumps({"recording": path, "tracker": name, "occlude": spec, "seeds": args.seeds,
                                   **{k: round(v, 3) for k, v in mean.items()}, "load": round(os.getloadavg()[0], 2)}))
@@ -144,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--particles", type=int, default=1000)
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--frames", type=int, default=None, help="first N frames only (default: all)")
-    parser.add_argument("--only", choices=("pf", "pf-free"), default=None)
+    parser.add_argument("--only", choices=("pf", "pf-thesis", "pf-free"), default=None)
     parser.add_argument("--accuracy", action="store_true", help="accuracy and recognition instead of speed")
     parser.add_argument("--occlude", action="append", default=None, help="occlusion spec (repeatable; default none)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
@@ -156,7 +168,10 @@ def main(argv: list[str] | None = None) -> int:
     args.occlude = args.occlude or ["none"]
     overrides = {k: json.loads(v) for k, _, v in (s.partition("=") for s in args.set)}
     tuned = keep_heap_memory()
-    models = load_priors(args.priors).models()
+    priors = load_priors(args.priors)
+    models = priors.models()
+    args.pose_prior = priors.pose_prior()
+    overrides.setdefault("pose_prior", args.pose_prior)
     print(f"{args.particles} particles, heap tuning {'on' if tuned else 'off'}, {_load()}, settings {overrides}")
     if args.accuracy:
         _accuracy(args, models, overrides)

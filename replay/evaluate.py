@@ -25,13 +25,16 @@ from handreplay.recorder.errors import InputError
 from handreplay.recorder.mcap_io import read_recording
 from handreplay.recorder.recording import Recording
 from handreplay.replay.run_io import Run, read_run
+from handreplay.tracking.hand_model import forward_kinematics
 from handreplay.tracking.metrics import (
     FREE,
     confusion_counts,
     action_fraction,
     angle_errors,
     decision_correct,
+    execution_labels,
     joint_errors,
+    late_execution_mask,
     masked_mean,
     pixel_errors,
     switching_latencies,
@@ -54,6 +57,10 @@ METRICS: dict[str, str] = {
     "action_decided": "share of frames decided for an action",
     "latency_frames": "switching latency (frames), detected executions",
     "detected": "share of executions whose action was decided",
+    "floor_occ_wa_mpjpe_mm": "oracle floor: occluded WA error with the true angles of every finger that has an occluded keypoint",
+    "floor_rot_occ_wa_mpjpe_mm": "oracle floor: the same with the true hand rotation too",
+    "execution_acc": "executions recognised: the action decided on most of an execution's frames is its label",
+    "late_action_acc": "decision accuracy, action frames in the last two thirds of each execution",
     "occluded_share": "share of keypoints occluded by the spec",
     "ms_per_frame": "tracking time per frame (ms)",
 }
@@ -73,6 +80,9 @@ class FrameSeries:
     """(T,) wrist-aligned error of the frame's occluded keypoints (NaN where none)."""
     model_names: tuple[str, ...] = ()
     """The run's models (free, then the actions in the priors' order)."""
+    occ_count: np.ndarray | None = None
+    """(T,) occluded keypoints 1-20 of each frame: with ``occ_wa_mm`` the per-frame sums that pool exactly
+    (bootstrap intervals resample them)."""
 
 
 @dataclass(frozen=True)
@@ -182,6 +192,7 @@ def evaluate_run(run: Run, recording: Recording, name: str = "recording") -> Run
     T = len(t)
     wa_frame = np.full(T, np.nan)
     occ_frame = np.full(T, np.nan)
+    occ_count = np.zeros(T, dtype=np.int64)
     if recording.joints is not None:
         truth = recording.joints[t]
         err = 1000.0 * joint_errors(run.joints, truth)
@@ -200,6 +211,9 @@ def evaluate_run(run: Run, recording: Recording, name: str = "recording") -> Run
         occ_mask = occluded & fingers
         with np.errstate(invalid="ignore"):
             occ_frame = np.where(occ_mask.any(axis=1), (wa * occ_mask).sum(axis=1) / occ_mask.sum(axis=1), np.nan)
+        occ_count = occ_mask.sum(axis=1)
+        if recording.poses is not None:
+            m.update(_floors(run, recording, t, occ_mask))
     m["obs_px"] = masked_mean(pixel_errors(run.keypoints, recording.keypoints[t, :, :2]), observed)
     if recording.poses is not None:
         m["angle_deg"] = masked_mean(np.degrees(angle_errors(run.poses[:, 7:], recording.poses[t, 7:])))
@@ -215,6 +229,10 @@ def evaluate_run(run: Run, recording: Recording, name: str = "recording") -> Run
         found = [lat for lat in latencies if lat is not None]
         m["latency_frames"] = (float(np.mean(found)) if found else float("nan"), len(found))
         m["detected"] = (len(found) / len(latencies) if latencies else float("nan"), len(latencies))
+        per_execution = execution_labels(run.decisions, labels)
+        m["execution_acc"] = (float(np.mean([a == b for a, b in per_execution])) if per_execution else float("nan"),
+                              len(per_execution))
+        m["late_action_acc"] = masked_mean(correct, late_execution_mask(labels))
     m["occluded_share"] = masked_mean(occluded, observed)
     seconds = float(np.sum(run.compute_seconds))
     if seconds > 0:
@@ -236,7 +254,24 @@ def evaluate_run(run: Run, recording: Recording, name: str = "recording") -> Run
         "priors": ((lineage.get("priors") or {}).get("sha256") or "")[:12] or None,
     }
     return RunMetrics(info, values, counts, FrameSeries(t, labels, list(run.decisions), wa_frame, occ_frame,
-                                                          tuple(run.model_names)))
+                                                          tuple(run.model_names), occ_count))
+
+
+def _floors(run: Run, recording: Recording, t: np.ndarray, occ_mask: np.ndarray) -> dict[str, tuple[float, int]]:
+    """Oracle floors of the occluded keypoints' wrist-aligned error (docs/METRICS.md): the run's estimate with
+    the TRUE angles of every finger that has an occluded keypoint, and in addition the TRUE hand rotation."""
+    poses = np.array(run.poses, dtype=float)
+    truth = recording.poses[t]
+    hidden_finger = occ_mask[:, 1:].reshape(len(t), 5, 4).any(axis=2)
+    angles = np.repeat(hidden_finger, 4, axis=1)
+    poses[:, 7:] = np.where(angles, truth[:, 7:], poses[:, 7:])
+    out = {}
+    for key, rotation in (("floor_occ_wa_mpjpe_mm", False), ("floor_rot_occ_wa_mpjpe_mm", True)):
+        if rotation:
+            poses[:, 3:7] = np.where(hidden_finger.any(axis=1)[:, None], truth[:, 3:7], poses[:, 3:7])
+        wa = 1000.0 * wrist_aligned_errors(forward_kinematics(poses, recording.shape), recording.joints[t])
+        out[key] = masked_mean(wa, occ_mask)
+    return out
 
 
 def _project(recording: Recording, joints: np.ndarray) -> np.ndarray:
@@ -332,7 +367,8 @@ def markdown_table(records: Sequence[Mapping[str, Any]], columns: Sequence[str],
     return "\n".join([head, rule, *body])
 
 
-SHARE_METRICS = ("decision_acc", "action_acc", "free_acc", "action_decided", "detected", "occluded_share")
+SHARE_METRICS = ("decision_acc", "action_acc", "free_acc", "action_decided", "detected", "occluded_share",
+                 "execution_acc", "late_action_acc")
 
 
 def format_value(metric: str, value: float | None, std: float | None = None, seeds: int = 1, digits: int = 1) -> str:
@@ -351,13 +387,15 @@ def format_value(metric: str, value: float | None, std: float | None = None, see
 # -- evaluating files, and the tables and plots of ``replay eval`` and ``replay sweep``
 
 TABLE_COLUMNS = ("tracker", "occlusion", "seeds", "runs", "wa_mpjpe_mm", "occ_wa_mpjpe_mm", "mpjpe_mm", "px",
-                 "occ_px", "angle_deg", "action_acc", "free_acc", "action_decided", "latency_frames", "ms_per_frame")
+                 "occ_px", "angle_deg", "action_acc", "late_action_acc", "execution_acc", "free_acc", "action_decided",
+                 "latency_frames", "ms_per_frame")
 COLUMN_LABELS = {
     "wa_mpjpe_mm": "WA-MPJPE mm", "occ_wa_mpjpe_mm": "occluded WA-MPJPE mm", "mpjpe_mm": "MPJPE mm",
     "px": "2D px", "occ_px": "occluded 2D px", "obs_px": "2D px (observed)", "angle_deg": "angle deg",
     "action_acc": "action frames right", "free_acc": "free frames right", "action_decided": "frames in an action",
     "latency_frames": "latency frames", "ms_per_frame": "frames/s", "decision_acc": "frames right",
-    "detected": "executions detected",
+    "detected": "executions detected", "execution_acc": "executions right",
+    "late_action_acc": "late action frames right",
 }
 
 
@@ -468,3 +506,86 @@ def confusion_by_tracker(rows: Sequence[RunMetrics], classes: Sequence[str]) -> 
         out[tracker] = counts if tracker not in out else out[tracker] + counts  # type: ignore[operator]
     return out
 
+
+
+# -- changes against a baseline, with their spread
+
+BOOTSTRAP_SAMPLES = 2000
+BLOCK_FRAMES = 50
+"""Frames per resampling block where an experiment has a single recording."""
+
+
+def _unit_sums(rows: Sequence[RunMetrics], metric: str, units: str) -> dict[tuple[Any, str], tuple[float, float]]:
+    """(seed, unit) -> (sum, count) of ``metric`` (``wa_mpjpe_mm`` or ``occ_wa_mpjpe_mm``) over each unit's frames.
+
+    Units are the recordings (``units="recordings"``) or blocks of ``BLOCK_FRAMES`` frames of each
+    recording (``"blocks"``).
+    """
+    out: dict[tuple[Any, str], tuple[float, float]] = {}
+    for r in rows:
+        s = r.series
+        if metric == "occ_wa_mpjpe_mm":
+            if s.occ_count is None:
+                raise ValueError("runs evaluated without per-frame occluded counts")
+            count = s.occ_count.astype(float)
+            total = np.where(count > 0, np.nan_to_num(s.occ_wa_mm) * count, 0.0)
+        elif metric == "wa_mpjpe_mm":
+            count = np.where(np.isfinite(s.wa_mm), 20.0, 0.0)
+            total = np.nan_to_num(s.wa_mm) * count
+        else:
+            raise ValueError(f"no per-frame sums for {metric!r}")
+        block = (np.arange(len(count)) // BLOCK_FRAMES) if units == "blocks" else np.zeros(len(count), dtype=int)
+        for b in np.unique(block):
+            key = (r.info["seed"], f"{r.info['recording']}#{b}")
+            t, n = out.get(key, (0.0, 0.0))
+            sel = block == b
+            out[key] = (t + float(total[sel].sum()), n + float(count[sel].sum()))
+    return out
+
+
+def change_with_spread(rows: Sequence[RunMetrics], base: Sequence[RunMetrics], metric: str, *, units: str,
+                       seed: int = 0, samples: int = BOOTSTRAP_SAMPLES) -> dict[str, float]:
+    """Relative change of ``metric`` of ``rows`` against ``base`` (the same recordings, seeds and masks).
+
+    ``change``: pooled over everything, value / base value - 1. ``seed_std``: the standard
+    deviation over seeds of the per-seed change. ``low``, ``high``: the 95 % paired bootstrap
+    interval over units (recordings, or frame blocks of a single recording; every seed's
+    frames of a resampled unit go together), ``samples`` resamples drawn from ``seed``.
+    """
+    a, b = _unit_sums(rows, metric, units), _unit_sums(base, metric, units)
+    keys = sorted(set(a) & set(b))
+    if not keys:
+        return {"change": float("nan"), "seed_std": float("nan"), "low": float("nan"), "high": float("nan")}
+    A = np.array([a[k] for k in keys])
+    B = np.array([b[k] for k in keys])
+
+    def ratio(sel: np.ndarray) -> float:
+        num, den = A[sel].sum(axis=0), B[sel].sum(axis=0)
+        return (num[0] / num[1]) / (den[0] / den[1]) - 1.0 if num[1] > 0 and den[1] > 0 and den[0] > 0 else np.nan
+
+    everything = np.arange(len(keys))
+    seeds = sorted({k[0] for k in keys})
+    per_seed = [ratio(np.array([i for i, k in enumerate(keys) if k[0] == s])) for s in seeds]
+    unit_names = sorted({k[1] for k in keys})
+    members = [np.array([i for i, k in enumerate(keys) if k[1] == u]) for u in unit_names]
+    rng = np.random.default_rng(seed)
+    draws = []
+    for _ in range(samples if len(unit_names) > 1 else 0):
+        pick = rng.integers(0, len(unit_names), len(unit_names))
+        draws.append(ratio(np.concatenate([members[i] for i in pick])))
+    draws = [d for d in draws if np.isfinite(d)]
+    low, high = (np.percentile(draws, [2.5, 97.5]) if draws else (np.nan, np.nan))
+    return {"change": float(ratio(everything)), "seed_std": float(np.nanstd(per_seed)) if per_seed else float("nan"),
+            "low": float(low), "high": float(high)}
+
+
+def format_change(c: Mapping[str, float]) -> str:
+    """'-45 % [-52, -38] ±2' : the change, its bootstrap interval and its spread over seeds, in percent."""
+    if not math.isfinite(c.get("change", float("nan"))):
+        return "-"
+    text = f"{100 * c['change']:+.0f} %"
+    if math.isfinite(c.get("low", float("nan"))):
+        text += f" [{100 * c['low']:+.0f}, {100 * c['high']:+.0f}]"
+    if math.isfinite(c.get("seed_std", float("nan"))) and c["seed_std"] > 0:
+        text += f" ±{100 * c['seed_std']:.0f}"
+    return text

@@ -26,6 +26,9 @@ from typing import Any
 from handreplay.recorder.dataset import sha256_file
 from handreplay.recorder.errors import InputError
 from handreplay.replay.evaluate import (
+    BLOCK_FRAMES,
+    change_with_spread,
+    format_change,
     COLUMN_LABELS,
     TABLE_COLUMNS,
     RunMetrics,
@@ -37,9 +40,10 @@ from handreplay.replay.evaluate import (
     write_plots,
 )
 from handreplay.replay.pipeline import TrainSpec, train
+from handreplay.replay.priors import FORMAT_VERSION as PRIORS_FORMAT_VERSION
 from handreplay.replay.provenance import code_version
 from handreplay.replay.sweep import Job, JobResult, grid, sweep_with_bar
-from handreplay.tracking.trackers import DEFAULT_PARTICLES, TRACKERS
+from handreplay.tracking.trackers import DEFAULT_PARTICLES, MAIN_TRACKERS
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ROOT.parent / "shared" / "data"
@@ -146,9 +150,14 @@ def run_experiments(spec: ExperimentsSpec, log: Callable[[str], None] = lambda t
     for exp in prepared:
         if exp.skipped is not None:
             continue
+        ablation = config.get("ablation", {})
         for recording in exp.recordings:
             jobs += grid([recording], config["trackers"], config["occlusions"], config["seeds"], priors=exp.priors,
                          particles=config["particles"], frames=exp.frames_of(recording), group=exp.name)
+            if ablation.get("trackers") and not exp.spec.get("free_motion"):
+                jobs += grid([recording], ablation["trackers"], ablation.get("occlusions", config["occlusions"]),
+                             config["seeds"], priors=exp.priors, particles=config["particles"],
+                             frames=exp.frames_of(recording), group=exp.name)
     where = f"on {spec.scheduler}" if spec.scheduler else f"{spec.jobs} workers"
     log(f"{len(jobs)} runs over {sum(len(e.recordings) for e in prepared if e.skipped is None)} recordings, {where}")
     t_sweep = time.perf_counter()
@@ -181,7 +190,7 @@ def load_config(path: Path, *, quick: bool = False) -> dict[str, Any]:
         raise InputError("no such experiment file", path) from None
     except tomllib.TOMLDecodeError as error:
         raise InputError(f"not valid TOML ({error})", path) from None
-    config.setdefault("trackers", list(TRACKERS))
+    config.setdefault("trackers", list(MAIN_TRACKERS))
     config.setdefault("seeds", [0])
     config.setdefault("particles", DEFAULT_PARTICLES)
     config.setdefault("occlusions", ["none"])
@@ -263,7 +272,9 @@ def _digest(value: Any) -> str:
 
 
 def _train_argv_core(spec: Mapping[str, Any]) -> dict[str, Any]:
-    return {k: spec.get(k) for k in ("data", "objects", "train_subjects", "noise_px", "train_per_pair")}
+    core = {k: spec.get(k) for k in ("data", "objects", "train_subjects", "noise_px", "train_per_pair")}
+    core["priors_format"] = PRIORS_FORMAT_VERSION  # a new format retrains
+    return core
 
 
 def _subjects(values: Sequence[str]) -> str:
@@ -363,12 +374,29 @@ def _prepare_stb(exp: Experiment, spec: Mapping[str, Any], source: Path, cache: 
 
 # -- the report
 
-TARGETS = (
-    # (experiment, occlusion set, metric, requirement, threshold, text)
-    ("persistent", "occ_wa_mpjpe_mm", "reduction", 0.35, "persistent occlusion: occluded keypoints' WA error vs lm-free"),
-    ("drop=0.4", "occ_wa_mpjpe_mm", "reduction", 0.15, "random dropout 40 %: occluded keypoints' WA error vs lm-free"),
-    ("none", "wa_mpjpe_mm", "no_worse", 0.05, "no occlusion: WA error vs lm-free"),
+DEFAULT_TARGETS = (
+    {"occlusion": "fingers=0.6:15", "metric": "occ_wa_mpjpe_mm", "kind": "reduction", "lm": 0.35, "pf": 0.35},
+    {"occlusion": "drop=0.4", "metric": "occ_wa_mpjpe_mm", "kind": "reduction", "lm": 0.15, "pf": 0.15},
+    {"occlusion": "none", "metric": "wa_mpjpe_mm", "kind": "no_worse", "lm": 0.05, "pf": 0.05},
 )
+"""Targets of an experiment without its own ``targets`` (changes against lm-free under the same masks)."""
+TARGET_TEXT = {
+    ("occ_wa_mpjpe_mm", "reduction"): "occluded keypoints' WA error vs lm-free",
+    ("wa_mpjpe_mm", "no_worse"): "WA error vs lm-free",
+}
+ABLATION_ORDER = ("lm-thesis", "lm-angles", "lm-angles+pose", "lm-angles+action", "lm", "pf-free", "pf-thesis", "pf")
+ABLATION_TEXT = {
+    "lm-thesis": "thesis as written: the decided action's prior, fused only while an action is decided",
+    "lm-angles": "angle prior alone: pooled Gauss-Markov prior, full covariances, every frame",
+    "lm-angles+pose": "angle prior + the global pose's random walk",
+    "lm-angles+action": "angle prior + the regime refined by the switching posterior",
+    "lm": "all together (angle prior, global pose, regime)",
+    "pf-free": "particle filter without priors",
+    "pf-thesis": "thesis as written: action particles on the model surface",
+    "pf": "pf with the learnt prior's filter on its estimate",
+}
+FLOORS = (("floor_occ_wa_mpjpe_mm", "floor: lm-free with the TRUE angles of every finger with an occluded keypoint"),
+          ("floor_rot_occ_wa_mpjpe_mm", "floor plus the TRUE hand rotation"))
 
 
 class Report:
@@ -433,41 +461,95 @@ class Report:
         values = [v for v in values if math.isfinite(v)]
         return sum(values) / len(values) if values else float("nan")
 
+    def _rows(self, group: str, tracker: str, occlusions: Sequence[str]) -> list[RunMetrics]:
+        return [r for r in self._group(group) if r.info["tracker"] == tracker and r.info["occlusion"] in occlusions]
+
+    def _units(self, exp: Experiment) -> str:
+        return "recordings" if len(exp.recordings) > 1 else "blocks"
+
+    def _change(self, exp: Experiment, tracker: str, occlusion: str, metric: str) -> dict[str, float]:
+        return change_with_spread(self._rows(exp.name, tracker, [occlusion]), self._rows(exp.name, "lm-free",
+                                  [occlusion]), metric, units=self._units(exp))
+
     def _targets(self) -> list[str]:
         lines = ["## Figures against the target", "",
-                 "| experiment | target | required | pf | lm | reached |", "|---|---|---|---:|---:|---|"]
-        persistent = list(self.config["persistent"])
+                 "| experiment | target | required | pf | lm | reached |", "|---|---|---|---|---|---|"]
         with_truth = [e for e in self.prepared if e.skipped is None and not e.spec.get("free_motion")]
         for exp in with_truth:
-            for occlusion, metric, kind, threshold, text in TARGETS:
-                occl = persistent if occlusion == "persistent" else [occlusion]
-                base = self._value(exp.name, "lm-free", occl, metric)
-                cells, reached = [], []
+            for target in exp.spec.get("targets", DEFAULT_TARGETS):
+                occl, metric, kind = target["occlusion"], target["metric"], target["kind"]
+                if occl not in self.config["occlusions"]:
+                    continue
+                base = self._value(exp.name, "lm-free", [occl], metric)
+                cells, reached, required = [], [], []
                 for tracker in ("pf", "lm"):
-                    value = self._value(exp.name, tracker, occl, metric)
-                    change = value / base - 1.0 if math.isfinite(base) and base > 0 else float("nan")
-                    cells.append(f"{value:.1f} mm ({100 * change:+.0f} %)" if math.isfinite(change) else "-")
-                    ok = change <= -threshold if kind == "reduction" else change <= threshold
-                    reached.append(f"{tracker} {'yes' if ok else 'no'}" if math.isfinite(change) else f"{tracker} -")
-                required = f"≤ {-100 * threshold:.0f} %" if kind == "reduction" else f"≤ +{100 * threshold:.0f} %"
-                lines.append(f"| {exp.name} | {text} (lm-free {base:.1f} mm) | {required} | {cells[0]} | "
-                             f"{cells[1]} | {', '.join(reached)} |")
+                    threshold = target.get(tracker)
+                    value = self._value(exp.name, tracker, [occl], metric)
+                    change = self._change(exp, tracker, occl, metric)
+                    cells.append(f"{value:.1f} mm ({format_change(change)})" if math.isfinite(change["change"]) else "-")
+                    if threshold is None:
+                        continue
+                    c = change["change"]
+                    ok = c <= -threshold if kind == "reduction" else c <= threshold
+                    required.append(f"{tracker} {'≤ ' + format(-100 * threshold, '.0f') if kind == 'reduction' else '≤ +' + format(100 * threshold, '.0f')} %")
+                    reached.append(f"{tracker} {'yes' if ok else 'no'}" if math.isfinite(c) else f"{tracker} -")
+                text = f"`{occl}`: {TARGET_TEXT.get((metric, kind), metric)} (lm-free {base:.1f} mm)"
+                lines.append(f"| {exp.name} | {text} | {', '.join(required)} | {cells[0]} | {cells[1]} | "
+                             f"{', '.join(reached)} |")
             lines.append(self._recognition_row(exp))
         for exp in self.prepared:
             if exp.skipped is None and exp.spec.get("free_motion"):
                 lines += self._free_motion_rows(exp)
-        return lines + ["", ("Changes are relative to lm-free under the same occlusion specs and seeds "
-                        "(persistent: mean over the persistent specs)."), ""]
+        return lines + ["", ("Changes are relative to lm-free under the same occlusion masks and seeds: the change "
+                        "pooled over recordings and seeds, [its 95 % bootstrap interval over sequences (over "
+                        f"{BLOCK_FRAMES}-frame blocks where an experiment has one recording)], ± its standard "
+                        "deviation over seeds."), ""]
 
     def _recognition_row(self, exp: Experiment) -> str:
         required = float(exp.spec.get("recognition_target", 0.9))
         cells, reached = [], []
         for tracker in ("pf", "lm"):
-            value = self._value(exp.name, tracker, ["none"], "action_acc")
-            cells.append(format_value("action_acc", value))
+            value = self._value(exp.name, tracker, ["none"], "execution_acc")
+            late = self._value(exp.name, tracker, ["none"], "late_action_acc")
+            frames = self._value(exp.name, tracker, ["none"], "action_acc")
+            cells.append(f"{format_value('execution_acc', value)} (frames {format_value('action_acc', frames)}, "
+                         f"last two thirds {format_value('late_action_acc', late)})")
             reached.append(f"{tracker} {'yes' if value >= required else 'no'}" if math.isfinite(value) else f"{tracker} -")
-        return (f"| {exp.name} | action frames decided right (no occlusion) | ≥ {100 * required:.0f} % | "
-                f"{cells[0]} | {cells[1]} | {', '.join(reached)} |")
+        return (f"| {exp.name} | executions recognised (the action decided on most of an execution's frames; no "
+                f"occlusion) | ≥ {100 * required:.0f} % | {cells[0]} | {cells[1]} | {', '.join(reached)} |")
+
+    def _ablation(self, exp: Experiment) -> list[str]:
+        """What each part buys: every tracker's change against lm-free per occlusion, and the oracle floors."""
+        ablation = self.config.get("ablation", {})
+        occlusions = [o for o in ablation.get("occlusions", self.config["occlusions"]) if o in self.config["occlusions"]]
+        present = {r.info["tracker"] for r in self._group(exp.name)}
+        trackers = [t for t in (*self.config["trackers"], *ablation.get("trackers", ())) if t in present
+                    and t != "lm-free"]
+        order = {name: i for i, name in enumerate(ABLATION_ORDER)}
+        trackers.sort(key=lambda t: order.get(t, len(order)))
+        if not trackers or not occlusions:
+            return []
+        metric = {o: ("wa_mpjpe_mm" if o == "none" else "occ_wa_mpjpe_mm") for o in occlusions}
+        lines = [f"### Ablation: {exp.name}", "",
+                 "| tracker | what it is | " + " | ".join(f"`{o}`" for o in occlusions) + " |",
+                 "|---|---|" + "---|" * len(occlusions)]
+        base = [f"{self._value(exp.name, 'lm-free', [o], metric[o]):.1f} mm" for o in occlusions]
+        lines.append("| lm-free | Panteleris et al. 2018 free fit (the baseline) | " + " | ".join(base) + " |")
+        for t in trackers:
+            cells = [format_change(self._change(exp, t, o, metric[o])) for o in occlusions]
+            lines.append(f"| {t} | {ABLATION_TEXT.get(t, '')} | " + " | ".join(cells) + " |")
+        for key, text in FLOORS if not exp.spec.get("free_motion") else ():
+            cells = []
+            for o in occlusions:
+                if o == "none":
+                    cells.append("-")
+                    continue
+                floor = self._value(exp.name, "lm-free", [o], key)
+                base_value = self._value(exp.name, "lm-free", [o], "occ_wa_mpjpe_mm")
+                cells.append(f"{100 * (floor / base_value - 1):+.0f} %" if base_value > 0 else "-")
+            lines.append(f"| {text.split(':')[0]} | {text.split(': ', 1)[-1]} | " + " | ".join(cells) + " |")
+        return lines + ["", ("Occluded keypoints' wrist-aligned error against lm-free (no occlusion: all keypoints), "
+                        "pooled over recordings and seeds [95 % bootstrap interval] ± spread over seeds."), ""]
 
     def _free_motion_rows(self, exp: Experiment) -> list[str]:
         occl = list(self.config["occlusions"])
@@ -502,6 +584,7 @@ class Report:
         lines += [f"{len(exp.recordings)} recording(s), {n_frames} frames per configuration"
                   + (f" (frames {exp.frames})" if exp.frames else "") + f"; {len(rows)} runs.", ""]
         records = aggregate(rows)
+        lines += self._ablation(exp)
         lines += [markdown_table(records, TABLE_COLUMNS, COLUMN_LABELS), ""]
         (results / f"{exp.name}_summary.csv").write_text(table_csv(records))
         (results / f"{exp.name}_runs.csv").write_text(runs_csv(rows))

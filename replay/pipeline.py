@@ -66,7 +66,7 @@ class RunSpec:
     recording : path, optional
         The input recording (.mcap); default: the bundled demo recording.
     tracker : str
-        One of ``TRACKERS`` (``pf``, ``lm``, ``pf-free``, ``lm-free``).
+        One of ``TRACKERS`` (``pf``, ``lm``, ``pf-free``, ``lm-free``, or a variant of ``tracking.trackers.VARIANTS``).
     priors : path, optional
         Action priors (.npz) for ``pf`` and ``lm``; default: the bundled ``recordings/priors.npz``.
         Ignored (with a note) by the ``-free`` trackers.
@@ -295,9 +295,10 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None) -> Prepared:
         frame_range = parse_frame_range(spec.frames, reader.n_frames, spec.recording)
         tracker_rng, occlusion_rng = rngs(spec.seed)
         models = priors.models() if priors_path is not None and priors is not None else None
+        pose_prior = priors.pose_prior() if priors_path is not None and priors is not None else None
         try:
             tracker = make_tracker(spec.tracker, reader.camera, reader.shape, models, tracker_rng,
-                                   n_particles=spec.particles)
+                                   n_particles=spec.particles, pose_prior=pose_prior)
         except ValueError as error:
             raise InputError(str(error)) from None
         lineage = run_lineage(spec, reader, digest, priors_path, tracker.settings(), str(occlusion),

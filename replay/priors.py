@@ -1,16 +1,24 @@
 """Action priors: training from recordings, and the priors file (``.npz``, no pickles).
 
 A priors file holds one phase-indexed PPCA motion model per action label
-(``tracking.motion_model.MotionModel``) and how it was made: alignment settings, latent
-dimensions, explained variance, EM diagnostics, the sha256 of every training recording
-and the dataset version it belongs to (``recorder.dataset``; null outside a committed
-dataset), and the code version.
+(``tracking.motion_model.MotionModel``), the pose prior learnt from every training frame
+(``tracking.angle_prior``: a PPCA of the 20 angles pooled over all frames, its latent
+dimension chosen by held-out log-likelihood leaving one subject out, and the covariances of
+the frame-to-frame changes of the angles and of the global pose), the leave-one-subject-out
+calibration of both (Mahalanobis distance per dimension), and how it was made: alignment
+settings, latent dimensions, explained variance, EM diagnostics, the sha256 of every
+training recording and the dataset version it belongs to (``recorder.dataset``; null
+outside a committed dataset), and the code version.
 
 File layout: a zip archive in numpy's ``.npz`` layout, readable with
 ``numpy.load(path, allow_pickle=False)``. ``metadata`` is a 0-d unicode array holding
 JSON (format name and version, settings, training set, per-action scalars); per action
 ``i`` (in metadata order) the float64 arrays ``action{i}_mean`` (n_frames, 20),
-``action{i}_eigenposes`` (q, n_frames, 20) and ``action{i}_explained_variance`` (q,).
+``action{i}_eigenposes`` (q, n_frames, 20) and ``action{i}_explained_variance`` (q,); the
+pose prior's ``pose_mean`` (20,), ``pose_W`` (20, q), ``pose_change_cov`` (20, 20),
+``pose_global_change_cov`` and ``pose_global_accel_cov`` (6, 6), with its sigma2, q, held-out
+log-likelihoods and calibration under ``pose_prior`` in the metadata (format version 2;
+version 1 files, without the pose prior, are refused with a line saying how to rebuild).
 The archive is written member by member with a fixed timestamp and permissions, in a
 fixed order, so identical priors give identical bytes; writing goes through a temporary
 file in the same directory and ``os.replace``.
@@ -33,7 +41,8 @@ import numpy as np
 from handreplay.recorder.atomic import atomic_path
 from handreplay.recorder.errors import InputError
 from handreplay.recorder.recording import FREE_LABEL, Recording
-from handreplay.tracking.alignment import DEFAULT_KEY_PHASES, DEFAULT_N_FRAMES, align_executions
+from handreplay.tracking.alignment import DEFAULT_KEY_PHASES, DEFAULT_N_FRAMES, align_executions, frame_phases
+from handreplay.tracking.angle_prior import LearntPrior, PosePrior, learn_pose_prior, mahalanobis_per_dim
 from handreplay.tracking.hand_model import N_FINGER_ANGLES, N_POSE
 from handreplay.tracking.motion_model import MotionModel
 from handreplay.tracking.ppca import (
@@ -45,7 +54,9 @@ from handreplay.tracking.ppca import (
 )
 
 FORMAT_NAME = "handreplay.priors"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""2: adds the pose prior (pooled PPCA of every training frame's angles, change covariances,
+calibration); version 1 files (action models only) are refused with a line saying how to rebuild."""
 FINGER_SLICE = slice(N_POSE - N_FINGER_ANGLES, N_POSE)
 """The 20 finger angles of a 27-parameter pose (after translation and quaternion): the only part the priors model."""
 N_ANGLES = N_FINGER_ANGLES
@@ -91,9 +102,18 @@ class Priors:
     ``{"version", "path"}`` of the committed dataset version holding exactly these bytes, or None
     (files written before lineage lack the key)."""
     code_version: dict[str, Any] = field(default_factory=dict)
+    pose: LearntPrior | None = None
+    """The pose prior learnt from every training frame (``tracking.angle_prior``)."""
+    calibration: dict[str, Any] = field(default_factory=dict)
+    """Leave-one-subject-out Mahalanobis distance per dimension of held-out frames under the pooled
+    prior (``pooled``) and under each action's per-phase marginal (``actions``): 1 when calibrated."""
 
     def models(self) -> dict[str, MotionModel]:
         return {name: a.model for name, a in self.actions.items()}
+
+    def pose_prior(self) -> PosePrior | None:
+        """The filter's prior (``make_tracker(pose_prior=...)``); None for priors without one."""
+        return self.pose.pose_prior() if self.pose is not None else None
 
 
 @dataclass(frozen=True)
@@ -207,11 +227,13 @@ def train_priors(
         raise InputError("no training recordings given")
     ordered = sorted(sources, key=lambda s: (s.sha256, s.name))
     per_action: dict[str, list[tuple[np.ndarray, tuple[int, int, int] | None]]] = {}
+    subject_of: dict[str, list[str]] = {}
     training: list[dict[str, Any]] = []
     for src in ordered:
         found = executions_of(src.recording, src.name)
         for action, angles, keys in found:
             per_action.setdefault(action, []).append((angles, keys))
+            subject_of.setdefault(action, []).append(_group(src))
         training.append({
             "name": src.name,
             "sha256": src.sha256,
@@ -259,6 +281,8 @@ def train_priors(
                 "sigma2_closed_form": ml.sigma2,
             },
         )
+    pose = _learn_pose(ordered)
+    calibration = _calibration(ordered, pose, per_action, subject_of, actions, n_frames)
     settings = {
         "n_components": n_components,
         "variance": variance,
@@ -271,7 +295,76 @@ def train_priors(
         "angles": "pose[7:27] (20 finger angles, radians)",
     }
     return Priors(actions=actions, n_frames=n_frames, key_phases=DEFAULT_KEY_PHASES, key_rule=KEY_RULE_GIVEN,
-                  settings=settings, training=training, code_version=dict(code_version or {}))
+                  settings=settings, training=training, code_version=dict(code_version or {}), pose=pose,
+                  calibration=calibration)
+
+
+def _group(src: TrainingSource) -> str:
+    """The leave-one-out group of a training recording: its subject, else the recording itself."""
+    subject = src.recording.info.subject
+    return subject if subject and subject != "unknown" else src.sha256
+
+
+def _learn_pose(ordered: Sequence[TrainingSource]) -> LearntPrior:
+    """The pose prior from every frame of every training recording (q by leave-one-subject-out)."""
+    seqs = [np.asarray(s.recording.poses, dtype=float) for s in ordered if s.recording.poses is not None
+            and len(s.recording.poses) >= 3]
+    groups = [_group(s) for s in ordered if s.recording.poses is not None and len(s.recording.poses) >= 3]
+    if not seqs:
+        raise InputError("the training recordings hold no pose sequence of 3 frames or more")
+    try:
+        return learn_pose_prior(seqs, groups)
+    except ValueError as error:
+        raise InputError(f"cannot learn the pose prior: {error}") from None
+
+
+def _calibration(ordered: Sequence[TrainingSource], pose: LearntPrior,
+                 per_action: Mapping[str, list[tuple[np.ndarray, tuple[int, int, int] | None]]],
+                 subject_of: Mapping[str, list[str]], actions: Mapping[str, ActionPrior], n_frames: int
+                 ) -> dict[str, Any]:
+    """Mahalanobis distance per dimension of each held-out subject's frames, leaving it out of training.
+
+    ``pooled``: every frame of the subject under the pooled prior refitted without it (same q).
+    ``actions``: each execution's frames, at their phases (from its key frames), under the
+    action's PPCA marginal N(m(mu), B(mu) B(mu)^T + sigma2 I) refitted (closed form, same q)
+    without the subject. Per held-out subject, then the mean over subjects. Empty with one subject.
+    """
+    groups = sorted({_group(s) for s in ordered})
+    if len(groups) < 2:
+        return {}
+    pooled: dict[str, float] = {}
+    for g in groups:
+        rest = [s for s in ordered if _group(s) != g and s.recording.poses is not None and len(s.recording.poses) >= 3]
+        held = [s for s in ordered if _group(s) == g and s.recording.poses is not None]
+        if not rest or not held:
+            continue
+        fold = learn_pose_prior([np.asarray(s.recording.poses, dtype=float) for s in rest], [_group(s) for s in rest],
+                                n_components=pose.n_components)
+        X = np.concatenate([np.asarray(s.recording.poses, dtype=float)[:, FINGER_SLICE] for s in held])
+        pooled[g] = float(np.mean(mahalanobis_per_dim(X, fold.mean, fold.cov)))
+    per_subject: dict[str, list[float]] = {}
+    for name, items in per_action.items():
+        subjects = np.array(subject_of[name])
+        q = actions[name].model.n_components
+        alignment = align_executions([a for a, _ in items], [k for _, k in items], n_frames=n_frames)
+        for g in groups:
+            train = np.flatnonzero(subjects != g)
+            held = np.flatnonzero(subjects == g)
+            if not held.size or train.size < q + 2:
+                continue
+            ml = ppca_ml(alignment.aligned[train].reshape(train.size, -1), q)
+            model = MotionModel.from_ppca(ml.mean, ml.W, max(ml.sigma2, 1e-12), n_frames, name)
+            for i in held:
+                mu = frame_phases(len(items[i][0]), alignment.key_frames[i])
+                m, B = model.basis(mu)
+                C = B @ np.swapaxes(B, 1, 2) + model.sigma2 * np.eye(N_ANGLES)
+                per_subject.setdefault(g, []).extend(mahalanobis_per_dim(items[i][0], m, C).tolist())
+    action_cal = {g: float(np.mean(v)) for g, v in per_subject.items()}
+    return {
+        "method": "leave one subject out: Mahalanobis distance per dimension of the held-out subject's frames",
+        "pooled": pooled,
+        "actions": action_cal,
+    }
 
 
 # --- file format ---------------------------------------------------------------------------
@@ -302,7 +395,23 @@ def priors_bytes(priors: Priors) -> bytes:
             for a in priors.actions.values()
         ],
     }
+    pose = priors.pose
+    if pose is None:
+        raise ValueError("priors without a pose prior cannot be written in format 2")
+    meta["pose_prior"] = {
+        "n_components": pose.n_components,
+        "sigma2": pose.sigma2,
+        "heldout_loglik": {str(q): v for q, v in sorted(pose.heldout_loglik.items())},
+        "calibration": priors.calibration,
+    }
     arrays: list[tuple[str, np.ndarray]] = [("metadata", np.array(json.dumps(meta, sort_keys=True, allow_nan=False)))]
+    arrays += [
+        ("pose_mean", np.ascontiguousarray(pose.mean, dtype="<f8")),
+        ("pose_W", np.ascontiguousarray(pose.W, dtype="<f8")),
+        ("pose_change_cov", np.ascontiguousarray(pose.change_cov, dtype="<f8")),
+        ("pose_global_change_cov", np.ascontiguousarray(pose.global_change_cov, dtype="<f8")),
+        ("pose_global_accel_cov", np.ascontiguousarray(pose.global_accel_cov, dtype="<f8")),
+    ]
     for i, a in enumerate(priors.actions.values()):
         arrays += [
             (f"action{i}_mean", np.ascontiguousarray(a.model.mean, dtype="<f8")),
@@ -403,6 +512,9 @@ def _parse(arrays: Mapping[str, np.ndarray], path: Path) -> Priors:
     if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
         raise InputError(f"not a priors file (format is not {FORMAT_NAME!r})", path)
     version = meta.get("version")
+    if version == 1:
+        raise InputError(f"priors format version 1 holds no pose prior (this code reads version {FORMAT_VERSION}); "
+                         "retrain it with `replay train RECORDINGS --out FILE`", path)
     if version != FORMAT_VERSION:
         raise InputError(f"priors format version {version!r} is not supported (this code reads {FORMAT_VERSION})", path)
     try:
@@ -432,6 +544,7 @@ def _parse(arrays: Mapping[str, np.ndarray], path: Path) -> Priors:
                 n_estimated_key_frames=int(entry["n_estimated_key_frames"]),
                 em=dict(entry.get("em", {})),
             )
+        pose = _parse_pose(arrays, meta, path)
         priors = Priors(
             actions=actions,
             n_frames=n_frames,
@@ -440,12 +553,33 @@ def _parse(arrays: Mapping[str, np.ndarray], path: Path) -> Priors:
             settings=dict(meta.get("settings", {})),
             training=list(meta.get("training", [])),
             code_version=dict(meta.get("code_version", {})),
+            pose=pose,
+            calibration=dict(meta["pose_prior"].get("calibration", {})),
         )
     except (KeyError, TypeError, ValueError) as error:
         raise InputError(f"metadata is incomplete or malformed ({type(error).__name__}: {error})", path) from None
     if not actions:
         raise InputError("priors file holds no actions", path)
     return priors
+
+
+def _parse_pose(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], path: Path) -> LearntPrior:
+    entry = meta["pose_prior"]
+    q = int(entry["n_components"])
+    mean = _array(arrays, "pose_mean", (N_ANGLES,), path)
+    W = _array(arrays, "pose_W", (N_ANGLES, q), path)
+    Q = _array(arrays, "pose_change_cov", (N_ANGLES, N_ANGLES), path)
+    G1 = _array(arrays, "pose_global_change_cov", (6, 6), path)
+    G2 = _array(arrays, "pose_global_accel_cov", (6, 6), path)
+    pose = LearntPrior(mean, W, float(entry["sigma2"]), Q, G1, G2,
+                       {int(k): float(v) for k, v in dict(entry.get("heldout_loglik", {})).items()})
+    try:
+        if not pose.sigma2 > 0:
+            raise ValueError(f"sigma2 must be positive, got {pose.sigma2}")
+        pose.pose_prior()
+    except ValueError as error:
+        raise InputError(f"pose prior: {error}", path) from None
+    return pose
 
 
 def _array(arrays: Mapping[str, np.ndarray], key: str, shape: tuple[int, ...], path: Path) -> np.ndarray:
@@ -462,6 +596,11 @@ def _array(arrays: Mapping[str, np.ndarray], key: str, shape: tuple[int, ...], p
 def unconverged_actions(priors: Priors) -> list[str]:
     """Names of the actions whose EM stopped at ``max_iter`` before converging."""
     return [name for name, a in priors.actions.items() if a.em.get("converged") is False]
+
+
+def _range(values: Mapping[str, float]) -> str:
+    v = list(values.values())
+    return f"{min(v):.2f}-{max(v):.2f} over {len(v)} held-out subjects (mean {np.mean(v):.2f})"
 
 
 def _yes_no(value: object) -> str:
@@ -489,6 +628,19 @@ def summary_lines(priors: Priors, *, max_training: int | None = None) -> list[st
             if "loglik" in a.em and "loglik_closed_form" in a.em]
     if gaps:
         lines.append(f"EM vs closed-form ML: largest mean log-likelihood shortfall {max(gaps):.3g} nats per execution")
+    if priors.pose is not None:
+        p = priors.pose
+        lines.append(f"pose prior: pooled PPCA of every training frame's angles, q = {p.n_components}"
+                     + (" (best held-out log-likelihood, leave one subject out)" if p.heldout_loglik else "")
+                     + f", sigma {np.degrees(np.sqrt(p.sigma2)):.2f} deg; change s.d. "
+                     f"{np.degrees(np.sqrt(np.mean(np.diag(p.change_cov)))):.2f} deg/frame (angles), "
+                     f"{1000 * np.sqrt(np.mean(np.diag(p.global_change_cov)[:3])):.1f} mm, "
+                     f"{np.degrees(np.sqrt(np.mean(np.diag(p.global_change_cov)[3:]))):.2f} deg/frame (global)")
+    cal = priors.calibration
+    if cal.get("pooled"):
+        lines.append("calibration (leave one subject out, Mahalanobis per dimension, 1 = calibrated): pooled "
+                     + _range(cal["pooled"]) + ("; per-action phase marginals " + _range(cal["actions"])
+                                                if cal.get("actions") else ""))
     lines.append(f"training set: {len(priors.training)} recording(s)")
     shown = priors.training if max_training is None else priors.training[:max_training]
     versions = sorted({d["version"] for t in priors.training if isinstance(d := t.get("dataset"), dict)

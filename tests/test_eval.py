@@ -70,7 +70,8 @@ class FakeTracker:
 
 
 def fake_make_tracker(name: str, camera: Camera, shape: HandShape, models: Mapping[str, object] | None,
-                      rng: np.random.Generator, *, n_particles: int = 1, switching: object = None) -> FakeTracker:
+                      rng: np.random.Generator, *, n_particles: int = 1, switching: object = None,
+                      pose_prior: object = None) -> FakeTracker:
     return FakeTracker(camera, shape, models, rng, name=name, n_particles=n_particles)
 
 

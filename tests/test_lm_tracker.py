@@ -15,6 +15,7 @@ from handreplay.tracking.lm_tracker import LMTracker
 from handreplay.tracking.tracker import MODEL_FREE, Observation
 
 ROOT = Path(__file__).resolve().parents[1]
+POSE = load_priors(ROOT / "recordings" / "priors.npz").pose_prior()
 INDEX = np.arange(5, 9)
 
 
@@ -49,7 +50,7 @@ def _fd_check(residuals, jacobian, x: np.ndarray) -> None:
 
 @pytest.mark.parametrize("action_data", ["linearised", "keypoints"])
 def test_jacobians_match_finite_differences(demo, models, action_data):
-    tracker = LMTracker(demo.camera, demo.shape, models, action_data=action_data)
+    tracker = LMTracker(demo.camera, demo.shape, models, pose_prior=POSE, action_data=action_data)
     problems = []
     solve = tracker._solve
 
@@ -111,7 +112,7 @@ def test_hidden_finger_follows_the_prior_or_the_previous_solution(demo, models):
     # Without data the temporal term is the only pull: the angles stay where they were.
     for k in range(26, len(kp)):
         np.testing.assert_allclose(free[k].pose[idx], free[k - 1].pose[idx], atol=1e-3)
-    lm = _track(LMTracker(demo.camera, demo.shape, models), kp, hidden)
+    lm = _track(LMTracker(demo.camera, demo.shape, models, pose_prior=POSE), kp, hidden)
     for e in lm[27:]:
         if e.model == MODEL_FREE:
             continue
@@ -126,8 +127,8 @@ def test_hidden_finger_follows_the_prior_or_the_previous_solution(demo, models):
 
 def test_deterministic(demo, models):
     kp = demo.keypoints[60:90]
-    a = _track(LMTracker(demo.camera, demo.shape, models), kp)
-    b = _track(LMTracker(demo.camera, demo.shape, models), kp)
+    a = _track(LMTracker(demo.camera, demo.shape, models, pose_prior=POSE), kp)
+    b = _track(LMTracker(demo.camera, demo.shape, models, pose_prior=POSE), kp)
     for x, y in zip(a, b):
         assert x.pose.tobytes() == y.pose.tobytes() and x.decision == y.decision
         assert all(x.fits[k].pose.tobytes() == y.fits[k].pose.tobytes() for k in x.fits)
@@ -136,7 +137,7 @@ def test_deterministic(demo, models):
 @pytest.fixture(scope="module")
 def demo_run(demo, models):
     frames = slice(200, 400)  # four executions: precision_pinch, lateral_key, tripod, spherical
-    tracker = LMTracker(demo.camera, demo.shape, models)
+    tracker = LMTracker(demo.camera, demo.shape, models, pose_prior=POSE)
     return tracker, _track(tracker, demo.keypoints[frames]), np.array(demo.labels[frames])
 
 
@@ -146,8 +147,8 @@ def test_estimate_carries_every_fit_and_its_evidence(demo_run, models):
     for e in est:
         assert set(e.fits) == set(tracker.model_names) == set(e.decision.log_evidence)
         assert np.allclose(e.joints, forward_kinematics(e.pose, tracker.shape))
-        if e.model == MODEL_FREE:
-            assert e.pose.tobytes() == e.fits[MODEL_FREE].pose.tobytes()
+        # prior="filter": every frame's estimate is the learnt prior's filter step, whatever the decision
+        assert e.prior_step is not None and e.pose.tobytes() == e.prior_step.pose.tobytes()
         if e.model != MODEL_FREE:
             assert e.phase == e.fits[e.model].phase and e.latent.shape == (models[e.model].n_components,)
         else:
@@ -226,6 +227,43 @@ def test_free_fit_is_lm_free_and_fusion_keeps_it_where_keypoints_are_seen(demo, 
     assert lm_err < 1.05 * free_err, (lm_err, free_err)
 
 
+def test_thesis_estimate_of_free_frames_is_the_free_fit(demo, models):
+    """prior="thesis": the estimate of a free frame is the free fit itself (the prior acts only in actions)."""
+    est = _track(LMTracker(demo.camera, demo.shape, models, prior="thesis"), demo.keypoints[200:260])
+    assert any(e.model == MODEL_FREE for e in est)
+    for e in est:
+        assert e.prior_step is None
+        if e.model == MODEL_FREE:
+            assert e.pose.tobytes() == e.fits[MODEL_FREE].pose.tobytes()
+
+
+def test_filter_predicts_a_hidden_finger_from_the_other_fingers(demo, models):
+    """The index finger hidden for 15 frames of demo free motion and grasps: the filter's estimate of its
+    keypoints is closer to the truth than lm-free's carried-forward angles, and the same prior with its
+    covariances cut to their diagonals (no correlations between fingers) loses most of that gain."""
+    from dataclasses import replace
+
+    from handreplay.tracking.angle_prior import GaussMarkov
+
+    kp = demo.keypoints[200:400]
+    hidden = np.zeros((len(kp), 21), dtype=bool)
+    for start in range(10, 190, 30):
+        hidden[start:start + 15, INDEX] = True
+    G = demo.joints[200:400]
+    diag = replace(POSE, angles=GaussMarkov(POSE.angles.mean, np.diag(np.diag(POSE.angles.cov)),
+                                            np.diag(np.diag(POSE.angles.change_cov))))
+
+    def err(tracker):
+        J = np.array([e.joints for e in _track(tracker, kp, hidden)])
+        return np.linalg.norm((J - J[:, :1]) - (G - G[:, :1]), axis=-1)[:, INDEX][hidden[:, INDEX]].mean() * 1000
+
+    free = err(LMTracker(demo.camera, demo.shape))
+    full = err(LMTracker(demo.camera, demo.shape, models, pose_prior=POSE, regime="pooled", global_motion="fit"))
+    diagonal = err(LMTracker(demo.camera, demo.shape, models, pose_prior=diag, regime="pooled", global_motion="fit"))
+    assert full < 0.7 * free, (full, free)
+    assert full < 0.75 * diagonal, (full, diagonal)
+
+
 def test_fusion_predicts_a_hidden_finger_from_the_action(demo, models):
     """A synthetic execution of one action (exact keypoints of pose_k(mu_t, a)); the index finger is
     hidden for 20 frames while the action is decided: lm follows it with the model, lm-free keeps
@@ -240,8 +278,9 @@ def test_fusion_predicts_a_hidden_finger_from_the_action(demo, models):
     kp[..., :2] = project_keypoints(poses, demo.camera, demo.shape)
     hidden = np.zeros((T, 21), dtype=bool)
     hidden[25:45, INDEX] = True
-    # The action is known: free's evidence offset forces the decision.
-    lm = _track(LMTracker(demo.camera, demo.shape, {key: model}, free_log_evidence_offset=-1e3), kp, hidden)
+    # The action is known: free's evidence offset forces the decision (the thesis's fusion).
+    lm = _track(LMTracker(demo.camera, demo.shape, {key: model}, prior="thesis", free_log_evidence_offset=-1e3), kp,
+                hidden)
     free = _track(LMTracker(demo.camera, demo.shape), kp, hidden)
     assert all(e.model == key for e in lm[5:45])
     G = forward_kinematics(poses, demo.shape)

@@ -105,3 +105,17 @@ def test_confusion_counts_rows_are_labels_columns_decisions() -> None:
     counts = confusion_counts(labels, decisions, ["free", "a", "b"])
     assert counts.tolist() == [[1, 0, 0], [0, 1, 1], [1, 0, 2]]
     assert counts.sum() == len(labels)
+
+
+def test_execution_recognition_and_late_frames_on_a_hand_made_sequence() -> None:
+    from handreplay.tracking.metrics import execution_labels, late_execution_mask
+
+    labels = ["free"] * 2 + ["a"] * 6 + ["free"] + ["b"] * 3 + ["c"] * 3
+    decisions = ["free"] * 2 + ["free", "b", "a", "a", "a", "b"] + ["a"] + ["free", "free", "free"] + ["b", "c", "b"]
+    # a: a x3 beats b x2; b: never decided (missed); c: b x2 beats c x1
+    assert execution_labels(decisions, labels) == [("a", "a"), ("b", "free"), ("c", "b")]
+    late = late_execution_mask(labels)
+    # first third skipped: 2 of a's 6 frames, 1 of b's 3, 1 of c's 3
+    assert late.tolist() == [False] * 2 + [False, False] + [True] * 4 + [False] + [False, True, True] + [False, True, True]
+    with pytest.raises(ValueError):
+        execution_labels(decisions[:-1], labels)

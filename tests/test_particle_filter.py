@@ -15,6 +15,7 @@ from handreplay.tracking.tracker import MODEL_FREE, Estimate, Observation
 
 DEMO = "recordings/demo.mcap"
 PRIORS = "recordings/priors.npz"
+POSE = load_priors(PRIORS).pose_prior()
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +51,7 @@ def _same(a: Estimate, b: Estimate) -> bool:
 
 def test_same_seed_is_bit_identical_and_another_seed_differs(rec, models) -> None:
     obs = _observations(rec, 55, 75)
-    run = [_run(ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(s), n_particles=150), obs)
+    run = [_run(ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(s), pose_prior=POSE, n_particles=150), obs)
            for s in (5, 5, 6)]
     assert all(_same(a, b) for a, b in zip(run[0], run[1]))
     assert not np.array_equal(run[0][-1].particles.poses, run[2][-1].particles.poses)
@@ -60,7 +61,7 @@ def test_cloud_is_well_formed_and_resampling_follows_the_ess(rec, models) -> Non
     obs = _observations(rec, 55, 85)
     n = 200
     for threshold in (0.0, 0.5, 1.0):
-        pf = ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(1), n_particles=n, ess_threshold=threshold)
+        pf = ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(1), pose_prior=POSE, n_particles=n, ess_threshold=threshold)
         ests, anc = _run(pf, obs, ancestors=True)
         for t, e in enumerate(ests):
             c = e.particles
@@ -85,7 +86,7 @@ def test_cloud_is_well_formed_and_resampling_follows_the_ess(rec, models) -> Non
 def test_phase_never_decreases_along_a_lineage_and_completed_actions_become_free(rec, models, shift_iterations) -> None:
     # A fast phase rate makes many particles complete their action within the slice
     # (without the mean shift, which holds the phases to the data, most of them).
-    pf = ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(2), n_particles=200, phase_rate=0.15,
+    pf = ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(2), pose_prior=POSE, n_particles=200, phase_rate=0.15,
                         p_enter=0.05, shift_iterations=shift_iterations)
     ests, anc = _run(pf, _observations(rec, 55, 90), ancestors=True)
     checked = completed = 0
@@ -102,7 +103,7 @@ def test_phase_never_decreases_along_a_lineage_and_completed_actions_become_free
 
 
 def test_evidence_is_minus_inf_for_models_without_particles(rec, models) -> None:
-    pf = ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(0), n_particles=100)
+    pf = ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(0), pose_prior=POSE, n_particles=100)
     first = pf.start(_observations(rec, 0, 1)[0])
     ev = first.decision.log_evidence
     assert set(ev) == set(pf.model_names) and np.isfinite(ev[MODEL_FREE])
@@ -116,7 +117,7 @@ def test_evidence_is_minus_inf_for_models_without_particles(rec, models) -> None
 @pytest.mark.parametrize("with_models", [True, False])
 def test_tracks_the_start_of_the_demo(rec, models, with_models: bool) -> None:
     # Measured (300 particles, frames 0-59, the recording's noisy keypoints): 3.9-5.4 mm for seeds 0 and 1.
-    pf = ParticleFilter(rec.camera, rec.shape, models if with_models else None, np.random.default_rng(0), n_particles=300)
+    pf = ParticleFilter(rec.camera, rec.shape, models if with_models else None, np.random.default_rng(0), pose_prior=POSE, n_particles=300)
     ests = _run(pf, _observations(rec, 0, 60))
     J = np.array([e.joints for e in ests])
     err_mm = 1000 * np.linalg.norm(J - rec.joints[:60], axis=-1).mean()
@@ -130,7 +131,7 @@ def test_recognises_the_action_of_a_demo_slice(rec, models) -> None:
     # 0.86 and 1.0 of its frames decided right for seeds 0 and 1 (before the Laplace
     # evidence and the matched entry: 0.54 and 0.77).
     start, stop = 270, 320
-    pf = ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(1), n_particles=300)
+    pf = ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(1), pose_prior=POSE, n_particles=300)
     decided = np.array([e.decision.model for e in _run(pf, _observations(rec, start, stop))])
     labels = np.array(rec.labels[start:stop])
     action = labels != MODEL_FREE
@@ -142,7 +143,7 @@ def test_entrants_start_where_the_posture_matches_the_action(rec, models) -> Non
     # Entry proposal: the grid phase in [0, entry_phase] whose PPCA density of the free
     # optimum's angles is highest, per action; for a posture of the action's own mean
     # motion it is that posture's phase (to the grid step).
-    pf = ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(0), n_particles=20)
+    pf = ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(0), pose_prior=POSE, n_particles=20)
     pf.start(_observations(rec, 0, 1)[0])
     step = pf._entry_grid[1] - pf._entry_grid[0]
     for k, model in enumerate(models.values()):
@@ -153,9 +154,9 @@ def test_entrants_start_where_the_posture_matches_the_action(rec, models) -> Non
 
 def test_evidence_and_estimate_settings_leave_the_cloud_alone(rec, models) -> None:
     obs = _observations(rec, 55, 62)
-    default = _run(ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(3), n_particles=100), obs)
+    default = _run(ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(3), pose_prior=POSE, n_particles=100), obs)
     for kwargs in ({"evidence": "particles"}, {"refine_estimate": 0}, {"estimate": "mean"}):
-        other = _run(ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(3), n_particles=100, **kwargs),
+        other = _run(ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(3), pose_prior=POSE, n_particles=100, **kwargs),
                      obs)
         for a, b in zip(default, other):
             # The evidence only feeds the criterion and the estimate is read off the cloud.
@@ -176,9 +177,9 @@ def test_pf_free_has_only_free_particles(rec) -> None:
 
 
 def test_names_and_settings(rec, models) -> None:
-    pf = ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(0))
+    pf = ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(0), pose_prior=POSE)
     assert pf.name == "pf" and pf.model_names == (MODEL_FREE, *models)
-    assert ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(0), name="mine").name == "mine"
+    assert ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(0), pose_prior=POSE, name="mine").name == "mine"
     settings = pf.settings()
     assert json.loads(json.dumps(settings)) == settings
     assert settings["n_particles"] == 1000 and settings["models"] == list(models)
@@ -186,7 +187,7 @@ def test_names_and_settings(rec, models) -> None:
 
 def test_step_before_start_raises(rec, models) -> None:
     with pytest.raises(RuntimeError):
-        ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(0)).step(_observations(rec, 0, 1)[0])
+        ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(0), pose_prior=POSE).step(_observations(rec, 0, 1)[0])
 
 
 @pytest.mark.parametrize(
@@ -216,9 +217,25 @@ def test_step_before_start_raises(rec, models) -> None:
 )
 def test_bad_settings_raise(rec, models, kwargs) -> None:
     with pytest.raises(ValueError):
-        ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(0), **kwargs)
+        ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(0), pose_prior=POSE, **kwargs)
 
 
 def test_bad_models_raise(rec, models) -> None:
     with pytest.raises(ValueError):
         ParticleFilter(rec.camera, rec.shape, {MODEL_FREE: next(iter(models.values()))}, np.random.default_rng(0))
+
+
+def test_estimate_is_the_learnt_priors_filter_step_and_thesis_has_none(rec, models) -> None:
+    """prior="filter": every estimate is the filter's posterior (near the data where keypoints are seen);
+    prior="thesis": the estimate is the decided model's optimum, with no filter step."""
+    obs = _observations(rec, 200, 240)
+    est = _run(ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(0), pose_prior=POSE,
+                              n_particles=100), obs)
+    assert all(e.prior_step is not None and e.pose.tobytes() == e.prior_step.pose.tobytes() for e in est)
+    px = np.array([np.linalg.norm(e.keypoints - rec.keypoints[200 + i, :, :2], axis=1).mean() for i, e in enumerate(est)])
+    assert np.median(px) < 3.0
+    thesis = _run(ParticleFilter(rec.camera, rec.shape, models, np.random.default_rng(0), prior="thesis",
+                                 n_particles=100), obs)
+    assert all(e.prior_step is None for e in thesis)
+    # the filter acts on the estimate only: the clouds are the same
+    assert all(np.array_equal(a.particles.poses, b.particles.poses) for a, b in zip(est, thesis))

@@ -116,7 +116,26 @@ def test_round_trip(tmp_path: Path, priors) -> None:
     assert back.training == priors.training and back.code_version == {"handreplay": "test"}
     assert back.n_frames == 12 and back.key_phases == (0.0, 0.5, 1.0)
     assert back.settings == priors.settings
+    assert back.pose is not None and priors.pose is not None
+    for key in ("mean", "W", "change_cov", "global_change_cov", "global_accel_cov"):
+        assert np.array_equal(getattr(back.pose, key), getattr(priors.pose, key))
+    assert back.pose.sigma2 == priors.pose.sigma2 and back.pose.heldout_loglik == priors.pose.heldout_loglik
+    assert back.calibration == priors.calibration
     assert priors_bytes(back) == path.read_bytes()
+
+
+def test_pose_prior_is_learnt_from_every_frame_and_calibrated_leaving_a_subject_out(priors) -> None:
+    """The pooled PPCA's q is the best held-out one; its covariance describes all training frames."""
+    pose = priors.pose
+    assert pose.heldout_loglik and pose.n_components == max(pose.heldout_loglik, key=pose.heldout_loglik.get)
+    frames = np.concatenate([s.recording.poses[:, 7:] for s in _sources()])
+    np.testing.assert_allclose(pose.mean, frames.mean(0), atol=1e-12)
+    np.testing.assert_allclose(np.trace(pose.cov), np.trace(np.cov(frames.T, bias=True)), rtol=1e-9)
+    cal = priors.calibration
+    assert set(cal["pooled"]) == set(cal["actions"]) == {"s1", "s2", "s3"}
+    assert all(0.2 < v < 5.0 for v in cal["pooled"].values())
+    prior = priors.pose_prior()
+    assert prior.angles.dim == 20
 
 
 def test_identical_inputs_give_identical_bytes_in_any_order(tmp_path: Path) -> None:
@@ -187,6 +206,10 @@ def _rewrite(path: Path, change) -> None:
         (lambda p: _rewrite(p, lambda a, m: m["actions"][0].update(sigma2=-1.0)), "sigma2"),
         (lambda p: _rewrite(p, lambda a, m: m.pop("n_frames")), "malformed"),
         (lambda p: _rewrite(p, lambda a, m: m.update(actions=[])), "no actions"),
+        (lambda p: _rewrite(p, lambda a, m: m.update(version=1)), "version 1 holds no pose prior.*replay train"),
+        (lambda p: _rewrite(p, lambda a, m: a.pop("pose_W")), "missing array 'pose_W'"),
+        (lambda p: _rewrite(p, lambda a, m: a.update(pose_change_cov=-np.eye(20))), "pose prior: change_cov"),
+        (lambda p: _rewrite(p, lambda a, m: m["pose_prior"].update(sigma2=0.0)), "pose prior: sigma2"),
     ],
 )
 def test_bad_files_give_input_errors(tmp_path: Path, priors, damage, message: str) -> None:

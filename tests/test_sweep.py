@@ -81,6 +81,10 @@ seeds = [0]
 occlusions = ["none", "drop=0.4", "fingers=0.6:10"]
 persistent = ["fingers=0.6:10"]
 
+[ablation]
+trackers = ["pf-free"]
+occlusions = ["none", "fingers=0.6:10"]
+
 [[experiment]]
 name = "synthetic"
 recordings = ["{DEMO.relative_to(ROOT)}"]
@@ -88,6 +92,7 @@ priors = "recordings/priors.npz"
 frames = "0:20"
 recognition_target = 0.9
 plot_occlusion = "fingers=0.6:10"
+targets = [{{occlusion = "fingers=0.6:10", metric = "occ_wa_mpjpe_mm", kind = "reduction", pf = 0.35}}]
 
 [[experiment]]
 name = "real"
@@ -98,7 +103,9 @@ data = "nowhere"
             "--data", str(tmp_path)]
     assert replay_main(argv) == 0
     text = (docs / "RESULTS.md").read_text()
-    assert "## Figures against the target" in text and "| synthetic | persistent occlusion" in text
+    assert "## Figures against the target" in text
+    assert "| synthetic | `fingers=0.6:10`: occluded keypoints' WA error vs lm-free" in text
+    assert "### Ablation: synthetic" in text and "| pf-free |" in text and "| floor plus the TRUE hand rotation |" in text
     assert "Not run: data not found" in text and "replay experiments" in text
     for name in ("results/synthetic_summary.csv", "results/synthetic_runs.csv",
                  "figures/results_synthetic_error_vs_occlusion.png", "figures/results_synthetic_error_over_time.png",

@@ -121,6 +121,10 @@ def test_bundled_priors_are_what_the_documented_command_writes(tmp_path: Path,
         np.testing.assert_allclose(prior.model.mean, other.mean, rtol=0, atol=1e-9)
         np.testing.assert_allclose(prior.model.W @ prior.model.W.T, other.W @ other.W.T, rtol=0, atol=1e-9)
         np.testing.assert_allclose(prior.model.sigma2, other.sigma2, rtol=1e-9)
+    assert bundled.pose is not None and fresh.pose is not None
+    assert bundled.pose.n_components == fresh.pose.n_components
+    np.testing.assert_allclose(bundled.pose.cov, fresh.pose.cov, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(bundled.pose.change_cov, fresh.pose.change_cov, rtol=0, atol=1e-12)
 
 
 def test_same_recording_twice_counts_once(tmp_path: Path, recordings: list[Path],

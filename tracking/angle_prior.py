@@ -77,7 +77,13 @@ def _sym(M: np.ndarray) -> np.ndarray:
 
 def _psd(M: np.ndarray) -> np.ndarray:
     """The nearest positive semi-definite matrix of a symmetric one (negative eigenvalues to 0)."""
-    w, V = np.linalg.eigh(_sym(M))
+    M = _sym(M)
+    try:  # the common case, at a fraction of an eigendecomposition's cost
+        np.linalg.cholesky(M)
+        return M
+    except np.linalg.LinAlgError:
+        pass
+    w, V = np.linalg.eigh(M)
     if w.min() >= 0.0:
         return _sym(M)
     return (V * np.maximum(w, 0.0)) @ V.T
@@ -99,9 +105,33 @@ def pose_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The increment d (..., 26) with a = b (+) d: translation and angle differences, rotvec(q_a q_b^-1)."""
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
+    if a.ndim == 1 and b.ndim == 1:
+        return _pose_difference_1(a, b)
     dq = quat_multiply(a[..., 3:7], b[..., 3:7] * _CONJ)
     dq = np.where(dq[..., :1] < 0.0, -dq, dq)
     return np.concatenate([a[..., 0:3] - b[..., 0:3], quat_to_rotvec(dq), a[..., 7:] - b[..., 7:]], axis=-1)
+
+
+def _pose_difference_1(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``pose_difference`` of one pair, in scalar arithmetic (no array-call overhead per frame)."""
+    aw, ax, ay, az = a[3:7]
+    bw, bx, by, bz = b[3:7]
+    # q_a * conj(q_b)
+    w = aw * bw + ax * bx + ay * by + az * bz
+    x = -aw * bx + ax * bw - ay * bz + az * by
+    y = -aw * by + ax * bz + ay * bw - az * bx
+    z = -aw * bz - ax * by + ay * bx + az * bw
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    n = float(np.sqrt(w * w + x * x + y * y + z * z))
+    w, x, y, z = w / n, x / n, y / n, z / n
+    s = float(np.sqrt(x * x + y * y + z * z))
+    scale = 2.0 * float(np.arctan2(s, w)) / s if s > 1e-9 else 2.0 / max(w, 1e-12)
+    out = np.empty(N_INCREMENT)
+    out[0:3] = a[0:3] - b[0:3]
+    out[3], out[4], out[5] = x * scale, y * scale, z * scale
+    out[6:] = a[7:] - b[7:]
+    return out
 
 
 @dataclass(frozen=True)
@@ -114,12 +144,18 @@ class Regime:
 
 def mixture(regimes: list[Regime], weights: np.ndarray) -> Regime:
     """The Gaussian with the mixture's mean and covariance (moment matching)."""
+    return mixture_of(np.stack([r.mean for r in regimes]), np.stack([r.cov for r in regimes]), weights)
+
+
+def mixture_of(means: np.ndarray, covs: np.ndarray, weights: np.ndarray) -> Regime:
+    """``mixture`` of components given as stacked means (K, d) and covariances (K, d, d)."""
     w = np.asarray(weights, dtype=float)
     w = w / w.sum()
-    means = np.stack([r.mean for r in regimes])
+    keep = w > 0.0
+    w, means, covs = w[keep], means[keep], covs[keep]
     m = w @ means
     d = means - m
-    C = np.einsum("k,kij->ij", w, np.stack([r.cov for r in regimes])) + (d.T * w) @ d
+    C = np.tensordot(w, covs, axes=1) + (d.T * w) @ d
     return Regime(m, _sym(C))
 
 
@@ -267,16 +303,27 @@ class PoseFilter:
 
     def step(self, fit_pose: np.ndarray, H: np.ndarray, g: np.ndarray, s2: float = 1.0,
              regime: Regime | None = None, *, linearize=None, iterations: int = 0) -> FilterStep:
-        """Predict under ``regime``, update with the fit's data term; then ``iterations`` times
-        re-linearise the data at the posterior (``linearize(pose) -> (H, g)``, an iterated
-        Kalman update: the quadratic about x* is poor where the posterior lies far from it)."""
+        """Predict under ``regime``, update with the fit's data term; then up to ``iterations`` times
+        re-linearise the data at the posterior (``linearize(pose) -> (H, g)``: an iterated Kalman
+        update, for where the posterior lies far from the point the quadratic was taken at).
+
+        A re-linearisation is skipped while the posterior d from that point costs the data less
+        than one unit, d^T H d / s^2 < 1: within one standard deviation of the data the
+        quadratic is as good as the data themselves.
+        """
         pose, P, F, v = self.predict(regime)
         self._regime = regime or self.prior.angles.regime()
         step = self._update(pose, P, F, v, fit_pose, H, g, s2)
+        at, Ha = fit_pose, np.asarray(H, dtype=float)
         for _ in range(iterations):
+            d = pose_difference(step.pose, at)
+            if self.motion == "fit":
+                d[:N_GLOBAL] = 0.0
+            if float(d @ Ha @ d) / s2 < 1.0:
+                break
             at = step.pose
-            Hi, gi = linearize(at)
-            step = self._update(pose, P, F, v, at, Hi, gi, s2)
+            Ha, gi = linearize(at)
+            step = self._update(pose, P, F, v, at, Ha, gi, s2)
         return step
 
     def predict(self, regime: Regime | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -333,5 +380,109 @@ class PoseFilter:
         return FilterStep(pose, P, out.copy(), cov, F, v, velocity.copy())
 
 
-__all__ = ["MOTIONS", "FilterStep", "GaussMarkov", "PoseFilter", "PosePrior", "Regime", "VarianceFactor",
-           "mixture", "pose_difference"]
+
+# -- learning ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LearntPrior:
+    """A ``PosePrior`` learnt from training poses, with the pooled PPCA it holds and how q was chosen."""
+
+    mean: np.ndarray
+    """(20,) mean angles."""
+    W: np.ndarray
+    """(20, q) PPCA loading matrix of the angles."""
+    sigma2: float
+    change_cov: np.ndarray
+    global_change_cov: np.ndarray
+    global_accel_cov: np.ndarray
+    heldout_loglik: dict[int, float]
+    """Mean held-out log-likelihood per frame of each candidate q (leave one group out)."""
+
+    @property
+    def n_components(self) -> int:
+        return int(self.W.shape[1])
+
+    @property
+    def cov(self) -> np.ndarray:
+        return self.W @ self.W.T + self.sigma2 * np.eye(self.W.shape[0])
+
+    def pose_prior(self) -> PosePrior:
+        return PosePrior(GaussMarkov(self.mean, self.cov, self.change_cov), self.global_change_cov,
+                         self.global_accel_cov)
+
+
+def second_moment(X: np.ndarray) -> np.ndarray:
+    """E[x x^T] over the rows of X (changes are modelled with zero mean)."""
+    X = np.asarray(X, dtype=float)
+    return _sym(X.T @ X / max(len(X), 1))
+
+
+def learn_pose_prior(sequences: list[np.ndarray], groups: list[str], *, n_components: int | None = None,
+                     candidates: tuple[int, ...] | None = None) -> LearntPrior:
+    """Learn the pose prior from training sequences of poses (each (T_i, 27), consecutive frames).
+
+    The angles' PPCA is fitted in closed form (``ppca.ppca_ml``) to every frame; its latent
+    dimension q is ``n_components`` or, by default, the candidate with the highest mean
+    held-out log-likelihood per frame when each group (a subject) is left out in turn
+    (leave one sequence out when there is only one group). Q, G1 and G2 are the second
+    moments of the frames' first differences (angles, global increment) and of the global
+    increment's differences, over consecutive frames of each sequence.
+    """
+    from handreplay.tracking.ppca import gaussian_loglik, max_components, ppca_ml
+
+    if len(sequences) != len(groups) or not sequences:
+        raise ValueError("need one group name per sequence, and at least one sequence")
+    seqs = [np.asarray(s, dtype=float) for s in sequences]
+    for s in seqs:
+        if s.ndim != 2 or s.shape[1] != 7 + N_FINGER_ANGLES or len(s) < 3 or not np.all(np.isfinite(s)):
+            raise ValueError(f"each sequence must be finite (T >= 3, 27) poses, got shape {s.shape}")
+    X = np.concatenate([s[:, 7:] for s in seqs])
+    dA = np.concatenate([np.diff(s[:, 7:], axis=0) for s in seqs])
+    dG = [pose_difference(s[1:], s[:-1])[:, :N_GLOBAL] for s in seqs]
+    G1 = second_moment(np.concatenate(dG))
+    G2 = second_moment(np.concatenate([np.diff(d, axis=0) for d in dG]))
+    q_max = max_components(len(X), N_FINGER_ANGLES)
+    names = sorted(set(groups))
+    folds = names if len(names) > 1 else [str(i) for i in range(len(seqs))]
+    fold_of = np.array(groups if len(names) > 1 else [str(i) for i in range(len(seqs))])
+    lengths = [len(s) for s in seqs]
+    frame_fold = np.repeat(fold_of, lengths)
+    heldout: dict[int, float] = {}
+    if n_components is None and len(folds) > 1:
+        for q in candidates or tuple(range(1, q_max + 1)):
+            if not 1 <= q <= q_max:
+                continue
+            scores = []
+            for f in folds:
+                train, test = X[frame_fold != f], X[frame_fold == f]
+                if len(train) <= q + 1 or not len(test):
+                    continue
+                ml = ppca_ml(train, q)
+                scores.append(float(np.mean(gaussian_loglik(test, ml.mean, ml.W, max(ml.sigma2, 1e-12)))))
+            if scores:
+                heldout[q] = float(np.mean(scores))
+        q = max(heldout, key=lambda k: heldout[k]) if heldout else min(4, q_max)
+    else:
+        q = n_components if n_components is not None else min(4, q_max)
+    if not 1 <= q <= q_max:
+        raise ValueError(f"n_components must be in 1..{q_max}, got {q}")
+    ml = ppca_ml(X, q)
+    if ml.sigma2 <= 0:
+        raise ValueError("the training angles leave no residual variance (sigma2 = 0)")
+    return LearntPrior(ml.mean, ml.W, float(ml.sigma2), second_moment(dA), G1, G2, heldout)
+
+
+def mahalanobis_per_dim(X: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """(x - m)^T C^-1 (x - m) / d per row: 1 on average for a calibrated Gaussian (chi-square / d)."""
+    R = np.atleast_2d(np.asarray(X, dtype=float)) - mean
+    if np.ndim(cov) == 2:
+        sol = np.linalg.solve(cov, R.T).T
+    else:
+        sol = np.linalg.solve(cov, R[..., None])[..., 0]
+    return np.einsum("ni,ni->n", R, sol) / R.shape[1]
+
+
+__all__ = ["MOTIONS", "FilterStep", "GaussMarkov", "LearntPrior", "PoseFilter", "PosePrior", "Regime",
+           "VarianceFactor", "learn_pose_prior", "mahalanobis_per_dim", "mixture", "mixture_of", "pose_difference",
+           "second_moment"]

@@ -86,8 +86,10 @@ from handreplay.tracking.hand_model import (
     project_keypoints,
     projected_jacobian_local,
 )
+from handreplay.tracking.angle_prior import MOTIONS, PosePrior
 from handreplay.tracking.keypoint_fit import initial_pose
 from handreplay.tracking.motion_model import MotionModel
+from handreplay.tracking.prior_fusion import REGIMES, PriorFusion
 from handreplay.tracking.switching import SwitchingCriterion, SwitchingSettings
 from handreplay.tracking.tracker import (
     MODEL_FREE,
@@ -99,6 +101,8 @@ from handreplay.tracking.tracker import (
 )
 
 _N_GLOBAL = 6
+PRIORS = ("filter", "thesis")
+"""``prior``: the learnt pose prior's filter on every frame, or the thesis's fusion while an action is decided."""
 _MID_ANGLES = 0.5 * (POSE_LOWER[7:] + POSE_UPPER[7:])
 
 
@@ -174,6 +178,11 @@ class LMTracker:
         restart_px: float = 8.0,
         tolerance: float = 1e-6,
         action_data: str = "linearised",
+        pose_prior: PosePrior | None = None,
+        prior: str = "filter",
+        global_motion: str = "random-walk",
+        regime: str = "mixture",
+        filter_iterations: int = 1,
     ) -> None:
         self.camera = camera
         self.shape = shape
@@ -199,9 +208,25 @@ class LMTracker:
         self.restart_px = restart_px
         self.tolerance = tolerance
         self.action_data = action_data
+        self.pose_prior = pose_prior
+        self.prior = prior
+        self.global_motion = global_motion
+        self.regime = regime
+        self.filter_iterations = filter_iterations
         self._validate()
 
     def _validate(self) -> None:
+        if self.prior not in PRIORS:
+            raise ValueError(f"prior must be one of {', '.join(PRIORS)}, got {self.prior!r}")
+        if self.global_motion not in MOTIONS:
+            raise ValueError(f"global_motion must be one of {', '.join(MOTIONS)}, got {self.global_motion!r}")
+        if self.regime not in REGIMES:
+            raise ValueError(f"regime must be one of {', '.join(REGIMES)}, got {self.regime!r}")
+        if int(self.filter_iterations) < 0:
+            raise ValueError(f"filter_iterations must be >= 0, got {self.filter_iterations}")
+        if self.models and self.prior == "filter" and self.pose_prior is None:
+            raise ValueError("prior='filter' needs the priors' pose prior (a priors file of format 2; "
+                             "prior='thesis' runs without)")
         if self.action_data not in ("linearised", "keypoints"):
             raise ValueError(f"action_data must be 'linearised' or 'keypoints', got {self.action_data!r}")
         check_action_models(self.models)
@@ -236,6 +261,11 @@ class LMTracker:
         out.update({key: float(getattr(self, key)) if "nfev" not in key else int(getattr(self, key)) for key in keys})
         out["action_data"] = self.action_data
         out["switching"] = self.switching.to_dict()
+        if self.models:
+            out["prior"] = self.prior
+            if self.prior == "filter":
+                out.update(global_motion=self.global_motion, regime=self.regime,
+                           filter_iterations=int(self.filter_iterations))
         return out
 
     # -- tracking ---------------------------------------------------------------------------
@@ -248,6 +278,12 @@ class LMTracker:
         self._states = {k: _ActionState.fresh(m.n_components) for k, m in self.models.items()}
         self._tables = {k: _ModelTables(m) for k, m in self.models.items()}
         self._fusion: tuple[str, np.ndarray, np.ndarray] | None = None
+        self._prior = None
+        if self.models and self.prior == "filter":
+            assert self.pose_prior is not None
+            precision = 1.0 / np.concatenate([self._global_sigmas(), np.full(N_FINGER_ANGLES, self.sigma_angle)]) ** 2
+            self._prior = PriorFusion(self.pose_prior, self.models, motion=self.global_motion, regime=self.regime,
+                                      iterations=self.filter_iterations, prior_precision=precision)
         return self._track(observation)
 
     def step(self, observation: Observation) -> Estimate:
@@ -270,12 +306,18 @@ class LMTracker:
         decision = self._criterion.update(evidence, phase=phase)
         self._after_decision(decision, current, evidence)
         chosen = fits[decision.model]
-        # The free fit runs on as lm-free would (from its own previous solution); the estimate
-        # of an action is the free fit fused with the action's prior.
+        # The free fit runs on as lm-free would (from its own previous solution). The estimate is
+        # the free fit filtered under the learnt prior (prior="filter"), or, as the thesis has it
+        # (prior="thesis"), the free fit fused with the decided action's prior while one is decided.
         self._pose = free.pose
-        pose = free.pose if decision.model == MODEL_FREE else self._fuse(free, decision.model, chosen)
-        if decision.model == MODEL_FREE:
-            self._fusion = None
+        step = None
+        if self._prior is not None:
+            step = self._filtered(obs, free, decision, fits)
+            pose = step.pose
+        else:
+            pose = free.pose if decision.model == MODEL_FREE else self._fuse(free, decision.model, chosen)
+            if decision.model == MODEL_FREE:
+                self._fusion = None
         joints = forward_kinematics(pose, self.shape)
         return Estimate(
             pose=pose.copy(),
@@ -286,7 +328,25 @@ class LMTracker:
             latent=chosen.latent.copy(),
             decision=decision,
             fits=fits,
+            prior_step=step,
         )
+
+    def _filtered(self, obs: Observation, free: _Fit, decision: Decision, fits: Mapping[str, ModelFit]):
+        """One step of the learnt prior's filter on the free fit (``tracking.prior_fusion``)."""
+        assert self._prior is not None and free.local_jac is not None
+        J, r = free.local_jac, free.fun[: free.n_data]
+        vis, z, scale = self._weights(obs)
+        cache = _KeypointCache(self.camera, self.shape, vis)
+
+        def linearize(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            Jk = scale[:, None] * cache.jacobian(pose)
+            rk = scale * (cache.pixels(pose) - z).ravel()
+            return Jk.T @ Jk, Jk.T @ rk
+
+        phases = {k: fits[k].phase for k in self.models}
+        return self._prior.step(free.pose_unclipped, J.T @ J, J.T @ r, float(r @ r), free.n_data,
+                                decided=decision.model, posterior=decision.posterior, phases=phases,
+                                linearize=linearize)
 
     def _after_decision(self, decision: Decision, previous: str, evidence: Mapping[str, float]) -> None:
         """Executions that ended (completed or aborted) start afresh; so do candidate actions (not

@@ -112,3 +112,37 @@ def confusion_counts(labels: Sequence[str], decisions: Sequence[str], classes: S
         if lab in index and d in index:
             counts[index[lab], index[d]] += 1
     return counts
+
+
+def execution_labels(decisions: Sequence[str], labels: Sequence[str]) -> list[tuple[str, str]]:
+    """Per labelled action segment: (its label, the action decided over it).
+
+    The action decided over an execution is the action the decisions name on most of its
+    frames (ties: the first of them in the segment); ``free`` where no frame of it is decided
+    for an action (a missed execution).
+    """
+    if len(decisions) != len(labels):
+        raise ValueError(f"{len(decisions)} decisions for {len(labels)} labels")
+    out: list[tuple[str, str]] = []
+    for seg in segments(labels):
+        if seg.label == FREE:
+            continue
+        named = [d for d in decisions[seg.start:seg.stop] if d != FREE]
+        if not named:
+            out.append((seg.label, FREE))
+            continue
+        counts: dict[str, int] = {}
+        for d in named:
+            counts[d] = counts.get(d, 0) + 1
+        out.append((seg.label, max(counts, key=lambda k: (counts[k], -named.index(k)))))
+    return out
+
+
+def late_execution_mask(labels: Sequence[str], skip: float = 1.0 / 3.0) -> np.ndarray:
+    """(T,) bool: frames of action segments after their first ``skip`` (the start postures of actions look alike)."""
+    mask = np.zeros(len(labels), dtype=bool)
+    for seg in segments(labels):
+        if seg.label != FREE:
+            first = seg.start + int(np.ceil(skip * (seg.stop - seg.start)))
+            mask[first:seg.stop] = True
+    return mask

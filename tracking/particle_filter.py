@@ -61,6 +61,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from handreplay.tracking.angle_prior import MOTIONS, PosePrior, pose_difference
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import (
     N_FINGER_ANGLES,
@@ -77,6 +78,7 @@ from handreplay.tracking.hand_model import (
 )
 from handreplay.tracking.keypoint_fit import DEFAULT_SIGMA_PX, initial_pose, log_likelihood
 from handreplay.tracking.motion_model import MotionModel
+from handreplay.tracking.prior_fusion import REGIMES, PriorFusion
 from handreplay.tracking.resampling import stratified_systematic_resample
 from handreplay.tracking.rotations import quat_multiply, quat_to_rotvec
 from handreplay.tracking.switching import SwitchingCriterion, SwitchingSettings
@@ -143,8 +145,28 @@ class ParticleFilter:
         evidence: str = "laplace",
         estimate: str = "optimum",
         refine_estimate: int = 1,
+        pose_prior: PosePrior | None = None,
+        prior: str = "filter",
+        global_motion: str = "random-walk",
+        regime: str = "mixture",
+        filter_iterations: int = 1,
+        filter_refine: int = 3,
+        restart_px: float = 8.0,
     ) -> None:
         models = check_action_models(models)
+        if prior not in ("filter", "thesis"):
+            raise ValueError(f"prior must be 'filter' or 'thesis', got {prior!r}")
+        if global_motion not in MOTIONS:
+            raise ValueError(f"global_motion must be one of {', '.join(MOTIONS)}, got {global_motion!r}")
+        if regime not in REGIMES:
+            raise ValueError(f"regime must be one of {', '.join(REGIMES)}, got {regime!r}")
+        if not isinstance(filter_refine, (int, np.integer)) or filter_refine < 0:
+            raise ValueError(f"filter_refine must be an integer >= 0, got {filter_refine!r}")
+        if not isinstance(filter_iterations, (int, np.integer)) or filter_iterations < 0:
+            raise ValueError(f"filter_iterations must be an integer >= 0, got {filter_iterations!r}")
+        if models and prior == "filter" and pose_prior is None:
+            raise ValueError("prior='filter' needs the priors' pose prior (a priors file of format 2; "
+                             "prior='thesis' runs without)")
         for key, model in models.items():
             if model.n_components + 1 > N_FINGER_ANGLES:
                 raise ValueError(f"model {key!r} has {model.n_components} latent dimensions; at most 19 fit")
@@ -209,6 +231,13 @@ class ParticleFilter:
         self.evidence = str(evidence)
         self.estimate = str(estimate)
         self.refine_estimate = int(refine_estimate)
+        self.pose_prior = pose_prior
+        self.prior = prior
+        self.global_motion = global_motion
+        self.regime = regime
+        self.filter_iterations = int(filter_iterations)
+        self.filter_refine = int(filter_refine)
+        self.restart_px = float(restart_px)
         self.ancestors: np.ndarray | None = None
         """Per particle of the latest cloud, the index of its parent in the previous cloud."""
 
@@ -238,6 +267,10 @@ class ParticleFilter:
             "evidence": self.evidence,
             "estimate": self.estimate,
             "refine_estimate": self.refine_estimate,
+            **({"prior": self.prior} if self.models else {}),
+            **({"global_motion": self.global_motion, "regime": self.regime, "filter_iterations": self.filter_iterations,
+                "filter_refine": self.filter_refine, "restart_px": self.restart_px}
+               if self.models and self.prior == "filter" else {}),
         }
 
     # ------------------------------------------------------------------ set-up
@@ -369,6 +402,12 @@ class ParticleFilter:
         self._entered = np.zeros(n, dtype=bool)
         self._laplace = None
         self._fresh = True
+        self._prior = None
+        if self.models and self.prior == "filter":
+            assert self.pose_prior is not None
+            self._prior = PriorFusion(self.pose_prior, self.models, motion=self.global_motion, regime=self.regime,
+                                      iterations=self.filter_iterations,
+                                      prior_precision=self.shift_regularisation * self._P[0])
         return self._weigh_and_report(observation, np.zeros(len(self.model_names)))
 
     def step(self, observation: Observation) -> Estimate:
@@ -679,6 +718,12 @@ class ParticleFilter:
                 pose, mu, a = self._refined(observation, chosen, pose, mu, a)
         else:
             pose, mu, a = (v[0] for v in self._model_means(wn, np.array([chosen])))
+        step = None
+        if self._prior is not None and observation.n_visible:
+            phases = {name: (float(np.dot(wn * (self._mid == k), self._mu)) if present[k] else float("nan"))
+                      for k, name in enumerate(self.model_names) if k}
+            step = self._filtered(observation, pose, decision, phases)
+            pose = step.pose
         joints = forward_kinematics(pose, self.shape)
         act = self._mid > 0
         latents = np.where(act[:, None] & (np.arange(self._q)[None, :] < self._q_of[self._mid][:, None]), self._a, np.nan)
@@ -701,12 +746,76 @@ class ParticleFilter:
             latent=a[: self._q_of[chosen]].copy() if chosen else np.zeros(0),
             decision=decision,
             particles=cloud,
+            prior_step=step,
         )
         if resample:
             self._resample(wn, mass)
         else:
             self._parents = np.arange(self.n_particles)
         return estimate
+
+    def _filtered(self, observation: Observation, pose: np.ndarray, decision, phases: dict[str, float]):
+        """One step of the learnt prior's filter on the estimate (``tracking.prior_fusion``).
+
+        The filter's data point x* is a least-squares keypoint fit with confidence-cubed weights
+        (as ``lm``'s free fit; the filter's variance factor calibrates their scale): from the
+        estimate and from the filter's prediction, ``filter_refine`` Gauss-Newton steps each, held
+        to their start with the mean shift's precision, and the fit with the lower keypoint cost
+        wins. The estimate alone, one step from the cloud's mean, is no data optimum (the variance
+        factor needs one) and often sits in another basin (a flipped finger) than the track;
+        the prediction continues the track as lm's free fit continues from its last solution.
+        """
+        assert self._prior is not None
+        vis = np.flatnonzero(observation.visible)
+        scale = np.repeat(observation.confidence[vis] ** 1.5 / self.sigma_px, 2)
+        z = observation.keypoints[vis].ravel()
+        P0 = self.shift_regularisation * self._P[0]
+
+        def linearize(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+            uv, J = projected_jacobian_local(x[None], self.camera, self.shape)
+            Jk = scale[:, None] * J[0][vis].reshape(-1, N_INCREMENT)
+            r = scale * (uv[0][vis].ravel() - z)
+            return Jk.T @ Jk, Jk.T @ r, float(r @ r)
+
+        starts = [pose]
+        if self._prior.started:
+            starts.append(self._prior.filter.predict(None)[0])
+        fits = [self._refine(start, linearize, P0) for start in starts]
+        best = min(fits, key=lambda f: f[4])
+        # A finger in a wrong basin (a flexion flip) misses its keypoints by far: restart it from
+        # the middle of its range, as lm's free fit does, and keep the lower keypoint cost.
+        uv = project_keypoints(best[1], self.camera, self.shape)[vis]
+        err = np.linalg.norm(uv - observation.keypoints[vis], axis=1)
+        far = vis[(err > self.restart_px) & (vis > 0)]
+        bad = np.unique((far - 1) // 4)
+        if bad.size:
+            x0 = best[1].copy()
+            idx = (4 * bad[:, None] + np.arange(4)).ravel()
+            x0[7 + idx] = 0.5 * (_ANGLE_LO[idx] + _ANGLE_HI[idx])
+            retry = self._refine(x0, linearize, P0)
+            if retry[4] < best[4]:
+                best = retry
+        _, x, H, g, rr = best
+        return self._prior.step(x, H, g, rr, scale.size, decided=decision.model, posterior=decision.posterior,
+                                phases=phases, linearize=lambda y: linearize(y)[:2])
+
+    def _refine(self, start: np.ndarray, linearize, P0: np.ndarray):
+        """(cost, pose, H, g, |r|^2) of the best of ``filter_refine`` damped Gauss-Newton steps from ``start``."""
+        x = start
+        H, g, rr = linearize(x)
+        best = (0.5 * rr, x, H, g, rr)
+        d = np.zeros(N_INCREMENT)
+        for _ in range(self.filter_refine):
+            A = H + np.diag(P0)
+            A[_DIAG, _DIAG] *= 1.0 + _GN_DAMPING
+            x = apply_increment(x, -np.linalg.solve(A, g + P0 * d))
+            x[7:] = np.clip(x[7:], _ANGLE_LO, _ANGLE_HI)
+            d = pose_difference(x, start)
+            H, g, rr = linearize(x)
+            cost = 0.5 * rr + 0.5 * float(np.sum(P0 * d * d))
+            if cost < best[0]:
+                best = (cost, x, H, g, rr)
+        return best
 
     def _resample(self, wn: np.ndarray, logmass: np.ndarray) -> None:
         """Systematic resampling within each model; every model with particles keeps ``model_floor`` N.

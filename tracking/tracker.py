@@ -19,6 +19,7 @@ from typing import Protocol
 
 import numpy as np
 
+from handreplay.tracking.angle_prior import FilterStep
 from handreplay.tracking.hand_model import N_FINGER_ANGLES, N_KEYPOINTS, N_POSE
 from handreplay.tracking.motion_model import MotionModel
 
@@ -127,7 +128,8 @@ class Estimate:
     ``pose`` (27,), ``joints`` (21, 3) metres in the camera frame and ``keypoints`` (21, 2)
     pixels are the estimate; ``model`` the model it comes from, with its ``phase`` (NaN when
     free) and ``latent`` (q,) (empty when free). ``particles`` is set by particle filters,
-    ``fits`` (model name -> ModelFit) by least-squares trackers.
+    ``fits`` (model name -> ModelFit) by least-squares trackers, ``prior_step`` by trackers that
+    filter under the learnt pose prior.
     """
 
     pose: np.ndarray
@@ -139,6 +141,8 @@ class Estimate:
     decision: Decision
     particles: ParticleCloud | None = None
     fits: Mapping[str, ModelFit] | None = None
+    prior_step: FilterStep | None = None
+    """The learnt prior's filter step of this frame (trackers with ``prior="filter"``): what smoothing needs."""
 
     def __post_init__(self) -> None:
         if np.shape(self.pose) != (N_POSE,) or np.shape(self.joints) != (N_KEYPOINTS, 3):

@@ -10,7 +10,7 @@ from handreplay.recorder.errors import InputError
 from handreplay.replay.evaluate import COLUMN_LABELS, TABLE_COLUMNS, aggregate, markdown_table, write_outputs
 from handreplay.replay.pipeline import BUNDLED_PRIORS, expand_mcaps
 from handreplay.replay.sweep import grid, sweep_with_bar
-from handreplay.tracking.trackers import DEFAULT_PARTICLES, TRACKERS
+from handreplay.tracking.trackers import DEFAULT_PARTICLES, MAIN_TRACKERS, TRACKERS
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -25,7 +25,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("recordings", nargs="+", type=Path, metavar="RECORDING", help="recordings (.mcap) or folders of them")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (runs/ and the tables)")
-    p.add_argument("--trackers", default=",".join(TRACKERS), metavar="T,T", help=f"default: {','.join(TRACKERS)}")
+    p.add_argument("--trackers", default=",".join(MAIN_TRACKERS), metavar="T,T",
+                   help=f"default: {','.join(MAIN_TRACKERS)}; also {', '.join(t for t in TRACKERS if t not in MAIN_TRACKERS)}")
     p.add_argument("--occlude", action="append", metavar="SPEC",
                    help="occlusion spec (repeatable; default: none, drop=0.2, drop=0.4, drop=0.6)")
     p.add_argument("--seeds", default="0", metavar="S,S", help="seeds (default: 0)")

@@ -1,0 +1,146 @@
+"""The learnt pose prior as the trackers use it: one ``PoseFilter`` step per frame, whatever the decision.
+
+Both trackers (``lm`` and ``pf``) end a frame with a keypoint fit x* of their own (lm: its
+free fit; pf: the decided model's mean-shift optimum) and hand it here with the fit's data
+term in Gauss-Newton form (``H = J^T J``, ``g = J^T r*`` over the visible keypoints, in the
+local increment of ``hand_model.apply_increment``). ``PriorFusion.step`` then
+
+1. updates the variance factor s^2 of the data term (``angle_prior.VarianceFactor``);
+2. picks the angles' regime (``regime``): ``"pooled"``, the prior learnt from every
+   training frame; ``"decided"``, the decided action's marginal at its phase while an
+   action is decided; ``"mixture"`` (default), the moment-matched mixture of the pooled
+   prior (weight: the free model's posterior) and every action's marginal at its phase
+   (weight: its posterior), so the switching posterior refines the prior instead of gating
+   it. An action's marginal at phase mu is its PPCA's N(m(mu), B(mu) B(mu)^T + sigma2 I)
+   (thesis eq. 3.12 with the latent prior N(0, I): the per-phase rows of C = W W^T + sigma2 I);
+3. runs one filter step (``angle_prior.PoseFilter``: predict, update with the fit's
+   quadratic, then ``iterations`` re-linearisations at the posterior through
+   ``linearize``), whose posterior pose is the tracker's estimate.
+
+The filter never feeds back into the trackers' own fits: lm's free fit stays lm-free's,
+and the switching evidence is the trackers' own, so the prior changes the estimate only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+
+import numpy as np
+
+from handreplay.tracking.angle_prior import FilterStep, PoseFilter, PosePrior, Regime, VarianceFactor, mixture_of
+from handreplay.tracking.hand_model import N_FINGER_ANGLES
+from handreplay.tracking.motion_model import MotionModel
+from handreplay.tracking.tracker import MODEL_FREE
+
+REGIMES = ("pooled", "decided", "mixture")
+MIN_WEIGHT = 1e-4
+"""Mixture components below this share of the posterior are left out: they would move its mean and
+covariance by less than this fraction of a component's, and the pooled prior alone has its transition
+precomputed (most free frames)."""
+
+
+def action_regime(model: MotionModel, phase: float) -> Regime:
+    """N(m(mu), B(mu) B(mu)^T + sigma2 I) of one action at phase ``phase`` (clipped to [0, 1])."""
+    mean, B = model.basis(np.array([min(max(float(phase), 0.0), 1.0)]))
+    return Regime(mean[0], B[0] @ B[0].T + model.sigma2 * np.eye(N_FINGER_ANGLES))
+
+
+class _ActionTables:
+    """Every action's mean and eigenposes stacked, (K, F, 20) and (K, F, 20, q_max), for one vectorised
+    evaluation of all their marginals per frame (the same interpolation as ``MotionModel.basis``)."""
+
+    def __init__(self, models: Mapping[str, MotionModel]) -> None:
+        ms = list(models.values())
+        F = max(m.n_frames for m in ms)
+        q = max(m.n_components for m in ms)
+        self.mean = np.zeros((len(ms), F, N_FINGER_ANGLES))
+        self.E = np.zeros((len(ms), F, N_FINGER_ANGLES, q))
+        for k, m in enumerate(ms):
+            self.mean[k, : m.n_frames] = m.mean
+            self.E[k, : m.n_frames, :, : m.n_components] = np.moveaxis(m.eigenposes, 0, -1)
+        self.n_frames = np.array([m.n_frames for m in ms])
+        self.sigma2 = np.array([m.sigma2 for m in ms])
+        self.rows = np.arange(len(ms))
+
+    def marginals(self, phases: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Means (K, 20) and covariances (K, 20, 20) of every action at its phase (K,)."""
+        s = np.clip(phases, 0.0, 1.0) * (self.n_frames - 1)
+        k = np.minimum(s.astype(np.int64), self.n_frames - 2)
+        t = (s - k)[:, None]
+        r = self.rows
+        mean = (1.0 - t) * self.mean[r, k] + t * self.mean[r, k + 1]
+        B = (1.0 - t[..., None]) * self.E[r, k] + t[..., None] * self.E[r, k + 1]
+        C = B @ np.swapaxes(B, 1, 2)
+        C[:, np.arange(N_FINGER_ANGLES), np.arange(N_FINGER_ANGLES)] += self.sigma2[:, None]
+        return mean, C
+
+
+class PriorFusion:
+    """Per-frame prior step of a tracker (module docstring).
+
+    ``prior_precision`` (26,): the fit's own prior precision on its increment (its
+    ``VarianceFactor`` counts the parameters the data determine next to it).
+    """
+
+    def __init__(self, prior: PosePrior, models: Mapping[str, MotionModel], *, motion: str = "random-walk",
+                 regime: str = "mixture", iterations: int = 1, prior_precision: np.ndarray) -> None:
+        if regime not in REGIMES:
+            raise ValueError(f"regime must be one of {', '.join(REGIMES)}, got {regime!r}")
+        if int(iterations) < 0:
+            raise ValueError(f"iterations must be >= 0, got {iterations!r}")
+        self.prior = prior
+        self.models = dict(models)
+        self.regime = regime
+        self.iterations = int(iterations)
+        self.filter = PoseFilter(prior, motion)
+        self._tables = _ActionTables(self.models) if self.models else None
+        self._precision = np.asarray(prior_precision, dtype=float)
+        self.reset()
+
+    def reset(self) -> None:
+        self.variance = VarianceFactor(self._precision)
+        self._started = False
+
+    @property
+    def started(self) -> bool:
+        return self._started
+
+    def regime_of(self, decided: str, posterior: Mapping[str, float] | None,
+                  phases: Mapping[str, float]) -> Regime | None:
+        """The angles' regime this frame (None: the pooled prior)."""
+        if self.regime == "pooled" or not self.models:
+            return None
+        if self.regime == "decided":
+            if decided == MODEL_FREE or decided not in phases or not np.isfinite(phases[decided]):
+                return None
+            return action_regime(self.models[decided], phases[decided])
+        if posterior is None:
+            return None
+        names = list(self.models)
+        phase = np.array([phases.get(name, np.nan) for name in names], dtype=float)
+        w = np.array([float(posterior.get(MODEL_FREE, 0.0))] + [float(posterior.get(n, 0.0)) for n in names])
+        w[1:] = np.where(np.isfinite(phase) & (w[1:] >= MIN_WEIGHT * w.sum()), w[1:], 0.0)
+        if w.sum() <= 0.0:
+            return None
+        if not np.any(w[1:]):
+            return None  # the pooled prior itself (its transition is computed once)
+        assert self._tables is not None
+        means, covs = self._tables.marginals(np.nan_to_num(phase))
+        pooled = self.prior.angles.regime()
+        return mixture_of(np.vstack([pooled.mean[None], means]), np.concatenate([pooled.cov[None], covs]), w)
+
+    def step(self, fit_pose: np.ndarray, H: np.ndarray, g: np.ndarray, rr: float, n_residuals: int, *,
+             decided: str = MODEL_FREE, posterior: Mapping[str, float] | None = None,
+             phases: Mapping[str, float] | None = None,
+             linearize: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None) -> FilterStep:
+        """One frame: the fit's pose (27,), data Hessian (26, 26), gradient (26,), |r*|^2 and residual count."""
+        s2 = self.variance.update(H, rr, n_residuals)
+        regime = self.regime_of(decided, posterior, phases or {})
+        if not self._started:
+            self._started = True
+            return self.filter.start(fit_pose, H, g, s2, regime)
+        iterations = self.iterations if linearize is not None else 0
+        return self.filter.step(fit_pose, H, g, s2, regime, linearize=linearize, iterations=iterations)
+
+
+__all__ = ["REGIMES", "PriorFusion", "action_regime"]
