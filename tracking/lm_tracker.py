@@ -335,12 +335,13 @@ class LMTracker:
         """One step of the learnt prior's filter on the free fit (``tracking.prior_fusion``)."""
         assert self._prior is not None and free.local_jac is not None
         J, r = free.local_jac, free.fun[: free.n_data]
-        vis, z, scale = self._weights(obs)
-        cache = _KeypointCache(self.camera, self.shape, vis)
 
         def linearize(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            Jk = scale[:, None] * cache.jacobian(pose)
-            rk = scale * (cache.pixels(pose) - z).ravel()
+            # only on the frames whose posterior lies far from the free fit (an iterated update)
+            vis, z, scale = self._weights(obs)
+            uv, Jl = projected_jacobian_local(pose[None], self.camera, self.shape)
+            Jk = scale[:, None] * Jl[0][vis].reshape(-1, N_INCREMENT)
+            rk = scale * (uv[0][vis] - z).ravel()
             return Jk.T @ Jk, Jk.T @ rk
 
         phases = {k: fits[k].phase for k in self.models}
