@@ -10,6 +10,7 @@ from handreplay.recorder.errors import InputError
 from handreplay.replay.evaluate import COLUMN_LABELS, TABLE_COLUMNS, aggregate, markdown_table, write_outputs
 from handreplay.replay.pipeline import BUNDLED_PRIORS, expand_mcaps
 from handreplay.replay.sweep import grid, sweep_with_bar
+from handreplay.tracking.supervisor import SHAPE_SOURCES
 from handreplay.tracking.trackers import DEFAULT_PARTICLES, TRACKERS
 
 
@@ -33,6 +34,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--particles", type=int, default=DEFAULT_PARTICLES, metavar="N",
                    help=f"particles of pf and pf-free (default: {DEFAULT_PARTICLES})")
     p.add_argument("--frames", metavar="A:B", help="replay frames A..B-1 of every recording")
+    p.add_argument("--shape", action="append", choices=SHAPE_SOURCES, metavar="SOURCE",
+                   help="hand shape: recording, default or estimate (repeatable: each is a row of the tables; "
+                        "default: as replay run decides per recording)")
+    p.add_argument("--no-recovery", action="store_true", help="do not detect and re-initialise lost tracks")
     p.add_argument("--jobs", type=int, default=1, metavar="N", help="worker processes (default: 1)")
     p.add_argument("--scheduler", metavar="tcp://HOST:8786",
                    help="run on this Dask distributed scheduler instead of local processes (extra 'cluster'; "
@@ -62,8 +67,9 @@ def run(args: argparse.Namespace) -> int:
     priors = args.priors or BUNDLED_PRIORS
     if args.priors is not None and not args.priors.is_file():
         raise InputError("no such priors file", args.priors)
-    jobs = grid(recordings, trackers, occlusions, _ints(args.seeds, "--seeds"), priors=priors,
-                particles=args.particles, frames=args.frames)
+    jobs = [job for shape in (args.shape or [None])
+            for job in grid(recordings, trackers, occlusions, _ints(args.seeds, "--seeds"), priors=priors,
+                            particles=args.particles, frames=args.frames, shape=shape, recovery=not args.no_recovery)]
     args.out.mkdir(parents=True, exist_ok=True)
     results = sweep_with_bar(jobs, args.out / "runs", workers=args.jobs, scheduler=args.scheduler,
                              timings=not args.no_timings, force=args.force, rrd=args.rrd)
