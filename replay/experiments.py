@@ -23,6 +23,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from handreplay.recorder.dataset import sha256_file
 from handreplay.recorder.errors import InputError
 from handreplay.replay.evaluate import (
@@ -39,6 +41,7 @@ from handreplay.replay.evaluate import (
 from handreplay.replay.pipeline import TrainSpec, train
 from handreplay.replay.provenance import code_version
 from handreplay.replay.sweep import Job, JobResult, grid, sweep_with_bar
+from handreplay.tracking.supervisor import SHAPE_SOURCES
 from handreplay.tracking.trackers import DEFAULT_PARTICLES, TRACKERS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,6 +67,11 @@ class Experiment:
     skipped: str | None = None
     spans: dict[str, tuple[int, int]] = field(default_factory=dict)
     """Recording name -> (first frame showing the whole hand, frame count)."""
+
+    def shapes(self, config: Mapping[str, Any]) -> list[str]:
+        """The hand shapes this experiment runs (the experiment's ``shapes``, else the file's); the first is the
+        one its targets are judged on."""
+        return list(self.spec.get("shapes", config["shapes"]))
 
     def frames_of(self, recording: Path) -> str | None:
         """``--frames`` of one recording: the experiment's length of frames from the first whole-hand frame.
@@ -146,9 +154,11 @@ def run_experiments(spec: ExperimentsSpec, log: Callable[[str], None] = lambda t
     for exp in prepared:
         if exp.skipped is not None:
             continue
-        for recording in exp.recordings:
-            jobs += grid([recording], config["trackers"], config["occlusions"], config["seeds"], priors=exp.priors,
-                         particles=config["particles"], frames=exp.frames_of(recording), group=exp.name)
+        for shape in exp.shapes(config):
+            for recording in exp.recordings:
+                jobs += grid([recording], config["trackers"], config["occlusions"], config["seeds"], priors=exp.priors,
+                             particles=config["particles"], frames=exp.frames_of(recording), group=exp.name,
+                             shape=shape)
     where = f"on {spec.scheduler}" if spec.scheduler else f"{spec.jobs} workers"
     log(f"{len(jobs)} runs over {sum(len(e.recordings) for e in prepared if e.skipped is None)} recordings, {where}")
     t_sweep = time.perf_counter()
@@ -187,6 +197,10 @@ def load_config(path: Path, *, quick: bool = False) -> dict[str, Any]:
     config.setdefault("occlusions", ["none"])
     config.setdefault("persistent", [])
     config.setdefault("title", "Experiments")
+    config.setdefault("shapes", ["recording"])
+    for shapes in [config["shapes"], *(e["shapes"] for e in config.get("experiment", []) if "shapes" in e)]:
+        if not shapes or any(s not in SHAPE_SOURCES for s in shapes):
+            raise InputError(f"shapes must be a non-empty list of {', '.join(SHAPE_SOURCES)}, got {shapes!r}", path)
     if not config.get("experiment"):
         raise InputError("no [[experiment]] tables", path)
     names = [e.get("name") for e in config["experiment"]]
@@ -416,6 +430,9 @@ class Report:
             "",
             (f"- Trackers: {', '.join(c['trackers'])} ({c['particles']} particles for pf and pf-free); seeds "
             f"{', '.join(map(str, c['seeds']))}; every tracker sees the same occlusion for a seed."),
+            (f"- Hand shapes: {', '.join(f'`{x}`' for x in c['shapes'])} (`recording`: the recording's true shape, "
+             "an oracle; `estimate`: from the keypoints, as a user without a measured hand gets it; the first is "
+             "the one the targets are judged on; an experiment may set its own)."),
             (f"- Occlusion specs (tracking/occlusion.py): {', '.join(f'`{o}`' for o in c['occlusions'])}; persistent: "
             f"{', '.join(f'`{o}`' for o in c['persistent'])}."),
             (f"- {n_runs} runs ({self.runs_ran} run by this invocation, the others reused); sweep wall time "
@@ -426,9 +443,15 @@ class Report:
             "",
         ]
 
-    def _value(self, group: str, tracker: str, occlusions: Sequence[str], metric: str) -> float:
-        """Mean over ``occlusions`` of the seed-averaged figure of ``tracker`` in experiment ``group``."""
-        rows = [r for r in self._group(group) if r.info["tracker"] == tracker and r.info["occlusion"] in occlusions]
+    def _primary_shape(self, group: str) -> str:
+        return next(e for e in self.prepared if e.name == group).shapes(self.config)[0]
+
+    def _value(self, group: str, tracker: str, occlusions: Sequence[str], metric: str, shape: str | None = None) -> float:
+        """Mean over ``occlusions`` of the seed-averaged figure of ``tracker`` in experiment ``group``, with hand
+        shape ``shape`` (default: the experiment's first, the one its targets are judged on)."""
+        shape = shape or self._primary_shape(group)
+        rows = [r for r in self._group(group) if r.info["tracker"] == tracker and r.info["occlusion"] in occlusions
+                and r.info.get("shape", "recording") == shape]
         values = [rec[metric] for rec in aggregate(rows, ("occlusion",))]
         values = [v for v in values if math.isfinite(v)]
         return sum(values) / len(values) if values else float("nan")
@@ -456,8 +479,50 @@ class Report:
         for exp in self.prepared:
             if exp.skipped is None and exp.spec.get("free_motion"):
                 lines += self._free_motion_rows(exp)
-        return lines + ["", ("Changes are relative to lm-free under the same occlusion specs and seeds "
-                        "(persistent: mean over the persistent specs)."), ""]
+        return lines + ["", ("Changes are relative to lm-free under the same occlusion specs, seeds and hand shape "
+                        "(persistent: mean over the persistent specs); each experiment's targets use its first "
+                        "hand shape."), ""] + self._shape_targets(with_truth)
+
+    def _per_run(self, group: str, tracker: str, shape: str, metric: str) -> list[float]:
+        """The metric of every run without occlusion of ``tracker`` with ``shape`` in ``group`` (all seeds)."""
+        return [r.values[metric] for r in self._group(group) if r.info["tracker"] == tracker
+                and r.info["occlusion"] == "none" and r.info.get("shape", "recording") == shape
+                and math.isfinite(r.values[metric])]
+
+    def _shape_targets(self, experiments: Sequence[Experiment]) -> list[str]:
+        """Issue 17's targets: estimated against true shape (median over runs without occlusion), lost tracks."""
+        lines = ["## Hand shape estimated from the keypoints, and lost tracks", "",
+                 ("Runs without occlusion. Median over the runs (sequences and seeds) of each run's wrist-aligned "
+                  "(WA) and Procrustes-aligned (PA) error; targets: estimated shape within 1.3x (WA) and 1.2x "
+                  "(PA) of the true shape's, no lost track (WA above 30 mm for 10 frames or more, docs/METRICS.md). "
+                  "The estimated shape's hand length is the shape model's prior median: one camera cannot see a "
+                  "hand's size (tracking/shape_model.py), so its WA error carries the size error, PA does not."), "",
+                 "| experiment | tracker | WA true | WA estimated | ratio | PA true | PA estimated | ratio | "
+                 "lost true | lost estimated | reached |",
+                 "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+        shown = False
+        for exp in experiments:
+            if not {"estimate", "recording"} <= set(exp.shapes(self.config)):
+                continue
+            for tracker in self.config["trackers"]:
+                cells, ok = [], []
+                for metric, limit in (("wa_mpjpe_mm", 1.3), ("pa_mpjpe_mm", 1.2)):
+                    true = self._per_run(exp.name, tracker, "recording", metric)
+                    est = self._per_run(exp.name, tracker, "estimate", metric)
+                    if not true or not est:
+                        cells += ["-", "-", "-"]
+                        continue
+                    a, b = float(np.median(true)), float(np.median(est))
+                    cells += [f"{a:.1f} mm", f"{b:.1f} mm", f"{b / a:.2f}x"]
+                    ok.append(b / a <= limit)
+                for shape in ("recording", "estimate"):
+                    lost = self._per_run(exp.name, tracker, shape, "lost_tracks")
+                    cells.append(f"{int(sum(lost))}/{len(lost)}" if lost else "-")
+                    ok.append(bool(lost) and sum(lost) == 0)
+                shown = True
+                lines.append(f"| {exp.name} | {tracker} | " + " | ".join(cells)
+                             + f" | {'yes' if all(ok) else 'no'} |")
+        return lines + [""] if shown else []
 
     def _recognition_row(self, exp: Experiment) -> str:
         required = float(exp.spec.get("recognition_target", 0.9))
@@ -497,8 +562,9 @@ class Report:
         if exp.skipped is not None:
             return lines + [f"Not run: {exp.skipped}.", ""]
         rows = self._group(exp.name)
-        n_frames = sum(r.info["frames"] for r in rows if r.info["tracker"] == rows[0].info["tracker"]
-                       and r.info["occlusion"] == rows[0].info["occlusion"] and r.info["seed"] == rows[0].info["seed"])
+        first = rows[0].info
+        n_frames = sum(r.info["frames"] for r in rows if all(r.info.get(k) == first.get(k)
+                                                            for k in ("tracker", "occlusion", "seed", "shape")))
         lines += [f"{len(exp.recordings)} recording(s), {n_frames} frames per configuration"
                   + (f" (frames {exp.frames})" if exp.frames else "") + f"; {len(rows)} runs.", ""]
         records = aggregate(rows)

@@ -109,6 +109,34 @@ data = "nowhere"
     assert (docs / "results" / "synthetic_runs.csv").read_bytes() == csv
 
 
+def test_experiments_with_two_hand_shapes_judge_the_first_and_compare_them(tmp_path: Path, fake: None) -> None:  # noqa: F811
+    toml = tmp_path / "e.toml"
+    toml.write_text(f"""
+title = "shapes"
+trackers = ["lm-free"]
+seeds = [0]
+occlusions = ["none"]
+shapes = ["estimate", "recording"]
+
+[[experiment]]
+name = "synthetic"
+recordings = ["{DEMO.relative_to(ROOT)}"]
+priors = "recordings/priors.npz"
+frames = "0:20"
+""")
+    docs = tmp_path / "docs"
+    argv = ["experiments", str(toml), "--cache", str(tmp_path / "cache"), "--docs", str(docs), "--jobs", "1"]
+    assert replay_main(argv) == 0
+    text = (docs / "RESULTS.md").read_text()
+    assert "## Hand shape estimated from the keypoints, and lost tracks" in text
+    assert "| synthetic | lm-free |" in text
+    assert "| lm-free | estimate | none |" in text and "| lm-free | recording | none |" in text
+    runs = (docs / "results" / "synthetic_runs.csv").read_text().splitlines()
+    assert len(runs) == 1 + 2 and "shape" in runs[0].split(",")
+    toml.write_text(toml.read_text().replace('shapes = ["estimate", "recording"]', 'shapes = ["guess"]'))
+    assert replay_main(argv) == 2
+
+
 def test_a_worker_with_other_priors_at_the_planned_path_refuses_the_job(tmp_path: Path, fake: None) -> None:  # noqa: F811
     # Jobs name the priors by path and carry their sha256 from where the grid was made (docs/API.md):
     # a worker that finds another file at that path must not track with it.
