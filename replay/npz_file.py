@@ -3,7 +3,7 @@
 The layout of the priors file and the shape-model file: a zip archive in numpy's ``.npz`` layout,
 readable with ``numpy.load(path, allow_pickle=False)``; ``metadata`` is a 0-d unicode array holding
 JSON. Members are written one by one with a fixed timestamp and permissions, in the given order, so
-identical content gives identical bytes; files go through a temporary file and ``os.replace``.
+identical content gives identical bytes; files go through ``recorder.atomic`` (complete or absent).
 """
 
 from __future__ import annotations
@@ -12,15 +12,15 @@ import io
 import json
 import os
 import zipfile
-import zlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from handreplay.recorder.atomic import atomic_path
+from handreplay.recorder.atomic import write_file
 from handreplay.recorder.errors import InputError
+from handreplay.recorder.npz_reader import NpzArchive
 
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 
@@ -42,31 +42,19 @@ def npz_bytes(metadata: dict[str, Any], arrays: Sequence[tuple[str, np.ndarray]]
 
 
 def write_npz(path: str | os.PathLike[str], data: bytes, *, what: str, overwrite: bool = False) -> None:
-    """Write archive bytes atomically; ``InputError`` if ``path`` exists and not ``overwrite``."""
-    with atomic_path(path, overwrite=overwrite, what=what) as tmp:
-        try:
-            tmp.write_bytes(data)
-        except OSError as error:
-            raise InputError(f"cannot write: {error.strerror or error}", path) from None
+    """Write archive bytes atomically; ``InputError`` if ``path`` exists and not ``overwrite``, or cannot be written."""
+    write_file(path, data, overwrite=overwrite, what=what)
 
 
 def read_npz(path: str | os.PathLike[str], *, what: str) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """(metadata, arrays) of an archive; every problem is an ``InputError`` naming the file and ``what`` it should be."""
+    """(metadata, arrays) of an archive; every problem is an ``InputError`` naming the file and ``what`` it should be.
+
+    Read through ``recorder.npz_reader.NpzArchive``: every member is checked (not encrypted, a known
+    compression, a ``.npy`` header without objects, declared sizes within the caps and the archive)
+    before a byte of it is read; nothing is unpickled."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"no such {what}" if not path.exists() else "not a file", path)
-    try:
-        with open(path, "rb") as f:
-            magic = f.read(4)
-    except OSError as error:
-        raise InputError(f"cannot read: {error.strerror}", path) from None
-    if magic != b"PK\x03\x04":  # np.load would take anything else for a bare array or a pickle
-        raise InputError(f"not a {what} (not a zip archive)", path)
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            arrays = {key: npz[key] for key in npz.files}
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, KeyError) as error:
-        raise InputError(f"not a readable {what} ({type(error).__name__}: {error})", path) from None
+    with NpzArchive(path, what=what) as archive:
+        arrays = {key: archive[key] for key in archive}
     raw = arrays.pop("metadata", None)
     if raw is None or raw.shape != () or raw.dtype.kind != "U":
         raise InputError(f"not a {what} (no JSON metadata entry)", path)
