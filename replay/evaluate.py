@@ -20,12 +20,14 @@ from typing import Any
 
 import numpy as np
 
+from handreplay.recorder.atomic import write_file
 from handreplay.recorder.dataset import sha256_file
 from handreplay.recorder.errors import InputError
 from handreplay.recorder.mcap_io import read_recording
 from handreplay.recorder.recording import Recording
 from handreplay.replay.run_io import Run, read_run
 from handreplay.tracking.hand_model import forward_kinematics
+from handreplay.tracking.keypoint_fit import MIN_START_KEYPOINTS
 from handreplay.tracking.metrics import (
     FREE,
     confusion_counts,
@@ -35,8 +37,10 @@ from handreplay.tracking.metrics import (
     execution_labels,
     joint_errors,
     late_execution_mask,
+    lost_frames,
     masked_mean,
     pixel_errors,
+    procrustes_errors,
     switching_latencies,
     wrist_aligned_errors,
 )
@@ -44,6 +48,10 @@ from handreplay.tracking.metrics import (
 METRICS: dict[str, str] = {
     "mpjpe_mm": "3D error, all 21 keypoints (mm)",
     "wa_mpjpe_mm": "wrist-aligned 3D error, keypoints 1-20 (mm)",
+    "pa_mpjpe_mm": "Procrustes-aligned 3D error (scale, rotation, translation removed), all 21 keypoints (mm)",
+    "lost_frames": "share of frames inside a lost track (WA error above 30 mm for 10 or more frames)",
+    "lost_tracks": "share of runs (sequences) that lose the track at least once",
+    "recoveries": "lost tracks detected and re-initialised, per run",
     "occ_mpjpe_mm": "3D error, occluded keypoints (mm)",
     "occ_wa_mpjpe_mm": "wrist-aligned 3D error, occluded keypoints 1-20 (mm)",
     "vis_wa_mpjpe_mm": "wrist-aligned 3D error, visible keypoints 1-20 (mm)",
@@ -208,6 +216,11 @@ def evaluate_run(run: Run, recording: Recording, name: str = "recording") -> Run
         m["px"] = masked_mean(px)
         m["occ_px"] = masked_mean(px, occluded)
         wa_frame = wa[:, 1:].mean(axis=1)
+        m["pa_mpjpe_mm"] = masked_mean(1000.0 * procrustes_errors(run.joints, truth))
+        # Frames where the recording shows less than a hand to start from (out of the image) break a run.
+        lost = lost_frames(wa_frame, observed.sum(axis=1) >= MIN_START_KEYPOINTS)
+        m["lost_frames"] = masked_mean(lost)
+        m["lost_tracks"] = (float(lost.any()), 1)
         occ_mask = occluded & fingers
         with np.errstate(invalid="ignore"):
             occ_frame = np.where(occ_mask.any(axis=1), (wa * occ_mask).sum(axis=1) / occ_mask.sum(axis=1), np.nan)
@@ -234,6 +247,7 @@ def evaluate_run(run: Run, recording: Recording, name: str = "recording") -> Run
                               len(per_execution))
         m["late_action_acc"] = masked_mean(correct, late_execution_mask(labels))
     m["occluded_share"] = masked_mean(occluded, observed)
+    m["recoveries"] = (float(len(run.recoveries)), 1)
     seconds = float(np.sum(run.compute_seconds))
     if seconds > 0:
         m["ms_per_frame"] = (1000.0 * seconds / T, T)
@@ -247,6 +261,7 @@ def evaluate_run(run: Run, recording: Recording, name: str = "recording") -> Run
         "tracker": lineage.get("tracker"),
         "recording": name,
         "subject": (lineage.get("input") or {}).get("subject"),
+        "shape": (lineage.get("shape") or {}).get("source", "recording"),
         "occlusion": occlusion.get("spec", "none"),
         "drop": float(occlusion.get("drop") or 0.0),
         "seed": lineage.get("seed"),
@@ -280,7 +295,7 @@ def _project(recording: Recording, joints: np.ndarray) -> np.ndarray:
 
 # -- pooling and tables
 
-GROUP_KEYS = ("tracker", "occlusion")
+GROUP_KEYS = ("tracker", "shape", "occlusion")
 """Default grouping of ``aggregate``: one row per tracker and occlusion spec."""
 
 
@@ -359,7 +374,13 @@ def markdown_table(records: Sequence[Mapping[str, Any]], columns: Sequence[str],
         cells = []
         for c in columns:
             value = r.get(c)
-            if c in METRICS:
+            if c == "lost_tracks" and value is not None and math.isfinite(value):
+                # As a count of the group's runs of one seed: "2/75" (averaged over seeds).
+                per_seed = r.get("runs", 0) / max(r.get("seeds", 1), 1)
+                count = value * per_seed
+                cells.append(f"{count:.0f}/{per_seed:.0f}" if abs(count - round(count)) < 1e-9 else
+                             f"{count:.1f}/{per_seed:.0f}")
+            elif c in METRICS:
                 cells.append(format_value(c, value, r.get(f"{c}_std"), r.get("seeds", 1), digits))
             else:
                 cells.append(str(value))
@@ -368,7 +389,7 @@ def markdown_table(records: Sequence[Mapping[str, Any]], columns: Sequence[str],
 
 
 SHARE_METRICS = ("decision_acc", "action_acc", "free_acc", "action_decided", "detected", "occluded_share",
-                 "execution_acc", "late_action_acc")
+                 "execution_acc", "late_action_acc", "lost_frames")
 
 
 def format_value(metric: str, value: float | None, std: float | None = None, seeds: int = 1, digits: int = 1) -> str:
@@ -386,16 +407,17 @@ def format_value(metric: str, value: float | None, std: float | None = None, see
 
 # -- evaluating files, and the tables and plots of ``replay eval`` and ``replay sweep``
 
-TABLE_COLUMNS = ("tracker", "occlusion", "seeds", "runs", "wa_mpjpe_mm", "occ_wa_mpjpe_mm", "mpjpe_mm", "px",
-                 "occ_px", "angle_deg", "action_acc", "late_action_acc", "execution_acc", "free_acc", "action_decided",
-                 "latency_frames", "ms_per_frame")
+TABLE_COLUMNS = ("tracker", "shape", "occlusion", "seeds", "runs", "wa_mpjpe_mm", "occ_wa_mpjpe_mm", "pa_mpjpe_mm",
+                 "mpjpe_mm", "px", "occ_px", "angle_deg", "lost_tracks", "action_acc", "late_action_acc", "execution_acc",
+                 "free_acc", "action_decided", "latency_frames", "ms_per_frame")
 COLUMN_LABELS = {
     "wa_mpjpe_mm": "WA-MPJPE mm", "occ_wa_mpjpe_mm": "occluded WA-MPJPE mm", "mpjpe_mm": "MPJPE mm",
     "px": "2D px", "occ_px": "occluded 2D px", "obs_px": "2D px (observed)", "angle_deg": "angle deg",
     "action_acc": "action frames right", "free_acc": "free frames right", "action_decided": "frames in an action",
     "latency_frames": "latency frames", "ms_per_frame": "frames/s", "decision_acc": "frames right",
-    "detected": "executions detected", "execution_acc": "executions right",
-    "late_action_acc": "late action frames right",
+    "execution_acc": "executions right", "late_action_acc": "late action frames right",
+    "detected": "executions detected", "pa_mpjpe_mm": "PA-MPJPE mm", "lost_tracks": "lost tracks",
+    "lost_frames": "frames lost", "recoveries": "recoveries",
 }
 
 
@@ -430,20 +452,24 @@ def evaluate(paths: Iterable[str | os.PathLike[str]], recordings_dir: Path | Non
 
 
 def write_outputs(rows: Sequence[RunMetrics], out: Path, *, sequence: str | None = None,
-                  prefix: str = "") -> list[Path]:
-    """summary.md/.csv, runs.csv and the three plots of ``rows`` into ``out``; the paths written."""
+                  prefix: str = "", notes: list[str] | None = None) -> list[Path]:
+    """summary.md/.csv, runs.csv and the three plots of ``rows`` into ``out``; the paths written.
+
+    ``notes`` receives a line for every run a plot leaves out, saying why."""
     records = aggregate(rows)
     written = [out / f"{prefix}summary.md", out / f"{prefix}summary.csv", out / f"{prefix}runs.csv"]
-    written[0].write_text(markdown_table(records, TABLE_COLUMNS, COLUMN_LABELS) + "\n")
-    written[1].write_text(table_csv(records))
-    written[2].write_text(runs_csv(rows))
-    written += write_plots(rows, out, sequence=sequence, prefix=prefix)
+    texts = [markdown_table(records, TABLE_COLUMNS, COLUMN_LABELS) + "\n", table_csv(records), runs_csv(rows)]
+    for path, text in zip(written, texts):  # complete or absent, as every output (recorder.atomic)
+        write_file(path, text.encode(), overwrite=True, what="report file")
+    written += write_plots(rows, out, sequence=sequence, prefix=prefix, notes=notes)
     return written
 
 
 def write_plots(rows: Sequence[RunMetrics], out: Path, *, sequence: str | None = None, occlusion: str | None = None,
-                seed: int | None = None, prefix: str = "", title: str = "") -> list[Path]:
-    """The error-vs-occlusion, error-over-time and confusion plots that ``rows`` allow; the paths written."""
+                seed: int | None = None, prefix: str = "", title: str = "", notes: list[str] | None = None) -> list[Path]:
+    """The error-vs-occlusion, error-over-time and confusion plots that ``rows`` allow; the paths written.
+
+    ``notes`` receives a line for every run the error-over-time plot leaves out, saying why."""
     from handreplay.replay import plots  # matplotlib only when plotting
 
     written: list[Path] = []
@@ -452,14 +478,20 @@ def write_plots(rows: Sequence[RunMetrics], out: Path, *, sequence: str | None =
         path = out / f"{prefix}error_vs_occlusion.png"
         plots.error_vs_occlusion(aggregate(drops, ("tracker", "occlusion", "drop")), path, title=title)
         written.append(path)
-    chosen = sequence_runs(rows, sequence, occlusion, seed)
+    chosen, left_out = sequence_runs(rows, sequence, occlusion, seed)
     classes = _classes(rows)
     if chosen:
         first = next(iter(chosen.values())).info
         path = out / f"{prefix}error_over_time.png"
+        conditions = {(r.info["occlusion"], r.info["seed"]) for r in chosen.values()}
+        where = f", occlusion {first['occlusion']}, seed {first['seed']}" if len(conditions) == 1 else ""
         plots.error_over_time({t: r.series for t, r in chosen.items()}, path, classes=classes,
-                              title=title or f"{first['recording']}, occlusion {first['occlusion']}, seed {first['seed']}")
+                              title=title or f"{first['recording']}{where}")
         written.append(path)
+        if notes is not None and left_out:
+            more = f"; and {len(left_out) - 4} more" if len(left_out) > 4 else ""
+            notes.append(f"{path.name} shows {len(chosen)} of {len(chosen) + len(left_out)} runs; left out: "
+                         + "; ".join(left_out[:4]) + more)
     counts = confusion_by_tracker(rows, classes)
     if counts:
         path = out / f"{prefix}confusion.png"
@@ -481,17 +513,44 @@ def _classes(rows: Sequence[RunMetrics]) -> list[str]:
     return free_first(dict.fromkeys(names))
 
 
+MAX_TIME_SERIES = 8
+"""Runs one error-over-time plot draws at most; beyond, one run per tracker of one occlusion and seed."""
+
+
 def sequence_runs(rows: Sequence[RunMetrics], sequence: str | None = None, occlusion: str | None = None,
-                  seed: int | None = None) -> dict[str, RunMetrics]:
-    """One run per tracker of one recording, occlusion spec and seed (each defaults to the first row's)."""
+                  seed: int | None = None) -> tuple[dict[str, RunMetrics], list[str]]:
+    """The runs of one recording for the error-over-time plot, by line label, and why the others are not.
+
+    Every run of the recording (the first row's unless ``sequence`` names one) when there are at most
+    ``MAX_TIME_SERIES`` and no occlusion or seed is asked for; else one run per tracker of one occlusion
+    spec and seed (each defaults to the first row's). Lines are labelled by tracker, with the occlusion
+    and seed where two runs share a tracker."""
     candidates = [r for r in rows if (sequence is None or r.info["recording"] == sequence)
                   and (occlusion is None or r.info["occlusion"] == occlusion) and (seed is None or r.info["seed"] == seed)]
     if not candidates:
         raise InputError(f"no evaluated run is of recording {sequence or 'any'}, occlusion {occlusion or 'any'}, "
                          f"seed {'any' if seed is None else seed}")
     first = candidates[0].info
-    return {r.info["tracker"]: r for r in candidates
-            if all(r.info[k] == first[k] for k in ("recording", "occlusion", "seed", "group"))}
+    same = [r for r in candidates if r.info["recording"] == first["recording"] and r.info["group"] == first["group"]]
+    if occlusion is not None or seed is not None or len(same) > MAX_TIME_SERIES:
+        by_tracker: dict[str, RunMetrics] = {}
+        for r in same:
+            if r.info["occlusion"] == first["occlusion"] and r.info["seed"] == first["seed"]:
+                by_tracker.setdefault(r.info["tracker"], r)
+        same = list(by_tracker.values())
+    trackers = [r.info["tracker"] for r in same]
+    chosen = {(r.info["tracker"] if trackers.count(r.info["tracker"]) == 1 else
+               f"{r.info['tracker']} ({r.info['occlusion']}, seed {r.info['seed']})"): r for r in same}
+    kept = {id(r) for r in same}
+    left_out = []
+    for r in rows:
+        if id(r) in kept:
+            continue
+        why = ("another recording" if r.info["recording"] != first["recording"] else
+               "another experiment" if r.info["group"] != first["group"] else
+               f"not occlusion {first['occlusion']}, seed {first['seed']}")
+        left_out.append(f"{r.info['tracker']} on {r.info['recording']} ({r.info['occlusion']}, seed {r.info['seed']}): {why}")
+    return chosen, left_out
 
 
 def confusion_by_tracker(rows: Sequence[RunMetrics], classes: Sequence[str]) -> dict[str, object]:

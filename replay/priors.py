@@ -26,11 +26,8 @@ file in the same directory and ``os.replace``.
 
 from __future__ import annotations
 
-import io
 import json
 import os
-import zipfile
-import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,9 +35,10 @@ from typing import Any
 
 import numpy as np
 
-from handreplay.recorder.atomic import atomic_path
 from handreplay.recorder.errors import InputError
+from handreplay.replay.npz_file import npz_bytes, write_npz
 from handreplay.recorder.recording import FREE_LABEL, Recording
+from handreplay.recorder.npz_reader import NpzArchive
 from handreplay.tracking.alignment import DEFAULT_KEY_PHASES, DEFAULT_N_FRAMES, align_executions, frame_phases
 from handreplay.tracking.angle_prior import LearntPrior, PosePrior, learn_pose_prior, mahalanobis_per_dim
 from handreplay.tracking.hand_model import N_FINGER_ANGLES, N_POSE
@@ -63,7 +61,6 @@ N_ANGLES = N_FINGER_ANGLES
 MAX_FRAMES = 200
 """Most aligned frames per execution (``--frames``): the EM's cost grows with its square."""
 KEY_RULE_GIVEN = "given key frames; missing ones by DTW to the mean of the annotated executions"
-_ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 
 
 @dataclass(frozen=True)
@@ -404,8 +401,7 @@ def priors_bytes(priors: Priors) -> bytes:
         "heldout_loglik": {str(q): v for q, v in sorted(pose.heldout_loglik.items())},
         "calibration": priors.calibration,
     }
-    arrays: list[tuple[str, np.ndarray]] = [("metadata", np.array(json.dumps(meta, sort_keys=True, allow_nan=False)))]
-    arrays += [
+    arrays: list[tuple[str, np.ndarray]] = [
         ("pose_mean", np.ascontiguousarray(pose.mean, dtype="<f8")),
         ("pose_W", np.ascontiguousarray(pose.W, dtype="<f8")),
         ("pose_change_cov", np.ascontiguousarray(pose.change_cov, dtype="<f8")),
@@ -418,17 +414,7 @@ def priors_bytes(priors: Priors) -> bytes:
             (f"action{i}_eigenposes", np.ascontiguousarray(a.model.eigenposes, dtype="<f8")),
             (f"action{i}_explained_variance", np.ascontiguousarray(a.explained_variance, dtype="<f8")),
         ]
-    buffer = io.BytesIO()
-    with zipfile.ZipFile(buffer, "w") as archive:
-        for key, array in arrays:
-            member = io.BytesIO()
-            np.lib.format.write_array(member, array, allow_pickle=False)
-            info = zipfile.ZipInfo(f"{key}.npy", date_time=_ZIP_DATE)
-            info.compress_type = zipfile.ZIP_DEFLATED
-            info.create_system = 3
-            info.external_attr = 0o644 << 16
-            archive.writestr(info, member.getvalue(), compresslevel=6)
-    return buffer.getvalue()
+    return npz_bytes(meta, arrays)
 
 
 def save_priors(path: str | os.PathLike[str], priors: Priors, *, overwrite: bool = False) -> None:
@@ -448,12 +434,7 @@ def save_priors(path: str | os.PathLike[str], priors: Priors, *, overwrite: bool
     InputError
         If ``path`` exists and not ``overwrite``, or cannot be written.
     """
-    data = priors_bytes(priors)
-    with atomic_path(path, overwrite=overwrite, what="priors file") as tmp:
-        try:
-            tmp.write_bytes(data)
-        except OSError as error:
-            raise InputError(f"cannot write: {error.strerror or error}", path) from None
+    write_npz(path, priors_bytes(priors), what="priors file", overwrite=overwrite)
 
 
 def load_priors(path: str | os.PathLike[str]) -> Priors:
@@ -472,31 +453,12 @@ def load_priors(path: str | os.PathLike[str]) -> Priors:
     Raises
     ------
     InputError
-        For every problem (missing, not an .npz, pickled data, wrong arrays), naming the file.
+        For every problem (missing, not an .npz, pickled data, wrong arrays), naming the file. Only
+        the members the format names are read, each checked before it is (``recorder.npz_reader``).
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputError("no such priors file" if not path.exists() else "not a file", path)
-    try:
-        with open(path, "rb") as f:
-            magic = f.read(4)
-    except OSError as error:
-        raise InputError(f"cannot read: {error.strerror}", path) from None
-    if magic == b"\x93NUM":
-        raise InputError("not a priors file (a bare .npy array, expected an .npz archive)", path)
-    if magic != b"PK\x03\x04":  # np.load would take anything else for a pickle
-        raise InputError("not a priors .npz file (not a zip archive)", path)
-    try:
-        loaded = np.load(path, allow_pickle=False)
-        if not isinstance(loaded, np.lib.npyio.NpzFile):
-            raise InputError("not a priors file (a bare .npy array, expected an .npz archive)", path)
-        with loaded as npz:
-            arrays = {key: npz[key] for key in npz.files}
-    except InputError:
-        raise
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, KeyError) as error:
-        raise InputError(f"not a readable priors file ({type(error).__name__}: {error})", path) from None
-    return _parse(arrays, path)
+    with NpzArchive(path, what="priors file") as arrays:
+        return _parse(arrays, path)
 
 
 def _parse(arrays: Mapping[str, np.ndarray], path: Path) -> Priors:
@@ -642,15 +604,23 @@ def summary_lines(priors: Priors, *, max_training: int | None = None) -> list[st
                      + _range(cal["pooled"]) + ("; per-action phase marginals " + _range(cal["actions"])
                                                 if cal.get("actions") else ""))
     lines.append(f"training set: {len(priors.training)} recording(s)")
-    shown = priors.training if max_training is None else priors.training[:max_training]
+
+    def where(t: dict[str, Any]) -> str:
+        dataset = t.get("dataset")
+        return str(dataset.get("path")) if isinstance(dataset, dict) and dataset.get("path") else str(t.get("name", "?"))
+
+    # Listed by path (the dataset's, else the file name), as a reader looks for them; stored in sha256 order.
+    ordered = sorted(priors.training, key=where)
+    shown = ordered if max_training is None else ordered[:max_training]
     versions = sorted({d["version"] for t in priors.training if isinstance(d := t.get("dataset"), dict)
                        and isinstance(d.get("version"), str)})
     if versions:
         lines.append("dataset version(s): " + ", ".join(versions))
     for t in shown:
         dataset = t.get("dataset")
-        where = f"  [dataset {str(dataset.get('version'))[:12]}: {dataset.get('path')}]" if isinstance(dataset, dict) else ""
-        lines.append(f"  {t.get('sha256', '?')}  {t.get('name', '?')}  ({t.get('subject', '?')}, {t.get('executions', '?')} executions){where}")
+        version = f", dataset {str(dataset.get('version'))[:12]}" if isinstance(dataset, dict) else ""
+        lines.append(f"  {where(t)}  ({t.get('subject', '?')}, {t.get('executions', '?')} executions{version})  "
+                     f"sha256 {t.get('sha256', '?')}")
     if len(shown) < len(priors.training):
         lines.append(f"  ... {len(priors.training) - len(shown)} more")
     return lines

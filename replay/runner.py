@@ -14,7 +14,7 @@ from __future__ import annotations
 import hashlib
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -73,6 +73,9 @@ def run_id(lineage: dict[str, Any]) -> str:
     core = {k: lineage.get(k) for k in keys}
     core["input"] = lineage["input"]["sha256"]
     core["priors"] = (lineage.get("priors") or {}).get("sha256")
+    model = (lineage.get("shape") or {}).get("model")
+    if model:  # only where a shape model is used, so that other runs keep their ids
+        core["shape_model"] = model.get("sha256")
     return hashlib.sha256(canonical_json(core).encode()).hexdigest()[:16]
 
 
@@ -90,8 +93,22 @@ class Summary:
     sums: dict[str, list[float]] = field(default_factory=dict)
     """Per error: [sum, count]."""
     wall_seconds: float = 0.0
+    shape_source: str | None = None
+    """Where the hand shape came from (``ShapeChange.source``), when the tracker reported it."""
+    hand_length_mm: float | None = None
+    """The hand length of the last shape in use."""
+    shape_updates: int = 0
+    """Shape changes after the first frame (an estimated shape's updates)."""
+    recoveries: int = 0
+    """Lost tracks detected and re-initialised."""
 
     def add(self, result: FrameResult) -> None:
+        change = result.estimate.shape_change
+        if change is not None:
+            self.shape_updates += int(self.frames > 0)
+            self.shape_source = change.source
+            self.hand_length_mm = 1000.0 * change.shape.hand_length()
+        self.recoveries += int(result.estimate.recovery is not None)
         if self.first_frame is None:
             self.first_frame = result.frame.index
         self.frames += 1
@@ -122,6 +139,9 @@ class Summary:
             "mean_error_mm": self._mean("error_mm"),
             "mean_wrist_aligned_error_mm": self._mean("aligned_mm"),
             "mean_pixel_error": self._mean("pixels"),
+            "shape": {"source": self.shape_source, "hand_length_mm": finite_or_none(self.hand_length_mm),
+                      "updates": self.shape_updates} if self.shape_source is not None else None,
+            "recoveries": self.recoveries,
         }
 
 
@@ -134,11 +154,14 @@ def replay_frames(
     frame_range: tuple[int, int],
     camera_project: Callable[[np.ndarray], np.ndarray],
     progress: Callable[[int], None] | None = None,
+    kept_particles: tuple[int | None, int] = (None, 0),
 ) -> Summary:
     """Run ``tracker`` over the frames in ``frame_range`` [start, stop) and feed every step to ``sinks``.
 
     ``camera_project`` maps ground-truth joints (21, 3) to pixels for the 2D error. ``InputError``
-    when no frame of the range shows enough keypoints to start from.
+    when no frame of the range shows enough keypoints to start from. ``kept_particles`` (k, per
+    model): the sinks see each particle cloud's ``ParticleCloud.heaviest(k, per_model)`` (k None:
+    the whole cloud, with its per-model mass and counts).
     """
     start, stop = frame_range
     summary = Summary(tracker.model_names)
@@ -162,6 +185,11 @@ def replay_frames(
         estimate = tracker.start(observation) if first else tracker.step(observation)
         seconds = time.perf_counter() - t0
         first = False
+        if estimate.particles is not None:
+            k, per_model = kept_particles
+            cloud = estimate.particles
+            estimate = replace(estimate, particles=cloud.heaviest(cloud.size if k is None else k, per_model,
+                                                                  len(tracker.model_names)))
         result = frame_result(frame, estimate, ~observation.visible, occluded, seconds, camera_project)
         summary.add(result)
         for sink in sinks:

@@ -87,6 +87,8 @@ TOPIC_RUN_SCALARS = "/run/scalars"
 TOPIC_RUN_SCENE = "/run/scene"
 TOPIC_RUN_ANNOTATIONS = "/run/keypoints/annotations"
 TOPIC_TF = "/tf"
+TOPIC_RUN_SHAPE = "/run/shape"
+TOPIC_RUN_RECOVERY = "/run/recovery"
 SCHEMA_TRACKER_ESTIMATE = "handreplay.v1.TrackerEstimate"
 SCHEMA_PARTICLE_CLOUD = "handreplay.v1.ParticleCloud"
 SCHEMA_MODEL_FITS = "handreplay.v1.ModelFits"
@@ -100,6 +102,8 @@ RELATIVE_TIME_EPOCH_NS = 946_684_800 * 10**9
 """2000-01-01T00:00:00Z. Recordings whose frame times count from the sequence start (the first below
 this epoch) get their run file's MCAP log times, and the Foxglove messages' stamps, at this epoch plus
 the frame time, so that viewers show the run in 2000, not 1970 (schemas/RUNS.md)."""
+SCHEMA_RUN_SHAPE = "handreplay.v1.RunShape"
+SCHEMA_TRACK_RECOVERY = "handreplay.v1.TrackRecovery"
 RUN_FORMAT = "handreplay.run"
 RUN_FORMAT_VERSION = 1
 METADATA_RUN = "handreplay.run"
@@ -119,6 +123,8 @@ RUN_TOPICS: dict[str, TopicSpec] = {
         TopicSpec(TOPIC_TF, SCHEMA_FRAME_TRANSFORM, per_frame=False, required=False),
         TopicSpec(TOPIC_RUN_SCENE, SCHEMA_SCENE_UPDATE, per_frame=True, required=False),
         TopicSpec(TOPIC_RUN_ANNOTATIONS, SCHEMA_IMAGE_ANNOTATIONS, per_frame=True, required=False),
+        TopicSpec(TOPIC_RUN_SHAPE, SCHEMA_RUN_SHAPE, per_frame=False, required=False),
+        TopicSpec(TOPIC_RUN_RECOVERY, SCHEMA_TRACK_RECOVERY, per_frame=False, required=False),
     )
 }
 """The topics of a run, in the order the run writer registers them (the last four: views for

@@ -193,10 +193,10 @@ def _rewrite(path: Path, change) -> None:
     "damage, message",
     [
         (lambda p: p.unlink(), "no such priors file"),
-        (lambda p: p.write_text("hello"), "not a priors .npz file"),
+        (lambda p: p.write_text("hello"), "not a priors file"),
         (lambda p: p.write_bytes(p.read_bytes()[:200]), "not a readable priors file"),
         (lambda p: np.save(p.open("wb"), np.zeros(3)), "bare .npy"),
-        (lambda p: np.savez(p.open("wb"), metadata=np.array([{"a": 1}], dtype=object)), "not a readable"),
+        (lambda p: np.savez(p.open("wb"), metadata=np.array([{"a": 1}], dtype=object)), "never unpickled"),
         (lambda p: np.savez(p.open("wb"), x=np.zeros(2)), "no metadata"),
         (lambda p: _rewrite(p, lambda a, m: m.update(format="other")), "format"),
         (lambda p: _rewrite(p, lambda a, m: m.update(version=99)), "version 99"),
@@ -286,3 +286,19 @@ def test_finger_slice_follows_the_pose_layout() -> None:
 
     names = POSE_NAMES[FINGER_SLICE]
     assert len(names) == N_FINGER_ANGLES and names[0].startswith("thumb") and names[-1].startswith("little")
+
+
+def test_summary_lists_the_training_recordings_by_path(priors) -> None:
+    import dataclasses
+
+    from handreplay.replay.priors import summary_lines
+
+    shuffled = dataclasses.replace(priors, training=[
+        {"name": "b.mcap", "sha256": "0" * 64, "subject": "s", "executions": 1,
+         "dataset": {"version": "v" * 64, "path": "train/b.mcap"}},
+        {"name": "a.mcap", "sha256": "f" * 64, "subject": "s", "executions": 1, "dataset": None},
+        {"name": "c.mcap", "sha256": "1" * 64, "subject": "s", "executions": 1,
+         "dataset": {"version": "v" * 64, "path": "train/c.mcap"}},
+    ])
+    listed = [line.split()[0] for line in summary_lines(shuffled) if ".mcap" in line]
+    assert listed == ["a.mcap", "train/b.mcap", "train/c.mcap"]

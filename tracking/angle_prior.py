@@ -260,6 +260,9 @@ class FilterStep:
     transition: np.ndarray
     predicted_velocity: np.ndarray
     velocity: np.ndarray
+    restart: bool = False
+    """True where the filter (re)started: on its first frame and after ``relocate``; a backward
+    pass stops there (the prediction did not come from the previous frame's posterior)."""
 
 
 class PoseFilter:
@@ -299,7 +302,18 @@ class PoseFilter:
             P[N_INCREMENT:, N_INCREMENT:] = self.prior.global_change_cov
         self._regime = regime
         self._velocity = np.zeros(N_GLOBAL)
+        self._relocated = True
         return self._update(pose, P, np.eye(self.n), np.zeros(N_GLOBAL), fit_pose, H, g, s2)
+
+    def relocate(self, pose: np.ndarray) -> None:
+        """Continue from ``pose`` (27,) on the next step (a recovered track, a new hand shape): the nominal
+        state moves there, its velocity to 0, its covariance stays."""
+        if self._pose is None:
+            raise RuntimeError("call start() before relocate()")
+        self._pose = np.array(pose, dtype=float)
+        self._pose[7:] = np.clip(self._pose[7:], self.lower, self.upper)
+        self._velocity = np.zeros(N_GLOBAL)
+        self._relocated = True
 
     def step(self, fit_pose: np.ndarray, H: np.ndarray, g: np.ndarray, s2: float = 1.0,
              regime: Regime | None = None, *, linearize=None, iterations: int = 0) -> FilterStep:
@@ -377,7 +391,8 @@ class PoseFilter:
         out[7:] = np.clip(out[7:], self.lower, self.upper)
         velocity = v + d[N_INCREMENT:] if self.motion == "constant-velocity" else np.zeros(N_GLOBAL)
         self._pose, self._cov, self._velocity = out, cov, velocity
-        return FilterStep(pose, P, out.copy(), cov, F, v, velocity.copy())
+        restart, self._relocated = self._relocated, False
+        return FilterStep(pose, P, out.copy(), cov, F, v, velocity.copy(), restart)
 
 
 

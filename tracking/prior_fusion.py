@@ -105,6 +105,11 @@ class PriorFusion:
     def started(self) -> bool:
         return self._started
 
+    def relocate(self, pose: np.ndarray) -> None:
+        """The tracker continues from ``pose`` (``relocate`` of the trackers): so does the filter."""
+        if self._started:
+            self.filter.relocate(pose)
+
     def regime_of(self, decided: str, posterior: Mapping[str, float] | None,
                   phases: Mapping[str, float]) -> Regime | None:
         """The angles' regime this frame (None: the pooled prior)."""

@@ -14,13 +14,14 @@ mapping; ``model_id`` 0 is free and ``k >= 1`` is the k-th action.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
 
 from handreplay.tracking.angle_prior import FilterStep
-from handreplay.tracking.hand_model import N_FINGER_ANGLES, N_KEYPOINTS, N_POSE
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import N_FINGER_ANGLES, N_KEYPOINTS, N_POSE, HandShape
 from handreplay.tracking.motion_model import MotionModel
 
 MODEL_FREE = "free"
@@ -88,13 +89,18 @@ class Decision:
 
 @dataclass(frozen=True)
 class ParticleCloud:
-    """A particle filter's state after one step (all arrays have N rows).
+    """A particle filter's state after one step, or the heaviest particles of it (``heaviest``).
 
-    ``poses`` (N, 27) are full poses (action particles' angles are their model's pose at
-    their phase and latent), ``weights`` (N,) sum to one, ``model_ids`` (N,) int (0 free,
-    k the k-th action), ``phases`` (N,) (NaN on free particles), ``latents`` (N, q_max)
-    (NaN-padded; NaN on free particles); ``ess`` the effective sample size before
-    resampling and ``resampled`` whether this step resampled.
+    All arrays have one row per particle held here: ``poses`` (n, 27) are full poses (action
+    particles' angles are their model's pose at their phase and latent), ``weights`` (n,)
+    the normalised weights in the whole cloud (they sum to one when all are here),
+    ``model_ids`` (n,) int (0 free, k the k-th action), ``phases`` (n,) (NaN on free
+    particles), ``latents`` (n, q_max) (NaN-padded; NaN on free particles); ``ess`` the
+    effective sample size before resampling and ``resampled`` whether this step resampled.
+    A selection says what it is part of: ``n_particles`` the size of the whole cloud and
+    ``indices`` (n,) the rows it keeps (ascending), both ``None`` when every particle is here;
+    ``model_mass`` and ``model_count`` (one per model, ``heaviest`` fills them) each model's total
+    weight and number of particles in the whole cloud.
     """
 
     poses: np.ndarray
@@ -104,6 +110,48 @@ class ParticleCloud:
     latents: np.ndarray
     ess: float
     resampled: bool
+    n_particles: int | None = None
+    indices: np.ndarray | None = None
+    model_mass: np.ndarray | None = None
+    model_count: np.ndarray | None = None
+
+    @property
+    def size(self) -> int:
+        """Particles in the whole cloud (``n_particles`` for a selection)."""
+        return len(self.weights) if self.n_particles is None else int(self.n_particles)
+
+    def heaviest(self, k: int, per_model: int, n_models: int) -> ParticleCloud:
+        """The ``k`` heaviest particles, at least ``per_model`` of each model that has particles
+        (all of a model that has fewer; fewer per model where ``per_model`` times the models present
+        exceeds ``k``), in their order in the cloud; ties go to the lower row. The whole cloud's
+        per-model mass and counts (``n_models`` models) come with it. ``k >= `` the cloud's size keeps
+        every particle."""
+        if self.indices is not None:
+            raise ValueError("heaviest() takes a whole cloud, not a selection")
+        n = len(self.weights)
+        ids = np.asarray(self.model_ids, dtype=np.int64)
+        w = np.asarray(self.weights, dtype=float)
+        mass = np.bincount(ids, weights=w, minlength=n_models)
+        count = np.bincount(ids, minlength=n_models)
+        if k >= n:
+            return replace(self, model_mass=mass, model_count=count)
+        else:
+            order = np.lexsort((np.arange(n), -w))  # heaviest first, ties by row
+            present = np.flatnonzero(count)
+            floor = min(per_model, k // max(present.size, 1))
+            rank = np.empty(n, dtype=np.int64)
+            # rank of each particle within its model, in weight order
+            ranked_ids = ids[order]
+            for m in present:
+                rank[order[ranked_ids == m]] = np.arange(count[m])
+            chosen = np.zeros(n, dtype=bool)
+            chosen[rank < floor] = True
+            rest = order[~chosen[order]][: k - int(chosen.sum())]
+            chosen[rest] = True
+            keep = np.flatnonzero(chosen)
+        return ParticleCloud(poses=self.poses[keep], weights=w[keep], model_ids=ids[keep], phases=self.phases[keep],
+                             latents=self.latents[keep], ess=self.ess, resampled=self.resampled, n_particles=n,
+                             indices=keep, model_mass=mass, model_count=count)
 
 
 @dataclass(frozen=True)
@@ -122,14 +170,58 @@ class ModelFit:
 
 
 @dataclass(frozen=True)
+class ShapeChange:
+    """The hand shape a tracker uses from this frame on (``tracking.supervisor``).
+
+    ``source``: ``recording`` (the recording's ``/hand/shape``), ``default`` (the default adult
+    hand) or ``estimate`` (from the keypoints, ``tracking.shape_fit``); ``coordinates`` the shape
+    model's [log hand length, proportions] where it comes from the model. The remaining fields
+    describe the bundle adjustment behind an estimated update (NaN / empty on the first frame).
+    """
+
+    shape: HandShape
+    source: str
+    coordinates: np.ndarray | None = None
+    frames: int = 0
+    """Frames all bundle adjustments so far used."""
+    pixel_error: float = float("nan")
+    """Mean pixel error of the last window's visible keypoints after the adjustment."""
+    start_pixel_error: float = float("nan")
+    """The same with the previous shape and the tracker's poses."""
+    posterior_std_ratio: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """Per proportion: posterior std / prior std (1: the keypoints have not told it apart)."""
+
+
+@dataclass(frozen=True)
+class Recovery:
+    """A lost track detected on this frame and what replaced it (``tracking.recovery``).
+
+    ``reason`` names the check that fired (``residual``, ``coverage``, ``implausible``, ``periodic``);
+    ``pose`` is the pose the track continues from (the frame's estimate); the costs are this frame's
+    robust keypoint cost (``keypoint_fit.log_likelihood``, negated) of the tracker's estimate and of
+    the hypothesis kept; ``hypotheses`` how many poses were compared.
+    """
+
+    reason: str
+    pose: np.ndarray
+    previous_pose: np.ndarray
+    cost_before: float
+    cost_after: float
+    pixel_error_before: float
+    pixel_error_after: float
+    hypotheses: int
+    detail: str = ""
+
+
+@dataclass(frozen=True)
 class Estimate:
     """What a tracker reports for one frame.
 
     ``pose`` (27,), ``joints`` (21, 3) metres in the camera frame and ``keypoints`` (21, 2)
     pixels are the estimate; ``model`` the model it comes from, with its ``phase`` (NaN when
     free) and ``latent`` (q,) (empty when free). ``particles`` is set by particle filters,
-    ``fits`` (model name -> ModelFit) by least-squares trackers, ``prior_step`` by trackers that
-    filter under the learnt pose prior.
+    ``fits`` (model name -> ModelFit) by least-squares trackers; ``prior_step`` by trackers that
+    filter under the learnt pose prior; ``shape_change`` and ``recovery`` by ``tracking.supervisor``.
     """
 
     pose: np.ndarray
@@ -143,6 +235,10 @@ class Estimate:
     fits: Mapping[str, ModelFit] | None = None
     prior_step: FilterStep | None = None
     """The learnt prior's filter step of this frame (trackers with ``prior="filter"``): what smoothing needs."""
+    shape_change: ShapeChange | None = None
+    """Set on the frames where the tracker's hand shape changes (the first and each update)."""
+    recovery: Recovery | None = None
+    """Set on the frames where a lost track was detected and recovered."""
 
     def __post_init__(self) -> None:
         if np.shape(self.pose) != (N_POSE,) or np.shape(self.joints) != (N_KEYPOINTS, 3):
@@ -178,4 +274,16 @@ class Tracker(Protocol):
 
     def settings(self) -> dict[str, object]:
         """Every setting that changes the output, JSON-serialisable (recorded in the run)."""
+        ...
+
+
+class RelocatableTracker(Tracker, Protocol):
+    """A tracker that ``tracking.supervisor`` can drive: its camera and shape, and a way to move its track."""
+
+    camera: Camera
+    shape: HandShape
+    """The hand shape it uses; read afresh on every step."""
+
+    def relocate(self, pose: np.ndarray, shape: HandShape | None = None) -> None:
+        """Continue the track from ``pose`` (27,) (under ``shape`` when given) on the next step."""
         ...

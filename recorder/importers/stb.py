@@ -38,8 +38,9 @@ from pathlib import Path
 import numpy as np
 
 from handreplay.recorder.errors import InputError
+from handreplay.recorder.npz_reader import IMPORT_MEMBER_BYTES, NpzArchive
 from handreplay.recorder.importers import common
-from handreplay.recorder.recording import FREE_LABEL, Recording, SequenceInfo
+from handreplay.recorder.recording import FREE_LABEL, HAND_SHAPE_TRUTH, Recording, SequenceInfo
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import forward_kinematics
 from handreplay.tracking.ik import valid_frames
@@ -78,7 +79,8 @@ def load_stb(path: str | Path) -> StbSequence:
     npz = common.find_npz(path)
     common.check_npz(npz)
     try:
-        with np.load(npz, allow_pickle=False) as data:
+        with NpzArchive(npz, what=".npz file", max_member_bytes=IMPORT_MEMBER_BYTES,
+                        max_total_bytes=2 * IMPORT_MEMBER_BYTES) as data:  # nothing unchecked is inflated
             missing = [k for k in ("joints", "K_left") if k not in data.files]
             if missing:
                 raise InputError(f"npz lacks array(s) {', '.join(missing)} (an STB sequence needs joints and K_left)", npz)
@@ -139,6 +141,7 @@ def stb_recording(seq: StbSequence, options: StbImportOptions) -> Recording:
         subject=options.subject,
         source=options.source,
         fps=float(options.fps),
+        hand_shape=HAND_SHAPE_TRUTH,
         generator={
             "importer": "recorder import stb",
             "file": seq.path.name,

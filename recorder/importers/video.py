@@ -35,8 +35,9 @@ from pathlib import Path
 import numpy as np
 
 from handreplay.recorder.errors import InputError
+from handreplay.recorder.inputs import check_regular
 from handreplay.recorder.importers import common
-from handreplay.recorder.recording import Recording, SequenceInfo
+from handreplay.recorder.recording import HAND_SHAPE_DEFAULT, Recording, SequenceInfo
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import default_shape
 
@@ -155,6 +156,7 @@ def read_frames(path: str | Path) -> tuple[Iterator[tuple[str, np.ndarray]], int
                 yield f.name, image
 
         return images(), len(files), None
+    check_regular(path, "video file")  # OpenCV would block on a FIFO, or read a device for ever
     capture = cv2.VideoCapture(str(path))
     if not capture.isOpened():
         raise InputError("cannot open as a video", path)
@@ -223,6 +225,7 @@ def video_recording(
         subject=options.subject,
         source=options.source,
         fps=float(fps),
+        hand_shape=HAND_SHAPE_DEFAULT,
         generator={
             "importer": "recorder video",
             "input": Path(path).name,

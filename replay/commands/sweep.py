@@ -10,6 +10,7 @@ from handreplay.recorder.errors import InputError
 from handreplay.replay.evaluate import COLUMN_LABELS, TABLE_COLUMNS, aggregate, markdown_table, write_outputs
 from handreplay.replay.pipeline import BUNDLED_PRIORS, expand_mcaps
 from handreplay.replay.sweep import grid, sweep_with_bar
+from handreplay.tracking.supervisor import SHAPE_SOURCES
 from handreplay.tracking.trackers import DEFAULT_PARTICLES, MAIN_TRACKERS, TRACKERS
 
 
@@ -34,11 +35,18 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--particles", type=int, default=DEFAULT_PARTICLES, metavar="N",
                    help=f"particles of pf and pf-free (default: {DEFAULT_PARTICLES})")
     p.add_argument("--frames", metavar="A:B", help="replay frames A..B-1 of every recording")
+    p.add_argument("--shape", action="append", choices=SHAPE_SOURCES, metavar="SOURCE",
+                   help="hand shape: recording, default or estimate (repeatable: each is a row of the tables; "
+                        "default: as replay run decides per recording)")
+    p.add_argument("--no-recovery", action="store_true", help="do not detect and re-initialise lost tracks")
     p.add_argument("--jobs", type=int, default=1, metavar="N", help="worker processes (default: 1)")
     p.add_argument("--scheduler", metavar="tcp://HOST:8786",
                    help="run on this Dask distributed scheduler instead of local processes (extra 'cluster'; "
                         "see docs/API.md)")
     p.add_argument("--sequence", metavar="NAME", help="recording for the error-over-time plot (default: the first)")
+    p.add_argument("--rrd", action="store_true", help="also keep each run's Rerun log, OUT/runs/<run_id>.rrd (open "
+                   "one with `rerun FILE.rrd`): logged as each run runs, or rendered from the run file for a reused one "
+                   "(then without particle clouds, which sweeps' run files do not keep)")
     p.add_argument("--no-timings", action="store_true", help="record compute times as 0 (identical bytes on reruns)")
     p.add_argument("--force", action="store_true", help="rerun even the runs that exist already")
     p.set_defaults(func=run)
@@ -60,11 +68,12 @@ def run(args: argparse.Namespace) -> int:
     priors = args.priors or BUNDLED_PRIORS
     if args.priors is not None and not args.priors.is_file():
         raise InputError("no such priors file", args.priors)
-    jobs = grid(recordings, trackers, occlusions, _ints(args.seeds, "--seeds"), priors=priors,
-                particles=args.particles, frames=args.frames)
+    jobs = [job for shape in (args.shape or [None])
+            for job in grid(recordings, trackers, occlusions, _ints(args.seeds, "--seeds"), priors=priors,
+                            particles=args.particles, frames=args.frames, shape=shape, recovery=not args.no_recovery)]
     args.out.mkdir(parents=True, exist_ok=True)
     results = sweep_with_bar(jobs, args.out / "runs", workers=args.jobs, scheduler=args.scheduler,
-                             timings=not args.no_timings, force=args.force)
+                             timings=not args.no_timings, force=args.force, rrd=args.rrd)
     rows = [r.metrics for r in results if r.metrics is not None]
     for note in dict.fromkeys(n for r in results for n in r.notes):
         print(f"replay sweep: {note}", file=sys.stderr)
@@ -76,7 +85,10 @@ def run(args: argparse.Namespace) -> int:
     if not rows:
         raise InputError("every run failed")
     print(markdown_table(aggregate(rows), TABLE_COLUMNS, COLUMN_LABELS))
-    write_outputs(rows, args.out, sequence=args.sequence)
+    notes: list[str] = []
+    write_outputs(rows, args.out, sequence=args.sequence, notes=notes)
+    for note in notes:
+        print(f"replay sweep: note: {note}", file=sys.stderr)
     ran = sum(r.ran for r in results)
     print(f"{len(results)} runs ({ran} run now, {len(results) - ran} reused); wrote {args.out}/summary.md, "
           "summary.csv, runs.csv and plots", file=sys.stderr)
