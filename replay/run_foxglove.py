@@ -79,7 +79,7 @@ def frame_transform(ns: int) -> FrameTransform:
 def _skeleton(joints: np.ndarray, rgb: Sequence[int] | np.ndarray, alpha: float = 1.0) -> LinePrimitive:
     """A LINE_LIST of the 20 bones over the 21 joints (indices, so each joint is stored once)."""
     line = LinePrimitive(type=LinePrimitive.LINE_LIST, thickness=_LINE_WIDTH_M, color=_color(rgb, alpha),
-                         points=[Point3(x=float(p[0]), y=float(p[1]), z=float(p[2])) for p in joints],
+                         points=[Point3(x=x, y=y, z=z) for x, y, z in np.asarray(joints, dtype=float).tolist()],
                          indices=_BONES.tolist())
     line.pose.orientation.w = 1.0
     return line
@@ -113,7 +113,7 @@ def scene_update(result: FrameResult, ns: int, shape: HandShape | None, particle
 def _points(uv: np.ndarray, kind: int, rgb: Sequence[int], thickness: float, ns: int) -> PointsAnnotation:
     # Foxglove puts the origin at the top-left corner of the top-left pixel, OpenCV at its centre.
     return PointsAnnotation(timestamp=stamp(ns), type=kind, outline_color=_color(rgb), thickness=thickness,
-                            points=[Point2(x=float(u) + 0.5, y=float(v) + 0.5) for u, v in uv])
+                            points=[Point2(x=u, y=v) for u, v in (np.asarray(uv, dtype=float) + 0.5).tolist()])
 
 
 def image_annotations(result: FrameResult, ns: int, model_names: Sequence[str]) -> ImageAnnotations:
