@@ -82,7 +82,8 @@ def test_bundled_samples_are_what_the_documented_command_writes(tmp_path):
     assert _synth("--preset", "train", "--subjects", "1", "--first-subject", "2", "--out", str(tmp_path / "train")) == 0
     _assert_same_content(tmp_path / "train" / "synth-s02.mcap", bundled / "train" / "synth-s02.mcap")
     expected = {"demo.mcap"} | {f"train/synth-s{i:02d}.mcap" for i in range(PRESETS["train"].subjects)}
-    assert set(_files(bundled)) == expected
+    # recordings/samples/ holds the importers' sample inputs (recordings/samples/make_samples.py, test_samples.py).
+    assert {rel for rel in _files(bundled) if not rel.startswith("samples/")} == expected
     assert [rel for rel, _ in SAMPLES] == ["demo.mcap", "train"]
 
 
