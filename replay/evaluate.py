@@ -464,7 +464,7 @@ def sequence_runs(rows: Sequence[RunMetrics], sequence: str | None = None, occlu
     Every run of the recording (the first row's unless ``sequence`` names one) when there are at most
     ``MAX_TIME_SERIES`` and no occlusion or seed is asked for; else one run per tracker of one occlusion
     spec and seed (each defaults to the first row's). Lines are labelled by tracker, with the occlusion
-    and seed where two runs share a tracker."""
+    and seed where the runs differ in more than their tracker."""
     candidates = [r for r in rows if (sequence is None or r.info["recording"] == sequence)
                   and (occlusion is None or r.info["occlusion"] == occlusion) and (seed is None or r.info["seed"] == seed)]
     if not candidates:
@@ -479,7 +479,9 @@ def sequence_runs(rows: Sequence[RunMetrics], sequence: str | None = None, occlu
                 by_tracker.setdefault(r.info["tracker"], r)
         same = list(by_tracker.values())
     trackers = [r.info["tracker"] for r in same]
-    chosen = {(r.info["tracker"] if trackers.count(r.info["tracker"]) == 1 else
+    # Where the runs differ in more than the tracker, every label names its occlusion and seed.
+    plain = len(set(trackers)) == len(trackers) and len({(r.info["occlusion"], r.info["seed"]) for r in same}) == 1
+    chosen = {(r.info["tracker"] if plain else
                f"{r.info['tracker']} ({r.info['occlusion']}, seed {r.info['seed']})"): r for r in same}
     kept = {id(r) for r in same}
     left_out = []
