@@ -98,6 +98,9 @@ _TEXT_COLUMNS = rrba.TextLogColumns(text_log_columns=[
     rrbc.TextLogColumn("entitypath", visible=False), rrbc.TextLogColumn("loglevel", visible=False),
     rrbc.TextLogColumn("body", visible=True)])
 """Text logs show the frame and the message: the entity and the level say nothing here."""
+_DIFF_TEXT_COLUMNS = rrba.TextLogColumns(text_log_columns=[
+    rrbc.TextLogColumn("entitypath", visible=False), rrbc.TextLogColumn("loglevel", visible=True),
+    rrbc.TextLogColumn("body", visible=True)])
 
 
 def legend_markdown(model_names: Sequence[str], has_truth: bool, particles: bool) -> str:
@@ -576,7 +579,7 @@ def write_diff_rrd(diff: RunDiff, out: str | os.PathLike[str], *, overwrite: boo
         skeleton("world/diff/b", diff.b.joints[ib], CLASS_RUN_B)
         if rec is not None and rec.joints is not None:
             skeleton("world/diff/ground_truth", rec.joints[diff.frames], CLASS_TRUTH)
-        series = [("diff/distance/estimates", diff.difference_mm, (40, 40, 40), "A-B distance")]
+        series = [("diff/distance/estimates", diff.difference_mm, (220, 220, 220), "A-B distance")]
         if diff.has_truth:
             series += [("diff/error/a", diff.error_a_mm, (31, 119, 180), f"A: {diff.a.path.name}"),
                        ("diff/error/b", diff.error_b_mm, (255, 127, 14), f"B: {diff.b.path.name}")]

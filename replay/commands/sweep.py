@@ -8,7 +8,7 @@ from pathlib import Path
 
 from handreplay.recorder.errors import InputError
 from handreplay.replay.evaluate import COLUMN_LABELS, TABLE_COLUMNS, aggregate, markdown_table, write_outputs
-from handreplay.replay.pipeline import BUNDLED_PRIORS, expand_mcaps
+from handreplay.replay.pipeline import BUNDLED_DEMO, BUNDLED_PRIORS, expand_mcaps
 from handreplay.replay.sweep import grid, sweep_with_bar
 from handreplay.tracking.trackers import DEFAULT_PARTICLES, TRACKERS
 
@@ -23,7 +23,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "like `replay eval` and write OUT/summary.md, summary.csv, runs.csv and PNG plots.",
         epilog="For the experiments of docs/RESULTS.md use `replay experiments experiments/results.toml`.",
     )
-    p.add_argument("recordings", nargs="+", type=Path, metavar="RECORDING", help="recordings (.mcap) or folders of them")
+    p.add_argument("recordings", nargs="*", type=Path, metavar="RECORDING",
+                   help="recordings (.mcap) or folders of them (default: the bundled demo recording)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (runs/ and the tables)")
     p.add_argument("--trackers", default=",".join(TRACKERS), metavar="T,T", help=f"default: {','.join(TRACKERS)}")
     p.add_argument("--occlude", action="append", metavar="SPEC",
@@ -56,7 +57,9 @@ def _ints(text: str, what: str) -> list[int]:
 def run(args: argparse.Namespace) -> int:
     if args.jobs < 1:
         raise InputError(f"--jobs must be at least 1, got {args.jobs}")
-    recordings = expand_mcaps(args.recordings)
+    if not args.recordings and BUNDLED_DEMO is None:
+        raise InputError("give recordings (.mcap): this install has no bundled demo recording")
+    recordings = expand_mcaps(args.recordings or [BUNDLED_DEMO])
     trackers = [t.strip() for t in args.trackers.split(",") if t.strip()]
     occlusions = args.occlude or ["none", "drop=0.2", "drop=0.4", "drop=0.6"]
     priors = args.priors or BUNDLED_PRIORS
