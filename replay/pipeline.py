@@ -26,11 +26,13 @@ from typing import Any
 import numpy as np
 
 import handreplay.schemas as S
-from handreplay.recorder.atomic import atomic_path, check_output
+from handreplay.recorder.atomic import OutputGroup, atomic_path, check_output
 from handreplay.recorder.bundled import DEFAULT_PRIORS, DEMO_RECORDING, bundled_file
 from handreplay.recorder.dataset import check_membership, sha256_file
 from handreplay.recorder.errors import InputError
+from handreplay.recorder.inputs import check_regular
 from handreplay.recorder.mcap_io import RecordingReader
+from handreplay.recorder.recording import HAND_SHAPE_DEFAULT, HAND_SHAPE_TRUTH, shape_is_ground_truth
 from handreplay.replay.priors import (
     Priors,
     TrainingSource,
@@ -41,7 +43,12 @@ from handreplay.replay.priors import (
 )
 from handreplay.replay.provenance import code_version
 from handreplay.replay.runner import Summary, replay_frames, rngs, run_id, run_mask
+from handreplay.replay.shape_file import BUNDLED_SHAPE_MODEL, ShapeModelFile, load_shape_model
+from handreplay.tracking.hand_model import HandShape, default_shape
 from handreplay.tracking.occlusion import parse_occlusion
+from handreplay.tracking.pose_prior import FingerPrior
+from handreplay.tracking.shape_model import ShapeModel
+from handreplay.tracking.supervisor import SHAPE_SOURCES, supervise
 from handreplay.tracking.tracker import Tracker
 from handreplay.tracking.trackers import DEFAULT_PARTICLES, TRACKERS, make_tracker, uses_priors
 
@@ -51,6 +58,9 @@ BUNDLED_DEMO = bundled_file(DEMO_RECORDING)
 """The demo recording (package data): what a spec without a recording replays."""
 LIVE_BLOCK_FRAMES = 8
 """Frames per Rerun batch when streaming to a viewer: small, so the viewer keeps up with the run."""
+VIEWER_TIMEOUT_S = 10.0
+"""Most seconds to wait for a viewer (``--spawn``, ``--connect``) to take the last data: a viewer that
+never answers (nothing listening, no display) must not keep the run file from being written."""
 FILE_BLOCK_FRAMES = 256
 """Frames per Rerun batch when writing an .rrd file."""
 RERUN_MODES = ("file", "spawn", "connect", "none")
@@ -106,6 +116,18 @@ class RunSpec:
         ``/run/scalars``; ``replay/run_foxglove.py``).
     scene_particles : int
         Draw the K heaviest particles as skeletons in ``/run/scene`` (0: estimate and ground truth only).
+    shape : str, optional
+        The hand shape the tracker uses: ``"recording"`` (the recording's ``/hand/shape``), ``"default"``
+        (the default adult hand) or ``"estimate"`` (from the keypoints, ``tracking/shape_fit.py``);
+        None: ``"recording"`` where the recording's shape is ground truth, else ``"estimate"``
+        (schemas/TOPICS.md says how a recording tells).
+    shape_model : path, optional
+        The shape model (.npz, ``replay train-shape``) for ``shape="estimate"``; default: the bundled one.
+    hand_length : float, optional
+        The hand's length in metres (wrist to middle fingertip), when known: one camera cannot see it,
+        so an estimated shape otherwise takes the shape model's prior median.
+    recovery : bool
+        Detect lost tracks and re-initialise them from the current frame (``tracking/recovery.py``).
     force : bool
         Replace existing outputs (inputs are never replaced).
     """
@@ -127,10 +149,14 @@ class RunSpec:
     timings: bool = True
     foxglove: bool = True
     scene_particles: int = 0
+    shape: str | None = None
+    shape_model: Path | None = None
+    hand_length: float | None = None
+    recovery: bool = True
     force: bool = False
 
     def __post_init__(self) -> None:
-        for name in ("recording", "priors", "out", "runs_dir", "rrd"):
+        for name in ("recording", "priors", "out", "runs_dir", "rrd", "shape_model"):
             value = getattr(self, name)
             if value is not None and not isinstance(value, Path):
                 object.__setattr__(self, name, Path(value))
@@ -228,6 +254,12 @@ def _check_spec(spec: RunSpec) -> None:
         raise InputError(f"kept_particles must be at least 1 (None keeps the whole cloud), got {spec.kept_particles}")
     if spec.seed < 0:
         raise InputError(f"--seed must be a non-negative integer, got {spec.seed}")
+    if spec.shape is not None and spec.shape not in SHAPE_SOURCES:
+        raise InputError(f"--shape must be one of {', '.join(SHAPE_SOURCES)}, got {spec.shape!r}")
+    if spec.hand_length is not None and not 0.05 <= spec.hand_length <= 0.4:
+        raise InputError(f"--hand-length must be a hand's length, 50 to 400 mm, got {1000 * spec.hand_length:g} mm")
+    if spec.hand_length is not None and spec.shape not in (None, "estimate"):
+        raise InputError("--hand-length sets the size of an estimated shape: it needs --shape estimate")
     if spec.scene_particles < 0:
         raise InputError(f"--scene-particles must be 0 or more, got {spec.scene_particles}")
     if spec.rerun not in RERUN_MODES:
@@ -264,7 +296,59 @@ def _check_outputs(spec: RunSpec, out: Path, rrd: Path | None, inputs: list[Path
         check_output(rrd, overwrite=spec.force, what=".rrd file", inputs=inputs)
 
 
-def prepare(spec: RunSpec, *, priors: Priors | None = None) -> Prepared:
+@dataclass(frozen=True)
+class ShapeChoice:
+    """The hand shape a run uses: where it comes from, the tracker's first shape, the shape-model file."""
+
+    source: str
+    initial: HandShape
+    recording_shape: str
+    """What the recording's own shape is: ``ground-truth`` or ``default`` (schemas/TOPICS.md)."""
+    file: ShapeModelFile | None = None
+    """The shape model (for an estimated shape) and finger prior (for the recovery), when used."""
+    path: Path | None = None
+    sha256: str | None = None
+    hand_length: float | None = None
+
+    @property
+    def model(self) -> ShapeModel | None:
+        return self.file.model if self.file is not None and self.source == "estimate" else None
+
+    @property
+    def finger_prior(self) -> FingerPrior | None:
+        return self.file.finger_prior if self.file is not None else None
+
+    def lineage(self) -> dict[str, Any]:
+        model = {"path": str(self.path), "sha256": self.sha256} if self.path else None
+        return {"source": self.source, "recording_shape": self.recording_shape, "model": model,
+                "hand_length_m": self.hand_length}
+
+
+def shape_of(spec: RunSpec, reader: RecordingReader, model_file: ShapeModelFile | None = None) -> ShapeChoice:
+    """The shape ``spec`` asks for on the recording of ``reader`` (``RunSpec.shape``); ``model_file``: the
+    shape-model file already loaded from ``spec.shape_model`` (a sweep loads it once). The file is used for
+    an estimated shape and, by the recovery, for its finger prior; a run that needs neither reads none."""
+    truth = shape_is_ground_truth(reader.info, reader.shape)
+    kind = HAND_SHAPE_TRUTH if truth else HAND_SHAPE_DEFAULT
+    source = spec.shape or ("recording" if truth else "estimate")
+    initial = reader.shape if source == "recording" else default_shape()
+    path = spec.shape_model or BUNDLED_SHAPE_MODEL
+    if source != "estimate" and not spec.recovery:
+        return ShapeChoice(source, initial, kind)
+    if path is None:
+        if source == "estimate":
+            raise InputError("estimating the hand shape needs a shape model: give --shape-model FILE.npz (make one "
+                             "with replay train-shape) or --shape recording|default")
+        return ShapeChoice(source, initial, kind)  # recovery without the finger prior
+    if model_file is None:
+        model_file = load_shape_model(path)
+    if source == "estimate":
+        initial = model_file.model.mean_shape()
+    return ShapeChoice(source, initial, kind, model_file, path, sha256_file(path),
+                       spec.hand_length if source == "estimate" else None)
+
+
+def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeModelFile | None = None) -> Prepared:
     """Check ``spec``, open its recording (CRCs checked, hashed) and set up the run.
 
     Parameters
@@ -273,6 +357,8 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None) -> Prepared:
         The run.
     priors : Priors, optional
         The priors already loaded from the spec's priors file (a sweep loads each file once).
+    shape_model : ShapeModelFile, optional
+        The shape model already loaded from the spec's shape-model file (likewise).
 
     Returns
     -------
@@ -293,8 +379,8 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None) -> Prepared:
         raise InputError(f"--occlude: {error}") from None
     notes: list[str] = []
     priors_path = priors_path_of(spec, notes)
-    # Inputs are never outputs, whatever force says: the recording and the priors in use.
-    inputs = [spec.recording] + ([priors_path] if priors_path else [])
+    # Inputs are never outputs, whatever force says: the recording, the priors and the shape model in use.
+    inputs = [spec.recording] + ([priors_path] if priors_path else []) + ([spec.shape_model] if spec.shape_model else [])
     if spec.runs_dir is None:  # known before reading anything: refuse a bad output first
         out = _run_file(spec, None)
         rrd = _rrd_file(spec, out)
@@ -306,13 +392,16 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None) -> Prepared:
         frame_range = parse_frame_range(spec.frames, reader.n_frames, spec.recording)
         tracker_rng, occlusion_rng = rngs(spec.seed)
         models = priors.models() if priors_path is not None and priors is not None else None
+        shape = shape_of(spec, reader, shape_model)
         try:
-            tracker = make_tracker(spec.tracker, reader.camera, reader.shape, models, tracker_rng,
+            tracker = make_tracker(spec.tracker, reader.camera, shape.initial, models, tracker_rng,
                                    n_particles=spec.particles)
+            tracker = supervise(tracker, source=shape.source, model=shape.model, hand_length=spec.hand_length,
+                                recovery=spec.recovery, finger_prior=shape.finger_prior)
         except ValueError as error:
             raise InputError(str(error)) from None
         lineage = run_lineage(spec, reader, digest, priors_path, tracker.settings(), str(occlusion),
-                              occlusion.to_dict(), frame_range, notes)
+                              occlusion.to_dict(), frame_range, notes, shape=shape.lineage())
         mask = run_mask(occlusion, reader.n_frames, frame_range[0], occlusion_rng)
         if spec.runs_dir is not None:
             out = _run_file(spec, lineage["run_id"])
@@ -326,7 +415,7 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None) -> Prepared:
 
 def run_lineage(spec: RunSpec, reader: RecordingReader, digest: str, priors_path: Path | None,
                 settings: dict[str, Any], occlusion_spec: str, occlusion: dict[str, Any],
-                frame_range: tuple[int, int], notes: list[str]) -> dict[str, Any]:
+                frame_range: tuple[int, int], notes: list[str], shape: dict[str, Any] | None = None) -> dict[str, Any]:
     """The run's lineage record (schemas/RUNS.md); notes when the recording left its dataset version."""
     claim, matches = check_membership(spec.recording, digest)
     if not matches:
@@ -343,6 +432,7 @@ def run_lineage(spec: RunSpec, reader: RecordingReader, digest: str, priors_path
         "priors": {"path": str(priors_path), "sha256": sha256_file(priors_path)} if priors_path else None,
         "tracker": spec.tracker,
         "settings": settings,
+        "shape": shape,
         "seed": spec.seed,
         "occlusion": {"spec": occlusion_spec, **occlusion},
         "frames": list(frame_range),
@@ -373,14 +463,15 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
     from handreplay.replay.run_io import open_run
 
     p, spec = prepared, prepared.spec
+    group = OutputGroup()  # the run file and its .rrd appear together or not at all
     with prepared, ExitStack() as stack:
         writer = stack.enter_context(open_run(
             p.out, lineage=p.lineage, camera=p.reader.camera, model_names=p.tracker.model_names,
             particles=spec.tracker.startswith("pf") and spec.save_particles,
             fits=spec.tracker.startswith("lm"), timings=spec.timings, overwrite=spec.force, inputs=p.inputs,
-            foxglove=spec.foxglove, scene_particles=spec.scene_particles, shape=p.reader.shape))
+            foxglove=spec.foxglove, scene_particles=spec.scene_particles, shape=p.reader.shape, group=group))
         sinks: list[Any] = [writer]
-        logger = _rerun_logger(p, stack)
+        logger = _rerun_logger(p, stack, group)
         if logger is not None:
             sinks.append(logger)
         try:
@@ -392,9 +483,17 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
         if logger is not None:
             logger.close()
             try:
-                logger.stream.flush()
+                if spec.rerun == "file":
+                    logger.stream.flush()
+                else:
+                    logger.stream.flush(timeout_sec=VIEWER_TIMEOUT_S)
             except RuntimeError as error:  # a viewer that went away must not cost the run file
-                p.notes.append(f"warning: Rerun stream failed ({error}); the run file is complete")
+                p.notes.append(f"warning: Rerun stream failed ({str(error).splitlines()[0][:200]}); "
+                               "the run file is complete")
+                if spec.rerun != "file":
+                    from handreplay.replay.rerun_log import abandon
+
+                    abandon(logger.stream)
         writer.finish(summary.to_dict(timings=spec.timings))
     return summary
 
@@ -417,7 +516,7 @@ def run(spec: RunSpec, *, progress: Callable[[int], None] | None = None) -> Summ
     return execute(prepare(spec), progress=progress)
 
 
-def _rerun_logger(p: Prepared, stack: ExitStack) -> Any:
+def _rerun_logger(p: Prepared, stack: ExitStack, group: OutputGroup) -> Any:
     spec = p.spec
     if spec.rerun == "none":
         return None
@@ -432,19 +531,30 @@ def _rerun_logger(p: Prepared, stack: ExitStack) -> Any:
     block = FILE_BLOCK_FRAMES
     if spec.rerun == "file":
         assert p.rrd is not None
+        from handreplay.replay.rerun_log import rrd_problem
+
         tmp = stack.enter_context(atomic_path(p.rrd, overwrite=spec.force, what=".rrd file",
-                                              inputs=p.inputs + [p.out]))
+                                              inputs=p.inputs + [p.out], check=rrd_problem, group=group))
         stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=blueprint)
         # Disconnect before the rename: the sink writes from its own thread until then.
         stack.callback(stream.disconnect)
-    elif spec.rerun == "spawn":
-        stream.spawn(default_blueprint=blueprint)
-        block = LIVE_BLOCK_FRAMES
     else:
-        try:
-            stream.connect_grpc(spec.connect, default_blueprint=blueprint)
-        except RuntimeError as error:
-            raise InputError(f"--connect {spec.connect}: {str(error).splitlines()[0]}") from None
+        # A viewer that cannot show or does not answer must not hold the run up: no viewer then.
+        from handreplay.replay.rerun_log import display_problem, viewer_problem
+
+        problem = display_problem() if spec.rerun == "spawn" else viewer_problem(str(spec.connect))
+        if problem is not None:
+            where = "--spawn" if spec.rerun == "spawn" else f"--connect {spec.connect}"
+            p.notes.append(f"warning: {where}: {problem}; running without a viewer (the run file is written; "
+                           "--rrd FILE keeps a Rerun file to open later)")
+            return None
+        if spec.rerun == "spawn":
+            stream.spawn(default_blueprint=blueprint)
+        else:
+            try:
+                stream.connect_grpc(spec.connect, default_blueprint=blueprint)
+            except RuntimeError as error:
+                raise InputError(f"--connect {spec.connect}: {str(error).splitlines()[0]}") from None
         block = LIVE_BLOCK_FRAMES
     return RerunRunLogger(stream, p.reader.camera, p.tracker.model_names, image_format=p.reader.image_format,
                           timings=spec.timings, block_frames=block, t0_ns=p.reader.start_ns, shape=p.reader.shape,
@@ -460,8 +570,8 @@ def expand_mcaps(items: Iterable[str | os.PathLike[str]]) -> list[Path]:
             if not found:
                 raise InputError("directory holds no .mcap files", item)
             paths += found
-        elif item.is_file():
-            paths.append(item)
+        elif item.exists():
+            paths.append(check_regular(item, ".mcap file"))  # a FIFO or device: refused now, not read later
         else:
             raise InputError("no such file or directory", item)
     return paths

@@ -359,6 +359,7 @@ class _BlockLogger:
         self._particles()
         self._latent()
         self._decisions()
+        self._events()
 
     def _cursor(self) -> None:
         """The current frame in the posterior picture: a vertical line through its column."""
@@ -422,7 +423,7 @@ class _BlockLogger:
             tip_colors.append(np.repeat(model_colors(ids), 5, axis=0))
             tip_counts.append(5 * len(order))
         self.send("world/tracker/particles", rr.LineStrips3D.columns(
-            strips=[s for block in strips for s in block], colors=np.concatenate(strip_colors),
+            strips=np.concatenate(strips), colors=np.concatenate(strip_colors),  # one array: rerun's numpy fast path
             radii=np.concatenate(strip_radii).astype(np.float32)).partition(strip_counts), rows)
         self.send("world/tracker/fingertips", rr.Points3D.columns(
             positions=np.concatenate(tips), colors=np.concatenate(tip_colors),
@@ -483,6 +484,29 @@ class _BlockLogger:
             self.o.stream.log("decisions", rr.TextLog(
                 f"frame {self.index[i]}: {d.previous} → {d.model}, posterior {d.posterior[d.model]:.2f} ({why})",
                 level="INFO"))
+
+
+    def _events(self) -> None:
+        """Shape changes and lost-track recoveries: entries of the ``decisions`` log, and the hand length."""
+        self.scalars("tracker/hand_length_mm", [1000.0 * r.estimate.shape_change.shape.hand_length()
+                                                if r.estimate.shape_change is not None else None for r in self.block])
+        for i, r in enumerate(self.block):
+            change, recovery = r.estimate.shape_change, r.estimate.recovery
+            if change is None and recovery is None:
+                continue
+            self.o.stream.set_time("frame", sequence=int(self.index[i]))
+            self.o.stream.set_time("time", duration=float(self.seconds[i]))
+            if change is not None:
+                detail = (f", {change.frames} frames, {change.start_pixel_error:.2f} -> {change.pixel_error:.2f} px"
+                          if change.frames else "")
+                self.o.stream.log("decisions", rr.TextLog(
+                    f"frame {self.index[i]}: hand shape {change.source} (hand length "
+                    f"{1000.0 * change.shape.hand_length():.1f} mm{detail})", level="INFO"))
+            if recovery is not None:
+                self.o.stream.log("decisions", rr.TextLog(
+                    f"frame {self.index[i]}: lost track recovered ({recovery.reason}: {recovery.pixel_error_before:.1f} "
+                    f"-> {recovery.pixel_error_after:.1f} px, cost {recovery.cost_before:.1f} -> "
+                    f"{recovery.cost_after:.1f})", level="WARN"))
 
 
 def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str], *, recordings_dir: Path | None = None,

@@ -36,6 +36,7 @@ from test_mcap_io import make_recording
 class Slow:
     def __init__(self, f):
         self.f = f
+        self.written = 0
     def __enter__(self):
         return self
     def __exit__(self, *exc):
@@ -43,7 +44,9 @@ class Slow:
     def write(self, data):
         n = self.f.write(data)
         self.f.flush()
-        time.sleep(0.002)
+        self.written += n
+        if self.written > int(sys.argv[4]):
+            time.sleep(600)  # stop mid-file until the test kills us: no race with a fast or slow machine
         return n
     def tell(self):
         return self.f.tell()
@@ -223,14 +226,15 @@ def test_a_killed_writer_leaves_a_file_that_recover_salvages(reference: Path, tm
     out = tmp_path / "killed" / "rec.mcap"
     out.parent.mkdir()
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "tests")])}
-    child = subprocess.Popen([sys.executable, "-c", _SLOW_WRITER, str(out), str(frames), str(CHUNK)], env=env,
-                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    threshold = full.stat().st_size // 3
+    child = subprocess.Popen([sys.executable, "-c", _SLOW_WRITER, str(out), str(frames), str(CHUNK), str(threshold)],
+                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 120
         partial: Path | None = None
         while time.monotonic() < deadline and child.poll() is None:
             temps = list(out.parent.glob(".rec.mcap.*.tmp"))
-            if temps and temps[0].stat().st_size > full.stat().st_size // 3:
+            if temps and temps[0].stat().st_size > threshold:  # the writer now waits there to be killed
                 partial = temps[0]
                 break
             time.sleep(0.01)

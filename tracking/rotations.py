@@ -213,3 +213,19 @@ def quat_from_z(v: np.ndarray) -> np.ndarray:
     opposite = q[..., 0] < 1e-12
     q[opposite] = [0.0, 1.0, 0.0, 0.0]
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def left_jacobian(r: np.ndarray) -> np.ndarray:
+    """Left Jacobians (..., 3, 3) of SO(3) at rotation vectors (..., 3): exp(r + h) = exp(J_l(r) h) exp(r) to first order.
+
+    ``J_l = I + (1 - cos t) / t^2 K + (t - sin t) / t^3 K^2`` with ``K = [r]x``, ``t = |r|`` (Taylor series near 0).
+    """
+    r = np.asarray(r, dtype=float)
+    t = np.linalg.norm(r, axis=-1)
+    small = t < 1e-4
+    ts = np.where(small, 1.0, t)
+    a = np.where(small, 0.5 - t * t / 24.0, (1.0 - np.cos(t)) / (ts * ts))
+    b = np.where(small, 1.0 / 6.0 - t * t / 120.0, (ts - np.sin(ts)) / (ts * ts * ts))
+    K = skew(r)
+    eye = np.broadcast_to(np.eye(3), K.shape)
+    return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)

@@ -55,9 +55,10 @@ import numpy as np
 
 from handreplay.recorder.atomic import check_output
 from handreplay.recorder.errors import InputError
+from handreplay.recorder.npz_reader import IMPORT_MEMBER_BYTES, NpzArchive
 from handreplay.recorder.importers import common, keyposture
 from handreplay.recorder.mcap_io import write_recording
-from handreplay.recorder.recording import Execution, Recording, SequenceInfo
+from handreplay.recorder.recording import HAND_SHAPE_TRUTH, Execution, Recording, SequenceInfo
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.ik import valid_frames
 
@@ -116,7 +117,8 @@ def load_archive(path: str | Path, index: str | Path | None = None) -> JointsArc
 def _load_npz(path: Path) -> dict[str, np.ndarray]:
     common.check_npz(path)
     try:
-        with np.load(path, allow_pickle=False) as data:
+        with NpzArchive(path, what=".npz file", max_member_bytes=IMPORT_MEMBER_BYTES,
+                        max_total_bytes=2 * IMPORT_MEMBER_BYTES) as data:  # nothing unchecked is inflated
             missing = [k for k in REQUIRED_ARRAYS if k not in data.files]
             if missing:
                 raise InputError(f"npz lacks array(s) {', '.join(missing)}", path)
@@ -304,6 +306,7 @@ def sequence_recording(archive: JointsArchive, seq: int, options: JointsImportOp
         subject=row["subject"],
         source=options.source,
         fps=float(options.fps),
+        hand_shape=HAND_SHAPE_TRUTH,
         actions=[action],
         executions=[Execution(action, key.start, key.middle, key.end)],
         generator={
