@@ -30,7 +30,14 @@ def test_the_samples_are_what_the_script_writes(tmp_path: Path) -> None:
     assert len(names) == 60 and names == sorted(p.name for p in (tmp_path / "openpose_json").glob("*.json"))
     for name in names:
         assert (tmp_path / "openpose_json" / name).read_bytes() == (SAMPLES / "openpose_json" / name).read_bytes()
-    assert (tmp_path / "broken.mcap").read_bytes() == (SAMPLES / "broken.mcap").read_bytes()
+    # broken.mcap's bytes follow the MCAP writer; what matters is what survives the cut: the demo's first frames.
+    from handreplay.recorder.mcap_io import recover_recording
+
+    demo = read_recording(ROOT / "recordings" / "demo.mcap")
+    for path in (SAMPLES / "broken.mcap", tmp_path / "broken.mcap"):
+        kept = recover_recording(path).recording
+        assert 100 < kept.n_frames < demo.n_frames
+        assert np.array_equal(kept.keypoints, demo.keypoints[: kept.n_frames])
     video = cv2.VideoCapture(str(SAMPLES / "clip.mp4"))
     count = 0
     while True:

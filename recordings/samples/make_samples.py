@@ -10,8 +10,9 @@
 - ``broken.mcap``: the demo written in 64 KiB chunks and cut off a quarter into its data (as by a
   crash), for ``replay recover`` and ``recorder info --recover``.
 
-The JSON files and ``broken.mcap`` are byte-identical on every run; ``clip.mp4`` depends on
-OpenCV's encoder (``tests/test_samples.py`` checks what matters: 60 frames of 640 x 480).
+The JSON files are byte-identical on every run; ``broken.mcap`` follows the MCAP writer's bytes and
+``clip.mp4`` OpenCV's encoder, so ``tests/test_samples.py`` checks what matters of them: the demo's
+first frames survive the cut, and the clip has 60 frames of 640 x 480.
 
 Nothing here is real data: everything derives from the synthetic demo (``recordings/README.md``).
 """
