@@ -80,7 +80,7 @@ class RunSpec:
     recording : path, optional
         The input recording (.mcap); default: the bundled demo recording.
     tracker : str
-        One of ``TRACKERS`` (``pf``, ``lm``, ``pf-free``, ``lm-free``).
+        One of ``TRACKERS`` (``pf``, ``lm``, ``pf-free``, ``lm-free``, or a variant of ``tracking.trackers.VARIANTS``).
     priors : path, optional
         Action priors (.npz) for ``pf`` and ``lm``; default: the bundled ``recordings/priors.npz``.
         Ignored (with a note) by the ``-free`` trackers.
@@ -392,10 +392,11 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeMo
         frame_range = parse_frame_range(spec.frames, reader.n_frames, spec.recording)
         tracker_rng, occlusion_rng = rngs(spec.seed)
         models = priors.models() if priors_path is not None and priors is not None else None
+        pose_prior = priors.pose_prior() if priors_path is not None and priors is not None else None
         shape = shape_of(spec, reader, shape_model)
         try:
             tracker = make_tracker(spec.tracker, reader.camera, shape.initial, models, tracker_rng,
-                                   n_particles=spec.particles)
+                                   n_particles=spec.particles, pose_prior=pose_prior)
             tracker = supervise(tracker, source=shape.source, model=shape.model, hand_length=spec.hand_length,
                                 recovery=spec.recovery, finger_prior=shape.finger_prior)
         except ValueError as error:

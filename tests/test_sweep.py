@@ -81,6 +81,10 @@ seeds = [0]
 occlusions = ["none", "drop=0.4", "fingers=0.6:10"]
 persistent = ["fingers=0.6:10"]
 
+[ablation]
+trackers = ["pf-free"]
+occlusions = ["none", "fingers=0.6:10"]
+
 [[experiment]]
 name = "synthetic"
 recordings = ["{DEMO.relative_to(ROOT)}"]
@@ -88,6 +92,7 @@ priors = "recordings/priors.npz"
 frames = "0:20"
 recognition_target = 0.9
 plot_occlusion = "fingers=0.6:10"
+targets = [{{occlusion = "fingers=0.6:10", metric = "occ_wa_mpjpe_mm", kind = "reduction", pf = 0.35}}]
 
 [[experiment]]
 name = "real"
@@ -98,7 +103,9 @@ data = "nowhere"
             "--data", str(tmp_path)]
     assert replay_main(argv) == 0
     text = (docs / "RESULTS.md").read_text()
-    assert "## Figures against the target" in text and "| synthetic | persistent occlusion" in text
+    assert "## Figures against the target" in text
+    assert "| synthetic | `fingers=0.6:10`: occluded keypoints' WA error vs lm-free" in text
+    assert "### Ablation: synthetic" in text and "| pf-free |" in text and "| floor plus the TRUE hand rotation |" in text
     assert "Not run: data not found" in text and "replay experiments" in text
     for name in ("results/synthetic_summary.csv", "results/synthetic_runs.csv",
                  "figures/results_synthetic_error_vs_occlusion.png", "figures/results_synthetic_error_over_time.png",
@@ -107,6 +114,34 @@ data = "nowhere"
     csv = (docs / "results" / "synthetic_runs.csv").read_bytes()
     assert replay_main(argv) == 0
     assert (docs / "results" / "synthetic_runs.csv").read_bytes() == csv
+
+
+def test_experiments_with_two_hand_shapes_judge_the_first_and_compare_them(tmp_path: Path, fake: None) -> None:  # noqa: F811
+    toml = tmp_path / "e.toml"
+    toml.write_text(f"""
+title = "shapes"
+trackers = ["lm-free"]
+seeds = [0]
+occlusions = ["none"]
+shapes = ["estimate", "recording"]
+
+[[experiment]]
+name = "synthetic"
+recordings = ["{DEMO.relative_to(ROOT)}"]
+priors = "recordings/priors.npz"
+frames = "0:20"
+""")
+    docs = tmp_path / "docs"
+    argv = ["experiments", str(toml), "--cache", str(tmp_path / "cache"), "--docs", str(docs), "--jobs", "1"]
+    assert replay_main(argv) == 0
+    text = (docs / "RESULTS.md").read_text()
+    assert "## Hand shape estimated from the keypoints, and lost tracks" in text
+    assert "| synthetic | lm-free |" in text
+    assert "| lm-free | estimate | none |" in text and "| lm-free | recording | none |" in text
+    runs = (docs / "results" / "synthetic_runs.csv").read_text().splitlines()
+    assert len(runs) == 1 + 2 and "shape" in runs[0].split(",")
+    toml.write_text(toml.read_text().replace('shapes = ["estimate", "recording"]', 'shapes = ["guess"]'))
+    assert replay_main(argv) == 2
 
 
 def test_a_worker_with_other_priors_at_the_planned_path_refuses_the_job(tmp_path: Path, fake: None) -> None:  # noqa: F811
