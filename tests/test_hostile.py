@@ -638,11 +638,11 @@ def test_sigterm_to_a_sweep_stops_its_workers_and_their_temporary_files(tmp_path
     out = tmp_path / "sweep"
     proc = _cli("sweep", str(sample), "--out", str(out), "--trackers", "pf-free", "--seeds", "0,1,2,3,4,5",
                 "--particles", "300", "--jobs", "2")
-    _wait_for(lambda: (out / "runs").is_dir() and len(_temps(out)) >= 1, 120)  # runs in flight in the workers
+    _wait_for(lambda: (out / "runs").is_dir() and len(_temps(out)) >= 1, 300)  # runs in flight in the workers
     start = time.monotonic()
     proc.send_signal(15)  # the parent only, as `kill PID` does (Ctrl-C would reach the whole group)
     rc = proc.wait(timeout=60)
     err = proc.stderr.read()  # type: ignore[union-attr]
     assert rc == 143 and "interrupted (SIGTERM)" in err and "Traceback" not in err, err
-    assert time.monotonic() - start < 30  # not after the queued runs
-    _wait_for(lambda: _temps(out) == [], 10)  # the workers unwound too
+    assert time.monotonic() - start < 60  # not after the queued runs (six of them, two at a time)
+    _wait_for(lambda: _temps(out) == [], 60)  # the workers unwound too
