@@ -26,6 +26,8 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+import rerun.blueprint.archetypes as rrba
+import rerun.blueprint.components as rrbc
 
 from handreplay.recorder.atomic import atomic_path
 from handreplay.recorder.signals import exit_hard_after_main
@@ -47,17 +49,28 @@ _CLASS_STYLE = {CLASS_OBSERVED: ("observed", (60, 200, 90)), CLASS_ESTIMATE: ("e
                 CLASS_RUN_B: ("run B", (255, 127, 14))}
 
 
+TEXT_LOG_COLUMNS = rrba.TextLogColumns(text_log_columns=[
+    rrbc.TextLogColumn("entitypath", visible=False), rrbc.TextLogColumn("loglevel", visible=False),
+    rrbc.TextLogColumn("body", visible=True)])
+"""Text logs show the frame and the message: the entity and the level say nothing here."""
+SPATIAL_3D_CONTENTS = ["+ /world/**", "- /world/camera/keypoints", "- /world/camera/estimate",
+                       "- /world/camera/ground_truth", "- /world/camera/occluded", "- /world/camera/image"]
+"""The 3D views' contents: the camera's 2D content would also be drawn on its image plane in 3D, a second
+skeleton beside the real one; only the camera's frustum stays."""
+
+
 def blueprint() -> rrb.Blueprint:
     """Camera view and 3D view side by side, the status series and the label log below."""
     return rrb.Blueprint(
         rrb.Vertical(
             rrb.Horizontal(
                 rrb.Spatial2DView(name="camera", origin="world/camera", defaults=[rr.Points2D.from_fields(show_labels=False)]),
-                rrb.Spatial3DView(name="3D", origin="world", defaults=[rr.Points3D.from_fields(show_labels=False)]),
+                rrb.Spatial3DView(name="3D", origin="world", defaults=[rr.Points3D.from_fields(show_labels=False)],
+                                  contents=SPATIAL_3D_CONTENTS),
             ),
             rrb.Horizontal(
                 rrb.TimeSeriesView(name="status", origin="status"),
-                rrb.TextLogView(name="labels", origin="status/label"),
+                rrb.TextLogView(name="labels", origin="status/label", columns=TEXT_LOG_COLUMNS),
             ),
             row_shares=[3, 1],
         ),
@@ -87,6 +100,10 @@ def log_static_scene(stream: rr.RecordingStream, camera: Camera) -> None:
         static=True,
     )
     stream.log("world", rr.ViewCoordinates.RDF, static=True)
+    # The phase exists on action frames only: points, so the free frames between executions stay empty
+    # instead of lines joining one execution's end to the next one's start.
+    stream.log("status/phase", rr.SeriesPoints(colors=[[148, 103, 189]], names=["phase"], marker_sizes=[1.5]),
+               static=True)
     stream.log(
         "world/camera",
         rr.Pinhole(image_from_camera=camera.K, resolution=[camera.width, camera.height],

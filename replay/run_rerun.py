@@ -47,6 +47,8 @@ from handreplay.replay.rerun_log import (
     CLASS_RUN_A,
     CLASS_RUN_B,
     CLASS_TRUTH,
+    SPATIAL_3D_CONTENTS,
+    TEXT_LOG_COLUMNS,
     log_block,
     log_static_scene,
     open_stream,
@@ -94,10 +96,6 @@ _REASONS = {"evidence": "another model led long enough", "completed": "the actio
             "hold": "no change"}
 
 
-_TEXT_COLUMNS = rrba.TextLogColumns(text_log_columns=[
-    rrbc.TextLogColumn("entitypath", visible=False), rrbc.TextLogColumn("loglevel", visible=False),
-    rrbc.TextLogColumn("body", visible=True)])
-"""Text logs show the frame and the message: the entity and the level say nothing here."""
 _DIFF_TEXT_COLUMNS = rrba.TextLogColumns(text_log_columns=[
     rrbc.TextLogColumn("entitypath", visible=False), rrbc.TextLogColumn("loglevel", visible=True),
     rrbc.TextLogColumn("body", visible=True)])
@@ -156,11 +154,8 @@ def run_blueprint(model_names: Sequence[str], has_truth: bool, *, particles: boo
     rows: list[rrb.Container] = [
         rrb.Horizontal(
             rrb.Spatial2DView(name="camera", origin="world/camera", defaults=[rr.Points2D.from_fields(show_labels=False)]),
-            # The camera's 2D content would also be drawn on its image plane in 3D: only the frustum stays.
             rrb.Spatial3DView(name="3D", origin="world", defaults=[rr.Points3D.from_fields(show_labels=False)],
-                              contents=["+ /world/**", "- /world/camera/keypoints", "- /world/camera/estimate",
-                                        "- /world/camera/ground_truth", "- /world/camera/occluded",
-                                        "- /world/camera/image"],
+                              contents=SPATIAL_3D_CONTENTS,
                               eye_controls=rrb.EyeControls3D(position=(0.16, -0.12, 0.3), look_target=(0.0, 0.0, 0.5),
                                                              eye_up=(0.0, -1.0, 0.0),
                                                              tracking_entity="world/tracker/joints")),
@@ -172,8 +167,8 @@ def run_blueprint(model_names: Sequence[str], has_truth: bool, *, particles: boo
     if lower:
         rows.append(rrb.Horizontal(*lower))
     rows.append(rrb.Horizontal(
-        rrb.TextLogView(name="decisions (switches)", origin="decisions", columns=_TEXT_COLUMNS),
-        rrb.TextLogView(name="ground-truth labels", origin="status/label", columns=_TEXT_COLUMNS),
+        rrb.TextLogView(name="decisions (switches)", origin="decisions", columns=TEXT_LOG_COLUMNS),
+        rrb.TextLogView(name="ground-truth labels", origin="status/label", columns=TEXT_LOG_COLUMNS),
         column_shares=[3, 2],
     ))
     return rrb.Blueprint(
