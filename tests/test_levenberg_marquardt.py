@@ -122,3 +122,21 @@ def test_max_step_limits_the_largest_component_and_freeze_off_runs_all() -> None
     sol = levenberg_marquardt(np.zeros((4, 2)), cost, model, step, damping=Damping(1e-2, 0.3, 10.0, maximum=1e6),
                               max_iterations=30, freeze=False)
     assert np.all(sol.iterations == sol.iterations[0])
+
+
+def test_laplace_evidence_is_exact_for_a_linear_gaussian_model() -> None:
+    # y = A x + noise (unit variance), prior x ~ N(0, P^-1): the evidence is N(y; 0, I + A P^-1 A^T).
+    from scipy.stats import multivariate_normal
+
+    from handreplay.tracking.levenberg_marquardt import laplace_log_evidence
+
+    rng = np.random.default_rng(5)
+    A, y = rng.normal(size=(7, 3)), rng.normal(size=7)
+    P = np.diag(rng.uniform(0.5, 3.0, 3))
+    H = A.T @ A + P
+    x = np.linalg.solve(H, A.T @ y)
+    E = 0.5 * np.sum((A @ x - y) ** 2) + 0.5 * x @ P @ x
+    exact = multivariate_normal(np.zeros(7), np.eye(7) + A @ np.linalg.inv(P) @ A.T).logpdf(y)
+    # log Z omits the data's normaliser (2 pi)^(-m / 2), the same for every model of the data.
+    ours = laplace_log_evidence(np.array([E]), H[None], np.linalg.slogdet(P)[1])[0]
+    np.testing.assert_allclose(ours - 0.5 * 7 * np.log(2 * np.pi), exact, rtol=1e-12)

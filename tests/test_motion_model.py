@@ -171,3 +171,41 @@ def test_classify_complete_executions() -> None:
 def test_invalid_input_raises(call) -> None:
     with pytest.raises(ValueError):
         call(_model())
+
+
+def test_motion_tables_stack_models_of_different_sizes() -> None:
+    # Eq. 3.12 written out per model, against the stacked, padded tables the trackers evaluate.
+    from handreplay.tracking.motion_model import MotionTables
+
+    rng = np.random.default_rng(21)
+    models = [MotionModel(rng.normal(size=(f, 20)), rng.normal(size=(q, f, 20)), s2)
+              for f, q, s2 in ((12, 4, 0.01), (7, 2, 0.02), (9, 1, 0.005))]
+    tables = MotionTables(models)
+    assert tables.q == 4 and tables.F == 12 and list(tables.q_of) == [0, 4, 2, 1]
+    ids = np.repeat([1, 2, 3], 40)
+    mu = rng.uniform(-0.2, 1.2, ids.size)
+    mu[:6] = [0.0, 1.0, 1 / 11, 0.5, 1e-12, 1 - 1e-12]
+    a = rng.normal(size=(ids.size, 4))
+    pose, J = tables.pose_jacobian(ids, mu, a)
+    for i, k in enumerate(ids):
+        m = models[k - 1]
+        n1 = m.n_frames - 1
+        s = min(max(mu[i], 0.0), 1.0) * n1
+        j = min(int(np.floor(s)), n1 - 1)
+        t = s - j
+        f = m.mean + np.einsum("qfd,q->fd", m.eigenposes, a[i, : m.n_components])
+        np.testing.assert_allclose(pose[i], (1 - t) * f[j] + t * f[j + 1], atol=1e-12)
+        dmu = n1 * (f[j + 1] - f[j]) if 0.0 <= mu[i] <= 1.0 else 0.0
+        np.testing.assert_allclose(J[i, :, 0], dmu, atol=1e-11)
+        E = np.moveaxis(m.eigenposes, 0, -1)
+        np.testing.assert_allclose(J[i, :, 1 : 1 + m.n_components], (1 - t) * E[j] + t * E[j + 1], atol=1e-12)
+        assert np.all(J[i, :, 1 + m.n_components :] == 0.0)
+    # A single model's methods are the stacked evaluation of that model.
+    np.testing.assert_array_equal(models[1].pose(mu[:5], a[:5, :2]), tables.pose(np.full(5, 2), mu[:5], a[:5]))
+    # The latent posterior at a phase is PPCA's (eq. 3.6), as MotionModel.posterior_latent has it for one frame.
+    y = rng.normal(size=(3, 20))
+    post = tables.posterior_latent(np.array([1, 2, 3]), np.array([0.3, 0.6, 0.9]), y)
+    for i, (m, phase) in enumerate(zip(models, (0.3, 0.6, 0.9))):
+        expected, _ = m.posterior_latent(y[i][None], np.array([phase]))
+        np.testing.assert_allclose(post[i, : m.n_components], expected, atol=1e-12)
+        assert np.all(post[i, m.n_components :] == 0.0)

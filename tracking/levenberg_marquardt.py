@@ -185,6 +185,22 @@ def levenberg_marquardt(
     return Solution(x, f, iterations)
 
 
+def laplace_log_evidence(objective: np.ndarray, hessian: np.ndarray, prior_logdet: np.ndarray | float) -> np.ndarray:
+    """Laplace approximation of a fit's log evidence (MacKay 2003, ch. 27), per problem (n,):
+
+        log Z ~ -E(x*) - 1/2 log det H + 1/2 log det P
+
+    E(x*) the objective at the optimum (data term plus the Gaussian prior's -log density up to
+    its normaliser), H (n, p, p) its Gauss-Newton Hessian there (data plus prior precision) and
+    P the prior precision (``prior_logdet``: log det P). The constant (2 pi)^(p / 2) of the
+    Gaussian integral cancels against the prior's normaliser, so models with different numbers
+    of unknowns compare fairly: log det H - log det P = log det(I + P^-1 H_data) is the Occam
+    factor, which charges each unknown the data pin down for its freedom.
+    """
+    _, logdet = np.linalg.slogdet(np.asarray(hessian, dtype=float))
+    return -np.asarray(objective, dtype=float) - 0.5 * logdet + 0.5 * np.asarray(prior_logdet, dtype=float)
+
+
 def cauchy_weights(e: np.ndarray, c: np.ndarray, scale: float) -> np.ndarray:
     """IRLS block weights omega = 2 c / (s^2 (1 + e)) of the Cauchy cost sum_j c_j log(1 + e_j),
     e_j = |r_j|^2 / s^2 the scaled squared residual norms (..., K) and s = ``scale``."""
@@ -204,4 +220,5 @@ def normal_equations(J: np.ndarray, r: np.ndarray, omega: np.ndarray) -> tuple[n
     return g, H
 
 
-__all__ = ["Bounds", "Damping", "Solution", "cauchy_weights", "levenberg_marquardt", "normal_equations"]
+__all__ = ["Bounds", "Damping", "Solution", "cauchy_weights", "laplace_log_evidence", "levenberg_marquardt",
+           "normal_equations"]

@@ -16,13 +16,13 @@ stacked frames have exactly the PPCA density N(mean, W W^T + sigma2 I).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from handreplay.tracking.alignment import DEFAULT_KEY_PHASES, dtw_phases, warp
-from handreplay.tracking.ppca import gaussian_loglik
+from handreplay.tracking.ppca import gaussian_loglik, posterior_latent
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 PHASE_GRID_STEPS = 8
@@ -96,24 +96,27 @@ class MotionModel:
         """(n_frames,) phases of the samples."""
         return np.linspace(0.0, 1.0, self.n_frames)
 
-    def _segment(self, mu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        s = np.clip(np.asarray(mu, dtype=float), 0.0, 1.0) * (self.n_frames - 1)
-        k = np.minimum(np.floor(s).astype(int), self.n_frames - 2)
-        return k, s - k
+    @property
+    def tables(self) -> "MotionTables":
+        """This model alone as ``MotionTables`` (model id 1): the one implementation of eq. 3.12."""
+        tables = self.__dict__.get("_tables")
+        if tables is None:
+            tables = MotionTables([self])
+            object.__setattr__(self, "_tables", tables)
+        return tables
 
     def basis(self, mu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mean pose (..., D) and eigenposes (..., D, q) at phases ``mu`` (...,)."""
-        k, t = self._segment(mu)
-        t = t[..., None]
-        m = (1.0 - t) * self.mean[k] + t * self.mean[k + 1]
-        E = np.moveaxis(self.eigenposes, 0, -1)  # (n_frames, D, q)
-        B = (1.0 - t[..., None]) * E[k] + t[..., None] * E[k + 1]
-        return m, B
+        mu = np.asarray(mu, dtype=float)
+        G, _ = self.tables.basis(np.ones(mu.size, dtype=np.int64), mu.ravel())
+        G = G.reshape(mu.shape + G.shape[1:])
+        return G[..., 0], G[..., 1:]
 
     def pose(self, mu: np.ndarray | float, a: np.ndarray) -> np.ndarray:
         """pose(mu, a) (eq. 3.12): mu (...,) in [0, 1] (clipped), a (..., q) -> (..., D)."""
-        m, B = self.basis(np.asarray(mu, dtype=float))
-        return m + np.einsum("...dq,...q->...d", B, np.asarray(a, dtype=float))
+        mu, a = self._broadcast(mu, a)
+        out = self.tables.pose(np.ones(mu.size, dtype=np.int64), mu.ravel(), a.reshape(-1, self.n_components))
+        return out.reshape(mu.shape + (self.dim,))
 
     def pose_jacobian(self, mu: np.ndarray | float, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Poses (..., D) and d pose / d(mu, a_1..a_q) (..., D, 1 + q).
@@ -122,18 +125,16 @@ class MotionModel:
         with f = mean + eigenposes . a; at a sample phase it is the right-hand derivative
         (left-hand at mu = 1). Outside [0, 1] mu is clipped and d/dmu = 0.
         """
-        mu = np.asarray(mu, dtype=float)
-        a = np.asarray(a, dtype=float)
-        k, _ = self._segment(mu)
-        E = np.moveaxis(self.eigenposes, 0, -1)  # (n_frames, D, q)
-        fk = self.mean[k] + np.einsum("...dq,...q->...d", E[k], a)
-        fk1 = self.mean[k + 1] + np.einsum("...dq,...q->...d", E[k + 1], a)
-        dmu = (self.n_frames - 1) * (fk1 - fk)
-        poses = self.pose(mu, a)
-        outside = (mu < 0.0) | (mu > 1.0)
-        dmu = np.where(outside[..., None], 0.0, dmu)
-        _, B = self.basis(mu)
-        return poses, np.concatenate([dmu[..., None], B], axis=-1)
+        mu, a = self._broadcast(mu, a)
+        poses, J = self.tables.pose_jacobian(np.ones(mu.size, dtype=np.int64), mu.ravel(),
+                                             a.reshape(-1, self.n_components))
+        return poses.reshape(mu.shape + (self.dim,)), J.reshape(mu.shape + J.shape[1:])
+
+    def _broadcast(self, mu: np.ndarray | float, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Phases (...,) and latents (..., q) broadcast against each other (read-only views)."""
+        mu, a = np.asarray(mu, dtype=float), np.asarray(a, dtype=float)
+        shape = np.broadcast_shapes(mu.shape, a.shape[:-1])
+        return np.broadcast_to(mu, shape), np.broadcast_to(a, shape + (self.n_components,))
 
     def latent_logpdf(self, a: np.ndarray) -> np.ndarray:
         """Log density of the latent prior N(0, I) at a (..., q)."""
@@ -148,10 +149,7 @@ class MotionModel:
         """
         y, mu = self._check_obs(poses, phases)
         m, B = self.basis(mu)
-        r = (y - m).ravel()
-        Bs = B.reshape(-1, self.n_components)
-        M = self.sigma2 * np.eye(self.n_components) + Bs.T @ Bs
-        a = np.linalg.solve(M, Bs.T @ r)
+        a, M = posterior_latent(B.reshape(-1, self.n_components), (y - m).ravel(), self.sigma2)
         return a, self.sigma2 * np.linalg.inv(M)
 
     def log_likelihood(self, poses: np.ndarray, phases: np.ndarray | None = None, *, complete: bool = True) -> float:
@@ -244,8 +242,7 @@ class MotionModel:
     def _single_cost(self, y: np.ndarray, mu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         m, B = self.basis(mu)  # (G, D), (G, D, q)
         r = y - m
-        M = self.sigma2 * np.eye(self.n_components) + np.einsum("gdq,gdp->gqp", B, B)
-        a = np.linalg.solve(M, np.einsum("gdq,gd->gq", B, r)[..., None])[..., 0]
+        a, _ = posterior_latent(B, r, self.sigma2)
         res = r - np.einsum("gdq,gq->gd", B, a)
         return np.sum(res * res, axis=1) / self.sigma2 + np.sum(a * a, axis=1), a
 
@@ -274,6 +271,86 @@ class MotionModel:
         if not np.all(np.isfinite(mu)):
             raise ValueError("phases contain NaN")
         return y, mu
+
+
+class MotionTables:
+    """Motion models stacked for batched evaluation: the one implementation of eq. 3.12 that
+    ``MotionModel``, the particle filter and the Levenberg-Marquardt tracker share.
+
+    Model id 0 is free motion (a table of zeros), ids 1..K the models in order. Each model's
+    [mean | eigenposes] at its n_k sample phases fills ``table`` (K + 1, F, D, 1 + q), padded to
+    the longest model (F frames) and the most latent dimensions (q; a padded latent has zero
+    eigenposes). For phase mu, s = clip(mu, 0, 1) (n_k - 1), segment j = min(floor s, n_k - 2),
+    t = s - j:
+
+        [m | B](mu) = T_j + t (T_{j+1} - T_j),   pose(mu, a) = m(mu) + B(mu) a
+        d[m | B] / d mu = (n_k - 1)(T_{j+1} - T_j)   (0 outside [0, 1])
+
+    the right-hand derivative at a sample phase (left-hand at mu = 1). Latent posterior at a
+    phase: PPCA's (``ppca.posterior_latent``) with the model's B(mu) and sigma2 (eq. 3.6).
+    """
+
+    def __init__(self, models: "Sequence[MotionModel]") -> None:
+        models = list(models)
+        self.q = max((m.n_components for m in models), default=0)
+        self.F = max((m.n_frames for m in models), default=2)
+        self.D = models[0].dim if models else 20
+        K1 = len(models) + 1
+        table = np.zeros((K1, self.F, self.D, 1 + self.q))
+        self.n_frames = np.full(K1, 2, dtype=np.int64)
+        self.q_of = np.zeros(K1, dtype=np.int64)
+        self.sigma2 = np.ones(K1)
+        for k, m in enumerate(models, start=1):
+            table[k, : m.n_frames, :, 0] = m.mean
+            table[k, : m.n_frames, :, 1 : 1 + m.n_components] = np.moveaxis(m.eigenposes, 0, -1)
+            self.n_frames[k] = m.n_frames
+            self.q_of[k] = m.n_components
+            self.sigma2[k] = m.sigma2
+        self.table = table
+        self.rows = np.ascontiguousarray(table.reshape(K1 * self.F, self.D * (1 + self.q)))
+        """The table as (K + 1) F rows of D (1 + q), what the compiled kernels read."""
+
+    def _segments(self, ids: np.ndarray, mu: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        nf1 = self.n_frames[ids] - 1
+        s = np.clip(mu, 0.0, 1.0) * nf1
+        j = np.minimum(s.astype(np.int64), nf1 - 1)
+        row = ids * self.F + j
+        shape = (len(ids), self.D, 1 + self.q)
+        return (self.rows.take(row, axis=0).reshape(shape), self.rows.take(row + 1, axis=0).reshape(shape), s - j,
+                nf1)
+
+    def basis(self, ids: np.ndarray, mu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """[mean | eigenposes] at phases mu (n, D, 1 + q) of models ``ids`` (n,), and its derivative in mu."""
+        ids, mu = np.asarray(ids, dtype=np.int64), np.asarray(mu, dtype=float)
+        T0, T1, t, nf1 = self._segments(ids, mu)
+        Dt = T1 - T0
+        inside = (mu >= 0.0) & (mu <= 1.0)
+        return T0 + t[:, None, None] * Dt, np.where(inside, nf1, 0)[:, None, None] * Dt
+
+    def pose(self, ids: np.ndarray, mu: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """pose_k(mu, a) (n, D) for ids (n,), phases (n,), latents (n, q) (compiled)."""
+        from handreplay.tracking.hand_model import compiled, kernel_array
+
+        out = np.empty((len(ids), self.D))
+        ids = np.array(ids, dtype=np.int64)  # a fresh array: numba types writable and read-only ones apart
+        compiled().action_pose(self.rows, self.n_frames, self.F, ids, kernel_array(np.asarray(mu, dtype=float)),
+                               kernel_array(np.asarray(a, dtype=float)), out)
+        return out
+
+    def pose_jacobian(self, ids: np.ndarray, mu: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """pose_k(mu, a) (n, D) and d pose / d(mu, a) (n, D, 1 + q)."""
+        a = np.asarray(a, dtype=float)
+        G, dG = self.basis(ids, mu)
+        J = np.empty_like(G)
+        J[:, :, 0] = dG[:, :, 0] + (dG[:, :, 1:] @ a[:, :, None])[..., 0]
+        J[:, :, 1:] = G[:, :, 1:]
+        return self.pose(ids, mu, a), J
+
+    def posterior_latent(self, ids: np.ndarray, mu: np.ndarray, poses: np.ndarray) -> np.ndarray:
+        """The latents (n, q) that best explain ``poses`` (n, D) at phases mu: PPCA's posterior mean (eq. 3.6)."""
+        G, _ = self.basis(ids, mu)
+        a, _ = posterior_latent(G[:, :, 1:], np.asarray(poses, dtype=float) - G[:, :, 0], self.sigma2[ids])
+        return a
 
 
 def classify(

@@ -106,6 +106,24 @@ def gaussian_loglik(
     return -0.5 * (d * _LOG_2PI + logdet + quad)
 
 
+def posterior_latent(B: np.ndarray, residual: np.ndarray, sigma2: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """PPCA posterior of the latent given data: mean M^-1 B^T r and M = sigma2 I + B^T B (eqs. 3.6, 4.5).
+
+    ``B`` (..., d, q) loadings (W, or a motion model's eigenposes at some phases), ``residual``
+    (..., d) the data minus the mean, ``sigma2`` the noise variance (scalar or (...)); leading
+    dimensions broadcast (one W for many samples, or one B per sample). The posterior covariance
+    is sigma2 M^-1. Zero columns of B (padded latent dimensions) get a zero mean.
+    """
+    B = np.asarray(B, dtype=float)
+    r = np.asarray(residual, dtype=float)
+    q = B.shape[-1]
+    s2 = np.asarray(sigma2, dtype=float)[..., None, None]
+    M = s2 * np.eye(q) + np.einsum("...dq,...dp->...qp", B, B)
+    rhs = np.einsum("...dq,...d->...q", B, r)
+    mean = np.linalg.solve(M, rhs[..., None])[..., 0]
+    return mean, M
+
+
 def mean_loglik(X: np.ndarray, W: np.ndarray, sigma2: float) -> float:
     """Average per-sample log-likelihood of the data under its sample mean, W, sigma2.
 
@@ -248,7 +266,7 @@ class PPCA:
     def transform(self, X: np.ndarray) -> np.ndarray:
         """Posterior mean latent <x_n> = M^-1 W^T (t_n - mean) (eq. 3.6), (N, q)."""
         R = np.atleast_2d(np.asarray(X, dtype=float)) - self.mean_
-        return np.linalg.solve(self.M_, self.W_.T @ R.T).T
+        return posterior_latent(self.W_, R, self.sigma2_)[0]
 
     def inverse_transform(self, Z: np.ndarray, *, thesis_eq_3_9: bool = False) -> np.ndarray:
         """Map latents back to data space, (N, d).
