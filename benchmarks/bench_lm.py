@@ -73,28 +73,38 @@ def main() -> None:
     args = parser.parse_args()
     keep_heap_memory()
     rec = read_recording(args.recording)
-    models = load_priors(args.priors).models()
+    priors = load_priors(args.priors)
+    models = priors.models()
     T = args.frames or rec.n_frames
-    trackers = (("lm", models), ("lm-free", None))
+    # lm: the learnt prior's filter on every frame; lm-thesis: the same tracker without it (the thesis's fusion).
+    pose = priors.pose_prior()
+    trackers = (("lm", models, {"pose_prior": pose}), ("lm-thesis", models, {"prior": "thesis"}), ("lm-free", None, {}))
     obs = [Observation.from_array(rec.keypoints[i]) for i in range(T)]
-    for name, mods in trackers:
+    times: dict[str, list[float]] = {name: [] for name, _, _ in trackers}
+    for _ in range(args.runs):  # round robin: load changes on a shared machine hit every tracker alike
+        for name, mods, kw in trackers:
+            times[name].append(run(LMTracker(rec.camera, rec.shape, mods, **kw), obs)[1])
+    fps = {name: T / float(np.median(t)) for name, t in times.items()}
+    for name, mods, _ in trackers:
+        t = times[name]
         floor = lm_step_floor_us(rec.camera, rec.shape, rec.poses[0], len(mods or {}))
         floor_fps = 1e6 / floor["total"]
-        times = [run(LMTracker(rec.camera, rec.shape, mods), obs)[1] for _ in range(args.runs)]
-        fps = T / float(np.median(times))
-        print(f"{name:8s} {T} frames: {fps:6.1f} frames/s (median of {args.runs}, range {T / max(times):.0f}-"
-              f"{T / min(times):.0f}), target {TARGET_FPS[name]:g}: {fps / TARGET_FPS[name]:.2f}x, floor "
-              f"{floor_fps:.0f} frames/s: {fps / floor_fps:.2f}x; load average {os.getloadavg()[0]:.1f} "
+        target = TARGET_FPS.get(name, TARGET_FPS["lm"])
+        print(f"{name:9s} {T} frames: {fps[name]:6.1f} frames/s (median of {args.runs}, range {T / max(t):.0f}-"
+              f"{T / min(t):.0f}), target {target:g}: {fps[name] / target:.2f}x, floor "
+              f"{floor_fps:.0f} frames/s: {fps[name] / floor_fps:.2f}x; load average {os.getloadavg()[0]:.1f} "
               f"on {os.cpu_count()} cores")
-        print(f"{'':8s} floor of a step (us): " + ", ".join(f"{k} {v:.0f}" for k, v in floor.items()))
+        print(f"{'':9s} floor of a step (us): " + ", ".join(f"{k} {v:.0f}" for k, v in floor.items()))
+    print(f"prior's cost: lm / lm-thesis frames/s = {fps['lm'] / fps['lm-thesis']:.3f} "
+          f"(per-run ratios {', '.join(f'{b / a:.3f}' for a, b in zip(times['lm'], times['lm-thesis']))})")
     if not args.accuracy:
         return
     for spec in args.occlude or SPECS:
         hidden = run_mask(parse_occlusion(spec), T, 0, rngs(args.seed)[1])
         obs = [Observation.from_array(rec.keypoints[i], hidden=hidden[i]) for i in range(T)]
         result = {}
-        for name, mods in trackers:
-            est, _ = run(LMTracker(rec.camera, rec.shape, mods), obs)
+        for name, mods, kw in trackers:
+            est, _ = run(LMTracker(rec.camera, rec.shape, mods, **kw), obs)
             m = result[name] = accuracy(rec, est, hidden, T)
             occl = f"{m['hidden']:5.1f}" if hidden.any() else "  -  "
             print(f"{spec:18s} {name:8s} 3D {m['err']:5.1f} mm, aligned {m['aligned']:5.2f} mm, hidden aligned "
