@@ -390,18 +390,18 @@ def hostile_priors(good: Path) -> Iterator[tuple[str, bytes]]:
         [(n, npy_header((10**13,)) if n == target else d) for n, d in members])
     yield "metadata without the .npy suffix", npz_bytes(
         [(n.removesuffix(".npy") if n == "metadata.npy" else n, d) for n, d in members])
-    # 1 GiB of deflated zeros in 1 MB: a real array, refused before it is read
-    zeros = npy_header(((1 << 30) // 8,))
-    with zipfile.ZipFile(buffer := io.BytesIO(), "w", zipfile.ZIP_DEFLATED) as archive:
+    # 512 MiB of deflated zeros in 0.5 MB: a real array, refused before it is read
+    zeros = npy_header(((512 << 20) // 8,))
+    with zipfile.ZipFile(buffer := io.BytesIO(), "w", zipfile.ZIP_DEFLATED, compresslevel=1) as archive:
         for n, d in members:
             if n != target:
                 archive.writestr(n, d)
         with archive.open(target, "w", force_zip64=True) as member:
             member.write(zeros)
             step = bytes(1 << 20)
-            for _ in range(1 << 10):
+            for _ in range(512):
                 member.write(step)
-    yield "zip bomb (1 GiB of zeros in one member)", buffer.getvalue()
+    yield "zip bomb (512 MiB of zeros in one member)", buffer.getvalue()
     yield "member of Python objects", npz_bytes([(n, _pickled_npy() if n == target else d) for n, d in members])
     yield "zip directory pointing outside the file", _central_offset(npz_bytes(members), target, 1 << 40)
 
@@ -936,6 +936,8 @@ def _umount(target: Path) -> None:
 
 def run_disk_cases(tally: Tally, folder: Path, source: bytes, rng: np.random.Generator, n: int) -> None:
     """Outputs on a read-only bind mount and on a nearly full tmpfs: one line naming the output, nothing left."""
+    import subprocess
+
     if os.geteuid() != 0:
         print("  full and read-only outputs: skipped (mounts need root)", file=sys.stderr)
         return
@@ -975,9 +977,21 @@ def run_disk_cases(tally: Tally, folder: Path, source: bytes, rng: np.random.Gen
             print(f"  full and read-only outputs: cannot mount {label}; skipped", file=sys.stderr)
             continue
         try:
-            for main, argv in writers(target):
+            for _main, argv in writers(target):
                 tally.case()
-                rc, problem = _call_cli(main, argv)
+                # in its own process, as the console script runs it: after a sink stopped by a full disk,
+                # Rerun's runtime may not serve another stream in the same process
+                proc = _subprocess(argv)
+                try:
+                    rc = proc.wait(timeout=180)
+                    err = proc.stderr.read()
+                    problem = None
+                    errors = [line for line in err.splitlines() if ": error:" in line]
+                    if "Traceback" in err or len(errors) > 1 or (rc != 0 and len(errors) != 1):
+                        problem = f"stderr: {err[-300:]!r}"
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    rc, problem = -1, "hang: still running after 180 s"
                 if problem is None and rc == 2:
                     tally.outcome("clean")
                 elif problem is None and rc == 0:

@@ -483,17 +483,14 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
             raise InputError(error.message, error.path or spec.recording) from None
         if logger is not None:
             logger.close()
-            try:
-                if spec.rerun == "file":
-                    logger.stream.flush()
-                else:
+            if spec.rerun != "file":  # a file stream is flushed and closed by finish_file_stream
+                try:
                     logger.stream.flush(timeout_sec=VIEWER_TIMEOUT_S)
-            except RuntimeError as error:  # a viewer that went away must not cost the run file
-                p.notes.append(f"warning: Rerun stream failed ({str(error).splitlines()[0][:200]}); "
-                               "the run file is complete")
-                if spec.rerun != "file":
+                except RuntimeError as error:  # a viewer that went away must not cost the run file
                     from handreplay.replay.rerun_log import abandon
 
+                    p.notes.append(f"warning: Rerun stream failed ({str(error).splitlines()[0][:200]}); "
+                                   "the run file is complete")
                     abandon(logger.stream)
         writer.finish(summary.to_dict(timings=spec.timings))
     return summary
@@ -532,13 +529,13 @@ def _rerun_logger(p: Prepared, stack: ExitStack, group: OutputGroup) -> Any:
     block = FILE_BLOCK_FRAMES
     if spec.rerun == "file":
         assert p.rrd is not None
-        from handreplay.replay.rerun_log import rrd_problem
+        from handreplay.replay.rerun_log import finish_file_stream, rrd_problem
 
         tmp = stack.enter_context(atomic_path(p.rrd, overwrite=spec.force, what=".rrd file",
                                               inputs=p.inputs + [p.out], check=rrd_problem, group=group))
         stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=blueprint)
         # Disconnect before the rename: the sink writes from its own thread until then.
-        stack.callback(stream.disconnect)
+        stack.callback(finish_file_stream, stream, tmp)
     else:
         # A viewer that cannot show or does not answer must not hold the run up: no viewer then.
         from handreplay.replay.rerun_log import display_problem, viewer_problem

@@ -20,6 +20,7 @@ import os
 import re
 import socket
 import sys
+import time
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
@@ -165,12 +166,49 @@ def viewer_problem(url: str, timeout: float = PROBE_TIMEOUT_S) -> str | None:
     return None
 
 
+FILE_FLUSH_TIMEOUT_S = 60.0
+"""Most seconds to wait for a file sink to write what is pending: on a full disk its writer thread
+can stop without telling anyone, and a flush without a limit then waits for ever."""
+
+
 def abandon(stream: rr.RecordingStream) -> None:
-    """Give up on a live stream whose viewer stopped taking data: it is never flushed or closed again
-    (either would block for ever), and the console script ends without waiting for it."""
+    """Give up on a stream whose sink stopped taking data (a viewer that stopped answering, a file
+    writer stopped by a full disk): it is never flushed or closed again (either would block for
+    ever), and the console script ends without waiting for it."""
     _ABANDONED.append(stream)  # never dropped: its destructor would block
     rr.unregister_shutdown()
-    exit_hard_after_main("a Rerun viewer stream that stopped answering")
+    exit_hard_after_main("a Rerun stream whose sink stopped")
+
+
+def finish_file_stream(stream: rr.RecordingStream, path: Path | None = None) -> None:
+    """Flush a stream to its file sink (``path``) and close it, so the .rrd gets its footer.
+
+    A sink that fails (its writer thread stopped: a full disk) or stalls (``FILE_FLUSH_TIMEOUT_S``,
+    2 s once its disk is full) is abandoned: closing it can wait for ever (measured on full tmpfs
+    mounts). The file it leaves fails ``rrd_problem``. After an abandoned stream this process's
+    Rerun runtime may not serve another one (a later ``set_sinks`` blocks): the CLIs exit after the
+    error; a library caller should go on in a new process.
+    """
+    if any(s is stream for s in _ABANDONED):
+        return
+    start = time.monotonic()
+    while True:
+        try:
+            stream.flush(timeout_sec=2.0)
+            break
+        except RuntimeError:
+            waited = time.monotonic() - start
+            if waited < 1.5 or waited >= FILE_FLUSH_TIMEOUT_S or (path is not None and _disk_full(path.parent)):
+                abandon(stream)  # failed, or stalled for good
+                return
+    stream.disconnect()
+
+
+def _disk_full(folder: Path) -> bool:
+    try:
+        return os.statvfs(folder).f_bavail == 0
+    except OSError:
+        return False
 
 
 _ABANDONED: list[rr.RecordingStream] = []
@@ -208,11 +246,7 @@ def write_rrd(path: str | Path, recording_id: str, camera: Camera, frames: Itera
         stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=blueprint())
         log_static_scene(stream, camera)
         count = log_frames(stream, frames, image_format)
-        try:
-            stream.flush()
-        except RuntimeError:
-            pass  # the sink failed (a full disk): the file shows it, and rrd_problem reports it
-        stream.disconnect()
+        finish_file_stream(stream, tmp)  # a failed sink (a full disk) shows in the file: rrd_problem reports it
     return count
 
 

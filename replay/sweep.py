@@ -17,6 +17,7 @@ from __future__ import annotations
 import ctypes
 import multiprocessing
 import tempfile
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field, replace
@@ -28,6 +29,7 @@ import numpy as np
 from handreplay.recorder.dataset import sha256_file
 from handreplay.recorder.errors import InputError
 from handreplay.recorder.progress import progress
+from handreplay.recorder.signals import exit_hard_after_main
 from handreplay.replay.evaluate import RecordingCache, RunMetrics, evaluate_file
 from handreplay.replay.pipeline import RunSpec, execute, prepare
 from handreplay.replay.run_io import read_lineage
@@ -250,14 +252,34 @@ def sweep(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, scheduler: s
             for future in as_completed(futures):
                 done(futures[future], future.result())
         except BaseException:
-            # Ctrl-C or SIGTERM (recorder.signals): no queued run may start, and the runs in flight stop now;
-            # SIGTERM makes a worker unwind as the parent does, so its temporary files go too.
-            for process in list(getattr(pool, "_processes", {}).values()):
-                process.terminate()
+            _stop(pool)
             raise
-        finally:
-            pool.shutdown(wait=True, cancel_futures=True)
+        pool.shutdown(wait=True)
     return [r for r in results if r is not None]
+
+
+WORKER_GRACE_S = 10.0
+"""Seconds a local worker has to unwind after SIGTERM (removing its temporary files) before it is killed."""
+
+
+def _stop(pool: ProcessPoolExecutor) -> None:
+    """Ctrl-C or SIGTERM (``recorder.signals``): no queued run may start and the runs in flight stop now.
+
+    SIGTERM makes a worker unwind as the parent does, so its temporary files go too; one that has
+    not ended after ``WORKER_GRACE_S`` is killed. The executor is not waited for (a worker stopped
+    mid-queue-operation can leave its locks held for ever), and the console script exits without
+    joining its threads."""
+    processes = list(getattr(pool, "_processes", {}).values())
+    for process in processes:
+        process.terminate()
+    pool.shutdown(wait=False, cancel_futures=True)
+    deadline = time.monotonic() + WORKER_GRACE_S
+    for process in processes:
+        process.join(max(0.0, deadline - time.monotonic()))
+        if process.is_alive():
+            process.kill()
+            process.join(1.0)
+    exit_hard_after_main("a process pool stopped mid-run")
 
 
 def _on_dask(address: str, jobs: Sequence[Job], order: Sequence[int], runs_dir: Path, timings: bool, force: bool,

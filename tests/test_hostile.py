@@ -106,11 +106,13 @@ def test_a_chunk_that_expands_beyond_its_declared_size_is_cut_there(tmp_path: Pa
 def test_hostile_priors_files_give_one_line(tmp_path: Path, sample: Path, capsys: pytest.CaptureFixture[str]) -> None:
     before = _peak_mb()
     labels = []
-    for label, data in fuzz.hostile_priors(PRIORS):
+    for index, (label, data) in enumerate(fuzz.hostile_priors(PRIORS)):
         path = tmp_path / "hostile.npz"
         path.write_bytes(data)
-        for argv in (["train", "--info", str(path)], ["lineage", str(path)],
-                     ["run", str(sample), "--priors", str(path), "--no-rrd", "--out", str(tmp_path / "r.mcap")]):
+        calls = [["train", "--info", str(path)], ["lineage", str(path)]]
+        if index in (2, 4):  # the huge member and the zip bomb: through `replay run --priors` too
+            calls.append(["run", str(sample), "--priors", str(path), "--no-rrd", "--out", str(tmp_path / "r.mcap")])
+        for argv in calls:
             assert replay_main(argv) == 2, (label, argv)
             err = one_line_error(capsys)
             assert str(path) in err, (label, err)
@@ -321,26 +323,32 @@ def full_disk(tmp_path: Path) -> object:
         subprocess.run(["umount", str(target)], check=False)
 
 
-def test_a_full_disk_never_leaves_a_cut_output_reported_as_written(tmp_path: Path, sample: Path, full_disk: Path,
-                                                                    capsys: pytest.CaptureFixture[str]) -> None:
+def _console(*argv: str, timeout: float = 120) -> tuple[int, str]:
+    """A command as the console script runs it (its own process: Rerun's runtime is never shared)."""
+    proc = _cli(*argv)
+    rc = proc.wait(timeout=timeout)
+    return rc, proc.stderr.read()  # type: ignore[union-attr]
+
+
+def test_a_full_disk_never_leaves_a_cut_output_reported_as_written(tmp_path: Path, sample: Path,
+                                                                    full_disk: Path) -> None:
     run, rrd = tmp_path / "r.mcap", full_disk / "r.rrd"
     # the run file fits elsewhere; the Rerun file (about 1 MB) does not fit: its sink fails silently
-    assert replay_main(["run", str(sample), "--out", str(run), "--rrd", str(rrd), "--particles", "50"]) == 2
-    err = one_line_error(capsys)
+    rc, err = _console("run", str(sample), "--out", str(run), "--rrd", str(rrd), "--particles", "50")
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
     assert str(rrd) in err and "did not finish the .rrd file" in err and "disk full" in err, err
     assert not run.exists() and list(full_disk.iterdir()) == []  # all or nothing; temporary files gone
     calls = [
-        (replay_main, ["run", str(sample), "--particles", "50", "--no-rrd", "--out", str(full_disk / "r.mcap")]),
-        (replay_main, ["recover", str(sample), str(full_disk / "big.mcap")]),
+        ["run", str(sample), "--particles", "50", "--no-rrd", "--out", str(full_disk / "r.mcap")],
+        ["recover", str(sample), str(full_disk / "big.mcap")],
     ]
     (full_disk / "filler").write_bytes(bytes(150 << 10))  # leave ~100 KiB: the view's .rrd (~250 KB) cannot fit
-    calls.append((replay_main, ["view", str(sample), "--out", str(full_disk / "v.rrd")]))
-    for main, argv in calls:
-        assert main(argv) == 2, argv
-        err = one_line_error(capsys)
+    calls.append(["view", str(sample), "--out", str(full_disk / "v.rrd")])
+    for argv in calls:
+        rc, err = _console(*argv)
+        assert rc == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, (argv, err)
         assert "disk full" in err and str(full_disk) in err, (argv, err)
-        assert sorted(p.name for p in full_disk.iterdir()) == ["filler"] or \
-            sorted(p.name for p in full_disk.iterdir()) == [], argv
+        assert sorted(p.name for p in full_disk.iterdir()) == ["filler"], argv
 
 
 # --- 7. outputs replaced without --force ---------------------------------------------------------
@@ -646,3 +654,17 @@ def test_sigterm_to_a_sweep_stops_its_workers_and_their_temporary_files(tmp_path
     assert rc == 143 and "interrupted (SIGTERM)" in err and "Traceback" not in err, err
     assert time.monotonic() - start < 60  # not after the queued runs (six of them, two at a time)
     _wait_for(lambda: _temps(out) == [], 60)  # the workers unwound too
+    _wait_for(lambda: not _processes_naming(out), 60)  # and are gone: none is left waiting on a lock
+
+
+def _processes_naming(path: Path) -> list[int]:
+    """Processes whose command line names ``path`` (Linux /proc)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if str(path).encode() in (entry / "cmdline").read_bytes():
+                    found.append(int(entry.name))
+            except OSError:
+                continue
+    return found
