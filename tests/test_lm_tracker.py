@@ -48,28 +48,100 @@ def _fd_check(residuals, jacobian, x: np.ndarray) -> None:
     np.testing.assert_allclose(J, fd, atol=1e-4 * max(1.0, np.abs(fd).max()))
 
 
-@pytest.mark.parametrize("action_data", ["linearised", "keypoints"])
-def test_jacobians_match_finite_differences(demo, models, action_data):
-    tracker = LMTracker(demo.camera, demo.shape, models, pose_prior=POSE, action_data=action_data)
-    problems = []
+def _capture_problems(monkeypatch, tracker: LMTracker, demo, frames=(70, 71)) -> tuple[list, list]:
+    """The free fits' (residuals, jacobian, x0) and the action batches' (x0, cost, model, fixed) of two frames."""
+    import handreplay.tracking.lm_tracker as lm
+
+    free, actions = [], []
     solve = tracker._solve
 
-    def spy(residuals, jacobian, x0, max_nfev, x_scale):
-        problems.append((residuals, jacobian, x0))
+    def spy_solve(residuals, jacobian, x0, max_nfev, x_scale):
+        free.append((residuals, jacobian, x0))
         return solve(residuals, jacobian, x0, max_nfev, x_scale)
 
-    tracker._solve = spy  # type: ignore[method-assign]
-    tracker.start(Observation.from_array(demo.keypoints[70]))
+    real = lm.levenberg_marquardt
+
+    def spy_core(x0, cost, model, step, **kwargs):
+        if x0.shape[1] != 26:
+            actions.append((x0.copy(), cost, model, kwargs.get("fixed")))
+        return real(x0, cost, model, step, **kwargs)
+
+    tracker._solve = spy_solve  # type: ignore[method-assign]
+    monkeypatch.setattr(lm, "levenberg_marquardt", spy_core)
+    tracker.start(Observation.from_array(demo.keypoints[frames[0]]))
     hidden = np.zeros(21, dtype=bool)
     hidden[INDEX] = True
-    tracker.step(Observation.from_array(demo.keypoints[71], hidden))
+    for f in frames[1:]:
+        tracker.step(Observation.from_array(demo.keypoints[f], hidden))
+    return free, actions
+
+
+@pytest.mark.parametrize("action_data", ["linearised", "keypoints"])
+def test_jacobians_match_finite_differences(demo, models, action_data, monkeypatch):
+    tracker = LMTracker(demo.camera, demo.shape, models, pose_prior=POSE, action_data=action_data)
+    free, actions = _capture_problems(monkeypatch, tracker, demo)
     rng = np.random.default_rng(0)
-    assert len(problems) >= 2 * (1 + len(models))
-    for residuals, jacobian, x0 in problems:
-        x = x0 + 0.02 * rng.standard_normal(len(x0))
-        if len(x0) != 26:  # an action: keep the phase inside one interpolation segment
-            x[6] = 0.3 + 0.01 * rng.random()
-        _fd_check(residuals, jacobian, x)
+    assert len(free) >= 2 and len(actions) == 2
+    for residuals, jacobian, x0 in free:
+        _fd_check(residuals, jacobian, x0 + 0.02 * rng.standard_normal(len(x0)))
+    for x0, cost, model, fixed in actions:
+        # The gradient of each action's objective (one row per model), against central differences.
+        x = x0 + 0.02 * rng.standard_normal(x0.shape) * ~fixed
+        x[:, 6] = 0.3 + 0.01 * rng.random(len(x))  # keep the phase inside one interpolation segment
+        rows = np.arange(len(x))
+        g, H = model(x, rows)
+        eps = 1e-6
+        fd = np.stack([(cost(x + eps * e, rows) - cost(x - eps * e, rows)) / (2 * eps)
+                       for e in np.eye(x.shape[1])], axis=1)
+        np.testing.assert_allclose(g[~fixed], fd[~fixed], atol=1e-4 * max(1.0, np.abs(fd).max()))
+        assert np.all(np.linalg.eigvalsh(H) > 0.0)  # Gauss-Newton Hessians with a positive prior
+
+
+def test_fits_reach_scipys_optimum(demo, models, monkeypatch):
+    """The batched action solve reaches the optimum scipy finds for the same objectives, converged: each
+    action's against BFGS started at our solution (no lower point nearby, cost within 1e-10 relative, x
+    within 1e-5) where the objective is smooth there (not with the phase on a sample phase, where
+    pose_k(mu) has a kink, which stalls any derivative-based solver)."""
+    from scipy.optimize import minimize
+
+    tracker = LMTracker(demo.camera, demo.shape, models, pose_prior=POSE, max_nfev_free=200, max_nfev_action=200,
+                        tolerance=1e-14)
+    _, actions = _capture_problems(monkeypatch, tracker, demo, frames=(70, 71, 200))
+    from handreplay.tracking.levenberg_marquardt import levenberg_marquardt
+
+    compared = kinks = 0
+    for x0, cost, model, fixed in list(actions):
+        sol = levenberg_marquardt(x0, cost, lambda x, rows: model(x, rows)[:2], lambda x, d, rows: x + d,
+                                  damping=lm_damping(), max_iterations=300, ftol=1e-15, fixed=fixed)
+        for j in range(len(x0)):
+            free_vars = ~fixed[j]
+
+            def f(v, j=j):
+                x = x0[j].copy()
+                x[free_vars] = v
+                return float(cost(x[None], np.array([j]))[0])
+
+            def grad(v, j=j):
+                x = x0[j].copy()
+                x[free_vars] = v
+                return model(x[None], np.array([j]))[0][0][free_vars]
+
+            s = sol.x[j][6] * (next(iter(models.values())).n_frames - 1)
+            if abs(s - round(s)) < 1e-6:
+                kinks += 1  # pose_k is piecewise linear in mu: at a sample phase the objective has a kink
+                continue
+            compared += 1
+            ref = minimize(f, sol.x[j][free_vars], jac=grad, method="BFGS", options={"gtol": 1e-10}).x
+            # scipy, started at our solution, finds no lower point nearby: the same optimum.
+            assert f(sol.x[j][free_vars]) <= f(ref) * (1 + 1e-10) + 1e-12
+            np.testing.assert_allclose(sol.x[j][free_vars], ref, atol=1e-5)
+    assert compared >= 4 * kinks and compared >= 10
+
+
+def lm_damping():
+    from handreplay.tracking.lm_tracker import _DAMPING
+
+    return _DAMPING
 
 
 def test_free_fit_restarts_a_finger_pinned_beyond_its_limits(demo):
@@ -192,20 +264,6 @@ def test_bad_settings_raise(demo, bad):
 def test_step_before_start_raises(demo):
     with pytest.raises(RuntimeError):
         LMTracker(demo.camera, demo.shape).step(Observation.from_array(demo.keypoints[0]))
-
-
-def test_model_tables_agree_with_the_motion_model(models):
-    from handreplay.tracking.lm_tracker import _ModelTables
-
-    rng = np.random.default_rng(1)
-    for model in models.values():
-        tables = _ModelTables(model)
-        for mu in (0.0, 0.13, 0.5, 0.99, 1.0, 1.2):
-            a = rng.standard_normal(model.n_components)
-            pose, J = tables(mu, a)
-            ref_pose, ref_J = model.pose_jacobian(mu, a)
-            np.testing.assert_allclose(pose, ref_pose, atol=1e-12)
-            np.testing.assert_allclose(J, ref_J, atol=1e-12)
 
 
 def test_free_fit_is_lm_free_and_fusion_keeps_it_where_keypoints_are_seen(demo, models, demo_run):

@@ -602,3 +602,43 @@ def normal_equations(J, r, omega, g_out, H_out):
         for i in range(p):
             for j in range(i):
                 H_out[k, i, j] = H_out[k, j, i]
+
+
+@_jit
+def lm_update(rows, f, ft, x, trial, mu, decrease, increase, minimum, maximum, monotone, accepted, track_best, best_x,
+              best_f, ftol, freeze, running):
+    """One iteration's bookkeeping of ``levenberg_marquardt`` for problems ``rows`` (in place).
+
+    A trial is kept if ``monotone`` is off, or if it lowers the cost and is ``accepted``; the damping
+    then shrinks (``decrease``, not below ``minimum``), else grows (``increase``). With ``track_best``
+    each problem's lowest-cost iterate is kept apart. With ``freeze`` a problem stops running when a
+    kept step lowered its cost by at most ``ftol`` of it, or its damping passed ``maximum``; without,
+    returns whether every problem's damping passed ``maximum``.
+    """
+    all_over = True
+    k = x.shape[1]
+    for i in range(rows.shape[0]):
+        r = rows[i]
+        f_old = f[r]
+        better = True
+        if monotone:
+            better = ft[i] < f_old and accepted[i]
+        if better:
+            for c in range(k):
+                x[r, c] = trial[i, c]
+            f[r] = ft[i]
+            mu[r] = max(mu[r] * decrease, minimum)
+        else:
+            mu[r] *= increase
+        if track_best and ft[i] < best_f[r]:
+            for c in range(k):
+                best_x[r, c] = trial[i, c]
+            best_f[r] = ft[i]
+        over = mu[r] > maximum
+        if not over:
+            all_over = False
+        if freeze:
+            gain = f_old - ft[i]
+            if (better and gain >= 0.0 and gain <= ftol * f_old) or over:
+                running[r] = False
+    return all_over

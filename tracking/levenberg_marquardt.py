@@ -121,22 +121,26 @@ def levenberg_marquardt(
     Returns the solutions, their costs and how many linearisations each took.
     """
     x = np.array(x, dtype=float)
-    n = x.shape[0]
+    shape = x.shape
+    n = shape[0]
+    x = x.reshape(n, -1)
     all_rows = np.arange(n)
-    f = np.asarray(cost(x, all_rows), dtype=float).copy()
+    f = np.array(cost(x.reshape(shape), all_rows), dtype=float)
     mu = np.full(n, float(damping.initial))
     running = np.ones(n, dtype=bool)
     iterations = np.zeros(n, dtype=np.int64)
     track_best = not monotone and keep_best
     best_x, best_f = (x.copy(), f.copy()) if track_best else (x, f)
+    kernels = compiled()
     for _ in range(max_iterations):
-        running &= ~(f < min_cost)
-        rows = np.flatnonzero(running) if freeze else all_rows
+        if min_cost > 0.0:
+            running &= ~(f < min_cost)
+        rows = all_rows if (not freeze or running.all()) else np.flatnonzero(running)
         if rows.size == 0:
             break
-        xr = x[rows]
+        xr = x[rows].reshape((rows.size,) + shape[1:])
         linearised = model(xr, rows)
-        g, H = linearised[0], linearised[1]
+        g, H = np.ascontiguousarray(linearised[0], dtype=float), np.ascontiguousarray(linearised[1], dtype=float)
         iterations[rows] += 1
         p = g.shape[1]
         free = np.ones((rows.size, p), dtype=bool) if fixed is None else ~fixed[rows]
@@ -146,43 +150,28 @@ def levenberg_marquardt(
             free[:, bounds.index] &= ~(((v <= bounds.lower + bounds.tol) & (gb > 0.0))
                                       | ((v >= bounds.upper - bounds.tol) & (gb < 0.0)))
         if len(linearised) > 2:
-            scale = linearised[2]
+            scale = np.ascontiguousarray(linearised[2], dtype=float)
+        elif damping.marquardt:
+            scale = np.einsum("nii->ni", H) + damping.shift
         else:
-            scale = np.einsum("nii->ni", H) + damping.shift if damping.marquardt else np.ones((rows.size, p))
+            scale = np.ones((rows.size, p))
         delta = np.empty((rows.size, p))
-        compiled().damped_step(np.ascontiguousarray(H, dtype=float), np.ascontiguousarray(g, dtype=float),
-                               np.ascontiguousarray(mu[rows]), free, np.ascontiguousarray(scale), delta)
+        kernels.damped_step(H, g, mu[rows], free, scale, delta)
         if max_step is not None:
             delta *= np.minimum(1.0, max_step / np.maximum(np.abs(delta).max(axis=1), 1e-300))[:, None]
         trial = step(xr, delta, rows)
-        ft = np.asarray(cost(trial, rows), dtype=float)
-        f_old = f[rows]
-        if monotone:
-            better = ft < f_old
-            if accept is not None:
-                better &= accept(trial, rows)
-        else:
-            better = np.ones(rows.size, dtype=bool)
-        take = rows[better]
-        x[take] = trial[better]
-        f[take] = ft[better]
-        mu[take] = np.maximum(mu[take] * damping.decrease, damping.minimum)
-        mu[rows[~better]] *= damping.increase
-        if track_best:
-            improved = ft < best_f[rows]
-            best_x[rows[improved]] = trial[improved]
-            best_f[rows[improved]] = ft[improved]
-        gain = f_old - ft
-        done = (better & (gain >= 0.0) & (gain <= ftol * f_old)) | (mu[rows] > damping.maximum)
-        if not freeze:
-            done = mu[rows] > damping.maximum
-            if np.all(done):
-                break
-            continue
-        running[rows[done]] = False
+        ft = np.ascontiguousarray(cost(trial, rows), dtype=float)
+        accepted = (np.ascontiguousarray(accept(trial, rows), dtype=bool) if monotone and accept is not None
+                    else np.ones(rows.size, dtype=bool))
+        all_over = kernels.lm_update(rows, f, ft, x, np.ascontiguousarray(trial, dtype=float).reshape(rows.size, -1),
+                                     mu, float(damping.decrease), float(damping.increase), float(damping.minimum),
+                                     float(damping.maximum), monotone, accepted, track_best, best_x, best_f,
+                                     float(ftol), freeze, running)
+        if not freeze and all_over:
+            break
     if track_best:
-        return Solution(best_x, best_f, iterations)
-    return Solution(x, f, iterations)
+        return Solution(best_x.reshape(shape), best_f, iterations)
+    return Solution(x.reshape(shape), f, iterations)
 
 
 def laplace_log_evidence(objective: np.ndarray, hessian: np.ndarray, prior_logdet: np.ndarray | float) -> np.ndarray:

@@ -59,10 +59,16 @@ The action fits linearise the keypoint residuals at the free fit's optimum by de
 (``action_data="linearised"``, see ``_fit_action``): evaluating the hand model costs
 0.1-0.3 ms a call on one pose, which would allow only ~35 frames/s for six models.
 
-Solver: ``scipy.optimize.least_squares(method="lm")`` (MINPACK): it is the fastest per
-call for these small dense problems; the keypoint weights already discount unreliable
-detections, so no robust loss is needed, and the only bounds (joint limits, monotone
-phase) are enforced by clipping the solution.
+Solvers. The action fits: the batched Levenberg-Marquardt of ``tracking.levenberg_marquardt``
+(Marquardt damping, the budget of evaluations MINPACK had, ``max_nfev_action``), all models in one
+call, in the free fit's 26-dimensional Gauss-Newton model (``_fit_actions``); on well-posed fits it
+reaches scipy's optimum (``tests/test_lm_tracker.py``). The free fit:
+``scipy.optimize.least_squares(method="lm")`` (MINPACK), kept because it serves the free fit as it
+is: the core reaches a nearby low-residual optimum from a palm flipped by a bad start a frame
+sooner, which then hides the lost track from ``recovery.TrackRecovery``'s residual test
+(``tests/test_recovery.py``), so lm-free stays exactly what it was. The keypoint weights already
+discount unreliable detections, so no robust loss is needed, and the only bounds (joint limits,
+monotone phase) are enforced by clipping the solution.
 """
 
 from __future__ import annotations
@@ -88,7 +94,8 @@ from handreplay.tracking.hand_model import (
 )
 from handreplay.tracking.angle_prior import MOTIONS, PosePrior
 from handreplay.tracking.keypoint_fit import initial_pose
-from handreplay.tracking.motion_model import MotionModel
+from handreplay.tracking.levenberg_marquardt import Damping, laplace_log_evidence, levenberg_marquardt
+from handreplay.tracking.motion_model import MotionModel, MotionTables
 from handreplay.tracking.prior_fusion import REGIMES, PriorFusion
 from handreplay.tracking.switching import SwitchingCriterion, SwitchingSettings
 from handreplay.tracking.tracker import (
@@ -101,6 +108,8 @@ from handreplay.tracking.tracker import (
 )
 
 _N_GLOBAL = 6
+_DAMPING = Damping(initial=1e-3, decrease=1.0 / 3.0, increase=8.0, maximum=1e10)
+"""The fits' Levenberg-Marquardt damping (as the joint fit of tracking/ik.py)."""
 PRIORS = ("filter", "thesis")
 """``prior``: the learnt pose prior's filter on every frame, or the thesis's fusion while an action is decided."""
 _MID_ANGLES = 0.5 * (POSE_LOWER[7:] + POSE_UPPER[7:])
@@ -137,6 +146,20 @@ class _Fit:
     n_data: int
     nfev: int
     local_jac: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class _ActionFit:
+    """One action's optimum: pose (27,) within the limits, the objective and its data part, the
+    Gauss-Newton Hessian of the objective at the solution (the model's own unknowns) for the
+    evidence, and the keypoint rows' derivative w.r.t. the latent (rows, q) for its information."""
+
+    pose: np.ndarray
+    cost: float
+    data_cost: float
+    hessian: np.ndarray
+    latent_jac: np.ndarray
+    nfev: int
 
 
 def _left_jacobian(phi: np.ndarray) -> np.ndarray:
@@ -276,7 +299,8 @@ class LMTracker:
         self._pose = pose
         self._criterion = SwitchingCriterion(self.model_names, self.switching)
         self._states = {k: _ActionState.fresh(m.n_components) for k, m in self.models.items()}
-        self._tables = {k: _ModelTables(m) for k, m in self.models.items()}
+        self._motion_tables = MotionTables(list(self.models.values()))
+        self._model_ids = {k: i for i, k in enumerate(self.models, start=1)}
         self._fusion: tuple[str, np.ndarray, np.ndarray] | None = None
         self._prior = None
         if self.models and self.prior == "filter":
@@ -310,12 +334,13 @@ class LMTracker:
         free = self._fit_free(obs)
         h = np.einsum("ri,ri->i", free.jac[: free.n_data, _N_GLOBAL:], free.jac[: free.n_data, _N_GLOBAL:])
         fits = {MODEL_FREE: ModelFit(pose=free.pose, cost=free.cost, data_cost=free.data_cost, iterations=free.nfev)}
-        evidence = {MODEL_FREE: self._log_evidence(free, self._free_prior_logdet()) + self.free_log_evidence_offset}
+        evidence = {MODEL_FREE: float(laplace_log_evidence(free.cost, free.jac.T @ free.jac, self._free_prior_logdet()))
+                    + self.free_log_evidence_offset}
         current = self._criterion.model
-        for key, model in self.models.items():
-            fit, mu, a, e, logdet0 = self._fit_action(obs, key, model, current == key, free, h)
-            evidence[key] = self._log_evidence(fit, logdet0)
-            fits[key] = self._update_action(key, model, fit, mu, a, e)
+        if self.models:
+            for key, (fit, mu, a, e, logdet0) in zip(self.models, self._fit_actions(obs, free, h)):
+                evidence[key] = float(laplace_log_evidence(fit.cost, fit.hessian, logdet0))
+                fits[key] = self._update_action(key, fit, mu, a, e)
         phase = fits[current].phase if current != MODEL_FREE else None
         decision = self._criterion.update(evidence, phase=phase)
         self._after_decision(decision, current, evidence)
@@ -450,28 +475,36 @@ class LMTracker:
         return _Fit(pose=pose, pose_unclipped=solved, x=x, cost=cost, data_cost=data_cost, fun=r, jac=res.jac,
                     n_data=n_data, nfev=int(res.nfev), local_jac=local_jac)
 
-    def _fit_action(self, obs: Observation, key: str, model: MotionModel, current: bool, free: _Fit, h: np.ndarray):
-        """Fit x = (global increment, mu, a, e) of action ``key``: angles ``pose_k(mu, a) + e``.
+    def _fit_actions(self, obs: Observation, free: _Fit, h: np.ndarray) -> list[tuple]:
+        """Fit every action model k at once: x = (global increment, mu, a, e), angles ``pose_k(mu, a) + e``.
 
-        Returns the fit, mu, a, e and log det P0. The deviation e ~ N(c, sigma_deviation^2)
+        Returns, per model in order, (fit, mu, a, e, log det P0). The deviation e ~ N(c, sigma_deviation^2)
         has its centre c = rho D / (1 + h sigma_deviation^2) at the decayed last deviation D
         where the keypoints say little about an angle (free fit's data information h) and 0
         where they pin it, so that a hidden joint keeps its last deviation from the model
         while a visible one is judged against the model itself (which the evidence needs).
-        ``action_data="linearised"`` replaces the keypoint residuals by their first-order
-        expansion at the free fit's optimum x*, ``r(x) ~ r* + J* (x - x*)`` (the Gauss-Newton
-        model of the same data term, second-order accurate in the pose difference), which needs
-        no kinematics per evaluation; ``"keypoints"`` evaluates them exactly.
+
+        The data term of every model is |r(pose)|^2 / 2 with the keypoint residuals r of the free
+        fit. ``action_data="linearised"`` replaces r by its first-order expansion at the free fit's
+        optimum x*, r ~ r* + J* Delta (the Gauss-Newton model of the same data term, second-order
+        accurate in the pose difference Delta), so the data term and its derivatives are
+        c* + 2 b*^T Delta + Delta^T G* Delta with G* = J*^T J*, b* = J*^T r*: no kinematics and no
+        residual vectors per evaluation, only 26 x 26 algebra; ``"keypoints"`` evaluates them
+        exactly at each pose. Delta (26) is T x with T = [global block | d pose_k / d(mu, a) | I]
+        (the motion model's derivative, ``MotionTables.pose_jacobian``). All models are one batch
+        of the ``levenberg_marquardt`` core (models with fewer latent dimensions padded and their
+        padding held fixed); the phase is clipped to [mu_prev, 1] after the solve.
         """
-        state = self._states[key]
-        q = model.n_components
+        keys = list(self.models)
+        K = len(keys)
+        tables = self._motion_tables
+        ids = np.arange(1, K + 1)
+        qs = tables.q_of[1:]
+        q = tables.q
         ia, ie = _N_GLOBAL + 1, _N_GLOBAL + 1 + q
         n = ie + N_FINGER_ANGLES
         inv_g = 1.0 / self._global_sigmas()
         inv_e = 1.0 / self.sigma_deviation
-        mu_centre = state.mu + self.phase_rate
-        L = _cholesky_psd(state.info)
-        centre = self.deviation_decay * state.deviation / (1.0 + h * self.sigma_deviation**2)
         exact = self.action_data == "keypoints"
         if exact:
             anchor, dg0 = self._pose, np.zeros(_N_GLOBAL)
@@ -479,61 +512,119 @@ class LMTracker:
             cache = _KeypointCache(self.camera, self.shape, vis)
         else:
             anchor, dg0 = free.pose_unclipped, free.x[:_N_GLOBAL]
-            r0, J0 = free.fun[: free.n_data], free.local_jac
-            theta0 = anchor[7:]
-        tables = self._tables[key]
+            J0, r0 = free.local_jac, free.fun[: free.n_data]
+            G0, b0, c0 = J0.T @ J0, J0.T @ r0, float(r0 @ r0)
+        theta0 = anchor[7:]
+        states = [self._states[k] for k in keys]
+        mu_centre = np.array([st.mu + self.phase_rate for st in states])
+        lo = np.array([st.mu for st in states])
+        a_hat = np.zeros((K, q))
+        Lt = np.zeros((K, q, q))
+        for j, st in enumerate(states):
+            a_hat[j, : qs[j]] = st.a_hat
+            Lt[j, : qs[j], : qs[j]] = _cholesky_psd(st.info).T
+        centre = self.deviation_decay * np.array([st.deviation for st in states]) / (1.0 + h * self.sigma_deviation**2)
+        # Prior rows r_p = Pj x + cp (constant): global step, phase, latent N(0, I), its information, deviation.
+        npr = _N_GLOBAL + 1 + 2 * q + N_FINGER_ANGLES
+        Pj = np.zeros((K, npr, n))
+        Pj[:, :_N_GLOBAL, :_N_GLOBAL] = np.diag(inv_g)
+        Pj[:, _N_GLOBAL, _N_GLOBAL] = 1.0 / self.sigma_phase
+        Pj[:, ia:ie, ia:ie] = np.eye(q)
+        Pj[:, ie : ie + q, ia:ie] = Lt
+        Pj[:, ie + q :, ie:] = inv_e * np.eye(N_FINGER_ANGLES)
+        cp = np.zeros((K, npr))
+        cp[:, :_N_GLOBAL] = inv_g * dg0
+        cp[:, _N_GLOBAL] = -mu_centre / self.sigma_phase
+        cp[:, ie : ie + q] = -np.einsum("kpq,kq->kp", Lt, a_hat)
+        cp[:, ie + q :] = -inv_e * centre
+        C = np.einsum("kri,krj->kij", Pj, Pj)
+        fixed = np.arange(n)[None, :] >= (ia + qs)[:, None]
+        fixed[:, ie:] = False
 
-        def pose_of(x: np.ndarray) -> np.ndarray:
-            pose = apply_increment(anchor, np.concatenate([x[:_N_GLOBAL], np.zeros(N_FINGER_ANGLES)]))
-            pose[7:] = tables(float(x[_N_GLOBAL]), x[ia:ie])[0] + x[ie:]
+        def poses_of(x: np.ndarray, rows: np.ndarray, theta: np.ndarray) -> np.ndarray:
+            pose = apply_increment(anchor, np.concatenate([x[:, :_N_GLOBAL], np.zeros((len(x), N_FINGER_ANGLES))], axis=1))
+            pose[:, 7:] = theta + x[:, ie:]
             return pose
 
-        def residuals(x: np.ndarray) -> np.ndarray:
-            a = x[ia:ie]
+        def data(x: np.ndarray, rows: np.ndarray, theta: np.ndarray, want: bool):
+            """|r|^2 (m,) and, with ``want``, J^T r (m, 26) and J^T J (m, 26, 26) w.r.t. the local increment."""
             if exact:
-                data = scale * (cache.pixels(pose_of(x)) - z).ravel()
-            else:
-                theta = tables(float(x[_N_GLOBAL]), a)[0] + x[ie:]
-                data = r0 + J0[:, :_N_GLOBAL] @ x[:_N_GLOBAL] + J0[:, _N_GLOBAL:] @ (theta - theta0)
-            return np.concatenate([data, inv_g * (dg0 + x[:_N_GLOBAL]), [(x[_N_GLOBAL] - mu_centre) / self.sigma_phase],
-                                   a, L.T @ (a - state.a_hat), inv_e * (x[ie:] - centre)])
+                out = []
+                for pose in poses_of(x, rows, theta):
+                    r = scale * (cache.pixels(pose) - z).ravel()
+                    Jk = scale[:, None] * cache.jacobian(pose) if want else None
+                    out.append((float(r @ r), None if Jk is None else Jk.T @ r, None if Jk is None else Jk.T @ Jk))
+                rr = np.array([o[0] for o in out])
+                if not want:
+                    return rr, None, None
+                return rr, np.array([o[1] for o in out]), np.array([o[2] for o in out])
+            D = np.concatenate([x[:, :_N_GLOBAL], theta + x[:, ie:] - theta0], axis=1)
+            GD = D @ G0
+            rr = c0 + 2.0 * D @ b0 + np.einsum("mi,mi->m", GD, D)
+            return rr, (b0 + GD if want else None), (np.broadcast_to(G0, (len(x),) + G0.shape) if want else None)
 
-        prior = np.zeros((n + q, n))
-        prior[:_N_GLOBAL, :_N_GLOBAL] = np.diag(inv_g)
-        prior[_N_GLOBAL, _N_GLOBAL] = 1.0 / self.sigma_phase
-        prior[ia:ie, ia:ie] = np.eye(q)
-        prior[ie:ie + q, ia:ie] = L.T
-        prior[ie + q:, ie:] = inv_e * np.eye(N_FINGER_ANGLES)
+        def prior_rows(x: np.ndarray, rows: np.ndarray) -> np.ndarray:
+            return np.einsum("mri,mi->mr", Pj[rows], x) + cp[rows]
 
-        def jacobian(x: np.ndarray) -> np.ndarray:
-            _, dtheta = tables(float(x[_N_GLOBAL]), x[ia:ie])
-            if exact:
-                Jk = scale[:, None] * cache.jacobian(pose_of(x))
-                Jk[:, 3:6] = Jk[:, 3:6] @ _left_jacobian(x[3:6])
-            else:
-                Jk = J0
-            nd = Jk.shape[0]
-            out = np.empty((nd + n + q, n))
-            out[:nd, :_N_GLOBAL] = Jk[:, :_N_GLOBAL]
-            out[:nd, _N_GLOBAL:ie] = Jk[:, _N_GLOBAL:] @ dtheta
-            out[:nd, ie:] = Jk[:, _N_GLOBAL:]
-            out[nd:] = prior
-            return out
+        def cost(x: np.ndarray, rows: np.ndarray) -> np.ndarray:
+            theta = tables.pose(ids[rows], x[:, _N_GLOBAL], x[:, ia:ie])
+            rr, _, _ = data(x, rows, theta, False)
+            rp = prior_rows(x, rows)
+            return 0.5 * (rr + np.einsum("mr,mr->m", rp, rp))
 
-        lo = state.mu
-        x0 = np.concatenate([np.zeros(_N_GLOBAL), [np.clip(mu_centre, lo, 1.0)], state.a_hat, centre])
-        x_scale = np.concatenate([self._global_sigmas(), [self.sigma_phase], np.ones(q),
-                                  np.full(N_FINGER_ANGLES, self.sigma_deviation)])
-        res = self._solve(residuals, jacobian, x0, self.max_nfev_action, x_scale)
-        x = res.x.copy()
-        x[_N_GLOBAL] = np.clip(x[_N_GLOBAL], lo, 1.0)
-        pose = clip_to_limits(pose_of(x))
-        fit = self._finish(pose, pose, x, residuals if x[_N_GLOBAL] != res.x[_N_GLOBAL] else None, res, free.n_data,
-                           None)
-        _, logdet_info = np.linalg.slogdet(np.eye(q) + state.info)
-        logdet0 = float(-2.0 * np.sum(np.log(self._global_sigmas())) - 2.0 * np.log(self.sigma_phase) + logdet_info
-                        - 2.0 * N_FINGER_ANGLES * np.log(self.sigma_deviation))
-        return fit, float(x[_N_GLOBAL]), x[ia:ie].copy(), x[ie:].copy(), logdet0
+        def model(x: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            theta, dtheta = tables.pose_jacobian(ids[rows], x[:, _N_GLOBAL], x[:, ia:ie])
+            _, g_inc, H_inc = data(x, rows, theta, True)
+            T = np.zeros((len(x), N_INCREMENT, n))
+            T[:, :_N_GLOBAL, :_N_GLOBAL] = np.eye(_N_GLOBAL)
+            if exact:  # the global increment is composed on the anchor: the left Jacobian of SO(3)
+                T[:, 3:6, 3:6] = [_left_jacobian(xi[3:6]) for xi in x]
+            T[:, _N_GLOBAL:, _N_GLOBAL:ie] = dtheta
+            T[:, _N_GLOBAL:, ie:] = np.eye(N_FINGER_ANGLES)
+            rp = prior_rows(x, rows)
+            g = np.einsum("mij,mi->mj", T, g_inc) + np.einsum("mri,mr->mi", Pj[rows], rp)
+            H = np.matmul(np.matmul(T.transpose(0, 2, 1), H_inc), T) + C[rows]
+            return g, H, T
+
+        x0 = np.zeros((K, n))
+        x0[:, _N_GLOBAL] = np.clip(mu_centre, lo, 1.0)
+        x0[:, ia:ie] = a_hat
+        x0[:, ie:] = centre
+
+        def solve_model(x: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            g, H, _ = model(x, rows)
+            return g, H
+
+        sol = levenberg_marquardt(x0, cost, solve_model, lambda x, d, rows: x + d, damping=_DAMPING,
+                                  max_iterations=max(int(self.max_nfev_action) - 1, 0), ftol=self.tolerance,
+                                  fixed=fixed)
+        every = np.arange(K)
+        _, H_sol, T_sol = model(sol.x, every)  # at the solution, before the phase is clipped
+        x = sol.x.copy()
+        x[:, _N_GLOBAL] = np.clip(x[:, _N_GLOBAL], lo, 1.0)
+        theta = tables.pose(ids, x[:, _N_GLOBAL], x[:, ia:ie])
+        rr, _, _ = data(x, every, theta, False)
+        rp = prior_rows(x, every)
+        poses = clip_to_limits(poses_of(x, every, theta))
+        if exact:
+            theta_solved = tables.pose(ids, sol.x[:, _N_GLOBAL], sol.x[:, ia:ie])
+            J_latent = scale[:, None] * np.array([cache.jacobian(p) for p in poses_of(sol.x, every, theta_solved)])
+        else:
+            J_latent = free.local_jac
+        out = []
+        for j, st in enumerate(states):
+            qj = int(qs[j])
+            used = np.r_[np.arange(ia + qj), np.arange(ie, n)]
+            Jl = J_latent if not exact else J_latent[j]
+            latent_jac = Jl[:, _N_GLOBAL:] @ T_sol[j, _N_GLOBAL:, ia : ia + qj]
+            fit = _ActionFit(pose=poses[j], cost=0.5 * float(rr[j] + rp[j] @ rp[j]), data_cost=0.5 * float(rr[j]),
+                             hessian=H_sol[j][np.ix_(used, used)], latent_jac=latent_jac,
+                             nfev=int(sol.iterations[j]) + 1)
+            _, logdet_info = np.linalg.slogdet(np.eye(qj) + st.info)
+            logdet0 = float(-2.0 * np.sum(np.log(self._global_sigmas())) - 2.0 * np.log(self.sigma_phase) + logdet_info
+                            - 2.0 * N_FINGER_ANGLES * np.log(self.sigma_deviation))
+            out.append((fit, float(x[j, _N_GLOBAL]), x[j, ia : ia + qj].copy(), x[j, ie:].copy(), logdet0))
+        return out
 
     def _fuse(self, free: _Fit, key: str, fit: ModelFit) -> np.ndarray:
         """The free fit times the action's prior on the angles (a Kalman filter on the deviation
@@ -552,7 +643,10 @@ class LMTracker:
         frame (s^2: PPCA's sigma2 under-estimates the held-out residual, hence the inflation).
         An execution starts with d = 0, V = s^2.
         """
-        model_angles = self._tables[key](fit.phase, fit.latent)[0]
+        q = self._motion_tables.q
+        a = np.zeros((1, q))
+        a[0, : len(fit.latent)] = fit.latent
+        model_angles = self._motion_tables.pose(np.array([self._model_ids[key]]), np.array([fit.phase]), a)[0]
         s2 = self.prior_inflation * self.models[key].sigma2
         rho = self.deviation_decay
         if self._fusion is None or self._fusion[0] != key:
@@ -571,47 +665,15 @@ class LMTracker:
         self._fusion = (key, pose[7:] - model_angles, np.diag(np.linalg.inv(H)))
         return pose
 
-    def _log_evidence(self, fit: _Fit, prior_logdet: float) -> float:
-        """Laplace: -E(x*) - 1/2 log det(J^T J) + 1/2 log det P0."""
-        _, logdet = np.linalg.slogdet(fit.jac.T @ fit.jac)
-        return float(-fit.cost - 0.5 * logdet + 0.5 * prior_logdet)
-
-    def _update_action(self, key: str, model: MotionModel, fit: _Fit, mu: float, a: np.ndarray,
-                       e: np.ndarray) -> ModelFit:
+    def _update_action(self, key: str, fit: _ActionFit, mu: float, a: np.ndarray, e: np.ndarray) -> ModelFit:
         """Carry the phase, the latent information (with forgetting) and the deviations to the next frame."""
         state = self._states[key]
-        Ja = fit.jac[: fit.n_data, _N_GLOBAL + 1:_N_GLOBAL + 1 + model.n_components]
-        state.info = self.latent_forgetting * (state.info + Ja.T @ Ja)
+        state.info = self.latent_forgetting * (state.info + fit.latent_jac.T @ fit.latent_jac)
         state.a_hat = a
         state.mu = mu
         state.deviation = e
         return ModelFit(pose=fit.pose, cost=fit.cost, data_cost=fit.data_cost, phase=mu, latent=a.copy(),
                         iterations=fit.nfev)
-
-
-class _ModelTables:
-    """pose(mu, a) and d pose / d(mu, a) of one MotionModel for a scalar phase, in one pass.
-
-    The same piecewise-linear interpolation as ``MotionModel.pose_jacobian`` (right-hand
-    derivative at a sample phase, 0 outside [0, 1]) without its per-call array reshuffling,
-    which dominated the action fits' time.
-    """
-
-    def __init__(self, model: MotionModel) -> None:
-        self.mean = model.mean
-        self.E = np.ascontiguousarray(np.moveaxis(model.eigenposes, 0, -1))  # (n_frames, D, q)
-        self.n = model.n_frames
-
-    def __call__(self, mu: float, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        s = min(max(mu, 0.0), 1.0) * (self.n - 1)
-        k = min(int(s), self.n - 2)
-        t = s - k
-        fk = self.mean[k] + self.E[k] @ a
-        fk1 = self.mean[k + 1] + self.E[k + 1] @ a
-        J = np.empty((fk.shape[0], 1 + a.shape[0]))
-        J[:, 0] = 0.0 if (mu < 0.0 or mu > 1.0) else (self.n - 1) * (fk1 - fk)
-        J[:, 1:] = (1.0 - t) * self.E[k] + t * self.E[k + 1]
-        return (1.0 - t) * fk + t * fk1, J
 
 
 def _cholesky_psd(A: np.ndarray) -> np.ndarray:

@@ -78,7 +78,14 @@ from handreplay.tracking.hand_model import (
     projected_jacobian_local,
 )
 from handreplay.tracking.keypoint_fit import DEFAULT_SIGMA_PX, initial_pose, pose_log_likelihood
-from handreplay.tracking.motion_model import MotionModel
+from handreplay.tracking.levenberg_marquardt import (
+    Damping,
+    cauchy_weights,
+    laplace_log_evidence,
+    levenberg_marquardt,
+    normal_equations,
+)
+from handreplay.tracking.motion_model import MotionModel, MotionTables
 from handreplay.tracking.prior_fusion import REGIMES, PriorFusion
 from handreplay.tracking.resampling import stratified_systematic_resample
 from handreplay.tracking.rotations import quat_multiply, quat_to_matrix, quat_to_rotvec
@@ -95,6 +102,8 @@ _ANGLE_LO = POSE_LOWER[7:]
 _ANGLE_HI = POSE_UPPER[7:]
 _N_GLOBAL = 6
 _GN_DAMPING = 1e-3
+_GAUSS_NEWTON = Damping(initial=_GN_DAMPING, decrease=1.0, increase=1.0, shift=0.0)
+"""The mean shift's and the filter's Gauss-Newton: (H + 1e-3 diag(H)) delta = -g, every step taken."""
 _DIAG = np.arange(N_INCREMENT)
 _CONJ = np.array([1.0, -1.0, -1.0, -1.0])
 _RESTART_PHASE = 0.1
@@ -277,21 +286,11 @@ class ParticleFilter:
     # ------------------------------------------------------------------ set-up
 
     def _build_tables(self) -> None:
-        """Stack the models' mean and eigenposes as (K + 1, F, 20, 1 + q_max) tables [mean | eigenposes]."""
+        """Stack the models for batched evaluation (``motion_model.MotionTables``); the dynamics precisions."""
         models = list(self.models.values())
-        self._q = max((m.n_components for m in models), default=0)
-        F = max((m.n_frames for m in models), default=2)
-        self._table = np.zeros((len(models) + 1, F, N_FINGER_ANGLES, 1 + self._q))
-        self._n_frames = np.full(len(models) + 1, 2)
-        self._q_of = np.zeros(len(models) + 1, dtype=int)
-        for k, m in enumerate(models, start=1):
-            self._table[k, : m.n_frames, :, 0] = m.mean
-            self._table[k, : m.n_frames, :, 1 : 1 + m.n_components] = np.moveaxis(m.eigenposes, 0, -1)
-            self._n_frames[k] = m.n_frames
-            self._q_of[k] = m.n_components
-        self._F = F
-        self._rows = self._table.reshape(len(models) + 1, F, -1).reshape((len(models) + 1) * F, -1)
-        self._sigma2 = np.array([1.0] + [m.sigma2 for m in models])
+        self._tables = MotionTables(models)
+        self._q, self._F, self._n_frames, self._q_of = self._tables.q, self._tables.F, self._tables.n_frames, self._tables.q_of
+        self._rows = self._tables.rows
         # Dynamics precision in each model's shift coordinates (26, padded; see _shift).
         P = np.empty((len(models) + 1, N_INCREMENT))
         P[:, 0:3] = 1.0 / self.sigma_translation**2
@@ -336,38 +335,9 @@ class ParticleFilter:
         maha = np.sum((r[:, :, None, :] @ self._entry_icov)[:, :, 0, :] * r, axis=2)
         return self._entry_grid[np.argmin(maha + self._entry_logdet, axis=1)]
 
-    def _interpolated(self, mid: np.ndarray, mu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """[mean | eigenposes] at phases mu (n, 20, 1 + q_max) and its derivative in mu (eq. 3.12, piecewise linear)."""
-        T0, T1, t, nf1 = self._segments(mid, mu)
-        D = T1 - T0
-        G = T0 + t[:, None] * D
-        shape = (mid.size, N_FINGER_ANGLES, 1 + self._q)
-        return G.reshape(shape), (nf1[:, None] * D).reshape(shape)
-
-    def _segments(self, mid: np.ndarray, mu: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Table rows (n, 20 (1 + q_max)) at the sample phases either side of mu, the fraction between, n_frames - 1."""
-        nf1 = self._n_frames[mid] - 1
-        s = np.clip(mu, 0.0, 1.0) * nf1
-        k = np.minimum(s.astype(np.int64), nf1 - 1)
-        row = mid * self._F + k
-        return self._rows.take(row, axis=0), self._rows.take(row + 1, axis=0), s - k, nf1
-
     def _action_angles(self, mid: np.ndarray, mu: np.ndarray, a: np.ndarray) -> np.ndarray:
         """pose_k(mu, a) (n, 20) for action ids ``mid`` (n,), phases (n,), latents (n, q_max) (eq. 3.12)."""
-        out = np.empty((mid.shape[0], N_FINGER_ANGLES))
-        compiled().action_pose(self._rows, self._n_frames, self._F, np.ascontiguousarray(mid, dtype=np.int64),
-                               np.ascontiguousarray(mu, dtype=float), np.ascontiguousarray(a, dtype=float), out)
-        return out
-
-    def _project_latent(self, mid: np.ndarray, mu: np.ndarray, angles: np.ndarray) -> np.ndarray:
-        """PPCA posterior mean of a given angles at phase mu: (sigma2 I + B^T B)^-1 B^T (y - m) (eq. 3.6)."""
-        G, _ = self._interpolated(mid, mu)
-        B = G[:, :, 1:]
-        M = np.einsum("ndq,ndp->nqp", B, B) + self._sigma2[mid, None, None] * np.eye(self._q)
-        # Padded latent dimensions have B = 0: their identity rows keep M regular and a = 0.
-        M += (np.arange(self._q) >= self._q_of[mid, None])[:, :, None] * np.eye(self._q)
-        rhs = np.einsum("ndq,nd->nq", B, angles - G[:, :, 0])
-        return np.linalg.solve(M, rhs[..., None])[..., 0]
+        return self._tables.pose(mid, mu, a)
 
     # ------------------------------------------------------------------ Tracker protocol
 
@@ -471,7 +441,8 @@ class ParticleFilter:
             mu = np.clip(centre + self.entry_spread * (u - np.floor(u) - 0.5), 0.0, 1.0 - 1e-9)
             self._mid[enter] = k
             self._mu[enter] = mu
-            self._a[enter] = self._project_latent(k, mu, self._x[enter, 7:])
+            # The latent that best explains the entrant's angles at its phase (PPCA posterior mean, eq. 3.6).
+            self._a[enter] = self._tables.posterior_latent(k, mu, self._x[enter, 7:])
             self._x[enter, 7:] = self._action_angles(k, mu, self._a[enter])
         self._mu_prev = self._mu.copy()
 
@@ -567,8 +538,8 @@ class ParticleFilter:
         P = np.where(keep > 0, self._P[ids], 1.0)
         A = H * (keep[:, :, None] * keep[:, None, :])
         A[:, _DIAG, _DIAG] += P
-        logdet = np.linalg.slogdet(A)[1] - np.sum(np.log(P), axis=1)
-        return -data - 0.5 * np.sum(keep * self._P[ids] * delta * delta, axis=1) - 0.5 * logdet
+        objective = data + 0.5 * np.sum(keep * self._P[ids] * delta * delta, axis=1)
+        return laplace_log_evidence(objective, A, np.sum(np.log(P), axis=1))
 
     def _offset(self, ids: np.ndarray, x0: np.ndarray, mu0: np.ndarray, a0: np.ndarray, x: np.ndarray, mu: np.ndarray,
                 a: np.ndarray) -> np.ndarray:
@@ -597,69 +568,81 @@ class ParticleFilter:
         (M, 26), pose (M, 27), mu (M,), a (M, q), its robust keypoint cost (M,), and the
         Gauss-Newton Hessian of that cost (M, 26, 26) at the last linearisation. ``delta``:
         the start's increment from the prediction where the caller has it; ``offset=False``
-        returns None for the increment (only the pose is wanted).
+        returns None for the increment (only the pose is wanted). Solved by
+        ``levenberg_marquardt`` in its Gauss-Newton mode (fixed damping ``_GN_DAMPING`` of the
+        data's curvature, every step taken, the best iterate kept).
         """
         z, conf = observation.keypoints, observation.confidence
         s2 = self.sigma_px * self.sigma_px
         M = ids.size
         P = self._P[ids] * self.shift_regularisation
         lat, keep = self._lat[ids], self._keep[ids]
-        diag_extra = P + lat + (1.0 - keep)
-        act = np.flatnonzero(ids > 0)
+        is_act = ids > 0
         angle_keep = np.zeros((M, N_INCREMENT))
-        angle_keep[ids == 0] = 1.0
+        angle_keep[~is_act] = 1.0
         angle_keep[:, :_N_GLOBAL] = 1.0
         q = self._q
         if delta is None:
             delta = self._offset(ids, x0, mu0, a0, x, mu, a)
-        iterates = []
-        for it in range(iterations + 1):
-            last = it == iterations
-            if last:
-                uv = project_keypoints(x, self.camera, self.shape)
-            else:
-                uv, J = projected_jacobian_local(x, self.camera, self.shape)
+        # State of each model's problem: pose (27), mu, a (q), and the increment from the prediction (26).
+        ia, idl = N_POSE + 1, N_POSE + 1 + q
+        X = np.concatenate([x, mu[:, None], a, delta], axis=1)
+        H_data = np.zeros((M, N_INCREMENT, N_INCREMENT))
+
+        def priors(X: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            """P delta and the latents in shift coordinates (lat a)."""
+            a_full = np.zeros((len(rows), N_INCREMENT))
+            a_full[:, 7 : 7 + q] = X[:, ia:idl]
+            return P[rows] * X[:, idl:], a_full * lat[rows]
+
+        def robust(X: np.ndarray) -> np.ndarray:
+            d = project_keypoints(X[:, :N_POSE], self.camera, self.shape) - z
+            return np.log1p(np.sum(d * d, axis=2) / s2) @ conf
+
+        def cost(X: np.ndarray, rows: np.ndarray) -> np.ndarray:
+            Pd, a_full = priors(X, rows)
+            return robust(X) + 0.5 * np.sum(Pd * X[:, idl:] + a_full * a_full, axis=1)
+
+        def model(X: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            uv, J = projected_jacobian_local(X[:, :N_POSE], self.camera, self.shape)
+            act = np.flatnonzero(is_act[rows])
+            if act.size:
+                # An action's angles are pose_k(mu, a): chain rule through the motion model (eq. 3.12).
+                G, dG = self._tables.basis(ids[rows[act]], X[act, N_POSE])
+                dmu = dG[:, :, 0] + (dG[:, :, 1:] @ X[act, ia:idl, None])[..., 0]
+                Ja = J[act, :, :, _N_GLOBAL:]
+                Jc = np.zeros(Ja.shape)
+                Jc[..., 0] = np.einsum("nkcd,nd->nkc", Ja, dmu)
+                Jc[..., 1 : 1 + q] = np.einsum("nkcd,ndq->nkcq", Ja, G[:, :, 1:])
+                J[act, :, :, _N_GLOBAL:] = Jc
             d = uv - z
-            e = np.sum(d * d, axis=2) / s2
-            a_full = np.zeros((M, N_INCREMENT))
-            a_full[:, 7 : 7 + q] = a
-            a_full *= lat
-            data = np.log1p(e) @ conf
-            cost = data + 0.5 * np.sum(P * delta * delta + a_full * a_full, axis=1)
-            iterates.append((cost, x, mu, a, data))
-            if last:
-                break
-            J = J.reshape(M, 2 * N_KEYPOINTS, N_INCREMENT)
-            if act.size:
-                G, dG = self._interpolated(ids[act], mu[act])
-                dmu = dG[:, :, 0] + (dG[:, :, 1:] @ a[act, :, None])[..., 0]
-                Ja = J[act, :, _N_GLOBAL:]
-                Jc = np.zeros((act.size, 2 * N_KEYPOINTS, N_FINGER_ANGLES))
-                Jc[:, :, 0] = (Ja @ dmu[..., None])[..., 0]
-                Jc[:, :, 1 : 1 + q] = Ja @ G[:, :, 1:]
-                J[act, :, _N_GLOBAL:] = Jc
             # IRLS weights of the Cauchy cost: d^2/dr^2 of c log(1 + r^2/s^2) ~ 2 c / (s^2 (1 + e)).
-            w = np.repeat(2.0 * conf / (s2 * (1.0 + e)), 2, axis=1)
-            JwT = (J * w[:, :, None]).transpose(0, 2, 1)
-            H = JwT @ J
-            H_data = H.copy()
-            g = (JwT @ d.reshape(M, 2 * N_KEYPOINTS, 1))[..., 0] + P * delta + a_full
-            H[:, _DIAG, _DIAG] *= 1.0 + _GN_DAMPING
-            H[:, _DIAG, _DIAG] += diag_extra
-            step = -np.linalg.solve(H, g[..., None])[..., 0] * keep
-            delta = delta + step
-            x = apply_increment(x, step * angle_keep)
-            x[:, 7:] = np.minimum(np.maximum(x[:, 7:], _ANGLE_LO), _ANGLE_HI)
+            g, H = normal_equations(J, d, cauchy_weights(np.sum(d * d, axis=2) / s2, conf, self.sigma_px))
+            H_data[rows] = H
+            Pd, a_full = priors(X, rows)
+            D = np.einsum("nii->ni", H)  # the damping scales the data's curvature, not the priors'
+            H = H.copy()
+            H[:, _DIAG, _DIAG] += P[rows] + lat[rows]
+            return g + Pd + a_full, H, D
+
+        def step(X: np.ndarray, dstep: np.ndarray, rows: np.ndarray) -> np.ndarray:
+            out = X.copy()
+            xs = apply_increment(X[:, :N_POSE], dstep * angle_keep[rows])
+            xs[:, 7:] = np.minimum(np.maximum(xs[:, 7:], _ANGLE_LO), _ANGLE_HI)
+            act = np.flatnonzero(is_act[rows])
             if act.size:
-                mu = mu.copy()
-                a = a.copy()
-                mu[act] = np.clip(mu[act] + step[act, 6], 0.0, 1.0)
-                a[act] += step[act, 7 : 7 + q]
-                x[act, 7:] = self._action_angles(ids[act], mu[act], a[act])
-        pick = (np.argmin([c for c, *_ in iterates], axis=0), np.arange(M))
-        x, mu, a, data = (np.stack([it[i] for it in iterates])[pick] for i in range(1, 5))
+                out[act, N_POSE] = np.clip(X[act, N_POSE] + dstep[act, 6], 0.0, 1.0)
+                out[act, ia:idl] = X[act, ia:idl] + dstep[act, 7 : 7 + q]
+                xs[act, 7:] = self._action_angles(ids[rows[act]], out[act, N_POSE], out[act, ia:idl])
+            out[:, :N_POSE] = xs
+            out[:, idl:] = X[:, idl:] + dstep  # the summed steps (the prior is on them)
+            return out
+
+        best = levenberg_marquardt(X, cost, model, step, damping=_GAUSS_NEWTON, max_iterations=iterations,
+                                   monotone=False, fixed=keep == 0.0).x
+        x, mu, a = best[:, :N_POSE].copy(), best[:, N_POSE].copy(), best[:, ia:idl].copy()
         # Clipping (limits, mu in [0, 1]) makes the summed steps drift from the pose reached.
-        return (self._offset(ids, x0, mu0, a0, x, mu, a) if offset else None), x, mu, a, data, H_data
+        return (self._offset(ids, x0, mu0, a0, x, mu, a) if offset else None), x, mu, a, robust(best), H_data
 
     def _per_model(self, logw: np.ndarray, *more: np.ndarray) -> tuple[np.ndarray, ...]:
         """Weights normalised within each particle's model (N,) and each model's log mass (K + 1,), -inf if empty.
@@ -770,16 +753,25 @@ class ParticleFilter:
         z = observation.keypoints[vis].ravel()
         P0 = self.shift_regularisation * self._P[0]
 
+        def linearize_all(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            """H = J^T J (m, 26, 26), g = J^T r (m, 26) and |r|^2 (m,) of the weighted keypoint rows at poses (m, 27)."""
+            uv, J = projected_jacobian_local(x, self.camera, self.shape)
+            Jk = scale[None, :, None] * J[:, vis].reshape(len(x), -1, N_INCREMENT)
+            r = scale * (uv[:, vis].reshape(len(x), -1) - z)
+            return np.matmul(Jk.transpose(0, 2, 1), Jk), np.einsum("mri,mr->mi", Jk, r), np.einsum("mr,mr->m", r, r)
+
+        def squared(x: np.ndarray) -> np.ndarray:
+            r = scale * (project_keypoints(x, self.camera, self.shape)[:, vis].reshape(len(x), -1) - z)
+            return np.einsum("mr,mr->m", r, r)
+
         def linearize(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-            uv, J = projected_jacobian_local(x[None], self.camera, self.shape)
-            Jk = scale[:, None] * J[0][vis].reshape(-1, N_INCREMENT)
-            r = scale * (uv[0][vis].ravel() - z)
-            return Jk.T @ Jk, Jk.T @ r, float(r @ r)
+            H, g, rr = linearize_all(x[None])
+            return H[0], g[0], float(rr[0])
 
         starts = [pose]
         if self._prior.started:
             starts.append(self._prior.filter.predict(None)[0])
-        fits = [self._refine(start, linearize, P0) for start in starts]
+        fits = self._refine(np.array(starts), linearize_all, squared, P0)
         best = min(fits, key=lambda f: f[4])
         # A finger in a wrong basin (a flexion flip) misses its keypoints by far: restart it from
         # the middle of its range, as lm's free fit does, and keep the lower keypoint cost.
@@ -791,30 +783,38 @@ class ParticleFilter:
             x0 = best[1].copy()
             idx = (4 * bad[:, None] + np.arange(4)).ravel()
             x0[7 + idx] = 0.5 * (_ANGLE_LO[idx] + _ANGLE_HI[idx])
-            retry = self._refine(x0, linearize, P0)
+            (retry,) = self._refine(x0[None], linearize_all, squared, P0)
             if retry[4] < best[4]:
                 best = retry
         _, x, H, g, rr = best
         return self._prior.step(x, H, g, rr, scale.size, decided=decision.model, posterior=decision.posterior,
                                 phases=phases, linearize=lambda y: linearize(y)[:2])
 
-    def _refine(self, start: np.ndarray, linearize, P0: np.ndarray):
-        """(cost, pose, H, g, |r|^2) of the best of ``filter_refine`` damped Gauss-Newton steps from ``start``."""
-        x = start
-        H, g, rr = linearize(x)
-        best = (0.5 * rr, x, H, g, rr)
-        d = np.zeros(N_INCREMENT)
-        for _ in range(self.filter_refine):
-            A = H + np.diag(P0)
-            A[_DIAG, _DIAG] *= 1.0 + _GN_DAMPING
-            x = apply_increment(x, -np.linalg.solve(A, g + P0 * d))
-            x[7:] = np.clip(x[7:], _ANGLE_LO, _ANGLE_HI)
-            d = pose_difference(x, start)
-            H, g, rr = linearize(x)
-            cost = 0.5 * rr + 0.5 * float(np.sum(P0 * d * d))
-            if cost < best[0]:
-                best = (cost, x, H, g, rr)
-        return best
+    def _refine(self, starts: np.ndarray, linearize_all, squared, P0: np.ndarray) -> list[tuple]:
+        """Per start (m, 27): (cost, pose, H, g, |r|^2) of the best of ``filter_refine`` damped Gauss-Newton
+        steps on 1/2 |r|^2 + 1/2 d^T P0 d (d: the increment from the start), all starts in one solve."""
+
+        def prior(x: np.ndarray, rows: np.ndarray) -> np.ndarray:
+            return np.array([pose_difference(x[i], starts[r]) for i, r in enumerate(rows)])
+
+        def cost(x: np.ndarray, rows: np.ndarray) -> np.ndarray:
+            d = prior(x, rows)
+            return 0.5 * squared(x) + 0.5 * np.sum(P0 * d * d, axis=1)
+
+        def model(x: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            H, g, _ = linearize_all(x)
+            H[:, _DIAG, _DIAG] += P0
+            return g + P0 * prior(x, rows), H
+
+        def step(x: np.ndarray, delta: np.ndarray, rows: np.ndarray) -> np.ndarray:
+            out = apply_increment(x, delta)
+            out[:, 7:] = np.clip(out[:, 7:], _ANGLE_LO, _ANGLE_HI)
+            return out
+
+        sol = levenberg_marquardt(starts, cost, model, step, damping=_GAUSS_NEWTON, max_iterations=self.filter_refine,
+                                  monotone=False)
+        H, g, rr = linearize_all(sol.x)
+        return [(float(c), x, Hi, gi, float(r)) for c, x, Hi, gi, r in zip(sol.cost, sol.x, H, g, rr)]
 
     def _resample(self, wn: np.ndarray, logmass: np.ndarray) -> None:
         """Systematic resampling within each model; every model with particles keeps ``model_floor`` N.
