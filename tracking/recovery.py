@@ -10,30 +10,31 @@ keypoint noise) and a 3D error of 100-200 mm. 9 of the 175 training sequences we
 for 10 frames or more (every lost frame had started from fewer than 15 keypoints) and many more
 for a few frames.
 
-``TrackRecovery.check`` runs after every tracker step and tests a *re-initialisation* of the track
-from the current frame alone (``keypoint_fit.initial_pose``: 16 palm orientations, palm towards
-and away from the camera, each fitted) when one of two cheap signals says the track may be wrong:
+``TrackRecovery.check`` runs after every tracker step and tests other explanations of the current
+frame when one of three cheap signals says the track may be wrong:
 
-- ``coverage``: the track started (or was last re-initialised) from fewer than ``full_keypoints``
-  keypoints and the frame now shows at least that many: the start was under-determined, and now it
-  need not be (once per track: the test is not repeated when still more keypoints appear);
+- ``coverage``: the track started (or was last tested) from fewer than ``full_keypoints`` (15)
+  keypoints and the frame now shows at least that many, and once more when it first shows all 21:
+  the start was under-determined, and now it need not be (15 keypoints can still leave the palm's
+  side open; on one DexYCB test sequence only the frame with 21 settled it);
 - ``residual``: the mean pixel error of the visible keypoints exceeds ``residual_factor`` times its
   median over the track's last ``baseline_frames`` healthy frames (and ``residual_floor_px``) on
-  ``patience`` consecutive frames: a sudden rise of the 2D residual.
+  ``patience`` consecutive frames: a sudden rise of the 2D residual;
+- ``implausible`` (with a ``FingerPrior``): a finger's posture has been beyond the prior's threshold
+  for ``patience`` frames (a hyperextended MCP with a PIP flexed past 100 degrees, say: it fits the
+  keypoints as well as the true posture).
 
-- ``implausible`` (with a ``FingerPrior``): a finger's posture has been beyond the prior's threshold for
-  ``patience`` frames (a hyperextended MCP with a PIP flexed past 100 degrees, say: it fits the
-  keypoints as well as the true posture). The test then restarts only those fingers, from their mean
-  posture, and refits the frame (``keypoint_fit.fit_keypoints``); the result replaces the track when
-  its cost plus half the fingers' squared Mahalanobis distances is lower: the likelier posture wins.
-
-The re-initialised pose replaces the track when its robust keypoint cost on the frame
-(``keypoint_fit.log_likelihood``, negated) is below ``1 - margin`` times the track's; otherwise the
-track stands. Either way the attempt resets the signal that fired, so that a frame that cannot be
-explained better is not re-tried every frame (``cooldown`` frames between attempts). Thresholds
-are relative to the track's own residual, so they carry over between keypoint noise levels
-(synthetic, DexYCB, a detector); the defaults were chosen on the training subjects only
-(``benchmarks/bench_recovery.py``).
+The hypotheses: a re-initialisation from the frame alone (``keypoint_fit.initial_pose``: 16 palm
+orientations, palm towards and away from the camera, each fitted) and, when fingers are in doubt,
+the track with those fingers restarted from their mean posture and refitted
+(``keypoint_fit.fit_keypoints``). The best by robust keypoint cost (``keypoint_fit.log_likelihood``,
+negated) plus half the fingers' squared Mahalanobis distances replaces the track when its cost is
+below ``1 - margin`` times the track's, or, with fingers in doubt, within ``1 + margin`` of it and
+likelier: between explanations of the same keypoints the prior decides. Otherwise the track stands.
+Either way the signal that fired is reset and ``cooldown`` frames pass before the next test (frames
+in it do not enter the residual's baseline). Thresholds are relative to the track's own residual,
+so they carry over between keypoint noise levels (synthetic, DexYCB, a detector); all were chosen
+on DexYCB subjects 01-07 and the synthetic training subjects.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ from collections import deque
 import numpy as np
 
 from handreplay.tracking.camera import Camera
-from handreplay.tracking.hand_model import HandShape, project_keypoints
+from handreplay.tracking.hand_model import N_KEYPOINTS, HandShape, project_keypoints
 from handreplay.tracking.keypoint_fit import (
     DEFAULT_SIGMA_PX,
     MIN_START_KEYPOINTS,
@@ -68,7 +69,7 @@ class TrackRecovery:
 
     def __init__(self, camera: Camera, *, sigma_px: float = DEFAULT_SIGMA_PX, full_keypoints: int = 15,
                  residual_factor: float = 2.5, residual_floor_px: float = 2.0,
-                 patience: int = 2, baseline_frames: int = 30, margin: float = 0.2, cooldown: int = 5,
+                 patience: int = 2, baseline_frames: int = 30, margin: float = 0.2, cooldown: int = 2,
                  n_iter: int = 15, finger_prior: FingerPrior | None = None) -> None:
         if not (full_keypoints >= MIN_START_KEYPOINTS and residual_factor > 1.0
                 and residual_floor_px >= 0.0 and patience >= 1 and baseline_frames >= 1 and 0.0 <= margin < 1.0
@@ -121,7 +122,9 @@ class TrackRecovery:
             # The hand has left the view: it comes back as under-determined as it first came in.
             self._n_ref = min(self._n_ref, n)
             return None
-        if self._n_ref < self.full_keypoints <= n:
+        # Each level once: a start from fewer keypoints, tested again when the whole hand shows (15 keypoints
+        # can still leave the palm's side open; 21 rarely do).
+        if any(self._n_ref < level <= n for level in (self.full_keypoints, N_KEYPOINTS)):
             return "coverage"
         if self._history and np.isfinite(px):
             baseline = float(np.median(self._history))
@@ -146,8 +149,8 @@ class TrackRecovery:
             flagged = self.finger_prior.implausible(estimate.pose[7:])
         self._odd = self._odd + 1 if flagged.any() else 0
         if self._wait > 0:
+            # Right after a test that kept the track: a frame suspected of being off is no baseline.
             self._wait -= 1
-            self._record(px)
             return None
         reason = self._signal(observation, px)
         if reason is None and self._odd >= self.patience:
@@ -162,25 +165,24 @@ class TrackRecovery:
         self._odd = 0
         if reason == "coverage":
             self._n_ref = observation.n_visible
-        if reason == "implausible":
-            # The fingers the prior doubts restart from their mean posture; the fit settles them.
+        # Hypotheses: the frame alone (16 palm orientations), and with a finger prior the track with its
+        # doubted fingers restarted from their mean posture.
+        poses = [initial_pose(observation, self.camera, shape, sigma_px=self.sigma_px, n_iter=self.n_iter)[0]]
+        if flagged.any():
             start = np.array(estimate.pose, dtype=float)
             idx = 7 + (4 * np.flatnonzero(flagged)[:, None] + np.arange(4)).ravel()
             start[idx] = self.finger_prior.mean_[idx - 7]
-            fitted, _ = fit_keypoints(start, observation, self.camera, shape, sigma_px=self.sigma_px, n_iter=self.n_iter)
-            pose = fitted[0]
-        else:
-            pose, _ = initial_pose(observation, self.camera, shape, sigma_px=self.sigma_px, n_iter=self.n_iter)
-        candidate = project_keypoints(pose, self.camera, shape)
+            poses.append(fit_keypoints(start, observation, self.camera, shape, sigma_px=self.sigma_px,
+                                       n_iter=self.n_iter)[0][0])
         cost_now, score_now = self._score(np.asarray(estimate.pose, dtype=float), estimate.keypoints, observation)
-        cost_new, score_new = self._score(pose, candidate, observation)
-        if reason == "implausible":
-            # Both explain the keypoints: the likelier posture wins (no margin: the prior decides).
-            better = score_new < score_now
-        else:
-            better = cost_new < (1.0 - self.margin) * cost_now and score_new < score_now + self.margin * cost_now
+        scored = [(self._score(p, project_keypoints(p, self.camera, shape), observation), i, p) for i, p in enumerate(poses)]
+        (cost_new, score_new), _, pose = min(scored, key=lambda item: (item[0][1], item[1]))
+        candidate = project_keypoints(pose, self.camera, shape)
+        # A clearly better fit (by the margin), or, with fingers in doubt, an as good fit (within the margin)
+        # of a likelier posture: the prior decides between explanations of the same keypoints.
+        better = cost_new < (1.0 - self.margin) * cost_now or (
+            flagged.any() and cost_new <= (1.0 + self.margin) * cost_now and score_new < score_now)
         if not better:
-            self._record(px)
             return None
         self._n_ref = max(self._n_ref, observation.n_visible)
         px_new = pixel_residual(candidate, observation)
@@ -188,7 +190,7 @@ class TrackRecovery:
         self._record(px_new)
         return Recovery(reason=reason, pose=pose, previous_pose=np.asarray(estimate.pose, dtype=float).copy(),
                         cost_before=cost_now, cost_after=cost_new, pixel_error_before=px, pixel_error_after=px_new,
-                        hypotheses=2)
+                        hypotheses=1 + len(poses))
 
 
 __all__ = ["TrackRecovery", "pixel_residual"]
