@@ -58,22 +58,30 @@ class ShapeModelFile:
     training: list[dict[str, Any]] = field(default_factory=list)
     """One entry per training recording: name, sha256, subject, source, hand_length_mm."""
     code_version: dict[str, Any] = field(default_factory=dict)
+    size_from: list[str] | None = None
+    """The sources whose hand lengths made the size prior (None: all)."""
 
     @property
     def settings(self) -> dict[str, Any]:
         return {"n_components": int(self.model.components_.shape[0]), "lever": float(self.model.lever),
-                "min_log_size_std": float(self.model.min_log_size_std)}
+                "min_log_size_std": float(self.model.min_log_size_std), "size_from": self.size_from}
 
 
 def train_shape_model(sources: Sequence[ShapeSource], *, n_components: int, code_version: dict[str, Any],
-                      min_log_size_std: float = 0.03) -> ShapeModelFile:
-    """Fit a ``ShapeModel`` to the sources' shapes, every subject weighing the same; ``InputError`` on bad settings."""
+                      min_log_size_std: float = 0.05, size_from: Sequence[str] | None = None) -> ShapeModelFile:
+    """Fit a ``ShapeModel`` to the sources' shapes, every subject weighing the same; ``InputError`` on bad settings.
+
+    ``size_from``: the recording sources (``SequenceInfo.source``, e.g. ``dexycb``) whose hand lengths make
+    the size prior (default: all)."""
     if len(sources) < 2:
         raise InputError(f"a shape model needs at least 2 training shapes, got {len(sources)}")
     subjects = len({s.subject for s in sources})
+    mask = None if not size_from else [s.source in size_from for s in sources]
+    if mask is not None and not any(mask):
+        raise InputError(f"no training recording comes from {', '.join(size_from)} (--size-from)")
     try:
         model = ShapeModel(n_components, min_log_size_std=min_log_size_std).fit(
-            [s.shape for s in sources], [s.subject for s in sources])
+            [s.shape for s in sources], [s.subject for s in sources], size_from=mask)
     except ValueError as error:
         raise InputError(f"cannot train the shape model: {error} ({len(sources)} shapes of {subjects} subjects)") from None
     angles = [s.angles for s in sources if s.angles is not None]
@@ -84,7 +92,7 @@ def train_shape_model(sources: Sequence[ShapeSource], *, n_components: int, code
     training = [{"name": s.name, "sha256": s.sha256, "subject": s.subject, "source": s.source,
                  "hand_length_mm": round(1000.0 * s.shape.hand_length(), 3),
                  "pose_frames": 0 if s.angles is None else int(len(s.angles))} for s in sources]
-    return ShapeModelFile(model, prior, training, dict(code_version))
+    return ShapeModelFile(model, prior, training, dict(code_version), None if not size_from else sorted(size_from))
 
 
 def read_shape_sources(paths: Sequence[Path], notes: list[str],
@@ -144,7 +152,9 @@ def load_shape_model(path: str | os.PathLike[str]) -> ShapeModelFile:
     training = meta.get("training") or []
     if not isinstance(training, list):
         raise InputError(f"malformed {WHAT}: training is not a list", path)
-    return ShapeModelFile(model, prior, training, dict(meta.get("code_version") or {}))
+    size_from = (meta.get("settings") or {}).get("size_from")
+    return ShapeModelFile(model, prior, training, dict(meta.get("code_version") or {}),
+                          None if size_from is None else [str(x) for x in size_from])
 
 
 def summary_lines(file: ShapeModelFile, *, max_training: int | None = 5) -> list[str]:
@@ -158,7 +168,9 @@ def summary_lines(file: ShapeModelFile, *, max_training: int | None = 5) -> list
         f"shape model: log hand length + {k} proportions, trained on {m.n_shapes_} shapes of {m.n_subjects_} subjects "
         f"({', '.join(f'{n} {s}' for s, n in sorted(sources.items()))}), every subject weighing the same",
         f"hand-length prior: median {1000 * np.exp(m.log_size_mean_):.1f} mm, log-std {m.log_size_std_:.3f} "
-        f"(x/÷ {np.exp(m.log_size_std_):.3f}); one camera cannot observe it",
+        f"(x/÷ {np.exp(m.log_size_std_):.3f}), from "
+        f"{'every training subject' if not file.size_from else 'the ' + ', '.join(file.size_from) + ' subjects'}; "
+        "one camera cannot observe it",
         "proportions: explained variance " + ", ".join(f"{100 * r:.1f} %" for r in m.explained_variance_ratio_)
         + f" (total {100 * m.explained_variance_ratio_.sum():.1f} %)",
         ("finger prior: none" if file.finger_prior is None else

@@ -24,10 +24,10 @@ frame when one of three cheap signals says the track may be wrong:
   for ``patience`` frames (a hyperextended MCP with a PIP flexed past 100 degrees, say: it fits the
   keypoints as well as the true posture).
 
-The hypotheses: a re-initialisation from the frame alone (``keypoint_fit.initial_pose``: 16 palm
-orientations, palm towards and away from the camera, each fitted) and, when fingers are in doubt,
-the track with those fingers restarted from their mean posture and refitted
-(``keypoint_fit.fit_keypoints``). The best by robust keypoint cost (``keypoint_fit.log_likelihood``,
+The hypotheses: for ``coverage`` and ``residual`` a re-initialisation from the frame alone
+(``keypoint_fit.initial_pose``: 16 palm orientations, palm towards and away from the camera, each
+fitted) and, when fingers are in doubt, the track with those fingers restarted from their mean
+posture and refitted (``keypoint_fit.fit_keypoints``, a single start: cheap). The best by robust keypoint cost (``keypoint_fit.log_likelihood``,
 negated) plus half the fingers' squared Mahalanobis distances replaces the track when its cost is
 below ``1 - margin`` times the track's, or, with fingers in doubt, within ``1 + margin`` of it and
 likelier: between explanations of the same keypoints the prior decides. Otherwise the track stands.
@@ -167,7 +167,9 @@ class TrackRecovery:
             self._n_ref = observation.n_visible
         # Hypotheses: the frame alone (16 palm orientations), and with a finger prior the track with its
         # doubted fingers restarted from their mean posture.
-        poses = [initial_pose(observation, self.camera, shape, sigma_px=self.sigma_px, n_iter=self.n_iter)[0]]
+        poses = []
+        if reason != "implausible":  # the expensive one: for a track whose whole pose is in doubt
+            poses.append(initial_pose(observation, self.camera, shape, sigma_px=self.sigma_px, n_iter=self.n_iter)[0])
         if flagged.any():
             start = np.array(estimate.pose, dtype=float)
             idx = 7 + (4 * np.flatnonzero(flagged)[:, None] + np.arange(4)).ravel()

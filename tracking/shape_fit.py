@@ -295,7 +295,7 @@ class ShapeEstimator:
     (m) instead of the prior's median.
     """
 
-    def __init__(self, model: ShapeModel, camera: Camera, *, first_frames: int = 8, window: int = 8,
+    def __init__(self, model: ShapeModel, camera: Camera, *, first_frames: int = 4, window: int = 8,
                  stride: int = 3, max_keyframes: int = 24, min_visible: int = 15, size: float | None = None,
                  sigma_px: float | None = None, angle_sigma: float = 2.0, iterations: int = 5,
                  max_windows: int | None = 8) -> None:

@@ -80,7 +80,7 @@ class ShapeModel:
     ``n_subjects_``, ``n_shapes_``.
     """
 
-    def __init__(self, n_components: int = 6, lever: float = DEFAULT_LEVER, min_log_size_std: float = 0.03) -> None:
+    def __init__(self, n_components: int = 6, lever: float = DEFAULT_LEVER, min_log_size_std: float = 0.05) -> None:
         self.n_components = n_components
         self.lever = lever
         self.min_log_size_std = min_log_size_std
@@ -90,12 +90,15 @@ class ShapeModel:
         """1 (log size) + the number of components."""
         return 1 + int(self.components_.shape[0])
 
-    def fit(self, shapes: Sequence[HandShape], subjects: Sequence[str] | None = None) -> "ShapeModel":
+    def fit(self, shapes: Sequence[HandShape], subjects: Sequence[str] | None = None,
+            size_from: Sequence[bool] | None = None) -> "ShapeModel":
         """Learn the model from ``shapes`` of ``subjects`` (one name per shape; default: each its own subject).
 
         Every subject weighs 1 in the mean, the covariance and the size prior, shared equally by its shapes.
-        The size prior's std is at least ``min_log_size_std`` (a few training subjects of one data set can
-        have nearly equal sizes; people's hands do not).
+        ``size_from`` (one bool per shape; default all) selects the shapes whose hand lengths make the size
+        prior: a generator's subjects have the sizes it was told to draw, not people's. The size prior's
+        std is at least ``min_log_size_std`` (a few training subjects of one data set can have nearly equal
+        sizes; people's hands do not).
         """
         if len(shapes) < 2:
             raise ValueError(f"a shape model needs at least 2 shapes, got {len(shapes)}")
@@ -118,8 +121,15 @@ class ShapeModel:
         self.components_ = Vt[:k].copy()
         self.variances_ = s[:k] ** 2
         self.explained_variance_ratio_ = self.variances_ / float(np.sum(s**2))
-        self.log_size_mean_ = float(w @ logL)
-        self.log_size_std_ = max(float(np.sqrt(w @ (logL - self.log_size_mean_) ** 2)), float(self.min_log_size_std))
+        sized = np.ones(len(shapes), dtype=bool) if size_from is None else np.asarray(size_from, dtype=bool)
+        if sized.shape != (len(shapes),) or not sized.any():
+            raise ValueError("size_from must select at least one of the shapes")
+        _, inv_s, counts_s = np.unique(np.asarray(subjects)[sized], return_inverse=True, return_counts=True)
+        ws = 1.0 / counts_s[inv_s]
+        ws /= ws.sum()
+        self.log_size_mean_ = float(ws @ logL[sized])
+        self.log_size_std_ = max(float(np.sqrt(ws @ (logL[sized] - self.log_size_mean_) ** 2)),
+                                 float(self.min_log_size_std))
         self.n_subjects_ = int(len(names))
         self.n_shapes_ = int(len(shapes))
         return self

@@ -39,6 +39,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, metavar="FILE", help="shape-model file to write (.npz)")
     p.add_argument("--components", type=int, default=DEFAULT_COMPONENTS, metavar="K",
                    help=f"proportions (PCA components) besides the hand length (default {DEFAULT_COMPONENTS})")
+    p.add_argument("--size-from", metavar="SOURCE,SOURCE",
+                   help="only the recordings of these sources (e.g. dexycb) make the hand-length prior: a "
+                        "generator's subjects have the sizes it was told to draw, not people's (default: all)")
     p.add_argument("--code-version", metavar="TEXT",
                    help="record TEXT as the code version instead of the package version and git commit")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
@@ -67,7 +70,9 @@ def run(args: argparse.Namespace) -> int:
         sources = read_shape_sources(paths, notes, progress=bar.update)
     for note in notes:
         print(f"replay train-shape: {note}", file=sys.stderr)
-    file = train_shape_model(sources, n_components=args.components, code_version=code_version(args.code_version))
+    size_from = [x.strip() for x in args.size_from.split(",") if x.strip()] if args.size_from else None
+    file = train_shape_model(sources, n_components=args.components, code_version=code_version(args.code_version),
+                             size_from=size_from)
     save_shape_model(args.out, file, overwrite=args.force)
     for line in summary_lines(file, max_training=SHOWN):
         print(line)
