@@ -44,6 +44,10 @@ def _observations(path: Path, frames: int | None) -> tuple[object, list[Observat
 
 def _time(make, observations: list[Observation], runs: int) -> tuple[float, dict[str, float]]:
     times, split = [], {}
+    warm = make()  # compiled kernels and caches warm before anything is timed
+    warm.start(observations[0])
+    for obs in observations[1:20]:
+        warm.step(obs)
     for _ in range(runs):
         tracker = make()
         t0 = time.perf_counter()
@@ -67,7 +71,8 @@ def main() -> None:
     args = ap.parse_args()
     keep_heap_memory()
     file = load_shape_model(args.shape_model)
-    models = load_priors(args.priors).models()
+    priors = load_priors(args.priors)
+    models, pose_prior = priors.models(), priors.pose_prior()
     recordings = args.recording or [ROOT / "recordings" / "demo.mcap"]
     loaded = [_observations(p, args.frames) for p in recordings]
     n = sum(len(o) for _, o in loaded)
@@ -80,8 +85,10 @@ def main() -> None:
             seconds, split_sum = 0.0, {}
             for rec, observations in loaded:
                 def make(rec=rec, config=config):
-                    tracker = make_tracker(name, rec.camera, rec.shape, models if uses_priors(name) else None,
-                                           np.random.default_rng(0), n_particles=args.particles)
+                    prior = uses_priors(name)
+                    tracker = make_tracker(name, rec.camera, rec.shape, models if prior else None,
+                                           np.random.default_rng(0), n_particles=args.particles,
+                                           pose_prior=pose_prior if prior else None)
                     if config == "bare":
                         return tracker
                     return supervise(tracker, source="estimate" if config == "estimate" else "recording",

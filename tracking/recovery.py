@@ -126,9 +126,10 @@ class TrackRecovery:
         # can still leave the palm's side open; 21 rarely do).
         if any(self._n_ref < level <= n for level in (self.full_keypoints, N_KEYPOINTS)):
             return "coverage"
-        if self._history and np.isfinite(px):
+        # The floor first: most frames are below it, and the median is the per-frame cost of this check.
+        if self._history and np.isfinite(px) and px > self.residual_floor_px:
             baseline = float(np.median(self._history))
-            if px > max(self.residual_floor_px, self.residual_factor * baseline):
+            if px > self.residual_factor * baseline:
                 self._high += 1
                 return "residual" if self._high >= self.patience else None
         self._high = 0

@@ -298,7 +298,7 @@ class ShapeEstimator:
     def __init__(self, model: ShapeModel, camera: Camera, *, first_frames: int = 4, window: int = 8,
                  stride: int = 3, max_keyframes: int = 24, min_visible: int = 15, size: float | None = None,
                  sigma_px: float | None = None, angle_sigma: float = 2.0, iterations: int = 5,
-                 max_windows: int | None = 8) -> None:
+                 max_windows: int | None = 4) -> None:
         if first_frames < 1 or window < 1 or stride < 1 or max_keyframes < max(first_frames, 2):
             raise ValueError("first_frames, window and stride must be >= 1 and max_keyframes >= first_frames")
         if size is not None and not size > 0:
