@@ -77,15 +77,31 @@ def long_recording(path: Path, frames: int) -> None:
     write_recording(path, long, overwrite=True, annotations=False)
 
 
-def peak_rss_mb(tracker_name: str, particles: int, recording: Path, out_dir: Path) -> float:
-    """Peak resident memory (MB) of a fresh process running ``replay run`` over ``recording``."""
+def peak_rss_mb(tracker_name: str, particles: int, recording: Path, out_dir: Path, *,
+                smooth: str | None = None) -> float:
+    """Peak resident memory (MB) of a fresh process running ``replay run`` over ``recording``
+    (with its .rrd; without one and with ``--smooth SMOOTH`` when ``smooth`` is given)."""
+    options = f"rerun='none', smooth={smooth!r}" if smooth else f"rrd={str(out_dir / 'mem.rrd')!r}"
     code = (
         "import resource; from handreplay.replay.pipeline import RunSpec, run; "
-        "run(RunSpec({!r}, {!r}, particles={!r}, out={!r}, rrd={!r}, force=True)); "
+        "run(RunSpec({!r}, {!r}, particles={!r}, out={!r}, {}, force=True)); "
         "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)"
-    ).format(str(recording), tracker_name, particles, str(out_dir / "mem.run.mcap"), str(out_dir / "mem.rrd"))
+    ).format(str(recording), tracker_name, particles, str(out_dir / "mem.run.mcap"), options)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return float(out.stdout.strip().splitlines()[-1])
+
+
+def memory_test(tracker_name: str, particles: int, tmp_dir: Path, long: int, *, smooth: str | None = None) -> None:
+    """Print the peak RSS of runs over the demo tiled to ``long`` and to ``long / 5`` frames, and their ratio."""
+    sizes = (long // 5, long)
+    rss = []
+    for n in sizes:
+        path = tmp_dir / f"long{n}.mcap"
+        long_recording(path, n)
+        rss.append(peak_rss_mb(tracker_name, particles, path, tmp_dir, smooth=smooth))
+        print(f"  peak RSS{', --smooth ' + smooth if smooth else ''}, {n:6d} frames: {rss[-1]:7.1f} MB "
+              f"(run file {(tmp_dir / 'mem.run.mcap').stat().st_size / 1e6:.0f} MB)")
+    print(f"  memory ratio {sizes[1]}/{sizes[0]} frames: {rss[1] / rss[0]:.2f} (flat = 1)")
 
 
 def main() -> None:
@@ -110,15 +126,7 @@ def main() -> None:
         rrd_kb = (tmp_dir / "bench.rrd").stat().st_size / frames / 1e3
         print(f"  run file           {kb:7.1f} kB a frame (target <= {TARGET_KB_PER_FRAME:g} for pf); .rrd {rrd_kb:.1f} kB a frame")
         if args.long:
-            sizes = (args.long // 5, args.long)
-            rss = []
-            for n in sizes:
-                path = tmp_dir / f"long{n}.mcap"
-                long_recording(path, n)
-                rss.append(peak_rss_mb(args.tracker, args.particles, path, tmp_dir))
-                print(f"  peak RSS, {n:6d} frames: {rss[-1]:7.1f} MB "
-                      f"(run file {(tmp_dir / 'mem.run.mcap').stat().st_size / 1e6:.0f} MB)")
-            print(f"  memory ratio {sizes[1]}/{sizes[0]} frames: {rss[1] / rss[0]:.2f} (flat = 1)")
+            memory_test(args.tracker, args.particles, tmp_dir, args.long)
 
 
 if __name__ == "__main__":

@@ -25,6 +25,8 @@ TRUTH = (255, 215, 0)
 """Ground truth: gold."""
 OCCLUDED = (150, 150, 150)
 """Keypoints that the recording saw and the run's occlusion hid from the tracker: grey."""
+SMOOTHED = (230, 80, 220)
+"""The smoothed estimate (``replay run --smooth``): magenta, apart from the filtered blue."""
 OBSERVED = (40, 200, 70)
 """Keypoints the tracker saw (where a view does not colour them by confidence): green."""
 

@@ -14,7 +14,7 @@ import io
 import math
 import os
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -182,14 +182,41 @@ def evaluate_file(path: str | os.PathLike[str], recordings_dir: Path | None = No
     InputError
         When the run is invalid or its recording is missing or differs from the one it was made from.
     """
+    return evaluate_file_all(path, recordings_dir, cache)[0]
+
+
+def evaluate_file_all(path: str | os.PathLike[str], recordings_dir: Path | None = None,
+                      cache: RecordingCache | None = None) -> list[RunMetrics]:
+    """``evaluate_file``'s row, and the smoothed estimates' row where the run has them (``replay run --smooth``)."""
     cache = cache or RecordingCache()
     run = read_run(path)
     recording_path = locate_recording(run, recordings_dir, cache)
-    return evaluate_run(run, cache.recording(recording_path), recording_path.name)
+    recording = cache.recording(recording_path)
+    rows = [evaluate_run(run, recording, recording_path.name)]
+    if run.smoothed is not None:
+        rows.append(evaluate_run(run, recording, recording_path.name, smoothed=True))
+    return rows
 
 
-def evaluate_run(run: Run, recording: Recording, name: str = "recording") -> RunMetrics:
-    """Every metric of ``METRICS`` for ``run`` against ``recording`` (docs/METRICS.md)."""
+def smoothed_label(lineage: Mapping[str, Any]) -> str | None:
+    """How tables name a run's smoothed estimate: ``TRACKER+rts`` (fixed interval) or ``TRACKER+lagN``."""
+    smooth = lineage.get("smooth")
+    if not smooth:
+        return None
+    tag = "rts" if smooth.get("kind") == "interval" else f"lag{int(smooth.get('lag', 0))}"
+    return f"{lineage.get('tracker')}+{tag}"
+
+
+def evaluate_run(run: Run, recording: Recording, name: str = "recording", *, smoothed: bool = False) -> RunMetrics:
+    """Every metric of ``METRICS`` for ``run`` against ``recording`` (docs/METRICS.md).
+
+    ``smoothed``: score the run's smoothed estimates (``/run/smoothed``) instead of the filtered
+    ones; the row's tracker is then ``smoothed_label`` (e.g. ``lm+rts``), its ``estimate`` "smoothed".
+    """
+    if smoothed:
+        if run.smoothed is None:
+            raise InputError("the run has no smoothed estimates (replay run --smooth)", run.path)
+        run = replace(run, poses=run.smoothed.poses, joints=run.smoothed.joints, keypoints=run.smoothed.keypoints)
     t = run.frames
     if t.size and (t.min() < 0 or t.max() >= recording.n_frames):
         raise InputError(f"run frames {t.min()}..{t.max()} lie outside the recording's {recording.n_frames} frames",
@@ -267,7 +294,10 @@ def evaluate_run(run: Run, recording: Recording, name: str = "recording") -> Run
         "seed": lineage.get("seed"),
         "frames": T,
         "priors": ((lineage.get("priors") or {}).get("sha256") or "")[:12] or None,
+        "estimate": "smoothed" if smoothed else "filtered",
     }
+    if smoothed:
+        info["tracker"] = smoothed_label(lineage)
     return RunMetrics(info, values, counts, FrameSeries(t, labels, list(run.decisions), wa_frame, occ_frame,
                                                           tuple(run.model_names), occ_count))
 
@@ -440,12 +470,14 @@ def evaluate(paths: Iterable[str | os.PathLike[str]], recordings_dir: Path | Non
     Returns
     -------
     list of RunMetrics
-        In the order of ``paths``; pool them with ``aggregate``.
+        In the order of ``paths``; pool them with ``aggregate``. A run with smoothed estimates
+        (``replay run --smooth``) gives two rows: the filtered one, then the smoothed one (its
+        tracker named ``TRACKER+rts`` or ``TRACKER+lagN``).
     """
     cache = cache or RecordingCache()
     rows = []
     for path in paths:
-        rows.append(evaluate_file(path, recordings_dir, cache))
+        rows += evaluate_file_all(path, recordings_dir, cache)
         if progress is not None:
             progress(1)
     return rows

@@ -29,12 +29,12 @@ from handreplay.recorder.dataset import sha256_file
 from handreplay.recorder.errors import InputError
 from handreplay.replay.evaluate import (
     BLOCK_FRAMES,
-    change_with_spread,
-    format_change,
     COLUMN_LABELS,
     TABLE_COLUMNS,
     RunMetrics,
     aggregate,
+    change_with_spread,
+    format_change,
     format_value,
     markdown_table,
     runs_csv,
@@ -42,6 +42,7 @@ from handreplay.replay.evaluate import (
     write_plots,
 )
 from handreplay.replay.pipeline import TrainSpec, train
+from handreplay.replay.plots import lag_curve
 from handreplay.replay.priors import FORMAT_VERSION as PRIORS_FORMAT_VERSION
 from handreplay.replay.provenance import code_version
 from handreplay.replay.sweep import Job, JobResult, grid, sweep_with_bar
@@ -158,18 +159,7 @@ def run_experiments(spec: ExperimentsSpec, log: Callable[[str], None] = lambda t
     for exp in prepared:
         if exp.skipped is not None:
             continue
-        ablation = config.get("ablation", {})
-        for shape in exp.shapes(config):
-            for recording in exp.recordings:
-                jobs += grid([recording], config["trackers"], config["occlusions"], config["seeds"], priors=exp.priors,
-                             particles=config["particles"], frames=exp.frames_of(recording), group=exp.name,
-                             shape=shape)
-        # The ablation runs on the shape the targets are judged on (the experiment's first).
-        if ablation.get("trackers") and not exp.spec.get("free_motion"):
-            for recording in exp.recordings:
-                jobs += grid([recording], ablation["trackers"], ablation.get("occlusions", config["occlusions"]),
-                             config["seeds"], priors=exp.priors, particles=config["particles"],
-                             frames=exp.frames_of(recording), group=exp.name, shape=exp.shapes(config)[0])
+        jobs += experiment_jobs(exp, config)
     where = f"on {spec.scheduler}" if spec.scheduler else f"{spec.jobs} workers"
     log(f"{len(jobs)} runs over {sum(len(e.recordings) for e in prepared if e.skipped is None)} recordings, {where}")
     t_sweep = time.perf_counter()
@@ -177,6 +167,7 @@ def run_experiments(spec: ExperimentsSpec, log: Callable[[str], None] = lambda t
                              desc="experiments")
     sweep_seconds = time.perf_counter() - t_sweep
     rows = [r.metrics for r in results if r.metrics is not None]
+    rows += [r.smoothed for r in results if r.smoothed is not None]  # smoothed runs: their second row
     failed = [r for r in results if r.metrics is None]
     for r in failed:
         log(f"run failed: {_failure(r)}")
@@ -185,6 +176,52 @@ def run_experiments(spec: ExperimentsSpec, log: Callable[[str], None] = lambda t
                     sweep_seconds=sweep_seconds, runs_ran=ran, failed=[_failure(r) for r in failed])
     report.write(total_seconds=time.perf_counter() - t0)
     return ExperimentsResult(docs / "RESULTS.md", len(results), ran, sweep_seconds)
+
+
+def subset(exp: Experiment, section: Mapping[str, Any]) -> list[Path]:
+    """The recordings a secondary grid (``[ablation]``, ``[smoothing]``) runs on: ``per_pair`` sequences of
+    each (subject, object) pair where given, else all of the experiment's."""
+    return _pairs(exp.recordings, section.get("per_pair")) if section.get("per_pair") else list(exp.recordings)
+
+
+def experiment_jobs(exp: Experiment, config: Mapping[str, Any]) -> list[Job]:
+    """Every run of one experiment: the main grid for each hand shape (shapes after the first only under
+    ``secondary_shape_occlusions`` when given), then the ablation and the smoothing grids (first shape)."""
+    jobs: list[Job] = []
+    shapes = exp.shapes(config)
+    common = dict(priors=exp.priors, particles=config["particles"], group=exp.name)
+    for i, shape in enumerate(shapes):
+        occlusions = config["occlusions"] if i == 0 else config.get("secondary_shape_occlusions", config["occlusions"])
+        for recording in exp.recordings:
+            jobs += grid([recording], config["trackers"], occlusions, config["seeds"], frames=exp.frames_of(recording),
+                         shape=shape, **common)
+    if exp.spec.get("free_motion"):
+        return jobs
+    ablation, smoothing = config.get("ablation", {}), config.get("smoothing", {})
+    for recording in subset(exp, ablation) if ablation.get("trackers") else []:
+        jobs += grid([recording], ablation["trackers"], ablation.get("occlusions", config["occlusions"]),
+                     config["seeds"], frames=exp.frames_of(recording), shape=shapes[0], **common)
+    for recording in subset(exp, smoothing) if smoothing.get("smooth") else []:
+        for tracker, smooths in smoothing_plan(smoothing):
+            for smooth in smooths:
+                jobs += grid([recording], [tracker], smoothing.get("occlusions", config["occlusions"]),
+                             config["seeds"], frames=exp.frames_of(recording), shape=shapes[0], smooth=smooth,
+                             **common)
+    return jobs
+
+
+def smoothing_plan(smoothing: Mapping[str, Any]) -> list[tuple[str, list[str]]]:
+    """(tracker, smoothings) of the ``[smoothing]`` grid: ``smooth`` for every tracker of ``trackers``, or
+    per tracker where ``smooth`` is a table (``{lm = [...], pf = [...]}``)."""
+    smooth = smoothing.get("smooth", [])
+    if isinstance(smooth, Mapping):
+        return [(t, list(v)) for t, v in smooth.items()]
+    return [(t, list(smooth)) for t in smoothing.get("trackers", ["lm"])]
+
+
+def _smooth_order(tracker: str) -> tuple[str, float]:
+    base, _, tag = tracker.partition("+")
+    return base, (float("inf") if tag == "rts" else float(tag[3:]) if tag.startswith("lag") else -1.0)
 
 
 def _failure(result: JobResult) -> str:
@@ -441,6 +478,7 @@ class Report:
         figures.mkdir(parents=True, exist_ok=True)
         lines = self._header(total_seconds)
         lines += self._targets()
+        lines += self._smoothing_targets()
         for exp in self.prepared:
             lines += self._experiment(exp, results, figures)
         if self.config.get("notes"):
@@ -588,6 +626,91 @@ class Report:
         return (f"| {exp.name} | executions recognised (the action decided on most of an execution's frames; no "
                 f"occlusion) | ≥ {100 * required:.0f} % | {cells[0]} | {cells[1]} | {', '.join(reached)} |")
 
+    def _smoothing_rows(self, exp: Experiment) -> tuple[list[str], list[str], set[str]]:
+        """The smoothed trackers present (``lm+rts``, ``lm+lag15``...), their filtered bases, and the
+        recordings the smoothed runs cover (the comparisons are restricted to them, paired)."""
+        rows = [r for r in self._group(exp.name) if r.info.get("estimate") == "smoothed"]
+        smoothed = sorted({r.info["tracker"] for r in rows}, key=_smooth_order)
+        bases = sorted({t.split("+", 1)[0] for t in smoothed}, key=lambda t: ("lm", "pf").index(t) if t in ("lm", "pf")
+                       else 9)
+        return smoothed, bases, {r.info["recording"] for r in rows}
+
+    def _change_on(self, exp: Experiment, tracker: str, occlusion: str, metric: str, recordings: set[str]
+                   ) -> dict[str, float]:
+        def keep(rows: list[RunMetrics]) -> list[RunMetrics]:
+            return [r for r in rows if r.info["recording"] in recordings]
+
+        return change_with_spread(keep(self._rows(exp.name, tracker, [occlusion])),
+                                  keep(self._rows(exp.name, "lm-free", [occlusion])), metric, units=self._units(exp))
+
+    def _smoothing(self, exp: Experiment, figures: Path) -> list[str]:
+        """Filtered against smoothed estimates (fixed-interval and fixed-lag), and the lag curve."""
+        smoothed, bases, recordings = self._smoothing_rows(exp)
+        if not smoothed:
+            return []
+        smoothing = self.config.get("smoothing", {})
+        occlusions = [o for o in smoothing.get("occlusions", self.config["occlusions"]) if o in self.config["occlusions"]]
+        metric = {o: ("wa_mpjpe_mm" if o == "none" else "occ_wa_mpjpe_mm") for o in occlusions}
+        lines = [f"### Smoothing: {exp.name}", "",
+                 (f"{len(recordings)} recording(s). Filtered: what a live tracker has (frame t from frames up to t); "
+                  "`+lagN`: frame t from frames up to t + N (fixed-lag); `+rts`: every frame from the whole run "
+                  "(fixed-interval Rauch-Tung-Striebel). Occluded keypoints' WA error against lm-free (no "
+                  "occlusion: all keypoints) [95 % bootstrap interval] ± spread over seeds; in brackets after it, "
+                  "points better than the filtered estimate."), "",
+                 "| estimate | " + " | ".join(f"`{o}`" for o in occlusions) + " |", "|---|" + "---|" * len(occlusions)]
+        curves: dict[str, dict[str, list[tuple[float, float, float, float]]]] = {}
+        for base in bases:
+            filtered = {o: self._change_on(exp, base, o, metric[o], recordings) for o in occlusions}
+            lines.append(f"| {base} (filtered) | " + " | ".join(format_change(filtered[o]) for o in occlusions) + " |")
+            for o in occlusions:
+                curves.setdefault(base, {}).setdefault(o, []).append(
+                    (0.0, filtered[o]["change"], filtered[o]["low"], filtered[o]["high"]))
+            for t in [t for t in smoothed if t.split("+", 1)[0] == base]:
+                cells = []
+                for o in occlusions:
+                    c = self._change_on(exp, t, o, metric[o], recordings)
+                    gain = 100 * (filtered[o]["change"] - c["change"])
+                    cells.append(f"{format_change(c)} ({gain:+.0f} points)" if math.isfinite(gain) else "-")
+                    lag = float("inf") if t.endswith("+rts") else float(t.rsplit("lag", 1)[1])
+                    curves[base][o].append((lag, c["change"], c["low"], c["high"]))
+                lines.append(f"| {t} | " + " | ".join(cells) + " |")
+        path = figures / f"results_{exp.name}_smoothing_lag.png"
+        lag_curve(curves, path, title=f"{exp.name}: smoothing, error against the lag")
+        return lines + ["", f"![{path.stem}](figures/{path.name})", ""]
+
+    def _smoothing_targets(self) -> list[str]:
+        """Issue 16's targets: smoothed against filtered lm, and against lm-free."""
+        lines = ["## Smoothing against the targets", "",
+                 "| experiment | target | required | figure | reached |", "|---|---|---|---|---|"]
+        shown = False
+        for exp in self.prepared:
+            if exp.skipped is not None or exp.spec.get("free_motion"):
+                continue
+            smoothed, _, recordings = self._smoothing_rows(exp)
+            for target in exp.spec.get("smoothing_targets", ()):
+                t, occl = target.get("tracker", "lm+rts"), target["occlusion"]
+                if t not in smoothed or occl not in self.config["occlusions"]:
+                    continue
+                metric = "wa_mpjpe_mm" if occl == "none" else "occ_wa_mpjpe_mm"
+                c = self._change_on(exp, t, occl, metric, recordings)
+                if "points" in target:
+                    base = self._change_on(exp, t.split("+", 1)[0], occl, metric, recordings)
+                    gain = 100 * (base["change"] - c["change"])
+                    text = f"`{occl}`: {t} better than {t.split('+', 1)[0]} filtered"
+                    required, ok = f"≥ {target['points']:g} points", gain >= target["points"]
+                    figure = f"{gain:+.0f} points ({format_change(base)} -> {format_change(c)})"
+                elif "reduction" in target:
+                    text = f"`{occl}`: {t} vs lm-free"
+                    required, ok = f"≤ -{100 * target['reduction']:.0f} %", c["change"] <= -target["reduction"]
+                    figure = format_change(c)
+                else:
+                    text = f"`{occl}`: {t} vs lm-free"
+                    required, ok = f"≤ +{100 * target['no_worse']:.0f} %", c["change"] <= target["no_worse"]
+                    figure = format_change(c)
+                shown = True
+                lines.append(f"| {exp.name} | {text} | {required} | {figure} | {'yes' if ok else 'no'} |")
+        return lines + [""] if shown else []
+
     def _ablation(self, exp: Experiment) -> list[str]:
         """What each part buys: every tracker's change against lm-free per occlusion, and the oracle floors."""
         ablation = self.config.get("ablation", {})
@@ -656,6 +779,7 @@ class Report:
                   + (f" (frames {exp.frames})" if exp.frames else "") + f"; {len(rows)} runs.", ""]
         records = aggregate(rows)
         lines += self._ablation(exp)
+        lines += self._smoothing(exp, figures)
         lines += [markdown_table(records, TABLE_COLUMNS, COLUMN_LABELS), ""]
         (results / f"{exp.name}_summary.csv").write_text(table_csv(records))
         (results / f"{exp.name}_runs.csv").write_text(runs_csv(rows))

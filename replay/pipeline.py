@@ -44,6 +44,7 @@ from handreplay.replay.priors import (
 from handreplay.replay.provenance import code_version
 from handreplay.replay.runner import Summary, replay_frames, rngs, run_id, run_mask
 from handreplay.replay.shape_file import BUNDLED_SHAPE_MODEL, ShapeModelFile, load_shape_model
+from handreplay.replay.smoothing import SmoothingSink, parse_smooth
 from handreplay.tracking.hand_model import HandShape, default_shape
 from handreplay.tracking.occlusion import parse_occlusion
 from handreplay.tracking.pose_prior import FingerPrior
@@ -128,6 +129,11 @@ class RunSpec:
         so an estimated shape otherwise takes the shape model's prior median.
     recovery : bool
         Detect lost tracks and re-initialise them from the current frame (``tracking/recovery.py``).
+    smooth : str, optional
+        Also write a smoothed estimate of every frame (``/run/smoothed``; ``replay/smoothing.py``):
+        ``"interval"`` (fixed-interval Rauch-Tung-Striebel, every frame from the whole run) or
+        ``"lag=N"`` (fixed-lag: frame t from frames up to t + N). Needs a tracker that filters
+        under the learnt prior (``pf``, ``lm`` and their variants but ``-thesis``).
     force : bool
         Replace existing outputs (inputs are never replaced).
     """
@@ -153,6 +159,7 @@ class RunSpec:
     shape_model: Path | None = None
     hand_length: float | None = None
     recovery: bool = True
+    smooth: str | None = None
     force: bool = False
 
     def __post_init__(self) -> None:
@@ -401,8 +408,15 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeMo
                                 recovery=spec.recovery, finger_prior=shape.finger_prior)
         except ValueError as error:
             raise InputError(str(error)) from None
+        smooth = parse_smooth(spec.smooth)
+        if smooth is not None and tracker.settings().get("prior") != "filter":
+            raise InputError(f"--smooth needs a tracker that filters under the learnt prior (pf, lm and their "
+                             f"variants but the -thesis ones), not {spec.tracker}")
         lineage = run_lineage(spec, reader, digest, priors_path, tracker.settings(), str(occlusion),
                               occlusion.to_dict(), frame_range, notes, shape=shape.lineage())
+        if smooth is not None:
+            lineage["smooth"] = smooth.to_dict()
+            lineage["run_id"] = run_id(lineage)
         mask = run_mask(occlusion, reader.n_frames, frame_range[0], occlusion_rng)
         if spec.runs_dir is not None:
             out = _run_file(spec, lineage["run_id"])
@@ -470,17 +484,31 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
             p.out, lineage=p.lineage, camera=p.reader.camera, model_names=p.tracker.model_names,
             particles=spec.tracker.startswith("pf") and spec.save_particles,
             fits=spec.tracker.startswith("lm"), timings=spec.timings, overwrite=spec.force, inputs=p.inputs,
-            foxglove=spec.foxglove, scene_particles=spec.scene_particles, shape=p.reader.shape, group=group))
+            foxglove=spec.foxglove, scene_particles=spec.scene_particles, shape=p.reader.shape, group=group,
+            smoothed=spec.smooth is not None))
         sinks: list[Any] = [writer]
         logger = _rerun_logger(p, stack, group)
         if logger is not None:
             sinks.append(logger)
+        smoother = None
+        smooth = parse_smooth(spec.smooth)
+        if smooth is not None:
+            def emit(frame: Any) -> None:
+                writer.add_smoothed(frame)
+                if logger is not None:
+                    logger.add_smoothed(frame)
+
+            smoother = SmoothingSink(smooth, p.reader.camera, lambda: p.tracker.shape, emit)
+            sinks.append(smoother)
         try:
             summary = replay_frames(p.reader.frames(), p.tracker, p.mask, sinks, frame_range=p.frame_range,
                                     camera_project=p.reader.camera.project, progress=progress,
                                     kept_particles=(spec.kept_particles, KEPT_PER_MODEL))
         except InputError as error:
             raise InputError(error.message, error.path or spec.recording) from None
+        if smoother is not None:
+            smoother.close()  # the backward pass (fixed-interval) or the last N frames (fixed-lag)
+            summary.smoothing_seconds = smoother.backward_seconds
         if logger is not None:
             logger.close()
             try:

@@ -229,3 +229,36 @@ def run_diff(diff: RunDiff, path: str | os.PathLike[str]) -> None:
 def free_first(classes: Sequence[str]) -> list[str]:
     """``free`` first, then the other classes in their order."""
     return [FREE] + [c for c in classes if c != FREE]
+
+
+def lag_curve(curves: Mapping[str, Mapping[str, Sequence[tuple[float, float, float, float]]]],
+              path: str | os.PathLike[str], *, title: str = "") -> None:
+    """Error change against lm-free over the smoothing lag (``replay run --smooth lag=N``).
+
+    ``curves``: tracker -> occlusion -> points (lag, change, low, high) in fractions (lag ``inf``:
+    fixed-interval smoothing, drawn at the right end; lag 0: the filtered estimate); the
+    intervals as bars.
+    """
+    fig, ax = plt.subplots(figsize=(7.0, 4.0))
+    finite = sorted({lag for occ in curves.values() for pts in occ.values() for lag, *_ in pts if math.isfinite(lag)})
+    right = (max(finite) if finite else 0.0) * 1.25 + 5.0
+    markers = ["o", "s", "^", "D", "v"]
+    for k, (tracker, per_occlusion) in enumerate(curves.items()):
+        for j, (occlusion, points) in enumerate(per_occlusion.items()):
+            pts = sorted(((right if not math.isfinite(lag) else lag), c, lo, hi) for lag, c, lo, hi in points)
+            x = np.array([p[0] for p in pts])
+            y = 100 * np.array([p[1] for p in pts])
+            lo = 100 * np.array([p[2] for p in pts])
+            hi = 100 * np.array([p[3] for p in pts])
+            err = np.vstack([np.where(np.isfinite(lo), y - lo, 0.0), np.where(np.isfinite(hi), hi - y, 0.0)])
+            ax.errorbar(x, y, yerr=err, marker=markers[j % len(markers)], linestyle="-" if k == 0 else "--",
+                        color=f"C{j}", capsize=3, label=f"{tracker}, {occlusion}")
+    ticks = [*finite, right]
+    ax.set_xticks(ticks, [f"{t:g}" for t in finite] + ["all (RTS)"])
+    ax.axhline(0.0, color="grey", linewidth=0.8)
+    ax.set_xlabel("lag N (frames of the future used; 0 = filtered)")
+    ax.set_ylabel("error vs lm-free (%)")
+    ax.set_title(title or "Smoothing: error against the lag")
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
+    fig.tight_layout()
+    _save(fig, path)

@@ -40,6 +40,7 @@ from handreplay.tracking.tracker import Decision, Estimate, ModelFit, ParticleCl
 
 if TYPE_CHECKING:
     from handreplay.replay.runner import FrameResult
+    from handreplay.replay.smoothing import SmoothedFrame
 
 LIBRARY = "handreplay replay (schema handreplay.v1)"
 DEFAULT_CHUNK_SIZE = 4 << 20
@@ -56,7 +57,7 @@ class RunWriter:
 
     def __init__(self, stream: IO[bytes], *, lineage: Mapping[str, Any], camera: Camera, model_names: tuple[str, ...],
                  particles: bool, fits: bool, timings: bool, chunk_size: int, foxglove: bool = True,
-                 scene_particles: int = 0, shape: HandShape | None = None) -> None:
+                 scene_particles: int = 0, shape: HandShape | None = None, smoothed: bool = False) -> None:
         self.model_names = model_names
         self._timings = timings
         self._foxglove = foxglove
@@ -66,7 +67,7 @@ class RunWriter:
         self._writer = McapWriter(stream, chunk_size=chunk_size, compression=CompressionType.ZSTD,
                                   enable_crcs=True, enable_data_crcs=True)
         self._writer.start(profile=S.PROFILE, library=LIBRARY)
-        present = {S.TOPIC_RUN_PARTICLES: particles, S.TOPIC_RUN_FITS: fits}
+        present = {S.TOPIC_RUN_PARTICLES: particles, S.TOPIC_RUN_FITS: fits, S.TOPIC_RUN_SMOOTHED: smoothed}
         present.update({t: foxglove for t in (S.TOPIC_RUN_SCALARS, S.TOPIC_TF, S.TOPIC_RUN_SCENE,
                                                S.TOPIC_RUN_ANNOTATIONS)})
         self._channels: dict[str, int] = {}
@@ -147,6 +148,19 @@ class RunWriter:
             self._add(S.TOPIC_RUN_RECOVERY, recovery_message(estimate.recovery, frame, ts), ts, frame)
         self._n += 1
 
+    def add_smoothed(self, smoothed: SmoothedFrame) -> None:
+        """One smoothed frame (``replay run --smooth``) on ``/run/smoothed``, at its frame's log time.
+
+        Fixed-lag smoothing writes frame t after frame t + N's other messages: log times are then
+        not in write order, which MCAP allows (readers order by log time)."""
+        ts = int(smoothed.timestamp_ns)
+        msg = pb.TrackerEstimate(frame=smoothed.frame, timestamp_ns=ts, model=smoothed.model,
+                                 phase=float(smoothed.phase), compute_seconds=0.0)
+        encode_array(np.asarray(smoothed.pose, dtype="<f8"), out=msg.pose)
+        encode_array(np.asarray(smoothed.joints, dtype="<f8"), out=msg.joints)
+        encode_array(np.asarray(smoothed.keypoints, dtype="<f8"), out=msg.keypoints)
+        self._add(S.TOPIC_RUN_SMOOTHED, msg, ts, smoothed.frame)
+
     def finish(self, summary: Mapping[str, Any]) -> None:
         """The summary metadata record, then the MCAP summary section."""
         self._writer.add_metadata(S.METADATA_RUN_SUMMARY, {"json": canonical_json(dict(summary))})
@@ -182,11 +196,12 @@ def open_run(path: str | os.PathLike[str], *, lineage: Mapping[str, Any], camera
              particles: bool, fits: bool, timings: bool = True, overwrite: bool = False,
              inputs: tuple[str | os.PathLike[str], ...] = (), chunk_size: int = DEFAULT_CHUNK_SIZE,
              foxglove: bool = True, scene_particles: int = 0, shape: HandShape | None = None,
-             group: OutputGroup | None = None) -> Iterator[RunWriter]:
+             group: OutputGroup | None = None, smoothed: bool = False) -> Iterator[RunWriter]:
     """A ``RunWriter`` on a temporary file that becomes ``path`` when the block ends without error.
 
     ``foxglove``: also write the Foxglove views (``replay.run_foxglove``); ``scene_particles``: draw the
-    K heaviest particles as skeletons there (needs the subject's ``shape``).
+    K heaviest particles as skeletons there (needs the subject's ``shape``); ``smoothed``: the run
+    carries smoothed estimates (``/run/smoothed``, ``RunWriter.add_smoothed``).
     The caller must call ``finish`` inside the block; an error (or Ctrl-C) leaves ``path`` as it was.
     ``group``: outputs written beside it (the Rerun file) that appear with it or not at all.
     """
@@ -195,7 +210,7 @@ def open_run(path: str | os.PathLike[str], *, lineage: Mapping[str, Any], camera
             with open(tmp, "xb") as stream:
                 yield RunWriter(stream, lineage=lineage, camera=camera, model_names=model_names,
                                 particles=particles, fits=fits, timings=timings, chunk_size=chunk_size,
-                                foxglove=foxglove, scene_particles=scene_particles, shape=shape)
+                                foxglove=foxglove, scene_particles=scene_particles, shape=shape, smoothed=smoothed)
         except OSError as error:
             raise InputError(write_problem(error), path) from None
 
@@ -228,6 +243,17 @@ class Run:
     """The shape in use from each frame where it changed (``/run/shape``), in frame order."""
     recoveries: list[RunRecoveryRecord] = field(default_factory=list)
     """Every lost-track recovery (``/run/recovery``), in frame order."""
+    smoothed: SmoothedRun | None = None
+    """The smoothed estimates (``replay run --smooth``), on the same frames, or None."""
+
+
+@dataclass(frozen=True)
+class SmoothedRun:
+    """``/run/smoothed``: poses (T, 27), joints (T, 21, 3), keypoints (T, 21, 2) on the run's frames."""
+
+    poses: np.ndarray
+    joints: np.ndarray
+    keypoints: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -313,16 +339,20 @@ def read_run(path: str | os.PathLike[str]) -> Run:
         summary = meta.get(S.METADATA_RUN_SUMMARY, {}).get("json", {})
         channels = topics_of(mcap.summary, path)
         check_topics(channels, S.RUN_TOPICS, path, required=(S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION))
-        wanted = (S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION, S.TOPIC_RUN_SHAPE, S.TOPIC_RUN_RECOVERY)
+        wanted = (S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION, S.TOPIC_RUN_SHAPE, S.TOPIC_RUN_RECOVERY,
+                  S.TOPIC_RUN_SMOOTHED)
         ids = {channels[t][0].id: t for t in wanted if t in channels}
         estimates: list[pb.TrackerEstimate] = []
         decisions: list[pb.SwitchDecision] = []
         shapes: list[RunShapeRecord] = []
         recoveries: list[RunRecoveryRecord] = []
+        smoothed: list[pb.TrackerEstimate] = []
         try:
             for message in mcap.messages(ids):
                 topic = ids[message.channel_id]
-                if topic == S.TOPIC_RUN_ESTIMATE:
+                if topic == S.TOPIC_RUN_SMOOTHED:
+                    smoothed.append(pb.TrackerEstimate.FromString(message.data))
+                elif topic == S.TOPIC_RUN_ESTIMATE:
                     estimates.append(pb.TrackerEstimate.FromString(message.data))
                 elif topic == S.TOPIC_RUN_DECISION:
                     decisions.append(pb.SwitchDecision.FromString(message.data))
@@ -360,9 +390,23 @@ def read_run(path: str | os.PathLike[str]) -> Run:
             compute_seconds=np.array([m.compute_seconds for m in estimates]),
             shapes=sorted(shapes, key=lambda r: r.frame),
             recoveries=sorted(recoveries, key=lambda r: r.frame),
+            smoothed=_smoothed(smoothed, [m.frame for m in estimates], path),
         )
     except ValueError as error:  # decode_array's and _stack's: an array of the wrong size or dtype
         raise InputError(f"not a valid run ({error})", path) from None
+
+
+def _smoothed(messages: list[pb.TrackerEstimate], frames: list[int], path: Path) -> SmoothedRun | None:
+    """The smoothed estimates on the run's frames; a run salvaged before its backward pass has none."""
+    if not messages:
+        return None
+    by_frame = {m.frame: m for m in messages}
+    if any(f not in by_frame for f in frames):
+        return None  # incomplete (a killed run): the filtered estimates are still there
+    chosen = [by_frame[f] for f in frames]
+    return SmoothedRun(poses=_stack([decode_array(m.pose) for m in chosen], (27,)),
+                       joints=_stack([decode_array(m.joints) for m in chosen], (21, 3)),
+                       keypoints=_stack([decode_array(m.keypoints) for m in chosen], (21, 2)))
 
 
 def _stack(arrays: list[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:

@@ -18,6 +18,8 @@ Entities, added to the recording's own (``replay.rerun_log``):
 - ``evidence/<model>``: the frame's log-evidence minus the best model's (0 for the best).
 - ``latent/<action>/a{i}`` and ``phase/<action>``: each action's latent coordinates and phase (pf:
   weighted mean over its particles; lm: its fit), where the action has any.
+- ``world/camera/smoothed`` and ``world/smoothed/joints`` (magenta): the smoothed estimate of a run
+  with ``--smooth`` (``replay.smoothing``), logged as the backward pass emits it.
 - ``tracker/ess`` (pf); ``error/*`` when ground truth exists; ``perf/step_ms`` when timings are
   recorded; ``decisions``: a line at every switch; ``legend``: what every colour means.
 """
@@ -61,6 +63,7 @@ from handreplay.tracking.rotations import quat_from_z
 
 if TYPE_CHECKING:
     from handreplay.replay.diff import RunDiff
+    from handreplay.replay.smoothing import SmoothedFrame
 
 TOP_PARTICLES = 10
 """Particles drawn as skeletons (the heaviest)."""
@@ -75,6 +78,7 @@ LIVE_BANDS_EVERY = 64
 _ESTIMATE_COLOR = np.array([*colors.ESTIMATE, 255], dtype=np.uint8)
 _TRUTH_COLOR = np.array([*colors.TRUTH, 255], dtype=np.uint8)
 _OCCLUDED_COLOR = np.array([*colors.OCCLUDED, 255], dtype=np.uint8)
+_SMOOTHED_COLOR = np.array([*colors.SMOOTHED, 255], dtype=np.uint8)
 _BONES = np.array(SKELETON_EDGES)
 _FINGER_STRIPS = np.array([[0, b, b + 1, b + 2, b + 3] for b in (1, 5, 9, 13, 17)])
 """The skeleton as 5 strips wrist -> fingertip (one line per finger: a fifth of the bones' segments)."""
@@ -108,6 +112,7 @@ def legend_markdown(model_names: Sequence[str], has_truth: bool, particles: bool
     lines = ["**Skeletons** (camera and 3D)", "", "- **blue**: the tracker's estimate (in 3D also as capsules)"]
     if has_truth:
         lines.append("- **gold**: ground truth")
+    lines.append("- **magenta**: the smoothed estimate, where the run has one (`replay run --smooth`)")
     lines += ["- **dots, red to green**: observed keypoints, by confidence",
               "- **grey rings**: keypoints the occlusion hid from the tracker"]
     if particles:
@@ -160,7 +165,7 @@ def run_blueprint(model_names: Sequence[str], has_truth: bool, *, particles: boo
             rrb.Spatial3DView(name="3D", origin="world", defaults=[rr.Points3D.from_fields(show_labels=False)],
                               contents=["+ /world/**", "- /world/camera/keypoints", "- /world/camera/estimate",
                                         "- /world/camera/ground_truth", "- /world/camera/occluded",
-                                        "- /world/camera/image"],
+                                        "- /world/camera/smoothed", "- /world/camera/image"],
                               eye_controls=rrb.EyeControls3D(position=(0.16, -0.12, 0.3), look_target=(0.0, 0.0, 0.5),
                                                              eye_up=(0.0, -1.0, 0.0),
                                                              tracking_entity="world/tracker/joints")),
@@ -241,6 +246,7 @@ class RerunRunLogger:
         self._styled: set[str] = set()
         self._start_frame: int | None = None
         self._range = frame_range
+        self._smoothed: list[SmoothedFrame] = []
         # Columns a frame in the posterior picture: wide enough that it reads as a strip chart.
         self.column = max(1, int(np.ceil(5 * POSTERIOR_HEIGHT / (frame_range[1] - frame_range[0])))) if frame_range else 1
         log_static_scene(stream, camera)
@@ -270,6 +276,31 @@ class RerunRunLogger:
     def close(self) -> None:
         self._flush()
         self._bands()
+        self._flush_smoothed()
+
+    def add_smoothed(self, smoothed: SmoothedFrame) -> None:
+        """One smoothed frame (``replay run --smooth``), logged in blocks as they come."""
+        self._smoothed.append(smoothed)
+        if len(self._smoothed) >= self._block_frames:
+            self._flush_smoothed()
+
+    def _flush_smoothed(self) -> None:
+        if not self._smoothed:
+            return
+        block, self._smoothed = self._smoothed, []
+        t0 = self._t0 if self._t0 is not None else block[0].timestamp_ns
+        n = len(block)
+        times = timeline_columns(np.array([b.frame for b in block], dtype=np.int64),
+                                 np.array([(b.timestamp_ns - t0) * 1e-9 for b in block]))
+        ids, classes = np.tile(np.arange(21), n), np.full(21 * n, CLASS_ESTIMATE, dtype=np.uint16)
+        self.stream.send_columns("world/camera/smoothed", indexes=times, columns=rr.Points2D.columns(
+            positions=np.stack([b.keypoints for b in block]).reshape(-1, 2), keypoint_ids=ids, class_ids=classes,
+            colors=np.tile(_SMOOTHED_COLOR, (21 * n, 1)), radii=np.full(21 * n, 2.0, dtype=np.float32)
+        ).partition(np.full(n, 21)))
+        self.stream.send_columns("world/smoothed/joints", indexes=times, columns=rr.Points3D.columns(
+            positions=np.stack([b.joints for b in block]).reshape(-1, 3), keypoint_ids=ids, class_ids=classes,
+            colors=np.tile(_SMOOTHED_COLOR, (21 * n, 1)), radii=np.full(21 * n, 0.003, dtype=np.float32)
+        ).partition(np.full(n, 21)))
 
     def _flush(self) -> None:
         if not self._block:

@@ -65,7 +65,8 @@ def run_mask(spec: OcclusionSpec, n_frames: int, first: int, rng: np.random.Gene
 
 
 def run_id(lineage: dict[str, Any]) -> str:
-    """Content hash of what determines a run's result: input, priors, tracker, settings, seed, occlusion, frames.
+    """Content hash of what determines a run's result: input, priors, tracker, settings, seed, occlusion, frames
+    (and the shape model and smoothing where a run has them).
 
     Paths and the code version are left out: the same inputs under another name are the same run.
     """
@@ -76,6 +77,8 @@ def run_id(lineage: dict[str, Any]) -> str:
     model = (lineage.get("shape") or {}).get("model")
     if model:  # only where a shape model is used, so that other runs keep their ids
         core["shape_model"] = model.get("sha256")
+    if lineage.get("smooth"):  # likewise only smoothed runs
+        core["smooth"] = lineage["smooth"]
     return hashlib.sha256(canonical_json(core).encode()).hexdigest()[:16]
 
 
@@ -101,6 +104,8 @@ class Summary:
     """Shape changes after the first frame (an estimated shape's updates)."""
     recoveries: int = 0
     """Lost tracks detected and re-initialised."""
+    smoothing_seconds: float | None = None
+    """Time of the smoothing's backward pass (``replay run --smooth``), None without smoothing."""
 
     def add(self, result: FrameResult) -> None:
         change = result.estimate.shape_change
@@ -129,7 +134,7 @@ class Summary:
 
     def to_dict(self, *, timings: bool = True) -> dict[str, Any]:
         """The summary as JSON values; ``timings=False`` leaves the speeds out (they differ between identical runs)."""
-        return {
+        out = {
             "frames": self.frames,
             "first_frame": self.first_frame,
             "tracking_fps": finite_or_none(self.frames / self.compute_seconds) if timings and self.compute_seconds else None,
@@ -143,6 +148,9 @@ class Summary:
                       "updates": self.shape_updates} if self.shape_source is not None else None,
             "recoveries": self.recoveries,
         }
+        if self.smoothing_seconds is not None:
+            out["smoothing_seconds"] = finite_or_none(self.smoothing_seconds) if timings else None
+        return out
 
 
 def replay_frames(

@@ -28,7 +28,7 @@ import numpy as np
 from handreplay.recorder.dataset import sha256_file
 from handreplay.recorder.errors import InputError
 from handreplay.recorder.progress import progress
-from handreplay.replay.evaluate import RecordingCache, RunMetrics, evaluate_file
+from handreplay.replay.evaluate import RecordingCache, RunMetrics, evaluate_file_all
 from handreplay.replay.pipeline import RunSpec, execute, prepare
 from handreplay.replay.run_io import read_lineage
 from handreplay.tracking.occlusion import parse_occlusion
@@ -62,6 +62,8 @@ class JobResult:
     error: str | None = None
     notes: list[str] = field(default_factory=list)
     """The run's notes for the user (e.g. a recording that left its dataset version)."""
+    smoothed: RunMetrics | None = None
+    """The smoothed estimates' metrics (a run with ``smooth``), tracker named ``TRACKER+rts`` / ``+lagN``."""
 
 
 def grid(recordings: Sequence[Path], trackers: Sequence[str], occlusions: Sequence[str], seeds: Sequence[int], *,
@@ -163,9 +165,10 @@ def run_job(job: Job, runs_dir: Path, *, timings: bool = True, force: bool = Fal
 
             write_run_rrd(path, prepared.rrd)
     _CACHE.remember(job.spec.recording, prepared.lineage["input"]["sha256"])  # hashed by prepare already
-    metrics = evaluate_file(path, cache=_CACHE)
-    metrics.info["group"] = job.group
-    return JobResult(job, path, ran, metrics, None, notes)
+    metrics, *smoothed = evaluate_file_all(path, cache=_CACHE)
+    for m in (metrics, *smoothed):
+        m.info["group"] = job.group
+    return JobResult(job, path, ran, metrics, None, notes, smoothed[0] if smoothed else None)
 
 
 _BLAS_SETTERS = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads", "openblas_set_num_threads64_",

@@ -89,6 +89,7 @@ TOPIC_RUN_ANNOTATIONS = "/run/keypoints/annotations"
 TOPIC_TF = "/tf"
 TOPIC_RUN_SHAPE = "/run/shape"
 TOPIC_RUN_RECOVERY = "/run/recovery"
+TOPIC_RUN_SMOOTHED = "/run/smoothed"
 SCHEMA_TRACKER_ESTIMATE = "handreplay.v1.TrackerEstimate"
 SCHEMA_PARTICLE_CLOUD = "handreplay.v1.ParticleCloud"
 SCHEMA_MODEL_FITS = "handreplay.v1.ModelFits"
@@ -125,6 +126,7 @@ RUN_TOPICS: dict[str, TopicSpec] = {
         TopicSpec(TOPIC_RUN_ANNOTATIONS, SCHEMA_IMAGE_ANNOTATIONS, per_frame=True, required=False),
         TopicSpec(TOPIC_RUN_SHAPE, SCHEMA_RUN_SHAPE, per_frame=False, required=False),
         TopicSpec(TOPIC_RUN_RECOVERY, SCHEMA_TRACK_RECOVERY, per_frame=False, required=False),
+        TopicSpec(TOPIC_RUN_SMOOTHED, SCHEMA_TRACKER_ESTIMATE, per_frame=False, required=False),
     )
 }
 """The topics of a run, in the order the run writer registers them (the last four: views for

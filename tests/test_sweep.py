@@ -160,3 +160,25 @@ def test_a_worker_with_other_priors_at_the_planned_path_refuses_the_job(tmp_path
     assert pf.metrics is None and not pf.ran and not pf.path.exists()
     assert "the sweep was planned with" in (pf.error or "")
     assert free.metrics is not None and free.ran  # a tracker without priors does not care
+
+
+def test_experiment_jobs_plan_the_main_ablation_and_smoothing_grids(tmp_path: Path) -> None:
+    from handreplay.replay.experiments import Experiment, experiment_jobs
+
+    recs = [tmp_path / f"subject-0{s}_{o}_{k:04d}.mcap" for s in (8, 9) for o in ("a", "b") for k in (1, 2)]
+    exp = Experiment("x", "x", "", recs, ROOT / "recordings" / "priors.npz", None, None, {})
+    config = {"trackers": ["lm", "lm-free"], "occlusions": ["none", "drop=0.4"], "seeds": [0, 1], "particles": 10,
+              "shapes": ["estimate", "recording"], "secondary_shape_occlusions": ["none"],
+              "ablation": {"trackers": ["lm-thesis"], "occlusions": ["drop=0.4"], "per_pair": 1},
+              "smoothing": {"smooth": {"lm": ["interval", "lag=5"], "pf": ["interval"]}, "occlusions": ["none"],
+                            "per_pair": 1}}
+    jobs = experiment_jobs(exp, config)
+    main = [j for j in jobs if j.spec.tracker in ("lm", "lm-free") and j.spec.smooth is None]
+    assert len(main) == 8 * (2 * 2 + 1 * 2) * 2  # recordings x (occlusions of the first shape + of the second) x trackers
+    assert {j.spec.occlusion for j in main if j.spec.shape == "recording"} == {"none"}
+    ablation = [j for j in jobs if j.spec.tracker == "lm-thesis"]
+    assert len(ablation) == 4 * 2 and {j.spec.recording.name[-9:] for j in ablation} == {"0001.mcap"}
+    smoothed = [j for j in jobs if j.spec.smooth is not None]
+    assert sorted({(j.spec.tracker, j.spec.smooth) for j in smoothed}) == [("lm", "interval"), ("lm", "lag=5"),
+                                                                         ("pf", "interval")]
+    assert len(smoothed) == 3 * 4 * 2 and all(j.spec.shape == "estimate" for j in smoothed)

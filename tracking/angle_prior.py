@@ -229,6 +229,8 @@ class VarianceFactor:
         self.prior_precision = np.asarray(prior_precision, dtype=float)
         self._rr = 0.0
         self._dof = 0.0
+        self.p_eff = 0.0
+        """The last frame's effective number of parameters."""
 
     @property
     def value(self) -> float:
@@ -237,6 +239,7 @@ class VarianceFactor:
     def update(self, H: np.ndarray, rr: float, n: int) -> float:
         """Add one frame (data information H of the fit, |r*|^2, n residuals); return s^2."""
         p_eff = float(np.trace(np.linalg.solve(H + np.diag(self.prior_precision), H)))
+        self.p_eff = p_eff
         dof = n - p_eff
         if dof > 0:
             self._rr += float(rr)
@@ -316,14 +319,15 @@ class PoseFilter:
         self._relocated = True
 
     def step(self, fit_pose: np.ndarray, H: np.ndarray, g: np.ndarray, s2: float = 1.0,
-             regime: Regime | None = None, *, linearize=None, iterations: int = 0) -> FilterStep:
+             regime: Regime | None = None, *, linearize=None, iterations: int = 0,
+             tolerance: float = 1.0) -> FilterStep:
         """Predict under ``regime``, update with the fit's data term; then up to ``iterations`` times
         re-linearise the data at the posterior (``linearize(pose) -> (H, g)``: an iterated Kalman
         update, for where the posterior lies far from the point the quadratic was taken at).
 
-        A re-linearisation is skipped while the posterior d from that point costs the data less
-        than one unit, d^T H d / s^2 < 1: within one standard deviation of the data the
-        quadratic is as good as the data themselves.
+        A re-linearisation is skipped while the posterior d from that point costs the data at most
+        ``tolerance`` (default 1: one standard deviation of the data), d^T H d / s^2 <= tolerance:
+        there the quadratic is as good as the data themselves.
         """
         pose, P, F, v = self.predict(regime)
         self._regime = regime or self.prior.angles.regime()
@@ -333,7 +337,7 @@ class PoseFilter:
             d = pose_difference(step.pose, at)
             if self.motion == "fit":
                 d[:N_GLOBAL] = 0.0
-            if float(d @ Ha @ d) / s2 < 1.0:
+            if float(d @ Ha @ d) / s2 <= tolerance:
                 break
             at = step.pose
             Ha, gi = linearize(at)

@@ -14,8 +14,12 @@ local increment of ``hand_model.apply_increment``). ``PriorFusion.step`` then
    it. An action's marginal at phase mu is its PPCA's N(m(mu), B(mu) B(mu)^T + sigma2 I)
    (thesis eq. 3.12 with the latent prior N(0, I): the per-phase rows of C = W W^T + sigma2 I);
 3. runs one filter step (``angle_prior.PoseFilter``: predict, update with the fit's
-   quadratic, then ``iterations`` re-linearisations at the posterior through
-   ``linearize``), whose posterior pose is the tracker's estimate.
+   quadratic, then up to ``iterations`` re-linearisations at the posterior through
+   ``linearize``, each only where the posterior lies more than one data standard deviation
+   from the linearisation point, d^T H d / s^2 > 1), whose posterior pose is the tracker's
+   estimate. (Skipping it while d^T H d / s^2 < p_eff, the chi-square of a data optimum's own
+   noise, halved the filter's cost and cost 8 % accuracy without occlusion on synthetic
+   subject s01: measured, not kept.)
 
 The filter never feeds back into the trackers' own fits: lm's free fit stays lm-free's,
 and the switching evidence is the trackers' own, so the prior changes the estimate only.

@@ -9,9 +9,10 @@ from pathlib import Path
 from handreplay.recorder.errors import InputError
 from handreplay.replay.evaluate import COLUMN_LABELS, TABLE_COLUMNS, aggregate, markdown_table, write_outputs
 from handreplay.replay.pipeline import BUNDLED_DEMO, BUNDLED_PRIORS, expand_mcaps
+from handreplay.replay.smoothing import parse_smooth
 from handreplay.replay.sweep import grid, sweep_with_bar
 from handreplay.tracking.supervisor import SHAPE_SOURCES
-from handreplay.tracking.trackers import DEFAULT_PARTICLES, MAIN_TRACKERS, TRACKERS
+from handreplay.tracking.trackers import DEFAULT_PARTICLES, MAIN_TRACKERS, TRACKERS, uses_priors
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -40,6 +41,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="hand shape: recording, default or estimate (repeatable: each is a row of the tables; "
                         "default: as replay run decides per recording)")
     p.add_argument("--no-recovery", action="store_true", help="do not detect and re-initialise lost tracks")
+    p.add_argument("--smooth", action="append", metavar="interval|lag=N",
+                   help="also run pf and lm with this smoothing (repeatable; replay run --smooth): their smoothed "
+                        "estimates are rows TRACKER+rts / TRACKER+lagN beside the filtered ones")
     p.add_argument("--jobs", type=int, default=1, metavar="N", help="worker processes (default: 1)")
     p.add_argument("--scheduler", metavar="tcp://HOST:8786",
                    help="run on this Dask distributed scheduler instead of local processes (extra 'cluster'; "
@@ -71,13 +75,21 @@ def run(args: argparse.Namespace) -> int:
     priors = args.priors or BUNDLED_PRIORS
     if args.priors is not None and not args.priors.is_file():
         raise InputError("no such priors file", args.priors)
+    seeds = _ints(args.seeds, "--seeds")
     jobs = [job for shape in (args.shape or [None])
-            for job in grid(recordings, trackers, occlusions, _ints(args.seeds, "--seeds"), priors=priors,
+            for job in grid(recordings, trackers, occlusions, seeds, priors=priors,
                             particles=args.particles, frames=args.frames, shape=shape, recovery=not args.no_recovery)]
+    smoothable = [t for t in trackers if uses_priors(t) and not t.endswith("-thesis")]
+    for smooth in args.smooth or []:
+        parse_smooth(smooth)  # a bad spec is one line before any run
+        jobs += [job for shape in (args.shape or [None])
+                 for job in grid(recordings, smoothable, occlusions, seeds, priors=priors, particles=args.particles,
+                                 frames=args.frames, shape=shape, recovery=not args.no_recovery, smooth=smooth)]
     args.out.mkdir(parents=True, exist_ok=True)
     results = sweep_with_bar(jobs, args.out / "runs", workers=args.jobs, scheduler=args.scheduler,
                              timings=not args.no_timings, force=args.force, rrd=args.rrd)
     rows = [r.metrics for r in results if r.metrics is not None]
+    rows += [r.smoothed for r in results if r.smoothed is not None]  # smoothed runs: their second row
     for note in dict.fromkeys(n for r in results for n in r.notes):
         print(f"replay sweep: {note}", file=sys.stderr)
     for r in results:
