@@ -352,3 +352,22 @@ def test_fusion_predicts_a_hidden_finger_from_the_action(demo, models):
                                                                          err(free, occluded, INDEX))
     # Where all keypoints are seen the fused estimate stays with the data (within 0.5 mm).
     assert err(lm, slice(5, 25)) < err(free, slice(5, 25)) + 5e-4
+
+
+def test_minpack_called_directly_is_least_squares(demo, monkeypatch):
+    """The free fit calls MINPACK's lmder as least_squares(method="lm") does (scipy's private name): same x,
+    residuals, Jacobian and evaluation count as the public wrapper, bit for bit."""
+    import handreplay.tracking.lm_tracker as lm
+
+    real = lm._LMDER
+    assert real is not None, "scipy.optimize._minpack._lmder is gone: the free fit falls back to least_squares"
+    tracker = LMTracker(demo.camera, demo.shape)
+    free, _ = _capture_problems(monkeypatch, tracker, demo, frames=(70, 71, 72))
+    for residuals, jacobian, x0 in free:
+        x_scale = np.full(26, 0.1)
+        ours = LMTracker._solve(tracker, residuals, jacobian, x0, 8, x_scale)
+        monkeypatch.setattr(lm, "_LMDER", None)
+        ref = LMTracker._solve(tracker, residuals, jacobian, x0, 8, x_scale)
+        monkeypatch.setattr(lm, "_LMDER", real)
+        assert ours.x.tobytes() == ref.x.tobytes() and ours.fun.tobytes() == ref.fun.tobytes()
+        assert ours.jac.tobytes() == ref.jac.tobytes() and ours.nfev == ref.nfev

@@ -88,6 +88,7 @@ from handreplay.tracking.hand_model import (
     HandShape,
     apply_increment,
     clip_to_limits,
+    compiled,
     forward_kinematics,
     project_keypoints,
     projected_jacobian_local,
@@ -108,6 +109,22 @@ from handreplay.tracking.tracker import (
 )
 
 _N_GLOBAL = 6
+_EMPTY3 = np.empty((0, 0, 0))
+try:  # MINPACK's lmder, as scipy.optimize.least_squares(method="lm") calls it (a private name: checked in a test)
+    from scipy.optimize._minpack import _lmder as _LMDER
+except ImportError:  # pragma: no cover - another scipy layout: the public wrapper does the same
+    _LMDER = None
+
+
+@dataclass(frozen=True)
+class _MinpackResult:
+    """What the fits use of ``least_squares``' result."""
+
+    x: np.ndarray
+    fun: np.ndarray
+    jac: np.ndarray
+    nfev: int
+
 _DAMPING = Damping(initial=1e-3, decrease=1.0 / 3.0, increase=8.0, maximum=1e10)
 """The fits' Levenberg-Marquardt damping (as the joint fit of tracking/ik.py)."""
 PRIORS = ("filter", "thesis")
@@ -301,6 +318,10 @@ class LMTracker:
         self._states = {k: _ActionState.fresh(m.n_components) for k, m in self.models.items()}
         self._motion_tables = MotionTables(list(self.models.values()))
         self._model_ids = {k: i for i, k in enumerate(self.models, start=1)}
+        q, ia = self._motion_tables.q, _N_GLOBAL + 1
+        # Per latent dimension q_k: the coordinates of the padded unknowns (size ia + q + 20) a model uses.
+        self._used_coordinates = {int(qk): np.r_[np.arange(ia + qk), np.arange(ia + q, ia + q + N_FINGER_ANGLES)]
+                                  for qk in self._motion_tables.q_of[1:]}
         self._fusion: tuple[str, np.ndarray, np.ndarray] | None = None
         self._prior = None
         if self.models and self.prior == "filter":
@@ -415,9 +436,15 @@ class LMTracker:
         return float(-2.0 * np.sum(np.log(sig)))
 
     def _solve(self, residuals, jacobian, x0: np.ndarray, max_nfev: int, x_scale: np.ndarray):
+        """MINPACK's lmder as ``least_squares(method="lm")`` runs it (same iterates), called directly where
+        scipy has it: the wrapper around it cost a third of the free fit."""
         tol = self.tolerance
-        return least_squares(residuals, x0, jac=jacobian, method="lm", max_nfev=max_nfev, x_scale=x_scale,
-                             ftol=tol, xtol=tol, gtol=tol)
+        if _LMDER is None:
+            return least_squares(residuals, x0, jac=jacobian, method="lm", max_nfev=max_nfev, x_scale=x_scale,
+                                 ftol=tol, xtol=tol, gtol=tol)
+        x, info, _ = _LMDER(residuals, jacobian, np.array(x0, dtype=float), (), True, False, tol, tol, tol,
+                            int(max_nfev), 100.0, 1.0 / np.asarray(x_scale, dtype=float))
+        return _MinpackResult(x=x, fun=info["fvec"], jac=np.atleast_2d(jacobian(x)), nfev=int(info["nfev"]))
 
     def _fit_free(self, obs: Observation) -> _Fit:
         anchor = self._pose
@@ -513,33 +540,41 @@ class LMTracker:
         else:
             anchor, dg0 = free.pose_unclipped, free.x[:_N_GLOBAL]
             J0, r0 = free.local_jac, free.fun[: free.n_data]
-            G0, b0, c0 = J0.T @ J0, J0.T @ r0, float(r0 @ r0)
+            G0, b0, c0 = np.ascontiguousarray(J0.T @ J0), J0.T @ r0, float(r0 @ r0)
         theta0 = anchor[7:]
         states = [self._states[k] for k in keys]
         mu_centre = np.array([st.mu + self.phase_rate for st in states])
         lo = np.array([st.mu for st in states])
         a_hat = np.zeros((K, q))
-        Lt = np.zeros((K, q, q))
+        info = np.zeros((K, q, q))  # the latent's information from the recent frames, L L^T (_cholesky_psd)
         for j, st in enumerate(states):
             a_hat[j, : qs[j]] = st.a_hat
-            Lt[j, : qs[j], : qs[j]] = _cholesky_psd(st.info).T
+            L = _cholesky_psd(st.info)
+            info[j, : qs[j], : qs[j]] = L @ L.T
         centre = self.deviation_decay * np.array([st.deviation for st in states]) / (1.0 + h * self.sigma_deviation**2)
-        # Prior rows r_p = Pj x + cp (constant): global step, phase, latent N(0, I), its information, deviation.
-        npr = _N_GLOBAL + 1 + 2 * q + N_FINGER_ANGLES
-        Pj = np.zeros((K, npr, n))
-        Pj[:, :_N_GLOBAL, :_N_GLOBAL] = np.diag(inv_g)
-        Pj[:, _N_GLOBAL, _N_GLOBAL] = 1.0 / self.sigma_phase
-        Pj[:, ia:ie, ia:ie] = np.eye(q)
-        Pj[:, ie : ie + q, ia:ie] = Lt
-        Pj[:, ie + q :, ie:] = inv_e * np.eye(N_FINGER_ANGLES)
-        cp = np.zeros((K, npr))
-        cp[:, :_N_GLOBAL] = inv_g * dg0
-        cp[:, _N_GLOBAL] = -mu_centre / self.sigma_phase
-        cp[:, ie : ie + q] = -np.einsum("kpq,kq->kp", Lt, a_hat)
-        cp[:, ie + q :] = -inv_e * centre
-        C = np.einsum("kri,krj->kij", Pj, Pj)
+        # The priors, quadratic in x: global step inv_g (dg0 + dg), phase (mu - mu_centre) / sigma_phase, latent
+        # N(0, I) and its information (a - a_hat)^T info (a - a_hat), deviation (e - c) / sigma_deviation; their
+        # Hessian C is constant.
+        w_g, w_mu, w_e = inv_g**2, 1.0 / self.sigma_phase**2, inv_e**2
+        C = np.zeros((K, n, n))
+        C[:, np.arange(_N_GLOBAL), np.arange(_N_GLOBAL)] = w_g
+        C[:, _N_GLOBAL, _N_GLOBAL] = w_mu
+        C[:, ia:ie, ia:ie] = np.eye(q) + info
+        C[:, np.arange(ie, n), np.arange(ie, n)] = w_e
         fixed = np.arange(n)[None, :] >= (ia + qs)[:, None]
         fixed[:, ie:] = False
+
+        def prior_terms(x: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            """The priors' cost 1/2 sum of squares (m,) and gradient (m, n)."""
+            dg = dg0 + x[:, :_N_GLOBAL]
+            dmu = x[:, _N_GLOBAL] - mu_centre[rows]
+            a = x[:, ia:ie]
+            ia_info = np.einsum("mpq,mq->mp", info[rows], a - a_hat[rows])
+            de = x[:, ie:] - centre[rows]
+            cost = 0.5 * (dg * dg @ w_g + w_mu * dmu * dmu + np.einsum("mq,mq->m", a, a)
+                          + np.einsum("mq,mq->m", a - a_hat[rows], ia_info) + w_e * np.einsum("md,md->m", de, de))
+            grad = np.concatenate([w_g * dg, (w_mu * dmu)[:, None], a + ia_info, w_e * de], axis=1)
+            return cost, grad
 
         def poses_of(x: np.ndarray, rows: np.ndarray, theta: np.ndarray) -> np.ndarray:
             pose = apply_increment(anchor, np.concatenate([x[:, :_N_GLOBAL], np.zeros((len(x), N_FINGER_ANGLES))], axis=1))
@@ -563,16 +598,26 @@ class LMTracker:
             rr = c0 + 2.0 * D @ b0 + np.einsum("mi,mi->m", GD, D)
             return rr, (b0 + GD if want else None), (np.broadcast_to(G0, (len(x),) + G0.shape) if want else None)
 
-        def prior_rows(x: np.ndarray, rows: np.ndarray) -> np.ndarray:
-            return np.einsum("mri,mi->mr", Pj[rows], x) + cp[rows]
+        def compiled_terms(x: np.ndarray, rows: np.ndarray, want: bool):
+            """The linearised fits' objective (and gradient, Hessian, T) in one compiled call."""
+            m = len(x)
+            c, g = np.empty(m), np.zeros((m, n))
+            H, T = (np.empty((m, n, n)), np.empty((m, N_INCREMENT, n))) if want else (_EMPTY3, _EMPTY3)
+            compiled().action_fit_terms(np.ascontiguousarray(x), ids[rows], tables.rows, tables.n_frames, tables.F, G0,
+                                        b0, c0, theta0, dg0, w_g, w_mu, mu_centre[rows], info[rows], a_hat[rows], w_e,
+                                        centre[rows], want, c, g, H, T)
+            return c, g, H, T
 
         def cost(x: np.ndarray, rows: np.ndarray) -> np.ndarray:
+            if not exact:
+                return compiled_terms(x, rows, False)[0]
             theta = tables.pose(ids[rows], x[:, _N_GLOBAL], x[:, ia:ie])
             rr, _, _ = data(x, rows, theta, False)
-            rp = prior_rows(x, rows)
-            return 0.5 * (rr + np.einsum("mr,mr->m", rp, rp))
+            return 0.5 * rr + prior_terms(x, rows)[0]
 
         def model(x: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            if not exact:
+                return compiled_terms(x, rows, True)[1:]
             theta, dtheta = tables.pose_jacobian(ids[rows], x[:, _N_GLOBAL], x[:, ia:ie])
             _, g_inc, H_inc = data(x, rows, theta, True)
             T = np.zeros((len(x), N_INCREMENT, n))
@@ -581,8 +626,7 @@ class LMTracker:
                 T[:, 3:6, 3:6] = [_left_jacobian(xi[3:6]) for xi in x]
             T[:, _N_GLOBAL:, _N_GLOBAL:ie] = dtheta
             T[:, _N_GLOBAL:, ie:] = np.eye(N_FINGER_ANGLES)
-            rp = prior_rows(x, rows)
-            g = np.einsum("mij,mi->mj", T, g_inc) + np.einsum("mri,mr->mi", Pj[rows], rp)
+            g = np.einsum("mij,mi->mj", T, g_inc) + prior_terms(x, rows)[1]
             H = np.matmul(np.matmul(T.transpose(0, 2, 1), H_inc), T) + C[rows]
             return g, H, T
 
@@ -604,26 +648,28 @@ class LMTracker:
         x[:, _N_GLOBAL] = np.clip(x[:, _N_GLOBAL], lo, 1.0)
         theta = tables.pose(ids, x[:, _N_GLOBAL], x[:, ia:ie])
         rr, _, _ = data(x, every, theta, False)
-        rp = prior_rows(x, every)
+        prior_cost, _ = prior_terms(x, every)
         poses = clip_to_limits(poses_of(x, every, theta))
         if exact:
             theta_solved = tables.pose(ids, sol.x[:, _N_GLOBAL], sol.x[:, ia:ie])
             J_latent = scale[:, None] * np.array([cache.jacobian(p) for p in poses_of(sol.x, every, theta_solved)])
         else:
-            J_latent = free.local_jac
+            J_latent = np.broadcast_to(free.local_jac, (K,) + free.local_jac.shape)
+        latent_jacs = np.matmul(J_latent[:, :, _N_GLOBAL:], T_sol[:, _N_GLOBAL:, ia:ie])
+        # log det P0 of each model's priors (the latent's: det(I + info) over its own dimensions).
+        logdet_info = np.linalg.slogdet(np.eye(q) + np.array([np.pad(st.info, (0, q - int(qj))) for st, qj in
+                                                                   zip(states, qs)]))[1]
+        logdet_fixed = float(-2.0 * np.sum(np.log(self._global_sigmas())) - 2.0 * np.log(self.sigma_phase)
+                             - 2.0 * N_FINGER_ANGLES * np.log(self.sigma_deviation))
         out = []
-        for j, st in enumerate(states):
+        for j in range(K):
             qj = int(qs[j])
-            used = np.r_[np.arange(ia + qj), np.arange(ie, n)]
-            Jl = J_latent if not exact else J_latent[j]
-            latent_jac = Jl[:, _N_GLOBAL:] @ T_sol[j, _N_GLOBAL:, ia : ia + qj]
-            fit = _ActionFit(pose=poses[j], cost=0.5 * float(rr[j] + rp[j] @ rp[j]), data_cost=0.5 * float(rr[j]),
-                             hessian=H_sol[j][np.ix_(used, used)], latent_jac=latent_jac,
+            used = self._used_coordinates[qj]
+            fit = _ActionFit(pose=poses[j], cost=float(0.5 * rr[j] + prior_cost[j]), data_cost=0.5 * float(rr[j]),
+                             hessian=H_sol[j][used][:, used], latent_jac=latent_jacs[j, :, :qj],
                              nfev=int(sol.iterations[j]) + 1)
-            _, logdet_info = np.linalg.slogdet(np.eye(qj) + st.info)
-            logdet0 = float(-2.0 * np.sum(np.log(self._global_sigmas())) - 2.0 * np.log(self.sigma_phase) + logdet_info
-                            - 2.0 * N_FINGER_ANGLES * np.log(self.sigma_deviation))
-            out.append((fit, float(x[j, _N_GLOBAL]), x[j, ia : ia + qj].copy(), x[j, ie:].copy(), logdet0))
+            out.append((fit, float(x[j, _N_GLOBAL]), x[j, ia : ia + qj].copy(), x[j, ie:].copy(),
+                        logdet_fixed + float(logdet_info[j])))
         return out
 
     def _fuse(self, free: _Fit, key: str, fit: ModelFit) -> np.ndarray:
