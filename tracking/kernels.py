@@ -789,3 +789,130 @@ def action_fit_terms(x, ids, table, n_frames, F, G0, b0, c0, theta0, dg0, w_g, w
         for r in range(n):
             for c in range(r):
                 H[r, c] = H[c, r]
+
+
+@_jit
+def pf_shift_terms(X, ids, q, E, L, T, tilted, cam, z, conf, s2, table, n_frames, F, P, lat, want, cost_out, g_out,
+                   H_out, D_out, Hdata_out):
+    """The particle filter's mean-shift objective (``ParticleFilter._gauss_newton``) for problems X (m, 27 + 1 + q + 26):
+    pose, phase, latent and the summed increment delta from the prediction.
+
+    E = sum_j c_j log(1 + |u_j - z_j|^2 / s^2) + 1/2 delta^T P delta + 1/2 |lat a|^2; with ``want``, its
+    gradient (m, 26) and Gauss-Newton Hessian (IRLS weights 2 c / (s^2 (1 + e))) in the shift
+    coordinates: [dt, rotation vector, 20 angle steps] for free motion (id 0), [dt, rotation vector,
+    d mu, d a, 0...] for an action, whose angles pose_k(mu, a) enter by the chain rule through the
+    stacked tables (phase derivative 0 outside [0, 1]). D_out: the data Hessian's diagonal (what the
+    damping scales), Hdata_out: the data Hessian.
+    """
+    m_count = X.shape[0]
+    q1 = q + 1
+    pose = np.empty((1, 27))
+    uv = np.empty((1, 21, 2))
+    J = np.zeros((1, 21, 2, 26))
+    Jc = np.empty((21, 2, 26))
+    cs = np.empty((2, 20))
+    Xk = np.empty((21, 3))
+    W = np.empty((5, 4, 3))
+    dmu = np.empty(20)
+    B = np.empty((20, q + 1))
+    fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
+    for m in range(m_count):
+        for c in range(27):
+            pose[0, c] = X[m, c]
+        if want:
+            for i in range(21):
+                for d in range(2):
+                    for c in range(26):
+                        J[0, i, d, c] = 0.0
+            jacobian(pose, E, L, T, tilted, cam, False, True, uv, J)
+        else:
+            _chain(pose[0], E, L, T, tilted, Xk, W, False, cs)
+            for i in range(21):
+                iz = 1.0 / Xk[i, 2]
+                uv[0, i, 0] = fx * Xk[i, 0] * iz + cx
+                uv[0, i, 1] = fy * Xk[i, 1] * iz + cy
+        cost = 0.0
+        for i in range(21):
+            du = uv[0, i, 0] - z[i, 0]
+            dv = uv[0, i, 1] - z[i, 1]
+            cost += conf[i] * math.log1p((du * du + dv * dv) / s2)
+        for c in range(26):
+            dl = X[m, 27 + q1 + c]
+            cost += 0.5 * P[m, c] * dl * dl
+        for p in range(q):
+            ap = lat[m, 7 + p] * X[m, 28 + p]
+            cost += 0.5 * ap * ap
+        cost_out[m] = cost
+        if not want:
+            continue
+        k = ids[m]
+        for i in range(21):
+            for d in range(2):
+                for c in range(26):
+                    Jc[i, d, c] = J[0, i, d, c]
+        if k > 0:
+            # chain rule: angles = pose_k(mu, a); d/dmu and d/da from the tables
+            mu = X[m, 27]
+            nf1 = n_frames[k] - 1
+            s = min(max(mu, 0.0), 1.0) * nf1
+            j = min(int(s), nf1 - 1)
+            t = s - j
+            r0 = table[k * F + j]
+            r1 = table[k * F + j + 1]
+            inside = 0.0 <= mu <= 1.0
+            for d in range(20):
+                dd0 = r1[d * q1] - r0[d * q1]
+                v = nf1 * dd0 if inside else 0.0
+                for c in range(1, q1):
+                    Dt = r1[d * q1 + c] - r0[d * q1 + c]
+                    B[d, c] = r0[d * q1 + c] + t * Dt
+                    if inside:
+                        v += (nf1 * Dt) * X[m, 27 + c]
+                dmu[d] = v
+            for i in range(21):
+                for dd in range(2):
+                    acc = 0.0
+                    for d in range(20):
+                        acc += J[0, i, dd, 6 + d] * dmu[d]
+                    Jc[i, dd, 6] = acc
+                    for c in range(1, q1):
+                        acc = 0.0
+                        for d in range(20):
+                            acc += J[0, i, dd, 6 + d] * B[d, c]
+                        Jc[i, dd, 6 + c] = acc
+                    for c in range(6 + q1, 26):
+                        Jc[i, dd, c] = 0.0
+        g = g_out[m]
+        Hd = Hdata_out[m]
+        for r in range(26):
+            g[r] = 0.0
+            for c in range(26):
+                Hd[r, c] = 0.0
+        for i in range(21):
+            du = uv[0, i, 0] - z[i, 0]
+            dv = uv[0, i, 1] - z[i, 1]
+            w = 2.0 * conf[i] / (s2 * (1.0 + (du * du + dv * dv) / s2))
+            if w == 0.0:
+                continue
+            for dd in range(2):
+                res = du if dd == 0 else dv
+                row = Jc[i, dd]
+                for r in range(26):
+                    wr = w * row[r]
+                    if wr == 0.0:
+                        continue
+                    g[r] += wr * res
+                    for c in range(r, 26):
+                        Hd[r, c] += wr * row[c]
+        for r in range(26):
+            for c in range(r):
+                Hd[r, c] = Hd[c, r]
+        H = H_out[m]
+        for r in range(26):
+            for c in range(26):
+                H[r, c] = Hd[r, c]
+            H[r, r] += P[m, r] + lat[m, r]
+            D_out[m, r] = Hd[r, r]
+            g[r] += P[m, r] * X[m, 27 + q1 + r]
+        for p in range(q):
+            g[7 + p] += lat[m, 7 + p] * lat[m, 7 + p] * X[m, 28 + p]

@@ -72,19 +72,14 @@ from handreplay.tracking.hand_model import (
     POSE_UPPER,
     HandShape,
     apply_increment,
+    camera_array,
     compiled,
     forward_kinematics,
     project_keypoints,
     projected_jacobian_local,
 )
 from handreplay.tracking.keypoint_fit import DEFAULT_SIGMA_PX, initial_pose, pose_log_likelihood
-from handreplay.tracking.levenberg_marquardt import (
-    Damping,
-    cauchy_weights,
-    laplace_log_evidence,
-    levenberg_marquardt,
-    normal_equations,
-)
+from handreplay.tracking.levenberg_marquardt import Damping, laplace_log_evidence, levenberg_marquardt
 from handreplay.tracking.motion_model import MotionModel, MotionTables
 from handreplay.tracking.prior_fusion import REGIMES, PriorFusion
 from handreplay.tracking.resampling import stratified_systematic_resample
@@ -589,41 +584,28 @@ class ParticleFilter:
         X = np.concatenate([x, mu[:, None], a, delta], axis=1)
         H_data = np.zeros((M, N_INCREMENT, N_INCREMENT))
 
-        def priors(X: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            """P delta and the latents in shift coordinates (lat a)."""
-            a_full = np.zeros((len(rows), N_INCREMENT))
-            a_full[:, 7 : 7 + q] = X[:, ia:idl]
-            return P[rows] * X[:, idl:], a_full * lat[rows]
+        kin, cam = self.shape._kin, camera_array(self.camera)
+
+        def terms(X: np.ndarray, rows: np.ndarray, want: bool) -> tuple[np.ndarray, ...]:
+            """The objective (m,) and, with ``want``, gradient, Hessian and damping diagonal (kernels.pf_shift_terms)."""
+            m = len(rows)
+            out = np.empty(m), np.empty((m, N_INCREMENT)), np.empty((m, N_INCREMENT, N_INCREMENT)), np.empty((m, N_INCREMENT))
+            Hd = np.empty((m, N_INCREMENT, N_INCREMENT))
+            compiled().pf_shift_terms(np.ascontiguousarray(X), ids[rows], q, kin.E, kin.L, kin.T, kin.has_tilt, cam, z,
+                                      conf, s2, self._rows, self._n_frames, self._F, P[rows], lat[rows], want, *out, Hd)
+            if want:
+                H_data[rows] = Hd
+            return out
 
         def robust(X: np.ndarray) -> np.ndarray:
             d = project_keypoints(X[:, :N_POSE], self.camera, self.shape) - z
             return np.log1p(np.sum(d * d, axis=2) / s2) @ conf
 
         def cost(X: np.ndarray, rows: np.ndarray) -> np.ndarray:
-            Pd, a_full = priors(X, rows)
-            return robust(X) + 0.5 * np.sum(Pd * X[:, idl:] + a_full * a_full, axis=1)
+            return terms(X, rows, False)[0]
 
         def model(X: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-            uv, J = projected_jacobian_local(X[:, :N_POSE], self.camera, self.shape)
-            act = np.flatnonzero(is_act[rows])
-            if act.size:
-                # An action's angles are pose_k(mu, a): chain rule through the motion model (eq. 3.12).
-                G, dG = self._tables.basis(ids[rows[act]], X[act, N_POSE])
-                dmu = dG[:, :, 0] + (dG[:, :, 1:] @ X[act, ia:idl, None])[..., 0]
-                Ja = J[act, :, :, _N_GLOBAL:]
-                Jc = np.zeros(Ja.shape)
-                Jc[..., 0] = np.einsum("nkcd,nd->nkc", Ja, dmu)
-                Jc[..., 1 : 1 + q] = np.einsum("nkcd,ndq->nkcq", Ja, G[:, :, 1:])
-                J[act, :, :, _N_GLOBAL:] = Jc
-            d = uv - z
-            # IRLS weights of the Cauchy cost: d^2/dr^2 of c log(1 + r^2/s^2) ~ 2 c / (s^2 (1 + e)).
-            g, H = normal_equations(J, d, cauchy_weights(np.sum(d * d, axis=2) / s2, conf, self.sigma_px))
-            H_data[rows] = H
-            Pd, a_full = priors(X, rows)
-            D = np.einsum("nii->ni", H)  # the damping scales the data's curvature, not the priors'
-            H = H.copy()
-            H[:, _DIAG, _DIAG] += P[rows] + lat[rows]
-            return g + Pd + a_full, H, D
+            return terms(X, rows, True)[1:]
 
         def step(X: np.ndarray, dstep: np.ndarray, rows: np.ndarray) -> np.ndarray:
             out = X.copy()
