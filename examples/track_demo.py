@@ -22,7 +22,8 @@ for tracker in ("lm-free", "lm"):
     mean = metrics.values["occ_wa_mpjpe_mm"]
     ax.plot(metrics.series.frames, metrics.series.occ_wa_mm, lw=1, label=f"{tracker} (mean {mean:.1f} mm)")
     print(f"{tracker}: {summary.frames} frames, wrist-aligned error of the occluded keypoints {mean:.1f} mm")
-ax.set(xlabel="frame", ylabel="occluded keypoints' error (mm)", title="demo, half the fingers hidden in bursts")
+ax.set(xlabel="frame", ylabel="occluded keypoints' error (mm)",  # wrist-aligned (docs/METRICS.md)
+       title="demo: one finger hidden in half of the 20-frame windows (fingers=0.5:20)")
 ax.legend()
 fig.savefig(out / "error_over_time.png", dpi=120, bbox_inches="tight")
 print(f"wrote {out / 'error_over_time.png'}")

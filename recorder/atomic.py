@@ -84,11 +84,30 @@ def check_output(
         raise InputError("output exists already (use --force to overwrite)", path)
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
-        raise InputError(f"directory {parent} does not exist", path)
+        problem = f"{parent} is a file, not a directory" if parent.exists() else f"directory {parent} does not exist"
+        raise InputError(problem, path)
     if not os.access(parent, os.W_OK):
         readonly = _read_only(parent)
         raise InputError(f"cannot write: {'read-only file system' if readonly else f'directory {parent} is not writable'}",
                          path)
+    return path
+
+
+def make_folder(path: str | os.PathLike[str], what: str = "output folder") -> Path:
+    """Create the folder ``path`` and its parents, or raise ``InputError`` naming it: a file of that
+    name (or a file where a parent should be), or a folder that cannot be made (read-only, full)."""
+    path = Path(path)
+    for part in (path, *path.parents):
+        if part.exists():
+            if not part.is_dir():
+                problem = f"is a file, not a folder (the {what})"
+                raise InputError(problem if part == path else f"{part} {problem}", path)
+            break
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        problem = write_problem(error).removeprefix("cannot write: ")
+        raise InputError(f"cannot create the {what}: {problem}", path) from None
     return path
 
 

@@ -461,6 +461,9 @@ def check_topics(channels: Mapping[str, tuple[Channel, Schema | None]], contract
         entry = channels.get(topic)
         if entry is None:
             if (spec.required if required is None else topic in required):
+                if S.TOPIC_RUN_ESTIMATE in channels:  # the commonest mix-up: a run file for a recording
+                    raise InputError("is a run file (written by replay run or sweep), not a recording; give the "
+                                     "recording it was made from (`replay lineage` names it)", path)
                 raise InputError(f"required topic {topic} ({spec.schema}) is missing", path)
             continue
         channel, schema = entry

@@ -222,7 +222,8 @@ def format_diff(diff: RunDiff, *, top: int = 5) -> str:
         add("differ in:   " + "; ".join(shown) + (f"; and {len(changes) - 8} more (--json lists them)"
                                                     if len(changes) > 8 else ""))
     else:
-        add("differ in:   nothing but paths (same inputs, settings, seed and code)")
+        same_file = s["a"]["path"] == s["b"]["path"]
+        add("differ in:   nothing" + ("" if same_file else " but paths") + " (same inputs, settings, seed and code)")
     d = s["difference_mm"]
     add(f"frames:      {s['common_frames']} in common")
     add(f"estimates:   {d['mean']:.2f} mm apart on average (mean joint distance), 95th percentile "
@@ -248,8 +249,9 @@ def format_diff(diff: RunDiff, *, top: int = 5) -> str:
             parts.append(f"decisions differ from frame {s['first_decision_difference']} "
                          f"(A {diff.decisions_a[i]}, B {diff.decisions_b[i]})")
         add(f"divergence:  first at frame {first['frame']}: " + "; ".join(parts))
-    order = np.argsort(-diff.difference_mm, kind="stable")[:top]
-    add("largest:     " + ", ".join(f"frame {diff.frames[i]} ({diff.difference_mm[i]:.1f} mm)" for i in order))
+    order = [i for i in np.argsort(-diff.difference_mm, kind="stable")[:top] if diff.difference_mm[i] > 0]
+    add("largest:     " + (", ".join(f"frame {diff.frames[i]} ({diff.difference_mm[i]:.1f} mm)" for i in order)
+                           or "none: the estimates are equal on every common frame"))
     return "\n".join(lines)
 
 

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from handreplay.recorder.dataset import sha256_file
+from handreplay.recorder.atomic import make_folder
 from handreplay.recorder.errors import InputError
 from handreplay.replay.evaluate import (
     BLOCK_FRAMES,
@@ -53,6 +54,9 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ROOT.parent / "shared" / "data"
 """Where CI keeps the real data beside the checkout (``$HANDREPLAY_DATA`` overrides)."""
 DEFAULT_CACHE = Path.home() / ".cache" / "handreplay" / "experiments"
+CHECKOUT_DOCS = ROOT / "docs" if (ROOT / "pyproject.toml").is_file() else None
+"""The report's default folder: ``docs/`` of the checkout this code runs from; None when it is installed
+(from a wheel: the report then goes to ``CACHE/docs``, never into site-packages)."""
 
 
 @dataclass
@@ -107,7 +111,7 @@ class ExperimentsSpec:
     cache : path, optional
         Imports, priors and runs (default: ``DEFAULT_CACHE``).
     docs : path, optional
-        Report folder (default: ``docs/`` of the checkout).
+        Report folder (default: ``docs/`` of the checkout; installed, ``CACHE/docs``).
     jobs : int
         Local worker processes.
     scheduler : str, optional
@@ -150,10 +154,11 @@ def run_experiments(spec: ExperimentsSpec, log: Callable[[str], None] = lambda t
     config = load_config(spec.file, quick=spec.quick)
     data = spec.data or Path(os.environ.get("HANDREPLAY_DATA") or DEFAULT_DATA)
     cache = spec.cache or DEFAULT_CACHE
-    docs = spec.docs or (cache / "quick-docs" if spec.quick else ROOT / "docs")
+    docs = spec.docs or (cache / "quick-docs" if spec.quick else CHECKOUT_DOCS or cache / "docs")
     if spec.jobs < 1:
         raise InputError(f"--jobs must be at least 1, got {spec.jobs}")
-    cache.mkdir(parents=True, exist_ok=True)
+    make_folder(cache, "cache folder")
+    make_folder(docs, "report folder")  # now, not after the hours of runs
     prepared = [prepare_experiment(exp, config, data, cache, jobs=spec.jobs, log=log) for exp in config["experiment"]]
     jobs: list[Job] = []
     for exp in prepared:

@@ -73,6 +73,9 @@ TIP_PARTICLES = 64
 """Particles whose fingertips are drawn (the heaviest; a run keeps its 64 heaviest by default)."""
 EVIDENCE_RANGE = (-30.0, 1.0)
 """y range of the relative log-evidence view: a model 30 nats behind the best is out of the race."""
+STARTUP_FRAMES = 2
+"""Frames whose step time the step view leaves out: the tracker's initialisation (frame 0), and on a fresh
+install the compiled kernels' first calls (frames 0 and 1: 24 s and 4 s for pf, against ~20 ms a frame)."""
 POSTERIOR_HEIGHT, LABEL_GAP, LABEL_HEIGHT = 100, 6, 14
 """Pixel rows of the stacked posterior and of the label band below it."""
 LIVE_BANDS_EVERY = 64
@@ -154,8 +157,8 @@ def run_blueprint(model_names: Sequence[str], has_truth: bool, *, particles: boo
         lower.append(rrb.TimeSeriesView(name="effective sample size", origin="tracker/ess",
                                         plot_legend=rrb.PlotLegend(visible=False)))
     if timings:
-        lower.append(rrb.TimeSeriesView(name="tracker step (ms; the start frame left out)", origin="perf",
-                                        plot_legend=rrb.PlotLegend(visible=False)))
+        lower.append(rrb.TimeSeriesView(name=f"tracker step (ms; the first {STARTUP_FRAMES} frames left out)",
+                                        origin="perf", plot_legend=rrb.PlotLegend(visible=False)))
     rows: list[rrb.Container] = [
         rrb.Horizontal(
             rrb.Spatial2DView(name="camera", origin="world/camera", defaults=[rr.Points2D.from_fields(show_labels=False)]),
@@ -488,9 +491,11 @@ class _BlockLogger:
                     self.o._styled.add(entity)
                 self.scalars(entity, [f[name][1][i] if name in f and len(f[name][1]) > i else None for f in per_frame])
         if self.o._timings:
-            # The start frame's time includes the tracker's initialisation: left out, so the steps stay readable.
-            self.scalars("perf/step_ms", [1000.0 * r.compute_seconds if r.frame.index != self.o._start_frame else None
-                                          for r in self.block])
+            # The first frames' times hold the tracker's initialisation and, on a fresh install, the compiled
+            # kernels' compilation (24 s and 4 s for pf): left out, so the steps stay readable.
+            start = self.o._start_frame or 0
+            self.scalars("perf/step_ms", [1000.0 * r.compute_seconds if r.frame.index - start >= STARTUP_FRAMES
+                                          else None for r in self.block])
 
     def _decisions(self) -> None:
         names = self.o.model_names

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from handreplay.recorder.dataset import sha256_file
+from handreplay.recorder.atomic import make_folder
 from handreplay.recorder.errors import InputError
 from handreplay.recorder.progress import progress
 from handreplay.replay.evaluate import RecordingCache, RunMetrics, evaluate_file_all
@@ -230,7 +231,7 @@ def sweep(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, scheduler: s
         One per job, in the order of ``jobs``: its run file, whether it ran now or was reused,
         and its metrics (None with ``error`` when the run failed).
     """
-    runs_dir.mkdir(parents=True, exist_ok=True)
+    make_folder(runs_dir, "runs folder")
     single_threaded_blas()
     results: list[JobResult | None] = [None] * len(jobs)
     order = sorted(range(len(jobs)), key=lambda i: -COST.get(jobs[i].spec.tracker, 1.0))

@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -207,6 +209,24 @@ def test_output_is_deterministic_for_any_jobs(tmp_path: Path) -> None:
     assert _run("import", "joints", archive, "--out", tmp_path / "three", "--noise-px", 1.5, "--seed", 3,
                 "--subject", "s2") == 0
     assert (tmp_path / "three" / names[1]).read_bytes() == (tmp_path / "one" / names[1]).read_bytes()
+
+
+def test_parallel_import_ends_quietly(tmp_path: Path) -> None:
+    """The worker processes of ``--jobs 2`` end on their own. The pool's exit used to terminate them,
+    and each idle one then printed a SIGTERM traceback (``recorder.signals`` is inherited through fork)
+    in about half the runs: two runs make a miss unlikely. As the console script, because a forked
+    worker's stderr escapes pytest's capture."""
+    right, left = _right_and_left(16)
+    archive = make_archive(tmp_path / "a", [
+        {"joints": hand, "subject": f"s{i}", "side": side, "object": f"o{i}"}
+        for i, (hand, side) in enumerate([(right, "right"), (left, "left"), (right, "right"), (left, "left")])
+    ])
+    for attempt in range(2):
+        done = subprocess.run([sys.executable, "-m", "handreplay.recorder.cli", "import", "joints", str(archive),
+                               "--out", str(tmp_path / f"out{attempt}"), "--jobs", "2"],
+                              capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr
+        assert "Traceback" not in done.stderr, done.stderr
 
 
 def test_filters_and_label_column(tmp_path: Path) -> None:

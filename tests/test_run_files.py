@@ -93,6 +93,15 @@ def test_a_damaged_run_file_gets_one_line(runs, tmp_path: Path, capsys) -> None:
     assert "broken.run.mcap" in one_line_error(capsys) and not (tmp_path / "b.rrd").exists()
 
 
+def test_a_run_file_given_for_a_recording_is_named_as_one(runs, tmp_path: Path, capsys) -> None:
+    run_path, _ = runs["lm"]
+    for argv in (["run", str(run_path), "--tracker", "lm-free", "--out", str(tmp_path / "x.run.mcap")],
+                 ["train", str(run_path), "--out", str(tmp_path / "p.npz")]):
+        assert replay_main(argv) == 2
+        assert "is a run file (written by replay run or sweep), not a recording" in one_line_error(capsys)
+    assert not list(tmp_path.iterdir())
+
+
 def test_sweep_rrd_keeps_a_rerun_log_of_every_run_and_renders_reused_ones(tmp_path: Path, capsys) -> None:
     out = tmp_path / "sweep"
     argv = ["sweep", str(DEMO), "--trackers", "lm-free", "--occlude", "none", "--occlude", "drop=0.4",

@@ -70,6 +70,14 @@ def test_sweep_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture
     assert "no such file" in one_line_error(capsys)
     assert replay_main(["sweep", str(DEMO), "--out", str(tmp_path / "o"), "--seeds", "a"]) == 2
     assert "--seeds" in one_line_error(capsys)
+    # An output folder that is a file, or lies below one: one line before any run.
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    for out in (a_file, a_file / "sub"):
+        assert replay_main(["sweep", str(DEMO), "--trackers", "lm-free", "--occlude", "none", "--frames", "0:3",
+                            "--out", str(out)]) == 2
+        error = one_line_error(capsys)
+        assert "a_file" in error and "is a file, not a folder (the output folder)" in error
 
 
 def test_experiments_write_the_report_tables_and_figures(tmp_path: Path, fake: None) -> None:  # noqa: F811

@@ -158,9 +158,10 @@ def format_run_summary(s: dict[str, Any], *, full: bool = False) -> str:
     add = lines.append
     add(f"{s['file']}: handreplay run (format {s['format_version']}), {s['size_bytes'] / 1e6:.2f} MB, run id {s['run_id']}")
     add(f"tracker:      {s['tracker']}    seed: {s['seed']}    occlusion: {s['occlusion']}")
-    settings = ", ".join(f"{k}={json.dumps(v, separators=(',', ':'))}" for k, v in sorted((s["settings"] or {}).items()))
+    # A space after each comma inside nested values too: the lines then break between items, never inside a name.
+    settings = ", ".join(f"{k}={json.dumps(v, separators=(', ', ':'))}" for k, v in sorted((s["settings"] or {}).items()))
     add(textwrap.fill(settings if full else _short(settings, True), width=110, initial_indent="settings:     ",
-                      subsequent_indent=" " * 14, break_on_hyphens=False))
+                      subsequent_indent=" " * 14, break_on_hyphens=False, break_long_words=False))
     start, stop = (s["frames"] or [None, None])[:2]
     add(f"frames:       {start}:{stop} of the recording, {s['frames_written']} written")
     source = s["input"] or {}

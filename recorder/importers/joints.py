@@ -411,6 +411,10 @@ def import_archive(
                 results = pool.imap(_work, tasks)
                 for result in results:
                     _record(summary, archive, result, bar, on_done)
+                # Let the workers end on their own: the pool's exit terminates them with SIGTERM, which
+                # recorder.signals (inherited through fork) turns into a traceback in each idle worker.
+                pool.close()
+                pool.join()
         else:
             for task in tasks:
                 _record(summary, archive, _work(task), bar, on_done)

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 
-from handreplay.recorder.atomic import write_errors
+from handreplay.recorder.atomic import make_folder
 from handreplay.recorder.errors import InputError
 from handreplay.recorder.progress import progress
 from handreplay.replay.evaluate import COLUMN_LABELS, TABLE_COLUMNS, aggregate, evaluate, markdown_table, write_outputs
@@ -41,8 +41,7 @@ def run(args: argparse.Namespace) -> int:
         rows = evaluate(paths, args.recordings, progress=bar.update)
     print(markdown_table(aggregate(rows), TABLE_COLUMNS, COLUMN_LABELS))
     if args.out is not None:
-        with write_errors(args.out):
-            args.out.mkdir(parents=True, exist_ok=True)
+        make_folder(args.out)
         notes: list[str] = []
         for name in write_outputs(rows, args.out, sequence=args.sequence, notes=notes):
             print(f"wrote {name}", file=sys.stderr)

@@ -28,7 +28,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                         "unless --docs is given")
     p.add_argument("--data", type=Path, help=f"real data folder (default: $HANDREPLAY_DATA or {DEFAULT_DATA})")
     p.add_argument("--cache", type=Path, help=f"imports, priors and runs (default: {DEFAULT_CACHE})")
-    p.add_argument("--docs", type=Path, help="report folder (default: docs/ of the checkout)")
+    p.add_argument("--docs", type=Path, help="report folder (default: docs/ of the checkout; installed from a wheel: CACHE/docs)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, metavar="N",
                    help="worker processes (default: the CPU count)")
     p.add_argument("--scheduler", metavar="tcp://HOST:8786",

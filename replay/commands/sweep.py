@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from handreplay.recorder.atomic import make_folder
 from handreplay.recorder.errors import InputError
 from handreplay.replay.evaluate import COLUMN_LABELS, TABLE_COLUMNS, aggregate, markdown_table, write_outputs
 from handreplay.replay.pipeline import BUNDLED_DEMO, BUNDLED_PRIORS, expand_mcaps
@@ -85,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
         jobs += [job for shape in (args.shape or [None])
                  for job in grid(recordings, smoothable, occlusions, seeds, priors=priors, particles=args.particles,
                                  frames=args.frames, shape=shape, recovery=not args.no_recovery, smooth=smooth)]
-    args.out.mkdir(parents=True, exist_ok=True)
+    make_folder(args.out)
     results = sweep_with_bar(jobs, args.out / "runs", workers=args.jobs, scheduler=args.scheduler,
                              timings=not args.no_timings, force=args.force, rrd=args.rrd)
     rows = [r.metrics for r in results if r.metrics is not None]
