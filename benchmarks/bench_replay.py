@@ -46,8 +46,9 @@ def tracking_alone(tracker_name: str, particles: int) -> float:
     with RecordingReader(DEMO) as reader:
         observations = [Observation.from_array(f.keypoints) for f in reader.frames()]
         camera, shape = reader.camera, reader.shape
-    models = load_priors(BUNDLED_PRIORS).models() if uses_priors(tracker_name) else None
-    tracker = make_tracker(tracker_name, camera, shape, models, rngs(0)[0], n_particles=particles)
+    priors = load_priors(BUNDLED_PRIORS) if uses_priors(tracker_name) else None
+    models, pose_prior = (priors.models(), priors.pose_prior()) if priors is not None else (None, None)
+    tracker = make_tracker(tracker_name, camera, shape, models, rngs(0)[0], n_particles=particles, pose_prior=pose_prior)
     tracker.start(observations[0])
     t0 = time.perf_counter()
     for obs in observations[1:]:
