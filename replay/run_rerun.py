@@ -590,10 +590,17 @@ def diff_blueprint(has_truth: bool) -> rrb.Blueprint:
             rrb.Horizontal(
                 rrb.Spatial2DView(name="camera: A blue, B orange, ground truth gold", origin="world/camera",
                                   defaults=[rr.Points2D.from_fields(show_labels=False)]),
+                # Without the camera's 2D skeletons (drawn on its image plane they doubled each hand), the eye
+                # on run A's hand as in the run view.
                 rrb.Spatial3DView(name="3D: A blue, B orange, ground truth gold", origin="world",
-                                  defaults=[rr.Points3D.from_fields(show_labels=False)]),
+                                  defaults=[rr.Points3D.from_fields(show_labels=False)],
+                                  contents=["+ /world/**", "- /world/camera/a", "- /world/camera/b",
+                                            "- /world/camera/ground_truth"],
+                                  eye_controls=rrb.EyeControls3D(position=(0.16, -0.12, 0.3), look_target=(0.0, 0.0, 0.5),
+                                                                 eye_up=(0.0, -1.0, 0.0), tracking_entity="world/diff/a")),
             ),
-            rrb.Horizontal(*series, rrb.TextLogView(name="decisions of A and B", origin="diff/decisions")),
+            rrb.Horizontal(*series, rrb.TextLogView(name="decisions of A and B", origin="diff/decisions",
+                                                    columns=TEXT_LOG_COLUMNS)),
             row_shares=[3, 2],
         ),
         rrb.TimePanel(timeline="frame", state="collapsed"),
