@@ -215,7 +215,7 @@ def test_parallel_import_ends_quietly(tmp_path: Path) -> None:
     """The worker processes of ``--jobs 2`` end on their own. The pool's exit used to terminate them,
     and each idle one then printed a SIGTERM traceback (``recorder.signals`` is inherited through fork)
     in about half the runs: two runs make a miss unlikely. As the console script, because a forked
-    worker's stderr escapes pytest's capture."""
+    worker's stderr escapes pytest's capture. Off a terminal the import prints progress lines."""
     right, left = _right_and_left(16)
     archive = make_archive(tmp_path / "a", [
         {"joints": hand, "subject": f"s{i}", "side": side, "object": f"o{i}"}
@@ -224,9 +224,11 @@ def test_parallel_import_ends_quietly(tmp_path: Path) -> None:
     for attempt in range(2):
         done = subprocess.run([sys.executable, "-m", "handreplay.recorder.cli", "import", "joints", str(archive),
                                "--out", str(tmp_path / f"out{attempt}"), "--jobs", "2"],
-                              capture_output=True, text=True, timeout=300)
+                              capture_output=True, text=True, timeout=120,
+                              env={**os.environ, "HANDREPLAY_PROGRESS_S": "0"})
         assert done.returncode == 0, done.stderr
         assert "Traceback" not in done.stderr, done.stderr
+        assert "import joints: 1/4 seqs (25%)" in done.stderr and "import joints: 4/4 seqs in" in done.stderr
 
 
 def test_filters_and_label_column(tmp_path: Path) -> None:

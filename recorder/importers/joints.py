@@ -377,10 +377,12 @@ def import_archive(
     """Import ``seqs`` into ``out_dir``; checks everything (inputs, existing outputs) before writing.
 
     ``jobs`` > 1 imports sequences in that many processes; the output is the same
-    (every sequence depends only on its own data and seed). ``progress``: tqdm bar on
-    stderr (None: only on a terminal).
+    (every sequence depends only on its own data and seed). ``progress``: a tqdm bar on
+    stderr (True), none (False), or (None) a bar on a terminal and a line every 30 s elsewhere.
     """
     from tqdm import tqdm
+
+    from handreplay.recorder.progress import progress as line_progress
 
     out_dir = Path(out_dir)
     check_options(options)
@@ -404,7 +406,9 @@ def import_archive(
     summary = common.Summary()
     tasks = [(s, str(p), force) for s, p in zip(seqs, outputs)]
     _WORKER.update(archive=archive, options=options)
-    bar = tqdm(total=len(tasks), unit="seq", desc="import joints", disable=None if progress is None else not progress)
+    # Default (None): a bar on a terminal, a line every 30 s elsewhere (recorder.progress: a long import in a log).
+    bar = line_progress(len(tasks), "import joints", "seq") if progress is None else \
+        tqdm(total=len(tasks), unit="seq", desc="import joints", disable=not progress)
     try:
         if jobs > 1:
             with multiprocessing.get_context("fork").Pool(jobs) as pool:

@@ -28,8 +28,9 @@ video (``--fps`` overrides; folders default to 30).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 from pathlib import Path
 
 import numpy as np
@@ -138,6 +139,16 @@ def image_files(folder: Path) -> list[Path]:
     return files
 
 
+def _counted(items: Iterable[Any], bar: Any) -> Iterator[Any]:
+    """``items``, one ``bar.update`` each; the bar closed at the end (or when the loop stops early)."""
+    try:
+        for item in items:
+            yield item
+            bar.update(1)
+    finally:
+        bar.close()
+
+
 def read_frames(path: str | Path) -> tuple[Iterator[tuple[str, np.ndarray]], int, float | None]:
     """BGR frames of a video file or image folder: (iterator of (name, image), count, fps or None)."""
     import cv2
@@ -189,6 +200,8 @@ def video_recording(
     import cv2
     from tqdm import tqdm
 
+    from handreplay.recorder.progress import progress as line_progress
+
     if options.hand not in ("any", "right", "left"):
         raise InputError(f"--hand must be any, right or left, got {options.hand!r}")
     if not 0 <= options.jpeg_quality <= 100:
@@ -200,7 +213,10 @@ def video_recording(
     common.check_fps(fps, "--fps" if options.fps else f"the frame rate of {Path(path).name} (give --fps)")
     keypoints, images, found = [], [], 0
     size: tuple[int, int] | None = None
-    for name, bgr in tqdm(frames, total=count or None, unit="frame", desc="detect", disable=None if progress is None else not progress):
+    # Default (None): a bar on a terminal, a line every 30 s elsewhere (recorder.progress).
+    bar = line_progress(count or None, "detect", "frame") if progress is None else \
+        tqdm(total=count or None, unit="frame", desc="detect", disable=not progress)
+    for name, bgr in _counted(frames, bar):
         h, w = bgr.shape[:2]
         if size is None:
             size = (w, h)
