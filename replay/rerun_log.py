@@ -55,7 +55,8 @@ TEXT_LOG_COLUMNS = rrba.TextLogColumns(text_log_columns=[
     rrbc.TextLogColumn("body", visible=True)])
 """Text logs show the frame and the message: the entity and the level say nothing here."""
 SPATIAL_3D_CONTENTS = ["+ /world/**", "- /world/camera/keypoints", "- /world/camera/estimate",
-                       "- /world/camera/ground_truth", "- /world/camera/occluded", "- /world/camera/image"]
+                       "- /world/camera/ground_truth", "- /world/camera/occluded", "- /world/camera/smoothed",
+                       "- /world/camera/image"]
 """The 3D views' contents: the camera's 2D content would also be drawn on its image plane in 3D, a second
 skeleton beside the real one; only the camera's frustum stays."""
 

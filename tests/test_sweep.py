@@ -70,6 +70,14 @@ def test_sweep_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture
     assert "no such file" in one_line_error(capsys)
     assert replay_main(["sweep", str(DEMO), "--out", str(tmp_path / "o"), "--seeds", "a"]) == 2
     assert "--seeds" in one_line_error(capsys)
+    # An output folder that is a file, or lies below one: one line before any run.
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    for out in (a_file, a_file / "sub"):
+        assert replay_main(["sweep", str(DEMO), "--trackers", "lm-free", "--occlude", "none", "--frames", "0:3",
+                            "--out", str(out)]) == 2
+        error = one_line_error(capsys)
+        assert "a_file" in error and "is a file, not a folder (the output folder)" in error
 
 
 def test_experiments_write_the_report_tables_and_figures(tmp_path: Path, fake: None) -> None:  # noqa: F811
@@ -160,3 +168,25 @@ def test_a_worker_with_other_priors_at_the_planned_path_refuses_the_job(tmp_path
     assert pf.metrics is None and not pf.ran and not pf.path.exists()
     assert "the sweep was planned with" in (pf.error or "")
     assert free.metrics is not None and free.ran  # a tracker without priors does not care
+
+
+def test_experiment_jobs_plan_the_main_ablation_and_smoothing_grids(tmp_path: Path) -> None:
+    from handreplay.replay.experiments import Experiment, experiment_jobs
+
+    recs = [tmp_path / f"subject-0{s}_{o}_{k:04d}.mcap" for s in (8, 9) for o in ("a", "b") for k in (1, 2)]
+    exp = Experiment("x", "x", "", recs, ROOT / "recordings" / "priors.npz", None, None, {})
+    config = {"trackers": ["lm", "lm-free"], "occlusions": ["none", "drop=0.4"], "seeds": [0, 1], "particles": 10,
+              "shapes": ["estimate", "recording"], "secondary_shape_occlusions": ["none"],
+              "ablation": {"trackers": ["lm-thesis"], "occlusions": ["drop=0.4"], "per_pair": 1},
+              "smoothing": {"smooth": {"lm": ["interval", "lag=5"], "pf": ["interval"]}, "occlusions": ["none"],
+                            "per_pair": 1}}
+    jobs = experiment_jobs(exp, config)
+    main = [j for j in jobs if j.spec.tracker in ("lm", "lm-free") and j.spec.smooth is None]
+    assert len(main) == 8 * (2 * 2 + 1 * 2) * 2  # recordings x (occlusions of the first shape + of the second) x trackers
+    assert {j.spec.occlusion for j in main if j.spec.shape == "recording"} == {"none"}
+    ablation = [j for j in jobs if j.spec.tracker == "lm-thesis"]
+    assert len(ablation) == 4 * 2 and {j.spec.recording.name[-9:] for j in ablation} == {"0001.mcap"}
+    smoothed = [j for j in jobs if j.spec.smooth is not None]
+    assert sorted({(j.spec.tracker, j.spec.smooth) for j in smoothed}) == [("lm", "interval"), ("lm", "lag=5"),
+                                                                         ("pf", "interval")]
+    assert len(smoothed) == 3 * 4 * 2 and all(j.spec.shape == "estimate" for j in smoothed)

@@ -602,3 +602,317 @@ def normal_equations(J, r, omega, g_out, H_out):
         for i in range(p):
             for j in range(i):
                 H_out[k, i, j] = H_out[k, j, i]
+
+
+@_jit
+def lm_update(rows, f, ft, x, trial, mu, decrease, increase, minimum, maximum, monotone, accepted, track_best, best_x,
+              best_f, ftol, freeze, running):
+    """One iteration's bookkeeping of ``levenberg_marquardt`` for problems ``rows`` (in place).
+
+    A trial is kept if ``monotone`` is off, or if it lowers the cost and is ``accepted``; the damping
+    then shrinks (``decrease``, not below ``minimum``), else grows (``increase``). With ``track_best``
+    each problem's lowest-cost iterate is kept apart. With ``freeze`` a problem stops running when a
+    kept step lowered its cost by at most ``ftol`` of it, or its damping passed ``maximum``; without,
+    returns whether every problem's damping passed ``maximum``.
+    """
+    all_over = True
+    k = x.shape[1]
+    for i in range(rows.shape[0]):
+        r = rows[i]
+        f_old = f[r]
+        better = True
+        if monotone:
+            better = ft[i] < f_old and accepted[i]
+        if better:
+            for c in range(k):
+                x[r, c] = trial[i, c]
+            f[r] = ft[i]
+            mu[r] = max(mu[r] * decrease, minimum)
+        else:
+            mu[r] *= increase
+        if track_best and ft[i] < best_f[r]:
+            for c in range(k):
+                best_x[r, c] = trial[i, c]
+            best_f[r] = ft[i]
+        over = mu[r] > maximum
+        if not over:
+            all_over = False
+        if freeze:
+            gain = f_old - ft[i]
+            if (better and gain >= 0.0 and gain <= ftol * f_old) or over:
+                running[r] = False
+    return all_over
+
+
+# --------------------------------------------------------------------------- Levenberg-Marquardt tracker
+
+
+@_jit
+def action_fit_terms(x, ids, table, n_frames, F, G0, b0, c0, theta0, dg0, w_g, w_mu, mu_centre, info, a_hat, w_e,
+                     centre, want, cost_out, g_out, H_out, T_out):
+    """The linearised action fits of ``LMTracker._fit_actions`` for problems x (m, 6 + 1 + q + 20).
+
+    Unknowns x = (dg, mu, a, e): angles pose_k(mu, a) + e (stacked tables as ``action_pose``), the
+    data term c0 + 2 b0^T D + D^T G0 D with D = (dg, angles - theta0) (the free fit's Gauss-Newton
+    model), priors w_g |dg0 + dg|^2, w_mu (mu - mu_centre)^2, |a|^2 + (a - a_hat)^T info (a - a_hat),
+    w_e |e - centre|^2, all halved. Writes the objective (m,) and, with ``want``, its gradient (m, n),
+    Gauss-Newton Hessian (m, n, n) and T (m, 26, n) = d D / d x. The phase derivative is 0 outside [0, 1].
+    """
+    m_count = x.shape[0]
+    q = a_hat.shape[1]
+    n = 6 + 1 + q + 20
+    ia = 7
+    ie = 7 + q
+    q1 = q + 1
+    D = np.empty(26)
+    gi = np.empty(26)
+    GT = np.empty((20, q + 1))
+    for m in range(m_count):
+        k = ids[m]
+        mu = x[m, 6]
+        nf1 = n_frames[k] - 1
+        s = min(max(mu, 0.0), 1.0) * nf1
+        j = min(int(s), nf1 - 1)
+        t = s - j
+        r0 = table[k * F + j]
+        r1 = table[k * F + j + 1]
+        inside = 0.0 <= mu <= 1.0
+        T = T_out[m]
+        if want:
+            for i in range(26):
+                for c in range(n):
+                    T[i, c] = 0.0
+            for i in range(6):
+                T[i, i] = 1.0
+        for d in range(20):
+            y0 = r0[d * q1]
+            y1 = r1[d * q1]
+            for c in range(1, q1):
+                y0 += r0[d * q1 + c] * x[m, ia + c - 1]
+                y1 += r1[d * q1 + c] * x[m, ia + c - 1]
+            theta = y0 + t * (y1 - y0)
+            D[6 + d] = theta + x[m, ie + d] - theta0[d]
+            if want:
+                dmu = 0.0
+                if inside:
+                    dmu = nf1 * (r1[d * q1] - r0[d * q1])
+                    for c in range(1, q1):
+                        dmu += nf1 * (r1[d * q1 + c] - r0[d * q1 + c]) * x[m, ia + c - 1]
+                T[6 + d, 6] = dmu
+                for c in range(1, q1):
+                    T[6 + d, 6 + c] = r0[d * q1 + c] + t * (r1[d * q1 + c] - r0[d * q1 + c])
+                T[6 + d, ie + d] = 1.0
+        for i in range(6):
+            D[i] = x[m, i]
+        # data: c0 + 2 b0.D + D G0 D
+        rr = c0
+        for i in range(26):
+            acc = b0[i]
+            for l in range(26):
+                acc += G0[i, l] * D[l]
+            gi[i] = acc
+            rr += (b0[i] + acc) * D[i]
+        cost = 0.5 * rr
+        # priors
+        for i in range(6):
+            v = dg0[i] + x[m, i]
+            cost += 0.5 * w_g[i] * v * v
+        dm = mu - mu_centre[m]
+        cost += 0.5 * w_mu * dm * dm
+        for p in range(q):
+            ap = x[m, ia + p]
+            da = 0.0
+            for r in range(q):
+                da += info[m, p, r] * (x[m, ia + r] - a_hat[m, r])
+            cost += 0.5 * (ap * ap + (ap - a_hat[m, p]) * da)
+            if want:
+                g_out[m, ia + p] = ap + da
+        for d in range(20):
+            de = x[m, ie + d] - centre[m, d]
+            cost += 0.5 * w_e * de * de
+            if want:
+                g_out[m, ie + d] = w_e * de
+        cost_out[m] = cost
+        if not want:
+            continue
+        for i in range(6):
+            g_out[m, i] = w_g[i] * (dg0[i] + x[m, i])
+        g_out[m, 6] = w_mu * dm
+        # Gradient T^T gi and Hessian T^T G0 T by blocks: T = [I 0 0; 0 dtheta I] with dtheta (20, 1 + q)
+        # in columns 6 .. ie of rows 6 .. 26 (G0 = [Ggg Ggt; Gtg Gtt]).
+        H = H_out[m]
+        for c in range(6):
+            g_out[m, c] += gi[c]
+        for c in range(q1):
+            acc = 0.0
+            for d in range(20):
+                acc += T[6 + d, 6 + c] * gi[6 + d]
+            g_out[m, 6 + c] += acc
+        for d in range(20):
+            g_out[m, ie + d] += gi[6 + d]
+        for d in range(20):  # GT = Gtt dtheta (20, 1 + q), and Ggt dtheta (6, 1 + q)
+            for c in range(q1):
+                acc = 0.0
+                for l in range(20):
+                    acc += G0[6 + d, 6 + l] * T[6 + l, 6 + c]
+                GT[d, c] = acc
+        for i in range(6):
+            for c in range(6):
+                H[i, c] = G0[i, c]
+            for c in range(q1):
+                acc = 0.0
+                for l in range(20):
+                    acc += G0[i, 6 + l] * T[6 + l, 6 + c]
+                H[i, 6 + c] = acc
+            for d in range(20):
+                H[i, ie + d] = G0[i, 6 + d]
+        for r in range(q1):
+            for c in range(r, q1):
+                acc = 0.0
+                for d in range(20):
+                    acc += T[6 + d, 6 + r] * GT[d, c]
+                H[6 + r, 6 + c] = acc
+            for d in range(20):
+                H[6 + r, ie + d] = GT[d, r]
+        for d in range(20):
+            for l in range(d, 20):
+                H[ie + d, ie + l] = G0[6 + d, 6 + l]
+        for i in range(6):
+            H[i, i] += w_g[i]
+        H[6, 6] += w_mu
+        for p in range(q):
+            H[ia + p, ia + p] += 1.0
+            for r in range(p, q):
+                H[ia + p, ia + r] += info[m, p, r]
+        for d in range(20):
+            H[ie + d, ie + d] += w_e
+        for r in range(n):
+            for c in range(r):
+                H[r, c] = H[c, r]
+
+
+@_jit
+def pf_shift_terms(X, ids, q, E, L, T, tilted, cam, z, conf, s2, table, n_frames, F, P, lat, want, cost_out, g_out,
+                   H_out, D_out, Hdata_out):
+    """The particle filter's mean-shift objective (``ParticleFilter._gauss_newton``) for problems X (m, 27 + 1 + q + 26):
+    pose, phase, latent and the summed increment delta from the prediction.
+
+    E = sum_j c_j log(1 + |u_j - z_j|^2 / s^2) + 1/2 delta^T P delta + 1/2 |lat a|^2; with ``want``, its
+    gradient (m, 26) and Gauss-Newton Hessian (IRLS weights 2 c / (s^2 (1 + e))) in the shift
+    coordinates: [dt, rotation vector, 20 angle steps] for free motion (id 0), [dt, rotation vector,
+    d mu, d a, 0...] for an action, whose angles pose_k(mu, a) enter by the chain rule through the
+    stacked tables (phase derivative 0 outside [0, 1]). D_out: the data Hessian's diagonal (what the
+    damping scales), Hdata_out: the data Hessian.
+    """
+    m_count = X.shape[0]
+    q1 = q + 1
+    pose = np.empty((1, 27))
+    uv = np.empty((1, 21, 2))
+    J = np.zeros((1, 21, 2, 26))
+    Jc = np.empty((21, 2, 26))
+    cs = np.empty((2, 20))
+    Xk = np.empty((21, 3))
+    W = np.empty((5, 4, 3))
+    dmu = np.empty(20)
+    B = np.empty((20, q + 1))
+    fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
+    for m in range(m_count):
+        for c in range(27):
+            pose[0, c] = X[m, c]
+        if want:
+            for i in range(21):
+                for d in range(2):
+                    for c in range(26):
+                        J[0, i, d, c] = 0.0
+            jacobian(pose, E, L, T, tilted, cam, False, True, uv, J)
+        else:
+            _chain(pose[0], E, L, T, tilted, Xk, W, False, cs)
+            for i in range(21):
+                iz = 1.0 / Xk[i, 2]
+                uv[0, i, 0] = fx * Xk[i, 0] * iz + cx
+                uv[0, i, 1] = fy * Xk[i, 1] * iz + cy
+        cost = 0.0
+        for i in range(21):
+            du = uv[0, i, 0] - z[i, 0]
+            dv = uv[0, i, 1] - z[i, 1]
+            cost += conf[i] * math.log1p((du * du + dv * dv) / s2)
+        for c in range(26):
+            dl = X[m, 27 + q1 + c]
+            cost += 0.5 * P[m, c] * dl * dl
+        for p in range(q):
+            ap = lat[m, 7 + p] * X[m, 28 + p]
+            cost += 0.5 * ap * ap
+        cost_out[m] = cost
+        if not want:
+            continue
+        k = ids[m]
+        for i in range(21):
+            for d in range(2):
+                for c in range(26):
+                    Jc[i, d, c] = J[0, i, d, c]
+        if k > 0:
+            # chain rule: angles = pose_k(mu, a); d/dmu and d/da from the tables
+            mu = X[m, 27]
+            nf1 = n_frames[k] - 1
+            s = min(max(mu, 0.0), 1.0) * nf1
+            j = min(int(s), nf1 - 1)
+            t = s - j
+            r0 = table[k * F + j]
+            r1 = table[k * F + j + 1]
+            inside = 0.0 <= mu <= 1.0
+            for d in range(20):
+                dd0 = r1[d * q1] - r0[d * q1]
+                v = nf1 * dd0 if inside else 0.0
+                for c in range(1, q1):
+                    Dt = r1[d * q1 + c] - r0[d * q1 + c]
+                    B[d, c] = r0[d * q1 + c] + t * Dt
+                    if inside:
+                        v += (nf1 * Dt) * X[m, 27 + c]
+                dmu[d] = v
+            for i in range(21):
+                for dd in range(2):
+                    acc = 0.0
+                    for d in range(20):
+                        acc += J[0, i, dd, 6 + d] * dmu[d]
+                    Jc[i, dd, 6] = acc
+                    for c in range(1, q1):
+                        acc = 0.0
+                        for d in range(20):
+                            acc += J[0, i, dd, 6 + d] * B[d, c]
+                        Jc[i, dd, 6 + c] = acc
+                    for c in range(6 + q1, 26):
+                        Jc[i, dd, c] = 0.0
+        g = g_out[m]
+        Hd = Hdata_out[m]
+        for r in range(26):
+            g[r] = 0.0
+            for c in range(26):
+                Hd[r, c] = 0.0
+        for i in range(21):
+            du = uv[0, i, 0] - z[i, 0]
+            dv = uv[0, i, 1] - z[i, 1]
+            w = 2.0 * conf[i] / (s2 * (1.0 + (du * du + dv * dv) / s2))
+            if w == 0.0:
+                continue
+            for dd in range(2):
+                res = du if dd == 0 else dv
+                row = Jc[i, dd]
+                for r in range(26):
+                    wr = w * row[r]
+                    if wr == 0.0:
+                        continue
+                    g[r] += wr * res
+                    for c in range(r, 26):
+                        Hd[r, c] += wr * row[c]
+        for r in range(26):
+            for c in range(r):
+                Hd[r, c] = Hd[c, r]
+        H = H_out[m]
+        for r in range(26):
+            for c in range(26):
+                H[r, c] = Hd[r, c]
+            H[r, r] += P[m, r] + lat[m, r]
+            D_out[m, r] = Hd[r, r]
+            g[r] += P[m, r] * X[m, 27 + q1 + r]
+        for p in range(q):
+            g[7 + p] += lat[m, 7 + p] * lat[m, 7 + p] * X[m, 28 + p]
