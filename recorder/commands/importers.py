@@ -49,7 +49,7 @@ def _add_joints(sub: argparse._SubParsersAction) -> None:
         help="3D joint-sequence archive (npz + index.csv, DexYCB-grasps layout): one MCAP per sequence",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description=(
-            "Import an archive in the layout of shared/data/dexycb-grasps: an .npz with joints (N,21,3), "
+            "Import an archive in the DexYCB-grasps layout (docs/DATASETS.md): an .npz with joints (N,21,3), "
             "valid (N,), seq_first_frame (S,), seq_frames (S,) and index.csv (seq, subject, side, label column, "
             "...). Invalid frames are dropped, left hands mirrored x -> -x, the hand shape calibrated and every "
             "frame fitted (ground-truth poses = fits, fit_residual stored), 2D keypoints simulated with the "
