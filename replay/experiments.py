@@ -19,7 +19,7 @@ import shlex
 import time
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -171,8 +171,7 @@ def run_experiments(spec: ExperimentsSpec, log: Callable[[str], None] = lambda t
     results = sweep_with_bar(jobs, cache / "runs", workers=spec.jobs, scheduler=spec.scheduler, force=spec.force,
                              desc="experiments")
     sweep_seconds = time.perf_counter() - t_sweep
-    rows = [r.metrics for r in results if r.metrics is not None]
-    rows += [r.smoothed for r in results if r.smoothed is not None]  # smoothed runs: their second row
+    rows = pooled_rows(results)
     failed = [r for r in results if r.metrics is None]
     for r in failed:
         log(f"run failed: {_failure(r)}")
@@ -181,6 +180,19 @@ def run_experiments(spec: ExperimentsSpec, log: Callable[[str], None] = lambda t
                     sweep_seconds=sweep_seconds, runs_ran=ran, failed=[_failure(r) for r in failed])
     report.write(total_seconds=time.perf_counter() - t0)
     return ExperimentsResult(docs / "RESULTS.md", len(results), ran, sweep_seconds)
+
+
+def pooled_rows(results: Sequence[JobResult]) -> list[RunMetrics]:
+    """The rows the report pools: every run's, and each smoothed run's smoothed row.
+
+    A smoothed run's filtered row is left out where the same run without smoothing is among
+    ``results``: the filter does not depend on the smoothing, so it is the same row, and keeping it
+    would weigh the smoothing grid's recordings twice (or five times) in every filtered figure.
+    """
+    plain = {(r.job.group, r.job.spec) for r in results if r.metrics is not None and r.job.spec.smooth is None}
+    rows = [r.metrics for r in results if r.metrics is not None
+            and (r.job.spec.smooth is None or (r.job.group, replace(r.job.spec, smooth=None)) not in plain)]
+    return rows + [r.smoothed for r in results if r.smoothed is not None]
 
 
 def subset(exp: Experiment, section: Mapping[str, Any]) -> list[Path]:
@@ -473,6 +485,8 @@ class Report:
         self.sweep_seconds = sweep_seconds
         self.runs_ran = runs_ran
         self.failed = list(failed)
+        self._judged: str | None = None
+        """The hand shape the targets table being written judges (None: each experiment's first)."""
 
     def _group(self, name: str) -> list[RunMetrics]:
         return [r for r in self.rows if r.info["group"] == name]
@@ -504,8 +518,8 @@ class Report:
             (f"- Trackers: {', '.join(c['trackers'])} ({c['particles']} particles for pf and pf-free); seeds "
             f"{', '.join(map(str, c['seeds']))}; every tracker sees the same occlusion for a seed."),
             (f"- Hand shapes: {', '.join(f'`{x}`' for x in c['shapes'])} (`recording`: the recording's true shape, "
-             "an oracle; `estimate`: from the keypoints, as a user without a measured hand gets it; the first is "
-             "the one the targets are judged on; an experiment may set its own)."),
+             "an oracle; `estimate`: from the keypoints, as a user without a measured hand gets it; the ablation "
+             "and smoothing grids use the first; the targets table is given for each)."),
             (f"- Occlusion specs (tracking/occlusion.py): {', '.join(f'`{o}`' for o in c['occlusions'])}; persistent: "
             f"{', '.join(f'`{o}`' for o in c['persistent'])}."),
             (f"- {n_runs} runs ({self.runs_ran} run by this invocation, the others reused); sweep wall time "
@@ -517,7 +531,7 @@ class Report:
         ]
 
     def _primary_shape(self, group: str) -> str:
-        return next(e for e in self.prepared if e.name == group).shapes(self.config)[0]
+        return self._judged or next(e for e in self.prepared if e.name == group).shapes(self.config)[0]
 
     def _value(self, group: str, tracker: str, occlusions: Sequence[str], metric: str, shape: str | None = None) -> float:
         """Mean over ``occlusions`` of the seed-averaged figure of ``tracker`` in experiment ``group``, with hand
@@ -543,9 +557,25 @@ class Report:
                                   [occlusion]), metric, units=self._units(exp))
 
     def _targets(self) -> list[str]:
-        lines = ["## Figures against the target", "",
-                 "| experiment | target | required | pf | lm | reached |", "|---|---|---|---|---|---|"]
+        """The targets table of each hand shape the file runs (the first as each experiment's own first), then
+        issue 17's shape table."""
         with_truth = [e for e in self.prepared if e.skipped is None and not e.spec.get("free_motion")]
+        lines: list[str] = []
+        for i, shape in enumerate(self.config["shapes"]):
+            self._judged = None if i == 0 else shape
+            lines += self._targets_table(None if i == 0 else shape, with_truth)
+        self._judged = None
+        return lines + self._shape_targets(with_truth)
+
+    def _targets_table(self, shape: str | None, with_truth: Sequence[Experiment]) -> list[str]:
+        title = "## Figures against the target"
+        if shape is not None:
+            title += f", hand shape `{shape}`" + (" (estimated from the keypoints)" if shape == "estimate" else "")
+        lines = [title, ""]
+        if shape is None and len(self.config["shapes"]) > 1:
+            lines += [f"Hand shape `{self.config['shapes'][0]}` (the experiments' first); the same targets with "
+                      "the other shapes follow.", ""]
+        lines += ["| experiment | target | required | pf | lm | reached |", "|---|---|---|---|---|---|"]
         for exp in with_truth:
             for target in exp.spec.get("targets", DEFAULT_TARGETS):
                 occl, metric, kind = target["occlusion"], target["metric"], target["kind"]
@@ -575,7 +605,7 @@ class Report:
                         "(each experiment's targets use its first hand shape): the change pooled over recordings "
                         "and seeds, [its 95 % bootstrap interval over sequences (over "
                         f"{BLOCK_FRAMES}-frame blocks where an experiment has one recording)], ± its standard "
-                        "deviation over seeds."), ""] + self._shape_targets(with_truth)
+                        "deviation over seeds."), ""]
 
     def _per_run(self, group: str, tracker: str, shape: str, metric: str) -> list[float]:
         """The metric of every run without occlusion of ``tracker`` with ``shape`` in ``group`` (all seeds)."""

@@ -144,6 +144,7 @@ frames = "0:20"
     assert replay_main(argv) == 0
     text = (docs / "RESULTS.md").read_text()
     assert "## Hand shape estimated from the keypoints, and lost tracks" in text
+    assert "## Figures against the target, hand shape `recording`" in text  # the targets again, other shape
     assert "| synthetic | lm-free |" in text
     assert "| lm-free | estimate | none |" in text and "| lm-free | recording | none |" in text
     runs = (docs / "results" / "synthetic_runs.csv").read_text().splitlines()
@@ -190,3 +191,20 @@ def test_experiment_jobs_plan_the_main_ablation_and_smoothing_grids(tmp_path: Pa
     assert sorted({(j.spec.tracker, j.spec.smooth) for j in smoothed}) == [("lm", "interval"), ("lm", "lag=5"),
                                                                          ("pf", "interval")]
     assert len(smoothed) == 3 * 4 * 2 and all(j.spec.shape == "estimate" for j in smoothed)
+
+
+def test_a_smoothed_runs_filtered_row_is_pooled_once() -> None:
+    # The filter does not depend on the smoothing: a smoothed run's filtered row equals its unsmoothed twin's,
+    # and pooling both would weigh the smoothing grid's recordings twice in every filtered figure.
+    from handreplay.replay.experiments import pooled_rows
+    from handreplay.replay.sweep import Job, JobResult
+
+    def result(smooth: str | None, seed: int, name: str) -> JobResult:
+        job = grid([DEMO], ["lm"], ["none"], [seed], frames="0:6", smooth=smooth, group="g")[0]
+        return JobResult(Job(job.spec, "g"), Path(name), True, f"{name}-filtered",  # type: ignore[arg-type]
+                         smoothed=f"{name}-smoothed" if smooth else None)  # type: ignore[arg-type]
+
+    results = [result(None, 0, "plain0"), result("interval", 0, "rts0"), result("lag=5", 0, "lag0"),
+               result("interval", 1, "rts1")]  # seed 1 has no unsmoothed twin: its filtered row stays
+    assert pooled_rows(results) == ["plain0-filtered", "rts1-filtered", "rts0-smoothed", "lag0-smoothed",
+                                    "rts1-smoothed"]
