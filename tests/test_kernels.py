@@ -291,3 +291,152 @@ def test_pf_dynamics_matches_numpy() -> None:
     np.testing.assert_allclose(mu_k, ref[1], atol=1e-15)
     np.testing.assert_allclose(rate_k, ref[2], rtol=1e-14)
     np.testing.assert_allclose(a_k, ref[3], atol=1e-15)
+
+
+# --------------------------------------------------------------------------- pose-prior filter
+# The compiled pieces of angle_prior.PoseFilter / VarianceFactor / GaussMarkov.transition and of
+# prior_fusion.PriorFusion against their numpy references, on random SPD matrices. Differences are
+# rounding (LU in another summation order than LAPACK's): ~1e-15 relative, asserted at 1e-11.
+
+
+def _spd(rng: np.random.Generator, d: int, scale: float) -> np.ndarray:
+    B = rng.standard_normal((d, d))
+    return scale * (B @ B.T / d + 0.1 * np.eye(d))
+
+
+def _pose_prior(rng: np.random.Generator):
+    from handreplay.tracking.angle_prior import GaussMarkov, PosePrior
+
+    C = _spd(rng, 20, 0.05)
+    Q = 0.01 * C + _spd(rng, 20, 1e-4)
+    mean = 0.5 * (hm.POSE_LOWER[7:] + hm.POSE_UPPER[7:])
+    return PosePrior(GaussMarkov(mean, C, Q), _spd(rng, 6, 1e-5), _spd(rng, 6, 1e-6))
+
+
+def _close(a, b, tol: float = 1e-11) -> None:
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    assert a.shape == b.shape
+    assert np.abs(a - b).max() <= tol * max(1.0, float(np.abs(b).max()))
+
+
+def test_gauss_markov_transition_matches_numpy() -> None:
+    from handreplay.tracking.angle_prior import GaussMarkov
+
+    rng = np.random.default_rng(20)
+    gm = _pose_prior(rng).angles
+    for _ in range(20):
+        C = _spd(rng, 20, 0.05)
+        (A, S), (Ar, Sr) = gm.transition(C), gm.transition_numpy(C)
+        _close(A, Ar)
+        _close(S, Sr, 1e-13)
+        np.testing.assert_array_equal(S, S.T)
+    # Changes larger than the spread: S has negative eigenvalues, clipped to 0 on both paths.
+    big = GaussMarkov(np.zeros(20), 0.01 * np.eye(20) + 1e-3, np.eye(20))
+    C = _spd(rng, 20, 0.01)
+    (A, S), (Ar, Sr) = big.transition(C), big.transition_numpy(C)
+    assert np.linalg.eigvalsh(Sr).min() > -1e-12
+    _close(A, Ar)
+    _close(S, Sr)
+
+
+def test_effective_parameters_match_numpy() -> None:
+    from handreplay.tracking.angle_prior import VarianceFactor, effective_parameters_numpy
+
+    rng = np.random.default_rng(21)
+    for rows in (60, 20, 0):  # full rank, rank deficient (hidden fingers), no data
+        J = rng.standard_normal((rows, 26))
+        J[:, 10:14] = 0.0
+        H, p = J.T @ J, rng.uniform(0.1, 10.0, 26)
+        vf = VarianceFactor(p)
+        vf.update(H, 1.0, rows + 30)
+        assert abs(vf.p_eff - effective_parameters_numpy(H, p)) < 1e-12 * 26
+    with pytest.raises(np.linalg.LinAlgError):  # singular: as numpy has it
+        VarianceFactor(np.zeros(26)).update(np.zeros((26, 26)), 1.0, 40)
+
+
+@pytest.mark.parametrize("motion", ["fit", "random-walk", "constant-velocity"])
+def test_pose_filter_kernels_match_numpy(motion: str) -> None:
+    """predict / _update / the re-linearisation gate, compiled and numpy, run side by side over frames
+    with changing regimes and data that pin some coordinates and leave others (hidden fingers) free."""
+    from handreplay.tracking.angle_prior import PoseFilter, Regime
+
+    rng = np.random.default_rng(22)
+    prior = _pose_prior(rng)
+    compiled_f, reference = PoseFilter(prior, motion), PoseFilter(prior, motion)
+    pose = hm.neutral_pose()
+    pose[7:] = prior.angles.mean
+    for t in range(12):
+        J = rng.standard_normal((40, 26)) * rng.uniform(1.0, 300.0, 26)
+        J[:, 6 + 4 * (t % 5): 10 + 4 * (t % 5)] = 0.0  # a hidden finger
+        H, g, s2 = J.T @ J, rng.standard_normal(26) * 10.0, float(rng.uniform(0.5, 3.0))
+        fit = hm.apply_increment(pose, 0.05 * rng.standard_normal(26))
+        regime = None if t % 3 == 0 else Regime(prior.angles.mean + 0.1 * rng.standard_normal(20), _spd(rng, 20, 0.05))
+        if t == 0:
+            a, b = compiled_f.start(fit, H, g, s2, regime), reference.start(fit, H, g, s2, regime)
+        else:
+            (p, P, F, v), (pr, Pr, Fr, vr) = compiled_f.predict(regime), reference.predict_numpy(regime)
+            for x, y in ((p, pr), (P, Pr), (F, Fr), (v, vr)):
+                _close(x, y)
+            np.testing.assert_array_equal(P, P.T)
+            for f in (compiled_f, reference):
+                f._regime = regime or prior.angles.regime()
+            a = compiled_f._update(p, P, F, v, fit, H, g, s2)
+            b = reference._update_numpy(pr, Pr, Fr, vr, fit, H, g, s2)
+        for field in ("predicted_pose", "predicted_cov", "pose", "cov", "transition", "predicted_velocity", "velocity"):
+            _close(getattr(a, field), getattr(b, field))
+        assert a.restart == b.restart == (t in (0, 8))  # started, relocated
+        np.testing.assert_array_equal(a.cov, a.cov.T)
+        assert np.all(a.pose[7:] >= hm.POSE_LOWER[7:]) and np.all(a.pose[7:] <= hm.POSE_UPPER[7:])
+        gate = compiled_f.gate_numpy(a.pose, fit, H)
+        assert abs(kernels.filter_gate(a.pose, fit, H, compiled_f._code) - gate) <= 1e-11 * max(1.0, gate)
+        pose = a.pose
+        if t == 7:
+            for f in (compiled_f, reference):
+                f.relocate(fit)
+
+
+def test_pose_filter_singular_update_raises_as_numpy() -> None:
+    from handreplay.tracking.angle_prior import PoseFilter
+
+    f = PoseFilter(_pose_prior(np.random.default_rng(23)), "random-walk")
+    pose = hm.neutral_pose()
+    with pytest.raises(np.linalg.LinAlgError):  # I + P H = 0
+        f._update(pose, -np.eye(26), np.eye(26), np.zeros(6), pose, np.eye(26), np.zeros(26), 1.0)
+
+
+def test_pose_difference_matches_the_scalar_and_batch_references() -> None:
+    from handreplay.tracking import angle_prior as ap
+
+    rng = np.random.default_rng(24)
+    b = _poses(50, seed=25, unit=True)
+    d = 0.5 * rng.standard_normal((50, 26))
+    d[:10, 3:6] *= 1e-11  # below the small-angle threshold
+    a = hm.apply_increment(b, d)
+    a[20:30, 3:7] *= -1.0  # the same rotations, quaternions of the other sign
+    batch = ap.pose_difference(a, b)
+    for i in range(50):
+        one = ap.pose_difference(a[i], b[i])
+        _close(one, ap._pose_difference_1(a[i], b[i]), 1e-14)
+        _close(one, batch[i], 1e-12)
+    _close(batch, d, 1e-9)
+
+
+def test_fusion_mixture_matches_numpy() -> None:
+    from handreplay.replay.priors import load_priors
+    from handreplay.tracking.prior_fusion import PriorFusion
+
+    priors = load_priors(Path(__file__).resolve().parents[1] / "recordings" / "priors.npz")
+    fusion = PriorFusion(priors.pose_prior(), priors.models(), prior_precision=np.ones(26))
+    K = len(fusion.models)
+    rng = np.random.default_rng(26)
+    for trial in range(30):
+        phase = rng.uniform(-0.2, 1.2, K)
+        phase[trial % K] = [0.0, 1.0, 0.5][trial % 3]  # segment ends and clipping
+        w = rng.random(K + 1)
+        w[rng.random(K + 1) < 0.3] = 0.0
+        if not w.any():
+            w[0] = 1.0
+        got, want = fusion._mixture(phase, w), fusion._mixture_numpy(phase, w)
+        _close(got.mean, want.mean, 1e-13)
+        _close(got.cov, want.cov, 1e-13)
+        np.testing.assert_array_equal(got.cov, got.cov.T)

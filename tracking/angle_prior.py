@@ -53,6 +53,12 @@ The update never inverts P-: with M = I + P- H, d = M^-1 P- b and P = M^-1 P-.
 Angles are clipped to the joint limits after each update.
 
 Every step returns what a Rauch-Tung-Striebel backward pass needs (``FilterStep``).
+
+The per-frame algebra (``PoseFilter.predict``, its update and re-linearisation test,
+``GaussMarkov.transition``, ``VarianceFactor.update``, ``pose_difference`` of one pair) runs
+in compiled kernels (``tracking.kernels``): ~60 numpy calls a frame on 20-32-dimensional
+matrices cost more than their arithmetic. The numpy versions (``*_numpy``) stay the
+references; ``tests/test_kernels.py`` compares the two.
 """
 
 from __future__ import annotations
@@ -61,7 +67,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from handreplay.tracking.hand_model import N_FINGER_ANGLES, N_INCREMENT, POSE_LOWER, POSE_UPPER, apply_increment
+from handreplay.tracking.hand_model import (
+    N_FINGER_ANGLES,
+    N_INCREMENT,
+    POSE_LOWER,
+    POSE_UPPER,
+    apply_increment,
+    compiled,
+    kernel_array,
+)
 from handreplay.tracking.rotations import quat_multiply, quat_to_rotvec
 
 N_GLOBAL = 6
@@ -73,6 +87,16 @@ START_GLOBAL_SD = np.array([1.0, 1.0, 1.0, np.pi, np.pi, np.pi])
 
 def _sym(M: np.ndarray) -> np.ndarray:
     return 0.5 * (M + M.T)
+
+
+def _arr(a) -> np.ndarray:
+    """``a`` as the kernels take arrays (``hand_model.kernel_array``: float64, C-contiguous, writable; a copy
+    only where needed), checked in one call: the filter passes some twenty arrays a frame."""
+    if type(a) is np.ndarray and a.dtype == np.float64:
+        flags = a.flags
+        if flags.c_contiguous and flags.writeable:
+            return a
+    return kernel_array(np.asarray(a, dtype=float))
 
 
 def _psd(M: np.ndarray) -> np.ndarray:
@@ -105,6 +129,10 @@ def pose_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The increment d (..., 26) with a = b (+) d: translation and angle differences, rotvec(q_a q_b^-1)."""
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
+    if a.ndim == 1 and b.ndim == 1 and a.shape == b.shape == (7 + N_FINGER_ANGLES,):
+        out = np.empty(N_INCREMENT)  # one pair: compiled (kernels.pose_difference; reference _pose_difference_1)
+        compiled().pose_difference(kernel_array(a), kernel_array(b), out)
+        return out
     if a.ndim == 1 and b.ndim == 1:
         return _pose_difference_1(a, b)
     dq = quat_multiply(a[..., 3:7], b[..., 3:7] * _CONJ)
@@ -113,7 +141,7 @@ def pose_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _pose_difference_1(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``pose_difference`` of one pair, in scalar arithmetic (no array-call overhead per frame)."""
+    """``pose_difference`` of one pair, in scalar arithmetic: the reference of ``kernels.pose_difference``."""
     aw, ax, ay, az = a[3:7]
     bw, bx, by, bz = b[3:7]
     # q_a * conj(q_b)
@@ -175,7 +203,7 @@ class GaussMarkov:
         object.__setattr__(self, "mean", m)
         object.__setattr__(self, "cov", _check_cov("cov", self.cov, d, definite=True))
         object.__setattr__(self, "change_cov", _check_cov("change_cov", self.change_cov, d, definite=False))
-        A, S = self.transition(self.cov)
+        A, S = self.transition_numpy(self.cov)  # numpy: constructing a prior does not import numba
         object.__setattr__(self, "A", A)
         object.__setattr__(self, "S", S)
         object.__setattr__(self, "_regime", Regime(self.mean, self.cov))
@@ -188,6 +216,15 @@ class GaussMarkov:
         """A = I - Q C^-1 / 2 and S = Q - Q C^-1 Q / 4 (clipped to PSD) for the marginal covariance C = ``cov``."""
         if cov is self.cov and hasattr(self, "A"):
             return self.A, self.S  # type: ignore[attr-defined]
+        d = self.dim
+        A, S = np.empty((d, d)), np.empty((d, d))
+        status = compiled().gauss_markov_transition(_arr(cov), _arr(self.change_cov), A, S)
+        if status < 0:  # C singular: the reference raises as numpy does
+            return self.transition_numpy(cov)
+        return A, (S if status > 0 else _psd(S))
+
+    def transition_numpy(self, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``transition`` in numpy (the reference of ``kernels.gauss_markov_transition``)."""
         Q = self.change_cov
         QCi = np.linalg.solve(cov, Q).T  # (C^-1 Q)^T = Q C^-1 for symmetric C, Q
         return np.eye(self.dim) - 0.5 * QCi, _psd(Q - 0.25 * QCi @ Q)
@@ -238,13 +275,21 @@ class VarianceFactor:
 
     def update(self, H: np.ndarray, rr: float, n: int) -> float:
         """Add one frame (data information H of the fit, |r*|^2, n residuals); return s^2."""
-        p_eff = float(np.trace(np.linalg.solve(H + np.diag(self.prior_precision), H)))
+        p_eff = float(compiled().effective_parameters(_arr(H), _arr(self.prior_precision)))
+        if not np.isfinite(p_eff):  # singular or not finite: as the reference has it (numpy raises or gives nan)
+            p_eff = effective_parameters_numpy(H, self.prior_precision)
         self.p_eff = p_eff
         dof = n - p_eff
         if dof > 0:
             self._rr += float(rr)
             self._dof += dof
         return self.value
+
+
+def effective_parameters_numpy(H: np.ndarray, prior_precision: np.ndarray) -> float:
+    """p_eff = tr(H (H + P0)^-1) of ``VarianceFactor`` in numpy (the reference of ``kernels.effective_parameters``)."""
+    H = np.asarray(H, dtype=float)
+    return float(np.trace(np.linalg.solve(H + np.diag(np.asarray(prior_precision, dtype=float)), H)))
 
 
 @dataclass(frozen=True)
@@ -287,6 +332,11 @@ class PoseFilter:
         n = {"fit": N_FINGER_ANGLES, "random-walk": N_INCREMENT, "constant-velocity": N_INCREMENT + N_GLOBAL}[motion]
         self.n = n
         self._pose: np.ndarray | None = None
+        # The compiled kernels' view of the constants: motion code, limits, the global pose's covariance.
+        self._code = MOTIONS.index(motion)
+        self._limits = (_arr(self.lower), _arr(self.upper))
+        self._global_cov = _arr({"fit": np.zeros((N_GLOBAL, N_GLOBAL)), "random-walk": prior.global_change_cov,
+                                 "constant-velocity": prior.global_accel_cov}[motion])
 
     @property
     def _angles(self) -> slice:
@@ -334,10 +384,8 @@ class PoseFilter:
         step = self._update(pose, P, F, v, fit_pose, H, g, s2)
         at, Ha = fit_pose, np.asarray(H, dtype=float)
         for _ in range(iterations):
-            d = pose_difference(step.pose, at)
-            if self.motion == "fit":
-                d[:N_GLOBAL] = 0.0
-            if float(d @ Ha @ d) / s2 <= tolerance:
+            # d^T H d / s2 of d = posterior (-) linearisation point (global part 0 under "fit"): see gate_numpy
+            if float(compiled().filter_gate(step.pose, _arr(at), _arr(Ha), self._code)) / s2 <= tolerance:
                 break
             at = step.pose
             Ha, gi = linearize(at)
@@ -345,11 +393,24 @@ class PoseFilter:
         return step
 
     def predict(self, regime: Regime | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Predicted nominal pose, error covariance, transition Jacobian F_t and velocity; the state is unchanged."""
+        """Predicted nominal pose, error covariance, transition Jacobian F_t and velocity; the state is unchanged.
+
+        Compiled (``kernels.filter_predict``); ``predict_numpy`` is the reference."""
         if self._pose is None:
             raise RuntimeError("call start() before step()")
         regime = regime or self.prior.angles.regime()
         A, S = self.prior.angles.transition(regime.cov)
+        pose, P, F = np.empty(7 + N_FINGER_ANGLES), np.empty((self.n, self.n)), np.empty((self.n, self.n))
+        compiled().filter_predict(_arr(self._pose), _arr(self._cov), _arr(self._velocity), _arr(A), _arr(S),
+                                  _arr(regime.mean), _arr(self._regime.mean), self._global_cov, self._code, pose, P, F)
+        return pose, P, F, self._velocity.copy()
+
+    def predict_numpy(self, regime: Regime | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``predict`` in numpy (the reference of ``kernels.filter_predict``)."""
+        if self._pose is None:
+            raise RuntimeError("call start() before step()")
+        regime = regime or self.prior.angles.regime()
+        A, S = self.prior.angles.transition_numpy(regime.cov)
         theta = self._pose[7:]
         delta = np.zeros(N_INCREMENT)
         delta[N_GLOBAL:] = regime.mean + A @ (theta - self._regime.mean) - theta
@@ -369,6 +430,26 @@ class PoseFilter:
 
     def _update(self, pose: np.ndarray, P: np.ndarray, F: np.ndarray, v: np.ndarray, fit_pose: np.ndarray,
                 H: np.ndarray, g: np.ndarray, s2: float) -> FilterStep:
+        """The update (module docstring), compiled (``kernels.filter_update``); ``_update_numpy`` is the reference."""
+        out, cov, velocity = np.empty(7 + N_FINGER_ANGLES), np.empty((self.n, self.n)), np.empty(N_GLOBAL)
+        pose, P = _arr(pose), _arr(P)
+        if not compiled().filter_update(pose, P, _arr(fit_pose), _arr(H), _arr(g), float(s2), self._code,
+                                        *self._limits, _arr(v), out, cov, velocity):
+            return self._update_numpy(pose, P, F, v, fit_pose, H, g, s2)  # I + P H singular: numpy raises
+        self._pose, self._cov, self._velocity = out, cov, velocity
+        restart, self._relocated = self._relocated, False
+        return FilterStep(pose, P, out.copy(), cov, F, v, velocity.copy(), restart)
+
+    def gate_numpy(self, pose: np.ndarray, at: np.ndarray, H: np.ndarray) -> float:
+        """d^T H d of d = pose (-) at (global part 0 under "fit"): the reference of ``kernels.filter_gate``."""
+        d = pose_difference(pose, at)
+        if self.motion == "fit":
+            d[:N_GLOBAL] = 0.0
+        return float(d @ np.asarray(H, dtype=float) @ d)
+
+    def _update_numpy(self, pose: np.ndarray, P: np.ndarray, F: np.ndarray, v: np.ndarray, fit_pose: np.ndarray,
+                      H: np.ndarray, g: np.ndarray, s2: float) -> FilterStep:
+        """``_update`` in numpy (the reference of ``kernels.filter_update``)."""
         e = pose_difference(fit_pose, pose)
         if self.motion == "fit":
             e[:N_GLOBAL] = 0.0  # the data term is conditioned on the fit's global pose

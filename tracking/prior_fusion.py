@@ -27,12 +27,13 @@ and the switching evidence is the trackers' own, so the prior changes the estima
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 
 import numpy as np
 
 from handreplay.tracking.angle_prior import FilterStep, PoseFilter, PosePrior, Regime, VarianceFactor, mixture_of
-from handreplay.tracking.hand_model import N_FINGER_ANGLES
+from handreplay.tracking.hand_model import N_FINGER_ANGLES, compiled, kernel_array
 from handreplay.tracking.motion_model import MotionModel
 from handreplay.tracking.tracker import MODEL_FREE
 
@@ -62,8 +63,8 @@ class _ActionTables:
         for k, m in enumerate(ms):
             self.mean[k, : m.n_frames] = m.mean
             self.E[k, : m.n_frames, :, : m.n_components] = np.moveaxis(m.eigenposes, 0, -1)
-        self.n_frames = np.array([m.n_frames for m in ms])
-        self.sigma2 = np.array([m.sigma2 for m in ms])
+        self.n_frames = np.array([m.n_frames for m in ms], dtype=np.int64)
+        self.sigma2 = np.array([m.sigma2 for m in ms], dtype=float)
         self.rows = np.arange(len(ms))
 
     def marginals(self, phases: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -98,6 +99,9 @@ class PriorFusion:
         self.iterations = int(iterations)
         self.filter = PoseFilter(prior, motion)
         self._tables = _ActionTables(self.models) if self.models else None
+        self._names = list(self.models)
+        pooled = prior.angles.regime()
+        self._pooled = tuple(kernel_array(np.asarray(a, dtype=float)) for a in (pooled.mean, pooled.cov))
         self._precision = np.asarray(prior_precision, dtype=float)
         self.reset()
 
@@ -125,16 +129,34 @@ class PriorFusion:
             return action_regime(self.models[decided], phases[decided])
         if posterior is None:
             return None
-        names = list(self.models)
-        phase = np.array([phases.get(name, np.nan) for name in names], dtype=float)
-        w = np.array([float(posterior.get(MODEL_FREE, 0.0))] + [float(posterior.get(n, 0.0)) for n in names])
-        w[1:] = np.where(np.isfinite(phase) & (w[1:] >= MIN_WEIGHT * w.sum()), w[1:], 0.0)
-        if w.sum() <= 0.0:
+        # In Python floats: a handful of numbers, where numpy's per-call overhead would cost more.
+        phase = [float(phases.get(name, math.nan)) for name in self._names]
+        w = [float(posterior.get(MODEL_FREE, 0.0))] + [float(posterior.get(n, 0.0)) for n in self._names]
+        floor = MIN_WEIGHT * sum(w)
+        for k, p in enumerate(phase, start=1):
+            if not (math.isfinite(p) and w[k] >= floor):
+                w[k] = 0.0
+        if sum(w) <= 0.0:
             return None
-        if not np.any(w[1:]):
+        if not any(w[1:]):
             return None  # the pooled prior itself (its transition is computed once)
+        # (non-finite phases carry weight 0: their components are never evaluated)
+        return self._mixture(np.array([p if math.isfinite(p) else 0.0 for p in phase]), np.array(w))
+
+    def _mixture(self, phase: np.ndarray, w: np.ndarray) -> Regime:
+        """The mixture of the pooled prior (weight w[0]) and the actions' marginals at ``phase`` (weights w[1:]),
+        compiled (``kernels.mixture_regime``); ``_mixture_numpy`` is the reference."""
         assert self._tables is not None
-        means, covs = self._tables.marginals(np.nan_to_num(phase))
+        t = self._tables
+        mean, cov = np.empty(N_FINGER_ANGLES), np.empty((N_FINGER_ANGLES, N_FINGER_ANGLES))
+        compiled().mixture_regime(t.mean, t.E, t.n_frames, t.sigma2, kernel_array(np.asarray(phase, dtype=float)),
+                                  kernel_array(np.asarray(w, dtype=float)), *self._pooled, mean, cov)
+        return Regime(mean, cov)
+
+    def _mixture_numpy(self, phase: np.ndarray, w: np.ndarray) -> Regime:
+        """``_mixture`` in numpy (the reference of ``kernels.mixture_regime``)."""
+        assert self._tables is not None
+        means, covs = self._tables.marginals(phase)
         pooled = self.prior.angles.regime()
         return mixture_of(np.vstack([pooled.mean[None], means]), np.concatenate([pooled.cov[None], covs]), w)
 
