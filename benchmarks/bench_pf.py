@@ -180,7 +180,8 @@ def main(argv: list[str] | None = None) -> int:
     models = priors.models()
     args.pose_prior = priors.pose_prior()
     overrides.setdefault("pose_prior", args.pose_prior)
-    print(f"{args.particles} particles, heap tuning {'on' if tuned else 'off'}, {_load()}, settings {overrides}")
+    shown = {k: ("the priors' pose prior" if k == "pose_prior" else v) for k, v in overrides.items()}  # not its arrays
+    print(f"{args.particles} particles, heap tuning {'on' if tuned else 'off'}, {_load()}, settings {shown}")
     if args.accuracy:
         _accuracy(args, models, overrides)
         return 0
