@@ -33,6 +33,7 @@ import rerun.blueprint.components as rrbc
 from handreplay.recorder.atomic import atomic_path
 from handreplay.recorder.signals import exit_hard_after_main
 from handreplay.recorder.mcap_reader import Frame
+from handreplay.replay import colors
 from handreplay.schemas import KEYPOINT_NAMES, SKELETON_EDGES
 from handreplay.tracking.camera import Camera
 
@@ -42,12 +43,12 @@ BLOCK_FRAMES = 256
 
 # The knuckle line closes the palm in the drawing; the bones themselves are the contract's.
 SKELETON = SKELETON_EDGES + ((5, 9), (9, 13), (13, 17))
-CLASS_OBSERVED, CLASS_ESTIMATE, CLASS_TRUTH, CLASS_RUN_A, CLASS_RUN_B = 0, 1, 2, 3, 4
+CLASS_OBSERVED, CLASS_ESTIMATE, CLASS_TRUTH, CLASS_RUN_A, CLASS_RUN_B, CLASS_SMOOTHED = 0, 1, 2, 3, 4, 5
 """Annotation classes: the same skeleton, a bone colour each (observed green, estimate blue, ground truth
-yellow; ``replay diff``'s two runs blue and orange)."""
+yellow; ``replay diff``'s two runs blue and orange; a run's smoothed estimate magenta, ``colors.SMOOTHED``)."""
 _CLASS_STYLE = {CLASS_OBSERVED: ("observed", (60, 200, 90)), CLASS_ESTIMATE: ("estimate", (60, 140, 255)),
                 CLASS_TRUTH: ("ground truth", (255, 215, 0)), CLASS_RUN_A: ("run A", (31, 119, 180)),
-                CLASS_RUN_B: ("run B", (255, 127, 14))}
+                CLASS_RUN_B: ("run B", (255, 127, 14)), CLASS_SMOOTHED: ("smoothed", colors.SMOOTHED)}
 
 
 TEXT_LOG_COLUMNS = rrba.TextLogColumns(text_log_columns=[

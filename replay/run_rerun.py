@@ -48,6 +48,7 @@ from handreplay.replay.rerun_log import (
     CLASS_ESTIMATE,
     CLASS_RUN_A,
     CLASS_RUN_B,
+    CLASS_SMOOTHED,
     CLASS_TRUTH,
     SPATIAL_3D_CONTENTS,
     TEXT_LOG_COLUMNS,
@@ -290,7 +291,7 @@ class RerunRunLogger:
         n = len(block)
         times = timeline_columns(np.array([b.frame for b in block], dtype=np.int64),
                                  np.array([(b.timestamp_ns - t0) * 1e-9 for b in block]))
-        ids, classes = np.tile(np.arange(21), n), np.full(21 * n, CLASS_ESTIMATE, dtype=np.uint16)
+        ids, classes = np.tile(np.arange(21), n), np.full(21 * n, CLASS_SMOOTHED, dtype=np.uint16)  # magenta bones
         self.stream.send_columns("world/camera/smoothed", indexes=times, columns=rr.Points2D.columns(
             positions=np.stack([b.keypoints for b in block]).reshape(-1, 2), keypoint_ids=ids, class_ids=classes,
             colors=np.tile(_SMOOTHED_COLOR, (21 * n, 1)), radii=np.full(21 * n, 2.0, dtype=np.float32)
