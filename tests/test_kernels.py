@@ -440,3 +440,35 @@ def test_fusion_mixture_matches_numpy() -> None:
         _close(got.mean, want.mean, 1e-13)
         _close(got.cov, want.cov, 1e-13)
         np.testing.assert_array_equal(got.cov, got.cov.T)
+
+
+@pytest.mark.parametrize("tilted", [False, True])
+def test_pf_refine_matches_numpy(tilted: bool) -> None:
+    """``ParticleFilter._refine`` (kernels.pf_refine, pf_refine_terms) against ``refine_numpy`` (the LM core)."""
+    from handreplay.tracking.particle_filter import ParticleFilter, refine_numpy
+
+    shape = _shape(tilted)
+    rng = np.random.default_rng(27)
+    truth = random_poses(6, seed=28, unit=True)
+    for trial, (iterations, m) in enumerate([(3, 2), (3, 1), (1, 3), (0, 2), (5, 2), (3, 2)]):
+        uv = hm.project_keypoints(truth[trial], CAMERA, shape) + rng.normal(scale=2.0, size=(21, 2))
+        conf = rng.uniform(0.2, 1.0, 21)
+        conf[rng.random(21) < 0.3] = 0.0  # hidden keypoints
+        obs = Observation(keypoints=uv, confidence=conf)
+        vis = np.flatnonzero(obs.visible)
+        scale = np.repeat(conf[vis] ** 1.5 / 3.0, 2)
+        z = uv[vis].ravel()
+        P0 = rng.uniform(0.1, 50.0, 26)
+        starts = hm.apply_increment(np.broadcast_to(truth[trial], (m, 27)), 0.1 * rng.standard_normal((m, 26)))
+        if trial == 5:
+            starts[:, 7:] = hm.POSE_UPPER[7:] + 0.2  # beyond the limits: the steps clip
+        pf = ParticleFilter(CAMERA, shape, None, np.random.default_rng(0), filter_refine=iterations)
+        got = pf._refine(starts, vis, scale, z, P0)
+        x, cost, g, H, rr = refine_numpy(starts, CAMERA, shape, vis, scale, z, P0, iterations)
+        for i, (c, xi, Hi, gi, r) in enumerate(got):  # seen: 7e-15, 2e-14, 8e-12, 5e-15, 5e-14 (relative)
+            _close(xi, x[i], 1e-13)
+            _close(c, cost[i], 1e-12)
+            _close(gi, g[i], 1e-10)  # near the optimum g = J^T r is a sum of terms that cancel
+            _close(Hi, H[i], 1e-13)
+            _close(r, rr[i], 1e-12)
+            np.testing.assert_array_equal(Hi, Hi.T)

@@ -23,6 +23,8 @@ local increment or raw quaternion)    ``hand_model.projected_jacobian[_local]_nu
 ``gauss_markov_transition``           ``angle_prior.GaussMarkov.transition_numpy``
 ``effective_parameters``              ``angle_prior.effective_parameters_numpy`` (``VarianceFactor``)
 ``pose_difference``                   ``angle_prior._pose_difference_1`` (one pair)
+``pf_refine_terms``, ``pf_refine``    ``particle_filter.refine_numpy`` (the refinement for the pose prior: its
+                                      objective, and its Gauss-Newton solve by ``levenberg_marquardt``)
 ``mixture_regime``                    ``prior_fusion.PriorFusion._mixture_numpy`` (``_ActionTables.marginals``
                                       and ``angle_prior.mixture_of``)
 ====================================  ===================================================
@@ -800,6 +802,27 @@ def action_fit_terms(x, ids, table, n_frames, F, G0, b0, c0, theta0, dg0, w_g, w
 
 
 @_jit
+def _pixels_of(x, E, L, T, tilted, cam, want, pose, uv, J, Xk, W, cs):
+    """Pixels uv (1, 21, 2) of one pose x (27,) and, with ``want``, their Jacobian J (1, 21, 2, 26) in the local
+    increment (pose (1, 27), Xk (21, 3), W, cs: scratch)."""
+    for c in range(27):
+        pose[0, c] = x[c]
+    if want:
+        for i in range(21):
+            for d in range(2):
+                for c in range(26):
+                    J[0, i, d, c] = 0.0
+        jacobian(pose, E, L, T, tilted, cam, False, True, uv, J)
+    else:
+        _chain(pose[0], E, L, T, tilted, Xk, W, False, cs)
+        fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
+        for i in range(21):
+            iz = 1.0 / Xk[i, 2]
+            uv[0, i, 0] = fx * Xk[i, 0] * iz + cx
+            uv[0, i, 1] = fy * Xk[i, 1] * iz + cy
+
+
+@_jit
 def pf_shift_terms(X, ids, q, E, L, T, tilted, cam, z, conf, s2, table, n_frames, F, P, lat, want, cost_out, g_out,
                    H_out, D_out, Hdata_out):
     """The particle filter's mean-shift objective (``ParticleFilter._gauss_newton``) for problems X (m, 27 + 1 + q + 26):
@@ -823,22 +846,8 @@ def pf_shift_terms(X, ids, q, E, L, T, tilted, cam, z, conf, s2, table, n_frames
     W = np.empty((5, 4, 3))
     dmu = np.empty(20)
     B = np.empty((20, q + 1))
-    fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
     for m in range(m_count):
-        for c in range(27):
-            pose[0, c] = X[m, c]
-        if want:
-            for i in range(21):
-                for d in range(2):
-                    for c in range(26):
-                        J[0, i, d, c] = 0.0
-            jacobian(pose, E, L, T, tilted, cam, False, True, uv, J)
-        else:
-            _chain(pose[0], E, L, T, tilted, Xk, W, False, cs)
-            for i in range(21):
-                iz = 1.0 / Xk[i, 2]
-                uv[0, i, 0] = fx * Xk[i, 0] * iz + cx
-                uv[0, i, 1] = fy * Xk[i, 1] * iz + cy
+        _pixels_of(X[m], E, L, T, tilted, cam, want, pose, uv, J, Xk, W, cs)
         cost = 0.0
         for i in range(21):
             du = uv[0, i, 0] - z[i, 0]
@@ -924,6 +933,133 @@ def pf_shift_terms(X, ids, q, E, L, T, tilted, cam, z, conf, s2, table, n_frames
             g[r] += P[m, r] * X[m, 27 + q1 + r]
         for p in range(q):
             g[7 + p] += lat[m, 7 + p] * lat[m, 7 + p] * X[m, 28 + p]
+
+
+@_jit
+def pf_refine_terms(x, starts, rows, E, L, T, tilted, cam, vis, scale, z, P0, want, cost_out, g_out, H_out, rr_out):
+    """The objective of the particle filter's refinement for the pose prior (``ParticleFilter._refine``) at poses
+    x (m, 27), problem i held to its start ``starts[rows[i]]``: 1/2 |r|^2 + 1/2 d^T P0 d, d = x (-) start
+    (``pose_difference``), r = scale (u_vis(x) - z) the weighted residuals (2 v,) of the visible keypoints
+    ``vis`` (v,); rr_out the |r|^2 (m,). With ``want``, its gradient J^T r + P0 d (m, 26) and Gauss-Newton
+    Hessian J^T J + diag(P0) (m, 26, 26), J the weighted residuals' Jacobian in the local increment
+    (P0 = 0 gives the data terms alone). Reference: the objective of ``particle_filter.refine_numpy``.
+    """
+    n_vis = vis.shape[0]
+    pose = np.empty((1, 27))
+    uv = np.empty((1, 21, 2))
+    J = np.zeros((1, 21, 2, 26))
+    Jk = np.empty((2 * n_vis, 26))
+    r = np.empty(2 * n_vis)
+    d = np.empty(26)
+    cs = np.empty((2, 20))
+    Xk = np.empty((21, 3))
+    W = np.empty((5, 4, 3))
+    for m in range(x.shape[0]):
+        _pixels_of(x[m], E, L, T, tilted, cam, want, pose, uv, J, Xk, W, cs)
+        rr = 0.0
+        for j in range(n_vis):
+            for dd in range(2):
+                k = 2 * j + dd
+                r[k] = scale[k] * (uv[0, vis[j], dd] - z[k])
+                rr += r[k] * r[k]
+        pose_difference(x[m], starts[rows[m]], d)
+        prior = 0.0
+        for c in range(26):
+            prior += P0[c] * d[c] * d[c]
+        rr_out[m] = rr
+        cost_out[m] = 0.5 * rr + 0.5 * prior
+        if not want:
+            continue
+        for j in range(n_vis):
+            for dd in range(2):
+                k = 2 * j + dd
+                for c in range(26):
+                    Jk[k, c] = scale[k] * J[0, vis[j], dd, c]
+        g = g_out[m]
+        H = H_out[m]
+        g[:] = 0.0
+        H[:, :] = 0.0
+        # Row by row (each sum in the order of the rows; vectorises over b): a keypoint's row depends on
+        # the global pose and its finger's angles only, so most products are zero and skipped.
+        for k in range(2 * n_vis):
+            row = Jk[k]
+            rk = r[k]
+            for a in range(26):
+                ja = row[a]
+                if ja == 0.0:
+                    continue
+                g[a] += ja * rk
+                Ha = H[a]
+                for b in range(a, 26):
+                    Ha[b] += ja * row[b]
+        for a in range(26):
+            for b in range(a + 1, 26):
+                H[b, a] = H[a, b]
+            g[a] += P0[a] * d[a]
+            H[a, a] += P0[a]
+
+
+@_jit
+def pf_refine(starts, iterations, E, L, T, tilted, cam, vis, scale, z, P0, lower, upper, damping, shift, x_out,
+              cost_out, g_out, H_out, rr_out):
+    """``ParticleFilter._refine``: per start (m, 27), the best iterate x_out (m, 27) and its objective cost_out (m,) of
+    ``iterations`` Gauss-Newton steps on ``pf_refine_terms`` (held to the start), as ``levenberg_marquardt`` takes
+    them in its Gauss-Newton mode: (H + ``damping`` (diag(H) + ``shift``)) delta = -g, x = x (+) delta with the
+    angles clipped to [lower, upper] (20,), every step taken, the start counting as an iterate, a problem done
+    when a step leaves its objective exactly unchanged (ftol 0). g_out (m, 26), H_out (m, 26, 26), rr_out (m,):
+    the data terms J^T r, J^T J and |r|^2 at x_out. Reference: ``particle_filter.refine_numpy``.
+    """
+    x = np.empty((1, 27))
+    trial = np.empty((1, 27))
+    best = np.empty((1, 27))
+    row = np.zeros(1, dtype=np.int64)
+    c1 = np.empty(1)
+    r1 = np.empty(1)
+    g1 = np.empty((1, 26))
+    H1 = np.empty((1, 26, 26))
+    mu = np.full(1, damping)
+    free = np.ones((1, 26), dtype=np.bool_)
+    sc = np.empty((1, 26))
+    delta = np.empty((1, 26))
+    none = np.zeros(26)
+    for s in range(starts.shape[0]):
+        row[0] = s
+        for c in range(27):
+            x[0, c] = starts[s, c]
+            best[0, c] = starts[s, c]
+        pf_refine_terms(x, starts, row, E, L, T, tilted, cam, vis, scale, z, P0, False, c1, g1, H1, r1)
+        f = c1[0]
+        best_f = f
+        for _ in range(iterations):
+            pf_refine_terms(x, starts, row, E, L, T, tilted, cam, vis, scale, z, P0, True, c1, g1, H1, r1)
+            for i in range(26):
+                sc[0, i] = H1[0, i, i] + shift
+            damped_step(H1, g1, mu, free, sc, delta)
+            apply_increment(x, delta, trial)
+            for i in range(20):
+                trial[0, 7 + i] = min(max(trial[0, 7 + i], lower[i]), upper[i])
+            pf_refine_terms(trial, starts, row, E, L, T, tilted, cam, vis, scale, z, P0, False, c1, g1, H1, r1)
+            ft = c1[0]
+            gain = f - ft
+            for c in range(27):
+                x[0, c] = trial[0, c]
+            f = ft
+            if ft < best_f:
+                for c in range(27):
+                    best[0, c] = trial[0, c]
+                best_f = ft
+            if gain == 0.0:  # levenberg_marquardt's freeze at ftol 0
+                break
+        for c in range(27):
+            x_out[s, c] = best[0, c]
+        cost_out[s] = best_f
+        row[0] = 0
+        pf_refine_terms(best, best, row, E, L, T, tilted, cam, vis, scale, z, none, True, c1, g1, H1, r1)
+        rr_out[s] = r1[0]
+        for i in range(26):
+            g_out[s, i] = g1[0, i]
+            for j in range(26):
+                H_out[s, i, j] = H1[0, i, j]
 
 
 # --------------------------------------------------------------------------- pose-prior filter

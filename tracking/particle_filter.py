@@ -75,6 +75,7 @@ from handreplay.tracking.hand_model import (
     camera_array,
     compiled,
     forward_kinematics,
+    kernel_array,
     project_keypoints,
     projected_jacobian_local,
 )
@@ -101,6 +102,8 @@ _GAUSS_NEWTON = Damping(initial=_GN_DAMPING, decrease=1.0, increase=1.0, shift=0
 """The mean shift's and the filter's Gauss-Newton: (H + 1e-3 diag(H)) delta = -g, every step taken."""
 _DIAG = np.arange(N_INCREMENT)
 _CONJ = np.array([1.0, -1.0, -1.0, -1.0])
+_NO_PRIOR = np.zeros(N_INCREMENT)
+_ROW0 = np.zeros(1, dtype=np.int64)
 _RESTART_PHASE = 0.1
 
 PF_SWITCHING = SwitchingSettings(temperature=1.0, enter_threshold=0.6, min_frames=1)
@@ -734,69 +737,52 @@ class ParticleFilter:
         scale = np.repeat(observation.confidence[vis] ** 1.5 / self.sigma_px, 2)
         z = observation.keypoints[vis].ravel()
         P0 = self.shift_regularisation * self._P[0]
+        kin, cam = self.shape._kin, camera_array(self.camera)
 
-        def linearize_all(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-            """H = J^T J (m, 26, 26), g = J^T r (m, 26) and |r|^2 (m,) of the weighted keypoint rows at poses (m, 27)."""
-            uv, J = projected_jacobian_local(x, self.camera, self.shape)
-            Jk = scale[None, :, None] * J[:, vis].reshape(len(x), -1, N_INCREMENT)
-            r = scale * (uv[:, vis].reshape(len(x), -1) - z)
-            return np.matmul(Jk.transpose(0, 2, 1), Jk), np.einsum("mri,mr->mi", Jk, r), np.einsum("mr,mr->m", r, r)
-
-        def squared(x: np.ndarray) -> np.ndarray:
-            r = scale * (project_keypoints(x, self.camera, self.shape)[:, vis].reshape(len(x), -1) - z)
-            return np.einsum("mr,mr->m", r, r)
-
-        def linearize(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-            H, g, rr = linearize_all(x[None])
-            return H[0], g[0], float(rr[0])
+        def linearize(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            """The data's H = J^T J (26, 26) and g = J^T r (26,) at a pose (27,) (``kernels.pf_refine_terms``)."""
+            x = kernel_array(x)[None]
+            cost, rr, g, H = np.empty(1), np.empty(1), np.empty((1, N_INCREMENT)), np.empty((1, N_INCREMENT, N_INCREMENT))
+            compiled().pf_refine_terms(x, x, _ROW0, kin.E, kin.L, kin.T, kin.has_tilt, cam, vis, scale, z, _NO_PRIOR,
+                                       True, cost, g, H, rr)
+            return H[0], g[0]
 
         starts = [pose]
         if self._prior.started:
             starts.append(self._prior.filter.predict(None)[0])
-        fits = self._refine(np.array(starts), linearize_all, squared, P0)
+        fits = self._refine(np.array(starts), vis, scale, z, P0)
         best = min(fits, key=lambda f: f[4])
         # A finger in a wrong basin (a flexion flip) misses its keypoints by far: restart it from
         # the middle of its range, as lm's free fit does, and keep the lower keypoint cost.
         uv = project_keypoints(best[1], self.camera, self.shape)[vis]
         err = np.linalg.norm(uv - observation.keypoints[vis], axis=1)
         far = vis[(err > self.restart_px) & (vis > 0)]
-        bad = np.unique((far - 1) // 4)
-        if bad.size:
+        if far.size:
+            bad = np.unique((far - 1) // 4)
             x0 = best[1].copy()
             idx = (4 * bad[:, None] + np.arange(4)).ravel()
             x0[7 + idx] = 0.5 * (_ANGLE_LO[idx] + _ANGLE_HI[idx])
-            (retry,) = self._refine(x0[None], linearize_all, squared, P0)
+            (retry,) = self._refine(x0[None], vis, scale, z, P0)
             if retry[4] < best[4]:
                 best = retry
         _, x, H, g, rr = best
         return self._prior.step(x, H, g, rr, scale.size, decided=decision.model, posterior=decision.posterior,
-                                phases=phases, linearize=lambda y: linearize(y)[:2])
+                                phases=phases, linearize=linearize)
 
-    def _refine(self, starts: np.ndarray, linearize_all, squared, P0: np.ndarray) -> list[tuple]:
+    def _refine(self, starts: np.ndarray, vis: np.ndarray, scale: np.ndarray, z: np.ndarray,
+                P0: np.ndarray) -> list[tuple]:
         """Per start (m, 27): (cost, pose, H, g, |r|^2) of the best of ``filter_refine`` damped Gauss-Newton
-        steps on 1/2 |r|^2 + 1/2 d^T P0 d (d: the increment from the start), all starts in one solve."""
-
-        def prior(x: np.ndarray, rows: np.ndarray) -> np.ndarray:
-            return np.array([pose_difference(x[i], starts[r]) for i, r in enumerate(rows)])
-
-        def cost(x: np.ndarray, rows: np.ndarray) -> np.ndarray:
-            d = prior(x, rows)
-            return 0.5 * squared(x) + 0.5 * np.sum(P0 * d * d, axis=1)
-
-        def model(x: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            H, g, _ = linearize_all(x)
-            H[:, _DIAG, _DIAG] += P0
-            return g + P0 * prior(x, rows), H
-
-        def step(x: np.ndarray, delta: np.ndarray, rows: np.ndarray) -> np.ndarray:
-            out = apply_increment(x, delta)
-            out[:, 7:] = np.clip(out[:, 7:], _ANGLE_LO, _ANGLE_HI)
-            return out
-
-        sol = levenberg_marquardt(starts, cost, model, step, damping=_GAUSS_NEWTON, max_iterations=self.filter_refine,
-                                  monotone=False)
-        H, g, rr = linearize_all(sol.x)
-        return [(float(c), x, Hi, gi, float(r)) for c, x, Hi, gi, r in zip(sol.cost, sol.x, H, g, rr)]
+        steps on 1/2 |r|^2 + 1/2 d^T P0 d (d: the increment from the start; r = scale (u_vis - z) the
+        weighted residuals of the visible keypoints ``vis``), each start on its own; H, g the data terms
+        (J^T J, J^T r) at that pose. Compiled (``kernels.pf_refine``); ``refine_numpy`` is the reference."""
+        kin = self.shape._kin
+        m = len(starts)
+        x, cost, g, H, rr = (np.empty((m, N_POSE)), np.empty(m), np.empty((m, N_INCREMENT)),
+                             np.empty((m, N_INCREMENT, N_INCREMENT)), np.empty(m))
+        compiled().pf_refine(kernel_array(starts), self.filter_refine, kin.E, kin.L, kin.T, kin.has_tilt,
+                             camera_array(self.camera), vis, scale, z, P0, _ANGLE_LO, _ANGLE_HI, _GAUSS_NEWTON.initial,
+                             _GAUSS_NEWTON.shift, x, cost, g, H, rr)
+        return [(float(c), xi, Hi, gi, float(r)) for c, xi, Hi, gi, r in zip(cost, x, H, g, rr)]
 
     def _resample(self, wn: np.ndarray, logmass: np.ndarray) -> None:
         """Systematic resampling within each model; every model with particles keeps ``model_floor`` N.
@@ -821,6 +807,45 @@ class ParticleFilter:
         self._rate = self._rate[parents]
         self._a = self._a[parents]
         self._parents = parents
+
+
+def refine_numpy(starts: np.ndarray, camera: Camera, shape: HandShape, vis: np.ndarray, scale: np.ndarray,
+                 z: np.ndarray, P0: np.ndarray, iterations: int) -> tuple[np.ndarray, ...]:
+    """numpy reference of ``ParticleFilter._refine`` (``kernels.pf_refine``): the best iterates (m, 27), their
+    objectives (m,), and the data's g = J^T r (m, 26), H = J^T J (m, 26, 26) and |r|^2 (m,) there, solved by
+    ``levenberg_marquardt`` in its Gauss-Newton mode."""
+
+    def linearize_all(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        uv, J = projected_jacobian_local(x, camera, shape)
+        Jk = scale[None, :, None] * J[:, vis].reshape(len(x), -1, N_INCREMENT)
+        r = scale * (uv[:, vis].reshape(len(x), -1) - z)
+        return np.matmul(Jk.transpose(0, 2, 1), Jk), np.einsum("mri,mr->mi", Jk, r), np.einsum("mr,mr->m", r, r)
+
+    def squared(x: np.ndarray) -> np.ndarray:
+        r = scale * (project_keypoints(x, camera, shape)[:, vis].reshape(len(x), -1) - z)
+        return np.einsum("mr,mr->m", r, r)
+
+    def prior(x: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        return np.array([pose_difference(x[i], starts[r]) for i, r in enumerate(rows)])
+
+    def cost(x: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        d = prior(x, rows)
+        return 0.5 * squared(x) + 0.5 * np.sum(P0 * d * d, axis=1)
+
+    def model(x: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        H, g, _ = linearize_all(x)
+        H[:, _DIAG, _DIAG] += P0
+        return g + P0 * prior(x, rows), H
+
+    def step(x: np.ndarray, delta: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        out = apply_increment(x, delta)
+        out[:, 7:] = np.clip(out[:, 7:], _ANGLE_LO, _ANGLE_HI)
+        return out
+
+    sol = levenberg_marquardt(starts, cost, model, step, damping=_GAUSS_NEWTON, max_iterations=iterations,
+                              monotone=False)
+    H, g, rr = linearize_all(sol.x)
+    return sol.x, sol.cost, g, H, rr
 
 
 def _allocate(share: np.ndarray, n: int) -> np.ndarray:
