@@ -601,11 +601,11 @@ class Report:
         for exp in self.prepared:
             if exp.skipped is None and exp.spec.get("free_motion"):
                 lines += self._free_motion_rows(exp)
+        which = f"`{shape}`" if shape else "each experiment's first"
         return lines + ["", ("Changes are relative to lm-free under the same occlusion masks, seeds and hand shape "
-                        "(each experiment's targets use its first hand shape): the change pooled over recordings "
-                        "and seeds, [its 95 % bootstrap interval over sequences (over "
-                        f"{BLOCK_FRAMES}-frame blocks where an experiment has one recording)], ± its standard "
-                        "deviation over seeds."), ""]
+                        f"(the hand shape: {which}): the change pooled over recordings and seeds, [its 95 % "
+                        f"bootstrap interval over sequences (over {BLOCK_FRAMES}-frame blocks where an experiment "
+                        "has one recording)], ± its standard deviation over seeds."), ""]
 
     def _per_run(self, group: str, tracker: str, shape: str, metric: str) -> list[float]:
         """The metric of every run without occlusion of ``tracker`` with ``shape`` in ``group`` (all seeds)."""
