@@ -491,6 +491,16 @@ def model_log_mass(logw, mid, n_models, wn_out):
 
 
 @_jit
+def _segment(n_frames, mu):
+    """Where phase ``mu`` falls in a model of ``n_frames`` key frames (eq. 3.12's linear interpolation):
+    the segment's first row j and the fraction t along it, the phase clipped to [0, 1]."""
+    nf1 = n_frames - 1
+    s = min(max(mu, 0.0), 1.0) * nf1
+    j = min(int(s), nf1 - 1)
+    return j, s - j
+
+
+@_jit
 def action_pose(table, n_frames, F, mid, mu, a, out):
     """pose_k(mu, a) (eq. 3.12) of each row (mid, mu, a) into out (n, D), from stacked [mean | eigenposes]
     tables (K1 F, D (1 + q)) (``motion_model.MotionTables``): the segment's two ends contracted with
@@ -498,10 +508,7 @@ def action_pose(table, n_frames, F, mid, mu, a, out):
     D = out.shape[1]
     q1 = a.shape[1] + 1
     for i in range(mid.shape[0]):
-        nf1 = n_frames[mid[i]] - 1
-        s = min(max(mu[i], 0.0), 1.0) * nf1
-        j = min(int(s), nf1 - 1)
-        t = s - j
+        j, t = _segment(n_frames[mid[i]], mu[i])
         r0 = table[mid[i] * F + j]
         r1 = table[mid[i] * F + j + 1]
         for d in range(D):
@@ -681,9 +688,7 @@ def action_fit_terms(x, ids, table, n_frames, F, G0, b0, c0, theta0, dg0, w_g, w
         k = ids[m]
         mu = x[m, 6]
         nf1 = n_frames[k] - 1
-        s = min(max(mu, 0.0), 1.0) * nf1
-        j = min(int(s), nf1 - 1)
-        t = s - j
+        j, t = _segment(n_frames[k], mu)
         r0 = table[k * F + j]
         r1 = table[k * F + j + 1]
         inside = 0.0 <= mu <= 1.0
@@ -871,9 +876,7 @@ def pf_shift_terms(X, ids, q, E, L, T, tilted, cam, z, conf, s2, table, n_frames
             # chain rule: angles = pose_k(mu, a); d/dmu and d/da from the tables
             mu = X[m, 27]
             nf1 = n_frames[k] - 1
-            s = min(max(mu, 0.0), 1.0) * nf1
-            j = min(int(s), nf1 - 1)
-            t = s - j
+            j, t = _segment(n_frames[k], mu)
             r0 = table[k * F + j]
             r1 = table[k * F + j + 1]
             inside = 0.0 <= mu <= 1.0
@@ -1221,10 +1224,7 @@ def mixture_regime(mean_table, E_table, n_frames, sigma2, phases, weights, poole
     for k in range(K):
         if not w[k + 1] > 0.0:
             continue
-        ph = min(max(phases[k], 0.0), 1.0)
-        s = ph * (n_frames[k] - 1)
-        j0 = min(np.int64(s), n_frames[k] - 2)
-        t = s - j0
+        j0, t = _segment(n_frames[k], phases[k])
         for i in range(d):
             means[k + 1, i] = (1.0 - t) * mean_table[k, j0, i] + t * mean_table[k, j0 + 1, i]
             for c in range(q):
