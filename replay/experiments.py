@@ -485,8 +485,6 @@ class Report:
         self.sweep_seconds = sweep_seconds
         self.runs_ran = runs_ran
         self.failed = list(failed)
-        self._judged: str | None = None
-        """The hand shape the targets table being written judges (None: each experiment's first)."""
 
     def _group(self, name: str) -> list[RunMetrics]:
         return [r for r in self.rows if r.info["group"] == name]
@@ -531,7 +529,7 @@ class Report:
         ]
 
     def _primary_shape(self, group: str) -> str:
-        return self._judged or next(e for e in self.prepared if e.name == group).shapes(self.config)[0]
+        return next(e for e in self.prepared if e.name == group).shapes(self.config)[0]
 
     def _value(self, group: str, tracker: str, occlusions: Sequence[str], metric: str, shape: str | None = None) -> float:
         """Mean over ``occlusions`` of the seed-averaged figure of ``tracker`` in experiment ``group``, with hand
@@ -543,18 +541,20 @@ class Report:
         values = [v for v in values if math.isfinite(v)]
         return sum(values) / len(values) if values else float("nan")
 
-    def _rows(self, group: str, tracker: str, occlusions: Sequence[str]) -> list[RunMetrics]:
+    def _rows(self, group: str, tracker: str, occlusions: Sequence[str], shape: str | None = None
+              ) -> list[RunMetrics]:
         """The runs of ``tracker`` under ``occlusions`` with the experiment's first hand shape."""
-        shape = self._primary_shape(group)
+        shape = shape or self._primary_shape(group)
         return [r for r in self._group(group) if r.info["tracker"] == tracker and r.info["occlusion"] in occlusions
                 and r.info.get("shape", "recording") == shape]
 
     def _units(self, exp: Experiment) -> str:
         return "recordings" if len(exp.recordings) > 1 else "blocks"
 
-    def _change(self, exp: Experiment, tracker: str, occlusion: str, metric: str) -> dict[str, float]:
-        return change_with_spread(self._rows(exp.name, tracker, [occlusion]), self._rows(exp.name, "lm-free",
-                                  [occlusion]), metric, units=self._units(exp))
+    def _change(self, exp: Experiment, tracker: str, occlusion: str, metric: str, shape: str | None = None
+                ) -> dict[str, float]:
+        return change_with_spread(self._rows(exp.name, tracker, [occlusion], shape),
+                                  self._rows(exp.name, "lm-free", [occlusion], shape), metric, units=self._units(exp))
 
     def _targets(self) -> list[str]:
         """The targets table of each hand shape the file runs (the first as each experiment's own first), then
@@ -562,9 +562,7 @@ class Report:
         with_truth = [e for e in self.prepared if e.skipped is None and not e.spec.get("free_motion")]
         lines: list[str] = []
         for i, shape in enumerate(self.config["shapes"]):
-            self._judged = None if i == 0 else shape
             lines += self._targets_table(None if i == 0 else shape, with_truth)
-        self._judged = None
         return lines + self._shape_targets(with_truth)
 
     def _targets_table(self, shape: str | None, with_truth: Sequence[Experiment]) -> list[str]:
@@ -581,12 +579,12 @@ class Report:
                 occl, metric, kind = target["occlusion"], target["metric"], target["kind"]
                 if occl not in self.config["occlusions"]:
                     continue
-                base = self._value(exp.name, "lm-free", [occl], metric)
+                base = self._value(exp.name, "lm-free", [occl], metric, shape)
                 cells, reached, required = [], [], []
                 for tracker in ("pf", "lm"):
                     threshold = target.get(tracker)
-                    value = self._value(exp.name, tracker, [occl], metric)
-                    change = self._change(exp, tracker, occl, metric)
+                    value = self._value(exp.name, tracker, [occl], metric, shape)
+                    change = self._change(exp, tracker, occl, metric, shape)
                     cells.append(f"{value:.1f} mm ({format_change(change)})" if math.isfinite(change["change"]) else "-")
                     if threshold is None:
                         continue
@@ -597,10 +595,10 @@ class Report:
                 text = f"`{occl}`: {TARGET_TEXT.get((metric, kind), metric)} (lm-free {base:.1f} mm)"
                 lines.append(f"| {exp.name} | {text} | {', '.join(required)} | {cells[0]} | {cells[1]} | "
                              f"{', '.join(reached)} |")
-            lines.append(self._recognition_row(exp))
+            lines.append(self._recognition_row(exp, shape))
         for exp in self.prepared:
             if exp.skipped is None and exp.spec.get("free_motion"):
-                lines += self._free_motion_rows(exp)
+                lines += self._free_motion_rows(exp, shape)
         which = f"`{shape}`" if shape else "each experiment's first"
         return lines + ["", ("Changes are relative to lm-free under the same occlusion masks, seeds and hand shape "
                         f"(the hand shape: {which}): the change pooled over recordings and seeds, [its 95 % "
@@ -648,13 +646,13 @@ class Report:
                              + f" | {'yes' if all(ok) else 'no'} |")
         return lines + [""] if shown else []
 
-    def _recognition_row(self, exp: Experiment) -> str:
+    def _recognition_row(self, exp: Experiment, shape: str | None = None) -> str:
         required = float(exp.spec.get("recognition_target", 0.9))
         cells, reached = [], []
         for tracker in ("pf", "lm"):
-            value = self._value(exp.name, tracker, ["none"], "execution_acc")
-            late = self._value(exp.name, tracker, ["none"], "late_action_acc")
-            frames = self._value(exp.name, tracker, ["none"], "action_acc")
+            value = self._value(exp.name, tracker, ["none"], "execution_acc", shape)
+            late = self._value(exp.name, tracker, ["none"], "late_action_acc", shape)
+            frames = self._value(exp.name, tracker, ["none"], "action_acc", shape)
             cells.append(f"{format_value('execution_acc', value)} (frames {format_value('action_acc', frames)}, "
                          f"last two thirds {format_value('late_action_acc', late)})")
             reached.append(f"{tracker} {'yes' if value >= required else 'no'}" if math.isfinite(value) else f"{tracker} -")
@@ -779,13 +777,13 @@ class Report:
         return lines + ["", ("Occluded keypoints' wrist-aligned error against lm-free (no occlusion: all keypoints), "
                         "pooled over recordings and seeds [95 % bootstrap interval] ± spread over seeds."), ""]
 
-    def _free_motion_rows(self, exp: Experiment) -> list[str]:
+    def _free_motion_rows(self, exp: Experiment, shape: str | None = None) -> list[str]:
         occl = list(self.config["occlusions"])
         out = []
         cells, reached = [], []
         for tracker, free in (("pf", "pf-free"), ("lm", "lm-free")):
-            value = self._value(exp.name, tracker, occl, "wa_mpjpe_mm")
-            base = self._value(exp.name, free, occl, "wa_mpjpe_mm")
+            value = self._value(exp.name, tracker, occl, "wa_mpjpe_mm", shape)
+            base = self._value(exp.name, free, occl, "wa_mpjpe_mm", shape)
             change = value / base - 1.0 if math.isfinite(base) and base > 0 else float("nan")
             cells.append(f"{value:.1f} mm vs {free} {base:.1f} ({100 * change:+.0f} %)")
             reached.append(f"{tracker} {'yes' if change <= 0.05 else 'no'}")
@@ -793,7 +791,7 @@ class Report:
                    f"{', '.join(reached)} |")
         cells, reached = [], []
         for tracker in ("pf", "lm"):
-            value = self._value(exp.name, tracker, occl, "action_decided")
+            value = self._value(exp.name, tracker, occl, "action_decided", shape)
             cells.append(format_value("action_decided", value))
             reached.append(f"{tracker} {'yes' if value < 0.05 else 'no'}")
         out.append(f"| {exp.name} | frames switched into an action, all specs | < 5 % | {cells[0]} | {cells[1]} | "
