@@ -89,16 +89,6 @@ def _sym(M: np.ndarray) -> np.ndarray:
     return 0.5 * (M + M.T)
 
 
-def _arr(a) -> np.ndarray:
-    """``a`` as the kernels take arrays (``hand_model.kernel_array``: float64, C-contiguous, writable; a copy
-    only where needed), checked in one call: the filter passes some twenty arrays a frame."""
-    if type(a) is np.ndarray and a.dtype == np.float64:
-        flags = a.flags
-        if flags.c_contiguous and flags.writeable:
-            return a
-    return kernel_array(np.asarray(a, dtype=float))
-
-
 def _psd(M: np.ndarray) -> np.ndarray:
     """The nearest positive semi-definite matrix of a symmetric one (negative eigenvalues to 0)."""
     M = _sym(M)
@@ -218,7 +208,7 @@ class GaussMarkov:
             return self.A, self.S  # type: ignore[attr-defined]
         d = self.dim
         A, S = np.empty((d, d)), np.empty((d, d))
-        status = compiled().gauss_markov_transition(_arr(cov), _arr(self.change_cov), A, S)
+        status = compiled().gauss_markov_transition(kernel_array(cov), kernel_array(self.change_cov), A, S)
         if status < 0:  # C singular: the reference raises as numpy does
             return self.transition_numpy(cov)
         return A, (S if status > 0 else _psd(S))
@@ -275,7 +265,7 @@ class VarianceFactor:
 
     def update(self, H: np.ndarray, rr: float, n: int) -> float:
         """Add one frame (data information H of the fit, |r*|^2, n residuals); return s^2."""
-        p_eff = float(compiled().effective_parameters(_arr(H), _arr(self.prior_precision)))
+        p_eff = float(compiled().effective_parameters(kernel_array(H), kernel_array(self.prior_precision)))
         if not np.isfinite(p_eff):  # singular or not finite: as the reference has it (numpy raises or gives nan)
             p_eff = effective_parameters_numpy(H, self.prior_precision)
         self.p_eff = p_eff
@@ -334,8 +324,8 @@ class PoseFilter:
         self._pose: np.ndarray | None = None
         # The compiled kernels' view of the constants: motion code, limits, the global pose's covariance.
         self._code = MOTIONS.index(motion)
-        self._limits = (_arr(self.lower), _arr(self.upper))
-        self._global_cov = _arr({"fit": np.zeros((N_GLOBAL, N_GLOBAL)), "random-walk": prior.global_change_cov,
+        self._limits = (kernel_array(self.lower), kernel_array(self.upper))
+        self._global_cov = kernel_array({"fit": np.zeros((N_GLOBAL, N_GLOBAL)), "random-walk": prior.global_change_cov,
                                  "constant-velocity": prior.global_accel_cov}[motion])
 
     @property
@@ -385,7 +375,7 @@ class PoseFilter:
         at, Ha = fit_pose, np.asarray(H, dtype=float)
         for _ in range(iterations):
             # d^T H d / s2 of d = posterior (-) linearisation point (global part 0 under "fit"): see gate_numpy
-            if float(compiled().filter_gate(step.pose, _arr(at), _arr(Ha), self._code)) / s2 <= tolerance:
+            if float(compiled().filter_gate(step.pose, kernel_array(at), kernel_array(Ha), self._code)) / s2 <= tolerance:
                 break
             at = step.pose
             Ha, gi = linearize(at)
@@ -401,8 +391,8 @@ class PoseFilter:
         regime = regime or self.prior.angles.regime()
         A, S = self.prior.angles.transition(regime.cov)
         pose, P, F = np.empty(7 + N_FINGER_ANGLES), np.empty((self.n, self.n)), np.empty((self.n, self.n))
-        compiled().filter_predict(_arr(self._pose), _arr(self._cov), _arr(self._velocity), _arr(A), _arr(S),
-                                  _arr(regime.mean), _arr(self._regime.mean), self._global_cov, self._code, pose, P, F)
+        compiled().filter_predict(kernel_array(self._pose), kernel_array(self._cov), kernel_array(self._velocity), kernel_array(A), kernel_array(S),
+                                  kernel_array(regime.mean), kernel_array(self._regime.mean), self._global_cov, self._code, pose, P, F)
         return pose, P, F, self._velocity.copy()
 
     def predict_numpy(self, regime: Regime | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -432,9 +422,9 @@ class PoseFilter:
                 H: np.ndarray, g: np.ndarray, s2: float) -> FilterStep:
         """The update (module docstring), compiled (``kernels.filter_update``); ``_update_numpy`` is the reference."""
         out, cov, velocity = np.empty(7 + N_FINGER_ANGLES), np.empty((self.n, self.n)), np.empty(N_GLOBAL)
-        pose, P = _arr(pose), _arr(P)
-        if not compiled().filter_update(pose, P, _arr(fit_pose), _arr(H), _arr(g), float(s2), self._code,
-                                        *self._limits, _arr(v), out, cov, velocity):
+        pose, P = kernel_array(pose), kernel_array(P)
+        if not compiled().filter_update(pose, P, kernel_array(fit_pose), kernel_array(H), kernel_array(g), float(s2), self._code,
+                                        *self._limits, kernel_array(v), out, cov, velocity):
             return self._update_numpy(pose, P, F, v, fit_pose, H, g, s2)  # I + P H singular: numpy raises
         self._pose, self._cov, self._velocity = out, cov, velocity
         restart, self._relocated = self._relocated, False

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from typing import Mapping
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.rotations import matrix_to_rotvec, quat_multiply, quat_normalize, rot_y, rot_z, rotvec_to_matrix, rotvec_to_quat
@@ -705,11 +706,15 @@ def compiled():
     return _KERNELS
 
 
-def kernel_array(a: np.ndarray) -> np.ndarray:
-    """``a`` as a writable C-contiguous float64 array (a copy only where it is not one): every
-    kernel then sees one array type and numba compiles (and caches) one version of it."""
-    if a.dtype == np.float64 and a.flags.c_contiguous and a.flags.writeable:
-        return a
+def kernel_array(a: ArrayLike) -> np.ndarray:
+    """``a`` (an array or anything ``np.array`` takes) as a writable C-contiguous float64 array, a copy
+    only where it is not one: every kernel then sees one array type and numba compiles (and caches) one
+    version of it. The check is one type test and one flags lookup: the filters pass some twenty arrays
+    a frame."""
+    if type(a) is np.ndarray and a.dtype == np.float64:
+        flags = a.flags
+        if flags.c_contiguous and flags.writeable:
+            return a
     return np.array(a, dtype=np.float64, order="C")
 
 

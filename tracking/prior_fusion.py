@@ -101,7 +101,7 @@ class PriorFusion:
         self._tables = _ActionTables(self.models) if self.models else None
         self._names = list(self.models)
         pooled = prior.angles.regime()
-        self._pooled = tuple(kernel_array(np.asarray(a, dtype=float)) for a in (pooled.mean, pooled.cov))
+        self._pooled = tuple(kernel_array(a) for a in (pooled.mean, pooled.cov))
         self._precision = np.asarray(prior_precision, dtype=float)
         self.reset()
 
@@ -149,8 +149,8 @@ class PriorFusion:
         assert self._tables is not None
         t = self._tables
         mean, cov = np.empty(N_FINGER_ANGLES), np.empty((N_FINGER_ANGLES, N_FINGER_ANGLES))
-        compiled().mixture_regime(t.mean, t.E, t.n_frames, t.sigma2, kernel_array(np.asarray(phase, dtype=float)),
-                                  kernel_array(np.asarray(w, dtype=float)), *self._pooled, mean, cov)
+        compiled().mixture_regime(t.mean, t.E, t.n_frames, t.sigma2, kernel_array(phase),
+                                  kernel_array(w), *self._pooled, mean, cov)
         return Regime(mean, cov)
 
     def _mixture_numpy(self, phase: np.ndarray, w: np.ndarray) -> Regime:
