@@ -20,7 +20,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from handreplay.recorder.dataset import Dataset, default_jobs, sha256_file
+from handreplay.common.hashing import sha256_file
+from handreplay.recorder.dataset import Dataset, default_jobs
 
 
 def _best(seconds: list[float]) -> float:

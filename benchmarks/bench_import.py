@@ -23,8 +23,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from handreplay.formats.recording_io import read_recording  # noqa: E402
 from handreplay.recorder.importers import common, joints  # noqa: E402
-from handreplay.recorder.mcap_io import read_recording  # noqa: E402
 
 
 def spread(archive: joints.JointsArchive, limit: int | None) -> list[int]:

@@ -29,10 +29,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from mcap.reader import make_reader  # noqa: E402
 
 import handreplay.schemas as S  # noqa: E402
-from handreplay.recorder.mcap_format import McapFile  # noqa: E402
-from handreplay.recorder.mcap_io import RecordingReader, read_recording, recording_equal, write_recording  # noqa: E402
+from handreplay.common.mcap_file import McapFile  # noqa: E402
+from handreplay.formats.recording import Execution, Recording, SequenceInfo  # noqa: E402
+from handreplay.formats.recording_io import RecordingReader, read_recording, recording_equal, write_recording  # noqa: E402
 from handreplay.schemas.messages import MESSAGE_TYPES  # noqa: E402
-from handreplay.recorder.recording import Execution, Recording, SequenceInfo  # noqa: E402
 from handreplay.tracking.camera import Camera  # noqa: E402
 from handreplay.tracking.hand_model import default_shape  # noqa: E402
 
@@ -101,7 +101,7 @@ def _iterate_and_parse_mcap(path: Path) -> None:
 
 
 def _iterate_and_parse_layer(path: Path) -> None:
-    """The same through recorder.mcap_format, the layer read_recording reads with."""
+    """The same through common.mcap_file, the layer read_recording reads with."""
     with McapFile(path) as mcap:
         types = _types(mcap.summary)
         for message in mcap.messages(types):

@@ -34,11 +34,10 @@ import os
 import time
 
 import numpy as np
-
 from floors import pf_step_floor_us
 
-from handreplay.recorder.mcap_io import read_recording
-from handreplay.replay.priors import load_priors
+from handreplay.formats.priors_file import load_priors
+from handreplay.formats.recording_io import read_recording
 from handreplay.replay.runner import rngs, run_mask
 from handreplay.tracking.hand_model import keep_heap_memory
 from handreplay.tracking.metrics import FREE, joint_errors, pixel_errors, wrist_aligned_errors

@@ -42,8 +42,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from handreplay.recorder.recording import Recording  # noqa: E402
-from handreplay.replay.priors import executions_of  # noqa: E402
+from handreplay.formats.recording import Recording  # noqa: E402
+from handreplay.replay.training import executions_of
 from handreplay.tracking.alignment import align_executions, warp  # noqa: E402
 from handreplay.tracking.motion_model import MotionModel  # noqa: E402
 from handreplay.tracking.ppca import PPCA, max_components, sample_eigenvalues  # noqa: E402
@@ -166,7 +166,7 @@ def synthetic(n_train_subjects: int | None = None, n_test_subjects: int = 10) ->
 
 def dexycb(archive_path: Path | None, recordings_dir: Path | None) -> list[Ex]:
     if recordings_dir is not None:
-        from handreplay.recorder.mcap_io import read_recording
+        from handreplay.formats.recording_io import read_recording
 
         paths = sorted(recordings_dir.glob("*.mcap"))
         return executions(read_recording(p) for p in paths)

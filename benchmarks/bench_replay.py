@@ -27,14 +27,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from handreplay.recorder.mcap_io import RecordingReader, read_recording, write_recording
-from handreplay.recorder.recording import SequenceInfo
+from handreplay.formats.priors_file import load_priors
+from handreplay.formats.recording import SequenceInfo
+from handreplay.formats.recording_io import RecordingReader, read_recording, write_recording
 from handreplay.replay.pipeline import BUNDLED_PRIORS, RunSpec, run
-from handreplay.replay.priors import load_priors
 from handreplay.replay.runner import rngs
 from handreplay.tracking.hand_model import keep_heap_memory
+from handreplay.tracking.registry import make_tracker, uses_priors
 from handreplay.tracking.tracker import Observation
-from handreplay.tracking.trackers import make_tracker, uses_priors
 
 DEMO = ROOT / "recordings" / "demo.mcap"
 TARGET_RATIO = 0.7

@@ -23,13 +23,13 @@ from pathlib import Path
 
 import numpy as np
 
-from handreplay.recorder.mcap_io import read_recording
-from handreplay.replay.priors import load_priors
-from handreplay.replay.shape_file import BUNDLED_SHAPE_MODEL, load_shape_model
+from handreplay.formats.priors_file import load_priors
+from handreplay.formats.recording_io import read_recording
+from handreplay.formats.shape_file import BUNDLED_SHAPE_MODEL, load_shape_model
 from handreplay.tracking.hand_model import keep_heap_memory
+from handreplay.tracking.registry import make_tracker, uses_priors
 from handreplay.tracking.supervisor import supervise
 from handreplay.tracking.tracker import Observation
-from handreplay.tracking.trackers import make_tracker, uses_priors
 
 ROOT = Path(__file__).resolve().parents[1]
 

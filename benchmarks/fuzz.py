@@ -53,19 +53,19 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import handreplay.schemas as S
-from handreplay.recorder import mcap_writer
-from handreplay.recorder.cli import main as recorder_main
-from handreplay.recorder.errors import InputError
-from handreplay.recorder.mcap_io import (
+from handreplay.common.errors import InputError
+from handreplay.formats import recording_writer as mcap_writer
+from handreplay.formats.priors_file import load_priors
+from handreplay.formats.recording import Recording
+from handreplay.formats.recording_io import (
     RecordingReader,
     read_recording,
     recover_recording,
     write_recording,
 )
-from handreplay.recorder.recording import Recording
+from handreplay.recorder.cli import main as recorder_main
 from handreplay.recorder.synth.generator import generate_sequence, make_subjects
 from handreplay.replay.cli import main as replay_main
-from handreplay.replay.priors import load_priors
 
 CASE_SECONDS = 20.0
 """A target that takes longer than this on a small file counts as a hang."""
@@ -228,7 +228,7 @@ def rewrite_summary(data: bytes, edit: Callable[[list[Any]], None]) -> bytes:
     from mcap.data_stream import RecordBuilder
     from mcap.records import Footer
 
-    from handreplay.recorder import mcap_format as F
+    from handreplay.common import mcap_file as F
 
     size = len(data)
     foot = F.parse_footer(data[:8], data[size - 37:], size, "crafted")
@@ -548,14 +548,14 @@ def _stream(path: Path) -> None:
 
 
 def _read_run(path: Path) -> None:
-    from handreplay.replay.run_io import read_lineage, read_run
+    from handreplay.formats.run_file import read_lineage, read_run
 
     read_lineage(path)
     read_run(path)
 
 
 def _read_metadata(path: Path) -> None:
-    from handreplay.recorder.mcap_format import read_metadata
+    from handreplay.common.mcap_file import read_metadata
 
     read_metadata(path, salvage=True)
 
@@ -756,7 +756,7 @@ _RECORDING_DECODERS = frozenset({"read_recording", "_stream", "info", "view", "t
 def declared_size_cases(folder: Path, source: bytes, rng: np.random.Generator, n: int
                         ) -> Iterator[tuple[str, str, Path]]:
     """Frame counts, chunk sizes, array shapes and npz members that promise far more than the file holds."""
-    from handreplay.recorder.mcap_format import MAX_CHUNK_BYTES
+    from handreplay.common.mcap_file import MAX_CHUNK_BYTES
 
     priors = Path(__file__).resolve().parent.parent / "recordings" / "priors.npz"
     for label, data in hostile_priors(priors):
@@ -1015,7 +1015,7 @@ def run_disk_cases(tally: Tally, folder: Path, source: bytes, rng: np.random.Gen
 
 def _complete(folder: Path) -> str | None:
     """Every output in ``folder`` reads back complete (MCAP by our readers, .rrd by its footer)."""
-    from handreplay.replay.rerun_log import rrd_problem
+    from handreplay.replay.rerun_recording import rrd_problem
 
     for path in folder.rglob("*"):
         if path.suffix == ".rrd" and (problem := rrd_problem(path)):

@@ -20,8 +20,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from handreplay.recorder.errors import InputError  # noqa: E402
-from handreplay.replay.priors import Priors, load_priors  # noqa: E402
+from handreplay.common.errors import InputError  # noqa: E402
+from handreplay.formats.priors_file import Priors, load_priors
 
 ANGLE_NAMES = [f"{f} {j}" for f in ("thumb", "index", "middle", "ring", "little")
                for j in ("abd", "flex1", "flex2", "flex3")]

@@ -27,20 +27,20 @@ from typing import TYPE_CHECKING, Any
 
 _PUBLIC = {
     # name: module that defines it
-    "InputError": "handreplay.recorder.errors",
-    "Recording": "handreplay.recorder.recording",
-    "RecordingReader": "handreplay.recorder.mcap_io",
-    "read_recording": "handreplay.recorder.mcap_io",
-    "write_recording": "handreplay.recorder.mcap_io",
+    "InputError": "handreplay.common.errors",
+    "Recording": "handreplay.formats.recording",
+    "RecordingReader": "handreplay.formats.recording_io",
+    "read_recording": "handreplay.formats.recording_io",
+    "write_recording": "handreplay.formats.recording_io",
     "Camera": "handreplay.tracking.camera",
     "Observation": "handreplay.tracking.tracker",
-    "TRACKERS": "handreplay.tracking.trackers",
-    "make_tracker": "handreplay.tracking.trackers",
-    "Priors": "handreplay.replay.priors",
-    "TrainingSource": "handreplay.replay.priors",
-    "load_priors": "handreplay.replay.priors",
-    "save_priors": "handreplay.replay.priors",
-    "train_priors": "handreplay.replay.priors",
+    "TRACKERS": "handreplay.tracking.registry",
+    "make_tracker": "handreplay.tracking.registry",
+    "Priors": "handreplay.formats.priors_file",
+    "TrainingSource": "handreplay.replay.training",
+    "load_priors": "handreplay.formats.priors_file",
+    "save_priors": "handreplay.formats.priors_file",
+    "train_priors": "handreplay.replay.training",
     "RunSpec": "handreplay.replay.pipeline",
     "Prepared": "handreplay.replay.pipeline",
     "TrainSpec": "handreplay.replay.pipeline",
@@ -49,8 +49,8 @@ _PUBLIC = {
     "run": "handreplay.replay.pipeline",
     "train": "handreplay.replay.pipeline",
     "Summary": "handreplay.replay.runner",
-    "Run": "handreplay.replay.run_io",
-    "read_run": "handreplay.replay.run_io",
+    "Run": "handreplay.formats.run_file",
+    "read_run": "handreplay.formats.run_file",
     "RunMetrics": "handreplay.replay.evaluate",
     "aggregate": "handreplay.replay.evaluate",
     "evaluate": "handreplay.replay.evaluate",
@@ -63,7 +63,7 @@ __all__ = sorted(_PUBLIC) + ["__version__"]
 
 def __getattr__(name: str) -> Any:
     if name == "__version__":
-        from handreplay.recorder.cli_util import package_version
+        from handreplay.common.cli import package_version
 
         return package_version()
     module = _PUBLIC.get(name)
@@ -79,15 +79,16 @@ def __dir__() -> list[str]:
 
 
 if TYPE_CHECKING:  # what type checkers and IDEs see
-    from handreplay.recorder.errors import InputError
-    from handreplay.recorder.mcap_io import RecordingReader, read_recording, write_recording
-    from handreplay.recorder.recording import Recording
+    from handreplay.common.errors import InputError
+    from handreplay.formats.recording_io import RecordingReader, read_recording, write_recording
+    from handreplay.formats.recording import Recording
     from handreplay.replay.evaluate import RunMetrics, aggregate, evaluate, evaluate_file
     from handreplay.replay.pipeline import Prepared, RunSpec, TrainSpec, execute, prepare, run, train
-    from handreplay.replay.priors import Priors, TrainingSource, load_priors, save_priors, train_priors
-    from handreplay.replay.run_io import Run, read_run
+    from handreplay.formats.priors_file import Priors, load_priors, save_priors
+    from handreplay.replay.training import TrainingSource, train_priors
+    from handreplay.formats.run_file import Run, read_run
     from handreplay.replay.runner import Summary
     from handreplay.replay.sweep import grid, sweep
     from handreplay.tracking.camera import Camera
     from handreplay.tracking.tracker import Observation
-    from handreplay.tracking.trackers import TRACKERS, make_tracker
+    from handreplay.tracking.registry import TRACKERS, make_tracker

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from handreplay.recorder.cli_util import cli_main
+from handreplay.common.cli import cli_main
 
 # Each module has add_parser(subparsers); the order is the order of `recorder --help`.
 _COMMANDS = ("info", "synth", "importers", "video", "dataset")

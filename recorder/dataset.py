@@ -63,15 +63,14 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Self
 
-from handreplay.recorder.atomic import TEMP_PATTERN, write_errors, write_file
-from handreplay.recorder.errors import InputError
-from handreplay.recorder.inputs import open_input
+from handreplay.common.atomic import TEMP_PATTERN, write_errors, write_file
+from handreplay.common.errors import InputError
+from handreplay.common.hashing import HASH_BLOCK, sha256_file
+from handreplay.common.inputs import open_input
 
 STORE = ".handreplay"
 VERSION_FORMAT = "handreplay.dataset.version"
 FORMAT_VERSION = 1
-HASH_BLOCK = 1 << 20
-"""Bytes per read when hashing: large enough that the syscalls cost nothing next to sha256."""
 MANIFEST_HEADER = "# handreplay dataset manifest, format 1\n# path\tsha256\tsize\tframes\tsubject\tsource\tschema\tactions\n"
 _CACHE_HEADER = "# handreplay dataset cache (not for git), format 1: manifest columns, then mtime_ns\n"
 _COLUMNS = 8
@@ -171,22 +170,6 @@ class Verification:
 
 
 # --- hashing ---------------------------------------------------------------------------------
-
-
-def sha256_file(path: str | os.PathLike[str], progress: Callable[[int], object] | None = None) -> str:
-    """Hex sha256 of a file's bytes, read in ``HASH_BLOCK`` blocks (``progress(n)`` after each)."""
-    digest = hashlib.sha256()
-    buffer = bytearray(HASH_BLOCK)
-    view = memoryview(buffer)
-    try:
-        with open_input(path) as f:
-            while n := f.readinto(buffer):  # type: ignore[attr-defined]
-                digest.update(view[:n])
-                if progress is not None:
-                    progress(n)
-    except OSError as error:
-        raise InputError(f"cannot read: {error.strerror or error}", path) from None
-    return digest.hexdigest()
 
 
 def default_jobs() -> int:
@@ -670,7 +653,7 @@ def _commit_time() -> str:
 def _describe(root: Path, rel: str, progress: Callable[[int], object]) -> Entry | str:
     """The manifest entry of one file, or why it is not a readable recording."""
     # imported here: the dataset API is used by `replay` before it needs the MCAP stack
-    from handreplay.recorder.mcap_io import RecordingReader
+    from handreplay.formats.recording_io import RecordingReader
 
     path = root / rel
     try:  # one pass: the hash and the CRC check read each byte once

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from handreplay.recorder.cli_util import cli_main
+from handreplay.common.cli import cli_main
 
 _COMMANDS = ("run", "train", "train_shape", "view", "diff", "lineage", "recover", "eval", "sweep", "experiments")
 

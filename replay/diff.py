@@ -25,11 +25,11 @@ from typing import Any
 
 import numpy as np
 
-from handreplay.recorder.errors import InputError
-from handreplay.recorder.mcap_io import read_recording
-from handreplay.recorder.recording import Recording
+from handreplay.common.errors import InputError
+from handreplay.formats.recording import Recording
+from handreplay.formats.recording_io import read_recording
+from handreplay.formats.run_file import Run, read_run
 from handreplay.replay.evaluate import RecordingCache, locate_recording
-from handreplay.replay.run_io import Run, read_run
 from handreplay.tracking.metrics import joint_errors, wrist_aligned_errors
 
 DEFAULT_TOLERANCE_MM = 10.0

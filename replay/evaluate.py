@@ -20,19 +20,19 @@ from typing import Any
 
 import numpy as np
 
-from handreplay.recorder.atomic import write_file
-from handreplay.recorder.dataset import sha256_file
-from handreplay.recorder.errors import InputError
-from handreplay.recorder.mcap_io import read_recording
-from handreplay.recorder.recording import Recording
-from handreplay.replay.run_io import Run, read_run
+from handreplay.common.atomic import write_file
+from handreplay.common.errors import InputError
+from handreplay.common.hashing import sha256_file
+from handreplay.formats.recording import Recording
+from handreplay.formats.recording_io import read_recording
+from handreplay.formats.run_file import Run, read_run
 from handreplay.tracking.hand_model import forward_kinematics
 from handreplay.tracking.keypoint_fit import MIN_START_KEYPOINTS
 from handreplay.tracking.metrics import (
     FREE,
-    confusion_counts,
     action_fraction,
     angle_errors,
+    confusion_counts,
     decision_correct,
     execution_labels,
     joint_errors,
@@ -491,7 +491,7 @@ def write_outputs(rows: Sequence[RunMetrics], out: Path, *, sequence: str | None
     records = aggregate(rows)
     written = [out / f"{prefix}summary.md", out / f"{prefix}summary.csv", out / f"{prefix}runs.csv"]
     texts = [markdown_table(records, TABLE_COLUMNS, COLUMN_LABELS) + "\n", table_csv(records), runs_csv(rows)]
-    for path, text in zip(written, texts):  # complete or absent, as every output (recorder.atomic)
+    for path, text in zip(written, texts):  # complete or absent, as every output (common.atomic)
         write_file(path, text.encode(), overwrite=True, what="report file")
     written += write_plots(rows, out, sequence=sequence, prefix=prefix, notes=notes)
     return written

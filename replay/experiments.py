@@ -25,9 +25,11 @@ from typing import Any
 
 import numpy as np
 
-from handreplay.recorder.dataset import sha256_file
-from handreplay.recorder.atomic import make_folder
-from handreplay.recorder.errors import InputError
+from handreplay.common.atomic import make_folder
+from handreplay.common.errors import InputError
+from handreplay.common.hashing import sha256_file
+from handreplay.common.provenance import code_version
+from handreplay.formats.priors_file import FORMAT_VERSION as PRIORS_FORMAT_VERSION
 from handreplay.replay.evaluate import (
     BLOCK_FRAMES,
     COLUMN_LABELS,
@@ -44,11 +46,9 @@ from handreplay.replay.evaluate import (
 )
 from handreplay.replay.pipeline import TrainSpec, train
 from handreplay.replay.plots import lag_curve
-from handreplay.replay.priors import FORMAT_VERSION as PRIORS_FORMAT_VERSION
-from handreplay.replay.provenance import code_version
 from handreplay.replay.sweep import Job, JobResult, grid, sweep_with_bar
+from handreplay.tracking.registry import DEFAULT_PARTICLES, MAIN_TRACKERS
 from handreplay.tracking.supervisor import SHAPE_SOURCES
-from handreplay.tracking.trackers import DEFAULT_PARTICLES, MAIN_TRACKERS
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ROOT.parent / "shared" / "data"
@@ -377,8 +377,8 @@ def _import_joints(source: Path, out: Path, *, subjects: str, objects: str, nois
 
 def _import_stb(source: Path, out: Path, *, noise_px: float) -> None:
     """``recorder import stb SOURCE --noise-px N --out OUT --force``, as a library call."""
+    from handreplay.formats.recording_io import write_recording
     from handreplay.recorder.importers import stb
-    from handreplay.recorder.mcap_io import write_recording
 
     recording = stb.stb_recording(stb.load_stb(source), stb.StbImportOptions(noise_px=noise_px))
     write_recording(out, recording, overwrite=True)
@@ -423,7 +423,7 @@ def _prepare_dexycb(exp: Experiment, spec: Mapping[str, Any], source: Path, cach
 
 def _span(path: Path) -> tuple[int, int]:
     """(first frame with all 21 keypoints observed, frame count)."""
-    from handreplay.recorder.mcap_io import read_recording
+    from handreplay.formats.recording_io import read_recording
 
     keypoints = read_recording(path).keypoints
     visible = (keypoints[:, :, 2] > 0).all(axis=1)

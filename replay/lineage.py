@@ -5,7 +5,7 @@ version at each step. Files named by the chain are re-hashed where they can be f
 (a run's input and priors by their recorded paths, training recordings through their
 dataset) and reported ``ok``, ``changed`` or ``missing``; ``verify=False`` skips that.
 A damaged run or recording still gives its lineage: its metadata is read in the MCAP
-layer's salvaging mode (``recorder.mcap_format.read_metadata``).
+layer's salvaging mode (``common.mcap_file.read_metadata``).
 """
 
 from __future__ import annotations
@@ -17,11 +17,12 @@ from pathlib import Path
 from typing import Any
 
 import handreplay.schemas as S
-from handreplay.recorder.dataset import Dataset, check_membership, find_dataset, outside_reason, sha256_file
-from handreplay.recorder.errors import InputError
-from handreplay.recorder.inputs import open_input
-from handreplay.recorder.mcap_format import MAGIC, read_metadata
-from handreplay.replay.priors import load_priors
+from handreplay.common.errors import InputError
+from handreplay.common.hashing import sha256_file
+from handreplay.common.inputs import open_input
+from handreplay.common.mcap_file import MAGIC, read_metadata
+from handreplay.formats.priors_file import load_priors
+from handreplay.recorder.dataset import Dataset, check_membership, find_dataset, outside_reason
 
 _ZIP_MAGIC = b"PK\x03\x04"
 

@@ -26,32 +26,27 @@ from typing import Any
 import numpy as np
 
 import handreplay.schemas as S
-from handreplay.recorder.atomic import OutputGroup, atomic_path, check_output
-from handreplay.recorder.bundled import DEFAULT_PRIORS, DEMO_RECORDING, bundled_file
-from handreplay.recorder.dataset import check_membership, sha256_file
-from handreplay.recorder.errors import InputError
-from handreplay.recorder.inputs import check_regular
-from handreplay.recorder.mcap_io import RecordingReader
-from handreplay.recorder.recording import HAND_SHAPE_DEFAULT, HAND_SHAPE_TRUTH, shape_is_ground_truth
-from handreplay.replay.priors import (
-    Priors,
-    TrainingSource,
-    check_training_settings,
-    load_priors,
-    save_priors,
-    train_priors,
-)
-from handreplay.replay.provenance import code_version
+from handreplay.common.atomic import OutputGroup, atomic_path, check_output
+from handreplay.common.errors import InputError
+from handreplay.common.hashing import sha256_file
+from handreplay.common.inputs import check_regular
+from handreplay.common.provenance import code_version
+from handreplay.formats.bundled import DEFAULT_PRIORS, DEMO_RECORDING, bundled_file
+from handreplay.formats.priors_file import Priors, load_priors, save_priors
+from handreplay.formats.recording import HAND_SHAPE_DEFAULT, HAND_SHAPE_TRUTH, shape_is_ground_truth
+from handreplay.formats.recording_io import RecordingReader
+from handreplay.formats.shape_file import BUNDLED_SHAPE_MODEL, ShapeModelFile, load_shape_model
+from handreplay.recorder.dataset import check_membership
 from handreplay.replay.runner import Summary, replay_frames, rngs, run_id, run_mask
-from handreplay.replay.shape_file import BUNDLED_SHAPE_MODEL, ShapeModelFile, load_shape_model
-from handreplay.replay.smoothing import SmoothingSink, parse_smooth
+from handreplay.replay.smoothing_sink import SmoothingSink, parse_smooth
+from handreplay.replay.training import TrainingSource, check_training_settings, train_priors
+from handreplay.tracking.finger_prior import FingerPrior
 from handreplay.tracking.hand_model import HandShape, default_shape
 from handreplay.tracking.occlusion import parse_occlusion
-from handreplay.tracking.pose_prior import FingerPrior
+from handreplay.tracking.registry import DEFAULT_PARTICLES, TRACKERS, make_tracker, uses_priors
 from handreplay.tracking.shape_model import ShapeModel
 from handreplay.tracking.supervisor import SHAPE_SOURCES, supervise
 from handreplay.tracking.tracker import Tracker
-from handreplay.tracking.trackers import DEFAULT_PARTICLES, TRACKERS, make_tracker, uses_priors
 
 BUNDLED_PRIORS = bundled_file(DEFAULT_PRIORS)
 """Priors trained on the bundled synthetic recordings (package data; None where this install lacks them)."""
@@ -81,7 +76,7 @@ class RunSpec:
     recording : path, optional
         The input recording (.mcap); default: the bundled demo recording.
     tracker : str
-        One of ``TRACKERS`` (``pf``, ``lm``, ``pf-free``, ``lm-free``, or a variant of ``tracking.trackers.VARIANTS``).
+        One of ``TRACKERS`` (``pf``, ``lm``, ``pf-free``, ``lm-free``, or a variant of ``tracking.registry.VARIANTS``).
     priors : path, optional
         Action priors (.npz) for ``pf`` and ``lm``; default: the bundled ``recordings/priors.npz``.
         Ignored (with a note) by the ``-free`` trackers.
@@ -128,9 +123,9 @@ class RunSpec:
         The hand's length in metres (wrist to middle fingertip), when known: one camera cannot see it,
         so an estimated shape otherwise takes the shape model's prior median.
     recovery : bool
-        Detect lost tracks and re-initialise them from the current frame (``tracking/recovery.py``).
+        Detect lost tracks and re-initialise them from the current frame (``tracking/track_recovery.py``).
     smooth : str, optional
-        Also write a smoothed estimate of every frame (``/run/smoothed``; ``replay/smoothing.py``):
+        Also write a smoothed estimate of every frame (``/run/smoothed``; ``replay/smoothing_sink.py``):
         ``"interval"`` (fixed-interval Rauch-Tung-Striebel, every frame from the whole run) or
         ``"lag=N"`` (fixed-lag: frame t from frames up to t + N). Needs a tracker that filters
         under the learnt prior (``pf``, ``lm`` and their variants but ``-thesis``).
@@ -475,7 +470,7 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
         the run file. Outputs are written atomically: an error leaves none half-written.
     """
     # imported here so that `import handreplay` does not load Rerun
-    from handreplay.replay.run_io import open_run
+    from handreplay.formats.run_file import open_run
 
     p, spec = prepared, prepared.spec
     group = OutputGroup()  # the run file and its .rrd appear together or not at all
@@ -484,9 +479,13 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
             p.out, lineage=p.lineage, camera=p.reader.camera, model_names=p.tracker.model_names,
             particles=spec.tracker.startswith("pf") and spec.save_particles,
             fits=spec.tracker.startswith("lm"), timings=spec.timings, overwrite=spec.force, inputs=p.inputs,
-            foxglove=spec.foxglove, scene_particles=spec.scene_particles, shape=p.reader.shape, group=group,
-            smoothed=spec.smooth is not None))
+            views=spec.foxglove, group=group, smoothed=spec.smooth is not None))
         sinks: list[Any] = [writer]
+        if spec.foxglove:
+            from handreplay.replay.run_foxglove import FoxgloveViews
+
+            sinks.append(FoxgloveViews(writer, timings=spec.timings, shape=p.reader.shape,
+                                       scene_particles=spec.scene_particles))
         logger = _rerun_logger(p, stack, group)
         if logger is not None:
             sinks.append(logger)
@@ -515,7 +514,7 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
                 try:
                     logger.stream.flush(timeout_sec=VIEWER_TIMEOUT_S)
                 except RuntimeError as error:  # a viewer that went away must not cost the run file
-                    from handreplay.replay.rerun_log import abandon
+                    from handreplay.replay.rerun_recording import abandon
 
                     p.notes.append(f"warning: Rerun stream failed ({str(error).splitlines()[0][:200]}); "
                                    "the run file is complete")
@@ -548,8 +547,8 @@ def _rerun_logger(p: Prepared, stack: ExitStack, group: OutputGroup) -> Any:
         return None
     import rerun as rr
 
-    from handreplay.replay.rerun_log import open_stream
-    from handreplay.replay.run_rerun import RerunRunLogger, run_blueprint
+    from handreplay.replay.rerun_recording import open_stream
+    from handreplay.replay.rerun_run import RerunRunLogger, run_blueprint
 
     stream = open_stream(p.run_id)
     particles = spec.tracker.startswith("pf")
@@ -557,7 +556,7 @@ def _rerun_logger(p: Prepared, stack: ExitStack, group: OutputGroup) -> Any:
     block = FILE_BLOCK_FRAMES
     if spec.rerun == "file":
         assert p.rrd is not None
-        from handreplay.replay.rerun_log import finish_file_stream, rrd_problem
+        from handreplay.replay.rerun_recording import finish_file_stream, rrd_problem
 
         tmp = stack.enter_context(atomic_path(p.rrd, overwrite=spec.force, what=".rrd file",
                                               inputs=p.inputs + [p.out], check=rrd_problem, group=group))
@@ -566,7 +565,7 @@ def _rerun_logger(p: Prepared, stack: ExitStack, group: OutputGroup) -> Any:
         stack.callback(finish_file_stream, stream, tmp)
     else:
         # A viewer that cannot show or does not answer must not hold the run up: no viewer then.
-        from handreplay.replay.rerun_log import display_problem, viewer_problem
+        from handreplay.replay.rerun_recording import display_problem, viewer_problem
 
         problem = display_problem() if spec.rerun == "spawn" else viewer_problem(str(spec.connect))
         if problem is not None:
@@ -696,7 +695,7 @@ def train(spec: TrainSpec, *, progress: Callable[[int], None] | None = None) -> 
     if spec.out is not None:  # before hours of training, not after
         check_output(spec.out, overwrite=spec.force, what="priors file", inputs=paths)
     # imported here so that `import handreplay` does not load the whole MCAP reader
-    from handreplay.recorder.mcap_io import read_recording
+    from handreplay.formats.recording_io import read_recording
 
     notes: list[str] = []
     sources = []

@@ -22,7 +22,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.colors import ListedColormap
 
-from handreplay.recorder.atomic import atomic_path, write_errors
+from handreplay.common.atomic import atomic_path, write_errors
 from handreplay.replay import colors
 from handreplay.replay.evaluate import FrameSeries
 from handreplay.tracking.metrics import FREE
@@ -35,7 +35,7 @@ _STYLE = {"pf": "-", "lm": "-", "pf-free": "--", "lm-free": "--"}
 
 
 def _save(fig: Any, path: str | os.PathLike[str]) -> None:
-    """Save through a temporary file (``recorder.atomic``): a full disk leaves no half-written PNG."""
+    """Save through a temporary file (``common.atomic``): a full disk leaves no half-written PNG."""
     try:
         with atomic_path(path, overwrite=True, what="plot") as tmp, write_errors(path):
             # No Software/date metadata: the bytes depend on the data only.

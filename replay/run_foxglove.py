@@ -1,6 +1,7 @@
 """Foxglove's well-known messages of a run file, so that Foxglove draws what a tracker did.
 
-The run writer (``replay.run_io``) adds, beside the ``handreplay.v1`` messages (schemas/RUNS.md):
+``FoxgloveViews`` is a sink of a run (``replay.runner``) that adds, through the run writer's
+``add_view`` (``formats.run_file``), beside the ``handreplay.v1`` messages (schemas/RUNS.md):
 
 - ``/tf`` (``foxglove.FrameTransform``, once): ``world`` -> ``camera``. ``world`` is Foxglove's
   x forward, y left, z up with the camera at its origin; the camera frame is OpenCV's (x right,
@@ -21,7 +22,6 @@ Every stamp is the frame's log time (``log_ns``): the recording's time, or
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
 
 import numpy as np
 from foxglove_schemas_protobuf.Color_pb2 import Color
@@ -36,27 +36,16 @@ from foxglove_schemas_protobuf.TextAnnotation_pb2 import TextAnnotation
 from google.protobuf.timestamp_pb2 import Timestamp
 
 import handreplay.schemas as S
+from handreplay.formats.run_file import FrameResult, RunWriter
 from handreplay.replay import colors
 from handreplay.schemas.v1 import handreplay_pb2 as pb
 from handreplay.tracking.hand_model import HandShape, forward_kinematics
 from handreplay.tracking.rotations import matrix_to_quat
 
-if TYPE_CHECKING:
-    from handreplay.replay.runner import FrameResult
-
 CAMERA_IN_WORLD = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 """Columns: the camera's x, y, z axes in the world frame (x forward, y left, z up)."""
 _BONES = np.array(S.SKELETON_EDGES, dtype=np.uint32).reshape(-1)
 _LINE_WIDTH_M = 0.003
-
-
-def log_time(timestamp_ns: int, offset_ns: int) -> int:
-    return int(timestamp_ns) + offset_ns
-
-
-def time_offset(first_timestamp_ns: int) -> int:
-    """The offset of a run's log times: the epoch when the recording counts from its start, else 0."""
-    return S.RELATIVE_TIME_EPOCH_NS if first_timestamp_ns < S.RELATIVE_TIME_EPOCH_NS else 0
 
 
 def stamp(ns: int) -> Timestamp:
@@ -158,3 +147,32 @@ def run_scalars(result: FrameResult, model_names: Sequence[str], timings: bool) 
     if e.particles is not None:
         message.ess = float(e.particles.ess)
     return message
+
+
+class FoxgloveViews:
+    """The Foxglove views of a run, frame by frame, into its run file (``RunWriter.add_view``).
+
+    ``scene_particles``: draw the K heaviest particles as skeletons in ``/run/scene`` (needs the
+    subject's ``shape``; a shape change on a frame takes effect from that frame)."""
+
+    def __init__(self, writer: RunWriter, *, timings: bool, shape: HandShape | None = None,
+                 scene_particles: int = 0) -> None:
+        self._writer = writer
+        self._timings = timings
+        self._shape = shape
+        self._scene_particles = scene_particles
+        self._started = False
+
+    def add(self, result: FrameResult) -> None:
+        frame, ts = result.frame.index, int(result.frame.timestamp_ns)
+        ns = self._writer.log_time(ts)
+        if not self._started:
+            self._writer.add_view(S.TOPIC_TF, frame_transform(ns), ts, 0)
+            self._started = True
+        if result.estimate.shape_change is not None:
+            self._shape = result.estimate.shape_change.shape  # the hand the particles' skeletons have
+        names = self._writer.model_names
+        self._writer.add_view(S.TOPIC_RUN_SCALARS, run_scalars(result, names, self._timings), ts, frame)
+        self._writer.add_view(S.TOPIC_RUN_SCENE, scene_update(result, ns, self._shape, self._scene_particles), ts,
+                              frame)
+        self._writer.add_view(S.TOPIC_RUN_ANNOTATIONS, image_annotations(result, ns, names), ts, frame)

@@ -19,31 +19,13 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from handreplay.recorder.errors import InputError
-from handreplay.recorder.mcap_reader import Frame
-from handreplay.replay.run_io import canonical_json, finite_or_none
+from handreplay.common.errors import InputError
+from handreplay.formats.recording_reader import Frame
+from handreplay.formats.run_file import FrameResult, canonical_json, finite_or_none
 from handreplay.tracking.keypoint_fit import MIN_START_KEYPOINTS
 from handreplay.tracking.metrics import joint_errors, pixel_errors, wrist_aligned_errors
 from handreplay.tracking.occlusion import OcclusionSpec, occlusion_mask
 from handreplay.tracking.tracker import Estimate, Observation, Tracker
-
-
-@dataclass(frozen=True)
-class FrameResult:
-    """One step of a run, as the outputs receive it."""
-
-    frame: Frame
-    estimate: Estimate
-    hidden: np.ndarray
-    """(21,) bool: keypoints the tracker did not see (occluded by the spec or missing)."""
-    occluded: np.ndarray
-    """(21,) bool: keypoints hidden by the occlusion spec only."""
-    compute_seconds: float
-    error_mm: float | None = None
-    """Mean 3D joint error (mm) against ground truth, when the recording has it."""
-    aligned_error_mm: float | None = None
-    pixel_error: float | None = None
-    """Mean 2D error (px) against the ground-truth projection, else against the visible observations."""
 
 
 class Sink(Protocol):

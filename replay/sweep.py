@@ -26,16 +26,16 @@ from typing import Any
 
 import numpy as np
 
-from handreplay.recorder.dataset import sha256_file
-from handreplay.recorder.atomic import make_folder
-from handreplay.recorder.errors import InputError
-from handreplay.recorder.progress import progress
-from handreplay.recorder.signals import exit_hard_after_main
+from handreplay.common.atomic import make_folder
+from handreplay.common.errors import InputError
+from handreplay.common.hashing import sha256_file
+from handreplay.common.progress import progress
+from handreplay.common.signals import exit_hard_after_main
+from handreplay.formats.run_file import read_lineage
 from handreplay.replay.evaluate import RecordingCache, RunMetrics, evaluate_file_all
 from handreplay.replay.pipeline import RunSpec, execute, prepare
-from handreplay.replay.run_io import read_lineage
 from handreplay.tracking.occlusion import parse_occlusion
-from handreplay.tracking.trackers import TRACKERS, uses_priors
+from handreplay.tracking.registry import TRACKERS, uses_priors
 
 COST = {"lm": 6.0, "pf": 1.5, "pf-free": 1.2, "lm-free": 1.0}
 """Rough relative cost of a frame per tracker: the slowest jobs are handed out first."""
@@ -164,7 +164,7 @@ def run_job(job: Job, runs_dir: Path, *, timings: bool = True, force: bool = Fal
     else:
         prepared.close()
         if rrd and prepared.rrd is not None and not prepared.rrd.exists():
-            from handreplay.replay.run_rerun import write_run_rrd  # Rerun only when asked for
+            from handreplay.replay.rerun_run import write_run_rrd  # Rerun only when asked for
 
             write_run_rrd(path, prepared.rrd)
     _CACHE.remember(job.spec.recording, prepared.lineage["input"]["sha256"])  # hashed by prepare already
@@ -267,7 +267,7 @@ WORKER_GRACE_S = 10.0
 
 
 def _stop(pool: ProcessPoolExecutor) -> None:
-    """Ctrl-C or SIGTERM (``recorder.signals``): no queued run may start and the runs in flight stop now.
+    """Ctrl-C or SIGTERM (``common.signals``): no queued run may start and the runs in flight stop now.
 
     SIGTERM makes a worker unwind as the parent does, so its temporary files go too; one that has
     not ended after ``WORKER_GRACE_S`` is killed. The executor is not waited for (a worker stopped

@@ -87,7 +87,7 @@ def _number(x: Any) -> str:
 
 def run_digest(path: Path) -> str:
     """The digest of a run file's computed content (see the module docstring)."""
-    from handreplay.replay.run_io import iter_run_frames, read_run
+    from handreplay.formats.run_file import iter_run_frames, read_run
 
     h = hashlib.sha256()
     for frame in iter_run_frames(path):

@@ -54,7 +54,10 @@ def build_wheel(root: Path, tmp_path: Path) -> Path:
         pytest.skip("needs git to list the tracked files")
     src = tmp_path / "src"
     for name in tracked:
-        if (root / name).is_file():
+        if (root / name).is_symlink():  # handreplay/NAME -> ../NAME: the links are the package's layout
+            (src / name).parent.mkdir(parents=True, exist_ok=True)
+            (src / name).symlink_to((root / name).readlink())
+        elif (root / name).is_file():
             (src / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(root / name, src / name)
     out = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path / "dist"), str(src)],

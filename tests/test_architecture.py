@@ -1,5 +1,7 @@
-"""The layering of DESIGN.md: schemas and tracking import nothing of ours, nothing imports replay,
-tracking/ does no I/O, and every import of ours goes through the one import name `handreplay`."""
+"""The layers (CONTRIBUTING.md, "Layers"): schemas and tracking import nothing of ours, common (the
+plumbing) nothing either, formats (every file format) only those three, recorder those and formats,
+replay everything; nothing imports replay; tracking/ does no I/O; every import of ours goes through
+the one import name `handreplay`, whose folders are links to the top-level ones."""
 
 from __future__ import annotations
 
@@ -9,12 +11,14 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("schemas", "tracking", "recorder", "replay")
+PACKAGES = ("schemas", "tracking", "common", "formats", "recorder", "replay")
 ALLOWED = {
     "schemas": set(),
     "tracking": set(),
-    "recorder": {"schemas", "tracking"},
-    "replay": {"schemas", "tracking", "recorder"},
+    "common": set(),
+    "formats": {"schemas", "tracking", "common"},
+    "recorder": {"schemas", "tracking", "common", "formats"},
+    "replay": {"schemas", "tracking", "common", "formats", "recorder"},
 }
 # Modules whose presence in tracking/ would mean file, network or process I/O.
 IO_MODULES = {"io", "os", "pathlib", "shutil", "socket", "subprocess", "mcap", "mcap_protobuf", "rerun",
@@ -82,6 +86,17 @@ def test_every_import_of_ours_goes_through_handreplay() -> None:
     sources = [p for p in ROOT.rglob("*.py") if not ({".venv", ".ci-venv", ".git", "build"} & set(p.parts))]
     offenders = {str(p.relative_to(ROOT)): sorted(_bare_imports(p)) for p in sources}
     assert {k: v for k, v in offenders.items() if v} == {}
+
+
+def test_every_package_folder_is_linked_under_the_import_name() -> None:
+    # handreplay/NAME -> ../NAME: the checkout has the installed layout, so static analysers and a
+    # plain `sys.path` entry resolve `handreplay.NAME...` without an import hook.
+    for name in (*PACKAGES, "recordings"):
+        link = ROOT / "handreplay" / name
+        assert link.is_symlink() and link.resolve() == (ROOT / name).resolve(), link
+        assert (ROOT / name / "__init__.py").is_file()
+    linked = {p.name for p in (ROOT / "handreplay").iterdir() if p.is_symlink()}
+    assert linked == {*PACKAGES, "recordings"}
 
 
 def test_the_checker_sees_imports(tmp_path: Path) -> None:

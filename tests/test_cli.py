@@ -34,7 +34,7 @@ def test_help_lists_every_command(main, commands: list[str], capsys: pytest.Capt
 
 _CHATTY = """
 import argparse, sys
-from handreplay.recorder.cli_util import run_cli
+from handreplay.common.cli import run_cli
 parser = argparse.ArgumentParser(prog="chatty")
 parser.set_defaults(func=lambda args: [print("line", i) for i in range(200_000)] and 0)
 sys.exit(run_cli(parser, []))

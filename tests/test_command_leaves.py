@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-LIBRARY = ("schemas", "tracking", "recorder", "replay", "handreplay")
+LIBRARY = ("schemas", "tracking", "common", "formats", "recorder", "replay")
 """Folders of the installed package."""
 SCANNED = LIBRARY + ("tests", "benchmarks", "examples")
 ENTRY_POINTS = {"replay/cli.py", "recorder/cli.py"}
@@ -30,7 +30,7 @@ KNOWN_COMMAND_IMPORTS: set[tuple[str, str]] = set()
 def _module_of(path: Path) -> str:
     rel = path.relative_to(ROOT).with_suffix("")
     parts = list(rel.parts)
-    if parts[0] in ("schemas", "tracking", "recorder", "replay"):
+    if parts[0] in ("schemas", "tracking", "common", "formats", "recorder", "replay"):
         parts.insert(0, "handreplay")
     if parts[-1] == "__init__":
         parts.pop()

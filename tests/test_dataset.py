@@ -13,6 +13,8 @@ import pytest
 from support import one_line_error
 from test_mcap_io import make_recording
 
+from handreplay.common.errors import InputError
+from handreplay.formats.recording_io import write_recording
 from handreplay.recorder.cli import main
 from handreplay.recorder.dataset import (
     Dataset,
@@ -24,8 +26,6 @@ from handreplay.recorder.dataset import (
     parse_manifest,
     sha256_file,
 )
-from handreplay.recorder.errors import InputError
-from handreplay.recorder.mcap_io import write_recording
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -227,7 +227,7 @@ def test_lineage_api(folder: Path, sources: list[Path], tmp_path: Path) -> None:
 
 def test_bundled_recordings_are_a_committed_dataset(capsys: pytest.CaptureFixture[str]) -> None:
     """recordings/ is versioned: its manifest matches the files, and the bundled priors name that version."""
-    from handreplay.replay.priors import load_priors
+    from handreplay.formats.priors_file import load_priors
 
     rc, out, _ = _run(capsys, "dataset", "verify", "--root", ROOT / "recordings", "--json")
     result = json.loads(out)
@@ -240,8 +240,8 @@ def test_bundled_recordings_are_a_committed_dataset(capsys: pytest.CaptureFixtur
 
 def test_training_records_the_dataset_version_and_warns_on_changed_files(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from handreplay.formats.priors_file import load_priors
     from handreplay.replay.cli import main as replay_main
-    from handreplay.replay.priors import load_priors
 
     root = tmp_path / "set"
     shutil.copytree(ROOT / "recordings" / "train", root / "train")

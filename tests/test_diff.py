@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from support import one_line_error, rrd_columns
 
-from handreplay.recorder.mcap_io import read_recording
+from handreplay.formats.recording_io import read_recording
+from handreplay.formats.run_file import read_run
 from handreplay.replay.cli import main as replay_main
 from handreplay.replay.diff import diff_runs, lineage_changes
 from handreplay.replay.evaluate import evaluate_file
-from handreplay.replay.run_io import read_run
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "recordings" / "demo.mcap"

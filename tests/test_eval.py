@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-
 import math
 import shutil
 from collections.abc import Mapping
@@ -13,10 +12,11 @@ import numpy as np
 import pytest
 from support import one_line_error
 
-from handreplay.recorder.mcap_io import read_recording
-from handreplay.recorder.recording import Recording
-from handreplay.replay.cli import main as replay_main
+from handreplay.formats.recording import Recording
+from handreplay.formats.recording_io import read_recording
+from handreplay.formats.run_file import Run, read_run
 from handreplay.replay import pipeline
+from handreplay.replay.cli import main as replay_main
 from handreplay.replay.evaluate import (
     METRICS,
     FrameSeries,
@@ -27,7 +27,6 @@ from handreplay.replay.evaluate import (
     markdown_table,
     pooled,
 )
-from handreplay.replay.run_io import Run, read_run
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import (
     HandShape,

@@ -45,8 +45,8 @@ def test_mutations_are_deterministic() -> None:
 def test_loading_priors_never_unpickles(tmp_path: Path) -> None:
     import numpy as np
 
-    from handreplay.recorder.errors import InputError
-    from handreplay.replay.priors import load_priors
+    from handreplay.common.errors import InputError
+    from handreplay.formats.priors_file import load_priors
 
     path = tmp_path / "evil.npz"
     fuzz._npz(path, {"metadata": np.array([{"exec": "code"}], dtype=object)}, allow_pickle=True)

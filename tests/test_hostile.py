@@ -18,8 +18,8 @@ import pytest
 from support import one_line_error
 
 import handreplay.schemas as S
+from handreplay.formats.recording_io import read_recording, write_recording
 from handreplay.recorder.cli import main as recorder_main
-from handreplay.recorder.mcap_io import read_recording, write_recording
 from handreplay.replay.cli import main as replay_main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -389,7 +389,7 @@ def test_two_runs_with_one_output_one_wins_one_says_so(tmp_path: Path, sample: P
     loser = next(err for rc, err in results if rc == 2)
     assert "output exists already" in loser or "appeared at the output path" in loser
     assert read_recording  # the winner's file is a complete run
-    from handreplay.replay.run_io import read_run
+    from handreplay.formats.run_file import read_run
 
     assert len(read_run(out).frames) == 60
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.mcap"]
@@ -551,7 +551,7 @@ def test_a_viewer_that_never_answers_costs_time_not_the_run_file(tmp_path: Path,
         server.close()  # type: ignore[attr-defined]
     assert result.returncode == 0 and "Traceback" not in result.stderr, result.stderr
     assert "warning:" in result.stderr and "the run file" in result.stderr
-    from handreplay.replay.run_io import read_run
+    from handreplay.formats.run_file import read_run
 
     assert len(read_run(out).frames) == 30
     assert seconds < 60
@@ -572,7 +572,7 @@ def test_a_real_viewer_server_receives_the_run(tmp_path: Path, sample: Path) -> 
     server = subprocess.Popen([rerun, "--serve-grpc", "--port", str(port)], stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL)
     try:
-        from handreplay.replay.rerun_log import viewer_problem
+        from handreplay.replay.rerun_recording import viewer_problem
 
         _wait_for(lambda: viewer_problem(f"rerun+http://127.0.0.1:{port}/proxy", 1.0) is None, 30)
         start = time.monotonic()
@@ -606,7 +606,7 @@ def test_recover_of_a_complete_file_whose_frames_do_not_decode_is_lossy(tmp_path
 
 def test_recover_of_a_file_cut_before_its_first_chunk_ends_salvages_nothing(tmp_path: Path, sample: Path,
                                                                             capsys: pytest.CaptureFixture[str]) -> None:
-    from handreplay.recorder.mcap_format import McapFile
+    from handreplay.common.mcap_file import McapFile
 
     with McapFile(sample) as mcap:
         first = min(mcap.summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
@@ -619,12 +619,12 @@ def test_recover_of_a_file_cut_before_its_first_chunk_ends_salvages_nothing(tmp_
 
 def test_an_error_about_a_huge_value_is_still_one_short_line(tmp_path: Path, sample: Path,
                                                              capsys: pytest.CaptureFixture[str]) -> None:
-    from handreplay.recorder.errors import MAX_MESSAGE_CHARS
-    from handreplay.recorder.mcap_io import RecordingReader
+    import numpy as np
+
+    from handreplay.common.errors import MAX_MESSAGE_CHARS
+    from handreplay.formats.recording_io import RecordingReader
     from handreplay.schemas.arrays import encode_array
     from handreplay.schemas.v1 import handreplay_pb2 as pb
-
-    import numpy as np
 
     with RecordingReader(sample) as reader:
         arrays = reader.shape.to_arrays()

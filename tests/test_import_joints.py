@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 from support import one_line_error
 
+from handreplay.common.errors import InputError
+from handreplay.formats.recording_io import read_recording
 from handreplay.recorder.cli import main
-from handreplay.recorder.errors import InputError
 from handreplay.recorder.importers import common, keyposture
 from handreplay.recorder.importers.joints import load_archive, select
-from handreplay.recorder.mcap_io import read_recording
 from handreplay.tracking.alignment import frame_phases, phase_to_time
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import default_shape, forward_kinematics, neutral_pose
@@ -213,7 +213,7 @@ def test_output_is_deterministic_for_any_jobs(tmp_path: Path) -> None:
 
 def test_parallel_import_ends_quietly(tmp_path: Path) -> None:
     """The worker processes of ``--jobs 2`` end on their own. The pool's exit used to terminate them,
-    and each idle one then printed a SIGTERM traceback (``recorder.signals`` is inherited through fork)
+    and each idle one then printed a SIGTERM traceback (``common.signals`` is inherited through fork)
     in about half the runs: two runs make a miss unlikely. As the console script, because a forked
     worker's stderr escapes pytest's capture. Off a terminal the import prints progress lines."""
     right, left = _right_and_left(16)

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from support import one_line_error
 
+from handreplay.formats.recording_io import read_recording
 from handreplay.recorder.cli import main
 from handreplay.recorder.importers.openpose import list_frames
-from handreplay.recorder.mcap_io import read_recording
 
 
 def _hand(seed: int, conf: float | None = None) -> list[float]:

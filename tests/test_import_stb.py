@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from support import one_line_error
 
+from handreplay.formats.recording_io import read_recording
 from handreplay.recorder.cli import main
 from handreplay.recorder.importers import common
 from handreplay.recorder.importers.stb import estimate_wrist
-from handreplay.recorder.mcap_io import read_recording
 from handreplay.tracking.hand_model import default_shape, forward_kinematics, neutral_pose
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -8,11 +8,11 @@ import sys
 from pathlib import Path
 
 import pytest
+from test_mcap_io import make_recording
 
 import handreplay.schemas as S
+from handreplay.formats.recording_io import write_recording
 from handreplay.recorder.cli import main
-from handreplay.recorder.mcap_io import write_recording
-from test_mcap_io import make_recording
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -132,7 +132,7 @@ def test_info_refuses_bad_keypoints(tmp_path: Path, monkeypatch: pytest.MonkeyPa
 def test_info_recover_counts_cut_and_missing_executions(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     import dataclasses
 
-    from handreplay.recorder.recording import Execution
+    from handreplay.formats.recording import Execution
 
     rec = make_recording(60)
     executions = [Execution("pinch", s, s + 2, s + 4) for s in range(30, 60, 5)]
@@ -157,7 +157,6 @@ def test_info_recover_counts_cut_and_missing_executions(tmp_path: Path, capsys: 
 def test_info_without_summary_section_points_to_recover(tmp_path: Path, recording_file: Path,
                                                          capsys: pytest.CaptureFixture) -> None:
     from mcap.writer import IndexType
-
     from test_mcap_io import _rewrite
 
     path = tmp_path / "nosummary.mcap"

@@ -16,12 +16,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from support import random_poses
 
 from handreplay.tracking import hand_model as hm
-from handreplay.tracking import keypoint_fit as kf
 from handreplay.tracking import kernels
+from handreplay.tracking import keypoint_fit as kf
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.tracker import Observation
 
@@ -305,7 +304,7 @@ def _spd(rng: np.random.Generator, d: int, scale: float) -> np.ndarray:
 
 
 def _pose_prior(rng: np.random.Generator):
-    from handreplay.tracking.angle_prior import GaussMarkov, PosePrior
+    from handreplay.tracking.pose_prior import GaussMarkov, PosePrior
 
     C = _spd(rng, 20, 0.05)
     Q = 0.01 * C + _spd(rng, 20, 1e-4)
@@ -320,7 +319,7 @@ def _close(a, b, tol: float = 1e-11) -> None:
 
 
 def test_gauss_markov_transition_matches_numpy() -> None:
-    from handreplay.tracking.angle_prior import GaussMarkov
+    from handreplay.tracking.pose_prior import GaussMarkov
 
     rng = np.random.default_rng(20)
     gm = _pose_prior(rng).angles
@@ -340,7 +339,7 @@ def test_gauss_markov_transition_matches_numpy() -> None:
 
 
 def test_effective_parameters_match_numpy() -> None:
-    from handreplay.tracking.angle_prior import VarianceFactor, effective_parameters_numpy
+    from handreplay.tracking.pose_prior import VarianceFactor, effective_parameters_numpy
 
     rng = np.random.default_rng(21)
     for rows in (60, 20, 0):  # full rank, rank deficient (hidden fingers), no data
@@ -358,7 +357,7 @@ def test_effective_parameters_match_numpy() -> None:
 def test_pose_filter_kernels_match_numpy(motion: str) -> None:
     """predict / _update / the re-linearisation gate, compiled and numpy, run side by side over frames
     with changing regimes and data that pin some coordinates and leave others (hidden fingers) free."""
-    from handreplay.tracking.angle_prior import PoseFilter, Regime
+    from handreplay.tracking.pose_prior import PoseFilter, Regime
 
     rng = np.random.default_rng(22)
     prior = _pose_prior(rng)
@@ -396,7 +395,7 @@ def test_pose_filter_kernels_match_numpy(motion: str) -> None:
 
 
 def test_pose_filter_singular_update_raises_as_numpy() -> None:
-    from handreplay.tracking.angle_prior import PoseFilter
+    from handreplay.tracking.pose_prior import PoseFilter
 
     f = PoseFilter(_pose_prior(np.random.default_rng(23)), "random-walk")
     pose = hm.neutral_pose()
@@ -405,7 +404,7 @@ def test_pose_filter_singular_update_raises_as_numpy() -> None:
 
 
 def test_pose_difference_matches_the_scalar_and_batch_references() -> None:
-    from handreplay.tracking import angle_prior as ap
+    from handreplay.tracking import pose_prior as ap
 
     rng = np.random.default_rng(24)
     b = _poses(50, seed=25, unit=True)
@@ -422,7 +421,7 @@ def test_pose_difference_matches_the_scalar_and_batch_references() -> None:
 
 
 def test_fusion_mixture_matches_numpy() -> None:
-    from handreplay.replay.priors import load_priors
+    from handreplay.formats.priors_file import load_priors
     from handreplay.tracking.prior_fusion import PriorFusion
 
     priors = load_priors(Path(__file__).resolve().parents[1] / "recordings" / "priors.npz")

@@ -92,7 +92,7 @@ def test_observation_checks_and_hides() -> None:
 def test_initial_pose_never_lands_on_the_mirror_image_behind_the_camera() -> None:
     from pathlib import Path
 
-    from handreplay.recorder.mcap_io import read_recording
+    from handreplay.formats.recording_io import read_recording
     from handreplay.tracking.hand_model import forward_kinematics
 
     # On this frame the unconstrained fit stepped through the camera centre to (-x, -y, -z),

@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import least_squares, lsq_linear
 
-from handreplay.tracking.levenberg_marquardt import Bounds, Damping, cauchy_weights, levenberg_marquardt, normal_equations
+from handreplay.tracking.levenberg_marquardt import (
+    Bounds,
+    Damping,
+    cauchy_weights,
+    levenberg_marquardt,
+    normal_equations,
+)
 
 DAMPING = Damping(initial=1e-3, maximum=1e12)
 

@@ -10,7 +10,8 @@ import pytest
 from mcap.writer import Writer
 from support import one_line_error
 
-from handreplay.recorder.dataset import Dataset, sha256_file
+from handreplay.common.hashing import sha256_file
+from handreplay.recorder.dataset import Dataset
 from handreplay.replay.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from handreplay.recorder.mcap_io import read_recording
-from handreplay.replay.priors import load_priors
+from handreplay.formats.priors_file import load_priors
+from handreplay.formats.recording_io import read_recording
 from handreplay.tracking.hand_model import forward_kinematics, project_keypoints
 from handreplay.tracking.lm_tracker import LMTracker
 from handreplay.tracking.tracker import MODEL_FREE, Observation
@@ -301,7 +301,7 @@ def test_filter_predicts_a_hidden_finger_from_the_other_fingers(demo, models):
     covariances cut to their diagonals (no correlations between fingers) loses most of that gain."""
     from dataclasses import replace
 
-    from handreplay.tracking.angle_prior import GaussMarkov
+    from handreplay.tracking.pose_prior import GaussMarkov
 
     kp = demo.keypoints[200:400]
     hidden = np.zeros((len(kp), 21), dtype=bool)

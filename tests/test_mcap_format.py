@@ -1,4 +1,4 @@
-"""The MCAP layer (``recorder/mcap_format.py``): one pass that checks and hashes, typed damage errors,
+"""The MCAP layer (``common/mcap_file.py``): one pass that checks and hashes, typed damage errors,
 bounded parsing, and the strict and salvaging metadata reader."""
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ import pytest
 from test_mcap_io import make_recording
 
 import handreplay.schemas as S
-from handreplay.recorder import dataset, mcap_format
-from handreplay.recorder.errors import (
+from handreplay.common import mcap_file as mcap_format
+from handreplay.common.errors import (
     ChecksumError,
     CorruptRecordError,
     DamagedFileError,
@@ -22,8 +22,9 @@ from handreplay.recorder.errors import (
     NotMcapError,
     TruncatedError,
 )
-from handreplay.recorder.mcap_format import McapFile, read_metadata
-from handreplay.recorder.mcap_io import RecordingReader, read_recording, write_recording
+from handreplay.common.mcap_file import McapFile, read_metadata
+from handreplay.formats.recording_io import RecordingReader, read_recording, write_recording
+from handreplay.recorder import dataset
 from handreplay.replay.cli import main as replay_main
 
 
@@ -80,7 +81,7 @@ def test_replay_run_reads_the_recording_at_most_twice(tmp_path: Path, recording_
     read = counts[str(recording_file.resolve())]
     assert size < read <= 2 * size  # the checking pass (CRCs and sha256), then the frames
     # and the hash it recorded is the file's
-    from handreplay.replay.run_io import read_lineage
+    from handreplay.formats.run_file import read_lineage
 
     assert read_lineage(out)["input"]["sha256"] == hashlib.sha256(recording_file.read_bytes()).hexdigest()
 
@@ -206,7 +207,7 @@ def test_schema_content_check_accepts_evolution_and_refuses_renumbering() -> Non
     from google.protobuf.descriptor_pb2 import FieldDescriptorProto, FileDescriptorSet
     from mcap_protobuf.schema import build_file_descriptor_set
 
-    from handreplay.recorder.schema_check import schema_mismatch
+    from handreplay.formats.schema_check import schema_mismatch
     from handreplay.schemas.messages import MESSAGE_TYPES
 
     name = S.SCHEMA_CAMERA_CALIBRATION

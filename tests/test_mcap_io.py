@@ -1,4 +1,4 @@
-"""Round trips, determinism, streaming and every error case of ``recorder.mcap_io``."""
+"""Round trips, determinism, streaming and every error case of ``formats.recording_io``."""
 
 from __future__ import annotations
 
@@ -10,22 +10,23 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap.reader import NonSeekingReader, SeekingReader
 from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
+from mcap.reader import NonSeekingReader, SeekingReader
 from mcap.writer import CompressionType, IndexType, Writer
 
 import handreplay.schemas as S
-from handreplay.recorder import mcap_io, mcap_writer
-from handreplay.recorder.errors import InputError
-from handreplay.recorder.mcap_io import (
+from handreplay.common.errors import InputError
+from handreplay.formats import recording_io as mcap_io
+from handreplay.formats import recording_writer as mcap_writer
+from handreplay.formats.recording import Execution, Recording, SequenceInfo
+from handreplay.formats.recording_io import (
     RecordingReader,
     read_recording,
     recording_equal,
     recover_recording,
     write_recording,
 )
-from handreplay.recorder.recording import Execution, Recording, SequenceInfo
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import default_shape
 
@@ -582,7 +583,7 @@ def test_recover_counts_cut_and_missing_executions(tmp_path: Path) -> None:
 
 
 def test_errors_inside_atomic_path_are_not_write_errors(tmp_path: Path) -> None:
-    from handreplay.recorder.atomic import atomic_path
+    from handreplay.common.atomic import atomic_path
 
     out = tmp_path / "out.bin"
     with pytest.raises(FileNotFoundError):

@@ -14,12 +14,12 @@ from pathlib import Path
 import pytest
 from support import build_wheel
 
-from handreplay.recorder.bundled import DEFAULT_PRIORS, DEMO_RECORDING, bundled_file
+from handreplay.formats.bundled import DEFAULT_PRIORS, DEMO_RECORDING, bundled_file
 from handreplay.recorder.cli import main as recorder_main
 from handreplay.replay.cli import main as replay_main
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("schemas", "tracking", "recorder", "replay", "handreplay", "recordings")
+PACKAGES = ("schemas", "tracking", "common", "formats", "recorder", "replay", "handreplay", "recordings")
 OPTIONAL = {"mediapipe": "detect", "distributed": "cluster"}
 """Imports that only an extra provides (imported lazily, with an install hint where missing)."""
 
@@ -99,7 +99,7 @@ def test_wheel_carries_the_package_data_and_license(tmp_path: Path) -> None:
     wheel = build_wheel(ROOT, tmp_path)
     names = set(zipfile.ZipFile(wheel).namelist())
     for needed in ("handreplay/recordings/demo.mcap", "handreplay/recordings/priors.npz",
-                   "handreplay/replay/cli.py", "handreplay/recorder/bundled.py", "handreplay/schemas/v1/handreplay_pb2.py",
+                   "handreplay/replay/cli.py", "handreplay/formats/bundled.py", "handreplay/common/errors.py", "handreplay/schemas/v1/handreplay_pb2.py",
                    "handreplay/schemas/proto/handreplay/v1/handreplay.proto"):
         assert needed in names
     assert any(n.endswith(".dist-info/licenses/LICENSE") or n.endswith(".dist-info/LICENSE") for n in names)

@@ -8,8 +8,8 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from handreplay.recorder.mcap_io import read_recording
-from handreplay.replay.priors import load_priors
+from handreplay.formats.priors_file import load_priors
+from handreplay.formats.recording_io import read_recording
 from handreplay.tracking.particle_filter import ParticleFilter
 from handreplay.tracking.tracker import MODEL_FREE, Estimate, Observation
 

@@ -13,10 +13,10 @@ from typing import Any
 import pytest
 from test_eval import DEMO, fake  # noqa: F401 - the fixture that swaps in the fake tracker
 
-from handreplay.recorder.errors import InputError
+from handreplay.common.errors import InputError
+from handreplay.formats.run_file import read_lineage
 from handreplay.replay.cli import main as replay_main
 from handreplay.replay.pipeline import RunSpec, execute, prepare, run
-from handreplay.replay.run_io import read_lineage
 
 
 class _Counting:

@@ -11,17 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from handreplay.recorder.dataset import sha256_file
-from handreplay.recorder.errors import InputError
-from handreplay.recorder.recording import FREE_LABEL, Execution, Recording, SequenceInfo
-from handreplay.replay.priors import (
-    FORMAT_NAME,
-    TrainingSource,
-    load_priors,
-    priors_bytes,
-    save_priors,
-    train_priors,
-)
+from handreplay.common.errors import InputError
+from handreplay.common.hashing import sha256_file
+from handreplay.formats.priors_file import FORMAT_NAME, load_priors, priors_bytes, save_priors
+from handreplay.formats.recording import FREE_LABEL, Execution, Recording, SequenceInfo
+from handreplay.replay.training import TrainingSource, train_priors
 from handreplay.tracking.alignment import frame_phases, resample_phases
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import default_shape
@@ -269,7 +263,7 @@ def test_sha256_file(tmp_path: Path) -> None:
 def test_summary_lists_the_first_training_recordings(priors) -> None:
     import dataclasses
 
-    from handreplay.replay.priors import summary_lines
+    from handreplay.formats.priors_file import summary_lines
 
     many = dataclasses.replace(priors, training=[
         {"name": f"r{i}.mcap", "sha256": f"{i:064x}", "subject": "s", "executions": 1} for i in range(700)
@@ -281,7 +275,7 @@ def test_summary_lists_the_first_training_recordings(priors) -> None:
 
 
 def test_finger_slice_follows_the_pose_layout() -> None:
-    from handreplay.replay.priors import FINGER_SLICE
+    from handreplay.formats.priors_file import FINGER_SLICE
     from handreplay.tracking.hand_model import N_FINGER_ANGLES, POSE_NAMES
 
     names = POSE_NAMES[FINGER_SLICE]
@@ -291,7 +285,7 @@ def test_finger_slice_follows_the_pose_layout() -> None:
 def test_summary_lists_the_training_recordings_by_path(priors) -> None:
     import dataclasses
 
-    from handreplay.replay.priors import summary_lines
+    from handreplay.formats.priors_file import summary_lines
 
     shuffled = dataclasses.replace(priors, training=[
         {"name": "b.mcap", "sha256": "0" * 64, "subject": "s", "executions": 1,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import io
 
-from handreplay.recorder.progress import LineProgress, progress
+from handreplay.common.progress import LineProgress, progress
 
 
 class _Clock:

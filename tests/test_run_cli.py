@@ -10,9 +10,9 @@ from mcap.reader import make_reader
 from support import one_line_error, rrd_columns
 
 import handreplay.schemas as S
-from handreplay.recorder.dataset import sha256_file
+from handreplay.common.hashing import sha256_file
+from handreplay.formats.run_file import read_run
 from handreplay.replay.cli import main as replay_main
-from handreplay.replay.run_io import read_run
 from handreplay.replay.runner import rngs, run_mask
 from handreplay.tracking.occlusion import parse_occlusion
 
@@ -149,7 +149,7 @@ def test_missing_or_broken_recordings_give_one_line(tmp_path: Path, capsys: pyte
 
 
 def test_not_a_run_file_is_refused(tmp_path: Path) -> None:
-    from handreplay.recorder.errors import InputError
+    from handreplay.common.errors import InputError
 
     with pytest.raises(InputError, match="not a handreplay run"):
         read_run(DEMO)
@@ -216,7 +216,7 @@ def test_the_tracker_starts_on_the_first_frame_that_shows_enough_keypoints(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     import dataclasses
 
-    from handreplay.recorder.mcap_io import read_recording, write_recording
+    from handreplay.formats.recording_io import read_recording, write_recording
 
     rec = read_recording(DEMO)
     keypoints = rec.keypoints[:20].copy()

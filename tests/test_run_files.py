@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from support import one_line_error, rrd_columns
 
+from handreplay.formats.run_file import iter_run_frames, read_run
 from handreplay.recorder.cli import main as recorder_main
 from handreplay.replay.cli import main as replay_main
-from handreplay.replay.run_io import iter_run_frames, read_run
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "recordings" / "demo.mcap"

@@ -10,10 +10,10 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 import handreplay.schemas as S
-from handreplay.recorder.mcap_io import read_recording
+from handreplay.formats.recording_io import read_recording
+from handreplay.formats.run_file import read_run
 from handreplay.replay.cli import main as replay_main
 from handreplay.replay.colors import model_colors
-from handreplay.replay.run_io import read_run
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "recordings" / "demo.mcap"

@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 from support import rrd_columns
 
+from handreplay.formats.run_file import iter_run_frames
 from handreplay.replay.cli import main as replay_main
 from handreplay.replay.pipeline import KEPT_PARTICLES, KEPT_PER_MODEL
-from handreplay.replay.run_io import iter_run_frames
 
 DEMO = Path(__file__).resolve().parents[1] / "recordings" / "demo.mcap"
 # Frames 270-290 hold the start of a lateral_key execution: action particles enter.

@@ -8,17 +8,17 @@ import numpy as np
 import pytest
 from support import one_line_error, rrd_columns
 
-from handreplay.recorder.mcap_io import read_recording
+from handreplay.formats.priors_file import load_priors
+from handreplay.formats.recording_io import read_recording
+from handreplay.formats.run_file import read_run
 from handreplay.replay.cli import main as replay_main
 from handreplay.replay.evaluate import evaluate_file_all
 from handreplay.replay.pipeline import BUNDLED_PRIORS, RunSpec, prepare
-from handreplay.replay.priors import load_priors
-from handreplay.replay.run_io import read_run
-from handreplay.replay.smoothing import SmoothedFrame, SmoothingSink, parse_smooth
+from handreplay.replay.smoothing_sink import SmoothedFrame, SmoothingSink, parse_smooth
 from handreplay.tracking.hand_model import forward_kinematics
+from handreplay.tracking.registry import make_tracker
 from handreplay.tracking.smoothing import FixedLagSmoother, smooth_interval
 from handreplay.tracking.tracker import Observation
-from handreplay.tracking.trackers import make_tracker
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "recordings" / "demo.mcap"

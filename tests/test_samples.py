@@ -8,8 +8,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from handreplay.formats.recording_io import read_recording
 from handreplay.recorder.cli import main as recorder_main
-from handreplay.recorder.mcap_io import read_recording
 from handreplay.replay.cli import main as replay_main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,7 +31,7 @@ def test_the_samples_are_what_the_script_writes(tmp_path: Path) -> None:
     for name in names:
         assert (tmp_path / "openpose_json" / name).read_bytes() == (SAMPLES / "openpose_json" / name).read_bytes()
     # broken.mcap's bytes follow the MCAP writer; what matters is what survives the cut: the demo's first frames.
-    from handreplay.recorder.mcap_io import recover_recording
+    from handreplay.formats.recording_io import recover_recording
 
     demo = read_recording(ROOT / "recordings" / "demo.mcap")
     for path in (SAMPLES / "broken.mcap", tmp_path / "broken.mcap"):

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from support import one_line_error
 
-from handreplay.recorder.mcap_io import read_recording, write_recording
-from handreplay.recorder.recording import HAND_SHAPE_DEFAULT, HAND_SHAPE_TRUTH, shape_is_ground_truth
+from handreplay.formats.recording import HAND_SHAPE_DEFAULT, HAND_SHAPE_TRUTH, shape_is_ground_truth
+from handreplay.formats.recording_io import read_recording, write_recording
+from handreplay.formats.run_file import read_run
+from handreplay.formats.shape_file import load_shape_model
 from handreplay.replay.cli import main as replay_main
-from handreplay.replay.run_io import read_run
-from handreplay.replay.shape_file import load_shape_model
 from handreplay.tracking.hand_model import default_shape, forward_kinematics
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from handreplay.recorder.mcap_io import read_recording
+from handreplay.formats.recording_io import read_recording
 from handreplay.recorder.synth.generator import make_subjects
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import N_INCREMENT, project_keypoints, projected_jacobian_local

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter, rts_smoother
 
-from handreplay.tracking.angle_prior import GaussMarkov, PoseFilter, PosePrior, pose_difference
 from handreplay.tracking.hand_model import POSE_LOWER, POSE_UPPER, apply_increment, neutral_pose
+from handreplay.tracking.pose_prior import GaussMarkov, PoseFilter, PosePrior, pose_difference
 from handreplay.tracking.smoothing import FixedLagSmoother, smooth_interval
 
 

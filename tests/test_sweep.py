@@ -8,9 +8,9 @@ import pytest
 from support import one_line_error
 from test_eval import DEMO, fake  # noqa: F401 - the fixture that swaps in the fake tracker
 
-from handreplay.recorder.errors import InputError
+from handreplay.common.errors import InputError
+from handreplay.formats.run_file import read_lineage
 from handreplay.replay.cli import main as replay_main
-from handreplay.replay.run_io import read_lineage
 from handreplay.replay.sweep import grid, planned_lineage, sweep
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -158,7 +158,7 @@ def test_a_worker_with_other_priors_at_the_planned_path_refuses_the_job(tmp_path
     # a worker that finds another file at that path must not track with it.
     import dataclasses
 
-    from handreplay.replay.priors import load_priors, save_priors
+    from handreplay.formats.priors_file import load_priors, save_priors
 
     priors = tmp_path / "p.npz"
     original = load_priors(ROOT / "recordings" / "priors.npz")

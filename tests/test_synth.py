@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from handreplay.recorder.recording import FREE_LABEL
+from handreplay.formats.recording import FREE_LABEL
 from handreplay.recorder.synth.actions import (
     ACTIONS,
     DEFAULT_ACTIONS,

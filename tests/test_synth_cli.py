@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from handreplay.formats.recording_io import read_recording, recording_equal
 from handreplay.recorder.cli import main
-from handreplay.recorder.mcap_io import read_recording, recording_equal
 from handreplay.recorder.synth.generator import SynthSettings, generate_sequence, make_subject
 from handreplay.recorder.synth.presets import PRESETS, SAMPLES
 

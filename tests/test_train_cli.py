@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from handreplay.recorder.mcap_io import write_recording
-from handreplay.recorder.recording import FREE_LABEL
+from handreplay.formats.priors_file import load_priors
+from handreplay.formats.recording import FREE_LABEL
+from handreplay.formats.recording_io import write_recording
 from handreplay.recorder.synth.generator import generate_sequence, make_subjects
 from handreplay.replay.cli import main
-from handreplay.replay.priors import load_priors
 
 ACTIONS = ("power_cylinder", "precision_pinch")
 
@@ -73,7 +73,7 @@ def test_user_errors_exit_2_with_one_line(tmp_path: Path, recordings: list[Path]
     junk = tmp_path / "junk.mcap"
     junk.write_text("not mcap")
     free_only = tmp_path / "free.mcap"
-    from handreplay.recorder.mcap_io import read_recording
+    from handreplay.formats.recording_io import read_recording
 
     rec = read_recording(recordings[0])
     rec.info.executions = []
@@ -210,7 +210,7 @@ def test_unconverged_em_is_reported(tmp_path: Path, recordings: list[Path], caps
 def test_git_provenance_only_from_the_projects_own_checkout(monkeypatch: pytest.MonkeyPatch) -> None:
     import subprocess
 
-    import handreplay.replay.provenance as train_cmd
+    import handreplay.common.provenance as train_cmd
 
     calls: list[list[str]] = []
     toplevel = {"path": str(train_cmd._ROOT)}
@@ -235,8 +235,9 @@ def test_git_provenance_only_from_the_projects_own_checkout(monkeypatch: pytest.
 
 def test_train_refuses_bad_keypoints(tmp_path: Path, recordings: list[Path], capsys: pytest.CaptureFixture[str],
                                      monkeypatch: pytest.MonkeyPatch) -> None:
-    from handreplay.recorder.mcap_io import read_recording
     from test_mcap_io import _write_unvalidated
+
+    from handreplay.formats.recording_io import read_recording
 
     rec = read_recording(recordings[0])
     rec.keypoints[3, 0] = [np.nan, np.nan, 1.0]

@@ -11,10 +11,17 @@ import cv2
 import numpy as np
 import pytest
 
+from handreplay.common.errors import InputError
+from handreplay.formats.recording_io import read_recording
 from handreplay.recorder.cli import main
-from handreplay.recorder.errors import InputError
-from handreplay.recorder.importers.video import Detection, VideoImportOptions, choose, keypoints_of, person_side, video_recording
-from handreplay.recorder.mcap_io import read_recording
+from handreplay.recorder.importers.video import (
+    Detection,
+    VideoImportOptions,
+    choose,
+    keypoints_of,
+    person_side,
+    video_recording,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("HANDREPLAY_DATA", ROOT.parent / "shared" / "data"))

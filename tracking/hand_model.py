@@ -39,7 +39,15 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from handreplay.tracking.camera import Camera
-from handreplay.tracking.rotations import matrix_to_rotvec, quat_multiply, quat_normalize, rot_y, rot_z, rotvec_to_matrix, rotvec_to_quat
+from handreplay.tracking.rotations import (
+    matrix_to_rotvec,
+    quat_multiply,
+    quat_normalize,
+    rot_y,
+    rot_z,
+    rotvec_to_matrix,
+    rotvec_to_quat,
+)
 
 N_POSE = 27
 N_FINGER_ANGLES = 20

@@ -66,7 +66,7 @@ reaches scipy's optimum (``tests/test_lm_tracker.py``). The free fit:
 ``scipy.optimize.least_squares(method="lm")`` (MINPACK), kept because it serves the free fit as it
 is: the core reaches a nearby low-residual optimum from a palm flipped by a bad start a frame
 sooner, which then hides the lost track from ``recovery.TrackRecovery``'s residual test
-(``tests/test_recovery.py``), so lm-free stays exactly what it was. The keypoint weights already
+(``tests/test_track_recovery.py``), so lm-free stays exactly what it was. The keypoint weights already
 discount unreliable detections, so no robust loss is needed, and the only bounds (joint limits,
 monotone phase) are enforced by clipping the solution.
 """
@@ -93,10 +93,10 @@ from handreplay.tracking.hand_model import (
     project_keypoints,
     projected_jacobian_local,
 )
-from handreplay.tracking.angle_prior import MOTIONS, PosePrior
 from handreplay.tracking.keypoint_fit import initial_pose
 from handreplay.tracking.levenberg_marquardt import Damping, laplace_log_evidence, levenberg_marquardt
 from handreplay.tracking.motion_model import MotionModel, MotionTables
+from handreplay.tracking.pose_prior import MOTIONS, PosePrior
 from handreplay.tracking.prior_fusion import REGIMES, PriorFusion
 from handreplay.tracking.switching import SwitchingCriterion, SwitchingSettings
 from handreplay.tracking.tracker import (

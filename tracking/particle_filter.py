@@ -61,7 +61,6 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from handreplay.tracking.angle_prior import MOTIONS, PosePrior, pose_difference
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import (
     N_FINGER_ANGLES,
@@ -82,6 +81,7 @@ from handreplay.tracking.hand_model import (
 from handreplay.tracking.keypoint_fit import DEFAULT_SIGMA_PX, initial_pose, pose_log_likelihood
 from handreplay.tracking.levenberg_marquardt import Damping, laplace_log_evidence, levenberg_marquardt
 from handreplay.tracking.motion_model import MotionModel, MotionTables
+from handreplay.tracking.pose_prior import MOTIONS, PosePrior, pose_difference
 from handreplay.tracking.prior_fusion import REGIMES, PriorFusion
 from handreplay.tracking.resampling import stratified_systematic_resample
 from handreplay.tracking.rotations import quat_multiply, quat_to_matrix, quat_to_rotvec

@@ -32,9 +32,9 @@ from collections.abc import Callable, Mapping
 
 import numpy as np
 
-from handreplay.tracking.angle_prior import FilterStep, PoseFilter, PosePrior, Regime, VarianceFactor, mixture_of
 from handreplay.tracking.hand_model import N_FINGER_ANGLES, compiled, kernel_array
 from handreplay.tracking.motion_model import MotionModel
+from handreplay.tracking.pose_prior import FilterStep, PoseFilter, PosePrior, Regime, VarianceFactor, mixture_of
 from handreplay.tracking.tracker import MODEL_FREE
 
 REGIMES = ("pooled", "decided", "mixture")

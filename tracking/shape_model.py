@@ -225,7 +225,7 @@ class ShapeModel:
             raise ValueError(f"coordinates must be {self.n_coordinates} finite values, got {c.shape}")
         return c
 
-    # -- persistence (the arrays a file stores; replay.shape_file reads and writes them)
+    # -- persistence (the arrays a file stores; formats.shape_file reads and writes them)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Every learnt array and setting as float64 arrays, keyed by name."""

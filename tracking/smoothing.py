@@ -1,4 +1,4 @@
-"""Rauch-Tung-Striebel smoothing of the pose filter (``tracking.angle_prior.PoseFilter``): replay sees the future.
+"""Rauch-Tung-Striebel smoothing of the pose filter (``tracking.pose_prior.PoseFilter``): replay sees the future.
 
 The forward filter gives, per frame t, the prediction (p-_t, P-_t), made from the posterior
 (p_{t-1}, P_{t-1}) with the transition Jacobian F_t (``FilterStep.transition``), and the
@@ -37,8 +37,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from handreplay.tracking.angle_prior import N_GLOBAL, FilterStep, pose_difference
 from handreplay.tracking.hand_model import N_INCREMENT, POSE_LOWER, POSE_UPPER, apply_increment
+from handreplay.tracking.pose_prior import N_GLOBAL, FilterStep, pose_difference
 
 _LOWER = POSE_LOWER[7:]
 _UPPER = POSE_UPPER[7:]

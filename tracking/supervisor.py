@@ -8,7 +8,7 @@
    with the new shape;
 2. steps the tracker;
 3. asks the ``TrackRecovery`` monitor whether the estimate is a lost track (and with which pose to
-   continue instead: ``tracking.recovery``); a recovery relocates the tracker at once, replaces
+   continue instead: ``tracking.track_recovery``); a recovery relocates the tracker at once, replaces
    this frame's estimate by the recovered pose and discards the shape estimator's frames of the
    lost track;
 4. gives the (possibly recovered) estimate to the ``ShapeEstimator`` (``tracking.shape_fit``),
@@ -26,11 +26,11 @@ import time
 
 import numpy as np
 
+from handreplay.tracking.finger_prior import FingerPrior
 from handreplay.tracking.hand_model import HandShape, forward_kinematics
-from handreplay.tracking.pose_prior import FingerPrior
-from handreplay.tracking.recovery import TrackRecovery
 from handreplay.tracking.shape_fit import ShapeEstimator, ShapeUpdate
 from handreplay.tracking.shape_model import ShapeModel
+from handreplay.tracking.track_recovery import TrackRecovery
 from handreplay.tracking.tracker import Estimate, Observation, RelocatableTracker, ShapeChange
 
 SHAPE_SOURCES = ("recording", "default", "estimate")

@@ -19,10 +19,10 @@ from typing import Protocol
 
 import numpy as np
 
-from handreplay.tracking.angle_prior import FilterStep
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import N_FINGER_ANGLES, N_KEYPOINTS, N_POSE, HandShape
 from handreplay.tracking.motion_model import MotionModel
+from handreplay.tracking.pose_prior import FilterStep
 
 MODEL_FREE = "free"
 
@@ -194,7 +194,7 @@ class ShapeChange:
 
 @dataclass(frozen=True)
 class Recovery:
-    """A lost track detected on this frame and what replaced it (``tracking.recovery``).
+    """A lost track detected on this frame and what replaced it (``tracking.track_recovery``).
 
     ``reason`` names the check that fired (``residual``, ``coverage``, ``implausible``, ``periodic``);
     ``pose`` is the pose the track continues from (the frame's estimate); the costs are this frame's

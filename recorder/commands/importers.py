@@ -10,10 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
-from handreplay.recorder.atomic import atomic_path, check_output
-from handreplay.recorder.errors import EXIT_USER_ERROR, InputError
+from handreplay.common.atomic import atomic_path, check_output
+from handreplay.common.errors import EXIT_USER_ERROR, InputError
+from handreplay.formats.recording_io import write_recording
 from handreplay.recorder.importers import common
-from handreplay.recorder.mcap_io import write_recording
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:

@@ -12,10 +12,11 @@ from collections import Counter
 from typing import Any
 
 import handreplay.schemas as S
-from handreplay.recorder.errors import InputError
-from handreplay.recorder.mcap_io import RecordingReader, recover_recording
-from handreplay.recorder.mcap_format import McapFile, topics_of
-from handreplay.recorder.recording import Recording
+from handreplay.common.errors import InputError
+from handreplay.common.mcap_file import McapFile, topics_of
+from handreplay.formats.recording import Recording
+from handreplay.formats.recording_io import RecordingReader, recover_recording
+from handreplay.formats.run_file import check_lineage, check_summary, is_run_file
 
 _MAX_VALUE = 100
 
@@ -40,7 +41,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if _is_run(args.file):
+    if is_run_file(args.file):
         summary = summarise_run(args.file)
         print(json.dumps(summary, indent=2, sort_keys=False) if args.json else format_run_summary(summary, full=args.full))
         return 0
@@ -55,16 +56,6 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(format_summary(summary, full=args.full))
     return 0
-
-
-def _is_run(path: str) -> bool:
-    """Whether ``path`` holds a run's lineage record (a quick look: no CRC pass; errors mean "no", and the
-    recording reader then says what is wrong)."""
-    try:
-        with McapFile(path, validate_crcs=False) as mcap:
-            return any(name == S.METADATA_RUN for name, _ in mcap.metadata())
-    except InputError:
-        return False
 
 
 def summarise_run(path: str) -> dict[str, Any]:
@@ -82,9 +73,9 @@ def summarise_run(path: str) -> dict[str, Any]:
         summary = json.loads(metadata.get(S.METADATA_RUN_SUMMARY, {}).get("json", "null"))
     except (KeyError, ValueError) as error:
         raise InputError(f"run file with an unreadable lineage or summary record ({error})", path) from None
-    _check_fields(lineage, _LINEAGE_FIELDS, "lineage", path)
+    check_lineage(lineage, path)
     if summary is not None:
-        _check_fields(summary, _SUMMARY_FIELDS, "summary", path)
+        check_summary(summary, path)
     estimates = next((t for t in topics if t["topic"] == S.TOPIC_RUN_ESTIMATE), None)
     return {
         "file": str(path),
@@ -107,45 +98,6 @@ def summarise_run(path: str) -> dict[str, Any]:
         # None: the run stopped before its last frame (a killed run salvaged by `replay recover`).
         "summary": summary,
     }
-
-
-_NUMBER = (int, float)
-_LINEAGE_FIELDS: dict[str, tuple[type, ...]] = {
-    "format_version": (int,), "run_id": (str,), "tracker": (str,), "settings": (dict,), "seed": (int,),
-    "occlusion": (dict,), "frames": (list,), "input": (dict,), "priors": (dict, type(None)), "code_version": (dict,),
-    "timings": (bool,),
-}
-_SUMMARY_FIELDS: dict[str, tuple[type, ...]] = {
-    "frames": (int,), "first_frame": (int, type(None)), "switches": (int,), "model_fraction": (dict,),
-    "tracking_fps": (*_NUMBER, type(None)), "mean_error_mm": (*_NUMBER, type(None)),
-    "mean_wrist_aligned_error_mm": (*_NUMBER, type(None)), "mean_pixel_error": (*_NUMBER, type(None)),
-}
-_NESTED: dict[str, dict[str, tuple[type, ...]]] = {
-    "input": {"path": (str,), "sha256": (str,)}, "priors": {"path": (str,), "sha256": (str,)},
-    "occlusion": {"spec": (str,)},
-}
-
-
-def _check_fields(record: Any, fields: dict[str, tuple[type, ...]], what: str, path: str) -> None:
-    """One clear line for a run whose lineage or summary record lacks a field or has one of the wrong type."""
-    def bad(name: str, value: Any) -> InputError:
-        return InputError(f"run file whose {what} record has {name} = {json.dumps(value)[:60]} "
-                          f"(schemas/RUNS.md)", path)
-
-    if not isinstance(record, dict):
-        raise InputError(f"run file whose {what} record is not a JSON object", path)
-    for name, types in fields.items():
-        value = record.get(name)
-        if not isinstance(value, types) or (isinstance(value, bool) and bool not in types):
-            raise bad(name, value)
-        for key, key_types in _NESTED.get(name, {}).items() if isinstance(value, dict) else ():
-            if not isinstance(value.get(key), key_types):
-                raise bad(f"{name}.{key}", value.get(key))
-    if what == "lineage" and not (len(record["frames"]) == 2 and all(isinstance(f, int) for f in record["frames"])):
-        raise bad("frames", record["frames"])
-    if what == "summary" and not all(isinstance(k, str) and isinstance(v, _NUMBER)
-                                     for k, v in record["model_fraction"].items()):
-        raise bad("model_fraction", record["model_fraction"])
 
 
 def _fmt(value: Any, digits: int = 1, unit: str = "") -> str:

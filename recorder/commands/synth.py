@@ -7,10 +7,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-
-from handreplay.recorder.errors import InputError
-from handreplay.recorder.mcap_io import write_recording
-from handreplay.recorder.progress import progress
+from handreplay.common.errors import InputError
+from handreplay.common.progress import progress
+from handreplay.formats.recording_io import write_recording
 from handreplay.recorder.synth.actions import ACTIONS, describe_actions
 from handreplay.recorder.synth.generator import generate_sequence, make_subject, subject_name
 from handreplay.recorder.synth.presets import DEFAULT_SEED, PRESET_NAMES, PRESETS, SAMPLES, Preset

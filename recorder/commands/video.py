@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from handreplay.recorder.atomic import check_output
-from handreplay.recorder.errors import InputError
+from handreplay.common.atomic import check_output
+from handreplay.common.errors import InputError
+from handreplay.formats.recording_io import write_recording
 from handreplay.recorder.importers import common
-from handreplay.recorder.mcap_io import write_recording
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:

@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from handreplay.recorder.errors import InputError
-from handreplay.recorder.inputs import open_input
+from handreplay.common.errors import InputError
+from handreplay.common.inputs import open_input
 from handreplay.tracking.camera import Camera
 
 #: Bounds of ``--fps``: below MIN_FPS a long sequence's nanosecond timestamps leave int64,

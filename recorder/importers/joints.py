@@ -53,12 +53,12 @@ from pathlib import Path
 
 import numpy as np
 
-from handreplay.recorder.atomic import check_output
-from handreplay.recorder.errors import InputError
-from handreplay.recorder.npz_reader import IMPORT_MEMBER_BYTES, NpzArchive
+from handreplay.common.atomic import check_output
+from handreplay.common.errors import InputError
+from handreplay.common.npz import IMPORT_MEMBER_BYTES, NpzArchive
+from handreplay.formats.recording import HAND_SHAPE_TRUTH, Execution, Recording, SequenceInfo
+from handreplay.formats.recording_io import write_recording
 from handreplay.recorder.importers import common, keyposture
-from handreplay.recorder.mcap_io import write_recording
-from handreplay.recorder.recording import HAND_SHAPE_TRUTH, Execution, Recording, SequenceInfo
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.ik import valid_frames
 
@@ -382,7 +382,7 @@ def import_archive(
     """
     from tqdm import tqdm
 
-    from handreplay.recorder.progress import progress as line_progress
+    from handreplay.common.progress import progress as line_progress
 
     out_dir = Path(out_dir)
     check_options(options)
@@ -406,7 +406,7 @@ def import_archive(
     summary = common.Summary()
     tasks = [(s, str(p), force) for s, p in zip(seqs, outputs)]
     _WORKER.update(archive=archive, options=options)
-    # Default (None): a bar on a terminal, a line every 30 s elsewhere (recorder.progress: a long import in a log).
+    # Default (None): a bar on a terminal, a line every 30 s elsewhere (common.progress: a long import in a log).
     bar = line_progress(len(tasks), "import joints", "seq") if progress is None else \
         tqdm(total=len(tasks), unit="seq", desc="import joints", disable=not progress)
     try:
@@ -416,7 +416,7 @@ def import_archive(
                 for result in results:
                     _record(summary, archive, result, bar, on_done)
                 # Let the workers end on their own: the pool's exit terminates them with SIGTERM, which
-                # recorder.signals (inherited through fork) turns into a traceback in each idle worker.
+                # common.signals (inherited through fork) turns into a traceback in each idle worker.
                 pool.close()
                 pool.join()
         else:

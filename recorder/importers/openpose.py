@@ -31,9 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-from handreplay.recorder.errors import InputError
+from handreplay.common.errors import InputError
+from handreplay.formats.recording import HAND_SHAPE_DEFAULT, Recording, SequenceInfo
 from handreplay.recorder.importers import common
-from handreplay.recorder.recording import HAND_SHAPE_DEFAULT, Recording, SequenceInfo
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import default_shape
 

@@ -37,10 +37,10 @@ from pathlib import Path
 
 import numpy as np
 
-from handreplay.recorder.errors import InputError
-from handreplay.recorder.npz_reader import IMPORT_MEMBER_BYTES, NpzArchive
+from handreplay.common.errors import InputError
+from handreplay.common.npz import IMPORT_MEMBER_BYTES, NpzArchive
+from handreplay.formats.recording import FREE_LABEL, HAND_SHAPE_TRUTH, Recording, SequenceInfo
 from handreplay.recorder.importers import common
-from handreplay.recorder.recording import FREE_LABEL, HAND_SHAPE_TRUTH, Recording, SequenceInfo
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import forward_kinematics
 from handreplay.tracking.ik import valid_frames

@@ -30,15 +30,15 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from handreplay.recorder.errors import InputError
-from handreplay.recorder.inputs import check_regular
+from handreplay.common.errors import InputError
+from handreplay.common.inputs import check_regular
+from handreplay.formats.recording import HAND_SHAPE_DEFAULT, Recording, SequenceInfo
 from handreplay.recorder.importers import common
-from handreplay.recorder.recording import HAND_SHAPE_DEFAULT, Recording, SequenceInfo
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import default_shape
 
@@ -200,7 +200,7 @@ def video_recording(
     import cv2
     from tqdm import tqdm
 
-    from handreplay.recorder.progress import progress as line_progress
+    from handreplay.common.progress import progress as line_progress
 
     if options.hand not in ("any", "right", "left"):
         raise InputError(f"--hand must be any, right or left, got {options.hand!r}")
@@ -213,7 +213,7 @@ def video_recording(
     common.check_fps(fps, "--fps" if options.fps else f"the frame rate of {Path(path).name} (give --fps)")
     keypoints, images, found = [], [], 0
     size: tuple[int, int] | None = None
-    # Default (None): a bar on a terminal, a line every 30 s elsewhere (recorder.progress).
+    # Default (None): a bar on a terminal, a line every 30 s elsewhere (common.progress).
     bar = line_progress(count or None, "detect", "frame") if progress is None else \
         tqdm(total=count or None, unit="frame", desc="detect", disable=not progress)
     for name, bgr in _counted(frames, bar):

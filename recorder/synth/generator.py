@@ -67,7 +67,7 @@ from dataclasses import asdict, dataclass, field, fields
 import numpy as np
 from scipy.interpolate import CubicHermiteSpline, PchipInterpolator
 
-from handreplay.recorder.recording import FREE_LABEL, Execution, Recording, SequenceInfo
+from handreplay.formats.recording import FREE_LABEL, Execution, Recording, SequenceInfo
 from handreplay.recorder.synth.actions import (
     KEY_PHASES,
     Action,

@@ -26,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from handreplay.recorder.mcap_io import read_recording, write_recording
+from handreplay.formats.recording_io import read_recording, write_recording
 from handreplay.schemas import SKELETON_EDGES
 
 HERE = Path(__file__).resolve().parent

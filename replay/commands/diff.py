@@ -7,8 +7,8 @@ import json
 import sys
 from pathlib import Path
 
-from handreplay.recorder.atomic import check_output
-from handreplay.recorder.errors import InputError
+from handreplay.common.atomic import check_output
+from handreplay.common.errors import InputError
 from handreplay.replay.diff import DEFAULT_TOLERANCE_MM, FAIL_ON, diff_runs, format_diff
 
 EXIT_ABOVE = 1
@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
         plots.run_diff(diff, args.png)
         print(f"wrote {args.png}", file=sys.stderr)
     if args.rrd is not None:
-        from handreplay.replay.run_rerun import write_diff_rrd  # Rerun only when asked for
+        from handreplay.replay.rerun_run import write_diff_rrd  # Rerun only when asked for
 
         write_diff_rrd(diff, args.rrd, overwrite=args.force, inputs=[args.a, args.b])
         print(f"wrote {args.rrd}; open it with: rerun {args.rrd}", file=sys.stderr)

@@ -6,10 +6,9 @@ import argparse
 import sys
 from pathlib import Path
 
-
-from handreplay.recorder.atomic import make_folder
-from handreplay.recorder.errors import InputError
-from handreplay.recorder.progress import progress
+from handreplay.common.atomic import make_folder
+from handreplay.common.errors import InputError
+from handreplay.common.progress import progress
 from handreplay.replay.evaluate import COLUMN_LABELS, TABLE_COLUMNS, aggregate, evaluate, markdown_table, write_outputs
 from handreplay.replay.pipeline import expand_mcaps
 

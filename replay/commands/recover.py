@@ -3,7 +3,7 @@
 Works on any MCAP file (recordings, runs, foreign files): every intact chunk, metadata record
 and attachment is copied into a fresh, complete file, and a damaged handreplay *recording* is
 then rewritten as a valid recording of its complete frames before the damage (``--raw`` keeps
-the byte-level salvage). The library: ``recorder/mcap_salvage.py`` (``recover_file``).
+the byte-level salvage). The library: ``formats/salvage.py`` (``recover_file``).
 
 Exit codes, as ``mcap recover``: 0 nothing was lost, 3 lossy (something was damaged or
 cut off), 1 failed (nothing could be salvaged; no output is written); 2 for user errors.
@@ -20,7 +20,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from handreplay.recorder.mcap_salvage import EXIT_FAILED, NothingSalvagedError, recover_file
+from handreplay.formats.salvage import EXIT_FAILED, NothingSalvagedError, recover_file
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:

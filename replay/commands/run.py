@@ -6,13 +6,12 @@ import argparse
 import sys
 from pathlib import Path
 
-
-from handreplay.recorder.bundled import DEFAULT_PRIORS, DEFAULT_SHAPE_MODEL, DEMO_RECORDING
-from handreplay.recorder.progress import progress
+from handreplay.common.progress import progress
+from handreplay.formats.bundled import DEFAULT_PRIORS, DEFAULT_SHAPE_MODEL, DEMO_RECORDING
 from handreplay.replay.pipeline import KEPT_PARTICLES, KEPT_PER_MODEL, Prepared, RunSpec, execute, prepare
 from handreplay.replay.runner import Summary
+from handreplay.tracking.registry import DEFAULT_PARTICLES, TRACKERS
 from handreplay.tracking.supervisor import SHAPE_SOURCES
-from handreplay.tracking.trackers import DEFAULT_PARTICLES, TRACKERS
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:

@@ -6,14 +6,14 @@ import argparse
 import sys
 from pathlib import Path
 
-from handreplay.recorder.atomic import make_folder
-from handreplay.recorder.errors import InputError
+from handreplay.common.atomic import make_folder
+from handreplay.common.errors import InputError
 from handreplay.replay.evaluate import COLUMN_LABELS, TABLE_COLUMNS, aggregate, markdown_table, write_outputs
 from handreplay.replay.pipeline import BUNDLED_DEMO, BUNDLED_PRIORS, expand_mcaps
-from handreplay.replay.smoothing import parse_smooth
+from handreplay.replay.smoothing_sink import parse_smooth
 from handreplay.replay.sweep import grid, sweep_with_bar
+from handreplay.tracking.registry import DEFAULT_PARTICLES, MAIN_TRACKERS, TRACKERS, uses_priors
 from handreplay.tracking.supervisor import SHAPE_SOURCES
-from handreplay.tracking.trackers import DEFAULT_PARTICLES, MAIN_TRACKERS, TRACKERS, uses_priors
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:

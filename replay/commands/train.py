@@ -6,11 +6,11 @@ import argparse
 import sys
 from pathlib import Path
 
-
-from handreplay.recorder.errors import InputError
-from handreplay.recorder.progress import progress
+from handreplay.common.errors import InputError
+from handreplay.common.progress import progress
+from handreplay.formats.priors_file import load_priors, summary_lines, unconverged_actions
 from handreplay.replay.pipeline import DEFAULT_COMPONENTS, TrainSpec, train
-from handreplay.replay.priors import MAX_FRAMES, load_priors, summary_lines, unconverged_actions
+from handreplay.replay.training import MAX_FRAMES
 
 SHOWN_RECORDINGS = 5
 """Training recordings listed after training (``--info --full`` lists all)."""

@@ -8,17 +8,12 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from handreplay.recorder.atomic import check_output
-from handreplay.recorder.errors import InputError
+from handreplay.common.atomic import check_output
+from handreplay.common.errors import InputError
+from handreplay.common.provenance import code_version
+from handreplay.formats.shape_file import load_shape_model, save_shape_model, summary_lines
 from handreplay.replay.pipeline import expand_mcaps
-from handreplay.replay.provenance import code_version
-from handreplay.replay.shape_file import (
-    load_shape_model,
-    read_shape_sources,
-    save_shape_model,
-    summary_lines,
-    train_shape_model,
-)
+from handreplay.replay.training import read_shape_sources, train_shape_model
 
 DEFAULT_COMPONENTS = 12
 SHOWN = 5

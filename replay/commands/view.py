@@ -5,12 +5,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from handreplay.recorder.atomic import check_output
-from handreplay.recorder.errors import InputError
-from handreplay.recorder.mcap_io import RecordingReader
-from handreplay.replay.rerun_log import write_rrd
-from handreplay.replay.run_io import is_run_file
-from handreplay.replay.run_rerun import write_run_rrd
+from handreplay.common.atomic import check_output
+from handreplay.common.errors import InputError
+from handreplay.formats.recording_io import RecordingReader
+from handreplay.formats.run_file import is_run_file
+from handreplay.replay.rerun_recording import write_rrd
+from handreplay.replay.rerun_run import write_run_rrd
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:

@@ -1,0 +1,153 @@
+"""The in-memory form of one recorded hand sequence, as numpy arrays.
+
+This is what writers take and readers give back; ``formats.recording_io`` maps it onto the
+MCAP topics documented in ``schemas/TOPICS.md``. Conventions (DESIGN.md): 27 pose
+parameters ``[tx, ty, tz, qw, qx, qy, qz, 20 finger angles]`` in metres and radians,
+21 keypoints in OpenPose/MediaPipe order, OpenCV camera frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import HandShape, default_shape
+
+FREE_LABEL = "free"
+"""Per-frame label of frames that belong to no action."""
+
+KEYPOINTS_DTYPE = np.dtype("<f4")
+POSES_DTYPE = np.dtype("<f8")
+JOINTS_DTYPE = np.dtype("<f8")
+PHASE_DTYPE = np.dtype("<f8")
+TIMESTAMPS_DTYPE = np.dtype("<i8")
+
+
+@dataclass(frozen=True)
+class Execution:
+    """One execution of an action inside a sequence: frame indices into the sequence.
+
+    ``start <= middle <= end`` are the key-posture frames (thesis 4.1.3), inclusive;
+    the execution spans frames ``start .. end``.
+    """
+
+    action: str
+    start: int
+    middle: int
+    end: int
+
+
+@dataclass
+class SequenceInfo:
+    """Sequence-level metadata, stored as MCAP metadata records."""
+
+    subject: str = "unknown"
+    source: str = "unknown"
+    fps: float = 30.0
+    actions: list[str] = field(default_factory=list)
+    executions: list[Execution] = field(default_factory=list)
+    generator: dict[str, Any] = field(default_factory=dict)
+    """Settings of whatever produced the sequence (generator, importer), JSON-serialisable."""
+    extra: dict[str, str] = field(default_factory=dict)
+    """Free-form string metadata a producer wants to keep."""
+    hand_shape: str | None = None
+    """What the recording's hand shape is: ``HAND_SHAPE_TRUTH`` (measured: calibrated from the ground-truth
+    joints, or a synthetic subject's own), ``HAND_SHAPE_DEFAULT`` (a placeholder: nothing was known), or
+    None (not said: recordings written before the key; see ``shape_is_ground_truth``)."""
+
+
+HAND_SHAPE_TRUTH = "ground-truth"
+HAND_SHAPE_DEFAULT = "default"
+HAND_SHAPES = (HAND_SHAPE_TRUTH, HAND_SHAPE_DEFAULT)
+
+
+def shape_is_ground_truth(info: SequenceInfo, shape: HandShape) -> bool:
+    """Whether a recording's ``/hand/shape`` is the subject's true shape (schemas/TOPICS.md).
+
+    ``info.hand_shape`` says so where the producer wrote it; a recording without the key counts as
+    ground truth unless its shape is exactly the default hand, which is what every importer wrote
+    before the key existed when it knew no shape (OpenPose, video).
+    """
+    if info.hand_shape is not None:
+        return info.hand_shape == HAND_SHAPE_TRUTH
+    return shape != default_shape()
+
+
+@dataclass
+class Recording:
+    """One hand sequence of T frames.
+
+    Attributes:
+        keypoints: (T, 21, 3) float32: pixel x, y and confidence in [0, 1]; confidence 0
+            marks a missing keypoint whose x, y are ignored.
+        timestamps_ns: (T,) int64, strictly increasing, nanoseconds since the sequence start
+            (or since the epoch for live captures).
+        camera: pinhole intrinsics the keypoints are in.
+        shape: the subject's hand shape (bone lengths, palm geometry).
+        poses: (T, 27) float64 ground-truth pose parameters, or None when unknown.
+        joints: (T, 21, 3) float64 ground-truth 3D joints in metres, camera frame, or None.
+        labels: T per-frame labels (``"free"`` or an action name), or None when unknown.
+        phase: (T,) float64 action phase in [0, 1], NaN on free frames, or None.
+        fit_residual: (T,) float64 mean joint distance in metres between ``joints`` and the
+            model at ``poses`` (importers that fit the model), or None.
+        images: T encoded images (JPEG/PNG bytes) or None; ``image_format`` names the encoding.
+        info: sequence-level metadata.
+    """
+
+    keypoints: np.ndarray
+    timestamps_ns: np.ndarray
+    camera: Camera
+    shape: HandShape
+    poses: np.ndarray | None = None
+    joints: np.ndarray | None = None
+    labels: list[str] | None = None
+    phase: np.ndarray | None = None
+    fit_residual: np.ndarray | None = None
+    images: list[bytes] | None = None
+    image_format: str = "jpeg"
+    info: SequenceInfo = field(default_factory=SequenceInfo)
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.keypoints.shape[0])
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first field whose shape, dtype or values are wrong."""
+        T = self.n_frames
+        _check(self.keypoints, "keypoints", (T, 21, 3))
+        _check(self.timestamps_ns, "timestamps_ns", (T,))
+        if T > 1 and np.any(np.diff(self.timestamps_ns) <= 0):
+            raise ValueError("timestamps_ns must be strictly increasing")
+        conf = self.keypoints[..., 2]
+        if not np.all(np.isfinite(conf)) or np.any((conf < 0) | (conf > 1)):
+            raise ValueError("keypoint confidences must be finite and in [0, 1]")
+        visible = conf > 0
+        if not np.all(np.isfinite(self.keypoints[..., :2][visible])):
+            raise ValueError("keypoints with confidence > 0 must have finite x, y")
+        if self.poses is not None:
+            _check(self.poses, "poses", (T, 27), finite=True)
+        if self.joints is not None:
+            _check(self.joints, "joints", (T, 21, 3), finite=True)
+        if self.phase is not None:
+            _check(self.phase, "phase", (T,))
+        if self.fit_residual is not None:
+            _check(self.fit_residual, "fit_residual", (T,))
+        if self.labels is not None and len(self.labels) != T:
+            raise ValueError(f"labels has {len(self.labels)} entries, expected {T}")
+        if self.images is not None and len(self.images) != T:
+            raise ValueError(f"images has {len(self.images)} entries, expected {T}")
+        for ex in self.info.executions:
+            if not 0 <= ex.start <= ex.middle <= ex.end < T:
+                raise ValueError(f"execution {ex} is not ordered inside 0..{T - 1}")
+
+
+def _check(array: np.ndarray, name: str, shape: tuple[int, ...], finite: bool = False) -> None:
+    if not isinstance(array, np.ndarray):
+        raise ValueError(f"{name} must be a numpy array, got {type(array).__name__}")
+    if array.shape != shape:
+        raise ValueError(f"{name} has shape {array.shape}, expected {shape}")
+    if finite and not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} contains NaN or infinite values")

@@ -1,0 +1,338 @@
+"""Write a :class:`~formats.recording.Recording` to MCAP (topic contract: ``schemas/TOPICS.md``).
+
+zstd chunks with chunk, data-section and summary CRCs; explicit log and publish times, a
+fixed header and a fixed record order, so that identical input gives identical bytes.
+The file is written next to the output and renamed into place.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
+from google.protobuf.timestamp_pb2 import Timestamp
+from mcap.writer import CompressionType
+from mcap.writer import Writer as McapWriter
+from mcap_protobuf.schema import build_file_descriptor_set
+
+import handreplay.schemas as S
+from handreplay.common.atomic import atomic_path, write_problem
+from handreplay.common.errors import InputError
+from handreplay.formats.recording import Recording
+from handreplay.schemas.arrays import encode_array
+from handreplay.schemas.messages import MESSAGE_TYPES, POINT_FIELD_TYPES
+from handreplay.schemas.v1 import handreplay_pb2 as pb
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import HandShape
+
+LIBRARY = "handreplay recorder (schema handreplay.v1)"
+"""MCAP header ``library``: fixed, so that identical recordings give identical bytes."""
+
+DEFAULT_CHUNK_SIZE = 1 << 20
+"""Uncompressed chunk size in bytes; a streaming reader holds about one chunk."""
+
+_KEYPOINT_COLOR = Color(r=0.1, g=0.9, b=0.2, a=1.0)
+_BONE_COLOR = Color(r=1.0, g=0.8, b=0.1, a=1.0)
+
+
+def write_recording(
+    path: str | os.PathLike[str],
+    recording: Recording,
+    *,
+    overwrite: bool = False,
+    annotations: bool = True,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
+) -> None:
+    """Write ``recording`` to ``path`` as MCAP, atomically (temporary file + rename).
+
+    Identical recordings give identical bytes.
+
+    Parameters
+    ----------
+    path : path
+        The .mcap file to write.
+    recording : Recording
+        What to store (validated first).
+    overwrite : bool
+        Replace an existing file.
+    annotations : bool
+        Add ``foxglove.ImageAnnotations`` of the keypoints for Foxglove's image panel (readers
+        ignore them).
+    chunk_size : int
+        MCAP chunk size in bytes.
+
+    Raises
+    ------
+    InputError
+        When the recording is invalid or ``path`` exists and ``overwrite`` is false; an existing
+        file is never left half-written.
+    """
+    path = Path(path)
+    try:
+        recording.validate()
+        _check_storable(recording)
+    except ValueError as error:
+        raise InputError(f"invalid recording: {error}", path) from None
+    with atomic_path(path, overwrite=overwrite, what=".mcap file") as tmp:
+        try:
+            with open(tmp, "xb") as stream:
+                _write(stream, recording, annotations=annotations, chunk_size=chunk_size)
+        except OSError as error:  # the recording is in memory: any OSError here is the output's
+            raise InputError(write_problem(error), path) from None
+
+
+def _check_storable(recording: Recording) -> None:
+    """What ``Recording.validate`` leaves open but MCAP needs (raises ``ValueError``)."""
+    if recording.n_frames == 0:
+        raise ValueError("recording has no frames")
+    ts = recording.timestamps_ns
+    if not np.issubdtype(ts.dtype, np.integer):
+        raise ValueError(f"timestamps_ns must be integers, got dtype {ts.dtype}")
+    if ts[0] < 0:
+        raise ValueError("timestamps_ns must be >= 0 (they become MCAP log times)")
+    for name in ("keypoints", "poses"):
+        array = getattr(recording, name)
+        if array is not None and not np.issubdtype(array.dtype, np.floating):
+            raise ValueError(f"{name} must be a float array, got dtype {array.dtype}")
+    for name in ("phase", "fit_residual"):
+        array = getattr(recording, name)
+        if array is not None and not np.issubdtype(array.dtype, np.floating):
+            raise ValueError(f"{name} must be a float array, got dtype {array.dtype}")
+    if recording.joints is not None and _little(recording.joints.dtype) not in POINT_FIELD_TYPES:
+        raise ValueError(f"joints must be float32 or float64, got dtype {recording.joints.dtype}")
+    if recording.labels is not None and not all(isinstance(x, str) for x in recording.labels):
+        raise ValueError("labels must be strings")
+    if recording.images is not None and not all(isinstance(x, bytes) for x in recording.images):
+        raise ValueError("images must be bytes (encoded JPEG/PNG)")
+    info = recording.info
+    for key, value in info.extra.items():
+        if not isinstance(key, str) or not isinstance(value, str):
+            raise ValueError(f"info.extra must map str to str, got {key!r}: {value!r}")
+    _metadata_records(recording)  # JSON-serialisability of generator settings
+
+
+def _little(dtype: np.dtype) -> np.dtype:
+    return dtype.newbyteorder("<") if dtype.byteorder == ">" else dtype
+
+
+def _timestamp(ns: int) -> Timestamp:
+    return Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
+
+
+def _json(value: Any) -> str:
+    def default(obj: Any) -> Any:
+        if isinstance(obj, np.generic):
+            return obj.item()
+        if isinstance(obj, np.ndarray):
+            return obj.tolist()
+        if isinstance(obj, (tuple, set, frozenset)):
+            return list(obj)
+        if isinstance(obj, os.PathLike):
+            return os.fspath(obj)
+        raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+
+    try:
+        return json.dumps(value, sort_keys=True, separators=(",", ":"), default=default)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"info.generator is not JSON serialisable: {error}") from None
+
+
+def _metadata_records(recording: Recording) -> list[tuple[str, dict[str, str]]]:
+    info = recording.info
+    executions = [
+        {"action": ex.action, "start": int(ex.start), "middle": int(ex.middle), "end": int(ex.end)}
+        for ex in info.executions
+    ]
+    return [
+        (
+            S.METADATA_RECORDING,
+            {
+                "schema_version": str(S.SCHEMA_VERSION),
+                "n_frames": str(recording.n_frames),
+                "image_format": recording.image_format,
+            },
+        ),
+        (
+            S.METADATA_SEQUENCE,
+            {
+                "subject": str(info.subject),
+                "source": str(info.source),
+                "fps": repr(float(info.fps)),
+                "actions": json.dumps([str(a) for a in info.actions]),
+                "executions": json.dumps(executions, separators=(",", ":")),
+                **({"hand_shape": str(info.hand_shape)} if info.hand_shape is not None else {}),
+            },
+        ),
+        (S.METADATA_GENERATOR, {"json": _json(info.generator)}),
+        (S.METADATA_EXTRA, dict(sorted(info.extra.items()))),
+    ]
+
+
+def calibration_message(camera: Camera, ts: int) -> CameraCalibration:
+    """The ``foxglove.CameraCalibration`` message of ``camera`` (no distortion), stamped ``ts``."""
+    fx, fy, cx, cy = float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy)
+    return CameraCalibration(
+        timestamp=_timestamp(ts),
+        frame_id=S.CAMERA_FRAME_ID,
+        width=int(camera.width),
+        height=int(camera.height),
+        distortion_model="plumb_bob",
+        D=[0.0] * 5,
+        K=[fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0],
+        R=[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+        P=[fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0],
+    )
+
+
+def _shape_message(shape: HandShape) -> pb.HandShape:
+    arrays = shape.to_arrays()
+    message = pb.HandShape()
+    for name in sorted(arrays):
+        entry = message.arrays.add(name=name)
+        encode_array(np.asarray(arrays[name]), out=entry.array)
+    return message
+
+
+# Wire format of one foxglove.Point2 inside PointsAnnotation.points (field 3):
+# tag 0x1a, length 18, then x (field 1, double, tag 0x09) and y (field 2, double, tag 0x11).
+_POINT_RECORD = np.dtype([("tag", "u1"), ("len", "u1"), ("tx", "u1"), ("x", "<f8"), ("ty", "u1"), ("y", "<f8")])
+_EDGES = np.array(S.SKELETON_EDGES)
+_POINTS_TAIL = PointsAnnotation(outline_color=_KEYPOINT_COLOR, thickness=6.0).SerializeToString()
+_BONES_TAIL = PointsAnnotation(outline_color=_BONE_COLOR, thickness=2.0).SerializeToString()
+
+
+def _annotations_bytes(keypoints: np.ndarray, ts: int) -> bytes:
+    """The serialised ``foxglove.ImageAnnotations`` of one frame's keypoints, about 4x faster
+    than building the message: the points are encoded by numpy.
+
+    One ``POINTS`` annotation with the visible keypoints and one ``LINE_LIST`` with the bones
+    whose ends are both visible, at ``u + 0.5, v + 0.5``: Foxglove puts the origin at the
+    top-left corner of the top-left pixel, OpenCV at its centre. Decodes to the message that
+    protobuf would build (tests/test_mcap_io.py holds that reference); differs in bytes only
+    where a coordinate is exactly 0.0, which protobuf would omit.
+    """
+    visible = keypoints[:, 2] > 0
+    uv = keypoints[:, :2].astype(np.float64) + 0.5
+    bones = _EDGES[visible[_EDGES[:, 0]] & visible[_EDGES[:, 1]]].reshape(-1)
+    stamp = _timestamp(ts)
+    out = bytearray()
+    for kind, points, tail in (
+        (PointsAnnotation.POINTS, uv[visible], _POINTS_TAIL),
+        (PointsAnnotation.LINE_LIST, uv[bones], _BONES_TAIL),
+    ):
+        records = np.empty(len(points), dtype=_POINT_RECORD)
+        records["tag"], records["len"], records["tx"], records["ty"] = 0x1A, 18, 0x09, 0x11
+        records["x"], records["y"] = points[:, 0], points[:, 1]
+        body = PointsAnnotation(timestamp=stamp, type=kind).SerializeToString() + records.tobytes() + tail
+        out += b"\x12" + _varint(len(body)) + body  # ImageAnnotations.points, field 2
+    return bytes(out)
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        byte, n = n & 0x7F, n >> 7
+        out.append(byte | (0x80 if n else 0))
+        if not n:
+            return bytes(out)
+
+
+def _point_cloud(joints: np.ndarray, ts: int) -> PointCloud:
+    dtype = _little(joints.dtype)
+    size = dtype.itemsize
+    message = PointCloud(
+        timestamp=_timestamp(ts),
+        frame_id=S.CAMERA_FRAME_ID,
+        point_stride=3 * size,
+        data=np.ascontiguousarray(joints, dtype=dtype).tobytes(),
+    )
+    message.pose.orientation.w = 1.0
+    for k, name in enumerate("xyz"):
+        message.fields.add(name=name, offset=k * size, type=POINT_FIELD_TYPES[dtype])
+    return message
+
+
+def _write(stream: IO[bytes], recording: Recording, *, annotations: bool, chunk_size: int) -> None:
+    writer = McapWriter(
+        stream,
+        chunk_size=chunk_size,
+        compression=CompressionType.ZSTD,
+        enable_crcs=True,
+        enable_data_crcs=True,
+    )
+    writer.start(profile=S.PROFILE, library=LIBRARY)
+    present = {
+        S.TOPIC_CALIBRATION: True,
+        S.TOPIC_SHAPE: True,
+        S.TOPIC_KEYPOINTS: True,
+        S.TOPIC_ANNOTATIONS: annotations,
+        S.TOPIC_IMAGE: recording.images is not None,
+        S.TOPIC_POSE: recording.poses is not None or recording.fit_residual is not None,
+        S.TOPIC_JOINTS: recording.joints is not None,
+        S.TOPIC_LABEL: recording.labels is not None or recording.phase is not None,
+    }
+    channels: dict[str, int] = {}
+    schema_ids: dict[str, int] = {}
+    for topic, spec in S.RECORDING_TOPICS.items():
+        if not present[topic]:
+            continue
+        if spec.schema not in schema_ids:
+            fds = build_file_descriptor_set(MESSAGE_TYPES[spec.schema])
+            schema_ids[spec.schema] = writer.register_schema(
+                name=spec.schema, encoding=S.SCHEMA_ENCODING, data=fds.SerializeToString()
+            )
+        channels[topic] = writer.register_channel(
+            topic=topic, message_encoding=S.MESSAGE_ENCODING, schema_id=schema_ids[spec.schema]
+        )
+    for name, data in _metadata_records(recording):
+        writer.add_metadata(name, data)
+
+    timestamps = [int(t) for t in recording.timestamps_ns]
+
+    def add(topic: str, message: Any, ts: int, sequence: int) -> None:
+        data = message if isinstance(message, bytes) else message.SerializeToString()
+        writer.add_message(channel_id=channels[topic], log_time=ts, publish_time=ts, data=data, sequence=sequence)
+
+    t0 = timestamps[0]
+    add(S.TOPIC_CALIBRATION, calibration_message(recording.camera, t0), t0, 0)
+    add(S.TOPIC_SHAPE, _shape_message(recording.shape), t0, 0)
+    kp_all = recording.keypoints
+    for i, ts in enumerate(timestamps):
+        keypoints = pb.Keypoints2D(frame=i, timestamp_ns=ts)
+        encode_array(kp_all[i], out=keypoints.keypoints)
+        add(S.TOPIC_KEYPOINTS, keypoints, ts, i)
+        if annotations:
+            add(S.TOPIC_ANNOTATIONS, _annotations_bytes(kp_all[i], ts), ts, i)
+        if recording.images is not None:
+            image = CompressedImage(
+                timestamp=_timestamp(ts),
+                frame_id=S.CAMERA_FRAME_ID,
+                data=recording.images[i],
+                format=recording.image_format,
+            )
+            add(S.TOPIC_IMAGE, image, ts, i)
+        if present[S.TOPIC_POSE]:
+            pose = pb.HandPose(frame=i, timestamp_ns=ts)
+            if recording.poses is not None:
+                encode_array(recording.poses[i], out=pose.pose)
+            if recording.fit_residual is not None:
+                pose.fit_residual = float(recording.fit_residual[i])
+            add(S.TOPIC_POSE, pose, ts, i)
+        if recording.joints is not None:
+            add(S.TOPIC_JOINTS, _point_cloud(recording.joints[i], ts), ts, i)
+        if present[S.TOPIC_LABEL]:
+            label = pb.FrameLabel(frame=i, timestamp_ns=ts)
+            if recording.labels is not None:
+                label.label = recording.labels[i]
+            if recording.phase is not None:
+                label.phase = float(recording.phase[i])
+            add(S.TOPIC_LABEL, label, ts, i)
+    writer.finish()

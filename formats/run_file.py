@@ -1,0 +1,618 @@
+"""Run files: what a tracker did on every frame of a recording, as MCAP (``schemas/RUNS.md``).
+
+``RunWriter`` streams a run frame by frame (memory stays flat however long the run) into a
+temporary file that replaces the output only when the run finished; zstd chunks with CRCs,
+explicit log times and a fixed header, so identical runs give identical bytes (with
+``timings=False``: compute times are the one thing two identical runs do not share).
+``read_run`` loads a finished run's per-frame estimates and decisions for evaluation.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+from google.protobuf.message import DecodeError
+from mcap.writer import CompressionType
+from mcap.writer import Writer as McapWriter
+from mcap_protobuf.schema import build_file_descriptor_set
+
+import handreplay.schemas as S
+from handreplay.common.atomic import OutputGroup, atomic_path, write_problem
+from handreplay.common.errors import DamagedFileError, InputError
+from handreplay.common.mcap_file import McapFile, topics_of
+from handreplay.formats.recording_reader import Frame, check_topics
+from handreplay.formats.recording_writer import calibration_message
+from handreplay.schemas.arrays import decode_array, encode_array
+from handreplay.schemas.messages import MESSAGE_TYPES
+from handreplay.schemas.v1 import handreplay_pb2 as pb
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import HandShape
+from handreplay.tracking.tracker import Decision, Estimate, ModelFit, ParticleCloud, Recovery, ShapeChange
+
+LIBRARY = "handreplay replay (schema handreplay.v1)"
+DEFAULT_CHUNK_SIZE = 4 << 20
+"""Whole particle clouds (``--full-particles``) are ~100 kB a frame: larger chunks than a recording's keep the index small."""
+
+
+VIEW_TOPICS = (S.TOPIC_RUN_SCALARS, S.TOPIC_TF, S.TOPIC_RUN_SCENE, S.TOPIC_RUN_ANNOTATIONS)
+"""Topics other writers add to a run file through ``RunWriter.add_view`` (the Foxglove views,
+``replay.run_foxglove``): the run writer registers them, and knows nothing of their content."""
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """One step of a run, as the outputs receive it."""
+
+    frame: Frame
+    estimate: Estimate
+    hidden: np.ndarray
+    """(21,) bool: keypoints the tracker did not see (occluded by the spec or missing)."""
+    occluded: np.ndarray
+    """(21,) bool: keypoints hidden by the occlusion spec only."""
+    compute_seconds: float
+    error_mm: float | None = None
+    """Mean 3D joint error (mm) against ground truth, when the recording has it."""
+    aligned_error_mm: float | None = None
+    pixel_error: float | None = None
+    """Mean 2D error (px) against the ground-truth projection, else against the visible observations."""
+
+
+@dataclass(frozen=True)
+class SmoothedFrame:
+    """One smoothed frame: what the run file's ``/run/smoothed`` holds."""
+
+    frame: int
+    timestamp_ns: int
+    pose: np.ndarray
+    joints: np.ndarray
+    keypoints: np.ndarray
+    model: str
+    phase: float
+
+
+def time_offset(first_timestamp_ns: int) -> int:
+    """The offset of a run's log times: the epoch when the recording counts from its start, else 0."""
+    return S.RELATIVE_TIME_EPOCH_NS if first_timestamp_ns < S.RELATIVE_TIME_EPOCH_NS else 0
+
+
+def canonical_json(value: Any) -> str:
+    """Sorted keys, no spaces, NaN refused: the same value always gives the same text."""
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+class RunWriter:
+    """Write one run; use ``open_run`` (a context manager) to get one."""
+
+    def __init__(self, stream: IO[bytes], *, lineage: Mapping[str, Any], camera: Camera, model_names: tuple[str, ...],
+                 particles: bool, fits: bool, timings: bool, chunk_size: int, views: bool = True,
+                 smoothed: bool = False) -> None:
+        self.model_names = model_names
+        self._timings = timings
+        self._offset = 0
+        self._writer = McapWriter(stream, chunk_size=chunk_size, compression=CompressionType.ZSTD,
+                                  enable_crcs=True, enable_data_crcs=True)
+        self._writer.start(profile=S.PROFILE, library=LIBRARY)
+        present = {S.TOPIC_RUN_PARTICLES: particles, S.TOPIC_RUN_FITS: fits, S.TOPIC_RUN_SMOOTHED: smoothed}
+        present.update({t: views for t in VIEW_TOPICS})
+        self._channels: dict[str, int] = {}
+        for topic, spec in S.RUN_TOPICS.items():
+            if not present.get(topic, True):
+                continue
+            schema_id = self._writer.register_schema(
+                name=spec.schema, encoding=S.SCHEMA_ENCODING,
+                data=build_file_descriptor_set(MESSAGE_TYPES[spec.schema]).SerializeToString())
+            self._channels[topic] = self._writer.register_channel(
+                topic=topic, message_encoding=S.MESSAGE_ENCODING, schema_id=schema_id)
+        self._writer.add_metadata(S.METADATA_RUN, {"lineage": canonical_json(dict(lineage))})
+        self._camera = camera
+        self._n = 0
+
+    def _add(self, topic: str, message: Any, ts: int, sequence: int) -> None:
+        # Log times: the recording's frame time, moved to the documented epoch when it counts from the start.
+        t = ts + self._offset
+        self._writer.add_message(channel_id=self._channels[topic], log_time=t, publish_time=t,
+                                 data=message.SerializeToString(), sequence=sequence)
+
+    def log_time(self, timestamp_ns: int) -> int:
+        """The log time of a frame at ``timestamp_ns`` (after the first ``add``)."""
+        return int(timestamp_ns) + self._offset
+
+    def add_view(self, topic: str, message: Any, timestamp_ns: int, sequence: int) -> None:
+        """A message of one of ``VIEW_TOPICS`` at a frame's log time (registered when ``views``)."""
+        if topic not in VIEW_TOPICS:
+            raise ValueError(f"{topic} is not a view topic of a run file")
+        self._add(topic, message, int(timestamp_ns), sequence)
+
+    def add(self, result: FrameResult) -> None:
+        """One frame's estimate, decision and tracker state."""
+        frame, ts = result.frame.index, int(result.frame.timestamp_ns)
+        estimate, hidden, compute_seconds = result.estimate, result.hidden, result.compute_seconds
+        if self._n == 0:
+            self._offset = time_offset(ts)
+            self._add(S.TOPIC_CALIBRATION, calibration_message(self._camera, ts + self._offset), ts, 0)
+        msg = pb.TrackerEstimate(frame=frame, timestamp_ns=ts, model=estimate.model, phase=float(estimate.phase),
+                                 compute_seconds=float(compute_seconds) if self._timings else 0.0)
+        encode_array(np.asarray(estimate.pose, dtype="<f8"), out=msg.pose)
+        encode_array(np.asarray(estimate.joints, dtype="<f8"), out=msg.joints)
+        encode_array(np.asarray(estimate.keypoints, dtype="<f8"), out=msg.keypoints)
+        encode_array(np.asarray(estimate.latent, dtype="<f8"), out=msg.latent)
+        encode_array(np.asarray(hidden, dtype=bool), out=msg.hidden)
+        self._add(S.TOPIC_RUN_ESTIMATE, msg, ts, frame)
+        d = estimate.decision
+        decision = pb.SwitchDecision(frame=frame, timestamp_ns=ts, model=d.model, previous=d.previous,
+                                     reason=d.reason, models=list(self.model_names))
+        encode_array(np.array([d.log_evidence[m] for m in self.model_names], dtype="<f8"), out=decision.log_evidence)
+        encode_array(np.array([d.posterior[m] for m in self.model_names], dtype="<f8"), out=decision.posterior)
+        self._add(S.TOPIC_RUN_DECISION, decision, ts, frame)
+        cloud = estimate.particles
+        if cloud is not None and S.TOPIC_RUN_PARTICLES in self._channels:
+            pc = pb.ParticleCloud(frame=frame, timestamp_ns=ts, ess=float(cloud.ess), resampled=bool(cloud.resampled))
+            encode_array(np.asarray(cloud.poses, dtype="<f4"), out=pc.poses)
+            encode_array(np.asarray(cloud.weights, dtype="<f4"), out=pc.weights)
+            encode_array(np.asarray(cloud.model_ids, dtype="|u1"), out=pc.model_ids)
+            encode_array(np.asarray(cloud.phases, dtype="<f4"), out=pc.phases)
+            encode_array(np.asarray(cloud.latents, dtype="<f4"), out=pc.latents)
+            if cloud.indices is not None:
+                pc.n_particles = int(cloud.size)
+                encode_array(np.asarray(cloud.indices, dtype="<u2"), out=pc.indices)
+            if cloud.model_mass is not None:
+                encode_array(np.asarray(cloud.model_mass, dtype="<f4"), out=pc.model_mass)
+                encode_array(np.asarray(cloud.model_count, dtype="<u4"), out=pc.model_count)
+            self._add(S.TOPIC_RUN_PARTICLES, pc, ts, frame)
+        if estimate.fits is not None and S.TOPIC_RUN_FITS in self._channels:
+            fits = pb.ModelFits(frame=frame, timestamp_ns=ts)
+            for name, fit in estimate.fits.items():
+                entry = fits.fits.add(model=name, cost=float(fit.cost), data_cost=float(fit.data_cost),
+                                      phase=float(fit.phase), iterations=int(fit.iterations))
+                encode_array(np.asarray(fit.pose, dtype="<f8"), out=entry.pose)
+                encode_array(np.asarray(fit.latent, dtype="<f8"), out=entry.latent)
+            self._add(S.TOPIC_RUN_FITS, fits, ts, frame)
+        if estimate.shape_change is not None and S.TOPIC_RUN_SHAPE in self._channels:
+            self._add(S.TOPIC_RUN_SHAPE, shape_message(estimate.shape_change, frame, ts), ts, frame)
+        if estimate.recovery is not None and S.TOPIC_RUN_RECOVERY in self._channels:
+            self._add(S.TOPIC_RUN_RECOVERY, recovery_message(estimate.recovery, frame, ts), ts, frame)
+        self._n += 1
+
+    def add_smoothed(self, smoothed: SmoothedFrame) -> None:
+        """One smoothed frame (``replay run --smooth``) on ``/run/smoothed``, at its frame's log time.
+
+        Fixed-lag smoothing writes frame t after frame t + N's other messages: log times are then
+        not in write order, which MCAP allows (readers order by log time)."""
+        ts = int(smoothed.timestamp_ns)
+        msg = pb.TrackerEstimate(frame=smoothed.frame, timestamp_ns=ts, model=smoothed.model,
+                                 phase=float(smoothed.phase), compute_seconds=0.0)
+        encode_array(np.asarray(smoothed.pose, dtype="<f8"), out=msg.pose)
+        encode_array(np.asarray(smoothed.joints, dtype="<f8"), out=msg.joints)
+        encode_array(np.asarray(smoothed.keypoints, dtype="<f8"), out=msg.keypoints)
+        self._add(S.TOPIC_RUN_SMOOTHED, msg, ts, smoothed.frame)
+
+    def finish(self, summary: Mapping[str, Any]) -> None:
+        """The summary metadata record, then the MCAP summary section."""
+        self._writer.add_metadata(S.METADATA_RUN_SUMMARY, {"json": canonical_json(dict(summary))})
+        self._writer.finish()
+
+
+def shape_message(change: ShapeChange, frame: int, ts: int) -> pb.RunShape:
+    """The ``/run/shape`` message of a shape change."""
+    msg = pb.RunShape(frame=frame, timestamp_ns=ts, source=change.source, hand_length=change.shape.hand_length(),
+                      size_observed=False, frames=int(change.frames), start_pixel_error=float(change.start_pixel_error),
+                      pixel_error=float(change.pixel_error))
+    for name, array in sorted(change.shape.to_arrays().items()):
+        encode_array(np.asarray(array, dtype="<f8"), out=msg.shape.arrays.add(name=name).array)
+    coordinates = np.zeros(0) if change.coordinates is None else change.coordinates
+    encode_array(np.asarray(coordinates, dtype="<f8"), out=msg.coordinates)
+    encode_array(np.asarray(change.posterior_std_ratio, dtype="<f8"), out=msg.posterior_std_ratio)
+    return msg
+
+
+def recovery_message(recovery: Recovery, frame: int, ts: int) -> pb.TrackRecovery:
+    """The ``/run/recovery`` message of a recovery."""
+    msg = pb.TrackRecovery(frame=frame, timestamp_ns=ts, reason=recovery.reason,
+                           cost_before=recovery.cost_before, cost_after=recovery.cost_after,
+                           pixel_error_before=recovery.pixel_error_before,
+                           pixel_error_after=recovery.pixel_error_after, hypotheses=recovery.hypotheses)
+    encode_array(np.asarray(recovery.pose, dtype="<f8"), out=msg.pose)
+    encode_array(np.asarray(recovery.previous_pose, dtype="<f8"), out=msg.previous_pose)
+    return msg
+
+
+@contextmanager
+def open_run(path: str | os.PathLike[str], *, lineage: Mapping[str, Any], camera: Camera, model_names: tuple[str, ...],
+             particles: bool, fits: bool, timings: bool = True, overwrite: bool = False,
+             inputs: tuple[str | os.PathLike[str], ...] = (), chunk_size: int = DEFAULT_CHUNK_SIZE,
+             views: bool = True, group: OutputGroup | None = None, smoothed: bool = False) -> Iterator[RunWriter]:
+    """A ``RunWriter`` on a temporary file that becomes ``path`` when the block ends without error.
+
+    ``views``: register the ``VIEW_TOPICS`` that the Foxglove views (``replay.run_foxglove``) add;
+    ``smoothed``: the run carries smoothed estimates (``/run/smoothed``, ``RunWriter.add_smoothed``).
+    The caller must call ``finish`` inside the block; an error (or Ctrl-C) leaves ``path`` as it was.
+    ``group``: outputs written beside it (the Rerun file) that appear with it or not at all.
+    """
+    with atomic_path(path, overwrite=overwrite, what="run file", inputs=inputs, group=group) as tmp:
+        try:
+            with open(tmp, "xb") as stream:
+                yield RunWriter(stream, lineage=lineage, camera=camera, model_names=model_names,
+                                particles=particles, fits=fits, timings=timings, chunk_size=chunk_size,
+                                views=views, smoothed=smoothed)
+        except OSError as error:
+            raise InputError(write_problem(error), path) from None
+
+
+@dataclass(frozen=True)
+class Run:
+    """A finished run, per frame (T rows), without the particle clouds and fits."""
+
+    path: Path
+    lineage: dict[str, Any]
+    summary: dict[str, Any]
+    model_names: tuple[str, ...]
+    frames: np.ndarray
+    """(T,) frame indices into the recording."""
+    timestamps_ns: np.ndarray
+    poses: np.ndarray
+    joints: np.ndarray
+    keypoints: np.ndarray
+    hidden: np.ndarray
+    """(T, 21) bool: keypoints the tracker did not see."""
+    models: list[str]
+    phases: np.ndarray
+    decisions: list[str]
+    reasons: list[str]
+    log_evidence: np.ndarray
+    """(T, M) per model, in ``model_names`` order."""
+    posterior: np.ndarray
+    compute_seconds: np.ndarray
+    shapes: list[RunShapeRecord] = field(default_factory=list)
+    """The shape in use from each frame where it changed (``/run/shape``), in frame order."""
+    recoveries: list[RunRecoveryRecord] = field(default_factory=list)
+    """Every lost-track recovery (``/run/recovery``), in frame order."""
+    smoothed: SmoothedRun | None = None
+    """The smoothed estimates (``replay run --smooth``), on the same frames, or None."""
+
+
+@dataclass(frozen=True)
+class SmoothedRun:
+    """``/run/smoothed``: poses (T, 27), joints (T, 21, 3), keypoints (T, 21, 2) on the run's frames."""
+
+    poses: np.ndarray
+    joints: np.ndarray
+    keypoints: np.ndarray
+
+
+@dataclass(frozen=True)
+class RunShapeRecord:
+    """One ``/run/shape`` message."""
+
+    frame: int
+    source: str
+    shape: HandShape
+    hand_length: float
+    coordinates: np.ndarray
+    frames: int
+
+
+@dataclass(frozen=True)
+class RunRecoveryRecord:
+    """One ``/run/recovery`` message."""
+
+    frame: int
+    reason: str
+    pose: np.ndarray
+    previous_pose: np.ndarray
+    pixel_error_before: float
+    pixel_error_after: float
+
+
+# --- the lineage and summary records (schemas/RUNS.md) --------------------------------------
+
+_NUMBER = (int, float)
+_LINEAGE_FIELDS: dict[str, tuple[type, ...]] = {
+    "format_version": (int,), "run_id": (str,), "tracker": (str,), "settings": (dict,), "seed": (int,),
+    "occlusion": (dict,), "frames": (list,), "input": (dict,), "priors": (dict, type(None)), "code_version": (dict,),
+    "timings": (bool,),
+}
+_SUMMARY_FIELDS: dict[str, tuple[type, ...]] = {
+    "frames": (int,), "first_frame": (int, type(None)), "switches": (int,), "model_fraction": (dict,),
+    "tracking_fps": (*_NUMBER, type(None)), "mean_error_mm": (*_NUMBER, type(None)),
+    "mean_wrist_aligned_error_mm": (*_NUMBER, type(None)), "mean_pixel_error": (*_NUMBER, type(None)),
+}
+_NESTED: dict[str, dict[str, tuple[type, ...]]] = {
+    "input": {"path": (str,), "sha256": (str,)}, "priors": {"path": (str,), "sha256": (str,)},
+    "occlusion": {"spec": (str,)},
+}
+
+
+def _check_fields(record: Any, fields: dict[str, tuple[type, ...]], what: str, path: str | os.PathLike[str]) -> None:
+    """One clear line for a run whose lineage or summary record lacks a field or has one of the wrong type."""
+    def bad(name: str, value: Any) -> InputError:
+        return InputError(f"run file whose {what} record has {name} = {json.dumps(value)[:60]} "
+                          f"(schemas/RUNS.md)", path)
+
+    if not isinstance(record, dict):
+        raise InputError(f"run file whose {what} record is not a JSON object", path)
+    for name, types in fields.items():
+        value = record.get(name)
+        if not isinstance(value, types) or (isinstance(value, bool) and bool not in types):
+            raise bad(name, value)
+        for key, key_types in _NESTED.get(name, {}).items() if isinstance(value, dict) else ():
+            if not isinstance(value.get(key), key_types):
+                raise bad(f"{name}.{key}", value.get(key))
+    if what == "lineage" and not (len(record["frames"]) == 2 and all(isinstance(f, int) for f in record["frames"])):
+        raise bad("frames", record["frames"])
+    if what == "summary" and not all(isinstance(k, str) and isinstance(v, _NUMBER)
+                                     for k, v in record["model_fraction"].items()):
+        raise bad("model_fraction", record["model_fraction"])
+
+
+def check_lineage(lineage: Any, path: str | os.PathLike[str]) -> None:
+    """``InputError`` naming ``path`` unless ``lineage`` has every field of schemas/RUNS.md with its type."""
+    _check_fields(lineage, _LINEAGE_FIELDS, "lineage", path)
+
+
+def check_summary(summary: Any, path: str | os.PathLike[str]) -> None:
+    """``InputError`` naming ``path`` unless ``summary`` has every field of schemas/RUNS.md with its type."""
+    _check_fields(summary, _SUMMARY_FIELDS, "summary", path)
+
+
+def read_lineage(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The lineage record of a run file, checked (``check_lineage``); ``InputError`` when the file is not a run."""
+    lineage = _metadata(Path(path)).get(S.METADATA_RUN, {}).get("lineage") or _not_a_run(Path(path))
+    check_lineage(lineage, path)
+    return lineage
+
+
+def _not_a_run(path: Path) -> dict[str, Any]:
+    raise InputError(f"not a handreplay run (no {S.METADATA_RUN} metadata record)", path)
+
+
+def _metadata(path: Path) -> dict[str, dict[str, Any]]:
+    with McapFile(path, what="run file") as mcap:
+        return _parse_run_metadata(mcap, path)
+
+
+def _parse_run_metadata(mcap: McapFile, path: Path) -> dict[str, dict[str, Any]]:
+    out: dict[str, dict[str, Any]] = {}
+    for name, values in mcap.metadata():
+        record: dict[str, Any] = {}
+        for key, value in values.items():
+            if key in ("lineage", "json"):
+                try:
+                    record[key] = json.loads(value)
+                except ValueError as error:
+                    raise InputError(f"metadata record {name[:80]}: {key} is not JSON ({error})", path) from None
+            else:
+                record[key] = value
+        out[name] = record
+    return out
+
+
+_RUN_MESSAGES = {topic: MESSAGE_TYPES[spec.schema] for topic, spec in S.RUN_TOPICS.items()}
+
+
+def read_run(path: str | os.PathLike[str]) -> Run:
+    """Load a run's estimates and decisions.
+
+    Parameters
+    ----------
+    path : path
+        A run file written by ``replay run`` (schemas/RUNS.md).
+
+    Returns
+    -------
+    Run
+        Per frame: estimated pose, joints and keypoints, hidden keypoints, model decisions
+        with their evidence and compute times; plus the lineage and summary.
+
+    Raises
+    ------
+    InputError
+        Naming the file when it is not a valid run.
+    """
+    path = Path(path)
+    with McapFile(path, what="run file") as mcap:
+        meta = _parse_run_metadata(mcap, path)
+        lineage = meta.get(S.METADATA_RUN, {}).get("lineage") or _not_a_run(path)
+        check_lineage(lineage, path)
+        summary = meta.get(S.METADATA_RUN_SUMMARY, {}).get("json", {})
+        channels = topics_of(mcap.summary, path)
+        check_topics(channels, S.RUN_TOPICS, path, required=(S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION))
+        wanted = (S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION, S.TOPIC_RUN_SHAPE, S.TOPIC_RUN_RECOVERY,
+                  S.TOPIC_RUN_SMOOTHED)
+        ids = {channels[t][0].id: t for t in wanted if t in channels}
+        estimates: list[pb.TrackerEstimate] = []
+        decisions: list[pb.SwitchDecision] = []
+        shapes: list[RunShapeRecord] = []
+        recoveries: list[RunRecoveryRecord] = []
+        smoothed: list[pb.TrackerEstimate] = []
+        try:
+            for message in mcap.messages(ids):
+                topic = ids[message.channel_id]
+                if topic == S.TOPIC_RUN_SMOOTHED:
+                    smoothed.append(pb.TrackerEstimate.FromString(message.data))
+                elif topic == S.TOPIC_RUN_ESTIMATE:
+                    estimates.append(pb.TrackerEstimate.FromString(message.data))
+                elif topic == S.TOPIC_RUN_DECISION:
+                    decisions.append(pb.SwitchDecision.FromString(message.data))
+                elif topic == S.TOPIC_RUN_SHAPE:
+                    shapes.append(_shape_record(pb.RunShape.FromString(message.data)))
+                else:
+                    recoveries.append(_recovery_record(pb.TrackRecovery.FromString(message.data)))
+        except (DecodeError, ValueError) as error:  # ValueError: a shape that is no HandShape
+            raise DamagedFileError(f"a run message does not decode ({error})", path) from None
+    # A run salvaged after a crash may end between a frame's estimate and its decision:
+    # keep the frames that have both.
+    both = {m.frame for m in estimates} & {m.frame for m in decisions}
+    if not both:
+        raise InputError(f"no frame with both an estimate and a decision ({len(estimates)} estimates, "
+                         f"{len(decisions)} decisions)", path)
+    estimates = sorted((m for m in estimates if m.frame in both), key=lambda m: m.frame)
+    decisions = sorted((m for m in decisions if m.frame in both), key=lambda m: m.frame)
+    model_names = tuple(decisions[0].models)
+    M = len(model_names)
+    try:
+        return Run(
+            path=path, lineage=lineage, summary=summary, model_names=model_names,
+            frames=np.array([m.frame for m in estimates], dtype=np.int64),
+            timestamps_ns=np.array([m.timestamp_ns for m in estimates], dtype=np.int64),
+            poses=_stack([decode_array(m.pose) for m in estimates], (27,)),
+            joints=_stack([decode_array(m.joints) for m in estimates], (21, 3)),
+            keypoints=_stack([decode_array(m.keypoints) for m in estimates], (21, 2)),
+            hidden=_stack([decode_array(m.hidden) for m in estimates], (21,)).astype(bool),
+            models=[m.model for m in estimates],
+            phases=np.array([m.phase for m in estimates]),
+            decisions=[d.model for d in decisions],
+            reasons=[d.reason for d in decisions],
+            log_evidence=_stack([decode_array(d.log_evidence) for d in decisions], (M,)),
+            posterior=_stack([decode_array(d.posterior) for d in decisions], (M,)),
+            compute_seconds=np.array([m.compute_seconds for m in estimates]),
+            shapes=sorted(shapes, key=lambda r: r.frame),
+            recoveries=sorted(recoveries, key=lambda r: r.frame),
+            smoothed=_smoothed(smoothed, [m.frame for m in estimates], path),
+        )
+    except ValueError as error:  # decode_array's and _stack's: an array of the wrong size or dtype
+        raise InputError(f"not a valid run ({error})", path) from None
+
+
+def _smoothed(messages: list[pb.TrackerEstimate], frames: list[int], path: Path) -> SmoothedRun | None:
+    """The smoothed estimates on the run's frames; a run salvaged before its backward pass has none."""
+    if not messages:
+        return None
+    by_frame = {m.frame: m for m in messages}
+    if any(f not in by_frame for f in frames):
+        return None  # incomplete (a killed run): the filtered estimates are still there
+    chosen = [by_frame[f] for f in frames]
+    return SmoothedRun(poses=_stack([decode_array(m.pose) for m in chosen], (27,)),
+                       joints=_stack([decode_array(m.joints) for m in chosen], (21, 3)),
+                       keypoints=_stack([decode_array(m.keypoints) for m in chosen], (21, 2)))
+
+
+def _stack(arrays: list[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:
+    """(T, *shape) from T arrays that must each have ``shape``; ``ValueError`` naming the first that does not."""
+    for i, array in enumerate(arrays):
+        if array.shape != shape:
+            raise ValueError(f"frame {i} has an array of shape {array.shape}, expected {shape}")
+    return np.stack(arrays).reshape(len(arrays), *shape)
+
+
+@dataclass(frozen=True)
+class RunFrame:
+    """One frame of a run file as the tracker reported it: what ``RunWriter.add`` stored."""
+
+    frame: int
+    timestamp_ns: int
+    estimate: Estimate
+    """With its decision, and its particle cloud (pf) or per-model fits (lm) where the file keeps them."""
+    hidden: np.ndarray
+    compute_seconds: float
+
+
+def is_run_file(path: str | os.PathLike[str]) -> bool:
+    """Whether ``path`` holds a run's lineage record (a quick look without the CRC pass; a file that
+    cannot be read counts as "no", and the recording reader then says what is wrong with it)."""
+    try:
+        with McapFile(path, validate_crcs=False, what="run file") as mcap:
+            return any(name == S.METADATA_RUN for name, _ in mcap.metadata())
+    except InputError:
+        return False
+
+
+def iter_run_frames(path: str | os.PathLike[str]) -> Iterator[RunFrame]:
+    """Every frame of a run with its full tracker state, in frame order, one chunk in memory.
+
+    Frames that lack an estimate or a decision (the end of a salvaged run) are left out."""
+    path = Path(path)
+    topics = (S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION, S.TOPIC_RUN_PARTICLES, S.TOPIC_RUN_FITS, S.TOPIC_RUN_SHAPE,
+              S.TOPIC_RUN_RECOVERY)
+    with McapFile(path, what="run file") as mcap:
+        check_lineage(_parse_run_metadata(mcap, path).get(S.METADATA_RUN, {}).get("lineage") or _not_a_run(path), path)
+        channels = topics_of(mcap.summary, path)
+        check_topics(channels, S.RUN_TOPICS, path, required=(S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION))
+        ids = {channels[t][0].id: t for t in topics if t in channels}
+        pending: dict[str, Any] = {}
+        # A frame's messages share one log time, and the layer yields them in log-time order.
+        for message in mcap.messages(ids):
+            topic = ids[message.channel_id]
+            try:
+                decoded = _RUN_MESSAGES[topic].FromString(message.data)
+            except DecodeError as error:
+                raise DamagedFileError(f"a run message does not decode ({error})", path) from None
+            if pending and decoded.frame != next(iter(pending.values())).frame:
+                if (frame := _run_frame(pending, path)) is not None:
+                    yield frame
+                pending = {}
+            pending[topic] = decoded
+        if pending and (frame := _run_frame(pending, path)) is not None:
+            yield frame
+
+
+def _run_frame(messages: dict[str, Any], path: Path) -> RunFrame | None:
+    e, d = messages.get(S.TOPIC_RUN_ESTIMATE), messages.get(S.TOPIC_RUN_DECISION)
+    if e is None or d is None:
+        return None
+    try:
+        names = list(d.models)
+        decision = Decision(model=d.model, previous=d.previous, reason=d.reason,
+                            log_evidence=dict(zip(names, decode_array(d.log_evidence).tolist(), strict=True)),
+                            posterior=dict(zip(names, decode_array(d.posterior).tolist(), strict=True)))
+        particles = fits = None
+        if (pc := messages.get(S.TOPIC_RUN_PARTICLES)) is not None:
+            n = int(decode_array(pc.weights).size)
+            selected = pc.HasField("indices")
+            particles = ParticleCloud(
+                poses=decode_array(pc.poses).reshape(n, -1), weights=decode_array(pc.weights),
+                model_ids=decode_array(pc.model_ids).astype(np.int64), phases=decode_array(pc.phases),
+                latents=decode_array(pc.latents).reshape(n, -1), ess=pc.ess, resampled=pc.resampled,
+                n_particles=int(pc.n_particles) if selected else None,
+                indices=decode_array(pc.indices).astype(np.int64) if selected else None,
+                model_mass=decode_array(pc.model_mass) if pc.HasField("model_mass") else None,
+                model_count=decode_array(pc.model_count).astype(np.int64) if pc.HasField("model_count") else None)
+        if (mf := messages.get(S.TOPIC_RUN_FITS)) is not None:
+            fits = {f.model: ModelFit(pose=decode_array(f.pose), cost=f.cost, data_cost=f.data_cost, phase=f.phase,
+                                      latent=decode_array(f.latent), iterations=f.iterations) for f in mf.fits}
+        change = recovery = None
+        if (rs := messages.get(S.TOPIC_RUN_SHAPE)) is not None:
+            record = _shape_record(rs)
+            change = ShapeChange(shape=record.shape, source=record.source,
+                                 coordinates=record.coordinates if record.coordinates.size else None,
+                                 frames=record.frames, pixel_error=rs.pixel_error,
+                                 start_pixel_error=rs.start_pixel_error,
+                                 posterior_std_ratio=decode_array(rs.posterior_std_ratio))
+        if (rc := messages.get(S.TOPIC_RUN_RECOVERY)) is not None:
+            recovery = Recovery(reason=rc.reason, pose=decode_array(rc.pose), previous_pose=decode_array(rc.previous_pose),
+                                cost_before=rc.cost_before, cost_after=rc.cost_after,
+                                pixel_error_before=rc.pixel_error_before, pixel_error_after=rc.pixel_error_after,
+                                hypotheses=rc.hypotheses)
+        estimate = Estimate(pose=decode_array(e.pose).reshape(27), joints=decode_array(e.joints).reshape(21, 3),
+                            keypoints=decode_array(e.keypoints).reshape(21, 2), model=e.model, phase=e.phase,
+                            latent=decode_array(e.latent), decision=decision, particles=particles, fits=fits,
+                            shape_change=change, recovery=recovery)
+        return RunFrame(frame=e.frame, timestamp_ns=e.timestamp_ns, estimate=estimate,
+                        hidden=decode_array(e.hidden).reshape(21).astype(bool), compute_seconds=e.compute_seconds)
+    except (ValueError, TypeError) as error:
+        raise InputError(f"corrupt run file (frame {e.frame}: {error})", path) from None
+
+
+def _shape_record(msg: pb.RunShape) -> RunShapeRecord:
+    shape = HandShape.from_arrays({entry.name: decode_array(entry.array) for entry in msg.shape.arrays})
+    return RunShapeRecord(frame=int(msg.frame), source=msg.source, shape=shape, hand_length=float(msg.hand_length),
+                          coordinates=decode_array(msg.coordinates), frames=int(msg.frames))
+
+
+def _recovery_record(msg: pb.TrackRecovery) -> RunRecoveryRecord:
+    return RunRecoveryRecord(frame=int(msg.frame), reason=msg.reason, pose=decode_array(msg.pose),
+                             previous_pose=decode_array(msg.previous_pose),
+                             pixel_error_before=float(msg.pixel_error_before),
+                             pixel_error_after=float(msg.pixel_error_after))
+
+
+def finite_or_none(value: float) -> float | None:
+    """JSON has no NaN: summaries store None where a figure does not exist."""
+    return None if value is None or not math.isfinite(value) else float(value)

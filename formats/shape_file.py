@@ -1,0 +1,116 @@
+"""The shape-model file: a ``tracking.shape_model.ShapeModel``, a ``tracking.finger_prior.FingerPrior`` and how
+they were made (``.npz``, no pickles).
+
+Layout (``common.npz``): ``metadata`` JSON with the format name and version, the model's
+settings, the training shapes (recording name, sha256, subject, source, hand length) and the code
+version; the float64 arrays of ``ShapeModel.to_arrays`` and ``FingerPrior.to_arrays`` under their names. Identical inputs give
+identical bytes. Training one (``replay train-shape``) is ``replay.training.train_shape_model``.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from handreplay.common.errors import InputError
+from handreplay.common.npz import npz_bytes, read_npz, write_npz
+from handreplay.formats.bundled import DEFAULT_SHAPE_MODEL, bundled_file
+from handreplay.tracking.finger_prior import FingerPrior
+from handreplay.tracking.hand_model import HandShape
+from handreplay.tracking.shape_model import ShapeModel
+
+BUNDLED_SHAPE_MODEL = bundled_file(DEFAULT_SHAPE_MODEL)
+"""The shape model trained on DexYCB subjects 01-07 and the bundled synthetic subjects (package data; None where
+this install lacks it): what an estimated shape uses by default."""
+FORMAT_NAME = "handreplay.shape_model"
+FORMAT_VERSION = 1
+WHAT = "shape-model file"
+
+
+@dataclass(frozen=True)
+class ShapeModelFile:
+    """A shape model and its provenance."""
+
+    model: ShapeModel
+    finger_prior: FingerPrior | None = None
+    """Which finger postures are plausible (``tracking.finger_prior``), from the training recordings' poses."""
+    training: list[dict[str, Any]] = field(default_factory=list)
+    """One entry per training recording: name, sha256, subject, source, hand_length_mm."""
+    code_version: dict[str, Any] = field(default_factory=dict)
+    size_from: list[str] | None = None
+    """The sources whose hand lengths made the size prior (None: all)."""
+
+    @property
+    def settings(self) -> dict[str, Any]:
+        return {"n_components": int(self.model.components_.shape[0]), "lever": float(self.model.lever),
+                "min_log_size_std": float(self.model.min_log_size_std), "size_from": self.size_from}
+
+
+def shape_model_bytes(file: ShapeModelFile) -> bytes:
+    meta = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "settings": file.settings, "training": file.training,
+            "code_version": file.code_version}
+    arrays = {**file.model.to_arrays(), **(file.finger_prior.to_arrays() if file.finger_prior is not None else {})}
+    arrays = [(key, np.asarray(value, dtype="<f8")) for key, value in sorted(arrays.items())]
+    return npz_bytes(meta, arrays)
+
+
+def save_shape_model(path: str | os.PathLike[str], file: ShapeModelFile, *, overwrite: bool = False) -> None:
+    write_npz(path, shape_model_bytes(file), what=WHAT, overwrite=overwrite)
+
+
+def load_shape_model(path: str | os.PathLike[str]) -> ShapeModelFile:
+    """Read and check a shape-model file; every problem is an ``InputError`` naming the file."""
+    path = Path(path)
+    meta, arrays = read_npz(path, what=WHAT)
+    if meta.get("format") != FORMAT_NAME:
+        raise InputError(f"not a {WHAT} (format {meta.get('format')!r})", path)
+    if meta.get("version") != FORMAT_VERSION:
+        raise InputError(f"{WHAT} version {meta.get('version')!r} is not supported (this code reads {FORMAT_VERSION})",
+                         path)
+    try:
+        model = ShapeModel.from_arrays(arrays)
+        prior = FingerPrior.from_arrays(arrays) if "finger_mean" in arrays else None
+        settings = meta.get("settings") or {}
+        model.min_log_size_std = float(settings.get("min_log_size_std", model.min_log_size_std))
+    except (ValueError, TypeError) as error:
+        raise InputError(f"malformed {WHAT}: {error}", path) from None
+    training = meta.get("training") or []
+    if not isinstance(training, list):
+        raise InputError(f"malformed {WHAT}: training is not a list", path)
+    size_from = (meta.get("settings") or {}).get("size_from")
+    return ShapeModelFile(model, prior, training, dict(meta.get("code_version") or {}),
+                          None if size_from is None else [str(x) for x in size_from])
+
+
+def summary_lines(file: ShapeModelFile, *, max_training: int | None = 5) -> list[str]:
+    """What ``replay train-shape --info`` prints."""
+    m = file.model
+    k = m.components_.shape[0]
+    sources: dict[str, int] = {}
+    for t in file.training:
+        sources[str(t.get("source"))] = sources.get(str(t.get("source")), 0) + 1
+    lines = [
+        f"shape model: log hand length + {k} proportions, trained on {m.n_shapes_} shapes of {m.n_subjects_} subjects "
+        f"({', '.join(f'{n} {s}' for s, n in sorted(sources.items()))}), every subject weighing the same",
+        f"hand-length prior: median {1000 * np.exp(m.log_size_mean_):.1f} mm, log-std {m.log_size_std_:.3f} "
+        f"(x/÷ {np.exp(m.log_size_std_):.3f}), from "
+        f"{'every training subject' if not file.size_from else 'the ' + ', '.join(file.size_from) + ' subjects'}; "
+        "one camera cannot observe it",
+        "proportions: explained variance " + ", ".join(f"{100 * r:.1f} %" for r in m.explained_variance_ratio_)
+        + f" (total {100 * m.explained_variance_ratio_.sum():.1f} %)",
+        ("finger prior: none" if file.finger_prior is None else
+         f"finger prior: per-finger Gaussians of {file.finger_prior.n_frames_} training frames' angles, implausible "
+         f"beyond their {100 * file.finger_prior.quantile:.1f} % quantile"),
+        f"code: {file.code_version}",
+    ]
+    shown = file.training if max_training is None else file.training[:max_training]
+    for t in shown:
+        lines.append(f"  {str(t.get('sha256', ''))[:16]}  {t.get('name')}  ({t.get('subject')}, "
+                     f"{t.get('hand_length_mm')} mm)")
+    if len(shown) < len(file.training):
+        lines.append(f"  ... {len(file.training) - len(shown)} more")
+    return lines

@@ -1,0 +1,671 @@
+"""Log a tracker run to Rerun, on the recording's ``frame`` and ``time`` timelines, with a default
+blueprint that a researcher reads without help (``run_blueprint``; the frame timeline selected).
+
+Entities, added to the recording's own (``replay.rerun_recording``):
+
+- ``world/camera/estimate`` (blue skeleton), ``world/camera/ground_truth`` (gold, the true joints
+  projected) and ``world/camera/occluded`` (grey rings where the recording saw a keypoint that the
+  run's occlusion hid from the tracker), over the observed keypoints (red to green by confidence)
+  and the image.
+- ``world/tracker/joints`` (skeleton) and ``world/tracker/hand`` (a capsule per bone) in 3D beside
+  ``world/ground_truth/joints``; particle filters: ``world/tracker/particles``, the ``TOP_PARTICLES``
+  heaviest particles as thin skeletons in their model's colour (thicker = heavier), and
+  ``world/tracker/fingertips``, the fingertips of the ``TIP_PARTICLES`` heaviest.
+- ``posterior_bands/*``: the model posterior of every frame so far as stacked areas (one pixel
+  column a frame, the models' colours bottom-up in their order) over a band of the ground-truth
+  label, with a cursor at the current frame, frame ticks and a legend; ``posterior/<model>`` the
+  same numbers as series.
+- ``evidence/<model>``: the frame's log-evidence minus the best model's (0 for the best).
+- ``latent/<action>/a{i}`` and ``phase/<action>``: each action's latent coordinates and phase (pf:
+  weighted mean over its particles; lm: its fit), where the action has any.
+- ``world/camera/smoothed`` and ``world/smoothed/joints`` (magenta): the smoothed estimate of a run
+  with ``--smooth`` (``replay.smoothing_sink``), logged as the backward pass emits it.
+- ``tracker/ess`` (pf); ``error/*`` when ground truth exists; ``perf/step_ms`` when timings are
+  recorded; ``decisions``: a line at every switch; ``legend``: what every colour means.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+import rerun.blueprint.archetypes as rrba
+import rerun.blueprint.components as rrbc
+
+from handreplay.common.atomic import atomic_path
+from handreplay.common.errors import InputError
+from handreplay.formats.recording_io import RecordingReader
+from handreplay.formats.run_file import iter_run_frames, read_run
+from handreplay.replay import colors
+from handreplay.replay.colors import model_colors
+from handreplay.replay.evaluate import locate_recording
+from handreplay.replay.rerun_recording import (
+    BLOCK_FRAMES,
+    CLASS_ESTIMATE,
+    CLASS_RUN_A,
+    CLASS_RUN_B,
+    CLASS_SMOOTHED,
+    CLASS_TRUTH,
+    SPATIAL_3D_CONTENTS,
+    TEXT_LOG_COLUMNS,
+    log_block,
+    log_static_scene,
+    open_stream,
+    timeline_columns,
+)
+from handreplay.replay.runner import FrameResult, frame_result
+from handreplay.schemas import SKELETON_EDGES
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import HandShape, forward_kinematics
+from handreplay.tracking.rotations import quat_from_z
+
+if TYPE_CHECKING:
+    from handreplay.replay.diff import RunDiff
+    from handreplay.replay.smoothing_sink import SmoothedFrame
+
+TOP_PARTICLES = 10
+"""Particles drawn as skeletons (the heaviest)."""
+TIP_PARTICLES = 64
+"""Particles whose fingertips are drawn (the heaviest; a run keeps its 64 heaviest by default)."""
+EVIDENCE_RANGE = (-30.0, 1.0)
+"""y range of the relative log-evidence view: a model 30 nats behind the best is out of the race."""
+STARTUP_FRAMES = 2
+"""Frames whose step time the step view leaves out: the tracker's initialisation (frame 0), and on a fresh
+install the compiled kernels' first calls (frames 0 and 1: 24 s and 4 s for pf, against ~20 ms a frame)."""
+POSTERIOR_HEIGHT, LABEL_GAP, LABEL_HEIGHT = 100, 6, 14
+"""Pixel rows of the stacked posterior and of the label band below it."""
+LIVE_BANDS_EVERY = 64
+"""Streaming to a viewer, the posterior picture is redrawn every this many frames (a file gets it once)."""
+_ESTIMATE_COLOR = np.array([*colors.ESTIMATE, 255], dtype=np.uint8)
+_TRUTH_COLOR = np.array([*colors.TRUTH, 255], dtype=np.uint8)
+_OCCLUDED_COLOR = np.array([*colors.OCCLUDED, 255], dtype=np.uint8)
+_SMOOTHED_COLOR = np.array([*colors.SMOOTHED, 255], dtype=np.uint8)
+_BONES = np.array(SKELETON_EDGES)
+_FINGER_STRIPS = np.array([[0, b, b + 1, b + 2, b + 3] for b in (1, 5, 9, 13, 17)])
+"""The skeleton as 5 strips wrist -> fingertip (one line per finger: a fifth of the bones' segments)."""
+_TIPS = np.array([4, 8, 12, 16, 20])
+_SERIES_COLORS = {
+    "error/mpjpe_mm": ([214, 39, 40], "3D error (mm)"), "error/wrist_aligned_mm": ([255, 127, 14], "wrist-aligned (mm)"),
+    "error/pixels": ([31, 119, 180], "2D error (px)"), "tracker/ess": ([140, 86, 75], "effective sample size"),
+    "perf/step_ms": ([90, 90, 90], "tracker step (ms)"),
+}
+_LATENT_COLORS = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189], [140, 86, 75],
+                  [227, 119, 194], [188, 189, 34]]
+_COLOR_NAMES = ("grey", "orange", "green", "red", "purple", "cyan", "pink", "brown", "olive", "dark grey",
+                "light orange", "light green", "light red", "lilac", "light cyan", "light pink", "tan", "khaki",
+                "navy", "light blue", "blue")
+_REASONS = {"evidence": "another model led long enough", "completed": "the action reached its end",
+            "abort": "left an action before its end, through free", "pending": "a lead not yet held long enough",
+            "hold": "no change"}
+
+
+_DIFF_TEXT_COLUMNS = rrba.TextLogColumns(text_log_columns=[
+    rrbc.TextLogColumn("entitypath", visible=False), rrbc.TextLogColumn("loglevel", visible=True),
+    rrbc.TextLogColumn("body", visible=True)])
+
+
+def legend_markdown(model_names: Sequence[str], has_truth: bool, particles: bool) -> str:
+    """The legend panel: what every colour and line of the views means."""
+    lines = ["**Skeletons** (camera and 3D)", "", "- **blue**: the tracker's estimate (in 3D also as capsules)"]
+    if has_truth:
+        lines.append("- **gold**: ground truth")
+    lines.append("- **magenta**: the smoothed estimate, where the run has one (`replay run --smooth`)")
+    lines += ["- **dots, red to green**: observed keypoints, by confidence",
+              "- **grey rings**: keypoints the occlusion hid from the tracker"]
+    if particles:
+        lines.append(f"- **thin skeletons**: the {TOP_PARTICLES} heaviest particles in their model's colour "
+                     f"(thicker = heavier); **points**: fingertips of the {TIP_PARTICLES} heaviest")
+    names = [f"{_COLOR_NAMES[i] if i < len(_COLOR_NAMES) else 'palette ' + str(i)} `{name}`"
+             for i, name in enumerate(model_names)]
+    lines += ["", "**Models**: " + ", ".join(names) + ".",
+              "", "**Posterior**: the models' shares stacked bottom-up in that order, a column per frame; white "
+              "line: the current frame" + ("; the band under it: the ground-truth label." if has_truth else "."),
+              "", "**Log-evidence**: each model's minus the best model's this frame (0 = best).",
+              "", "**Decisions**: " + "; ".join(f"`{k}`: {v}" for k, v in _REASONS.items() if k != "hold") + "."]
+    return "\n".join(lines)
+
+
+def run_blueprint(model_names: Sequence[str], has_truth: bool, *, particles: bool = True,
+                  timings: bool = True) -> rrb.Blueprint:
+    """Camera, 3D and legend on top; posterior, log-evidence and error; latents and phase per action,
+    ess and step time; the decision and label logs. The frame timeline is selected."""
+    actions = [m for m in model_names if m != "free"]
+    evidence = rrb.TimeSeriesView(name="log-evidence minus the best model's", origin="evidence",
+                                  axis_y=rrb.ScalarAxis(range=EVIDENCE_RANGE, zoom_lock=True),
+                                  plot_legend=rrb.PlotLegend(corner="LeftBottom"))
+    middle: list[rrb.View] = [
+        rrb.Spatial2DView(name="model posterior (stacked) over the ground-truth label" if has_truth
+                          else "model posterior (stacked)", origin="posterior_bands"),
+        evidence,
+    ]
+    if has_truth:
+        middle.append(rrb.TimeSeriesView(name="error against ground truth", origin="error",
+                                         plot_legend=rrb.PlotLegend(corner="LeftTop")))
+    latents = [rrb.TimeSeriesView(name=a, origin=f"latent/{a}", plot_legend=rrb.PlotLegend(corner="LeftTop"))
+               for a in actions]
+    lower: list[rrb.Container | rrb.View] = []
+    if latents:
+        lower.append(rrb.Tabs(*latents, name="latent coordinates of each action"))
+        lower.append(rrb.TimeSeriesView(name="phase of each action", origin="phase",
+                                        axis_y=rrb.ScalarAxis(range=(0.0, 1.0), zoom_lock=True),
+                                        plot_legend=rrb.PlotLegend(corner="LeftTop")))
+    if particles:
+        lower.append(rrb.TimeSeriesView(name="effective sample size", origin="tracker/ess",
+                                        plot_legend=rrb.PlotLegend(visible=False)))
+    if timings:
+        lower.append(rrb.TimeSeriesView(name=f"tracker step (ms; the first {STARTUP_FRAMES} frames left out)",
+                                        origin="perf", plot_legend=rrb.PlotLegend(visible=False)))
+    rows: list[rrb.Container] = [
+        rrb.Horizontal(
+            rrb.Spatial2DView(name="camera", origin="world/camera", defaults=[rr.Points2D.from_fields(show_labels=False)]),
+            rrb.Spatial3DView(name="3D", origin="world", defaults=[rr.Points3D.from_fields(show_labels=False)],
+                              contents=SPATIAL_3D_CONTENTS,
+                              eye_controls=rrb.EyeControls3D(position=(0.16, -0.12, 0.3), look_target=(0.0, 0.0, 0.5),
+                                                             eye_up=(0.0, -1.0, 0.0),
+                                                             tracking_entity="world/tracker/joints")),
+            rrb.TextDocumentView(name="legend", origin="legend"),
+            column_shares=[4, 4, 2],
+        ),
+        rrb.Horizontal(*middle, column_shares=[4, 3, 3][: len(middle)]),
+    ]
+    if lower:
+        rows.append(rrb.Horizontal(*lower))
+    rows.append(rrb.Horizontal(
+        rrb.TextLogView(name="decisions (switches)", origin="decisions", columns=TEXT_LOG_COLUMNS),
+        rrb.TextLogView(name="ground-truth labels", origin="status/label", columns=TEXT_LOG_COLUMNS),
+        column_shares=[3, 2],
+    ))
+    return rrb.Blueprint(
+        rrb.Vertical(*rows, row_shares=[5, 3, 3, 2][: len(rows)] if lower else [5, 3, 2]),
+        rrb.TimePanel(timeline="frame", state="collapsed"),
+        collapse_panels=True,
+    )
+
+
+def posterior_picture(posterior: np.ndarray, labels: Sequence[str | None] | None,
+                      model_names: Sequence[str]) -> np.ndarray:
+    """(H, T, 3) uint8: per frame (a column) the posterior as stacked areas, models bottom-up in their
+    order, and, when ``labels`` are given, a band of the ground-truth label's colour below a gap."""
+    T = len(posterior)
+    cum = np.cumsum(np.clip(np.nan_to_num(posterior), 0.0, None), axis=1)
+    cum /= np.where(cum[:, -1:] > 0, cum[:, -1:], 1.0)
+    # Row r (counted from the bottom) of column t shows the first model whose cumulative share passes it.
+    level = (np.arange(POSTERIOR_HEIGHT) + 0.5) / POSTERIOR_HEIGHT
+    ids = np.minimum((cum[:, None, :] < level[None, :, None]).sum(axis=2), len(model_names) - 1)  # (T, H)
+    area = model_colors(ids[:, ::-1]).transpose(1, 0, 2)  # top row first
+    if labels is None:
+        return np.ascontiguousarray(area)
+    index = {m: i for i, m in enumerate(model_names)}
+    band = np.full((LABEL_HEIGHT, T, 3), 40, dtype=np.uint8)
+    for t, label in enumerate(labels):
+        if label in index:
+            band[:, t] = model_colors(index[label])
+    gap = np.full((LABEL_GAP, T, 3), 20, dtype=np.uint8)
+    return np.ascontiguousarray(np.concatenate([area, gap, band], axis=0))
+
+
+def _tick_step(span: int) -> int:
+    """A round step that puts 4 to 10 frame ticks under ``span`` frames."""
+    for step in (10, 20, 50, 100, 200, 500, 1000, 2000, 5000, 10000):
+        if span / step <= 10:
+            return step
+    return 10 ** int(np.ceil(np.log10(span / 10)))
+
+
+class RerunRunLogger:
+    """Buffers run frames and logs them in blocks with ``send_columns``; call ``close`` at the end."""
+
+    def __init__(self, stream: rr.RecordingStream, camera: Camera, model_names: Sequence[str], *,
+                 image_format: str = "jpeg", timings: bool = True, block_frames: int = BLOCK_FRAMES,
+                 t0_ns: int | None = None, shape: HandShape | None = None, has_truth: bool = True,
+                 particles: bool = True, frame_range: tuple[int, int] | None = None) -> None:
+        """``t0_ns``: the timestamp of time 0, the recording's first frame (so runs of a frame range line up
+        with ``replay view`` of the whole recording); default: the first frame logged. ``shape``: the
+        subject's hand shape, for the particles' skeletons. ``frame_range``: the run's [start, stop), which
+        fixes the posterior picture's scale (default: frames as they come, a pixel column each)."""
+        self.stream = stream
+        self.camera = camera
+        self.shape = shape
+        self.model_names = tuple(model_names)
+        self._media_type = f"image/{image_format}"
+        self._timings = timings
+        self._block_frames = block_frames
+        self._block: list[FrameResult] = []
+        self._t0: int | None = t0_ns
+        self._last_label: str | None = None
+        self._frames: list[int] = []
+        self._posteriors: list[np.ndarray] = []
+        self._labels: list[str | None] = []
+        self._drawn = 0
+        self._styled: set[str] = set()
+        self._start_frame: int | None = None
+        self._range = frame_range
+        self._smoothed: list[SmoothedFrame] = []
+        # Columns a frame in the posterior picture: wide enough that it reads as a strip chart.
+        self.column = max(1, int(np.ceil(5 * POSTERIOR_HEIGHT / (frame_range[1] - frame_range[0])))) if frame_range else 1
+        log_static_scene(stream, camera)
+        stream.log("legend", rr.TextDocument(legend_markdown(self.model_names, has_truth, particles),
+                                             media_type=rr.MediaType.MARKDOWN), static=True)
+        for i, name in enumerate(self.model_names):
+            color = model_colors(np.array(i)).tolist()
+            for prefix in ("posterior", "evidence", "phase"):
+                if prefix != "phase" or name != "free":
+                    stream.log(f"{prefix}/{name}", rr.SeriesLines(colors=[color], names=[name]), static=True)
+        for entity, (color, name) in _SERIES_COLORS.items():
+            stream.log(entity, rr.SeriesLines(colors=[color], names=[name]), static=True)
+
+    def add(self, result: FrameResult) -> None:
+        self._block.append(result)
+        d = result.estimate.decision
+        self._frames.append(result.frame.index)
+        self._posteriors.append(np.array([d.posterior[m] for m in self.model_names]))
+        self._labels.append(result.frame.label)
+        if self._start_frame is None:
+            self._start_frame = result.frame.index
+        if len(self._block) >= self._block_frames:
+            self._flush()
+            if len(self._frames) - self._drawn >= LIVE_BANDS_EVERY and self._block_frames < BLOCK_FRAMES:
+                self._bands()
+
+    def close(self) -> None:
+        self._flush()
+        self._bands()
+        self._flush_smoothed()
+
+    def add_smoothed(self, smoothed: SmoothedFrame) -> None:
+        """One smoothed frame (``replay run --smooth``), logged in blocks as they come."""
+        self._smoothed.append(smoothed)
+        if len(self._smoothed) >= self._block_frames:
+            self._flush_smoothed()
+
+    def _flush_smoothed(self) -> None:
+        if not self._smoothed:
+            return
+        block, self._smoothed = self._smoothed, []
+        t0 = self._t0 if self._t0 is not None else block[0].timestamp_ns
+        n = len(block)
+        times = timeline_columns(np.array([b.frame for b in block], dtype=np.int64),
+                                 np.array([(b.timestamp_ns - t0) * 1e-9 for b in block]))
+        ids, classes = np.tile(np.arange(21), n), np.full(21 * n, CLASS_SMOOTHED, dtype=np.uint16)  # magenta bones
+        self.stream.send_columns("world/camera/smoothed", indexes=times, columns=rr.Points2D.columns(
+            positions=np.stack([b.keypoints for b in block]).reshape(-1, 2), keypoint_ids=ids, class_ids=classes,
+            colors=np.tile(_SMOOTHED_COLOR, (21 * n, 1)), radii=np.full(21 * n, 2.0, dtype=np.float32)
+        ).partition(np.full(n, 21)))
+        self.stream.send_columns("world/smoothed/joints", indexes=times, columns=rr.Points3D.columns(
+            positions=np.stack([b.joints for b in block]).reshape(-1, 3), keypoint_ids=ids, class_ids=classes,
+            colors=np.tile(_SMOOTHED_COLOR, (21 * n, 1)), radii=np.full(21 * n, 0.003, dtype=np.float32)
+        ).partition(np.full(n, 21)))
+
+    def _flush(self) -> None:
+        if not self._block:
+            return
+        block, self._block = self._block, []
+        if self._t0 is None:
+            self._t0 = block[0].frame.timestamp_ns
+        self._last_label = log_block(self.stream, [r.frame for r in block], self._t0, self._last_label,
+                                     self._media_type)
+        _BlockLogger(self, block).log()
+
+    @property
+    def picture_origin(self) -> int:
+        """The frame of the posterior picture's first column."""
+        if self._range is not None:
+            return self._range[0]
+        return self._start_frame if self._start_frame is not None else 0
+
+    def _bands(self) -> None:
+        """The stacked posterior of every frame so far, static, with ticks and a legend beside it."""
+        if not self._frames or len(self._frames) == self._drawn:
+            return
+        self._drawn = len(self._frames)
+        first = self.picture_origin
+        span = self._frames[-1] - first + 1
+        posterior = np.zeros((span, len(self.model_names)))
+        labels: list[str | None] = [None] * span
+        for f, p, lab in zip(self._frames, self._posteriors, self._labels, strict=True):
+            posterior[f - first] = p
+            labels[f - first] = lab
+        has_labels = any(lab is not None for lab in labels)
+        picture = np.repeat(posterior_picture(posterior, labels if has_labels else None, self.model_names),
+                            self.column, axis=1)
+        s = self.stream
+        s.log("posterior_bands/image", rr.Image(picture), static=True)
+        height = picture.shape[0]
+        step = _tick_step(span)
+        ticks = np.arange(int(np.ceil(first / step)) * step, first + span, step)
+        s.log("posterior_bands/ticks", rr.Points2D(
+            positions=[[(t - first + 0.5) * self.column, height + 4] for t in ticks], radii=1.5,
+            colors=[[200, 200, 200]], labels=[str(t) for t in ticks], show_labels=True), static=True)
+
+
+class _BlockLogger:
+    """Logs one block of run frames (the columns of ``RerunRunLogger``)."""
+
+    def __init__(self, owner: RerunRunLogger, block: list[FrameResult]) -> None:
+        self.o = owner
+        self.block = block
+        self.index = np.array([r.frame.index for r in block], dtype=np.int64)
+        assert owner._t0 is not None
+        self.seconds = np.array([(r.frame.timestamp_ns - owner._t0) * 1e-9 for r in block])
+
+    def times(self, rows: Sequence[int] | slice = slice(None)) -> list[rr.TimeColumn]:
+        return timeline_columns(self.index, self.seconds, rows)
+
+    def send(self, entity: str, columns: object, rows: Sequence[int] | slice = slice(None)) -> None:
+        self.o.stream.send_columns(entity, indexes=self.times(rows), columns=columns)
+
+    def scalars(self, entity: str, values: Sequence[float | None]) -> None:
+        rows = [i for i, v in enumerate(values) if v is not None and np.isfinite(v)]
+        if rows:
+            self.send(entity, rr.Scalars.columns(scalars=np.array([values[i] for i in rows], dtype=float)), rows)
+
+    def skeleton2d(self, entity: str, points: np.ndarray, color: np.ndarray, class_id: int,
+                   rows: Sequence[int] | slice = slice(None)) -> None:
+        n = len(points)
+        self.send(entity, rr.Points2D.columns(
+            positions=points.reshape(-1, 2), keypoint_ids=np.tile(np.arange(21), n),
+            class_ids=np.full(21 * n, class_id, dtype=np.uint16), colors=np.tile(color, (21 * n, 1)),
+            radii=np.full(21 * n, 2.5, dtype=np.float32)).partition(np.full(n, 21)), rows)
+
+    def log(self) -> None:
+        b = self.block
+        est = [r.estimate for r in b]
+        self.skeleton2d("world/camera/estimate", np.stack([e.keypoints for e in est]), _ESTIMATE_COLOR, CLASS_ESTIMATE)
+        self._truth()
+        self._occluded()
+        joints = np.stack([e.joints for e in est])
+        self.send("world/tracker/joints", rr.Points3D.columns(
+            positions=joints.reshape(-1, 3), keypoint_ids=np.tile(np.arange(21), len(b)),
+            class_ids=np.full(21 * len(b), CLASS_ESTIMATE, dtype=np.uint16),
+            colors=np.tile(_ESTIMATE_COLOR, (21 * len(b), 1)),
+            radii=np.full(21 * len(b), 0.004, dtype=np.float32)).partition(np.full(len(b), 21)))
+        self._capsules(joints)
+        self._cursor()
+        self._particles()
+        self._latent()
+        self._decisions()
+        self._events()
+
+    def _cursor(self) -> None:
+        """The current frame in the posterior picture: a vertical line through its column."""
+        x = (self.index - self.o.picture_origin + 0.5) * self.o.column
+        height = POSTERIOR_HEIGHT + LABEL_GAP + LABEL_HEIGHT
+        strips = [[[v, -3.0], [v, height + 3.0]] for v in x]
+        self.send("posterior_bands/cursor", rr.LineStrips2D.columns(
+            strips=strips, colors=np.tile([255, 255, 255], (len(x), 1)),
+            radii=np.full(len(x), 0.6 * max(self.o.column, 1) + 0.4, dtype=np.float32)))
+
+    def _truth(self) -> None:
+        rows = [i for i, r in enumerate(self.block) if r.frame.joints is not None]
+        if rows:
+            uv = np.stack([self.o.camera.project(self.block[i].frame.joints) for i in rows])
+            self.skeleton2d("world/camera/ground_truth", uv, _TRUTH_COLOR, CLASS_TRUTH, rows)
+            self.scalars("error/mpjpe_mm", [r.error_mm for r in self.block])
+            self.scalars("error/wrist_aligned_mm", [r.aligned_error_mm for r in self.block])
+        self.scalars("error/pixels", [r.pixel_error for r in self.block])
+
+    def _occluded(self) -> None:
+        points, lengths = [], []
+        for r in self.block:
+            seen = r.occluded & (r.frame.keypoints[:, 2] > 0)
+            points.append(r.frame.keypoints[seen, :2])
+            lengths.append(int(seen.sum()))
+        if sum(lengths):
+            pts = np.concatenate(points).astype(float)
+            self.send("world/camera/occluded", rr.Points2D.columns(
+                positions=pts, colors=np.tile(_OCCLUDED_COLOR, (len(pts), 1)),
+                radii=np.full(len(pts), 5.0, dtype=np.float32)).partition(lengths))
+
+    def _capsules(self, joints: np.ndarray) -> None:
+        start = joints[:, _BONES[:, 0]].reshape(-1, 3)
+        vec = (joints[:, _BONES[:, 1]] - joints[:, _BONES[:, 0]]).reshape(-1, 3)
+        q = quat_from_z(vec)  # [w, x, y, z]; Rerun wants [x, y, z, w]
+        self.send("world/tracker/hand", rr.Capsules3D.columns(
+            lengths=np.linalg.norm(vec, axis=1), radii=np.full(len(vec), 0.006, dtype=np.float32),
+            translations=start, quaternions=np.concatenate([q[:, 1:], q[:, :1]], axis=1),
+            colors=np.tile(_ESTIMATE_COLOR, (len(vec), 1))).partition(np.full(len(joints), len(_BONES))))
+
+    def _particles(self) -> None:
+        rows = [i for i, r in enumerate(self.block) if r.estimate.particles is not None]
+        if not rows:
+            return
+        strips, strip_colors, strip_radii, strip_counts = [], [], [], []
+        tips, tip_colors, tip_counts = [], [], []
+        for i in rows:
+            c = self.block[i].estimate.particles
+            # At the precision the run file stores (float32), so `replay view RUN.mcap` logs the same values.
+            w = c.weights.astype(np.float32).astype(float)
+            order = np.argsort(-w, kind="stable")[:TIP_PARTICLES]
+            joints = forward_kinematics(c.poses[order].astype(np.float32).astype(float), self.o.shape)
+            ids = np.asarray(c.model_ids)[order]
+            top = min(TOP_PARTICLES, len(order))
+            strips.append(joints[:top][:, _FINGER_STRIPS].reshape(-1, 5, 3))
+            strip_colors.append(np.repeat(model_colors(ids[:top]), 5, axis=0))
+            heaviest = w[order[0]] if w[order[0]] > 0 else 1.0
+            strip_radii.append(np.repeat(0.0003 + 0.0012 * w[order[:top]] / heaviest, 5))
+            strip_counts.append(5 * top)
+            tips.append(joints[:, _TIPS].reshape(-1, 3))
+            tip_colors.append(np.repeat(model_colors(ids), 5, axis=0))
+            tip_counts.append(5 * len(order))
+        self.send("world/tracker/particles", rr.LineStrips3D.columns(
+            strips=np.concatenate(strips), colors=np.concatenate(strip_colors),  # one array: rerun's numpy fast path
+            radii=np.concatenate(strip_radii).astype(np.float32)).partition(strip_counts), rows)
+        self.send("world/tracker/fingertips", rr.Points3D.columns(
+            positions=np.concatenate(tips), colors=np.concatenate(tip_colors),
+            radii=np.full(sum(tip_counts), 0.001, dtype=np.float32)).partition(tip_counts), rows)
+        self.scalars("tracker/ess", [self.block[i].estimate.particles.ess if i in rows else None
+                                     for i in range(len(self.block))])
+
+    def _per_action(self, r: FrameResult) -> dict[str, tuple[float, np.ndarray]]:
+        """Each action's (phase, latent) this frame: pf the weighted mean over its particles, lm its fit."""
+        e, out = r.estimate, {}
+        for k, name in enumerate(self.o.model_names[1:], start=1):
+            if e.particles is not None:
+                c = e.particles
+                mine = np.asarray(c.model_ids) == k
+                w = c.weights.astype(np.float32).astype(float)[mine]
+                if not mine.any() or w.sum() <= 0:
+                    continue
+                w = w / w.sum()
+                latents = c.latents.astype(np.float32).astype(float)[mine]
+                q = int(np.isfinite(latents).all(axis=0).sum())
+                out[name] = (float(w @ c.phases.astype(np.float32).astype(float)[mine]), w @ latents[:, :q])
+            elif e.fits is not None and name in e.fits and np.isfinite(e.fits[name].phase):
+                out[name] = (float(e.fits[name].phase), np.asarray(e.fits[name].latent, dtype=float))
+        return out
+
+    def _latent(self) -> None:
+        per_frame = [self._per_action(r) for r in self.block]
+        for name in self.o.model_names[1:]:
+            self.scalars(f"phase/{name}", [f[name][0] if name in f else None for f in per_frame])
+            q = max((len(f[name][1]) for f in per_frame if name in f), default=0)
+            for i in range(q):
+                entity = f"latent/{name}/a{i + 1}"
+                if entity not in self.o._styled:
+                    self.o.stream.log(entity, rr.SeriesLines(colors=[_LATENT_COLORS[i % len(_LATENT_COLORS)]],
+                                                             names=[f"a{i + 1}"]), static=True)
+                    self.o._styled.add(entity)
+                self.scalars(entity, [f[name][1][i] if name in f and len(f[name][1]) > i else None for f in per_frame])
+        if self.o._timings:
+            # The first frames' times hold the tracker's initialisation and, on a fresh install, the compiled
+            # kernels' compilation (24 s and 4 s for pf): left out, so the steps stay readable.
+            start = self.o._start_frame or 0
+            self.scalars("perf/step_ms", [1000.0 * r.compute_seconds if r.frame.index - start >= STARTUP_FRAMES
+                                          else None for r in self.block])
+
+    def _decisions(self) -> None:
+        names = self.o.model_names
+        evidence = np.array([[r.estimate.decision.log_evidence[m] for m in names] for r in self.block], dtype=float)
+        finite = np.isfinite(evidence)
+        best = np.where(finite.any(axis=1), np.max(np.where(finite, evidence, -np.inf), axis=1), 0.0)
+        for k, name in enumerate(names):
+            self.scalars(f"posterior/{name}", [r.estimate.decision.posterior[name] for r in self.block])
+            self.scalars(f"evidence/{name}", list(evidence[:, k] - best))
+        for i, r in enumerate(self.block):
+            d = r.estimate.decision
+            if not d.switched:
+                continue
+            self.o.stream.set_time("frame", sequence=int(self.index[i]))
+            self.o.stream.set_time("time", duration=float(self.seconds[i]))
+            why = _REASONS.get(d.reason, d.reason)
+            self.o.stream.log("decisions", rr.TextLog(
+                f"frame {self.index[i]}: {d.previous} → {d.model}, posterior {d.posterior[d.model]:.2f} ({why})",
+                level="INFO"))
+
+
+    def _events(self) -> None:
+        """Shape changes and lost-track recoveries: entries of the ``decisions`` log, and the hand length."""
+        self.scalars("tracker/hand_length_mm", [1000.0 * r.estimate.shape_change.shape.hand_length()
+                                                if r.estimate.shape_change is not None else None for r in self.block])
+        for i, r in enumerate(self.block):
+            change, recovery = r.estimate.shape_change, r.estimate.recovery
+            if change is None and recovery is None:
+                continue
+            self.o.stream.set_time("frame", sequence=int(self.index[i]))
+            self.o.stream.set_time("time", duration=float(self.seconds[i]))
+            if change is not None:
+                detail = (f", {change.frames} frames, {change.start_pixel_error:.2f} -> {change.pixel_error:.2f} px"
+                          if change.frames else "")
+                self.o.stream.log("decisions", rr.TextLog(
+                    f"frame {self.index[i]}: hand shape {change.source} (hand length "
+                    f"{1000.0 * change.shape.hand_length():.1f} mm{detail})", level="INFO"))
+            if recovery is not None:
+                self.o.stream.log("decisions", rr.TextLog(
+                    f"frame {self.index[i]}: lost track recovered ({recovery.reason}: {recovery.pixel_error_before:.1f} "
+                    f"-> {recovery.pixel_error_after:.1f} px, cost {recovery.cost_before:.1f} -> "
+                    f"{recovery.cost_after:.1f})", level="WARN"))
+
+
+def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str], *, recordings_dir: Path | None = None,
+                  overwrite: bool = False) -> int:
+    """Render a finished run file to an .rrd, without rerunning the tracker; returns the frames logged.
+
+    The recording comes from the run's lineage (its sha256 checked; ``recordings_dir`` is searched first
+    by file name). The log is what ``replay run`` wrote beside the run file: the same entities, values,
+    recording id and blueprint (with the particle clouds only where the run file kept them)."""
+    run_path = Path(run_path)
+    run = read_run(run_path)
+    recording_path = locate_recording(run, recordings_dir)
+    count = 0
+    with RecordingReader(recording_path) as reader:
+        stream = open_stream(str(run.lineage["run_id"]))
+        with atomic_path(out, overwrite=overwrite, what=".rrd file", inputs=[run_path, recording_path]) as tmp:
+            timings = bool(run.lineage.get("timings", True))
+            particles = str(run.lineage.get("tracker", "")).startswith("pf")
+            stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=run_blueprint(
+                run.model_names, reader.has_joints, particles=particles, timings=timings))
+            logger = RerunRunLogger(stream, reader.camera, run.model_names, image_format=reader.image_format,
+                                    timings=timings, t0_ns=reader.start_ns, shape=reader.shape,
+                                    has_truth=reader.has_joints, particles=particles,
+                                    frame_range=tuple(run.lineage["frames"]))
+            frames = reader.frames()
+            for step in iter_run_frames(run_path):
+                frame = next(f for f in frames if f.index >= step.frame)
+                if frame.index != step.frame:
+                    raise InputError(f"run frame {step.frame} is not in recording {recording_path}", run_path)
+                # What the occlusion hid is what the tracker missed although the recording saw it.
+                occluded = step.hidden & (frame.keypoints[:, 2] > 0)
+                logger.add(frame_result(frame, step.estimate, step.hidden, occluded, step.compute_seconds,
+                                        reader.camera.project))
+                count += 1
+            logger.close()
+            stream.flush()
+            stream.disconnect()
+    return count
+
+
+def diff_blueprint(has_truth: bool) -> rrb.Blueprint:
+    """Both runs in the camera and in 3D on top; their errors and the distance between them; the decisions."""
+    series = [rrb.TimeSeriesView(name="distance between the estimates (mm)", origin="diff/distance",
+                                 plot_legend=rrb.PlotLegend(corner="LeftTop"))]
+    if has_truth:
+        series.insert(0, rrb.TimeSeriesView(name="wrist-aligned 3D error (mm)", origin="diff/error",
+                                            plot_legend=rrb.PlotLegend(corner="LeftTop")))
+    return rrb.Blueprint(
+        rrb.Vertical(
+            rrb.Horizontal(
+                rrb.Spatial2DView(name="camera: A blue, B orange, ground truth gold", origin="world/camera",
+                                  defaults=[rr.Points2D.from_fields(show_labels=False)]),
+                # Without the camera's 2D skeletons (drawn on its image plane they doubled each hand), the eye
+                # on run A's hand as in the run view.
+                rrb.Spatial3DView(name="3D: A blue, B orange, ground truth gold", origin="world",
+                                  defaults=[rr.Points3D.from_fields(show_labels=False)],
+                                  contents=["+ /world/**", "- /world/camera/a", "- /world/camera/b",
+                                            "- /world/camera/ground_truth"],
+                                  eye_controls=rrb.EyeControls3D(position=(0.16, -0.12, 0.3), look_target=(0.0, 0.0, 0.5),
+                                                                 eye_up=(0.0, -1.0, 0.0), tracking_entity="world/diff/a")),
+            ),
+            rrb.Horizontal(*series, rrb.TextLogView(name="decisions of A and B", origin="diff/decisions",
+                                                    columns=TEXT_LOG_COLUMNS)),
+            row_shares=[3, 2],
+        ),
+        rrb.TimePanel(timeline="frame", state="collapsed"),
+        collapse_panels=True,
+    )
+
+
+def write_diff_rrd(diff: RunDiff, out: str | os.PathLike[str], *, overwrite: bool = False,
+                   inputs: Sequence[Path] = ()) -> None:
+    """Both runs of ``diff`` on one Rerun timeline: skeletons of A, B and the ground truth (camera and 3D),
+    the errors and the distance between the estimates, and a log line wherever the decisions part or meet."""
+    rec = diff.recording
+    stream = open_stream(f"diff-{diff.a.lineage.get('run_id')}-{diff.b.lineage.get('run_id')}")
+    ia = np.searchsorted(diff.a.frames, diff.frames)
+    ib = np.searchsorted(diff.b.frames, diff.frames)
+    t0 = int(rec.timestamps_ns[0]) if rec is not None else int(diff.a.timestamps_ns[0])
+    seconds = (diff.a.timestamps_ns[ia] - t0) * 1e-9
+    times = timeline_columns(diff.frames, seconds)
+    n = len(diff.frames)
+    with atomic_path(out, overwrite=overwrite, what=".rrd file", inputs=inputs) as tmp:
+        stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=diff_blueprint(diff.has_truth))
+        if rec is not None:
+            log_static_scene(stream, rec.camera)
+
+        def skeleton(entity: str, joints: np.ndarray, class_id: int) -> None:
+            stream.send_columns(entity, indexes=times, columns=rr.Points3D.columns(
+                positions=joints.reshape(-1, 3), keypoint_ids=np.tile(np.arange(21), n),
+                class_ids=np.full(21 * n, class_id, dtype=np.uint16),
+                radii=np.full(21 * n, 0.003, dtype=np.float32)).partition(np.full(n, 21)))
+            if rec is not None:
+                uv = rec.camera.project(joints)
+                stream.send_columns(f"world/camera/{entity.rsplit('/', 1)[1]}", indexes=times, columns=rr.Points2D.columns(
+                    positions=uv.reshape(-1, 2), keypoint_ids=np.tile(np.arange(21), n),
+                    class_ids=np.full(21 * n, class_id, dtype=np.uint16),
+                    radii=np.full(21 * n, 2.0, dtype=np.float32)).partition(np.full(n, 21)))
+
+        skeleton("world/diff/a", diff.a.joints[ia], CLASS_RUN_A)
+        skeleton("world/diff/b", diff.b.joints[ib], CLASS_RUN_B)
+        if rec is not None and rec.joints is not None:
+            skeleton("world/diff/ground_truth", rec.joints[diff.frames], CLASS_TRUTH)
+        series = [("diff/distance/estimates", diff.difference_mm, (220, 220, 220), "A-B distance")]
+        if diff.has_truth:
+            series += [("diff/error/a", diff.error_a_mm, (31, 119, 180), f"A: {diff.a.path.name}"),
+                       ("diff/error/b", diff.error_b_mm, (255, 127, 14), f"B: {diff.b.path.name}")]
+        for entity, values, color, name in series:
+            stream.log(entity, rr.SeriesLines(colors=[color], names=[name]), static=True)
+            keep = np.isfinite(values)
+            stream.send_columns(entity, indexes=timeline_columns(diff.frames, seconds, np.flatnonzero(keep)),
+                                columns=rr.Scalars.columns(scalars=values[keep]))
+        stream.log("diff/distance/tolerance", rr.SeriesLines(colors=[(214, 39, 40)], names=[
+            f"tolerance {diff.tolerance_mm:g} mm"]), static=True)
+        stream.send_columns("diff/distance/tolerance", indexes=times,
+                            columns=rr.Scalars.columns(scalars=np.full(n, diff.tolerance_mm)))
+        differ = diff.decisions_differ
+        for i in range(n):
+            changed = i == 0 or differ[i] != differ[i - 1] or diff.decisions_a[i] != diff.decisions_a[i - 1] \
+                or diff.decisions_b[i] != diff.decisions_b[i - 1]
+            if not changed:
+                continue
+            stream.set_time("frame", sequence=int(diff.frames[i]))
+            stream.set_time("time", duration=float(seconds[i]))
+            verdict = "differ" if differ[i] else "agree"
+            stream.log("diff/decisions", rr.TextLog(f"frame {diff.frames[i]}: A {diff.decisions_a[i]}, "
+                                                    f"B {diff.decisions_b[i]} ({verdict})",
+                                                    level="WARN" if differ[i] else "INFO"))
+        stream.flush()
+        stream.disconnect()

@@ -1,0 +1,199 @@
+"""Lost-track detection and recovery: a track that fits the keypoints with a wrong 3D pose.
+
+Why tracks get lost (measured on DexYCB subjects 01-07, lm-free with the true shape, started as
+``replay run`` starts, on the first frame showing 4 keypoints): the hand enters the image, the
+tracker starts from the 4-7 keypoints it sees, and ``keypoint_fit.initial_pose`` picks one of the
+many poses that explain them, often with the palm the wrong way round. When the whole hand comes
+into view that pose is a local minimum the frame-to-frame fit never leaves: the fingers bend to
+fit the flipped palm's projection at a 2D error of 3-7 px (1-1.5 px on good frames at 1 px of
+keypoint noise) and a 3D error of 100-200 mm. 9 of the 175 training sequences were lost that way
+for 10 frames or more (every lost frame had started from fewer than 15 keypoints) and many more
+for a few frames.
+
+``TrackRecovery.check`` runs after every tracker step and tests other explanations of the current
+frame when one of three cheap signals says the track may be wrong:
+
+- ``coverage``: the track started (or was last tested) from fewer than ``full_keypoints`` (15)
+  keypoints and the frame now shows at least that many, and once more when it first shows all 21:
+  the start was under-determined, and now it need not be (15 keypoints can still leave the palm's
+  side open; on one DexYCB test sequence only the frame with 21 settled it);
+- ``residual``: the mean pixel error of the visible keypoints exceeds ``residual_factor`` times its
+  median over the track's last ``baseline_frames`` healthy frames (and ``residual_floor_px``) on
+  ``patience`` consecutive frames: a sudden rise of the 2D residual;
+- ``implausible`` (with a ``FingerPrior``): a finger's posture has been beyond the prior's threshold
+  for ``patience`` frames (a hyperextended MCP with a PIP flexed past 100 degrees, say: it fits the
+  keypoints as well as the true posture).
+
+The hypotheses: for ``coverage`` and ``residual`` a re-initialisation from the frame alone
+(``keypoint_fit.initial_pose``: 16 palm orientations, palm towards and away from the camera, each
+fitted) and, when fingers are in doubt, the track with those fingers restarted from their mean
+posture and refitted (``keypoint_fit.fit_keypoints``, a single start: cheap). The best by robust keypoint cost (``keypoint_fit.log_likelihood``,
+negated) plus half the fingers' squared Mahalanobis distances replaces the track when its cost is
+below ``1 - margin`` times the track's, or, with fingers in doubt, within ``1 + margin`` of it and
+likelier: between explanations of the same keypoints the prior decides. Otherwise the track stands.
+Either way the signal that fired is reset and ``cooldown`` frames pass before the next test (frames
+in it do not enter the residual's baseline). Thresholds are relative to the track's own residual,
+so they carry over between keypoint noise levels (synthetic, DexYCB, a detector); all were chosen
+on DexYCB subjects 01-07 and the synthetic training subjects.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.finger_prior import FingerPrior
+from handreplay.tracking.hand_model import N_KEYPOINTS, HandShape, project_keypoints
+from handreplay.tracking.keypoint_fit import (
+    DEFAULT_SIGMA_PX,
+    MIN_START_KEYPOINTS,
+    fit_keypoints,
+    initial_pose,
+    log_likelihood,
+)
+from handreplay.tracking.tracker import Estimate, Observation, Recovery
+
+
+def pixel_residual(keypoints: np.ndarray, observation: Observation) -> float:
+    """Mean distance (px) between predicted keypoints (21, 2) and the visible observed ones (NaN if none)."""
+    v = observation.visible
+    if not v.any():
+        return float("nan")
+    return float(np.linalg.norm(keypoints[v] - observation.keypoints[v], axis=1).mean())
+
+
+class TrackRecovery:
+    """Detect a lost track and re-initialise it from the current frame (module docstring)."""
+
+    def __init__(self, camera: Camera, *, sigma_px: float = DEFAULT_SIGMA_PX, full_keypoints: int = 15,
+                 residual_factor: float = 2.5, residual_floor_px: float = 2.0,
+                 patience: int = 2, baseline_frames: int = 30, margin: float = 0.2, cooldown: int = 2,
+                 n_iter: int = 15, finger_prior: FingerPrior | None = None) -> None:
+        if not (full_keypoints >= MIN_START_KEYPOINTS and residual_factor > 1.0
+                and residual_floor_px >= 0.0 and patience >= 1 and baseline_frames >= 1 and 0.0 <= margin < 1.0
+                and cooldown >= 0 and n_iter >= 1):
+            raise ValueError("invalid recovery settings")
+        self.camera = camera
+        self.sigma_px = sigma_px
+        self.full_keypoints = full_keypoints
+        self.residual_factor = residual_factor
+        self.residual_floor_px = residual_floor_px
+        self.patience = patience
+        self.baseline_frames = baseline_frames
+        self.margin = margin
+        self.cooldown = cooldown
+        self.n_iter = n_iter
+        self.finger_prior = finger_prior
+        self._odd = 0
+        self._history: deque[float] = deque(maxlen=baseline_frames)
+        self._n_ref = 0
+        self._high = 0
+        self._wait = 0
+        self.attempts = 0
+        """Re-initialisations tried (the expensive part), for cost accounting."""
+
+    def settings(self) -> dict[str, object]:
+        keys = ("sigma_px", "full_keypoints", "residual_factor", "residual_floor_px", "patience",
+                "baseline_frames", "margin", "cooldown", "n_iter")
+        out: dict[str, object] = {k: getattr(self, k) for k in keys}
+        out["finger_prior"] = None if self.finger_prior is None else {
+            "quantile": self.finger_prior.quantile, "frames": self.finger_prior.n_frames_}
+        return out
+
+    def reset(self, observation: Observation, estimate: Estimate) -> None:
+        """A track starts (or restarts) from ``observation``."""
+        self._history.clear()
+        self._n_ref = observation.n_visible
+        self._high = 0
+        self._wait = 0
+        self._odd = 0
+        self.attempts = 0
+        self._record(pixel_residual(estimate.keypoints, observation))
+
+    def _record(self, px: float) -> None:
+        if np.isfinite(px):
+            self._history.append(px)
+
+    def _signal(self, observation: Observation, px: float) -> str | None:
+        n = observation.n_visible
+        if n < MIN_START_KEYPOINTS:
+            # The hand has left the view: it comes back as under-determined as it first came in.
+            self._n_ref = min(self._n_ref, n)
+            return None
+        # Each level once: a start from fewer keypoints, tested again when the whole hand shows (15 keypoints
+        # can still leave the palm's side open; 21 rarely do).
+        if any(self._n_ref < level <= n for level in (self.full_keypoints, N_KEYPOINTS)):
+            return "coverage"
+        # The floor first: most frames are below it, and the median is the per-frame cost of this check.
+        if self._history and np.isfinite(px) and px > self.residual_floor_px:
+            baseline = float(np.median(self._history))
+            if px > self.residual_factor * baseline:
+                self._high += 1
+                return "residual" if self._high >= self.patience else None
+        self._high = 0
+        return None
+
+    def _score(self, pose: np.ndarray, keypoints: np.ndarray, observation: Observation) -> tuple[float, float]:
+        """(robust keypoint cost, cost plus 1/2 the fingers' squared Mahalanobis distances under the prior)."""
+        cost = -float(log_likelihood(keypoints, observation, self.sigma_px))
+        if self.finger_prior is None:
+            return cost, cost
+        return cost, cost + 0.5 * float(self.finger_prior.distances(pose[7:]).sum())
+
+    def check(self, observation: Observation, estimate: Estimate, tracker: object, shape: HandShape) -> Recovery | None:
+        """After a tracker step: None if the track stands, else the ``Recovery`` to continue from."""
+        px = pixel_residual(estimate.keypoints, observation)
+        flagged = np.zeros(5, dtype=bool)
+        if self.finger_prior is not None and observation.n_visible >= MIN_START_KEYPOINTS:
+            flagged = self.finger_prior.implausible(estimate.pose[7:])
+        self._odd = self._odd + 1 if flagged.any() else 0
+        if self._wait > 0:
+            # Right after a test that kept the track: a frame suspected of being off is no baseline.
+            self._wait -= 1
+            return None
+        reason = self._signal(observation, px)
+        if reason is None and self._odd >= self.patience:
+            reason = "implausible"
+        if reason is None:
+            if self._high == 0:
+                self._record(px)
+            return None
+        self.attempts += 1
+        self._wait = self.cooldown
+        self._high = 0
+        self._odd = 0
+        if reason == "coverage":
+            self._n_ref = observation.n_visible
+        # Hypotheses: the frame alone (16 palm orientations), and with a finger prior the track with its
+        # doubted fingers restarted from their mean posture.
+        poses = []
+        if reason != "implausible":  # the expensive one: for a track whose whole pose is in doubt
+            poses.append(initial_pose(observation, self.camera, shape, sigma_px=self.sigma_px, n_iter=self.n_iter)[0])
+        if flagged.any():
+            start = np.array(estimate.pose, dtype=float)
+            idx = 7 + (4 * np.flatnonzero(flagged)[:, None] + np.arange(4)).ravel()
+            start[idx] = self.finger_prior.mean_[idx - 7]
+            poses.append(fit_keypoints(start, observation, self.camera, shape, sigma_px=self.sigma_px,
+                                       n_iter=self.n_iter)[0][0])
+        cost_now, score_now = self._score(np.asarray(estimate.pose, dtype=float), estimate.keypoints, observation)
+        scored = [(self._score(p, project_keypoints(p, self.camera, shape), observation), i, p) for i, p in enumerate(poses)]
+        (cost_new, score_new), _, pose = min(scored, key=lambda item: (item[0][1], item[1]))
+        candidate = project_keypoints(pose, self.camera, shape)
+        # A clearly better fit (by the margin), or, with fingers in doubt, an as good fit (within the margin)
+        # of a likelier posture: the prior decides between explanations of the same keypoints.
+        better = cost_new < (1.0 - self.margin) * cost_now or (
+            flagged.any() and cost_new <= (1.0 + self.margin) * cost_now and score_new < score_now)
+        if not better:
+            return None
+        self._n_ref = max(self._n_ref, observation.n_visible)
+        px_new = pixel_residual(candidate, observation)
+        self._history.clear()
+        self._record(px_new)
+        return Recovery(reason=reason, pose=pose, previous_pose=np.asarray(estimate.pose, dtype=float).copy(),
+                        cost_before=cost_now, cost_after=cost_new, pixel_error_before=px, pixel_error_after=px_new,
+                        hypotheses=1 + len(poses))
+
+
+__all__ = ["TrackRecovery", "pixel_residual"]
