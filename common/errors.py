@@ -21,6 +21,7 @@ is a bug of ours and keeps its traceback.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 EXIT_USER_ERROR = 2
@@ -43,7 +44,7 @@ class InputError(Exception):
     message is flattened to one line and capped at ``MAX_MESSAGE_CHARS``.
     """
 
-    def __init__(self, message: str, path: str | Path | None = None) -> None:
+    def __init__(self, message: str, path: str | os.PathLike[str] | None = None) -> None:
         self.path = None if path is None else Path(path)
         self.message = one_line(message)
         super().__init__(f"{path}: {self.message}" if path is not None else self.message)
@@ -60,7 +61,7 @@ class SchemaMismatchError(InputError):
 class DamagedFileError(InputError):
     """The file's bytes are not a valid instance of its format (corrupt, cut, forged)."""
 
-    def __init__(self, message: str, path: str | Path | None = None, *, offset: int | None = None) -> None:
+    def __init__(self, message: str, path: str | os.PathLike[str] | None = None, *, offset: int | None = None) -> None:
         self.offset = offset
         """Byte offset of the damage, where known."""
         super().__init__(message if offset is None else f"{message} (at byte {offset})", path)

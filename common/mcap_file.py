@@ -376,9 +376,9 @@ def parse_summary(data: bytes | memoryview, foot: FooterInfo, path: str | os.Pat
             raise CorruptRecordError(f"a chunk index points at bytes {start}..{start + index.chunk_length}, outside "
                                      "the data section or over another chunk", path)
         end = start + index.chunk_length
-    for index in summary.metadata_indexes:
-        if index.offset < len(MAGIC) or index.length < RECORD_HEAD or index.offset + index.length > foot.data_end:
-            raise CorruptRecordError(f"a metadata index points at bytes {index.offset}..{index.offset + index.length}"
+    for meta in summary.metadata_indexes:
+        if meta.offset < len(MAGIC) or meta.length < RECORD_HEAD or meta.offset + meta.length > foot.data_end:
+            raise CorruptRecordError(f"a metadata index points at bytes {meta.offset}..{meta.offset + meta.length}"
                                      ", outside the data section", path)
     if summary.statistics is not None:
         for channel_id in summary.statistics.channel_message_counts:

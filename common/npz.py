@@ -34,7 +34,7 @@ import zipfile
 import zlib
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import IO, Any
 
 import numpy as np
 
@@ -76,7 +76,7 @@ class NpzArchive(Mapping[str, np.ndarray]):
         self._cache: dict[str, np.ndarray] = {}
         if not self.path.exists() and not self.path.is_symlink():
             raise InputError(f"no such {what}", self.path)
-        self._file: BinaryIO = open_input(self.path, what)
+        self._file: IO[bytes] = open_input(self.path, what)
         try:
             magic = self._file.read(len(_NPY_MAGIC))
             if magic.startswith(_NPY_MAGIC):
@@ -163,7 +163,7 @@ class NpzArchive(Mapping[str, np.ndarray]):
         self._read_bytes += nbytes
         return np.frombuffer(data, dtype=dtype).reshape(shape)
 
-    def _header(self, member: BinaryIO, where: str) -> tuple[np.dtype, tuple[int, ...], int]:
+    def _header(self, member: IO[bytes], where: str) -> tuple[np.dtype, tuple[int, ...], int]:
         """(dtype, shape, bytes before the data) of a ``.npy`` stream, before any data is read."""
         version = np.lib.format.read_magic(member)
         if version == (1, 0):

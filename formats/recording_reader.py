@@ -184,8 +184,9 @@ class RecordingReader:
         once = (S.TOPIC_CALIBRATION, S.TOPIC_SHAPE)
         found: dict[str, bytes] = {}
         buffered: list[tuple[str, int, bytes]] = []
-        stream: Iterator[tuple[str, int, bytes]] | None = self._iter_messages([*once, *self._frame_topics])
-        for message in stream:
+        first: Iterator[tuple[str, int, bytes]] = self._iter_messages([*once, *self._frame_topics])
+        stream: Iterator[tuple[str, int, bytes]] | None = first
+        for message in first:
             if message[0] in once:
                 found.setdefault(message[0], message[2])
                 if len(found) == len(once):
@@ -417,11 +418,11 @@ def _collect(
             values = getattr(batch, name)
             if count == 0 and n:
                 lists[name] = [] if values is not None and values[0] is not None else None
-            column = lists.get(name)
+            kept = lists.get(name)
             has = np.array([v is not None for v in values]) if values is not None else np.zeros(n, dtype=bool)
-            _same_presence(has, column is not None, count, name, path)
-            if column is not None:
-                column.extend(values)
+            _same_presence(has, kept is not None, count, name, path)
+            if kept is not None:
+                kept.extend(values)
         count += n
         if batch.error is not None:
             if strict:
@@ -629,7 +630,7 @@ def _capture(check: Callable[..., object], *args: Any) -> InputError | None:
 # check in this order (what a reader decoding frame by frame would meet first).
 _DUPLICATE, _MISSING = -2, -1
 _ORDER = {S.TOPIC_KEYPOINTS: 0, S.TOPIC_POSE: 4, S.TOPIC_JOINTS: 7, S.TOPIC_LABEL: 9, S.TOPIC_IMAGE: 11}
-_TYPES = {S.TOPIC_KEYPOINTS: pb.Keypoints2D, S.TOPIC_POSE: pb.HandPose, S.TOPIC_JOINTS: PointCloud,
+_TYPES: dict[str, Any] = {S.TOPIC_KEYPOINTS: pb.Keypoints2D, S.TOPIC_POSE: pb.HandPose, S.TOPIC_JOINTS: PointCloud,
           S.TOPIC_LABEL: pb.FrameLabel, S.TOPIC_IMAGE: CompressedImage}
 
 
@@ -654,9 +655,9 @@ def _decode_batch(times: list[int], per_topic: dict[str, list[tuple[int, bytes]]
         except (DecodeError, ValueError, RuntimeError):
             ok: list[Any] = []
             for j, (_, data) in enumerate(items):
-                error = _capture(_decode, message_type, data, topic, path)
-                if error is not None:
-                    errors.append((j, _ORDER[topic], error))
+                failed = _capture(_decode, message_type, data, topic, path)
+                if failed is not None:
+                    errors.append((j, _ORDER[topic], failed))
                     break
                 ok.append(message_type.FromString(data))
             decoded[topic] = ok

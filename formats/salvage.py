@@ -21,6 +21,7 @@ or cut off, ``EXIT_FAILED`` nothing could be salvaged (no output is written).
 
 from __future__ import annotations
 
+import mmap
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -221,7 +222,7 @@ def salvage(path: str | Path, output: IO[bytes]) -> Salvage:
     return result
 
 
-def _summary_channels(buf: bytes, path: Path, result: Salvage) -> dict[int, tuple[Channel, Schema | None]]:
+def _summary_channels(buf: bytes | mmap.mmap, path: Path, result: Salvage) -> dict[int, tuple[Channel, Schema | None]]:
     """Channels (with schemas) and message counts of the summary, when it survived intact (its CRC checked)."""
     size = len(buf)
     try:
@@ -273,7 +274,7 @@ def _record(opcode: int, body: memoryview, pos: int, path: Path, result: Salvage
         result.note(pos, f"corrupt {opcode_name(opcode)} ({type(error).__name__}: {error.message})")
 
 
-def _check_data_crc(buf: bytes, body: memoryview, data_end: int, result: Salvage) -> None:
+def _check_data_crc(buf: bytes | mmap.mmap, body: memoryview, data_end: int, result: Salvage) -> None:
     """Records outside chunks (metadata, indexes) have no CRC of their own: the data-section one covers them."""
     if len(body) < DATA_END_BYTES - 9:
         result.note(data_end, "corrupt data end record")

@@ -53,9 +53,8 @@ class ShapeModelFile:
 def shape_model_bytes(file: ShapeModelFile) -> bytes:
     meta = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "settings": file.settings, "training": file.training,
             "code_version": file.code_version}
-    arrays = {**file.model.to_arrays(), **(file.finger_prior.to_arrays() if file.finger_prior is not None else {})}
-    arrays = [(key, np.asarray(value, dtype="<f8")) for key, value in sorted(arrays.items())]
-    return npz_bytes(meta, arrays)
+    named = {**file.model.to_arrays(), **(file.finger_prior.to_arrays() if file.finger_prior is not None else {})}
+    return npz_bytes(meta, [(key, np.asarray(value, dtype="<f8")) for key, value in sorted(named.items())])
 
 
 def save_shape_model(path: str | os.PathLike[str], file: ShapeModelFile, *, overwrite: bool = False) -> None:

@@ -509,7 +509,7 @@ class Dataset:
         ``atomic_path`` names them ``.NAME.PID.HEX.tmp``; a process killed with SIGKILL (or a
         crash of the machine) cannot remove its own. ``running`` tells whether that PID is alive.
         """
-        found = []
+        found: list[tuple[str, int | None, bool]] = []
         for dirpath, dirnames, filenames in os.walk(self.root, followlinks=False):
             dirnames.sort()
             for name in sorted(filenames):

@@ -210,7 +210,7 @@ def _label(run: Run) -> str:
 def format_diff(diff: RunDiff, *, top: int = 5) -> str:
     """The human-readable report of a comparison."""
     s = diff.summary()
-    lines = []
+    lines: list[str] = []
     add = lines.append
     for key in ("a", "b"):
         r = s[key]

@@ -305,15 +305,17 @@ def evaluate_run(run: Run, recording: Recording, name: str = "recording", *, smo
 def _floors(run: Run, recording: Recording, t: np.ndarray, occ_mask: np.ndarray) -> dict[str, tuple[float, int]]:
     """Oracle floors of the occluded keypoints' wrist-aligned error (docs/METRICS.md): the run's estimate with
     the TRUE angles of every finger that has an occluded keypoint, and in addition the TRUE hand rotation."""
+    assert recording.poses is not None and recording.joints is not None  # callers evaluate against ground truth
     poses = np.array(run.poses, dtype=float)
     truth = recording.poses[t]
-    hidden_finger = occ_mask[:, 1:].reshape(len(t), 5, 4).any(axis=2)
+    hidden_finger = np.asarray(occ_mask[:, 1:].reshape(len(t), 5, 4).any(axis=2))
     angles = np.repeat(hidden_finger, 4, axis=1)
     poses[:, 7:] = np.where(angles, truth[:, 7:], poses[:, 7:])
     out = {}
     for key, rotation in (("floor_occ_wa_mpjpe_mm", False), ("floor_rot_occ_wa_mpjpe_mm", True)):
         if rotation:
-            poses[:, 3:7] = np.where(hidden_finger.any(axis=1)[:, None], truth[:, 3:7], poses[:, 3:7])
+            any_hidden = np.asarray(hidden_finger.any(axis=1))
+            poses[:, 3:7] = np.where(any_hidden[:, None], truth[:, 3:7], poses[:, 3:7])
         wa = 1000.0 * wrist_aligned_errors(forward_kinematics(poses, recording.shape), recording.joints[t])
         out[key] = masked_mean(wa, occ_mask)
     return out
@@ -587,16 +589,16 @@ def sequence_runs(rows: Sequence[RunMetrics], sequence: str | None = None, occlu
     return chosen, left_out
 
 
-def confusion_by_tracker(rows: Sequence[RunMetrics], classes: Sequence[str]) -> dict[str, object]:
+def confusion_by_tracker(rows: Sequence[RunMetrics], classes: Sequence[str]) -> dict[str, np.ndarray]:
     """Per tracker with action priors: confusion counts over every labelled frame of ``rows``."""
-    out: dict[str, object] = {}
+    out: dict[str, np.ndarray] = {}
     for row in rows:
         labels = row.series.labels
         if labels is None or row.info["priors"] is None:
             continue
         counts = confusion_counts(labels, row.series.decisions, classes)
         tracker = row.info["tracker"]
-        out[tracker] = counts if tracker not in out else out[tracker] + counts  # type: ignore[operator]
+        out[tracker] = counts if tracker not in out else out[tracker] + counts
     return out
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -77,7 +77,7 @@ def _class_colors(classes: Sequence[str]) -> ListedColormap:
     return ListedColormap([colors.model_color_float(i) for i in range(len(classes))])
 
 
-def decision_strip(strip: Any, rows: Sequence[tuple[str, Sequence[int], Sequence[str]]], classes: Sequence[str],
+def decision_strip(strip: Any, rows: Sequence[tuple[str, Any, Any]], classes: Sequence[str],
                    *, legend_below: float = -0.6) -> None:
     """Rows of per-frame classes (name, frames, values) as coloured bands on one frame axis, with a legend
     of the classes that occur, in rows of at most 7 below the axis (so it never covers the bands).
@@ -226,7 +226,7 @@ def run_diff(diff: RunDiff, path: str | os.PathLike[str]) -> None:
     _save(fig, path)
 
 
-def free_first(classes: Sequence[str]) -> list[str]:
+def free_first(classes: Iterable[str]) -> list[str]:
     """``free`` first, then the other classes in their order."""
     return [FREE] + [c for c in classes if c != FREE]
 

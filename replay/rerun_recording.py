@@ -307,7 +307,7 @@ def log_block(stream: rr.RecordingStream, block: list[Frame], t0: int, last_labe
 
     with_joints = [i for i, f in enumerate(block) if f.joints is not None]
     if with_joints:
-        joints = np.stack([block[i].joints for i in with_joints]).reshape(-1, 3)
+        joints = np.stack([np.asarray(block[i].joints) for i in with_joints]).reshape(-1, 3)
         stream.send_columns(
             "world/ground_truth/joints",
             indexes=timeline(with_joints),

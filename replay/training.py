@@ -264,13 +264,13 @@ def _calibration(ordered: Sequence[TrainingSource], pose: LearntPrior,
         q = actions[name].model.n_components
         alignment = align_executions([a for a, _ in items], [k for _, k in items], n_frames=n_frames)
         for g in groups:
-            train = np.flatnonzero(subjects != g)
-            held = np.flatnonzero(subjects == g)
-            if not held.size or train.size < q + 2:
+            train_rows = np.flatnonzero(subjects != g)
+            held_rows = np.flatnonzero(subjects == g)
+            if not held_rows.size or train_rows.size < q + 2:
                 continue
-            ml = ppca_ml(alignment.aligned[train].reshape(train.size, -1), q)
+            ml = ppca_ml(alignment.aligned[train_rows].reshape(train_rows.size, -1), q)
             model = MotionModel.from_ppca(ml.mean, ml.W, max(ml.sigma2, 1e-12), n_frames, name)
-            for i in held:
+            for i in held_rows.tolist():
                 mu = frame_phases(len(items[i][0]), alignment.key_frames[i])
                 m, B = model.basis(mu)
                 C = B @ np.swapaxes(B, 1, 2) + model.sigma2 * np.eye(N_ANGLES)
@@ -310,7 +310,7 @@ def train_shape_model(sources: Sequence[ShapeSource], *, n_components: int, code
     subjects = len({s.subject for s in sources})
     mask = None if not size_from else [s.source in size_from for s in sources]
     if mask is not None and not any(mask):
-        raise InputError(f"no training recording comes from {', '.join(size_from)} (--size-from)")
+        raise InputError(f"no training recording comes from {', '.join(size_from or ())} (--size-from)")
     try:
         model = ShapeModel(n_components, min_log_size_std=min_log_size_std).fit(
             [s.shape for s in sources], [s.subject for s in sources], size_from=mask)

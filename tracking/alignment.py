@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 DEFAULT_N_FRAMES = 12
 """Frames an aligned execution has (the thesis uses 12)."""
@@ -31,7 +32,7 @@ def resample_phases(n_frames: int) -> np.ndarray:
 
 
 def phase_to_time(
-    phases: np.ndarray, key_frames: Sequence[float], key_phases: Sequence[float] = DEFAULT_KEY_PHASES
+    phases: np.ndarray, key_frames: ArrayLike, key_phases: ArrayLike = DEFAULT_KEY_PHASES
 ) -> np.ndarray:
     """Frame time (fractional index) of each phase under the piecewise-linear warp."""
     kf, kp = _check_keys(key_frames, key_phases)
@@ -39,7 +40,7 @@ def phase_to_time(
 
 
 def frame_phases(
-    n_frames: int, key_frames: Sequence[float], key_phases: Sequence[float] = DEFAULT_KEY_PHASES
+    n_frames: int, key_frames: ArrayLike, key_phases: ArrayLike = DEFAULT_KEY_PHASES
 ) -> np.ndarray:
     """Phase of each integer frame 0..n_frames-1 under the warp, the inverse of ``phase_to_time``.
 
@@ -68,9 +69,9 @@ def frame_phases(
 
 def warp(
     angles: np.ndarray,
-    key_frames: Sequence[float],
+    key_frames: ArrayLike,
     n_frames: int = DEFAULT_N_FRAMES,
-    key_phases: Sequence[float] = DEFAULT_KEY_PHASES,
+    key_phases: ArrayLike = DEFAULT_KEY_PHASES,
 ) -> np.ndarray:
     """Time-warp one execution (T, D) so its key postures sit at ``key_phases``; (n_frames, D).
 
@@ -153,7 +154,7 @@ def dtw_phases(angles: np.ndarray, template: np.ndarray, *, open_ends: bool = Fa
 def dtw_key_frames(
     angles: np.ndarray,
     template: np.ndarray,
-    key_phases: Sequence[float] = DEFAULT_KEY_PHASES,
+    key_phases: ArrayLike = DEFAULT_KEY_PHASES,
 ) -> np.ndarray:
     """Key-posture frames (fractional) of a complete execution from DTW against ``template``.
 
@@ -162,7 +163,7 @@ def dtw_key_frames(
     linearly interpolated between frames.
     """
     angles = _check_angles(angles)
-    _, kp = _check_keys(np.linspace(0.0, 1.0, len(key_phases)), key_phases)
+    _, kp = _check_keys(np.linspace(0.0, 1.0, np.size(key_phases)), key_phases)
     T = angles.shape[0]
     phases = dtw_phases(angles, template)
     phases[0], phases[-1] = kp[0], kp[-1]
@@ -189,10 +190,10 @@ class AlignmentResult:
 
 def align_executions(
     executions: Sequence[np.ndarray],
-    key_frames: Sequence[Sequence[float] | None] | None = None,
+    key_frames: Sequence[ArrayLike | None] | None = None,
     *,
     n_frames: int = DEFAULT_N_FRAMES,
-    key_phases: Sequence[float] = DEFAULT_KEY_PHASES,
+    key_phases: ArrayLike = DEFAULT_KEY_PHASES,
     max_iter: int = 10,
 ) -> AlignmentResult:
     """Align executions (each (T_i, D), from start to end key posture) to ``n_frames`` frames.
@@ -215,7 +216,7 @@ def align_executions(
     D = execs[0].shape[1]
     if any(e.shape[1] != D for e in execs):
         raise ValueError("executions have different numbers of angles")
-    keys: list[Sequence[float] | None] = list(key_frames) if key_frames is not None else [None] * len(execs)
+    keys: list[ArrayLike | None] = list(key_frames) if key_frames is not None else [None] * len(execs)
     if len(keys) != len(execs):
         raise ValueError(f"{len(keys)} key-frame entries for {len(execs)} executions")
     kp = np.asarray(key_phases, dtype=float)
@@ -232,7 +233,7 @@ def align_executions(
         for n_iter in range(1, rounds + 1):
             template = np.mean([warp(execs[i], kf[i], n_dense, kp) for i in np.flatnonzero(reference)], axis=0)
             moved = 0.0
-            for i in np.flatnonzero(estimated):
+            for i in np.flatnonzero(estimated).tolist():
                 new = dtw_key_frames(execs[i], template, kp)
                 moved = max(moved, float(np.max(np.abs(new - kf[i]))))
                 kf[i] = new
@@ -242,7 +243,7 @@ def align_executions(
     return AlignmentResult(aligned=aligned, key_frames=kf, estimated=estimated, n_iter=n_iter)
 
 
-def _check_keys(key_frames: Sequence[float], key_phases: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+def _check_keys(key_frames: ArrayLike, key_phases: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     kf = np.asarray(key_frames, dtype=float).ravel()
     kp = np.asarray(key_phases, dtype=float).ravel()
     if len(kp) < 2 or np.any(np.diff(kp) <= 0) or kp[0] < 0.0 or kp[-1] > 1.0:

@@ -202,12 +202,12 @@ class MotionModel:
         y = self._check_poses(poses)
         if phases is not None:
             mu = self._check_obs(y, phases)[1]
-            a, _ = self.posterior_latent(y, mu)
-            return self._projection(y, mu, a)
+            given, _ = self.posterior_latent(y, mu)
+            return self._projection(y, mu, given)
         if y.shape[0] == 1:
             return self.project_pose(y[0])
         best: Projection | None = None
-        a = None
+        a: np.ndarray | None = None  # the first round's phases come without a latent
         for _ in range(max(1, n_rounds)):
             mu = self.estimate_phases(y, complete=complete, latent=a)
             a, _ = self.posterior_latent(y, mu)

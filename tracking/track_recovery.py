@@ -171,7 +171,7 @@ class TrackRecovery:
         poses = []
         if reason != "implausible":  # the expensive one: for a track whose whole pose is in doubt
             poses.append(initial_pose(observation, self.camera, shape, sigma_px=self.sigma_px, n_iter=self.n_iter)[0])
-        if flagged.any():
+        if flagged.any() and self.finger_prior is not None:  # only a finger prior flags fingers
             start = np.array(estimate.pose, dtype=float)
             idx = 7 + (4 * np.flatnonzero(flagged)[:, None] + np.arange(4)).ravel()
             start[idx] = self.finger_prior.mean_[idx - 7]

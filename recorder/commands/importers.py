@@ -173,6 +173,7 @@ def _run_stb(args: argparse.Namespace) -> int:
     recording = stb.stb_recording(seq, options)
     write_recording(args.out, recording, overwrite=args.force)
     res, gen = recording.fit_residual, recording.info.generator
+    assert res is not None  # an import fits the model to every frame
     print(f"wrote {args.out}: {recording.n_frames} frames, side {recording.info.extra['side']}"
           f"{' (mirrored)' if recording.info.extra['mirrored'] == 'true' else ''}, "
           f"fit residual mean {res.mean() * 1000:.2f} mm, p95 {float(np.percentile(res, 95)) * 1000:.2f} mm "

@@ -27,6 +27,7 @@ import numpy as np
 from handreplay.common.errors import InputError
 from handreplay.common.inputs import open_input
 from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import HandShape
 
 #: Bounds of ``--fps``: below MIN_FPS a long sequence's nanosecond timestamps leave int64,
 #: above MAX_FPS no camera we import from runs.
@@ -56,7 +57,7 @@ def frame_timestamps(frames: int | np.ndarray, fps: float) -> np.ndarray:
     ``t_i = round(frames_i * 1e9 / fps)``; InputError for a bad ``fps`` or timestamps beyond int64.
     """
     fps = check_fps(fps)
-    index = np.arange(frames) if np.ndim(frames) == 0 else np.asarray(frames)
+    index = np.arange(int(frames)) if np.ndim(frames) == 0 else np.asarray(frames)  # type: ignore[arg-type]
     ns = np.round(index.astype(np.float64) * (1e9 / fps))
     if ns.size and not np.max(np.abs(ns)) < _INT64_MAX:
         raise InputError(f"--fps {fps:g}: the timestamps of {index.size} frames exceed the int64 nanosecond range")
@@ -229,7 +230,7 @@ def handedness(joints: np.ndarray) -> np.ndarray:
 
 @dataclass
 class FitResult:
-    shape: object
+    shape: HandShape
     poses: np.ndarray
     residual: np.ndarray
 

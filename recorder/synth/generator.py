@@ -577,12 +577,12 @@ def _free_motion(
     n = int(rng.integers(settings.free_frames[0], settings.free_frames[1] + 1))
     span = n + 1
     knots_x = [0.0]
-    x = 0.0
+    knot = 0.0
     while True:
-        x += float(rng.integers(settings.free_knot_spacing[0], settings.free_knot_spacing[1] + 1))
-        if x > span - settings.free_knot_spacing[0]:
+        knot += float(rng.integers(settings.free_knot_spacing[0], settings.free_knot_spacing[1] + 1))
+        if knot > span - settings.free_knot_spacing[0]:
             break
-        knots_x.append(x)
+        knots_x.append(knot)
     knots_x.append(float(span))
     values = [begin]
     for _ in knots_x[1:-1]:

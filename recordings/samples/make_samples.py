@@ -64,7 +64,7 @@ def render(uv: np.ndarray, depth: float) -> np.ndarray:
 
 
 def video(uv: np.ndarray, depth: np.ndarray, path: Path) -> None:
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (640, 480))
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"mp4v"), 30.0, (640, 480))
     try:
         for frame_uv, z in zip(uv, depth, strict=True):
             writer.write(render(frame_uv, float(z)))
