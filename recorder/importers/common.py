@@ -57,7 +57,7 @@ def frame_timestamps(frames: int | np.ndarray, fps: float) -> np.ndarray:
     ``t_i = round(frames_i * 1e9 / fps)``; InputError for a bad ``fps`` or timestamps beyond int64.
     """
     fps = check_fps(fps)
-    index = np.arange(int(frames)) if np.ndim(frames) == 0 else np.asarray(frames)  # type: ignore[arg-type]
+    index = np.arange(int(frames)) if np.ndim(frames) == 0 else np.asarray(frames)
     ns = np.round(index.astype(np.float64) * (1e9 / fps))
     if ns.size and not np.max(np.abs(ns)) < _INT64_MAX:
         raise InputError(f"--fps {fps:g}: the timestamps of {index.size} frames exceed the int64 nanosecond range")

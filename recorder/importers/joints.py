@@ -340,7 +340,7 @@ def sequence_recording(archive: JointsArchive, seq: int, options: JointsImportOp
         keypoints=keypoints,
         timestamps_ns=timestamps_ns,
         camera=options.camera,
-        shape=fit.shape,  # type: ignore[arg-type]
+        shape=fit.shape,
         poses=fit.poses,
         joints=joints,
         labels=[action] * T,

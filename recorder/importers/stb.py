@@ -169,7 +169,7 @@ def stb_recording(seq: StbSequence, options: StbImportOptions) -> Recording:
         keypoints=common.simulate_keypoints(joints, camera, options.noise_px, common.sequence_rng(options.seed, 0)),
         timestamps_ns=timestamps_ns,
         camera=camera,
-        shape=fit.shape,  # type: ignore[arg-type]
+        shape=fit.shape,
         poses=fit.poses,
         joints=joints,
         labels=[FREE_LABEL] * T,
