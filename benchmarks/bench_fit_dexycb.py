@@ -77,7 +77,8 @@ def run_dexycb(root: Path, limit: int | None, step: int) -> int:
     print(f"{'subject':12s} {'seqs':>5s} {'frames':>7s} {'mean mm':>8s} {'p95 mm':>8s} {'max mm':>8s}")
     for subject in sorted(per_subject):
         r = np.concatenate(per_subject[subject]) * 1e3
-        print(f"{subject:12s} {len(per_subject[subject]):5d} {len(r):7d} {r.mean():8.3f} {np.percentile(r, 95):8.3f} {r.max():8.3f}")
+        print(f"{subject:12s} {len(per_subject[subject]):5d} {len(r):7d} {r.mean():8.3f} "
+              f"{np.percentile(r, 95):8.3f} {r.max():8.3f}")
     r = np.concatenate([x for v in per_subject.values() for x in v]) * 1e3
     print(f"{'overall':12s} {'':5s} {len(r):7d} {r.mean():8.3f} {np.percentile(r, 95):8.3f} {r.max():8.3f}")
     print(f"target mean <= 5 mm: ratio {r.mean() / 5.0:.3f}")

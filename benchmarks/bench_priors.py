@@ -138,13 +138,15 @@ def evaluate(train: Sequence[Ex], test: Sequence[Ex], qs: Sequence[int], *, dtw:
 
 def print_table(title: str, rows: list[dict], n_actions: int) -> None:
     print(f"\n{title}  (chance {100.0 / n_actions:.0f} %)")
-    print(f"{'q':>3} {'aligned RMS':>11} {'MAE':>6} {'held-out EV':>11} {'frames RMS':>10} {'MAE':>6} {'acc keys':>8} {'acc dtw':>8} {'s':>6}")
+    print(f"{'q':>3} {'aligned RMS':>11} {'MAE':>6} {'held-out EV':>11} {'frames RMS':>10} {'MAE':>6} "
+          f"{'acc keys':>8} {'acc dtw':>8} {'s':>6}")
 
     def cell(r: dict, key: str, width: int, scale: float = 1.0, digits: int = 2) -> str:
         return f"{scale * r[key]:{width}.{digits}f}" if key in r else f"{'-':>{width}}"
 
     for r in rows:
-        print(f"{r['q']:>3} {cell(r, 'aligned_rms', 11)} {cell(r, 'aligned_mae', 6)} {cell(r, 'heldout_ev', 11, 1, 3)} {cell(r, 'frames_rms', 10)}"
+        print(f"{r['q']:>3} {cell(r, 'aligned_rms', 11)} {cell(r, 'aligned_mae', 6)} "
+              f"{cell(r, 'heldout_ev', 11, 1, 3)} {cell(r, 'frames_rms', 10)}"
               f" {cell(r, 'frames_mae', 6)} {cell(r, 'acc_keys', 8, 100, 1)} {cell(r, 'acc_dtw', 8, 100, 1)}"
               f" {r['seconds']:6.1f}")
     print(f"(test executions: {rows[0]['n_test']}; errors in degrees over the 20 finger angles; held-out EV ="

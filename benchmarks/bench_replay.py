@@ -125,7 +125,8 @@ def main() -> None:
         print(f"  ratio              {r / a:7.2f} (target >= {TARGET_RATIO})")
         kb = (tmp_dir / "bench.run.mcap").stat().st_size / frames / 1e3
         rrd_kb = (tmp_dir / "bench.rrd").stat().st_size / frames / 1e3
-        print(f"  run file           {kb:7.1f} kB a frame (target <= {TARGET_KB_PER_FRAME:g} for pf); .rrd {rrd_kb:.1f} kB a frame")
+        print(f"  run file           {kb:7.1f} kB a frame (target <= {TARGET_KB_PER_FRAME:g} for pf); "
+              f".rrd {rrd_kb:.1f} kB a frame")
         if args.long:
             memory_test(args.tracker, args.particles, tmp_dir, args.long)
 

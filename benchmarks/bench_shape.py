@@ -84,7 +84,7 @@ def main() -> None:
         for config in ("bare", "recovery", "estimate"):
             seconds, split_sum = 0.0, {}
             for rec, observations in loaded:
-                def make(rec=rec, config=config):
+                def make(rec=rec, config=config, name=name):
                     prior = uses_priors(name)
                     tracker = make_tracker(name, rec.camera, rec.shape, models if prior else None,
                                            np.random.default_rng(0), n_particles=args.particles,

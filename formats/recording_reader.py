@@ -826,7 +826,8 @@ def _decode(message_type: Any, data: bytes, topic: str, path: Path) -> Any:
     try:
         return message_type.FromString(data)
     except (DecodeError, ValueError, RuntimeError) as error:
-        raise InputError(f"topic {topic}: message does not decode as {message_type.DESCRIPTOR.full_name} ({error})", path) from None
+        raise InputError(f"topic {topic}: message does not decode as {message_type.DESCRIPTOR.full_name} ({error})",
+                         path) from None
 
 
 def _check_frame(message: Any, index: int, log_time: int, topic: str, path: Path) -> None:

@@ -39,7 +39,7 @@ def _messages(fds: FileDescriptorSet) -> dict[str, DescriptorProto]:
     return out
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _ours(name: str) -> tuple[bytes, dict[str, DescriptorProto]]:
     fds = build_file_descriptor_set(MESSAGE_TYPES[name])
     return fds.SerializeToString(), _messages(fds)

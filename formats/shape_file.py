@@ -20,7 +20,6 @@ from handreplay.common.errors import InputError
 from handreplay.common.npz import npz_bytes, read_npz, write_npz
 from handreplay.formats.bundled import DEFAULT_SHAPE_MODEL, bundled_file
 from handreplay.tracking.finger_prior import FingerPrior
-from handreplay.tracking.hand_model import HandShape
 from handreplay.tracking.shape_model import ShapeModel
 
 BUNDLED_SHAPE_MODEL = bundled_file(DEFAULT_SHAPE_MODEL)

@@ -65,8 +65,7 @@ from typing import Any, Self
 
 from handreplay.common.atomic import TEMP_PATTERN, write_errors, write_file
 from handreplay.common.errors import InputError
-from handreplay.common.hashing import HASH_BLOCK, sha256_file
-from handreplay.common.inputs import open_input
+from handreplay.common.hashing import sha256_file
 
 STORE = ".handreplay"
 VERSION_FORMAT = "handreplay.dataset.version"

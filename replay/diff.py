@@ -27,7 +27,6 @@ import numpy as np
 
 from handreplay.common.errors import InputError
 from handreplay.formats.recording import Recording
-from handreplay.formats.recording_io import read_recording
 from handreplay.formats.run_file import Run, read_run
 from handreplay.replay.evaluate import RecordingCache, locate_recording
 from handreplay.tracking.metrics import joint_errors, wrist_aligned_errors

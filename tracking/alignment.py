@@ -230,7 +230,7 @@ def align_executions(
         n_dense = DTW_STEPS_PER_FRAME * (n_frames - 1) + 1
         reference = ~estimated if (~estimated).any() else estimated
         rounds = 1 if (~estimated).any() else max_iter
-        for n_iter in range(1, rounds + 1):
+        for n_iter in range(1, rounds + 1):  # noqa: B007 (the count is read after the loop)
             template = np.mean([warp(execs[i], kf[i], n_dense, kp) for i in np.flatnonzero(reference)], axis=0)
             moved = 0.0
             for i in np.flatnonzero(estimated).tolist():

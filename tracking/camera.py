@@ -35,7 +35,7 @@ class Camera:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_K(cls, K: np.ndarray, width: int = DEFAULT_WIDTH, height: int = DEFAULT_HEIGHT) -> "Camera":
+    def from_K(cls, K: np.ndarray, width: int = DEFAULT_WIDTH, height: int = DEFAULT_HEIGHT) -> Camera:
         K = np.asarray(K, dtype=float)
         if K.shape != (3, 3):
             raise ValueError(f"K must be 3 x 3, got {K.shape}")

@@ -29,7 +29,7 @@ class FingerPrior:
         self.quantile = quantile
         self.ridge = ridge
 
-    def fit(self, angles: np.ndarray) -> "FingerPrior":
+    def fit(self, angles: np.ndarray) -> FingerPrior:
         """Learn from training frames' finger angles (N, 20) (radians)."""
         A = np.asarray(angles, dtype=float)
         if A.ndim != 2 or A.shape[1] != N_FINGER_ANGLES or A.shape[0] < 10 or not np.all(np.isfinite(A)):
@@ -58,7 +58,7 @@ class FingerPrior:
                 "finger_settings": np.array([self.quantile, self.ridge, float(self.n_frames_)])}
 
     @classmethod
-    def from_arrays(cls, d: Mapping[str, np.ndarray]) -> "FingerPrior":
+    def from_arrays(cls, d: Mapping[str, np.ndarray]) -> FingerPrior:
         """Inverse of ``to_arrays``; ``ValueError`` on missing, misshapen or non-finite arrays."""
         keys = ("finger_mean", "finger_precision", "finger_threshold", "finger_settings")
         missing = [k for k in keys if k not in d]

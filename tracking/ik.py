@@ -281,7 +281,8 @@ def _continuous_quaternions(poses: np.ndarray) -> None:
     q[1:] *= sign[:, None]
 
 
-def joint_residual(poses: np.ndarray, joints: np.ndarray, shape: HandShape | None = None, weights: np.ndarray | None = None) -> np.ndarray:
+def joint_residual(poses: np.ndarray, joints: np.ndarray, shape: HandShape | None = None,
+                   weights: np.ndarray | None = None) -> np.ndarray:
     """Mean Euclidean joint distance (m) per frame, over joints with non-zero weight."""
     d = np.linalg.norm(forward_kinematics(poses, shape) - np.asarray(joints, dtype=float), axis=-1)
     if weights is None:

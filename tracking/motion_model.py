@@ -65,7 +65,7 @@ class MotionModel:
         object.__setattr__(self, "eigenposes", eig)
 
     @classmethod
-    def from_ppca(cls, mean: np.ndarray, W: np.ndarray, sigma2: float, n_frames: int, name: str = "") -> "MotionModel":
+    def from_ppca(cls, mean: np.ndarray, W: np.ndarray, sigma2: float, n_frames: int, name: str = "") -> MotionModel:
         """From PPCA parameters of flattened (n_frames * D) aligned executions (row-major frames)."""
         mean = np.asarray(mean, dtype=float)
         W = np.asarray(W, dtype=float)
@@ -97,7 +97,7 @@ class MotionModel:
         return np.linspace(0.0, 1.0, self.n_frames)
 
     @property
-    def tables(self) -> "MotionTables":
+    def tables(self) -> MotionTables:
         """This model alone as ``MotionTables`` (model id 1): the one implementation of eq. 3.12."""
         tables = self.__dict__.get("_tables")
         if tables is None:
@@ -290,7 +290,7 @@ class MotionTables:
     phase: PPCA's (``ppca.posterior_latent``) with the model's B(mu) and sigma2 (eq. 3.6).
     """
 
-    def __init__(self, models: "Sequence[MotionModel]") -> None:
+    def __init__(self, models: Sequence[MotionModel]) -> None:
         models = list(models)
         self.q = max((m.n_components for m in models), default=0)
         self.F = max((m.n_frames for m in models), default=2)

@@ -192,7 +192,7 @@ class PPCA:
         self.algorithm = algorithm
         self.random_state = random_state
 
-    def fit(self, X: np.ndarray) -> "PPCA":
+    def fit(self, X: np.ndarray) -> PPCA:
         """Fit by EM to the rows of ``X`` (N, d)."""
         X = _as_data(X)
         N, d = X.shape
@@ -218,7 +218,7 @@ class PPCA:
         logliks = [_mean_loglik_centred(Xc, trace_S, W, sigma2)]
         converged = False
         n_iter = 0
-        for n_iter in range(1, self.max_iter + 1):
+        for n_iter in range(1, self.max_iter + 1):  # noqa: B007 (the count is read after the loop)
             W_new, sigma2 = _em_step(Xc, trace_S, W, sigma2, expand)
             logliks.append(_mean_loglik_centred(Xc, trace_S, W_new, sigma2))
             if self.tol_kind == "W":

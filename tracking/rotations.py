@@ -58,10 +58,14 @@ def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     # Four candidate (unnormalised) quaternions; pick the best-conditioned per matrix.
     cands = np.stack(
         [
-            np.stack([1 + m00 + m11 + m22, R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1),
-            np.stack([R[..., 2, 1] - R[..., 1, 2], 1 + m00 - m11 - m22, R[..., 0, 1] + R[..., 1, 0], R[..., 0, 2] + R[..., 2, 0]], -1),
-            np.stack([R[..., 0, 2] - R[..., 2, 0], R[..., 0, 1] + R[..., 1, 0], 1 - m00 + m11 - m22, R[..., 1, 2] + R[..., 2, 1]], -1),
-            np.stack([R[..., 1, 0] - R[..., 0, 1], R[..., 0, 2] + R[..., 2, 0], R[..., 1, 2] + R[..., 2, 1], 1 - m00 - m11 + m22], -1),
+            np.stack([1 + m00 + m11 + m22, R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                      R[..., 1, 0] - R[..., 0, 1]], -1),
+            np.stack([R[..., 2, 1] - R[..., 1, 2], 1 + m00 - m11 - m22, R[..., 0, 1] + R[..., 1, 0],
+                      R[..., 0, 2] + R[..., 2, 0]], -1),
+            np.stack([R[..., 0, 2] - R[..., 2, 0], R[..., 0, 1] + R[..., 1, 0], 1 - m00 + m11 - m22,
+                      R[..., 1, 2] + R[..., 2, 1]], -1),
+            np.stack([R[..., 1, 0] - R[..., 0, 1], R[..., 0, 2] + R[..., 2, 0], R[..., 1, 2] + R[..., 2, 1],
+                      1 - m00 - m11 + m22], -1),
         ],
         axis=-2,
     )
@@ -196,7 +200,8 @@ def quat_point_jacobian(q: np.ndarray, p: np.ndarray) -> np.ndarray:
     Rp = ((w * w - np.sum(v * v, axis=-1))[..., None] * p + 2.0 * vp[..., None] * v + 2.0 * w[..., None] * vxp) / n2[..., None]
     J = np.empty(q.shape[:-1] + (3, 4))
     J[..., :, 0] = 2.0 * (w[..., None] * p + vxp)
-    Jv = 2.0 * (vp[..., None, None] * np.eye(3) + v[..., :, None] * p[..., None, :] - p[..., :, None] * v[..., None, :] - w[..., None, None] * skew(p))
+    Jv = 2.0 * (vp[..., None, None] * np.eye(3) + v[..., :, None] * p[..., None, :] - p[..., :, None] * v[..., None, :]
+                - w[..., None, None] * skew(p))
     J[..., :, 1:] = Jv
     J -= 2.0 * Rp[..., :, None] * q[..., None, :]
     return J / n2[..., None, None]

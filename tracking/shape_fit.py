@@ -131,8 +131,8 @@ def bundle_adjust(
     the Gaussian's curvature at zero), at least ``min_sigma_px``: the keypoints then weigh what their
     noise allows, whether they come from a simulation with 1 px of noise or a detector with 5 (a fixed
     4 px let the prior outweigh DexYCB's 1 px keypoints). ``angle_sigma`` is loose (2 rad): a tighter
-    pull to the tracker's angles kept the shape near where it started. Stops after ``iterations`` or when an accepted step lowers E by less than
-    ``tolerance`` (relative).
+    pull to the tracker's angles kept the shape near where it started. Stops after ``iterations`` or when an
+    accepted step lowers E by less than ``tolerance`` (relative).
     """
     x = np.array(np.atleast_2d(poses), dtype=float)
     z = np.asarray(keypoints, dtype=float)
@@ -181,7 +181,7 @@ def bundle_adjust(
     lam = 1e-3
     n_iter = 0
     eye = np.eye(N_INCREMENT)
-    for n_iter in range(1, iterations + 1):
+    for n_iter in range(1, iterations + 1):  # noqa: B007 (the count is read after the loop)
         shape = shape_at(c)
         uv, Jp = projected_jacobian_local(x, camera, shape)
         Js = _shape_columns(x, camera, model, c, estimate_size, shape)

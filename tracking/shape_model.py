@@ -91,7 +91,7 @@ class ShapeModel:
         return 1 + int(self.components_.shape[0])
 
     def fit(self, shapes: Sequence[HandShape], subjects: Sequence[str] | None = None,
-            size_from: Sequence[bool] | None = None) -> "ShapeModel":
+            size_from: Sequence[bool] | None = None) -> ShapeModel:
         """Learn the model from ``shapes`` of ``subjects`` (one name per shape; default: each its own subject).
 
         Every subject weighs 1 in the mean, the covariance and the size prior, shared equally by its shapes.
@@ -240,7 +240,7 @@ class ShapeModel:
         }
 
     @classmethod
-    def from_arrays(cls, d: Mapping[str, np.ndarray]) -> "ShapeModel":
+    def from_arrays(cls, d: Mapping[str, np.ndarray]) -> ShapeModel:
         """Inverse of ``to_arrays``; ``ValueError`` on missing keys, wrong shapes or non-finite values."""
         required = ("mean", "components", "variances", "explained_variance_ratio", "log_size", "lever", "counts")
         missing = [k for k in required if k not in d]

@@ -123,10 +123,9 @@ class FixedLagSmoother:
         self._buffer.append(step)
         if len(self._buffer) <= self.lag:
             return None
-        last = None
-        for last in smooth_backward(reversed(self._buffer)):
-            pass
-        return last
+        # The backward pass ends at the oldest buffered frame: keep only its result.
+        (oldest,) = deque(smooth_backward(reversed(self._buffer)), maxlen=1)
+        return oldest
 
     def flush(self) -> list[Smoothed]:
         """The frames still owed at the end (the last min(N, frames) ones), in frame order."""
