@@ -25,7 +25,6 @@ from typing import Any
 
 import numpy as np
 
-import handreplay.schemas as S
 from handreplay.common.atomic import OutputGroup, atomic_path, check_output
 from handreplay.common.errors import InputError
 from handreplay.common.hashing import sha256_file
@@ -37,8 +36,10 @@ from handreplay.formats.recording import HAND_SHAPE_DEFAULT, HAND_SHAPE_TRUTH, s
 from handreplay.formats.recording_io import RecordingReader
 from handreplay.formats.shape_file import BUNDLED_SHAPE_MODEL, ShapeModelFile, load_shape_model
 from handreplay.recorder.dataset import check_membership
-from handreplay.replay.runner import Summary, replay_frames, rngs, run_id, run_mask
-from handreplay.replay.smoothing_sink import SmoothingSink, parse_smooth
+from handreplay.replay.run_lineage import run_lineage
+from handreplay.replay.runner import Summary, replay_frames, rngs, run_mask
+from handreplay.replay.sinks import BaseSink, RunFileSink, Sink, end_run
+from handreplay.replay.smoothing_sink import SmoothingSink, SmoothSpec, parse_smooth
 from handreplay.replay.training import TrainingSource, check_training_settings, train_priors
 from handreplay.tracking.finger_prior import FingerPrior
 from handreplay.tracking.hand_model import HandShape, default_shape
@@ -185,6 +186,8 @@ class Prepared:
     rrd: Path | None
     inputs: list[Path]
     """Files the run reads: never outputs, whatever ``force`` says."""
+    smooth: SmoothSpec | None = None
+    """The smoothing (``RunSpec.smooth`` parsed), None without."""
     notes: list[str] = field(default_factory=list)
     """Warnings for the user (a changed dataset member, an ignored option, a viewer that went away)."""
 
@@ -408,10 +411,7 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeMo
             raise InputError(f"--smooth needs a tracker that filters under the learnt prior (pf, lm and their "
                              f"variants but the -thesis ones), not {spec.tracker}")
         lineage = run_lineage(spec, reader, digest, priors_path, tracker.settings(), str(occlusion),
-                              occlusion.to_dict(), frame_range, notes, shape=shape.lineage())
-        if smooth is not None:
-            lineage["smooth"] = smooth.to_dict()
-            lineage["run_id"] = run_id(lineage)
+                              occlusion.to_dict(), frame_range, notes, shape=shape.lineage(), smooth=smooth)
         mask = run_mask(occlusion, reader.n_frames, frame_range[0], occlusion_rng)
         if spec.runs_dir is not None:
             out = _run_file(spec, lineage["run_id"])
@@ -420,37 +420,7 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeMo
     except BaseException:
         reader.close()
         raise
-    return Prepared(spec, reader, priors_path, tracker, mask, frame_range, lineage, out, rrd, inputs, notes)
-
-
-def run_lineage(spec: RunSpec, reader: RecordingReader, digest: str, priors_path: Path | None,
-                settings: dict[str, Any], occlusion_spec: str, occlusion: dict[str, Any],
-                frame_range: tuple[int, int], notes: list[str], shape: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The run's lineage record (schemas/RUNS.md); notes when the recording left its dataset version."""
-    claim, matches = check_membership(spec.recording, digest)
-    if not matches:
-        notes.append(f"warning: {spec.recording} has changed since dataset version "
-                     f"{claim['version'][:12]} of {claim['root']} (sha256 {digest[:12]}, the version holds "
-                     f"{claim['sha256_expected'][:12]}); run `recorder dataset status --root {claim['root']}`")
-    lineage: dict[str, Any] = {
-        "format": S.RUN_FORMAT,
-        "format_version": S.RUN_FORMAT_VERSION,
-        "input": {"path": str(spec.recording), "resolved_path": str(spec.recording.resolve()), "sha256": digest,
-                  "dataset": claim,
-                  "schema_version": reader.schema_version, "subject": reader.info.subject,
-                  "source": reader.info.source},
-        "priors": {"path": str(priors_path), "sha256": sha256_file(priors_path)} if priors_path else None,
-        "tracker": spec.tracker,
-        "settings": settings,
-        "shape": shape,
-        "seed": spec.seed,
-        "occlusion": {"spec": occlusion_spec, **occlusion},
-        "frames": list(frame_range),
-        "code_version": code_version(),
-        "timings": spec.timings,
-    }
-    lineage["run_id"] = run_id(lineage)
-    return lineage
+    return Prepared(spec, reader, priors_path, tracker, mask, frame_range, lineage, out, rrd, inputs, smooth, notes)
 
 
 def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None) -> Summary:
@@ -480,46 +450,22 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
             particles=spec.tracker.startswith("pf") and spec.save_particles,
             fits=spec.tracker.startswith("lm"), timings=spec.timings, overwrite=spec.force, inputs=p.inputs,
             views=spec.foxglove, group=group, smoothed=spec.smooth is not None))
-        sinks: list[Any] = [writer]
+        sinks: list[Sink] = [RunFileSink(writer, timings=spec.timings)]
         if spec.foxglove:
             from handreplay.replay.run_foxglove import FoxgloveViews
 
             sinks.append(FoxgloveViews(writer, timings=spec.timings, shape=p.reader.shape,
                                        scene_particles=spec.scene_particles))
-        logger = _rerun_logger(p, stack, group)
-        if logger is not None:
-            sinks.append(logger)
-        smoother = None
-        smooth = parse_smooth(spec.smooth)
-        if smooth is not None:
-            def emit(frame: Any) -> None:
-                writer.add_smoothed(frame)
-                if logger is not None:
-                    logger.add_smoothed(frame)
-
-            smoother = SmoothingSink(smooth, p.reader.camera, lambda: p.tracker.shape, emit)
-            sinks.append(smoother)
+        sinks += _rerun_sinks(p, stack, group)
+        if p.smooth is not None:  # last: it feeds the smoothed frames to the sinks before it
+            sinks.append(SmoothingSink(p.smooth, p.reader.camera, lambda: p.tracker.shape, tuple(sinks)))
         try:
             summary = replay_frames(p.reader.frames(), p.tracker, p.mask, sinks, frame_range=p.frame_range,
                                     camera_project=p.reader.camera.project, progress=progress,
                                     kept_particles=(spec.kept_particles, KEPT_PER_MODEL))
         except InputError as error:
             raise InputError(error.message, error.path or spec.recording) from None
-        if smoother is not None:
-            smoother.close()  # the backward pass (fixed-interval) or the last N frames (fixed-lag)
-            summary.smoothing_seconds = smoother.backward_seconds
-        if logger is not None:
-            logger.close()
-            if spec.rerun != "file":  # a file stream is flushed and closed by finish_file_stream
-                try:
-                    logger.stream.flush(timeout_sec=VIEWER_TIMEOUT_S)
-                except RuntimeError as error:  # a viewer that went away must not cost the run file
-                    from handreplay.replay.rerun_recording import abandon
-
-                    p.notes.append(f"warning: Rerun stream failed ({str(error).splitlines()[0][:200]}); "
-                                   "the run file is complete")
-                    abandon(logger.stream)
-        writer.finish(summary.to_dict(timings=spec.timings))
+        end_run(sinks, summary)
     return summary
 
 
@@ -541,10 +487,11 @@ def run(spec: RunSpec, *, progress: Callable[[int], None] | None = None) -> Summ
     return execute(prepare(spec), progress=progress)
 
 
-def _rerun_logger(p: Prepared, stack: ExitStack, group: OutputGroup) -> Any:
+def _rerun_sinks(p: Prepared, stack: ExitStack, group: OutputGroup) -> list[Sink]:
+    """The Rerun log's sinks: none, the logger (``rerun="file"``), or the logger and the wait for its viewer."""
     spec = p.spec
     if spec.rerun == "none":
-        return None
+        return []
     import rerun as rr
 
     from handreplay.replay.rerun_recording import open_stream
@@ -572,7 +519,7 @@ def _rerun_logger(p: Prepared, stack: ExitStack, group: OutputGroup) -> Any:
             where = "--spawn" if spec.rerun == "spawn" else f"--connect {spec.connect}"
             p.notes.append(f"warning: {where}: {problem}; running without a viewer (the run file is written; "
                            "--rrd FILE keeps a Rerun file to open later)")
-            return None
+            return []
         if spec.rerun == "spawn":
             stream.spawn(default_blueprint=blueprint)
         else:
@@ -581,9 +528,30 @@ def _rerun_logger(p: Prepared, stack: ExitStack, group: OutputGroup) -> Any:
             except RuntimeError as error:
                 raise InputError(f"--connect {spec.connect}: {str(error).splitlines()[0]}") from None
         block = LIVE_BLOCK_FRAMES
-    return RerunRunLogger(stream, p.reader.camera, p.tracker.model_names, image_format=p.reader.image_format,
-                          timings=spec.timings, block_frames=block, t0_ns=p.reader.start_ns, shape=p.reader.shape,
-                          has_truth=p.reader.has_joints, particles=particles, frame_range=p.frame_range)
+    logger = RerunRunLogger(stream, p.reader.camera, p.tracker.model_names, image_format=p.reader.image_format,
+                            timings=spec.timings, block_frames=block, t0_ns=p.reader.start_ns, shape=p.reader.shape,
+                            has_truth=p.reader.has_joints, particles=particles, frame_range=p.frame_range)
+    # a file stream is flushed and closed by finish_file_stream, a viewer's when the run ends
+    return [logger] if spec.rerun == "file" else [logger, _ViewerWait(stream, p.notes)]
+
+
+class _ViewerWait(BaseSink):
+    """When a run streamed to a viewer ends (after the logger's ``close``): wait at most ``VIEWER_TIMEOUT_S`` for
+    the viewer to take the last data. A viewer that went away costs a warning in ``notes``, not the run file."""
+
+    def __init__(self, stream: Any, notes: list[str]) -> None:
+        self.stream = stream
+        self.notes = notes
+
+    def finish(self, summary: Summary) -> None:
+        try:
+            self.stream.flush(timeout_sec=VIEWER_TIMEOUT_S)
+        except RuntimeError as error:
+            from handreplay.replay.rerun_recording import abandon
+
+            self.notes.append(f"warning: Rerun stream failed ({str(error).splitlines()[0][:200]}); "
+                              "the run file is complete")
+            abandon(self.stream)
 
 
 def expand_mcaps(items: Iterable[str | os.PathLike[str]]) -> list[Path]:

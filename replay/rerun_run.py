@@ -59,6 +59,7 @@ from handreplay.replay.rerun_recording import (
     timeline_columns,
 )
 from handreplay.replay.runner import FrameResult, frame_result
+from handreplay.replay.sinks import BaseSink
 from handreplay.schemas import SKELETON_EDGES
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import HandShape, forward_kinematics
@@ -217,8 +218,9 @@ def _tick_step(span: int) -> int:
     return 10 ** int(np.ceil(np.log10(span / 10)))
 
 
-class RerunRunLogger:
-    """Buffers run frames and logs them in blocks with ``send_columns``; call ``close`` at the end."""
+class RerunRunLogger(BaseSink):
+    """Buffers run frames and logs them in blocks with ``send_columns``; call ``close`` at the end (a run's sink,
+    ``replay.sinks``)."""
 
     def __init__(self, stream: rr.RecordingStream, camera: Camera, model_names: Sequence[str], *,
                  image_format: str = "jpeg", timings: bool = True, block_frames: int = BLOCK_FRAMES,

@@ -1,6 +1,6 @@
 """Foxglove's well-known messages of a run file, so that Foxglove draws what a tracker did.
 
-``FoxgloveViews`` is a sink of a run (``replay.runner``) that adds, through the run writer's
+``FoxgloveViews`` is a sink of a run (``replay.sinks``) that adds, through the run writer's
 ``add_view`` (``formats.run_file``), beside the ``handreplay.v1`` messages (schemas/RUNS.md):
 
 - ``/tf`` (``foxglove.FrameTransform``, once): ``world`` -> ``camera``. ``world`` is Foxglove's
@@ -38,6 +38,7 @@ from google.protobuf.timestamp_pb2 import Timestamp
 import handreplay.schemas as S
 from handreplay.formats.run_file import FrameResult, RunWriter
 from handreplay.replay import colors
+from handreplay.replay.sinks import BaseSink
 from handreplay.schemas.v1 import handreplay_pb2 as pb
 from handreplay.tracking.hand_model import HandShape, forward_kinematics
 from handreplay.tracking.rotations import matrix_to_quat
@@ -149,8 +150,9 @@ def run_scalars(result: FrameResult, model_names: Sequence[str], timings: bool) 
     return message
 
 
-class FoxgloveViews:
-    """The Foxglove views of a run, frame by frame, into its run file (``RunWriter.add_view``).
+class FoxgloveViews(BaseSink):
+    """The Foxglove views of a run, frame by frame, into its run file (``RunWriter.add_view``); a run's sink
+    (``replay.sinks``) that cares about frames only.
 
     ``scene_particles``: draw the K heaviest particles as skeletons in ``/run/scene`` (needs the
     subject's ``shape``; a shape change on a frame takes effect from that frame)."""

@@ -11,25 +11,21 @@ detector-initialised one would: on the first frame of the range that shows at le
 
 from __future__ import annotations
 
-import hashlib
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
 from handreplay.common.errors import InputError
 from handreplay.formats.recording_reader import Frame
-from handreplay.formats.run_file import FrameResult, canonical_json, finite_or_none
+from handreplay.formats.run_file import FrameResult, finite_or_none
+from handreplay.replay.sinks import Sink
 from handreplay.tracking.keypoint_fit import MIN_START_KEYPOINTS
 from handreplay.tracking.metrics import joint_errors, pixel_errors, wrist_aligned_errors
 from handreplay.tracking.occlusion import OcclusionSpec, occlusion_mask
 from handreplay.tracking.tracker import Estimate, Observation, Tracker
-
-
-class Sink(Protocol):
-    def add(self, result: FrameResult) -> None: ...
 
 
 def rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
@@ -44,24 +40,6 @@ def run_mask(spec: OcclusionSpec, n_frames: int, first: int, rng: np.random.Gene
     if 0 <= first < n_frames:
         mask[first] = False
     return mask
-
-
-def run_id(lineage: dict[str, Any]) -> str:
-    """Content hash of what determines a run's result: input, priors, tracker, settings, seed, occlusion, frames
-    (and the shape model and smoothing where a run has them).
-
-    Paths and the code version are left out: the same inputs under another name are the same run.
-    """
-    keys = ("tracker", "settings", "seed", "occlusion", "frames")
-    core = {k: lineage.get(k) for k in keys}
-    core["input"] = lineage["input"]["sha256"]
-    core["priors"] = (lineage.get("priors") or {}).get("sha256")
-    model = (lineage.get("shape") or {}).get("model")
-    if model:  # only where a shape model is used, so that other runs keep their ids
-        core["shape_model"] = model.get("sha256")
-    if lineage.get("smooth"):  # likewise only smoothed runs
-        core["smooth"] = lineage["smooth"]
-    return hashlib.sha256(canonical_json(core).encode()).hexdigest()[:16]
 
 
 @dataclass

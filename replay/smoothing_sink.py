@@ -14,27 +14,31 @@ hands every frame's filter step to a ``SmoothingSink`` (one of the run's sinks).
   steps held in memory (``tracking.smoothing.FixedLagSmoother``); the last N frames at the end.
 
 Each smoothed frame becomes a ``SmoothedFrame`` (pose, joints by forward kinematics with the
-shape the tracker had on that frame, their projection), handed to ``emit`` (the run file's
-``/run/smoothed`` topic and the Rerun log). The filtered estimates stay as they were: they
-are what a live tracker would have had.
+shape the tracker had on that frame, their projection), handed to the ``add_smoothed`` of the
+sinks it feeds (``replay.sinks``: the run file's ``/run/smoothed`` topic and the Rerun log). The
+filtered estimates stay as they were: they are what a live tracker would have had.
 """
 
 from __future__ import annotations
 
 import re
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import IO
+from typing import IO, TYPE_CHECKING
 
 import numpy as np
 
 from handreplay.common.errors import InputError
-from handreplay.formats.run_file import SmoothedFrame
+from handreplay.formats.run_file import FrameResult, SmoothedFrame
+from handreplay.replay.sinks import BaseSink, Sink
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import HandShape, forward_kinematics
 from handreplay.tracking.pose_prior import FilterStep
 from handreplay.tracking.smoothing import FixedLagSmoother, Smoothed, smooth_backward
+
+if TYPE_CHECKING:
+    from handreplay.replay.runner import Summary
 
 _LAG = re.compile(r"^lag=(\d+)$")
 MAX_LAG = 300
@@ -106,20 +110,21 @@ def _unpack(record: np.ndarray, ids: np.ndarray, n: int) -> tuple[FilterStep, fl
     return step, float(phase[0])
 
 
-class SmoothingSink:
+class SmoothingSink(BaseSink):
     """Collects each frame's filter step (a run sink) and emits the smoothed frames (module docstring).
 
-    ``shape_of()``: the tracker's hand shape now (it may change during a run); ``emit``: called
-    with every ``SmoothedFrame``, in frame order for ``interval``, delayed by N frames for ``lag=N``.
-    Call ``close`` after the last frame.
+    ``shape_of()``: the tracker's hand shape now (it may change during a run); ``targets``: the
+    sinks whose ``add_smoothed`` gets every ``SmoothedFrame``, in frame order for ``interval``,
+    delayed by N frames for ``lag=N``. ``close`` after the last frame emits the rest (the backward
+    pass); ``finish`` records its time in the run's summary.
     """
 
     def __init__(self, spec: SmoothSpec, camera: Camera, shape_of: Callable[[], HandShape],
-                 emit: Callable[[SmoothedFrame], None]) -> None:
+                 targets: Sequence[Sink]) -> None:
         self.spec = spec
         self.camera = camera
         self.shape_of = shape_of
-        self.emit = emit
+        self.targets = tuple(targets)
         self._shapes: list[HandShape] = []
         self._models: list[str] = []
         self._n: int | None = None
@@ -140,7 +145,12 @@ class SmoothingSink:
             self._models.append(model)
         return self._models.index(model)
 
-    def add(self, result) -> None:  # a runner.FrameResult
+    def emit(self, smoothed: SmoothedFrame) -> None:
+        """Hand one smoothed frame to every target, in their order."""
+        for sink in self.targets:
+            sink.add_smoothed(smoothed)
+
+    def add(self, result: FrameResult) -> None:
         step = result.estimate.prior_step
         if step is None:
             raise InputError("--smooth needs a tracker that filters under the learnt prior (pf, lm and their "
@@ -201,6 +211,9 @@ class SmoothingSink:
             self._ids.close()
             self._records = None
         self.backward_seconds = time.perf_counter() - t0
+
+    def finish(self, summary: Summary) -> None:
+        summary.smoothing_seconds = self.backward_seconds
 
 
 __all__ = ["MAX_LAG", "SmoothSpec", "SmoothedFrame", "SmoothingSink", "parse_smooth"]

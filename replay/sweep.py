@@ -2,7 +2,7 @@
 
 Each job is a :class:`~handreplay.replay.pipeline.RunSpec` run through
 ``replay.pipeline`` into ``RUNS/<run_id>.mcap`` (no Rerun output, no particle clouds).
-The run id is the lineage's content hash (``replay.runner.run_id``), known once the run is
+The run id is the lineage's content hash (``replay.run_lineage.run_id``), known once the run is
 prepared, so a job whose file exists with that run id and the current code version is
 skipped: an interrupted sweep resumes where it stopped, and a finished one reruns nothing,
 whichever executor ran it before. Every job is then evaluated (``replay.evaluate``);

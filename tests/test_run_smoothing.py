@@ -14,6 +14,7 @@ from handreplay.formats.run_file import read_run
 from handreplay.replay.cli import main as replay_main
 from handreplay.replay.evaluate import evaluate_file_all
 from handreplay.replay.pipeline import BUNDLED_PRIORS, RunSpec, prepare
+from handreplay.replay.sinks import BaseSink
 from handreplay.replay.smoothing_sink import SmoothedFrame, SmoothingSink, parse_smooth
 from handreplay.tracking.hand_model import forward_kinematics
 from handreplay.tracking.registry import make_tracker
@@ -22,6 +23,16 @@ from handreplay.tracking.tracker import Observation
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "recordings" / "demo.mcap"
+
+
+class _Collect(BaseSink):
+    """Keeps the smoothed frames it gets."""
+
+    def __init__(self) -> None:
+        self.frames: list[SmoothedFrame] = []
+
+    def add_smoothed(self, frame: SmoothedFrame) -> None:
+        self.frames.append(frame)
 
 
 def _run(tmp: Path, name: str, tracker: str, *extra: str, frames: str = "300:360") -> Path:
@@ -71,8 +82,9 @@ def test_smoothed_estimates_are_the_rts_pass_over_the_trackers_filter_steps(tmp_
 
     for spec, want in (("interval", [s.pose for s in smooth_interval(steps)]),
                        ("lag=7", None)):
-        got: list[SmoothedFrame] = []
-        sink = SmoothingSink(parse_smooth(spec), rec.camera, lambda: rec.shape, got.append)
+        collect = _Collect()
+        got = collect.frames
+        sink = SmoothingSink(parse_smooth(spec), rec.camera, lambda: rec.shape, [collect])
         for t, e in zip(frames, estimates):
             sink.add(_Result(t, e))
         sink.close()

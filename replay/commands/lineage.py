@@ -1,6 +1,6 @@
 """``replay lineage FILE``: what produced a run, a priors file or a recording, step by step.
 
-The chain and its checks: ``replay/lineage.py``.
+The chain and its checks: ``replay/trace.py``.
 """
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import argparse
 import json
 from pathlib import Path
 
-from handreplay.replay.lineage import format_chain, lineage_of
+from handreplay.replay.trace import format_chain, lineage_of
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:

@@ -1,11 +1,12 @@
-"""Lineage: what produced a run, a priors file or a recording, step by step (``replay lineage``).
+"""Tracing a file's lineage: what produced a run, a priors file or a recording, step by step (``replay lineage``).
 
 The chain is run -> priors -> training recordings -> dataset version, with the code
 version at each step. Files named by the chain are re-hashed where they can be found
 (a run's input and priors by their recorded paths, training recordings through their
 dataset) and reported ``ok``, ``changed`` or ``missing``; ``verify=False`` skips that.
 A damaged run or recording still gives its lineage: its metadata is read in the MCAP
-layer's salvaging mode (``common.mcap_file.read_metadata``).
+layer's salvaging mode (``common.mcap_file.read_metadata``). A run's lineage record itself, and its
+run id, are built when it runs (``replay/run_lineage.py``).
 """
 
 from __future__ import annotations
