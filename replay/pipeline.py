@@ -43,7 +43,7 @@ from handreplay.replay.training import TrainingSource, check_training_settings, 
 from handreplay.tracking.finger_prior import FingerPrior
 from handreplay.tracking.hand_model import HandShape, default_shape
 from handreplay.tracking.occlusion import parse_occlusion
-from handreplay.tracking.registry import DEFAULT_PARTICLES, TRACKERS, make_tracker, uses_priors
+from handreplay.tracking.registry import DEFAULT_PARTICLES, describe, make_tracker
 from handreplay.tracking.shape_model import ShapeModel
 from handreplay.tracking.supervisor import SHAPE_SOURCES, supervise
 from handreplay.tracking.tracker import Tracker
@@ -227,7 +227,7 @@ def parse_frame_range(text: str | None, n_frames: int, path: Path) -> tuple[int,
 
 def priors_path_of(spec: RunSpec, notes: list[str] | None = None) -> Path | None:
     """The priors file a run uses: ``spec.priors``, else the bundled one; None for the ``-free`` trackers."""
-    if not uses_priors(spec.tracker):
+    if not describe(spec.tracker).uses_priors:
         if spec.priors is not None and notes is not None:
             notes.append(f"note: {spec.tracker} uses no priors; --priors is ignored")
         return None
@@ -248,8 +248,10 @@ def recording_of(spec: RunSpec) -> Path:
 
 
 def _check_spec(spec: RunSpec) -> None:
-    if spec.tracker not in TRACKERS:
-        raise InputError(f"unknown tracker {spec.tracker!r} (one of {', '.join(TRACKERS)})")
+    try:
+        describe(spec.tracker)
+    except ValueError as error:
+        raise InputError(str(error)) from None
     if spec.particles < 1:
         raise InputError(f"--particles must be at least 1, got {spec.particles}")
     if spec.kept_particles is not None and spec.kept_particles < 1:
@@ -404,7 +406,7 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeMo
         except ValueError as error:
             raise InputError(str(error)) from None
         smooth = parse_smooth(spec.smooth)
-        if smooth is not None and tracker.settings().get("prior") != "filter":
+        if smooth is not None and not describe(spec.tracker).can_smooth:
             raise InputError(f"--smooth needs a tracker that filters under the learnt prior (pf, lm and their "
                              f"variants but the -thesis ones), not {spec.tracker}")
         lineage = run_lineage(spec, reader, digest, priors_path, tracker.settings(), str(occlusion),
@@ -477,8 +479,8 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
     with prepared, ExitStack() as stack:
         writer = stack.enter_context(open_run(
             p.out, lineage=p.lineage, camera=p.reader.camera, model_names=p.tracker.model_names,
-            particles=spec.tracker.startswith("pf") and spec.save_particles,
-            fits=spec.tracker.startswith("lm"), timings=spec.timings, overwrite=spec.force, inputs=p.inputs,
+            particles=describe(spec.tracker).has_particles and spec.save_particles,
+            fits=describe(spec.tracker).has_fits, timings=spec.timings, overwrite=spec.force, inputs=p.inputs,
             views=spec.foxglove, group=group, smoothed=spec.smooth is not None))
         sinks: list[Any] = [writer]
         if spec.foxglove:
@@ -551,7 +553,7 @@ def _rerun_logger(p: Prepared, stack: ExitStack, group: OutputGroup) -> Any:
     from handreplay.replay.rerun_run import RerunRunLogger, run_blueprint
 
     stream = open_stream(p.run_id)
-    particles = spec.tracker.startswith("pf")
+    particles = describe(spec.tracker).has_particles
     blueprint = run_blueprint(p.tracker.model_names, p.reader.has_joints, particles=particles, timings=spec.timings)
     block = FILE_BLOCK_FRAMES
     if spec.rerun == "file":

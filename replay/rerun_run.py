@@ -62,6 +62,7 @@ from handreplay.replay.runner import FrameResult, frame_result
 from handreplay.schemas import SKELETON_EDGES
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import HandShape, forward_kinematics
+from handreplay.tracking.registry import DESCRIPTIONS, describe
 from handreplay.tracking.rotations import quat_from_z
 
 if TYPE_CHECKING:
@@ -556,7 +557,9 @@ def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str],
         stream = open_stream(str(run.lineage["run_id"]))
         with atomic_path(out, overwrite=overwrite, what=".rrd file", inputs=[run_path, recording_path]) as tmp:
             timings = bool(run.lineage.get("timings", True))
-            particles = str(run.lineage.get("tracker", "")).startswith("pf")
+            tracker = str(run.lineage.get("tracker", ""))
+            # A run of a tracker this version does not know (renamed, or newer) gets no particle views.
+            particles = tracker in DESCRIPTIONS and describe(tracker).has_particles
             stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=run_blueprint(
                 run.model_names, reader.has_joints, particles=particles, timings=timings))
             logger = RerunRunLogger(stream, reader.camera, run.model_names, image_format=reader.image_format,

@@ -35,7 +35,7 @@ from handreplay.formats.run_file import read_lineage
 from handreplay.replay.evaluate import RecordingCache, RunMetrics, evaluate_file_all
 from handreplay.replay.pipeline import RunSpec, execute, prepare
 from handreplay.tracking.occlusion import parse_occlusion
-from handreplay.tracking.registry import TRACKERS, uses_priors
+from handreplay.tracking.registry import describe, uses_priors
 
 COST = {"lm": 6.0, "pf": 1.5, "pf-free": 1.2, "lm-free": 1.0}
 """Rough relative cost of a frame per tracker: the slowest jobs are handed out first."""
@@ -92,8 +92,10 @@ def grid(recordings: Sequence[Path], trackers: Sequence[str], occlusions: Sequen
         For ``sweep``.
     """
     for tracker in trackers:
-        if tracker not in TRACKERS:
-            raise InputError(f"unknown tracker {tracker!r} (one of {', '.join(TRACKERS)})")
+        try:
+            describe(tracker)
+        except ValueError as error:
+            raise InputError(str(error)) from None
     for spec in occlusions:
         try:
             parse_occlusion(spec)

@@ -75,6 +75,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -96,9 +97,9 @@ from handreplay.tracking.hand_model import (
 from handreplay.tracking.keypoint_fit import initial_pose
 from handreplay.tracking.levenberg_marquardt import Damping, laplace_log_evidence, levenberg_marquardt
 from handreplay.tracking.motion_model import MotionModel, MotionTables
-from handreplay.tracking.pose_prior import MOTIONS, PosePrior
-from handreplay.tracking.prior_fusion import REGIMES, PriorFusion
-from handreplay.tracking.switching import SwitchingCriterion, SwitchingSettings
+from handreplay.tracking.pose_prior import PosePrior
+from handreplay.tracking.prior_fusion import PriorFusion
+from handreplay.tracking.switching import SwitchingCriterion
 from handreplay.tracking.tracker import (
     MODEL_FREE,
     Decision,
@@ -107,6 +108,7 @@ from handreplay.tracking.tracker import (
     Observation,
     check_action_models,
 )
+from handreplay.tracking.tracker_settings import LMSettings, SettingsAttributes, configured, tracker_settings
 
 _N_GLOBAL = 6
 _EMPTY3 = np.empty((0, 0, 0))
@@ -127,8 +129,6 @@ class _MinpackResult:
 
 _DAMPING = Damping(initial=1e-3, decrease=1.0 / 3.0, increase=8.0, maximum=1e10)
 """The fits' Levenberg-Marquardt damping (as the joint fit of tracking/ik.py)."""
-PRIORS = ("filter", "thesis")
-"""``prior``: the learnt pose prior's filter on every frame, or the thesis's fusion while an action is decided."""
 _MID_ANGLES = 0.5 * (POSE_LOWER[7:] + POSE_UPPER[7:])
 
 
@@ -189,8 +189,12 @@ def _left_jacobian(phi: np.ndarray) -> np.ndarray:
     return np.eye(3) + ((1.0 - np.cos(theta)) / theta2) * K + ((theta - np.sin(theta)) / (theta2 * theta)) * (K @ K)
 
 
-class LMTracker:
-    """Levenberg-Marquardt tracker; ``lm`` with action models, ``lm-free`` without (module docstring)."""
+class LMTracker(SettingsAttributes):
+    """Levenberg-Marquardt tracker; ``lm`` with action models, ``lm-free`` without (module docstring).
+
+    Its settings are ``config`` (``LMSettings``: ``settings`` with the keyword ``overrides`` applied,
+    e.g. ``LMTracker(camera, shape, sigma_px=3.0)``), read as attributes (``self.sigma_px``).
+    """
 
     def __init__(
         self,
@@ -199,114 +203,29 @@ class LMTracker:
         models: Mapping[str, MotionModel] | None = None,
         *,
         name: str | None = None,
-        switching: SwitchingSettings | None = None,
-        sigma_px: float = 2.0,
-        confidence_power: float = 3.0,
-        sigma_translation: float = 0.03,
-        sigma_rotation: float = 0.2,
-        sigma_angle: float = 0.3,
-        phase_rate: float = 0.03,
-        sigma_phase: float = 0.03,
-        candidate_reset_margin: float = 20.0,
-        latent_forgetting: float = 0.9,
-        deviation_decay: float = 0.95,
-        sigma_deviation: float = 0.1,
-        free_log_evidence_offset: float = 5.0,
-        prior_inflation: float = 100.0,
-        max_nfev_free: int = 8,
-        max_nfev_action: int = 5,
-        restart_px: float = 8.0,
-        tolerance: float = 1e-6,
-        action_data: str = "linearised",
         pose_prior: PosePrior | None = None,
-        prior: str = "filter",
-        global_motion: str = "random-walk",
-        regime: str = "mixture",
-        filter_iterations: int = 1,
+        settings: LMSettings | None = None,
+        **overrides: Any,
     ) -> None:
+        self.config = configured(LMSettings, settings, overrides)
         self.camera = camera
         self.shape = shape
         self.models = dict(models or {})
         self.name = name if name is not None else ("lm" if self.models else "lm-free")
         self.model_names = (MODEL_FREE, *self.models)
-        self.switching = switching or SwitchingSettings()
-        self.sigma_px = sigma_px
-        self.confidence_power = confidence_power
-        self.sigma_translation = sigma_translation
-        self.sigma_rotation = sigma_rotation
-        self.sigma_angle = sigma_angle
-        self.phase_rate = phase_rate
-        self.sigma_phase = sigma_phase
-        self.candidate_reset_margin = candidate_reset_margin
-        self.latent_forgetting = latent_forgetting
-        self.deviation_decay = deviation_decay
-        self.sigma_deviation = sigma_deviation
-        self.free_log_evidence_offset = free_log_evidence_offset
-        self.prior_inflation = prior_inflation
-        self.max_nfev_free = max_nfev_free
-        self.max_nfev_action = max_nfev_action
-        self.restart_px = restart_px
-        self.tolerance = tolerance
-        self.action_data = action_data
         self.pose_prior = pose_prior
-        self.prior = prior
-        self.global_motion = global_motion
-        self.regime = regime
-        self.filter_iterations = filter_iterations
         self._validate()
 
     def _validate(self) -> None:
-        if self.prior not in PRIORS:
-            raise ValueError(f"prior must be one of {', '.join(PRIORS)}, got {self.prior!r}")
-        if self.global_motion not in MOTIONS:
-            raise ValueError(f"global_motion must be one of {', '.join(MOTIONS)}, got {self.global_motion!r}")
-        if self.regime not in REGIMES:
-            raise ValueError(f"regime must be one of {', '.join(REGIMES)}, got {self.regime!r}")
-        if int(self.filter_iterations) < 0:
-            raise ValueError(f"filter_iterations must be >= 0, got {self.filter_iterations}")
+        """What the settings cannot check alone (``LMSettings`` checks each): the models and the pose prior."""
         if self.models and self.prior == "filter" and self.pose_prior is None:
             raise ValueError("prior='filter' needs the priors' pose prior (a priors file of format 2; "
                              "prior='thesis' runs without)")
-        if self.action_data not in ("linearised", "keypoints"):
-            raise ValueError(f"action_data must be 'linearised' or 'keypoints', got {self.action_data!r}")
         check_action_models(self.models)
-        positive = ("sigma_px", "sigma_translation", "sigma_rotation", "sigma_angle", "sigma_phase",
-                    "sigma_deviation", "tolerance", "restart_px", "prior_inflation")
-        for key in positive:
-            value = getattr(self, key)
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"{key} must be positive and finite, got {value}")
-        if not (np.isfinite(self.confidence_power) and self.confidence_power >= 0):
-            raise ValueError(f"confidence_power must be >= 0, got {self.confidence_power}")
-        for key in ("latent_forgetting", "deviation_decay"):
-            value = getattr(self, key)
-            if not 0.0 <= value <= 1.0:
-                raise ValueError(f"{key} must be in [0, 1], got {value}")
-        if not self.candidate_reset_margin >= 0:
-            raise ValueError(f"candidate_reset_margin must be >= 0, got {self.candidate_reset_margin}")
-        if not 0.0 <= self.phase_rate < 1.0:
-            raise ValueError(f"phase_rate must be in [0, 1), got {self.phase_rate}")
-        if not np.isfinite(self.free_log_evidence_offset):
-            raise ValueError("free_log_evidence_offset must be finite")
-        for key in ("max_nfev_free", "max_nfev_action"):
-            if int(getattr(self, key)) < 1:
-                raise ValueError(f"{key} must be at least 1, got {getattr(self, key)}")
 
     def settings(self) -> dict[str, object]:
-        """Every setting that changes the output (JSON-serialisable)."""
-        keys = ("sigma_px", "confidence_power", "sigma_translation", "sigma_rotation", "sigma_angle", "phase_rate",
-                "sigma_phase", "candidate_reset_margin", "latent_forgetting", "deviation_decay", "sigma_deviation",
-                "free_log_evidence_offset", "prior_inflation", "max_nfev_free", "max_nfev_action", "restart_px", "tolerance")
-        out: dict[str, object] = {"name": self.name, "models": list(self.models)}
-        out.update({key: float(getattr(self, key)) if "nfev" not in key else int(getattr(self, key)) for key in keys})
-        out["action_data"] = self.action_data
-        out["switching"] = self.switching.to_dict()
-        if self.models:
-            out["prior"] = self.prior
-            if self.prior == "filter":
-                out.update(global_motion=self.global_motion, regime=self.regime,
-                           filter_iterations=int(self.filter_iterations))
-        return out
+        """Every setting that changes the output (JSON-serialisable): ``config``'s, where in effect."""
+        return tracker_settings(self.name, list(self.models), self.config)
 
     # -- tracking ---------------------------------------------------------------------------
 

@@ -52,12 +52,14 @@ A particle is free (model 0: global pose and 20 free finger angles) or performs 
    entered action represented, so the criterion can always switch back.
 
 ``pf-free`` is the same filter with no models: free particles only. Unless given other
-switching settings, the filter uses ``PF_SWITCHING``.
+switching settings, the filter uses ``tracker_settings.PF_SWITCHING``; its settings are
+``tracker_settings.PFSettings``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -78,14 +80,14 @@ from handreplay.tracking.hand_model import (
     project_keypoints,
     projected_jacobian_local,
 )
-from handreplay.tracking.keypoint_fit import DEFAULT_SIGMA_PX, initial_pose, pose_log_likelihood
+from handreplay.tracking.keypoint_fit import initial_pose, pose_log_likelihood
 from handreplay.tracking.levenberg_marquardt import Damping, laplace_log_evidence, levenberg_marquardt
 from handreplay.tracking.motion_model import MotionModel, MotionTables
-from handreplay.tracking.pose_prior import MOTIONS, PosePrior, pose_difference
-from handreplay.tracking.prior_fusion import REGIMES, PriorFusion
+from handreplay.tracking.pose_prior import PosePrior, pose_difference
+from handreplay.tracking.prior_fusion import PriorFusion
 from handreplay.tracking.resampling import stratified_systematic_resample
 from handreplay.tracking.rotations import quat_multiply, quat_to_matrix, quat_to_rotvec
-from handreplay.tracking.switching import SwitchingCriterion, SwitchingSettings
+from handreplay.tracking.switching import SwitchingCriterion
 from handreplay.tracking.tracker import (
     MODEL_FREE,
     Estimate,
@@ -93,6 +95,7 @@ from handreplay.tracking.tracker import (
     ParticleCloud,
     check_action_models,
 )
+from handreplay.tracking.tracker_settings import PFSettings, SettingsAttributes, configured, tracker_settings
 
 _ANGLE_LO = POSE_LOWER[7:]
 _ANGLE_HI = POSE_UPPER[7:]
@@ -106,10 +109,6 @@ _NO_PRIOR = np.zeros(N_INCREMENT)
 _ROW0 = np.zeros(1, dtype=np.int64)
 _RESTART_PHASE = 0.1
 
-PF_SWITCHING = SwitchingSettings(temperature=1.0, enter_threshold=0.6, min_frames=1)
-"""The filter's switching settings unless given: its Laplace evidence is steadier than a particle
-average, so it needs less tempering and hysteresis (tuned on recordings/train; see bench_pf.py)."""
-
 
 def _logsumexp(x: np.ndarray) -> float:
     if x.size == 0:
@@ -120,8 +119,12 @@ def _logsumexp(x: np.ndarray) -> float:
     return c + float(np.log(np.exp(x - c).sum()))
 
 
-class ParticleFilter:
-    """Particle filter tracker (``pf`` with action models, ``pf-free`` without); see the module docstring."""
+class ParticleFilter(SettingsAttributes):
+    """Particle filter tracker (``pf`` with action models, ``pf-free`` without); see the module docstring.
+
+    Its settings are ``config`` (``PFSettings``: ``settings`` with the keyword ``overrides`` applied,
+    e.g. ``ParticleFilter(camera, shape, None, rng, n_particles=300)``), read as attributes.
+    """
 
     def __init__(
         self,
@@ -131,155 +134,36 @@ class ParticleFilter:
         rng: np.random.Generator,
         *,
         name: str | None = None,
-        n_particles: int = 1000,
-        switching: SwitchingSettings | None = None,
-        sigma_px: float = DEFAULT_SIGMA_PX,
-        ess_threshold: float = 0.5,
-        sigma_translation: float = 0.003,
-        sigma_rotation: float = 0.03,
-        sigma_angle: float = 0.04,
-        phase_rate: float = 1.0 / 27.0,
-        phase_rate_spread: float = 0.35,
-        rate_jitter: float = 0.05,
-        sigma_latent: float = 0.1,
-        p_enter: float = 0.02,
-        entry_phase: float = 0.5,
-        entry_spread: float = 0.1,
-        shift_iterations: int = 1,
-        shift_cost: bool = False,
-        shift_regularisation: float = 0.01,
-        model_floor: float = 0.05,
-        init_spread: float = 1.0,
-        evidence: str = "laplace",
-        estimate: str = "optimum",
-        refine_estimate: int = 1,
         pose_prior: PosePrior | None = None,
-        prior: str = "filter",
-        global_motion: str = "random-walk",
-        regime: str = "mixture",
-        filter_iterations: int = 1,
-        filter_refine: int = 3,
-        restart_px: float = 8.0,
+        settings: PFSettings | None = None,
+        **overrides: Any,
     ) -> None:
+        self.config = configured(PFSettings, settings, overrides)
         models = check_action_models(models)
-        if prior not in ("filter", "thesis"):
-            raise ValueError(f"prior must be 'filter' or 'thesis', got {prior!r}")
-        if global_motion not in MOTIONS:
-            raise ValueError(f"global_motion must be one of {', '.join(MOTIONS)}, got {global_motion!r}")
-        if regime not in REGIMES:
-            raise ValueError(f"regime must be one of {', '.join(REGIMES)}, got {regime!r}")
-        if not isinstance(filter_refine, (int, np.integer)) or filter_refine < 0:
-            raise ValueError(f"filter_refine must be an integer >= 0, got {filter_refine!r}")
-        if not isinstance(filter_iterations, (int, np.integer)) or filter_iterations < 0:
-            raise ValueError(f"filter_iterations must be an integer >= 0, got {filter_iterations!r}")
-        if models and prior == "filter" and pose_prior is None:
+        # What the settings cannot check alone (PFSettings checks each): against the models and the pose prior.
+        if models and self.prior == "filter" and pose_prior is None:
             raise ValueError("prior='filter' needs the priors' pose prior (a priors file of format 2; "
                              "prior='thesis' runs without)")
         for key, model in models.items():
             if model.n_components + 1 > N_FINGER_ANGLES:
                 raise ValueError(f"model {key!r} has {model.n_components} latent dimensions; at most 19 fit")
-        if not isinstance(n_particles, (int, np.integer)) or n_particles < 2:
-            raise ValueError(f"n_particles must be an integer >= 2, got {n_particles!r}")
-        positive = {"sigma_px": sigma_px, "sigma_translation": sigma_translation, "sigma_rotation": sigma_rotation,
-                        "sigma_angle": sigma_angle, "phase_rate": phase_rate, "init_spread": init_spread}
-        for key, value in positive.items():
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"{key} must be positive, got {value!r}")
-        if not (np.isfinite(shift_regularisation) and shift_regularisation >= 0):
-            raise ValueError(f"shift_regularisation must be >= 0, got {shift_regularisation!r}")
-        if not (np.isfinite(phase_rate_spread) and phase_rate_spread >= 0):
-            raise ValueError(f"phase_rate_spread must be >= 0, got {phase_rate_spread!r}")
-        if not (np.isfinite(rate_jitter) and rate_jitter >= 0):
-            raise ValueError(f"rate_jitter must be >= 0, got {rate_jitter!r}")
-        if not 0.0 < sigma_latent < 1.0:
-            raise ValueError(f"sigma_latent must be in (0, 1), got {sigma_latent!r}")
-        if not 0.0 <= ess_threshold <= 1.0:
-            raise ValueError(f"ess_threshold must be in [0, 1], got {ess_threshold!r}")
-        if not 0.0 <= p_enter * max(len(models), 1) <= 1.0:
-            raise ValueError(f"p_enter times the number of actions must be in [0, 1], got {p_enter!r}")
-        if not 0.0 <= entry_phase < 1.0:
-            raise ValueError(f"entry_phase must be in [0, 1), got {entry_phase!r}")
-        if not 0.0 <= entry_spread <= 1.0:
-            raise ValueError(f"entry_spread must be in [0, 1], got {entry_spread!r}")
-        if evidence not in ("laplace", "particles"):
-            raise ValueError(f"evidence must be 'laplace' or 'particles', got {evidence!r}")
-        if estimate not in ("optimum", "mean"):
-            raise ValueError(f"estimate must be 'optimum' or 'mean', got {estimate!r}")
-        if not isinstance(refine_estimate, (int, np.integer)) or refine_estimate < 0:
-            raise ValueError(f"refine_estimate must be an integer >= 0, got {refine_estimate!r}")
-        if not isinstance(shift_iterations, (int, np.integer)) or shift_iterations < 0:
-            raise ValueError(f"shift_iterations must be an integer >= 0, got {shift_iterations!r}")
-        if not 0.0 <= model_floor * (len(models) + 1) <= 1.0:
-            raise ValueError(f"model_floor times the number of models must be in [0, 1], got {model_floor!r}")
+        if not 0.0 <= self.p_enter * max(len(models), 1) <= 1.0:
+            raise ValueError(f"p_enter times the number of actions must be in [0, 1], got {self.p_enter!r}")
+        if not 0.0 <= self.model_floor * (len(models) + 1) <= 1.0:
+            raise ValueError(f"model_floor times the number of models must be in [0, 1], got {self.model_floor!r}")
         self.camera = camera
         self.shape = shape
         self.models = models
         self.rng = rng
         self.name = name if name is not None else ("pf" if models else "pf-free")
         self.model_names: tuple[str, ...] = (MODEL_FREE, *models)
-        self.n_particles = int(n_particles)
-        self.switching = switching or PF_SWITCHING
-        self.sigma_px = float(sigma_px)
-        self.ess_threshold = float(ess_threshold)
-        self.sigma_translation = float(sigma_translation)
-        self.sigma_rotation = float(sigma_rotation)
-        self.sigma_angle = float(sigma_angle)
-        self.phase_rate = float(phase_rate)
-        self.phase_rate_spread = float(phase_rate_spread)
-        self.rate_jitter = float(rate_jitter)
-        self.sigma_latent = float(sigma_latent)
-        self.p_enter = float(p_enter)
-        self.entry_phase = float(entry_phase)
-        self.entry_spread = float(entry_spread)
-        self.shift_iterations = int(shift_iterations)
-        self.shift_cost = bool(shift_cost)
-        self.shift_regularisation = float(shift_regularisation)
-        self.model_floor = float(model_floor)
-        self.init_spread = float(init_spread)
-        self.evidence = str(evidence)
-        self.estimate = str(estimate)
-        self.refine_estimate = int(refine_estimate)
         self.pose_prior = pose_prior
-        self.prior = prior
-        self.global_motion = global_motion
-        self.regime = regime
-        self.filter_iterations = int(filter_iterations)
-        self.filter_refine = int(filter_refine)
-        self.restart_px = float(restart_px)
         self.ancestors: np.ndarray | None = None
         """Per particle of the latest cloud, the index of its parent in the previous cloud."""
 
     def settings(self) -> dict[str, object]:
-        return {
-            "name": self.name,
-            "models": list(self.model_names[1:]),
-            "n_particles": self.n_particles,
-            "switching": self.switching.to_dict(),
-            "sigma_px": self.sigma_px,
-            "ess_threshold": self.ess_threshold,
-            "sigma_translation": self.sigma_translation,
-            "sigma_rotation": self.sigma_rotation,
-            "sigma_angle": self.sigma_angle,
-            "phase_rate": self.phase_rate,
-            "phase_rate_spread": self.phase_rate_spread,
-            "rate_jitter": self.rate_jitter,
-            "sigma_latent": self.sigma_latent,
-            "p_enter": self.p_enter,
-            "entry_phase": self.entry_phase,
-            "entry_spread": self.entry_spread,
-            "shift_iterations": self.shift_iterations,
-            "shift_cost": self.shift_cost,
-            "shift_regularisation": self.shift_regularisation,
-            "model_floor": self.model_floor,
-            "init_spread": self.init_spread,
-            "evidence": self.evidence,
-            "estimate": self.estimate,
-            "refine_estimate": self.refine_estimate,
-            **({"prior": self.prior} if self.models else {}),
-            **({"global_motion": self.global_motion, "regime": self.regime, "filter_iterations": self.filter_iterations,
-                "filter_refine": self.filter_refine, "restart_px": self.restart_px}
-               if self.models and self.prior == "filter" else {}),
-        }
+        """Every setting that changes the output (JSON-serialisable): ``config``'s, where in effect."""
+        return tracker_settings(self.name, self.model_names[1:], self.config)
 
     # ------------------------------------------------------------------ set-up
 

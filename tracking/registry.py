@@ -1,19 +1,27 @@
-"""The trackers by name: ``pf``, ``lm`` (with the learnt priors) and ``pf-free``, ``lm-free`` (without), and variants.
+"""The trackers by name, each described once in ``DESCRIPTIONS``: what it is built from and what it can do.
 
 ``pf`` and ``lm`` filter their estimate under the learnt pose prior on every frame
 (``tracking.prior_fusion``: the angles' Gauss-Markov prior with full covariances, the
-global pose's random walk, the angles' regime refined by the switching posterior). The
-variants keep the thesis's trackers and the ablation reachable by name (``VARIANTS``):
-``pf-thesis`` / ``lm-thesis`` are the thesis's method as this project first built it (the
-decided action's prior fused only while an action is decided, or particles on the model
-surface); ``lm-angles`` filters the angles alone (pooled prior, the fit's global pose),
-``lm-angles+pose`` adds the global pose's random walk, ``lm-angles+action`` the regime
-refined by the switching posterior; ``lm`` has all three.
+global pose's random walk, the angles' regime refined by the switching posterior); ``pf-free``
+and ``lm-free`` use no priors. The variants keep the thesis's trackers and the ablation
+reachable by name (``VARIANTS``): ``pf-thesis`` / ``lm-thesis`` are the thesis's method as this
+project first built it (the decided action's prior fused only while an action is decided, or
+particles on the model surface); ``lm-angles`` filters the angles alone (pooled prior, the
+fit's global pose), ``lm-angles+pose`` adds the global pose's random walk, ``lm-angles+action``
+the regime refined by the switching posterior; ``lm`` has all three.
+
+A tracker's capabilities (particles or fits, priors, smoothing) are read from its description
+(``describe(name)``), never from its name. Adding a tracker is one ``TrackerInfo`` line in
+``DESCRIPTIONS`` (a family and the settings it changes; docs/TRACKERS.md); a new setting goes
+into ``tracking.tracker_settings``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any
 
 import numpy as np
 
@@ -23,31 +31,98 @@ from handreplay.tracking.motion_model import MotionModel
 from handreplay.tracking.pose_prior import PosePrior
 from handreplay.tracking.switching import SwitchingSettings
 from handreplay.tracking.tracker import Tracker
+from handreplay.tracking.tracker_settings import LMSettings, PFSettings
 
-VARIANTS: dict[str, tuple[str, dict[str, object]]] = {
-    "pf-thesis": ("pf", {"prior": "thesis"}),
-    "lm-thesis": ("lm", {"prior": "thesis"}),
-    "lm-angles": ("lm", {"global_motion": "fit", "regime": "pooled"}),
-    "lm-angles+pose": ("lm", {"regime": "pooled"}),
-    "lm-angles+action": ("lm", {"global_motion": "fit"}),
-}
-"""Variant name -> (base tracker, settings that differ from its defaults)."""
+FAMILIES: dict[str, type] = {"pf": PFSettings, "lm": LMSettings}
+"""Family -> its settings: ``pf`` is ``tracking.particle_filter.ParticleFilter`` (an estimate carries the
+particle cloud), ``lm`` is ``tracking.lm_tracker.LMTracker`` (an estimate carries each model's fit)."""
+
+
+@dataclass(frozen=True)
+class TrackerInfo:
+    """What a tracker name stands for: the family that runs it, with or without action priors, the settings
+    it changes from the family's defaults, and a line for ``--help``. The capabilities follow from these."""
+
+    name: str
+    family: str
+    """A key of ``FAMILIES``."""
+    uses_priors: bool
+    """Whether it runs with the action priors (a priors file: its motion models and pose prior)."""
+    description: str
+    """One line for ``replay run --help``."""
+    overrides: Mapping[str, Any] = field(default_factory=dict)
+    """Its settings that differ from the family's defaults (``settings()``)."""
+
+    def __post_init__(self) -> None:
+        if self.family not in FAMILIES:
+            raise ValueError(f"tracker {self.name!r}: family must be one of {', '.join(FAMILIES)}, got {self.family!r}")
+        object.__setattr__(self, "overrides", MappingProxyType(dict(self.overrides)))
+        self.settings()  # a misspelt or out-of-range override fails here, at import, not on a run
+
+    def settings(self, **overrides: Any) -> PFSettings | LMSettings:
+        """The settings it runs with: the family's defaults, its ``overrides``, then the ones given here."""
+        settings_type = FAMILIES[self.family]
+        return settings_type(**{**self.overrides, **overrides})
+
+    @property
+    def has_particles(self) -> bool:
+        """Whether each estimate carries the particle cloud (``Estimate.particles``)."""
+        return self.family == "pf"
+
+    @property
+    def has_fits(self) -> bool:
+        """Whether each estimate carries each model's fit (``Estimate.fits``)."""
+        return self.family == "lm"
+
+    @property
+    def needs_pose_prior(self) -> bool:
+        """Whether it filters its estimate under the learnt pose prior (``prior="filter"``), which it then needs."""
+        return self.uses_priors and self.settings().prior == "filter"
+
+    @property
+    def can_smooth(self) -> bool:
+        """Whether ``--smooth`` applies: the smoother runs backward over the learnt prior's filter steps."""
+        return self.needs_pose_prior
+
+
+DESCRIPTIONS: dict[str, TrackerInfo] = {info.name: info for info in (
+    TrackerInfo("pf", "pf", True, "particle filter with the action priors, filtered under the learnt pose prior"),
+    TrackerInfo("lm", "lm", True, "Levenberg-Marquardt fits with the action priors, filtered under the learnt pose "
+                                  "prior"),
+    TrackerInfo("pf-free", "pf", False, "particle filter without priors: free motion only"),
+    TrackerInfo("lm-free", "lm", False, "Levenberg-Marquardt free fit without priors (the baseline)"),
+    TrackerInfo("pf-thesis", "pf", True, "the thesis's particle filter: action particles on the model surface",
+                {"prior": "thesis"}),
+    TrackerInfo("lm-thesis", "lm", True, "the thesis's lm: the decided action's prior, fused only while an action is "
+                                         "decided", {"prior": "thesis"}),
+    TrackerInfo("lm-angles", "lm", True, "lm filtering the angles alone (pooled prior, the fit's global pose)",
+                {"global_motion": "fit", "regime": "pooled"}),
+    TrackerInfo("lm-angles+pose", "lm", True, "lm-angles and the global pose's random walk", {"regime": "pooled"}),
+    TrackerInfo("lm-angles+action", "lm", True, "lm-angles and the regime refined by the switching posterior",
+                {"global_motion": "fit"}),
+)}
+"""Tracker name -> its description: every tracker ``replay run --tracker`` takes, one line each."""
 MAIN_TRACKERS = ("pf", "lm", "pf-free", "lm-free")
 """The four trackers a sweep runs unless told otherwise."""
-TRACKERS = (*MAIN_TRACKERS, *VARIANTS)
+TRACKERS = tuple(DESCRIPTIONS)
 """Tracker names, as ``replay run --tracker`` takes them."""
-DEFAULT_PARTICLES = 1000
+VARIANTS: dict[str, tuple[str, dict[str, object]]] = {
+    name: (info.family, dict(info.overrides)) for name, info in DESCRIPTIONS.items() if name not in MAIN_TRACKERS}
+"""Variant name -> (base tracker, settings that differ from its defaults); read from ``DESCRIPTIONS``."""
+DEFAULT_PARTICLES = PFSettings().n_particles
+
+
+def describe(name: str) -> TrackerInfo:
+    """The description of tracker ``name``; ``ValueError`` naming the known trackers for an unknown one."""
+    try:
+        return DESCRIPTIONS[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown tracker {name!r} (one of {', '.join(TRACKERS)})") from None
 
 
 def uses_priors(name: str) -> bool:
-    """Whether tracker ``name`` needs action priors."""
-    _check_name(name)
-    return not name.endswith("-free")
-
-
-def _check_name(name: str) -> None:
-    if name not in TRACKERS:
-        raise ValueError(f"unknown tracker {name!r} (one of {', '.join(TRACKERS)})")
+    """Whether tracker ``name`` needs action priors (``describe(name).uses_priors``)."""
+    return describe(name).uses_priors
 
 
 def make_tracker(
@@ -60,30 +135,34 @@ def make_tracker(
     n_particles: int = DEFAULT_PARTICLES,
     switching: SwitchingSettings | None = None,
     pose_prior: PosePrior | None = None,
+    **overrides: Any,
 ) -> Tracker:
-    """A tracker ready to ``start``.
+    """A tracker ready to ``start``, built from its description (``describe(name)``).
 
     Parameters
     ----------
     name : str
         One of ``TRACKERS``: ``pf`` / ``lm`` (particle filter / Levenberg-Marquardt with action
-        priors) or ``pf-free`` / ``lm-free`` (free motion only); docs/TRACKERS.md.
+        priors) or ``pf-free`` / ``lm-free`` (free motion only), or a variant; docs/TRACKERS.md.
     camera : Camera
         The recording's pinhole camera.
     shape : HandShape
         The hand's bone lengths.
     models : mapping of str to MotionModel, optional
         The action priors' motion models (``Priors.models()``); required exactly when
-        ``uses_priors(name)``.
+        ``describe(name).uses_priors``.
     rng : numpy.random.Generator
         The tracker's random stream (``replay.runner.rngs(seed)[0]`` in a run).
     n_particles : int
         Particles of the pf trackers.
     switching : SwitchingSettings, optional
-        The model-switching criterion's settings (default: its defaults).
+        The model-switching criterion's settings (default: its family's).
     pose_prior : PosePrior, optional
         The learnt pose prior (``Priors.pose_prior()``) that ``pf`` and ``lm`` filter their
-        estimate under; required by the trackers with priors except ``pf-thesis`` and ``lm-thesis``.
+        estimate under; required where ``describe(name).needs_pose_prior``.
+    **overrides
+        Settings of the family (``tracker_settings.PFSettings`` / ``LMSettings``) that differ from
+        what the tracker name stands for.
 
     Returns
     -------
@@ -95,20 +174,21 @@ def make_tracker(
     ------
     ValueError
         For an unknown name, or priors missing for a tracker that needs them.
+    TypeError
+        For an override that is no setting of the tracker's family.
     """
-    _check_name(name)
-    if uses_priors(name) and not models:
+    info = describe(name)
+    if info.uses_priors and not models:
         raise ValueError(f"tracker {name!r} needs action priors")
-    if not uses_priors(name):
+    if not info.uses_priors:
         models = None
         pose_prior = None
-    base, options = VARIANTS.get(name, (name, {}))
-    if base.startswith("pf"):
-        from handreplay.tracking.particle_filter import ParticleFilter
+    if info.has_particles:
+        from handreplay.tracking.particle_filter import ParticleFilter  # loads scipy: only when a tracker is built
 
-        return ParticleFilter(camera, shape, models, rng, name=name, n_particles=n_particles, switching=switching,
-                              pose_prior=pose_prior, **options)  # type: ignore[arg-type]
+        return ParticleFilter(camera, shape, models, rng, name=name, pose_prior=pose_prior,
+                              settings=info.settings(**overrides), n_particles=n_particles, switching=switching)
     from handreplay.tracking.lm_tracker import LMTracker
 
-    return LMTracker(camera, shape, models, name=name, switching=switching, pose_prior=pose_prior,
-                     **options)  # type: ignore[arg-type]
+    return LMTracker(camera, shape, models, name=name, pose_prior=pose_prior, settings=info.settings(**overrides),
+                     switching=switching)

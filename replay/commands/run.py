@@ -10,7 +10,7 @@ from handreplay.common.progress import progress
 from handreplay.formats.bundled import DEFAULT_PRIORS, DEFAULT_SHAPE_MODEL, DEMO_RECORDING
 from handreplay.replay.pipeline import KEPT_PARTICLES, KEPT_PER_MODEL, Prepared, RunSpec, execute, prepare
 from handreplay.replay.runner import Summary
-from handreplay.tracking.registry import DEFAULT_PARTICLES, TRACKERS
+from handreplay.tracking.registry import DEFAULT_PARTICLES, DESCRIPTIONS, TRACKERS
 from handreplay.tracking.supervisor import SHAPE_SOURCES
 
 
@@ -28,7 +28,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("recording", type=Path, nargs="?", help=f"input recording (.mcap; default: the bundled "
                    f"{DEMO_RECORDING}, installed with the package)")
-    p.add_argument("--tracker", choices=TRACKERS, default="pf", help="tracker (default: pf)")
+    p.add_argument("--tracker", choices=TRACKERS, default="pf", metavar="NAME",
+                   help="tracker (default: pf): " + "; ".join(f"{name}: {info.description}"
+                                                              for name, info in DESCRIPTIONS.items()))
     p.add_argument("--priors", type=Path, help=f"action priors (.npz) for pf and lm (default: the bundled "
                    f"{DEFAULT_PRIORS}, trained on the bundled synthetic recordings)")
     p.add_argument("--shape", choices=SHAPE_SOURCES,

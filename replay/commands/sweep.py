@@ -12,7 +12,7 @@ from handreplay.replay.evaluate import COLUMN_LABELS, TABLE_COLUMNS, aggregate, 
 from handreplay.replay.pipeline import BUNDLED_DEMO, BUNDLED_PRIORS, expand_mcaps
 from handreplay.replay.smoothing_sink import parse_smooth
 from handreplay.replay.sweep import grid, sweep_with_bar
-from handreplay.tracking.registry import DEFAULT_PARTICLES, MAIN_TRACKERS, TRACKERS, uses_priors
+from handreplay.tracking.registry import DEFAULT_PARTICLES, MAIN_TRACKERS, TRACKERS, describe
 from handreplay.tracking.supervisor import SHAPE_SOURCES
 
 
@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     jobs = [job for shape in (args.shape or [None])
             for job in grid(recordings, trackers, occlusions, seeds, priors=priors,
                             particles=args.particles, frames=args.frames, shape=shape, recovery=not args.no_recovery)]
-    smoothable = [t for t in trackers if uses_priors(t) and not t.endswith("-thesis")]
+    smoothable = [t for t in trackers if describe(t).can_smooth]
     for smooth in args.smooth or []:
         parse_smooth(smooth)  # a bad spec is one line before any run
         jobs += [job for shape in (args.shape or [None])
