@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -227,7 +227,7 @@ def recovery_message(recovery: Recovery, frame: int, ts: int) -> pb.TrackRecover
 @contextmanager
 def open_run(path: str | os.PathLike[str], *, lineage: Mapping[str, Any], camera: Camera, model_names: tuple[str, ...],
              particles: bool, fits: bool, timings: bool = True, overwrite: bool = False,
-             inputs: tuple[str | os.PathLike[str], ...] = (), chunk_size: int = DEFAULT_CHUNK_SIZE,
+             inputs: Sequence[str | os.PathLike[str]] = (), chunk_size: int = DEFAULT_CHUNK_SIZE,
              views: bool = True, group: OutputGroup | None = None, smoothed: bool = False) -> Iterator[RunWriter]:
     """A ``RunWriter`` on a temporary file that becomes ``path`` when the block ends without error.
 
@@ -342,9 +342,10 @@ def _check_fields(record: Any, fields: dict[str, tuple[type, ...]], what: str, p
         value = record.get(name)
         if not isinstance(value, types) or (isinstance(value, bool) and bool not in types):
             raise bad(name, value)
-        for key, key_types in _NESTED.get(name, {}).items() if isinstance(value, dict) else ():
-            if not isinstance(value.get(key), key_types):
-                raise bad(f"{name}.{key}", value.get(key))
+        if isinstance(value, dict):
+            for key, key_types in _NESTED.get(name, {}).items():
+                if not isinstance(value.get(key), key_types):
+                    raise bad(f"{name}.{key}", value.get(key))
     if what == "lineage" and not (len(record["frames"]) == 2 and all(isinstance(f, int) for f in record["frames"])):
         raise bad("frames", record["frames"])
     if what == "summary" and not all(isinstance(k, str) and isinstance(v, _NUMBER)

@@ -46,8 +46,7 @@ from handreplay.tracking.hand_model import HandShape, default_shape
 from handreplay.tracking.occlusion import parse_occlusion
 from handreplay.tracking.registry import DEFAULT_PARTICLES, describe, make_tracker
 from handreplay.tracking.shape_model import ShapeModel
-from handreplay.tracking.supervisor import SHAPE_SOURCES, supervise
-from handreplay.tracking.tracker import Tracker
+from handreplay.tracking.supervisor import SHAPE_SOURCES, Supervisor, supervise
 
 BUNDLED_PRIORS = bundled_file(DEFAULT_PRIORS)
 """Priors trained on the bundled synthetic recordings (package data; None where this install lacks them)."""
@@ -176,7 +175,8 @@ class Prepared:
     spec: RunSpec
     reader: RecordingReader
     priors_path: Path | None
-    tracker: Tracker
+    tracker: Supervisor
+    """The tracker as a run drives it: shape estimation and lost-track recovery around ``make_tracker``'s."""
     mask: np.ndarray
     """(n_frames, 21) bool: keypoints the occlusion spec hides."""
     frame_range: tuple[int, int]
@@ -280,7 +280,7 @@ def _check_spec(spec: RunSpec) -> None:
 def _run_file(spec: RunSpec, run_id_: str | None) -> Path:
     if spec.runs_dir is not None:
         return spec.runs_dir / f"{run_id_}.mcap"
-    out = spec.out or Path(f"{spec.recording.stem}-{spec.tracker}.run.mcap")
+    out = spec.out or Path(f"{recording_of(spec).stem}-{spec.tracker}.run.mcap")
     if out.suffix != ".mcap":
         raise InputError("the run file must end in .mcap", out)
     return out
@@ -378,7 +378,8 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeMo
     InputError
         For anything wrong with the spec, the recording, the priors or the outputs (one line).
     """
-    spec = replace(spec, recording=recording_of(spec))
+    recording = recording_of(spec)
+    spec = replace(spec, recording=recording)
     _check_spec(spec)
     try:
         occlusion = parse_occlusion(spec.occlusion)
@@ -387,24 +388,24 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeMo
     notes: list[str] = []
     priors_path = priors_path_of(spec, notes)
     # Inputs are never outputs, whatever force says: the recording, the priors and the shape model in use.
-    inputs = [spec.recording] + ([priors_path] if priors_path else []) + ([spec.shape_model] if spec.shape_model else [])
+    inputs = [recording] + ([priors_path] if priors_path else []) + ([spec.shape_model] if spec.shape_model else [])
     if spec.runs_dir is None:  # known before reading anything: refuse a bad output first
         out = _run_file(spec, None)
         rrd = _rrd_file(spec, out)
         _check_outputs(spec, out, rrd, inputs)
     if priors_path is not None and priors is None:
         priors = load_priors(priors_path)
-    reader, digest = open_checked(spec.recording)
+    reader, digest = open_checked(recording)
     try:
-        frame_range = parse_frame_range(spec.frames, reader.n_frames, spec.recording)
+        frame_range = parse_frame_range(spec.frames, reader.n_frames, recording)
         tracker_rng, occlusion_rng = rngs(spec.seed)
         models = priors.models() if priors_path is not None and priors is not None else None
         pose_prior = priors.pose_prior() if priors_path is not None and priors is not None else None
         shape = shape_of(spec, reader, shape_model)
         try:
-            tracker = make_tracker(spec.tracker, reader.camera, shape.initial, models, tracker_rng,
-                                   n_particles=spec.particles, pose_prior=pose_prior)
-            tracker = supervise(tracker, source=shape.source, model=shape.model, hand_length=spec.hand_length,
+            inner = make_tracker(spec.tracker, reader.camera, shape.initial, models, tracker_rng,
+                                 n_particles=spec.particles, pose_prior=pose_prior)
+            tracker = supervise(inner, source=shape.source, model=shape.model, hand_length=spec.hand_length,
                                 recovery=spec.recovery, finger_prior=shape.finger_prior)
         except ValueError as error:
             raise InputError(str(error)) from None

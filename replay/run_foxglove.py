@@ -22,6 +22,7 @@ Every stamp is the frame's log time (``log_ns``): the recording's time, or
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from foxglove_schemas_protobuf.Color_pb2 import Color
@@ -80,10 +81,9 @@ def scene_update(result: FrameResult, ns: int, shape: HandShape | None, particle
     update = SceneUpdate()
     frame = result.frame
 
-    def entity(name: str) -> object:
-        e = update.entities.add(timestamp=stamp(ns), frame_id=S.CAMERA_FRAME_ID, id=name)
+    def entity(name: str) -> Any:  # a SceneEntity (protobuf's generated classes carry no type information)
         # Replaced every frame; a lifetime would make Foxglove drop it between frames when paused.
-        return e
+        return update.entities.add(timestamp=stamp(ns), frame_id=S.CAMERA_FRAME_ID, id=name)
 
     entity("estimate").lines.append(_skeleton(result.estimate.joints, colors.ESTIMATE))
     if frame.joints is not None:
@@ -100,7 +100,7 @@ def scene_update(result: FrameResult, ns: int, shape: HandShape | None, particle
     return update
 
 
-def _points(uv: np.ndarray, kind: int, rgb: Sequence[int], thickness: float, ns: int) -> PointsAnnotation:
+def _points(uv: np.ndarray, kind: Any, rgb: Sequence[int], thickness: float, ns: int) -> PointsAnnotation:
     # Foxglove puts the origin at the top-left corner of the top-left pixel, OpenCV at its centre.
     return PointsAnnotation(timestamp=stamp(ns), type=kind, outline_color=_color(rgb), thickness=thickness,
                             points=[Point2(x=u, y=v) for u, v in (np.asarray(uv, dtype=float) + 0.5).tolist()])

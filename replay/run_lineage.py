@@ -86,8 +86,10 @@ def run_lineage(spec: RunSpec, reader: RecordingReader, digest: str, priors_path
     smooth : SmoothSpec, optional
         The smoothing, for a smoothed run (``replay run --smooth``).
     """
+    assert spec.recording is not None  # prepare() puts the bundled demo where none was given
     claim, matches = check_membership(spec.recording, digest)
     if not matches:
+        assert claim is not None  # only a recording that claims a version can differ from it
         notes.append(f"warning: {spec.recording} has changed since dataset version "
                      f"{claim['version'][:12]} of {claim['root']} (sha256 {digest[:12]}, the version holds "
                      f"{claim['sha256_expected'][:12]}); run `recorder dataset status --root {claim['root']}`")

@@ -104,7 +104,8 @@ class Summary:
             "mean_error_mm": self._mean("error_mm"),
             "mean_wrist_aligned_error_mm": self._mean("aligned_mm"),
             "mean_pixel_error": self._mean("pixels"),
-            "shape": {"source": self.shape_source, "hand_length_mm": finite_or_none(self.hand_length_mm),
+            "shape": {"source": self.shape_source, "hand_length_mm": finite_or_none(self.hand_length_mm)
+                                                        if self.hand_length_mm is not None else None,
                       "updates": self.shape_updates} if self.shape_source is not None else None,
             "recoveries": self.recoveries,
         }

@@ -85,7 +85,7 @@ class _Tracer:
             raise InputError(f"the {S.METADATA_RUN} metadata's lineage is not valid JSON ({error})", path) from None
         if not isinstance(lineage, dict):
             raise InputError(f"the {S.METADATA_RUN} metadata's lineage is not a JSON object", path)
-        source = lineage.get("input") if isinstance(lineage.get("input"), dict) else {}
+        source: dict[str, Any] = lineage["input"] if isinstance(lineage.get("input"), dict) else {}
         priors = lineage.get("priors") if isinstance(lineage.get("priors"), dict) else None
         dataset = source.get("dataset") if isinstance(source.get("dataset"), dict) else None
         if dataset and isinstance(dataset.get("root"), str):

@@ -30,7 +30,7 @@ from handreplay.tracking.hand_model import HandShape
 from handreplay.tracking.motion_model import MotionModel
 from handreplay.tracking.pose_prior import PosePrior
 from handreplay.tracking.switching import SwitchingSettings
-from handreplay.tracking.tracker import Tracker
+from handreplay.tracking.tracker import RelocatableTracker
 from handreplay.tracking.tracker_settings import LMSettings, PFSettings
 
 FAMILIES: dict[str, type] = {"pf": PFSettings, "lm": LMSettings}
@@ -136,7 +136,7 @@ def make_tracker(
     switching: SwitchingSettings | None = None,
     pose_prior: PosePrior | None = None,
     **overrides: Any,
-) -> Tracker:
+) -> RelocatableTracker:
     """A tracker ready to ``start``, built from its description (``describe(name)``).
 
     Parameters
@@ -186,9 +186,13 @@ def make_tracker(
     if info.has_particles:
         from handreplay.tracking.particle_filter import ParticleFilter  # loads scipy: only when a tracker is built
 
+        pf_settings = info.settings(**overrides)
+        assert isinstance(pf_settings, PFSettings)
         return ParticleFilter(camera, shape, models, rng, name=name, pose_prior=pose_prior,
-                              settings=info.settings(**overrides), n_particles=n_particles, switching=switching)
+                              settings=pf_settings, n_particles=n_particles, switching=switching)
     from handreplay.tracking.lm_tracker import LMTracker
 
-    return LMTracker(camera, shape, models, name=name, pose_prior=pose_prior, settings=info.settings(**overrides),
+    lm_settings = info.settings(**overrides)
+    assert isinstance(lm_settings, LMSettings)
+    return LMTracker(camera, shape, models, name=name, pose_prior=pose_prior, settings=lm_settings,
                      switching=switching)

@@ -24,7 +24,7 @@ from __future__ import annotations
 import numbers
 from collections.abc import Mapping, Sequence
 from dataclasses import Field, asdict, dataclass, field, fields, replace
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -32,6 +32,9 @@ from handreplay.tracking.keypoint_fit import DEFAULT_SIGMA_PX
 from handreplay.tracking.pose_prior import MOTIONS
 from handreplay.tracking.prior_fusion import REGIMES
 from handreplay.tracking.switching import SwitchingSettings
+
+_S = TypeVar("_S", "LMSettings", "PFSettings")
+"""A tracker family's settings class."""
 
 PRIORS = ("filter", "thesis")
 """``prior``: the learnt pose prior's filter on every frame, or the thesis's fusion while an action is decided."""
@@ -239,7 +242,7 @@ class PFSettings:
             raise ValueError(f"entry_phase must be in [0, 1), got {self.entry_phase!r}")
 
 
-def configured(settings_type: type, settings: Any, overrides: Mapping[str, Any]) -> Any:
+def configured(settings_type: type[_S], settings: _S | None, overrides: Mapping[str, Any]) -> _S:
     """``settings`` (default: ``settings_type()``) with ``overrides``; an override of None keeps the
     setting as it is (callers pass ``switching=None`` for the default). ``TypeError`` for an unknown name."""
     given = {key: value for key, value in overrides.items() if value is not None}

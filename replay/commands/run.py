@@ -95,6 +95,7 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
 def run(args: argparse.Namespace) -> int:
     prepared = prepare(spec_from_args(args))
     spec = prepared.spec
+    assert spec.recording is not None  # prepare() names the recording it replays
     _print_notes(prepared.notes)
     before = len(prepared.notes)
     with progress(prepared.frame_range[1] - prepared.frame_range[0], f"{spec.tracker} {spec.recording.name}",
@@ -113,6 +114,7 @@ def _print_notes(notes: list[str]) -> None:
 def _print_summary(summary: Summary, prepared: Prepared) -> None:
     s = summary.to_dict()
     spec, out, rrd = prepared.spec, prepared.out, prepared.rrd
+    assert spec.recording is not None
     fps = f"{s['tracking_fps']:.0f}" if s["tracking_fps"] else "-"
     wall = f"{s['wall_fps']:.0f}" if s["wall_fps"] else "-"
     print(f"{spec.tracker} on {spec.recording.name}: {s['frames']} frames, {fps} frames/s tracking, "
