@@ -54,19 +54,19 @@ import hashlib
 import json
 import os
 import re
-import sys
 import time
 from collections.abc import Callable, Iterable, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Self
+from typing import Any
 
 from handreplay.common.atomic import TEMP_PATTERN, write_errors, write_file
 from handreplay.common.errors import InputError
 from handreplay.common.hashing import HASH_BLOCK, sha256_file
 from handreplay.common.inputs import open_input
+from handreplay.common.progress import progress as progress_display
 
 STORE = ".handreplay"
 VERSION_FORMAT = "handreplay.dataset.version"
@@ -697,23 +697,9 @@ def _map_threads(func: Callable[[str], Any], items: list[str], jobs: int | None)
         pool.shutdown(wait=True)
 
 
-class _NoBar:
-    def update(self, n: int) -> None:
-        pass
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        pass
-
-
 def _progress_bar(total: int, desc: str, enabled: bool) -> Any:
-    if not enabled or total == 0:
-        return _NoBar()
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit="B", unit_scale=True, file=sys.stderr, leave=False, disable=None)
+    """Bytes hashed, on stderr (``common.progress``); nothing where not ``enabled`` or nothing is to be read."""
+    return progress_display(total, desc, "B", unit_scale=True, show=enabled and total > 0)
 
 
 # --- lineage API -----------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""The run API: what ``replay run``, ``replay sweep``, ``replay experiments`` and the benchmarks call.
+"""The run API: what ``replay run``, ``replay sweep``, ``experiments/report.py`` and the benchmarks call.
 
 A run is described by a frozen :class:`RunSpec` (the recording, the tracker and its
 settings, the priors, the occlusion, the seed, the frames and the outputs). ``prepare(spec)``

@@ -27,7 +27,7 @@ Entities, added to the recording's own (``replay.rerun_recording``):
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -542,12 +542,13 @@ class _BlockLogger:
 
 
 def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str], *, recordings_dir: Path | None = None,
-                  overwrite: bool = False) -> int:
+                  overwrite: bool = False, progress: Callable[[int], None] | None = None) -> int:
     """Render a finished run file to an .rrd, without rerunning the tracker; returns the frames logged.
 
     The recording comes from the run's lineage (its sha256 checked; ``recordings_dir`` is searched first
     by file name). The log is what ``replay run`` wrote beside the run file: the same entities, values,
-    recording id and blueprint (with the particle clouds only where the run file kept them)."""
+    recording id and blueprint (with the particle clouds only where the run file kept them).
+    ``progress`` is called with 1 after each frame (e.g. a progress bar's ``update``)."""
     run_path = Path(run_path)
     run = read_run(run_path)
     recording_path = locate_recording(run, recordings_dir)
@@ -573,6 +574,8 @@ def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str],
                 logger.add(frame_result(frame, step.estimate, step.hidden, occluded, step.compute_seconds,
                                         reader.camera.project))
                 count += 1
+                if progress is not None:
+                    progress(1)
             logger.close()
             stream.flush()
             stream.disconnect()

@@ -103,5 +103,19 @@ def test_wheel_carries_the_package_data_and_license(tmp_path: Path) -> None:
                    "handreplay/schemas/proto/handreplay/v1/handreplay.proto"):
         assert needed in names
     assert any(n.endswith(".dist-info/licenses/LICENSE") or n.endswith(".dist-info/LICENSE") for n in names)
-    # Nothing of the checkout beyond the package: no tests, benchmarks or training recordings.
-    assert not any(n.startswith(("tests/", "benchmarks/", "handreplay/recordings/train/")) for n in names)
+    # Nothing of the checkout beyond the package: no tests, benchmarks, training recordings, nor this
+    # repository's report (experiments/: docs/RESULTS.md's tables, targets and layout).
+    assert not any(n.startswith(("tests/", "benchmarks/", "experiments/", "handreplay/experiments/",
+                                 "handreplay/recordings/train/")) for n in names)
+    assert not any(n.endswith(("/experiments.py", "/report.py", "/results_markdown.py", "/experiment_grid.py",
+                               "/experiment_data.py")) for n in names)
+
+
+def test_the_repository_report_is_no_package() -> None:
+    """experiments/ (``python experiments/report.py``) is research tooling of this checkout: no package lists it
+    and ``handreplay/`` links no folder to it, so neither a wheel nor an editable install carries it."""
+    packages = _pyproject()["tool"]["setuptools"]["packages"]
+    assert not any("experiments" in p for p in packages)
+    assert not (ROOT / "handreplay" / "experiments").exists()
+    assert not (ROOT / "replay" / "experiments.py").exists()
+    assert (ROOT / "experiments" / "report.py").is_file() and not (ROOT / "experiments" / "__init__.py").exists()

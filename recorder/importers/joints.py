@@ -371,18 +371,16 @@ def import_archive(
     *,
     force: bool = False,
     jobs: int = 1,
-    progress: bool | None = None,
+    progress: bool = True,
     on_done: Callable[[int], None] | None = None,
 ) -> common.Summary:
     """Import ``seqs`` into ``out_dir``; checks everything (inputs, existing outputs) before writing.
 
     ``jobs`` > 1 imports sequences in that many processes; the output is the same
-    (every sequence depends only on its own data and seed). ``progress``: a tqdm bar on
-    stderr (True), none (False), or (None) a bar on a terminal and a line every 30 s elsewhere.
+    (every sequence depends only on its own data and seed). ``progress``: show it on stderr
+    (``common.progress``: a bar on a terminal, a line every 30 s elsewhere) or not.
     """
-    from tqdm import tqdm
-
-    from handreplay.common.progress import progress as line_progress
+    from handreplay.common.progress import progress as progress_display
 
     out_dir = Path(out_dir)
     check_options(options)
@@ -406,9 +404,7 @@ def import_archive(
     summary = common.Summary()
     tasks = [(s, str(p), force) for s, p in zip(seqs, outputs)]
     _WORKER.update(archive=archive, options=options)
-    # Default (None): a bar on a terminal, a line every 30 s elsewhere (common.progress: a long import in a log).
-    bar = line_progress(len(tasks), "import joints", "seq") if progress is None else \
-        tqdm(total=len(tasks), unit="seq", desc="import joints", disable=not progress)
+    bar = progress_display(len(tasks), "import joints", "seq", show=progress)
     try:
         if jobs > 1:
             with multiprocessing.get_context("fork").Pool(jobs) as pool:

@@ -28,10 +28,9 @@ video (``--fps`` overrides; folders default to 30).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -139,16 +138,6 @@ def image_files(folder: Path) -> list[Path]:
     return files
 
 
-def _counted(items: Iterable[Any], bar: Any) -> Iterator[Any]:
-    """``items``, one ``bar.update`` each; the bar closed at the end (or when the loop stops early)."""
-    try:
-        for item in items:
-            yield item
-            bar.update(1)
-    finally:
-        bar.close()
-
-
 def read_frames(path: str | Path) -> tuple[Iterator[tuple[str, np.ndarray]], int, float | None]:
     """BGR frames of a video file or image folder: (iterator of (name, image), count, fps or None)."""
     import cv2
@@ -194,13 +183,16 @@ def video_recording(
     detector: Detector,
     options: VideoImportOptions,
     *,
-    progress: bool | None = None,
+    progress: bool = True,
 ) -> Recording:
-    """Run ``detector`` on every frame of ``path`` and build the recording (module docstring)."""
-    import cv2
-    from tqdm import tqdm
+    """Run ``detector`` on every frame of ``path`` and build the recording (module docstring).
 
-    from handreplay.common.progress import progress as line_progress
+    ``progress``: show it on stderr (``common.progress``: a bar on a terminal, a line every 30 s elsewhere) or not.
+    """
+    import cv2
+
+    from handreplay.common.progress import counted
+    from handreplay.common.progress import progress as progress_display
 
     if options.hand not in ("any", "right", "left"):
         raise InputError(f"--hand must be any, right or left, got {options.hand!r}")
@@ -213,10 +205,8 @@ def video_recording(
     common.check_fps(fps, "--fps" if options.fps else f"the frame rate of {Path(path).name} (give --fps)")
     keypoints, images, found = [], [], 0
     size: tuple[int, int] | None = None
-    # Default (None): a bar on a terminal, a line every 30 s elsewhere (common.progress).
-    bar = line_progress(count or None, "detect", "frame") if progress is None else \
-        tqdm(total=count or None, unit="frame", desc="detect", disable=not progress)
-    for name, bgr in _counted(frames, bar):
+    bar = progress_display(count or None, "detect", "frame", show=progress)
+    for name, bgr in counted(frames, bar):
         h, w = bgr.shape[:2]
         if size is None:
             size = (w, h)

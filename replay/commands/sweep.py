@@ -24,7 +24,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "`replay run --no-rrd --no-particles` would, into OUT/runs/<run_id>.mcap (a run whose file exists with "
         "the same run id and code version is reused, so an interrupted sweep resumes), then evaluate them all "
         "like `replay eval` and write OUT/summary.md, summary.csv, runs.csv and PNG plots.",
-        epilog="For the experiments of docs/RESULTS.md use `replay experiments experiments/results.toml`.",
+        epilog="The experiments of docs/RESULTS.md: `python experiments/report.py experiments/results.toml` in a checkout.",
     )
     p.add_argument("recordings", nargs="*", type=Path, metavar="RECORDING",
                    help="recordings (.mcap) or folders of them (default: the bundled demo recording)")

@@ -6,10 +6,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from tqdm import tqdm
-
 from handreplay.common.atomic import check_output
 from handreplay.common.errors import InputError
+from handreplay.common.progress import progress
 from handreplay.common.provenance import code_version
 from handreplay.formats.shape_file import load_shape_model, save_shape_model, summary_lines
 from handreplay.replay.pipeline import expand_mcaps
@@ -61,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     paths = expand_mcaps(args.recordings)
     check_output(args.out, overwrite=args.force, what="shape-model file", inputs=paths)
     notes: list[str] = []
-    with tqdm(total=len(paths), desc="reading", unit="file", file=sys.stderr, leave=False, disable=None) as bar:
+    with progress(len(paths), "reading", "file") as bar:
         sources = read_shape_sources(paths, notes, progress=bar.update)
     for note in notes:
         print(f"replay train-shape: {note}", file=sys.stderr)

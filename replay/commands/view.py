@@ -7,8 +7,9 @@ from pathlib import Path
 
 from handreplay.common.atomic import check_output
 from handreplay.common.errors import InputError
+from handreplay.common.progress import counted, progress
 from handreplay.formats.recording_io import RecordingReader
-from handreplay.formats.run_file import is_run_file
+from handreplay.formats.run_file import is_run_file, read_lineage
 from handreplay.replay.rerun_recording import write_rrd
 from handreplay.replay.rerun_run import write_run_rrd
 
@@ -37,13 +38,17 @@ def run(args: argparse.Namespace) -> int:
     if out.suffix != ".rrd":
         raise InputError("the Rerun file must end in .rrd", out)
     if is_run_file(args.recording):
-        count = write_run_rrd(args.recording, out, recordings_dir=args.recordings, overwrite=args.force)
+        first, stop = read_lineage(args.recording)["frames"]
+        with progress(stop - first, f"view {args.recording.name}", "frame") as bar:
+            count = write_run_rrd(args.recording, out, recordings_dir=args.recordings, overwrite=args.force,
+                                  progress=bar.update)
         print(f"wrote {out} ({count} frames of the run); open it with: rerun {out}")
         return 0
     with RecordingReader(args.recording, sha256=True) as reader:
         # The recording id is a digest of the input, so the same file always maps to the same recording.
         recording_id = str(reader.sha256)[:32]
-        count = write_rrd(out, recording_id, reader.camera, reader.frames(), image_format=reader.image_format,
-                          overwrite=args.force, inputs=[args.recording])
+        with progress(reader.n_frames, f"view {args.recording.name}", "frame") as bar:
+            count = write_rrd(out, recording_id, reader.camera, counted(reader.frames(), bar),
+                              image_format=reader.image_format, overwrite=args.force, inputs=[args.recording])
     print(f"wrote {out} ({count} frames); open it with: rerun {out}")
     return 0

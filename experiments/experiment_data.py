@@ -1,0 +1,169 @@
+"""The data an experiment runs on: real data sets imported and priors trained into a cache folder.
+
+DexYCB and STB are imported from the data folder (``$HANDREPLAY_DATA``, by default ``shared/data``
+beside the checkout) into the cache, and each DexYCB experiment's priors trained on its training
+subjects; every step is skipped when its output exists from the same inputs, so a second
+``experiments/report.py`` only sweeps.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shlex
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from experiment_grid import Experiment, first_of_each_pair
+
+from handreplay.common.errors import InputError
+from handreplay.common.hashing import sha256_file
+from handreplay.formats.priors_file import FORMAT_VERSION as PRIORS_FORMAT_VERSION
+from handreplay.replay.pipeline import TrainSpec, train
+
+ROOT = Path(__file__).resolve().parents[1]
+"""The checkout: the experiment file's ``recordings`` and ``priors`` paths are relative to it."""
+DEFAULT_DATA = ROOT.parent / "shared" / "data"
+"""Where CI keeps the real data beside the checkout (``$HANDREPLAY_DATA`` overrides)."""
+DEFAULT_CACHE = Path.home() / ".cache" / "handreplay" / "experiments"
+
+
+def prepare_experiment(spec: Mapping[str, Any], config: Mapping[str, Any], data: Path, cache: Path, *, jobs: int,
+            log: Callable[[str], None]) -> Experiment:
+    """The recordings and priors of one experiment (importing and training into ``cache`` if needed)."""
+    name = str(spec["name"])
+    exp = Experiment(name, str(spec.get("title", name)), str(spec.get("about", "")), [], None, spec.get("frames"),
+                   spec.get("plot_occlusion"), spec)
+    if "data" not in spec:
+        exp.recordings = [ROOT / p for p in spec["recordings"]]
+    else:
+        source = data / str(spec["data"])
+        if not source.is_dir():
+            exp.skipped = f"data not found at {source} (give --data or $HANDREPLAY_DATA)"
+            log(f"skipping {name}: {exp.skipped}")
+            return exp
+        exp.inputs.update({f"{spec['data']}/{p.name}": sha256_file(p) for p in sorted(source.iterdir())
+                           if p.suffix in (".npz", ".csv")})
+        if spec["data"].startswith("dexycb"):
+            _prepare_dexycb(exp, spec, source, cache, jobs, log)
+        else:
+            _prepare_stb(exp, spec, source, cache, log)
+    priors = spec.get("priors")
+    if isinstance(priors, str) and priors.startswith("@"):
+        exp.priors = _trained_priors_path(cache, spec_named(config, priors[1:]))
+        if not exp.priors.is_file():
+            exp.skipped = f"needs the priors of experiment {priors[1:]}, which were not trained"
+    elif priors:
+        exp.priors = ROOT / priors
+    if exp.priors is not None:
+        exp.inputs[f"priors {exp.priors.name}"] = sha256_file(exp.priors)
+    if exp.skipped is None:
+        limit = spec.get("max_sequences")
+        exp.recordings = exp.recordings[:limit] if limit else exp.recordings
+        for p in exp.recordings:
+            exp.inputs[p.name] = sha256_file(p)
+            exp.spans[p.name] = _span(p)
+    return exp
+
+
+def spec_named(config: Mapping[str, Any], name: str) -> Mapping[str, Any]:
+    for spec in config["experiment"]:
+        if spec["name"] == name:
+            return spec
+    raise InputError(f"no experiment named {name!r} (priors = '@{name}')")
+
+
+def _trained_priors_path(cache: Path, spec: Mapping[str, Any]) -> Path:
+    return cache / f"{spec['name']}-priors-{_digest(_train_argv_core(spec))}.npz"
+
+
+def _digest(value: Any) -> str:
+    return hashlib.sha256(json.dumps(value, sort_keys=True).encode()).hexdigest()[:10]
+
+
+def _train_argv_core(spec: Mapping[str, Any]) -> dict[str, Any]:
+    core = {k: spec.get(k) for k in ("data", "objects", "train_subjects", "noise_px", "train_per_pair")}
+    core["priors_format"] = PRIORS_FORMAT_VERSION  # a new format retrains
+    return core
+
+
+def _subjects(values: Sequence[str]) -> str:
+    return ",".join(str(int(v)) for v in values)
+
+
+def _import(argv: list[str], out: Path, marker: Path, log: Callable[[str], None],
+            action: Callable[[], None]) -> None:
+    """``action()`` (the import that ``recorder ARGV`` runs) unless ``marker`` says a finished import of the same
+    command is in ``out``; the marker then records ``argv``."""
+    if out.exists() and marker.is_file() and json.loads(marker.read_text()) == argv:
+        return
+    log(f"recorder {shlex.join(argv)}")
+    action()
+    marker.write_text(json.dumps(argv))
+
+
+def _import_joints(source: Path, out: Path, *, subjects: str, objects: str, noise_px: float, jobs: int,
+                   log: Callable[[str], None]) -> None:
+    """``recorder import joints SOURCE --subject S --object O --noise-px N --out OUT --force``, as a library call."""
+    from handreplay.recorder.importers import common, joints
+
+    archive = joints.load_archive(source)
+    seqs = joints.select(archive, subjects=common.parse_list([subjects]), objects=common.parse_list([objects]),
+                         sides=[], limit=None)
+    summary = joints.import_archive(archive, seqs, out, joints.JointsImportOptions(noise_px=noise_px), force=True,
+                                    jobs=jobs)
+    log(f"imported {sum(summary.sequences.values())} recordings ({sum(summary.frames.values())} frames) into {out}")
+
+
+def _import_stb(source: Path, out: Path, *, noise_px: float) -> None:
+    """``recorder import stb SOURCE --noise-px N --out OUT --force``, as a library call."""
+    from handreplay.formats.recording_io import write_recording
+    from handreplay.recorder.importers import stb
+
+    recording = stb.stb_recording(stb.load_stb(source), stb.StbImportOptions(noise_px=noise_px))
+    write_recording(out, recording, overwrite=True)
+
+
+def _prepare_dexycb(exp: Experiment, spec: Mapping[str, Any], source: Path, cache: Path, jobs: int,
+                    log: Callable[[str], None]) -> None:
+    objects = ",".join(spec["objects"])
+    noise = str(spec.get("noise_px", 0))
+    common = ["import", "joints", str(source), "--object", objects, "--noise-px", noise]
+    train_dir, test_dir = cache / f"{exp.name}-train", cache / f"{exp.name}-test"
+    for folder, subjects in ((train_dir, spec["train_subjects"]), (test_dir, spec["test_subjects"])):
+        folder.mkdir(parents=True, exist_ok=True)
+        _import([*common, "--subject", _subjects(subjects), "--out", str(folder)], folder, folder / ".imported.json",
+                log, lambda folder=folder, subjects=subjects: _import_joints(
+                    source, folder, subjects=_subjects(subjects), objects=objects, noise_px=float(noise), jobs=jobs,
+                    log=log))
+    priors = _trained_priors_path(cache, spec)
+    if not priors.is_file():
+        training = first_of_each_pair(sorted(train_dir.glob("*.mcap")), spec.get("train_per_pair"))
+        log(f"replay train ({len(training)} recordings of subjects {_subjects(spec['train_subjects'])}) -> {priors}")
+        trained = train(TrainSpec(tuple(training), priors, force=True))
+        for note in trained.notes:
+            log(note)
+    exp.priors = priors
+    exp.recordings = first_of_each_pair(sorted(test_dir.glob("*.mcap")), spec.get("test_per_pair"))
+
+
+def _span(path: Path) -> tuple[int, int]:
+    """(first frame with all 21 keypoints observed, frame count)."""
+    from handreplay.formats.recording_io import read_recording
+
+    keypoints = read_recording(path).keypoints
+    visible = (keypoints[:, :, 2] > 0).all(axis=1)
+    if not visible.any():
+        raise InputError("no frame shows all 21 keypoints", path)
+    return int(visible.argmax()), len(keypoints)
+
+
+def _prepare_stb(exp: Experiment, spec: Mapping[str, Any], source: Path, cache: Path,
+                 log: Callable[[str], None]) -> None:
+    out = cache / f"{exp.name}.mcap"
+    noise = str(spec.get("noise_px", 0))
+    argv = ["import", "stb", str(source), "--noise-px", noise, "--out", str(out)]
+    _import(argv, out, cache / f"{exp.name}.imported.json", log,
+            lambda: _import_stb(source, out, noise_px=float(noise)))
+    exp.recordings = [out]

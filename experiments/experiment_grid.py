@@ -1,0 +1,166 @@
+"""The experiment file (experiments/results.toml) read, and the runs it asks for planned.
+
+An experiment file names its trackers, occlusion specs, seeds and hand shapes once, and each
+``[[experiment]]`` its recordings (or a real data set to import) and priors; ``[ablation]`` and
+``[smoothing]`` add secondary grids on a subset of the recordings. This module turns that into
+``replay.sweep`` jobs and, once they have run, into the rows the report pools.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from handreplay.common.errors import InputError
+from handreplay.replay.evaluate import RunMetrics
+from handreplay.replay.sweep import Job, JobResult, grid
+from handreplay.tracking.registry import DEFAULT_PARTICLES, MAIN_TRACKERS
+from handreplay.tracking.supervisor import SHAPE_SOURCES
+
+
+@dataclass
+class Experiment:
+    """One experiment ready to sweep."""
+
+    name: str
+    title: str
+    about: str
+    recordings: list[Path]
+    priors: Path | None
+    frames: str | None
+    plot_occlusion: str | None
+    spec: Mapping[str, Any] = field(default_factory=dict)
+    inputs: dict[str, str] = field(default_factory=dict)
+    """What the experiment read: name -> sha256 (the data version)."""
+    skipped: str | None = None
+    spans: dict[str, tuple[int, int]] = field(default_factory=dict)
+    """Recording name -> (first frame showing the whole hand, frame count)."""
+
+    def shapes(self, config: Mapping[str, Any]) -> list[str]:
+        """The hand shapes this experiment runs (the experiment's ``shapes``, else the file's); the first is the
+        one its targets are judged on."""
+        return list(self.spec.get("shapes", config["shapes"]))
+
+    def frames_of(self, recording: Path) -> str | None:
+        """``--frames`` of one recording: the experiment's length of frames from the first whole-hand frame.
+
+        Trackers start from a visible hand; the experiment's ``frames`` ``A:B`` keeps B - A frames.
+        """
+        start, n = self.spans.get(recording.name, (0, 0))
+        if self.frames is None:
+            return f"{start}:" if start else None
+        a, _, b = self.frames.partition(":")
+        first = max(int(a or 0), start)
+        stop = min(first + int(b) - int(a or 0), n) if b else n
+        return f"{first}:{stop}"
+
+
+def load_config(path: Path, *, quick: bool = False) -> dict[str, Any]:
+    """The experiment file with defaults filled in (and its [quick] sizes applied when ``quick``)."""
+    try:
+        with open(path, "rb") as f:
+            config = tomllib.load(f)
+    except FileNotFoundError:
+        raise InputError("no such experiment file", path) from None
+    except tomllib.TOMLDecodeError as error:
+        raise InputError(f"not valid TOML ({error})", path) from None
+    config.setdefault("trackers", list(MAIN_TRACKERS))
+    config.setdefault("seeds", [0])
+    config.setdefault("particles", DEFAULT_PARTICLES)
+    config.setdefault("occlusions", ["none"])
+    config.setdefault("persistent", [])
+    config.setdefault("title", "Experiments")
+    config.setdefault("shapes", ["recording"])
+    for shapes in [config["shapes"], *(e["shapes"] for e in config.get("experiment", []) if "shapes" in e)]:
+        if not shapes or any(s not in SHAPE_SOURCES for s in shapes):
+            raise InputError(f"shapes must be a non-empty list of {', '.join(SHAPE_SOURCES)}, got {shapes!r}", path)
+    if not config.get("experiment"):
+        raise InputError("no [[experiment]] tables", path)
+    names = [e.get("name") for e in config["experiment"]]
+    if None in names or len(set(names)) != len(names):
+        raise InputError("every [[experiment]] needs a distinct name", path)
+    if quick:
+        q = config.get("quick", {})
+        for key in ("seeds", "occlusions", "persistent"):
+            if key in q:
+                config[key] = q[key]
+        for exp in config["experiment"]:
+            if "frames" in q:
+                exp["frames"] = f"0:{int(q['frames'])}"
+            if "sequences" in q:
+                exp["max_sequences"] = int(q["sequences"])
+            if "train_per_pair" in q:
+                exp["train_per_pair"] = int(q["train_per_pair"])
+    return config
+
+
+def pooled_rows(results: Sequence[JobResult]) -> list[RunMetrics]:
+    """The rows the report pools: every run's, and each smoothed run's smoothed row.
+
+    A smoothed run's filtered row is left out where the same run without smoothing is among
+    ``results``: the filter does not depend on the smoothing, so it is the same row, and keeping it
+    would weigh the smoothing grid's recordings twice (or five times) in every filtered figure.
+    """
+    plain = {(r.job.group, r.job.spec) for r in results if r.metrics is not None and r.job.spec.smooth is None}
+    rows = [r.metrics for r in results if r.metrics is not None
+            and (r.job.spec.smooth is None or (r.job.group, replace(r.job.spec, smooth=None)) not in plain)]
+    return rows + [r.smoothed for r in results if r.smoothed is not None]
+
+
+def subset(exp: Experiment, section: Mapping[str, Any]) -> list[Path]:
+    """The recordings a secondary grid (``[ablation]``, ``[smoothing]``) runs on: ``per_pair`` sequences of
+    each (subject, object) pair where given, else all of the experiment's."""
+    per_pair = section.get("per_pair")
+    return first_of_each_pair(exp.recordings, per_pair) if per_pair else list(exp.recordings)
+
+
+def experiment_jobs(exp: Experiment, config: Mapping[str, Any]) -> list[Job]:
+    """Every run of one experiment: the main grid for each hand shape (shapes after the first only under
+    ``secondary_shape_occlusions`` when given), then the ablation and the smoothing grids (first shape)."""
+    jobs: list[Job] = []
+    shapes = exp.shapes(config)
+    common = dict(priors=exp.priors, particles=config["particles"], group=exp.name)
+    for i, shape in enumerate(shapes):
+        occlusions = config["occlusions"] if i == 0 else config.get("secondary_shape_occlusions", config["occlusions"])
+        for recording in exp.recordings:
+            jobs += grid([recording], config["trackers"], occlusions, config["seeds"], frames=exp.frames_of(recording),
+                         shape=shape, **common)
+    if exp.spec.get("free_motion"):
+        return jobs
+    ablation, smoothing = config.get("ablation", {}), config.get("smoothing", {})
+    for recording in subset(exp, ablation) if ablation.get("trackers") else []:
+        jobs += grid([recording], ablation["trackers"], ablation.get("occlusions", config["occlusions"]),
+                     config["seeds"], frames=exp.frames_of(recording), shape=shapes[0], **common)
+    for recording in subset(exp, smoothing) if smoothing.get("smooth") else []:
+        for tracker, smooths in smoothing_plan(smoothing):
+            for smooth in smooths:
+                jobs += grid([recording], [tracker], smoothing.get("occlusions", config["occlusions"]),
+                             config["seeds"], frames=exp.frames_of(recording), shape=shapes[0], smooth=smooth,
+                             **common)
+    return jobs
+
+
+def smoothing_plan(smoothing: Mapping[str, Any]) -> list[tuple[str, list[str]]]:
+    """(tracker, smoothings) of the ``[smoothing]`` grid: ``smooth`` for every tracker of ``trackers``, or
+    per tracker where ``smooth`` is a table (``{lm = [...], pf = [...]}``)."""
+    smooth = smoothing.get("smooth", [])
+    if isinstance(smooth, Mapping):
+        return [(t, list(v)) for t, v in smooth.items()]
+    return [(t, list(smooth)) for t in smoothing.get("trackers", ["lm"])]
+
+
+def first_of_each_pair(paths: Sequence[Path], per_pair: int | None) -> list[Path]:
+    """The first ``per_pair`` recordings of each (subject, object), by name ``{subject}_{object}_{seq}.mcap``."""
+    if not per_pair:
+        return list(paths)
+    kept: list[Path] = []
+    count: dict[str, int] = {}
+    for p in sorted(paths):
+        pair = p.stem.rsplit("_", 1)[0]
+        count[pair] = count.get(pair, 0) + 1
+        if count[pair] <= per_pair:
+            kept.append(p)
+    return kept

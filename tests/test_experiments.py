@@ -1,0 +1,124 @@
+"""experiments/report.py, the repository's report (docs/RESULTS.md): the tables and figures it writes,
+the runs it plans, the rows it pools. Its code is not part of the package; it imports its siblings
+from its own folder, as `python experiments/report.py` does."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from test_eval import DEMO, fake  # noqa: F401 - the fixture that swaps in the fake tracker
+
+from handreplay.replay.sweep import Job, JobResult, grid
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "experiments"))
+import report  # noqa: E402 - from the folder just put on the path
+from experiment_grid import Experiment, experiment_jobs, pooled_rows  # noqa: E402
+
+
+def test_experiments_write_the_report_tables_and_figures(tmp_path: Path, fake: None) -> None:  # noqa: F811
+    toml = tmp_path / "e.toml"
+    toml.write_text(f"""
+title = "test"
+trackers = ["pf", "lm-free"]
+seeds = [0]
+occlusions = ["none", "drop=0.4", "fingers=0.6:10"]
+persistent = ["fingers=0.6:10"]
+
+[ablation]
+trackers = ["pf-free"]
+occlusions = ["none", "fingers=0.6:10"]
+
+[[experiment]]
+name = "synthetic"
+recordings = ["{DEMO.relative_to(ROOT)}"]
+priors = "recordings/priors.npz"
+frames = "0:20"
+recognition_target = 0.9
+plot_occlusion = "fingers=0.6:10"
+targets = [{{occlusion = "fingers=0.6:10", metric = "occ_wa_mpjpe_mm", kind = "reduction", pf = 0.35}}]
+
+[[experiment]]
+name = "real"
+data = "nowhere"
+""")
+    docs = tmp_path / "docs"
+    argv = [str(toml), "--cache", str(tmp_path / "cache"), "--docs", str(docs), "--jobs", "1",
+            "--data", str(tmp_path)]
+    assert report.main(argv) == 0
+    text = (docs / "RESULTS.md").read_text()
+    assert "## Figures against the target" in text
+    assert "| synthetic | `fingers=0.6:10`: occluded keypoints' WA error vs lm-free" in text
+    assert "### Ablation: synthetic" in text and "| pf-free |" in text and "| floor plus the TRUE hand rotation |" in text
+    assert "Not run: data not found" in text and "python experiments/report.py" in text
+    for name in ("results/synthetic_summary.csv", "results/synthetic_runs.csv",
+                 "figures/results_synthetic_error_vs_occlusion.png", "figures/results_synthetic_error_over_time.png",
+                 "figures/results_synthetic_confusion.png"):
+        assert (docs / name).is_file(), name
+    csv = (docs / "results" / "synthetic_runs.csv").read_bytes()
+    assert report.main(argv) == 0
+    assert (docs / "results" / "synthetic_runs.csv").read_bytes() == csv
+
+
+def test_experiments_with_two_hand_shapes_judge_the_first_and_compare_them(tmp_path: Path, fake: None) -> None:  # noqa: F811
+    toml = tmp_path / "e.toml"
+    toml.write_text(f"""
+title = "shapes"
+trackers = ["lm-free"]
+seeds = [0]
+occlusions = ["none"]
+shapes = ["estimate", "recording"]
+
+[[experiment]]
+name = "synthetic"
+recordings = ["{DEMO.relative_to(ROOT)}"]
+priors = "recordings/priors.npz"
+frames = "0:20"
+""")
+    docs = tmp_path / "docs"
+    argv = [str(toml), "--cache", str(tmp_path / "cache"), "--docs", str(docs), "--jobs", "1"]
+    assert report.main(argv) == 0
+    text = (docs / "RESULTS.md").read_text()
+    assert "## Hand shape estimated from the keypoints, and lost tracks" in text
+    assert "## Figures against the target, hand shape `recording`" in text  # the targets again, other shape
+    assert "| synthetic | lm-free |" in text
+    assert "| lm-free | estimate | none |" in text and "| lm-free | recording | none |" in text
+    runs = (docs / "results" / "synthetic_runs.csv").read_text().splitlines()
+    assert len(runs) == 1 + 2 and "shape" in runs[0].split(",")
+    toml.write_text(toml.read_text().replace('shapes = ["estimate", "recording"]', 'shapes = ["guess"]'))
+    assert report.main(argv) == 2
+
+
+def test_experiment_jobs_plan_the_main_ablation_and_smoothing_grids(tmp_path: Path) -> None:
+    recs = [tmp_path / f"subject-0{s}_{o}_{k:04d}.mcap" for s in (8, 9) for o in ("a", "b") for k in (1, 2)]
+    exp = Experiment("x", "x", "", recs, ROOT / "recordings" / "priors.npz", None, None, {})
+    config = {"trackers": ["lm", "lm-free"], "occlusions": ["none", "drop=0.4"], "seeds": [0, 1], "particles": 10,
+              "shapes": ["estimate", "recording"], "secondary_shape_occlusions": ["none"],
+              "ablation": {"trackers": ["lm-thesis"], "occlusions": ["drop=0.4"], "per_pair": 1},
+              "smoothing": {"smooth": {"lm": ["interval", "lag=5"], "pf": ["interval"]}, "occlusions": ["none"],
+                            "per_pair": 1}}
+    jobs = experiment_jobs(exp, config)
+    main = [j for j in jobs if j.spec.tracker in ("lm", "lm-free") and j.spec.smooth is None]
+    assert len(main) == 8 * (2 * 2 + 1 * 2) * 2  # recordings x (occlusions of the first shape + of the second) x trackers
+    assert {j.spec.occlusion for j in main if j.spec.shape == "recording"} == {"none"}
+    ablation = [j for j in jobs if j.spec.tracker == "lm-thesis"]
+    assert len(ablation) == 4 * 2 and {j.spec.recording.name[-9:] for j in ablation} == {"0001.mcap"}
+    smoothed = [j for j in jobs if j.spec.smooth is not None]
+    assert sorted({(j.spec.tracker, j.spec.smooth) for j in smoothed}) == [("lm", "interval"), ("lm", "lag=5"),
+                                                                         ("pf", "interval")]
+    assert len(smoothed) == 3 * 4 * 2 and all(j.spec.shape == "estimate" for j in smoothed)
+
+
+def test_a_smoothed_runs_filtered_row_is_pooled_once() -> None:
+    # The filter does not depend on the smoothing: a smoothed run's filtered row equals its unsmoothed twin's,
+    # and pooling both would weigh the smoothing grid's recordings twice in every filtered figure.
+    def result(smooth: str | None, seed: int, name: str) -> JobResult:
+        job = grid([DEMO], ["lm"], ["none"], [seed], frames="0:6", smooth=smooth, group="g")[0]
+        return JobResult(Job(job.spec, "g"), Path(name), True, f"{name}-filtered",  # type: ignore[arg-type]
+                         smoothed=f"{name}-smoothed" if smooth else None)  # type: ignore[arg-type]
+
+    results = [result(None, 0, "plain0"), result("interval", 0, "rts0"), result("lag=5", 0, "lag0"),
+               result("interval", 1, "rts1")]  # seed 1 has no unsmoothed twin: its filtered row stays
+    assert pooled_rows(results) == ["plain0-filtered", "rts1-filtered", "rts0-smoothed", "lag0-smoothed",
+                                    "rts1-smoothed"]
