@@ -179,7 +179,8 @@ class Report:
                         continue
                     c = change["change"]
                     ok = c <= -threshold if kind == "reduction" else c <= threshold
-                    required.append(f"{tracker} {'≤ ' + format(-100 * threshold, '.0f') if kind == 'reduction' else '≤ +' + format(100 * threshold, '.0f')} %")
+                    bound = (f"≤ {-100 * threshold:.0f}" if kind == "reduction" else f"≤ +{100 * threshold:.0f}")
+                    required.append(f"{tracker} {bound} %")
                     reached.append(f"{tracker} {'yes' if ok else 'no'}" if math.isfinite(c) else f"{tracker} -")
                 text = f"`{occl}`: {TARGET_TEXT.get((metric, kind), metric)} (lm-free {base:.1f} mm)"
                 lines.append(f"| {exp.name} | {text} | {', '.join(required)} | {cells[0]} | {cells[1]} | "

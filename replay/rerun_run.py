@@ -29,7 +29,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import rerun as rr
@@ -359,7 +359,7 @@ class _BlockLogger:
     def times(self, rows: Sequence[int] | slice = slice(None)) -> list[rr.TimeColumn]:
         return timeline_columns(self.index, self.seconds, rows)
 
-    def send(self, entity: str, columns: object, rows: Sequence[int] | slice = slice(None)) -> None:
+    def send(self, entity: str, columns: Any, rows: Sequence[int] | slice = slice(None)) -> None:
         self.o.stream.send_columns(entity, indexes=self.times(rows), columns=columns)
 
     def scalars(self, entity: str, values: Sequence[float | None]) -> None:
@@ -406,7 +406,7 @@ class _BlockLogger:
     def _truth(self) -> None:
         rows = [i for i, r in enumerate(self.block) if r.frame.joints is not None]
         if rows:
-            uv = np.stack([self.o.camera.project(self.block[i].frame.joints) for i in rows])
+            uv = np.stack([self.o.camera.project(np.asarray(self.block[i].frame.joints)) for i in rows])
             self.skeleton2d("world/camera/ground_truth", uv, _TRUTH_COLOR, CLASS_TRUTH, rows)
             self.scalars("error/mpjpe_mm", [r.error_mm for r in self.block])
             self.scalars("error/wrist_aligned_mm", [r.aligned_error_mm for r in self.block])
@@ -441,6 +441,7 @@ class _BlockLogger:
         tips, tip_colors, tip_counts = [], [], []
         for i in rows:
             c = self.block[i].estimate.particles
+            assert c is not None  # rows: the frames that have a cloud
             # At the precision the run file stores (float32), so `replay view RUN.mcap` logs the same values.
             w = c.weights.astype(np.float32).astype(float)
             order = np.argsort(-w, kind="stable")[:TIP_PARTICLES]
@@ -461,8 +462,8 @@ class _BlockLogger:
         self.send("world/tracker/fingertips", rr.Points3D.columns(
             positions=np.concatenate(tips), colors=np.concatenate(tip_colors),
             radii=np.full(sum(tip_counts), 0.001, dtype=np.float32)).partition(tip_counts), rows)
-        self.scalars("tracker/ess", [self.block[i].estimate.particles.ess if i in rows else None
-                                     for i in range(len(self.block))])
+        ess = {i: c.ess for i in rows if (c := self.block[i].estimate.particles) is not None}
+        self.scalars("tracker/ess", [ess.get(i) for i in range(len(self.block))])
 
     def _per_action(self, r: FrameResult) -> dict[str, tuple[float, np.ndarray]]:
         """Each action's (phase, latent) this frame: pf the weighted mean over its particles, lm its fit."""
@@ -657,7 +658,7 @@ def write_diff_rrd(diff: RunDiff, out: str | os.PathLike[str], *, overwrite: boo
         for entity, values, color, name in series:
             stream.log(entity, rr.SeriesLines(colors=[color], names=[name]), static=True)
             keep = np.isfinite(values)
-            stream.send_columns(entity, indexes=timeline_columns(diff.frames, seconds, np.flatnonzero(keep)),
+            stream.send_columns(entity, indexes=timeline_columns(diff.frames, seconds, np.flatnonzero(keep).tolist()),
                                 columns=rr.Scalars.columns(scalars=values[keep]))
         stream.log("diff/distance/tolerance", rr.SeriesLines(colors=[(214, 39, 40)], names=[
             f"tolerance {diff.tolerance_mm:g} mm"]), static=True)

@@ -110,9 +110,9 @@ def grid(recordings: Sequence[Path], trackers: Sequence[str], occlusions: Sequen
         for o in occlusions:
             for s in seeds:
                 for t in trackers:
-                    spec = RunSpec(Path(r), t, priors=priors if uses_priors(t) else None, seed=int(s), occlusion=o,
-                                   **options)
-                    jobs.append(Job(spec, group, digest if uses_priors(t) else None))
+                    run = RunSpec(Path(r), t, priors=priors if uses_priors(t) else None, seed=int(s), occlusion=o,
+                                  **options)
+                    jobs.append(Job(run, group, digest if uses_priors(t) else None))
     return jobs
 
 
@@ -169,7 +169,7 @@ def run_job(job: Job, runs_dir: Path, *, timings: bool = True, force: bool = Fal
             from handreplay.replay.rerun_run import write_run_rrd  # Rerun only when asked for
 
             write_run_rrd(path, prepared.rrd)
-    _CACHE.remember(job.spec.recording, prepared.lineage["input"]["sha256"])  # hashed by prepare already
+    _CACHE.remember(prepared.reader.path, prepared.lineage["input"]["sha256"])  # hashed by prepare already
     metrics, *smoothed = evaluate_file_all(path, cache=_CACHE)
     for m in (metrics, *smoothed):
         m.info["group"] = job.group

@@ -66,7 +66,8 @@ def summarise_run(path: str) -> dict[str, Any]:
             metadata.setdefault(name, values)
         counts = mcap.summary.statistics.channel_message_counts if mcap.summary.statistics else {}
         topics = [{"topic": topic, "schema": schema.name if schema is not None else "",
-                   "messages": int(counts.get(channel.id, 0))} for topic, (channel, schema) in topics_of(mcap.summary, path).items()]
+                   "messages": int(counts.get(channel.id, 0))}
+                  for topic, (channel, schema) in topics_of(mcap.summary, path).items()]
         library, size = mcap.header.library, mcap.size
     try:
         lineage = json.loads(metadata[S.METADATA_RUN]["lineage"])
@@ -124,7 +125,8 @@ def format_run_summary(s: dict[str, Any], *, full: bool = False) -> str:
     priors = s["priors"]
     add(f"priors:       {priors['path']} (sha256 {priors['sha256'][:12]})" if priors else "priors:       none")
     code = s["code_version"] or {}
-    commit = f", commit {str(code['git_commit'])[:12]}{' (dirty)' if code.get('git_dirty') else ''}" if code.get("git_commit") else ""
+    dirty = " (dirty)" if code.get("git_dirty") else ""
+    commit = f", commit {str(code['git_commit'])[:12]}{dirty}" if code.get("git_commit") else ""
     add(f"code:         handreplay {code.get('handreplay')}{commit}; timings {'recorded' if s['timings'] else 'off'}")
     summary = s["summary"]
     if summary is None:

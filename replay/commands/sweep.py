@@ -96,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
     for r in results:
         if r.metrics is None:
             spec = r.job.spec
-            print(f"replay sweep: run failed: {spec.tracker} on {spec.recording.name} ({spec.occlusion}, seed "
+            print(f"replay sweep: run failed: {spec.tracker} on {Path(spec.recording or '').name} ({spec.occlusion}, seed "
                   f"{spec.seed}): {r.error}", file=sys.stderr)
     if not rows:
         raise InputError("every run failed")
