@@ -4,7 +4,7 @@
 
 Speed (one run, so the ratios compare like with like on a shared machine): median time per
 call of each kernel (``tracking.kernels`` through ``hand_model`` / ``keypoint_fit``) and of
-its numpy reference, their ratio, the target where one is set and the arithmetic floor: the
+its numpy reference (``tests/reference``: the speed table needs a checkout's tests/), their ratio, the target where one is set and the arithmetic floor: the
 kernel's floating-point operations (counted from its code, below) at 10 GFLOP/s, what numba's
 compiled FK + projection reaches on this CPU (DESIGN.md, wave 2 facts).
 
@@ -31,6 +31,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))  # the numpy references (tests/reference), as pytest finds them
 
 from handreplay.tracking import hand_model as hm  # noqa: E402
 from handreplay.tracking import keypoint_fit as kf  # noqa: E402
@@ -38,7 +39,7 @@ from handreplay.tracking.camera import default_camera  # noqa: E402
 from handreplay.tracking.tracker import Observation  # noqa: E402
 
 GFLOPS = 10.0
-# Floating-point operations per pose, counted from tracking/kernels.py (no joint tilts): cos and
+# Floating-point operations per pose, counted from tracking/kernels/hand.py (no joint tilts): cos and
 # sin of 20 angles (~35 each), the rotation matrix (~45), 21 rotated points and axes (15 each),
 # per finger the abduction (12) and three flexions (18 each).
 FLOPS_FK = 20 * 35 + 45 + 21 * 15 + 5 * (12 + 3 * 18)
@@ -74,6 +75,12 @@ def _poses(n: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def speed(n: int, repeats: int) -> None:
+    try:
+        from reference import hand_model as ref_hm
+        from reference import keypoint_fit as ref_kf
+    except ImportError:  # an installed package without the repository's tests/
+        print(f"speed: skipped, the numpy references are not here ({ROOT / 'tests' / 'reference'})")
+        return
     rng = np.random.default_rng(0)
     poses, shape, camera = _poses(n, rng), hm.default_shape(), default_camera()
     delta = rng.normal(scale=0.01, size=(n, 26))
@@ -82,27 +89,27 @@ def speed(n: int, repeats: int) -> None:
     six, one = poses[:6], poses[:1]
 
     def likelihood_numpy() -> np.ndarray:
-        return kf.log_likelihood_numpy(hm.project_keypoints_numpy(poses, camera, shape), obs)
+        return ref_kf.log_likelihood(ref_hm.project_keypoints(poses, camera, shape), obs)
 
     rows = [
         # name, kernel, reference, flops, target (us) or None
         (f"FK + projection, {n} poses", lambda: hm.project_keypoints(poses, camera, shape),
-         lambda: hm.project_keypoints_numpy(poses, camera, shape), n * (FLOPS_FK + FLOPS_PROJECT),
+         lambda: ref_hm.project_keypoints(poses, camera, shape), n * (FLOPS_FK + FLOPS_PROJECT),
          TARGET_FK_PROJECTION_MS * 1e3 * n / 1000),
         (f"FK + projection + likelihood, {n}", lambda: kf.pose_log_likelihood(poses, obs, camera, shape),
          likelihood_numpy, n * (FLOPS_FK + FLOPS_PROJECT + FLOPS_LIKELIHOOD), None),
         ("FK + projection, 1 pose", lambda: hm.project_keypoints(one, camera, shape),
-         lambda: hm.project_keypoints_numpy(one, camera, shape), FLOPS_FK + FLOPS_PROJECT, None),
+         lambda: ref_hm.project_keypoints(one, camera, shape), FLOPS_FK + FLOPS_PROJECT, None),
         (f"forward kinematics, {n} poses", lambda: hm.forward_kinematics(poses, shape),
-         lambda: hm.forward_kinematics_numpy(poses, shape), n * FLOPS_FK, None),
+         lambda: ref_hm.forward_kinematics(poses, shape), n * FLOPS_FK, None),
         ("projected Jacobian (local), 6 poses", lambda: hm.projected_jacobian_local(six, camera, shape),
-         lambda: hm.projected_jacobian_local_numpy(six, camera, shape), 6 * FLOPS_JACOBIAN, None),
+         lambda: ref_hm.projected_jacobian_local(six, camera, shape), 6 * FLOPS_JACOBIAN, None),
         ("projected Jacobian (local), 1 pose", lambda: hm.projected_jacobian_local(one, camera, shape),
-         lambda: hm.projected_jacobian_local_numpy(one, camera, shape), FLOPS_JACOBIAN, None),
+         lambda: ref_hm.projected_jacobian_local(one, camera, shape), FLOPS_JACOBIAN, None),
         (f"FK Jacobian (local), {n} poses", lambda: hm.forward_kinematics_jacobian_local(poses, shape),
-         lambda: hm.forward_kinematics_jacobian_local_numpy(poses, shape), n * FLOPS_JACOBIAN, None),
+         lambda: ref_hm.forward_kinematics_jacobian_local(poses, shape), n * FLOPS_JACOBIAN, None),
         (f"apply_increment, {n} poses", lambda: hm.apply_increment(poses, delta),
-         lambda: hm.apply_increment_numpy(poses, delta), n * FLOPS_INCREMENT, None),
+         lambda: ref_hm.apply_increment(poses, delta), n * FLOPS_INCREMENT, None),
     ]
     print(f"speed: median of {repeats} calls; floor = counted flops at {GFLOPS:g} GFLOP/s; {_load()}")
     print(f"{'':38s} {'kernel':>10s} {'numpy':>10s} {'speed-up':>9s} {'target':>10s} {'floor':>9s} {'x floor':>8s}")
@@ -118,7 +125,7 @@ _PROBE = """
 import json, resource, sys, time
 import numpy as np
 t0 = time.perf_counter()
-from handreplay.tracking import hand_model as hm, keypoint_fit as kf
+from handreplay.tracking import hand_model as hm, kernels, keypoint_fit as kf
 from handreplay.tracking.camera import default_camera
 from handreplay.tracking.tracker import Observation
 rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -133,8 +140,9 @@ calls = {
     "apply_increment": lambda: hm.apply_increment(p, np.zeros(26)),
     "keypoint_errors": lambda: kf.log_likelihood(hm.project_keypoints(p, cam, shape), obs),
     "project_log_likelihood": lambda: kf.pose_log_likelihood(p, obs, cam, shape),
-    "damped_step": lambda: hm.compiled().damped_step(np.eye(3)[None], np.ones((1, 3)), np.ones(1),
-                                                     np.ones((1, 3), dtype=bool), np.ones((1, 3)), np.empty((1, 3))),
+    "damped_step": lambda: kernels.least_squares.damped_step(np.eye(3)[None], np.ones((1, 3)), np.ones(1),
+                                                             np.ones((1, 3), dtype=bool), np.ones((1, 3)),
+                                                             np.empty((1, 3))),
 }
 out = {"import_s": t_import, "rss_import_mb": rss0}
 t = time.perf_counter()

@@ -1,4 +1,4 @@
-"""The compiled kernels (tracking.kernels) against their numpy references, and numba's disk cache.
+"""The compiled kernels (tracking.kernels) against their numpy references (tests/reference), and numba's disk cache.
 
 Tolerances are the largest differences seen here times a margin of ten or more: joints agree
 to ~4e-16 m, pixels to ~2e-13 px, Jacobians to ~1e-12 (px per unit) and ~2e-15 (m per unit),
@@ -16,6 +16,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from reference import hand_model as ref_hm
+from reference import keypoint_fit as ref_kf
+from reference import particle_filter as ref_pf
+from reference import pose_prior as ref_pp
+from reference import prior_fusion as ref_fusion
 from support import random_poses
 
 from handreplay.tracking import hand_model as hm
@@ -25,6 +30,7 @@ from handreplay.tracking.camera import Camera
 from handreplay.tracking.tracker import Observation
 
 CAMERA = Camera(fx=600.0, fy=620.0, cx=300.0, cy=250.0)
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _poses(n: int, seed: int, unit: bool = False) -> np.ndarray:
@@ -43,9 +49,9 @@ def _shape(tilted: bool) -> hm.HandShape:
 def test_forward_kinematics_and_projection_match_numpy(tilted: bool) -> None:
     shape, poses = _shape(tilted), _poses(300, seed=1)
     X = hm.forward_kinematics(poses, shape)
-    assert np.abs(X - hm.forward_kinematics_numpy(poses, shape)).max() < 1e-14
+    assert np.abs(X - ref_hm.forward_kinematics(poses, shape)).max() < 1e-14
     uv = hm.project_keypoints(poses, CAMERA, shape)
-    assert np.abs(uv - hm.project_keypoints_numpy(poses, CAMERA, shape)).max() < 1e-11
+    assert np.abs(uv - ref_hm.project_keypoints(poses, CAMERA, shape)).max() < 1e-11
     # One pose and a batch run the same code: bit-identical.
     assert hm.forward_kinematics(poses[7], shape).tobytes() == X[7].tobytes()
     assert hm.project_keypoints(poses[2:4].reshape(1, 2, 27), CAMERA, shape).tobytes() == uv[2:4].tobytes()
@@ -55,10 +61,10 @@ def test_forward_kinematics_and_projection_match_numpy(tilted: bool) -> None:
 @pytest.mark.parametrize(
     "fn, reference, camera",
     [
-        (hm.forward_kinematics_jacobian, hm.forward_kinematics_jacobian_numpy, False),
-        (hm.forward_kinematics_jacobian_local, hm.forward_kinematics_jacobian_local_numpy, False),
-        (hm.projected_jacobian, hm.projected_jacobian_numpy, True),
-        (hm.projected_jacobian_local, hm.projected_jacobian_local_numpy, True),
+        (hm.forward_kinematics_jacobian, ref_hm.forward_kinematics_jacobian, False),
+        (hm.forward_kinematics_jacobian_local, ref_hm.forward_kinematics_jacobian_local, False),
+        (hm.projected_jacobian, ref_hm.projected_jacobian, True),
+        (hm.projected_jacobian_local, ref_hm.projected_jacobian_local, True),
     ],
 )
 def test_jacobians_match_numpy(tilted: bool, fn, reference, camera: bool) -> None:
@@ -80,7 +86,7 @@ def test_apply_increment_matches_numpy() -> None:
     delta[:20, 3:6] *= 1e-8  # rotations below the Taylor threshold of rotvec_to_quat
     delta[20:40, 3:6] *= 20.0  # several turns
     out = hm.apply_increment(poses, delta)
-    assert np.abs(out - hm.apply_increment_numpy(poses, delta)).max() < 1e-14
+    assert np.abs(out - ref_hm.apply_increment(poses, delta)).max() < 1e-14
     assert np.all(out[:, 3] >= 0.0)
     np.testing.assert_allclose(np.linalg.norm(out[:, 3:7], axis=1), 1.0, atol=1e-15)
     # Broadcasting: one pose, many increments, and the other way round.
@@ -99,7 +105,7 @@ def test_likelihoods_match_numpy(tilted: bool) -> None:
     z = hm.project_keypoints(poses[0], CAMERA, shape) + rng.normal(scale=5.0, size=(21, 2))
     obs = Observation(z, conf)
     uv = hm.project_keypoints(poses, CAMERA, shape)
-    ref = kf.log_likelihood_numpy(uv, obs, 3.0)
+    ref = ref_kf.log_likelihood(uv, obs, 3.0)
     # log(1 + e) instead of log1p(e): at most 1.1e-16 a keypoint.
     assert np.abs(kf.log_likelihood(uv, obs, 3.0) - ref).max() < 21 * 1.2e-16 * (1 + np.abs(ref).max())
     assert np.abs(kf.pose_log_likelihood(poses, obs, CAMERA, shape, 3.0) - ref).max() < 1e-12 * (1 + np.abs(ref).max())
@@ -113,7 +119,7 @@ def test_sincos_is_within_an_ulp_of_libm() -> None:
     a = np.concatenate([rng.uniform(-4.0, 4.0, 20000), rng.uniform(-1e5, 1e5, 20000), rng.uniform(-1e12, 1e12, 100),
                         np.arange(-8, 9) * np.pi / 4, [0.0, -0.0, 1e-300, np.inf, -np.inf, np.nan]])
     c, s = np.empty_like(a), np.empty_like(a)
-    kernels._sincos(a, c, s)
+    kernels.trig.sincos(a, c, s)
     ok = np.isfinite(a)
     with np.errstate(invalid="ignore"):
         refs = np.cos(a), np.sin(a)
@@ -124,6 +130,13 @@ def test_sincos_is_within_an_ulp_of_libm() -> None:
         assert np.max(np.abs(mine[ok] - ref[ok]) / ulp) <= 1.0
 
 
+def _subprocess_env(*paths: Path, **settings: str) -> dict[str, str]:
+    """This process's environment without numba's settings, ``paths`` then this checkout on the path, and ``settings``."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("NUMBA_")}
+    env.update(PYTHONPATH=os.pathsep.join([*map(str, paths), str(ROOT)]), PYTHONDONTWRITEBYTECODE="1", **settings)
+    return env
+
+
 def _run(code: str, env: dict[str, str], cwd: Path) -> str:
     out = subprocess.run([sys.executable, "-c", code], env=env, cwd=cwd, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
@@ -132,20 +145,20 @@ def _run(code: str, env: dict[str, str], cwd: Path) -> str:
 
 @pytest.mark.slow
 def test_kernels_cache_where_site_packages_is_read_only(tmp_path: Path) -> None:
-    # A copy of the module whose __pycache__ cannot be a folder (a file of that name is in the
-    # way), as in a read-only site-packages: numba falls back to its user-wide cache folder.
-    # (Permissions cannot model it: the tests may run as root.)
+    # A copy of a kernel module whose __pycache__ cannot be a folder (a file of that name is in
+    # the way), as in a read-only site-packages: numba falls back to its user-wide cache folder.
+    # (Permissions cannot model it: the tests may run as root.) The copy imports the package's
+    # other modules (jit, trig) from this checkout.
     pkg = tmp_path / "site"
     pkg.mkdir()
-    shutil.copy(Path(kernels.__file__), pkg / "kernels_copy.py")
+    shutil.copy(Path(kernels.hand.__file__), pkg / "kernels_copy.py")
     (pkg / "__pycache__").write_text("not a folder")
     code = ("import numpy as np, kernels_copy as k\n"
             "p = np.zeros((2, 27)); p[:, 3] = 1.0; out = np.empty((2, 27))\n"
             "k.apply_increment(p, np.full((2, 26), 0.1), out)\n"
             "st = k.apply_increment.stats\n"
             "print(sum(st.cache_hits.values()), sum(st.cache_misses.values()), st.cache_path, round(out[0, 3], 12))")
-    env = {k: v for k, v in os.environ.items() if not k.startswith("NUMBA_")}
-    env.update(PYTHONPATH=str(pkg), XDG_CACHE_HOME=str(tmp_path / "cache"), PYTHONDONTWRITEBYTECODE="1")
+    env = _subprocess_env(pkg, XDG_CACHE_HOME=str(tmp_path / "cache"))
     first = _run(code, env, tmp_path).split()
     second = _run(code, env, tmp_path).split()
     assert first[:2] == ["0", "1"] and second[:2] == ["1", "0"]
@@ -158,6 +171,45 @@ def test_kernels_cache_where_site_packages_is_read_only(tmp_path: Path) -> None:
     assert third[0] == "0" and third[2] == "None" and third[3] == first[3]
 
 
+@pytest.mark.slow
+def test_a_cached_kernel_is_stale_when_a_kernel_it_calls_from_another_module_changes(tmp_path: Path) -> None:
+    # numba checks a cache against its own module's source only, yet a caller's machine code has
+    # its callees compiled in: an edit of hand.chain must recompile the particle filter's kernels.
+    site = tmp_path / "site"
+    site.mkdir()
+    callee = site / "callee.py"
+    source = "from handreplay.tracking.kernels.jit import jit\n\n\n@jit\ndef one():\n    return {}\n"
+    callee.write_text(source.format("1.0"))
+    (site / "caller.py").write_text("from callee import one\n\nfrom handreplay.tracking.kernels.jit import jit\n\n\n"
+                                    "@jit\ndef two():\n    return one() + 1.0\n")
+    code = ("import caller\n"
+            "value = caller.two()\n"
+            "st = caller.two.stats\n"
+            "print(value, sum(st.cache_hits.values()), sum(st.cache_misses.values()))")
+    env = _subprocess_env(site, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+    assert _run(code, env, tmp_path).split() == ["2.0", "0", "1"]  # compiled and cached
+    assert _run(code, env, tmp_path).split() == ["2.0", "1", "0"]  # loaded
+    callee.write_text(source.format("5.0"))
+    assert _run(code, env, tmp_path).split() == ["6.0", "0", "1"]  # the caller is compiled again
+
+
+def test_importing_the_trackers_neither_imports_numba_nor_compiles() -> None:
+    # Every recording imports the hand model: numba (and a kernel module) load on the first kernel
+    # call, and a kernel compiles on its own first call, never at import.
+    code = ("import sys\n"
+            "import handreplay.tracking.lm_tracker, handreplay.tracking.particle_filter\n"
+            "print('numba' in sys.modules)\n"
+            "from handreplay.tracking import kernels\n"
+            "from numba.core.registry import CPUDispatcher\n"
+            "modules = [getattr(kernels, name) for name in kernels.MODULES]\n"
+            "found = {id(k): k for m in modules for k in vars(m).values() if isinstance(k, CPUDispatcher)}\n"
+            "print(len(found), sum(len(k.signatures) for k in found.values()))")
+    before, after = _run(code, _subprocess_env(), ROOT).splitlines()
+    assert before == "False"
+    n_kernels, n_compiled = map(int, after.split())
+    assert n_kernels > 0 and n_compiled == 0  # every kernel module is loaded, none of its kernels compiled
+
+
 def test_damped_step_solves_the_damped_normal_equations() -> None:
     rng = np.random.default_rng(9)
     n, p = 6, 9
@@ -168,7 +220,7 @@ def test_damped_step_solves_the_damped_normal_equations() -> None:
     scale = np.einsum("nii->ni", H) + 1e-9
     free = rng.uniform(size=(n, p)) > 0.3
     out = np.empty((n, p))
-    kernels.damped_step(H, g, mu, free, scale, out)
+    kernels.least_squares.damped_step(H, g, mu, free, scale, out)
     for k in range(n):
         f = free[k]
         A = H[k][np.ix_(f, f)] + np.diag(mu[k] * scale[k, f])
@@ -176,7 +228,7 @@ def test_damped_step_solves_the_damped_normal_equations() -> None:
         assert np.all(out[k, ~f] == 0.0)
     # Undamped and singular: NaN steps (no trial is accepted), not an exception.
     H[0] = np.outer(Jac[0, 0], Jac[0, 0])
-    kernels.damped_step(H, g, np.zeros(n), np.ones((n, p), dtype=bool), np.ones((n, p)), out)
+    kernels.least_squares.damped_step(H, g, np.zeros(n), np.ones((n, p), dtype=bool), np.ones((n, p)), out)
     assert np.all(np.isnan(out[0]))
 
 
@@ -217,7 +269,7 @@ def test_action_pose_is_the_motion_models_pose() -> None:
     mu = np.concatenate([rng.uniform(-0.1, 1.1, 47), [0.0, 1.0, 0.5]])
     a = rng.normal(size=(50, q))
     out = np.empty((50, 20))
-    kernels.action_pose(rows, n_frames, F, mid, mu, a, out)
+    kernels.motion.action_pose(rows, n_frames, F, mid, mu, a, out)
     for i in range(50):
         m = models[mid[i] - 1]
         np.testing.assert_allclose(out[i], m.pose(mu[i], a[i, : m.n_components]), atol=1e-13)
@@ -230,7 +282,7 @@ def test_model_log_mass_is_a_logsumexp_per_model() -> None:
     logw = rng.normal(scale=30.0, size=300)
     mid = rng.choice([0, 1, 3], size=300)  # model 2 has no particle
     wn = np.empty(300)
-    mass = kernels.model_log_mass(logw, mid, 4, wn)
+    mass = kernels.particle.model_log_mass(logw, mid, 4, wn)
     for m in range(4):
         sel = mid == m
         if sel.any():
@@ -240,35 +292,11 @@ def test_model_log_mass_is_a_logsumexp_per_model() -> None:
             assert mass[m] == -np.inf
 
 
-def _dynamics_numpy(x, mid, mu, mu_prev, rate, a, entered, e, shift, sd, sigma_angle, phase_rate, spread, jitter,
-                    sigma_latent, models, q):
-    """The particle filter's dynamics as numpy code (the reference of kernels.pf_dynamics)."""
-    n = len(mid)
-    free, act = np.flatnonzero(mid == 0), np.flatnonzero(mid > 0)
-    cut = n * 6 + free.size * 20
-    delta = np.zeros((n, 26))
-    delta[:, :6] = e[: n * 6].reshape(n, 6) * sd + shift[mid, :6]
-    delta[free, 6:] = e[n * 6 : cut].reshape(free.size, 20) * sigma_angle + shift[0, 6:]
-    out = hm.apply_increment_numpy(x, delta)
-    out[:, 7:] = np.clip(out[:, 7:], hm.POSE_LOWER[7:], hm.POSE_UPPER[7:])
-    mu, rate, a = mu.copy(), rate.copy(), a.copy()
-    ea = e[cut:].reshape(act.size, 1 + q)
-    ent = entered[act]
-    r = np.where(ent, phase_rate * np.exp(spread * ea[:, 0] - 0.5 * spread**2), rate[act] * np.exp(jitter * ea[:, 0] - 0.5 * jitter**2))
-    rate[act] = r
-    mu[act] = np.clip(mu[act] + np.where(ent, 0.0, r) + shift[mid[act], 6], mu_prev[act], 1.0)
-    a[act] = np.sqrt(1 - sigma_latent**2) * a[act] + sigma_latent * ea[:, 1:] + shift[mid[act], 7 : 7 + q]
-    for i in act:
-        m = models[mid[i] - 1]
-        out[i, 7:] = m.pose(mu[i], a[i, : m.n_components])
-    return out, mu, rate, a
-
-
 def test_pf_dynamics_matches_numpy() -> None:
     models, rows, n_frames, F, q = _stacked_models()
     rng = np.random.default_rng(14)
     n = 200
-    x = hm.apply_increment_numpy(random_poses(n, 15, unit=True), np.zeros(26))
+    x = ref_hm.apply_increment(random_poses(n, 15, unit=True), np.zeros(26))
     mid = rng.choice(4, size=n, p=[0.5, 0.2, 0.2, 0.1])
     mu = np.where(mid > 0, rng.uniform(0.0, 0.95, n), 0.0)
     mu_prev, rate = mu.copy(), rng.uniform(0.02, 0.05, n)
@@ -281,11 +309,11 @@ def test_pf_dynamics_matches_numpy() -> None:
     shift = rng.normal(scale=0.01, size=(4, 26))
     sd = np.array([0.003] * 3 + [0.03] * 3)
     args = (0.04, 1 / 27, 0.35, 0.05, 0.1)
-    ref = _dynamics_numpy(x, mid, mu, mu_prev, rate, a, entered, e, shift, sd, *args, models, q)
+    ref = ref_pf.dynamics(x, mid, mu, mu_prev, rate, a, entered, e, shift, sd, *args, models, q)
     out = np.empty_like(x)
     mu_k, rate_k, a_k = mu.copy(), rate.copy(), a.copy()
-    kernels.pf_dynamics(x, mid, mu_k, mu_prev, rate_k, a_k, entered, e, shift, sd, *args, hm.POSE_LOWER[7:].copy(),
-                        hm.POSE_UPPER[7:].copy(), rows, n_frames, F, out)
+    kernels.particle.pf_dynamics(x, mid, mu_k, mu_prev, rate_k, a_k, entered, e, shift, sd, *args,
+                                 hm.POSE_LOWER[7:].copy(), hm.POSE_UPPER[7:].copy(), rows, n_frames, F, out)
     np.testing.assert_allclose(out, ref[0], atol=1e-13)
     np.testing.assert_allclose(mu_k, ref[1], atol=1e-15)
     np.testing.assert_allclose(rate_k, ref[2], rtol=1e-14)
@@ -293,7 +321,7 @@ def test_pf_dynamics_matches_numpy() -> None:
 
 
 # --------------------------------------------------------------------------- pose-prior filter
-# The compiled pieces of angle_prior.PoseFilter / VarianceFactor / GaussMarkov.transition and of
+# The compiled pieces of pose_prior.PoseFilter / VarianceFactor / GaussMarkov.transition and of
 # prior_fusion.PriorFusion against their numpy references, on random SPD matrices. Differences are
 # rounding (LU in another summation order than LAPACK's): ~1e-15 relative, asserted at 1e-11.
 
@@ -373,7 +401,7 @@ def test_pose_filter_kernels_match_numpy(motion: str) -> None:
         if t == 0:
             a, b = compiled_f.start(fit, H, g, s2, regime), reference.start(fit, H, g, s2, regime)
         else:
-            (p, P, F, v), (pr, Pr, Fr, vr) = compiled_f.predict(regime), reference.predict_numpy(regime)
+            (p, P, F, v), (pr, Pr, Fr, vr) = compiled_f.predict(regime), ref_pp.predict(reference, regime)
             for x, y in ((p, pr), (P, Pr), (F, Fr), (v, vr)):
                 _close(x, y)
             np.testing.assert_array_equal(P, P.T)
@@ -386,8 +414,8 @@ def test_pose_filter_kernels_match_numpy(motion: str) -> None:
         assert a.restart == b.restart == (t in (0, 8))  # started, relocated
         np.testing.assert_array_equal(a.cov, a.cov.T)
         assert np.all(a.pose[7:] >= hm.POSE_LOWER[7:]) and np.all(a.pose[7:] <= hm.POSE_UPPER[7:])
-        gate = compiled_f.gate_numpy(a.pose, fit, H)
-        assert abs(kernels.filter_gate(a.pose, fit, H, compiled_f._code) - gate) <= 1e-11 * max(1.0, gate)
+        gate = ref_pp.gate(compiled_f, a.pose, fit, H)
+        assert abs(kernels.pose_filter.filter_gate(a.pose, fit, H, compiled_f._code) - gate) <= 1e-11 * max(1.0, gate)
         pose = a.pose
         if t == 7:
             for f in (compiled_f, reference):
@@ -435,7 +463,7 @@ def test_fusion_mixture_matches_numpy() -> None:
         w[rng.random(K + 1) < 0.3] = 0.0
         if not w.any():
             w[0] = 1.0
-        got, want = fusion._mixture(phase, w), fusion._mixture_numpy(phase, w)
+        got, want = fusion._mixture(phase, w), ref_fusion.mixture(fusion, phase, w)
         _close(got.mean, want.mean, 1e-13)
         _close(got.cov, want.cov, 1e-13)
         np.testing.assert_array_equal(got.cov, got.cov.T)
@@ -443,8 +471,8 @@ def test_fusion_mixture_matches_numpy() -> None:
 
 @pytest.mark.parametrize("tilted", [False, True])
 def test_pf_refine_matches_numpy(tilted: bool) -> None:
-    """``ParticleFilter._refine`` (kernels.pf_refine, pf_refine_terms) against ``refine_numpy`` (the LM core)."""
-    from handreplay.tracking.particle_filter import ParticleFilter, refine_numpy
+    """``ParticleFilter._refine`` (kernels.particle.pf_refine, pf_refine_terms) against its reference (the LM core)."""
+    from handreplay.tracking.particle_filter import ParticleFilter
 
     shape = _shape(tilted)
     rng = np.random.default_rng(27)
@@ -463,7 +491,7 @@ def test_pf_refine_matches_numpy(tilted: bool) -> None:
             starts[:, 7:] = hm.POSE_UPPER[7:] + 0.2  # beyond the limits: the steps clip
         pf = ParticleFilter(CAMERA, shape, None, np.random.default_rng(0), filter_refine=iterations)
         got = pf._refine(starts, vis, scale, z, P0)
-        x, cost, g, H, rr = refine_numpy(starts, CAMERA, shape, vis, scale, z, P0, iterations)
+        x, cost, g, H, rr = ref_pf.refine(starts, CAMERA, shape, vis, scale, z, P0, iterations)
         for i, (c, xi, Hi, gi, r) in enumerate(got):  # seen: 7e-15, 2e-14, 8e-12, 5e-15, 5e-14 (relative)
             _close(xi, x[i], 1e-13)
             _close(c, cost[i], 1e-12)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from handreplay.tracking import kernels
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import (
     N_INCREMENT,
@@ -29,7 +30,6 @@ from handreplay.tracking.hand_model import (
     HandShape,
     apply_increment,
     camera_array,
-    compiled,
     forward_kinematics,
     kernel_array,
     neutral_pose,
@@ -55,15 +55,8 @@ def log_likelihood(keypoints: np.ndarray, observation: Observation, sigma_px: fl
     uv = np.asarray(keypoints, dtype=float)
     flat = kernel_array(uv.reshape(-1, 21, 2))
     e = np.empty(flat.shape[:2])
-    cost = compiled().keypoint_errors(flat, observation.keypoints, observation.confidence, 1.0 / (sigma_px * sigma_px), e)
+    cost = kernels.likelihood.keypoint_errors(flat, observation.keypoints, observation.confidence, 1.0 / (sigma_px * sigma_px), e)
     return -cost.reshape(uv.shape[:-2])
-
-
-def log_likelihood_numpy(keypoints: np.ndarray, observation: Observation, sigma_px: float = DEFAULT_SIGMA_PX) -> np.ndarray:
-    """numpy reference of ``log_likelihood``."""
-    d = keypoints - observation.keypoints
-    e = np.einsum("...jk,...jk->...j", d, d) / (sigma_px * sigma_px)
-    return -np.log1p(e) @ observation.confidence
 
 
 def pose_log_likelihood(poses: np.ndarray, observation: Observation, camera: Camera, shape: HandShape,
@@ -72,14 +65,14 @@ def pose_log_likelihood(poses: np.ndarray, observation: Observation, camera: Cam
     compiled pass (no (N, 21, 2) array of pixels)."""
     kin = shape._kin
     flat = kernel_array(np.asarray(poses, dtype=float).reshape(-1, 27))
-    return compiled().project_log_likelihood(flat, kin.E, kin.L, kin.T, kin.has_tilt, camera_array(camera),
-                                             observation.keypoints, observation.confidence, 1.0 / (sigma_px * sigma_px))
+    return kernels.likelihood.project_log_likelihood(flat, kin.E, kin.L, kin.T, kin.has_tilt, camera_array(camera),
+                                                     observation.keypoints, observation.confidence, 1.0 / (sigma_px * sigma_px))
 
 
 def _robust(uv: np.ndarray, observation: Observation, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
     """Cost sum_j c_j log(1 + e_j) (N,) and scaled squared errors e_j = |uv_j - z_j|^2 / s^2 (N, 21) of pixels (N, 21, 2)."""
     e = np.empty(uv.shape[:2])
-    cost = compiled().keypoint_errors(uv, observation.keypoints, observation.confidence, 1.0 / (sigma_px * sigma_px), e)
+    cost = kernels.likelihood.keypoint_errors(uv, observation.keypoints, observation.confidence, 1.0 / (sigma_px * sigma_px), e)
     return cost, e
 
 

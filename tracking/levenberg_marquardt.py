@@ -41,7 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from handreplay.tracking.hand_model import compiled
+from handreplay.tracking import kernels
 
 
 @dataclass(frozen=True)
@@ -131,7 +131,7 @@ def levenberg_marquardt(
     iterations = np.zeros(n, dtype=np.int64)
     track_best = not monotone and keep_best
     best_x, best_f = (x.copy(), f.copy()) if track_best else (x, f)
-    kernels = compiled()
+    least_squares = kernels.least_squares
     for _ in range(max_iterations):
         if min_cost > 0.0:
             running &= ~(f < min_cost)
@@ -156,17 +156,17 @@ def levenberg_marquardt(
         else:
             scale = np.ones((rows.size, p))
         delta = np.empty((rows.size, p))
-        kernels.damped_step(H, g, mu[rows], free, scale, delta)
+        least_squares.damped_step(H, g, mu[rows], free, scale, delta)
         if max_step is not None:
             delta *= np.minimum(1.0, max_step / np.maximum(np.abs(delta).max(axis=1), 1e-300))[:, None]
         trial = step(xr, delta, rows)
         ft = np.ascontiguousarray(cost(trial, rows), dtype=float)
         accepted = (np.ascontiguousarray(accept(trial, rows), dtype=bool) if monotone and accept is not None
                     else np.ones(rows.size, dtype=bool))
-        all_over = kernels.lm_update(rows, f, ft, x, np.ascontiguousarray(trial, dtype=float).reshape(rows.size, -1),
-                                     mu, float(damping.decrease), float(damping.increase), float(damping.minimum),
-                                     float(damping.maximum), monotone, accepted, track_best, best_x, best_f,
-                                     float(ftol), freeze, running)
+        all_over = least_squares.lm_update(rows, f, ft, x, np.ascontiguousarray(trial, dtype=float).reshape(rows.size, -1),
+                                           mu, float(damping.decrease), float(damping.increase), float(damping.minimum),
+                                           float(damping.maximum), monotone, accepted, track_best, best_x, best_f,
+                                           float(ftol), freeze, running)
         if not freeze and all_over:
             break
     if track_best:
@@ -204,8 +204,8 @@ def normal_equations(J: np.ndarray, r: np.ndarray, omega: np.ndarray) -> tuple[n
     g = np.empty((n, p))
     H = np.empty((n, p, p))
     as_kernel = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
-    compiled().normal_equations(as_kernel(J), as_kernel(np.broadcast_to(r, (n, K, d))),
-                                as_kernel(np.broadcast_to(omega, (n, K))), g, H)
+    kernels.least_squares.normal_equations(as_kernel(J), as_kernel(np.broadcast_to(r, (n, K, d))),
+                                           as_kernel(np.broadcast_to(omega, (n, K))), g, H)
     return g, H
 
 

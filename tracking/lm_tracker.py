@@ -79,6 +79,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import least_squares
 
+from handreplay.tracking import kernels
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import (
     N_FINGER_ANGLES,
@@ -88,7 +89,6 @@ from handreplay.tracking.hand_model import (
     HandShape,
     apply_increment,
     clip_to_limits,
-    compiled,
     forward_kinematics,
     project_keypoints,
     projected_jacobian_local,
@@ -603,9 +603,9 @@ class LMTracker:
             m = len(x)
             c, g = np.empty(m), np.zeros((m, n))
             H, T = (np.empty((m, n, n)), np.empty((m, N_INCREMENT, n))) if want else (_EMPTY3, _EMPTY3)
-            compiled().action_fit_terms(np.ascontiguousarray(x), ids[rows], tables.rows, tables.n_frames, tables.F, G0,
-                                        b0, c0, theta0, dg0, w_g, w_mu, mu_centre[rows], info[rows], a_hat[rows], w_e,
-                                        centre[rows], want, c, g, H, T)
+            kernels.action_fit.action_fit_terms(np.ascontiguousarray(x), ids[rows], tables.rows, tables.n_frames, tables.F, G0,
+                                                b0, c0, theta0, dg0, w_g, w_mu, mu_centre[rows], info[rows], a_hat[rows], w_e,
+                                                centre[rows], want, c, g, H, T)
             return c, g, H, T
 
         def cost(x: np.ndarray, rows: np.ndarray) -> np.ndarray:

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from handreplay.tracking import kernels
 from handreplay.tracking.alignment import DEFAULT_KEY_PHASES, dtw_phases, warp
 from handreplay.tracking.ppca import gaussian_loglik, posterior_latent
 
@@ -329,12 +330,12 @@ class MotionTables:
 
     def pose(self, ids: np.ndarray, mu: np.ndarray, a: np.ndarray) -> np.ndarray:
         """pose_k(mu, a) (n, D) for ids (n,), phases (n,), latents (n, q) (compiled)."""
-        from handreplay.tracking.hand_model import compiled, kernel_array
+        from handreplay.tracking.hand_model import kernel_array
 
         out = np.empty((len(ids), self.D))
         ids = np.array(ids, dtype=np.int64)  # a fresh array: numba types writable and read-only ones apart
-        compiled().action_pose(self.rows, self.n_frames, self.F, ids, kernel_array(np.asarray(mu, dtype=float)),
-                               kernel_array(np.asarray(a, dtype=float)), out)
+        kernels.motion.action_pose(self.rows, self.n_frames, self.F, ids, kernel_array(np.asarray(mu, dtype=float)),
+                                   kernel_array(np.asarray(a, dtype=float)), out)
         return out
 
     def pose_jacobian(self, ids: np.ndarray, mu: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -61,6 +61,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from handreplay.tracking import kernels
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import (
     N_FINGER_ANGLES,
@@ -72,16 +73,14 @@ from handreplay.tracking.hand_model import (
     HandShape,
     apply_increment,
     camera_array,
-    compiled,
     forward_kinematics,
     kernel_array,
     project_keypoints,
-    projected_jacobian_local,
 )
 from handreplay.tracking.keypoint_fit import DEFAULT_SIGMA_PX, initial_pose, pose_log_likelihood
 from handreplay.tracking.levenberg_marquardt import Damping, laplace_log_evidence, levenberg_marquardt
 from handreplay.tracking.motion_model import MotionModel, MotionTables
-from handreplay.tracking.pose_prior import MOTIONS, PosePrior, pose_difference
+from handreplay.tracking.pose_prior import MOTIONS, PosePrior
 from handreplay.tracking.prior_fusion import REGIMES, PriorFusion
 from handreplay.tracking.resampling import stratified_systematic_resample
 from handreplay.tracking.rotations import quat_multiply, quat_to_matrix, quat_to_rotvec
@@ -459,12 +458,12 @@ class ParticleFilter:
         # Each action particle has its own phase rate: drawn log-normal when it enters (from the
         # phase draw, which the entry frame does not use), then a slow log-normal walk, so the
         # cloud holds fast and slow executions and the weights pick; the phase never runs
-        # backwards (a negative shift stops at last frame's phase). See kernels.pf_dynamics.
+        # backwards (a negative shift stops at last frame's phase). See kernels.particle.pf_dynamics.
         x = np.empty_like(self._x)
-        compiled().pf_dynamics(self._x, mid, self._mu, self._mu_prev, self._rate, self._a, self._entered, e,
-                               np.ascontiguousarray(shift, dtype=float), self._sd_global, self.sigma_angle,
-                               self.phase_rate, self.phase_rate_spread, self.rate_jitter, self.sigma_latent,
-                               _ANGLE_LO, _ANGLE_HI, self._rows, self._n_frames, self._F, x)
+        kernels.particle.pf_dynamics(self._x, mid, self._mu, self._mu_prev, self._rate, self._a, self._entered, e,
+                                     np.ascontiguousarray(shift, dtype=float), self._sd_global, self.sigma_angle,
+                                     self.phase_rate, self.phase_rate_spread, self.rate_jitter, self.sigma_latent,
+                                     _ANGLE_LO, _ANGLE_HI, self._rows, self._n_frames, self._F, x)
         self._x = x
 
     def _predicted(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -590,12 +589,12 @@ class ParticleFilter:
         kin, cam = self.shape._kin, camera_array(self.camera)
 
         def terms(X: np.ndarray, rows: np.ndarray, want: bool) -> tuple[np.ndarray, ...]:
-            """The objective (m,) and, with ``want``, gradient, Hessian and damping diagonal (kernels.pf_shift_terms)."""
+            """The objective (m,) and, with ``want``, gradient, Hessian and damping diagonal (kernels.particle.pf_shift_terms)."""
             m = len(rows)
             out = np.empty(m), np.empty((m, N_INCREMENT)), np.empty((m, N_INCREMENT, N_INCREMENT)), np.empty((m, N_INCREMENT))
             Hd = np.empty((m, N_INCREMENT, N_INCREMENT))
-            compiled().pf_shift_terms(np.ascontiguousarray(X), ids[rows], q, kin.E, kin.L, kin.T, kin.has_tilt, cam, z,
-                                      conf, s2, self._rows, self._n_frames, self._F, P[rows], lat[rows], want, *out, Hd)
+            kernels.particle.pf_shift_terms(np.ascontiguousarray(X), ids[rows], q, kin.E, kin.L, kin.T, kin.has_tilt, cam, z,
+                                            conf, s2, self._rows, self._n_frames, self._F, P[rows], lat[rows], want, *out, Hd)
             if want:
                 H_data[rows] = Hd
             return out
@@ -636,9 +635,9 @@ class ParticleFilter:
         """
         K1 = len(self.model_names)
         wn = np.empty(logw.shape[0])
-        masses = [compiled().model_log_mass(logw, self._mid, K1, wn)]
+        masses = [kernels.particle.model_log_mass(logw, self._mid, K1, wn)]
         scratch = np.empty(logw.shape[0])
-        masses += [compiled().model_log_mass(np.ascontiguousarray(L, dtype=float), self._mid, K1, scratch) for L in more]
+        masses += [kernels.particle.model_log_mass(np.ascontiguousarray(L, dtype=float), self._mid, K1, scratch) for L in more]
         return (wn, *masses)
 
     def _model_means(self, wn: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -740,11 +739,11 @@ class ParticleFilter:
         kin, cam = self.shape._kin, camera_array(self.camera)
 
         def linearize(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            """The data's H = J^T J (26, 26) and g = J^T r (26,) at a pose (27,) (``kernels.pf_refine_terms``)."""
+            """The data's H = J^T J (26, 26) and g = J^T r (26,) at a pose (27,) (``kernels.particle.pf_refine_terms``)."""
             x = kernel_array(x)[None]
             cost, rr, g, H = np.empty(1), np.empty(1), np.empty((1, N_INCREMENT)), np.empty((1, N_INCREMENT, N_INCREMENT))
-            compiled().pf_refine_terms(x, x, _ROW0, kin.E, kin.L, kin.T, kin.has_tilt, cam, vis, scale, z, _NO_PRIOR,
-                                       True, cost, g, H, rr)
+            kernels.particle.pf_refine_terms(x, x, _ROW0, kin.E, kin.L, kin.T, kin.has_tilt, cam, vis, scale, z, _NO_PRIOR,
+                                             True, cost, g, H, rr)
             return H[0], g[0]
 
         starts = [pose]
@@ -774,14 +773,15 @@ class ParticleFilter:
         """Per start (m, 27): (cost, pose, H, g, |r|^2) of the best of ``filter_refine`` damped Gauss-Newton
         steps on 1/2 |r|^2 + 1/2 d^T P0 d (d: the increment from the start; r = scale (u_vis - z) the
         weighted residuals of the visible keypoints ``vis``), each start on its own; H, g the data terms
-        (J^T J, J^T r) at that pose. Compiled (``kernels.pf_refine``); ``refine_numpy`` is the reference."""
+        (J^T J, J^T r) at that pose. Compiled (``kernels.particle.pf_refine``); the reference is
+        ``tests/reference/particle_filter.refine``."""
         kin = self.shape._kin
         m = len(starts)
         x, cost, g, H, rr = (np.empty((m, N_POSE)), np.empty(m), np.empty((m, N_INCREMENT)),
                              np.empty((m, N_INCREMENT, N_INCREMENT)), np.empty(m))
-        compiled().pf_refine(kernel_array(starts), self.filter_refine, kin.E, kin.L, kin.T, kin.has_tilt,
-                             camera_array(self.camera), vis, scale, z, P0, _ANGLE_LO, _ANGLE_HI, _GAUSS_NEWTON.initial,
-                             _GAUSS_NEWTON.shift, x, cost, g, H, rr)
+        kernels.particle.pf_refine(kernel_array(starts), self.filter_refine, kin.E, kin.L, kin.T, kin.has_tilt,
+                                   camera_array(self.camera), vis, scale, z, P0, _ANGLE_LO, _ANGLE_HI, _GAUSS_NEWTON.initial,
+                                   _GAUSS_NEWTON.shift, x, cost, g, H, rr)
         return [(float(c), xi, Hi, gi, float(r)) for c, xi, Hi, gi, r in zip(cost, x, H, g, rr)]
 
     def _resample(self, wn: np.ndarray, logmass: np.ndarray) -> None:
@@ -807,45 +807,6 @@ class ParticleFilter:
         self._rate = self._rate[parents]
         self._a = self._a[parents]
         self._parents = parents
-
-
-def refine_numpy(starts: np.ndarray, camera: Camera, shape: HandShape, vis: np.ndarray, scale: np.ndarray,
-                 z: np.ndarray, P0: np.ndarray, iterations: int) -> tuple[np.ndarray, ...]:
-    """numpy reference of ``ParticleFilter._refine`` (``kernels.pf_refine``): the best iterates (m, 27), their
-    objectives (m,), and the data's g = J^T r (m, 26), H = J^T J (m, 26, 26) and |r|^2 (m,) there, solved by
-    ``levenberg_marquardt`` in its Gauss-Newton mode."""
-
-    def linearize_all(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        uv, J = projected_jacobian_local(x, camera, shape)
-        Jk = scale[None, :, None] * J[:, vis].reshape(len(x), -1, N_INCREMENT)
-        r = scale * (uv[:, vis].reshape(len(x), -1) - z)
-        return np.matmul(Jk.transpose(0, 2, 1), Jk), np.einsum("mri,mr->mi", Jk, r), np.einsum("mr,mr->m", r, r)
-
-    def squared(x: np.ndarray) -> np.ndarray:
-        r = scale * (project_keypoints(x, camera, shape)[:, vis].reshape(len(x), -1) - z)
-        return np.einsum("mr,mr->m", r, r)
-
-    def prior(x: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        return np.array([pose_difference(x[i], starts[r]) for i, r in enumerate(rows)])
-
-    def cost(x: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        d = prior(x, rows)
-        return 0.5 * squared(x) + 0.5 * np.sum(P0 * d * d, axis=1)
-
-    def model(x: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        H, g, _ = linearize_all(x)
-        H[:, _DIAG, _DIAG] += P0
-        return g + P0 * prior(x, rows), H
-
-    def step(x: np.ndarray, delta: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        out = apply_increment(x, delta)
-        out[:, 7:] = np.clip(out[:, 7:], _ANGLE_LO, _ANGLE_HI)
-        return out
-
-    sol = levenberg_marquardt(starts, cost, model, step, damping=_GAUSS_NEWTON, max_iterations=iterations,
-                              monotone=False)
-    H, g, rr = linearize_all(sol.x)
-    return sol.x, sol.cost, g, H, rr
 
 
 def _allocate(share: np.ndarray, n: int) -> np.ndarray:

@@ -56,9 +56,11 @@ Every step returns what a Rauch-Tung-Striebel backward pass needs (``FilterStep`
 
 The per-frame algebra (``PoseFilter.predict``, its update and re-linearisation test,
 ``GaussMarkov.transition``, ``VarianceFactor.update``, ``pose_difference`` of one pair) runs
-in compiled kernels (``tracking.kernels``): ~60 numpy calls a frame on 20-32-dimensional
-matrices cost more than their arithmetic. The numpy versions (``*_numpy``) stay the
-references; ``tests/test_kernels.py`` compares the two.
+in compiled kernels (``tracking.kernels.pose_filter``, ``kernels.hand.pose_difference``): ~60
+numpy calls a frame on 20-32-dimensional matrices cost more than their arithmetic. Their numpy
+references are in ``tests/reference/pose_prior.py``, apart from those that run here too where a
+matrix is singular or numba is not wanted (``*_numpy``, ``_pose_difference_1``);
+``tests/test_kernels.py`` compares the two.
 """
 
 from __future__ import annotations
@@ -67,13 +69,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from handreplay.tracking import kernels
 from handreplay.tracking.hand_model import (
     N_FINGER_ANGLES,
     N_INCREMENT,
     POSE_LOWER,
     POSE_UPPER,
     apply_increment,
-    compiled,
     kernel_array,
 )
 from handreplay.tracking.rotations import quat_multiply, quat_to_rotvec
@@ -120,8 +122,8 @@ def pose_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
     if a.ndim == 1 and b.ndim == 1 and a.shape == b.shape == (7 + N_FINGER_ANGLES,):
-        out = np.empty(N_INCREMENT)  # one pair: compiled (kernels.pose_difference; reference _pose_difference_1)
-        compiled().pose_difference(kernel_array(a), kernel_array(b), out)
+        out = np.empty(N_INCREMENT)  # one pair: compiled (kernels.hand.pose_difference; reference _pose_difference_1)
+        kernels.hand.pose_difference(kernel_array(a), kernel_array(b), out)
         return out
     if a.ndim == 1 and b.ndim == 1:
         return _pose_difference_1(a, b)
@@ -131,7 +133,7 @@ def pose_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _pose_difference_1(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``pose_difference`` of one pair, in scalar arithmetic: the reference of ``kernels.pose_difference``."""
+    """``pose_difference`` of one pair, in scalar arithmetic: the reference of ``kernels.hand.pose_difference``."""
     aw, ax, ay, az = a[3:7]
     bw, bx, by, bz = b[3:7]
     # q_a * conj(q_b)
@@ -208,13 +210,13 @@ class GaussMarkov:
             return self.A, self.S  # type: ignore[attr-defined]
         d = self.dim
         A, S = np.empty((d, d)), np.empty((d, d))
-        status = compiled().gauss_markov_transition(kernel_array(cov), kernel_array(self.change_cov), A, S)
+        status = kernels.pose_filter.gauss_markov_transition(kernel_array(cov), kernel_array(self.change_cov), A, S)
         if status < 0:  # C singular: the reference raises as numpy does
             return self.transition_numpy(cov)
         return A, (S if status > 0 else _psd(S))
 
     def transition_numpy(self, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``transition`` in numpy (the reference of ``kernels.gauss_markov_transition``)."""
+        """``transition`` in numpy (the reference of ``kernels.pose_filter.gauss_markov_transition``)."""
         Q = self.change_cov
         QCi = np.linalg.solve(cov, Q).T  # (C^-1 Q)^T = Q C^-1 for symmetric C, Q
         return np.eye(self.dim) - 0.5 * QCi, _psd(Q - 0.25 * QCi @ Q)
@@ -265,7 +267,7 @@ class VarianceFactor:
 
     def update(self, H: np.ndarray, rr: float, n: int) -> float:
         """Add one frame (data information H of the fit, |r*|^2, n residuals); return s^2."""
-        p_eff = float(compiled().effective_parameters(kernel_array(H), kernel_array(self.prior_precision)))
+        p_eff = float(kernels.pose_filter.effective_parameters(kernel_array(H), kernel_array(self.prior_precision)))
         if not np.isfinite(p_eff):  # singular or not finite: as the reference has it (numpy raises or gives nan)
             p_eff = effective_parameters_numpy(H, self.prior_precision)
         self.p_eff = p_eff
@@ -277,7 +279,7 @@ class VarianceFactor:
 
 
 def effective_parameters_numpy(H: np.ndarray, prior_precision: np.ndarray) -> float:
-    """p_eff = tr(H (H + P0)^-1) of ``VarianceFactor`` in numpy (the reference of ``kernels.effective_parameters``)."""
+    """p_eff = tr(H (H + P0)^-1) of ``VarianceFactor`` in numpy (the reference of ``kernels.pose_filter.effective_parameters``)."""
     H = np.asarray(H, dtype=float)
     return float(np.trace(np.linalg.solve(H + np.diag(np.asarray(prior_precision, dtype=float)), H)))
 
@@ -374,8 +376,8 @@ class PoseFilter:
         step = self._update(pose, P, F, v, fit_pose, H, g, s2)
         at, Ha = fit_pose, np.asarray(H, dtype=float)
         for _ in range(iterations):
-            # d^T H d / s2 of d = posterior (-) linearisation point (global part 0 under "fit"): see gate_numpy
-            if float(compiled().filter_gate(step.pose, kernel_array(at), kernel_array(Ha), self._code)) / s2 <= tolerance:
+            # d^T H d / s2 of d = posterior (-) linearisation point (global part 0 under "fit"): see tests/reference/pose_prior.gate
+            if float(kernels.pose_filter.filter_gate(step.pose, kernel_array(at), kernel_array(Ha), self._code)) / s2 <= tolerance:
                 break
             at = step.pose
             Ha, gi = linearize(at)
@@ -385,61 +387,31 @@ class PoseFilter:
     def predict(self, regime: Regime | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Predicted nominal pose, error covariance, transition Jacobian F_t and velocity; the state is unchanged.
 
-        Compiled (``kernels.filter_predict``); ``predict_numpy`` is the reference."""
+        Compiled (``kernels.pose_filter.filter_predict``); ``tests/reference/pose_prior.predict`` is the reference."""
         if self._pose is None:
             raise RuntimeError("call start() before step()")
         regime = regime or self.prior.angles.regime()
         A, S = self.prior.angles.transition(regime.cov)
         pose, P, F = np.empty(7 + N_FINGER_ANGLES), np.empty((self.n, self.n)), np.empty((self.n, self.n))
-        compiled().filter_predict(kernel_array(self._pose), kernel_array(self._cov), kernel_array(self._velocity), kernel_array(A), kernel_array(S),
-                                  kernel_array(regime.mean), kernel_array(self._regime.mean), self._global_cov, self._code, pose, P, F)
+        kernels.pose_filter.filter_predict(kernel_array(self._pose), kernel_array(self._cov), kernel_array(self._velocity), kernel_array(A), kernel_array(S),
+                                           kernel_array(regime.mean), kernel_array(self._regime.mean), self._global_cov, self._code, pose, P, F)
         return pose, P, F, self._velocity.copy()
-
-    def predict_numpy(self, regime: Regime | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``predict`` in numpy (the reference of ``kernels.filter_predict``)."""
-        if self._pose is None:
-            raise RuntimeError("call start() before step()")
-        regime = regime or self.prior.angles.regime()
-        A, S = self.prior.angles.transition_numpy(regime.cov)
-        theta = self._pose[7:]
-        delta = np.zeros(N_INCREMENT)
-        delta[N_GLOBAL:] = regime.mean + A @ (theta - self._regime.mean) - theta
-        F = np.eye(self.n)
-        W = np.zeros((self.n, self.n))
-        ia = self._angles
-        F[ia, ia] = A
-        W[ia, ia] = S
-        if self.motion == "random-walk":
-            W[:N_GLOBAL, :N_GLOBAL] = self.prior.global_change_cov
-        elif self.motion == "constant-velocity":
-            delta[:N_GLOBAL] = self._velocity
-            F[:N_GLOBAL, N_INCREMENT:] = np.eye(N_GLOBAL)
-            W[N_INCREMENT:, N_INCREMENT:] = self.prior.global_accel_cov
-        pose = apply_increment(self._pose, delta)
-        return pose, _sym(F @ self._cov @ F.T + W), F, self._velocity.copy()
 
     def _update(self, pose: np.ndarray, P: np.ndarray, F: np.ndarray, v: np.ndarray, fit_pose: np.ndarray,
                 H: np.ndarray, g: np.ndarray, s2: float) -> FilterStep:
-        """The update (module docstring), compiled (``kernels.filter_update``); ``_update_numpy`` is the reference."""
+        """The update (module docstring), compiled (``kernels.pose_filter.filter_update``); ``_update_numpy`` is the reference."""
         out, cov, velocity = np.empty(7 + N_FINGER_ANGLES), np.empty((self.n, self.n)), np.empty(N_GLOBAL)
         pose, P = kernel_array(pose), kernel_array(P)
-        if not compiled().filter_update(pose, P, kernel_array(fit_pose), kernel_array(H), kernel_array(g), float(s2), self._code,
-                                        *self._limits, kernel_array(v), out, cov, velocity):
+        if not kernels.pose_filter.filter_update(pose, P, kernel_array(fit_pose), kernel_array(H), kernel_array(g), float(s2), self._code,
+                                                 *self._limits, kernel_array(v), out, cov, velocity):
             return self._update_numpy(pose, P, F, v, fit_pose, H, g, s2)  # I + P H singular: numpy raises
         self._pose, self._cov, self._velocity = out, cov, velocity
         restart, self._relocated = self._relocated, False
         return FilterStep(pose, P, out.copy(), cov, F, v, velocity.copy(), restart)
 
-    def gate_numpy(self, pose: np.ndarray, at: np.ndarray, H: np.ndarray) -> float:
-        """d^T H d of d = pose (-) at (global part 0 under "fit"): the reference of ``kernels.filter_gate``."""
-        d = pose_difference(pose, at)
-        if self.motion == "fit":
-            d[:N_GLOBAL] = 0.0
-        return float(d @ np.asarray(H, dtype=float) @ d)
-
     def _update_numpy(self, pose: np.ndarray, P: np.ndarray, F: np.ndarray, v: np.ndarray, fit_pose: np.ndarray,
                       H: np.ndarray, g: np.ndarray, s2: float) -> FilterStep:
-        """``_update`` in numpy (the reference of ``kernels.filter_update``)."""
+        """``_update`` in numpy (the reference of ``kernels.pose_filter.filter_update``)."""
         e = pose_difference(fit_pose, pose)
         if self.motion == "fit":
             e[:N_GLOBAL] = 0.0  # the data term is conditioned on the fit's global pose

@@ -32,9 +32,10 @@ from collections.abc import Callable, Mapping
 
 import numpy as np
 
-from handreplay.tracking.hand_model import N_FINGER_ANGLES, compiled, kernel_array
+from handreplay.tracking import kernels
+from handreplay.tracking.hand_model import N_FINGER_ANGLES, kernel_array
 from handreplay.tracking.motion_model import MotionModel
-from handreplay.tracking.pose_prior import FilterStep, PoseFilter, PosePrior, Regime, VarianceFactor, mixture_of
+from handreplay.tracking.pose_prior import FilterStep, PoseFilter, PosePrior, Regime, VarianceFactor
 from handreplay.tracking.tracker import MODEL_FREE
 
 REGIMES = ("pooled", "decided", "mixture")
@@ -51,8 +52,9 @@ def action_regime(model: MotionModel, phase: float) -> Regime:
 
 
 class _ActionTables:
-    """Every action's mean and eigenposes stacked, (K, F, 20) and (K, F, 20, q_max), for one vectorised
-    evaluation of all their marginals per frame (the same interpolation as ``MotionModel.basis``)."""
+    """Every action's mean and eigenposes stacked, (K, F, 20) and (K, F, 20, q_max), for one compiled
+    evaluation of all their marginals per frame (``kernels.pose_filter.mixture_regime``: the same
+    interpolation as ``MotionModel.basis``)."""
 
     def __init__(self, models: Mapping[str, MotionModel]) -> None:
         ms = list(models.values())
@@ -65,19 +67,6 @@ class _ActionTables:
             self.E[k, : m.n_frames, :, : m.n_components] = np.moveaxis(m.eigenposes, 0, -1)
         self.n_frames = np.array([m.n_frames for m in ms], dtype=np.int64)
         self.sigma2 = np.array([m.sigma2 for m in ms], dtype=float)
-        self.rows = np.arange(len(ms))
-
-    def marginals(self, phases: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Means (K, 20) and covariances (K, 20, 20) of every action at its phase (K,)."""
-        s = np.clip(phases, 0.0, 1.0) * (self.n_frames - 1)
-        k = np.minimum(s.astype(np.int64), self.n_frames - 2)
-        t = (s - k)[:, None]
-        r = self.rows
-        mean = (1.0 - t) * self.mean[r, k] + t * self.mean[r, k + 1]
-        B = (1.0 - t[..., None]) * self.E[r, k] + t[..., None] * self.E[r, k + 1]
-        C = B @ np.swapaxes(B, 1, 2)
-        C[:, np.arange(N_FINGER_ANGLES), np.arange(N_FINGER_ANGLES)] += self.sigma2[:, None]
-        return mean, C
 
 
 class PriorFusion:
@@ -145,20 +134,13 @@ class PriorFusion:
 
     def _mixture(self, phase: np.ndarray, w: np.ndarray) -> Regime:
         """The mixture of the pooled prior (weight w[0]) and the actions' marginals at ``phase`` (weights w[1:]),
-        compiled (``kernels.mixture_regime``); ``_mixture_numpy`` is the reference."""
+        compiled (``kernels.pose_filter.mixture_regime``); ``tests/reference/prior_fusion.mixture`` is the reference."""
         assert self._tables is not None
         t = self._tables
         mean, cov = np.empty(N_FINGER_ANGLES), np.empty((N_FINGER_ANGLES, N_FINGER_ANGLES))
-        compiled().mixture_regime(t.mean, t.E, t.n_frames, t.sigma2, kernel_array(phase),
-                                  kernel_array(w), *self._pooled, mean, cov)
+        kernels.pose_filter.mixture_regime(t.mean, t.E, t.n_frames, t.sigma2, kernel_array(phase),
+                                           kernel_array(w), *self._pooled, mean, cov)
         return Regime(mean, cov)
-
-    def _mixture_numpy(self, phase: np.ndarray, w: np.ndarray) -> Regime:
-        """``_mixture`` in numpy (the reference of ``kernels.mixture_regime``)."""
-        assert self._tables is not None
-        means, covs = self._tables.marginals(phase)
-        pooled = self.prior.angles.regime()
-        return mixture_of(np.vstack([pooled.mean[None], means]), np.concatenate([pooled.cov[None], covs]), w)
 
     def step(self, fit_pose: np.ndarray, H: np.ndarray, g: np.ndarray, rr: float, n_residuals: int, *,
              decided: str = MODEL_FREE, posterior: Mapping[str, float] | None = None,
