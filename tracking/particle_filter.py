@@ -68,7 +68,6 @@ from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import (
     N_FINGER_ANGLES,
     N_INCREMENT,
-    N_KEYPOINTS,
     N_POSE,
     POSE_LOWER,
     POSE_UPPER,
