@@ -1,15 +1,41 @@
-"""Helpers shared by several test files (imported as ``support``; pytest puts tests/ on the path)."""
+"""Helpers shared by several test files (imported as ``support``; pytest puts tests/ on the path).
+
+Plain functions and classes live here; fixtures that several files use live in ``conftest.py``. No test
+module imports another (tests/test_architecture.py holds it), so each one runs, and is read, on its own.
+"""
 
 from __future__ import annotations
 
 import shutil
 import subprocess
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 import pytest
 import rerun.chunk as rc
+from mcap.reader import NonSeekingReader
+from mcap.writer import CompressionType, Writer
+
+import handreplay.schemas as S
+from handreplay.formats import recording_writer as mcap_writer
+from handreplay.formats.recording import Execution, Recording, SequenceInfo
+from handreplay.formats.recording_io import write_recording
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.hand_model import (
+    POSE_LOWER,
+    POSE_UPPER,
+    HandShape,
+    default_shape,
+    forward_kinematics,
+    neutral_pose,
+    project_keypoints,
+)
+from handreplay.tracking.tracker import MODEL_FREE, Decision, Estimate, Observation
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO = ROOT / "recordings" / "demo.mcap"
 
 
 def one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
@@ -72,8 +98,6 @@ def build_wheel(root: Path, tmp_path: Path) -> Path:
 def random_poses(n: int, seed: int = 0, unit: bool = False, beyond: float = 0.0) -> np.ndarray:
     """(n, 27) poses in view (0.4-0.8 m deep), random quaternions (unit or not), angles uniform within
     the joint limits widened by ``beyond`` radians."""
-    from handreplay.tracking.hand_model import POSE_LOWER, POSE_UPPER
-
     rng = np.random.default_rng(seed)
     poses = np.empty((n, 27))
     poses[:, 0:2] = rng.uniform(-0.1, 0.1, (n, 2))
@@ -82,3 +106,134 @@ def random_poses(n: int, seed: int = 0, unit: bool = False, beyond: float = 0.0)
     poses[:, 3:7] = q / np.linalg.norm(q, axis=1, keepdims=True) if unit else q
     poses[:, 7:] = rng.uniform(POSE_LOWER[7:] - beyond, POSE_UPPER[7:] + beyond, (n, 20))
     return poses
+
+
+# --------------------------------------------------------------------------- recordings
+
+
+def make_recording(T: int = 40, seed: int = 0, *, full: bool = True) -> Recording:
+    """A recording with every field set (``full``) or only the required ones."""
+    rng = np.random.default_rng(seed)
+    keypoints = rng.uniform(0, 600, (T, 21, 3)).astype(np.float32)
+    keypoints[..., 2] = rng.uniform(0.1, 1, (T, 21))
+    keypoints[3, 5] = [np.nan, np.nan, 0.0]  # missing keypoint: x, y ignored
+    keypoints[4, 7, 2] = 0.0
+    timestamps = 1_000 + np.arange(T, dtype=np.int64) * 33_333_333
+    camera = Camera(fx=600.5, fy=601.25, cx=319.75, cy=241.0, width=640, height=480)
+    shape = default_shape().scaled(1.07)
+    if not full:
+        return Recording(keypoints=keypoints, timestamps_ns=timestamps, camera=camera, shape=shape)
+    half = T // 2
+    return Recording(
+        keypoints=keypoints,
+        timestamps_ns=timestamps,
+        camera=camera,
+        shape=shape,
+        poses=rng.normal(size=(T, 27)),
+        joints=rng.normal(size=(T, 21, 3)),
+        labels=["free"] * half + ["pinch"] * (T - half),
+        phase=np.r_[np.full(half, np.nan), np.linspace(0.0, 1.0, T - half)],
+        fit_residual=rng.uniform(0, 0.01, T),
+        images=[bytes([i % 256]) * (i + 1) for i in range(T)],
+        image_format="png",
+        info=SequenceInfo(
+            subject="s07",
+            source="synthetic",
+            fps=29.97,
+            actions=["pinch", "tripod"],
+            executions=[Execution("pinch", half, half + 5, T - 1)],
+            generator={"seed": 3, "noise_px": 1.5, "nested": {"b": [1, 2], "a": None}},
+            extra={"z": "last", "a": "first"},
+        ),
+    )
+
+
+def rewrite_mcap(src: Path, dst: Path, *, drop: tuple[str, ...] = (), schema_of: dict[str, str] | None = None,
+                 metadata: dict[str, dict[str, str]] | None = None, drop_messages: int = 0,
+                 by_topic: bool = False, chunk_size: int = 1 << 20, **writer_options: object) -> None:
+    """Copy an MCAP file record by record, dropping topics or renaming the schema of a topic."""
+    schema_of = schema_of or {}
+    with open(src, "rb") as f:
+        reader = NonSeekingReader(f, validate_crcs=True)
+        summary_schemas = {}
+        records = list(reader.iter_messages())
+        if by_topic:  # all messages of one topic, then the next: chunks overlap in time
+            records.sort(key=lambda r: r[1].topic)
+        f.seek(0)
+        meta = [(m.name, dict(m.metadata)) for m in NonSeekingReader(f).iter_metadata()]
+    with open(dst, "wb") as out:
+        writer = Writer(out, compression=CompressionType.ZSTD, chunk_size=chunk_size, **writer_options)
+        writer.start(library="test")
+        channel_ids: dict[str, int] = {}
+        for name, data in meta:
+            writer.add_metadata(name, (metadata or {}).get(name, data))
+        dropped: dict[str, int] = {}
+        for schema, channel, message in records:
+            if channel.topic in drop:
+                continue
+            if channel.topic not in channel_ids:
+                name = schema_of.get(channel.topic, schema.name)
+                key = (name, schema.data)
+                if key not in summary_schemas:
+                    summary_schemas[key] = writer.register_schema(name, schema.encoding, schema.data)
+                channel_ids[channel.topic] = writer.register_channel(
+                    channel.topic, channel.message_encoding, summary_schemas[key]
+                )
+            if channel.topic == S.TOPIC_POSE and dropped.get(channel.topic, 0) < drop_messages:
+                dropped[channel.topic] = dropped.get(channel.topic, 0) + 1
+                continue
+            writer.add_message(channel_ids[channel.topic], message.log_time, message.data, message.publish_time)
+        writer.finish()
+
+
+def write_unvalidated(path: Path, recording: Recording, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Write what ``Recording.validate`` would refuse, as a damaged or foreign producer might."""
+    with monkeypatch.context() as m:
+        m.setattr(Recording, "validate", lambda self: None)
+        m.setattr(mcap_writer, "_check_storable", lambda recording: None)
+        write_recording(path, recording, annotations=False)
+
+
+# --------------------------------------------------------------------------- a stand-in tracker
+
+
+class FakeTracker:
+    """A deterministic stand-in for the real trackers: a jittered neutral pose, an action on frames 10-19."""
+
+    def __init__(self, camera: Camera, shape: HandShape, models: Mapping[str, object] | None,
+                 rng: np.random.Generator, name: str = "fake", n_particles: int = 1) -> None:
+        self.camera, self.shape, self.rng, self.name = camera, shape, rng, name
+        self.model_names = (MODEL_FREE, *(models or {}))
+        self.t = 0
+
+    def settings(self) -> dict[str, object]:
+        return {"fake": True}
+
+    def _estimate(self, observation: Observation) -> Estimate:
+        pose = neutral_pose((0.0, 0.0, 0.5))
+        pose[7:] += self.rng.normal(0.0, 0.01, 20) + 0.001 * observation.n_visible
+        model = self.model_names[1] if len(self.model_names) > 1 and 10 <= self.t < 20 else MODEL_FREE
+        previous = self.model_names[1] if len(self.model_names) > 1 and 11 <= self.t < 21 else MODEL_FREE
+        evidence = {m: -float(i) for i, m in enumerate(self.model_names)}
+        posterior = {m: 1.0 / len(self.model_names) for m in self.model_names}
+        self.t += 1
+        return Estimate(pose, forward_kinematics(pose, self.shape), project_keypoints(pose, self.camera, self.shape),
+                        model, float("nan"), np.zeros(0), Decision(model, previous, "evidence", evidence, posterior))
+
+    def start(self, observation: Observation) -> Estimate:
+        return self._estimate(observation)
+
+    def step(self, observation: Observation) -> Estimate:
+        return self._estimate(observation)
+
+    def relocate(self, pose: np.ndarray, shape: HandShape | None = None) -> None:
+        """The hook ``tracking.supervisor`` needs: the fake keeps its own pose, and takes the shape."""
+        if shape is not None:
+            self.shape = shape
+
+
+def fake_make_tracker(name: str, camera: Camera, shape: HandShape, models: Mapping[str, object] | None,
+                      rng: np.random.Generator, *, n_particles: int = 1, switching: object = None,
+                      pose_prior: object = None) -> FakeTracker:
+    """``make_tracker``'s signature, answering with a ``FakeTracker`` whatever the name (conftest's ``fake``)."""
+    return FakeTracker(camera, shape, models, rng, name=name, n_particles=n_particles)

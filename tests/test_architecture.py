@@ -1,7 +1,8 @@
 """The layers (CONTRIBUTING.md, "Layers"): schemas and tracking import nothing of ours, common (the
 plumbing) nothing either, formats (every file format) only those three, recorder those and formats,
 replay everything; nothing imports replay; tracking/ does no I/O; every import of ours goes through
-the one import name `handreplay`, whose folders are links to the top-level ones."""
+the one import name `handreplay`, whose folders are links to the top-level ones; and no test module
+imports another (shared fixtures are in tests/conftest.py, shared helpers in tests/support.py)."""
 
 from __future__ import annotations
 
@@ -99,9 +100,40 @@ def test_every_package_folder_is_linked_under_the_import_name() -> None:
     assert linked == {*PACKAGES, "recordings"}
 
 
+def _test_module_imports(source: str, prefix: str = "test_") -> set[str]:
+    """The test modules (named ``prefix*``) that ``source`` imports: at its top, inside a function, or
+    in a string of code that a test hands to a child Python (``python -c``)."""
+    names: set[str] = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names if alias.name.split(".")[0].startswith(prefix))
+        elif isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0].startswith(prefix):
+            names.add(node.module)
+        elif isinstance(node, ast.Constant) and isinstance(node.value, str) and "import " in node.value:
+            try:
+                names |= _test_module_imports(node.value, prefix)
+            except SyntaxError:  # prose that mentions importing, not code
+                pass
+    return names
+
+
+def test_no_test_module_imports_another() -> None:
+    # Shared fixtures live in tests/conftest.py and shared helpers in tests/support.py: a test module
+    # that imported another would run that module's fixtures and side effects, and break when it moves.
+    offenders = {
+        str(path.relative_to(ROOT)): sorted(_test_module_imports(path.read_text()))
+        for path in sorted((ROOT / "tests").rglob("*.py"))
+    }
+    assert {k: v for k, v in offenders.items() if v} == {}
+
+
 def test_the_checker_sees_imports(tmp_path: Path) -> None:
     # Guards the test itself: an ast walk that found nothing would pass vacuously.
     probe = tmp_path / "probe.py"
     probe.write_text("import os\nfrom handreplay.replay.cli import main\nimport tracking.x\nopen('x')\n")
     assert _imports(probe) == {"os", "replay", "tracking", "open()"}
     assert _bare_imports(probe) == {"tracking.x"}
+    # The probe's modules are named probe_*, so that this file's own check does not find them.
+    code = "import probe_a\nfrom probe_b import f\nimport support\ndef g():\n    from probe_c.x import h\n"
+    child = f"CHILD = {'from probe_d import x'!r}\nNOTE = 'import this, or not'\n"
+    assert _test_module_imports(code + child, "probe_") == {"probe_a", "probe_b", "probe_c.x", "probe_d"}

@@ -39,6 +39,7 @@ def cluster(local_runs: tuple[Path, list]):
         yield c
 
 
+@pytest.mark.slow
 def test_sixteen_runs_on_a_local_cluster_equal_the_process_pool_byte_for_byte(
         local_runs: tuple[Path, list], cluster, tmp_path: Path) -> None:
     local_dir, local = local_runs
@@ -54,6 +55,7 @@ def test_sixteen_runs_on_a_local_cluster_equal_the_process_pool_byte_for_byte(
     assert len({r.path.name for r in local}) == 16  # 16 distinct run ids
 
 
+@pytest.mark.slow
 def test_a_sweep_resumes_across_executors(local_runs: tuple[Path, list], cluster, tmp_path: Path) -> None:
     _, local = local_runs
     jobs = _jobs()

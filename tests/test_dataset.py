@@ -10,8 +10,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-from support import one_line_error
-from test_mcap_io import make_recording
+from support import make_recording, one_line_error
 
 from handreplay.common.errors import InputError
 from handreplay.formats.recording_io import write_recording

@@ -5,17 +5,15 @@ from __future__ import annotations
 import dataclasses
 import math
 import shutil
-from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 import pytest
-from support import one_line_error
+from support import DEMO, ROOT, one_line_error
 
 from handreplay.formats.recording import Recording
 from handreplay.formats.recording_io import read_recording
 from handreplay.formats.run_file import Run, read_run
-from handreplay.replay import pipeline
 from handreplay.replay.cli import main as replay_main
 from handreplay.replay.evaluate import (
     METRICS,
@@ -28,63 +26,7 @@ from handreplay.replay.evaluate import (
     pooled,
 )
 from handreplay.tracking.camera import Camera
-from handreplay.tracking.hand_model import (
-    HandShape,
-    default_shape,
-    forward_kinematics,
-    neutral_pose,
-    project_keypoints,
-)
-from handreplay.tracking.tracker import MODEL_FREE, Decision, Estimate, Observation
-
-ROOT = Path(__file__).resolve().parents[1]
-DEMO = ROOT / "recordings" / "demo.mcap"
-
-
-class FakeTracker:
-    """A deterministic stand-in for the real trackers: a jittered neutral pose, an action on frames 10-19."""
-
-    def __init__(self, camera: Camera, shape: HandShape, models: Mapping[str, object] | None,
-                 rng: np.random.Generator, name: str = "fake", n_particles: int = 1) -> None:
-        self.camera, self.shape, self.rng, self.name = camera, shape, rng, name
-        self.model_names = (MODEL_FREE, *(models or {}))
-        self.t = 0
-
-    def settings(self) -> dict[str, object]:
-        return {"fake": True}
-
-    def _estimate(self, observation: Observation) -> Estimate:
-        pose = neutral_pose((0.0, 0.0, 0.5))
-        pose[7:] += self.rng.normal(0.0, 0.01, 20) + 0.001 * observation.n_visible
-        model = self.model_names[1] if len(self.model_names) > 1 and 10 <= self.t < 20 else MODEL_FREE
-        previous = self.model_names[1] if len(self.model_names) > 1 and 11 <= self.t < 21 else MODEL_FREE
-        evidence = {m: -float(i) for i, m in enumerate(self.model_names)}
-        posterior = {m: 1.0 / len(self.model_names) for m in self.model_names}
-        self.t += 1
-        return Estimate(pose, forward_kinematics(pose, self.shape), project_keypoints(pose, self.camera, self.shape),
-                        model, float("nan"), np.zeros(0), Decision(model, previous, "evidence", evidence, posterior))
-
-    def start(self, observation: Observation) -> Estimate:
-        return self._estimate(observation)
-
-    def step(self, observation: Observation) -> Estimate:
-        return self._estimate(observation)
-
-    def relocate(self, pose: np.ndarray, shape: HandShape | None = None) -> None:
-        """The hook ``tracking.supervisor`` needs: the fake keeps its own pose, and takes the shape."""
-        if shape is not None:
-            self.shape = shape
-
-
-def fake_make_tracker(name: str, camera: Camera, shape: HandShape, models: Mapping[str, object] | None,
-                      rng: np.random.Generator, *, n_particles: int = 1, switching: object = None,
-                      pose_prior: object = None) -> FakeTracker:
-    return FakeTracker(camera, shape, models, rng, name=name, n_particles=n_particles)
-
-
-@pytest.fixture
-def fake(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(pipeline, "make_tracker", fake_make_tracker)
+from handreplay.tracking.hand_model import default_shape
 
 
 def fake_run(tmp: Path, recording: Path = DEMO, tracker: str = "pf", *extra: str, name: str = "a") -> Path:

@@ -22,6 +22,7 @@ IN_PROCESS = ("random damage", "crafted values", "declared sizes", "schema conte
 """The classes that run in this process; disks, races and signals run as subprocesses in test_hostile.py."""
 
 
+@pytest.mark.slow
 def test_crafted_and_damaged_inputs_give_clean_errors(tmp_path: Path) -> None:
     tally = fuzz.fuzz(tmp_path, cases=50, seed=7, heavy_every=25, classes=IN_PROCESS, class_cases=4)
     assert not tally.failures, "\n".join(tally.failures[:5])

@@ -330,6 +330,7 @@ def _console(*argv: str, timeout: float = 120) -> tuple[int, str]:
     return rc, proc.stderr.read()  # type: ignore[union-attr]
 
 
+@pytest.mark.slow
 def test_a_full_disk_never_leaves_a_cut_output_reported_as_written(tmp_path: Path, sample: Path,
                                                                     full_disk: Path) -> None:
     run, rrd = tmp_path / "r.mcap", full_disk / "r.rrd"
@@ -378,6 +379,7 @@ def test_a_file_that_appears_during_a_run_is_never_replaced(tmp_path: Path, samp
     assert out.read_bytes() != b"another run's output"
 
 
+@pytest.mark.slow
 def test_two_runs_with_one_output_one_wins_one_says_so(tmp_path: Path, sample: Path) -> None:
     out = tmp_path / "r.mcap"
     argv = [sys.executable, "-m", "handreplay.replay.cli", "run", str(sample), "--tracker", "lm-free",
@@ -433,6 +435,7 @@ def test_sigint_and_sigterm_during_the_imports_are_one_line(tmp_path: Path, samp
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("signum, code", [(15, 143), (2, 130)])
 def test_a_signal_mid_run_removes_every_temporary_file(tmp_path: Path, sample: Path, signum: int, code: int) -> None:
     proc = _cli("run", str(sample), "--particles", "100", "--out", str(tmp_path / "r.mcap"))
@@ -444,6 +447,7 @@ def test_a_signal_mid_run_removes_every_temporary_file(tmp_path: Path, sample: P
     assert list(tmp_path.iterdir()) == []  # no output, no temporary file
 
 
+@pytest.mark.slow
 def test_recorder_synth_interrupted_says_so(tmp_path: Path) -> None:
     out = tmp_path / "synth"
     proc = _cli("recorder", "synth", "--out", str(out), "--subjects", "8", "--executions-per-action", "3")
@@ -520,6 +524,7 @@ def _silent_listener(*, answer_probe: bool) -> tuple[object, int]:
     return server, server.getsockname()[1]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["nothing listens", "silent listener", "stalls after the probe", "spawn, no display"])
 def test_a_viewer_that_never_answers_costs_time_not_the_run_file(tmp_path: Path, sample: Path, case: str) -> None:
     import time
@@ -557,6 +562,7 @@ def test_a_viewer_that_never_answers_costs_time_not_the_run_file(tmp_path: Path,
     assert seconds < 60
 
 
+@pytest.mark.slow
 def test_a_real_viewer_server_receives_the_run(tmp_path: Path, sample: Path) -> None:
     import shutil
     import socket

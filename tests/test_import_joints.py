@@ -211,6 +211,7 @@ def test_output_is_deterministic_for_any_jobs(tmp_path: Path) -> None:
     assert (tmp_path / "three" / names[1]).read_bytes() == (tmp_path / "one" / names[1]).read_bytes()
 
 
+@pytest.mark.slow
 def test_parallel_import_ends_quietly(tmp_path: Path) -> None:
     """The worker processes of ``--jobs 2`` end on their own. The pool's exit used to terminate them,
     and each idle one then printed a SIGTERM traceback (``common.signals`` is inherited through fork)

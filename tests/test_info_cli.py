@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from test_mcap_io import make_recording
+from support import make_recording, rewrite_mcap, write_unvalidated
 
 import handreplay.schemas as S
 from handreplay.formats.recording_io import write_recording
@@ -115,17 +115,15 @@ def test_cli_subprocess_prints_no_traceback(tmp_path: Path, recording_file: Path
 
 def test_info_refuses_bad_keypoints(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                     capsys: pytest.CaptureFixture) -> None:
-    from test_mcap_io import _write_unvalidated
-
     rec = make_recording(10)
     rec.keypoints[4, 8] = [float("nan"), float("nan"), 1.0]
     path = tmp_path / "nan.mcap"
-    _write_unvalidated(path, rec, monkeypatch)
+    write_unvalidated(path, rec, monkeypatch)
     line = _error_line(capsys, ["info", str(path)])
     assert line.startswith(f"recorder: error: {path}: ") and "frame 4: visible keypoint 8" in line
     rec.keypoints[4, 8] = [1.0, 2.0, 1.7]
     path = tmp_path / "conf.mcap"
-    _write_unvalidated(path, rec, monkeypatch)
+    write_unvalidated(path, rec, monkeypatch)
     assert "frame 4: keypoint 8 has confidence 1.7" in _error_line(capsys, ["info", str(path)])
 
 
@@ -157,11 +155,10 @@ def test_info_recover_counts_cut_and_missing_executions(tmp_path: Path, capsys: 
 def test_info_without_summary_section_points_to_recover(tmp_path: Path, recording_file: Path,
                                                          capsys: pytest.CaptureFixture) -> None:
     from mcap.writer import IndexType
-    from test_mcap_io import _rewrite
 
     path = tmp_path / "nosummary.mcap"
-    _rewrite(recording_file, path, use_chunking=False, index_types=IndexType.NONE, repeat_channels=False,
-             repeat_schemas=False, use_statistics=False, use_summary_offsets=False)
+    rewrite_mcap(recording_file, path, use_chunking=False, index_types=IndexType.NONE, repeat_channels=False,
+                 repeat_schemas=False, use_statistics=False, use_summary_offsets=False)
     line = _error_line(capsys, ["info", str(path)])
     assert line == f"recorder: error: {path}: no summary section (not written by a complete writer;" \
         " try `recorder info --recover`)"

@@ -295,6 +295,7 @@ def test_thesis_estimate_of_free_frames_is_the_free_fit(demo, models):
             assert e.pose.tobytes() == e.fits[MODEL_FREE].pose.tobytes()
 
 
+@pytest.mark.slow
 def test_filter_predicts_a_hidden_finger_from_the_other_fingers(demo, models):
     """The index finger hidden for 15 frames of demo free motion and grasps: the filter's estimate of its
     keypoints is closer to the truth than lm-free's carried-forward angles, and the same prior with its

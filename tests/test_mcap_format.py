@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from test_mcap_io import make_recording
+from support import make_recording
 
 import handreplay.schemas as S
 from handreplay.common import mcap_file as mcap_format

@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
-from mcap.reader import NonSeekingReader, SeekingReader
-from mcap.writer import CompressionType, IndexType, Writer
+from mcap.reader import SeekingReader
+from mcap.writer import IndexType
+from support import make_recording, rewrite_mcap, write_unvalidated
 
 import handreplay.schemas as S
 from handreplay.common.errors import InputError
@@ -27,45 +28,6 @@ from handreplay.formats.recording_io import (
     recover_recording,
     write_recording,
 )
-from handreplay.tracking.camera import Camera
-from handreplay.tracking.hand_model import default_shape
-
-
-def make_recording(T: int = 40, seed: int = 0, *, full: bool = True) -> Recording:
-    """A recording with every field set (``full``) or only the required ones."""
-    rng = np.random.default_rng(seed)
-    keypoints = rng.uniform(0, 600, (T, 21, 3)).astype(np.float32)
-    keypoints[..., 2] = rng.uniform(0.1, 1, (T, 21))
-    keypoints[3, 5] = [np.nan, np.nan, 0.0]  # missing keypoint: x, y ignored
-    keypoints[4, 7, 2] = 0.0
-    timestamps = 1_000 + np.arange(T, dtype=np.int64) * 33_333_333
-    camera = Camera(fx=600.5, fy=601.25, cx=319.75, cy=241.0, width=640, height=480)
-    shape = default_shape().scaled(1.07)
-    if not full:
-        return Recording(keypoints=keypoints, timestamps_ns=timestamps, camera=camera, shape=shape)
-    half = T // 2
-    return Recording(
-        keypoints=keypoints,
-        timestamps_ns=timestamps,
-        camera=camera,
-        shape=shape,
-        poses=rng.normal(size=(T, 27)),
-        joints=rng.normal(size=(T, 21, 3)),
-        labels=["free"] * half + ["pinch"] * (T - half),
-        phase=np.r_[np.full(half, np.nan), np.linspace(0.0, 1.0, T - half)],
-        fit_residual=rng.uniform(0, 0.01, T),
-        images=[bytes([i % 256]) * (i + 1) for i in range(T)],
-        image_format="png",
-        info=SequenceInfo(
-            subject="s07",
-            source="synthetic",
-            fps=29.97,
-            actions=["pinch", "tripod"],
-            executions=[Execution("pinch", half, half + 5, T - 1)],
-            generator={"seed": 3, "noise_px": 1.5, "nested": {"b": [1, 2], "a": None}},
-            extra={"z": "last", "a": "first"},
-        ),
-    )
 
 
 @pytest.fixture(scope="module")
@@ -390,54 +352,16 @@ def test_recover_complete_frames_of_truncated_file(tmp_path: Path, full: Recordi
     assert recording_equal(full, recover_recording(full_file).recording)
 
 
-def _rewrite(src: Path, dst: Path, *, drop: tuple[str, ...] = (), schema_of: dict[str, str] | None = None,
-             metadata: dict[str, dict[str, str]] | None = None, drop_messages: int = 0,
-             by_topic: bool = False, chunk_size: int = 1 << 20, **writer_options: object) -> None:
-    """Copy an MCAP file record by record, dropping topics or renaming the schema of a topic."""
-    schema_of = schema_of or {}
-    with open(src, "rb") as f:
-        reader = NonSeekingReader(f, validate_crcs=True)
-        summary_schemas = {}
-        records = list(reader.iter_messages())
-        if by_topic:  # all messages of one topic, then the next: chunks overlap in time
-            records.sort(key=lambda r: r[1].topic)
-        f.seek(0)
-        meta = [(m.name, dict(m.metadata)) for m in NonSeekingReader(f).iter_metadata()]
-    with open(dst, "wb") as out:
-        writer = Writer(out, compression=CompressionType.ZSTD, chunk_size=chunk_size, **writer_options)
-        writer.start(library="test")
-        channel_ids: dict[str, int] = {}
-        for name, data in meta:
-            writer.add_metadata(name, (metadata or {}).get(name, data))
-        dropped: dict[str, int] = {}
-        for schema, channel, message in records:
-            if channel.topic in drop:
-                continue
-            if channel.topic not in channel_ids:
-                name = schema_of.get(channel.topic, schema.name)
-                key = (name, schema.data)
-                if key not in summary_schemas:
-                    summary_schemas[key] = writer.register_schema(name, schema.encoding, schema.data)
-                channel_ids[channel.topic] = writer.register_channel(
-                    channel.topic, channel.message_encoding, summary_schemas[key]
-                )
-            if channel.topic == S.TOPIC_POSE and dropped.get(channel.topic, 0) < drop_messages:
-                dropped[channel.topic] = dropped.get(channel.topic, 0) + 1
-                continue
-            writer.add_message(channel_ids[channel.topic], message.log_time, message.data, message.publish_time)
-        writer.finish()
-
-
 @pytest.mark.parametrize("topic", [S.TOPIC_KEYPOINTS, S.TOPIC_CALIBRATION, S.TOPIC_SHAPE])
 def test_missing_required_topic(tmp_path: Path, full_file: Path, topic: str) -> None:
     path = tmp_path / "missing.mcap"
-    _rewrite(full_file, path, drop=(topic,))
+    rewrite_mcap(full_file, path, drop=(topic,))
     _expect_error(path, f"required topic {topic} .* is missing")
 
 
 def test_missing_optional_topic_is_fine(tmp_path: Path, full: Recording, full_file: Path) -> None:
     path = tmp_path / "nopose.mcap"
-    _rewrite(full_file, path, drop=(S.TOPIC_POSE, S.TOPIC_ANNOTATIONS))
+    rewrite_mcap(full_file, path, drop=(S.TOPIC_POSE, S.TOPIC_ANNOTATIONS))
     back = read_recording(path)
     assert back.poses is None and back.fit_residual is None
     assert recording_equal(dataclasses.replace(full, poses=None, fit_residual=None), back)
@@ -448,27 +372,27 @@ def test_missing_optional_topic_is_fine(tmp_path: Path, full: Recording, full_fi
 )
 def test_wrong_schema_on_a_topic(tmp_path: Path, full_file: Path, topic: str, schema: str) -> None:
     path = tmp_path / "wrong.mcap"
-    _rewrite(full_file, path, schema_of={topic: schema})
+    rewrite_mcap(full_file, path, schema_of={topic: schema})
     _expect_error(path, f"topic {topic} has schema '{schema}'")
 
 
 def test_missing_messages_on_a_topic(tmp_path: Path, full_file: Path) -> None:
     path = tmp_path / "gap.mcap"
-    _rewrite(full_file, path, drop_messages=1)
+    rewrite_mcap(full_file, path, drop_messages=1)
     _expect_error(path, f"topic {S.TOPIC_POSE} has 39 messages, expected 40")
 
 
 def test_newer_schema_version_and_missing_metadata(tmp_path: Path, full_file: Path) -> None:
     path = tmp_path / "v2.mcap"
-    _rewrite(full_file, path, metadata={S.METADATA_RECORDING: {"schema_version": "2", "n_frames": "40"}})
+    rewrite_mcap(full_file, path, metadata={S.METADATA_RECORDING: {"schema_version": "2", "n_frames": "40"}})
     _expect_error(path, "schema version 2")
-    _rewrite(full_file, path, metadata={S.METADATA_RECORDING: {"n_frames": "40"}})
+    rewrite_mcap(full_file, path, metadata={S.METADATA_RECORDING: {"n_frames": "40"}})
     _expect_error(path, "lacks schema_version")
 
 
 def test_file_without_crcs_still_reads(tmp_path: Path, full: Recording, full_file: Path) -> None:
     path = tmp_path / "plain.mcap"
-    _rewrite(full_file, path)  # the rewriting Writer writes no data-section CRC
+    rewrite_mcap(full_file, path)  # the rewriting Writer writes no data-section CRC
     assert recording_equal(full, read_recording(path))
     assert os.path.getsize(path) > 0
 
@@ -476,7 +400,7 @@ def test_file_without_crcs_still_reads(tmp_path: Path, full: Recording, full_fil
 @pytest.mark.parametrize("chunk_size", [1 << 20, 2048])
 def test_messages_out_of_time_order_still_read(tmp_path: Path, full: Recording, full_file: Path, chunk_size: int) -> None:
     path = tmp_path / "shuffled.mcap"
-    _rewrite(full_file, path, by_topic=True, chunk_size=chunk_size)  # one unsorted chunk, or overlapping chunks
+    rewrite_mcap(full_file, path, by_topic=True, chunk_size=chunk_size)  # one unsorted chunk, or overlapping chunks
     assert recording_equal(full, read_recording(path))
     with RecordingReader(path) as reader:
         times = [t for t, _ in reader.messages(S.TOPIC_LABEL)]
@@ -484,14 +408,6 @@ def test_messages_out_of_time_order_still_read(tmp_path: Path, full: Recording, 
 
 
 # --------------------------------------------------------------------------- review fixes
-
-
-def _write_unvalidated(path: Path, recording: Recording, monkeypatch: pytest.MonkeyPatch) -> None:
-    """Write what ``Recording.validate`` would refuse, as a damaged or foreign producer might."""
-    with monkeypatch.context() as m:
-        m.setattr(Recording, "validate", lambda self: None)
-        m.setattr(mcap_writer, "_check_storable", lambda recording: None)
-        write_recording(path, recording, annotations=False)
 
 
 @pytest.mark.parametrize(
@@ -510,7 +426,7 @@ def test_readers_refuse_bad_keypoints(tmp_path: Path, monkeypatch: pytest.Monkey
     keypoints = rec.keypoints.copy()
     keypoints[frame, keypoint] = value
     path = tmp_path / "bad.mcap"
-    _write_unvalidated(path, dataclasses.replace(rec, keypoints=keypoints), monkeypatch)
+    write_unvalidated(path, dataclasses.replace(rec, keypoints=keypoints), monkeypatch)
     def stream(p: Path) -> None:
         with RecordingReader(p) as reader:
             list(reader.frames())
@@ -522,7 +438,7 @@ def test_readers_refuse_bad_keypoints(tmp_path: Path, monkeypatch: pytest.Monkey
     # a missing keypoint (confidence 0) may hold anything: the contract says x, y are ignored
     keypoints[frame, keypoint] = [np.nan, np.inf, 0.0]
     ok = tmp_path / "ok.mcap"
-    _write_unvalidated(ok, dataclasses.replace(rec, keypoints=keypoints), monkeypatch)
+    write_unvalidated(ok, dataclasses.replace(rec, keypoints=keypoints), monkeypatch)
     assert np.isinf(read_recording(ok).keypoints[frame, keypoint, 1])
 
 
@@ -535,7 +451,7 @@ def test_frames_before_damage_are_read_and_the_first_damage_is_named(tmp_path: P
     keypoints[130, 3, 2] = 1.7
     keypoints[100, 5, 2] = -0.5
     path = tmp_path / "bad.mcap"
-    _write_unvalidated(path, dataclasses.replace(rec, keypoints=keypoints), monkeypatch)
+    write_unvalidated(path, dataclasses.replace(rec, keypoints=keypoints), monkeypatch)
     seen = []
     with pytest.raises(InputError, match="frame 100: keypoint 5 has confidence -0.5"):
         with RecordingReader(path) as reader:
@@ -551,8 +467,8 @@ def test_frames_before_damage_are_read_and_the_first_damage_is_named(tmp_path: P
 
 def test_file_without_summary_section(tmp_path: Path, full_file: Path) -> None:
     path = tmp_path / "nosummary.mcap"
-    _rewrite(full_file, path, use_chunking=False, index_types=IndexType.NONE, repeat_channels=False,
-             repeat_schemas=False, use_statistics=False, use_summary_offsets=False)
+    rewrite_mcap(full_file, path, use_chunking=False, index_types=IndexType.NONE, repeat_channels=False,
+                 repeat_schemas=False, use_statistics=False, use_summary_offsets=False)
     with open(path, "rb") as f:  # the footer's summary_start is 0: no summary, per the MCAP spec
         f.seek(-8 - 28, os.SEEK_END)
         assert int.from_bytes(f.read(28)[9:17], "little") == 0

@@ -46,6 +46,7 @@ def _third_party_imports() -> set[str]:
     return {n for n in names if n not in sys.stdlib_module_names and n not in {"handreplay", "__future__"}}
 
 
+@pytest.mark.slow
 def test_dependencies_are_exactly_what_the_code_imports() -> None:
     project = _pyproject()["project"]
     declared = {_requirement_name(d) for d in project["dependencies"]}
@@ -93,6 +94,13 @@ def test_license_is_the_apache_text() -> None:
     assert _pyproject()["project"]["license"] == {"text": "Apache-2.0"}
 
 
+def test_the_package_says_it_is_typed() -> None:
+    # PEP 561: without handreplay/py.typed in the installed package, mypy and pyright treat every
+    # import of handreplay as untyped (Any) and check nothing against its annotations.
+    assert (ROOT / "handreplay" / "py.typed").is_file()
+    assert "py.typed" in _pyproject()["tool"]["setuptools"]["package-data"]["handreplay"]
+
+
 @pytest.mark.slow
 def test_wheel_carries_the_package_data_and_license(tmp_path: Path) -> None:
     """Build the wheel from a copy of the tracked tree and look inside (pip, no dependencies)."""
@@ -100,7 +108,8 @@ def test_wheel_carries_the_package_data_and_license(tmp_path: Path) -> None:
     names = set(zipfile.ZipFile(wheel).namelist())
     for needed in ("handreplay/recordings/demo.mcap", "handreplay/recordings/priors.npz",
                    "handreplay/replay/cli.py", "handreplay/formats/bundled.py", "handreplay/common/errors.py", "handreplay/schemas/v1/handreplay_pb2.py",
-                   "handreplay/schemas/proto/handreplay/v1/handreplay.proto"):
+                   "handreplay/schemas/proto/handreplay/v1/handreplay.proto",
+                   "handreplay/py.typed"):
         assert needed in names
     assert any(n.endswith(".dist-info/licenses/LICENSE") or n.endswith(".dist-info/LICENSE") for n in names)
     # Nothing of the checkout beyond the package: no tests, benchmarks or training recordings.

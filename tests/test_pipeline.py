@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from test_eval import DEMO, fake  # noqa: F401 - the fixture that swaps in the fake tracker
+from support import DEMO
 
 from handreplay.common.errors import InputError
 from handreplay.formats.run_file import read_lineage
@@ -86,7 +86,8 @@ def test_the_counter_counts(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> 
     assert counter == [1015]
 
 
-def test_a_full_run_reads_the_recording_at_most_twice(tmp_path: Path, fake: None,  # noqa: F811
+@pytest.mark.slow
+def test_a_full_run_reads_the_recording_at_most_twice(tmp_path: Path, fake: None,
                                                       monkeypatch: pytest.MonkeyPatch) -> None:
     # One pass that checks the CRCs and hashes (prepare), one that streams the frames (execute); the chunk
     # holding the calibration is read once for both (measured: 3.40x before either, 1.93x after).
@@ -98,7 +99,7 @@ def test_a_full_run_reads_the_recording_at_most_twice(tmp_path: Path, fake: None
     assert counter[0] <= 2 * size, f"read {counter[0] / size:.2f}x the recording's bytes"
 
 
-def test_a_spec_runs_what_replay_run_runs(tmp_path: Path, fake: None) -> None:  # noqa: F811
+def test_a_spec_runs_what_replay_run_runs(tmp_path: Path, fake: None) -> None:
     cli = tmp_path / "cli.run.mcap"
     assert replay_main(["run", str(DEMO), "--tracker", "lm", "--seed", "3", "--occlude", "drop=0.3", "--frames",
                         "2:20", "--no-rrd", "--no-timings", "--out", str(cli)]) == 0
@@ -115,7 +116,7 @@ def test_a_spec_runs_what_replay_run_runs(tmp_path: Path, fake: None) -> None:  
         spec.seed = 4  # type: ignore[misc]
 
 
-def test_runs_dir_names_the_run_by_its_id(tmp_path: Path, fake: None) -> None:  # noqa: F811
+def test_runs_dir_names_the_run_by_its_id(tmp_path: Path, fake: None) -> None:
     spec = RunSpec(DEMO, "pf-free", frames="0:6", runs_dir=tmp_path, rerun="none", timings=False)
     prepared = prepare(spec)
     assert prepared.out == tmp_path / f"{prepared.run_id}.mcap" and not prepared.out.exists()

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support import rrd_columns
+from support import rrd_columns, write_unvalidated
 
 from handreplay.formats.recording import Execution, Recording, SequenceInfo
 from handreplay.formats.recording_io import RecordingReader, write_recording
@@ -115,12 +115,10 @@ def test_view_refuses_to_replace_its_input(tmp_path: Path, recording_path: tuple
 
 def test_view_refuses_bad_keypoints(tmp_path: Path, recording_path: tuple[Path, Recording],
                                     capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
-    from test_mcap_io import _write_unvalidated
-
     _, rec = recording_path
     rec.keypoints[7, 2] = [np.nan, np.nan, 1.7]
     bad = tmp_path / "bad.mcap"
-    _write_unvalidated(bad, rec, monkeypatch)
+    write_unvalidated(bad, rec, monkeypatch)
     assert replay_main(["view", str(bad), "--out", str(tmp_path / "bad.rrd")]) == 2
     err = capsys.readouterr().err
     assert f"{bad}: topic /hand/keypoints, frame 7: keypoint 2 has confidence 1.7" in err

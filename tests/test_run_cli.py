@@ -179,6 +179,7 @@ def test_run_records_the_dataset_version_and_warns_when_the_recording_changed(
     assert "has changed since dataset version" in err and claim["version"][:12] in err
 
 
+@pytest.mark.slow
 def test_a_killed_run_leaves_a_file_that_recover_salvages_up_to_the_last_chunk(tmp_path: Path) -> None:
     import signal
     import subprocess

@@ -16,8 +16,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.stream_reader import breakup_chunk
 from mcap.writer import Writer
-from support import one_line_error
-from test_mcap_io import make_recording
+from support import make_recording, one_line_error
 
 from handreplay.formats.recording_io import read_recording, recording_equal, write_recording
 from handreplay.replay.cli import main
@@ -31,7 +30,7 @@ _SLOW_WRITER = """
 import builtins, sys, time
 from handreplay.formats import recording_writer as mcap_writer
 from handreplay.formats.recording_io import write_recording
-from test_mcap_io import make_recording
+from support import make_recording
 
 class Slow:
     def __init__(self, f):

@@ -5,8 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from support import one_line_error
-from test_eval import DEMO, fake  # noqa: F401 - the fixture that swaps in the fake tracker
+from support import DEMO, one_line_error
 
 from handreplay.common.errors import InputError
 from handreplay.formats.run_file import read_lineage
@@ -21,7 +20,8 @@ def _sweep_argv(out: Path, *extra: str) -> list[str]:
             "--occlude", "drop=0.4", "--seeds", "0,1", "--frames", "0:24", "--no-timings", *extra]
 
 
-def test_a_second_sweep_runs_nothing_and_gives_the_same_tables(tmp_path: Path, fake: None,  # noqa: F811
+@pytest.mark.slow
+def test_a_second_sweep_runs_nothing_and_gives_the_same_tables(tmp_path: Path, fake: None,
                                                               capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "s"
     assert replay_main(_sweep_argv(out)) == 0
@@ -37,7 +37,7 @@ def test_a_second_sweep_runs_nothing_and_gives_the_same_tables(tmp_path: Path, f
     assert {name: (out / name).read_bytes() for name in first} == first
 
 
-def test_workers_change_nothing_and_reruns_are_bit_identical(tmp_path: Path, fake: None) -> None:  # noqa: F811
+def test_workers_change_nothing_and_reruns_are_bit_identical(tmp_path: Path, fake: None) -> None:
     jobs = grid([DEMO], ["pf", "lm-free"], ["drop=0.3,burst=4"], [0, 3], priors=ROOT / "recordings" / "priors.npz",
                 frames="5:25")
     one = sweep(jobs, tmp_path / "one", workers=1, timings=False)
@@ -49,7 +49,7 @@ def test_workers_change_nothing_and_reruns_are_bit_identical(tmp_path: Path, fak
         assert all(a.metrics.values[k] == b.metrics.values[k] or a.metrics.counts[k] == 0 for k in a.metrics.values)
 
 
-def test_the_planned_run_id_is_the_one_replay_run_writes(tmp_path: Path, fake: None) -> None:  # noqa: F811
+def test_the_planned_run_id_is_the_one_replay_run_writes(tmp_path: Path, fake: None) -> None:
     (job,) = grid([DEMO], ["pf"], ["fingers=0.5:10"], [4], priors=ROOT / "recordings" / "priors.npz", frames="0:12",
                   particles=77)
     out = tmp_path / "r.run.mcap"
@@ -80,7 +80,8 @@ def test_sweep_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture
         assert "a_file" in error and "is a file, not a folder (the output folder)" in error
 
 
-def test_experiments_write_the_report_tables_and_figures(tmp_path: Path, fake: None) -> None:  # noqa: F811
+@pytest.mark.slow
+def test_experiments_write_the_report_tables_and_figures(tmp_path: Path, fake: None) -> None:
     toml = tmp_path / "e.toml"
     toml.write_text(f"""
 title = "test"
@@ -124,7 +125,7 @@ data = "nowhere"
     assert (docs / "results" / "synthetic_runs.csv").read_bytes() == csv
 
 
-def test_experiments_with_two_hand_shapes_judge_the_first_and_compare_them(tmp_path: Path, fake: None) -> None:  # noqa: F811
+def test_experiments_with_two_hand_shapes_judge_the_first_and_compare_them(tmp_path: Path, fake: None) -> None:
     toml = tmp_path / "e.toml"
     toml.write_text(f"""
 title = "shapes"
@@ -153,7 +154,7 @@ frames = "0:20"
     assert replay_main(argv) == 2
 
 
-def test_a_worker_with_other_priors_at_the_planned_path_refuses_the_job(tmp_path: Path, fake: None) -> None:  # noqa: F811
+def test_a_worker_with_other_priors_at_the_planned_path_refuses_the_job(tmp_path: Path, fake: None) -> None:
     # Jobs name the priors by path and carry their sha256 from where the grid was made (docs/API.md):
     # a worker that finds another file at that path must not track with it.
     import dataclasses

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support import write_unvalidated
 
 from handreplay.formats.priors_file import load_priors
 from handreplay.formats.recording import FREE_LABEL
@@ -235,14 +236,12 @@ def test_git_provenance_only_from_the_projects_own_checkout(monkeypatch: pytest.
 
 def test_train_refuses_bad_keypoints(tmp_path: Path, recordings: list[Path], capsys: pytest.CaptureFixture[str],
                                      monkeypatch: pytest.MonkeyPatch) -> None:
-    from test_mcap_io import _write_unvalidated
-
     from handreplay.formats.recording_io import read_recording
 
     rec = read_recording(recordings[0])
     rec.keypoints[3, 0] = [np.nan, np.nan, 1.0]
     bad = tmp_path / "bad.mcap"
-    _write_unvalidated(bad, rec, monkeypatch)
+    write_unvalidated(bad, rec, monkeypatch)
     rc, _, err = _run(capsys, "train", bad, *recordings[1:], "--out", tmp_path / "p.npz")
     assert rc == 2 and f"{bad}: topic /hand/keypoints, frame 3: visible keypoint 0" in err and "Traceback" not in err
     assert not (tmp_path / "p.npz").exists()

@@ -1,0 +1,15 @@
+"""Fixtures that several test files share (pytest finds them here; plain helpers are in ``support``)."""
+
+from __future__ import annotations
+
+import pytest
+from support import fake_make_tracker
+
+
+@pytest.fixture
+def fake(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Runs get ``support.FakeTracker`` instead of a real tracker: fast and deterministic, for the tests
+    of what is around a tracker (run files, eval, sweeps), not of a tracker."""
+    from handreplay.replay import pipeline  # imported when used, so collecting other tests does not load replay
+
+    monkeypatch.setattr(pipeline, "make_tracker", fake_make_tracker)
