@@ -6,7 +6,7 @@ Speed (one run, so the ratios compare like with like on a shared machine): media
 call of each kernel (``tracking.kernels`` through ``hand_model`` / ``keypoint_fit``) and of
 its numpy reference, their ratio, the target where one is set and the arithmetic floor: the
 kernel's floating-point operations (counted from its code, below) at 10 GFLOP/s, what numba's
-compiled FK + projection reaches on this CPU (DESIGN.md, wave 2 facts).
+compiled FK + projection reaches on this CPU (docs/DESIGN.md, "Compiled kernels").
 
 Compilation (fresh processes with an empty, then a warm ``NUMBA_CACHE_DIR``): the first call
 of every kernel, cold (numba compiles) and warm (loaded from the cache); target: a process

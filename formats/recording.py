@@ -1,7 +1,7 @@
 """The in-memory form of one recorded hand sequence, as numpy arrays.
 
 This is what writers take and readers give back; ``formats.recording_io`` maps it onto the
-MCAP topics documented in ``schemas/TOPICS.md``. Conventions (DESIGN.md): 27 pose
+MCAP topics documented in ``schemas/TOPICS.md``. Conventions (docs/DESIGN.md): 27 pose
 parameters ``[tx, ty, tz, qw, qx, qy, qz, 20 finger angles]`` in metres and radians,
 21 keypoints in OpenPose/MediaPipe order, OpenCV camera frame.
 """

@@ -64,5 +64,5 @@ class Camera:
 
 
 def default_camera() -> Camera:
-    """The assumed camera of DESIGN.md: fx = fy = 615, cx = 320, cy = 240 at 640 x 480."""
+    """The default camera of docs/DESIGN.md: fx = fy = 615, cx = 320, cy = 240 at 640 x 480."""
     return Camera()

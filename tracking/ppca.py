@@ -148,7 +148,7 @@ class PPCA:
         tol_kind: ``"W"``: max |W_new - W_old| over entries, relative to max |W_new|;
             ``"loglik"``: increase of the mean log-likelihood per sample, relative to
             its absolute value. A loose log-likelihood tolerance stops far from the
-            optimum (DESIGN.md): prefer ``"W"``.
+            optimum (docs/DESIGN.md, "PPCA convergence"): prefer ``"W"``.
         init: ``"thesis"``: W uniform in [0, 1], sigma2 = 0.6 (converges very slowly:
             the uniform start puts a large common direction into W);
             ``"random"`` (default): W normal with the scale of the data,

@@ -104,7 +104,7 @@ def check_npz(path: Path) -> None:
 
 
 def add_camera_arguments(parser: argparse.ArgumentParser, *, calibration: bool = False) -> None:
-    """``--fx --fy --cx --cy --width --height`` (defaults: the DESIGN.md camera) and maybe ``--calibration``."""
+    """``--fx --fy --cx --cy --width --height`` (defaults: docs/DESIGN.md's camera) and maybe ``--calibration``."""
     group = parser.add_argument_group("camera (default fx=fy=615, cx=320, cy=240, 640 x 480)")
     if calibration:
         group.add_argument(

@@ -21,7 +21,7 @@ as it is.
 Frames are stored as JPEG (``Recording.images``, ``image_format = "jpeg"``, quality
 ``--jpeg-quality``); ``--no-images`` leaves them out. Camera: ``--calibration`` or flags;
 without them, fx = fy = 615 * width / 640 and the principal point at the image centre
-(the DESIGN.md camera at 640 x 480). Timestamps: frame ``i`` at ``i / fps``, fps from the
+(docs/DESIGN.md's default camera at 640 x 480). Timestamps: frame ``i`` at ``i / fps``, fps from the
 video (``--fps`` overrides; folders default to 30).
 """
 

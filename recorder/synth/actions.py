@@ -3,7 +3,7 @@
 Each action is a reach-to-grasp: the hand starts relaxed (``start``), opens to its
 widest preshape on the way to the object (``middle``, the aperture peak of a reach) and
 closes on the object (``end``). Key postures hold the 20 finger angles of the pose
-layout (DESIGN.md): 4 per finger in the order thumb, index, middle, ring, little; per
+layout (docs/DESIGN.md): 4 per finger in the order thumb, index, middle, ring, little; per
 finger ``[abduction, base flexion, middle flexion, distal flexion]`` (thumb: CMC
 abduction, CMC flexion, MCP, IP). They are written below in degrees, per finger, and
 stored in radians; positive flexion curls toward the palm.
