@@ -7,7 +7,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from test_eval import DEMO, fake  # noqa: F401 - the fixture that swaps in the fake tracker
+import pytest
+from support import DEMO
 
 from handreplay.replay.sweep import Job, JobResult, grid
 
@@ -17,7 +18,8 @@ import report  # noqa: E402 - from the folder just put on the path
 from experiment_grid import Experiment, experiment_jobs, pooled_rows  # noqa: E402
 
 
-def test_experiments_write_the_report_tables_and_figures(tmp_path: Path, fake: None) -> None:  # noqa: F811
+@pytest.mark.slow
+def test_experiments_write_the_report_tables_and_figures(tmp_path: Path, fake: None) -> None:
     toml = tmp_path / "e.toml"
     toml.write_text(f"""
 title = "test"
@@ -61,7 +63,7 @@ data = "nowhere"
     assert (docs / "results" / "synthetic_runs.csv").read_bytes() == csv
 
 
-def test_experiments_with_two_hand_shapes_judge_the_first_and_compare_them(tmp_path: Path, fake: None) -> None:  # noqa: F811
+def test_experiments_with_two_hand_shapes_judge_the_first_and_compare_them(tmp_path: Path, fake: None) -> None:
     toml = tmp_path / "e.toml"
     toml.write_text(f"""
 title = "shapes"
