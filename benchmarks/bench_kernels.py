@@ -2,11 +2,11 @@
 
     python benchmarks/bench_kernels.py [--poses 1000] [--repeats 200] [--no-compile]
 
-Speed (one run, so the ratios compare like with like on a shared machine): median time per
-call of each kernel (``tracking.kernels`` through ``hand_model`` / ``keypoint_fit``) and of
-its numpy reference (``tests/reference``: the speed table needs a checkout's tests/), their ratio, the target where one is set and the arithmetic floor: the
-kernel's floating-point operations (counted from its code, below) at 10 GFLOP/s, what numba's
-compiled FK + projection reaches on this CPU (docs/DESIGN.md, "Compiled kernels").
+Speed (one run, so the ratios compare like with like on a shared machine): median time per call of each
+kernel (``tracking.kernels`` through ``hand_model`` / ``keypoint_fit``) and of its numpy reference
+(``tests/reference``: the speed table needs a checkout's tests/), their ratio, the target where one is
+set and the arithmetic floor: the kernel's floating-point operations (counted from its code, below) at 10
+GFLOP/s, what numba's compiled FK + projection reaches on this CPU (docs/DESIGN.md, "Compiled kernels").
 
 Compilation (fresh processes with an empty, then a warm ``NUMBA_CACHE_DIR``): the first call
 of every kernel, cold (numba compiles) and warm (loaded from the cache); target: a process
@@ -24,8 +24,8 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 

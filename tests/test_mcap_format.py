@@ -12,6 +12,7 @@ import pytest
 from support import make_recording
 
 import handreplay.schemas as S
+from handreplay.common import hashing
 from handreplay.common import mcap_file as mcap_format
 from handreplay.common.errors import (
     ChecksumError,
@@ -24,7 +25,6 @@ from handreplay.common.errors import (
 )
 from handreplay.common.mcap_file import McapFile, read_metadata
 from handreplay.formats.recording_io import RecordingReader, read_recording, write_recording
-from handreplay.recorder import dataset
 from handreplay.replay.cli import main as replay_main
 
 
@@ -72,7 +72,7 @@ def test_replay_run_reads_the_recording_at_most_twice(tmp_path: Path, recording_
         counts.setdefault(key, 0)
         return _Counting(real(path, what), counts, key)
 
-    for module in (mcap_format, dataset):
+    for module in (mcap_format, hashing):
         monkeypatch.setattr(module, "open_input", counting_open)
     out = tmp_path / "run.mcap"
     assert replay_main(["run", str(recording_file), "--tracker", "lm-free", "--out", str(out), "--no-rrd",

@@ -42,6 +42,7 @@ into the arrays handed in: corrupt a whole recording, then replay any range of i
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
@@ -345,7 +346,7 @@ def _parse_confidence(parts: list[str]) -> ConfidenceNoise:
     raise ValueError("expected shuffle or redraw:A-B")
 
 
-_PARSERS = {
+_PARSERS: dict[str, Callable[[list[str]], Term]] = {
     "outliers": _parse_outliers,
     "swap": _parse_swap,
     "flip": lambda parts: Flip(_number(_arity(parts, 1, 1)[0])),

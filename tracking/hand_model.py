@@ -31,8 +31,8 @@ turns the finger towards +x of its frame (towards the thumb for the four fingers
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Mapping
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -175,7 +175,7 @@ class HandShape:
         return {name: np.array(getattr(self, name), dtype=np.float64) for name in _FIELDS}
 
     @classmethod
-    def from_arrays(cls, d: Mapping[str, np.ndarray]) -> "HandShape":
+    def from_arrays(cls, d: Mapping[str, np.ndarray]) -> HandShape:
         """Inverse of ``to_arrays``; ``joint_tilts`` may be absent (zero). ValueError on bad keys/shapes."""
         keys = set(d)
         required = set(_FIELDS) - {"joint_tilts"}
@@ -183,7 +183,7 @@ class HandShape:
             raise ValueError(f"HandShape arrays need keys {sorted(_FIELDS)}, got {sorted(keys)}")
         return cls(**{k: np.asarray(v, dtype=np.float64) for k, v in d.items()})
 
-    def scaled(self, factor: float) -> "HandShape":
+    def scaled(self, factor: float) -> HandShape:
         """The same hand scaled about the palm centre by ``factor`` (> 0); angles unchanged."""
         factor = float(factor)
         if not factor > 0.0:

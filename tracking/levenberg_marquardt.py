@@ -82,7 +82,8 @@ class Solution:
     iterations: np.ndarray
 
 
-Model = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+Model = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, ...]]
+"""(g, H) or (g, H, D): gradient, Gauss-Newton Hessian and, optionally, the damping diagonal."""
 Cost = Callable[[np.ndarray, np.ndarray], np.ndarray]
 Step = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
@@ -174,7 +175,8 @@ def levenberg_marquardt(
     return Solution(x.reshape(shape), f, iterations)
 
 
-def laplace_log_evidence(objective: np.ndarray, hessian: np.ndarray, prior_logdet: np.ndarray | float) -> np.ndarray:
+def laplace_log_evidence(objective: np.ndarray | float, hessian: np.ndarray, prior_logdet: np.ndarray | float
+                         ) -> np.ndarray:
     """Laplace approximation of a fit's log evidence (MacKay 2003, ch. 27), per problem (n,):
 
         log Z ~ -E(x*) - 1/2 log det H + 1/2 log det P

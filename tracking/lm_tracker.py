@@ -457,6 +457,7 @@ class LMTracker(SettingsAttributes):
             vis, z, scale = self._weights(obs)
             cache = _KeypointCache(self.camera, self.shape, vis)
         else:
+            assert free.local_jac is not None  # the linearised mode keeps the free fit's Jacobian
             anchor, dg0 = free.pose_unclipped, free.x[:_N_GLOBAL]
             J0, r0 = free.local_jac, free.fun[: free.n_data]
             G0, b0, c0 = np.ascontiguousarray(J0.T @ J0), J0.T @ r0, float(r0 @ r0)
@@ -534,7 +535,7 @@ class LMTracker(SettingsAttributes):
             rr, _, _ = data(x, rows, theta, False)
             return 0.5 * rr + prior_terms(x, rows)[0]
 
-        def model(x: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        def model(x: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             if not exact:
                 return compiled_terms(x, rows, True)[1:]
             theta, dtheta = tables.pose_jacobian(ids[rows], x[:, _N_GLOBAL], x[:, ia:ie])
@@ -573,6 +574,7 @@ class LMTracker(SettingsAttributes):
             theta_solved = tables.pose(ids, sol.x[:, _N_GLOBAL], sol.x[:, ia:ie])
             J_latent = scale[:, None] * np.array([cache.jacobian(p) for p in poses_of(sol.x, every, theta_solved)])
         else:
+            assert free.local_jac is not None
             J_latent = np.broadcast_to(free.local_jac, (K,) + free.local_jac.shape)
         latent_jacs = np.matmul(J_latent[:, :, _N_GLOBAL:], T_sol[:, _N_GLOBAL:, ia:ie])
         # log det P0 of each model's priors (the latent's: det(I + info) over its own dimensions).
@@ -619,6 +621,7 @@ class LMTracker(SettingsAttributes):
         else:
             _, d_prev, V_prev = self._fusion
             d, V = rho * d_prev, rho**2 * V_prev + (1.0 - rho**2) * s2
+        assert free.local_jac is not None
         J = free.local_jac[:, _N_GLOBAL:]
         theta0 = free.pose_unclipped[7:]
         H = J.T @ J

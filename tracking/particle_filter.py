@@ -242,7 +242,7 @@ class ParticleFilter(SettingsAttributes):
         self._free_angles = x0[7:].copy()
         self.ancestors = None
         self._entered = np.zeros(n, dtype=bool)
-        self._laplace = None
+        self._laplace: np.ndarray | None = None
         self._fresh = True
         self._prior = None
         if self.models and self.prior == "filter":
@@ -282,7 +282,7 @@ class ParticleFilter(SettingsAttributes):
         self._x = moved(self._x, self._mid == 0)
         self._optimum = {m: (moved(p, np.array(m == 0)), mu, a) for m, (p, mu, a) in self._optimum.items()}
         self._free_angles = np.clip(self._free_angles + dangles, _ANGLE_LO, _ANGLE_HI)
-        self._estimate_pose = pose.copy()
+        self._estimate_pose: np.ndarray = pose.copy()
         if self._prior is not None:
             self._prior.relocate(pose)
 
@@ -387,9 +387,11 @@ class ParticleFilter(SettingsAttributes):
         self._fresh = True
         if 0 in self._optimum:
             self._free_angles = self._optimum[0][0][7:]
+        assert delta is not None  # _gauss_newton returns the step it took from the prediction
         shift[ids] = delta
-        self._laplace = np.full(len(self.model_names), -np.inf)
-        self._laplace[ids] = self._laplace_evidence(ids, delta, data, H)
+        laplace = np.full(len(self.model_names), -np.inf)
+        laplace[ids] = self._laplace_evidence(ids, delta, data, H)
+        self._laplace = laplace
         if self.shift_cost:
             pen[ids] = -0.5 * np.sum(self._P[ids] * delta * delta, axis=1)
         return shift, pen
@@ -400,9 +402,10 @@ class ParticleFilter(SettingsAttributes):
         ids, x0, mu0, a0, delta = self._prediction
         j = int(np.flatnonzero(ids == m)[0])
         sl = slice(j, j + 1)
-        _, x, mu, a, _, _ = self._gauss_newton(observation, ids[sl], x0[sl], mu0[sl], a0[sl], x[None], np.array([mu]),
-                                               a[None], self.refine_estimate, delta=delta[sl], offset=False)
-        return x[0], float(mu[0]), a[0]
+        assert delta is not None
+        _, xs, mus, As, _, _ = self._gauss_newton(observation, ids[sl], x0[sl], mu0[sl], a0[sl], x[None], np.array([mu]),
+                                                  a[None], self.refine_estimate, delta=delta[sl], offset=False)
+        return xs[0], float(mus[0]), As[0]
 
     def _laplace_evidence(self, ids: np.ndarray, delta: np.ndarray, data: np.ndarray, H: np.ndarray) -> np.ndarray:
         """Laplace approximation of log p(z_t | model, past) at each model's mean-shift optimum (M,).
@@ -489,7 +492,7 @@ class ParticleFilter(SettingsAttributes):
         def cost(X: np.ndarray, rows: np.ndarray) -> np.ndarray:
             return terms(X, rows, False)[0]
 
-        def model(X: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        def model(X: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, ...]:
             return terms(X, rows, True)[1:]
 
         def step(X: np.ndarray, dstep: np.ndarray, rows: np.ndarray) -> np.ndarray:

@@ -279,7 +279,8 @@ class VarianceFactor:
 
 
 def effective_parameters_numpy(H: np.ndarray, prior_precision: np.ndarray) -> float:
-    """p_eff = tr(H (H + P0)^-1) of ``VarianceFactor`` in numpy (the reference of ``kernels.pose_filter.effective_parameters``)."""
+    """p_eff = tr(H (H + P0)^-1) of ``VarianceFactor`` in numpy (the reference of
+    ``kernels.pose_filter.effective_parameters``)."""
     H = np.asarray(H, dtype=float)
     return float(np.trace(np.linalg.solve(H + np.diag(np.asarray(prior_precision, dtype=float)), H)))
 
@@ -376,8 +377,10 @@ class PoseFilter:
         step = self._update(pose, P, F, v, fit_pose, H, g, s2)
         at, Ha = fit_pose, np.asarray(H, dtype=float)
         for _ in range(iterations):
-            # d^T H d / s2 of d = posterior (-) linearisation point (global part 0 under "fit"): see tests/reference/pose_prior.gate
-            if float(kernels.pose_filter.filter_gate(step.pose, kernel_array(at), kernel_array(Ha), self._code)) / s2 <= tolerance:
+            # d^T H d / s2 of d = posterior (-) linearisation point (global part 0 under "fit"):
+            # see tests/reference/pose_prior.gate
+            gate = kernels.pose_filter.filter_gate(step.pose, kernel_array(at), kernel_array(Ha), self._code)
+            if float(gate) / s2 <= tolerance:
                 break
             at = step.pose
             Ha, gi = linearize(at)
@@ -393,17 +396,20 @@ class PoseFilter:
         regime = regime or self.prior.angles.regime()
         A, S = self.prior.angles.transition(regime.cov)
         pose, P, F = np.empty(7 + N_FINGER_ANGLES), np.empty((self.n, self.n)), np.empty((self.n, self.n))
-        kernels.pose_filter.filter_predict(kernel_array(self._pose), kernel_array(self._cov), kernel_array(self._velocity), kernel_array(A), kernel_array(S),
-                                           kernel_array(regime.mean), kernel_array(self._regime.mean), self._global_cov, self._code, pose, P, F)
+        kernels.pose_filter.filter_predict(kernel_array(self._pose), kernel_array(self._cov), kernel_array(self._velocity),
+                                           kernel_array(A), kernel_array(S), kernel_array(regime.mean),
+                                           kernel_array(self._regime.mean), self._global_cov, self._code, pose, P, F)
         return pose, P, F, self._velocity.copy()
 
     def _update(self, pose: np.ndarray, P: np.ndarray, F: np.ndarray, v: np.ndarray, fit_pose: np.ndarray,
                 H: np.ndarray, g: np.ndarray, s2: float) -> FilterStep:
-        """The update (module docstring), compiled (``kernels.pose_filter.filter_update``); ``_update_numpy`` is the reference."""
+        """The update (module docstring), compiled (``kernels.pose_filter.filter_update``); ``_update_numpy`` is the
+        reference."""
         out, cov, velocity = np.empty(7 + N_FINGER_ANGLES), np.empty((self.n, self.n)), np.empty(N_GLOBAL)
         pose, P = kernel_array(pose), kernel_array(P)
-        if not kernels.pose_filter.filter_update(pose, P, kernel_array(fit_pose), kernel_array(H), kernel_array(g), float(s2), self._code,
-                                                 *self._limits, kernel_array(v), out, cov, velocity):
+        if not kernels.pose_filter.filter_update(pose, P, kernel_array(fit_pose), kernel_array(H), kernel_array(g),
+                                                 float(s2), self._code, *self._limits, kernel_array(v), out, cov,
+                                                 velocity):
             return self._update_numpy(pose, P, F, v, fit_pose, H, g, s2)  # I + P H singular: numpy raises
         self._pose, self._cov, self._velocity = out, cov, velocity
         restart, self._relocated = self._relocated, False

@@ -25,17 +25,16 @@ frame when one of three cheap signals says the track may be wrong:
   keypoints as well as the true posture).
 
 The hypotheses: for ``coverage`` and ``residual`` a re-initialisation from the frame alone
-(``keypoint_fit.initial_pose``: 16 palm orientations, palm towards and away from the camera, each
-fitted) and, when fingers are in doubt, the track with those fingers restarted from their mean
-posture and refitted (``keypoint_fit.fit_keypoints``, a single start: cheap). The best by robust keypoint
-cost (``keypoint_fit.log_likelihood``, negated) plus half the fingers' squared Mahalanobis distances
-replaces the track when its cost is below ``1 - margin`` times the track's, or, with fingers in doubt,
-within ``1 + margin`` of it and likelier: between explanations of the same keypoints the prior
-decides. Otherwise the track stands. Either way the signal that fired is reset and ``cooldown`` frames pass before the next test (frames
-in it do not enter the residual's baseline). Thresholds are relative to the track's own residual,
-so they carry over between keypoint noise levels (synthetic, DexYCB, a detector); all were chosen
-on DexYCB subjects 01-07 and the synthetic training subjects.
-"""
+(``keypoint_fit.initial_pose``: 16 palm orientations, palm towards and away from the camera, each fitted)
+and, when fingers are in doubt, the track with those fingers restarted from their mean posture and
+refitted (``keypoint_fit.fit_keypoints``, a single start: cheap). The best by robust keypoint cost
+(``keypoint_fit.log_likelihood``, negated) plus half the fingers' squared Mahalanobis distances replaces
+the track when its cost is below ``1 - margin`` times the track's, or, with fingers in doubt, within ``1
++ margin`` of it and likelier: between explanations of the same keypoints the prior decides. Otherwise
+the track stands. Either way the signal that fired is reset and ``cooldown`` frames pass before the next
+test (frames in it do not enter the residual's baseline). Thresholds are relative to the track's own
+residual, so they carry over between keypoint noise levels (synthetic, DexYCB, a detector); all were
+chosen on DexYCB subjects 01-07 and the synthetic training subjects. """
 
 from __future__ import annotations
 

@@ -76,7 +76,7 @@ _QUAD = _quadratic_form()
 _SUM4 = np.array([[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 1, 1, 0], [0, 1, 1, 1]])
 
 
-def _cos_sin(angle: np.ndarray, ws: "_Scratch | None" = None) -> tuple[np.ndarray, np.ndarray]:
+def _cos_sin(angle: np.ndarray, ws: _Scratch | None = None) -> tuple[np.ndarray, np.ndarray]:
     """cos and sin through the half-angle tangent (Weierstrass substitution).
 
     numpy's float64 ``tan`` is SIMD-vectorised and several times faster than ``cos``

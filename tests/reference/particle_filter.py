@@ -3,14 +3,20 @@
 from __future__ import annotations
 
 import numpy as np
-from reference import hand_model as ref_hm
 
 from handreplay.tracking import hand_model as hm
 from handreplay.tracking.camera import Camera
-from handreplay.tracking.hand_model import N_INCREMENT, HandShape, apply_increment, project_keypoints, projected_jacobian_local
+from handreplay.tracking.hand_model import (
+    N_INCREMENT,
+    HandShape,
+    apply_increment,
+    project_keypoints,
+    projected_jacobian_local,
+)
 from handreplay.tracking.levenberg_marquardt import levenberg_marquardt
 from handreplay.tracking.particle_filter import _ANGLE_HI, _ANGLE_LO, _DIAG, _GAUSS_NEWTON
 from handreplay.tracking.pose_prior import pose_difference
+from reference import hand_model as ref_hm
 
 
 def dynamics(x, mid, mu, mu_prev, rate, a, entered, e, shift, sd, sigma_angle, phase_rate, spread, jitter,

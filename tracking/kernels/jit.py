@@ -5,6 +5,8 @@ The package docstring says where the cache lives and when each process compiles 
 
 from __future__ import annotations
 
+from typing import Any
+
 import numba
 from numba.core.caching import NullCache
 from numba.core.registry import CPUDispatcher
@@ -44,9 +46,10 @@ def _key_on_callees(kernel: CPUDispatcher) -> None:
     callees = [c for c in callees if isinstance(c, CPUDispatcher)]
     if not callees:
         return
+    dispatchers: list[Any] = [kernel, *callees]  # numba's private cache objects (numba < 1 is pinned)
     try:
-        cache_file = kernel._cache._cache_file
-        stamps = tuple(callee._cache._cache_file._source_stamp for callee in callees)
+        cache_file = dispatchers[0]._cache._cache_file
+        stamps = tuple(callee._cache._cache_file._source_stamp for callee in dispatchers[1:])
         cache_file._source_stamp = (cache_file._source_stamp, stamps)
     except AttributeError:
-        kernel._cache = NullCache()
+        dispatchers[0]._cache = NullCache()
