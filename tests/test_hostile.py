@@ -527,7 +527,6 @@ def _silent_listener(*, answer_probe: bool) -> tuple[object, int]:
 @pytest.mark.slow
 @pytest.mark.parametrize("case", ["nothing listens", "silent listener", "stalls after the probe", "spawn, no display"])
 def test_a_viewer_that_never_answers_costs_time_not_the_run_file(tmp_path: Path, sample: Path, case: str) -> None:
-    import time
 
     out = tmp_path / "r.mcap"
     server = None
@@ -547,11 +546,11 @@ def test_a_viewer_that_never_answers_costs_time_not_the_run_file(tmp_path: Path,
         else:
             server, port = _silent_listener(answer_probe=case == "stalls after the probe")
         view = ["--connect", f"rerun+http://127.0.0.1:{port}/proxy"]
-    start = time.monotonic()
+    # The bound is a hang guard, not a speed test: the run waits at most VIEWER_TIMEOUT_S for the viewer,
+    # and a loaded machine may take minutes for the rest (issue 27: 80 s at load 10).
     result = subprocess.run([sys.executable, "-m", "handreplay.replay.cli", "run", str(sample), "--tracker", "lm-free",
                              "--frames", "0:30", "--out", str(out), *view], capture_output=True, text=True,
-                            timeout=120, env=env)
-    seconds = time.monotonic() - start
+                            timeout=600, env=env)
     if server is not None:
         server.close()  # type: ignore[attr-defined]
     assert result.returncode == 0 and "Traceback" not in result.stderr, result.stderr
@@ -559,14 +558,12 @@ def test_a_viewer_that_never_answers_costs_time_not_the_run_file(tmp_path: Path,
     from handreplay.formats.run_file import read_run
 
     assert len(read_run(out).frames) == 30
-    assert seconds < 60
 
 
 @pytest.mark.slow
 def test_a_real_viewer_server_receives_the_run(tmp_path: Path, sample: Path) -> None:
     import shutil
     import socket
-    import time
 
     rerun = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
     if not Path(rerun).exists():
@@ -581,12 +578,10 @@ def test_a_real_viewer_server_receives_the_run(tmp_path: Path, sample: Path) -> 
         from handreplay.replay.rerun_recording import viewer_problem
 
         _wait_for(lambda: viewer_problem(f"rerun+http://127.0.0.1:{port}/proxy", 1.0) is None, 30)
-        start = time.monotonic()
         result = subprocess.run([sys.executable, "-m", "handreplay.replay.cli", "run", str(sample), "--tracker",
                                  "lm-free", "--frames", "0:30", "--out", str(tmp_path / "r.mcap"), "--connect",
-                                 f"rerun+http://127.0.0.1:{port}/proxy"], capture_output=True, text=True, timeout=120)
+                                 f"rerun+http://127.0.0.1:{port}/proxy"], capture_output=True, text=True, timeout=600)
         assert result.returncode == 0 and "warning" not in result.stderr, result.stderr
-        assert time.monotonic() - start < 60
     finally:
         server.terminate()
         server.wait(timeout=30)
@@ -647,18 +642,18 @@ def test_an_error_about_a_huge_value_is_still_one_short_line(tmp_path: Path, sam
 
 
 def test_sigterm_to_a_sweep_stops_its_workers_and_their_temporary_files(tmp_path: Path, sample: Path) -> None:
-    import time
 
     out = tmp_path / "sweep"
     proc = _cli("sweep", str(sample), "--out", str(out), "--trackers", "pf-free", "--seeds", "0,1,2,3,4,5",
                 "--particles", "300", "--jobs", "2")
-    _wait_for(lambda: (out / "runs").is_dir() and len(_temps(out)) >= 1, 300)  # runs in flight in the workers
-    start = time.monotonic()
+    # Generous: on a loaded machine the workers' start (imports, a cold kernel cache) takes minutes.
+    _wait_for(lambda: (out / "runs").is_dir() and len(_temps(out)) >= 1, 600)  # runs in flight in the workers
     proc.send_signal(15)  # the parent only, as `kill PID` does (Ctrl-C would reach the whole group)
-    rc = proc.wait(timeout=60)
+    rc = proc.wait(timeout=600)
     err = proc.stderr.read()  # type: ignore[union-attr]
     assert rc == 143 and "interrupted (SIGTERM)" in err and "Traceback" not in err, err
-    assert time.monotonic() - start < 60  # not after the queued runs (six of them, two at a time)
+    # It stopped instead of working through the queue (six runs, two at a time): a count, not a clock.
+    assert len(list((out / "runs").glob("*.mcap"))) < 6
     _wait_for(lambda: _temps(out) == [], 60)  # the workers unwound too
     _wait_for(lambda: not _processes_naming(out), 60)  # and are gone: none is left waiting on a lock
 
