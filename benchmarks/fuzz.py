@@ -12,6 +12,13 @@ Classes (``CLASSES``):
   bit-flipped, spliced with another, overwritten, shortened or repeated;
 - crafted values: NaN, inf, huge values, wrong shapes, missing topics, wrong schema names, broken
   metadata and run lineage, pickled priors;
+- hostile values (issue 23): valid containers whose values no writer of ours writes: cameras of focal
+  length 0, NaN or 1e30, distortion, empty images, frame rates NaN/0/negative, executions backwards or
+  of undeclared actions, labels of undeclared actions, phases of 5, bones of 1e30 m, visible keypoints at
+  1e30 px, NaN ground truth, JSON metadata 100 000 levels deep, priors with a singular sigma2 or
+  covariance or metadata of the wrong types, runs of another format or a future version, runs with
+  duplicated frames: every reader and command that decodes them must refuse (success is a silent
+  misread, or a NaN run);
 - declared sizes: statistics announcing up to 2^64 messages, zstd chunks of 64 MB of zeros that
   declare more than the cap or far less than they hold, priors members declaring huge arrays,
   encrypted or unknown-method members, a zip bomb (peak memory may not grow by ``MEMORY_MB``);
@@ -71,7 +78,7 @@ CASE_SECONDS = 20.0
 """A target that takes longer than this on a small file counts as a hang."""
 MEMORY_MB = 400
 """A case whose calls raise the process's peak memory by more than this took a declared size on trust."""
-CLASSES = ("random damage", "crafted values", "declared sizes", "schema content", "forged manifests",
+CLASSES = ("random damage", "crafted values", "hostile values", "declared sizes", "schema content", "forged manifests",
            "non-regular files", "full and read-only outputs", "concurrent outputs", "signals")
 """The classes of hostile input, as issue 14 names them; ``fuzz(classes=...)`` picks some."""
 MUTATIONS = ("truncate", "flip", "splice", "overwrite", "delete", "repeat")
@@ -512,6 +519,136 @@ def crafted_cases(folder: Path, samples: list[Sample]) -> Iterator[tuple[str, st
     yield "priors with a pickled object array", "priors", path
 
 
+REFUSE = {
+    "recording": frozenset({"read_recording", "_stream", "info", "view", "train", "run"}),
+    "run": frozenset({"_read_run", "info"}),
+    "priors": frozenset({"load_priors", "train", "run"}),
+}
+"""What must refuse a file of hostile values (reader names, command words): the rest reads only its
+metadata (``lineage``, the metadata reader), refuses for other reasons, or salvages (``recover`` keeps
+the frames before the first invalid one, and says where it stopped)."""
+DEEP_JSON = "[" * 100_000 + "]" * 100_000
+
+
+def duplicate_messages(source: bytes, path: Path, topics: tuple[str, ...]) -> None:
+    """A copy of an MCAP file with every message on ``topics`` written twice (a merge gone wrong)."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    reader = make_reader(io.BytesIO(source), validate_crcs=True)
+    with open(path, "wb") as f:
+        writer = Writer(f, chunk_size=8192)
+        writer.start(profile="", library="fuzz")
+        for record in reader.iter_metadata():
+            writer.add_metadata(record.name, dict(record.metadata))
+        channels: dict[int, int] = {}
+        for schema, channel, message in reader.iter_messages():
+            if channel.id not in channels:
+                sid = writer.register_schema(schema.name, schema.encoding, schema.data)
+                channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, sid)
+            for _ in range(2 if channel.topic in topics else 1):
+                writer.add_message(channels[channel.id], message.log_time, message.data, message.publish_time)
+        writer.finish()
+
+
+def hostile_value_cases(folder: Path, samples: list[Sample]) -> Iterator[tuple[str, str, Path, frozenset[str]]]:
+    """(description, kind, path, what must refuse) of valid containers holding hostile values (issue 23)."""
+    from handreplay.tracking.camera import Camera
+    from handreplay.tracking.hand_model import HandShape
+
+    base = small_recording()
+    info = base.info
+    first = info.executions[0]
+
+    def rec(name: str, **changes: Any) -> tuple[str, str, Path, frozenset[str]]:
+        path = folder / f"values-{name}.mcap"
+        _unvalidated(path, dataclasses.replace(base, **changes))
+        return f"values {name}", "recording", path, REFUSE["recording"]
+
+    for name, camera in (("focal-0", Camera(fx=0.0)), ("focal-nan", Camera(fy=float("nan"))),
+                         ("focal-negative", Camera(fx=-615.0)), ("focal-1e30", Camera(fx=1e30, fy=1e30)),
+                         ("principal-inf", Camera(cx=float("inf"))), ("height-0", Camera(height=0))):
+        yield rec(name, camera=camera)
+    for fps in (float("nan"), 0.0, -30.0):
+        yield rec(f"fps-{fps}", info=dataclasses.replace(info, fps=fps))
+    yield rec("execution-backwards", info=dataclasses.replace(info, executions=[
+        dataclasses.replace(first, start=first.end, end=first.start), *info.executions[1:]]))
+    yield rec("execution-undeclared", info=dataclasses.replace(info, executions=[
+        dataclasses.replace(first, action="moonwalk"), *info.executions[1:]]))
+    assert base.labels is not None and base.phase is not None and base.poses is not None
+    labels = list(base.labels)
+    labels[2] = "moonwalk"
+    yield rec("label-undeclared", labels=labels)
+    phase = base.phase.copy()
+    phase[2] = 5.0
+    yield rec("phase-5", phase=phase)
+    s = base.shape
+    yield rec("bones-1e30", shape=HandShape(s.wrist, s.bases, s.rest_rotvecs, s.bone_lengths * 1e30, s.joint_tilts))
+    far = base.keypoints.astype(np.float64)
+    far[2, :, 0], far[2, :, 2] = 1e30, 1.0
+    yield rec("keypoints-1e30", keypoints=far)
+    poses = base.poses.copy()
+    poses[2, 12] = np.nan
+    yield rec("ground-truth-nan", poses=poses)
+    real = mcap_writer.calibration_message
+
+    def distorted(camera: Camera, ts: int) -> Any:
+        message = real(camera, ts)
+        message.D[:] = [0.1, -0.02, 0.0, 0.0, 0.0]
+        return message
+
+    mcap_writer.calibration_message = distorted  # type: ignore[assignment]
+    try:
+        case = rec("distortion")
+    finally:
+        mcap_writer.calibration_message = real  # type: ignore[assignment]
+    yield case
+    source = next(s.data for s in samples if s.kind == "recording")
+    for record, key in ((S.METADATA_GENERATOR, "json"), (S.METADATA_SEQUENCE, "executions")):
+        path = folder / f"values-deep-{key}.mcap"
+        rewrite(source, path, metadata=(record, key, DEEP_JSON))
+        yield f"values deep {record}.{key}", "recording", path, REFUSE["recording"]
+    with np.load(Path(__file__).resolve().parent.parent / "recordings" / "priors.npz") as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    meta = json.loads(str(arrays["metadata"]))
+    action0 = meta["actions"][0]
+    variants: dict[str, dict[str, np.ndarray]] = {
+        "sigma2-1e-300": {**arrays, "metadata": np.array(json.dumps(
+            {**meta, "actions": [{**action0, "sigma2": 1e-300}, *meta["actions"][1:]]}))},
+        "pose-sigma2-1e-300": {**arrays, "metadata": np.array(json.dumps(
+            {**meta, "pose_prior": {**meta["pose_prior"], "sigma2": 1e-300}}))},
+        "change-cov-1e-30": {**arrays, "pose_change_cov": np.eye(20) * 1e-30},
+        "eigenposes-1e32": {**arrays, "action0_eigenposes": arrays["action0_eigenposes"] * 1e32},
+        "n_components-string": {**arrays, "metadata": np.array(json.dumps(
+            {**meta, "actions": [{**action0, "n_components": "4"}, *meta["actions"][1:]]}))},
+        "calibration-strings": {**arrays, "metadata": np.array(json.dumps(
+            {**meta, "pose_prior": {**meta["pose_prior"], "calibration": {"pooled": {"a": "x"}}}}))},
+        "deep-metadata": {**arrays, "metadata": np.array(DEEP_JSON)},
+    }
+    for name, value in variants.items():
+        path = folder / f"values-priors-{name}.npz"
+        _npz(path, value)
+        yield f"values priors {name}", "priors", path, REFUSE["priors"]
+    run = next((s for s in samples if s.kind == "run"), None)
+    if run is None:
+        return
+    from mcap.reader import make_reader
+
+    lineage = json.loads(next(r for r in make_reader(io.BytesIO(run.data)).iter_metadata()
+                              if r.name == S.METADATA_RUN).metadata["lineage"])
+    for name, value in (("other-format", json.dumps({**lineage, "format": "someone.else"})),
+                        ("future-version", json.dumps({**lineage, "format_version": 99})),
+                        ("settings-list", json.dumps({**lineage, "settings": [1]})),
+                        ("deep", DEEP_JSON)):
+        path = folder / f"values-run-{name}.mcap"
+        rewrite(run.data, path, metadata=(S.METADATA_RUN, "lineage", value))
+        yield f"values run lineage {name}", "run", path, REFUSE["run"]
+    for topic in (S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION):
+        path = folder / f"values-run-twice{topic.replace('/', '-')}.mcap"
+        duplicate_messages(run.data, path, (topic,))
+        yield f"values run with every {topic} message twice", "run", path, REFUSE["run"]
+
+
 def mutate(data: bytes, rng: np.random.Generator, others: list[bytes]) -> tuple[str, bytes]:
     """One random damage to ``data``: (description, damaged bytes)."""
     kind = MUTATIONS[int(rng.integers(len(MUTATIONS)))]
@@ -579,6 +716,8 @@ def commands(kind: str, path: Path, out: Path, heavy: bool) -> list[tuple[Callab
         calls += [(recorder_main, ["info", str(path)]), (recorder_main, ["info", "--recover", str(path)])]
     if heavy and kind == "recording":
         calls += [
+            (replay_main, ["run", str(path), "--tracker", "lm-free", "--frames", "0:4", "--no-rrd", "--out",
+                           str(out / "run.mcap"), "--force"]),
             (replay_main, ["view", str(path), "--out", str(out / "view.rrd"), "--force"]),
             (replay_main, ["view", str(path), "--out", str(out / "existing.rrd")]),
             (replay_main, ["train", str(path), "--out", str(out / "existing.npz"), "--components", "1"]),
@@ -1162,6 +1301,11 @@ def fuzz(folder: Path, *, cases: int, seed: int, heavy_every: int = 5, crafted: 
                      heavy=index % heavy_every == 0)
             if progress and (index + 1) % 100 == 0:
                 report(tally.current)
+    if "hostile values" in classes:
+        tally.current = "hostile values"
+        for label, kind, path, refuse in hostile_value_cases(inputs, samples):
+            run_case(tally, label, kind, path, out, heavy=True, must_refuse=refuse)
+        report(tally.current)
     if "declared sizes" in classes:
         tally.current = "declared sizes"
         for label, kind, path in declared_size_cases(inputs, source, rng, class_cases):

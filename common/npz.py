@@ -38,6 +38,7 @@ from typing import IO, Any
 
 import numpy as np
 
+from handreplay.common import json_limits
 from handreplay.common.atomic import write_file
 from handreplay.common.errors import DamagedFileError, DeclaredSizeError, InputError
 from handreplay.common.inputs import open_input
@@ -230,10 +231,4 @@ def read_npz(path: str | os.PathLike[str], *, what: str) -> tuple[dict[str, Any]
     raw = arrays.pop("metadata", None)
     if raw is None or raw.shape != () or raw.dtype.kind != "U":
         raise InputError(f"not a {what} (no JSON metadata entry)", path)
-    try:
-        metadata = json.loads(str(raw))
-    except json.JSONDecodeError as error:
-        raise InputError(f"metadata is not valid JSON ({error})", path) from None
-    if not isinstance(metadata, dict):
-        raise InputError("metadata is not a JSON object", path)
-    return metadata, arrays
+    return json_limits.loads_object(str(raw), "metadata", path), arrays

@@ -28,7 +28,6 @@ file in the same directory and ``os.replace``.
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -37,8 +36,10 @@ from typing import Any
 
 import numpy as np
 
+from handreplay.common import json_limits
 from handreplay.common.errors import InputError
 from handreplay.common.npz import NpzArchive, npz_bytes, write_npz
+from handreplay.formats.model_check import ModelCheck
 from handreplay.tracking.alignment import DEFAULT_KEY_PHASES, DEFAULT_N_FRAMES
 from handreplay.tracking.hand_model import N_FINGER_ANGLES, N_POSE
 from handreplay.tracking.motion_model import MotionModel
@@ -199,16 +200,18 @@ def load_priors(path: str | os.PathLike[str]) -> Priors:
         return _parse(arrays, path)
 
 
+
+
 def _parse(arrays: Mapping[str, np.ndarray], path: Path) -> Priors:
+    """The priors of an archive, every value checked (``formats.model_check``): types of the metadata, shapes,
+    finite and bounded arrays, noise variances above ``model_check.SIGMA2_FLOOR``, covariances symmetric positive
+    definite; each problem an ``InputError`` naming the file."""
     if "metadata" not in arrays:
         raise InputError("not a priors file (no metadata entry)", path)
     raw = arrays["metadata"]
     if raw.dtype.kind != "U" or raw.shape != ():
         raise InputError("metadata entry is not a JSON string", path)
-    try:
-        meta = json.loads(str(raw))
-    except json.JSONDecodeError as error:
-        raise InputError(f"metadata is not valid JSON ({error})", path) from None
+    meta = json_limits.loads(str(raw), "metadata", path)
     if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
         raise InputError(f"not a priors file (format is not {FORMAT_NAME!r})", path)
     version = meta.get("version")
@@ -217,80 +220,94 @@ def _parse(arrays: Mapping[str, np.ndarray], path: Path) -> Priors:
                          "retrain it with `replay train RECORDINGS --out FILE`", path)
     if version != FORMAT_VERSION:
         raise InputError(f"priors format version {version!r} is not supported (this code reads {FORMAT_VERSION})", path)
-    try:
-        n_frames = int(meta["n_frames"])
-        n_angles = int(meta["n_angles"])
-        key_phases = tuple(float(p) for p in meta["key_phases"])
-        entries = list(meta["actions"])
-        actions: dict[str, ActionPrior] = {}
-        for i, entry in enumerate(entries):
-            name = str(entry["name"])
-            q = int(entry["n_components"])
-            mean = _array(arrays, f"action{i}_mean", (n_frames, n_angles), path)
-            eig = _array(arrays, f"action{i}_eigenposes", (q, n_frames, n_angles), path)
-            ev = _array(arrays, f"action{i}_explained_variance", (q,), path)
-            if name in actions:
-                raise InputError(f"action {name!r} appears twice", path)
-            try:
-                model = MotionModel(mean, eig, float(entry["sigma2"]), name)
-            except ValueError as error:
-                raise InputError(f"action {name!r}: {error}", path) from None
-            actions[name] = ActionPrior(
-                name=name,
-                model=model,
-                explained_variance=ev,
-                total_variance=float(entry["total_variance"]),
-                n_executions=int(entry["n_executions"]),
-                n_estimated_key_frames=int(entry["n_estimated_key_frames"]),
-                em=dict(entry.get("em", {})),
-            )
-        pose = _parse_pose(arrays, meta, path)
-        priors = Priors(
-            actions=actions,
-            n_frames=n_frames,
-            key_phases=key_phases,
-            key_rule=str(meta.get("key_rule", "")),
-            settings=dict(meta.get("settings", {})),
-            training=list(meta.get("training", [])),
-            code_version=dict(meta.get("code_version", {})),
-            pose=pose,
-            calibration=dict(meta["pose_prior"].get("calibration", {})),
+    c = ModelCheck(path)
+    n_frames = c.integer(meta, "n_frames", low=2)
+    n_angles = c.integer(meta, "n_angles", low=N_ANGLES, high=N_ANGLES)
+    key_phases = tuple(c.number(p, f"key_phases[{i}]", 0.0, 1.0)
+                       for i, p in enumerate(c.typed(meta, "key_phases", list)))
+    entries = c.typed(meta, "actions", list)
+    actions: dict[str, ActionPrior] = {}
+    for i, entry in enumerate(entries):
+        where = f"actions[{i}]"
+        entry = c.typed({where: entry}, where, dict)
+        name = c.typed(entry, "name", str, where)
+        q = c.integer(entry, "n_components", low=0, high=n_frames * n_angles, where=where)
+        mean = c.array(arrays, f"action{i}_mean", (n_frames, n_angles))
+        eig = c.array(arrays, f"action{i}_eigenposes", (q, n_frames, n_angles))
+        ev = c.array(arrays, f"action{i}_explained_variance", (q,))
+        if name in actions:
+            raise InputError(f"action {name!r} appears twice", path)
+        sigma2 = c.sigma2(entry, where)
+        try:
+            model = MotionModel(mean, eig, sigma2, name)
+        except ValueError as error:
+            raise InputError(f"action {name!r}: {error}", path) from None
+        em = c.typed(entry, "em", dict, where, default={})
+        for key in ("loglik", "loglik_closed_form"):
+            if key in em:
+                c.number(em[key], f"{where}.em.{key}")
+        if "n_iter" in em:
+            c.integer(em, "n_iter", low=0, where=f"{where}.em")
+        if "converged" in em:
+            c.typed(em, "converged", bool, f"{where}.em")
+        actions[name] = ActionPrior(
+            name=name,
+            model=model,
+            explained_variance=ev,
+            total_variance=c.number(c.typed(entry, "total_variance", (int, float), where), f"{where}.total_variance",
+                                    0.0, None),
+            n_executions=c.integer(entry, "n_executions", low=0, where=where),
+            n_estimated_key_frames=c.integer(entry, "n_estimated_key_frames", low=0, where=where),
+            em=dict(em),
         )
-    except (KeyError, TypeError, ValueError) as error:
-        raise InputError(f"metadata is incomplete or malformed ({type(error).__name__}: {error})", path) from None
+    pose = _parse_pose(arrays, meta, c)
+    prior_meta = c.typed(meta, "pose_prior", dict)
+    calibration = c.typed(prior_meta, "calibration", dict, "pose_prior", default={})
+    for key in ("pooled", "actions"):
+        values = c.typed(calibration, key, dict, "pose_prior.calibration", default={})
+        for k, v in values.items():
+            c.number(v, f"pose_prior.calibration.{key}.{str(k)[:40]}")
+    training = c.typed(meta, "training", list, default=[])
+    for i, t in enumerate(training):
+        c.typed({f"training[{i}]": t}, f"training[{i}]", dict)
+    priors = Priors(
+        actions=actions,
+        n_frames=n_frames,
+        key_phases=key_phases,
+        key_rule=c.typed(meta, "key_rule", str, default=""),
+        settings=dict(c.typed(meta, "settings", dict, default={})),
+        training=list(training),
+        code_version=dict(c.typed(meta, "code_version", dict, default={})),
+        pose=pose,
+        calibration=dict(calibration),
+    )
     if not actions:
         raise InputError("priors file holds no actions", path)
     return priors
 
 
-def _parse_pose(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], path: Path) -> LearntPrior:
-    entry = meta["pose_prior"]
-    q = int(entry["n_components"])
-    mean = _array(arrays, "pose_mean", (N_ANGLES,), path)
-    W = _array(arrays, "pose_W", (N_ANGLES, q), path)
-    Q = _array(arrays, "pose_change_cov", (N_ANGLES, N_ANGLES), path)
-    G1 = _array(arrays, "pose_global_change_cov", (6, 6), path)
-    G2 = _array(arrays, "pose_global_accel_cov", (6, 6), path)
-    pose = LearntPrior(mean, W, float(entry["sigma2"]), Q, G1, G2,
-                       {int(k): float(v) for k, v in dict(entry.get("heldout_loglik", {})).items()})
-    try:
-        if not pose.sigma2 > 0:
-            raise ValueError(f"sigma2 must be positive, got {pose.sigma2}")
+def _parse_pose(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], c: ModelCheck) -> LearntPrior:
+    path = c.path
+    entry = c.typed(meta, "pose_prior", dict)
+    q = c.integer(entry, "n_components", low=0, high=N_ANGLES, where="pose_prior")
+    mean = c.array(arrays, "pose_mean", (N_ANGLES,))
+    W = c.array(arrays, "pose_W", (N_ANGLES, q))
+    Q = c.array(arrays, "pose_change_cov", (N_ANGLES, N_ANGLES))
+    G1 = c.array(arrays, "pose_global_change_cov", (6, 6))
+    G2 = c.array(arrays, "pose_global_accel_cov", (6, 6))
+    heldout = c.typed(entry, "heldout_loglik", dict, "pose_prior", default={})
+    loglik: dict[int, float] = {}
+    for k, v in heldout.items():
+        if not (isinstance(k, str) and k.isdigit()):
+            raise c.fail(f"pose_prior.heldout_loglik has key {k[:20]!r}, expected a number of components")
+        loglik[int(k)] = c.number(v, f"pose_prior.heldout_loglik.{k}")
+    pose = LearntPrior(mean, W, c.sigma2(entry, "pose prior"), Q, G1, G2, loglik)
+    try:  # symmetric, positive (semi-)definite: the tracker's own checks (tracking.pose_prior)
         pose.pose_prior()
-    except ValueError as error:
+    except (ValueError, np.linalg.LinAlgError) as error:
         raise InputError(f"pose prior: {error}", path) from None
+    c.floor(Q, "pose_change_cov")  # definite, and not by a hair: the filter inverts it
     return pose
-
-
-def _array(arrays: Mapping[str, np.ndarray], key: str, shape: tuple[int, ...], path: Path) -> np.ndarray:
-    if key not in arrays:
-        raise InputError(f"missing array {key!r}", path)
-    a = arrays[key]
-    if a.dtype.kind != "f" or a.shape != shape:
-        raise InputError(f"array {key!r} has dtype {a.dtype} and shape {a.shape}, expected float {shape}", path)
-    if not np.all(np.isfinite(a)):
-        raise InputError(f"array {key!r} contains NaN or infinite values", path)
-    return a.astype(np.float64)
 
 
 def unconverged_actions(priors: Priors) -> list[str]:

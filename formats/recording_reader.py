@@ -29,6 +29,7 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Message, Metadata, Schema
 
 import handreplay.schemas as S
+from handreplay.common import json_limits
 from handreplay.common.errors import (
     ChecksumError,
     DamagedFileError,
@@ -50,7 +51,7 @@ from handreplay.common.mcap_file import (
     topics_of,
     walk,
 )
-from handreplay.formats.recording import HAND_SHAPES, Execution, Recording, SequenceInfo
+from handreplay.formats.recording import FREE_LABEL, HAND_SHAPES, Execution, Recording, SequenceInfo
 from handreplay.formats.schema_check import schema_mismatch
 from handreplay.schemas.arrays import ALLOWED_DTYPES, decode_array
 from handreplay.schemas.messages import MESSAGE_TYPES, POINT_FIELD_TYPES
@@ -214,7 +215,7 @@ class RecordingReader:
         """Yield the frames in order, one chunk of the file in memory at a time (decoded in batches of
         ``_BATCH_FRAMES``; the frames before a damaged one are yielded before its error is raised)."""
         count = 0
-        for batch in _decoded_batches(self._frame_messages(), self._frame_topics, self.path):
+        for batch in _decoded_batches(self._frame_messages(), self._frame_topics, self.path, label_set(self.info)):
             for frame in batch.frames():
                 count += 1
                 yield frame
@@ -276,7 +277,8 @@ def read_recording(path: str | os.PathLike[str], *, validate_crcs: bool = True) 
     RecordingReader : streams the frames with one chunk in memory.
     """
     with RecordingReader(path, validate_crcs=validate_crcs) as reader:
-        batches = _decoded_batches(reader._frame_messages(), reader._frame_topics, reader.path)
+        batches = _decoded_batches(reader._frame_messages(), reader._frame_topics, reader.path,
+                                   label_set(reader.info))
         return _collect(batches, reader.n_frames, reader.camera, reader.shape, reader.image_format, reader.info,
                         reader.path)
 
@@ -363,10 +365,11 @@ def recover_recording(path: str | os.PathLike[str]) -> Recovered:
     per_frame.sort(key=lambda m: m[1])  # stable: keeps the write order within a frame
     batches: list[_Batch] = []
     try:
-        for batch in _decoded_batches(iter(per_frame), frame_topics, path):
+        for batch in _decoded_batches(iter(per_frame), frame_topics, path, label_set(info)):
             batches.append(batch)
-            if batch.error is not None:
-                break  # the first incomplete frame ends what can be recovered
+            if batch.error is not None:  # the first incomplete or invalid frame ends what can be recovered
+                stopped = stopped or f"{type(batch.error).__name__}: {batch.error.message}"
+                break
     except InputError:
         pass
     T = sum(len(b) for b in batches)
@@ -502,7 +505,9 @@ def _parse_metadata(
             f"written with schema version {schema_version}; this handreplay reads up to {S.SCHEMA_VERSION}", path
         )
     image_format = recording.get("image_format", "jpeg")
-    return metadata, schema_version, n_frames, image_format, _sequence_info(metadata, path)
+    info = _sequence_info(metadata, path)
+    check_sequence(info, n_frames, path)
+    return metadata, schema_version, n_frames, image_format, info
 
 
 def _camera_and_shape(found: Mapping[str, bytes], path: Path) -> tuple[Camera, HandShape]:
@@ -513,13 +518,104 @@ def _camera_and_shape(found: Mapping[str, bytes], path: Path) -> tuple[Camera, H
     K = list(calibration.K)
     if len(K) != 9 or calibration.width <= 0 or calibration.height <= 0:
         raise InputError(f"topic {S.TOPIC_CALIBRATION} has no 3 x 3 K or no image size", path)
+    check_calibration(calibration, path)
     camera = Camera(fx=K[0], fy=K[4], cx=K[2], cy=K[5], width=int(calibration.width), height=int(calibration.height))
     message = _decode(pb.HandShape, found[S.TOPIC_SHAPE], S.TOPIC_SHAPE, path)
     try:
         shape = HandShape.from_arrays({entry.name: decode_array(entry.array) for entry in message.arrays})
     except ValueError as error:
         raise InputError(f"topic {S.TOPIC_SHAPE}: {error}", path) from None
+    check_shape(shape, path)
     return camera, shape
+
+
+# --- the recording validator: what every reader checks of a recording's values (schemas/TOPICS.md) ---------
+
+MAX_PIXELS = 1e6
+"""Largest |u|, |v| of a visible keypoint and |cx|, |cy| (pixels): beyond, a tracker's arithmetic loses its digits."""
+FOCAL_RANGE = (1.0, 1e6)
+"""Focal lengths (pixels) a camera may have: a 1-pixel focal length is a pinhole of 1 degree per pixel."""
+MAX_IMAGE_SIDE = 1_000_000
+FPS_RANGE = (1e-3, 1e6)
+BONE_RANGE = (1e-4, 0.25)
+"""Lengths (metres) a hand's bone may have: a tenth of a millimetre to a quarter of a metre."""
+MAX_HAND_EXTENT = 1.0
+"""Largest |coordinate| (metres) of the shape's wrist and finger bases."""
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def check_calibration(calibration: CameraCalibration, path: Path) -> None:
+    """A pinhole camera without distortion: finite focal lengths within ``FOCAL_RANGE``, a finite principal
+    point within ``MAX_PIXELS``, an image of positive size, a K of the pinhole form, zero distortion."""
+    K = [float(k) for k in calibration.K]
+    where = f"topic {S.TOPIC_CALIBRATION}"
+    fx, fy, cx, cy = K[0], K[4], K[2], K[5]
+    low, high = FOCAL_RANGE
+    for name, value in (("fx", fx), ("fy", fy)):
+        if not (math.isfinite(value) and low <= value <= high):
+            raise InputError(f"{where}: focal length {name} = {value!r} px, expected a finite value in "
+                             f"[{low:g}, {high:g}]", path)
+    for name, value in (("cx", cx), ("cy", cy)):
+        if not (math.isfinite(value) and abs(value) < MAX_PIXELS):
+            raise InputError(f"{where}: principal point {name} = {value!r} px, expected finite and below "
+                             f"{MAX_PIXELS:g} in magnitude", path)
+    if (K[1], K[3], K[6], K[7], K[8]) != (0.0, 0.0, 0.0, 0.0, 1.0):
+        raise InputError(f"{where}: K = {K} is not a pinhole matrix [fx 0 cx; 0 fy cy; 0 0 1] (skew or a "
+                         "scaled last row are not supported)", path)
+    for name, value in (("width", calibration.width), ("height", calibration.height)):
+        if not 0 < value <= MAX_IMAGE_SIDE:
+            raise InputError(f"{where}: image {name} {value}, expected 1 .. {MAX_IMAGE_SIDE}", path)
+    D = [float(d) for d in calibration.D]
+    if any(d != 0.0 for d in D):
+        raise InputError(f"{where}: distortion {calibration.distortion_model or '(no model)'} D = {D[:8]} is not "
+                         "zero; handreplay's trackers assume undistorted keypoints: undistort them and write D = 0",
+                         path)
+
+
+def check_shape(shape: HandShape, path: Path) -> None:
+    """Bones within ``BONE_RANGE`` and the palm within ``MAX_HAND_EXTENT`` (``HandShape`` itself checks finite)."""
+    low, high = BONE_RANGE
+    bones = shape.bone_lengths
+    bad = np.argwhere((bones < low) | (bones > high))
+    if bad.size:
+        f, b = (int(i) for i in bad[0])
+        raise InputError(f"topic {S.TOPIC_SHAPE}: bone {b} of finger {f} is {float(bones[f, b])!r} m long, "
+                         f"expected {low:g} .. {high:g} m", path)
+    extent = float(np.max(np.abs(np.concatenate([shape.wrist[None], shape.bases]))))
+    if extent > MAX_HAND_EXTENT:
+        raise InputError(f"topic {S.TOPIC_SHAPE}: wrist or finger base {extent!r} m from the palm origin, expected "
+                         f"at most {MAX_HAND_EXTENT:g} m", path)
+
+
+def check_sequence(info: SequenceInfo, n_frames: int, path: Path) -> None:
+    """A finite positive frame rate within ``FPS_RANGE``, unique declared actions, and executions of declared
+    actions ordered within the ``n_frames`` frames (start <= middle <= end < n_frames)."""
+    where = f"metadata record {S.METADATA_SEQUENCE}"
+    low, high = FPS_RANGE
+    if not (math.isfinite(info.fps) and low <= info.fps <= high):
+        raise InputError(f"{where}: frame rate {info.fps!r} fps, expected a finite value in [{low:g}, {high:g}]", path)
+    declared = set(info.actions)
+    if len(declared) != len(info.actions):
+        twice = next(a for a in info.actions if info.actions.count(a) > 1)
+        raise InputError(f"{where}: action {twice[:60]!r} is declared twice", path)
+    if FREE_LABEL in declared:
+        raise InputError(f"{where}: an action is named {FREE_LABEL!r}, the label of frames outside every action",
+                         path)
+    for i, ex in enumerate(info.executions):
+        if ex.action not in declared:
+            raise InputError(f"{where}: execution {i} is of action {ex.action[:60]!r}, which the recording does not "
+                             "declare", path)
+        if not 0 <= ex.start <= ex.middle <= ex.end < n_frames:
+            raise InputError(f"{where}: execution {i} ({ex.action[:60]}) has start {ex.start}, middle {ex.middle}, "
+                             f"end {ex.end}: expected 0 <= start <= middle <= end < {n_frames} frames", path)
+
+
+def label_set(info: SequenceInfo) -> frozenset[str]:
+    """The labels a frame may carry: the declared actions and ``FREE_LABEL``."""
+    return frozenset([*info.actions, FREE_LABEL])
 
 
 _BATCH_FRAMES = 64
@@ -575,7 +671,8 @@ class _Batch:
             )
 
 
-def _decoded_batches(messages: Iterator[tuple[str, int, bytes]], frame_topics: list[str], path: Path) -> Iterator[_Batch]:
+def _decoded_batches(messages: Iterator[tuple[str, int, bytes]], frame_topics: list[str], path: Path,
+                     labels: frozenset[str]) -> Iterator[_Batch]:
     """Decoded frames from ``(topic, log_time, data)`` of ``frame_topics`` in log-time order (one frame per log
     time), in batches of ``_BATCH_FRAMES``.
 
@@ -595,7 +692,7 @@ def _decoded_batches(messages: Iterator[tuple[str, int, bytes]], frame_topics: l
                     raise InputError(f"messages are not in log-time order (topic {topic} at {log_time} after {current})",
                                      path)
                 if len(times) == _BATCH_FRAMES:
-                    batch = _decode_batch(times, per_topic, start, frame_topics, path)
+                    batch = _decode_batch(times, per_topic, start, frame_topics, path, labels)
                     yield batch
                     if batch.error is not None:
                         return
@@ -608,13 +705,13 @@ def _decoded_batches(messages: Iterator[tuple[str, int, bytes]], frame_topics: l
             items.append((log_time, data))
     except InputError as error:
         # Damage in the ordering comes after the frames already read: decode those first.
-        batch = _decode_batch(times, per_topic, start, frame_topics, path)
+        batch = _decode_batch(times, per_topic, start, frame_topics, path, labels)
         if batch.error is None:
             batch.error = error
         yield batch
         return
     if times:
-        yield _decode_batch(times, per_topic, start, frame_topics, path)
+        yield _decode_batch(times, per_topic, start, frame_topics, path, labels)
 
 
 def _capture(check: Callable[..., object], *args: Any) -> InputError | None:
@@ -635,7 +732,7 @@ _TYPES: dict[str, Any] = {S.TOPIC_KEYPOINTS: pb.Keypoints2D, S.TOPIC_POSE: pb.Ha
 
 
 def _decode_batch(times: list[int], per_topic: dict[str, list[tuple[int, bytes]]], start: int, frame_topics: list[str],
-                  path: Path) -> _Batch:
+                  path: Path, allowed: frozenset[str]) -> _Batch:
     """Decode frames ``start`` .. (log times ``times``, each topic's ``(log_time, data)``) with every check of the
     per-frame contract, topic by topic and check by check over the whole batch; the first damaged frame (by
     ``_ORDER`` within it) ends the batch with its error."""
@@ -665,7 +762,9 @@ def _decode_batch(times: list[int], per_topic: dict[str, list[tuple[int, bytes]]
     stamps = _frame_check(kps, log_times, start, 1, S.TOPIC_KEYPOINTS, path, errors)
     keypoints, _ = _stack_arrays([m.keypoints for m in kps], (21, 3), S.TOPIC_KEYPOINTS, start, 2, path, errors)
     conf = keypoints[:, :, 2]
-    wrong = ~(np.isfinite(conf) & (conf >= 0) & (conf <= 1)) | ((conf > 0) & ~np.isfinite(keypoints[:, :, :2]).all(axis=2))
+    with np.errstate(invalid="ignore"):
+        far = ~(np.abs(keypoints[:, :, :2]) < MAX_PIXELS).all(axis=2)  # NaN too
+    wrong = ~(np.isfinite(conf) & (conf >= 0) & (conf <= 1)) | ((conf > 0) & far)
     rows = np.flatnonzero(wrong.any(axis=1))
     if rows.size:
         j = int(rows[0])
@@ -680,16 +779,30 @@ def _decode_batch(times: list[int], per_topic: dict[str, list[tuple[int, bytes]]
                                    rows=with_pose)
         batch.pose = np.zeros((len(poses), 27), dtype=stacked.dtype)
         batch.pose[with_pose[: len(stacked)]] = stacked
+        _finite_rows(stacked, S.TOPIC_POSE, "ground-truth pose", with_pose, start, 6, path, errors)
         batch.has_fit_residual = np.array([m.HasField("fit_residual") for m in poses], dtype=bool)
         batch.fit_residual = np.array([m.fit_residual for m in poses], dtype=np.float64)
     if S.TOPIC_JOINTS in decoded:
         batch.joints = _stack_joints(decoded[S.TOPIC_JOINTS], start, path, errors)
+        _finite_rows(batch.joints, S.TOPIC_JOINTS, "ground-truth joints", None, start, 8, path, errors)
     if S.TOPIC_LABEL in decoded:
         labels = decoded[S.TOPIC_LABEL]
         _frame_check(labels, log_times, start, 10, S.TOPIC_LABEL, path, errors)
         batch.label = [m.label if m.HasField("label") else None for m in labels]
         batch.has_phase = np.array([m.HasField("phase") for m in labels], dtype=bool)
         batch.phase = np.array([m.phase for m in labels], dtype=np.float64)
+        with np.errstate(invalid="ignore"):
+            bad_phase = batch.has_phase & ~(np.isnan(batch.phase) | ((batch.phase >= 0) & (batch.phase <= 1)))
+        unknown = [(j, label) for j, label in enumerate(batch.label) if label is not None and label not in allowed]
+        if unknown:
+            j, label = unknown[0]
+            errors.append((j, 10, InputError(f"topic {S.TOPIC_LABEL}, frame {start + j}: label "
+                                             f"{label[:60]!r} names no action the recording declares "
+                                             f"({', '.join(sorted(allowed))[:120]})", path)))
+        if bad_phase.any():
+            j = int(np.argmax(bad_phase))
+            errors.append((j, 10, InputError(f"topic {S.TOPIC_LABEL}, frame {start + j}: phase "
+                                             f"{float(batch.phase[j])!r}, expected [0, 1] or NaN", path)))
     if S.TOPIC_IMAGE in decoded:
         batch.image = [m.data for m in decoded[S.TOPIC_IMAGE]]
     if errors:
@@ -697,6 +810,19 @@ def _decode_batch(times: list[int], per_topic: dict[str, list[tuple[int, bytes]]
         batch.error = error
         n = j
     return _truncated(batch, n)
+
+
+def _finite_rows(values: np.ndarray, topic: str, what: str, rows: np.ndarray | None, start: int, order: int,
+                 path: Path, errors: list[tuple[int, int, InputError]]) -> None:
+    """The first frame whose ``values`` (k, ...) are not all finite is an error (``rows``: their frames)."""
+    if not values.size:
+        return
+    bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
+    if bad.any():
+        k = int(np.argmax(bad))
+        j = int(rows[k]) if rows is not None else k
+        errors.append((j, order, InputError(f"topic {topic}, frame {start + j}: {what} holds NaN or infinite "
+                                            "values", path)))
 
 
 def _misgrouped(items: list[tuple[int, bytes]], times: list[int], start: int, topic: str, path: Path
@@ -793,16 +919,27 @@ def _stack_joints(clouds: list[Any], start: int, path: Path, errors: list[tuple[
 
 def _sequence_info(metadata: Mapping[str, Mapping[str, str]], path: Path) -> SequenceInfo:
     sequence = metadata.get(S.METADATA_SEQUENCE, {})
+    where = f"metadata record {S.METADATA_SEQUENCE}"
+    raw_executions = json_limits.loads(sequence.get("executions", "[]"), f"{where}: executions", path)
+    raw_actions = json_limits.loads(sequence.get("actions", "[]"), f"{where}: actions", path)
+    generator = json_limits.loads(metadata.get(S.METADATA_GENERATOR, {}).get("json", "{}"),
+                                  f"metadata record {S.METADATA_GENERATOR}", path)
+    if not isinstance(raw_actions, list) or not all(isinstance(a, str) for a in raw_actions):
+        raise InputError(f"{where}: actions is not a JSON list of names", path)
+    if not isinstance(raw_executions, list):
+        raise InputError(f"{where}: executions is not a JSON list", path)
+    executions = []
+    for i, e in enumerate(raw_executions):
+        if not (isinstance(e, dict) and isinstance(e.get("action"), str)
+                and all(_is_int(e.get(key)) for key in ("start", "middle", "end"))):
+            raise InputError(f"{where}: execution {i} is not an object with an action name and integer start, "
+                             f"middle and end ({json.dumps(e, default=str)[:80]})", path)
+        executions.append(Execution(e["action"], e["start"], e["middle"], e["end"]))
+    actions = list(raw_actions)
     try:
-        executions = [
-            Execution(str(e["action"]), int(e["start"]), int(e["middle"]), int(e["end"]))
-            for e in json.loads(sequence.get("executions", "[]"))
-        ]
-        actions = [str(a) for a in json.loads(sequence.get("actions", "[]"))]
         fps = float(sequence.get("fps", "30.0"))
-        generator = json.loads(metadata.get(S.METADATA_GENERATOR, {}).get("json", "{}"))
-    except (ValueError, KeyError, TypeError) as error:
-        raise InputError(f"metadata record {S.METADATA_SEQUENCE} or {S.METADATA_GENERATOR} is malformed: {error}", path) from None
+    except ValueError as error:
+        raise InputError(f"{where}: fps is not a number ({error})", path) from None
     if not isinstance(generator, dict):
         raise InputError(f"metadata record {S.METADATA_GENERATOR} does not hold a JSON object", path)
     hand_shape = sequence.get("hand_shape")
@@ -859,11 +996,14 @@ def _check_keypoints(keypoints: np.ndarray, index: int, path: Path) -> None:
             f"topic {S.TOPIC_KEYPOINTS}, frame {index}: keypoint {k} has confidence {float(conf[k])!r}, expected [0, 1]",
             path,
         )
-    bad = (conf > 0) & ~np.isfinite(keypoints[:, :2]).all(axis=1)
+    with np.errstate(invalid="ignore"):
+        bad = (conf > 0) & ~(np.abs(keypoints[:, :2]) < MAX_PIXELS).all(axis=1)
     if bad.any():
         k = int(np.argmax(bad))
+        finite = bool(np.isfinite(keypoints[k, :2]).all())
         raise InputError(
-            f"topic {S.TOPIC_KEYPOINTS}, frame {index}: visible keypoint {k} has non-finite position"
+            f"topic {S.TOPIC_KEYPOINTS}, frame {index}: visible keypoint {k} has "
+            f"{'a position beyond ' + format(MAX_PIXELS, 'g') + ' px' if finite else 'non-finite position'}"
             f" ({float(keypoints[k, 0])!r}, {float(keypoints[k, 1])!r})",
             path,
         )

@@ -27,6 +27,7 @@ import handreplay.schemas as S
 from handreplay.common.atomic import atomic_path, write_problem
 from handreplay.common.errors import InputError
 from handreplay.formats.recording import Recording
+from handreplay.formats.recording_reader import check_calibration, check_sequence, check_shape
 from handreplay.schemas.arrays import encode_array
 from handreplay.schemas.messages import MESSAGE_TYPES, POINT_FIELD_TYPES
 from handreplay.schemas.v1 import handreplay_pb2 as pb
@@ -93,6 +94,14 @@ def _check_storable(recording: Recording) -> None:
     """What ``Recording.validate`` leaves open but MCAP needs (raises ``ValueError``)."""
     if recording.n_frames == 0:
         raise ValueError("recording has no frames")
+    # What every reader checks of the camera, shape and sequence (formats.recording_reader's validator):
+    # never write a file they refuse.
+    try:
+        check_calibration(calibration_message(recording.camera, 0), Path())
+        check_shape(recording.shape, Path())
+        check_sequence(recording.info, recording.n_frames, Path())
+    except InputError as error:
+        raise ValueError(error.message) from None
     ts = recording.timestamps_ns
     if not np.issubdtype(ts.dtype, np.integer):
         raise ValueError(f"timestamps_ns must be integers, got dtype {ts.dtype}")

@@ -25,6 +25,7 @@ from mcap.writer import Writer as McapWriter
 from mcap_protobuf.schema import build_file_descriptor_set
 
 import handreplay.schemas as S
+from handreplay.common import json_limits
 from handreplay.common.atomic import OutputGroup, atomic_path, write_problem
 from handreplay.common.errors import DamagedFileError, InputError
 from handreplay.common.mcap_file import McapFile, topics_of
@@ -114,6 +115,9 @@ class RunWriter:
         self._writer.add_metadata(S.METADATA_RUN, {"lineage": canonical_json(dict(lineage))})
         self._camera = camera
         self._n = 0
+        source = lineage.get("input")
+        self._source = source.get("path") if isinstance(source, Mapping) else None
+        """The recording this run is of (errors name it)."""
 
     def _add(self, topic: str, message: Any, ts: int, sequence: int) -> None:
         # Log times: the recording's frame time, moved to the documented epoch when it counts from the start.
@@ -186,6 +190,12 @@ class RunWriter:
 
         Fixed-lag smoothing writes frame t after frame t + N's other messages: log times are then
         not in write order, which MCAP allows (readers order by log time)."""
+        for name in ("pose", "joints", "keypoints"):
+            value = np.asarray(getattr(smoothed, name), dtype=np.float64)
+            if not np.isfinite(value).all():
+                raise InputError(f"frame {smoothed.frame}: the smoothed estimate is not finite "
+                                 f"({int(np.count_nonzero(~np.isfinite(value)))} of {value.size} {name} values are "
+                                 "NaN or infinite): nothing written", self._source)
         ts = int(smoothed.timestamp_ns)
         msg = pb.TrackerEstimate(frame=smoothed.frame, timestamp_ns=ts, model=smoothed.model,
                                  phase=float(smoothed.phase), compute_seconds=0.0)
@@ -314,60 +324,118 @@ class RunRecoveryRecord:
 # --- the lineage and summary records (schemas/RUNS.md) --------------------------------------
 
 _NUMBER = (int, float)
+_OPTIONAL = type(None)
 _LINEAGE_FIELDS: dict[str, tuple[type, ...]] = {
-    "format_version": (int,), "run_id": (str,), "tracker": (str,), "settings": (dict,), "seed": (int,),
-    "occlusion": (dict,), "frames": (list,), "input": (dict,), "priors": (dict, type(None)), "code_version": (dict,),
-    "timings": (bool,),
+    "format": (str,), "format_version": (int,), "run_id": (str,), "tracker": (str,), "settings": (dict,),
+    "seed": (int,), "occlusion": (dict,), "frames": (list,), "input": (dict,), "priors": (dict, _OPTIONAL),
+    "code_version": (dict,), "timings": (bool,),
 }
+_LINEAGE_OPTIONAL: dict[str, tuple[type, ...]] = {"shape": (dict, _OPTIONAL), "smooth": (dict, _OPTIONAL)}
+"""Fields that runs of some trackers or options lack: absent or of this type."""
 _SUMMARY_FIELDS: dict[str, tuple[type, ...]] = {
-    "frames": (int,), "first_frame": (int, type(None)), "switches": (int,), "model_fraction": (dict,),
-    "tracking_fps": (*_NUMBER, type(None)), "mean_error_mm": (*_NUMBER, type(None)),
-    "mean_wrist_aligned_error_mm": (*_NUMBER, type(None)), "mean_pixel_error": (*_NUMBER, type(None)),
+    "frames": (int,), "first_frame": (int, _OPTIONAL), "switches": (int,), "model_fraction": (dict,),
+    "tracking_fps": (*_NUMBER, _OPTIONAL), "mean_error_mm": (*_NUMBER, _OPTIONAL),
+    "mean_wrist_aligned_error_mm": (*_NUMBER, _OPTIONAL), "mean_pixel_error": (*_NUMBER, _OPTIONAL),
+}
+_SUMMARY_OPTIONAL: dict[str, tuple[type, ...]] = {
+    "wall_fps": (*_NUMBER, _OPTIONAL), "recoveries": (int,), "shape": (dict, _OPTIONAL),
+    "smoothing_seconds": (*_NUMBER, _OPTIONAL),
 }
 _NESTED: dict[str, dict[str, tuple[type, ...]]] = {
     "input": {"path": (str,), "sha256": (str,)}, "priors": {"path": (str,), "sha256": (str,)},
     "occlusion": {"spec": (str,)},
 }
+_NESTED_OPTIONAL: dict[str, dict[str, tuple[type, ...]]] = {
+    "input": {"subject": (str, _OPTIONAL), "source": (str, _OPTIONAL), "dataset": (dict, _OPTIONAL)},
+    "shape": {"source": (str, _OPTIONAL)},
+    "smooth": {"kind": (str,), "lag": (int, _OPTIONAL)},
+}
 
 
-def _check_fields(record: Any, fields: dict[str, tuple[type, ...]], what: str, path: str | os.PathLike[str]) -> None:
+def _check_fields(record: Any, fields: dict[str, tuple[type, ...]], optional: dict[str, tuple[type, ...]], what: str,
+                  path: str | os.PathLike[str]) -> None:
     """One clear line for a run whose lineage or summary record lacks a field or has one of the wrong type."""
     def bad(name: str, value: Any) -> InputError:
-        return InputError(f"run file whose {what} record has {name} = {json.dumps(value)[:60]} "
-                          f"(schemas/RUNS.md)", path)
+        shown = "missing" if value is _MISSING else f"= {json.dumps(value, default=str)[:60]}"
+        return InputError(f"run file whose {what} record has {name} {shown} (schemas/RUNS.md)", path)
+
+    def wrong(value: Any, types: tuple[type, ...]) -> bool:
+        if isinstance(value, float) and float in types and not math.isfinite(value):
+            return True
+        return not isinstance(value, types) or (isinstance(value, bool) and bool not in types)
 
     if not isinstance(record, dict):
         raise InputError(f"run file whose {what} record is not a JSON object", path)
-    for name, types in fields.items():
-        value = record.get(name)
-        if not isinstance(value, types) or (isinstance(value, bool) and bool not in types):
+    checks = [(name, types, True) for name, types in fields.items()]
+    checks += [(name, types, False) for name, types in optional.items()]
+    for name, types, required in checks:
+        value = record.get(name, _MISSING)
+        if value is _MISSING and not required:
+            continue
+        if value is _MISSING or wrong(value, types):
             raise bad(name, value)
         if isinstance(value, dict):
-            for key, key_types in _NESTED.get(name, {}).items():
-                if not isinstance(value.get(key), key_types):
-                    raise bad(f"{name}.{key}", value.get(key))
-    if what == "lineage" and not (len(record["frames"]) == 2 and all(isinstance(f, int) for f in record["frames"])):
-        raise bad("frames", record["frames"])
-    if what == "summary" and not all(isinstance(k, str) and isinstance(v, _NUMBER)
+            nested = [(key, t, True) for key, t in _NESTED.get(name, {}).items()]
+            nested += [(key, t, False) for key, t in _NESTED_OPTIONAL.get(name, {}).items()]
+            for key, key_types, key_required in nested:
+                inner = value.get(key, _MISSING)
+                if inner is _MISSING and not key_required:
+                    continue
+                if inner is _MISSING or wrong(inner, key_types):
+                    raise bad(f"{name}.{key}", inner)
+    if what == "lineage":
+        frames = record["frames"]
+        if not (len(frames) == 2 and all(isinstance(f, int) and not isinstance(f, bool) for f in frames)
+                and 0 <= frames[0] <= frames[1]):
+            raise bad("frames", frames)
+    if what == "summary" and not all(isinstance(k, str) and isinstance(v, _NUMBER) and math.isfinite(v)
                                      for k, v in record["model_fraction"].items()):
         raise bad("model_fraction", record["model_fraction"])
 
 
+_MISSING: Any = object()
+
+
 def check_lineage(lineage: Any, path: str | os.PathLike[str]) -> None:
-    """``InputError`` naming ``path`` unless ``lineage`` has every field of schemas/RUNS.md with its type."""
-    _check_fields(lineage, _LINEAGE_FIELDS, "lineage", path)
+    """``InputError`` naming ``path`` unless ``lineage`` is of the run format and version this code reads
+    (``schemas.RUN_FORMAT``, ``RUN_FORMAT_VERSION``) and has every field of schemas/RUNS.md with its type."""
+    if isinstance(lineage, dict):
+        name, version = lineage.get("format", _MISSING), lineage.get("format_version", _MISSING)
+        reads = f"this code reads {S.RUN_FORMAT} version {S.RUN_FORMAT_VERSION}"
+        if name is not _MISSING and name != S.RUN_FORMAT:
+            raise InputError(f"not a handreplay run: its lineage says format {json.dumps(name, default=str)[:60]} "
+                             f"({reads})", path)
+        if isinstance(version, int) and not isinstance(version, bool) and version > S.RUN_FORMAT_VERSION:
+            raise InputError(f"run format version {version} is newer than this code ({reads}); "
+                             "upgrade handreplay to read it", path)
+        if isinstance(version, int) and not isinstance(version, bool) and version != S.RUN_FORMAT_VERSION:
+            raise InputError(f"run format version {version} is not supported ({reads})", path)
+    _check_fields(lineage, _LINEAGE_FIELDS, _LINEAGE_OPTIONAL, "lineage", path)
 
 
 def check_summary(summary: Any, path: str | os.PathLike[str]) -> None:
     """``InputError`` naming ``path`` unless ``summary`` has every field of schemas/RUNS.md with its type."""
-    _check_fields(summary, _SUMMARY_FIELDS, "summary", path)
+    _check_fields(summary, _SUMMARY_FIELDS, _SUMMARY_OPTIONAL, "summary", path)
+
+
+def run_records(mcap: McapFile, path: Path) -> tuple[dict[str, Any], dict[str, Any] | None, dict[str, dict[str, Any]]]:
+    """(lineage, summary or None, every metadata record) of an open run file, checked: what every reader of
+    runs starts with (``read_run``, ``iter_run_frames``, ``read_lineage``, ``recorder info``). A run killed
+    before its end has no summary."""
+    meta = _parse_run_metadata(mcap, path)
+    lineage = meta.get(S.METADATA_RUN, {}).get("lineage") or _not_a_run(path)
+    check_lineage(lineage, path)
+    summary = meta.get(S.METADATA_RUN_SUMMARY, {}).get("json")
+    if summary is not None:
+        check_summary(summary, path)
+    return lineage, summary, meta
 
 
 def read_lineage(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The lineage record of a run file, checked (``check_lineage``); ``InputError`` when the file is not a run."""
-    lineage = _metadata(Path(path)).get(S.METADATA_RUN, {}).get("lineage") or _not_a_run(Path(path))
-    check_lineage(lineage, path)
-    return lineage
+    path = Path(path)
+    with McapFile(path, what="run file") as mcap:
+        return run_records(mcap, path)[0]
 
 
 def _not_a_run(path: Path) -> dict[str, Any]:
@@ -385,10 +453,7 @@ def _parse_run_metadata(mcap: McapFile, path: Path) -> dict[str, dict[str, Any]]
         record: dict[str, Any] = {}
         for key, value in values.items():
             if key in ("lineage", "json"):
-                try:
-                    record[key] = json.loads(value)
-                except ValueError as error:
-                    raise InputError(f"metadata record {name[:80]}: {key} is not JSON ({error})", path) from None
+                record[key] = json_limits.loads(value, f"metadata record {name[:80]}: {key}", path)
             else:
                 record[key] = value
         out[name] = record
@@ -419,10 +484,7 @@ def read_run(path: str | os.PathLike[str]) -> Run:
     """
     path = Path(path)
     with McapFile(path, what="run file") as mcap:
-        meta = _parse_run_metadata(mcap, path)
-        lineage = meta.get(S.METADATA_RUN, {}).get("lineage") or _not_a_run(path)
-        check_lineage(lineage, path)
-        summary = meta.get(S.METADATA_RUN_SUMMARY, {}).get("json", {})
+        lineage, summary, _ = run_records(mcap, path)
         channels = topics_of(mcap.summary, path)
         check_topics(channels, S.RUN_TOPICS, path, required=(S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION))
         wanted = (S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION, S.TOPIC_RUN_SHAPE, S.TOPIC_RUN_RECOVERY,
@@ -448,6 +510,10 @@ def read_run(path: str | os.PathLike[str]) -> Run:
                     recoveries.append(_recovery_record(pb.TrackRecovery.FromString(message.data)))
         except (DecodeError, ValueError) as error:  # ValueError: a shape that is no HandShape
             raise DamagedFileError(f"a run message does not decode ({error})", path) from None
+    for topic, messages in ((S.TOPIC_RUN_ESTIMATE, estimates), (S.TOPIC_RUN_DECISION, decisions),
+                            (S.TOPIC_RUN_SMOOTHED, smoothed), (S.TOPIC_RUN_SHAPE, shapes),
+                            (S.TOPIC_RUN_RECOVERY, recoveries)):
+        _check_frames([m.frame for m in messages], topic, lineage, path)
     # A run salvaged after a crash may end between a frame's estimate and its decision:
     # keep the frames that have both.
     both = {m.frame for m in estimates} & {m.frame for m in decisions}
@@ -458,9 +524,16 @@ def read_run(path: str | os.PathLike[str]) -> Run:
     decisions = sorted((m for m in decisions if m.frame in both), key=lambda m: m.frame)
     model_names = tuple(decisions[0].models)
     M = len(model_names)
+    if len(set(model_names)) != M:
+        raise InputError(f"not a valid run: its decisions name a model twice ({', '.join(model_names)[:80]})", path)
+    other = next((d for d in decisions if tuple(d.models) != model_names), None)
+    if other is not None:
+        raise InputError(f"not a valid run: frame {other.frame}'s decision is over models "
+                         f"{', '.join(other.models)[:80]}, frame {decisions[0].frame}'s over {', '.join(model_names)[:80]}",
+                         path)
     try:
         return Run(
-            path=path, lineage=lineage, summary=summary, model_names=model_names,
+            path=path, lineage=lineage, summary=summary or {}, model_names=model_names,
             frames=np.array([m.frame for m in estimates], dtype=np.int64),
             timestamps_ns=np.array([m.timestamp_ns for m in estimates], dtype=np.int64),
             poses=_stack([decode_array(m.pose) for m in estimates], (27,)),
@@ -480,6 +553,33 @@ def read_run(path: str | os.PathLike[str]) -> Run:
         )
     except ValueError as error:  # decode_array's and _stack's: an array of the wrong size or dtype
         raise InputError(f"not a valid run ({error})", path) from None
+
+
+def check_finite_run(run: Run, which: str = "filtered") -> None:
+    """``InputError`` naming the run file when an estimate in it is NaN or infinite: such a run is refused,
+    not scored (its errors would be NaN, or an SVD would not converge). ``replay run`` never writes one."""
+    for name in ("poses", "joints", "keypoints"):
+        values = getattr(run, name)
+        bad = ~np.isfinite(values).reshape(len(values), -1).all(axis=1)
+        if bad.any():
+            j = int(np.argmax(bad))
+            raise InputError(f"run holds non-finite {which} estimates ({name} of {int(bad.sum())} of {len(bad)} "
+                             f"frames, first frame {int(run.frames[j])}): refused; rerun it with this code, which "
+                             "refuses to write such runs", run.path)
+
+
+def _check_frames(frames: list[int], topic: str, lineage: Mapping[str, Any], path: Path) -> None:
+    """A topic of a run holds at most one message per frame, each inside the lineage's frame range."""
+    first, stop = lineage["frames"]
+    seen: set[int] = set()
+    for frame in frames:
+        if frame in seen:
+            raise InputError(f"not a valid run: topic {topic} has two messages for frame {frame} "
+                             "(duplicated or merged)", path)
+        if not first <= frame < max(stop, first + 1):
+            raise InputError(f"not a valid run: topic {topic} has a message for frame {frame}, outside the "
+                             f"lineage's frames {first}:{stop}", path)
+        seen.add(frame)
 
 
 def _smoothed(messages: list[pb.TrackerEstimate], frames: list[int], path: Path) -> SmoothedRun | None:
@@ -533,11 +633,12 @@ def iter_run_frames(path: str | os.PathLike[str]) -> Iterator[RunFrame]:
     topics = (S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION, S.TOPIC_RUN_PARTICLES, S.TOPIC_RUN_FITS, S.TOPIC_RUN_SHAPE,
               S.TOPIC_RUN_RECOVERY)
     with McapFile(path, what="run file") as mcap:
-        check_lineage(_parse_run_metadata(mcap, path).get(S.METADATA_RUN, {}).get("lineage") or _not_a_run(path), path)
+        run_records(mcap, path)
         channels = topics_of(mcap.summary, path)
         check_topics(channels, S.RUN_TOPICS, path, required=(S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION))
         ids = {channels[t][0].id: t for t in topics if t in channels}
         pending: dict[str, Any] = {}
+        last = -1
         # A frame's messages share one log time, and the layer yields them in log-time order.
         for message in mcap.messages(ids):
             topic = ids[message.channel_id]
@@ -546,10 +647,17 @@ def iter_run_frames(path: str | os.PathLike[str]) -> Iterator[RunFrame]:
             except DecodeError as error:
                 raise DamagedFileError(f"a run message does not decode ({error})", path) from None
             if pending and decoded.frame != next(iter(pending.values())).frame:
+                if decoded.frame < last:
+                    raise InputError(f"not a valid run: topic {topic} has frame {decoded.frame} after frame {last}",
+                                     path)
                 if (frame := _run_frame(pending, path)) is not None:
                     yield frame
                 pending = {}
+            if topic in pending:
+                raise InputError(f"not a valid run: topic {topic} has two messages for frame {decoded.frame} "
+                                 "(duplicated or merged)", path)
             pending[topic] = decoded
+            last = decoded.frame
         if pending and (frame := _run_frame(pending, path)) is not None:
             yield frame
 

@@ -9,6 +9,8 @@ identical bytes. Training one (``replay train-shape``) is ``replay.training.trai
 
 from __future__ import annotations
 
+import json
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +21,7 @@ import numpy as np
 from handreplay.common.errors import InputError
 from handreplay.common.npz import npz_bytes, read_npz, write_npz
 from handreplay.formats.bundled import DEFAULT_SHAPE_MODEL, bundled_file
+from handreplay.formats.model_check import MAX_ABS, SIGMA2_FLOOR, ModelCheck
 from handreplay.tracking.finger_prior import FingerPrior
 from handreplay.tracking.shape_model import ShapeModel
 
@@ -28,6 +31,8 @@ this install lacks it): what an estimated shape uses by default."""
 FORMAT_NAME = "handreplay.shape_model"
 FORMAT_VERSION = 1
 WHAT = "shape-model file"
+_COUNTS = ("counts", "finger_settings")
+"""Arrays that hold counts (of subjects, shapes, frames): finite, not bounded by ``MAX_ABS``."""
 
 
 @dataclass(frozen=True)
@@ -69,19 +74,52 @@ def load_shape_model(path: str | os.PathLike[str]) -> ShapeModelFile:
     if meta.get("version") != FORMAT_VERSION:
         raise InputError(f"{WHAT} version {meta.get('version')!r} is not supported (this code reads {FORMAT_VERSION})",
                          path)
+    c = ModelCheck(path)
+    settings = c.typed(meta, "settings", dict, default={})
+    min_std = settings.get("min_log_size_std")
+    size_from = c.typed(settings, "size_from", (list, type(None)), "settings", default=None)
+    if size_from is not None and not all(isinstance(x, str) for x in size_from):
+        raise c.fail(f"settings.size_from is {json.dumps(size_from, default=str)[:60]}, expected a list of names")
+    for key in ("n_components",):
+        if key in settings:
+            c.integer(settings, key, low=1, where="settings")
+    if "lever" in settings:
+        c.number(settings["lever"], "settings.lever", 0.0, None)
+    training = c.typed(meta, "training", list, default=[])
+    for i, t in enumerate(training):
+        c.typed({f"training[{i}]": t}, f"training[{i}]", dict)
+    code_version = c.typed(meta, "code_version", dict, default={})
+    for key, value in arrays.items():
+        if value.dtype.kind not in "fiu":
+            raise InputError(f"array {key!r} has dtype {value.dtype}, expected numbers", path)
+        bound = math.inf if key in _COUNTS else MAX_ABS
+        if value.size and not (np.isfinite(value).all() and float(np.max(np.abs(value))) <= bound):
+            raise InputError(f"array {key!r} holds non-finite values or values beyond {bound:g}", path)
     try:
         model = ShapeModel.from_arrays(arrays)
         prior = FingerPrior.from_arrays(arrays) if "finger_mean" in arrays else None
-        settings = meta.get("settings") or {}
-        model.min_log_size_std = float(settings.get("min_log_size_std", model.min_log_size_std))
-    except (ValueError, TypeError) as error:
+        if min_std is not None:
+            model.min_log_size_std = c.number(min_std, "settings.min_log_size_std", 0.0, None)
+        mean_shape = model.mean_shape()
+    except (ValueError, TypeError, FloatingPointError, np.linalg.LinAlgError) as error:
         raise InputError(f"malformed {WHAT}: {error}", path) from None
-    training = meta.get("training") or []
-    if not isinstance(training, list):
-        raise InputError(f"malformed {WHAT}: training is not a list", path)
-    size_from = (meta.get("settings") or {}).get("size_from")
-    return ShapeModelFile(model, prior, training, dict(meta.get("code_version") or {}),
-                          None if size_from is None else [str(x) for x in size_from])
+    if float(np.min(model.variances_)) < SIGMA2_FLOOR:
+        raise InputError(f"malformed {WHAT}: a proportion's variance is {float(np.min(model.variances_))!r}, below "
+                         f"the floor of {SIGMA2_FLOOR:g}", path)
+    if not float(np.exp(model.log_size_mean_)) < 1.0:
+        raise InputError(f"malformed {WHAT}: median hand length {float(np.exp(model.log_size_mean_))!r} m", path)
+    if prior is not None:
+        P = prior.precision_
+        if not np.allclose(P, np.swapaxes(P, 1, 2), atol=1e-9 * max(1.0, float(np.max(np.abs(P))))):
+            raise InputError(f"malformed {WHAT}: finger_precision is not symmetric", path)
+        if float(np.linalg.eigvalsh((P + np.swapaxes(P, 1, 2)) / 2).min()) <= 0:
+            raise InputError(f"malformed {WHAT}: finger_precision is not positive definite", path)
+        if not 0 < prior.quantile < 1 or not prior.ridge >= 0 or np.any(prior.threshold_ <= 0):
+            raise InputError(f"malformed {WHAT}: finger prior settings (quantile {prior.quantile!r}, ridge "
+                             f"{prior.ridge!r}) or thresholds out of range", path)
+    del mean_shape
+    return ShapeModelFile(model, prior, list(training), dict(code_version),
+                          None if size_from is None else list(size_from))
 
 
 def summary_lines(file: ShapeModelFile, *, max_training: int | None = 5) -> list[str]:

@@ -62,6 +62,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from handreplay.common import json_limits
 from handreplay.common.atomic import TEMP_PATTERN, write_errors, write_file
 from handreplay.common.errors import InputError
 from handreplay.common.hashing import sha256_file
@@ -195,7 +196,10 @@ def _entry_fields(entry: Entry) -> list[str]:
 
 def _parse_entry(fields: list[str]) -> Entry:
     """An entry from a line's first ``_COLUMNS`` fields (``ValueError`` if malformed)."""
-    actions = json.loads(_unescape(fields[7]))
+    text = _unescape(fields[7])
+    if len(text) > json_limits.MAX_BYTES or json_limits.depth(text) > json_limits.MAX_DEPTH:
+        raise ValueError(f"actions is JSON beyond the caps of common.json_limits ({len(text)} characters)")
+    actions = json.loads(text)
     if not isinstance(actions, list) or not all(isinstance(a, str) for a in actions):
         raise ValueError("actions is not a JSON list of names")
     if not _ID.match(fields[1]):
@@ -301,7 +305,7 @@ class Dataset:
         path = self.store / "versions" / f"{version_id}.json"
         data = _read_checked(path, version_id)
         try:
-            record = json.loads(data)
+            record = json_limits.loads_object(data, "version record", path)
             if record.get("format") != VERSION_FORMAT or record.get("format_version") != FORMAT_VERSION:
                 raise ValueError(f"format is not {VERSION_FORMAT} {FORMAT_VERSION}")
             parent = record["parent"]

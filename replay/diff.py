@@ -27,7 +27,7 @@ import numpy as np
 
 from handreplay.common.errors import InputError
 from handreplay.formats.recording import Recording
-from handreplay.formats.run_file import Run, read_run
+from handreplay.formats.run_file import Run, check_finite_run, read_run
 from handreplay.replay.evaluate import RecordingCache, locate_recording
 from handreplay.tracking.metrics import joint_errors, wrist_aligned_errors
 
@@ -170,6 +170,8 @@ def diff_runs(a_path: str | os.PathLike[str], b_path: str | os.PathLike[str], *,
     if not tolerance_mm > 0:
         raise InputError(f"--tolerance must be a positive number of mm, got {tolerance_mm}")
     a, b = read_run(a_path), read_run(b_path)
+    for run in (a, b):
+        check_finite_run(run)
     sha_a, sha_b = ((r.lineage.get("input") or {}).get("sha256") for r in (a, b))
     if sha_a != sha_b:
         raise InputError(f"the runs are of different recordings ({Path(a_path).name}: sha256 {str(sha_a)[:12]}, "

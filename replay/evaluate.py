@@ -25,7 +25,7 @@ from handreplay.common.errors import InputError
 from handreplay.common.hashing import sha256_file
 from handreplay.formats.recording import Recording
 from handreplay.formats.recording_io import read_recording
-from handreplay.formats.run_file import Run, read_run
+from handreplay.formats.run_file import Run, check_finite_run, read_run
 from handreplay.tracking.hand_model import forward_kinematics
 from handreplay.tracking.keypoint_fit import MIN_START_KEYPOINTS
 from handreplay.tracking.metrics import (
@@ -217,6 +217,7 @@ def evaluate_run(run: Run, recording: Recording, name: str = "recording", *, smo
         if run.smoothed is None:
             raise InputError("the run has no smoothed estimates (replay run --smooth)", run.path)
         run = replace(run, poses=run.smoothed.poses, joints=run.smoothed.joints, keypoints=run.smoothed.keypoints)
+    check_finite_run(run, "smoothed" if smoothed else "filtered")
     t = run.frames
     if t.size and (t.min() < 0 or t.max() >= recording.n_frames):
         raise InputError(f"run frames {t.min()}..{t.max()} lie outside the recording's {recording.n_frames} frames",

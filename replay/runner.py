@@ -151,8 +151,13 @@ def replay_frames(
             occluded = mask[frame.index]
         observation = Observation.from_array(frame.keypoints, hidden=occluded)
         t0 = time.perf_counter()
-        estimate = tracker.start(observation) if first else tracker.step(observation)
+        try:
+            estimate = tracker.start(observation) if first else tracker.step(observation)
+        except (np.linalg.LinAlgError, FloatingPointError) as error:
+            raise InputError(f"frame {frame.index}: tracking failed numerically ({type(error).__name__}: {error}); "
+                             "check the recording's camera, keypoints and the priors") from None
         seconds = time.perf_counter() - t0
+        check_estimate(estimate, frame.index)
         first = False
         if estimate.particles is not None:
             k, per_model = kept_particles
@@ -169,6 +174,18 @@ def replay_frames(
     if first:
         raise InputError(f"no frame in {start}:{stop} shows the {MIN_START_KEYPOINTS} keypoints a tracker needs to start")
     return summary
+
+
+def check_estimate(estimate: Estimate, index: int) -> None:
+    """``InputError`` when a tracker's estimate of frame ``index`` is not finite: a run never holds NaN poses
+    (the pipeline names the recording; the run file is then not written, outputs being atomic)."""
+    for name, value in (("pose", estimate.pose), ("joints", estimate.joints), ("keypoints", estimate.keypoints)):
+        value = np.asarray(value, dtype=np.float64)
+        if not np.isfinite(value).all():
+            bad = int(np.count_nonzero(~np.isfinite(value)))
+            raise InputError(f"frame {index}: the tracker's estimate is not finite ({bad} of {value.size} {name} "
+                             f"values are NaN or infinite; model {estimate.model}): nothing written; check the "
+                             "recording's camera and keypoints and the priors")
 
 
 def frame_result(frame: Frame, estimate: Estimate, hidden: np.ndarray, occluded: np.ndarray, seconds: float,

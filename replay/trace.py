@@ -11,13 +11,13 @@ run id, are built when it runs (``replay/run_lineage.py``).
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import handreplay.schemas as S
+from handreplay.common import json_limits
 from handreplay.common.errors import InputError
 from handreplay.common.hashing import sha256_file
 from handreplay.common.inputs import open_input
@@ -79,10 +79,7 @@ class _Tracer:
         return ("ok" if recorded is None or now == recorded else "changed"), now
 
     def run(self, path: Path, record: dict[str, str]) -> dict[str, Any]:
-        try:
-            lineage = json.loads(record.get("lineage", ""))
-        except ValueError as error:
-            raise InputError(f"the {S.METADATA_RUN} metadata's lineage is not valid JSON ({error})", path) from None
+        lineage = json_limits.loads(record.get("lineage", ""), f"the {S.METADATA_RUN} metadata's lineage", path)
         if not isinstance(lineage, dict):
             raise InputError(f"the {S.METADATA_RUN} metadata's lineage is not a JSON object", path)
         source: dict[str, Any] = lineage["input"] if isinstance(lineage.get("input"), dict) else {}
@@ -189,8 +186,8 @@ def _recording_code(metadata: dict[str, dict[str, str]] | None) -> dict[str, Any
     if metadata is None:
         return None
     try:
-        generator = json.loads(metadata.get(S.METADATA_GENERATOR, {}).get("json", "{}"))
-    except ValueError:
+        generator = json_limits.loads(metadata.get(S.METADATA_GENERATOR, {}).get("json", "{}"), "generator", None)
+    except InputError:
         generator = {}
     if not isinstance(generator, dict):
         generator = {}

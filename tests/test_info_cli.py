@@ -117,7 +117,7 @@ def test_info_refuses_bad_keypoints(tmp_path: Path, monkeypatch: pytest.MonkeyPa
                                     capsys: pytest.CaptureFixture) -> None:
     from test_mcap_io import _write_unvalidated
 
-    rec = make_recording(10)
+    rec = make_recording(12)  # 12: its execution (start 6, middle 11, end 11) lies within the frames
     rec.keypoints[4, 8] = [float("nan"), float("nan"), 1.0]
     path = tmp_path / "nan.mcap"
     _write_unvalidated(path, rec, monkeypatch)

@@ -9,6 +9,7 @@ import math
 import sys
 import textwrap
 from collections import Counter
+from pathlib import Path
 from typing import Any
 
 import handreplay.schemas as S
@@ -16,7 +17,7 @@ from handreplay.common.errors import InputError
 from handreplay.common.mcap_file import McapFile, topics_of
 from handreplay.formats.recording import Recording
 from handreplay.formats.recording_io import RecordingReader, recover_recording
-from handreplay.formats.run_file import check_lineage, check_summary, is_run_file
+from handreplay.formats.run_file import is_run_file, read_run, run_records
 
 _MAX_VALUE = 100
 
@@ -61,22 +62,13 @@ def run(args: argparse.Namespace) -> int:
 def summarise_run(path: str) -> dict[str, Any]:
     """The facts ``recorder info`` prints about a run file, as a JSON-able dict (CRCs checked)."""
     with McapFile(path, what="run file") as mcap:
-        metadata: dict[str, dict[str, str]] = {}
-        for name, values in mcap.metadata():
-            metadata.setdefault(name, values)
+        lineage, summary, _ = run_records(mcap, Path(path))
         counts = mcap.summary.statistics.channel_message_counts if mcap.summary.statistics else {}
         topics = [{"topic": topic, "schema": schema.name if schema is not None else "",
                    "messages": int(counts.get(channel.id, 0))}
                   for topic, (channel, schema) in topics_of(mcap.summary, path).items()]
         library, size = mcap.header.library, mcap.size
-    try:
-        lineage = json.loads(metadata[S.METADATA_RUN]["lineage"])
-        summary = json.loads(metadata.get(S.METADATA_RUN_SUMMARY, {}).get("json", "null"))
-    except (KeyError, ValueError) as error:
-        raise InputError(f"run file with an unreadable lineage or summary record ({error})", path) from None
-    check_lineage(lineage, path)
-    if summary is not None:
-        check_summary(summary, path)
+    read_run(path)  # every check of the readers of runs (duplicated frames, arrays): what they refuse fails here too
     estimates = next((t for t in topics if t["topic"] == S.TOPIC_RUN_ESTIMATE), None)
     return {
         "file": str(path),
@@ -150,19 +142,17 @@ def format_run_summary(s: dict[str, Any], *, full: bool = False) -> str:
 def summarise(path: str) -> dict[str, Any]:
     """The facts ``recorder info`` prints, as a JSON-able dict (reads the keypoint and label topics)."""
     with RecordingReader(path) as reader:
-        for _ in reader.keypoints():  # a file that the readers refuse must not pass here
-            pass
+        # Every frame decoded with every check of the readers (formats.recording_reader's validator): a file
+        # that they refuse must not pass here.
         labels: Counter[str] = Counter()
         has_label = has_phase = has_pose = has_residual = False
-        if reader.has_labels:
-            for _, message in reader.messages(S.TOPIC_LABEL):
-                has_label |= message.HasField("label")
-                has_phase |= message.HasField("phase")
-                if message.HasField("label"):
-                    labels[message.label] += 1
-        if reader.has_poses:
-            _, first = next(reader.messages(S.TOPIC_POSE))
-            has_pose, has_residual = first.HasField("pose"), first.HasField("fit_residual")
+        for frame in reader.frames():
+            if frame.label is not None:
+                has_label = True
+                labels[frame.label] += 1
+            has_phase |= frame.phase is not None
+            if frame.index == 0:
+                has_pose, has_residual = frame.pose is not None, frame.fit_residual is not None
         info = reader.info
         return {
             "file": str(reader.path),
