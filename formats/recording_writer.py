@@ -27,7 +27,13 @@ import handreplay.schemas as S
 from handreplay.common.atomic import atomic_path, write_problem
 from handreplay.common.errors import InputError
 from handreplay.formats.recording import Recording
-from handreplay.formats.recording_reader import check_calibration, check_sequence, check_shape
+from handreplay.formats.recording_reader import (
+    MAX_PIXELS,
+    check_calibration,
+    check_sequence,
+    check_shape,
+    label_set,
+)
 from handreplay.schemas.arrays import encode_array
 from handreplay.schemas.messages import MESSAGE_TYPES, POINT_FIELD_TYPES
 from handreplay.schemas.v1 import handreplay_pb2 as pb
@@ -126,6 +132,23 @@ def _check_storable(recording: Recording) -> None:
         if not isinstance(key, str) or not isinstance(value, str):
             raise ValueError(f"info.extra must map str to str, got {key!r}: {value!r}")
     _metadata_records(recording)  # JSON-serialisability of generator settings
+    if recording.labels is not None:
+        allowed = label_set(recording.info)
+        unknown = next((i for i, label in enumerate(recording.labels) if label not in allowed), None)
+        if unknown is not None:
+            raise ValueError(f"frame {unknown}: label {str(recording.labels[unknown])[:60]!r} names no declared action")
+    kp = recording.keypoints
+    with np.errstate(invalid="ignore"):
+        far = (kp[..., 2] > 0) & ~(np.abs(kp[..., :2]) < MAX_PIXELS).all(axis=-1)
+    if far.any():
+        frame, k = (int(i) for i in np.argwhere(far)[0])
+        raise ValueError(f"frame {frame}: visible keypoint {k} lies beyond {MAX_PIXELS:g} px")
+    if recording.phase is not None:
+        with np.errstate(invalid="ignore"):
+            bad = ~(np.isnan(recording.phase) | ((recording.phase >= 0) & (recording.phase <= 1)))
+        if bad.any():
+            raise ValueError(f"frame {int(np.argmax(bad))}: phase {float(recording.phase[np.argmax(bad)])!r}, "
+                             "expected [0, 1] or NaN")
 
 
 def _little(dtype: np.dtype) -> np.dtype:

@@ -31,8 +31,9 @@ this install lacks it): what an estimated shape uses by default."""
 FORMAT_NAME = "handreplay.shape_model"
 FORMAT_VERSION = 1
 WHAT = "shape-model file"
-_COUNTS = ("counts", "finger_settings")
-"""Arrays that hold counts (of subjects, shapes, frames): finite, not bounded by ``MAX_ABS``."""
+_UNBOUNDED = ("counts", "finger_settings", "finger_precision")
+"""Arrays that hold counts (of subjects, shapes, frames) or precisions (inverse variances of angles: large
+where the training frames agree): finite, not bounded by ``MAX_ABS``."""
 
 
 @dataclass(frozen=True)
@@ -92,7 +93,7 @@ def load_shape_model(path: str | os.PathLike[str]) -> ShapeModelFile:
     for key, value in arrays.items():
         if value.dtype.kind not in "fiu":
             raise InputError(f"array {key!r} has dtype {value.dtype}, expected numbers", path)
-        bound = math.inf if key in _COUNTS else MAX_ABS
+        bound = math.inf if key in _UNBOUNDED else MAX_ABS
         if value.size and not (np.isfinite(value).all() and float(np.max(np.abs(value))) <= bound):
             raise InputError(f"array {key!r} holds non-finite values or values beyond {bound:g}", path)
     try:

@@ -444,3 +444,24 @@ def test_dataset_commit_names_a_recording_with_deep_metadata(tmp_path: Path, cap
     assert recorder_main(["dataset", "commit", "--root", str(root), "-m", "first"]) == 2
     err = one_line_error(capsys)
     assert "deep.mcap" in err and "nested" in err and "ignore" in err
+
+
+# --- the fuzzer's class ----------------------------------------------------------------------
+
+
+def test_fuzzer_hostile_values_class_finds_nothing(tmp_path: Path) -> None:
+    tally = fuzz.fuzz(tmp_path, cases=0, seed=3, classes=("hostile values",))
+    counts = tally.per_class["hostile values"]
+    assert not tally.failures, "\n".join(tally.failures[:5])
+    assert counts.cases >= 30 and counts.clean_errors > counts.ok
+
+
+def test_recover_says_where_an_invalid_frame_stopped_it(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                        base: Any) -> None:
+    labels = list(base.labels)
+    labels[3] = "jazz_hands"
+    path = _hostile(tmp_path / "label.mcap", dataclasses.replace(base, labels=labels))
+    capsys.readouterr()
+    assert replay_main(["recover", str(path), str(tmp_path / "out.mcap")]) == 3  # lossy: 3 frames kept
+    out = capsys.readouterr()
+    assert "LOSSY" in out.out + out.err and "jazz_hands" in out.out + out.err
