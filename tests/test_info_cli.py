@@ -115,7 +115,7 @@ def test_cli_subprocess_prints_no_traceback(tmp_path: Path, recording_file: Path
 
 def test_info_refuses_bad_keypoints(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                     capsys: pytest.CaptureFixture) -> None:
-    rec = make_recording(10)
+    rec = make_recording(12)  # 12: its execution (start 6, middle 11, end 11) lies within the frames
     rec.keypoints[4, 8] = [float("nan"), float("nan"), 1.0]
     path = tmp_path / "nan.mcap"
     write_unvalidated(path, rec, monkeypatch)
