@@ -1,6 +1,7 @@
 """The experiment file (experiments/results.toml) read, and the runs it asks for planned.
 
-An experiment file names its trackers, occlusion specs, seeds and hand shapes once, and each
+An experiment file names its trackers, occlusion specs, detector error models (``corruptions``),
+seeds and hand shapes once, and each
 ``[[experiment]]`` its recordings (or a real data set to import) and priors; ``[ablation]`` and
 ``[smoothing]`` add secondary grids on a subset of the recordings. This module turns that into
 ``replay.sweep`` jobs and, once they have run, into the rows the report pools.
@@ -44,6 +45,11 @@ class Experiment:
         one its targets are judged on."""
         return list(self.spec.get("shapes", config["shapes"]))
 
+    def corruptions(self, config: Mapping[str, Any]) -> list[str]:
+        """The detector error models (``tracking/corruption.py``) this experiment's grids run: the experiment's
+        ``corruptions``, else the file's (default ``["none"]``, the keypoints as recorded)."""
+        return list(self.spec.get("corruptions", config.get("corruptions", ["none"])))
+
     def frames_of(self, recording: Path) -> str | None:
         """``--frames`` of one recording: the experiment's length of frames from the first whole-hand frame.
 
@@ -71,12 +77,17 @@ def load_config(path: Path, *, quick: bool = False) -> dict[str, Any]:
     config.setdefault("seeds", [0])
     config.setdefault("particles", DEFAULT_PARTICLES)
     config.setdefault("occlusions", ["none"])
+    config.setdefault("corruptions", ["none"])
     config.setdefault("persistent", [])
     config.setdefault("title", "Experiments")
     config.setdefault("shapes", ["recording"])
     for shapes in [config["shapes"], *(e["shapes"] for e in config.get("experiment", []) if "shapes" in e)]:
         if not shapes or any(s not in SHAPE_SOURCES for s in shapes):
             raise InputError(f"shapes must be a non-empty list of {', '.join(SHAPE_SOURCES)}, got {shapes!r}", path)
+    for corruptions in [config["corruptions"], *(e["corruptions"] for e in config.get("experiment", [])
+                                                 if "corruptions" in e)]:
+        if not isinstance(corruptions, list) or not corruptions or not all(isinstance(c, str) for c in corruptions):
+            raise InputError(f"corruptions must be a non-empty list of specs, got {corruptions!r}", path)
     if not config.get("experiment"):
         raise InputError("no [[experiment]] tables", path)
     names = [e.get("name") for e in config["experiment"]]
@@ -84,7 +95,7 @@ def load_config(path: Path, *, quick: bool = False) -> dict[str, Any]:
         raise InputError("every [[experiment]] needs a distinct name", path)
     if quick:
         q = config.get("quick", {})
-        for key in ("seeds", "occlusions", "persistent"):
+        for key in ("seeds", "occlusions", "corruptions", "persistent"):
             if key in q:
                 config[key] = q[key]
         for exp in config["experiment"]:
@@ -122,7 +133,8 @@ def experiment_jobs(exp: Experiment, config: Mapping[str, Any]) -> list[Job]:
     ``secondary_shape_occlusions`` when given), then the ablation and the smoothing grids (first shape)."""
     jobs: list[Job] = []
     shapes = exp.shapes(config)
-    common = dict(priors=exp.priors, particles=config["particles"], group=exp.name)
+    common = dict(priors=exp.priors, particles=config["particles"], group=exp.name,
+                  corruptions=exp.corruptions(config))
     for i, shape in enumerate(shapes):
         occlusions = config["occlusions"] if i == 0 else config.get("secondary_shape_occlusions", config["occlusions"])
         for recording in exp.recordings:

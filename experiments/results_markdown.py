@@ -20,7 +20,6 @@ from experiment_grid import Experiment
 from handreplay.replay.evaluate import (
     BLOCK_FRAMES,
     COLUMN_LABELS,
-    TABLE_COLUMNS,
     RunMetrics,
     aggregate,
     change_with_spread,
@@ -28,6 +27,7 @@ from handreplay.replay.evaluate import (
     format_value,
     markdown_table,
     runs_csv,
+    table_columns,
     table_csv,
     write_plots,
 )
@@ -397,13 +397,14 @@ class Report:
         rows = self._group(exp.name)
         first = rows[0].info
         n_frames = sum(r.info["frames"] for r in rows if all(r.info.get(k) == first.get(k)
-                                                            for k in ("tracker", "occlusion", "seed", "shape")))
+                                                            for k in ("tracker", "occlusion", "corruption", "seed",
+                                                                      "shape")))
         lines += [f"{len(exp.recordings)} recording(s), {n_frames} frames per configuration"
                   + (f" (frames {exp.frames})" if exp.frames else "") + f"; {len(rows)} runs.", ""]
         records = aggregate(rows)
         lines += self._ablation(exp)
         lines += self._smoothing(exp, figures)
-        lines += [markdown_table(records, TABLE_COLUMNS, COLUMN_LABELS), ""]
+        lines += [markdown_table(records, table_columns(records), COLUMN_LABELS), ""]
         (results / f"{exp.name}_summary.csv").write_text(table_csv(records))
         (results / f"{exp.name}_runs.csv").write_text(runs_csv(rows))
         lines += [(f"CSV: `docs/results/{exp.name}_summary.csv` (this table, with std), "

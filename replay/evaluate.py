@@ -290,6 +290,7 @@ def evaluate_run(run: Run, recording: Recording, name: str = "recording", *, smo
         "subject": (lineage.get("input") or {}).get("subject"),
         "shape": (lineage.get("shape") or {}).get("source", "recording"),
         "occlusion": occlusion.get("spec", "none"),
+        "corruption": (lineage.get("corruption") or {}).get("spec", "none"),
         "drop": float(occlusion.get("drop") or 0.0),
         "seed": lineage.get("seed"),
         "frames": T,
@@ -328,7 +329,35 @@ def _project(recording: Recording, joints: np.ndarray) -> np.ndarray:
 # -- pooling and tables
 
 GROUP_KEYS = ("tracker", "shape", "occlusion")
-"""Default grouping of ``aggregate``: one row per tracker and occlusion spec."""
+"""Default grouping of ``aggregate``: one row per tracker and occlusion spec (and detector error model, where
+some run has one: ``group_keys``)."""
+CORRUPTION_KEY = "corruption"
+"""The info key of a run's detector error model (``none`` for the keypoints as recorded): a grouping key and
+a table column only where some run has one, so that the tables of clean runs keep their bytes."""
+
+
+def corrupted(rows: Iterable[RunMetrics | Mapping[str, Any]]) -> bool:
+    """Whether any of ``rows`` (metrics, or ``aggregate`` records) is of a run on corrupted keypoints."""
+    return any((r.info if isinstance(r, RunMetrics) else r).get(CORRUPTION_KEY, "none") != "none" for r in rows)
+
+
+def group_keys(rows: Sequence[RunMetrics], by: Sequence[str] = GROUP_KEYS) -> tuple[str, ...]:
+    """``by`` with ``corruption`` after ``occlusion`` (else last) where some row is of a corrupted run."""
+    return _with_corruption(by, corrupted(rows))
+
+
+def table_columns(records: Sequence[Mapping[str, Any]], columns: Sequence[str] | None = None) -> tuple[str, ...]:
+    """``columns`` (default ``TABLE_COLUMNS``) with a ``corruption`` column after ``occlusion`` where some
+    record of ``aggregate`` has a detector error model."""
+    return _with_corruption(TABLE_COLUMNS if columns is None else columns, corrupted(records))
+
+
+def _with_corruption(keys: Sequence[str], present: bool) -> tuple[str, ...]:
+    keys = tuple(keys)
+    if not present or CORRUPTION_KEY in keys:
+        return keys
+    at = keys.index("occlusion") + 1 if "occlusion" in keys else len(keys)
+    return (*keys[:at], CORRUPTION_KEY, *keys[at:])
 
 
 def pooled(rows: Sequence[RunMetrics], key: str) -> tuple[float, int]:
@@ -339,13 +368,18 @@ def pooled(rows: Sequence[RunMetrics], key: str) -> tuple[float, int]:
     return sum(r.values[key] * r.counts[key] for r in rows if r.counts[key]) / n, n
 
 
-def aggregate(rows: Iterable[RunMetrics], by: Sequence[str] = GROUP_KEYS) -> list[dict[str, Any]]:
+def aggregate(rows: Iterable[RunMetrics], by: Sequence[str] | None = None) -> list[dict[str, Any]]:
     """One record per group: ``by`` fields, ``runs``, ``seeds`` and per metric its mean and std over seeds.
+
+    ``by`` defaults to ``group_keys(rows)``: ``GROUP_KEYS``, and the detector error model where some
+    run has one.
 
     Within a seed, runs (recordings) pool by count; the seeds' figures are then averaged
     (``METRIC``) with their standard deviation (``METRIC_std``, population, 0 for one seed).
     Groups come in order of first appearance.
     """
+    rows = list(rows)
+    by = group_keys(rows) if by is None else by
     groups: dict[tuple[Any, ...], list[RunMetrics]] = {}
     for row in rows:
         groups.setdefault(tuple(row.info[k] for k in by), []).append(row)
@@ -368,6 +402,8 @@ def runs_csv(rows: Iterable[RunMetrics]) -> str:
     """One line per run: identity, then each metric's mean and count."""
     rows = list(rows)
     info_keys = list(rows[0].info) if rows else []
+    if not corrupted(rows):  # clean runs' files keep the columns (and bytes) they had before corruptions
+        info_keys = [k for k in info_keys if k != CORRUPTION_KEY]
     header = info_keys + [c for k in METRICS for c in (k, f"{k}_n")]
     lines = [[r.info[k] for k in info_keys] + [c for k in METRICS for c in (_num(r.values[k]), r.counts[k])]
              for r in rows]
@@ -492,7 +528,7 @@ def write_outputs(rows: Sequence[RunMetrics], out: Path, *, sequence: str | None
     ``notes`` receives a line for every run a plot leaves out, saying why."""
     records = aggregate(rows)
     written = [out / f"{prefix}summary.md", out / f"{prefix}summary.csv", out / f"{prefix}runs.csv"]
-    texts = [markdown_table(records, TABLE_COLUMNS, COLUMN_LABELS) + "\n", table_csv(records), runs_csv(rows)]
+    texts = [markdown_table(records, table_columns(records), COLUMN_LABELS) + "\n", table_csv(records), runs_csv(rows)]
     for path, text in zip(written, texts):  # complete or absent, as every output (common.atomic)
         write_file(path, text.encode(), overwrite=True, what="report file")
     written += write_plots(rows, out, sequence=sequence, prefix=prefix, notes=notes)

@@ -33,14 +33,15 @@ from handreplay.common.provenance import code_version
 from handreplay.formats.bundled import DEFAULT_PRIORS, DEMO_RECORDING, bundled_file
 from handreplay.formats.priors_file import Priors, load_priors, save_priors
 from handreplay.formats.recording import HAND_SHAPE_DEFAULT, HAND_SHAPE_TRUTH, shape_is_ground_truth
-from handreplay.formats.recording_io import RecordingReader
+from handreplay.formats.recording_io import Frame, RecordingReader
 from handreplay.formats.shape_file import BUNDLED_SHAPE_MODEL, ShapeModelFile, load_shape_model
 from handreplay.recorder.dataset import check_membership
 from handreplay.replay.run_lineage import run_lineage
-from handreplay.replay.runner import Summary, replay_frames, rngs, run_mask
+from handreplay.replay.runner import Summary, corrupted_keypoints, replay_frames, rngs, run_mask
 from handreplay.replay.sinks import BaseSink, RunFileSink, Sink, end_run
 from handreplay.replay.smoothing_sink import SmoothingSink, SmoothSpec, parse_smooth
 from handreplay.replay.training import TrainingSource, check_training_settings, train_priors
+from handreplay.tracking.corruption import parse_corruption
 from handreplay.tracking.finger_prior import FingerPrior
 from handreplay.tracking.hand_model import HandShape, default_shape
 from handreplay.tracking.occlusion import parse_occlusion
@@ -83,9 +84,13 @@ class RunSpec:
     particles : int
         Particles of ``pf`` and ``pf-free``.
     seed : int
-        Seed of every random draw (tracker and occlusion draw from independent streams).
+        Seed of every random draw (tracker, occlusion and corruption draw from independent streams).
     occlusion : str
         Occlusion spec of ``tracking/occlusion.py`` (e.g. ``"drop=0.4,burst=8"``).
+    corruption : str
+        Detector error model of ``tracking/corruption.py`` (docs/DETECTORS.md, e.g.
+        ``"outliers=0.05:30-80,swap=0.1"``): the keypoints the tracker sees are the recording's with a
+        detector's errors, drawn from the seed; the occlusion hides keypoints on top. ``"none"``: as recorded.
     frames : str, optional
         ``"A:B"``: replay frames A..B-1 only (either side may be left out).
     out : path, optional
@@ -139,6 +144,7 @@ class RunSpec:
     particles: int = DEFAULT_PARTICLES
     seed: int = 0
     occlusion: str = "none"
+    corruption: str = "none"
     frames: str | None = None
     out: Path | None = None
     runs_dir: Path | None = None
@@ -190,6 +196,11 @@ class Prepared:
     """The smoothing (``RunSpec.smooth`` parsed), None without."""
     notes: list[str] = field(default_factory=list)
     """Warnings for the user (a changed dataset member, an ignored option, a viewer that went away)."""
+    corrupted: np.ndarray | None = None
+    """(n_frames, 21, 3): the keypoints the tracker sees under ``RunSpec.corruption`` (the whole recording's,
+    in the stored dtype); None for a clean run."""
+    clean_keypoints: np.ndarray | None = None
+    """(n_frames, 21, 3): the recording's own keypoints, where ``corrupted`` replaces them."""
 
     @property
     def run_id(self) -> str:
@@ -385,6 +396,10 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeMo
         occlusion = parse_occlusion(spec.occlusion)
     except ValueError as error:
         raise InputError(f"--occlude: {error}") from None
+    try:
+        corruption = parse_corruption(spec.corruption)
+    except ValueError as error:
+        raise InputError(f"--corrupt: {error}") from None
     notes: list[str] = []
     priors_path = priors_path_of(spec, notes)
     # Inputs are never outputs, whatever force says: the recording, the priors and the shape model in use.
@@ -414,8 +429,10 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeMo
             raise InputError(f"--smooth needs a tracker that filters under the learnt prior (pf, lm and their "
                              f"variants but the -thesis ones), not {spec.tracker}")
         lineage = run_lineage(spec, reader, digest, priors_path, tracker.settings(), str(occlusion),
-                              occlusion.to_dict(), frame_range, notes, shape=shape.lineage(), smooth=smooth)
+                              occlusion.to_dict(), frame_range, notes, shape=shape.lineage(), smooth=smooth,
+                              corruption=None if corruption.empty else corruption)
         mask = run_mask(occlusion, reader.n_frames, frame_range[0], occlusion_rng)
+        clean, corrupted = corrupted_keypoints(reader, corruption, spec.seed)
         if spec.runs_dir is not None:
             out = _run_file(spec, lineage["run_id"])
             rrd = _rrd_file(spec, out)
@@ -423,7 +440,8 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeMo
     except BaseException:
         reader.close()
         raise
-    return Prepared(spec, reader, priors_path, tracker, mask, frame_range, lineage, out, rrd, inputs, smooth, notes)
+    return Prepared(spec, reader, priors_path, tracker, mask, frame_range, lineage, out, rrd, inputs, smooth, notes,
+                    corrupted, clean)
 
 
 def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None) -> Summary:
@@ -463,9 +481,13 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
         if p.smooth is not None:  # last: it feeds the smoothed frames to the sinks before it
             sinks.append(SmoothingSink(p.smooth, p.reader.camera, lambda: p.tracker.shape, tuple(sinks)))
         try:
-            summary = replay_frames(p.reader.frames(), p.tracker, p.mask, sinks, frame_range=p.frame_range,
+            frames: Iterable[Frame] = p.reader.frames()
+            if p.corrupted is not None:  # the tracker (and every sink) sees the detector's keypoints
+                frames = (replace(f, keypoints=p.corrupted[f.index]) for f in frames)
+            summary = replay_frames(frames, p.tracker, p.mask, sinks, frame_range=p.frame_range,
                                     camera_project=p.reader.camera.project, progress=progress,
-                                    kept_particles=(spec.kept_particles, KEPT_PER_MODEL))
+                                    kept_particles=(spec.kept_particles, KEPT_PER_MODEL),
+                                    clean_keypoints=p.clean_keypoints)
         except InputError as error:
             raise InputError(error.message, error.path or spec.recording) from None
         end_run(sinks, summary)

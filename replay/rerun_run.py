@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -58,10 +59,11 @@ from handreplay.replay.rerun_recording import (
     open_stream,
     timeline_columns,
 )
-from handreplay.replay.runner import FrameResult, frame_result
+from handreplay.replay.runner import FrameResult, corrupted_keypoints, frame_result
 from handreplay.replay.sinks import BaseSink
 from handreplay.schemas import SKELETON_EDGES
 from handreplay.tracking.camera import Camera
+from handreplay.tracking.corruption import CorruptionSpec, parse_corruption
 from handreplay.tracking.hand_model import HandShape, forward_kinematics
 from handreplay.tracking.registry import DESCRIPTIONS, describe
 from handreplay.tracking.rotations import quat_from_z
@@ -551,7 +553,8 @@ def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str],
 
     The recording comes from the run's lineage (its sha256 checked; ``recordings_dir`` is searched first
     by file name). The log is what ``replay run`` wrote beside the run file: the same entities, values,
-    recording id and blueprint (with the particle clouds only where the run file kept them).
+    recording id and blueprint (with the particle clouds only where the run file kept them), and for a run
+    on corrupted keypoints (its lineage's ``corruption``) the keypoints the tracker saw, drawn again.
     ``progress`` is called with 1 after each frame (e.g. a progress bar's ``update``)."""
     run_path = Path(run_path)
     run = read_run(run_path)
@@ -570,7 +573,11 @@ def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str],
                                     timings=timings, t0_ns=reader.start_ns, shape=reader.shape,
                                     has_truth=reader.has_joints, particles=particles,
                                     frame_range=tuple(run.lineage["frames"]))
+            clean, corrupted = corrupted_keypoints(reader, _lineage_corruption(run.lineage, run_path),
+                                                   int(run.lineage.get("seed") or 0))
             frames = reader.frames()
+            if corrupted is not None:
+                frames = (replace(f, keypoints=corrupted[f.index]) for f in frames)
             for step in iter_run_frames(run_path):
                 frame = next(f for f in frames if f.index >= step.frame)
                 if frame.index != step.frame:
@@ -578,7 +585,7 @@ def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str],
                 # What the occlusion hid is what the tracker missed although the recording saw it.
                 occluded = step.hidden & (frame.keypoints[:, 2] > 0)
                 logger.add(frame_result(frame, step.estimate, step.hidden, occluded, step.compute_seconds,
-                                        reader.camera.project))
+                                        reader.camera.project, None if clean is None else clean[frame.index]))
                 count += 1
                 if progress is not None:
                     progress(1)
@@ -586,6 +593,14 @@ def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str],
             stream.flush()
             stream.disconnect()
     return count
+
+
+def _lineage_corruption(lineage: dict[str, Any], run_path: Path) -> CorruptionSpec:
+    """The detector error model a run's lineage records (the empty spec where it has none)."""
+    try:
+        return parse_corruption(str((lineage.get("corruption") or {}).get("spec", "none")))
+    except ValueError as error:
+        raise InputError(f"the lineage's corruption: {error}", run_path) from None
 
 
 def diff_blueprint(has_truth: bool) -> rrb.Blueprint:

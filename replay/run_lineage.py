@@ -11,9 +11,10 @@ recorded but left out of the hash, so that a run keeps its id where only they ch
 - ``code_version``: a sweep tells a run of other code by it (``replay.sweep``), not by the id;
 - ``timings``: whether the speeds were recorded, not what was computed.
 
-The shape model's hash and the smoothing enter the identity only where a run has them, so that
-other runs kept the ids they had before either existed. The record is serialised by the run
-file's ``canonical_json`` (``formats.run_file``), as the run file stores it.
+The shape model's hash, the smoothing and the detector error model (``corruption``) enter the
+identity only where a run has them, so that other runs kept the ids they had before any existed.
+The record is serialised by the run file's ``canonical_json`` (``formats.run_file``), as the run
+file stores it.
 
 ``replay/trace.py`` is the other side: ``replay lineage`` following a finished file's lineage
 back to its inputs.
@@ -35,10 +36,11 @@ from handreplay.replay.smoothing_sink import SmoothSpec
 
 if TYPE_CHECKING:
     from handreplay.replay.pipeline import RunSpec
+    from handreplay.tracking.corruption import CorruptionSpec
 
 IDENTITY_FIELDS = ("tracker", "settings", "seed", "occlusion", "frames")
 """Lineage fields hashed as they are; with them the input's and the priors' sha256, and where a run
-has them the shape model's sha256 and the smoothing (``identity``)."""
+has them the shape model's sha256, the smoothing and the corruption (``identity``)."""
 
 
 def identity(lineage: dict[str, Any]) -> dict[str, Any]:
@@ -51,6 +53,8 @@ def identity(lineage: dict[str, Any]) -> dict[str, Any]:
         core["shape_model"] = model.get("sha256")
     if lineage.get("smooth"):  # likewise only smoothed runs
         core["smooth"] = lineage["smooth"]
+    if lineage.get("corruption"):  # likewise only runs on corrupted keypoints
+        core["corruption"] = lineage["corruption"]
     return core
 
 
@@ -62,7 +66,7 @@ def run_id(lineage: dict[str, Any]) -> str:
 def run_lineage(spec: RunSpec, reader: RecordingReader, digest: str, priors_path: Path | None,
                 settings: dict[str, Any], occlusion_spec: str, occlusion: dict[str, Any],
                 frame_range: tuple[int, int], notes: list[str], shape: dict[str, Any] | None = None,
-                smooth: SmoothSpec | None = None) -> dict[str, Any]:
+                smooth: SmoothSpec | None = None, corruption: CorruptionSpec | None = None) -> dict[str, Any]:
     """The run's lineage record (schemas/RUNS.md), ``run_id`` included.
 
     Parameters
@@ -85,6 +89,9 @@ def run_lineage(spec: RunSpec, reader: RecordingReader, digest: str, priors_path
         The hand shape's record (``ShapeChoice.lineage``).
     smooth : SmoothSpec, optional
         The smoothing, for a smoothed run (``replay run --smooth``).
+    corruption : CorruptionSpec, optional
+        The detector error model, for a run on corrupted keypoints (``replay run --corrupt``; None for
+        the empty spec).
     """
     assert spec.recording is not None  # prepare() puts the bundled demo where none was given
     claim, matches = check_membership(spec.recording, digest)
@@ -112,6 +119,8 @@ def run_lineage(spec: RunSpec, reader: RecordingReader, digest: str, priors_path
     }
     if smooth is not None:
         lineage["smooth"] = smooth.to_dict()
+    if corruption is not None and not corruption.empty:
+        lineage["corruption"] = corruption.to_dict()
     lineage["run_id"] = run_id(lineage)
     return lineage
 

@@ -1,11 +1,12 @@
 """Drive a tracker over a recording, frame by frame, and hand every step to the outputs.
 
-One run = one recording, one tracker with its settings, one seed and one occlusion spec.
-The seed gives two independent streams (``numpy.random.SeedSequence(seed).spawn(2)``): the
-tracker's and the occlusion's, so changing the occlusion never changes the tracker's draws
-and the reverse. The occlusion mask covers the whole recording (a frame range sees the
-same occlusion on its frames as a full replay). A tracker starts from a visible hand, as a
-detector-initialised one would: on the first frame of the range that shows at least
+One run = one recording, one tracker with its settings, one seed, one occlusion spec and one
+detector error model (``tracking/corruption.py``). The seed gives independent streams
+(``numpy.random.SeedSequence(seed).spawn(3)``): the tracker's and the occlusion's (``rngs``),
+and the corruption's (``corruption_rng``), so changing one never changes another's draws. The
+occlusion mask and the corruption cover the whole recording (a frame range sees the same
+occlusion and corruption on its frames as a full replay). A tracker starts from a visible
+hand, as a detector-initialised one would: on the first frame of the range that shows at least
 ``MIN_START_KEYPOINTS`` keypoints, never occluded (frames before it get no estimate).
 """
 
@@ -19,9 +20,10 @@ from typing import Any
 import numpy as np
 
 from handreplay.common.errors import InputError
-from handreplay.formats.recording_reader import Frame
+from handreplay.formats.recording_reader import Frame, RecordingReader
 from handreplay.formats.run_file import FrameResult, finite_or_none
 from handreplay.replay.sinks import Sink
+from handreplay.tracking.corruption import CorruptionSpec, corrupt
 from handreplay.tracking.keypoint_fit import MIN_START_KEYPOINTS
 from handreplay.tracking.metrics import joint_errors, pixel_errors, wrist_aligned_errors
 from handreplay.tracking.occlusion import OcclusionSpec, occlusion_mask
@@ -32,6 +34,25 @@ def rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
     """(tracker, occlusion) generators of a run's seed."""
     tracker_seq, occlusion_seq = np.random.SeedSequence(seed).spawn(2)
     return np.random.default_rng(tracker_seq), np.random.default_rng(occlusion_seq)
+
+
+def corruption_rng(seed: int) -> np.random.Generator:
+    """The detector error model's generator of a run's seed: the third child of its seed sequence (the
+    first two, ``rngs``, are the same children whatever the spawn count, so clean runs keep their draws)."""
+    return np.random.default_rng(np.random.SeedSequence(seed).spawn(3)[2])
+
+
+def corrupted_keypoints(reader: RecordingReader, spec: CorruptionSpec, seed: int
+                        ) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(clean, corrupted) (n_frames, 21, 3) keypoints of the whole recording under ``spec``, drawn from the run's
+    seed (``corruption_rng``), so that a frame range sees the same corruption as a full replay; (None, None) for
+    the empty spec (nothing is read)."""
+    if spec.empty:
+        return None, None
+    clean = np.stack(list(reader.keypoints())) if reader.n_frames else np.zeros((0, 21, 3), dtype=np.float32)
+    result = corrupt(spec, clean[..., :2], clean[..., 2], corruption_rng(seed))
+    corrupted = np.concatenate([result.keypoints, result.confidence[..., None]], axis=2).astype(clean.dtype)
+    return clean, corrupted
 
 
 def run_mask(spec: OcclusionSpec, n_frames: int, first: int, rng: np.random.Generator) -> np.ndarray:
@@ -124,13 +145,16 @@ def replay_frames(
     camera_project: Callable[[np.ndarray], np.ndarray],
     progress: Callable[[int], None] | None = None,
     kept_particles: tuple[int | None, int] = (None, 0),
+    clean_keypoints: np.ndarray | None = None,
 ) -> Summary:
     """Run ``tracker`` over the frames in ``frame_range`` [start, stop) and feed every step to ``sinks``.
 
     ``camera_project`` maps ground-truth joints (21, 3) to pixels for the 2D error. ``InputError``
     when no frame of the range shows enough keypoints to start from. ``kept_particles`` (k, per
     model): the sinks see each particle cloud's ``ParticleCloud.heaviest(k, per_model)`` (k None:
-    the whole cloud, with its per-model mass and counts).
+    the whole cloud, with its per-model mass and counts). ``clean_keypoints`` (n_frames, 21, 3): where the
+    frames carry corrupted keypoints (``RunSpec.corruption``), the recording's own, which the 2D error of a
+    recording without joints is measured against.
     """
     start, stop = frame_range
     summary = Summary(tracker.model_names)
@@ -159,7 +183,8 @@ def replay_frames(
             cloud = estimate.particles
             estimate = replace(estimate, particles=cloud.heaviest(cloud.size if k is None else k, per_model,
                                                                   len(tracker.model_names)))
-        result = frame_result(frame, estimate, ~observation.visible, occluded, seconds, camera_project)
+        result = frame_result(frame, estimate, ~observation.visible, occluded, seconds, camera_project,
+                              None if clean_keypoints is None else clean_keypoints[frame.index])
         summary.add(result)
         for sink in sinks:
             sink.add(result)
@@ -172,16 +197,19 @@ def replay_frames(
 
 
 def frame_result(frame: Frame, estimate: Estimate, hidden: np.ndarray, occluded: np.ndarray, seconds: float,
-                 camera_project: Callable[[np.ndarray], np.ndarray]) -> FrameResult:
+                 camera_project: Callable[[np.ndarray], np.ndarray],
+                 clean_keypoints: np.ndarray | None = None) -> FrameResult:
     """One step's result with its errors against the frame's ground truth (``replay view`` of a run rebuilds
-    the steps of a run file with it)."""
+    the steps of a run file with it); without joints, the 2D error is against ``clean_keypoints`` (21, 3)
+    where given (the recording's keypoints, when the frame carries corrupted ones), else the frame's."""
     error = aligned = px = None
     if frame.joints is not None:
         error = 1000.0 * float(joint_errors(estimate.joints, frame.joints).mean())
         aligned = 1000.0 * float(wrist_aligned_errors(estimate.joints, frame.joints)[1:].mean())
         px = float(pixel_errors(estimate.keypoints, camera_project(frame.joints)).mean())
     else:
-        visible = frame.keypoints[:, 2] > 0
+        reference = frame.keypoints if clean_keypoints is None else clean_keypoints
+        visible = reference[:, 2] > 0
         if visible.any():
-            px = float(pixel_errors(estimate.keypoints[visible], frame.keypoints[visible, :2]).mean())
+            px = float(pixel_errors(estimate.keypoints[visible], reference[visible, :2]).mean())
     return FrameResult(frame, estimate, hidden, occluded, seconds, error, aligned, px)

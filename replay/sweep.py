@@ -34,6 +34,7 @@ from handreplay.common.signals import exit_hard_after_main
 from handreplay.formats.run_file import read_lineage
 from handreplay.replay.evaluate import RecordingCache, RunMetrics, evaluate_file_all
 from handreplay.replay.pipeline import RunSpec, execute, prepare
+from handreplay.tracking.corruption import parse_corruption
 from handreplay.tracking.occlusion import parse_occlusion
 from handreplay.tracking.registry import describe, uses_priors
 
@@ -70,8 +71,9 @@ class JobResult:
 
 
 def grid(recordings: Sequence[Path], trackers: Sequence[str], occlusions: Sequence[str], seeds: Sequence[int], *,
-         priors: Path | None = None, group: str = "", **options: Any) -> list[Job]:
-    """Every (recording, occlusion, seed, tracker) combination, in that nesting order.
+         priors: Path | None = None, group: str = "", corruptions: Sequence[str] = ("none",),
+         **options: Any) -> list[Job]:
+    """Every (recording, occlusion, corruption, seed, tracker) combination, in that nesting order.
 
     Parameters
     ----------
@@ -83,6 +85,8 @@ def grid(recordings: Sequence[Path], trackers: Sequence[str], occlusions: Sequen
         Priors for the trackers that use them (hashed here: workers with another file refuse).
     group : str
         Experiment name carried into the metrics.
+    corruptions : sequence of str
+        Detector error models (``tracking/corruption.py``) to combine; default: the keypoints as recorded.
     **options
         Further ``RunSpec`` fields shared by every job (``particles``, ``frames``, ...).
 
@@ -101,6 +105,11 @@ def grid(recordings: Sequence[Path], trackers: Sequence[str], occlusions: Sequen
             parse_occlusion(spec)
         except ValueError as error:
             raise InputError(f"occlusion {spec!r}: {error}") from None
+    for spec in corruptions:
+        try:
+            parse_corruption(spec)
+        except ValueError as error:
+            raise InputError(f"corruption {spec!r}: {error}") from None
     unknown = set(options) - set(RunSpec.__dataclass_fields__)
     if unknown:
         raise TypeError(f"grid() got options that RunSpec lacks: {', '.join(sorted(unknown))}")
@@ -108,11 +117,12 @@ def grid(recordings: Sequence[Path], trackers: Sequence[str], occlusions: Sequen
     jobs = []
     for r in recordings:
         for o in occlusions:
-            for s in seeds:
-                for t in trackers:
-                    run = RunSpec(Path(r), t, priors=priors if uses_priors(t) else None, seed=int(s), occlusion=o,
-                                  **options)
-                    jobs.append(Job(run, group, digest if uses_priors(t) else None))
+            for c in corruptions:
+                for s in seeds:
+                    for t in trackers:
+                        run = RunSpec(Path(r), t, priors=priors if uses_priors(t) else None, seed=int(s),
+                                      occlusion=o, corruption=c, **options)
+                        jobs.append(Job(run, group, digest if uses_priors(t) else None))
     return jobs
 
 

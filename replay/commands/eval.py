@@ -9,7 +9,7 @@ from pathlib import Path
 from handreplay.common.atomic import make_folder
 from handreplay.common.errors import InputError
 from handreplay.common.progress import progress
-from handreplay.replay.evaluate import COLUMN_LABELS, TABLE_COLUMNS, aggregate, evaluate, markdown_table, write_outputs
+from handreplay.replay.evaluate import COLUMN_LABELS, aggregate, evaluate, markdown_table, table_columns, write_outputs
 from handreplay.replay.pipeline import expand_mcaps
 
 
@@ -38,7 +38,8 @@ def run(args: argparse.Namespace) -> int:
     paths = expand_mcaps(args.runs)
     with progress(len(paths), "evaluating", "run") as bar:
         rows = evaluate(paths, args.recordings, progress=bar.update)
-    print(markdown_table(aggregate(rows), TABLE_COLUMNS, COLUMN_LABELS))
+    records = aggregate(rows)
+    print(markdown_table(records, table_columns(records), COLUMN_LABELS))
     if args.out is not None:
         make_folder(args.out)
         notes: list[str] = []

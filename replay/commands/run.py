@@ -24,7 +24,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "logs everything to Rerun.",
         epilog="occlusion spec: comma-separated drop=R, burst=L, fingers=F:L, finger=NAME@A-B, blackouts=F:L, "
         "blackout=A-B (see tracking/occlusion.py), e.g. --occlude drop=0.4,burst=8 or --occlude "
-        "finger=index@100-130. Open the Rerun log with: rerun RUN.rrd",
+        "finger=index@100-130. Detector error model: comma-separated flip=R, swap=R[:tips|fingers[:PAIR]], "
+        "jitter=S[:TAU], confidence=shuffle|redraw:A-B, outliers=R:A-B[:C-D], misses=R[:L] (see docs/DETECTORS.md), "
+        "e.g. --corrupt outliers=0.05:30-80,swap=0.1. Open the Rerun log with: rerun RUN.rrd",
     )
     p.add_argument("recording", type=Path, nargs="?", help=f"input recording (.mcap; default: the bundled "
                    f"{DEMO_RECORDING}, installed with the package)")
@@ -55,6 +57,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help=f"particles of pf and pf-free (default: {DEFAULT_PARTICLES})")
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw (default: 0)")
     p.add_argument("--occlude", default="none", metavar="SPEC", help="keypoints to hide from the tracker (default: none)")
+    p.add_argument("--corrupt", default="none", metavar="SPEC",
+                   help="give the tracker the keypoints a real detector might have reported: confident outliers, "
+                        "finger and left/right swaps, whole-hand jitter, missed frames, uncalibrated confidence, "
+                        "drawn from --seed (docs/DETECTORS.md; default: none)")
     p.add_argument("--frames", metavar="A:B", help="replay frames A..B-1 only (either side may be left out)")
     p.add_argument("--out", type=Path, metavar="RUN.mcap",
                    help="run file to write (default: RECORDING-TRACKER.run.mcap in the current directory)")
@@ -83,8 +89,8 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
     """The run ``replay run`` is asked for."""
     rerun = "spawn" if args.spawn else "connect" if args.connect else "none" if args.no_rrd else "file"
     return RunSpec(recording=args.recording, tracker=args.tracker, priors=args.priors, particles=args.particles,
-                   seed=args.seed, occlusion=args.occlude, frames=args.frames, out=args.out, rerun=rerun,
-                   rrd=args.rrd, connect=args.connect, save_particles=not args.no_particles,
+                   seed=args.seed, occlusion=args.occlude, corruption=args.corrupt, frames=args.frames, out=args.out,
+                   rerun=rerun, rrd=args.rrd, connect=args.connect, save_particles=not args.no_particles,
                    kept_particles=None if args.full_particles else KEPT_PARTICLES,
                    timings=not args.no_timings, foxglove=not args.no_foxglove, scene_particles=args.scene_particles,
                    shape=args.shape, shape_model=args.shape_model,

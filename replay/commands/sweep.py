@@ -8,7 +8,7 @@ from pathlib import Path
 
 from handreplay.common.atomic import make_folder
 from handreplay.common.errors import InputError
-from handreplay.replay.evaluate import COLUMN_LABELS, TABLE_COLUMNS, aggregate, markdown_table, write_outputs
+from handreplay.replay.evaluate import COLUMN_LABELS, aggregate, markdown_table, table_columns, write_outputs
 from handreplay.replay.pipeline import BUNDLED_DEMO, BUNDLED_PRIORS, expand_mcaps
 from handreplay.replay.smoothing_sink import parse_smooth
 from handreplay.replay.sweep import grid, sweep_with_bar
@@ -33,6 +33,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help=f"default: {','.join(MAIN_TRACKERS)}; also {', '.join(t for t in TRACKERS if t not in MAIN_TRACKERS)}")
     p.add_argument("--occlude", action="append", metavar="SPEC",
                    help="occlusion spec (repeatable; default: none, drop=0.2, drop=0.4, drop=0.6)")
+    p.add_argument("--corrupt", action="append", metavar="SPEC",
+                   help="detector error model (repeatable, each a row of the tables; replay run --corrupt, "
+                        "docs/DETECTORS.md; default: none, the keypoints as recorded)")
     p.add_argument("--seeds", default="0", metavar="S,S", help="seeds (default: 0)")
     p.add_argument("--priors", type=Path, help="action priors for pf and lm (default: the bundled priors.npz)")
     p.add_argument("--particles", type=int, default=DEFAULT_PARTICLES, metavar="N",
@@ -77,15 +80,17 @@ def run(args: argparse.Namespace) -> int:
     if args.priors is not None and not args.priors.is_file():
         raise InputError("no such priors file", args.priors)
     seeds = _ints(args.seeds, "--seeds")
+    corruptions = args.corrupt or ["none"]
     jobs = [job for shape in (args.shape or [None])
-            for job in grid(recordings, trackers, occlusions, seeds, priors=priors,
+            for job in grid(recordings, trackers, occlusions, seeds, priors=priors, corruptions=corruptions,
                             particles=args.particles, frames=args.frames, shape=shape, recovery=not args.no_recovery)]
     smoothable = [t for t in trackers if describe(t).can_smooth]
     for smooth in args.smooth or []:
         parse_smooth(smooth)  # a bad spec is one line before any run
         jobs += [job for shape in (args.shape or [None])
-                 for job in grid(recordings, smoothable, occlusions, seeds, priors=priors, particles=args.particles,
-                                 frames=args.frames, shape=shape, recovery=not args.no_recovery, smooth=smooth)]
+                 for job in grid(recordings, smoothable, occlusions, seeds, priors=priors, corruptions=corruptions,
+                                 particles=args.particles, frames=args.frames, shape=shape,
+                                 recovery=not args.no_recovery, smooth=smooth)]
     make_folder(args.out)
     results = sweep_with_bar(jobs, args.out / "runs", workers=args.jobs, scheduler=args.scheduler,
                              timings=not args.no_timings, force=args.force, rrd=args.rrd)
@@ -100,7 +105,8 @@ def run(args: argparse.Namespace) -> int:
                   f"{spec.seed}): {r.error}", file=sys.stderr)
     if not rows:
         raise InputError("every run failed")
-    print(markdown_table(aggregate(rows), TABLE_COLUMNS, COLUMN_LABELS))
+    records = aggregate(rows)
+    print(markdown_table(records, table_columns(records), COLUMN_LABELS))
     notes: list[str] = []
     write_outputs(rows, args.out, sequence=args.sequence, notes=notes)
     for note in notes:
