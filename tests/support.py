@@ -6,11 +6,13 @@ module imports another (tests/test_architecture.py holds it), so each one runs, 
 
 from __future__ import annotations
 
+import importlib.util
 import shutil
 import subprocess
 import sys
 from collections.abc import Mapping
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 import pytest
@@ -237,3 +239,16 @@ def fake_make_tracker(name: str, camera: Camera, shape: HandShape, models: Mappi
                       pose_prior: object = None) -> FakeTracker:
     """``make_tracker``'s signature, answering with a ``FakeTracker`` whatever the name (conftest's ``fake``)."""
     return FakeTracker(camera, shape, models, rng, name=name, n_particles=n_particles)
+
+
+def load_fuzz() -> ModuleType:
+    """``benchmarks/fuzz.py`` (the fuzzer and its crafting helpers), loaded once per process."""
+    name = "handreplay_fuzz"
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[1] / "benchmarks" / "fuzz.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # its dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module

@@ -19,8 +19,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from support import one_line_error
-from test_hostile import fuzz  # benchmarks/fuzz.py, loaded once: its crafting helpers
+from support import load_fuzz, one_line_error
 
 import handreplay.schemas as S
 from handreplay.common import json_limits
@@ -32,6 +31,8 @@ from handreplay.replay import pipeline
 from handreplay.replay.cli import main as replay_main
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import HandShape
+
+fuzz = load_fuzz()  # benchmarks/fuzz.py: its crafting helpers
 
 ROOT = Path(__file__).resolve().parents[1]
 PRIORS = ROOT / "recordings" / "priors.npz"
