@@ -318,12 +318,12 @@ def parse_footer(head: bytes, tail: bytes, size: int, path: str | os.PathLike[st
         raise TruncatedError(f"truncated MCAP file ({size} bytes, no footer)", path)
     footer_start = size - len(MAGIC) - FOOTER_BYTES
     if tail[-len(MAGIC):] != MAGIC or tail[0] != Opcode.FOOTER or struct.unpack_from("<Q", tail, 1)[0] != 20:
-        raise TruncatedError("truncated MCAP file (no footer at the end; `recorder info --recover` reads the "
-                             "complete chunks)", path)
+        raise TruncatedError("truncated MCAP file (no footer at the end; `replay recover FILE OUT.mcap` salvages "
+                             "the complete chunks)", path)
     summary_start, summary_offset_start, summary_crc = struct.unpack_from("<QQI", tail, RECORD_HEAD)
     if summary_start == 0:  # the MCAP spec's "no summary section"
-        raise TruncatedError("no summary section (not written by a complete writer; try `recorder info --recover`)",
-                             path)
+        raise TruncatedError("no summary section (not written by a complete writer; try `replay recover FILE "
+                             "OUT.mcap`)", path)
     if not len(MAGIC) + DATA_END_BYTES <= summary_start <= footer_start:
         raise CorruptRecordError("corrupt MCAP file (footer points outside the file)", path)
     if summary_offset_start and not summary_start <= summary_offset_start <= footer_start:

@@ -142,7 +142,8 @@ class RecordingReader:
         self.library = mcap.header.library
         if summary.statistics is None:
             raise TruncatedError(
-                "no summary statistics (not written by a complete writer; try `recorder info --recover`)", path)
+                "no summary statistics (not written by a complete writer; try `replay recover FILE OUT.mcap`)",
+                path)
         channels = topics_of(summary, path)
         counts = summary.statistics.channel_message_counts
         self.topics = {

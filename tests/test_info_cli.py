@@ -76,7 +76,7 @@ def test_info_errors_are_one_line(tmp_path: Path, recording_file: Path, capsys: 
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(recording_file.read_bytes()[:3000])
     line = _error_line(capsys, ["info", str(cut)])
-    assert line.startswith(f"recorder: error: {cut}: truncated") and "--recover" in line
+    assert line.startswith(f"recorder: error: {cut}: truncated") and "replay recover" in line
     flipped = bytearray(recording_file.read_bytes())
     flipped[len(flipped) // 2] ^= 0x10
     bad = tmp_path / "flip.mcap"
@@ -109,7 +109,7 @@ def test_cli_subprocess_prints_no_traceback(tmp_path: Path, recording_file: Path
     )
     assert result.returncode == 2
     assert result.stderr.strip() == f"recorder: error: {cut}: truncated MCAP file (no footer at the end;" \
-        " `recorder info --recover` reads the complete chunks)"
+        " `replay recover FILE OUT.mcap` salvages the complete chunks)"
     assert "Traceback" not in result.stderr
 
 
@@ -161,6 +161,6 @@ def test_info_without_summary_section_points_to_recover(tmp_path: Path, recordin
                  repeat_schemas=False, use_statistics=False, use_summary_offsets=False)
     line = _error_line(capsys, ["info", str(path)])
     assert line == f"recorder: error: {path}: no summary section (not written by a complete writer;" \
-        " try `recorder info --recover`)"
+        " try `replay recover FILE OUT.mcap`)"
     assert main(["info", str(path), "--recover"]) == 0
     assert "recovered: 40 of 40 frames" in capsys.readouterr().out

@@ -472,7 +472,7 @@ def test_file_without_summary_section(tmp_path: Path, full_file: Path) -> None:
     with open(path, "rb") as f:  # the footer's summary_start is 0: no summary, per the MCAP spec
         f.seek(-8 - 28, os.SEEK_END)
         assert int.from_bytes(f.read(28)[9:17], "little") == 0
-    error = _expect_error(path, re.escape("no summary section (not written by a complete writer; try `recorder info --recover`)"))
+    error = _expect_error(path, re.escape("no summary section (not written by a complete writer; try `replay recover FILE OUT.mcap`)"))
     assert "footer points outside" not in str(error)
     assert recover_recording(path).recording.n_frames == 40
 
