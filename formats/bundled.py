@@ -26,3 +26,26 @@ def bundled_file(name: str) -> Path | None:
         return None
     path = Path(str(resource))
     return path if path.is_file() else None
+
+
+def demo_recording() -> Path:
+    """The bundled demo recording (a synthetic held-out subject, 806 frames), wherever the package is installed.
+
+    What ``replay run`` replays when no recording is given; from Python, the way to it that does not
+    depend on the current folder (``recordings/demo.mcap`` exists only in a checkout).
+
+    Returns
+    -------
+    Path
+        The installed ``demo.mcap``.
+
+    Raises
+    ------
+    FileNotFoundError
+        Where this install carries no demo recording (a wheel built without its package data).
+    """
+    path = bundled_file(DEMO_RECORDING)
+    if path is None:
+        raise FileNotFoundError("this install of handreplay carries no bundled demo recording (handreplay.recordings)")
+    return path
+

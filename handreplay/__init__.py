@@ -4,11 +4,13 @@ The public API (docs/API.md)::
 
     import handreplay as hr
 
-    recording = hr.read_recording("recordings/demo.mcap")
-    summary = hr.run(hr.RunSpec("recordings/demo.mcap", tracker="lm", out="demo-lm.run.mcap", rerun="none"))
+    recording = hr.read_recording(hr.demo_recording())   # the bundled demo, from any folder
+    summary = hr.run(hr.RunSpec(hr.demo_recording(), tracker="lm", frames="0:100", out="demo-lm.run.mcap",
+                                rerun="none"))
     metrics = hr.evaluate_file("demo-lm.run.mcap")
 
-Recordings: ``read_recording``, ``write_recording``, ``RecordingReader``, ``Recording``.
+Recordings: ``read_recording``, ``write_recording``, ``RecordingReader``, ``Recording``, and
+``demo_recording()``, the bundled demo's path (a ``RunSpec`` without a recording replays it too).
 Trackers: ``make_tracker``, ``TRACKERS``, ``Observation``. Priors: ``load_priors``,
 ``save_priors``, ``train_priors``, ``TrainingSource``, ``TrainSpec``/``train``. Runs:
 ``RunSpec``, ``prepare``, ``execute``, ``run``, ``read_run``. Evaluation: ``evaluate``,
@@ -32,6 +34,7 @@ _PUBLIC = {
     "RecordingReader": "handreplay.formats.recording_io",
     "read_recording": "handreplay.formats.recording_io",
     "write_recording": "handreplay.formats.recording_io",
+    "demo_recording": "handreplay.formats.bundled",
     "Camera": "handreplay.tracking.camera",
     "Observation": "handreplay.tracking.tracker",
     "TRACKERS": "handreplay.tracking.registry",
@@ -80,6 +83,7 @@ def __dir__() -> list[str]:
 
 if TYPE_CHECKING:  # what type checkers and IDEs see
     from handreplay.common.errors import InputError
+    from handreplay.formats.bundled import demo_recording
     from handreplay.formats.recording_io import RecordingReader, read_recording, write_recording
     from handreplay.formats.recording import Recording
     from handreplay.replay.evaluate import RunMetrics, aggregate, evaluate, evaluate_file
