@@ -2,8 +2,10 @@
 
 DexYCB and STB are imported from the data folder (``$HANDREPLAY_DATA``, by default ``shared/data``
 beside the checkout) into the cache, and each DexYCB experiment's priors trained on its training
-subjects; every step is skipped when its output exists from the same inputs, so a second
-``experiments/report.py`` only sweeps.
+subjects; every step is skipped when its output exists from the same inputs AND the same code, so a
+second ``experiments/report.py`` only sweeps, and a change to the code that writes a recording or
+trains priors redoes them (the cache keys carry ``code_digest`` of those modules: a cached import
+from older code would otherwise give RESULTS.md hashes that a fresh clone cannot reproduce).
 """
 
 from __future__ import annotations
@@ -27,6 +29,23 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ROOT.parent / "shared" / "data"
 """Where CI keeps the real data beside the checkout (``$HANDREPLAY_DATA`` overrides)."""
 DEFAULT_CACHE = Path.home() / ".cache" / "handreplay" / "experiments"
+IMPORT_CODE = ("recorder/importers", "formats/recording.py", "formats/recording_writer.py", "tracking/ik.py",
+               "tracking/hand_model.py", "tracking/kernels", "tracking/rotations.py", "tracking/camera.py",
+               "schemas/v1")
+"""What an imported recording's bytes depend on: the importers, the writer, the model fit and the schema."""
+TRAIN_CODE = ("replay/training.py", "formats/priors_file.py", "tracking/ppca.py", "tracking/alignment.py",
+              "tracking/motion_model.py", "tracking/pose_prior.py")
+"""What trained priors depend on, beyond the recordings they are trained on."""
+
+
+def code_digest(parts: Sequence[str]) -> str:
+    """sha256 (first 12 hex digits) of the source files under ``parts`` (files or folders of the checkout)."""
+    digest = hashlib.sha256()
+    for part in parts:
+        path = ROOT / part
+        for file in sorted(path.rglob("*.py")) if path.is_dir() else [path]:
+            digest.update(file.relative_to(ROOT).as_posix().encode() + b"\0" + file.read_bytes())
+    return digest.hexdigest()[:12]
 
 
 def prepare_experiment(spec: Mapping[str, Any], config: Mapping[str, Any], data: Path, cache: Path, *, jobs: int,
@@ -85,6 +104,7 @@ def _digest(value: Any) -> str:
 def _train_argv_core(spec: Mapping[str, Any]) -> dict[str, Any]:
     core = {k: spec.get(k) for k in ("data", "objects", "train_subjects", "noise_px", "train_per_pair")}
     core["priors_format"] = PRIORS_FORMAT_VERSION  # a new format retrains
+    core["code"] = [code_digest(IMPORT_CODE), code_digest(TRAIN_CODE)]  # new recordings or training retrain
     return core
 
 
@@ -95,12 +115,13 @@ def _subjects(values: Sequence[str]) -> str:
 def _import(argv: list[str], out: Path, marker: Path, log: Callable[[str], None],
             action: Callable[[], None]) -> None:
     """``action()`` (the import that ``recorder ARGV`` runs) unless ``marker`` says a finished import of the same
-    command is in ``out``; the marker then records ``argv``."""
-    if out.exists() and marker.is_file() and json.loads(marker.read_text()) == argv:
+    command by the same code (``code_digest(IMPORT_CODE)``) is in ``out``; the marker then records both."""
+    key = {"argv": argv, "code": code_digest(IMPORT_CODE)}
+    if out.exists() and marker.is_file() and json.loads(marker.read_text()) == key:
         return
     log(f"recorder {shlex.join(argv)}")
     action()
-    marker.write_text(json.dumps(argv))
+    marker.write_text(json.dumps(key))
 
 
 def _import_joints(source: Path, out: Path, *, subjects: str, objects: str, noise_px: float, jobs: int,

@@ -124,3 +124,26 @@ def test_a_smoothed_runs_filtered_row_is_pooled_once() -> None:
                result("interval", 1, "rts1")]  # seed 1 has no unsmoothed twin: its filtered row stays
     assert pooled_rows(results) == ["plain0-filtered", "rts1-filtered", "rts0-smoothed", "lag0-smoothed",
                                     "rts1-smoothed"]
+
+
+def test_a_cached_import_is_redone_when_the_code_that_wrote_it_changed(tmp_path: Path,
+                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    # Issue 27 item 8: a cache keyed by the command alone kept recordings that older code wrote.
+    import experiment_data
+
+    out, marker, calls = tmp_path / "out.mcap", tmp_path / "out.imported.json", []
+
+    def action() -> None:
+        calls.append(1)
+        out.write_bytes(b"x")
+
+    digest = experiment_data.code_digest(experiment_data.IMPORT_CODE)
+    assert digest == experiment_data.code_digest(list(experiment_data.IMPORT_CODE)) and len(digest) == 12
+    assert digest != experiment_data.code_digest(experiment_data.TRAIN_CODE)
+    argv = ["import", "stb", "somewhere"]
+    experiment_data._import(argv, out, marker, lambda line: None, action)
+    experiment_data._import(argv, out, marker, lambda line: None, action)
+    assert len(calls) == 1  # same command, same code: reused
+    monkeypatch.setattr(experiment_data, "code_digest", lambda parts: "changed")
+    experiment_data._import(argv, out, marker, lambda line: None, action)
+    assert len(calls) == 2  # the importer's code changed: imported again
