@@ -156,10 +156,27 @@ class _Tracer:
                         item["status"] = "refused: path outside the dataset"
                     else:
                         item["status"], _ = self._status(Path(root) / dataset["path"], entry.get("sha256"))
+            if item["status"] == "unknown" and isinstance(entry.get("name"), str):
+                self._beside(item, path, entry["name"], entry.get("sha256"))
             training.append(item)
         node.update(code_version=priors.code_version, settings=priors.settings, actions=sorted(priors.actions),
                     training=training, datasets=list(versions.values()))
         return node
+
+    def _beside(self, item: dict[str, Any], priors: Path, name: str, recorded: object) -> None:
+        """A training recording outside any dataset, found by its name where a user keeps it: beside the
+        priors file, one folder down from it (``replay train mysynth/ --out priors.npz``) or in the current
+        directory; the file whose bytes the priors recorded wins over one that only shares the name."""
+        if Path(name).name != name:  # a recorded name is a file name, never a path to follow
+            return
+        candidates = [priors.parent / name, *sorted(priors.parent.glob(f"*/{name}")), Path.cwd() / name]
+        found = []
+        for candidate in dict.fromkeys(c.resolve() for c in candidates if c.is_file()):
+            status, _ = self._status(candidate, recorded if isinstance(recorded, str) else None)
+            found.append((status != "ok", candidate, status))
+        if found:
+            _, where, item["status"] = min(found)
+            item["path"] = str(where)
 
     def _version(self, claim: dict[str, Any]) -> dict[str, Any]:
         """A dataset version's record, from the first known dataset that holds it."""
@@ -248,7 +265,8 @@ def format_chain(node: dict[str, Any], indent: str = "") -> Iterator[str]:
         yield f"{indent}  training recordings: {len(node['training'])}"
         for item in node["training"]:
             dataset = item["dataset"]
-            where = f"dataset {_sha(dataset.get('version'))}: {dataset.get('path')}" if dataset else "no dataset"
+            where = (f"dataset {_sha(dataset.get('version'))}: {dataset.get('path')}" if dataset
+                     else f"no dataset, {item['path']}" if item.get("path") else "no dataset")
             yield f"{indent}    {_sha(item['sha256'])}  {item['name']}  ({where})  [{item['status']}]"
         for version in node["datasets"]:
             yield f"{indent}  {_dataset_line(version)}"

@@ -120,3 +120,19 @@ def test_files_that_are_no_lineage_give_one_line(tmp_path: Path, capsys: pytest.
     for path in (other, tmp_path / "text.txt", tmp_path / "missing.mcap", tmp_path):
         assert main(["lineage", str(path)]) == 2
         one_line_error(capsys)
+
+
+def test_training_files_beside_priors_outside_a_dataset_are_found(tmp_path: Path,
+                                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    # Issue 27 item 4: priors a user trained from files outside any dataset listed every file [unknown].
+    train = tmp_path / "mysynth"
+    train.mkdir()
+    for name in ("synth-s00.mcap", "synth-s01.mcap", "synth-s02.mcap"):
+        shutil.copy(ROOT / "recordings" / "train" / name, train / name)
+    priors = tmp_path / "priors.npz"
+    assert main(["train", str(train), "--out", str(priors), "--components", "2"]) == 0
+    (train / "synth-s02.mcap").write_bytes((train / "synth-s02.mcap").read_bytes()[:-1] + b"\x00")  # edited since
+    capsys.readouterr()
+    rc, out = _lineage(capsys, priors, "--json")
+    status = {item["name"]: item["status"] for item in json.loads(out)["training"]}
+    assert rc == 0 and status == {"synth-s00.mcap": "ok", "synth-s01.mcap": "ok", "synth-s02.mcap": "changed"}
