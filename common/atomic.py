@@ -26,11 +26,13 @@ import errno
 import os
 import re
 import secrets
+import stat
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 from handreplay.common.errors import InputError
+from handreplay.common.inputs import file_kind
 
 TEMP_PATTERN = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.(?P<token>[0-9a-f]{8})\.tmp$")
 """Names of ``atomic_path``'s temporary files: ``.NAME.PID.HEX.tmp``."""
@@ -39,6 +41,57 @@ TEMP_PATTERN = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.(?P<token>[0-9a-f]{8}
 def temp_path(path: Path) -> Path:
     """A fresh temporary name beside ``path`` (``TEMP_PATTERN``)."""
     return path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+
+
+_TEMP_EXTRA = len(".") + len(".") + 7 + len(".") + 8 + len(".tmp")
+"""What ``temp_path`` adds to a name, at most (Linux pids have at most 7 digits)."""
+
+
+def _check_output_kind(path: Path, what: str) -> None:
+    """The output policy: an output is a regular file or absent (a dangling link counts as
+    absent: the rename replaces the link, never its target). A directory, FIFO, socket or device,
+    or a link to one, is refused whatever ``--force`` says: replacing it is never ours to do."""
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        return
+    except OSError as error:
+        if error.errno == errno.ENAMETOOLONG:
+            return  # reported by _check_name_limits
+        if error.errno in (errno.ELOOP, errno.ENOTDIR):
+            raise InputError(f"cannot use as an output: {error.strerror}", path) from None
+        return  # e.g. a folder we may not search: the write reports it
+    if not stat.S_ISREG(mode):
+        link = " (a symbolic link to it)" if path.is_symlink() else ""
+        raise InputError(f"is {file_kind(mode)}{link}, not a regular file: refused as the {what} output "
+                         "(even with --force, only regular files are replaced)", path)
+
+
+def _name_limits(folder: Path) -> tuple[int, int]:
+    """(PC_NAME_MAX, PC_PATH_MAX) of ``folder``'s file system, in bytes; POSIX minimums of Linux where unknown."""
+    limits = []
+    for name, default in (("PC_NAME_MAX", 255), ("PC_PATH_MAX", 4096)):
+        try:
+            value = os.pathconf(folder, name)
+        except (OSError, ValueError):
+            value = -1
+        limits.append(value if value and value > 0 else default)
+    return limits[0], limits[1]
+
+
+def _check_name_limits(path: Path, parent: Path, what: str) -> None:
+    """``path`` and its temporary name (``temp_path``) fit the file system's name and path
+    limits, so that a long ``--out`` fails before anything is computed, not at the rename."""
+    name_max, path_max = _name_limits(parent)
+    name = len(os.fsencode(path.name))
+    if name + _TEMP_EXTRA > name_max:
+        raise InputError(f"the {what} name is too long: {name} bytes, at most {name_max - _TEMP_EXTRA} here "
+                         f"(the file system allows {name_max} and the temporary name adds {_TEMP_EXTRA})",
+                         path)
+    full = len(os.fsencode(os.path.abspath(path))) + _TEMP_EXTRA
+    if full >= path_max:
+        raise InputError(f"the {what} path is too long: {full - _TEMP_EXTRA} bytes, at most "
+                         f"{path_max - 1 - _TEMP_EXTRA} here (with the temporary name's {_TEMP_EXTRA})", path)
 
 
 def write_problem(error: OSError) -> str:
@@ -71,18 +124,22 @@ def check_output(
     inputs: Iterable[str | os.PathLike[str]] = (),
 ) -> Path:
     """The output ``path``, or ``InputError`` when it is a folder, exists (without ``overwrite``),
-    lies in a folder that does not exist or cannot be written, or is one of ``inputs`` (even with
-    ``overwrite``)."""
+    lies in a folder that does not exist or cannot be written, is one of ``inputs`` (even with
+    ``overwrite``), is not a regular file (``_check_output_kind``: a device, FIFO, socket or
+    folder, even with ``overwrite``), or has a name or path too long for its file system
+    (``_check_name_limits``, the temporary name included).
+
+    Every writer checks its outputs here, before it computes anything."""
     path = Path(path)
-    if path.is_dir():
-        raise InputError(f"is a directory, expected a {what} path", path)
+    parent = path.parent if str(path.parent) else Path(".")
+    _check_name_limits(path, parent, what)
+    _check_output_kind(path, what)
     for source in inputs:
         if _same_file(path, Path(source)):
             named = "" if Path(source) == path else f" {source}"
             raise InputError(f"output is the input file{named} (choose another output)", path)
     if (path.exists() or path.is_symlink()) and not overwrite:
         raise InputError("output exists already (use --force to overwrite)", path)
-    parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
         problem = f"{parent} is a file, not a directory" if parent.exists() else f"directory {parent} does not exist"
         raise InputError(problem, path)

@@ -18,7 +18,8 @@ from typing import BinaryIO
 from handreplay.common.errors import InputError, NotRegularFileError
 
 
-def _kind(mode: int) -> str:
+def file_kind(mode: int) -> str:
+    """What a file of ``st_mode`` ``mode`` is, in words (a FIFO, a device, ...)."""
     if stat.S_ISDIR(mode):
         return "a directory"
     if stat.S_ISFIFO(mode):
@@ -48,7 +49,7 @@ def open_input(path: str | os.PathLike[str], what: str = "file") -> BinaryIO:
     try:
         mode = os.fstat(fd).st_mode
         if not stat.S_ISREG(mode):
-            raise NotRegularFileError(f"is {_kind(mode)}, expected a regular {what}", path)
+            raise NotRegularFileError(f"is {file_kind(mode)}, expected a regular {what}", path)
         os.set_blocking(fd, True)
         return os.fdopen(fd, "rb")
     except BaseException:

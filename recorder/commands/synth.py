@@ -9,6 +9,7 @@ from typing import Any
 
 from handreplay.common.errors import InputError
 from handreplay.common.progress import progress
+from handreplay.common.atomic import check_output
 from handreplay.formats.recording_io import write_recording
 from handreplay.recorder.synth.actions import ACTIONS, describe_actions
 from handreplay.recorder.synth.generator import generate_sequence, make_subject, subject_name
@@ -82,6 +83,8 @@ def run(args: argparse.Namespace) -> int:
             parent.mkdir(parents=True, exist_ok=True)
         except OSError as error:
             raise InputError(f"cannot create output directory: {error.strerror}", parent) from None
+    for job in jobs:  # the output policy (a regular file or absent, names that fit) before any work
+        check_output(job.path, overwrite=args.force, what=".mcap file")
     frames = 0
     with progress(len(jobs), "synth", "file") as bar:
         for job in jobs:
