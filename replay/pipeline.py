@@ -37,7 +37,7 @@ from handreplay.formats.recording_io import RecordingReader
 from handreplay.formats.shape_file import BUNDLED_SHAPE_MODEL, ShapeModelFile, load_shape_model
 from handreplay.recorder.dataset import check_membership
 from handreplay.replay.run_lineage import run_lineage
-from handreplay.replay.runner import Summary, replay_frames, rngs, run_mask
+from handreplay.replay.runner import Summary, check_seed, replay_frames, rngs, run_mask
 from handreplay.replay.sinks import BaseSink, RunFileSink, Sink, end_run
 from handreplay.replay.smoothing_sink import SmoothingSink, SmoothSpec, parse_smooth
 from handreplay.replay.training import TrainingSource, check_training_settings, train_priors
@@ -250,25 +250,30 @@ def recording_of(spec: RunSpec) -> Path:
     return BUNDLED_DEMO
 
 
-def _check_spec(spec: RunSpec) -> None:
+MAX_PARTICLES = 100_000
+"""Most particles a run may ask for: about 0.4 GB and half a second a frame (20 million did not
+finish a frame in two minutes; a billion ran out of memory)."""
+
+def check_spec(spec: RunSpec) -> None:
+    """``InputError`` (one line) for settings of ``spec`` no run can have; ``replay sweep`` checks its grid here."""
     try:
         describe(spec.tracker)
     except ValueError as error:
         raise InputError(str(error)) from None
-    if spec.particles < 1:
-        raise InputError(f"--particles must be at least 1, got {spec.particles}")
+    if not 1 <= spec.particles <= MAX_PARTICLES:
+        raise InputError(f"--particles must be 1 to {MAX_PARTICLES:,}, got {spec.particles:,} (memory and time per "
+                         f"frame grow with the cloud: {MAX_PARTICLES:,} particles take about 0.4 GB and 0.5 s a frame)")
     if spec.kept_particles is not None and spec.kept_particles < 1:
         raise InputError(f"kept_particles must be at least 1 (None keeps the whole cloud), got {spec.kept_particles}")
-    if spec.seed < 0:
-        raise InputError(f"--seed must be a non-negative integer, got {spec.seed}")
+    check_seed(spec.seed)
     if spec.shape is not None and spec.shape not in SHAPE_SOURCES:
         raise InputError(f"--shape must be one of {', '.join(SHAPE_SOURCES)}, got {spec.shape!r}")
     if spec.hand_length is not None and not 0.05 <= spec.hand_length <= 0.4:
         raise InputError(f"--hand-length must be a hand's length, 50 to 400 mm, got {1000 * spec.hand_length:g} mm")
     if spec.hand_length is not None and spec.shape not in (None, "estimate"):
         raise InputError("--hand-length sets the size of an estimated shape: it needs --shape estimate")
-    if spec.scene_particles < 0:
-        raise InputError(f"--scene-particles must be 0 or more, got {spec.scene_particles}")
+    if not 0 <= spec.scene_particles <= MAX_PARTICLES:
+        raise InputError(f"--scene-particles must be 0 to {MAX_PARTICLES:,}, got {spec.scene_particles:,}")
     if spec.rerun not in RERUN_MODES:
         raise InputError(f"rerun must be one of {', '.join(RERUN_MODES)}, got {spec.rerun!r}")
     if spec.rerun == "connect" and not spec.connect:
@@ -380,7 +385,7 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeMo
     """
     recording = recording_of(spec)
     spec = replace(spec, recording=recording)
-    _check_spec(spec)
+    check_spec(spec)
     try:
         occlusion = parse_occlusion(spec.occlusion)
     except ValueError as error:

@@ -27,6 +27,17 @@ from handreplay.tracking.metrics import joint_errors, pixel_errors, wrist_aligne
 from handreplay.tracking.occlusion import OcclusionSpec, occlusion_mask
 from handreplay.tracking.tracker import Estimate, Observation, Tracker
 
+MAX_SEED = 2**32 - 1
+"""Seeds are unsigned 32-bit integers (0 to 4,294,967,295), as ``numpy.random.seed`` takes: a run
+written in the lineage with seed 2**70 would be a seed no other tool reproduces."""
+
+
+def check_seed(seed: int, option: str = "--seed") -> int:
+    """``seed`` when it is an unsigned 32-bit integer, else ``InputError`` naming ``option``."""
+    if not 0 <= seed <= MAX_SEED:
+        raise InputError(f"{option} must be an integer from 0 to {MAX_SEED:,} (seeds are unsigned 32-bit), got {seed}")
+    return seed
+
 
 def rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
     """(tracker, occlusion) generators of a run's seed."""

@@ -12,6 +12,9 @@ hands every frame's filter step to a ``SmoothingSink`` (one of the run's sinks).
   run keeps no frame in memory; the files take ~25 kB a frame).
 - ``lag=N`` (fixed-lag): frame t is emitted once frame t + N is filtered, from the last N + 1
   steps held in memory (``tracking.smoothing.FixedLagSmoother``); the last N frames at the end.
+  ``lag=0`` is accepted on purpose and is the filter itself (each frame emitted as soon as it
+  is filtered, with no later frame to learn from): its smoothed estimates equal the filtered
+  ones, a control row (``lag0``) for tables that compare lags, not a smoother.
 
 Each smoothed frame becomes a ``SmoothedFrame`` (pose, joints by forward kinematics with the
 shape the tracker had on that frame, their projection), handed to the ``add_smoothed`` of the
@@ -62,7 +65,8 @@ class SmoothSpec:
 
 
 def parse_smooth(text: str | None) -> SmoothSpec | None:
-    """``None`` (no smoothing), ``"interval"`` or ``"lag=N"`` (0 <= N <= ``MAX_LAG``); ``InputError`` otherwise."""
+    """``None`` (no smoothing), ``"interval"`` or ``"lag=N"`` (0 <= N <= ``MAX_LAG``; ``lag=0`` is the
+    filter itself, see the module docstring); ``InputError`` otherwise."""
     if text is None:
         return None
     text = text.strip()
@@ -72,7 +76,7 @@ def parse_smooth(text: str | None) -> SmoothSpec | None:
     if match and int(match.group(1)) <= MAX_LAG:
         return SmoothSpec("lag", int(match.group(1)))
     raise InputError(f"--smooth {text!r}: give `interval` (fixed-interval, the default of a bare --smooth) or "
-                     f"`lag=N` with 0 <= N <= {MAX_LAG} (fixed-lag)")
+                     f"`lag=N` with 0 <= N <= {MAX_LAG} (fixed-lag; lag=0 is the filter itself)")
 
 
 class _Records:

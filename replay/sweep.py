@@ -33,7 +33,7 @@ from handreplay.common.progress import progress
 from handreplay.common.signals import exit_hard_after_main
 from handreplay.formats.run_file import read_lineage
 from handreplay.replay.evaluate import RecordingCache, RunMetrics, evaluate_file_all
-from handreplay.replay.pipeline import RunSpec, execute, prepare
+from handreplay.replay.pipeline import RunSpec, check_spec, execute, prepare
 from handreplay.tracking.occlusion import parse_occlusion
 from handreplay.tracking.registry import describe, uses_priors
 
@@ -112,6 +112,7 @@ def grid(recordings: Sequence[Path], trackers: Sequence[str], occlusions: Sequen
                 for t in trackers:
                     run = RunSpec(Path(r), t, priors=priors if uses_priors(t) else None, seed=int(s), occlusion=o,
                                   **options)
+                    check_spec(run)  # a bad --seeds or --particles is one line before any run starts
                     jobs.append(Job(run, group, digest if uses_priors(t) else None))
     return jobs
 

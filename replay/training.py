@@ -20,6 +20,7 @@ from handreplay.common.hashing import sha256_file
 from handreplay.formats.priors_file import FINGER_SLICE, KEY_RULE_GIVEN, N_ANGLES, ActionPrior, Priors
 from handreplay.formats.recording import FREE_LABEL, Recording, shape_is_ground_truth
 from handreplay.formats.shape_file import ShapeModelFile
+from handreplay.replay.runner import check_seed
 from handreplay.tracking.alignment import DEFAULT_KEY_PHASES, DEFAULT_N_FRAMES, align_executions, frame_phases
 from handreplay.tracking.finger_prior import FingerPrior
 from handreplay.tracking.hand_model import HandShape
@@ -83,8 +84,7 @@ def check_training_settings(*, n_components: int | None, variance: float | None,
         raise InputError(f"--variance must be in (0, 1], got {variance}")
     if not 2 <= n_frames <= MAX_FRAMES:
         raise InputError(f"--frames must be in 2..{MAX_FRAMES}, got {n_frames}")
-    if seed < 0:
-        raise InputError(f"--seed must be at least 0, got {seed}")
+    check_seed(seed)
     if max_iter < 1:
         raise InputError(f"--max-iter must be at least 1, got {max_iter}")
 

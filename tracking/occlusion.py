@@ -103,6 +103,9 @@ def parse_occlusion(text: str) -> OcclusionSpec:
         key, sep, value = item.partition("=")
         if not sep or not value:
             raise ValueError(f"occlusion item {item!r} is not KEY=VALUE")
+        if key in values and key not in ("finger", "blackout"):  # finger@A-B and blackout=A-B are lists
+            raise ValueError(f"occlusion item {key!r} is given twice ({text!r}): give each of drop, burst, fingers "
+                             "and blackouts once")
         try:
             if key == "drop":
                 values["drop"] = float(value)

@@ -50,7 +50,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--smooth", nargs="?", const="interval", metavar="interval|lag=N",
                    help="also write a smoothed estimate of every frame beside the filtered one (pf, lm): "
                         "`--smooth` alone or `--smooth interval` uses the whole run (Rauch-Tung-Striebel), "
-                        "`--smooth lag=N` frames up to N ahead (near-live with an N-frame delay)")
+                        "`--smooth lag=N` frames up to N ahead (near-live with an N-frame delay; lag=0 is the filter itself)")
     p.add_argument("--particles", type=int, default=DEFAULT_PARTICLES, metavar="N",
                    help=f"particles of pf and pf-free (default: {DEFAULT_PARTICLES})")
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw (default: 0)")
