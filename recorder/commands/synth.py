@@ -7,9 +7,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from handreplay.common.atomic import check_output
 from handreplay.common.errors import InputError
 from handreplay.common.progress import progress
-from handreplay.common.atomic import check_output
 from handreplay.formats.recording_io import write_recording
 from handreplay.recorder.synth.actions import ACTIONS, describe_actions
 from handreplay.recorder.synth.generator import generate_sequence, make_subject, subject_name
