@@ -14,8 +14,12 @@ worker needs).
 
 from __future__ import annotations
 
+import asyncio
 import ctypes
 import multiprocessing
+import re
+import socket
+import threading
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -41,6 +45,81 @@ COST = {"lm": 6.0, "pf": 1.5, "pf-free": 1.2, "lm-free": 1.0}
 """Rough relative cost of a frame per tracker: the slowest jobs are handed out first."""
 SCHEDULER_TIMEOUT_S = 10
 """How long to wait for a Dask scheduler before giving up with one line."""
+_SCHEDULER_ADDRESS = re.compile(r"^tcp://(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9](?:[A-Za-z0-9.-]{0,252}))"
+                                r":(?P<port>[0-9]{1,5})$")
+
+
+def check_scheduler(address: str, *, in_process: bool = False) -> tuple[str, int] | None:
+    """(host, port) of a ``--scheduler`` address of the form ``tcp://HOST:PORT``, else ``InputError`` at once.
+
+    ``in_process``: also take an ``inproc://`` address (a ``LocalCluster(processes=False)`` of
+    this process, given through the Python API), for which there is nothing to return."""
+    if in_process and address.startswith("inproc://"):
+        return None
+    match = _SCHEDULER_ADDRESS.match(address)
+    if match is None or not 1 <= int(match.group("port")) <= 65535:
+        raise InputError(f"--scheduler {address!r}: expected a Dask scheduler address tcp://HOST:PORT "
+                         "(e.g. tcp://10.0.0.5:8786), PORT 1 to 65535")
+    return match.group("host").strip("[]"), int(match.group("port"))
+
+
+def probe_scheduler(address: str, timeout: float = SCHEDULER_TIMEOUT_S) -> None:
+    """``InputError`` (one line, within about ``timeout`` seconds) unless a Dask scheduler answers at ``address``.
+
+    Three steps, each bounded: the address's form (``check_scheduler``); a TCP connection (an
+    unknown host, a refused port, no answer); then Dask's handshake and an ``identity`` request,
+    answered by a scheduler only: a silent listener, an HTTP server or a Dask worker on the port is
+    refused, where ``distributed.Client`` retried or waited for ever."""
+    checked = check_scheduler(address, in_process=True)
+    if checked is None:
+        return  # in this process: nothing on the network to probe
+    host, port = checked
+    where = f"--scheduler {address}: cannot reach the Dask scheduler"
+    start = time.monotonic()
+    try:
+        socket.create_connection((host, port), timeout=timeout).close()
+    except socket.gaierror:
+        raise InputError(f"{where}: cannot resolve the host {host!r}") from None
+    except ConnectionRefusedError:
+        raise InputError(f"{where}: nothing listens there (connection refused)") from None
+    except (TimeoutError, socket.timeout):
+        raise InputError(f"{where}: no answer within {timeout:g} s (host down or port filtered?)") from None
+    except OSError as error:
+        raise InputError(f"{where}: cannot connect ({error.strerror or error})") from None
+    left = max(1.0, timeout - (time.monotonic() - start))
+    outcome: list[str | None] = []
+
+    async def identify() -> str | None:
+        from distributed.comm import connect
+
+        comm = await connect(address, timeout=left)
+        try:
+            await comm.write({"op": "identity", "reply": True})
+            reply = await comm.read()
+        finally:
+            comm.abort()
+        kind = reply.get("type") if isinstance(reply, dict) else None
+        return None if kind == "Scheduler" else f"answers, but as {kind or 'something else'}, not a Dask scheduler"
+
+    def attempt() -> None:
+        try:
+            outcome.append(asyncio.run(asyncio.wait_for(identify(), left)))
+        except (asyncio.TimeoutError, TimeoutError):
+            outcome.append(f"something listens there but no Dask scheduler answered within {timeout:g} s "
+                           "(not a Dask scheduler?)")
+        except Exception as error:  # noqa: BLE001 - any failure of the handshake is the same answer to the user
+            first = str(error).splitlines()[0] if str(error) else type(error).__name__
+            outcome.append(f"no Dask scheduler answered ({first})")
+
+    thread = threading.Thread(target=attempt, name="scheduler-probe", daemon=True)
+    thread.start()
+    thread.join(left + 3.0)
+    if not outcome:
+        exit_hard_after_main("a Dask handshake that never ended")
+        raise InputError(f"{where}: something listens there but no Dask scheduler answered within {timeout:g} s "
+                         "(not a Dask scheduler?)")
+    if outcome[0] is not None:
+        raise InputError(f"{where}: {outcome[0]}")
 
 
 @dataclass(frozen=True)
@@ -236,6 +315,8 @@ def sweep(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, scheduler: s
         One per job, in the order of ``jobs``: its run file, whether it ran now or was reused,
         and its metrics (None with ``error`` when the run failed).
     """
+    if scheduler is not None:
+        check_scheduler(scheduler, in_process=True)
     make_folder(runs_dir, "runs folder")
     single_threaded_blas()
     results: list[JobResult | None] = [None] * len(jobs)
@@ -297,6 +378,7 @@ def _on_dask(address: str, jobs: Sequence[Job], order: Sequence[int], runs_dir: 
         from distributed import as_completed as dask_completed
     except ImportError:
         raise InputError("--scheduler needs Dask distributed: pip install 'handreplay[cluster]'") from None
+    probe_scheduler(address)
     try:
         client = Client(address, timeout=SCHEDULER_TIMEOUT_S, set_as_default=False)
     except (OSError, TimeoutError, ValueError) as error:

@@ -11,7 +11,7 @@ from handreplay.common.errors import InputError
 from handreplay.replay.evaluate import COLUMN_LABELS, TABLE_COLUMNS, aggregate, markdown_table, write_outputs
 from handreplay.replay.pipeline import BUNDLED_DEMO, BUNDLED_PRIORS, expand_mcaps
 from handreplay.replay.smoothing_sink import parse_smooth
-from handreplay.replay.sweep import grid, sweep_with_bar
+from handreplay.replay.sweep import check_scheduler, grid, sweep_with_bar
 from handreplay.tracking.registry import DEFAULT_PARTICLES, MAIN_TRACKERS, TRACKERS, describe
 from handreplay.tracking.supervisor import SHAPE_SOURCES
 
@@ -70,6 +70,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--jobs must be at least 1, got {args.jobs}")
     if not args.recordings and BUNDLED_DEMO is None:
         raise InputError("give recordings (.mcap): this install has no bundled demo recording")
+    if args.scheduler is not None:
+        check_scheduler(args.scheduler)  # a malformed address is one line before anything else
     recordings = expand_mcaps(args.recordings or [BUNDLED_DEMO])
     trackers = [t.strip() for t in args.trackers.split(",") if t.strip()]
     occlusions = args.occlude or ["none", "drop=0.2", "drop=0.4", "drop=0.6"]
