@@ -19,8 +19,8 @@ import ctypes
 import multiprocessing
 import re
 import socket
-import threading
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -82,7 +82,7 @@ def probe_scheduler(address: str, timeout: float = SCHEDULER_TIMEOUT_S) -> None:
         raise InputError(f"{where}: cannot resolve the host {host!r}") from None
     except ConnectionRefusedError:
         raise InputError(f"{where}: nothing listens there (connection refused)") from None
-    except (TimeoutError, socket.timeout):
+    except TimeoutError:
         raise InputError(f"{where}: no answer within {timeout:g} s (host down or port filtered?)") from None
     except OSError as error:
         raise InputError(f"{where}: cannot connect ({error.strerror or error})") from None
@@ -104,7 +104,7 @@ def probe_scheduler(address: str, timeout: float = SCHEDULER_TIMEOUT_S) -> None:
     def attempt() -> None:
         try:
             outcome.append(asyncio.run(asyncio.wait_for(identify(), left)))
-        except (asyncio.TimeoutError, TimeoutError):
+        except TimeoutError:
             outcome.append(f"something listens there but no Dask scheduler answered within {timeout:g} s "
                            "(not a Dask scheduler?)")
         except Exception as error:  # noqa: BLE001 - any failure of the handshake is the same answer to the user
