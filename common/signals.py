@@ -16,7 +16,12 @@ from __future__ import annotations
 import os
 import signal
 import threading
+import time
+from collections.abc import Callable, Iterable
 from types import FrameType
+from typing import TypeVar
+
+T = TypeVar("T")
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 _HARD_EXIT: list[str] = []
@@ -70,6 +75,60 @@ def exit_hard_after_main(reason: str) -> None:
     a thread that blocks the interpreter's exit for ever (a Rerun stream to a viewer that stopped
     answering blocks in its destructor). In-process callers of ``main(argv)`` are not affected."""
     _HARD_EXIT.append(reason)
+
+
+_IN_JOB: list[bool] = []
+
+
+def worker_signals() -> None:
+    """Initializer of a pool's worker process (forked, so it inherits the parent's handlers).
+
+    SIGINT is ignored: Ctrl-C reaches the whole process group, and the parent, which gets it
+    too, decides (``stop_workers``). SIGTERM (from the parent) raises ``Interrupted`` inside a job
+    run through ``in_worker``, so its temporary files go as the parent's do, and ends an idle
+    worker at once (no traceback from a worker waiting on its queue)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _worker_term)
+
+
+def _worker_term(signum: int, frame: FrameType | None) -> None:
+    if _IN_JOB:
+        signal.signal(signum, _default)
+        raise Interrupted(signum)
+    os._exit(128 + signum)
+
+
+def in_worker(fn: Callable[..., T], *args: object, **kwargs: object) -> T:
+    """``fn(*args, **kwargs)`` in a worker of ``worker_signals``: interrupted, it unwinds (every
+    ``finally`` runs) and the worker exits ``128 + signal`` rather than take the next job."""
+    _IN_JOB.append(True)
+    try:
+        return fn(*args, **kwargs)
+    except Interrupted as interrupted:
+        os._exit(interrupted.exit_code)
+    finally:
+        _IN_JOB.clear()
+
+
+WORKER_GRACE_S = 10.0
+"""Seconds a pool's worker has to unwind after SIGTERM (removing its temporary files) before it is killed."""
+
+
+def stop_workers(processes: Iterable[object], reason: str) -> None:
+    """Stop a pool's worker processes now (the parent was interrupted): SIGTERM to each, so that it
+    unwinds (``in_worker``); wait for them up to ``WORKER_GRACE_S``; kill what is left. The pool
+    itself is not joined (a worker stopped mid-queue-operation can leave its locks held for ever,
+    which made ``Pool.terminate`` hang): the console script exits hard once its line is out."""
+    alive = [p for p in processes if p.is_alive()]  # type: ignore[attr-defined]
+    for process in alive:
+        process.terminate()  # type: ignore[attr-defined]
+    deadline = time.monotonic() + WORKER_GRACE_S
+    for process in alive:
+        process.join(max(0.0, deadline - time.monotonic()))  # type: ignore[attr-defined]
+        if process.is_alive():  # type: ignore[attr-defined]
+            process.kill()  # type: ignore[attr-defined]
+            process.join(1.0)  # type: ignore[attr-defined]
+    exit_hard_after_main(reason)
 
 
 def hard_exit_requested() -> bool:

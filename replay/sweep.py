@@ -34,7 +34,7 @@ from handreplay.common.atomic import make_folder
 from handreplay.common.errors import InputError
 from handreplay.common.hashing import sha256_file
 from handreplay.common.progress import progress
-from handreplay.common.signals import exit_hard_after_main
+from handreplay.common.signals import exit_hard_after_main, in_worker, stop_workers, worker_signals
 from handreplay.formats.run_file import read_lineage
 from handreplay.replay.evaluate import RecordingCache, RunMetrics, evaluate_file_all
 from handreplay.replay.pipeline import RunSpec, check_spec, execute, prepare
@@ -334,9 +334,9 @@ def sweep(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, scheduler: s
             done(i, run_job(jobs[i], runs_dir, timings=timings, force=force, rrd=rrd))
     else:
         context = multiprocessing.get_context("fork")
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=single_threaded_blas)
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_worker_init)
         try:
-            futures = {pool.submit(run_job, jobs[i], runs_dir, timings=timings, force=force, rrd=rrd): i for i in order}
+            futures = {pool.submit(_run_in_worker, jobs[i], runs_dir, timings=timings, force=force, rrd=rrd): i for i in order}
             for future in as_completed(futures):
                 done(futures[future], future.result())
         except BaseException:
@@ -346,28 +346,21 @@ def sweep(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, scheduler: s
     return [r for r in results if r is not None]
 
 
-WORKER_GRACE_S = 10.0
-"""Seconds a local worker has to unwind after SIGTERM (removing its temporary files) before it is killed."""
-
-
 def _stop(pool: ProcessPoolExecutor) -> None:
-    """Ctrl-C or SIGTERM (``common.signals``): no queued run may start and the runs in flight stop now.
-
-    SIGTERM makes a worker unwind as the parent does, so its temporary files go too; one that has
-    not ended after ``WORKER_GRACE_S`` is killed. The executor is not waited for (a worker stopped
-    mid-queue-operation can leave its locks held for ever), and the console script exits without
-    joining its threads."""
+    """Ctrl-C or SIGTERM (``common.signals``): no queued run may start and the runs in flight stop now;
+    the parent waits for its workers to remove their temporary files (``stop_workers``)."""
     processes = list(getattr(pool, "_processes", {}).values())
-    for process in processes:
-        process.terminate()
     pool.shutdown(wait=False, cancel_futures=True)
-    deadline = time.monotonic() + WORKER_GRACE_S
-    for process in processes:
-        process.join(max(0.0, deadline - time.monotonic()))
-        if process.is_alive():
-            process.kill()
-            process.join(1.0)
-    exit_hard_after_main("a process pool stopped mid-run")
+    stop_workers(processes, "a process pool stopped mid-run")
+
+
+def _worker_init() -> None:
+    worker_signals()
+    single_threaded_blas()
+
+
+def _run_in_worker(job: Job, runs_dir: Path, **options: Any) -> JobResult:
+    return in_worker(run_job, job, runs_dir, **options)
 
 
 def _on_dask(address: str, jobs: Sequence[Job], order: Sequence[int], runs_dir: Path, timings: bool, force: bool,

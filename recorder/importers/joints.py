@@ -48,6 +48,7 @@ import multiprocessing
 import re
 import zipfile
 from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -56,6 +57,7 @@ import numpy as np
 from handreplay.common.atomic import check_output
 from handreplay.common.errors import InputError
 from handreplay.common.npz import IMPORT_MEMBER_BYTES, NpzArchive
+from handreplay.common.signals import in_worker, stop_workers, worker_signals
 from handreplay.formats.recording import HAND_SHAPE_TRUTH, Execution, Recording, SequenceInfo
 from handreplay.formats.recording_io import write_recording
 from handreplay.recorder.importers import common, keyposture
@@ -363,6 +365,10 @@ def _work(task: tuple[int, str, bool]) -> tuple[int, str, int, int, np.ndarray]:
     return seq, out, recording.n_frames, dropped, recording.fit_residual  # type: ignore[return-value]
 
 
+def _work_in_worker(task: tuple[int, str, bool]) -> tuple[int, str, int, int, np.ndarray]:
+    return in_worker(_work, task)
+
+
 def import_archive(
     archive: JointsArchive,
     seqs: Sequence[int],
@@ -407,14 +413,20 @@ def import_archive(
     bar = progress_display(len(tasks), "import joints", "seq", show=progress)
     try:
         if jobs > 1:
-            with multiprocessing.get_context("fork").Pool(jobs) as pool:
-                results = pool.imap(_work, tasks)
-                for result in results:
+            # Workers unwind on SIGTERM and ignore SIGINT (common.signals.worker_signals); interrupted,
+            # the parent stops them and waits for them to remove their temporary files, never
+            # Pool.terminate (it can hang on a queue lock that a stopped worker held).
+            # (A ProcessPoolExecutor: unlike multiprocessing.Pool it does not replace a worker that ended.)
+            pool = ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("fork"), initializer=worker_signals)
+            try:
+                for result in pool.map(_work_in_worker, tasks):
                     _record(summary, archive, result, bar, on_done)
-                # Let the workers end on their own: the pool's exit terminates them with SIGTERM, which
-                # common.signals (inherited through fork) turns into a traceback in each idle worker.
-                pool.close()
-                pool.join()
+            except BaseException:
+                processes = list(getattr(pool, "_processes", {}).values())
+                pool.shutdown(wait=False, cancel_futures=True)
+                stop_workers(processes, "an import pool stopped mid-run")
+                raise
+            pool.shutdown(wait=True)
         else:
             for task in tasks:
                 _record(summary, archive, _work(task), bar, on_done)
