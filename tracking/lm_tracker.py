@@ -74,7 +74,7 @@ monotone phase) are enforced by clipping the solution.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -233,6 +233,7 @@ class LMTracker(SettingsAttributes):
         """Initialise from the first frame (``keypoint_fit.initial_pose``), then track it."""
         pose, _ = initial_pose(observation, self.camera, self.shape)
         self._pose = pose
+        self._unobserved = None
         self._criterion = SwitchingCriterion(self.model_names, self.switching)
         self._states = {k: _ActionState.fresh(m.n_components) for k, m in self.models.items()}
         self._motion_tables = MotionTables(list(self.models.values()))
@@ -271,11 +272,37 @@ class LMTracker(SettingsAttributes):
             self._prior.relocate(self._pose)
 
     def _track(self, obs: Observation) -> Estimate:
+        if not self.models and not obs.visible.any():
+            return self._track_unobserved(obs)
+        self._unobserved = None
+        return self._track_observed(obs)
+
+    def _track_unobserved(self, obs: Observation) -> Estimate:
+        """A frame with no keypoint observed, without models: the free fit has only its prior, whose
+        optimum is the previous pose, so the estimate is the prediction. The first such frame is
+        solved as any other; while the pose and shape stay as it left them the next ones cost a
+        decision update and copies (a recording of 10^5 mostly empty frames took minutes)."""
+        kept = getattr(self, "_unobserved", None)
+        if kept is None or kept[1] is not self.shape or not np.array_equal(kept[0], self._pose):
+            anchor = self._pose.copy()
+            estimate = self._track_observed(obs)
+            self._unobserved = (anchor, self.shape, estimate, dict(self._evidence))
+            # the same inputs again (the fit left the pose where it was) give the same estimate
+            if not np.array_equal(anchor, self._pose):
+                self._unobserved = None
+            return estimate
+        _, _, estimate, evidence = kept
+        decision = self._criterion.update(evidence, phase=None)
+        return replace(estimate, pose=estimate.pose.copy(), joints=estimate.joints.copy(),
+                       keypoints=estimate.keypoints.copy(), latent=estimate.latent.copy(), decision=decision)
+
+    def _track_observed(self, obs: Observation) -> Estimate:
         free = self._fit_free(obs)
         h = np.einsum("ri,ri->i", free.jac[: free.n_data, _N_GLOBAL:], free.jac[: free.n_data, _N_GLOBAL:])
         fits = {MODEL_FREE: ModelFit(pose=free.pose, cost=free.cost, data_cost=free.data_cost, iterations=free.nfev)}
         evidence = {MODEL_FREE: float(laplace_log_evidence(free.cost, free.jac.T @ free.jac, self._free_prior_logdet()))
                     + self.free_log_evidence_offset}
+        self._evidence = evidence
         current = self._criterion.model
         if self.models:
             for key, (fit, mu, a, e, logdet0) in zip(self.models, self._fit_actions(obs, free, h)):

@@ -1,0 +1,81 @@
+"""Issue 23, class 7: frames with nothing observed cost next to nothing in ``lm-free``.
+
+An empty frame's free fit has only its prior, whose optimum is the previous pose: the estimate
+is the prediction. The tracker solves the first such frame and reuses it while the pose and the
+shape stay as it left them. Counted, not timed: the free fit runs once for a stretch of empty
+frames, and every estimate equals what the full fit gives.
+"""
+
+from __future__ import annotations
+
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from handreplay.formats.recording_io import read_recording
+from handreplay.tracking.lm_tracker import LMTracker
+from handreplay.tracking.tracker import Observation
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def demo():
+    return read_recording(ROOT / "recordings" / "demo.mcap")
+
+
+def _observations(demo, n_seen: int = 6, n_empty: int = 60) -> list[Observation]:
+    seen = [Observation.from_array(demo.keypoints[i]) for i in range(n_seen)]
+    empty = Observation(np.zeros((21, 2)), np.zeros(21))
+    # seen, a stretch of empty frames, seen again, empty again
+    return seen + [empty] * n_empty + seen[:3] + [empty] * n_empty
+
+
+def _same(a, b) -> None:
+    for f in fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, (np.ndarray, float)):
+            np.testing.assert_array_equal(x, y)
+        elif f.name == "fits":
+            assert x.keys() == y.keys()
+            for k in x:
+                for g in fields(x[k]):
+                    np.testing.assert_array_equal(getattr(x[k], g.name), getattr(y[k], g.name))
+        else:
+            assert x == y, f.name
+
+
+def test_empty_frames_skip_the_fit_and_give_the_same_estimates(demo, monkeypatch: pytest.MonkeyPatch) -> None:
+    obs = _observations(demo)
+    fast = LMTracker(demo.camera, demo.shape)
+    calls = []
+    solve = LMTracker._fit_free
+
+    def counted(self, o):
+        calls.append(bool(o.visible.any()))
+        return solve(self, o)
+
+    monkeypatch.setattr(LMTracker, "_fit_free", counted)
+    got = [fast.start(obs[0])] + [fast.step(o) for o in obs[1:]]
+    assert calls.count(False) <= 4  # two stretches of 60 empty frames: the first of each (and one check)
+    monkeypatch.undo()
+
+    slow = LMTracker(demo.camera, demo.shape)
+    monkeypatch.setattr(LMTracker, "_track", LMTracker._track_observed)  # the full fit on every frame
+    want = [slow.start(obs[0])] + [slow.step(o) for o in obs[1:]]
+    for a, b in zip(got, want):
+        _same(a, b)
+
+
+def test_a_relocated_track_is_solved_again(demo) -> None:
+    obs = _observations(demo, n_empty=3)
+    tracker = LMTracker(demo.camera, demo.shape)
+    tracker.start(obs[0])
+    for o in obs[1:9]:
+        last = tracker.step(o)
+    moved = last.pose.copy()
+    moved[0] += 0.01
+    tracker.relocate(moved)
+    assert tracker.step(obs[8]).pose[0] == pytest.approx(moved[0])
