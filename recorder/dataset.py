@@ -276,6 +276,7 @@ class Dataset:
             raise InputError("no such directory" if not root.exists() else "not a directory", root)
         self.root = root
         self.store = root / STORE
+        _check_store_inside(root, self.store)
 
     @property
     def exists(self) -> bool:
@@ -373,6 +374,7 @@ class Dataset:
                     continue
                 full = Path(dirpath) / name
                 rel = full.relative_to(self.root).as_posix()
+                _check_utf8_name(full, rel)
                 if full.is_file() and not any(fnmatch.fnmatchcase(rel, p) for p in patterns):
                     found.append(rel)
         return sorted(found)
@@ -633,6 +635,28 @@ def _read_checked(path: Path, digest: str) -> bytes:
     if hashlib.sha256(data).hexdigest() != digest:
         raise InputError("corrupt dataset store: contents do not hash to the file's name", path)
     return data
+
+
+def _check_utf8_name(full: Path, rel: str) -> None:
+    """A recording's path must be UTF-8 (the manifest's): a name that is not (``os.walk`` hands it over
+    with surrogate escapes) is refused naming it, bytes escaped, rather than a ``UnicodeEncodeError``."""
+    try:
+        rel.encode("utf-8")
+    except UnicodeEncodeError:
+        shown = os.fsencode(full).decode("utf-8", "backslashreplace")
+        raise InputError("the file name is not valid UTF-8 (a dataset's manifest holds UTF-8 paths): rename it, "
+                         "or move it out of the dataset", shown) from None
+
+
+def _check_store_inside(root: Path, store: Path) -> None:
+    """The ``.handreplay`` store is a folder inside the root: a link that leads out of it (to another
+    dataset's store, or anywhere) would have commits written there; refused."""
+    if not store.is_symlink():
+        return
+    target = store.resolve()
+    if not target.is_relative_to(root.resolve()) or target == root.resolve():
+        raise InputError(f"the dataset store is a symbolic link to {target}, outside the dataset root: refused "
+                         f"(make {STORE} a folder of this root)", store)
 
 
 def _write(path: Path, data: bytes) -> None:
