@@ -43,9 +43,14 @@ from handreplay.tracking.alignment import DEFAULT_KEY_PHASES, DEFAULT_N_FRAMES
 from handreplay.tracking.hand_model import N_FINGER_ANGLES, N_POSE
 from handreplay.tracking.motion_model import MotionModel
 from handreplay.tracking.pose_prior import LearntPrior, PosePrior
+from handreplay.tracking.tracker import MODEL_FREE
 
 FORMAT_NAME = "handreplay.priors"
 FORMAT_VERSION = 2
+MAX_ACTIONS = 50
+"""Most actions a priors file may hold: a free particle of ``pf`` enters each action with ``p_enter``
+(0.02), and those chances must sum to at most 1 (a file of 256 actions was read, then refused by
+the tracker without naming the file)."""
 """2: adds the pose prior (pooled PPCA of every training frame's angles, change covariances,
 calibration); version 1 files (action models only) are refused with a line saying how to rebuild."""
 FINGER_SLICE = slice(N_POSE - N_FINGER_ANGLES, N_POSE)
@@ -222,6 +227,9 @@ def _parse(arrays: Mapping[str, np.ndarray], path: Path) -> Priors:
         n_angles = int(meta["n_angles"])
         key_phases = tuple(float(p) for p in meta["key_phases"])
         entries = list(meta["actions"])
+        if len(entries) > MAX_ACTIONS:
+            raise InputError(f"{len(entries)} actions; at most {MAX_ACTIONS} (a free hand enters each with "
+                             f"probability 0.02 in pf, and those must sum to at most 1)", path)
         actions: dict[str, ActionPrior] = {}
         for i, entry in enumerate(entries):
             name = str(entry["name"])
@@ -231,6 +239,9 @@ def _parse(arrays: Mapping[str, np.ndarray], path: Path) -> Priors:
             ev = _array(arrays, f"action{i}_explained_variance", (q,), path)
             if name in actions:
                 raise InputError(f"action {name!r} appears twice", path)
+            if name == MODEL_FREE:
+                raise InputError(f"an action may not be called {MODEL_FREE!r} (the name of the free hand, "
+                                 "the model without an action)", path)
             try:
                 model = MotionModel(mean, eig, float(entry["sigma2"]), name)
             except ValueError as error:

@@ -342,13 +342,14 @@ def recover_file(broken: str | Path, out: str | Path, *, raw: bool = False, over
         rebuilt = None
         complete = result.complete
         if _RECORDING_METADATA in result.metadata_records and not raw:
-            rebuilt, complete = _check_recording(tmp, out, result)
+            rebuilt, complete = _check_recording(tmp, broken, result)
     return RecoverReport(broken, out, result, rebuilt, complete)
 
 
-def _check_recording(tmp: Path, out: Path, result: Salvage) -> tuple[dict[str, Any], bool]:
+def _check_recording(tmp: Path, broken: Path, result: Salvage) -> tuple[dict[str, Any], bool]:
     """For a recording: whether the salvage reads as one (every frame decodes), else its rebuild as a
-    valid recording of its complete frames before the damage. (rebuilt facts, complete)."""
+    valid recording of its complete frames before the damage. (rebuilt facts, complete). Errors about
+    what was salvaged name ``broken``, the input (the output is not written)."""
     from handreplay.formats.recording_reader import read_recording, recover_recording
     from handreplay.formats.recording_writer import write_recording
 
@@ -364,7 +365,7 @@ def _check_recording(tmp: Path, out: Path, result: Salvage) -> tuple[dict[str, A
         recovered = recover_recording(tmp)
     except InputError as error:
         raise NothingSalvagedError(f"nothing salvageable: no complete frame of the recording ({error.message})",
-                                   out) from None
+                                   broken) from None
     try:
         write_recording(tmp, recovered.recording, overwrite=True, annotations=_ANNOTATIONS in result.recovered)
     except InputError as error:

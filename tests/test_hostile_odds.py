@@ -40,3 +40,90 @@ def test_the_largest_seed_and_repeated_list_terms_are_accepted(tmp_path: Path) -
     out = tmp_path / "r.mcap"
     assert replay_main(["run", str(DEMO), "--tracker", "lm-free", "--frames", "0:5", "--seed", str(MAX_SEED),
                         "--occlude", "blackout=1-2,blackout=3-4", "--no-rrd", "--out", str(out)]) == 0
+
+
+PRIORS = ROOT / "recordings" / "priors.npz"
+
+
+def _priors_with(tmp_path: Path, name: str, edit) -> Path:
+    from dataclasses import replace
+
+    from handreplay.formats.priors_file import load_priors, save_priors
+
+    priors = load_priors(PRIORS)
+    path = tmp_path / name
+    save_priors(path, replace(priors, actions=edit(priors.actions)))
+    return path
+
+
+def test_priors_with_too_many_actions_or_an_action_named_free_name_the_file(tmp_path: Path,
+                                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    from dataclasses import replace
+
+    from handreplay.formats.priors_file import load_priors
+
+    first = next(iter(load_priors(PRIORS).actions.values()))
+    many = _priors_with(tmp_path, "many.npz", lambda acts: {f"a{i}": replace(first, name=f"a{i}") for i in range(256)})
+    free = _priors_with(tmp_path, "free.npz", lambda acts: {("free" if i == 0 else k): (replace(v, name="free")
+                                                            if i == 0 else v) for i, (k, v) in enumerate(acts.items())})
+    for path, words in ((many, "256 actions; at most 50"), (free, "may not be called 'free'")):
+        for argv in (["run", str(DEMO), "--priors", str(path), "--tracker", "pf", "--frames", "0:3", "--no-rrd",
+                      "--out", str(tmp_path / "r.mcap")], ["train", "--info", str(path)]):
+            assert replay_main(argv) == 2
+            err = one_line_error(capsys)
+            assert f"{path}: " in err and words in err, err
+
+
+def test_recover_names_the_input_when_no_frame_is_complete(tmp_path: Path,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    import dataclasses
+
+    from test_hostile import fuzz
+
+    rec = fuzz.small_recording()
+    keypoints = rec.keypoints.copy()
+    keypoints[0, :, 2] = 7.0  # the first frame does not decode: no complete frame at all
+    broken = tmp_path / "broken.mcap"
+    fuzz._unvalidated(broken, dataclasses.replace(rec, keypoints=keypoints))
+    out = tmp_path / "out.mcap"
+    assert replay_main(["recover", str(broken), str(out)]) == 1
+    err = one_line_error(capsys)
+    assert err.startswith(f"replay recover: error: {broken}: ") and "no complete frame" in err, err
+    assert not out.exists()
+
+
+def test_recorder_info_refuses_a_recording_with_every_frame_twice(tmp_path: Path,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    from collections import Counter
+
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    from handreplay.recorder.cli import main as recorder_main
+
+    path = tmp_path / "twice.mcap"
+    with open(DEMO, "rb") as source, open(path, "wb") as f:
+        counts = Counter(c.topic for _s, c, _m in make_reader(source).iter_messages())
+        source.seek(0)
+        reader = make_reader(source)
+        writer = Writer(f, chunk_size=8192)
+        writer.start(profile="", library="twice")
+        for record in reader.iter_metadata():  # the frame count doubled too: only the log times tell
+            values = dict(record.metadata)
+            if record.name == "handreplay.recording":
+                values["n_frames"] = str(2 * int(values["n_frames"]))
+            writer.add_metadata(record.name, values)
+        channels: dict[int, int] = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=True):
+            if channel.id not in channels:
+                sid = writer.register_schema(schema.name, schema.encoding, schema.data)
+                channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, sid)
+            for _ in range(2 if counts[channel.topic] > 1 else 1):
+                writer.add_message(channels[channel.id], message.log_time, message.data, message.publish_time,
+                                   message.sequence)
+        writer.finish()
+    assert recorder_main(["info", str(path)]) == 2
+    err = one_line_error(capsys)
+    assert str(path) in err and "two messages at log time" in err, err
+    assert replay_main(["view", str(path), "--out", str(tmp_path / "v.rrd")]) == 2
+    assert "two messages at log time" in one_line_error(capsys)

@@ -150,8 +150,8 @@ def format_run_summary(s: dict[str, Any], *, full: bool = False) -> str:
 def summarise(path: str) -> dict[str, Any]:
     """The facts ``recorder info`` prints, as a JSON-able dict (reads the keypoint and label topics)."""
     with RecordingReader(path) as reader:
-        for _ in reader.keypoints():  # a file that the readers refuse must not pass here
-            pass
+        for _ in reader.frames():  # every reader's checks (one message a frame per topic, ...): a file
+            pass  # that the readers refuse must not pass here
         labels: Counter[str] = Counter()
         has_label = has_phase = has_pose = has_residual = False
         if reader.has_labels:
