@@ -82,6 +82,10 @@ def load_config(path: Path, *, quick: bool = False) -> dict[str, Any]:
     names = [e.get("name") for e in config["experiment"]]
     if None in names or len(set(names)) != len(names):
         raise InputError("every [[experiment]] needs a distinct name", path)
+    for name in names:  # names become file names in the cache and --docs: never a path
+        if not isinstance(name, str) or not name.isidentifier() or not name.isascii():
+            raise InputError(f"experiment name {name!r} is not a plain identifier (letters, digits, _; "
+                             "it names files)", path)
     if quick:
         q = config.get("quick", {})
         for key in ("seeds", "occlusions", "persistent"):

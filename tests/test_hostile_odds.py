@@ -127,3 +127,18 @@ def test_recorder_info_refuses_a_recording_with_every_frame_twice(tmp_path: Path
     assert str(path) in err and "two messages at log time" in err, err
     assert replay_main(["view", str(path), "--out", str(tmp_path / "v.rrd")]) == 2
     assert "two messages at log time" in one_line_error(capsys)
+
+
+@pytest.mark.parametrize("name", ["../escape", "a/b", "", "x.y", "naïve"])
+def test_an_experiment_name_that_is_not_a_plain_identifier_is_refused(tmp_path: Path, name: str) -> None:
+    import sys
+
+    sys.path.insert(0, str(ROOT / "experiments"))
+    from experiment_grid import load_config
+
+    from handreplay.common.errors import InputError
+
+    path = tmp_path / "x.toml"
+    path.write_text(f'[[experiment]]\nname = "{name}"\nrecordings = ["recordings/demo.mcap"]\n', encoding="utf-8")
+    with pytest.raises(InputError, match="not a plain identifier"):
+        load_config(path)
