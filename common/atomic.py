@@ -58,9 +58,9 @@ def _check_output_kind(path: Path, what: str) -> None:
     except OSError as error:
         if error.errno == errno.ENAMETOOLONG:
             return  # reported by _check_name_limits
-        if error.errno in (errno.ELOOP, errno.ENOTDIR):
+        if error.errno == errno.ELOOP:
             raise InputError(f"cannot use as an output: {error.strerror}", path) from None
-        return  # e.g. a folder we may not search: the write reports it
+        return  # a parent that is a file, a folder we may not search: the checks below report it
     if not stat.S_ISREG(mode):
         link = " (a symbolic link to it)" if path.is_symlink() else ""
         raise InputError(f"is {file_kind(mode)}{link}, not a regular file: refused as the {what} output "

@@ -92,8 +92,9 @@ def worker_signals() -> None:
 
 
 def _worker_term(signum: int, frame: FrameType | None) -> None:
+    # Stays installed: an Interrupted raised inside a finaliser or weakref callback is printed and
+    # swallowed by Python, so ``stop_workers`` sends SIGTERM again to a worker still running.
     if _IN_JOB:
-        signal.signal(signum, _default)
         raise Interrupted(signum)
     os._exit(128 + signum)
 
@@ -120,15 +121,21 @@ def stop_workers(processes: Iterable[object], reason: str) -> None:
     itself is not joined (a worker stopped mid-queue-operation can leave its locks held for ever,
     which made ``Pool.terminate`` hang): the console script exits hard once its line is out."""
     alive = [p for p in processes if p.is_alive()]  # type: ignore[attr-defined]
-    for process in alive:
-        process.terminate()  # type: ignore[attr-defined]
     deadline = time.monotonic() + WORKER_GRACE_S
+    while alive and time.monotonic() < deadline:
+        for process in alive:  # again every few seconds: see _worker_term
+            process.terminate()  # type: ignore[attr-defined]
+        resend = min(deadline, time.monotonic() + _RESEND_S)
+        for process in alive:
+            process.join(max(0.0, resend - time.monotonic()))  # type: ignore[attr-defined]
+        alive = [p for p in alive if p.is_alive()]  # type: ignore[attr-defined]
     for process in alive:
-        process.join(max(0.0, deadline - time.monotonic()))  # type: ignore[attr-defined]
-        if process.is_alive():  # type: ignore[attr-defined]
-            process.kill()  # type: ignore[attr-defined]
-            process.join(1.0)  # type: ignore[attr-defined]
+        process.kill()  # type: ignore[attr-defined]
+        process.join(1.0)  # type: ignore[attr-defined]
     exit_hard_after_main(reason)
+
+
+_RESEND_S = 3.0
 
 
 def hard_exit_requested() -> bool:
