@@ -260,8 +260,10 @@ def check_spec(spec: RunSpec) -> None:
         describe(spec.tracker)
     except ValueError as error:
         raise InputError(str(error)) from None
-    if not 1 <= spec.particles <= MAX_PARTICLES:
-        raise InputError(f"--particles must be 1 to {MAX_PARTICLES:,}, got {spec.particles:,} (memory and time per "
+    if spec.particles < 1:
+        raise InputError(f"--particles must be at least 1, got {spec.particles}")
+    if spec.particles > MAX_PARTICLES:
+        raise InputError(f"--particles must be at most {MAX_PARTICLES:,}, got {spec.particles:,} (memory and time per "
                          f"frame grow with the cloud: {MAX_PARTICLES:,} particles take about 0.4 GB and 0.5 s a frame)")
     if spec.kept_particles is not None and spec.kept_particles < 1:
         raise InputError(f"kept_particles must be at least 1 (None keeps the whole cloud), got {spec.kept_particles}")

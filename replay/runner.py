@@ -34,7 +34,9 @@ written in the lineage with seed 2**70 would be a seed no other tool reproduces.
 
 def check_seed(seed: int, option: str = "--seed") -> int:
     """``seed`` when it is an unsigned 32-bit integer, else ``InputError`` naming ``option``."""
-    if not 0 <= seed <= MAX_SEED:
+    if seed < 0:
+        raise InputError(f"{option} must be a non-negative integer, got {seed}")
+    if seed > MAX_SEED:
         raise InputError(f"{option} must be an integer from 0 to {MAX_SEED:,} (seeds are unsigned 32-bit), got {seed}")
     return seed
 

@@ -84,6 +84,8 @@ def check_training_settings(*, n_components: int | None, variance: float | None,
         raise InputError(f"--variance must be in (0, 1], got {variance}")
     if not 2 <= n_frames <= MAX_FRAMES:
         raise InputError(f"--frames must be in 2..{MAX_FRAMES}, got {n_frames}")
+    if seed < 0:
+        raise InputError(f"--seed must be at least 0, got {seed}")
     check_seed(seed)
     if max_iter < 1:
         raise InputError(f"--max-iter must be at least 1, got {max_iter}")

@@ -15,14 +15,14 @@ DEMO = ROOT / "recordings" / "demo.mcap"
 
 
 @pytest.mark.parametrize("argv, words", [
-    (["run", str(DEMO), "--particles", "1000000000"], "--particles must be 1 to 100,000"),
-    (["run", str(DEMO), "--particles", "20000000"], "--particles must be 1 to 100,000"),
+    (["run", str(DEMO), "--particles", "1000000000"], "--particles must be at most 100,000"),
+    (["run", str(DEMO), "--particles", "20000000"], "--particles must be at most 100,000"),
     (["run", str(DEMO), "--seed", str(2**70)], "unsigned 32-bit"),
     (["run", str(DEMO), "--seed", str(MAX_SEED + 1)], "unsigned 32-bit"),
     (["run", str(DEMO), "--occlude", "drop=0.4,drop=0.5"], "'drop' is given twice"),
     (["run", str(DEMO), "--occlude", "fingers=0.1:5,drop=0.2,fingers=0.3:5"], "'fingers' is given twice"),
     (["sweep", str(DEMO), "--out", "{tmp}/s", "--seeds", f"0,{2**70}"], "unsigned 32-bit"),
-    (["sweep", str(DEMO), "--out", "{tmp}/s", "--particles", "20000000"], "--particles must be 1 to 100,000"),
+    (["sweep", str(DEMO), "--out", "{tmp}/s", "--particles", "20000000"], "--particles must be at most 100,000"),
     (["sweep", str(DEMO), "--out", "{tmp}/s", "--occlude", "drop=0.4,drop=0.5"], "'drop' is given twice"),
     (["train", str(DEMO), "--out", "{tmp}/p.npz", "--seed", str(2**70)], "unsigned 32-bit"),
 ])
