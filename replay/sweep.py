@@ -14,9 +14,13 @@ worker needs).
 
 from __future__ import annotations
 
+import asyncio
 import ctypes
 import multiprocessing
+import re
+import socket
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -30,10 +34,10 @@ from handreplay.common.atomic import make_folder
 from handreplay.common.errors import InputError
 from handreplay.common.hashing import sha256_file
 from handreplay.common.progress import progress
-from handreplay.common.signals import exit_hard_after_main
+from handreplay.common.signals import exit_hard_after_main, in_worker, stop_workers, worker_signals
 from handreplay.formats.run_file import read_lineage
 from handreplay.replay.evaluate import RecordingCache, RunMetrics, evaluate_file_all
-from handreplay.replay.pipeline import RunSpec, execute, prepare
+from handreplay.replay.pipeline import RunSpec, check_spec, execute, prepare
 from handreplay.tracking.corruption import parse_corruption
 from handreplay.tracking.occlusion import parse_occlusion
 from handreplay.tracking.registry import describe, uses_priors
@@ -42,6 +46,81 @@ COST = {"lm": 6.0, "pf": 1.5, "pf-free": 1.2, "lm-free": 1.0}
 """Rough relative cost of a frame per tracker: the slowest jobs are handed out first."""
 SCHEDULER_TIMEOUT_S = 10
 """How long to wait for a Dask scheduler before giving up with one line."""
+_SCHEDULER_ADDRESS = re.compile(r"^tcp://(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9](?:[A-Za-z0-9.-]{0,252}))"
+                                r":(?P<port>[0-9]{1,5})$")
+
+
+def check_scheduler(address: str, *, in_process: bool = False) -> tuple[str, int] | None:
+    """(host, port) of a ``--scheduler`` address of the form ``tcp://HOST:PORT``, else ``InputError`` at once.
+
+    ``in_process``: also take an ``inproc://`` address (a ``LocalCluster(processes=False)`` of
+    this process, given through the Python API), for which there is nothing to return."""
+    if in_process and address.startswith("inproc://"):
+        return None
+    match = _SCHEDULER_ADDRESS.match(address)
+    if match is None or not 1 <= int(match.group("port")) <= 65535:
+        raise InputError(f"--scheduler {address!r}: expected a Dask scheduler address tcp://HOST:PORT "
+                         "(e.g. tcp://10.0.0.5:8786), PORT 1 to 65535")
+    return match.group("host").strip("[]"), int(match.group("port"))
+
+
+def probe_scheduler(address: str, timeout: float = SCHEDULER_TIMEOUT_S) -> None:
+    """``InputError`` (one line, within about ``timeout`` seconds) unless a Dask scheduler answers at ``address``.
+
+    Three steps, each bounded: the address's form (``check_scheduler``); a TCP connection (an
+    unknown host, a refused port, no answer); then Dask's handshake and an ``identity`` request,
+    answered by a scheduler only: a silent listener, an HTTP server or a Dask worker on the port is
+    refused, where ``distributed.Client`` retried or waited for ever."""
+    checked = check_scheduler(address, in_process=True)
+    if checked is None:
+        return  # in this process: nothing on the network to probe
+    host, port = checked
+    where = f"--scheduler {address}: cannot reach the Dask scheduler"
+    start = time.monotonic()
+    try:
+        socket.create_connection((host, port), timeout=timeout).close()
+    except socket.gaierror:
+        raise InputError(f"{where}: cannot resolve the host {host!r}") from None
+    except ConnectionRefusedError:
+        raise InputError(f"{where}: nothing listens there (connection refused)") from None
+    except TimeoutError:
+        raise InputError(f"{where}: no answer within {timeout:g} s (host down or port filtered?)") from None
+    except OSError as error:
+        raise InputError(f"{where}: cannot connect ({error.strerror or error})") from None
+    left = max(1.0, timeout - (time.monotonic() - start))
+    outcome: list[str | None] = []
+
+    async def identify() -> str | None:
+        from distributed.comm import connect
+
+        comm = await connect(address, timeout=left)
+        try:
+            await comm.write({"op": "identity", "reply": True})
+            reply = await comm.read()
+        finally:
+            comm.abort()
+        kind = reply.get("type") if isinstance(reply, dict) else None
+        return None if kind == "Scheduler" else f"answers, but as {kind or 'something else'}, not a Dask scheduler"
+
+    def attempt() -> None:
+        try:
+            outcome.append(asyncio.run(asyncio.wait_for(identify(), left)))
+        except TimeoutError:
+            outcome.append(f"something listens there but no Dask scheduler answered within {timeout:g} s "
+                           "(not a Dask scheduler?)")
+        except Exception as error:  # noqa: BLE001 - any failure of the handshake is the same answer to the user
+            first = str(error).splitlines()[0] if str(error) else type(error).__name__
+            outcome.append(f"no Dask scheduler answered ({first})")
+
+    thread = threading.Thread(target=attempt, name="scheduler-probe", daemon=True)
+    thread.start()
+    thread.join(left + 3.0)
+    if not outcome:
+        exit_hard_after_main("a Dask handshake that never ended")
+        raise InputError(f"{where}: something listens there but no Dask scheduler answered within {timeout:g} s "
+                         "(not a Dask scheduler?)")
+    if outcome[0] is not None:
+        raise InputError(f"{where}: {outcome[0]}")
 
 
 @dataclass(frozen=True)
@@ -122,6 +201,7 @@ def grid(recordings: Sequence[Path], trackers: Sequence[str], occlusions: Sequen
                     for t in trackers:
                         run = RunSpec(Path(r), t, priors=priors if uses_priors(t) else None, seed=int(s),
                                       occlusion=o, corruption=c, **options)
+                        check_spec(run)  # a bad --seeds or --particles is one line before any run starts
                         jobs.append(Job(run, group, digest if uses_priors(t) else None))
     return jobs
 
@@ -245,6 +325,8 @@ def sweep(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, scheduler: s
         One per job, in the order of ``jobs``: its run file, whether it ran now or was reused,
         and its metrics (None with ``error`` when the run failed).
     """
+    if scheduler is not None:
+        check_scheduler(scheduler, in_process=True)
     make_folder(runs_dir, "runs folder")
     single_threaded_blas()
     results: list[JobResult | None] = [None] * len(jobs)
@@ -262,9 +344,9 @@ def sweep(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, scheduler: s
             done(i, run_job(jobs[i], runs_dir, timings=timings, force=force, rrd=rrd))
     else:
         context = multiprocessing.get_context("fork")
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=single_threaded_blas)
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_worker_init)
         try:
-            futures = {pool.submit(run_job, jobs[i], runs_dir, timings=timings, force=force, rrd=rrd): i for i in order}
+            futures = {pool.submit(_run_in_worker, jobs[i], runs_dir, timings=timings, force=force, rrd=rrd): i for i in order}
             for future in as_completed(futures):
                 done(futures[future], future.result())
         except BaseException:
@@ -274,28 +356,21 @@ def sweep(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, scheduler: s
     return [r for r in results if r is not None]
 
 
-WORKER_GRACE_S = 10.0
-"""Seconds a local worker has to unwind after SIGTERM (removing its temporary files) before it is killed."""
-
-
 def _stop(pool: ProcessPoolExecutor) -> None:
-    """Ctrl-C or SIGTERM (``common.signals``): no queued run may start and the runs in flight stop now.
-
-    SIGTERM makes a worker unwind as the parent does, so its temporary files go too; one that has
-    not ended after ``WORKER_GRACE_S`` is killed. The executor is not waited for (a worker stopped
-    mid-queue-operation can leave its locks held for ever), and the console script exits without
-    joining its threads."""
+    """Ctrl-C or SIGTERM (``common.signals``): no queued run may start and the runs in flight stop now;
+    the parent waits for its workers to remove their temporary files (``stop_workers``)."""
     processes = list(getattr(pool, "_processes", {}).values())
-    for process in processes:
-        process.terminate()
     pool.shutdown(wait=False, cancel_futures=True)
-    deadline = time.monotonic() + WORKER_GRACE_S
-    for process in processes:
-        process.join(max(0.0, deadline - time.monotonic()))
-        if process.is_alive():
-            process.kill()
-            process.join(1.0)
-    exit_hard_after_main("a process pool stopped mid-run")
+    stop_workers(processes, "a process pool stopped mid-run")
+
+
+def _worker_init() -> None:
+    worker_signals()
+    single_threaded_blas()
+
+
+def _run_in_worker(job: Job, runs_dir: Path, **options: Any) -> JobResult:
+    return in_worker(run_job, job, runs_dir, **options)
 
 
 def _on_dask(address: str, jobs: Sequence[Job], order: Sequence[int], runs_dir: Path, timings: bool, force: bool,
@@ -306,6 +381,7 @@ def _on_dask(address: str, jobs: Sequence[Job], order: Sequence[int], runs_dir: 
         from distributed import as_completed as dask_completed
     except ImportError:
         raise InputError("--scheduler needs Dask distributed: pip install 'handreplay[cluster]'") from None
+    probe_scheduler(address)
     try:
         client = Client(address, timeout=SCHEDULER_TIMEOUT_S, set_as_default=False)
     except (OSError, TimeoutError, ValueError) as error:
