@@ -233,7 +233,7 @@ class LMTracker(SettingsAttributes):
         """Initialise from the first frame (``keypoint_fit.initial_pose``), then track it."""
         pose, _ = initial_pose(observation, self.camera, self.shape)
         self._pose = pose
-        self._unobserved = None
+        self._unobserved: tuple[np.ndarray, HandShape, Estimate, dict[str, Any]] | None = None
         self._criterion = SwitchingCriterion(self.model_names, self.switching)
         self._states = {k: _ActionState.fresh(m.n_components) for k, m in self.models.items()}
         self._motion_tables = MotionTables(list(self.models.values()))
@@ -282,7 +282,7 @@ class LMTracker(SettingsAttributes):
         optimum is the previous pose, so the estimate is the prediction. The first such frame is
         solved as any other; while the pose and shape stay as it left them the next ones cost a
         decision update and copies (a recording of 10^5 mostly empty frames took minutes)."""
-        kept = getattr(self, "_unobserved", None)
+        kept = self._unobserved
         if kept is None or kept[1] is not self.shape or not np.array_equal(kept[0], self._pose):
             anchor = self._pose.copy()
             estimate = self._track_observed(obs)
