@@ -52,7 +52,7 @@ def bench(folder: Path, jobs: int, repeat: int) -> None:
         for p in files:
             sha256_file(p)
         runs.append(time.perf_counter() - start)
-    timings["recorder.dataset.sha256_file (1 thread)"] = _best(runs)
+    timings["common.hashing.sha256_file (1 thread)"] = _best(runs)
     runs = []
     for _ in range(repeat):
         start = time.perf_counter()

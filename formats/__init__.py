@@ -4,7 +4,8 @@
   ``recording_writer``, ``recording_reader``, ``recording_io`` (the three together), ``salvage``
   (what a damaged file still holds), ``schema_check`` (embedded schemas against ours);
 - runs (MCAP, schemas/RUNS.md): ``run_file``;
-- action priors (.npz): ``priors_file``; shape models (.npz): ``shape_file``;
+- action priors (.npz): ``priors_file``; shape models (.npz): ``shape_file``; the checks both model
+  files share (finite, bounded, typed metadata): ``model_check``;
 - the files the package ships for its defaults: ``bundled``.
 
 Every reader of a format goes through its module, so no reader knows a format on its own.

@@ -17,8 +17,9 @@ Trackers: ``make_tracker``, ``TRACKERS``, ``Observation``. Priors: ``load_priors
 ``evaluate_file``, ``aggregate``. Sweeps: ``grid``, ``sweep``. Errors: ``InputError``.
 
 The distribution installs one import name. Its subpackages live in the repository's top-level
-folders (``schemas/``, ``tracking/``, ``recorder/``, ``replay/``) and are installed as
-``handreplay.schemas``, ``handreplay.tracking``, ``handreplay.recorder`` and ``handreplay.replay``.
+folders (``schemas/``, ``tracking/``, ``common/``, ``formats/``, ``recorder/``, ``replay/``), linked
+from ``handreplay/`` in a checkout, and are installed as ``handreplay.schemas``, ``handreplay.tracking``,
+``handreplay.common``, ``handreplay.formats``, ``handreplay.recorder`` and ``handreplay.replay``.
 Names load on first use, so ``import handreplay`` (and the CLIs' ``--help``) stays fast.
 """
 

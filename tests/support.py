@@ -6,6 +6,7 @@ module imports another (tests/test_architecture.py holds it), so each one runs, 
 
 from __future__ import annotations
 
+import csv
 import importlib.util
 import shutil
 import subprocess
@@ -252,3 +253,82 @@ def load_fuzz() -> ModuleType:
     sys.modules[name] = module  # its dataclasses look their module up there
     spec.loader.exec_module(module)
     return module
+
+
+# --- processes and temporary files (signal tests) ---------------------------------------------
+
+
+def temp_files(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.rglob(".*.tmp"))
+
+
+def wait_for(condition: object, seconds: float = 60) -> None:
+    import time
+
+    end = time.monotonic() + seconds
+    while not condition():  # type: ignore[operator]
+        assert time.monotonic() < end, "timed out"
+        time.sleep(0.05)
+
+
+def processes_naming(path: Path) -> list[int]:
+    """Processes whose command line names ``path`` (Linux /proc)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if str(path).encode() in (entry / "cmdline").read_bytes():
+                    found.append(int(entry.name))
+            except OSError:
+                continue
+    return found
+
+
+# --- archives in the DexYCB-grasps layout (importer tests) -------------------------------------
+
+
+def _smoothstep(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3 - 2 * x)
+
+
+def grasp_poses(T: int = 30, stop: int = 15, hold: int = 3, widest: int = 8) -> np.ndarray:
+    """A right-hand grasp: approach that stops at ``stop``, still for ``hold`` frames, then a lift;
+    the fingers open until ``widest`` and close until the stop."""
+    t = np.arange(T, dtype=float)
+    poses = np.tile(neutral_pose((0.0, 0.0, 0.6)), (T, 1))
+    poses[:, 0] = -0.15 + 0.15 * _smoothstep(t / stop)
+    poses[:, 2] = 0.75 - 0.15 * _smoothstep(t / stop)
+    poses[:, 1] = -0.12 * _smoothstep((t - stop - hold) / (T - 1 - stop - hold))
+    flex = np.where(t <= widest, 0.3 * (1 - t / widest), 0.9 * _smoothstep((t - widest) / (stop - widest)))
+    for f in range(5):
+        poses[:, 7 + 4 * f + 1 : 7 + 4 * f + 4] = flex[:, None] * (0.5 if f == 0 else 1.0)
+    return poses
+
+
+def make_archive(folder: Path, sequences: list[dict], *, drop_columns: tuple[str, ...] = ()) -> Path:
+    """Write an archive in the DexYCB-grasps layout: sequences have joints, valid, subject, side, object."""
+    folder.mkdir(parents=True, exist_ok=True)
+    joints = np.concatenate([s["joints"] for s in sequences]).astype(np.float32)
+    valid = np.concatenate([s.get("valid", np.ones(len(s["joints"]), bool)) for s in sequences])
+    frames = np.array([len(s["joints"]) for s in sequences])
+    first = np.concatenate([[0], np.cumsum(frames)[:-1]])
+    np.savez_compressed(folder / "grasps.npz", joints=joints, valid=valid, seq_first_frame=first, seq_frames=frames)
+    columns = [c for c in ("seq", "subject", "side", "object", "source_id", "first_frame", "frames", "valid_frames")
+               if c not in drop_columns]
+    with open(folder / "index.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(columns)
+        for i, s in enumerate(sequences):
+            values = {"seq": i, "subject": s["subject"], "side": s["side"], "object": s["object"],
+                      "source_id": f"take_{i}", "first_frame": first[i], "frames": frames[i],
+                      "valid_frames": int(valid[first[i] : first[i] + frames[i]].sum())}
+            writer.writerow([values[c] for c in columns])
+    return folder
+
+
+def right_and_left(T: int = 24) -> tuple[np.ndarray, np.ndarray]:
+    right = forward_kinematics(grasp_poses(T, stop=T // 2, hold=2, widest=T // 4), default_shape())
+    from handreplay.recorder.importers import common
+
+    return right, common.mirror_x(right)

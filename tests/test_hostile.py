@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from support import one_line_error
+from support import one_line_error, processes_naming, temp_files, wait_for
 
 import handreplay.schemas as S
 from handreplay.formats.recording_io import read_recording, write_recording
@@ -407,19 +407,6 @@ def _cli(*argv: str, cwd: Path | None = None) -> subprocess.Popen[str]:
                             text=True, cwd=cwd)
 
 
-def _temps(folder: Path) -> list[str]:
-    return sorted(p.name for p in folder.rglob(".*.tmp"))
-
-
-def _wait_for(condition: object, seconds: float = 60) -> None:
-    import time
-
-    end = time.monotonic() + seconds
-    while not condition():  # type: ignore[operator]
-        assert time.monotonic() < end, "timed out"
-        time.sleep(0.05)
-
-
 @pytest.mark.parametrize("signum, code", [(2, 130), (15, 143)])
 def test_sigint_and_sigterm_during_the_imports_are_one_line(tmp_path: Path, sample: Path, signum: int,
                                                             code: int) -> None:
@@ -439,7 +426,7 @@ def test_sigint_and_sigterm_during_the_imports_are_one_line(tmp_path: Path, samp
 @pytest.mark.parametrize("signum, code", [(15, 143), (2, 130)])
 def test_a_signal_mid_run_removes_every_temporary_file(tmp_path: Path, sample: Path, signum: int, code: int) -> None:
     proc = _cli("run", str(sample), "--particles", "100", "--out", str(tmp_path / "r.mcap"))
-    _wait_for(lambda: len(_temps(tmp_path)) == 2)  # the run file's and the .rrd's, being written
+    wait_for(lambda: len(temp_files(tmp_path)) == 2)  # the run file's and the .rrd's, being written
     proc.send_signal(signum)
     rc = proc.wait(timeout=60)
     err = proc.stderr.read()  # type: ignore[union-attr]
@@ -451,22 +438,22 @@ def test_a_signal_mid_run_removes_every_temporary_file(tmp_path: Path, sample: P
 def test_recorder_synth_interrupted_says_so(tmp_path: Path) -> None:
     out = tmp_path / "synth"
     proc = _cli("recorder", "synth", "--out", str(out), "--subjects", "8", "--executions-per-action", "3")
-    _wait_for(lambda: out.is_dir() and any(out.iterdir()))  # the first of eight files is being written
+    wait_for(lambda: out.is_dir() and any(out.iterdir()))  # the first of eight files is being written
     proc.send_signal(2)
     rc = proc.wait(timeout=60)
     err = proc.stderr.read()  # type: ignore[union-attr]
     assert rc == 130 and "interrupted (SIGINT)" in err and "Traceback" not in err, err
-    assert _temps(tmp_path) == []
+    assert temp_files(tmp_path) == []
     assert len(list(out.iterdir())) < 8
 
 
 def test_temporary_files_of_killed_commands_are_named_and_cleaned(tmp_path: Path, dataset_root: Path,
                                                                  capsys: pytest.CaptureFixture[str]) -> None:
     proc = _cli("run", str(dataset_root / "a.mcap"), "--particles", "100", "--out", str(dataset_root / "r.mcap"))
-    _wait_for(lambda: len(_temps(dataset_root)) == 2)
+    wait_for(lambda: len(temp_files(dataset_root)) == 2)
     proc.kill()  # SIGKILL: no cleanup is possible
     proc.wait(timeout=30)
-    left = _temps(dataset_root)
+    left = temp_files(dataset_root)
     assert len(left) == 2
     assert recorder_main(["dataset", "status", "--root", str(dataset_root)]) == 0
     out = capsys.readouterr().out
@@ -474,9 +461,9 @@ def test_temporary_files_of_killed_commands_are_named_and_cleaned(tmp_path: Path
         assert f"temporary file of an interrupted command (pid {proc.pid}, no longer running): {name}" in out
     assert "`recorder dataset clean`" in out
     assert recorder_main(["dataset", "clean", "--root", str(dataset_root), "--dry-run"]) == 0
-    assert _temps(dataset_root) == left
+    assert temp_files(dataset_root) == left
     assert recorder_main(["dataset", "clean", "--root", str(dataset_root)]) == 0
-    assert _temps(dataset_root) == [] and "removed: .r.mcap" in capsys.readouterr().out
+    assert temp_files(dataset_root) == [] and "removed: .r.mcap" in capsys.readouterr().out
 
 
 def test_a_commit_killed_before_head_moved_is_reported_and_restored(dataset_root: Path,
@@ -577,7 +564,7 @@ def test_a_real_viewer_server_receives_the_run(tmp_path: Path, sample: Path) -> 
     try:
         from handreplay.replay.rerun_recording import viewer_problem
 
-        _wait_for(lambda: viewer_problem(f"rerun+http://127.0.0.1:{port}/proxy", 1.0) is None, 30)
+        wait_for(lambda: viewer_problem(f"rerun+http://127.0.0.1:{port}/proxy", 1.0) is None, 30)
         result = subprocess.run([sys.executable, "-m", "handreplay.replay.cli", "run", str(sample), "--tracker",
                                  "lm-free", "--frames", "0:30", "--out", str(tmp_path / "r.mcap"), "--connect",
                                  f"rerun+http://127.0.0.1:{port}/proxy"], capture_output=True, text=True, timeout=600)
@@ -615,7 +602,7 @@ def test_recover_of_a_file_cut_before_its_first_chunk_ends_salvages_nothing(tmp_
     path.write_bytes(sample.read_bytes()[: first.chunk_start_offset + first.chunk_length - 1])
     assert replay_main(["recover", str(path), str(tmp_path / "out.mcap")]) == 1
     assert "nothing salvageable" in one_line_error(capsys)
-    assert not (tmp_path / "out.mcap").exists() and _temps(tmp_path) == []
+    assert not (tmp_path / "out.mcap").exists() and temp_files(tmp_path) == []
 
 
 def test_an_error_about_a_huge_value_is_still_one_short_line(tmp_path: Path, sample: Path,
@@ -647,25 +634,14 @@ def test_sigterm_to_a_sweep_stops_its_workers_and_their_temporary_files(tmp_path
     proc = _cli("sweep", str(sample), "--out", str(out), "--trackers", "pf-free", "--seeds", "0,1,2,3,4,5",
                 "--particles", "300", "--jobs", "2")
     # Generous: on a loaded machine the workers' start (imports, a cold kernel cache) takes minutes.
-    _wait_for(lambda: (out / "runs").is_dir() and len(_temps(out)) >= 1, 600)  # runs in flight in the workers
+    wait_for(lambda: (out / "runs").is_dir() and len(temp_files(out)) >= 1, 600)  # runs in flight in the workers
     proc.send_signal(15)  # the parent only, as `kill PID` does (Ctrl-C would reach the whole group)
     rc = proc.wait(timeout=600)
     err = proc.stderr.read()  # type: ignore[union-attr]
     assert rc == 143 and "interrupted (SIGTERM)" in err and "Traceback" not in err, err
     # It stopped instead of working through the queue (six runs, two at a time): a count, not a clock.
     assert len(list((out / "runs").glob("*.mcap"))) < 6
-    _wait_for(lambda: _temps(out) == [], 60)  # the workers unwound too
-    _wait_for(lambda: not _processes_naming(out), 60)  # and are gone: none is left waiting on a lock
+    wait_for(lambda: temp_files(out) == [], 60)  # the workers unwound too
+    wait_for(lambda: not processes_naming(out), 60)  # and are gone: none is left waiting on a lock
 
 
-def _processes_naming(path: Path) -> list[int]:
-    """Processes whose command line names ``path`` (Linux /proc)."""
-    found = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                if str(path).encode() in (entry / "cmdline").read_bytes():
-                    found.append(int(entry.name))
-            except OSError:
-                continue
-    return found

@@ -7,7 +7,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-from support import one_line_error
+from support import load_fuzz, one_line_error
 
 from handreplay.formats.recording_io import write_recording
 from handreplay.recorder.cli import main as recorder_main
@@ -17,7 +17,7 @@ COMMANDS = [["status"], ["commit", "-m", "two"], ["verify"], ["log"], ["clean", 
 
 @pytest.fixture
 def root(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Path:
-    from test_hostile import fuzz
+    fuzz = load_fuzz()
 
     root = tmp_path / "data"
     root.mkdir()

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from support import one_line_error
+from support import load_fuzz, one_line_error
 
 from handreplay.replay.cli import main as replay_main
 from handreplay.replay.runner import MAX_SEED
@@ -78,7 +78,7 @@ def test_recover_names_the_input_when_no_frame_is_complete(tmp_path: Path,
                                                            capsys: pytest.CaptureFixture[str]) -> None:
     import dataclasses
 
-    from test_hostile import fuzz
+    fuzz = load_fuzz()
 
     rec = fuzz.small_recording()
     keypoints = rec.keypoints.copy()

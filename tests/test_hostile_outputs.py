@@ -12,7 +12,7 @@ import stat
 from pathlib import Path
 
 import pytest
-from support import one_line_error
+from support import load_fuzz, one_line_error
 
 from handreplay.formats.recording_io import write_recording
 from handreplay.recorder.cli import main as recorder_main
@@ -24,7 +24,7 @@ PRIORS = ROOT / "recordings" / "priors.npz"
 
 @pytest.fixture(scope="module")
 def sample(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from test_hostile import fuzz
+    fuzz = load_fuzz()
 
     path = tmp_path_factory.mktemp("outputs") / "sample.mcap"
     write_recording(path, fuzz.small_recording(), chunk_size=8192)

@@ -15,15 +15,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_hostile import _processes_naming, _temps, _wait_for
-from test_import_joints import _right_and_left, make_archive
+from support import load_fuzz, make_archive, processes_naming, right_and_left, temp_files, wait_for
 
 from handreplay.formats.recording_io import write_recording
 
 
 @pytest.fixture(scope="module")
 def sample(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from test_hostile import fuzz
+    fuzz = load_fuzz()
 
     path = tmp_path_factory.mktemp("pools") / "sample.mcap"
     write_recording(path, fuzz.small_recording(), chunk_size=8192)
@@ -56,17 +55,17 @@ def test_a_signal_to_a_sweep_with_workers_leaves_no_temporary_file(tmp_path: Pat
     out = tmp_path / "sweep"
     proc = _start("handreplay.replay.cli", "sweep", str(sample), "--out", str(out), "--trackers", "pf-free",
                   "--seeds", "0,1,2,3,4,5,6,7", "--particles", "300", "--jobs", "2")
-    _wait_for(lambda: (out / "runs").is_dir() and len(_temps(out)) >= 1, 300)  # runs in flight in the workers
+    wait_for(lambda: (out / "runs").is_dir() and len(temp_files(out)) >= 1, 300)  # runs in flight in the workers
     _signal(proc, signum, group)
     err = _finish(proc, 128 + signum)
     assert f"interrupted ({signal.Signals(signum).name})" in err, err
-    assert _temps(out) == []  # at once: the parent waited for its workers
-    _wait_for(lambda: not _processes_naming(out), 60)
+    assert temp_files(out) == []  # at once: the parent waited for its workers
+    wait_for(lambda: not processes_naming(out), 60)
 
 
 @pytest.fixture(scope="module")
 def archive(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    right, left = _right_and_left(400)
+    right, left = right_and_left(400)
     hands = [(right, "right"), (left, "left")] * 6
     return make_archive(tmp_path_factory.mktemp("archive"), [
         {"joints": hand + 0.001 * np.random.default_rng(i).standard_normal(hand.shape), "subject": f"s{i}",
@@ -78,9 +77,9 @@ def test_a_signal_to_a_parallel_import_leaves_no_temporary_file(tmp_path: Path, 
                                                                 group: bool) -> None:
     out = tmp_path / "out"
     proc = _start("handreplay.recorder.cli", "import", "joints", str(archive), "--out", str(out), "--jobs", "2")
-    _wait_for(lambda: out.is_dir() and len(_temps(out)) >= 1, 300)  # a worker is writing its file
+    wait_for(lambda: out.is_dir() and len(temp_files(out)) >= 1, 300)  # a worker is writing its file
     _signal(proc, signum, group)
     err = _finish(proc, 128 + signum)
     assert f"interrupted ({signal.Signals(signum).name})" in err, err
-    assert _temps(out) == []
-    _wait_for(lambda: not _processes_naming(archive), 60)
+    assert temp_files(out) == []
+    wait_for(lambda: not processes_naming(archive), 60)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 import subprocess
@@ -11,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support import one_line_error
+from support import grasp_poses, make_archive, one_line_error, right_and_left
 
 from handreplay.common.errors import InputError
 from handreplay.formats.recording_io import read_recording
@@ -25,51 +24,6 @@ from handreplay.tracking.hand_model import default_shape, forward_kinematics, ne
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("HANDREPLAY_DATA", ROOT.parent / "shared" / "data"))
 DEXYCB = DATA / "dexycb-grasps"
-
-
-def _smoothstep(x: np.ndarray) -> np.ndarray:
-    x = np.clip(x, 0.0, 1.0)
-    return x * x * (3 - 2 * x)
-
-
-def grasp_poses(T: int = 30, stop: int = 15, hold: int = 3, widest: int = 8) -> np.ndarray:
-    """A right-hand grasp: approach that stops at ``stop``, still for ``hold`` frames, then a lift;
-    the fingers open until ``widest`` and close until the stop."""
-    t = np.arange(T, dtype=float)
-    poses = np.tile(neutral_pose((0.0, 0.0, 0.6)), (T, 1))
-    poses[:, 0] = -0.15 + 0.15 * _smoothstep(t / stop)
-    poses[:, 2] = 0.75 - 0.15 * _smoothstep(t / stop)
-    poses[:, 1] = -0.12 * _smoothstep((t - stop - hold) / (T - 1 - stop - hold))
-    flex = np.where(t <= widest, 0.3 * (1 - t / widest), 0.9 * _smoothstep((t - widest) / (stop - widest)))
-    for f in range(5):
-        poses[:, 7 + 4 * f + 1 : 7 + 4 * f + 4] = flex[:, None] * (0.5 if f == 0 else 1.0)
-    return poses
-
-
-def make_archive(folder: Path, sequences: list[dict], *, drop_columns: tuple[str, ...] = ()) -> Path:
-    """Write an archive in the DexYCB-grasps layout: sequences have joints, valid, subject, side, object."""
-    folder.mkdir(parents=True, exist_ok=True)
-    joints = np.concatenate([s["joints"] for s in sequences]).astype(np.float32)
-    valid = np.concatenate([s.get("valid", np.ones(len(s["joints"]), bool)) for s in sequences])
-    frames = np.array([len(s["joints"]) for s in sequences])
-    first = np.concatenate([[0], np.cumsum(frames)[:-1]])
-    np.savez_compressed(folder / "grasps.npz", joints=joints, valid=valid, seq_first_frame=first, seq_frames=frames)
-    columns = [c for c in ("seq", "subject", "side", "object", "source_id", "first_frame", "frames", "valid_frames")
-               if c not in drop_columns]
-    with open(folder / "index.csv", "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(columns)
-        for i, s in enumerate(sequences):
-            values = {"seq": i, "subject": s["subject"], "side": s["side"], "object": s["object"],
-                      "source_id": f"take_{i}", "first_frame": first[i], "frames": frames[i],
-                      "valid_frames": int(valid[first[i] : first[i] + frames[i]].sum())}
-            writer.writerow([values[c] for c in columns])
-    return folder
-
-
-def _right_and_left(T: int = 24) -> tuple[np.ndarray, np.ndarray]:
-    right = forward_kinematics(grasp_poses(T, stop=T // 2, hold=2, widest=T // 4), default_shape())
-    return right, common.mirror_x(right)
 
 
 def _run(*argv: object) -> int:
@@ -148,7 +102,7 @@ def test_simulated_keypoints_noise_confidence_and_image_bounds() -> None:
 
 
 def test_handedness_tells_mirrored_hands_apart() -> None:
-    right, left = _right_and_left()
+    right, left = right_and_left()
     assert np.all(common.handedness(right[4:]) == 1) and np.all(common.handedness(left[4:]) == -1)
 
 
@@ -156,7 +110,7 @@ def test_handedness_tells_mirrored_hands_apart() -> None:
 
 
 def test_import_fits_mirrors_drops_and_labels(tmp_path: Path, capsys) -> None:
-    right, left = _right_and_left(24)
+    right, left = right_and_left(24)
     valid = np.ones(24, bool)
     valid[[0, 1, 10]] = False
     left_bad = left.copy()
@@ -193,7 +147,7 @@ def test_import_fits_mirrors_drops_and_labels(tmp_path: Path, capsys) -> None:
 
 
 def test_output_is_deterministic_for_any_jobs(tmp_path: Path) -> None:
-    right, left = _right_and_left(16)
+    right, left = right_and_left(16)
     archive = make_archive(tmp_path / "a", [
         {"joints": right, "subject": "s1", "side": "right", "object": "o1"},
         {"joints": left, "subject": "s2", "side": "left", "object": "o2"},
@@ -217,7 +171,7 @@ def test_parallel_import_ends_quietly(tmp_path: Path) -> None:
     and each idle one then printed a SIGTERM traceback (``common.signals`` is inherited through fork)
     in about half the runs: two runs make a miss unlikely. As the console script, because a forked
     worker's stderr escapes pytest's capture. Off a terminal the import prints progress lines."""
-    right, left = _right_and_left(16)
+    right, left = right_and_left(16)
     archive = make_archive(tmp_path / "a", [
         {"joints": hand, "subject": f"s{i}", "side": side, "object": f"o{i}"}
         for i, (hand, side) in enumerate([(right, "right"), (left, "left"), (right, "right"), (left, "left")])
@@ -233,7 +187,7 @@ def test_parallel_import_ends_quietly(tmp_path: Path) -> None:
 
 
 def test_filters_and_label_column(tmp_path: Path) -> None:
-    right, left = _right_and_left(8)
+    right, left = right_and_left(8)
     archive = make_archive(tmp_path / "a", [
         {"joints": right, "subject": "subject-01", "side": "right", "object": "002_can"},
         {"joints": left, "subject": "subject-03", "side": "left", "object": "025_mug"},
@@ -262,7 +216,7 @@ def test_filters_and_label_column(tmp_path: Path) -> None:
     ],
 )
 def test_malformed_npz_exits_2(tmp_path: Path, capsys, change, message: str) -> None:
-    right, _ = _right_and_left(8)
+    right, _ = right_and_left(8)
     archive = make_archive(tmp_path / "a", [{"joints": right, "subject": "s", "side": "right", "object": "o"}])
     with np.load(archive / "grasps.npz") as data:
         arrays = {k: data[k] for k in data.files}
@@ -275,7 +229,7 @@ def test_malformed_npz_exits_2(tmp_path: Path, capsys, change, message: str) -> 
 
 
 def test_bad_content_exits_2_before_writing(tmp_path: Path, capsys) -> None:
-    right, _ = _right_and_left(8)
+    right, _ = right_and_left(8)
     nan = right.copy()
     nan[3, 5, 1] = np.nan
     valid = np.zeros(8, bool)
@@ -306,7 +260,7 @@ def test_bad_content_exits_2_before_writing(tmp_path: Path, capsys) -> None:
 
 @pytest.mark.parametrize("drop, message", [(("side",), "lacks column(s) side"), (("seq",), "lacks column(s) seq")])
 def test_missing_index_columns_exit_2(tmp_path: Path, capsys, drop: tuple[str, ...], message: str) -> None:
-    right, _ = _right_and_left(8)
+    right, _ = right_and_left(8)
     archive = make_archive(tmp_path / "a", [{"joints": right, "subject": "s", "side": "right", "object": "o"}],
                            drop_columns=drop)
     assert _run("import", "joints", archive, "--out", tmp_path / "out") == 2
@@ -315,7 +269,7 @@ def test_missing_index_columns_exit_2(tmp_path: Path, capsys, drop: tuple[str, .
 
 
 def test_existing_outputs_are_refused_then_forced(tmp_path: Path, capsys) -> None:
-    right, _ = _right_and_left(8)
+    right, _ = right_and_left(8)
     archive = make_archive(tmp_path / "a", [{"joints": right, "subject": "s", "side": "right", "object": "o"}])
     out = tmp_path / "out"
     (out).mkdir()
@@ -351,7 +305,7 @@ def test_real_dexycb_sequences_import(tmp_path: Path) -> None:
 
 
 def _one_sequence(tmp_path: Path, T: int = 8, **extra: object) -> Path:
-    right, _ = _right_and_left(T)
+    right, _ = right_and_left(T)
     return make_archive(tmp_path / "a", [{"joints": right, "subject": "s", "side": "right", "object": "o", **extra}])
 
 
@@ -388,7 +342,7 @@ def test_frame_timestamps_validate_fps_and_keep_gaps() -> None:
 
 
 def test_all_zero_valid_frame_is_refused_naming_the_sequence(tmp_path: Path, capsys) -> None:
-    right, _ = _right_and_left(8)
+    right, _ = right_and_left(8)
     zeroed = right.copy()
     zeroed[4] = 0.0
     archive = make_archive(tmp_path / "a", [
@@ -410,7 +364,7 @@ def test_all_zero_valid_frame_is_refused_naming_the_sequence(tmp_path: Path, cap
 
 
 def test_sequences_with_fewer_than_three_valid_frames_fail_or_are_skipped(tmp_path: Path, capsys) -> None:
-    right, _ = _right_and_left(8)
+    right, _ = right_and_left(8)
     two = np.zeros(8, bool)
     two[[3, 5]] = True
     archive = make_archive(tmp_path / "a", [
@@ -457,7 +411,7 @@ def test_summary_json_path_is_checked_before_importing(tmp_path: Path, capsys) -
 
 
 def test_sequence_whose_key_postures_span_one_frame_fails_or_is_skipped(tmp_path: Path, capsys) -> None:
-    right, _ = _right_and_left(24)
+    right, _ = right_and_left(24)
     short = np.zeros(24, bool)
     short[:4] = True  # the approach only: the fallback rule puts the closure on the first frame
     archive = make_archive(tmp_path / "a", [

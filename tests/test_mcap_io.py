@@ -444,7 +444,7 @@ def test_readers_refuse_bad_keypoints(tmp_path: Path, monkeypatch: pytest.Monkey
 
 def test_frames_before_damage_are_read_and_the_first_damage_is_named(tmp_path: Path,
                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
-    # Frames are decoded in batches (mcap_reader._BATCH_FRAMES): across and within a batch, the
+    # Frames are decoded in batches (recording_reader._BATCH_FRAMES): across and within a batch, the
     # frames before a damaged one still stream out, and of two damaged frames the earlier is named.
     rec = make_recording(150)
     keypoints = rec.keypoints.copy()

@@ -5,7 +5,7 @@ free fit; pf: the decided model's mean-shift optimum) and hand it here with the 
 term in Gauss-Newton form (``H = J^T J``, ``g = J^T r*`` over the visible keypoints, in the
 local increment of ``hand_model.apply_increment``). ``PriorFusion.step`` then
 
-1. updates the variance factor s^2 of the data term (``angle_prior.VarianceFactor``);
+1. updates the variance factor s^2 of the data term (``pose_prior.VarianceFactor``);
 2. picks the angles' regime (``regime``): ``"pooled"``, the prior learnt from every
    training frame; ``"decided"``, the decided action's marginal at its phase while an
    action is decided; ``"mixture"`` (default), the moment-matched mixture of the pooled
@@ -13,7 +13,7 @@ local increment of ``hand_model.apply_increment``). ``PriorFusion.step`` then
    (weight: its posterior), so the switching posterior refines the prior instead of gating
    it. An action's marginal at phase mu is its PPCA's N(m(mu), B(mu) B(mu)^T + sigma2 I)
    (thesis eq. 3.12 with the latent prior N(0, I): the per-phase rows of C = W W^T + sigma2 I);
-3. runs one filter step (``angle_prior.PoseFilter``: predict, update with the fit's
+3. runs one filter step (``pose_prior.PoseFilter``: predict, update with the fit's
    quadratic, then up to ``iterations`` re-linearisations at the posterior through
    ``linearize``, each only where the posterior lies more than one data standard deviation
    from the linearisation point, d^T H d / s^2 > 1), whose posterior pose is the tracker's

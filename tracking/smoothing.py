@@ -3,7 +3,7 @@
 The forward filter gives, per frame t, the prediction (p-_t, P-_t), made from the posterior
 (p_{t-1}, P_{t-1}) with the transition Jacobian F_t (``FilterStep.transition``), and the
 posterior (p_t, P_t). Poses are nominal states on R^3 x SO(3) x R^20 with covariances over
-the error (increment) about them, as in the filter (``angle_prior`` docstring; x (+) d is
+the error (increment) about them, as in the filter (``pose_prior`` docstring; x (+) d is
 ``apply_increment``, y (-) x is ``pose_difference``; under constant velocity the state also
 carries the velocity v, additively). The backward pass (Rauch, Tung & Striebel 1965;
 Saerkkae 2013, "Bayesian Filtering and Smoothing", eqs. 8.2-8.3, in error-state form):

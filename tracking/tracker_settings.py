@@ -3,7 +3,7 @@
 A setting is a field here, with its default, its docstring line and its check; ``LMTracker`` and
 ``ParticleFilter`` take one of these (or keyword overrides of it) and read the fields as attributes.
 A tracker's ``settings()``, recorded in its run's lineage, is ``tracker_settings`` of these fields:
-the run id hashes it (``replay.runner.run_id``), so a setting declared here reaches the id by
+the run id hashes it (``replay.run_lineage.run_id``), so a setting declared here reaches the id by
 construction and two runs that differ in any one of them never share an id (a resumed sweep would
 otherwise take one's file for the other's).
 
