@@ -62,7 +62,6 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from handreplay.common import json_limits
 from handreplay.common.atomic import TEMP_PATTERN, write_errors, write_file
 from handreplay.common.errors import InputError
 from handreplay.common.hashing import sha256_file
@@ -196,6 +195,8 @@ def _entry_fields(entry: Entry) -> list[str]:
 
 def _parse_entry(fields: list[str]) -> Entry:
     """An entry from a line's first ``_COLUMNS`` fields (``ValueError`` if malformed)."""
+    from handreplay.common import json_limits  # numpy: not imported with this module, which `recorder --help` loads
+
     text = _unescape(fields[7])
     if len(text) > json_limits.MAX_BYTES or json_limits.depth(text) > json_limits.MAX_DEPTH:
         raise ValueError(f"actions is JSON beyond the caps of common.json_limits ({len(text)} characters)")
@@ -304,6 +305,8 @@ class Dataset:
         """The version record, checked against its id."""
         path = self.store / "versions" / f"{version_id}.json"
         data = _read_checked(path, version_id)
+        from handreplay.common import json_limits  # (as in _parse_entry)
+
         try:
             record = json_limits.loads_object(data, "version record", path)
             if record.get("format") != VERSION_FORMAT or record.get("format_version") != FORMAT_VERSION:

@@ -28,13 +28,9 @@ import numpy as np
 from handreplay.common.errors import InputError
 from handreplay.formats.recording import Recording
 from handreplay.formats.run_file import Run, check_finite_run, read_run
+from handreplay.replay.defaults import DEFAULT_TOLERANCE_MM
 from handreplay.replay.evaluate import RecordingCache, locate_recording
 from handreplay.tracking.metrics import joint_errors, wrist_aligned_errors
-
-DEFAULT_TOLERANCE_MM = 10.0
-"""Estimates further apart than this (mean joint distance) count as diverged: about a finger's width."""
-FAIL_ON = ("difference", "error")
-"""What ``--fail-above`` compares: the mean estimate difference, or B's mean error minus A's."""
 
 
 @dataclass(frozen=True)

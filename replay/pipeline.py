@@ -36,6 +36,7 @@ from handreplay.formats.recording import HAND_SHAPE_DEFAULT, HAND_SHAPE_TRUTH, s
 from handreplay.formats.recording_io import Frame, RecordingReader
 from handreplay.formats.shape_file import BUNDLED_SHAPE_MODEL, ShapeModelFile, load_shape_model
 from handreplay.recorder.dataset import check_membership
+from handreplay.replay.defaults import DEFAULT_COMPONENTS, KEPT_PARTICLES, KEPT_PER_MODEL
 from handreplay.replay.run_lineage import run_lineage
 from handreplay.replay.runner import Summary, corrupted_keypoints, replay_frames, rngs, run_mask
 from handreplay.replay.sinks import BaseSink, RunFileSink, Sink, end_run
@@ -62,10 +63,6 @@ FILE_BLOCK_FRAMES = 256
 """Frames per Rerun batch when writing an .rrd file."""
 RERUN_MODES = ("file", "spawn", "connect", "none")
 """``RunSpec.rerun``: write an .rrd file, stream to a new or a running viewer, or no Rerun output."""
-KEPT_PARTICLES = 64
-"""Particles of each frame's cloud a run keeps by default: the heaviest, ~9 kB a frame (schemas/RUNS.md)."""
-KEPT_PER_MODEL = 8
-"""Of them, at least this many of each model that has particles, so every hypothesis stays visible."""
 
 
 @dataclass(frozen=True)
@@ -596,9 +593,6 @@ def expand_mcaps(items: Iterable[str | os.PathLike[str]]) -> list[Path]:
 
 
 # -- training
-
-DEFAULT_COMPONENTS = 4
-"""Latent dimensions per action when neither ``n_components`` nor ``variance`` is given."""
 
 
 @dataclass(frozen=True)

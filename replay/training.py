@@ -20,6 +20,7 @@ from handreplay.common.hashing import sha256_file
 from handreplay.formats.priors_file import FINGER_SLICE, KEY_RULE_GIVEN, N_ANGLES, ActionPrior, Priors
 from handreplay.formats.recording import FREE_LABEL, Recording, shape_is_ground_truth
 from handreplay.formats.shape_file import ShapeModelFile
+from handreplay.replay.defaults import MAX_FRAMES
 from handreplay.tracking.alignment import DEFAULT_KEY_PHASES, DEFAULT_N_FRAMES, align_executions, frame_phases
 from handreplay.tracking.finger_prior import FingerPrior
 from handreplay.tracking.hand_model import HandShape
@@ -27,9 +28,6 @@ from handreplay.tracking.motion_model import MotionModel
 from handreplay.tracking.pose_prior import LearntPrior, learn_pose_prior, mahalanobis_per_dim
 from handreplay.tracking.ppca import PPCA, components_for_variance, max_components, mean_loglik, ppca_ml
 from handreplay.tracking.shape_model import ShapeModel
-
-MAX_FRAMES = 200
-"""Most aligned frames per execution (``--frames``): the EM's cost grows with its square."""
 
 
 @dataclass(frozen=True)

@@ -11,12 +11,12 @@ import pytest
 from handreplay.formats.recording import FREE_LABEL
 from handreplay.recorder.synth.actions import (
     ACTIONS,
-    DEFAULT_ACTIONS,
     KEY_PHASES,
     finger_limits,
     get_action,
     style_synergies,
 )
+from handreplay.recorder.synth.catalogue import ACTION_DESCRIPTIONS, DEFAULT_ACTIONS, PRESET_NAMES
 from handreplay.recorder.synth.generator import (
     SynthSettings,
     aligned_phase,
@@ -58,6 +58,15 @@ def recording(subject):
 
 
 # --- actions ---------------------------------------------------------------------------
+
+
+def test_the_catalogue_names_every_action_and_preset_in_order():
+    # recorder/synth/catalogue.py holds what `recorder synth --help` shows, apart from the tables it describes.
+    from handreplay.recorder.synth.presets import PRESETS
+
+    assert tuple(ACTION_DESCRIPTIONS) == tuple(ACTIONS)
+    assert all(ACTIONS[name].description == text for name, text in ACTION_DESCRIPTIONS.items())
+    assert PRESET_NAMES == (*PRESETS, "samples")
 
 
 def test_at_least_five_actions_with_three_key_postures_inside_the_limits():

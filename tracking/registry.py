@@ -12,20 +12,26 @@ the regime refined by the switching posterior; ``lm`` has all three.
 
 A tracker's capabilities (particles or fits, priors, smoothing) are read from its description
 (``describe(name)``), never from its name. Adding a tracker is one ``TrackerInfo`` line in
-``DESCRIPTIONS`` (a family and the settings it changes; docs/TRACKERS.md); a new setting goes
+``DESCRIPTIONS`` (``tracking/catalogue.py``, which imports nothing heavy so that the command lines'
+help answers at once; a family and the settings it changes; docs/TRACKERS.md); a new setting goes
 into ``tracking.tracker_settings``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
-from types import MappingProxyType
 from typing import Any
 
 import numpy as np
 
 from handreplay.tracking.camera import Camera
+from handreplay.tracking.catalogue import (
+    DEFAULT_PARTICLES,
+    DESCRIPTIONS,
+    MAIN_TRACKERS,
+    TRACKERS,
+    TrackerInfo,
+)
 from handreplay.tracking.hand_model import HandShape
 from handreplay.tracking.motion_model import MotionModel
 from handreplay.tracking.pose_prior import PosePrior
@@ -37,79 +43,11 @@ FAMILIES: dict[str, type] = {"pf": PFSettings, "lm": LMSettings}
 """Family -> its settings: ``pf`` is ``tracking.particle_filter.ParticleFilter`` (an estimate carries the
 particle cloud), ``lm`` is ``tracking.lm_tracker.LMTracker`` (an estimate carries each model's fit)."""
 
-
-@dataclass(frozen=True)
-class TrackerInfo:
-    """What a tracker name stands for: the family that runs it, with or without action priors, the settings
-    it changes from the family's defaults, and a line for ``--help``. The capabilities follow from these."""
-
-    name: str
-    family: str
-    """A key of ``FAMILIES``."""
-    uses_priors: bool
-    """Whether it runs with the action priors (a priors file: its motion models and pose prior)."""
-    description: str
-    """One line for ``replay run --help``."""
-    overrides: Mapping[str, Any] = field(default_factory=dict)
-    """Its settings that differ from the family's defaults (``settings()``)."""
-
-    def __post_init__(self) -> None:
-        if self.family not in FAMILIES:
-            raise ValueError(f"tracker {self.name!r}: family must be one of {', '.join(FAMILIES)}, got {self.family!r}")
-        object.__setattr__(self, "overrides", MappingProxyType(dict(self.overrides)))
-        self.settings()  # a misspelt or out-of-range override fails here, at import, not on a run
-
-    def settings(self, **overrides: Any) -> PFSettings | LMSettings:
-        """The settings it runs with: the family's defaults, its ``overrides``, then the ones given here."""
-        settings_type = FAMILIES[self.family]
-        return settings_type(**{**self.overrides, **overrides})
-
-    @property
-    def has_particles(self) -> bool:
-        """Whether each estimate carries the particle cloud (``Estimate.particles``)."""
-        return self.family == "pf"
-
-    @property
-    def has_fits(self) -> bool:
-        """Whether each estimate carries each model's fit (``Estimate.fits``)."""
-        return self.family == "lm"
-
-    @property
-    def needs_pose_prior(self) -> bool:
-        """Whether it filters its estimate under the learnt pose prior (``prior="filter"``), which it then needs."""
-        return self.uses_priors and self.settings().prior == "filter"
-
-    @property
-    def can_smooth(self) -> bool:
-        """Whether ``--smooth`` applies: the smoother runs backward over the learnt prior's filter steps."""
-        return self.needs_pose_prior
-
-
-DESCRIPTIONS: dict[str, TrackerInfo] = {info.name: info for info in (
-    TrackerInfo("pf", "pf", True, "particle filter with the action priors, filtered under the learnt pose prior"),
-    TrackerInfo("lm", "lm", True, "Levenberg-Marquardt fits with the action priors, filtered under the learnt pose "
-                                  "prior"),
-    TrackerInfo("pf-free", "pf", False, "particle filter without priors: free motion only"),
-    TrackerInfo("lm-free", "lm", False, "Levenberg-Marquardt free fit without priors (the baseline)"),
-    TrackerInfo("pf-thesis", "pf", True, "the thesis's particle filter: action particles on the model surface",
-                {"prior": "thesis"}),
-    TrackerInfo("lm-thesis", "lm", True, "the thesis's lm: the decided action's prior, fused only while an action is "
-                                         "decided", {"prior": "thesis"}),
-    TrackerInfo("lm-angles", "lm", True, "lm filtering the angles alone (pooled prior, the fit's global pose)",
-                {"global_motion": "fit", "regime": "pooled"}),
-    TrackerInfo("lm-angles+pose", "lm", True, "lm-angles and the global pose's random walk", {"regime": "pooled"}),
-    TrackerInfo("lm-angles+action", "lm", True, "lm-angles and the regime refined by the switching posterior",
-                {"global_motion": "fit"}),
-)}
-"""Tracker name -> its description: every tracker ``replay run --tracker`` takes, one line each."""
-MAIN_TRACKERS = ("pf", "lm", "pf-free", "lm-free")
-"""The four trackers a sweep runs unless told otherwise."""
-TRACKERS = tuple(DESCRIPTIONS)
-"""Tracker names, as ``replay run --tracker`` takes them."""
+for _info in DESCRIPTIONS.values():
+    _info.settings()  # a misspelt or out-of-range override fails here, at import, not on a run
 VARIANTS: dict[str, tuple[str, dict[str, object]]] = {
     name: (info.family, dict(info.overrides)) for name, info in DESCRIPTIONS.items() if name not in MAIN_TRACKERS}
 """Variant name -> (base tracker, settings that differ from its defaults); read from ``DESCRIPTIONS``."""
-DEFAULT_PARTICLES = PFSettings().n_particles
 
 
 def describe(name: str) -> TrackerInfo:

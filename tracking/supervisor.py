@@ -26,15 +26,13 @@ import time
 
 import numpy as np
 
+from handreplay.tracking.catalogue import SHAPE_SOURCES
 from handreplay.tracking.finger_prior import FingerPrior
 from handreplay.tracking.hand_model import HandShape, forward_kinematics
 from handreplay.tracking.shape_fit import ShapeEstimator, ShapeUpdate
 from handreplay.tracking.shape_model import ShapeModel
 from handreplay.tracking.track_recovery import TrackRecovery
 from handreplay.tracking.tracker import Estimate, Observation, RelocatableTracker, ShapeChange
-
-SHAPE_SOURCES = ("recording", "default", "estimate")
-"""What ``--shape`` takes: the recording's own shape, the default adult hand, or estimated from the keypoints."""
 
 
 class Supervisor:

@@ -28,6 +28,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
+from handreplay.tracking.catalogue import DEFAULT_PARTICLES
 from handreplay.tracking.keypoint_fit import DEFAULT_SIGMA_PX
 from handreplay.tracking.pose_prior import MOTIONS
 from handreplay.tracking.prior_fusion import REGIMES
@@ -170,7 +171,7 @@ class PFSettings:
     """Settings of ``tracking.particle_filter.ParticleFilter`` (``pf``, ``pf-free``, ``pf-thesis``; its
     module docstring has the steps these enter)."""
 
-    n_particles: int = 1000
+    n_particles: int = DEFAULT_PARTICLES
     """Particles of the cloud."""
     switching: SwitchingSettings = PF_SWITCHING
     """The model-switching criterion's settings (``tracking.switching``)."""

@@ -8,12 +8,12 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from handreplay.common.atomic import atomic_path, check_output
 from handreplay.common.errors import EXIT_USER_ERROR, InputError
-from handreplay.formats.recording_io import write_recording
-from handreplay.recorder.importers import common
+from handreplay.recorder.importers.options import add_camera_arguments
+
+# The importers load numpy, scipy and mcap: each command's function imports them, so that --help and argument
+# errors answer at once.
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -72,7 +72,7 @@ def _add_joints(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--jobs", type=int, default=1, help="processes (default 1; output identical for any value)")
     p.add_argument("--summary-json", type=Path, help="also write the per-subject summary as JSON here")
     _add_simulation(p)
-    common.add_camera_arguments(p)
+    add_camera_arguments(p)
     p.set_defaults(func=_run_joints)
 
 
@@ -88,7 +88,7 @@ _KEYPOSTURE_HELP = """key postures (recorder/importers/keyposture.py):
 
 
 def _run_joints(args: argparse.Namespace) -> int:
-    from handreplay.recorder.importers import joints
+    from handreplay.recorder.importers import common, joints
 
     if args.jobs < 1:
         raise InputError(f"--jobs must be at least 1, got {args.jobs}")
@@ -135,6 +135,8 @@ def _check_summary(path: Path, out_dir: Path, force: bool) -> None:
 
 
 def _check_simulation(args: argparse.Namespace) -> None:
+    from handreplay.recorder.importers import common
+
     common.check_noise(args.noise_px)
     common.check_seed(args.seed)
     common.check_fps(args.fps)
@@ -163,6 +165,9 @@ def _add_stb(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_stb(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from handreplay.formats.recording_io import write_recording
     from handreplay.recorder.importers import stb
 
     _check_simulation(args)
@@ -199,12 +204,13 @@ def _add_openpose(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--fps", type=float, default=30.0, help="frame rate (default 30)")
     p.add_argument("--subject", default="unknown", help="subject name stored")
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
-    common.add_camera_arguments(p, calibration=True)
+    add_camera_arguments(p, calibration=True)
     p.set_defaults(func=_run_openpose)
 
 
 def _run_openpose(args: argparse.Namespace) -> int:
-    from handreplay.recorder.importers import openpose
+    from handreplay.formats.recording_io import write_recording
+    from handreplay.recorder.importers import common, openpose
 
     common.check_fps(args.fps)
     camera = common.camera_from_args(args)

@@ -10,14 +10,17 @@ import sys
 import textwrap
 from collections import Counter
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import handreplay.schemas as S
 from handreplay.common.errors import InputError
-from handreplay.common.mcap_file import McapFile, topics_of
-from handreplay.formats.recording import Recording
-from handreplay.formats.recording_io import RecordingReader, recover_recording
-from handreplay.formats.run_file import is_run_file, read_run, run_records
+from handreplay.common.inputs import check_regular
+
+if TYPE_CHECKING:
+    from handreplay.formats.recording import Recording
+
+# The readers load numpy and mcap: each function imports what it reads with, so that --help and argument
+# errors answer at once.
 
 _MAX_VALUE = 100
 
@@ -42,6 +45,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_regular(args.file, ".mcap file")  # a missing input: one line at once, before the readers load
+    from handreplay.formats.run_file import is_run_file
+
     if is_run_file(args.file):
         summary = summarise_run(args.file)
         print(json.dumps(summary, indent=2, sort_keys=False) if args.json else format_run_summary(summary, full=args.full))
@@ -61,6 +67,9 @@ def run(args: argparse.Namespace) -> int:
 
 def summarise_run(path: str) -> dict[str, Any]:
     """The facts ``recorder info`` prints about a run file, as a JSON-able dict (CRCs checked)."""
+    from handreplay.common.mcap_file import McapFile, topics_of
+    from handreplay.formats.run_file import read_run, run_records
+
     with McapFile(path, what="run file") as mcap:
         lineage, summary, _ = run_records(mcap, Path(path))
         counts = mcap.summary.statistics.channel_message_counts if mcap.summary.statistics else {}
@@ -141,6 +150,8 @@ def format_run_summary(s: dict[str, Any], *, full: bool = False) -> str:
 
 def summarise(path: str) -> dict[str, Any]:
     """The facts ``recorder info`` prints, as a JSON-able dict (reads the keypoint and label topics)."""
+    from handreplay.formats.recording_io import RecordingReader
+
     with RecordingReader(path) as reader:
         # Every frame decoded with every check of the readers (formats.recording_reader's validator): a file
         # that they refuse must not pass here.
@@ -187,6 +198,8 @@ def summarise(path: str) -> dict[str, Any]:
 
 def summarise_recovered(path: str, error: InputError) -> dict[str, Any]:
     """Like ``summarise`` for the complete frames of a damaged file; ``error`` is why it failed."""
+    from handreplay.formats.recording_io import recover_recording
+
     recovered = recover_recording(path)
     rec: Recording = recovered.recording
     labels = Counter(rec.labels) if rec.labels is not None else Counter()

@@ -5,14 +5,23 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from handreplay.common.errors import InputError
 from handreplay.common.progress import progress
-from handreplay.formats.recording_io import write_recording
-from handreplay.recorder.synth.actions import ACTIONS, describe_actions
-from handreplay.recorder.synth.generator import generate_sequence, make_subject, subject_name
-from handreplay.recorder.synth.presets import DEFAULT_SEED, PRESET_NAMES, PRESETS, SAMPLES, Preset
+from handreplay.recorder.synth.catalogue import (
+    ACTION_DESCRIPTIONS,
+    DEFAULT_SEED,
+    PRESET_DESCRIPTIONS,
+    PRESET_NAMES,
+    describe_actions,
+)
+
+if TYPE_CHECKING:
+    from handreplay.recorder.synth.presets import Preset
+
+# The generator loads numpy and scipy, the writer mcap: the functions that use them import them, so that
+# --help and argument errors answer at once.
 
 _DESCRIPTION = """\
 Generate synthetic grasp sequences: subjects with their own hand shape, posture style
@@ -42,7 +51,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "synth",
         help="generate synthetic grasp recordings",
-        description=_DESCRIPTION.format(demo=PRESETS["demo"].description, train=PRESETS["train"].description),
+        description=_DESCRIPTION.format(demo=PRESET_DESCRIPTIONS["demo"], train=PRESET_DESCRIPTIONS["train"]),
         epilog=_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -93,6 +102,9 @@ def run(args: argparse.Namespace) -> int:
 
 def _write_job(job: _Job, force: bool) -> int:
     """Generate and write one file; its frame count."""
+    from handreplay.formats.recording_io import write_recording
+    from handreplay.recorder.synth.generator import generate_sequence, make_subject
+
     p = job.preset
     recording = generate_sequence(
         make_subject(job.seed, job.subject, p.settings),
@@ -111,6 +123,8 @@ def plan_jobs(args: argparse.Namespace) -> list[_Job]:
     name = args.preset
     if name is not None and name not in PRESET_NAMES:
         raise InputError(f"--preset: unknown preset {name!r}; known: {', '.join(PRESET_NAMES)}")
+    from handreplay.recorder.synth.presets import PRESETS, SAMPLES, Preset
+
     if name == "samples":
         if out.suffix.lower() == ".mcap":
             raise InputError("--preset samples writes several files: --out must be a directory", out)
@@ -124,6 +138,8 @@ def plan_jobs(args: argparse.Namespace) -> list[_Job]:
 
 
 def _jobs_for(out: Path, preset: Preset, seed: int) -> list[_Job]:
+    from handreplay.recorder.synth.generator import subject_name
+
     if out.suffix.lower() == ".mcap":
         if preset.subjects != 1:
             raise InputError(f"one .mcap file holds one subject, got --subjects {preset.subjects}; "
@@ -156,9 +172,9 @@ def _actions(text: str) -> tuple[str, ...]:
     names = tuple(name.strip() for name in text.split(",") if name.strip())
     if not names:
         raise InputError("--actions: no action given")
-    unknown = [name for name in names if name not in ACTIONS]
+    unknown = [name for name in names if name not in ACTION_DESCRIPTIONS]
     if unknown:
-        raise InputError(f"--actions: unknown action {unknown[0]!r}; known: {', '.join(ACTIONS)}")
+        raise InputError(f"--actions: unknown action {unknown[0]!r}; known: {', '.join(ACTION_DESCRIPTIONS)}")
     if len(set(names)) != len(names):
         raise InputError("--actions: an action is listed twice (use --executions-per-action)")
     return names

@@ -7,8 +7,7 @@ from pathlib import Path
 
 from handreplay.common.atomic import check_output
 from handreplay.common.errors import InputError
-from handreplay.formats.recording_io import write_recording
-from handreplay.recorder.importers import common
+from handreplay.recorder.importers.options import add_camera_arguments
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -37,17 +36,19 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-images", action="store_true", help="do not store the frames")
     p.add_argument("--subject", default="unknown", help="subject name stored")
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
-    common.add_camera_arguments(p, calibration=True)
+    add_camera_arguments(p, calibration=True)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from handreplay.recorder.importers import video
+    if not args.input.exists():  # a missing input: one line at once, before the imports below
+        raise InputError("no such file or folder", args.input)
+    # The importers load numpy, cv2 and mediapipe: imported here, so that --help and argument errors answer at once.
+    from handreplay.formats.recording_io import write_recording
+    from handreplay.recorder.importers import common, video
 
     if args.fps is not None:
         common.check_fps(args.fps)
-    if not args.input.exists():
-        raise InputError("no such file or folder", args.input)
     check_output(args.out, overwrite=args.force, what=".mcap file")
     camera = None
     if any(getattr(args, k) is not None for k in ("calibration", "fx", "fy", "cx", "cy", "width", "height")):

@@ -104,25 +104,8 @@ def check_npz(path: Path) -> None:
         raise InputError("not an .npz file (no zip archive)", path)
 
 
-def add_camera_arguments(parser: argparse.ArgumentParser, *, calibration: bool = False) -> None:
-    """``--fx --fy --cx --cy --width --height`` (defaults: docs/DESIGN.md's camera) and maybe ``--calibration``."""
-    group = parser.add_argument_group("camera (default fx=fy=615, cx=320, cy=240, 640 x 480)")
-    if calibration:
-        group.add_argument(
-            "--calibration",
-            type=Path,
-            metavar="JSON",
-            help='intrinsics file: {"fx": .., "fy": .., "cx": .., "cy": .., "width": .., "height": ..} '
-            "(pixels; width and height integers); the flags below override single values",
-        )
-    for name, default in (("fx", 615.0), ("fy", 615.0), ("cx", 320.0), ("cy", 240.0)):
-        group.add_argument(f"--{name}", type=float, default=None, help=f"pixels (default {default:g})")
-    group.add_argument("--width", type=int, default=None, help="image width in pixels (default 640)")
-    group.add_argument("--height", type=int, default=None, help="image height in pixels (default 480)")
-
-
 def camera_from_args(args: argparse.Namespace, base: Camera | None = None) -> Camera:
-    """The camera of ``add_camera_arguments``: ``base`` (or the calibration file, or the default)
+    """The camera of ``options.add_camera_arguments``: ``base`` (or the calibration file, or the default)
     with single values overridden by the flags given."""
     camera = base or Camera()
     path = getattr(args, "calibration", None)

@@ -13,7 +13,7 @@ people, each with ``hand_right_keypoints_2d`` / ``hand_left_keypoints_2d``: 63 n
 - ``--mirror`` flips the keypoints ``u -> 2 cx - u`` (the image of mirroring ``x -> -x`` in
   3D), so that a left hand can be tracked with the right-hand model; ``info.extra`` records it.
 - Camera: ``--calibration`` JSON (``{"fx", "fy", "cx", "cy", "width", "height"}``) or the
-  defaults/flags of ``recorder.importers.common.add_camera_arguments``.
+  defaults/flags of ``recorder.importers.options.add_camera_arguments``.
 - Timestamps: frame ``i`` at ``i / fps`` seconds (``--fps``, default 30).
 - No ground truth: poses, joints, labels and phase are None; the shape is the default hand.
 

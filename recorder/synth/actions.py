@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from handreplay.recorder.synth.catalogue import ACTION_DESCRIPTIONS
 from handreplay.tracking.hand_model import N_FINGER_ANGLES, POSE_LOWER, POSE_UPPER
 
 KEY_POSTURE_NAMES = ("start", "middle", "end")
@@ -101,7 +102,6 @@ def _relaxed(**changes: Finger) -> np.ndarray:
 
 def _action(
     name: str,
-    description: str,
     postures: Sequence[np.ndarray],
     grasp_deg: Sequence[float],
     contact: tuple[int, ...] = (),
@@ -110,13 +110,12 @@ def _action(
     keys.setflags(write=False)
     rotvec = np.deg2rad(np.asarray(grasp_deg, dtype=float))
     rotvec.setflags(write=False)
-    return Action(name, description, keys, rotvec, contact)
+    return Action(name, ACTION_DESCRIPTIONS[name], keys, rotvec, contact)
 
 
 _ACTION_LIST = (
     _action(
         "power_cylinder",
-        "Power grasp of a cylinder (bottle, ~6 cm): all fingers wrap around, the thumb closes over them.",
         [
             _relaxed(),
             _posture(
@@ -138,7 +137,6 @@ _ACTION_LIST = (
     ),
     _action(
         "precision_pinch",
-        "Two-finger pinch, thumb tip to index tip (a coin or a key); the other fingers tuck in.",
         [
             _relaxed(),
             _posture(
@@ -161,7 +159,6 @@ _ACTION_LIST = (
     ),
     _action(
         "tripod",
-        "Tripod (three-jaw chuck): thumb against index and middle tips (a pen cap, a nut).",
         [
             _relaxed(),
             _posture(
@@ -184,7 +181,6 @@ _ACTION_LIST = (
     ),
     _action(
         "lateral_key",
-        "Lateral (key) grasp: the thumb pad presses onto the side of the curled index (a key, a card).",
         [
             _relaxed(),
             _posture(
@@ -207,7 +203,6 @@ _ACTION_LIST = (
     ),
     _action(
         "spherical",
-        "Spherical grasp of a ball (~8 cm): fingers spread and curl evenly, the thumb opposes.",
         [
             _relaxed(),
             _posture(
@@ -229,7 +224,6 @@ _ACTION_LIST = (
     ),
     _action(
         "hook",
-        "Hook grasp (a bag handle): fingers bend at the middle and distal joints, thumb stays out.",
         [
             _relaxed(),
             _posture(
@@ -252,10 +246,8 @@ _ACTION_LIST = (
 )
 
 ACTIONS: dict[str, Action] = {action.name: action for action in _ACTION_LIST}
-"""All actions by name, in the order of the table above."""
+"""All actions by name, in the order of the table above (and of ``catalogue.ACTION_DESCRIPTIONS``)."""
 
-DEFAULT_ACTIONS = ("power_cylinder", "precision_pinch", "tripod", "lateral_key", "spherical")
-"""The five grasps of the bundled samples."""
 
 
 def get_action(name: str) -> Action:
@@ -318,10 +310,3 @@ def style_synergies(action: Action) -> np.ndarray:
     D *= _KEY_WEIGHT[None, :, None, None]
     D /= np.abs(D).reshape(4, -1).max(axis=1)[:, None, None, None]
     return D.reshape(4, 3, N_FINGER_ANGLES)
-
-
-def describe_actions() -> str:
-    """One line per action: name and description (for ``--help``)."""
-    width = max(len(name) for name in ACTIONS)
-    return "\n".join(f"{a.name:<{width}}  {a.description}" for a in ACTIONS.values())
-

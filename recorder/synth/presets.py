@@ -4,10 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
-from handreplay.recorder.synth.actions import DEFAULT_ACTIONS
+from handreplay.recorder.synth.catalogue import DEFAULT_ACTIONS, PRESET_DESCRIPTIONS
 from handreplay.recorder.synth.generator import SynthSettings
-
-DEFAULT_SEED = 0
 
 
 @dataclass(frozen=True)
@@ -39,7 +37,7 @@ class Preset:
 PRESETS: dict[str, Preset] = {
     "demo": Preset(
         "demo",
-        "one held-out subject (index 100), 5 grasps x 2 executions mixed with 1-2 s of free motion (~27 s)",
+        PRESET_DESCRIPTIONS["demo"],
         subjects=1,
         first_subject=100,
         executions_per_action=2,
@@ -48,7 +46,7 @@ PRESETS: dict[str, Preset] = {
     ),
     "train": Preset(
         "train",
-        "6 subjects (indices 0-5), 5 grasps x 2 executions each, short free gaps, no image annotations",
+        PRESET_DESCRIPTIONS["train"],
         subjects=6,
         executions_per_action=2,
         settings=replace(SynthSettings(), free_frames=(10, 20)),
@@ -59,5 +57,3 @@ PRESETS: dict[str, Preset] = {
 SAMPLES: tuple[tuple[str, str], ...] = (("demo.mcap", "demo"), ("train", "train"))
 """The bundled samples: (path under the output directory, preset). ``--preset samples``
 writes all of them; a path ending in ``.mcap`` is one file, otherwise a directory."""
-
-PRESET_NAMES = (*PRESETS, "samples")

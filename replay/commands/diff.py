@@ -9,7 +9,8 @@ from pathlib import Path
 
 from handreplay.common.atomic import check_output
 from handreplay.common.errors import InputError
-from handreplay.replay.diff import DEFAULT_TOLERANCE_MM, FAIL_ON, diff_runs, format_diff
+from handreplay.common.inputs import check_regular
+from handreplay.replay.defaults import DEFAULT_TOLERANCE_MM, FAIL_ON
 
 EXIT_ABOVE = 1
 """Exit code when ``--fail-above`` is exceeded (2 stays the user-error code)."""
@@ -50,6 +51,11 @@ def run(args: argparse.Namespace) -> int:
             check_output(out, overwrite=args.force, what=f"{suffix} file", inputs=[args.a, args.b])
             if out.suffix != suffix:
                 raise InputError(f"the output must end in {suffix}", out)
+    for path in (args.a, args.b):  # a missing input: one line at once
+        check_regular(path, "run file")
+    # The library loads numpy, mcap and more: imported here, so that --help and argument errors answer at once.
+    from handreplay.replay.diff import diff_runs, format_diff
+
     diff = diff_runs(args.a, args.b, tolerance_mm=args.tolerance, recordings_dir=args.recordings)
     if args.fail_above is not None and args.fail_on == "error" and not diff.has_truth:
         raise InputError("--fail-on error needs the recording's ground truth (none found; give --recordings DIR)",

@@ -9,8 +9,6 @@ from pathlib import Path
 from handreplay.common.atomic import make_folder
 from handreplay.common.errors import InputError
 from handreplay.common.progress import progress
-from handreplay.replay.evaluate import COLUMN_LABELS, aggregate, evaluate, markdown_table, table_columns, write_outputs
-from handreplay.replay.pipeline import expand_mcaps
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -33,6 +31,17 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # The library loads numpy, mcap and more: imported here, so that --help and argument errors answer at once.
+    from handreplay.replay.evaluate import (
+        COLUMN_LABELS,
+        aggregate,
+        evaluate,
+        markdown_table,
+        table_columns,
+        write_outputs,
+    )
+    from handreplay.replay.pipeline import expand_mcaps
+
     if args.recordings is not None and not args.recordings.is_dir():
         raise InputError("--recordings: no such directory", args.recordings)
     paths = expand_mcaps(args.runs)

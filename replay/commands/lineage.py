@@ -9,7 +9,7 @@ import argparse
 import json
 from pathlib import Path
 
-from handreplay.replay.trace import format_chain, lineage_of
+from handreplay.common.inputs import check_regular
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -30,6 +30,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_regular(args.file, "run, priors or recording file")  # a missing input: one line at once
+    # The library loads numpy, mcap and more: imported here, so that --help and argument errors answer at once.
+    from handreplay.replay.trace import format_chain, lineage_of
+
     chain = lineage_of(args.file, verify=not args.no_verify)
     if args.json:
         print(json.dumps(chain, indent=2, ensure_ascii=False))

@@ -20,7 +20,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from handreplay.formats.salvage import EXIT_FAILED, NothingSalvagedError, recover_file
+from handreplay.common.inputs import check_regular
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -46,6 +46,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_regular(args.broken, ".mcap file")  # a missing input: one line at once
+    # The library loads numpy, mcap and more: imported here, so that --help and argument errors answer at once.
+    from handreplay.formats.salvage import EXIT_FAILED, NothingSalvagedError, recover_file
+
     try:
         report = recover_file(args.broken, args.out, raw=args.raw, overwrite=args.force)
     except NothingSalvagedError as error:

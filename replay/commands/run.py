@@ -5,13 +5,17 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+from handreplay.common.inputs import check_regular
 from handreplay.common.progress import progress
 from handreplay.formats.bundled import DEFAULT_PRIORS, DEFAULT_SHAPE_MODEL, DEMO_RECORDING
-from handreplay.replay.pipeline import KEPT_PARTICLES, KEPT_PER_MODEL, Prepared, RunSpec, execute, prepare
-from handreplay.replay.runner import Summary
-from handreplay.tracking.registry import DEFAULT_PARTICLES, DESCRIPTIONS, TRACKERS
-from handreplay.tracking.supervisor import SHAPE_SOURCES
+from handreplay.replay.defaults import KEPT_PARTICLES, KEPT_PER_MODEL
+from handreplay.tracking.catalogue import DEFAULT_PARTICLES, DESCRIPTIONS, SHAPE_SOURCES, TRACKERS
+
+if TYPE_CHECKING:
+    from handreplay.replay.pipeline import Prepared, RunSpec
+    from handreplay.replay.runner import Summary
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -87,6 +91,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 def spec_from_args(args: argparse.Namespace) -> RunSpec:
     """The run ``replay run`` is asked for."""
+    from handreplay.replay.pipeline import RunSpec
+
     rerun = "spawn" if args.spawn else "connect" if args.connect else "none" if args.no_rrd else "file"
     return RunSpec(recording=args.recording, tracker=args.tracker, priors=args.priors, particles=args.particles,
                    seed=args.seed, occlusion=args.occlude, corruption=args.corrupt, frames=args.frames, out=args.out,
@@ -99,6 +105,11 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.recording is not None:  # a missing input: one line at once, before the imports below
+        check_regular(args.recording, ".mcap file")
+    # numpy, numba, mcap and rerun load with the library: here, so that --help and argument errors answer at once.
+    from handreplay.replay.pipeline import execute, prepare
+
     prepared = prepare(spec_from_args(args))
     spec = prepared.spec
     assert spec.recording is not None  # prepare() names the recording it replays

@@ -8,12 +8,7 @@ from pathlib import Path
 
 from handreplay.common.atomic import make_folder
 from handreplay.common.errors import InputError
-from handreplay.replay.evaluate import COLUMN_LABELS, aggregate, markdown_table, table_columns, write_outputs
-from handreplay.replay.pipeline import BUNDLED_DEMO, BUNDLED_PRIORS, expand_mcaps
-from handreplay.replay.smoothing_sink import parse_smooth
-from handreplay.replay.sweep import grid, sweep_with_bar
-from handreplay.tracking.registry import DEFAULT_PARTICLES, MAIN_TRACKERS, TRACKERS, describe
-from handreplay.tracking.supervisor import SHAPE_SOURCES
+from handreplay.tracking.catalogue import DEFAULT_PARTICLES, MAIN_TRACKERS, SHAPE_SOURCES, TRACKERS
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -69,6 +64,13 @@ def _ints(text: str, what: str) -> list[int]:
 
 
 def run(args: argparse.Namespace) -> int:
+    # The library loads numpy, numba, mcap and more: imported here, so that --help and argument errors answer at once.
+    from handreplay.replay.evaluate import COLUMN_LABELS, aggregate, markdown_table, table_columns, write_outputs
+    from handreplay.replay.pipeline import BUNDLED_DEMO, BUNDLED_PRIORS, expand_mcaps
+    from handreplay.replay.smoothing_sink import parse_smooth
+    from handreplay.replay.sweep import grid, sweep_with_bar
+    from handreplay.tracking.registry import describe
+
     if args.jobs < 1:
         raise InputError(f"--jobs must be at least 1, got {args.jobs}")
     if not args.recordings and BUNDLED_DEMO is None:

@@ -7,10 +7,9 @@ import sys
 from pathlib import Path
 
 from handreplay.common.errors import InputError
+from handreplay.common.inputs import check_regular
 from handreplay.common.progress import progress
-from handreplay.formats.priors_file import load_priors, summary_lines, unconverged_actions
-from handreplay.replay.pipeline import DEFAULT_COMPONENTS, TrainSpec, train
-from handreplay.replay.training import MAX_FRAMES
+from handreplay.replay.defaults import DEFAULT_COMPONENTS, MAX_FRAMES
 
 SHOWN_RECORDINGS = 5
 """Training recordings listed after training (``--info --full`` lists all)."""
@@ -54,14 +53,24 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # The library loads numpy, mcap and more: imported once the arguments are checked, so that --help, argument
+    # errors and a missing input answer at once.
     if args.info is not None:
         if args.recordings or args.out is not None:
             raise InputError("--info takes no recordings and no --out")
+        if not args.info.exists():
+            raise InputError("no such priors file", args.info)
+        check_regular(args.info, "priors file")
+        from handreplay.formats.priors_file import load_priors, summary_lines
+
         for line in summary_lines(load_priors(args.info), max_training=None if args.full else SHOWN_RECORDINGS):
             print(line)
         return 0
     if args.out is None:
         raise InputError("--out PRIORS is required (or --info PRIORS)")
+    from handreplay.formats.priors_file import summary_lines, unconverged_actions
+    from handreplay.replay.pipeline import TrainSpec, train
+
     spec = TrainSpec(tuple(args.recordings), args.out, n_components=args.components, variance=args.variance,
                      n_frames=args.frames, seed=args.seed, max_iter=args.max_iter, algorithm=args.em,
                      code_version=args.code_version, force=args.force)

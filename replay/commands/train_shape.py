@@ -8,11 +8,9 @@ from pathlib import Path
 
 from handreplay.common.atomic import check_output
 from handreplay.common.errors import InputError
+from handreplay.common.inputs import check_regular
 from handreplay.common.progress import progress
 from handreplay.common.provenance import code_version
-from handreplay.formats.shape_file import load_shape_model, save_shape_model, summary_lines
-from handreplay.replay.pipeline import expand_mcaps
-from handreplay.replay.training import read_shape_sources, train_shape_model
 
 DEFAULT_COMPONENTS = 12
 SHOWN = 5
@@ -45,9 +43,16 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # The library loads numpy, mcap and more: imported once the arguments are checked, so that --help, argument
+    # errors and a missing input answer at once.
     if args.info is not None:
         if args.recordings or args.out is not None:
             raise InputError("--info takes no recordings and no --out")
+        if not args.info.exists():
+            raise InputError("no such shape-model file", args.info)
+        check_regular(args.info, "shape-model file")
+        from handreplay.formats.shape_file import load_shape_model, summary_lines
+
         for line in summary_lines(load_shape_model(args.info), max_training=None if args.full else SHOWN):
             print(line)
         return 0
@@ -57,6 +62,10 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("no training recordings given")
     if args.components < 1:
         raise InputError(f"--components must be at least 1, got {args.components}")
+    from handreplay.formats.shape_file import save_shape_model, summary_lines
+    from handreplay.replay.pipeline import expand_mcaps
+    from handreplay.replay.training import read_shape_sources, train_shape_model
+
     paths = expand_mcaps(args.recordings)
     check_output(args.out, overwrite=args.force, what="shape-model file", inputs=paths)
     notes: list[str] = []

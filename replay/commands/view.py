@@ -7,11 +7,8 @@ from pathlib import Path
 
 from handreplay.common.atomic import check_output
 from handreplay.common.errors import InputError
+from handreplay.common.inputs import check_regular
 from handreplay.common.progress import counted, progress
-from handreplay.formats.recording_io import RecordingReader
-from handreplay.formats.run_file import is_run_file, read_lineage
-from handreplay.replay.rerun_recording import write_rrd
-from handreplay.replay.rerun_run import write_run_rrd
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -37,6 +34,12 @@ def run(args: argparse.Namespace) -> int:
     check_output(out, overwrite=args.force, what=".rrd file", inputs=[args.recording])
     if out.suffix != ".rrd":
         raise InputError("the Rerun file must end in .rrd", out)
+    check_regular(args.recording, ".mcap file")  # a missing input: one line at once, before the imports below
+    # The library loads numpy, mcap, rerun and more: imported here, so that --help and argument errors answer at once.
+    from handreplay.formats.recording_io import RecordingReader
+    from handreplay.formats.run_file import is_run_file, read_lineage
+    from handreplay.replay.rerun_recording import write_rrd
+    from handreplay.replay.rerun_run import write_run_rrd
     if is_run_file(args.recording):
         first, stop = read_lineage(args.recording)["frames"]
         with progress(stop - first, f"view {args.recording.name}", "frame") as bar:
