@@ -33,7 +33,8 @@ IMPORT_CODE = ("recorder/importers", "formats/recording.py", "formats/recording_
                "tracking/hand_model.py", "tracking/kernels", "tracking/rotations.py", "tracking/camera.py",
                "schemas/v1")
 """What an imported recording's bytes depend on: the importers, the writer, the model fit and the schema."""
-TRAIN_CODE = ("replay/training.py", "formats/priors_file.py", "tracking/ppca.py", "tracking/alignment.py",
+TRAIN_CODE = ("replay/training.py", "replay/pipeline.py", "formats/priors_file.py", "formats/model_check.py",
+              "formats/recording_reader.py", "common/npz.py", "tracking/ppca.py", "tracking/alignment.py",
               "tracking/motion_model.py", "tracking/pose_prior.py")
 """What trained priors depend on, beyond the recordings they are trained on."""
 

@@ -442,11 +442,6 @@ def _not_a_run(path: Path) -> dict[str, Any]:
     raise InputError(f"not a handreplay run (no {S.METADATA_RUN} metadata record)", path)
 
 
-def _metadata(path: Path) -> dict[str, dict[str, Any]]:
-    with McapFile(path, what="run file") as mcap:
-        return _parse_run_metadata(mcap, path)
-
-
 def _parse_run_metadata(mcap: McapFile, path: Path) -> dict[str, dict[str, Any]]:
     out: dict[str, dict[str, Any]] = {}
     for name, values in mcap.metadata():

@@ -729,6 +729,6 @@ def spec_fields() -> tuple[str, ...]:
 
 
 __all__: Sequence[str] = (
-    "BUNDLED_DEMO", "BUNDLED_PRIORS", "Prepared", "RunSpec", "Summary", "TrainSpec", "Trained", "execute", "expand_mcaps",
-    "open_checked", "parse_frame_range", "prepare", "priors_path_of", "run", "run_lineage", "train",
+    "BUNDLED_DEMO", "BUNDLED_PRIORS", "Prepared", "RunSpec", "TrainSpec", "Trained", "check_spec", "execute",
+    "expand_mcaps", "open_checked", "parse_frame_range", "prepare", "priors_path_of", "run", "train",
 )
