@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from handreplay.formats.recording_io import read_recording  # noqa: E402
-from handreplay.recorder.importers import common, joints  # noqa: E402
+from handreplay.recorder.importers import joints, shared  # noqa: E402
 
 
 def spread(archive: joints.JointsArchive, limit: int | None) -> list[int]:
@@ -57,9 +57,9 @@ def main() -> int:
     seqs = spread(archive, args.limit or None)
 
     fit_seconds = [0.0]
-    original = common.fit_sequence
+    original = shared.fit_sequence
 
-    def timed_fit(j: np.ndarray) -> common.FitResult:
+    def timed_fit(j: np.ndarray) -> shared.FitResult:
         started = time.perf_counter()
         try:
             return original(j)
@@ -67,14 +67,14 @@ def main() -> int:
             fit_seconds[0] += time.perf_counter() - started
 
     if args.jobs == 1:
-        common.fit_sequence = timed_fit  # type: ignore[assignment]
+        shared.fit_sequence = timed_fit  # type: ignore[assignment]
     options = joints.JointsImportOptions(noise_px=args.noise_px)
     with tempfile.TemporaryDirectory() as tmp:
         started = time.perf_counter()
         summary = joints.import_archive(archive, seqs, tmp, options, jobs=args.jobs, progress=False)
         elapsed = time.perf_counter() - started
         recordings = {p.name: read_recording(p) for p in summary.outputs}
-    common.fit_sequence = original  # type: ignore[assignment]
+    shared.fit_sequence = original  # type: ignore[assignment]
     n_seq, n_frames = sum(summary.sequences.values()), sum(summary.frames.values())
     print(f"archive {archive.npz_path}: {n_seq} sequences, {n_frames} frames, jobs {args.jobs}")
     print(f"import: {elapsed:.1f} s = {n_seq / elapsed:.2f} sequences/s, {n_frames / elapsed:.0f} frames/s")
@@ -85,7 +85,7 @@ def main() -> int:
     return 0
 
 
-def _keypostures(data: Path, archive: joints.JointsArchive, seqs: list[int], summary: common.Summary,
+def _keypostures(data: Path, archive: joints.JointsArchive, seqs: list[int], summary: shared.Summary,
                  recordings: dict) -> None:
     with np.load(archive.npz_path) as npz:
         if "object_translation" not in npz.files:

@@ -258,7 +258,7 @@ def atomic_path(
             raise RuntimeError(f"nothing was written to {tmp}")
         problem = check(tmp) if check is not None else None
         if problem is not None:
-            if _disk_full(path.parent):
+            if disk_full(path.parent):
                 problem += "; no space left on the device (disk full)"
             raise InputError(f"cannot write: {problem}; the output was not written", path)
         try:
@@ -349,7 +349,8 @@ def _sync_folder(folder: Path) -> None:
         os.close(fd)
 
 
-def _disk_full(folder: Path) -> bool:
+def disk_full(folder: Path) -> bool:
+    """Whether the file system holding ``folder`` has no block left for us (a write error's likely cause)."""
     try:
         return os.statvfs(folder).f_bavail == 0
     except OSError:

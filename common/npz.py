@@ -51,7 +51,8 @@ IMPORT_MEMBER_BYTES = 2 << 30
 """The importers' cap on one array of a dataset archive (2 GiB; DexYCB's joints are 18 MB)."""
 MAX_HEADER_BYTES = 10_000
 """Most bytes of a ``.npy`` header (numpy's own default limit)."""
-_ZIP_MAGIC = b"PK\x03\x04"
+ZIP_MAGIC = b"PK\x03\x04"
+"""How a zip archive (an .npz) starts: its first local file header."""
 _LOCAL_HEADER = 30
 """Bytes of a zip local file header before its name."""
 _NPY_MAGIC = b"\x93NUMPY"
@@ -82,7 +83,7 @@ class NpzArchive(Mapping[str, np.ndarray]):
             magic = self._file.read(len(_NPY_MAGIC))
             if magic.startswith(_NPY_MAGIC):
                 raise InputError(f"not a {what} (a bare .npy array, expected an .npz archive)", self.path)
-            if not magic.startswith(_ZIP_MAGIC):  # np.load would take anything else for a pickle
+            if not magic.startswith(ZIP_MAGIC):  # np.load would take anything else for a pickle
                 raise InputError(f"not a {what} (not a zip archive, as an .npz is)", self.path)
             self._size = os.fstat(self._file.fileno()).st_size
             self._file.seek(0)

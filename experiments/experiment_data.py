@@ -128,10 +128,10 @@ def _import(argv: list[str], out: Path, marker: Path, log: Callable[[str], None]
 def _import_joints(source: Path, out: Path, *, subjects: str, objects: str, noise_px: float, jobs: int,
                    log: Callable[[str], None]) -> None:
     """``recorder import joints SOURCE --subject S --object O --noise-px N --out OUT --force``, as a library call."""
-    from handreplay.recorder.importers import common, joints
+    from handreplay.recorder.importers import joints, shared
 
     archive = joints.load_archive(source)
-    seqs = joints.select(archive, subjects=common.parse_list([subjects]), objects=common.parse_list([objects]),
+    seqs = joints.select(archive, subjects=shared.parse_list([subjects]), objects=shared.parse_list([objects]),
                          sides=[], limit=None)
     summary = joints.import_archive(archive, seqs, out, joints.JointsImportOptions(noise_px=noise_px), force=True,
                                     jobs=jobs)

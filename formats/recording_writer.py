@@ -155,7 +155,8 @@ def _little(dtype: np.dtype) -> np.dtype:
     return dtype.newbyteorder("<") if dtype.byteorder == ">" else dtype
 
 
-def _timestamp(ns: int) -> Timestamp:
+def timestamp(ns: int) -> Timestamp:
+    """A protobuf Timestamp of nanoseconds (what every Foxglove message stamps with)."""
     return Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
 
 
@@ -212,7 +213,7 @@ def calibration_message(camera: Camera, ts: int) -> CameraCalibration:
     """The ``foxglove.CameraCalibration`` message of ``camera`` (no distortion), stamped ``ts``."""
     fx, fy, cx, cy = float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy)
     return CameraCalibration(
-        timestamp=_timestamp(ts),
+        timestamp=timestamp(ts),
         frame_id=S.CAMERA_FRAME_ID,
         width=int(camera.width),
         height=int(camera.height),
@@ -254,7 +255,7 @@ def _annotations_bytes(keypoints: np.ndarray, ts: int) -> bytes:
     visible = keypoints[:, 2] > 0
     uv = keypoints[:, :2].astype(np.float64) + 0.5
     bones = _EDGES[visible[_EDGES[:, 0]] & visible[_EDGES[:, 1]]].reshape(-1)
-    stamp = _timestamp(ts)
+    stamp = timestamp(ts)
     out = bytearray()
     for kind, points, tail in (
         (PointsAnnotation.POINTS, uv[visible], _POINTS_TAIL),
@@ -281,7 +282,7 @@ def _point_cloud(joints: np.ndarray, ts: int) -> PointCloud:
     dtype = _little(joints.dtype)
     size = dtype.itemsize
     message = PointCloud(
-        timestamp=_timestamp(ts),
+        timestamp=timestamp(ts),
         frame_id=S.CAMERA_FRAME_ID,
         point_stride=3 * size,
         data=np.ascontiguousarray(joints, dtype=dtype).tobytes(),
@@ -345,7 +346,7 @@ def _write(stream: IO[bytes], recording: Recording, *, annotations: bool, chunk_
             add(S.TOPIC_ANNOTATIONS, _annotations_bytes(kp_all[i], ts), ts, i)
         if recording.images is not None:
             image = CompressedImage(
-                timestamp=_timestamp(ts),
+                timestamp=timestamp(ts),
                 frame_id=S.CAMERA_FRAME_ID,
                 data=recording.images[i],
                 format=recording.image_format,

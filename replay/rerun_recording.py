@@ -30,7 +30,7 @@ import rerun.blueprint as rrb
 import rerun.blueprint.archetypes as rrba
 import rerun.blueprint.components as rrbc
 
-from handreplay.common.atomic import atomic_path
+from handreplay.common.atomic import atomic_path, disk_full
 from handreplay.common.signals import exit_hard_after_main
 from handreplay.formats.recording_reader import Frame
 from handreplay.replay import colors
@@ -200,17 +200,10 @@ def finish_file_stream(stream: rr.RecordingStream, path: Path | None = None) -> 
             break
         except RuntimeError:
             waited = time.monotonic() - start
-            if waited < 1.5 or waited >= FILE_FLUSH_TIMEOUT_S or (path is not None and _disk_full(path.parent)):
+            if waited < 1.5 or waited >= FILE_FLUSH_TIMEOUT_S or (path is not None and disk_full(path.parent)):
                 abandon(stream)  # failed, or stalled for good
                 return
     stream.disconnect()
-
-
-def _disk_full(folder: Path) -> bool:
-    try:
-        return os.statvfs(folder).f_bavail == 0
-    except OSError:
-        return False
 
 
 _ABANDONED: list[rr.RecordingStream] = []

@@ -33,9 +33,9 @@ from foxglove_schemas_protobuf.Point2_pb2 import Point2
 from foxglove_schemas_protobuf.Point3_pb2 import Point3
 from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
-from google.protobuf.timestamp_pb2 import Timestamp
 
 import handreplay.schemas as S
+from handreplay.formats.recording_writer import timestamp as stamp
 from handreplay.formats.run_file import FrameResult, RunWriter
 from handreplay.replay import colors
 from handreplay.replay.sinks import BaseSink
@@ -47,10 +47,6 @@ CAMERA_IN_WORLD = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]
 """Columns: the camera's x, y, z axes in the world frame (x forward, y left, z up)."""
 _BONES = np.array(S.SKELETON_EDGES, dtype=np.uint32).reshape(-1)
 _LINE_WIDTH_M = 0.003
-
-
-def stamp(ns: int) -> Timestamp:
-    return Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
 
 
 def _color(rgb: Sequence[int] | np.ndarray, alpha: float = 1.0) -> Color:

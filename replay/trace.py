@@ -22,17 +22,16 @@ from handreplay.common.errors import InputError
 from handreplay.common.hashing import sha256_file
 from handreplay.common.inputs import open_input
 from handreplay.common.mcap_file import MAGIC, read_metadata
+from handreplay.common.npz import ZIP_MAGIC
 from handreplay.formats.priors_file import load_priors
 from handreplay.recorder.dataset import Dataset, check_membership, find_dataset, outside_reason
-
-_ZIP_MAGIC = b"PK\x03\x04"
 
 
 def lineage_of(path: str | os.PathLike[str], *, verify: bool = True) -> dict[str, Any]:
     """The lineage chain of a run, priors or recording file as a JSON-able dict."""
     path = Path(path)
     magic = _magic(path)
-    if magic == _ZIP_MAGIC:
+    if magic == ZIP_MAGIC:
         return _Tracer(verify).priors(path, None)
     if magic != MAGIC:
         raise InputError("not a run, priors or recording file (neither MCAP nor .npz)", path)

@@ -329,6 +329,6 @@ def make_archive(folder: Path, sequences: list[dict], *, drop_columns: tuple[str
 
 def right_and_left(T: int = 24) -> tuple[np.ndarray, np.ndarray]:
     right = forward_kinematics(grasp_poses(T, stop=T // 2, hold=2, widest=T // 4), default_shape())
-    from handreplay.recorder.importers import common
+    from handreplay.recorder.importers import shared
 
-    return right, common.mirror_x(right)
+    return right, shared.mirror_x(right)

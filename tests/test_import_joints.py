@@ -15,7 +15,7 @@ from support import grasp_poses, make_archive, one_line_error, right_and_left
 from handreplay.common.errors import InputError
 from handreplay.formats.recording_io import read_recording
 from handreplay.recorder.cli import main
-from handreplay.recorder.importers import common, keyposture
+from handreplay.recorder.importers import keyposture, shared
 from handreplay.recorder.importers.joints import load_archive, select
 from handreplay.tracking.alignment import frame_phases, phase_to_time
 from handreplay.tracking.camera import Camera
@@ -84,26 +84,26 @@ def test_moving_average_and_degenerate_phase() -> None:
 def test_simulated_keypoints_noise_confidence_and_image_bounds() -> None:
     joints = forward_kinematics(grasp_poses(40), default_shape())
     camera = Camera()
-    exact = common.simulate_keypoints(joints, camera, 0.0, np.random.default_rng(0))
+    exact = shared.simulate_keypoints(joints, camera, 0.0, np.random.default_rng(0))
     np.testing.assert_allclose(exact[..., :2], camera.project(joints), atol=1e-3)
     inside = (exact[..., 0] < 640) & (exact[..., 0] >= 0) & (exact[..., 1] >= 0) & (exact[..., 1] < 480)
     np.testing.assert_array_equal(exact[..., 2], inside.astype(np.float32))
-    noisy = common.simulate_keypoints(joints, Camera(width=4000, height=4000, cx=2000, cy=2000), 2.0,
-                                      common.sequence_rng(7, 3))
+    noisy = shared.simulate_keypoints(joints, Camera(width=4000, height=4000, cx=2000, cy=2000), 2.0,
+                                      shared.sequence_rng(7, 3))
     err = noisy[..., :2] - Camera(width=4000, height=4000, cx=2000, cy=2000).project(joints)
     assert np.std(err) == pytest.approx(2.0, rel=0.1)
     np.testing.assert_allclose(noisy[..., 2], np.exp(-np.sum(err**2, -1) / 32.0), atol=2e-4)
-    again = common.simulate_keypoints(joints, Camera(width=4000, height=4000, cx=2000, cy=2000), 2.0,
-                                      common.sequence_rng(7, 3))
+    again = shared.simulate_keypoints(joints, Camera(width=4000, height=4000, cx=2000, cy=2000), 2.0,
+                                      shared.sequence_rng(7, 3))
     np.testing.assert_array_equal(noisy, again)
     behind = joints.copy()
     behind[..., 2] *= -1
-    assert np.all(common.simulate_keypoints(behind, camera, 0.0, np.random.default_rng(0))[..., 2] == 0)
+    assert np.all(shared.simulate_keypoints(behind, camera, 0.0, np.random.default_rng(0))[..., 2] == 0)
 
 
 def test_handedness_tells_mirrored_hands_apart() -> None:
     right, left = right_and_left()
-    assert np.all(common.handedness(right[4:]) == 1) and np.all(common.handedness(left[4:]) == -1)
+    assert np.all(shared.handedness(right[4:]) == 1) and np.all(shared.handedness(left[4:]) == -1)
 
 
 # ----------------------------------------------------------------------------- the importer
@@ -168,7 +168,7 @@ def test_output_is_deterministic_for_any_jobs(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_parallel_import_ends_quietly(tmp_path: Path) -> None:
     """The worker processes of ``--jobs 2`` end on their own. The pool's exit used to terminate them,
-    and each idle one then printed a SIGTERM traceback (``common.signals`` is inherited through fork)
+    and each idle one then printed a SIGTERM traceback (``shared.signals`` is inherited through fork)
     in about half the runs: two runs make a miss unlikely. As the console script, because a forked
     worker's stderr escapes pytest's capture. Off a terminal the import prints progress lines."""
     right, left = right_and_left(16)
@@ -330,15 +330,15 @@ def test_bad_simulation_options_exit_2_before_any_output(tmp_path: Path, capsys,
 
 
 def test_frame_timestamps_validate_fps_and_keep_gaps() -> None:
-    np.testing.assert_array_equal(common.frame_timestamps(3, 25.0), [0, 40_000_000, 80_000_000])
-    np.testing.assert_array_equal(common.frame_timestamps(np.array([0, 2, 5]), 10.0), [0, 200_000_000, 500_000_000])
-    assert common.frame_timestamps(4, 30.0).dtype == np.int64
+    np.testing.assert_array_equal(shared.frame_timestamps(3, 25.0), [0, 40_000_000, 80_000_000])
+    np.testing.assert_array_equal(shared.frame_timestamps(np.array([0, 2, 5]), 10.0), [0, 200_000_000, 500_000_000])
+    assert shared.frame_timestamps(4, 30.0).dtype == np.int64
     for fps in (float("inf"), float("nan"), 0.0, -30.0, 1e-300, 1e5):
         with pytest.raises(InputError, match="--fps"):
-            common.frame_timestamps(3, fps)
+            shared.frame_timestamps(3, fps)
     # At the lowest fps, timestamps still fit int64 for millions of frames; beyond that they do not.
     with pytest.raises(InputError, match="int64"):
-        common.frame_timestamps(np.array([0, 10**7]), common.MIN_FPS)
+        shared.frame_timestamps(np.array([0, 10**7]), shared.MIN_FPS)
 
 
 def test_all_zero_valid_frame_is_refused_naming_the_sequence(tmp_path: Path, capsys) -> None:

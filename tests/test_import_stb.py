@@ -11,7 +11,7 @@ from support import one_line_error
 
 from handreplay.formats.recording_io import read_recording
 from handreplay.recorder.cli import main
-from handreplay.recorder.importers import common
+from handreplay.recorder.importers import shared
 from handreplay.recorder.importers.stb import estimate_wrist
 from handreplay.tracking.hand_model import default_shape, forward_kinematics, neutral_pose
 
@@ -52,7 +52,7 @@ def test_wrist_estimate_inverts_the_palm_centre() -> None:
 @pytest.mark.parametrize("mirror", [False, True])
 def test_import_recovers_the_right_hand_and_labels_free(tmp_path: Path, mirror: bool) -> None:
     right = counting_joints()
-    stb = as_stb(common.mirror_x(right) if mirror else right)
+    stb = as_stb(shared.mirror_x(right) if mirror else right)
     out = tmp_path / "stb.mcap"
     assert main(["import", "stb", str(_save(tmp_path / "s.npz", stb)), "--out", str(out), "--fps", "25"]) == 0
     rec = read_recording(out)

@@ -147,7 +147,7 @@ def test_annotations_hold_visible_keypoints_and_bones(full: Recording, full_file
 
 def _reference_annotations(keypoints: np.ndarray, ts: int) -> ImageAnnotations:
     """The annotations built with protobuf, field by field: the oracle for the fast encoder."""
-    stamp = mcap_writer._timestamp(ts)
+    stamp = mcap_writer.timestamp(ts)
     visible = keypoints[:, 2] > 0
     # Foxglove puts the origin at the top-left corner of the top-left pixel, OpenCV at its centre.
     uv = keypoints[:, :2].astype(np.float64) + 0.5

@@ -88,7 +88,7 @@ _KEYPOSTURE_HELP = """key postures (recorder/importers/keyposture.py):
 
 
 def _run_joints(args: argparse.Namespace) -> int:
-    from handreplay.recorder.importers import common, joints
+    from handreplay.recorder.importers import joints, shared
 
     if args.jobs < 1:
         raise InputError(f"--jobs must be at least 1, got {args.jobs}")
@@ -96,7 +96,7 @@ def _run_joints(args: argparse.Namespace) -> int:
     if args.summary_json is not None:
         _check_summary(args.summary_json, args.out, args.force)
     options = joints.JointsImportOptions(
-        camera=common.camera_from_args(args),
+        camera=shared.camera_from_args(args),
         noise_px=args.noise_px,
         seed=args.seed,
         label_column=args.label_column,
@@ -107,9 +107,9 @@ def _run_joints(args: argparse.Namespace) -> int:
     archive = joints.load_archive(args.path, args.index)
     seqs = joints.select(
         archive,
-        subjects=common.parse_list(args.subject),
-        objects=common.parse_list(args.object),
-        sides=[s.lower() for s in common.parse_list(args.side)],
+        subjects=shared.parse_list(args.subject),
+        objects=shared.parse_list(args.object),
+        sides=[s.lower() for s in shared.parse_list(args.side)],
         limit=args.limit,
     )
     started = time.perf_counter()
@@ -135,11 +135,11 @@ def _check_summary(path: Path, out_dir: Path, force: bool) -> None:
 
 
 def _check_simulation(args: argparse.Namespace) -> None:
-    from handreplay.recorder.importers import common
+    from handreplay.recorder.importers import shared
 
-    common.check_noise(args.noise_px)
-    common.check_seed(args.seed)
-    common.check_fps(args.fps)
+    shared.check_noise(args.noise_px)
+    shared.check_seed(args.seed)
+    shared.check_fps(args.fps)
 
 
 def _add_stb(sub: argparse._SubParsersAction) -> None:
@@ -210,10 +210,10 @@ def _add_openpose(sub: argparse._SubParsersAction) -> None:
 
 def _run_openpose(args: argparse.Namespace) -> int:
     from handreplay.formats.recording_io import write_recording
-    from handreplay.recorder.importers import common, openpose
+    from handreplay.recorder.importers import openpose, shared
 
-    common.check_fps(args.fps)
-    camera = common.camera_from_args(args)
+    shared.check_fps(args.fps)
+    camera = shared.camera_from_args(args)
     check_output(args.out, overwrite=args.force, what=".mcap file")
     options = openpose.OpenPoseImportOptions(hand=args.hand, camera=camera, fps=args.fps, mirror=args.mirror,
                                              subject=args.subject)

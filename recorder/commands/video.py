@@ -45,14 +45,14 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("no such file or folder", args.input)
     # The importers load numpy, cv2 and mediapipe: imported here, so that --help and argument errors answer at once.
     from handreplay.formats.recording_io import write_recording
-    from handreplay.recorder.importers import common, video
+    from handreplay.recorder.importers import shared, video
 
     if args.fps is not None:
-        common.check_fps(args.fps)
+        shared.check_fps(args.fps)
     check_output(args.out, overwrite=args.force, what=".mcap file")
     camera = None
     if any(getattr(args, k) is not None for k in ("calibration", "fx", "fy", "cx", "cy", "width", "height")):
-        camera = common.camera_from_args(args)
+        camera = shared.camera_from_args(args)
     static = args.static or args.input.is_dir()
     settings = {"static_image_mode": static, "min_detection_confidence": args.min_detection_confidence,
                 "model_complexity": args.model_complexity, "max_num_hands": 2}

@@ -28,7 +28,7 @@ than letters, digits, ``.``, ``_`` and ``-`` become ``_``) in this way:
    ground-truth joints stay the dataset's (mirrored) joints, and ``fit_residual`` is the
    per-frame mean joint distance between the two.
 4. 2D keypoints and confidences are simulated from the joints
-   (``recorder.importers.common``: Gaussian pixel noise ``--noise-px``, confidence
+   (``recorder.importers.shared``: Gaussian pixel noise ``--noise-px``, confidence
    ``exp(-|n|^2 / (8 sigma^2))``, 0 outside the image), seeded per sequence by
    ``(--seed, seq)``.
 5. Key postures (start, widest aperture, grasp closure) by the rule of
@@ -60,7 +60,7 @@ from handreplay.common.npz import IMPORT_MEMBER_BYTES, NpzArchive
 from handreplay.common.signals import in_worker, stop_workers, worker_signals
 from handreplay.formats.recording import HAND_SHAPE_TRUTH, Execution, Recording, SequenceInfo
 from handreplay.formats.recording_io import write_recording
-from handreplay.recorder.importers import common, keyposture
+from handreplay.recorder.importers import keyposture, shared
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.ik import valid_frames
 
@@ -108,7 +108,7 @@ class JointsImportOptions:
 
 def load_archive(path: str | Path, index: str | Path | None = None) -> JointsArchive:
     """Load ``path`` (folder with one .npz and index.csv, or the .npz) and check its layout."""
-    npz_path = common.find_npz(path)
+    npz_path = shared.find_npz(path)
     index_path = Path(index) if index is not None else npz_path.parent / "index.csv"
     arrays = _load_npz(npz_path)
     rows, columns = _load_index(index_path, int(arrays["seq_first_frame"].shape[0]))
@@ -117,7 +117,7 @@ def load_archive(path: str | Path, index: str | Path | None = None) -> JointsArc
 
 
 def _load_npz(path: Path) -> dict[str, np.ndarray]:
-    common.check_npz(path)
+    shared.check_npz(path)
     try:
         with NpzArchive(path, what=".npz file", max_member_bytes=IMPORT_MEMBER_BYTES,
                         max_total_bytes=2 * IMPORT_MEMBER_BYTES) as data:  # nothing unchecked is inflated
@@ -239,9 +239,9 @@ def output_name(row: dict[str, str], seq: int) -> str:
 
 def check_options(options: JointsImportOptions) -> None:
     """InputError for an option no import can use (fps, noise, seed), before any work."""
-    common.check_fps(options.fps)
-    common.check_noise(options.noise_px)
-    common.check_seed(options.seed)
+    shared.check_fps(options.fps)
+    shared.check_noise(options.noise_px)
+    shared.check_seed(options.seed)
 
 
 def check_sequences(archive: JointsArchive, seqs: Sequence[int], options: JointsImportOptions) -> list[int]:
@@ -295,15 +295,15 @@ def sequence_recording(archive: JointsArchive, seq: int, options: JointsImportOp
         raise InputError(f"sequence {seq} has no valid frames", archive.npz_path)
     mirrored = row["side"] == "left"
     if mirrored:
-        joints = common.mirror_x(joints)
-    fit = common.fit_sequence(joints)
-    timestamps_ns = common.frame_timestamps(kept - kept[0], options.fps)
+        joints = shared.mirror_x(joints)
+    fit = shared.fit_sequence(joints)
+    timestamps_ns = shared.frame_timestamps(kept - kept[0], options.fps)
     times = (kept - kept[0]) / options.fps
     key = keyposture.find_key_postures(joints, times)
     action = row[options.label_column].strip()
     T = joints.shape[0]
-    keypoints = common.simulate_keypoints(joints, options.camera, options.noise_px,
-                                          common.sequence_rng(options.seed, seq))
+    keypoints = shared.simulate_keypoints(joints, options.camera, options.noise_px,
+                                          shared.sequence_rng(options.seed, seq))
     info = SequenceInfo(
         subject=row["subject"],
         source=options.source,
@@ -318,7 +318,7 @@ def sequence_recording(archive: JointsArchive, seq: int, options: JointsImportOp
             "camera": options.camera.to_dict(),
             "noise_px": options.noise_px,
             "seed": options.seed,
-            "confidence_model": common.CONFIDENCE_MODEL,
+            "confidence_model": shared.CONFIDENCE_MODEL,
             "label_column": options.label_column,
             "mirrored": mirrored,
             "keyposture": {
@@ -379,12 +379,12 @@ def import_archive(
     jobs: int = 1,
     progress: bool = True,
     on_done: Callable[[int], None] | None = None,
-) -> common.Summary:
+) -> shared.Summary:
     """Import ``seqs`` into ``out_dir``; checks everything (inputs, existing outputs) before writing.
 
     ``jobs`` > 1 imports sequences in that many processes; the output is the same
     (every sequence depends only on its own data and seed). ``progress``: show it on stderr
-    (``common.progress``: a bar on a terminal, a line every 30 s elsewhere) or not.
+    (``shared.progress``: a bar on a terminal, a line every 30 s elsewhere) or not.
     """
     from handreplay.common.progress import progress as progress_display
 
@@ -407,13 +407,13 @@ def import_archive(
         raise InputError(f"cannot create the output folder: {error.strerror or error}", out_dir) from None
     for path in outputs:
         check_output(path, overwrite=force, what=".mcap file")
-    summary = common.Summary()
+    summary = shared.Summary()
     tasks = [(s, str(p), force) for s, p in zip(seqs, outputs)]
     _WORKER.update(archive=archive, options=options)
     bar = progress_display(len(tasks), "import joints", "seq", show=progress)
     try:
         if jobs > 1:
-            # Workers unwind on SIGTERM and ignore SIGINT (common.signals.worker_signals); interrupted,
+            # Workers unwind on SIGTERM and ignore SIGINT (shared.signals.worker_signals); interrupted,
             # the parent stops them and waits for them to remove their temporary files, never
             # Pool.terminate (it can hang on a queue lock that a stopped worker held).
             # (A ProcessPoolExecutor: unlike multiprocessing.Pool it does not replace a worker that ended.)
@@ -436,7 +436,7 @@ def import_archive(
     return summary
 
 
-def _record(summary: common.Summary, archive: JointsArchive, result: tuple, bar: object, on_done) -> None:
+def _record(summary: shared.Summary, archive: JointsArchive, result: tuple, bar: object, on_done) -> None:
     seq, out, n, dropped, residual = result
     summary.add(archive.rows[seq]["subject"], n, dropped, residual, Path(out))
     bar.update(1)  # type: ignore[attr-defined]

@@ -33,7 +33,7 @@ import numpy as np
 
 from handreplay.common.errors import InputError
 from handreplay.formats.recording import HAND_SHAPE_DEFAULT, Recording, SequenceInfo
-from handreplay.recorder.importers import common
+from handreplay.recorder.importers import shared
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import default_shape
 
@@ -119,7 +119,7 @@ def openpose_recording(folder: str | Path, options: OpenPoseImportOptions) -> Re
     """The recording of an OpenPose JSON folder (module docstring)."""
     if options.hand not in HAND_KEYS:
         raise InputError(f"--hand must be right or left, got {options.hand!r}")
-    common.check_fps(options.fps)
+    shared.check_fps(options.fps)
     files = list_frames(folder)
     parsed = [parse_frame(path, options.hand) for path in files]
     keypoints = np.stack([k for k, _, _ in parsed])
@@ -150,7 +150,7 @@ def openpose_recording(folder: str | Path, options: OpenPoseImportOptions) -> Re
     )
     return Recording(
         keypoints=keypoints,
-        timestamps_ns=common.frame_timestamps(len(files), options.fps),
+        timestamps_ns=shared.frame_timestamps(len(files), options.fps),
         camera=options.camera,
         shape=default_shape(),
         info=info,

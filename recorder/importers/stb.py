@@ -17,7 +17,7 @@ about 11 px (about 9 mm) from the wrist that MediaPipe finds there. ``info.extra
 says this; ``p`` is recovered as the midpoint of joint 0 and ``m``.
 
 Handedness. The model is a right hand. ``--side auto`` (default) tests the joints'
-chirality (``common.handedness``, majority over frames) and mirrors ``x -> -x`` when they
+chirality (``shared.handedness``, majority over frames) and mirrors ``x -> -x`` when they
 are a left hand. STB B1Counting's joints are left-handed by that test in every frame,
 although the data README speaks of a right hand: the right-hand model fits them mirrored
 with 0.58 mm mean residual on joints 1-20, unmirrored with 5.9 mm; and MediaPipe, whose
@@ -26,7 +26,7 @@ left hand in an unmirrored image. ``info.extra`` records ``side`` and
 ``mirrored``; a mirrored recording's keypoints no longer match the dataset's images.
 
 Every frame is labelled ``free`` with NaN phase, without executions. 2D keypoints are
-simulated from the joints with ``K_left`` by the model of ``recorder.importers.common``.
+simulated from the joints with ``K_left`` by the model of ``recorder.importers.shared``.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ import numpy as np
 from handreplay.common.errors import InputError
 from handreplay.common.npz import IMPORT_MEMBER_BYTES, NpzArchive
 from handreplay.formats.recording import FREE_LABEL, HAND_SHAPE_TRUTH, Recording, SequenceInfo
-from handreplay.recorder.importers import common
+from handreplay.recorder.importers import shared
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import forward_kinematics
 from handreplay.tracking.ik import valid_frames
@@ -69,15 +69,15 @@ class StbImportOptions:
 
 def check_options(options: StbImportOptions) -> None:
     """InputError for a bad fps, noise or seed, before any work."""
-    common.check_fps(options.fps)
-    common.check_noise(options.noise_px)
-    common.check_seed(options.seed)
+    shared.check_fps(options.fps)
+    shared.check_noise(options.noise_px)
+    shared.check_seed(options.seed)
 
 
 def load_stb(path: str | Path) -> StbSequence:
     """Load and check an STB npz (module docstring)."""
-    npz = common.find_npz(path)
-    common.check_npz(npz)
+    npz = shared.find_npz(path)
+    shared.check_npz(npz)
     try:
         with NpzArchive(npz, what=".npz file", max_member_bytes=IMPORT_MEMBER_BYTES,
                         max_total_bytes=2 * IMPORT_MEMBER_BYTES) as data:  # nothing unchecked is inflated
@@ -126,17 +126,17 @@ def stb_recording(seq: StbSequence, options: StbImportOptions) -> Recording:
         raise InputError(f"--side must be auto, right or left, got {options.side!r}")
     check_options(options)
     joints = estimate_wrist(seq.joints)
-    votes = common.handedness(joints)
+    votes = shared.handedness(joints)
     right_fraction = float(np.mean(votes > 0))
     side = options.side if options.side != "auto" else ("right" if right_fraction >= 0.5 else "left")
     mirrored = side == "left"
     if mirrored:
-        joints = common.mirror_x(joints)
+        joints = shared.mirror_x(joints)
     camera = options.camera or seq.camera
-    fit = common.fit_sequence(joints)
+    fit = shared.fit_sequence(joints)
     measured = np.linalg.norm(forward_kinematics(fit.poses, fit.shape)[:, 1:] - joints[:, 1:], axis=-1).mean(axis=1)
     T = joints.shape[0]
-    timestamps_ns = common.frame_timestamps(T, options.fps)
+    timestamps_ns = shared.frame_timestamps(T, options.fps)
     info = SequenceInfo(
         subject=options.subject,
         source=options.source,
@@ -148,7 +148,7 @@ def stb_recording(seq: StbSequence, options: StbImportOptions) -> Recording:
             "camera": camera.to_dict(),
             "noise_px": options.noise_px,
             "seed": options.seed,
-            "confidence_model": common.CONFIDENCE_MODEL,
+            "confidence_model": shared.CONFIDENCE_MODEL,
             "joint0": JOINT0_NOTE,
             "side": side,
             "side_option": options.side,
@@ -166,7 +166,7 @@ def stb_recording(seq: StbSequence, options: StbImportOptions) -> Recording:
         },
     )
     return Recording(
-        keypoints=common.simulate_keypoints(joints, camera, options.noise_px, common.sequence_rng(options.seed, 0)),
+        keypoints=shared.simulate_keypoints(joints, camera, options.noise_px, shared.sequence_rng(options.seed, 0)),
         timestamps_ns=timestamps_ns,
         camera=camera,
         shape=fit.shape,

@@ -37,7 +37,7 @@ import numpy as np
 from handreplay.common.errors import InputError
 from handreplay.common.inputs import check_regular
 from handreplay.formats.recording import HAND_SHAPE_DEFAULT, Recording, SequenceInfo
-from handreplay.recorder.importers import common
+from handreplay.recorder.importers import shared
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import default_shape
 
@@ -187,7 +187,7 @@ def video_recording(
 ) -> Recording:
     """Run ``detector`` on every frame of ``path`` and build the recording (module docstring).
 
-    ``progress``: show it on stderr (``common.progress``: a bar on a terminal, a line every 30 s elsewhere) or not.
+    ``progress``: show it on stderr (``shared.progress``: a bar on a terminal, a line every 30 s elsewhere) or not.
     """
     import cv2
 
@@ -199,10 +199,10 @@ def video_recording(
     if not 0 <= options.jpeg_quality <= 100:
         raise InputError(f"--jpeg-quality must be in 0..100, got {options.jpeg_quality}")
     if options.fps is not None:
-        common.check_fps(options.fps)
+        shared.check_fps(options.fps)
     frames, count, video_fps = read_frames(path)
     fps = options.fps or video_fps or 30.0
-    common.check_fps(fps, "--fps" if options.fps else f"the frame rate of {Path(path).name} (give --fps)")
+    shared.check_fps(fps, "--fps" if options.fps else f"the frame rate of {Path(path).name} (give --fps)")
     keypoints, images, found = [], [], 0
     size: tuple[int, int] | None = None
     bar = progress_display(count or None, "detect", "frame", show=progress)
@@ -245,7 +245,7 @@ def video_recording(
     )
     return Recording(
         keypoints=np.stack(keypoints),
-        timestamps_ns=common.frame_timestamps(T, fps),
+        timestamps_ns=shared.frame_timestamps(T, fps),
         camera=camera,
         shape=default_shape(),
         images=images if options.images else None,
