@@ -18,7 +18,7 @@ import pytest
 from support import one_line_error, processes_naming, temp_files, wait_for
 
 import handreplay.schemas as S
-from handreplay.formats.recording_io import read_recording, write_recording
+from handreplay.formats.recording_io import read_recording
 from handreplay.recorder.cli import main as recorder_main
 from handreplay.replay.cli import main as replay_main
 
@@ -30,14 +30,6 @@ sys.modules[_SPEC.name] = fuzz
 _SPEC.loader.exec_module(fuzz)
 
 PRIORS = ROOT / "recordings" / "priors.npz"
-
-
-@pytest.fixture(scope="module")
-def sample(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A small synthetic recording with executions (trainable, trackable)."""
-    path = tmp_path_factory.mktemp("hostile") / "sample.mcap"
-    write_recording(path, fuzz.small_recording(), chunk_size=8192)
-    return path
 
 
 def _peak_mb() -> float:

@@ -12,23 +12,13 @@ import stat
 from pathlib import Path
 
 import pytest
-from support import load_fuzz, one_line_error
+from support import one_line_error
 
-from handreplay.formats.recording_io import write_recording
 from handreplay.recorder.cli import main as recorder_main
 from handreplay.replay.cli import main as replay_main
 
 ROOT = Path(__file__).resolve().parents[1]
 PRIORS = ROOT / "recordings" / "priors.npz"
-
-
-@pytest.fixture(scope="module")
-def sample(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    fuzz = load_fuzz()
-
-    path = tmp_path_factory.mktemp("outputs") / "sample.mcap"
-    write_recording(path, fuzz.small_recording(), chunk_size=8192)
-    return path
 
 
 @pytest.fixture(scope="module")

@@ -15,18 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support import load_fuzz, make_archive, processes_naming, right_and_left, temp_files, wait_for
-
-from handreplay.formats.recording_io import write_recording
-
-
-@pytest.fixture(scope="module")
-def sample(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    fuzz = load_fuzz()
-
-    path = tmp_path_factory.mktemp("pools") / "sample.mcap"
-    write_recording(path, fuzz.small_recording(), chunk_size=8192)
-    return path
+from support import make_archive, processes_naming, right_and_left, temp_files, wait_for
 
 
 def _start(module: str, *args: str) -> subprocess.Popen[str]:
