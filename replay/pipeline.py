@@ -42,7 +42,7 @@ from handreplay.replay.runner import Summary, check_seed, corrupted_keypoints, r
 from handreplay.replay.sinks import BaseSink, RunFileSink, Sink, end_run
 from handreplay.replay.smoothing_sink import SmoothingSink, SmoothSpec, parse_smooth
 from handreplay.replay.training import TrainingSource, check_training_settings, train_priors
-from handreplay.tracking.corruption import parse_corruption
+from handreplay.tracking.corruption import CorruptionSpec, parse_corruption
 from handreplay.tracking.finger_prior import FingerPrior
 from handreplay.tracking.hand_model import HandShape, default_shape
 from handreplay.tracking.occlusion import parse_occlusion
@@ -193,15 +193,31 @@ class Prepared:
     """The smoothing (``RunSpec.smooth`` parsed), None without."""
     notes: list[str] = field(default_factory=list)
     """Warnings for the user (a changed dataset member, an ignored option, a viewer that went away)."""
-    corrupted: np.ndarray | None = None
-    """(n_frames, 21, 3): the keypoints the tracker sees under ``RunSpec.corruption`` (the whole recording's,
-    in the stored dtype); None for a clean run."""
-    clean_keypoints: np.ndarray | None = None
-    """(n_frames, 21, 3): the recording's own keypoints, where ``corrupted`` replaces them."""
+    corruption: CorruptionSpec | None = None
+    """``RunSpec.corruption`` parsed; None for a clean run."""
+    _keypoints: tuple[np.ndarray | None, np.ndarray | None] | None = field(default=None, init=False, repr=False)
 
     @property
     def run_id(self) -> str:
         return str(self.lineage["run_id"])
+
+    @property
+    def corrupted(self) -> np.ndarray | None:
+        """(n_frames, 21, 3): the keypoints the tracker sees under ``RunSpec.corruption`` (the whole recording's,
+        in the stored dtype); None for a clean run. Drawn on first use, not in ``prepare``: a sweep prepares a
+        run to learn its id, and a reused run never needs them."""
+        return self._corruption_drawn()[1]
+
+    @property
+    def clean_keypoints(self) -> np.ndarray | None:
+        """(n_frames, 21, 3): the recording's own keypoints, where ``corrupted`` replaces them."""
+        return self._corruption_drawn()[0]
+
+    def _corruption_drawn(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        if self._keypoints is None:
+            self._keypoints = ((None, None) if self.corruption is None
+                               else corrupted_keypoints(self.reader, self.corruption, self.spec.seed))
+        return self._keypoints
 
     def close(self) -> None:
         self.reader.close()
@@ -436,7 +452,6 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeMo
                               occlusion.to_dict(), frame_range, notes, shape=shape.lineage(), smooth=smooth,
                               corruption=None if corruption.empty else corruption)
         mask = run_mask(occlusion, reader.n_frames, frame_range[0], occlusion_rng)
-        clean, corrupted = corrupted_keypoints(reader, corruption, spec.seed)
         if spec.runs_dir is not None:
             out = _run_file(spec, lineage["run_id"])
             rrd = _rrd_file(spec, out)
@@ -445,7 +460,7 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeMo
         reader.close()
         raise
     return Prepared(spec, reader, priors_path, tracker, mask, frame_range, lineage, out, rrd, inputs, smooth, notes,
-                    corrupted, clean)
+                    None if corruption.empty else corruption)
 
 
 def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None) -> Summary:
