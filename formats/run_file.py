@@ -79,11 +79,6 @@ class SmoothedFrame:
     phase: float
 
 
-def time_offset(first_timestamp_ns: int) -> int:
-    """The offset of a run's log times: the epoch when the recording counts from its start, else 0."""
-    return S.RELATIVE_TIME_EPOCH_NS if first_timestamp_ns < S.RELATIVE_TIME_EPOCH_NS else 0
-
-
 def canonical_json(value: Any) -> str:
     """Sorted keys, no spaces, NaN refused: the same value always gives the same text."""
     return json.dumps(value, sort_keys=True, separators=(",", ":"), allow_nan=False)
@@ -97,7 +92,6 @@ class RunWriter:
                  smoothed: bool = False) -> None:
         self.model_names = model_names
         self._timings = timings
-        self._offset = 0
         self._writer = McapWriter(stream, chunk_size=chunk_size, compression=CompressionType.ZSTD,
                                   enable_crcs=True, enable_data_crcs=True)
         self._writer.start(profile=S.PROFILE, library=LIBRARY)
@@ -120,14 +114,14 @@ class RunWriter:
         """The recording this run is of (errors name it)."""
 
     def _add(self, topic: str, message: Any, ts: int, sequence: int) -> None:
-        # Log times: the recording's frame time, moved to the documented epoch when it counts from the start.
-        t = ts + self._offset
-        self._writer.add_message(channel_id=self._channels[topic], log_time=t, publish_time=t,
+        # Log times are the recording's frame times (the one clock of schemas/RUNS.md): a run and its
+        # recording open together in a viewer lie on one timeline.
+        self._writer.add_message(channel_id=self._channels[topic], log_time=ts, publish_time=ts,
                                  data=message.SerializeToString(), sequence=sequence)
 
     def log_time(self, timestamp_ns: int) -> int:
         """The log time of a frame at ``timestamp_ns`` (after the first ``add``)."""
-        return int(timestamp_ns) + self._offset
+        return int(timestamp_ns)
 
     def add_view(self, topic: str, message: Any, timestamp_ns: int, sequence: int) -> None:
         """A message of one of ``VIEW_TOPICS`` at a frame's log time (registered when ``views``)."""
@@ -140,8 +134,7 @@ class RunWriter:
         frame, ts = result.frame.index, int(result.frame.timestamp_ns)
         estimate, hidden, compute_seconds = result.estimate, result.hidden, result.compute_seconds
         if self._n == 0:
-            self._offset = time_offset(ts)
-            self._add(S.TOPIC_CALIBRATION, calibration_message(self._camera, ts + self._offset), ts, 0)
+            self._add(S.TOPIC_CALIBRATION, calibration_message(self._camera, ts), ts, 0)
         msg = pb.TrackerEstimate(frame=frame, timestamp_ns=ts, model=estimate.model, phase=float(estimate.phase),
                                  compute_seconds=float(compute_seconds) if self._timings else 0.0)
         encode_array(np.asarray(estimate.pose, dtype="<f8"), out=msg.pose)

@@ -15,8 +15,7 @@
   hid (grey), and one line of text: frame, decided model with its posterior, error.
 - ``/run/scalars`` (``handreplay.v1.RunScalars``, per frame): the key figures as plain fields.
 
-Every stamp is the frame's log time (``log_ns``): the recording's time, or
-``schemas.RELATIVE_TIME_EPOCH_NS`` plus it when the recording counts from its start.
+Every stamp is the frame's log time (``log_ns``), which is the recording's frame time (schemas/RUNS.md).
 """
 
 from __future__ import annotations

@@ -99,10 +99,6 @@ SCHEMA_SCENE_UPDATE = "foxglove.SceneUpdate"
 SCHEMA_FRAME_TRANSFORM = "foxglove.FrameTransform"
 WORLD_FRAME_ID = "world"
 """Parent frame of the run files' ``/tf``: x forward, y left, z up (Foxglove's 3D panel), camera at the origin."""
-RELATIVE_TIME_EPOCH_NS = 946_684_800 * 10**9
-"""2000-01-01T00:00:00Z. Recordings whose frame times count from the sequence start (the first below
-this epoch) get their run file's MCAP log times, and the Foxglove messages' stamps, at this epoch plus
-the frame time, so that viewers show the run in 2000, not 1970 (schemas/RUNS.md)."""
 SCHEMA_RUN_SHAPE = "handreplay.v1.RunShape"
 SCHEMA_TRACK_RECOVERY = "handreplay.v1.TrackRecovery"
 RUN_FORMAT = "handreplay.run"

@@ -97,13 +97,14 @@ def test_camera_transform_and_log_times(pf_run: Path) -> None:
     assert np.allclose(_rotate(q, np.array([0.0, 0.0, 1.0])), [1, 0, 0])
     assert np.allclose(_rotate(q, np.array([1.0, 0.0, 0.0])), [0, -1, 0])
     assert np.allclose(_rotate(q, np.array([0.0, 1.0, 0.0])), [0, 0, -1])
-    # The demo counts from its start: every log time is the documented epoch plus the frame time.
+    # One clock (schemas/RUNS.md): every log time and stamp is the recording's frame time.
     first = int(rec.timestamps_ns[40])
-    assert first < S.RELATIVE_TIME_EPOCH_NS and t_tf == S.RELATIVE_TIME_EPOCH_NS + first
+    assert t_tf == first
     for (t, est), (t2, scene) in zip(msgs[S.TOPIC_RUN_ESTIMATE], msgs[S.TOPIC_RUN_SCENE], strict=True):
-        assert t == t2 == S.RELATIVE_TIME_EPOCH_NS + est.timestamp_ns
+        assert t == t2 == est.timestamp_ns
         assert scene.entities[0].timestamp.seconds * 10**9 + scene.entities[0].timestamp.nanos == t
-    assert msgs[S.TOPIC_CALIBRATION][0][1].timestamp.seconds >= S.RELATIVE_TIME_EPOCH_NS // 10**9
+    stamp = msgs[S.TOPIC_CALIBRATION][0][1].timestamp
+    assert stamp.seconds * 10**9 + stamp.nanos == first
 
 
 def test_scalars_are_the_runs_figures(pf_run: Path) -> None:
