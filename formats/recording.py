@@ -15,6 +15,7 @@ import numpy as np
 
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import HandShape, default_shape
+from handreplay.tracking.rig import Rig, RigCamera
 
 FREE_LABEL = "free"
 """Per-frame label of frames that belong to no action."""
@@ -76,6 +77,48 @@ def shape_is_ground_truth(info: SequenceInfo, shape: HandShape) -> bool:
     return shape != default_shape()
 
 
+MAX_CAMERAS = 64
+"""Most cameras a recording may hold (the rigs of the field have up to 9)."""
+
+
+@dataclass
+class View:
+    """What one more camera of the rig (camera 1, 2, ...) saw: its own calibration, pose and frames.
+
+    Frame ``i`` of a view is the same instant as the recording's frame ``i`` (one trigger), stamped
+    by the view's own clock: ``timestamps_ns[i]`` may differ from the recording's by the camera's
+    trigger offset.
+
+    Attributes:
+        camera: intrinsics and the pose in the rig frame (camera 0's frame).
+        keypoints: (T, 21, 3) float32 in this camera's pixels: u, v, confidence (0 = missing).
+        timestamps_ns: (T,) int64, strictly increasing.
+        images: T encoded images (the recording's ``image_format``) or None.
+    """
+
+    camera: RigCamera
+    keypoints: np.ndarray
+    timestamps_ns: np.ndarray
+    images: list[bytes] | None = None
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One camera's observation of one frame: what a tracker fuses over views.
+
+    ``camera`` holds the intrinsics and the pose in the rig frame (``camera.project`` maps rig-frame
+    points to this view's pixels); ``keypoints`` (21, 3) are u, v and confidence in those pixels.
+    """
+
+    camera: RigCamera
+    keypoints: np.ndarray
+    timestamp_ns: int
+
+    @property
+    def confidences(self) -> np.ndarray:
+        return self.keypoints[:, 2]
+
+
 @dataclass
 class Recording:
     """One hand sequence of T frames.
@@ -95,6 +138,9 @@ class Recording:
             model at ``poses`` (importers that fit the model), or None.
         images: T encoded images (JPEG/PNG bytes) or None; ``image_format`` names the encoding.
         info: sequence-level metadata.
+        views: the rig's other cameras (camera 1, 2, ...); empty for a one-camera recording.
+            ``camera``, ``keypoints``, ``timestamps_ns`` and ``images`` above are camera 0's, whose
+            frame is the rig frame: code that knows one camera reads camera 0 as before.
     """
 
     keypoints: np.ndarray
@@ -109,10 +155,27 @@ class Recording:
     images: list[bytes] | None = None
     image_format: str = "jpeg"
     info: SequenceInfo = field(default_factory=SequenceInfo)
+    views: list[View] = field(default_factory=list)
 
     @property
     def n_frames(self) -> int:
         return int(self.keypoints.shape[0])
+
+    @property
+    def n_cameras(self) -> int:
+        return 1 + len(self.views)
+
+    @property
+    def rig(self) -> Rig:
+        """Every camera with its pose, camera 0 (``camera``) at the rig frame's origin."""
+        return Rig((RigCamera(self.camera), *(view.camera for view in self.views)))
+
+    def observations(self, frame: int) -> tuple[Observation, ...]:
+        """Frame ``frame`` as every camera saw it, camera 0 first."""
+        cameras = self.rig.cameras
+        first = Observation(cameras[0], self.keypoints[frame], int(self.timestamps_ns[frame]))
+        return (first, *(Observation(c, v.keypoints[frame], int(v.timestamps_ns[frame]))
+                         for c, v in zip(cameras[1:], self.views)))
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first field whose shape, dtype or values are wrong."""
@@ -142,6 +205,26 @@ class Recording:
         for ex in self.info.executions:
             if not 0 <= ex.start <= ex.middle <= ex.end < T:
                 raise ValueError(f"execution {ex} is not ordered inside 0..{T - 1}")
+        if self.n_cameras > MAX_CAMERAS:
+            raise ValueError(f"{self.n_cameras} cameras, at most {MAX_CAMERAS}")
+        for c, view in enumerate(self.views, start=1):
+            _check_view(view, c, T)
+
+
+def _check_view(view: View, c: int, T: int) -> None:
+    if not isinstance(view.camera, RigCamera):
+        raise ValueError(f"view {c}: camera must be a RigCamera, got {type(view.camera).__name__}")
+    _check(view.keypoints, f"view {c} keypoints", (T, 21, 3))
+    _check(view.timestamps_ns, f"view {c} timestamps_ns", (T,))
+    if T > 1 and np.any(np.diff(view.timestamps_ns) <= 0):
+        raise ValueError(f"view {c} timestamps_ns must be strictly increasing")
+    conf = view.keypoints[..., 2]
+    if not np.all(np.isfinite(conf)) or np.any((conf < 0) | (conf > 1)):
+        raise ValueError(f"view {c} keypoint confidences must be finite and in [0, 1]")
+    if not np.all(np.isfinite(view.keypoints[..., :2][conf > 0])):
+        raise ValueError(f"view {c} keypoints with confidence > 0 must have finite x, y")
+    if view.images is not None and len(view.images) != T:
+        raise ValueError(f"view {c} images has {len(view.images)} entries, expected {T}")
 
 
 def _check(array: np.ndarray, name: str, shape: tuple[int, ...], finite: bool = False) -> None:

@@ -52,8 +52,12 @@ def recording_equal(a: Recording, b: Recording) -> bool:
         return bool(x == y)
 
     fields = ("keypoints", "timestamps_ns", "poses", "joints", "labels", "phase", "fit_residual", "images")
+    view_fields = ("keypoints", "timestamps_ns", "images")
     return (
         all(same(getattr(a, f), getattr(b, f)) for f in fields)
+        and len(a.views) == len(b.views)
+        and all(u.camera == v.camera and all(same(getattr(u, f), getattr(v, f)) for f in view_fields)
+                for u, v in zip(a.views, b.views))
         and a.camera == b.camera
         and a.shape == b.shape
         and a.image_format == b.image_format

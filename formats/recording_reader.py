@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from google.protobuf.message import DecodeError
 from mcap.opcode import Opcode
@@ -51,13 +52,23 @@ from handreplay.common.mcap_file import (
     topics_of,
     walk,
 )
-from handreplay.formats.recording import FREE_LABEL, HAND_SHAPES, Execution, Recording, SequenceInfo
+from handreplay.formats.recording import (
+    FREE_LABEL,
+    HAND_SHAPES,
+    MAX_CAMERAS,
+    Execution,
+    Observation,
+    Recording,
+    SequenceInfo,
+    View,
+)
 from handreplay.formats.schema_check import schema_mismatch
 from handreplay.schemas.arrays import ALLOWED_DTYPES, decode_array
 from handreplay.schemas.messages import MESSAGE_TYPES, POINT_FIELD_TYPES
 from handreplay.schemas.v1 import handreplay_pb2 as pb
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import HandShape
+from handreplay.tracking.rig import Rig, RigCamera
 
 _FRAME_TOPICS = (S.TOPIC_KEYPOINTS, S.TOPIC_IMAGE, S.TOPIC_POSE, S.TOPIC_JOINTS, S.TOPIC_LABEL)
 """Per-frame topics that readers decode (the annotations only serve Foxglove)."""
@@ -83,6 +94,16 @@ class Frame:
     phase: float | None = None
     fit_residual: float | None = None
     image: bytes | None = None
+    views: tuple[Observation, ...] = ()
+    """The frame as cameras 1, 2, ... saw it (empty for a one-camera recording); the fields above are
+    camera 0's."""
+    view_images: tuple[bytes | None, ...] | None = None
+    """Cameras 1, 2, ...'s images of the frame (None for a camera without images), or None where no further
+    camera has images."""
+
+    def observations(self, rig: Rig) -> tuple[Observation, ...]:
+        """The frame as every camera of ``rig`` (the reader's ``rig``) saw it, camera 0 first."""
+        return (Observation(rig.cameras[0], self.keypoints, self.timestamp_ns), *self.views)
 
 
 @dataclass(frozen=True)
@@ -166,7 +187,7 @@ class RecordingReader:
             raise DeclaredSizeError(f"the summary declares {self.n_frames} frames, above the cap of {MAX_FRAMES} "
                                     "(formats.recording_reader.MAX_FRAMES)", path)
         for topic, spec in S.RECORDING_TOPICS.items():
-            if topic not in self.topics or topic == S.TOPIC_ANNOTATIONS:
+            if topic not in self.topics or topic in (S.TOPIC_ANNOTATIONS, S.TOPIC_TF):
                 continue
             count = self.topics[topic].message_count
             expected = self.n_frames if spec.per_frame else 1
@@ -203,6 +224,86 @@ class RecordingReader:
                 found.setdefault(topic, data)
         self._pending = None if stream is None else (buffered, stream)
         self.camera, self.shape = _camera_and_shape(found, path)
+        self.n_cameras = _camera_count(self.metadata, path)
+        self._view_topics = [S.view_topics(c) for c in range(1, self.n_cameras)]
+        self.rig = self._load_rig(channels)
+        """Every camera with its pose in the rig frame (camera 0's frame); ``Rig.single(camera)`` for one."""
+
+    def _load_rig(self, channels: Mapping[str, tuple[Channel, Schema | None]]) -> Rig:
+        """The further cameras' topics checked, their calibrations and ``/tf`` poses read."""
+        path = self.path
+        if self.n_cameras == 1:
+            return Rig.single(self.camera)
+        for topics in self._view_topics:
+            check_topics(channels, {spec.topic: spec for spec in topics.values()}, path)
+            for spec in topics.values():
+                if spec.topic in self.topics and spec.topic != topics["annotations"].topic:
+                    count, expected = self.topics[spec.topic].message_count, self.n_frames if spec.per_frame else 1
+                    if count != expected:
+                        raise InputError(f"topic {spec.topic} has {count} messages, expected {expected}", path)
+        if S.TOPIC_TF not in self.topics:
+            raise InputError(f"the recording has {self.n_cameras} cameras but no {S.TOPIC_TF} with their poses", path)
+        poses: dict[str, FrameTransform] = {}
+        for _log_time, message in self.messages(S.TOPIC_TF):
+            if message.parent_frame_id == S.camera_frame_id(0):
+                poses.setdefault(message.child_frame_id, message)
+        cameras = [RigCamera(self.camera)]
+        for c, topics in enumerate(self._view_topics, start=1):
+            transform = poses.get(S.camera_frame_id(c))
+            if transform is None:
+                raise InputError(f"topic {S.TOPIC_TF} has no transform {S.camera_frame_id(0)} -> "
+                                 f"{S.camera_frame_id(c)} (camera {c}'s pose in the rig)", path)
+            topic = topics["calibration"].topic
+            data = next((d for _t, _l, d in self._iter_messages([topic])), None)
+            if data is None:
+                raise InputError(f"topic {topic} has no readable message", path)
+            t, r = transform.translation, transform.rotation
+            try:
+                cameras.append(RigCamera(_camera(data, topic, path), (t.x, t.y, t.z), (r.w, r.x, r.y, r.z)))
+            except ValueError as error:
+                raise InputError(f"topic {S.TOPIC_TF}, camera {c}: {error}", path) from None
+        return Rig(tuple(cameras))
+
+    def _view_frames(self, c: int) -> Iterator[tuple[int, np.ndarray, bytes | None]]:
+        """Camera ``c``'s frames in order: (timestamp_ns, keypoints (21, 3), image or None), each checked."""
+        topics = self._view_topics[c - 1]
+        kp_topic, image_topic = topics["keypoints"].topic, topics["image"].topic
+        images: Iterator[Any] | None = None
+        if image_topic in self.topics:
+            images = (message for _t, message in self.messages(image_topic))
+        last, count = -1, 0
+        for index, (log_time, message) in enumerate(self.messages(kp_topic)):
+            count += 1
+            _check_frame(message, index, log_time, kp_topic, self.path)
+            if log_time <= last:
+                raise InputError(f"topic {kp_topic}, frame {index}: log time {log_time} is not after frame "
+                                 f"{index - 1}'s", self.path)
+            last = log_time
+            keypoints = _array(message.keypoints, (21, 3), kp_topic, index, self.path)
+            _check_keypoints(keypoints, index, self.path, kp_topic)
+            image = None
+            if images is not None:
+                image = next(images, None)
+                if image is None:
+                    raise InputError(f"topic {image_topic} has no message for frame {index}", self.path)
+                image = image.data
+            yield log_time, keypoints, image
+        if count != self.n_frames:
+            raise InputError(f"topic {kp_topic} has {count} frames, camera 0 has {self.n_frames}", self.path)
+
+    def views(self) -> list[View]:
+        """Cameras 1, 2, ... with all their frames (empty for a one-camera recording)."""
+        views = []
+        for c in range(1, self.n_cameras):
+            frames = list(self._view_frames(c))
+            images = [image for _, _, image in frames]
+            views.append(View(
+                camera=self.rig.cameras[c],
+                keypoints=np.stack([kp for _, kp, _ in frames]) if frames else np.empty((0, 21, 3), np.float32),
+                timestamps_ns=np.array([t for t, _, _ in frames], dtype=np.int64),
+                images=images if frames and images[0] is not None else None,  # type: ignore[arg-type]
+            ))
+        return views
 
     def _frame_messages(self) -> Iterator[tuple[str, int, bytes]]:
         """The frame topics' messages: the first call continues the stream that found calibration and shape."""
@@ -216,9 +317,18 @@ class RecordingReader:
         """Yield the frames in order, one chunk of the file in memory at a time (decoded in batches of
         ``_BATCH_FRAMES``; the frames before a damaged one are yielded before its error is raised)."""
         count = 0
+        views = [self._view_frames(c) for c in range(1, self.n_cameras)]
+        cameras = self.rig.cameras[1:]
+        has_images = any(topics["image"].topic in self.topics for topics in self._view_topics)
         for batch in _decoded_batches(self._frame_messages(), self._frame_topics, self.path, label_set(self.info)):
             for frame in batch.frames():
                 count += 1
+                if views:
+                    seen = [next(view) for view in views]  # each view checks that it has every frame
+                    frame = dataclasses.replace(
+                        frame,
+                        views=tuple(Observation(cam, kp, t) for cam, (t, kp, _) in zip(cameras, seen)),
+                        view_images=tuple(image for _, _, image in seen) if has_images else None)
                 yield frame
             if batch.error is not None:
                 raise batch.error
@@ -240,7 +350,8 @@ class RecordingReader:
 
     def messages(self, topic: str) -> Iterator[tuple[int, Any]]:
         """``(log_time, decoded message)`` of one known topic, in log-time order."""
-        spec = S.RECORDING_TOPICS.get(topic)
+        spec = S.RECORDING_TOPICS.get(topic) or next(
+            (v for topics in getattr(self, "_view_topics", ()) for v in topics.values() if v.topic == topic), None)
         if spec is None or topic not in self.topics:
             raise InputError(f"topic {topic} is not in this recording", self.path)
         message_type = MESSAGE_TYPES[spec.schema]
@@ -280,8 +391,10 @@ def read_recording(path: str | os.PathLike[str], *, validate_crcs: bool = True) 
     with RecordingReader(path, validate_crcs=validate_crcs) as reader:
         batches = _decoded_batches(reader._frame_messages(), reader._frame_topics, reader.path,
                                    label_set(reader.info))
-        return _collect(batches, reader.n_frames, reader.camera, reader.shape, reader.image_format, reader.info,
-                        reader.path)
+        recording = _collect(batches, reader.n_frames, reader.camera, reader.shape, reader.image_format, reader.info,
+                             reader.path)
+        recording.views = reader.views()
+        return recording
 
 
 @dataclass(frozen=True)
@@ -484,6 +597,19 @@ def check_topics(channels: Mapping[str, tuple[Channel, Schema | None]], contract
                                       "decoding it as ours would misread its fields)", path)
 
 
+def _camera_count(metadata: Mapping[str, Mapping[str, str]], path: Path) -> int:
+    """The ``cameras`` key of ``handreplay.recording`` (1 where absent, as in files written before it)."""
+    text = metadata.get(S.METADATA_RECORDING, {}).get(S.METADATA_CAMERAS_KEY, "1")
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if not 1 <= n <= MAX_CAMERAS:
+        raise InputError(f"metadata record {S.METADATA_RECORDING}: cameras {text[:20]!r}, expected an integer "
+                         f"1 .. {MAX_CAMERAS}", path)
+    return n
+
+
 def _parse_metadata(
     records: list[tuple[str, dict[str, str]]], path: Path
 ) -> tuple[dict[str, dict[str, str]], int, int, str, SequenceInfo]:
@@ -511,16 +637,21 @@ def _parse_metadata(
     return metadata, schema_version, n_frames, image_format, info
 
 
+def _camera(data: bytes, topic: str, path: Path) -> Camera:
+    """The pinhole camera of one ``foxglove.CameraCalibration`` message of ``topic``."""
+    calibration = _decode(CameraCalibration, data, topic, path)
+    K = list(calibration.K)
+    if len(K) != 9 or calibration.width <= 0 or calibration.height <= 0:
+        raise InputError(f"topic {topic} has no 3 x 3 K or no image size", path)
+    check_calibration(calibration, path, topic)
+    return Camera(fx=K[0], fy=K[4], cx=K[2], cy=K[5], width=int(calibration.width), height=int(calibration.height))
+
+
 def _camera_and_shape(found: Mapping[str, bytes], path: Path) -> tuple[Camera, HandShape]:
     for topic in (S.TOPIC_CALIBRATION, S.TOPIC_SHAPE):
         if topic not in found:
             raise InputError(f"topic {topic} has no readable message", path)
-    calibration = _decode(CameraCalibration, found[S.TOPIC_CALIBRATION], S.TOPIC_CALIBRATION, path)
-    K = list(calibration.K)
-    if len(K) != 9 or calibration.width <= 0 or calibration.height <= 0:
-        raise InputError(f"topic {S.TOPIC_CALIBRATION} has no 3 x 3 K or no image size", path)
-    check_calibration(calibration, path)
-    camera = Camera(fx=K[0], fy=K[4], cx=K[2], cy=K[5], width=int(calibration.width), height=int(calibration.height))
+    camera = _camera(found[S.TOPIC_CALIBRATION], S.TOPIC_CALIBRATION, path)
     message = _decode(pb.HandShape, found[S.TOPIC_SHAPE], S.TOPIC_SHAPE, path)
     try:
         shape = HandShape.from_arrays({entry.name: decode_array(entry.array) for entry in message.arrays})
@@ -548,11 +679,11 @@ def _is_int(value: Any) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
-def check_calibration(calibration: CameraCalibration, path: Path) -> None:
+def check_calibration(calibration: CameraCalibration, path: Path, topic: str = S.TOPIC_CALIBRATION) -> None:
     """A pinhole camera without distortion: finite focal lengths within ``FOCAL_RANGE``, a finite principal
     point within ``MAX_PIXELS``, an image of positive size, a K of the pinhole form, zero distortion."""
     K = [float(k) for k in calibration.K]
-    where = f"topic {S.TOPIC_CALIBRATION}"
+    where = f"topic {topic}"
     fx, fy, cx, cy = K[0], K[4], K[2], K[5]
     low, high = FOCAL_RANGE
     for name, value in (("fx", fx), ("fy", fy)):
@@ -987,14 +1118,14 @@ def _array(message: pb.Array, shape: tuple[int, ...], topic: str, index: int, pa
     return array
 
 
-def _check_keypoints(keypoints: np.ndarray, index: int, path: Path) -> None:
+def _check_keypoints(keypoints: np.ndarray, index: int, path: Path, topic: str = S.TOPIC_KEYPOINTS) -> None:
     """Confidences finite and in [0, 1]; (u, v) finite where the confidence is above 0."""
     conf = keypoints[:, 2]
     bad = ~(np.isfinite(conf) & (conf >= 0) & (conf <= 1))
     if bad.any():
         k = int(np.argmax(bad))
         raise InputError(
-            f"topic {S.TOPIC_KEYPOINTS}, frame {index}: keypoint {k} has confidence {float(conf[k])!r}, expected [0, 1]",
+            f"topic {topic}, frame {index}: keypoint {k} has confidence {float(conf[k])!r}, expected [0, 1]",
             path,
         )
     with np.errstate(invalid="ignore"):
@@ -1003,7 +1134,7 @@ def _check_keypoints(keypoints: np.ndarray, index: int, path: Path) -> None:
         k = int(np.argmax(bad))
         finite = bool(np.isfinite(keypoints[k, :2]).all())
         raise InputError(
-            f"topic {S.TOPIC_KEYPOINTS}, frame {index}: visible keypoint {k} has "
+            f"topic {topic}, frame {index}: visible keypoint {k} has "
             f"{'a position beyond ' + format(MAX_PIXELS, 'g') + ' px' if finite else 'non-finite position'}"
             f" ({float(keypoints[k, 0])!r}, {float(keypoints[k, 1])!r})",
             path,

@@ -7,8 +7,10 @@ The file is written next to the output and renamed into place.
 
 from __future__ import annotations
 
+import heapq
 import json
 import os
+from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
@@ -16,6 +18,7 @@ import numpy as np
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.Color_pb2 import Color
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
 from google.protobuf.timestamp_pb2 import Timestamp
@@ -26,7 +29,7 @@ from mcap_protobuf.schema import build_file_descriptor_set
 import handreplay.schemas as S
 from handreplay.common.atomic import atomic_path, write_problem
 from handreplay.common.errors import InputError
-from handreplay.formats.recording import Recording
+from handreplay.formats.recording import Recording, View
 from handreplay.formats.recording_reader import (
     MAX_PIXELS,
     check_calibration,
@@ -39,6 +42,7 @@ from handreplay.schemas.messages import MESSAGE_TYPES, POINT_FIELD_TYPES
 from handreplay.schemas.v1 import handreplay_pb2 as pb
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import HandShape
+from handreplay.tracking.rig import RigCamera
 
 LIBRARY = "handreplay recorder (schema handreplay.v1)"
 """MCAP header ``library``: fixed, so that identical recordings give identical bytes."""
@@ -137,18 +141,33 @@ def _check_storable(recording: Recording) -> None:
         unknown = next((i for i, label in enumerate(recording.labels) if label not in allowed), None)
         if unknown is not None:
             raise ValueError(f"frame {unknown}: label {str(recording.labels[unknown])[:60]!r} names no declared action")
-    kp = recording.keypoints
-    with np.errstate(invalid="ignore"):
-        far = (kp[..., 2] > 0) & ~(np.abs(kp[..., :2]) < MAX_PIXELS).all(axis=-1)
-    if far.any():
-        frame, k = (int(i) for i in np.argwhere(far)[0])
-        raise ValueError(f"frame {frame}: visible keypoint {k} lies beyond {MAX_PIXELS:g} px")
+    _check_pixels(recording.keypoints, "")
+    for c, view in enumerate(recording.views, start=1):
+        try:
+            check_calibration(calibration_message(view.camera.camera, 0), Path())
+        except InputError as error:
+            raise ValueError(f"view {c}: {error.message}") from None
+        if not np.issubdtype(view.timestamps_ns.dtype, np.integer) or view.timestamps_ns[0] < 0:
+            raise ValueError(f"view {c}: timestamps_ns must be integers >= 0")
+        if not np.issubdtype(view.keypoints.dtype, np.floating):
+            raise ValueError(f"view {c}: keypoints must be a float array, got dtype {view.keypoints.dtype}")
+        if view.images is not None and not all(isinstance(x, bytes) for x in view.images):
+            raise ValueError(f"view {c}: images must be bytes (encoded JPEG/PNG)")
+        _check_pixels(view.keypoints, f"view {c}, ")
     if recording.phase is not None:
         with np.errstate(invalid="ignore"):
             bad = ~(np.isnan(recording.phase) | ((recording.phase >= 0) & (recording.phase <= 1)))
         if bad.any():
             raise ValueError(f"frame {int(np.argmax(bad))}: phase {float(recording.phase[np.argmax(bad)])!r}, "
                              "expected [0, 1] or NaN")
+
+
+def _check_pixels(kp: np.ndarray, where: str) -> None:
+    with np.errstate(invalid="ignore"):
+        far = (kp[..., 2] > 0) & ~(np.abs(kp[..., :2]) < MAX_PIXELS).all(axis=-1)
+    if far.any():
+        frame, k = (int(i) for i in np.argwhere(far)[0])
+        raise ValueError(f"{where}frame {frame}: visible keypoint {k} lies beyond {MAX_PIXELS:g} px")
 
 
 def _little(dtype: np.dtype) -> np.dtype:
@@ -191,6 +210,8 @@ def _metadata_records(recording: Recording) -> list[tuple[str, dict[str, str]]]:
                 "schema_version": str(S.SCHEMA_VERSION),
                 "n_frames": str(recording.n_frames),
                 "image_format": recording.image_format,
+                # Only where there is more than one camera: one-camera files stay as they were.
+                **({S.METADATA_CAMERAS_KEY: str(recording.n_cameras)} if recording.views else {}),
             },
         ),
         (
@@ -209,12 +230,12 @@ def _metadata_records(recording: Recording) -> list[tuple[str, dict[str, str]]]:
     ]
 
 
-def calibration_message(camera: Camera, ts: int) -> CameraCalibration:
+def calibration_message(camera: Camera, ts: int, frame_id: str = S.CAMERA_FRAME_ID) -> CameraCalibration:
     """The ``foxglove.CameraCalibration`` message of ``camera`` (no distortion), stamped ``ts``."""
     fx, fy, cx, cy = float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy)
     return CameraCalibration(
         timestamp=timestamp(ts),
-        frame_id=S.CAMERA_FRAME_ID,
+        frame_id=frame_id,
         width=int(camera.width),
         height=int(camera.height),
         distortion_model="plumb_bob",
@@ -311,39 +332,58 @@ def _write(stream: IO[bytes], recording: Recording, *, annotations: bool, chunk_
         S.TOPIC_POSE: recording.poses is not None or recording.fit_residual is not None,
         S.TOPIC_JOINTS: recording.joints is not None,
         S.TOPIC_LABEL: recording.labels is not None or recording.phase is not None,
+        S.TOPIC_TF: bool(recording.views),
     }
+    specs = [spec for topic, spec in S.RECORDING_TOPICS.items() if present[topic]]
+    for c, view in enumerate(recording.views, start=1):
+        topics = S.view_topics(c)
+        specs += [topics["calibration"], topics["keypoints"]]
+        specs += [topics["annotations"]] if annotations else []
+        specs += [topics["image"]] if view.images is not None else []
     channels: dict[str, int] = {}
     schema_ids: dict[str, int] = {}
-    for topic, spec in S.RECORDING_TOPICS.items():
-        if not present[topic]:
-            continue
+    for spec in specs:
         if spec.schema not in schema_ids:
             fds = build_file_descriptor_set(MESSAGE_TYPES[spec.schema])
             schema_ids[spec.schema] = writer.register_schema(
                 name=spec.schema, encoding=S.SCHEMA_ENCODING, data=fds.SerializeToString()
             )
-        channels[topic] = writer.register_channel(
-            topic=topic, message_encoding=S.MESSAGE_ENCODING, schema_id=schema_ids[spec.schema]
+        channels[spec.topic] = writer.register_channel(
+            topic=spec.topic, message_encoding=S.MESSAGE_ENCODING, schema_id=schema_ids[spec.schema]
         )
     for name, data in _metadata_records(recording):
         writer.add_metadata(name, data)
+    streams = [_camera0_messages(recording, present, annotations)]
+    if recording.views:
+        start = min(int(recording.timestamps_ns[0]), *(int(v.timestamps_ns[0]) for v in recording.views))
+        streams.append(_rig_messages(recording, start))
+        streams += [_view_messages(c, view, annotations, recording.image_format)
+                    for c, view in enumerate(recording.views, start=1)]
+    # Every camera's messages in log-time order (ties: camera 0 first), so that chunks' time ranges do
+    # not overlap and a streaming reader holds one chunk.
+    for topic, message, ts, sequence in heapq.merge(*streams, key=lambda m: m[2]):
+        payload = message if isinstance(message, bytes) else message.SerializeToString()
+        writer.add_message(channel_id=channels[topic], log_time=ts, publish_time=ts, data=payload, sequence=sequence)
+    writer.finish()
 
+
+_Message = tuple[str, Any, int, int]
+"""(topic, message or its bytes, log time, MCAP sequence)."""
+
+
+def _camera0_messages(recording: Recording, present: dict[str, bool], annotations: bool) -> Iterator[_Message]:
+    """Camera 0's and the ground truth's messages, in the order one-camera files have always had."""
     timestamps = [int(t) for t in recording.timestamps_ns]
-
-    def add(topic: str, message: Any, ts: int, sequence: int) -> None:
-        data = message if isinstance(message, bytes) else message.SerializeToString()
-        writer.add_message(channel_id=channels[topic], log_time=ts, publish_time=ts, data=data, sequence=sequence)
-
     t0 = timestamps[0]
-    add(S.TOPIC_CALIBRATION, calibration_message(recording.camera, t0), t0, 0)
-    add(S.TOPIC_SHAPE, _shape_message(recording.shape), t0, 0)
+    yield S.TOPIC_CALIBRATION, calibration_message(recording.camera, t0), t0, 0
+    yield S.TOPIC_SHAPE, _shape_message(recording.shape), t0, 0
     kp_all = recording.keypoints
     for i, ts in enumerate(timestamps):
         keypoints = pb.Keypoints2D(frame=i, timestamp_ns=ts)
         encode_array(kp_all[i], out=keypoints.keypoints)
-        add(S.TOPIC_KEYPOINTS, keypoints, ts, i)
+        yield S.TOPIC_KEYPOINTS, keypoints, ts, i
         if annotations:
-            add(S.TOPIC_ANNOTATIONS, _annotations_bytes(kp_all[i], ts), ts, i)
+            yield S.TOPIC_ANNOTATIONS, _annotations_bytes(kp_all[i], ts), ts, i
         if recording.images is not None:
             image = CompressedImage(
                 timestamp=timestamp(ts),
@@ -351,21 +391,54 @@ def _write(stream: IO[bytes], recording: Recording, *, annotations: bool, chunk_
                 data=recording.images[i],
                 format=recording.image_format,
             )
-            add(S.TOPIC_IMAGE, image, ts, i)
+            yield S.TOPIC_IMAGE, image, ts, i
         if present[S.TOPIC_POSE]:
             pose = pb.HandPose(frame=i, timestamp_ns=ts)
             if recording.poses is not None:
                 encode_array(recording.poses[i], out=pose.pose)
             if recording.fit_residual is not None:
                 pose.fit_residual = float(recording.fit_residual[i])
-            add(S.TOPIC_POSE, pose, ts, i)
+            yield S.TOPIC_POSE, pose, ts, i
         if recording.joints is not None:
-            add(S.TOPIC_JOINTS, _point_cloud(recording.joints[i], ts), ts, i)
+            yield S.TOPIC_JOINTS, _point_cloud(recording.joints[i], ts), ts, i
         if present[S.TOPIC_LABEL]:
             label = pb.FrameLabel(frame=i, timestamp_ns=ts)
             if recording.labels is not None:
                 label.label = recording.labels[i]
             if recording.phase is not None:
                 label.phase = float(recording.phase[i])
-            add(S.TOPIC_LABEL, label, ts, i)
-    writer.finish()
+            yield S.TOPIC_LABEL, label, ts, i
+
+
+def frame_transform(camera: RigCamera, c: int, ts: int) -> FrameTransform:
+    """Camera ``c``'s pose in the rig as a ``foxglove.FrameTransform`` from the rig frame (camera 0's,
+    ``camera``) to ``camera<c>``: a point of the camera's frame is ``rotation * p + translation`` in the rig."""
+    message = FrameTransform(timestamp=timestamp(ts), parent_frame_id=S.camera_frame_id(0),
+                             child_frame_id=S.camera_frame_id(c))
+    message.translation.x, message.translation.y, message.translation.z = camera.position
+    w, x, y, z = camera.orientation
+    message.rotation.w, message.rotation.x, message.rotation.y, message.rotation.z = w, x, y, z
+    return message
+
+
+def _rig_messages(recording: Recording, ts: int) -> Iterator[_Message]:
+    """``/tf``: every further camera's pose, once, at the earliest first frame time of any camera."""
+    for c, view in enumerate(recording.views, start=1):
+        yield S.TOPIC_TF, frame_transform(view.camera, c, ts), ts, c - 1
+
+
+def _view_messages(c: int, view: View, annotations: bool, image_format: str) -> Iterator[_Message]:
+    """Camera ``c``'s calibration and per-frame messages at its own frame times."""
+    topics = {role: spec.topic for role, spec in S.view_topics(c).items()}
+    timestamps = [int(t) for t in view.timestamps_ns]
+    frame_id = S.camera_frame_id(c)
+    yield topics["calibration"], calibration_message(view.camera.camera, timestamps[0], frame_id), timestamps[0], 0
+    for i, ts in enumerate(timestamps):
+        keypoints = pb.Keypoints2D(frame=i, timestamp_ns=ts)
+        encode_array(view.keypoints[i], out=keypoints.keypoints)
+        yield topics["keypoints"], keypoints, ts, i
+        if annotations:
+            yield topics["annotations"], _annotations_bytes(view.keypoints[i], ts), ts, i
+        if view.images is not None:
+            image = CompressedImage(timestamp=timestamp(ts), frame_id=frame_id, data=view.images[i], format=image_format)
+            yield topics["image"], image, ts, i

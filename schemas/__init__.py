@@ -27,6 +27,7 @@ TOPIC_SHAPE = "/hand/shape"
 TOPIC_POSE = "/gt/pose"
 TOPIC_JOINTS = "/gt/joints"
 TOPIC_LABEL = "/gt/label"
+TOPIC_TF = "/tf"
 
 # Schema names (protobuf full names) as registered in MCAP Schema records.
 SCHEMA_CAMERA_CALIBRATION = "foxglove.CameraCalibration"
@@ -37,6 +38,7 @@ SCHEMA_KEYPOINTS = "handreplay.v1.Keypoints2D"
 SCHEMA_HAND_POSE = "handreplay.v1.HandPose"
 SCHEMA_FRAME_LABEL = "handreplay.v1.FrameLabel"
 SCHEMA_HAND_SHAPE = "handreplay.v1.HandShape"
+SCHEMA_FRAME_TRANSFORM = "foxglove.FrameTransform"
 SCHEMA_ARRAY = "handreplay.v1.Array"
 
 MESSAGE_ENCODING = "protobuf"
@@ -74,9 +76,42 @@ RECORDING_TOPICS: dict[str, TopicSpec] = {
         TopicSpec(TOPIC_POSE, SCHEMA_HAND_POSE, per_frame=True, required=False),
         TopicSpec(TOPIC_JOINTS, SCHEMA_POINT_CLOUD, per_frame=True, required=False),
         TopicSpec(TOPIC_LABEL, SCHEMA_FRAME_LABEL, per_frame=True, required=False),
+        TopicSpec(TOPIC_TF, SCHEMA_FRAME_TRANSFORM, per_frame=False, required=False),
     )
 }
-"""The topics of a recording, in the order the writer registers them."""
+"""The topics of a recording, in the order the writer registers them: camera 0's and the ground truth,
+then the rig (``/tf``: one ``FrameTransform`` per camera beyond camera 0). Each further camera ``c``
+has the topics of ``view_topics(c)``, registered after these."""
+
+METADATA_CAMERAS_KEY = "cameras"
+"""Key of ``handreplay.recording``: the number of cameras (absent: 1, as in every file written before)."""
+
+
+def camera_frame_id(c: int) -> str:
+    """``frame_id`` of camera ``c``'s messages: ``camera`` for camera 0 (the rig frame), else ``camera<c>``."""
+    return CAMERA_FRAME_ID if c == 0 else f"{CAMERA_FRAME_ID}{c}"
+
+
+VIEW_TOPIC_TEMPLATES: dict[str, TopicSpec] = {
+    role: TopicSpec(f"/camera{{c}}/{suffix}", schema, per_frame=per_frame, required=required)
+    for role, suffix, schema, per_frame, required in (
+        ("calibration", "calibration", SCHEMA_CAMERA_CALIBRATION, False, True),
+        ("keypoints", "keypoints", SCHEMA_KEYPOINTS, True, True),
+        ("annotations", "keypoints/annotations", SCHEMA_IMAGE_ANNOTATIONS, True, False),
+        ("image", "image", SCHEMA_COMPRESSED_IMAGE, True, False),
+    )
+}
+"""Camera ``c``'s topics (c >= 1) by role, ``{c}`` standing for the camera's number; camera 0 keeps the
+topics of ``RECORDING_TOPICS`` (``/camera/calibration``, ``/hand/keypoints``, ...), so a reader that
+knows one camera reads camera 0 of any recording."""
+
+
+def view_topics(c: int) -> dict[str, TopicSpec]:
+    """Camera ``c``'s topics (c >= 1) by role: ``calibration``, ``keypoints``, ``annotations``, ``image``."""
+    if c < 1:
+        raise ValueError(f"camera {c} has the recording's own topics; view topics start at camera 1")
+    return {role: TopicSpec(spec.topic.format(c=c), spec.schema, spec.per_frame, spec.required)
+            for role, spec in VIEW_TOPIC_TEMPLATES.items()}
 
 # Topics of a tracker run (contract: schemas/RUNS.md).
 TOPIC_RUN_ESTIMATE = "/run/estimate"
@@ -86,7 +121,6 @@ TOPIC_RUN_DECISION = "/run/decision"
 TOPIC_RUN_SCALARS = "/run/scalars"
 TOPIC_RUN_SCENE = "/run/scene"
 TOPIC_RUN_ANNOTATIONS = "/run/keypoints/annotations"
-TOPIC_TF = "/tf"
 TOPIC_RUN_SHAPE = "/run/shape"
 TOPIC_RUN_RECOVERY = "/run/recovery"
 TOPIC_RUN_SMOOTHED = "/run/smoothed"
@@ -96,7 +130,6 @@ SCHEMA_MODEL_FITS = "handreplay.v1.ModelFits"
 SCHEMA_SWITCH_DECISION = "handreplay.v1.SwitchDecision"
 SCHEMA_RUN_SCALARS = "handreplay.v1.RunScalars"
 SCHEMA_SCENE_UPDATE = "foxglove.SceneUpdate"
-SCHEMA_FRAME_TRANSFORM = "foxglove.FrameTransform"
 WORLD_FRAME_ID = "world"
 """Parent frame of the run files' ``/tf``: x forward, y left, z up (Foxglove's 3D panel), camera at the origin."""
 SCHEMA_RUN_SHAPE = "handreplay.v1.RunShape"

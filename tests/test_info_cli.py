@@ -32,6 +32,8 @@ def test_info_prints_topics_frames_labels_and_metadata(recording_file: Path, cap
     assert "ground truth: poses, joints, labels, phase, fit residual" in out
     assert "images:       40 (png)" in out
     for topic, spec in S.RECORDING_TOPICS.items():
+        if topic == S.TOPIC_TF:  # rigs of 2 or more cameras only
+            continue
         count = 1 if not spec.per_frame else 40
         assert any(
             line.split() == [topic, spec.schema, str(count), "messages"] for line in out.splitlines()

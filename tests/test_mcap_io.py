@@ -124,7 +124,7 @@ def test_file_layout(full_file: Path) -> None:
         ]
         assert reader.metadata[S.METADATA_RECORDING]["schema_version"] == str(S.SCHEMA_VERSION)
         assert {t: i.schema for t, i in reader.topics.items()} == {
-            t: spec.schema for t, spec in S.RECORDING_TOPICS.items()
+            t: spec.schema for t, spec in S.RECORDING_TOPICS.items() if t != S.TOPIC_TF  # /tf: rigs only
         }
 
 

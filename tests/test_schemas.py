@@ -76,7 +76,8 @@ def test_every_topic_schema_names_a_message_type() -> None:
 def test_topics_md_documents_every_topic_and_metadata_record() -> None:
     text = TOPICS_MD.read_text(encoding="utf-8")
     rows = {m.group(1): m.group(2) for m in re.finditer(r"^\| `(/[^`]+)` \| `([^`]+)` \|", text, flags=re.MULTILINE)}
-    assert rows == {topic: spec.schema for topic, spec in S.RECORDING_TOPICS.items()}
+    assert rows == {topic: spec.schema for topic, spec in S.RECORDING_TOPICS.items()} | {
+        spec.topic: spec.schema for spec in S.VIEW_TOPIC_TEMPLATES.values()}
     for name in (S.METADATA_RECORDING, S.METADATA_SEQUENCE, S.METADATA_GENERATOR, S.METADATA_EXTRA):
         assert f"`{name}`" in text
     assert "schemas/generate.py --python" in text

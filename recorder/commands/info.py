@@ -175,6 +175,7 @@ def summarise(path: str) -> dict[str, Any]:
             "start_ns": reader.start_ns,
             "end_ns": reader.end_ns,
             "camera": reader.camera.to_dict(),
+            "cameras": _cameras(reader.rig),
             "sequence": {"subject": info.subject, "source": info.source, "fps": info.fps, "actions": info.actions},
             "ground_truth": {
                 "poses": has_pose,
@@ -194,6 +195,13 @@ def summarise(path: str) -> dict[str, Any]:
             "executions": dict(sorted(Counter(ex.action for ex in info.executions).items())),
             "recovered": None,
         }
+
+
+def _cameras(rig: Any) -> list[dict[str, Any]]:
+    """Each camera of a ``tracking.rig.Rig``: frame id, intrinsics, pose in the rig frame, optical axis."""
+    return [{"frame_id": S.camera_frame_id(c), "intrinsics": cam.camera.to_dict(), "position": list(cam.position),
+             "orientation_wxyz": list(cam.orientation), "optical_axis": [float(v) for v in cam.rotation[2]]}
+            for c, cam in enumerate(rig.cameras)]
 
 
 def summarise_recovered(path: str, error: InputError) -> dict[str, Any]:
@@ -272,6 +280,14 @@ def format_summary(summary: dict[str, Any], *, full: bool = False) -> str:
         f"camera:       fx {cam['fx']:g}, fy {cam['fy']:g}, cx {cam['cx']:g}, cy {cam['cy']:g},"
         f" {cam['width']} x {cam['height']} px"
     )
+    cameras = summary.get("cameras") or []
+    if len(cameras) > 1:  # the rig: every camera's intrinsics and pose in the rig frame (camera 0's)
+        add(f"cameras:      {len(cameras)}, poses in the rig frame (camera 0's)")
+        for c in cameras:
+            k = c["intrinsics"]
+            add(f"  {c['frame_id']:<9} fx {k['fx']:g}, fy {k['fy']:g}, cx {k['cx']:g}, cy {k['cy']:g}, "
+                f"{k['width']} x {k['height']} px; at ({', '.join(f'{v:.3f}' for v in c['position'])}) m, "
+                f"looking along ({', '.join(f'{v:.2f}' for v in c['optical_axis'])})")
     add(f"subject:      {seq['subject']}    source: {seq['source']}")
     add(f"actions:      {', '.join(seq['actions']) if seq['actions'] else '(none)'}")
     truth = [name.replace("_", " ") for name, present in summary["ground_truth"].items() if present]

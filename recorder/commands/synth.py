@@ -68,6 +68,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         metavar="MIN[,MAX]",
         help="length range of each free-motion segment in frames (>= 2; default 30,75)",
     )
+    p.add_argument("--cameras", metavar="N", help="cameras of a seeded rig around the hand (default 1: the generator's "
+                   "camera alone; camera 0 is always that camera, with the keypoints of a one-camera file)")
     p.add_argument("--no-annotations", action="store_true", help="leave out the foxglove.ImageAnnotations topic")
     p.add_argument("--force", action="store_true", help="overwrite existing output files")
     p.set_defaults(func=run)
@@ -107,6 +109,7 @@ def _write_job(job: _Job, force: bool) -> int:
     """Generate and write one file; its frame count."""
     from handreplay.formats.recording_io import write_recording
     from handreplay.recorder.synth.generator import generate_sequence, make_subject
+    from handreplay.recorder.synth.rig import with_cameras
 
     p = job.preset
     recording = generate_sequence(
@@ -115,6 +118,7 @@ def _write_job(job: _Job, force: bool) -> int:
         executions_per_action=p.executions_per_action,
         extra_info={"preset": p.name},
     )
+    recording = with_cameras(recording, p.cameras, seed=job.seed, subject=job.subject, settings=p.settings)
     write_recording(job.path, recording, overwrite=force, annotations=p.annotations)
     return recording.n_frames
 
@@ -168,6 +172,12 @@ def _override(preset: Preset, args: argparse.Namespace) -> Preset:
         changes["settings"] = replace(preset.settings, free_frames=_free_frames(args.free_frames))
     if args.no_annotations:
         changes["annotations"] = False
+    if args.cameras is not None:
+        from handreplay.formats.recording import MAX_CAMERAS
+
+        changes["cameras"] = _int(args.cameras, "--cameras", 1)
+        if changes["cameras"] > MAX_CAMERAS:
+            raise InputError(f"--cameras: at most {MAX_CAMERAS}, got {changes['cameras']}")
     return replace(preset, **changes)
 
 

@@ -674,7 +674,12 @@ def _observe(
     rng: np.random.Generator, poses: np.ndarray, camera: Camera, shape: HandShape, settings: SynthSettings
 ) -> np.ndarray:
     """(T, 21, 3) float32 keypoints: noisy projections and confidences (0 outside the image)."""
-    uv = np.asarray(project_keypoints(poses, camera, shape), dtype=float)
+    return observe_pixels(rng, np.asarray(project_keypoints(poses, camera, shape), dtype=float), camera, settings)
+
+
+def observe_pixels(rng: np.random.Generator, uv: np.ndarray, camera: Camera, settings: SynthSettings) -> np.ndarray:
+    """(..., 21, 3) float32 keypoints from exact pixels ``uv`` (..., 21, 2) of ``camera``: the generator's
+    noise and confidences, confidence 0 outside the image (what every camera of a synthetic rig sees)."""
     a, b = settings.confidence_beta
     conf = np.clip(rng.beta(a, b, size=uv.shape[:-1]), settings.confidence_min, 1.0)
     noise = np.clip(rng.standard_normal(uv.shape), -settings.noise_clip, settings.noise_clip)

@@ -22,6 +22,7 @@ class Preset:
         executions_per_action: executions of each action per sequence.
         settings: generator settings.
         annotations: whether files carry the optional ``foxglove.ImageAnnotations`` topic.
+        cameras: cameras of the rig (``recorder.synth.rig``); 1 is the generator's own camera alone.
     """
 
     name: str
@@ -32,6 +33,7 @@ class Preset:
     executions_per_action: int = 1
     settings: SynthSettings = field(default_factory=SynthSettings)
     annotations: bool = True
+    cameras: int = 1
 
 
 PRESETS: dict[str, Preset] = {
