@@ -179,3 +179,54 @@ def test_output_folder_must_exist_and_output_not_be_a_folder(tmp_path: Path, cap
     (tmp_path / "o.mcap").write_bytes(b"x")
     assert main(["import", "stb", str(path), "--out", str(tmp_path / "o.mcap")]) == 2
     assert "output exists already (use --force to overwrite)" in one_line_error(capsys)
+
+
+@pytest.mark.parametrize("mirror", [False, True])
+def test_stereo_import_is_the_rectified_pair_and_triangulates_back(tmp_path: Path, mirror: bool) -> None:
+    right = counting_joints()
+    stb = as_stb(shared.mirror_x(right) if mirror else right)
+    path = _save(tmp_path / "s.npz", stb, baseline_m=np.float64(0.12))
+    out = tmp_path / "stereo.mcap"
+    assert main(["import", "stb", str(path), "--out", str(out), "--stereo"]) == 0
+    rec = read_recording(out)
+    assert rec.n_cameras == 2 and rec.info.generator["baseline_m"] == 0.12
+    (view,) = rec.views
+    # The right camera: K_left, the left camera's orientation, the baseline along x (mirrored with the scene).
+    assert view.camera.camera == rec.camera and view.camera.orientation == (1.0, 0.0, 0.0, 0.0)
+    assert view.camera.position == ((-0.12 if mirror else 0.12), 0.0, 0.0)
+    np.testing.assert_array_equal(view.timestamps_ns, rec.timestamps_ns)
+    disparity = rec.keypoints[..., 0] - view.keypoints[..., 0]  # u_left - u_right = fx b / z (unmirrored)
+    np.testing.assert_allclose(np.abs(disparity), rec.camera.fx * 0.12 / rec.joints[..., 2], rtol=1e-4)
+    observed = np.stack([rec.keypoints[..., :2], view.keypoints[..., :2]])
+    np.testing.assert_allclose(rec.rig.triangulate(observed), rec.joints, atol=2e-4)
+    # Camera 0 is the import without --stereo.
+    mono = tmp_path / "mono.mcap"
+    assert main(["import", "stb", str(path), "--out", str(mono)]) == 0
+    np.testing.assert_array_equal(read_recording(mono).keypoints, rec.keypoints)
+
+
+def test_stereo_without_a_baseline_exits_2(tmp_path: Path, capsys) -> None:
+    path = _save(tmp_path / "s.npz", as_stb(counting_joints()))
+    assert main(["import", "stb", str(path), "--out", str(tmp_path / "o.mcap"), "--stereo"]) == 2
+    assert "baseline_m" in one_line_error(capsys)
+    bad = _save(tmp_path / "b.npz", as_stb(counting_joints()), baseline_m=np.float64(-1.0))
+    assert main(["import", "stb", str(bad), "--out", str(tmp_path / "o.mcap"), "--stereo"]) == 2
+    assert "baseline_m must be one number" in one_line_error(capsys)
+
+
+@pytest.mark.realdata
+@pytest.mark.skipif(not STB.is_file(), reason="real data absent")
+def test_real_stb_imports_as_its_stereo_pair(tmp_path: Path) -> None:
+    with np.load(STB) as data:
+        joints, K_left, baseline = data["joints"][::25], data["K_left"], data["baseline_m"]
+    small = tmp_path / "stb60.npz"
+    np.savez(small, joints=joints, K_left=K_left, baseline_m=baseline, image_size=np.array([640, 480]))
+    out = tmp_path / "stereo.mcap"
+    assert main(["import", "stb", str(small), "--out", str(out), "--stereo", "--side", "right"]) == 0
+    rec = read_recording(out)
+    assert rec.views[0].camera.position == (float(baseline), 0.0, 0.0)
+    # Unmirrored, the right camera sees the hand left of where the left camera does (positive disparity),
+    # and both views triangulate to the data's joints 1-20.
+    assert np.all(rec.keypoints[..., 0] > rec.views[0].keypoints[..., 0])
+    observed = np.stack([rec.keypoints[..., :2], rec.views[0].keypoints[..., :2]])
+    np.testing.assert_allclose(rec.rig.triangulate(observed)[:, 1:], joints[:, 1:], atol=2e-4)

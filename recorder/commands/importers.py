@@ -160,6 +160,8 @@ def _add_stb(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--side", choices=("auto", "right", "left"), default="auto",
                    help="hand in the data; left is mirrored into a right hand (default auto: by chirality)")
     p.add_argument("--subject", default="stb", help="subject name stored (default stb)")
+    p.add_argument("--stereo", action="store_true",
+                   help="both cameras of the rectified pair: camera 1 (right) baseline_m along x, intrinsics K_left")
     _add_simulation(p)
     p.set_defaults(func=_run_stb)
 
@@ -174,7 +176,7 @@ def _run_stb(args: argparse.Namespace) -> int:
     seq = stb.load_stb(args.path)
     check_output(args.out, overwrite=args.force, what=".mcap file")
     options = stb.StbImportOptions(noise_px=args.noise_px, seed=args.seed, fps=args.fps, side=args.side,
-                                   subject=args.subject)
+                                   subject=args.subject, stereo=args.stereo)
     recording = stb.stb_recording(seq, options)
     write_recording(args.out, recording, overwrite=args.force)
     res, gen = recording.fit_residual, recording.info.generator

@@ -27,6 +27,15 @@ left hand in an unmirrored image. ``info.extra`` records ``side`` and
 
 Every frame is labelled ``free`` with NaN phase, without executions. 2D keypoints are
 simulated from the joints with ``K_left`` by the model of ``recorder.importers.shared``.
+
+Stereo (``stereo=True``, ``recorder import stb --stereo``). STB's Bumblebee2 pair is rectified: one
+set of intrinsics (``K_left``) for both cameras, the right camera ``baseline_m`` along the left
+camera's x axis with the same orientation (the data's ``camera_params.json``, ``BB2Stereo``). The
+recording then has two cameras (schemas/TOPICS.md "Cameras"): camera 0 the left one, as without
+``--stereo``, camera 1 the right one at ``(baseline_m, 0, 0)`` in the rig frame, ``(-baseline_m, 0,
+0)`` when the joints are mirrored (the mirror maps the whole scene, the cameras with it). Its
+keypoints are simulated from the same joints by the same model, from a noise stream of its own;
+both views are real geometry, the 2D detections of neither are real.
 """
 
 from __future__ import annotations
@@ -39,11 +48,12 @@ import numpy as np
 
 from handreplay.common.errors import InputError
 from handreplay.common.npz import IMPORT_MEMBER_BYTES, NpzArchive
-from handreplay.formats.recording import FREE_LABEL, HAND_SHAPE_TRUTH, Recording, SequenceInfo
+from handreplay.formats.recording import FREE_LABEL, HAND_SHAPE_TRUTH, Recording, SequenceInfo, View
 from handreplay.recorder.importers import shared
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import forward_kinematics
 from handreplay.tracking.ik import valid_frames
+from handreplay.tracking.rig import RigCamera
 
 JOINT0_NOTE = "wrist estimated as 2 * STB palm centre - mean(MCP 5, 9, 13, 17); not measured"
 
@@ -53,6 +63,8 @@ class StbSequence:
     path: Path
     joints: np.ndarray
     camera: Camera
+    baseline_m: float | None = None
+    """The stereo baseline (m) where the file has ``baseline_m``."""
 
 
 @dataclass(frozen=True)
@@ -65,6 +77,8 @@ class StbImportOptions:
     source: str = "stb"
     camera: Camera | None = field(default=None)
     """Override of the file's K_left / image_size (None: use the file's)."""
+    stereo: bool = False
+    """Both cameras of the pair (module docstring); needs the file's ``baseline_m``."""
 
 
 def check_options(options: StbImportOptions) -> None:
@@ -86,6 +100,7 @@ def load_stb(path: str | Path) -> StbSequence:
                 raise InputError(f"npz lacks array(s) {', '.join(missing)} (an STB sequence needs joints and K_left)", npz)
             joints, K = data["joints"], data["K_left"]
             size = data["image_size"] if "image_size" in data.files else np.array([640, 480])
+            raw_baseline = data["baseline_m"] if "baseline_m" in data.files else None
     except InputError:
         raise
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
@@ -106,11 +121,18 @@ def load_stb(path: str | Path) -> StbSequence:
     if size.shape != (2,) or not np.issubdtype(size.dtype, np.integer) or np.any(size <= 0):
         raise InputError(f"image_size must be two positive integers (width, height), got {size.dtype} {size.shape}"
                          f"{' ' + str(size.tolist()) if size.size <= 4 else ''}", npz)
+    baseline: float | None = None
+    if raw_baseline is not None:
+        value = np.asarray(raw_baseline)
+        if value.shape != () or not np.issubdtype(value.dtype, np.floating) or not 0 < float(value) < 10:
+            raise InputError(f"baseline_m must be one number of metres in (0, 10), got {value.dtype} {value.shape}"
+                             f"{' ' + str(value.tolist()) if value.size <= 4 else ''}", npz)
+        baseline = float(value)
     degenerate = np.flatnonzero(~valid_frames(estimate_wrist(joints)))
     if degenerate.size:
         raise InputError(f"joints are degenerate (coincident points, e.g. all zeros) in {degenerate.size} frame(s), "
                          f"first in frame {int(degenerate[0])}", npz)
-    return StbSequence(npz, joints.astype(np.float64), Camera.from_K(K, int(size[0]), int(size[1])))
+    return StbSequence(npz, joints.astype(np.float64), Camera.from_K(K, int(size[0]), int(size[1])), baseline)
 
 
 def estimate_wrist(joints: np.ndarray) -> np.ndarray:
@@ -125,6 +147,8 @@ def stb_recording(seq: StbSequence, options: StbImportOptions) -> Recording:
     if options.side not in ("auto", "right", "left"):
         raise InputError(f"--side must be auto, right or left, got {options.side!r}")
     check_options(options)
+    if options.stereo and seq.baseline_m is None:
+        raise InputError("npz lacks baseline_m: a stereo import needs the pair's baseline", seq.path)
     joints = estimate_wrist(seq.joints)
     votes = shared.handedness(joints)
     right_fraction = float(np.mean(votes > 0))
@@ -165,7 +189,17 @@ def stb_recording(seq: StbSequence, options: StbImportOptions) -> Recording:
             "file": seq.path.name,
         },
     )
+    views = []
+    if options.stereo:
+        assert seq.baseline_m is not None
+        right = RigCamera(camera, position=(-seq.baseline_m if mirrored else seq.baseline_m, 0.0, 0.0))
+        keypoints = shared.simulate_keypoints(right.to_camera(joints), camera, options.noise_px,
+                                              np.random.default_rng([int(options.seed), 0, 1]))
+        views.append(View(right, keypoints, timestamps_ns.copy()))
+        info.generator.update({"cameras": 2, "baseline_m": seq.baseline_m, "camera_1": "right, K_left, rectified"})
+        info.extra["cameras"] = "0 left, 1 right"
     return Recording(
+        views=views,
         keypoints=shared.simulate_keypoints(joints, camera, options.noise_px, shared.sequence_rng(options.seed, 0)),
         timestamps_ns=timestamps_ns,
         camera=camera,
