@@ -100,3 +100,40 @@ def test_a_window_spec_without_its_length_says_what_it_expected(text: str) -> No
     key = text.split("=")[0]
     with pytest.raises(ValueError, match=rf"expected {key}=RATE:LENGTH, e.g. {key}=0.3:15"):
         parse_occlusion(text)
+
+
+def test_an_item_of_one_camera_hides_keypoints_in_that_view_only() -> None:
+    from handreplay.tracking.occlusion import occlusion_masks
+
+    spec = parse_occlusion("fingers=0.4:15,cam1:finger=index@40-60,cam2:drop=0.2")
+    assert parse_occlusion(str(spec)) == spec
+    assert str(spec) == "fingers=0.4:15,cam1:finger=index@40-60,cam2:drop=0.2"
+    masks = occlusion_masks(spec, 100, 3, np.random.default_rng(3))
+    shared = occlusion_mask(parse_occlusion("fingers=0.4:15"), 100, np.random.default_rng(3))
+    # Camera 0 sees what a spec without camera items shows, whatever the other cameras hide.
+    np.testing.assert_array_equal(masks[0], shared)
+    np.testing.assert_array_equal(occlusion_mask(spec, 100, np.random.default_rng(3)), shared)
+    index = list(FINGER_KEYPOINTS["index"])
+    assert masks[1][40:60][:, index].all()
+    np.testing.assert_array_equal(masks[1] & ~masks[0], np.isin(np.arange(100), np.arange(40, 60))[:, None]
+                                  & np.isin(np.arange(21), index)[None] & ~shared)
+    extra = masks[2] & ~shared
+    assert 0.15 < extra.sum() / (~shared).sum() < 0.25  # camera 2's own drops, about 0.2 of what it saw
+    assert shared.any() and (masks[1] >= shared).all() and (masks[2] >= shared).all()
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("cam1:cam2:drop=0.1", "names two cameras"),
+    ("cam99:drop=0.1", "beyond 63"),
+    ("cam1:drop=2", "camera 1: drop must be in"),
+])
+def test_bad_camera_items_are_refused(text: str, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        parse_occlusion(text)
+
+
+def test_a_camera_beyond_the_rig_is_refused() -> None:
+    from handreplay.tracking.occlusion import occlusion_masks
+
+    with pytest.raises(ValueError, match="names camera 3, the recording has 2"):
+        occlusion_masks(parse_occlusion("cam3:drop=0.1"), 10, 2, np.random.default_rng(0))

@@ -13,6 +13,13 @@ A spec is a comma-separated list of items (order does not matter; ``none`` is th
 - ``blackout=A-B``: every keypoint hidden in frames A..B-1 (may repeat);
   ``blackouts=F:L``: windows of L frames, each wholly hidden with probability F.
 
+Several cameras: the items above hide keypoints in every camera alike (the hand is hidden, not a
+view). An item prefixed ``camC:`` applies to camera C only (``cam1:finger=index@40-60`` hides the
+index finger from camera 1 and leaves camera 0 seeing it; ``cam2:drop=0.2``): the prefix repeats on
+every item of that camera, and a camera's random items draw from a stream of their own.
+``occlusion_masks`` gives every camera's mask; ``occlusion_mask`` camera 0's, which is what a
+one-camera tracker sees (exactly the mask of the spec without its ``camC:`` items for C >= 1).
+
 Frames are indices into the whole recording, so a replay of a frame range sees the same
 occlusion on those frames as a replay of everything. The mask is drawn from the
 ``numpy.random.Generator`` handed in, in a fixed order, so a spec and a seed always give
@@ -32,6 +39,8 @@ FINGERS = ("thumb", "index", "middle", "ring", "little")
 FINGER_KEYPOINTS = {name: tuple(range(1 + 4 * i, 5 + 4 * i)) for i, name in enumerate(FINGERS)}
 """Keypoints of each finger (OpenPose / MediaPipe order); the wrist belongs to none."""
 _RANGE = re.compile(r"^(\d+)-(\d+)$")
+_CAMERA = re.compile(r"^cam(\d+):(.*)$")
+MAX_CAMERA_INDEX = 63
 
 
 @dataclass(frozen=True)
@@ -44,8 +53,15 @@ class OcclusionSpec:
     finger_ranges: tuple[tuple[str, int, int], ...] = field(default_factory=tuple)
     blackouts: tuple[float, int] | None = None
     blackout_ranges: tuple[tuple[int, int], ...] = field(default_factory=tuple)
+    views: tuple[tuple[int, OcclusionSpec], ...] = field(default_factory=tuple)
+    """Per-camera items (``camC:``): (camera, its spec), cameras ascending, each spec without views."""
 
     def __post_init__(self) -> None:
+        cameras = [c for c, _ in self.views]
+        if cameras != sorted(set(cameras)) or any(not 0 <= c <= MAX_CAMERA_INDEX for c in cameras):
+            raise ValueError(f"per-camera occlusion needs distinct cameras 0 .. {MAX_CAMERA_INDEX} in order, got {cameras}")
+        if any(sub.views for _, sub in self.views):
+            raise ValueError("a camera's occlusion items cannot name cameras themselves")
         if not 0.0 <= self.drop < 1.0:
             raise ValueError(f"drop must be in [0, 1), got {self.drop}")
         if self.burst < 1:
@@ -64,7 +80,8 @@ class OcclusionSpec:
 
     @property
     def empty(self) -> bool:
-        return not (self.drop or self.fingers or self.finger_ranges or self.blackouts or self.blackout_ranges)
+        return not (self.drop or self.fingers or self.finger_ranges or self.blackouts or self.blackout_ranges
+                    or any(not sub.empty for _, sub in self.views))
 
     def __str__(self) -> str:
         """The canonical spec text (parses back to an equal spec)."""
@@ -79,6 +96,7 @@ class OcclusionSpec:
         if self.blackouts:
             items.append(f"blackouts={self.blackouts[0]!r}:{self.blackouts[1]}")
         items += [f"blackout={a}-{b}" for a, b in self.blackout_ranges]
+        items += [f"cam{c}:{item}" for c, sub in self.views for item in str(sub).split(",") if item != "none"]
         return ",".join(items) or "none"
 
     def to_dict(self) -> dict[str, object]:
@@ -90,6 +108,8 @@ class OcclusionSpec:
             "finger_ranges": [list(r) for r in self.finger_ranges],
             "blackouts": list(self.blackouts) if self.blackouts else None,
             "blackout_ranges": [list(r) for r in self.blackout_ranges],
+            # Only where there are per-camera items: a one-camera spec's record is what it always was.
+            **({"views": {str(c): sub.to_dict() for c, sub in self.views}} if self.views else {}),
         }
 
 
@@ -99,7 +119,30 @@ def parse_occlusion(text: str) -> OcclusionSpec:
     if text in ("", "none"):
         return OcclusionSpec()
     values: dict[str, object] = {"finger_ranges": [], "blackout_ranges": []}
+    per_camera: dict[int, list[str]] = {}
+    shared_items = []
     for item in (part.strip() for part in text.split(",")):
+        camera = _CAMERA.match(item)
+        if camera is None:
+            shared_items.append(item)
+        elif int(camera.group(1)) > MAX_CAMERA_INDEX:
+            raise ValueError(f"occlusion item {item!r}: camera {camera.group(1)} beyond {MAX_CAMERA_INDEX}")
+        elif _CAMERA.match(camera.group(2).strip()):
+            raise ValueError(f"occlusion item {item!r} names two cameras")
+        else:
+            per_camera.setdefault(int(camera.group(1)), []).append(camera.group(2).strip())
+    if per_camera:
+        views = []
+        for c in sorted(per_camera):
+            try:
+                sub = parse_occlusion(",".join(per_camera[c]))
+                if not sub.empty:
+                    views.append((c, sub))
+            except ValueError as error:
+                raise ValueError(f"camera {c}: {error}") from None
+        if views:
+            values["views"] = tuple(views)
+    for item in shared_items:
         key, sep, value = item.partition("=")
         if not sep or not value:
             raise ValueError(f"occlusion item {item!r} is not KEY=VALUE")
@@ -145,7 +188,30 @@ def _frame_range(text: str) -> tuple[int, int]:
 
 
 def occlusion_mask(spec: OcclusionSpec, n_frames: int, rng: np.random.Generator) -> np.ndarray:
-    """(n_frames, 21) bool, True where a keypoint is hidden from the tracker."""
+    """(n_frames, 21) bool, True where a keypoint is hidden from the tracker in camera 0 (module docstring)."""
+    return occlusion_masks(spec, n_frames, 1, rng)[0]
+
+
+def occlusion_masks(spec: OcclusionSpec, n_frames: int, n_cameras: int, rng: np.random.Generator) -> np.ndarray:
+    """(n_cameras, n_frames, 21) bool: each camera's hidden keypoints, the shared items' mask in every camera
+    and each ``camC:`` item's in camera C only (``ValueError`` for an item of a camera beyond ``n_cameras``).
+
+    The shared items draw first, as a spec without cameras does; then one child stream per camera
+    with items, in camera order, so camera 0's mask does not depend on ``n_cameras``."""
+    beyond = [c for c, _ in spec.views if c >= n_cameras]
+    if beyond and n_cameras > 1:
+        raise ValueError(f"the occlusion names camera {beyond[0]}, the recording has {n_cameras} camera(s)")
+    shared = _shared_mask(spec, n_frames, rng)
+    masks = np.repeat(shared[None], n_cameras, axis=0)
+    if spec.views:
+        for (c, sub), child in zip(spec.views, rng.spawn(len(spec.views))):
+            if c < n_cameras:
+                masks[c] |= _shared_mask(sub, n_frames, child)
+    return masks
+
+
+def _shared_mask(spec: OcclusionSpec, n_frames: int, rng: np.random.Generator) -> np.ndarray:
+    """The mask of ``spec``'s items without their ``camC:`` ones."""
     hidden = np.zeros((n_frames, N_KEYPOINTS), dtype=bool)
     # Each kind of occlusion draws from its own child stream, so adding or changing one kind
     # never changes the random pattern of another.
