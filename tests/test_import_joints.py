@@ -427,3 +427,52 @@ def test_sequence_whose_key_postures_span_one_frame_fails_or_is_skipped(tmp_path
     (only,) = out.iterdir()
     ex = read_recording(only).info.executions[0]
     assert ex.end > ex.start
+
+
+# ----------------------------------------------------------------------------- several cameras (step 6)
+
+
+def test_cameras_n_projects_the_joints_into_the_documented_rig(tmp_path: Path, capsys) -> None:
+    right, left = right_and_left(20)
+    archive = make_archive(tmp_path / "a", [
+        {"joints": right, "subject": "subject-01", "side": "right", "object": "002_can"},
+        {"joints": left, "subject": "subject-02", "side": "left", "object": "025_mug"},
+    ])
+    one, four = tmp_path / "one", tmp_path / "four"
+    assert _run("import", "joints", archive, "--out", one, "--noise-px", "1") == 0
+    assert _run("import", "joints", archive, "--out", four, "--noise-px", "1", "--cameras", "4") == 0
+    for name in ("subject-01_002_can_0000.mcap", "subject-02_025_mug_0001.mcap"):
+        mono, rec = read_recording(one / name), read_recording(four / name)
+        assert rec.n_cameras == 4 and rec.info.generator["cameras"] == 4
+        np.testing.assert_array_equal(rec.keypoints, mono.keypoints)  # camera 0 is the one-camera import
+        centre = np.median(rec.joints.reshape(-1, 3), axis=0)
+        for c, view in enumerate(rec.views, start=1):
+            position = np.array(view.camera.position)
+            # On the ring: camera 0's distance from the hand, the documented azimuth and elevation.
+            assert np.linalg.norm(position - centre) == pytest.approx(np.linalg.norm(centre), rel=1e-9)
+            assert view.camera.camera == rec.camera
+            assert (view.keypoints[..., 2] > 0).mean() > 0.9
+            np.testing.assert_array_equal(view.timestamps_ns, rec.timestamps_ns)
+            seen = view.keypoints[..., 2] > 0.5  # small noise: near the exact projection
+            err = np.linalg.norm(view.keypoints[..., :2] - view.camera.project(rec.joints), axis=-1)[seen]
+            assert np.median(err) < 2.0
+        down = [np.array(v.camera.position)[1] - centre[1] for v in rec.views]
+        assert down[0] < 0 < down[1] and down[2] < 0  # +20 degrees (up, y down) for odd cameras, -20 for even
+        # A 3D joint projected into every camera of the rig triangulates back.
+        np.testing.assert_allclose(rec.rig.triangulate(rec.rig.project(rec.joints)), rec.joints, atol=1e-9)
+    assert _run("import", "joints", archive, "--out", tmp_path / "x", "--cameras", "0") == 2
+    assert "--cameras must be 1 .. 64" in one_line_error(capsys)
+
+
+@pytest.mark.realdata
+@pytest.mark.skipif(not (DEXYCB / "index.csv").is_file(), reason="real data absent")
+def test_real_dexycb_sequence_in_a_four_camera_rig(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    assert _run("import", "joints", DEXYCB, "--out", out, "--subject", "8", "--object", "mug", "--limit", "1",
+                "--noise-px", "1", "--cameras", "4") == 0
+    (path,) = sorted(out.glob("*.mcap"))
+    rec = read_recording(path)
+    assert rec.n_cameras == 4
+    observed = np.stack([rec.keypoints, *(v.keypoints for v in rec.views)])
+    error = np.linalg.norm(rec.rig.triangulate(observed[..., :2], observed[..., 2]) - rec.joints, axis=-1)
+    assert np.median(error) < 0.005  # four noisy views of 1 px locate the joints to a few mm

@@ -163,3 +163,24 @@ class Rig:
         seen = (flat_w > 0).sum(axis=0) >= 2
         points[~seen] = np.nan
         return points.reshape(*batch, 3)
+
+
+def ring_rig(camera: Camera, centre: np.ndarray, azimuths_deg: np.ndarray, elevations_deg: np.ndarray) -> Rig:
+    """Camera 0 (``camera``) at the origin and one more camera per azimuth, all looking at ``centre``.
+
+    Camera ``c`` (1, 2, ...) has camera 0's intrinsics and sits at camera 0's distance from ``centre``:
+    camera 0's position seen from ``centre`` raised by ``elevations_deg[c-1]`` (positive: up, toward
+    -y) about the x axis, then turned by ``azimuths_deg[c-1]`` about the vertical (y, image down)
+    through ``centre``; each camera's image "down" is in the plane of its axis and y (no roll).
+    """
+    from handreplay.tracking.rotations import rot_x, rot_y
+
+    centre = np.asarray(centre, dtype=float)
+    azimuths, elevations = np.deg2rad(np.asarray(azimuths_deg, float)), np.deg2rad(np.asarray(elevations_deg, float))
+    if azimuths.shape != elevations.shape or azimuths.ndim != 1:
+        raise ValueError("one elevation per azimuth is needed")
+    cameras = [RigCamera(camera)]
+    for azimuth, elevation in zip(azimuths, elevations):
+        offset = rot_y(azimuth) @ rot_x(-elevation) @ -centre  # camera 0 sits at -centre from the centre
+        cameras.append(RigCamera.looking_at(camera, centre + offset, centre))
+    return Rig(tuple(cameras))

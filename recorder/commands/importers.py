@@ -71,6 +71,9 @@ def _add_joints(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--skip-empty", action="store_true", help="skip sequences with fewer than 3 valid frames instead of failing")
     p.add_argument("--jobs", type=int, default=1, help="processes (default 1; output identical for any value)")
     p.add_argument("--summary-json", type=Path, help="also write the per-subject summary as JSON here")
+    p.add_argument("--cameras", type=int, default=1, metavar="N",
+                   help="cameras of the documented rig around each sequence's hand (default 1; "
+                        "recorder/importers/joints.py, step 6)")
     _add_simulation(p)
     add_camera_arguments(p)
     p.set_defaults(func=_run_joints)
@@ -92,6 +95,8 @@ def _run_joints(args: argparse.Namespace) -> int:
 
     if args.jobs < 1:
         raise InputError(f"--jobs must be at least 1, got {args.jobs}")
+    if not 1 <= args.cameras <= 64:
+        raise InputError(f"--cameras must be 1 .. 64, got {args.cameras}")
     _check_simulation(args)
     if args.summary_json is not None:
         _check_summary(args.summary_json, args.out, args.force)
@@ -103,6 +108,7 @@ def _run_joints(args: argparse.Namespace) -> int:
         fps=args.fps,
         source=args.source,
         skip_empty=args.skip_empty,
+        cameras=args.cameras,
     )
     archive = joints.load_archive(args.path, args.index)
     seqs = joints.select(

@@ -39,6 +39,15 @@ than letters, digits, ``.``, ``_`` and ``-`` become ``_``) in this way:
    coincide; see ``keyposture.grasp_phase``), and stays 1 on the
    frames after it: the hand holds the closed grasp while it lifts the object, which is the
    action's final posture, not free motion.
+6. Several cameras (``cameras`` > 1, ``recorder import joints --cameras N``): the data's joints
+   are in one camera's frame, which becomes camera 0 (the assumed camera above) and the rig
+   frame. The rig is ``DEXYCB_RIG``: cameras 1 .. N-1 with the same intrinsics on a ring about
+   the vertical (camera 0's y axis) through the median of the sequence's joints, at camera 0's
+   distance, camera ``c`` at azimuth ``360 c / N`` degrees and elevation +20 degrees for odd
+   ``c`` (above camera 0's level), -20 for even ones (below) (``tracking.rig.ring_rig``), triggered with camera 0. Each camera's
+   keypoints are simulated from the same joints by step 4's model, seeded by ``(--seed, seq,
+   c)``; camera 0's are those of a one-camera import. It is a documented geometry, not DexYCB's
+   own calibration, which the archive does not hold.
 """
 
 from __future__ import annotations
@@ -58,11 +67,12 @@ from handreplay.common.atomic import check_output
 from handreplay.common.errors import InputError
 from handreplay.common.npz import IMPORT_MEMBER_BYTES, NpzArchive
 from handreplay.common.signals import in_worker, stop_workers, worker_signals
-from handreplay.formats.recording import HAND_SHAPE_TRUTH, Execution, Recording, SequenceInfo
+from handreplay.formats.recording import HAND_SHAPE_TRUTH, Execution, Recording, SequenceInfo, View
 from handreplay.formats.recording_io import write_recording
 from handreplay.recorder.importers import keyposture, shared
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.ik import valid_frames
+from handreplay.tracking.rig import ring_rig
 
 REQUIRED_ARRAYS = ("joints", "valid", "seq_first_frame", "seq_frames")
 REQUIRED_COLUMNS = ("seq", "subject", "side")
@@ -104,6 +114,28 @@ class JointsImportOptions:
     fps: float = 30.0
     source: str = "dexycb"
     skip_empty: bool = False
+    cameras: int = 1
+    """Cameras of the rig (module docstring, step 6); 1: the assumed camera alone."""
+
+
+DEXYCB_RIG = {"azimuth_deg": "360 c / N", "elevation_deg": "+20 for odd c, -20 for even c",
+              "centre": "median of the sequence's joints", "distance": "camera 0's from the centre",
+              "intrinsics": "camera 0's"}
+"""The documented rig of a multi-camera import (module docstring, step 6), as recorded in ``info.generator``."""
+
+
+def rig_views(joints: np.ndarray, timestamps_ns: np.ndarray, options: JointsImportOptions, seq: int) -> list[View]:
+    """Cameras 1 .. N-1 of the documented rig around ``joints`` (step 6), their keypoints and frame times."""
+    n = options.cameras
+    if n == 1:
+        return []
+    c = np.arange(1, n)
+    rig = ring_rig(options.camera, np.median(joints.reshape(-1, 3), axis=0), 360.0 * c / n,
+                   np.where(c % 2 == 1, 20.0, -20.0))
+    return [View(camera, shared.simulate_keypoints(camera.to_camera(joints), options.camera, options.noise_px,
+                                                   np.random.default_rng([int(options.seed), int(seq), int(k)])),
+                 timestamps_ns.copy())
+            for k, camera in enumerate(rig.cameras[1:], start=1)]
 
 
 def load_archive(path: str | Path, index: str | Path | None = None) -> JointsArchive:
@@ -304,6 +336,7 @@ def sequence_recording(archive: JointsArchive, seq: int, options: JointsImportOp
     T = joints.shape[0]
     keypoints = shared.simulate_keypoints(joints, options.camera, options.noise_px,
                                           shared.sequence_rng(options.seed, seq))
+    views = rig_views(joints, timestamps_ns, options, seq)
     info = SequenceInfo(
         subject=row["subject"],
         source=options.source,
@@ -330,6 +363,7 @@ def sequence_recording(archive: JointsArchive, seq: int, options: JointsImportOp
             },
             "after_closure": "labelled with the action, phase 1",
             "dropped_frames": [int(i) for i in np.setdiff1d(np.arange(int(archive.frames[seq])), kept)],
+            **({"cameras": options.cameras, "rig": DEXYCB_RIG} if views else {}),
         },
         extra={
             **{k: str(v) for k, v in row.items()},
@@ -339,6 +373,7 @@ def sequence_recording(archive: JointsArchive, seq: int, options: JointsImportOp
         },
     )
     return Recording(
+        views=views,
         keypoints=keypoints,
         timestamps_ns=timestamps_ns,
         camera=options.camera,

@@ -21,8 +21,7 @@ import numpy as np
 
 from handreplay.formats.recording import MAX_CAMERAS, Recording, View
 from handreplay.recorder.synth.generator import SynthSettings, observe_pixels
-from handreplay.tracking.rig import Rig, RigCamera
-from handreplay.tracking.rotations import rot_x, rot_y
+from handreplay.tracking.rig import Rig, ring_rig
 
 AZIMUTH_JITTER_DEG = 15.0
 ELEVATION_DEG = 20.0
@@ -35,13 +34,10 @@ def synthetic_rig(recording: Recording, n_cameras: int, rng: np.random.Generator
     if recording.joints is None:
         raise ValueError("a synthetic rig needs the recording's ground-truth joints")
     centre = np.median(recording.joints.reshape(-1, 3), axis=0)
-    cameras = [RigCamera(recording.camera)]
-    for c in range(1, n_cameras):
-        azimuth = np.deg2rad(360.0 * c / n_cameras + rng.uniform(-AZIMUTH_JITTER_DEG, AZIMUTH_JITTER_DEG))
-        elevation = np.deg2rad(rng.uniform(-ELEVATION_DEG, ELEVATION_DEG))
-        offset = rot_y(np.array(azimuth)) @ rot_x(np.array(elevation)) @ -centre  # camera 0 sits at -centre from it
-        cameras.append(RigCamera.looking_at(recording.camera, centre + offset, centre))
-    return Rig(tuple(cameras))
+    c = np.arange(1, n_cameras)
+    jitter = rng.uniform(-1.0, 1.0, (len(c), 2))  # per camera: azimuth, elevation
+    return ring_rig(recording.camera, centre, 360.0 * c / n_cameras + AZIMUTH_JITTER_DEG * jitter[:, 0],
+                    ELEVATION_DEG * jitter[:, 1])
 
 
 def with_cameras(recording: Recording, n_cameras: int, *, seed: int, subject: int, sequence: int = 0,
