@@ -72,6 +72,7 @@ from handreplay.formats.recording_io import (
 )
 from handreplay.recorder.cli import main as recorder_main
 from handreplay.recorder.synth.generator import generate_sequence, make_subjects
+from handreplay.recorder.synth.rig import with_cameras
 from handreplay.replay.cli import main as replay_main
 
 CASE_SECONDS = 20.0
@@ -161,6 +162,9 @@ def make_samples(folder: Path) -> list[Sample]:
     recording = folder / "sample.mcap"
     write_recording(recording, small_recording(), chunk_size=8192)
     samples = [Sample("recording", "recording", recording.read_bytes())]
+    rig = folder / "sample-rig.mcap"  # three cameras: the per-camera topics and /tf (schemas/TOPICS.md "Cameras")
+    write_recording(rig, with_cameras(small_recording(1), 3, seed=5, subject=0), chunk_size=8192)
+    samples.append(Sample("rig", "recording", rig.read_bytes()))
     priors = Path(__file__).resolve().parent.parent / "recordings" / "priors.npz"
     samples.append(Sample("priors", "priors", priors.read_bytes()))
     run = folder / "sample-run.mcap"

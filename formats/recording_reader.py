@@ -489,12 +489,88 @@ def recover_recording(path: str | os.PathLike[str]) -> Recovered:
     T = sum(len(b) for b in batches)
     if T == 0:
         raise InputError(f"no complete frame could be recovered ({stopped or 'no frames'})", path)
+    views: list[View] = []
+    n_cameras = _camera_count({name: data for name, data in reversed(metadata)}, path)
+    if n_cameras > 1:
+        views, view_stop = _recover_views(messages, found, n_cameras, camera, path)
+        T_views = min([len(v.timestamps_ns) for v in views] or [0])
+        if T_views == 0:
+            raise InputError(f"no complete frame of all {n_cameras} cameras could be recovered "
+                             f"({view_stop or stopped or 'no frames'})", path)
+        if T_views < T:  # a frame is complete when every camera has it
+            stopped = stopped or view_stop
+            whole, batches, left = batches, [], T_views
+            for batch in whole:
+                if left <= 0:
+                    break
+                batches.append(_truncated(batch, min(left, len(batch))))
+                left -= len(batch)
+            T = T_views
+        views = [dataclasses.replace(v, keypoints=v.keypoints[:T], timestamps_ns=v.timestamps_ns[:T],
+                                     images=None if v.images is None else v.images[:T]) for v in views]
     kept = [ex for ex in info.executions if ex.end < T]
     cut = sum(1 for ex in info.executions if ex.start < T <= ex.end)
     missing = sum(1 for ex in info.executions if ex.start >= T)
     recording = _collect(iter(batches), T, camera, shape, image_format, dataclasses.replace(info, executions=kept), path,
                          strict=False)
+    recording.views = views
     return Recovered(recording, expected, stopped, len(info.executions) - len(kept), cut, missing)
+
+
+def _recover_views(messages: list[tuple[str, int, bytes]], found: Mapping[str, tuple[Channel, Schema | None]],
+                   n_cameras: int, camera: Camera, path: Path) -> tuple[list[View], str | None]:
+    """Cameras 1 .. N-1 of a damaged file: each camera's complete, valid frames before its first bad one (an
+    empty list where the rig itself, a pose or a calibration, did not survive) and why one stopped early."""
+    by_topic: dict[str, list[tuple[int, bytes]]] = {}
+    for topic, log_time, data in messages:
+        by_topic.setdefault(topic, []).append((log_time, data))
+    poses: dict[str, FrameTransform] = {}
+    try:
+        for _t, data in by_topic.get(S.TOPIC_TF, []):
+            message = _decode(FrameTransform, data, S.TOPIC_TF, path)
+            if message.parent_frame_id == S.camera_frame_id(0):
+                poses.setdefault(message.child_frame_id, message)
+    except InputError as error:
+        return [], error.message
+    views: list[View] = []
+    stop: str | None = None
+    for c in range(1, n_cameras):
+        topics = S.view_topics(c)
+        try:
+            check_topics(found, {spec.topic: spec for spec in topics.values()}, path)
+            transform, calibration = poses.get(S.camera_frame_id(c)), by_topic.get(topics["calibration"].topic)
+            if transform is None or not calibration:
+                return [], f"camera {c}'s pose or calibration did not survive"
+            t, r = transform.translation, transform.rotation
+            rig_camera = RigCamera(_camera(calibration[0][1], topics["calibration"].topic, path), (t.x, t.y, t.z),
+                                   (r.w, r.x, r.y, r.z))
+        except (InputError, ValueError) as error:
+            return [], getattr(error, "message", str(error))
+        kp_topic, image_topic = topics["keypoints"].topic, topics["image"].topic
+        stamps: list[int] = []
+        keypoints: list[np.ndarray] = []
+        images: list[bytes] = []
+        image_data = sorted(by_topic.get(image_topic, []), key=lambda m: m[0]) if image_topic in found else None
+        for index, (log_time, data) in enumerate(sorted(by_topic.get(kp_topic, []), key=lambda m: m[0])):
+            try:
+                message = _decode(pb.Keypoints2D, data, kp_topic, path)
+                _check_frame(message, index, log_time, kp_topic, path)
+                if stamps and log_time <= stamps[-1]:
+                    raise InputError(f"topic {kp_topic}, frame {index}: log time {log_time} is not after the last", path)
+                array = _array(message.keypoints, (21, 3), kp_topic, index, path)
+                _check_keypoints(array, index, path, kp_topic)
+                if image_data is not None:
+                    if index >= len(image_data):
+                        raise InputError(f"topic {image_topic} has no message for frame {index}", path)
+                    images.append(_decode(CompressedImage, image_data[index][1], image_topic, path).data)
+            except InputError as error:
+                stop = stop or f"{type(error).__name__}: {error.message}"
+                break
+            stamps.append(log_time)
+            keypoints.append(array)
+        views.append(View(rig_camera, np.stack(keypoints) if keypoints else np.empty((0, 21, 3), np.float32),
+                          np.array(stamps, dtype=np.int64), images if image_data is not None else None))
+    return views, stop
 
 
 def _collect(

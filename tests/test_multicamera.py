@@ -216,3 +216,25 @@ def test_synth_cameras_n_writes_a_rig_around_the_hand(tmp_path: Path, capsys: py
     assert recorder_main(["info", str(three)]) == 0
     assert "cameras:      3, poses in the rig frame" in capsys.readouterr().out
     assert recorder_main(["synth", "--cameras", "0", "--out", str(tmp_path / "x.mcap")]) == 2
+
+
+def test_a_truncated_rig_recovers_the_frames_every_camera_has(tmp_path: Path) -> None:
+    from handreplay.formats.recording_io import recover_recording
+
+    rec, _ = _three_cameras(T=120)
+    path = tmp_path / "r.mcap"
+    write_recording(path, rec, chunk_size=4096)
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    recovered = recover_recording(cut).recording
+    T = recovered.n_frames
+    assert 0 < T < 120 and recovered.n_cameras == 3 and recovered.rig == rec.rig
+    for got, want in zip(recovered.views, rec.views):
+        assert len(got.timestamps_ns) == T
+        np.testing.assert_array_equal(got.keypoints, want.keypoints[:T])
+    assert recovered.views[1].images == rec.views[1].images[:T]
+    np.testing.assert_array_equal(recovered.keypoints, rec.keypoints[:T])
+    out = tmp_path / "recovered.mcap"  # what `replay recover` writes: every camera
+    write_recording(out, recovered)
+    assert recording_equal(read_recording(out), recovered)

@@ -222,6 +222,7 @@ def summarise_recovered(path: str, error: InputError) -> dict[str, Any]:
         "start_ns": int(rec.timestamps_ns[0]),
         "end_ns": int(rec.timestamps_ns[-1]),
         "camera": rec.camera.to_dict(),
+        "cameras": _cameras(rec.rig),
         "sequence": {"subject": info.subject, "source": info.source, "fps": info.fps, "actions": info.actions},
         "ground_truth": {
             "poses": rec.poses is not None,
