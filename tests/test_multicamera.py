@@ -5,10 +5,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from mcap.reader import make_reader
 from mcap.writer import Writer
 from mcap_protobuf.decoder import DecoderFactory
@@ -132,7 +135,7 @@ def test_foxglove_sees_a_calibration_per_camera_and_the_rig_on_tf(tmp_path: Path
 
 
 def _rewrite(src: Path, dst: Path, *, drop: str | None = None, metadata: dict[str, str] | None = None,
-             keep: int | None = None) -> None:
+             keep: int | None = None, edit: tuple[str, Callable[[bytes], bytes]] | None = None) -> None:
     """Copy an MCAP file record by record, leaving out a topic, the last messages of ``drop`` (``keep``)
     or changing the recording metadata: files that no writer of ours produces."""
     with open(src, "rb") as f:
@@ -159,7 +162,8 @@ def _rewrite(src: Path, dst: Path, *, drop: str | None = None, metadata: dict[st
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
             if channel.topic == drop and keep is not None and counts[channel.topic] > keep:
                 continue
-            writer.add_message(channel_ids[channel.id], message.log_time, message.data, message.publish_time,
+            data = edit[1](message.data) if edit is not None and channel.topic == edit[0] else message.data
+            writer.add_message(channel_ids[channel.id], message.log_time, data, message.publish_time,
                                message.sequence)
         writer.finish()
 
@@ -180,6 +184,38 @@ def test_a_rig_missing_a_piece_is_refused_naming_it(tmp_path: Path, change: dict
     with pytest.raises(InputError, match=message) as error:
         read_recording(bad)
     assert str(bad) in str(error.value)
+
+
+def _unnormalised(data: bytes) -> bytes:
+    message = FrameTransform.FromString(data)
+    message.rotation.w = 2.0
+    return message.SerializeToString()
+
+
+def _no_focal_length(data: bytes) -> bytes:
+    message = CameraCalibration.FromString(data)
+    message.K[0] = 0.0
+    return message.SerializeToString()
+
+
+def _nan_translation(data: bytes) -> bytes:
+    message = FrameTransform.FromString(data)
+    message.translation.x = float("nan")
+    return message.SerializeToString()
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    ((S.TOPIC_TF, _unnormalised), r"topic /tf, camera 1: camera orientation .* is not a unit quaternion"),
+    ((S.TOPIC_TF, _nan_translation), "topic /tf, camera 1: camera position must be 3 finite values"),
+    (("/camera2/calibration", _no_focal_length), "topic /camera2/calibration: focal length fx = 0.0 px"),
+])
+def test_a_rig_of_values_no_writer_writes_is_refused(tmp_path: Path, edit: tuple, message: str) -> None:
+    rec, _ = _three_cameras()
+    good, bad = tmp_path / "good.mcap", tmp_path / "bad.mcap"
+    write_recording(good, rec)
+    _rewrite(good, bad, edit=edit)
+    with pytest.raises(InputError, match=message):
+        read_recording(bad)
 
 
 def test_the_writer_refuses_a_view_of_another_length(tmp_path: Path) -> None:
