@@ -10,6 +10,7 @@ undecodable message, sizes beyond the file or ``MAX_FRAMES``); damage is a
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import itertools
 import json
@@ -264,43 +265,59 @@ class RecordingReader:
                 raise InputError(f"topic {S.TOPIC_TF}, camera {c}: {error}", path) from None
         return Rig(tuple(cameras))
 
-    def _view_frames(self, c: int) -> Iterator[tuple[int, np.ndarray, bytes | None]]:
-        """Camera ``c``'s frames in order: (timestamp_ns, keypoints (21, 3), image or None), each checked."""
-        topics = self._view_topics[c - 1]
-        kp_topic, image_topic = topics["keypoints"].topic, topics["image"].topic
-        images: Iterator[Any] | None = None
-        if image_topic in self.topics:
-            images = (message for _t, message in self.messages(image_topic))
-        last, count = -1, 0
-        for index, (log_time, message) in enumerate(self.messages(kp_topic)):
-            count += 1
-            _check_frame(message, index, log_time, kp_topic, self.path)
-            if log_time <= last:
-                raise InputError(f"topic {kp_topic}, frame {index}: log time {log_time} is not after frame "
-                                 f"{index - 1}'s", self.path)
-            last = log_time
-            keypoints = _array(message.keypoints, (21, 3), kp_topic, index, self.path)
-            _check_keypoints(keypoints, index, self.path, kp_topic)
-            image = None
-            if images is not None:
-                image = next(images, None)
-                if image is None:
-                    raise InputError(f"topic {image_topic} has no message for frame {index}", self.path)
-                image = image.data
-            yield log_time, keypoints, image
-        if count != self.n_frames:
-            raise InputError(f"topic {kp_topic} has {count} frames, camera 0 has {self.n_frames}", self.path)
+    def _view_frames(self) -> Iterator[list[tuple[int, np.ndarray, bytes | None]]]:
+        """Frame by frame, every further camera's (timestamp_ns, keypoints (21, 3), image or None), each checked.
+
+        One pass over the views' topics (each chunk decompressed once for all of them): a camera's
+        messages wait in its queue until every camera has the frame, so memory holds the frames by
+        which the cameras' clocks differ."""
+        role: dict[str, tuple[int, bool]] = {}
+        for k, topics in enumerate(self._view_topics):
+            role[topics["keypoints"].topic] = (k, False)
+            if topics["image"].topic in self.topics:
+                role[topics["image"].topic] = (k, True)
+        n = len(self._view_topics)
+        keypoints: list[collections.deque[tuple[int, np.ndarray]]] = [collections.deque() for _ in range(n)]
+        images: list[collections.deque[bytes] | None] = [
+            collections.deque() if topics["image"].topic in self.topics else None for topics in self._view_topics]
+        counts, last = [0] * n, [-1] * n
+        for topic, log_time, data in self._iter_messages(list(role)):
+            k, is_image = role[topic]
+            if is_image:
+                images[k].append(_decode(CompressedImage, data, topic, self.path).data)  # type: ignore[union-attr]
+            else:
+                index = counts[k]
+                message = _decode(pb.Keypoints2D, data, topic, self.path)
+                _check_frame(message, index, log_time, topic, self.path)
+                if log_time <= last[k]:
+                    raise InputError(f"topic {topic}, frame {index}: log time {log_time} is not after frame "
+                                     f"{index - 1}'s", self.path)
+                array = _array(message.keypoints, (21, 3), topic, index, self.path)
+                _check_keypoints(array, index, self.path, topic)
+                counts[k], last[k] = index + 1, log_time
+                keypoints[k].append((log_time, array))
+            while all(keypoints) and all(q is None or q for q in images):
+                yield [(*keypoints[k].popleft(), None if images[k] is None else images[k].popleft())  # type: ignore[union-attr]
+                       for k in range(n)]
+        for k, topics in enumerate(self._view_topics):
+            if counts[k] != self.n_frames:
+                raise InputError(f"topic {topics['keypoints'].topic} has {counts[k]} frames, camera 0 has "
+                                 f"{self.n_frames}", self.path)
+            if keypoints[k] or images[k]:
+                raise InputError(f"topic {topics['image'].topic}: not one image a frame", self.path)
 
     def views(self) -> list[View]:
         """Cameras 1, 2, ... with all their frames (empty for a one-camera recording)."""
+        if self.n_cameras == 1:
+            return []
+        frames = list(self._view_frames())
         views = []
-        for c in range(1, self.n_cameras):
-            frames = list(self._view_frames(c))
-            images = [image for _, _, image in frames]
+        for k, camera in enumerate(self.rig.cameras[1:]):
+            images = [frame[k][2] for frame in frames]
             views.append(View(
-                camera=self.rig.cameras[c],
-                keypoints=np.stack([kp for _, kp, _ in frames]) if frames else np.empty((0, 21, 3), np.float32),
-                timestamps_ns=np.array([t for t, _, _ in frames], dtype=np.int64),
+                camera=camera,
+                keypoints=np.stack([frame[k][1] for frame in frames]) if frames else np.empty((0, 21, 3), np.float32),
+                timestamps_ns=np.array([frame[k][0] for frame in frames], dtype=np.int64),
                 images=images if frames and images[0] is not None else None,  # type: ignore[arg-type]
             ))
         return views
@@ -317,14 +334,16 @@ class RecordingReader:
         """Yield the frames in order, one chunk of the file in memory at a time (decoded in batches of
         ``_BATCH_FRAMES``; the frames before a damaged one are yielded before its error is raised)."""
         count = 0
-        views = [self._view_frames(c) for c in range(1, self.n_cameras)]
+        views = self._view_frames() if self.n_cameras > 1 else None
         cameras = self.rig.cameras[1:]
         has_images = any(topics["image"].topic in self.topics for topics in self._view_topics)
         for batch in _decoded_batches(self._frame_messages(), self._frame_topics, self.path, label_set(self.info)):
             for frame in batch.frames():
                 count += 1
-                if views:
-                    seen = [next(view) for view in views]  # each view checks that it has every frame
+                if views is not None:
+                    seen = next(views, None)
+                    if seen is None:
+                        raise InputError(f"camera 0 has frame {frame.index}, a further camera does not", self.path)
                     frame = dataclasses.replace(
                         frame,
                         views=tuple(Observation(cam, kp, t) for cam, (t, kp, _) in zip(cameras, seen)),
@@ -334,6 +353,8 @@ class RecordingReader:
                 raise batch.error
         if count != self.n_frames:
             raise InputError(f"found {count} frames, the summary says {self.n_frames}", self.path)
+        if views is not None and next(views, None) is not None:  # runs the views' own end checks
+            raise InputError(f"a further camera has more frames than camera 0's {count}", self.path)
 
     def _iter_messages(self, topics: list[str]) -> Iterator[tuple[str, int, bytes]]:
         """``(topic, log_time, data)`` of ``topics`` in log-time order; only their chunks are decompressed."""
