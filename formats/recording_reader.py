@@ -10,6 +10,7 @@ undecodable message, sizes beyond the file or ``MAX_FRAMES``); damage is a
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import itertools
 import json
@@ -23,6 +24,7 @@ from typing import Any
 import numpy as np
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from google.protobuf.message import DecodeError
 from mcap.opcode import Opcode
@@ -51,13 +53,23 @@ from handreplay.common.mcap_file import (
     topics_of,
     walk,
 )
-from handreplay.formats.recording import FREE_LABEL, HAND_SHAPES, Execution, Recording, SequenceInfo
+from handreplay.formats.recording import (
+    FREE_LABEL,
+    HAND_SHAPES,
+    MAX_CAMERAS,
+    Execution,
+    Observation,
+    Recording,
+    SequenceInfo,
+    View,
+)
 from handreplay.formats.schema_check import schema_mismatch
 from handreplay.schemas.arrays import ALLOWED_DTYPES, decode_array
 from handreplay.schemas.messages import MESSAGE_TYPES, POINT_FIELD_TYPES
 from handreplay.schemas.v1 import handreplay_pb2 as pb
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import HandShape
+from handreplay.tracking.rig import Rig, RigCamera
 
 _FRAME_TOPICS = (S.TOPIC_KEYPOINTS, S.TOPIC_IMAGE, S.TOPIC_POSE, S.TOPIC_JOINTS, S.TOPIC_LABEL)
 """Per-frame topics that readers decode (the annotations only serve Foxglove)."""
@@ -83,6 +95,16 @@ class Frame:
     phase: float | None = None
     fit_residual: float | None = None
     image: bytes | None = None
+    views: tuple[Observation, ...] = ()
+    """The frame as cameras 1, 2, ... saw it (empty for a one-camera recording); the fields above are
+    camera 0's."""
+    view_images: tuple[bytes | None, ...] | None = None
+    """Cameras 1, 2, ...'s images of the frame (None for a camera without images), or None where no further
+    camera has images."""
+
+    def observations(self, rig: Rig) -> tuple[Observation, ...]:
+        """The frame as every camera of ``rig`` (the reader's ``rig``) saw it, camera 0 first."""
+        return (Observation(rig.cameras[0], self.keypoints, self.timestamp_ns), *self.views)
 
 
 @dataclass(frozen=True)
@@ -166,7 +188,7 @@ class RecordingReader:
             raise DeclaredSizeError(f"the summary declares {self.n_frames} frames, above the cap of {MAX_FRAMES} "
                                     "(formats.recording_reader.MAX_FRAMES)", path)
         for topic, spec in S.RECORDING_TOPICS.items():
-            if topic not in self.topics or topic == S.TOPIC_ANNOTATIONS:
+            if topic not in self.topics or topic in (S.TOPIC_ANNOTATIONS, S.TOPIC_TF):
                 continue
             count = self.topics[topic].message_count
             expected = self.n_frames if spec.per_frame else 1
@@ -203,6 +225,102 @@ class RecordingReader:
                 found.setdefault(topic, data)
         self._pending = None if stream is None else (buffered, stream)
         self.camera, self.shape = _camera_and_shape(found, path)
+        self.n_cameras = _camera_count(self.metadata, path)
+        self._view_topics = [S.view_topics(c) for c in range(1, self.n_cameras)]
+        self.rig = self._load_rig(channels)
+        """Every camera with its pose in the rig frame (camera 0's frame); ``Rig.single(camera)`` for one."""
+
+    def _load_rig(self, channels: Mapping[str, tuple[Channel, Schema | None]]) -> Rig:
+        """The further cameras' topics checked, their calibrations and ``/tf`` poses read."""
+        path = self.path
+        if self.n_cameras == 1:
+            return Rig.single(self.camera)
+        for topics in self._view_topics:
+            check_topics(channels, {spec.topic: spec for spec in topics.values()}, path)
+            for spec in topics.values():
+                if spec.topic in self.topics and spec.topic != topics["annotations"].topic:
+                    count, expected = self.topics[spec.topic].message_count, self.n_frames if spec.per_frame else 1
+                    if count != expected:
+                        raise InputError(f"topic {spec.topic} has {count} messages, expected {expected}", path)
+        if S.TOPIC_TF not in self.topics:
+            raise InputError(f"the recording has {self.n_cameras} cameras but no {S.TOPIC_TF} with their poses", path)
+        poses: dict[str, FrameTransform] = {}
+        for _log_time, message in self.messages(S.TOPIC_TF):
+            if message.parent_frame_id == S.camera_frame_id(0):
+                poses.setdefault(message.child_frame_id, message)
+        cameras = [RigCamera(self.camera)]
+        for c, topics in enumerate(self._view_topics, start=1):
+            transform = poses.get(S.camera_frame_id(c))
+            if transform is None:
+                raise InputError(f"topic {S.TOPIC_TF} has no transform {S.camera_frame_id(0)} -> "
+                                 f"{S.camera_frame_id(c)} (camera {c}'s pose in the rig)", path)
+            topic = topics["calibration"].topic
+            data = next((d for _t, _l, d in self._iter_messages([topic])), None)
+            if data is None:
+                raise InputError(f"topic {topic} has no readable message", path)
+            t, r = transform.translation, transform.rotation
+            try:
+                cameras.append(RigCamera(_camera(data, topic, path), (t.x, t.y, t.z), (r.w, r.x, r.y, r.z)))
+            except ValueError as error:
+                raise InputError(f"topic {S.TOPIC_TF}, camera {c}: {error}", path) from None
+        return Rig(tuple(cameras))
+
+    def _view_frames(self) -> Iterator[list[tuple[int, np.ndarray, bytes | None]]]:
+        """Frame by frame, every further camera's (timestamp_ns, keypoints (21, 3), image or None), each checked.
+
+        One pass over the views' topics (each chunk decompressed once for all of them): a camera's
+        messages wait in its queue until every camera has the frame, so memory holds the frames by
+        which the cameras' clocks differ."""
+        role: dict[str, tuple[int, bool]] = {}
+        for k, topics in enumerate(self._view_topics):
+            role[topics["keypoints"].topic] = (k, False)
+            if topics["image"].topic in self.topics:
+                role[topics["image"].topic] = (k, True)
+        n = len(self._view_topics)
+        keypoints: list[collections.deque[tuple[int, np.ndarray]]] = [collections.deque() for _ in range(n)]
+        images: list[collections.deque[bytes] | None] = [
+            collections.deque() if topics["image"].topic in self.topics else None for topics in self._view_topics]
+        counts, last = [0] * n, [-1] * n
+        for topic, log_time, data in self._iter_messages(list(role)):
+            k, is_image = role[topic]
+            if is_image:
+                images[k].append(_decode(CompressedImage, data, topic, self.path).data)  # type: ignore[union-attr]
+            else:
+                index = counts[k]
+                message = _decode(pb.Keypoints2D, data, topic, self.path)
+                _check_frame(message, index, log_time, topic, self.path)
+                if log_time <= last[k]:
+                    raise InputError(f"topic {topic}, frame {index}: log time {log_time} is not after frame "
+                                     f"{index - 1}'s", self.path)
+                array = _array(message.keypoints, (21, 3), topic, index, self.path)
+                _check_keypoints(array, index, self.path, topic)
+                counts[k], last[k] = index + 1, log_time
+                keypoints[k].append((log_time, array))
+            while all(keypoints) and all(q is None or q for q in images):
+                yield [(*keypoints[k].popleft(), None if images[k] is None else images[k].popleft())  # type: ignore[union-attr]
+                       for k in range(n)]
+        for k, topics in enumerate(self._view_topics):
+            if counts[k] != self.n_frames:
+                raise InputError(f"topic {topics['keypoints'].topic} has {counts[k]} frames, camera 0 has "
+                                 f"{self.n_frames}", self.path)
+            if keypoints[k] or images[k]:
+                raise InputError(f"topic {topics['image'].topic}: not one image a frame", self.path)
+
+    def views(self) -> list[View]:
+        """Cameras 1, 2, ... with all their frames (empty for a one-camera recording)."""
+        if self.n_cameras == 1:
+            return []
+        frames = list(self._view_frames())
+        views = []
+        for k, camera in enumerate(self.rig.cameras[1:]):
+            images = [frame[k][2] for frame in frames]
+            views.append(View(
+                camera=camera,
+                keypoints=np.stack([frame[k][1] for frame in frames]) if frames else np.empty((0, 21, 3), np.float32),
+                timestamps_ns=np.array([frame[k][0] for frame in frames], dtype=np.int64),
+                images=images if frames and images[0] is not None else None,  # type: ignore[arg-type]
+            ))
+        return views
 
     def _frame_messages(self) -> Iterator[tuple[str, int, bytes]]:
         """The frame topics' messages: the first call continues the stream that found calibration and shape."""
@@ -216,14 +334,27 @@ class RecordingReader:
         """Yield the frames in order, one chunk of the file in memory at a time (decoded in batches of
         ``_BATCH_FRAMES``; the frames before a damaged one are yielded before its error is raised)."""
         count = 0
+        views = self._view_frames() if self.n_cameras > 1 else None
+        cameras = self.rig.cameras[1:]
+        has_images = any(topics["image"].topic in self.topics for topics in self._view_topics)
         for batch in _decoded_batches(self._frame_messages(), self._frame_topics, self.path, label_set(self.info)):
             for frame in batch.frames():
                 count += 1
+                if views is not None:
+                    seen = next(views, None)
+                    if seen is None:
+                        raise InputError(f"camera 0 has frame {frame.index}, a further camera does not", self.path)
+                    frame = dataclasses.replace(
+                        frame,
+                        views=tuple(Observation(cam, kp, t) for cam, (t, kp, _) in zip(cameras, seen)),
+                        view_images=tuple(image for _, _, image in seen) if has_images else None)
                 yield frame
             if batch.error is not None:
                 raise batch.error
         if count != self.n_frames:
             raise InputError(f"found {count} frames, the summary says {self.n_frames}", self.path)
+        if views is not None and next(views, None) is not None:  # runs the views' own end checks
+            raise InputError(f"a further camera has more frames than camera 0's {count}", self.path)
 
     def _iter_messages(self, topics: list[str]) -> Iterator[tuple[str, int, bytes]]:
         """``(topic, log_time, data)`` of ``topics`` in log-time order; only their chunks are decompressed."""
@@ -240,7 +371,8 @@ class RecordingReader:
 
     def messages(self, topic: str) -> Iterator[tuple[int, Any]]:
         """``(log_time, decoded message)`` of one known topic, in log-time order."""
-        spec = S.RECORDING_TOPICS.get(topic)
+        spec = S.RECORDING_TOPICS.get(topic) or next(
+            (v for topics in getattr(self, "_view_topics", ()) for v in topics.values() if v.topic == topic), None)
         if spec is None or topic not in self.topics:
             raise InputError(f"topic {topic} is not in this recording", self.path)
         message_type = MESSAGE_TYPES[spec.schema]
@@ -280,8 +412,10 @@ def read_recording(path: str | os.PathLike[str], *, validate_crcs: bool = True) 
     with RecordingReader(path, validate_crcs=validate_crcs) as reader:
         batches = _decoded_batches(reader._frame_messages(), reader._frame_topics, reader.path,
                                    label_set(reader.info))
-        return _collect(batches, reader.n_frames, reader.camera, reader.shape, reader.image_format, reader.info,
-                        reader.path)
+        recording = _collect(batches, reader.n_frames, reader.camera, reader.shape, reader.image_format, reader.info,
+                             reader.path)
+        recording.views = reader.views()
+        return recording
 
 
 @dataclass(frozen=True)
@@ -376,12 +510,88 @@ def recover_recording(path: str | os.PathLike[str]) -> Recovered:
     T = sum(len(b) for b in batches)
     if T == 0:
         raise InputError(f"no complete frame could be recovered ({stopped or 'no frames'})", path)
+    views: list[View] = []
+    n_cameras = _camera_count({name: data for name, data in reversed(metadata)}, path)
+    if n_cameras > 1:
+        views, view_stop = _recover_views(messages, found, n_cameras, camera, path)
+        T_views = min([len(v.timestamps_ns) for v in views] or [0])
+        if T_views == 0:
+            raise InputError(f"no complete frame of all {n_cameras} cameras could be recovered "
+                             f"({view_stop or stopped or 'no frames'})", path)
+        if T_views < T:  # a frame is complete when every camera has it
+            stopped = stopped or view_stop
+            whole, batches, left = batches, [], T_views
+            for batch in whole:
+                if left <= 0:
+                    break
+                batches.append(_truncated(batch, min(left, len(batch))))
+                left -= len(batch)
+            T = T_views
+        views = [dataclasses.replace(v, keypoints=v.keypoints[:T], timestamps_ns=v.timestamps_ns[:T],
+                                     images=None if v.images is None else v.images[:T]) for v in views]
     kept = [ex for ex in info.executions if ex.end < T]
     cut = sum(1 for ex in info.executions if ex.start < T <= ex.end)
     missing = sum(1 for ex in info.executions if ex.start >= T)
     recording = _collect(iter(batches), T, camera, shape, image_format, dataclasses.replace(info, executions=kept), path,
                          strict=False)
+    recording.views = views
     return Recovered(recording, expected, stopped, len(info.executions) - len(kept), cut, missing)
+
+
+def _recover_views(messages: list[tuple[str, int, bytes]], found: Mapping[str, tuple[Channel, Schema | None]],
+                   n_cameras: int, camera: Camera, path: Path) -> tuple[list[View], str | None]:
+    """Cameras 1 .. N-1 of a damaged file: each camera's complete, valid frames before its first bad one (an
+    empty list where the rig itself, a pose or a calibration, did not survive) and why one stopped early."""
+    by_topic: dict[str, list[tuple[int, bytes]]] = {}
+    for topic, log_time, data in messages:
+        by_topic.setdefault(topic, []).append((log_time, data))
+    poses: dict[str, FrameTransform] = {}
+    try:
+        for _t, data in by_topic.get(S.TOPIC_TF, []):
+            message = _decode(FrameTransform, data, S.TOPIC_TF, path)
+            if message.parent_frame_id == S.camera_frame_id(0):
+                poses.setdefault(message.child_frame_id, message)
+    except InputError as error:
+        return [], error.message
+    views: list[View] = []
+    stop: str | None = None
+    for c in range(1, n_cameras):
+        topics = S.view_topics(c)
+        try:
+            check_topics(found, {spec.topic: spec for spec in topics.values()}, path)
+            transform, calibration = poses.get(S.camera_frame_id(c)), by_topic.get(topics["calibration"].topic)
+            if transform is None or not calibration:
+                return [], f"camera {c}'s pose or calibration did not survive"
+            t, r = transform.translation, transform.rotation
+            rig_camera = RigCamera(_camera(calibration[0][1], topics["calibration"].topic, path), (t.x, t.y, t.z),
+                                   (r.w, r.x, r.y, r.z))
+        except (InputError, ValueError) as error:
+            return [], getattr(error, "message", str(error))
+        kp_topic, image_topic = topics["keypoints"].topic, topics["image"].topic
+        stamps: list[int] = []
+        keypoints: list[np.ndarray] = []
+        images: list[bytes] = []
+        image_data = sorted(by_topic.get(image_topic, []), key=lambda m: m[0]) if image_topic in found else None
+        for index, (log_time, data) in enumerate(sorted(by_topic.get(kp_topic, []), key=lambda m: m[0])):
+            try:
+                message = _decode(pb.Keypoints2D, data, kp_topic, path)
+                _check_frame(message, index, log_time, kp_topic, path)
+                if stamps and log_time <= stamps[-1]:
+                    raise InputError(f"topic {kp_topic}, frame {index}: log time {log_time} is not after the last", path)
+                array = _array(message.keypoints, (21, 3), kp_topic, index, path)
+                _check_keypoints(array, index, path, kp_topic)
+                if image_data is not None:
+                    if index >= len(image_data):
+                        raise InputError(f"topic {image_topic} has no message for frame {index}", path)
+                    images.append(_decode(CompressedImage, image_data[index][1], image_topic, path).data)
+            except InputError as error:
+                stop = stop or f"{type(error).__name__}: {error.message}"
+                break
+            stamps.append(log_time)
+            keypoints.append(array)
+        views.append(View(rig_camera, np.stack(keypoints) if keypoints else np.empty((0, 21, 3), np.float32),
+                          np.array(stamps, dtype=np.int64), images if image_data is not None else None))
+    return views, stop
 
 
 def _collect(
@@ -484,6 +694,19 @@ def check_topics(channels: Mapping[str, tuple[Channel, Schema | None]], contract
                                       "decoding it as ours would misread its fields)", path)
 
 
+def _camera_count(metadata: Mapping[str, Mapping[str, str]], path: Path) -> int:
+    """The ``cameras`` key of ``handreplay.recording`` (1 where absent, as in files written before it)."""
+    text = metadata.get(S.METADATA_RECORDING, {}).get(S.METADATA_CAMERAS_KEY, "1")
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if not 1 <= n <= MAX_CAMERAS:
+        raise InputError(f"metadata record {S.METADATA_RECORDING}: cameras {text[:20]!r}, expected an integer "
+                         f"1 .. {MAX_CAMERAS}", path)
+    return n
+
+
 def _parse_metadata(
     records: list[tuple[str, dict[str, str]]], path: Path
 ) -> tuple[dict[str, dict[str, str]], int, int, str, SequenceInfo]:
@@ -511,16 +734,21 @@ def _parse_metadata(
     return metadata, schema_version, n_frames, image_format, info
 
 
+def _camera(data: bytes, topic: str, path: Path) -> Camera:
+    """The pinhole camera of one ``foxglove.CameraCalibration`` message of ``topic``."""
+    calibration = _decode(CameraCalibration, data, topic, path)
+    K = list(calibration.K)
+    if len(K) != 9 or calibration.width <= 0 or calibration.height <= 0:
+        raise InputError(f"topic {topic} has no 3 x 3 K or no image size", path)
+    check_calibration(calibration, path, topic)
+    return Camera(fx=K[0], fy=K[4], cx=K[2], cy=K[5], width=int(calibration.width), height=int(calibration.height))
+
+
 def _camera_and_shape(found: Mapping[str, bytes], path: Path) -> tuple[Camera, HandShape]:
     for topic in (S.TOPIC_CALIBRATION, S.TOPIC_SHAPE):
         if topic not in found:
             raise InputError(f"topic {topic} has no readable message", path)
-    calibration = _decode(CameraCalibration, found[S.TOPIC_CALIBRATION], S.TOPIC_CALIBRATION, path)
-    K = list(calibration.K)
-    if len(K) != 9 or calibration.width <= 0 or calibration.height <= 0:
-        raise InputError(f"topic {S.TOPIC_CALIBRATION} has no 3 x 3 K or no image size", path)
-    check_calibration(calibration, path)
-    camera = Camera(fx=K[0], fy=K[4], cx=K[2], cy=K[5], width=int(calibration.width), height=int(calibration.height))
+    camera = _camera(found[S.TOPIC_CALIBRATION], S.TOPIC_CALIBRATION, path)
     message = _decode(pb.HandShape, found[S.TOPIC_SHAPE], S.TOPIC_SHAPE, path)
     try:
         shape = HandShape.from_arrays({entry.name: decode_array(entry.array) for entry in message.arrays})
@@ -548,11 +776,11 @@ def _is_int(value: Any) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
-def check_calibration(calibration: CameraCalibration, path: Path) -> None:
+def check_calibration(calibration: CameraCalibration, path: Path, topic: str = S.TOPIC_CALIBRATION) -> None:
     """A pinhole camera without distortion: finite focal lengths within ``FOCAL_RANGE``, a finite principal
     point within ``MAX_PIXELS``, an image of positive size, a K of the pinhole form, zero distortion."""
     K = [float(k) for k in calibration.K]
-    where = f"topic {S.TOPIC_CALIBRATION}"
+    where = f"topic {topic}"
     fx, fy, cx, cy = K[0], K[4], K[2], K[5]
     low, high = FOCAL_RANGE
     for name, value in (("fx", fx), ("fy", fy)):
@@ -987,14 +1215,14 @@ def _array(message: pb.Array, shape: tuple[int, ...], topic: str, index: int, pa
     return array
 
 
-def _check_keypoints(keypoints: np.ndarray, index: int, path: Path) -> None:
+def _check_keypoints(keypoints: np.ndarray, index: int, path: Path, topic: str = S.TOPIC_KEYPOINTS) -> None:
     """Confidences finite and in [0, 1]; (u, v) finite where the confidence is above 0."""
     conf = keypoints[:, 2]
     bad = ~(np.isfinite(conf) & (conf >= 0) & (conf <= 1))
     if bad.any():
         k = int(np.argmax(bad))
         raise InputError(
-            f"topic {S.TOPIC_KEYPOINTS}, frame {index}: keypoint {k} has confidence {float(conf[k])!r}, expected [0, 1]",
+            f"topic {topic}, frame {index}: keypoint {k} has confidence {float(conf[k])!r}, expected [0, 1]",
             path,
         )
     with np.errstate(invalid="ignore"):
@@ -1003,7 +1231,7 @@ def _check_keypoints(keypoints: np.ndarray, index: int, path: Path) -> None:
         k = int(np.argmax(bad))
         finite = bool(np.isfinite(keypoints[k, :2]).all())
         raise InputError(
-            f"topic {S.TOPIC_KEYPOINTS}, frame {index}: visible keypoint {k} has "
+            f"topic {topic}, frame {index}: visible keypoint {k} has "
             f"{'a position beyond ' + format(MAX_PIXELS, 'g') + ' px' if finite else 'non-finite position'}"
             f" ({float(keypoints[k, 0])!r}, {float(keypoints[k, 1])!r})",
             path,
