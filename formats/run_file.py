@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from google.protobuf.message import DecodeError
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
@@ -29,7 +30,7 @@ from handreplay.common import json_limits
 from handreplay.common.atomic import OutputGroup, atomic_path, write_problem
 from handreplay.common.errors import DamagedFileError, InputError
 from handreplay.common.mcap_file import McapFile, topics_of
-from handreplay.formats.recording_reader import Frame, check_topics
+from handreplay.formats.recording_reader import Frame, check_calibration, check_topics
 from handreplay.formats.recording_writer import calibration_message
 from handreplay.schemas.arrays import decode_array, encode_array
 from handreplay.schemas.messages import MESSAGE_TYPES
@@ -286,6 +287,32 @@ class Run:
     """Every lost-track recovery (``/run/recovery``), in frame order."""
     smoothed: SmoothedRun | None = None
     """The smoothed estimates (``replay run --smooth``), on the same frames, or None."""
+    latents: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    """(T, Q) each frame's latent coordinates (``/run/estimate``'s ``latent``: empty on free frames,
+    q of the decided action's model otherwise), NaN-padded to the longest."""
+    camera: Camera | None = None
+    """The recording's intrinsics, from the run's ``/camera/calibration`` (None in a run without it)."""
+    scalars: RunScalarSeries | None = None
+    """The per-frame errors and ESS of ``/run/scalars`` (None in a ``--no-foxglove`` run)."""
+
+    def to_pandas(self) -> Any:
+        """The run as a ``pandas.DataFrame``, one row a frame (``formats.run_table``; needs the
+        ``export`` extra: ``pip install 'handreplay[export]'``)."""
+        from handreplay.formats.run_table import to_pandas
+
+        return to_pandas(self)
+
+
+@dataclass(frozen=True)
+class RunScalarSeries:
+    """``/run/scalars`` on the run's frames, NaN where a frame has no value: errors exist only where the
+    recording has ground truth (``pixel_error`` is then against the true projection, else against the
+    visible observations), ``ess`` only for particle filters."""
+
+    error_mm: np.ndarray
+    wrist_aligned_error_mm: np.ndarray
+    pixel_error: np.ndarray
+    ess: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -483,17 +510,23 @@ def read_run(path: str | os.PathLike[str]) -> Run:
         channels = topics_of(mcap.summary, path)
         check_topics(channels, S.RUN_TOPICS, path, required=(S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION))
         wanted = (S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION, S.TOPIC_RUN_SHAPE, S.TOPIC_RUN_RECOVERY,
-                  S.TOPIC_RUN_SMOOTHED)
+                  S.TOPIC_RUN_SMOOTHED, S.TOPIC_CALIBRATION, S.TOPIC_RUN_SCALARS)
         ids = {channels[t][0].id: t for t in wanted if t in channels}
         estimates: list[pb.TrackerEstimate] = []
         decisions: list[pb.SwitchDecision] = []
         shapes: list[RunShapeRecord] = []
         recoveries: list[RunRecoveryRecord] = []
         smoothed: list[pb.TrackerEstimate] = []
+        scalars: list[pb.RunScalars] = []
+        calibration: CameraCalibration | None = None
         try:
             for message in mcap.messages(ids):
                 topic = ids[message.channel_id]
-                if topic == S.TOPIC_RUN_SMOOTHED:
+                if topic == S.TOPIC_RUN_SCALARS:
+                    scalars.append(pb.RunScalars.FromString(message.data))
+                elif topic == S.TOPIC_CALIBRATION:
+                    calibration = CameraCalibration.FromString(message.data)
+                elif topic == S.TOPIC_RUN_SMOOTHED:
                     smoothed.append(pb.TrackerEstimate.FromString(message.data))
                 elif topic == S.TOPIC_RUN_ESTIMATE:
                     estimates.append(pb.TrackerEstimate.FromString(message.data))
@@ -507,7 +540,7 @@ def read_run(path: str | os.PathLike[str]) -> Run:
             raise DamagedFileError(f"a run message does not decode ({error})", path) from None
     for topic, messages in ((S.TOPIC_RUN_ESTIMATE, estimates), (S.TOPIC_RUN_DECISION, decisions),
                             (S.TOPIC_RUN_SMOOTHED, smoothed), (S.TOPIC_RUN_SHAPE, shapes),
-                            (S.TOPIC_RUN_RECOVERY, recoveries)):
+                            (S.TOPIC_RUN_RECOVERY, recoveries), (S.TOPIC_RUN_SCALARS, scalars)):
         _check_frames([m.frame for m in messages], topic, lineage, path)
     # A run salvaged after a crash may end between a frame's estimate and its decision:
     # keep the frames that have both.
@@ -545,6 +578,9 @@ def read_run(path: str | os.PathLike[str]) -> Run:
             shapes=sorted(shapes, key=lambda r: r.frame),
             recoveries=sorted(recoveries, key=lambda r: r.frame),
             smoothed=_smoothed(smoothed, [m.frame for m in estimates], path),
+            latents=_padded([decode_array(m.latent) for m in estimates]),
+            camera=None if calibration is None else _camera(calibration, path),
+            scalars=_scalar_series(scalars, [m.frame for m in estimates]),
         )
     except ValueError as error:  # decode_array's and _stack's: an array of the wrong size or dtype
         raise InputError(f"not a valid run ({error})", path) from None
@@ -588,6 +624,43 @@ def _smoothed(messages: list[pb.TrackerEstimate], frames: list[int], path: Path)
     return SmoothedRun(poses=_stack([decode_array(m.pose) for m in chosen], (27,)),
                        joints=_stack([decode_array(m.joints) for m in chosen], (21, 3)),
                        keypoints=_stack([decode_array(m.keypoints) for m in chosen], (21, 2)))
+
+
+def _padded(arrays: list[np.ndarray]) -> np.ndarray:
+    """(T, Q) from T vectors of up to Q values, NaN after each one's end; ``ValueError`` for one that is not 1-D."""
+    for i, array in enumerate(arrays):
+        if array.ndim != 1:
+            raise ValueError(f"frame {i} has a latent of shape {array.shape}, expected a vector")
+    out = np.full((len(arrays), max((a.size for a in arrays), default=0)), np.nan)
+    for i, array in enumerate(arrays):
+        out[i, :array.size] = array
+    return out
+
+
+def _camera(calibration: CameraCalibration, path: Path) -> Camera:
+    """The run's ``/camera/calibration`` as a ``Camera``, checked as a recording's is."""
+    K = list(calibration.K)
+    if len(K) != 9:
+        raise InputError(f"not a valid run: topic {S.TOPIC_CALIBRATION} has no 3 x 3 K", path)
+    check_calibration(calibration, path)
+    return Camera(fx=K[0], fy=K[4], cx=K[2], cy=K[5], width=int(calibration.width), height=int(calibration.height))
+
+
+def _scalar_series(messages: list[pb.RunScalars], frames: list[int]) -> RunScalarSeries | None:
+    """``/run/scalars``' optional fields on the run's frames, NaN where a frame lacks one."""
+    if not messages:
+        return None
+    row = {f: i for i, f in enumerate(frames)}
+    names = ("error_mm", "wrist_aligned_error_mm", "pixel_error", "ess")
+    values = {name: np.full(len(frames), np.nan) for name in names}
+    for m in messages:
+        i = row.get(m.frame)
+        if i is None:
+            continue  # a salvaged run's last frame without its decision
+        for name in names:
+            if m.HasField(name):
+                values[name][i] = getattr(m, name)
+    return RunScalarSeries(**values)
 
 
 def _stack(arrays: list[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:

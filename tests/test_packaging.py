@@ -20,7 +20,7 @@ from handreplay.replay.cli import main as replay_main
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("schemas", "tracking", "common", "formats", "recorder", "replay", "handreplay", "recordings")
-OPTIONAL = {"mediapipe": "detect", "distributed": "cluster"}
+OPTIONAL = {"mediapipe": "detect", "distributed": "cluster", "pandas": "export"}
 """Imports that only an extra provides (imported lazily, with an install hint where missing)."""
 
 
