@@ -1,5 +1,6 @@
 """``recorder info FILE.mcap``: topics, counts, duration, metadata, labels, camera, ground truth; for a
-run file (``replay run``'s output, schemas/RUNS.md): tracker, settings, lineage, frames and summary."""
+run file (``replay run``'s output, schemas/RUNS.md): tracker, settings, lineage, frames and summary; for
+any other MCAP file: its topics, schemas, counts and time range (``summarise_foreign``)."""
 
 from __future__ import annotations
 
@@ -31,7 +32,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="summarise a recording or a run file: topics, frames, metadata, labels; tracker, lineage, summary",
         description="Summarise a handreplay MCAP recording (topics: schemas/TOPICS.md) or run file (written by "
         "`replay run`, schemas/RUNS.md: tracker, settings, seed, occlusion, input and priors with their sha256, "
-        "code version, frames, time in each model, errors).",
+        "code version, frames, time in each model, errors). Any other MCAP file: its topics, schemas, message "
+        "counts and time range, with a note that it is not a handreplay recording.",
     )
     p.add_argument("file", metavar="FILE.mcap", help="recording or run file to inspect")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -51,6 +53,10 @@ def run(args: argparse.Namespace) -> int:
     if is_run_file(args.file):
         summary = summarise_run(args.file)
         print(json.dumps(summary, indent=2, sort_keys=False) if args.json else format_run_summary(summary, full=args.full))
+        return 0
+    foreign = summarise_foreign(args.file)
+    if foreign is not None:
+        print(json.dumps(foreign, indent=2, sort_keys=False) if args.json else format_foreign_summary(foreign))
         return 0
     try:
         summary = summarise(args.file)
@@ -100,6 +106,74 @@ def summarise_run(path: str) -> dict[str, Any]:
         # None: the run stopped before its last frame (a killed run salvaged by `replay recover`).
         "summary": summary,
     }
+
+
+def summarise_foreign(path: str) -> dict[str, Any] | None:
+    """What ``mcap info`` says of an MCAP file that is not ours (``_is_ours``): header, topics with their
+    schemas, encodings and message counts, time range, metadata names; None for a file of ours, or one
+    whose summary cannot be read, which the readers of recordings then check (and ``--recover`` salvages).
+    A foreign file with a CRC mismatch is an ``InputError`` as one of ours would be."""
+    from handreplay.common.mcap_file import McapFile
+
+    try:
+        with McapFile(path, validate_crcs=False) as quick:  # the summary only: no pass over a big recording
+            if _is_ours(quick.summary):
+                return None
+    except InputError:
+        return None
+    with McapFile(path) as mcap:
+        summary = mcap.summary
+        schemas = {i: schema.name for i, schema in summary.schemas.items()}
+        # Every message read (each chunk's CRC checked, as for ours) and counted: the statistics may be absent.
+        counts: Counter[int] = Counter()
+        start = end = None
+        for message in mcap.messages(summary.channels):
+            counts[message.channel_id] += 1
+            start = message.log_time if start is None else min(start, message.log_time)
+            end = message.log_time if end is None else max(end, message.log_time)
+        topics = [{"topic": channel.topic, "schema": schemas.get(channel.schema_id, ""),
+                   "encoding": channel.message_encoding, "messages": counts[cid]}
+                  for cid, channel in sorted(summary.channels.items())]
+        return {
+            "file": str(path), "kind": "mcap", "handreplay": False, "size_bytes": mcap.size,
+            "profile": mcap.header.profile, "library": mcap.header.library, "messages": sum(counts.values()),
+            "start_ns": start, "end_ns": end,
+            "duration_s": None if start is None or end is None else (end - start) / 1e9,
+            "chunks": len(summary.chunk_indexes), "topics": topics,
+            "metadata": sorted({index.name for index in summary.metadata_indexes}),
+            "attachments": len(summary.attachment_indexes),
+        }
+
+
+def _is_ours(summary: Any) -> bool:
+    """A recording or run of ours has ``handreplay.`` metadata records and ``handreplay.v1`` schemas (one
+    that lacks a required topic is ours and refused as such); a Foxglove calibration alone is not ours."""
+    return any(schema.name.startswith("handreplay.") for schema in summary.schemas.values()) or any(
+        index.name.startswith("handreplay.") for index in summary.metadata_indexes)
+
+
+def format_foreign_summary(s: dict[str, Any]) -> str:
+    """The human-readable form of ``summarise_foreign``'s dict."""
+    lines = [f"{s['file']}: MCAP file, {s['size_bytes'] / 1e6:.2f} MB: not a handreplay recording or run "
+             "(schemas/TOPICS.md, schemas/RUNS.md); its contents:",
+             f"profile:      {s['profile'] or '(none)'}    library: {s['library'] or '(none)'}"]
+    add = lines.append
+    if s["start_ns"] is None:
+        add(f"messages:     {s['messages']}")
+    else:
+        add(f"messages:     {s['messages']} over {s['duration_s']:.3f} s (log times {s['start_ns']} to {s['end_ns']} ns)")
+    add(f"chunks:       {s['chunks']}    attachments: {s['attachments']}")
+    add(f"metadata:     {', '.join(_short(n, False) for n in s['metadata']) if s['metadata'] else '(none)'}")
+    if not s["topics"]:
+        add("topics:       none")
+        return "\n".join(lines)
+    add("topics:")
+    width = max(len(t["topic"]) for t in s["topics"])
+    schema_width = max(len(t["schema"] or "(no schema)") for t in s["topics"])
+    for t in s["topics"]:
+        add(f"  {t['topic']:<{width}}  {t['schema'] or '(no schema)':<{schema_width}}  {t['encoding']:<9}  "
+            f"{t['messages']:>7} messages")
+    return "\n".join(lines)
 
 
 def _fmt(value: Any, digits: int = 1, unit: str = "") -> str:
