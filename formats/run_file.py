@@ -357,7 +357,8 @@ _LINEAGE_FIELDS: dict[str, tuple[type, ...]] = {
     "seed": (int,), "occlusion": (dict,), "frames": (list,), "input": (dict,), "priors": (dict, _OPTIONAL),
     "code_version": (dict,), "timings": (bool,),
 }
-_LINEAGE_OPTIONAL: dict[str, tuple[type, ...]] = {"shape": (dict, _OPTIONAL), "smooth": (dict, _OPTIONAL)}
+_LINEAGE_OPTIONAL: dict[str, tuple[type, ...]] = {"shape": (dict, _OPTIONAL), "smooth": (dict, _OPTIONAL),
+                                                  "realtime": (bool,)}
 """Fields that runs of some trackers or options lack: absent or of this type."""
 _SUMMARY_FIELDS: dict[str, tuple[type, ...]] = {
     "frames": (int,), "first_frame": (int, _OPTIONAL), "switches": (int,), "model_fraction": (dict,),
@@ -366,7 +367,7 @@ _SUMMARY_FIELDS: dict[str, tuple[type, ...]] = {
 }
 _SUMMARY_OPTIONAL: dict[str, tuple[type, ...]] = {
     "wall_fps": (*_NUMBER, _OPTIONAL), "recoveries": (int,), "shape": (dict, _OPTIONAL),
-    "smoothing_seconds": (*_NUMBER, _OPTIONAL),
+    "smoothing_seconds": (*_NUMBER, _OPTIONAL), "realtime": (dict,),
 }
 _NESTED: dict[str, dict[str, tuple[type, ...]]] = {
     "input": {"path": (str,), "sha256": (str,)}, "priors": {"path": (str,), "sha256": (str,)},
@@ -376,6 +377,7 @@ _NESTED_OPTIONAL: dict[str, dict[str, tuple[type, ...]]] = {
     "input": {"subject": (str, _OPTIONAL), "source": (str, _OPTIONAL), "dataset": (dict, _OPTIONAL)},
     "shape": {"source": (str, _OPTIONAL)},
     "smooth": {"kind": (str,), "lag": (int, _OPTIONAL)},
+    "realtime": {"frames_tracked": (int,), "dropped_frames": (int,), "dropped": (list,), "waited_seconds": _NUMBER},
 }
 
 

@@ -29,6 +29,7 @@ from handreplay.common.atomic import OutputGroup, atomic_path, check_output
 from handreplay.common.errors import InputError
 from handreplay.common.hashing import sha256_file
 from handreplay.common.inputs import check_regular
+from handreplay.common.pacing import Pacer
 from handreplay.common.provenance import code_version
 from handreplay.formats.bundled import DEFAULT_PRIORS, DEMO_RECORDING, bundled_file
 from handreplay.formats.priors_file import Priors, load_priors, save_priors
@@ -37,6 +38,7 @@ from handreplay.formats.recording_io import Frame, RecordingReader
 from handreplay.formats.shape_file import BUNDLED_SHAPE_MODEL, ShapeModelFile, load_shape_model
 from handreplay.recorder.dataset import check_membership
 from handreplay.replay.defaults import DEFAULT_COMPONENTS, KEPT_PARTICLES, KEPT_PER_MODEL
+from handreplay.replay.realtime import RealtimeRunFileSink, paced_frames, realtime_note
 from handreplay.replay.run_lineage import run_lineage
 from handreplay.replay.runner import Summary, check_seed, corrupted_keypoints, replay_frames, rngs, run_mask
 from handreplay.replay.sinks import BaseSink, RunFileSink, Sink, end_run
@@ -131,6 +133,9 @@ class RunSpec:
         ``"interval"`` (fixed-interval Rauch-Tung-Striebel, every frame from the whole run) or
         ``"lag=N"`` (fixed-lag: frame t from frames up to t + N). Needs a tracker that filters
         under the learnt prior (``pf``, ``lm`` and their variants but ``-thesis``).
+    realtime : bool
+        Replay at the recording's own rate, dropping the frames the tracker falls behind on, as a live
+        camera would (``replay/realtime.py``): not reproducible, which frames drop depends on the machine.
     force : bool
         Replace existing outputs (inputs are never replaced).
     """
@@ -158,6 +163,7 @@ class RunSpec:
     hand_length: float | None = None
     recovery: bool = True
     smooth: str | None = None
+    realtime: bool = False
     force: bool = False
 
     def __post_init__(self) -> None:
@@ -451,6 +457,8 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeMo
         lineage = run_lineage(spec, reader, digest, priors_path, tracker.settings(), str(occlusion),
                               occlusion.to_dict(), frame_range, notes, shape=shape.lineage(), smooth=smooth,
                               corruption=None if corruption.empty else corruption)
+        if spec.realtime:  # recorded, outside the run id: the frames a realtime run drops are not a setting
+            lineage["realtime"] = True
         mask = run_mask(occlusion, reader.n_frames, frame_range[0], occlusion_rng)
         if spec.runs_dir is not None:
             out = _run_file(spec, lineage["run_id"])
@@ -490,7 +498,9 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
             particles=describe(spec.tracker).has_particles and spec.save_particles,
             fits=describe(spec.tracker).has_fits, timings=spec.timings, overwrite=spec.force, inputs=p.inputs,
             views=spec.foxglove, group=group, smoothed=spec.smooth is not None))
-        sinks: list[Sink] = [RunFileSink(writer, timings=spec.timings)]
+        pacer: Pacer[Frame] | None = Pacer() if spec.realtime else None
+        sinks: list[Sink] = [RunFileSink(writer, timings=spec.timings) if pacer is None else
+                             RealtimeRunFileSink(writer, timings=spec.timings, pacer=pacer)]
         if spec.foxglove:
             from handreplay.replay.run_foxglove import FoxgloveViews
 
@@ -503,6 +513,8 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
             frames: Iterable[Frame] = p.reader.frames()
             if p.corrupted is not None:  # the tracker (and every sink) sees the detector's keypoints
                 frames = (replace(f, keypoints=p.corrupted[f.index]) for f in frames)
+            if pacer is not None:
+                frames = paced_frames(frames, p.frame_range, pacer)
             summary = replay_frames(frames, p.tracker, p.mask, sinks, frame_range=p.frame_range,
                                     camera_project=p.reader.camera.project, progress=progress,
                                     kept_particles=(spec.kept_particles, KEPT_PER_MODEL),
@@ -510,6 +522,8 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
         except InputError as error:
             raise InputError(error.message, error.path or spec.recording) from None
         end_run(sinks, summary)
+    if pacer is not None:
+        p.notes.append(realtime_note(pacer))
     return summary
 
 

@@ -214,6 +214,9 @@ def format_run_summary(s: dict[str, Any], *, full: bool = False) -> str:
         add(f"mean error:   {_fmt(summary.get('mean_error_mm'), unit=' mm')} 3D, "
             f"{_fmt(summary.get('mean_wrist_aligned_error_mm'), unit=' mm')} wrist-aligned, "
             f"{_fmt(summary.get('mean_pixel_error'), unit=' px')} 2D")
+        if summary.get("realtime"):  # replay run --realtime
+            add(f"realtime:     {summary['realtime']['dropped_frames']} frames dropped, "
+                f"{summary['realtime']['frames_tracked']} tracked at the recording's pace")
     add("topics:")
     width = max(len(t["topic"]) for t in s["topics"])
     schema_width = max(len(t["schema"]) for t in s["topics"])

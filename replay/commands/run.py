@@ -85,6 +85,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    "(/run/scene; default: 0, the estimate and the ground truth only)")
     p.add_argument("--no-timings", action="store_true",
                    help="record compute times as 0, so identical runs give identical bytes")
+    p.add_argument("--realtime", action="store_true",
+                   help="replay at the recording's own rate, dropping the frames the tracker falls behind on, as "
+                   "live (counted, listed in the run summary); which frames drop depends on the machine: not "
+                   "reproducible")
     p.add_argument("--force", action="store_true", help="replace existing outputs")
     p.set_defaults(func=run)
 
@@ -101,7 +105,7 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
                    timings=not args.no_timings, foxglove=not args.no_foxglove, scene_particles=args.scene_particles,
                    shape=args.shape, shape_model=args.shape_model,
                    hand_length=None if args.hand_length is None else args.hand_length / 1000.0,
-                   recovery=not args.no_recovery, smooth=args.smooth, force=args.force)
+                   recovery=not args.no_recovery, smooth=args.smooth, realtime=args.realtime, force=args.force)
 
 
 def run(args: argparse.Namespace) -> int:
