@@ -117,13 +117,15 @@ def mediapipe_landmarks(joints: np.ndarray, keypoints: np.ndarray, camera: Camer
     return out
 
 
-def _text(value: Any) -> str:
-    """A CSV field: floats as their shortest round-trip text (empty for NaN), booleans as true / false."""
-    if isinstance(value, float):
-        return repr(value) if math.isfinite(value) else ("" if math.isnan(value) else repr(value))
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    return str(value)
+def _texts(column: np.ndarray) -> list[str]:
+    """A column's CSV fields: floats as their shortest round-trip text (``repr``; NaN an empty field,
+    infinities ``inf`` / ``-inf``), booleans as true / false, the rest as ``str``."""
+    values = np.asarray(column).tolist()
+    if column.dtype.kind == "f":
+        return ["" if v != v else repr(v) for v in values]  # v != v: NaN
+    if column.dtype.kind == "b":
+        return ["true" if v else "false" for v in values]
+    return list(map(str, values))
 
 
 def csv_bytes(columns: dict[str, np.ndarray]) -> bytes:
@@ -131,8 +133,7 @@ def csv_bytes(columns: dict[str, np.ndarray]) -> bytes:
     out = io.StringIO()
     writer = csv.writer(out, lineterminator="\n")
     writer.writerow(columns)
-    texts = [[_text(v) for v in np.asarray(c).tolist()] for c in columns.values()]
-    writer.writerows(zip(*texts, strict=True))
+    writer.writerows(zip(*(_texts(c) for c in columns.values()), strict=True))
     return out.getvalue().encode()
 
 
