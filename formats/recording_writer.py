@@ -26,7 +26,7 @@ from mcap_protobuf.schema import build_file_descriptor_set
 import handreplay.schemas as S
 from handreplay.common.atomic import atomic_path, write_problem
 from handreplay.common.errors import InputError
-from handreplay.formats.recording import Recording
+from handreplay.formats.recording import Recording, SequenceInfo
 from handreplay.formats.recording_reader import (
     MAX_PIXELS,
     check_calibration,
@@ -179,7 +179,11 @@ def _json(value: Any) -> str:
 
 
 def _metadata_records(recording: Recording) -> list[tuple[str, dict[str, str]]]:
-    info = recording.info
+    return metadata_records(recording.info, recording.n_frames, recording.image_format)
+
+
+def metadata_records(info: SequenceInfo, n_frames: int, image_format: str) -> list[tuple[str, dict[str, str]]]:
+    """A recording's metadata records (schemas/TOPICS.md), in the order they are written."""
     executions = [
         {"action": ex.action, "start": int(ex.start), "middle": int(ex.middle), "end": int(ex.end)}
         for ex in info.executions
@@ -189,8 +193,8 @@ def _metadata_records(recording: Recording) -> list[tuple[str, dict[str, str]]]:
             S.METADATA_RECORDING,
             {
                 "schema_version": str(S.SCHEMA_VERSION),
-                "n_frames": str(recording.n_frames),
-                "image_format": recording.image_format,
+                "n_frames": str(n_frames),
+                "image_format": image_format,
             },
         ),
         (

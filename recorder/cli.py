@@ -7,7 +7,7 @@ from collections.abc import Sequence
 from handreplay.common.cli import cli_main
 
 # Each module has add_parser(subparsers); the order is the order of `recorder --help`.
-_COMMANDS = ("info", "synth", "importers", "video", "dataset")
+_COMMANDS = ("info", "synth", "importers", "video", "dataset", "live")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
