@@ -43,8 +43,10 @@ from handreplay.recorder.importers.video import Detector, choose, default_camera
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import default_shape
 
-DEFAULT_QUEUE = 8
-"""Frames the capture thread may hold for the detector: about a quarter of a second at 30 fps."""
+DEFAULT_QUEUE = 2
+"""Frames the capture thread may hold for the detector. A frame waits behind at most this many, so the
+latency from capture to the written frame is at most about (queue + 1) detections: a longer queue
+absorbs longer stalls without drops but makes every frame later (benchmarks/bench_live.py)."""
 
 
 def partial_path(out: Path) -> Path:

@@ -32,8 +32,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="read a video file at its own frame rate, as a camera delivers frames (default: as fast "
                    "as detection goes)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: the source's end)")
-    p.add_argument("--queue", type=int, default=8, metavar="N",
-                   help="frames waiting for the detector before the oldest is dropped (default 8)")
+    p.add_argument("--queue", type=int, default=2, metavar="N",
+                   help="frames waiting for the detector before the oldest is dropped (default 2: a frame waits "
+                   "behind at most 2 others; more absorbs longer stalls, at the cost of latency)")
     p.add_argument("--images", choices=("jpeg", "png", "none"), default="jpeg",
                    help="store each frame as JPEG (default), PNG (lossless) or not at all")
     p.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality (default 90)")
