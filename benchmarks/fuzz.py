@@ -521,7 +521,7 @@ def crafted_cases(folder: Path, samples: list[Sample]) -> Iterator[tuple[str, st
 
 REFUSE = {
     "recording": frozenset({"read_recording", "_stream", "info", "view", "train", "run"}),
-    "run": frozenset({"_read_run", "info"}),
+    "run": frozenset({"_read_run", "info", "export"}),
     "priors": frozenset({"load_priors", "train", "run"}),
 }
 """What must refuse a file of hostile values (reader names, command words): the rest reads only its
@@ -713,7 +713,8 @@ def commands(kind: str, path: Path, out: Path, heavy: bool) -> list[tuple[Callab
         (replay_main, ["train", "--info", str(path)]),
     ]
     if kind != "priors":
-        calls += [(recorder_main, ["info", str(path)]), (recorder_main, ["info", "--recover", str(path)])]
+        calls += [(recorder_main, ["info", str(path)]), (recorder_main, ["info", "--recover", str(path)]),
+                  (replay_main, ["export", str(path), "--format", "csv", "-o", str(out / "export.csv"), "--force"])]
     if heavy and kind == "recording":
         calls += [
             (replay_main, ["run", str(path), "--tracker", "lm-free", "--frames", "0:4", "--no-rrd", "--out",

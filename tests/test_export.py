@@ -139,3 +139,14 @@ def test_bad_inputs_are_one_line_errors(run_path: Path, tmp_path: Path, capsys: 
     assert "exists" in one_line_error(capsys)
     assert replay_main(["export", str(tmp_path / "missing.mcap"), "--format", "csv"]) == 2
     assert "missing.mcap" in one_line_error(capsys)
+
+
+def test_a_run_without_scalars_has_no_error_columns(sample: Path, tmp_path: Path, fake: None) -> None:
+    out = tmp_path / "plain.run.mcap"
+    assert replay_main(["run", str(sample), "--frames", "0:10", "--no-foxglove", "--no-rrd", "--out", str(out)]) == 0
+    run = read_run(out)
+    assert run.scalars is None and run.smoothed is None and run.camera is not None
+    table = run_table(run)
+    assert not {"error_mm", "pixel_error", "ess"} & set(table) and not any(n.startswith("smoothed_") for n in table)
+    frame = pd.read_csv(_export(out, "csv", tmp_path / "plain.csv"))
+    _assert_columns_equal({c: frame[c].tolist() for c in frame.columns}, run)
