@@ -155,3 +155,13 @@ def test_ctrl_c_stops_with_a_complete_recording(tmp_path: Path) -> None:
     assert child.returncode == 0, err.decode()
     recording = read_recording(out)  # complete: its summary, its true frame count
     assert 0 < recording.n_frames < 600 and not partial_path(out).exists()
+
+
+def test_cli_a_missing_file_is_one_line_before_mediapipe_loads(tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    from support import one_line_error
+
+    from handreplay.recorder.cli import main as recorder_main
+
+    assert recorder_main(["live", str(tmp_path / "none.avi"), "--out", str(tmp_path / "x.mcap")]) == 2
+    assert "none.avi: no such video file" in one_line_error(capsys)

@@ -9,6 +9,7 @@ import argparse
 import statistics
 from pathlib import Path
 
+from handreplay.common.errors import InputError
 from handreplay.recorder.importers.options import add_camera_arguments
 
 
@@ -51,6 +52,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if not args.source.isdigit() and "://" not in args.source and not Path(args.source).is_file():
+        # a missing file: one line at once, before MediaPipe loads
+        raise InputError("no such video file (a camera is a number, a stream a URL)", args.source)
     # The recorder loads numpy, cv2 and mediapipe: imported here, so that --help and argument errors answer at once.
     from handreplay.recorder.importers import shared, video
     from handreplay.recorder.live import LiveOptions, record_live
