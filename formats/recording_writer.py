@@ -29,7 +29,7 @@ from mcap_protobuf.schema import build_file_descriptor_set
 import handreplay.schemas as S
 from handreplay.common.atomic import atomic_path, write_problem
 from handreplay.common.errors import InputError
-from handreplay.formats.recording import Recording, View
+from handreplay.formats.recording import Recording, SequenceInfo, View
 from handreplay.formats.recording_reader import (
     MAX_PIXELS,
     check_calibration,
@@ -198,7 +198,13 @@ def _json(value: Any) -> str:
 
 
 def _metadata_records(recording: Recording) -> list[tuple[str, dict[str, str]]]:
-    info = recording.info
+    return metadata_records(recording.info, recording.n_frames, recording.image_format,
+                            recording.n_cameras if recording.views else 1)
+
+
+def metadata_records(info: SequenceInfo, n_frames: int, image_format: str,
+                     n_cameras: int = 1) -> list[tuple[str, dict[str, str]]]:
+    """A recording's metadata records (schemas/TOPICS.md), in the order they are written."""
     executions = [
         {"action": ex.action, "start": int(ex.start), "middle": int(ex.middle), "end": int(ex.end)}
         for ex in info.executions
@@ -208,10 +214,10 @@ def _metadata_records(recording: Recording) -> list[tuple[str, dict[str, str]]]:
             S.METADATA_RECORDING,
             {
                 "schema_version": str(S.SCHEMA_VERSION),
-                "n_frames": str(recording.n_frames),
-                "image_format": recording.image_format,
+                "n_frames": str(n_frames),
+                "image_format": image_format,
                 # Only where there is more than one camera: one-camera files stay as they were.
-                **({S.METADATA_CAMERAS_KEY: str(recording.n_cameras)} if recording.views else {}),
+                **({S.METADATA_CAMERAS_KEY: str(n_cameras)} if n_cameras > 1 else {}),
             },
         ),
         (
