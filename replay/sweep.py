@@ -1,10 +1,12 @@
 """Run a grid of trackers x occlusion specs x seeds over recordings, resumably, on worker processes or Dask.
 
 Each job is a :class:`~handreplay.replay.pipeline.RunSpec` run through
-``replay.pipeline`` into ``RUNS/<run_id>.mcap`` (no Rerun output, no particle clouds).
-The run id is the lineage's content hash (``replay.run_lineage.run_id``), known once the run is
-prepared, so a job whose file exists with that run id and the current code version is
-skipped: an interrupted sweep resumes where it stopped, and a finished one reruns nothing,
+``replay.pipeline`` into ``RUNS/<recording>-<tracker>-s<seed>[-<occlusion>][-<corruption>]-<hash8>.mcap``
+(``run_file_name``: a name a person reads; no Rerun output, no particle clouds). The identity is the
+run id, the lineage's content hash (``replay.run_lineage.run_id``): its first 8 digits end the name, the
+whole id is in the file's lineage, and ``find_run`` finds a run by it (older sweeps' ``RUNS/<run_id>.mcap``
+included). The run id is known once the run is prepared, so a job whose file exists with that run id and
+the current code version is skipped: an interrupted sweep resumes where it stopped, and a finished one reruns nothing,
 whichever executor ran it before. Every job is then evaluated (``replay.evaluate``);
 results come back in grid order whatever the number of workers, so the tables are the
 same for any ``jobs``. Executors: this process, a local process pool, or a Dask
@@ -37,7 +39,7 @@ from handreplay.common.progress import progress
 from handreplay.common.signals import exit_hard_after_main, in_worker, stop_workers, worker_signals
 from handreplay.formats.run_file import read_lineage
 from handreplay.replay.evaluate import RecordingCache, RunMetrics, evaluate_file_all
-from handreplay.replay.pipeline import RunSpec, check_spec, execute, prepare
+from handreplay.replay.pipeline import Prepared, RunSpec, check_spec, execute, prepare
 from handreplay.tracking.corruption import parse_corruption
 from handreplay.tracking.occlusion import parse_occlusion
 from handreplay.tracking.registry import describe, uses_priors
@@ -206,9 +208,42 @@ def grid(recordings: Sequence[Path], trackers: Sequence[str], occlusions: Sequen
     return jobs
 
 
+HASH_DIGITS = 8
+"""Digits of the run id that end a sweep's file names: enough to tell a folder's runs apart (the whole id is
+in each file's lineage, and ``find_run`` checks it)."""
+_SLUG_CHARS = 32
+"""Most characters of an occlusion or corruption spec in a file name (the lineage has the whole spec)."""
+
+
+def _slug(spec: str) -> str:
+    """A spec as file-name characters: ``drop=0.4,burst=8`` -> ``drop0.4_burst8``."""
+    return re.sub(r"_+", "_", re.sub(r"[^A-Za-z0-9.]+", "_", spec.replace("=", ""))).strip("_.")[:_SLUG_CHARS]
+
+
+def run_file_name(spec: RunSpec, run_id: str) -> str:
+    """A sweep run's file name: ``<recording stem>-<tracker>-s<seed>[-<occlusion>][-<corruption>]-<hash8>.mcap``,
+    the occlusion and corruption only where the run has one, e.g. ``demo-pf-s1-drop0.4-019ec19b.mcap``."""
+    parts = [Path(str(spec.recording)).stem if spec.recording is not None else "demo", spec.tracker, f"s{spec.seed}"]
+    parts += [_slug(str(x)) for x in (spec.occlusion, spec.corruption) if x and x != "none"]
+    return "-".join([*parts, run_id[:HASH_DIGITS]]) + ".mcap"
+
+
+def find_run(runs_dir: Path, run_id: str) -> Path | None:
+    """The run file of ``run_id`` in a sweep's runs folder (named ``run_file_name``, or ``<run_id>.mcap`` as
+    sweeps before readable names wrote them), checked against the lineage's run id; None when absent."""
+    candidates = sorted(runs_dir.glob(f"*-{run_id[:HASH_DIGITS]}.mcap")) + [runs_dir / f"{run_id}.mcap"]
+    for path in candidates:
+        try:
+            if path.is_file() and read_lineage(path).get("run_id") == run_id:
+                return path
+        except InputError:
+            continue
+    return None
+
+
 def job_spec(job: Job, runs_dir: Path, *, timings: bool = True, rrd: bool = False) -> RunSpec:
-    """What a sweep runs for ``job``: into ``runs_dir/<run_id>.mcap``, no particle clouds, and no Rerun output
-    unless ``rrd`` (then ``runs_dir/<run_id>.rrd`` beside it)."""
+    """What a sweep runs for ``job``: into ``runs_dir`` (``run_file_name``), no particle clouds, and no Rerun
+    output unless ``rrd`` (then the same name with .rrd beside it)."""
     return replace(job.spec, out=None, runs_dir=runs_dir, rerun="file" if rrd else "none", rrd=None,
                    save_particles=False, timings=timings, force=True)
 
@@ -235,11 +270,11 @@ _CACHE = RecordingCache()
 
 
 def run_job(job: Job, runs_dir: Path, *, timings: bool = True, force: bool = False, rrd: bool = False) -> JobResult:
-    """Run ``job`` into ``runs_dir/<run_id>.mcap`` unless that run exists already; evaluate it.
+    """Run ``job`` into ``runs_dir`` (``run_file_name``) unless that run exists already; evaluate it.
 
-    ``rrd``: also its Rerun log ``runs_dir/<run_id>.rrd``, logged as it runs, or rendered from the run file
+    ``rrd``: also its Rerun log (the run file's name with .rrd), logged as it runs, or rendered from the run file
     (``replay view``) for a reused run that has none."""
-    prepared = prepare(job_spec(job, runs_dir, timings=timings, rrd=rrd))
+    prepared = _named(prepare(job_spec(job, runs_dir, timings=timings, rrd=rrd)), runs_dir, force)
     path, notes = prepared.out, prepared.notes
     recorded_priors = (prepared.lineage.get("priors") or {}).get("sha256")
     if job.priors_sha256 is not None and recorded_priors != job.priors_sha256:
@@ -264,6 +299,16 @@ def run_job(job: Job, runs_dir: Path, *, timings: bool = True, force: bool = Fal
     for m in (metrics, *smoothed):
         m.info["group"] = job.group
     return JobResult(job, path, ran, metrics, None, notes, smoothed[0] if smoothed else None)
+
+
+def _named(prepared: Prepared, runs_dir: Path, force: bool) -> Prepared:
+    """``prepared`` with its outputs under their readable names; an older sweep's ``<run_id>.mcap`` of the same
+    run is kept where it is (and reused unless ``force``)."""
+    name = run_file_name(prepared.spec, prepared.run_id)
+    old = runs_dir / f"{prepared.run_id}.mcap"
+    out = old if not force and _is_done(old, prepared.lineage) else runs_dir / name
+    rrd = None if prepared.rrd is None else out.with_suffix(".rrd")
+    return replace(prepared, out=out, rrd=rrd)
 
 
 _BLAS_SETTERS = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads", "openblas_set_num_threads64_",
@@ -306,7 +351,7 @@ def sweep(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, scheduler: s
     jobs : sequence of Job
         What ``grid`` made.
     runs_dir : path
-        Where the run files go (``<run_id>.mcap``); on a cluster, a folder every worker reaches.
+        Where the run files go (``run_file_name``); on a cluster, a folder every worker reaches.
     workers : int
         Local worker processes when no ``scheduler`` is given (forked, so the parent's state,
         e.g. a test's fake tracker, reaches them); 1 runs in this process.
@@ -315,7 +360,7 @@ def sweep(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, scheduler: s
     timings, force : bool
         Record compute times; rerun runs whose files exist.
     rrd : bool
-        Also write each run's Rerun log, ``runs_dir/<run_id>.rrd``.
+        Also write each run's Rerun log, beside its run file (.rrd).
     progress : callable, optional
         Called with each ``JobResult`` as it arrives.
 

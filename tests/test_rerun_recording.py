@@ -146,3 +146,22 @@ def test_images_land_on_their_frames(tmp_path: Path, recording_path: tuple[Path,
     blobs = image["EncodedImage:blob"]
     assert [bytes(b[0]) for b in blobs] == images
     assert cols["/status/label"]["frame"] == [0, 15]  # labels still logged only where they change
+
+
+def test_view_writes_into_the_current_folder_and_defaults_to_the_bundled_demo(
+        tmp_path: Path, recording_path: tuple[Path, Recording], monkeypatch: pytest.MonkeyPatch) -> None:
+    path, _ = recording_path
+    here = tmp_path / "here"
+    here.mkdir()
+    monkeypatch.chdir(here)
+    # Like `replay run`: the output lands where the user is, not beside the input (a data folder, site-packages)
+    assert replay_main(["view", str(path)]) == 0
+    assert sorted(p.name for p in here.iterdir()) == ["seq.rrd"] and not path.with_suffix(".rrd").exists()
+    assert len(rrd_columns(here / "seq.rrd")["/world/camera/keypoints"]["frame"]) == T
+    # No recording: the demo the package installs, as `replay run` replays it
+    from handreplay.formats.bundled import demo_recording
+
+    assert replay_main(["view"]) == 0
+    with RecordingReader(demo_recording()) as reader:
+        frames = reader.n_frames
+    assert len(rrd_columns(here / "demo.rrd")["/world/camera/keypoints"]["frame"]) == frames

@@ -10,7 +10,7 @@ from support import DEMO, one_line_error
 from handreplay.common.errors import InputError
 from handreplay.formats.run_file import read_lineage
 from handreplay.replay.cli import main as replay_main
-from handreplay.replay.sweep import grid, planned_lineage, sweep
+from handreplay.replay.sweep import find_run, grid, planned_lineage, run_file_name, sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -28,7 +28,12 @@ def test_a_second_sweep_runs_nothing_and_gives_the_same_tables(tmp_path: Path, f
     first = {name: (out / name).read_bytes() for name in ("summary.md", "summary.csv", "runs.csv")}
     runs = sorted((out / "runs").glob("*.mcap"))
     assert len(runs) == 2 * 2 * 2
-    assert {p.stem for p in runs} == {read_lineage(p)["run_id"] for p in runs}
+    # Names a person reads (recording, tracker, seed, occlusion), ended by the run id's first digits
+    lineages = {p.name: read_lineage(p) for p in runs}
+    assert all(name.startswith(("demo-pf-s", "demo-lm-free-s")) and name.endswith(f"-{lin['run_id'][:8]}.mcap")
+               for name, lin in lineages.items())
+    assert sum("-drop0.4-" in name for name in lineages) == 4
+    assert {find_run(out / "runs", lin["run_id"]) for lin in lineages.values()} == set(runs)
     stamps = {p: p.stat().st_mtime_ns for p in runs}
     capsys.readouterr()
     assert replay_main(_sweep_argv(out)) == 0
@@ -96,3 +101,31 @@ def test_a_worker_with_other_priors_at_the_planned_path_refuses_the_job(tmp_path
     assert pf.metrics is None and not pf.ran and not pf.path.exists()
     assert "the sweep was planned with" in (pf.error or "")
     assert free.metrics is not None and free.ran  # a tracker without priors does not care
+
+
+def test_run_file_names_read_and_keep_the_identity() -> None:
+    from handreplay.replay.pipeline import RunSpec
+
+    spec = RunSpec(Path("data/clip 3.mcap"), "lm-free", seed=2, occlusion="drop=0.4,burst=8",
+                   corruption="outliers=0.05:30-80")
+    assert run_file_name(spec, "019ec19b9c6d2f7a") == "clip 3-lm-free-s2-drop0.4_burst8-outliers0.05_30_80-019ec19b.mcap"
+    assert run_file_name(RunSpec(DEMO, "pf"), "0123456789abcdef") == "demo-pf-s0-01234567.mcap"
+
+
+def test_an_older_sweeps_hash_named_runs_are_found_and_reused(tmp_path: Path, fake: None,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "s"
+    argv = ["sweep", str(DEMO), "--out", str(out), "--trackers", "lm-free", "--occlude", "none", "--seeds", "0",
+            "--frames", "0:12",
+            "--no-timings"]
+    assert replay_main(argv) == 0
+    (named,) = (out / "runs").glob("*.mcap")
+    run_id = read_lineage(named)["run_id"]
+    old = named.rename(out / "runs" / f"{run_id}.mcap")  # what sweeps wrote before readable names
+    stamp = old.stat().st_mtime_ns
+    assert find_run(out / "runs", run_id) == old
+    capsys.readouterr()
+    assert replay_main(argv) == 0
+    assert "(0 run now, 1 reused)" in capsys.readouterr().err
+    assert sorted((out / "runs").glob("*.mcap")) == [old] and old.stat().st_mtime_ns == stamp
+    assert find_run(out / "runs", "f" * 16) is None

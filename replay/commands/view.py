@@ -9,6 +9,7 @@ from handreplay.common.atomic import check_output
 from handreplay.common.errors import InputError
 from handreplay.common.inputs import check_regular
 from handreplay.common.progress import counted, progress
+from handreplay.formats.bundled import DEMO_RECORDING, demo_recording
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -20,16 +21,27 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "(RUN.mcap from `replay run` or `replay sweep`), render the run as `replay run` would have, without "
         "rerunning the tracker: the recording is found from the run's lineage (sha256 checked).",
     )
-    p.add_argument("recording", type=Path, metavar="FILE.mcap", help="input recording or run file (.mcap)")
-    p.add_argument("--out", type=Path, help="output .rrd (default: the input's name with .rrd)")
+    p.add_argument("recording", type=Path, nargs="?", metavar="FILE.mcap",
+                   help=f"input recording or run file (.mcap; default: the bundled {DEMO_RECORDING}, installed "
+                   "with the package)")
+    p.add_argument("--out", type=Path,
+                   help="output .rrd (default: the input's name with .rrd, in the current directory, as `replay run`)")
     p.add_argument("--recordings", type=Path, metavar="DIR",
                    help="run files: look for the recording here by file name (before the lineage's path)")
     p.add_argument("--force", action="store_true", help="replace an existing output")
     p.set_defaults(func=run)
 
 
+def default_out(recording: Path) -> Path:
+    """Where ``replay view`` writes without ``--out``: the input's name with .rrd, in the current directory
+    (where ``replay run`` writes too), never beside the input (a read-only install, a shared data folder)."""
+    return Path(recording.name).with_suffix(".rrd")
+
+
 def run(args: argparse.Namespace) -> int:
-    out = args.out or args.recording.with_suffix(".rrd")
+    if args.recording is None:
+        args.recording = demo_recording()
+    out = args.out or default_out(args.recording)
     # --force replaces an old output, never the file being read
     check_output(out, overwrite=args.force, what=".rrd file", inputs=[args.recording])
     if out.suffix != ".rrd":
