@@ -284,7 +284,7 @@ def test_a_read_only_disk_is_one_line_naming_the_output(tmp_path: Path, read_onl
     assert replay_main(["run", str(rec), "--tracker", "lm-free", "--no-rrd", "--out", str(run), "--no-timings"]) == 0
     calls = [
         (replay_main, ["run", str(rec), "--tracker", "lm-free", "--out", str(read_only / "r.mcap")], "r.mcap"),
-        (replay_main, ["view", str(rec)], "a.rrd"),
+        (replay_main, ["view", str(rec), "--out", str(read_only / "a.rrd")], "a.rrd"),
         (recorder_main, ["synth", "--out", str(read_only / "s.mcap"), "--executions", "1"], "s.mcap"),
         (replay_main, ["recover", str(rec), str(read_only / "rec.mcap")], "rec.mcap"),
         (replay_main, ["train", str(rec), "--out", str(read_only / "p.npz"), "--components", "1"], "p.npz"),
@@ -399,13 +399,21 @@ def _cli(*argv: str, cwd: Path | None = None) -> subprocess.Popen[str]:
                             text=True, cwd=cwd)
 
 
+def _catches(pid: int, signum: int) -> bool:
+    """Whether process ``pid`` has a handler of its own for ``signum`` (Linux: SigCgt in /proc/PID/status)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("SigCgt:"):
+            return bool(int(line.split()[1], 16) >> (signum - 1) & 1)
+    return False
+
+
 @pytest.mark.parametrize("signum, code", [(2, 130), (15, 143)])
 def test_sigint_and_sigterm_during_the_imports_are_one_line(tmp_path: Path, sample: Path, signum: int,
                                                             code: int) -> None:
-    import time
-
     proc = _cli("run", str(sample), "--out", str(tmp_path / "r.mcap"))
-    time.sleep(0.8)  # the command modules take seconds to import
+    # Once the CLI catches SIGTERM its handlers are in (common.signals.install, before the command modules
+    # load): a fixed sleep sent the signal before that on a loaded machine (issue 27), a Python traceback.
+    wait_for(lambda: _catches(proc.pid, 15))
     proc.send_signal(signum)
     rc = proc.wait(timeout=60)
     err = proc.stderr.read()  # type: ignore[union-attr]
@@ -551,8 +559,10 @@ def test_a_real_viewer_server_receives_the_run(tmp_path: Path, sample: Path) -> 
     probe.bind(("127.0.0.1", 0))
     port = probe.getsockname()[1]
     probe.close()
+    # Its own session: the `rerun` console script runs the viewer binary as a child, which a terminate of the
+    # script alone left running after the suite (issue 27); the whole group is ended below.
     server = subprocess.Popen([rerun, "--serve-grpc", "--port", str(port)], stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL)
+                              stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         from handreplay.replay.rerun_recording import viewer_problem
 
@@ -562,7 +572,9 @@ def test_a_real_viewer_server_receives_the_run(tmp_path: Path, sample: Path) -> 
                                  f"rerun+http://127.0.0.1:{port}/proxy"], capture_output=True, text=True, timeout=600)
         assert result.returncode == 0 and "warning" not in result.stderr, result.stderr
     finally:
-        server.terminate()
+        import signal
+
+        os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=30)
 
 
