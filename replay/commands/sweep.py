@@ -16,8 +16,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "sweep",
         help="run trackers x occlusion specs x seeds over recordings (parallel, resumable) and evaluate",
         description="Run every combination of --trackers, --occlude and --seeds over the recordings, each exactly as "
-        "`replay run --no-rrd --no-particles` would, into OUT/runs/RECORDING-TRACKER-sSEED[-OCCLUSION][-CORRUPTION]-HASH8.mcap "
-        "(HASH8: the run id's first 8 digits; a run whose file exists with the same run id and code version is reused, so an interrupted sweep resumes), then evaluate them all "
+        "`replay run --no-rrd --no-particles` would, into "
+        "OUT/runs/RECORDING-TRACKER-sSEED[-OCCLUSION][-CORRUPTION]-HASH8.mcap (HASH8: the run id's first 8 digits; "
+        "a run whose file exists with the same run id and code version is reused, so an interrupted sweep resumes), "
+        "then evaluate them all "
         "like `replay eval` and write OUT/summary.md, summary.csv, runs.csv and PNG plots.",
         epilog="The experiments of docs/RESULTS.md: `python experiments/report.py experiments/results.toml` in a checkout.",
     )
@@ -48,9 +50,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="run on this Dask distributed scheduler instead of local processes (extra 'cluster'; "
                         "see docs/API.md)")
     p.add_argument("--sequence", metavar="NAME", help="recording for the error-over-time plot (default: the first)")
-    p.add_argument("--rrd", action="store_true", help="also keep each run's Rerun log, beside its run file, same name with .rrd (open "
-                   "one with `rerun FILE.rrd`): logged as each run runs, or rendered from the run file for a reused one "
-                   "(then without particle clouds, which sweeps' run files do not keep)")
+    p.add_argument("--rrd", action="store_true", help="also keep each run's Rerun log, beside its run file with "
+                   ".rrd for .mcap (open one with `rerun FILE.rrd`): logged as each run runs, or rendered from the "
+                   "run file for a reused one (then without particle clouds, which sweeps' run files do not keep)")
     p.add_argument("--no-timings", action="store_true", help="record compute times as 0 (identical bytes on reruns)")
     p.add_argument("--force", action="store_true", help="rerun even the runs that exist already")
     p.set_defaults(func=run)
