@@ -3,7 +3,8 @@ looks the same wherever a reader meets it.
 
 Models: ``free`` grey, then the actions in the priors' order in 20 distinct colours (matplotlib's
 tab10, then the light halves of tab20), repeating only beyond 20 actions. Blue, the estimate's
-colour, comes last, and gold, the ground truth's, is not among them.
+colour, comes last, and gold, the ground truth's, white, the smoothed estimate's, and magenta, the marks of
+what an occlusion hid, are not among them.
 """
 
 from __future__ import annotations
@@ -25,8 +26,16 @@ TRUTH = (255, 215, 0)
 """Ground truth: gold."""
 OCCLUDED = (150, 150, 150)
 """Keypoints that the recording saw and the run's occlusion hid from the tracker: grey."""
-SMOOTHED = (230, 80, 220)
-"""The smoothed estimate (``replay run --smooth``): magenta, apart from the filtered blue."""
+SMOOTHED = (250, 250, 250)
+"""The smoothed estimate (``replay run --smooth``): white, a colour no model, no skeleton and no series has (the
+magenta it had read as the purple and pink models' particles)."""
+HIDDEN = (255, 0, 255)
+"""Rerun's marks of what the run's occlusion hid (rings in the camera view, the strip under the posterior):
+magenta, apart from every other colour of the camera view."""
+RUN_A = (31, 119, 180)
+"""``replay diff``'s run A: blue, as an estimate."""
+RUN_B = (255, 0, 255)
+"""``replay diff``'s run B: magenta, apart from A's blue and the ground truth's gold (orange was next to gold)."""
 OBSERVED = (40, 200, 70)
 """Keypoints the tracker saw (where a view does not colour them by confidence): green."""
 

@@ -45,10 +45,10 @@ BLOCK_FRAMES = 256
 SKELETON = SKELETON_EDGES + ((5, 9), (9, 13), (13, 17))
 CLASS_OBSERVED, CLASS_ESTIMATE, CLASS_TRUTH, CLASS_RUN_A, CLASS_RUN_B, CLASS_SMOOTHED = 0, 1, 2, 3, 4, 5
 """Annotation classes: the same skeleton, a bone colour each (observed green, estimate blue, ground truth
-yellow; ``replay diff``'s two runs blue and orange; a run's smoothed estimate magenta, ``colors.SMOOTHED``)."""
-_CLASS_STYLE = {CLASS_OBSERVED: ("observed", (60, 200, 90)), CLASS_ESTIMATE: ("estimate", (60, 140, 255)),
-                CLASS_TRUTH: ("ground truth", (255, 215, 0)), CLASS_RUN_A: ("run A", (31, 119, 180)),
-                CLASS_RUN_B: ("run B", (255, 127, 14)), CLASS_SMOOTHED: ("smoothed", colors.SMOOTHED)}
+gold; ``replay diff``'s two runs blue and magenta; a run's smoothed estimate white, ``colors.SMOOTHED``)."""
+_CLASS_STYLE = {CLASS_OBSERVED: ("observed", (60, 200, 90)), CLASS_ESTIMATE: ("estimate", colors.ESTIMATE),
+                CLASS_TRUTH: ("ground truth", colors.TRUTH), CLASS_RUN_A: ("run A", colors.RUN_A),
+                CLASS_RUN_B: ("run B", colors.RUN_B), CLASS_SMOOTHED: ("smoothed", colors.SMOOTHED)}
 
 
 TEXT_LOG_COLUMNS = rrba.TextLogColumns(text_log_columns=[
@@ -89,19 +89,25 @@ def open_stream(recording_id: str) -> rr.RecordingStream:
     return stream
 
 
+IMAGE_PLANE_M = 0.05
+"""Depth of the camera frustum's image plane in 3D: a marker of where the camera is and looks, small beside a
+hand half a metre away (at 0.3 m its lines filled the 3D view)."""
+
+
+def skeleton_annotations(bones: bool = True) -> rr.AnnotationContext:
+    """Every class's joint names and colour; with ``bones`` the skeleton's connections too."""
+    return rr.AnnotationContext(
+        [rr.ClassDescription(
+            info=rr.AnnotationInfo(id=cid, label=label, color=color),
+            keypoint_annotations=[rr.AnnotationInfo(id=i, label=n) for i, n in enumerate(KEYPOINT_NAMES)],
+            keypoint_connections=list(SKELETON) if bones else [],
+        ) for cid, (label, color) in _CLASS_STYLE.items()]
+    )
+
+
 def log_static_scene(stream: rr.RecordingStream, camera: Camera) -> None:
     """The skeleton annotation, the world axes and the camera pinhole, logged once."""
-    stream.log(
-        "world",
-        rr.AnnotationContext(
-            [rr.ClassDescription(
-                info=rr.AnnotationInfo(id=cid, label=label, color=color),
-                keypoint_annotations=[rr.AnnotationInfo(id=i, label=n) for i, n in enumerate(KEYPOINT_NAMES)],
-                keypoint_connections=list(SKELETON),
-            ) for cid, (label, color) in _CLASS_STYLE.items()]
-        ),
-        static=True,
-    )
+    stream.log("world", skeleton_annotations(), static=True)
     stream.log("world", rr.ViewCoordinates.RDF, static=True)
     # The phase exists on action frames only: points, so the free frames between executions stay empty
     # instead of lines joining one execution's end to the next one's start.
@@ -110,7 +116,7 @@ def log_static_scene(stream: rr.RecordingStream, camera: Camera) -> None:
     stream.log(
         "world/camera",
         rr.Pinhole(image_from_camera=camera.K, resolution=[camera.width, camera.height],
-                   camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.3),
+                   camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=IMAGE_PLANE_M),
         static=True,
     )
 

@@ -3,23 +3,30 @@ blueprint that a researcher reads without help (``run_blueprint``; the frame tim
 
 Entities, added to the recording's own (``replay.rerun_recording``):
 
-- ``world/camera/estimate`` (blue skeleton), ``world/camera/ground_truth`` (gold, the true joints
-  projected) and ``world/camera/occluded`` (grey rings where the recording saw a keypoint that the
-  run's occlusion hid from the tracker), over the observed keypoints (red to green by confidence)
-  and the image.
-- ``world/tracker/joints`` (skeleton) and ``world/tracker/hand`` (a capsule per bone) in 3D beside
-  ``world/ground_truth/joints``; particle filters: ``world/tracker/particles``, the ``TOP_PARTICLES``
-  heaviest particles as thin skeletons in their model's colour (thicker = heavier), and
+- The camera view draws one thing a way, so that nothing hides under another: ``world/camera/estimate``
+  (the blue skeleton, thin bones, on top), ``world/camera/ground_truth`` (the true joints projected, a
+  wide gold band under it: where the two agree, blue runs inside gold), ``world/camera/smoothed``
+  (a white band between them, ``--smooth`` runs), the observed keypoints as dots without bones (red to
+  green by confidence), and ``world/camera/occluded``: a magenta ring round each keypoint that the
+  recording saw and the run's occlusion hid from the tracker.
+- ``world/tracker/joints`` (skeleton) and ``world/tracker/hand`` (a see-through capsule per bone) in 3D
+  beside ``world/ground_truth/joints``; particle filters: ``world/tracker/particles``, the
+  ``TOP_PARTICLES`` heaviest particles as skeletons in their model's colour (thicker = heavier), and
   ``world/tracker/fingertips``, the fingertips of the ``TIP_PARTICLES`` heaviest.
 - ``posterior_bands/*``: the model posterior of every frame so far as stacked areas (one pixel
-  column a frame, the models' colours bottom-up in their order) over a band of the ground-truth
-  label, with a cursor at the current frame, frame ticks and a legend; ``posterior/<model>`` the
-  same numbers as series.
-- ``evidence/<model>``: the frame's log-evidence minus the best model's (0 for the best).
-- ``latent/<action>/a{i}`` and ``phase/<action>``: each action's latent coordinates and phase (pf:
+  column a frame, the models' colours bottom-up in their order; dark where no frame was tracked) over
+  a band of the ground-truth label and, for a run whose occlusion hid keypoints, a magenta strip of
+  the frames it hid them in, with a cursor at the current frame and frame ticks; ``posterior/<model>``
+  the same numbers as series.
+- ``evidence/<model>``: each model's log-evidence minus the best model's, floored at the plot's
+  bottom and averaged over the last ``EVIDENCE_WINDOW`` frames (a frame's own spikes say little; the
+  switch too weighs several frames).
+- ``active_latent/a{i}``: the latent coordinates of the action the tracker is in (none while free);
+  ``latent/<action>/a{i}`` and ``phase/<action>``: each action's latent coordinates and phase (pf:
   weighted mean over its particles; lm: its fit), where the action has any.
-- ``world/camera/smoothed`` and ``world/smoothed/joints`` (magenta): the smoothed estimate of a run
-  with ``--smooth`` (``replay.smoothing_sink``), logged as the backward pass emits it.
+- ``world/camera/smoothed`` and ``world/smoothed/joints`` (white): the smoothed estimate of a run
+  with ``--smooth`` (``replay.smoothing_sink``), logged as the backward pass emits it, with its error
+  (``error/smoothed_mm``, ``error/smoothed_wrist_aligned_mm``) beside the filtered one's.
 - ``tracker/ess`` (pf); ``error/*`` when ground truth exists; ``perf/step_ms`` when timings are
   recorded; ``decisions``: a line at every switch; ``legend``: what every colour means.
 """
@@ -41,7 +48,7 @@ import rerun.blueprint.components as rrbc
 from handreplay.common.atomic import atomic_path
 from handreplay.common.errors import InputError
 from handreplay.formats.recording_io import RecordingReader
-from handreplay.formats.run_file import iter_run_frames, read_run
+from handreplay.formats.run_file import SmoothedFrame, iter_run_frames, read_run
 from handreplay.replay import colors
 from handreplay.replay.colors import model_colors
 from handreplay.replay.evaluate import locate_recording
@@ -57,6 +64,7 @@ from handreplay.replay.rerun_recording import (
     log_block,
     log_static_scene,
     open_stream,
+    skeleton_annotations,
     timeline_columns,
 )
 from handreplay.replay.runner import FrameResult, corrupted_keypoints, frame_result
@@ -65,12 +73,12 @@ from handreplay.schemas import SKELETON_EDGES
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.corruption import CorruptionSpec, parse_corruption
 from handreplay.tracking.hand_model import HandShape, forward_kinematics
+from handreplay.tracking.metrics import joint_errors, wrist_aligned_errors
 from handreplay.tracking.registry import DESCRIPTIONS, describe
 from handreplay.tracking.rotations import quat_from_z
 
 if TYPE_CHECKING:
     from handreplay.replay.diff import RunDiff
-    from handreplay.replay.smoothing_sink import SmoothedFrame
 
 TOP_PARTICLES = 10
 """Particles drawn as skeletons (the heaviest)."""
@@ -83,20 +91,39 @@ STARTUP_FRAMES = 2
 install the compiled kernels' first calls (frames 0 and 1: 24 s and 4 s for pf, against ~20 ms a frame)."""
 POSTERIOR_HEIGHT, LABEL_GAP, LABEL_HEIGHT = 100, 6, 14
 """Pixel rows of the stacked posterior and of the label band below it."""
+HIDDEN_HEIGHT = 8
+"""Pixel rows of the strip of frames whose keypoints the occlusion hid (below the label band, after a gap)."""
+UNTRACKED = (40, 40, 40)
+"""The posterior picture where no frame was tracked (before a run's first frame, a video's frames without a hand)."""
+EVIDENCE_WINDOW = 15
+"""Frames the log-evidence view averages over (half a second at 30 fps)."""
+RING_RADIUS_PX, RING_WIDTH_PX = 9.0, 1.2
+"""The rings round hidden keypoints in the camera view: wide enough to see without zooming."""
+EYE_POSITION = (0.13, -0.10, 0.34)
+"""The 3D views' eye, 23 cm from the hand it follows, above and to the side: the hand fills the view."""
+DRAW_ORDER = {"ground_truth": 20.0, "smoothed": 25.0, "keypoints": 30.0, "estimate": 40.0, "occluded": 50.0}
+"""Camera view, bottom to top: the ground truth's wide band, the smoothed one, the observed dots, the estimate's
+thin bones, the rings."""
 LIVE_BANDS_EVERY = 64
 """Streaming to a viewer, the posterior picture is redrawn every this many frames (a file gets it once)."""
 _ESTIMATE_COLOR = np.array([*colors.ESTIMATE, 255], dtype=np.uint8)
 _TRUTH_COLOR = np.array([*colors.TRUTH, 255], dtype=np.uint8)
-_OCCLUDED_COLOR = np.array([*colors.OCCLUDED, 255], dtype=np.uint8)
 _SMOOTHED_COLOR = np.array([*colors.SMOOTHED, 255], dtype=np.uint8)
+_HIDDEN_COLOR = np.array([*colors.HIDDEN, 255], dtype=np.uint8)
+_CAPSULE_COLOR = np.array([*colors.ESTIMATE, 70], dtype=np.uint8)
+"""The estimate's capsules: see-through, so the ground truth and the smoothed estimate show inside them."""
+_RING = np.stack([np.cos(np.linspace(0, 2 * np.pi, 17)), np.sin(np.linspace(0, 2 * np.pi, 17))], axis=1)
 _BONES = np.array(SKELETON_EDGES)
 _FINGER_STRIPS = np.array([[0, b, b + 1, b + 2, b + 3] for b in (1, 5, 9, 13, 17)])
 """The skeleton as 5 strips wrist -> fingertip (one line per finger: a fifth of the bones' segments)."""
 _TIPS = np.array([4, 8, 12, 16, 20])
+_KNUCKLES = np.array([1, 5, 9, 13, 17])
 _SERIES_COLORS = {
     "error/mpjpe_mm": ([214, 39, 40], "3D error (mm)"), "error/wrist_aligned_mm": ([255, 127, 14], "wrist-aligned (mm)"),
     "error/pixels": ([31, 119, 180], "2D error (px)"), "tracker/ess": ([140, 86, 75], "effective sample size"),
     "perf/step_ms": ([90, 90, 90], "tracker step (ms)"),
+    "error/smoothed_mm": ([255, 152, 150], "3D error, smoothed (mm)"),
+    "error/smoothed_wrist_aligned_mm": ([255, 187, 120], "wrist-aligned, smoothed (mm)"),
 }
 _LATENT_COLORS = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189], [140, 86, 75],
                   [227, 119, 194], [188, 189, 34]]
@@ -115,21 +142,26 @@ _DIFF_TEXT_COLUMNS = rrba.TextLogColumns(text_log_columns=[
 
 def legend_markdown(model_names: Sequence[str], has_truth: bool, particles: bool) -> str:
     """The legend panel: what every colour and line of the views means."""
-    lines = ["**Skeletons** (camera and 3D)", "", "- **blue**: the tracker's estimate (in 3D also as capsules)"]
+    lines = ["**Skeletons** (camera and 3D)", "",
+             "- **blue**: the tracker's estimate (thin bones on top; in 3D also as see-through capsules)"]
     if has_truth:
-        lines.append("- **gold**: ground truth")
-    lines.append("- **magenta**: the smoothed estimate, where the run has one (`replay run --smooth`)")
+        lines.append("- **gold**: ground truth (in the camera a wide band under the estimate)")
+    lines.append("- **white**: the smoothed estimate, where the run has one (`replay run --smooth`)")
     lines += ["- **dots, red to green**: observed keypoints, by confidence",
-              "- **grey rings**: keypoints the occlusion hid from the tracker"]
+              "- **magenta rings**: keypoints the occlusion hid from the tracker"]
     if particles:
-        lines.append(f"- **thin skeletons**: the {TOP_PARTICLES} heaviest particles in their model's colour "
+        lines.append(f"- **coloured skeletons** (3D): the {TOP_PARTICLES} heaviest particles in their model's colour "
                      f"(thicker = heavier); **points**: fingertips of the {TIP_PARTICLES} heaviest")
     names = [f"{_COLOR_NAMES[i] if i < len(_COLOR_NAMES) else 'palette ' + str(i)} `{name}`"
              for i, name in enumerate(model_names)]
     lines += ["", "**Models**: " + ", ".join(names) + ".",
               "", "**Posterior**: the models' shares stacked bottom-up in that order, a column per frame; white "
-              "line: the current frame" + ("; the band under it: the ground-truth label." if has_truth else "."),
-              "", "**Log-evidence**: each model's minus the best model's this frame (0 = best).",
+              "line: the current frame; dark: frames not tracked" +
+              ("; the band under it: the ground-truth label" if has_truth else "") +
+              "; a magenta strip at the bottom: frames where the occlusion hid keypoints.",
+              "", f"**Log-evidence**: each model's minus the best model's, mean of the last {EVIDENCE_WINDOW} "
+              "frames (0 = best all along).",
+              "", "**Latent coordinates**: the first tab follows the action the tracker is in; one tab an action.",
               "", "**Decisions**: " + "; ".join(f"`{k}`: {v}" for k, v in _REASONS.items() if k != "hold") + "."]
     return "\n".join(lines)
 
@@ -139,7 +171,8 @@ def run_blueprint(model_names: Sequence[str], has_truth: bool, *, particles: boo
     """Camera, 3D and legend on top; posterior, log-evidence and error; latents and phase per action,
     ess and step time; the decision and label logs. The frame timeline is selected."""
     actions = [m for m in model_names if m != "free"]
-    evidence = rrb.TimeSeriesView(name="log-evidence minus the best model's", origin="evidence",
+    evidence = rrb.TimeSeriesView(name=f"log-evidence minus the best model's (mean of {EVIDENCE_WINDOW} frames)",
+                                  origin="evidence",
                                   axis_y=rrb.ScalarAxis(range=EVIDENCE_RANGE, zoom_lock=True),
                                   plot_legend=rrb.PlotLegend(corner="LeftBottom"))
     middle: list[rrb.View] = [
@@ -150,11 +183,14 @@ def run_blueprint(model_names: Sequence[str], has_truth: bool, *, particles: boo
     if has_truth:
         middle.append(rrb.TimeSeriesView(name="error against ground truth", origin="error",
                                          plot_legend=rrb.PlotLegend(corner="LeftTop")))
-    latents = [rrb.TimeSeriesView(name=a, origin=f"latent/{a}", plot_legend=rrb.PlotLegend(corner="LeftTop"))
-               for a in actions]
+    # A blueprint cannot switch tabs as the run switches: the first tab shows whichever action is active.
+    latents = [rrb.TimeSeriesView(name="active action", origin="active_latent",
+                                  plot_legend=rrb.PlotLegend(corner="LeftTop"))]
+    latents += [rrb.TimeSeriesView(name=a, origin=f"latent/{a}", plot_legend=rrb.PlotLegend(corner="LeftTop"))
+                for a in actions]
     lower: list[rrb.Container | rrb.View] = []
-    if latents:
-        lower.append(rrb.Tabs(*latents, name="latent coordinates of each action"))
+    if actions:
+        lower.append(rrb.Tabs(*latents, active_tab=0, name="latent coordinates"))
         lower.append(rrb.TimeSeriesView(name="phase of each action", origin="phase",
                                         axis_y=rrb.ScalarAxis(range=(0.0, 1.0), zoom_lock=True),
                                         plot_legend=rrb.PlotLegend(corner="LeftTop")))
@@ -169,7 +205,7 @@ def run_blueprint(model_names: Sequence[str], has_truth: bool, *, particles: boo
             rrb.Spatial2DView(name="camera", origin="world/camera", defaults=[rr.Points2D.from_fields(show_labels=False)]),
             rrb.Spatial3DView(name="3D", origin="world", defaults=[rr.Points3D.from_fields(show_labels=False)],
                               contents=SPATIAL_3D_CONTENTS,
-                              eye_controls=rrb.EyeControls3D(position=(0.16, -0.12, 0.3), look_target=(0.0, 0.0, 0.5),
+                              eye_controls=rrb.EyeControls3D(position=EYE_POSITION, look_target=(0.0, 0.0, 0.5),
                                                              eye_up=(0.0, -1.0, 0.0),
                                                              tracking_entity="world/tracker/joints")),
             rrb.TextDocumentView(name="legend", origin="legend"),
@@ -192,25 +228,61 @@ def run_blueprint(model_names: Sequence[str], has_truth: bool, *, particles: boo
 
 
 def posterior_picture(posterior: np.ndarray, labels: Sequence[str | None] | None,
-                      model_names: Sequence[str]) -> np.ndarray:
+                      model_names: Sequence[str], hidden: np.ndarray | None = None) -> np.ndarray:
     """(H, T, 3) uint8: per frame (a column) the posterior as stacked areas, models bottom-up in their
-    order, and, when ``labels`` are given, a band of the ground-truth label's colour below a gap."""
+    order (``UNTRACKED`` where a column has no posterior: a frame the run did not track); when ``labels``
+    are given, a band of the ground-truth label's colour below a gap; when ``hidden`` (T,) bool is given,
+    a strip below that, ``colors.HIDDEN`` at the frames where the occlusion hid keypoints."""
     T = len(posterior)
     cum = np.cumsum(np.clip(np.nan_to_num(posterior), 0.0, None), axis=1)
-    cum /= np.where(cum[:, -1:] > 0, cum[:, -1:], 1.0)
+    tracked = cum[:, -1] > 0
+    cum /= np.where(tracked[:, None], cum[:, -1:], 1.0)
     # Row r (counted from the bottom) of column t shows the first model whose cumulative share passes it.
     level = (np.arange(POSTERIOR_HEIGHT) + 0.5) / POSTERIOR_HEIGHT
     ids = np.minimum((cum[:, None, :] < level[None, :, None]).sum(axis=2), len(model_names) - 1)  # (T, H)
     area = model_colors(ids[:, ::-1]).transpose(1, 0, 2)  # top row first
-    if labels is None:
-        return np.ascontiguousarray(area)
-    index = {m: i for i, m in enumerate(model_names)}
-    band = np.full((LABEL_HEIGHT, T, 3), 40, dtype=np.uint8)
-    for t, label in enumerate(labels):
-        if label in index:
-            band[:, t] = model_colors(index[label])
-    gap = np.full((LABEL_GAP, T, 3), 20, dtype=np.uint8)
-    return np.ascontiguousarray(np.concatenate([area, gap, band], axis=0))
+    # An all-zero column would otherwise show the last model's colour: a video's frames before the hand.
+    area[:, ~tracked] = UNTRACKED
+    parts = [area]
+    if labels is not None:
+        index = {m: i for i, m in enumerate(model_names)}
+        band = np.full((LABEL_HEIGHT, T, 3), 40, dtype=np.uint8)
+        for t, label in enumerate(labels):
+            if label in index:
+                band[:, t] = model_colors(index[label])
+        parts += [np.full((LABEL_GAP, T, 3), 20, dtype=np.uint8), band]
+    if hidden is not None:
+        strip = np.full((HIDDEN_HEIGHT, T, 3), 40, dtype=np.uint8)
+        strip[:, np.asarray(hidden, dtype=bool)] = colors.HIDDEN
+        parts += [np.full((LABEL_GAP, T, 3), 20, dtype=np.uint8), strip]
+    return np.ascontiguousarray(np.concatenate(parts, axis=0))
+
+
+class _Windowed:
+    """``windowed_mean``'s result: the means, and the rows they were taken of (to carry into the next block)."""
+
+    def __init__(self, mean: np.ndarray, raw: np.ndarray) -> None:
+        self.mean, self.raw = mean, raw
+
+
+def windowed_mean(values: np.ndarray, tail: np.ndarray, window: int = EVIDENCE_WINDOW) -> _Windowed:
+    """Per row of ``values`` (T, K), the mean of it and the rows before it, at most ``window`` rows in all;
+    ``tail``: the rows before the first (the previous block's last, at most ``window - 1``)."""
+    rows = np.concatenate([tail, values])
+    csum = np.concatenate([np.zeros((1, rows.shape[1])), np.cumsum(rows, axis=0)])
+    end = np.arange(len(tail), len(rows)) + 1
+    start = np.maximum(end - window, 0)
+    return _Windowed((csum[end] - csum[start]) / (end - start)[:, None], values)
+
+
+def finger_bands(points: np.ndarray, color: np.ndarray, radius: float) -> Any:
+    """LineStrips2D columns of (n, 21, 2) keypoints: per frame the 5 finger strips wrist -> tip and the knuckle
+    line, ``radius`` pixels wide (a band that a thinner skeleton on top runs inside)."""
+    n = len(points)
+    strips = np.concatenate([points[:, _FINGER_STRIPS], points[:, None, _KNUCKLES]], axis=1)  # (n, 6, 5, 2)
+    return rr.LineStrips2D.columns(
+        strips=strips.reshape(-1, 5, 2), colors=np.tile(color, (6 * n, 1)),
+        radii=np.full(6 * n, radius, dtype=np.float32)).partition(np.full(n, 6))
 
 
 def _tick_step(span: int) -> int:
@@ -251,9 +323,17 @@ class RerunRunLogger(BaseSink):
         self._start_frame: int | None = None
         self._range = frame_range
         self._smoothed: list[SmoothedFrame] = []
+        self._hidden: list[bool] = []
+        self._truth_joints: dict[int, np.ndarray] = {}  # for the smoothed estimate's error, which comes later
+        self._evidence_tail = np.zeros((0, len(self.model_names)))  # the last frames' relative evidence
         # Columns a frame in the posterior picture: wide enough that it reads as a strip chart.
         self.column = max(1, int(np.ceil(5 * POSTERIOR_HEIGHT / (frame_range[1] - frame_range[0])))) if frame_range else 1
         log_static_scene(stream, camera)
+        # The observed keypoints as dots: the estimate's bones (and the ground truth's band) draw the hand.
+        stream.log("world/camera/keypoints", skeleton_annotations(bones=False), static=True)
+        for name, order in DRAW_ORDER.items():
+            archetype = rr.Points2D if name in ("keypoints", "estimate") else rr.LineStrips2D
+            stream.log(f"world/camera/{name}", archetype.from_fields(draw_order=order), static=True)
         stream.log("legend", rr.TextDocument(legend_markdown(self.model_names, has_truth, particles),
                                              media_type=rr.MediaType.MARKDOWN), static=True)
         for i, name in enumerate(self.model_names):
@@ -270,6 +350,9 @@ class RerunRunLogger(BaseSink):
         self._frames.append(result.frame.index)
         self._posteriors.append(np.array([d.posterior[m] for m in self.model_names]))
         self._labels.append(result.frame.label)
+        self._hidden.append(bool(np.any(result.occluded & (result.frame.keypoints[:, 2] > 0))))
+        if result.frame.joints is not None:
+            self._truth_joints[result.frame.index] = np.asarray(result.frame.joints, dtype=np.float32)
         if self._start_frame is None:
             self._start_frame = result.frame.index
         if len(self._block) >= self._block_frames:
@@ -296,15 +379,25 @@ class RerunRunLogger(BaseSink):
         n = len(block)
         times = timeline_columns(np.array([b.frame for b in block], dtype=np.int64),
                                  np.array([(b.timestamp_ns - t0) * 1e-9 for b in block]))
-        ids, classes = np.tile(np.arange(21), n), np.full(21 * n, CLASS_SMOOTHED, dtype=np.uint16)  # magenta bones
-        self.stream.send_columns("world/camera/smoothed", indexes=times, columns=rr.Points2D.columns(
-            positions=np.stack([b.keypoints for b in block]).reshape(-1, 2), keypoint_ids=ids, class_ids=classes,
-            colors=np.tile(_SMOOTHED_COLOR, (21 * n, 1)), radii=np.full(21 * n, 2.0, dtype=np.float32)
-        ).partition(np.full(n, 21)))
+        ids, classes = np.tile(np.arange(21), n), np.full(21 * n, CLASS_SMOOTHED, dtype=np.uint16)  # white bones
+        self.stream.send_columns("world/camera/smoothed", indexes=times, columns=finger_bands(
+            np.stack([b.keypoints for b in block]), _SMOOTHED_COLOR, 1.6))
+        joints = np.stack([b.joints for b in block])
         self.stream.send_columns("world/smoothed/joints", indexes=times, columns=rr.Points3D.columns(
-            positions=np.stack([b.joints for b in block]).reshape(-1, 3), keypoint_ids=ids, class_ids=classes,
+            positions=joints.reshape(-1, 3), keypoint_ids=ids, class_ids=classes,
             colors=np.tile(_SMOOTHED_COLOR, (21 * n, 1)), radii=np.full(21 * n, 0.003, dtype=np.float32)
         ).partition(np.full(n, 21)))
+        # Its errors as the filtered estimate's (``runner.frame_result``), against the truth kept from its frame.
+        rows = [i for i, b in enumerate(block) if b.frame in self._truth_joints]
+        if rows:
+            truth = np.stack([self._truth_joints.pop(block[i].frame) for i in rows]).astype(float)
+            est = joints[rows].astype(float)
+            at = timeline_columns(np.array([b.frame for b in block], dtype=np.int64),
+                                  np.array([(b.timestamp_ns - t0) * 1e-9 for b in block]), rows)
+            for entity, values in (
+                    ("error/smoothed_mm", 1000.0 * joint_errors(est, truth).mean(axis=-1)),
+                    ("error/smoothed_wrist_aligned_mm", 1000.0 * wrist_aligned_errors(est, truth)[..., 1:].mean(axis=-1))):
+                self.stream.send_columns(entity, indexes=at, columns=rr.Scalars.columns(scalars=values))
 
     def _flush(self) -> None:
         if not self._block:
@@ -332,12 +425,14 @@ class RerunRunLogger(BaseSink):
         span = self._frames[-1] - first + 1
         posterior = np.zeros((span, len(self.model_names)))
         labels: list[str | None] = [None] * span
-        for f, p, lab in zip(self._frames, self._posteriors, self._labels, strict=True):
+        hidden = np.zeros(span, dtype=bool)
+        for f, p, lab, hid in zip(self._frames, self._posteriors, self._labels, self._hidden, strict=True):
             posterior[f - first] = p
             labels[f - first] = lab
+            hidden[f - first] = hid
         has_labels = any(lab is not None for lab in labels)
-        picture = np.repeat(posterior_picture(posterior, labels if has_labels else None, self.model_names),
-                            self.column, axis=1)
+        picture = np.repeat(posterior_picture(posterior, labels if has_labels else None, self.model_names,
+                                              hidden if hidden.any() else None), self.column, axis=1)
         s = self.stream
         s.log("posterior_bands/image", rr.Image(picture), static=True)
         height = picture.shape[0]
@@ -375,7 +470,7 @@ class _BlockLogger:
         self.send(entity, rr.Points2D.columns(
             positions=points.reshape(-1, 2), keypoint_ids=np.tile(np.arange(21), n),
             class_ids=np.full(21 * n, class_id, dtype=np.uint16), colors=np.tile(color, (21 * n, 1)),
-            radii=np.full(21 * n, 2.5, dtype=np.float32)).partition(np.full(n, 21)), rows)
+            radii=np.full(21 * n, 1.5, dtype=np.float32)).partition(np.full(n, 21)), rows)
 
     def log(self) -> None:
         b = self.block
@@ -399,7 +494,8 @@ class _BlockLogger:
     def _cursor(self) -> None:
         """The current frame in the posterior picture: a vertical line through its column."""
         x = (self.index - self.o.picture_origin + 0.5) * self.o.column
-        height = POSTERIOR_HEIGHT + LABEL_GAP + LABEL_HEIGHT
+        # A file gets the picture at the end, after every cursor: they span the tallest it can be.
+        height = POSTERIOR_HEIGHT + 2 * LABEL_GAP + LABEL_HEIGHT + HIDDEN_HEIGHT
         strips = [[[v, -3.0], [v, height + 3.0]] for v in x]
         self.send("posterior_bands/cursor", rr.LineStrips2D.columns(
             strips=strips, colors=np.tile([255, 255, 255], (len(x), 1)),
@@ -409,7 +505,7 @@ class _BlockLogger:
         rows = [i for i, r in enumerate(self.block) if r.frame.joints is not None]
         if rows:
             uv = np.stack([self.o.camera.project(np.asarray(self.block[i].frame.joints)) for i in rows])
-            self.skeleton2d("world/camera/ground_truth", uv, _TRUTH_COLOR, CLASS_TRUTH, rows)
+            self.send("world/camera/ground_truth", finger_bands(uv, _TRUTH_COLOR, 3.5), rows)
             self.scalars("error/mpjpe_mm", [r.error_mm for r in self.block])
             self.scalars("error/wrist_aligned_mm", [r.aligned_error_mm for r in self.block])
         self.scalars("error/pixels", [r.pixel_error for r in self.block])
@@ -422,9 +518,9 @@ class _BlockLogger:
             lengths.append(int(seen.sum()))
         if sum(lengths):
             pts = np.concatenate(points).astype(float)
-            self.send("world/camera/occluded", rr.Points2D.columns(
-                positions=pts, colors=np.tile(_OCCLUDED_COLOR, (len(pts), 1)),
-                radii=np.full(len(pts), 5.0, dtype=np.float32)).partition(lengths))
+            self.send("world/camera/occluded", rr.LineStrips2D.columns(
+                strips=pts[:, None, :] + RING_RADIUS_PX * _RING[None], colors=np.tile(_HIDDEN_COLOR, (len(pts), 1)),
+                radii=np.full(len(pts), RING_WIDTH_PX, dtype=np.float32)).partition(lengths))
 
     def _capsules(self, joints: np.ndarray) -> None:
         start = joints[:, _BONES[:, 0]].reshape(-1, 3)
@@ -433,7 +529,9 @@ class _BlockLogger:
         self.send("world/tracker/hand", rr.Capsules3D.columns(
             lengths=np.linalg.norm(vec, axis=1), radii=np.full(len(vec), 0.006, dtype=np.float32),
             translations=start, quaternions=np.concatenate([q[:, 1:], q[:, :1]], axis=1),
-            colors=np.tile(_ESTIMATE_COLOR, (len(vec), 1))).partition(np.full(len(joints), len(_BONES))))
+            colors=np.tile(_CAPSULE_COLOR, (len(vec), 1)),
+            fill_mode=[rr.components.FillMode.TransparentFillMajorWireframe] * len(vec),
+            line_radii=np.full(len(vec), 0.0002, dtype=np.float32)).partition(np.full(len(joints), len(_BONES))))
 
     def _particles(self) -> None:
         rows = [i for i, r in enumerate(self.block) if r.estimate.particles is not None]
@@ -453,7 +551,7 @@ class _BlockLogger:
             strips.append(joints[:top][:, _FINGER_STRIPS].reshape(-1, 5, 3))
             strip_colors.append(np.repeat(model_colors(ids[:top]), 5, axis=0))
             heaviest = w[order[0]] if w[order[0]] > 0 else 1.0
-            strip_radii.append(np.repeat(0.0003 + 0.0012 * w[order[:top]] / heaviest, 5))
+            strip_radii.append(np.repeat(0.0003 + 0.0009 * w[order[:top]] / heaviest, 5))
             strip_counts.append(5 * top)
             tips.append(joints[:, _TIPS].reshape(-1, 3))
             tip_colors.append(np.repeat(model_colors(ids), 5, axis=0))
@@ -497,6 +595,17 @@ class _BlockLogger:
                                                              names=[f"a{i + 1}"]), static=True)
                     self.o._styled.add(entity)
                 self.scalars(entity, [f[name][1][i] if name in f and len(f[name][1]) > i else None for f in per_frame])
+        # The action the tracker is in, whichever it is: the view that follows the switches.
+        active = [f.get(r.estimate.decision.model) for r, f in zip(self.block, per_frame, strict=True)]
+        q = max((len(a[1]) for a in active if a is not None), default=0)
+        for i in range(q):
+            entity = f"active_latent/a{i + 1}"
+            if entity not in self.o._styled:
+                # Points: a line would join one execution's last frame to the next one's first, across free.
+                self.o.stream.log(entity, rr.SeriesPoints(colors=[_LATENT_COLORS[i % len(_LATENT_COLORS)]],
+                                                          names=[f"a{i + 1}"], marker_sizes=[1.5]), static=True)
+                self.o._styled.add(entity)
+            self.scalars(entity, [a[1][i] if a is not None and len(a[1]) > i else None for a in active])
         if self.o._timings:
             # The first frames' times hold the tracker's initialisation and, on a fresh install, the compiled
             # kernels' compilation (24 s and 4 s for pf): left out, so the steps stay readable.
@@ -509,9 +618,12 @@ class _BlockLogger:
         evidence = np.array([[r.estimate.decision.log_evidence[m] for m in names] for r in self.block], dtype=float)
         finite = np.isfinite(evidence)
         best = np.where(finite.any(axis=1), np.max(np.where(finite, evidence, -np.inf), axis=1), 0.0)
+        relative = windowed_mean(np.maximum(np.where(finite, evidence - best[:, None], EVIDENCE_RANGE[0]),
+                                            EVIDENCE_RANGE[0]), self.o._evidence_tail)
+        self.o._evidence_tail = np.concatenate([self.o._evidence_tail, relative.raw])[-(EVIDENCE_WINDOW - 1):]
         for k, name in enumerate(names):
             self.scalars(f"posterior/{name}", [r.estimate.decision.posterior[name] for r in self.block])
-            self.scalars(f"evidence/{name}", list(evidence[:, k] - best))
+            self.scalars(f"evidence/{name}", list(relative.mean[:, k]))
         for i, r in enumerate(self.block):
             d = r.estimate.decision
             if not d.switched:
@@ -576,6 +688,7 @@ def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str],
             clean, corrupted = corrupted_keypoints(reader, _lineage_corruption(run.lineage, run_path),
                                                    int(run.lineage.get("seed") or 0))
             frames = reader.frames()
+            stamps: dict[int, int] = {}
             if corrupted is not None:
                 frames = (replace(f, keypoints=corrupted[f.index]) for f in frames)
             for step in iter_run_frames(run_path):
@@ -586,9 +699,16 @@ def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str],
                 occluded = step.hidden & (frame.keypoints[:, 2] > 0)
                 logger.add(frame_result(frame, step.estimate, step.hidden, occluded, step.compute_seconds,
                                         reader.camera.project, None if clean is None else clean[frame.index]))
+                stamps[frame.index] = frame.timestamp_ns
                 count += 1
                 if progress is not None:
                     progress(1)
+            if run.smoothed is not None:  # a --smooth run: its smoothed estimate, as the run logged it
+                sm = run.smoothed
+                for i, f in enumerate(run.frames.tolist()):
+                    if f in stamps:
+                        logger.add_smoothed(SmoothedFrame(f, stamps[f], sm.poses[i], sm.joints[i], sm.keypoints[i],
+                                                          "", float("nan")))
             logger.close()
             stream.flush()
             stream.disconnect()
@@ -613,15 +733,15 @@ def diff_blueprint(has_truth: bool) -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Vertical(
             rrb.Horizontal(
-                rrb.Spatial2DView(name="camera: A blue, B orange, ground truth gold", origin="world/camera",
+                rrb.Spatial2DView(name="camera: A blue, B magenta, ground truth gold", origin="world/camera",
                                   defaults=[rr.Points2D.from_fields(show_labels=False)]),
                 # Without the camera's 2D skeletons (drawn on its image plane they doubled each hand), the eye
                 # on run A's hand as in the run view.
-                rrb.Spatial3DView(name="3D: A blue, B orange, ground truth gold", origin="world",
+                rrb.Spatial3DView(name="3D: A blue, B magenta, ground truth gold", origin="world",
                                   defaults=[rr.Points3D.from_fields(show_labels=False)],
                                   contents=["+ /world/**", "- /world/camera/a", "- /world/camera/b",
                                             "- /world/camera/ground_truth"],
-                                  eye_controls=rrb.EyeControls3D(position=(0.16, -0.12, 0.3), look_target=(0.0, 0.0, 0.5),
+                                  eye_controls=rrb.EyeControls3D(position=EYE_POSITION, look_target=(0.0, 0.0, 0.5),
                                                                  eye_up=(0.0, -1.0, 0.0), tracking_entity="world/diff/a")),
             ),
             rrb.Horizontal(*series, rrb.TextLogView(name="decisions of A and B", origin="diff/decisions",
@@ -668,8 +788,8 @@ def write_diff_rrd(diff: RunDiff, out: str | os.PathLike[str], *, overwrite: boo
             skeleton("world/diff/ground_truth", rec.joints[diff.frames], CLASS_TRUTH)
         series = [("diff/distance/estimates", diff.difference_mm, (220, 220, 220), "A-B distance")]
         if diff.has_truth:
-            series += [("diff/error/a", diff.error_a_mm, (31, 119, 180), f"A: {diff.a.path.name}"),
-                       ("diff/error/b", diff.error_b_mm, (255, 127, 14), f"B: {diff.b.path.name}")]
+            series += [("diff/error/a", diff.error_a_mm, colors.RUN_A, f"A: {diff.a.path.name}"),
+                       ("diff/error/b", diff.error_b_mm, colors.RUN_B, f"B: {diff.b.path.name}")]
         for entity, values, color, name in series:
             stream.log(entity, rr.SeriesLines(colors=[color], names=[name]), static=True)
             keep = np.isfinite(values)
