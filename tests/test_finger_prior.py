@@ -46,3 +46,38 @@ def test_arrays_round_trip_and_bad_input_is_refused() -> None:
     bad["finger_threshold"] = np.zeros(4)
     with pytest.raises(ValueError, match="wrong shapes"):
         FingerPrior.from_arrays(bad)
+
+
+def test_the_penalty_is_the_mixture_with_a_broad_component_over_the_joint_limit_box() -> None:
+    from handreplay.tracking.hand_model import POSE_LOWER, POSE_UPPER
+
+    A = _angles()
+    prior = FingerPrior(broad_weight=0.3).fit(A)
+    x = np.stack([prior.mean_, prior.mean_ + 0.2, np.clip(prior.mean_ + 2.0, POSE_LOWER[7:], POSE_UPPER[7:])])
+    # By hand: -log((1 - w) N(x) + w / V) per finger, relative to its value at the training mean.
+    gauss = np.exp(-0.5 * prior.distances(x)) / (4 * np.pi**2 / np.sqrt(np.linalg.det(prior.precision_)))
+    volume = np.prod((POSE_UPPER[7:] - POSE_LOWER[7:]).reshape(5, 4), axis=1)
+    nll = -np.log(0.7 * gauss + 0.3 / volume)
+    assert np.allclose(prior.penalty(x), nll - nll[0], rtol=1e-9, atol=1e-9)
+    # Without the broad component it is half the squared Mahalanobis distance (the Gaussian's own).
+    prior.broad_weight = 0.0
+    assert np.allclose(prior.penalty(x), 0.5 * prior.distances(x))
+
+
+def test_a_posture_no_training_frame_is_near_costs_a_bounded_penalty() -> None:
+    """What the recovery weighs against the keypoints: a valid posture outside the training set (a fist, a flat
+    hand) costs at most the broad component's floor, however far it lies from the training postures."""
+    prior = FingerPrior().fit(_angles())
+    fist, flat = np.tile(np.radians([0.0, 90.0, 100.0, 80.0]), 5), np.zeros(20)
+    far = prior.penalty(np.stack([fist, flat]))
+    ceiling = prior.penalty(prior.mean_ + 50.0)  # beyond every posture: the floor itself
+    assert np.all(prior.distances(np.stack([fist, flat])) > 2 * far)  # the Gaussian alone would charge far more
+    assert np.all(far <= ceiling + 1e-9) and np.all(ceiling < 8.0)
+    assert np.all(np.diff(prior.penalty(prior.mean_ + np.linspace(0, 3, 30)[:, None]), axis=0) >= -1e-12)  # monotone
+
+
+def test_the_broad_weight_is_checked() -> None:
+    with pytest.raises(ValueError, match="broad_weight"):
+        FingerPrior(broad_weight=1.0).fit(_angles())
+    with pytest.raises(ValueError, match="broad_weight"):
+        FingerPrior.from_arrays(FingerPrior().fit(_angles()).to_arrays(), broad_weight=-0.1)

@@ -116,6 +116,26 @@ def test_an_implausible_finger_is_restarted_from_its_mean_posture(demo) -> None:
     assert after < 0.3 * before and not prior.implausible(result.pose[7:]).any()
 
 
+def test_a_valid_posture_outside_the_grasps_that_fits_the_keypoints_stands(demo) -> None:
+    """STB counting (real free motion) shows little fingers at MCP 80, PIP 5, DIP 85 degrees: far beyond every
+    grasp the finger prior learnt, so it is flagged and tested, but the keypoints (1 px noise) say it is right:
+    the refit from the mean posture fits them no better, so the track stands (a grasp prior alone, with the old
+    20 % margin, replaced it by a posture 40 degrees off)."""
+    from handreplay.formats.shape_file import load_shape_model
+
+    prior = load_shape_model("recordings/shape_model.npz").finger_prior
+    t = 40
+    pose = demo.poses[t + 1].copy()
+    pose[7 + 16:7 + 20] = np.radians([0.0, 80.0, 5.0, 85.0])
+    noisy = project_keypoints(pose, demo.camera, demo.shape) + np.random.default_rng(0).normal(0.0, 1.0, (21, 2))
+    obs = Observation(noisy, np.ones(21))
+    assert prior.implausible(pose[7:])[4]
+    recovery = TrackRecovery(demo.camera, finger_prior=prior, patience=2, cooldown=0)
+    recovery.reset(obs, _estimate(demo.poses[t], demo))
+    assert recovery.check(obs, _estimate(pose, demo), None, demo.shape) is None
+    assert recovery.check(obs, _estimate(pose, demo), None, demo.shape) is None and recovery.attempts == 1
+
+
 def test_settings_are_checked() -> None:
     from handreplay.tracking.camera import Camera
 
@@ -123,6 +143,8 @@ def test_settings_are_checked() -> None:
         TrackRecovery(Camera(), residual_factor=1.0)
     with pytest.raises(ValueError):
         TrackRecovery(Camera(), margin=1.0)
+    with pytest.raises(ValueError):
+        TrackRecovery(Camera(), posture_margin=1.0)
 
 
 # -- the supervisor with real trackers

@@ -28,10 +28,18 @@ The hypotheses: for ``coverage`` and ``residual`` a re-initialisation from the f
 (``keypoint_fit.initial_pose``: 16 palm orientations, palm towards and away from the camera, each fitted)
 and, when fingers are in doubt, the track with those fingers restarted from their mean posture and
 refitted (``keypoint_fit.fit_keypoints``, a single start: cheap). The best by robust keypoint cost
-(``keypoint_fit.log_likelihood``, negated) plus half the fingers' squared Mahalanobis distances replaces
-the track when its cost is below ``1 - margin`` times the track's, or, with fingers in doubt, within ``1
-+ margin`` of it and likelier: between explanations of the same keypoints the prior decides. Otherwise
-the track stands. Either way the signal that fired is reset and ``cooldown`` frames pass before the next
+(``keypoint_fit.log_likelihood``, negated) plus the fingers' penalties under the finger prior (its
+mixture of the training postures' Gaussian and a broad component over the joint-limit box,
+``FingerPrior.penalty``) replaces the track when its cost is below ``1 - margin`` times the track's, or,
+with fingers in doubt, within ``1 + posture_margin`` of it and likelier: between explanations of the
+same keypoints the prior decides. Otherwise the track stands. ``posture_margin`` is 0: a refitted
+posture must fit the keypoints at least as well. Measured on STB counting (real free motion, the
+DexYCB-trained finger prior, lm-free, frames 0-299, where these were chosen): with the old 20 % and the
+Gaussian alone the finger test replaced the track 40 times in 300 frames (9.45 mm wrist-aligned), often
+by a grasp-like refit that fitted the keypoints worse; with both changes 19 times (8.94 mm), each a refit
+whose keypoint cost is lower (lm-free's own fit had stopped short of it). Without the finger prior the
+same frames cost 14.9 mm (a finger stuck in a wrong basin over frames 95-280). Either way the signal
+that fired is reset and ``cooldown`` frames pass before the next
 test (frames in it do not enter the residual's baseline). Thresholds are relative to the track's own
 residual, so they carry over between keypoint noise levels (synthetic, DexYCB, a detector); all were
 chosen on DexYCB subjects 01-07 and the synthetic training subjects. """
@@ -69,10 +77,10 @@ class TrackRecovery:
     def __init__(self, camera: Camera, *, sigma_px: float = DEFAULT_SIGMA_PX, full_keypoints: int = 15,
                  residual_factor: float = 2.5, residual_floor_px: float = 2.0,
                  patience: int = 2, baseline_frames: int = 30, margin: float = 0.2, cooldown: int = 2,
-                 n_iter: int = 15, finger_prior: FingerPrior | None = None) -> None:
+                 n_iter: int = 15, finger_prior: FingerPrior | None = None, posture_margin: float = 0.0) -> None:
         if not (full_keypoints >= MIN_START_KEYPOINTS and residual_factor > 1.0
                 and residual_floor_px >= 0.0 and patience >= 1 and baseline_frames >= 1 and 0.0 <= margin < 1.0
-                and cooldown >= 0 and n_iter >= 1):
+                and cooldown >= 0 and n_iter >= 1 and -1.0 < posture_margin < 1.0):
             raise ValueError("invalid recovery settings")
         self.camera = camera
         self.sigma_px = sigma_px
@@ -85,6 +93,7 @@ class TrackRecovery:
         self.cooldown = cooldown
         self.n_iter = n_iter
         self.finger_prior = finger_prior
+        self.posture_margin = posture_margin
         self._odd = 0
         self._history: deque[float] = deque(maxlen=baseline_frames)
         self._n_ref = 0
@@ -95,10 +104,11 @@ class TrackRecovery:
 
     def settings(self) -> dict[str, object]:
         keys = ("sigma_px", "full_keypoints", "residual_factor", "residual_floor_px", "patience",
-                "baseline_frames", "margin", "cooldown", "n_iter")
+                "baseline_frames", "margin", "cooldown", "n_iter", "posture_margin")
         out: dict[str, object] = {k: getattr(self, k) for k in keys}
         out["finger_prior"] = None if self.finger_prior is None else {
-            "quantile": self.finger_prior.quantile, "frames": self.finger_prior.n_frames_}
+            "quantile": self.finger_prior.quantile, "frames": self.finger_prior.n_frames_,
+            "broad_weight": self.finger_prior.broad_weight}
         return out
 
     def reset(self, observation: Observation, estimate: Estimate) -> None:
@@ -139,7 +149,7 @@ class TrackRecovery:
         cost = -float(log_likelihood(keypoints, observation, self.sigma_px))
         if self.finger_prior is None:
             return cost, cost
-        return cost, cost + 0.5 * float(self.finger_prior.distances(pose[7:]).sum())
+        return cost, cost + float(self.finger_prior.penalty(pose[7:]).sum())
 
     def check(self, observation: Observation, estimate: Estimate, tracker: object, shape: HandShape) -> Recovery | None:
         """After a tracker step: None if the track stands, else the ``Recovery`` to continue from."""
@@ -183,7 +193,7 @@ class TrackRecovery:
         # A clearly better fit (by the margin), or, with fingers in doubt, an as good fit (within the margin)
         # of a likelier posture: the prior decides between explanations of the same keypoints.
         better = cost_new < (1.0 - self.margin) * cost_now or (
-            flagged.any() and cost_new <= (1.0 + self.margin) * cost_now and score_new < score_now)
+            flagged.any() and cost_new <= (1.0 + self.posture_margin) * cost_now and score_new < score_now)
         if not better:
             return None
         self._n_ref = max(self._n_ref, observation.n_visible)
