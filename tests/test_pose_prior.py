@@ -234,3 +234,58 @@ def test_fusion_regime_is_the_posterior_mixture_of_the_pooled_prior_and_the_acti
     r = decided.regime_of(names[0], posterior, phases)
     np.testing.assert_allclose(r.cov, action_regime(models[names[0]], phases[names[0]]).cov)
     assert decided.regime_of("free", posterior, phases) is None
+
+
+def test_an_inflated_step_is_the_step_under_the_widened_marginal_and_pulls_less_to_the_mean() -> None:
+    """``PoseFilter.step(inflation=k)`` predicts under N(m, k C): the same step as under that regime, and a
+    hidden angle (no data) is pulled less towards the mean; the change covariance Q stays, so does its spread."""
+    rng = np.random.default_rng(4)
+    prior = _prior(rng)
+    pose = neutral_pose()
+    pose[7:] = np.clip(prior.angles.mean + 0.3, POSE_LOWER[7:], POSE_UPPER[7:])  # away from the mean
+    H = np.zeros((26, 26))
+    H[:6, :6] = 1e8 * np.eye(6)  # the global pose seen, the angles hidden
+
+    def filter_at(p: np.ndarray) -> PoseFilter:
+        f = PoseFilter(prior, motion="random-walk")
+        f.start(p, 1e8 * np.eye(26), np.zeros(26))
+        f.step(p, 1e8 * np.eye(26), np.zeros(26))
+        return f
+
+    k = 4.0
+    a = filter_at(pose).step(pose, H, np.zeros(26), inflation=k)
+    b = filter_at(pose).step(pose, H, np.zeros(26), 1.0, Regime(prior.angles.mean, k * prior.angles.cov))
+    np.testing.assert_allclose(a.pose, b.pose, atol=1e-12)
+    np.testing.assert_allclose(a.cov, b.cov, atol=1e-14)
+    plain = filter_at(pose).step(pose, H, np.zeros(26))
+    to_mean = lambda s: np.abs(s.pose[7:] - prior.angles.mean)  # noqa: E731
+    assert np.all(to_mean(a) >= to_mean(plain) - 1e-12) and np.any(to_mean(a) > to_mean(plain) + 1e-6)
+
+
+def test_fusion_steps_aside_by_the_fit_postures_mahalanobis_distance() -> None:
+    from pathlib import Path
+
+    from handreplay.formats.priors_file import load_priors
+    from handreplay.tracking.prior_fusion import PriorFusion
+
+    priors = load_priors(Path(__file__).resolve().parents[1] / "recordings" / "priors.npz")
+    pooled = priors.pose_prior().angles.regime()
+    fusion = PriorFusion(priors.pose_prior(), priors.models(), prior_precision=np.ones(26), step_aside=50.0)
+    pose = neutral_pose()
+    pose[7:] = pooled.mean
+    assert fusion.inflation(pose, None) == 1.0  # the prior explains its own mean
+    d = np.linalg.cholesky(pooled.cov) @ np.full(20, 3.0)  # m2 = 9 * 20 = 180
+    pose[7:] = pooled.mean + d
+    assert fusion.inflation(pose, None) == pytest.approx(180.0 / 50.0)
+    never = PriorFusion(priors.pose_prior(), priors.models(), prior_precision=np.ones(26))
+    assert never.inflation(pose, None) == 1.0  # step_aside inf: the old filter
+    with pytest.raises(ValueError, match="step_aside"):
+        PriorFusion(priors.pose_prior(), priors.models(), prior_precision=np.ones(26), step_aside=0.0)
+    from handreplay.tracking.tracker_settings import LMSettings, PFSettings
+
+    assert LMSettings(step_aside=float("inf")).step_aside == float("inf") and PFSettings().step_aside == 300.0
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="step_aside"):
+            LMSettings(step_aside=bad)
+        with pytest.raises(ValueError, match="step_aside"):
+            PFSettings(step_aside=bad)

@@ -248,7 +248,7 @@ class LMTracker(SettingsAttributes):
             assert self.pose_prior is not None
             precision = 1.0 / np.concatenate([self._global_sigmas(), np.full(N_FINGER_ANGLES, self.sigma_angle)]) ** 2
             self._prior = PriorFusion(self.pose_prior, self.models, motion=self.global_motion, regime=self.regime,
-                                      iterations=self.filter_iterations, prior_precision=precision)
+                                      iterations=self.filter_iterations, prior_precision=precision, step_aside=self.step_aside)
         return self._track(observation)
 
     def step(self, observation: Observation) -> Estimate:

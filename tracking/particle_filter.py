@@ -249,7 +249,7 @@ class ParticleFilter(SettingsAttributes):
             assert self.pose_prior is not None
             self._prior = PriorFusion(self.pose_prior, self.models, motion=self.global_motion, regime=self.regime,
                                       iterations=self.filter_iterations,
-                                      prior_precision=self.shift_regularisation * self._P[0])
+                                      prior_precision=self.shift_regularisation * self._P[0], step_aside=self.step_aside)
         return self._weigh_and_report(observation, np.zeros(len(self.model_names)))
 
     def relocate(self, pose: np.ndarray, shape: HandShape | None = None) -> None:

@@ -363,7 +363,7 @@ class PoseFilter:
 
     def step(self, fit_pose: np.ndarray, H: np.ndarray, g: np.ndarray, s2: float = 1.0,
              regime: Regime | None = None, *, linearize=None, iterations: int = 0,
-             tolerance: float = 1.0) -> FilterStep:
+             tolerance: float = 1.0, inflation: float = 1.0) -> FilterStep:
         """Predict under ``regime``, update with the fit's data term; then up to ``iterations`` times
         re-linearise the data at the posterior (``linearize(pose) -> (H, g)``: an iterated Kalman
         update, for where the posterior lies far from the point the quadratic was taken at).
@@ -371,7 +371,14 @@ class PoseFilter:
         A re-linearisation is skipped while the posterior d from that point costs the data at most
         ``tolerance`` (default 1: one standard deviation of the data), d^T H d / s^2 <= tolerance:
         there the quadratic is as good as the data themselves.
+
+        ``inflation`` kappa >= 1 widens this frame's marginal covariance to kappa C_t (the prior steps aside,
+        ``tracking.prior_fusion``): A_t = I - Q C_t^-1 / (2 kappa) pulls the angles less towards m_t, while
+        the change covariance Q, the smoothness the prior learnt, stays.
         """
+        if inflation != 1.0:  # the marginal widened: a hidden or ambiguous angle is pulled less to its mean
+            base = regime or self.prior.angles.regime()
+            regime = Regime(base.mean, inflation * base.cov)
         pose, P, F, v = self.predict(regime)
         self._regime = regime or self.prior.angles.regime()
         step = self._update(pose, P, F, v, fit_pose, H, g, s2)

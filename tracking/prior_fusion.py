@@ -21,6 +21,17 @@ local increment of ``hand_model.apply_increment``). ``PriorFusion.step`` then
    noise, halved the filter's cost and cost 8 % accuracy without occlusion on synthetic
    subject s01: measured, not kept.)
 
+4. steps aside where the prior does not explain the posture (``step_aside``, tau): the fit's angles
+   theta* have squared Mahalanobis distance m2 = (theta* - m)^T C^-1 (theta* - m) under the regime's
+   marginal N(m, C) (the mixture's: neither the pooled prior nor any action at its phase explains them
+   when it is large). Beyond tau the marginal widens to kappa C, kappa = m2 / tau (``PoseFilter.step``'s
+   ``inflation``): the scale of a Gaussian scale mixture (a Student-t marginal) set from the posture, so
+   the prior stops pulling a posture it never saw towards the grasps it learnt, while its smoothness
+   (the learnt change covariance) stays. Measured on lm's fits (20 angles), m2 has its median at 21 on
+   DexYCB training subject 07 (priors of subjects 01-07), 103 on synthetic training subject s00 (the
+   bundled priors) and 391 on STB counting (frames 0-299, DexYCB 01-07 priors): free motion is where
+   it falls far outside.
+
 The filter never feeds back into the trackers' own fits: lm's free fit stays lm-free's,
 and the switching evidence is the trackers' own, so the prior changes the estimate only.
 """
@@ -77,7 +88,8 @@ class PriorFusion:
     """
 
     def __init__(self, prior: PosePrior, models: Mapping[str, MotionModel], *, motion: str = "random-walk",
-                 regime: str = "mixture", iterations: int = 1, prior_precision: np.ndarray) -> None:
+                 regime: str = "mixture", iterations: int = 1, prior_precision: np.ndarray,
+                 step_aside: float = math.inf) -> None:
         if regime not in REGIMES:
             raise ValueError(f"regime must be one of {', '.join(REGIMES)}, got {regime!r}")
         if int(iterations) < 0:
@@ -86,6 +98,9 @@ class PriorFusion:
         self.models = dict(models)
         self.regime = regime
         self.iterations = int(iterations)
+        if not float(step_aside) > 0.0:
+            raise ValueError(f"step_aside must be positive (inf: never), got {step_aside!r}")
+        self.step_aside = float(step_aside)
         self.filter = PoseFilter(prior, motion)
         self._tables = _ActionTables(self.models) if self.models else None
         self._names = list(self.models)
@@ -153,7 +168,17 @@ class PriorFusion:
             self._started = True
             return self.filter.start(fit_pose, H, g, s2, regime)
         iterations = self.iterations if linearize is not None else 0
-        return self.filter.step(fit_pose, H, g, s2, regime, linearize=linearize, iterations=iterations)
+        return self.filter.step(fit_pose, H, g, s2, regime, linearize=linearize, iterations=iterations,
+                                inflation=self.inflation(fit_pose, regime))
+
+    def inflation(self, fit_pose: np.ndarray, regime: Regime | None) -> float:
+        """kappa >= 1 (module docstring, 4.): the fit's squared Mahalanobis distance under the regime's
+        marginal over ``step_aside``, where it exceeds it."""
+        if not math.isfinite(self.step_aside):
+            return 1.0
+        r = regime or self.prior.angles.regime()
+        d = np.asarray(fit_pose, dtype=float)[7:] - r.mean
+        return max(1.0, float(d @ np.linalg.solve(r.cov, d)) / self.step_aside)
 
 
 __all__ = ["REGIMES", "PriorFusion", "action_regime"]

@@ -100,6 +100,11 @@ def _check_at_least(config: Any, names: Sequence[str], lo: float, *, finite: boo
             raise ValueError(f"{name} must be >= {lo:g}{' and finite' if finite else ''}, got {value!r}")
 
 
+def _check_step_aside(config: Any) -> None:
+    if not config.step_aside > 0.0:  # inf allowed: never step aside
+        raise ValueError(f"step_aside must be positive (inf: never), got {config.step_aside!r}")
+
+
 @dataclass(frozen=True)
 class LMSettings:
     """Settings of ``tracking.lm_tracker.LMTracker`` (``lm``, ``lm-free`` and the ``lm-`` variants; its
@@ -151,9 +156,14 @@ class LMSettings:
     """The filter's angle regime (``tracking.prior_fusion.REGIMES``)."""
     filter_iterations: int = setting(1, needs="filter")
     """Iterations of the filter's update."""
+    step_aside: float = setting(300.0, needs="filter")
+    """tau: the filter's marginal widens by m2 / tau where the fit's posture has squared Mahalanobis distance
+    m2 > tau under it (``tracking.prior_fusion``; inf: never). Chosen on training subjects (m2 exceeds 300 on
+    under 5 % of synthetic and 1 % of DexYCB training frames) and STB frames 0-299 (docs/TRACKERS.md)."""
 
     def __post_init__(self) -> None:
         _normalise(self)
+        _check_step_aside(self)
         _check_positive(self, ("sigma_px", "sigma_translation", "sigma_rotation", "sigma_angle", "sigma_phase",
                                "sigma_deviation", "tolerance", "restart_px", "prior_inflation"))
         _check_at_least(self, ("confidence_power", "filter_iterations"), 0.0)
@@ -227,9 +237,12 @@ class PFSettings:
     """Gauss-Newton steps of the keypoint fit that is the filter's data point."""
     restart_px: float = setting(8.0, needs="filter")
     """A finger of that fit that misses a keypoint by more than this (pixels) is refitted from mid range."""
+    step_aside: float = setting(300.0, needs="filter")
+    """As ``LMSettings.step_aside`` (the same tau, measured for pf on the same subjects and frames)."""
 
     def __post_init__(self) -> None:
         _normalise(self)
+        _check_step_aside(self)
         if self.n_particles < 2:
             raise ValueError(f"n_particles must be an integer >= 2, got {self.n_particles!r}")
         _check_positive(self, ("sigma_px", "sigma_translation", "sigma_rotation", "sigma_angle", "phase_rate",
