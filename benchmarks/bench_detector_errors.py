@@ -92,7 +92,8 @@ def corrupted_copy(path: Path, spec_text: str, seed: int, out: Path) -> tuple[Pa
 
 
 def measure(recordings: list[tuple[Path, Path | None]], kinds: dict[str, str], trackers: list[str], seeds: list[int],
-            frames: int | None, particles: int, workdir: Path) -> tuple[dict[tuple[str, str], Pool], dict[str, Pool]]:
+            frames: int | None, particles: int, workdir: Path,
+            outliers: bool = True) -> tuple[dict[tuple[str, str], Pool], dict[str, Pool]]:
     """WA error pools per (kind, tracker) and keypoint-distance pools per kind; recordings are (path, priors)."""
     errors: dict[tuple[str, str], Pool] = {}
     pixels: dict[str, Pool] = {}
@@ -109,7 +110,7 @@ def measure(recordings: list[tuple[Path, Path | None]], kinds: dict[str, str], t
                     spec = RunSpec(source, tracker, priors=priors if uses_priors(tracker) else None,
                                    particles=particles, seed=seed, frames=f"0:{frames}" if frames else None,
                                    out=workdir / "run.mcap", rerun="none", foxglove=False, save_particles=False,
-                                   timings=False, force=True)
+                                   timings=False, force=True, outliers=outliers)
                     summary = run(spec)
                     total, count = summary.sums.get("aligned_mm", (0.0, 0))
                     errors.setdefault((name, tracker), Pool()).add(total, int(count))
@@ -176,19 +177,22 @@ def main() -> None:
     parser.add_argument("--dexycb", type=Path, metavar="DATA", help="also DexYCB subjects 01-07 from DATA/dexycb-grasps")
     parser.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "handreplay-bench-dexycb")
     parser.add_argument("--dexycb-limit", type=int, default=None, help="at most this many DexYCB recordings")
+    parser.add_argument("--no-synthetic", action="store_true", help="only the DexYCB recordings of --dexycb")
+    parser.add_argument("--no-outlier-gate", action="store_true", help="runs without the keypoint gate (ablation)")
     args = parser.parse_args()
     kinds = {"clean": "none", **dict(args.kind)} if args.kind else dict(KINDS)
-    sets = {"synthetic": [(p, BUNDLED_PRIORS) for p in args.recordings]}
+    sets = {} if args.no_synthetic else {"synthetic": [(p, BUNDLED_PRIORS) for p in args.recordings]}
     if args.dexycb is not None:
         paths, priors = dexycb_recordings(args.dexycb, args.cache, args.dexycb_limit)
         sets["DexYCB 01-07"] = [(p, priors) for p in paths]
     print(f"# Detector errors: WA error (mm) per corruption x tracker, ratio to clean; seeds {args.seeds}, "
-          f"frames 0:{args.frames or 'all'}, {args.particles} particles; load {os.getloadavg()[0]:.2f}")
+          f"frames 0:{args.frames or 'all'}, {args.particles} particles, "
+          f"{'no outlier gate' if args.no_outlier_gate else 'outlier gate'}; load {os.getloadavg()[0]:.2f}")
     with tempfile.TemporaryDirectory() as tmp:
         for label, recordings in sets.items():
             t0 = time.perf_counter()
             errors, pixels = measure(recordings, kinds, args.trackers, args.seeds, args.frames or None,
-                                     args.particles, Path(tmp))
+                                     args.particles, Path(tmp), outliers=not args.no_outlier_gate)
             print(f"\n## {label}: {len(recordings)} recordings ({time.perf_counter() - t0:.0f} s)\n")
             print("\n".join(table(errors, pixels, kinds, args.trackers)))
 

@@ -126,6 +126,9 @@ class RunSpec:
         so an estimated shape otherwise takes the shape model's prior median.
     recovery : bool
         Detect lost tracks and re-initialise them from the current frame (``tracking/track_recovery.py``).
+    outliers : bool
+        Gate each frame's keypoints against the last estimate with a per-keypoint outlier process
+        (``tracking/outliers.py``): a keypoint far from where the hand's motion takes it counts little.
     smooth : str, optional
         Also write a smoothed estimate of every frame (``/run/smoothed``; ``replay/smoothing_sink.py``):
         ``"interval"`` (fixed-interval Rauch-Tung-Striebel, every frame from the whole run) or
@@ -157,6 +160,7 @@ class RunSpec:
     shape_model: Path | None = None
     hand_length: float | None = None
     recovery: bool = True
+    outliers: bool = True
     smooth: str | None = None
     force: bool = False
 
@@ -441,7 +445,7 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeMo
             inner = make_tracker(spec.tracker, reader.camera, shape.initial, models, tracker_rng,
                                  n_particles=spec.particles, pose_prior=pose_prior)
             tracker = supervise(inner, source=shape.source, model=shape.model, hand_length=spec.hand_length,
-                                recovery=spec.recovery, finger_prior=shape.finger_prior)
+                                recovery=spec.recovery, finger_prior=shape.finger_prior, outliers=spec.outliers)
         except ValueError as error:
             raise InputError(str(error)) from None
         smooth = parse_smooth(spec.smooth)

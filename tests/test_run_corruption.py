@@ -97,6 +97,7 @@ def _observations(monkeypatch: pytest.MonkeyPatch, tmp: Path, frames: str, corru
     monkeypatch.setattr(pipeline, "make_tracker", make)
     pipeline.run(RunSpec(DEMO, "lm-free", frames=frames, rerun="none", corruption=corruption, foxglove=False,
                          out=tmp / f"{frames.replace(':', '-')}.run.mcap", timings=False, recovery=False,
+                         outliers=False,
                          force=True))
     return made[-1].frames
 

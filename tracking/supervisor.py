@@ -3,6 +3,9 @@
 ``Supervisor`` wraps a tracker (``tracker.Tracker``, with the ``relocate(pose, shape)`` hook of
 ``LMTracker`` and ``ParticleFilter``) and, per frame:
 
+0. gates the keypoints against the last estimate (``tracking.outliers.KeypointGate``): each
+   keypoint's confidence is scaled by the probability that it is no outlier; the tracker and the
+   shape estimator see the gated keypoints, the recovery the raw ones;
 1. applies a pending shape update: the tracker continues from the bundle adjustment's pose of the
    last frame under the new shape (``tracker.relocate``), so that the frame it now tracks is seen
    with the new shape;
@@ -29,6 +32,7 @@ import numpy as np
 from handreplay.tracking.catalogue import SHAPE_SOURCES
 from handreplay.tracking.finger_prior import FingerPrior
 from handreplay.tracking.hand_model import HandShape, forward_kinematics
+from handreplay.tracking.outliers import KeypointGate
 from handreplay.tracking.shape_fit import ShapeEstimator, ShapeUpdate
 from handreplay.tracking.shape_model import ShapeModel
 from handreplay.tracking.track_recovery import TrackRecovery
@@ -36,10 +40,11 @@ from handreplay.tracking.tracker import Estimate, Observation, RelocatableTracke
 
 
 class Supervisor:
-    """Drive ``tracker`` with shape estimation (``estimator``) and recovery (``recovery``); either may be None."""
+    """Drive ``tracker`` with shape estimation (``estimator``), recovery (``recovery``) and outlier gating
+    (``gate``); any may be None."""
 
     def __init__(self, tracker: RelocatableTracker, *, source: str, estimator: ShapeEstimator | None = None,
-                 recovery: TrackRecovery | None = None) -> None:
+                 recovery: TrackRecovery | None = None, gate: KeypointGate | None = None) -> None:
         if source not in SHAPE_SOURCES:
             raise ValueError(f"shape source must be one of {', '.join(SHAPE_SOURCES)}, got {source!r}")
         if (source == "estimate") != (estimator is not None):
@@ -48,6 +53,8 @@ class Supervisor:
         self.source = source
         self.estimator = estimator
         self.recovery = recovery
+        self.gate = gate
+        self._predicted: np.ndarray | None = None
         self.name = tracker.name
         self.model_names = tracker.model_names
         self._pending: ShapeUpdate | None = None
@@ -63,6 +70,8 @@ class Supervisor:
         out = dict(self.tracker.settings())
         out["shape"] = {"source": self.source, **({"estimator": self.estimator.settings()} if self.estimator else {})}
         out["recovery"] = self.recovery.settings() if self.recovery is not None else None
+        if self.gate is not None:  # absent rather than None: runs without a gate keep their run ids
+            out["outliers"] = self.gate.settings()
         return out
 
     def start(self, observation: Observation) -> Estimate:
@@ -76,6 +85,9 @@ class Supervisor:
         self.seconds["tracker"] += time.perf_counter() - t0
         if self.recovery is not None:
             self.recovery.reset(observation, estimate)
+        if self.gate is not None:
+            self.gate.reset()
+        self._predicted = estimate.keypoints
         change = ShapeChange(shape=self.shape, source=self.source,
                              coordinates=None if self.estimator is None else self.estimator.coordinates_.copy())
         estimate = dataclasses.replace(estimate, shape_change=change)
@@ -92,7 +104,10 @@ class Supervisor:
                                  start_pixel_error=update.start_pixel_error,
                                  posterior_std_ratio=update.posterior_std_ratio.copy())
         t0 = time.perf_counter()
-        estimate = self.tracker.step(observation)
+        seen = observation
+        if self.gate is not None and self._predicted is not None:
+            seen = self.gate.gate(observation, self._predicted)
+        estimate = self.tracker.step(seen)
         t1 = time.perf_counter()
         self.seconds["tracker"] += t1 - t0
         recovery = None
@@ -106,8 +121,11 @@ class Supervisor:
                                                keypoints=self._project(joints))
                 if self.estimator is not None:
                     self.estimator.discard()
+                if self.gate is not None:
+                    self.gate.reset()
         estimate = dataclasses.replace(estimate, shape_change=change, recovery=recovery)
-        self._observe_shape(estimate, observation)
+        self._predicted = estimate.keypoints
+        self._observe_shape(estimate, seen)
         return estimate
 
     def _project(self, joints: np.ndarray) -> np.ndarray:
@@ -124,13 +142,14 @@ class Supervisor:
 
 def supervise(tracker: RelocatableTracker, *, source: str, model: ShapeModel | None = None,
               hand_length: float | None = None, recovery: bool = True,
-              finger_prior: FingerPrior | None = None) -> Supervisor:
+              finger_prior: FingerPrior | None = None, outliers: bool = True) -> Supervisor:
     """``tracker`` driven as ``replay run`` drives it: the shape from ``source`` and lost-track recovery.
 
     ``source="estimate"`` needs the shape ``model``; the tracker starts with the model's mean
     proportions at ``hand_length`` (m) when the user knows it, else at the prior's median size.
     The other sources keep the tracker's own shape (set by whoever made it). ``finger_prior`` lets the
-    recovery test implausible finger postures.
+    recovery test implausible finger postures; ``outliers`` gates each frame's keypoints against the
+    last estimate (``tracking.outliers``).
     """
     estimator = None
     if source == "estimate":
@@ -140,8 +159,10 @@ def supervise(tracker: RelocatableTracker, *, source: str, model: ShapeModel | N
         tracker.shape = estimator.shape
     elif hand_length is not None:
         raise ValueError("a hand length is only used when the shape is estimated")
+    camera = tracker.camera
     return Supervisor(tracker, source=source, estimator=estimator,
-                      recovery=TrackRecovery(tracker.camera, finger_prior=finger_prior) if recovery else None)
+                      recovery=TrackRecovery(camera, finger_prior=finger_prior) if recovery else None,
+                      gate=KeypointGate(float(camera.width * camera.height)) if outliers else None)
 
 
 __all__ = ["SHAPE_SOURCES", "Supervisor", "supervise"]

@@ -17,9 +17,13 @@ frame when one of three cheap signals says the track may be wrong:
   keypoints and the frame now shows at least that many, and once more when it first shows all 21:
   the start was under-determined, and now it need not be (15 keypoints can still leave the palm's
   side open; on one DexYCB test sequence only the frame with 21 settled it);
-- ``residual``: the mean pixel error of the visible keypoints exceeds ``residual_factor`` times its
-  median over the track's last ``baseline_frames`` healthy frames (and ``residual_floor_px``) on
-  ``patience`` consecutive frames: a sudden rise of the 2D residual;
+- ``residual``: the persistent pixel error exceeds ``residual_factor`` times its median over the
+  track's last ``baseline_frames`` healthy frames (and ``residual_floor_px``) on ``patience``
+  consecutive frames: a sudden rise of the 2D residual. The persistent error is the mean over the
+  visible keypoints of each one's smaller error on this frame and the last (``persistent_residual``):
+  a lost pose misses the same keypoints frame after frame, a detector's outlier (a keypoint on the
+  wrong finger for a frame) rarely strikes the same keypoint twice running, and one outlier of 50 px
+  among 21 keypoints would otherwise raise the mean error by 2.4 px, a lost track's rise;
 - ``implausible`` (with a ``FingerPrior``): a finger's posture has been beyond the prior's threshold
   for ``patience`` frames (a hyperextended MCP with a PIP flexed past 100 degrees, say: it fits the
   keypoints as well as the true posture).
@@ -63,6 +67,24 @@ def pixel_residual(keypoints: np.ndarray, observation: Observation) -> float:
     return float(np.linalg.norm(keypoints[v] - observation.keypoints[v], axis=1).mean())
 
 
+def keypoint_errors(keypoints: np.ndarray, observation: Observation) -> np.ndarray:
+    """Distance (px) (21,) between predicted keypoints (21, 2) and the observed ones; NaN where hidden."""
+    d = np.linalg.norm(keypoints - observation.keypoints, axis=1)
+    return np.where(observation.visible, d, np.nan)
+
+
+def persistent_residual(errors: np.ndarray, previous: np.ndarray) -> float:
+    """Mean over the visible keypoints of min(error now, error on the last frame) (px; NaN if none visible).
+
+    ``errors`` and ``previous`` (21,) are ``keypoint_errors`` of two consecutive frames; a keypoint hidden
+    on the last frame counts with its error now."""
+    v = np.isfinite(errors)
+    if not v.any():
+        return float("nan")
+    kept = np.where(np.isfinite(previous[v]), np.minimum(errors[v], previous[v]), errors[v])
+    return float(kept.mean())
+
+
 class TrackRecovery:
     """Detect a lost track and re-initialise it from the current frame (module docstring)."""
 
@@ -86,6 +108,7 @@ class TrackRecovery:
         self.n_iter = n_iter
         self.finger_prior = finger_prior
         self._odd = 0
+        self._errors = np.full(N_KEYPOINTS, np.nan)
         self._history: deque[float] = deque(maxlen=baseline_frames)
         self._n_ref = 0
         self._high = 0
@@ -109,6 +132,7 @@ class TrackRecovery:
         self._wait = 0
         self._odd = 0
         self.attempts = 0
+        self._errors = keypoint_errors(estimate.keypoints, observation)
         self._record(pixel_residual(estimate.keypoints, observation))
 
     def _record(self, px: float) -> None:
@@ -130,7 +154,9 @@ class TrackRecovery:
             baseline = float(np.median(self._history))
             if px > self.residual_factor * baseline:
                 self._high += 1
-                return "residual" if self._high >= self.patience else None
+                # the persistent error is high only from the second frame a pose misses the same keypoints,
+                # so it counts the first of the ``patience`` frames already
+                return "residual" if self._high >= max(1, self.patience - 1) else None
         self._high = 0
         return None
 
@@ -143,7 +169,9 @@ class TrackRecovery:
 
     def check(self, observation: Observation, estimate: Estimate, tracker: object, shape: HandShape) -> Recovery | None:
         """After a tracker step: None if the track stands, else the ``Recovery`` to continue from."""
-        px = pixel_residual(estimate.keypoints, observation)
+        errors = keypoint_errors(estimate.keypoints, observation)
+        px = persistent_residual(errors, self._errors)
+        self._errors = errors
         flagged = np.zeros(5, dtype=bool)
         if self.finger_prior is not None and observation.n_visible >= MIN_START_KEYPOINTS:
             flagged = self.finger_prior.implausible(estimate.pose[7:])
@@ -188,6 +216,7 @@ class TrackRecovery:
             return None
         self._n_ref = max(self._n_ref, observation.n_visible)
         px_new = pixel_residual(candidate, observation)
+        self._errors = keypoint_errors(candidate, observation)
         self._history.clear()
         self._record(px_new)
         return Recovery(reason=reason, pose=pose, previous_pose=np.asarray(estimate.pose, dtype=float).copy(),
@@ -195,4 +224,4 @@ class TrackRecovery:
                         hypotheses=1 + len(poses))
 
 
-__all__ = ["TrackRecovery", "pixel_residual"]
+__all__ = ["TrackRecovery", "keypoint_errors", "persistent_residual", "pixel_residual"]

@@ -57,6 +57,14 @@ class Observation:
             conf[np.asarray(hidden, dtype=bool)] = 0.0
         return cls(kp[:, :2], conf)
 
+    def reweighted(self, confidence: np.ndarray) -> Observation:
+        """The same keypoints with ``confidence`` (21,), which the caller guarantees is in [0, 1] and
+        positive exactly where this observation's is (no checks: a per-frame step of the trackers)."""
+        out = object.__new__(Observation)
+        object.__setattr__(out, "keypoints", self.keypoints)
+        object.__setattr__(out, "confidence", confidence)
+        return out
+
     @property
     def visible(self) -> np.ndarray:
         """(21,) bool: keypoints the tracker may use."""

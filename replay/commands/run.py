@@ -53,6 +53,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-recovery", action="store_true",
                    help="do not detect and re-initialise lost tracks (a start from a few keypoints may then stay "
                         "on a pose with the palm the wrong way round)")
+    p.add_argument("--no-outlier-gate", action="store_true",
+                   help="trust every keypoint as detected: no per-keypoint outlier process gating the keypoints "
+                        "against the last estimate (docs/DETECTORS.md; for ablations)")
     p.add_argument("--smooth", nargs="?", const="interval", metavar="interval|lag=N",
                    help="also write a smoothed estimate of every frame beside the filtered one (pf, lm): "
                         "`--smooth` alone or `--smooth interval` uses the whole run (Rauch-Tung-Striebel), "
@@ -101,7 +104,7 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
                    timings=not args.no_timings, foxglove=not args.no_foxglove, scene_particles=args.scene_particles,
                    shape=args.shape, shape_model=args.shape_model,
                    hand_length=None if args.hand_length is None else args.hand_length / 1000.0,
-                   recovery=not args.no_recovery, smooth=args.smooth, force=args.force)
+                   recovery=not args.no_recovery, outliers=not args.no_outlier_gate, smooth=args.smooth, force=args.force)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1,0 +1,146 @@
+"""An outlier process per keypoint: gating a detector's keypoints against the tracker's prediction.
+
+A detector's keypoint is either an inlier, near where the hand's motion takes the joint, or an
+outlier (a confident keypoint on the wrong finger, the other hand, the background) that may lie
+anywhere in the image. Per visible keypoint j, with the innovation r_j against the prediction,
+
+    r_j = (z_j - u_j) - m,        m = median over the visible keypoints of (z_k - u_k),
+
+(u_j the keypoints of the previous estimate, m the hand's common image motion, which a robust
+translation absorbs: whole-hand jitter and fast hand motion move every keypoint alike),
+
+    p(r_j) = w N(r_j; 0, tau^2 I) + (1 - w) / A,                              (mixture)
+
+A the image area, w the inlier share and tau the innovation's scale. The posterior probability
+that keypoint j is an inlier (its responsibility, the E-step of EM on the mixture) is
+
+    gamma_j = w N(r_j; 0, tau^2 I) / (w N(r_j; 0, tau^2 I) + (1 - w) / A),
+
+and the tracker sees each keypoint with its confidence times gamma_j, so that a confident outlier
+counts as a keypoint the detector barely saw. A keypoint is a 50/50 case at the gate radius
+
+    r* = tau sqrt(2 log(w A / ((1 - w) 2 pi tau^2))),
+
+about 4.6 tau for w = 0.95 in a 640 x 480 image. Both parameters are estimated online (the M-step,
+as a running average over frames so that one frame cannot move them far):
+
+    w     <- (1 - lambda) w     + lambda mean_j gamma_j                       (clipped to [w_min, w_max])
+    tau^2 <- (1 - lambda) tau^2 + lambda sum_j gamma_j |r_j|^2 / (2 sum_j gamma_j)   (within [tau_min, tau_max]^2)
+
+The gate judges a keypoint by its distance from where the last estimate puts it, not by its
+confidence: a detector's confidence says little about its large errors (a swapped fingertip is
+reported as confidently as a right one). Gating cannot tell a lost track (the prediction is wrong,
+the keypoints right) from outliers; that is the lost-track recovery's job, which sees the raw
+keypoints (``track_recovery``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from handreplay.tracking.tracker import Observation
+
+MIN_GATED_KEYPOINTS = 6
+"""Fewer visible keypoints leave the common motion m and the share w too uncertain: no gating."""
+
+
+@dataclass(frozen=True)
+class GateSettings:
+    """Settings of ``KeypointGate`` (module docstring): the mixture's starting values and how fast they adapt."""
+
+    inlier_share: float = 0.95
+    """w at the start of a track."""
+    min_inlier_share: float = 0.6
+    """w_min: however many keypoints look wrong, at least this share is taken for inliers."""
+    max_inlier_share: float = 0.995
+    """w_max: an outlier stays possible after a run of clean frames."""
+    scale_px: float = 6.0
+    """tau at the start of a track (pixels)."""
+    min_scale_px: float = 4.0
+    """tau_min: the innovation's scale never falls below this (pixels)."""
+    max_scale_px: float = 25.0
+    """tau_max: nor grows beyond this (pixels), so that a burst of wrong keypoints cannot open the gate."""
+    forgetting: float = 0.1
+    """lambda: the weight of the newest frame in the running estimates of w and tau."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.min_inlier_share <= self.inlier_share <= self.max_inlier_share < 1.0:
+            raise ValueError("gate inlier shares must satisfy 0 < min <= start <= max < 1")
+        if not (0.0 < self.min_scale_px <= self.scale_px <= self.max_scale_px and np.isfinite(self.max_scale_px)):
+            raise ValueError("gate scales must satisfy 0 < min_scale_px <= scale_px <= max_scale_px, finite")
+        if not 0.0 < self.forgetting <= 1.0:
+            raise ValueError("gate forgetting must be in (0, 1]")
+
+
+def _median(d: np.ndarray) -> np.ndarray:
+    """Coordinate-wise median (2,) of d (n, 2): np.median's generality costs ten times a sort of 21 rows."""
+    s = np.sort(d, axis=0)
+    n = s.shape[0]
+    return s[n // 2] if n % 2 else 0.5 * (s[n // 2 - 1] + s[n // 2])
+
+
+def responsibilities(r: np.ndarray, w: float, tau: float, area: float) -> np.ndarray:
+    """gamma (n,) of innovations r (n, 2) under the mixture ``w N(0, tau^2 I) + (1 - w) / area``."""
+    e = (r[:, 0] * r[:, 0] + r[:, 1] * r[:, 1]) / (tau * tau)
+    # gamma = 1 / (1 + exp(log outlier - log inlier)), in logs: exp(-e/2) underflows beyond ~38 tau
+    odds = math.log((1.0 - w) * 2.0 * math.pi * tau * tau / (w * area))
+    return 1.0 / (1.0 + np.exp(np.minimum(odds + 0.5 * e, 700.0)))
+
+
+def gate_radius(w: float, tau: float, area: float) -> float:
+    """r* (px): the innovation at which a keypoint is as likely an outlier as an inlier."""
+    return float(tau * np.sqrt(max(0.0, 2.0 * np.log(w * area / ((1.0 - w) * 2.0 * np.pi * tau * tau)))))
+
+
+class KeypointGate:
+    """The per-keypoint outlier process of the module docstring, for one track.
+
+    ``reset()`` at the start of a track; per frame ``gate(observation, predicted)`` returns the
+    observation with each confidence times its keypoint's inlier probability and updates the
+    inlier share ``w_`` and scale ``tau_``; ``gamma_`` holds the last frame's probabilities (1 where
+    not gated).
+    """
+
+    def __init__(self, area: float, settings: GateSettings | None = None) -> None:
+        if not (np.isfinite(area) and area > 0):
+            raise ValueError(f"image area must be positive, got {area!r}")
+        self.area = float(area)
+        self.config = settings or GateSettings()
+        self.reset()
+
+    def settings(self) -> dict[str, object]:
+        return {"kind": "gaussian-uniform", **{k: getattr(self.config, k) for k in self.config.__dataclass_fields__}}
+
+    def reset(self) -> None:
+        self.w_ = self.config.inlier_share
+        self.tau_ = self.config.scale_px
+        self.gamma_ = np.ones(21)
+
+    def gate(self, observation: Observation, predicted: np.ndarray) -> Observation:
+        """``observation`` with confidences c_j gamma_j, gamma_j judged against ``predicted`` keypoints (21, 2)."""
+        vis = observation.visible
+        self.gamma_ = np.ones(len(vis))
+        if vis.sum() < MIN_GATED_KEYPOINTS or not np.all(np.isfinite(predicted[vis])):
+            return observation
+        d = observation.keypoints[vis] - predicted[vis]
+        r = d - _median(d)
+        gamma = responsibilities(r, self.w_, self.tau_, self.area)
+        cfg, lam = self.config, self.config.forgetting
+        self.w_ = float(np.clip((1.0 - lam) * self.w_ + lam * gamma.mean(), cfg.min_inlier_share, cfg.max_inlier_share))
+        total = gamma.sum()
+        if total > 0.0:
+            tau2 = (1.0 - lam) * self.tau_ ** 2 + lam * float(gamma @ (r * r).sum(axis=1)) / (2.0 * total)
+            self.tau_ = float(np.clip(np.sqrt(tau2), cfg.min_scale_px, cfg.max_scale_px))
+        self.gamma_[vis] = gamma
+        conf = observation.confidence.copy()
+        conf[vis] *= gamma
+        # a keypoint gated to nothing stays visible with a tiny weight: it still counts as seen for the
+        # trackers' bookkeeping (coverage, the recovery's keypoint counts), but no longer pulls the fit
+        conf[vis] = np.maximum(conf[vis], 1e-12)
+        return observation.reweighted(conf)
+
+
+__all__ = ["MIN_GATED_KEYPOINTS", "GateSettings", "KeypointGate", "gate_radius", "responsibilities"]
