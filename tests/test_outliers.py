@@ -100,7 +100,7 @@ def test_too_few_keypoints_are_not_gated() -> None:
     rng = np.random.default_rng(4)
     predicted = _hand(rng)
     conf = np.zeros(21)
-    conf[:5] = 1.0
+    conf[:2] = 1.0
     obs = Observation(predicted + 100.0 * np.eye(21, 2), conf)
     assert KeypointGate(AREA).gate(obs, predicted) is obs
 

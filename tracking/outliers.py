@@ -43,8 +43,8 @@ import numpy as np
 
 from handreplay.tracking.tracker import Observation
 
-MIN_GATED_KEYPOINTS = 6
-"""Fewer visible keypoints leave the common motion m and the share w too uncertain: no gating."""
+MIN_GATED_KEYPOINTS = 3
+"""Fewer visible keypoints cannot outvote one of them: with two, either may be the outlier. No gating."""
 
 
 @dataclass(frozen=True)
