@@ -47,9 +47,9 @@ def test_one_outlier_is_gated_and_inliers_kept() -> None:
     z[8] += [40.0, -30.0]  # a confident fingertip 50 px off
     gate = KeypointGate(AREA)
     seen = gate.gate(Observation(z, np.ones(21)), predicted)
-    assert gate.gamma_[8] < 1e-3 and seen.confidence[8] < 1e-3
+    assert gate.gamma_[8] < 1e-3 and seen.confidence[8] == 0.0  # gated out: hidden
     assert np.all(np.delete(gate.gamma_, 8) > 0.99)
-    assert np.all(seen.visible)  # gated, not hidden
+    assert np.allclose(np.delete(seen.confidence, 8), np.delete(gate.gamma_, 8))
     assert np.array_equal(seen.keypoints, z)
 
 

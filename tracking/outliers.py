@@ -6,8 +6,11 @@ anywhere in the image. Per visible keypoint j, with the innovation r_j against t
 
     r_j = (z_j - u_j) - m,        m = median over the visible keypoints of (z_k - u_k),
 
-(u_j the keypoints of the previous estimate, m the hand's common image motion, which a robust
-translation absorbs: whole-hand jitter and fast hand motion move every keypoint alike),
+(m the hand's common image motion, which a robust translation absorbs: whole-hand jitter and fast
+hand motion move every keypoint alike; u_j the reference: the keypoint's own observation on the
+last frame where that was judged an inlier, else the last estimate's keypoint. Against the estimate
+alone a tracker whose prior pulls a finger off its keypoints would see those keypoints as outliers,
+gate them, and so keep the prior's pull: with 10 % outliers lm lost up to 2.3x its accuracy that way),
 
     p(r_j) = w N(r_j; 0, tau^2 I) + (1 - w) / A,                              (mixture)
 
@@ -17,7 +20,7 @@ that keypoint j is an inlier (its responsibility, the E-step of EM on the mixtur
     gamma_j = w N(r_j; 0, tau^2 I) / (w N(r_j; 0, tau^2 I) + (1 - w) / A),
 
 and the tracker sees each keypoint with its confidence times gamma_j, so that a confident outlier
-counts as a keypoint the detector barely saw. A keypoint is a 50/50 case at the gate radius
+counts as a keypoint the detector barely saw, and as hidden once gamma_j < ``MIN_RESPONSIBILITY``. A keypoint is a 50/50 case at the gate radius
 
     r* = tau sqrt(2 log(w A / ((1 - w) 2 pi tau^2))),
 
@@ -45,6 +48,10 @@ from handreplay.tracking.tracker import Observation
 
 MIN_GATED_KEYPOINTS = 3
 """Fewer visible keypoints cannot outvote one of them: with two, either may be the outlier. No gating."""
+
+
+MIN_RESPONSIBILITY = 1e-3
+"""A keypoint less likely an inlier than this is hidden from the tracker rather than down-weighted."""
 
 
 @dataclass(frozen=True)
@@ -118,14 +125,22 @@ class KeypointGate:
         self.w_ = self.config.inlier_share
         self.tau_ = self.config.scale_px
         self.gamma_ = np.ones(21)
+        self._last: np.ndarray | None = None
+        self._trusted = np.zeros(21, dtype=bool)
 
     def gate(self, observation: Observation, predicted: np.ndarray) -> Observation:
-        """``observation`` with confidences c_j gamma_j, gamma_j judged against ``predicted`` keypoints (21, 2)."""
+        """``observation`` with confidences c_j gamma_j, gamma_j judged against the reference (module docstring):
+        the last frame's inlier keypoints, else the ``predicted`` keypoints (21, 2) of the last estimate."""
         vis = observation.visible
         self.gamma_ = np.ones(len(vis))
-        if vis.sum() < MIN_GATED_KEYPOINTS or not np.all(np.isfinite(predicted[vis])):
+        reference = np.array(predicted, dtype=float)
+        if self._last is not None:
+            reference[self._trusted] = self._last[self._trusted]
+        self._last = observation.keypoints
+        if vis.sum() < MIN_GATED_KEYPOINTS or not np.all(np.isfinite(reference[vis])):
+            self._trusted = vis
             return observation
-        d = observation.keypoints[vis] - predicted[vis]
+        d = observation.keypoints[vis] - reference[vis]
         r = d - _median(d)
         gamma = responsibilities(r, self.w_, self.tau_, self.area)
         cfg, lam = self.config, self.config.forgetting
@@ -135,12 +150,12 @@ class KeypointGate:
             tau2 = (1.0 - lam) * self.tau_ ** 2 + lam * float(gamma @ (r * r).sum(axis=1)) / (2.0 * total)
             self.tau_ = float(np.clip(np.sqrt(tau2), cfg.min_scale_px, cfg.max_scale_px))
         self.gamma_[vis] = gamma
+        self._trusted = vis & (self.gamma_ >= 0.5)
         conf = observation.confidence.copy()
-        conf[vis] *= gamma
-        # a keypoint gated to nothing stays visible with a tiny weight: it still counts as seen for the
-        # trackers' bookkeeping (coverage, the recovery's keypoint counts), but no longer pulls the fit
-        conf[vis] = np.maximum(conf[vis], 1e-12)
+        # a keypoint almost surely an outlier is not seen at all: counted as a residual with no weight it
+        # would still enter the trackers' counts of data (the learnt prior's noise estimate divides by them)
+        conf[vis] = np.where(gamma < MIN_RESPONSIBILITY, 0.0, conf[vis] * gamma)
         return observation.reweighted(conf)
 
 
-__all__ = ["MIN_GATED_KEYPOINTS", "GateSettings", "KeypointGate", "gate_radius", "responsibilities"]
+__all__ = ["MIN_GATED_KEYPOINTS", "MIN_RESPONSIBILITY", "GateSettings", "KeypointGate", "gate_radius", "responsibilities"]
