@@ -20,7 +20,8 @@ that keypoint j is an inlier (its responsibility, the E-step of EM on the mixtur
     gamma_j = w N(r_j; 0, tau^2 I) / (w N(r_j; 0, tau^2 I) + (1 - w) / A),
 
 and the tracker sees each keypoint with its confidence times gamma_j, so that a confident outlier
-counts as a keypoint the detector barely saw, and as hidden once gamma_j < ``MIN_RESPONSIBILITY``. A keypoint is a 50/50 case at the gate radius
+counts as a keypoint the detector barely saw, and as hidden once gamma_j < ``MIN_RESPONSIBILITY``.
+A keypoint is a 50/50 case at the gate radius
 
     r* = tau sqrt(2 log(w A / ((1 - w) 2 pi tau^2))),
 
