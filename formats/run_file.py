@@ -339,7 +339,7 @@ _SUMMARY_FIELDS: dict[str, tuple[type, ...]] = {
 }
 _SUMMARY_OPTIONAL: dict[str, tuple[type, ...]] = {
     "wall_fps": (*_NUMBER, _OPTIONAL), "recoveries": (int,), "shape": (dict, _OPTIONAL),
-    "smoothing_seconds": (*_NUMBER, _OPTIONAL),
+    "smoothing_seconds": (*_NUMBER, _OPTIONAL), "compile_seconds": (*_NUMBER, _OPTIONAL),
 }
 _NESTED: dict[str, dict[str, tuple[type, ...]]] = {
     "input": {"path": (str,), "sha256": (str,)}, "priors": {"path": (str,), "sha256": (str,)},

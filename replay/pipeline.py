@@ -38,7 +38,7 @@ from handreplay.formats.shape_file import BUNDLED_SHAPE_MODEL, ShapeModelFile, l
 from handreplay.recorder.dataset import check_membership
 from handreplay.replay.defaults import DEFAULT_COMPONENTS, KEPT_PARTICLES, KEPT_PER_MODEL
 from handreplay.replay.run_lineage import run_lineage
-from handreplay.replay.runner import Summary, check_seed, corrupted_keypoints, replay_frames, rngs, run_mask
+from handreplay.replay.runner import Summary, check_seed, corrupted_keypoints, replay_frames, rngs, run_mask, warm_up
 from handreplay.replay.sinks import BaseSink, RunFileSink, Sink, end_run
 from handreplay.replay.smoothing_sink import SmoothingSink, SmoothSpec, parse_smooth
 from handreplay.replay.training import TrainingSource, check_training_settings, train_priors
@@ -195,6 +195,8 @@ class Prepared:
     """Warnings for the user (a changed dataset member, an ignored option, a viewer that went away)."""
     corruption: CorruptionSpec | None = None
     """``RunSpec.corruption`` parsed; None for a clean run."""
+    compile_seconds: float | None = None
+    """Seconds the kernels took to compile before the run (``compile``); None until then."""
     _keypoints: tuple[np.ndarray | None, np.ndarray | None] | None = field(default=None, init=False, repr=False)
 
     @property
@@ -218,6 +220,14 @@ class Prepared:
             self._keypoints = ((None, None) if self.corruption is None
                                else corrupted_keypoints(self.reader, self.corruption, self.spec.seed))
         return self._keypoints
+
+    def compile(self, *, announce: Callable[[str], None] | None = None) -> float:
+        """Compile the tracker's kernels now (``runner.warm_up``), so that no frame's time includes it;
+        ``announce`` gets one line before a compile starts. ``execute`` does it when nobody did before.
+        Returns the seconds spent compiling (0 when every kernel came from numba's disk cache)."""
+        if self.compile_seconds is None:
+            self.compile_seconds = warm_up(self.tracker, self.reader.camera, announce=announce)
+        return self.compile_seconds
 
     def close(self) -> None:
         self.reader.close()
@@ -483,6 +493,7 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
     from handreplay.formats.run_file import open_run
 
     p, spec = prepared, prepared.spec
+    compiled = p.compile()
     group = OutputGroup()  # the run file and its .rrd appear together or not at all
     with prepared, ExitStack() as stack:
         writer = stack.enter_context(open_run(
@@ -509,6 +520,7 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
                                     clean_keypoints=p.clean_keypoints)
         except InputError as error:
             raise InputError(error.message, error.path or spec.recording) from None
+        summary.compile_seconds += compiled
         end_run(sinks, summary)
     return summary
 

@@ -8,10 +8,19 @@ occlusion mask and the corruption cover the whole recording (a frame range sees 
 occlusion and corruption on its frames as a full replay). A tracker starts from a visible
 hand, as a detector-initialised one would: on the first frame of the range that shows at least
 ``MIN_START_KEYPOINTS`` keypoints, never occluded (frames before it get no estimate).
+
+Compiling: numba compiles a kernel on its first use in a process unless its disk cache holds it
+(``tracking/kernels``), tens of seconds for a tracker's kernels. ``warm_up`` runs a copy of the
+tracker over a few synthetic frames first, so that the compile happens (announced) before any
+frame is timed; whatever compiles later still (a code path the synthetic frames did not take) is
+measured by numba's compile events and left out of the frame's compute time and the wall time.
+Either way a run's ``Summary.compile_seconds`` says how long it compiled.
 """
 
 from __future__ import annotations
 
+import copy
+import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field, replace
@@ -23,7 +32,9 @@ from handreplay.common.errors import InputError
 from handreplay.formats.recording_reader import Frame, RecordingReader
 from handreplay.formats.run_file import FrameResult, finite_or_none
 from handreplay.replay.sinks import Sink
+from handreplay.tracking.camera import Camera
 from handreplay.tracking.corruption import CorruptionSpec, corrupt
+from handreplay.tracking.hand_model import neutral_pose, project_keypoints
 from handreplay.tracking.keypoint_fit import MIN_START_KEYPOINTS
 from handreplay.tracking.metrics import joint_errors, pixel_errors, wrist_aligned_errors
 from handreplay.tracking.occlusion import OcclusionSpec, occlusion_mask
@@ -100,6 +111,9 @@ class Summary:
     """Lost tracks detected and re-initialised."""
     smoothing_seconds: float | None = None
     """Time of the smoothing's backward pass (``replay run --smooth``), None without smoothing."""
+    compile_seconds: float = 0.0
+    """Time numba spent compiling kernels for this run (its warm-up and any frame), left out of
+    ``compute_seconds`` and ``wall_seconds``; 0 when every kernel came from the disk cache."""
 
     def add(self, result: FrameResult) -> None:
         change = result.estimate.shape_change
@@ -142,6 +156,7 @@ class Summary:
                                                         if self.hand_length_mm is not None else None,
                       "updates": self.shape_updates} if self.shape_source is not None else None,
             "recoveries": self.recoveries,
+            "compile_seconds": finite_or_none(round(self.compile_seconds, 3)) if timings else None,
         }
         if self.smoothing_seconds is not None:
             out["smoothing_seconds"] = finite_or_none(self.smoothing_seconds) if timings else None
@@ -172,6 +187,7 @@ def replay_frames(
     start, stop = frame_range
     summary = Summary(tracker.model_names)
     wall0 = time.perf_counter()
+    compiled0 = compile_seconds()
     first = True
     for frame in frames:
         if frame.index < start:
@@ -187,13 +203,13 @@ def replay_frames(
         else:
             occluded = mask[frame.index]
         observation = Observation.from_array(frame.keypoints, hidden=occluded)
-        t0 = time.perf_counter()
+        c0, t0 = compile_seconds(), time.perf_counter()
         try:
             estimate = tracker.start(observation) if first else tracker.step(observation)
         except (np.linalg.LinAlgError, FloatingPointError) as error:
             raise InputError(f"frame {frame.index}: tracking failed numerically ({type(error).__name__}: {error}); "
                              "check the recording's camera, keypoints and the priors") from None
-        seconds = time.perf_counter() - t0
+        seconds = max(time.perf_counter() - t0 - (compile_seconds() - c0), 0.0)  # a compile is not tracking
         check_estimate(estimate, frame.index)
         first = False
         if estimate.particles is not None:
@@ -208,10 +224,63 @@ def replay_frames(
             sink.add(result)
         if progress is not None:
             progress(1)
-    summary.wall_seconds = time.perf_counter() - wall0
+    compiled = compile_seconds() - compiled0
+    summary.compile_seconds += compiled
+    summary.wall_seconds = time.perf_counter() - wall0 - compiled
     if first:
         raise InputError(f"no frame in {start}:{stop} shows the {MIN_START_KEYPOINTS} keypoints a tracker needs to start")
     return summary
+
+
+def compile_seconds() -> float:
+    """Seconds this process has spent compiling kernels (``kernels.jit.compile_seconds``); 0 before any kernel
+    module is loaded (looked up, not imported: a process that never tracks never loads numba)."""
+    jit = sys.modules.get("handreplay.tracking.kernels.jit")
+    return 0.0 if jit is None else float(jit.compile_seconds())
+
+
+WARM_UP_FRAMES = 5
+"""Synthetic frames ``warm_up`` tracks: a start, steps, and steps with hidden keypoints."""
+
+
+def warm_up(tracker: Tracker, camera: Camera, *, announce: Callable[[str], None] | None = None) -> float:
+    """Compile (or load from the disk cache) the kernels ``tracker`` uses, before a run times anything.
+
+    A deep copy of ``tracker`` (its random generator included, so the run draws what it would have drawn
+    without this) tracks ``WARM_UP_FRAMES`` synthetic frames: the hand at rest in front of ``camera``,
+    moving a little, some keypoints hidden. ``announce`` gets one line just before the first kernel
+    compiles, with the time it will take (nothing when every kernel is in the cache). Returns the seconds
+    spent compiling.
+    """
+    from handreplay.tracking import kernels
+    from handreplay.tracking.kernels import jit
+
+    for name in kernels.MODULES:  # define every kernel, so that the estimate counts the ones to compile
+        getattr(kernels, name)
+    pending = jit.uncached_kernels()
+    estimate = max(5, 5 * round(pending * jit.COMPILE_SECONDS_PER_KERNEL / 5))
+    line = f"compiling the tracking kernels (first use only, about {estimate} s)"
+    c0 = jit.compile_seconds()
+    with jit.on_compile(lambda: announce(line) if announce is not None else None):
+        copied = copy.deepcopy(tracker)
+        observations = _warm_up_observations(camera, copied)
+        copied.start(observations[0])
+        for observation in observations[1:]:
+            copied.step(observation)
+    return jit.compile_seconds() - c0
+
+
+def _warm_up_observations(camera: Camera, tracker: Tracker) -> list[Observation]:
+    """``WARM_UP_FRAMES`` observations of the rest pose 0.5 m in front of ``camera``, drifting 2 mm a frame;
+    the last two with four keypoints hidden."""
+    shape = getattr(tracker, "shape", None)
+    observations = []
+    for i in range(WARM_UP_FRAMES):
+        keypoints = project_keypoints(neutral_pose((0.002 * i, 0.0, 0.5)), camera, shape)
+        hidden = np.zeros(len(keypoints), dtype=bool)
+        hidden[-4:] = i >= WARM_UP_FRAMES - 2
+        observations.append(Observation(keypoints, np.where(hidden, 0.0, 1.0)))
+    return observations
 
 
 def check_estimate(estimate: Estimate, index: int) -> None:

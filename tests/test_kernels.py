@@ -499,3 +499,23 @@ def test_pf_refine_matches_numpy(tilted: bool) -> None:
             _close(Hi, H[i], 1e-13)
             _close(r, rr[i], 1e-12)
             np.testing.assert_array_equal(Hi, Hi.T)
+
+
+@pytest.mark.slow
+def test_a_compile_is_counted_and_announced_and_a_cache_load_is_neither(tmp_path: Path) -> None:
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "one_kernel.py").write_text("from handreplay.tracking.kernels.jit import jit\n\n\n"
+                                        "@jit\ndef add(x):\n    return x + 1.0\n")
+    code = ("import one_kernel\n"
+            "from handreplay.tracking.kernels import jit\n"
+            "before = jit.uncached_kernels()\n"
+            "heard = []\n"
+            "with jit.on_compile(lambda: heard.append(jit.compile_seconds())):\n"
+            "    value = one_kernel.add(1.0)\n"
+            "print(before, jit.uncached_kernels(), len(heard), heard and heard[0], jit.compile_seconds() > 0, value)")
+    env = _subprocess_env(site, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+    # First process: one kernel to compile, announced once, before its clock started; then it counts.
+    assert _run(code, env, site).split() == ["1", "0", "1", "0.0", "True", "2.0"]
+    # Second process: loaded from the disk cache: nothing to announce, no compile time.
+    assert _run(code, env, site).split() == ["0", "0", "0", "[]", "False", "2.0"]

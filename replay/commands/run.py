@@ -115,6 +115,8 @@ def run(args: argparse.Namespace) -> int:
     assert spec.recording is not None  # prepare() names the recording it replays
     _print_notes(prepared.notes)
     before = len(prepared.notes)
+    # before the progress display opens: the compile is announced, and neither its elapsed time nor its estimate counts it
+    prepared.compile(announce=lambda line: print(f"replay run: {line}", file=sys.stderr, flush=True))
     with progress(prepared.frame_range[1] - prepared.frame_range[0], f"{spec.tracker} {spec.recording.name}",
                   "frame") as bar:
         summary = execute(prepared, progress=bar.update)

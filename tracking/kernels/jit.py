@@ -1,15 +1,32 @@
 """The decorator every kernel is compiled with: numba's ``njit``, cached on disk, stale when a callee changes.
 
-The package docstring says where the cache lives and when each process compiles instead.
+The package docstring says where the cache lives and when each process compiles instead. Compiling
+takes seconds a kernel, tens of seconds for a tracker's kernels, so this module also keeps account
+of it: ``compile_seconds()`` (the process's time spent compiling so far, so that a run can leave it
+out of its compute times), ``uncached_kernels()`` (how many kernels would compile on first use,
+to announce how long that takes) and ``on_compile`` (a callback before the first compile in a block).
 """
 
 from __future__ import annotations
 
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import numba
+from numba.core import event
 from numba.core.caching import NullCache
 from numba.core.registry import CPUDispatcher
+
+COMPILE_SECONDS_PER_KERNEL = 1.0
+"""Typical seconds numba takes to compile one kernel with its callees (pf's 26 kernels: about 30 s
+on an idle core, 80 s at a load of 8 on 2 cores); what the announcement of a first use's compile
+multiplies the kernels to compile by."""
+
+_KERNELS: list[CPUDispatcher] = []
+"""Every kernel ``jit`` made, in the order their modules were imported."""
 
 
 def jit(fn):
@@ -24,8 +41,10 @@ def jit(fn):
     try:
         kernel = numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
     except RuntimeError:
-        return numba.njit(cache=False, nogil=True, error_model="numpy")(fn)
-    _key_on_callees(kernel)
+        kernel = numba.njit(cache=False, nogil=True, error_model="numpy")(fn)
+    else:
+        _key_on_callees(kernel)
+    _KERNELS.append(kernel)
     return kernel
 
 
@@ -53,3 +72,73 @@ def _key_on_callees(kernel: CPUDispatcher) -> None:
         cache_file._source_stamp = (cache_file._source_stamp, stamps)
     except AttributeError:
         dispatchers[0]._cache = NullCache()
+
+
+class _CompileClock(event.Listener):
+    """numba's ``numba:compile`` events (a cache miss being compiled; a load from the disk cache sends
+    none) summed into seconds. Events nest (a kernel compiles its callees inside its own compile), so
+    only the outermost one counts, per thread."""
+
+    def __init__(self) -> None:
+        self.seconds = 0.0
+        self.compiled = 0
+        self._local = threading.local()
+        self._hooks: list[Callable[[], None]] = []
+
+    def on_start(self, ev: event.Event) -> None:
+        depth = getattr(self._local, "depth", 0)
+        if depth == 0:
+            hooks, self._hooks = self._hooks, []
+            for hook in hooks:  # before the clock starts: an announcement is not compile time
+                hook()
+            self._local.t0 = time.perf_counter()
+        self._local.depth = depth + 1
+        self.compiled += 1
+
+    def on_end(self, ev: event.Event) -> None:
+        self._local.depth -= 1
+        if self._local.depth == 0:
+            self.seconds += time.perf_counter() - self._local.t0
+
+
+_CLOCK = _CompileClock()
+event.register("numba:compile", _CLOCK)  # at import: before any kernel exists, hence before any compiles
+
+
+def compile_seconds() -> float:
+    """Seconds this process has spent compiling kernels so far (loads from the disk cache not included)."""
+    return _CLOCK.seconds
+
+
+def compiled_count() -> int:
+    """Kernel signatures this process has compiled so far, callees included."""
+    return _CLOCK.compiled
+
+
+@contextmanager
+def on_compile(callback: Callable[[], None]) -> Iterator[None]:
+    """Call ``callback`` once, just before the first kernel compiles within the block (not at all if none does)."""
+    _CLOCK._hooks.append(callback)
+    try:
+        yield
+    finally:
+        if callback in _CLOCK._hooks:
+            _CLOCK._hooks.remove(callback)
+
+
+def uncached_kernels() -> int:
+    """How many of the kernels defined so far would compile on their first use in this process: neither
+    compiled in it yet nor in the disk cache for their current source and this machine."""
+    return sum(1 for kernel in _KERNELS if not kernel.overloads and not _cached(kernel))
+
+
+def _cached(kernel: CPUDispatcher) -> bool:
+    """Whether ``kernel``'s disk cache holds machine code of its current source for this machine (numba's
+    private cache objects, as ``_key_on_callees``; numba < 1 is pinned): its index is empty when stale."""
+    dispatcher: Any = kernel  # numba's private attributes, which its stubs do not declare
+    try:
+        index = dispatcher._cache._cache_file._load_index()
+        magic = dispatcher.targetctx.codegen().magic_tuple()
+    except Exception:  # NullCache (no writable cache folder), an unreadable index: it compiles (numba's own check)
+        return False
+    return any(key[1] == magic for key in index)
