@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from handreplay.tracking.hand_model import FINGER_NAMES, POSE_LOWER, POSE_UPPER, forward_kinematics, keep_heap_memory
+from handreplay.tracking.hand_model import FINGER_NAMES, POSE_LOWER, POSE_UPPER, forward_kinematics
 from handreplay.tracking.ik import calibrate_shape, fit_poses, wrist_from_palm_centre
 
 
@@ -131,7 +131,6 @@ def main(argv: list[str] | None = None) -> int:
     if not (root / "dexycb-grasps" / "dexycb_grasps.npz").exists():
         print(f"no DexYCB data under {root}", file=sys.stderr)
         return 2
-    keep_heap_memory()
     run_dexycb(root, args.limit, args.step)
     if args.stb:
         run_stb(root)

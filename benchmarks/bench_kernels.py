@@ -184,7 +184,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=200)
     parser.add_argument("--no-compile", action="store_true", help="skip the compile and cache measurement")
     args = parser.parse_args(argv)
-    hm.keep_heap_memory()
     if not args.no_compile:
         compilation()
     speed(args.poses, args.repeats)

@@ -1,9 +1,11 @@
 """Speed and accuracy of the Levenberg-Marquardt trackers ``lm`` and ``lm-free``.
 
-Speed: frames per second of tracking alone (observations built beforehand), median of
-``--runs`` runs, its ratio to the target (issue 12: lm with free + 5 actions 300 frames/s,
-lm-free 600) and to the arithmetic floor measured in the same run (``benchmarks/floors.py``),
-and the machine's load average (other work on the machine slows every figure).
+Speed: ``replay run --tracker NAME`` through the command's own path (``benchmarks/replay_speed.py``:
+supervisor, reading, run file, .rrd) and the frames/s tracking it prints (and frames/s with outputs),
+median of ``--runs`` runs, its ratio to the target (issue 26: lm with free + 5 actions 450 frames/s,
+lm-free 1000, as ``replay run`` prints them) and to the arithmetic floor measured in the same run
+(``benchmarks/floors.py``), and the machine's load average (other work on the machine slows every
+figure).
 Accuracy (``--accuracy``): mean 3D joint error (absolute and wrist-aligned: joint 0
 subtracted from both), the wrist-aligned error of the hidden keypoints alone, 2D error, the
 fraction of action frames whose decision names the labelled action and the fraction of
@@ -23,16 +25,16 @@ import time
 
 import numpy as np
 from floors import lm_step_floor_us
+from replay_speed import load, replay_run_fps
 
 from handreplay.formats.priors_file import load_priors
 from handreplay.formats.recording_io import read_recording
 from handreplay.replay.runner import rngs, run_mask
-from handreplay.tracking.hand_model import keep_heap_memory
 from handreplay.tracking.lm_tracker import LMTracker
 from handreplay.tracking.occlusion import parse_occlusion
 from handreplay.tracking.tracker import MODEL_FREE, Observation
 
-TARGET_FPS = {"lm": 300.0, "lm-free": 600.0}
+TARGET_FPS = {"lm": 450.0, "lm-free": 1000.0}
 SPECS = ("none", "drop=0.4", "fingers=0.3:15", "drop=0.4,burst=8")
 
 
@@ -70,7 +72,6 @@ def main() -> None:
     parser.add_argument("--occlude", action="append", help=f"occlusion spec (repeatable; default {', '.join(SPECS)})")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
-    keep_heap_memory()
     rec = read_recording(args.recording)
     priors = load_priors(args.priors)
     models = priors.models()
@@ -78,24 +79,27 @@ def main() -> None:
     # lm: the learnt prior's filter on every frame; lm-thesis: the same tracker without it (the thesis's fusion).
     pose = priors.pose_prior()
     trackers = (("lm", models, {"pose_prior": pose}), ("lm-thesis", models, {"prior": "thesis"}), ("lm-free", None, {}))
-    obs = [Observation.from_array(rec.keypoints[i]) for i in range(T)]
-    times: dict[str, list[float]] = {name: [] for name, _, _ in trackers}
+    print(f"{args.recording}: {T} frames, {args.runs} runs of replay run --tracker NAME (run file and .rrd); {load()}")
+    tracking: dict[str, list[float]] = {name: [] for name, _, _ in trackers}
+    outputs: dict[str, list[float]] = {name: [] for name, _, _ in trackers}
     for _ in range(args.runs):  # round robin: load changes on a shared machine hit every tracker alike
-        for name, mods, kw in trackers:
-            times[name].append(run(LMTracker(rec.camera, rec.shape, mods, **kw), obs)[1])
-    fps = {name: T / float(np.median(t)) for name, t in times.items()}
+        for name, _, _ in trackers:
+            fps, wall = replay_run_fps(args.recording, name, frames=T)
+            tracking[name].append(fps)
+            outputs[name].append(wall)
+    fps = {name: float(np.median(t)) for name, t in tracking.items()}
     for name, mods, _ in trackers:
-        t = times[name]
+        t = tracking[name]
         floor = lm_step_floor_us(rec.camera, rec.shape, rec.poses[0], len(mods or {}))
         floor_fps = 1e6 / floor["total"]
         target = TARGET_FPS.get(name, TARGET_FPS["lm"])
-        print(f"{name:9s} {T} frames: {fps[name]:6.1f} frames/s (median of {args.runs}, range {T / max(t):.0f}-"
-              f"{T / min(t):.0f}), target {target:g}: {fps[name] / target:.2f}x, floor "
-              f"{floor_fps:.0f} frames/s: {fps[name] / floor_fps:.2f}x; load average {os.getloadavg()[0]:.1f} "
-              f"on {os.cpu_count()} cores")
+        print(f"{name:9s} replay run, {T} frames: {fps[name]:6.1f} frames/s tracking (median of {args.runs}, range "
+              f"{min(t):.0f}-{max(t):.0f}), {np.median(outputs[name]):.0f} with outputs, target {target:g}: "
+              f"{fps[name] / target:.2f}x, floor {floor_fps:.0f} frames/s: {fps[name] / floor_fps:.2f}x; "
+              f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
         print(f"{'':9s} floor of a step (us): " + ", ".join(f"{k} {v:.0f}" for k, v in floor.items()))
     print(f"prior's cost: lm / lm-thesis frames/s = {fps['lm'] / fps['lm-thesis']:.3f} "
-          f"(per-run ratios {', '.join(f'{b / a:.3f}' for a, b in zip(times['lm'], times['lm-thesis']))})")
+          f"(per-run ratios {', '.join(f'{a / b:.3f}' for a, b in zip(tracking['lm'], tracking['lm-thesis']))})")
     if not args.accuracy:
         return
     for spec in args.occlude or SPECS:

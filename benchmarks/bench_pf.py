@@ -1,10 +1,12 @@
 """Benchmark: particle filter speed (frames/s), accuracy and recognition on recordings, ``pf`` and ``pf-free``.
 
-Speed (default): tracking alone on recordings/demo.mcap; observations are built before the
-clock starts and ``start`` (the initial fit) is outside the timed loop. Prints the median
-of several runs, its ratio to the target (issue 12: pf 400 frames/s, pf-free 500) and to the
-arithmetic floor measured in the same run (``benchmarks/floors.py``: the compiled work a
-step cannot avoid), and the load average (others share the machine).
+Speed (default): ``replay run --tracker NAME`` on recordings/demo.mcap, through the command's own
+path (``benchmarks/replay_speed.py``: supervisor, reading, run file, .rrd), and the two figures it
+prints: frames/s tracking and frames/s with outputs. Prints the median of several runs (round
+robin over the trackers), the range, the ratio to the target (issue 26: pf 400 frames/s as
+``replay run`` prints it, pf-free 500) and to the arithmetic floor measured in the same run
+(``benchmarks/floors.py``: the compiled work a step cannot avoid), and the load average (others
+share the machine).
 
 Accuracy (``--accuracy``): per recording and occlusion spec, mean 3D joint error (mm,
 absolute and wrist-aligned), 2D error (px, against the ground-truth projection), the
@@ -21,7 +23,7 @@ error), at the phase that suits each model best (``MotionModel.project_pose``); 
 counts when its own action is likeliest. Printed per phase decile: from where on do the
 models separate? (With the true phase and no noise every model separates from phase 0.)
 
-    PYTHONPATH=. python benchmarks/bench_pf.py [--particles 1000] [--runs 3] [--frames 806]
+    PYTHONPATH=. python benchmarks/bench_pf.py [--particles 1000] [--runs 3] [--frames 806] [--only pf]
     PYTHONPATH=. python benchmarks/bench_pf.py --accuracy --recording recordings/train/synth-s00.mcap \\
         --occlude none --occlude drop=0.4 --seeds 0 1 2 [--set sigma_px=6]
 """
@@ -31,15 +33,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import time
 
 import numpy as np
 from floors import pf_step_floor_us
+from replay_speed import load, replay_run_fps
 
 from handreplay.formats.priors_file import load_priors
 from handreplay.formats.recording_io import read_recording
 from handreplay.replay.runner import rngs, run_mask
-from handreplay.tracking.hand_model import keep_heap_memory
 from handreplay.tracking.metrics import FREE, joint_errors, pixel_errors, wrist_aligned_errors
 from handreplay.tracking.occlusion import parse_occlusion
 from handreplay.tracking.particle_filter import ParticleFilter
@@ -48,55 +49,32 @@ from handreplay.tracking.tracker import Observation
 TARGET_FPS = {"pf": 400.0, "pf-free": 500.0}
 
 
-def _load() -> str:
-    return "load {:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
-
-
-def _fps(make, observations: list[Observation]) -> tuple[float, float]:
-    """(frames/s by the wall clock, frames/s by this process's CPU time) of one run."""
-    tracker = make()
-    tracker.start(observations[0])
-    t0, c0 = time.perf_counter(), time.process_time()
-    for obs in observations[1:]:
-        tracker.step(obs)
-    n = len(observations) - 1
-    return n / (time.perf_counter() - t0), n / (time.process_time() - c0)
-
-
-def _speed(args, rec, models, n: int, overrides: dict) -> None:
-    observations = [Observation.from_array(rec.keypoints[i]) for i in range(n)]
+def _speed(args, rec, n: int) -> None:
     # pf: the learnt prior's filter on its estimate; pf-thesis: the same filter without it.
-    trackers = [(name, mods, kw) for name, mods, kw in (("pf", models, {"pose_prior": args.pose_prior}),
-                                                       ("pf-thesis", models, {"prior": "thesis"}),
-                                                       ("pf-free", None, {}))
-                if not args.only or name == args.only]
-    runs: dict[str, list[float]] = {name: [] for name, _, _ in trackers}
-    cpu: dict[str, list[float]] = {name: [] for name, _, _ in trackers}
-    floors = {name: pf_step_floor_us(rec.camera, rec.shape, rec.poses[0], observations[0], args.particles,
-                                     1 + len(mods or {})) for name, mods, _ in trackers}
+    names = [name for name in ("pf", "pf-thesis", "pf-free") if not args.only or name == args.only]
+    observation = Observation.from_array(rec.keypoints[0])
+    floors = {name: pf_step_floor_us(rec.camera, rec.shape, rec.poses[0], observation, args.particles,
+                                     1 + (0 if name == "pf-free" else len(args.models))) for name in names}
+    tracking: dict[str, list[float]] = {name: [] for name in names}
+    outputs: dict[str, list[float]] = {name: [] for name in names}
     loads = []
     for _ in range(args.runs):  # round robin: load changes on a shared machine hit every tracker alike
-        for name, mods, kw in trackers:
-            kw = {**overrides, **kw} if mods else {k: v for k, v in overrides.items() if k != "pose_prior"}
-            wall, c = _fps(lambda mods=mods, kw=kw: ParticleFilter(rec.camera, rec.shape, mods, np.random.default_rng(0),
-                                                                   n_particles=args.particles, **kw),
-                           observations)
-            runs[name].append(wall)
-            cpu[name].append(c)
+        for name in names:
+            fps, wall = replay_run_fps(args.recording[0], name, particles=args.particles, frames=n)
+            tracking[name].append(fps)
+            outputs[name].append(wall)
             loads.append(os.getloadavg()[0])
-    for name in runs:
-        med = float(np.median(runs[name]))
-        # CPU time counts only this process's own cycles: on a shared machine it is the
-        # steadier figure (a single-threaded run on an idle core would be close to it).
+    for name in names:
+        med = float(np.median(tracking[name]))
         floor_fps = 1e6 / floors[name]["total"]
         target = TARGET_FPS.get(name, TARGET_FPS["pf"])
-        print(f"{name:9s} median {med:6.1f} frames/s ({1e3 / med:.2f} ms/frame)  runs {', '.join(f'{r:.1f}' for r in runs[name])}"
-              f"  target {target:g}: {med / target:.2f}x  floor {floor_fps:.0f} frames/s: "
-              f"{med / floor_fps:.2f}x  by CPU time {np.median(cpu[name]):.1f} frames/s  load(1 min) {np.median(loads):.2f}")
+        print(f"{name:9s} replay run: {med:6.1f} frames/s tracking ({1e3 / med:.2f} ms/frame; runs "
+              f"{', '.join(f'{r:.0f}' for r in tracking[name])}), {np.median(outputs[name]):.0f} with outputs  "
+              f"target {target:g}: {med / target:.2f}x  floor {floor_fps:.0f} frames/s: {med / floor_fps:.2f}x  "
+              f"load(1 min) {np.median(loads):.2f}")
         print(f"{'':9s} floor of a step (us): " + ", ".join(f"{k} {v:.0f}" for k, v in floors[name].items()))
-    if "pf" in runs and "pf-thesis" in runs:
-        print(f"prior's cost: pf / pf-thesis frames/s = {np.median(runs['pf']) / np.median(runs['pf-thesis']):.3f} "
-              f"(by CPU time {np.median(cpu['pf']) / np.median(cpu['pf-thesis']):.3f})")
+    if "pf" in tracking and "pf-thesis" in tracking:
+        print(f"prior's cost: pf / pf-thesis frames/s = {np.median(tracking['pf']) / np.median(tracking['pf-thesis']):.3f}")
 
 
 def _accuracy_run(rec, models, n: int, spec_text: str, seed: int, n_particles: int, overrides: dict) -> dict:
@@ -174,13 +152,15 @@ def main(argv: list[str] | None = None) -> int:
     args.recording = args.recording or ["recordings/demo.mcap"]
     args.occlude = args.occlude or ["none"]
     overrides = {k: json.loads(v) for k, _, v in (s.partition("=") for s in args.set)}
-    tuned = keep_heap_memory()
+    speed = not (args.accuracy or args.bound)
+    if speed and (overrides or args.priors != parser.get_default("priors")):
+        parser.error("--set and --priors are for --accuracy and --bound: the speed is replay run's, with its defaults")
     priors = load_priors(args.priors)
-    models = priors.models()
+    models = args.models = priors.models()
     args.pose_prior = priors.pose_prior()
     overrides.setdefault("pose_prior", args.pose_prior)
     shown = {k: ("the priors' pose prior" if k == "pose_prior" else v) for k, v in overrides.items()}  # not its arrays
-    print(f"{args.particles} particles, heap tuning {'on' if tuned else 'off'}, {_load()}, settings {shown}")
+    print(f"{args.particles} particles, {load()}" + ("" if speed else f", settings {shown}"))
     if args.accuracy:
         _accuracy(args, models, overrides)
         return 0
@@ -189,9 +169,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     rec = read_recording(args.recording[0])
     n = rec.keypoints.shape[0] if args.frames is None else min(args.frames, rec.keypoints.shape[0])
-    print(f"{args.recording[0]}: {n} frames, {args.runs} runs")
-    _speed(args, rec, models, n, overrides)
-    print(_load())
+    print(f"{args.recording[0]}: {n} frames, {args.runs} runs of replay run --tracker NAME (run file and .rrd)")
+    _speed(args, rec, n)
+    print(load())
     return 0
 
 

@@ -4,8 +4,10 @@ Run from the repository root: ``python benchmarks/bench_replay.py [--tracker pf]
 
 - tracking alone: the tracker stepping over recordings/demo.mcap, nothing written (median of
   ``--repeats`` runs, frames per second);
-- full run: ``replay run`` with the run file and the .rrd written (same recording), and the ratio
-  to tracking alone (target >= 0.7, issue 12), and the run file's size a frame (target <= 15 kB for pf);
+- full run: ``replay run`` with the run file and the .rrd written (same recording), through the
+  command's path (``benchmarks/replay_speed.py``): the frames/s tracking and the frames/s with outputs
+  it prints, and the latter's ratio to tracking alone (target >= 0.8, issue 26), and the run file's
+  size a frame (target <= 15 kB for pf);
 - memory: peak RSS of a full run over a long recording (the demo tiled to ``--long`` frames)
   against one over ``--long / 5`` frames, each in a fresh process: flat means the run streams.
 """
@@ -27,17 +29,18 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from replay_speed import replay_run_fps  # noqa: E402  (beside this script)
+
 from handreplay.formats.priors_file import load_priors
 from handreplay.formats.recording import SequenceInfo
 from handreplay.formats.recording_io import RecordingReader, read_recording, write_recording
-from handreplay.replay.pipeline import BUNDLED_PRIORS, RunSpec, run
+from handreplay.replay.pipeline import BUNDLED_PRIORS
 from handreplay.replay.runner import rngs
-from handreplay.tracking.hand_model import keep_heap_memory
 from handreplay.tracking.registry import make_tracker, uses_priors
 from handreplay.tracking.tracker import Observation
 
 DEMO = ROOT / "recordings" / "demo.mcap"
-TARGET_RATIO = 0.7
+TARGET_RATIO = 0.8
 TARGET_KB_PER_FRAME = 15.0
 
 
@@ -54,15 +57,6 @@ def tracking_alone(tracker_name: str, particles: int) -> float:
     for obs in observations[1:]:
         tracker.step(obs)
     return (len(observations) - 1) / (time.perf_counter() - t0)
-
-
-def full_run(tracker_name: str, particles: int, recording: Path, out_dir: Path, *, rrd: bool = True) -> float:
-    """Wall frames per second of what ``replay run`` runs (``replay.pipeline``), outputs included."""
-    spec = RunSpec(recording, tracker_name, particles=particles, out=out_dir / "bench.run.mcap",
-                   rerun="file" if rrd else "none", rrd=out_dir / "bench.rrd", force=True)
-    t0 = time.perf_counter()
-    summary = run(spec)
-    return summary.frames / (time.perf_counter() - t0)
 
 
 def long_recording(path: Path, frames: int) -> None:
@@ -112,17 +106,21 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--long", type=int, default=10_000, help="frames of the memory test (0: skip it)")
     args = parser.parse_args()
-    keep_heap_memory()
     alone = [tracking_alone(args.tracker, args.particles) for _ in range(args.repeats)]
     with tempfile.TemporaryDirectory() as tmp:
         tmp_dir = Path(tmp)
-        runs = [full_run(args.tracker, args.particles, DEMO, tmp_dir) for _ in range(args.repeats)]
-        a, r = statistics.median(alone), statistics.median(runs)
+        both = [replay_run_fps(DEMO, args.tracker, particles=args.particles, out_dir=tmp_dir) for _ in range(args.repeats)]
+        tracking, runs = [t for t, _ in both], [w for _, w in both]
+        a, t, r = statistics.median(alone), statistics.median(tracking), statistics.median(runs)
         frames = read_recording(DEMO).n_frames
         print(f"{args.tracker}, {args.particles} particles, {DEMO.name}; load average {os.getloadavg()[0]:.2f}:")
-        print(f"  tracking alone     {a:7.1f} frames/s (runs: {', '.join(f'{x:.0f}' for x in alone)})")
-        print(f"  full replay run    {r:7.1f} frames/s with run file + .rrd (runs: {', '.join(f'{x:.0f}' for x in runs)})")
-        print(f"  ratio              {r / a:7.2f} (target >= {TARGET_RATIO})")
+        print(f"  tracking alone     {a:7.1f} frames/s (the tracker's steps, no supervisor; runs: "
+              f"{', '.join(f'{x:.0f}' for x in alone)})")
+        print(f"  replay run         {t:7.1f} frames/s tracking, as it prints it (runs: "
+              f"{', '.join(f'{x:.0f}' for x in tracking)})")
+        print(f"  replay run         {r:7.1f} frames/s with run file + .rrd (runs: {', '.join(f'{x:.0f}' for x in runs)})")
+        print(f"  ratio              {r / a:7.2f} with outputs / tracking alone (target >= {TARGET_RATIO}); "
+              f"tracking {t / a:.2f}")
         kb = (tmp_dir / "bench.run.mcap").stat().st_size / frames / 1e3
         rrd_kb = (tmp_dir / "bench.rrd").stat().st_size / frames / 1e3
         print(f"  run file           {kb:7.1f} kB a frame (target <= {TARGET_KB_PER_FRAME:g} for pf); "

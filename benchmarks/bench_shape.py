@@ -26,7 +26,6 @@ import numpy as np
 from handreplay.formats.priors_file import load_priors
 from handreplay.formats.recording_io import read_recording
 from handreplay.formats.shape_file import BUNDLED_SHAPE_MODEL, load_shape_model
-from handreplay.tracking.hand_model import keep_heap_memory
 from handreplay.tracking.registry import make_tracker, uses_priors
 from handreplay.tracking.supervisor import supervise
 from handreplay.tracking.tracker import Observation
@@ -69,7 +68,6 @@ def main() -> None:
     ap.add_argument("--priors", type=Path, default=ROOT / "recordings" / "priors.npz")
     ap.add_argument("--shape-model", type=Path, default=BUNDLED_SHAPE_MODEL)
     args = ap.parse_args()
-    keep_heap_memory()
     file = load_shape_model(args.shape_model)
     priors = load_priors(args.priors)
     models, pose_prior = priors.models(), priors.pose_prior()

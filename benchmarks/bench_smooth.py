@@ -27,7 +27,6 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from bench_replay import DEMO, memory_test  # noqa: E402
 
 from handreplay.replay.pipeline import RunSpec, run  # noqa: E402
-from handreplay.tracking.hand_model import keep_heap_memory  # noqa: E402
 
 TARGET_RATIO = 1.2
 
@@ -48,7 +47,6 @@ def main() -> None:
     parser.add_argument("--lag", type=int, default=15)
     parser.add_argument("--long", type=int, default=10_000, help="frames of the memory test (0: skip it)")
     args = parser.parse_args()
-    keep_heap_memory()
     variants = (None, "interval", f"lag={args.lag}")
     with tempfile.TemporaryDirectory() as tmp:
         tmp_dir = Path(tmp)

@@ -446,30 +446,3 @@ def palm_frame(joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     x = x / np.linalg.norm(x, axis=-1, keepdims=True)
     z = np.cross(x, y)
     return centre, np.stack([x, y, z], axis=-1)
-
-
-def keep_heap_memory(top_pad_bytes: int = 64 << 20) -> bool:
-    """Ask glibc to keep freed heap memory (``mallopt(M_TOP_PAD)``); True if applied.
-
-    Forward kinematics and projection reuse per-thread work arrays, but the Jacobians
-    and every caller's own numpy code allocate temporaries of hundreds of kB. By
-    default glibc returns freed memory at the top of the heap to the OS at once, so
-    each such call pays page faults for fresh pages: before the work arrays, this more
-    than doubled FK + projection of 1000 poses here (1.3-2 ms against 0.5-0.8 ms).
-    This is a process-wide setting, so the library never applies it by itself:
-    command-line entry points and benchmarks call it. Returns False where glibc's
-    ``mallopt`` is not available.
-    """
-    import ctypes
-    import ctypes.util
-
-    name = ctypes.util.find_library("c")
-    if name is None:
-        return False
-    try:
-        libc = ctypes.CDLL(name)
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
-        return False
-    m_top_pad = -2
-    return bool(mallopt(m_top_pad, int(top_pad_bytes)))
