@@ -20,9 +20,11 @@ Either way a run's ``Summary.compile_seconds`` says how long it compiled.
 from __future__ import annotations
 
 import copy
+import gc
 import sys
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -184,6 +186,36 @@ def replay_frames(
     frames carry corrupted keypoints (``RunSpec.corruption``), the recording's own, which the 2D error of a
     recording without joints is measured against.
     """
+    with _old_objects_frozen():
+        return _replay(frames, tracker, mask, sinks, frame_range, camera_project, progress, kept_particles,
+                       clean_keypoints)
+
+
+@contextmanager
+def _old_objects_frozen() -> Iterator[None]:
+    """Python's cycle collector without the objects that exist before the frames (``gc.freeze``) until the end.
+
+    A run allocates many objects a frame (estimates, messages), so the collector runs often, and its
+    full collections walk every object in the process: numba's, LLVM's, Rerun's and the MCAP
+    reader's, over 100,000 of them. Two or three such walks cost lm-free 0.4-0.6 s of an 806-frame
+    run at load 10-15 (3 % to 21 % of its frames/s tracking); frozen, 0.06-0.09 s. The
+    frame's own garbage is collected as before, and the old objects are given back to the collector
+    at the end; a caller that froze objects itself keeps its own arrangement.
+    """
+    if gc.get_freeze_count():
+        yield
+        return
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+
+
+def _replay(frames: Iterable[Frame], tracker: Tracker, mask: np.ndarray, sinks: Sequence[Sink],
+            frame_range: tuple[int, int], camera_project: Callable[[np.ndarray], np.ndarray],
+            progress: Callable[[int], None] | None, kept_particles: tuple[int | None, int],
+            clean_keypoints: np.ndarray | None) -> Summary:
     start, stop = frame_range
     summary = Summary(tracker.model_names)
     wall0 = time.perf_counter()

@@ -106,7 +106,9 @@ class Supervisor:
                                                keypoints=self._project(joints))
                 if self.estimator is not None:
                     self.estimator.discard()
-        estimate = dataclasses.replace(estimate, shape_change=change, recovery=recovery)
+        if change is not None or recovery is not None or estimate.shape_change is not None \
+                or estimate.recovery is not None:  # most frames have neither: no copy (a tenth of this step's own cost)
+            estimate = dataclasses.replace(estimate, shape_change=change, recovery=recovery)
         self._observe_shape(estimate, observation)
         return estimate
 

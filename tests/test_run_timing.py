@@ -1,7 +1,9 @@
-"""A kernel's first-use compile is never part of a run's compute times (its accounting: ``test_kernels.py``)."""
+"""What a run's times leave out: a kernel's first-use compile (its accounting: ``test_kernels.py``), and the
+cycle collector's walks over the objects that were there before the run."""
 
 from __future__ import annotations
 
+import gc
 from pathlib import Path
 
 import numba
@@ -11,6 +13,7 @@ import pytest
 from handreplay.formats.recording_reader import Frame
 from handreplay.replay.pipeline import RunSpec, execute, prepare
 from handreplay.replay.runner import replay_frames, warm_up
+from handreplay.replay.sinks import BaseSink
 from handreplay.tracking.camera import default_camera
 from handreplay.tracking.kernels import jit
 from handreplay.tracking.tracker import Decision, Estimate, Observation
@@ -51,18 +54,9 @@ def test_a_compile_during_a_run_is_left_out_of_the_frame_time_and_the_wall_time(
     frames = [_frame(i, keypoints) for i in range(6)]
     results: list = []
 
-    class Keep:
+    class Keep(BaseSink):
         def add(self, result):
             results.append(result)
-
-        def add_smoothed(self, frame):  # pragma: no cover - no smoothing here
-            pass
-
-        def close(self):
-            pass
-
-        def finish(self, summary):
-            pass
 
     before = jit.compile_seconds()
     summary = replay_frames(frames, _CompilingTracker(), np.zeros((6, 21), dtype=bool), [Keep()],
@@ -93,3 +87,29 @@ def test_warming_up_leaves_the_run_as_it_would_have_been(tmp_path: Path) -> None
     execute(warmed)
     assert (tmp_path / "plain.run.mcap").read_bytes() == (tmp_path / "warmed.run.mcap").read_bytes()
     assert all(line.startswith("compiling the tracking kernels (first use only, about ") for line in heard)
+
+
+def test_a_run_freezes_the_old_objects_for_its_frames_only() -> None:
+    keypoints = np.zeros((21, 3))
+    keypoints[:, 2] = 1.0
+    seen: list[int] = []
+
+    class Counting(BaseSink):
+        def add(self, result):
+            seen.append(gc.get_freeze_count())
+
+    def replay() -> None:
+        replay_frames([_frame(i, keypoints) for i in range(3)], _CompilingTracker(), np.zeros((3, 21), dtype=bool),
+                      [Counting()], frame_range=(0, 3), camera_project=default_camera().project)
+
+    assert gc.get_freeze_count() == 0
+    replay()
+    assert min(seen) > 0 and gc.get_freeze_count() == 0  # frozen while it ran, given back after
+    gc.freeze()  # a caller's own freeze stays as it made it
+    try:
+        frozen = gc.get_freeze_count()
+        seen.clear()
+        replay()
+        assert seen == [frozen] * 3 and gc.get_freeze_count() == frozen
+    finally:
+        gc.unfreeze()
