@@ -294,11 +294,14 @@ def warm_up(tracker: Tracker, camera: Camera, *, announce: Callable[[str], None]
     line = f"compiling the tracking kernels (first use only, about {estimate} s)"
     c0 = jit.compile_seconds()
     with jit.on_compile(lambda: announce(line) if announce is not None else None):
-        copied = copy.deepcopy(tracker)
-        observations = _warm_up_observations(camera, copied)
-        copied.start(observations[0])
-        for observation in observations[1:]:
-            copied.step(observation)
+        try:
+            copied = copy.deepcopy(tracker)
+            observations = _warm_up_observations(camera, copied)
+            copied.start(observations[0])
+            for observation in observations[1:]:
+                copied.step(observation)
+        except Exception:  # a tracker that cannot be copied or fails on these frames: it compiles in the run, timed apart
+            pass
     return jit.compile_seconds() - c0
 
 
