@@ -4,6 +4,7 @@ cycle collector's walks over the objects that were there before the run."""
 from __future__ import annotations
 
 import gc
+import types
 from pathlib import Path
 
 import numba
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 
 from handreplay.formats.recording_reader import Frame
+from handreplay.replay import runner
 from handreplay.replay.pipeline import RunSpec, execute, prepare
 from handreplay.replay.runner import replay_frames, warm_up
 from handreplay.replay.sinks import BaseSink
@@ -19,54 +21,80 @@ from handreplay.tracking.kernels import jit
 from handreplay.tracking.tracker import Decision, Estimate, Observation
 
 
-class _CompilingTracker:
-    """A tracker whose third step compiles a fresh numba function (as a code path first taken mid-run would)."""
+class _Tracker:
+    """A tracker whose steps take 1 s each on a fake clock, and whose third step also compiles for 4 s:
+    on the fake clock and numba's compile counter (``compiling``), or for real (a fresh numba function)."""
 
     name = "compiling"
     model_names = ("free",)
 
-    def __init__(self) -> None:
+    def __init__(self, clock: list[float] | None = None, compiled: list[float] | None = None) -> None:
         self.steps = 0
-        self.pose = np.zeros(27)
-        self.pose[2], self.pose[3] = 0.5, 1.0
+        self.clock, self.compiled = clock, compiled
 
     def _estimate(self) -> Estimate:
+        pose = np.zeros(27)
+        pose[2], pose[3] = 0.5, 1.0
         joints = np.full((21, 3), 0.5)  # no kernel: the first call of one would load it, which is no compile
-        return Estimate(pose=self.pose.copy(), joints=joints, keypoints=default_camera().project(joints),
+        return Estimate(pose=pose, joints=joints, keypoints=default_camera().project(joints),
                         model="free", phase=float("nan"), latent=np.zeros(0),
                         decision=Decision(model="free", previous="free", reason="only model", log_evidence={},
                                           posterior={"free": 1.0}))
 
+    def _work(self) -> None:
+        if self.clock is not None:
+            self.clock[0] += 1.0
+        if self.steps == 3:
+            if self.compiled is not None and self.clock is not None:
+                self.clock[0] += 4.0
+                self.compiled[0] += 4.0
+            else:
+                fresh = numba.njit(lambda x, k=self.steps: x * k + 1.0)  # a new function: compiled now, never cached
+                fresh(np.ones(3))
+
     def start(self, observation: Observation) -> Estimate:
+        self._work()
         return self._estimate()
 
     def step(self, observation: Observation) -> Estimate:
         self.steps += 1
-        if self.steps == 3:
-            fresh = numba.njit(lambda x, k=self.steps: x * k + 1.0)  # a new function: compiled now, never cached
-            fresh(np.ones(3))
+        self._work()
         return self._estimate()
 
 
-def test_a_compile_during_a_run_is_left_out_of_the_frame_time_and_the_wall_time() -> None:
+class _Keep(BaseSink):
+    def __init__(self) -> None:
+        self.results: list = []
+
+    def add(self, result):
+        self.results.append(result)
+
+
+def _replay(tracker: _Tracker, sink: BaseSink, n: int = 6):
     keypoints = np.zeros((21, 3))
     keypoints[:, 2] = 1.0
-    frames = [_frame(i, keypoints) for i in range(6)]
-    results: list = []
+    return replay_frames([_frame(i, keypoints) for i in range(n)], tracker, np.zeros((n, 21), dtype=bool), [sink],
+                         frame_range=(0, n), camera_project=default_camera().project)
 
-    class Keep(BaseSink):
-        def add(self, result):
-            results.append(result)
 
-    before = jit.compile_seconds()
-    summary = replay_frames(frames, _CompilingTracker(), np.zeros((6, 21), dtype=bool), [Keep()],
-                            frame_range=(0, 6), camera_project=default_camera().project)
-    compiled = jit.compile_seconds() - before
-    assert compiled > 0.01 and summary.compile_seconds == pytest.approx(compiled)
-    assert results[3].compute_seconds < compiled / 2  # the compiling frame's time is its tracking alone
-    assert summary.compute_seconds < compiled / 2 and summary.wall_seconds < compiled
-    assert summary.to_dict()["compile_seconds"] == pytest.approx(compiled, abs=1e-3)
+def test_a_compile_during_a_run_is_left_out_of_the_frame_time_and_the_wall_time(monkeypatch: pytest.MonkeyPatch
+                                                                                  ) -> None:
+    # On a fake clock, so that the arithmetic is exact: 6 frames of 1 s, one of them with 4 s of compile.
+    clock, compiled = [0.0], [0.0]
+    monkeypatch.setattr(runner, "time", types.SimpleNamespace(perf_counter=lambda: clock[0]))
+    monkeypatch.setattr(runner, "compile_seconds", lambda: compiled[0])
+    sink = _Keep()
+    summary = _replay(_Tracker(clock, compiled), sink)
+    assert [r.compute_seconds for r in sink.results] == [1.0] * 6  # the compiling frame's too
+    assert (summary.compute_seconds, summary.wall_seconds, summary.compile_seconds) == (6.0, 6.0, 4.0)
+    assert summary.to_dict()["compile_seconds"] == 4.0 and summary.to_dict()["tracking_fps"] == 1.0
     assert summary.to_dict(timings=False)["compile_seconds"] is None
+
+
+def test_a_run_counts_what_numba_compiles_during_it() -> None:
+    before = jit.compile_seconds()
+    summary = _replay(_Tracker(), _Keep())
+    assert summary.compile_seconds > 0 and summary.compile_seconds == pytest.approx(jit.compile_seconds() - before)
 
 
 def _frame(index: int, keypoints: np.ndarray) -> Frame:
@@ -90,8 +118,6 @@ def test_warming_up_leaves_the_run_as_it_would_have_been(tmp_path: Path) -> None
 
 
 def test_a_run_freezes_the_old_objects_for_its_frames_only() -> None:
-    keypoints = np.zeros((21, 3))
-    keypoints[:, 2] = 1.0
     seen: list[int] = []
 
     class Counting(BaseSink):
@@ -99,8 +125,7 @@ def test_a_run_freezes_the_old_objects_for_its_frames_only() -> None:
             seen.append(gc.get_freeze_count())
 
     def replay() -> None:
-        replay_frames([_frame(i, keypoints) for i in range(3)], _CompilingTracker(), np.zeros((3, 21), dtype=bool),
-                      [Counting()], frame_range=(0, 3), camera_project=default_camera().project)
+        _replay(_Tracker(), Counting(), 3)
 
     assert gc.get_freeze_count() == 0
     replay()
