@@ -8,12 +8,23 @@ occlusion mask and the corruption cover the whole recording (a frame range sees 
 occlusion and corruption on its frames as a full replay). A tracker starts from a visible
 hand, as a detector-initialised one would: on the first frame of the range that shows at least
 ``MIN_START_KEYPOINTS`` keypoints, never occluded (frames before it get no estimate).
+
+Compiling: numba compiles a kernel on its first use in a process unless its disk cache holds it
+(``tracking/kernels``), tens of seconds for a tracker's kernels. ``warm_up`` runs a copy of the
+tracker over a few synthetic frames first, so that the compile happens (announced) before any
+frame is timed; whatever compiles later still (a code path the synthetic frames did not take) is
+measured by numba's compile events and left out of the frame's compute time and the wall time.
+Either way a run's ``Summary.compile_seconds`` says how long it compiled.
 """
 
 from __future__ import annotations
 
+import copy
+import gc
+import sys
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -23,7 +34,9 @@ from handreplay.common.errors import InputError
 from handreplay.formats.recording_reader import Frame, RecordingReader
 from handreplay.formats.run_file import FrameResult, finite_or_none
 from handreplay.replay.sinks import Sink
+from handreplay.tracking.camera import Camera
 from handreplay.tracking.corruption import CorruptionSpec, corrupt
+from handreplay.tracking.hand_model import neutral_pose, project_keypoints
 from handreplay.tracking.keypoint_fit import MIN_START_KEYPOINTS
 from handreplay.tracking.metrics import joint_errors, pixel_errors, wrist_aligned_errors
 from handreplay.tracking.occlusion import OcclusionSpec, occlusion_mask
@@ -100,6 +113,9 @@ class Summary:
     """Lost tracks detected and re-initialised."""
     smoothing_seconds: float | None = None
     """Time of the smoothing's backward pass (``replay run --smooth``), None without smoothing."""
+    compile_seconds: float = 0.0
+    """Time numba spent compiling kernels for this run (its warm-up and any frame), left out of
+    ``compute_seconds`` and ``wall_seconds``; 0 when every kernel came from the disk cache."""
 
     def add(self, result: FrameResult) -> None:
         change = result.estimate.shape_change
@@ -142,6 +158,7 @@ class Summary:
                                                         if self.hand_length_mm is not None else None,
                       "updates": self.shape_updates} if self.shape_source is not None else None,
             "recoveries": self.recoveries,
+            "compile_seconds": finite_or_none(round(self.compile_seconds, 3)) if timings else None,
         }
         if self.smoothing_seconds is not None:
             out["smoothing_seconds"] = finite_or_none(self.smoothing_seconds) if timings else None
@@ -169,9 +186,40 @@ def replay_frames(
     frames carry corrupted keypoints (``RunSpec.corruption``), the recording's own, which the 2D error of a
     recording without joints is measured against.
     """
+    with _old_objects_frozen():
+        return _replay(frames, tracker, mask, sinks, frame_range, camera_project, progress, kept_particles,
+                       clean_keypoints)
+
+
+@contextmanager
+def _old_objects_frozen() -> Iterator[None]:
+    """Python's cycle collector without the objects that exist before the frames (``gc.freeze``) until the end.
+
+    A run allocates many objects a frame (estimates, messages), so the collector runs often, and its
+    full collections walk every object in the process: numba's, LLVM's, Rerun's and the MCAP
+    reader's, over 100,000 of them. Two or three such walks cost lm-free 0.4-0.6 s of an 806-frame
+    run at load 10-15 (3 % to 21 % of its frames/s tracking); frozen, 0.06-0.09 s. The
+    frame's own garbage is collected as before, and the old objects are given back to the collector
+    at the end; a caller that froze objects itself keeps its own arrangement.
+    """
+    if gc.get_freeze_count():
+        yield
+        return
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+
+
+def _replay(frames: Iterable[Frame], tracker: Tracker, mask: np.ndarray, sinks: Sequence[Sink],
+            frame_range: tuple[int, int], camera_project: Callable[[np.ndarray], np.ndarray],
+            progress: Callable[[int], None] | None, kept_particles: tuple[int | None, int],
+            clean_keypoints: np.ndarray | None) -> Summary:
     start, stop = frame_range
     summary = Summary(tracker.model_names)
     wall0 = time.perf_counter()
+    compiled0 = compile_seconds()
     first = True
     for frame in frames:
         if frame.index < start:
@@ -187,13 +235,13 @@ def replay_frames(
         else:
             occluded = mask[frame.index]
         observation = Observation.from_array(frame.keypoints, hidden=occluded)
-        t0 = time.perf_counter()
+        c0, t0 = compile_seconds(), time.perf_counter()
         try:
             estimate = tracker.start(observation) if first else tracker.step(observation)
         except (np.linalg.LinAlgError, FloatingPointError) as error:
             raise InputError(f"frame {frame.index}: tracking failed numerically ({type(error).__name__}: {error}); "
                              "check the recording's camera, keypoints and the priors") from None
-        seconds = time.perf_counter() - t0
+        seconds = max(time.perf_counter() - t0 - (compile_seconds() - c0), 0.0)  # a compile is not tracking
         check_estimate(estimate, frame.index)
         first = False
         if estimate.particles is not None:
@@ -208,10 +256,66 @@ def replay_frames(
             sink.add(result)
         if progress is not None:
             progress(1)
-    summary.wall_seconds = time.perf_counter() - wall0
+    compiled = compile_seconds() - compiled0
+    summary.compile_seconds += compiled
+    summary.wall_seconds = time.perf_counter() - wall0 - compiled
     if first:
         raise InputError(f"no frame in {start}:{stop} shows the {MIN_START_KEYPOINTS} keypoints a tracker needs to start")
     return summary
+
+
+def compile_seconds() -> float:
+    """Seconds this process has spent compiling kernels (``kernels.jit.compile_seconds``); 0 before any kernel
+    module is loaded (looked up, not imported: a process that never tracks never loads numba)."""
+    jit = sys.modules.get("handreplay.tracking.kernels.jit")
+    return 0.0 if jit is None else float(jit.compile_seconds())
+
+
+WARM_UP_FRAMES = 5
+"""Synthetic frames ``warm_up`` tracks: a start, steps, and steps with hidden keypoints."""
+
+
+def warm_up(tracker: Tracker, camera: Camera, *, announce: Callable[[str], None] | None = None) -> float:
+    """Compile (or load from the disk cache) the kernels ``tracker`` uses, before a run times anything.
+
+    A deep copy of ``tracker`` (its random generator included, so the run draws what it would have drawn
+    without this) tracks ``WARM_UP_FRAMES`` synthetic frames: the hand at rest in front of ``camera``,
+    moving a little, some keypoints hidden. ``announce`` gets one line just before the first kernel
+    compiles, with the time it will take (nothing when every kernel is in the cache). Returns the seconds
+    spent compiling.
+    """
+    from handreplay.tracking import kernels
+    from handreplay.tracking.kernels import jit
+
+    for name in kernels.MODULES:  # define every kernel, so that the estimate counts the ones to compile
+        getattr(kernels, name)
+    pending = jit.uncached_kernels()
+    estimate = max(5, 5 * round(pending * jit.COMPILE_SECONDS_PER_KERNEL / 5))
+    line = f"compiling the tracking kernels (first use only, about {estimate} s)"
+    c0 = jit.compile_seconds()
+    with jit.on_compile(lambda: announce(line) if announce is not None else None):
+        try:
+            copied = copy.deepcopy(tracker)
+            observations = _warm_up_observations(camera, copied)
+            copied.start(observations[0])
+            for observation in observations[1:]:
+                copied.step(observation)
+        except Exception:  # a tracker that cannot be copied or fails on these frames: it compiles in the run, timed apart
+            pass
+    return jit.compile_seconds() - c0
+
+
+def _warm_up_observations(camera: Camera, tracker: Tracker) -> list[Observation]:
+    """``WARM_UP_FRAMES`` observations of the rest pose 0.5 m in front of ``camera``, drifting 2 mm a frame;
+    the last two with four keypoints hidden."""
+    shape = getattr(tracker, "shape", None)
+    observations = []
+    for i in range(WARM_UP_FRAMES):
+        keypoints = project_keypoints(neutral_pose((0.002 * i, 0.0, 0.5)), camera, shape)
+        hidden = np.zeros(len(keypoints), dtype=bool)
+        hidden[-4:] = i >= WARM_UP_FRAMES - 2
+        observations.append(Observation(keypoints, np.where(hidden, 0.0, 1.0)))
+    return observations
 
 
 def check_estimate(estimate: Estimate, index: int) -> None:

@@ -123,7 +123,9 @@ class Supervisor:
                     self.estimator.discard()
                 if self.gate is not None:
                     self.gate.reset()
-        estimate = dataclasses.replace(estimate, shape_change=change, recovery=recovery)
+        if change is not None or recovery is not None or estimate.shape_change is not None \
+                or estimate.recovery is not None:  # most frames have neither: no copy (a tenth of this step's own cost)
+            estimate = dataclasses.replace(estimate, shape_change=change, recovery=recovery)
         self._predicted = estimate.keypoints
         self._observe_shape(estimate, seen)
         return estimate
