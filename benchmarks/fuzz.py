@@ -525,8 +525,9 @@ REFUSE = {
     "priors": frozenset({"load_priors", "train", "run"}),
 }
 """What must refuse a file of hostile values (reader names, command words): the rest reads only its
-metadata (``lineage``, the metadata reader), refuses for other reasons, or salvages (``recover`` keeps
-the frames before the first invalid one, and says where it stopped)."""
+metadata (the metadata reader; ``lineage``, which checks a run's lineage record but not its messages),
+refuses for other reasons, or salvages (``recover`` keeps the frames before the first invalid one, and
+says where it stopped)."""
 DEEP_JSON = "[" * 100_000 + "]" * 100_000
 
 
@@ -642,7 +643,7 @@ def hostile_value_cases(folder: Path, samples: list[Sample]) -> Iterator[tuple[s
                         ("deep", DEEP_JSON)):
         path = folder / f"values-run-{name}.mcap"
         rewrite(run.data, path, metadata=(S.METADATA_RUN, "lineage", value))
-        yield f"values run lineage {name}", "run", path, REFUSE["run"]
+        yield f"values run lineage {name}", "run", path, REFUSE["run"] | {"lineage"}
     for topic in (S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION):
         path = folder / f"values-run-twice{topic.replace('/', '-')}.mcap"
         duplicate_messages(run.data, path, (topic,))

@@ -24,6 +24,7 @@ from handreplay.common.inputs import open_input
 from handreplay.common.mcap_file import MAGIC, read_metadata
 from handreplay.common.npz import ZIP_MAGIC
 from handreplay.formats.priors_file import load_priors
+from handreplay.formats.run_file import check_lineage
 from handreplay.recorder.dataset import Dataset, check_membership, find_dataset, outside_reason
 
 
@@ -79,27 +80,27 @@ class _Tracer:
 
     def run(self, path: Path, record: dict[str, str]) -> dict[str, Any]:
         lineage = json_limits.loads(record.get("lineage", ""), f"the {S.METADATA_RUN} metadata's lineage", path)
-        if not isinstance(lineage, dict):
-            raise InputError(f"the {S.METADATA_RUN} metadata's lineage is not a JSON object", path)
-        source: dict[str, Any] = lineage["input"] if isinstance(lineage.get("input"), dict) else {}
-        priors = lineage.get("priors") if isinstance(lineage.get("priors"), dict) else None
-        dataset = source.get("dataset") if isinstance(source.get("dataset"), dict) else None
+        # The checker every other reader of runs uses: a lineage that lacks a field or holds the wrong type
+        # would otherwise be printed as a chain of "None"s with exit 0, as if that were what made the run.
+        check_lineage(lineage, path)
+        source: dict[str, Any] = lineage["input"]
+        priors = lineage["priors"]
+        dataset = source.get("dataset")
         if dataset and isinstance(dataset.get("root"), str):
             self.roots.insert(0, Path(dataset["root"]))
         node: dict[str, Any] = {
             "kind": "run",
             "path": str(path),
-            "run_id": lineage.get("run_id"),
-            "tracker": lineage.get("tracker"),
-            "seed": lineage.get("seed"),
-            "frames": lineage.get("frames"),
-            "occlusion": lineage.get("occlusion"),
-            "code_version": lineage.get("code_version"),
-            "input": self.recording(self._resolve(source.get("path"), path, source.get("resolved_path"),
+            "run_id": lineage["run_id"],
+            "tracker": lineage["tracker"],
+            "seed": lineage["seed"],
+            "frames": lineage["frames"],
+            "occlusion": lineage["occlusion"],
+            "code_version": lineage["code_version"],
+            "input": self.recording(self._resolve(source["path"], path, source.get("resolved_path"),
                                                   _in_dataset(dataset)),
-                                    source.get("sha256"), dataset, None)
-            if source else None,
-            "priors": self.priors(self._resolve(priors.get("path"), path), priors.get("sha256")) if priors else None,
+                                    source["sha256"], dataset, None),
+            "priors": self.priors(self._resolve(priors["path"], path), priors["sha256"]) if priors else None,
         }
         return node
 
@@ -249,9 +250,8 @@ def format_chain(node: dict[str, Any], indent: str = "") -> Iterator[str]:
         yield f"{indent}run {node['path']}  (run id {_sha(node['run_id'])}, tracker {node['tracker']}, " \
               f"seed {node['seed']}, frames {node['frames']})"
         yield f"{indent}  code: {_code(node['code_version'])}"
-        if node["input"] is not None:
-            yield f"{indent}  input:"
-            yield from format_chain(node["input"], indent + "    ")
+        yield f"{indent}  input:"
+        yield from format_chain(node["input"], indent + "    ")
         yield f"{indent}  priors:" + ("" if node["priors"] else " none")
         if node["priors"]:
             yield from format_chain(node["priors"], indent + "    ")

@@ -377,8 +377,6 @@ def test_run_lineage_is_checked_by_every_reader(tmp_path: Path, capsys: pytest.C
     path = tmp_path / f"{name}.mcap"
     fuzz.rewrite(run_file.read_bytes(), path, metadata=(S.METADATA_RUN, "lineage", value))
     for main, argv in _run_commands(path, tmp_path):
-        if main is replay_main and argv[0] == "lineage" and name not in ("deep", "list"):
-            continue  # `replay lineage` shows what a run says it came from: it reads only what it prints
         refused(capsys, main, argv, path, word)
     assert not (tmp_path / "v.rrd").exists()
 

@@ -17,12 +17,23 @@ from handreplay.replay.cli import main
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _complete(**fields: object) -> dict[str, object]:
+    """A lineage record with every field schemas/RUNS.md requires (``replay lineage`` checks them as every
+    reader of runs does), ``fields`` replacing the defaults."""
+    lineage: dict[str, object] = {
+        "format": "handreplay.run", "format_version": 1, "run_id": "ab" * 16, "tracker": "pf", "seed": 0,
+        "frames": [0, 0], "settings": {}, "occlusion": {"spec": ""}, "code_version": {},
+        "input": {"path": "missing.mcap", "sha256": "0" * 64}, "priors": None, "timings": False,
+    }
+    return {**lineage, **fields}
+
+
 def _run_file(path: Path, lineage: dict[str, object], *, truncate: bool = False) -> Path:
     """A run-like MCAP: the ``handreplay.run`` metadata record and a few messages of another topic."""
     with open(path, "wb") as f:
         writer = Writer(f, chunk_size=256)
         writer.start(profile="", library="test")
-        writer.add_metadata("handreplay.run", {"lineage": json.dumps(lineage)})
+        writer.add_metadata("handreplay.run", {"lineage": json.dumps(_complete(**lineage))})
         channel = writer.register_channel("/run/estimate", "json", writer.register_schema("x", "", b""))
         for i in range(50):
             writer.add_message(channel, log_time=i, publish_time=i, data=b"{}" * 20)
@@ -57,9 +68,7 @@ def test_run_to_priors_to_recordings_to_dataset(world: dict[str, Path], tmp_path
     capsys.readouterr()
     version = str(world["version"])
     run = _run_file(tmp_path / "run.mcap", {
-        "format": "handreplay.run", "format_version": 1, "run_id": "ab" * 16, "tracker": "pf", "seed": 3,
-        "frames": [0, 806], "settings": {}, "occlusion": {},
-        "code_version": {"handreplay": "0.2.0", "git_commit": "c0ffee"},
+        "run_id": "ab" * 16, "tracker": "pf", "seed": 3, "frames": [0, 806], "code_version": {"handreplay": "0.2.0", "git_commit": "c0ffee"},
         "input": {"path": str(world["recording"]), "sha256": sha256_file(world["recording"]),
                   "dataset": {"root": str(world["root"]), "version": version, "tag": "v1", "path": "demo.mcap",
                               "sha256_expected": sha256_file(world["recording"])}},
@@ -120,6 +129,10 @@ def test_files_that_are_no_lineage_give_one_line(tmp_path: Path, capsys: pytest.
     for path in (other, tmp_path / "text.txt", tmp_path / "missing.mcap", tmp_path):
         assert main(["lineage", str(path)]) == 2
         one_line_error(capsys)
+    # a run, even one cut off mid-write, whose lineage breaks schemas/RUNS.md: refused as every reader does
+    cut = _run_file(tmp_path / "cut.mcap", {"frames": "many", "input": {"path": "x.mcap"}}, truncate=True)
+    assert main(["lineage", str(cut)]) == 2
+    assert "cut.mcap" in one_line_error(capsys)
 
 
 def test_training_files_beside_priors_outside_a_dataset_are_found(tmp_path: Path,
