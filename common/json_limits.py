@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from handreplay.common.errors import InputError
+from handreplay.common.inputs import open_input
 
 MAX_DEPTH = 64
 """Most nested arrays/objects a JSON text may have (ours: at most 6)."""
@@ -46,13 +47,17 @@ def check(text: str | bytes, what: str, path: str | os.PathLike[str] | None) -> 
     """``InputError`` naming ``path`` and ``what`` when ``text`` is larger than ``MAX_BYTES`` or deeper than ``MAX_DEPTH``."""
     size = len(text.encode("utf-8", "surrogatepass")) if isinstance(text, str) and len(text) * 4 > MAX_BYTES \
         else len(text)
-    if size > MAX_BYTES:
-        raise InputError(f"{what} is {size / 2**20:.1f} MiB of JSON, above the cap of {MAX_BYTES >> 20} MiB "
-                         "(common.json_limits.MAX_BYTES)", path)
+    _check_size(size, what, path)
     levels = depth(text)
     if levels > MAX_DEPTH:
         raise InputError(f"{what} is JSON nested {levels} levels deep, above the cap of {MAX_DEPTH} "
                          "(common.json_limits.MAX_DEPTH)", path)
+
+
+def _check_size(size: int, what: str, path: str | os.PathLike[str] | None) -> None:
+    if size > MAX_BYTES:
+        raise InputError(f"{what} is {size / 2**20:.1f} MiB of JSON, above the cap of {MAX_BYTES >> 20} MiB "
+                         "(common.json_limits.MAX_BYTES)", path)
 
 
 def loads(text: str | bytes, what: str, path: str | os.PathLike[str] | None, **kwargs: Any) -> Any:
@@ -72,3 +77,18 @@ def loads_object(text: str | bytes, what: str, path: str | os.PathLike[str] | No
     if not isinstance(value, dict):
         raise InputError(f"{what} is not a JSON object (a {type(value).__name__})", path)
     return value
+
+
+def load_file(path: str | os.PathLike[str], what: str, **kwargs: Any) -> Any:
+    """:func:`loads` of the file at ``path`` (a JSON file a user gives: an OpenPose frame, a calibration).
+
+    Opened through ``common.inputs`` (a FIFO or device is refused, never read); a file over
+    ``MAX_BYTES`` is refused by its size before a byte is read, and at most one byte over the
+    cap is ever read (a file that grows meanwhile)."""
+    with open_input(path, what) as f:
+        _check_size(os.fstat(f.fileno()).st_size, what, path)
+        try:
+            data = f.read(MAX_BYTES + 1)
+        except OSError as error:
+            raise InputError(f"cannot read: {error.strerror or error}", path) from None
+    return loads(data, what, path, **kwargs)

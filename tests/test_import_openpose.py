@@ -169,3 +169,32 @@ def test_output_in_a_missing_folder_is_refused_before_reading(tmp_path: Path, ca
     _frame(frames, "a.json", [{"hand_right_keypoints_2d": _hand(6)}])
     assert _run("import", "openpose", frames, "--out", tmp_path / "no" / "o.mcap") == 2
     assert "does not exist" in one_line_error(capsys) and not (tmp_path / "no").exists()
+
+
+DEEP = "[" * 100_000 + "]" * 100_000
+
+
+@pytest.mark.parametrize("target", ["frame", "calibration"])
+@pytest.mark.parametrize("content, message", [
+    (DEEP, "nested 100000 levels deep"),
+    ('{"people": [], "x": ' + "[" * 65 + "]" * 65 + "}", "nested 66 levels deep"),
+    (None, "above the cap of 64 MiB"),  # a sparse file one byte over the cap: refused before it is read
+])
+def test_deep_or_huge_json_is_refused_by_the_caps(tmp_path: Path, capsys, target: str, content: str | None,
+                                                  message: str) -> None:
+    """Issue 23: the importers' JSON goes through common.json_limits as every other reader's does (before,
+    a deep file was a RecursionError traceback and a huge one was read whole into memory)."""
+    frames = tmp_path / "json"
+    _frame(frames, "a.json", [{"hand_right_keypoints_2d": _hand(5)}])
+    bad = frames / "b.json" if target == "frame" else tmp_path / "cam.json"
+    if content is None:
+        with open(bad, "wb") as f:
+            f.truncate((64 << 20) + 1)
+    else:
+        bad.write_text(content)
+    out = tmp_path / "x.mcap"
+    argv = ["import", "openpose", frames, "--out", out] + (["--calibration", bad] if target == "calibration" else [])
+    assert _run(*argv) == 2
+    err = one_line_error(capsys)
+    assert str(bad) in err and message in err, err
+    assert not out.exists()

@@ -23,7 +23,6 @@ NaN, values beyond 1e7 px, confidences outside [0, 1], an empty folder) raises `
 
 from __future__ import annotations
 
-import json
 import math
 import re
 from dataclasses import dataclass, field
@@ -31,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from handreplay.common import json_limits
 from handreplay.common.errors import InputError
 from handreplay.formats.recording import HAND_SHAPE_DEFAULT, Recording, SequenceInfo
 from handreplay.recorder.importers import shared
@@ -69,20 +69,15 @@ def list_frames(folder: str | Path) -> list[Path]:
 
 
 def _reject_constant(name: str) -> float:
-    raise ValueError(f"{name} is not a number")
+    raise ValueError(f"{name} is not a number (NaN or infinite value)")
 
 
 def parse_frame(path: Path, hand: str) -> tuple[np.ndarray, int, int]:
     """Keypoints (21, 3) of one JSON file, the index of the chosen person (-1: none), the number of people."""
     key = HAND_KEYS[hand]
-    try:
-        # Integers as floats: a 400-digit one becomes inf (rejected below) instead of an int
-        # that overflows math.isfinite and float32.
-        data = json.loads(path.read_bytes(), parse_constant=_reject_constant, parse_int=float)
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise InputError(f"not valid JSON ({error})", path) from None
-    except ValueError as error:
-        raise InputError(f"{error} (NaN or infinite value)", path) from None
+    # Within the caps on depth and size every reader of JSON has; integers as floats: a 400-digit
+    # one becomes inf (rejected below) instead of an int that overflows math.isfinite and float32.
+    data = json_limits.load_file(path, "OpenPose frame", parse_constant=_reject_constant, parse_int=float)
     if not isinstance(data, dict) or not isinstance(data.get("people"), list):
         raise InputError("expected an OpenPose object with a 'people' list", path)
     best, best_total, keypoints = -1, -1.0, np.zeros((21, 3), dtype=np.float32)

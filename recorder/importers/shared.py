@@ -16,7 +16,6 @@ detector output: each joint is projected with the camera, then
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -24,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from handreplay.common import json_limits
 from handreplay.common.errors import InputError
 from handreplay.common.inputs import open_input
 from handreplay.tracking.camera import Camera
@@ -152,10 +152,7 @@ def load_calibration(path: Path) -> Camera:
     path = Path(path)
     if not path.is_file():
         raise InputError("calibration file not found", path)
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise InputError(f"not valid JSON ({error})", path) from None
+    data = json_limits.load_file(path, "calibration")
     if not isinstance(data, dict):
         raise InputError("calibration must be a JSON object with fx, fy, cx, cy, width, height", path)
     missing = [k for k in ("fx", "fy", "cx", "cy", "width", "height") if k not in data]
