@@ -17,7 +17,7 @@ import numpy as np
 
 from handreplay.common.errors import InputError
 from handreplay.common.hashing import sha256_file
-from handreplay.formats.priors_file import FINGER_SLICE, KEY_RULE_GIVEN, N_ANGLES, ActionPrior, Priors
+from handreplay.formats.priors_file import FINGER_SLICE, KEY_RULE_GIVEN, MAX_ACTIONS, N_ANGLES, ActionPrior, Priors
 from handreplay.formats.recording import FREE_LABEL, Recording, shape_is_ground_truth
 from handreplay.formats.shape_file import ShapeModelFile
 from handreplay.replay.defaults import MAX_FRAMES
@@ -148,6 +148,12 @@ def train_priors(
     for src in ordered:
         found = executions_of(src.recording, src.name)
         for action, angles, keys in found:
+            if action not in per_action and len(per_action) == MAX_ACTIONS:
+                # The priors reader refuses such a file: say so now, not after the training is written.
+                raise InputError(f"action {action!r} is the {MAX_ACTIONS + 1}st the training recordings hold; "
+                                 f"a priors file holds at most {MAX_ACTIONS} (a free hand enters each with "
+                                 "probability 0.02 in pf, and those must sum to at most 1): train on fewer "
+                                 "actions", src.name)
             per_action.setdefault(action, []).append((angles, keys))
             subject_of.setdefault(action, []).append(_group(src))
         training.append({

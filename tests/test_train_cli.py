@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 from pathlib import Path
 
 import numpy as np
 import pytest
-from support import write_unvalidated
+from support import make_recording, write_unvalidated
 
-from handreplay.formats.priors_file import load_priors
-from handreplay.formats.recording import FREE_LABEL
+from handreplay.formats.priors_file import MAX_ACTIONS, load_priors
+from handreplay.formats.recording import FREE_LABEL, Execution
 from handreplay.formats.recording_io import write_recording
 from handreplay.recorder.synth.generator import generate_sequence, make_subjects
 from handreplay.replay.cli import main
@@ -245,3 +246,39 @@ def test_train_refuses_bad_keypoints(tmp_path: Path, recordings: list[Path], cap
     rc, _, err = _run(capsys, "train", bad, *recordings[1:], "--out", tmp_path / "p.npz")
     assert rc == 2 and f"{bad}: topic /hand/keypoints, frame 3: visible keypoint 0" in err and "Traceback" not in err
     assert not (tmp_path / "p.npz").exists()
+
+
+def _many_actions(path: Path, n_actions: int, *, executions: int = 3, span: int = 4) -> Path:
+    """A recording holding ``executions`` executions of each of ``n_actions`` actions, one after another."""
+    T = n_actions * executions * span
+    names = [f"a{i:02d}" for i in range(n_actions)]
+    found = [Execution(name, s, s + 1, s + span - 1) for i, name in enumerate(names)
+             for s in range(i * executions * span, (i + 1) * executions * span, span)]
+    labels = [FREE_LABEL] * T
+    for e in found:
+        labels[e.start:e.end + 1] = [e.action] * (e.end + 1 - e.start)
+    base = make_recording(T)
+    write_recording(path, dataclasses.replace(base, labels=labels, phase=None,
+                                              info=dataclasses.replace(base.info, actions=names, executions=found)))
+    return path
+
+
+def test_more_actions_than_a_priors_file_holds_are_refused_at_train_time(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 23: `replay train` wrote priors of 51 actions that every reader of priors then refused."""
+    out = tmp_path / "priors.npz"
+    rc, _, err = _run(capsys, "train", _many_actions(tmp_path / "many.mcap", MAX_ACTIONS + 1), "--out", out,
+                      "--components", 1, "--frames", 4)
+    assert rc == 2 and len(err.strip().splitlines()) == 1
+    assert "many.mcap" in err and f"at most {MAX_ACTIONS}" in err and "51st" in err
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_as_many_actions_as_a_priors_file_holds_train_and_read_back(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "priors.npz"
+    rc, _, err = _run(capsys, "train", _many_actions(tmp_path / "most.mcap", MAX_ACTIONS), "--out", out,
+                      "--components", 1, "--frames", 4)
+    assert rc == 0, err
+    assert len(load_priors(out).actions) == MAX_ACTIONS
