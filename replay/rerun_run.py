@@ -54,9 +54,11 @@ from handreplay.replay.rerun_recording import (
     CLASS_TRUTH,
     SPATIAL_3D_CONTENTS,
     TEXT_LOG_COLUMNS,
+    finish_file_stream,
     log_block,
     log_static_scene,
     open_stream,
+    rrd_problem,
     timeline_columns,
 )
 from handreplay.replay.runner import FrameResult, corrupted_keypoints, frame_result
@@ -562,7 +564,8 @@ def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str],
     count = 0
     with RecordingReader(recording_path) as reader:
         stream = open_stream(str(run.lineage["run_id"]))
-        with atomic_path(out, overwrite=overwrite, what=".rrd file", inputs=[run_path, recording_path]) as tmp:
+        with atomic_path(out, overwrite=overwrite, what=".rrd file", inputs=[run_path, recording_path],
+                         check=rrd_problem) as tmp:
             timings = bool(run.lineage.get("timings", True))
             tracker = str(run.lineage.get("tracker", ""))
             # A run of a tracker this version does not know (renamed, or newer) gets no particle views.
@@ -590,8 +593,7 @@ def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str],
                 if progress is not None:
                     progress(1)
             logger.close()
-            stream.flush()
-            stream.disconnect()
+            finish_file_stream(stream, tmp)  # as write_rrd: a sink stopped by a full disk is one line (rrd_problem)
     return count
 
 

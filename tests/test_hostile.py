@@ -344,6 +344,21 @@ def test_a_full_disk_never_leaves_a_cut_output_reported_as_written(tmp_path: Pat
         assert sorted(p.name for p in full_disk.iterdir()) == ["filler"], argv
 
 
+@pytest.mark.slow
+def test_viewing_a_run_onto_a_full_disk_is_one_line_and_leaves_nothing(tmp_path: Path, sample: Path,
+                                                                      full_disk: Path) -> None:
+    # Issue 23: `replay view RUN.mcap` flushed its Rerun stream without a limit: a file sink stopped by a
+    # full disk gave "RuntimeError: File-writer thread shut down prematurely" and a traceback.
+    run = tmp_path / "r.mcap"
+    assert replay_main(["run", str(sample), "--tracker", "lm-free", "--no-rrd", "--out", str(run),
+                        "--no-timings"]) == 0
+    (full_disk / "filler").write_bytes(bytes(200 << 10))  # leave ~56 KiB: the run's .rrd cannot fit
+    rc, err = _console("view", str(run), "--out", str(full_disk / "v.rrd"))
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert "disk full" in err and str(full_disk / "v.rrd") in err, err
+    assert sorted(p.name for p in full_disk.iterdir()) == ["filler"]
+
+
 # --- 7. outputs replaced without --force ---------------------------------------------------------
 
 
