@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import struct
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -115,6 +116,8 @@ class RunWriter:
         self._writer.add_metadata(S.METADATA_RUN, {"lineage": canonical_json(dict(lineage))})
         self._camera = camera
         self._n = 0
+        self._last: dict[str, tuple[tuple[Any, ...], Any]] = {}
+        """Per topic, the content of the last message built (``_content``) and the message."""
         source = lineage.get("input")
         self._source = source.get("path") if isinstance(source, Mapping) else None
         """The recording this run is of (errors name it)."""
@@ -142,19 +145,29 @@ class RunWriter:
         if self._n == 0:
             self._offset = time_offset(ts)
             self._add(S.TOPIC_CALIBRATION, calibration_message(self._camera, ts + self._offset), ts, 0)
-        msg = pb.TrackerEstimate(frame=frame, timestamp_ns=ts, model=estimate.model, phase=float(estimate.phase),
-                                 compute_seconds=float(compute_seconds) if self._timings else 0.0)
-        encode_array(np.asarray(estimate.pose, dtype="<f8"), out=msg.pose)
-        encode_array(np.asarray(estimate.joints, dtype="<f8"), out=msg.joints)
-        encode_array(np.asarray(estimate.keypoints, dtype="<f8"), out=msg.keypoints)
-        encode_array(np.asarray(estimate.latent, dtype="<f8"), out=msg.latent)
-        encode_array(np.asarray(hidden, dtype=bool), out=msg.hidden)
+        arrays = (np.asarray(estimate.pose, dtype="<f8"), np.asarray(estimate.joints, dtype="<f8"),
+                  np.asarray(estimate.keypoints, dtype="<f8"), np.asarray(estimate.latent, dtype="<f8"),
+                  np.asarray(hidden, dtype=bool))
+        content = _content(arrays)
+        msg = self._reused(S.TOPIC_RUN_ESTIMATE, content)
+        if msg is None:
+            msg = self._keep(S.TOPIC_RUN_ESTIMATE, content, pb.TrackerEstimate())
+            for out, array in zip((msg.pose, msg.joints, msg.keypoints, msg.latent, msg.hidden), arrays):
+                encode_array(array, out=out)
+        msg.frame, msg.timestamp_ns, msg.model, msg.phase = frame, ts, estimate.model, float(estimate.phase)
+        msg.compute_seconds = float(compute_seconds) if self._timings else 0.0
         self._add(S.TOPIC_RUN_ESTIMATE, msg, ts, frame)
         d = estimate.decision
-        decision = pb.SwitchDecision(frame=frame, timestamp_ns=ts, model=d.model, previous=d.previous,
-                                     reason=d.reason, models=list(self.model_names))
-        encode_array(np.array([d.log_evidence[m] for m in self.model_names], dtype="<f8"), out=decision.log_evidence)
-        encode_array(np.array([d.posterior[m] for m in self.model_names], dtype="<f8"), out=decision.posterior)
+        evidence = (np.array([d.log_evidence[m] for m in self.model_names], dtype="<f8"),
+                    np.array([d.posterior[m] for m in self.model_names], dtype="<f8"))
+        content = _content(evidence)
+        decision = self._reused(S.TOPIC_RUN_DECISION, content)
+        if decision is None:
+            decision = self._keep(S.TOPIC_RUN_DECISION, content, pb.SwitchDecision(models=list(self.model_names)))
+            encode_array(evidence[0], out=decision.log_evidence)
+            encode_array(evidence[1], out=decision.posterior)
+        decision.frame, decision.timestamp_ns = frame, ts
+        decision.model, decision.previous, decision.reason = d.model, d.previous, d.reason
         self._add(S.TOPIC_RUN_DECISION, decision, ts, frame)
         cloud = estimate.particles
         if cloud is not None and S.TOPIC_RUN_PARTICLES in self._channels:
@@ -172,18 +185,40 @@ class RunWriter:
                 encode_array(np.asarray(cloud.model_count, dtype="<u4"), out=pc.model_count)
             self._add(S.TOPIC_RUN_PARTICLES, pc, ts, frame)
         if estimate.fits is not None and S.TOPIC_RUN_FITS in self._channels:
-            fits = pb.ModelFits(frame=frame, timestamp_ns=ts)
-            for name, fit in estimate.fits.items():
-                entry = fits.fits.add(model=name, cost=float(fit.cost), data_cost=float(fit.data_cost),
-                                      phase=float(fit.phase), iterations=int(fit.iterations))
-                encode_array(np.asarray(fit.pose, dtype="<f8"), out=entry.pose)
-                encode_array(np.asarray(fit.latent, dtype="<f8"), out=entry.latent)
+            items = [(name, (float(fit.cost), float(fit.data_cost), float(fit.phase)), int(fit.iterations),
+                      np.asarray(fit.pose, dtype="<f8"), np.asarray(fit.latent, dtype="<f8"))
+                     for name, fit in estimate.fits.items()]
+            content = tuple((name, struct.pack("<3d", *numbers), iterations) + _content((pose, latent))
+                            for name, numbers, iterations, pose, latent in items)
+            fits = self._reused(S.TOPIC_RUN_FITS, content)
+            if fits is None:
+                fits = self._keep(S.TOPIC_RUN_FITS, content, pb.ModelFits())
+                for name, (cost, data_cost, phase), iterations, pose, latent in items:
+                    entry = fits.fits.add(model=name, cost=cost, data_cost=data_cost, phase=phase,
+                                          iterations=iterations)
+                    encode_array(pose, out=entry.pose)
+                    encode_array(latent, out=entry.latent)
+            fits.frame, fits.timestamp_ns = frame, ts
             self._add(S.TOPIC_RUN_FITS, fits, ts, frame)
         if estimate.shape_change is not None and S.TOPIC_RUN_SHAPE in self._channels:
             self._add(S.TOPIC_RUN_SHAPE, shape_message(estimate.shape_change, frame, ts), ts, frame)
         if estimate.recovery is not None and S.TOPIC_RUN_RECOVERY in self._channels:
             self._add(S.TOPIC_RUN_RECOVERY, recovery_message(estimate.recovery, frame, ts), ts, frame)
         self._n += 1
+
+    def _reused(self, topic: str, content: tuple[Any, ...]) -> Any:
+        """The message of ``topic`` built for an earlier frame when its arrays held the same ``content``, else None.
+
+        A frame with nothing observed repeats the last estimate, decision and fits: re-encoding their
+        arrays was most of what such a frame cost (issue 23, class 7). The caller sets every field
+        outside ``content`` (frame, time, names, scalars) again, so the bytes are those of a message
+        built afresh (``tests/test_run_files.py`` holds it)."""
+        last = self._last.get(topic)
+        return last[1] if last is not None and last[0] == content else None
+
+    def _keep(self, topic: str, content: tuple[Any, ...], message: Any) -> Any:
+        self._last[topic] = (content, message)
+        return message
 
     def add_smoothed(self, smoothed: SmoothedFrame) -> None:
         """One smoothed frame (``replay run --smooth``) on ``/run/smoothed``, at its frame's log time.
@@ -208,6 +243,12 @@ class RunWriter:
         """The summary metadata record, then the MCAP summary section."""
         self._writer.add_metadata(S.METADATA_RUN_SUMMARY, {"json": canonical_json(dict(summary))})
         self._writer.finish()
+
+
+def _content(arrays: Sequence[np.ndarray]) -> tuple[Any, ...]:
+    """What an ``Array`` message of each array holds, comparable: shapes and bytes (their dtypes are fixed
+    by the field they go to). Bytes, not values: NaN equals itself, and -0.0 differs from 0.0."""
+    return tuple((array.shape, array.tobytes()) for array in arrays)
 
 
 def shape_message(change: ShapeChange, frame: int, ts: int) -> pb.RunShape:

@@ -8,13 +8,17 @@ frames, and every estimate equals what the full fit gives.
 
 from __future__ import annotations
 
-from dataclasses import fields
+import io
+from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from handreplay.formats import run_file
 from handreplay.formats.recording_io import read_recording
+from handreplay.formats.recording_reader import Frame
+from handreplay.formats.run_file import FrameResult, RunWriter
 from handreplay.tracking.lm_tracker import LMTracker
 from handreplay.tracking.tracker import Observation
 
@@ -79,3 +83,38 @@ def test_a_relocated_track_is_solved_again(demo) -> None:
     moved[0] += 0.01
     tracker.relocate(moved)
     assert tracker.step(obs[8]).pose[0] == pytest.approx(moved[0])
+
+
+def _run_bytes(demo, results: list[FrameResult], *, timings: bool) -> bytes:
+    stream = io.BytesIO()
+    writer = RunWriter(stream, lineage={"input": {"path": "demo.mcap"}}, camera=demo.camera, model_names=("free",),
+                       particles=False, fits=True, timings=timings, chunk_size=1 << 14, views=False)
+    for result in results:
+        writer.add(result)
+    writer.finish({})
+    return stream.getvalue()
+
+
+@pytest.mark.parametrize("timings", [False, True])
+def test_empty_frames_reuse_their_messages_and_write_the_same_bytes(demo, monkeypatch: pytest.MonkeyPatch,
+                                                                    timings: bool) -> None:
+    """The run writer re-encodes nothing for a frame that repeats the last one's arrays (what lm-free gives on
+    an empty frame): counted, and the file is byte for byte the one that messages built afresh give."""
+    obs = _observations(demo)
+    tracker = LMTracker(demo.camera, demo.shape)
+    estimates = [tracker.start(obs[0])] + [tracker.step(o) for o in obs[1:]]
+    # Content a byte comparison must tell apart though == does not: -0.0 against 0.0, NaN against NaN.
+    negative = estimates[40].pose.copy()
+    negative[negative == 0] = -0.0
+    estimates[41] = replace(estimates[40], pose=negative, phase=float("nan"))
+    results = [FrameResult(Frame(i, 1_000 + i * 33_333_333, np.zeros((21, 3), np.float32)), e, ~o.visible,
+                           np.zeros(21, bool), 0.001 * (i % 7)) for i, (e, o) in enumerate(zip(estimates, obs))]
+    encoded = []
+    real = run_file.encode_array
+    monkeypatch.setattr(run_file, "encode_array", lambda *a, **k: encoded.append(1) or real(*a, **k))
+    got = _run_bytes(demo, results, timings=timings)
+    # 9 arrays a frame (estimate 5, decision 2, fits 2): every seen frame, and about 1 of each empty stretch
+    seen = sum(1 for o in obs if o.visible.any())
+    assert len(encoded) <= 9 * (seen + 6), (len(encoded), seen)
+    monkeypatch.setattr(RunWriter, "_reused", lambda self, topic, content: None)  # every message built afresh
+    assert got == _run_bytes(demo, results, timings=timings)
