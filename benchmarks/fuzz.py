@@ -185,10 +185,11 @@ def _unvalidated(path: Path, recording: Recording) -> None:
 
 def rewrite(source: bytes, path: Path, *, drop: str | None = None, schema: tuple[str, str] | None = None,
              metadata: tuple[str, str, str] | None = None, schema_data: tuple[str, bytes] | None = None,
-             message_data: tuple[str, bytes] | None = None) -> None:
+             message_data: tuple[str, bytes] | None = None,
+             message_edit: tuple[str, int, Callable[[bytes], bytes]] | None = None) -> None:
     """Copy an MCAP file, dropping a topic, renaming a topic's schema, replacing a topic's schema data
-    (``schema_data``: topic, FileDescriptorSet bytes) or its messages' data (``message_data``), or
-    setting a metadata value."""
+    (``schema_data``: topic, FileDescriptorSet bytes) or its messages' data (``message_data``), editing
+    one of its messages (``message_edit``: topic, index, new data from old), or setting a metadata value."""
     from mcap.reader import make_reader
     from mcap.writer import Writer
 
@@ -202,6 +203,7 @@ def rewrite(source: bytes, path: Path, *, drop: str | None = None, schema: tuple
                 values[metadata[1]] = metadata[2]
             writer.add_metadata(record.name, values)
         channels: dict[int, int] = {}
+        seen = 0
         for _schema, channel, message in reader.iter_messages(log_time_order=False):
             if channel.topic == drop:
                 continue
@@ -211,6 +213,9 @@ def rewrite(source: bytes, path: Path, *, drop: str | None = None, schema: tuple
                 sid = writer.register_schema(name, _schema.encoding, data)
                 channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, sid)
             data = message_data[1] if message_data is not None and channel.topic == message_data[0] else message.data
+            if message_edit is not None and channel.topic == message_edit[0]:
+                data = message_edit[2](data) if seen == message_edit[1] else data
+                seen += 1
             writer.add_message(channels[channel.id], message.log_time, data, message.publish_time, message.sequence)
         writer.finish()
 

@@ -151,6 +151,10 @@ class RunWriter:
         content = _content(arrays)
         msg = self._reused(S.TOPIC_RUN_ESTIMATE, content)
         if msg is None:
+            problem = _beyond(frame, dict(zip(("pose", "joints", "keypoints"), arrays[:3])))
+            if problem is not None:  # what every reader of runs would refuse (the runner has refused NaN already)
+                raise InputError(f"{problem}: nothing written; check the recording's camera and keypoints",
+                                 self._source)
             msg = self._keep(S.TOPIC_RUN_ESTIMATE, content, pb.TrackerEstimate())
             for out, array in zip((msg.pose, msg.joints, msg.keypoints, msg.latent, msg.hidden), arrays):
                 encode_array(array, out=out)
@@ -568,6 +572,8 @@ def read_run(path: str | os.PathLike[str]) -> Run:
                          f"{', '.join(other.models)[:80]}, frame {decisions[0].frame}'s over {', '.join(model_names)[:80]}",
                          path)
     try:
+        for e, d in zip(estimates, decisions):
+            _check_estimate(e, d, path)
         return Run(
             path=path, lineage=lineage, summary=summary or {}, model_names=model_names,
             frames=np.array([m.frame for m in estimates], dtype=np.int64),
@@ -602,6 +608,47 @@ def check_finite_run(run: Run, which: str = "filtered") -> None:
             raise InputError(f"run holds non-finite {which} estimates ({name} of {int(bad.sum())} of {len(bad)} "
                              f"frames, first frame {int(run.frames[j])}): refused; rerun it with this code, which "
                              "refuses to write such runs", run.path)
+
+
+MAX_MAGNITUDE = 1e100
+"""Largest absolute value of an estimate's pose, joints or keypoints a run holds: far beyond any hand's (metres,
+radians, pixels), and small enough that sums of squares stay finite (joints of 1e300 m made `replay diff`'s
+distances infinite). ``RunWriter.add`` refuses to write beyond it, and every reader refuses to read beyond it."""
+
+
+def _beyond(frame: int, arrays: Mapping[str, np.ndarray]) -> str | None:
+    """What is wrong with one frame's estimate arrays (NaN, infinite, or beyond ``MAX_MAGNITUDE``), or None."""
+    for name, values in arrays.items():
+        if not (np.abs(values) <= MAX_MAGNITUDE).all():
+            kind = "non-finite values (NaN or infinite)" if not np.isfinite(values).all() else \
+                f"values beyond +-{MAX_MAGNITUDE:g}"
+            return f"frame {frame}'s estimate holds {kind} in its {name}"
+    return None
+
+
+_ESTIMATE_DTYPES = {"pose": "<f8", "joints": "<f8", "keypoints": "<f8", "latent": "<f8", "hidden": "|b1"}
+"""The dtype of each array of a ``/run/estimate`` message, as ``RunWriter.add`` writes them."""
+
+
+def _check_estimate(e: pb.TrackerEstimate, d: pb.SwitchDecision, path: Path) -> None:
+    """A run's estimate and decision of one frame hold what ``RunWriter.add`` writes: arrays of its dtypes,
+    finite poses, joints and keypoints, a model of the run's, a phase that is NaN or in [0, 1]. A crafted run
+    that holds anything else is refused, not drawn or scored (issue 23)."""
+    where = f"not a valid run: frame {e.frame}'s estimate"
+    for name, dtype in _ESTIMATE_DTYPES.items():
+        if getattr(e, name).dtype != dtype:
+            raise InputError(f"{where} has {name} of dtype {getattr(e, name).dtype[:12]!r}, not {dtype} "
+                             "(schemas/RUNS.md)", path)
+    problem = _beyond(e.frame, {name: decode_array(getattr(e, name), copy=False)
+                                for name in ("pose", "joints", "keypoints")})
+    if problem is not None:
+        raise InputError(f"not a valid run: {problem}: refused; replay run never writes one", path)
+    for name, value in (("estimate", e.model), ("decision", d.model)):
+        if value not in d.models:
+            raise InputError(f"not a valid run: frame {e.frame}'s {name} names model {value[:40]!r}, not one of the "
+                             f"run's ({', '.join(d.models)[:80]})", path)
+    if not (math.isnan(e.phase) or 0.0 <= e.phase <= 1.0):
+        raise InputError(f"{where} has phase {e.phase:g}, neither NaN nor in [0, 1]", path)
 
 
 def _check_frames(frames: list[int], topic: str, lineage: Mapping[str, Any], path: Path) -> None:
@@ -703,6 +750,7 @@ def _run_frame(messages: dict[str, Any], path: Path) -> RunFrame | None:
     if e is None or d is None:
         return None
     try:
+        _check_estimate(e, d, path)
         names = list(d.models)
         decision = Decision(model=d.model, previous=d.previous, reason=d.reason,
                             log_evidence=dict(zip(names, decode_array(d.log_evidence).tolist(), strict=True)),

@@ -53,3 +53,19 @@ def test_loading_priors_never_unpickles(tmp_path: Path) -> None:
     fuzz._npz(path, {"metadata": np.array([{"exec": "code"}], dtype=object)}, allow_pickle=True)
     with pytest.raises(InputError):
         load_priors(path)
+
+
+@pytest.mark.slow
+def test_the_cli_audit_finds_no_traceback_hang_or_silent_result(tmp_path: Path) -> None:
+    """``benchmarks/audit_cli.py`` (issue 23's re-audit: importer JSON, shape models, crafted run estimates,
+    hostile command-line values) over every class: each call a clean refusal or a meaningful success."""
+    spec = importlib.util.spec_from_file_location("handreplay_audit_cli",
+                                                  Path(__file__).resolve().parents[1] / "benchmarks" / "audit_cli.py")
+    assert spec is not None and spec.loader is not None
+    audit = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(audit)
+    counts, failures = audit.audit(tmp_path)
+    assert not failures, "\n".join(failures[:5])
+    for name in audit.CLASSES:
+        assert counts[name, "refused"] > 0, name
+    assert sum(counts.values()) >= 150

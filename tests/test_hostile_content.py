@@ -234,11 +234,13 @@ def test_a_non_finite_estimate_is_an_error_and_no_run_is_written(tmp_path: Path,
 
 def test_eval_and_diff_refuse_a_run_with_non_finite_estimates(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                                               sample: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    # A run written by a version without the output check (or edited): made here with the check off.
+    # A run written by a version without the output checks (or edited): made here with the checks off.
+    from handreplay.formats import run_file
     from handreplay.replay import runner
 
     _poison_tracker(monkeypatch, 2)
     monkeypatch.setattr(runner, "check_estimate", lambda estimate, index: None)
+    monkeypatch.setattr(run_file, "_beyond", lambda frame, arrays: None)
     out = tmp_path / "nan-run.mcap"
     assert replay_main(["run", str(sample), "--tracker", "lm-free", "--frames", "0:10", "--out", str(out),
                         "--no-rrd", "--no-timings"]) == 0
@@ -379,6 +381,63 @@ def test_run_lineage_is_checked_by_every_reader(tmp_path: Path, capsys: pytest.C
     for main, argv in _run_commands(path, tmp_path):
         refused(capsys, main, argv, path, word)
     assert not (tmp_path / "v.rrd").exists()
+
+
+def _estimate_edit(edit: Callable[[Any], None]) -> Callable[[bytes], bytes]:
+    from handreplay.schemas.v1 import handreplay_pb2 as pb
+
+    def apply(data: bytes) -> bytes:
+        message = pb.TrackerEstimate.FromString(data)
+        edit(message)
+        return message.SerializeToString()
+    return apply
+
+
+def _set_array(field: str, values: np.ndarray) -> Callable[[Any], None]:
+    def edit(message: Any) -> None:
+        getattr(message, field).dtype, getattr(message, field).data = values.dtype.str, values.tobytes()
+    return edit
+
+
+ESTIMATES: dict[str, tuple[Callable[[Any], None], str]] = {
+    "nan-pose": (_set_array("pose", np.full(27, np.nan)), "non-finite values"),
+    "huge-joints": (_set_array("joints", np.full(63, 1e300)), "beyond +-1e+100"),
+    "int-joints": (_set_array("joints", np.zeros(63, np.int64)), "dtype '<i8'"),
+    "unknown-model": (lambda m: setattr(m, "model", "moonwalk"), "names model 'moonwalk'"),
+    "phase-5": (lambda m: setattr(m, "phase", 5.0), "phase 5"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(ESTIMATES))
+def test_run_estimates_the_writer_never_writes_are_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                           run_file: Path, name: str) -> None:
+    """Issue 23 re-audit (benchmarks/audit_cli.py): one crafted estimate in a valid run was drawn by `view`,
+    scored by `eval` (int joints, a model the run lacks, phase 5) or a traceback of `diff` (joints of 1e300 m)."""
+    edit, word = ESTIMATES[name]
+    path = tmp_path / f"{name}.mcap"
+    fuzz.rewrite(run_file.read_bytes(), path, message_edit=(S.TOPIC_RUN_ESTIMATE, 3, _estimate_edit(edit)))
+    for main, argv in _run_commands(path, tmp_path)[1:4]:
+        refused(capsys, main, argv, path, "frame 3", word)
+    assert not (tmp_path / "v.rrd").exists()
+
+
+def test_the_run_writer_refuses_what_readers_refuse(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                    sample: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from handreplay.formats.run_file import MAX_MAGNITUDE
+    from handreplay.replay import runner
+
+    real = runner.check_estimate
+
+    def far(estimate: Any, index: int) -> None:  # a finite estimate far beyond any hand (the runner passes it)
+        real(estimate, index)
+        if index == 4:
+            object.__setattr__(estimate, "joints", np.full((21, 3), 10 * MAX_MAGNITUDE))
+
+    monkeypatch.setattr(runner, "check_estimate", far)
+    out = tmp_path / "r.mcap"
+    refused(capsys, replay_main, ["run", str(sample), "--tracker", "lm-free", "--frames", "0:8", "--no-rrd",
+                                  "--out", str(out)], sample, "frame 4", "beyond +-1e+100", "nothing written")
+    assert not out.exists()
 
 
 @pytest.mark.parametrize("topics", [(S.TOPIC_RUN_ESTIMATE,), (S.TOPIC_RUN_ESTIMATE, S.TOPIC_RUN_DECISION)])
