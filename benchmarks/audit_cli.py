@@ -99,9 +99,10 @@ def json_cases(folder: Path) -> Iterator[Case]:
         yield (f"calibration {name}", recorder_main,
                ["import", "openpose", str(frames_folder), "--calibration", str(path), "--out",
                 str(folder / f"cal-{name}.mcap")], name != "negative-cx")
-        yield (f"video calibration {name}", recorder_main,
-               ["video", str(folder / "missing-video.mp4"), "--calibration", str(path), "--out",
-                str(folder / f"video-{name}.mcap")], True)
+        if name != "negative-cx":  # the calibration is read before the video: refused before any detection
+            yield (f"video calibration {name}", recorder_main,
+                   ["video", str(ROOT / "recordings" / "samples" / "clip.mp4"), "--calibration", str(path),
+                    "--out", str(folder / f"video-{name}.mcap")], True)
 
 
 def shape_cases(folder: Path, sample: Path) -> Iterator[Case]:
