@@ -216,7 +216,7 @@ class RunWriter:
         A frame with nothing observed repeats the last estimate, decision and fits: re-encoding their
         arrays was most of what such a frame cost (issue 23, class 7). The caller sets every field
         outside ``content`` (frame, time, names, scalars) again, so the bytes are those of a message
-        built afresh (``tests/test_run_files.py`` holds it)."""
+        built afresh (``tests/test_hostile_sizes.py`` holds it)."""
         last = self._last.get(topic)
         return last[1] if last is not None and last[0] == content else None
 
