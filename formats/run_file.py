@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import struct
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -110,6 +111,8 @@ class RunWriter:
         self._writer.add_metadata(S.METADATA_RUN, {"lineage": canonical_json(dict(lineage))})
         self._camera = camera
         self._n = 0
+        self._last: dict[str, tuple[tuple[Any, ...], Any]] = {}
+        """Per topic, the content of the last message built (``_content``) and the message."""
         source = lineage.get("input")
         self._source = source.get("path") if isinstance(source, Mapping) else None
         """The recording this run is of (errors name it)."""
@@ -136,19 +139,33 @@ class RunWriter:
         estimate, hidden, compute_seconds = result.estimate, result.hidden, result.compute_seconds
         if self._n == 0:
             self._add(S.TOPIC_CALIBRATION, calibration_message(self._camera, ts), ts, 0)
-        msg = pb.TrackerEstimate(frame=frame, timestamp_ns=ts, model=estimate.model, phase=float(estimate.phase),
-                                 compute_seconds=float(compute_seconds) if self._timings else 0.0)
-        encode_array(np.asarray(estimate.pose, dtype="<f8"), out=msg.pose)
-        encode_array(np.asarray(estimate.joints, dtype="<f8"), out=msg.joints)
-        encode_array(np.asarray(estimate.keypoints, dtype="<f8"), out=msg.keypoints)
-        encode_array(np.asarray(estimate.latent, dtype="<f8"), out=msg.latent)
-        encode_array(np.asarray(hidden, dtype=bool), out=msg.hidden)
+        arrays = (np.asarray(estimate.pose, dtype="<f8"), np.asarray(estimate.joints, dtype="<f8"),
+                  np.asarray(estimate.keypoints, dtype="<f8"), np.asarray(estimate.latent, dtype="<f8"),
+                  np.asarray(hidden, dtype=bool))
+        content = _content(arrays)
+        msg = self._reused(S.TOPIC_RUN_ESTIMATE, content)
+        if msg is None:
+            problem = _beyond(frame, dict(zip(("pose", "joints", "keypoints"), arrays[:3])))
+            if problem is not None:  # what every reader of runs would refuse (the runner has refused NaN already)
+                raise InputError(f"{problem}: nothing written; check the recording's camera and keypoints",
+                                 self._source)
+            msg = self._keep(S.TOPIC_RUN_ESTIMATE, content, pb.TrackerEstimate())
+            for out, array in zip((msg.pose, msg.joints, msg.keypoints, msg.latent, msg.hidden), arrays):
+                encode_array(array, out=out)
+        msg.frame, msg.timestamp_ns, msg.model, msg.phase = frame, ts, estimate.model, float(estimate.phase)
+        msg.compute_seconds = float(compute_seconds) if self._timings else 0.0
         self._add(S.TOPIC_RUN_ESTIMATE, msg, ts, frame)
         d = estimate.decision
-        decision = pb.SwitchDecision(frame=frame, timestamp_ns=ts, model=d.model, previous=d.previous,
-                                     reason=d.reason, models=list(self.model_names))
-        encode_array(np.array([d.log_evidence[m] for m in self.model_names], dtype="<f8"), out=decision.log_evidence)
-        encode_array(np.array([d.posterior[m] for m in self.model_names], dtype="<f8"), out=decision.posterior)
+        evidence = (np.array([d.log_evidence[m] for m in self.model_names], dtype="<f8"),
+                    np.array([d.posterior[m] for m in self.model_names], dtype="<f8"))
+        content = _content(evidence)
+        decision = self._reused(S.TOPIC_RUN_DECISION, content)
+        if decision is None:
+            decision = self._keep(S.TOPIC_RUN_DECISION, content, pb.SwitchDecision(models=list(self.model_names)))
+            encode_array(evidence[0], out=decision.log_evidence)
+            encode_array(evidence[1], out=decision.posterior)
+        decision.frame, decision.timestamp_ns = frame, ts
+        decision.model, decision.previous, decision.reason = d.model, d.previous, d.reason
         self._add(S.TOPIC_RUN_DECISION, decision, ts, frame)
         cloud = estimate.particles
         if cloud is not None and S.TOPIC_RUN_PARTICLES in self._channels:
@@ -166,18 +183,40 @@ class RunWriter:
                 encode_array(np.asarray(cloud.model_count, dtype="<u4"), out=pc.model_count)
             self._add(S.TOPIC_RUN_PARTICLES, pc, ts, frame)
         if estimate.fits is not None and S.TOPIC_RUN_FITS in self._channels:
-            fits = pb.ModelFits(frame=frame, timestamp_ns=ts)
-            for name, fit in estimate.fits.items():
-                entry = fits.fits.add(model=name, cost=float(fit.cost), data_cost=float(fit.data_cost),
-                                      phase=float(fit.phase), iterations=int(fit.iterations))
-                encode_array(np.asarray(fit.pose, dtype="<f8"), out=entry.pose)
-                encode_array(np.asarray(fit.latent, dtype="<f8"), out=entry.latent)
+            items = [(name, (float(fit.cost), float(fit.data_cost), float(fit.phase)), int(fit.iterations),
+                      np.asarray(fit.pose, dtype="<f8"), np.asarray(fit.latent, dtype="<f8"))
+                     for name, fit in estimate.fits.items()]
+            content = tuple((name, struct.pack("<3d", *numbers), iterations) + _content((pose, latent))
+                            for name, numbers, iterations, pose, latent in items)
+            fits = self._reused(S.TOPIC_RUN_FITS, content)
+            if fits is None:
+                fits = self._keep(S.TOPIC_RUN_FITS, content, pb.ModelFits())
+                for name, (cost, data_cost, phase), iterations, pose, latent in items:
+                    entry = fits.fits.add(model=name, cost=cost, data_cost=data_cost, phase=phase,
+                                          iterations=iterations)
+                    encode_array(pose, out=entry.pose)
+                    encode_array(latent, out=entry.latent)
+            fits.frame, fits.timestamp_ns = frame, ts
             self._add(S.TOPIC_RUN_FITS, fits, ts, frame)
         if estimate.shape_change is not None and S.TOPIC_RUN_SHAPE in self._channels:
             self._add(S.TOPIC_RUN_SHAPE, shape_message(estimate.shape_change, frame, ts), ts, frame)
         if estimate.recovery is not None and S.TOPIC_RUN_RECOVERY in self._channels:
             self._add(S.TOPIC_RUN_RECOVERY, recovery_message(estimate.recovery, frame, ts), ts, frame)
         self._n += 1
+
+    def _reused(self, topic: str, content: tuple[Any, ...]) -> Any:
+        """The message of ``topic`` built for an earlier frame when its arrays held the same ``content``, else None.
+
+        A frame with nothing observed repeats the last estimate, decision and fits: re-encoding their
+        arrays was most of what such a frame cost (issue 23, class 7). The caller sets every field
+        outside ``content`` (frame, time, names, scalars) again, so the bytes are those of a message
+        built afresh (``tests/test_hostile_sizes.py`` holds it)."""
+        last = self._last.get(topic)
+        return last[1] if last is not None and last[0] == content else None
+
+    def _keep(self, topic: str, content: tuple[Any, ...], message: Any) -> Any:
+        self._last[topic] = (content, message)
+        return message
 
     def add_smoothed(self, smoothed: SmoothedFrame) -> None:
         """One smoothed frame (``replay run --smooth``) on ``/run/smoothed``, at its frame's log time.
@@ -202,6 +241,12 @@ class RunWriter:
         """The summary metadata record, then the MCAP summary section."""
         self._writer.add_metadata(S.METADATA_RUN_SUMMARY, {"json": canonical_json(dict(summary))})
         self._writer.finish()
+
+
+def _content(arrays: Sequence[np.ndarray]) -> tuple[Any, ...]:
+    """What an ``Array`` message of each array holds, comparable: shapes and bytes (their dtypes are fixed
+    by the field they go to). Bytes, not values: NaN equals itself, and -0.0 differs from 0.0."""
+    return tuple((array.shape, array.tobytes()) for array in arrays)
 
 
 def shape_message(change: ShapeChange, frame: int, ts: int) -> pb.RunShape:
@@ -556,6 +601,8 @@ def read_run(path: str | os.PathLike[str]) -> Run:
                          f"{', '.join(other.models)[:80]}, frame {decisions[0].frame}'s over {', '.join(model_names)[:80]}",
                          path)
     try:
+        for e, d in zip(estimates, decisions):
+            _check_estimate(e, d, path)
         return Run(
             path=path, lineage=lineage, summary=summary or {}, model_names=model_names,
             frames=np.array([m.frame for m in estimates], dtype=np.int64),
@@ -593,6 +640,47 @@ def check_finite_run(run: Run, which: str = "filtered") -> None:
             raise InputError(f"run holds non-finite {which} estimates ({name} of {int(bad.sum())} of {len(bad)} "
                              f"frames, first frame {int(run.frames[j])}): refused; rerun it with this code, which "
                              "refuses to write such runs", run.path)
+
+
+MAX_MAGNITUDE = 1e100
+"""Largest absolute value of an estimate's pose, joints or keypoints a run holds: far beyond any hand's (metres,
+radians, pixels), and small enough that sums of squares stay finite (joints of 1e300 m made `replay diff`'s
+distances infinite). ``RunWriter.add`` refuses to write beyond it, and every reader refuses to read beyond it."""
+
+
+def _beyond(frame: int, arrays: Mapping[str, np.ndarray]) -> str | None:
+    """What is wrong with one frame's estimate arrays (NaN, infinite, or beyond ``MAX_MAGNITUDE``), or None."""
+    for name, values in arrays.items():
+        if not (np.abs(values) <= MAX_MAGNITUDE).all():
+            kind = "non-finite values (NaN or infinite)" if not np.isfinite(values).all() else \
+                f"values beyond +-{MAX_MAGNITUDE:g}"
+            return f"frame {frame}'s estimate holds {kind} in its {name}"
+    return None
+
+
+_ESTIMATE_DTYPES = {"pose": "<f8", "joints": "<f8", "keypoints": "<f8", "latent": "<f8", "hidden": "|b1"}
+"""The dtype of each array of a ``/run/estimate`` message, as ``RunWriter.add`` writes them."""
+
+
+def _check_estimate(e: pb.TrackerEstimate, d: pb.SwitchDecision, path: Path) -> None:
+    """A run's estimate and decision of one frame hold what ``RunWriter.add`` writes: arrays of its dtypes,
+    finite poses, joints and keypoints, a model of the run's, a phase that is NaN or in [0, 1]. A crafted run
+    that holds anything else is refused, not drawn or scored (issue 23)."""
+    where = f"not a valid run: frame {e.frame}'s estimate"
+    for name, dtype in _ESTIMATE_DTYPES.items():
+        if getattr(e, name).dtype != dtype:
+            raise InputError(f"{where} has {name} of dtype {getattr(e, name).dtype[:12]!r}, not {dtype} "
+                             "(schemas/RUNS.md)", path)
+    problem = _beyond(e.frame, {name: decode_array(getattr(e, name), copy=False)
+                                for name in ("pose", "joints", "keypoints")})
+    if problem is not None:
+        raise InputError(f"not a valid run: {problem}: refused; replay run never writes one", path)
+    for name, value in (("estimate", e.model), ("decision", d.model)):
+        if value not in d.models:
+            raise InputError(f"not a valid run: frame {e.frame}'s {name} names model {value[:40]!r}, not one of the "
+                             f"run's ({', '.join(d.models)[:80]})", path)
+    if not (math.isnan(e.phase) or 0.0 <= e.phase <= 1.0):
+        raise InputError(f"{where} has phase {e.phase:g}, neither NaN nor in [0, 1]", path)
 
 
 def _check_frames(frames: list[int], topic: str, lineage: Mapping[str, Any], path: Path) -> None:
@@ -731,6 +819,7 @@ def _run_frame(messages: dict[str, Any], path: Path) -> RunFrame | None:
     if e is None or d is None:
         return None
     try:
+        _check_estimate(e, d, path)
         names = list(d.models)
         decision = Decision(model=d.model, previous=d.previous, reason=d.reason,
                             log_evidence=dict(zip(names, decode_array(d.log_evidence).tolist(), strict=True)),
