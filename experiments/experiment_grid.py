@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from handreplay.common.errors import InputError
+from handreplay.common.inputs import open_input
 from handreplay.replay.evaluate import RunMetrics
 from handreplay.replay.sweep import Job, JobResult, grid
 from handreplay.tracking.registry import DEFAULT_PARTICLES, MAIN_TRACKERS
@@ -67,10 +68,8 @@ class Experiment:
 def load_config(path: Path, *, quick: bool = False) -> dict[str, Any]:
     """The experiment file with defaults filled in (and its [quick] sizes applied when ``quick``)."""
     try:
-        with open(path, "rb") as f:
+        with open_input(path, "experiment file") as f:  # a FIFO is refused, not waited on
             config = tomllib.load(f)
-    except FileNotFoundError:
-        raise InputError("no such experiment file", path) from None
     except tomllib.TOMLDecodeError as error:
         raise InputError(f"not valid TOML ({error})", path) from None
     config.setdefault("trackers", list(MAIN_TRACKERS))

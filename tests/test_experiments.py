@@ -15,7 +15,7 @@ from handreplay.replay.sweep import Job, JobResult, grid
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "experiments"))
 import report  # noqa: E402 - from the folder just put on the path
-from experiment_grid import Experiment, experiment_jobs, pooled_rows  # noqa: E402
+from experiment_grid import Experiment, experiment_jobs, load_config, pooled_rows  # noqa: E402
 
 
 @pytest.mark.slow
@@ -147,3 +147,16 @@ def test_a_cached_import_is_redone_when_the_code_that_wrote_it_changed(tmp_path:
     monkeypatch.setattr(experiment_data, "code_digest", lambda parts: "changed")
     experiment_data._import(argv, out, marker, lambda line: None, action)
     assert len(calls) == 2  # the importer's code changed: imported again
+
+
+def test_an_experiment_file_that_is_a_fifo_is_refused_at_once(tmp_path: Path) -> None:
+    import os
+
+    from handreplay.common.errors import InputError
+
+    fifo = tmp_path / "results.toml"
+    os.mkfifo(fifo)  # a plain open() would wait for a writer forever
+    with pytest.raises(InputError, match="FIFO"):
+        load_config(fifo)
+    with pytest.raises(InputError, match="no such file"):
+        load_config(tmp_path / "missing.toml")
