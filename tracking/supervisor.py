@@ -117,8 +117,13 @@ class Supervisor:
             if recovery is not None:
                 self.tracker.relocate(recovery.pose)
                 joints = forward_kinematics(recovery.pose, self.shape)
+                # The filter's step of this frame ends its segment (the next one restarts at the recovered
+                # pose): its posterior is the recovered pose, so that a smoother gives this frame as reported.
+                step = estimate.prior_step
+                if step is not None:
+                    step = dataclasses.replace(step, pose=recovery.pose.copy())
                 estimate = dataclasses.replace(estimate, pose=recovery.pose.copy(), joints=joints,
-                                               keypoints=self._project(joints))
+                                               keypoints=self._project(joints), prior_step=step)
                 if self.estimator is not None:
                     self.estimator.discard()
                 if self.gate is not None:
