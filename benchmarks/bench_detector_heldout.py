@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from handreplay.replay.pipeline import RunSpec, run
-from handreplay.tracking.registry import uses_priors
+from handreplay.tracking.registry import DEFAULT_PARTICLES, uses_priors
 
 KINDS = {
     "clean": "none",
@@ -72,7 +72,7 @@ def main() -> None:
     parser.add_argument("--trackers", nargs="+", default=["lm-free", "lm", "pf-free", "pf"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     parser.add_argument("--frames", help="A:B of each recording (default: all)")
-    parser.add_argument("--particles", type=int, default=300)
+    parser.add_argument("--particles", type=int, default=DEFAULT_PARTICLES, help="pf particles (default: replay run's)")
     parser.add_argument("--no-outlier-gate", action="store_true", help="runs without the keypoint gate (ablation)")
     args = parser.parse_args()
     recordings = first_of_each_pair(args.recordings) if args.first_of_pair else list(args.recordings)
