@@ -68,7 +68,8 @@ def long_recording(path: Path, frames: int) -> None:
     long = dataclasses.replace(
         rec, keypoints=rec.keypoints[idx], timestamps_ns=np.arange(frames, dtype=np.int64) * dt,
         poses=rec.poses[idx], joints=rec.joints[idx], labels=[rec.labels[i] for i in idx], phase=rec.phase[idx],
-        fit_residual=None, images=None, info=SequenceInfo(subject=rec.info.subject, source="bench (tiled demo)"))
+        fit_residual=None, images=None, info=SequenceInfo(subject=rec.info.subject, source="bench (tiled demo)",
+                                                            actions=rec.info.actions))
     write_recording(path, long, overwrite=True, annotations=False)
 
 

@@ -176,4 +176,9 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from handreplay.common.errors import InputError
+
+    try:
+        main()
+    except InputError as error:  # a missing priors file or recording: one line, as the commands give it
+        raise SystemExit(f"bench_step_aside.py: error: {error}") from None
