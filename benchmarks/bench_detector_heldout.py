@@ -32,6 +32,9 @@ import numpy as np
 from handreplay.replay.pipeline import RunSpec, run
 from handreplay.tracking.registry import DEFAULT_PARTICLES, uses_priors
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+from experiment_grid import first_of_each_pair  # noqa: E402 - the experiments' own pairing of DexYCB names
+
 KINDS = {
     "clean": "none",
     "5 % outliers": "outliers=0.05:30-80",
@@ -39,14 +42,6 @@ KINDS = {
     "tip swaps": "swap=0.1:tips:index-middle",
     "jitter 3 px": "jitter=3:5",
 }
-
-
-def first_of_each_pair(paths: list[Path]) -> list[Path]:
-    """The first recording of each subject-object pair (names ``subject-SS_OBJECT_NNNN.mcap``)."""
-    firsts: dict[str, Path] = {}
-    for p in sorted(paths):
-        firsts.setdefault(p.stem.rsplit("_", 1)[0], p)
-    return list(firsts.values())
 
 
 def ratio_interval(clean: dict[str, list[float]], kind: dict[str, list[float]], rng: np.random.Generator,
@@ -75,7 +70,7 @@ def main() -> None:
     parser.add_argument("--particles", type=int, default=DEFAULT_PARTICLES, help="pf particles (default: replay run's)")
     parser.add_argument("--no-outlier-gate", action="store_true", help="runs without the keypoint gate (ablation)")
     args = parser.parse_args()
-    recordings = first_of_each_pair(args.recordings) if args.first_of_pair else list(args.recordings)
+    recordings = first_of_each_pair(args.recordings, 1) if args.first_of_pair else list(args.recordings)
     gate = not args.no_outlier_gate
     sums: dict[tuple[str, str], dict[str, list[float]]] = {}
     recoveries: dict[tuple[str, str], int] = {}

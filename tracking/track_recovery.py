@@ -67,18 +67,17 @@ from handreplay.tracking.keypoint_fit import (
 from handreplay.tracking.tracker import Estimate, Observation, Recovery
 
 
-def pixel_residual(keypoints: np.ndarray, observation: Observation) -> float:
-    """Mean distance (px) between predicted keypoints (21, 2) and the visible observed ones (NaN if none)."""
-    v = observation.visible
-    if not v.any():
-        return float("nan")
-    return float(np.linalg.norm(keypoints[v] - observation.keypoints[v], axis=1).mean())
-
-
 def keypoint_errors(keypoints: np.ndarray, observation: Observation) -> np.ndarray:
     """Distance (px) (21,) between predicted keypoints (21, 2) and the observed ones; NaN where hidden."""
     d = np.linalg.norm(keypoints - observation.keypoints, axis=1)
     return np.where(observation.visible, d, np.nan)
+
+
+def pixel_residual(keypoints: np.ndarray, observation: Observation) -> float:
+    """Mean distance (px) between predicted keypoints (21, 2) and the visible observed ones (NaN if none)."""
+    e = keypoint_errors(keypoints, observation)
+    seen = e[np.isfinite(e)]
+    return float(seen.mean()) if seen.size else float("nan")
 
 
 def persistent_residual(errors: np.ndarray, previous: np.ndarray) -> float:
