@@ -3,8 +3,10 @@
 An experiment file names its trackers, occlusion specs, detector error models (``corruptions``),
 seeds and hand shapes once, and each
 ``[[experiment]]`` its recordings (or a real data set to import) and priors; ``[ablation]`` and
-``[smoothing]`` add secondary grids on a subset of the recordings. This module turns that into
-``replay.sweep`` jobs and, once they have run, into the rows the report pools.
+``[smoothing]`` add secondary grids on a subset of the recordings, and ``[detectors]`` a grid of
+detector error models over every recording's whole length, with its own ablation of the
+trackers' defences. This module turns that into ``replay.sweep`` jobs and, once they have run,
+into the rows the report pools.
 """
 
 from __future__ import annotations
@@ -51,13 +53,14 @@ class Experiment:
         ``corruptions``, else the file's (default ``["none"]``, the keypoints as recorded)."""
         return list(self.spec.get("corruptions", config.get("corruptions", ["none"])))
 
-    def frames_of(self, recording: Path) -> str | None:
+    def frames_of(self, recording: Path, *, whole: bool = False) -> str | None:
         """``--frames`` of one recording: the experiment's length of frames from the first whole-hand frame.
 
-        Trackers start from a visible hand; the experiment's ``frames`` ``A:B`` keeps B - A frames.
+        Trackers start from a visible hand; the experiment's ``frames`` ``A:B`` keeps B - A frames;
+        ``whole``: every frame from the first whole-hand frame to the end, whatever ``frames`` says.
         """
         start, n = self.spans.get(recording.name, (0, 0))
-        if self.frames is None:
+        if self.frames is None or whole:
             return f"{start}:" if start else None
         a, _, b = self.frames.partition(":")
         first = max(int(a or 0), start)
@@ -83,8 +86,12 @@ def load_config(path: Path, *, quick: bool = False) -> dict[str, Any]:
     for shapes in [config["shapes"], *(e["shapes"] for e in config.get("experiment", []) if "shapes" in e)]:
         if not shapes or any(s not in SHAPE_SOURCES for s in shapes):
             raise InputError(f"shapes must be a non-empty list of {', '.join(SHAPE_SOURCES)}, got {shapes!r}", path)
+    detectors = config.get("detectors", {})
+    if not isinstance(detectors, Mapping):
+        raise InputError(f"[detectors] must be a table, got {detectors!r}", path)
     for corruptions in [config["corruptions"], *(e["corruptions"] for e in config.get("experiment", [])
-                                                 if "corruptions" in e)]:
+                                                 if "corruptions" in e),
+                        *(d["corruptions"] for d in (detectors, detectors.get("ablation", {})) if "corruptions" in d)]:
         if not isinstance(corruptions, list) or not corruptions or not all(isinstance(c, str) for c in corruptions):
             raise InputError(f"corruptions must be a non-empty list of specs, got {corruptions!r}", path)
     if not config.get("experiment"):
@@ -101,6 +108,8 @@ def load_config(path: Path, *, quick: bool = False) -> dict[str, Any]:
         for key in ("seeds", "occlusions", "corruptions", "persistent"):
             if key in q:
                 config[key] = q[key]
+        if "detectors" in q and "detectors" in config:
+            config["detectors"] = {**config["detectors"], **q["detectors"]}
         for exp in config["experiment"]:
             if "frames" in q:
                 exp["frames"] = f"0:{int(q['frames'])}"
@@ -117,11 +126,22 @@ def pooled_rows(results: Sequence[JobResult]) -> list[RunMetrics]:
     A smoothed run's filtered row is left out where the same run without smoothing is among
     ``results``: the filter does not depend on the smoothing, so it is the same row, and keeping it
     would weigh the smoothing grid's recordings twice (or five times) in every filtered figure.
+    A run without the outlier gate (the ``[detectors]`` ablation) is named ``TRACKER/no-gate`` in the rows,
+    so that tables keep it apart from the same tracker with its gate.
     """
     plain = {(r.job.group, r.job.spec) for r in results if r.metrics is not None and r.job.spec.smooth is None}
     rows = [r.metrics for r in results if r.metrics is not None
             and (r.job.spec.smooth is None or (r.job.group, replace(r.job.spec, smooth=None)) not in plain)]
-    return rows + [r.smoothed for r in results if r.smoothed is not None]
+    rows += [r.smoothed for r in results if r.smoothed is not None]
+    ungated = {id(m) for r in results if not r.job.spec.outliers for m in (r.metrics, r.smoothed) if m is not None}
+    for row in rows:
+        if id(row) in ungated and not row.info["tracker"].endswith(f"/{NO_GATE}"):
+            row.info["tracker"] = f"{row.info['tracker']}/{NO_GATE}"
+    return rows
+
+
+NO_GATE = "no-gate"
+"""The suffix of a tracker's name in the rows of its runs without the outlier gate (``RunSpec(outliers=False)``)."""
 
 
 def subset(exp: Experiment, section: Mapping[str, Any]) -> list[Path]:
@@ -143,6 +163,7 @@ def experiment_jobs(exp: Experiment, config: Mapping[str, Any]) -> list[Job]:
         for recording in exp.recordings:
             jobs += grid([recording], config["trackers"], occlusions, config["seeds"], frames=exp.frames_of(recording),
                          shape=shape, **common)
+    jobs += detector_jobs(exp, config)
     if exp.spec.get("free_motion"):
         return jobs
     ablation, smoothing = config.get("ablation", {}), config.get("smoothing", {})
@@ -156,6 +177,80 @@ def experiment_jobs(exp: Experiment, config: Mapping[str, Any]) -> list[Job]:
                              config["seeds"], frames=exp.frames_of(recording), shape=shapes[0], smooth=smooth,
                              **common)
     return jobs
+
+
+def detector_jobs(exp: Experiment, config: Mapping[str, Any]) -> list[Job]:
+    """The ``[detectors]`` grid of one experiment: every tracker under no occlusion, the keypoints as recorded
+    and under each detector error model, each hand shape, over every recording's whole length (from its first
+    whole-hand frame; shapes after the first only under ``secondary_shape_corruptions`` when given); the
+    smoothed runs of ``smooth``; and the ablation of the trackers' defences on a subset
+    (``[detectors.ablation]``: the trackers without the outlier gate, and the ``variants``, e.g. priors that
+    never step aside).
+    """
+    detectors = config.get("detectors")
+    if not detectors:
+        return []
+    corruptions = ["none", *detectors["corruptions"]]
+    common = dict(priors=exp.priors, particles=config["particles"], group=detector_group(exp.name))
+    trackers = detectors.get("trackers", config["trackers"])
+    whole = bool(detectors.get("whole", True))  # false: the experiment's frames (the quick smoke test)
+    jobs: list[Job] = []
+    for i, shape in enumerate(exp.shapes(config)):
+        kinds = corruptions if i == 0 else ["none", *detectors.get("secondary_shape_corruptions", corruptions[1:])]
+        for recording in exp.recordings:
+            jobs += grid([recording], trackers, ["none"], config["seeds"], frames=exp.frames_of(recording, whole=whole),
+                         shape=shape, corruptions=kinds, **common)
+    smoothing = detectors.get("smooth", {})
+    shape = exp.shapes(config)[0]
+    for recording in exp.recordings if smoothing else []:
+        for tracker in smoothing.get("trackers", ["lm"]):
+            jobs += grid([recording], [tracker], ["none"], config["seeds"], frames=exp.frames_of(recording, whole=whole),
+                         shape=shape, corruptions=["none", *smoothing["corruptions"]],
+                         smooth=smoothing.get("smooth", "interval"), **common)
+    ablation = detectors.get("ablation", {})
+    for recording in subset(exp, ablation) if ablation else []:
+        frames = exp.frames_of(recording, whole=whole)
+        ablated = ["none", *(c for c in ablation.get("corruptions", detectors["corruptions"])
+                             if c in detectors["corruptions"])]  # the quick test's shorter list
+        jobs += grid([recording], ablation.get("trackers", trackers), ["none"], config["seeds"], frames=frames,
+                     shape=shape, corruptions=ablated, outliers=False, **common)
+        if ablation.get("variants"):
+            jobs += grid([recording], ablation["variants"], ["none"], config["seeds"], frames=frames, shape=shape,
+                         corruptions=ablated, **common)
+    return jobs
+
+
+def detector_group(name: str) -> str:
+    """The group of experiment ``name``'s ``[detectors]`` runs: apart from its main grid's, whose tables they
+    must not enter (other frames, corrupted keypoints), although their clean runs may be the same runs."""
+    return f"{name}{DETECTORS_SUFFIX}"
+
+
+DETECTORS_SUFFIX = "/detectors"
+
+
+def unique_jobs(jobs: Sequence[Job]) -> list[Job]:
+    """``jobs`` with every run once (the first job of each ``RunSpec``): two grids may ask for the same run, and
+    two workers must never write the same run file."""
+    first: dict[Any, Job] = {}
+    for job in jobs:
+        first.setdefault(job.spec, job)
+    return list(first.values())
+
+
+def results_of(jobs: Sequence[Job], results: Sequence[JobResult]) -> list[JobResult]:
+    """The result of every job of ``jobs`` (``results`` of their ``unique_jobs``), each in its own group."""
+    by_spec = {r.job.spec: r for r in results}
+
+    def regroup(m: RunMetrics | None, group: str) -> RunMetrics | None:
+        return None if m is None else replace(m, info={**m.info, "group": group})
+
+    out = []
+    for job in jobs:
+        r = by_spec[job.spec]
+        out.append(r if r.job == job else replace(r, job=job, metrics=regroup(r.metrics, job.group),
+                                                  smoothed=regroup(r.smoothed, job.group)))
+    return out
 
 
 def smoothing_plan(smoothing: Mapping[str, Any]) -> list[tuple[str, list[str]]]:

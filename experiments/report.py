@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from experiment_data import DEFAULT_CACHE, DEFAULT_DATA, ROOT, prepare_experiment
-from experiment_grid import experiment_jobs, load_config, pooled_rows
+from experiment_grid import experiment_jobs, load_config, pooled_rows, results_of, unique_jobs
 from results_markdown import Report
 
 from handreplay.common import signals
@@ -108,20 +108,22 @@ def run_experiments(spec: ExperimentsSpec, log: Callable[[str], None] = lambda t
             continue
         jobs += experiment_jobs(exp, config)
     where = f"on {spec.scheduler}" if spec.scheduler else f"{spec.jobs} workers"
-    log(f"{len(jobs)} runs over {sum(len(e.recordings) for e in prepared if e.skipped is None)} recordings, {where}")
+    log(f"{len(unique_jobs(jobs))} runs over {sum(len(e.recordings) for e in prepared if e.skipped is None)} recordings, {where}")
     t_sweep = time.perf_counter()
-    results = sweep_with_bar(jobs, cache / "runs", workers=spec.jobs, scheduler=spec.scheduler, force=spec.force,
-                             desc="experiments")
+    unique = unique_jobs(jobs)
+    ran_results = sweep_with_bar(unique, cache / "runs", workers=spec.jobs, scheduler=spec.scheduler,
+                                 force=spec.force, desc="experiments")
+    results = results_of(jobs, ran_results)
     sweep_seconds = time.perf_counter() - t_sweep
     rows = pooled_rows(results)
-    failed = [r for r in results if r.metrics is None]
+    failed = [r for r in ran_results if r.metrics is None]
     for r in failed:
         log(f"run failed: {_failure(r)}")
-    ran = sum(r.ran for r in results)
+    ran = sum(r.ran for r in ran_results)
     report = Report(config, prepared, rows, docs, code=code, quick=spec.quick, command=spec.command(),
                     sweep_seconds=sweep_seconds, runs_ran=ran, failed=[_failure(r) for r in failed])
     report.write(total_seconds=time.perf_counter() - t0)
-    return ExperimentsResult(docs / "RESULTS.md", len(results), ran, sweep_seconds)
+    return ExperimentsResult(docs / "RESULTS.md", len(ran_results), ran, sweep_seconds)
 
 
 def _failure(result: JobResult) -> str:

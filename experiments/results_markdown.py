@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 from experiment_grid import Experiment
+from results_detectors import DetectorSection
 
 from handreplay.replay.evaluate import (
     BLOCK_FRAMES,
@@ -85,6 +86,7 @@ class Report:
         lines = self._header(total_seconds)
         lines += self._targets()
         lines += self._smoothing_targets()
+        lines += DetectorSection(self.config, self.prepared, self.rows).lines()
         for exp in self.prepared:
             lines += self._experiment(exp, results, figures)
         if self.config.get("notes"):
@@ -369,6 +371,7 @@ class Report:
 
     def _free_motion_rows(self, exp: Experiment, shape: str | None = None) -> list[str]:
         occl = list(self.config["occlusions"])
+        limit = float(exp.spec.get("free_motion_no_worse", 0.05))
         out = []
         cells, reached = [], []
         for tracker, free in (("pf", "pf-free"), ("lm", "lm-free")):
@@ -376,9 +379,9 @@ class Report:
             base = self._value(exp.name, free, occl, "wa_mpjpe_mm", shape)
             change = value / base - 1.0 if math.isfinite(base) and base > 0 else float("nan")
             cells.append(f"{value:.1f} mm vs {free} {base:.1f} ({100 * change:+.0f} %)")
-            reached.append(f"{tracker} {'yes' if change <= 0.05 else 'no'}")
-        out.append(f"| {exp.name} | WA error vs its free tracker, all specs | ≤ +5 % | {cells[0]} | {cells[1]} | "
-                   f"{', '.join(reached)} |")
+            reached.append(f"{tracker} {'yes' if change <= limit else 'no'}")
+        out.append(f"| {exp.name} | WA error vs its free tracker, all specs | ≤ +{100 * limit:.0f} % | {cells[0]} | "
+                   f"{cells[1]} | {', '.join(reached)} |")
         cells, reached = [], []
         for tracker in ("pf", "lm"):
             value = self._value(exp.name, tracker, occl, "action_decided", shape)
@@ -386,6 +389,16 @@ class Report:
             reached.append(f"{tracker} {'yes' if value < 0.05 else 'no'}")
         out.append(f"| {exp.name} | frames switched into an action, all specs | < 5 % | {cells[0]} | {cells[1]} | "
                    f"{', '.join(reached)} |")
+        cells, reached = [], []
+        for tracker in ("pf", "lm"):
+            runs = [r for r in self._rows(exp.name, tracker, occl, shape)]
+            lost = sum(r.values["lost_tracks"] for r in runs if math.isfinite(r.values["lost_tracks"]))
+            clean = [r for r in runs if r.info["occlusion"] == "none"]
+            per_100 = 100 * sum(r.values["recoveries"] for r in clean) / max(1, sum(r.info["frames"] for r in clean))
+            cells.append(f"lost {int(lost)}/{len(runs)}; {per_100:.1f} recoveries / 100 frames")
+            reached.append(f"{tracker} {'yes' if lost == 0 and per_100 <= 1.0 else 'no'}")
+        out.append(f"| {exp.name} | no lost track (all specs); recoveries unoccluded | 0; ≤ 1 / 100 frames | "
+                   f"{cells[0]} | {cells[1]} | {', '.join(reached)} |")
         return out
 
     def _experiment(self, exp: Experiment, results: Path, figures: Path) -> list[str]:

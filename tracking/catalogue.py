@@ -77,6 +77,9 @@ class TrackerInfo:
 
 # The table below is checked when tracking.registry is imported (its settings load numpy); any other
 # TrackerInfo is checked as it is made.
+NEVER_ASIDE = 1e12
+"""``step_aside`` of the ablation variants: a Mahalanobis distance no posture reaches, so the prior is never
+inflated (finite, so that a run's lineage stays plain JSON)."""
 _TABLE_CHECKED_BY_REGISTRY = True
 DESCRIPTIONS: dict[str, TrackerInfo] = {info.name: info for info in (
     TrackerInfo("pf", "pf", True, "particle filter with the action priors, filtered under the learnt pose prior"),
@@ -93,6 +96,10 @@ DESCRIPTIONS: dict[str, TrackerInfo] = {info.name: info for info in (
     TrackerInfo("lm-angles+pose", "lm", True, "lm-angles and the global pose's random walk", {"regime": "pooled"}),
     TrackerInfo("lm-angles+action", "lm", True, "lm-angles and the regime refined by the switching posterior",
                 {"global_motion": "fit"}),
+    TrackerInfo("lm-no-aside", "lm", True, "lm whose prior never steps aside for a posture it does not explain",
+                {"step_aside": NEVER_ASIDE}),
+    TrackerInfo("pf-no-aside", "pf", True, "pf whose prior never steps aside for a posture it does not explain",
+                {"step_aside": NEVER_ASIDE}),
 )}
 """Tracker name -> its description: every tracker ``replay run --tracker`` takes, one line each."""
 _TABLE_CHECKED_BY_REGISTRY = False
