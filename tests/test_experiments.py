@@ -160,3 +160,99 @@ def test_an_experiment_file_that_is_a_fifo_is_refused_at_once(tmp_path: Path) ->
         load_config(fifo)
     with pytest.raises(InputError, match="no such file"):
         load_config(tmp_path / "missing.toml")
+
+
+def _detector_config() -> dict:
+    return {"trackers": ["lm", "lm-free"], "occlusions": ["none", "drop=0.4"], "seeds": [0, 1], "particles": 10,
+            "shapes": ["recording", "estimate"],
+            "detectors": {"corruptions": ["outliers=0.05:30-80", "swap=0.1", "jitter=3"],
+                          "secondary_shape_corruptions": ["swap=0.1"],
+                          "smooth": {"trackers": ["lm"], "corruptions": ["jitter=3"]},
+                          "ablation": {"corruptions": ["swap=0.1"], "variants": ["lm-no-aside"], "per_pair": 1}}}
+
+
+def test_the_detector_grid_runs_whole_recordings_in_its_own_group_and_shares_clean_runs(tmp_path: Path) -> None:
+    from experiment_grid import detector_group, results_of, unique_jobs
+
+    recs = [tmp_path / f"subject-0{s}_{o}_{k:04d}.mcap" for s in (8, 9) for o in ("a",) for k in (1, 2)]
+    exp = Experiment("x", "x", "", recs, ROOT / "recordings" / "priors.npz", None, None, {},
+                     spans={r.name: (3, 50) for r in recs})
+    jobs = experiment_jobs(exp, _detector_config())
+    det = [j for j in jobs if j.group == detector_group("x")]
+    plain = [j for j in det if j.spec.outliers and j.spec.smooth is None and j.spec.tracker in ("lm", "lm-free")]
+    # recordings x seeds x trackers x (clean + 3 models for the first shape, clean + 1 for the second)
+    assert len(plain) == 4 * 2 * 2 * (4 + 2)
+    assert {j.spec.frames for j in det} == {"3:"}  # from the first whole-hand frame to the end
+    assert {j.spec.corruption for j in plain if j.spec.shape == "estimate"} == {"none", "swap=0.1"}
+    smoothed = [j for j in det if j.spec.smooth is not None]
+    assert {(j.spec.tracker, j.spec.corruption) for j in smoothed} == {("lm", "none"), ("lm", "jitter=3")}
+    ungated = [j for j in det if not j.spec.outliers]
+    assert {j.spec.tracker for j in ungated} == {"lm", "lm-free"} and len(ungated) == 2 * 2 * 2 * 2  # per_pair 1
+    assert {j.spec.tracker for j in det if j.spec.tracker.endswith("-no-aside")} == {"lm-no-aside"}
+    # The main grid's clean runs over the same frames are the detector grid's: swept once, reported in both.
+    unique = unique_jobs(jobs)
+    shared = {j.spec for j in jobs if j.group == "x"} & {j.spec for j in det}
+    assert shared and len(unique) == len(jobs) - len(shared)
+    fake_results = [JobResult(j, Path("run.mcap"), True, None) for j in unique]
+    regrouped = results_of(jobs, fake_results)
+    assert [r.job for r in regrouped] == jobs
+
+
+def test_runs_without_the_gate_are_named_apart_in_the_pooled_rows() -> None:
+    from handreplay.replay.evaluate import FrameSeries, RunMetrics
+
+    def result(outliers: bool) -> JobResult:
+        job = grid([DEMO], ["lm"], ["none"], [0], frames="0:6", outliers=outliers, group="g")[0]
+        metrics = RunMetrics({"tracker": "lm", "group": "g"}, {}, {}, None)  # type: ignore[arg-type]
+        return JobResult(job, Path("r.mcap"), True, metrics)
+
+    rows = pooled_rows([result(True), result(False)])
+    assert [r.info["tracker"] for r in rows] == ["lm", "lm/no-gate"]
+    assert [r.info["tracker"] for r in pooled_rows([result(False)] * 2)][0] == "lm/no-gate"  # named once
+    assert FrameSeries  # the rows' series type, left out of this test
+
+
+def test_a_ratio_cell_reads_as_ratio_interval_and_seed_spread() -> None:
+    from results_detectors import format_ratio
+
+    assert format_ratio({"change": 0.07, "low": 0.03, "high": 0.12, "seed_std": 0.02}) == "x1.07 [1.03, 1.12] ±0.02"
+    assert format_ratio({"change": -0.1, "low": float("nan"), "high": float("nan"), "seed_std": 0.0}) == "x0.90"
+    assert format_ratio({"change": float("nan")}) == "-"
+
+
+def test_the_report_has_a_detector_section_and_keeps_its_runs_out_of_the_main_tables(tmp_path: Path,
+                                                                                      fake: None) -> None:
+    toml = tmp_path / "e.toml"
+    toml.write_text(f"""
+title = "detectors"
+trackers = ["lm", "pf", "lm-free"]
+seeds = [0]
+particles = 20
+occlusions = ["none"]
+
+[detectors]
+corruptions = ["outliers=0.05:30-80", "swap=0.1"]
+whole = false  # the experiment's 20 frames, not the demo's 806
+targets = [{{corruption = "outliers=0.05:30-80", ratio = 1.3}},
+           {{corruption = "swap=0.1", ratio = 1.1, no_worse_than = "lm-free"}}]
+
+[detectors.ablation]
+corruptions = ["outliers=0.05:30-80"]
+
+[[experiment]]
+name = "synthetic"
+recordings = ["{DEMO.relative_to(ROOT)}"]
+priors = "recordings/priors.npz"
+frames = "0:20"
+""")
+    docs = tmp_path / "docs"
+    argv = [str(toml), "--cache", str(tmp_path / "cache"), "--docs", str(docs), "--jobs", "1"]
+    assert report.main(argv) == 0
+    text = (docs / "RESULTS.md").read_text()
+    assert "## Detector-like errors" in text and "### Detector errors: synthetic" in text
+    assert "| synthetic | `recording` | `outliers=0.05:30-80` | ≤ x1.3 |" in text
+    assert "(vs lm-free: lm x" in text and "| lm/no-gate | without the outlier gate" in text
+    assert "#### What each defence buys: synthetic" in text
+    # The main tables pool only the main grid: one clean run per tracker, the experiment's 20 frames.
+    runs = (docs / "results" / "synthetic_runs.csv").read_text().splitlines()
+    assert len(runs) == 1 + 3
