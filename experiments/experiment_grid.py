@@ -195,7 +195,7 @@ def detector_jobs(exp: Experiment, config: Mapping[str, Any]) -> list[Job]:
     trackers = detectors.get("trackers", config["trackers"])
     whole = bool(detectors.get("whole", True))  # false: the experiment's frames (the quick smoke test)
     jobs: list[Job] = []
-    for i, shape in enumerate(exp.shapes(config)):
+    for i, shape in enumerate(detector_shapes(exp, config)):
         kinds = corruptions if i == 0 else ["none", *detectors.get("secondary_shape_corruptions", corruptions[1:])]
         for recording in exp.recordings:
             jobs += grid([recording], trackers, ["none"], config["seeds"], frames=exp.frames_of(recording, whole=whole),
@@ -218,6 +218,12 @@ def detector_jobs(exp: Experiment, config: Mapping[str, Any]) -> list[Job]:
             jobs += grid([recording], ablation["variants"], ["none"], config["seeds"], frames=frames, shape=shape,
                          corruptions=ablated, **common)
     return jobs
+
+
+def detector_shapes(exp: Experiment, config: Mapping[str, Any]) -> list[str]:
+    """The hand shapes the ``[detectors]`` grid runs: its ``shapes`` where given, else the experiment's."""
+    shapes = exp.shapes(config)
+    return [s for s in config.get("detectors", {}).get("shapes", shapes) if s in shapes]
 
 
 def detector_group(name: str) -> str:

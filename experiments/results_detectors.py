@@ -14,7 +14,7 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from experiment_grid import NO_GATE, Experiment, detector_group
+from experiment_grid import NO_GATE, Experiment, detector_group, detector_shapes
 
 from handreplay.replay.evaluate import BLOCK_FRAMES, RunMetrics, change_with_spread
 from handreplay.tracking.corruption import parse_corruption
@@ -80,7 +80,7 @@ class DetectorSection:
         out = ["## Detector-like errors", "",
                ("Each tracker without occlusion on the keypoints as recorded (`none`) and under each detector "
                 "error model alone (`--corrupt`, docs/DETECTORS.md), over every recording's whole length from its "
-                "first whole-hand frame, both hand shapes; every run gated by the outlier process "
+                "first whole-hand frame, with the hand shapes the grid names; every run gated by the outlier process "
                 "(tracking/outliers.py). Cells: the wrist-aligned error against the same tracker's on clean "
                 "keypoints (same sequences, seeds and hand shape), x ratio [95 % bootstrap interval over "
                 f"sequences, or over {BLOCK_FRAMES}-frame blocks where an experiment has one recording] ± spread "
@@ -104,7 +104,7 @@ class DetectorSection:
         for exp in self.prepared:
             if not self._present(exp):
                 continue
-            for shape in exp.shapes(self.config):
+            for shape in detector_shapes(exp, self.config):
                 for target in self.detectors.get("targets", ()):
                     if target["corruption"] not in self.detectors["corruptions"]:
                         continue
@@ -130,7 +130,7 @@ class DetectorSection:
 
     def _smooth_target(self, exp: Experiment, shape: str, trackers: Sequence[str]) -> list[str]:
         smooth = self.detectors.get("smooth")
-        if not smooth or shape != exp.shapes(self.config)[0]:
+        if not smooth or shape != detector_shapes(exp, self.config)[0]:
             return []
         lines = []
         limit = float(smooth.get("ratio", math.inf))
@@ -149,7 +149,7 @@ class DetectorSection:
 
     def _tables(self, exp: Experiment, trackers: Sequence[str], corruptions: Sequence[str]) -> list[str]:
         lines = [f"### Detector errors: {exp.name}", ""]
-        for shape in exp.shapes(self.config):
+        for shape in detector_shapes(exp, self.config):
             lines += [f"Hand shape `{shape}`:", "",
                       "| error model | " + " | ".join(trackers) + " | lost tracks |",
                       "|---|" + "---:|" * len(trackers) + "---:|"]
@@ -173,7 +173,7 @@ class DetectorSection:
         ablation = self.detectors.get("ablation")
         if not ablation:
             return []
-        shape = exp.shapes(self.config)[0]
+        shape = detector_shapes(exp, self.config)[0]
         corruptions = ["none", *(c for c in ablation.get("corruptions", self.detectors["corruptions"])
                                  if c in self.detectors["corruptions"])]
         group = detector_group(exp.name)
