@@ -5,7 +5,9 @@ Entity layout (shared with the tracker logs that later issues add under ``world/
 - ``world/camera``: the pinhole (OpenCV axes, RDF), static; ``world/camera/keypoints``: the observed 2D
   keypoints, drawn as a skeleton, coloured by confidence (missing keypoints are left out);
   ``world/camera/image``: the frame image where the recording has one.
-- ``world/ground_truth/joints``: ground-truth 3D joints as a skeleton, in the camera frame.
+- ``world/camera<c>`` (``replay.rerun_rig``): camera c >= 1 of a multi-camera recording, its pose in the rig
+  frame (camera 0's) and its pinhole, with ``keypoints`` and ``image`` as camera 0's; one camera view each.
+- ``world/ground_truth/joints``: ground-truth 3D joints as a skeleton, in the camera frame (the rig frame).
 - ``status/phase``, ``status/mean_confidence``: scalar series; ``status/label``: a text entry whenever
   the frame label changes.
 
@@ -34,8 +36,10 @@ from handreplay.common.atomic import atomic_path, disk_full
 from handreplay.common.signals import exit_hard_after_main
 from handreplay.formats.recording_reader import Frame
 from handreplay.replay import colors
+from handreplay.replay.rerun_rig import IMAGE_PLANE_M, camera_entity, camera_views, log_rig, spatial_3d_contents
 from handreplay.schemas import KEYPOINT_NAMES, SKELETON_EDGES
 from handreplay.tracking.camera import Camera
+from handreplay.tracking.rig import Rig, RigCamera
 
 APPLICATION_ID = "handreplay"
 BLOCK_FRAMES = 256
@@ -55,21 +59,21 @@ TEXT_LOG_COLUMNS = rrba.TextLogColumns(text_log_columns=[
     rrbc.TextLogColumn("entitypath", visible=False), rrbc.TextLogColumn("loglevel", visible=False),
     rrbc.TextLogColumn("body", visible=True)])
 """Text logs show the frame and the message: the entity and the level say nothing here."""
-SPATIAL_3D_CONTENTS = ["+ /world/**", "- /world/camera/keypoints", "- /world/camera/estimate",
-                       "- /world/camera/ground_truth", "- /world/camera/occluded", "- /world/camera/smoothed",
-                       "- /world/camera/image"]
+SPATIAL_3D_CONTENTS = spatial_3d_contents(1)
 """The 3D views' contents: the camera's 2D content would also be drawn on its image plane in 3D, a second
 skeleton beside the real one; only the camera's frustum stays."""
 
 
-def blueprint() -> rrb.Blueprint:
-    """Camera view and 3D view side by side, the status series and the label log below."""
+def blueprint(n_cameras: int = 1) -> rrb.Blueprint:
+    """Camera view (every camera's, for a rig) and 3D view side by side, the status series and the label log
+    below."""
     return rrb.Blueprint(
         rrb.Vertical(
             rrb.Horizontal(
-                rrb.Spatial2DView(name="camera", origin="world/camera", defaults=[rr.Points2D.from_fields(show_labels=False)]),
+                camera_views(n_cameras, rr.Points2D.from_fields(show_labels=False)),
+                # No eye set: the viewer fits the scene, which for a rig is every camera's frustum and the hand.
                 rrb.Spatial3DView(name="3D", origin="world", defaults=[rr.Points3D.from_fields(show_labels=False)],
-                                  contents=SPATIAL_3D_CONTENTS),
+                                  contents=spatial_3d_contents(n_cameras)),
             ),
             rrb.Horizontal(
                 rrb.TimeSeriesView(name="status", origin="status"),
@@ -89,11 +93,6 @@ def open_stream(recording_id: str) -> rr.RecordingStream:
     return stream
 
 
-IMAGE_PLANE_M = 0.05
-"""Depth of the camera frustum's image plane in 3D: a marker of where the camera is and looks, small beside a
-hand half a metre away (at 0.3 m its lines filled the 3D view)."""
-
-
 def skeleton_annotations(bones: bool = True) -> rr.AnnotationContext:
     """Every class's joint names and colour; with ``bones`` the skeleton's connections too."""
     return rr.AnnotationContext(
@@ -105,8 +104,9 @@ def skeleton_annotations(bones: bool = True) -> rr.AnnotationContext:
     )
 
 
-def log_static_scene(stream: rr.RecordingStream, camera: Camera) -> None:
-    """The skeleton annotation, the world axes and the camera pinhole, logged once."""
+def log_static_scene(stream: rr.RecordingStream, camera: Camera, views: Sequence[RigCamera] = ()) -> None:
+    """The skeleton annotation, the world axes and the camera pinhole, logged once; ``views``: the rig's
+    further cameras (1, 2, ...), each with its pose and pinhole (``rerun_rig.log_rig``)."""
     stream.log("world", skeleton_annotations(), static=True)
     stream.log("world", rr.ViewCoordinates.RDF, static=True)
     # The phase exists on action frames only: points, so the free frames between executions stay empty
@@ -119,6 +119,7 @@ def log_static_scene(stream: rr.RecordingStream, camera: Camera) -> None:
                    camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=IMAGE_PLANE_M),
         static=True,
     )
+    log_rig(stream, views)
 
 
 def log_frames(stream: rr.RecordingStream, frames: Iterable[Frame], image_format: str = "jpeg") -> int:
@@ -236,16 +237,19 @@ def rrd_problem(path: Path) -> str | None:
 
 
 def write_rrd(path: str | Path, recording_id: str, camera: Camera, frames: Iterable[Frame],
-              *, image_format: str = "jpeg", overwrite: bool = False, inputs: Iterable[str | Path] = ()) -> int:
+              *, image_format: str = "jpeg", overwrite: bool = False, inputs: Iterable[str | Path] = (),
+              rig: Rig | None = None) -> int:
     """Write an .rrd file atomically (temporary file, then rename); returns the frames logged.
 
     ``image_format`` is the recording's image encoding ("jpeg" or "png"), which Rerun needs to decode them.
+    ``rig``: the recording's cameras (the reader's ``rig``), where it has more than one: a view each.
 
     ``InputError`` (before anything is logged) if ``path`` is one of ``inputs``."""
     stream = open_stream(recording_id)
     with atomic_path(path, overwrite=overwrite, what=".rrd file", inputs=inputs, check=rrd_problem) as tmp:
-        stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=blueprint())
-        log_static_scene(stream, camera)
+        views = rig.cameras[1:] if rig is not None else ()
+        stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=blueprint(1 + len(views)))
+        log_static_scene(stream, camera, views)
         count = log_frames(stream, frames, image_format)
         finish_file_stream(stream, tmp)  # a failed sink (a full disk) shows in the file: rrd_problem reports it
     return count
@@ -287,20 +291,10 @@ def log_block(stream: rr.RecordingStream, block: list[Frame], t0: int, last_labe
     times = timeline()
 
     kp = np.stack([f.keypoints for f in block]).astype(np.float64)
-    visible = kp[..., 2] > 0
-    lengths = visible.sum(axis=1)
-    ids = np.broadcast_to(np.arange(21), visible.shape)[visible]
-    stream.send_columns(
-        "world/camera/keypoints",
-        indexes=times,
-        columns=rr.Points2D.columns(
-            positions=kp[..., :2][visible],
-            colors=_confidence_colors(kp[..., 2][visible]),
-            keypoint_ids=ids,
-            class_ids=np.zeros(len(ids), dtype=np.uint16),
-            radii=np.full(len(ids), 3.0, dtype=np.float32),
-        ).partition(lengths),
-    )
+    lengths = _send_keypoints(stream, "world/camera/keypoints", kp, times)
+    for c in range(1, 1 + len(block[0].views)):  # a rig's further cameras: each frame holds every view
+        _send_keypoints(stream, f"{camera_entity(c)}/keypoints",
+                        np.stack([f.views[c - 1].keypoints for f in block]).astype(np.float64), times)
     mean_conf = np.where(lengths > 0, kp[..., 2].sum(axis=1) / 21.0, 0.0)
     stream.send_columns("status/mean_confidence", indexes=times, columns=rr.Scalars.columns(scalars=mean_conf))
 
@@ -338,4 +332,30 @@ def log_block(stream: rr.RecordingStream, block: list[Frame], t0: int, last_labe
             last_label = frame.label
         if frame.image is not None:
             stream.log("world/camera/image", rr.EncodedImage(contents=frame.image, media_type=media_type))
+    for i, frame in enumerate(block):  # the further cameras' images (none in a file without them)
+        for c, image in enumerate(frame.view_images or (), start=1):
+            if image is not None:
+                stream.set_time("frame", sequence=int(index[i]))
+                stream.set_time("time", duration=float(seconds[i]))
+                stream.log(f"{camera_entity(c)}/image", rr.EncodedImage(contents=image, media_type=media_type))
     return last_label
+
+
+def _send_keypoints(stream: rr.RecordingStream, entity: str, kp: np.ndarray, times: list[rr.TimeColumn]) -> np.ndarray:
+    """One camera's observed keypoints (n, 21, 3) of a block, coloured by confidence, missing ones left out;
+    returns the visible keypoints per frame."""
+    visible = kp[..., 2] > 0
+    lengths = visible.sum(axis=1)
+    ids = np.broadcast_to(np.arange(21), visible.shape)[visible]
+    stream.send_columns(
+        entity,
+        indexes=times,
+        columns=rr.Points2D.columns(
+            positions=kp[..., :2][visible],
+            colors=_confidence_colors(kp[..., 2][visible]),
+            keypoint_ids=ids,
+            class_ids=np.zeros(len(ids), dtype=np.uint16),
+            radii=np.full(len(ids), 3.0, dtype=np.float32),
+        ).partition(lengths),
+    )
+    return lengths

@@ -27,6 +27,10 @@ Entities, added to the recording's own (``replay.rerun_recording``):
 - ``world/camera/smoothed`` and ``world/smoothed/joints`` (white): the smoothed estimate of a run
   with ``--smooth`` (``replay.smoothing_sink``), logged as the backward pass emits it, with its error
   (``error/smoothed_mm``, ``error/smoothed_wrist_aligned_mm``) beside the filtered one's.
+- a rig's further cameras (``replay.rerun_rig``): ``world/camera<c>/estimate``, ``ground_truth`` and
+  ``smoothed`` as camera 0's, the rig-frame estimate projected through camera ``c``; ``error/pixels_camera<c>``
+  its 2D error in that view; a camera view each and a ``rig`` view of every camera's frustum in 3D. The
+  occlusion's rings are camera 0's (a run file says what it hid from camera 0).
 - ``tracker/ess`` (pf); ``error/*`` when ground truth exists; ``perf/step_ms`` when timings are
   recorded; ``decisions``: a line at every switch; ``legend``: what every colour means.
 """
@@ -48,6 +52,7 @@ import rerun.blueprint.components as rrbc
 from handreplay.common.atomic import atomic_path
 from handreplay.common.errors import InputError
 from handreplay.formats.recording_io import RecordingReader
+from handreplay.formats.recording_reader import Frame
 from handreplay.formats.run_file import SmoothedFrame, iter_run_frames, read_run
 from handreplay.replay import colors
 from handreplay.replay.colors import model_colors
@@ -59,7 +64,6 @@ from handreplay.replay.rerun_recording import (
     CLASS_RUN_B,
     CLASS_SMOOTHED,
     CLASS_TRUTH,
-    SPATIAL_3D_CONTENTS,
     TEXT_LOG_COLUMNS,
     finish_file_stream,
     log_block,
@@ -69,14 +73,16 @@ from handreplay.replay.rerun_recording import (
     skeleton_annotations,
     timeline_columns,
 )
+from handreplay.replay.rerun_rig import camera_entity, camera_views, log_rig, rig_view, spatial_3d_contents
 from handreplay.replay.runner import FrameResult, corrupted_keypoints, frame_result
 from handreplay.replay.sinks import BaseSink
 from handreplay.schemas import SKELETON_EDGES
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.corruption import CorruptionSpec, parse_corruption
 from handreplay.tracking.hand_model import HandShape, forward_kinematics
-from handreplay.tracking.metrics import joint_errors, wrist_aligned_errors
+from handreplay.tracking.metrics import joint_errors, pixel_errors, wrist_aligned_errors
 from handreplay.tracking.registry import DESCRIPTIONS, describe
+from handreplay.tracking.rig import Rig, RigCamera
 from handreplay.tracking.rotations import quat_from_z
 
 if TYPE_CHECKING:
@@ -127,6 +133,8 @@ _SERIES_COLORS = {
     "error/smoothed_mm": ([255, 152, 150], "3D error, smoothed (mm)"),
     "error/smoothed_wrist_aligned_mm": ([255, 187, 120], "wrist-aligned, smoothed (mm)"),
 }
+_VIEW_ERROR_COLORS = [[174, 199, 232], [23, 190, 207], [57, 59, 121], [158, 218, 229]]
+"""The 2D error of cameras 1, 2, ... (blues, as camera 0's ``error/pixels``), repeating beyond four."""
 _LATENT_COLORS = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189], [140, 86, 75],
                   [227, 119, 194], [188, 189, 34]]
 _COLOR_NAMES = ("grey", "orange", "green", "red", "purple", "cyan", "pink", "brown", "olive", "dark grey",
@@ -169,9 +177,12 @@ def legend_markdown(model_names: Sequence[str], has_truth: bool, particles: bool
 
 
 def run_blueprint(model_names: Sequence[str], has_truth: bool, *, particles: bool = True,
-                  timings: bool = True) -> rrb.Blueprint:
+                  timings: bool = True, rig: Rig | None = None) -> rrb.Blueprint:
     """Camera, 3D and legend on top; posterior, log-evidence and error; latents and phase per action,
-    ess and step time; the decision and label logs. The frame timeline is selected."""
+    ess and step time; the decision and label logs. The frame timeline is selected.
+
+    ``rig`` of more than one camera: a view per camera in the first column, and under the 3D view the whole rig."""
+    n_cameras = 1 if rig is None else len(rig)
     actions = [m for m in model_names if m != "free"]
     evidence = rrb.TimeSeriesView(name=f"log-evidence minus the best model's (mean of {EVIDENCE_WINDOW} frames)",
                                   origin="evidence",
@@ -202,14 +213,20 @@ def run_blueprint(model_names: Sequence[str], has_truth: bool, *, particles: boo
     if timings:
         lower.append(rrb.TimeSeriesView(name=f"tracker step (ms; the first {STARTUP_FRAMES} frames left out)",
                                         origin="perf", plot_legend=rrb.PlotLegend(visible=False)))
+    hand: rrb.Spatial3DView | rrb.Container = rrb.Spatial3DView(
+        name="3D", origin="world", defaults=[rr.Points3D.from_fields(show_labels=False)],
+        contents=spatial_3d_contents(n_cameras),
+        eye_controls=rrb.EyeControls3D(position=EYE_POSITION, look_target=(0.0, 0.0, 0.5), eye_up=(0.0, -1.0, 0.0),
+                                       tracking_entity="world/tracker/joints"))
+    if rig is not None and n_cameras > 1:
+        # The eye follows the hand from 23 cm: the other cameras' frustums lie outside it, so the rig gets its
+        # own view (without the particle clouds, which at a rig's scale are a blot on the hand).
+        hand = rrb.Vertical(hand, rig_view(rig, ("world/tracker/particles", "world/tracker/fingertips")),
+                            row_shares=[3, 2])
     rows: list[rrb.Container] = [
         rrb.Horizontal(
-            rrb.Spatial2DView(name="camera", origin="world/camera", defaults=[rr.Points2D.from_fields(show_labels=False)]),
-            rrb.Spatial3DView(name="3D", origin="world", defaults=[rr.Points3D.from_fields(show_labels=False)],
-                              contents=SPATIAL_3D_CONTENTS,
-                              eye_controls=rrb.EyeControls3D(position=EYE_POSITION, look_target=(0.0, 0.0, 0.5),
-                                                             eye_up=(0.0, -1.0, 0.0),
-                                                             tracking_entity="world/tracker/joints")),
+            camera_views(n_cameras, rr.Points2D.from_fields(show_labels=False)),
+            hand,
             rrb.TextDocumentView(name="legend", origin="legend"),
             column_shares=[4, 4, 2],
         ),
@@ -302,11 +319,16 @@ class RerunRunLogger(BaseSink):
     def __init__(self, stream: rr.RecordingStream, camera: Camera, model_names: Sequence[str], *,
                  image_format: str = "jpeg", timings: bool = True, block_frames: int = BLOCK_FRAMES,
                  t0_ns: int | None = None, shape: HandShape | None = None, has_truth: bool = True,
-                 particles: bool = True, frame_range: tuple[int, int] | None = None) -> None:
+                 particles: bool = True, frame_range: tuple[int, int] | None = None,
+                 blueprint_cameras: int = 1) -> None:
         """``t0_ns``: the timestamp of time 0, the recording's first frame (so runs of a frame range line up
         with ``replay view`` of the whole recording); default: the first frame logged. ``shape``: the
         subject's hand shape, for the particles' skeletons. ``frame_range``: the run's [start, stop), which
-        fixes the posterior picture's scale (default: frames as they come, a pixel column each)."""
+        fixes the posterior picture's scale (default: frames as they come, a pixel column each).
+
+        The rig comes with the frames (``Frame.views``): at the first frame of a multi-camera recording the
+        further cameras are logged, and where the stream's blueprint was made for ``blueprint_cameras``
+        cameras and the rig has more, the run's blueprint for every camera is sent (the default blueprint)."""
         self.stream = stream
         self.camera = camera
         self.shape = shape
@@ -328,6 +350,10 @@ class RerunRunLogger(BaseSink):
         self._hidden: list[bool] = []
         self._truth_joints: dict[int, np.ndarray] = {}  # for the smoothed estimate's error, which comes later
         self._evidence_tail = np.zeros((0, len(self.model_names)))  # the last frames' relative evidence
+        self.views: tuple[RigCamera, ...] | None = None
+        """The rig's cameras after camera 0 (known at the first frame)."""
+        self._blueprint_cameras = blueprint_cameras
+        self._has_truth, self._particles = has_truth, particles
         # Columns a frame in the posterior picture: wide enough that it reads as a strip chart.
         self.column = max(1, int(np.ceil(5 * POSTERIOR_HEIGHT / (frame_range[1] - frame_range[0])))) if frame_range else 1
         log_static_scene(stream, camera)
@@ -346,7 +372,28 @@ class RerunRunLogger(BaseSink):
         for entity, (color, name) in _SERIES_COLORS.items():
             stream.log(entity, rr.SeriesLines(colors=[color], names=[name]), static=True)
 
+    def _log_views(self, frame: Frame) -> None:
+        """The rig's further cameras, once: their pose and pinhole, and their 2D entities styled as camera 0's."""
+        self.views = tuple(o.camera for o in frame.views)
+        log_rig(self.stream, self.views)
+        for c in range(1, 1 + len(self.views)):
+            entity = camera_entity(c)
+            self.stream.log(f"{entity}/keypoints", skeleton_annotations(bones=False), static=True)
+            for name, order in DRAW_ORDER.items():
+                if name != "occluded":
+                    archetype = rr.Points2D if name in ("keypoints", "estimate") else rr.LineStrips2D
+                    self.stream.log(f"{entity}/{name}", archetype.from_fields(draw_order=order), static=True)
+            self.stream.log(f"error/pixels_camera{c}", rr.SeriesLines(
+                colors=[_VIEW_ERROR_COLORS[(c - 1) % len(_VIEW_ERROR_COLORS)]], names=[f"2D error, camera {c} (px)"]),
+                static=True)
+        if 1 + len(self.views) > self._blueprint_cameras:
+            self.stream.send_blueprint(run_blueprint(self.model_names, self._has_truth, particles=self._particles,
+                                                     timings=self._timings,
+                                                     rig=Rig((RigCamera(self.camera), *self.views))))
+
     def add(self, result: FrameResult) -> None:
+        if self.views is None:
+            self._log_views(result.frame)
         self._block.append(result)
         d = result.estimate.decision
         self._frames.append(result.frame.index)
@@ -385,6 +432,9 @@ class RerunRunLogger(BaseSink):
         self.stream.send_columns("world/camera/smoothed", indexes=times, columns=finger_bands(
             np.stack([b.keypoints for b in block]), _SMOOTHED_COLOR, 1.6))
         joints = np.stack([b.joints for b in block])
+        for c, camera in enumerate(self.views or (), start=1):
+            self.stream.send_columns(f"{camera_entity(c)}/smoothed", indexes=times, columns=finger_bands(
+                camera.project(joints), _SMOOTHED_COLOR, 1.6))
         self.stream.send_columns("world/smoothed/joints", indexes=times, columns=rr.Points3D.columns(
             positions=joints.reshape(-1, 3), keypoint_ids=ids, class_ids=classes,
             colors=np.tile(_SMOOTHED_COLOR, (21 * n, 1)), radii=np.full(21 * n, 0.003, dtype=np.float32)
@@ -481,6 +531,7 @@ class _BlockLogger:
         self._truth()
         self._occluded()
         joints = np.stack([e.joints for e in est])
+        self._views(joints)
         self.send("world/tracker/joints", rr.Points3D.columns(
             positions=joints.reshape(-1, 3), keypoint_ids=np.tile(np.arange(21), len(b)),
             class_ids=np.full(21 * len(b), CLASS_ESTIMATE, dtype=np.uint16),
@@ -511,6 +562,29 @@ class _BlockLogger:
             self.scalars("error/mpjpe_mm", [r.error_mm for r in self.block])
             self.scalars("error/wrist_aligned_mm", [r.aligned_error_mm for r in self.block])
         self.scalars("error/pixels", [r.pixel_error for r in self.block])
+
+    def _views(self, joints: np.ndarray) -> None:
+        """Cameras 1, 2, ...: the estimate projected into each (thin blue bones), the ground truth's band and
+        the 2D error in that view (against the true projection, else the view's visible keypoints)."""
+        rows = [i for i, r in enumerate(self.block) if r.frame.joints is not None]
+        truth = np.stack([np.asarray(self.block[i].frame.joints, dtype=float) for i in rows]) if rows else None
+        for c, camera in enumerate(self.o.views or (), start=1):
+            entity = camera_entity(c)
+            uv = camera.project(joints)
+            self.skeleton2d(f"{entity}/estimate", uv, _ESTIMATE_COLOR, CLASS_ESTIMATE)
+            errors: list[float | None] = [None] * len(self.block)
+            if truth is not None:
+                truth_uv = camera.project(truth)
+                self.send(f"{entity}/ground_truth", finger_bands(truth_uv, _TRUTH_COLOR, 3.5), rows)
+                for k, i in enumerate(rows):
+                    errors[i] = float(pixel_errors(uv[i], truth_uv[k]).mean())
+            for i, r in enumerate(self.block):
+                if errors[i] is None and r.frame.joints is None:
+                    seen = r.frame.views[c - 1].keypoints
+                    visible = seen[:, 2] > 0
+                    if visible.any():
+                        errors[i] = float(pixel_errors(uv[i][visible], seen[visible, :2]).mean())
+            self.scalars(f"error/pixels_camera{c}", errors)
 
     def _occluded(self) -> None:
         points, lengths = [], []
@@ -683,11 +757,11 @@ def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str],
             # A run of a tracker this version does not know (renamed, or newer) gets no particle views.
             particles = tracker in DESCRIPTIONS and describe(tracker).has_particles
             stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=run_blueprint(
-                run.model_names, reader.has_joints, particles=particles, timings=timings))
+                run.model_names, reader.has_joints, particles=particles, timings=timings, rig=reader.rig))
             logger = RerunRunLogger(stream, reader.camera, run.model_names, image_format=reader.image_format,
                                     timings=timings, t0_ns=reader.start_ns, shape=reader.shape,
                                     has_truth=reader.has_joints, particles=particles,
-                                    frame_range=tuple(run.lineage["frames"]))
+                                    frame_range=tuple(run.lineage["frames"]), blueprint_cameras=reader.n_cameras)
             clean, corrupted = corrupted_keypoints(reader, _lineage_corruption(run.lineage, run_path),
                                                    int(run.lineage.get("seed") or 0))
             frames = reader.frames()

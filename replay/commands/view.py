@@ -64,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
         recording_id = str(reader.sha256)[:32]
         with progress(reader.n_frames, f"view {args.recording.name}", "frame") as bar:
             count = write_rrd(out, recording_id, reader.camera, counted(reader.frames(), bar),
-                              image_format=reader.image_format, overwrite=args.force, inputs=[args.recording])
+                              image_format=reader.image_format, overwrite=args.force, inputs=[args.recording],
+                              rig=reader.rig)
     print(f"wrote {out} ({count} frames); open it with: rerun {out}")
     return 0

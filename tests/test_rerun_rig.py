@@ -1,0 +1,154 @@
+"""Rerun with several cameras (issue 24 item 4): each camera's image plane (its keypoints, the estimate
+reprojected, the ground truth), every camera's pose in 3D, and one-camera logs as they were."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun.blueprint as rrb
+from support import rrd_columns
+
+from handreplay.formats.recording import View
+from handreplay.formats.recording_io import RecordingReader, read_recording, write_recording
+from handreplay.formats.run_file import read_run
+from handreplay.recorder.cli import main as recorder_main
+from handreplay.replay.cli import main as replay_main
+from handreplay.replay.rerun_recording import SPATIAL_3D_CONTENTS, blueprint, write_rrd
+from handreplay.replay.rerun_rig import RIG_IMAGE_PLANE_M, rig_target, rig_view, spatial_3d_contents
+from handreplay.replay.rerun_run import run_blueprint
+from handreplay.tracking.camera import Camera
+from handreplay.tracking.metrics import pixel_errors
+from handreplay.tracking.rig import RigCamera, ring_rig
+from handreplay.tracking.rotations import quat_to_matrix
+
+FRAMES = 30
+
+
+@pytest.fixture(scope="module")
+def two_views(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
+    """A two-camera synthetic recording, an lm run of its first frames (its Rerun log beside it)."""
+    folder = tmp_path_factory.mktemp("two_views")
+    recording, run, rrd = folder / "two.mcap", folder / "two-lm.mcap", folder / "two-lm.rrd"
+    assert recorder_main(["synth", "--actions", "tripod", "--free-frames", "5,8", "--seed", "4", "--cameras", "2",
+                          "--out", str(recording)]) == 0
+    assert replay_main(["run", str(recording), "--tracker", "lm", "--smooth", "--frames", f"0:{FRAMES}",
+                        "--no-timings", "--out", str(run), "--rrd", str(rrd)]) == 0
+    return recording, run, rrd
+
+
+def _views(item: object) -> list:
+    if isinstance(item, rrb.Container):
+        return [v for child in item.contents for v in _views(child)]
+    return [item]
+
+
+def test_rig_target_is_where_a_ring_of_cameras_looks() -> None:
+    centre = np.array([0.0, 0.0, 0.55])  # on camera 0's axis: every axis passes through it
+    rig = ring_rig(Camera(), centre, np.array([90.0, 180.0]), np.array([10.0, -5.0]))
+    np.testing.assert_allclose(rig_target(rig), centre, atol=1e-9)
+    # A parallel stereo pair's axes never meet: half a metre in front of the pair.
+    pair = ring_rig(Camera(), np.array([0.0, 0.0, 1e9]), np.array([0.0]), np.array([0.0]))
+    assert np.isfinite(rig_target(pair)).all()
+
+
+def test_one_camera_blueprints_and_contents_are_those_of_one_camera() -> None:
+    assert spatial_3d_contents(1) == SPATIAL_3D_CONTENTS
+    for bp in (blueprint(), run_blueprint(("free", "grasp"), True)):
+        names = [v.name for v in _views(bp.root_container)]
+        assert "camera" in names and not any(n.startswith(("camera ", "rig")) for n in names)
+
+
+def test_a_rig_blueprint_has_a_view_per_camera_and_the_rig_in_3d() -> None:
+    rig = ring_rig(Camera(), np.array([0.0, 0.0, 0.5]), np.array([120.0, 240.0]), np.array([0.0, 20.0]))
+    views = {v.name: v for v in _views(run_blueprint(("free", "grasp"), True, rig=rig).root_container)}
+    assert [views[n].origin for n in ("camera", "camera 1", "camera 2")] == ["world/camera", "world/camera1",
+                                                                            "world/camera2"]
+    # Neither 3D view draws a camera's 2D content on its image plane; the rig view shows every frustum large.
+    for name in ("3D", "rig (3 cameras)"):
+        contents = repr(views[name].contents)
+        assert all(f"/world/camera{c}/{e}" in contents for c in ("", "1", "2") for e in ("keypoints", "estimate"))
+    overrides = rig_view(rig).visualizer_overrides
+    assert sorted(overrides) == ["world/camera", "world/camera1", "world/camera2"]
+    assert all(f"{RIG_IMAGE_PLANE_M:.3f}" in repr(o)[:60] or "0.15" in repr(o) for o in overrides.values())
+
+
+def test_view_of_a_two_camera_recording_logs_each_camera(two_views: tuple[Path, Path, Path], tmp_path: Path) -> None:
+    recording, _, _ = two_views
+    out = tmp_path / "rec.rrd"
+    assert replay_main(["view", str(recording), "--out", str(out)]) == 0
+    cols, rec = rrd_columns(out), read_recording(recording)
+    camera = rec.views[0].camera
+    static = cols["/world/camera1 (static)"]
+    translation = next(v for k, v in static.items() if k.endswith("translation") and v[0] is not None)[0][0]
+    quaternion = next(v for k, v in static.items() if k.endswith("quaternion") and v[0] is not None)[0][0]
+    np.testing.assert_allclose(translation, camera.position, atol=1e-6)
+    w, x, y, z = camera.orientation
+    np.testing.assert_allclose(quaternion, [x, y, z, w], atol=1e-6)
+    # The pose logged is the camera's in the rig: its optical axis points at the hand.
+    axis = quat_to_matrix(np.array(camera.orientation))[:, 2]
+    assert rec.joints is not None
+    to_hand = rec.joints[0].mean(axis=0) - np.array(camera.position)
+    assert axis @ to_hand / np.linalg.norm(to_hand) > 0.9
+    image_from_camera = next(v for k, v in static.items() if k.endswith("image_from_camera") and v[0] is not None)
+    np.testing.assert_allclose(np.asarray(image_from_camera[0][0]).reshape(3, 3).T, camera.camera.K, atol=1e-6)
+    # Camera 1's keypoints are the view's visible ones, frame by frame.
+    logged = cols["/world/camera1/keypoints"]
+    assert logged["frame"] == list(range(rec.n_frames))
+    for frame, positions in zip(logged["frame"], logged["Points2D:positions"], strict=True):
+        kp = rec.views[0].keypoints[frame]
+        np.testing.assert_allclose(positions, kp[kp[:, 2] > 0, :2], atol=1e-4)
+
+
+def test_a_two_camera_run_draws_the_estimate_in_each_camera(two_views: tuple[Path, Path, Path],
+                                                            tmp_path: Path) -> None:
+    recording, run_path, rrd = two_views
+    rec, run = read_recording(recording), read_run(run_path)
+    camera = rec.views[0].camera
+    assert rec.joints is not None and run.smoothed is not None
+    again = tmp_path / "again.rrd"
+    assert replay_main(["view", str(run_path), "--out", str(again)]) == 0
+    for cols in (rrd_columns(rrd), rrd_columns(again)):  # `replay run`'s log, and `replay view RUN.mcap`'s
+        estimate = cols["/world/camera1/estimate"]
+        assert estimate["frame"] == run.frames.tolist()
+        np.testing.assert_allclose(np.asarray(estimate["Points2D:positions"]), camera.project(run.joints), atol=1e-3)
+        truth = cols["/world/camera1/ground_truth"]  # the finger bands: wrist first, then the fingertips
+        strips = np.asarray(truth["LineStrips2D:strips"][0])
+        uv = camera.project(rec.joints[run.frames[0]])
+        np.testing.assert_allclose(strips[0], uv[[0, 1, 2, 3, 4]], atol=1e-3)
+        errors = [v[0] for v in cols["/error/pixels_camera1"]["Scalars:scalars"]]
+        expected = pixel_errors(camera.project(run.joints), camera.project(rec.joints[run.frames])).mean(axis=1)
+        np.testing.assert_allclose(errors, expected, atol=1e-3)
+        smoothed = np.asarray(cols["/world/camera1/smoothed"]["LineStrips2D:strips"][0])
+        np.testing.assert_allclose(smoothed[0], camera.project(run.smoothed.joints[0])[[0, 1, 2, 3, 4]], atol=1e-3)
+        assert "/world/camera1 (static)" in cols and "/world/camera2 (static)" not in cols
+
+
+def test_a_one_camera_run_logs_no_rig(two_views: tuple[Path, Path, Path], tmp_path: Path) -> None:
+    recording, _, _ = two_views
+    one = tmp_path / "one.mcap"
+    write_recording(one, dataclasses.replace(read_recording(recording), views=[]))
+    rrd = tmp_path / "one.rrd"
+    assert replay_main(["run", str(one), "--tracker", "lm", "--frames", "0:5", "--no-timings",
+                        "--out", str(tmp_path / "one-lm.mcap"), "--rrd", str(rrd)]) == 0
+    cols = rrd_columns(rrd)
+    assert not [e for e in cols if e.startswith("/world/camera1") or "pixels_camera" in e]
+
+
+def test_view_images_land_on_their_camera(tmp_path: Path) -> None:
+    from support import make_recording
+
+    rec = make_recording(6, full=False)
+    camera = RigCamera.looking_at(Camera(), np.array([0.4, 0.0, 0.1]), np.array([0.0, 0.0, 0.5]))
+    images = [bytes([7, i]) for i in range(6)]
+    rec = dataclasses.replace(rec, views=[View(camera, rec.keypoints.copy(), rec.timestamps_ns + 5, images)])
+    path, out = tmp_path / "r.mcap", tmp_path / "r.rrd"
+    write_recording(path, rec)
+    with RecordingReader(path) as reader:
+        assert write_rrd(out, "t", reader.camera, reader.frames(), image_format=reader.image_format,
+                         rig=reader.rig) == 6
+    logged = rrd_columns(out)["/world/camera1/image"]
+    assert logged["frame"] == list(range(6))
+    assert [bytes(b[0]) for b in logged["EncodedImage:blob"]] == images
