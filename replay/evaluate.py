@@ -26,6 +26,7 @@ from handreplay.common.hashing import sha256_file
 from handreplay.formats.recording import Recording
 from handreplay.formats.recording_io import read_recording
 from handreplay.formats.run_file import Run, check_finite_run, read_run
+from handreplay.replay.evaluate_views import TABLE_VIEW_METRICS, parse_view_key, view_keys, view_label, view_metrics
 from handreplay.tracking.hand_model import forward_kinematics
 from handreplay.tracking.keypoint_fit import MIN_START_KEYPOINTS
 from handreplay.tracking.metrics import (
@@ -256,6 +257,7 @@ def evaluate_run(run: Run, recording: Recording, name: str = "recording", *, smo
         if recording.poses is not None:
             m.update(_floors(run, recording, t, occ_mask))
     m["obs_px"] = masked_mean(pixel_errors(run.keypoints, recording.keypoints[t, :, :2]), observed)
+    per_view = view_metrics(run.joints, t, recording)  # cameras 1, 2, ... of a rig; none for one camera
     if recording.poses is not None:
         m["angle_deg"] = masked_mean(np.degrees(angle_errors(run.poses[:, 7:], recording.poses[t, 7:])))
     labels = [recording.labels[i] for i in t] if recording.labels is not None else None
@@ -279,8 +281,8 @@ def evaluate_run(run: Run, recording: Recording, name: str = "recording", *, smo
     seconds = float(np.sum(run.compute_seconds))
     if seconds > 0:
         m["ms_per_frame"] = (1000.0 * seconds / T, T)
-    values = {k: m[k][0] if k in m else float("nan") for k in METRICS}
-    counts = {k: m[k][1] if k in m else 0 for k in METRICS}
+    values = {k: m[k][0] if k in m else float("nan") for k in METRICS} | {k: v[0] for k, v in per_view.items()}
+    counts = {k: m[k][1] if k in m else 0 for k in METRICS} | {k: v[1] for k, v in per_view.items()}
     lineage = run.lineage
     occlusion = lineage.get("occlusion") or {}
     info = {
@@ -349,8 +351,26 @@ def group_keys(rows: Sequence[RunMetrics], by: Sequence[str] = GROUP_KEYS) -> tu
 
 def table_columns(records: Sequence[Mapping[str, Any]], columns: Sequence[str] | None = None) -> tuple[str, ...]:
     """``columns`` (default ``TABLE_COLUMNS``) with a ``corruption`` column after ``occlusion`` where some
-    record of ``aggregate`` has a detector error model."""
-    return _with_corruption(TABLE_COLUMNS if columns is None else columns, corrupted(records))
+    record of ``aggregate`` has a detector error model, and the 2D error of cameras 1, 2, ... after camera
+    0's (``px``, ``occ_px``) where some record is of a multi-camera recording."""
+    keys = _with_corruption(TABLE_COLUMNS if columns is None else columns, corrupted(records))
+    views = [k for k in metric_keys(records) if (p := parse_view_key(k)) is not None and p[0] in TABLE_VIEW_METRICS]
+    anchor = next((c for c in ("occ_px", "px") if c in keys), None)
+    if not views or anchor is None:
+        return keys
+    at = keys.index(anchor) + 1
+    return (*keys[:at], *views, *keys[at:])
+
+
+def metric_keys(rows: Iterable[RunMetrics | Mapping[str, Any]]) -> list[str]:
+    """``METRICS``, then the per-view metrics (``evaluate_views``) that some of ``rows`` (metrics, or
+    ``aggregate`` records) has: one-camera rows give ``METRICS`` alone."""
+    return list(METRICS) + view_keys({k for r in rows for k in (r.values if isinstance(r, RunMetrics) else r)})
+
+
+def is_metric(key: str) -> bool:
+    """Whether a column is a metric (``METRICS``, or a per-view one)."""
+    return key in METRICS or parse_view_key(key) is not None
 
 
 def _with_corruption(keys: Sequence[str], present: bool) -> tuple[str, ...]:
@@ -363,10 +383,10 @@ def _with_corruption(keys: Sequence[str], present: bool) -> tuple[str, ...]:
 
 def pooled(rows: Sequence[RunMetrics], key: str) -> tuple[float, int]:
     """Count-weighted mean of metric ``key`` over ``rows`` (NaN, 0 when no row has it)."""
-    n = sum(r.counts[key] for r in rows)
+    n = sum(r.counts.get(key, 0) for r in rows)  # a one-camera row has no per-view metric
     if n == 0:
         return float("nan"), 0
-    return sum(r.values[key] * r.counts[key] for r in rows if r.counts[key]) / n, n
+    return sum(r.values[key] * r.counts[key] for r in rows if r.counts.get(key, 0)) / n, n
 
 
 def aggregate(rows: Iterable[RunMetrics], by: Sequence[str] | None = None) -> list[dict[str, Any]]:
@@ -390,7 +410,7 @@ def aggregate(rows: Iterable[RunMetrics], by: Sequence[str] | None = None) -> li
         record: dict[str, Any] = dict(zip(by, key, strict=True))
         record["runs"] = len(members)
         record["seeds"] = len(seeds)
-        for metric in METRICS:
+        for metric in metric_keys(rows):
             per_seed = [pooled([r for r in members if r.info["seed"] == s], metric)[0] for s in seeds]
             per_seed = [v for v in per_seed if math.isfinite(v)]
             record[metric] = float(np.mean(per_seed)) if per_seed else float("nan")
@@ -405,8 +425,10 @@ def runs_csv(rows: Iterable[RunMetrics]) -> str:
     info_keys = list(rows[0].info) if rows else []
     if not corrupted(rows):  # clean runs' files keep the columns (and bytes) they had before corruptions
         info_keys = [k for k in info_keys if k != CORRUPTION_KEY]
-    header = info_keys + [c for k in METRICS for c in (k, f"{k}_n")]
-    lines = [[r.info[k] for k in info_keys] + [c for k in METRICS for c in (_num(r.values[k]), r.counts[k])]
+    keys = metric_keys(rows)
+    header = info_keys + [c for k in keys for c in (k, f"{k}_n")]
+    lines = [[r.info[k] for k in info_keys] + [c for k in keys for c in (_num(r.values.get(k, float("nan"))),
+                                                                         r.counts.get(k, 0))]
              for r in rows]
     return _csv(header, lines)
 
@@ -436,8 +458,8 @@ def markdown_table(records: Sequence[Mapping[str, Any]], columns: Sequence[str],
     Share metrics (accuracies, fractions) print as percentages.
     """
     labels = labels or {}
-    head = "| " + " | ".join(labels.get(c, c) for c in columns) + " |"
-    rule = "|" + "|".join("---" if c not in METRICS else "---:" for c in columns) + "|"
+    head = "| " + " | ".join(view_label(c, labels) for c in columns) + " |"
+    rule = "|" + "|".join("---:" if is_metric(c) else "---" for c in columns) + "|"
     body = []
     for r in records:
         cells = []
@@ -449,7 +471,7 @@ def markdown_table(records: Sequence[Mapping[str, Any]], columns: Sequence[str],
                 count = value * per_seed
                 cells.append(f"{count:.0f}/{per_seed:.0f}" if abs(count - round(count)) < 1e-9 else
                              f"{count:.1f}/{per_seed:.0f}")
-            elif c in METRICS:
+            elif is_metric(c):
                 cells.append(format_value(c, value, r.get(f"{c}_std"), r.get("seeds", 1), digits))
             else:
                 cells.append(str(value))
