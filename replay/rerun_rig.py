@@ -62,9 +62,10 @@ def log_rig(stream: rr.RecordingStream, cameras: Sequence[RigCamera]) -> None:
                    static=True)
 
 
-def camera_views(n_cameras: int, default: rr.AsComponents) -> rrb.Container | rrb.View:
-    """The camera view (one camera), or every camera's view: two one above the other, more in a grid."""
-    views = [rrb.Spatial2DView(name=camera_name(c), origin=camera_entity(c), defaults=[default])
+def camera_views(n_cameras: int, default: rr.AsComponents, first: str = "camera") -> rrb.Container | rrb.View:
+    """The camera view (one camera, named ``first``), or every camera's view: two one above the other, more in
+    a grid."""
+    views = [rrb.Spatial2DView(name=first if c == 0 else camera_name(c), origin=camera_entity(c), defaults=[default])
              for c in range(n_cameras)]
     if n_cameras == 1:
         return views[0]

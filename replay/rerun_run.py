@@ -799,8 +799,18 @@ def _lineage_corruption(lineage: dict[str, Any], run_path: Path) -> CorruptionSp
         raise InputError(f"the lineage's corruption: {error}", run_path) from None
 
 
-def diff_blueprint(has_truth: bool) -> rrb.Blueprint:
-    """Both runs in the camera and in 3D on top; their errors and the distance between them; the decisions."""
+def diff_blueprint(has_truth: bool, rig: Rig | None = None) -> rrb.Blueprint:
+    """Both runs in the camera (every camera of a ``rig``) and in 3D on top (and the rig in 3D); their errors
+    and the distance between them; the decisions."""
+    n_cameras = 1 if rig is None else len(rig)
+    # Without the cameras' 2D skeletons (drawn on their image planes they doubled each hand), the eye on run A's
+    # hand as in the run view.
+    hand = rrb.Spatial3DView(name="3D: A blue, B magenta, ground truth gold", origin="world",
+                             defaults=[rr.Points3D.from_fields(show_labels=False)],
+                             contents=["+ /world/**", *(f"- /{camera_entity(c)}/{e}" for c in range(n_cameras)
+                                                        for e in _DIFF_2D)],
+                             eye_controls=rrb.EyeControls3D(position=EYE_POSITION, look_target=(0.0, 0.0, 0.5),
+                                                            eye_up=(0.0, -1.0, 0.0), tracking_entity="world/diff/a"))
     series = [rrb.TimeSeriesView(name="distance between the estimates (mm)", origin="diff/distance",
                                  plot_legend=rrb.PlotLegend(corner="LeftTop"))]
     if has_truth:
@@ -809,16 +819,9 @@ def diff_blueprint(has_truth: bool) -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Vertical(
             rrb.Horizontal(
-                rrb.Spatial2DView(name="camera: A blue, B magenta, ground truth gold", origin="world/camera",
-                                  defaults=[rr.Points2D.from_fields(show_labels=False)]),
-                # Without the camera's 2D skeletons (drawn on its image plane they doubled each hand), the eye
-                # on run A's hand as in the run view.
-                rrb.Spatial3DView(name="3D: A blue, B magenta, ground truth gold", origin="world",
-                                  defaults=[rr.Points3D.from_fields(show_labels=False)],
-                                  contents=["+ /world/**", "- /world/camera/a", "- /world/camera/b",
-                                            "- /world/camera/ground_truth"],
-                                  eye_controls=rrb.EyeControls3D(position=EYE_POSITION, look_target=(0.0, 0.0, 0.5),
-                                                                 eye_up=(0.0, -1.0, 0.0), tracking_entity="world/diff/a")),
+                camera_views(n_cameras, rr.Points2D.from_fields(show_labels=False),
+                             first="camera: A blue, B magenta, ground truth gold"),
+                hand if rig is None or n_cameras == 1 else rrb.Vertical(hand, rig_view(rig, _DIFF_2D), row_shares=[3, 2]),
             ),
             rrb.Horizontal(*series, rrb.TextLogView(name="decisions of A and B", origin="diff/decisions",
                                                     columns=TEXT_LOG_COLUMNS)),
@@ -829,10 +832,15 @@ def diff_blueprint(has_truth: bool) -> rrb.Blueprint:
     )
 
 
+_DIFF_2D = ("a", "b", "ground_truth")
+"""What the diff draws in each camera (``world/camera/a``, ...): left out of the 3D views."""
+
+
 def write_diff_rrd(diff: RunDiff, out: str | os.PathLike[str], *, overwrite: bool = False,
                    inputs: Sequence[Path] = ()) -> None:
-    """Both runs of ``diff`` on one Rerun timeline: skeletons of A, B and the ground truth (camera and 3D),
-    the errors and the distance between the estimates, and a log line wherever the decisions part or meet."""
+    """Both runs of ``diff`` on one Rerun timeline: skeletons of A, B and the ground truth (every camera of the
+    recording and 3D), the errors and the distance between the estimates, and a log line wherever the decisions
+    part or meet."""
     rec = diff.recording
     stream = open_stream(f"diff-{diff.a.lineage.get('run_id')}-{diff.b.lineage.get('run_id')}")
     ia = np.searchsorted(diff.a.frames, diff.frames)
@@ -842,18 +850,20 @@ def write_diff_rrd(diff: RunDiff, out: str | os.PathLike[str], *, overwrite: boo
     times = timeline_columns(diff.frames, seconds)
     n = len(diff.frames)
     with atomic_path(out, overwrite=overwrite, what=".rrd file", inputs=inputs) as tmp:
-        stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=diff_blueprint(diff.has_truth))
+        stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=diff_blueprint(
+            diff.has_truth, rec.rig if rec is not None else None))
         if rec is not None:
-            log_static_scene(stream, rec.camera)
+            log_static_scene(stream, rec.camera, rec.rig.cameras[1:])
 
         def skeleton(entity: str, joints: np.ndarray, class_id: int) -> None:
             stream.send_columns(entity, indexes=times, columns=rr.Points3D.columns(
                 positions=joints.reshape(-1, 3), keypoint_ids=np.tile(np.arange(21), n),
                 class_ids=np.full(21 * n, class_id, dtype=np.uint16),
                 radii=np.full(21 * n, 0.003, dtype=np.float32)).partition(np.full(n, 21)))
-            if rec is not None:
-                uv = rec.camera.project(joints)
-                stream.send_columns(f"world/camera/{entity.rsplit('/', 1)[1]}", indexes=times, columns=rr.Points2D.columns(
+            for c, camera in enumerate(rec.rig.cameras if rec is not None else ()):
+                uv = camera.project(joints)
+                stream.send_columns(f"{camera_entity(c)}/{entity.rsplit('/', 1)[1]}", indexes=times,
+                                    columns=rr.Points2D.columns(
                     positions=uv.reshape(-1, 2), keypoint_ids=np.tile(np.arange(21), n),
                     class_ids=np.full(21 * n, class_id, dtype=np.uint16),
                     radii=np.full(21 * n, 2.0, dtype=np.float32)).partition(np.full(n, 21)))

@@ -1,5 +1,6 @@
-"""Rerun with several cameras (issue 24 item 4): each camera's image plane (its keypoints, the estimate
-reprojected, the ground truth), every camera's pose in 3D, and one-camera logs as they were."""
+"""Replay with several cameras (issue 24 item 4): in Rerun each camera's image plane (its keypoints, the
+estimate reprojected, the ground truth), every camera's pose in 3D, and one-camera logs as they were;
+`replay diff` in every camera; the run file's Foxglove views on the recording's rig."""
 
 from __future__ import annotations
 
@@ -9,8 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rerun.blueprint as rrb
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
 from support import rrd_columns
 
+import handreplay.schemas as S
 from handreplay.formats.recording import View
 from handreplay.formats.recording_io import RecordingReader, read_recording, write_recording
 from handreplay.formats.run_file import read_run
@@ -152,3 +156,51 @@ def test_view_images_land_on_their_camera(tmp_path: Path) -> None:
     logged = rrd_columns(out)["/world/camera1/image"]
     assert logged["frame"] == list(range(6))
     assert [bytes(b[0]) for b in logged["EncodedImage:blob"]] == images
+
+
+def test_diff_draws_both_runs_in_every_camera(two_views: tuple[Path, Path, Path], tmp_path: Path) -> None:
+    recording, a_path, _ = two_views
+    b_path, rrd = tmp_path / "b.mcap", tmp_path / "d.rrd"
+    assert replay_main(["run", str(recording), "--tracker", "lm-free", "--frames", "0:20", "--no-timings", "--no-rrd",
+                        "--out", str(b_path)]) == 0
+    assert replay_main(["diff", str(a_path), str(b_path), "--rrd", str(rrd)]) == 0
+    cols, rec, a, b = rrd_columns(rrd), read_recording(recording), read_run(a_path), read_run(b_path)
+    assert rec.joints is not None
+    frames = list(range(20))  # the frames both runs hold
+    for c, camera in enumerate(rec.rig.cameras):
+        entity = "/world/camera" if c == 0 else f"/world/camera{c}"
+        for name, joints in (("a", a.joints[:20]), ("b", b.joints), ("ground_truth", rec.joints[:20])):
+            logged = cols[f"{entity}/{name}"]
+            assert logged["frame"] == frames
+            np.testing.assert_allclose(np.asarray(logged["Points2D:positions"]), camera.project(joints), atol=1e-3)
+    assert "/world/camera1 (static)" in cols
+
+
+def test_foxglove_draws_the_runs_estimate_in_every_camera_through_the_recordings_rig(
+        two_views: tuple[Path, Path, Path]) -> None:
+    """The run's /tf (world -> camera) and the recording's (camera -> camera1) make one tree: Foxglove carries
+    the run's scene (frame ``camera``, the rig frame) into camera 1, where it lies on the view's projection."""
+    recording, run_path, _ = two_views
+    transforms, scenes = {}, []
+    for path in (recording, run_path):
+        with open(path, "rb") as f:
+            for _, channel, _, message in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+                    topics=[S.TOPIC_TF, S.TOPIC_RUN_SCENE]):
+                if channel.topic == S.TOPIC_TF:
+                    assert message.child_frame_id not in transforms  # one parent a frame: a tree
+                    transforms[message.child_frame_id] = message
+                else:
+                    scenes.append(message)
+    assert transforms["camera"].parent_frame_id == S.WORLD_FRAME_ID
+    tf = transforms[S.camera_frame_id(1)]
+    assert tf.parent_frame_id == S.CAMERA_FRAME_ID
+    camera = read_recording(recording).views[0].camera
+    q = np.array([tf.rotation.w, tf.rotation.x, tf.rotation.y, tf.rotation.z])
+    position = np.array([tf.translation.x, tf.translation.y, tf.translation.z])
+    run = read_run(run_path)
+    for i, scene in enumerate(scenes):
+        (estimate,) = [e for e in scene.entities if e.id == "estimate"]
+        assert estimate.frame_id == S.CAMERA_FRAME_ID
+        points = np.array([[p.x, p.y, p.z] for p in estimate.lines[0].points])
+        in_camera1 = (points - position) @ quat_to_matrix(q)  # rig frame -> camera 1, as Foxglove's tf does
+        np.testing.assert_allclose(camera.camera.project(in_camera1), camera.project(run.joints[i]), atol=1e-6)
