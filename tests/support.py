@@ -25,6 +25,7 @@ import handreplay.schemas as S
 from handreplay.formats import recording_writer as mcap_writer
 from handreplay.formats.recording import Execution, Recording, SequenceInfo
 from handreplay.formats.recording_io import write_recording
+from handreplay.formats.run_file import Run
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import (
     POSE_LOWER,
@@ -332,3 +333,30 @@ def right_and_left(T: int = 24) -> tuple[np.ndarray, np.ndarray]:
     from handreplay.recorder.importers import shared
 
     return right, shared.mirror_x(right)
+
+
+def tiny_run(labels: list[str]) -> tuple[Recording, Run]:
+    """A 4-frame recording and a run whose joints are the truth moved by 3-4-0 mm (5 mm)."""
+    T = len(labels)
+    rng = np.random.default_rng(0)
+    joints = rng.normal(0.0, 0.03, (T, 21, 3)) + [0.0, 0.0, 0.5]
+    camera = Camera()
+    keypoints = np.concatenate([camera.project(joints), np.ones((T, 21, 1))], axis=2).astype("<f4")
+    keypoints[0, 20, 2] = 0.0  # missing in the recording: not an occluded keypoint
+    poses = np.zeros((T, 27))
+    recording = Recording(keypoints, np.arange(T, dtype=np.int64) * 33_000_000, camera, default_shape(),
+                          poses=poses, joints=joints, labels=labels)
+    estimate = joints + [0.003, 0.004, 0.0]
+    hidden = np.zeros((T, 21), dtype=bool)
+    hidden[1, 5:9] = True  # the spec hid the index finger in frame 1
+    hidden[0, 20] = True
+    est_poses = poses.copy()
+    est_poses[:, 7] = np.radians(2.0)  # 2 degrees off on 1 of 20 angles
+    decisions = ["free", "a", "a", "free"][:T]
+    run = Run(path=Path("tiny.run.mcap"), lineage={"run_id": "0" * 16, "tracker": "lm", "seed": 0,
+                                                    "occlusion": {"spec": "x", "drop": 0.0}, "input": {}},
+              summary={}, model_names=("free", "a"), frames=np.arange(T), timestamps_ns=np.arange(T),
+              poses=est_poses, joints=estimate, keypoints=camera.project(estimate), hidden=hidden,
+              models=decisions, phases=np.full(T, np.nan), decisions=decisions, reasons=["evidence"] * T,
+              log_evidence=np.zeros((T, 2)), posterior=np.full((T, 2), 0.5), compute_seconds=np.full(T, 0.01))
+    return recording, run

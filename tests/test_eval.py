@@ -9,11 +9,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support import DEMO, ROOT, one_line_error
+from support import DEMO, ROOT, one_line_error, tiny_run
 
 from handreplay.formats.recording import Recording
 from handreplay.formats.recording_io import read_recording
-from handreplay.formats.run_file import Run, read_run
+from handreplay.formats.run_file import read_run
 from handreplay.replay.cli import main as replay_main
 from handreplay.replay.evaluate import (
     METRICS,
@@ -25,8 +25,6 @@ from handreplay.replay.evaluate import (
     markdown_table,
     pooled,
 )
-from handreplay.tracking.camera import Camera
-from handreplay.tracking.hand_model import default_shape
 
 
 def fake_run(tmp: Path, recording: Path = DEMO, tracker: str = "pf", *extra: str, name: str = "a") -> Path:
@@ -38,35 +36,8 @@ def fake_run(tmp: Path, recording: Path = DEMO, tracker: str = "pf", *extra: str
 
 # -- metrics of one run, by hand
 
-def _tiny(labels: list[str]) -> tuple[Recording, Run]:
-    """A 4-frame recording and a run whose joints are the truth moved by 3-4-0 mm (5 mm)."""
-    T = len(labels)
-    rng = np.random.default_rng(0)
-    joints = rng.normal(0.0, 0.03, (T, 21, 3)) + [0.0, 0.0, 0.5]
-    camera = Camera()
-    keypoints = np.concatenate([camera.project(joints), np.ones((T, 21, 1))], axis=2).astype("<f4")
-    keypoints[0, 20, 2] = 0.0  # missing in the recording: not an occluded keypoint
-    poses = np.zeros((T, 27))
-    recording = Recording(keypoints, np.arange(T, dtype=np.int64) * 33_000_000, camera, default_shape(),
-                          poses=poses, joints=joints, labels=labels)
-    estimate = joints + [0.003, 0.004, 0.0]
-    hidden = np.zeros((T, 21), dtype=bool)
-    hidden[1, 5:9] = True  # the spec hid the index finger in frame 1
-    hidden[0, 20] = True
-    est_poses = poses.copy()
-    est_poses[:, 7] = np.radians(2.0)  # 2 degrees off on 1 of 20 angles
-    decisions = ["free", "a", "a", "free"][:T]
-    run = Run(path=Path("tiny.run.mcap"), lineage={"run_id": "0" * 16, "tracker": "lm", "seed": 0,
-                                                    "occlusion": {"spec": "x", "drop": 0.0}, "input": {}},
-              summary={}, model_names=("free", "a"), frames=np.arange(T), timestamps_ns=np.arange(T),
-              poses=est_poses, joints=estimate, keypoints=camera.project(estimate), hidden=hidden,
-              models=decisions, phases=np.full(T, np.nan), decisions=decisions, reasons=["evidence"] * T,
-              log_evidence=np.zeros((T, 2)), posterior=np.full((T, 2), 0.5), compute_seconds=np.full(T, 0.01))
-    return recording, run
-
-
 def test_metrics_of_a_known_offset_run() -> None:
-    recording, run = _tiny(["free", "free", "a", "a"])
+    recording, run = tiny_run(["free", "free", "a", "a"])
     m = evaluate_run(run, recording)
     v, n = m.values, m.counts
     assert v["mpjpe_mm"] == pytest.approx(5.0) and n["mpjpe_mm"] == 4 * 21
@@ -87,7 +58,7 @@ def test_metrics_of_a_known_offset_run() -> None:
 
 
 def test_pa_mpjpe_and_lost_tracks_of_a_run_that_turns_the_hand_over() -> None:
-    recording, run = _tiny(["free"] * 4)
+    recording, run = tiny_run(["free"] * 4)
     assert run.joints.shape[0] == 4  # the tiny run: 4 frames; stretch it to 30 by repetition
     T = 30
     idx = np.arange(T) % 4
@@ -123,7 +94,7 @@ def test_pa_mpjpe_and_lost_tracks_of_a_run_that_turns_the_hand_over() -> None:
 
 
 def test_a_recording_without_ground_truth_gets_2d_metrics_against_the_visible_observations() -> None:
-    recording, run = _tiny(["free"] * 4)
+    recording, run = tiny_run(["free"] * 4)
     bare = Recording(recording.keypoints, recording.timestamps_ns, recording.camera, recording.shape)
     m = evaluate_run(run, bare)
     assert math.isnan(m.values["mpjpe_mm"]) and m.counts["mpjpe_mm"] == 0

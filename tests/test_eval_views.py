@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_eval import _tiny
+from support import tiny_run
 
 from handreplay.formats.recording import Recording, View
 from handreplay.formats.run_file import Run
@@ -33,8 +33,8 @@ from handreplay.tracking.rig import RigCamera
 
 
 def _two_views() -> tuple[Recording, Run, RigCamera]:
-    """``_tiny``'s recording seen by a second camera from the side (keypoint 3 of frame 2 missing there)."""
-    recording, run = _tiny(["free", "free", "a", "a"])
+    """``tiny_run``'s recording seen by a second camera from the side (keypoint 3 of frame 2 missing there)."""
+    recording, run = tiny_run(["free", "free", "a", "a"])
     assert recording.joints is not None
     camera = RigCamera.looking_at(Camera(fx=500.0, fy=500.0), np.array([0.35, -0.05, 0.3]), np.array([0.0, 0.0, 0.5]))
     uv = camera.project(recording.joints)
