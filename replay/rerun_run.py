@@ -150,8 +150,8 @@ _DIFF_TEXT_COLUMNS = rrba.TextLogColumns(text_log_columns=[
     rrbc.TextLogColumn("body", visible=True)])
 
 
-def legend_markdown(model_names: Sequence[str], has_truth: bool, particles: bool) -> str:
-    """The legend panel: what every colour and line of the views means."""
+def legend_markdown(model_names: Sequence[str], has_truth: bool, particles: bool, n_cameras: int = 1) -> str:
+    """The legend panel: what every colour and line of the views means (and, for a rig, its views)."""
     lines = ["**Skeletons** (camera and 3D)", "",
              "- **blue**: the tracker's estimate (thin bones on top; in 3D also as see-through capsules)"]
     if has_truth:
@@ -162,6 +162,9 @@ def legend_markdown(model_names: Sequence[str], has_truth: bool, particles: bool
     if particles:
         lines.append(f"- **coloured skeletons** (3D): the {TOP_PARTICLES} heaviest particles in their model's colour "
                      f"(thicker = heavier); **points**: fingertips of the {TIP_PARTICLES} heaviest")
+    if n_cameras > 1:
+        lines += ["", f"**Cameras**: {n_cameras}; each view draws the estimate projected through its camera (the "
+                  "rings are camera 0's); **rig**: every camera's frustum round the hand, in the rig frame (camera 0's)."]
     names = [f"{_COLOR_NAMES[i] if i < len(_COLOR_NAMES) else 'palette ' + str(i)} `{name}`"
              for i, name in enumerate(model_names)]
     lines += ["", "**Models**: " + ", ".join(names) + ".",
@@ -376,6 +379,10 @@ class RerunRunLogger(BaseSink):
         """The rig's further cameras, once: their pose and pinhole, and their 2D entities styled as camera 0's."""
         self.views = tuple(o.camera for o in frame.views)
         log_rig(self.stream, self.views)
+        if self.views:
+            self.stream.log("legend", rr.TextDocument(legend_markdown(
+                self.model_names, self._has_truth, self._particles, 1 + len(self.views)),
+                media_type=rr.MediaType.MARKDOWN), static=True)
         for c in range(1, 1 + len(self.views)):
             entity = camera_entity(c)
             self.stream.log(f"{entity}/keypoints", skeleton_annotations(bones=False), static=True)

@@ -128,6 +128,8 @@ def test_a_two_camera_run_draws_the_estimate_in_each_camera(two_views: tuple[Pat
         smoothed = np.asarray(cols["/world/camera1/smoothed"]["LineStrips2D:strips"][0])
         np.testing.assert_allclose(smoothed[0], camera.project(run.smoothed.joints[0])[[0, 1, 2, 3, 4]], atol=1e-3)
         assert "/world/camera1 (static)" in cols and "/world/camera2 (static)" not in cols
+        legend = [row[0] for row in cols["/legend (static)"]["TextDocument:text"]]
+        assert "**Cameras**: 2" in legend[-1]  # the legend says what the views of a rig show
 
 
 def test_a_one_camera_run_logs_no_rig(two_views: tuple[Path, Path, Path], tmp_path: Path) -> None:
