@@ -841,6 +841,11 @@ def diff_blueprint(has_truth: bool, rig: Rig | None = None) -> rrb.Blueprint:
 
 _DIFF_2D = ("a", "b", "ground_truth")
 """What the diff draws in each camera (``world/camera/a``, ...): left out of the 3D views."""
+_DIFF_DRAW_ORDER = {"ground_truth": DRAW_ORDER["ground_truth"], "b": DRAW_ORDER["smoothed"], "a": DRAW_ORDER["estimate"]}
+"""The diff's camera views, bottom to top: the ground truth's wide band, B's narrower one, A's thin bones."""
+_DIFF_BANDS = {"ground_truth": 3.5, "b": 2.0}
+"""Half-widths (px) of the diff's bands in the camera views."""
+_RUN_B_COLOR = np.array([*colors.RUN_B, 255], dtype=np.uint8)
 
 
 def write_diff_rrd(diff: RunDiff, out: str | os.PathLike[str], *, overwrite: bool = False,
@@ -859,21 +864,31 @@ def write_diff_rrd(diff: RunDiff, out: str | os.PathLike[str], *, overwrite: boo
     with atomic_path(out, overwrite=overwrite, what=".rrd file", inputs=inputs) as tmp:
         stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=diff_blueprint(
             diff.has_truth, rec.rig if rec is not None else None))
+        cameras = rec.rig.cameras if rec is not None else ()
         if rec is not None:
             log_static_scene(stream, rec.camera, rec.rig.cameras[1:])
+            for c in range(len(cameras)):
+                for name, order in _DIFF_DRAW_ORDER.items():
+                    archetype = rr.Points2D if name == "a" else rr.LineStrips2D
+                    stream.log(f"{camera_entity(c)}/{name}", archetype.from_fields(draw_order=order), static=True)
 
         def skeleton(entity: str, joints: np.ndarray, class_id: int) -> None:
             stream.send_columns(entity, indexes=times, columns=rr.Points3D.columns(
                 positions=joints.reshape(-1, 3), keypoint_ids=np.tile(np.arange(21), n),
                 class_ids=np.full(21 * n, class_id, dtype=np.uint16),
                 radii=np.full(21 * n, 0.003, dtype=np.float32)).partition(np.full(n, 21)))
-            for c, camera in enumerate(rec.rig.cameras if rec is not None else ()):
+            name = entity.rsplit("/", 1)[1]
+            for c, camera in enumerate(cameras):
                 uv = camera.project(joints)
-                stream.send_columns(f"{camera_entity(c)}/{entity.rsplit('/', 1)[1]}", indexes=times,
-                                    columns=rr.Points2D.columns(
+                # As the run view: A's thin bones on top, B a narrower band and the ground truth a wide one under
+                # them, so that where all three agree blue runs inside magenta inside gold and where they part
+                # each shows.
+                columns = (rr.Points2D.columns(
                     positions=uv.reshape(-1, 2), keypoint_ids=np.tile(np.arange(21), n),
                     class_ids=np.full(21 * n, class_id, dtype=np.uint16),
-                    radii=np.full(21 * n, 2.0, dtype=np.float32)).partition(np.full(n, 21)))
+                    radii=np.full(21 * n, 1.5, dtype=np.float32)).partition(np.full(n, 21)) if name == "a" else
+                    finger_bands(uv, _RUN_B_COLOR if name == "b" else _TRUTH_COLOR, _DIFF_BANDS[name]))
+                stream.send_columns(f"{camera_entity(c)}/{name}", indexes=times, columns=columns)
 
         skeleton("world/diff/a", diff.a.joints[ia], CLASS_RUN_A)
         skeleton("world/diff/b", diff.b.joints[ib], CLASS_RUN_B)

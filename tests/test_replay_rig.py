@@ -160,7 +160,7 @@ def test_view_images_land_on_their_camera(tmp_path: Path) -> None:
     assert [bytes(b[0]) for b in logged["EncodedImage:blob"]] == images
 
 
-def test_diff_draws_both_runs_in_every_camera(two_views: tuple[Path, Path, Path], tmp_path: Path) -> None:
+def test_diff_draws_both_runs_in_every_camera_each_its_own_way(two_views: tuple[Path, Path, Path], tmp_path: Path) -> None:
     recording, a_path, _ = two_views
     b_path, rrd = tmp_path / "b.mcap", tmp_path / "d.rrd"
     assert replay_main(["run", str(recording), "--tracker", "lm-free", "--frames", "0:20", "--no-timings", "--no-rrd",
@@ -174,7 +174,18 @@ def test_diff_draws_both_runs_in_every_camera(two_views: tuple[Path, Path, Path]
         for name, joints in (("a", a.joints[:20]), ("b", b.joints), ("ground_truth", rec.joints[:20])):
             logged = cols[f"{entity}/{name}"]
             assert logged["frame"] == frames
-            np.testing.assert_allclose(np.asarray(logged["Points2D:positions"]), camera.project(joints), atol=1e-3)
+            uv = camera.project(joints)
+            if name == "a":  # A's thin bones
+                np.testing.assert_allclose(np.asarray(logged["Points2D:positions"]), uv, atol=1e-3)
+            else:  # B's and the ground truth's bands: six strips a frame, the thumb's first
+                np.testing.assert_allclose(np.asarray([f[0] for f in logged["LineStrips2D:strips"]]),
+                                           uv[:, [0, 1, 2, 3, 4]], atol=1e-3)
+        # As the run view: the ground truth's wide band under B's narrower one, A's bones on top of both.
+        order = {name: next(v[0][0] for k, v in cols[f"{entity}/{name} (static)"].items() if k.endswith("draw_order"))
+                 for name in ("a", "b", "ground_truth")}
+        assert order["ground_truth"] < order["b"] < order["a"]
+        assert min(r for row in cols[f"{entity}/ground_truth"]["LineStrips2D:radii"] for r in row) > max(
+            r for row in cols[f"{entity}/b"]["LineStrips2D:radii"] for r in row)
     assert "/world/camera1 (static)" in cols
 
 
