@@ -105,6 +105,8 @@ UNTRACKED = (40, 40, 40)
 """The posterior picture where no frame was tracked (before a run's first frame, a video's frames without a hand)."""
 EVIDENCE_WINDOW = 15
 """Frames the log-evidence view averages over (half a second at 30 fps)."""
+EVIDENCE_SPAN = 90
+"""Frames each side of the current one that the log-evidence view shows (3 s at 30 fps: a few switches)."""
 RING_RADIUS_PX, RING_WIDTH_PX = 9.0, 1.2
 """The rings round hidden keypoints in the camera view: wide enough to see without zooming."""
 EYE_POSITION = (0.13, -0.10, 0.34)
@@ -187,10 +189,16 @@ def run_blueprint(model_names: Sequence[str], has_truth: bool, *, particles: boo
     ``rig`` of more than one camera: a view per camera in the first column, and under the 3D view the whole rig."""
     n_cameras = 1 if rig is None else len(rig)
     actions = [m for m in model_names if m != "free"]
-    evidence = rrb.TimeSeriesView(name=f"log-evidence minus the best model's (mean of {EVIDENCE_WINDOW} frames)",
+    # A whole run's evidence is a wall of crossings (a switch every few seconds): the view shows the frames round
+    # the current one, where a reader sees which model leads and how the switch builds up.
+    evidence = rrb.TimeSeriesView(name=f"log-evidence minus the best (mean of {EVIDENCE_WINDOW} frames; "
+                                  f"±{EVIDENCE_SPAN} frames)",
                                   origin="evidence",
                                   axis_y=rrb.ScalarAxis(range=EVIDENCE_RANGE, zoom_lock=True),
-                                  plot_legend=rrb.PlotLegend(corner="LeftBottom"))
+                                  plot_legend=rrb.PlotLegend(corner="LeftBottom"),
+                                  time_ranges=rrb.VisibleTimeRange(
+                                      "frame", start=rrb.TimeRangeBoundary.cursor_relative(seq=-EVIDENCE_SPAN),
+                                      end=rrb.TimeRangeBoundary.cursor_relative(seq=EVIDENCE_SPAN)))
     middle: list[rrb.View] = [
         rrb.Spatial2DView(name="model posterior (stacked) over the ground-truth label" if has_truth
                           else "model posterior (stacked)", origin="posterior_bands"),

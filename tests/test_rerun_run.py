@@ -18,6 +18,7 @@ from handreplay.replay.colors import model_colors
 from handreplay.replay.rerun_run import (
     DRAW_ORDER,
     EVIDENCE_RANGE,
+    EVIDENCE_SPAN,
     EVIDENCE_WINDOW,
     HIDDEN_HEIGHT,
     LABEL_GAP,
@@ -96,7 +97,11 @@ def test_the_blueprint_puts_the_active_action_first_and_the_eye_on_the_hand() ->
     assert len(tabs) == 1 and tabs[0].active_tab == 0
     assert [v.origin for v in tabs[0].contents] == ["active_latent", "latent/grasp", "latent/pinch"]
     views = {v.name: v for v in _views(blueprint.root_container)}
-    assert any(name.startswith("log-evidence") and f"mean of {EVIDENCE_WINDOW} frames" in name for name in views)
+    (evidence,) = [v for name, v in views.items() if name.startswith("log-evidence")]
+    assert f"mean of {EVIDENCE_WINDOW} frames" in evidence.name and f"±{EVIDENCE_SPAN} frames" in evidence.name
+    # The frames round the current one (a whole run's evidence is a wall of crossings), on the frame timeline.
+    ranges = repr(evidence.properties["VisibleTimeRanges"])
+    assert f"'end': {EVIDENCE_SPAN}, 'start': -{EVIDENCE_SPAN}" in ranges and "'timeline': 'frame'" in ranges
     assert views["error against ground truth"].origin == "error"  # the smoothed error series join the filtered ones
     eye = views["3D"].properties["EyeControls3D"]
     assert "world/tracker/joints" in repr(eye) and "0.34" in repr(eye)  # 23 cm from the hand it follows
