@@ -581,25 +581,25 @@ class _BlockLogger:
     def _views(self, joints: np.ndarray) -> None:
         """Cameras 1, 2, ...: the estimate projected into each (thin blue bones), the ground truth's band and
         the 2D error in that view (against the true projection, else the view's visible keypoints)."""
-        rows = [i for i, r in enumerate(self.block) if r.frame.joints is not None]
+        with_truth = np.array([r.frame.joints is not None for r in self.block])
+        rows = np.flatnonzero(with_truth).tolist()
         truth = np.stack([np.asarray(self.block[i].frame.joints, dtype=float) for i in rows]) if rows else None
         for c, camera in enumerate(self.o.views or (), start=1):
             entity = camera_entity(c)
             uv = camera.project(joints)
             self.skeleton2d(f"{entity}/estimate", uv, _ESTIMATE_COLOR, CLASS_ESTIMATE)
-            errors: list[float | None] = [None] * len(self.block)
+            # As camera 0's error (runner.frame_result): against the truth's projection, else the view's visible
+            # keypoints; NaN (left out) where a frame has neither.
+            seen = np.stack([r.frame.views[c - 1].keypoints for r in self.block])
+            visible = seen[..., 2] > 0  # a missing keypoint's x, y may be NaN
+            with np.errstate(invalid="ignore"):
+                errors = (np.where(visible, pixel_errors(uv, seen[..., :2]), 0.0).sum(axis=1)
+                          / visible.sum(axis=1))
             if truth is not None:
                 truth_uv = camera.project(truth)
                 self.send(f"{entity}/ground_truth", finger_bands(truth_uv, _TRUTH_COLOR, 3.5), rows)
-                for k, i in enumerate(rows):
-                    errors[i] = float(pixel_errors(uv[i], truth_uv[k]).mean())
-            for i, r in enumerate(self.block):
-                if errors[i] is None and r.frame.joints is None:
-                    seen = r.frame.views[c - 1].keypoints
-                    visible = seen[:, 2] > 0
-                    if visible.any():
-                        errors[i] = float(pixel_errors(uv[i][visible], seen[visible, :2]).mean())
-            self.scalars(f"error/pixels_camera{c}", errors)
+                errors[with_truth] = pixel_errors(uv[with_truth], truth_uv).mean(axis=1)
+            self.scalars(f"error/pixels_camera{c}", errors.tolist())
 
     def _occluded(self) -> None:
         points, lengths = [], []

@@ -217,3 +217,26 @@ def test_foxglove_draws_the_runs_estimate_in_every_camera_through_the_recordings
         points = np.array([[p.x, p.y, p.z] for p in estimate.lines[0].points])
         in_camera1 = (points - position) @ quat_to_matrix(q)  # rig frame -> camera 1, as Foxglove's tf does
         np.testing.assert_allclose(camera.camera.project(in_camera1), camera.project(run.joints[i]), atol=1e-6)
+
+
+def test_without_ground_truth_a_views_error_is_against_its_visible_keypoints(
+        two_views: tuple[Path, Path, Path], tmp_path: Path) -> None:
+    recording, _, _ = two_views
+    rec = read_recording(recording)
+    view = rec.views[0]
+    keypoints = view.keypoints.copy()
+    keypoints[3, 5] = [np.nan, np.nan, 0.0]  # missing in camera 1: its x, y say nothing
+    bare = dataclasses.replace(rec, joints=None, poses=None, labels=None, phase=None, fit_residual=None,
+                               info=dataclasses.replace(rec.info, executions=[]),
+                               views=[dataclasses.replace(view, keypoints=keypoints)])
+    path, run_path, rrd = tmp_path / "bare.mcap", tmp_path / "bare-lm.mcap", tmp_path / "bare.rrd"
+    write_recording(path, bare)
+    assert replay_main(["run", str(path), "--tracker", "lm-free", "--frames", "0:8", "--no-timings",
+                        "--out", str(run_path), "--rrd", str(rrd)]) == 0
+    run = read_run(run_path)
+    logged = rrd_columns(rrd)["/error/pixels_camera1"]
+    uv = view.camera.project(run.joints)
+    seen = keypoints[:8, :, 2] > 0
+    expected = [float(np.linalg.norm(uv[t][seen[t]] - keypoints[t, seen[t], :2], axis=1).mean()) for t in range(8)]
+    assert logged["frame"] == list(range(8))
+    np.testing.assert_allclose([v[0] for v in logged["Scalars:scalars"]], expected, rtol=1e-5)
