@@ -20,6 +20,9 @@ from pathlib import Path
 
 SETTLE_S = 4.0
 """After moving the timeline: time for the software renderer to draw every view."""
+SCREENSHOT_TRIES = 4
+"""Tries of each screenshot: on a loaded machine (load 8 on 2 cores) the software renderer misses the
+viewer's deadline for a frame now and then."""
 NOTICES_S = 10.0
 """After loading: the viewer's start-up notices (software rasterizer, backend) fade within this."""
 
@@ -58,7 +61,14 @@ def main(argv: list[str] | None = None) -> int:
             client.set_time("frame", sequence=frame, play_state="paused")
             time.sleep(SETTLE_S)
             out = args.out if len(args.frame) == 1 else args.out.with_name(f"{args.out.stem}_{frame}{args.out.suffix}")
-            client.save_screenshot(str(out.resolve()))
+            for attempt in range(SCREENSHOT_TRIES):
+                try:
+                    client.save_screenshot(str(out.resolve()))
+                    break
+                except TimeoutError:  # the software renderer on a busy machine: the frame took too long
+                    if attempt == SCREENSHOT_TRIES - 1:
+                        raise
+                    time.sleep(SETTLE_S)
             print(f"wrote {out}")
     finally:
         client.quit()
