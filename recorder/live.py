@@ -22,11 +22,13 @@ OUT.partial.mcap OUT.mcap`` restores to its last complete chunk.
 from __future__ import annotations
 
 import math
+import signal
 import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from handreplay.common.errors import InputError
-from handreplay.common.signals import Interrupted
+from handreplay.common.signals import SIGNALS, Interrupted
 from handreplay.formats.recording import HAND_SHAPE_DEFAULT, Recording, SequenceInfo
 from handreplay.formats.recording_stream import RecordingStream
 from handreplay.formats.recording_writer import write_recording
@@ -194,113 +196,199 @@ def _capture(capture: Any, queue: FrameQueue, stop: threading.Event, *, is_file:
         queue.close()
 
 
+@dataclass(frozen=True)
+class LiveFrame:
+    """A frame as written to the live recording: its index in it, its timestamp (ns), the keypoints as stored
+    (float32 (21, 3)), its encoded image (None without images), when it was captured (``time.monotonic_ns``)
+    and how long detection took (ms)."""
+
+    index: int
+    timestamp_ns: int
+    keypoints: np.ndarray
+    image: bytes | None
+    captured_ns: int
+    detect_ms: float
+
+
+@contextmanager
+def stop_on_signals(stop: threading.Event, names: list[str] | None = None) -> Iterator[None]:
+    """While inside: SIGINT and SIGTERM set ``stop`` (and append their name to ``names``) instead of raising, so
+    that whatever consumes the live frames (a tracker, a viewer) ends at a frame's boundary with complete
+    outputs; a second signal takes the default action at once (the user insists). A no-op outside the main
+    thread."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {sig: signal.getsignal(sig) for sig in SIGNALS}
+
+    def _stop(signum: int, frame: object) -> None:
+        if names is not None:
+            names.append(signal.Signals(signum).name)
+        for sig in SIGNALS:
+            signal.signal(sig, signal.SIG_DFL)
+        stop.set()
+
+    for sig in SIGNALS:
+        signal.signal(sig, _stop)
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+class LiveSession:
+    """A live recording in three steps: open it (checks, the source opened), iterate ``frames()`` (each frame
+    detected and appended to the stream as it comes), then ``finish()`` (the recording written). ``record_live``
+    does all three; ``replay live`` tracks each frame between the second and the third.
+
+    ``stop`` (a ``threading.Event``) ends ``frames()`` at the next frame: ``stop_on_signals`` sets it on Ctrl-C."""
+
+    def __init__(self, source: str, out: Path, detector: Detector, options: LiveOptions, *,
+                 report: Callable[[str], None] = lambda line: print(line, file=sys.stderr)) -> None:
+        from handreplay.common.atomic import check_output
+
+        if options.hand not in ("any", "right", "left"):
+            raise InputError(f"--hand must be any, right or left, got {options.hand!r}")
+        if options.duration is not None and not (math.isfinite(options.duration) and options.duration > 0):
+            raise InputError(f"--duration must be a positive number of seconds, got {options.duration:g}")
+        if options.fps is not None:
+            shared.check_fps(options.fps)
+        self.source, self.out, self.detector, self.options, self.report = source, out, detector, options, report
+        self.partial = partial_path(out)
+        check_output(out, overwrite=options.force, what=".mcap file")
+        check_output(self.partial, overwrite=False, what="live stream (.partial.mcap)")
+        self.queue = FrameQueue(options.queue)
+        self._capture, self.is_file, source_fps = _open(source)
+        self.fps = options.fps or source_fps or 30.0
+        shared.check_fps(self.fps, "--fps" if options.fps else f"the frame rate of {source} (give --fps)")
+        self.stop = threading.Event()
+        self.camera = options.camera
+        self.stopped = "end of source"
+        self.signals: list[str] = []
+        """The signals that set ``stop`` (``stop_on_signals``)."""
+        self._counts = [0]
+        self._errors: list[BaseException] = []
+        self._thread = threading.Thread(target=_capture, args=(self._capture, self.queue, self.stop), daemon=True,
+                                        name="capture", kwargs={"is_file": self.is_file, "fps": self.fps,
+                                                                "realtime": options.realtime, "counts": self._counts,
+                                                                "errors": self._errors})
+        self._stream: RecordingStream | None = None
+        self._keypoints: list[np.ndarray] = []
+        self._stamps: list[int] = []
+        self._images: list[bytes] = []
+        self.detect_ms: list[float] = []
+        self.latency_ms: list[float] = []
+        """Per written frame: from its capture to its write (queue wait, detection, encoding, writing)."""
+        self._found = 0
+        self.info = SequenceInfo(
+            subject=options.subject, source="live", fps=float(self.fps), hand_shape=HAND_SHAPE_DEFAULT,
+            generator={"importer": "recorder live", "input": Path(source).name if self.is_file else source,
+                       "detector": "mediapipe hands", "detector_settings": dict(options.detector_settings),
+                       "hand": options.hand, "selfie": options.selfie, "realtime": options.realtime,
+                       "queue": options.queue})
+
+    def frames(self) -> Iterator[LiveFrame]:
+        """Each frame as it is written to the stream, until the source ends, ``duration`` passes or ``stop``."""
+        import cv2
+
+        options, queue = self.options, self.queue
+        size: tuple[int, int] | None = None
+        reported, last_report = 0, 0.0
+        encode = [cv2.IMWRITE_JPEG_QUALITY, int(options.jpeg_quality)] if options.image_format == "jpeg" else [
+            cv2.IMWRITE_PNG_COMPRESSION, int(options.png_compression)]
+        started = time.monotonic()
+        self._thread.start()
+        try:
+            while True:
+                if self.stop.is_set():
+                    self.stopped = self.signals[0] if self.signals else "stopped"
+                    break
+                if options.duration is not None and time.monotonic() - started >= options.duration:
+                    self.stopped = "duration"
+                    break
+                item = queue.get()
+                if item is None:
+                    if queue.finished:
+                        break
+                    continue
+                h, w = item.image.shape[:2]
+                if size is None:
+                    size = (w, h)
+                    self.camera = self.camera or default_camera_for(w, h)
+                    if (self.camera.width, self.camera.height) != size:
+                        raise InputError(f"the camera is {self.camera.width} x {self.camera.height} but the frames "
+                                         f"are {w} x {h}")
+                    self._stream = RecordingStream(self.partial, camera=self.camera, shape=default_shape(),
+                                                   info=self.info, images=options.images,
+                                                   image_format=options.image_format)
+                elif size != (w, h):
+                    raise InputError(f"frame {item.number} is {w} x {h}, the first was {size[0]} x {size[1]}")
+                t0 = time.perf_counter()
+                rgb = cv2.cvtColor(item.image, cv2.COLOR_BGR2RGB)
+                detection = choose(self.detector(rgb), options.hand, options.selfie)
+                detect_ms = 1000.0 * (time.perf_counter() - t0)
+                self.detect_ms.append(detect_ms)
+                self._found += detection is not None
+                kp = keypoints_of(detection, w, h)
+                image = None
+                if options.images:
+                    ok, encoded = cv2.imencode("." + options.image_format.replace("jpeg", "jpg"), item.image, encode)
+                    if not ok:
+                        raise InputError(f"cannot encode frame {item.number} as {options.image_format}")
+                    image = encoded.tobytes()
+                    self._images.append(image)
+                assert self._stream is not None
+                self._stream.add(item.timestamp_ns, kp, image)
+                self._keypoints.append(kp)
+                self._stamps.append(item.timestamp_ns)
+                self.latency_ms.append((time.monotonic_ns() - item.captured_ns) / 1e6)
+                if queue.dropped > reported and time.monotonic() - last_report >= 1.0:
+                    self.report(f"recorder live: {queue.dropped} frames dropped so far (detection is behind the "
+                                f"source; queue of {options.queue})")
+                    reported, last_report = queue.dropped, time.monotonic()
+                yield LiveFrame(len(self._keypoints) - 1, item.timestamp_ns, kp, image, item.captured_ns, detect_ms)
+        except Interrupted as interrupt:
+            self.stopped = interrupt.name
+        finally:
+            self._halt()
+
+    def _halt(self) -> None:
+        self.stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=10)
+
+    def finish(self) -> LiveResult:
+        """Write the recording (its true frame count) to ``out`` and remove the stream."""
+        self._halt()
+        if self._errors:
+            raise self._errors[0]
+        if self._stream is None or not self._keypoints:
+            raise InputError(f"no frame came from {self.source}")
+        self._stream.close()
+        if self._stamps != sorted(set(self._stamps)):
+            raise InputError(f"the timestamps of {self.source} do not increase (give --fps)")
+        options, dropped = self.options, self.queue.dropped
+        recording = Recording(
+            keypoints=np.stack(self._keypoints), timestamps_ns=np.asarray(self._stamps, dtype=np.int64),
+            camera=self.camera or Camera(), shape=default_shape(), images=self._images if options.images else None,
+            image_format=options.image_format,
+            info=SequenceInfo(**{**self.info.__dict__, "extra": {
+                "frames_with_hand": str(self._found), "hand": options.hand, "captured_frames": str(self._counts[0]),
+                "dropped_frames": str(dropped)}}))
+        write_recording(self.out, recording, overwrite=options.force)
+        self.partial.unlink()
+        return LiveResult(self.out, len(self._keypoints), self._counts[0], dropped, self._found, self.detect_ms,
+                          self.latency_ms, self.stopped)
+
+
 def record_live(source: str, out: Path, detector: Detector, options: LiveOptions, *,
                 report: Callable[[str], None] = lambda line: print(line, file=sys.stderr)) -> LiveResult:
     """Record ``source`` through ``detector`` into ``out`` (module docstring); returns what happened.
 
     ``report`` gets the lines for the user (drops, at most once a second)."""
-    import cv2
-
-    from handreplay.common.atomic import check_output
-
-    if options.hand not in ("any", "right", "left"):
-        raise InputError(f"--hand must be any, right or left, got {options.hand!r}")
-    if options.duration is not None and not (math.isfinite(options.duration) and options.duration > 0):
-        raise InputError(f"--duration must be a positive number of seconds, got {options.duration:g}")
-    if options.fps is not None:
-        shared.check_fps(options.fps)
-    partial = partial_path(out)
-    check_output(out, overwrite=options.force, what=".mcap file")
-    check_output(partial, overwrite=False, what="live stream (.partial.mcap)")
-    queue = FrameQueue(options.queue)
-    capture, is_file, source_fps = _open(source)
-    fps = options.fps or source_fps or 30.0
-    shared.check_fps(fps, "--fps" if options.fps else f"the frame rate of {source} (give --fps)")
-    stop, counts = threading.Event(), [0]
-    errors: list[BaseException] = []
-    thread = threading.Thread(target=_capture, args=(capture, queue, stop), daemon=True, name="capture",
-                              kwargs={"is_file": is_file, "fps": fps, "realtime": options.realtime,
-                                      "counts": counts, "errors": errors})
-    stream: RecordingStream | None = None
-    keypoints: list[np.ndarray] = []
-    stamps: list[int] = []
-    images: list[bytes] = []
-    detect_ms: list[float] = []
-    latency_ms: list[float] = []
-    found = 0
-    size: tuple[int, int] | None = None
-    camera = options.camera
-    stopped = "end of source"
-    reported, last_report = 0, 0.0
-    encode = [cv2.IMWRITE_JPEG_QUALITY, int(options.jpeg_quality)] if options.image_format == "jpeg" else [
-        cv2.IMWRITE_PNG_COMPRESSION, int(options.png_compression)]
-    info = SequenceInfo(subject=options.subject, source="live", fps=float(fps), hand_shape=HAND_SHAPE_DEFAULT,
-                        generator={"importer": "recorder live", "input": Path(source).name if is_file else source,
-                                   "detector": "mediapipe hands", "detector_settings": dict(options.detector_settings),
-                                   "hand": options.hand, "selfie": options.selfie, "realtime": options.realtime,
-                                   "queue": options.queue})
-    started = time.monotonic()
-    thread.start()
-    try:
-        while True:
-            if options.duration is not None and time.monotonic() - started >= options.duration:
-                stopped = "duration"
-                break
-            item = queue.get()
-            if item is None:
-                if queue.finished:
-                    break
-                continue
-            h, w = item.image.shape[:2]
-            if size is None:
-                size = (w, h)
-                camera = camera or default_camera_for(w, h)
-                if (camera.width, camera.height) != size:
-                    raise InputError(f"the camera is {camera.width} x {camera.height} but the frames are {w} x {h}")
-                stream = RecordingStream(partial, camera=camera, shape=default_shape(), info=info,
-                                         images=options.images, image_format=options.image_format)
-            elif size != (w, h):
-                raise InputError(f"frame {item.number} is {w} x {h}, the first was {size[0]} x {size[1]}")
-            t0 = time.perf_counter()
-            rgb = cv2.cvtColor(item.image, cv2.COLOR_BGR2RGB)
-            detection = choose(detector(rgb), options.hand, options.selfie)
-            detect_ms.append(1000.0 * (time.perf_counter() - t0))
-            found += detection is not None
-            kp = keypoints_of(detection, w, h)
-            image = None
-            if options.images:
-                ok, encoded = cv2.imencode("." + options.image_format.replace("jpeg", "jpg"), item.image, encode)
-                if not ok:
-                    raise InputError(f"cannot encode frame {item.number} as {options.image_format}")
-                image = encoded.tobytes()
-                images.append(image)
-            assert stream is not None
-            stream.add(item.timestamp_ns, kp, image)
-            keypoints.append(kp)
-            stamps.append(item.timestamp_ns)
-            latency_ms.append((time.monotonic_ns() - item.captured_ns) / 1e6)
-            if queue.dropped > reported and time.monotonic() - last_report >= 1.0:
-                report(f"recorder live: {queue.dropped} frames dropped so far (detection is behind the source; "
-                       f"queue of {options.queue})")
-                reported, last_report = queue.dropped, time.monotonic()
-    except Interrupted as signal:
-        stopped = signal.name
-    finally:
-        stop.set()
-        thread.join(timeout=10)
-    if errors:
-        raise errors[0]
-    if stream is None or not keypoints:
-        raise InputError(f"no frame came from {source}")
-    stream.close()
-    if stamps != sorted(set(stamps)):
-        raise InputError(f"the timestamps of {source} do not increase (give --fps)")
-    recording = Recording(
-        keypoints=np.stack(keypoints), timestamps_ns=np.asarray(stamps, dtype=np.int64), camera=camera or Camera(),
-        shape=default_shape(), images=images if options.images else None, image_format=options.image_format,
-        info=SequenceInfo(**{**info.__dict__, "extra": {"frames_with_hand": str(found), "hand": options.hand,
-                                                        "captured_frames": str(counts[0]),
-                                                        "dropped_frames": str(queue.dropped)}}))
-    write_recording(out, recording, overwrite=options.force)
-    partial.unlink()
-    return LiveResult(out, len(keypoints), counts[0], queue.dropped, found, detect_ms, latency_ms, stopped)
+    session = LiveSession(source, out, detector, options, report=report)
+    with stop_on_signals(session.stop, session.signals):
+        for _ in session.frames():
+            pass
+    return session.finish()
