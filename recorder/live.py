@@ -355,6 +355,7 @@ class LiveSession:
 
     def _halt(self) -> None:
         self.stop.set()
+        self.queue.close()  # a capture waiting for room in the queue (a file read as fast as detection) stops waiting
         if self._thread.is_alive():
             self._thread.join(timeout=10)
 
