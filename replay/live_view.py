@@ -18,6 +18,7 @@ on ``WEB_PORT``), or ``rrd`` (an .rrd file as the view was logged, renamed into 
 from __future__ import annotations
 
 import threading
+import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,11 +29,17 @@ import numpy as np
 from handreplay.common.errors import InputError
 from handreplay.formats.recording_io import Frame
 from handreplay.formats.run_file import FrameResult, SmoothedFrame
+from handreplay.replay.rerun_run import LIVE_BANDS_EVERY, RerunRunLogger
 from handreplay.tracking.camera import Camera
 
-VIEW_QUEUE = 4
-"""Items waiting for the view's thread before the oldest is dropped from the view: a few frames absorb a
-slow log call; more would only show the viewer later frames later."""
+VIEW_QUEUE = 8
+"""Items waiting for the view's thread before the oldest is dropped from the view (a quarter of a second
+at 30 fps): the thread logs whatever waits as one block, so a slow block makes the next one bigger and
+cheaper per frame, and a frame is shown at most this many frames late."""
+VIEW_INTERVAL_S = 0.1
+"""Least time between two batches the view's thread logs: ten updates a second look live, and logging
+three frames at once costs little more than one; every update taken from the tracker's thread (Python's
+lock, two cores) is latency added to the capture."""
 VIEWER_TIMEOUT_S = 10.0
 """Most seconds ``close`` waits for the viewer to take the last data."""
 WEB_PORT = 9090
@@ -88,6 +95,9 @@ class LiveViewer:
         self._closed = False
         self._camera: Camera | None = None
         self._tmp: Path | None = None
+        self._t0: int | None = None
+        self._last_label: str | None = None
+        self._logger: _BatchLogger | None = None
         self.stream: Any = None
         bp = run_blueprint(model_names, False, particles=particles) if model_names is not None else blueprint()
         where = {"spawn": "--spawn", "connect": f"--connect {spec.connect}"}.get(spec.mode, "")
@@ -142,47 +152,20 @@ class LiveViewer:
             self._ready.notify()
 
     def _run(self) -> None:
-        from handreplay.replay.rerun_recording import log_block
-        from handreplay.replay.rerun_run import RerunRunLogger
-
-        logger: RerunRunLogger | None = None
-        t0: int | None = None
-        last_label: str | None = None
+        """The view's thread: take every waiting item at once and log them as one block (a block's cost is
+        mostly per call: lm's frame costs 36 ms logged alone, 10 ms in blocks of 4, on 2 loaded cores)."""
+        next_batch = 0.0
         while True:
             with self._ready:
-                while not self._items and not self._closed:
-                    self._ready.wait()
+                while not self._closed and (not self._items or time.monotonic() < next_batch):
+                    self._ready.wait(max(next_batch - time.monotonic(), 0.0) if self._items else None)
                 if not self._items:
                     break
-                kind, item = self._items.popleft()
+                batch = list(self._items)
+                self._items.clear()
+            next_batch = time.monotonic() + VIEW_INTERVAL_S
             try:
-                if self._camera is not None and logger is None and self.model_names is not None:
-                    logger = RerunRunLogger(self.stream, self._camera, self.model_names, block_frames=1,
-                                            image_format=self.image_format, has_truth=False,
-                                            particles=self.particles)
-                if kind == "frame":
-                    frame: Frame = item
-                    if t0 is None:
-                        assert self._camera is not None
-                        from handreplay.replay.rerun_recording import log_static_scene
-
-                        log_static_scene(self.stream, self._camera)
-                        t0 = frame.timestamp_ns
-                    last_label = log_block(self.stream, [frame], t0, last_label, f"image/{self.image_format}")
-                elif kind == "result" and logger is not None:
-                    result, latency_ms = item
-                    assert isinstance(result, FrameResult)
-                    t0 = result.frame.timestamp_ns if t0 is None else t0
-                    logger.add(result)
-                    self.stream.set_time("frame", sequence=int(result.frame.index))
-                    self.stream.set_time("time", duration=(result.frame.timestamp_ns - t0) * 1e-9)
-                    import rerun as rr
-
-                    self.stream.log(LATENCY_ENTITY, rr.Scalars(np.array([latency_ms])))
-                elif kind == "smoothed" and logger is not None:
-                    assert isinstance(item, SmoothedFrame)
-                    logger.add_smoothed(item)
-                self.logged += 1
+                self._log(batch)
             except Exception as error:  # noqa: BLE001 (a view that fails must not stop the recording)
                 self.notes.append(f"warning: the live view stopped ({type(error).__name__}: {error})")
                 with self._ready:
@@ -190,8 +173,43 @@ class LiveViewer:
                     self._closed = True
                 self.stream = None
                 return
-        if logger is not None:
-            logger.close()
+        if self._logger is not None:
+            self._logger.close()
+
+    def _log(self, batch: list[tuple[str, Any]]) -> None:
+        import rerun as rr
+
+        from handreplay.replay.rerun_recording import log_block, log_static_scene, timeline_columns
+
+        frames: list[Frame] = [item for kind, item in batch if kind == "frame"]
+        results: list[tuple[FrameResult, float]] = [item for kind, item in batch if kind == "result"]
+        smoothed: list[SmoothedFrame] = [item for kind, item in batch if kind == "smoothed"]
+        if self._t0 is None:
+            first = frames[0] if frames else results[0][0].frame if results else None
+            if first is None:
+                return
+            assert self._camera is not None
+            self._t0 = first.timestamp_ns
+            if self.model_names is None:
+                log_static_scene(self.stream, self._camera)
+            else:
+                self._logger = _BatchLogger(self.stream, self._camera, self.model_names, block_frames=1 << 30,
+                                            image_format=self.image_format, has_truth=False, particles=self.particles,
+                                            t0_ns=self._t0)
+        if frames:
+            self._last_label = log_block(self.stream, frames, self._t0, self._last_label, f"image/{self.image_format}")
+        if self._logger is not None:
+            for result, _ in results:
+                self._logger.add(result)
+            for frame in smoothed:
+                self._logger.add_smoothed(frame)
+            self._logger.flush_batch()
+        if results:
+            index = np.array([r.frame.index for r, _ in results], dtype=np.int64)
+            seconds = np.array([(r.frame.timestamp_ns - self._t0) * 1e-9 for r, _ in results])
+            self.stream.send_columns(LATENCY_ENTITY, indexes=timeline_columns(index, seconds),
+                                     columns=rr.Scalars.columns(scalars=np.array([lat for _, lat in results])))
+        self.logged += len(batch)
 
     def close(self) -> None:
         """Log what is queued, then wait at most ``VIEWER_TIMEOUT_S`` for the viewer (or the file) to take it."""
@@ -218,3 +236,13 @@ class LiveViewer:
 
             self.notes.append(f"warning: the Rerun viewer did not take the last data ({str(error).splitlines()[0][:200]})")
             abandon(stream)
+
+
+class _BatchLogger(RerunRunLogger):
+    """The run's Rerun logger, flushed by the view's thread once per batch instead of every N frames."""
+
+    def flush_batch(self) -> None:
+        self._flush()
+        self._flush_smoothed()
+        if len(self._frames) - self._drawn >= LIVE_BANDS_EVERY:
+            self._bands()
