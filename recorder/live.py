@@ -245,7 +245,8 @@ class LiveSession:
     ``stop`` (a ``threading.Event``) ends ``frames()`` at the next frame: ``stop_on_signals`` sets it on Ctrl-C."""
 
     def __init__(self, source: str, out: Path, detector: Detector, options: LiveOptions, *,
-                 report: Callable[[str], None] = lambda line: print(line, file=sys.stderr)) -> None:
+                 report: Callable[[str], None] = lambda line: print(line, file=sys.stderr),
+                 command: str = "recorder live") -> None:
         from handreplay.common.atomic import check_output
 
         if options.hand not in ("any", "right", "left"):
@@ -255,6 +256,8 @@ class LiveSession:
         if options.fps is not None:
             shared.check_fps(options.fps)
         self.source, self.out, self.detector, self.options, self.report = source, out, detector, options, report
+        self.command = command
+        """The name the lines for the user start with."""
         self.partial = partial_path(out)
         check_output(out, overwrite=options.force, what=".mcap file")
         check_output(self.partial, overwrite=False, what="live stream (.partial.mcap)")
@@ -344,7 +347,7 @@ class LiveSession:
                 self._stamps.append(item.timestamp_ns)
                 self.latency_ms.append((time.monotonic_ns() - item.captured_ns) / 1e6)
                 if queue.dropped > reported and time.monotonic() - last_report >= 1.0:
-                    self.report(f"recorder live: {queue.dropped} frames dropped so far (detection is behind the "
+                    self.report(f"{self.command}: {queue.dropped} frames dropped so far (detection is behind the "
                                 f"source; queue of {options.queue})")
                     reported, last_report = queue.dropped, time.monotonic()
                 yield LiveFrame(len(self._keypoints) - 1, item.timestamp_ns, kp, image, item.captured_ns, detect_ms)

@@ -76,8 +76,13 @@ class LiveRunResult:
     beyond_detection_ms: list[float] = field(default_factory=list)
     """Per tracked frame: the latency less the frame's detection time."""
     view_dropped: int = 0
+    """Frames left out of the live view (its queue was full)."""
+    viewed: bool = False
+    """Whether a live view was shown (or written)."""
     url: str | None = None
     notes: list[str] = field(default_factory=list)
+    reported: int = 0
+    """The first ``reported`` notes were given to ``report`` as they came."""
 
 
 @dataclass(frozen=True)
@@ -182,7 +187,7 @@ def track_live(source: str, out: Path, detector: Detector, options: LiveOptions,
         if smooth is not None and not describe(run.tracker).can_smooth:
             raise InputError(f"--smooth needs a tracker that filters under the learnt prior (pf, lm and their "
                              f"variants but the -thesis ones), not {run.tracker}")
-    session = LiveSession(source, out, detector, options, report=report)
+    session = LiveSession(source, out, detector, options, report=report, command="replay live")
     compiled, shape_model, model_names = 0.0, None, None
     if run is not None:  # compile before the first frame comes: no frame's latency may include it
         shape_model = _shape_model(run, session.info)
@@ -194,6 +199,11 @@ def track_live(source: str, out: Path, detector: Detector, options: LiveOptions,
         viewer = LiveViewer(view, out.stem, model_names=model_names,
                             particles=run is not None and describe(run.tracker).has_particles, notes=notes,
                             image_format=options.image_format, force=options.force)
+        if viewer.url is not None:
+            report(f"replay live: the live view is at {viewer.url} (for as long as this command runs)")
+        for note in notes:  # no viewer: said now, not after the recording
+            report(f"replay live: {note}")
+    reported = len(notes)
     summary: Summary | None = None
     collect: _Collect | None = None
     tracker: Supervisor | None = None
@@ -227,9 +237,9 @@ def track_live(source: str, out: Path, detector: Detector, options: LiveOptions,
                     viewer.offer("frame", frame)
     if viewer is not None:
         viewer.close()
-    result = LiveRunResult(session.finish(), notes=notes)
+    result = LiveRunResult(session.finish(), notes=notes, reported=reported)
     if viewer is not None:
-        result.view_dropped, result.url = viewer.dropped, viewer.url
+        result.view_dropped, result.url, result.viewed = viewer.dropped, viewer.url, viewer.active
     if error is not None:
         raise InputError(f"{error.message}; the recording {out} is written, no run file") from None
     if run is None or summary is None or collect is None or tracker is None:

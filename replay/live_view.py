@@ -220,7 +220,9 @@ class LiveViewer:
             self._ready.notify()
         self._thread.join(timeout=VIEWER_TIMEOUT_S)
         stream = self.stream
-        if stream is None:
+        if stream is None:  # the view failed: no half-written .rrd is left
+            if self._tmp is not None:
+                self._tmp.unlink(missing_ok=True)
             return
         if self.spec.mode == "rrd":
             from handreplay.replay.rerun_recording import finish_file_stream

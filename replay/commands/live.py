@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
                             announce=lambda line: print(f"replay live: {line}", file=sys.stderr, flush=True))
     finally:
         close()
-    for note in result.notes:
+    for note in result.notes[result.reported:]:
         print(f"replay live: {note}", file=sys.stderr)
     rec = result.recording
     print(f"wrote {rec.out}: {rec.frames} frames ({rec.stopped}), hand found in {rec.frames_with_hand}; {rec.dropped} "
@@ -87,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
     if result.run_file is not None:
         print(f"wrote {result.run_file}: {len(result.latency_ms)} frames tracked by {args.track}; capture to estimate "
               f"{spread(result.latency_ms)}, beyond detection {spread(result.beyond_detection_ms)}")
-    if view.mode != "none":
+    if result.viewed:
         where = result.url or (str(args.rrd) if args.rrd else view.mode)
         print(f"live view ({where}): {result.view_dropped} frames left out of the view (the viewer was behind)")
     return 0
