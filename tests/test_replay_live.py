@@ -3,6 +3,7 @@ run file carries `replay run`'s lineage and every frame's latency, and the live 
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import signal
 import socket
@@ -25,6 +26,8 @@ from handreplay.replay.live_view import LATENCY_ENTITY, ViewSpec
 from handreplay.replay.pipeline import BUNDLED_DEMO, RunSpec, run
 
 assert BUNDLED_DEMO is not None
+HAS_MEDIAPIPE = importlib.util.find_spec("mediapipe") is not None
+CLIP = Path(__file__).resolve().parents[1] / "recordings" / "samples" / "clip.mp4"
 DEMO_KEYPOINTS = read_recording(BUNDLED_DEMO).keypoints
 
 
@@ -45,7 +48,7 @@ class _Slowed(RecordedDetector):
 
 def _replayed(recording: Path, folder: Path, **options: object) -> Path:
     out = folder / "replayed.run.mcap"
-    run(RunSpec(recording=recording, tracker="lm", out=out, rerun="none", **options))  # type: ignore[arg-type]
+    run(RunSpec(recording=recording, out=out, rerun="none", **{"tracker": "lm", **options}))  # type: ignore[arg-type]
     return out
 
 
@@ -90,6 +93,15 @@ def test_a_live_run_is_replay_runs_run_of_the_recording_it_wrote(tmp_path: Path)
     assert all(lat >= beyond >= 0 for lat, beyond in zip(live["latency_ms"], live["beyond_detection_ms"], strict=True))
 
 
+def test_a_live_pf_run_draws_what_replay_run_draws(tmp_path: Path) -> None:
+    # the tracker is built from the run's seed once the first frame comes: the compile's probe draws nothing of it
+    video = coded_video(tmp_path / "coded.avi", 30, 640, 480, 30.0)
+    out = tmp_path / "pf.mcap"
+    result = track_live(str(video), out, RecordedDetector(DEMO_KEYPOINTS, 640, 480), LiveOptions(images=False),
+                        RunSpec(tracker="pf", particles=200, seed=7), report=lambda line: None)
+    _same_run(result.run_file, _replayed(out, tmp_path, tracker="pf", particles=200, seed=7))  # type: ignore[arg-type]
+
+
 def test_frames_dropped_at_capture_are_in_neither_file(tmp_path: Path) -> None:
     # 30 fps against 60 ms of detection a frame: most frames drop; the tracker saw exactly the recording's
     video = coded_video(tmp_path / "coded.avi", 45, 640, 480, 30.0)
@@ -119,6 +131,34 @@ def test_the_live_view_shows_frames_estimates_and_latency(tmp_path: Path) -> Non
     shown = set(cols["/world/camera/estimate"]["frame"])
     assert shown == set(cols[f"/{LATENCY_ENTITY}"]["frame"]) == set(cols["/world/camera/image"]["frame"])
     assert len(shown) + result.view_dropped == len(read_run(result.run_file).frames)  # type: ignore[arg-type]
+
+
+def test_without_a_tracker_the_view_shows_the_recording(tmp_path: Path) -> None:
+    video = coded_video(tmp_path / "coded.avi", 12, 640, 480, 30.0)
+    rrd = tmp_path / "plain.rrd"
+    result = track_live(str(video), tmp_path / "p.mcap", RecordedDetector(DEMO_KEYPOINTS, 640, 480), LiveOptions(),
+                        None, ViewSpec("rrd", rrd=rrd), report=lambda line: None)
+    cols = rrd_columns(rrd)
+    assert result.run_file is None and result.viewed
+    shown = set(cols["/world/camera/keypoints"]["frame"])
+    assert shown == set(cols["/world/camera/image"]["frame"]) and len(shown) + result.view_dropped == 12
+    assert "/world/camera/estimate" not in cols
+
+
+def test_a_viewer_that_answers_gets_the_stream(tmp_path: Path) -> None:
+    import rerun as rr
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = rr.RecordingStream("test-viewer")  # a gRPC server as a viewer runs it
+    url = server.serve_grpc(grpc_port=port)
+    video = coded_video(tmp_path / "coded.avi", 10, 640, 480, 30.0)
+    result = track_live(str(video), tmp_path / "c.mcap", RecordedDetector(DEMO_KEYPOINTS, 640, 480),
+                        LiveOptions(images=False), RunSpec(tracker="lm"), ViewSpec("connect", connect=url),
+                        report=lambda line: None)
+    assert result.viewed and result.notes == [] and len(read_run(result.run_file).frames) == 10  # type: ignore[arg-type]
+    server.disconnect()
 
 
 def test_a_slow_viewer_drops_view_frames_not_recorded_ones(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -160,6 +200,17 @@ def test_what_a_live_run_cannot_do_is_refused_before_recording(tmp_path: Path) -
     assert not (tmp_path / "r.mcap").exists()
     with pytest.raises(InputError, match="end in .rrd"):
         track_live(str(video), tmp_path / "r.mcap", detector, LiveOptions(), None, ViewSpec("rrd", rrd=tmp_path / "v"))
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not HAS_MEDIAPIPE, reason="needs the detect extra (MediaPipe)")
+def test_cli_tracks_the_sample_clip_live(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out, rrd = tmp_path / "clip.mcap", tmp_path / "clip.rrd"
+    assert replay_main(["live", str(CLIP), "--out", str(out), "--realtime", "--model-complexity", "0", "--track",
+                        "lm", "--smooth", "lag=2", "--rrd", str(rrd)]) == 0
+    printed = capsys.readouterr().out
+    assert "capture to estimate" in printed and rrd.exists()
+    _same_run(run_path_for(out, "lm"), _replayed(out, tmp_path, smooth="lag=2"))
 
 
 def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
