@@ -43,7 +43,9 @@ lock, two cores) is latency added to the capture."""
 VIEWER_TIMEOUT_S = 10.0
 """Most seconds ``close`` waits for the viewer to take the last data."""
 WEB_PORT = 9090
-"""The web viewer's port for ``serve-web`` (its gRPC server takes Rerun's default, 9876)."""
+"""The web viewer's port for ``serve-web``."""
+GRPC_PORT = 9876
+"""The port of the gRPC server the web viewer reads from (``serve-web``; Rerun's default)."""
 VIEW_MODES = ("none", "spawn", "connect", "serve-web", "rrd")
 LATENCY_ENTITY = "perf/capture_to_estimate_ms"
 """Where each frame's latency from capture to estimate is plotted (beside the tracker's step time)."""
@@ -57,6 +59,7 @@ class ViewSpec:
     connect: str | None = None
     rrd: Path | None = None
     web_port: int = WEB_PORT
+    grpc_port: int = GRPC_PORT
     queue: int = VIEW_QUEUE
 
     def check(self) -> None:
@@ -68,6 +71,26 @@ class ViewSpec:
             raise InputError("the live Rerun file must end in .rrd", self.rrd)
         if self.queue < 1:
             raise InputError(f"the view's queue must hold at least 1 item, got {self.queue}")
+        if self.mode == "serve-web":
+            for port, option in ((self.web_port, "--web-port"), (self.grpc_port, "--grpc-port")):
+                problem = port_problem(port)
+                if problem is not None:
+                    raise InputError(f"--serve-web: {problem} (choose another with {option})")
+
+
+def port_problem(port: int) -> str | None:
+    """Why this process cannot serve on TCP ``port`` (None when it can): Rerun's gRPC server fails on a port in
+    use with a log line only, after the recording has started, so it is asked before."""
+    import socket
+
+    if not 1 <= port <= 65535:
+        return f"port {port} is not a TCP port (1 to 65535)"
+    with socket.socket() as probe:
+        try:
+            probe.bind(("0.0.0.0", port))
+        except OSError as error:
+            return f"port {port} is in use ({error.strerror or error})"
+    return None
 
 
 class LiveViewer:
@@ -116,7 +139,7 @@ class LiveViewer:
             except RuntimeError as error:
                 raise InputError(f"--connect {spec.connect}: {str(error).splitlines()[0]}") from None
         elif spec.mode == "serve-web":
-            grpc = stream.serve_grpc(default_blueprint=bp)
+            grpc = stream.serve_grpc(grpc_port=spec.grpc_port, default_blueprint=bp)
             rr.serve_web_viewer(web_port=spec.web_port, open_browser=False, connect_to=grpc)
             self.url = f"http://localhost:{spec.web_port}/?url={grpc}"
         else:

@@ -161,6 +161,25 @@ def test_a_viewer_that_answers_gets_the_stream(tmp_path: Path) -> None:
     server.disconnect()
 
 
+def test_serve_web_serves_and_refuses_a_port_in_use(tmp_path: Path) -> None:
+    ports = []
+    for _ in range(2):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            ports.append(s.getsockname()[1])
+    video = coded_video(tmp_path / "coded.avi", 5, 640, 480, 30.0)
+    detector = RecordedDetector(DEMO_KEYPOINTS, 640, 480)
+    with socket.socket() as busy:
+        busy.bind(("0.0.0.0", 0))
+        with pytest.raises(InputError, match="in use.*--web-port"):
+            track_live(str(video), tmp_path / "w.mcap", detector, LiveOptions(), None,
+                       ViewSpec("serve-web", web_port=busy.getsockname()[1], grpc_port=ports[1]))
+    assert not (tmp_path / "w.mcap").exists()
+    result = track_live(str(video), tmp_path / "w.mcap", detector, LiveOptions(), None,
+                        ViewSpec("serve-web", web_port=ports[0], grpc_port=ports[1]), report=lambda line: None)
+    assert result.url == f"http://localhost:{ports[0]}/?url=rerun+http://127.0.0.1:{ports[1]}/proxy" and result.viewed
+
+
 def test_a_slow_viewer_drops_view_frames_not_recorded_ones(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     add = rerun_run.RerunRunLogger.add
 

@@ -49,6 +49,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     view.add_argument("--serve-web", action="store_true",
                       help="serve it live to a web browser (Rerun's web viewer; the address is printed)")
     view.add_argument("--rrd", type=Path, metavar="LIVE.rrd", help="write the live view to a Rerun file as it goes")
+    p.add_argument("--web-port", type=int, default=9090, metavar="PORT", help="--serve-web: the web viewer's port "
+                   "(default 9090)")
+    p.add_argument("--grpc-port", type=int, default=9876, metavar="PORT",
+                   help="--serve-web: the port of the gRPC server the web viewer reads (default 9876)")
     p.set_defaults(func=run)
 
 
@@ -71,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
                        out=args.run_out, force=args.force)
     mode = ("spawn" if args.spawn else "connect" if args.connect else "serve-web" if args.serve_web
             else "rrd" if args.rrd else "none")
-    view = ViewSpec(mode, connect=args.connect, rrd=args.rrd)
+    view = ViewSpec(mode, connect=args.connect, rrd=args.rrd, web_port=args.web_port, grpc_port=args.grpc_port)
     detect, close = video.mediapipe_detector(False, min_detection_confidence=args.min_detection_confidence,
                                              model_complexity=args.model_complexity)
     try:
