@@ -356,6 +356,11 @@ class LiveSession:
         finally:
             self._halt()
 
+    def release(self) -> None:
+        """Close the source without recording (a set-up after opening it failed)."""
+        if not self._thread.is_alive():
+            self._capture.release()
+
     def _halt(self) -> None:
         self.stop.set()
         self.queue.close()  # a capture waiting for room in the queue (a file read as fast as detection) stops waiting

@@ -127,10 +127,20 @@ class _Collect(BaseSink):
         self.captured = captured
         self.viewer = viewer
         self.events: list[tuple[str, Any]] = []
+        self.last_index = -1
         self.latency_ms: list[float] = []
         self.beyond_detection_ms: list[float] = []
 
+    def untracked(self, frame: Frame) -> None:
+        """After each frame (``replay_frames``' progress): one the tracker did not take (before its start, no
+        hand in view) is still shown, as a recording's frame."""
+        if frame.index != self.last_index:
+            self.captured.pop(frame.index, None)
+            if self.viewer is not None:
+                self.viewer.offer("frame", frame)
+
     def add(self, result: FrameResult) -> None:
+        self.last_index = result.frame.index
         captured_ns, detect_ms = self.captured.pop(result.frame.index)
         latency = (time.monotonic_ns() - captured_ns) / 1e6
         self.latency_ms.append(latency)
@@ -158,11 +168,16 @@ class _LiveRunFileSink(RunFileSink):
         self.writer.finish(record)
 
 
-def _frames(live: Iterator[LiveFrame], captured: dict[int, tuple[int, float]]) -> Iterator[Frame]:
-    """The session's frames as a recording reader gives them, with their capture times kept for ``_Collect``."""
+def _frames(live: Iterator[LiveFrame], captured: dict[int, tuple[int, float]],
+            last: list[Frame] | None = None) -> Iterator[Frame]:
+    """The session's frames as a recording reader gives them, with their capture times kept for ``_Collect``
+    (and the frame last handed over in ``last[0]``)."""
     for f in live:
         captured[f.index] = (f.captured_ns, f.detect_ms)
-        yield Frame(f.index, f.timestamp_ns, f.keypoints, image=f.image)
+        frame = Frame(f.index, f.timestamp_ns, f.keypoints, image=f.image)
+        if last is not None:
+            last[:] = [frame]
+        yield frame
 
 
 def track_live(source: str, out: Path, detector: Detector, options: LiveOptions, run: RunSpec | None,
@@ -189,16 +204,21 @@ def track_live(source: str, out: Path, detector: Detector, options: LiveOptions,
                              f"variants but the -thesis ones), not {run.tracker}")
     session = LiveSession(source, out, detector, options, report=report, command="replay live")
     compiled, shape_model, model_names = 0.0, None, None
-    if run is not None:  # compile before the first frame comes: no frame's latency may include it
-        shape_model = _shape_model(run, session.info)
-        probe = live_tracker(run, options.camera or default_camera_for(640, 480), session.info, shape_model)
-        compiled = warm_up(probe, options.camera or default_camera_for(640, 480), announce=announce)
-        model_names = tuple(probe.model_names)
-    viewer = None  # opened before the capture starts: spawning a viewer takes seconds
-    if view.mode != "none":
-        viewer = LiveViewer(view, out.stem, model_names=model_names,
-                            particles=run is not None and describe(run.tracker).has_particles, notes=notes,
-                            image_format=options.image_format, force=options.force)
+    viewer = None
+    try:
+        if run is not None:  # compile before the first frame comes: no frame's latency may include it
+            shape_model = _shape_model(run, session.info)
+            probe = live_tracker(run, options.camera or default_camera_for(640, 480), session.info, shape_model)
+            compiled = warm_up(probe, options.camera or default_camera_for(640, 480), announce=announce)
+            model_names = tuple(probe.model_names)
+        if view.mode != "none":  # opened before the capture starts: spawning a viewer takes seconds
+            viewer = LiveViewer(view, out.stem, model_names=model_names,
+                                particles=run is not None and describe(run.tracker).has_particles, notes=notes,
+                                image_format=options.image_format, force=options.force)
+    except BaseException:
+        session.release()
+        raise
+    if viewer is not None:
         if viewer.url is not None:
             report(f"replay live: the live view is at {viewer.url} (for as long as this command runs)")
         for note in notes:  # no viewer: said now, not after the recording
@@ -209,8 +229,9 @@ def track_live(source: str, out: Path, detector: Detector, options: LiveOptions,
     tracker: Supervisor | None = None
     error: InputError | None = None
     captured: dict[int, tuple[int, float]] = {}
+    last: list[Frame] = []
     with stop_on_signals(session.stop, session.signals):
-        frames = _frames(session.frames(), captured)
+        frames = _frames(session.frames(), captured, last)
         first = next(frames, None)
         camera = session.camera or default_camera_for(640, 480)
         if viewer is not None:
@@ -226,7 +247,8 @@ def track_live(source: str, out: Path, detector: Detector, options: LiveOptions,
             try:
                 summary = replay_frames(_chain(first, frames), tracker, np.broadcast_to(np.False_, (UNBOUNDED, 21)),
                                         sinks, frame_range=(0, UNBOUNDED), camera_project=camera.project,
-                                        kept_particles=(run.kept_particles, KEPT_PER_MODEL))
+                                        kept_particles=(run.kept_particles, KEPT_PER_MODEL),
+                                        progress=lambda _: collect.untracked(last[0]) if collect else None)
                 summary.compile_seconds += compiled
                 end_run(sinks, summary)
             except InputError as problem:

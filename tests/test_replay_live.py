@@ -24,6 +24,7 @@ from handreplay.replay.live import run_path_for, track_live
 from handreplay.replay.live_source import RecordedDetector, code_image, coded_video, read_code
 from handreplay.replay.live_view import LATENCY_ENTITY, ViewSpec
 from handreplay.replay.pipeline import BUNDLED_DEMO, RunSpec, run
+from handreplay.tracking.keypoint_fit import MIN_START_KEYPOINTS
 
 assert BUNDLED_DEMO is not None
 HAS_MEDIAPIPE = importlib.util.find_spec("mediapipe") is not None
@@ -131,6 +132,27 @@ def test_the_live_view_shows_frames_estimates_and_latency(tmp_path: Path) -> Non
     shown = set(cols["/world/camera/estimate"]["frame"])
     assert shown == set(cols[f"/{LATENCY_ENTITY}"]["frame"]) == set(cols["/world/camera/image"]["frame"])
     assert len(shown) + result.view_dropped == len(read_run(result.run_file).frames)  # type: ignore[arg-type]
+
+
+class _LateHand(RecordedDetector):
+    """The recorded detector with no hand before frame 5."""
+
+    def __call__(self, rgb: np.ndarray) -> list:  # type: ignore[type-arg]
+        return [] if read_code(rgb) < 5 else super().__call__(rgb)
+
+
+def test_frames_before_the_tracker_starts_are_shown_untracked(tmp_path: Path) -> None:
+    video = coded_video(tmp_path / "coded.avi", 12, 640, 480, 30.0)
+    rrd, out = tmp_path / "late.rrd", tmp_path / "late.mcap"
+    result = track_live(str(video), out, _LateHand(DEMO_KEYPOINTS, 640, 480), LiveOptions(realtime=True),
+                        RunSpec(tracker="lm"), ViewSpec("rrd", rrd=rrd), report=lambda line: None)
+    cols, recording = rrd_columns(rrd), read_recording(out)
+    # the recording's frames are the captured ones (a loaded machine may drop some): its first with a hand
+    first = int(np.argmax((recording.keypoints[..., 2] > 0).sum(axis=1) >= MIN_START_KEYPOINTS))
+    assert read_run(result.run_file).frames[0] == first == min(cols["/world/camera/estimate"]["frame"])  # type: ignore[arg-type]
+    assert first == 0 or min(cols["/world/camera/image"]["frame"]) < first
+    assert len(set(cols["/world/camera/image"]["frame"])) + result.view_dropped == recording.n_frames
+    _same_run(result.run_file, _replayed(out, tmp_path))  # type: ignore[arg-type]
 
 
 def test_without_a_tracker_the_view_shows_the_recording(tmp_path: Path) -> None:
