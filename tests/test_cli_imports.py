@@ -51,6 +51,8 @@ CASES = [
     ("recorder", ["synth", "--out", "x.mcap", "--preset", "nope"], 2),
     ("recorder", ["info", "missing.mcap"], 2),
     ("recorder", ["video", "missing.mp4", "--out", "out.mcap"], 2),
+    ("replay", ["live", "--help"], 0), ("replay", ["live", "missing.mp4", "--out", "out.mcap", "--track", "lm"], 2),
+    ("recorder", ["live", "--help"], 0), ("recorder", ["live", "missing.mp4", "--out", "out.mcap"], 2),
 ]
 
 
