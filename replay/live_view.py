@@ -4,8 +4,9 @@ holding up the capture.
 The live loop (capture, detection, the tracker) only ever calls ``LiveViewer.offer``, which puts the item
 in a bounded queue (``VIEW_QUEUE`` items) and returns at once; when the queue is full the *oldest*
 waiting item is dropped from the view (counted in ``dropped``; the recording and the run file keep
-every frame). A thread of its own takes the items and logs them (``RerunRunLogger`` with a block of
-one frame when tracking, ``log_block`` of the recording's frames when not). Past that thread the Rerun
+every frame). A thread of its own takes whatever waits, at most every ``VIEW_INTERVAL_S``, and logs it
+as one block (``RerunRunLogger``'s columns for tracked frames, ``log_block`` for the recording's frames
+the tracker did not take or, without a tracker, all of them). Past that thread the Rerun
 SDK buffers and sends from its own threads: a viewer that is slow or gone costs the SDK memory, not
 the capture time. At the end ``close`` waits at most ``VIEWER_TIMEOUT_S`` for the viewer to take the
 last data, then gives up on it with a warning.
