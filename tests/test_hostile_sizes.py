@@ -1,9 +1,11 @@
-"""Issue 23, class 7: frames with nothing observed cost next to nothing in ``lm-free``.
+"""Issue 23, class 7: frames with nothing observed cost next to nothing.
 
 An empty frame's free fit has only its prior, whose optimum is the previous pose: the estimate
-is the prediction. The tracker solves the first such frame and reuses it while the pose and the
+is the prediction. ``lm-free`` solves the first such frame and reuses it while the pose and the
 shape stay as it left them. Counted, not timed: the free fit runs once for a stretch of empty
-frames, and every estimate equals what the full fit gives.
+frames, and every estimate equals what the full fit gives. ``lm`` takes its action fits' optimum
+in closed form on such a frame (the priors alone are a quadratic), and ``pf`` projects no particle
+for a likelihood that is known; both checked against what the full computation gives.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import io
 from dataclasses import fields, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -19,6 +22,9 @@ from handreplay.formats import run_file
 from handreplay.formats.recording_io import read_recording
 from handreplay.formats.recording_reader import Frame
 from handreplay.formats.run_file import FrameResult, RunWriter
+from handreplay.replay import pipeline
+from handreplay.tracking import lm_tracker
+from handreplay.tracking.keypoint_fit import pose_log_likelihood
 from handreplay.tracking.lm_tracker import LMTracker
 from handreplay.tracking.tracker import Observation
 
@@ -118,3 +124,62 @@ def test_empty_frames_reuse_their_messages_and_write_the_same_bytes(demo, monkey
     assert len(encoded) <= 9 * (seen + 6), (len(encoded), seen)
     monkeypatch.setattr(RunWriter, "_reused", lambda self, topic, content: None)  # every message built afresh
     assert got == _run_bytes(demo, results, timings=timings)
+
+
+# --- lm and pf: what an empty frame computes, without the work whose result is known ---------
+
+
+def _tracker(name: str, tmp_path: Path) -> Any:
+    spec = pipeline.RunSpec(tracker=name, out=tmp_path / "unused.run.mcap", rerun="none", particles=64)
+    return pipeline.prepare(spec).tracker.tracker  # the tracker itself, without the supervisor
+
+
+def test_an_empty_frame_of_lm_is_the_optimum_of_its_priors(demo, tmp_path: Path,
+                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    """With nothing observed lm's free fit stays put and every action fit is the minimum of its priors, taken in
+    closed form instead of iterated: the same as the iterated fits of a frame whose every keypoint has a
+    confidence so small (1e-30) that the data weigh nothing."""
+    import copy
+
+    tracker = _tracker("lm", tmp_path)
+    tracker.start(Observation.from_array(demo.keypoints[0]))
+    for i in range(1, 12):
+        last = tracker.step(Observation.from_array(demo.keypoints[i]))
+    empty = Observation(np.zeros((21, 2)), np.zeros(21))
+    faint = Observation(np.asarray(last.keypoints, dtype=float), np.full(21, 1e-30))
+    solves = []
+    real = lm_tracker.levenberg_marquardt
+    monkeypatch.setattr(lm_tracker, "levenberg_marquardt", lambda *a, **k: solves.append(1) or real(*a, **k))
+    for _ in range(3):  # several frames on: the states (phases, latents, deviations) carried match too
+        iterated = copy.deepcopy(tracker).step(faint)
+        n_solves = len(solves)
+        closed = tracker.step(empty)
+        assert len(solves) == n_solves > 0  # the faint frame iterates, the empty one does not
+        assert closed.model == iterated.model
+        np.testing.assert_allclose(closed.pose, iterated.pose, atol=1e-7)
+        assert closed.fits is not None and iterated.fits is not None
+        for name, fit in closed.fits.items():
+            other = iterated.fits[name]
+            np.testing.assert_allclose(fit.pose, other.pose, atol=1e-7)
+            np.testing.assert_allclose(fit.latent, other.latent, atol=1e-7)
+            assert fit.phase == pytest.approx(other.phase, abs=1e-9, nan_ok=True)
+            assert fit.cost == pytest.approx(other.cost, abs=1e-6)
+        for name, value in closed.decision.log_evidence.items():
+            assert value == pytest.approx(iterated.decision.log_evidence[name], abs=1e-5)
+
+
+def test_an_empty_frame_of_pf_skips_only_what_it_knows(demo, tmp_path: Path) -> None:
+    """pf on an empty frame projects no particle: the likelihood of nothing observed is the empty sum, negated,
+    which the compiled likelihood gives for every pose (-0.0, sign included: the log-weights stay bit for bit)."""
+    tracker = _tracker("pf", tmp_path)
+    tracker.start(Observation.from_array(demo.keypoints[0]))
+    tracker.step(Observation.from_array(demo.keypoints[1]))
+    empty = Observation(np.full((21, 2), np.nan), np.zeros(21))
+    ll = pose_log_likelihood(tracker._x, empty, tracker.camera, tracker.shape, tracker.sigma_px)
+    assert np.array_equal(ll, np.zeros(len(ll))) and np.signbit(ll).all()
+    before = tracker._logw.copy()
+    estimate = tracker.step(empty)
+    assert np.isfinite(estimate.pose).all() and estimate.prior_step is None
+    assert estimate.particles is not None
+    if not estimate.particles.resampled:  # nothing observed, nothing learnt: the weights stay as predicted
+        np.testing.assert_allclose(tracker._logw, before, atol=1e-12)

@@ -415,6 +415,14 @@ class LMTracker(SettingsAttributes):
             xc[_N_GLOBAL:] = np.clip(anchor[7:] + x[_N_GLOBAL:], POSE_LOWER[7:], POSE_UPPER[7:]) - anchor[7:]
             return residuals(xc)
 
+        if not vis.size:
+            # Nothing observed: the objective is the step prior alone, whose minimum is no step, where MINPACK
+            # stops after its first evaluation; the same result without the solver (issue 23: empty frames).
+            x = np.zeros(N_INCREMENT)
+            solved = pose_of(x)
+            res = _MinpackResult(x=x, fun=inv_sigma * x, jac=np.diag(inv_sigma), nfev=1)  # residuals(x), jacobian(x)
+            return self._finish(clip_to_limits(solved), solved, x, None, res, 0,
+                                np.zeros((0, N_INCREMENT)) if self.models else None)
         res = self._solve(residuals, jacobian, np.zeros(N_INCREMENT), self.max_nfev_free, 1.0 / inv_sigma)
         r_clip = clipped(res.x)
         bad = self._misfit_fingers(r_clip[: 2 * len(vis)], scale, vis)
@@ -586,20 +594,30 @@ class LMTracker(SettingsAttributes):
             g, H, _ = model(x, rows)
             return g, H
 
-        sol = levenberg_marquardt(x0, cost, solve_model, lambda x, d, rows: x + d, damping=_DAMPING,
-                                  max_iterations=max(int(self.max_nfev_action) - 1, 0), ftol=self.tolerance,
-                                  fixed=fixed)
+        if free.n_data:
+            sol = levenberg_marquardt(x0, cost, solve_model, lambda x, d, rows: x + d, damping=_DAMPING,
+                                      max_iterations=max(int(self.max_nfev_action) - 1, 0), ftol=self.tolerance,
+                                      fixed=fixed)
+            x_sol, iterations = sol.x, sol.iterations
+        else:
+            # Nothing observed: no data term, so the objective is the priors alone, a quadratic whose minimum
+            # is known (no global step, phase and deviation at their centres, the latent's posterior mean).
+            # Iterating towards it made an empty frame of lm cost ~1 ms (issue 23: 10^5 such frames).
+            x_sol, iterations = x0.copy(), np.zeros(K, dtype=np.int64)
+            x_sol[:, :_N_GLOBAL] = -dg0
+            x_sol[:, _N_GLOBAL] = mu_centre
+            x_sol[:, ia:ie] = np.linalg.solve(np.eye(q) + info, np.einsum("mpq,mq->mp", info, a_hat)[..., None])[..., 0]
         every = np.arange(K)
-        _, H_sol, T_sol = model(sol.x, every)  # at the solution, before the phase is clipped
-        x = sol.x.copy()
+        _, H_sol, T_sol = model(x_sol, every)  # at the solution, before the phase is clipped
+        x = x_sol.copy()
         x[:, _N_GLOBAL] = np.clip(x[:, _N_GLOBAL], lo, 1.0)
         theta = tables.pose(ids, x[:, _N_GLOBAL], x[:, ia:ie])
         rr, _, _ = data(x, every, theta, False)
         prior_cost, _ = prior_terms(x, every)
         poses = clip_to_limits(poses_of(x, every, theta))
         if exact:
-            theta_solved = tables.pose(ids, sol.x[:, _N_GLOBAL], sol.x[:, ia:ie])
-            J_latent = scale[:, None] * np.array([cache.jacobian(p) for p in poses_of(sol.x, every, theta_solved)])
+            theta_solved = tables.pose(ids, x_sol[:, _N_GLOBAL], x_sol[:, ia:ie])
+            J_latent = scale[:, None] * np.array([cache.jacobian(p) for p in poses_of(x_sol, every, theta_solved)])
         else:
             assert free.local_jac is not None
             J_latent = np.broadcast_to(free.local_jac, (K,) + free.local_jac.shape)
@@ -615,7 +633,7 @@ class LMTracker(SettingsAttributes):
             used = self._used_coordinates[qj]
             fit = _ActionFit(pose=poses[j], cost=float(0.5 * rr[j] + prior_cost[j]), data_cost=0.5 * float(rr[j]),
                              hessian=H_sol[j][used][:, used], latent_jac=latent_jacs[j, :, :qj],
-                             nfev=int(sol.iterations[j]) + 1)
+                             nfev=int(iterations[j]) + 1)
             out.append((fit, float(x[j, _N_GLOBAL]), x[j, ia : ia + qj].copy(), x[j, ie:].copy(),
                         logdet_fixed + float(logdet_info[j])))
         return out

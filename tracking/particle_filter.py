@@ -367,8 +367,10 @@ class ParticleFilter(SettingsAttributes):
         pen = np.zeros(len(self.model_names))
         self._laplace = None
         self._fresh = False
+        if self.shift_iterations == 0 or observation.n_visible == 0:
+            return shift, pen  # (before the prediction, which only the shift uses: empty frames cost little)
         ids, x0, mu0, a0, rate = self._predicted()
-        if self.shift_iterations == 0 or observation.n_visible == 0 or ids.size == 0:
+        if ids.size == 0:
             return shift, pen
         # Start from last frame's optimum where the model had one (already converged), else the mean.
         x, mu, a = x0.copy(), mu0.copy(), a0.copy()
@@ -542,7 +544,10 @@ class ParticleFilter(SettingsAttributes):
         return x, A @ self._mu, A @ self._a
 
     def _weigh_and_report(self, observation: Observation, pen: np.ndarray) -> Estimate:
-        ll = pose_log_likelihood(self._x, observation, self.camera, self.shape, self.sigma_px)
+        if observation.n_visible:
+            ll = pose_log_likelihood(self._x, observation, self.camera, self.shape, self.sigma_px)
+        else:  # what the likelihood is with nothing observed (an empty sum, negated), without projecting the cloud
+            ll = np.full(self.n_particles, -0.0)
         pred = self._logw
         lw = pred + ll + pen[self._mid]
         wn, mass, pred_mass = self._per_model(lw, pred)
