@@ -223,15 +223,17 @@ def format_diff(diff: RunDiff, *, top: int = 5) -> str:
         add("differ in:   nothing" + ("" if same_file else " but paths") + " (same inputs, settings, seed and code)")
     d = s["difference_mm"]
     add(f"frames:      {s['common_frames']} in common")
-    add(f"estimates:   {d['mean']:.2f} mm apart on average (mean joint distance), 95th percentile "
-        f"{d['p95']:.2f}, max {d['max']:.2f} at frame {d['max_frame']}")
+    add(f"estimates:   {_fmt(d['mean'], '.2f')} mm apart on average (mean joint distance), 95th percentile "
+        f"{_fmt(d['p95'], '.2f')}, max {_fmt(d['max'], '.2f')} at frame {_fmt(d['max_frame'])}")
     e = s["error_mm"]
     if e is not None:
-        add(f"error:       wrist-aligned 3D error A {e['a']:.2f} mm, B {e['b']:.2f} mm (B - A {e['b_minus_a']:+.2f} mm; "
-            f"B worse on {100 * e['b_worse_share']:.0f}% of frames)")
+        worse = None if e["b_worse_share"] is None else 100 * e["b_worse_share"]
+        add(f"error:       wrist-aligned 3D error A {_fmt(e['a'], '.2f')} mm, B {_fmt(e['b'], '.2f')} mm "
+            f"(B - A {_fmt(e['b_minus_a'], '+.2f')} mm; B worse on {_fmt(worse, '.0f')}% of frames)")
     else:
         add("error:       no ground truth (the recording has none, or was not found: give --recordings DIR)")
-    add(f"decisions:   agree on {100 * s['decision_agreement']:.1f}% of frames")
+    agreement = None if s["decision_agreement"] is None else 100 * s["decision_agreement"]
+    add(f"decisions:   agree on {_fmt(agreement, '.1f')}% of frames")
     first = s["first_divergence"]
     if first is None:
         add(f"divergence:  none: estimates within {diff.tolerance_mm:g} mm and decisions equal on every common frame")
@@ -240,16 +242,24 @@ def format_diff(diff: RunDiff, *, top: int = 5) -> str:
         if s["first_estimate_divergence"] is not None:
             i = int(np.searchsorted(diff.frames, s["first_estimate_divergence"]))
             parts.append(f"estimates beyond {diff.tolerance_mm:g} mm from frame {s['first_estimate_divergence']} "
-                         f"({diff.difference_mm[i]:.1f} mm)")
+                         f"({_fmt(diff.difference_mm[i], '.1f')} mm)")
         if s["first_decision_difference"] is not None:
             i = int(np.searchsorted(diff.frames, s["first_decision_difference"]))
             parts.append(f"decisions differ from frame {s['first_decision_difference']} "
                          f"(A {diff.decisions_a[i]}, B {diff.decisions_b[i]})")
         add(f"divergence:  first at frame {first['frame']}: " + "; ".join(parts))
     order = [i for i in np.argsort(-diff.difference_mm, kind="stable")[:top] if diff.difference_mm[i] > 0]
-    add("largest:     " + (", ".join(f"frame {diff.frames[i]} ({diff.difference_mm[i]:.1f} mm)" for i in order)
+    add("largest:     " + (", ".join(f"frame {diff.frames[i]} ({_fmt(diff.difference_mm[i], '.1f')} mm)" for i in order)
                            or "none: the estimates are equal on every common frame"))
     return "\n".join(lines)
+
+
+def _fmt(value: Any, spec: str = "") -> str:
+    """``value`` in format ``spec``; "n/a" where the figure does not exist (None, or a number that is not finite):
+    a run without a metric, or a comparison where it has no frame, prints as such instead of failing."""
+    if value is None or (isinstance(value, (float, np.floating)) and not math.isfinite(value)):
+        return "n/a"
+    return format(value, spec)
 
 
 def _short(value: Any, width: int = 24) -> str:

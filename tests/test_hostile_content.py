@@ -523,3 +523,21 @@ def test_recover_says_where_an_invalid_frame_stopped_it(tmp_path: Path, capsys: 
     assert replay_main(["recover", str(path), str(tmp_path / "out.mcap")]) == 3  # lossy: 3 frames kept
     out = capsys.readouterr()
     assert "LOSSY" in out.out + out.err and "jazz_hands" in out.out + out.err
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the means of empty series, which are the point
+def test_diff_prints_a_figure_that_does_not_exist_as_such(run_file: Path) -> None:
+    """A comparison where a figure has no value (no finite error of B, no frame where both errors exist, a
+    distance that is not finite) prints "n/a" for it rather than failing on a float format of None."""
+    from handreplay.replay.diff import diff_runs, format_diff
+
+    diff = diff_runs(run_file, run_file)
+    nan = np.full(len(diff.frames), np.nan)
+    broken = dataclasses.replace(diff, error_a_mm=np.where(np.arange(len(nan)) == 0, 1.0, np.nan), error_b_mm=nan,
+                                 difference_mm=np.where(np.arange(len(nan)) == 0, np.inf, 0.0))
+    summary = broken.summary()
+    assert summary["error_mm"]["b"] is None and summary["error_mm"]["b_worse_share"] is None
+    assert summary["difference_mm"]["mean"] is None
+    text = format_diff(broken)
+    assert "B n/a mm" in text and "B worse on n/a% of frames" in text and "n/a mm apart on average" in text
+    assert "A 1.00 mm" in text  # the figures that exist are still printed
