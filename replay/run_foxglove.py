@@ -20,7 +20,7 @@ Every stamp is the frame's log time (``log_ns``), which is the recording's frame
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -70,8 +70,31 @@ def _skeleton(joints: np.ndarray, rgb: Sequence[int] | np.ndarray, alpha: float 
     return line
 
 
-def scene_update(result: FrameResult, ns: int, shape: HandShape | None, particles: int) -> SceneUpdate:
-    """The frame's skeletons: estimate, ground truth where known, the ``particles`` heaviest particles."""
+Memo = dict[str, tuple[bytes, Any]]
+"""Per role (the estimate's skeleton, the observed keypoints, ...), the last message built and the bytes it was
+built from (``_memoised``)."""
+
+
+def _memoised(memo: Memo | None, role: str, values: np.ndarray, build: Callable[..., Any], *args: Any) -> Any:
+    """``build(*args)``, or the message it gave for the last frame whose ``values`` had the same bytes (``memo``).
+
+    A frame with nothing observed repeats the last estimate (lm-free), and turning a skeleton into
+    protobuf points was most of what its views cost (issue 23, class 7). The messages are copied
+    into the frame's and their stamps set there, so the bytes are those of messages built afresh."""
+    key = np.ascontiguousarray(values).tobytes()
+    last = memo.get(role) if memo is not None else None
+    if last is not None and last[0] == key:
+        return last[1]
+    message = build(*args)
+    if memo is not None:
+        memo[role] = (key, message)
+    return message
+
+
+def scene_update(result: FrameResult, ns: int, shape: HandShape | None, particles: int,
+                 memo: Memo | None = None) -> SceneUpdate:
+    """The frame's skeletons: estimate, ground truth where known, the ``particles`` heaviest particles
+    (``memo``: reuse the skeletons of the last frame whose joints were the same)."""
     update = SceneUpdate()
     frame = result.frame
 
@@ -79,9 +102,11 @@ def scene_update(result: FrameResult, ns: int, shape: HandShape | None, particle
         # Replaced every frame; a lifetime would make Foxglove drop it between frames when paused.
         return update.entities.add(timestamp=stamp(ns), frame_id=S.CAMERA_FRAME_ID, id=name)
 
-    entity("estimate").lines.append(_skeleton(result.estimate.joints, colors.ESTIMATE))
+    joints = np.asarray(result.estimate.joints, dtype=float)
+    entity("estimate").lines.append(_memoised(memo, "estimate", joints, _skeleton, joints, colors.ESTIMATE))
     if frame.joints is not None:
-        entity("ground_truth").lines.append(_skeleton(frame.joints, colors.TRUTH))
+        truth = np.asarray(frame.joints, dtype=float)
+        entity("ground_truth").lines.append(_memoised(memo, "truth", truth, _skeleton, truth, colors.TRUTH))
     cloud = result.estimate.particles
     if particles > 0 and cloud is not None and len(cloud.weights):
         order = np.argsort(-np.asarray(cloud.weights), kind="stable")[:particles]
@@ -94,25 +119,30 @@ def scene_update(result: FrameResult, ns: int, shape: HandShape | None, particle
     return update
 
 
-def _points(uv: np.ndarray, kind: Any, rgb: Sequence[int], thickness: float, ns: int) -> PointsAnnotation:
+def _points(uv: np.ndarray, kind: Any, rgb: Sequence[int], thickness: float) -> PointsAnnotation:
     # Foxglove puts the origin at the top-left corner of the top-left pixel, OpenCV at its centre.
-    return PointsAnnotation(timestamp=stamp(ns), type=kind, outline_color=_color(rgb), thickness=thickness,
+    return PointsAnnotation(type=kind, outline_color=_color(rgb), thickness=thickness,
                             points=[Point2(x=u, y=v) for u, v in (np.asarray(uv, dtype=float) + 0.5).tolist()])
 
 
-def image_annotations(result: FrameResult, ns: int, model_names: Sequence[str]) -> ImageAnnotations:
-    """The estimate's projected skeleton, the keypoints the tracker saw and those it was denied, a caption."""
+def image_annotations(result: FrameResult, ns: int, model_names: Sequence[str],
+                      memo: Memo | None = None) -> ImageAnnotations:
+    """The estimate's projected skeleton, the keypoints the tracker saw and those it was denied, a caption
+    (``memo``: reuse the points of the last frame whose pixels were the same)."""
     kp = np.asarray(result.estimate.keypoints, dtype=float)
     observed = result.frame.keypoints
     present = observed[:, 2] > 0
     seen = present & ~result.hidden
     denied = present & result.occluded
     out = ImageAnnotations()
-    out.points.append(_points(kp[_BONES], PointsAnnotation.LINE_LIST, colors.ESTIMATE, 2.0, ns))
-    if seen.any():
-        out.points.append(_points(observed[seen, :2], PointsAnnotation.POINTS, colors.OBSERVED, 6.0, ns))
-    if denied.any():
-        out.points.append(_points(observed[denied, :2], PointsAnnotation.POINTS, colors.OCCLUDED, 8.0, ns))
+    for role, uv, kind, rgb, thickness in (("bones", kp[_BONES], PointsAnnotation.LINE_LIST, colors.ESTIMATE, 2.0),
+                                           ("seen", observed[seen, :2], PointsAnnotation.POINTS, colors.OBSERVED, 6.0),
+                                           ("denied", observed[denied, :2], PointsAnnotation.POINTS, colors.OCCLUDED,
+                                            8.0)):
+        if len(uv):
+            values = np.asarray(uv, dtype=float)
+            out.points.append(_memoised(memo, role, values, _points, values, kind, rgb, thickness))
+            out.points[-1].timestamp.CopyFrom(stamp(ns))
     d = result.estimate.decision
     text = f"frame {result.frame.index}: {d.model} (posterior {d.posterior.get(d.model, float('nan')):.2f})"
     if result.aligned_error_mm is not None:
@@ -158,6 +188,7 @@ class FoxgloveViews(BaseSink):
         self._shape = shape
         self._scene_particles = scene_particles
         self._started = False
+        self._memo: Memo = {}
 
     def add(self, result: FrameResult) -> None:
         frame, ts = result.frame.index, int(result.frame.timestamp_ns)
@@ -169,6 +200,6 @@ class FoxgloveViews(BaseSink):
             self._shape = result.estimate.shape_change.shape  # the hand the particles' skeletons have
         names = self._writer.model_names
         self._writer.add_view(S.TOPIC_RUN_SCALARS, run_scalars(result, names, self._timings), ts, frame)
-        self._writer.add_view(S.TOPIC_RUN_SCENE, scene_update(result, ns, self._shape, self._scene_particles), ts,
-                              frame)
-        self._writer.add_view(S.TOPIC_RUN_ANNOTATIONS, image_annotations(result, ns, names), ts, frame)
+        self._writer.add_view(S.TOPIC_RUN_SCENE, scene_update(result, ns, self._shape, self._scene_particles,
+                                                              self._memo), ts, frame)
+        self._writer.add_view(S.TOPIC_RUN_ANNOTATIONS, image_annotations(result, ns, names, self._memo), ts, frame)

@@ -183,3 +183,35 @@ def test_an_empty_frame_of_pf_skips_only_what_it_knows(demo, tmp_path: Path) -> 
     assert estimate.particles is not None
     if not estimate.particles.resampled:  # nothing observed, nothing learnt: the weights stay as predicted
         np.testing.assert_allclose(tracker._logw, before, atol=1e-12)
+
+
+def test_the_foxglove_views_of_repeated_frames_are_built_once_and_the_same_bytes(demo, tmp_path: Path,
+                                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    """lm-free repeats its estimate on empty frames: the views' skeletons and points are built once for such a
+    stretch (counted), and the run file is byte for byte the one that views built afresh give."""
+    from handreplay.formats.recording import Recording, SequenceInfo
+    from handreplay.formats.recording_io import write_recording
+    from handreplay.replay import run_foxglove
+
+    n = 80
+    keypoints = np.zeros((n, 21, 3), np.float32)
+    keypoints[:8] = demo.keypoints[:8]
+    keypoints[40:44] = demo.keypoints[8:12]
+    recording = tmp_path / "gaps.mcap"
+    write_recording(recording, Recording(keypoints=keypoints, timestamps_ns=np.arange(n, dtype=np.int64) * 33_333_333,
+                                         camera=demo.camera, shape=demo.shape,
+                                         info=SequenceInfo(subject="gaps", source="test", fps=30.0)))
+    out = tmp_path / "run.mcap"
+
+    def run_bytes() -> bytes:
+        spec = pipeline.RunSpec(recording=recording, tracker="lm-free", out=out, rerun="none", force=True, timings=False)
+        pipeline.run(spec)
+        return out.read_bytes()
+
+    built = []
+    skeleton = run_foxglove._skeleton
+    monkeypatch.setattr(run_foxglove, "_skeleton", lambda *a, **k: built.append(1) or skeleton(*a, **k))
+    got = run_bytes()
+    assert len(built) < n // 2, len(built)  # the seen frames (12) and about one for each empty stretch
+    monkeypatch.setattr(run_foxglove, "_memoised", lambda memo, role, values, build, *args: build(*args))
+    assert got == run_bytes()
