@@ -563,8 +563,10 @@ def duplicate_messages(source: bytes, path: Path, topics: tuple[str, ...]) -> No
 
 def hostile_value_cases(folder: Path, samples: list[Sample]) -> Iterator[tuple[str, str, Path, frozenset[str]]]:
     """(description, kind, path, what must refuse) of valid containers holding hostile values (issue 23)."""
+    from handreplay.formats.recording import View
     from handreplay.tracking.camera import Camera
     from handreplay.tracking.hand_model import HandShape
+    from handreplay.tracking.rig import RigCamera
 
     base = small_recording()
     info = base.info
@@ -600,6 +602,13 @@ def hostile_value_cases(folder: Path, samples: list[Sample]) -> Iterator[tuple[s
     poses = base.poses.copy()
     poses[2, 12] = np.nan
     yield rec("ground-truth-nan", poses=poses)
+    # A second camera (issue 24's rigs): its calibration and its pose in the rig pass the same validator.
+    for name, camera, position in (("view-focal-0", Camera(fx=0.0), (0.1, 0.0, 0.0)),
+                                   ("view-position-1e300", base.camera, (1e300, 0.0, 0.0))):
+        rig_camera = object.__new__(RigCamera)  # as a foreign writer's /tf holds it (RigCamera checks finite only)
+        for attribute, value in (("camera", camera), ("position", position), ("orientation", (1.0, 0.0, 0.0, 0.0))):
+            object.__setattr__(rig_camera, attribute, value)
+        yield rec(name, views=[View(rig_camera, base.keypoints.copy(), base.timestamps_ns.copy())])
     real = mcap_writer.calibration_message
 
     def distorted(camera: Camera, ts: int) -> Any:

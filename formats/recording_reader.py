@@ -263,6 +263,7 @@ class RecordingReader:
                 cameras.append(RigCamera(_camera(data, topic, path), (t.x, t.y, t.z), (r.w, r.x, r.y, r.z)))
             except ValueError as error:
                 raise InputError(f"topic {S.TOPIC_TF}, camera {c}: {error}", path) from None
+            check_rig_position(cameras[-1].position, c, path)
         return Rig(tuple(cameras))
 
     def _view_frames(self) -> Iterator[list[tuple[int, np.ndarray, bytes | None]]]:
@@ -565,6 +566,7 @@ def _recover_views(messages: list[tuple[str, int, bytes]], found: Mapping[str, t
             t, r = transform.translation, transform.rotation
             rig_camera = RigCamera(_camera(calibration[0][1], topics["calibration"].topic, path), (t.x, t.y, t.z),
                                    (r.w, r.x, r.y, r.z))
+            check_rig_position(rig_camera.position, c, path)
         except (InputError, ValueError) as error:
             return [], getattr(error, "message", str(error))
         kp_topic, image_topic = topics["keypoints"].topic, topics["image"].topic
@@ -770,6 +772,19 @@ BONE_RANGE = (1e-4, 0.25)
 """Lengths (metres) a hand's bone may have: a tenth of a millimetre to a quarter of a metre."""
 MAX_HAND_EXTENT = 1.0
 """Largest |coordinate| (metres) of the shape's wrist and finger bases."""
+
+
+MAX_RIG_EXTENT = 1e3
+"""Largest |coordinate| (metres) of a camera's position in the rig frame (camera 0's): rigs span metres; a camera
+1e300 m away is finite, and a hand it sees projects to nothing a tracker can use."""
+
+
+def check_rig_position(position: tuple[float, float, float], c: int, path: Path) -> None:
+    """Camera ``c``'s position in the rig frame within ``MAX_RIG_EXTENT`` (``RigCamera`` itself checks finite)."""
+    extent = max(abs(float(v)) for v in position)
+    if not extent <= MAX_RIG_EXTENT:
+        raise InputError(f"topic {S.TOPIC_TF}, camera {c}: position {tuple(position)} m, expected every coordinate "
+                         f"within {MAX_RIG_EXTENT:g} m of camera 0", path)
 
 
 def _is_int(value: Any) -> bool:

@@ -33,6 +33,7 @@ from handreplay.formats.recording import Recording, SequenceInfo, View
 from handreplay.formats.recording_reader import (
     MAX_PIXELS,
     check_calibration,
+    check_rig_position,
     check_sequence,
     check_shape,
     label_set,
@@ -145,6 +146,7 @@ def _check_storable(recording: Recording) -> None:
     for c, view in enumerate(recording.views, start=1):
         try:
             check_calibration(calibration_message(view.camera.camera, 0), Path())
+            check_rig_position(view.camera.position, c, Path())
         except InputError as error:
             raise ValueError(f"view {c}: {error.message}") from None
         if not np.issubdtype(view.timestamps_ns.dtype, np.integer) or view.timestamps_ns[0] < 0:

@@ -209,6 +209,8 @@ def record_live(source: str, out: Path, detector: Detector, options: LiveOptions
         raise InputError(f"--duration must be a positive number of seconds, got {options.duration:g}")
     if options.fps is not None:
         shared.check_fps(options.fps)
+    if not 0 <= options.jpeg_quality <= 100:  # as recorder video: OpenCV would clamp it without a word
+        raise InputError(f"--jpeg-quality must be in 0..100, got {options.jpeg_quality}")
     partial = partial_path(out)
     check_output(out, overwrite=options.force, what=".mcap file")
     check_output(partial, overwrite=False, what="live stream (.partial.mcap)")

@@ -115,6 +115,27 @@ def test_camera_values_are_refused_by_every_reader(tmp_path: Path, capsys: pytes
     assert not (tmp_path / "r.mcap").exists() and not (tmp_path / "v.rrd").exists()
 
 
+def test_a_second_camera_far_beyond_any_rig_is_refused_by_every_reader_and_the_writer(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], base: Any) -> None:
+    """Camera 1 at 1e300 m (finite, so RigCamera took it) was read, run and viewed with exit 0."""
+    from handreplay.formats.recording import View
+    from handreplay.tracking.rig import RigCamera
+
+    far = object.__new__(RigCamera)  # as a foreign writer's /tf holds it
+    for attribute, value in (("camera", base.camera), ("position", (1e300, 0.0, 0.0)),
+                             ("orientation", (1.0, 0.0, 0.0, 0.0))):
+        object.__setattr__(far, attribute, value)
+    recording = dataclasses.replace(base, views=[View(far, base.keypoints.copy(), base.timestamps_ns.copy())])
+    path = _hostile(tmp_path / "far.mcap", recording)
+    for main, argv in _reads(path, tmp_path):
+        refused(capsys, main, argv, path, "within 1000 m of camera 0")
+    with pytest.raises(InputError, match="view 1: .*within 1000 m"):
+        write_recording(tmp_path / "written.mcap", recording)
+    near = dataclasses.replace(recording, views=[View(RigCamera(base.camera, (0.1, 0.0, 0.0)), base.keypoints.copy(),
+                                                      base.timestamps_ns.copy())])
+    write_recording(tmp_path / "near.mcap", near)  # a rig of metres is what the bound keeps
+
+
 def test_distortion_is_refused_not_ignored(tmp_path: Path, capsys: pytest.CaptureFixture[str], base: Any,
                                            monkeypatch: pytest.MonkeyPatch) -> None:
     real = recording_writer.calibration_message

@@ -25,6 +25,9 @@ DEMO = ROOT / "recordings" / "demo.mcap"
     (["sweep", str(DEMO), "--out", "{tmp}/s", "--particles", "20000000"], "--particles must be at most 100,000"),
     (["sweep", str(DEMO), "--out", "{tmp}/s", "--occlude", "drop=0.4,drop=0.5"], "'drop' is given twice"),
     (["train", str(DEMO), "--out", "{tmp}/p.npz", "--seed", str(2**70)], "unsigned 32-bit"),
+    # detector errors beyond what float32 keypoints hold (1e308 px overflowed to inf: a traceback in the tracker)
+    (["run", str(DEMO), "--corrupt", "jitter=1e308"], "at most 10000 px"),
+    (["run", str(DEMO), "--corrupt", "outliers=0.5:1e300-1e301"], "<= 10000"),
 ])
 def test_values_out_of_range_or_repeated_are_refused(tmp_path: Path, argv: list[str], words: str,
                                                      capsys: pytest.CaptureFixture[str]) -> None:
@@ -142,3 +145,38 @@ def test_an_experiment_name_that_is_not_a_plain_identifier_is_refused(tmp_path: 
     path.write_text(f'[[experiment]]\nname = "{name}"\nrecordings = ["recordings/demo.mcap"]\n', encoding="utf-8")
     with pytest.raises(InputError, match="not a plain identifier"):
         load_config(path)
+
+
+def test_live_recording_options_out_of_range_are_refused_before_any_frame(tmp_path: Path) -> None:
+    """``recorder live --jpeg-quality 1000`` and ``--min-detection-confidence 2`` (or NaN) were taken as given
+    (OpenCV clamps the one, MediaPipe takes any float): refused, as ``recorder video`` refuses the quality."""
+    from handreplay.common.errors import InputError
+    from handreplay.recorder.importers.video import mediapipe_detector
+    from handreplay.recorder.live import LiveOptions, record_live
+
+    for quality in (1000, -5):
+        with pytest.raises(InputError, match="--jpeg-quality must be in 0..100"):
+            record_live(str(tmp_path / "missing.avi"), tmp_path / "live.mcap", lambda rgb: [],
+                        LiveOptions(jpeg_quality=quality))
+    assert not list(tmp_path.iterdir())
+    for confidence in (2.0, -0.1, float("nan")):
+        with pytest.raises(InputError, match="--min-detection-confidence must be a fraction"):
+            mediapipe_detector(False, min_detection_confidence=confidence)
+
+
+def test_stb_intrinsics_with_skew_are_refused_not_dropped(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A K_left with skew became a recording's skew-free camera without a word: every keypoint misplaced."""
+    import numpy as np
+
+    from handreplay.recorder.cli import main as recorder_main
+    from handreplay.tracking.hand_model import default_shape, forward_kinematics, neutral_pose
+
+    joints = forward_kinematics(np.tile(neutral_pose((0.1, 0.0, 0.66)), (4, 1)), default_shape())
+    K = np.array([[822.79, 5.0, 318.47], [0.0, 822.79, 250.31], [0.0, 0.0, 1.0]])
+    npz = tmp_path / "skew.npz"
+    np.savez(npz, joints=joints, K_left=K, image_size=np.array([640, 480]))
+    capsys.readouterr()
+    assert recorder_main(["import", "stb", str(npz), "--out", str(tmp_path / "out.mcap")]) == 2
+    err = one_line_error(capsys)
+    assert "skew.npz" in err and "no skew" in err
+    assert not (tmp_path / "out.mcap").exists()

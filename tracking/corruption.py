@@ -77,6 +77,11 @@ def _span(span: tuple[float, float]) -> str:
     return f"{_text(span[0])}-{_text(span[1])}"
 
 
+MAX_SHIFT_PX = 1e4
+"""Largest outlier displacement and jitter RMS (pixels): ten times the widest image of the field's cameras. Beyond,
+float32 keypoints overflow to infinity (1e308 px) or leave every range a recording may hold (1e6 px)."""
+
+
 def _check_rate(name: str, rate: float) -> None:
     if not 0.0 <= rate <= 1.0:
         raise ValueError(f"{name} must be a fraction in [0, 1], got {_text(rate) if np.isfinite(rate) else rate}")
@@ -99,7 +104,7 @@ class Outliers:
 
     def __post_init__(self) -> None:
         _check_rate("outliers' rate", self.rate)
-        _check_span("outliers' displacement (px)", self.displacement_px, 0.0, np.inf)
+        _check_span("outliers' displacement (px)", self.displacement_px, 0.0, MAX_SHIFT_PX)
         _check_span("outliers' confidence", self.confidence, 0.0, 1.0, open_low=True)
 
     @property
@@ -174,6 +179,8 @@ class Jitter:
         for name, value in (("jitter's RMS (px)", self.rms_px), ("jitter's correlation time (frames)", self.tau_frames)):
             if not 0.0 <= value < np.inf:
                 raise ValueError(f"{name} must be finite and >= 0, got {value}")
+        if self.rms_px > MAX_SHIFT_PX:
+            raise ValueError(f"jitter's RMS (px) must be at most {_text(MAX_SHIFT_PX)} px, got {_text(self.rms_px)}")
 
     @property
     def active(self) -> bool:

@@ -117,6 +117,10 @@ def load_stb(path: str | Path) -> StbSequence:
     K = np.asarray(K, dtype=float)
     if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[2, 2] != 1 or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise InputError(f"K_left must be a finite 3 x 3 intrinsic matrix with K[2,2] = 1, got {K.tolist()}", npz)
+    if (K[0, 1], K[1, 0], K[2, 0], K[2, 1]) != (0.0, 0.0, 0.0, 0.0):
+        # a recording's camera is a pinhole without skew: dropping these would misplace every keypoint silently
+        raise InputError(f"K_left must be of the pinhole form [fx 0 cx; 0 fy cy; 0 0 1] (no skew), got {K.tolist()}",
+                         npz)
     size = np.asarray(size)
     if size.shape != (2,) or not np.issubdtype(size.dtype, np.integer) or np.any(size <= 0):
         raise InputError(f"image_size must be two positive integers (width, height), got {size.dtype} {size.shape}"

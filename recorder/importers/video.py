@@ -74,6 +74,8 @@ class VideoImportOptions:
 def mediapipe_detector(static_image_mode: bool, *, min_detection_confidence: float = 0.5,
                        model_complexity: int = 1, max_num_hands: int = 2) -> tuple[Detector, Callable[[], None]]:
     """A MediaPipe Hands detector and its close function; InputError with the install hint when absent."""
+    if not 0.0 <= min_detection_confidence <= 1.0:  # NaN too: MediaPipe takes any float without a word
+        raise InputError(f"--min-detection-confidence must be a fraction in [0, 1], got {min_detection_confidence}")
     try:
         import mediapipe as mp  # noqa: PLC0415 (optional extra)
     except ImportError:
