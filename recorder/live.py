@@ -255,6 +255,8 @@ class LiveSession:
             raise InputError(f"--duration must be a positive number of seconds, got {options.duration:g}")
         if options.fps is not None:
             shared.check_fps(options.fps)
+        if not 0 <= options.jpeg_quality <= 100:  # as recorder video: OpenCV would clamp it without a word
+            raise InputError(f"--jpeg-quality must be in 0..100, got {options.jpeg_quality}")
         self.source, self.out, self.detector, self.options, self.report = source, out, detector, options, report
         self.command = command
         """The name the lines for the user start with."""

@@ -115,6 +115,27 @@ def test_camera_values_are_refused_by_every_reader(tmp_path: Path, capsys: pytes
     assert not (tmp_path / "r.mcap").exists() and not (tmp_path / "v.rrd").exists()
 
 
+def test_a_second_camera_far_beyond_any_rig_is_refused_by_every_reader_and_the_writer(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], base: Any) -> None:
+    """Camera 1 at 1e300 m (finite, so RigCamera took it) was read, run and viewed with exit 0."""
+    from handreplay.formats.recording import View
+    from handreplay.tracking.rig import RigCamera
+
+    far = object.__new__(RigCamera)  # as a foreign writer's /tf holds it
+    for attribute, value in (("camera", base.camera), ("position", (1e300, 0.0, 0.0)),
+                             ("orientation", (1.0, 0.0, 0.0, 0.0))):
+        object.__setattr__(far, attribute, value)
+    recording = dataclasses.replace(base, views=[View(far, base.keypoints.copy(), base.timestamps_ns.copy())])
+    path = _hostile(tmp_path / "far.mcap", recording)
+    for main, argv in _reads(path, tmp_path):
+        refused(capsys, main, argv, path, "within 1000 m of camera 0")
+    with pytest.raises(InputError, match="view 1: .*within 1000 m"):
+        write_recording(tmp_path / "written.mcap", recording)
+    near = dataclasses.replace(recording, views=[View(RigCamera(base.camera, (0.1, 0.0, 0.0)), base.keypoints.copy(),
+                                                      base.timestamps_ns.copy())])
+    write_recording(tmp_path / "near.mcap", near)  # a rig of metres is what the bound keeps
+
+
 def test_distortion_is_refused_not_ignored(tmp_path: Path, capsys: pytest.CaptureFixture[str], base: Any,
                                            monkeypatch: pytest.MonkeyPatch) -> None:
     real = recording_writer.calibration_message
@@ -523,3 +544,21 @@ def test_recover_says_where_an_invalid_frame_stopped_it(tmp_path: Path, capsys: 
     assert replay_main(["recover", str(path), str(tmp_path / "out.mcap")]) == 3  # lossy: 3 frames kept
     out = capsys.readouterr()
     assert "LOSSY" in out.out + out.err and "jazz_hands" in out.out + out.err
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the means of empty series, which are the point
+def test_diff_prints_a_figure_that_does_not_exist_as_such(run_file: Path) -> None:
+    """A comparison where a figure has no value (no finite error of B, no frame where both errors exist, a
+    distance that is not finite) prints "n/a" for it rather than failing on a float format of None."""
+    from handreplay.replay.diff import diff_runs, format_diff
+
+    diff = diff_runs(run_file, run_file)
+    nan = np.full(len(diff.frames), np.nan)
+    broken = dataclasses.replace(diff, error_a_mm=np.where(np.arange(len(nan)) == 0, 1.0, np.nan), error_b_mm=nan,
+                                 difference_mm=np.where(np.arange(len(nan)) == 0, np.inf, 0.0))
+    summary = broken.summary()
+    assert summary["error_mm"]["b"] is None and summary["error_mm"]["b_worse_share"] is None
+    assert summary["difference_mm"]["mean"] is None
+    text = format_diff(broken)
+    assert "B n/a mm" in text and "B worse on n/a% of frames" in text and "n/a mm apart on average" in text
+    assert "A 1.00 mm" in text  # the figures that exist are still printed
