@@ -40,7 +40,16 @@ from handreplay.recorder.dataset import check_membership
 from handreplay.replay.defaults import DEFAULT_COMPONENTS, KEPT_PARTICLES, KEPT_PER_MODEL
 from handreplay.replay.realtime import RealtimeRunFileSink, paced_frames, realtime_note
 from handreplay.replay.run_lineage import run_lineage
-from handreplay.replay.runner import Summary, check_seed, corrupted_keypoints, replay_frames, rngs, run_mask, warm_up
+from handreplay.replay.runner import (
+    Summary,
+    check_seed,
+    corrupted_keypoints,
+    replay_frames,
+    rngs,
+    run_mask,
+    run_masks,
+    warm_up,
+)
 from handreplay.replay.sinks import BaseSink, RunFileSink, Sink, end_run
 from handreplay.replay.smoothing_sink import SmoothingSink, SmoothSpec, parse_smooth
 from handreplay.replay.training import TrainingSource, check_training_settings, train_priors
@@ -136,6 +145,9 @@ class RunSpec:
         ``"interval"`` (fixed-interval Rauch-Tung-Striebel, every frame from the whole run) or
         ``"lag=N"`` (fixed-lag: frame t from frames up to t + N). Needs a tracker that filters
         under the learnt prior (``pf``, ``lm`` and their variants but ``-thesis``).
+    cameras : int, optional
+        How many of the recording's cameras the tracker fuses: the first N (camera 0 first); None: all of
+        them. 1 tracks camera 0 alone, exactly as a one-camera recording is tracked.
     realtime : bool
         Replay at the recording's own rate, dropping the frames the tracker falls behind on, as a live
         camera would (``replay/realtime.py``): not reproducible, which frames drop depends on the machine.
@@ -169,6 +181,7 @@ class RunSpec:
     smooth: str | None = None
     realtime: bool = False
     force: bool = False
+    cameras: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("recording", "priors", "out", "runs_dir", "rrd", "shape_model"):
@@ -207,6 +220,9 @@ class Prepared:
     """``RunSpec.corruption`` parsed; None for a clean run."""
     compile_seconds: float | None = None
     """Seconds the kernels took to compile before the run (``compile``); None until then."""
+    view_masks: np.ndarray | None = None
+    """(n_cameras - 1, n_frames, 21) bool: what the occlusion hides in the further cameras the tracker fuses;
+    None when it tracks camera 0 alone."""
     _keypoints: tuple[np.ndarray | None, np.ndarray | None] | None = field(default=None, init=False, repr=False)
 
     @property
@@ -297,6 +313,15 @@ def recording_of(spec: RunSpec) -> Path:
 MAX_PARTICLES = 100_000
 """Most particles a run may ask for: about 0.4 GB and half a second a frame (20 million did not
 finish a frame in two minutes; a billion ran out of memory)."""
+
+def fused_cameras(spec: RunSpec, reader: RecordingReader) -> int:
+    """The cameras a run's tracker fuses (``RunSpec.cameras``); ``InputError`` beyond the recording's."""
+    if spec.cameras is None:
+        return int(reader.n_cameras)
+    if not 1 <= spec.cameras <= reader.n_cameras:
+        raise InputError(f"--cameras {spec.cameras}: the recording has {reader.n_cameras} camera(s)", spec.recording)
+    return int(spec.cameras)
+
 
 def check_spec(spec: RunSpec) -> None:
     """``InputError`` (one line) for settings of ``spec`` no run can have; ``replay sweep`` checks its grid here."""
@@ -460,8 +485,10 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeMo
         try:
             inner = make_tracker(spec.tracker, reader.camera, shape.initial, models, tracker_rng,
                                  n_particles=spec.particles, pose_prior=pose_prior)
+            fused = fused_cameras(spec, reader)
             tracker = supervise(inner, source=shape.source, model=shape.model, hand_length=spec.hand_length,
-                                recovery=spec.recovery, finger_prior=shape.finger_prior, outliers=spec.outliers)
+                                recovery=spec.recovery, finger_prior=shape.finger_prior, outliers=spec.outliers,
+                                views=fused)
         except ValueError as error:
             raise InputError(str(error)) from None
         smooth = parse_smooth(spec.smooth)
@@ -473,7 +500,15 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeMo
                               corruption=None if corruption.empty else corruption)
         if spec.realtime:  # recorded, outside the run id: the frames a realtime run drops are not a setting
             lineage["realtime"] = True
-        mask = run_mask(occlusion, reader.n_frames, frame_range[0], occlusion_rng)
+        view_masks = None
+        if fused > 1:
+            try:
+                masks = run_masks(occlusion, reader.n_frames, fused, frame_range[0], occlusion_rng)
+            except ValueError as error:
+                raise InputError(f"--occlude: {error}") from None
+            mask, view_masks = masks[0], masks[1:]
+        else:
+            mask = run_mask(occlusion, reader.n_frames, frame_range[0], occlusion_rng)
         if spec.runs_dir is not None:
             out = _run_file(spec, lineage["run_id"])
             rrd = _rrd_file(spec, out)
@@ -482,7 +517,7 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeMo
         reader.close()
         raise
     return Prepared(spec, reader, priors_path, tracker, mask, frame_range, lineage, out, rrd, inputs, smooth, notes,
-                    None if corruption.empty else corruption)
+                    None if corruption.empty else corruption, view_masks=view_masks)
 
 
 def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None) -> Summary:
@@ -533,7 +568,7 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
             summary = replay_frames(frames, p.tracker, p.mask, sinks, frame_range=p.frame_range,
                                     camera_project=p.reader.camera.project, progress=progress,
                                     kept_particles=(spec.kept_particles, KEPT_PER_MODEL),
-                                    clean_keypoints=p.clean_keypoints)
+                                    clean_keypoints=p.clean_keypoints, view_masks=p.view_masks)
         except InputError as error:
             raise InputError(error.message, error.path or spec.recording) from None
         summary.compile_seconds += compiled

@@ -39,7 +39,7 @@ from handreplay.tracking.corruption import CorruptionSpec, corrupt
 from handreplay.tracking.hand_model import neutral_pose, project_keypoints
 from handreplay.tracking.keypoint_fit import MIN_START_KEYPOINTS
 from handreplay.tracking.metrics import joint_errors, pixel_errors, wrist_aligned_errors
-from handreplay.tracking.occlusion import OcclusionSpec, occlusion_mask
+from handreplay.tracking.occlusion import OcclusionSpec, occlusion_mask, occlusion_masks
 from handreplay.tracking.tracker import Estimate, Observation, Tracker
 
 MAX_SEED = 2**32 - 1
@@ -87,6 +87,15 @@ def run_mask(spec: OcclusionSpec, n_frames: int, first: int, rng: np.random.Gene
     if 0 <= first < n_frames:
         mask[first] = False
     return mask
+
+
+def run_masks(spec: OcclusionSpec, n_frames: int, n_cameras: int, first: int, rng: np.random.Generator) -> np.ndarray:
+    """(n_cameras, n_frames, 21) occlusion of a run fusing ``n_cameras`` views, starting at frame ``first`` (which
+    stays visible in every view); camera 0's is ``run_mask``'s (``occlusion_masks`` draws it first)."""
+    masks = occlusion_masks(spec, n_frames, n_cameras, rng)
+    if 0 <= first < n_frames:
+        masks[:, first] = False
+    return masks
 
 
 @dataclass
@@ -176,6 +185,7 @@ def replay_frames(
     progress: Callable[[int], None] | None = None,
     kept_particles: tuple[int | None, int] = (None, 0),
     clean_keypoints: np.ndarray | None = None,
+    view_masks: np.ndarray | None = None,
 ) -> Summary:
     """Run ``tracker`` over the frames in ``frame_range`` [start, stop) and feed every step to ``sinks``.
 
@@ -184,11 +194,13 @@ def replay_frames(
     model): the sinks see each particle cloud's ``ParticleCloud.heaviest(k, per_model)`` (k None:
     the whole cloud, with its per-model mass and counts). ``clean_keypoints`` (n_frames, 21, 3): where the
     frames carry corrupted keypoints (``RunSpec.corruption``), the recording's own, which the 2D error of a
-    recording without joints is measured against.
+    recording without joints is measured against. ``view_masks`` (n_views, n_frames, 21): the occlusion of
+    cameras 1 .. n_views of the frames' further views, which the tracker then fuses with camera 0's (``mask``);
+    None: camera 0 alone, whatever cameras the frames hold.
     """
     with _old_objects_frozen():
         return _replay(frames, tracker, mask, sinks, frame_range, camera_project, progress, kept_particles,
-                       clean_keypoints)
+                       clean_keypoints, view_masks)
 
 
 @contextmanager
@@ -215,7 +227,7 @@ def _old_objects_frozen() -> Iterator[None]:
 def _replay(frames: Iterable[Frame], tracker: Tracker, mask: np.ndarray, sinks: Sequence[Sink],
             frame_range: tuple[int, int], camera_project: Callable[[np.ndarray], np.ndarray],
             progress: Callable[[int], None] | None, kept_particles: tuple[int | None, int],
-            clean_keypoints: np.ndarray | None) -> Summary:
+            clean_keypoints: np.ndarray | None, view_masks: np.ndarray | None = None) -> Summary:
     start, stop = frame_range
     summary = Summary(tracker.model_names)
     wall0 = time.perf_counter()
@@ -235,6 +247,9 @@ def _replay(frames: Iterable[Frame], tracker: Tracker, mask: np.ndarray, sinks: 
         else:
             occluded = mask[frame.index]
         observation = Observation.from_array(frame.keypoints, hidden=occluded)
+        if view_masks is not None and len(view_masks):
+            # the first frame is seen whole in every view, as in camera 0
+            observation = with_views(observation, frame, view_masks[:, frame.index] & (not first))
         c0, t0 = compile_seconds(), time.perf_counter()
         try:
             estimate = tracker.start(observation) if first else tracker.step(observation)
@@ -262,6 +277,21 @@ def _replay(frames: Iterable[Frame], tracker: Tracker, mask: np.ndarray, sinks: 
     if first:
         raise InputError(f"no frame in {start}:{stop} shows the {MIN_START_KEYPOINTS} keypoints a tracker needs to start")
     return summary
+
+
+def with_views(observation: Observation, frame: Frame, hidden: np.ndarray) -> Observation:
+    """``observation`` (camera 0's) with the frame's further views: the first ``len(hidden)`` of them, each with
+    its occlusion ``hidden`` (n_views, 21)."""
+    n = len(hidden)
+    if n > len(frame.views):
+        raise InputError(f"frame {frame.index}: {n} further cameras to fuse, the frame has {len(frame.views)}")
+    views = []
+    for c, view in enumerate(frame.views[:n]):
+        kp = np.asarray(view.keypoints, dtype=float)
+        conf = kp[:, 2].copy()
+        conf[hidden[c]] = 0.0
+        views.append(Observation(kp[:, :2], conf, camera=view.camera))
+    return observation.with_views(tuple(views))
 
 
 def compile_seconds() -> float:

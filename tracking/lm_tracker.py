@@ -109,6 +109,7 @@ from handreplay.tracking.tracker import (
     check_action_models,
 )
 from handreplay.tracking.tracker_settings import LMSettings, SettingsAttributes, configured, tracker_settings
+from handreplay.tracking.views import pose_in_camera, rig_increment_jacobian, view_cameras
 
 _N_GLOBAL = 6
 _EMPTY3 = np.empty((0, 0, 0))
@@ -272,7 +273,7 @@ class LMTracker(SettingsAttributes):
             self._prior.relocate(self._pose)
 
     def _track(self, obs: Observation) -> Estimate:
-        if not self.models and not obs.visible.any():
+        if not self.models and not obs.any_visible:
             return self._track_unobserved(obs)
         self._unobserved = None
         return self._track_observed(obs)
@@ -345,6 +346,8 @@ class LMTracker(SettingsAttributes):
         def linearize(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             # only on the frames whose posterior lies far from the free fit (an iterated update)
             vis, z, scale = self._weights(obs)
+            if obs.views:
+                return _linearized_views(self._cache(obs, vis), pose, z, scale)
             uv, Jl = projected_jacobian_local(pose[None], self.camera, self.shape)
             Jk = scale[:, None] * Jl[0][vis].reshape(-1, N_INCREMENT)
             rk = scale * (uv[0][vis] - z).ravel()
@@ -369,10 +372,25 @@ class LMTracker(SettingsAttributes):
     # -- residuals ---------------------------------------------------------------------------
 
     def _weights(self, obs: Observation) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Visible keypoint indices, their observed pixels and row scales sqrt(c^p) / s (per coordinate)."""
+        """Visible keypoint indices, their observed pixels and row scales sqrt(c^p) / s (per coordinate).
+
+        Several cameras: every view's, stacked camera by camera (``_ViewsCache`` stacks the rows alike)."""
+        if obs.views:
+            parts = [self._view_weights(view) for view in obs.all_views]
+            return tuple(np.concatenate(part) for part in zip(*parts))  # type: ignore[return-value]
+        return self._view_weights(obs)
+
+    def _view_weights(self, obs: Observation) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``_weights`` of one camera's observation."""
         vis = np.flatnonzero(obs.visible)
         scale = np.sqrt(obs.confidence[vis] ** self.confidence_power) / self.sigma_px
         return vis, obs.keypoints[vis], np.repeat(scale, 2)
+
+    def _cache(self, obs: Observation, vis: np.ndarray) -> _KeypointCache:
+        """The visible keypoints' projections and Jacobians: camera 0's, or every view's stacked (``_weights``)."""
+        if not obs.views:
+            return _KeypointCache(self.camera, self.shape, vis)
+        return _ViewsCache(self.camera, self.shape, obs)
 
     def _global_sigmas(self) -> np.ndarray:
         return np.array([self.sigma_translation] * 3 + [self.sigma_rotation] * 3)
@@ -396,7 +414,7 @@ class LMTracker(SettingsAttributes):
         anchor = self._pose
         vis, z, scale = self._weights(obs)
         inv_sigma = 1.0 / np.concatenate([self._global_sigmas(), np.full(N_FINGER_ANGLES, self.sigma_angle)])
-        cache = _KeypointCache(self.camera, self.shape, vis)
+        cache = self._cache(obs, vis)
 
         def pose_of(x: np.ndarray) -> np.ndarray:
             return apply_increment(anchor, x)
@@ -482,7 +500,7 @@ class LMTracker(SettingsAttributes):
         if exact:
             anchor, dg0 = self._pose, np.zeros(_N_GLOBAL)
             vis, z, scale = self._weights(obs)
-            cache = _KeypointCache(self.camera, self.shape, vis)
+            cache = self._cache(obs, vis)
         else:
             assert free.local_jac is not None  # the linearised mode keeps the free fit's Jacobian
             anchor, dg0 = free.pose_unclipped, free.x[:_N_GLOBAL]
@@ -698,7 +716,7 @@ class _KeypointCache:
         for k, uv in self._uv + [(j[0], j[1]) for j in self._jac]:
             if k == key:
                 return uv
-        uv = project_keypoints(pose, self.camera, self.shape)[self.visible]
+        uv = self._pixels(pose)
         self._uv = [*self._uv[-1:], (key, uv)]
         return uv
 
@@ -708,10 +726,45 @@ class _KeypointCache:
         for k, _, J in self._jac:
             if k == key:
                 return J.copy()
-        uv, J = projected_jacobian_local(pose[None], self.camera, self.shape)
-        J = J[0][self.visible].reshape(-1, N_INCREMENT)
-        self._jac = [*self._jac[-1:], (key, uv[0][self.visible], J)]
+        uv, J = self._jacobian(pose)
+        self._jac = [*self._jac[-1:], (key, uv, J)]
         return J.copy()
+
+    def _pixels(self, pose: np.ndarray) -> np.ndarray:
+        return project_keypoints(pose, self.camera, self.shape)[self.visible]
+
+    def _jacobian(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        uv, J = projected_jacobian_local(pose[None], self.camera, self.shape)
+        return uv[0][self.visible], J[0][self.visible].reshape(-1, N_INCREMENT)
+
+
+class _ViewsCache(_KeypointCache):
+    """``_KeypointCache`` over every camera of a rig: the visible keypoints of camera 0, then of camera 1, ...,
+    each view projected through its camera from the rig-frame pose (``tracking.views``)."""
+
+    def __init__(self, camera: Camera, shape: HandShape, obs: Observation) -> None:
+        super().__init__(camera, shape, obs.visible)
+        self.views = [(c, c.camera, view.visible) for c, view in zip(view_cameras(camera, obs), obs.all_views)]
+
+    def _pixels(self, pose: np.ndarray) -> np.ndarray:
+        return np.concatenate([project_keypoints(pose_in_camera(pose, rc), cam, self.shape)[vis]
+                               for rc, cam, vis in self.views])
+
+    def _jacobian(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        uvs, Js = [], []
+        for rc, cam, vis in self.views:
+            uv, J = projected_jacobian_local(pose_in_camera(pose, rc)[None], cam, self.shape)
+            uvs.append(uv[0][vis])
+            Js.append(rig_increment_jacobian(J[0][vis].reshape(-1, N_INCREMENT), rc))
+        return np.concatenate(uvs), np.concatenate(Js)
+
+
+def _linearized_views(cache: _KeypointCache, pose: np.ndarray, z: np.ndarray, scale: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """J^T J and J^T r of every view's weighted keypoint residuals at ``pose`` (the prior filter's relinearisation)."""
+    Jk = scale[:, None] * cache.jacobian(pose)
+    rk = scale * (cache.pixels(pose) - z).ravel()
+    return Jk.T @ Jk, Jk.T @ rk
 
 
 __all__ = ["LMTracker"]

@@ -94,6 +94,7 @@ from handreplay.tracking.tracker import (
     check_action_models,
 )
 from handreplay.tracking.tracker_settings import PFSettings, SettingsAttributes, configured, tracker_settings
+from handreplay.tracking.views import pose_in_camera, rig_increment_terms, view_cameras
 
 _ANGLE_LO = POSE_LOWER[7:]
 _ANGLE_HI = POSE_UPPER[7:]
@@ -368,7 +369,7 @@ class ParticleFilter(SettingsAttributes):
         self._laplace = None
         self._fresh = False
         ids, x0, mu0, a0, rate = self._predicted()
-        if self.shift_iterations == 0 or observation.n_visible == 0 or ids.size == 0:
+        if self.shift_iterations == 0 or _n_visible(observation) == 0 or ids.size == 0:
             return shift, pen
         # Start from last frame's optimum where the model had one (already converged), else the mean.
         x, mu, a = x0.copy(), mu0.copy(), a0.copy()
@@ -481,13 +482,18 @@ class ParticleFilter(SettingsAttributes):
             Hd = np.empty((m, N_INCREMENT, N_INCREMENT))
             kernels.particle.pf_shift_terms(np.ascontiguousarray(X), ids[rows], q, kin.E, kin.L, kin.T, kin.has_tilt, cam, z,
                                             conf, s2, self._rows, self._n_frames, self._F, P[rows], lat[rows], want, *out, Hd)
+            if observation.views:
+                self._add_view_shift_terms(observation, X, ids[rows], want, out, Hd)
             if want:
                 H_data[rows] = Hd
             return out
 
         def robust(X: np.ndarray) -> np.ndarray:
             d = project_keypoints(X[:, :N_POSE], self.camera, self.shape) - z
-            return np.log1p(np.sum(d * d, axis=2) / s2) @ conf
+            cost = np.log1p(np.sum(d * d, axis=2) / s2) @ conf
+            if observation.views:
+                cost = cost - self._views_log_likelihood(X[:, :N_POSE], observation, log1p=True)
+            return cost
 
         def cost(X: np.ndarray, rows: np.ndarray) -> np.ndarray:
             return terms(X, rows, False)[0]
@@ -543,6 +549,8 @@ class ParticleFilter(SettingsAttributes):
 
     def _weigh_and_report(self, observation: Observation, pen: np.ndarray) -> Estimate:
         ll = pose_log_likelihood(self._x, observation, self.camera, self.shape, self.sigma_px)
+        if observation.views:  # every further view's keypoints: independent given the pose, their log-likelihoods add
+            ll = ll + self._views_log_likelihood(self._x, observation)
         pred = self._logw
         lw = pred + ll + pen[self._mid]
         wn, mass, pred_mass = self._per_model(lw, pred)
@@ -565,12 +573,12 @@ class ParticleFilter(SettingsAttributes):
             chosen = int(np.argmax(mass))
         if self.estimate == "optimum" and self._fresh and chosen in self._optimum:
             pose, mu, a = self._optimum[chosen]
-            if self.refine_estimate and observation.n_visible and hasattr(self, "_prediction"):
+            if self.refine_estimate and _n_visible(observation) and hasattr(self, "_prediction"):
                 pose, mu, a = self._refined(observation, chosen, pose, mu, a)
         else:
             pose, mu, a = (v[0] for v in self._model_means(wn, np.array([chosen])))
         step = None
-        if self._prior is not None and observation.n_visible:
+        if self._prior is not None and _n_visible(observation):
             phases = {name: (float(np.dot(wn * (self._mid == k), self._mu)) if present[k] else float("nan"))
                       for k, name in enumerate(self.model_names) if k}
             step = self._filtered(observation, pose, decision, phases)
@@ -618,6 +626,8 @@ class ParticleFilter(SettingsAttributes):
         the prediction continues the track as lm's free fit continues from its last solution.
         """
         assert self._prior is not None
+        if observation.views:
+            return self._filtered_views(observation, pose, decision, phases)
         vis = np.flatnonzero(observation.visible)
         scale = np.repeat(observation.confidence[vis] ** 1.5 / self.sigma_px, 2)
         z = observation.keypoints[vis].ravel()
@@ -670,6 +680,110 @@ class ParticleFilter(SettingsAttributes):
                                    _GAUSS_NEWTON.shift, x, cost, g, H, rr)
         return [(float(c), xi, Hi, gi, float(r)) for c, xi, Hi, gi, r in zip(cost, x, H, g, rr)]
 
+    # ------------------------------------------------------------------ several cameras (tracking.views)
+
+    def _views_log_likelihood(self, poses: np.ndarray, observation: Observation, log1p: bool = False) -> np.ndarray:
+        """The further views' summed keypoint log-likelihood (N,) of rig-frame poses (N, 27) (camera 0's excluded).
+
+        ``log1p``: with ``np.log1p`` on projected pixels, as the mean shift's ``robust`` cost has it."""
+        total = np.zeros(len(poses))
+        s2 = self.sigma_px * self.sigma_px
+        for rc, view in zip(view_cameras(self.camera, observation)[1:], observation.views):
+            seen = pose_in_camera(poses, rc)
+            if log1p:
+                d = project_keypoints(seen, rc.camera, self.shape) - view.keypoints
+                total -= np.log1p(np.sum(d * d, axis=2) / s2) @ view.confidence
+            else:
+                total += pose_log_likelihood(seen, view, rc.camera, self.shape, self.sigma_px)
+        return total
+
+    def _add_view_shift_terms(self, observation: Observation, X: np.ndarray, ids: np.ndarray, want: bool,
+                              out: tuple[np.ndarray, ...], Hd: np.ndarray) -> None:
+        """Add the further views' data terms to the mean shift's (``kernels.particle.pf_shift_terms`` outputs ``out``
+        and the data Hessian ``Hd``): each view's kernel call on the poses as its camera sees them, with no prior
+        (camera 0's call holds it), its gradient and Hessian mapped back to the rig-frame increment."""
+        kin = self.shape._kin
+        m = len(X)
+        s2 = self.sigma_px * self.sigma_px
+        none = np.zeros((m, N_INCREMENT))
+        for rc, view in zip(view_cameras(self.camera, observation)[1:], observation.views):
+            Xc = np.array(X)
+            Xc[:, :N_POSE] = pose_in_camera(X[:, :N_POSE], rc)
+            part = np.empty(m), np.empty((m, N_INCREMENT)), np.empty((m, N_INCREMENT, N_INCREMENT)), np.empty((m, N_INCREMENT))
+            Hv = np.empty((m, N_INCREMENT, N_INCREMENT))
+            kernels.particle.pf_shift_terms(np.ascontiguousarray(Xc), ids, self._q, kin.E, kin.L, kin.T, kin.has_tilt,
+                                            camera_array(rc.camera), view.keypoints, view.confidence, s2, self._rows,
+                                            self._n_frames, self._F, none, none, want, *part, Hv)
+            out[0][:] += part[0]
+            if want:
+                g, H = rig_increment_terms(part[1], Hv, rc)
+                out[1][:] += g
+                out[2][:] += H
+                out[3][:] += np.einsum("mii->mi", H)
+                Hd += H
+
+    def _filtered_views(self, observation: Observation, pose: np.ndarray, decision, phases: dict[str, float]):
+        """``_filtered`` over every view: the refinement's and the filter's data terms stacked over the cameras."""
+        assert self._prior is not None
+        data = []
+        for rc, view in zip(view_cameras(self.camera, observation), observation.all_views):
+            vis = np.flatnonzero(view.visible)
+            data.append((rc, camera_array(rc.camera), vis, np.repeat(view.confidence[vis] ** 1.5 / self.sigma_px, 2),
+                         view.keypoints[vis].ravel()))
+        P0 = self.shift_regularisation * self._P[0]
+
+        def linearize(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            _, g, H, _ = self._view_refine_terms(np.asarray(x, dtype=float), np.asarray(x, dtype=float), data, _NO_PRIOR)
+            return H, g
+
+        starts = [pose]
+        if self._prior.started:
+            starts.append(self._prior.filter.predict(None)[0])
+        best = min((self._refine_views(np.asarray(start, dtype=float), data, P0) for start in starts), key=lambda f: f[4])
+        _, x, H, g, rr = best
+        n_data = sum(part[3].size for part in data)
+        return self._prior.step(x, H, g, rr, n_data, decided=decision.model, posterior=decision.posterior,
+                                phases=phases, linearize=linearize)
+
+    def _view_refine_terms(self, x: np.ndarray, start: np.ndarray, data: list[tuple], P0: np.ndarray, want: bool = True
+                           ) -> tuple[float, np.ndarray, np.ndarray, float]:
+        """``kernels.particle.pf_refine_terms`` summed over the views ``data``: (cost, g, H, |r|^2) at pose x (27,),
+        held to ``start`` by P0 (camera 0's call holds the prior; each view's terms mapped to the rig increment);
+        without ``want`` the cost and |r|^2 alone (g, H zero)."""
+        kin = self.shape._kin
+        cost_t, rr_t, g_t, H_t = 0.0, 0.0, np.zeros(N_INCREMENT), np.zeros((N_INCREMENT, N_INCREMENT))
+        cost, rr, g, H = np.empty(1), np.empty(1), np.empty((1, N_INCREMENT)), np.empty((1, N_INCREMENT, N_INCREMENT))
+        for c, (rc, cam, vis, scale, z) in enumerate(data):
+            xc = kernel_array(pose_in_camera(x, rc))[None]
+            sc = kernel_array(start)[None] if c == 0 else xc  # only camera 0's call holds the pose to its start
+            kernels.particle.pf_refine_terms(xc, sc, _ROW0, kin.E, kin.L, kin.T, kin.has_tilt, cam, vis, scale, z,
+                                             P0 if c == 0 else _NO_PRIOR, want, cost, g, H, rr)
+            cost_t, rr_t = cost_t + float(cost[0]), rr_t + float(rr[0])
+            if want:
+                gc, Hc = rig_increment_terms(g, H, rc) if c else (g, H)
+                g_t += gc[0]
+                H_t += Hc[0]
+        return cost_t, g_t, H_t, rr_t
+
+    def _refine_views(self, start: np.ndarray, data: list[tuple], P0: np.ndarray) -> tuple:
+        """``_refine`` of one start over every view (``kernels.particle.pf_refine``'s iteration in numpy): (cost, pose,
+        H, g, |r|^2), H and g the data terms at the best iterate."""
+        x, best = start.copy(), start.copy()
+        f = best_f = self._view_refine_terms(x, start, data, P0, want=False)[0]
+        for _ in range(self.filter_refine):
+            _, g, H, _ = self._view_refine_terms(x, start, data, P0)
+            A = H + _GAUSS_NEWTON.initial * np.diag(np.diag(H) + _GAUSS_NEWTON.shift)
+            trial = apply_increment(x, np.linalg.solve(A, -g))
+            trial[7:] = np.clip(trial[7:], _ANGLE_LO, _ANGLE_HI)
+            ft = self._view_refine_terms(trial, start, data, P0, want=False)[0]
+            gain, x, f = f - ft, trial, ft
+            if ft < best_f:
+                best, best_f = trial.copy(), ft
+            if gain == 0.0:
+                break
+        _, g, H, rr = self._view_refine_terms(best, best, data, _NO_PRIOR)
+        return best_f, best, H, g, rr
+
     def _resample(self, wn: np.ndarray, logmass: np.ndarray) -> None:
         """Systematic resampling within each model; every model with particles keeps ``model_floor`` N.
 
@@ -693,6 +807,13 @@ class ParticleFilter(SettingsAttributes):
         self._rate = self._rate[parents]
         self._a = self._a[parents]
         self._parents = parents
+
+
+def _n_visible(observation: Observation) -> int:
+    """Keypoints visible in any camera (camera 0's count for one camera)."""
+    if not observation.views:
+        return observation.n_visible
+    return sum(view.n_visible for view in observation.all_views)
 
 
 def _allocate(share: np.ndarray, n: int) -> np.ndarray:

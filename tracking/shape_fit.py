@@ -40,6 +40,7 @@ number of times: the shape is refined ever more slowly, then stays.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,9 +56,11 @@ from handreplay.tracking.hand_model import (
     projected_jacobian_local,
 )
 from handreplay.tracking.keypoint_fit import MIN_DEPTH
+from handreplay.tracking.rig import RigCamera
 from handreplay.tracking.rotations import quat_to_matrix
 from handreplay.tracking.shape_model import ShapeModel
 from handreplay.tracking.tracker import Observation
+from handreplay.tracking.views import pose_in_camera, rig_increment_jacobian, view_cameras
 
 
 @dataclass(frozen=True)
@@ -102,11 +105,51 @@ def _shape_columns(poses: np.ndarray, camera: Camera, model: ShapeModel, c: np.n
     return (camera.project_jacobian(X) @ cols).reshape(poses.shape[0], 42, -1)
 
 
+def _view_pixels(x: np.ndarray, cameras: Sequence[RigCamera], shape: HandShape) -> np.ndarray:
+    """Pixels (W, 21 V, 2) of rig-frame poses (W, 27) in every camera, camera by camera."""
+    return np.concatenate([project_keypoints(pose_in_camera(x, rc), rc.camera, shape) for rc in cameras], axis=1)
+
+
+def _view_jacobians(x: np.ndarray, cameras: Sequence[RigCamera], shape: HandShape) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (W, 21 V, 2) and their Jacobians (W, 21 V, 2, 26) w.r.t. the rig-frame local increment."""
+    parts = [projected_jacobian_local(pose_in_camera(x, rc), rc.camera, shape) for rc in cameras]
+    return (np.concatenate([uv for uv, _ in parts], axis=1),
+            np.concatenate([rig_increment_jacobian(J, rc) for (_, J), rc in zip(parts, cameras)], axis=1))
+
+
+def _view_shape_columns(x: np.ndarray, cameras: Sequence[RigCamera], model: ShapeModel, c: np.ndarray,
+                        with_size: bool, shape: HandShape) -> np.ndarray:
+    """``_shape_columns`` (W, 42 V, n) of every camera: the shape moves the hand-local joints, which each camera sees
+    through its own view of the pose."""
+    return np.concatenate([_shape_columns(pose_in_camera(x, rc), rc.camera, model, c, with_size, shape)
+                           for rc in cameras], axis=1)
+
+
+def _rig_of(camera: Camera | Sequence[RigCamera], keypoints: np.ndarray, confidence: np.ndarray, W: int
+            ) -> tuple[list[RigCamera], np.ndarray, np.ndarray]:
+    """The cameras and the keypoints (W, 21 V, 2), confidences (W, 21 V) stacked camera by camera."""
+    z = np.asarray(keypoints, dtype=float)
+    conf = np.asarray(confidence, dtype=float)
+    if isinstance(camera, Camera):
+        cameras = [RigCamera(camera)]
+        if z.shape != (W, 21, 2) or conf.shape != (W, 21):
+            raise ValueError(f"keypoints (W, 21, 2) and confidence (W, 21) must match {W} poses, got {z.shape}, {conf.shape}")
+        return cameras, z, conf
+    cameras = list(camera)
+    V = len(cameras)
+    if not cameras or not cameras[0].is_origin:
+        raise ValueError("the cameras of a bundle adjustment start with camera 0, at the rig's origin")
+    if z.shape != (W, V, 21, 2) or conf.shape != (W, V, 21):
+        raise ValueError(f"keypoints (W, {V}, 21, 2) and confidence (W, {V}, 21) must match {W} poses and {V} cameras, "
+                         f"got {z.shape}, {conf.shape}")
+    return cameras, z.reshape(W, V * 21, 2), conf.reshape(W, V * 21)
+
+
 def bundle_adjust(
     poses: np.ndarray,
     keypoints: np.ndarray,
     confidence: np.ndarray,
-    camera: Camera,
+    camera: Camera | Sequence[RigCamera],
     model: ShapeModel,
     coordinates: np.ndarray,
     prior_mean: np.ndarray | None = None,
@@ -133,13 +176,15 @@ def bundle_adjust(
     4 px let the prior outweigh DexYCB's 1 px keypoints). ``angle_sigma`` is loose (2 rad): a tighter
     pull to the tracker's angles kept the shape near where it started. Stops after ``iterations`` or when an
     accepted step lowers E by less than ``tolerance`` (relative).
+
+    Several cameras: ``camera`` the rig's cameras (camera 0 first, at the origin), ``keypoints`` (W, V, 21, 2)
+    and ``confidence`` (W, V, 21) every camera's; the keypoint term sums over the cameras, each projecting
+    the rig-frame poses through its own pose (``tracking.views``). Two cameras see the hand's size.
     """
     x = np.array(np.atleast_2d(poses), dtype=float)
-    z = np.asarray(keypoints, dtype=float)
-    conf = np.asarray(confidence, dtype=float)
     W = x.shape[0]
-    if z.shape != (W, 21, 2) or conf.shape != (W, 21):
-        raise ValueError(f"keypoints (W, 21, 2) and confidence (W, 21) must match {W} poses, got {z.shape}, {conf.shape}")
+    cameras, z, conf = _rig_of(camera, keypoints, confidence, W)
+    n_rows = 2 * z.shape[1]
     z = np.where(conf[..., None] > 0, z, 0.0)
     c = np.array(coordinates, dtype=float)
     k = model.n_coordinates - 1
@@ -166,12 +211,12 @@ def bundle_adjust(
 
     vis = conf > 0
     if sigma_px is None:
-        r0 = np.linalg.norm(project_keypoints(x, camera, shape_at(c)) - z, axis=-1)[vis]
+        r0 = np.linalg.norm(_view_pixels(x, cameras, shape_at(c)) - z, axis=-1)[vis]
         sigma_px = max(float(min_sigma_px), float(np.sqrt(2.0) * np.median(r0) / np.sqrt(2.0 * np.log(2.0)))
                        if r0.size else float(min_sigma_px))
 
     def total(xs: np.ndarray, cs: np.ndarray) -> tuple[float, float]:
-        data, _ = _robust(project_keypoints(xs, camera, shape_at(cs)) - z, conf, sigma_px)
+        data, _ = _robust(_view_pixels(xs, cameras, shape_at(cs)) - z, conf, sigma_px)
         dc = cs[free] - centre
         dt = xs[:, 7:] - theta0
         return float(data.sum()), float(data.sum() + 0.5 * dc @ P @ dc + 0.5 * w_theta * np.sum(dt * dt))
@@ -183,13 +228,13 @@ def bundle_adjust(
     eye = np.eye(N_INCREMENT)
     for n_iter in range(1, iterations + 1):  # noqa: B007 (the count is read after the loop)
         shape = shape_at(c)
-        uv, Jp = projected_jacobian_local(x, camera, shape)
-        Js = _shape_columns(x, camera, model, c, estimate_size, shape)
-        d = (uv - z).reshape(W, 42)
+        uv, Jp = _view_jacobians(x, cameras, shape)
+        Js = _view_shape_columns(x, cameras, model, c, estimate_size, shape)
+        d = (uv - z).reshape(W, n_rows)
         _, wk = _robust(uv - z, conf, sigma_px)
-        ww = 2.0 * np.repeat(wk, 2, axis=1) / (sigma_px * sigma_px)  # (W, 42)
-        Jp = Jp.reshape(W, 42, N_INCREMENT)
-        JpW = np.swapaxes(Jp * ww[..., None], 1, 2)  # (W, 26, 42)
+        ww = 2.0 * np.repeat(wk, 2, axis=1) / (sigma_px * sigma_px)  # (W, 42 V)
+        Jp = Jp.reshape(W, n_rows, N_INCREMENT)
+        JpW = np.swapaxes(Jp * ww[..., None], 1, 2)  # (W, 26, 42 V)
         Hpp = JpW @ Jp
         Hpp[:, 6:, 6:] += w_theta * np.eye(20)
         Hps = JpW @ Js
@@ -228,7 +273,7 @@ def bundle_adjust(
         "wic,wid->cd", Hps_a, np.linalg.solve(Hpp_reg, Hps_a))
     information = 0.5 * (information + information.T)
     shape = shape_at(c)
-    uv = project_keypoints(x, camera, shape)
+    uv = _view_pixels(x, cameras, shape)
     px = float(np.linalg.norm(uv - z, axis=-1)[vis].mean()) if vis.any() else float("nan")
     return BundleResult(coordinates=c, poses=x, shape=shape, information=information, cost=data_cost,
                         start_cost=start_cost, pixel_error=px, iterations=n_iter,
@@ -273,7 +318,8 @@ class ShapeUpdate:
     posterior_std_ratio: np.ndarray
     """(k,) posterior std of each proportion over its prior std: 1 = the keypoints said nothing."""
     size_observed: bool = False
-    """False: the size is the prior's (one camera cannot see it), or the one the user gave."""
+    """False: the size is the prior's (one camera cannot see it), or the one the user gave; True: estimated
+    from several cameras' keypoints."""
 
 
 class ShapeEstimator:
@@ -332,6 +378,7 @@ class ShapeEstimator:
         self._new = 0
         self._seen = 0
         self._stride = 1
+        self._cameras: tuple[RigCamera, ...] = ()
 
     @property
     def shape(self) -> HandShape:
@@ -352,12 +399,33 @@ class ShapeEstimator:
     def observe(self, pose: np.ndarray, observation: Observation) -> ShapeUpdate | None:
         if self.max_windows is not None and self.windows_ >= self.max_windows:
             return None
+        if observation.views:
+            return self._observe_views(pose, observation)
         if observation.n_visible < self.min_visible:
             return None
+        return self._keyframe([np.asarray(pose, dtype=float).copy(), observation.keypoints, observation.confidence],
+                              self.camera)
+
+    def _observe_views(self, pose: np.ndarray, observation: Observation) -> ShapeUpdate | None:
+        """``observe`` of a frame of several cameras: its keypoints in every view, and the size estimated.
+
+        The reservoir holds one rig's frames: a frame of other cameras than the kept ones starts it afresh."""
+        cameras = tuple(view_cameras(self.camera, observation))
+        if cameras != self._cameras:
+            self._keys, self._new, self._cameras = [], 0, cameras
+        if sum(view.n_visible for view in observation.all_views) < self.min_visible:
+            return None
+        views = observation.all_views
+        return self._keyframe([np.asarray(pose, dtype=float).copy(), np.stack([v.keypoints for v in views]),
+                               np.stack([v.confidence for v in views])], list(cameras))
+
+    def _keyframe(self, key: list[np.ndarray], camera: Camera | list[RigCamera]) -> ShapeUpdate | None:
+        """Add the frame ``key`` (pose, keypoints, confidences) when it is a keyframe, and adjust when a window is full."""
+        several = not isinstance(camera, Camera)
         self._seen += 1
         if self._seen % self._stride:
             return None
-        self._keys.append([np.asarray(pose, dtype=float).copy(), observation.keypoints, observation.confidence])
+        self._keys.append(key)
         self._new += 1
         if len(self._keys) > self.max_keyframes:
             self._keys = self._keys[len(self._keys) % 2::2]  # thin, keeping the newest
@@ -370,10 +438,15 @@ class ShapeEstimator:
         conf = np.array([key[2] for key in self._keys])
         k = self.model.n_coordinates - 1
         prior_info = np.diag(self.model.prior_precision()[1:])
-        result = bundle_adjust(poses, kp, conf, self.camera, self.model, self.coordinates_, np.zeros(k), prior_info,
-                               sigma_px=self.sigma_px, angle_sigma=self.angle_sigma, iterations=self.iterations)
+        result = bundle_adjust(poses, kp, conf, camera, self.model, self.coordinates_, np.zeros(k), prior_info,
+                               sigma_px=self.sigma_px, angle_sigma=self.angle_sigma, iterations=self.iterations,
+                               estimate_size=several and self.size is None)
         vis = conf > 0
-        start_px = float(np.linalg.norm(project_keypoints(poses, self.camera, self.shape_) - kp, axis=-1)[vis].mean())
+        if several:
+            cameras, kp_all, conf_all = _rig_of(camera, kp, conf, len(poses))
+            start_px = float(np.linalg.norm(_view_pixels(poses, cameras, self.shape_) - kp_all, axis=-1)[conf_all > 0].mean())
+        else:
+            start_px = float(np.linalg.norm(project_keypoints(poses, self.camera, self.shape_) - kp, axis=-1)[vis].mean())
         if self.windows_ == 0:
             self._stride = self.stride
             self._seen = 0
@@ -391,7 +464,8 @@ class ShapeEstimator:
         ratio = np.sqrt(np.diag(post) * self.model.prior_precision()[1:])
         return ShapeUpdate(shape=result.shape, coordinates=result.coordinates.copy(), pose=result.poses[-1].copy(),
                            frames=self.frames_, window=poses.shape[0], pixel_error=result.pixel_error,
-                           start_pixel_error=start_px, posterior_std_ratio=ratio)
+                           start_pixel_error=start_px, posterior_std_ratio=ratio,
+                           size_observed=several and self.size is None)
 
 
 __all__ = ["BundleResult", "ShapeEstimator", "ShapeUpdate", "bundle_adjust"]

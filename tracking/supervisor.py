@@ -24,6 +24,7 @@ before any update is the estimator's starting shape (the shape model's mean), or
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 
@@ -44,7 +45,7 @@ class Supervisor:
     (``gate``); any may be None."""
 
     def __init__(self, tracker: RelocatableTracker, *, source: str, estimator: ShapeEstimator | None = None,
-                 recovery: TrackRecovery | None = None, gate: KeypointGate | None = None) -> None:
+                 recovery: TrackRecovery | None = None, gate: KeypointGate | None = None, views: int = 1) -> None:
         if source not in SHAPE_SOURCES:
             raise ValueError(f"shape source must be one of {', '.join(SHAPE_SOURCES)}, got {source!r}")
         if (source == "estimate") != (estimator is not None):
@@ -54,7 +55,14 @@ class Supervisor:
         self.estimator = estimator
         self.recovery = recovery
         self.gate = gate
+        if views < 1:
+            raise ValueError(f"a tracker fuses at least one camera, got {views}")
+        self.views = views
+        """Cameras the tracker fuses (each frame's observation holds ``views - 1`` further views)."""
+        self._view_gates = [copy.deepcopy(gate) for _ in range(views - 1)] if gate is not None else []
+        """One outlier process per further camera: each view's detector errs on its own."""
         self._predicted: np.ndarray | None = None
+        self._predicted_views: tuple[np.ndarray, ...] = ()
         self.name = tracker.name
         self.model_names = tracker.model_names
         self._pending: ShapeUpdate | None = None
@@ -72,6 +80,8 @@ class Supervisor:
         out["recovery"] = self.recovery.settings() if self.recovery is not None else None
         if self.gate is not None:  # absent rather than None: runs without a gate keep their run ids
             out["outliers"] = self.gate.settings()
+        if self.views > 1:  # likewise: one-camera runs keep their run ids
+            out["views"] = self.views
         return out
 
     def start(self, observation: Observation) -> Estimate:
@@ -85,9 +95,8 @@ class Supervisor:
         self.seconds["tracker"] += time.perf_counter() - t0
         if self.recovery is not None:
             self.recovery.reset(observation, estimate)
-        if self.gate is not None:
-            self.gate.reset()
-        self._predicted = estimate.keypoints
+        self._reset_gates()
+        self._predict(estimate, observation)
         change = ShapeChange(shape=self.shape, source=self.source,
                              coordinates=None if self.estimator is None else self.estimator.coordinates_.copy())
         estimate = dataclasses.replace(estimate, shape_change=change)
@@ -107,6 +116,8 @@ class Supervisor:
         seen = observation
         if self.gate is not None and self._predicted is not None:
             seen = self.gate.gate(observation, self._predicted)
+            if observation.views:
+                seen = self._gate_views(seen)
         estimate = self.tracker.step(seen)
         t1 = time.perf_counter()
         self.seconds["tracker"] += t1 - t0
@@ -126,14 +137,32 @@ class Supervisor:
                                                keypoints=self._project(joints), prior_step=step)
                 if self.estimator is not None:
                     self.estimator.discard()
-                if self.gate is not None:
-                    self.gate.reset()
+                self._reset_gates()
         if change is not None or recovery is not None or estimate.shape_change is not None \
                 or estimate.recovery is not None:  # most frames have neither: no copy (a tenth of this step's own cost)
             estimate = dataclasses.replace(estimate, shape_change=change, recovery=recovery)
-        self._predicted = estimate.keypoints
+        self._predict(estimate, observation)
         self._observe_shape(estimate, seen)
         return estimate
+
+    def _reset_gates(self) -> None:
+        for gate in ([self.gate] if self.gate is not None else []) + self._view_gates:
+            gate.reset()
+
+    def _predict(self, estimate: Estimate, observation: Observation) -> None:
+        """What the gates judge the next frame against: the estimate's keypoints in every camera."""
+        self._predicted = estimate.keypoints
+        if observation.views:
+            self._predicted_views = tuple(view.camera.project(estimate.joints) for view in observation.views
+                                          if view.camera is not None)
+
+    def _gate_views(self, seen: Observation) -> Observation:
+        """``seen`` (camera 0 gated) with every further view gated by its own outlier process."""
+        if len(seen.views) != len(self._view_gates) or len(self._predicted_views) != len(seen.views):
+            raise ValueError(f"the supervisor fuses {self.views} cameras, the frame has {1 + len(seen.views)}")
+        views = tuple(gate.gate(view, predicted)
+                      for gate, view, predicted in zip(self._view_gates, seen.views, self._predicted_views))
+        return seen.with_views(views)
 
     def _project(self, joints: np.ndarray) -> np.ndarray:
         return self.tracker.camera.project(joints)
@@ -149,14 +178,14 @@ class Supervisor:
 
 def supervise(tracker: RelocatableTracker, *, source: str, model: ShapeModel | None = None,
               hand_length: float | None = None, recovery: bool = True,
-              finger_prior: FingerPrior | None = None, outliers: bool = True) -> Supervisor:
+              finger_prior: FingerPrior | None = None, outliers: bool = True, views: int = 1) -> Supervisor:
     """``tracker`` driven as ``replay run`` drives it: the shape from ``source`` and lost-track recovery.
 
     ``source="estimate"`` needs the shape ``model``; the tracker starts with the model's mean
     proportions at ``hand_length`` (m) when the user knows it, else at the prior's median size.
     The other sources keep the tracker's own shape (set by whoever made it). ``finger_prior`` lets the
     recovery test implausible finger postures; ``outliers`` gates each frame's keypoints against the
-    last estimate (``tracking.outliers``).
+    last estimate (``tracking.outliers``), each of the ``views`` cameras with an outlier process of its own.
     """
     estimator = None
     if source == "estimate":
@@ -169,7 +198,7 @@ def supervise(tracker: RelocatableTracker, *, source: str, model: ShapeModel | N
     camera = tracker.camera
     return Supervisor(tracker, source=source, estimator=estimator,
                       recovery=TrackRecovery(camera, finger_prior=finger_prior) if recovery else None,
-                      gate=KeypointGate(float(camera.width * camera.height)) if outliers else None)
+                      gate=KeypointGate(float(camera.width * camera.height)) if outliers else None, views=views)
 
 
 __all__ = ["SHAPE_SOURCES", "Supervisor", "supervise"]

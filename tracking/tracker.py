@@ -23,16 +23,26 @@ from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import N_FINGER_ANGLES, N_KEYPOINTS, N_POSE, HandShape
 from handreplay.tracking.motion_model import MotionModel
 from handreplay.tracking.pose_prior import FilterStep
+from handreplay.tracking.rig import RigCamera
 
 MODEL_FREE = "free"
 
 
 @dataclass(frozen=True)
 class Observation:
-    """One frame's 2D keypoints: pixels (21, 2) and confidences (21,); confidence 0 = not visible."""
+    """One frame's 2D keypoints: pixels (21, 2) and confidences (21,); confidence 0 = not visible.
+
+    A frame of a rig of cameras is camera 0's observation with the further cameras' in ``views``,
+    each with its ``camera`` (intrinsics and pose in the rig frame): the trackers fuse them all
+    (``tracking.views``). ``keypoints``, ``confidence``, ``visible`` are camera 0's.
+    """
 
     keypoints: np.ndarray
     confidence: np.ndarray
+    camera: RigCamera | None = None
+    """The camera this view comes from (cameras 1, 2, ... of a rig); None for camera 0, the tracker's own."""
+    views: tuple[Observation, ...] = ()
+    """The same frame as cameras 1, 2, ... saw it, each with its ``camera``; empty for one camera."""
 
     def __post_init__(self) -> None:
         kp = np.asarray(self.keypoints, dtype=float)
@@ -63,7 +73,27 @@ class Observation:
         out = object.__new__(Observation)
         object.__setattr__(out, "keypoints", self.keypoints)
         object.__setattr__(out, "confidence", confidence)
+        object.__setattr__(out, "camera", self.camera)
+        object.__setattr__(out, "views", self.views)
         return out
+
+    def with_views(self, views: tuple[Observation, ...]) -> Observation:
+        """This observation (camera 0's) with the further cameras' ``views`` (each with its ``camera``)."""
+        if any(view.camera is None or view.views for view in views):
+            raise ValueError("each further view needs its camera and no views of its own")
+        out = self.reweighted(self.confidence)
+        object.__setattr__(out, "views", tuple(views))
+        return out
+
+    @property
+    def all_views(self) -> tuple[Observation, ...]:
+        """Every camera's observation, camera 0's (this one) first."""
+        return (self, *self.views)
+
+    @property
+    def any_visible(self) -> bool:
+        """Whether any camera sees a keypoint."""
+        return any(bool(view.visible.any()) for view in self.all_views)
 
     @property
     def visible(self) -> np.ndarray:
