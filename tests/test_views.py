@@ -67,3 +67,41 @@ def test_rig_increment_terms_are_the_rig_jacobians_normal_equations() -> None:
     g, H = rig_increment_terms((Jc.T @ r)[None], (Jc.T @ Jc)[None], cam)
     np.testing.assert_allclose(g[0], Jr.T @ r, atol=1e-9)
     np.testing.assert_allclose(H[0], Jr.T @ Jr, atol=1e-6)
+
+
+def test_the_refinement_over_views_matches_its_numpy_reference() -> None:
+    from reference import particle_filter_views as ref
+
+    from handreplay.tracking import kernels
+    from handreplay.tracking.hand_model import camera_array, default_shape, kernel_array
+    from handreplay.tracking.views import extrinsic_arrays
+
+    rng = np.random.default_rng(11)
+    shape = default_shape()
+    rig = ring_rig(Camera(), np.array([0.02, -0.01, 0.5]), np.array([70.0, -110.0]), np.array([20.0, -20.0]))
+    cameras = list(rig.cameras)
+    truth = _pose(rng)
+    start = apply_increment(truth, 0.05 * rng.standard_normal(26))
+    vis = [np.flatnonzero(rng.random(21) < p) for p in (0.9, 0.6, 0.0)]  # the last camera sees nothing
+    scale = [np.repeat(rng.uniform(0.2, 1.0, len(v)), 2) for v in vis]
+    z = [(c.project(forward_kinematics(truth, shape))[v] + rng.normal(0, 1, (len(v), 2))).ravel()
+         for c, v in zip(cameras, vis)]
+    P0 = rng.uniform(1.0, 10.0, 26)
+    cost, pose, H, g, rr = ref.refine(start, 3, shape, cameras, vis, scale, z, P0)
+    kin = shape._kin
+    Rs, ts, lefts, Bs = extrinsic_arrays(cameras)
+    offsets = np.concatenate([[0], np.cumsum([len(v) for v in vis])]).astype(np.int64)
+    x, c, gk, Hk, rk = np.empty((1, 27)), np.empty(1), np.empty((1, 26)), np.empty((1, 26, 26)), np.empty(1)
+    from handreplay.tracking.particle_filter import _ANGLE_HI, _ANGLE_LO, _GAUSS_NEWTON
+
+    kernels.particle.views_refine(kernel_array(start[None]), 3, kin.E, kin.L, kin.T, kin.has_tilt,
+                               np.array([camera_array(cm.camera) for cm in cameras]), Rs, ts, lefts, Bs,
+                               np.ascontiguousarray(np.swapaxes(Bs, 1, 2)), offsets, np.concatenate(vis).astype(np.int64),
+                               np.concatenate(scale), np.concatenate(z), P0, _ANGLE_LO, _ANGLE_HI, _GAUSS_NEWTON.initial,
+                               _GAUSS_NEWTON.shift, x, c, gk, Hk, rk)
+    np.testing.assert_allclose(x[0], pose, atol=1e-9)
+    np.testing.assert_allclose(c[0], cost, rtol=1e-9)
+    np.testing.assert_allclose(rk[0], rr, rtol=1e-9)
+    np.testing.assert_allclose(gk[0], g, rtol=1e-7, atol=1e-6)
+    np.testing.assert_allclose(Hk[0], H, rtol=1e-7, atol=1e-6)
+    assert cost < ref.refine_terms(start, start, shape, cameras, vis, scale, z, P0)[0]  # it did descend

@@ -740,22 +740,36 @@ class _KeypointCache:
 
 class _ViewsCache(_KeypointCache):
     """``_KeypointCache`` over every camera of a rig: the visible keypoints of camera 0, then of camera 1, ...,
-    each view projected through its camera from the rig-frame pose (``tracking.views``)."""
+    each view projected through its camera from the rig-frame pose (``tracking.views``). Views with camera 0's
+    intrinsics (the rigs of the field mostly have one model of camera) share one kernel call: the poses as
+    each camera sees them, batched."""
 
     def __init__(self, camera: Camera, shape: HandShape, obs: Observation) -> None:
         super().__init__(camera, shape, obs.visible)
         self.views = [(c, c.camera, view.visible) for c, view in zip(view_cameras(camera, obs), obs.all_views)]
+        self.batched = all(cam == camera for _, cam, _ in self.views)
+
+    def _seen(self, pose: np.ndarray) -> np.ndarray:
+        return np.stack([pose_in_camera(pose, rc) for rc, _, _ in self.views])
 
     def _pixels(self, pose: np.ndarray) -> np.ndarray:
+        if self.batched:
+            uv = project_keypoints(self._seen(pose), self.camera, self.shape)
+            return np.concatenate([uv[c][vis] for c, (_, _, vis) in enumerate(self.views)])
         return np.concatenate([project_keypoints(pose_in_camera(pose, rc), cam, self.shape)[vis]
                                for rc, cam, vis in self.views])
 
     def _jacobian(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        uvs, Js = [], []
-        for rc, cam, vis in self.views:
-            uv, J = projected_jacobian_local(pose_in_camera(pose, rc)[None], cam, self.shape)
-            uvs.append(uv[0][vis])
-            Js.append(rig_increment_jacobian(J[0][vis].reshape(-1, N_INCREMENT), rc))
+        if self.batched:
+            uv_all, J_all = projected_jacobian_local(self._seen(pose), self.camera, self.shape)
+            parts = [(uv_all[c], J_all[c]) for c in range(len(self.views))]
+        else:
+            parts = []
+            for rc, cam, _ in self.views:
+                uv, J = projected_jacobian_local(pose_in_camera(pose, rc)[None], cam, self.shape)
+                parts.append((uv[0], J[0]))
+        uvs = [uv[vis] for (uv, _), (_, _, vis) in zip(parts, self.views)]
+        Js = [rig_increment_jacobian(J[vis].reshape(-1, N_INCREMENT), rc) for (_, J), (rc, _, vis) in zip(parts, self.views)]
         return np.concatenate(uvs), np.concatenate(Js)
 
 

@@ -94,7 +94,7 @@ from handreplay.tracking.tracker import (
     check_action_models,
 )
 from handreplay.tracking.tracker_settings import PFSettings, SettingsAttributes, configured, tracker_settings
-from handreplay.tracking.views import pose_in_camera, rig_increment_terms, view_cameras
+from handreplay.tracking.views import extrinsic_arrays, pose_in_camera, rig_increment_terms, view_cameras
 
 _ANGLE_LO = POSE_LOWER[7:]
 _ANGLE_HI = POSE_UPPER[7:]
@@ -723,66 +723,46 @@ class ParticleFilter(SettingsAttributes):
                 Hd += H
 
     def _filtered_views(self, observation: Observation, pose: np.ndarray, decision, phases: dict[str, float]):
-        """``_filtered`` over every view: the refinement's and the filter's data terms stacked over the cameras."""
+        """``_filtered`` over every view: the refinement's and the filter's data terms stacked over the cameras
+        (``kernels.particle.views_refine``; the reference is ``tests/reference/particle_filter_views``). The
+        single view's restart of a finger in a wrong basin is left out: a second view seldom shows the same flip."""
         assert self._prior is not None
-        data = []
-        for rc, view in zip(view_cameras(self.camera, observation), observation.all_views):
-            vis = np.flatnonzero(view.visible)
-            data.append((rc, camera_array(rc.camera), vis, np.repeat(view.confidence[vis] ** 1.5 / self.sigma_px, 2),
-                         view.keypoints[vis].ravel()))
+        data = self._view_data(observation)
+        kin = self.shape._kin
         P0 = self.shift_regularisation * self._P[0]
 
         def linearize(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            _, g, H, _ = self._view_refine_terms(np.asarray(x, dtype=float), np.asarray(x, dtype=float), data, _NO_PRIOR)
+            x = kernel_array(x)[None]
+            g, H = np.empty(N_INCREMENT), np.empty((N_INCREMENT, N_INCREMENT))
+            kernels.particle.views_refine_terms(x, x, kin.E, kin.L, kin.T, kin.has_tilt, *data, _NO_PRIOR, True, g, H)
             return H, g
 
         starts = [pose]
         if self._prior.started:
             starts.append(self._prior.filter.predict(None)[0])
-        best = min((self._refine_views(np.asarray(start, dtype=float), data, P0) for start in starts), key=lambda f: f[4])
-        _, x, H, g, rr = best
-        n_data = sum(part[3].size for part in data)
-        return self._prior.step(x, H, g, rr, n_data, decided=decision.model, posterior=decision.posterior,
-                                phases=phases, linearize=linearize)
+        m = len(starts)
+        x, cost, g, H, rr = (np.empty((m, N_POSE)), np.empty(m), np.empty((m, N_INCREMENT)),
+                             np.empty((m, N_INCREMENT, N_INCREMENT)), np.empty(m))
+        kernels.particle.views_refine(kernel_array(np.array(starts)), self.filter_refine, kin.E, kin.L, kin.T, kin.has_tilt,
+                                   *data, P0, _ANGLE_LO, _ANGLE_HI, _GAUSS_NEWTON.initial, _GAUSS_NEWTON.shift,
+                                   x, cost, g, H, rr)
+        best = int(np.argmin(cost))
+        n_data = 2 * int(data[-3].size)
+        return self._prior.step(x[best], H[best], g[best], float(rr[best]), n_data, decided=decision.model,
+                                posterior=decision.posterior, phases=phases, linearize=linearize)
 
-    def _view_refine_terms(self, x: np.ndarray, start: np.ndarray, data: list[tuple], P0: np.ndarray, want: bool = True
-                           ) -> tuple[float, np.ndarray, np.ndarray, float]:
-        """``kernels.particle.pf_refine_terms`` summed over the views ``data``: (cost, g, H, |r|^2) at pose x (27,),
-        held to ``start`` by P0 (camera 0's call holds the prior; each view's terms mapped to the rig increment);
-        without ``want`` the cost and |r|^2 alone (g, H zero)."""
-        kin = self.shape._kin
-        cost_t, rr_t, g_t, H_t = 0.0, 0.0, np.zeros(N_INCREMENT), np.zeros((N_INCREMENT, N_INCREMENT))
-        cost, rr, g, H = np.empty(1), np.empty(1), np.empty((1, N_INCREMENT)), np.empty((1, N_INCREMENT, N_INCREMENT))
-        for c, (rc, cam, vis, scale, z) in enumerate(data):
-            xc = kernel_array(pose_in_camera(x, rc))[None]
-            sc = kernel_array(start)[None] if c == 0 else xc  # only camera 0's call holds the pose to its start
-            kernels.particle.pf_refine_terms(xc, sc, _ROW0, kin.E, kin.L, kin.T, kin.has_tilt, cam, vis, scale, z,
-                                             P0 if c == 0 else _NO_PRIOR, want, cost, g, H, rr)
-            cost_t, rr_t = cost_t + float(cost[0]), rr_t + float(rr[0])
-            if want:
-                gc, Hc = rig_increment_terms(g, H, rc) if c else (g, H)
-                g_t += gc[0]
-                H_t += Hc[0]
-        return cost_t, g_t, H_t, rr_t
-
-    def _refine_views(self, start: np.ndarray, data: list[tuple], P0: np.ndarray) -> tuple:
-        """``_refine`` of one start over every view (``kernels.particle.pf_refine``'s iteration in numpy): (cost, pose,
-        H, g, |r|^2), H and g the data terms at the best iterate."""
-        x, best = start.copy(), start.copy()
-        f = best_f = self._view_refine_terms(x, start, data, P0, want=False)[0]
-        for _ in range(self.filter_refine):
-            _, g, H, _ = self._view_refine_terms(x, start, data, P0)
-            A = H + _GAUSS_NEWTON.initial * np.diag(np.diag(H) + _GAUSS_NEWTON.shift)
-            trial = apply_increment(x, np.linalg.solve(A, -g))
-            trial[7:] = np.clip(trial[7:], _ANGLE_LO, _ANGLE_HI)
-            ft = self._view_refine_terms(trial, start, data, P0, want=False)[0]
-            gain, x, f = f - ft, trial, ft
-            if ft < best_f:
-                best, best_f = trial.copy(), ft
-            if gain == 0.0:
-                break
-        _, g, H, rr = self._view_refine_terms(best, best, data, _NO_PRIOR)
-        return best_f, best, H, g, rr
+    def _view_data(self, observation: Observation) -> tuple[np.ndarray, ...]:
+        """Every view's cameras, extrinsics and weighted visible keypoints as ``kernels.particle.views_refine`` takes them."""
+        cameras = view_cameras(self.camera, observation)
+        vis = [np.flatnonzero(view.visible) for view in observation.all_views]
+        scale = np.concatenate([np.repeat(view.confidence[v] ** 1.5 / self.sigma_px, 2)
+                                for view, v in zip(observation.all_views, vis)])
+        z = np.concatenate([view.keypoints[v].ravel() for view, v in zip(observation.all_views, vis)])
+        offsets = np.concatenate([[0], np.cumsum([len(v) for v in vis])]).astype(np.int64)
+        cams = np.array([camera_array(c.camera) for c in cameras])
+        Rs, ts, lefts, Bs = extrinsic_arrays(cameras)
+        return (cams, Rs, ts, lefts, Bs, np.ascontiguousarray(np.swapaxes(Bs, 1, 2)), offsets,
+                np.concatenate(vis).astype(np.int64), scale, z)
 
     def _resample(self, wn: np.ndarray, logmass: np.ndarray) -> None:
         """Systematic resampling within each model; every model with particles keeps ``model_floor`` N.

@@ -59,6 +59,13 @@ def _extrinsics(camera: RigCamera) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
     return R, t, left, B
 
 
+def extrinsic_arrays(cameras: list[RigCamera]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per camera: R (V, 3, 3), t (V, 3), the matrix of q -> q_R q (V, 4, 4) and ``increment_map`` (V, 26, 26), as
+    compiled kernels take them (``kernels.particle.views_refine``); the identity for a camera at the origin."""
+    parts = [(np.eye(3), np.zeros(3), np.eye(4), np.eye(26)) if c.is_origin else _extrinsics(c) for c in cameras]
+    return tuple(np.ascontiguousarray(np.stack(p)) for p in zip(*parts))  # type: ignore[return-value]
+
+
 def pose_in_camera(poses: np.ndarray, camera: RigCamera) -> np.ndarray:
     """Rig-frame poses (..., 27) as ``camera`` sees them (its frame); the same array for a camera at the origin.
 
@@ -94,4 +101,4 @@ def rig_increment_terms(g: np.ndarray, H: np.ndarray, camera: RigCamera) -> tupl
     return g @ B, B.T @ H @ B
 
 
-__all__ = ["increment_map", "pose_in_camera", "rig_increment_jacobian", "rig_increment_terms", "view_cameras"]
+__all__ = ["extrinsic_arrays", "increment_map", "pose_in_camera", "rig_increment_jacobian", "rig_increment_terms", "view_cameras"]

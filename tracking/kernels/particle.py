@@ -10,6 +10,8 @@ kernel                                numpy reference
 ``pf_refine_terms``, ``pf_refine``    ``tests/reference/particle_filter.refine`` (the refinement for
                                       the pose prior: its objective, and its Gauss-Newton solve by
                                       ``levenberg_marquardt``)
+``views_refine_terms``,               ``tests/reference/particle_filter_views`` (the same refinement
+``views_refine``                      over every camera of a rig, ``ParticleFilter._filtered_views``)
 ====================================  ===================================================
 """
 
@@ -303,13 +305,84 @@ def pf_refine(starts, iterations, E, L, T, tilted, cam, vis, scale, z, P0, lower
     angles clipped to [lower, upper] (20,), every step taken, the start counting as an iterate, a problem done
     when a step leaves its objective exactly unchanged (ftol 0). g_out (m, 26), H_out (m, 26, 26), rr_out (m,):
     the data terms J^T r, J^T J and |r|^2 at x_out. Reference: ``tests/reference/particle_filter.refine``.
+
+    ``views_refine`` of a rig of one camera (its sums over one view are that view's terms, bit for bit).
     """
+    eye3, eye26 = np.eye(3), np.eye(26)
+    views_refine(starts, iterations, E, L, T, tilted, cam.reshape(1, 4), eye3.reshape(1, 3, 3), np.zeros((1, 3)),
+                 np.eye(4).reshape(1, 4, 4), eye26.reshape(1, 26, 26), eye26.reshape(1, 26, 26),
+                 np.array([0, vis.shape[0]], dtype=np.int64), vis, scale, z, P0, lower, upper, damping, shift, x_out,
+                 cost_out, g_out, H_out, rr_out)
+
+
+# -- several cameras: the views' data concatenated camera by camera (the visible keypoints ``vis`` of view v
+# are ``vis[offsets[v]:offsets[v + 1]]``, their weights and pixels ``scale``, ``z`` the rows 2 offsets[v] ..
+# 2 offsets[v + 1]); view v sees the rig-frame pose through (``Rs[v]``, ``ts[v]``, ``lefts[v]`` the matrix of
+# q -> q_R q, ``tracking.views``) and its increment's gradient and Hessian come back as B^T g, B^T H B (``Bs[v]``,
+# ``BTs[v]`` = B^T). View 0 is the rig frame, and alone holds the pose to its start (P0).
+
+
+@jit
+def view_pose(x, R, t, left, out):
+    """out (1, 27): the rig-frame pose x (27,) as a camera with extrinsics (R, t, left) sees it."""
+    for i in range(27):
+        out[0, i] = x[i]
+    for a in range(3):
+        out[0, a] = R[a, 0] * x[0] + R[a, 1] * x[1] + R[a, 2] * x[2] + t[a]
+    for a in range(4):
+        out[0, 3 + a] = left[a, 0] * x[3] + left[a, 1] * x[4] + left[a, 2] * x[5] + left[a, 3] * x[6]
+
+
+@jit
+def views_refine_terms(x, start, E, L, T, tilted, cams, Rs, ts, lefts, Bs, BTs, offsets, vis, scale, z, P0, want,
+                       g_out, H_out):
+    """The refinement's objective 1/2 sum_v |r_v|^2 + 1/2 d^T P0 d at pose x (1, 27) held to ``start`` (1, 27),
+    returned with sum_v |r_v|^2; with ``want``, its gradient g_out (26,) and Gauss-Newton Hessian H_out (26, 26)
+    in the rig-frame increment (``kernels.particle.pf_refine_terms`` per view)."""
+    row = np.zeros(1, dtype=np.int64)
+    xc = np.empty((1, 27))
+    c1 = np.empty(1)
+    r1 = np.empty(1)
+    g1 = np.empty((1, 26))
+    H1 = np.empty((1, 26, 26))
+    none = np.zeros(26)
+    cost = 0.0
+    rr = 0.0
+    if want:
+        g_out[:] = 0.0
+        H_out[:, :] = 0.0
+    for v in range(cams.shape[0]):
+        a, b = offsets[v], offsets[v + 1]
+        if v == 0:
+            pf_refine_terms(x, start, row, E, L, T, tilted, cams[0], vis[a:b], scale[2 * a:2 * b], z[2 * a:2 * b], P0,
+                            want, c1, g1, H1, r1)
+        else:
+            view_pose(x[0], Rs[v], ts[v], lefts[v], xc)
+            pf_refine_terms(xc, xc, row, E, L, T, tilted, cams[v], vis[a:b], scale[2 * a:2 * b], z[2 * a:2 * b], none,
+                            want, c1, g1, H1, r1)
+        cost += c1[0]
+        rr += r1[0]
+        if want:
+            if v == 0:
+                g_out += g1[0]
+                H_out += H1[0]
+            else:
+                g_out += BTs[v] @ g1[0]
+                H_out += BTs[v] @ (H1[0] @ Bs[v])
+    return cost, rr
+
+
+@jit
+def views_refine(starts, iterations, E, L, T, tilted, cams, Rs, ts, lefts, Bs, BTs, offsets, vis, scale, z, P0, lower,
+                 upper, damping, shift, x_out, cost_out, g_out, H_out, rr_out):
+    """``kernels.particle.pf_refine`` over every view: per start (m, 27) the best iterate x_out and its objective
+    cost_out of ``iterations`` Gauss-Newton steps on ``views_refine_terms`` ((H + damping (diag(H) + shift)) delta =
+    -g, angles clipped to [lower, upper], every step taken, the start an iterate, done when a step leaves the
+    objective exactly unchanged); g_out, H_out, rr_out the data terms at x_out."""
     x = np.empty((1, 27))
     trial = np.empty((1, 27))
     best = np.empty((1, 27))
-    row = np.zeros(1, dtype=np.int64)
-    c1 = np.empty(1)
-    r1 = np.empty(1)
+    start = np.empty((1, 27))
     g1 = np.empty((1, 26))
     H1 = np.empty((1, 26, 26))
     mu = np.full(1, damping)
@@ -318,23 +391,24 @@ def pf_refine(starts, iterations, E, L, T, tilted, cam, vis, scale, z, P0, lower
     delta = np.empty((1, 26))
     none = np.zeros(26)
     for s in range(starts.shape[0]):
-        row[0] = s
         for c in range(27):
             x[0, c] = starts[s, c]
             best[0, c] = starts[s, c]
-        pf_refine_terms(x, starts, row, E, L, T, tilted, cam, vis, scale, z, P0, False, c1, g1, H1, r1)
-        f = c1[0]
+            start[0, c] = starts[s, c]
+        f, _ = views_refine_terms(x, start, E, L, T, tilted, cams, Rs, ts, lefts, Bs, BTs, offsets, vis, scale, z, P0,
+                                  False, g1[0], H1[0])
         best_f = f
         for _ in range(iterations):
-            pf_refine_terms(x, starts, row, E, L, T, tilted, cam, vis, scale, z, P0, True, c1, g1, H1, r1)
+            views_refine_terms(x, start, E, L, T, tilted, cams, Rs, ts, lefts, Bs, BTs, offsets, vis, scale, z, P0,
+                               True, g1[0], H1[0])
             for i in range(26):
                 sc[0, i] = H1[0, i, i] + shift
             damped_step(H1, g1, mu, free, sc, delta)
             apply_increment(x, delta, trial)
             for i in range(20):
                 trial[0, 7 + i] = min(max(trial[0, 7 + i], lower[i]), upper[i])
-            pf_refine_terms(trial, starts, row, E, L, T, tilted, cam, vis, scale, z, P0, False, c1, g1, H1, r1)
-            ft = c1[0]
+            ft, _ = views_refine_terms(trial, start, E, L, T, tilted, cams, Rs, ts, lefts, Bs, BTs, offsets, vis, scale,
+                                       z, P0, False, g1[0], H1[0])
             gain = f - ft
             for c in range(27):
                 x[0, c] = trial[0, c]
@@ -348,10 +422,6 @@ def pf_refine(starts, iterations, E, L, T, tilted, cam, vis, scale, z, P0, lower
         for c in range(27):
             x_out[s, c] = best[0, c]
         cost_out[s] = best_f
-        row[0] = 0
-        pf_refine_terms(best, best, row, E, L, T, tilted, cam, vis, scale, z, none, True, c1, g1, H1, r1)
-        rr_out[s] = r1[0]
-        for i in range(26):
-            g_out[s, i] = g1[0, i]
-            for j in range(26):
-                H_out[s, i, j] = H1[0, i, j]
+        _, rr = views_refine_terms(best, best, E, L, T, tilted, cams, Rs, ts, lefts, Bs, BTs, offsets, vis, scale, z, none,
+                                   True, g_out[s], H_out[s])
+        rr_out[s] = rr
