@@ -105,3 +105,36 @@ def test_the_refinement_over_views_matches_its_numpy_reference() -> None:
     np.testing.assert_allclose(gk[0], g, rtol=1e-7, atol=1e-6)
     np.testing.assert_allclose(Hk[0], H, rtol=1e-7, atol=1e-6)
     assert cost < ref.refine_terms(start, start, shape, cameras, vis, scale, z, P0)[0]  # it did descend
+
+
+def test_pose_from_camera_inverts_pose_in_camera() -> None:
+    from handreplay.tracking.views import pose_from_camera
+
+    rng = np.random.default_rng(2)
+    cam = _rig_camera()
+    poses = np.array([_pose(rng) for _ in range(3)])
+    back = pose_from_camera(pose_in_camera(poses, cam), cam)
+    np.testing.assert_allclose(forward_kinematics(back), forward_kinematics(poses), atol=1e-12)
+
+
+def test_a_track_starts_from_the_view_that_sees_the_hand() -> None:
+    """Camera 0 sees four keypoints (the hand at its image's edge); camera 1 sees the whole hand: the start is
+    camera 1's, brought into the rig frame, where camera 0's own start is far off."""
+    from handreplay.tracking.hand_model import default_shape
+    from handreplay.tracking.keypoint_fit import initial_pose
+    from handreplay.tracking.tracker import Observation
+    from handreplay.tracking.views import initial_pose_views, views_cost
+
+    shape = default_shape()
+    cam = _rig_camera()
+    truth = _pose(np.random.default_rng(4))
+    joints = forward_kinematics(truth, shape)
+    conf0 = np.zeros(21)
+    conf0[[0, 4, 8, 12]] = 1.0
+    first = Observation(RigCamera(Camera()).project(joints), conf0)
+    obs = first.with_views((Observation(cam.project(joints), np.ones(21), camera=cam),))
+    start = initial_pose_views(obs, Camera(), shape)
+    alone, _ = initial_pose(first, Camera(), shape)
+    error = np.linalg.norm(forward_kinematics(start, shape) - joints, axis=-1).mean()
+    assert error < 0.02
+    assert views_cost(start, obs, Camera(), shape) < views_cost(alone, obs, Camera(), shape)

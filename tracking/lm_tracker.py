@@ -109,7 +109,7 @@ from handreplay.tracking.tracker import (
     check_action_models,
 )
 from handreplay.tracking.tracker_settings import LMSettings, SettingsAttributes, configured, tracker_settings
-from handreplay.tracking.views import pose_in_camera, rig_increment_jacobian, view_cameras
+from handreplay.tracking.views import initial_pose_views, pose_in_camera, rig_increment_jacobian, view_cameras
 
 _N_GLOBAL = 6
 _EMPTY3 = np.empty((0, 0, 0))
@@ -232,7 +232,10 @@ class LMTracker(SettingsAttributes):
 
     def start(self, observation: Observation) -> Estimate:
         """Initialise from the first frame (``keypoint_fit.initial_pose``), then track it."""
-        pose, _ = initial_pose(observation, self.camera, self.shape)
+        if observation.views:  # every view's first frame: the side and depth they agree on
+            pose = initial_pose_views(observation, self.camera, self.shape)
+        else:
+            pose, _ = initial_pose(observation, self.camera, self.shape)
         self._pose = pose
         self._unobserved: tuple[np.ndarray, HandShape, Estimate, dict[str, Any]] | None = None
         self._criterion = SwitchingCriterion(self.model_names, self.switching)

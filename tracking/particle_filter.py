@@ -94,7 +94,13 @@ from handreplay.tracking.tracker import (
     check_action_models,
 )
 from handreplay.tracking.tracker_settings import PFSettings, SettingsAttributes, configured, tracker_settings
-from handreplay.tracking.views import extrinsic_arrays, pose_in_camera, rig_increment_terms, view_cameras
+from handreplay.tracking.views import (
+    extrinsic_arrays,
+    initial_pose_views,
+    pose_in_camera,
+    rig_increment_terms,
+    view_cameras,
+)
 
 _ANGLE_LO = POSE_LOWER[7:]
 _ANGLE_HI = POSE_UPPER[7:]
@@ -225,7 +231,10 @@ class ParticleFilter(SettingsAttributes):
     def start(self, observation: Observation) -> Estimate:
         """Spread the particles around ``keypoint_fit.initial_pose`` of the first frame, all free."""
         self._build_tables()
-        x0, _ = initial_pose(observation, self.camera, self.shape, sigma_px=self.sigma_px)
+        if observation.views:  # every view's first frame: the side and depth they agree on
+            x0 = initial_pose_views(observation, self.camera, self.shape, sigma_px=self.sigma_px)
+        else:
+            x0, _ = initial_pose(observation, self.camera, self.shape, sigma_px=self.sigma_px)
         n = self.n_particles
         self._criterion = SwitchingCriterion(self.model_names, self.switching)
         noise = self.init_spread * self.rng.standard_normal((n, N_INCREMENT))

@@ -5,15 +5,17 @@
 
 0. gates the keypoints against the last estimate (``tracking.outliers.KeypointGate``): each
    keypoint's confidence is scaled by the probability that it is no outlier; the tracker and the
-   shape estimator see the gated keypoints, the recovery the raw ones;
+   shape estimator see the gated keypoints, the recovery the raw ones; each camera of a rig has a
+   gate of its own, judging its keypoints against the estimate projected into it;
 1. applies a pending shape update: the tracker continues from the bundle adjustment's pose of the
    last frame under the new shape (``tracker.relocate``), so that the frame it now tracks is seen
    with the new shape;
 2. steps the tracker;
 3. asks the ``TrackRecovery`` monitor whether the estimate is a lost track (and with which pose to
-   continue instead: ``tracking.track_recovery``); a recovery relocates the tracker at once, replaces
-   this frame's estimate by the recovered pose and discards the shape estimator's frames of the
-   lost track;
+   continue instead: ``tracking.track_recovery``, on camera 0's keypoints; with several cameras a
+   recovery is kept only where its pose explains every view better than the estimate); a recovery
+   relocates the tracker at once, replaces this frame's estimate by the recovered pose and discards
+   the shape estimator's frames of the lost track;
 4. gives the (possibly recovered) estimate to the ``ShapeEstimator`` (``tracking.shape_fit``),
    whose update, if any, waits for the next frame.
 
@@ -37,7 +39,8 @@ from handreplay.tracking.outliers import KeypointGate
 from handreplay.tracking.shape_fit import ShapeEstimator, ShapeUpdate
 from handreplay.tracking.shape_model import ShapeModel
 from handreplay.tracking.track_recovery import TrackRecovery
-from handreplay.tracking.tracker import Estimate, Observation, RelocatableTracker, ShapeChange
+from handreplay.tracking.tracker import Estimate, Observation, Recovery, RelocatableTracker, ShapeChange
+from handreplay.tracking.views import views_cost
 
 
 class Supervisor:
@@ -124,6 +127,8 @@ class Supervisor:
         recovery = None
         if self.recovery is not None:
             recovery = self.recovery.check(observation, estimate, self.tracker, self.shape)
+            if recovery is not None and observation.views:
+                recovery = self._checked_in_every_view(recovery, estimate, observation)
             self.seconds["recovery"] += time.perf_counter() - t1
             if recovery is not None:
                 self.tracker.relocate(recovery.pose)
@@ -144,6 +149,17 @@ class Supervisor:
         self._predict(estimate, observation)
         self._observe_shape(estimate, seen)
         return estimate
+
+    def _checked_in_every_view(self, recovery: Recovery, estimate: Estimate, observation: Observation
+                               ) -> Recovery | None:
+        """The recovery (judged on camera 0's keypoints, ``TrackRecovery``) when its pose explains every view better
+        than the estimate does, else None: camera 0 alone takes a hand it barely sees for a lost track (DexYCB's
+        first frames) and would replace a fused estimate by a worse one."""
+        camera = self.tracker.camera
+        if views_cost(recovery.pose, observation, camera, self.shape) < views_cost(estimate.pose, observation, camera,
+                                                                                    self.shape):
+            return recovery
+        return None
 
     def _reset_gates(self) -> None:
         for gate in ([self.gate] if self.gate is not None else []) + self._view_gates:

@@ -14,7 +14,8 @@ translation and rotation columns by ``R`` (``rig_increment_jacobian``); a Gauss-
 ``B = diag(R, R, I)`` (``rig_increment_terms``).
 
 A camera at the rig's origin (camera 0 of every rig) is passed through untouched, so that a
-one-camera tracker computes exactly what it computed before there were rigs.
+one-camera tracker computes exactly what it computed before there were rigs. ``initial_pose_views``
+starts a track from every view of its first frame.
 """
 
 from __future__ import annotations
@@ -24,7 +25,11 @@ from functools import lru_cache
 import numpy as np
 
 from handreplay.tracking.camera import Camera
-from handreplay.tracking.rig import RigCamera
+from handreplay.tracking.hand_model import POSE_LOWER, POSE_UPPER, HandShape, neutral_pose
+from handreplay.tracking.ik import PALM_KEYPOINTS, kabsch
+from handreplay.tracking.keypoint_fit import DEFAULT_SIGMA_PX, MIN_START_KEYPOINTS, initial_pose, pose_log_likelihood
+from handreplay.tracking.rig import Rig, RigCamera
+from handreplay.tracking.rotations import matrix_to_quat
 from handreplay.tracking.tracker import Observation
 
 
@@ -80,6 +85,18 @@ def pose_in_camera(poses: np.ndarray, camera: RigCamera) -> np.ndarray:
     return out
 
 
+def pose_from_camera(poses: np.ndarray, camera: RigCamera) -> np.ndarray:
+    """The inverse of ``pose_in_camera``: poses (..., 27) in ``camera``'s frame as rig-frame poses."""
+    poses = np.asarray(poses, dtype=float)
+    if camera.is_origin:
+        return poses
+    R, t, left, _ = _extrinsics(camera)
+    out = poses.copy()
+    out[..., 0:3] = (poses[..., 0:3] - t) @ R
+    out[..., 3:7] = poses[..., 3:7] @ left  # left is orthogonal: its inverse is its transpose
+    return out
+
+
 def rig_increment_jacobian(J: np.ndarray, camera: RigCamera) -> np.ndarray:
     """A Jacobian (..., 26) w.r.t. the camera-frame local increment as one w.r.t. the rig-frame increment (in place)."""
     if camera.is_origin:
@@ -101,4 +118,48 @@ def rig_increment_terms(g: np.ndarray, H: np.ndarray, camera: RigCamera) -> tupl
     return g @ B, B.T @ H @ B
 
 
-__all__ = ["extrinsic_arrays", "increment_map", "pose_in_camera", "rig_increment_jacobian", "rig_increment_terms", "view_cameras"]
+
+
+def initial_pose_views(observation: Observation, camera: Camera, shape: HandShape,
+                       sigma_px: float = DEFAULT_SIGMA_PX) -> np.ndarray:
+    """A first pose (27,) explaining every view of the first frame: ``keypoint_fit.initial_pose`` in each camera that
+    shows enough keypoints (brought into the rig frame), or the palm of the keypoints triangulated from the views,
+    whichever explains all views best (the summed robust keypoint cost).
+
+    Camera 0 may see the hand barely (4 keypoints at the edge of the image, DexYCB's first frames) or cannot
+    tell a palm from its mirror image: a start 170 mm off that the lost-track recovery caught a frame later.
+    The triangulated palm (``ik.kabsch`` on the wrist and the finger bases seen by two views, the fingers at
+    mid-range) has the depth and the side the views agree on.
+    """
+    cameras = view_cameras(camera, observation)
+    views = observation.all_views
+    candidates = []
+    for rc, view in zip(cameras, views):
+        if view.n_visible >= MIN_START_KEYPOINTS:
+            own = view if rc.is_origin else Observation(view.keypoints, view.confidence)
+            candidates.append(pose_from_camera(initial_pose(own, rc.camera, shape, sigma_px=sigma_px)[0], rc))
+    points = Rig(tuple(cameras)).triangulate(np.stack([view.keypoints for view in views]),
+                                             np.stack([view.confidence for view in views]))
+    seen = np.flatnonzero(np.isfinite(points[PALM_KEYPOINTS]).all(axis=1))
+    if seen.size >= 3:
+        model = np.vstack([shape.wrist, shape.bases])[seen]
+        R, t = kabsch(model, points[PALM_KEYPOINTS][seen][None])
+        palm = neutral_pose(t[0])
+        palm[3:7] = matrix_to_quat(R[0])
+        palm[7:] = 0.5 * (POSE_LOWER[7:] + POSE_UPPER[7:]).clip(-0.3, 0.3)
+        candidates.append(palm)
+    if not candidates:
+        raise ValueError(f"the first observation shows fewer than {MIN_START_KEYPOINTS} keypoints in every view")
+
+    return min(candidates, key=lambda pose: views_cost(pose, observation, camera, shape, sigma_px)).copy()
+
+
+def views_cost(pose: np.ndarray, observation: Observation, camera: Camera, shape: HandShape,
+               sigma_px: float = DEFAULT_SIGMA_PX) -> float:
+    """The robust keypoint cost (``keypoint_fit.log_likelihood``, negated) of a rig-frame pose (27,), summed over views."""
+    return -float(sum(pose_log_likelihood(pose_in_camera(pose[None], rc), view, rc.camera, shape, sigma_px)[0]
+                      for rc, view in zip(view_cameras(camera, observation), observation.all_views)))
+
+
+__all__ = ["extrinsic_arrays", "increment_map", "initial_pose_views", "pose_from_camera", "pose_in_camera",
+           "rig_increment_jacobian", "rig_increment_terms", "view_cameras", "views_cost"]
