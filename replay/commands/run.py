@@ -50,6 +50,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="the hand's length in mm, wrist to the tip of the middle finger, if you know it: one camera "
                         "cannot see a hand's size, so an estimated shape otherwise takes a typical size and its "
                         "depth is off by as much as the size is")
+    p.add_argument("--cameras", type=int, metavar="N",
+                   help="fuse the recording's first N cameras (default: all; 1: camera 0 alone, as a one-camera "
+                        "recording is tracked)")
     p.add_argument("--no-recovery", action="store_true",
                    help="do not detect and re-initialise lost tracks (a start from a few keypoints may then stay "
                         "on a pose with the palm the wrong way round)")
@@ -109,7 +112,7 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
                    shape=args.shape, shape_model=args.shape_model,
                    hand_length=None if args.hand_length is None else args.hand_length / 1000.0,
                    recovery=not args.no_recovery, outliers=not args.no_outlier_gate, smooth=args.smooth,
-                   realtime=args.realtime, force=args.force)
+                   realtime=args.realtime, force=args.force, cameras=args.cameras)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -156,8 +159,10 @@ def _print_summary(summary: Summary, prepared: Prepared) -> None:
     if s["shape"] is not None:
         shape = s["shape"]
         updates = f", {shape['updates']} updates from the keypoints" if shape["source"] == "estimate" else ""
+        fused = prepared.tracker.views
         size = " (size: the shape model's typical hand, one camera cannot see it)" if (
-            shape["source"] == "estimate" and spec.hand_length is None) else ""
+            shape["source"] == "estimate" and spec.hand_length is None and fused == 1) else \
+            f" (size seen by {fused} cameras)" if shape["source"] == "estimate" and spec.hand_length is None else ""
         print(f"hand shape: {shape['source']}, hand length {shape['hand_length_mm']:.1f} mm{size}{updates}")
     if s["recoveries"]:
         print(f"lost track recovered {s['recoveries']} time(s) (see the run's /run/recovery and the Rerun decision log)")
