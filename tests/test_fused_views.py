@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -194,3 +196,23 @@ def test_a_run_fuses_every_camera_and_cameras_1_is_the_one_camera_run(tmp_path) 
     assert s2h["mean_error_mm"] < 0.5 * s1["mean_error_mm"]
     with pytest.raises(Exception, match="--cameras 3"):
         tracked(two, 3)
+
+
+def test_a_camera_0_recovery_is_kept_only_where_it_explains_every_view_better(truth) -> None:
+    from handreplay.tracking.tracker import Recovery
+
+    shape = default_shape()
+    obs = _observations(truth[:1], _rig(), shape, 0.5, 2)[0]
+    tracker = supervise(LMTracker(Camera(), shape), source="recording", recovery=False, views=2)
+    estimate = tracker.start(obs)
+    flipped = truth[0].copy()
+    flipped[3:7] = [0.0, 0.0, 1.0, 0.0]  # the palm turned about the vertical: camera 1 sees it wrong
+
+    def recovery(pose: np.ndarray) -> Recovery:
+        return Recovery(reason="residual", pose=pose, previous_pose=estimate.pose, cost_before=1.0, cost_after=0.0,
+                        pixel_error_before=1.0, pixel_error_after=0.0, hypotheses=1)
+
+    assert tracker._checked_in_every_view(recovery(flipped), estimate, obs) is None
+    bad = dataclasses.replace(estimate, pose=flipped)
+    kept = tracker._checked_in_every_view(recovery(truth[0]), bad, obs)
+    assert kept is not None and np.array_equal(kept.pose, truth[0])
