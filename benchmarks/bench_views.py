@@ -10,10 +10,11 @@ per frame (the runs' own tracking time, ``Summary.compute_seconds``), and the is
 - 2 views, estimated shape: WA against the true (recording's) shape's        target <= 1.15
 - 2 views: absolute MPJPE against WA                                         target <= 1.5
 - a finger hidden in one of two views: WA against the unoccluded two views   target <= 1.2
-- time per frame, 2 views against 1 (the true shape's runs)                  target <= 1.6 lm, 1.8 pf
+- time per frame, 2 views against 1                                         target <= 1.6 lm, 1.8 pf
 
-The one- and two-view runs of a case run back to back in this process, so their time ratio is
-measured under the same load. Inputs (made the way ``recordings/demo.mcap`` was, docs/DATASETS.md):
+The time ratio comes from a pass of its own on the set's first recording with the true shape: one
+and two views alternately, ``--repeats`` times each, the fastest of each (the machine's load moves
+between runs; the fastest run is the one least disturbed). Inputs (made the way ``recordings/demo.mcap`` was, docs/DATASETS.md):
 
     recorder synth --preset demo --cameras 2 --out /tmp/demo2.mcap
     recorder import joints DATA/dexycb-grasps --subject 8,9,10 --cameras 2 --noise-px 1 \\
@@ -85,12 +86,24 @@ def one_run(path: Path, tracker: str, priors: Path, cameras: int, shape: str, fr
     return summary.to_dict(), summary.compute_seconds
 
 
-def bench(name: str, paths: list[Path], priors: Path, trackers: list[str], frames: str | None) -> None:
+def timing(path: Path, tracker: str, priors: Path, frames: str | None, repeats: int, out: Path) -> dict[int, float]:
+    """Fastest ms/frame of one and of two views, run alternately ``repeats`` times each (true shape, no occlusion)."""
+    best = {1: float("inf"), 2: float("inf")}
+    for _ in range(repeats):
+        for cameras in (1, 2):
+            summary, seconds = one_run(path, tracker, priors, cameras, "recording", frames, "none", out)
+            best[cameras] = min(best[cameras], 1000.0 * seconds / max(int(summary["frames"]), 1))
+    return best
+
+
+def bench(name: str, paths: list[Path], priors: Path, trackers: list[str], frames: str | None,
+          repeats: int = 3) -> None:
     cases: dict[tuple[str, int, str, bool], Pooled] = {}
     # a finger hidden from camera 1 for the whole run (frames beyond a recording's end hide nothing)
     occluded = f"cam1:finger={HIDDEN_FINGER}@0-10000000"
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run.mcap"
+        times = {tracker: timing(paths[0], tracker, priors, frames, repeats, out) for tracker in trackers}
         for path in paths:
             for tracker in trackers:
                 for shape in ("recording", "estimate"):
@@ -99,7 +112,7 @@ def bench(name: str, paths: list[Path], priors: Path, trackers: list[str], frame
                         cases.setdefault((tracker, cameras, shape, False), Pooled()).add(summary, seconds)
                     summary, seconds = one_run(path, tracker, priors, 2, shape, frames, occluded, out)
                     cases.setdefault((tracker, 2, shape, True), Pooled()).add(summary, seconds)
-    print(f"\n## {name}: {len(paths)} recording(s), frames {frames or 'all'}")
+    print(f"\n## {name}: {len(paths)} recording(s), frames {frames or 'all'}", flush=True)
     print(f"{'tracker':8} {'views':>5} {'shape':10} {'occluded':>8} {'frames':>6} {'WA mm':>7} {'MPJPE mm':>8} "
           f"{'ms/frame':>8} {'recov':>5} {'length mm':>9}")
     for (tracker, cameras, shape, occ), p in sorted(cases.items()):
@@ -112,7 +125,7 @@ def bench(name: str, paths: list[Path], priors: Path, trackers: list[str], frame
         rec2, est2 = cases[(tracker, 2, "recording", False)], cases[(tracker, 2, "estimate", False)]
         rec1, est1 = cases[(tracker, 1, "recording", False)], cases[(tracker, 1, "estimate", False)]
         occ2 = cases[(tracker, 2, "recording", True)]
-        cost = rec2.ms_per_frame / rec1.ms_per_frame  # the true shape's runs: no shape updates or recoveries to time
+        cost = times[tracker][2] / times[tracker][1]
         for label, value, target in (
             ("2 views, estimate WA / recording WA", est2.mean_wa / rec2.mean_wa, 1.15),
             ("1 view,  estimate WA / recording WA", est1.mean_wa / rec1.mean_wa, None),
@@ -120,10 +133,10 @@ def bench(name: str, paths: list[Path], priors: Path, trackers: list[str], frame
             ("2 views, estimate MPJPE / WA", est2.mean_mpjpe / est2.mean_wa, 1.5),
             ("1 view,  recording MPJPE / WA", rec1.mean_mpjpe / rec1.mean_wa, None),
             (f"2 views, {HIDDEN_FINGER} hidden in cam1 WA / unoccluded", occ2.mean_wa / rec2.mean_wa, 1.2),
-            ("time per frame, 2 views / 1 view", cost, COST_TARGETS[family]),
+            (f"time per frame, 2 views / 1 view ({times[tracker][1]:.2f} ms 1 view)", cost, COST_TARGETS[family]),
         ):
             verdict = "" if target is None else ("  met" if value <= target else "  MISSED") + f" (<= {target})"
-            print(f"  {tracker:8} {label:45} {value:6.3f}{verdict}")
+            print(f"  {tracker:8} {label:52} {value:6.3f}{verdict}")
 
 
 def main() -> None:
@@ -134,17 +147,18 @@ def main() -> None:
     parser.add_argument("--dexycb-priors", type=Path, help="priors trained on DexYCB subjects 01-07")
     parser.add_argument("--priors", type=Path, default=ROOT / "recordings/priors.npz", help="the demo's priors")
     parser.add_argument("--trackers", nargs="+", default=["lm", "pf"])
+    parser.add_argument("--repeats", type=int, default=3, help="runs of each view count in the timing pass")
     args = parser.parse_args()
     if args.demo is None and args.dexycb is None:
         parser.error("give --demo and/or --dexycb")
     if args.demo is not None:
-        bench("synthetic demo subject", [args.demo], args.priors, args.trackers, args.frames)
+        bench("synthetic demo subject", [args.demo], args.priors, args.trackers, args.frames, args.repeats)
     if args.dexycb is not None:
         if args.dexycb_priors is None:
             parser.error("--dexycb needs --dexycb-priors")
         paths = first_of_each_pair(sorted(args.dexycb.glob("*.mcap")), 1)
         bench("DexYCB subjects 08-10, first sequence of each subject-object pair", paths, args.dexycb_priors,
-              args.trackers, None)
+              args.trackers, None, args.repeats)
 
 
 if __name__ == "__main__":
