@@ -94,6 +94,13 @@ from handreplay.tracking.tracker import (
     check_action_models,
 )
 from handreplay.tracking.tracker_settings import PFSettings, SettingsAttributes, configured, tracker_settings
+from handreplay.tracking.views import (
+    extrinsic_arrays,
+    initial_pose_views,
+    pose_in_camera,
+    rig_increment_terms,
+    view_cameras,
+)
 
 _ANGLE_LO = POSE_LOWER[7:]
 _ANGLE_HI = POSE_UPPER[7:]
@@ -224,7 +231,10 @@ class ParticleFilter(SettingsAttributes):
     def start(self, observation: Observation) -> Estimate:
         """Spread the particles around ``keypoint_fit.initial_pose`` of the first frame, all free."""
         self._build_tables()
-        x0, _ = initial_pose(observation, self.camera, self.shape, sigma_px=self.sigma_px)
+        if observation.views:  # every view's first frame: the side and depth they agree on
+            x0 = initial_pose_views(observation, self.camera, self.shape, sigma_px=self.sigma_px)
+        else:
+            x0, _ = initial_pose(observation, self.camera, self.shape, sigma_px=self.sigma_px)
         n = self.n_particles
         self._criterion = SwitchingCriterion(self.model_names, self.switching)
         noise = self.init_spread * self.rng.standard_normal((n, N_INCREMENT))
@@ -367,7 +377,7 @@ class ParticleFilter(SettingsAttributes):
         pen = np.zeros(len(self.model_names))
         self._laplace = None
         self._fresh = False
-        if self.shift_iterations == 0 or observation.n_visible == 0:
+        if self.shift_iterations == 0 or _n_visible(observation) == 0:
             return shift, pen  # (before the prediction, which only the shift uses: empty frames cost little)
         ids, x0, mu0, a0, rate = self._predicted()
         if ids.size == 0:
@@ -483,13 +493,18 @@ class ParticleFilter(SettingsAttributes):
             Hd = np.empty((m, N_INCREMENT, N_INCREMENT))
             kernels.particle.pf_shift_terms(np.ascontiguousarray(X), ids[rows], q, kin.E, kin.L, kin.T, kin.has_tilt, cam, z,
                                             conf, s2, self._rows, self._n_frames, self._F, P[rows], lat[rows], want, *out, Hd)
+            if observation.views:
+                self._add_view_shift_terms(observation, X, ids[rows], want, out, Hd)
             if want:
                 H_data[rows] = Hd
             return out
 
         def robust(X: np.ndarray) -> np.ndarray:
             d = project_keypoints(X[:, :N_POSE], self.camera, self.shape) - z
-            return np.log1p(np.sum(d * d, axis=2) / s2) @ conf
+            cost = np.log1p(np.sum(d * d, axis=2) / s2) @ conf
+            if observation.views:
+                cost = cost - self._views_log_likelihood(X[:, :N_POSE], observation, log1p=True)
+            return cost
 
         def cost(X: np.ndarray, rows: np.ndarray) -> np.ndarray:
             return terms(X, rows, False)[0]
@@ -548,6 +563,8 @@ class ParticleFilter(SettingsAttributes):
             ll = pose_log_likelihood(self._x, observation, self.camera, self.shape, self.sigma_px)
         else:  # what the likelihood is with nothing observed (an empty sum, negated), without projecting the cloud
             ll = np.full(self.n_particles, -0.0)
+        if observation.views:  # every further view's keypoints: independent given the pose, their log-likelihoods add
+            ll = ll + self._views_log_likelihood(self._x, observation)
         pred = self._logw
         lw = pred + ll + pen[self._mid]
         wn, mass, pred_mass = self._per_model(lw, pred)
@@ -570,12 +587,12 @@ class ParticleFilter(SettingsAttributes):
             chosen = int(np.argmax(mass))
         if self.estimate == "optimum" and self._fresh and chosen in self._optimum:
             pose, mu, a = self._optimum[chosen]
-            if self.refine_estimate and observation.n_visible and hasattr(self, "_prediction"):
+            if self.refine_estimate and _n_visible(observation) and hasattr(self, "_prediction"):
                 pose, mu, a = self._refined(observation, chosen, pose, mu, a)
         else:
             pose, mu, a = (v[0] for v in self._model_means(wn, np.array([chosen])))
         step = None
-        if self._prior is not None and observation.n_visible:
+        if self._prior is not None and _n_visible(observation):
             phases = {name: (float(np.dot(wn * (self._mid == k), self._mu)) if present[k] else float("nan"))
                       for k, name in enumerate(self.model_names) if k}
             step = self._filtered(observation, pose, decision, phases)
@@ -623,6 +640,8 @@ class ParticleFilter(SettingsAttributes):
         the prediction continues the track as lm's free fit continues from its last solution.
         """
         assert self._prior is not None
+        if observation.views:
+            return self._filtered_views(observation, pose, decision, phases)
         vis = np.flatnonzero(observation.visible)
         scale = np.repeat(observation.confidence[vis] ** 1.5 / self.sigma_px, 2)
         z = observation.keypoints[vis].ravel()
@@ -675,6 +694,90 @@ class ParticleFilter(SettingsAttributes):
                                    _GAUSS_NEWTON.shift, x, cost, g, H, rr)
         return [(float(c), xi, Hi, gi, float(r)) for c, xi, Hi, gi, r in zip(cost, x, H, g, rr)]
 
+    # ------------------------------------------------------------------ several cameras (tracking.views)
+
+    def _views_log_likelihood(self, poses: np.ndarray, observation: Observation, log1p: bool = False) -> np.ndarray:
+        """The further views' summed keypoint log-likelihood (N,) of rig-frame poses (N, 27) (camera 0's excluded).
+
+        ``log1p``: with ``np.log1p`` on projected pixels, as the mean shift's ``robust`` cost has it."""
+        total = np.zeros(len(poses))
+        s2 = self.sigma_px * self.sigma_px
+        for rc, view in zip(view_cameras(self.camera, observation)[1:], observation.views):
+            seen = pose_in_camera(poses, rc)
+            if log1p:
+                d = project_keypoints(seen, rc.camera, self.shape) - view.keypoints
+                total -= np.log1p(np.sum(d * d, axis=2) / s2) @ view.confidence
+            else:
+                total += pose_log_likelihood(seen, view, rc.camera, self.shape, self.sigma_px)
+        return total
+
+    def _add_view_shift_terms(self, observation: Observation, X: np.ndarray, ids: np.ndarray, want: bool,
+                              out: tuple[np.ndarray, ...], Hd: np.ndarray) -> None:
+        """Add the further views' data terms to the mean shift's (``kernels.particle.pf_shift_terms`` outputs ``out``
+        and the data Hessian ``Hd``): each view's kernel call on the poses as its camera sees them, with no prior
+        (camera 0's call holds it), its gradient and Hessian mapped back to the rig-frame increment."""
+        kin = self.shape._kin
+        m = len(X)
+        s2 = self.sigma_px * self.sigma_px
+        none = np.zeros((m, N_INCREMENT))
+        for rc, view in zip(view_cameras(self.camera, observation)[1:], observation.views):
+            Xc = np.array(X)
+            Xc[:, :N_POSE] = pose_in_camera(X[:, :N_POSE], rc)
+            part = np.empty(m), np.empty((m, N_INCREMENT)), np.empty((m, N_INCREMENT, N_INCREMENT)), np.empty((m, N_INCREMENT))
+            Hv = np.empty((m, N_INCREMENT, N_INCREMENT))
+            kernels.particle.pf_shift_terms(np.ascontiguousarray(Xc), ids, self._q, kin.E, kin.L, kin.T, kin.has_tilt,
+                                            camera_array(rc.camera), view.keypoints, view.confidence, s2, self._rows,
+                                            self._n_frames, self._F, none, none, want, *part, Hv)
+            out[0][:] += part[0]
+            if want:
+                g, H = rig_increment_terms(part[1], Hv, rc)
+                out[1][:] += g
+                out[2][:] += H
+                out[3][:] += np.einsum("mii->mi", H)
+                Hd += H
+
+    def _filtered_views(self, observation: Observation, pose: np.ndarray, decision, phases: dict[str, float]):
+        """``_filtered`` over every view: the refinement's and the filter's data terms stacked over the cameras
+        (``kernels.particle.views_refine``; the reference is ``tests/reference/particle_filter_views``). The
+        single view's restart of a finger in a wrong basin is left out: a second view seldom shows the same flip."""
+        assert self._prior is not None
+        data = self._view_data(observation)
+        kin = self.shape._kin
+        P0 = self.shift_regularisation * self._P[0]
+
+        def linearize(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            x = kernel_array(x)[None]
+            g, H = np.empty(N_INCREMENT), np.empty((N_INCREMENT, N_INCREMENT))
+            kernels.particle.views_refine_terms(x, x, kin.E, kin.L, kin.T, kin.has_tilt, *data, _NO_PRIOR, True, g, H)
+            return H, g
+
+        starts = [pose]
+        if self._prior.started:
+            starts.append(self._prior.filter.predict(None)[0])
+        m = len(starts)
+        x, cost, g, H, rr = (np.empty((m, N_POSE)), np.empty(m), np.empty((m, N_INCREMENT)),
+                             np.empty((m, N_INCREMENT, N_INCREMENT)), np.empty(m))
+        kernels.particle.views_refine(kernel_array(np.array(starts)), self.filter_refine, kin.E, kin.L, kin.T, kin.has_tilt,
+                                   *data, P0, _ANGLE_LO, _ANGLE_HI, _GAUSS_NEWTON.initial, _GAUSS_NEWTON.shift,
+                                   x, cost, g, H, rr)
+        best = int(np.argmin(cost))
+        n_data = 2 * int(data[-3].size)
+        return self._prior.step(x[best], H[best], g[best], float(rr[best]), n_data, decided=decision.model,
+                                posterior=decision.posterior, phases=phases, linearize=linearize)
+
+    def _view_data(self, observation: Observation) -> tuple[np.ndarray, ...]:
+        """Every view's cameras, extrinsics and weighted visible keypoints as ``kernels.particle.views_refine`` takes them."""
+        cameras = view_cameras(self.camera, observation)
+        vis = [np.flatnonzero(view.visible) for view in observation.all_views]
+        scale = np.concatenate([np.repeat(view.confidence[v] ** 1.5 / self.sigma_px, 2)
+                                for view, v in zip(observation.all_views, vis)])
+        z = np.concatenate([view.keypoints[v].ravel() for view, v in zip(observation.all_views, vis)])
+        offsets = np.concatenate([[0], np.cumsum([len(v) for v in vis])]).astype(np.int64)
+        cams = np.array([camera_array(c.camera) for c in cameras])
+        Rs, ts, lefts, Bs = extrinsic_arrays(cameras)
+        return (cams, Rs, ts, lefts, Bs, np.ascontiguousarray(np.swapaxes(Bs, 1, 2)), offsets,
+                np.concatenate(vis).astype(np.int64), scale, z)
+
     def _resample(self, wn: np.ndarray, logmass: np.ndarray) -> None:
         """Systematic resampling within each model; every model with particles keeps ``model_floor`` N.
 
@@ -698,6 +801,13 @@ class ParticleFilter(SettingsAttributes):
         self._rate = self._rate[parents]
         self._a = self._a[parents]
         self._parents = parents
+
+
+def _n_visible(observation: Observation) -> int:
+    """Keypoints visible in any camera (camera 0's count for one camera)."""
+    if not observation.views:
+        return observation.n_visible
+    return sum(view.n_visible for view in observation.all_views)
 
 
 def _allocate(share: np.ndarray, n: int) -> np.ndarray:
