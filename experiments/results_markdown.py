@@ -168,8 +168,8 @@ class Report:
         for exp in with_truth:
             for target in exp.spec.get("targets", DEFAULT_TARGETS):
                 occl, metric, kind = target["occlusion"], target["metric"], target["kind"]
-                if occl not in self.config["occlusions"]:
-                    continue
+                if occl not in self.config["occlusions"] or not self._rows(exp.name, "lm-free", [occl], shape):
+                    continue  # not run (a secondary shape runs only secondary_shape_occlusions)
                 base = self._value(exp.name, "lm-free", [occl], metric, shape)
                 cells, reached, required = [], [], []
                 for tracker in ("pf", "lm"):
