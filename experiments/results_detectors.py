@@ -16,7 +16,7 @@ from typing import Any
 
 from experiment_grid import NO_GATE, Experiment, detector_group, detector_shapes
 
-from handreplay.replay.evaluate import BLOCK_FRAMES, RunMetrics, change_with_spread
+from handreplay.replay.evaluate import BLOCK_FRAMES, RunMetrics, change_with_spread, pooled
 from handreplay.tracking.corruption import parse_corruption
 
 METRIC = "wa_mpjpe_mm"
@@ -56,21 +56,20 @@ class DetectorSection:
         return "recordings" if len(exp.recordings) > 1 else "blocks"
 
     def ratio(self, exp: Experiment, tracker: str, corruption: str, shape: str, *, base: str | None = None,
-              base_corruption: str = "none") -> dict[str, float]:
+              base_corruption: str = "none", recordings: set[str] | None = None) -> dict[str, float]:
         """``tracker`` under ``corruption`` against ``base`` (default: the same tracker, its ``/no-gate`` or
-        ``-no-aside`` suffix taken off) under ``base_corruption``, paired over the sequences both ran."""
+        ``-no-aside`` suffix taken off) under ``base_corruption``, paired over the sequences both ran (of
+        ``recordings`` where given)."""
         base = base or _default_of(tracker)
-        rows = self._rows(exp, tracker, corruption, shape)
+        rows = [r for r in self._rows(exp, tracker, corruption, shape)
+                if recordings is None or r.info["recording"] in recordings]
         base_rows = self._rows(exp, base, base_corruption, shape)
         keep = {r.info["recording"] for r in rows}
         return change_with_spread(rows, [r for r in base_rows if r.info["recording"] in keep], METRIC,
                                   units=self._units(exp))
 
     def _clean_mm(self, exp: Experiment, tracker: str, shape: str) -> float:
-        rows = self._rows(exp, tracker, "none", shape)
-        total = sum(r.values[METRIC] * r.counts[METRIC] for r in rows if math.isfinite(r.values[METRIC]))
-        count = sum(r.counts[METRIC] for r in rows if math.isfinite(r.values[METRIC]))
-        return total / count if count else math.nan
+        return pooled(self._rows(exp, tracker, "none", shape), METRIC)[0]
 
     def lines(self) -> list[str]:
         if not self.detectors or not any(self._present(e) for e in self.prepared):
@@ -192,11 +191,7 @@ class DetectorSection:
         for base in dict.fromkeys(_default_of(t) for t in ablated):
             mine = [t for t in ablated if _default_of(t) == base]
             keep = {r.info["recording"] for t in mine for r in self._rows(exp, t, "none", shape)}
-            default_cells = []
-            for c in corruptions:
-                rows = [r for r in self._rows(exp, base, c, shape) if r.info["recording"] in keep]
-                base_rows = [r for r in self._rows(exp, base, "none", shape) if r.info["recording"] in keep]
-                default_cells.append(format_ratio(change_with_spread(rows, base_rows, METRIC, units=self._units(exp))))
+            default_cells = [format_ratio(self.ratio(exp, base, c, shape, recordings=keep)) for c in corruptions]
             lines.append(f"| {base} | the default | " + " | ".join(default_cells) + " |")
             for t in mine:
                 what = ABLATION_TEXT[NO_GATE if t.endswith(f"/{NO_GATE}") else "no-aside"]

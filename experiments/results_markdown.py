@@ -391,7 +391,7 @@ class Report:
                    f"{', '.join(reached)} |")
         cells, reached = [], []
         for tracker in ("pf", "lm"):
-            runs = [r for r in self._rows(exp.name, tracker, occl, shape)]
+            runs = self._rows(exp.name, tracker, occl, shape)
             lost = sum(r.values["lost_tracks"] for r in runs if math.isfinite(r.values["lost_tracks"]))
             clean = [r for r in runs if r.info["occlusion"] == "none"]
             per_100 = 100 * sum(r.values["recoveries"] for r in clean) / max(1, sum(r.info["frames"] for r in clean))
