@@ -36,6 +36,7 @@ from handreplay.common.atomic import make_folder
 from handreplay.common.errors import InputError
 from handreplay.common.hashing import sha256_file
 from handreplay.common.progress import progress
+from handreplay.common.provenance import same_code
 from handreplay.common.signals import exit_hard_after_main, in_worker, stop_workers, worker_signals
 from handreplay.formats.run_file import read_lineage
 from handreplay.replay.evaluate import RecordingCache, RunMetrics, evaluate_file_all
@@ -262,7 +263,8 @@ def _is_done(path: Path, lineage: dict[str, Any]) -> bool:
         existing = read_lineage(path)
     except InputError:
         return False
-    return existing.get("run_id") == lineage["run_id"] and existing.get("code_version") == lineage["code_version"]
+    return existing.get("run_id") == lineage["run_id"] and same_code(existing.get("code_version"),
+                                                                       lineage["code_version"])
 
 
 _CACHE = RecordingCache()

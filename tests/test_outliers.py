@@ -131,3 +131,42 @@ def test_keypoint_errors_are_nan_where_hidden() -> None:
     conf[5] = 0.0
     e = keypoint_errors(np.full((21, 2), [3.0, 4.0]), Observation(z, conf))
     assert np.isnan(e[5]) and np.allclose(np.delete(e, 5), 5.0)
+
+
+def test_widened_responsibility_is_the_mixture_at_the_wider_scale() -> None:
+    r = np.array([[3.0, 4.0], [20.0, -15.0], [0.0, 0.0]])
+    widen = np.array([1.0, 2.5, 4.0])
+    expected = [responsibilities(r[j:j + 1], 0.9, 5.0 * widen[j], AREA)[0] for j in range(3)]
+    assert np.allclose(responsibilities(r, 0.9, 5.0, AREA, widen), expected, rtol=1e-12, atol=0.0)
+
+
+def test_a_keypoint_back_after_k_unseen_frames_is_judged_at_tau_sqrt_1_plus_gk() -> None:
+    """A fingertip hidden for 15 frames reappears 30 px from where the estimate left it: against the estimate at
+    the plain scale it is an outlier; at the scale widened by sqrt(1 + g k) (module docstring) it is kept."""
+    rng = np.random.default_rng(5)
+    predicted = _hand(rng)
+    noise = rng.normal(0.0, 0.5, size=(17, 21, 2))
+    hidden = np.ones(21)
+    hidden[8] = 0.0
+    far = predicted + noise[16]
+    far[8] += [18.0, 24.0]  # 30 px
+    gammas = {}
+    for g in (0.0, 1.0):
+        gate = KeypointGate(AREA, GateSettings(unseen_growth=g))
+        gate.gate(Observation(predicted + noise[0], np.ones(21)), predicted)
+        for t in range(1, 16):
+            gate.gate(Observation(predicted + noise[t], hidden), predicted)
+        w, tau = gate.w_, gate.tau_
+        gate.gate(Observation(far, np.ones(21)), predicted)
+        # by hand: keypoints 0-20 were trusted last frame (their reference is that frame's observation), 8 was
+        # unseen for k = 15 frames (its reference is the estimate), s_8 = min(sqrt(1 + 15 g), tau_max / tau)
+        reference = predicted + noise[15]
+        reference[8] = predicted[8]
+        d = far - reference
+        r = d - np.median(d, axis=0)
+        s = min(np.sqrt(1.0 + 15.0 * g), 25.0 / tau)
+        e = float(r[8] @ r[8]) / (s * tau) ** 2
+        inlier = w * np.exp(-0.5 * e) / (2.0 * np.pi * (s * tau) ** 2)
+        assert gate.gamma_[8] == pytest.approx(inlier / (inlier + (1.0 - w) / AREA), rel=1e-9)
+        gammas[g] = gate.gamma_[8]
+    assert gammas[0.0] < 0.5 < gammas[1.0]

@@ -229,10 +229,12 @@ def test_git_provenance_only_from_the_projects_own_checkout(monkeypatch: pytest.
 
     monkeypatch.setattr(train_cmd.subprocess, "run", fake_run)
     monkeypatch.setattr(train_cmd, "package_version", lambda: "1.0")
-    assert train_cmd.code_version(None) == {"handreplay": "1.0", "git_commit": "a" * 40, "git_dirty": True}
+    source = train_cmd.source_digest()
+    assert train_cmd.code_version(None) == {"handreplay": "1.0", "source_sha256": source, "git_commit": "a" * 40,
+                                            "git_dirty": True}
     assert not any("status" in cmd for cmd in calls)  # `git status` may rewrite .git/index
     toplevel["path"] = str(train_cmd._ROOT.parent)  # an unrelated repository around an unpacked copy
-    assert train_cmd.code_version(None) == {"handreplay": "1.0"}
+    assert train_cmd.code_version(None) == {"handreplay": "1.0", "source_sha256": source}
 
 
 def test_train_refuses_bad_keypoints(tmp_path: Path, recordings: list[Path], capsys: pytest.CaptureFixture[str],

@@ -12,12 +12,18 @@ last frame where that was judged an inlier, else the last estimate's keypoint. A
 alone a tracker whose prior pulls a finger off its keypoints would see those keypoints as outliers,
 gate them, and so keep the prior's pull: with 10 % outliers lm lost up to 2.3x its accuracy that way),
 
-    p(r_j) = w N(r_j; 0, tau^2 I) + (1 - w) / A,                              (mixture)
+    p(r_j) = w N(r_j; 0, s_j^2 tau^2 I) + (1 - w) / A,                        (mixture)
 
-A the image area, w the inlier share and tau the innovation's scale. The posterior probability
-that keypoint j is an inlier (its responsibility, the E-step of EM on the mixture) is
+A the image area, w the inlier share and tau the innovation's scale. s_j widens it for a keypoint
+judged against the estimate after k_j frames without a trusted observation (hidden, or judged an
+outlier), s_j = min(sqrt(1 + g k_j), tau_max / tau), 1 for a trusted reference: the estimate of a
+joint that nobody saw drifts from where the joint is, more the longer it was unseen, and a fixed
+scale rejects the keypoint when it reappears, which keeps the estimate where it was (before the
+widening, lm's error on the keypoints a spec hid rose 11-14 % on the synthetic training subjects
+with the gate against without it). The posterior probability that keypoint j is an inlier (its
+responsibility, the E-step of EM on the mixture) is
 
-    gamma_j = w N(r_j; 0, tau^2 I) / (w N(r_j; 0, tau^2 I) + (1 - w) / A),
+    gamma_j = w N(r_j; 0, s_j^2 tau^2 I) / (w N(r_j; 0, s_j^2 tau^2 I) + (1 - w) / A),
 
 and the tracker sees each keypoint with its confidence times gamma_j, so that a confident outlier
 counts as a keypoint the detector barely saw, and as hidden once gamma_j < ``MIN_RESPONSIBILITY``.
@@ -29,7 +35,7 @@ about 4.6 tau for w = 0.95 in a 640 x 480 image. Both parameters are estimated o
 as a running average over frames so that one frame cannot move them far):
 
     w     <- (1 - lambda) w     + lambda mean_j gamma_j                       (clipped to [w_min, w_max])
-    tau^2 <- (1 - lambda) tau^2 + lambda sum_j gamma_j |r_j|^2 / (2 sum_j gamma_j)   (within [tau_min, tau_max]^2)
+    tau^2 <- (1 - lambda) tau^2 + lambda sum_j gamma_j |r_j / s_j|^2 / (2 sum_j gamma_j)   (within [tau_min, tau_max]^2)
 
 The gate judges a keypoint by its distance from where the last estimate puts it, not by its
 confidence: a detector's confidence says little about its large errors (a swapped fingertip is
@@ -73,6 +79,9 @@ class GateSettings:
     """tau_max: nor grows beyond this (pixels), so that a burst of wrong keypoints cannot open the gate."""
     forgetting: float = 0.1
     """lambda: the weight of the newest frame in the running estimates of w and tau."""
+    unseen_growth: float = 1.0
+    """g: a keypoint judged against the estimate after k frames without a trusted observation has the scale
+    tau sqrt(1 + g k) (module docstring). Chosen on training subjects among 0, 1, 4 and 16 (docs/TRACKERS.md)."""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.min_inlier_share <= self.inlier_share <= self.max_inlier_share < 1.0:
@@ -81,6 +90,8 @@ class GateSettings:
             raise ValueError("gate scales must satisfy 0 < min_scale_px <= scale_px <= max_scale_px, finite")
         if not 0.0 < self.forgetting <= 1.0:
             raise ValueError("gate forgetting must be in (0, 1]")
+        if not (0.0 <= self.unseen_growth and np.isfinite(self.unseen_growth)):
+            raise ValueError("gate unseen_growth must be finite and >= 0")
 
 
 def _median(d: np.ndarray) -> np.ndarray:
@@ -90,11 +101,15 @@ def _median(d: np.ndarray) -> np.ndarray:
     return s[n // 2] if n % 2 else 0.5 * (s[n // 2 - 1] + s[n // 2])
 
 
-def responsibilities(r: np.ndarray, w: float, tau: float, area: float) -> np.ndarray:
-    """gamma (n,) of innovations r (n, 2) under the mixture ``w N(0, tau^2 I) + (1 - w) / area``."""
+def responsibilities(r: np.ndarray, w: float, tau: float, area: float, widen: np.ndarray | None = None) -> np.ndarray:
+    """gamma (n,) of innovations r (n, 2) under the mixture ``w N(0, (s_j tau)^2 I) + (1 - w) / area``,
+    s_j = ``widen`` (n,) (default 1)."""
     e = (r[:, 0] * r[:, 0] + r[:, 1] * r[:, 1]) / (tau * tau)
     # gamma = 1 / (1 + exp(log outlier - log inlier)), in logs: exp(-e/2) underflows beyond ~38 tau
     odds = math.log((1.0 - w) * 2.0 * math.pi * tau * tau / (w * area))
+    if widen is not None:
+        e = e / (widen * widen)
+        odds = odds + 2.0 * np.log(widen)
     return 1.0 / (1.0 + np.exp(np.minimum(odds + 0.5 * e, 700.0)))
 
 
@@ -128,6 +143,8 @@ class KeypointGate:
         self.gamma_ = np.ones(21)
         self._last: np.ndarray | None = None
         self._trusted = np.zeros(21, dtype=bool)
+        self._unseen = np.zeros(21)
+        """k per keypoint: frames since its last trusted observation (0 at a track's start, which fits it)."""
 
     def gate(self, observation: Observation, predicted: np.ndarray) -> Observation:
         """``observation`` with confidences c_j gamma_j, gamma_j judged against the reference (module docstring):
@@ -139,24 +156,34 @@ class KeypointGate:
             reference[self._trusted] = self._last[self._trusted]
         self._last = observation.keypoints
         if vis.sum() < MIN_GATED_KEYPOINTS or not np.all(np.isfinite(reference[vis])):
-            self._trusted = vis
+            self._trust(vis)
             return observation
         d = observation.keypoints[vis] - reference[vis]
         r = d - _median(d)
-        gamma = responsibilities(r, self.w_, self.tau_, self.area)
         cfg, lam = self.config, self.config.forgetting
+        widen = None
+        if cfg.unseen_growth > 0.0 and self._unseen[vis].any():
+            widen = np.minimum(np.sqrt(1.0 + cfg.unseen_growth * self._unseen[vis]),
+                               max(1.0, cfg.max_scale_px / self.tau_))
+        gamma = responsibilities(r, self.w_, self.tau_, self.area, widen)
         self.w_ = float(np.clip((1.0 - lam) * self.w_ + lam * gamma.mean(), cfg.min_inlier_share, cfg.max_inlier_share))
         total = gamma.sum()
         if total > 0.0:
-            tau2 = (1.0 - lam) * self.tau_ ** 2 + lam * float(gamma @ (r * r).sum(axis=1)) / (2.0 * total)
+            # the scale of a trusted reference's innovation: each r_j in units of its own widening
+            u = r if widen is None else r / widen[:, None]
+            tau2 = (1.0 - lam) * self.tau_ ** 2 + lam * float(gamma @ (u * u).sum(axis=1)) / (2.0 * total)
             self.tau_ = float(np.clip(np.sqrt(tau2), cfg.min_scale_px, cfg.max_scale_px))
         self.gamma_[vis] = gamma
-        self._trusted = vis & (self.gamma_ >= 0.5)
+        self._trust(vis & (self.gamma_ >= 0.5))
         conf = observation.confidence.copy()
         # a keypoint almost surely an outlier is not seen at all: counted as a residual with no weight it
         # would still enter the trackers' counts of data (the learnt prior's noise estimate divides by them)
         conf[vis] = np.where(gamma < MIN_RESPONSIBILITY, 0.0, conf[vis] * gamma)
         return observation.reweighted(conf)
+
+    def _trust(self, trusted: np.ndarray) -> None:
+        self._trusted = trusted
+        self._unseen = np.where(trusted, 0.0, self._unseen + 1.0)
 
 
 __all__ = ["MIN_GATED_KEYPOINTS", "MIN_RESPONSIBILITY", "GateSettings", "KeypointGate", "gate_radius", "responsibilities"]
