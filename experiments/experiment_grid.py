@@ -5,7 +5,8 @@ seeds and hand shapes once, and each
 ``[[experiment]]`` its recordings (or a real data set to import) and priors; ``[ablation]`` and
 ``[smoothing]`` add secondary grids on a subset of the recordings, and ``[detectors]`` a grid of
 detector error models over every recording's whole length, with its own ablation of the
-trackers' defences. This module turns that into ``replay.sweep`` jobs and, once they have run,
+trackers' defences, and ``[views]`` the same trackers on N-camera copies of the recordings
+(``view_jobs``). This module turns that into ``replay.sweep`` jobs and, once they have run,
 into the rows the report pools.
 """
 
@@ -42,6 +43,12 @@ class Experiment:
     skipped: str | None = None
     spans: dict[str, tuple[int, int]] = field(default_factory=dict)
     """Recording name -> (first frame showing the whole hand, frame count)."""
+    views: dict[int, list[Path]] = field(default_factory=dict)
+    """``[views]``: camera count -> the recordings its runs fuse (1: the experiment's own; N > 1: copies in N
+    cameras, each named as the recording whose camera 0 it repeats, so that runs pair by name)."""
+    view_checks: dict[int, tuple[int, int, float]] = field(default_factory=dict)
+    """Camera count N > 1 -> (copies whose camera 0 has the one-camera recording's keypoints, copies, the
+    largest difference of their ground-truth joints in metres): ``experiment_data.prepare_views``'s check."""
 
     def shapes(self, config: Mapping[str, Any]) -> list[str]:
         """The hand shapes this experiment runs (the experiment's ``shapes``, else the file's); the first is the
@@ -103,6 +110,7 @@ def load_config(path: Path, *, quick: bool = False) -> dict[str, Any]:
         if not isinstance(name, str) or not name.isidentifier() or not name.isascii():
             raise InputError(f"experiment name {name!r} is not a plain identifier (letters, digits, _; "
                              "it names files)", path)
+    _check_views(config, path)
     if quick:
         q = config.get("quick", {})
         for key in ("seeds", "occlusions", "corruptions", "persistent"):
@@ -110,6 +118,8 @@ def load_config(path: Path, *, quick: bool = False) -> dict[str, Any]:
                 config[key] = q[key]
         if "detectors" in q and "detectors" in config:
             config["detectors"] = {**config["detectors"], **q["detectors"]}
+        if "views" in q and "views" in config:
+            config["views"] = {**config["views"], **q["views"]}
         for exp in config["experiment"]:
             if "frames" in q:
                 exp["frames"] = f"0:{int(q['frames'])}"
@@ -164,6 +174,7 @@ def experiment_jobs(exp: Experiment, config: Mapping[str, Any]) -> list[Job]:
             jobs += grid([recording], config["trackers"], occlusions, config["seeds"], frames=exp.frames_of(recording),
                          shape=shape, **common)
     jobs += detector_jobs(exp, config)
+    jobs += view_jobs(exp, config)
     if exp.spec.get("free_motion"):
         return jobs
     ablation, smoothing = config.get("ablation", {}), config.get("smoothing", {})
@@ -233,6 +244,86 @@ def detector_group(name: str) -> str:
 
 
 DETECTORS_SUFFIX = "/detectors"
+
+
+VIEWS_SUFFIX = "/cameras"
+
+
+def view_group(name: str, cameras: int) -> str:
+    """The group of experiment ``name``'s ``[views]`` runs fusing ``cameras`` cameras (``synthetic/cameras2``):
+    apart from the main grid's, and one a camera count, since a run's metrics do not say how many it fused."""
+    return f"{name}{VIEWS_SUFFIX}{cameras}"
+
+
+def view_settings(config: Mapping[str, Any]) -> dict[str, Any]:
+    """``[views]``'s settings with their defaults: the trackers, hand shapes and occlusions of the grid, the
+    camera an occlusion is confined to with two cameras or more, and the camera count the targets judge."""
+    views = config.get("views") or {}
+    return {"trackers": list(views.get("trackers", config["trackers"])),
+            "shapes": list(views.get("shapes", config["shapes"])),
+            "occlusions": list(views.get("occlusions", ["none"])),
+            "hidden_camera": int(views.get("hidden_camera", 1)),
+            "target_cameras": int(views.get("target_cameras", 2))}
+
+
+def in_camera(spec: str, camera: int) -> str:
+    """Occlusion ``spec`` confined to one camera (``tracking/occlusion.py``): every item prefixed ``camC:``."""
+    if spec.strip() in ("", "none"):
+        return "none"
+    return ",".join(f"cam{camera}:{item.strip()}" for item in spec.split(","))
+
+
+def view_occlusion(spec: str, cameras: int, hidden_camera: int) -> str:
+    """What ``[views]`` runs for occlusion ``spec`` with ``cameras`` cameras: with one, the spec itself (the
+    hand hidden from the only view: the main grid's run); with more, the spec in ``hidden_camera`` only."""
+    return spec if cameras == 1 else in_camera(spec, hidden_camera)
+
+
+def view_jobs(exp: Experiment, config: Mapping[str, Any]) -> list[Job]:
+    """The ``[views]`` grid of one experiment: for each camera count of ``exp.views``, every tracker, hand shape,
+    occlusion (``view_occlusion``) and seed on those recordings over the experiment's frames. The one-camera
+    jobs are the main grid's own runs (the same ``RunSpec``: swept once), the others fuse every camera of their
+    copies (``RunSpec.cameras``)."""
+    if not exp.views or exp.name not in (config.get("views") or {}):
+        return []
+    s = view_settings(config)
+    jobs: list[Job] = []
+    for cameras, recordings in sorted(exp.views.items()):
+        common: dict[str, Any] = dict(priors=exp.priors, particles=config["particles"],
+                                      group=view_group(exp.name, cameras), corruptions=["none"])
+        if cameras > 1:
+            common["cameras"] = cameras
+        occlusions = [view_occlusion(o, cameras, s["hidden_camera"]) for o in s["occlusions"]]
+        for shape in s["shapes"]:
+            for recording in recordings:
+                jobs += grid([recording], s["trackers"], occlusions, config["seeds"], frames=exp.frames_of(recording),
+                             shape=shape, **common)
+    return jobs
+
+
+def _check_views(config: Mapping[str, Any], path: Path) -> None:
+    """``InputError`` for a ``[views]`` table no grid can run (before anything is imported)."""
+    views = config.get("views")
+    if views is None:
+        return
+    if not isinstance(views, Mapping):
+        raise InputError(f"[views] must be a table, got {views!r}", path)
+    names = {e.get("name") for e in config["experiment"]}
+    for name, spec in views.items():
+        if not isinstance(spec, Mapping):
+            continue  # a setting of the grid (trackers, shapes, ...), not an experiment's table
+        if name not in names:
+            raise InputError(f"[views.{name}]: no experiment named {name!r}", path)
+        cameras = spec.get("cameras")
+        if (not isinstance(cameras, list) or not cameras or not all(isinstance(c, int) and c >= 1 for c in cameras)
+                or len(set(cameras)) != len(cameras)):
+            raise InputError(f"[views.{name}] cameras must be a list of distinct counts >= 1, got {cameras!r}", path)
+    hidden = views.get("hidden_camera", 1)
+    if not isinstance(hidden, int) or hidden < 1:
+        raise InputError(f"[views] hidden_camera must be a camera index >= 1, got {hidden!r}", path)
+    fewest = min((c for s in views.values() if isinstance(s, Mapping) for c in s["cameras"] if c > 1), default=None)
+    if fewest is not None and hidden >= fewest:
+        raise InputError(f"[views] hidden_camera {hidden} is not a camera of the {fewest}-camera copies", path)
 
 
 def unique_jobs(jobs: Sequence[Job]) -> list[Job]:

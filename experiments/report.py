@@ -24,7 +24,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from experiment_data import DEFAULT_CACHE, DEFAULT_DATA, ROOT, prepare_experiment
+from experiment_data import DEFAULT_CACHE, DEFAULT_DATA, ROOT, prepare_experiment, prepare_views
 from experiment_grid import experiment_jobs, load_config, pooled_rows, results_of, unique_jobs
 from results_markdown import Report
 
@@ -102,6 +102,8 @@ def run_experiments(spec: ExperimentsSpec, log: Callable[[str], None] = lambda t
     make_folder(cache, "cache folder")
     make_folder(docs, "report folder")  # now, not after the hours of runs
     prepared = [prepare_experiment(exp, config, data, cache, jobs=spec.jobs, log=log) for exp in config["experiment"]]
+    for exp in prepared:  # the N-camera copies of [views], once every experiment's own recordings are there
+        prepare_views(exp, config, data, cache, jobs=spec.jobs, log=log)
     jobs: list[Job] = []
     for exp in prepared:
         if exp.skipped is not None:

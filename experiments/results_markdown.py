@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from experiment_grid import Experiment
 from results_detectors import DetectorSection
+from results_views import ViewsSection
 
 from handreplay.replay.evaluate import (
     BLOCK_FRAMES,
@@ -87,6 +88,7 @@ class Report:
         lines += self._targets()
         lines += self._smoothing_targets()
         lines += DetectorSection(self.config, self.prepared, self.rows).lines()
+        lines += ViewsSection(self.config, self.prepared, self.rows).lines()
         for exp in self.prepared:
             lines += self._experiment(exp, results, figures)
         if self.config.get("notes"):

@@ -256,3 +256,113 @@ frames = "0:20"
     # The main tables pool only the main grid: one clean run per tracker, the experiment's 20 frames.
     runs = (docs / "results" / "synthetic_runs.csv").read_text().splitlines()
     assert len(runs) == 1 + 3
+
+
+def _views_config() -> dict:
+    return {"trackers": ["lm", "lm-free"], "occlusions": ["none", "fingers=0.6:15"], "seeds": [0, 1], "particles": 10,
+            "shapes": ["recording", "estimate"], "secondary_shape_occlusions": ["none", "fingers=0.6:15"],
+            "views": {"trackers": ["lm"], "occlusions": ["none", "fingers=0.6:15"],
+                      "x": {"cameras": [1, 2, 4], "per_pair": 1}}}
+
+
+def test_the_views_grid_fuses_the_copies_in_groups_of_their_own_and_reuses_the_one_camera_runs(tmp_path: Path) -> None:
+    from experiment_grid import in_camera, unique_jobs, view_group
+
+    from handreplay.tracking.occlusion import parse_occlusion
+
+    recs = [tmp_path / f"subject-0{s}_a_{k:04d}.mcap" for s in (8, 9) for k in (1, 2)]
+    base = [r for r in recs if r.name.endswith("0001.mcap")]
+    copies = {n: [tmp_path / f"x-cameras{n}" / r.name for r in base] for n in (2, 4)}
+    exp = Experiment("x", "x", "", recs, ROOT / "recordings" / "priors.npz", "0:30", None, {},
+                     spans={r.name: (3, 50) for r in recs}, views={1: base, **copies})
+    config = _views_config()
+    jobs = experiment_jobs(exp, config)
+    views = {n: [j for j in jobs if j.group == view_group("x", n)] for n in (1, 2, 4)}
+    # per camera count: recordings x shapes x occlusions x seeds x trackers
+    assert all(len(v) == 2 * 2 * 2 * 2 * 1 for v in views.values())
+    assert {j.spec.cameras for j in views[1]} == {None} and {j.spec.cameras for j in views[4]} == {4}
+    assert {j.spec.recording for j in views[2]} == set(copies[2])
+    assert {j.spec.frames for j in jobs} == {"3:33"}  # the experiment's frames, from the first whole-hand frame
+    # The finger occlusion: in the only view with one camera, in camera 1 alone with more.
+    assert {j.spec.occlusion for j in views[1]} == {"none", "fingers=0.6:15"}
+    assert {j.spec.occlusion for j in views[4]} == {"none", "cam1:fingers=0.6:15"}
+    # The one-camera runs are the main grid's: the same RunSpecs, swept once.
+    main = {j.spec for j in jobs if j.group == "x"}
+    assert {j.spec for j in views[1]} <= main
+    assert len(unique_jobs(jobs)) == len(jobs) - len(views[1])
+    assert in_camera("drop=0.4,burst=10", 2) == "cam2:drop=0.4,cam2:burst=10" and in_camera("none", 1) == "none"
+    assert str(parse_occlusion(in_camera("drop=0.4,burst=10", 2))) == "cam2:drop=0.4,cam2:burst=10"
+    assert experiment_jobs(exp, {**config, "views": {}}) == [j for j in jobs if not j.group.startswith("x/")]
+
+
+def test_a_views_table_that_names_no_experiment_or_a_missing_camera_is_refused(tmp_path: Path) -> None:
+    from handreplay.common.errors import InputError
+
+    toml = tmp_path / "e.toml"
+    head = '[[experiment]]\nname = "synthetic"\nrecordings = ["recordings/demo.mcap"]\n'
+    for views, message in (('[views.other]\ncameras = [1, 2]', "no experiment named 'other'"),
+                           ('[views.synthetic]\ncameras = [1, 0]', "distinct counts >= 1"),
+                           ('[views]\nhidden_camera = 2\n[views.synthetic]\ncameras = [1, 2]', "not a camera")):
+        toml.write_text(head + views + "\n")
+        with pytest.raises(InputError, match=message):
+            load_config(toml)
+
+
+def test_the_absolute_error_against_wa_pools_each_runs_sums() -> None:
+    from results_views import metric_ratio
+
+    from handreplay.replay.evaluate import RunMetrics
+
+    def row(recording: str, seed: int, mpjpe: float, wa: float, frames: int) -> RunMetrics:
+        return RunMetrics({"recording": recording, "seed": seed}, {"mpjpe_mm": mpjpe, "wa_mpjpe_mm": wa},
+                          {"mpjpe_mm": 21 * frames, "wa_mpjpe_mm": 20 * frames}, None)  # type: ignore[arg-type]
+
+    rows = [row("a", 0, 4.0, 2.0, 10), row("b", 0, 9.0, 3.0, 30), row("a", 1, 4.0, 2.0, 10), row("b", 1, 9.0, 3.0, 30)]
+    r = metric_ratio(rows, "mpjpe_mm", "wa_mpjpe_mm", samples=200)
+    assert r["change"] + 1 == pytest.approx((4 * 10 + 9 * 30) / 40 / ((2 * 10 + 3 * 30) / 40))
+    assert r["seed_std"] == pytest.approx(0.0) and 2.0 - 1 <= r["low"] <= r["change"] <= r["high"] <= 3.0 - 1
+    one = metric_ratio(rows[:1], "mpjpe_mm", "wa_mpjpe_mm")
+    assert one["change"] == pytest.approx(1.0) and one["low"] != one["low"]  # one recording: no interval
+
+
+def test_the_report_has_a_views_section_from_n_camera_copies_it_makes(tmp_path: Path, fake: None) -> None:
+    import experiment_data
+
+    synth = ["--actions", "tripod", "--free-frames", "12,14"]
+    recording = tmp_path / "small.mcap"
+    experiment_data._synth(["synth", *synth, "--out", str(recording)])
+    toml = tmp_path / "e.toml"
+    toml.write_text(f"""
+title = "views"
+trackers = ["lm", "lm-free"]
+seeds = [0]
+occlusions = ["none", "fingers=0.6:5"]
+shapes = ["recording", "estimate"]
+
+[views]
+occlusions = ["none", "fingers=0.6:5"]
+
+[views.synthetic]
+cameras = [1, 2]
+synth = {synth!r}
+targets = {{shape = 1.15, absolute = 1.5, hidden = 1.2, lost = 0}}
+
+[[experiment]]
+name = "synthetic"
+recordings = ["{recording}"]
+priors = "recordings/priors.npz"
+frames = "0:20"
+""".replace("'", '"'))
+    docs, cache = tmp_path / "docs", tmp_path / "cache"
+    argv = [str(toml), "--cache", str(cache), "--docs", str(docs), "--jobs", "1"]
+    assert report.main(argv) == 0
+    text = (docs / "RESULTS.md").read_text()
+    assert "## One camera against two and four" in text and "### Cameras: synthetic" in text
+    assert "| synthetic | 2 cameras, `estimate`: WA error against the `recording` shape's | ≤ x1.15 |" in text
+    assert "| synthetic | 2 cameras, `recording`, `cam1:fingers=0.6:5`: WA error against the unoccluded" in text
+    assert "2 cameras: 1/1 with the same keypoints" in text  # camera 0 of the copy is the recording
+    assert "| lm | `estimate` | 2 |" in text and "| lm-free | `recording` | 1 |" in text
+    assert (cache / "synthetic-cameras2" / "small.mcap").is_file()
+    # The main tables pool the main grid only: trackers x occlusions x shapes, the copies' runs left out.
+    runs = (docs / "results" / "synthetic_runs.csv").read_text().splitlines()
+    assert len(runs) == 1 + 2 * 2 * 2
