@@ -160,8 +160,10 @@ class ViewsSection:
             if "lost" in targets:
                 lost = {t: self._lost(self._rows(exp, n, t, ESTIMATED)) for t in self.trackers}
                 ok = all(runs and count <= int(targets["lost"]) for count, runs in lost.values())
+                most = int(targets["lost"])
                 lines.append(f"| {exp.name} | {n} cameras, `{ESTIMATED}`: runs with a lost track (no occlusion) | "
-                             f"≤ {int(targets['lost'])} | " + " | ".join(f"{c}/{r}" for c, r in lost.values())
+                             + (f"≤ {most}" if most else "none") + " | "
+                             + " | ".join(f"{c}/{r}" for c, r in lost.values())
                              + f" | {'yes' if ok else 'no'} |")
         return lines + ["", ("The absolute-against-WA rows pool each run's mean errors by their counts; their interval "
                              "resamples sequences (none where an experiment has one recording). A lost track: WA "

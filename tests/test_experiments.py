@@ -361,6 +361,7 @@ frames = "0:20"
     assert "| synthetic | 2 cameras, `estimate`: WA error against the `recording` shape's | ≤ x1.15 |" in text
     assert "| synthetic | 2 cameras, `recording`, `cam1:fingers=0.6:5`: WA error against the unoccluded" in text
     assert "2 cameras: 1/1 with the same keypoints" in text  # camera 0 of the copy is the recording
+    assert "| synthetic | 2 cameras, `estimate`: runs with a lost track (no occlusion) | none |" in text
     assert "| lm | `estimate` | 2 |" in text and "| lm-free | `recording` | 1 |" in text
     assert (cache / "synthetic-cameras2" / "small.mcap").is_file()
     # The main tables pool the main grid only: trackers x occlusions x shapes, the copies' runs left out.
