@@ -37,6 +37,7 @@ Entities, added to the recording's own (``replay.rerun_recording``):
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import replace
@@ -44,6 +45,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 import rerun.blueprint.archetypes as rrba
@@ -510,6 +512,13 @@ class RerunRunLogger(BaseSink):
             colors=[[200, 200, 200]], labels=[str(t) for t in ticks], show_labels=True), static=True)
 
 
+def _fill_modes(n: int) -> pa.Array:
+    """``n`` capsules' fill mode (transparent, major wireframe) as the Arrow array Rerun would build: Rerun's
+    converter turns a list of ``FillMode`` values into it one value at a time, ~10 ms a block of 256 frames."""
+    return pa.array(np.full(n, rr.components.FillMode.TransparentFillMajorWireframe.value, dtype=np.uint8),
+                    type=pa.uint8())
+
+
 class _BlockLogger:
     """Logs one block of run frames (the columns of ``RerunRunLogger``)."""
 
@@ -527,7 +536,7 @@ class _BlockLogger:
         self.o.stream.send_columns(entity, indexes=self.times(rows), columns=columns)
 
     def scalars(self, entity: str, values: Sequence[float | None]) -> None:
-        rows = [i for i, v in enumerate(values) if v is not None and np.isfinite(v)]
+        rows = [i for i, v in enumerate(values) if v is not None and math.isfinite(v)]  # np.isfinite: 1 us a call
         if rows:
             self.send(entity, rr.Scalars.columns(scalars=np.array([values[i] for i in rows], dtype=float)), rows)
 
@@ -621,7 +630,7 @@ class _BlockLogger:
             lengths=np.linalg.norm(vec, axis=1), radii=np.full(len(vec), 0.006, dtype=np.float32),
             translations=start, quaternions=np.concatenate([q[:, 1:], q[:, :1]], axis=1),
             colors=np.tile(_CAPSULE_COLOR, (len(vec), 1)),
-            fill_mode=[rr.components.FillMode.TransparentFillMajorWireframe] * len(vec),
+            fill_mode=_fill_modes(len(vec)),
             line_radii=np.full(len(vec), 0.0002, dtype=np.float32)).partition(np.full(len(joints), len(_BONES))))
 
     def _particles(self) -> None:

@@ -28,8 +28,6 @@ from foxglove_schemas_protobuf.Color_pb2 import Color
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
-from foxglove_schemas_protobuf.Point2_pb2 import Point2
-from foxglove_schemas_protobuf.Point3_pb2 import Point3
 from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
@@ -45,6 +43,7 @@ from handreplay.tracking.rotations import matrix_to_quat
 CAMERA_IN_WORLD = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 """Columns: the camera's x, y, z axes in the world frame (x forward, y left, z up)."""
 _BONES = np.array(S.SKELETON_EDGES, dtype=np.uint32).reshape(-1)
+_BONE_INDICES = _BONES.tolist()
 _LINE_WIDTH_M = 0.003
 
 
@@ -61,11 +60,34 @@ def frame_transform(ns: int) -> FrameTransform:
     return message
 
 
+def _wire_points(values: np.ndarray, field: int) -> bytes:
+    """The points ``values`` (n, 2) or (n, 3) as protobuf wire bytes of the repeated ``Point2``/``Point3`` field
+    number ``field``: what ``message.MergeFromString`` appends to that field.
+
+    Building one ``Point3`` object a joint was most of what a frame's views cost (issue 26: ~0.3 ms of
+    ``replay run``'s per-frame work beside the tracker); the C parser takes the bytes at once. A parsed
+    point holds exactly the doubles a constructed one does (zeros included: proto3 then leaves them out
+    of the serialisation either way), so the messages, and the run file's bytes, are the same."""
+    values = np.asarray(values, dtype="<f8")
+    n, d = values.shape
+    layout = [("tag", "u1"), ("size", "u1")] + [item for k in range(d) for item in ((f"t{k}", "u1"), (f"v{k}", "<f8"))]
+    out = np.empty(n, dtype=np.dtype(layout))  # packed: no padding between the fields
+    out["tag"], out["size"] = (field << 3) | 2, 9 * d  # a length-delimited submessage of 9 bytes a coordinate
+    for k in range(d):
+        out[f"t{k}"] = ((k + 1) << 3) | 1  # field k + 1 (x, y, z), a 64-bit double
+        out[f"v{k}"] = values[:, k]
+    return out.tobytes()
+
+
+_LINE_POINTS = LinePrimitive.DESCRIPTOR.fields_by_name["points"].number
+_ANNOTATION_POINTS = PointsAnnotation.DESCRIPTOR.fields_by_name["points"].number
+
+
 def _skeleton(joints: np.ndarray, rgb: Sequence[int] | np.ndarray, alpha: float = 1.0) -> LinePrimitive:
     """A LINE_LIST of the 20 bones over the 21 joints (indices, so each joint is stored once)."""
     line = LinePrimitive(type=LinePrimitive.LINE_LIST, thickness=_LINE_WIDTH_M, color=_color(rgb, alpha),
-                         points=[Point3(x=x, y=y, z=z) for x, y, z in np.asarray(joints, dtype=float).tolist()],
-                         indices=_BONES.tolist())
+                         indices=_BONE_INDICES)
+    line.MergeFromString(_wire_points(np.asarray(joints, dtype=float), _LINE_POINTS))
     line.pose.orientation.w = 1.0
     return line
 
@@ -121,8 +143,9 @@ def scene_update(result: FrameResult, ns: int, shape: HandShape | None, particle
 
 def _points(uv: np.ndarray, kind: Any, rgb: Sequence[int], thickness: float) -> PointsAnnotation:
     # Foxglove puts the origin at the top-left corner of the top-left pixel, OpenCV at its centre.
-    return PointsAnnotation(type=kind, outline_color=_color(rgb), thickness=thickness,
-                            points=[Point2(x=u, y=v) for u, v in (np.asarray(uv, dtype=float) + 0.5).tolist()])
+    annotation = PointsAnnotation(type=kind, outline_color=_color(rgb), thickness=thickness)
+    annotation.MergeFromString(_wire_points(np.asarray(uv, dtype=float).reshape(-1, 2) + 0.5, _ANNOTATION_POINTS))
+    return annotation
 
 
 def image_annotations(result: FrameResult, ns: int, model_names: Sequence[str],

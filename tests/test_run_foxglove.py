@@ -152,3 +152,25 @@ def test_the_foxglove_layout_names_only_topics_and_fields_runs_and_recordings_ha
     # Every panel placed in the layout is configured, and every configured one placed.
     placed = set(re.findall(r'"([A-Za-z0-9]+![a-z]+)"', json.dumps(layout["layout"])))
     assert placed == set(layout["configById"])
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_wire_points_give_the_messages_built_point_by_point(d: int) -> None:
+    """``_wire_points`` (the views' fast path) parses into exactly the points built one object each: the same
+    serialised bytes, zeros, negative zeros, NaN and huge values included."""
+    from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
+    from foxglove_schemas_protobuf.Point2_pb2 import Point2
+    from foxglove_schemas_protobuf.Point3_pb2 import Point3
+    from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
+
+    from handreplay.replay.run_foxglove import _wire_points
+
+    values = np.random.default_rng(d).normal(size=(40, d)) * np.logspace(-3, 3, 40)[:, None]
+    values[0], values[1, 0], values[2, -1], values[3, 0], values[4, 1] = 0.0, -0.0, np.nan, 1e300, -np.inf
+    message, point, field = (LinePrimitive, Point3, "points") if d == 3 else (PointsAnnotation, Point2, "points")
+    by_object = message(**{field: [point(**dict(zip("xyz", row))) for row in values.tolist()]})
+    parsed = message()
+    parsed.MergeFromString(_wire_points(values, message.DESCRIPTOR.fields_by_name[field].number))
+    assert parsed.SerializeToString() == by_object.SerializeToString()
+    assert len(getattr(parsed, field)) == len(values)
+    assert _wire_points(values[:0], 3) == b""

@@ -644,8 +644,11 @@ class LMTracker(SettingsAttributes):
             J_latent = np.broadcast_to(free.local_jac, (K,) + free.local_jac.shape)
         latent_jacs = np.matmul(J_latent[:, :, _N_GLOBAL:], T_sol[:, _N_GLOBAL:, ia:ie])
         # log det P0 of each model's priors (the latent's: det(I + info) over its own dimensions).
-        logdet_info = np.linalg.slogdet(np.eye(q) + np.array([np.pad(st.info, (0, q - int(qj))) for st, qj in
-                                                                   zip(states, qs)]))[1]
+        # Padded by slices, not np.pad: five np.pad calls were a tenth of an empty frame's cost (issue 26).
+        padded = np.zeros((K, q, q))
+        for j, st in enumerate(states):
+            padded[j, : qs[j], : qs[j]] = st.info
+        logdet_info = np.linalg.slogdet(np.eye(q) + padded)[1]
         logdet_fixed = float(-2.0 * np.sum(np.log(self._global_sigmas())) - 2.0 * np.log(self.sigma_phase)
                              - 2.0 * N_FINGER_ANGLES * np.log(self.sigma_deviation))
         out = []
