@@ -1,21 +1,34 @@
-"""What a frame with nothing observed costs in ``replay run``, part by part (issue 23, class 7).
+"""What ``replay run`` spends on a frame beside the tracker, part by part, and on a frame with nothing observed.
 
-Run from the repository root: ``python benchmarks/bench_empty_frames.py [--frames 100000] [--tracker lm-free]``.
+Run from the repository root: ``python benchmarks/bench_empty_frames.py [--frames 100000] [--tracker lm-free]
+[--rrd] [--demo-frames N] [--against CHECKOUT [--rounds R]]`` (issue 23 class 7, issue 26 item 2).
 
 A recording of ``--frames`` frames where only 20 show keypoints (10 at the start, 10 halfway)
-is written to a temporary folder, then run as ``replay run --no-rrd --no-timings`` does
-(``replay.pipeline.run``), once with the Foxglove views and once without. Each part's CPU time
-(``time.process_time``, which a busy shared machine disturbs far less than wall time) is summed
-over the frames and printed per frame: reading the recording, the tracker's steps, every sink's
-``add`` (the run file, the Foxglove views), and what is left (the runner's own work, the end of
-the run). The run file's writer alone (``RunWriter.add`` on one empty-frame result repeated) is
-timed last, without the pipeline around it.
+is written to a temporary folder, then run as ``replay run --no-timings`` does
+(``replay.pipeline.run``; ``--no-rrd`` unless ``--rrd``), once with the Foxglove views and once
+without; ``--demo-frames N`` also runs the demo's first N frames (with the views). Each part's CPU
+time is summed over the frames and printed per frame: reading the recording, the tracker's own
+step, the supervisor's work around it (gate, recovery check, shape), every sink's ``add`` and
+``close`` (the run file, the Foxglove views, the Rerun log, which logs its blocks there), and what
+is left (the runner's own work, the end of the run). Parts are the main thread's CPU time
+(``time.thread_time``), the total the process's (``time.process_time``, Rerun's and the
+compressor's threads included): on a busy shared machine both vary far less than wall time.
+
+``--against CHECKOUT`` measures another checkout's code (a worktree of main, say) the same way, in
+child processes alternating with this one's, ``--rounds`` times, under the same load, and prints
+each part's median for both and the ratio this / other (below 1: this code is cheaper). The run
+file's writer alone (``RunWriter.add`` on one empty-frame result repeated) is timed last, without
+the pipeline around it (not with ``--against``).
 """
 
 from __future__ import annotations
 
 import argparse
 import io
+import json
+import os
+import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -27,7 +40,9 @@ from typing import Any
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+CODE_ENV = "HANDREPLAY_BENCH_CODE"
+"""The checkout whose code a child process of ``--against`` imports (its ``handreplay`` package)."""
+sys.path.insert(0, os.environ.get(CODE_ENV) or str(ROOT))
 
 from handreplay.formats.recording import Recording, SequenceInfo
 from handreplay.formats.recording_io import read_recording, write_recording
@@ -54,53 +69,124 @@ def empty_recording(path: Path, n_frames: int) -> None:
 
 
 class _Clock:
-    """CPU seconds per part, summed."""
+    """The main thread's CPU seconds per part, summed."""
 
     def __init__(self) -> None:
         self.seconds: dict[str, float] = defaultdict(float)
+        self.process = 0.0
+        """The process's CPU seconds over the frames and the sinks' ends (the set-up and compile left out)."""
 
-    def timed(self, part: str, call: Callable[..., Any]) -> Callable[..., Any]:
+    def process_timed(self, call: Callable[..., Any]) -> Callable[..., Any]:
         def wrapper(*args: Any, **kwargs: Any) -> Any:
             t0 = time.process_time()
             try:
                 return call(*args, **kwargs)
             finally:
-                self.seconds[part] += time.process_time() - t0
+                self.process += time.process_time() - t0
+        return wrapper
+
+    def timed(self, part: str, call: Callable[..., Any]) -> Callable[..., Any]:
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            t0 = time.thread_time()
+            try:
+                return call(*args, **kwargs)
+            finally:
+                self.seconds[part] += time.thread_time() - t0
         return wrapper
 
     def frames(self, frames: Iterable[Frame]) -> Iterator[Frame]:
         it = iter(frames)
         while True:
-            t0 = time.process_time()
+            t0 = time.thread_time()
             frame = next(it, None)
-            self.seconds["read the recording"] += time.process_time() - t0
+            self.seconds["read the recording"] += time.thread_time() - t0
             if frame is None:
                 return
             yield frame
 
 
-def profile_run(recording: Path, out: Path, tracker: str, *, foxglove: bool) -> tuple[int, dict[str, float], float]:
-    """(frames, CPU seconds per part, total CPU seconds) of one run."""
+def profile_run(recording: Path, out: Path, tracker: str, *, foxglove: bool, rrd: bool = False,
+                frames: str | None = None) -> tuple[int, dict[str, float], float]:
+    """(frames, main-thread CPU seconds per part, process CPU seconds in all) of one run's frames and end (its
+    set-up, the recording's first read and the kernels' warm-up left out)."""
     clock = _Clock()
     real = runner.replay_frames
 
     def replay_frames(frames: Iterable[Frame], tracker_: Any, mask: np.ndarray, sinks: Any, **kwargs: Any) -> Any:
-        tracker_.start = clock.timed("tracker", tracker_.start)
-        tracker_.step = clock.timed("tracker", tracker_.step)
+        inner = getattr(tracker_, "tracker", None)  # the supervisor's tracker: its own step, timed apart
+        if inner is not None:
+            inner.start = clock.timed("tracker step", inner.start)
+            inner.step = clock.timed("tracker step", inner.step)
+        tracker_.start = clock.timed("supervised step", tracker_.start)
+        tracker_.step = clock.timed("supervised step", tracker_.step)
         for sink in sinks:
             sink.add = clock.timed(f"sink {type(sink).__name__}.add", sink.add)
-        return real(clock.frames(frames), tracker_, mask, sinks, **kwargs)
+            sink.close = clock.process_timed(clock.timed(f"sink {type(sink).__name__}.close", sink.close))
+        return clock.process_timed(real)(clock.frames(frames), tracker_, mask, sinks, **kwargs)
 
     pipeline.replay_frames = replay_frames  # type: ignore[assignment]
     try:
-        spec = pipeline.RunSpec(recording=recording, tracker=tracker, out=out, rerun="none", force=True,
-                                timings=False, foxglove=foxglove)
-        t0 = time.process_time()
+        spec = pipeline.RunSpec(recording=recording, tracker=tracker, out=out, rerun="file" if rrd else "none",
+                                rrd=out.with_suffix(".rrd") if rrd else None, force=True, timings=False,
+                                foxglove=foxglove, frames=frames)
         summary = pipeline.run(spec)
-        total = time.process_time() - t0
     finally:
         pipeline.replay_frames = real  # type: ignore[assignment]
-    return summary.frames, dict(clock.seconds), total
+    parts = dict(clock.seconds)
+    if "tracker step" in parts:  # the supervisor's work beside its tracker's step
+        parts["supervisor"] = parts.pop("supervised step") - parts["tracker step"]
+    return summary.frames, parts, clock.process
+
+
+def measure(frames: int, tracker: str, *, rrd: bool, demo_frames: int, tmp: Path) -> dict[str, dict[str, Any]]:
+    """Per case (the empty recording with and without the views, the demo): frames, CPU us a frame per part
+    and in all."""
+    recording = tmp / "empty.mcap"
+    empty_recording(recording, frames)
+    cases = [("empty frames, with the Foxglove views", recording, True, None),
+             ("empty frames, without the Foxglove views", recording, False, None)]
+    if demo_frames:
+        cases.append((f"the demo's first {demo_frames} frames, with the views", DEMO, True, f"0:{demo_frames}"))
+    out = {}
+    for name, path, foxglove, frame_range in cases:
+        n, parts, total = profile_run(path, tmp / "run.mcap", tracker, foxglove=foxglove, rrd=rrd, frames=frame_range)
+        per = {part: 1e6 * seconds / n for part, seconds in parts.items()}
+        per["the rest"] = 1e6 * total / n - sum(per.values())
+        out[name] = {"frames": n, "parts": per, "total": 1e6 * total / n}
+    return out
+
+
+def print_case(name: str, case: dict[str, Any]) -> None:
+    print(f"  {name} ({case['frames']} frames): {case['total']:7.1f} in all")
+    for part, us in sorted(case["parts"].items(), key=lambda kv: -kv[1]):
+        print(f"    {part:<40} {us:7.1f}")
+
+
+def against(other: Path, argv: list[str], rounds: int) -> None:
+    """This checkout's code against ``other``'s: ``rounds`` pairs of child processes, alternating, medians."""
+    results: dict[str, list[dict[str, Any]]] = {"other": [], "this": []}
+    for _ in range(rounds):
+        for label, code in (("other", other), ("this", ROOT)):
+            env = {**os.environ, CODE_ENV: str(code)}
+            done = subprocess.run([sys.executable, __file__, *argv, "--json"], env=env, capture_output=True,
+                                  text=True, check=True)
+            results[label].append(json.loads(done.stdout.strip().splitlines()[-1]))
+    print(f"CPU microseconds a frame, median of {rounds} alternating runs each; this = {ROOT}, other = {other}; "
+          f"load average {os.getloadavg()[0]:.2f}:")
+
+    def median(name: str, label: str, part: str | None) -> float:
+        return statistics.median(r[name]["total"] if part is None else r[name]["parts"].get(part, 0.0)
+                                 for r in results[label])
+
+    for name in results["this"][0]:
+        parts = sorted({p for label in results for r in results[label] for p in r[name]["parts"]},
+                       key=lambda p: -median(name, "other", p))
+        print(f"  {name}:")
+        print(f"    {'part':<40} {'other':>8} {'this':>8} {'this/other':>10}")
+        for part in [None, *parts]:
+            a, b = median(name, "other", part), median(name, "this", part)
+            ratio = f"{b / a:10.2f}" if a > 1.0 else f"{'-':>10}"
+            print(f"    {part or 'in all':<40} {a:8.1f} {b:8.1f} {ratio}")
 
 
 def writer_alone(n_frames: int) -> float:
@@ -126,18 +212,25 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=100_000)
     parser.add_argument("--tracker", default="lm-free")
+    parser.add_argument("--rrd", action="store_true", help="also write the .rrd (the Rerun log's sink)")
+    parser.add_argument("--demo-frames", type=int, default=0, help="also run the demo's first N frames (0: not)")
+    parser.add_argument("--against", type=Path, help="another checkout to compare with, in child processes")
+    parser.add_argument("--rounds", type=int, default=3, help="alternating runs of each code with --against")
+    parser.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # a child of --against
     args = parser.parse_args()
+    if args.against is not None:
+        argv = [f"--frames={args.frames}", f"--tracker={args.tracker}", f"--demo-frames={args.demo_frames}"]
+        against(args.against.resolve(), argv + (["--rrd"] if args.rrd else []), args.rounds)
+        return
     with tempfile.TemporaryDirectory() as tmp:
-        recording = Path(tmp) / "empty.mcap"
-        empty_recording(recording, args.frames)
-        print(f"{args.frames} frames, {2 * SEEN} of them with keypoints; `replay run --tracker {args.tracker} "
-              "--no-rrd --no-timings`, CPU microseconds a frame:")
-        for foxglove in (True, False):
-            n, parts, total = profile_run(recording, Path(tmp) / "run.mcap", args.tracker, foxglove=foxglove)
-            print(f"  {'with' if foxglove else 'without'} the Foxglove views: {1e6 * total / n:7.1f} in all")
-            for part, seconds in sorted(parts.items(), key=lambda kv: -kv[1]):
-                print(f"    {part:<34} {1e6 * seconds / n:7.1f}")
-            print(f"    {'the rest':<34} {1e6 * (total - sum(parts.values())) / n:7.1f}")
+        results = measure(args.frames, args.tracker, rrd=args.rrd, demo_frames=args.demo_frames, tmp=Path(tmp))
+    if args.json:
+        print(json.dumps(results))
+        return
+    print(f"`replay run --tracker {args.tracker} --no-timings{'' if args.rrd else ' --no-rrd'}`, CPU microseconds "
+          f"a frame; {2 * SEEN} of the {args.frames} empty recording's frames have keypoints:")
+    for name, case in results.items():
+        print_case(name, case)
     print(f"RunWriter.add alone, an empty frame's result: {1e6 * writer_alone(min(args.frames, 20_000)):.1f}")
 
 
