@@ -15,10 +15,11 @@ is left (the runner's own work, the end of the run). Parts are the main thread's
 compressor's threads included): on a busy shared machine both vary far less than wall time.
 
 ``--against CHECKOUT`` measures another checkout's code (a worktree of main, say) the same way, in
-child processes alternating with this one's, ``--rounds`` times, under the same load, and prints
-each part's median for both and the ratio this / other (below 1: this code is cheaper). The run
-file's writer alone (``RunWriter.add`` on one empty-frame result repeated) is timed last, without
-the pipeline around it (not with ``--against``).
+child processes alternating with this one's (each first in turn, so that a drifting load cancels),
+``--rounds`` times, and prints each part's median for both and the ratio this / other (below 1: this
+code is cheaper); the parts neither changed are the control of the noise. The run file's writer
+alone (``RunWriter.add`` on one empty-frame result repeated) is timed last, without the pipeline
+around it (not with ``--against``).
 """
 
 from __future__ import annotations
@@ -165,8 +166,9 @@ def print_case(name: str, case: dict[str, Any]) -> None:
 def against(other: Path, argv: list[str], rounds: int) -> None:
     """This checkout's code against ``other``'s: ``rounds`` pairs of child processes, alternating, medians."""
     results: dict[str, list[dict[str, Any]]] = {"other": [], "this": []}
-    for _ in range(rounds):
-        for label, code in (("other", other), ("this", ROOT)):
+    for r in range(rounds):
+        pair = (("other", other), ("this", ROOT))
+        for label, code in pair if r % 2 == 0 else pair[::-1]:  # either first in turn: a load that drifts cancels
             env = {**os.environ, CODE_ENV: str(code)}
             done = subprocess.run([sys.executable, __file__, *argv, "--json"], env=env, capture_output=True,
                                   text=True, check=True)
