@@ -21,6 +21,7 @@ import ctypes
 import multiprocessing
 import re
 import socket
+import sys
 import tempfile
 import threading
 import time
@@ -403,6 +404,42 @@ def sweep(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, scheduler: s
     return [r for r in results if r is not None]
 
 
+def compile_kernels(jobs: Sequence[Job], runs_dir: Path, announce: Callable[[str], None] | None = None) -> float:
+    """Compile, in this process and before any worker starts, the kernels of every tracker ``jobs`` name, when
+    numba's disk cache lacks some (nothing otherwise); ``announce`` gets the compile's line once.
+
+    Local workers are forked from this process and inherit its compiled kernels: without this each worker
+    compiled the same kernels at its first run, inside that run, silently (tens of seconds each on 2
+    cores). A tracker that cannot be prepared or warmed up here compiles in its runs as before. Returns the
+    seconds spent compiling."""
+    from handreplay.tracking import kernels
+    from handreplay.tracking.kernels import jit
+
+    for name in kernels.MODULES:  # define every kernel, so that the check sees the ones to compile
+        getattr(kernels, name)
+    if not jit.uncached_kernels():
+        return 0.0
+    make_folder(runs_dir, "runs folder")  # what a prepared run's output must sit in (nothing is written there)
+    said: list[str] = []
+
+    def once(line: str) -> None:
+        if not said and announce is not None:
+            announce(line)
+        said.append(line)
+
+    seconds = 0.0
+    first: dict[tuple[str, int | None], Job] = {}
+    for job in jobs:
+        first.setdefault((job.spec.tracker, job.spec.cameras), job)
+    for job in first.values():
+        try:
+            with prepare(job_spec(job, runs_dir, timings=False)) as prepared:
+                seconds += prepared.compile(announce=once)
+        except (InputError, ValueError, OSError):  # the run itself reports what is wrong with it
+            continue
+    return seconds
+
+
 def _stop(pool: ProcessPoolExecutor) -> None:
     """Ctrl-C or SIGTERM (``common.signals``): no queued run may start and the runs in flight stop now;
     the parent waits for its workers to remove their temporary files (``stop_workers``)."""
@@ -446,6 +483,8 @@ def _on_dask(address: str, jobs: Sequence[Job], order: Sequence[int], runs_dir: 
 def sweep_with_bar(jobs: Sequence[Job], runs_dir: Path, *, workers: int = 1, scheduler: str | None = None,
                    timings: bool = True, force: bool = False, rrd: bool = False, desc: str = "sweep") -> list[JobResult]:
     """``sweep`` with a progress bar on stderr (runs done / reused)."""
+    if scheduler is None:  # a cluster's workers have their own caches
+        compile_kernels(jobs, runs_dir, lambda line: print(f"{desc}: {line}", file=sys.stderr, flush=True))
     with progress(len(jobs), desc, "run") as bar:
         counts = {"ran": 0, "reused": 0}
 

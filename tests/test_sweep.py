@@ -129,3 +129,38 @@ def test_an_older_sweeps_hash_named_runs_are_found_and_reused(tmp_path: Path, fa
     assert "(0 run now, 1 reused)" in capsys.readouterr().err
     assert sorted((out / "runs").glob("*.mcap")) == [old] and old.stat().st_mtime_ns == stamp
     assert find_run(out / "runs", "f" * 16) is None
+
+
+def test_a_sweep_compiles_each_trackers_kernels_once_before_its_workers(tmp_path: Path, fake: None,
+                                                                         monkeypatch: pytest.MonkeyPatch,
+                                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    """Forked workers inherit what the parent compiled: one announced compile, not one silent one a worker."""
+    from handreplay.replay import pipeline
+    from handreplay.replay import sweep as sweep_module
+    from handreplay.tracking.kernels import jit
+
+    compiled: list[str] = []
+
+    def compile_now(self: pipeline.Prepared, *, announce: object = None) -> float:
+        compiled.append(self.spec.tracker)
+        if callable(announce):
+            announce("compiling the tracking kernels (first use only, about 5 s)")
+        self.compile_seconds = 2.0
+        return 2.0
+
+    monkeypatch.setattr(pipeline.Prepared, "compile", compile_now)
+    jobs = grid([DEMO], ["pf", "lm-free"], ["none", "drop=0.4"], [0, 1], priors=ROOT / "recordings" / "priors.npz",
+                frames="0:6")
+    lines: list[str] = []
+    monkeypatch.setattr(jit, "uncached_kernels", lambda: 0)
+    assert sweep_module.compile_kernels(jobs, tmp_path / "runs", lines.append) == 0.0 and compiled == []
+    monkeypatch.setattr(jit, "uncached_kernels", lambda: 7)
+    assert sweep_module.compile_kernels(jobs, tmp_path / "runs", lines.append) == 4.0
+    assert sorted(compiled) == ["lm-free", "pf"] and len(lines) == 1  # a tracker once; one line for all
+    assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())  # nothing written
+    compiled.clear()
+    capsys.readouterr()
+    results = sweep_module.sweep_with_bar(jobs[:2], tmp_path / "runs", workers=1, timings=False, desc="sweep")
+    assert all(r.metrics is not None for r in results)
+    err = capsys.readouterr().err
+    assert err.count("sweep: compiling the tracking kernels (first use only, about 5 s)") == 1
