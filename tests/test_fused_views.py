@@ -216,3 +216,18 @@ def test_a_camera_0_recovery_is_kept_only_where_it_explains_every_view_better(tr
     bad = dataclasses.replace(estimate, pose=flipped)
     kept = tracker._checked_in_every_view(recovery(truth[0]), bad, obs)
     assert kept is not None and np.array_equal(kept.pose, truth[0])
+
+
+def test_each_views_gate_weighs_outliers_over_its_own_image(truth) -> None:
+    """The outlier density 1 / A is over the camera's own image: a 1280 x 960 camera 1 beside a VGA camera 0."""
+    shape = default_shape()
+    rig = _rig()
+    obs = _observations(truth[:3], rig, shape, 0.5, 2)
+    big = dataclasses.replace(rig.cameras[1], camera=dataclasses.replace(Camera(), width=1280, height=960))
+    obs = [o.with_views((Observation(o.views[0].keypoints, o.views[0].confidence, camera=big),)) for o in obs]
+    tracker = supervise(LMTracker(Camera(), shape), source="recording", recovery=False, views=2)
+    tracker.start(obs[0])
+    for o in obs[1:]:
+        tracker.step(o)
+    assert tracker.gate is not None and tracker.gate.area == 640.0 * 480.0
+    assert tracker._view_gates[0].area == 1280.0 * 960.0

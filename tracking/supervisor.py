@@ -176,6 +176,9 @@ class Supervisor:
         """``seen`` (camera 0 gated) with every further view gated by its own outlier process."""
         if len(seen.views) != len(self._view_gates) or len(self._predicted_views) != len(seen.views):
             raise ValueError(f"the supervisor fuses {self.views} cameras, the frame has {1 + len(seen.views)}")
+        for gate, view in zip(self._view_gates, seen.views):
+            if view.camera is not None:  # the outlier's uniform density is over this camera's own image
+                gate.area = float(view.camera.camera.width * view.camera.camera.height)
         views = tuple(gate.gate(view, predicted)
                       for gate, view, predicted in zip(self._view_gates, seen.views, self._predicted_views))
         return seen.with_views(views)
