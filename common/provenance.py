@@ -25,8 +25,6 @@ def source_digest() -> str:
     files = [f for folder in SOURCE_FOLDERS for f in (_ROOT / folder).rglob("*.py")]
     files += list((_ROOT / "recordings").glob("*.npz"))
     for f in sorted(files, key=lambda f: f.relative_to(_ROOT).as_posix()):
-        if "__pycache__" in f.parts:
-            continue
         h.update(f.relative_to(_ROOT).as_posix().encode() + b"\0")
         h.update(hashlib.sha256(f.read_bytes()).digest())
     return h.hexdigest()

@@ -305,6 +305,17 @@ WARM_UP_FRAMES = 5
 """Synthetic frames ``warm_up`` tracks: a start, steps, and steps with hidden keypoints."""
 
 
+def uncached_kernels() -> int:
+    """How many kernels would compile on first use in this process (``kernels.jit.uncached_kernels``), every
+    kernel module loaded first so that none is missed (this imports numba)."""
+    from handreplay.tracking import kernels
+    from handreplay.tracking.kernels import jit
+
+    for name in kernels.MODULES:
+        getattr(kernels, name)
+    return jit.uncached_kernels()
+
+
 def warm_up(tracker: Tracker, camera: Camera, *, announce: Callable[[str], None] | None = None) -> float:
     """Compile (or load from the disk cache) the kernels ``tracker`` uses, before a run times anything.
 
@@ -314,12 +325,9 @@ def warm_up(tracker: Tracker, camera: Camera, *, announce: Callable[[str], None]
     compiles, with the time it will take (nothing when every kernel is in the cache). Returns the seconds
     spent compiling.
     """
-    from handreplay.tracking import kernels
     from handreplay.tracking.kernels import jit
 
-    for name in kernels.MODULES:  # define every kernel, so that the estimate counts the ones to compile
-        getattr(kernels, name)
-    pending = jit.uncached_kernels()
+    pending = uncached_kernels()
     estimate = max(5, 5 * round(pending * jit.COMPILE_SECONDS_PER_KERNEL / 5))
     line = f"compiling the tracking kernels (first use only, about {estimate} s)"
     c0 = jit.compile_seconds()

@@ -42,6 +42,7 @@ from handreplay.common.signals import exit_hard_after_main, in_worker, stop_work
 from handreplay.formats.run_file import read_lineage
 from handreplay.replay.evaluate import RecordingCache, RunMetrics, evaluate_file_all
 from handreplay.replay.pipeline import Prepared, RunSpec, check_spec, execute, prepare
+from handreplay.replay.runner import uncached_kernels
 from handreplay.tracking.corruption import parse_corruption
 from handreplay.tracking.occlusion import parse_occlusion
 from handreplay.tracking.registry import describe, uses_priors
@@ -412,12 +413,7 @@ def compile_kernels(jobs: Sequence[Job], runs_dir: Path, announce: Callable[[str
     compiled the same kernels at its first run, inside that run, silently (tens of seconds each on 2
     cores). A tracker that cannot be prepared or warmed up here compiles in its runs as before. Returns the
     seconds spent compiling."""
-    from handreplay.tracking import kernels
-    from handreplay.tracking.kernels import jit
-
-    for name in kernels.MODULES:  # define every kernel, so that the check sees the ones to compile
-        getattr(kernels, name)
-    if not jit.uncached_kernels():
+    if not uncached_kernels():
         return 0.0
     make_folder(runs_dir, "runs folder")  # what a prepared run's output must sit in (nothing is written there)
     said: list[str] = []
