@@ -18,6 +18,18 @@ import report  # noqa: E402 - from the folder just put on the path
 from experiment_grid import Experiment, experiment_jobs, load_config, pooled_rows  # noqa: E402
 
 
+def _synthetic_experiment(recording: Path | None = None) -> str:
+    """The one experiment these report tests run: 20 frames of ``recording`` (the demo by default)."""
+    name = DEMO.relative_to(ROOT) if recording is None else recording
+    return f"""
+[[experiment]]
+name = "synthetic"
+recordings = ["{name}"]
+priors = "recordings/priors.npz"
+frames = "0:20"
+"""
+
+
 @pytest.mark.slow
 def test_experiments_write_the_report_tables_and_figures(tmp_path: Path, fake: None) -> None:
     toml = tmp_path / "e.toml"
@@ -65,19 +77,14 @@ data = "nowhere"
 
 def test_experiments_with_two_hand_shapes_judge_the_first_and_compare_them(tmp_path: Path, fake: None) -> None:
     toml = tmp_path / "e.toml"
-    toml.write_text(f"""
+    toml.write_text("""
 title = "shapes"
 trackers = ["lm-free"]
 seeds = [0]
 occlusions = ["none"]
 shapes = ["estimate", "recording"]
 
-[[experiment]]
-name = "synthetic"
-recordings = ["{DEMO.relative_to(ROOT)}"]
-priors = "recordings/priors.npz"
-frames = "0:20"
-""")
+""" + _synthetic_experiment())
     docs = tmp_path / "docs"
     argv = [str(toml), "--cache", str(tmp_path / "cache"), "--docs", str(docs), "--jobs", "1"]
     assert report.main(argv) == 0
@@ -223,7 +230,7 @@ def test_a_ratio_cell_reads_as_ratio_interval_and_seed_spread() -> None:
 def test_the_report_has_a_detector_section_and_keeps_its_runs_out_of_the_main_tables(tmp_path: Path,
                                                                                       fake: None) -> None:
     toml = tmp_path / "e.toml"
-    toml.write_text(f"""
+    toml.write_text("""
 title = "detectors"
 trackers = ["lm", "pf", "lm-free"]
 seeds = [0]
@@ -233,18 +240,13 @@ occlusions = ["none"]
 [detectors]
 corruptions = ["outliers=0.05:30-80", "swap=0.1"]
 whole = false  # the experiment's 20 frames, not the demo's 806
-targets = [{{corruption = "outliers=0.05:30-80", ratio = 1.3}},
-           {{corruption = "swap=0.1", ratio = 1.1, no_worse_than = "lm-free"}}]
+targets = [{corruption = "outliers=0.05:30-80", ratio = 1.3},
+           {corruption = "swap=0.1", ratio = 1.1, no_worse_than = "lm-free"}]
 
 [detectors.ablation]
 corruptions = ["outliers=0.05:30-80"]
 
-[[experiment]]
-name = "synthetic"
-recordings = ["{DEMO.relative_to(ROOT)}"]
-priors = "recordings/priors.npz"
-frames = "0:20"
-""")
+""" + _synthetic_experiment())
     docs = tmp_path / "docs"
     argv = [str(toml), "--cache", str(tmp_path / "cache"), "--docs", str(docs), "--jobs", "1"]
     assert report.main(argv) == 0
@@ -347,12 +349,7 @@ cameras = [1, 2]
 synth = {synth!r}
 targets = {{shape = 1.15, absolute = 1.5, hidden = 1.2, lost = 0}}
 
-[[experiment]]
-name = "synthetic"
-recordings = ["{recording}"]
-priors = "recordings/priors.npz"
-frames = "0:20"
-""".replace("'", '"'))
+""".replace("'", '"') + _synthetic_experiment(recording))
     docs, cache = tmp_path / "docs", tmp_path / "cache"
     argv = [str(toml), "--cache", str(cache), "--docs", str(docs), "--jobs", "1"]
     assert report.main(argv) == 0
