@@ -113,6 +113,8 @@ def probe_scheduler(address: str, timeout: float = SCHEDULER_TIMEOUT_S) -> None:
         except TimeoutError:
             outcome.append(f"something listens there but no Dask scheduler answered within {timeout:g} s "
                            "(not a Dask scheduler?)")
+        except MemoryError:  # a peer that is not Dask: its first bytes read as a frame length of exabytes
+            outcome.append("something answers there, but not in Dask's protocol (not a Dask scheduler?)")
         except Exception as error:  # noqa: BLE001 - any failure of the handshake is the same answer to the user
             first = str(error).splitlines()[0] if str(error) else type(error).__name__
             outcome.append(f"no Dask scheduler answered ({first})")

@@ -73,6 +73,36 @@ def http_port() -> Iterator[int]:
     server.server_close()
 
 
+@pytest.fixture
+def garbage_port() -> Iterator[int]:
+    """A listener that answers every connection at once with an HTTP error, as a transparent proxy in front
+    of a firewalled address does: a Dask peer reads "HTTP/1.1" as a count of about 3.5e18 frames."""
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(8)
+    accepted: list[socket.socket] = []
+    stop = threading.Event()
+
+    def serve() -> None:
+        server.settimeout(0.2)
+        while not stop.is_set():
+            try:
+                conn = server.accept()[0]
+            except OSError:
+                continue
+            accepted.append(conn)
+            conn.sendall(b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n")
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    yield server.getsockname()[1]
+    stop.set()
+    thread.join(5)
+    for conn in accepted:
+        conn.close()
+    server.close()
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -97,13 +127,14 @@ def test_a_refused_port_is_one_line(tmp_path: Path) -> None:
     assert len(err.strip().splitlines()) == 1
 
 
-@pytest.mark.parametrize("listener", ["silent_port", "http_port"])
+@pytest.mark.parametrize("listener", ["silent_port", "http_port", "garbage_port"])
 def test_a_listener_that_is_not_a_scheduler_is_one_line_not_a_hang(tmp_path: Path, listener: str,
                                                                    request: pytest.FixtureRequest) -> None:
     port = request.getfixturevalue(listener)
     rc, err, _ = _sweep(tmp_path, f"tcp://127.0.0.1:{port}")
-    assert rc == 2 and "no Dask scheduler answered" in err and "Traceback" not in err, err
-    assert len(err.strip().splitlines()) == 1
+    assert rc == 2 and "Traceback" not in err, err
+    assert "no Dask scheduler answered" in err or "not in Dask's protocol" in err, err
+    assert "allocate" not in err and len(err.strip().splitlines()) == 1, err  # no numpy MemoryError text
 
 
 def test_a_scheduler_on_tcp_passes_the_probe() -> None:
