@@ -323,6 +323,16 @@ class RecordingReader:
             ))
         return views
 
+    def view_keypoints(self) -> list[np.ndarray]:
+        """Cameras 1, 2, ...'s (n_frames, 21, 3) keypoints, checked as ``frames()`` checks them, without keeping
+        their images (empty for a one-camera recording)."""
+        if self.n_cameras == 1:
+            return []
+        frames = [[kp for _, kp, _ in frame] for frame in self._view_frames()]
+        n = self.n_cameras - 1
+        return [np.stack([frame[k] for frame in frames]) if frames else np.empty((0, 21, 3), np.float32)
+                for k in range(n)]
+
     def _frame_messages(self) -> Iterator[tuple[str, int, bytes]]:
         """The frame topics' messages: the first call continues the stream that found calibration and shape."""
         pending, self._pending = self._pending, None

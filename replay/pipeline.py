@@ -43,7 +43,9 @@ from handreplay.replay.run_lineage import run_lineage
 from handreplay.replay.runner import (
     Summary,
     check_seed,
+    corrupted_frames,
     corrupted_keypoints,
+    corrupted_views,
     replay_frames,
     rngs,
     run_mask,
@@ -224,6 +226,7 @@ class Prepared:
     """(n_cameras - 1, n_frames, 21) bool: what the occlusion hides in the further cameras the tracker fuses;
     None when it tracks camera 0 alone."""
     _keypoints: tuple[np.ndarray | None, np.ndarray | None] | None = field(default=None, init=False, repr=False)
+    _views: list[np.ndarray] | None = field(default=None, init=False, repr=False)
 
     @property
     def run_id(self) -> str:
@@ -240,6 +243,16 @@ class Prepared:
     def clean_keypoints(self) -> np.ndarray | None:
         """(n_frames, 21, 3): the recording's own keypoints, where ``corrupted`` replaces them."""
         return self._corruption_drawn()[0]
+
+    @property
+    def corrupted_views(self) -> list[np.ndarray]:
+        """The further cameras the tracker fuses (``view_masks``), each (n_frames, 21, 3) under
+        ``RunSpec.corruption``, camera by camera; empty for a clean run or one that tracks camera 0 alone."""
+        if self._views is None:
+            fused = 0 if self.view_masks is None else len(self.view_masks)
+            self._views = ([] if self.corruption is None or not fused
+                           else corrupted_views(self.reader, self.corruption, self.spec.seed, fused))
+        return self._views
 
     def _corruption_drawn(self) -> tuple[np.ndarray | None, np.ndarray | None]:
         if self._keypoints is None:
@@ -562,7 +575,7 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
         try:
             frames: Iterable[Frame] = p.reader.frames()
             if p.corrupted is not None:  # the tracker (and every sink) sees the detector's keypoints
-                frames = (replace(f, keypoints=p.corrupted[f.index]) for f in frames)
+                frames = corrupted_frames(frames, p.corrupted, p.corrupted_views)
             if pacer is not None:
                 frames = paced_frames(frames, p.frame_range, pacer)
             summary = replay_frames(frames, p.tracker, p.mask, sinks, frame_range=p.frame_range,

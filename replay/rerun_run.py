@@ -40,7 +40,6 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Callable, Sequence
-from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -76,7 +75,7 @@ from handreplay.replay.rerun_recording import (
     timeline_columns,
 )
 from handreplay.replay.rerun_rig import camera_entity, camera_views, log_rig, rig_view, spatial_3d_contents
-from handreplay.replay.runner import FrameResult, corrupted_keypoints, frame_result
+from handreplay.replay.runner import FrameResult, corrupted_frames, corrupted_keypoints, corrupted_views, frame_result
 from handreplay.replay.sinks import BaseSink
 from handreplay.schemas import SKELETON_EDGES
 from handreplay.tracking.camera import Camera
@@ -790,8 +789,11 @@ def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str],
                                                    int(run.lineage.get("seed") or 0))
             frames = reader.frames()
             stamps: dict[int, int] = {}
-            if corrupted is not None:
-                frames = (replace(f, keypoints=corrupted[f.index]) for f in frames)
+            if corrupted is not None:  # and the further cameras the run fused, each as the run drew it
+                fused = int((run.lineage.get("settings") or {}).get("views", 1)) - 1
+                views = corrupted_views(reader, _lineage_corruption(run.lineage, run_path),
+                                        int(run.lineage.get("seed") or 0), fused) if fused > 0 else []
+                frames = corrupted_frames(frames, corrupted, views)
             for step in iter_run_frames(run_path):
                 frame = next(f for f in frames if f.index >= step.frame)
                 if frame.index != step.frame:

@@ -62,10 +62,20 @@ def rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
     return np.random.default_rng(tracker_seq), np.random.default_rng(occlusion_seq)
 
 
-def corruption_rng(seed: int) -> np.random.Generator:
-    """The detector error model's generator of a run's seed: the third child of its seed sequence (the
-    first two, ``rngs``, are the same children whatever the spawn count, so clean runs keep their draws)."""
-    return np.random.default_rng(np.random.SeedSequence(seed).spawn(3)[2])
+def corruption_rng(seed: int, camera: int = 0) -> np.random.Generator:
+    """The detector error model's generator of a run's seed for ``camera``: camera 0's is the third child of the
+    seed's sequence (the first two, ``rngs``, are the same children whatever the spawn count, so clean runs keep
+    their draws), camera c's (c >= 1) the c-th child of that child's key, so that each camera's detector errs
+    independently and camera 0's errors do not depend on how many cameras there are."""
+    if camera == 0:
+        return np.random.default_rng(np.random.SeedSequence(seed).spawn(3)[2])
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(2, camera)))
+
+
+def _corrupt(spec: CorruptionSpec, clean: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """(n_frames, 21, 3) ``clean`` keypoints as the error model ``spec`` gives them (same dtype)."""
+    result = corrupt(spec, clean[..., :2], clean[..., 2], rng)
+    return np.concatenate([result.keypoints, result.confidence[..., None]], axis=2).astype(clean.dtype)
 
 
 def corrupted_keypoints(reader: RecordingReader, spec: CorruptionSpec, seed: int
@@ -76,9 +86,26 @@ def corrupted_keypoints(reader: RecordingReader, spec: CorruptionSpec, seed: int
     if spec.empty:
         return None, None
     clean = np.stack(list(reader.keypoints())) if reader.n_frames else np.zeros((0, 21, 3), dtype=np.float32)
-    result = corrupt(spec, clean[..., :2], clean[..., 2], corruption_rng(seed))
-    corrupted = np.concatenate([result.keypoints, result.confidence[..., None]], axis=2).astype(clean.dtype)
-    return clean, corrupted
+    return clean, _corrupt(spec, clean, corruption_rng(seed))
+
+
+def corrupted_views(reader: RecordingReader, spec: CorruptionSpec, seed: int, n_views: int) -> list[np.ndarray]:
+    """Cameras 1 .. ``n_views``'s (n_frames, 21, 3) keypoints under ``spec``, each camera's from its own stream
+    (``corruption_rng(seed, c)``): a detector runs on each image apart."""
+    views = reader.view_keypoints()[:n_views]
+    return [_corrupt(spec, clean, corruption_rng(seed, c)) for c, clean in enumerate(views, start=1)]
+
+
+def corrupted_frames(frames: Iterable[Frame], camera0: np.ndarray, views: Sequence[np.ndarray]) -> Iterator[Frame]:
+    """``frames`` with camera 0's keypoints from ``camera0`` and the first ``len(views)`` further cameras' from
+    ``views`` (the corrupted keypoints, each (n_frames, 21, 3)); the other cameras' as recorded."""
+    for f in frames:
+        if views:
+            seen = tuple(replace(v, keypoints=views[c][f.index]) if c < len(views) else v
+                         for c, v in enumerate(f.views))
+            yield replace(f, keypoints=camera0[f.index], views=seen)
+        else:
+            yield replace(f, keypoints=camera0[f.index])
 
 
 def run_mask(spec: OcclusionSpec, n_frames: int, first: int, rng: np.random.Generator) -> np.ndarray:

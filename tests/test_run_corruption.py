@@ -86,15 +86,21 @@ class _Spy(FakeTracker):
         return super().step(observation)
 
 
-def _observations(monkeypatch: pytest.MonkeyPatch, tmp: Path, frames: str, corruption: str) -> list[np.ndarray]:
+def _spy_on_trackers(monkeypatch: pytest.MonkeyPatch, spy: type[_Spy] = _Spy) -> list[_Spy]:
+    """Runs get a ``spy`` tracker; the list returned fills with every one made."""
     made: list[_Spy] = []
 
     def make(name: str, camera: Camera, shape: HandShape, models: Mapping[str, object] | None,
              rng: np.random.Generator, **_: object) -> _Spy:
-        made.append(_Spy(camera, shape, models, rng, name=name))
+        made.append(spy(camera, shape, models, rng, name=name))
         return made[-1]
 
     monkeypatch.setattr(pipeline, "make_tracker", make)
+    return made
+
+
+def _observations(monkeypatch: pytest.MonkeyPatch, tmp: Path, frames: str, corruption: str) -> list[np.ndarray]:
+    made = _spy_on_trackers(monkeypatch)
     pipeline.run(RunSpec(DEMO, "lm-free", frames=frames, rerun="none", corruption=corruption, foxglove=False,
                          out=tmp / f"{frames.replace(':', '-')}.run.mcap", timings=False, recovery=False,
                          outliers=False,
@@ -189,3 +195,73 @@ def test_experiment_files_take_corruptions_at_the_top_and_per_experiment(tmp_pat
     path.write_text('corruptions = "none"\n[[experiment]]\nname = "a"\n')
     with pytest.raises(Exception, match="corruptions must be"):
         load_config(path)
+
+
+class _ViewsSpy(_Spy):
+    """``_Spy`` that also keeps every further view the tracker fuses, as (n_views, 21, 3)."""
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        super().__init__(*args, **kwargs)
+        self.views: list[np.ndarray] = []
+
+    def _keep(self, observation: Observation) -> None:
+        self.views.append(np.array([np.column_stack([v.keypoints, v.confidence]) for v in observation.views]))
+
+    def start(self, observation: Observation) -> object:
+        self._keep(observation)
+        return super().start(observation)
+
+    def step(self, observation: Observation) -> object:
+        self._keep(observation)
+        return super().step(observation)
+
+
+def test_every_fused_camera_gets_its_own_detector_errors(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """Issue 24: ``--corrupt`` with ``--cameras 2`` errs in camera 1 too, from camera 1's own stream; camera 0's
+    errors are those of a camera-0-only run of the same recording."""
+    from handreplay.formats.recording_reader import RecordingReader
+    from handreplay.recorder.cli import main as recorder_main
+
+    recording = tmp_path / "two.mcap"
+    assert recorder_main(["synth", "--actions", "tripod", "--free-frames", "5,8", "--seed", "4", "--cameras", "2",
+                          "--out", str(recording)]) == 0
+    spec = "outliers=0.3:30-80"
+
+    def prepared(cameras: int) -> tuple[np.ndarray, list[np.ndarray]]:
+        with prepare(RunSpec(recording, "lm-free", rerun="none", corruption=spec, cameras=cameras,
+                             out=tmp_path / "x.run.mcap")) as p:
+            assert p.corrupted is not None
+            return p.corrupted, p.corrupted_views
+
+    one, none = prepared(1)
+    zero, views = prepared(2)
+    np.testing.assert_array_equal(zero, one)
+    assert none == [] and len(views) == 1
+    with RecordingReader(recording) as reader:
+        clean0, clean1 = np.stack(list(reader.keypoints())), reader.view_keypoints()[0]
+    moved0 = np.any(zero[..., :2] != clean0[..., :2], axis=-1)
+    moved1 = np.any(views[0][..., :2] != clean1[..., :2], axis=-1)
+    assert 0.2 < moved1.mean() < 0.4 and not np.array_equal(moved0, moved1)  # its own draws, at the spec's rate
+    np.testing.assert_array_equal(views[0][~moved1], clean1[~moved1])
+
+    made = _spy_on_trackers(monkeypatch, _ViewsSpy)
+    pipeline.run(RunSpec(recording, "lm-free", rerun="none", corruption=spec, cameras=2, foxglove=False,
+                         out=tmp_path / "run.mcap", timings=False, recovery=False, outliers=False, force=True))
+    spy = made[-1]
+    assert isinstance(spy, _ViewsSpy)
+    seen = np.array(spy.views)[:, 0]  # camera 1 as the tracker got it, frame by frame from the first
+    first = len(clean1) - len(seen)
+    visible = seen[..., 2] > 0
+    np.testing.assert_allclose(seen[..., :2][visible], views[0][first:, :, :2][visible].astype(float))
+
+
+def test_view_of_a_corrupted_two_camera_run_is_the_log_replay_run_wrote(tmp_path: Path) -> None:
+    from handreplay.recorder.cli import main as recorder_main
+
+    recording, out, rrd, again = (tmp_path / n for n in ("two.mcap", "c.run.mcap", "c.rrd", "again.rrd"))
+    assert recorder_main(["synth", "--actions", "tripod", "--free-frames", "5,8", "--seed", "4", "--cameras", "2",
+                          "--out", str(recording)]) == 0
+    assert replay_main(["run", str(recording), "--tracker", "lm-free", "--cameras", "2", "--no-timings",
+                        "--corrupt", "outliers=0.2:30-80", "--out", str(out), "--rrd", str(rrd)]) == 0
+    assert replay_main(["view", str(out), "--out", str(again)]) == 0
+    assert rrd_columns(again) == rrd_columns(rrd)  # camera 1 too: the keypoints the tracker saw, drawn again
