@@ -104,7 +104,13 @@ class LiveViewer:
                  particles: bool, notes: list[str], image_format: str = "jpeg", force: bool = False) -> None:
         import rerun as rr
 
-        from handreplay.replay.rerun_recording import blueprint, display_problem, open_stream, viewer_problem
+        from handreplay.replay.rerun_recording import (
+            attach_file_sink,
+            blueprint,
+            display_problem,
+            open_stream,
+            viewer_problem,
+        )
         from handreplay.replay.rerun_run import run_blueprint
 
         spec.check()
@@ -149,7 +155,7 @@ class LiveViewer:
             assert spec.rrd is not None
             check_output(spec.rrd, overwrite=force, what=".rrd file")
             self._tmp = spec.rrd.with_name(f".{spec.rrd.name}.live.tmp")
-            stream.set_sinks(rr.FileSink(str(self._tmp)), default_blueprint=bp)
+            attach_file_sink(stream, self._tmp, bp)
         self.stream = stream
         self._thread = threading.Thread(target=self._run, name="live view", daemon=True)
         self._thread.start()

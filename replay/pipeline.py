@@ -614,7 +614,6 @@ def _rerun_sinks(p: Prepared, stack: ExitStack, group: OutputGroup) -> list[Sink
     spec = p.spec
     if spec.rerun == "none":
         return []
-    import rerun as rr
 
     from handreplay.replay.rerun_recording import open_stream
     from handreplay.replay.rerun_run import RerunRunLogger, run_blueprint
@@ -625,11 +624,11 @@ def _rerun_sinks(p: Prepared, stack: ExitStack, group: OutputGroup) -> list[Sink
     block = FILE_BLOCK_FRAMES
     if spec.rerun == "file":
         assert p.rrd is not None
-        from handreplay.replay.rerun_recording import finish_file_stream, rrd_problem
+        from handreplay.replay.rerun_recording import attach_file_sink, finish_file_stream, rrd_problem
 
         tmp = stack.enter_context(atomic_path(p.rrd, overwrite=spec.force, what=".rrd file",
                                               inputs=p.inputs + [p.out], check=rrd_problem, group=group))
-        stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=blueprint)
+        attach_file_sink(stream, tmp, blueprint)
         # Disconnect before the rename: the sink writes from its own thread until then.
         stack.callback(finish_file_stream, stream, tmp)
     else:

@@ -17,11 +17,13 @@ blocks with ``send_columns``, so memory stays bounded for long recordings.
 
 from __future__ import annotations
 
+import errno
 import math
 import os
 import re
 import socket
 import sys
+import threading
 import time
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
@@ -189,6 +191,41 @@ def abandon(stream: rr.RecordingStream) -> None:
     exit_hard_after_main("a Rerun stream whose sink stopped")
 
 
+SINK_FULL_GRACE_S = 2.0
+"""Seconds ``attach_file_sink`` still waits once the disk is full, for a write that fails cleanly."""
+
+
+def attach_file_sink(stream: rr.RecordingStream, path: Path, blueprint: rrb.Blueprint | None) -> None:
+    """``stream.set_sinks(rr.FileSink(path), default_blueprint=blueprint)``, without a hang on a full disk.
+
+    Rerun (0.41) writes the blueprint and what the stream holds while it attaches the sink (about 94 kB
+    for a run's blueprint). When the disk fills meanwhile, its writer thread stops and ``set_sinks`` waits
+    for ever: ``replay run`` onto a 42 KiB tmpfs hung in one try of two, past SIGTERM (the main thread
+    waits in native code, so Python's handlers never run). So the call runs in a thread watched from
+    here: once the disk is full and the call has not returned ``SINK_FULL_GRACE_S`` later, the stream is
+    abandoned (``abandon``: the console script then exits without waiting for it) and ``OSError``
+    ENOSPC names ``path``, the error every writer gives for a full disk. A slow machine alone never
+    trips it: the wait is unbounded while the disk has room."""
+    done = threading.Event()
+    failure: list[BaseException] = []
+
+    def attach() -> None:
+        try:
+            stream.set_sinks(rr.FileSink(str(path)), default_blueprint=blueprint)
+        except BaseException as error:  # noqa: BLE001 - handed to the caller's thread as it is
+            failure.append(error)
+        finally:
+            done.set()
+
+    threading.Thread(target=attach, name="rerun-file-sink", daemon=True).start()
+    while not done.wait(0.25):
+        if disk_full(path.parent) and not done.wait(SINK_FULL_GRACE_S):
+            abandon(stream)
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+    if failure:
+        raise failure[0]
+
+
 def finish_file_stream(stream: rr.RecordingStream, path: Path | None = None) -> None:
     """Flush a stream to its file sink (``path``) and close it, so the .rrd gets its footer.
 
@@ -248,7 +285,7 @@ def write_rrd(path: str | Path, recording_id: str, camera: Camera, frames: Itera
     stream = open_stream(recording_id)
     with atomic_path(path, overwrite=overwrite, what=".rrd file", inputs=inputs, check=rrd_problem) as tmp:
         views = rig.cameras[1:] if rig is not None else ()
-        stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=blueprint(1 + len(views)))
+        attach_file_sink(stream, tmp, blueprint(1 + len(views)))
         log_static_scene(stream, camera, views)
         count = log_frames(stream, frames, image_format)
         finish_file_stream(stream, tmp)  # a failed sink (a full disk) shows in the file: rrd_problem reports it

@@ -66,6 +66,7 @@ from handreplay.replay.rerun_recording import (
     CLASS_SMOOTHED,
     CLASS_TRUTH,
     TEXT_LOG_COLUMNS,
+    attach_file_sink,
     finish_file_stream,
     log_block,
     log_static_scene,
@@ -779,7 +780,7 @@ def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str],
             tracker = str(run.lineage.get("tracker", ""))
             # A run of a tracker this version does not know (renamed, or newer) gets no particle views.
             particles = tracker in DESCRIPTIONS and describe(tracker).has_particles
-            stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=run_blueprint(
+            attach_file_sink(stream, tmp, run_blueprint(
                 run.model_names, reader.has_joints, particles=particles, timings=timings, rig=reader.rig))
             logger = RerunRunLogger(stream, reader.camera, run.model_names, image_format=reader.image_format,
                                     timings=timings, t0_ns=reader.start_ns, shape=reader.shape,
@@ -881,8 +882,7 @@ def write_diff_rrd(diff: RunDiff, out: str | os.PathLike[str], *, overwrite: boo
     times = timeline_columns(diff.frames, seconds)
     n = len(diff.frames)
     with atomic_path(out, overwrite=overwrite, what=".rrd file", inputs=inputs) as tmp:
-        stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=diff_blueprint(
-            diff.has_truth, rec.rig if rec is not None else None))
+        attach_file_sink(stream, tmp, diff_blueprint(diff.has_truth, rec.rig if rec is not None else None))
         cameras = rec.rig.cameras if rec is not None else ()
         if rec is not None:
             log_static_scene(stream, rec.camera, rec.rig.cameras[1:])

@@ -345,6 +345,20 @@ def test_a_full_disk_never_leaves_a_cut_output_reported_as_written(tmp_path: Pat
 
 
 @pytest.mark.slow
+def test_a_run_whose_rerun_blueprint_fills_the_disk_ends_in_one_line_not_a_hang(sample: Path,
+                                                                                  full_disk: Path) -> None:
+    # Issue 23's fuzzer: `replay run` onto a 42 KiB tmpfs hung in one try of two, past SIGTERM, inside Rerun's
+    # set_sinks (its ~94 kB blueprint filled the disk and the sink's writer thread stopped). Room for less
+    # than the blueprint, several tries: each must end within the limit, one line, nothing left.
+    (full_disk / "filler").write_bytes(bytes(212 << 10))
+    for attempt in range(3):
+        rc, err = _console("run", str(sample), "--particles", "50", "--out", str(full_disk / "r.mcap"), timeout=90)
+        assert rc == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, (attempt, err)
+        assert "disk full" in err, (attempt, err)
+        assert sorted(p.name for p in full_disk.iterdir()) == ["filler"], attempt
+
+
+@pytest.mark.slow
 def test_viewing_a_run_onto_a_full_disk_is_one_line_and_leaves_nothing(tmp_path: Path, sample: Path,
                                                                       full_disk: Path) -> None:
     # Issue 23: `replay view RUN.mcap` flushed its Rerun stream without a limit: a file sink stopped by a

@@ -165,3 +165,47 @@ def test_view_writes_into_the_current_folder_and_defaults_to_the_bundled_demo(
     with RecordingReader(demo_recording()) as reader:
         frames = reader.n_frames
     assert len(rrd_columns(here / "demo.rrd")["/world/camera/keypoints"]["frame"]) == frames
+
+
+class _StuckStream:
+    """A stream whose ``set_sinks`` never returns until told to: Rerun's file sink on a disk that filled."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self.release = threading.Event()
+
+    def set_sinks(self, *sinks: object, default_blueprint: object = None) -> None:
+        self.release.wait(30)
+
+
+def test_a_file_sink_stuck_on_a_full_disk_is_abandoned_with_enospc(tmp_path: Path,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    import errno
+    import time
+
+    from handreplay.replay import rerun_recording
+
+    abandoned: list[object] = []
+    monkeypatch.setattr(rerun_recording, "abandon", abandoned.append)
+    monkeypatch.setattr(rerun_recording, "SINK_FULL_GRACE_S", 0.2)
+    stream = _StuckStream()
+    monkeypatch.setattr(rerun_recording, "disk_full", lambda folder: True)
+    start = time.monotonic()
+    with pytest.raises(OSError) as raised:
+        rerun_recording.attach_file_sink(stream, tmp_path / "x.rrd", None)  # type: ignore[arg-type]
+    stream.release.set()
+    assert raised.value.errno == errno.ENOSPC and str(tmp_path / "x.rrd") in str(raised.value)
+    assert abandoned == [stream] and time.monotonic() - start < 5
+
+
+def test_a_slow_file_sink_on_a_disk_with_room_is_waited_for(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import threading
+
+    from handreplay.replay import rerun_recording
+
+    monkeypatch.setattr(rerun_recording, "disk_full", lambda folder: False)
+    stream = _StuckStream()
+    threading.Timer(1.0, stream.release.set).start()  # slower than several of the watcher's polls
+    rerun_recording.attach_file_sink(stream, tmp_path / "x.rrd", None)  # type: ignore[arg-type]
+    assert stream.release.is_set()
