@@ -58,6 +58,11 @@ class SequenceInfo:
     """What the recording's hand shape is: ``HAND_SHAPE_TRUTH`` (measured: calibrated from the ground-truth
     joints, or a synthetic subject's own), ``HAND_SHAPE_DEFAULT`` (a placeholder: nothing was known), or
     None (not said: recordings written before the key; see ``shape_is_ground_truth``)."""
+    wrist: str | None = None
+    """What the ground truth's joint 0 is: ``WRIST_MEASURED`` (the wrist, measured like the other joints),
+    ``WRIST_ESTIMATED`` (not measured: an estimate made from other points, e.g. STB's, whose joint 0 is a palm
+    centre; such a joint is neither scored nor observed, see ``wrist_is_measured``), or None (not said: measured,
+    except in recordings written before the key by ``recorder import stb``)."""
 
 
 HAND_SHAPE_TRUTH = "ground-truth"
@@ -75,6 +80,27 @@ def shape_is_ground_truth(info: SequenceInfo, shape: HandShape) -> bool:
     if info.hand_shape is not None:
         return info.hand_shape == HAND_SHAPE_TRUTH
     return shape != default_shape()
+
+
+WRIST_MEASURED = "measured"
+WRIST_ESTIMATED = "estimated"
+WRISTS = (WRIST_MEASURED, WRIST_ESTIMATED)
+LEGACY_WRIST_NOTE = "joint0"
+"""The ``extra`` key by which ``recorder import stb`` said, before ``SequenceInfo.wrist`` existed, that its joint 0
+is an estimate."""
+
+
+def wrist_is_measured(info: SequenceInfo) -> bool:
+    """Whether a recording's ground-truth joint 0 is a measured wrist (schemas/TOPICS.md).
+
+    ``info.wrist`` says so where the producer wrote it. A recording without the key has a measured wrist unless
+    its ``extra`` carries the ``joint0`` note, which only ``recorder import stb`` wrote, for its estimated wrist.
+    Where the wrist is not measured, evaluation scores joints 1-20 only and aligns the hands at their MCPs
+    (``tracking.metrics.root_aligned_errors``).
+    """
+    if info.wrist is not None:
+        return info.wrist == WRIST_MEASURED
+    return LEGACY_WRIST_NOTE not in info.extra
 
 
 MAX_CAMERAS = 64

@@ -57,6 +57,7 @@ from handreplay.formats.recording import (
     FREE_LABEL,
     HAND_SHAPES,
     MAX_CAMERAS,
+    WRISTS,
     Execution,
     Observation,
     Recording,
@@ -1190,6 +1191,10 @@ def _sequence_info(metadata: Mapping[str, Mapping[str, str]], path: Path) -> Seq
     if hand_shape is not None and hand_shape not in HAND_SHAPES:
         raise InputError(f"metadata record {S.METADATA_SEQUENCE}: hand_shape {hand_shape!r} is not one of "
                          f"{', '.join(HAND_SHAPES)}", path)
+    wrist = sequence.get("wrist")
+    if wrist is not None and wrist not in WRISTS:
+        raise InputError(f"metadata record {S.METADATA_SEQUENCE}: wrist {wrist!r} is not one of {', '.join(WRISTS)}",
+                         path)
     defaults = SequenceInfo()
     return SequenceInfo(
         subject=sequence.get("subject", defaults.subject),
@@ -1200,6 +1205,7 @@ def _sequence_info(metadata: Mapping[str, Mapping[str, str]], path: Path) -> Seq
         generator=generator,
         extra=dict(metadata.get(S.METADATA_EXTRA, {})),
         hand_shape=hand_shape,
+        wrist=wrist,
     )
 
 

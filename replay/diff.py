@@ -26,11 +26,11 @@ from typing import Any
 import numpy as np
 
 from handreplay.common.errors import InputError
-from handreplay.formats.recording import Recording
+from handreplay.formats.recording import Recording, wrist_is_measured
 from handreplay.formats.run_file import Run, check_finite_run, read_run
 from handreplay.replay.defaults import DEFAULT_TOLERANCE_MM
 from handreplay.replay.evaluate import RecordingCache, locate_recording
-from handreplay.tracking.metrics import joint_errors, wrist_aligned_errors
+from handreplay.tracking.metrics import joint_errors, root_aligned_errors
 
 
 @dataclass(frozen=True)
@@ -190,8 +190,9 @@ def diff_runs(a_path: str | os.PathLike[str], b_path: str | os.PathLike[str], *,
             raise InputError(f"run frames reach {frames.max()}, the recording has {recording.n_frames}", a_path)
         if recording.joints is not None:
             truth = recording.joints[frames]
-            error_a = 1000.0 * wrist_aligned_errors(a.joints[ia], truth)[:, 1:].mean(axis=1)
-            error_b = 1000.0 * wrist_aligned_errors(b.joints[ib], truth)[:, 1:].mean(axis=1)
+            measured = wrist_is_measured(recording.info)  # the error ``replay eval`` scores (docs/METRICS.md)
+            error_a = 1000.0 * root_aligned_errors(a.joints[ia], truth, measured)[:, 1:].mean(axis=1)
+            error_b = 1000.0 * root_aligned_errors(b.joints[ib], truth, measured)[:, 1:].mean(axis=1)
         if recording.labels is not None:
             labels = [recording.labels[i] for i in frames]
     return RunDiff(a=a, b=b, frames=frames, difference_mm=difference, error_a_mm=error_a, error_b_mm=error_b,

@@ -23,7 +23,7 @@ import numpy as np
 from handreplay.common.atomic import write_file
 from handreplay.common.errors import InputError
 from handreplay.common.hashing import sha256_file
-from handreplay.formats.recording import Recording
+from handreplay.formats.recording import Recording, wrist_is_measured
 from handreplay.formats.recording_io import read_recording
 from handreplay.formats.run_file import Run, check_finite_run, read_run
 from handreplay.replay.evaluate_views import TABLE_VIEW_METRICS, parse_view_key, view_keys, view_label, view_metrics
@@ -42,8 +42,9 @@ from handreplay.tracking.metrics import (
     masked_mean,
     pixel_errors,
     procrustes_errors,
+    root_aligned_errors,
+    scored_joints,
     switching_latencies,
-    wrist_aligned_errors,
 )
 
 METRICS: dict[str, str] = {
@@ -225,6 +226,10 @@ def evaluate_run(run: Run, recording: Recording, name: str = "recording", *, smo
                          run.path)
     observed = recording.keypoints[t, :, 2] > 0
     occluded = run.hidden & observed  # hidden by the occlusion spec, not missing from the recording
+    wrist_measured = wrist_is_measured(recording.info)
+    # Where joint 0 is not measured (STB's invented wrist) no error counts it: ``scored`` masks it out of every
+    # mean; None where every joint is measured, so that those means are computed exactly as ever.
+    scored = None if wrist_measured else scored_joints(False)
     m: dict[str, tuple[float, int]] = {}
     T = len(t)
     wa_frame = np.full(T, np.nan)
@@ -233,19 +238,21 @@ def evaluate_run(run: Run, recording: Recording, name: str = "recording", *, smo
     if recording.joints is not None:
         truth = recording.joints[t]
         err = 1000.0 * joint_errors(run.joints, truth)
-        wa = 1000.0 * wrist_aligned_errors(run.joints, truth)
+        wa = 1000.0 * root_aligned_errors(run.joints, truth, wrist_measured)
         fingers = np.zeros(21, dtype=bool)
         fingers[1:] = True
-        m["mpjpe_mm"] = masked_mean(err)
+        m["mpjpe_mm"] = masked_mean(err, scored)
         m["wa_mpjpe_mm"] = masked_mean(wa, np.broadcast_to(fingers, wa.shape))
-        m["occ_mpjpe_mm"] = masked_mean(err, occluded)
+        m["occ_mpjpe_mm"] = masked_mean(err, _scored(occluded, scored))
         m["occ_wa_mpjpe_mm"] = masked_mean(wa, occluded & fingers)
         m["vis_wa_mpjpe_mm"] = masked_mean(wa, ~occluded & fingers)
         px = pixel_errors(run.keypoints, _project(recording, truth))
-        m["px"] = masked_mean(px)
-        m["occ_px"] = masked_mean(px, occluded)
+        m["px"] = masked_mean(px, scored)
+        m["occ_px"] = masked_mean(px, _scored(occluded, scored))
         wa_frame = wa[:, 1:].mean(axis=1)
-        m["pa_mpjpe_mm"] = masked_mean(1000.0 * procrustes_errors(run.joints, truth))
+        pa = (procrustes_errors(run.joints, truth) if scored is None else
+              procrustes_errors(run.joints[:, scored], truth[:, scored]))  # the similarity fitted to what is measured
+        m["pa_mpjpe_mm"] = masked_mean(1000.0 * pa)
         # Frames where the recording shows less than a hand to start from (out of the image) break a run.
         lost = lost_frames(wa_frame, observed.sum(axis=1) >= MIN_START_KEYPOINTS)
         m["lost_frames"] = masked_mean(lost)
@@ -255,9 +262,9 @@ def evaluate_run(run: Run, recording: Recording, name: str = "recording", *, smo
             occ_frame = np.where(occ_mask.any(axis=1), (wa * occ_mask).sum(axis=1) / occ_mask.sum(axis=1), np.nan)
         occ_count = occ_mask.sum(axis=1)
         if recording.poses is not None:
-            m.update(_floors(run, recording, t, occ_mask))
-    m["obs_px"] = masked_mean(pixel_errors(run.keypoints, recording.keypoints[t, :, :2]), observed)
-    per_view = view_metrics(run.joints, t, recording)  # cameras 1, 2, ... of a rig; none for one camera
+            m.update(_floors(run, recording, t, occ_mask, wrist_measured))
+    m["obs_px"] = masked_mean(pixel_errors(run.keypoints, recording.keypoints[t, :, :2]), _scored(observed, scored))
+    per_view = view_metrics(run.joints, t, recording, scored)  # cameras 1, 2, ... of a rig; none for one camera
     if recording.poses is not None:
         m["angle_deg"] = masked_mean(np.degrees(angle_errors(run.poses[:, 7:], recording.poses[t, 7:])))
     labels = [recording.labels[i] for i in t] if recording.labels is not None else None
@@ -306,7 +313,13 @@ def evaluate_run(run: Run, recording: Recording, name: str = "recording", *, smo
                                                           tuple(run.model_names), occ_count))
 
 
-def _floors(run: Run, recording: Recording, t: np.ndarray, occ_mask: np.ndarray) -> dict[str, tuple[float, int]]:
+def _scored(mask: np.ndarray, scored: np.ndarray | None) -> np.ndarray:
+    """``mask`` (T, 21) restricted to the ``scored`` joints (21,) (None: all)."""
+    return mask if scored is None else mask & scored
+
+
+def _floors(run: Run, recording: Recording, t: np.ndarray, occ_mask: np.ndarray,
+            wrist_measured: bool = True) -> dict[str, tuple[float, int]]:
     """Oracle floors of the occluded keypoints' wrist-aligned error (docs/METRICS.md): the run's estimate with
     the TRUE angles of every finger that has an occluded keypoint, and in addition the TRUE hand rotation."""
     assert recording.poses is not None and recording.joints is not None  # callers evaluate against ground truth
@@ -320,7 +333,8 @@ def _floors(run: Run, recording: Recording, t: np.ndarray, occ_mask: np.ndarray)
         if rotation:
             any_hidden = np.asarray(hidden_finger.any(axis=1))
             poses[:, 3:7] = np.where(any_hidden[:, None], truth[:, 3:7], poses[:, 3:7])
-        wa = 1000.0 * wrist_aligned_errors(forward_kinematics(poses, recording.shape), recording.joints[t])
+        wa = 1000.0 * root_aligned_errors(forward_kinematics(poses, recording.shape), recording.joints[t],
+                                          wrist_measured)
         out[key] = masked_mean(wa, occ_mask)
     return out
 

@@ -41,17 +41,21 @@ def parse_view_key(key: str) -> tuple[str, int] | None:
     return match["stem"], int(match["c"])
 
 
-def view_metrics(run_joints: np.ndarray, frames: np.ndarray, recording: Recording) -> dict[str, tuple[float, int]]:
+def view_metrics(run_joints: np.ndarray, frames: np.ndarray, recording: Recording,
+                 scored: np.ndarray | None = None) -> dict[str, tuple[float, int]]:
     """Cameras 1, 2, ... of ``recording``: each per-view metric as (mean, count) for the run's rig-frame
-    joints ``run_joints`` (T, 21, 3) at recording ``frames`` (T,); empty for a one-camera recording."""
+    joints ``run_joints`` (T, 21, 3) at recording ``frames`` (T,); empty for a one-camera recording.
+    ``scored`` (21,) bool: the joints scored (None: all; ``tracking.metrics.scored_joints``)."""
     out: dict[str, tuple[float, int]] = {}
     truth = recording.joints[frames] if recording.joints is not None else None
     for c, view in enumerate(recording.views, start=1):
         uv = view.camera.project(run_joints)
         if truth is not None:
-            out[view_key("px", c)] = masked_mean(pixel_errors(uv, view.camera.project(truth)))
+            out[view_key("px", c)] = masked_mean(pixel_errors(uv, view.camera.project(truth)), scored)
         observed = view.keypoints[frames]
-        out[view_key("obs_px", c)] = masked_mean(pixel_errors(uv, observed[..., :2]), observed[..., 2] > 0)
+        visible = observed[..., 2] > 0
+        out[view_key("obs_px", c)] = masked_mean(pixel_errors(uv, observed[..., :2]),
+                                                 visible if scored is None else visible & scored)
     return out
 
 

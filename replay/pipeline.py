@@ -33,7 +33,7 @@ from handreplay.common.pacing import Pacer
 from handreplay.common.provenance import code_version
 from handreplay.formats.bundled import DEFAULT_PRIORS, DEMO_RECORDING, bundled_file
 from handreplay.formats.priors_file import Priors, load_priors, save_priors
-from handreplay.formats.recording import HAND_SHAPE_DEFAULT, HAND_SHAPE_TRUTH, shape_is_ground_truth
+from handreplay.formats.recording import HAND_SHAPE_DEFAULT, HAND_SHAPE_TRUTH, shape_is_ground_truth, wrist_is_measured
 from handreplay.formats.recording_io import Frame, RecordingReader
 from handreplay.formats.shape_file import BUNDLED_SHAPE_MODEL, ShapeModelFile, load_shape_model
 from handreplay.recorder.dataset import check_membership
@@ -568,7 +568,8 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
             summary = replay_frames(frames, p.tracker, p.mask, sinks, frame_range=p.frame_range,
                                     camera_project=p.reader.camera.project, progress=progress,
                                     kept_particles=(spec.kept_particles, KEPT_PER_MODEL),
-                                    clean_keypoints=p.clean_keypoints, view_masks=p.view_masks)
+                                    clean_keypoints=p.clean_keypoints, view_masks=p.view_masks,
+                                    wrist_measured=wrist_is_measured(p.reader.info))
         except InputError as error:
             raise InputError(error.message, error.path or spec.recording) from None
         summary.compile_seconds += compiled

@@ -53,6 +53,7 @@ import rerun.blueprint.components as rrbc
 
 from handreplay.common.atomic import atomic_path
 from handreplay.common.errors import InputError
+from handreplay.formats.recording import wrist_is_measured
 from handreplay.formats.recording_io import RecordingReader
 from handreplay.formats.recording_reader import Frame
 from handreplay.formats.run_file import SmoothedFrame, iter_run_frames, read_run
@@ -799,7 +800,8 @@ def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str],
                 # What the occlusion hid is what the tracker missed although the recording saw it.
                 occluded = step.hidden & (frame.keypoints[:, 2] > 0)
                 logger.add(frame_result(frame, step.estimate, step.hidden, occluded, step.compute_seconds,
-                                        reader.camera.project, None if clean is None else clean[frame.index]))
+                                        reader.camera.project, None if clean is None else clean[frame.index],
+                                        wrist_measured=wrist_is_measured(reader.info)))
                 stamps[frame.index] = frame.timestamp_ns
                 count += 1
                 if progress is not None:

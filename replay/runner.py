@@ -38,7 +38,7 @@ from handreplay.tracking.camera import Camera
 from handreplay.tracking.corruption import CorruptionSpec, corrupt
 from handreplay.tracking.hand_model import neutral_pose, project_keypoints
 from handreplay.tracking.keypoint_fit import MIN_START_KEYPOINTS
-from handreplay.tracking.metrics import joint_errors, pixel_errors, wrist_aligned_errors
+from handreplay.tracking.metrics import joint_errors, pixel_errors, root_aligned_errors, scored_joints
 from handreplay.tracking.occlusion import OcclusionSpec, occlusion_mask, occlusion_masks
 from handreplay.tracking.tracker import Estimate, Observation, Tracker
 
@@ -186,6 +186,7 @@ def replay_frames(
     kept_particles: tuple[int | None, int] = (None, 0),
     clean_keypoints: np.ndarray | None = None,
     view_masks: np.ndarray | None = None,
+    wrist_measured: bool = True,
 ) -> Summary:
     """Run ``tracker`` over the frames in ``frame_range`` [start, stop) and feed every step to ``sinks``.
 
@@ -196,11 +197,12 @@ def replay_frames(
     frames carry corrupted keypoints (``RunSpec.corruption``), the recording's own, which the 2D error of a
     recording without joints is measured against. ``view_masks`` (n_views, n_frames, 21): the occlusion of
     cameras 1 .. n_views of the frames' further views, which the tracker then fuses with camera 0's (``mask``);
-    None: camera 0 alone, whatever cameras the frames hold.
+    None: camera 0 alone, whatever cameras the frames hold. ``wrist_measured``: whether the frames' joint 0 is a
+    measured wrist (``formats.recording.wrist_is_measured``), which decides how the errors are scored.
     """
     with _old_objects_frozen():
         return _replay(frames, tracker, mask, sinks, frame_range, camera_project, progress, kept_particles,
-                       clean_keypoints, view_masks)
+                       clean_keypoints, view_masks, wrist_measured)
 
 
 @contextmanager
@@ -227,7 +229,8 @@ def _old_objects_frozen() -> Iterator[None]:
 def _replay(frames: Iterable[Frame], tracker: Tracker, mask: np.ndarray, sinks: Sequence[Sink],
             frame_range: tuple[int, int], camera_project: Callable[[np.ndarray], np.ndarray],
             progress: Callable[[int], None] | None, kept_particles: tuple[int | None, int],
-            clean_keypoints: np.ndarray | None, view_masks: np.ndarray | None = None) -> Summary:
+            clean_keypoints: np.ndarray | None, view_masks: np.ndarray | None = None,
+            wrist_measured: bool = True) -> Summary:
     start, stop = frame_range
     summary = Summary(tracker.model_names)
     wall0 = time.perf_counter()
@@ -265,7 +268,8 @@ def _replay(frames: Iterable[Frame], tracker: Tracker, mask: np.ndarray, sinks: 
             estimate = replace(estimate, particles=cloud.heaviest(cloud.size if k is None else k, per_model,
                                                                   len(tracker.model_names)))
         result = frame_result(frame, estimate, ~observation.visible, occluded, seconds, camera_project,
-                              None if clean_keypoints is None else clean_keypoints[frame.index])
+                              None if clean_keypoints is None else clean_keypoints[frame.index],
+                              wrist_measured=wrist_measured)
         summary.add(result)
         for sink in sinks:
             sink.add(result)
@@ -370,15 +374,18 @@ def check_estimate(estimate: Estimate, index: int) -> None:
 
 def frame_result(frame: Frame, estimate: Estimate, hidden: np.ndarray, occluded: np.ndarray, seconds: float,
                  camera_project: Callable[[np.ndarray], np.ndarray],
-                 clean_keypoints: np.ndarray | None = None) -> FrameResult:
+                 clean_keypoints: np.ndarray | None = None, *, wrist_measured: bool = True) -> FrameResult:
     """One step's result with its errors against the frame's ground truth (``replay view`` of a run rebuilds
     the steps of a run file with it); without joints, the 2D error is against ``clean_keypoints`` (21, 3)
-    where given (the recording's keypoints, when the frame carries corrupted ones), else the frame's."""
+    where given (the recording's keypoints, when the frame carries corrupted ones), else the frame's. Where joint 0
+    is not a measured wrist (``wrist_measured`` False) the errors leave it out and align at the MCPs, as
+    ``replay eval`` scores them (``tracking.metrics.root_aligned_errors``)."""
     error = aligned = px = None
     if frame.joints is not None:
-        error = 1000.0 * float(joint_errors(estimate.joints, frame.joints).mean())
-        aligned = 1000.0 * float(wrist_aligned_errors(estimate.joints, frame.joints)[1:].mean())
-        px = float(pixel_errors(estimate.keypoints, camera_project(frame.joints)).mean())
+        scored = slice(None) if wrist_measured else scored_joints(False)
+        error = 1000.0 * float(joint_errors(estimate.joints, frame.joints)[scored].mean())
+        aligned = 1000.0 * float(root_aligned_errors(estimate.joints, frame.joints, wrist_measured)[1:].mean())
+        px = float(pixel_errors(estimate.keypoints, camera_project(frame.joints))[scored].mean())
     else:
         reference = frame.keypoints if clean_keypoints is None else clean_keypoints
         visible = reference[:, 2] > 0

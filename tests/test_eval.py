@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from support import DEMO, ROOT, one_line_error, tiny_run
 
-from handreplay.formats.recording import Recording
+from handreplay.formats.recording import WRIST_ESTIMATED, WRIST_MEASURED, Recording, SequenceInfo
 from handreplay.formats.recording_io import read_recording
 from handreplay.formats.run_file import read_run
 from handreplay.replay.cli import main as replay_main
@@ -91,6 +91,37 @@ def test_pa_mpjpe_and_lost_tracks_of_a_run_that_turns_the_hand_over() -> None:
     assert v["recoveries"] == 0.0
     records = aggregate([m, dataclasses.replace(m, values={**m.values, "lost_tracks": 0.0})])
     assert "1/2" in markdown_table(records, ["tracker", "lost_tracks"])
+
+
+@pytest.mark.parametrize("info", [SequenceInfo(wrist=WRIST_ESTIMATED), SequenceInfo(extra={"joint0": "estimated"})])
+def test_a_wrist_the_recording_does_not_measure_is_not_scored(info: SequenceInfo) -> None:
+    # The run is exact at joints 1-20 and 40 mm off at the wrist on every one of 30 frames. Where the recording's
+    # joint 0 is not measured (declared, or the note of a recording imported before the key) nothing counts it:
+    # every error is 0 over 20 joints and no track is lost. Where it is measured, the same run is lost throughout.
+    recording, run = tiny_run(["free"] * 4)
+    T = 30
+    joints = recording.joints[np.arange(T) % 4]
+    keypoints = recording.keypoints[np.arange(T) % 4].copy()
+    keypoints[..., 2] = 1.0
+    estimate = joints.copy()
+    estimate[:, 0] += [0.0, 0.04, 0.0]
+    run = dataclasses.replace(run, frames=np.arange(T), timestamps_ns=np.arange(T), poses=np.zeros((T, 27)),
+                              joints=estimate, keypoints=recording.camera.project(estimate),
+                              hidden=np.zeros((T, 21), bool), models=["free"] * T, phases=np.full(T, np.nan),
+                              decisions=["free"] * T, reasons=["hold"] * T, log_evidence=np.zeros((T, 2)),
+                              posterior=np.full((T, 2), 0.5), compute_seconds=np.full(T, 0.01))
+    unmeasured = Recording(keypoints, np.arange(T, dtype=np.int64) * 33_000_000, recording.camera, recording.shape,
+                           joints=joints, info=info)
+    v, n = (m := evaluate_run(run, unmeasured)).values, m.counts
+    for key in ("mpjpe_mm", "wa_mpjpe_mm", "pa_mpjpe_mm", "px", "obs_px"):
+        assert v[key] == pytest.approx(0.0, abs=1e-4) and n[key] == T * 20, key  # float32 keypoints
+    assert v["lost_tracks"] == 0.0 and np.allclose(m.series.wa_mm, 0.0)
+    measured = dataclasses.replace(unmeasured, info=SequenceInfo(wrist=WRIST_MEASURED))
+    for wrist_measured in (measured, dataclasses.replace(unmeasured, info=SequenceInfo())):
+        v, n = (m := evaluate_run(run, wrist_measured)).values, m.counts
+        assert v["wa_mpjpe_mm"] == pytest.approx(40.0) and n["wa_mpjpe_mm"] == T * 20
+        assert v["mpjpe_mm"] == pytest.approx(40.0 / 21) and n["mpjpe_mm"] == T * 21 and n["pa_mpjpe_mm"] == T * 21
+        assert v["lost_tracks"] == 1.0 and v["lost_frames"] == 1.0
 
 
 def test_a_recording_without_ground_truth_gets_2d_metrics_against_the_visible_observations() -> None:

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from support import one_line_error
 
+from handreplay.formats.recording import wrist_is_measured
 from handreplay.formats.recording_io import read_recording
 from handreplay.recorder.cli import main
 from handreplay.recorder.importers import shared
@@ -59,6 +60,8 @@ def test_import_recovers_the_right_hand_and_labels_free(tmp_path: Path, mirror: 
     assert rec.info.extra["side"] == ("left" if mirror else "right")
     assert rec.info.extra["mirrored"] == ("true" if mirror else "false")
     assert "palm centre" in rec.info.extra["joint0"]
+    # Joint 0 is an estimate, and declared so.
+    assert rec.info.wrist == "estimated" and not wrist_is_measured(rec.info)
     np.testing.assert_allclose(rec.joints, right, atol=1e-6)  # float32 storage of the input
     assert rec.labels == ["free"] * 12 and np.all(np.isnan(rec.phase)) and rec.info.executions == []
     assert (rec.camera.fx, rec.camera.cx, rec.camera.cy, rec.camera.width) == (822.79, 318.47, 250.31, 640)

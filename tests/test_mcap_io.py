@@ -390,6 +390,18 @@ def test_newer_schema_version_and_missing_metadata(tmp_path: Path, full_file: Pa
     _expect_error(path, "lacks schema_version")
 
 
+def test_the_wrist_key_round_trips_and_an_unknown_value_is_refused(tmp_path: Path, full: Recording) -> None:
+    path = tmp_path / "wrist.mcap"
+    for wrist in ("estimated", "measured"):
+        write_recording(path, dataclasses.replace(full, info=dataclasses.replace(full.info, wrist=wrist)),
+                        overwrite=True)
+        assert read_recording(path).info.wrist == wrist
+    sequence = {"subject": "s", "source": "x", "fps": "30.0", "actions": "[]", "executions": "[]", "wrist": "guessed"}
+    bad = tmp_path / "bad.mcap"
+    rewrite_mcap(path, bad, metadata={S.METADATA_SEQUENCE: sequence})
+    _expect_error(bad, "wrist 'guessed' is not one of measured, estimated")
+
+
 def test_file_without_crcs_still_reads(tmp_path: Path, full: Recording, full_file: Path) -> None:
     path = tmp_path / "plain.mcap"
     rewrite_mcap(full_file, path)  # the rewriting Writer writes no data-section CRC

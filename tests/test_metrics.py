@@ -18,9 +18,12 @@ from handreplay.tracking.metrics import (
     joint_errors,
     lost_frames,
     masked_mean,
+    mcp_aligned_errors,
     pixel_errors,
     procrustes_align,
     procrustes_errors,
+    root_aligned_errors,
+    scored_joints,
     segments,
     switching_latencies,
     wrist_aligned_errors,
@@ -47,6 +50,35 @@ def test_wrist_aligned_error_is_the_error_of_the_rest_relative_to_the_wrist() ->
     assert wa[0] == 0.0
     assert math.isclose(wa[5], math.hypot(0.01, 0.02))
     assert np.allclose(np.delete(wa, [0, 5]), 0.01)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_a_wrist_that_is_not_measured_does_not_count_however_far_off(seed: int) -> None:
+    # An estimate exact at every measured joint (1-20), its wrist anywhere: a recording whose joint 0 is not
+    # measured scores it 0 on every joint; one whose wrist is measured scores the moved wrist on all 20 others.
+    rng = np.random.default_rng(seed)
+    truth = _hand(seed) + rng.normal(0.0, 0.1, 3)
+    estimate = truth.copy()
+    offset = rng.normal(0.0, 0.05, 3)
+    estimate[0] += offset
+    unmeasured = root_aligned_errors(estimate, truth, wrist_measured=False)
+    assert np.allclose(unmeasured[1:], 0.0, atol=1e-15)
+    assert np.allclose(joint_errors(estimate, truth)[scored_joints(False)], 0.0)
+    measured = root_aligned_errors(estimate, truth)
+    np.testing.assert_array_equal(measured, wrist_aligned_errors(estimate, truth))
+    assert np.allclose(measured[1:], np.linalg.norm(offset))
+    assert scored_joints().all() and not scored_joints(False)[0] and scored_joints(False)[1:].all()
+
+
+def test_mcp_alignment_removes_a_translation_and_keeps_an_error_relative_to_the_mcps() -> None:
+    truth = np.stack([_hand(1), _hand(2)])
+    shifted = truth + [0.02, -0.01, 0.3]
+    assert np.allclose(mcp_aligned_errors(shifted, truth), 0.0)
+    estimate = truth.copy()
+    estimate[:, 5] += [0.004, 0.0, 0.0]  # one MCP 4 mm off moves their centroid 1 mm: every other joint 1 mm off
+    e = mcp_aligned_errors(estimate, truth)
+    assert e.shape == (2, 21)
+    assert np.allclose(e[:, 5], 0.003) and np.allclose(np.delete(e, 5, axis=1), 0.001)
 
 
 def test_pixel_errors_are_euclidean_and_batch_over_frames() -> None:

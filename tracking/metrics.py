@@ -32,6 +32,44 @@ def wrist_aligned_errors(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return joint_errors(estimate - estimate[..., :1, :], truth - truth[..., :1, :])
 
 
+MCP_JOINTS = (5, 9, 13, 17)
+"""The four finger MCPs (index, middle, ring, little): the measured points nearest the wrist that every dataset's
+layout and the hand model define alike."""
+
+
+def mcp_aligned_errors(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """``joint_errors`` (..., 21) after moving both hands so the centroids of their four finger MCPs coincide.
+
+    With m(x) = mean over k in {5, 9, 13, 17} of x_k: e_k = |(x̂_k - m(x̂)) - (x_k - m(x))|. The error of a
+    recording whose joint 0 is not a measured wrist (``root_aligned_errors``): like the wrist-aligned error it
+    is free of the global position (a single camera's depth), and it anchors the hands at a point the
+    recording measures (four joints, not one) that every dataset and the model define alike.
+    """
+    estimate = np.asarray(estimate, dtype=float)
+    truth = np.asarray(truth, dtype=float)
+    index = list(MCP_JOINTS)
+    return joint_errors(estimate - estimate[..., index, :].mean(axis=-2, keepdims=True),
+                        truth - truth[..., index, :].mean(axis=-2, keepdims=True))
+
+
+def root_aligned_errors(estimate: np.ndarray, truth: np.ndarray, wrist_measured: bool = True) -> np.ndarray:
+    """The root-aligned error (..., 21) that ``wa_mpjpe_mm`` and lost tracks are scored by (docs/METRICS.md).
+
+    ``wrist_aligned_errors`` where the truth's joint 0 is a measured wrist; ``mcp_aligned_errors`` where it is
+    not (``formats.recording.wrist_is_measured``: e.g. STB, whose joint 0 is an estimate made from its palm
+    centre and MCPs): aligning at an invented point would score the invention, not the tracker. Either way
+    callers average keypoints 1-20.
+    """
+    return wrist_aligned_errors(estimate, truth) if wrist_measured else mcp_aligned_errors(estimate, truth)
+
+
+def scored_joints(wrist_measured: bool = True) -> np.ndarray:
+    """(21,) bool: the joints whose 3D and 2D errors are scored: all 21, or 1-20 where joint 0 is not measured."""
+    scored = np.ones(21, dtype=bool)
+    scored[0] = wrist_measured
+    return scored
+
+
 def procrustes_align(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """``estimate`` (..., 21, 3) moved by the similarity (scale s > 0, rotation R, translation t) that
     minimises sum_k |s R x_k + t - y_k|^2 onto ``truth`` (Umeyama 1991, "Least-squares estimation of

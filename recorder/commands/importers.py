@@ -156,9 +156,9 @@ def _add_stb(sub: argparse._SubParsersAction) -> None:
         description=(
             "Import an STB sequence as a free-motion recording (labels 'free', phase NaN) with the left camera's "
             "intrinsics K_left. Joint 0 of STB is the palm centre: the wrist is estimated as 2 * palm centre - "
-            "mean(MCPs), the model's palm-centre definition, and stored as joint 0 (not measured; recorded in "
-            "the metadata). With --side auto the joints' chirality decides whether to mirror x -> -x into the "
-            "right-hand model."
+            "mean(MCPs), the model's palm-centre definition, and stored as joint 0, declared not measured "
+            "(wrist 'estimated' in the metadata): evaluation scores joints 1-20 aligned at the MCPs. With --side "
+            "auto the joints' chirality decides whether to mirror x -> -x into the right-hand model."
         ),
     )
     p.add_argument("path", type=Path, help="the STB .npz (or a folder holding exactly one)")

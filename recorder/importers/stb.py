@@ -13,8 +13,13 @@ stored ``fit_residual`` is over the 21 stored joints, as for every recording;
 ``info.generator`` adds the residual over the measured joints 1-20. On STB B1Counting
 ``|p - m|`` is a constant 33.5 mm (STB's palm is rigid), so the estimated wrist-to-MCP
 distance is 67 mm; on the real frame-0 image (``BB_left_0.png``) the estimate projects
-about 11 px (about 9 mm) from the wrist that MediaPipe finds there. ``info.extra["joint0"]``
-says this; ``p`` is recovered as the midpoint of joint 0 and ``m``.
+about 11 px (about 9 mm) from the wrist that MediaPipe finds there. ``p`` is recovered as the
+midpoint of joint 0 and ``m``.
+
+What the estimate is not. It is a construction of the importer, not a measurement, and the
+recording says so (``info.wrist = WRIST_ESTIMATED``, schemas/TOPICS.md; ``info.extra["joint0"]``
+keeps the note in words): evaluation scores joints 1-20 only and aligns the hands at their MCPs
+(``formats.recording.wrist_is_measured``, docs/METRICS.md).
 
 Handedness. The model is a right hand. ``--side auto`` (default) tests the joints'
 chirality (``shared.handedness``, majority over frames) and mirrors ``x -> -x`` when they
@@ -48,14 +53,14 @@ import numpy as np
 
 from handreplay.common.errors import InputError
 from handreplay.common.npz import IMPORT_MEMBER_BYTES, NpzArchive
-from handreplay.formats.recording import FREE_LABEL, HAND_SHAPE_TRUTH, Recording, SequenceInfo, View
+from handreplay.formats.recording import FREE_LABEL, HAND_SHAPE_TRUTH, WRIST_ESTIMATED, Recording, SequenceInfo, View
 from handreplay.recorder.importers import shared
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.hand_model import forward_kinematics
 from handreplay.tracking.ik import valid_frames
 from handreplay.tracking.rig import RigCamera
 
-JOINT0_NOTE = "wrist estimated as 2 * STB palm centre - mean(MCP 5, 9, 13, 17); not measured"
+JOINT0_NOTE = "wrist estimated as 2 * STB palm centre - mean(MCP 5, 9, 13, 17); not measured: not scored"
 
 
 @dataclass
@@ -170,6 +175,7 @@ def stb_recording(seq: StbSequence, options: StbImportOptions) -> Recording:
         source=options.source,
         fps=float(options.fps),
         hand_shape=HAND_SHAPE_TRUTH,
+        wrist=WRIST_ESTIMATED,
         generator={
             "importer": "recorder import stb",
             "file": seq.path.name,
