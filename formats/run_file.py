@@ -66,6 +66,9 @@ class FrameResult:
     aligned_error_mm: float | None = None
     pixel_error: float | None = None
     """Mean 2D error (px) against the ground-truth projection, else against the visible observations."""
+    wrist_measured: bool = True
+    """Whether the recording's joint 0 is a measured wrist, i.e. how the errors above were scored
+    (``formats.recording.wrist_is_measured``, ``tracking.metrics.root_aligned_errors``)."""
 
 
 @dataclass(frozen=True)

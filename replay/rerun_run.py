@@ -83,7 +83,7 @@ from handreplay.schemas import SKELETON_EDGES
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.corruption import CorruptionSpec, parse_corruption
 from handreplay.tracking.hand_model import HandShape, forward_kinematics
-from handreplay.tracking.metrics import joint_errors, pixel_errors, wrist_aligned_errors
+from handreplay.tracking.metrics import joint_errors, pixel_errors, root_aligned_errors, scored_joints
 from handreplay.tracking.registry import DESCRIPTIONS, describe
 from handreplay.tracking.rig import Rig, RigCamera
 from handreplay.tracking.rotations import quat_from_z
@@ -363,6 +363,7 @@ class RerunRunLogger(BaseSink):
         self._smoothed: list[SmoothedFrame] = []
         self._hidden: list[bool] = []
         self._truth_joints: dict[int, np.ndarray] = {}  # for the smoothed estimate's error, which comes later
+        self._wrist_measured = True  # scored as the frames' results were (``FrameResult.wrist_measured``)
         self._evidence_tail = np.zeros((0, len(self.model_names)))  # the last frames' relative evidence
         self.views: tuple[RigCamera, ...] | None = None
         """The rig's cameras after camera 0 (known at the first frame)."""
@@ -420,6 +421,7 @@ class RerunRunLogger(BaseSink):
         self._hidden.append(bool(np.any(result.occluded & (result.frame.keypoints[:, 2] > 0))))
         if result.frame.joints is not None:
             self._truth_joints[result.frame.index] = np.asarray(result.frame.joints, dtype=np.float32)
+            self._wrist_measured = result.wrist_measured
         if self._start_frame is None:
             self._start_frame = result.frame.index
         if len(self._block) >= self._block_frames:
@@ -464,9 +466,11 @@ class RerunRunLogger(BaseSink):
             est = joints[rows].astype(float)
             at = timeline_columns(np.array([b.frame for b in block], dtype=np.int64),
                                   np.array([(b.timestamp_ns - t0) * 1e-9 for b in block]), rows)
+            scored = slice(None) if self._wrist_measured else scored_joints(False)  # measured: as ever, to the bit
+            aligned = root_aligned_errors(est, truth, self._wrist_measured)
             for entity, values in (
-                    ("error/smoothed_mm", 1000.0 * joint_errors(est, truth).mean(axis=-1)),
-                    ("error/smoothed_wrist_aligned_mm", 1000.0 * wrist_aligned_errors(est, truth)[..., 1:].mean(axis=-1))):
+                    ("error/smoothed_mm", 1000.0 * joint_errors(est, truth)[..., scored].mean(axis=-1)),
+                    ("error/smoothed_wrist_aligned_mm", 1000.0 * aligned[..., 1:].mean(axis=-1))):
                 self.stream.send_columns(entity, indexes=at, columns=rr.Scalars.columns(scalars=values))
 
     def _flush(self) -> None:

@@ -391,4 +391,4 @@ def frame_result(frame: Frame, estimate: Estimate, hidden: np.ndarray, occluded:
         visible = reference[:, 2] > 0
         if visible.any():
             px = float(pixel_errors(estimate.keypoints[visible], reference[visible, :2]).mean())
-    return FrameResult(frame, estimate, hidden, occluded, seconds, error, aligned, px)
+    return FrameResult(frame, estimate, hidden, occluded, seconds, error, aligned, px, wrist_measured)

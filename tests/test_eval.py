@@ -12,7 +12,7 @@ import pytest
 from support import DEMO, ROOT, one_line_error, tiny_run
 
 from handreplay.formats.recording import WRIST_ESTIMATED, WRIST_MEASURED, Recording, SequenceInfo
-from handreplay.formats.recording_io import read_recording
+from handreplay.formats.recording_io import read_recording, write_recording
 from handreplay.formats.run_file import read_run
 from handreplay.replay.cli import main as replay_main
 from handreplay.replay.evaluate import (
@@ -163,6 +163,20 @@ def test_eval_agrees_with_the_runs_own_summary(tmp_path: Path, fake: None) -> No
     assert m.info["frames"] == 30 and m.series.labels == read_recording(DEMO).labels[:30]
     # the fake decides for the first action on frames 10-19, free elsewhere
     assert m.values["action_decided"] == pytest.approx(10 / 30)
+
+
+def test_a_run_of_a_recording_without_a_measured_wrist_summarises_as_eval_scores(tmp_path: Path, fake: None) -> None:
+    demo = read_recording(DEMO)
+    path = tmp_path / "no-wrist.mcap"
+    write_recording(path, dataclasses.replace(demo, info=dataclasses.replace(demo.info, wrist=WRIST_ESTIMATED)))
+    out = fake_run(tmp_path, path, "pf", "--seed", "2")
+    m, summary = evaluate_file(out), read_run(out).summary
+    assert m.counts["mpjpe_mm"] == 30 * 20
+    assert m.values["mpjpe_mm"] == pytest.approx(summary["mean_error_mm"])
+    assert m.values["wa_mpjpe_mm"] == pytest.approx(summary["mean_wrist_aligned_error_mm"])
+    assert m.values["px"] == pytest.approx(summary["mean_pixel_error"])
+    measured = evaluate_file(fake_run(tmp_path, DEMO, "pf", "--seed", "2", name="b"))
+    assert m.values["wa_mpjpe_mm"] != pytest.approx(measured.values["wa_mpjpe_mm"])
 
 
 def test_replay_eval_writes_tables_and_plots(tmp_path: Path, fake: None, capsys: pytest.CaptureFixture[str]) -> None:
