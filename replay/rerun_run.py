@@ -52,6 +52,7 @@ import rerun.blueprint.components as rrbc
 
 from handreplay.common.atomic import atomic_path
 from handreplay.common.errors import InputError
+from handreplay.formats.recording import wrist_is_measured
 from handreplay.formats.recording_io import RecordingReader
 from handreplay.formats.recording_reader import Frame
 from handreplay.formats.run_file import SmoothedFrame, iter_run_frames, read_run
@@ -82,7 +83,7 @@ from handreplay.schemas import SKELETON_EDGES
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.corruption import CorruptionSpec, parse_corruption
 from handreplay.tracking.hand_model import HandShape, forward_kinematics
-from handreplay.tracking.metrics import joint_errors, pixel_errors, wrist_aligned_errors
+from handreplay.tracking.metrics import joint_errors, pixel_errors, root_aligned_errors, scored_joints
 from handreplay.tracking.registry import DESCRIPTIONS, describe
 from handreplay.tracking.rig import Rig, RigCamera
 from handreplay.tracking.rotations import quat_from_z
@@ -362,6 +363,7 @@ class RerunRunLogger(BaseSink):
         self._smoothed: list[SmoothedFrame] = []
         self._hidden: list[bool] = []
         self._truth_joints: dict[int, np.ndarray] = {}  # for the smoothed estimate's error, which comes later
+        self._wrist_measured = True  # scored as the frames' results were (``FrameResult.wrist_measured``)
         self._evidence_tail = np.zeros((0, len(self.model_names)))  # the last frames' relative evidence
         self.views: tuple[RigCamera, ...] | None = None
         """The rig's cameras after camera 0 (known at the first frame)."""
@@ -419,6 +421,7 @@ class RerunRunLogger(BaseSink):
         self._hidden.append(bool(np.any(result.occluded & (result.frame.keypoints[:, 2] > 0))))
         if result.frame.joints is not None:
             self._truth_joints[result.frame.index] = np.asarray(result.frame.joints, dtype=np.float32)
+            self._wrist_measured = result.wrist_measured
         if self._start_frame is None:
             self._start_frame = result.frame.index
         if len(self._block) >= self._block_frames:
@@ -463,9 +466,11 @@ class RerunRunLogger(BaseSink):
             est = joints[rows].astype(float)
             at = timeline_columns(np.array([b.frame for b in block], dtype=np.int64),
                                   np.array([(b.timestamp_ns - t0) * 1e-9 for b in block]), rows)
+            scored = slice(None) if self._wrist_measured else scored_joints(False)  # measured: as ever, to the bit
+            aligned = root_aligned_errors(est, truth, self._wrist_measured)
             for entity, values in (
-                    ("error/smoothed_mm", 1000.0 * joint_errors(est, truth).mean(axis=-1)),
-                    ("error/smoothed_wrist_aligned_mm", 1000.0 * wrist_aligned_errors(est, truth)[..., 1:].mean(axis=-1))):
+                    ("error/smoothed_mm", 1000.0 * joint_errors(est, truth)[..., scored].mean(axis=-1)),
+                    ("error/smoothed_wrist_aligned_mm", 1000.0 * aligned[..., 1:].mean(axis=-1))):
                 self.stream.send_columns(entity, indexes=at, columns=rr.Scalars.columns(scalars=values))
 
     def _flush(self) -> None:
@@ -802,7 +807,8 @@ def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str],
                 # What the occlusion hid is what the tracker missed although the recording saw it.
                 occluded = step.hidden & (frame.keypoints[:, 2] > 0)
                 logger.add(frame_result(frame, step.estimate, step.hidden, occluded, step.compute_seconds,
-                                        reader.camera.project, None if clean is None else clean[frame.index]))
+                                        reader.camera.project, None if clean is None else clean[frame.index],
+                                        wrist_measured=wrist_is_measured(reader.info)))
                 stamps[frame.index] = frame.timestamp_ns
                 count += 1
                 if progress is not None:
