@@ -5,7 +5,11 @@ are chosen): nothing here chooses a setting. Per recording, corruption kind (``K
 seed, one run through the run API (``RunSpec(corruption=...)``, as ``replay run --corrupt`` does);
 prints per kind x tracker the wrist-aligned error (mm, pooled over frames, recordings and seeds),
 its ratio to the same tracker's clean error with a 95 % bootstrap interval over recordings, and
-the lost-track recoveries summed over runs.
+the lost-track recoveries summed over runs; then per recording each prior tracker's error over its
+free tracker's (median, quartiles and the share above x1.2 over recordings). ``--kinds`` runs a subset
+of ``KINDS``; ``--occlusion SPEC`` adds the occluded keypoints' WA error under that occlusion (clean
+keypoints), against the free tracker's; ``--variant NAME=BASE:KEY=VALUE,...`` adds a tracker with other
+settings (``bench_detector_loso.register_variant``), e.g. an ablation.
 
 DexYCB test subjects (the first sequence of each subject-object pair, the issue's protocol) need the
 recordings and priors trained on subjects 01-07:
@@ -25,14 +29,18 @@ from __future__ import annotations
 import argparse
 import sys
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
+from handreplay.replay.evaluate import RecordingCache, evaluate_file
 from handreplay.replay.pipeline import RunSpec, run
 from handreplay.tracking.registry import DEFAULT_PARTICLES, uses_priors
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_detector_loso import free_of, register_variant  # noqa: E402
 from experiment_grid import first_of_each_pair  # noqa: E402 - the experiments' own pairing of DexYCB names
 
 KINDS = {
@@ -59,6 +67,14 @@ def ratio_interval(clean: dict[str, list[float]], kind: dict[str, list[float]], 
     return float(k[:, 0].sum() / k[:, 1].sum()), float(ratio), float(lo), float(hi)
 
 
+def print_table(rows: list[str], columns: list[str], cell: Callable[[str, str], str]) -> None:
+    """A Markdown table: one row a kind, one column a tracker, ``cell(kind, tracker)`` in each."""
+    print("| kind | " + " | ".join(columns) + " |")
+    print("|---|" + "---|" * len(columns))
+    for name in rows:
+        print(f"| {name} | " + " | ".join(cell(name, column) for column in columns) + " |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("recordings", nargs="+", type=Path)
@@ -69,15 +85,38 @@ def main() -> None:
     parser.add_argument("--frames", help="A:B of each recording (default: all)")
     parser.add_argument("--particles", type=int, default=DEFAULT_PARTICLES, help="pf particles (default: replay run's)")
     parser.add_argument("--no-outlier-gate", action="store_true", help="runs without the keypoint gate (ablation)")
+    parser.add_argument("--kinds", nargs="+", choices=list(KINDS), default=list(KINDS), metavar="KIND",
+                        help=f"the detector errors to run (default all: {', '.join(KINDS)}; clean always)")
+    parser.add_argument("--occlusion", nargs="*", default=[],
+                        help="occlusion specs: the occluded keypoints' WA error, against the free tracker's")
+    parser.add_argument("--variant", action="append", default=[], metavar="NAME=BASE:KEY=VALUE,...",
+                        help="a tracker with other settings (bench_detector_loso.py's --variant)")
     args = parser.parse_args()
+    kinds = {name: KINDS[name] for name in KINDS if name == "clean" or name in args.kinds}
+    trackers = list(args.trackers) + [register_variant(v) for v in args.variant]
     recordings = first_of_each_pair(args.recordings, 1) if args.first_of_pair else list(args.recordings)
     gate = not args.no_outlier_gate
     sums: dict[tuple[str, str], dict[str, list[float]]] = {}
     recoveries: dict[tuple[str, str], int] = {}
+    hidden: dict[tuple[str, str], list[float]] = {}
+    cache = RecordingCache()
     with tempfile.TemporaryDirectory() as tmp:
         for path in recordings:
-            for name, spec_text in KINDS.items():
-                for tracker in args.trackers:
+            for occlusion in args.occlusion:
+                for tracker in trackers:
+                    for seed in args.seeds:
+                        out = Path(tmp) / "run.mcap"
+                        run(RunSpec(path, tracker, priors=args.priors if uses_priors(tracker) else None,
+                                    particles=args.particles, seed=seed, frames=args.frames, occlusion=occlusion,
+                                    out=out, rerun="none", foxglove=False, save_particles=False, timings=False,
+                                    force=True, outliers=gate))
+                        row = evaluate_file(out, cache=cache)
+                        n = row.counts.get("occ_wa_mpjpe_mm", 0)
+                        cell = hidden.setdefault((occlusion, tracker), [0.0, 0.0])
+                        cell[0] += row.values["occ_wa_mpjpe_mm"] * n if n else 0.0
+                        cell[1] += n
+            for name, spec_text in kinds.items():
+                for tracker in trackers:
                     for seed in args.seeds:
                         spec = RunSpec(path, tracker, priors=args.priors if uses_priors(tracker) else None,
                                        particles=args.particles, seed=seed, frames=args.frames, corruption=spec_text,
@@ -94,16 +133,36 @@ def main() -> None:
     print(f"# {len(recordings)} recordings, seeds {args.seeds}, frames {args.frames or 'all'}, "
           f"{'outlier gate' if gate else 'no outlier gate'}; WA mm (x clean [95 % bootstrap over recordings]), "
           "recoveries over all runs\n")
-    print("| kind | " + " | ".join(args.trackers) + " |")
-    print("|---|" + "---|" * len(args.trackers))
-    for name in KINDS:
+
+    def pooled_cell(name: str, tracker: str) -> str:
+        mm, ratio, lo, hi = ratio_interval(sums[("clean", tracker)], sums[(name, tracker)], rng)
+        interval = "" if name == "clean" else f" (x{ratio:.2f} [{lo:.2f}, {hi:.2f}])"
+        return f"{mm:.2f}{interval}, {recoveries[(name, tracker)]} rec."
+
+    def per_recording_cell(name: str, tracker: str) -> str:
+        mine, free = sums[(name, tracker)], sums[(name, free_of(tracker))]
+        ratio = np.array([(mine[k][0] / mine[k][1]) / (free[k][0] / free[k][1]) for k in sorted(mine)])
+        q1, med, q3 = np.percentile(ratio, [25, 50, 75])
+        return f"x{med:.3f} [{q1:.2f}, {q3:.2f}], {np.mean(ratio > 1.2):.0%}"
+
+    print_table(list(kinds), trackers, pooled_cell)
+    priored = [t for t in trackers if uses_priors(t) and free_of(t) in trackers]
+    if priored:
+        print("\nPer recording (pooled over seeds): prior tracker / its free tracker, median [quartiles], share above "
+              "x1.2\n")
+        print_table(list(kinds), priored, per_recording_cell)
+    if args.occlusion:
+        print()
+    for occlusion in args.occlusion:
         cells = []
-        for tracker in args.trackers:
-            mm, ratio, lo, hi = ratio_interval(sums[("clean", tracker)], sums[(name, tracker)], rng)
-            rec = recoveries[(name, tracker)]
-            interval = "" if name == "clean" else f" (x{ratio:.2f} [{lo:.2f}, {hi:.2f}])"
-            cells.append(f"{mm:.2f}{interval}, {rec} rec.")
-        print(f"| {name} | " + " | ".join(cells) + " |")
+        for tracker in trackers:
+            total, count = hidden[(occlusion, tracker)]
+            free_total, free_count = hidden.get((occlusion, free_of(tracker)), (float("nan"), 1.0))
+            mm = total / count if count else float("nan")
+            versus = "" if free_of(tracker) == tracker or not free_count else \
+                f" (x{mm / (free_total / free_count):.3f} {free_of(tracker)})"
+            cells.append(f"{mm:.2f}{versus}")
+        print(f"| `{occlusion}`, occluded keypoints | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

@@ -116,7 +116,7 @@ def test_a_setting_left_out_of_settings_has_no_effect_there(demo) -> None:
     """The ``needs`` settings are left out where they do nothing; changing them there changes no estimate."""
     camera, shape, observations = demo
     inert = {"prior": "thesis", "global_motion": "fit", "regime": "pooled", "filter_iterations": 3}
-    cases = [("lm-free", inert), ("pf-free", {**inert, "filter_refine": 0, "restart_px": 1.0}),
+    cases = [("lm-free", {**inert, "supervise": "estimate"}), ("pf-free", {**inert, "filter_refine": 0, "restart_px": 1.0}),
              ("lm-thesis", {k: v for k, v in inert.items() if k != "prior"}),
              ("pf-thesis", {"global_motion": "fit", "filter_refine": 0, "restart_px": 1.0})]
     for name, changes in cases:

@@ -208,3 +208,39 @@ def test_relocating_the_particle_filter_moves_its_cloud_rigidly(demo) -> None:
     q1 = np.abs(np.einsum("ni,mi->nm", after[:, 3:7], after[:, 3:7]))
     assert np.allclose(q0, q1, atol=1e-9)
     assert np.allclose(pf._estimate_pose, target)
+
+
+@pytest.mark.parametrize("supervise", ["fit", "estimate"])
+def test_the_gate_and_recovery_judge_lms_free_fit_which_stays_lm_frees(demo, supervise) -> None:
+    """lm's track is its free fit (its estimate is that fit under the learnt prior): judged by the fit, the gate and
+    the recovery see what lm-free's see, so the fit stays lm-free's bit for bit under confident outliers; judged by
+    the estimate (``supervise="estimate"``, the ablation) the prior's estimate moves the gate's decisions."""
+    from handreplay.formats.priors_file import load_priors
+    from handreplay.tracking.corruption import corrupt, parse_corruption
+    from handreplay.tracking.outliers import KeypointGate
+
+    priors = load_priors("recordings/priors.npz")
+    frames = range(100, 160)
+    kp = demo.keypoints[100:160]
+    dirty = corrupt(parse_corruption("outliers=0.1:30-80"), kp[..., :2], kp[..., 2], np.random.default_rng(3))
+    observed = np.concatenate([dirty.keypoints, dirty.confidence[..., None]], axis=2)
+    area = float(demo.camera.width * demo.camera.height)
+
+    def supervised(name: str, **overrides) -> list[Estimate]:
+        models = priors.models() if name == "lm" else None
+        tracker = make_tracker(name, demo.camera, demo.shape, models, np.random.default_rng(0),
+                               pose_prior=priors.pose_prior() if models else None, **overrides)
+        sup = Supervisor(tracker, source="recording", recovery=TrackRecovery(demo.camera), gate=KeypointGate(area))
+        obs = [Observation.from_array(observed[i]) for i in range(len(frames))]
+        return [sup.start(obs[0])] + [sup.step(o) for o in obs[1:]]
+
+    free = supervised("lm-free")
+    lm = supervised("lm", supervise=supervise)
+    # (a recovery replaces a frame's estimate, not the fit that frame's step made: those frames are left out)
+    kept = [a.recovery is None and b.recovery is None for a, b in zip(free, lm, strict=True)]
+    same = [np.array_equal(a.pose, b.fits["free"].pose) for a, b, k in zip(free, lm, kept) if k]
+    assert all(same) == (supervise == "fit")
+    if supervise == "fit":
+        assert [e.recovery is None for e in free] == [e.recovery is None for e in lm]
+    # the estimate is the fit under the prior: it differs from the fit it filters
+    assert not all(np.array_equal(e.pose, e.fits["free"].pose) for e in lm)

@@ -275,6 +275,22 @@ class LMTracker(SettingsAttributes):
         if self._prior is not None:
             self._prior.relocate(self._pose)
 
+    def supervised(self, estimate: Estimate) -> Estimate:
+        """``estimate`` as ``tracking.supervisor``'s outlier gate and lost-track recovery judge it (``supervise``).
+
+        ``"fit"``: the free fit's pose, joints and keypoints in place of the estimate's. The track continues from
+        the free fit, not from the estimate, so that is what a recovery has to find lost; judged by the estimate,
+        a finger the fit left in a wrong basin stayed there while the prior made the estimate look plausible
+        (leave-one-subject-out DexYCB under 5 % outliers: lm-free recovered 28 implausible fingers, lm 3). The
+        gate then judges the keypoints against the fit as lm-free's judges them against its own, so lm's free
+        fit stays lm-free's with the gate too. ``"estimate"`` (and every tracker without priors): ``estimate``.
+        """
+        fit = (estimate.fits or {}).get(MODEL_FREE) if self.models and self.supervise == "fit" else None
+        if fit is None:
+            return estimate
+        joints = forward_kinematics(fit.pose, self.shape)
+        return replace(estimate, pose=fit.pose.copy(), joints=joints, keypoints=self.camera.project(joints))
+
     def _track(self, obs: Observation) -> Estimate:
         if not self.models and not obs.any_visible:
             return self._track_unobserved(obs)

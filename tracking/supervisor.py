@@ -19,6 +19,11 @@
 4. gives the (possibly recovered) estimate to the ``ShapeEstimator`` (``tracking.shape_fit``),
    whose update, if any, waits for the next frame.
 
+The gate (0.) and the recovery (3.) judge the estimate as the tracker's ``supervised(estimate)`` gives it,
+where it has one: ``LMTracker`` with priors gives its free fit (``LMSettings.supervise``), which its track
+continues from while its estimate is that fit under the learnt prior; a recovery relocates the track, so it
+has to judge the track, and the prior's estimate can look right while the fit stays in a wrong basin.
+
 Every frame on which the shape changes (the first, and each update) carries a ``ShapeChange`` in its
 estimate; every frame with a recovery a ``Recovery`` (``tracker.Estimate``). The shape in use
 before any update is the estimator's starting shape (the shape model's mean), or the given one.
@@ -96,10 +101,11 @@ class Supervisor:
         t0 = time.perf_counter()
         estimate = self.tracker.start(observation)
         self.seconds["tracker"] += time.perf_counter() - t0
+        judged = self._supervised(estimate)
         if self.recovery is not None:
-            self.recovery.reset(observation, estimate)
+            self.recovery.reset(observation, judged)
         self._reset_gates()
-        self._predict(estimate, observation)
+        self._predict(judged, observation)
         change = ShapeChange(shape=self.shape, source=self.source,
                              coordinates=None if self.estimator is None else self.estimator.coordinates_.copy())
         estimate = dataclasses.replace(estimate, shape_change=change)
@@ -125,10 +131,11 @@ class Supervisor:
         t1 = time.perf_counter()
         self.seconds["tracker"] += t1 - t0
         recovery = None
+        judged = self._supervised(estimate)
         if self.recovery is not None:
-            recovery = self.recovery.check(observation, estimate, self.tracker, self.shape)
+            recovery = self.recovery.check(observation, judged, self.tracker, self.shape)
             if recovery is not None and observation.views:
-                recovery = self._checked_in_every_view(recovery, estimate, observation)
+                recovery = self._checked_in_every_view(recovery, judged, observation)
             self.seconds["recovery"] += time.perf_counter() - t1
             if recovery is not None:
                 self.tracker.relocate(recovery.pose)
@@ -146,7 +153,7 @@ class Supervisor:
         if change is not None or recovery is not None or estimate.shape_change is not None \
                 or estimate.recovery is not None:  # most frames have neither: no copy (a tenth of this step's own cost)
             estimate = dataclasses.replace(estimate, shape_change=change, recovery=recovery)
-        self._predict(estimate, observation)
+        self._predict(judged if recovery is None else estimate, observation)
         self._observe_shape(estimate, seen)
         return estimate
 
@@ -161,12 +168,18 @@ class Supervisor:
             return recovery
         return None
 
+    def _supervised(self, estimate: Estimate) -> Estimate:
+        """What the gates and the recovery judge of ``estimate``: the tracker's ``supervised(estimate)`` where it
+        has one (``LMTracker``: its free fit, from which its track continues), else the estimate itself."""
+        supervised = getattr(self.tracker, "supervised", None)
+        return estimate if supervised is None else supervised(estimate)
+
     def _reset_gates(self) -> None:
         for gate in ([self.gate] if self.gate is not None else []) + self._view_gates:
             gate.reset()
 
     def _predict(self, estimate: Estimate, observation: Observation) -> None:
-        """What the gates judge the next frame against: the estimate's keypoints in every camera."""
+        """What the gates judge the next frame against: the (supervised) estimate's keypoints in every camera."""
         self._predicted = estimate.keypoints
         if observation.views:
             self._predicted_views = tuple(view.camera.project(estimate.joints) for view in observation.views

@@ -38,6 +38,9 @@ _S = TypeVar("_S", "LMSettings", "PFSettings")
 """A tracker family's settings class."""
 
 PRIORS = ("filter", "thesis")
+SUPERVISE = ("fit", "estimate")
+"""``supervise``: what the supervisor's outlier gate and lost-track recovery judge of an ``lm`` with priors: its
+free fit, which its track continues from, or its estimate (the free fit under the prior)."""
 """``prior``: the learnt pose prior's filter on every frame, or the thesis's fusion while an action is decided."""
 NEEDS = ("actions", "filter")
 """Where a setting has an effect (``setting(needs=...)``): with action models, or under the learnt prior's filter."""
@@ -160,6 +163,11 @@ class LMSettings:
     """tau: the filter's marginal widens by m2 / tau where the fit's posture has squared Mahalanobis distance
     m2 > tau under it (``tracking.prior_fusion``; inf: never). Chosen on training subjects (m2 exceeds 300 on
     under 5 % of synthetic and 1 % of DexYCB training frames) and STB frames 0-299 (docs/TRACKERS.md)."""
+    supervise: str = setting("fit", choices=SUPERVISE, needs="actions")
+    """``SUPERVISE``: what ``tracking.supervisor``'s outlier gate and lost-track recovery judge: the free fit, from
+    which the track continues (as lm-free's own; the free fit then stays lm-free's with the gate too), or the
+    estimate ("estimate": what they judged before issue 21; the prior's estimate hid a free fit stuck in a wrong
+    basin from the recovery). Chosen on leave-one-subject-out DexYCB folds (docs/TRACKERS.md)."""
 
     def __post_init__(self) -> None:
         _normalise(self)
