@@ -116,7 +116,7 @@ def test_a_setting_left_out_of_settings_has_no_effect_there(demo) -> None:
     """The ``needs`` settings are left out where they do nothing; changing them there changes no estimate."""
     camera, shape, observations = demo
     inert = {"prior": "thesis", "global_motion": "fit", "regime": "pooled", "filter_iterations": 3}
-    cases = [("lm-free", inert), ("pf-free", {**inert, "filter_refine": 0, "restart_px": 1.0}),
+    cases = [("lm-free", {**inert, "supervise": "fit"}), ("pf-free", {**inert, "filter_refine": 0, "restart_px": 1.0}),
              ("lm-thesis", {k: v for k, v in inert.items() if k != "prior"}),
              ("pf-thesis", {"global_motion": "fit", "filter_refine": 0, "restart_px": 1.0})]
     for name, changes in cases:
@@ -200,3 +200,17 @@ def test_keyword_settings_build_the_settings_object_and_stay_frozen(demo) -> Non
     assert pf.config == PFSettings(n_particles=20)  # switching=None: the family's default (PF_SWITCHING)
     with pytest.raises(ValueError, match="integer"):
         PFSettings(n_particles=20.0)
+
+
+def test_a_quiet_setting_is_recorded_only_away_from_its_default(demo) -> None:
+    """``supervise`` came after runs were recorded: at its default (what they did) it stays out of ``settings()``,
+    so their run ids hold; any other value is recorded and so changes the run id."""
+    camera, shape, _ = demo
+    priors = load_priors(BUNDLED_PRIORS)
+
+    def settings(**overrides: object) -> dict[str, object]:
+        return make_tracker("lm", camera, shape, priors.models(), np.random.default_rng(0),
+                            pose_prior=priors.pose_prior(), **overrides).settings()
+
+    assert "supervise" not in settings() and settings(supervise="estimate") == settings()
+    assert settings(supervise="fit")["supervise"] == "fit"

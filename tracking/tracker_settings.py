@@ -39,6 +39,9 @@ _S = TypeVar("_S", "LMSettings", "PFSettings")
 
 PRIORS = ("filter", "thesis")
 """``prior``: the learnt pose prior's filter on every frame, or the thesis's fusion while an action is decided."""
+SUPERVISE = ("estimate", "fit")
+"""``supervise``: what the supervisor's outlier gate and lost-track recovery judge of an ``lm`` with priors: its
+estimate (the free fit under the prior), or its free fit, which its track continues from."""
 NEEDS = ("actions", "filter")
 """Where a setting has an effect (``setting(needs=...)``): with action models, or under the learnt prior's filter."""
 PF_SWITCHING = SwitchingSettings(temperature=1.0, enter_threshold=0.6, min_frames=1)
@@ -46,12 +49,14 @@ PF_SWITCHING = SwitchingSettings(temperature=1.0, enter_threshold=0.6, min_frame
 average, so it needs less tempering and hysteresis (tuned on recordings/train; see bench_pf.py)."""
 
 
-def setting(default: Any, *, choices: Sequence[str] = (), needs: str | None = None) -> Any:
-    """A settings field: its default, the strings it may take (``choices``) and where it has an effect
-    (``needs``: one of ``NEEDS``; None: on every tracker of its family)."""
+def setting(default: Any, *, choices: Sequence[str] = (), needs: str | None = None, quiet: bool = False) -> Any:
+    """A settings field: its default, the strings it may take (``choices``), where it has an effect
+    (``needs``: one of ``NEEDS``; None: on every tracker of its family) and whether ``settings()`` leaves it out
+    at its default (``quiet``: a setting added after runs were recorded whose default is what those runs did,
+    so that they keep their run ids)."""
     if needs is not None and needs not in NEEDS:
         raise ValueError(f"needs must be one of {', '.join(NEEDS)}, got {needs!r}")
-    return field(default=default, metadata={"choices": tuple(choices), "needs": needs})
+    return field(default=default, metadata={"choices": tuple(choices), "needs": needs, "quiet": quiet})
 
 
 def _normalise(config: Any) -> None:
@@ -160,6 +165,12 @@ class LMSettings:
     """tau: the filter's marginal widens by m2 / tau where the fit's posture has squared Mahalanobis distance
     m2 > tau under it (``tracking.prior_fusion``; inf: never). Chosen on training subjects (m2 exceeds 300 on
     under 5 % of synthetic and 1 % of DexYCB training frames) and STB frames 0-299 (docs/TRACKERS.md)."""
+    supervise: str = setting("estimate", choices=SUPERVISE, needs="actions", quiet=True)
+    """``SUPERVISE``: what ``tracking.supervisor``'s outlier gate and lost-track recovery judge: the estimate, or the
+    free fit, from which the track continues (as lm-free's own; the free fit then stays lm-free's with the gate
+    too). "fit" is what leave-one-subject-out DexYCB folds chose (5 % outliers 5.72 -> 5.43 mm, lm-free 5.50), but
+    on the held-out subjects it raised the hidden-finger error (7.03 -> 7.88 mm, lm-free 10.08) while lowering
+    the outliers' (4.95 -> 4.78, lm-free 4.60): not the default until that is understood (docs/TRACKERS.md)."""
 
     def __post_init__(self) -> None:
         _normalise(self)
@@ -282,7 +293,8 @@ def tracker_settings(name: str, models: Sequence[str], config: Any) -> dict[str,
     """A tracker's ``settings()``: its name, its action models and every setting in effect, as JSON values."""
     values = asdict(config)
     out: dict[str, object] = {"name": name, "models": list(models)}
-    out.update({f.name: values[f.name] for f in in_effect(config, actions=bool(models))})
+    out.update({f.name: values[f.name] for f in in_effect(config, actions=bool(models))
+                if not (f.metadata.get("quiet") and values[f.name] == f.default)})
     return out
 
 
