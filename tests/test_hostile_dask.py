@@ -14,6 +14,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -33,8 +34,10 @@ def _sweep(tmp_path: Path, address: str) -> tuple[int, str, float]:
     return out.returncode, out.stderr, time.monotonic() - start
 
 
-@pytest.fixture
-def silent_port() -> Iterator[int]:
+@contextmanager
+def _listener(greeting: bytes = b"") -> Iterator[int]:
+    """A TCP listener on 127.0.0.1 (its port) that accepts every connection and sends it ``greeting`` at once,
+    then nothing more; each connection stays open until the listener closes."""
     server = socket.socket()
     server.bind(("127.0.0.1", 0))
     server.listen(8)
@@ -45,18 +48,29 @@ def silent_port() -> Iterator[int]:
         server.settimeout(0.2)
         while not stop.is_set():
             try:
-                accepted.append(server.accept()[0])  # and never a byte back
+                conn = server.accept()[0]
             except OSError:
                 continue
+            accepted.append(conn)
+            if greeting:
+                conn.sendall(greeting)
 
     thread = threading.Thread(target=serve, daemon=True)
     thread.start()
-    yield server.getsockname()[1]
-    stop.set()
-    thread.join(5)
-    for conn in accepted:
-        conn.close()
-    server.close()
+    try:
+        yield server.getsockname()[1]
+    finally:
+        stop.set()
+        thread.join(5)
+        for conn in accepted:
+            conn.close()
+        server.close()
+
+
+@pytest.fixture
+def silent_port() -> Iterator[int]:
+    with _listener() as port:  # and never a byte back
+        yield port
 
 
 @pytest.fixture
@@ -77,30 +91,8 @@ def http_port() -> Iterator[int]:
 def garbage_port() -> Iterator[int]:
     """A listener that answers every connection at once with an HTTP error, as a transparent proxy in front
     of a firewalled address does: a Dask peer reads "HTTP/1.1" as a count of about 3.5e18 frames."""
-    server = socket.socket()
-    server.bind(("127.0.0.1", 0))
-    server.listen(8)
-    accepted: list[socket.socket] = []
-    stop = threading.Event()
-
-    def serve() -> None:
-        server.settimeout(0.2)
-        while not stop.is_set():
-            try:
-                conn = server.accept()[0]
-            except OSError:
-                continue
-            accepted.append(conn)
-            conn.sendall(b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n")
-
-    thread = threading.Thread(target=serve, daemon=True)
-    thread.start()
-    yield server.getsockname()[1]
-    stop.set()
-    thread.join(5)
-    for conn in accepted:
-        conn.close()
-    server.close()
+    with _listener(b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n") as port:
+        yield port
 
 
 def _free_port() -> int:
