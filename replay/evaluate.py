@@ -44,6 +44,7 @@ from handreplay.tracking.metrics import (
     procrustes_errors,
     root_aligned_errors,
     scored_joints,
+    scored_mask,
     switching_latencies,
 )
 
@@ -243,12 +244,12 @@ def evaluate_run(run: Run, recording: Recording, name: str = "recording", *, smo
         fingers[1:] = True
         m["mpjpe_mm"] = masked_mean(err, scored)
         m["wa_mpjpe_mm"] = masked_mean(wa, np.broadcast_to(fingers, wa.shape))
-        m["occ_mpjpe_mm"] = masked_mean(err, _scored(occluded, scored))
+        m["occ_mpjpe_mm"] = masked_mean(err, scored_mask(occluded, scored))
         m["occ_wa_mpjpe_mm"] = masked_mean(wa, occluded & fingers)
         m["vis_wa_mpjpe_mm"] = masked_mean(wa, ~occluded & fingers)
         px = pixel_errors(run.keypoints, _project(recording, truth))
         m["px"] = masked_mean(px, scored)
-        m["occ_px"] = masked_mean(px, _scored(occluded, scored))
+        m["occ_px"] = masked_mean(px, scored_mask(occluded, scored))
         wa_frame = wa[:, 1:].mean(axis=1)
         pa = (procrustes_errors(run.joints, truth) if scored is None else
               procrustes_errors(run.joints[:, scored], truth[:, scored]))  # the similarity fitted to what is measured
@@ -263,7 +264,7 @@ def evaluate_run(run: Run, recording: Recording, name: str = "recording", *, smo
         occ_count = occ_mask.sum(axis=1)
         if recording.poses is not None:
             m.update(_floors(run, recording, t, occ_mask, wrist_measured))
-    m["obs_px"] = masked_mean(pixel_errors(run.keypoints, recording.keypoints[t, :, :2]), _scored(observed, scored))
+    m["obs_px"] = masked_mean(pixel_errors(run.keypoints, recording.keypoints[t, :, :2]), scored_mask(observed, scored))
     per_view = view_metrics(run.joints, t, recording, scored)  # cameras 1, 2, ... of a rig; none for one camera
     if recording.poses is not None:
         m["angle_deg"] = masked_mean(np.degrees(angle_errors(run.poses[:, 7:], recording.poses[t, 7:])))
@@ -311,11 +312,6 @@ def evaluate_run(run: Run, recording: Recording, name: str = "recording", *, smo
         info["tracker"] = smoothed_label(lineage)
     return RunMetrics(info, values, counts, FrameSeries(t, labels, list(run.decisions), wa_frame, occ_frame,
                                                           tuple(run.model_names), occ_count))
-
-
-def _scored(mask: np.ndarray, scored: np.ndarray | None) -> np.ndarray:
-    """``mask`` (T, 21) restricted to the ``scored`` joints (21,) (None: all)."""
-    return mask if scored is None else mask & scored
 
 
 def _floors(run: Run, recording: Recording, t: np.ndarray, occ_mask: np.ndarray,

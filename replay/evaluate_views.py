@@ -16,7 +16,7 @@ from collections.abc import Iterable, Mapping
 import numpy as np
 
 from handreplay.formats.recording import Recording
-from handreplay.tracking.metrics import masked_mean, pixel_errors
+from handreplay.tracking.metrics import masked_mean, pixel_errors, scored_mask
 
 VIEW_METRICS = {"px": "2D error in camera {c}, all keypoints, against the true projection (px)",
                 "obs_px": "2D error in camera {c} against its visible observations (px)"}
@@ -53,9 +53,8 @@ def view_metrics(run_joints: np.ndarray, frames: np.ndarray, recording: Recordin
         if truth is not None:
             out[view_key("px", c)] = masked_mean(pixel_errors(uv, view.camera.project(truth)), scored)
         observed = view.keypoints[frames]
-        visible = observed[..., 2] > 0
         out[view_key("obs_px", c)] = masked_mean(pixel_errors(uv, observed[..., :2]),
-                                                 visible if scored is None else visible & scored)
+                                                 scored_mask(observed[..., 2] > 0, scored))
     return out
 
 

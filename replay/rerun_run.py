@@ -791,15 +791,15 @@ def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str],
                                     timings=timings, t0_ns=reader.start_ns, shape=reader.shape,
                                     has_truth=reader.has_joints, particles=particles,
                                     frame_range=tuple(run.lineage["frames"]), blueprint_cameras=reader.n_cameras)
-            clean, corrupted = corrupted_keypoints(reader, _lineage_corruption(run.lineage, run_path),
-                                                   int(run.lineage.get("seed") or 0))
+            corruption, seed = _lineage_corruption(run.lineage, run_path), int(run.lineage.get("seed") or 0)
+            clean, corrupted = corrupted_keypoints(reader, corruption, seed)
             frames = reader.frames()
             stamps: dict[int, int] = {}
             if corrupted is not None:  # and the further cameras the run fused, each as the run drew it
                 fused = int((run.lineage.get("settings") or {}).get("views", 1)) - 1
-                views = corrupted_views(reader, _lineage_corruption(run.lineage, run_path),
-                                        int(run.lineage.get("seed") or 0), fused) if fused > 0 else []
+                views = corrupted_views(reader, corruption, seed, fused) if fused > 0 else []
                 frames = corrupted_frames(frames, corrupted, views)
+            wrist_measured = wrist_is_measured(reader.info)
             for step in iter_run_frames(run_path):
                 frame = next(f for f in frames if f.index >= step.frame)
                 if frame.index != step.frame:
@@ -808,7 +808,7 @@ def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str],
                 occluded = step.hidden & (frame.keypoints[:, 2] > 0)
                 logger.add(frame_result(frame, step.estimate, step.hidden, occluded, step.compute_seconds,
                                         reader.camera.project, None if clean is None else clean[frame.index],
-                                        wrist_measured=wrist_is_measured(reader.info)))
+                                        wrist_measured=wrist_measured))
                 stamps[frame.index] = frame.timestamp_ns
                 count += 1
                 if progress is not None:

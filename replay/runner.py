@@ -100,12 +100,8 @@ def corrupted_frames(frames: Iterable[Frame], camera0: np.ndarray, views: Sequen
     """``frames`` with camera 0's keypoints from ``camera0`` and the first ``len(views)`` further cameras' from
     ``views`` (the corrupted keypoints, each (n_frames, 21, 3)); the other cameras' as recorded."""
     for f in frames:
-        if views:
-            seen = tuple(replace(v, keypoints=views[c][f.index]) if c < len(views) else v
-                         for c, v in enumerate(f.views))
-            yield replace(f, keypoints=camera0[f.index], views=seen)
-        else:
-            yield replace(f, keypoints=camera0[f.index])
+        seen = tuple(replace(v, keypoints=views[c][f.index]) if c < len(views) else v for c, v in enumerate(f.views))
+        yield replace(f, keypoints=camera0[f.index], views=seen)
 
 
 def run_mask(spec: OcclusionSpec, n_frames: int, first: int, rng: np.random.Generator) -> np.ndarray:

@@ -70,6 +70,11 @@ def scored_joints(wrist_measured: bool = True) -> np.ndarray:
     return scored
 
 
+def scored_mask(mask: np.ndarray, scored: np.ndarray | None) -> np.ndarray:
+    """``mask`` (..., 21) restricted to the ``scored`` joints (21,; ``scored_joints``); None scores every joint."""
+    return mask if scored is None else mask & scored
+
+
 def procrustes_align(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """``estimate`` (..., 21, 3) moved by the similarity (scale s > 0, rotation R, translation t) that
     minimises sum_k |s R x_k + t - y_k|^2 onto ``truth`` (Umeyama 1991, "Least-squares estimation of

@@ -20,9 +20,9 @@
    whose update, if any, waits for the next frame.
 
 The gate (0.) and the recovery (3.) judge the estimate as the tracker's ``supervised(estimate)`` gives it,
-where it has one: ``LMTracker`` with priors gives its free fit (``LMSettings.supervise``), which its track
-continues from while its estimate is that fit under the learnt prior; a recovery relocates the track, so it
-has to judge the track, and the prior's estimate can look right while the fit stays in a wrong basin.
+where it has one: ``LMTracker`` with priors and ``LMSettings.supervise = "fit"`` gives its free fit, which its
+track continues from while its estimate is that fit under the learnt prior (a recovery relocates the track,
+and the prior's estimate can look right while the fit stays in a wrong basin); by default, the estimate.
 
 Every frame on which the shape changes (the first, and each update) carries a ``ShapeChange`` in its
 estimate; every frame with a recovery a ``Recovery`` (``tracker.Estimate``). The shape in use
@@ -170,7 +170,7 @@ class Supervisor:
 
     def _supervised(self, estimate: Estimate) -> Estimate:
         """What the gates and the recovery judge of ``estimate``: the tracker's ``supervised(estimate)`` where it
-        has one (``LMTracker``: its free fit, from which its track continues), else the estimate itself."""
+        has one (``LMTracker`` with ``supervise="fit"``: its free fit), else the estimate itself."""
         supervised = getattr(self.tracker, "supervised", None)
         return estimate if supervised is None else supervised(estimate)
 
