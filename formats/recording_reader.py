@@ -267,21 +267,22 @@ class RecordingReader:
             check_rig_position(cameras[-1].position, c, path)
         return Rig(tuple(cameras))
 
-    def _view_frames(self) -> Iterator[list[tuple[int, np.ndarray, bytes | None]]]:
+    def _view_frames(self, with_images: bool = True) -> Iterator[list[tuple[int, np.ndarray, bytes | None]]]:
         """Frame by frame, every further camera's (timestamp_ns, keypoints (21, 3), image or None), each checked.
 
         One pass over the views' topics (each chunk decompressed once for all of them): a camera's
         messages wait in its queue until every camera has the frame, so memory holds the frames by
-        which the cameras' clocks differ."""
+        which the cameras' clocks differ. ``with_images=False`` reads the keypoint topics alone (every
+        image None): the image topics are neither decoded nor checked."""
         role: dict[str, tuple[int, bool]] = {}
+        imaged = [with_images and topics["image"].topic in self.topics for topics in self._view_topics]
         for k, topics in enumerate(self._view_topics):
             role[topics["keypoints"].topic] = (k, False)
-            if topics["image"].topic in self.topics:
+            if imaged[k]:
                 role[topics["image"].topic] = (k, True)
         n = len(self._view_topics)
         keypoints: list[collections.deque[tuple[int, np.ndarray]]] = [collections.deque() for _ in range(n)]
-        images: list[collections.deque[bytes] | None] = [
-            collections.deque() if topics["image"].topic in self.topics else None for topics in self._view_topics]
+        images: list[collections.deque[bytes] | None] = [collections.deque() if imaged[k] else None for k in range(n)]
         counts, last = [0] * n, [-1] * n
         for topic, log_time, data in self._iter_messages(list(role)):
             k, is_image = role[topic]
@@ -325,11 +326,11 @@ class RecordingReader:
         return views
 
     def view_keypoints(self) -> list[np.ndarray]:
-        """Cameras 1, 2, ...'s (n_frames, 21, 3) keypoints, checked as ``frames()`` checks them, without keeping
-        their images (empty for a one-camera recording)."""
+        """Cameras 1, 2, ...'s (n_frames, 21, 3) keypoints, checked as ``frames()`` checks them, without reading
+        their images (``frames()`` checks those; empty for a one-camera recording)."""
         if self.n_cameras == 1:
             return []
-        frames = [[kp for _, kp, _ in frame] for frame in self._view_frames()]
+        frames = [[kp for _, kp, _ in frame] for frame in self._view_frames(with_images=False)]
         n = self.n_cameras - 1
         return [np.stack([frame[k] for frame in frames]) if frames else np.empty((0, 21, 3), np.float32)
                 for k in range(n)]

@@ -79,6 +79,28 @@ def test_streaming_gives_every_cameras_observation(tmp_path: Path) -> None:
             assert frame.view_images is not None and frame.view_images[1] == rec.views[1].images[frame.index]
 
 
+def test_view_keypoints_reads_every_cameras_keypoints_and_no_image(tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    rec, _ = _three_cameras()
+    path = tmp_path / "r.mcap"
+    write_recording(path, rec, chunk_size=4096)
+    import handreplay.formats.recording_reader as reader_module
+    decode = reader_module._decode
+    decoded: list[type] = []
+
+    def counted(kind: type, *args: object) -> object:
+        decoded.append(kind)
+        return decode(kind, *args)
+
+    monkeypatch.setattr(reader_module, "_decode", counted)
+    with RecordingReader(path) as reader:
+        got = reader.view_keypoints()
+    assert [k.shape for k in got] == [(40, 21, 3), (40, 21, 3)]
+    for k, view in zip(got, rec.views):
+        np.testing.assert_array_equal(k, view.keypoints)
+    assert decoded and reader_module.CompressedImage not in decoded  # camera 2's images were never decoded
+
+
 def test_a_one_camera_reader_sees_camera_0(tmp_path: Path) -> None:
     rec, _ = _three_cameras()
     path = tmp_path / "r.mcap"
