@@ -416,6 +416,12 @@ def apply_increment(poses: np.ndarray, delta: np.ndarray) -> np.ndarray:
     """
     poses = np.asarray(poses, dtype=float)
     delta = np.asarray(delta, dtype=float)
+    if poses.shape == (N_POSE,) and delta.shape == (N_INCREMENT,):
+        # One pose, one increment: lm's free fit asks for this a dozen times a frame, and the broadcast
+        # below costs ten times the kernel (15 us against 1.5).
+        out = np.empty((1, N_POSE))
+        kernels.hand.apply_increment(kernel_array(poses)[None], kernel_array(delta)[None], out)
+        return out[0]
     if poses.shape[-1:] != (N_POSE,) or delta.shape[-1:] != (N_INCREMENT,):
         raise ValueError(f"apply_increment needs poses (..., {N_POSE}) and increments (..., {N_INCREMENT}), "
                          f"got {poses.shape} and {delta.shape}")

@@ -73,6 +73,7 @@ monotone phase) are enforced by clipping the solution.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -183,11 +184,19 @@ class _ActionFit:
 def _left_jacobian(phi: np.ndarray) -> np.ndarray:
     """Left Jacobian of SO(3): exp(phi + h) = exp(J_l(phi) h) exp(phi) to first order."""
     theta2 = float(phi @ phi)
-    K = np.array([[0.0, -phi[2], phi[1]], [phi[2], 0.0, -phi[0]], [-phi[1], phi[0], 0.0]])
+    x, y, z = float(phi[0]), float(phi[1]), float(phi[2])
+    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    # I + a K + b K^2 as (a K + b K^2) + I: K's diagonal is 0, so each element sums the same terms in the same
+    # order as written out; math's cos and sin are numpy's here (both libm) at a tenth of the call's cost.
     if theta2 < 1e-12:
-        return np.eye(3) + 0.5 * K
-    theta = np.sqrt(theta2)
-    return np.eye(3) + ((1.0 - np.cos(theta)) / theta2) * K + ((theta - np.sin(theta)) / (theta2 * theta)) * (K @ K)
+        out = 0.5 * K
+    else:
+        theta = math.sqrt(theta2)
+        out = ((1.0 - math.cos(theta)) / theta2) * K + ((theta - math.sin(theta)) / (theta2 * theta)) * (K @ K)
+    out[0, 0] += 1.0
+    out[1, 1] += 1.0
+    out[2, 2] += 1.0
+    return out
 
 
 class LMTracker(SettingsAttributes):
@@ -442,10 +451,15 @@ class LMTracker(SettingsAttributes):
             uv = cache.pixels(pose_of(x))
             return np.concatenate([scale * (uv - z).ravel(), inv_sigma * x])
 
+        n_rows, prior_rows = scale.size, np.diag(inv_sigma)
+
         def jacobian(x: np.ndarray) -> np.ndarray:
             Jk = cache.jacobian(pose_of(x))
             Jk[:, 3:6] = Jk[:, 3:6] @ _left_jacobian(x[3:6])
-            return np.vstack([scale[:, None] * Jk, np.diag(inv_sigma)])
+            out = np.empty((n_rows + N_INCREMENT, N_INCREMENT))  # [scaled keypoint rows; the step prior's rows]
+            np.multiply(scale[:, None], Jk, out=out[:n_rows])
+            out[n_rows:] = prior_rows
+            return out
 
         def clipped(x: np.ndarray) -> np.ndarray:
             xc = x.copy()

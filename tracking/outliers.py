@@ -155,7 +155,7 @@ class KeypointGate:
         if self._last is not None:
             reference[self._trusted] = self._last[self._trusted]
         self._last = observation.keypoints
-        if vis.sum() < MIN_GATED_KEYPOINTS or not np.all(np.isfinite(reference[vis])):
+        if np.count_nonzero(vis) < MIN_GATED_KEYPOINTS or not np.isfinite(reference[vis]).all():
             self._trust(vis)
             return observation
         d = observation.keypoints[vis] - reference[vis]
@@ -166,13 +166,14 @@ class KeypointGate:
             widen = np.minimum(np.sqrt(1.0 + cfg.unseen_growth * self._unseen[vis]),
                                max(1.0, cfg.max_scale_px / self.tau_))
         gamma = responsibilities(r, self.w_, self.tau_, self.area, widen)
-        self.w_ = float(np.clip((1.0 - lam) * self.w_ + lam * gamma.mean(), cfg.min_inlier_share, cfg.max_inlier_share))
+        # min/max of Python floats: np.clip of one number costs as much as the rest of this update
+        self.w_ = min(max(float((1.0 - lam) * self.w_ + lam * gamma.mean()), cfg.min_inlier_share), cfg.max_inlier_share)
         total = gamma.sum()
         if total > 0.0:
             # the scale of a trusted reference's innovation: each r_j in units of its own widening
             u = r if widen is None else r / widen[:, None]
             tau2 = (1.0 - lam) * self.tau_ ** 2 + lam * float(gamma @ (u * u).sum(axis=1)) / (2.0 * total)
-            self.tau_ = float(np.clip(np.sqrt(tau2), cfg.min_scale_px, cfg.max_scale_px))
+            self.tau_ = min(max(math.sqrt(tau2), cfg.min_scale_px), cfg.max_scale_px)
         self.gamma_[vis] = gamma
         self._trust(vis & (self.gamma_ >= 0.5))
         conf = observation.confidence.copy()
