@@ -210,6 +210,35 @@ def test_importing_the_trackers_neither_imports_numba_nor_compiles() -> None:
     assert n_kernels > 0 and n_compiled == 0  # every kernel module is loaded, none of its kernels compiled
 
 
+@pytest.mark.slow
+def test_a_run_compiles_each_kernel_for_one_signature(tmp_path: Path) -> None:
+    # numba specialises a kernel on the literal value of a constant its caller passes (`chain(..., False, ...)`
+    # compiles a second `chain` for Literal[bool](False)): each such copy is a whole compile of the kernel and its
+    # callees, 8 of pf's 33 s before the callers passed `bool(False)`. Every tracker's run, one camera and two,
+    # must leave each kernel with one signature.
+    code = ("import sys\n"
+            "from handreplay.recorder.cli import main as recorder\n"
+            "from handreplay.replay.cli import main as replay\n"
+            "out = sys.argv[1]\n"
+            "assert recorder(['synth', '--actions', 'tripod', '--free-frames', '5,8', '--cameras', '2',\n"
+            "                 '--out', out + '/two.mcap']) == 0\n"
+            "for tracker in ('pf', 'lm', 'pf-free', 'lm-free', 'pf-thesis', 'lm-thesis'):\n"
+            "    for cameras in ('1', '2'):\n"
+            "        assert replay(['run', out + '/two.mcap', '--tracker', tracker, '--frames', '0:6', '--no-rrd',\n"
+            "                       '--cameras', cameras, '--out', f'{out}/{tracker}-{cameras}.run.mcap']) == 0\n"
+            "from handreplay.tracking import kernels\n"
+            "from numba.core.registry import CPUDispatcher\n"
+            "modules = [getattr(kernels, name) for name in kernels.MODULES]\n"
+            "found = {id(k): k for m in modules for k in vars(m).values() if isinstance(k, CPUDispatcher)}\n"
+            "print('RESULT', sum(1 for k in found.values() if k.signatures), "
+            "sorted(f'{k.__name__}:{len(k.signatures)}' for k in found.values() if len(k.signatures) > 1))")
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], env=_subprocess_env(), cwd=ROOT,
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    compiled, repeated = out.stdout.strip().splitlines()[-1].removeprefix("RESULT ").split(" ", 1)
+    assert int(compiled) > 10 and repeated == "[]"
+
+
 def test_damped_step_solves_the_damped_normal_equations() -> None:
     rng = np.random.default_rng(9)
     n, p = 6, 9

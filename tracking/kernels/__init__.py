@@ -42,7 +42,10 @@ both. A later process loads a kernel from the cache in milliseconds. Where no ca
 is writable at all, each process compiles the kernels it uses (``tests/test_kernels.py``
 runs both cases). A cached kernel is stale when its module or any kernel it calls, in
 whatever module, has changed (``jit``): an edit of ``hand.chain`` recompiles the particle
-filter's kernels too.
+filter's kernels too. A kernel calls another with ``bool(False)``, ``int(0)``, never a bare
+constant: numba types a constant argument as a literal and compiles the callee (and its own
+callees) once more for each literal value, which cost pf's first run 8 of its 33 s of compiling
+(``tests/test_kernels.py`` checks that every tracker's run leaves each kernel one signature).
 
 Loading: nothing is compiled at import, and importing this package imports neither numba nor
 a kernel module. ``kernels.hand`` (any module of the table) imports that module, and numba,

@@ -140,7 +140,7 @@ def forward_kinematics(poses, E, L, T, tilted, out):
     W = np.empty((5, 4, 3))
     cs = np.empty((2, 20))
     for n in range(poses.shape[0]):
-        chain(poses[n], E, L, T, tilted, out[n], W, False, cs)
+        chain(poses[n], E, L, T, tilted, out[n], W, bool(False), cs)
 
 
 @jit
@@ -151,7 +151,7 @@ def project(poses, E, L, T, tilted, cam, out):
     cs = np.empty((2, 20))
     fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
     for n in range(poses.shape[0]):
-        chain(poses[n], E, L, T, tilted, X, W, False, cs)
+        chain(poses[n], E, L, T, tilted, X, W, bool(False), cs)
         o = out[n]
         for k in range(21):
             iz = 1.0 / X[k, 2]
@@ -193,7 +193,7 @@ def jacobian(poses, E, L, T, tilted, cam, raw_quaternion, projected, X_out, J_ou
     a0 = 7 if raw_quaternion else 6
     nr = 4 if raw_quaternion else 3
     for n in range(poses.shape[0]):
-        qn, w, x, y, z = chain(poses[n], E, L, T, tilted, X, W, True, cs)
+        qn, w, x, y, z = chain(poses[n], E, L, T, tilted, X, W, bool(True), cs)
         J = J_out[n]
         Y = X_out[n]
         t0, t1, t2 = poses[n, 0], poses[n, 1], poses[n, 2]
@@ -215,9 +215,9 @@ def jacobian(poses, E, L, T, tilted, cam, raw_quaternion, projected, X_out, J_ou
                 Y[k, 0] = X0
                 Y[k, 1] = X1
                 Y[k, 2] = X2
-            _column(J, k, 0, 1.0, 0.0, 0.0, projected, fx, fy, u, v, iz)
-            _column(J, k, 1, 0.0, 1.0, 0.0, projected, fx, fy, u, v, iz)
-            _column(J, k, 2, 0.0, 0.0, 1.0, projected, fx, fy, u, v, iz)
+            _column(J, k, int(0), 1.0, 0.0, 0.0, projected, fx, fy, u, v, iz)
+            _column(J, k, int(1), 0.0, 1.0, 0.0, projected, fx, fy, u, v, iz)
+            _column(J, k, int(2), 0.0, 0.0, 1.0, projected, fx, fy, u, v, iz)
             rx, ry, rz = X0 - t0, X1 - t1, X2 - t2
             for c in range(nr):
                 if raw_quaternion:
@@ -310,9 +310,9 @@ def pixels_of(x, E, L, T, tilted, cam, want, pose, uv, J, Xk, W, cs):
             for d in range(2):
                 for c in range(26):
                     J[0, i, d, c] = 0.0
-        jacobian(pose, E, L, T, tilted, cam, False, True, uv, J)
+        jacobian(pose, E, L, T, tilted, cam, bool(False), bool(True), uv, J)
     else:
-        chain(pose[0], E, L, T, tilted, Xk, W, False, cs)
+        chain(pose[0], E, L, T, tilted, Xk, W, bool(False), cs)
         fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
         for i in range(21):
             iz = 1.0 / Xk[i, 2]

@@ -21,7 +21,7 @@ from numba.core.caching import NullCache
 from numba.core.registry import CPUDispatcher
 
 COMPILE_SECONDS_PER_KERNEL = 1.0
-"""Typical seconds numba takes to compile one kernel with its callees (pf's 26 kernels: about 30 s
+"""Typical seconds numba takes to compile one kernel with its callees (pf's 26 kernels: about 24 s
 on an idle core, 80 s at a load of 8 on 2 cores); what the announcement of a first use's compile
 multiplies the kernels to compile by."""
 

@@ -52,7 +52,7 @@ def project_log_likelihood(poses, E, L, T, tilted, cam, z, conf, inv_s2):
     fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
     out = np.empty(poses.shape[0])
     for n in range(poses.shape[0]):
-        chain(poses[n], E, L, T, tilted, X, W, False, cs)
+        chain(poses[n], E, L, T, tilted, X, W, bool(False), cs)
         total = 0.0
         for k in range(21):
             if conf[k] > 0.0:

@@ -396,11 +396,11 @@ def views_refine(starts, iterations, E, L, T, tilted, cams, Rs, ts, lefts, Bs, B
             best[0, c] = starts[s, c]
             start[0, c] = starts[s, c]
         f, _ = views_refine_terms(x, start, E, L, T, tilted, cams, Rs, ts, lefts, Bs, BTs, offsets, vis, scale, z, P0,
-                                  False, g1[0], H1[0])
+                                  bool(False), g1[0], H1[0])
         best_f = f
         for _ in range(iterations):
             views_refine_terms(x, start, E, L, T, tilted, cams, Rs, ts, lefts, Bs, BTs, offsets, vis, scale, z, P0,
-                               True, g1[0], H1[0])
+                               bool(True), g1[0], H1[0])
             for i in range(26):
                 sc[0, i] = H1[0, i, i] + shift
             damped_step(H1, g1, mu, free, sc, delta)
@@ -408,7 +408,7 @@ def views_refine(starts, iterations, E, L, T, tilted, cams, Rs, ts, lefts, Bs, B
             for i in range(20):
                 trial[0, 7 + i] = min(max(trial[0, 7 + i], lower[i]), upper[i])
             ft, _ = views_refine_terms(trial, start, E, L, T, tilted, cams, Rs, ts, lefts, Bs, BTs, offsets, vis, scale,
-                                       z, P0, False, g1[0], H1[0])
+                                       z, P0, bool(False), g1[0], H1[0])
             gain = f - ft
             for c in range(27):
                 x[0, c] = trial[0, c]
@@ -423,5 +423,5 @@ def views_refine(starts, iterations, E, L, T, tilted, cams, Rs, ts, lefts, Bs, B
             x_out[s, c] = best[0, c]
         cost_out[s] = best_f
         _, rr = views_refine_terms(best, best, E, L, T, tilted, cams, Rs, ts, lefts, Bs, BTs, offsets, vis, scale, z, none,
-                                   True, g_out[s], H_out[s])
+                                   bool(True), g_out[s], H_out[s])
         rr_out[s] = rr
