@@ -69,6 +69,9 @@ class FrameResult:
     wrist_measured: bool = True
     """Whether the recording's joint 0 is a measured wrist, i.e. how the errors above were scored
     (``formats.recording.wrist_is_measured``, ``tracking.metrics.root_aligned_errors``)."""
+    view_occluded: np.ndarray | None = None
+    """(n, 21) bool: keypoints the occlusion spec hid in each further camera the tracker fused (cameras 1 .. n of
+    ``frame.views``); None for a one-camera run, and where a run file is read back (it stores camera 0's)."""
 
 
 @dataclass(frozen=True)
@@ -94,7 +97,7 @@ class RunWriter:
 
     def __init__(self, stream: IO[bytes], *, lineage: Mapping[str, Any], camera: Camera, model_names: tuple[str, ...],
                  particles: bool, fits: bool, timings: bool, chunk_size: int, views: bool = True,
-                 smoothed: bool = False) -> None:
+                 smoothed: bool = False, view_cameras: int = 0) -> None:
         self.model_names = model_names
         self._timings = timings
         self._writer = McapWriter(stream, chunk_size=chunk_size, compression=CompressionType.ZSTD,
@@ -111,6 +114,16 @@ class RunWriter:
                 data=build_file_descriptor_set(MESSAGE_TYPES[spec.schema]).SerializeToString())
             self._channels[topic] = self._writer.register_channel(
                 topic=topic, message_encoding=S.MESSAGE_ENCODING, schema_id=schema_id)
+        self._view_topics = set(VIEW_TOPICS)
+        if views and view_cameras > 0:  # after the contract's topics: a one-camera run's file is as before
+            schema_id = self._writer.register_schema(
+                name=S.SCHEMA_IMAGE_ANNOTATIONS, encoding=S.SCHEMA_ENCODING,
+                data=build_file_descriptor_set(MESSAGE_TYPES[S.SCHEMA_IMAGE_ANNOTATIONS]).SerializeToString())
+            for c in range(1, view_cameras + 1):
+                topic = S.run_view_annotations_topic(c)
+                self._channels[topic] = self._writer.register_channel(
+                    topic=topic, message_encoding=S.MESSAGE_ENCODING, schema_id=schema_id)
+                self._view_topics.add(topic)
         self._writer.add_metadata(S.METADATA_RUN, {"lineage": canonical_json(dict(lineage))})
         self._camera = camera
         self._n = 0
@@ -131,8 +144,9 @@ class RunWriter:
         return int(timestamp_ns)
 
     def add_view(self, topic: str, message: Any, timestamp_ns: int, sequence: int) -> None:
-        """A message of one of ``VIEW_TOPICS`` at a frame's log time (registered when ``views``)."""
-        if topic not in VIEW_TOPICS:
+        """A message of one of ``VIEW_TOPICS`` (or a fused camera's annotations, ``view_cameras``) at a frame's log
+        time (registered when ``views``)."""
+        if topic not in self._view_topics:
             raise ValueError(f"{topic} is not a view topic of a run file")
         self._add(topic, message, int(timestamp_ns), sequence)
 
@@ -280,11 +294,14 @@ def recovery_message(recovery: Recovery, frame: int, ts: int) -> pb.TrackRecover
 def open_run(path: str | os.PathLike[str], *, lineage: Mapping[str, Any], camera: Camera, model_names: tuple[str, ...],
              particles: bool, fits: bool, timings: bool = True, overwrite: bool = False,
              inputs: Sequence[str | os.PathLike[str]] = (), chunk_size: int = DEFAULT_CHUNK_SIZE,
-             views: bool = True, group: OutputGroup | None = None, smoothed: bool = False) -> Iterator[RunWriter]:
+             views: bool = True, group: OutputGroup | None = None, smoothed: bool = False,
+             view_cameras: int = 0) -> Iterator[RunWriter]:
     """A ``RunWriter`` on a temporary file that becomes ``path`` when the block ends without error.
 
     ``views``: register the ``VIEW_TOPICS`` that the Foxglove views (``replay.run_foxglove``) add;
-    ``smoothed``: the run carries smoothed estimates (``/run/smoothed``, ``RunWriter.add_smoothed``).
+    ``smoothed``: the run carries smoothed estimates (``/run/smoothed``, ``RunWriter.add_smoothed``);
+    ``view_cameras``: the further cameras the tracker fuses, each with its image annotations among the views
+    (``schemas.run_view_annotations_topic``).
     The caller must call ``finish`` inside the block; an error (or Ctrl-C) leaves ``path`` as it was.
     ``group``: outputs written beside it (the Rerun file) that appear with it or not at all.
     """
@@ -293,7 +310,7 @@ def open_run(path: str | os.PathLike[str], *, lineage: Mapping[str, Any], camera
             with open(tmp, "xb") as stream:
                 yield RunWriter(stream, lineage=lineage, camera=camera, model_names=model_names,
                                 particles=particles, fits=fits, timings=timings, chunk_size=chunk_size,
-                                views=views, smoothed=smoothed)
+                                views=views, smoothed=smoothed, view_cameras=view_cameras)
         except OSError as error:
             raise InputError(write_problem(error), path) from None
 

@@ -560,7 +560,8 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
             p.out, lineage=p.lineage, camera=p.reader.camera, model_names=p.tracker.model_names,
             particles=describe(spec.tracker).has_particles and spec.save_particles,
             fits=describe(spec.tracker).has_fits, timings=spec.timings, overwrite=spec.force, inputs=p.inputs,
-            views=spec.foxglove, group=group, smoothed=spec.smooth is not None))
+            views=spec.foxglove, group=group, smoothed=spec.smooth is not None,
+            view_cameras=0 if p.view_masks is None else len(p.view_masks)))
         pacer: Pacer[Frame] | None = Pacer() if spec.realtime else None
         sinks: list[Sink] = [RunFileSink(writer, timings=spec.timings) if pacer is None else
                              RealtimeRunFileSink(writer, timings=spec.timings, pacer=pacer)]

@@ -29,8 +29,10 @@ Entities, added to the recording's own (``replay.rerun_recording``):
   (``error/smoothed_mm``, ``error/smoothed_wrist_aligned_mm``) beside the filtered one's.
 - a rig's further cameras (``replay.rerun_rig``): ``world/camera<c>/estimate``, ``ground_truth`` and
   ``smoothed`` as camera 0's, the rig-frame estimate projected through camera ``c``; ``error/pixels_camera<c>``
-  its 2D error in that view; a camera view each and a ``rig`` view of every camera's frustum in 3D. The
-  occlusion's rings are camera 0's (a run file says what it hid from camera 0).
+  its 2D error in that view; a camera view each and a ``rig`` view of every camera's frustum in 3D.
+  ``world/camera<c>/occluded``: the rings round what the occlusion hid in camera ``c``, in a run's own log
+  (``FrameResult.view_occluded``); ``replay view`` of a run file draws camera 0's alone (the file's
+  ``hidden`` mask is camera 0's).
 - ``tracker/ess`` (pf); ``error/*`` when ground truth exists; ``perf/step_ms`` when timings are
   recorded; ``decisions``: a line at every switch; ``legend``: what every colour means.
 """
@@ -168,8 +170,9 @@ def legend_markdown(model_names: Sequence[str], has_truth: bool, particles: bool
         lines.append(f"- **coloured skeletons** (3D): the {TOP_PARTICLES} heaviest particles in their model's colour "
                      f"(thicker = heavier); **points**: fingertips of the {TIP_PARTICLES} heaviest")
     if n_cameras > 1:
-        lines += ["", f"**Cameras**: {n_cameras}; each view draws the estimate projected through its camera (the "
-                  "rings are camera 0's); **rig**: every camera's frustum round the hand, in the rig frame (camera 0's)."]
+        lines += ["", f"**Cameras**: {n_cameras}; each view draws the estimate projected through its camera and "
+                  "rings round what the occlusion hid in it (camera 0's alone when a run file is viewed again); "
+                  "**rig**: every camera's frustum round the hand, in the rig frame (camera 0's)."]
     names = [f"{_COLOR_NAMES[i] if i < len(_COLOR_NAMES) else 'palette ' + str(i)} `{name}`"
              for i, name in enumerate(model_names)]
     lines += ["", "**Models**: " + ", ".join(names) + ".",
@@ -399,9 +402,8 @@ class RerunRunLogger(BaseSink):
             entity = camera_entity(c)
             self.stream.log(f"{entity}/keypoints", skeleton_annotations(bones=False), static=True)
             for name, order in DRAW_ORDER.items():
-                if name != "occluded":
-                    archetype = rr.Points2D if name in ("keypoints", "estimate") else rr.LineStrips2D
-                    self.stream.log(f"{entity}/{name}", archetype.from_fields(draw_order=order), static=True)
+                archetype = rr.Points2D if name in ("keypoints", "estimate") else rr.LineStrips2D
+                self.stream.log(f"{entity}/{name}", archetype.from_fields(draw_order=order), static=True)
             self.stream.log(f"error/pixels_camera{c}", rr.SeriesLines(
                 colors=[_VIEW_ERROR_COLORS[(c - 1) % len(_VIEW_ERROR_COLORS)]], names=[f"2D error, camera {c} (px)"]),
                 static=True)
@@ -616,14 +618,24 @@ class _BlockLogger:
             self.scalars(f"error/pixels_camera{c}", errors.tolist())
 
     def _occluded(self) -> None:
+        """The rings round the keypoints the occlusion hid: camera 0's, and each fused camera's where the block's
+        results say what it hid there (a run's own log; a run file read back stores camera 0's alone)."""
+        self._rings("world/camera/occluded", [(r.frame.keypoints, r.occluded) for r in self.block])
+        n_views = min((0 if r.view_occluded is None else len(r.view_occluded)) for r in self.block) if self.block else 0
+        for c in range(1, n_views + 1):
+            self._rings(f"{camera_entity(c)}/occluded",
+                        [(r.frame.views[c - 1].keypoints, r.view_occluded[c - 1]) for r in self.block  # type: ignore[index]
+                         ])
+
+    def _rings(self, entity: str, frames: Sequence[tuple[np.ndarray, np.ndarray]]) -> None:
         points, lengths = [], []
-        for r in self.block:
-            seen = r.occluded & (r.frame.keypoints[:, 2] > 0)
-            points.append(r.frame.keypoints[seen, :2])
+        for keypoints, occluded in frames:
+            seen = occluded & (keypoints[:, 2] > 0)
+            points.append(keypoints[seen, :2])
             lengths.append(int(seen.sum()))
         if sum(lengths):
             pts = np.concatenate(points).astype(float)
-            self.send("world/camera/occluded", rr.LineStrips2D.columns(
+            self.send(entity, rr.LineStrips2D.columns(
                 strips=pts[:, None, :] + RING_RADIUS_PX * _RING[None], colors=np.tile(_HIDDEN_COLOR, (len(pts), 1)),
                 radii=np.full(len(pts), RING_WIDTH_PX, dtype=np.float32)).partition(lengths))
 

@@ -152,11 +152,37 @@ def image_annotations(result: FrameResult, ns: int, model_names: Sequence[str],
                       memo: Memo | None = None) -> ImageAnnotations:
     """The estimate's projected skeleton, the keypoints the tracker saw and those it was denied, a caption
     (``memo``: reuse the points of the last frame whose pixels were the same)."""
-    kp = np.asarray(result.estimate.keypoints, dtype=float)
     observed = result.frame.keypoints
     present = observed[:, 2] > 0
-    seen = present & ~result.hidden
-    denied = present & result.occluded
+    return _annotations(np.asarray(result.estimate.keypoints, dtype=float), observed, present & ~result.hidden,
+                        present & result.occluded, _caption(result), ns, memo, "")
+
+
+def view_annotations(result: FrameResult, c: int, ns: int, memo: Memo | None = None) -> ImageAnnotations:
+    """``image_annotations`` in further camera ``c`` >= 1 of the rig the tracker fused: the estimate projected
+    through that camera, its keypoints as the tracker saw them (those its occlusion hid, ``view_occluded``,
+    apart); the caption names the camera."""
+    view = result.frame.views[c - 1]
+    assert view.camera is not None and result.view_occluded is not None
+    observed = view.keypoints
+    present = observed[:, 2] > 0
+    hidden = result.view_occluded[c - 1]
+    return _annotations(view.camera.project(np.asarray(result.estimate.joints, dtype=float)), observed,
+                        present & ~hidden, present & hidden, f"camera {c}, {_caption(result)}", ns, memo, str(c))
+
+
+def _caption(result: FrameResult) -> str:
+    d = result.estimate.decision
+    text = f"frame {result.frame.index}: {d.model} (posterior {d.posterior.get(d.model, float('nan')):.2f})"
+    if result.aligned_error_mm is not None:
+        text += f", error {result.aligned_error_mm:.1f} mm wrist-aligned"
+    return text
+
+
+def _annotations(kp: np.ndarray, observed: np.ndarray, seen: np.ndarray, denied: np.ndarray, text: str, ns: int,
+                 memo: Memo | None, camera: str) -> ImageAnnotations:
+    """The skeleton of ``kp`` (21, 2), the ``seen`` and ``denied`` keypoints of ``observed`` (21, 3) and the caption
+    ``text``; ``camera`` keeps each camera's points apart in ``memo``."""
     out = ImageAnnotations()
     for role, uv, kind, rgb, thickness in (("bones", kp[_BONES], PointsAnnotation.LINE_LIST, colors.ESTIMATE, 2.0),
                                            ("seen", observed[seen, :2], PointsAnnotation.POINTS, colors.OBSERVED, 6.0),
@@ -164,12 +190,8 @@ def image_annotations(result: FrameResult, ns: int, model_names: Sequence[str],
                                             8.0)):
         if len(uv):
             values = np.asarray(uv, dtype=float)
-            out.points.append(_memoised(memo, role, values, _points, values, kind, rgb, thickness))
+            out.points.append(_memoised(memo, role + camera, values, _points, values, kind, rgb, thickness))
             out.points[-1].timestamp.CopyFrom(stamp(ns))
-    d = result.estimate.decision
-    text = f"frame {result.frame.index}: {d.model} (posterior {d.posterior.get(d.model, float('nan')):.2f})"
-    if result.aligned_error_mm is not None:
-        text += f", error {result.aligned_error_mm:.1f} mm wrist-aligned"
     caption = out.texts.add(timestamp=stamp(ns), text=text, font_size=14.0, text_color=_color((255, 255, 255)),
                             background_color=_color((0, 0, 0), 0.6))
     caption.position.x, caption.position.y = 8.0, 20.0
@@ -226,3 +248,8 @@ class FoxgloveViews(BaseSink):
         self._writer.add_view(S.TOPIC_RUN_SCENE, scene_update(result, ns, self._shape, self._scene_particles,
                                                               self._memo), ts, frame)
         self._writer.add_view(S.TOPIC_RUN_ANNOTATIONS, image_annotations(result, ns, names, self._memo), ts, frame)
+        for c in range(1, 1 + (0 if result.view_occluded is None else len(result.view_occluded))):
+            # each fused camera's own clock stamps its annotations, as its keypoints in the recording
+            view_ns = int(result.frame.views[c - 1].timestamp_ns)
+            self._writer.add_view(S.run_view_annotations_topic(c), view_annotations(result, c, view_ns, self._memo),
+                                  ts, frame)

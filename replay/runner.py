@@ -273,9 +273,11 @@ def _replay(frames: Iterable[Frame], tracker: Tracker, mask: np.ndarray, sinks: 
         else:
             occluded = mask[frame.index]
         observation = Observation.from_array(frame.keypoints, hidden=occluded)
+        view_occluded = None
         if view_masks is not None and len(view_masks):
             # the first frame is seen whole in every view, as in camera 0
-            observation = with_views(observation, frame, view_masks[:, frame.index] & (not first))
+            view_occluded = view_masks[:, frame.index] & (not first)
+            observation = with_views(observation, frame, view_occluded)
         c0, t0 = compile_seconds(), time.perf_counter()
         try:
             estimate = tracker.start(observation) if first else tracker.step(observation)
@@ -292,7 +294,7 @@ def _replay(frames: Iterable[Frame], tracker: Tracker, mask: np.ndarray, sinks: 
                                                                   len(tracker.model_names)))
         result = frame_result(frame, estimate, ~observation.visible, occluded, seconds, camera_project,
                               None if clean_keypoints is None else clean_keypoints[frame.index],
-                              wrist_measured=wrist_measured)
+                              wrist_measured=wrist_measured, view_occluded=view_occluded)
         summary.add(result)
         for sink in sinks:
             sink.add(result)
@@ -397,12 +399,14 @@ def check_estimate(estimate: Estimate, index: int) -> None:
 
 def frame_result(frame: Frame, estimate: Estimate, hidden: np.ndarray, occluded: np.ndarray, seconds: float,
                  camera_project: Callable[[np.ndarray], np.ndarray],
-                 clean_keypoints: np.ndarray | None = None, *, wrist_measured: bool = True) -> FrameResult:
+                 clean_keypoints: np.ndarray | None = None, *, wrist_measured: bool = True,
+                 view_occluded: np.ndarray | None = None) -> FrameResult:
     """One step's result with its errors against the frame's ground truth (``replay view`` of a run rebuilds
     the steps of a run file with it); without joints, the 2D error is against ``clean_keypoints`` (21, 3)
     where given (the recording's keypoints, when the frame carries corrupted ones), else the frame's. Where joint 0
     is not a measured wrist (``wrist_measured`` False) the errors leave it out and align at the MCPs, as
-    ``replay eval`` scores them (``tracking.metrics.root_aligned_errors``)."""
+    ``replay eval`` scores them (``tracking.metrics.root_aligned_errors``). ``view_occluded`` (n, 21): what the
+    occlusion hid in the further cameras fused (``FrameResult.view_occluded``)."""
     error = aligned = px = None
     if frame.joints is not None:
         scored = slice(None) if wrist_measured else scored_joints(False)
@@ -414,4 +418,4 @@ def frame_result(frame: Frame, estimate: Estimate, hidden: np.ndarray, occluded:
         visible = reference[:, 2] > 0
         if visible.any():
             px = float(pixel_errors(estimate.keypoints[visible], reference[visible, :2]).mean())
-    return FrameResult(frame, estimate, hidden, occluded, seconds, error, aligned, px, wrist_measured)
+    return FrameResult(frame, estimate, hidden, occluded, seconds, error, aligned, px, wrist_measured, view_occluded)

@@ -121,6 +121,15 @@ TOPIC_RUN_DECISION = "/run/decision"
 TOPIC_RUN_SCALARS = "/run/scalars"
 TOPIC_RUN_SCENE = "/run/scene"
 TOPIC_RUN_ANNOTATIONS = "/run/keypoints/annotations"
+
+
+def run_view_annotations_topic(c: int) -> str:
+    """A run's image annotations for camera ``c`` >= 1 of the rig it fused (camera 0's: ``TOPIC_RUN_ANNOTATIONS``)."""
+    if c < 1:
+        raise ValueError(f"camera {c}'s run annotations are {TOPIC_RUN_ANNOTATIONS}; view topics start at camera 1")
+    return f"/run/camera{c}/keypoints/annotations"
+
+
 TOPIC_RUN_SHAPE = "/run/shape"
 TOPIC_RUN_RECOVERY = "/run/recovery"
 TOPIC_RUN_SMOOTHED = "/run/smoothed"

@@ -22,13 +22,14 @@ from handreplay.recorder.cli import main as recorder_main
 from handreplay.replay.cli import main as replay_main
 from handreplay.replay.rerun_recording import SPATIAL_3D_CONTENTS, blueprint, write_rrd
 from handreplay.replay.rerun_rig import RIG_IMAGE_PLANE_M, rig_target, rig_view, spatial_3d_contents
-from handreplay.replay.rerun_run import run_blueprint
+from handreplay.replay.rerun_run import RING_RADIUS_PX, run_blueprint
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.metrics import pixel_errors
 from handreplay.tracking.rig import RigCamera, ring_rig
 from handreplay.tracking.rotations import quat_to_matrix
 
 FRAMES = 30
+_BONES = np.array(S.SKELETON_EDGES).reshape(-1)
 
 
 @pytest.fixture(scope="module")
@@ -240,3 +241,46 @@ def test_without_ground_truth_a_views_error_is_against_its_visible_keypoints(
     expected = [float(np.linalg.norm(uv[t][seen[t]] - keypoints[t, seen[t], :2], axis=1).mean()) for t in range(8)]
     assert logged["frame"] == list(range(8))
     np.testing.assert_allclose([v[0] for v in logged["Scalars:scalars"]], expected, rtol=1e-5)
+
+
+def test_each_fused_camera_has_its_annotations_and_rings_of_what_its_occlusion_hid(
+        two_views: tuple[Path, Path, Path], tmp_path: Path) -> None:
+    """Camera 1's Foxglove annotations (/run/camera1/keypoints/annotations) draw the estimate projected through
+    camera 1 and grey the keypoints the spec hid from camera 1 alone; the run's Rerun log rings them in camera 1.
+    Camera 0 saw that finger, so its annotations and rings leave it alone."""
+    recording, _, _ = two_views
+    run_path, rrd = tmp_path / "occluded.run.mcap", tmp_path / "occluded.rrd"
+    assert replay_main(["run", str(recording), "--tracker", "lm-free", "--frames", f"0:{FRAMES}", "--no-timings",
+                        "--occlude", "cam1:finger=index@5-15", "--out", str(run_path), "--rrd", str(rrd)]) == 0
+    annotations: dict[str, list] = {S.TOPIC_RUN_ANNOTATIONS: [], S.run_view_annotations_topic(1): []}
+    with open(run_path, "rb") as f:
+        for _, channel, _, message in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+                topics=list(annotations)):
+            annotations[channel.topic].append(message)
+    view = read_recording(recording).views[0]
+    run = read_run(run_path)
+    index = np.arange(5, 9)  # the index finger's keypoints
+    cam0, cam1 = annotations[S.TOPIC_RUN_ANNOTATIONS], annotations[S.run_view_annotations_topic(1)]
+    assert len(cam0) == len(cam1) == len(run.frames) == FRAMES
+    for i, message in enumerate(cam1):
+        bones = np.array([[q.x, q.y] for q in message.points[0].points]) - 0.5
+        np.testing.assert_allclose(bones, view.camera.project(run.joints[i])[_BONES], atol=1e-6)
+        denied = [p for p in message.points if p.type == p.POINTS and len(p.points) and p.thickness == 8.0]
+        if 5 <= i < 15:
+            (grey,) = denied
+            np.testing.assert_allclose(np.array([[q.x, q.y] for q in grey.points]) - 0.5,
+                                       view.keypoints[i, index, :2], atol=1e-4)
+            assert message.texts[0].text.startswith(f"camera 1, frame {i}:")
+        else:
+            assert not denied, i
+    assert not any(p.thickness == 8.0 for m in cam0 for p in m.points)  # camera 0 saw the finger throughout
+    columns = rrd_columns(rrd)
+    rings = columns["/world/camera1/occluded"]
+    ringed = {frame for frame, strips in zip(rings["frame"], rings["LineStrips2D:strips"], strict=True) if strips}
+    assert ringed == set(range(5, 15))
+    for frame, strips in zip(rings["frame"], rings["LineStrips2D:strips"], strict=True):
+        for strip, (u, v) in zip(strips if frame in ringed else [], view.keypoints[frame, index, :2] if frame in ringed
+                                 else [], strict=True):
+            assert np.allclose(np.linalg.norm(np.asarray(strip) - [u, v], axis=1), RING_RADIUS_PX, atol=1e-3)
+    camera0 = columns.get("/world/camera/occluded", {"LineStrips2D:strips": []})
+    assert not any(camera0["LineStrips2D:strips"])
