@@ -153,17 +153,42 @@ def test_mixture_is_moment_matched() -> None:
     np.testing.assert_allclose(mix.cov, np.cov(samples.T), atol=0.03)
 
 
-def test_variance_factor_recovers_the_residual_scale() -> None:
-    """Residuals of a linear fit with noise s.d. 0.3 on unit-scaled rows: s^2 -> 0.09."""
-    rng = np.random.default_rng(7)
-    vf = VarianceFactor(np.full(26, 1e-9))
-    for _ in range(200):
+def _linear_fit_frames(rng: np.random.Generator, n: int, sd: float = 0.3):
+    """(H, |r*|^2, rows) of n least-squares fits of 26 parameters to 60 unit-scaled rows with noise s.d. ``sd``."""
+    frames = []
+    for _ in range(n):
         J = rng.standard_normal((60, 26))
-        e = 0.3 * rng.standard_normal(60)
+        e = sd * rng.standard_normal(60)
         x, *_ = np.linalg.lstsq(J, e, rcond=None)
         r = e - J @ x
-        vf.update(J.T @ J, float(r @ r), 60)
-    assert vf.value == pytest.approx(0.09, rel=0.03)
+        frames.append((J.T @ J, float(r @ r), 60))
+    return frames
+
+
+def test_variance_factor_recovers_the_residual_scale() -> None:
+    """Residuals of a linear fit with noise s.d. 0.3 on unit-scaled rows: s^2 -> 0.09 (the windowed median's
+    own spread is ~6 %, so its typical value over the last 100 frames is what is compared)."""
+    vf = VarianceFactor(np.full(26, 1e-9))
+    values = [vf.update(*frame) for frame in _linear_fit_frames(np.random.default_rng(7), 200)]
+    assert np.median(values[100:]) == pytest.approx(0.09, rel=0.03)
+
+
+def test_variance_factor_is_not_set_by_one_outlier_frame() -> None:
+    """A frame whose residuals hold a confident outlier at full weight (a track's first frame, which no gate
+    judges) moves s^2 no further than one more clean frame would, from the third frame on: the pooled ratio
+    sum |r*|^2 / sum (n - p_eff) kept such a frame's |r*|^2 for the rest of the track."""
+    frames = _linear_fit_frames(np.random.default_rng(8), 60)
+    spoilt = list(frames)
+    for t in (0, 30):  # 50 s.d. on one residual: |r*|^2 ~ 200 against ~3 for a clean frame
+        H, rr, n = spoilt[t]
+        spoilt[t] = (H, rr + 50.0**2 * 0.09, n)
+    clean_vf, spoilt_vf = VarianceFactor(np.full(26, 1e-9)), VarianceFactor(np.full(26, 1e-9))
+    clean = np.array([clean_vf.update(*f) for f in frames])
+    robust = np.array([spoilt_vf.update(*f) for f in spoilt])
+    assert robust[0] > 10 * clean[0]  # a first frame alone is all there is to go by
+    np.testing.assert_allclose(robust[2:], clean[2:], rtol=0.35)
+    pooled = np.cumsum([f[1] for f in spoilt]) / np.cumsum([f[2] - 26 for f in spoilt])
+    assert pooled[-1] > 1.5 * clean[-1]  # what the pooled ratio did with the same frames
 
 
 def test_learning_chooses_the_latent_dimension_and_is_calibrated() -> None:

@@ -43,8 +43,8 @@ W_t holds G1 (random walk) or G2 (on the velocity) and S_t. The data term is the
 fit's Gauss-Newton quadratic about its optimum x*: 1/2 |r* + J (x (-) x*)|^2 / s^2, with J
 the keypoint rows' Jacobian at x* (local increment), r* the weighted residuals and s^2 the
 variance factor (``VarianceFactor``): the fit's pixel scale and confidence weights are a
-robust tracker's choices, not calibrated noise, and s^2 = sum |r*|^2 / sum (n - p_eff)
-(n residuals, p_eff the fit's effective number of parameters) over the frames so far rescales
+robust tracker's choices, not calibrated noise, and s^2, the median over recent frames of
+|r*|^2 / (n - p_eff) (n residuals, p_eff the fit's effective number of parameters), rescales
 them to the residuals actually seen. About p-, with e = x* (-) p-, this is information
 H = J^T J / s^2 and information vector b = (H e - J^T r* / s^2). Where the keypoints pin
 a coordinate (large H) the data wins; an angle of a hidden finger (zero rows and columns in
@@ -65,6 +65,7 @@ matrix is singular or numba is not wanted (``*_numpy``, ``_pose_difference_1``);
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -246,24 +247,48 @@ class PosePrior:
                                                                   N_GLOBAL, definite=False))
 
 
+VARIANCE_WINDOW = 25
+"""Frames in ``VarianceFactor``'s median (about a second of video): few enough that a track's drift in noise
+is followed, enough that no frame moves it far."""
+
+
 class VarianceFactor:
-    """Running estimate of the data term's variance factor s^2 = sum |r*|^2 / sum (n - p_eff).
+    """Robust running estimate of the data term's variance factor s^2: the median over the last
+    ``window`` frames of each frame's own, median-unbiased estimate
+
+        s_t^2 = |r*_t|^2 / (k_t m(k_t)),   k_t = n_t - p_eff,t,   m(k) = (1 - 2 / (9 k))^3
+
+    (|r*_t|^2 / s^2 ~ chi-square with k_t degrees of freedom, whose median is about k m(k): Wilson and
+    Hilferty, 1931), so that the median of frames with the same noise is s^2 whatever their k.
 
     ``p_eff = tr(H (H + P0)^-1)``: the parameters the fit's data determine next to its own
     prior precision P0 (26,), so that hidden fingers (zero columns of J) count for nothing.
-    Frames whose data determine nothing leave the estimate alone; 1 before any frame.
+    Frames with k_t < 1 (the data determine next to nothing beyond the fit's parameters; m(k) fails
+    there) leave the estimate alone; 1 before any frame.
+
+    Why a median and not the pooled ratio sum |r*|^2 / sum (n - p_eff) over the track: one frame
+    whose keypoints hold a confident outlier at full weight (the first frame of a track, which no
+    gate judges, or one with fewer keypoints than the gate needs) has |r*|^2 hundreds of times an
+    inlier frame's, and in the pooled ratio it set s^2 for the rest of the track: DexYCB training
+    subject 01 with 5 % outliers, s^2 = 3.4 against 0.15 clean after the first frame, still twice
+    the clean value 40 frames later, the data so under-weighted that the filter kept an error the
+    free fit had left (docs/TRACKERS.md). The price: over 25 frames of k = 34 the median's spread
+    is about 6 % against the pooled ratio's 1.5 % over 200.
     """
 
-    def __init__(self, prior_precision: np.ndarray) -> None:
+    def __init__(self, prior_precision: np.ndarray, window: int = VARIANCE_WINDOW) -> None:
+        if int(window) < 1:
+            raise ValueError(f"the variance window must hold at least one frame, got {window!r}")
         self.prior_precision = np.asarray(prior_precision, dtype=float)
-        self._rr = 0.0
-        self._dof = 0.0
+        self.window = int(window)
+        self._ratios: deque[float] = deque(maxlen=self.window)
+        self._value = 1.0
         self.p_eff = 0.0
         """The last frame's effective number of parameters."""
 
     @property
     def value(self) -> float:
-        return self._rr / self._dof if self._dof > 0 else 1.0
+        return self._value
 
     def update(self, H: np.ndarray, rr: float, n: int) -> float:
         """Add one frame (data information H of the fit, |r*|^2, n residuals); return s^2."""
@@ -272,10 +297,17 @@ class VarianceFactor:
             p_eff = effective_parameters_numpy(H, self.prior_precision)
         self.p_eff = p_eff
         dof = n - p_eff
-        if dof > 0:
-            self._rr += float(rr)
-            self._dof += dof
+        if dof >= 1.0 and np.isfinite(rr):
+            self._ratios.append(float(rr) / (dof * (1.0 - 2.0 / (9.0 * dof)) ** 3))
+            self._value = _median(self._ratios)
         return self.value
+
+
+def _median(values: deque[float]) -> float:
+    """The median of a few floats (np.median's generality costs more than sorting 25 of them)."""
+    s = sorted(values)
+    k = len(s)
+    return s[k // 2] if k % 2 else 0.5 * (s[k // 2 - 1] + s[k // 2])
 
 
 def effective_parameters_numpy(H: np.ndarray, prior_precision: np.ndarray) -> float:
@@ -559,5 +591,5 @@ def mahalanobis_per_dim(X: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.
 
 
 __all__ = ["MOTIONS", "FilterStep", "GaussMarkov", "LearntPrior", "PoseFilter", "PosePrior", "Regime",
-           "VarianceFactor", "learn_pose_prior", "mahalanobis_per_dim", "mixture", "mixture_of", "pose_difference",
-           "second_moment"]
+           "VARIANCE_WINDOW", "VarianceFactor", "learn_pose_prior", "mahalanobis_per_dim", "mixture", "mixture_of",
+           "pose_difference", "second_moment"]
