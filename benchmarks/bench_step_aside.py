@@ -15,7 +15,10 @@ The variants switch each part of the change on and off:
 - ``broad_weight``: the recovery's finger prior is a mixture with a broad component over the
   joint-limit box (``tracking.finger_prior``); 0: the grasp Gaussian alone (the old prior);
 - ``posture_margin``: how much worse a refitted finger posture may fit the keypoints and still
-  replace an implausible one because it is likelier (``tracking.track_recovery``); 0.2 was the old.
+  replace an implausible one because it is likelier (``tracking.track_recovery``); 0.2 was the old;
+- ``anatomy``: 1 (the default) doubts the fingers ``tracking.finger_anatomy`` finds anatomically odd and
+  those beyond the finger prior's training quantile while the grasps explain the hand (``implausible="aside"``),
+  0 those beyond the quantile on every frame (the test before issue 21).
 
 A set is ``NAME=PRIORS:RECORDING[,RECORDING...][@A:B]`` (frames A..B-1 of each recording; the priors
 are those the pf and lm trackers use). A variant is ``NAME=KEY:VALUE[,KEY:VALUE...]``. Settings are
@@ -24,7 +27,7 @@ them, DexYCB subjects 01-07 with priors trained without the evaluated one, STB f
 
     PYTHONPATH=. python benchmarks/bench_step_aside.py \\
         --set stb=dexycb-priors.npz:stb.mcap@0:300 --trackers lm,lm-free --occlude none --occlude drop=0.4 \\
-        --seeds 0 1 --variant old=step_aside:inf,broad_weight:0,posture_margin:0.2 --variant new=
+        --seeds 0 1 --variant old=step_aside:inf,broad_weight:0,posture_margin:0.2,anatomy:0 --variant new=
 """
 
 from __future__ import annotations
@@ -50,7 +53,7 @@ from handreplay.tracking.track_recovery import TrackRecovery
 from handreplay.tracking.tracker import Observation
 
 ROOT = Path(__file__).resolve().parents[1]
-RECOVERY_KEYS = ("broad_weight", "posture_margin")
+RECOVERY_KEYS = ("broad_weight", "posture_margin", "anatomy")
 """Variant keys of the recovery; every other key is a tracker setting (for the trackers with priors)."""
 
 
@@ -107,7 +110,9 @@ def run_one(path: Path, priors: Path, tracker: str, occlusion: str, seed: int, f
     if finger is not None and "broad_weight" in variant:
         finger.broad_weight = variant["broad_weight"]
     margin = {"posture_margin": variant["posture_margin"]} if "posture_margin" in variant else {}
-    sup = Supervisor(inner, source="recording", recovery=TrackRecovery(rec.camera, finger_prior=finger, **margin))
+    test = "aside" if variant.get("anatomy", 1.0) else "prior"
+    sup = Supervisor(inner, source="recording",
+                     recovery=TrackRecovery(rec.camera, finger_prior=finger, implausible=test, **margin))
     kp = rec.keypoints
     start = next(i for i in range(a, b) if np.count_nonzero(kp[i, :, 2] > 0) >= MIN_START_KEYPOINTS)
     mask = run_mask(parse_occlusion(occlusion), n, start, occlusion_rng)

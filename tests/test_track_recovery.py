@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from handreplay.formats.recording_io import read_recording
+from handreplay.tracking.finger_anatomy import implausible_fingers
 from handreplay.tracking.hand_model import forward_kinematics, project_keypoints
 from handreplay.tracking.metrics import wrist_aligned_errors
 from handreplay.tracking.registry import make_tracker
@@ -106,21 +107,22 @@ def test_an_implausible_finger_is_restarted_from_its_mean_posture(demo) -> None:
     recovery.reset(_observation(demo, t), _estimate(demo.poses[t], demo))
     odd = demo.poses[t + 1].copy()
     odd[7 + 12:7 + 16] = np.radians([8.0, -23.0, 110.0, 33.0])  # the ring finger seen on the demo
-    assert prior.implausible(odd[7:])[3] and not prior.implausible(demo.poses[t + 1, 7:]).any()
+    assert implausible_fingers(odd[7:])[3] and not implausible_fingers(demo.poses[t + 1, 7:]).any()
     assert recovery.check(_observation(demo, t + 1), _estimate(odd, demo), None, demo.shape) is None  # 1 frame
     result = recovery.check(_observation(demo, t + 1), _estimate(odd, demo), None, demo.shape)
     assert result is not None and result.reason == "implausible"
     ring = slice(13, 17)
     before = np.linalg.norm(_estimate(odd, demo).joints[ring] - demo.joints[t + 1, ring], axis=1).mean()
     after = np.linalg.norm(forward_kinematics(result.pose, demo.shape)[ring] - demo.joints[t + 1, ring], axis=1).mean()
-    assert after < 0.3 * before and not prior.implausible(result.pose[7:]).any()
+    assert after < 0.3 * before and not implausible_fingers(result.pose[7:]).any()
 
 
 def test_a_valid_posture_outside_the_grasps_that_fits_the_keypoints_stands(demo) -> None:
     """STB counting (real free motion) shows little fingers at MCP 80, PIP 5, DIP 85 degrees: far beyond every
-    grasp the finger prior learnt, so it is flagged and tested, but the keypoints (1 px noise) say it is right:
-    the refit from the mean posture fits them no better, so the track stands (a grasp prior alone, with the old
-    20 % margin, replaced it by a posture 40 degrees off)."""
+    grasp the finger prior learnt, but a valid hand, so the anatomical test does not doubt it and nothing is
+    tried. The grasp quantile (``implausible="prior"``, the test before issue 21) flags and tests it; the keypoints
+    (1 px noise) say it is right: the refit from the mean posture fits them no better, so the track stands
+    (a grasp prior alone, with the old 20 % margin, replaced it by a posture 40 degrees off)."""
     from handreplay.formats.shape_file import load_shape_model
 
     prior = load_shape_model("recordings/shape_model.npz").finger_prior
@@ -129,11 +131,44 @@ def test_a_valid_posture_outside_the_grasps_that_fits_the_keypoints_stands(demo)
     pose[7 + 16:7 + 20] = np.radians([0.0, 80.0, 5.0, 85.0])
     noisy = project_keypoints(pose, demo.camera, demo.shape) + np.random.default_rng(0).normal(0.0, 1.0, (21, 2))
     obs = Observation(noisy, np.ones(21))
-    assert prior.implausible(pose[7:])[4]
-    recovery = TrackRecovery(demo.camera, finger_prior=prior, patience=2, cooldown=0)
-    recovery.reset(obs, _estimate(demo.poses[t], demo))
-    assert recovery.check(obs, _estimate(pose, demo), None, demo.shape) is None
-    assert recovery.check(obs, _estimate(pose, demo), None, demo.shape) is None and recovery.attempts == 1
+    assert prior.implausible(pose[7:])[4] and not implausible_fingers(pose[7:]).any()
+    for test, attempts in (("anatomy", 0), ("prior", 1)):
+        recovery = TrackRecovery(demo.camera, finger_prior=prior, patience=2, cooldown=0, implausible=test)
+        recovery.reset(obs, _estimate(demo.poses[t], demo))
+        assert recovery.check(obs, _estimate(pose, demo), None, demo.shape) is None
+        assert recovery.check(obs, _estimate(pose, demo), None, demo.shape) is None and recovery.attempts == attempts
+
+
+def test_the_grasp_test_steps_aside_while_the_grasps_do_not_explain_the_hand(demo) -> None:
+    """A thumb extended backwards (CMC flexion -30 degrees) is a valid hand but no grasp: on a grasp sequence
+    it is how a track goes wrong (the demo's thumbs at -16 to -33 where the truth was +15 to +22), on counting
+    it is the truth. The grasp quantile tests it while the last frames were grasps, not after frames that the
+    grasps did not explain (a little finger at MCP 80, PIP 5, DIP 85: STB counting's)."""
+    from handreplay.formats.shape_file import load_shape_model
+
+    prior = load_shape_model("recordings/shape_model.npz").finger_prior
+    t = 40
+    thumb = demo.poses[t + 12].copy()
+    thumb[7:11] = np.radians([5.0, -30.0, 5.0, 5.0])
+    counting = demo.poses[t].copy()
+    counting[7 + 16:7 + 20] = np.radians([0.0, 80.0, 5.0, 85.0])
+    assert prior.implausible(thumb[7:])[0] and not implausible_fingers(thumb[7:]).any()
+    assert prior.implausible(counting[7:])[4] and not implausible_fingers(counting[7:]).any()
+    assert not prior.implausible(demo.poses[t:t + 12, 7:]).any()
+    def seen(pose: np.ndarray) -> Observation:  # the keypoints of the track's own pose: it fits them exactly
+        return Observation(project_keypoints(pose, demo.camera, demo.shape), np.ones(21))
+
+    for little, attempts in ((None, 1), (counting[7 + 16:7 + 20], 0)):
+        recovery = TrackRecovery(demo.camera, finger_prior=prior, patience=2, cooldown=0)
+        recovery.reset(seen(demo.poses[t]), _estimate(demo.poses[t], demo))
+        for i in range(t + 1, t + 12):
+            pose = demo.poses[i].copy()
+            if little is not None:
+                pose[7 + 16:7 + 20] = little
+            assert recovery.check(seen(pose), _estimate(pose, demo), None, demo.shape) is None
+        for _ in range(2):
+            recovery.check(seen(thumb), _estimate(thumb, demo), None, demo.shape)
+        assert recovery.attempts == attempts
 
 
 def test_settings_are_checked() -> None:
@@ -145,6 +180,10 @@ def test_settings_are_checked() -> None:
         TrackRecovery(Camera(), margin=1.0)
     with pytest.raises(ValueError):
         TrackRecovery(Camera(), posture_margin=1.0)
+    with pytest.raises(ValueError):
+        TrackRecovery(Camera(), implausible="gaussian")
+    with pytest.raises(ValueError):
+        TrackRecovery(Camera(), aside_share=1.5)
 
 
 # -- the supervisor with real trackers

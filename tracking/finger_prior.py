@@ -9,8 +9,11 @@ finger f by its squared Mahalanobis distance under the training poses' Gaussian 
     d_f(theta) = (theta_f - mean_f)^T Sigma_f^-1 (theta_f - mean_f)        (4 angles a finger)
 
 and flags it implausible above ``threshold_[f]``, the ``quantile`` of d_f over the training frames
-(so that 1 training frame in 1000 would be flagged at the default 0.999). ``tracking.track_recovery`` uses
-it to test the finger restarted from its mean posture.
+(so that 1 training frame in 1000 would be flagged at the default 0.999). ``tracking.track_recovery``
+restarts a doubted finger from its mean posture and scores the refit by ``penalty``; which fingers to doubt is
+``tracking.finger_anatomy``'s test since issue 21, and this threshold's only while the grasps explain the
+hand (alone it doubted every posture the grasps never showed, 90 % of STB's counting frames;
+``TrackRecovery(implausible="prior")`` keeps it).
 
 Which of two explanations of the same keypoints is likelier is the finger's density, and the training
 frames are grasps (DexYCB 01-07 and the synthetic actions): counting, pointing or a flat hand lie far

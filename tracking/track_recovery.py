@@ -24,9 +24,16 @@ frame when one of three cheap signals says the track may be wrong:
   a lost pose misses the same keypoints frame after frame, a detector's outlier (a keypoint on the
   wrong finger for a frame) rarely strikes the same keypoint twice running, and one outlier of 50 px
   among 21 keypoints would otherwise raise the mean error by 2.4 px, a lost track's rise;
-- ``implausible`` (with a ``FingerPrior``): a finger's posture has been beyond the prior's threshold
-  for ``patience`` frames (a hyperextended MCP with a PIP flexed past 100 degrees, say: it fits the
-  keypoints as well as the true posture).
+- ``implausible`` (with a ``FingerPrior``): a finger's posture has been doubted for ``patience`` frames:
+  one that a healthy hand does not take (``tracking.finger_anatomy``: a hyperextended MCP with a PIP flexed
+  past 60 degrees, say, which fits the keypoints as well as the true posture; a finger bent backwards; a
+  thumb adducted into the palm), or one beyond the grasp Gaussian's 0.999 quantile while the grasps explain
+  the hand: while at most ``aside_share`` (a quarter) of the last ``aside_frames`` (30) frames had a finger
+  beyond it. On grasps a finger beyond it is rare and is how a track goes wrong (seen on the demo: thumbs
+  extended backwards, 40-70 mm from the truth and within a pixel of the keypoints); on free motion it is most frames
+  and says nothing (STB counting: 90 % of the true postures), so there the prior steps aside. Until issue 21
+  the grasp test judged every frame (``implausible="prior"``), and the refits it caused on free motion
+  replaced valid postures (below); ``implausible="anatomy"`` is the anatomical test alone.
 
 The hypotheses: for ``coverage`` and ``residual`` a re-initialisation from the frame alone
 (``keypoint_fit.initial_pose``: 16 palm orientations, palm towards and away from the camera, each fitted)
@@ -42,7 +49,19 @@ DexYCB-trained finger prior, lm-free, frames 0-299, where these were chosen): wi
 Gaussian alone the finger test replaced the track 40 times in 300 frames (9.45 mm wrist-aligned), often
 by a grasp-like refit that fitted the keypoints worse; with both changes 19 times (8.94 mm), each a refit
 whose keypoint cost is lower (lm-free's own fit had stopped short of it). Without the finger prior the
-same frames cost 14.9 mm (a finger stuck in a wrong basin over frames 95-280). Either way the signal
+same frames cost 14.9 mm (a finger stuck in a wrong basin over frames 95-280). Issue 21 measured those
+refits against the truth (all 1500 STB frames, no occlusion, the grasp quantile as the test): of lm-free's
+90 refitted fingers 56 ended more than 2 mm further from the true finger than the track had it and 4
+nearer; the lower keypoint cost was the 1 px noise fitted by a posture the track's continuity had ruled
+out (lm-free 4.1 recoveries / 100 frames, lm 6.5, pf 7.5 and 6.8). The few that mattered were thumbs
+flipped to the far side of their abduction (-50 against +50 degrees) and fingers bent backwards, which
+the anatomical test keeps flagging. With ``aside`` (all 1500 STB frames, no occlusion, seeds 0 and 1) the
+recoveries / 100 frames fall from 4.1 to 0.7 (lm-free), 6.5 to 1.3 (lm), 4.2 to 1.4 (pf-free) and 7.1 to 1.4
+(pf), the wrist-aligned error from 5.7 to 5.0, 5.9 to 4.9, 8.4 to 4.5 and 5.6 to 4.6 mm, and no run loses
+its track (2 of 8 did). The share that makes the prior step
+aside was chosen on training data: 30-frame windows of the training frames' true postures have at most
+a fifth of their frames beyond the quantile (179 of 181 training recordings; the others 0.43 and 0.6),
+STB's frames 0-299 at least a third. Either way the signal
 that fired is reset and ``cooldown`` frames pass before the next
 test (frames in it do not enter the residual's baseline). Thresholds are relative to the track's own
 residual, so they carry over between keypoint noise levels (synthetic, DexYCB, a detector); all were
@@ -55,6 +74,7 @@ from collections import deque
 import numpy as np
 
 from handreplay.tracking.camera import Camera
+from handreplay.tracking.finger_anatomy import implausible_fingers
 from handreplay.tracking.finger_prior import FingerPrior
 from handreplay.tracking.hand_model import N_KEYPOINTS, HandShape, project_keypoints
 from handreplay.tracking.keypoint_fit import (
@@ -92,16 +112,25 @@ def persistent_residual(errors: np.ndarray, previous: np.ndarray) -> float:
     return float(kept.mean())
 
 
+IMPLAUSIBLE_TESTS = ("aside", "anatomy", "prior")
+"""Which finger postures the ``implausible`` signal doubts: ``anatomy``, those ``tracking.finger_anatomy`` finds
+anatomically odd; ``prior``, those beyond the finger prior's training quantile (``FingerPrior.implausible``: the test
+before issue 21); ``aside`` (the default), the anatomical ones always and the prior's while the grasps explain the hand:
+while at most ``aside_share`` of the last ``aside_frames`` frames had a finger beyond the quantile."""
+
+
 class TrackRecovery:
     """Detect a lost track and re-initialise it from the current frame (module docstring)."""
 
     def __init__(self, camera: Camera, *, sigma_px: float = DEFAULT_SIGMA_PX, full_keypoints: int = 15,
                  residual_factor: float = 2.5, residual_floor_px: float = 2.0,
                  patience: int = 2, baseline_frames: int = 30, margin: float = 0.2, cooldown: int = 2,
-                 n_iter: int = 15, finger_prior: FingerPrior | None = None, posture_margin: float = 0.0) -> None:
+                 n_iter: int = 15, finger_prior: FingerPrior | None = None, posture_margin: float = 0.0,
+                 implausible: str = "aside", aside_frames: int = 30, aside_share: float = 0.25) -> None:
         if not (full_keypoints >= MIN_START_KEYPOINTS and residual_factor > 1.0
                 and residual_floor_px >= 0.0 and patience >= 1 and baseline_frames >= 1 and 0.0 <= margin < 1.0
-                and cooldown >= 0 and n_iter >= 1 and -1.0 < posture_margin < 1.0):
+                and cooldown >= 0 and n_iter >= 1 and -1.0 < posture_margin < 1.0 and implausible in IMPLAUSIBLE_TESTS
+                and aside_frames >= 1 and 0.0 <= aside_share <= 1.0):
             raise ValueError("invalid recovery settings")
         self.camera = camera
         self.sigma_px = sigma_px
@@ -115,6 +144,10 @@ class TrackRecovery:
         self.n_iter = n_iter
         self.finger_prior = finger_prior
         self.posture_margin = posture_margin
+        self.implausible = implausible
+        self.aside_frames = aside_frames
+        self.aside_share = aside_share
+        self._grasp_flags: deque[bool] = deque(maxlen=aside_frames)
         self._odd = 0
         self._errors = np.full(N_KEYPOINTS, np.nan)
         self._history: deque[float] = deque(maxlen=baseline_frames)
@@ -128,9 +161,15 @@ class TrackRecovery:
         keys = ("sigma_px", "full_keypoints", "residual_factor", "residual_floor_px", "patience",
                 "baseline_frames", "margin", "cooldown", "n_iter", "posture_margin")
         out: dict[str, object] = {k: getattr(self, k) for k in keys}
-        out["finger_prior"] = None if self.finger_prior is None else {
+        prior: dict[str, object] | None = None if self.finger_prior is None else {
             "quantile": self.finger_prior.quantile, "frames": self.finger_prior.n_frames_,
             "broad_weight": self.finger_prior.broad_weight}
+        if prior is not None and self.implausible != "prior":
+            # only away from what the runs before the setting did (schemas/RUNS.md), so they keep their run ids
+            prior["implausible"] = self.implausible
+            if self.implausible == "aside":
+                prior["aside_frames"], prior["aside_share"] = self.aside_frames, self.aside_share
+        out["finger_prior"] = prior
         return out
 
     def reset(self, observation: Observation, estimate: Estimate) -> None:
@@ -140,6 +179,7 @@ class TrackRecovery:
         self._high = 0
         self._wait = 0
         self._odd = 0
+        self._grasp_flags.clear()
         self.attempts = 0
         self._errors = keypoint_errors(estimate.keypoints, observation)
         self._record(pixel_residual(estimate.keypoints, observation))
@@ -169,6 +209,21 @@ class TrackRecovery:
         self._high = 0
         return None
 
+    def _doubted(self, angles: np.ndarray) -> np.ndarray:
+        """(5,) bool: the fingers of ``angles`` (20,) the ``implausible`` signal doubts on this frame (``implausible``)."""
+        assert self.finger_prior is not None
+        grasp = self.finger_prior.implausible(angles)
+        if self.implausible == "prior":
+            return grasp
+        anatomy = implausible_fingers(angles)
+        if self.implausible == "anatomy":
+            return anatomy
+        # The grasp prior judges a finger only while it explains the hand: on grasps a finger beyond its quantile
+        # is rare (1 training frame in 1000 a finger), on free motion it is most frames (STB counting: 90 %).
+        self._grasp_flags.append(bool(grasp.any()))
+        explained = sum(self._grasp_flags) <= self.aside_share * len(self._grasp_flags)
+        return anatomy | grasp if explained else anatomy
+
     def _score(self, pose: np.ndarray, keypoints: np.ndarray, observation: Observation) -> tuple[float, float]:
         """(robust keypoint cost, cost plus 1/2 the fingers' squared Mahalanobis distances under the prior)."""
         cost = -float(log_likelihood(keypoints, observation, self.sigma_px))
@@ -183,7 +238,7 @@ class TrackRecovery:
         self._errors = errors
         flagged = np.zeros(5, dtype=bool)
         if self.finger_prior is not None and observation.n_visible >= MIN_START_KEYPOINTS:
-            flagged = self.finger_prior.implausible(estimate.pose[7:])
+            flagged = self._doubted(np.asarray(estimate.pose, dtype=float)[7:])
         self._odd = self._odd + 1 if flagged.any() else 0
         if self._wait > 0:
             # Right after a test that kept the track: a frame suspected of being off is no baseline.
@@ -233,4 +288,4 @@ class TrackRecovery:
                         hypotheses=1 + len(poses))
 
 
-__all__ = ["TrackRecovery", "keypoint_errors", "persistent_residual", "pixel_residual"]
+__all__ = ["IMPLAUSIBLE_TESTS", "TrackRecovery", "keypoint_errors", "persistent_residual", "pixel_residual"]
