@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from handreplay.formats.recording_io import read_recording
 from handreplay.tracking.finger_anatomy import implausible_fingers
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _hand(*fingers: tuple[float, float, float, float]) -> np.ndarray:
@@ -43,5 +47,5 @@ def test_the_documented_ambiguities_are_flagged_on_their_finger() -> None:
 def test_no_true_posture_of_the_bundled_recordings_is_doubted() -> None:
     # the demo's held-out subject and the six synthetic training subjects: every frame a valid hand
     for name in ("recordings/demo.mcap", "recordings/train/synth-s00.mcap", "recordings/train/synth-s03.mcap"):
-        poses = read_recording(name).poses
+        poses = read_recording(ROOT / name).poses
         assert not implausible_fingers(poses[:, 7:]).any(), name
