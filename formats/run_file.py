@@ -106,19 +106,19 @@ class RunWriter:
         present = {S.TOPIC_RUN_PARTICLES: particles, S.TOPIC_RUN_FITS: fits, S.TOPIC_RUN_SMOOTHED: smoothed}
         present.update({t: views for t in VIEW_TOPICS})
         self._channels: dict[str, int] = {}
+        schema_ids: dict[str, int] = {}
         for topic, spec in S.RUN_TOPICS.items():
             if not present.get(topic, True):
                 continue
             schema_id = self._writer.register_schema(
                 name=spec.schema, encoding=S.SCHEMA_ENCODING,
                 data=build_file_descriptor_set(MESSAGE_TYPES[spec.schema]).SerializeToString())
+            schema_ids[topic] = schema_id
             self._channels[topic] = self._writer.register_channel(
                 topic=topic, message_encoding=S.MESSAGE_ENCODING, schema_id=schema_id)
         self._view_topics = set(VIEW_TOPICS)
         if views and view_cameras > 0:  # after the contract's topics: a one-camera run's file is as before
-            schema_id = self._writer.register_schema(
-                name=S.SCHEMA_IMAGE_ANNOTATIONS, encoding=S.SCHEMA_ENCODING,
-                data=build_file_descriptor_set(MESSAGE_TYPES[S.SCHEMA_IMAGE_ANNOTATIONS]).SerializeToString())
+            schema_id = schema_ids[S.TOPIC_RUN_ANNOTATIONS]  # every camera's annotations share camera 0's schema
             for c in range(1, view_cameras + 1):
                 topic = S.run_view_annotations_topic(c)
                 self._channels[topic] = self._writer.register_channel(

@@ -621,11 +621,11 @@ class _BlockLogger:
         """The rings round the keypoints the occlusion hid: camera 0's, and each fused camera's where the block's
         results say what it hid there (a run's own log; a run file read back stores camera 0's alone)."""
         self._rings("world/camera/occluded", [(r.frame.keypoints, r.occluded) for r in self.block])
-        n_views = min((0 if r.view_occluded is None else len(r.view_occluded)) for r in self.block) if self.block else 0
-        for c in range(1, n_views + 1):
+        masks = [r.view_occluded for r in self.block]
+        fused = min((0 if m is None else len(m)) for m in masks) if masks else 0
+        for c in range(1, fused + 1):
             self._rings(f"{camera_entity(c)}/occluded",
-                        [(r.frame.views[c - 1].keypoints, r.view_occluded[c - 1]) for r in self.block  # type: ignore[index]
-                         ])
+                        [(r.frame.views[c - 1].keypoints, m[c - 1]) for r, m in zip(self.block, masks) if m is not None])
 
     def _rings(self, entity: str, frames: Sequence[tuple[np.ndarray, np.ndarray]]) -> None:
         points, lengths = [], []
