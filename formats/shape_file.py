@@ -51,8 +51,9 @@ class ShapeModelFile:
 
     @property
     def settings(self) -> dict[str, Any]:
-        return {"n_components": int(self.model.components_.shape[0]), "lever": float(self.model.lever),
-                "min_log_size_std": float(self.model.min_log_size_std), "size_from": self.size_from}
+        return {"n_components": int(self.model.n_learnt_), "lever": float(self.model.lever),
+                "min_log_size_std": float(self.model.min_log_size_std), "size_from": self.size_from} | (
+                    {"residual": True} if self.model.noise_variance_ > 0 else {})
 
 
 def shape_model_bytes(file: ShapeModelFile) -> bytes:
@@ -130,14 +131,17 @@ def summary_lines(file: ShapeModelFile, *, max_training: int | None = 5) -> list
     sources: dict[str, int] = {}
     for t in file.training:
         sources[str(t.get("source"))] = sources.get(str(t.get("source")), 0) + 1
+    residual = (f", and the other {k - m.n_learnt_} directions at a held-out residual std of "
+                f"{np.sqrt(m.noise_variance_):.4f} hand lengths each" if m.noise_variance_ > 0 else "")
+    k = m.n_learnt_
     lines = [
-        f"shape model: log hand length + {k} proportions, trained on {m.n_shapes_} shapes of {m.n_subjects_} subjects "
+        f"shape model: log hand length + {k} proportions{residual}, trained on {m.n_shapes_} shapes of {m.n_subjects_} subjects "
         f"({', '.join(f'{n} {s}' for s, n in sorted(sources.items()))}), every subject weighing the same",
         f"hand-length prior: median {1000 * np.exp(m.log_size_mean_):.1f} mm, log-std {m.log_size_std_:.3f} "
         f"(x/÷ {np.exp(m.log_size_std_):.3f}), from "
         f"{'every training subject' if not file.size_from else 'the ' + ', '.join(file.size_from) + ' subjects'}; "
         "one camera cannot observe it",
-        "proportions: explained variance " + ", ".join(f"{100 * r:.1f} %" for r in m.explained_variance_ratio_)
+        "proportions: explained variance " + ", ".join(f"{100 * r:.1f} %" for r in m.explained_variance_ratio_[:k])
         + f" (total {100 * m.explained_variance_ratio_.sum():.1f} %)",
         ("finger prior: none" if file.finger_prior is None else
          f"finger prior: per-finger Gaussians of {file.finger_prior.n_frames_} training frames' angles, implausible "

@@ -306,11 +306,13 @@ class ShapeSource:
 
 
 def train_shape_model(sources: Sequence[ShapeSource], *, n_components: int, code_version: dict[str, Any],
-                      min_log_size_std: float = 0.05, size_from: Sequence[str] | None = None) -> ShapeModelFile:
+                      min_log_size_std: float = 0.05, size_from: Sequence[str] | None = None,
+                      residual: bool = False) -> ShapeModelFile:
     """Fit a ``ShapeModel`` to the sources' shapes, every subject weighing the same; ``InputError`` on bad settings.
 
     ``size_from``: the recording sources (``SequenceInfo.source``, e.g. ``dexycb``) whose hand lengths make
-    the size prior (default: all)."""
+    the size prior (default: all). ``residual``: complete the components with the held-out residual
+    (``ShapeModel(residual=True)``; needs 3 subjects or more)."""
     if len(sources) < 2:
         raise InputError(f"a shape model needs at least 2 training shapes, got {len(sources)}")
     subjects = len({s.subject for s in sources})
@@ -318,7 +320,7 @@ def train_shape_model(sources: Sequence[ShapeSource], *, n_components: int, code
     if mask is not None and not any(mask):
         raise InputError(f"no training recording comes from {', '.join(size_from or ())} (--size-from)")
     try:
-        model = ShapeModel(n_components, min_log_size_std=min_log_size_std).fit(
+        model = ShapeModel(n_components, min_log_size_std=min_log_size_std, residual=residual).fit(
             [s.shape for s in sources], [s.subject for s in sources], size_from=mask)
     except ValueError as error:
         raise InputError(f"cannot train the shape model: {error} ({len(sources)} shapes of {subjects} subjects)") from None

@@ -10,12 +10,17 @@ import pytest
 from handreplay.formats.recording_io import read_recording
 from handreplay.recorder.synth.generator import make_subjects
 from handreplay.tracking.camera import Camera
-from handreplay.tracking.hand_model import default_shape, forward_kinematics, project_keypoints
+from handreplay.tracking.hand_model import (
+    default_shape,
+    forward_kinematics,
+    forward_kinematics_local,
+    project_keypoints,
+)
 from handreplay.tracking.lm_tracker import LMTracker
 from handreplay.tracking.particle_filter import ParticleFilter
 from handreplay.tracking.rig import Rig, ring_rig
-from handreplay.tracking.shape_fit import bundle_adjust
-from handreplay.tracking.shape_model import ShapeModel
+from handreplay.tracking.shape_fit import ShapeEstimator, bundle_adjust
+from handreplay.tracking.shape_model import SHAPE_DIM, ShapeModel
 from handreplay.tracking.supervisor import supervise
 from handreplay.tracking.tracker import Observation
 from handreplay.tracking.views import pose_in_camera
@@ -231,3 +236,34 @@ def test_each_views_gate_weighs_outliers_over_its_own_image(truth) -> None:
         tracker.step(o)
     assert tracker.gate is not None and tracker.gate.area == 640.0 * 480.0
     assert tracker._view_gates[0].area == 1280.0 * 960.0
+
+
+def test_several_views_fit_a_hand_off_the_learnt_span_and_one_view_keeps_to_it(truth) -> None:
+    """A residual model (``ShapeModel(residual=True)``): with two views its estimate of a hand the training
+    subjects do not span comes nearer the truth than the learnt components can; with one view the estimator
+    uses the learnt components alone, exactly as the plain model does."""
+    subjects = make_subjects(9, 24)
+    shapes, names = [s.shape for s in subjects[:8]], [f"s{i}" for i in range(8)]
+    plain = ShapeModel(n_components=4).fit(shapes, names)
+    full = ShapeModel(n_components=4, residual=True).fit(shapes, names)
+    outsider = subjects[8].shape  # not a training subject
+    poses = truth[::2]
+    rig = _rig()
+
+    def estimate(model: ShapeModel, views: int) -> ShapeEstimator:
+        estimator = ShapeEstimator(model, rig.cameras[0].camera)
+        for pose, observation in zip(poses, _observations(poses, rig, outsider, 0.5, views, seed=3)):
+            estimator.observe(pose, observation)
+        return estimator
+
+    def error_mm(shape) -> float:
+        local = forward_kinematics_local(poses[:, 7:], shape) - forward_kinematics_local(poses[:, 7:], outsider)
+        return 1000.0 * float(np.linalg.norm(local, axis=-1).mean())
+
+    two_plain, two_full = estimate(plain, 2), estimate(full, 2)
+    assert two_full.coordinates_.shape == (1 + SHAPE_DIM,) and two_plain.coordinates_.shape == (5,)
+    assert two_full.windows_ > 4  # the several-view schedule: an adjustment every views_window keyframes
+    assert error_mm(two_full.shape) < 0.8 * error_mm(two_plain.shape)  # measured 1.08 mm against 1.64
+    one_plain, one_full = estimate(plain, 1), estimate(full, 1)
+    assert one_full.coordinates_.shape == (5,)
+    assert np.array_equal(one_full.coordinates_, one_plain.coordinates_)

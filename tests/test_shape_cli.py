@@ -131,7 +131,8 @@ def test_train_shape_is_deterministic_skips_placeholder_shapes_and_summarises(tm
 def test_the_bundled_shape_model_is_the_documented_one() -> None:
     file = load_shape_model(MODEL)
     m = file.model
-    assert m.components_.shape == (12, 48) and m.n_subjects_ == 13
+    assert m.components_.shape == (48, 48) and m.n_learnt_ == 12 and m.n_subjects_ == 13
+    assert 0.003 < np.sqrt(m.noise_variance_) < 0.005  # the held-out residual, hand lengths (docs/SHAPE.md)
     subjects = {t["subject"] for t in file.training}
     assert subjects == {f"subject-0{i}" for i in range(1, 8)} | {f"synth-s0{i}" for i in range(6)}
     assert file.code_version == {"handreplay": "0.1.0"}

@@ -116,3 +116,55 @@ def test_local_jacobian_agrees_with_central_differences(model) -> None:
         e[i + 1] = h
         fd = (forward_kinematics_local(angles, model.shape(c + e)) - forward_kinematics_local(angles, model.shape(c - e)))
         assert np.allclose(J[..., i], fd / (2 * h), atol=1e-8), i
+
+
+def test_the_residual_is_each_held_out_subjects_distance_from_the_others_span(shapes) -> None:
+    # sigma^2 by hand: for each subject, PCA (numpy's eigh of the weighted covariance) of the others,
+    # the held-out vectors' squared distance from that span per discarded dimension; mean over subjects.
+    names = [f"s{i % 6}" for i in range(len(shapes))]
+    k = 4
+    model = ShapeModel(n_components=k, residual=True).fit(shapes, names)
+    V = np.array([shape_vector(s)[0] for s in shapes])
+    labels = np.array(names)
+    expected = []
+    for name in sorted(set(names)):
+        rest = labels != name
+        counts = {n: int(np.sum(labels[rest] == n)) for n in set(labels[rest])}
+        w = np.array([1.0 / counts[n] for n in labels[rest]])
+        mean = np.average(V[rest], axis=0, weights=w)
+        evals, evecs = np.linalg.eigh(np.cov(V[rest].T, aweights=w, bias=True))
+        U = evecs[:, np.argsort(evals)[::-1][:k]]
+        d = V[~rest] - mean
+        r = d - d @ U @ U.T
+        expected.append(np.mean(np.sum(r * r, axis=1)) / (SHAPE_DIM - k))
+    assert model.noise_variance_ == pytest.approx(np.mean(expected), rel=1e-8)
+    # The completed basis: orthonormal, its first k rows the learnt model's, the rest at sigma^2.
+    plain = ShapeModel(n_components=k).fit(shapes, names)
+    assert model.components_.shape == (SHAPE_DIM, SHAPE_DIM)
+    assert np.allclose(model.components_ @ model.components_.T, np.eye(SHAPE_DIM), atol=1e-12)
+    assert np.array_equal(model.components_[:k], plain.components_)
+    assert np.array_equal(model.variances_[:k], plain.variances_)
+    assert np.all(model.variances_[k:] == model.noise_variance_)
+    # Every shape is now reachable: the coordinates of a shape reconstruct it exactly.
+    outsider = shapes[3]
+    assert model.reconstruction_error(outsider) < 1e-12 < plain.reconstruction_error(outsider)
+
+
+def test_a_residual_model_round_trips_and_its_learnt_part_is_the_plain_model(shapes) -> None:
+    names = [f"s{i % 6}" for i in range(len(shapes))]
+    model = ShapeModel(n_components=4, residual=True).fit(shapes, names)
+    back = ShapeModel.from_arrays(model.to_arrays())
+    assert back.n_learnt_ == 4 and back.noise_variance_ == model.noise_variance_
+    assert np.array_equal(back.components_, model.components_)
+    plain = ShapeModel(n_components=4).fit(shapes, names)
+    learnt = model.learnt()
+    for key, value in plain.to_arrays().items():
+        assert np.array_equal(learnt.to_arrays()[key], value), key
+    assert plain.learnt() is plain
+    arrays = model.to_arrays()
+    arrays["variances"] = arrays["variances"].copy()
+    arrays["variances"][-1] *= 2.0  # a residual direction off sigma^2: not this model
+    with pytest.raises(ValueError, match="residual"):
+        ShapeModel.from_arrays(arrays)
+    with pytest.raises(ValueError, match="3 subjects"):
+        ShapeModel(n_components=2, residual=True).fit(shapes[:6], ["a", "b"] * 3)

@@ -40,6 +40,7 @@ number of times: the shape is refined ever more slowly, then stays.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -322,6 +323,31 @@ class ShapeUpdate:
     from several cameras' keypoints."""
 
 
+@dataclass(frozen=True)
+class Schedule:
+    """When ``ShapeEstimator`` adjusts (its docstring): after ``first_frames`` usable frames, then every
+    ``window`` new keyframes (every ``stride``-th usable frame), over at most ``max_keyframes``, at most
+    ``max_windows`` times (None: without end)."""
+
+    first_frames: int
+    window: int
+    stride: int
+    max_keyframes: int
+    max_windows: int | None
+
+    def __post_init__(self) -> None:
+        if self.first_frames < 1 or self.window < 1 or self.stride < 1 or self.max_keyframes < max(self.first_frames, 2):
+            raise ValueError("first_frames, window and stride must be >= 1 and max_keyframes >= first_frames")
+        if self.max_windows is not None and self.max_windows < 1:
+            raise ValueError(f"max_windows must be >= 1 or None, got {self.max_windows}")
+
+
+VIEWS_SCHEDULE = Schedule(first_frames=2, window=4, stride=1, max_keyframes=48, max_windows=16)
+"""Frames of several cameras: each shows the hand's size and, triangulated, most of its proportions, so
+the shape is worth adjusting early and often (chosen on the training subjects' two-camera copies, leaving
+each subject out of the shape model it was measured with: docs/SHAPE.md)."""
+
+
 class ShapeEstimator:
     """Online shape estimation by repeated bundle adjustment over a reservoir of keyframes (module docstring).
 
@@ -344,9 +370,8 @@ class ShapeEstimator:
     def __init__(self, model: ShapeModel, camera: Camera, *, first_frames: int = 4, window: int = 8,
                  stride: int = 3, max_keyframes: int = 24, min_visible: int = 15, size: float | None = None,
                  sigma_px: float | None = None, angle_sigma: float = 2.0, iterations: int = 5,
-                 max_windows: int | None = 4) -> None:
-        if first_frames < 1 or window < 1 or stride < 1 or max_keyframes < max(first_frames, 2):
-            raise ValueError("first_frames, window and stride must be >= 1 and max_keyframes >= first_frames")
+                 max_windows: int | None = 4, views: Schedule = VIEWS_SCHEDULE) -> None:
+        mono = Schedule(first_frames, window, stride, max_keyframes, max_windows)  # checks them
         if size is not None and not size > 0:
             raise ValueError(f"size must be a positive hand length (m), got {size}")
         self.model = model
@@ -361,17 +386,15 @@ class ShapeEstimator:
         self.angle_sigma = angle_sigma
         self.iterations = iterations
         self.max_windows = max_windows
+        self.views = views
+        self._schedules = (mono, views)
+        self._learnt = model.learnt()
         self.reset()
 
     def reset(self) -> None:
         """Back to the prior: no frames seen."""
-        c = self.model.prior_mean()
-        if self.size is not None:
-            c[0] = np.log(self.size)
-        self.coordinates_ = c
-        self.shape_ = self.model.shape(c)
-        k = self.model.n_coordinates - 1
-        self.information_ = np.zeros((k, k))
+        self._use(self._learnt)
+        self.shape_ = self._model.shape(self.coordinates_)
         self.frames_ = 0
         self.windows_ = 0
         self._keys: list[list[np.ndarray]] = []
@@ -379,6 +402,18 @@ class ShapeEstimator:
         self._seen = 0
         self._stride = 1
         self._cameras: tuple[RigCamera, ...] = ()
+
+    def _use(self, model: ShapeModel) -> None:
+        """Estimate in ``model``'s coordinates from its prior mean: the learnt components alone for one
+        camera, whose keypoints barely see the residual's directions (with them, the training subjects'
+        one-camera error rose 1-2 %: they took up noise); every direction for several (docs/SHAPE.md)."""
+        self._model = model
+        c = model.prior_mean()
+        if self.size is not None:
+            c[0] = np.log(self.size)
+        self.coordinates_ = c
+        k = model.n_coordinates - 1
+        self.information_ = np.zeros((k, k))
 
     @property
     def shape(self) -> HandShape:
@@ -388,7 +423,7 @@ class ShapeEstimator:
         return {"first_frames": self.first_frames, "window": self.window, "stride": self.stride,
                 "max_keyframes": self.max_keyframes, "min_visible": self.min_visible, "size": self.size,
                 "sigma_px": self.sigma_px, "angle_sigma": self.angle_sigma, "iterations": self.iterations,
-                "max_windows": self.max_windows}
+                "max_windows": self.max_windows, "views": dataclasses.asdict(self.views)}
 
     def discard(self) -> None:
         """Forget the keyframes added since the last adjustment (their poses belong to a lost track)."""
@@ -397,7 +432,8 @@ class ShapeEstimator:
         self._new = 0
 
     def observe(self, pose: np.ndarray, observation: Observation) -> ShapeUpdate | None:
-        if self.max_windows is not None and self.windows_ >= self.max_windows:
+        limit = self._schedules[bool(self._cameras)].max_windows
+        if limit is not None and self.windows_ >= limit:
             return None
         if observation.views:
             return self._observe_views(pose, observation)
@@ -412,6 +448,8 @@ class ShapeEstimator:
         The reservoir holds one rig's frames: a frame of other cameras than the kept ones starts it afresh."""
         cameras = tuple(view_cameras(self.camera, observation))
         if cameras != self._cameras:
+            if not self._cameras and self._model is not self.model:
+                self._use(self.model)  # every direction of shape, from the prior: no adjustment has run yet
             self._keys, self._new, self._cameras = [], 0, cameras
         if sum(view.n_visible for view in observation.all_views) < self.min_visible:
             return None
@@ -422,23 +460,24 @@ class ShapeEstimator:
     def _keyframe(self, key: list[np.ndarray], camera: Camera | list[RigCamera]) -> ShapeUpdate | None:
         """Add the frame ``key`` (pose, keypoints, confidences) when it is a keyframe, and adjust when a window is full."""
         several = not isinstance(camera, Camera)
+        schedule = self._schedules[several]
         self._seen += 1
         if self._seen % self._stride:
             return None
         self._keys.append(key)
         self._new += 1
-        if len(self._keys) > self.max_keyframes:
+        if len(self._keys) > schedule.max_keyframes:
             self._keys = self._keys[len(self._keys) % 2::2]  # thin, keeping the newest
             self._stride *= 2
             self._seen = 0
-        if self._new < (self.first_frames if self.windows_ == 0 else self.window):
+        if self._new < (schedule.first_frames if self.windows_ == 0 else schedule.window):
             return None
         poses = np.array([key[0] for key in self._keys])
         kp = np.array([key[1] for key in self._keys])
         conf = np.array([key[2] for key in self._keys])
-        k = self.model.n_coordinates - 1
-        prior_info = np.diag(self.model.prior_precision()[1:])
-        result = bundle_adjust(poses, kp, conf, camera, self.model, self.coordinates_, np.zeros(k), prior_info,
+        k = self._model.n_coordinates - 1
+        prior_info = np.diag(self._model.prior_precision()[1:])
+        result = bundle_adjust(poses, kp, conf, camera, self._model, self.coordinates_, np.zeros(k), prior_info,
                                sigma_px=self.sigma_px, angle_sigma=self.angle_sigma, iterations=self.iterations,
                                estimate_size=several and self.size is None)
         vis = conf > 0
@@ -448,7 +487,7 @@ class ShapeEstimator:
         else:
             start_px = float(np.linalg.norm(project_keypoints(poses, self.camera, self.shape_) - kp, axis=-1)[vis].mean())
         if self.windows_ == 0:
-            self._stride = self.stride
+            self._stride = schedule.stride
             self._seen = 0
         self._new = 0
         if not result.cost < result.start_cost:
@@ -461,11 +500,11 @@ class ShapeEstimator:
         self.coordinates_ = result.coordinates
         self.shape_ = result.shape
         post = np.linalg.inv(prior_info + self.information_)
-        ratio = np.sqrt(np.diag(post) * self.model.prior_precision()[1:])
+        ratio = np.sqrt(np.diag(post) * self._model.prior_precision()[1:])
         return ShapeUpdate(shape=result.shape, coordinates=result.coordinates.copy(), pose=result.poses[-1].copy(),
                            frames=self.frames_, window=poses.shape[0], pixel_error=result.pixel_error,
                            start_pixel_error=start_px, posterior_std_ratio=ratio,
                            size_observed=several and self.size is None)
 
 
-__all__ = ["BundleResult", "ShapeEstimator", "ShapeUpdate", "bundle_adjust"]
+__all__ = ["VIEWS_SCHEDULE", "BundleResult", "Schedule", "ShapeEstimator", "ShapeUpdate", "bundle_adjust"]

@@ -20,6 +20,17 @@ independently. Training weighs every *subject* equally (a subject with 25 calibr
 counts as much as one with a single shape), so the prior describes the spread of hands between
 people, not between recordings.
 
+The residual (``residual=True``): a new person's hand is not in the span of k components learnt
+from a dozen people. The model is then probabilistic PCA's density (Tipping and Bishop 1999,
+"Probabilistic principal component analysis", eq. 3 and 7), v ~ N(mean, W W^T + sigma^2 I), in its
+eigenbasis: the k learnt components with their variances, completed by an orthonormal basis of
+the other 48 - k directions, each with variance sigma^2. Where PPCA's maximum-likelihood sigma^2 is
+the training shapes' own mean discarded variance, which underrates a new hand's, sigma^2 here is
+the held-out one: leave one subject out, fit the k components to the others, and average the
+held-out subject's squared distance from their span per discarded dimension, every subject
+weighing the same. Many views then move the shape off the learnt span where the keypoints ask for
+it; one view, whose keypoints say little about a proportion, leaves it near the span.
+
 Why size is a coordinate of its own: a single pinhole camera sees a hand of size s L at depth s z
 exactly as one of size L at depth z (``HandShape.scaled`` scales about the palm centre, the pose's
 translation, and projection divides by depth). Keypoints alone therefore never determine
@@ -77,13 +88,16 @@ class ShapeModel:
     Constructor arguments are stored as given; ``fit`` sets the learnt attributes (ending in ``_``):
     ``mean_`` (48,), ``components_`` (k, 48) orthonormal rows, ``variances_`` (k,) the subject-weighted
     variance along each, ``log_size_mean_``, ``log_size_std_``, ``explained_variance_ratio_`` (k,),
-    ``n_subjects_``, ``n_shapes_``.
+    ``n_subjects_``, ``n_shapes_``; with ``residual``, ``noise_variance_`` (the held-out sigma^2 of the
+    module docstring) and ``components_`` completed to all 48 directions (``n_learnt_`` of them learnt).
     """
 
-    def __init__(self, n_components: int = 6, lever: float = DEFAULT_LEVER, min_log_size_std: float = 0.05) -> None:
+    def __init__(self, n_components: int = 6, lever: float = DEFAULT_LEVER, min_log_size_std: float = 0.05,
+                 residual: bool = False) -> None:
         self.n_components = n_components
         self.lever = lever
         self.min_log_size_std = min_log_size_std
+        self.residual = residual
 
     @property
     def n_coordinates(self) -> int:
@@ -111,12 +125,7 @@ class ShapeModel:
             raise ValueError(f"lever must be positive, got {self.lever}")
         V, L = zip(*(shape_vector(s, self.lever) for s in shapes))
         V, logL = np.array(V), np.log(np.array(L))
-        names, inverse, counts = np.unique(subjects, return_inverse=True, return_counts=True)
-        w = 1.0 / counts[inverse]
-        w /= w.sum()
-        self.mean_ = w @ V
-        X = (V - self.mean_) * np.sqrt(w)[:, None]
-        _, s, Vt = np.linalg.svd(X, full_matrices=False)
+        self.mean_, s, Vt = _weighted_pca(V, np.asarray(subjects))
         k = int(self.n_components)
         self.components_ = Vt[:k].copy()
         self.variances_ = s[:k] ** 2
@@ -130,9 +139,25 @@ class ShapeModel:
         self.log_size_mean_ = float(ws @ logL[sized])
         self.log_size_std_ = max(float(np.sqrt(ws @ (logL[sized] - self.log_size_mean_) ** 2)),
                                  float(self.min_log_size_std))
-        self.n_subjects_ = int(len(names))
+        self.n_subjects_ = int(len(set(subjects)))
         self.n_shapes_ = int(len(shapes))
+        self.n_learnt_ = k
+        self.noise_variance_ = 0.0
+        if self.residual:
+            self._complete(_held_out_residual(V, subjects, k))
         return self
+
+    def _complete(self, noise_variance: float) -> None:
+        """Complete the k learnt components with the other 48 - k directions at ``noise_variance`` each."""
+        k = self.n_learnt_
+        if not noise_variance > 0:
+            raise ValueError(f"the held-out residual variance must be positive, got {noise_variance!r}")
+        # The rows of V^T beyond the rank of the learnt components span their orthogonal complement.
+        _, _, vt = np.linalg.svd(self.components_[:k], full_matrices=True)
+        self.components_ = np.vstack([self.components_[:k], vt[k:]])
+        self.variances_ = np.concatenate([self.variances_[:k], np.full(SHAPE_DIM - k, float(noise_variance))])
+        self.explained_variance_ratio_ = np.concatenate([self.explained_variance_ratio_[:k], np.zeros(SHAPE_DIM - k)])
+        self.noise_variance_ = float(noise_variance)
 
     # -- coordinates and shapes
 
@@ -207,6 +232,19 @@ class ShapeModel:
         b = forward_kinematics_local(np.zeros(20), self.shape(self.coordinates(shape)))
         return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=-1))))
 
+    def learnt(self) -> ShapeModel:
+        """This model without the residual: its learnt components alone (``self`` when it has none)."""
+        if not self.noise_variance_ > 0:
+            return self
+        k = self.n_learnt_
+        arrays = self.to_arrays()
+        del arrays["residual"]
+        for key in ("components", "variances", "explained_variance_ratio"):
+            arrays[key] = arrays[key][:k]
+        model = ShapeModel.from_arrays(arrays)
+        model.min_log_size_std = self.min_log_size_std
+        return model
+
     def prior_mean(self) -> np.ndarray:
         """(1 + k,) prior mean of the coordinates: the mean log size, zero proportions."""
         return np.concatenate([[self.log_size_mean_], np.zeros(self.components_.shape[0])])
@@ -237,7 +275,7 @@ class ShapeModel:
             "log_size": np.array([self.log_size_mean_, self.log_size_std_]),
             "lever": np.array(float(self.lever)),
             "counts": np.array([self.n_subjects_, self.n_shapes_], dtype=np.float64),
-        }
+        } | ({"residual": np.array([self.n_learnt_, self.noise_variance_])} if self.noise_variance_ > 0 else {})
 
     @classmethod
     def from_arrays(cls, d: Mapping[str, np.ndarray]) -> ShapeModel:
@@ -263,7 +301,46 @@ class ShapeModel:
         model.explained_variance_ratio_ = a["explained_variance_ratio"]
         model.log_size_mean_, model.log_size_std_ = float(a["log_size"][0]), float(a["log_size"][1])
         model.n_subjects_, model.n_shapes_ = int(a["counts"][0]), int(a["counts"][1])
+        model.n_learnt_, model.noise_variance_ = k, 0.0
+        if "residual" in d:  # a completed model: its learnt components, then the residual's directions
+            r = np.asarray(d["residual"], dtype=np.float64)
+            if (r.shape != (2,) or not np.all(np.isfinite(r)) or not r[1] > 0 or k != SHAPE_DIM
+                    or not 1 <= r[0] < SHAPE_DIM or r[0] != int(r[0])
+                    or not np.allclose(a["variances"][int(r[0]):], r[1])):
+                raise ValueError("shape model residual is inconsistent with its components")
+            model.residual, model.n_learnt_, model.noise_variance_ = True, int(r[0]), float(r[1])
         return model
+
+
+def _held_out_residual(V: np.ndarray, subjects: Sequence[str], k: int) -> float:
+    """sigma^2 of the residual (module docstring): each subject's mean squared distance, per discarded
+    dimension, from the span of k components fitted to the other subjects; the mean over subjects."""
+    names = sorted(set(subjects))
+    if len(names) < 3:
+        raise ValueError(f"the held-out residual needs at least 3 subjects, got {len(names)}")
+    labels = np.asarray(subjects)
+    per_subject = []
+    for name in names:
+        rest = labels != name
+        if rest.sum() <= k:
+            raise ValueError(f"leaving out {name} leaves {int(rest.sum())} shapes, too few for {k} components")
+        mean, _, Vt = _weighted_pca(V[rest], labels[rest])
+        components = Vt[:k]
+        d = V[~rest] - mean
+        r = d - (d @ components.T) @ components
+        per_subject.append(float(np.mean(np.sum(r * r, axis=1))) / (SHAPE_DIM - k))
+    return float(np.mean(per_subject))
+
+
+def _weighted_pca(V: np.ndarray, subjects: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean, singular values and right singular vectors (rows) of shape vectors V, every subject
+    weighing the same: the square roots of the subject-weighted variances along those directions."""
+    _, inverse, counts = np.unique(subjects, return_inverse=True, return_counts=True)
+    w = 1.0 / counts[inverse]
+    w /= w.sum()
+    mean = w @ V
+    _, s, Vt = np.linalg.svd((V - mean) * np.sqrt(w)[:, None], full_matrices=False)
+    return mean, s, Vt
 
 
 __all__ = ["DEFAULT_LEVER", "SHAPE_DIM", "ShapeModel", "shape_from_vector", "shape_vector"]

@@ -34,6 +34,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--size-from", metavar="SOURCE,SOURCE",
                    help="only the recordings of these sources (e.g. dexycb) make the hand-length prior: a "
                         "generator's subjects have the sizes it was told to draw, not people's (default: all)")
+    p.add_argument("--residual", action="store_true",
+                   help="complete the proportions with every other direction of shape, at the variance a held-out "
+                        "subject shows off the learnt ones (leave one subject out): several cameras can then fit "
+                        "a hand the training subjects do not span (docs/SHAPE.md; needs 3 subjects or more)")
     p.add_argument("--code-version", metavar="TEXT",
                    help="record TEXT as the code version instead of the package version and git commit")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
@@ -75,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"replay train-shape: {note}", file=sys.stderr)
     size_from = [x.strip() for x in args.size_from.split(",") if x.strip()] if args.size_from else None
     file = train_shape_model(sources, n_components=args.components, code_version=code_version(args.code_version),
-                             size_from=size_from)
+                             size_from=size_from, residual=args.residual)
     save_shape_model(args.out, file, overwrite=args.force)
     for line in summary_lines(file, max_training=SHOWN):
         print(line)
