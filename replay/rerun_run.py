@@ -30,9 +30,9 @@ Entities, added to the recording's own (``replay.rerun_recording``):
 - a rig's further cameras (``replay.rerun_rig``): ``world/camera<c>/estimate``, ``ground_truth`` and
   ``smoothed`` as camera 0's, the rig-frame estimate projected through camera ``c``; ``error/pixels_camera<c>``
   its 2D error in that view; a camera view each and a ``rig`` view of every camera's frustum in 3D.
-  ``world/camera<c>/occluded``: the rings round what the occlusion hid in camera ``c``, in a run's own log
-  (``FrameResult.view_occluded``); ``replay view`` of a run file draws camera 0's alone (the file's
-  ``hidden`` mask is camera 0's).
+  ``world/camera<c>/occluded``: the rings round what the occlusion hid in camera ``c``
+  (``FrameResult.view_occluded``); ``replay view`` of a run file draws each camera's occlusion again from
+  the lineage's spec and seed, as it draws a corruption, and checks it against camera 0's stored mask.
 - ``tracker/ess`` (pf); ``error/*`` when ground truth exists; ``perf/step_ms`` when timings are
   recorded; ``decisions``: a line at every switch; ``legend``: what every colour means.
 """
@@ -79,13 +79,22 @@ from handreplay.replay.rerun_recording import (
     timeline_columns,
 )
 from handreplay.replay.rerun_rig import camera_entity, camera_views, log_rig, rig_view, spatial_3d_contents
-from handreplay.replay.runner import FrameResult, corrupted_frames, corrupted_keypoints, corrupted_views, frame_result
+from handreplay.replay.runner import (
+    FrameResult,
+    corrupted_frames,
+    corrupted_keypoints,
+    corrupted_views,
+    frame_result,
+    rngs,
+    run_masks,
+)
 from handreplay.replay.sinks import BaseSink
 from handreplay.schemas import SKELETON_EDGES
 from handreplay.tracking.camera import Camera
 from handreplay.tracking.corruption import CorruptionSpec, parse_corruption
 from handreplay.tracking.hand_model import HandShape, forward_kinematics
 from handreplay.tracking.metrics import joint_errors, pixel_errors, root_aligned_errors, scored_joints
+from handreplay.tracking.occlusion import parse_occlusion
 from handreplay.tracking.registry import DESCRIPTIONS, describe
 from handreplay.tracking.rig import Rig, RigCamera
 from handreplay.tracking.rotations import quat_from_z
@@ -171,7 +180,7 @@ def legend_markdown(model_names: Sequence[str], has_truth: bool, particles: bool
                      f"(thicker = heavier); **points**: fingertips of the {TIP_PARTICLES} heaviest")
     if n_cameras > 1:
         lines += ["", f"**Cameras**: {n_cameras}; each view draws the estimate projected through its camera and "
-                  "rings round what the occlusion hid in it (camera 0's alone when a run file is viewed again); "
+                  "rings round what the occlusion hid in it; "
                   "**rig**: every camera's frustum round the hand, in the rig frame (camera 0's)."]
     names = [f"{_COLOR_NAMES[i] if i < len(_COLOR_NAMES) else 'palette ' + str(i)} `{name}`"
              for i, name in enumerate(model_names)]
@@ -619,7 +628,7 @@ class _BlockLogger:
 
     def _occluded(self) -> None:
         """The rings round the keypoints the occlusion hid: camera 0's, and each fused camera's where the block's
-        results say what it hid there (a run's own log; a run file read back stores camera 0's alone)."""
+        results say what it hid there (a run's own log, and a run file viewed again: ``view_run`` draws it again)."""
         self._rings("world/camera/occluded", [(r.frame.keypoints, r.occluded) for r in self.block])
         masks = [r.view_occluded for r in self.block]
         fused = min((0 if m is None else len(m)) for m in masks) if masks else 0
@@ -812,15 +821,25 @@ def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str],
                 views = corrupted_views(reader, corruption, seed, fused) if fused > 0 else []
                 frames = corrupted_frames(frames, corrupted, views)
             wrist_measured = wrist_is_measured(reader.info)
+            view_masks = _lineage_view_masks(run.lineage, run_path, reader.n_frames, seed)
+            first = True
             for step in iter_run_frames(run_path):
                 frame = next(f for f in frames if f.index >= step.frame)
                 if frame.index != step.frame:
                     raise InputError(f"run frame {step.frame} is not in recording {recording_path}", run_path)
                 # What the occlusion hid is what the tracker missed although the recording saw it.
                 occluded = step.hidden & (frame.keypoints[:, 2] > 0)
+                view_occluded = None
+                if view_masks is not None:
+                    if not np.array_equal(view_masks[0, frame.index] & (frame.keypoints[:, 2] > 0) & (not first),
+                                          occluded & (not first)):
+                        view_masks = None  # not the occlusion this run drew (another version's): no rings but camera 0's
+                    else:  # the first frame is seen whole in every view, as the run saw it (runner._replay)
+                        view_occluded = view_masks[1:, frame.index] & (not first)
+                first = False
                 logger.add(frame_result(frame, step.estimate, step.hidden, occluded, step.compute_seconds,
                                         reader.camera.project, None if clean is None else clean[frame.index],
-                                        wrist_measured=wrist_measured))
+                                        wrist_measured=wrist_measured, view_occluded=view_occluded))
                 stamps[frame.index] = frame.timestamp_ns
                 count += 1
                 if progress is not None:
@@ -834,6 +853,20 @@ def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str],
             logger.close()
             finish_file_stream(stream, tmp)  # as write_rrd: a sink stopped by a full disk is one line (rrd_problem)
     return count
+
+
+def _lineage_view_masks(lineage: dict[str, Any], run_path: Path, n_frames: int, seed: int) -> np.ndarray | None:
+    """(n_cameras, n_frames, 21) the occlusion of every camera a run fused, drawn again as ``prepare`` drew it
+    (``runner.run_masks`` from the seed's occlusion generator); None for a run of one camera."""
+    fused = int((lineage.get("settings") or {}).get("views", 1))
+    if fused < 2:
+        return None
+    try:
+        spec = parse_occlusion(str((lineage.get("occlusion") or {}).get("spec", "none")))
+        first = int(lineage["frames"][0])
+        return run_masks(spec, n_frames, fused, first, rngs(seed)[1])
+    except (ValueError, KeyError, TypeError, IndexError) as error:
+        raise InputError(f"the lineage's occlusion: {error}", run_path) from None
 
 
 def _lineage_corruption(lineage: dict[str, Any], run_path: Path) -> CorruptionSpec:

@@ -284,3 +284,23 @@ def test_each_fused_camera_has_its_annotations_and_rings_of_what_its_occlusion_h
             assert np.allclose(np.linalg.norm(np.asarray(strip) - [u, v], axis=1), RING_RADIUS_PX, atol=1e-3)
     camera0 = columns.get("/world/camera/occluded", {"LineStrips2D:strips": []})
     assert not any(camera0["LineStrips2D:strips"])
+
+
+def test_replay_view_of_a_run_file_rings_what_each_cameras_occlusion_hid(
+        two_views: tuple[Path, Path, Path], tmp_path: Path) -> None:
+    """``replay view`` of the run file draws each camera's occlusion again from the lineage: its rings are the
+    run's own log's, camera by camera, frame by frame."""
+    recording, _, _ = two_views
+    run_path, rrd, viewed = tmp_path / "occluded.run.mcap", tmp_path / "occluded.rrd", tmp_path / "viewed.rrd"
+    assert replay_main(["run", str(recording), "--tracker", "lm-free", "--frames", f"0:{FRAMES}", "--no-timings",
+                        "--occlude", "cam1:finger=index@5-15,drop=0.2", "--out", str(run_path),
+                        "--rrd", str(rrd)]) == 0
+    assert replay_main(["view", str(run_path), "--out", str(viewed)]) == 0
+    logged, redrawn = rrd_columns(rrd), rrd_columns(viewed)
+    for entity in ("/world/camera1/occluded", "/world/camera/occluded"):
+        assert logged[entity]["frame"] == redrawn[entity]["frame"]
+        assert [np.asarray(s).tolist() for s in logged[entity]["LineStrips2D:strips"]] == \
+            [np.asarray(s).tolist() for s in redrawn[entity]["LineStrips2D:strips"]], entity
+    ringed = {f for f, s in zip(redrawn["/world/camera1/occluded"]["frame"],
+                                redrawn["/world/camera1/occluded"]["LineStrips2D:strips"], strict=True) if len(s)}
+    assert set(range(5, 15)) <= ringed  # the finger, and drop=0.2's keypoints of camera 1
