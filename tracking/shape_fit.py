@@ -35,7 +35,9 @@ spread against the prior's.
 ``ShapeEstimator`` runs this online over a reservoir of keyframes: the first bundle adjustment over
 the first ``first_frames`` usable frames, then one every ``window`` new keyframes over all kept
 keyframes (every ``stride``-th usable frame, thinned to cover the whole track evenly), a bounded
-number of times: the shape is refined ever more slowly, then stays.
+number of times: the shape is refined ever more slowly, then stays. Frames of several cameras have
+a schedule of their own (``VIEWS_SCHEDULE``), and only they move the shape along a residual model's
+directions beyond its learnt components (``ShapeModel(residual=True)``).
 """
 
 from __future__ import annotations
@@ -364,7 +366,9 @@ class ShapeEstimator:
     windows' poses being correlated through the tracker). ``observe`` returns a ``ShapeUpdate`` on
     the frames that end with an adjustment (the caller then moves the tracker to the update's pose and
     shape), else None; after ``max_windows`` adjustments the shape stays. ``size``: a known hand length
-    (m) instead of the prior's median.
+    (m) instead of the prior's median. Frames of several cameras follow ``views`` instead of the
+    schedule the keyword arguments give, and estimate in every coordinate of ``model`` (one camera: in
+    its learnt ones, ``ShapeModel.learnt``).
     """
 
     def __init__(self, model: ShapeModel, camera: Camera, *, first_frames: int = 4, window: int = 8,
