@@ -38,6 +38,14 @@ def float_array(arrays: Mapping[str, np.ndarray], key: str, shape: tuple[int, ..
 
 
 
+def check_format(meta: Mapping[str, Any], name: str, version: int, what: str, path: Path) -> None:
+    """``InputError`` unless the metadata names format ``name`` at ``version`` (``what``: the file's kind, in words)."""
+    if meta.get("format") != name:
+        raise InputError(f"not a {what} (format {meta.get('format')!r})", path)
+    if meta.get("version") != version:
+        raise InputError(f"{what} version {meta.get('version')!r} is not supported (this code reads {version})", path)
+
+
 _ABSENT: Any = object()
 
 

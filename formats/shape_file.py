@@ -21,7 +21,7 @@ import numpy as np
 from handreplay.common.errors import InputError
 from handreplay.common.npz import npz_bytes, read_npz, write_npz
 from handreplay.formats.bundled import DEFAULT_SHAPE_MODEL, bundled_file
-from handreplay.formats.model_check import MAX_ABS, SIGMA2_FLOOR, ModelCheck
+from handreplay.formats.model_check import MAX_ABS, SIGMA2_FLOOR, ModelCheck, check_format
 from handreplay.tracking.finger_prior import FingerPrior
 from handreplay.tracking.shape_model import ShapeModel
 
@@ -70,11 +70,7 @@ def load_shape_model(path: str | os.PathLike[str]) -> ShapeModelFile:
     """Read and check a shape-model file; every problem is an ``InputError`` naming the file."""
     path = Path(path)
     meta, arrays = read_npz(path, what=WHAT)
-    if meta.get("format") != FORMAT_NAME:
-        raise InputError(f"not a {WHAT} (format {meta.get('format')!r})", path)
-    if meta.get("version") != FORMAT_VERSION:
-        raise InputError(f"{WHAT} version {meta.get('version')!r} is not supported (this code reads {FORMAT_VERSION})",
-                         path)
+    check_format(meta, FORMAT_NAME, FORMAT_VERSION, WHAT, path)
     c = ModelCheck(path)
     settings = c.typed(meta, "settings", dict, default={})
     min_std = settings.get("min_log_size_std")
