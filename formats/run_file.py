@@ -416,7 +416,7 @@ _LINEAGE_FIELDS: dict[str, tuple[type, ...]] = {
     "code_version": (dict,), "timings": (bool,),
 }
 _LINEAGE_OPTIONAL: dict[str, tuple[type, ...]] = {"shape": (dict, _OPTIONAL), "smooth": (dict, _OPTIONAL),
-                                                  "realtime": (bool,)}
+                                                  "realtime": (bool,), "confidence_calibration": (dict,)}
 """Fields that runs of some trackers or options lack: absent or of this type."""
 _SUMMARY_FIELDS: dict[str, tuple[type, ...]] = {
     "frames": (int,), "first_frame": (int, _OPTIONAL), "switches": (int,), "model_fraction": (dict,),
@@ -430,7 +430,7 @@ _SUMMARY_OPTIONAL: dict[str, tuple[type, ...]] = {
 }
 _NESTED: dict[str, dict[str, tuple[type, ...]]] = {
     "input": {"path": (str,), "sha256": (str,)}, "priors": {"path": (str,), "sha256": (str,)},
-    "occlusion": {"spec": (str,)},
+    "occlusion": {"spec": (str,)}, "confidence_calibration": {"path": (str,), "sha256": (str,)},
 }
 _NESTED_OPTIONAL: dict[str, dict[str, tuple[type, ...]]] = {
     "input": {"subject": (str, _OPTIONAL), "source": (str, _OPTIONAL), "dataset": (dict, _OPTIONAL)},

@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 from handreplay.common.cli import cli_main
 
-_COMMANDS = ("run", "train", "train_shape", "view", "diff", "lineage", "recover", "eval", "sweep", "export", "live")
+_COMMANDS = ("run", "train", "train_shape", "calibrate", "view", "diff", "lineage", "recover", "eval", "sweep", "export", "live")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -32,6 +32,7 @@ from handreplay.common.inputs import check_regular
 from handreplay.common.pacing import Pacer
 from handreplay.common.provenance import code_version
 from handreplay.formats.bundled import DEFAULT_PRIORS, DEMO_RECORDING, bundled_file
+from handreplay.formats.calibration_file import load_calibration
 from handreplay.formats.priors_file import Priors, load_priors, save_priors
 from handreplay.formats.recording import HAND_SHAPE_DEFAULT, HAND_SHAPE_TRUTH, shape_is_ground_truth, wrist_is_measured
 from handreplay.formats.recording_io import Frame, RecordingReader
@@ -42,6 +43,7 @@ from handreplay.replay.realtime import RealtimeRunFileSink, paced_frames, realti
 from handreplay.replay.run_lineage import run_lineage
 from handreplay.replay.runner import (
     Summary,
+    calibrated_frames,
     check_seed,
     corrupted_frames,
     corrupted_keypoints,
@@ -55,6 +57,7 @@ from handreplay.replay.runner import (
 from handreplay.replay.sinks import BaseSink, RunFileSink, Sink, end_run
 from handreplay.replay.smoothing_sink import SmoothingSink, SmoothSpec, parse_smooth
 from handreplay.replay.training import TrainingSource, check_training_settings, train_priors
+from handreplay.tracking.confidence_calibration import ConfidenceCalibration
 from handreplay.tracking.corruption import CorruptionSpec, parse_corruption
 from handreplay.tracking.finger_prior import FingerPrior
 from handreplay.tracking.hand_model import HandShape, default_shape
@@ -101,6 +104,10 @@ class RunSpec:
         Detector error model of ``tracking/corruption.py`` (docs/DETECTORS.md, e.g.
         ``"outliers=0.05:30-80,swap=0.1"``): the keypoints the tracker sees are the recording's with a
         detector's errors, drawn from the seed; the occlusion hides keypoints on top. ``"none"``: as recorded.
+    confidence_calibration : path, optional
+        A confidence-calibration file (``replay calibrate``, ``formats/calibration_file.py``): every keypoint's
+        confidence (after the corruption) is replaced by its calibrated inlier probability before the outlier
+        gate and the tracker see it (docs/DETECTORS.md). None: the confidences as given.
     frames : str, optional
         ``"A:B"``: replay frames A..B-1 only (either side may be left out).
     out : path, optional
@@ -164,6 +171,7 @@ class RunSpec:
     seed: int = 0
     occlusion: str = "none"
     corruption: str = "none"
+    confidence_calibration: Path | None = None
     frames: str | None = None
     out: Path | None = None
     runs_dir: Path | None = None
@@ -186,7 +194,7 @@ class RunSpec:
     cameras: int | None = None
 
     def __post_init__(self) -> None:
-        for name in ("recording", "priors", "out", "runs_dir", "rrd", "shape_model"):
+        for name in ("recording", "priors", "out", "runs_dir", "rrd", "shape_model", "confidence_calibration"):
             value = getattr(self, name)
             if value is not None and not isinstance(value, Path):
                 object.__setattr__(self, name, Path(value))
@@ -225,6 +233,8 @@ class Prepared:
     view_masks: np.ndarray | None = None
     """(n_cameras - 1, n_frames, 21) bool: what the occlusion hides in the further cameras the tracker fuses;
     None when it tracks camera 0 alone."""
+    calibration: ConfidenceCalibration | None = None
+    """The confidence calibration (``RunSpec.confidence_calibration`` loaded); None without."""
     _keypoints: tuple[np.ndarray | None, np.ndarray | None] | None = field(default=None, init=False, repr=False)
     _views: list[np.ndarray] | None = field(default=None, init=False, repr=False)
 
@@ -482,12 +492,19 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeMo
     priors_path = priors_path_of(spec, notes)
     # Inputs are never outputs, whatever force says: the recording, the priors and the shape model in use.
     inputs = [recording] + ([priors_path] if priors_path else []) + ([spec.shape_model] if spec.shape_model else [])
+    inputs += [spec.confidence_calibration] if spec.confidence_calibration else []
     if spec.runs_dir is None:  # known before reading anything: refuse a bad output first
         out = _run_file(spec, None)
         rrd = _rrd_file(spec, out)
         _check_outputs(spec, out, rrd, inputs)
     if priors_path is not None and priors is None:
         priors = load_priors(priors_path)
+    calibration, calibration_lineage = None, None
+    if spec.confidence_calibration is not None:
+        check_regular(spec.confidence_calibration, "confidence-calibration file")
+        calibration = load_calibration(spec.confidence_calibration).calibration
+        calibration_lineage = {"path": str(spec.confidence_calibration),
+                               "sha256": sha256_file(spec.confidence_calibration)}
     reader, digest = open_checked(recording)
     try:
         frame_range = parse_frame_range(spec.frames, reader.n_frames, recording)
@@ -510,7 +527,8 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeMo
                              f"variants but the -thesis ones), not {spec.tracker}")
         lineage = run_lineage(spec, reader, digest, priors_path, tracker.settings(), str(occlusion),
                               occlusion.to_dict(), frame_range, notes, shape=shape.lineage(), smooth=smooth,
-                              corruption=None if corruption.empty else corruption)
+                              corruption=None if corruption.empty else corruption,
+                              confidence_calibration=calibration_lineage)
         if spec.realtime:  # recorded, outside the run id: the frames a realtime run drops are not a setting
             lineage["realtime"] = True
         view_masks = None
@@ -530,7 +548,7 @@ def prepare(spec: RunSpec, *, priors: Priors | None = None, shape_model: ShapeMo
         reader.close()
         raise
     return Prepared(spec, reader, priors_path, tracker, mask, frame_range, lineage, out, rrd, inputs, smooth, notes,
-                    None if corruption.empty else corruption, view_masks=view_masks)
+                    None if corruption.empty else corruption, view_masks=view_masks, calibration=calibration)
 
 
 def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None) -> Summary:
@@ -577,6 +595,8 @@ def execute(prepared: Prepared, *, progress: Callable[[int], None] | None = None
             frames: Iterable[Frame] = p.reader.frames()
             if p.corrupted is not None:  # the tracker (and every sink) sees the detector's keypoints
                 frames = corrupted_frames(frames, p.corrupted, p.corrupted_views)
+            if p.calibration is not None:  # after the corruption: the detector's confidences, calibrated
+                frames = calibrated_frames(frames, p.calibration)
             if pacer is not None:
                 frames = paced_frames(frames, p.frame_range, pacer)
             summary = replay_frames(frames, p.tracker, p.mask, sinks, frame_range=p.frame_range,

@@ -4,15 +4,17 @@
 identity (``identity``): the fields that determine what the tracker computes. The rest is
 recorded but left out of the hash, so that a run keeps its id where only they change:
 
-- the paths (``input.path``, ``input.resolved_path``, ``priors.path``, ``shape.model.path``):
+- the paths (``input.path``, ``input.resolved_path``, ``priors.path``, ``shape.model.path``,
+  ``confidence_calibration.path``):
   the same inputs under another name are the same run;
 - what follows from the input's bytes (``input.dataset``, ``schema_version``, ``subject``,
   ``source``), and the file format (``format``, ``format_version``);
 - ``code_version``: a sweep tells a run of other code by it (``replay.sweep``), not by the id;
 - ``timings``: whether the speeds were recorded, not what was computed.
 
-The shape model's hash, the smoothing and the detector error model (``corruption``) enter the
-identity only where a run has them, so that other runs kept the ids they had before any existed.
+The shape model's hash, the smoothing, the detector error model (``corruption``) and the confidence
+calibration's hash (``confidence_calibration.sha256``) enter the identity only where a run has them,
+so that other runs kept the ids they had before any existed.
 The record is serialised by the run file's ``canonical_json`` (``formats.run_file``), as the run
 file stores it.
 
@@ -55,6 +57,8 @@ def identity(lineage: dict[str, Any]) -> dict[str, Any]:
         core["smooth"] = lineage["smooth"]
     if lineage.get("corruption"):  # likewise only runs on corrupted keypoints
         core["corruption"] = lineage["corruption"]
+    if lineage.get("confidence_calibration"):  # likewise only runs with calibrated confidences: the file's bytes
+        core["confidence_calibration"] = lineage["confidence_calibration"]["sha256"]
     return core
 
 
@@ -66,7 +70,8 @@ def run_id(lineage: dict[str, Any]) -> str:
 def run_lineage(spec: RunSpec, reader: RecordingReader, digest: str, priors_path: Path | None,
                 settings: dict[str, Any], occlusion_spec: str, occlusion: dict[str, Any],
                 frame_range: tuple[int, int], notes: list[str], shape: dict[str, Any] | None = None,
-                smooth: SmoothSpec | None = None, corruption: CorruptionSpec | None = None) -> dict[str, Any]:
+                smooth: SmoothSpec | None = None, corruption: CorruptionSpec | None = None,
+                confidence_calibration: dict[str, str] | None = None) -> dict[str, Any]:
     """The run's lineage record (schemas/RUNS.md), ``run_id`` included.
 
     Parameters
@@ -92,6 +97,9 @@ def run_lineage(spec: RunSpec, reader: RecordingReader, digest: str, priors_path
     corruption : CorruptionSpec, optional
         The detector error model, for a run on corrupted keypoints (``replay run --corrupt``; None for
         the empty spec).
+    confidence_calibration : dict, optional
+        ``{"path", "sha256"}`` of the confidence-calibration file, for a run with one
+        (``replay run --confidence-calibration``).
     """
     assert spec.recording is not None  # prepare() puts the bundled demo where none was given
     claim, matches = check_membership(spec.recording, digest)
@@ -121,6 +129,8 @@ def run_lineage(spec: RunSpec, reader: RecordingReader, digest: str, priors_path
         lineage["smooth"] = smooth.to_dict()
     if corruption is not None and not corruption.empty:
         lineage["corruption"] = corruption.to_dict()
+    if confidence_calibration is not None:
+        lineage["confidence_calibration"] = dict(confidence_calibration)
     lineage["run_id"] = run_id(lineage)
     return lineage
 

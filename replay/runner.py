@@ -35,6 +35,7 @@ from handreplay.formats.recording_reader import Frame, RecordingReader
 from handreplay.formats.run_file import FrameResult, finite_or_none
 from handreplay.replay.sinks import Sink
 from handreplay.tracking.camera import Camera
+from handreplay.tracking.confidence_calibration import ConfidenceCalibration
 from handreplay.tracking.corruption import CorruptionSpec, corrupt
 from handreplay.tracking.hand_model import neutral_pose, project_keypoints
 from handreplay.tracking.keypoint_fit import MIN_START_KEYPOINTS
@@ -102,6 +103,20 @@ def corrupted_frames(frames: Iterable[Frame], camera0: np.ndarray, views: Sequen
     for f in frames:
         seen = tuple(replace(v, keypoints=views[c][f.index]) if c < len(views) else v for c, v in enumerate(f.views))
         yield replace(f, keypoints=camera0[f.index], views=seen)
+
+
+def calibrated_frames(frames: Iterable[Frame], calibration: ConfidenceCalibration) -> Iterator[Frame]:
+    """``frames`` with every camera's confidences mapped by ``calibration`` (``replay run --confidence-calibration``):
+    the gate, the tracker, the recovery and every sink see the calibrated confidences, as from a calibrated
+    detector; a missing keypoint (confidence 0) stays missing."""
+    def mapped(keypoints: np.ndarray) -> np.ndarray:
+        out = np.array(keypoints, copy=True)
+        out[:, 2] = calibration.transform(out[:, 2])
+        return out
+
+    for f in frames:
+        seen = tuple(replace(v, keypoints=mapped(v.keypoints)) for v in f.views)
+        yield replace(f, keypoints=mapped(f.keypoints), views=seen)
 
 
 def run_mask(spec: OcclusionSpec, n_frames: int, first: int, rng: np.random.Generator) -> np.ndarray:

@@ -71,6 +71,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="give the tracker the keypoints a real detector might have reported: confident outliers, "
                         "finger and left/right swaps, whole-hand jitter, missed frames, uncalibrated confidence, "
                         "drawn from --seed (docs/DETECTORS.md; default: none)")
+    p.add_argument("--confidence-calibration", type=Path, metavar="FILE",
+                   help="replace each keypoint's confidence (after --corrupt) by the probability that a keypoint "
+                        "of that confidence is an inlier, learnt by replay calibrate on labelled recordings, before "
+                        "the outlier gate and the tracker see it (docs/DETECTORS.md; default: the confidences as "
+                        "given)")
     p.add_argument("--frames", metavar="A:B", help="replay frames A..B-1 only (either side may be left out)")
     p.add_argument("--out", type=Path, metavar="RUN.mcap",
                    help="run file to write (default: RECORDING-TRACKER.run.mcap in the current directory)")
@@ -105,7 +110,8 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
 
     rerun = "spawn" if args.spawn else "connect" if args.connect else "none" if args.no_rrd else "file"
     return RunSpec(recording=args.recording, tracker=args.tracker, priors=args.priors, particles=args.particles,
-                   seed=args.seed, occlusion=args.occlude, corruption=args.corrupt, frames=args.frames, out=args.out,
+                   seed=args.seed, occlusion=args.occlude, corruption=args.corrupt,
+                   confidence_calibration=args.confidence_calibration, frames=args.frames, out=args.out,
                    rerun=rerun, rrd=args.rrd, connect=args.connect, save_particles=not args.no_particles,
                    kept_particles=None if args.full_particles else KEPT_PARTICLES,
                    timings=not args.no_timings, foxglove=not args.no_foxglove, scene_particles=args.scene_particles,
