@@ -213,3 +213,18 @@ def test_calibrate_refuses_a_recording_without_ground_truth(tmp_path: Path, caps
     assert replay_main(["calibrate", str(bare), "--out", str(tmp_path / "c.npz")]) != 0
     line = one_line_error(capsys)
     assert "bare.mcap" in line and "ground-truth joints" in line
+
+
+def test_a_sweep_passes_the_calibration_to_every_run_and_refuses_a_bad_file_at_once(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from handreplay.replay.sweep import grid
+
+    cal = _constant(tmp_path, 0.5)
+    jobs = grid([DEMO], ["lm-free", "pf"], ["none"], [0, 1], confidence_calibration=cal)
+    assert len(jobs) == 4 and all(job.spec.confidence_calibration == cal for job in jobs)
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not an archive")
+    assert replay_main(["sweep", str(DEMO), "--out", str(tmp_path / "sweep"), "--trackers", "lm-free",
+                        "--confidence-calibration", str(bad)]) != 0
+    assert "bad.npz" in one_line_error(capsys)
+    assert not (tmp_path / "sweep").exists()

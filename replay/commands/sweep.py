@@ -33,6 +33,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--corrupt", action="append", metavar="SPEC",
                    help="detector error model (repeatable, each a row of the tables; replay run --corrupt, "
                         "docs/DETECTORS.md; default: none, the keypoints as recorded)")
+    p.add_argument("--confidence-calibration", type=Path, metavar="FILE",
+                   help="every run's confidences mapped by this calibration (replay calibrate; as replay run "
+                        "--confidence-calibration)")
     p.add_argument("--seeds", default="0", metavar="S,S", help="seeds (default: 0)")
     p.add_argument("--priors", type=Path, help="action priors for pf and lm (default: the bundled priors.npz)")
     p.add_argument("--particles", type=int, default=DEFAULT_PARTICLES, metavar="N",
@@ -86,17 +89,23 @@ def run(args: argparse.Namespace) -> int:
     if args.priors is not None and not args.priors.is_file():
         raise InputError("no such priors file", args.priors)
     seeds = _ints(args.seeds, "--seeds")
+    if args.confidence_calibration is not None:  # a bad file is one line before any run
+        from handreplay.formats.calibration_file import load_calibration
+
+        load_calibration(args.confidence_calibration)
     corruptions = args.corrupt or ["none"]
     jobs = [job for shape in (args.shape or [None])
             for job in grid(recordings, trackers, occlusions, seeds, priors=priors, corruptions=corruptions,
-                            particles=args.particles, frames=args.frames, shape=shape, recovery=not args.no_recovery)]
+                            particles=args.particles, frames=args.frames, shape=shape, recovery=not args.no_recovery,
+                            confidence_calibration=args.confidence_calibration)]
     smoothable = [t for t in trackers if describe(t).can_smooth]
     for smooth in args.smooth or []:
         parse_smooth(smooth)  # a bad spec is one line before any run
         jobs += [job for shape in (args.shape or [None])
                  for job in grid(recordings, smoothable, occlusions, seeds, priors=priors, corruptions=corruptions,
                                  particles=args.particles, frames=args.frames, shape=shape,
-                                 recovery=not args.no_recovery, smooth=smooth)]
+                                 recovery=not args.no_recovery, smooth=smooth,
+                                 confidence_calibration=args.confidence_calibration)]
     make_folder(args.out)
     results = sweep_with_bar(jobs, args.out / "runs", workers=args.jobs, scheduler=args.scheduler,
                              timings=not args.no_timings, force=args.force, rrd=args.rrd)
