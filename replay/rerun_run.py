@@ -54,6 +54,8 @@ import rerun.blueprint.components as rrbc
 
 from handreplay.common.atomic import atomic_path
 from handreplay.common.errors import InputError
+from handreplay.common.hashing import sha256_file
+from handreplay.formats.calibration_file import load_calibration
 from handreplay.formats.recording import wrist_is_measured
 from handreplay.formats.recording_io import RecordingReader
 from handreplay.formats.recording_reader import Frame
@@ -79,10 +81,18 @@ from handreplay.replay.rerun_recording import (
     timeline_columns,
 )
 from handreplay.replay.rerun_rig import camera_entity, camera_views, log_rig, rig_view, spatial_3d_contents
-from handreplay.replay.runner import FrameResult, corrupted_frames, corrupted_keypoints, corrupted_views, frame_result
+from handreplay.replay.runner import (
+    FrameResult,
+    calibrated_frames,
+    corrupted_frames,
+    corrupted_keypoints,
+    corrupted_views,
+    frame_result,
+)
 from handreplay.replay.sinks import BaseSink
 from handreplay.schemas import SKELETON_EDGES
 from handreplay.tracking.camera import Camera
+from handreplay.tracking.confidence_calibration import ConfidenceCalibration
 from handreplay.tracking.corruption import CorruptionSpec, parse_corruption
 from handreplay.tracking.hand_model import HandShape, forward_kinematics
 from handreplay.tracking.metrics import joint_errors, pixel_errors, root_aligned_errors, scored_joints
@@ -783,7 +793,8 @@ def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str],
     The recording comes from the run's lineage (its sha256 checked; ``recordings_dir`` is searched first
     by file name). The log is what ``replay run`` wrote beside the run file: the same entities, values,
     recording id and blueprint (with the particle clouds only where the run file kept them), and for a run
-    on corrupted keypoints (its lineage's ``corruption``) the keypoints the tracker saw, drawn again.
+    on corrupted keypoints (its lineage's ``corruption``) the keypoints the tracker saw, drawn again (and with
+    the run's confidence calibration, ``confidence_calibration``, mapped again).
     ``progress`` is called with 1 after each frame (e.g. a progress bar's ``update``)."""
     run_path = Path(run_path)
     run = read_run(run_path)
@@ -811,6 +822,9 @@ def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str],
                 fused = int((run.lineage.get("settings") or {}).get("views", 1)) - 1
                 views = corrupted_views(reader, corruption, seed, fused) if fused > 0 else []
                 frames = corrupted_frames(frames, corrupted, views)
+            calibration = _lineage_calibration(run.lineage, run_path)
+            if calibration is not None:  # the confidences the tracker saw, mapped as the run mapped them
+                frames = calibrated_frames(frames, calibration)
             wrist_measured = wrist_is_measured(reader.info)
             for step in iter_run_frames(run_path):
                 frame = next(f for f in frames if f.index >= step.frame)
@@ -834,6 +848,22 @@ def write_run_rrd(run_path: str | os.PathLike[str], out: str | os.PathLike[str],
             logger.close()
             finish_file_stream(stream, tmp)  # as write_rrd: a sink stopped by a full disk is one line (rrd_problem)
     return count
+
+
+def _lineage_calibration(lineage: dict[str, Any], run_path: Path) -> ConfidenceCalibration | None:
+    """The confidence calibration a run's lineage records (None where it has none): the file at its recorded path,
+    which must still hold the bytes the run used."""
+    record = lineage.get("confidence_calibration")
+    if not record:
+        return None
+    path = Path(str(record.get("path")))
+    if not path.is_file():
+        raise InputError(f"the run's confidence-calibration file {path} is gone: the view needs the confidences "
+                         "the tracker saw", run_path)
+    if sha256_file(path) != record.get("sha256"):
+        raise InputError(f"the run's confidence-calibration file {path} has changed since the run "
+                         f"(sha256 {str(record.get('sha256'))[:12]} recorded)", run_path)
+    return load_calibration(path).calibration
 
 
 def _lineage_corruption(lineage: dict[str, Any], run_path: Path) -> CorruptionSpec:

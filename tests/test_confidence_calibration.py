@@ -228,3 +228,18 @@ def test_a_sweep_passes_the_calibration_to_every_run_and_refuses_a_bad_file_at_o
                         "--confidence-calibration", str(bad)]) != 0
     assert "bad.npz" in one_line_error(capsys)
     assert not (tmp_path / "sweep").exists()
+
+
+def test_view_of_a_calibrated_run_is_the_log_replay_run_wrote(tmp_path: Path) -> None:
+    from support import rrd_columns
+
+    cal = _constant(tmp_path, 0.37)
+    out, rrd = tmp_path / "c.run.mcap", tmp_path / "c.rrd"
+    assert replay_main(["run", str(DEMO), "--tracker", "lm-free", "--frames", "300:320", "--no-timings",
+                        "--corrupt", "outliers=0.1:30-80", "--confidence-calibration", str(cal), "--out", str(out),
+                        "--rrd", str(rrd)]) == 0
+    again = tmp_path / "again.rrd"
+    assert replay_main(["view", str(out), "--out", str(again)]) == 0
+    assert rrd_columns(again) == rrd_columns(rrd)  # the calibrated confidences the tracker saw
+    cal.write_bytes(cal.read_bytes() + b"\0")  # other bytes: the view refuses to guess
+    assert replay_main(["view", str(out), "--out", str(tmp_path / "changed.rrd")]) != 0
