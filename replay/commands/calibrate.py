@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from handreplay.common.atomic import check_output
@@ -84,5 +83,5 @@ def run(args: argparse.Namespace) -> int:
     save_calibration(args.out, file, overwrite=args.force)
     for line in summary_lines(file, max_training=SHOWN):
         print(line)
-    print(f"wrote {args.out}", file=sys.stderr)
+    print(f"wrote {args.out}")
     return 0
