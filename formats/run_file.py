@@ -23,7 +23,6 @@ import numpy as np
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from google.protobuf.message import DecodeError
 from mcap.writer import CompressionType
-from mcap.writer import Writer as McapWriter
 from mcap_protobuf.schema import build_file_descriptor_set
 
 import handreplay.schemas as S
@@ -31,6 +30,7 @@ from handreplay.common import json_limits
 from handreplay.common.atomic import OutputGroup, atomic_path, write_problem
 from handreplay.common.errors import DamagedFileError, InputError
 from handreplay.common.mcap_file import McapFile, topics_of
+from handreplay.common.mcap_writer import Writer as McapWriter
 from handreplay.formats.recording_reader import Frame, check_calibration, check_topics
 from handreplay.formats.recording_writer import calibration_message
 from handreplay.schemas.arrays import decode_array, encode_array

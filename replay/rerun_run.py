@@ -685,17 +685,22 @@ class _BlockLogger:
     def _per_action(self, r: FrameResult) -> dict[str, tuple[float, np.ndarray]]:
         """Each action's (phase, latent) this frame: pf the weighted mean over its particles, lm its fit."""
         e, out = r.estimate, {}
+        if e.particles is not None:  # the cloud at the run file's precision, converted once for every action
+            c = e.particles
+            ids = np.asarray(c.model_ids)
+            weights = c.weights.astype(np.float32).astype(float)
+            all_latents = c.latents.astype(np.float32).astype(float)
+            phases = c.phases.astype(np.float32).astype(float)
         for k, name in enumerate(self.o.model_names[1:], start=1):
             if e.particles is not None:
-                c = e.particles
-                mine = np.asarray(c.model_ids) == k
-                w = c.weights.astype(np.float32).astype(float)[mine]
+                mine = ids == k
+                w = weights[mine]
                 if not mine.any() or w.sum() <= 0:
                     continue
                 w = w / w.sum()
-                latents = c.latents.astype(np.float32).astype(float)[mine]
+                latents = all_latents[mine]
                 q = int(np.isfinite(latents).all(axis=0).sum())
-                out[name] = (float(w @ c.phases.astype(np.float32).astype(float)[mine]), w @ latents[:, :q])
+                out[name] = (float(w @ phases[mine]), w @ latents[:, :q])
             elif e.fits is not None and name in e.fits and np.isfinite(e.fits[name].phase):
                 out[name] = (float(e.fits[name].phase), np.asarray(e.fits[name].latent, dtype=float))
         return out

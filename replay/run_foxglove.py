@@ -20,6 +20,7 @@ Every stamp is the frame's log time (``log_ns``), which is the recording's frame
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -47,9 +48,19 @@ _BONE_INDICES = _BONES.tolist()
 _LINE_WIDTH_M = 0.003
 
 
+_COLORS: dict[tuple[int, int, int, float], Color] = {}
+"""``_color``'s messages by value: a run's views use a handful of colours, six a frame."""
+
+
 def _color(rgb: Sequence[int] | np.ndarray, alpha: float = 1.0) -> Color:
-    r, g, b = (int(c) / 255.0 for c in rgb)
-    return Color(r=r, g=g, b=b, a=float(alpha))
+    """The colour ``rgb`` (0-255) at opacity ``alpha``; one message a value, which the caller's field copies."""
+    key = (int(rgb[0]), int(rgb[1]), int(rgb[2]), float(alpha))
+    color = _COLORS.get(key)
+    if color is None:
+        if len(_COLORS) >= 4096:  # particles' opacities vary: keep the cache small
+            _COLORS.clear()
+        color = _COLORS[key] = Color(r=key[0] / 255.0, g=key[1] / 255.0, b=key[2] / 255.0, a=key[3])
+    return color
 
 
 def frame_transform(ns: int) -> FrameTransform:
@@ -68,15 +79,28 @@ def _wire_points(values: np.ndarray, field: int) -> bytes:
     ``replay run``'s per-frame work beside the tracker); the C parser takes the bytes at once. A parsed
     point holds exactly the doubles a constructed one does (zeros included: proto3 then leaves them out
     of the serialisation either way), so the messages, and the run file's bytes, are the same."""
-    values = np.asarray(values, dtype="<f8")
+    values = np.ascontiguousarray(values, dtype="<f8")
     n, d = values.shape
-    layout = [("tag", "u1"), ("size", "u1")] + [item for k in range(d) for item in ((f"t{k}", "u1"), (f"v{k}", "<f8"))]
-    out = np.empty(n, dtype=np.dtype(layout))  # packed: no padding between the fields
-    out["tag"], out["size"] = (field << 3) | 2, 9 * d  # a length-delimited submessage of 9 bytes a coordinate
-    for k in range(d):
-        out[f"t{k}"] = ((k + 1) << 3) | 1  # field k + 1 (x, y, z), a 64-bit double
-        out[f"v{k}"] = values[:, k]
+    out = np.empty((n, 2 + 9 * d), dtype=np.uint8)
+    out[:] = _wire_head(field, d)  # the tags and the submessage's size: the same bytes for every point
+    out[:, 2:].reshape(n, d, 9)[:, :, 1:] = values.view(np.uint8).reshape(n, d, 8)  # each tag's 8 bytes
     return out.tobytes()
+
+
+_WIRE_HEADS: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _wire_head(field: int, d: int) -> np.ndarray:
+    """The fixed bytes of one point of ``_wire_points`` (its coordinates' bytes zero): the field's tag and the
+    submessage's size, then per coordinate its tag and 8 bytes."""
+    head = _WIRE_HEADS.get((field, d))
+    if head is None:
+        head = np.zeros(2 + 9 * d, dtype=np.uint8)
+        head[0], head[1] = (field << 3) | 2, 9 * d  # a length-delimited submessage of 9 bytes a coordinate
+        for k in range(d):
+            head[2 + 9 * k] = ((k + 1) << 3) | 1  # field k + 1 (x, y, z), a 64-bit double
+        _WIRE_HEADS[(field, d)] = head
+    return head
 
 
 _LINE_POINTS = LinePrimitive.DESCRIPTOR.fields_by_name["points"].number
@@ -201,18 +225,19 @@ def _annotations(kp: np.ndarray, observed: np.ndarray, seen: np.ndarray, denied:
 def run_scalars(result: FrameResult, model_names: Sequence[str], timings: bool) -> pb.RunScalars:
     """The key per-frame figures as plain fields."""
     e, d = result.estimate, result.estimate.decision
-    evidence = np.array([d.log_evidence[m] for m in model_names], dtype=float)
-    finite = np.isfinite(evidence)
-    relative = evidence - (evidence[finite].max() if finite.any() else 0.0)
+    # Python floats, not numpy arrays, for a handful of numbers: the same doubles, a tenth of the time.
+    evidence = [float(d.log_evidence[m]) for m in model_names]
+    finite = [v for v in evidence if math.isfinite(v)]
+    best = max(finite) if finite else 0.0
     message = pb.RunScalars(frame=result.frame.index, timestamp_ns=int(result.frame.timestamp_ns), model=d.model,
                             model_index=list(model_names).index(d.model), phase=float(e.phase),
                             hidden_keypoints=int(np.count_nonzero(result.hidden)),
                             posterior=[float(d.posterior[m]) for m in model_names],
-                            relative_log_evidence=[float(v) if np.isfinite(v) else float("nan") for v in relative],
+                            relative_log_evidence=[r if math.isfinite(r) else math.nan for r in (v - best for v in evidence)],
                             compute_ms=1000.0 * float(result.compute_seconds) if timings else 0.0)
     for field, value in (("error_mm", result.error_mm), ("wrist_aligned_error_mm", result.aligned_error_mm),
                          ("pixel_error", result.pixel_error)):
-        if value is not None and np.isfinite(value):
+        if value is not None and math.isfinite(value):
             setattr(message, field, float(value))
     if e.particles is not None:
         message.ess = float(e.particles.ess)
