@@ -157,6 +157,19 @@ _DIFF_TEXT_COLUMNS = rrba.TextLogColumns(text_log_columns=[
     rrbc.TextLogColumn("body", visible=True)])
 
 
+def packed_colors(rgba: np.ndarray, n: int | None = None) -> np.ndarray:
+    """Colours (k, 3) or (k, 4) uint8 (or one colour, repeated ``n`` times) as Rerun's packed 0xRRGGBBAA uint32,
+    alpha 255 where not given: what Rerun turns such an array into, one ``np.vstack`` of every row a call (most of
+    a block's colour columns' time, issue 26); a uint32 array it takes as it is, so the .rrd holds the same values."""
+    rgba = np.asarray(rgba, dtype=np.uint8)
+    if rgba.ndim == 1:
+        rgba = rgba[None]
+    alpha = rgba[:, 3].astype(np.uint32) if rgba.shape[1] == 4 else np.uint32(0xFF)
+    packed = (rgba[:, 0].astype(np.uint32) << 24) | (rgba[:, 1].astype(np.uint32) << 16) \
+        | (rgba[:, 2].astype(np.uint32) << 8) | alpha
+    return np.full(n, packed[0], dtype=np.uint32) if n is not None else packed.astype(np.uint32)
+
+
 def legend_markdown(model_names: Sequence[str], has_truth: bool, particles: bool, n_cameras: int = 1) -> str:
     """The legend panel: what every colour and line of the views means (and, for a rig, its views)."""
     lines = ["**Skeletons** (camera and 3D)", "",
@@ -317,7 +330,7 @@ def finger_bands(points: np.ndarray, color: np.ndarray, radius: float) -> Any:
     n = len(points)
     strips = np.concatenate([points[:, _FINGER_STRIPS], points[:, None, _KNUCKLES]], axis=1)  # (n, 6, 5, 2)
     return rr.LineStrips2D.columns(
-        strips=strips.reshape(-1, 5, 2), colors=np.tile(color, (6 * n, 1)),
+        strips=strips.reshape(-1, 5, 2), colors=packed_colors(color, 6 * n),
         radii=np.full(6 * n, radius, dtype=np.float32)).partition(np.full(n, 6))
 
 
@@ -459,7 +472,7 @@ class RerunRunLogger(BaseSink):
                 camera.project(joints), _SMOOTHED_COLOR, 1.6))
         self.stream.send_columns("world/smoothed/joints", indexes=times, columns=rr.Points3D.columns(
             positions=joints.reshape(-1, 3), keypoint_ids=ids, class_ids=classes,
-            colors=np.tile(_SMOOTHED_COLOR, (21 * n, 1)), radii=np.full(21 * n, 0.003, dtype=np.float32)
+            colors=packed_colors(_SMOOTHED_COLOR, 21 * n), radii=np.full(21 * n, 0.003, dtype=np.float32)
         ).partition(np.full(n, 21)))
         # Its errors as the filtered estimate's (``runner.frame_result``), against the truth kept from its frame.
         rows = [i for i, b in enumerate(block) if b.frame in self._truth_joints]
@@ -535,8 +548,15 @@ class _BlockLogger:
         self.index = np.array([r.frame.index for r in block], dtype=np.int64)
         assert owner._t0 is not None
         self.seconds = np.array([(r.frame.timestamp_ns - owner._t0) * 1e-9 for r in block])
+        self._all_times: list[rr.TimeColumn] | None = None
 
     def times(self, rows: Sequence[int] | slice = slice(None)) -> list[rr.TimeColumn]:
+        if rows == slice(None) if isinstance(rows, slice) else len(rows) == len(self.index):
+            # every row (rows are increasing, so all of them in order): one pair of columns for the whole block,
+            # not one an entity (a block sends some fifty)
+            if self._all_times is None:
+                self._all_times = timeline_columns(self.index, self.seconds)
+            return self._all_times
         return timeline_columns(self.index, self.seconds, rows)
 
     def send(self, entity: str, columns: Any, rows: Sequence[int] | slice = slice(None)) -> None:
@@ -552,7 +572,7 @@ class _BlockLogger:
         n = len(points)
         self.send(entity, rr.Points2D.columns(
             positions=points.reshape(-1, 2), keypoint_ids=np.tile(np.arange(21), n),
-            class_ids=np.full(21 * n, class_id, dtype=np.uint16), colors=np.tile(color, (21 * n, 1)),
+            class_ids=np.full(21 * n, class_id, dtype=np.uint16), colors=packed_colors(color, 21 * n),
             radii=np.full(21 * n, 1.5, dtype=np.float32)).partition(np.full(n, 21)), rows)
 
     def log(self) -> None:
@@ -566,7 +586,7 @@ class _BlockLogger:
         self.send("world/tracker/joints", rr.Points3D.columns(
             positions=joints.reshape(-1, 3), keypoint_ids=np.tile(np.arange(21), len(b)),
             class_ids=np.full(21 * len(b), CLASS_ESTIMATE, dtype=np.uint16),
-            colors=np.tile(_ESTIMATE_COLOR, (21 * len(b), 1)),
+            colors=packed_colors(_ESTIMATE_COLOR, 21 * len(b)),
             radii=np.full(21 * len(b), 0.004, dtype=np.float32)).partition(np.full(len(b), 21)))
         self._capsules(joints)
         self._cursor()
@@ -580,9 +600,10 @@ class _BlockLogger:
         x = (self.index - self.o.picture_origin + 0.5) * self.o.column
         # A file gets the picture at the end, after every cursor: they span the tallest it can be.
         height = POSTERIOR_HEIGHT + 2 * LABEL_GAP + LABEL_HEIGHT + HIDDEN_HEIGHT
-        strips = [[[v, -3.0], [v, height + 3.0]] for v in x]
+        strips = np.stack([np.stack([x, np.full(len(x), -3.0)], axis=1),
+                           np.stack([x, np.full(len(x), height + 3.0)], axis=1)], axis=1)  # (n, 2, 2)
         self.send("posterior_bands/cursor", rr.LineStrips2D.columns(
-            strips=strips, colors=np.tile([255, 255, 255], (len(x), 1)),
+            strips=strips, colors=packed_colors(np.array([255, 255, 255]), len(x)),
             radii=np.full(len(x), 0.6 * max(self.o.column, 1) + 0.4, dtype=np.float32)))
 
     def _truth(self) -> None:
@@ -636,7 +657,7 @@ class _BlockLogger:
         if sum(lengths):
             pts = np.concatenate(points).astype(float)
             self.send(entity, rr.LineStrips2D.columns(
-                strips=pts[:, None, :] + RING_RADIUS_PX * _RING[None], colors=np.tile(_HIDDEN_COLOR, (len(pts), 1)),
+                strips=pts[:, None, :] + RING_RADIUS_PX * _RING[None], colors=packed_colors(_HIDDEN_COLOR, len(pts)),
                 radii=np.full(len(pts), RING_WIDTH_PX, dtype=np.float32)).partition(lengths))
 
     def _capsules(self, joints: np.ndarray) -> None:
@@ -646,7 +667,7 @@ class _BlockLogger:
         self.send("world/tracker/hand", rr.Capsules3D.columns(
             lengths=np.linalg.norm(vec, axis=1), radii=np.full(len(vec), 0.006, dtype=np.float32),
             translations=start, quaternions=np.concatenate([q[:, 1:], q[:, :1]], axis=1),
-            colors=np.tile(_CAPSULE_COLOR, (len(vec), 1)),
+            colors=packed_colors(_CAPSULE_COLOR, len(vec)),
             fill_mode=_fill_modes(len(vec)),
             line_radii=np.full(len(vec), 0.0002, dtype=np.float32)).partition(np.full(len(joints), len(_BONES))))
 
@@ -674,10 +695,11 @@ class _BlockLogger:
             tip_colors.append(np.repeat(model_colors(ids), 5, axis=0))
             tip_counts.append(5 * len(order))
         self.send("world/tracker/particles", rr.LineStrips3D.columns(
-            strips=np.concatenate(strips), colors=np.concatenate(strip_colors),  # one array: rerun's numpy fast path
+            # one array each: rerun's numpy fast path
+            strips=np.concatenate(strips), colors=packed_colors(np.concatenate(strip_colors)),
             radii=np.concatenate(strip_radii).astype(np.float32)).partition(strip_counts), rows)
         self.send("world/tracker/fingertips", rr.Points3D.columns(
-            positions=np.concatenate(tips), colors=np.concatenate(tip_colors),
+            positions=np.concatenate(tips), colors=packed_colors(np.concatenate(tip_colors)),
             radii=np.full(sum(tip_counts), 0.001, dtype=np.float32)).partition(tip_counts), rows)
         ess = {i: c.ess for i in rows if (c := self.block[i].estimate.particles) is not None}
         self.scalars("tracker/ess", [ess.get(i) for i in range(len(self.block))])
