@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import copy
 import gc
+import os
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -334,15 +335,37 @@ WARM_UP_FRAMES = 5
 """Synthetic frames ``warm_up`` tracks: a start, steps, and steps with hidden keypoints."""
 
 
-def uncached_kernels() -> int:
-    """How many kernels would compile on first use in this process (``kernels.jit.uncached_kernels``), every
-    kernel module loaded first so that none is missed (this imports numba)."""
+def uncached_kernels(tracker: Tracker | None = None) -> int:
+    """How many kernels would compile on first use in this process (``kernels.jit.uncached_kernels``): of those
+    ``tracker``'s steps reach (``pending_kernels``), or of every kernel; every kernel module is loaded first so
+    that none is missed (this imports numba)."""
+    if tracker is None:
+        from handreplay.tracking import kernels
+        from handreplay.tracking.kernels import jit
+
+        for name in kernels.MODULES:
+            getattr(kernels, name)
+        return jit.uncached_kernels()
+    return len(pending_kernels(tracker))
+
+
+def pending_kernels(tracker: Tracker | None = None) -> list[str]:
+    """The kernels (``kernels.jit.kernel_name``) that would compile on first use in this process: of those
+    ``tracker`` calls (``tracking.registry.reached_kernels`` of its name and its cameras; their callees compile
+    inside them), or of every kernel where ``tracker`` is None or not one of the registry's."""
     from handreplay.tracking import kernels
     from handreplay.tracking.kernels import jit
+    from handreplay.tracking.registry import reached_kernels
 
     for name in kernels.MODULES:
         getattr(kernels, name)
-    return jit.uncached_kernels()
+    reached = None
+    if tracker is not None:
+        try:
+            reached = reached_kernels(str(getattr(tracker, "name", "")), views=int(getattr(tracker, "views", 1)))
+        except ValueError:  # a tracker of its own (a test's, a library user's): every kernel may be its
+            reached = None
+    return jit.pending_kernels(reached)
 
 
 def warm_up(tracker: Tracker, camera: Camera, *, announce: Callable[[str], None] | None = None) -> float:
@@ -351,13 +374,14 @@ def warm_up(tracker: Tracker, camera: Camera, *, announce: Callable[[str], None]
     A deep copy of ``tracker`` (its random generator included, so the run draws what it would have drawn
     without this) tracks ``WARM_UP_FRAMES`` synthetic frames: the hand at rest in front of ``camera``,
     moving a little, some keypoints hidden. ``announce`` gets one line just before the first kernel
-    compiles, with the time it will take (nothing when every kernel is in the cache). Returns the seconds
-    spent compiling.
+    compiles, with the time it will take: ``COMPILE_SECONDS_PER_KERNEL`` a kernel of those ``tracker`` calls
+    that the cache lacks (``pending_kernels``), times the machine's load a core (``_load_factor``); nothing
+    when every kernel is in the cache. Returns the seconds spent compiling.
     """
     from handreplay.tracking.kernels import jit
 
-    pending = uncached_kernels()
-    estimate = max(5, 5 * round(pending * jit.COMPILE_SECONDS_PER_KERNEL / 5))
+    pending = uncached_kernels(tracker)  # what this tracker compiles, not every kernel of every tracker
+    estimate = max(5, 5 * round(pending * jit.COMPILE_SECONDS_PER_KERNEL * _load_factor() / 5))
     line = f"compiling the tracking kernels (first use only, about {estimate} s)"
     c0 = jit.compile_seconds()
     with jit.on_compile(lambda: announce(line) if announce is not None else None):
@@ -370,6 +394,16 @@ def warm_up(tracker: Tracker, camera: Camera, *, announce: Callable[[str], None]
         except Exception:  # a tracker that cannot be copied or fails on these frames: it compiles in the run, timed apart
             pass
     return jit.compile_seconds() - c0
+
+
+def _load_factor() -> float:
+    """How much longer than on an idle core a compile takes now: the runnable processes a core (the last minute's
+    load average over the cores), at least 1. pf's 21 kernels take 24 s idle and 80 s at a load of 8 on 2 cores
+    (``kernels.jit.COMPILE_SECONDS_PER_KERNEL``): 21 s times 4."""
+    try:
+        return max(1.0, os.getloadavg()[0] / (os.cpu_count() or 1))
+    except OSError:  # no load average on this platform
+        return 1.0
 
 
 def _warm_up_observations(camera: Camera, tracker: Tracker) -> list[Observation]:

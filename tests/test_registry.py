@@ -214,3 +214,94 @@ def test_a_quiet_setting_is_recorded_only_away_from_its_default(demo) -> None:
 
     assert "supervise" not in settings() and settings(supervise="estimate") == settings()
     assert settings(supervise="fit")["supervise"] == "fit"
+
+
+# -- the kernels a tracker reaches: what a first run's compile announcement counts (issue 26)
+
+
+def _kernel_names() -> set[str]:
+    from handreplay.tracking import kernels
+    from handreplay.tracking.kernels import jit
+
+    for name in kernels.MODULES:
+        getattr(kernels, name)
+    return {jit.kernel_name(k) for k in jit._KERNELS}
+
+
+def test_reached_kernels_name_real_kernels_and_lm_free_reaches_no_pf_ones() -> None:
+    from handreplay.tracking.kernels import jit
+    from handreplay.tracking.registry import reached_kernels
+
+    every = _kernel_names()
+    for name in TRACKERS:
+        assert reached_kernels(name) <= every and reached_kernels(name, views=3) <= every, name
+    lm_free = jit.with_callees(reached_kernels("lm-free"))
+    assert not {k for k in lm_free if k.split(".")[0] in ("particle", "pose_filter", "action_fit", "motion")}
+    assert {"trig.sincos", "hand.chain", "least_squares.lm_update"} <= lm_free  # callees compile with their callers
+    pf = jit.with_callees(reached_kernels("pf"))
+    assert {"particle.pf_refine", "pose_filter.filter_update", "motion.action_pose"} <= pf
+    assert "action_fit.action_fit_terms" not in pf and "action_fit.action_fit_terms" in reached_kernels("lm")
+    assert len(lm_free) < len(jit.with_callees(reached_kernels("lm"))) < len(pf) < len(every) + 1
+
+
+_PENDING = """
+import json, sys
+from pathlib import Path
+from handreplay.replay.pipeline import BUNDLED_DEMO, RunSpec, prepare
+from handreplay.replay import runner
+from handreplay.tracking.kernels import jit
+jit._cached = lambda kernel: False  # an empty disk cache
+out = {}
+for name in sys.argv[1:]:
+    with prepare(RunSpec(BUNDLED_DEMO, tracker=name, rerun="none",
+                         out=Path("unused.run.mcap"), frames="0:5")) as p:
+        out[name] = runner.pending_kernels(p.tracker)
+out["all"] = runner.pending_kernels()
+print(json.dumps(out))
+"""
+
+
+def test_a_first_runs_announcement_counts_what_its_tracker_compiles(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parent.parent
+    out = subprocess.run([sys.executable, "-c", _PENDING, "lm-free", "pf", "lm"], cwd=tmp_path, capture_output=True,
+                         text=True, timeout=300, env={**__import__("os").environ, "PYTHONPATH": str(root)},
+                         check=False)
+    assert out.returncode == 0, out.stderr
+    pending = json.loads(out.stdout.strip().splitlines()[-1])
+    assert len(pending["all"]) == len(_kernel_names())  # the fresh process has compiled nothing
+    assert not [k for k in pending["lm-free"] if k.startswith(("particle.", "pose_filter.", "action_fit."))]
+    assert 8 <= len(pending["lm-free"]) <= 12 < len(pending["lm"]) < len(pending["pf"]) <= len(pending["all"])
+    assert "particle.pf_refine" in pending["pf"] and "particle.pf_refine" not in pending["lm"]
+
+
+_REACHED = """
+import json, sys
+from pathlib import Path
+from handreplay.replay.pipeline import BUNDLED_DEMO, RunSpec, prepare
+from handreplay.tracking.kernels import jit
+from handreplay.tracking.registry import reached_kernels
+name = sys.argv[1]
+with prepare(RunSpec(BUNDLED_DEMO, tracker=name, rerun="none",
+                     out=Path("unused.run.mcap"), frames="0:5")) as p:
+    p.compile()  # the warm-up: loads from the disk cache (or compiles) what the tracker's steps reach
+    used = sorted(jit.kernel_name(k) for k in jit._KERNELS if k.overloads)
+print(json.dumps([used, sorted(jit.with_callees(reached_kernels(name)))]))
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", TRACKERS)
+def test_a_trackers_warm_up_reaches_only_the_kernels_the_registry_names(name: str, tmp_path: Path) -> None:
+    import os
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parent.parent
+    out = subprocess.run([sys.executable, "-c", _REACHED, name], cwd=tmp_path, capture_output=True, text=True,
+                         timeout=600, env={**os.environ, "PYTHONPATH": str(root)}, check=False)
+    assert out.returncode == 0, out.stderr
+    used, reached = json.loads(out.stdout.strip().splitlines()[-1])
+    assert used and set(used) <= set(reached), sorted(set(used) - set(reached))

@@ -134,3 +134,49 @@ def make_tracker(
     assert isinstance(lm_settings, LMSettings)
     return LMTracker(camera, shape, models, name=name, pose_prior=pose_prior, settings=lm_settings,
                      switching=switching)
+
+
+_SUPERVISED_KERNELS = frozenset({
+    "hand.apply_increment", "hand.forward_kinematics", "hand.jacobian", "hand.project", "least_squares.damped_step",
+    "least_squares.lm_update", "least_squares.normal_equations", "likelihood.keypoint_errors"})
+"""What every tracker's steps reach as ``replay run`` drives them (``tracking.supervisor``): the kinematics, the
+Levenberg-Marquardt core (lm's fits; pf's start, recovery and shape fits) and the keypoint likelihood."""
+_FAMILY_KERNELS = {
+    "pf": frozenset({"likelihood.project_log_likelihood", "particle.model_log_mass", "particle.pf_dynamics",
+                     "particle.pf_shift_terms"}),
+    "lm": frozenset(),
+}
+"""What a family's own step adds (``particle_filter``; ``lm_tracker``'s free fit is the LM core)."""
+_PRIOR_KERNELS = {
+    "pf": frozenset({"motion.action_pose"}),
+    "lm": frozenset({"motion.action_pose", "action_fit.action_fit_terms"}),
+}
+"""What the action priors add: the motion models' poses, and lm's action fits."""
+_POSE_PRIOR_KERNELS = {
+    "pf": frozenset({"particle.pf_refine", "particle.pf_refine_terms"}),
+    "lm": frozenset(),
+}
+"""What filtering under the learnt pose prior adds to a family: pf's refinement of the particles under it."""
+_POSE_FILTER_KERNELS = frozenset({
+    "pose_filter.effective_parameters", "pose_filter.filter_gate", "pose_filter.filter_predict",
+    "pose_filter.filter_update", "pose_filter.gauss_markov_transition", "pose_filter.mixture_regime"})
+"""The pose prior's filter and its regimes (``pose_prior``, ``prior_fusion``)."""
+_VIEWS_KERNELS = frozenset({"particle.views_refine", "particle.views_refine_terms", "hand.pose_difference"})
+"""What fusing further cameras adds (``tracking.views``)."""
+
+
+def reached_kernels(name: str, *, views: int = 1) -> frozenset[str]:
+    """The compiled kernels (``kernels.jit.kernel_name``: ``"particle.pf_refine"``) that tracker ``name``'s steps
+    call, fusing ``views`` cameras, as ``replay run`` drives it; their callees compile inside them
+    (``kernels.jit.with_callees``). What a first run's announcement counts (``replay.runner.warm_up``): lm-free
+    reaches 8 of the 33 kernels, not pf's refinement or the pose prior's filter. Read from the family and
+    ``describe(name)``, never the name; ``tests/test_registry.py`` checks every tracker's warm-up stays inside."""
+    info = describe(name)
+    reached = _SUPERVISED_KERNELS | _FAMILY_KERNELS[info.family]
+    if info.uses_priors:
+        reached |= _PRIOR_KERNELS[info.family]
+    if info.needs_pose_prior:
+        reached |= _POSE_PRIOR_KERNELS[info.family] | _POSE_FILTER_KERNELS
+    if views > 1:
+        reached |= _VIEWS_KERNELS
+    return reached

@@ -3,15 +3,16 @@
 The package docstring says where the cache lives and when each process compiles instead. Compiling
 takes seconds a kernel, tens of seconds for a tracker's kernels, so this module also keeps account
 of it: ``compile_seconds()`` (the process's time spent compiling so far, so that a run can leave it
-out of its compute times), ``uncached_kernels()`` (how many kernels would compile on first use,
-to announce how long that takes) and ``on_compile`` (a callback before the first compile in a block).
+out of its compute times), ``uncached_kernels()`` (how many kernels would compile on first use, of
+all or of those a tracker calls, to announce how long that takes) and ``on_compile`` (a callback
+before the first compile in a block).
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Collection, Iterator
 from contextlib import contextmanager
 from typing import Any
 
@@ -21,9 +22,9 @@ from numba.core.caching import NullCache
 from numba.core.registry import CPUDispatcher
 
 COMPILE_SECONDS_PER_KERNEL = 1.0
-"""Typical seconds numba takes to compile one kernel with its callees (pf's 26 kernels: about 24 s
-on an idle core, 80 s at a load of 8 on 2 cores); what the announcement of a first use's compile
-multiplies the kernels to compile by."""
+"""Typical seconds numba takes to compile one kernel a tracker calls, with its callees (pf calls 21:
+about 24 s on an idle core, 80 s at a load of 8 on 2 cores; lm 16: 14 s; lm-free 8: about 6 s); what
+the announcement of a first use's compile multiplies the tracker's kernels to compile by."""
 
 _KERNELS: list[CPUDispatcher] = []
 """Every kernel ``jit`` made, in the order their modules were imported."""
@@ -126,10 +127,44 @@ def on_compile(callback: Callable[[], None]) -> Iterator[None]:
             _CLOCK._hooks.remove(callback)
 
 
-def uncached_kernels() -> int:
-    """How many of the kernels defined so far would compile on their first use in this process: neither
-    compiled in it yet nor in the disk cache for their current source and this machine."""
-    return sum(1 for kernel in _KERNELS if not kernel.overloads and not _cached(kernel))
+def kernel_name(kernel: CPUDispatcher) -> str:
+    """``module.kernel`` (``"particle.pf_refine"``): how ``tracking.registry.reached_kernels`` names a kernel."""
+    return f"{kernel.py_func.__module__.rsplit('.', 1)[-1]}.{kernel.py_func.__name__}"
+
+
+def _callees(kernel: CPUDispatcher) -> list[CPUDispatcher]:
+    """The kernels ``kernel`` calls (the globals its code names that are kernels), as ``_key_on_callees`` finds them."""
+    py_func = kernel.py_func
+    found = [py_func.__globals__.get(name) for name in py_func.__code__.co_names]
+    return [c for c in found if isinstance(c, CPUDispatcher)]
+
+
+def with_callees(names: Collection[str]) -> set[str]:
+    """``names`` (``kernel_name``s) and every kernel they call, directly or not: what compiles with them."""
+    by_name = {kernel_name(kernel): kernel for kernel in _KERNELS}
+    out: set[str] = set()
+    todo = [name for name in names if name in by_name]
+    while todo:
+        name = todo.pop()
+        if name not in out:
+            out.add(name)
+            todo += [kernel_name(c) for c in _callees(by_name[name])]
+    return out
+
+
+def pending_kernels(names: Collection[str] | None = None) -> list[str]:
+    """The kernels defined so far that would compile on their first use in this process: neither compiled in it
+    yet nor in the disk cache for their current source and this machine. ``names``: only those, e.g. the kernels
+    a tracker calls (``tracking.registry.reached_kernels``); their callees compile inside them (and a changed
+    callee makes its callers stale, ``_key_on_callees``), so they are not counted apart."""
+    chosen = None if names is None else set(names)
+    return [kernel_name(kernel) for kernel in _KERNELS
+            if (chosen is None or kernel_name(kernel) in chosen) and not kernel.overloads and not _cached(kernel)]
+
+
+def uncached_kernels(names: Collection[str] | None = None) -> int:
+    """How many kernels ``pending_kernels(names)`` names."""
+    return len(pending_kernels(names))
 
 
 def _cached(kernel: CPUDispatcher) -> bool:
