@@ -123,13 +123,12 @@ def load_shape_model(path: str | os.PathLike[str]) -> ShapeModelFile:
 def summary_lines(file: ShapeModelFile, *, max_training: int | None = 5) -> list[str]:
     """What ``replay train-shape --info`` prints."""
     m = file.model
-    k = m.components_.shape[0]
+    k = m.n_learnt_
     sources: dict[str, int] = {}
     for t in file.training:
         sources[str(t.get("source"))] = sources.get(str(t.get("source")), 0) + 1
-    residual = (f", and the other {k - m.n_learnt_} directions at a held-out residual std of "
+    residual = (f", and the other {m.components_.shape[0] - k} directions at a held-out residual std of "
                 f"{np.sqrt(m.noise_variance_):.4f} hand lengths each" if m.noise_variance_ > 0 else "")
-    k = m.n_learnt_
     lines = [
         f"shape model: log hand length + {k} proportions{residual}, trained on {m.n_shapes_} shapes of {m.n_subjects_} subjects "
         f"({', '.join(f'{n} {s}' for s, n in sorted(sources.items()))}), every subject weighing the same",

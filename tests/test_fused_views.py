@@ -267,3 +267,22 @@ def test_several_views_fit_a_hand_off_the_learnt_span_and_one_view_keeps_to_it(t
     one_plain, one_full = estimate(plain, 1), estimate(full, 1)
     assert one_full.coordinates_.shape == (5,)
     assert np.array_equal(one_full.coordinates_, one_plain.coordinates_)
+
+
+def test_frames_of_several_cameras_after_one_camera_widen_the_estimate_without_losing_it(truth) -> None:
+    """One-camera frames estimate in the learnt components; when frames of several cameras follow, the estimate
+    carries over into the completed model's coordinates (residual ones at 0) and the shape is the same."""
+    subjects = make_subjects(9, 24)
+    full = ShapeModel(n_components=4, residual=True).fit([s.shape for s in subjects[:8]], [f"s{i}" for i in range(8)])
+    rig = _rig()
+    estimator = ShapeEstimator(full, rig.cameras[0].camera)
+    poses = truth[:8]
+    for pose, observation in zip(poses[:5], _observations(poses[:5], rig, subjects[8].shape, 0.5, 1)):
+        estimator.observe(pose, observation)
+    assert estimator.windows_ == 1 and estimator.coordinates_.shape == (5,)
+    before, shape = estimator.coordinates_.copy(), estimator.shape
+    estimator.observe(poses[5], _observations(poses[5:6], rig, subjects[8].shape, 0.5, 2)[0])
+    assert estimator.coordinates_.shape == (1 + SHAPE_DIM,)
+    assert np.array_equal(estimator.coordinates_[:5], before) and not estimator.coordinates_[5:].any()
+    assert estimator.information_.shape == (SHAPE_DIM, SHAPE_DIM)
+    np.testing.assert_allclose(full.shape(estimator.coordinates_).bone_lengths, shape.bone_lengths, atol=1e-12)

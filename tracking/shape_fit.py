@@ -397,7 +397,16 @@ class ShapeEstimator:
 
     def reset(self) -> None:
         """Back to the prior: no frames seen."""
-        self._use(self._learnt)
+        # The learnt components alone until frames of several cameras come (``_widen``): one camera's keypoints
+        # barely see the residual's directions (with them, the training subjects' one-camera error rose 1-2 %:
+        # they took up noise; docs/SHAPE.md).
+        self._model = self._learnt
+        c = self._model.prior_mean()
+        if self.size is not None:
+            c[0] = np.log(self.size)
+        self.coordinates_ = c
+        k = self._model.n_coordinates - 1
+        self.information_ = np.zeros((k, k))
         self.shape_ = self._model.shape(self.coordinates_)
         self.frames_ = 0
         self.windows_ = 0
@@ -407,17 +416,14 @@ class ShapeEstimator:
         self._stride = 1
         self._cameras: tuple[RigCamera, ...] = ()
 
-    def _use(self, model: ShapeModel) -> None:
-        """Estimate in ``model``'s coordinates from its prior mean: the learnt components alone for one
-        camera, whose keypoints barely see the residual's directions (with them, the training subjects'
-        one-camera error rose 1-2 %: they took up noise); every direction for several (docs/SHAPE.md)."""
-        self._model = model
-        c = model.prior_mean()
-        if self.size is not None:
-            c[0] = np.log(self.size)
-        self.coordinates_ = c
-        k = model.n_coordinates - 1
-        self.information_ = np.zeros((k, k))
+    def _widen(self) -> None:
+        """From the learnt components to every direction of ``model``, keeping the estimate: the learnt
+        components are the completed model's first ones, so the residual's coordinates start at 0 (its
+        prior mean) and the shape is the same."""
+        extra = self.model.n_coordinates - self._model.n_coordinates
+        self._model = self.model
+        self.coordinates_ = np.concatenate([self.coordinates_, np.zeros(extra)])
+        self.information_ = np.pad(self.information_, (0, extra))
 
     @property
     def shape(self) -> HandShape:
@@ -452,8 +458,8 @@ class ShapeEstimator:
         The reservoir holds one rig's frames: a frame of other cameras than the kept ones starts it afresh."""
         cameras = tuple(view_cameras(self.camera, observation))
         if cameras != self._cameras:
-            if not self._cameras and self._model is not self.model:
-                self._use(self.model)  # every direction of shape, from the prior: no adjustment has run yet
+            if self._model is not self.model:
+                self._widen()
             self._keys, self._new, self._cameras = [], 0, cameras
         if sum(view.n_visible for view in observation.all_views) < self.min_visible:
             return None
