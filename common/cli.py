@@ -1,4 +1,4 @@
-"""Shared plumbing of the ``recorder`` and ``replay`` command lines."""
+"""Shared plumbing of the ``recorder`` and ``replay`` command lines, and the arguments every model-file command shares."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ from types import ModuleType
 
 from handreplay.common import signals
 from handreplay.common.errors import EXIT_USER_ERROR, InputError
+from handreplay.common.inputs import check_regular
 
 _CHECKOUT = Path(__file__).resolve().parents[1]
 
@@ -96,3 +97,37 @@ def run_cli(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> int:
         # Point stdout at devnull so the interpreter's final flush does not raise again.
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+
+
+# --- what the commands that learn a model file share (``replay train``, ``train-shape``, ``calibrate``)
+
+SHOWN = 5
+"""Training recordings a model file's summary lists (``--info --full`` lists all)."""
+
+
+def add_model_file_arguments(p: argparse.ArgumentParser, what: str, metavar: str = "FILE") -> None:
+    """``--code-version``, ``--force``, ``--info METAVAR`` and ``--full`` for a command writing a ``what``."""
+    p.add_argument("--code-version", metavar="TEXT",
+                   help="record TEXT as the code version instead of the package version and git commit "
+                        "(to rebuild a bundled file byte-identically at another commit)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    p.add_argument("--info", type=Path, metavar=metavar, help=f"print a summary of a {what} and exit")
+    p.add_argument("--full", action="store_true", help=f"list every training recording (default: the first {SHOWN})")
+
+
+def show_info(args: argparse.Namespace, what: str, metavar: str,
+              summary: Callable[[Path, int | None], Sequence[str]]) -> bool:
+    """``--info``: print ``summary(path, max_training)`` of the file and return True; else check that ``--out`` is
+    given and return False. ``summary`` imports what it needs, so that the checks answer before numpy loads."""
+    if args.info is None:
+        if args.out is None:
+            raise InputError(f"--out {metavar} is required (or --info {metavar})")
+        return False
+    if args.recordings or args.out is not None:
+        raise InputError("--info takes no recordings and no --out")
+    if not args.info.exists():
+        raise InputError(f"no such {what}", args.info)
+    check_regular(args.info, what)
+    for line in summary(args.info, None if args.full else SHOWN):
+        print(line)
+    return True

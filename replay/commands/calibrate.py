@@ -6,12 +6,10 @@ import argparse
 from pathlib import Path
 
 from handreplay.common.atomic import check_output
+from handreplay.common.cli import SHOWN, add_model_file_arguments, show_info
 from handreplay.common.errors import InputError
-from handreplay.common.inputs import check_regular
 from handreplay.common.progress import progress
 from handreplay.common.provenance import code_version
-
-SHOWN = 5
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -38,28 +36,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed the corruption is drawn from (default: 0)")
     p.add_argument("--threshold-px", type=float, metavar="PX",
                    help="an inlier's error is below PX pixels (default: derived from the errors' median)")
-    p.add_argument("--code-version", metavar="TEXT",
-                   help="record TEXT as the code version instead of the package version and git commit")
-    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
-    p.add_argument("--info", type=Path, metavar="FILE", help="print a summary of a confidence-calibration file and exit")
-    p.add_argument("--full", action="store_true", help=f"list every training recording (default: the first {SHOWN})")
+    add_model_file_arguments(p, "confidence-calibration file")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     # The library loads numpy and mcap: imported once the arguments are checked, so that --help, argument errors and
     # a missing input answer at once.
-    if args.info is not None:
-        if args.recordings or args.out is not None:
-            raise InputError("--info takes no recordings and no --out")
-        check_regular(args.info, "confidence-calibration file")
-        from handreplay.formats.calibration_file import load_calibration, summary_lines
-
-        for line in summary_lines(load_calibration(args.info), max_training=None if args.full else SHOWN):
-            print(line)
+    if show_info(args, "confidence-calibration file", "FILE", _summary):
         return 0
-    if args.out is None:
-        raise InputError("--out FILE is required (or --info FILE)")
     if not args.recordings:
         raise InputError("no training recordings given")
     if args.threshold_px is not None and not 0 < args.threshold_px < float("inf"):
@@ -85,3 +70,9 @@ def run(args: argparse.Namespace) -> int:
         print(line)
     print(f"wrote {args.out}")
     return 0
+
+
+def _summary(path: Path, max_training: int | None) -> list[str]:
+    from handreplay.formats.calibration_file import load_calibration, summary_lines
+
+    return summary_lines(load_calibration(path), max_training=max_training)

@@ -6,13 +6,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from handreplay.common.errors import InputError
-from handreplay.common.inputs import check_regular
+from handreplay.common.cli import SHOWN, add_model_file_arguments, show_info
 from handreplay.common.progress import progress
 from handreplay.replay.defaults import DEFAULT_COMPONENTS, MAX_FRAMES
-
-SHOWN_RECORDINGS = 5
-"""Training recordings listed after training (``--info --full`` lists all)."""
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -42,32 +38,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="px-em (default): parameter-expanded EM, reaches the ML solution in tens of "
                         "iterations; em: the thesis's plain EM (may need tens of thousands)")
     p.add_argument("--max-iter", type=int, default=1000, help="most EM iterations per action (default 1000)")
-    p.add_argument("--code-version", metavar="TEXT",
-                   help="record TEXT as the code version instead of the package version and git commit "
-                        "(to rebuild a bundled file byte-identically at another commit)")
-    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
-    p.add_argument("--info", type=Path, metavar="PRIORS", help="print a summary of a priors file and exit")
-    p.add_argument("--full", action="store_true",
-                   help=f"list every training recording (by default the first {SHOWN_RECORDINGS})")
+    add_model_file_arguments(p, "priors file", "PRIORS")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     # The library loads numpy, mcap and more: imported once the arguments are checked, so that --help, argument
     # errors and a missing input answer at once.
-    if args.info is not None:
-        if args.recordings or args.out is not None:
-            raise InputError("--info takes no recordings and no --out")
-        if not args.info.exists():
-            raise InputError("no such priors file", args.info)
-        check_regular(args.info, "priors file")
-        from handreplay.formats.priors_file import load_priors, summary_lines
-
-        for line in summary_lines(load_priors(args.info), max_training=None if args.full else SHOWN_RECORDINGS):
-            print(line)
+    if show_info(args, "priors file", "PRIORS", _summary):
         return 0
-    if args.out is None:
-        raise InputError("--out PRIORS is required (or --info PRIORS)")
     from handreplay.formats.priors_file import summary_lines, unconverged_actions
     from handreplay.replay.pipeline import TrainSpec, train
 
@@ -78,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
         trained = train(spec, progress=bar.update)
     for note in trained.notes:
         print(f"replay train: {note}", file=sys.stderr)
-    for line in summary_lines(trained.priors, max_training=SHOWN_RECORDINGS):
+    for line in summary_lines(trained.priors, max_training=SHOWN):
         print(line)
     unconverged = unconverged_actions(trained.priors)
     if unconverged:
@@ -86,3 +65,9 @@ def run(args: argparse.Namespace) -> int:
               f"{', '.join(unconverged)} (raise --max-iter)", file=sys.stderr)
     print(f"wrote {args.out}")
     return 0
+
+
+def _summary(path: Path, max_training: int | None) -> list[str]:
+    from handreplay.formats.priors_file import load_priors, summary_lines
+
+    return summary_lines(load_priors(path), max_training=max_training)

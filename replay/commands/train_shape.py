@@ -7,13 +7,12 @@ import sys
 from pathlib import Path
 
 from handreplay.common.atomic import check_output
+from handreplay.common.cli import SHOWN, add_model_file_arguments, show_info
 from handreplay.common.errors import InputError
-from handreplay.common.inputs import check_regular
 from handreplay.common.progress import progress
 from handreplay.common.provenance import code_version
 
 DEFAULT_COMPONENTS = 12
-SHOWN = 5
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -38,30 +37,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="complete the proportions with every other direction of shape, at the variance a held-out "
                         "subject shows off the learnt ones (leave one subject out): several cameras can then fit "
                         "a hand the training subjects do not span (docs/SHAPE.md; needs 3 subjects or more)")
-    p.add_argument("--code-version", metavar="TEXT",
-                   help="record TEXT as the code version instead of the package version and git commit")
-    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
-    p.add_argument("--info", type=Path, metavar="FILE", help="print a summary of a shape-model file and exit")
-    p.add_argument("--full", action="store_true", help=f"list every training recording (default: the first {SHOWN})")
+    add_model_file_arguments(p, "shape-model file")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     # The library loads numpy, mcap and more: imported once the arguments are checked, so that --help, argument
     # errors and a missing input answer at once.
-    if args.info is not None:
-        if args.recordings or args.out is not None:
-            raise InputError("--info takes no recordings and no --out")
-        if not args.info.exists():
-            raise InputError("no such shape-model file", args.info)
-        check_regular(args.info, "shape-model file")
-        from handreplay.formats.shape_file import load_shape_model, summary_lines
-
-        for line in summary_lines(load_shape_model(args.info), max_training=None if args.full else SHOWN):
-            print(line)
+    if show_info(args, "shape-model file", "FILE", _summary):
         return 0
-    if args.out is None:
-        raise InputError("--out FILE is required (or --info FILE)")
     if not args.recordings:
         raise InputError("no training recordings given")
     if args.components < 1:
@@ -85,3 +69,9 @@ def run(args: argparse.Namespace) -> int:
         print(line)
     print(f"wrote {args.out}")
     return 0
+
+
+def _summary(path: Path, max_training: int | None) -> list[str]:
+    from handreplay.formats.shape_file import load_shape_model, summary_lines
+
+    return summary_lines(load_shape_model(path), max_training=max_training)
